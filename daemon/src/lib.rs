@@ -1,0 +1,1 @@
+//! compassd daemon library.

@@ -1,0 +1,1 @@
+//! Integration tests of compassd over a virtual serial port.
