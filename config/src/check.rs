@@ -1,0 +1,539 @@
+//! Key schema, unknown-key detection, error re-location and validation.
+
+use std::fmt::Write as _;
+use std::net::SocketAddr;
+use std::ops::Range;
+use std::path::Path;
+
+use toml::de::{DeTable, DeValue};
+use toml::Spanned;
+
+use crate::error::{ConfigError, ErrorKind, Location};
+use crate::schema::Config;
+
+/// What a key accepts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Rule {
+    /// A table (`[name]`).
+    Table,
+    /// An integer in `min..=max`.
+    Int { min: i64, max: i64 },
+    /// A number (integer or float) in `min..=max`.
+    Float { min: f64, max: f64 },
+    /// Anything else, described in words.
+    Text(&'static str),
+}
+
+impl Rule {
+    pub(crate) fn describe(&self) -> String {
+        match self {
+            Rule::Table => "a table".to_owned(),
+            Rule::Int { min, max } => format!("an integer between {min} and {max}"),
+            Rule::Float { min, max } => format!("a number between {min} and {max}"),
+            Rule::Text(text) => (*text).to_owned(),
+        }
+    }
+}
+
+/// Every key of the schema with what it accepts, in documentation order.
+pub(crate) const SPECS: &[(&str, Rule)] = &[
+    ("device", Rule::Table),
+    ("device.port", Rule::Text("an absolute device path such as \"/dev/compass0\"")),
+    ("device.baud", Rule::Int { min: 1200, max: 4_000_000 }),
+    ("device.hid", Rule::Text("a USB \"VID:PID\" string of two 4-digit hex numbers such as \"1209:C0DE\"")),
+    ("device.sample_rate_hz", Rule::Int { min: 1, max: 1000 }),
+    ("device.reconnect_initial_ms", Rule::Int { min: 10, max: 60_000 }),
+    ("device.reconnect_max_ms", Rule::Int { min: 10, max: 3_600_000 }),
+    ("device.request_timeout_ms", Rule::Int { min: 10, max: 60_000 }),
+    ("location", Rule::Table),
+    ("location.latitude_deg", Rule::Float { min: -90.0, max: 90.0 }),
+    ("location.longitude_deg", Rule::Float { min: -180.0, max: 180.0 }),
+    ("location.altitude_m", Rule::Float { min: -1000.0, max: 850_000.0 }),
+    ("location.field_ut", Rule::Float { min: 1.0, max: 100.0 }),
+    ("location.declination_deg", Rule::Float { min: -180.0, max: 180.0 }),
+    ("calibration", Rule::Table),
+    ("calibration.target_heading_error_deg", Rule::Float { min: 0.01, max: 10.0 }),
+    ("calibration.max_residual_pct", Rule::Float { min: 0.01, max: 100.0 }),
+    ("calibration.max_heading_error_deg", Rule::Float { min: 0.01, max: 45.0 }),
+    ("calibration.min_poses", Rule::Int { min: 6, max: 1000 }),
+    ("calibration.timeout_s", Rule::Int { min: 10, max: 86_400 }),
+    ("calibration.dry_run", Rule::Text("true or false")),
+    ("health", Rule::Table),
+    ("health.mode", Rule::Text("one of \"off\", \"suggest\", \"auto\"")),
+    ("health.field_residual_warn_pct", Rule::Float { min: 0.01, max: 100.0 }),
+    ("health.dip_warn_deg", Rule::Float { min: 0.01, max: 90.0 }),
+    ("health.bridge_offset_drift_warn_counts", Rule::Int { min: 1, max: 1_000_000 }),
+    ("output", Rule::Table),
+    ("output.nmea_tcp", Rule::Text("an \"IP:port\" listen address such as \"127.0.0.1:10110\", or \"\" to disable")),
+    ("output.nmea_udp", Rule::Text("an \"IP:port\" destination address with a non-zero port such as \"192.168.1.255:10110\", or \"\" to disable")),
+    ("output.json_tcp", Rule::Text("an \"IP:port\" listen address such as \"127.0.0.1:10111\", or \"\" to disable")),
+    ("output.json_unix", Rule::Text("an absolute socket path of at most 107 bytes such as \"/run/compassd/compassd.sock\", or \"\" to disable")),
+    ("output.talker", Rule::Text("a two-letter uppercase NMEA talker ID such as \"HC\"")),
+    ("output.max_clients", Rule::Int { min: 1, max: 1024 }),
+    ("output.client_buffer_bytes", Rule::Int { min: 1024, max: 16_777_216 }),
+    ("service", Rule::Table),
+    ("service.state_dir", Rule::Text("an absolute directory path such as \"/var/lib/compassd\"")),
+    ("service.log_format", Rule::Text("one of \"text\", \"json\"")),
+];
+
+pub(crate) fn rule(path: &str) -> Option<Rule> {
+    SPECS.iter().find(|(p, _)| *p == path).map(|(_, r)| *r)
+}
+
+/// The keys directly below `table` (`""` for the top level).
+pub(crate) fn children(table: &str) -> impl Iterator<Item = &'static str> + '_ {
+    SPECS.iter().filter_map(move |(path, _)| {
+        let rest = if table.is_empty() {
+            Some(*path)
+        } else {
+            path.strip_prefix(table).and_then(|r| r.strip_prefix('.'))
+        };
+        rest.filter(|r| !r.contains('.'))
+    })
+}
+
+/// A key as it would be written in TOML.
+fn render_key(key: &str) -> String {
+    if !key.is_empty()
+        && key
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+    {
+        key.to_owned()
+    } else {
+        format!("{key:?}")
+    }
+}
+
+fn join(parent: &str, key: &str) -> String {
+    let key = render_key(key);
+    if parent.is_empty() {
+        key
+    } else {
+        format!("{parent}.{key}")
+    }
+}
+
+/// The source text of `span`, shortened for messages.
+fn snippet(text: &str, span: Range<usize>) -> String {
+    let raw = text.get(span).unwrap_or("").trim();
+    let first_line = raw.lines().next().unwrap_or("");
+    let mut out: String = first_line.chars().take(40).collect();
+    if out.len() < raw.len() {
+        out.push('…');
+    }
+    out
+}
+
+/// An error at byte `offset` of `text`.
+pub(crate) fn located(
+    origin: &str,
+    text: &str,
+    offset: Option<usize>,
+    key: Option<String>,
+    kind: ErrorKind,
+    message: String,
+) -> ConfigError {
+    ConfigError {
+        origin: origin.to_owned(),
+        location: offset.map(|o| Location::from_offset(text, o)),
+        key,
+        kind,
+        message,
+    }
+}
+
+/// The first (in document order) key that the schema does not know.
+pub(crate) fn unknown_key(origin: &str, text: &str, root: &DeTable<'_>) -> Option<ConfigError> {
+    let mut found: Option<(usize, String, String)> = None;
+    let mut note = |span: Range<usize>, path: String, table: &str| {
+        if found
+            .as_ref()
+            .is_none_or(|(start, _, _)| span.start < *start)
+        {
+            let mut valid = String::new();
+            for (i, key) in children(table).enumerate() {
+                let sep = if i == 0 { "" } else { ", " };
+                let _ = write!(valid, "{sep}`{key}`");
+            }
+            let name = path.rsplit('.').next().unwrap_or(&path).to_owned();
+            let what = if table.is_empty() { "table" } else { "key" };
+            let msg = format!("unknown {what} `{name}`, expected one of {valid}");
+            found = Some((span.start, path, msg));
+        }
+    };
+    for (key, value) in root.iter() {
+        let path = join("", key.get_ref());
+        match rule(&path) {
+            None => note(key.span(), path, ""),
+            Some(Rule::Table) => {
+                if let DeValue::Table(table) = value.get_ref() {
+                    for (child, _) in table.iter() {
+                        let child_path = join(&path, child.get_ref());
+                        if rule(&child_path).is_none() {
+                            note(child.span(), child_path, &path);
+                        }
+                    }
+                }
+            }
+            Some(_) => {}
+        }
+    }
+    found.map(|(start, path, msg)| {
+        located(
+            origin,
+            text,
+            Some(start),
+            Some(path),
+            ErrorKind::UnknownKey,
+            msg,
+        )
+    })
+}
+
+/// The deepest key whose key or value span contains `pos`: `(path, value span)`.
+fn key_at(table: &DeTable<'_>, parent: &str, pos: usize) -> Option<(String, Range<usize>)> {
+    for (key, value) in table.iter() {
+        let path = join(parent, key.get_ref());
+        let nested = match value.get_ref() {
+            DeValue::Table(child) => key_at(child, &path, pos),
+            DeValue::Array(items) => items.iter().find_map(|item| match item.get_ref() {
+                DeValue::Table(child) => key_at(child, &path, pos),
+                _ => None,
+            }),
+            _ => None,
+        };
+        if nested.is_some() {
+            return nested;
+        }
+        if key.span().contains(&pos) || value.span().contains(&pos) {
+            return Some((path, value.span()));
+        }
+    }
+    None
+}
+
+/// Re-express a serde/toml deserialization error in terms of the schema.
+pub(crate) fn map_de_error(
+    origin: &str,
+    text: &str,
+    root: &DeTable<'_>,
+    err: &toml::de::Error,
+) -> ConfigError {
+    let span = err.span();
+    if let Some((path, value_span)) = span.as_ref().and_then(|s| key_at(root, "", s.start)) {
+        if let Some(rule) = rule(&path) {
+            let message = format!(
+                "expected {}, found {}",
+                rule.describe(),
+                snippet(text, value_span.clone())
+            );
+            return located(
+                origin,
+                text,
+                Some(value_span.start),
+                Some(path),
+                ErrorKind::WrongType,
+                message,
+            );
+        }
+        let message = err.message().to_owned();
+        return located(
+            origin,
+            text,
+            Some(value_span.start),
+            Some(path),
+            ErrorKind::WrongType,
+            message,
+        );
+    }
+    let message = err.message().to_owned();
+    located(
+        origin,
+        text,
+        span.map(|s| s.start),
+        None,
+        ErrorKind::WrongType,
+        message,
+    )
+}
+
+/// The value span of a dotted `path` (plain keys only) in the document.
+pub(crate) fn value_span(root: &DeTable<'_>, path: &str) -> Option<Range<usize>> {
+    let mut table = root;
+    let mut parts = path.split('.').peekable();
+    while let Some(part) = parts.next() {
+        let (_, value): (&Spanned<_>, &Spanned<DeValue<'_>>) =
+            table.iter().find(|(k, _)| k.get_ref() == part)?;
+        if parts.peek().is_none() {
+            return Some(value.span());
+        }
+        match value.get_ref() {
+            DeValue::Table(child) => table = child,
+            _ => return None,
+        }
+    }
+    None
+}
+
+/// A validation failure of a well-typed [`Config`].
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Violation {
+    /// The offending key.
+    pub(crate) key: &'static str,
+    /// A related key to point at if `key` is not written in the document.
+    pub(crate) alt: Option<&'static str>,
+    pub(crate) message: String,
+}
+
+#[derive(Default)]
+struct Checker {
+    out: Vec<Violation>,
+}
+
+impl Checker {
+    fn push(&mut self, key: &'static str, alt: Option<&'static str>, message: String) {
+        self.out.push(Violation { key, alt, message });
+    }
+
+    fn expected(&mut self, key: &'static str, found: String) {
+        let desc = rule(key).map_or_else(|| "a valid value".to_owned(), |r| r.describe());
+        self.push(key, None, format!("expected {desc}, found {found}"));
+    }
+
+    fn int(&mut self, key: &'static str, value: u64) {
+        if let Some(Rule::Int { min, max }) = rule(key) {
+            let v = i128::from(value);
+            if v < i128::from(min) || v > i128::from(max) {
+                self.expected(key, value.to_string());
+            }
+        }
+    }
+
+    fn float(&mut self, key: &'static str, value: f64) {
+        if let Some(Rule::Float { min, max }) = rule(key) {
+            if !(value >= min && value <= max) {
+                self.expected(key, value.to_string());
+            }
+        }
+    }
+
+    fn opt_float(&mut self, key: &'static str, value: Option<f64>) {
+        if let Some(v) = value {
+            self.float(key, v);
+        }
+    }
+
+    fn abs_path(&mut self, key: &'static str, path: &Path) {
+        if !path.is_absolute() {
+            self.expected(key, format!("{:?}", path.display().to_string()));
+        }
+    }
+}
+
+fn same_listener(a: SocketAddr, b: SocketAddr) -> bool {
+    a.port() == b.port()
+        && a.port() != 0
+        && (a.ip() == b.ip() || a.ip().is_unspecified() || b.ip().is_unspecified())
+}
+
+/// Maximum Unix socket path length (`sun_path` is 108 bytes including the NUL).
+const MAX_UNIX_PATH: usize = 107;
+
+pub(crate) fn validate(config: &Config) -> Vec<Violation> {
+    let mut c = Checker::default();
+
+    let d = &config.device;
+    if let Some(port) = &d.port {
+        c.abs_path("device.port", port);
+    }
+    if d.port.is_some() && d.hid.is_some() {
+        c.push(
+            "device.hid",
+            Some("device.port"),
+            "`device.port` and `device.hid` are mutually exclusive; set only one".to_owned(),
+        );
+    }
+    c.int("device.baud", d.baud.into());
+    c.int("device.sample_rate_hz", d.sample_rate_hz.into());
+    c.int("device.reconnect_initial_ms", d.reconnect_initial_ms);
+    c.int("device.reconnect_max_ms", d.reconnect_max_ms);
+    if d.reconnect_max_ms < d.reconnect_initial_ms {
+        c.push(
+            "device.reconnect_max_ms",
+            Some("device.reconnect_initial_ms"),
+            format!(
+                "expected a value not less than device.reconnect_initial_ms ({}), found {}",
+                d.reconnect_initial_ms, d.reconnect_max_ms
+            ),
+        );
+    }
+    c.int("device.request_timeout_ms", d.request_timeout_ms);
+
+    let l = &config.location;
+    c.opt_float("location.latitude_deg", l.latitude_deg);
+    c.opt_float("location.longitude_deg", l.longitude_deg);
+    match (l.latitude_deg, l.longitude_deg) {
+        (Some(_), None) => c.push(
+            "location.latitude_deg",
+            None,
+            "`location.longitude_deg` must be set together with `location.latitude_deg`".to_owned(),
+        ),
+        (None, Some(_)) => c.push(
+            "location.longitude_deg",
+            None,
+            "`location.latitude_deg` must be set together with `location.longitude_deg`".to_owned(),
+        ),
+        _ => {}
+    }
+    c.float("location.altitude_m", l.altitude_m);
+    c.opt_float("location.field_ut", l.field_ut);
+    c.opt_float("location.declination_deg", l.declination_deg);
+
+    let k = &config.calibration;
+    c.float(
+        "calibration.target_heading_error_deg",
+        k.target_heading_error_deg,
+    );
+    c.float("calibration.max_residual_pct", k.max_residual_pct);
+    c.float("calibration.max_heading_error_deg", k.max_heading_error_deg);
+    if k.target_heading_error_deg > k.max_heading_error_deg {
+        c.push(
+            "calibration.target_heading_error_deg",
+            Some("calibration.max_heading_error_deg"),
+            format!(
+                "expected a value not greater than calibration.max_heading_error_deg ({}), found {}",
+                k.max_heading_error_deg, k.target_heading_error_deg
+            ),
+        );
+    }
+    c.int("calibration.min_poses", k.min_poses.into());
+    c.int("calibration.timeout_s", k.timeout_s);
+
+    let h = &config.health;
+    c.float("health.field_residual_warn_pct", h.field_residual_warn_pct);
+    c.float("health.dip_warn_deg", h.dip_warn_deg);
+    c.int(
+        "health.bridge_offset_drift_warn_counts",
+        h.bridge_offset_drift_warn_counts.into(),
+    );
+
+    let o = &config.output;
+    if let Some(addr) = o.nmea_udp {
+        if addr.port() == 0 || addr.ip().is_unspecified() {
+            c.expected("output.nmea_udp", format!("\"{addr}\""));
+        }
+    }
+    if let (Some(a), Some(b)) = (o.nmea_tcp, o.json_tcp) {
+        if same_listener(a, b) {
+            c.push(
+                "output.json_tcp",
+                Some("output.nmea_tcp"),
+                format!("\"{b}\" conflicts with output.nmea_tcp (\"{a}\"); use a different port"),
+            );
+        }
+    }
+    if let Some(path) = &o.json_unix {
+        if !path.is_absolute() || path.as_os_str().len() > MAX_UNIX_PATH {
+            c.expected(
+                "output.json_unix",
+                format!("{:?}", path.display().to_string()),
+            );
+        }
+    }
+    if o.talker.len() != 2 || !o.talker.bytes().all(|b| b.is_ascii_uppercase()) {
+        c.expected("output.talker", format!("{:?}", o.talker));
+    }
+    c.int("output.max_clients", o.max_clients.into());
+    c.int(
+        "output.client_buffer_bytes",
+        u64::try_from(o.client_buffer_bytes).unwrap_or(u64::MAX),
+    );
+
+    c.abs_path("service.state_dir", &config.service.state_dir);
+
+    c.out
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// Every numeric key rejects values just outside its range, at the right line:column.
+    #[test]
+    fn every_numeric_range_is_enforced_and_located() {
+        for (path, rule) in SPECS {
+            let (bad_low, bad_high, ok) = match rule {
+                Rule::Int { min, max } => (
+                    (min - 1).to_string(),
+                    (max + 1).to_string(),
+                    min.to_string(),
+                ),
+                Rule::Float { min, max } => (
+                    format!("{:?}", min - 0.5 * min.abs().max(0.01)),
+                    format!("{:?}", max + 1.0),
+                    format!("{min:?}"),
+                ),
+                _ => continue,
+            };
+            let (table, key) = path.split_once('.').unwrap();
+            // Keys that must be accompanied by a compatible partner key.
+            let partner = match *path {
+                "location.latitude_deg" => "longitude_deg = 0\n",
+                "location.longitude_deg" => "latitude_deg = 0\n",
+                "device.reconnect_initial_ms" => "reconnect_max_ms = 3600000\n",
+                "device.reconnect_max_ms" => "reconnect_initial_ms = 10\n",
+                "calibration.max_heading_error_deg" => "target_heading_error_deg = 0.01\n",
+                "calibration.target_heading_error_deg" => "max_heading_error_deg = 45\n",
+                _ => "",
+            };
+            let ok_doc = format!("[{table}]\n{key} = {ok}\n{partner}");
+            assert!(crate::parse(&ok_doc).is_ok(), "{ok_doc}");
+            for bad in [bad_low, bad_high] {
+                let doc = format!("# comment\n[{table}]\n{key} = {bad}\n{partner}");
+                let err = crate::parse(&doc).unwrap_err();
+                assert_eq!(err.key.as_deref(), Some(*path), "{doc}\n{err}");
+                assert_eq!(err.kind, ErrorKind::Invalid, "{doc}\n{err}");
+                assert_eq!(
+                    err.location,
+                    Some(Location {
+                        line: 3,
+                        column: key.len() + 4
+                    }),
+                    "{doc}\n{err}"
+                );
+                assert!(
+                    err.message
+                        .starts_with(&format!("expected {}", rule.describe())),
+                    "{err}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn defaults_validate_cleanly() {
+        assert_eq!(validate(&Config::default()), vec![]);
+    }
+
+    #[test]
+    fn children_lists_schema_keys() {
+        let top: Vec<_> = children("").collect();
+        assert_eq!(
+            top,
+            [
+                "device",
+                "location",
+                "calibration",
+                "health",
+                "output",
+                "service"
+            ]
+        );
+        assert_eq!(
+            children("service").collect::<Vec<_>>(),
+            ["state_dir", "log_format"]
+        );
+    }
+}
