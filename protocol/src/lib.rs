@@ -1,1 +1,52 @@
-//! compassd protocol crate.
+//! Wire protocol between compassd and the AMR compass module.
+//!
+//! The module is a 3-axis accelerometer plus a 3-axis AMR magnetometer with
+//! set/reset straps. This crate is *sans-IO*: it turns bytes into typed
+//! [`Frame`]s and back, and knows the parameter schema, but never touches a
+//! port, a clock or a thread, so the daemon, the simulator and the fuzzer
+//! all share exactly the same code. The normative description of the format
+//! is `docs/protocol.md`; its test vectors are checked against this crate.
+//!
+//! Guarantees relied upon by callers:
+//! * no panic on any input, and memory bounded by [`MAX_FRAME_LEN`] per
+//!   decoder regardless of length fields;
+//! * decode errors are items, never the end of a stream: the decoder
+//!   resynchronises one byte after a false sync, so no valid frame is lost;
+//! * every rejected candidate is counted in [`DecodeStats`].
+//!
+//! ```
+//! use compassd_protocol::{encode, Decoder, Message, ParamCommit};
+//!
+//! let bytes = encode(&Message::ParamCommit(ParamCommit { image_crc: 0x1234_5678 }), 7)?;
+//! let mut decoder = Decoder::new();
+//! let frames: Vec<_> = decoder.feed(&bytes).collect();
+//! assert_eq!(frames.len(), 1);
+//! # Ok::<(), compassd_protocol::EncodeError>(())
+//! ```
+
+#[cfg(feature = "codec")]
+mod codec;
+mod decoder;
+mod encoder;
+mod frame;
+mod message;
+mod params;
+mod wire;
+
+#[cfg(feature = "codec")]
+pub use codec::FrameCodec;
+pub use decoder::{DecodeError, DecodeStats, Decoder, Feed, Frame};
+pub use encoder::{encode, encode_into, EncodeError};
+pub use frame::{
+    frame_crc, Header, Version, FRAME_OVERHEAD, HEADER_LEN, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
+};
+pub use message::{
+    Ack, CommitDone, DeviceError, DeviceInfo, ErrorCode, FactoryReset, FirmwareVersion, Heading,
+    HeadingFlags, Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamSet,
+    ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamControl, StreamSet, MODEL_LEN,
+    TRUE_HEADING_UNKNOWN,
+};
+pub use params::{
+    crc32c, ParamId, ParamImage, ParamInfo, ParamKind, MAX_BIAS_COUNTS, MAX_MATRIX_ELEMENT,
+    PARAM_COUNT, PARAM_IMAGE_LEN, PARAM_SCHEMA, PARAM_SCHEMA_VERSION,
+};

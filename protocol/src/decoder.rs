@@ -1,0 +1,294 @@
+//! Sans-IO frame decoder with byte-level resynchronisation.
+//!
+//! The decoder owns a fixed buffer of `2 * MAX_FRAME_LEN` bytes and never
+//! grows it, whatever a length field says. Bytes in the buffer always begin
+//! at a *candidate* sync; everything before the first candidate is dropped
+//! (and counted) as soon as it is seen.
+//!
+//! When a candidate turns out to be false — unsupported major version,
+//! oversize length, or CRC mismatch — only its first byte is dropped and the
+//! search restarts from the next byte. A real frame that begins anywhere
+//! inside the false one (garbage that happened to contain the sync bytes, or
+//! a frame whose tail was lost) is therefore still found, because its bytes
+//! are still in the buffer.
+
+use crate::frame::{
+    Header, Version, CRC_LEN, FLAGS_OFFSET, FRAME_CRC, FRAME_OVERHEAD, MAX_FRAME_LEN,
+    MAX_PAYLOAD_LEN, MSG_TYPE_OFFSET, PAYLOAD_LEN_OFFSET, PAYLOAD_OFFSET, SEQ_OFFSET, SYNC,
+    SYNC_LEN, VERSION_OFFSET,
+};
+use crate::message::Message;
+
+/// Buffer capacity. Twice the largest frame so several small frames can be
+/// accepted per `push` and compaction (a memmove) is rare.
+const BUF_CAP: usize = 2 * MAX_FRAME_LEN;
+
+/// A decoded frame: the header fields and the typed message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub header: Header,
+    pub message: Message,
+}
+
+/// Why a candidate frame was rejected. These are reported as stream items;
+/// none of them stops the decoder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum DecodeError {
+    /// The CRC in the frame does not match the header and payload.
+    #[error("bad frame CRC: received {received:#06x}, computed {computed:#06x}")]
+    BadCrc { received: u16, computed: u16 },
+    /// The length field exceeds [`MAX_PAYLOAD_LEN`]; rejected before buffering.
+    #[error("payload length {len} exceeds the maximum of {max}", max = MAX_PAYLOAD_LEN)]
+    PayloadTooLong { len: usize },
+    /// The major version is not ours, so the rest of the header is meaningless.
+    #[error("unsupported protocol version {version}")]
+    UnsupportedVersion { version: Version },
+    /// A CRC-valid frame of a known type whose payload is too short for it.
+    #[error("message type {msg_type:#04x}: payload of {len} bytes, need at least {expected}")]
+    PayloadTooShort {
+        msg_type: u8,
+        len: usize,
+        expected: usize,
+    },
+}
+
+/// Running counters of what the decoder has seen; never reset implicitly.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DecodeStats {
+    frames_ok: u64,
+    unknown_type: u64,
+    bad_crc: u64,
+    payload_too_long: u64,
+    unsupported_version: u64,
+    payload_too_short: u64,
+    bytes_skipped: u64,
+}
+
+impl DecodeStats {
+    /// Frames yielded as `Ok`, including `Message::Unknown` ones.
+    pub fn frames_ok(&self) -> u64 {
+        self.frames_ok
+    }
+
+    /// Of [`frames_ok`](Self::frames_ok), those with an unknown message type.
+    pub fn unknown_type(&self) -> u64 {
+        self.unknown_type
+    }
+
+    pub fn bad_crc(&self) -> u64 {
+        self.bad_crc
+    }
+
+    pub fn payload_too_long(&self) -> u64 {
+        self.payload_too_long
+    }
+
+    pub fn unsupported_version(&self) -> u64 {
+        self.unsupported_version
+    }
+
+    pub fn payload_too_short(&self) -> u64 {
+        self.payload_too_short
+    }
+
+    /// Sum of all rejected candidates (every `Err` item yielded).
+    pub fn errors(&self) -> u64 {
+        self.bad_crc + self.payload_too_long + self.unsupported_version + self.payload_too_short
+    }
+
+    /// Bytes discarded while hunting for sync, including the first byte of
+    /// each false candidate.
+    pub fn bytes_skipped(&self) -> u64 {
+        self.bytes_skipped
+    }
+}
+
+/// Incremental frame decoder. Feed bytes in any chunking with
+/// [`push`](Self::push) + [`next_frame`](Self::next_frame), or with the
+/// [`feed`](Self::feed) iterator that does both.
+#[derive(Debug, Clone)]
+pub struct Decoder {
+    buf: Box<[u8]>,
+    /// Unconsumed bytes are `buf[start..end]`; `buf[start]` is a candidate sync.
+    start: usize,
+    end: usize,
+    stats: DecodeStats,
+}
+
+impl Default for Decoder {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Decoder {
+    pub fn new() -> Self {
+        Self {
+            buf: vec![0u8; BUF_CAP].into_boxed_slice(),
+            start: 0,
+            end: 0,
+            stats: DecodeStats::default(),
+        }
+    }
+
+    pub fn stats(&self) -> &DecodeStats {
+        &self.stats
+    }
+
+    /// Bytes held that do not yet form a complete frame (at most
+    /// `2 * MAX_FRAME_LEN`).
+    pub fn buffered_len(&self) -> usize {
+        self.end - self.start
+    }
+
+    /// Copies as much of `input` as fits into the internal buffer and
+    /// returns how many bytes were taken. After [`next_frame`](Self::next_frame)
+    /// has returned `None`, at least one byte is always accepted, so the
+    /// usual loop is: push, drain `next_frame`, push the rest, ...
+    pub fn push(&mut self, input: &[u8]) -> usize {
+        if self.start > 0 && BUF_CAP - self.end < input.len() {
+            self.buf.copy_within(self.start..self.end, 0);
+            self.end -= self.start;
+            self.start = 0;
+        }
+        let n = input.len().min(BUF_CAP - self.end);
+        if let (Some(dst), Some(src)) = (self.buf.get_mut(self.end..self.end + n), input.get(..n)) {
+            dst.copy_from_slice(src);
+            self.end += n;
+            n
+        } else {
+            0
+        }
+    }
+
+    /// Iterator over every frame and error obtainable from the buffered
+    /// bytes plus `input`. When it returns `None`, all of `input` has been
+    /// consumed; if dropped early, [`Feed::remaining`] holds what was not.
+    pub fn feed<'d, 'i>(&'d mut self, input: &'i [u8]) -> Feed<'d, 'i> {
+        Feed {
+            decoder: self,
+            input,
+        }
+    }
+
+    /// Decodes the next frame from buffered bytes. `None` means more input
+    /// is needed; errors are items, and decoding continues after them.
+    pub fn next_frame(&mut self) -> Option<Result<Frame, DecodeError>> {
+        self.skip_to_sync();
+        let avail = self.buf.get(self.start..self.end)?;
+        if avail.len() < PAYLOAD_OFFSET {
+            return None;
+        }
+        let byte = |i: usize| avail.get(i).copied().unwrap_or(0);
+        let le16 = |i: usize| u16::from_le_bytes([byte(i), byte(i + 1)]);
+
+        let version = Version(byte(VERSION_OFFSET));
+        if !version.is_supported() {
+            self.stats.unsupported_version += 1;
+            self.reject_candidate();
+            return Some(Err(DecodeError::UnsupportedVersion { version }));
+        }
+        let len = usize::from(le16(PAYLOAD_LEN_OFFSET));
+        if len > MAX_PAYLOAD_LEN {
+            self.stats.payload_too_long += 1;
+            self.reject_candidate();
+            return Some(Err(DecodeError::PayloadTooLong { len }));
+        }
+        let total = FRAME_OVERHEAD + len;
+        if avail.len() < total {
+            return None;
+        }
+        let crc_offset = total - CRC_LEN;
+        let computed = FRAME_CRC.checksum(avail.get(SYNC_LEN..crc_offset)?);
+        let received = le16(crc_offset);
+        if computed != received {
+            self.stats.bad_crc += 1;
+            self.reject_candidate();
+            return Some(Err(DecodeError::BadCrc { received, computed }));
+        }
+
+        let header = Header {
+            version,
+            msg_type: byte(MSG_TYPE_OFFSET),
+            flags: byte(FLAGS_OFFSET),
+            seq: le16(SEQ_OFFSET),
+        };
+        let result = Message::from_payload(header.msg_type, avail.get(PAYLOAD_OFFSET..crc_offset)?);
+        // The CRC proved where this frame ends, so consume all of it even
+        // when the payload is unusable.
+        self.consume(total);
+        Some(match result {
+            Ok(message) => {
+                self.stats.frames_ok += 1;
+                if matches!(message, Message::Unknown { .. }) {
+                    self.stats.unknown_type += 1;
+                }
+                Ok(Frame { header, message })
+            }
+            Err(e) => {
+                self.stats.payload_too_short += 1;
+                Err(e)
+            }
+        })
+    }
+
+    /// Drops bytes up to the first possible sync. A lone first sync byte at
+    /// the very end is kept: its partner may arrive in the next chunk.
+    fn skip_to_sync(&mut self) {
+        let avail = self.buf.get(self.start..self.end).unwrap_or_default();
+        let mut skip = avail.len();
+        for (i, b) in avail.iter().enumerate() {
+            if *b == SYNC[0] && avail.get(i + 1).is_none_or(|next| *next == SYNC[1]) {
+                skip = i;
+                break;
+            }
+        }
+        self.stats.bytes_skipped += skip as u64;
+        self.consume(skip);
+    }
+
+    /// A false sync: drop just its first byte so the search resumes inside it.
+    fn reject_candidate(&mut self) {
+        self.stats.bytes_skipped += 1;
+        self.consume(1);
+    }
+
+    fn consume(&mut self, n: usize) {
+        self.start = (self.start + n).min(self.end);
+        if self.start == self.end {
+            self.start = 0;
+            self.end = 0;
+        }
+    }
+}
+
+/// Iterator returned by [`Decoder::feed`].
+#[derive(Debug)]
+pub struct Feed<'d, 'i> {
+    decoder: &'d mut Decoder,
+    input: &'i [u8],
+}
+
+impl<'i> Feed<'_, 'i> {
+    /// Input not yet moved into the decoder.
+    pub fn remaining(&self) -> &'i [u8] {
+        self.input
+    }
+}
+
+impl Iterator for Feed<'_, '_> {
+    type Item = Result<Frame, DecodeError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            if let Some(item) = self.decoder.next_frame() {
+                return Some(item);
+            }
+            if self.input.is_empty() {
+                return None;
+            }
+            let taken = self.decoder.push(self.input);
+            self.input = self.input.get(taken..).unwrap_or_default();
+        }
+    }
+}
