@@ -1,0 +1,627 @@
+//! A truth model of the module for simulation and tests: chosen (or seeded random) errors of both triads,
+//! hard and soft iron, a bridge offset that drifts with temperature, noise and quantisation, and motion
+//! scripts made of static intervals joined by motion with linear acceleration.
+//!
+//! The simulator drives the same code, so what the tests score is what the simulator streams.
+
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use crate::geo::STANDARD_GRAVITY_MPS2;
+use crate::setreset::SetResetPair;
+use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
+
+/// Nominal accelerometer scale of the simulated module: 16384 counts per g.
+pub const NOMINAL_ACCEL_COUNTS_PER_MPS2: f64 = 16384.0 / STANDARD_GRAVITY_MPS2;
+/// Nominal magnetometer scale of the simulated module, counts per µT.
+pub const NOMINAL_MAG_COUNTS_PER_UT: f64 = 15.0;
+
+/// The rotation that takes a vector from the (magnetic) NED frame to body axes, for ZYX Euler angles in degrees.
+pub fn body_from_ned(yaw_deg: f64, pitch_deg: f64, roll_deg: f64) -> Matrix3<f64> {
+    let c_nb = Rotation3::from_euler_angles(
+        roll_deg.to_radians(),
+        pitch_deg.to_radians(),
+        yaw_deg.to_radians(),
+    );
+    c_nb.matrix().transpose()
+}
+
+/// ZYX Euler angles `(yaw, pitch, roll)` in degrees of a body-from-NED rotation; yaw in [0, 360).
+pub fn euler_deg(body_from_ned: &Matrix3<f64>) -> (f64, f64, f64) {
+    let c_nb = body_from_ned.transpose();
+    let yaw = c_nb[(1, 0)].atan2(c_nb[(0, 0)]).to_degrees();
+    let pitch = (-c_nb[(2, 0)]).clamp(-1.0, 1.0).asin().to_degrees();
+    let roll = c_nb[(2, 1)].atan2(c_nb[(2, 2)]).to_degrees();
+    (crate::heading::wrap_360(yaw), pitch, roll)
+}
+
+/// The Earth's field in magnetic NED for an intensity and a dip (positive down), in the intensity's unit.
+pub fn field_ned(intensity: f64, dip_deg: f64) -> Vector3<f64> {
+    let (s, c) = dip_deg.to_radians().sin_cos();
+    Vector3::new(intensity * c, 0.0, intensity * s)
+}
+
+/// Where the module is: the reference magnitudes and directions.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Environment {
+    /// Local gravity, m/s².
+    pub gravity_mps2: f64,
+    /// Local field intensity, µT.
+    pub field_ut: f64,
+    /// Dip, degrees (positive down).
+    pub dip_deg: f64,
+    /// Declination, degrees (positive east).
+    pub declination_deg: f64,
+}
+
+impl Default for Environment {
+    fn default() -> Self {
+        Self {
+            gravity_mps2: STANDARD_GRAVITY_MPS2,
+            field_ut: 50.0,
+            dip_deg: 60.0,
+            declination_deg: 0.0,
+        }
+    }
+}
+
+/// A simulated module: every error of the paper's model and the environment around it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthModule {
+    /// Accelerometer triad, counts per m/s².
+    pub accel: TriadParams,
+    /// Magnetometer triad (differential reading), counts per µT; its bias is the electrical bias that survives
+    /// set/reset (cross-axis coupling lumped in, as the notes say).
+    pub mag: TriadParams,
+    /// Body-fixed field of permanently magnetised parts, µT.
+    pub hard_iron_ut: Vector3<f64>,
+    /// Soft-iron distortion of the field, `h = soft_iron · m + hard_iron`.
+    pub soft_iron: Matrix3<f64>,
+    /// Bridge offset at 25 °C, counts.
+    pub bridge_offset_counts: Vector3<f64>,
+    /// Bridge-offset temperature coefficient, counts per °C.
+    pub bridge_offset_tempco_counts_per_c: Vector3<f64>,
+    /// Accelerometer noise per sample, counts (1σ).
+    pub accel_noise_counts: f64,
+    /// Noise of each set or reset reading, counts (1σ).
+    pub mag_noise_counts: f64,
+    /// Where the module is.
+    pub environment: Environment,
+}
+
+impl TruthModule {
+    /// A module with no errors at all at the nominal scales (noise still present).
+    pub fn ideal() -> Self {
+        Self {
+            accel: TriadParams::ideal(NOMINAL_ACCEL_COUNTS_PER_MPS2),
+            mag: TriadParams::ideal(NOMINAL_MAG_COUNTS_PER_UT),
+            hard_iron_ut: Vector3::zeros(),
+            soft_iron: Matrix3::identity(),
+            bridge_offset_counts: Vector3::zeros(),
+            bridge_offset_tempco_counts_per_c: Vector3::zeros(),
+            accel_noise_counts: 40.0,
+            mag_noise_counts: 1.5,
+            environment: Environment::default(),
+        }
+    }
+
+    /// A module with random errors of realistic size drawn from `seed`: scale ±5 %, axes off by up to 1°,
+    /// accelerometer bias up to 50 mg, hard iron up to 30 µT, soft iron up to 3 %, magnetometer misaligned to
+    /// the accelerometer by up to 1.5°, bridge offset up to 100 µT with 2 counts/°C of drift.
+    /// The accelerometer defines the package axes (its misalignment is zero), as the notes' conventions assume.
+    pub fn random(seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut uniform_vec = |r: f64| Vector3::from_fn(|_, _| rng.random_range(-r..=r));
+        let accel = TriadParams {
+            scalar: ScalarParams {
+                scale: uniform_vec(0.05).map(|e| NOMINAL_ACCEL_COUNTS_PER_MPS2 * (1.0 + e)),
+                nonorthogonality_cos: uniform_vec(1.0_f64.to_radians().sin()),
+                bias: uniform_vec(0.05 * STANDARD_GRAVITY_MPS2 * NOMINAL_ACCEL_COUNTS_PER_MPS2),
+            },
+            misalignment_rad: Vector3::zeros(),
+        };
+        let mag = TriadParams {
+            scalar: ScalarParams {
+                scale: uniform_vec(0.05).map(|e| NOMINAL_MAG_COUNTS_PER_UT * (1.0 + e)),
+                nonorthogonality_cos: uniform_vec(1.0_f64.to_radians().sin()),
+                bias: uniform_vec(2.0 * NOMINAL_MAG_COUNTS_PER_UT),
+            },
+            misalignment_rad: uniform_vec(1.5_f64.to_radians()),
+        };
+        let hard_iron_ut = uniform_vec(30.0);
+        let s = uniform_vec(0.03);
+        let o = uniform_vec(0.015);
+        let soft_iron = Matrix3::new(
+            1.0 + s.x,
+            o.x,
+            o.y,
+            o.x,
+            1.0 + s.y,
+            o.z,
+            o.y,
+            o.z,
+            1.0 + s.z,
+        );
+        let bridge_offset_counts = uniform_vec(100.0 * NOMINAL_MAG_COUNTS_PER_UT);
+        let bridge_offset_tempco_counts_per_c = uniform_vec(2.0);
+        Self {
+            accel,
+            mag,
+            hard_iron_ut,
+            soft_iron,
+            bridge_offset_counts,
+            bridge_offset_tempco_counts_per_c,
+            ..Self::ideal()
+        }
+    }
+
+    /// The bridge offset at a temperature, counts.
+    pub fn bridge_offset_at(&self, temperature_c: f64) -> Vector3<f64> {
+        self.bridge_offset_counts + self.bridge_offset_tempco_counts_per_c * (temperature_c - 25.0)
+    }
+
+    /// The noise-free differential field reading, counts, for the Earth's field `field_body_ut` plus an external
+    /// disturbance `disturbance_ut` (both in body axes).
+    pub fn mag_reading(
+        &self,
+        field_body_ut: &Vector3<f64>,
+        disturbance_ut: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        let h = self.soft_iron * (field_body_ut + disturbance_ut) + self.hard_iron_ut;
+        self.mag.reading(&h)
+    }
+
+    /// The magnetometer as the calibration sees it: the effective scalar parameters and the rotation from the
+    /// body (accelerometer) frame into the magnetometer's orthogonal frame, with hard and soft iron folded in.
+    ///
+    /// `S·T·M·(A·m + h) + b = L·R·m + b'` where `L·R` is the LQ decomposition of `S·T·M·A` (L lower triangular,
+    /// R a rotation) and `b' = S·T·M·h + b`. Scalar calibration can at best recover `L` and `b'`; alignment `R`.
+    pub fn effective_mag(&self) -> Option<(ScalarParams, Matrix3<f64>)> {
+        let n = self.mag.scalar.sensitivity() * self.mag.m_matrix();
+        let k = n * self.soft_iron;
+        // LQ of k is the transpose of QR of kᵀ.
+        let qr = k.transpose().qr();
+        let (q, r) = (qr.q(), qr.r());
+        // Make L's diagonal positive.
+        let signs = Matrix3::from_diagonal(&r.diagonal().map(|d| if d < 0.0 { -1.0 } else { 1.0 }));
+        let l = (signs * r).transpose();
+        let rot = (q * signs).transpose();
+        let rot = nearest_rotation(&rot)?;
+        let scale = Vector3::new(l.row(0).norm(), l.row(1).norm(), l.row(2).norm());
+        let t0 = l.row(1) / scale.y;
+        let t1 = l.row(2) / scale.z;
+        let scalar = ScalarParams {
+            scale,
+            nonorthogonality_cos: Vector3::new(t0[0], t1[0], t1[1]),
+            bias: n * self.hard_iron_ut + self.mag.scalar.bias,
+        };
+        Some((scalar, rot))
+    }
+
+    /// The accelerometer as the calibration sees it (its own scalar parameters; it defines the body frame).
+    pub fn effective_accel(&self) -> ScalarParams {
+        self.accel.scalar
+    }
+}
+
+/// One raw sample as the module reports it: integer counts (held as `f64`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawSample {
+    /// Time, seconds.
+    pub t_s: f64,
+    /// Accelerometer, counts.
+    pub accel: Vector3<f64>,
+    /// Magnetometer set/reset pair, counts.
+    pub mag: SetResetPair,
+    /// Temperature, °C.
+    pub temperature_c: f64,
+}
+
+/// What really happened at one sample: the raw sample and the truth behind it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthSample {
+    /// The sample the module reports.
+    pub raw: RawSample,
+    /// Body-from-NED rotation.
+    pub body_from_ned: Matrix3<f64>,
+    /// True magnetic heading, degrees.
+    pub heading_deg: f64,
+    /// True roll, degrees.
+    pub roll_deg: f64,
+    /// True pitch, degrees.
+    pub pitch_deg: f64,
+    /// Inside a static interval.
+    pub still: bool,
+    /// A magnet is near (the field is disturbed).
+    pub disturbed: bool,
+}
+
+/// One static orientation of a motion script.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Station {
+    /// ZYX Euler angles (yaw, pitch, roll), degrees, of the body in magnetic NED.
+    pub yaw_pitch_roll_deg: [f64; 3],
+    /// How long the module stays still there, seconds.
+    pub still_s: f64,
+    /// Extra field near the module while it is there (a magnet, a phone), µT in body axes.
+    pub disturbance_ut: [f64; 3],
+}
+
+impl Station {
+    /// A station held still for `still_s` without disturbance.
+    pub fn new(yaw_deg: f64, pitch_deg: f64, roll_deg: f64, still_s: f64) -> Self {
+        Self {
+            yaw_pitch_roll_deg: [yaw_deg, pitch_deg, roll_deg],
+            still_s,
+            disturbance_ut: [0.0; 3],
+        }
+    }
+
+    fn rotation(&self) -> UnitQuaternion<f64> {
+        let [y, p, r] = self.yaw_pitch_roll_deg;
+        UnitQuaternion::from_euler_angles(r.to_radians(), p.to_radians(), y.to_radians())
+    }
+}
+
+/// Motion scripts: where the module goes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum MotionScript {
+    /// A person turning the module by hand to random orientations (uniform over all attitudes).
+    HandHeld {
+        /// Number of static poses.
+        poses: usize,
+    },
+    /// The paper's cube: 6 faces down × 4 headings = 24 positions.
+    Cube24,
+    /// A car turning circles on flat ground, stopping now and then: yaw only, with small road tilts.
+    CarCircles {
+        /// Number of stops.
+        stops: usize,
+    },
+    /// A turntable: each heading at each roll (the paper's Figs. 4 and 5).
+    Turntable {
+        /// Headings, degrees.
+        headings_deg: Vec<f64>,
+        /// Roll angles, degrees.
+        rolls_deg: Vec<f64>,
+    },
+    /// Explicit stations.
+    Stations {
+        /// The stations in order.
+        stations: Vec<Station>,
+    },
+}
+
+impl MotionScript {
+    /// The paper's turntable experiment: 8 headings level, then rolled 10°, 20°, 30°.
+    pub fn paper_turntable() -> Self {
+        Self::Turntable {
+            headings_deg: (0..8).map(|i| f64::from(i) * 45.0).collect(),
+            rolls_deg: vec![0.0, 10.0, 20.0, 30.0],
+        }
+    }
+
+    /// The stations of the script, drawn from `rng` where the script is random.
+    pub fn stations(&self, rng: &mut ChaCha8Rng) -> Vec<Station> {
+        match self {
+            Self::HandHeld { poses } => (0..*poses)
+                .map(|_| {
+                    let q = random_rotation(rng);
+                    let (r, p, y) = q.euler_angles();
+                    Station::new(
+                        y.to_degrees(),
+                        p.to_degrees(),
+                        r.to_degrees(),
+                        rng.random_range(2.0..4.0),
+                    )
+                })
+                .collect(),
+            Self::Cube24 => {
+                // Face down given by (pitch, roll); then four headings about the vertical.
+                let faces = [
+                    (0.0, 0.0),
+                    (0.0, 180.0),
+                    (0.0, 90.0),
+                    (0.0, -90.0),
+                    (90.0, 0.0),
+                    (-90.0, 0.0),
+                ];
+                let mut out = Vec::new();
+                for &(p, r) in &faces {
+                    for k in 0..4 {
+                        out.push(Station::new(f64::from(k) * 90.0 + 10.0, p, r, 3.0));
+                    }
+                }
+                out
+            }
+            Self::CarCircles { stops } => (0..*stops)
+                .map(|i| {
+                    let yaw = (f64::from(i as u32) * 137.5) % 360.0;
+                    Station::new(
+                        yaw,
+                        rng.random_range(-0.5..0.5),
+                        rng.random_range(-0.5..0.5),
+                        3.0,
+                    )
+                })
+                .collect(),
+            Self::Turntable {
+                headings_deg,
+                rolls_deg,
+            } => rolls_deg
+                .iter()
+                .flat_map(|&r| {
+                    headings_deg
+                        .iter()
+                        .map(move |&h| Station::new(h, 0.0, r, 3.0))
+                })
+                .collect(),
+            Self::Stations { stations } => stations.clone(),
+        }
+    }
+}
+
+/// A uniformly distributed random rotation.
+pub fn random_rotation(rng: &mut ChaCha8Rng) -> UnitQuaternion<f64> {
+    let v: [f64; 4] = std::array::from_fn(|_| StandardNormal.sample(rng));
+    let q = nalgebra::Quaternion::new(v[0], v[1], v[2], v[3]);
+    UnitQuaternion::try_new(q, 1e-9).unwrap_or_else(UnitQuaternion::identity)
+}
+
+/// How samples are generated from a script.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MotionSettings {
+    /// Sample rate, Hz.
+    pub rate_hz: f64,
+    /// Duration of each move between stations, seconds.
+    pub move_s: f64,
+    /// Peak linear acceleration during moves, m/s².
+    pub move_accel_mps2: f64,
+    /// Temperature at the start, °C.
+    pub temperature_c: f64,
+    /// Temperature ramp, °C per second.
+    pub temperature_ramp_c_per_s: f64,
+}
+
+impl Default for MotionSettings {
+    fn default() -> Self {
+        Self {
+            rate_hz: 100.0,
+            move_s: 1.5,
+            move_accel_mps2: 1.5,
+            temperature_c: 25.0,
+            temperature_ramp_c_per_s: 0.0,
+        }
+    }
+}
+
+/// A stream of samples of a module following stations; bounded memory (the station list only).
+#[derive(Debug, Clone)]
+pub struct SampleStream {
+    module: TruthModule,
+    stations: Vec<Station>,
+    settings: MotionSettings,
+    rng: ChaCha8Rng,
+    index: u64,
+    /// Current segment: station `k` still, or the move from `k` to `k + 1`.
+    segment: usize,
+    segment_start_s: f64,
+    moving: bool,
+    move_accel_dir: Vector3<f64>,
+}
+
+impl SampleStream {
+    /// A stream for `module` following `script`; `seed` draws the script's random stations and the noise.
+    pub fn new(
+        module: TruthModule,
+        script: &MotionScript,
+        settings: MotionSettings,
+        seed: u64,
+    ) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let stations = script.stations(&mut rng);
+        Self::from_stations(module, stations, settings, rng)
+    }
+
+    fn from_stations(
+        module: TruthModule,
+        stations: Vec<Station>,
+        settings: MotionSettings,
+        rng: ChaCha8Rng,
+    ) -> Self {
+        Self {
+            module,
+            stations,
+            settings,
+            rng,
+            index: 0,
+            segment: 0,
+            segment_start_s: 0.0,
+            moving: false,
+            move_accel_dir: Vector3::x(),
+        }
+    }
+
+    /// The stations this stream visits.
+    pub fn stations(&self) -> &[Station] {
+        &self.stations
+    }
+
+    /// The module being simulated.
+    pub fn module(&self) -> &TruthModule {
+        &self.module
+    }
+
+    /// Total duration, seconds.
+    pub fn duration_s(&self) -> f64 {
+        let still: f64 = self.stations.iter().map(|s| s.still_s).sum();
+        still + self.settings.move_s * self.stations.len().saturating_sub(1) as f64
+    }
+
+    /// The next sample, or `None` after the last station.
+    pub fn next_sample(&mut self) -> Option<TruthSample> {
+        let t = self.index as f64 / self.settings.rate_hz;
+        // Advance segments whose time is over.
+        loop {
+            let station = self.stations.get(self.segment)?;
+            let length = if self.moving {
+                self.settings.move_s
+            } else {
+                station.still_s
+            };
+            if t < self.segment_start_s + length {
+                break;
+            }
+            self.segment_start_s += length;
+            if self.moving {
+                self.moving = false;
+                self.segment += 1;
+            } else if self.segment + 1 < self.stations.len() {
+                self.moving = true;
+                let d: [f64; 3] = std::array::from_fn(|_| StandardNormal.sample(&mut self.rng));
+                self.move_accel_dir = Vector3::from(d)
+                    .try_normalize(1e-9)
+                    .unwrap_or_else(Vector3::x);
+            } else {
+                return None;
+            }
+        }
+        self.index += 1;
+        let station = self.stations[self.segment];
+        let tau = (t - self.segment_start_s) / self.settings.move_s;
+        let (q, lin_accel_ned, disturbance) = if self.moving {
+            let next = self.stations[self.segment + 1];
+            let s = tau * tau * (3.0 - 2.0 * tau);
+            let q = station.rotation().slerp(&next.rotation(), s);
+            // Zero velocity at both ends: a full sine period of acceleration.
+            let a = self.move_accel_dir
+                * self.settings.move_accel_mps2
+                * (2.0 * std::f64::consts::PI * tau).sin();
+            (q, a, Vector3::zeros())
+        } else {
+            (
+                station.rotation(),
+                Vector3::zeros(),
+                Vector3::from(station.disturbance_ut),
+            )
+        };
+        let body_from_ned = q.to_rotation_matrix().matrix().transpose();
+        let env = self.module.environment;
+        let gravity_ned = Vector3::new(0.0, 0.0, env.gravity_mps2);
+        let specific_force = body_from_ned * (lin_accel_ned - gravity_ned);
+        let field_body = body_from_ned * field_ned(env.field_ut, env.dip_deg);
+        let temperature_c =
+            self.settings.temperature_c + self.settings.temperature_ramp_c_per_s * t;
+
+        let accel_noise = Normal::new(0.0, self.module.accel_noise_counts.max(0.0)).ok();
+        let mag_noise = Normal::new(0.0, self.module.mag_noise_counts.max(0.0)).ok();
+        let rng = &mut self.rng;
+        let mut noisy = |v: Vector3<f64>, n: Option<Normal<f64>>| {
+            v.map(|x| (x + n.map_or(0.0, |n| n.sample(rng))).round())
+        };
+        let accel = noisy(self.module.accel.reading(&specific_force), accel_noise);
+        let field_counts = self.module.mag_reading(&field_body, &disturbance);
+        let offset = self.module.bridge_offset_at(temperature_c);
+        let pair = SetResetPair {
+            set: noisy(offset + field_counts, mag_noise),
+            reset: noisy(offset - field_counts, mag_noise),
+        };
+        let (heading_deg, pitch_deg, roll_deg) = euler_deg(&body_from_ned);
+        Some(TruthSample {
+            raw: RawSample {
+                t_s: t,
+                accel,
+                mag: pair,
+                temperature_c,
+            },
+            body_from_ned,
+            heading_deg,
+            roll_deg,
+            pitch_deg,
+            still: !self.moving,
+            disturbed: disturbance.norm() > 0.0,
+        })
+    }
+}
+
+impl Iterator for SampleStream {
+    type Item = TruthSample;
+    fn next(&mut self) -> Option<TruthSample> {
+        self.next_sample()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn euler_round_trip() {
+        for &(y, p, r) in &[(10.0, 20.0, 30.0), (350.0, -45.0, 170.0), (0.0, 0.0, -90.0)] {
+            let (y2, p2, r2) = euler_deg(&body_from_ned(y, p, r));
+            assert!((y2 - y).abs() < 1e-9 && (p2 - p).abs() < 1e-9 && (r2 - r).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn level_still_accelerometer_reads_minus_g_on_z() {
+        let c = body_from_ned(123.0, 0.0, 0.0);
+        let f = c * (Vector3::zeros() - Vector3::new(0.0, 0.0, STANDARD_GRAVITY_MPS2));
+        assert!((f - Vector3::new(0.0, 0.0, -STANDARD_GRAVITY_MPS2)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn effective_mag_reproduces_the_readings() {
+        let m = TruthModule::random(7);
+        let (scalar, rot) = m
+            .effective_mag()
+            .unwrap_or_else(|| (ScalarParams::ideal(1.0), Matrix3::identity()));
+        assert!(scalar.is_valid());
+        for &(y, p, r) in &[(0.0, 0.0, 0.0), (100.0, 30.0, -60.0), (250.0, -70.0, 120.0)] {
+            let field = body_from_ned(y, p, r) * field_ned(50.0, 60.0);
+            let want = m.mag_reading(&field, &Vector3::zeros());
+            let got = scalar.sensitivity() * rot * field + scalar.bias;
+            assert!((want - got).norm() < 1e-9, "{want} vs {got}");
+        }
+    }
+
+    #[test]
+    fn stream_is_deterministic_and_marks_stillness() {
+        let script = MotionScript::HandHeld { poses: 3 };
+        let a: Vec<_> = SampleStream::new(
+            TruthModule::random(1),
+            &script,
+            MotionSettings::default(),
+            5,
+        )
+        .collect();
+        let b: Vec<_> = SampleStream::new(
+            TruthModule::random(1),
+            &script,
+            MotionSettings::default(),
+            5,
+        )
+        .collect();
+        assert_eq!(a, b);
+        assert!(a.iter().any(|s| s.still) && a.iter().any(|s| !s.still));
+        let stream = SampleStream::new(
+            TruthModule::random(1),
+            &script,
+            MotionSettings::default(),
+            5,
+        );
+        let expected = (stream.duration_s() * 100.0).round() as usize;
+        assert!(a.len().abs_diff(expected) <= 1, "{} vs {expected}", a.len());
+    }
+
+    #[test]
+    fn cube_has_24_stations() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        assert_eq!(MotionScript::Cube24.stations(&mut rng).len(), 24);
+        assert_eq!(MotionScript::paper_turntable().stations(&mut rng).len(), 32);
+    }
+}
