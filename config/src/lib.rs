@@ -32,6 +32,9 @@ pub use schema::{
     DEFAULT_PORT,
 };
 
+/// Config file path used by the shipped systemd unit (`dist/compassd.service`).
+pub const DEFAULT_CONFIG_PATH: &str = "/etc/compassd/compassd.toml";
+
 /// Origin name used by [`parse`] in error messages.
 pub const DEFAULT_ORIGIN: &str = "config.toml";
 

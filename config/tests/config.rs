@@ -288,8 +288,8 @@ fn load_reads_a_file() {
 fn syntax_error_has_location() {
     let e = err("[device]\nbaud = 115200\nport = /dev/x\n");
     assert_eq!(e.kind, ErrorKind::Syntax);
-    assert_eq!(e.location.unwrap().line, 3);
-    assert!(e.to_string().starts_with("config.toml:3:"), "{e}");
+    assert_eq!(e.location, at(3, 8), "{e}");
+    assert!(e.to_string().starts_with("config.toml:3:8: "), "{e}");
 
     let e = err("[device]\nbaud = 1\nbaud = 2\n");
     assert_eq!(e.kind, ErrorKind::Syntax, "{e}");
@@ -738,6 +738,61 @@ fn validate_after_overrides() {
     assert!(c.validate().is_ok());
     c.device.port = Some("/dev/ttyUSB0".into());
     assert_eq!(c.validate().unwrap_err().key.as_deref(), Some("device.hid"));
+}
+
+// ---------------------------------------------------------------- dist files
+
+#[test]
+fn service_unit_matches_config_defaults() {
+    let unit = include_str!("../../dist/compassd.service");
+    assert!(unit.contains(&format!(
+        "\nExecStart=/usr/local/bin/compassd run --config {}\n",
+        compassd_config::DEFAULT_CONFIG_PATH
+    )));
+    // StateDirectory=compassd is /var/lib/compassd, the default state_dir.
+    assert!(unit.contains("\nStateDirectory=compassd\n"));
+    assert_eq!(
+        Config::default().service.state_dir,
+        PathBuf::from("/var/lib/compassd")
+    );
+    for line in unit.lines() {
+        // systemd has no trailing comments: a '#' after a value would become part of it.
+        if !line.starts_with('#') {
+            assert!(!line.contains(" #"), "trailing comment in unit: {line}");
+        }
+    }
+    for directive in [
+        "Type=notify",
+        "WatchdogSec=10",
+        "ExecReload=/bin/kill -HUP $MAINPID",
+        "DynamicUser=no",
+        "User=compassd",
+        "Group=compassd",
+        "SupplementaryGroups=dialout",
+        "ProtectSystem=strict",
+        "ProtectHome=yes",
+        "PrivateTmp=yes",
+        "NoNewPrivileges=yes",
+        "ProtectKernelTunables=yes",
+        "ProtectKernelModules=yes",
+        "ProtectControlGroups=yes",
+        "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK",
+        "MemoryDenyWriteExecute=yes",
+        "LockPersonality=yes",
+        "SystemCallFilter=@system-service",
+        "Restart=on-failure",
+        "DeviceAllow=char-hidraw rw",
+    ] {
+        assert!(unit.lines().any(|l| l == directive), "missing {directive}");
+    }
+}
+
+#[test]
+fn udev_rules_create_the_default_port() {
+    let rules = include_str!("../../dist/99-compassd.rules");
+    let default_port = compassd_config::DEFAULT_PORT.trim_start_matches("/dev/");
+    assert!(rules.contains(&format!("SYMLINK+=\"{default_port}\"")));
+    assert!(rules.contains("SUBSYSTEM==\"hidraw\""));
 }
 
 // ---------------------------------------------------------------- fuzzing
