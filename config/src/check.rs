@@ -191,8 +191,23 @@ pub(crate) fn unknown_key(origin: &str, text: &str, root: &DeTable<'_>) -> Optio
     })
 }
 
-/// The deepest key whose key or value span contains `pos`: `(path, value span)`.
-fn key_at(table: &DeTable<'_>, parent: &str, pos: usize) -> Option<(String, Range<usize>)> {
+/// How a found value is shown in messages: its source text, or its kind for tables.
+fn found(text: &str, value: &Spanned<DeValue<'_>>) -> String {
+    match value.get_ref() {
+        DeValue::Table(_) => "a table".to_owned(),
+        DeValue::Array(_) if text.get(value.span()).is_some_and(|s| s.starts_with("[[")) => {
+            "an array of tables".to_owned()
+        }
+        _ => snippet(text, value.span()),
+    }
+}
+
+/// The deepest key whose key or value span contains `pos`: `(path, value)`.
+fn key_at<'a, 'i>(
+    table: &'a DeTable<'i>,
+    parent: &str,
+    pos: usize,
+) -> Option<(String, &'a Spanned<DeValue<'i>>)> {
     for (key, value) in table.iter() {
         let path = join(parent, key.get_ref());
         let nested = match value.get_ref() {
@@ -207,7 +222,7 @@ fn key_at(table: &DeTable<'_>, parent: &str, pos: usize) -> Option<(String, Rang
             return nested;
         }
         if key.span().contains(&pos) || value.span().contains(&pos) {
-            return Some((path, value.span()));
+            return Some((path, value));
         }
     }
     None
@@ -221,13 +236,10 @@ pub(crate) fn map_de_error(
     err: &toml::de::Error,
 ) -> ConfigError {
     let span = err.span();
-    if let Some((path, value_span)) = span.as_ref().and_then(|s| key_at(root, "", s.start)) {
+    if let Some((path, value)) = span.as_ref().and_then(|s| key_at(root, "", s.start)) {
+        let value_span = value.span();
         if let Some(rule) = rule(&path) {
-            let message = format!(
-                "expected {}, found {}",
-                rule.describe(),
-                snippet(text, value_span.clone())
-            );
+            let message = format!("expected {}, found {}", rule.describe(), found(text, value));
             return located(
                 origin,
                 text,
