@@ -9,8 +9,10 @@
 //! reports specific force (level and still it reads `(0, 0, −g)`); heading is the angle of the body x axis
 //! clockwise from magnetic north in [0°, 360°).
 
+pub mod align;
 pub mod geo;
 pub mod heading;
+pub mod pose;
 pub mod scalar;
 pub mod setreset;
 pub mod triad;
