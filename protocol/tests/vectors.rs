@@ -1,0 +1,338 @@
+//! The test vectors of `docs/protocol.md`.
+//!
+//! The vector section of the spec is generated from [`vectors`] below, and
+//! this test fails if the document differs from what the crate produces.
+//! After an intentional change, regenerate it with
+//! `UPDATE_PROTOCOL_DOC=1 cargo test -p compassd-protocol --test vectors`.
+//! Independently of the generator, every `hex` block anywhere in the spec is
+//! parsed, its CRC checked with a bit-at-a-time CRC, and decoded.
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::fmt::Write as _;
+
+use compassd_protocol::{
+    Ack, CommitDone, Decoder, DeviceError, DeviceInfo, ErrorCode, FactoryReset, FirmwareVersion,
+    Frame, Header, Heading, HeadingFlags, Message, MessageType, Nak, ParamBank, ParamCommit,
+    ParamGet, ParamId, ParamImage, ParamSet, ParamValue, Sample, SampleStatus, Status,
+    StreamCommand, StreamControl, StreamSet, Version, PARAM_COUNT, PARAM_SCHEMA_VERSION,
+};
+
+const DOC: &str = include_str!("../../docs/protocol.md");
+const BEGIN: &str = "<!-- BEGIN GENERATED TEST VECTORS -->\n";
+const END: &str = "<!-- END GENERATED TEST VECTORS -->";
+
+const ACCEL_SCALE: f32 = 1670.7; // counts per m/s² (16384 counts/g)
+const MAG_SCALE: f32 = 100.0; // counts per µT
+
+fn factory_image() -> ParamImage {
+    ParamImage::factory(ACCEL_SCALE, MAG_SCALE)
+}
+
+struct Vector {
+    title: &'static str,
+    note: String,
+    frame: Frame,
+}
+
+fn v(title: &'static str, note: &str, seq: u16, message: Message) -> Vector {
+    Vector {
+        title,
+        note: note.to_string(),
+        frame: Frame::new(seq, message),
+    }
+}
+
+fn vectors() -> Vec<Vector> {
+    let image_crc = factory_image().crc32c();
+    vec![
+        v(
+            "ACK",
+            "Device accepts the PARAM_SET that the host sent with sequence 5.",
+            0x0101,
+            Message::Ack(Ack { msg_type: MessageType::ParamSet as u8, seq: 5 }),
+        ),
+        v(
+            "NAK",
+            "Device refuses the PARAM_SET with sequence 6: value out of range (code 4).",
+            0x0102,
+            Message::Nak(Nak {
+                msg_type: MessageType::ParamSet as u8,
+                seq: 6,
+                code: ErrorCode::OutOfRange,
+            }),
+        ),
+        v("DEVICE_INFO_REQUEST", "Empty payload.", 1, Message::DeviceInfoRequest),
+        v(
+            "DEVICE_INFO",
+            "Model \"AMRC-3\", serial 0x00C0FFEE, firmware 1.2.3, protocol 1.0, \
+             1670.7 counts per m/s², 100.0 counts per µT, schema 1 with 26 parameters.",
+            0x0100,
+            Message::DeviceInfo(DeviceInfo {
+                model: DeviceInfo::model_field("AMRC-3"),
+                serial: 0x00C0_FFEE,
+                firmware: FirmwareVersion { major: 1, minor: 2, patch: 3 },
+                protocol_version: Version::CURRENT,
+                accel_counts_per_ms2: ACCEL_SCALE,
+                mag_counts_per_ut: MAG_SCALE,
+                param_schema_version: PARAM_SCHEMA_VERSION,
+                param_count: PARAM_COUNT as u16,
+            }),
+        ),
+        v(
+            "STREAM_CONTROL",
+            "Start SAMPLE and HEADING streams at 50 Hz.",
+            2,
+            Message::StreamControl(StreamControl {
+                command: StreamCommand::Start,
+                streams: StreamSet::SAMPLE | StreamSet::HEADING,
+                rate_hz: 50,
+            }),
+        ),
+        v(
+            "PARAM_SET",
+            "Stage mag_bias_x (id 12) = 12.5 counts.",
+            5,
+            Message::ParamSet(ParamSet::new(ParamId::MAG_BIAS_X, 12.5)),
+        ),
+        v(
+            "PARAM_GET",
+            "Read declination_deg (id 24) from the committed bank.",
+            7,
+            Message::ParamGet(ParamGet { id: ParamId::DECLINATION_DEG, bank: ParamBank::Committed }),
+        ),
+        v(
+            "PARAM_VALUE",
+            "Committed declination_deg is NaN (0x7FC00000): unknown, so true heading is unknown.",
+            0x0103,
+            Message::ParamValue(ParamValue {
+                id: ParamId::DECLINATION_DEG,
+                bank: ParamBank::Committed,
+                value_bits: f32::NAN.to_bits(),
+            }),
+        ),
+        v(
+            "PARAM_COMMIT",
+            &format!(
+                "Commit a staged image equal to the factory image below; its CRC-32C is 0x{image_crc:08X}."
+            ),
+            8,
+            Message::ParamCommit(ParamCommit { image_crc }),
+        ),
+        v(
+            "COMMIT_DONE",
+            "Commit written (status 0); the stored image has the CRC that was sent.",
+            0x0104,
+            Message::CommitDone(CommitDone { status: ErrorCode::Ok, stored_crc: image_crc }),
+        ),
+        v("PARAM_DISCARD", "Empty payload.", 9, Message::ParamDiscard),
+        v(
+            "FACTORY_RESET",
+            "Key \"FRST\" (0x54535246).",
+            10,
+            Message::FactoryReset(FactoryReset::confirmed()),
+        ),
+        v(
+            "SAMPLE",
+            "t = 1.000000 s, counter 100, accel (12, -34, -16384) (level, at rest), set (1200, -800, 2100), \
+             reset (-1100, 900, -1900) so y_m = (1150, -850, 2000), 23.45 °C, \
+             status CALIBRATION_VALID.",
+            100,
+            Message::Sample(Sample {
+                timestamp_us: 1_000_000,
+                counter: 100,
+                accel_raw: [12, -34, -16_384],
+                mag_set_raw: [1200, -800, 2100],
+                mag_reset_raw: [-1100, 900, -1900],
+                temperature_raw: 2345,
+                status: SampleStatus::CALIBRATION_VALID,
+            }),
+        ),
+        v(
+            "HEADING",
+            "Heading 123.45°, true heading 127.70°, roll -1.50°, pitch 2.25°, field 48.73 µT, \
+             dip 62.10°, flags HEADING_VALID | CALIBRATION_VALID.",
+            101,
+            Message::Heading(Heading {
+                timestamp_us: 1_000_000,
+                counter: 100,
+                heading_raw: 12_345,
+                true_heading_raw: 12_770,
+                roll_raw: -150,
+                pitch_raw: 225,
+                field_raw: 4_873,
+                dip_raw: 6_210,
+                flags: HeadingFlags::HEADING_VALID | HeadingFlags::CALIBRATION_VALID,
+            }),
+        ),
+        v(
+            "STATUS",
+            "No error, up 3600 s, 42 frames received, 1 with bad CRC, 0 framing errors, 0 samples dropped.",
+            0x0105,
+            Message::Status(Status {
+                error: DeviceError::None,
+                uptime_s: 3600,
+                rx_frames_ok: 42,
+                rx_bad_crc: 1,
+                rx_framing_errors: 0,
+                samples_dropped: 0,
+            }),
+        ),
+        Vector {
+            title: "Unknown type (forward compatibility)",
+            note: "Version 1.1, type 0x7E, flag bit 7 set, payload 01 02 03. A 1.0 host yields it \
+                   as `Message::Unknown` and ignores the flag."
+                .to_string(),
+            frame: Frame {
+                header: Header {
+                    version: Version::new(1, 1),
+                    msg_type: 0x7E,
+                    flags: 0x80,
+                    seq: 11,
+                },
+                message: Message::Unknown { msg_type: 0x7E, payload: vec![1, 2, 3] },
+            },
+        },
+    ]
+}
+
+fn hex_lines(bytes: &[u8]) -> String {
+    bytes
+        .chunks(16)
+        .map(|line| {
+            line.iter()
+                .map(|b| format!("{b:02x}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn generate_section() -> String {
+    let mut s = String::new();
+    s.push_str(BEGIN);
+    s.push_str(
+        "<!-- Generated by `UPDATE_PROTOCOL_DOC=1 cargo test -p compassd-protocol --test vectors`; \
+         do not edit by hand. -->\n",
+    );
+    for vector in vectors() {
+        let bytes = vector.frame.to_bytes().unwrap();
+        let crc = u16::from_le_bytes([bytes[bytes.len() - 2], bytes[bytes.len() - 1]]);
+        let code = vector.frame.message.msg_type();
+        writeln!(s, "\n#### {} (0x{code:02X})\n", vector.title).unwrap();
+        writeln!(s, "{}\n", vector.note).unwrap();
+        writeln!(s, "```hex\n{}\n```\n", hex_lines(&bytes)).unwrap();
+        writeln!(
+            s,
+            "{} bytes, payload {} bytes, sequence {}, CRC-16/XMODEM over bytes 2..{} = 0x{crc:04X} (sent as `{:02x} {:02x}`).\n",
+            bytes.len(),
+            bytes.len() - 11,
+            vector.frame.header.seq,
+            bytes.len() - 2,
+            crc & 0xFF,
+            crc >> 8,
+        )
+        .unwrap();
+        writeln!(s, "Decoded:\n\n```text\n{:?}\n```", vector.frame).unwrap();
+    }
+    let image = factory_image();
+    writeln!(
+        s,
+        "\n#### Parameter image: factory values for 1670.7 counts/(m/s²) and 100.0 counts/µT\n\n\
+         104 bytes, slot *i* at offset 4*i*; CRC-32C = 0x{:08X}.\n\n```text\n{}\n```",
+        image.crc32c(),
+        hex_lines(&image.to_bytes())
+    )
+    .unwrap();
+    s.push_str(END);
+    s
+}
+
+fn doc_section(doc: &str) -> Option<(usize, usize)> {
+    let start = doc.find(BEGIN)?;
+    let end = doc[start..].find(END)? + start + END.len();
+    Some((start, end))
+}
+
+#[test]
+fn doc_vector_section_matches_the_crate() {
+    let generated = generate_section();
+    let (start, end) = doc_section(DOC).expect("docs/protocol.md has the vector markers");
+    if std::env::var_os("UPDATE_PROTOCOL_DOC").is_some() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/protocol.md");
+        let current = std::fs::read_to_string(path).unwrap();
+        let (s, e) = doc_section(&current).unwrap();
+        let updated = format!("{}{}{}", &current[..s], generated, &current[e..]);
+        std::fs::write(path, updated).unwrap();
+        return;
+    }
+    assert!(
+        DOC[start..end] == generated,
+        "docs/protocol.md test vectors are stale; regenerate with \
+         UPDATE_PROTOCOL_DOC=1 cargo test -p compassd-protocol --test vectors"
+    );
+}
+
+fn hex_blocks(doc: &str) -> Vec<Vec<u8>> {
+    let mut out = Vec::new();
+    let mut rest = doc;
+    while let Some(i) = rest.find("```hex\n") {
+        let body = &rest[i + 7..];
+        let j = body.find("```").expect("closed hex block");
+        out.push(common::parse_hex(&body[..j]));
+        rest = &body[j + 3..];
+    }
+    out
+}
+
+#[test]
+fn every_hex_block_in_the_doc_is_a_valid_frame_and_decodes_to_its_vector() {
+    let blocks = hex_blocks(DOC);
+    let vectors = vectors();
+    assert_eq!(blocks.len(), vectors.len(), "one hex block per vector");
+    for (bytes, vector) in blocks.iter().zip(&vectors) {
+        // Independent check of the CRC printed in the doc.
+        let n = bytes.len();
+        assert_eq!(
+            common::crc16_xmodem(&bytes[2..n - 2]),
+            u16::from_le_bytes([bytes[n - 2], bytes[n - 1]]),
+            "{}: CRC",
+            vector.title
+        );
+        let mut decoder = Decoder::new();
+        let items: Vec<_> = decoder.feed(bytes).collect();
+        assert_eq!(items.len(), 1, "{}", vector.title);
+        assert_eq!(
+            items[0].as_ref().unwrap(),
+            &vector.frame,
+            "{}",
+            vector.title
+        );
+        assert_eq!(decoder.buffered_len(), 0);
+        assert_eq!(&vector.frame.to_bytes().unwrap(), bytes, "{}", vector.title);
+    }
+}
+
+#[test]
+fn every_message_type_has_a_vector() {
+    let vectors = vectors();
+    for t in MessageType::ALL {
+        assert!(
+            vectors
+                .iter()
+                .any(|v| v.frame.message.msg_type() == t as u8),
+            "no vector for {t:?}"
+        );
+    }
+}
+
+#[test]
+fn parameter_image_vector_crc_is_independent() {
+    let image = factory_image();
+    assert_eq!(image.crc32c(), common::crc32c(&image.to_bytes()));
+    let marker = format!("CRC-32C = 0x{:08X}", image.crc32c());
+    assert!(DOC.contains(&marker), "doc states the image CRC");
+}
