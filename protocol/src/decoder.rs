@@ -96,8 +96,11 @@ impl DecodeStats {
         self.bad_crc + self.payload_too_long + self.unsupported_version + self.payload_too_short
     }
 
-    /// Bytes discarded while hunting for sync, including the first byte of
-    /// each false candidate.
+    /// Bytes discarded without becoming part of a yielded frame: those
+    /// skipped while hunting for sync, the first byte of each false
+    /// candidate, and whole frames dropped for a too-short payload. Every
+    /// byte fed is either in a yielded frame, counted here, or still
+    /// buffered.
     pub fn bytes_skipped(&self) -> u64 {
         self.bytes_skipped
     }
@@ -227,6 +230,7 @@ impl Decoder {
             }
             Err(e) => {
                 self.stats.payload_too_short += 1;
+                self.stats.bytes_skipped += total as u64;
                 Err(e)
             }
         })

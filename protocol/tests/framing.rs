@@ -531,7 +531,7 @@ fn counters_match_injected_faults() {
     let mut injected = [0u64; 6]; // good, crc, oversize, version, short, garbage bytes
     for i in 0..200usize {
         match i % 7 {
-            0 | 1 | 2 => {
+            0..=2 => {
                 bytes.extend(&good);
                 injected[0] += 1;
             }
@@ -575,10 +575,11 @@ fn counters_match_injected_faults() {
     assert_eq!(s.unsupported_version(), injected[3]);
     assert_eq!(s.payload_too_short(), injected[4]);
     assert_eq!(s.errors(), errs);
-    // Every byte of a rejected candidate other than frames found is skipped.
+    // Every byte not in a yielded frame is counted as skipped.
     let rejected_bytes = injected[1] * bad_crc.len() as u64
         + injected[2] * oversize.len() as u64
         + injected[3] * bad_version.len() as u64
+        + injected[4] * short.len() as u64
         + injected[5];
     assert_eq!(s.bytes_skipped(), rejected_bytes);
 }
