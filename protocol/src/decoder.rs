@@ -177,84 +177,17 @@ impl Decoder {
     /// Decodes the next frame from buffered bytes. `None` means more input
     /// is needed; errors are items, and decoding continues after them.
     pub fn next_frame(&mut self) -> Option<Result<Frame, DecodeError>> {
-        self.skip_to_sync();
-        let avail = self.buf.get(self.start..self.end)?;
-        if avail.len() < PAYLOAD_OFFSET {
-            return None;
-        }
-        let byte = |i: usize| avail.get(i).copied().unwrap_or(0);
-        let le16 = |i: usize| u16::from_le_bytes([byte(i), byte(i + 1)]);
-
-        let version = Version(byte(VERSION_OFFSET));
-        if !version.is_supported() {
-            self.stats.unsupported_version += 1;
-            self.reject_candidate();
-            return Some(Err(DecodeError::UnsupportedVersion { version }));
-        }
-        let len = usize::from(le16(PAYLOAD_LEN_OFFSET));
-        if len > MAX_PAYLOAD_LEN {
-            self.stats.payload_too_long += 1;
-            self.reject_candidate();
-            return Some(Err(DecodeError::PayloadTooLong { len }));
-        }
-        let total = FRAME_OVERHEAD + len;
-        if avail.len() < total {
-            return None;
-        }
-        let crc_offset = total - CRC_LEN;
-        let computed = FRAME_CRC.checksum(avail.get(SYNC_LEN..crc_offset)?);
-        let received = le16(crc_offset);
-        if computed != received {
-            self.stats.bad_crc += 1;
-            self.reject_candidate();
-            return Some(Err(DecodeError::BadCrc { received, computed }));
-        }
-
-        let header = Header {
-            version,
-            msg_type: byte(MSG_TYPE_OFFSET),
-            flags: byte(FLAGS_OFFSET),
-            seq: le16(SEQ_OFFSET),
-        };
-        let result = Message::from_payload(header.msg_type, avail.get(PAYLOAD_OFFSET..crc_offset)?);
-        // The CRC proved where this frame ends, so consume all of it even
-        // when the payload is unusable.
-        self.consume(total);
-        Some(match result {
-            Ok(message) => {
-                self.stats.frames_ok += 1;
-                if matches!(message, Message::Unknown { .. }) {
-                    self.stats.unknown_type += 1;
+        loop {
+            let avail = self.buf.get(self.start..self.end).unwrap_or_default();
+            match step(avail, &mut self.stats) {
+                Step::NeedMore => return None,
+                Step::Skip(n) => self.consume(n),
+                Step::Yield { consumed, item } => {
+                    self.consume(consumed);
+                    return Some(item);
                 }
-                Ok(Frame { header, message })
-            }
-            Err(e) => {
-                self.stats.payload_too_short += 1;
-                self.stats.bytes_skipped += total as u64;
-                Err(e)
-            }
-        })
-    }
-
-    /// Drops bytes up to the first possible sync. A lone first sync byte at
-    /// the very end is kept: its partner may arrive in the next chunk.
-    fn skip_to_sync(&mut self) {
-        let avail = self.buf.get(self.start..self.end).unwrap_or_default();
-        let mut skip = avail.len();
-        for (i, b) in avail.iter().enumerate() {
-            if *b == SYNC[0] && avail.get(i + 1).is_none_or(|next| *next == SYNC[1]) {
-                skip = i;
-                break;
             }
         }
-        self.stats.bytes_skipped += skip as u64;
-        self.consume(skip);
-    }
-
-    /// A false sync: drop just its first byte so the search resumes inside it.
-    fn reject_candidate(&mut self) {
-        self.stats.bytes_skipped += 1;
-        self.consume(1);
     }
 
     fn consume(&mut self, n: usize) {
@@ -263,6 +196,107 @@ impl Decoder {
             self.start = 0;
             self.end = 0;
         }
+    }
+}
+
+/// Outcome of examining the bytes at the front of the stream.
+enum Step {
+    /// The front is a (possibly partial) candidate that needs more bytes.
+    NeedMore,
+    /// Drop this many bytes of garbage before the next candidate sync.
+    Skip(usize),
+    /// Consume this many bytes and report the item.
+    Yield {
+        consumed: usize,
+        item: Result<Frame, DecodeError>,
+    },
+}
+
+/// The whole receive state machine, as a pure function of the bytes at the
+/// front of the stream. Both the buffered path and the zero-copy path of
+/// [`Feed`] use it, so they cannot disagree.
+fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
+    if avail.is_empty() {
+        return Step::NeedMore;
+    }
+    // A lone first sync byte at the very end counts as a candidate: its
+    // partner may arrive in the next chunk.
+    let sync_at = avail
+        .iter()
+        .enumerate()
+        .position(|(i, b)| *b == SYNC[0] && avail.get(i + 1).is_none_or(|next| *next == SYNC[1]))
+        .unwrap_or(avail.len());
+    if sync_at > 0 {
+        stats.bytes_skipped += sync_at as u64;
+        return Step::Skip(sync_at);
+    }
+    if avail.len() < PAYLOAD_OFFSET {
+        return Step::NeedMore;
+    }
+    let byte = |i: usize| avail.get(i).copied().unwrap_or(0);
+    let le16 = |i: usize| u16::from_le_bytes([byte(i), byte(i + 1)]);
+    // A false sync: drop just its first byte so the search resumes inside it.
+    let reject = |stats: &mut DecodeStats, error: DecodeError| {
+        stats.bytes_skipped += 1;
+        Step::Yield {
+            consumed: 1,
+            item: Err(error),
+        }
+    };
+
+    let version = Version(byte(VERSION_OFFSET));
+    if !version.is_supported() {
+        stats.unsupported_version += 1;
+        return reject(stats, DecodeError::UnsupportedVersion { version });
+    }
+    let len = usize::from(le16(PAYLOAD_LEN_OFFSET));
+    if len > MAX_PAYLOAD_LEN {
+        stats.payload_too_long += 1;
+        return reject(stats, DecodeError::PayloadTooLong { len });
+    }
+    let total = FRAME_OVERHEAD + len;
+    let crc_offset = total - CRC_LEN;
+    if avail.len() < total {
+        return Step::NeedMore;
+    }
+    let (Some(covered), Some(payload)) = (
+        avail.get(SYNC_LEN..crc_offset),
+        avail.get(PAYLOAD_OFFSET..crc_offset),
+    ) else {
+        return Step::NeedMore;
+    };
+    let computed = FRAME_CRC.checksum(covered);
+    let received = le16(crc_offset);
+    if computed != received {
+        stats.bad_crc += 1;
+        return reject(stats, DecodeError::BadCrc { received, computed });
+    }
+
+    let header = Header {
+        version,
+        msg_type: byte(MSG_TYPE_OFFSET),
+        flags: byte(FLAGS_OFFSET),
+        seq: le16(SEQ_OFFSET),
+    };
+    // The CRC proved where this frame ends, so all of it is consumed even
+    // when the payload is unusable.
+    let item = match Message::from_payload(header.msg_type, payload) {
+        Ok(message) => {
+            stats.frames_ok += 1;
+            if matches!(message, Message::Unknown { .. }) {
+                stats.unknown_type += 1;
+            }
+            Ok(Frame { header, message })
+        }
+        Err(e) => {
+            stats.payload_too_short += 1;
+            stats.bytes_skipped += total as u64;
+            Err(e)
+        }
+    };
+    Step::Yield {
+        consumed: total,
+        item,
     }
 }
 
@@ -290,6 +324,21 @@ impl Iterator for Feed<'_, '_> {
             }
             if self.input.is_empty() {
                 return None;
+            }
+            // Zero-copy path: with nothing buffered, whole frames are decoded
+            // straight from the input and only a partial tail is copied.
+            if self.decoder.buffered_len() == 0 {
+                match step(self.input, &mut self.decoder.stats) {
+                    Step::NeedMore => {}
+                    Step::Skip(n) => {
+                        self.input = self.input.get(n..).unwrap_or_default();
+                        continue;
+                    }
+                    Step::Yield { consumed, item } => {
+                        self.input = self.input.get(consumed..).unwrap_or_default();
+                        return Some(item);
+                    }
+                }
             }
             let taken = self.decoder.push(self.input);
             self.input = self.input.get(taken..).unwrap_or_default();

@@ -53,8 +53,25 @@ impl MessageType {
         MessageType::Status,
     ];
 
-    pub fn from_u8(code: u8) -> Option<Self> {
-        Self::ALL.into_iter().find(|t| *t as u8 == code)
+    pub const fn from_u8(code: u8) -> Option<Self> {
+        Some(match code {
+            0x01 => MessageType::Ack,
+            0x02 => MessageType::Nak,
+            0x10 => MessageType::DeviceInfoRequest,
+            0x11 => MessageType::DeviceInfo,
+            0x20 => MessageType::StreamControl,
+            0x30 => MessageType::ParamSet,
+            0x31 => MessageType::ParamGet,
+            0x32 => MessageType::ParamValue,
+            0x33 => MessageType::ParamCommit,
+            0x34 => MessageType::CommitDone,
+            0x35 => MessageType::ParamDiscard,
+            0x36 => MessageType::FactoryReset,
+            0x40 => MessageType::Sample,
+            0x41 => MessageType::Heading,
+            0x50 => MessageType::Status,
+            _ => return None,
+        })
     }
 
     /// Minimum payload length; longer payloads are accepted.

@@ -731,3 +731,14 @@ mod codec {
         assert_eq!(&dst[..], &SampleFields::example(2).frame()[..]);
     }
 }
+
+#[test]
+fn message_type_codes_round_trip() {
+    for t in MessageType::ALL {
+        assert_eq!(MessageType::from_u8(t as u8), Some(t));
+    }
+    let known = (0..=255u8)
+        .filter(|c| MessageType::from_u8(*c).is_some())
+        .count();
+    assert_eq!(known, MessageType::ALL.len());
+}
