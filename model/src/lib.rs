@@ -9,7 +9,11 @@
 //! reports specific force (level and still it reads `(0, 0, −g)`); heading is the angle of the body x axis
 //! clockwise from magnetic north in [0°, 360°).
 
+// `!(x > y)` is deliberate throughout: a NaN must fail every range check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod align;
+pub mod calibrate;
 pub mod geo;
 pub mod heading;
 pub mod pose;

@@ -165,10 +165,11 @@ pub fn fit_ellipsoid(readings: &[Vector3<f64>]) -> Result<(Vector3<f64>, Matrix3
     Ok((mean + c * rho, e / (rho * rho)))
 }
 
+/// Readings centred on their mean and scaled to unit RMS radius: `(mean, radius, points)`.
+type Normalised = (Vector3<f64>, f64, Vec<Vector3<f64>>);
+
 /// Centre on the mean and scale to unit RMS radius for numerical conditioning.
-fn normalise(
-    readings: &[Vector3<f64>],
-) -> Result<(Vector3<f64>, f64, Vec<Vector3<f64>>), FitError> {
+fn normalise(readings: &[Vector3<f64>]) -> Result<Normalised, FitError> {
     if let Some(index) = readings
         .iter()
         .position(|r| !r.iter().all(|v| v.is_finite()))
@@ -343,7 +344,7 @@ pub fn fit_scalar(
         });
     }
     check_finite(obs)?;
-    if !start.is_valid() || !(q.is_finite() && q > 0.0) {
+    if !(start.is_valid() && q.is_finite() && q > 0.0) {
         return Err(FitError::Degenerate);
     }
     let readings: Vec<Vector3<f64>> = obs.iter().map(|o| o.reading).collect();
