@@ -29,6 +29,7 @@ mod codec;
 mod decoder;
 mod encoder;
 mod frame;
+mod hid;
 mod message;
 mod params;
 mod wire;
@@ -39,6 +40,10 @@ pub use decoder::{DecodeError, DecodeStats, Decoder, Feed, Frame};
 pub use encoder::{encode, encode_into, EncodeError};
 pub use frame::{
     frame_crc, Header, Version, FRAME_OVERHEAD, HEADER_LEN, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
+};
+pub use hid::{
+    hid_report_stream_bytes, hid_reports, HID_MAX_CHUNK, HID_REPORT_ID_IN, HID_REPORT_ID_OUT,
+    HID_REPORT_LEN,
 };
 pub use message::{
     Ack, CommitDone, DeviceError, DeviceInfo, ErrorCode, FactoryReset, FirmwareVersion, Heading,

@@ -742,3 +742,30 @@ fn message_type_codes_round_trip() {
         .count();
     assert_eq!(known, MessageType::ALL.len());
 }
+
+#[test]
+fn hid_reports_reassemble_by_concatenation() {
+    use compassd_protocol::{
+        hid_report_stream_bytes, hid_reports, HID_REPORT_ID_IN, HID_REPORT_LEN,
+    };
+    let (stream, expected) = mixed_stream();
+    let reports = hid_reports(HID_REPORT_ID_IN, &stream);
+    assert_eq!(reports.len(), stream.len().div_ceil(62));
+    let mut decoder = Decoder::new();
+    let mut items = Vec::new();
+    for report in &reports {
+        assert_eq!(report.len(), HID_REPORT_LEN);
+        assert_eq!(report[0], HID_REPORT_ID_IN);
+        // Layout by hand: byte 1 is the length, the rest follows.
+        let k = usize::from(report[1]);
+        assert!(k <= 62);
+        assert_eq!(hid_report_stream_bytes(report), Some(&report[2..2 + k]));
+        items.extend(decoder.feed(hid_report_stream_bytes(report).unwrap()));
+    }
+    assert_eq!(messages(&items), expected);
+    let mut bad = reports[0];
+    bad[1] = 63;
+    assert_eq!(hid_report_stream_bytes(&bad), None);
+    assert_eq!(hid_report_stream_bytes(&[1]), None);
+    assert!(hid_reports(1, &[]).is_empty());
+}
