@@ -2,10 +2,9 @@
 //!
 //! Report layout: `[report id][k][k stream bytes][padding to 64]`, with
 //! `k <= 62`. Because the frame stream is self-delimiting, reassembly is
-//! just concatenation: pass each report's stream bytes to the [`Decoder`]
-//! (`crate::Decoder`). No frame boundary needs to line up with a report.
-//!
-//! [`Decoder`]: crate::Decoder
+//! just concatenation: pass each report's stream bytes to the
+//! [`Decoder`](crate::Decoder). No frame boundary needs to line up with a
+//! report.
 
 /// Size of every HID report, report id included.
 pub const HID_REPORT_LEN: usize = 64;

@@ -326,6 +326,13 @@ impl DeviceInfo {
         out
     }
 
+    /// Whether a host built on this crate may talk to the device: same
+    /// protocol major version and a parameter schema it knows.
+    pub fn is_compatible(&self) -> bool {
+        self.protocol_version.is_supported()
+            && self.param_schema_version == crate::params::PARAM_SCHEMA_VERSION
+    }
+
     /// Model name up to the first NUL; `None` if it is not UTF-8.
     pub fn model_str(&self) -> Option<&str> {
         let end = self.model.iter().position(|b| *b == 0).unwrap_or(MODEL_LEN);

@@ -268,6 +268,17 @@ fn scaled_accessors() {
         param_count: 26,
     };
     assert_eq!(info.model_str(), Some("AMRC-3"));
+    assert!(info.is_compatible());
+    assert!(!DeviceInfo {
+        protocol_version: Version::new(2, 0),
+        ..info
+    }
+    .is_compatible());
+    assert!(!DeviceInfo {
+        param_schema_version: 2,
+        ..info
+    }
+    .is_compatible());
 }
 
 fn mixed_stream() -> (Vec<u8>, Vec<Message>) {
