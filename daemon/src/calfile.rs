@@ -1,0 +1,403 @@
+//! The calibration file: a documented, versioned TOML schema (see the README, "Calibration file").
+//!
+//! Both triads are stored in the paper's form (scale, non-orthogonality angles, bias) and in the equivalent
+//! matrix-and-bias form `u = C·(y − b)` that any consumer can apply without knowing the paper; the loader checks
+//! that the two agree, so a hand-edited file cannot silently mean two things.
+
+use compassd_model::calibrate::{Calibration, Corrector, RejectReason, TriadCalibration};
+use compassd_model::triad::{misalignment_matrix, ScalarParams};
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// The value of `schema`.
+pub const SCHEMA: &str = "compassd-calibration";
+/// The version this build writes and reads.
+pub const VERSION: u32 = 1;
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationFile {
+    /// Always [`SCHEMA`].
+    pub schema: String,
+    /// Schema version, [`VERSION`].
+    pub version: u32,
+    /// Identifier of this calibration: CRC-32C of its parameters, hex.
+    pub id: String,
+    /// When it was computed, RFC 3339 UTC.
+    pub created_utc: String,
+    /// The field magnitude was unknown: field values are relative (unit = local field), headings are not affected.
+    pub relative_field: bool,
+    /// Where and against what it was computed.
+    pub conditions: Conditions,
+    /// Accelerometer, m/s².
+    pub accel: TriadSection,
+    /// Magnetometer, µT (or relative); `correction_matrix` includes the alignment into body axes.
+    pub mag: TriadSection,
+    /// Magnetometer-to-accelerometer alignment.
+    pub alignment: AlignmentSection,
+    /// Quality figures.
+    pub quality: QualitySection,
+    /// Poses left out, and why.
+    #[serde(default)]
+    pub rejected: Vec<RejectedPose>,
+}
+
+/// Conditions of the calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct Conditions {
+    /// `Q₁`, m/s².
+    pub gravity_mps2: f64,
+    /// `Q₂`, µT; absent for a relative calibration.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub field_ut: Option<f64>,
+    /// Where `Q₂` came from: "given", "wmm" or "unknown".
+    pub field_source: String,
+    /// Latitude, degrees, when given.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub latitude_deg: Option<f64>,
+    /// Longitude, degrees, when given.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub longitude_deg: Option<f64>,
+    /// Altitude, metres above the WGS 84 ellipsoid, when given.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub altitude_m: Option<f64>,
+    /// Date of the WMM evaluation, YYYY-MM-DD.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub date: Option<String>,
+    /// Declination, degrees east, when known (WMM or given).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub declination_deg: Option<f64>,
+    /// Dip the WMM predicts, degrees, when a location was given.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub wmm_dip_deg: Option<f64>,
+    /// The recording or device it came from.
+    pub source: String,
+    /// Static poses found.
+    pub poses_total: usize,
+    /// Poses used.
+    pub poses_used: usize,
+}
+
+/// One triad.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TriadSection {
+    /// Unit of the corrected vector: "m/s^2", "uT" or "relative".
+    pub unit: String,
+    /// Paper form: scale `S`, counts per unit.
+    pub scale: [f64; 3],
+    /// Paper form: angles α = ∠(x,y), β = ∠(x,z), γ = ∠(y,z) of eq. 3, degrees (90 = orthogonal).
+    pub nonorthogonality_deg: [f64; 3],
+    /// Paper form: bias `b`, counts.
+    pub bias_counts: [f64; 3],
+    /// 1σ of scale (counts per unit), of the angles (degrees) and of the bias (counts).
+    pub sigma: SigmaSection,
+    /// Matrix form: `u = C·(y − b)`, rows; unit per count.
+    pub correction_matrix: [[f64; 3]; 3],
+}
+
+/// 1σ of one triad's parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SigmaSection {
+    /// Scale, counts per unit.
+    pub scale: [f64; 3],
+    /// Non-orthogonality angles, degrees.
+    pub nonorthogonality_deg: [f64; 3],
+    /// Bias, counts.
+    pub bias_counts: [f64; 3],
+}
+
+/// Alignment of the magnetometer to the accelerometer (body) frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AlignmentSection {
+    /// Euler angles (φ, θ, ψ) of eq. 4, degrees: `M` takes body axes into the magnetometer's frame.
+    pub misalignment_deg: [f64; 3],
+    /// Their 1σ, degrees.
+    pub misalignment_sigma_deg: [f64; 3],
+    /// Local dip from the calibration, degrees.
+    pub dip_deg: f64,
+    /// Its 1σ, degrees.
+    pub dip_sigma_deg: f64,
+    /// How the alignment was found.
+    pub method: String,
+}
+
+/// Quality of one triad.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TriadQualitySection {
+    /// `Q` in the triad's unit.
+    pub reference: f64,
+    /// RMS of `|u| − Q`, triad unit.
+    pub rms_residual: f64,
+    /// The same, % of Q.
+    pub rms_residual_pct: f64,
+    /// Largest `||u| − Q|`, triad unit.
+    pub max_residual: f64,
+    /// RMS of `|u| − Q` on poses held out of a second fit, triad unit.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub held_out_rms: Option<f64>,
+    /// Poses held out.
+    pub held_out_poses: usize,
+    /// χ² per degree of freedom against the poses' own noise.
+    pub chi2_reduced: f64,
+    /// Condition number of the column-scaled Jacobian.
+    pub condition_number: f64,
+}
+
+/// Quality of the calibration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct QualitySection {
+    /// Predicted 1σ heading error, RMS over 12 headings level and at ±30° roll/pitch, degrees.
+    pub predicted_heading_error_deg: f64,
+    /// The same, level only, degrees.
+    pub predicted_heading_error_level_deg: f64,
+    /// RMS of the poses' dip about the local dip, degrees.
+    pub dip_rms_residual_deg: f64,
+    /// Accelerometer.
+    pub accel: TriadQualitySection,
+    /// Magnetometer.
+    pub mag: TriadQualitySection,
+}
+
+/// A rejected pose.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RejectedPose {
+    /// Index among the static poses found.
+    pub pose_index: usize,
+    /// Start time of the pose, seconds.
+    pub t_start_s: f64,
+    /// "gravity_magnitude", "field_magnitude" or "dip".
+    pub criterion: String,
+    /// The offending residual: m/s², field unit, or degrees.
+    pub residual: f64,
+    /// Human-readable reason.
+    pub reason: String,
+}
+
+/// Why a calibration file cannot be used.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum CalFileError {
+    /// Not TOML, or not this schema.
+    #[error("not a valid calibration file: {0}")]
+    Parse(String),
+    /// Another schema or a newer version.
+    #[error("calibration file schema `{schema}` version {version} is not supported (this compassd reads `{SCHEMA}` version {VERSION}); recalibrate or upgrade compassd")]
+    Version {
+        /// Schema found.
+        schema: String,
+        /// Version found.
+        version: u32,
+    },
+    /// The paper form and the matrix form disagree, or the parameters are impossible.
+    #[error("the calibration file is inconsistent: {0}; it was edited by hand or is corrupt: recalibrate")]
+    Inconsistent(String),
+}
+
+fn triad_section(t: &TriadCalibration, unit: &str, correction: &Matrix3<f64>) -> TriadSection {
+    let p = t.params;
+    let s = t.quality.sigma;
+    // σ of an angle from σ of its cosine: |d acos(c)/dc| = 1/sin.
+    let angle_sigma = |c: f64, sc: f64| (sc / (1.0 - c * c).max(1e-12).sqrt()).to_degrees();
+    let c = p.nonorthogonality_cos;
+    TriadSection {
+        unit: unit.to_owned(),
+        scale: p.scale.into(),
+        nonorthogonality_deg: p.nonorthogonality_deg().into(),
+        bias_counts: p.bias.into(),
+        sigma: SigmaSection {
+            scale: [s[0], s[1], s[2]],
+            nonorthogonality_deg: [
+                angle_sigma(c.x, s[3]),
+                angle_sigma(c.y, s[4]),
+                angle_sigma(c.z, s[5]),
+            ],
+            bias_counts: [s[6], s[7], s[8]],
+        },
+        correction_matrix: rows(correction),
+    }
+}
+
+fn rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
+    [
+        [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+        [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+        [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+    ]
+}
+
+fn from_rows(r: &[[f64; 3]; 3]) -> Matrix3<f64> {
+    Matrix3::from_fn(|i, j| r[i][j])
+}
+
+fn quality_section(t: &TriadCalibration) -> TriadQualitySection {
+    let q = &t.quality;
+    TriadQualitySection {
+        reference: q.reference,
+        rms_residual: q.rms_residual,
+        rms_residual_pct: q.rms_residual_pct,
+        max_residual: q.max_residual,
+        held_out_rms: q.held_out_rms,
+        held_out_poses: q.held_out_poses,
+        chi2_reduced: q.chi2_reduced,
+        condition_number: q.condition_number,
+    }
+}
+
+impl CalibrationFile {
+    /// Builds the file for a calibration. `None` if the calibration has no inverse (never for one that
+    /// `calibrate` returned).
+    pub fn new(cal: &Calibration, conditions: Conditions, created_utc: String) -> Option<Self> {
+        let corrector = cal.corrector()?;
+        let mag_unit = if cal.is_relative() { "relative" } else { "uT" };
+        let a = &cal.alignment;
+        let mut file = Self {
+            schema: SCHEMA.to_owned(),
+            version: VERSION,
+            id: String::new(),
+            created_utc,
+            relative_field: cal.is_relative(),
+            conditions,
+            accel: triad_section(&cal.accel, "m/s^2", &corrector.accel_matrix),
+            mag: triad_section(&cal.mag, mag_unit, &corrector.mag_matrix),
+            alignment: AlignmentSection {
+                misalignment_deg: a.angles_rad.map(f64::to_degrees).into(),
+                misalignment_sigma_deg: a.angles_sigma_rad.map(f64::to_degrees).into(),
+                dip_deg: a.dip_deg,
+                dip_sigma_deg: a.dip_sigma_deg,
+                method: "dip invariance (no external reference)".to_owned(),
+            },
+            quality: QualitySection {
+                predicted_heading_error_deg: cal.predicted_heading_error_deg,
+                predicted_heading_error_level_deg: cal.predicted_heading_error_level_deg,
+                dip_rms_residual_deg: cal.dip_rms_residual_deg,
+                accel: quality_section(&cal.accel),
+                mag: quality_section(&cal.mag),
+            },
+            rejected: cal
+                .rejected
+                .iter()
+                .map(|r| {
+                    let (criterion, residual) = match r.reason {
+                        RejectReason::GravityMagnitude { residual_mps2 } => {
+                            ("gravity_magnitude", residual_mps2)
+                        }
+                        RejectReason::FieldMagnitude { residual } => ("field_magnitude", residual),
+                        RejectReason::Dip { residual_deg } => ("dip", residual_deg),
+                    };
+                    RejectedPose {
+                        pose_index: r.pose_index,
+                        t_start_s: r.t_start_s,
+                        criterion: criterion.to_owned(),
+                        residual,
+                        reason: r.reason.to_string(),
+                    }
+                })
+                .collect(),
+        };
+        file.id = file.parameter_id();
+        Some(file)
+    }
+
+    /// CRC-32C over the matrix-form parameters (as f32 LE, the device's image order: accel bias, accel
+    /// matrix, mag bias, mag matrix), hex.
+    fn parameter_id(&self) -> String {
+        let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISCSI);
+        let mut digest = crc.digest();
+        for (bias, m) in [
+            (&self.accel.bias_counts, &self.accel.correction_matrix),
+            (&self.mag.bias_counts, &self.mag.correction_matrix),
+        ] {
+            for v in bias.iter().chain(m.iter().flatten()) {
+                digest.update(&(*v as f32).to_le_bytes());
+            }
+        }
+        format!("{:08x}", digest.finalize())
+    }
+
+    /// TOML text with a header comment.
+    pub fn to_toml(&self) -> Result<String, CalFileError> {
+        let body = toml::to_string(self).map_err(|e| CalFileError::Parse(e.to_string()))?;
+        Ok(format!(
+            "# compassd calibration (schema {SCHEMA} v{VERSION}); see README.md, \"Calibration file\".\n\
+             # Apply either form: paper form u = M^-1 T^-1 S^-1 (y - b), or matrix form u = C (y - b).\n{body}"
+        ))
+    }
+
+    /// Parses and checks a calibration file.
+    pub fn from_toml(text: &str) -> Result<Self, CalFileError> {
+        #[derive(Deserialize)]
+        struct Head {
+            schema: Option<String>,
+            version: Option<u32>,
+        }
+        let head: Head = toml::from_str(text).map_err(|e| CalFileError::Parse(e.to_string()))?;
+        let (schema, version) = (head.schema.unwrap_or_default(), head.version.unwrap_or(0));
+        if schema != SCHEMA || version != VERSION {
+            return Err(CalFileError::Version { schema, version });
+        }
+        let file: Self = toml::from_str(text).map_err(|e| CalFileError::Parse(e.to_string()))?;
+        file.check()?;
+        Ok(file)
+    }
+
+    /// The paper-form parameters of a triad.
+    fn scalar(t: &TriadSection) -> ScalarParams {
+        ScalarParams {
+            scale: Vector3::from(t.scale),
+            nonorthogonality_cos: Vector3::from(t.nonorthogonality_deg)
+                .map(|d| d.to_radians().cos()),
+            bias: Vector3::from(t.bias_counts),
+        }
+    }
+
+    fn check(&self) -> Result<(), CalFileError> {
+        let misalignment = Vector3::from(self.alignment.misalignment_deg).map(f64::to_radians);
+        let checks = [
+            ("accel", &self.accel, Matrix3::identity()),
+            (
+                "mag",
+                &self.mag,
+                misalignment_matrix(&misalignment).transpose(),
+            ),
+        ];
+        for (name, t, rotation) in checks {
+            let p = Self::scalar(t);
+            let correction = p.correction().ok_or_else(|| {
+                CalFileError::Inconsistent(format!("[{name}] scale or angles are impossible"))
+            })?;
+            let expected = rotation * correction;
+            let given = from_rows(&t.correction_matrix);
+            if !given.iter().all(|v| v.is_finite())
+                || (given - expected).norm() > 1e-6 * expected.norm()
+            {
+                return Err(CalFileError::Inconsistent(format!(
+                    "[{name}] correction_matrix does not match scale, nonorthogonality_deg{}",
+                    if name == "mag" {
+                        " and the alignment"
+                    } else {
+                        ""
+                    }
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// The matrix-and-bias corrector.
+    pub fn corrector(&self) -> Corrector {
+        Corrector {
+            accel_matrix: from_rows(&self.accel.correction_matrix),
+            accel_bias: Vector3::from(self.accel.bias_counts),
+            mag_matrix: from_rows(&self.mag.correction_matrix),
+            mag_bias: Vector3::from(self.mag.bias_counts),
+        }
+    }
+}

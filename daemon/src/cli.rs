@@ -1,0 +1,257 @@
+//! Command-line interface. `main` parses and calls [`run_cli`]; every command is a library function.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use compassd_model::truth::{MotionScript, MotionSettings, TruthModule};
+
+use crate::offline::{self, FieldSource};
+
+/// compassd: calibrate an AMR compass module and serve its heading.
+#[derive(Debug, Parser)]
+#[command(version, about, long_about = None)]
+pub struct Cli {
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Calibrate from a recorded CSV (static poses are found automatically).
+    Calibrate(CalibrateArgs),
+    /// Apply a calibration to a recorded CSV: corrected vectors, heading, roll, pitch, dip, field.
+    Apply(ApplyArgs),
+    /// Write a recording made by the project's truth model (for trying compassd without hardware).
+    Synth(SynthArgs),
+}
+
+/// Reference-field options shared by commands that calibrate.
+#[derive(Debug, Clone, Args)]
+pub struct FieldArgs {
+    /// Local field intensity, µT (e.g. 48.5).
+    #[arg(long, value_name = "UT", conflicts_with_all = ["lat", "lon"])]
+    pub field_ut: Option<f64>,
+    /// Latitude, degrees north, for the World Magnetic Model and normal gravity.
+    #[arg(
+        long,
+        value_name = "DEG",
+        requires = "lon",
+        allow_negative_numbers = true
+    )]
+    pub lat: Option<f64>,
+    /// Longitude, degrees east.
+    #[arg(
+        long,
+        value_name = "DEG",
+        requires = "lat",
+        allow_negative_numbers = true
+    )]
+    pub lon: Option<f64>,
+    /// Altitude above the WGS 84 ellipsoid, metres.
+    #[arg(
+        long,
+        value_name = "M",
+        default_value_t = 0.0,
+        allow_negative_numbers = true
+    )]
+    pub alt_m: f64,
+    /// Date for the World Magnetic Model, YYYY-MM-DD (default: today).
+    #[arg(long, value_name = "YYYY-MM-DD", requires = "lat")]
+    pub date: Option<String>,
+    /// Magnetic declination, degrees east (overrides the WMM's).
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub declination_deg: Option<f64>,
+}
+
+impl FieldArgs {
+    /// The field source these options describe.
+    pub fn source(&self) -> anyhow::Result<FieldSource> {
+        Ok(FieldSource {
+            field_ut: self.field_ut,
+            location: self
+                .lat
+                .zip(self.lon)
+                .map(|(lat, lon)| (lat, lon, self.alt_m)),
+            date: self.date.as_deref().map(offline::parse_date).transpose()?,
+            declination_deg: self.declination_deg,
+        })
+    }
+}
+
+/// `compassd calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Raw recording (CSV).
+    #[arg(long, short)]
+    pub input: PathBuf,
+    /// The local field.
+    #[command(flatten)]
+    pub field: FieldArgs,
+    /// Where to write the calibration file (TOML).
+    #[arg(long, short, default_value = "calibration.toml")]
+    pub output: PathBuf,
+    /// Print the full quality report as JSON on standard output.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `compassd apply`.
+#[derive(Debug, Args)]
+pub struct ApplyArgs {
+    /// Calibration file (TOML) written by `compassd calibrate`.
+    #[arg(long, short)]
+    pub calibration: PathBuf,
+    /// Raw recording (CSV).
+    #[arg(long, short)]
+    pub input: PathBuf,
+    /// Output CSV (default: standard output).
+    #[arg(long, short)]
+    pub output: Option<PathBuf>,
+    /// Magnetic declination, degrees east, for true heading (default: the calibration's, if known).
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub declination_deg: Option<f64>,
+}
+
+/// Motion scripts for `synth`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Script {
+    /// A person turning the module to random orientations.
+    HandHeld,
+    /// The paper's 24-position cube.
+    Cube,
+    /// A car turning circles on flat ground (yaw only: not enough for a full calibration).
+    Car,
+    /// The paper's turntable: 8 headings at 0°, 10°, 20°, 30° of roll.
+    Turntable,
+}
+
+/// `compassd synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Motion script.
+    #[arg(long, value_enum, default_value = "hand-held")]
+    pub script: Script,
+    /// Number of static poses (hand-held and car).
+    #[arg(long, default_value_t = 60)]
+    pub poses: usize,
+    /// Seed of the module's random errors, the motion and the noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Module to simulate (TOML written by --module-out); random from --seed when absent.
+    #[arg(long)]
+    pub module: Option<PathBuf>,
+    /// Sample rate, Hz.
+    #[arg(long, default_value_t = 50.0)]
+    pub rate_hz: f64,
+    /// Temperature, °C.
+    #[arg(long, default_value_t = 25.0, allow_negative_numbers = true)]
+    pub temperature_c: f64,
+    /// Raw recording to write.
+    #[arg(long, short)]
+    pub output: PathBuf,
+    /// Truth per sample (t, heading_deg, roll_deg, pitch_deg, still, disturbed).
+    #[arg(long)]
+    pub truth: Option<PathBuf>,
+    /// Write the simulated module's parameters (TOML).
+    #[arg(long)]
+    pub module_out: Option<PathBuf>,
+}
+
+fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
+    let f = std::fs::File::create(path)
+        .with_context(|| format!("{}: cannot create the file", path.display()))?;
+    Ok(std::io::BufWriter::new(f))
+}
+
+/// Runs the command line.
+pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Calibrate(a) => {
+            let outcome = offline::calibrate_recording(&a.input, &a.field.source()?)?;
+            let text = outcome.file.to_toml()?;
+            offline::write_atomic(&a.output, text.as_bytes())?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&outcome.file)?);
+            } else {
+                print!("{}", offline::summary(&outcome));
+                println!(
+                    "calibration {} written to {}",
+                    outcome.file.id,
+                    a.output.display()
+                );
+            }
+        }
+        Command::Apply(a) => {
+            let cal = offline::load_calibration(&a.calibration)?;
+            let n = match &a.output {
+                Some(p) => {
+                    let mut f = create(p)?;
+                    offline::apply(&cal, &a.input, &mut f, a.declination_deg)?
+                }
+                None => {
+                    let stdout = std::io::stdout();
+                    let mut lock = stdout.lock();
+                    offline::apply(&cal, &a.input, &mut lock, a.declination_deg)?
+                }
+            };
+            if cal.relative_field {
+                eprintln!("note: {} is a relative calibration: field columns are in units of the local field, not µT", a.calibration.display());
+            }
+            if let Some(p) = &a.output {
+                eprintln!("{n} rows written to {}", p.display());
+            }
+        }
+        Command::Synth(a) => {
+            let module = match &a.module {
+                Some(p) => {
+                    let text = std::fs::read_to_string(p)
+                        .with_context(|| format!("{}: cannot read", p.display()))?;
+                    toml::from_str::<TruthModule>(&text)
+                        .with_context(|| format!("{}: not a module file", p.display()))?
+                }
+                None => TruthModule::random(a.seed),
+            };
+            let script = match a.script {
+                Script::HandHeld => MotionScript::HandHeld { poses: a.poses },
+                Script::Cube => MotionScript::Cube24,
+                Script::Car => MotionScript::CarCircles { stops: a.poses },
+                Script::Turntable => MotionScript::paper_turntable(),
+            };
+            anyhow::ensure!(
+                a.rate_hz > 0.0 && a.rate_hz <= 10_000.0,
+                "--rate-hz {}: give a rate between 0 and 10000 Hz",
+                a.rate_hz
+            );
+            let settings = MotionSettings {
+                rate_hz: a.rate_hz,
+                temperature_c: a.temperature_c,
+                ..MotionSettings::default()
+            };
+            let mut raw = create(&a.output)?;
+            let mut truth = a.truth.as_ref().map(create).transpose()?;
+            let n = crate::synth::write_recording(
+                &module,
+                &script,
+                settings,
+                a.seed,
+                &mut raw,
+                truth.as_mut().map(|t| t as &mut dyn Write),
+            )
+            .with_context(|| format!("{}: cannot write", a.output.display()))?;
+            raw.flush()?;
+            if let Some(t) = truth.as_mut() {
+                t.flush()?;
+            }
+            if let Some(p) = &a.module_out {
+                std::fs::write(p, toml::to_string(&module)?)
+                    .with_context(|| format!("{}: cannot write", p.display()))?;
+            }
+            eprintln!("{n} samples written to {}", a.output.display());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,470 @@
+//! Offline commands on recorded CSV: `calibrate`, `apply` and `synth` (a recording from the truth model).
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter, IsTerminal, Read, Write};
+use std::path::{Path, PathBuf};
+
+use compassd_model::calibrate::{
+    calibrate, Calibration, CalibrationError, CalibrationSettings, FieldReference,
+};
+use compassd_model::geo::{local_field, normal_gravity_mps2, STANDARD_GRAVITY_MPS2};
+use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
+use compassd_model::triad::SCALAR_PARAM_NAMES;
+use thiserror::Error;
+
+use crate::calfile::{CalFileError, CalibrationFile, Conditions};
+use crate::csvio::{CsvError, RawReader};
+
+/// Where `Q₂` (and the declination) come from.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FieldSource {
+    /// Given intensity, µT.
+    pub field_ut: Option<f64>,
+    /// Location for WMM (and normal gravity): latitude, longitude (degrees), altitude (m).
+    pub location: Option<(f64, f64, f64)>,
+    /// WMM date `(year, month, day)`; today when `None`.
+    pub date: Option<(i32, u8, u8)>,
+    /// Given declination, degrees east (overrides WMM's).
+    pub declination_deg: Option<f64>,
+}
+
+/// Errors of the offline commands.
+#[derive(Debug, Error)]
+pub enum OfflineError {
+    /// A file could not be opened, read or written.
+    #[error("{path}: {what}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        what: String,
+    },
+    /// A bad recording.
+    #[error("{path}:{source}")]
+    Csv {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, with its line.
+        source: CsvError,
+    },
+    /// A bad calibration file.
+    #[error("{path}: {source}")]
+    CalFile {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        source: CalFileError,
+    },
+    /// Wrong arguments.
+    #[error("{0}")]
+    Usage(String),
+    /// The calibration was refused.
+    #[error("{0}")]
+    Calibration(#[from] CalibrationError),
+}
+
+fn file_err(path: &Path, e: impl std::fmt::Display) -> OfflineError {
+    OfflineError::File {
+        path: path.to_owned(),
+        what: e.to_string(),
+    }
+}
+
+/// Resolved references: gravity, field and declination, and the conditions to record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct References {
+    /// The settings for the calibration.
+    pub settings: CalibrationSettings,
+    /// Conditions for the file.
+    pub conditions: Conditions,
+}
+
+/// Today's date (UTC) from the system clock.
+pub fn today() -> (i32, u8, u8) {
+    let d = time::OffsetDateTime::now_utc().date();
+    (d.year(), u8::from(d.month()), d.day())
+}
+
+/// Parses `YYYY-MM-DD`.
+pub fn parse_date(text: &str) -> Result<(i32, u8, u8), OfflineError> {
+    let bad = || {
+        OfflineError::Usage(format!(
+            "--date {text}: expected a date as YYYY-MM-DD, e.g. 2026-06-01"
+        ))
+    };
+    let mut it = text.split('-');
+    let (Some(y), Some(m), Some(d), None) = (it.next(), it.next(), it.next(), it.next()) else {
+        return Err(bad());
+    };
+    let y: i32 = y.parse().map_err(|_| bad())?;
+    let m: u8 = m.parse().map_err(|_| bad())?;
+    let d: u8 = d.parse().map_err(|_| bad())?;
+    Ok((y, m, d))
+}
+
+/// Resolves `Q₁`, `Q₂` and the declination.
+pub fn references(source: &FieldSource, input_name: &str) -> Result<References, OfflineError> {
+    let mut conditions = Conditions {
+        gravity_mps2: STANDARD_GRAVITY_MPS2,
+        source: input_name.to_owned(),
+        declination_deg: source.declination_deg,
+        ..Conditions::default()
+    };
+    let mut field = FieldReference::Relative;
+    conditions.field_source = "unknown".into();
+    if let Some((lat, lon, alt)) = source.location {
+        if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
+            return Err(OfflineError::Usage(format!(
+                "--lat {lat} --lon {lon}: latitude must be within ±90° and longitude within ±180°"
+            )));
+        }
+        let date = source.date.unwrap_or_else(today);
+        let wmm =
+            local_field(lat, lon, alt, date).map_err(|e| OfflineError::Usage(e.to_string()))?;
+        conditions.gravity_mps2 = normal_gravity_mps2(lat, alt);
+        conditions.latitude_deg = Some(lat);
+        conditions.longitude_deg = Some(lon);
+        conditions.altitude_m = Some(alt);
+        conditions.date = Some(format!("{:04}-{:02}-{:02}", date.0, date.1, date.2));
+        conditions.wmm_dip_deg = Some(wmm.inclination_deg);
+        conditions.declination_deg = source.declination_deg.or(Some(wmm.declination_deg));
+        field = FieldReference::Absolute {
+            field_ut: wmm.intensity_ut,
+        };
+        conditions.field_source = "wmm".into();
+    }
+    if let Some(f) = source.field_ut {
+        if !(f.is_finite() && (1.0..=1000.0).contains(&f)) {
+            return Err(OfflineError::Usage(format!(
+                "--field-ut {f}: the local field must be between 1 and 1000 µT (Earth's is 25-65 µT)"
+            )));
+        }
+        field = FieldReference::Absolute { field_ut: f };
+        conditions.field_source = "given".into();
+    }
+    if let FieldReference::Absolute { field_ut } = field {
+        conditions.field_ut = Some(field_ut);
+    }
+    Ok(References {
+        settings: CalibrationSettings {
+            gravity_mps2: conditions.gravity_mps2,
+            field,
+            ..CalibrationSettings::default()
+        },
+        conditions,
+    })
+}
+
+fn open(path: &Path) -> Result<(Box<dyn Read>, u64), OfflineError> {
+    let f = File::open(path).map_err(|e| file_err(path, format!("cannot open: {e}")))?;
+    let len = f.metadata().map(|m| m.len()).unwrap_or(0);
+    Ok((Box::new(BufReader::new(f)), len))
+}
+
+/// Shows progress on a terminal for large inputs.
+struct Progress {
+    total_bytes: u64,
+    shown_pct: u64,
+    enabled: bool,
+}
+
+impl Progress {
+    fn new(total_bytes: u64) -> Self {
+        Self {
+            total_bytes,
+            shown_pct: 0,
+            enabled: total_bytes > 4 << 20 && std::io::stderr().is_terminal(),
+        }
+    }
+
+    fn update(&mut self, bytes: u64, poses: usize) {
+        if !self.enabled || self.total_bytes == 0 {
+            return;
+        }
+        let pct = bytes * 100 / self.total_bytes;
+        if pct > self.shown_pct {
+            self.shown_pct = pct;
+            eprint!("\rreading: {pct:3}% ({poses} poses)");
+        }
+    }
+
+    fn done(&self) {
+        if self.enabled {
+            eprintln!();
+        }
+    }
+}
+
+/// What `calibrate` found in a recording.
+#[derive(Debug)]
+pub struct CalibrateOutcome {
+    /// The calibration file.
+    pub file: CalibrationFile,
+    /// The calibration.
+    pub calibration: Calibration,
+    /// Rows read.
+    pub rows: u64,
+    /// Duration of the recording, seconds.
+    pub duration_s: f64,
+    /// Static intervals that repeated a pose, moved, or were too short.
+    pub duplicates: u64,
+    /// Static intervals found to be motion.
+    pub moving: u64,
+}
+
+/// Detects the poses of a recording (streaming) and calibrates.
+pub fn calibrate_recording(
+    input: &Path,
+    source: &FieldSource,
+) -> Result<CalibrateOutcome, OfflineError> {
+    let refs = references(source, &input.display().to_string())?;
+    let (reader, len) = open(input)?;
+    let csv_err = |source| OfflineError::Csv {
+        path: input.to_owned(),
+        source,
+    };
+    let rows = RawReader::new(reader).map_err(csv_err)?;
+    let mut detector = PoseDetector::new(DetectorSettings::default());
+    let mut progress = Progress::new(len);
+    let (mut n, mut first_t, mut last_t) = (0u64, None, 0.0);
+    let mut rows = rows;
+    while let Some(row) = rows.next() {
+        let row = row.map_err(csv_err)?;
+        n += 1;
+        first_t.get_or_insert(row.t_s);
+        last_t = row.t_s;
+        if let Some(PoseEvent::Accepted(_)) = detector.push(row.sample()) {
+            tracing::debug!(
+                poses = detector.poses().len(),
+                t_s = row.t_s,
+                "pose accepted"
+            );
+        }
+        if n % 4096 == 0 {
+            progress.update(rows.position_bytes(), detector.poses().len());
+        }
+    }
+    detector.finish();
+    progress.done();
+    let poses = detector.poses();
+    let stats = detector.stats();
+    let calibration = calibrate(poses, &refs.settings).map_err(|e| {
+        // Add the orientation still missing when the detector can tell.
+        match (&e, detector.missing_orientation()) {
+            (CalibrationError::TooFewPoses { .. }, Some(o)) => {
+                OfflineError::Usage(format!("{e}; next: {}", o.instruction()))
+            }
+            _ => OfflineError::Calibration(e),
+        }
+    })?;
+    let mut conditions = refs.conditions;
+    conditions.poses_total = calibration.poses_total;
+    conditions.poses_used = calibration.poses_used;
+    let created = time::OffsetDateTime::now_utc()
+        .format(&time::format_description::well_known::Rfc3339)
+        .unwrap_or_default();
+    let file = CalibrationFile::new(&calibration, conditions, created)
+        .ok_or_else(|| OfflineError::Usage("the calibration is singular".into()))?;
+    Ok(CalibrateOutcome {
+        file,
+        calibration,
+        rows: n,
+        duration_s: first_t.map_or(0.0, |f| last_t - f),
+        duplicates: stats.duplicates,
+        moving: stats.moving,
+    })
+}
+
+/// A human-readable summary of a calibration, every number with its unit.
+pub fn summary(o: &CalibrateOutcome) -> String {
+    use std::fmt::Write as _;
+    let c = &o.calibration;
+    let f = &o.file;
+    let mut s = String::new();
+    let field_unit = if c.is_relative() { "(relative)" } else { "µT" };
+    let _ = writeln!(
+        s,
+        "{} rows, {:.1} s; {} static poses ({} repeats and {} moving intervals skipped); {} used, {} rejected",
+        o.rows,
+        o.duration_s,
+        c.poses_total,
+        o.duplicates,
+        o.moving,
+        c.poses_used,
+        c.rejected.len()
+    );
+    for (name, t, unit, count_unit) in [
+        ("accelerometer", &c.accel, "m/s²", "counts/(m/s²)"),
+        ("magnetometer", &c.mag, field_unit, "counts/µT"),
+    ] {
+        let q = &t.quality;
+        let held = q.held_out_rms.map_or("n/a".to_owned(), |h| {
+            format!("{h:.4} {unit} ({} poses)", q.held_out_poses)
+        });
+        let _ = writeln!(
+            s,
+            "{name}: |u| − Q RMS {:.4} {unit} ({:.3} % of Q = {:.4} {unit}), max {:.4} {unit}, held-out {held}, χ²/dof {:.2}, condition {:.1}",
+            q.rms_residual, q.rms_residual_pct, q.reference, q.max_residual, q.chi2_reduced, q.condition_number
+        );
+        let p = t.params.to_vector();
+        let deg = t.params.nonorthogonality_deg();
+        let sec = if name == "accelerometer" {
+            &f.accel
+        } else {
+            &f.mag
+        };
+        let _ = writeln!(
+            s,
+            "  scale {:.3} ± {:.3}, {:.3} ± {:.3}, {:.3} ± {:.3} {count_unit}",
+            p[0], q.sigma[0], p[1], q.sigma[1], p[2], q.sigma[2]
+        );
+        let _ = writeln!(
+            s,
+            "  axes α {:.3} ± {:.3}°, β {:.3} ± {:.3}°, γ {:.3} ± {:.3}° (90° = orthogonal)",
+            deg.x,
+            sec.sigma.nonorthogonality_deg[0],
+            deg.y,
+            sec.sigma.nonorthogonality_deg[1],
+            deg.z,
+            sec.sigma.nonorthogonality_deg[2]
+        );
+        let _ = writeln!(
+            s,
+            "  bias {:.2} ± {:.2}, {:.2} ± {:.2}, {:.2} ± {:.2} counts",
+            p[6], q.sigma[6], p[7], q.sigma[7], p[8], q.sigma[8]
+        );
+    }
+    let a = &f.alignment;
+    let _ = writeln!(
+        s,
+        "alignment (magnetometer → accelerometer): φ {:.3} ± {:.3}°, θ {:.3} ± {:.3}°, ψ {:.3} ± {:.3}°",
+        a.misalignment_deg[0],
+        a.misalignment_sigma_deg[0],
+        a.misalignment_deg[1],
+        a.misalignment_sigma_deg[1],
+        a.misalignment_deg[2],
+        a.misalignment_sigma_deg[2]
+    );
+    let wmm = f
+        .conditions
+        .wmm_dip_deg
+        .map_or(String::new(), |d| format!(" (WMM {d:.2}°)"));
+    let _ = writeln!(
+        s,
+        "dip {:.3} ± {:.3}°{wmm}, pose dip RMS {:.3}°",
+        a.dip_deg, a.dip_sigma_deg, c.dip_rms_residual_deg
+    );
+    let _ = writeln!(
+        s,
+        "predicted heading error (1σ): {:.3}° level, {:.3}° over level and ±30° tilt",
+        c.predicted_heading_error_level_deg, c.predicted_heading_error_deg
+    );
+    for r in &c.rejected {
+        let _ = writeln!(
+            s,
+            "rejected pose {} at {:.1} s: {}",
+            r.pose_index, r.t_start_s, r.reason
+        );
+    }
+    if c.is_relative() {
+        let _ = writeln!(
+            s,
+            "note: the local field was not given, so the magnetometer calibration is RELATIVE: headings are \
+             unaffected, field magnitudes are in units of the local field; give --field-ut or --lat/--lon for µT"
+        );
+    }
+    let _ = SCALAR_PARAM_NAMES;
+    s
+}
+
+/// Writes a file atomically: write to a temporary sibling, fsync, rename.
+pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), OfflineError> {
+    let tmp = path.with_extension(format!(
+        "{}.tmp",
+        path.extension().and_then(|e| e.to_str()).unwrap_or("")
+    ));
+    let write = || -> std::io::Result<()> {
+        let mut f = File::create(&tmp)?;
+        f.write_all(contents)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, path)
+    };
+    write().map_err(|e| file_err(path, format!("cannot write: {e}")))
+}
+
+/// Reads a calibration file.
+pub fn load_calibration(path: &Path) -> Result<CalibrationFile, OfflineError> {
+    let text =
+        std::fs::read_to_string(path).map_err(|e| file_err(path, format!("cannot read: {e}")))?;
+    CalibrationFile::from_toml(&text).map_err(|source| OfflineError::CalFile {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// Applies a calibration to a recording, streaming, and returns the number of rows written.
+pub fn apply(
+    calibration: &CalibrationFile,
+    input: &Path,
+    output: &mut dyn Write,
+    declination_deg: Option<f64>,
+) -> Result<u64, OfflineError> {
+    let (reader, _) = open(input)?;
+    let csv_err = |source| OfflineError::Csv {
+        path: input.to_owned(),
+        source,
+    };
+    let rows = RawReader::new(reader).map_err(csv_err)?;
+    let corrector = calibration.corrector();
+    let declination = declination_deg.or(calibration.conditions.declination_deg);
+    let relative = calibration.relative_field;
+    let mut out = BufWriter::new(output);
+    let io = |e: std::io::Error| file_err(Path::new("output"), e);
+    let (m_prefix, field_col) = if relative {
+        ("rel", "field_rel")
+    } else {
+        ("", "field_ut")
+    };
+    write!(
+        out,
+        "t,ax,ay,az,mx{m_prefix},my{m_prefix},mz{m_prefix},heading_deg,roll_deg,pitch_deg,dip_deg,{field_col}"
+    )
+    .map_err(io)?;
+    if declination.is_some() {
+        write!(out, ",true_heading_deg").map_err(io)?;
+    }
+    writeln!(out).map_err(io)?;
+    let mut n = 0;
+    for row in rows {
+        let row = row.map_err(csv_err)?;
+        let a = corrector.accel(&row.accel);
+        let m = corrector.mag(&row.field_reading());
+        write!(
+            out,
+            "{},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}",
+            row.t_s, a.x, a.y, a.z, m.x, m.y, m.z
+        )
+        .map_err(io)?;
+        match compassd_model::heading::attitude(&a, &m) {
+            Some(at) => {
+                write!(
+                    out,
+                    ",{:.3},{:.3},{:.3},{:.3},{:.4}",
+                    at.heading_deg, at.roll_deg, at.pitch_deg, at.dip_deg, at.field
+                )
+                .map_err(io)?;
+                if let Some(d) = declination {
+                    write!(out, ",{:.3}", at.true_heading_deg(d)).map_err(io)?;
+                }
+            }
+            // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number.
+            None => {
+                write!(out, ",,,,,{}", if declination.is_some() { "," } else { "" }).map_err(io)?
+            }
+        }
+        writeln!(out).map_err(io)?;
+        n += 1;
+    }
+    out.flush().map_err(io)?;
+    Ok(n)
+}

@@ -1,0 +1,1 @@
+//! The module simulator (in progress).
