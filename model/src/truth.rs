@@ -427,6 +427,16 @@ impl SampleStream {
         Self::from_stations(module, stations, settings, rng)
     }
 
+    /// A stream over explicit stations; `seed` draws the noise and the motion between stations.
+    pub fn from_stations_seeded(
+        module: TruthModule,
+        stations: Vec<Station>,
+        settings: MotionSettings,
+        seed: u64,
+    ) -> Self {
+        Self::from_stations(module, stations, settings, ChaCha8Rng::seed_from_u64(seed))
+    }
+
     fn from_stations(
         module: TruthModule,
         stations: Vec<Station>,

@@ -1,0 +1,322 @@
+//! Accuracy program: the paper's turntable experiment on the truth model.
+//!
+//! For each of several random modules: calibrate from simulated hand-held poses (found by the pose
+//! detector), then score the heading on the paper's turntable — 8 headings level, then rolled 10°, 20°, 30° —
+//! for every method: uncalibrated (nominal datasheet scale), per-axis min/max (the traditional method the
+//! paper compares against), sphere fit, symmetric ellipsoid fit, compassd, and the oracle (the true parameters
+//! applied to the same noisy data). Heading error is scored two ways: per sample (what a user of the compass
+//! output sees, sensor noise included) and per station average (the calibration's own error).
+//!
+//! `cargo run --release -p compassd-model --example accuracy [-- --modules N --poses P]`
+
+use compassd_model::calibrate::{calibrate, CalibrationSettings, FieldReference};
+use compassd_model::heading::{attitude, heading_difference_deg};
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, Sample};
+use compassd_model::scalar::baseline::{self, Affine};
+use compassd_model::truth::{
+    MotionScript, MotionSettings, SampleStream, Station, TruthModule,
+    NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT,
+};
+use nalgebra::{Matrix3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A way of turning raw readings into body-frame vectors.
+#[derive(Clone, Copy)]
+struct Method {
+    accel: Affine,
+    mag: Affine,
+}
+
+impl Method {
+    fn heading(&self, accel: &Vector3<f64>, mag: &Vector3<f64>) -> Option<f64> {
+        attitude(&self.accel.apply(accel), &self.mag.apply(mag)).map(|a| a.heading_deg)
+    }
+}
+
+const METHODS: [&str; 6] = [
+    "uncalibrated",
+    "min/max",
+    "sphere",
+    "ellipsoid (sym.)",
+    "compassd",
+    "oracle",
+];
+
+#[derive(Default, Clone)]
+struct Errors {
+    // Per roll group (0, 10, 20, 30): per-sample errors and per-station errors.
+    per_sample: [Vec<f64>; 4],
+    per_station: [Vec<f64>; 4],
+}
+
+fn rms(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+fn max_abs(v: &[f64]) -> f64 {
+    v.iter().fold(0.0, |m, x| m.max(x.abs()))
+}
+
+fn poses_of(stream: SampleStream) -> Vec<Pose> {
+    let mut d = PoseDetector::new(DetectorSettings::default());
+    for s in stream {
+        d.push(Sample {
+            t_s: s.raw.t_s,
+            accel: s.raw.accel,
+            mag: s.raw.mag.field_reading(),
+            bridge_offset: Some(s.raw.mag.bridge_offset()),
+            temperature_c: Some(s.raw.temperature_c),
+        });
+    }
+    d.finish();
+    d.poses().to_vec()
+}
+
+fn affine_of(m: Matrix3<f64>, b: Vector3<f64>) -> Affine {
+    Affine {
+        matrix: m,
+        center: b,
+    }
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum Case {
+    Aligned,
+    Misaligned,
+    Disturbed,
+}
+
+fn module_for(case: Case, seed: u64) -> TruthModule {
+    let mut m = TruthModule::random(seed);
+    if case == Case::Aligned {
+        m.mag.misalignment_rad = Vector3::zeros();
+        m.soft_iron = Matrix3::identity();
+    }
+    m
+}
+
+fn run_case(
+    case: Case,
+    modules: u64,
+    poses: usize,
+    rejected_total: &mut usize,
+    disturbed_total: &mut usize,
+) -> Vec<Errors> {
+    let mut errors = vec![Errors::default(); METHODS.len()];
+    for seed in 1..=modules {
+        let module = module_for(case, seed);
+        let env = module.environment;
+        let mut rng = ChaCha8Rng::seed_from_u64(1000 + seed);
+        let mut stations = MotionScript::HandHeld { poses }.stations(&mut rng);
+        let mut disturbed = Vec::new();
+        if case == Case::Disturbed {
+            // A magnet or a phone near one pose in ten: 2-6 µT in a random direction.
+            for (i, s) in stations.iter_mut().enumerate() {
+                if rng.random_bool(0.1) {
+                    let d = Vector3::<f64>::from_fn(|_, _| rng.random_range(-1.0..1.0)).normalize()
+                        * rng.random_range(2.0..6.0);
+                    s.disturbance_ut = d.into();
+                    disturbed.push(i);
+                }
+            }
+        }
+        *disturbed_total += disturbed.len();
+        let cal_poses = poses_of(SampleStream::from_stations_seeded(
+            module.clone(),
+            stations,
+            MotionSettings::default(),
+            2000 + seed,
+        ));
+        let settings = CalibrationSettings {
+            gravity_mps2: env.gravity_mps2,
+            field: FieldReference::Absolute {
+                field_ut: env.field_ut,
+            },
+            ..CalibrationSettings::default()
+        };
+        let accel_readings: Vec<Vector3<f64>> = cal_poses.iter().map(|p| p.accel).collect();
+        let mag_readings: Vec<Vector3<f64>> = cal_poses.iter().map(|p| p.mag).collect();
+        let (g, f) = (env.gravity_mps2, env.field_ut);
+        let nominal = Method {
+            accel: affine_of(
+                Matrix3::identity() / NOMINAL_ACCEL_COUNTS_PER_MPS2,
+                Vector3::zeros(),
+            ),
+            mag: affine_of(
+                Matrix3::identity() / NOMINAL_MAG_COUNTS_PER_UT,
+                Vector3::zeros(),
+            ),
+        };
+        let pick = |a: Result<Affine, _>, m: Result<Affine, _>| -> Option<Method> {
+            Some(Method {
+                accel: a.ok()?,
+                mag: m.ok()?,
+            })
+        };
+        let min_max = pick(
+            baseline::min_max(&accel_readings, g),
+            baseline::min_max(&mag_readings, f),
+        );
+        let sphere = pick(
+            baseline::sphere(&accel_readings, g),
+            baseline::sphere(&mag_readings, f),
+        );
+        let ellipsoid = pick(
+            baseline::symmetric_ellipsoid(&accel_readings, g),
+            baseline::symmetric_ellipsoid(&mag_readings, f),
+        );
+        let compassd = calibrate(&cal_poses, &settings).ok().and_then(|c| {
+            *rejected_total += c.rejected.len();
+            let k = c.corrector()?;
+            Some(Method {
+                accel: affine_of(k.accel_matrix, k.accel_bias),
+                mag: affine_of(k.mag_matrix, k.mag_bias),
+            })
+        });
+        let oracle = module.effective_mag().and_then(|(mag, rot)| {
+            let accel = module.effective_accel();
+            Some(Method {
+                accel: affine_of(accel.correction()?, accel.bias),
+                mag: affine_of(rot.transpose() * mag.correction()?, mag.bias),
+            })
+        });
+        let methods = [Some(nominal), min_max, sphere, ellipsoid, compassd, oracle];
+
+        // The turntable, with the same module, then scored.
+        let rolls = [0.0, 10.0, 20.0, 30.0];
+        let turntable: Vec<Station> = rolls
+            .iter()
+            .flat_map(|&r| (0..8).map(move |k| Station::new(f64::from(k) * 45.0, 0.0, r, 3.0)))
+            .collect();
+        let mut stream = SampleStream::from_stations_seeded(
+            module.clone(),
+            turntable.clone(),
+            MotionSettings::default(),
+            3000 + seed,
+        );
+        let mut station = 0usize;
+        let mut was_still = true;
+        let mut sums: Vec<(Vector3<f64>, Vector3<f64>, usize, f64)> =
+            vec![(Vector3::zeros(), Vector3::zeros(), 0, 0.0); turntable.len()];
+        while let Some(s) = stream.next_sample() {
+            if was_still && !s.still {
+                station += 1;
+            }
+            was_still = s.still;
+            if !s.still || station >= turntable.len() {
+                continue;
+            }
+            let group = station / 8;
+            let mag = s.raw.mag.field_reading();
+            for (mi, m) in methods.iter().enumerate() {
+                if let Some(h) = m.and_then(|m| m.heading(&s.raw.accel, &mag)) {
+                    errors[mi].per_sample[group].push(heading_difference_deg(h, s.heading_deg));
+                }
+            }
+            let e = &mut sums[station];
+            e.0 += s.raw.accel;
+            e.1 += mag;
+            e.2 += 1;
+            e.3 = s.heading_deg;
+        }
+        for (k, (a, m, n, truth)) in sums.iter().enumerate() {
+            if *n == 0 {
+                continue;
+            }
+            let (a, m) = (a / *n as f64, m / *n as f64);
+            for (mi, method) in methods.iter().enumerate() {
+                if let Some(h) = method.and_then(|x| x.heading(&a, &m)) {
+                    errors[mi].per_station[k / 8].push(heading_difference_deg(h, *truth));
+                }
+            }
+        }
+    }
+    errors
+}
+
+fn print_table(title: &str, errors: &[Errors]) {
+    println!("\n{title}");
+    println!(
+        "  {:<17} | {:>21} | {:>21} | {:>11} | {:>11}",
+        "method", "level RMS / max (°)", "all rolls RMS / max", "30° max", "station RMS"
+    );
+    for (name, e) in METHODS.iter().zip(errors) {
+        let all: Vec<f64> = e.per_sample.iter().flatten().copied().collect();
+        let stations: Vec<f64> = e.per_station.iter().flatten().copied().collect();
+        println!(
+            "  {:<17} | {:>9.3} / {:>9.3} | {:>9.3} / {:>9.3} | {:>11.3} | {:>11.4}",
+            name,
+            rms(&e.per_sample[0]),
+            max_abs(&e.per_sample[0]),
+            rms(&all),
+            max_abs(&all),
+            max_abs(&e.per_sample[3]),
+            rms(&stations)
+        );
+    }
+    let c = &errors[4];
+    let o = &errors[5];
+    let all = |e: &Errors| rms(&e.per_sample.iter().flatten().copied().collect::<Vec<_>>());
+    let st = |e: &Errors| rms(&e.per_station.iter().flatten().copied().collect::<Vec<_>>());
+    println!(
+        "  compassd / oracle: {:.3} per sample, {:.2} per station average",
+        all(c) / all(o),
+        st(c) / st(o)
+    );
+}
+
+fn arg(name: &str, default: u64) -> u64 {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+fn main() {
+    let modules = arg("--modules", 10);
+    let poses = arg("--poses", 60) as usize;
+    println!(
+        "compassd accuracy: {modules} random modules, each calibrated from {poses} hand-held poses (2-4 s still, 100 Hz), \
+         scored on the paper's turntable (8 headings × roll 0°, 10°, 20°, 30°, 3 s each).\n\
+         Module errors: scale ±5 %, axes ±1°, hard iron ±30 µT, accelerometer bias ±50 mg; noise 2.4 mg and 0.07 µT per \
+         sample (set/reset pair); field 50 µT, dip 60°. Per-sample errors include the sensor noise of one sample; \
+         'station RMS' averages each 3 s station first (the calibration's own error)."
+    );
+    let (mut rejected, mut disturbed) = (0, 0);
+    let aligned = run_case(Case::Aligned, modules, poses, &mut rejected, &mut disturbed);
+    print_table(
+        "Case 1: magnetometer aligned with the accelerometer, no soft iron",
+        &aligned,
+    );
+    let mis = run_case(
+        Case::Misaligned,
+        modules,
+        poses,
+        &mut rejected,
+        &mut disturbed,
+    );
+    print_table(
+        "Case 2: magnetometer misaligned up to 1.5° to the accelerometer, soft iron up to 3 %",
+        &mis,
+    );
+    let (mut rejected, mut disturbed) = (0, 0);
+    let dist = run_case(
+        Case::Disturbed,
+        modules,
+        poses,
+        &mut rejected,
+        &mut disturbed,
+    );
+    print_table(
+        "Case 3: as case 2, with a magnet (2-6 µT) near one pose in ten",
+        &dist,
+    );
+    println!("  disturbed poses injected: {disturbed}; poses compassd rejected: {rejected}");
+    println!("\nPaper (Sun & Fang 2009, real module): uncalibrated 6°, calibrated 0.8° level, 1.3° max at 30° roll.");
+}
