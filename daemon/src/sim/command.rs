@@ -1,0 +1,125 @@
+//! `compassd simulate`: the simulator as a command.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use tokio_util::sync::CancellationToken;
+
+use super::pty::run_on_pty;
+use super::scenario::Scenario;
+use super::{SimConfig, SimError};
+
+/// Options of `compassd simulate` (the CLI maps its flags onto this; no clap here on purpose).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimulateOptions {
+    /// Scenario TOML file; the built-in default scenario when `None`.
+    pub scenario: Option<PathBuf>,
+    /// Stream seed; the scenario's `seed`, else 1, when `None`.
+    pub seed: Option<u64>,
+    /// Symlink to create to the device path (replacing a stale symlink; removed on shutdown).
+    pub link: Option<PathBuf>,
+    /// Device time runs this many times faster than wall time (1 ..= 10000).
+    pub speed: f64,
+    /// Truth CSV to write.
+    pub truth: Option<PathBuf>,
+    /// Flash file keeping committed parameters across runs; RAM only when `None`.
+    pub flash: Option<PathBuf>,
+}
+
+impl Default for SimulateOptions {
+    fn default() -> Self {
+        Self {
+            scenario: None,
+            seed: None,
+            link: None,
+            speed: 1.0,
+            truth: None,
+            flash: None,
+        }
+    }
+}
+
+/// Runs the simulator until `shutdown` is cancelled. The first line of stdout is the serial device path a
+/// host opens (flushed at once, so a script can read it); `--link` makes a stable name for it.
+pub async fn simulate_command(
+    args: SimulateOptions,
+    shutdown: CancellationToken,
+) -> Result<(), SimError> {
+    let scenario = match &args.scenario {
+        Some(p) => Scenario::load(p)?,
+        None => Scenario::default(),
+    };
+    let seed = args.seed.or(scenario.seed).unwrap_or(1);
+    let config = SimConfig {
+        scenario,
+        seed,
+        speed: args.speed,
+        flash_path: args.flash.clone(),
+        truth_path: args.truth.clone(),
+    };
+    let handle = run_on_pty(config, shutdown.clone()).await?;
+    let device = handle.device_path().to_path_buf();
+    let linked = match &args.link {
+        Some(link) => match make_link(link, &device) {
+            Ok(()) => Some(link.clone()),
+            Err(e) => {
+                shutdown.cancel();
+                let _ = handle.join().await;
+                return Err(e);
+            }
+        },
+        None => None,
+    };
+    {
+        let mut out = std::io::stdout().lock();
+        let printed = writeln!(out, "{}", device.display()).and_then(|()| out.flush());
+        if let Err(e) = printed {
+            // Without the path nobody can connect; still run (the link may be enough) but say so.
+            tracing::warn!("cannot print the device path: {e}");
+        }
+    }
+    tracing::info!(
+        device = %device.display(),
+        seed,
+        speed = args.speed,
+        "simulator running; stop with Ctrl-C"
+    );
+    let result = handle.join().await;
+    if let Some(link) = linked {
+        remove_link(&link, &device);
+    }
+    result.map(|_| ())
+}
+
+/// Creates `link` → `target`, replacing an existing symlink but never a regular file or directory.
+fn make_link(link: &Path, target: &Path) -> Result<(), SimError> {
+    match std::fs::symlink_metadata(link) {
+        Ok(m) if m.file_type().is_symlink() => {
+            std::fs::remove_file(link).map_err(|source| SimError::Link {
+                path: link.to_path_buf(),
+                source,
+            })?;
+        }
+        Ok(_) => return Err(SimError::LinkOccupied(link.to_path_buf())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(source) => {
+            return Err(SimError::Link {
+                path: link.to_path_buf(),
+                source,
+            })
+        }
+    }
+    std::os::unix::fs::symlink(target, link).map_err(|source| SimError::Link {
+        path: link.to_path_buf(),
+        source,
+    })
+}
+
+/// Removes `link` if it still points at `target` (another simulator may have taken the name over).
+fn remove_link(link: &Path, target: &Path) {
+    if std::fs::read_link(link).is_ok_and(|t| t == target) {
+        if let Err(e) = std::fs::remove_file(link) {
+            tracing::warn!("cannot remove the link {}: {e}", link.display());
+        }
+    }
+}

@@ -1,0 +1,621 @@
+//! The device state machine: host bytes in, device bytes out, simulated time advanced explicitly.
+//!
+//! Nothing here touches a port or a clock, so every behaviour of docs/protocol.md can be tested by calling
+//! [`Simulator::handle_bytes`] and [`Simulator::tick`] directly; the pty runner only moves bytes and maps
+//! wall time to device time. The two parameter files it does touch (flash and truth) are small and written
+//! synchronously, as a device's own flash write would block its main loop.
+
+use compassd_model::heading::{attitude, wrap_360};
+use compassd_model::truth::{
+    TruthModule, TruthSample, NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT,
+};
+use compassd_protocol::{
+    encode_into, frame_crc, Ack, CommitDone, DecodeError, Decoder, DeviceError, DeviceInfo,
+    ErrorCode, FirmwareVersion, Frame, Heading, HeadingFlags, Message, Nak, ParamBank, ParamGet,
+    ParamImage, ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamSet, Version,
+    FRAME_OVERHEAD, MAX_FRAME_LEN, PARAM_COUNT, PARAM_SCHEMA_VERSION, SYNC, TRUE_HEADING_UNKNOWN,
+};
+use nalgebra::Vector3;
+
+use super::flash::{BootImage, FlashStore};
+use super::motion::MotionSource;
+use super::truthlog::TruthLog;
+use super::{SimConfig, SimError};
+
+/// Lowest SAMPLE rate STREAM_CONTROL accepts, Hz.
+pub const MIN_RATE_HZ: u16 = 1;
+/// Highest SAMPLE rate STREAM_CONTROL accepts, Hz (what the simulated sensors can produce).
+pub const MAX_RATE_HZ: u16 = 1000;
+
+/// Standard gravity, for the ACCEL_DYNAMIC flag (the device does not know local gravity).
+const G_MPS2: f64 = 9.80665;
+/// |a| further than this from g sets ACCEL_DYNAMIC, m/s² (about 3 %).
+const ACCEL_DYNAMIC_MPS2: f64 = 0.3;
+/// |pitch| above this sets TILT_LIMIT and clears HEADING_VALID: heading is ill-conditioned near ±90°.
+const TILT_LIMIT_DEG: f64 = 80.0;
+/// A field magnitude outside this range (µT) sets FIELD_ANOMALY: the Earth's field is 22–67 µT everywhere.
+const FIELD_RANGE_UT: std::ops::RangeInclusive<f64> = 20.0..=70.0;
+
+/// Snapshot of the device's counters, as STATUS reports them.
+pub type DeviceStatus = Status;
+
+/// The simulated module.
+#[derive(Debug)]
+pub struct Simulator {
+    info: DeviceInfo,
+    factory: ParamImage,
+    committed: ParamImage,
+    staged: ParamImage,
+    generation: u64,
+    flash: Option<FlashStore>,
+    error: DeviceError,
+    write_protected: bool,
+
+    decoder: Decoder,
+    /// Last received bytes, to recover the sequence number of a frame with a too-short payload (the
+    /// decoder's error does not carry it, but the NAK must echo it).
+    recent_rx: Vec<u8>,
+    tx_seq: u16,
+
+    streams: StreamSet,
+    rate_hz: u16,
+    heading_rate_hz: f64,
+    heading_every: u32,
+    motion: MotionSource,
+    counter: u32,
+    now_us: u64,
+    status_interval_us: u64,
+    next_status_us: u64,
+    samples_dropped: u32,
+    dropped_since_sent: bool,
+    truth: Option<TruthLog>,
+}
+
+impl Simulator {
+    /// Powers the device up: reads the flash (staged = committed), opens the truth file.
+    pub fn new(config: &SimConfig) -> Result<Self, SimError> {
+        let scenario = &config.scenario;
+        let dev = &scenario.device;
+        let (major, minor, patch) = dev.firmware_version();
+        let info = DeviceInfo {
+            model: DeviceInfo::model_field(&dev.model),
+            serial: dev.serial,
+            firmware: FirmwareVersion {
+                major,
+                minor,
+                patch,
+            },
+            protocol_version: Version::CURRENT,
+            accel_counts_per_ms2: NOMINAL_ACCEL_COUNTS_PER_MPS2 as f32,
+            mag_counts_per_ut: NOMINAL_MAG_COUNTS_PER_UT as f32,
+            param_schema_version: PARAM_SCHEMA_VERSION,
+            param_count: PARAM_COUNT as u16,
+        };
+        let factory = ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
+        let flash = config.flash_path.as_ref().map(FlashStore::new);
+        let (committed, generation, error) = match flash.as_ref().map(FlashStore::boot) {
+            None | Some(BootImage::Empty) => (factory, 0, DeviceError::None),
+            Some(BootImage::Valid { image, generation }) => (image, generation, DeviceError::None),
+            Some(BootImage::Corrupt) => {
+                tracing::warn!("simulated flash is corrupt: factory parameters in use");
+                (factory, 0, DeviceError::ParamStoreCorrupt)
+            }
+        };
+        let truth = match &config.truth_path {
+            Some(p) => Some(TruthLog::create(p).map_err(|source| SimError::TruthFile {
+                path: p.clone(),
+                source,
+            })?),
+            None => None,
+        };
+        let rate_hz = dev.rate_hz.clamp(MIN_RATE_HZ, MAX_RATE_HZ);
+        let mut sim = Self {
+            info,
+            factory,
+            committed,
+            staged: committed,
+            generation,
+            flash,
+            error,
+            write_protected: dev.write_protected,
+            decoder: Decoder::new(),
+            recent_rx: Vec::new(),
+            tx_seq: 0,
+            streams: if dev.autostart {
+                StreamSet::SAMPLE | StreamSet::HEADING
+            } else {
+                StreamSet::EMPTY
+            },
+            rate_hz,
+            heading_rate_hz: dev.heading_rate_hz,
+            heading_every: 1,
+            motion: MotionSource::new(scenario, config.seed, rate_hz),
+            counter: 0,
+            now_us: 0,
+            status_interval_us: (dev.status_interval_s * 1e6).round().max(1.0) as u64,
+            next_status_us: 0,
+            samples_dropped: 0,
+            dropped_since_sent: false,
+            truth,
+        };
+        sim.update_heading_decimation();
+        Ok(sim)
+    }
+
+    /// What DEVICE_INFO reports.
+    pub fn device_info(&self) -> &DeviceInfo {
+        &self.info
+    }
+
+    /// The factory image of this device (section 5.4).
+    pub fn factory_image(&self) -> &ParamImage {
+        &self.factory
+    }
+
+    /// The committed image (used for HEADING).
+    pub fn committed(&self) -> &ParamImage {
+        &self.committed
+    }
+
+    /// The staged image (edited by PARAM_SET).
+    pub fn staged(&self) -> &ParamImage {
+        &self.staged
+    }
+
+    /// The simulated module (the truth behind the samples).
+    pub fn module(&self) -> &TruthModule {
+        self.motion.module()
+    }
+
+    /// Device time of the last [`tick`](Self::tick), µs since power-up.
+    pub fn now_us(&self) -> u64 {
+        self.now_us
+    }
+
+    /// Running streams.
+    pub fn streams(&self) -> StreamSet {
+        self.streams
+    }
+
+    /// Measurement rate, Hz.
+    pub fn rate_hz(&self) -> u16 {
+        self.rate_hz
+    }
+
+    /// The counters STATUS would report now.
+    pub fn status(&self) -> DeviceStatus {
+        let st = self.decoder.stats();
+        Status {
+            error: self.error,
+            uptime_s: (self.now_us / 1_000_000) as u32,
+            rx_frames_ok: st.frames_ok() as u32,
+            rx_bad_crc: st.bad_crc() as u32,
+            rx_framing_errors: (st.payload_too_long()
+                + st.unsupported_version()
+                + st.payload_too_short()) as u32,
+            samples_dropped: self.samples_dropped,
+        }
+    }
+
+    /// Flushes the truth file (also done once per second of device time and on drop).
+    pub fn flush_truth(&mut self) -> std::io::Result<()> {
+        self.truth.as_mut().map_or(Ok(()), TruthLog::flush)
+    }
+
+    /// Feeds bytes received from the host; returns the replies to send, in order.
+    pub fn handle_bytes(&mut self, bytes: &[u8]) -> Vec<u8> {
+        self.recent_rx.extend_from_slice(bytes);
+        let keep = 2 * MAX_FRAME_LEN;
+        if self.recent_rx.len() > keep {
+            let cut = self.recent_rx.len() - keep;
+            self.recent_rx.drain(..cut);
+        }
+        let mut items = Vec::new();
+        items.extend(self.decoder.feed(bytes));
+        let mut out = Vec::new();
+        for item in items {
+            match item {
+                Ok(frame) => self.handle_frame(frame, &mut out),
+                Err(DecodeError::PayloadTooShort { msg_type, len, .. }) => {
+                    let seq = find_short_frame_seq(&self.recent_rx, msg_type, len).unwrap_or(0);
+                    self.send(
+                        &Message::Nak(Nak {
+                            msg_type,
+                            seq,
+                            code: ErrorCode::MalformedPayload,
+                        }),
+                        &mut out,
+                    );
+                }
+                // Bad CRC, oversize length, unknown version: counted by the decoder, never answered.
+                Err(_) => {}
+            }
+        }
+        out
+    }
+
+    /// Advances device time to `now_us` and returns every frame due up to then (samples, headings, status),
+    /// in time order.
+    pub fn tick(&mut self, now_us: u64) -> Vec<u8> {
+        self.tick_with_budget(now_us, usize::MAX)
+    }
+
+    /// Like [`tick`](Self::tick), but SAMPLE and HEADING frames that would take the output beyond
+    /// `budget` bytes are dropped (SAMPLEs are counted in STATUS `samples_dropped` and flagged on the next
+    /// SAMPLE sent), as a device does when its link cannot keep up. STATUS is never dropped.
+    pub fn tick_with_budget(&mut self, now_us: u64, budget: usize) -> Vec<u8> {
+        let mut out = Vec::new();
+        let now_us = now_us.max(self.now_us);
+        loop {
+            let t_meas = self.motion.next_time_us();
+            let t_status = self.next_status_us;
+            if t_meas.min(t_status) > now_us {
+                break;
+            }
+            if t_status <= t_meas {
+                self.now_us = self.now_us.max(t_status);
+                self.next_status_us = t_status + self.status_interval_us;
+                let status = self.status();
+                self.send(&Message::Status(status), &mut out);
+            } else {
+                self.now_us = self.now_us.max(t_meas);
+                self.measure(budget, &mut out);
+            }
+        }
+        self.now_us = now_us;
+        out
+    }
+
+    /// One measurement: truth row, SAMPLE and maybe HEADING.
+    fn measure(&mut self, budget: usize, out: &mut Vec<u8>) {
+        let (t_us, truth) = self.motion.next();
+        let counter = self.counter;
+        self.counter = self.counter.wrapping_add(1);
+        if let Some(log) = self.truth.as_mut() {
+            if let Err(e) = log.write(counter, t_us, &truth) {
+                tracing::warn!("cannot write the truth file any more ({e}); truth logging stopped");
+                self.truth = None;
+            }
+        }
+        let sample = self.sample_of(t_us, counter, &truth);
+        if self.streams.contains(StreamSet::SAMPLE) {
+            let before = out.len();
+            self.send(&Message::Sample(sample), out);
+            if out.len() > budget {
+                out.truncate(before);
+                self.tx_seq = self.tx_seq.wrapping_sub(1);
+                self.samples_dropped = self.samples_dropped.wrapping_add(1);
+                self.dropped_since_sent = true;
+            } else {
+                self.dropped_since_sent = false;
+            }
+        }
+        if self.streams.contains(StreamSet::HEADING) && counter % self.heading_every == 0 {
+            let heading = self.heading_of(&sample);
+            let before = out.len();
+            self.send(&Message::Heading(heading), out);
+            if out.len() > budget {
+                out.truncate(before);
+                self.tx_seq = self.tx_seq.wrapping_sub(1);
+            }
+        }
+    }
+
+    /// The SAMPLE the device reports for a truth sample: counts rounded to i16 with saturation.
+    fn sample_of(&self, t_us: u64, counter: u32, truth: &TruthSample) -> Sample {
+        let raw = &truth.raw;
+        let (accel, accel_sat) = counts3(&raw.accel);
+        let (set, set_sat) = counts3(&raw.mag.set);
+        let (reset, reset_sat) = counts3(&raw.mag.reset);
+        let mut status = SampleStatus::EMPTY;
+        if accel_sat {
+            status = status | SampleStatus::ACCEL_SATURATED;
+        }
+        if set_sat || reset_sat {
+            status = status | SampleStatus::MAG_SATURATED;
+        }
+        if self.staged != self.committed {
+            status = status | SampleStatus::PARAMS_STAGED;
+        }
+        if self.calibration_valid() {
+            status = status | SampleStatus::CALIBRATION_VALID;
+        }
+        if self.dropped_since_sent {
+            status = status | SampleStatus::SAMPLES_DROPPED;
+        }
+        let temperature_raw = (raw.temperature_c * 100.0)
+            .round()
+            .clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16;
+        Sample {
+            timestamp_us: t_us as u32,
+            counter,
+            accel_raw: accel,
+            mag_set_raw: set,
+            mag_reset_raw: reset,
+            temperature_raw,
+            status,
+        }
+    }
+
+    /// Whether the committed image is a calibration rather than the factory values.
+    fn calibration_valid(&self) -> bool {
+        self.committed != self.factory && self.error != DeviceError::ParamStoreCorrupt
+    }
+
+    /// The device's own solution for a sample, from the COMMITTED parameters only.
+    fn heading_of(&self, s: &Sample) -> Heading {
+        let p = &self.committed;
+        let a = Vector3::from(p.correct_accel(s.accel_raw));
+        let m = Vector3::from(p.correct_mag(s.mag_set_raw, s.mag_reset_raw));
+        let mut flags = HeadingFlags::EMPTY;
+        if self.calibration_valid() {
+            flags = flags | HeadingFlags::CALIBRATION_VALID;
+        }
+        if (a.norm() - G_MPS2).abs() > ACCEL_DYNAMIC_MPS2 {
+            flags = flags | HeadingFlags::ACCEL_DYNAMIC;
+        }
+        let mut h = Heading {
+            timestamp_us: s.timestamp_us,
+            counter: s.counter,
+            heading_raw: 0,
+            true_heading_raw: TRUE_HEADING_UNKNOWN,
+            roll_raw: 0,
+            pitch_raw: 0,
+            field_raw: 0,
+            dip_raw: 0,
+            flags,
+        };
+        let Some(att) = attitude(&a, &m) else {
+            return h;
+        };
+        if att.pitch_deg.abs() > TILT_LIMIT_DEG {
+            flags = flags | HeadingFlags::TILT_LIMIT;
+        } else {
+            flags = flags | HeadingFlags::HEADING_VALID;
+        }
+        if !FIELD_RANGE_UT.contains(&att.field) {
+            flags = flags | HeadingFlags::FIELD_ANOMALY;
+        }
+        h.heading_raw = centideg_360(att.heading_deg);
+        h.true_heading_raw = p.declination_deg().map_or(TRUE_HEADING_UNKNOWN, |d| {
+            centideg_360(att.heading_deg + f64::from(d))
+        });
+        h.roll_raw = centi_i16(att.roll_deg, 18000);
+        h.pitch_raw = centi_i16(att.pitch_deg, 9000);
+        h.field_raw = (att.field * 100.0).round().clamp(0.0, f64::from(u16::MAX)) as u16;
+        h.dip_raw = centi_i16(att.dip_deg, 9000);
+        h.flags = flags;
+        h
+    }
+
+    fn update_heading_decimation(&mut self) {
+        let every = (f64::from(self.rate_hz) / self.heading_rate_hz).round();
+        self.heading_every = if every.is_finite() && every >= 1.0 {
+            every.min(f64::from(u32::MAX)) as u32
+        } else {
+            1
+        };
+    }
+
+    /// Encodes and appends one frame with the next sequence number.
+    fn send(&mut self, message: &Message, out: &mut Vec<u8>) {
+        // Only an oversize `Unknown` payload can fail, and the device never sends one.
+        if encode_into(message, self.tx_seq, out).is_ok() {
+            self.tx_seq = self.tx_seq.wrapping_add(1);
+        }
+    }
+
+    fn reply_ack(&mut self, frame: &Frame, out: &mut Vec<u8>) {
+        let ack = Message::Ack(Ack {
+            msg_type: frame.header.msg_type,
+            seq: frame.header.seq,
+        });
+        self.send(&ack, out);
+    }
+
+    fn reply_nak(&mut self, frame: &Frame, code: ErrorCode, out: &mut Vec<u8>) {
+        let nak = Message::Nak(Nak {
+            msg_type: frame.header.msg_type,
+            seq: frame.header.seq,
+            code,
+        });
+        self.send(&nak, out);
+    }
+
+    /// Sets the device condition; a change is reported by an immediate STATUS (section 4.5).
+    fn set_error(&mut self, error: DeviceError, out: &mut Vec<u8>) {
+        if error != self.error {
+            self.error = error;
+            let status = self.status();
+            self.send(&Message::Status(status), out);
+        }
+    }
+
+    /// Writes `image` as the new committed image (flash first, then RAM: a failed write changes nothing).
+    fn store(&mut self, image: ParamImage) -> Result<(), std::io::Error> {
+        if image == self.committed && self.error != DeviceError::ParamStoreCorrupt {
+            return Ok(()); // committing what is in force is a no-op write
+        }
+        if let Some(flash) = &self.flash {
+            flash.write(&image, self.generation + 1)?;
+        }
+        self.generation += 1;
+        self.committed = image;
+        Ok(())
+    }
+
+    fn handle_frame(&mut self, frame: Frame, out: &mut Vec<u8>) {
+        match &frame.message {
+            Message::DeviceInfoRequest => {
+                let info = self.info;
+                self.send(&Message::DeviceInfo(info), out);
+            }
+            Message::StreamControl(sc) => match sc.command {
+                StreamCommand::Stop => {
+                    self.streams = StreamSet::EMPTY;
+                    self.reply_ack(&frame, out);
+                }
+                StreamCommand::Start => {
+                    if sc.rate_hz != 0 && !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&sc.rate_hz) {
+                        self.reply_nak(&frame, ErrorCode::InvalidArgument, out);
+                        return;
+                    }
+                    if sc.rate_hz != 0 && sc.rate_hz != self.rate_hz {
+                        self.motion.set_rate(sc.rate_hz);
+                        self.rate_hz = sc.rate_hz;
+                        self.update_heading_decimation();
+                    }
+                    // Undefined stream bits are ignored (section 1).
+                    self.streams =
+                        StreamSet(sc.streams.0 & (StreamSet::SAMPLE | StreamSet::HEADING).0);
+                    self.reply_ack(&frame, out);
+                }
+                StreamCommand::Other(_) => self.reply_nak(&frame, ErrorCode::InvalidArgument, out),
+            },
+            Message::ParamSet(ps) => {
+                if self.write_protected {
+                    self.reply_nak(&frame, ErrorCode::WriteProtected, out);
+                    return;
+                }
+                match self.staged.set_bits(ps.id, ps.value_bits) {
+                    Ok(()) => self.reply_ack(&frame, out),
+                    Err(code) => self.reply_nak(&frame, code, out),
+                }
+            }
+            Message::ParamGet(ParamGet { id, bank }) => {
+                let image = match bank {
+                    ParamBank::Staged => self.staged,
+                    ParamBank::Committed => self.committed,
+                    ParamBank::Other(_) => {
+                        self.reply_nak(&frame, ErrorCode::InvalidArgument, out);
+                        return;
+                    }
+                };
+                match image.get_bits(*id) {
+                    Some(value_bits) => {
+                        let pv = Message::ParamValue(ParamValue {
+                            id: *id,
+                            bank: *bank,
+                            value_bits,
+                        });
+                        self.send(&pv, out);
+                    }
+                    None => self.reply_nak(&frame, ErrorCode::UnknownParam, out),
+                }
+            }
+            Message::ParamCommit(pc) => {
+                if self.write_protected {
+                    self.reply_nak(&frame, ErrorCode::WriteProtected, out);
+                    return;
+                }
+                if pc.image_crc != self.staged.crc32c() {
+                    self.reply_nak(&frame, ErrorCode::CrcMismatch, out);
+                    return;
+                }
+                let status = match self.store(self.staged) {
+                    Ok(()) => ErrorCode::Ok,
+                    Err(e) => {
+                        tracing::warn!("simulated flash write failed: {e}");
+                        ErrorCode::StorageFailure
+                    }
+                };
+                let done = Message::CommitDone(CommitDone {
+                    status,
+                    stored_crc: self.committed.crc32c(),
+                });
+                self.send(&done, out);
+                if status == ErrorCode::Ok {
+                    self.set_error(DeviceError::None, out);
+                }
+            }
+            Message::ParamDiscard => {
+                self.staged = self.committed;
+                self.reply_ack(&frame, out);
+            }
+            Message::FactoryReset(fr) => {
+                if self.write_protected {
+                    self.reply_nak(&frame, ErrorCode::WriteProtected, out);
+                    return;
+                }
+                if !fr.is_confirmed() {
+                    self.reply_nak(&frame, ErrorCode::InvalidArgument, out);
+                    return;
+                }
+                match self.store(self.factory) {
+                    Ok(()) => {
+                        self.staged = self.committed;
+                        self.reply_ack(&frame, out);
+                        self.set_error(DeviceError::None, out);
+                    }
+                    Err(e) => {
+                        tracing::warn!("simulated flash write failed: {e}");
+                        self.reply_nak(&frame, ErrorCode::StorageFailure, out);
+                    }
+                }
+            }
+            // Device-to-host messages and types this device does not know.
+            Message::Ack(_)
+            | Message::Nak(_)
+            | Message::DeviceInfo(_)
+            | Message::ParamValue(_)
+            | Message::CommitDone(_)
+            | Message::Sample(_)
+            | Message::Heading(_)
+            | Message::Status(_)
+            | Message::Unknown { .. } => self.reply_nak(&frame, ErrorCode::UnknownMessage, out),
+        }
+    }
+}
+
+impl Drop for Simulator {
+    fn drop(&mut self) {
+        let _ = self.flush_truth();
+    }
+}
+
+/// Rounds to i16 counts with saturation; `true` when an axis is at full scale (or not a number).
+fn counts3(v: &Vector3<f64>) -> ([i16; 3], bool) {
+    let mut sat = false;
+    let c = [v.x, v.y, v.z].map(|x| {
+        let r = x.round();
+        if r.is_nan() {
+            sat = true;
+            return 0;
+        }
+        let clamped = r.clamp(f64::from(i16::MIN), f64::from(i16::MAX));
+        if clamped == f64::from(i16::MIN) || clamped == f64::from(i16::MAX) {
+            sat = true;
+        }
+        clamped as i16
+    });
+    (c, sat)
+}
+
+/// Degrees to 0.01° in 0..=35999.
+fn centideg_360(deg: f64) -> u16 {
+    let c = (wrap_360(deg) * 100.0).round() as i64;
+    c.rem_euclid(36000) as u16
+}
+
+/// Degrees to 0.01° clamped to ±`limit`.
+fn centi_i16(deg: f64, limit: i16) -> i16 {
+    let l = f64::from(limit);
+    (deg * 100.0).round().clamp(-l, l) as i16
+}
+
+/// Finds, in recently received bytes, the CRC-valid frame of type `msg_type` with a `len`-byte payload
+/// and returns its sequence number (the last such frame, the one just rejected).
+fn find_short_frame_seq(recent: &[u8], msg_type: u8, len: usize) -> Option<u16> {
+    let total = len + FRAME_OVERHEAD;
+    (0..recent.len().checked_sub(total)? + 1)
+        .rev()
+        .find_map(|p| {
+            let f = recent.get(p..p + total)?;
+            let ok = f.get(..2)? == SYNC
+                && Version(*f.get(2)?).is_supported()
+                && *f.get(3)? == msg_type
+                && usize::from(u16::from_le_bytes([*f.get(7)?, *f.get(8)?])) == len
+                && frame_crc(f.get(2..total - 2)?).to_le_bytes() == *f.get(total - 2..)?;
+            ok.then(|| u16::from_le_bytes([f[5], f[6]]))
+        })
+}

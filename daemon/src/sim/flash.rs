@@ -1,0 +1,153 @@
+//! The simulated non-volatile parameter store: one small file holding the committed image.
+//!
+//! Layout (little-endian): magic `CMPSFLSH` (8 bytes), format version u32 = 1, generation u64 (+1 per
+//! commit), the 104-byte parameter image, CRC-32C u32 of everything before it. The spec's "two slots with
+//! generation counters" becomes: write a temporary file, fsync it, rename it over the old one, fsync the
+//! directory. A crash at any moment leaves either the old or the new file, never a mix, and a file whose CRC
+//! fails at boot means factory values plus `PARAM_STORE_CORRUPT`, exactly as on the device.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use compassd_protocol::{crc32c, ParamImage, PARAM_IMAGE_LEN};
+
+const MAGIC: &[u8; 8] = b"CMPSFLSH";
+const FORMAT_VERSION: u32 = 1;
+const HEADER_LEN: usize = 8 + 4 + 8;
+const FILE_LEN: usize = HEADER_LEN + PARAM_IMAGE_LEN + 4;
+
+/// What was found in the store at boot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BootImage {
+    /// No store yet (first power-up): factory values, no error.
+    Empty,
+    /// A valid committed image.
+    Valid {
+        /// The image.
+        image: ParamImage,
+        /// Its generation counter.
+        generation: u64,
+    },
+    /// The store exists but failed its checks: factory values and `PARAM_STORE_CORRUPT`.
+    Corrupt,
+}
+
+/// The store file.
+#[derive(Debug, Clone)]
+pub struct FlashStore {
+    path: PathBuf,
+}
+
+impl FlashStore {
+    /// A store at `path` (created on the first commit).
+    pub fn new(path: impl Into<PathBuf>) -> Self {
+        Self { path: path.into() }
+    }
+
+    /// The file path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Reads the committed image as the device does at power-up. I/O errors other than "not found" count as
+    /// a corrupt store (the device cannot tell a dead flash from a bad CRC either).
+    pub fn boot(&self) -> BootImage {
+        match std::fs::read(&self.path) {
+            Ok(bytes) => decode(&bytes).map_or(BootImage::Corrupt, |(image, generation)| {
+                BootImage::Valid { image, generation }
+            }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => BootImage::Empty,
+            Err(_) => BootImage::Corrupt,
+        }
+    }
+
+    /// Atomically replaces the stored image.
+    pub fn write(&self, image: &ParamImage, generation: u64) -> std::io::Result<()> {
+        let bytes = encode(image, generation);
+        let dir = self
+            .path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or_else(|| Path::new("."));
+        let file_name = self
+            .path
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "flash".into());
+        let tmp = dir.join(format!(".{file_name}.tmp"));
+        {
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&bytes)?;
+            f.sync_all()?;
+        }
+        std::fs::rename(&tmp, &self.path)?;
+        // Make the rename itself durable; not every filesystem lets a directory be opened, so best effort.
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    }
+}
+
+fn encode(image: &ParamImage, generation: u64) -> Vec<u8> {
+    let mut out = Vec::with_capacity(FILE_LEN);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&FORMAT_VERSION.to_le_bytes());
+    out.extend_from_slice(&generation.to_le_bytes());
+    out.extend_from_slice(&image.to_bytes());
+    let crc = crc32c(&out);
+    out.extend_from_slice(&crc.to_le_bytes());
+    out
+}
+
+fn decode(bytes: &[u8]) -> Option<(ParamImage, u64)> {
+    if bytes.len() != FILE_LEN || bytes.get(..8)? != MAGIC {
+        return None;
+    }
+    let (body, crc) = bytes.split_at(FILE_LEN - 4);
+    if crc32c(body).to_le_bytes() != crc {
+        return None;
+    }
+    let version = u32::from_le_bytes(bytes.get(8..12)?.try_into().ok()?);
+    if version != FORMAT_VERSION {
+        return None;
+    }
+    let generation = u64::from_le_bytes(bytes.get(12..20)?.try_into().ok()?);
+    let image: &[u8; PARAM_IMAGE_LEN] = bytes
+        .get(HEADER_LEN..HEADER_LEN + PARAM_IMAGE_LEN)?
+        .try_into()
+        .ok()?;
+    Some((ParamImage::from_bytes(image), generation))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use compassd_protocol::ParamId;
+
+    #[test]
+    fn round_trip_and_corruption() -> Result<(), Box<dyn std::error::Error>> {
+        let dir = tempfile::tempdir()?;
+        let store = FlashStore::new(dir.path().join("flash.bin"));
+        assert_eq!(store.boot(), BootImage::Empty);
+        let mut image = ParamImage::factory(1670.7, 15.0);
+        image
+            .set(ParamId::MAG_BIAS_X, 12.5)
+            .map_err(|e| format!("{e:?}"))?;
+        store.write(&image, 3)?;
+        assert_eq!(
+            store.boot(),
+            BootImage::Valid {
+                image,
+                generation: 3
+            }
+        );
+        let mut bytes = std::fs::read(store.path())?;
+        if let Some(b) = bytes.get_mut(40) {
+            *b ^= 1;
+        }
+        std::fs::write(store.path(), &bytes)?;
+        assert_eq!(store.boot(), BootImage::Corrupt);
+        Ok(())
+    }
+}

@@ -1,0 +1,215 @@
+//! An endless measurement source on the device clock, built from the truth model's finite streams.
+//!
+//! [`SampleStream`] ends after its last station and runs at one fixed rate. The device must stream forever
+//! and may be told to change rate, so this wrapper chains streams: when one runs out, the next is a fresh
+//! stream of the same script with a seed derived from the previous one, preceded by a short hold at the
+//! last pose so the module never jumps; on a rate change the remaining stations continue at the new rate.
+//! Device time is kept here, in integer microseconds, so it is strictly monotonic across every restart.
+
+use compassd_model::truth::{MotionScript, SampleStream, Station, TruthModule, TruthSample};
+
+use super::scenario::Scenario;
+
+/// How long the module is held at the last pose of a finished script before the next run starts, s.
+const CONTINUATION_HOLD_S: f64 = 0.5;
+
+/// A derived seed for the next stream (SplitMix64 step): deterministic and well mixed.
+pub(crate) fn next_seed(seed: u64) -> u64 {
+    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Measurements of the truth module on the device clock.
+#[derive(Debug)]
+pub(crate) struct MotionSource {
+    module: TruthModule,
+    scenario: Scenario,
+    seed: u64,
+    rate_hz: u16,
+    stream: SampleStream,
+    /// Device time of the current stream's `t = 0`, µs.
+    base_us: u64,
+    /// Samples taken from the current stream.
+    index: u64,
+}
+
+impl MotionSource {
+    pub(crate) fn new(scenario: &Scenario, seed: u64, rate_hz: u16) -> Self {
+        let module = scenario.truth_module();
+        let stream = SampleStream::new(
+            module.clone(),
+            &scenario.motion,
+            scenario.motion_settings(rate_hz),
+            seed,
+        );
+        Self {
+            module,
+            scenario: scenario.clone(),
+            seed,
+            rate_hz,
+            stream,
+            base_us: 0,
+            index: 0,
+        }
+    }
+
+    /// The simulated module.
+    pub(crate) fn module(&self) -> &TruthModule {
+        &self.module
+    }
+
+    /// Device time of the next measurement, µs.
+    pub(crate) fn next_time_us(&self) -> u64 {
+        self.base_us + self.index * 1_000_000 / u64::from(self.rate_hz.max(1))
+    }
+
+    /// The next measurement and its device time.
+    pub(crate) fn next(&mut self) -> (u64, TruthSample) {
+        loop {
+            let t_us = self.next_time_us();
+            if let Some(s) = self.stream.next_sample() {
+                self.index += 1;
+                return (t_us, s);
+            }
+            // Script finished: hold the last pose, then run the script again with a fresh seed.
+            let hold = self
+                .stream
+                .stations()
+                .last()
+                .copied()
+                .unwrap_or_else(|| Station::new(0.0, 0.0, 0.0, 0.0));
+            self.seed = next_seed(self.seed);
+            let fresh = SampleStream::new(
+                self.module.clone(),
+                &self.scenario.motion,
+                self.scenario.motion_settings(self.rate_hz),
+                self.seed,
+            );
+            let mut stations = vec![Station {
+                still_s: CONTINUATION_HOLD_S,
+                ..hold
+            }];
+            stations.extend_from_slice(fresh.stations());
+            self.restart(stations, t_us);
+        }
+    }
+
+    /// Changes the measurement rate. The stations not yet visited continue at the new rate from the next
+    /// measurement time: a still interval keeps its remaining time; a move in progress restarts from the
+    /// station it left (a small jump back, which the truth file records).
+    pub(crate) fn set_rate(&mut self, rate_hz: u16) {
+        if rate_hz == self.rate_hz || rate_hz == 0 {
+            return;
+        }
+        let t_next = self.next_time_us();
+        let elapsed_s = self.index as f64 / f64::from(self.rate_hz.max(1));
+        let stations = remaining_stations(
+            self.stream.stations(),
+            self.scenario.motion_settings.move_s,
+            elapsed_s,
+        );
+        self.rate_hz = rate_hz;
+        self.seed = next_seed(self.seed);
+        self.restart(stations, t_next);
+    }
+
+    fn restart(&mut self, stations: Vec<Station>, base_us: u64) {
+        self.stream = SampleStream::new(
+            self.module.clone(),
+            &MotionScript::Stations { stations },
+            self.scenario.motion_settings(self.rate_hz),
+            self.seed,
+        );
+        self.base_us = base_us;
+        self.index = 0;
+    }
+}
+
+/// The stations from time `t_s` of a stream on: see [`MotionSource::set_rate`].
+fn remaining_stations(stations: &[Station], move_s: f64, t_s: f64) -> Vec<Station> {
+    let mut start = 0.0;
+    for (k, s) in stations.iter().enumerate() {
+        let rest = stations.get(k + 1..).unwrap_or_default();
+        if t_s < start + s.still_s {
+            let mut out = vec![Station {
+                still_s: start + s.still_s - t_s,
+                ..*s
+            }];
+            out.extend_from_slice(rest);
+            return out;
+        }
+        start += s.still_s;
+        if !rest.is_empty() {
+            if t_s < start + move_s {
+                let mut out = vec![Station { still_s: 0.0, ..*s }];
+                out.extend_from_slice(rest);
+                return out;
+            }
+            start += move_s;
+        }
+    }
+    // Past the end: hold the last pose; the next run of the script follows.
+    stations
+        .last()
+        .map(|s| {
+            vec![Station {
+                still_s: CONTINUATION_HOLD_S,
+                ..*s
+            }]
+        })
+        .unwrap_or_default()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn never_stops_and_time_is_monotonic() {
+        let scenario = Scenario {
+            motion: MotionScript::Stations {
+                stations: vec![
+                    Station::new(10.0, 0.0, 0.0, 0.2),
+                    Station::new(90.0, 0.0, 0.0, 0.2),
+                ],
+            },
+            ..Scenario::default()
+        };
+        let mut src = MotionSource::new(&scenario, 3, 100);
+        let mut last = None;
+        let mut saw_second_run = false;
+        for i in 0..2000 {
+            if i == 700 {
+                src.set_rate(50);
+            }
+            let (t, s) = src.next();
+            if let Some(prev) = last {
+                assert!(t > prev, "time went from {prev} to {t}");
+            }
+            last = Some(t);
+            // The script lasts 0.2 + 1.5 + 0.2 s = 190 samples: the heading 10° recurs after the end.
+            if t > 3_000_000 && s.still && (s.heading_deg - 10.0).abs() < 1e-6 {
+                saw_second_run = true;
+            }
+        }
+        assert!(saw_second_run);
+    }
+
+    #[test]
+    fn remaining_keeps_the_rest_of_a_still_interval() {
+        let st = [
+            Station::new(0.0, 0.0, 0.0, 2.0),
+            Station::new(90.0, 0.0, 0.0, 2.0),
+        ];
+        let r = remaining_stations(&st, 1.0, 0.5);
+        assert_eq!(r.len(), 2);
+        assert!((r[0].still_s - 1.5).abs() < 1e-12);
+        let r = remaining_stations(&st, 1.0, 2.5);
+        assert_eq!((r.len(), r[0].still_s), (2, 0.0));
+        let r = remaining_stations(&st, 1.0, 3.5);
+        assert_eq!(r.len(), 1);
+        assert!((r[0].still_s - 1.5).abs() < 1e-12);
+    }
+}

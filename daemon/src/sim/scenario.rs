@@ -1,0 +1,322 @@
+//! Scenario files: which module is simulated, how it moves, and what the device reports about itself.
+//!
+//! A scenario is TOML with unknown keys rejected everywhere, so a typo is an error rather than a silently
+//! ignored setting. See `scenarios/README.md` for the format with examples.
+
+use std::path::Path;
+
+use compassd_model::truth::{Environment, MotionScript, MotionSettings, TruthModule};
+use serde::{Deserialize, Deserializer, Serialize};
+
+use super::SimError;
+
+/// Everything a simulated module needs except the stream seed and the run options.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Default seed of the stream (motion and noise) when the command line gives none.
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// What the device says about itself and how it streams.
+    #[serde(default)]
+    pub device: DeviceSettings,
+    /// The simulated module and its environment.
+    #[serde(default)]
+    pub module: ModuleSpec,
+    /// The motion script (`kind = "hand_held" | "cube24" | "car_circles" | "turntable" | "stations"`).
+    #[serde(default = "default_motion")]
+    pub motion: MotionScript,
+    /// Timing of moves and temperature; the sample rate is `device.rate_hz`.
+    #[serde(default)]
+    pub motion_settings: MotionTiming,
+}
+
+fn default_motion() -> MotionScript {
+    MotionScript::HandHeld { poses: 12 }
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Self {
+            seed: None,
+            device: DeviceSettings::default(),
+            module: ModuleSpec::default(),
+            motion: default_motion(),
+            motion_settings: MotionTiming::default(),
+        }
+    }
+}
+
+impl Scenario {
+    /// Parses a scenario from TOML text and checks its values.
+    pub fn from_toml_str(text: &str) -> Result<Self, toml::de::Error> {
+        let scenario: Scenario = toml::from_str(text)?;
+        scenario
+            .check()
+            .map_err(|msg| <toml::de::Error as serde::de::Error>::custom(msg))?;
+        Ok(scenario)
+    }
+
+    /// Reads and parses a scenario file.
+    pub fn load(path: &Path) -> Result<Self, SimError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SimError::ScenarioRead {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Self::from_toml_str(&text).map_err(|source| SimError::ScenarioParse {
+            path: path.to_path_buf(),
+            source: Box::new(source),
+        })
+    }
+
+    /// Value checks serde cannot express.
+    fn check(&self) -> Result<(), String> {
+        let d = &self.device;
+        if !(super::device::MIN_RATE_HZ..=super::device::MAX_RATE_HZ).contains(&d.rate_hz) {
+            return Err(format!(
+                "device.rate_hz = {} is not supported: use {} ..= {}",
+                d.rate_hz,
+                super::device::MIN_RATE_HZ,
+                super::device::MAX_RATE_HZ
+            ));
+        }
+        if !(d.heading_rate_hz.is_finite() && d.heading_rate_hz > 0.0) {
+            return Err("device.heading_rate_hz must be a positive number of Hz".into());
+        }
+        if !(d.status_interval_s.is_finite() && d.status_interval_s > 0.0) {
+            return Err("device.status_interval_s must be a positive number of seconds".into());
+        }
+        let m = &self.motion_settings;
+        if !(m.move_s.is_finite() && m.move_s > 0.0) {
+            return Err("motion_settings.move_s must be a positive number of seconds".into());
+        }
+        let stations = match &self.motion {
+            MotionScript::HandHeld { poses } => *poses,
+            MotionScript::CarCircles { stops } => *stops,
+            MotionScript::Cube24 => 24,
+            MotionScript::Turntable {
+                headings_deg,
+                rolls_deg,
+            } => headings_deg.len() * rolls_deg.len(),
+            MotionScript::Stations { stations } => {
+                if stations
+                    .iter()
+                    .any(|s| !(s.still_s.is_finite() && s.still_s >= 0.0))
+                {
+                    return Err("every station needs a finite still_s >= 0".into());
+                }
+                stations.len()
+            }
+        };
+        if stations == 0 {
+            return Err(
+                "the motion script has no stations: the simulator would have nothing to stream"
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+
+    /// The truth module this scenario describes.
+    pub fn truth_module(&self) -> TruthModule {
+        self.module.build()
+    }
+
+    /// Motion settings at the device's current rate.
+    pub fn motion_settings(&self, rate_hz: u16) -> MotionSettings {
+        let m = &self.motion_settings;
+        MotionSettings {
+            rate_hz: f64::from(rate_hz),
+            move_s: m.move_s,
+            move_accel_mps2: m.move_accel_mps2,
+            temperature_c: m.temperature_c,
+            temperature_ramp_c_per_s: m.temperature_ramp_c_per_s,
+        }
+    }
+}
+
+/// DEVICE_INFO strings and streaming defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeviceSettings {
+    /// Model name, ASCII, at most 16 bytes (longer is truncated on the wire).
+    pub model: String,
+    /// Serial number.
+    pub serial: u32,
+    /// Firmware version as `"major.minor.patch"`.
+    pub firmware: String,
+    /// Measurement (SAMPLE) rate at power-up, Hz; STREAM_CONTROL can change it.
+    pub rate_hz: u16,
+    /// HEADING is sent for every n-th measurement so that it runs at about this rate (at most `rate_hz`).
+    pub heading_rate_hz: f64,
+    /// Period of STATUS reports, seconds of device time (the spec says 10 s).
+    pub status_interval_s: f64,
+    /// Whether SAMPLE and HEADING stream from power-up (a host may STOP them).
+    pub autostart: bool,
+    /// Parameters locked: PARAM_SET, PARAM_COMMIT and FACTORY_RESET get NAK `WRITE_PROTECTED`.
+    pub write_protected: bool,
+}
+
+impl Default for DeviceSettings {
+    fn default() -> Self {
+        Self {
+            model: "AMRC-3-SIM".into(),
+            serial: 0x00C0_FFEE,
+            firmware: "1.0.0".into(),
+            rate_hz: 100,
+            heading_rate_hz: 10.0,
+            status_interval_s: 10.0,
+            autostart: true,
+            write_protected: false,
+        }
+    }
+}
+
+impl DeviceSettings {
+    /// The firmware triple; fields that do not parse are 0.
+    pub fn firmware_version(&self) -> (u8, u8, u8) {
+        let mut parts = self
+            .firmware
+            .split('.')
+            .map(|p| p.trim().parse::<u8>().unwrap_or(0));
+        (
+            parts.next().unwrap_or(0),
+            parts.next().unwrap_or(0),
+            parts.next().unwrap_or(0),
+        )
+    }
+}
+
+/// [`MotionSettings`] without the rate (the rate is the device's, see [`DeviceSettings::rate_hz`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionTiming {
+    /// Duration of each move between stations, seconds.
+    pub move_s: f64,
+    /// Peak linear acceleration during moves, m/s².
+    pub move_accel_mps2: f64,
+    /// Temperature at power-up, °C.
+    pub temperature_c: f64,
+    /// Temperature ramp, °C per second of device time.
+    pub temperature_ramp_c_per_s: f64,
+}
+
+impl Default for MotionTiming {
+    fn default() -> Self {
+        let d = MotionSettings::default();
+        Self {
+            move_s: d.move_s,
+            move_accel_mps2: d.move_accel_mps2,
+            temperature_c: d.temperature_c,
+            temperature_ramp_c_per_s: d.temperature_ramp_c_per_s,
+        }
+    }
+}
+
+/// The simulated module: random errors from a seed, or every error given explicitly.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum ModuleSpec {
+    /// `random_seed = N` (and optionally an `[module.environment]` table): [`TruthModule::random`].
+    Random {
+        /// Seed of the module's errors (not of the stream).
+        random_seed: u64,
+        /// Where the module is; the model's default when absent.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        environment: Option<Environment>,
+    },
+    /// Every field of [`TruthModule`].
+    Explicit(Box<TruthModule>),
+}
+
+impl Default for ModuleSpec {
+    fn default() -> Self {
+        ModuleSpec::Random {
+            random_seed: 1,
+            environment: None,
+        }
+    }
+}
+
+impl ModuleSpec {
+    /// The truth module.
+    pub fn build(&self) -> TruthModule {
+        match self {
+            ModuleSpec::Random {
+                random_seed,
+                environment,
+            } => {
+                let mut m = TruthModule::random(*random_seed);
+                if let Some(env) = environment {
+                    m.environment = *env;
+                }
+                m
+            }
+            ModuleSpec::Explicit(m) => (**m).clone(),
+        }
+    }
+}
+
+/// Strict by hand: serde's `untagged` + `deny_unknown_fields` gives useless messages, and [`TruthModule`]
+/// itself accepts unknown keys. An explicit module is parsed, written back, and every input key must appear
+/// in what was written, so a misspelt field is reported by its path.
+impl<'de> Deserialize<'de> for ModuleSpec {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        use serde::de::Error;
+        let table = toml::Table::deserialize(d)?;
+        if let Some(seed) = table.get("random_seed") {
+            let random_seed = seed
+                .as_integer()
+                .and_then(|s| u64::try_from(s).ok())
+                .ok_or_else(|| D::Error::custom("module.random_seed must be an integer >= 0"))?;
+            let environment = match table.get("environment") {
+                Some(v) => Some(
+                    Environment::deserialize(v.clone())
+                        .map_err(|e| D::Error::custom(format!("module.environment: {e}")))?,
+                ),
+                None => None,
+            };
+            if let Some(extra) = table
+                .keys()
+                .find(|k| *k != "random_seed" && *k != "environment")
+            {
+                return Err(D::Error::custom(format!(
+                    "module.{extra}: with random_seed only `environment` may be given \
+                     (or drop random_seed and give every field of the module)"
+                )));
+            }
+            if let Some(env) = table.get("environment") {
+                check_known_keys(
+                    env,
+                    &toml::Value::try_from(environment).map_err(D::Error::custom)?,
+                    "module.environment",
+                )
+                .map_err(D::Error::custom)?;
+            }
+            return Ok(ModuleSpec::Random {
+                random_seed,
+                environment,
+            });
+        }
+        let value = toml::Value::Table(table);
+        let module = TruthModule::deserialize(value.clone())
+            .map_err(|e| D::Error::custom(format!("module: {e} (or give `random_seed = N`)")))?;
+        let back = toml::Value::try_from(&module).map_err(D::Error::custom)?;
+        check_known_keys(&value, &back, "module").map_err(D::Error::custom)?;
+        Ok(ModuleSpec::Explicit(Box::new(module)))
+    }
+}
+
+/// Every key of `input` (recursively through tables) must exist in `known`.
+fn check_known_keys(input: &toml::Value, known: &toml::Value, path: &str) -> Result<(), String> {
+    if let (Some(i), Some(k)) = (input.as_table(), known.as_table()) {
+        for (key, v) in i {
+            let sub = format!("{path}.{key}");
+            match k.get(key) {
+                Some(kv) => check_known_keys(v, kv, &sub)?,
+                None => return Err(format!("unknown field `{sub}`")),
+            }
+        }
+    }
+    Ok(())
+}
