@@ -26,6 +26,25 @@ use crate::truth::{body_from_ned, field_ned};
 /// Poses needed for a full calibration: the scalar fit's minimum plus room for a held-out check.
 pub const MIN_CALIBRATION_POSES: usize = MIN_POSES + 2;
 
+/// Distinct directions (10° apart) a triad needs: one per parameter.
+pub const MIN_DISTINCT_DIRECTIONS: usize = SCALAR_PARAM_COUNT;
+
+/// Largest acceptable condition number of the column-scaled Jacobian. Well-spread poses give 2-20; a value in the
+/// thousands means some parameter combination is barely observed and its estimate is noise.
+pub const MAX_CONDITION_NUMBER: f64 = 1000.0;
+
+/// Number of directions at least `min_deg` apart (greedy clustering), for telling the user what is missing.
+pub fn distinct_directions(dirs: &[Vector3<f64>], min_deg: f64) -> usize {
+    let cos_min = min_deg.to_radians().cos();
+    let mut reps: Vec<Vector3<f64>> = Vec::new();
+    for d in dirs {
+        if !reps.iter().any(|r| r.dot(d) > cos_min) {
+            reps.push(*d);
+        }
+    }
+    reps.len()
+}
+
 /// Which sensor triad.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Triad {
@@ -150,6 +169,20 @@ pub enum CalibrationError {
         triad: Triad,
         /// What is missing.
         missing: MissingMotion,
+    },
+    /// The poses do not determine all nine parameters (too few distinct directions, or a special pattern).
+    #[error(
+        "the {triad} parameters are not determined by these poses (condition number {condition:.0}; \
+         {distinct} distinct directions, at least {MIN_DISTINCT_DIRECTIONS} are needed): also hold the module at \
+         intermediate tilts, roughly 45° of roll or pitch, and at several headings in each"
+    )]
+    IllConditioned {
+        /// The triad.
+        triad: Triad,
+        /// Condition number of the column-scaled Jacobian.
+        condition: f64,
+        /// Directions at least 10° apart among the poses.
+        distinct: usize,
     },
     /// A fit failed.
     #[error("the {triad} fit failed: {source}")]
@@ -433,15 +466,34 @@ fn fit_triad(
     q: f64,
     start: Option<&ScalarParams>,
 ) -> Result<ScalarFit, CalibrationError> {
-    let err = |source| CalibrationError::Fit { triad, source };
-    let init = match start {
-        Some(s) => *s,
-        None => {
-            let readings: Vec<Vector3<f64>> = obs.iter().map(|o| o.reading).collect();
-            ellipsoid_init(&readings, q).map_err(err)?
+    let readings: Vec<Vector3<f64>> = obs.iter().map(|o| o.reading).collect();
+    let ill = |condition: f64| {
+        let mean = readings.iter().sum::<Vector3<f64>>() / readings.len().max(1) as f64;
+        let center = start.map_or(mean, |s| s.bias);
+        let dirs: Vec<Vector3<f64>> = readings
+            .iter()
+            .filter_map(|r| (r - center).try_normalize(1e-300))
+            .collect();
+        CalibrationError::IllConditioned {
+            triad,
+            condition,
+            distinct: distinct_directions(&dirs, 10.0),
         }
     };
-    fit_scalar(obs, q, &init).map_err(err)
+    let init = match start {
+        Some(s) => *s,
+        None => match ellipsoid_init(&readings, q) {
+            Ok(p) => p,
+            Err(FitError::Degenerate) => return Err(ill(f64::INFINITY)),
+            Err(source) => return Err(CalibrationError::Fit { triad, source }),
+        },
+    };
+    match fit_scalar(obs, q, &init) {
+        Ok(fit) if fit.condition_number > MAX_CONDITION_NUMBER => Err(ill(fit.condition_number)),
+        Ok(fit) => Ok(fit),
+        Err(FitError::Degenerate) => Err(ill(f64::INFINITY)),
+        Err(source) => Err(CalibrationError::Fit { triad, source }),
+    }
 }
 
 fn direction_pairs(

@@ -282,3 +282,28 @@ fn relative_calibration_gives_the_same_heading() {
     let r = turntable_heading_errors(&module, &rel, 25.0);
     assert!((rms(&a) - rms(&r)).abs() < 0.01);
 }
+
+#[test]
+fn the_cube_alone_cannot_calibrate_the_accelerometer() {
+    // 24 positions but only 6 gravity directions: scalar calibration needs 9 (the cube is for eq. 9).
+    let module = TruthModule::random(12);
+    let poses = poses_of(SampleStream::new(
+        module.clone(),
+        &MotionScript::Cube24,
+        MotionSettings::default(),
+        4,
+    ));
+    let err = calibrate(&poses, &settings(&module)).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            CalibrationError::IllConditioned {
+                triad: Triad::Accelerometer,
+                distinct: 6,
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    assert!(err.to_string().contains("45°"), "{err}");
+}
