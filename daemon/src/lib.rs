@@ -6,5 +6,6 @@ pub mod calfile;
 pub mod cli;
 pub mod csvio;
 pub mod offline;
-pub mod synth;
 pub mod sim;
+pub mod synth;
+pub mod report;
