@@ -27,6 +27,19 @@ pub enum Command {
     Apply(ApplyArgs),
     /// Write a recording made by the project's truth model (for trying compassd without hardware).
     Synth(SynthArgs),
+    /// Score the heading of an `apply` output against a truth CSV (from `synth --truth` or `simulate --truth`).
+    Score(ScoreArgs),
+}
+
+/// `compassd score`.
+#[derive(Debug, Args)]
+pub struct ScoreArgs {
+    /// Output of `compassd apply`.
+    #[arg(long)]
+    pub heading: PathBuf,
+    /// Truth CSV with `t,heading_deg,...,still`.
+    #[arg(long)]
+    pub truth: PathBuf,
 }
 
 /// Reference-field options shared by commands that calibrate.
@@ -204,6 +217,13 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             if let Some(p) = &a.output {
                 eprintln!("{n} rows written to {}", p.display());
             }
+        }
+        Command::Score(a) => {
+            let s = offline::score(&a.heading, &a.truth)?;
+            println!(
+                "heading error on {} still samples: RMS {:.3}°, max {:.3}°, mean {:+.3}°",
+                s.rows, s.rms_deg, s.max_deg, s.mean_deg
+            );
         }
         Command::Synth(a) => {
             let module = match &a.module {

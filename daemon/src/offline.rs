@@ -468,3 +468,80 @@ pub fn apply(
     out.flush().map_err(io)?;
     Ok(n)
 }
+
+/// Heading error of an `apply` output against a truth CSV (`t,heading_deg,...,still`), on still rows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Score {
+    /// Rows scored.
+    pub rows: usize,
+    /// RMS heading error, degrees.
+    pub rms_deg: f64,
+    /// Largest heading error, degrees.
+    pub max_deg: f64,
+    /// Mean heading error, degrees.
+    pub mean_deg: f64,
+}
+
+/// Scores `apply` output against truth, row by row (both files come from the same recording, so the times match).
+pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
+    let open_csv = |p: &Path| -> Result<csv::Reader<File>, OfflineError> {
+        let f = File::open(p).map_err(|e| file_err(p, format!("cannot open: {e}")))?;
+        Ok(csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(f))
+    };
+    let column = |r: &mut csv::Reader<File>, p: &Path, name: &str| -> Result<usize, OfflineError> {
+        let h = r.headers().map_err(|e| file_err(p, e))?;
+        h.iter()
+            .position(|c| c == name)
+            .ok_or_else(|| file_err(p, format!("no `{name}` column in the header")))
+    };
+    let (mut a, mut t) = (open_csv(applied)?, open_csv(truth)?);
+    let (a_t, a_h) = (
+        column(&mut a, applied, "t")?,
+        column(&mut a, applied, "heading_deg")?,
+    );
+    let (t_t, t_h, t_s) = (
+        column(&mut t, truth, "t")?,
+        column(&mut t, truth, "heading_deg")?,
+        column(&mut t, truth, "still")?,
+    );
+    let mut errors = Vec::new();
+    for (line, pair) in a.records().zip(t.records()).enumerate() {
+        let line = line + 2;
+        let (ra, rt) = match pair {
+            (Ok(ra), Ok(rt)) => (ra, rt),
+            (Err(e), _) => return Err(file_err(applied, format!("line {line}: {e}"))),
+            (_, Err(e)) => return Err(file_err(truth, format!("line {line}: {e}"))),
+        };
+        let num = |r: &csv::StringRecord, i: usize| r.get(i).and_then(|v| v.parse::<f64>().ok());
+        let (Some(ta), Some(tt)) = (num(&ra, a_t), num(&rt, t_t)) else {
+            return Err(file_err(
+                applied,
+                format!("line {line}: `t` is not a number"),
+            ));
+        };
+        if (ta - tt).abs() > 1e-3 {
+            return Err(file_err(
+                applied,
+                format!("line {line}: t = {ta} s but the truth has {tt} s: the files are not from the same recording"),
+            ));
+        }
+        if rt.get(t_s) != Some("1") {
+            continue;
+        }
+        if let (Some(h), Some(truth_h)) = (num(&ra, a_h), num(&rt, t_h)) {
+            errors.push(compassd_model::heading::heading_difference_deg(h, truth_h));
+        }
+    }
+    if errors.is_empty() {
+        return Err(file_err(truth, "no still rows with a heading to score"));
+    }
+    let n = errors.len() as f64;
+    Ok(Score {
+        rows: errors.len(),
+        rms_deg: (errors.iter().map(|e| e * e).sum::<f64>() / n).sqrt(),
+        max_deg: errors.iter().fold(0.0, |m, e| m.max(e.abs())),
+        mean_deg: errors.iter().sum::<f64>() / n,
+    })
+}
