@@ -1,1 +1,361 @@
-//! The calibration report (in progress).
+//! The calibration report: one self-contained HTML file (inline SVG and CSS, no scripts, nothing fetched) that
+//! shows what a calibration did and how good it is.
+//!
+//! `compassd report --calibration cal.toml --input raw.csv [--turntable turntable.csv] --output report.html`
+//!
+//! Panels (each a `<section id=…>`):
+//! * `field-projections`, `accel-projections`: raw and corrected readings in the xy, xz and yz planes. Raw:
+//!   the outline of the fitted ellipsoid `y = b + S·T·v, |v| = Q` (its shadow on the plane); corrected: the
+//!   circle of radius `Q`. Poses (averaged static readings) are big markers, a subsample of at most
+//!   [`MAX_PLOTTED_SAMPLES`] raw samples small dots.
+//! * `pose-map`: the down direction of each pose in sensor axes (azimuth and elevation, equirectangular), used,
+//!   held-out and rejected poses with different markers; each marker's SVG `<title>` says why.
+//! * `rejected-poses`: the table of poses left out, with the calibration file's reasons.
+//! * `residuals`: `|u| − Q` per pose for both triads, and their histograms.
+//! * `parameters`: both triads' paper-form parameters with 1σ, the matrix form, the alignment, dip, quality
+//!   figures and the conditions; every number carries `data-key`/`data-value` attributes holding the calibration
+//!   file's value exactly.
+//! * `turntable` (only with a turntable recording): heading error against the reference heading, one series per
+//!   roll, before calibration (nominal scale, no bias) and after, with RMS and maximum per roll.
+//!
+//! The poses are detected again from the raw recording exactly as `compassd calibrate` does
+//! ([`PoseDetector::new`] with [`DetectorSettings::default`]), so pose indices match the file's
+//! `rejected[].pose_index`. The turntable format is described in [`turntable`].
+
+mod html;
+mod plots;
+#[cfg(test)]
+mod tests;
+pub mod turntable;
+
+use std::fs::File;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector};
+use nalgebra::Vector3;
+use thiserror::Error;
+
+use crate::calfile::CalibrationFile;
+use crate::csvio::RawReader;
+use crate::offline::OfflineError;
+
+pub use turntable::{
+    evaluate_turntable, read_turntable, write_turntable_recording, RollSummary, TurntableError,
+    TurntableEvaluation, TurntablePoint, TurntableStation,
+};
+
+/// Raw samples drawn as dots at most.
+pub const MAX_PLOTTED_SAMPLES: usize = 2000;
+
+/// Every n-th used pose is held out of the calibration's second fit (`CalibrationSettings::hold_out_every`).
+pub const HOLD_OUT_EVERY: usize = 5;
+
+/// What `compassd report` is given.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ReportOptions {
+    /// The calibration file (TOML written by `compassd calibrate`).
+    pub calibration: PathBuf,
+    /// The raw recording it was computed from.
+    pub input: PathBuf,
+    /// A turntable recording (see [`turntable`]), optional.
+    pub turntable: Option<PathBuf>,
+    /// The HTML file to write.
+    pub output: PathBuf,
+}
+
+/// What the report shows, for the command's summary line.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportSummary {
+    /// The file written.
+    pub output: PathBuf,
+    /// Its size, bytes.
+    pub bytes: usize,
+    /// Rows of the raw recording.
+    pub rows: u64,
+    /// Static poses found (equal to the calibration's `poses_total`).
+    pub poses: usize,
+    /// Poses the calibration rejected.
+    pub rejected: usize,
+    /// Raw samples drawn as dots.
+    pub samples_plotted: usize,
+    /// The turntable figures, with `--turntable`.
+    pub turntable: Option<TurntableSummary>,
+}
+
+/// Heading error on the turntable, degrees.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TurntableSummary {
+    /// Stations (static positions with a reference).
+    pub stations: usize,
+    /// RMS heading error before calibration (nominal scale, no bias), degrees.
+    pub rms_before_deg: f64,
+    /// RMS heading error after calibration, degrees.
+    pub rms_after_deg: f64,
+    /// Largest heading error after calibration, degrees.
+    pub max_after_deg: f64,
+}
+
+/// Why a report could not be made.
+#[derive(Debug, Error)]
+pub enum ReportError {
+    /// The calibration file cannot be read or used.
+    #[error("{path}: not a usable calibration file: {reason}; give the TOML file written by `compassd calibrate`")]
+    Calibration {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The raw recording cannot be read.
+    #[error("{path}: {reason}; give the raw recording (CSV) the calibration was computed from")]
+    Input {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The raw recording is not the one the calibration was computed from.
+    #[error(
+        "{input}: {found} static poses found, but {calibration} was computed from {expected} poses (of {source_name}); \
+         give the recording the calibration was computed from"
+    )]
+    Mismatch {
+        /// The raw recording.
+        input: PathBuf,
+        /// The calibration file.
+        calibration: PathBuf,
+        /// Poses found in the recording.
+        found: usize,
+        /// Poses the calibration was computed from.
+        expected: usize,
+        /// The calibration's `conditions.source`.
+        source_name: String,
+    },
+    /// The turntable recording cannot be read.
+    #[error("{path}: {source}")]
+    Turntable {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        source: TurntableError,
+    },
+    /// The report cannot be written.
+    #[error("{path}: cannot write the report: {reason}; check that the directory exists and is writable")]
+    Output {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
+    /// A panel could not be drawn (a bug: please report it with the calibration file).
+    #[error("cannot draw the {panel} panel: {reason}; this is a bug in compassd, please report it with the calibration file")]
+    Render {
+        /// The panel.
+        panel: String,
+        /// What went wrong.
+        reason: String,
+    },
+}
+
+/// One raw sample as plotted: counts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RawPoint {
+    /// Time, seconds.
+    pub t_s: f64,
+    /// Accelerometer, counts.
+    pub accel: Vector3<f64>,
+    /// Offset-free magnetometer reading (set/reset half-difference), counts.
+    pub mag: Vector3<f64>,
+}
+
+/// A raw recording as the report needs it: the poses and a subsample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recording {
+    /// Rows read.
+    pub rows: u64,
+    /// Static poses, as `compassd calibrate` finds them.
+    pub poses: Vec<Pose>,
+    /// At most [`MAX_PLOTTED_SAMPLES`] raw samples, evenly spaced.
+    pub samples: Vec<RawPoint>,
+}
+
+/// Keeps every n-th item, doubling n whenever more than the cap are kept: bounded memory, evenly spaced.
+#[derive(Debug)]
+struct Subsampler {
+    cap: usize,
+    every: u64,
+    seen: u64,
+    kept: Vec<RawPoint>,
+}
+
+impl Subsampler {
+    fn new(cap: usize) -> Self {
+        Self {
+            cap: cap.max(2),
+            every: 1,
+            seen: 0,
+            kept: Vec::new(),
+        }
+    }
+
+    fn push(&mut self, p: RawPoint) {
+        if self.seen % self.every == 0 {
+            self.kept.push(p);
+            if self.kept.len() > self.cap {
+                let mut i = 0;
+                self.kept.retain(|_| {
+                    i += 1;
+                    i % 2 == 1
+                });
+                self.every *= 2;
+            }
+        }
+        self.seen += 1;
+    }
+}
+
+/// Reads a raw recording (streaming): detects the poses exactly as `compassd calibrate` does and keeps a
+/// subsample of the samples.
+pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
+    let err = |reason: String| ReportError::Input {
+        path: input.to_owned(),
+        reason,
+    };
+    let file = File::open(input).map_err(|e| err(format!("cannot open: {e}")))?;
+    let rows = RawReader::new(BufReader::new(file)).map_err(|e| err(e.to_string()))?;
+    let mut detector = PoseDetector::new(DetectorSettings::default());
+    let mut sub = Subsampler::new(MAX_PLOTTED_SAMPLES);
+    let mut n = 0;
+    for row in rows {
+        let row = row.map_err(|e| err(e.to_string()))?;
+        n += 1;
+        let _ = detector.push(row.sample());
+        sub.push(RawPoint {
+            t_s: row.t_s,
+            accel: row.accel,
+            mag: row.field_reading(),
+        });
+    }
+    detector.finish();
+    if n == 0 {
+        return Err(err("the recording has no rows".into()));
+    }
+    Ok(Recording {
+        rows: n,
+        poses: detector.poses().to_vec(),
+        samples: sub.kept,
+    })
+}
+
+/// Reads the inputs, renders the report and writes it atomically.
+pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
+    let cal = crate::offline::load_calibration(&opts.calibration).map_err(|e| {
+        ReportError::Calibration {
+            path: opts.calibration.clone(),
+            reason: match e {
+                OfflineError::File { what, .. } => what,
+                OfflineError::CalFile { source, .. } => source.to_string(),
+                other => other.to_string(),
+            },
+        }
+    })?;
+    let recording = read_recording(&opts.input)?;
+    if recording.poses.len() != cal.conditions.poses_total {
+        return Err(ReportError::Mismatch {
+            input: opts.input.clone(),
+            calibration: opts.calibration.clone(),
+            found: recording.poses.len(),
+            expected: cal.conditions.poses_total,
+            source_name: cal.conditions.source.clone(),
+        });
+    }
+    let stations = match &opts.turntable {
+        Some(path) => {
+            let turntable_err = |source| ReportError::Turntable {
+                path: path.clone(),
+                source,
+            };
+            let f = File::open(path)
+                .map_err(|e| turntable_err(TurntableError::Io(format!("cannot open: {e}"))))?;
+            Some(read_turntable(BufReader::new(f)).map_err(turntable_err)?)
+        }
+        None => None,
+    };
+    let html = render_report(
+        &cal,
+        &recording.poses,
+        &recording.samples,
+        stations.as_deref(),
+    )?;
+    crate::offline::write_atomic(&opts.output, html.as_bytes()).map_err(|e| {
+        ReportError::Output {
+            path: opts.output.clone(),
+            reason: match e {
+                OfflineError::File { what, .. } => what,
+                other => other.to_string(),
+            },
+        }
+    })?;
+    let turntable = stations.as_deref().map(|s| {
+        let ev = evaluate_turntable(&cal, s);
+        TurntableSummary {
+            stations: s.len(),
+            rms_before_deg: ev.rms_before_deg,
+            rms_after_deg: ev.rms_after_deg,
+            max_after_deg: ev.max_after_deg,
+        }
+    });
+    Ok(ReportSummary {
+        output: opts.output.clone(),
+        bytes: html.len(),
+        rows: recording.rows,
+        poses: recording.poses.len(),
+        rejected: cal.rejected.len(),
+        samples_plotted: recording.samples.len().min(MAX_PLOTTED_SAMPLES),
+        turntable,
+    })
+}
+
+/// How a pose took part in the calibration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum PoseClass {
+    /// Used in the fit.
+    Used,
+    /// Used, and held out of the second fit that gives the held-out residual.
+    HeldOut,
+    /// Left out; index into the file's `rejected`.
+    Rejected(usize),
+}
+
+/// The class of each pose, from the file's rejected list and the hold-out rule of `calibrate`.
+pub(crate) fn classify(cal: &CalibrationFile, n_poses: usize) -> Vec<PoseClass> {
+    let held_out = cal.quality.accel.held_out_poses > 0 || cal.quality.mag.held_out_poses > 0;
+    let mut used = 0;
+    (0..n_poses)
+        .map(|i| {
+            if let Some(r) = cal.rejected.iter().position(|r| r.pose_index == i) {
+                return PoseClass::Rejected(r);
+            }
+            let class = if held_out && used % HOLD_OUT_EVERY == HOLD_OUT_EVERY - 1 {
+                PoseClass::HeldOut
+            } else {
+                PoseClass::Used
+            };
+            used += 1;
+            class
+        })
+        .collect()
+}
+
+/// Renders the report (pure: no files). `samples` beyond [`MAX_PLOTTED_SAMPLES`] are thinned evenly.
+pub fn render_report(
+    cal: &CalibrationFile,
+    poses: &[Pose],
+    samples: &[RawPoint],
+    turntable: Option<&[TurntableStation]>,
+) -> Result<String, ReportError> {
+    let stride = samples.len().div_ceil(MAX_PLOTTED_SAMPLES).max(1);
+    let thinned: Vec<RawPoint> = samples.iter().step_by(stride).copied().collect();
+    html::render(cal, poses, &thinned, turntable)
+}

@@ -1,0 +1,411 @@
+//! Report tests: a recording from the truth model, calibrated with `calibrate_recording`, reported, and the
+//! HTML checked for its panels and numbers.
+#![allow(clippy::unwrap_used)]
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use compassd_model::truth::{MotionScript, MotionSettings, Station, TruthModule};
+
+use super::*;
+use crate::offline::{calibrate_recording, FieldSource};
+
+const MODULE_SEED: u64 = 3;
+
+/// Hand-held poses, two of them with a magnet nearby.
+fn write_raw(path: &Path, poses: usize, seed: u64) {
+    // Spread over the sphere: a Fibonacci spiral of down directions, headings by the golden angle.
+    let mut stations: Vec<Station> = (0..poses)
+        .map(|k| {
+            let k = k as f64;
+            let z = 1.0 - 2.0 * (k + 0.5) / poses as f64;
+            let pitch = z.asin().to_degrees() * 0.95;
+            let roll = (k * 222.5 + seed as f64 * 17.0) % 360.0 - 180.0;
+            Station::new((k * 137.5) % 360.0, pitch, roll, 2.5)
+        })
+        .collect();
+    for i in [7, 23] {
+        if let Some(s) = stations.get_mut(i) {
+            s.disturbance_ut = [3.0, -2.0, 1.5];
+        }
+    }
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    crate::synth::write_recording(
+        &TruthModule::random(MODULE_SEED),
+        &MotionScript::Stations { stations },
+        MotionSettings {
+            rate_hz: 50.0,
+            ..MotionSettings::default()
+        },
+        seed,
+        &mut f,
+        None,
+    )
+    .unwrap();
+    f.flush().unwrap();
+}
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    raw: PathBuf,
+    cal_path: PathBuf,
+    cal: CalibrationFile,
+    dir: PathBuf,
+}
+
+fn fixture() -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw.csv");
+    write_raw(&raw, 40, 11);
+    let outcome = calibrate_recording(
+        &raw,
+        &FieldSource {
+            field_ut: Some(50.0),
+            ..FieldSource::default()
+        },
+    )
+    .unwrap();
+    let cal_path = dir.path().join("cal.toml");
+    std::fs::write(&cal_path, outcome.file.to_toml().unwrap()).unwrap();
+    Fixture {
+        dir: dir.path().to_owned(),
+        _dir: dir,
+        raw,
+        cal_path,
+        cal: outcome.file,
+    }
+}
+
+/// Every `data-key="…" data-value="…"` pair.
+fn values(html: &str) -> HashMap<String, Vec<f64>> {
+    let mut out: HashMap<String, Vec<f64>> = HashMap::new();
+    for chunk in html.split("data-key=\"").skip(1) {
+        let Some((key, rest)) = chunk.split_once('"') else {
+            continue;
+        };
+        let Some(rest) = rest.strip_prefix(" data-value=\"") else {
+            continue;
+        };
+        let Some((v, _)) = rest.split_once('"') else {
+            continue;
+        };
+        out.entry(key.to_owned())
+            .or_default()
+            .push(v.parse().unwrap());
+    }
+    out
+}
+
+fn one(v: &HashMap<String, Vec<f64>>, key: &str) -> f64 {
+    let all = v
+        .get(key)
+        .unwrap_or_else(|| panic!("no data-value for {key}"));
+    assert_eq!(all.len(), 1, "{key} appears {} times", all.len());
+    all[0]
+}
+
+/// The part of the HTML inside `<section id="…">`.
+fn section<'a>(html: &'a str, id: &str) -> &'a str {
+    let open = format!("<section id=\"{id}\">");
+    let start = html
+        .find(&open)
+        .unwrap_or_else(|| panic!("no section {id}"));
+    let rest = &html[start..];
+    &rest[..rest.find("</section>").unwrap()]
+}
+
+#[test]
+fn report_has_every_panel_and_the_calibration_files_numbers() {
+    let fx = fixture();
+    let cal = &fx.cal;
+    assert!(
+        !cal.rejected.is_empty(),
+        "the disturbed poses should be rejected"
+    );
+    let turntable = fx.dir.join("turntable.csv");
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&turntable).unwrap());
+    let rows = write_turntable_recording(&TruthModule::random(MODULE_SEED), 5, &mut f).unwrap();
+    f.flush().unwrap();
+    drop(f);
+    assert!(rows > 10_000);
+    let output = fx.dir.join("report.html");
+    let summary = write_report(&ReportOptions {
+        calibration: fx.cal_path.clone(),
+        input: fx.raw.clone(),
+        turntable: Some(turntable),
+        output: output.clone(),
+    })
+    .unwrap();
+    let html = std::fs::read_to_string(&output).unwrap();
+    assert_eq!(summary.bytes, html.len());
+    assert_eq!(summary.poses, cal.conditions.poses_total);
+    assert!(summary.samples_plotted <= MAX_PLOTTED_SAMPLES && summary.samples_plotted > 500);
+
+    // Panels.
+    for id in [
+        "field-projections",
+        "accel-projections",
+        "pose-map",
+        "rejected-poses",
+        "residuals",
+        "parameters",
+        "turntable",
+    ] {
+        assert!(html.contains(&format!("<section id=\"{id}\">")), "{id}");
+    }
+    assert!(html.contains("<header id=\"summary\">"));
+    let opens = html.matches("<svg").count();
+    assert_eq!(opens, html.matches("</svg>").count());
+    // 12 projections, the map, 2 residual charts, 2 histograms, 2 turntable charts (plus legend keys).
+    assert!(opens >= 19, "{opens} svg elements");
+    assert_eq!(
+        section(&html, "field-projections")
+            .matches("<svg width")
+            .count(),
+        6
+    );
+    assert_eq!(
+        section(&html, "accel-projections")
+            .matches("<svg width")
+            .count(),
+        6
+    );
+    // Self-contained: no scripts, nothing loaded.
+    assert!(!html.contains("<script"));
+    assert!(!html.contains(" src=") && !html.contains(" href="));
+    assert!(html.contains("µT") && html.contains("m/s²") && html.contains("counts"));
+
+    // The numbers are the file's, exactly.
+    let v = values(&html);
+    for (prefix, t) in [("accel", &cal.accel), ("mag", &cal.mag)] {
+        for k in 0..3 {
+            assert_eq!(one(&v, &format!("{prefix}.scale.{k}")), t.scale[k]);
+            assert_eq!(
+                one(&v, &format!("{prefix}.scale.{k}.sigma")),
+                t.sigma.scale[k]
+            );
+            assert_eq!(
+                one(&v, &format!("{prefix}.angle.{k}")),
+                t.nonorthogonality_deg[k]
+            );
+            assert_eq!(
+                one(&v, &format!("{prefix}.angle.{k}.sigma")),
+                t.sigma.nonorthogonality_deg[k]
+            );
+            assert_eq!(one(&v, &format!("{prefix}.bias.{k}")), t.bias_counts[k]);
+            assert_eq!(
+                one(&v, &format!("{prefix}.bias.{k}.sigma")),
+                t.sigma.bias_counts[k]
+            );
+            for c in 0..3 {
+                assert_eq!(
+                    one(&v, &format!("{prefix}.c.{k}.{c}")),
+                    t.correction_matrix[k][c]
+                );
+            }
+        }
+    }
+    let a = &cal.alignment;
+    for k in 0..3 {
+        assert_eq!(
+            one(&v, &format!("alignment.angle.{k}")),
+            a.misalignment_deg[k]
+        );
+        assert_eq!(
+            one(&v, &format!("alignment.angle.{k}.sigma")),
+            a.misalignment_sigma_deg[k]
+        );
+    }
+    assert_eq!(one(&v, "alignment.dip"), a.dip_deg);
+    assert_eq!(one(&v, "alignment.dip.sigma"), a.dip_sigma_deg);
+    let q = &cal.quality;
+    assert_eq!(
+        one(&v, "quality.heading_error"),
+        q.predicted_heading_error_deg
+    );
+    assert_eq!(
+        one(&v, "quality.heading_error_level"),
+        q.predicted_heading_error_level_deg
+    );
+    assert_eq!(one(&v, "quality.mag.rms"), q.mag.rms_residual);
+    assert_eq!(one(&v, "quality.accel.rms"), q.accel.rms_residual);
+    assert_eq!(one(&v, "quality.mag.reference"), 50.0);
+    assert_eq!(one(&v, "conditions.gravity"), cal.conditions.gravity_mps2);
+    assert_eq!(one(&v, "conditions.field"), 50.0);
+    assert_eq!(
+        one(&v, "conditions.poses_used"),
+        cal.conditions.poses_used as f64
+    );
+    assert!(html.contains(&format!("data-text=\"{}\"", cal.id)));
+    assert!(html.contains(&format!("data-text=\"{}\"", cal.created_utc)));
+
+    // Rejected poses: in the table with their reasons, and marked on the map.
+    let rejected = section(&html, "rejected-poses");
+    assert_eq!(
+        rejected.matches("<tr class=\"rejected\"").count(),
+        cal.rejected.len()
+    );
+    let map = section(&html, "pose-map");
+    for r in &cal.rejected {
+        assert!(rejected.contains(&super::plots::esc(&r.reason)));
+        assert!(map.contains(&format!(
+            "<g class=\"pose rejected\" data-pose=\"{}\">",
+            r.pose_index
+        )));
+    }
+    assert_eq!(
+        map.matches("<g class=\"pose ").count(),
+        cal.conditions.poses_total
+    );
+    assert_eq!(
+        map.matches("<g class=\"pose held-out\"").count(),
+        q.mag.held_out_poses
+    );
+    assert_eq!(
+        map.matches("<g class=\"pose rejected\"").count(),
+        cal.rejected.len()
+    );
+    assert!(map.contains("+z down (level)") && map.contains("−y down (left side down)"));
+    // Residuals of used poses are the file's quality figures.
+    let used_max = section(&html, "residuals")
+        .split("|u| − Q = ")
+        .skip(1)
+        .count();
+    assert_eq!(used_max, 2 * cal.conditions.poses_total);
+
+    // Turntable: after calibration well under half a degree, much better than before.
+    let tt = summary.turntable.unwrap();
+    assert_eq!(tt.stations, 32);
+    assert_eq!(one(&v, "turntable.rms_after"), tt.rms_after_deg);
+    assert!(tt.rms_after_deg < 0.5, "{}", tt.rms_after_deg);
+    assert!(tt.rms_before_deg > 5.0 * tt.rms_after_deg);
+    for k in 0..4 {
+        assert_eq!(one(&v, &format!("turntable.{k}.stations")), 8.0);
+        assert_eq!(one(&v, &format!("turntable.{k}.roll")), 10.0 * k as f64);
+        assert!(one(&v, &format!("turntable.{k}.rms_after")) < 0.5);
+    }
+    if let Ok(dst) = std::env::var("COMPASSD_REPORT_SAMPLE") {
+        std::fs::copy(&output, dst).unwrap();
+    }
+}
+
+#[test]
+fn no_turntable_panel_without_a_turntable_and_render_is_pure() {
+    let fx = fixture();
+    let rec = read_recording(&fx.raw).unwrap();
+    assert_eq!(rec.poses.len(), fx.cal.conditions.poses_total);
+    assert!(rec.samples.len() <= MAX_PLOTTED_SAMPLES);
+    let a = render_report(&fx.cal, &rec.poses, &rec.samples, None).unwrap();
+    let b = render_report(&fx.cal, &rec.poses, &rec.samples, None).unwrap();
+    assert_eq!(a, b);
+    assert!(!a.contains("id=\"turntable\""));
+    assert!(a.contains("<section id=\"parameters\">"));
+    assert_eq!(a.matches("<svg").count(), a.matches("</svg>").count());
+}
+
+#[test]
+fn errors_name_the_file_and_what_to_do() {
+    let fx = fixture();
+    let missing = fx.dir.join("nope.toml");
+    let e = write_report(&ReportOptions {
+        calibration: missing.clone(),
+        input: fx.raw.clone(),
+        turntable: None,
+        output: fx.dir.join("r.html"),
+    })
+    .unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.contains("nope.toml") && text.contains("compassd calibrate"),
+        "{text}"
+    );
+
+    // A recording the calibration was not computed from.
+    let other = fx.dir.join("other.csv");
+    write_raw(&other, 25, 12);
+    let e = write_report(&ReportOptions {
+        calibration: fx.cal_path.clone(),
+        input: other,
+        turntable: None,
+        output: fx.dir.join("r.html"),
+    })
+    .unwrap_err();
+    assert!(matches!(e, ReportError::Mismatch { .. }), "{e}");
+    assert!(e.to_string().contains("other.csv"));
+
+    // A turntable file without the reference columns.
+    let e = write_report(&ReportOptions {
+        calibration: fx.cal_path.clone(),
+        input: fx.raw.clone(),
+        turntable: Some(fx.raw.clone()),
+        output: fx.dir.join("r.html"),
+    })
+    .unwrap_err();
+    let text = e.to_string();
+    assert!(
+        text.contains("raw.csv") && text.contains("ref_heading_deg"),
+        "{text}"
+    );
+}
+
+#[test]
+fn turntable_recording_round_trips_into_its_stations() {
+    let mut buf = Vec::new();
+    let rows = write_turntable_recording(&TruthModule::ideal(), 1, &mut buf).unwrap();
+    let text = String::from_utf8(buf).unwrap();
+    assert_eq!(text.lines().count() as u64, rows + 1);
+    assert!(text.starts_with(
+        "t,ax,ay,az,mx_set,my_set,mz_set,mx_reset,my_reset,mz_reset,ref_heading_deg,ref_roll_deg,ref_pitch_deg\n"
+    ));
+    assert!(text.lines().any(|l| l.ends_with(",,,")));
+    let stations = read_turntable(text.as_bytes()).unwrap();
+    assert_eq!(stations.len(), 32);
+    for (i, s) in stations.iter().enumerate() {
+        assert_eq!(s.ref_heading_deg, (i % 8) as f64 * 45.0, "{i}");
+        assert_eq!(s.ref_roll_deg, (i / 8) as f64 * 10.0);
+        assert_eq!(s.ref_pitch_deg, 0.0);
+        assert_eq!(s.samples, 300);
+    }
+}
+
+#[test]
+fn turntable_parser_names_the_line() {
+    let head = "t,ax,ay,az,mx,my,mz,ref_heading_deg,ref_roll_deg,ref_pitch_deg\n";
+    let ok = format!("{head}0,0,0,-1,1,0,1,0,0,0\n0.1,0,0,-1,1,0,1,0,0,0\n0.2,0,0,-1,1,0,1,,,\n");
+    let s = read_turntable(ok.as_bytes()).unwrap();
+    assert_eq!(s.len(), 1);
+    assert_eq!(s[0].samples, 2);
+    let bad = format!("{head}0,0,0,-1,1,0,1,0,,0\n");
+    let e = read_turntable(bad.as_bytes()).unwrap_err();
+    assert!(matches!(e, TurntableError::Row { line: 2, .. }), "{e}");
+    let bad = format!("{head}0,0,0,-1,1,x,1,0,0,0\n");
+    let e = read_turntable(bad.as_bytes()).unwrap_err();
+    assert!(e.to_string().contains("line 2") && e.to_string().contains("`my`"));
+    let bad = format!("{head}0,0,0,-1,1,0,1,,,\n");
+    assert_eq!(
+        read_turntable(bad.as_bytes()).unwrap_err(),
+        TurntableError::NoStations
+    );
+    let e = read_turntable("t,ax,ay,az,mx,my,mz\n".as_bytes()).unwrap_err();
+    assert!(matches!(e, TurntableError::Header { .. }));
+}
+
+#[test]
+fn subsampler_keeps_at_most_the_cap_evenly() {
+    let mut s = Subsampler::new(100);
+    for i in 0..10_000 {
+        s.push(RawPoint {
+            t_s: f64::from(i),
+            accel: nalgebra::Vector3::zeros(),
+            mag: nalgebra::Vector3::zeros(),
+        });
+    }
+    assert!(
+        s.kept.len() <= 100 && s.kept.len() >= 50,
+        "{}",
+        s.kept.len()
+    );
+    let dt: Vec<f64> = s.kept.windows(2).map(|w| w[1].t_s - w[0].t_s).collect();
+    assert!(dt.iter().all(|&d| d == dt[0]));
+}
