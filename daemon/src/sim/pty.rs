@@ -33,32 +33,41 @@ pub const MAX_PENDING_BYTES: usize = 256 * 1024;
 /// Highest accepted `speed`.
 pub const MAX_SPEED: f64 = 10_000.0;
 
-/// Both ends of a pseudo-terminal pair, in raw mode.
+/// A pseudo-terminal pair, in raw mode: the master for the device, the slave's path for a host.
 #[derive(Debug)]
 pub struct PtyPair {
     /// The master: the simulated device reads and writes here.
     pub device: SerialStream,
-    /// The slave, held open so the master never sees a hang-up (see the module docs). A host should open
-    /// [`host_path`](Self::host_path) itself rather than use this.
-    pub host: SerialStream,
+    /// A plain descriptor of the slave, held so the master never sees a hang-up (see the module docs).
+    /// It takes no lock, so a host may open the slave exclusively.
+    pub keepalive: std::fs::File,
     /// Path of the slave, the serial device a host opens.
     pub host_path: PathBuf,
 }
 
-/// Opens a raw pseudo-terminal pair. Must be called inside a tokio runtime (the ends register with it).
+/// Opens a raw pseudo-terminal pair. Must be called inside a tokio runtime (the master registers with it).
 pub fn open_pty_pair() -> Result<PtyPair, SimError> {
-    let (device, mut host) = SerialStream::pair().map_err(SimError::Pty)?;
-    // Allow the host to open the slave path while this end holds it.
-    host.set_exclusive(false).map_err(SimError::Pty)?;
+    use std::os::unix::fs::OpenOptionsExt;
+    let (device, host) = SerialStream::pair().map_err(SimError::Pty)?;
     let host_path = host.name().map(PathBuf::from).ok_or_else(|| {
         SimError::Pty(tokio_serial::Error::new(
             tokio_serial::ErrorKind::Unknown,
             "the pty slave has no path",
         ))
     })?;
+    // The serial-port slave holds TIOCEXCL and an flock, which would keep a host (opening exclusively, as
+    // serial libraries do) out. Replace it by a lock-free descriptor before letting it go, so the slave is
+    // never without an open descriptor; the tty keeps the raw mode `pair()` set.
+    let keepalive = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .custom_flags(libc::O_NOCTTY)
+        .open(&host_path)
+        .map_err(SimError::Io)?;
+    drop(host);
     Ok(PtyPair {
         device,
-        host,
+        keepalive,
         host_path,
     })
 }
@@ -124,7 +133,7 @@ async fn run_loop(
 ) -> Result<SimSummary, SimError> {
     let PtyPair {
         device,
-        host: _keep_open,
+        keepalive: _keepalive,
         ..
     } = pair;
     let (mut rx, mut tx) = tokio::io::split(device);

@@ -53,7 +53,7 @@ impl Scenario {
         let scenario: Scenario = toml::from_str(text)?;
         scenario
             .check()
-            .map_err(|msg| <toml::de::Error as serde::de::Error>::custom(msg))?;
+            .map_err(<toml::de::Error as serde::de::Error>::custom)?;
         Ok(scenario)
     }
 

@@ -1,1 +1,770 @@
+//! Simulator tests: the state machine directly, then the whole device on a real pty pair, as a host sees
+//! it. No fixed sleeps: every wait is for data, bounded by a timeout.
 
+use std::collections::{HashMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use compassd_model::heading::heading_difference_deg;
+use compassd_model::truth::{MotionScript, Station, TruthModule};
+use compassd_protocol::{
+    encode, Decoder, ErrorCode, FactoryReset, Frame, HeadingFlags, Message, ParamBank, ParamCommit,
+    ParamGet, ParamId, ParamImage, ParamSet, SampleStatus, StreamCommand, StreamControl, StreamSet,
+    MAX_FRAME_LEN,
+};
+use nalgebra::Matrix3;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio_serial::SerialPortBuilderExt;
+use tokio_util::sync::CancellationToken;
+
+use super::*;
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+/// Upper bound of any single wait in the pty tests.
+const WAIT: Duration = Duration::from_secs(20);
+
+fn decode_all(bytes: &[u8]) -> Vec<Frame> {
+    let mut d = Decoder::new();
+    let frames: Vec<_> = d.feed(bytes).filter_map(Result::ok).collect();
+    assert_eq!(d.stats().errors(), 0, "device sent a bad frame");
+    frames
+}
+
+fn cmd(msg: &Message, seq: u16) -> Vec<u8> {
+    encode(msg, seq).unwrap_or_default()
+}
+
+fn sim_with(scenario: Scenario) -> Result<Simulator, SimError> {
+    Simulator::new(&SimConfig::new(scenario, 5))
+}
+
+/// The parameters that exactly undo the truth module's errors: `C_a = (S·T)⁻¹`, `C_m = Rᵀ·(S·T)⁻¹` with
+/// the effective (iron-folded) magnetometer parameters, as `calibrate::Corrector` builds them.
+fn true_image(module: &TruthModule, factory: &ParamImage) -> Result<ParamImage, String> {
+    let acc = module.effective_accel();
+    let ca = acc.correction().ok_or("singular accel")?;
+    let (mag, rot) = module.effective_mag().ok_or("no effective mag")?;
+    let cm: Matrix3<f64> = rot.transpose() * mag.correction().ok_or("singular mag")?;
+    let mut img = *factory;
+    let e = |e: ErrorCode| format!("{e:?}");
+    for i in 0..3u16 {
+        let k = usize::from(i);
+        img.set(ParamId::accel_bias(i), acc.bias[k] as f32)
+            .map_err(e)?;
+        img.set(ParamId::mag_bias(i), mag.bias[k] as f32)
+            .map_err(e)?;
+        for j in 0..3u16 {
+            let l = usize::from(j);
+            img.set(ParamId::accel_matrix(i, j), ca[(k, l)] as f32)
+                .map_err(e)?;
+            img.set(ParamId::mag_matrix(i, j), cm[(k, l)] as f32)
+                .map_err(e)?;
+        }
+    }
+    img.set(
+        ParamId::DECLINATION_DEG,
+        module.environment.declination_deg as f32,
+    )
+    .map_err(e)?;
+    img.set_calibration_id(42);
+    Ok(img)
+}
+
+// ---------------------------------------------------------------------------------------------------
+// State machine, no I/O.
+
+#[test]
+fn streams_samples_with_consecutive_counters_and_decimated_headings() -> TestResult {
+    let mut sim = sim_with(Scenario::default())?;
+    let frames = decode_all(&sim.tick(999_999));
+    let samples: Vec<_> = frames
+        .iter()
+        .filter_map(|f| match &f.message {
+            Message::Sample(s) => Some(*s),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(samples.len(), 100);
+    for (i, s) in samples.iter().enumerate() {
+        assert_eq!(s.counter, i as u32);
+        assert_eq!(s.timestamp_us, i as u32 * 10_000);
+        assert!(!s.status.contains(SampleStatus::CALIBRATION_VALID));
+    }
+    let headings = frames
+        .iter()
+        .filter(|f| matches!(f.message, Message::Heading(_)))
+        .count();
+    assert_eq!(headings, 10);
+    assert!(matches!(
+        frames.first().map(|f| &f.message),
+        Some(Message::Status(_))
+    ));
+    // Sequence numbers increase by one per frame.
+    for w in frames.windows(2) {
+        assert_eq!(w[1].header.seq, w[0].header.seq.wrapping_add(1));
+    }
+    // STREAM_CONTROL: 50 Hz, samples only; then an unsupported rate; then stop.
+    let start = Message::StreamControl(StreamControl {
+        command: StreamCommand::Start,
+        streams: StreamSet::SAMPLE,
+        rate_hz: 50,
+    });
+    let r = decode_all(&sim.handle_bytes(&cmd(&start, 9)));
+    assert!(matches!(r[0].message, Message::Ack(a) if a.seq == 9 && a.msg_type == 0x20));
+    let frames = decode_all(&sim.tick(1_999_999));
+    let samples: Vec<_> = frames
+        .iter()
+        .filter_map(|f| match &f.message {
+            Message::Sample(s) => Some(*s),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(samples.len(), 50);
+    assert!(frames
+        .iter()
+        .all(|f| !matches!(f.message, Message::Heading(_))));
+    assert_eq!(samples[0].counter, 100);
+    assert_eq!(samples[1].timestamp_us - samples[0].timestamp_us, 20_000);
+    let bad = Message::StreamControl(StreamControl {
+        command: StreamCommand::Start,
+        streams: StreamSet::SAMPLE,
+        rate_hz: 5000,
+    });
+    let r = decode_all(&sim.handle_bytes(&cmd(&bad, 10)));
+    assert!(matches!(r[0].message, Message::Nak(n) if n.code == ErrorCode::InvalidArgument));
+    let stop = Message::StreamControl(StreamControl {
+        command: StreamCommand::Stop,
+        streams: StreamSet::EMPTY,
+        rate_hz: 0,
+    });
+    decode_all(&sim.handle_bytes(&cmd(&stop, 11)));
+    let frames = decode_all(&sim.tick(30_000_000));
+    assert!(frames
+        .iter()
+        .all(|f| matches!(f.message, Message::Status(_))));
+    assert_eq!(frames.len(), 3, "STATUS every 10 s while stopped");
+    Ok(())
+}
+
+#[test]
+fn answers_unknown_and_malformed_frames_and_counts_bad_crc() -> TestResult {
+    let mut sim = sim_with(Scenario::default())?;
+    sim.tick(0);
+    let unknown = Message::Unknown {
+        msg_type: 0x7E,
+        payload: vec![1, 2, 3],
+    };
+    let r = decode_all(&sim.handle_bytes(&cmd(&unknown, 77)));
+    assert!(matches!(r[0].message,
+        Message::Nak(n) if n.msg_type == 0x7E && n.seq == 77 && n.code == ErrorCode::UnknownMessage));
+    // A PARAM_SET with a 2-byte payload: CRC-valid, too short.
+    let short = Message::Unknown {
+        msg_type: 0x30,
+        payload: vec![1, 2],
+    };
+    let r = decode_all(&sim.handle_bytes(&cmd(&short, 300)));
+    assert!(matches!(r[0].message,
+        Message::Nak(n) if n.msg_type == 0x30 && n.seq == 300 && n.code == ErrorCode::MalformedPayload));
+    // A corrupted DEVICE_INFO_REQUEST is not answered, only counted.
+    let mut bad = cmd(&Message::DeviceInfoRequest, 5);
+    if let Some(b) = bad.last_mut() {
+        *b ^= 0xFF;
+    }
+    assert!(sim.handle_bytes(&bad).is_empty());
+    let st = sim.status();
+    assert_eq!(
+        (st.rx_bad_crc, st.rx_framing_errors, st.rx_frames_ok),
+        (1, 1, 1)
+    );
+    let r = decode_all(&sim.handle_bytes(&cmd(&Message::DeviceInfoRequest, 6)));
+    let Message::DeviceInfo(info) = &r[0].message else {
+        return Err("no DEVICE_INFO".into());
+    };
+    assert!(info.is_compatible());
+    assert_eq!(info.model_str(), Some("AMRC-3-SIM"));
+    Ok(())
+}
+
+#[test]
+fn backpressure_drops_and_flags_samples() -> TestResult {
+    let mut sim = sim_with(Scenario::default())?;
+    let frames = decode_all(&sim.tick_with_budget(1_000_000, 41 * 20));
+    assert!(
+        frames
+            .iter()
+            .filter(|f| matches!(f.message, Message::Sample(_)))
+            .count()
+            <= 20
+    );
+    assert!(sim.status().samples_dropped >= 70);
+    let frames = decode_all(&sim.tick(1_010_000));
+    let flagged = frames.iter().any(|f| {
+        matches!(&f.message, Message::Sample(s) if s.status.contains(SampleStatus::SAMPLES_DROPPED))
+    });
+    assert!(flagged);
+    Ok(())
+}
+
+#[test]
+fn every_scenario_file_loads() -> TestResult {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir)? {
+        let path = entry?.path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let scenario = Scenario::load(&path)?;
+            let mut sim = sim_with(scenario)?;
+            let frames = decode_all(&sim.tick(2_000_000));
+            assert!(
+                frames
+                    .iter()
+                    .any(|f| matches!(f.message, Message::Sample(_))),
+                "{}",
+                path.display()
+            );
+            n += 1;
+        }
+    }
+    assert!(n >= 4, "expected the four documented scenarios, found {n}");
+    Ok(())
+}
+
+#[test]
+fn scenario_rejects_unknown_fields_with_their_path() {
+    let e = Scenario::from_toml_str("[device]\nrate = 10\n")
+        .err()
+        .map(|e| e.to_string());
+    assert!(e.is_some_and(|e| e.contains("rate")));
+    let e = Scenario::from_toml_str("[module]\nrandom_seed = 3\nnoise = 1\n")
+        .err()
+        .map(|e| e.to_string());
+    assert!(e.is_some_and(|e| e.contains("noise")));
+    let mut explicit =
+        toml::Value::try_from(TruthModule::ideal()).unwrap_or(toml::Value::Integer(0));
+    if let Some(env) = explicit
+        .get_mut("environment")
+        .and_then(|v| v.as_table_mut())
+    {
+        env.insert("fieldut".into(), toml::Value::Float(3.0));
+    }
+    let mut root = toml::Table::new();
+    root.insert("module".into(), explicit);
+    let e = Scenario::from_toml_str(&toml::to_string(&root).unwrap_or_default())
+        .err()
+        .map(|e| e.to_string());
+    assert!(
+        e.is_some_and(|e| e.contains("module.environment.fieldut")),
+        "explicit module typo"
+    );
+    assert!(Scenario::from_toml_str("[motion]\nkind = \"hand_held\"\nposes = 0\n").is_err());
+}
+
+// ---------------------------------------------------------------------------------------------------
+// On a real pty.
+
+/// A minimal host on the pty slave path.
+struct Host {
+    port: tokio_serial::SerialStream,
+    decoder: Decoder,
+    queue: VecDeque<Frame>,
+    seq: u16,
+}
+
+impl Host {
+    fn open(path: &Path) -> Result<Self, Box<dyn std::error::Error>> {
+        let port = tokio_serial::new(path.to_string_lossy(), 115_200).open_native_async()?;
+        Ok(Self {
+            port,
+            decoder: Decoder::new(),
+            queue: VecDeque::new(),
+            seq: 1000,
+        })
+    }
+
+    async fn next_frame(&mut self) -> Result<Frame, Box<dyn std::error::Error>> {
+        let mut buf = vec![0u8; 2 * MAX_FRAME_LEN];
+        loop {
+            if let Some(f) = self.queue.pop_front() {
+                return Ok(f);
+            }
+            let n = tokio::time::timeout(WAIT, self.port.read(&mut buf)).await??;
+            for item in self.decoder.feed(buf.get(..n).unwrap_or_default()) {
+                self.queue.push_back(item?);
+            }
+        }
+    }
+
+    async fn send(&mut self, msg: &Message) -> Result<u16, Box<dyn std::error::Error>> {
+        self.seq = self.seq.wrapping_add(1);
+        self.port.write_all(&encode(msg, self.seq)?).await?;
+        Ok(self.seq)
+    }
+
+    /// Sends a command and returns its reply (ACK/NAK echoing the sequence, or the typed reply), keeping
+    /// the stream frames received meanwhile in `seen`.
+    async fn request(
+        &mut self,
+        msg: &Message,
+        seen: &mut Vec<Frame>,
+    ) -> Result<Message, Box<dyn std::error::Error>> {
+        let seq = self.send(msg).await?;
+        loop {
+            let f = self.next_frame().await?;
+            match &f.message {
+                Message::Ack(a) if a.seq == seq => return Ok(f.message),
+                Message::Nak(n) if n.seq == seq => return Ok(f.message),
+                Message::DeviceInfo(_) | Message::ParamValue(_) | Message::CommitDone(_) => {
+                    return Ok(f.message)
+                }
+                _ => seen.push(f),
+            }
+        }
+    }
+
+    async fn ack(&mut self, msg: &Message) -> Result<(), Box<dyn std::error::Error>> {
+        match self.request(msg, &mut Vec::new()).await? {
+            Message::Ack(_) => Ok(()),
+            other => Err(format!("expected ACK for {msg:?}, got {other:?}").into()),
+        }
+    }
+
+    /// Frames until `n` of them satisfy `pred`.
+    async fn collect(
+        &mut self,
+        n: usize,
+        pred: impl Fn(&Frame) -> bool,
+    ) -> Result<Vec<Frame>, Box<dyn std::error::Error>> {
+        let mut out = Vec::new();
+        while out.len() < n {
+            let f = self.next_frame().await?;
+            if pred(&f) {
+                out.push(f);
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn is_sample(f: &Frame) -> bool {
+    matches!(f.message, Message::Sample(_))
+}
+
+async fn start_sim(
+    config: SimConfig,
+) -> Result<(SimHandle, CancellationToken, Host), Box<dyn std::error::Error>> {
+    let token = CancellationToken::new();
+    let handle = run_on_pty(config, token.clone()).await?;
+    let host = Host::open(handle.device_path())?;
+    Ok((handle, token, host))
+}
+
+fn fast(scenario: Scenario, speed: f64) -> SimConfig {
+    SimConfig {
+        speed,
+        ..SimConfig::new(scenario, 11)
+    }
+}
+
+#[tokio::test]
+async fn pty_device_info_round_trip_and_unknown_type() -> TestResult {
+    let (handle, token, mut host) = start_sim(fast(Scenario::default(), 10.0)).await?;
+    let reply = host
+        .request(&Message::DeviceInfoRequest, &mut Vec::new())
+        .await?;
+    let Message::DeviceInfo(info) = reply else {
+        return Err(format!("got {reply:?}").into());
+    };
+    assert!(info.is_compatible());
+    assert_eq!(info.param_count, 26);
+    assert_eq!(info.serial, 0x00C0_FFEE);
+    let unknown = Message::Unknown {
+        msg_type: 0x7E,
+        payload: vec![],
+    };
+    let reply = host.request(&unknown, &mut Vec::new()).await?;
+    assert!(matches!(reply, Message::Nak(n) if n.code == ErrorCode::UnknownMessage));
+    token.cancel();
+    handle.join().await?;
+    Ok(())
+}
+
+#[tokio::test]
+async fn pty_stream_start_stop_and_rate() -> TestResult {
+    let (handle, token, mut host) = start_sim(fast(Scenario::default(), 50.0)).await?;
+    host.collect(20, is_sample).await?;
+    // Stop: after the ACK no stream frame may arrive; the next STATUS (10 s device time) proves time passed.
+    host.ack(&Message::StreamControl(StreamControl {
+        command: StreamCommand::Stop,
+        streams: StreamSet::EMPTY,
+        rate_hz: 0,
+    }))
+    .await?;
+    let mut statuses = 0;
+    while statuses < 2 {
+        let f = host.next_frame().await?;
+        match f.message {
+            Message::Status(_) => statuses += 1,
+            Message::Sample(_) | Message::Heading(_) => {
+                return Err("stream frame after STOP".into())
+            }
+            _ => {}
+        }
+    }
+    // Start at 20 Hz with headings: consecutive samples are 50 ms apart, headings every 2nd.
+    host.ack(&Message::StreamControl(StreamControl {
+        command: StreamCommand::Start,
+        streams: StreamSet::SAMPLE | StreamSet::HEADING,
+        rate_hz: 20,
+    }))
+    .await?;
+    let frames = host
+        .collect(60, |f| !matches!(f.message, Message::Status(_)))
+        .await?;
+    let samples: Vec<_> = frames
+        .iter()
+        .filter_map(|f| match &f.message {
+            Message::Sample(s) => Some(*s),
+            _ => None,
+        })
+        .collect();
+    for w in samples.windows(2) {
+        assert_eq!(w[1].counter, w[0].counter + 1);
+        assert_eq!(w[1].timestamp_us - w[0].timestamp_us, 50_000);
+    }
+    let headings = frames.len() - samples.len();
+    assert!(headings * 2 >= samples.len() - 2 && headings * 2 <= samples.len() + 2);
+    token.cancel();
+    let summary = handle.join().await?;
+    assert_eq!(summary.status.rx_frames_ok, 2);
+    Ok(())
+}
+
+#[tokio::test]
+async fn pty_nak_on_invalid_parameter() -> TestResult {
+    let (handle, token, mut host) = start_sim(fast(Scenario::default(), 10.0)).await?;
+    let mut seen = Vec::new();
+    let cases = [
+        (
+            ParamSet {
+                id: ParamId(26),
+                value_bits: 0,
+            },
+            ErrorCode::UnknownParam,
+        ),
+        (
+            ParamSet::new(ParamId::MAG_BIAS_X, 1.0e6),
+            ErrorCode::OutOfRange,
+        ),
+        (
+            ParamSet::new(ParamId::accel_matrix(0, 0), f32::NAN),
+            ErrorCode::OutOfRange,
+        ),
+        (
+            ParamSet::new(ParamId::DECLINATION_DEG, 200.0),
+            ErrorCode::OutOfRange,
+        ),
+    ];
+    for (set, code) in cases {
+        let reply = host.request(&Message::ParamSet(set), &mut seen).await?;
+        assert!(
+            matches!(reply, Message::Nak(n) if n.code == code),
+            "{set:?}: {reply:?}"
+        );
+    }
+    let get = Message::ParamGet(ParamGet {
+        id: ParamId(99),
+        bank: ParamBank::Committed,
+    });
+    let reply = host.request(&get, &mut seen).await?;
+    assert!(matches!(reply, Message::Nak(n) if n.code == ErrorCode::UnknownParam));
+    let get = Message::ParamGet(ParamGet {
+        id: ParamId(0),
+        bank: ParamBank::Other(7),
+    });
+    let reply = host.request(&get, &mut seen).await?;
+    assert!(matches!(reply, Message::Nak(n) if n.code == ErrorCode::InvalidArgument));
+    let reply = host
+        .request(&Message::FactoryReset(FactoryReset { key: 1 }), &mut seen)
+        .await?;
+    assert!(matches!(reply, Message::Nak(n) if n.code == ErrorCode::InvalidArgument));
+    token.cancel();
+    handle.join().await?;
+    Ok(())
+}
+
+/// Reads a truth CSV into counter → (heading, still).
+fn read_truth(path: &Path) -> Result<HashMap<u32, (f64, bool)>, Box<dyn std::error::Error>> {
+    let text = std::fs::read_to_string(path)?;
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some(TRUTH_HEADER));
+    let mut out = HashMap::new();
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        let (Some(c), Some(h), Some(s)) = (f.first(), f.get(2), f.get(5)) else {
+            return Err(format!("bad truth row {line}").into());
+        };
+        out.insert(c.parse()?, (h.parse()?, *s == "1"));
+    }
+    Ok(out)
+}
+
+/// Staged values are not used until committed; a wrong CRC is refused; the committed image survives a
+/// restart and staged edits do not; after committing the true parameters the module's own heading on
+/// still samples matches the truth file.
+#[tokio::test]
+async fn pty_staged_commit_restart_and_heading_accuracy() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let flash = dir.path().join("flash.bin");
+    let truth = dir.path().join("truth.csv");
+    // Level turntable stations: heading is well conditioned everywhere, moves are short.
+    let scenario = Scenario {
+        motion: MotionScript::Stations {
+            stations: (0..8)
+                .map(|i| {
+                    Station::new(
+                        f64::from(i) * 45.0 + 5.0,
+                        10.0 * f64::from(i % 3),
+                        -8.0,
+                        2.0,
+                    )
+                })
+                .collect(),
+        },
+        ..Scenario::default()
+    };
+    let config = SimConfig {
+        flash_path: Some(flash.clone()),
+        truth_path: Some(truth.clone()),
+        ..fast(scenario.clone(), 50.0)
+    };
+    let module = scenario.truth_module();
+    let (handle, token, mut host) = start_sim(config.clone()).await?;
+    let reply = host
+        .request(&Message::DeviceInfoRequest, &mut Vec::new())
+        .await?;
+    let Message::DeviceInfo(info) = reply else {
+        return Err("no DEVICE_INFO".into());
+    };
+    let factory = ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
+    let image = true_image(&module, &factory)?;
+
+    host.ack(&Message::ParamDiscard).await?;
+    for i in 0..26u16 {
+        let id = ParamId(i);
+        let bits = image.get_bits(id).ok_or("id")?;
+        host.ack(&Message::ParamSet(ParamSet {
+            id,
+            value_bits: bits,
+        }))
+        .await?;
+    }
+    // Staged, not committed: HEADING still from factory values, SAMPLE says PARAMS_STAGED.
+    let frames = host
+        .collect(30, |f| !matches!(f.message, Message::Status(_)))
+        .await?;
+    for f in &frames {
+        match &f.message {
+            Message::Sample(s) => {
+                assert!(s.status.contains(SampleStatus::PARAMS_STAGED));
+                assert!(!s.status.contains(SampleStatus::CALIBRATION_VALID));
+            }
+            Message::Heading(h) => assert!(!h.flags.contains(HeadingFlags::CALIBRATION_VALID)),
+            _ => {}
+        }
+    }
+    let get = |id, bank| Message::ParamGet(ParamGet { id, bank });
+    let reply = host
+        .request(
+            &get(ParamId::MAG_BIAS_X, ParamBank::Staged),
+            &mut Vec::new(),
+        )
+        .await?;
+    assert!(
+        matches!(reply, Message::ParamValue(v) if Some(v.value_bits) == image.get_bits(ParamId::MAG_BIAS_X))
+    );
+
+    // Wrong CRC: refused, nothing changes.
+    let wrong = Message::ParamCommit(ParamCommit {
+        image_crc: image.crc32c() ^ 1,
+    });
+    let reply = host.request(&wrong, &mut Vec::new()).await?;
+    assert!(matches!(reply, Message::Nak(n) if n.code == ErrorCode::CrcMismatch));
+    let reply = host
+        .request(
+            &get(ParamId::MAG_BIAS_X, ParamBank::Committed),
+            &mut Vec::new(),
+        )
+        .await?;
+    assert!(
+        matches!(reply, Message::ParamValue(v) if Some(v.value_bits) == factory.get_bits(ParamId::MAG_BIAS_X))
+    );
+
+    // Right CRC: committed.
+    let commit = Message::ParamCommit(ParamCommit {
+        image_crc: image.crc32c(),
+    });
+    let reply = host.request(&commit, &mut Vec::new()).await?;
+    assert!(
+        matches!(reply, Message::CommitDone(d) if d.status == ErrorCode::Ok && d.stored_crc == image.crc32c()),
+        "{reply:?}"
+    );
+    // From now on HEADING uses the true parameters.
+    let headings = host
+        .collect(200, |f| matches!(f.message, Message::Heading(_)))
+        .await?;
+    // A staged edit that must not survive the restart.
+    host.ack(&Message::ParamSet(ParamSet::new(ParamId::mag_bias(1), 7.0)))
+        .await?;
+    token.cancel();
+    handle.join().await?;
+
+    let truth_rows = read_truth(&truth)?;
+    let mut errors = Vec::new();
+    for f in &headings {
+        let Message::Heading(h) = &f.message else {
+            continue;
+        };
+        assert!(h.flags.contains(HeadingFlags::CALIBRATION_VALID));
+        let (true_heading, still) = *truth_rows
+            .get(&h.counter)
+            .ok_or("heading without truth row")?;
+        if still && h.flags.contains(HeadingFlags::HEADING_VALID) {
+            errors.push(heading_difference_deg(h.heading_deg(), true_heading).abs());
+            let th = h.true_heading_deg().ok_or("declination was committed")?;
+            let want = true_heading + module.environment.declination_deg;
+            assert!(heading_difference_deg(th, want).abs() < 3.0);
+        }
+    }
+    assert!(errors.len() > 50, "only {} still headings", errors.len());
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    let max = errors.iter().copied().fold(0.0, f64::max);
+    assert!(
+        mean < 0.5 && max < 1.5,
+        "heading error mean {mean:.3}° max {max:.3}°"
+    );
+
+    // Restart with the same flash file: committed image kept, staged edit gone.
+    let (handle, token, mut host) = start_sim(SimConfig {
+        truth_path: None,
+        ..config
+    })
+    .await?;
+    for (id, bank, want) in [
+        (
+            ParamId::MAG_BIAS_X,
+            ParamBank::Committed,
+            image.get_bits(ParamId::MAG_BIAS_X),
+        ),
+        (
+            ParamId::mag_bias(1),
+            ParamBank::Staged,
+            image.get_bits(ParamId::mag_bias(1)),
+        ),
+        (ParamId::CALIBRATION_ID, ParamBank::Committed, Some(42)),
+    ] {
+        let reply = host.request(&get(id, bank), &mut Vec::new()).await?;
+        assert!(
+            matches!(reply, Message::ParamValue(v) if Some(v.value_bits) == want),
+            "{id:?}: {reply:?}"
+        );
+    }
+    let samples = host.collect(5, is_sample).await?;
+    for f in samples {
+        let Message::Sample(s) = f.message else {
+            continue;
+        };
+        assert!(s.status.contains(SampleStatus::CALIBRATION_VALID));
+        assert!(!s.status.contains(SampleStatus::PARAMS_STAGED));
+    }
+    // Factory reset brings the factory image back, and it is what a restart finds.
+    host.ack(&Message::FactoryReset(FactoryReset::confirmed()))
+        .await?;
+    let reply = host
+        .request(
+            &get(ParamId::MAG_BIAS_X, ParamBank::Committed),
+            &mut Vec::new(),
+        )
+        .await?;
+    assert!(
+        matches!(reply, Message::ParamValue(v) if Some(v.value_bits) == factory.get_bits(ParamId::MAG_BIAS_X))
+    );
+    token.cancel();
+    handle.join().await?;
+    assert!(
+        matches!(FlashStore::new(&flash).boot(), BootImage::Valid { image, .. } if image == factory)
+    );
+    Ok(())
+}
+
+/// Every sample the host receives has exactly one truth row with the same counter and timestamp.
+#[tokio::test]
+async fn pty_truth_rows_match_sample_counters() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let truth = dir.path().join("truth.csv");
+    let config = SimConfig {
+        truth_path: Some(truth.clone()),
+        ..fast(Scenario::default(), 20.0)
+    };
+    let (handle, token, mut host) = start_sim(config).await?;
+    let samples = host.collect(300, is_sample).await?;
+    token.cancel();
+    handle.join().await?;
+    let text = std::fs::read_to_string(&truth)?;
+    let rows: HashMap<u32, f64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let mut f = l.split(',');
+            Some((f.next()?.parse().ok()?, f.next()?.parse().ok()?))
+        })
+        .collect();
+    for f in samples {
+        let Message::Sample(s) = f.message else {
+            continue;
+        };
+        let t = rows.get(&s.counter).ok_or("sample without truth row")?;
+        assert!((t * 1e6 - f64::from(s.timestamp_us)).abs() < 1.0);
+    }
+    Ok(())
+}
+
+fn python3_available() -> bool {
+    std::process::Command::new("python3")
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// The independent Python decoder (written from docs/protocol.md alone) accepts the simulator's stream.
+#[tokio::test]
+async fn python_decoder_reads_the_simulator() -> TestResult {
+    if !python3_available() {
+        println!("skipped: python3 is not on PATH");
+        return Ok(());
+    }
+    let token = CancellationToken::new();
+    let handle = run_on_pty(fast(Scenario::default(), 10.0), token.clone()).await?;
+    let script: PathBuf = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tools/decode_frames.py");
+    let out = tokio::time::timeout(
+        WAIT,
+        tokio::process::Command::new("python3")
+            .arg(&script)
+            .arg("--device")
+            .arg(handle.device_path())
+            .args(["--frames", "200", "--seconds", "15"])
+            .output(),
+    )
+    .await??;
+    token.cancel();
+    handle.join().await?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "decode_frames.py failed: {}\n{stdout}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("SAMPLE"), "{stdout}");
+    Ok(())
+}
