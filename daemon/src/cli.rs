@@ -11,11 +11,48 @@ use crate::offline::{self, FieldSource};
 
 /// compassd: calibrate an AMR compass module and serve its heading.
 #[derive(Debug, Parser)]
-#[command(version, about, long_about = None)]
+#[command(version, about, long_about = None, args_conflicts_with_subcommands = true)]
 pub struct Cli {
+    /// One-shot live calibration of the module, with verified write-back.
+    #[arg(long)]
+    pub calibrate: bool,
+    /// Options of --calibrate.
+    #[command(flatten)]
+    pub live: LiveArgs,
     /// The command.
     #[command(subcommand)]
-    pub command: Command,
+    pub command: Option<Command>,
+}
+
+/// Where the module is (flags override the config file).
+#[derive(Debug, Clone, Args)]
+pub struct DeviceArgs {
+    /// Serial device (or udev symlink, or the simulator's pty link).
+    #[arg(long, value_name = "PATH", conflicts_with = "hid")]
+    pub port: Option<PathBuf>,
+    /// USB HID module by VID:PID (hex), e.g. 1209:C0DE.
+    #[arg(long, value_name = "VID:PID")]
+    pub hid: Option<String>,
+    /// Configuration file (TOML; `compassd config default` prints an example).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+}
+
+/// Options of `compassd --calibrate`.
+#[derive(Debug, Clone, Args)]
+pub struct LiveArgs {
+    /// The module.
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// The local field.
+    #[command(flatten)]
+    pub field: FieldArgs,
+    /// Do everything but the write to the module.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Directory for the calibration file, the quality report, the raw recording and the HTML report.
+    #[arg(long, value_name = "DIR", default_value = ".")]
+    pub output_dir: PathBuf,
 }
 
 /// Subcommands.
@@ -29,6 +66,108 @@ pub enum Command {
     Synth(SynthArgs),
     /// Score the heading of an `apply` output against a truth CSV (from `synth --truth` or `simulate --truth`).
     Score(ScoreArgs),
+    /// Run the module simulator on a pseudo-terminal.
+    Simulate(SimulateArgs),
+    /// Record the module's raw stream to CSV (the format `calibrate` and `apply` read).
+    Record(RecordArgs),
+    /// Run the heading service.
+    Run(RunArgs),
+    /// List serial ports and HID devices, marking those that answer like a compass module.
+    Devices,
+    /// Configuration file tools.
+    Config {
+        /// What to do.
+        #[command(subcommand)]
+        action: ConfigAction,
+    },
+    /// Write an HTML report of a calibration.
+    Report(ReportArgs),
+}
+
+/// `compassd config ...`.
+#[derive(Debug, Subcommand)]
+pub enum ConfigAction {
+    /// Print a commented example configuration with every default.
+    Default,
+    /// Check a configuration file.
+    Check {
+        /// The file.
+        file: PathBuf,
+    },
+}
+
+/// `compassd simulate`.
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Scenario TOML (see scenarios/); the built-in hand-held scenario by default.
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Seed of the stream.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Make a symlink to the device, e.g. ./compass0.
+    #[arg(long, value_name = "PATH")]
+    pub link: Option<PathBuf>,
+    /// Run simulated time this many times faster than wall time.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Write the truth per sample (CSV).
+    #[arg(long, value_name = "PATH")]
+    pub truth: Option<PathBuf>,
+    /// Flash file keeping committed parameters across restarts.
+    #[arg(long, value_name = "PATH")]
+    pub flash: Option<PathBuf>,
+}
+
+/// `compassd record`.
+#[derive(Debug, Args)]
+pub struct RecordArgs {
+    /// The module.
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// CSV to write.
+    #[arg(long, short)]
+    pub output: PathBuf,
+    /// Stop after this many seconds of device time (default: until Ctrl-C).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+}
+
+/// `compassd run`.
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// The module.
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// NMEA 0183 over TCP, e.g. 127.0.0.1:10110.
+    #[arg(long, value_name = "ADDR:PORT")]
+    pub nmea_tcp: Option<std::net::SocketAddr>,
+    /// NMEA 0183 over UDP to this address.
+    #[arg(long, value_name = "ADDR:PORT")]
+    pub nmea_udp: Option<std::net::SocketAddr>,
+    /// JSON lines over TCP.
+    #[arg(long, value_name = "ADDR:PORT")]
+    pub json_tcp: Option<std::net::SocketAddr>,
+    /// State directory (calibration history).
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
+}
+
+/// `compassd report`.
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// Calibration file.
+    #[arg(long, short)]
+    pub calibration: PathBuf,
+    /// The raw recording it was computed from.
+    #[arg(long, short)]
+    pub input: PathBuf,
+    /// A turntable recording (raw columns plus ref_heading_deg, ref_roll_deg, ref_pitch_deg).
+    #[arg(long)]
+    pub turntable: Option<PathBuf>,
+    /// HTML file to write.
+    #[arg(long, short)]
+    pub output: PathBuf,
 }
 
 /// `compassd score`.
@@ -182,7 +321,19 @@ fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
 
 /// Runs the command line.
 pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {
+    if cli.calibrate {
+        return crate::commands::block_on(crate::commands::calibrate_live(cli.live));
+    }
+    let Some(command) = cli.command else {
+        anyhow::bail!("nothing to do: give a command (see `compassd --help`), or --calibrate");
+    };
+    match command {
+        Command::Simulate(a) => crate::commands::block_on(crate::commands::simulate(a))?,
+        Command::Record(a) => crate::commands::block_on(crate::commands::record(a))?,
+        Command::Run(a) => crate::commands::block_on(crate::commands::run(a))?,
+        Command::Devices => crate::commands::block_on(crate::commands::devices())?,
+        Command::Config { action } => crate::commands::config(action)?,
+        Command::Report(a) => crate::commands::report(a)?,
         Command::Calibrate(a) => {
             let outcome = offline::calibrate_recording(&a.input, &a.field.source()?)?;
             let text = outcome.file.to_toml()?;

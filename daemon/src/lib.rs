@@ -4,8 +4,15 @@
 
 pub mod calfile;
 pub mod cli;
+pub mod commands;
 pub mod csvio;
+pub mod link;
+pub mod live;
 pub mod offline;
+pub mod report;
+pub mod serve;
+pub mod service;
 pub mod sim;
 pub mod synth;
-pub mod report;
+pub mod transport;
+pub mod writeback;

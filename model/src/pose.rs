@@ -401,17 +401,33 @@ impl PoseDetector {
     /// Which way of placing the module is still missing, judged from the gravity directions of the accepted
     /// poses in sensor axes; `None` once each of the six faces has been down at least once.
     pub fn missing_orientation(&self) -> Option<Orientation> {
+        let downs = self.down_directions();
+        Orientation::ALL
+            .into_iter()
+            .find(|o| !Self::covers(&downs, *o))
+    }
+
+    /// How many of the six faces have been down (within 45°) in some accepted pose.
+    pub fn covered_orientations(&self) -> usize {
+        let downs = self.down_directions();
+        Orientation::ALL
+            .into_iter()
+            .filter(|o| Self::covers(&downs, *o))
+            .count()
+    }
+
+    fn down_directions(&self) -> Vec<Vector3<f64>> {
         let (ca, _) = self.centers;
-        let downs: Vec<Vector3<f64>> = self
-            .accepted
+        self.accepted
             .iter()
             .filter_map(|p| (-(p.accel - ca)).try_normalize(1e-300))
-            .collect();
-        Orientation::ALL.into_iter().find(|o| {
-            !downs
-                .iter()
-                .any(|d| d.dot(&o.down_axis()) > 45.0_f64.to_radians().cos())
-        })
+            .collect()
+    }
+
+    fn covers(downs: &[Vector3<f64>], o: Orientation) -> bool {
+        downs
+            .iter()
+            .any(|d| d.dot(&o.down_axis()) > 45.0_f64.to_radians().cos())
     }
 }
 

@@ -1,0 +1,390 @@
+//! One-shot live calibration: stream from the module, detect poses, stop when the predicted heading error
+//! reaches the target, calibrate, check the quality gates, save everything, and write the calibration back
+//! with the verified procedure of [`crate::writeback`].
+
+use std::fs::File;
+use std::io::{BufWriter, IsTerminal, Write};
+use std::path::PathBuf;
+
+use compassd_model::calibrate::{calibrate, Calibration, CalibrationError, MIN_CALIBRATION_POSES};
+use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
+use compassd_protocol::{DeviceInfo, Sample as WireSample, StreamSet};
+use thiserror::Error;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use crate::calfile::{CalibrationFile, Conditions};
+use crate::link::{DeviceEvent, DeviceLink, LinkError};
+use crate::offline::{references, write_atomic, FieldSource};
+use crate::writeback::{image_for, write_image, WriteError, WriteReport};
+
+/// Settings of a live calibration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LiveOptions {
+    /// The local field.
+    pub field: FieldSource,
+    /// Do everything but the write to the module.
+    pub dry_run: bool,
+    /// Where the calibration file, the quality report and the raw recording go.
+    pub output_dir: PathBuf,
+    /// Stop collecting when the predicted heading error (1σ) is at most this, degrees.
+    pub target_heading_error_deg: f64,
+    /// Refuse to write when the predicted heading error is above this, degrees.
+    pub max_heading_error_deg: f64,
+    /// Refuse to write when either triad's RMS residual is above this, % of Q.
+    pub max_residual_pct: f64,
+    /// Minimum poses before stopping.
+    pub min_poses: usize,
+    /// Give up after this much device time, seconds.
+    pub timeout_s: f64,
+    /// Sample rate to ask for, Hz.
+    pub rate_hz: u16,
+    /// Name of the device for the file's conditions.
+    pub source: String,
+}
+
+/// Why a live calibration ended without a calibration in the module.
+#[derive(Debug, Error)]
+pub enum LiveError {
+    /// The link failed.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// The module speaks another protocol or schema.
+    #[error("the module is not compatible: {0}")]
+    Incompatible(String),
+    /// Not enough data before the timeout.
+    #[error("no calibration after {elapsed_s:.0} s of data ({poses} poses): {missing}")]
+    Timeout {
+        /// Device time spent, seconds.
+        elapsed_s: f64,
+        /// Poses collected.
+        poses: usize,
+        /// What was still missing.
+        missing: String,
+    },
+    /// The calibration was refused.
+    #[error(transparent)]
+    Calibration(#[from] CalibrationError),
+    /// The calibration does not pass the quality gates; nothing was written.
+    #[error(
+        "the calibration does not pass the quality gates, nothing was written to the module: {0}"
+    )]
+    QualityGate(String),
+    /// The write to the module failed.
+    #[error(transparent)]
+    Write(#[from] WriteError),
+    /// Saving a file failed.
+    #[error("{0}")]
+    Io(String),
+    /// Stopped by the user or a signal.
+    #[error("calibration cancelled; nothing was written to the module")]
+    Cancelled,
+}
+
+/// What a live calibration produced.
+#[derive(Debug)]
+pub struct LiveOutcome {
+    /// The calibration file (also saved in the output directory).
+    pub file: CalibrationFile,
+    /// The calibration.
+    pub calibration: Calibration,
+    /// The verified write, unless `dry_run`.
+    pub write: Option<WriteReport>,
+    /// Device time spent collecting, seconds.
+    pub elapsed_s: f64,
+    /// Device info.
+    pub device: DeviceInfo,
+}
+
+/// Unwraps the device's 32-bit µs clock into seconds.
+#[derive(Debug, Default)]
+pub struct DeviceClock {
+    last: Option<u32>,
+    wraps: u64,
+}
+
+impl DeviceClock {
+    /// Seconds since the clock's zero, counting wraps.
+    pub fn seconds(&mut self, timestamp_us: u32) -> f64 {
+        if let Some(last) = self.last {
+            if timestamp_us < last && last - timestamp_us > u32::MAX / 2 {
+                self.wraps += 1;
+            }
+        }
+        self.last = Some(timestamp_us);
+        ((self.wraps << 32) + u64::from(timestamp_us)) as f64 * 1e-6
+    }
+}
+
+/// The pose detector's view of a wire sample.
+pub fn detector_sample(s: &WireSample, t_s: f64) -> compassd_model::pose::Sample {
+    let a = s.accel_raw.map(f64::from);
+    compassd_model::pose::Sample {
+        t_s,
+        accel: nalgebra::Vector3::from(a),
+        mag: nalgebra::Vector3::from(s.mag_raw()),
+        bridge_offset: Some(nalgebra::Vector3::from(s.mag_offset_raw())),
+        temperature_c: Some(s.temperature_c()),
+    }
+}
+
+/// Writes raw samples in the set/reset CSV format that `calibrate` and `apply` read.
+pub struct RawRecorder {
+    out: BufWriter<File>,
+}
+
+impl RawRecorder {
+    /// Creates the file and writes the header.
+    pub fn create(path: &std::path::Path) -> std::io::Result<Self> {
+        let mut out = BufWriter::new(File::create(path)?);
+        writeln!(
+            out,
+            "{},temperature_c",
+            crate::csvio::SET_RESET_HEADER.join(",")
+        )?;
+        Ok(Self { out })
+    }
+
+    /// Appends one sample.
+    pub fn write(&mut self, t_s: f64, s: &WireSample) -> std::io::Result<()> {
+        let (a, st, r) = (s.accel_raw, s.mag_set_raw, s.mag_reset_raw);
+        writeln!(
+            self.out,
+            "{t_s:.6},{},{},{},{},{},{},{},{},{},{:.2}",
+            a[0],
+            a[1],
+            a[2],
+            st[0],
+            st[1],
+            st[2],
+            r[0],
+            r[1],
+            r[2],
+            s.temperature_c()
+        )
+    }
+
+    /// Flushes to disk.
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        self.out.flush()
+    }
+}
+
+struct ProgressLine {
+    terminal: bool,
+}
+
+impl ProgressLine {
+    fn show(&self, poses: usize, predicted: Option<f64>, target: f64, faces: usize, next: &str) {
+        let err = predicted.map_or("—".to_owned(), |p| format!("{p:.2}°"));
+        if self.terminal {
+            eprint!(
+                "\r\x1b[Kposes {poses:3} | predicted heading error {err} (target {target:.2}°) | faces {faces}/6 | next: {next}"
+            );
+        } else {
+            tracing::info!(poses, predicted_heading_error = %err, target_deg = target, faces, next, "calibration progress");
+        }
+    }
+
+    fn done(&self) {
+        if self.terminal {
+            eprintln!();
+        }
+    }
+}
+
+fn io_err(what: &str, e: impl std::fmt::Display) -> LiveError {
+    LiveError::Io(format!("{what}: {e}"))
+}
+
+/// Runs a live calibration on an open link.
+pub async fn calibrate_live(
+    link: &mut DeviceLink,
+    events: &mut mpsc::Receiver<DeviceEvent>,
+    opts: &LiveOptions,
+    shutdown: &CancellationToken,
+) -> Result<LiveOutcome, LiveError> {
+    let refs = references(&opts.field, &opts.source).map_err(|e| LiveError::Io(e.to_string()))?;
+    let device = link.device_info().await?;
+    if !device.is_compatible() {
+        return Err(LiveError::Incompatible(format!(
+            "it speaks protocol {}.{} with parameter schema {}; this compassd speaks protocol {}.x, schema {}: upgrade compassd or the module's firmware",
+            device.protocol_version.major(),
+            device.protocol_version.minor(),
+            device.param_schema_version,
+            compassd_protocol::Version::CURRENT.major(),
+            compassd_protocol::PARAM_SCHEMA_VERSION
+        )));
+    }
+    tracing::info!(
+        model = device.model_str().unwrap_or("?"),
+        serial = device.serial,
+        "module found"
+    );
+    std::fs::create_dir_all(&opts.output_dir)
+        .map_err(|e| io_err(&opts.output_dir.display().to_string(), e))?;
+    let raw_path = opts.output_dir.join("raw.csv");
+    let mut recorder =
+        RawRecorder::create(&raw_path).map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+    link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
+
+    let mut detector = PoseDetector::new(DetectorSettings::default());
+    let mut clock = DeviceClock::default();
+    let progress = ProgressLine {
+        terminal: std::io::stderr().is_terminal(),
+    };
+    let mut t0 = None;
+    let mut t_last;
+    let mut best: Option<Calibration> = None;
+    let mut last_problem = String::from("hold the module still in a first orientation");
+    loop {
+        let event = tokio::select! {
+            () = shutdown.cancelled() => {
+                let _ = link.stop_stream().await;
+                progress.done();
+                return Err(LiveError::Cancelled);
+            }
+            e = events.recv() => e,
+        };
+        let sample = match event {
+            Some(DeviceEvent::Sample(s, _)) => s,
+            Some(DeviceEvent::Closed(why)) => {
+                progress.done();
+                return Err(LiveError::Link(LinkError::Closed(why)));
+            }
+            None => {
+                progress.done();
+                return Err(LiveError::Link(LinkError::Closed("link closed".into())));
+            }
+            Some(_) => continue,
+        };
+        let t_s = clock.seconds(sample.timestamp_us);
+        let start = *t0.get_or_insert(t_s);
+        t_last = t_s;
+        recorder
+            .write(t_s, &sample)
+            .map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+        let accepted = matches!(
+            detector.push(detector_sample(&sample, t_s)),
+            Some(PoseEvent::Accepted(_))
+        );
+        if accepted {
+            {
+                let n_poses = detector.poses().len();
+                if n_poses >= MIN_CALIBRATION_POSES {
+                    match calibrate(detector.poses(), &refs.settings) {
+                        Ok(c) => {
+                            detector.set_centers(c.accel.params.bias, c.mag.params.bias);
+                            let done = c.predicted_heading_error_deg
+                                <= opts.target_heading_error_deg
+                                && n_poses >= opts.min_poses;
+                            last_problem = format!(
+                                "predicted heading error {:.2}° is above the target {:.2}°: keep turning the module to new orientations",
+                                c.predicted_heading_error_deg, opts.target_heading_error_deg
+                            );
+                            best = Some(c);
+                            if done {
+                                break;
+                            }
+                        }
+                        Err(e) => last_problem = e.to_string(),
+                    }
+                } else {
+                    last_problem = format!(
+                        "{} more poses needed; {}",
+                        MIN_CALIBRATION_POSES - n_poses,
+                        detector.missing_orientation().map_or(
+                            "turn the module to a new orientation and hold it still",
+                            |o| o.instruction()
+                        )
+                    );
+                }
+                let faces = detector.covered_orientations();
+                let next = detector
+                    .missing_orientation()
+                    .map_or("a new orientation (any tilt, any heading)", |o| {
+                        o.instruction()
+                    });
+                progress.show(
+                    detector.poses().len(),
+                    best.as_ref().map(|c| c.predicted_heading_error_deg),
+                    opts.target_heading_error_deg,
+                    faces,
+                    next,
+                );
+            }
+        }
+        if t_s - start > opts.timeout_s {
+            progress.done();
+            let _ = link.stop_stream().await;
+            let _ = recorder.flush();
+            return Err(LiveError::Timeout {
+                elapsed_s: t_s - start,
+                poses: detector.poses().len(),
+                missing: last_problem,
+            });
+        }
+    }
+    progress.done();
+    let _ = link.stop_stream().await;
+    recorder
+        .flush()
+        .map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+    let calibration = match best {
+        Some(c) => c,
+        None => calibrate(detector.poses(), &refs.settings)?,
+    };
+    let mut conditions: Conditions = refs.conditions;
+    conditions.poses_total = calibration.poses_total;
+    conditions.poses_used = calibration.poses_used;
+    let created = time::OffsetDateTime::now_utc()
+        .format(&time::format_description::well_known::Rfc3339)
+        .unwrap_or_default();
+    let file = CalibrationFile::new(&calibration, conditions, created)
+        .ok_or_else(|| LiveError::QualityGate("the calibration is singular".into()))?;
+    let cal_path = opts.output_dir.join("calibration.toml");
+    let text = file.to_toml().map_err(|e| io_err("calibration file", e))?;
+    write_atomic(&cal_path, text.as_bytes()).map_err(|e| LiveError::Io(e.to_string()))?;
+    let json = serde_json::to_string_pretty(&file).map_err(|e| io_err("quality report", e))?;
+    write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())
+        .map_err(|e| LiveError::Io(e.to_string()))?;
+
+    let gate = quality_gate(&calibration, opts);
+    let elapsed_s = t0.map_or(0.0, |t| t_last - t);
+    if let Some(why) = gate {
+        return Err(LiveError::QualityGate(why));
+    }
+    let write = if opts.dry_run {
+        None
+    } else {
+        let image = image_for(&file)?;
+        Some(write_image(link, &image).await?)
+    };
+    Ok(LiveOutcome {
+        file,
+        calibration,
+        write,
+        elapsed_s,
+        device,
+    })
+}
+
+/// `Some(reason)` when the calibration must not be written.
+pub fn quality_gate(c: &Calibration, opts: &LiveOptions) -> Option<String> {
+    let mut why = Vec::new();
+    if c.predicted_heading_error_deg > opts.max_heading_error_deg {
+        why.push(format!(
+            "predicted heading error {:.2}° is above the limit {:.2}°",
+            c.predicted_heading_error_deg, opts.max_heading_error_deg
+        ));
+    }
+    for (name, t) in [("accelerometer", &c.accel), ("magnetometer", &c.mag)] {
+        if t.quality.rms_residual_pct > opts.max_residual_pct {
+            why.push(format!(
+                "{name} residual {:.2} % of Q is above the limit {:.2} %",
+                t.quality.rms_residual_pct, opts.max_residual_pct
+            ));
+        }
+    }
+    (!why.is_empty()).then(|| why.join("; "))
+}

@@ -1,0 +1,597 @@
+//! The vehicle service: `run(transport, config, shutdown)`.
+//!
+//! * Starts without the device and waits for it; reconnects with exponential backoff after an unplug or a
+//!   read error, opening the configured path anew each time (so a stable udev symlink that now points at a
+//!   new node is followed). It never exits because the device went away; only `shutdown` ends it.
+//! * Serves heading from the module's own corrected output when the module holds a calibration; otherwise
+//!   from compassd's own correction of the raw samples with the calibration in the state directory.
+//! * Watches calibration health on the static poses it sees (|field| against Q, dip against the calibration's
+//!   dip, bridge-offset drift), reports it in every output, and per `health.mode` suggests or performs a
+//!   recalibration (written back with the same verified procedure as `--calibrate`).
+//! * systemd: READY once the first heading is served, WATCHDOG pings, STATUS lines, STOPPING.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
+
+use compassd_config::{Config, HealthMode};
+use compassd_model::calibrate::{
+    calibrate, Calibration, CalibrationSettings, Corrector, FieldReference,
+};
+use compassd_model::heading::attitude;
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
+use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
+use nalgebra::{Matrix3, Vector3};
+use thiserror::Error;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use crate::calfile::{CalibrationFile, Conditions};
+use crate::link::{DeviceEvent, DeviceLink, LinkError};
+use crate::live::{detector_sample, DeviceClock};
+use crate::offline::write_atomic;
+use crate::serve::{notify, CalibrationHealth, HeadingReport, HeadingSource, Outputs};
+use crate::transport::{self, TransportSpec};
+use crate::writeback::{image_for, write_image};
+
+/// Errors that stop the service (only at start-up: bad outputs, unusable state directory).
+#[derive(Debug, Error)]
+pub enum ServiceError {
+    /// The outputs could not be started (address in use, permission).
+    #[error("cannot start the outputs: {0}")]
+    Outputs(String),
+    /// The state directory is unusable.
+    #[error("state directory {path}: {why}; create it or set service.state_dir")]
+    StateDir {
+        /// The directory.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
+}
+
+/// The calibration the host knows the module to hold (read from its committed image), or its own.
+#[derive(Debug, Clone)]
+struct ActiveCalibration {
+    corrector: Corrector,
+    /// From the module's committed image: it applies the calibration itself.
+    in_module: bool,
+    id: Option<String>,
+    declination_deg: Option<f64>,
+    predicted_heading_error_deg: Option<f64>,
+    /// Q of the field, µT, and the dip at calibration, when known.
+    field_ut: Option<f64>,
+    dip_deg: Option<f64>,
+}
+
+fn corrector_from_image(image: &ParamImage) -> Corrector {
+    let m3 = |m: [[f32; 3]; 3]| Matrix3::from_fn(|i, j| f64::from(m[i][j]));
+    let v3 = |v: [f32; 3]| Vector3::from(v.map(f64::from));
+    Corrector {
+        accel_matrix: m3(image.accel_matrix()),
+        accel_bias: v3(image.accel_bias()),
+        mag_matrix: m3(image.mag_matrix()),
+        mag_bias: v3(image.mag_bias()),
+    }
+}
+
+/// The state directory: the current calibration and its history.
+#[derive(Debug, Clone)]
+pub struct StateDir {
+    path: PathBuf,
+}
+
+impl StateDir {
+    /// Opens (creating) the directory.
+    pub fn open(path: &Path) -> Result<Self, ServiceError> {
+        std::fs::create_dir_all(path.join("history")).map_err(|e| ServiceError::StateDir {
+            path: path.to_owned(),
+            why: e.to_string(),
+        })?;
+        Ok(Self {
+            path: path.to_owned(),
+        })
+    }
+
+    /// The current calibration, if one was saved.
+    pub fn current(&self) -> Option<CalibrationFile> {
+        let text = std::fs::read_to_string(self.path.join("calibration.toml")).ok()?;
+        match CalibrationFile::from_toml(&text) {
+            Ok(f) => Some(f),
+            Err(e) => {
+                tracing::warn!(error = %e, "ignoring the state directory's calibration.toml");
+                None
+            }
+        }
+    }
+
+    /// Saves a calibration as current and in the history (atomic writes).
+    pub fn save(&self, file: &CalibrationFile) -> Result<(), String> {
+        let text = file.to_toml().map_err(|e| e.to_string())?;
+        let stamp: String = file
+            .created_utc
+            .chars()
+            .filter(char::is_ascii_alphanumeric)
+            .collect();
+        write_atomic(
+            &self
+                .path
+                .join("history")
+                .join(format!("{stamp}-{}.toml", file.id)),
+            text.as_bytes(),
+        )
+        .map_err(|e| e.to_string())?;
+        write_atomic(&self.path.join("calibration.toml"), text.as_bytes())
+            .map_err(|e| e.to_string())
+    }
+}
+
+/// Health of the calibration judged on the static poses the service sees.
+#[derive(Debug)]
+struct HealthMonitor {
+    detector: PoseDetector,
+    recent: Vec<Pose>,
+    field_residual_warn_pct: f64,
+    dip_warn_deg: f64,
+    offset_warn_counts: f64,
+    offset_baseline: Option<Vector3<f64>>,
+    state: CalibrationHealth,
+    /// Median-of-recent residuals: |field| − Q in % and dip deviation in degrees.
+    last: Option<(f64, f64)>,
+}
+
+/// Poses kept for health and automatic recalibration.
+const HEALTH_POSES: usize = 60;
+
+impl HealthMonitor {
+    fn new(config: &Config) -> Self {
+        Self {
+            detector: PoseDetector::new(DetectorSettings::default()),
+            recent: Vec::new(),
+            field_residual_warn_pct: config.health.field_residual_warn_pct,
+            dip_warn_deg: config.health.dip_warn_deg,
+            offset_warn_counts: f64::from(config.health.bridge_offset_drift_warn_counts),
+            offset_baseline: None,
+            state: CalibrationHealth::Unknown,
+            last: None,
+        }
+    }
+
+    /// Feeds a sample; returns true when the health state changed.
+    fn push(
+        &mut self,
+        sample: compassd_model::pose::Sample,
+        cal: Option<&ActiveCalibration>,
+    ) -> bool {
+        let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
+            return false;
+        };
+        // Keep a bounded window of poses; the detector's own list is bounded by resetting it.
+        self.recent.push(pose);
+        if self.recent.len() > HEALTH_POSES {
+            self.recent.remove(0);
+        }
+        if self.detector.poses().len() > 4 * HEALTH_POSES {
+            self.detector = PoseDetector::new(DetectorSettings::default());
+        }
+        let Some(cal) = cal else { return false };
+        let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
+            return false;
+        };
+        let mut field_pct = Vec::new();
+        let mut dip_dev = Vec::new();
+        for p in self.recent.iter().rev().take(5) {
+            if let Some(at) = cal.corrector.attitude(&p.accel, &p.mag) {
+                field_pct.push(100.0 * (at.field - q) / q);
+                dip_dev.push(at.dip_deg - dip0);
+            }
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        let (f, d) = (median(&mut field_pct), median(&mut dip_dev));
+        self.last = Some((f, d));
+        let offset_drift = match (pose.bridge_offset, self.offset_baseline) {
+            (Some(o), Some(base)) => (o - base).abs().max(),
+            (Some(o), None) => {
+                self.offset_baseline = Some(o);
+                0.0
+            }
+            _ => 0.0,
+        };
+        if offset_drift > self.offset_warn_counts {
+            tracing::warn!(
+                offset_drift_counts = offset_drift,
+                "bridge offset drifted (temperature?); the set/reset reading removes it"
+            );
+        }
+        let degraded = f.abs() > self.field_residual_warn_pct || d.abs() > self.dip_warn_deg;
+        let new = if degraded {
+            CalibrationHealth::Degraded
+        } else {
+            CalibrationHealth::Ok
+        };
+        let changed = new != self.state;
+        self.state = new;
+        changed
+    }
+}
+
+/// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
+pub async fn run(
+    transport: TransportSpec,
+    config: Config,
+    config_path: Option<PathBuf>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    let mut config = config;
+    let mut transport = transport;
+    #[cfg(unix)]
+    let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
+    loop {
+        let generation = shutdown.child_token();
+        let outputs = Outputs::start(&config.output, generation.clone())
+            .await
+            .map_err(|e| ServiceError::Outputs(e.to_string()))?;
+        let state = StateDir::open(&config.service.state_dir)?;
+        let task = {
+            let (t, c, g) = (transport.clone(), config.clone(), generation.clone());
+            tokio::spawn(async move { serve_device(t, c, state, outputs, g).await })
+        };
+        // Wait for shutdown or a reload request.
+        let reload = loop {
+            #[cfg(unix)]
+            let hup_fut = async {
+                match hup.as_mut() {
+                    Some(h) => {
+                        h.recv().await;
+                    }
+                    None => std::future::pending::<()>().await,
+                }
+            };
+            #[cfg(not(unix))]
+            let hup_fut = std::future::pending::<()>();
+            tokio::select! {
+                () = shutdown.cancelled() => break None,
+                () = hup_fut => {
+                    let _ = notify::reloading();
+                    match config_path.as_deref().map(compassd_config::load) {
+                        Some(Ok(c)) => break Some(c),
+                        Some(Err(e)) => tracing::error!(error = %e, "SIGHUP: the new configuration is invalid; keeping the old one"),
+                        None => tracing::info!("SIGHUP: no configuration file to reload"),
+                    }
+                    let _ = notify::ready();
+                }
+            }
+        };
+        generation.cancel();
+        let _ = task.await;
+        match reload {
+            None => {
+                let _ = notify::stopping();
+                return Ok(());
+            }
+            Some(c) => {
+                tracing::info!("configuration reloaded");
+                transport = TransportSpec::from(c.device.transport());
+                config = c;
+                let _ = notify::ready();
+            }
+        }
+    }
+}
+
+/// Connect, serve, reconnect — until `shutdown`.
+async fn serve_device(
+    transport: TransportSpec,
+    config: Config,
+    state: StateDir,
+    outputs: Outputs,
+    shutdown: CancellationToken,
+) {
+    let initial = Duration::from_millis(config.device.reconnect_initial_ms.max(10));
+    let max = Duration::from_millis(
+        config
+            .device
+            .reconnect_max_ms
+            .max(config.device.reconnect_initial_ms),
+    );
+    let mut backoff = initial;
+    let mut ready = false;
+    let watchdog = notify::watchdog_interval();
+    let mut watchdog_tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
+    loop {
+        if shutdown.is_cancelled() {
+            return;
+        }
+        match transport::open(&transport) {
+            Err(e) => {
+                tracing::warn!(device = %transport, error = %e, retry_in_ms = backoff.as_millis() as u64, "device not available");
+                let _ = notify::status(&format!("waiting for the module at {transport}: {e}"));
+                tokio::select! {
+                    () = shutdown.cancelled() => return,
+                    () = tokio::time::sleep(backoff) => {}
+                    _ = watchdog_tick.tick(), if watchdog.is_some() => { let _ = notify::watchdog(); }
+                }
+                backoff = (backoff * 2).min(max);
+            }
+            Ok(io) => {
+                tracing::info!(device = %transport, "connected");
+                let timeout = Duration::from_millis(config.device.request_timeout_ms.max(10));
+                let (mut link, mut events) = DeviceLink::new(io, timeout);
+                let session = Session {
+                    config: &config,
+                    state: &state,
+                    outputs: &outputs,
+                    shutdown: &shutdown,
+                    ready: &mut ready,
+                    watchdog,
+                };
+                match session
+                    .run(&mut link, &mut events, &mut watchdog_tick)
+                    .await
+                {
+                    Ok(()) => return,
+                    Err(e) => {
+                        tracing::warn!(device = %transport, error = %e, "lost the module; reconnecting");
+                        let _ = notify::status(&format!(
+                            "lost the module at {transport}: {e}; reconnecting"
+                        ));
+                        backoff = initial;
+                        tokio::select! {
+                            () = shutdown.cancelled() => return,
+                            () = tokio::time::sleep(backoff) => {}
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+struct Session<'a> {
+    config: &'a Config,
+    state: &'a StateDir,
+    outputs: &'a Outputs,
+    shutdown: &'a CancellationToken,
+    ready: &'a mut bool,
+    watchdog: Option<Duration>,
+}
+
+impl Session<'_> {
+    /// Reads the module's committed image and decides which calibration serves heading.
+    async fn active_calibration(
+        &self,
+        link: &mut DeviceLink,
+    ) -> Result<Option<ActiveCalibration>, LinkError> {
+        let mut image = ParamImage::factory(1.0, 1.0);
+        for id in (0..PARAM_COUNT as u16).map(ParamId) {
+            let bits = link.param_get(id, ParamBank::Committed).await?;
+            let _ = image.set_bits(id, bits);
+        }
+        let host = self.state.current();
+        let in_module = image.calibration_id() != 0;
+        if in_module {
+            let id = format!("{:08x}", image.calibration_id());
+            // The host's copy of the same calibration (by id) gives Q, dip and quality for health checks.
+            let known = host.as_ref().filter(|f| f.id == id);
+            return Ok(Some(ActiveCalibration {
+                corrector: corrector_from_image(&image),
+                in_module: true,
+                declination_deg: image
+                    .declination_deg()
+                    .map(f64::from)
+                    .or(self.config.location.declination_deg),
+                predicted_heading_error_deg: known.map(|f| f.quality.predicted_heading_error_deg),
+                field_ut: known.and_then(|f| f.conditions.field_ut),
+                dip_deg: known.map(|f| f.alignment.dip_deg),
+                id: Some(id),
+            }));
+        }
+        Ok(host.map(|f| ActiveCalibration {
+            corrector: f.corrector(),
+            in_module: false,
+            declination_deg: f
+                .conditions
+                .declination_deg
+                .or(self.config.location.declination_deg),
+            predicted_heading_error_deg: Some(f.quality.predicted_heading_error_deg),
+            field_ut: f.conditions.field_ut,
+            dip_deg: Some(f.alignment.dip_deg),
+            id: Some(f.id.clone()),
+        }))
+    }
+
+    async fn run(
+        self,
+        link: &mut DeviceLink,
+        events: &mut mpsc::Receiver<DeviceEvent>,
+        watchdog_tick: &mut tokio::time::Interval,
+    ) -> Result<(), LinkError> {
+        let info = link.device_info().await?;
+        if !info.is_compatible() {
+            return Err(LinkError::Unexpected {
+                what: "device info".into(),
+                reply: "an incompatible protocol or parameter schema: upgrade compassd or the module's firmware".into(),
+            });
+        }
+        let mut cal = self.active_calibration(link).await?;
+        let rate = u16::try_from(self.config.device.sample_rate_hz).unwrap_or(100);
+        link.start_stream(StreamSet::SAMPLE.union(StreamSet::HEADING), rate)
+            .await?;
+        let _ = notify::status(&format!(
+            "streaming from {} serial {}; calibration {}",
+            info.model_str().unwrap_or("?"),
+            info.serial,
+            cal.as_ref()
+                .and_then(|c| c.id.clone())
+                .unwrap_or_else(|| "none".into())
+        ));
+        let mut health = HealthMonitor::new(self.config);
+        let mut clock = DeviceClock::default();
+        let mut heading_clock = DeviceClock::default();
+        loop {
+            let event = tokio::select! {
+                () = self.shutdown.cancelled() => {
+                    let _ = link.stop_stream().await;
+                    return Ok(());
+                }
+                _ = watchdog_tick.tick(), if self.watchdog.is_some() => {
+                    let _ = notify::watchdog();
+                    continue;
+                }
+                e = events.recv() => e,
+            };
+            match event {
+                None => return Err(LinkError::Closed("link closed".into())),
+                Some(DeviceEvent::Closed(why)) => return Err(LinkError::Closed(why)),
+                Some(DeviceEvent::Status(s)) => {
+                    tracing::debug!(?s, "module status");
+                }
+                Some(DeviceEvent::Heading(h, _)) => {
+                    let Some(c) = cal.as_ref().filter(|c| c.in_module) else {
+                        continue;
+                    };
+                    if !h.flags.contains(HeadingFlags::HEADING_VALID) {
+                        continue;
+                    }
+                    let mut r = HeadingReport::new(
+                        heading_clock.seconds(h.timestamp_us),
+                        SystemTime::now(),
+                        HeadingSource::Module,
+                    );
+                    r.heading_deg = Some(h.heading_deg());
+                    r.roll_deg = Some(h.roll_deg());
+                    r.pitch_deg = Some(h.pitch_deg());
+                    r.field_ut = Some(h.field_ut());
+                    r.dip_deg = Some(h.dip_deg());
+                    r.declination_deg = c.declination_deg;
+                    r.true_heading_deg = h.true_heading_deg();
+                    r.calibration_id = c.id.clone();
+                    r.predicted_heading_error_deg = c.predicted_heading_error_deg;
+                    r.health = health.state;
+                    r.device_flags = u32::from(h.flags.0);
+                    r.device_status = if h.flags.contains(HeadingFlags::FIELD_ANOMALY) {
+                        "field_anomaly".into()
+                    } else {
+                        "ok".into()
+                    };
+                    self.outputs.publish(&r);
+                    if !*self.ready {
+                        *self.ready = true;
+                        let _ = notify::ready();
+                    }
+                }
+                Some(DeviceEvent::Sample(s, _)) => {
+                    let t = clock.seconds(s.timestamp_us);
+                    let sample = detector_sample(&s, t);
+                    if health.push(sample, cal.as_ref()) {
+                        match (health.state, health.last) {
+                            (CalibrationHealth::Degraded, Some((f, d))) => {
+                                tracing::warn!(field_residual_pct = f, dip_deviation_deg = d, mode = ?self.config.health.mode, "calibration degraded");
+                                if self.config.health.mode == HealthMode::Suggest {
+                                    tracing::warn!("recalibration suggested: run `compassd --calibrate`, or set health.mode = \"auto\"");
+                                }
+                            }
+                            (state, _) => {
+                                tracing::info!(health = state.as_str(), "calibration health")
+                            }
+                        }
+                    }
+                    if health.state == CalibrationHealth::Degraded
+                        && self.config.health.mode == HealthMode::Auto
+                    {
+                        if let Some(new) = self.recalibrate(link, &health.recent).await {
+                            cal = Some(new);
+                            health = HealthMonitor::new(self.config);
+                        }
+                    }
+                    // Host-side heading when the module has no calibration of its own.
+                    if let Some(c) = cal.as_ref().filter(|c| !c.in_module) {
+                        if let Some(at) = attitude(
+                            &c.corrector.accel(&sample.accel),
+                            &c.corrector.mag(&sample.mag),
+                        ) {
+                            let mut r =
+                                HeadingReport::new(t, SystemTime::now(), HeadingSource::Host);
+                            r.heading_deg = Some(at.heading_deg);
+                            r.roll_deg = Some(at.roll_deg);
+                            r.pitch_deg = Some(at.pitch_deg);
+                            r.field_ut = c.field_ut.map(|_| at.field);
+                            r.dip_deg = Some(at.dip_deg);
+                            r.declination_deg = c.declination_deg;
+                            r.calibration_id = c.id.clone();
+                            r.predicted_heading_error_deg = c.predicted_heading_error_deg;
+                            r.health = health.state;
+                            r.device_flags = u32::from(s.status.0);
+                            self.outputs.publish(&r);
+                            if !*self.ready {
+                                *self.ready = true;
+                                let _ = notify::ready();
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Automatic recalibration from the poses seen; written back verified. `None` when it could not be done.
+    async fn recalibrate(
+        &self,
+        link: &mut DeviceLink,
+        poses: &[Pose],
+    ) -> Option<ActiveCalibration> {
+        let field_ut = self.config.location.field_ut?;
+        let settings = CalibrationSettings {
+            field: FieldReference::Absolute { field_ut },
+            ..CalibrationSettings::default()
+        };
+        let c: Calibration = match calibrate(poses, &settings) {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::info!(error = %e, "automatic recalibration not possible yet");
+                return None;
+            }
+        };
+        if c.predicted_heading_error_deg > self.config.calibration.max_heading_error_deg {
+            return None;
+        }
+        let conditions = Conditions {
+            gravity_mps2: settings.gravity_mps2,
+            field_ut: Some(field_ut),
+            field_source: "given".into(),
+            declination_deg: self.config.location.declination_deg,
+            source: "compassd run (automatic)".into(),
+            poses_total: c.poses_total,
+            poses_used: c.poses_used,
+            ..Conditions::default()
+        };
+        let created = time::OffsetDateTime::now_utc()
+            .format(&time::format_description::well_known::Rfc3339)
+            .unwrap_or_default();
+        let file = CalibrationFile::new(&c, conditions, created)?;
+        let image = image_for(&file).ok()?;
+        match write_image(link, &image).await {
+            Ok(w) => {
+                tracing::info!(id = %file.id, stored_crc = w.stored_crc, "automatic recalibration written and verified");
+                if let Err(e) = self.state.save(&file) {
+                    tracing::warn!(error = %e, "could not save the calibration history");
+                }
+                Some(ActiveCalibration {
+                    corrector: file.corrector(),
+                    in_module: true,
+                    id: Some(file.id.clone()),
+                    declination_deg: file.conditions.declination_deg,
+                    predicted_heading_error_deg: Some(c.predicted_heading_error_deg),
+                    field_ut: Some(field_ut),
+                    dip_deg: Some(c.alignment.dip_deg),
+                })
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "automatic recalibration write failed");
+                None
+            }
+        }
+    }
+}
