@@ -639,6 +639,9 @@ async fn pty_staged_commit_restart_and_heading_accuracy() -> TestResult {
     assert!(errors.len() > 50, "only {} still headings", errors.len());
     let mean = errors.iter().sum::<f64>() / errors.len() as f64;
     let max = errors.iter().copied().fold(0.0, f64::max);
+    println!(
+        "heading error with the true parameters, still samples: mean {mean:.3}° max {max:.3}°"
+    );
     assert!(
         mean < 0.5 && max < 1.5,
         "heading error mean {mean:.3}° max {max:.3}°"
@@ -766,5 +769,56 @@ async fn python_decoder_reads_the_simulator() -> TestResult {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("SAMPLE"), "{stdout}");
+    Ok(())
+}
+
+/// `simulate_command` makes the `--link` symlink (replacing a stale one), serves a host through it, and
+/// removes it on shutdown.
+#[tokio::test]
+async fn simulate_command_links_serves_and_cleans_up() -> TestResult {
+    let dir = tempfile::tempdir()?;
+    let link = dir.path().join("compass");
+    std::os::unix::fs::symlink("/nonexistent/stale", &link)?;
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/cube24.toml");
+    let token = CancellationToken::new();
+    let opts = SimulateOptions {
+        scenario: Some(scenario),
+        link: Some(link.clone()),
+        speed: 10.0,
+        flash: Some(dir.path().join("flash.bin")),
+        ..SimulateOptions::default()
+    };
+    let task = tokio::spawn(simulate_command(opts, token.clone()));
+    // The link is replaced before the path is printed; wait for it (bounded), then talk through it.
+    let target = tokio::time::timeout(WAIT, async {
+        loop {
+            match std::fs::read_link(&link) {
+                Ok(t) if t != Path::new("/nonexistent/stale") => return t,
+                _ => tokio::task::yield_now().await,
+            }
+        }
+    })
+    .await?;
+    assert!(target.starts_with("/dev/pts"), "{}", target.display());
+    let mut host = Host::open(&link)?;
+    let reply = host
+        .request(&Message::DeviceInfoRequest, &mut Vec::new())
+        .await?;
+    assert!(matches!(reply, Message::DeviceInfo(_)));
+    token.cancel();
+    task.await??;
+    assert!(
+        std::fs::symlink_metadata(&link).is_err(),
+        "link not removed"
+    );
+    // A regular file is never replaced.
+    std::fs::write(&link, b"keep")?;
+    let opts = SimulateOptions {
+        link: Some(link.clone()),
+        ..SimulateOptions::default()
+    };
+    let r = simulate_command(opts, CancellationToken::new()).await;
+    assert!(matches!(r, Err(SimError::LinkOccupied(_))));
+    assert_eq!(std::fs::read(&link)?, b"keep");
     Ok(())
 }
