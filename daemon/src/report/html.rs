@@ -22,6 +22,10 @@ section { background: #fff; border: 1px solid #ddd; border-radius: 6px; padding:
 .note { background: #fff7e0; border-left: 4px solid #e6a700; padding: 6px 10px; }
 .grid { display: flex; flex-wrap: wrap; gap: 10px; }
 .grid svg { max-width: 100%; height: auto; border: 1px solid #eee; }
+.grid3, .grid2 { display: grid; gap: 10px; }
+.grid3 { grid-template-columns: repeat(3, minmax(0, 1fr)); }
+.grid2 { grid-template-columns: repeat(2, minmax(0, 1fr)); }
+.grid3 svg, .grid2 svg { width: 100%; height: auto; border: 1px solid #eee; }
 .cards { display: flex; flex-wrap: wrap; gap: 10px; margin: 10px 0; }
 .card { background: #fff; border: 1px solid #ddd; border-radius: 6px; padding: 8px 14px; min-width: 170px; }
 .card .label { font-size: 12px; color: #666; }
@@ -163,7 +167,7 @@ fn projections(
     for corrected in [false, true] {
         let _ = write!(
             out,
-            "<h3>{} {}</h3><div class=\"grid\">",
+            "<h3>{} {}</h3><div class=\"grid3\">",
             t.name,
             if corrected {
                 format!(
@@ -324,11 +328,12 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
          <tr><th>row</th><th colspan=\"3\">accelerometer C, m/s² per count</th><th colspan=\"3\">magnetometer C, {} per count</th></tr>",
         short_unit(&m.unit)
     );
-    for r in 0..3 {
-        let _ = write!(s, "<tr><th>{}</th>", AXES[r]);
+    for (r, axis) in AXES.iter().enumerate() {
+        let _ = write!(s, "<tr><th>{axis}</th>");
         for (prefix, t) in [("accel", a), ("mag", m)] {
             for c in 0..3 {
-                let v = t.correction_matrix[r][c];
+                // `+ 0.0` shows an exact zero as 0, never -0.
+                let v = t.correction_matrix[r][c] + 0.0;
                 let _ = write!(s, "<td class=\"num\" data-key=\"{prefix}.c.{r}.{c}\" data-value=\"{v}\">{v:.6e}</td>");
             }
         }
@@ -566,7 +571,7 @@ fn turntable_section(
     let _ = write!(
         s,
         "{:.2} counts/(m/s²), {:.1} counts/µT), no bias, no alignment. <b>After</b>: this calibration's matrix form. \
-         Error = measured − reference, degrees (as in the paper's Figs. 4 and 5).</p><div class=\"grid\">",
+         Error = measured − reference, degrees (as in the paper's Figs. 4 and 5).</p><div class=\"grid2\">",
         compassd_model::truth::NOMINAL_ACCEL_COUNTS_PER_MPS2,
         compassd_model::truth::NOMINAL_MAG_COUNTS_PER_UT
     );
@@ -593,9 +598,10 @@ fn turntable_section(
     }
     let _ = write!(
         s,
-        "<tr><th>all</th>{}{}<td></td>{}{}</tr></table></section>",
+        "<tr><th>all</th>{}{}{}{}{}</tr></table></section>",
         num("turntable.stations", stations.len() as f64, 0),
         num("turntable.rms_before", ev.rms_before_deg, 2),
+        num("turntable.max_before", ev.max_before_deg, 2),
         num("turntable.rms_after", ev.rms_after_deg, 3),
         num("turntable.max_after", ev.max_after_deg, 3),
     );
@@ -802,10 +808,10 @@ pub(super) fn render(
     if let Some(stations) = turntable {
         h.push_str(&turntable_section(cal, stations)?);
     }
-    let _ = write!(
+    let _ = writeln!(
         h,
         "<footer>Written by compassd {}. Units: accelerometer m/s², magnetometer {}, raw readings counts, angles degrees. \
-         The numbers are the calibration file's; data-value attributes hold them exactly.</footer></body></html>\n",
+         The numbers are the calibration file's; data-value attributes hold them exactly.</footer></body></html>",
         env!("CARGO_PKG_VERSION"),
         unit_label(&cal.mag.unit)
     );

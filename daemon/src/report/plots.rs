@@ -123,7 +123,10 @@ fn padded(values: impl Iterator<Item = f64>, pad: f64) -> Range<f64> {
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
             (lo.min(v), hi.max(v))
         });
-    if !(lo <= hi) {
+    if lo
+        .partial_cmp(&hi)
+        .is_none_or(|o| o == std::cmp::Ordering::Greater)
+    {
         return -1.0..1.0;
     }
     let span = (hi - lo).max(1e-9 * (1.0 + hi.abs()));
@@ -204,7 +207,7 @@ pub(super) fn projection(p: &Projection<'_>) -> Result<String, ReportError> {
             .draw_series(
                 p.dots
                     .iter()
-                    .map(|&(x, y)| Circle::new((x, y), 1, GREY_.mix(0.45).filled())),
+                    .map(|&(x, y)| Circle::new((x, y), 1, GREY_.mix(0.7).filled())),
             )
             .map_err(|e| fail(e.to_string()))?;
         if !p.outline.is_empty() {
@@ -487,18 +490,25 @@ pub(super) fn turntable_chart(
             .margin(12)
             .x_label_area_size(45)
             .y_label_area_size(70)
-            .build_cartesian_2d(-10.0..370.0, -lim..lim)
+            // Room on the right for the legend, clear of the data.
+            .build_cartesian_2d(-10.0..445.0, -lim..lim)
             .map_err(|e| fail(e.to_string()))?;
         chart
             .configure_mesh()
             .x_desc("reference heading, degrees")
             .y_desc("heading error, degrees")
-            .x_labels(9)
+            .x_labels(10)
             .label_style((FONT, 13))
             .axis_desc_style((FONT, 14))
             .light_line_style(RGBColor(245, 245, 245))
             .bold_line_style(RGBColor(225, 225, 225))
-            .x_label_formatter(&|v| format!("{v:.0}"))
+            .x_label_formatter(&|v| {
+                if *v > 360.0 {
+                    String::new()
+                } else {
+                    format!("{v:.0}")
+                }
+            })
             .y_label_formatter(&|v| tick(*v))
             .draw()
             .map_err(|e| fail(e.to_string()))?;

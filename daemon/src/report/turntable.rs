@@ -323,6 +323,8 @@ pub struct TurntableEvaluation {
     pub per_roll: Vec<RollSummary>,
     /// RMS over all stations before calibration.
     pub rms_before_deg: f64,
+    /// Largest |error| before calibration.
+    pub max_before_deg: f64,
     /// RMS over all stations after calibration.
     pub rms_after_deg: f64,
     /// Largest |error| after calibration.
@@ -389,12 +391,13 @@ pub fn evaluate_turntable(
         .collect();
     let before: Vec<f64> = points.iter().filter_map(|p| p.error_before_deg).collect();
     let after: Vec<f64> = points.iter().filter_map(|p| p.error_after_deg).collect();
-    let (rms_before_deg, _) = rms_max(&before);
+    let (rms_before_deg, max_before_deg) = rms_max(&before);
     let (rms_after_deg, max_after_deg) = rms_max(&after);
     TurntableEvaluation {
         points,
         per_roll,
         rms_before_deg,
+        max_before_deg,
         rms_after_deg,
         max_after_deg,
     }
