@@ -217,10 +217,10 @@ pub struct CalibrationConfig {
 impl Default for CalibrationConfig {
     fn default() -> Self {
         Self {
-            target_heading_error_deg: 0.5,
+            target_heading_error_deg: 0.2,
             max_residual_pct: 2.0,
             max_heading_error_deg: 1.0,
-            min_poses: 12,
+            min_poses: 24,
             timeout_s: 600,
             dry_run: false,
         }

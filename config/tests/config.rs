@@ -57,10 +57,10 @@ fn default_values() {
     assert_eq!(c.location.altitude_m, 0.0);
     assert_eq!(c.location.field_ut, None);
     assert_eq!(c.location.declination_deg, None);
-    assert_eq!(c.calibration.target_heading_error_deg, 0.5);
+    assert_eq!(c.calibration.target_heading_error_deg, 0.2);
     assert_eq!(c.calibration.max_residual_pct, 2.0);
     assert_eq!(c.calibration.max_heading_error_deg, 1.0);
-    assert_eq!(c.calibration.min_poses, 12);
+    assert_eq!(c.calibration.min_poses, 24);
     assert_eq!(c.calibration.timeout_s, 600);
     assert!(!c.calibration.dry_run);
     assert_eq!(c.health.mode, HealthMode::Suggest);
@@ -664,7 +664,7 @@ fn cross_field_rules_locate_the_written_key() {
         24,
     );
     let e = assert_err(
-        "[calibration]\nmax_heading_error_deg = 0.2\n",
+        "[calibration]\nmax_heading_error_deg = 0.1\n",
         "calibration.target_heading_error_deg",
         ErrorKind::Invalid,
         2,
@@ -672,7 +672,7 @@ fn cross_field_rules_locate_the_written_key() {
     );
     assert_eq!(
         e.message,
-        "expected a value not greater than calibration.max_heading_error_deg (0.2), found 0.5"
+        "expected a value not greater than calibration.max_heading_error_deg (0.1), found 0.2"
     );
 }
 

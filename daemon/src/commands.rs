@@ -63,7 +63,15 @@ fn load_config(device: &DeviceArgs) -> anyhow::Result<(Config, Option<PathBuf>)>
         None => Config::default(),
     };
     if let Some(port) = &device.port {
-        config.device.port = Some(port.clone());
+        // Absolute, but not resolved: a symlink is followed anew at every reconnect.
+        let port = if port.is_absolute() {
+            port.clone()
+        } else {
+            std::env::current_dir()
+                .context("cannot read the current directory")?
+                .join(port)
+        };
+        config.device.port = Some(port);
         config.device.hid = None;
     }
     if let Some(hid) = &device.hid {

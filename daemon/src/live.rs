@@ -234,6 +234,7 @@ pub async fn calibrate_live(
         terminal: std::io::stderr().is_terminal(),
     };
     let mut t0 = None;
+    let mut received: u32 = 0;
     let mut t_last;
     let mut best: Option<Calibration> = None;
     let mut last_problem = String::from("hold the module still in a first orientation");
@@ -259,8 +260,12 @@ pub async fn calibrate_live(
             Some(_) => continue,
         };
         let t_s = clock.seconds(sample.timestamp_us);
-        let start = *t0.get_or_insert(t_s);
+        t0.get_or_insert(t_s);
         t_last = t_s;
+        // Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
+        // opened it, or a gap, must not use up the timeout.
+        received += 1;
+        let streamed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
         recorder
             .write(t_s, &sample)
             .map_err(|e| io_err(&raw_path.display().to_string(), e))?;
@@ -314,12 +319,12 @@ pub async fn calibrate_live(
                 );
             }
         }
-        if t_s - start > opts.timeout_s {
+        if streamed_s > opts.timeout_s {
             progress.done();
             let _ = link.stop_stream().await;
             let _ = recorder.flush();
             return Err(LiveError::Timeout {
-                elapsed_s: t_s - start,
+                elapsed_s: streamed_s,
                 poses: detector.poses().len(),
                 missing: last_problem,
             });
@@ -350,7 +355,8 @@ pub async fn calibrate_live(
         .map_err(|e| LiveError::Io(e.to_string()))?;
 
     let gate = quality_gate(&calibration, opts);
-    let elapsed_s = t0.map_or(0.0, |t| t_last - t);
+    let elapsed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
+    let _ = (t0, t_last);
     if let Some(why) = gate {
         return Err(LiveError::QualityGate(why));
     }
