@@ -15,8 +15,10 @@ use tokio_util::sync::CancellationToken;
 
 use crate::calfile::{CalibrationFile, Conditions};
 use crate::link::{DeviceEvent, DeviceLink, LinkError};
-use crate::offline::{references, write_atomic, FieldSource};
+use crate::offline::{references, write_atomic, FieldSource, References};
 use crate::writeback::{image_for, write_image, WriteError, WriteReport};
+use compassd_model::calibrate::FieldReference;
+use compassd_model::scalar::baseline::sphere;
 
 /// Settings of a live calibration.
 #[derive(Debug, Clone, PartialEq)]
@@ -204,7 +206,8 @@ pub async fn calibrate_live(
     opts: &LiveOptions,
     shutdown: &CancellationToken,
 ) -> Result<LiveOutcome, LiveError> {
-    let refs = references(&opts.field, &opts.source).map_err(|e| LiveError::Io(e.to_string()))?;
+    let mut refs =
+        references(&opts.field, &opts.source).map_err(|e| LiveError::Io(e.to_string()))?;
     let device = link.device_info().await?;
     if !device.is_compatible() {
         return Err(LiveError::Incompatible(format!(
@@ -277,6 +280,9 @@ pub async fn calibrate_live(
             {
                 let n_poses = detector.poses().len();
                 if n_poses >= MIN_CALIBRATION_POSES {
+                    if matches!(refs.settings.field, FieldReference::Relative) {
+                        estimate_field(&mut refs, detector.poses(), &device);
+                    }
                     match calibrate(detector.poses(), &refs.settings) {
                         Ok(c) => {
                             detector.set_centers(c.accel.params.bias, c.mag.params.bias);
@@ -373,6 +379,33 @@ pub async fn calibrate_live(
         elapsed_s,
         device,
     })
+}
+
+/// With no local field given, `Q₂` is estimated from the module's nominal magnetometer scale: the radius of
+/// the readings' sphere fit over the nominal counts per µT. Heading does not depend on it; field magnitudes are
+/// then as good as the nominal scale (typically ±5 %), and the file says so (`field_source = "nominal_scale"`).
+fn estimate_field(
+    refs: &mut References,
+    poses: &[compassd_model::pose::Pose],
+    device: &DeviceInfo,
+) {
+    let readings: Vec<nalgebra::Vector3<f64>> = poses.iter().map(|p| p.mag).collect();
+    let nominal = f64::from(device.mag_counts_per_ut);
+    let Ok(fit) = sphere(&readings, 1.0) else {
+        return;
+    };
+    let radius_counts = 1.0 / fit.matrix[(0, 0)];
+    let field_ut = radius_counts / nominal;
+    if !(nominal > 0.0 && field_ut.is_finite() && (10.0..=200.0).contains(&field_ut)) {
+        return;
+    }
+    tracing::warn!(
+        field_ut,
+        "no local field given (--field-ut or --lat/--lon): estimated from the module's nominal scale; field magnitudes are only as good as that scale"
+    );
+    refs.settings.field = FieldReference::Absolute { field_ut };
+    refs.conditions.field_ut = Some(field_ut);
+    refs.conditions.field_source = "nominal_scale".into();
 }
 
 /// `Some(reason)` when the calibration must not be written.

@@ -1,0 +1,176 @@
+//! One-shot live calibration against a simulator with random errors.
+
+use std::time::Duration;
+
+use compassd::live::{calibrate_live, LiveError, LiveOptions};
+use compassd::offline::FieldSource;
+use compassd::sim::{BootImage, FlashStore};
+use compassd::writeback::image_for;
+use compassd_model::heading::heading_difference_deg;
+use compassd_protocol::{HeadingFlags, ParamId, StreamSet, PARAM_COUNT};
+use tokio_util::sync::CancellationToken;
+
+use crate::common::{connect, read_truth, rms_max, start_sim};
+
+fn options(dir: &std::path::Path, field_ut: f64) -> LiveOptions {
+    LiveOptions {
+        field: FieldSource {
+            field_ut: Some(field_ut),
+            ..FieldSource::default()
+        },
+        dry_run: false,
+        output_dir: dir.join("out"),
+        target_heading_error_deg: 0.2,
+        max_heading_error_deg: 1.0,
+        max_residual_pct: 2.0,
+        min_poses: 24,
+        timeout_s: 3000.0,
+        rate_hz: 100,
+        source: "simulator".into(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_shot_calibration_writes_exactly_the_host_parameters_and_the_module_heading_is_accurate(
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 21, 50.0).await;
+    let field = sim.scenario.truth_module().environment.field_ut;
+    let (mut link, mut events) = connect(&sim);
+    let opts = options(dir.path(), field);
+    let outcome = tokio::time::timeout(
+        Duration::from_secs(120),
+        calibrate_live(&mut link, &mut events, &opts, &CancellationToken::new()),
+    )
+    .await
+    .expect("calibration took longer than 120 s of wall time")
+    .unwrap();
+    let written = outcome
+        .write
+        .expect("not a dry run: the write must have happened");
+    assert_eq!(written.parameters, PARAM_COUNT);
+    assert!(outcome.calibration.poses_used >= 24);
+
+    // The flash holds exactly the image computed from the calibration file, bit for bit.
+    let want = image_for(&outcome.file).unwrap();
+    match FlashStore::new(&sim.flash).boot() {
+        BootImage::Valid { image, .. } => {
+            for id in (0..PARAM_COUNT as u16).map(ParamId) {
+                assert_eq!(image.get_bits(id), want.get_bits(id), "parameter {}", id.0);
+            }
+            assert_eq!(image.crc32c(), written.stored_crc);
+        }
+        other => panic!("flash after a verified write: {other:?}"),
+    }
+    // Saved next to the calibration: the quality report and the raw recording.
+    for f in ["calibration.toml", "quality.json", "raw.csv"] {
+        assert!(opts.output_dir.join(f).exists(), "{f} missing");
+    }
+
+    // The module's own heading, computed with the committed parameters, scored against the truth on still
+    // samples with |pitch| ≤ 60° (nearer the vertical, heading itself loses its meaning).
+    link.start_stream(StreamSet::HEADING.union(StreamSet::SAMPLE), 100)
+        .await
+        .unwrap();
+    let mut headings = Vec::new();
+    while headings.len() < 3000 {
+        match tokio::time::timeout(Duration::from_secs(30), events.recv())
+            .await
+            .unwrap()
+        {
+            Some(compassd::link::DeviceEvent::Heading(h, _)) => {
+                assert!(h.flags.contains(HeadingFlags::CALIBRATION_VALID));
+                headings.push(h);
+            }
+            Some(compassd::link::DeviceEvent::Closed(why)) => panic!("link closed: {why}"),
+            _ => {}
+        }
+    }
+    sim.shutdown.cancel();
+    sim.handle.join().await.unwrap();
+    let truth = read_truth(&sim.truth);
+    let errors: Vec<f64> = headings
+        .iter()
+        .filter_map(|h| {
+            truth
+                .get(&h.counter)
+                .filter(|t| t.still && t.pitch_deg.abs() <= 60.0)
+                .map(|t| heading_difference_deg(h.heading_deg(), t.heading_deg))
+        })
+        .collect();
+    assert!(
+        errors.len() > 500,
+        "only {} still headings matched the truth",
+        errors.len()
+    );
+    let (rms, max) = rms_max(&errors);
+    // The module quantises heading to 0.01° and uses f32 parameters; per-sample noise dominates (≈0.3° RMS).
+    assert!(
+        rms < 0.5 && max < 2.0,
+        "module heading error RMS {rms:.3}°, max {max:.3}° over {} samples",
+        errors.len()
+    );
+    println!("module heading after calibration: RMS {rms:.3}°, max {max:.3}° over {} still samples; predicted {:.3}°", errors.len(), outcome.calibration.predicted_heading_error_deg);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dry_run_leaves_the_module_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 22, 50.0).await;
+    let field = sim.scenario.truth_module().environment.field_ut;
+    let (mut link, mut events) = connect(&sim);
+    let opts = LiveOptions {
+        dry_run: true,
+        ..options(dir.path(), field)
+    };
+    let outcome = calibrate_live(&mut link, &mut events, &opts, &CancellationToken::new())
+        .await
+        .unwrap();
+    assert!(outcome.write.is_none());
+    assert!(matches!(
+        FlashStore::new(&sim.flash).boot(),
+        BootImage::Empty
+    ));
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_timeout_says_what_is_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 23, 50.0).await;
+    let (mut link, mut events) = connect(&sim);
+    // 5 s of data cannot hold 12 poses.
+    let opts = LiveOptions {
+        timeout_s: 5.0,
+        ..options(dir.path(), 50.0)
+    };
+    let err = calibrate_live(&mut link, &mut events, &opts, &CancellationToken::new())
+        .await
+        .unwrap_err();
+    assert!(matches!(err, LiveError::Timeout { .. }), "{err}");
+    let text = err.to_string();
+    assert!(
+        text.contains("poses") && (text.contains("hold") || text.contains("turn")),
+        "{text}"
+    );
+    assert!(matches!(
+        FlashStore::new(&sim.flash).boot(),
+        BootImage::Empty
+    ));
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}
+
+#[test]
+fn a_relative_calibration_is_not_written() {
+    // The module reports the field in µT: a relative calibration file is refused before anything is staged.
+    let input = std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../examples/handheld.csv"
+    ));
+    let outcome = compassd::offline::calibrate_recording(input, &FieldSource::default()).unwrap();
+    assert!(outcome.file.relative_field);
+    let err = image_for(&outcome.file).unwrap_err();
+    assert!(err.to_string().contains("--field-ut"), "{err}");
+}

@@ -1,0 +1,97 @@
+//! Starting the simulator in-process and reading its truth.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use compassd::link::{DeviceEvent, DeviceLink};
+use compassd::sim::{run_on_pty, Scenario, SimConfig, SimHandle};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+/// A running simulator and what it writes.
+pub struct Sim {
+    pub handle: SimHandle,
+    pub shutdown: CancellationToken,
+    pub truth: PathBuf,
+    pub flash: PathBuf,
+    pub scenario: Scenario,
+}
+
+/// Starts the default (hand-held) scenario with a random module from `seed`, `speed` × real time.
+pub async fn start_sim(dir: &Path, seed: u64, speed: f64) -> Sim {
+    let mut scenario = Scenario::default();
+    scenario.module = compassd::sim::ModuleSpec::Random {
+        random_seed: seed,
+        environment: None,
+    };
+    start_scenario(dir, scenario, seed, speed).await
+}
+
+/// Starts a given scenario.
+pub async fn start_scenario(dir: &Path, scenario: Scenario, seed: u64, speed: f64) -> Sim {
+    let truth = dir.join("truth.csv");
+    let flash = dir.join("flash.bin");
+    let config = SimConfig {
+        scenario: scenario.clone(),
+        seed,
+        speed,
+        flash_path: Some(flash.clone()),
+        truth_path: Some(truth.clone()),
+    };
+    let shutdown = CancellationToken::new();
+    let handle = run_on_pty(config, shutdown.clone()).await.unwrap();
+    Sim {
+        handle,
+        shutdown,
+        truth,
+        flash,
+        scenario,
+    }
+}
+
+/// Opens the simulator's device path as compassd opens a serial port.
+pub fn connect(sim: &Sim) -> (DeviceLink, mpsc::Receiver<DeviceEvent>) {
+    let io = compassd::transport::open_serial(sim.handle.device_path(), 115_200).unwrap();
+    DeviceLink::new(io, Duration::from_millis(500))
+}
+
+/// One truth row.
+#[derive(Debug, Clone, Copy)]
+pub struct TruthRow {
+    pub heading_deg: f64,
+    pub pitch_deg: f64,
+    pub still: bool,
+}
+
+/// The truth CSV keyed by sample counter.
+pub fn read_truth(path: &Path) -> HashMap<u32, TruthRow> {
+    let mut r = csv::Reader::from_path(path).unwrap();
+    let h = r.headers().unwrap().clone();
+    let col = |name: &str| h.iter().position(|c| c == name).unwrap();
+    let (c, hd, st, pt) = (
+        col("sample_counter"),
+        col("heading_deg"),
+        col("still"),
+        col("pitch_deg"),
+    );
+    r.records()
+        .filter_map(Result::ok)
+        .filter_map(|rec| {
+            Some((
+                rec.get(c)?.parse().ok()?,
+                TruthRow {
+                    heading_deg: rec.get(hd)?.parse().ok()?,
+                    pitch_deg: rec.get(pt)?.parse().ok()?,
+                    still: rec.get(st)? == "1",
+                },
+            ))
+        })
+        .collect()
+}
+
+/// RMS and max of a list of errors.
+pub fn rms_max(v: &[f64]) -> (f64, f64) {
+    let rms = (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
+    (rms, v.iter().fold(0.0, |m, e| m.max(e.abs())))
+}

@@ -1,0 +1,6 @@
+//! compassd end to end, over the module simulator on a pseudo-terminal (one test binary).
+#![allow(clippy::unwrap_used, unreachable_pub)]
+
+mod calibrate;
+mod common;
+mod config;
