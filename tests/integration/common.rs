@@ -20,10 +20,12 @@ pub struct Sim {
 
 /// Starts the default (hand-held) scenario with a random module from `seed`, `speed` × real time.
 pub async fn start_sim(dir: &Path, seed: u64, speed: f64) -> Sim {
-    let mut scenario = Scenario::default();
-    scenario.module = compassd::sim::ModuleSpec::Random {
-        random_seed: seed,
-        environment: None,
+    let scenario = Scenario {
+        module: compassd::sim::ModuleSpec::Random {
+            random_seed: seed,
+            environment: None,
+        },
+        ..Scenario::default()
     };
     start_scenario(dir, scenario, seed, speed).await
 }
