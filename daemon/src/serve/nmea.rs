@@ -1,0 +1,269 @@
+//! NMEA 0183 sentences, sans-IO: `HDG` (magnetic heading, variation) and `HDT` (true heading).
+//!
+//! Layout (talker `HC`, "heading – magnetic compass", by default):
+//!
+//! ```text
+//! $HCHDG,<heading>,<deviation>,<dev E/W>,<variation>,<var E/W>*hh\r\n
+//! $HCHDT,<true heading>,T*hh\r\n
+//! ```
+//!
+//! - `HDG` heading is compassd's magnetic heading (already tilt-compensated and deviation
+//!   corrected), so the deviation fields are always empty. Variation is the declination,
+//!   `E` when east (positive) and `W` when west; both fields are empty when it is unknown.
+//! - `HDT` is sent only when the declination is known.
+//! - When the heading itself is unknown nothing is sent at all: an `HDG` with an empty
+//!   heading field is legal NMEA but gpsd, OpenCPN and Signal K's parser treat it as an error
+//!   or as a heading of 0, so silence (their usual "no data" timeout) is the safer signal.
+//! - Angles carry one decimal and are normalised to `[0, 360)` after rounding (never `360.0`).
+//! - The checksum is the XOR of the bytes between `$` and `*`, two uppercase hex digits.
+//!   Every sentence ends in `\r\n` and is at most [`NMEA_MAX_SENTENCE_LEN`] characters.
+
+use std::fmt::{self, Write as _};
+
+use super::report::{finite, HeadingReport};
+
+/// Longest sentence NMEA 0183 allows, including `$` and the final `\r\n`.
+pub const NMEA_MAX_SENTENCE_LEN: usize = 82;
+
+/// A two-character NMEA talker ID (upper-case letters or digits), `HC` by default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Talker([u8; 2]);
+
+/// Error for a talker ID that is not two upper-case ASCII letters or digits.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("NMEA talker ID must be two upper-case ASCII letters or digits, got {0:?}")]
+pub struct InvalidTalker(pub String);
+
+impl Talker {
+    /// `HC`: heading, magnetic compass.
+    pub const COMPASS: Self = Self(*b"HC");
+
+    /// Validate a talker ID such as `"HC"` or `"II"`.
+    pub fn new(id: &str) -> Result<Self, InvalidTalker> {
+        match id.as_bytes() {
+            &[a, b]
+                if [a, b]
+                    .iter()
+                    .all(|c| c.is_ascii_uppercase() || c.is_ascii_digit()) =>
+            {
+                Ok(Self([a, b]))
+            }
+            _ => Err(InvalidTalker(id.to_owned())),
+        }
+    }
+
+    /// The ID as text.
+    pub fn as_str(&self) -> &str {
+        // Only ASCII bytes are ever stored.
+        std::str::from_utf8(&self.0).unwrap_or("HC")
+    }
+}
+
+impl Default for Talker {
+    fn default() -> Self {
+        Self::COMPASS
+    }
+}
+
+impl fmt::Display for Talker {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// XOR of all bytes (the bytes between `$` and `*` of a sentence).
+pub fn nmea_checksum(body: &[u8]) -> u8 {
+    body.iter().fold(0, |acc, b| acc ^ b)
+}
+
+/// `$<body>*hh\r\n` for a body such as `HCHDT,123.4,T`.
+fn sentence(body: &str) -> String {
+    let mut s = String::with_capacity(body.len() + 6);
+    s.push('$');
+    s.push_str(body);
+    // Writing to a String cannot fail.
+    let _ = write!(s, "*{:02X}\r\n", nmea_checksum(body.as_bytes()));
+    debug_assert!(s.len() <= NMEA_MAX_SENTENCE_LEN, "sentence too long: {s:?}");
+    s
+}
+
+/// A non-negative angle with one decimal, e.g. `7.0`, `359.9`. Rounds half away from zero.
+fn tenths(deg: f64) -> String {
+    let t = (deg.abs() * 10.0).round() as u64;
+    format!("{}.{}", t / 10, t % 10)
+}
+
+/// A heading with one decimal in `[0.0, 359.9]` (359.96 becomes `0.0`).
+fn heading_field(deg: f64) -> String {
+    let t = (deg.rem_euclid(360.0) * 10.0).round() as u64 % 3600;
+    format!("{}.{}", t / 10, t % 10)
+}
+
+/// `HDG` for the report, or `None` when the magnetic heading is unknown.
+pub fn format_hdg(talker: Talker, report: &HeadingReport) -> Option<String> {
+    let heading = report.magnetic_heading()?;
+    let variation = match finite(report.declination_deg) {
+        Some(d) => {
+            let text = tenths(d);
+            // A declination that rounds to 0.0 is written "0.0,E", never "0.0,W".
+            let hemisphere = if d < 0.0 && text != "0.0" { 'W' } else { 'E' };
+            format!("{text},{hemisphere}")
+        }
+        None => ",".to_owned(),
+    };
+    Some(sentence(&format!(
+        "{talker}HDG,{},,,{variation}",
+        heading_field(heading)
+    )))
+}
+
+/// `HDT` for the report, or `None` when the true heading is unknown (no declination or no heading).
+pub fn format_hdt(talker: Talker, report: &HeadingReport) -> Option<String> {
+    let true_heading = report.true_heading()?;
+    Some(sentence(&format!(
+        "{talker}HDT,{},T",
+        heading_field(true_heading)
+    )))
+}
+
+/// Every sentence for one report (`HDG`, then `HDT` when known), concatenated; empty when
+/// the heading is unknown.
+pub fn format_nmea(talker: Talker, report: &HeadingReport) -> String {
+    let mut out = String::new();
+    if let Some(hdg) = format_hdg(talker, report) {
+        out.push_str(&hdg);
+        if let Some(hdt) = format_hdt(talker, report) {
+            out.push_str(&hdt);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::SystemTime;
+
+    use super::*;
+    use crate::serve::report::HeadingSource;
+    use crate::serve::tests::check_sentence;
+
+    fn report(heading: Option<f64>, declination: Option<f64>) -> HeadingReport {
+        let mut r = HeadingReport::new(12.5, SystemTime::UNIX_EPOCH, HeadingSource::Host);
+        r.heading_deg = heading;
+        r.declination_deg = declination;
+        r
+    }
+
+    #[test]
+    fn checksum_of_known_sentences() {
+        // Reference sentences from gpsd's and the nmea crate's documentation.
+        assert_eq!(nmea_checksum(b"HEHDT,341.8,T"), 0x21);
+        assert_eq!(
+            nmea_checksum(b"GPGGA,092750.000,5321.6802,N,00630.3372,W,1,8,1.03,61.7,M,55.2,M,,"),
+            0x76
+        );
+    }
+
+    #[test]
+    fn hdg_and_hdt_with_declination() {
+        let r = report(Some(123.44), Some(-3.25));
+        let hdg = format_hdg(Talker::default(), &r).expect("hdg");
+        assert_eq!(hdg, "$HCHDG,123.4,,,3.3,W*3F\r\n");
+        let hdt = format_hdt(Talker::default(), &r).expect("hdt");
+        // 123.44 - 3.25 = 120.19
+        assert_eq!(hdt, "$HCHDT,120.2,T*28\r\n");
+        check_sentence(&hdg);
+        check_sentence(&hdt);
+        assert_eq!(format_nmea(Talker::default(), &r), format!("{hdg}{hdt}"));
+
+        let east = report(Some(0.0), Some(10.0));
+        let hdg = format_hdg(Talker::default(), &east).expect("hdg");
+        assert_eq!(hdg, "$HCHDG,0.0,,,10.0,E*18\r\n");
+        check_sentence(&hdg);
+    }
+
+    #[test]
+    fn hdg_without_declination_has_empty_variation_and_no_hdt() {
+        let r = report(Some(7.0), None);
+        let hdg = format_hdg(Talker::default(), &r).expect("hdg");
+        assert_eq!(hdg, "$HCHDG,7.0,,,,*45\r\n");
+        check_sentence(&hdg);
+        assert_eq!(format_hdt(Talker::default(), &r), None);
+        assert_eq!(format_nmea(Talker::default(), &r), hdg);
+    }
+
+    #[test]
+    fn unknown_heading_sends_nothing() {
+        for r in [
+            report(None, Some(2.0)),
+            report(None, None),
+            report(Some(f64::NAN), Some(1.0)),
+            report(Some(f64::INFINITY), None),
+        ] {
+            assert_eq!(format_hdg(Talker::default(), &r), None);
+            assert_eq!(format_nmea(Talker::default(), &r), "");
+        }
+    }
+
+    #[test]
+    fn rounding_and_wrapping() {
+        let r = report(Some(359.96), Some(-0.04));
+        let hdg = format_hdg(Talker::default(), &r).expect("hdg");
+        assert!(hdg.starts_with("$HCHDG,0.0,,,0.0,E*"), "{hdg}");
+        check_sentence(&hdg);
+        let r = report(Some(-10.0), Some(20.0));
+        assert!(format_hdg(Talker::default(), &r)
+            .expect("hdg")
+            .starts_with("$HCHDG,350.0,"));
+        let hdt = format_hdt(Talker::default(), &r).expect("hdt");
+        assert!(hdt.starts_with("$HCHDT,10.0,T*"), "{hdt}");
+        check_sentence(&hdt);
+        // The worst case length is far below the limit.
+        let r = report(Some(359.9), Some(-179.9));
+        let hdg = format_hdg(Talker::default(), &r).expect("hdg");
+        check_sentence(&hdg);
+    }
+
+    #[test]
+    fn talker_is_configurable_and_validated() {
+        let ii = Talker::new("II").expect("II");
+        let r = report(Some(45.0), Some(1.5));
+        let out = format_nmea(ii, &r);
+        let lines: Vec<&str> = out.split_inclusive("\r\n").collect();
+        assert_eq!(lines.len(), 2);
+        assert!(lines[0].starts_with("$IIHDG,45.0,,,1.5,E*"));
+        assert!(lines[1].starts_with("$IIHDT,46.5,T*"));
+        for l in lines {
+            check_sentence(l);
+        }
+        for bad in ["", "H", "hc", "HCX", "H*", "H,", "É1"] {
+            assert!(Talker::new(bad).is_err(), "{bad:?}");
+        }
+        assert_eq!(Talker::default().as_str(), "HC");
+    }
+
+    #[test]
+    fn nmea_crate_reads_our_hdt_value() {
+        let r = report(Some(200.0), Some(-12.3));
+        let hdt = format_hdt(Talker::default(), &r).expect("hdt");
+        match nmea::parse_str(hdt.trim_end()) {
+            Ok(nmea::ParseResult::HDT(d)) => {
+                let h = d.heading.expect("heading");
+                assert!((h - 187.7).abs() < 1e-3, "{h}");
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn every_sentence_over_a_sweep_is_valid() {
+        for i in 0..3600 {
+            let h = f64::from(i) * 0.1 + 0.049;
+            let d = f64::from(i % 361) - 180.0;
+            let r = report(Some(h), Some(d));
+            for s in format_nmea(Talker::default(), &r).split_inclusive("\r\n") {
+                check_sentence(s);
+            }
+        }
+    }
+}

@@ -1,0 +1,172 @@
+//! [`HeadingReport`]: one heading sample as the outputs publish it.
+
+use std::time::SystemTime;
+
+use serde::Serialize;
+
+/// Who computed the heading in a [`HeadingReport`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HeadingSource {
+    /// The module's own corrected output (its stored calibration applied on the device).
+    Module,
+    /// compassd's own correction of the module's raw field samples.
+    Host,
+}
+
+impl HeadingSource {
+    /// `"module"` or `"host"`, as written in JSON lines.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Module => "module",
+            Self::Host => "host",
+        }
+    }
+}
+
+/// Calibration health as judged by the health monitor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationHealth {
+    /// Field intensity and dip agree with the calibration.
+    Ok,
+    /// The calibration no longer fits the measured field (recalibration suggested).
+    Degraded,
+    /// Not enough information yet (no calibration, no reference field, warming up).
+    #[default]
+    Unknown,
+}
+
+impl CalibrationHealth {
+    /// `"ok"`, `"degraded"` or `"unknown"`, as written in JSON lines.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Ok => "ok",
+            Self::Degraded => "degraded",
+            Self::Unknown => "unknown",
+        }
+    }
+}
+
+/// One heading sample, the input of every output (NMEA 0183, JSON lines).
+///
+/// Angles are degrees, field intensity microtesla. `None` means unknown and is written as an
+/// empty NMEA field or a JSON `null`; a non-finite value (NaN, ±inf) is treated as unknown too.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeadingReport {
+    /// Device timestamp of the sample, seconds (the module's clock).
+    pub device_time_s: f64,
+    /// Host wall-clock time when the sample was received.
+    pub host_time: SystemTime,
+    /// Magnetic heading (tilt-compensated, deviation corrected), degrees clockwise from magnetic north.
+    pub heading_deg: Option<f64>,
+    /// True heading; only meaningful when `declination_deg` is known (see [`Self::true_heading`]).
+    pub true_heading_deg: Option<f64>,
+    /// Magnetic declination (variation), degrees, east positive.
+    pub declination_deg: Option<f64>,
+    /// Roll, degrees.
+    pub roll_deg: Option<f64>,
+    /// Pitch, degrees.
+    pub pitch_deg: Option<f64>,
+    /// Measured total field intensity, µT.
+    pub field_ut: Option<f64>,
+    /// Measured dip (inclination), degrees.
+    pub dip_deg: Option<f64>,
+    /// Identifier of the calibration in use.
+    pub calibration_id: Option<String>,
+    /// Calibration quality: predicted heading error (1 σ), degrees.
+    pub predicted_heading_error_deg: Option<f64>,
+    /// Who computed the heading.
+    pub source: HeadingSource,
+    /// Device status as text (e.g. `"ok"`, `"saturated"`).
+    pub device_status: String,
+    /// Raw device status flags.
+    pub device_flags: u32,
+    /// Calibration health.
+    pub health: CalibrationHealth,
+}
+
+impl HeadingReport {
+    /// A report with every measured value unknown, status `"ok"`, flags 0 and health unknown.
+    pub fn new(device_time_s: f64, host_time: SystemTime, source: HeadingSource) -> Self {
+        Self {
+            device_time_s,
+            host_time,
+            heading_deg: None,
+            true_heading_deg: None,
+            declination_deg: None,
+            roll_deg: None,
+            pitch_deg: None,
+            field_ut: None,
+            dip_deg: None,
+            calibration_id: None,
+            predicted_heading_error_deg: None,
+            source,
+            device_status: "ok".to_owned(),
+            device_flags: 0,
+            health: CalibrationHealth::Unknown,
+        }
+    }
+
+    /// The magnetic heading normalised to `[0, 360)`, if known and finite.
+    pub fn magnetic_heading(&self) -> Option<f64> {
+        finite(self.heading_deg).map(normalize_deg)
+    }
+
+    /// The declination, if known and finite.
+    pub fn declination(&self) -> Option<f64> {
+        finite(self.declination_deg)
+    }
+
+    /// The true heading normalised to `[0, 360)`: known only when the declination is known.
+    ///
+    /// `true_heading_deg` if set, otherwise magnetic heading + declination.
+    pub fn true_heading(&self) -> Option<f64> {
+        let declination = self.declination()?;
+        match finite(self.true_heading_deg) {
+            Some(t) => Some(normalize_deg(t)),
+            None => self
+                .magnetic_heading()
+                .map(|m| normalize_deg(m + declination)),
+        }
+    }
+}
+
+/// `Some(v)` only for a finite `v`.
+pub(super) fn finite(v: Option<f64>) -> Option<f64> {
+    v.filter(|x| x.is_finite())
+}
+
+/// Wrap an angle into `[0, 360)`.
+pub(super) fn normalize_deg(deg: f64) -> f64 {
+    let r = deg.rem_euclid(360.0);
+    // rem_euclid can return exactly 360.0 for tiny negative inputs.
+    if r >= 360.0 {
+        0.0
+    } else {
+        r
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn true_heading_needs_declination() {
+        let mut r = HeadingReport::new(1.0, SystemTime::UNIX_EPOCH, HeadingSource::Host);
+        r.heading_deg = Some(350.0);
+        assert_eq!(r.true_heading(), None);
+        r.true_heading_deg = Some(5.0);
+        assert_eq!(r.true_heading(), None, "no declination, no true heading");
+        r.true_heading_deg = None;
+        r.declination_deg = Some(12.5);
+        assert_eq!(r.true_heading(), Some(2.5));
+        r.true_heading_deg = Some(2.4);
+        assert_eq!(r.true_heading(), Some(2.4));
+        r.heading_deg = Some(f64::NAN);
+        assert_eq!(r.magnetic_heading(), None);
+        assert_eq!(normalize_deg(-1e-18), 0.0);
+        assert_eq!(normalize_deg(-90.0), 270.0);
+    }
+}

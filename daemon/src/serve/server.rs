@@ -1,0 +1,535 @@
+//! The tokio servers: NMEA over TCP and UDP, JSON lines over TCP and a Unix socket.
+
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use bytes::BytesMut;
+use compassd_config::OutputConfig;
+use tokio::io::{AsyncRead, AsyncReadExt as _, AsyncWrite, AsyncWriteExt as _};
+use tokio::net::{TcpListener, UdpSocket, UnixListener};
+use tokio::sync::broadcast::{self, error::RecvError};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+
+use super::json::format_json_line;
+use super::nmea::{format_nmea, Talker};
+use super::report::HeadingReport;
+use super::unix_socket::{self, SocketFile};
+use super::ServeError;
+
+/// Messages the broadcast channel holds before a receiver that has not caught up loses lines.
+const CHANNEL_CAPACITY: usize = 1024;
+/// Bytes read (and discarded) from a client at a time.
+const DISCARD_BUF: usize = 256;
+/// Pause after a failed `accept` (e.g. out of file descriptors) before trying again.
+const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
+
+/// One published message: one or more complete lines.
+type Line = Arc<str>;
+
+/// The addresses the outputs actually use (useful with port 0).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct LocalAddrs {
+    /// NMEA TCP listen address.
+    pub nmea_tcp: Option<SocketAddr>,
+    /// Local address of the NMEA UDP sending socket.
+    pub nmea_udp_local: Option<SocketAddr>,
+    /// Destination of the NMEA UDP datagrams.
+    pub nmea_udp_peer: Option<SocketAddr>,
+    /// JSON-lines TCP listen address.
+    pub json_tcp: Option<SocketAddr>,
+    /// JSON-lines Unix socket path.
+    pub json_unix: Option<PathBuf>,
+}
+
+/// Counters of the outputs, a snapshot.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct OutputStats {
+    /// Stream clients connected now (all listeners).
+    pub clients: usize,
+    /// Stream clients accepted since start.
+    pub accepted: u64,
+    /// Connections refused (closed at once) because a listener had `max_clients` clients.
+    pub refused: u64,
+    /// Clients disconnected because their output buffer was full.
+    pub slow_disconnects: u64,
+    /// Messages lost by receivers that fell behind the broadcast channel.
+    pub lagged_messages: u64,
+    /// UDP datagrams sent.
+    pub udp_datagrams: u64,
+    /// UDP send errors.
+    pub udp_errors: u64,
+    /// Largest number of bytes any client had buffered.
+    pub max_buffered_bytes: usize,
+}
+
+#[derive(Debug, Default)]
+struct Counters {
+    clients: AtomicUsize,
+    accepted: AtomicU64,
+    refused: AtomicU64,
+    slow_disconnects: AtomicU64,
+    lagged_messages: AtomicU64,
+    udp_datagrams: AtomicU64,
+    udp_errors: AtomicU64,
+    max_buffered_bytes: AtomicUsize,
+}
+
+/// The running outputs. Dropping it stops them (like cancelling the token given to
+/// [`Outputs::start`]); [`Outputs::shutdown`] also waits until every task has ended and the
+/// Unix socket file is removed.
+#[derive(Debug)]
+pub struct Outputs {
+    talker: Talker,
+    nmea: Option<broadcast::Sender<Line>>,
+    json: Option<broadcast::Sender<Line>>,
+    addrs: LocalAddrs,
+    counters: Arc<Counters>,
+    token: CancellationToken,
+    tasks: TaskTracker,
+}
+
+impl Outputs {
+    /// Bind every configured output and start serving; must run inside a tokio runtime.
+    ///
+    /// Everything is bound before anything is spawned, so on error nothing keeps running.
+    /// Cancelling `shutdown` stops all outputs and closes every client.
+    pub async fn start(
+        cfg: &OutputConfig,
+        shutdown: CancellationToken,
+    ) -> Result<Self, ServeError> {
+        let talker = Talker::new(&cfg.talker)?;
+        for (key, addr) in cfg.non_loopback_listeners() {
+            tracing::warn!(output = key, %addr, "listening on a non-loopback address");
+        }
+
+        let nmea_tcp = match cfg.nmea_tcp {
+            Some(addr) => Some(bind_tcp("output.nmea_tcp", addr).await?),
+            None => None,
+        };
+        let json_tcp = match cfg.json_tcp {
+            Some(addr) => Some(bind_tcp("output.json_tcp", addr).await?),
+            None => None,
+        };
+        let udp = match cfg.nmea_udp {
+            Some(dest) => Some(bind_udp(dest).await?),
+            None => None,
+        };
+        let unix = cfg
+            .json_unix
+            .as_deref()
+            .map(unix_socket::bind)
+            .transpose()?;
+
+        let mut addrs = LocalAddrs {
+            nmea_udp_peer: cfg.nmea_udp,
+            ..LocalAddrs::default()
+        };
+        let token = shutdown.child_token();
+        let tasks = TaskTracker::new();
+        let counters = Arc::new(Counters::default());
+        let channel =
+            |enabled: bool| enabled.then(|| broadcast::channel::<Line>(CHANNEL_CAPACITY).0);
+        let nmea = channel(nmea_tcp.is_some() || udp.is_some());
+        let json = channel(json_tcp.is_some() || unix.is_some());
+        let max_clients = usize::try_from(cfg.max_clients)
+            .unwrap_or(usize::MAX)
+            .min(Semaphore::MAX_PERMITS);
+        let ctx = |output: &'static str, tx: &broadcast::Sender<Line>| ClientCtx {
+            output,
+            tx: tx.clone(),
+            slots: Arc::new(Semaphore::new(max_clients)),
+            max_clients,
+            buffer_bytes: cfg.client_buffer_bytes,
+            counters: Arc::clone(&counters),
+            token: token.clone(),
+            tasks: tasks.clone(),
+        };
+
+        if let (Some((listener, addr)), Some(tx)) = (nmea_tcp, &nmea) {
+            addrs.nmea_tcp = Some(addr);
+            tracing::info!(output = "nmea_tcp", %addr, "listening");
+            tasks.spawn(tcp_accept_loop(listener, ctx("nmea_tcp", tx)));
+        }
+        if let (Some((listener, addr)), Some(tx)) = (json_tcp, &json) {
+            addrs.json_tcp = Some(addr);
+            tracing::info!(output = "json_tcp", %addr, "listening");
+            tasks.spawn(tcp_accept_loop(listener, ctx("json_tcp", tx)));
+        }
+        if let (Some(bound), Some(tx)) = (unix, &json) {
+            addrs.json_unix = Some(bound.path.clone());
+            tracing::info!(output = "json_unix", path = %bound.path.display(), "listening");
+            let (listener, file) = bound.into_parts();
+            tasks.spawn(unix_accept_loop(listener, file, ctx("json_unix", tx)));
+        }
+        if let (Some((sock, local)), Some(tx), Some(dest)) = (udp, &nmea, cfg.nmea_udp) {
+            addrs.nmea_udp_local = Some(local);
+            tracing::info!(output = "nmea_udp", %local, %dest, "sending");
+            tasks.spawn(udp_loop(
+                sock,
+                dest,
+                tx.subscribe(),
+                token.clone(),
+                Arc::clone(&counters),
+            ));
+        }
+        tasks.close();
+
+        Ok(Self {
+            talker,
+            nmea,
+            json,
+            addrs,
+            counters,
+            token,
+            tasks,
+        })
+    }
+
+    /// Send one report to every output. Never blocks: it formats the lines and puts them in
+    /// the broadcast channels; outputs without a consumer are skipped.
+    pub fn publish(&self, report: &HeadingReport) {
+        if let Some(tx) = self.nmea.as_ref().filter(|tx| tx.receiver_count() > 0) {
+            let sentences = format_nmea(self.talker, report);
+            if !sentences.is_empty() {
+                // An error only means that every receiver went away meanwhile.
+                let _ = tx.send(Arc::from(sentences));
+            }
+        }
+        if let Some(tx) = self.json.as_ref().filter(|tx| tx.receiver_count() > 0) {
+            let _ = tx.send(Arc::from(format_json_line(report)));
+        }
+    }
+
+    /// The addresses actually bound (the real port when the config said port 0).
+    pub fn local_addrs(&self) -> &LocalAddrs {
+        &self.addrs
+    }
+
+    /// A snapshot of the counters.
+    pub fn stats(&self) -> OutputStats {
+        let c = &self.counters;
+        OutputStats {
+            clients: c.clients.load(Ordering::Relaxed),
+            accepted: c.accepted.load(Ordering::Relaxed),
+            refused: c.refused.load(Ordering::Relaxed),
+            slow_disconnects: c.slow_disconnects.load(Ordering::Relaxed),
+            lagged_messages: c.lagged_messages.load(Ordering::Relaxed),
+            udp_datagrams: c.udp_datagrams.load(Ordering::Relaxed),
+            udp_errors: c.udp_errors.load(Ordering::Relaxed),
+            max_buffered_bytes: c.max_buffered_bytes.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Stop every output and wait until all tasks have ended (clients closed, Unix socket removed).
+    pub async fn shutdown(self) {
+        self.token.cancel();
+        self.tasks.wait().await;
+    }
+}
+
+impl Drop for Outputs {
+    fn drop(&mut self) {
+        self.token.cancel();
+    }
+}
+
+async fn bind_tcp(
+    output: &'static str,
+    addr: SocketAddr,
+) -> Result<(TcpListener, SocketAddr), ServeError> {
+    let err = |source| ServeError::Bind {
+        output,
+        addr,
+        source,
+    };
+    let listener = TcpListener::bind(addr).await.map_err(err)?;
+    let local = listener.local_addr().map_err(err)?;
+    Ok((listener, local))
+}
+
+/// A UDP socket connected to `dest` (so only datagrams from `dest` could ever be queued),
+/// bound to loopback for a loopback destination, else to the unspecified address.
+async fn bind_udp(dest: SocketAddr) -> Result<(UdpSocket, SocketAddr), ServeError> {
+    let err = |source| ServeError::Bind {
+        output: "output.nmea_udp",
+        addr: dest,
+        source,
+    };
+    let local_ip = match dest.ip() {
+        IpAddr::V4(ip) if ip.is_loopback() => IpAddr::V4(Ipv4Addr::LOCALHOST),
+        IpAddr::V4(_) => IpAddr::V4(Ipv4Addr::UNSPECIFIED),
+        IpAddr::V6(ip) if ip.is_loopback() => IpAddr::V6(Ipv6Addr::LOCALHOST),
+        IpAddr::V6(_) => IpAddr::V6(Ipv6Addr::UNSPECIFIED),
+    };
+    let sock = UdpSocket::bind(SocketAddr::new(local_ip, 0))
+        .await
+        .map_err(err)?;
+    if dest.is_ipv4() {
+        // Needed for a broadcast destination such as 192.168.1.255, harmless otherwise.
+        sock.set_broadcast(true).map_err(err)?;
+    }
+    sock.connect(dest).await.map_err(err)?;
+    let local = sock.local_addr().map_err(err)?;
+    Ok((sock, local))
+}
+
+/// What every client task of one listener shares.
+#[derive(Clone)]
+struct ClientCtx {
+    output: &'static str,
+    tx: broadcast::Sender<Line>,
+    slots: Arc<Semaphore>,
+    max_clients: usize,
+    buffer_bytes: usize,
+    counters: Arc<Counters>,
+    token: CancellationToken,
+    tasks: TaskTracker,
+}
+
+impl ClientCtx {
+    /// Start serving a client, or refuse it (return `false`) when the listener is full.
+    fn admit<R, W>(&self, peer: String, reader: R, writer: W) -> bool
+    where
+        R: AsyncRead + Unpin + Send + 'static,
+        W: AsyncWrite + Unpin + Send + 'static,
+    {
+        let Ok(permit) = Arc::clone(&self.slots).try_acquire_owned() else {
+            self.counters.refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(output = self.output, %peer, max_clients = self.max_clients, "refusing client: too many clients");
+            return false;
+        };
+        // Subscribe before counting the client: once `clients` shows it, it gets every line.
+        let rx = self.tx.subscribe();
+        self.counters.accepted.fetch_add(1, Ordering::Relaxed);
+        let guard = ClientGuard {
+            counters: Arc::clone(&self.counters),
+            _permit: permit,
+        };
+        self.counters.clients.fetch_add(1, Ordering::Relaxed);
+        tracing::info!(output = self.output, %peer, "client connected");
+        let ctx = self.clone();
+        self.tasks.spawn(async move {
+            let _guard = guard;
+            let (end, sent) = pump(&ctx, reader, writer, rx).await;
+            match end {
+                End::Shutdown => tracing::info!(output = ctx.output, %peer, sent, "client closed: shutting down"),
+                End::ClientClosed => tracing::info!(output = ctx.output, %peer, sent, "client disconnected"),
+                End::WriteError(e) => {
+                    tracing::info!(output = ctx.output, %peer, sent, error = %e, "client disconnected")
+                }
+                End::Slow { buffered } => {
+                    ctx.counters.slow_disconnects.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!(
+                        output = ctx.output,
+                        %peer,
+                        sent,
+                        buffered,
+                        limit = ctx.buffer_bytes,
+                        "disconnecting slow client: output buffer full"
+                    );
+                }
+            }
+        });
+        true
+    }
+}
+
+/// Holds a client's slot and keeps `clients` right, even if the task panics.
+struct ClientGuard {
+    counters: Arc<Counters>,
+    _permit: OwnedSemaphorePermit,
+}
+
+impl Drop for ClientGuard {
+    fn drop(&mut self) {
+        self.counters.clients.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// Why a client's session ended.
+enum End {
+    Shutdown,
+    ClientClosed,
+    WriteError(std::io::Error),
+    Slow { buffered: usize },
+}
+
+/// Move lines from the channel to the client through a bounded buffer; discard its input.
+/// Returns why it ended and how many bytes were written.
+async fn pump<R, W>(
+    ctx: &ClientCtx,
+    mut reader: R,
+    mut writer: W,
+    mut rx: broadcast::Receiver<Line>,
+) -> (End, u64)
+where
+    R: AsyncRead + Unpin,
+    W: AsyncWrite + Unpin,
+{
+    let mut pending = BytesMut::with_capacity(ctx.buffer_bytes.min(4096));
+    let mut discard = [0u8; DISCARD_BUF];
+    let mut sent = 0u64;
+    loop {
+        tokio::select! {
+            biased;
+            () = ctx.token.cancelled() => return (End::Shutdown, sent),
+            res = writer.write_buf(&mut pending), if !pending.is_empty() => match res {
+                Ok(0) => return (End::ClientClosed, sent),
+                Ok(n) => sent += n as u64,
+                Err(e) => return (End::WriteError(e), sent),
+            },
+            msg = rx.recv() => match msg {
+                Ok(line) => {
+                    // A line always fits an empty buffer; otherwise the client is too slow.
+                    if !pending.is_empty() && pending.len() + line.len() > ctx.buffer_bytes {
+                        return (End::Slow { buffered: pending.len() }, sent);
+                    }
+                    pending.extend_from_slice(line.as_bytes());
+                    ctx.counters.max_buffered_bytes.fetch_max(pending.len(), Ordering::Relaxed);
+                }
+                Err(RecvError::Lagged(n)) => {
+                    ctx.counters.lagged_messages.fetch_add(n, Ordering::Relaxed);
+                    tracing::warn!(output = ctx.output, lost = n, "client fell behind the broadcast channel; lines dropped");
+                }
+                Err(RecvError::Closed) => return (End::Shutdown, sent),
+            },
+            // Input is discarded unread; end of input (or an error) means the client is gone.
+            res = reader.read(&mut discard) => match res {
+                Ok(0) | Err(_) => return (End::ClientClosed, sent),
+                Ok(_) => {}
+            },
+        }
+    }
+}
+
+/// Cap the kernel's send buffer of a client socket at `bytes` (Linux doubles it; its minimum is
+/// a few KiB), instead of TCP autotuning's megabytes, so that a stalled client is detected
+/// after about `3 × client_buffer_bytes` rather than after megabytes of heading.
+fn limit_kernel_buffer(socket: &impl std::os::fd::AsFd, output: &'static str, bytes: usize) {
+    if let Err(e) = rustix::net::sockopt::set_socket_send_buffer_size(socket, bytes) {
+        tracing::debug!(output, error = %e, "cannot set SO_SNDBUF");
+    }
+}
+
+/// Wait after an accept error, unless shutting down. Returns `false` on shutdown.
+async fn accept_backoff(
+    output: &'static str,
+    error: &std::io::Error,
+    token: &CancellationToken,
+) -> bool {
+    tracing::warn!(output, %error, "accept failed");
+    tokio::select! {
+        () = token.cancelled() => false,
+        () = tokio::time::sleep(ACCEPT_BACKOFF) => true,
+    }
+}
+
+async fn tcp_accept_loop(listener: TcpListener, ctx: ClientCtx) {
+    loop {
+        let accepted = tokio::select! {
+            () = ctx.token.cancelled() => break,
+            res = listener.accept() => res,
+        };
+        match accepted {
+            Ok((stream, peer)) => {
+                // Heading lines are small and latency matters.
+                let _ = stream.set_nodelay(true);
+                limit_kernel_buffer(&stream, ctx.output, ctx.buffer_bytes);
+                let (reader, writer) = stream.into_split();
+                // A refused client's stream is dropped here, which closes it.
+                ctx.admit(peer.to_string(), reader, writer);
+            }
+            Err(e) => {
+                if !accept_backoff(ctx.output, &e, &ctx.token).await {
+                    break;
+                }
+            }
+        }
+    }
+    tracing::debug!(output = ctx.output, "listener stopped");
+}
+
+async fn unix_accept_loop(listener: UnixListener, file: SocketFile, ctx: ClientCtx) {
+    loop {
+        let accepted = tokio::select! {
+            () = ctx.token.cancelled() => break,
+            res = listener.accept() => res,
+        };
+        match accepted {
+            Ok((stream, _addr)) => {
+                let peer = match stream.peer_cred() {
+                    Ok(cred) => match cred.pid() {
+                        Some(pid) => format!("uid={} gid={} pid={pid}", cred.uid(), cred.gid()),
+                        None => format!("uid={} gid={}", cred.uid(), cred.gid()),
+                    },
+                    Err(_) => "unknown".to_owned(),
+                };
+                limit_kernel_buffer(&stream, ctx.output, ctx.buffer_bytes);
+                let (reader, writer) = stream.into_split();
+                ctx.admit(peer, reader, writer);
+            }
+            Err(e) => {
+                if !accept_backoff(ctx.output, &e, &ctx.token).await {
+                    break;
+                }
+            }
+        }
+    }
+    drop(listener);
+    drop(file);
+    tracing::debug!(output = ctx.output, "listener stopped, socket removed");
+}
+
+async fn udp_loop(
+    sock: UdpSocket,
+    dest: SocketAddr,
+    mut rx: broadcast::Receiver<Line>,
+    token: CancellationToken,
+    counters: Arc<Counters>,
+) {
+    let mut failing = false;
+    loop {
+        let msg = tokio::select! {
+            () = token.cancelled() => break,
+            msg = rx.recv() => msg,
+        };
+        match msg {
+            // One sentence per datagram: what OpenCPN, Signal K and gpsd expect.
+            Ok(text) => {
+                for sentence in text.split_inclusive('\n') {
+                    match sock.send(sentence.as_bytes()).await {
+                        Ok(_) => {
+                            counters.udp_datagrams.fetch_add(1, Ordering::Relaxed);
+                            if failing {
+                                tracing::info!(output = "nmea_udp", %dest, "sending again");
+                                failing = false;
+                            }
+                        }
+                        Err(e) => {
+                            counters.udp_errors.fetch_add(1, Ordering::Relaxed);
+                            if !failing {
+                                tracing::warn!(output = "nmea_udp", %dest, error = %e, "send failed");
+                                failing = true;
+                            }
+                        }
+                    }
+                }
+            }
+            Err(RecvError::Lagged(n)) => {
+                counters.lagged_messages.fetch_add(n, Ordering::Relaxed);
+                tracing::warn!(
+                    output = "nmea_udp",
+                    lost = n,
+                    "UDP output fell behind; lines dropped"
+                );
+            }
+            Err(RecvError::Closed) => break,
+        }
+    }
+    tracing::debug!(output = "nmea_udp", "stopped");
+}
