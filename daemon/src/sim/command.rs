@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use tokio_util::sync::CancellationToken;
 
-use super::pty::run_on_pty;
+use super::pty::{run_on_pty, SimHandle, SimSummary};
 use super::scenario::Scenario;
 use super::{SimConfig, SimError};
 
@@ -40,7 +40,9 @@ impl Default for SimulateOptions {
 }
 
 /// Runs the simulator until `shutdown` is cancelled. The first line of stdout is the serial device path a
-/// host opens (flushed at once, so a script can read it); `--link` makes a stable name for it.
+/// host opens (flushed at once, so a script can read it); `--link` makes a stable name for it, which
+/// follows the device across simulated unplugs (removed while unplugged, re-pointed at the new pty at the
+/// replug, whose path is printed as a new line).
 pub async fn simulate_command(
     args: SimulateOptions,
     shutdown: CancellationToken,
@@ -84,11 +86,58 @@ pub async fn simulate_command(
         speed = args.speed,
         "simulator running; stop with Ctrl-C"
     );
-    let result = handle.join().await;
-    if let Some(link) = linked {
-        remove_link(&link, &device);
-    }
+    let result = match &linked {
+        Some(link) => follow_link(handle, link).await,
+        None => handle.join().await,
+    };
     result.map(|_| ())
+}
+
+/// Runs until the simulator stops, keeping `link` on the current pty: removed while unplugged (as udev
+/// removes a by-id link), re-pointed at the new pty at a replug, removed at the end.
+async fn follow_link(handle: SimHandle, link: &Path) -> Result<SimSummary, SimError> {
+    let mut states = handle.subscribe_link();
+    let mut current = handle.device_path();
+    let join = handle.join();
+    tokio::pin!(join);
+    loop {
+        tokio::select! {
+            result = &mut join => {
+                remove_link(link, &current);
+                return result;
+            }
+            changed = states.changed() => {
+                if changed.is_err() {
+                    // The simulator is stopping; the join arm finishes.
+                    let result = (&mut join).await;
+                    remove_link(link, &current);
+                    return result;
+                }
+                let state = states.borrow_and_update().clone();
+                if !state.connected {
+                    remove_link(link, &current);
+                } else if state.path != current || std::fs::symlink_metadata(link).is_err() {
+                    current = state.path.clone();
+                    if let Err(e) = repoint_link(link, &current) {
+                        tracing::warn!("cannot re-point the link {}: {e}", link.display());
+                    }
+                    println!("{}", current.display());
+                }
+            }
+        }
+    }
+}
+
+/// Points `link` at `target` atomically (a new symlink renamed over the old name).
+fn repoint_link(link: &Path, target: &Path) -> std::io::Result<()> {
+    let name = link
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "link".into());
+    let tmp = link.with_file_name(format!(".{name}.new"));
+    let _ = std::fs::remove_file(&tmp);
+    std::os::unix::fs::symlink(target, &tmp)?;
+    std::fs::rename(&tmp, link)
 }
 
 /// Creates `link` → `target`, replacing an existing symlink but never a regular file or directory.

@@ -17,6 +17,7 @@ use compassd_protocol::{
 };
 use nalgebra::Vector3;
 
+use super::faults::{CommandFault, FaultCounters, FaultEvent, FaultState, PowerLossPoint};
 use super::flash::{BootImage, FlashStore};
 use super::motion::MotionSource;
 use super::truthlog::TruthLog;
@@ -69,6 +70,32 @@ pub struct Simulator {
     samples_dropped: u32,
     dropped_since_sent: bool,
     truth: Option<TruthLog>,
+
+    /// Injected faults and their counters.
+    faults: FaultState,
+    /// Simulation time of the last boot, µs (device timestamps and uptime count from here).
+    boot_us: u64,
+    /// Reboots and power losses so far.
+    boots: u32,
+    /// Powered off until this simulation time (µs), then it boots.
+    off_until_us: Option<u64>,
+    /// Power-up streaming configuration, restored at every boot.
+    boot_streams: StreamSet,
+    boot_rate_hz: u16,
+    /// Encoding buffer of one frame.
+    scratch: Vec<u8>,
+}
+
+/// Reads the committed image as the device does at boot: (image, generation, error).
+fn boot_image(flash: Option<&FlashStore>, factory: ParamImage) -> (ParamImage, u64, DeviceError) {
+    match flash.map(FlashStore::boot) {
+        None | Some(BootImage::Empty) => (factory, 0, DeviceError::None),
+        Some(BootImage::Valid { image, generation }) => (image, generation, DeviceError::None),
+        Some(BootImage::Corrupt) => {
+            tracing::warn!("simulated flash is corrupt: factory parameters in use");
+            (factory, 0, DeviceError::ParamStoreCorrupt)
+        }
+    }
 }
 
 impl Simulator {
@@ -93,14 +120,7 @@ impl Simulator {
         };
         let factory = ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
         let flash = config.flash_path.as_ref().map(FlashStore::new);
-        let (committed, generation, error) = match flash.as_ref().map(FlashStore::boot) {
-            None | Some(BootImage::Empty) => (factory, 0, DeviceError::None),
-            Some(BootImage::Valid { image, generation }) => (image, generation, DeviceError::None),
-            Some(BootImage::Corrupt) => {
-                tracing::warn!("simulated flash is corrupt: factory parameters in use");
-                (factory, 0, DeviceError::ParamStoreCorrupt)
-            }
-        };
+        let (committed, generation, error) = boot_image(flash.as_ref(), factory);
         let truth = match &config.truth_path {
             Some(p) => Some(TruthLog::create(p).map_err(|source| SimError::TruthFile {
                 path: p.clone(),
@@ -109,6 +129,11 @@ impl Simulator {
             None => None,
         };
         let rate_hz = dev.rate_hz.clamp(MIN_RATE_HZ, MAX_RATE_HZ);
+        let boot_streams = if dev.autostart {
+            StreamSet::SAMPLE | StreamSet::HEADING
+        } else {
+            StreamSet::EMPTY
+        };
         let mut sim = Self {
             info,
             factory,
@@ -121,11 +146,7 @@ impl Simulator {
             decoder: Decoder::new(),
             recent_rx: Vec::new(),
             tx_seq: 0,
-            streams: if dev.autostart {
-                StreamSet::SAMPLE | StreamSet::HEADING
-            } else {
-                StreamSet::EMPTY
-            },
+            streams: boot_streams,
             rate_hz,
             heading_rate_hz: dev.heading_rate_hz,
             heading_every: 1,
@@ -137,6 +158,13 @@ impl Simulator {
             samples_dropped: 0,
             dropped_since_sent: false,
             truth,
+            faults: FaultState::new(&scenario.faults, config.seed),
+            boot_us: 0,
+            boots: 0,
+            off_until_us: None,
+            boot_streams,
+            boot_rate_hz: rate_hz,
+            scratch: Vec::with_capacity(MAX_FRAME_LEN),
         };
         sim.update_heading_decimation();
         Ok(sim)
@@ -167,9 +195,36 @@ impl Simulator {
         self.motion.module()
     }
 
-    /// Device time of the last [`tick`](Self::tick), µs since power-up.
+    /// Simulation time of the last [`tick`](Self::tick), µs since the simulator started (not reset by
+    /// reboots; see [`uptime_us`](Self::uptime_us) for the device's own clock).
     pub fn now_us(&self) -> u64 {
         self.now_us
+    }
+
+    /// Device time since the last boot, µs: what SAMPLE timestamps and STATUS uptime count.
+    pub fn uptime_us(&self) -> u64 {
+        self.now_us.saturating_sub(self.boot_us)
+    }
+
+    /// Reboots and power losses so far (the truth file's `boot` column).
+    pub fn boots(&self) -> u32 {
+        self.boots
+    }
+
+    /// Whether the device is powered (false between a power loss or reboot with `off_s` and its boot).
+    pub fn powered(&self) -> bool {
+        self.off_until_us.is_none()
+    }
+
+    /// Whether the link is plugged in (false during a `faults.unplug` window). The pty runner closes the
+    /// pseudo-terminal while it is false.
+    pub fn link_connected(&self) -> bool {
+        !self.faults.unplugged()
+    }
+
+    /// Everything injected so far.
+    pub fn fault_counters(&self) -> FaultCounters {
+        self.faults.counters
     }
 
     /// Running streams.
@@ -187,7 +242,7 @@ impl Simulator {
         let st = self.decoder.stats();
         Status {
             error: self.error,
-            uptime_s: (self.now_us / 1_000_000) as u32,
+            uptime_s: (self.uptime_us() / 1_000_000) as u32,
             rx_frames_ok: st.frames_ok() as u32,
             rx_bad_crc: st.bad_crc() as u32,
             rx_framing_errors: (st.payload_too_long()
@@ -202,8 +257,12 @@ impl Simulator {
         self.truth.as_mut().map_or(Ok(()), TruthLog::flush)
     }
 
-    /// Feeds bytes received from the host; returns the replies to send, in order.
+    /// Feeds bytes received from the host; returns the replies to send, in order. A device that is off or
+    /// unplugged hears nothing.
     pub fn handle_bytes(&mut self, bytes: &[u8]) -> Vec<u8> {
+        if !self.powered() || !self.link_connected() {
+            return Vec::new();
+        }
         self.recent_rx.extend_from_slice(bytes);
         let keep = 2 * MAX_FRAME_LEN;
         if self.recent_rx.len() > keep {
@@ -213,7 +272,11 @@ impl Simulator {
         let mut items = Vec::new();
         items.extend(self.decoder.feed(bytes));
         let mut out = Vec::new();
+        let boots = self.boots;
         for item in items {
+            if !self.powered() || self.boots != boots {
+                break; // a power loss: the rest of the input went to a device that was resetting
+            }
             match item {
                 Ok(frame) => self.handle_frame(frame, &mut out),
                 Err(DecodeError::PayloadTooShort { msg_type, len, .. }) => {
@@ -248,11 +311,39 @@ impl Simulator {
         let now_us = now_us.max(self.now_us);
         loop {
             let t_meas = self.motion.next_time_us();
-            let t_status = self.next_status_us;
-            if t_meas.min(t_status) > now_us {
+            let t_status = if self.powered() {
+                self.next_status_us
+            } else {
+                u64::MAX
+            };
+            let t_fault = self.faults.next_event_us();
+            let t_boot = self.off_until_us.unwrap_or(u64::MAX);
+            if t_meas.min(t_status).min(t_fault).min(t_boot) > now_us {
                 break;
             }
-            if t_status <= t_meas {
+            if t_fault <= t_meas.min(t_status).min(t_boot) {
+                self.now_us = self.now_us.max(t_fault);
+                for event in self.faults.take_events(t_fault, &mut out) {
+                    match event {
+                        FaultEvent::Reboot { off_us } => {
+                            self.faults.counters.reboots += 1;
+                            self.power_off(off_us, &mut out);
+                        }
+                        FaultEvent::Replug { reboot: true } => {
+                            self.faults.counters.reboots += 1;
+                            self.power_off(0, &mut out);
+                        }
+                        FaultEvent::Replug { reboot: false } => {}
+                    }
+                }
+            } else if t_boot <= t_meas.min(t_status) {
+                self.now_us = self.now_us.max(t_boot);
+                self.boot(&mut out);
+            } else if !self.powered() {
+                // Off: the module moves on, nothing is measured.
+                self.now_us = self.now_us.max(t_meas);
+                self.motion.next();
+            } else if t_status <= t_meas {
                 self.now_us = self.now_us.max(t_status);
                 self.next_status_us = t_status + self.status_interval_us;
                 let status = self.status();
@@ -266,38 +357,83 @@ impl Simulator {
         out
     }
 
+    /// Power goes away: `off_us` later (at once for 0) the device boots. Staged values, counters and
+    /// stream settings are lost; the flash keeps the committed image.
+    fn power_off(&mut self, off_us: u64, out: &mut Vec<u8>) {
+        if off_us == 0 {
+            self.boot(out);
+        } else {
+            self.off_until_us = Some(self.now_us.saturating_add(off_us));
+        }
+    }
+
+    /// Power-up after a reboot or power loss: the committed image is read back from flash (RAM keeps it
+    /// when there is no flash file), staged = committed, sequence numbers, sample counter and device clock
+    /// restart, streams restart at the power-up configuration, and a STATUS is sent at once.
+    fn boot(&mut self, out: &mut Vec<u8>) {
+        self.off_until_us = None;
+        self.boots = self.boots.wrapping_add(1);
+        self.boot_us = self.now_us;
+        if self.flash.is_some() {
+            let (committed, generation, error) = boot_image(self.flash.as_ref(), self.factory);
+            self.committed = committed;
+            self.generation = generation;
+            self.error = error;
+        } else if self.error != DeviceError::ParamStoreCorrupt {
+            self.error = DeviceError::None;
+        }
+        self.staged = self.committed;
+        self.decoder = Decoder::new();
+        self.recent_rx.clear();
+        self.tx_seq = 0;
+        self.counter = 0;
+        self.streams = self.boot_streams;
+        if self.rate_hz != self.boot_rate_hz {
+            self.motion.set_rate(self.boot_rate_hz);
+            self.rate_hz = self.boot_rate_hz;
+            self.update_heading_decimation();
+        }
+        self.samples_dropped = 0;
+        self.dropped_since_sent = false;
+        self.next_status_us = self.now_us.saturating_add(self.status_interval_us);
+        let status = self.status();
+        self.send(&Message::Status(status), out);
+    }
+
     /// One measurement: truth row, SAMPLE and maybe HEADING.
     fn measure(&mut self, budget: usize, out: &mut Vec<u8>) {
-        let (t_us, truth) = self.motion.next();
+        let (t_us, mut truth, pose) = self.motion.next_with_pose();
+        if let Some(field) = self.faults.magnet_ut(t_us, pose) {
+            // The reading is affine in the field: the magnet adds the same counts at any attitude.
+            let m = self.motion.module();
+            let zero = Vector3::zeros();
+            let delta = m.mag_reading(&zero, &Vector3::from(field)) - m.mag_reading(&zero, &zero);
+            truth.raw.mag.set = (truth.raw.mag.set + delta).map(f64::round);
+            truth.raw.mag.reset = (truth.raw.mag.reset - delta).map(f64::round);
+            truth.disturbed = true;
+            self.faults.counters.magnet_samples += 1;
+        }
+        let t_us = t_us.saturating_sub(self.boot_us);
         let counter = self.counter;
         self.counter = self.counter.wrapping_add(1);
         if let Some(log) = self.truth.as_mut() {
-            if let Err(e) = log.write(counter, t_us, &truth) {
+            if let Err(e) = log.write(counter, t_us, &truth, self.boots) {
                 tracing::warn!("cannot write the truth file any more ({e}); truth logging stopped");
                 self.truth = None;
             }
         }
         let sample = self.sample_of(t_us, counter, &truth);
         if self.streams.contains(StreamSet::SAMPLE) {
-            let before = out.len();
-            self.send(&Message::Sample(sample), out);
-            if out.len() > budget {
-                out.truncate(before);
-                self.tx_seq = self.tx_seq.wrapping_sub(1);
+            if self.send_within(&Message::Sample(sample), budget, out) {
+                self.dropped_since_sent = false;
+            } else {
                 self.samples_dropped = self.samples_dropped.wrapping_add(1);
                 self.dropped_since_sent = true;
-            } else {
-                self.dropped_since_sent = false;
             }
         }
         if self.streams.contains(StreamSet::HEADING) && counter % self.heading_every == 0 {
             let heading = self.heading_of(&sample);
-            let before = out.len();
-            self.send(&Message::Heading(heading), out);
-            if out.len() > budget {
-                out.truncate(before);
-                self.tx_seq = self.tx_seq.wrapping_sub(1);
-            }
+            self.send_within(&Message::Heading(heading), budget, out);
         }
     }
 
@@ -397,12 +533,26 @@ impl Simulator {
         };
     }
 
-    /// Encodes and appends one frame with the next sequence number.
+    /// Encodes one frame with the next sequence number and hands it to the link (which may lose or
+    /// corrupt it: see [`FaultState::transmit`]).
     fn send(&mut self, message: &Message, out: &mut Vec<u8>) {
+        self.send_within(message, usize::MAX, out);
+    }
+
+    /// Like [`send`](Self::send), unless the frame would take `out` beyond `budget` bytes: then it is not
+    /// sent and uses no sequence number (`false`).
+    fn send_within(&mut self, message: &Message, budget: usize, out: &mut Vec<u8>) -> bool {
+        let mut frame = std::mem::take(&mut self.scratch);
+        frame.clear();
         // Only an oversize `Unknown` payload can fail, and the device never sends one.
-        if encode_into(message, self.tx_seq, out).is_ok() {
+        let sent = encode_into(message, self.tx_seq, &mut frame).is_ok()
+            && out.len().saturating_add(frame.len()) <= budget;
+        if sent {
             self.tx_seq = self.tx_seq.wrapping_add(1);
+            self.faults.transmit(self.now_us, &frame, out);
         }
+        self.scratch = frame;
+        sent
     }
 
     fn reply_ack(&mut self, frame: &Frame, out: &mut Vec<u8>) {
@@ -473,13 +623,18 @@ impl Simulator {
                 StreamCommand::Other(_) => self.reply_nak(&frame, ErrorCode::InvalidArgument, out),
             },
             Message::ParamSet(ps) => {
-                if self.write_protected {
-                    self.reply_nak(&frame, ErrorCode::WriteProtected, out);
-                    return;
-                }
-                match self.staged.set_bits(ps.id, ps.value_bits) {
-                    Ok(()) => self.reply_ack(&frame, out),
-                    Err(code) => self.reply_nak(&frame, code, out),
+                self.faults.param_sets_seen = self.faults.param_sets_seen.saturating_add(1);
+                self.param_set(&frame, ps.id, ps.value_bits, out);
+                let n = self.faults.param_sets_seen;
+                if let Some(pl) = self.faults.config.power_loss {
+                    if pl.at == PowerLossPoint::AfterStage
+                        && !self.faults.power_loss_done
+                        && n == pl.param_set
+                    {
+                        self.faults.power_loss_done = true;
+                        self.faults.counters.power_losses += 1;
+                        self.power_off(us_of(pl.off_s), out);
+                    }
                 }
             }
             Message::ParamGet(ParamGet { id, bank }) => {
@@ -508,9 +663,41 @@ impl Simulator {
                     self.reply_nak(&frame, ErrorCode::WriteProtected, out);
                     return;
                 }
+                let fault = self.faults.command_fault(true);
+                match fault {
+                    CommandFault::Nak => {
+                        self.reply_nak(&frame, ErrorCode::Busy, out);
+                        return;
+                    }
+                    CommandFault::Silent => return,
+                    CommandFault::None | CommandFault::SilentApplied => {}
+                }
                 if pc.image_crc != self.staged.crc32c() {
-                    self.reply_nak(&frame, ErrorCode::CrcMismatch, out);
+                    if fault == CommandFault::None {
+                        self.reply_nak(&frame, ErrorCode::CrcMismatch, out);
+                    }
                     return;
+                }
+                self.faults.commits_started = self.faults.commits_started.saturating_add(1);
+                if let Some(pl) = self.faults.config.power_loss {
+                    if pl.at == PowerLossPoint::DuringCommit
+                        && !self.faults.power_loss_done
+                        && self.faults.commits_started == pl.commit
+                    {
+                        // The new image is half written to the spare slot when power goes: the old
+                        // image stays in force and no COMMIT_DONE is ever sent.
+                        self.faults.power_loss_done = true;
+                        self.faults.counters.power_losses += 1;
+                        if let Some(flash) = &self.flash {
+                            if let Err(e) =
+                                flash.write_interrupted(&self.staged, self.generation + 1)
+                            {
+                                tracing::warn!("simulated interrupted flash write failed: {e}");
+                            }
+                        }
+                        self.power_off(us_of(pl.off_s), out);
+                        return;
+                    }
                 }
                 let status = match self.store(self.staged) {
                     Ok(()) => ErrorCode::Ok,
@@ -523,7 +710,9 @@ impl Simulator {
                     status,
                     stored_crc: self.committed.crc32c(),
                 });
-                self.send(&done, out);
+                if fault == CommandFault::None {
+                    self.send(&done, out);
+                }
                 if status == ErrorCode::Ok {
                     self.set_error(DeviceError::None, out);
                 }
@@ -565,6 +754,39 @@ impl Simulator {
             | Message::Unknown { .. } => self.reply_nak(&frame, ErrorCode::UnknownMessage, out),
         }
     }
+}
+
+impl Simulator {
+    /// PARAM_SET, with the injected NAK / silence.
+    fn param_set(
+        &mut self,
+        frame: &Frame,
+        id: compassd_protocol::ParamId,
+        bits: u32,
+        out: &mut Vec<u8>,
+    ) {
+        if self.write_protected {
+            self.reply_nak(frame, ErrorCode::WriteProtected, out);
+            return;
+        }
+        let fault = self.faults.command_fault(false);
+        match fault {
+            CommandFault::Nak => self.reply_nak(frame, ErrorCode::Busy, out),
+            CommandFault::Silent => {}
+            CommandFault::SilentApplied => {
+                let _ = self.staged.set_bits(id, bits);
+            }
+            CommandFault::None => match self.staged.set_bits(id, bits) {
+                Ok(()) => self.reply_ack(frame, out),
+                Err(code) => self.reply_nak(frame, code, out),
+            },
+        }
+    }
+}
+
+/// Seconds to µs, rounded, never negative.
+fn us_of(s: f64) -> u64 {
+    (s * 1e6).round().max(0.0) as u64
 }
 
 impl Drop for Simulator {

@@ -61,9 +61,8 @@ impl FlashStore {
         }
     }
 
-    /// Atomically replaces the stored image.
-    pub fn write(&self, image: &ParamImage, generation: u64) -> std::io::Result<()> {
-        let bytes = encode(image, generation);
+    /// The temporary file a write goes through before it is renamed over [`path`](Self::path).
+    pub fn temp_path(&self) -> PathBuf {
         let dir = self
             .path
             .parent()
@@ -74,7 +73,27 @@ impl FlashStore {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_else(|| "flash".into());
-        let tmp = dir.join(format!(".{file_name}.tmp"));
+        dir.join(format!(".{file_name}.tmp"))
+    }
+
+    /// A write cut short by a power loss: part of the new image reaches the temporary file, the rename
+    /// never happens, so the old image stays in force (what [`boot`](Self::boot) finds).
+    pub fn write_interrupted(&self, image: &ParamImage, generation: u64) -> std::io::Result<()> {
+        let bytes = encode(image, generation);
+        let mut f = std::fs::File::create(self.temp_path())?;
+        f.write_all(bytes.get(..bytes.len() / 2).unwrap_or_default())?;
+        f.sync_all()
+    }
+
+    /// Atomically replaces the stored image.
+    pub fn write(&self, image: &ParamImage, generation: u64) -> std::io::Result<()> {
+        let bytes = encode(image, generation);
+        let dir = self
+            .path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or_else(|| Path::new("."));
+        let tmp = self.temp_path();
         {
             let mut f = std::fs::File::create(&tmp)?;
             f.write_all(&bytes)?;

@@ -8,10 +8,13 @@
 //! * [`run_on_pty`] runs it in a tokio task on a pty pair at `speed` × wall time; a host opens
 //!   [`SimHandle::device_path`] like any serial port.
 //! * [`simulate_command`] is `compassd simulate`.
-//! * [`Scenario`] is the TOML description of the module, its motion and the device (see `scenarios/`).
+//! * [`Scenario`] is the TOML description of the module, its motion and the device (see `scenarios/`),
+//!   including the [`Faults`] to inject (byte errors, stalls, unplugs, reboots, parameter-write faults,
+//!   magnets, temperature ramps), deterministic from the seed and counted in [`FaultCounters`].
 
 mod command;
 mod device;
+mod faults;
 mod flash;
 mod motion;
 mod pty;
@@ -19,12 +22,18 @@ mod scenario;
 mod truthlog;
 
 #[cfg(test)]
+mod fault_tests;
+#[cfg(test)]
 mod tests;
 
 use std::path::PathBuf;
 
 pub use command::{simulate_command, SimulateOptions};
 pub use device::{DeviceStatus, Simulator, MAX_RATE_HZ, MIN_RATE_HZ};
+pub use faults::{
+    FaultCounters, FaultRate, Faults, GarbageFault, MagnetFault, PowerLossFault, PowerLossPoint,
+    RebootFault, StallFault, UnplugFault, Window,
+};
 pub use flash::{BootImage, FlashStore};
 pub use pty::{
     check_speed, open_pty_pair, run_on_pty, PtyPair, SimHandle, SimSummary, MAX_PENDING_BYTES,

@@ -33,6 +33,11 @@ pub(crate) struct MotionSource {
     base_us: u64,
     /// Samples taken from the current stream.
     index: u64,
+    /// Script index (0-based station of the scenario's motion) of every station of the current stream.
+    pose_map: Vec<usize>,
+    /// Segment cursor over the current stream, replicating [`SampleStream`]'s own: station, start of the
+    /// segment (s), moving towards the next station.
+    cursor: (usize, f64, bool),
 }
 
 impl MotionSource {
@@ -49,9 +54,11 @@ impl MotionSource {
             scenario: scenario.clone(),
             seed,
             rate_hz,
+            pose_map: (0..stream.stations().len()).collect(),
             stream,
             base_us: 0,
             index: 0,
+            cursor: (0, 0.0, false),
         }
     }
 
@@ -67,11 +74,19 @@ impl MotionSource {
 
     /// The next measurement and its device time.
     pub(crate) fn next(&mut self) -> (u64, TruthSample) {
+        let (t_us, s, _) = self.next_with_pose();
+        (t_us, s)
+    }
+
+    /// The next measurement, its device time, and the script index of the station the module is held
+    /// still at (`None` while moving).
+    pub(crate) fn next_with_pose(&mut self) -> (u64, TruthSample, Option<usize>) {
         loop {
             let t_us = self.next_time_us();
             if let Some(s) = self.stream.next_sample() {
+                let pose = self.pose_at(self.index as f64 / f64::from(self.rate_hz.max(1)));
                 self.index += 1;
-                return (t_us, s);
+                return (t_us, s, pose);
             }
             // Script finished: hold the last pose, then run the script again with a fresh seed.
             let hold = self
@@ -92,7 +107,37 @@ impl MotionSource {
                 ..hold
             }];
             stations.extend_from_slice(fresh.stations());
-            self.restart(stations, t_us);
+            let mut map = vec![self.pose_map.last().copied().unwrap_or(0)];
+            map.extend(0..fresh.stations().len());
+            self.restart(stations, map, t_us);
+        }
+    }
+
+    /// The station held still at stream time `t_s` (same segment arithmetic as [`SampleStream`]).
+    fn pose_at(&mut self, t_s: f64) -> Option<usize> {
+        let move_s = self.scenario.motion_settings.move_s;
+        let stations = self.stream.stations();
+        let (seg, start, moving) = &mut self.cursor;
+        loop {
+            let station = stations.get(*seg)?;
+            let length = if *moving { move_s } else { station.still_s };
+            if t_s < *start + length {
+                break;
+            }
+            *start += length;
+            if *moving {
+                *moving = false;
+                *seg += 1;
+            } else if *seg + 1 < stations.len() {
+                *moving = true;
+            } else {
+                return None;
+            }
+        }
+        if *moving {
+            None
+        } else {
+            self.pose_map.get(*seg).copied()
         }
     }
 
@@ -105,17 +150,24 @@ impl MotionSource {
         }
         let t_next = self.next_time_us();
         let elapsed_s = self.index as f64 / f64::from(self.rate_hz.max(1));
-        let stations = remaining_stations(
+        let (first, stations) = remaining_stations(
             self.stream.stations(),
             self.scenario.motion_settings.move_s,
             elapsed_s,
         );
+        let map = self
+            .pose_map
+            .get(first..first + stations.len())
+            .map(<[usize]>::to_vec)
+            .unwrap_or_else(|| vec![self.pose_map.last().copied().unwrap_or(0); stations.len()]);
         self.rate_hz = rate_hz;
         self.seed = next_seed(self.seed);
-        self.restart(stations, t_next);
+        self.restart(stations, map, t_next);
     }
 
-    fn restart(&mut self, stations: Vec<Station>, base_us: u64) {
+    fn restart(&mut self, stations: Vec<Station>, pose_map: Vec<usize>, base_us: u64) {
+        self.pose_map = pose_map;
+        self.cursor = (0, 0.0, false);
         self.stream = SampleStream::new(
             self.module.clone(),
             &MotionScript::Stations { stations },
@@ -127,8 +179,9 @@ impl MotionSource {
     }
 }
 
-/// The stations from time `t_s` of a stream on: see [`MotionSource::set_rate`].
-fn remaining_stations(stations: &[Station], move_s: f64, t_s: f64) -> Vec<Station> {
+/// The stations from time `t_s` of a stream on, and the index of the first of them in `stations`: see
+/// [`MotionSource::set_rate`].
+fn remaining_stations(stations: &[Station], move_s: f64, t_s: f64) -> (usize, Vec<Station>) {
     let mut start = 0.0;
     for (k, s) in stations.iter().enumerate() {
         let rest = stations.get(k + 1..).unwrap_or_default();
@@ -138,20 +191,20 @@ fn remaining_stations(stations: &[Station], move_s: f64, t_s: f64) -> Vec<Statio
                 ..*s
             }];
             out.extend_from_slice(rest);
-            return out;
+            return (k, out);
         }
         start += s.still_s;
         if !rest.is_empty() {
             if t_s < start + move_s {
                 let mut out = vec![Station { still_s: 0.0, ..*s }];
                 out.extend_from_slice(rest);
-                return out;
+                return (k, out);
             }
             start += move_s;
         }
     }
     // Past the end: hold the last pose; the next run of the script follows.
-    stations
+    let last = stations
         .last()
         .map(|s| {
             vec![Station {
@@ -159,7 +212,8 @@ fn remaining_stations(stations: &[Station], move_s: f64, t_s: f64) -> Vec<Statio
                 ..*s
             }]
         })
-        .unwrap_or_default()
+        .unwrap_or_default();
+    (stations.len().saturating_sub(1), last)
 }
 
 #[cfg(test)]
@@ -203,13 +257,13 @@ mod tests {
             Station::new(0.0, 0.0, 0.0, 2.0),
             Station::new(90.0, 0.0, 0.0, 2.0),
         ];
-        let r = remaining_stations(&st, 1.0, 0.5);
-        assert_eq!(r.len(), 2);
+        let (k, r) = remaining_stations(&st, 1.0, 0.5);
+        assert_eq!((k, r.len()), (0, 2));
         assert!((r[0].still_s - 1.5).abs() < 1e-12);
-        let r = remaining_stations(&st, 1.0, 2.5);
-        assert_eq!((r.len(), r[0].still_s), (2, 0.0));
-        let r = remaining_stations(&st, 1.0, 3.5);
-        assert_eq!(r.len(), 1);
+        let (k, r) = remaining_stations(&st, 1.0, 2.5);
+        assert_eq!((k, r.len(), r[0].still_s), (0, 2, 0.0));
+        let (k, r) = remaining_stations(&st, 1.0, 3.5);
+        assert_eq!((k, r.len()), (1, 1));
         assert!((r[0].still_s - 1.5).abs() < 1e-12);
     }
 }

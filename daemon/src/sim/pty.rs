@@ -7,19 +7,31 @@
 //! buffer until writes would block; the simulator then drops stream frames (counted in STATUS) rather than
 //! queue without bound, like a device whose link cannot keep up.
 //!
+//! Unplug (`faults.unplug`): when the simulator's link goes down the master and the keepalive descriptor
+//! are closed, so the pty pair is destroyed. A host reading the slave then gets end of file (read returns
+//! 0) or `EIO`, a poll reports `POLLHUP`, writes fail with `EIO`, and the `/dev/pts/N` node disappears.
+//! Bytes queued for the host are lost. When the link comes back a **new** pty pair is opened (its number
+//! may differ: the old one stays allocated while a host still holds it), [`SimHandle::device_path`] and
+//! [`SimHandle::link_state`] report it, and `compassd simulate --link` re-points its symlink, so a host
+//! that reopens the symlink reconnects. While unplugged the device keeps running (unless the unplug says
+//! `reboot = true`); its frames are lost and counted.
+//!
 //! Time: device time = wall time since start × `speed`. Every [`TICK`] of wall time the simulator produces
 //! every frame due up to the new device time, so at speed 100 a 10 ms tick carries one second of samples
 //! in a burst. Host commands are answered as soon as they arrive, at the device time of the last tick.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::sync::watch;
 use tokio::task::JoinHandle;
 use tokio_serial::{SerialPort, SerialStream};
 use tokio_util::sync::CancellationToken;
 
 use super::device::{DeviceStatus, Simulator};
+use super::faults::FaultCounters;
 use super::{SimConfig, SimError};
 
 /// Wall-clock period of the simulator's tick.
@@ -81,19 +93,71 @@ pub struct SimSummary {
     pub device_time_us: u64,
     /// Bytes written to the host.
     pub bytes_sent: u64,
+    /// Bytes that were queued for the host when the link was unplugged (lost with the pty).
+    pub bytes_lost_unplugged: u64,
+    /// Everything injected (see [`FaultCounters`]).
+    pub faults: FaultCounters,
+}
+
+/// The state of the simulator's link, as [`SimHandle`] reports it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LinkState {
+    /// The pty slave a host opens: the current one while connected, the last one while unplugged.
+    pub path: PathBuf,
+    /// A pty pair exists (false while unplugged).
+    pub connected: bool,
+    /// Pty pairs opened so far: 1 at start, +1 at every replug.
+    pub connections: u64,
 }
 
 /// A simulator running in a tokio task.
 #[derive(Debug)]
 pub struct SimHandle {
-    device_path: PathBuf,
+    link: watch::Receiver<LinkState>,
+    counters: Arc<Mutex<FaultCounters>>,
     task: JoinHandle<Result<SimSummary, SimError>>,
 }
 
 impl SimHandle {
-    /// The serial device path a host opens (the pty slave).
-    pub fn device_path(&self) -> &Path {
-        &self.device_path
+    /// The serial device path a host opens (the current pty slave; it changes at a replug).
+    pub fn device_path(&self) -> PathBuf {
+        self.link.borrow().path.clone()
+    }
+
+    /// The link now.
+    pub fn link_state(&self) -> LinkState {
+        self.link.borrow().clone()
+    }
+
+    /// A receiver that sees every change of the link (to follow unplugs without polling).
+    pub fn subscribe_link(&self) -> watch::Receiver<LinkState> {
+        self.link.clone()
+    }
+
+    /// Waits until the link is unplugged (at once if it is).
+    pub async fn wait_unplugged(&self) -> Result<LinkState, SimError> {
+        self.wait_link(|s| !s.connected).await
+    }
+
+    /// Waits until a pty pair number `connections` (1 = the first, 2 = after the first replug...) is
+    /// connected, and returns it (its path is what a host opens).
+    pub async fn wait_replugged(&self, connections: u64) -> Result<LinkState, SimError> {
+        self.wait_link(|s| s.connected && s.connections >= connections)
+            .await
+    }
+
+    async fn wait_link(&self, f: impl FnMut(&LinkState) -> bool) -> Result<LinkState, SimError> {
+        let mut rx = self.link.clone();
+        let state = rx
+            .wait_for(f)
+            .await
+            .map_err(|_| SimError::Task("the simulator stopped".into()))?;
+        Ok(state.clone())
+    }
+
+    /// Everything injected so far (updated every tick).
+    pub fn fault_counters(&self) -> FaultCounters {
+        *self.counters.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     /// Waits for the simulator to stop (after its shutdown token was cancelled, or on an I/O error).
@@ -120,9 +184,57 @@ pub async fn run_on_pty(
     check_speed(config.speed)?;
     let sim = Simulator::new(&config)?;
     let pair = open_pty_pair()?;
-    let device_path = pair.host_path.clone();
-    let task = tokio::spawn(run_loop(sim, pair, config.speed, shutdown));
-    Ok(SimHandle { device_path, task })
+    let (link_tx, link) = watch::channel(LinkState {
+        path: pair.host_path.clone(),
+        connected: true,
+        connections: 1,
+    });
+    let counters = Arc::new(Mutex::new(FaultCounters::default()));
+    let task = tokio::spawn(run_loop(
+        sim,
+        pair,
+        config.speed,
+        shutdown,
+        link_tx,
+        counters.clone(),
+    ));
+    Ok(SimHandle {
+        link,
+        counters,
+        task,
+    })
+}
+
+/// The open pty: the master's halves and the slave keepalive.
+type Halves = (
+    tokio::io::ReadHalf<SerialStream>,
+    tokio::io::WriteHalf<SerialStream>,
+    std::fs::File,
+);
+
+fn halves(pair: PtyPair) -> Halves {
+    let (rx, tx) = tokio::io::split(pair.device);
+    (rx, tx, pair.keepalive)
+}
+
+async fn read_port(
+    rx: &mut Option<tokio::io::ReadHalf<SerialStream>>,
+    buf: &mut [u8],
+) -> std::io::Result<usize> {
+    match rx {
+        Some(r) => r.read(buf).await,
+        None => std::future::pending().await,
+    }
+}
+
+async fn write_port(
+    tx: &mut Option<tokio::io::WriteHalf<SerialStream>>,
+    data: &[u8],
+) -> std::io::Result<usize> {
+    match tx {
+        Some(t) => t.write(data).await,
+        None => std::future::pending().await,
+    }
 }
 
 async fn run_loop(
@@ -130,24 +242,23 @@ async fn run_loop(
     pair: PtyPair,
     speed: f64,
     shutdown: CancellationToken,
+    link: watch::Sender<LinkState>,
+    counters: Arc<Mutex<FaultCounters>>,
 ) -> Result<SimSummary, SimError> {
-    let PtyPair {
-        device,
-        keepalive: _keepalive,
-        ..
-    } = pair;
-    let (mut rx, mut tx) = tokio::io::split(device);
+    let (rx, tx, keepalive) = halves(pair);
+    let (mut rx, mut tx, mut keepalive) = (Some(rx), Some(tx), Some(keepalive));
     let start = tokio::time::Instant::now();
     let mut ticker = tokio::time::interval(TICK);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut pending: Vec<u8> = Vec::new();
     let mut bytes_sent = 0u64;
+    let mut bytes_lost_unplugged = 0u64;
     let mut buf = vec![0u8; 4096];
     let result = loop {
         tokio::select! {
             biased;
             () = shutdown.cancelled() => break Ok(()),
-            r = rx.read(&mut buf) => match r {
+            r = read_port(&mut rx, &mut buf) => match r {
                 Ok(0) => {
                     // A pty master does not normally report end of file; wait a tick instead of spinning.
                     ticker.tick().await;
@@ -156,7 +267,7 @@ async fn run_loop(
                 Err(e) if is_transient(&e) => {}
                 Err(e) => break Err(SimError::Io(e)),
             },
-            r = tx.write(&pending), if !pending.is_empty() => match r {
+            r = write_port(&mut tx, &pending), if !pending.is_empty() => match r {
                 Ok(n) => {
                     pending.drain(..n.min(pending.len()));
                     bytes_sent += n as u64;
@@ -168,13 +279,41 @@ async fn run_loop(
                 let now_us = (start.elapsed().as_secs_f64() * speed * 1e6) as u64;
                 let budget = MAX_PENDING_BYTES.saturating_sub(pending.len());
                 pending.extend(sim.tick_with_budget(now_us, budget));
+                *counters.lock().unwrap_or_else(|p| p.into_inner()) = sim.fault_counters();
+                match (rx.is_some(), sim.link_connected()) {
+                    (true, false) => {
+                        // Unplugged: destroy the pty pair; what was queued is lost with it.
+                        (rx, tx, keepalive) = (None, None, None);
+                        bytes_lost_unplugged += pending.len() as u64;
+                        pending.clear();
+                        link.send_modify(|s| s.connected = false);
+                        tracing::info!("simulated unplug: the pty is closed");
+                    }
+                    (false, true) => {
+                        let pair = match open_pty_pair() {
+                            Ok(p) => p,
+                            Err(e) => break Err(e),
+                        };
+                        let path = pair.host_path.clone();
+                        let (r, t, k) = halves(pair);
+                        (rx, tx, keepalive) = (Some(r), Some(t), Some(k));
+                        tracing::info!(device = %path.display(), "simulated replug: a new pty");
+                        link.send_modify(|s| {
+                            s.path = path;
+                            s.connected = true;
+                            s.connections += 1;
+                        });
+                    }
+                    _ => {}
+                }
             }
         }
     };
     // Best effort: hand over what is queued (the host may be gone), then flush the truth file.
-    if !pending.is_empty() {
-        let _ = tokio::time::timeout(Duration::from_millis(200), tx.write_all(&pending)).await;
+    if let (false, Some(t)) = (pending.is_empty(), tx.as_mut()) {
+        let _ = tokio::time::timeout(Duration::from_millis(200), t.write_all(&pending)).await;
     }
+    drop(keepalive);
     let truth = sim.flush_truth();
     result?;
     truth.map_err(SimError::Io)?;
@@ -182,6 +321,8 @@ async fn run_loop(
         status: sim.status(),
         device_time_us: sim.now_us(),
         bytes_sent,
+        bytes_lost_unplugged,
+        faults: sim.fault_counters(),
     })
 }
 

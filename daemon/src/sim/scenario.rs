@@ -8,6 +8,7 @@ use std::path::Path;
 use compassd_model::truth::{Environment, MotionScript, MotionSettings, TruthModule};
 use serde::{Deserialize, Deserializer, Serialize};
 
+use super::faults::Faults;
 use super::SimError;
 
 /// Everything a simulated module needs except the stream seed and the run options.
@@ -29,6 +30,9 @@ pub struct Scenario {
     /// Timing of moves and temperature; the sample rate is `device.rate_hz`.
     #[serde(default)]
     pub motion_settings: MotionTiming,
+    /// Fault injection; nothing is injected by default (see [`Faults`]).
+    #[serde(default)]
+    pub faults: Faults,
 }
 
 fn default_motion() -> MotionScript {
@@ -43,6 +47,7 @@ impl Default for Scenario {
             module: ModuleSpec::default(),
             motion: default_motion(),
             motion_settings: MotionTiming::default(),
+            faults: Faults::default(),
         }
     }
 }
@@ -108,6 +113,28 @@ impl Scenario {
                 stations.len()
             }
         };
+        self.faults.check()?;
+        if let Some(r) = self.faults.temperature_ramp_c_per_s {
+            if m.temperature_ramp_c_per_s != 0.0 && m.temperature_ramp_c_per_s != r {
+                return Err(
+                    "the temperature ramp is given both in motion_settings and in faults \
+                            with different values: give it in one place"
+                        .into(),
+                );
+            }
+        }
+        if let Some(bad) = self
+            .faults
+            .magnet
+            .iter()
+            .flat_map(|mg| mg.poses.iter())
+            .find(|&&p| p >= stations)
+        {
+            return Err(format!(
+                "faults.magnet.poses: station {bad} does not exist (the script has {stations}, \
+                 counted from 0)"
+            ));
+        }
         if stations == 0 {
             return Err(
                 "the motion script has no stations: the simulator would have nothing to stream"
@@ -130,7 +157,10 @@ impl Scenario {
             move_s: m.move_s,
             move_accel_mps2: m.move_accel_mps2,
             temperature_c: m.temperature_c,
-            temperature_ramp_c_per_s: m.temperature_ramp_c_per_s,
+            temperature_ramp_c_per_s: self
+                .faults
+                .temperature_ramp_c_per_s
+                .unwrap_or(m.temperature_ramp_c_per_s),
         }
     }
 }

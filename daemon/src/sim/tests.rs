@@ -214,8 +214,14 @@ fn every_scenario_file_loads() -> TestResult {
         let path = entry?.path();
         if path.extension().is_some_and(|e| e == "toml") {
             let scenario = Scenario::load(&path)?;
+            let lossy = scenario.faults.corrupts_bytes();
             let mut sim = sim_with(scenario)?;
-            let frames = decode_all(&sim.tick(2_000_000));
+            let bytes = sim.tick(2_000_000);
+            let frames = if lossy {
+                Decoder::new().feed(&bytes).filter_map(Result::ok).collect()
+            } else {
+                decode_all(&bytes)
+            };
             assert!(
                 frames
                     .iter()
@@ -226,7 +232,7 @@ fn every_scenario_file_loads() -> TestResult {
             n += 1;
         }
     }
-    assert!(n >= 4, "expected the four documented scenarios, found {n}");
+    assert!(n >= 8, "expected the eight documented scenarios, found {n}");
     Ok(())
 }
 
@@ -355,7 +361,7 @@ async fn start_sim(
 ) -> Result<(SimHandle, CancellationToken, Host), Box<dyn std::error::Error>> {
     let token = CancellationToken::new();
     let handle = run_on_pty(config, token.clone()).await?;
-    let host = Host::open(handle.device_path())?;
+    let host = Host::open(&handle.device_path())?;
     Ok((handle, token, host))
 }
 
