@@ -50,6 +50,12 @@ pub struct LiveArgs {
     /// Do everything but the write to the module.
     #[arg(long)]
     pub dry_run: bool,
+    /// Calibrate the built-in simulator instead of a real module (it runs in-process on a pty).
+    #[arg(long, conflicts_with_all = ["port", "hid"])]
+    pub simulator: bool,
+    /// With --simulator: simulated time runs this many times faster than wall time.
+    #[arg(long, default_value_t = 10.0, requires = "simulator")]
+    pub sim_speed: f64,
     /// Directory for the calibration file, the quality report, the raw recording and the HTML report.
     #[arg(long, value_name = "DIR", default_value = ".")]
     pub output_dir: PathBuf,

@@ -101,7 +101,34 @@ async fn connect(
 /// `compassd --calibrate`.
 pub async fn calibrate_live(args: LiveArgs) -> anyhow::Result<()> {
     let (config, _) = load_config(&args.device)?;
-    let spec = TransportSpec::from(config.device.transport());
+    let sim_shutdown = CancellationToken::new();
+    let _stop_sim = sim_shutdown.clone().drop_guard();
+    let (spec, _sim) = if args.simulator {
+        std::fs::create_dir_all(&args.output_dir)
+            .with_context(|| format!("{}: cannot create", args.output_dir.display()))?;
+        let mut sim = crate::sim::SimConfig::new(crate::sim::Scenario::default(), 1);
+        sim.speed = args.sim_speed;
+        sim.flash_path = Some(args.output_dir.join("simulator-flash.bin"));
+        sim.truth_path = Some(args.output_dir.join("simulator-truth.csv"));
+        let handle = crate::sim::run_on_pty(sim, sim_shutdown.clone()).await?;
+        eprintln!(
+            "simulator on {} at {}x real time (truth in {})",
+            handle.device_path().display(),
+            args.sim_speed,
+            args.output_dir.join("simulator-truth.csv").display()
+        );
+        let path = handle.device_path().to_path_buf();
+        // The simulator runs until this command ends (the drop guard cancels it).
+        (
+            TransportSpec::Serial {
+                path,
+                baud: 115_200,
+            },
+            Some(handle),
+        )
+    } else {
+        (TransportSpec::from(config.device.transport()), None)
+    };
     let mut field = args.field.source()?;
     // The config's location fills in what the flags leave out.
     if field.field_ut.is_none() && field.location.is_none() {

@@ -30,6 +30,11 @@ pub async fn start_sim(dir: &Path, seed: u64, speed: f64) -> Sim {
     start_scenario(dir, scenario, seed, speed).await
 }
 
+/// Starts the same module again on a new pty, keeping the flash (a replugged module).
+pub async fn start_sim_with_flash(dir: &Path, seed: u64, speed: f64) -> Sim {
+    start_sim(dir, seed, speed).await
+}
+
 /// Starts a given scenario.
 pub async fn start_scenario(dir: &Path, scenario: Scenario, seed: u64, speed: f64) -> Sim {
     let truth = dir.join("truth.csv");
@@ -54,7 +59,7 @@ pub async fn start_scenario(dir: &Path, scenario: Scenario, seed: u64, speed: f6
 
 /// Opens the simulator's device path as compassd opens a serial port.
 pub fn connect(sim: &Sim) -> (DeviceLink, mpsc::Receiver<DeviceEvent>) {
-    let io = compassd::transport::open_serial(sim.handle.device_path(), 115_200).unwrap();
+    let io = compassd::transport::open_serial(&sim.handle.device_path(), 115_200).unwrap();
     DeviceLink::new(io, Duration::from_millis(500))
 }
 
@@ -96,4 +101,44 @@ pub fn read_truth(path: &Path) -> HashMap<u32, TruthRow> {
 pub fn rms_max(v: &[f64]) -> (f64, f64) {
     let rms = (v.iter().map(|e| e * e).sum::<f64>() / v.len().max(1) as f64).sqrt();
     (rms, v.iter().fold(0.0, |m, e| m.max(e.abs())))
+}
+
+/// One truth row with its time.
+#[derive(Debug, Clone, Copy)]
+pub struct TimedTruth {
+    pub t_s: f64,
+    pub row: TruthRow,
+}
+
+/// The truth CSV in time order.
+pub fn read_truth_by_time(path: &Path) -> Vec<TimedTruth> {
+    let mut r = csv::Reader::from_path(path).unwrap();
+    let h = r.headers().unwrap().clone();
+    let col = |name: &str| h.iter().position(|c| c == name).unwrap();
+    let (t, hd, st, pt) = (col("t"), col("heading_deg"), col("still"), col("pitch_deg"));
+    r.records()
+        .filter_map(Result::ok)
+        .filter_map(|rec| {
+            Some(TimedTruth {
+                t_s: rec.get(t)?.parse().ok()?,
+                row: TruthRow {
+                    heading_deg: rec.get(hd)?.parse().ok()?,
+                    pitch_deg: rec.get(pt)?.parse().ok()?,
+                    still: rec.get(st)? == "1",
+                },
+            })
+        })
+        .collect()
+}
+
+/// The truth row at device time `t_s` (within 1 ms).
+pub fn nearest(truth: &[TimedTruth], t_s: f64) -> Option<TruthRow> {
+    let i = truth.partition_point(|r| r.t_s < t_s);
+    [i.checked_sub(1), Some(i)]
+        .into_iter()
+        .flatten()
+        .filter_map(|j| truth.get(j))
+        .filter(|r| (r.t_s - t_s).abs() < 1e-3)
+        .map(|r| r.row)
+        .next()
 }

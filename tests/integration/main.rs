@@ -4,3 +4,4 @@
 mod calibrate;
 mod common;
 mod config;
+mod service;

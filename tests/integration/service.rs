@@ -1,0 +1,211 @@
+//! The heading service over the simulator: NMEA sentences that an independent checker accepts, headings that
+//! match the truth, and a service that survives an unplug and resumes without a restart.
+
+use std::path::Path;
+use std::time::Duration;
+
+use compassd::live::{calibrate_live, LiveOptions};
+use compassd::offline::FieldSource;
+use compassd::service;
+use compassd::transport::TransportSpec;
+use compassd_config::Config;
+use compassd_model::heading::heading_difference_deg;
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::net::TcpStream;
+use tokio_util::sync::CancellationToken;
+
+use crate::common::{connect, start_sim, Sim};
+
+/// A port that was free a moment ago.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// An NMEA 0183 sentence check written from the standard, independent of compassd: `$`, body, `*hh`, CRLF,
+/// at most 82 characters, checksum = XOR of the body.
+fn check_nmea(line: &str) -> Result<Vec<String>, String> {
+    if line.len() > 82 {
+        return Err(format!("longer than 82 characters: {line:?}"));
+    }
+    let line = line
+        .strip_suffix("\r\n")
+        .ok_or_else(|| format!("no CRLF: {line:?}"))?;
+    let body = line
+        .strip_prefix('$')
+        .ok_or_else(|| format!("no $: {line:?}"))?;
+    let (body, hex) = body
+        .rsplit_once('*')
+        .ok_or_else(|| format!("no checksum: {line:?}"))?;
+    let want = u8::from_str_radix(hex, 16).map_err(|_| format!("bad checksum digits: {line:?}"))?;
+    let got = body.bytes().fold(0u8, |a, b| a ^ b);
+    if got != want || hex.len() != 2 || hex != hex.to_uppercase() {
+        return Err(format!(
+            "checksum {hex} but the body gives {got:02X}: {line:?}"
+        ));
+    }
+    Ok(body.split(',').map(str::to_owned).collect())
+}
+
+async fn connect_retry(port: u16) -> TcpStream {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(s) = TcpStream::connect(("127.0.0.1", port)).await {
+            return s;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the service never listened on {port}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn point_link(link: &Path, target: &Path) {
+    let tmp = link.with_extension("new");
+    let _ = std::fs::remove_file(&tmp);
+    std::os::unix::fs::symlink(target, &tmp).unwrap();
+    std::fs::rename(&tmp, link).unwrap();
+}
+
+async fn calibrate_module(sim: &Sim, dir: &Path) {
+    let (mut link, mut events) = connect(sim);
+    let opts = LiveOptions {
+        field: FieldSource {
+            field_ut: Some(sim.scenario.truth_module().environment.field_ut),
+            ..FieldSource::default()
+        },
+        dry_run: false,
+        output_dir: dir.join("cal"),
+        target_heading_error_deg: 0.2,
+        max_heading_error_deg: 1.0,
+        max_residual_pct: 2.0,
+        min_poses: 24,
+        timeout_s: 3000.0,
+        rate_hz: 100,
+        source: "simulator".into(),
+    };
+    let out = calibrate_live(&mut link, &mut events, &opts, &CancellationToken::new())
+        .await
+        .unwrap();
+    assert!(out.write.is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 31, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+
+    let link = dir.path().join("compass0");
+    point_link(&link, &sim.handle.device_path());
+    let (nmea_port, json_port) = (free_port(), free_port());
+    let mut config = Config::default();
+    config.device.port = Some(link.clone());
+    config.device.reconnect_initial_ms = 50;
+    config.device.reconnect_max_ms = 200;
+    config.output.nmea_tcp = Some(format!("127.0.0.1:{nmea_port}").parse().unwrap());
+    config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
+    config.location.declination_deg = Some(3.5);
+    config.service.state_dir = dir.path().join("state");
+    let shutdown = CancellationToken::new();
+    let spec = TransportSpec::Serial {
+        path: link.clone(),
+        baud: 115_200,
+    };
+    let service = tokio::spawn(service::run(spec, config, None, shutdown.clone()));
+
+    let mut nmea = BufReader::new(connect_retry(nmea_port).await).lines();
+    let mut json = BufReader::new(connect_retry(json_port).await).lines();
+    let mut hdg = 0;
+    let mut hdt = 0;
+    while hdg < 50 {
+        let line = tokio::time::timeout(Duration::from_secs(30), nmea.next_line())
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        let fields = check_nmea(&format!("{line}\r\n")).unwrap();
+        match fields[0].as_str() {
+            "HCHDG" => {
+                let h: f64 = fields[1].parse().unwrap();
+                assert!((0.0..360.0).contains(&h));
+                assert_eq!(
+                    (fields[4].as_str(), fields[5].as_str()),
+                    ("3.5", "E"),
+                    "{line}"
+                );
+                hdg += 1;
+            }
+            "HCHDT" => {
+                assert_eq!(fields[2], "T");
+                hdt += 1;
+            }
+            other => panic!("unexpected sentence {other}: {line}"),
+        }
+    }
+    assert!(hdt > 0, "HDT must be sent when the declination is known");
+
+    // JSON lines: module heading against the truth, by device time.
+    let mut matched = Vec::new();
+    let mut lines = Vec::new();
+    while lines.len() < 400 {
+        let line = tokio::time::timeout(Duration::from_secs(30), json.next_line())
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        lines.push(line);
+    }
+    // Let the truth log catch up with the last line, then score.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let truth = crate::common::read_truth_by_time(&sim.truth);
+    for line in &lines {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        if let (Some(t), Some(h)) = (v["t"].as_f64(), v["heading_deg"].as_f64()) {
+            if let Some(row) = crate::common::nearest(&truth, t) {
+                if row.still && row.pitch_deg.abs() <= 60.0 {
+                    matched.push(heading_difference_deg(h, row.heading_deg));
+                }
+            }
+        }
+    }
+    assert!(
+        matched.len() > 50,
+        "only {} JSON headings matched still truth rows",
+        matched.len()
+    );
+    let (rms, max) = crate::common::rms_max(&matched);
+    assert!(
+        rms < 0.6 && max < 2.5,
+        "served heading error RMS {rms:.3}°, max {max:.3}°"
+    );
+    println!(
+        "served heading vs truth: RMS {rms:.3}°, max {max:.3}° over {} lines",
+        matched.len()
+    );
+
+    // Unplug: the simulator goes away; a new one (same flash: the same calibrated module) appears and the
+    // symlink is pointed at it, as udev would. The same TCP client must get sentences again.
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+    let sim2 = crate::common::start_sim_with_flash(dir.path(), 31, 10.0).await;
+    point_link(&link, &sim2.handle.device_path());
+    let mut resumed = 0;
+    while resumed < 20 {
+        let line = tokio::time::timeout(Duration::from_secs(30), nmea.next_line())
+            .await
+            .expect("the service did not resume serving within 30 s of the replug")
+            .unwrap()
+            .unwrap();
+        check_nmea(&format!("{line}\r\n")).unwrap();
+        resumed += 1;
+    }
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    sim2.shutdown.cancel();
+    let _ = sim2.handle.join().await;
+}
