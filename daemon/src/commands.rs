@@ -156,7 +156,7 @@ pub async fn calibrate_live(args: LiveArgs) -> anyhow::Result<()> {
     let summary = crate::offline::CalibrateOutcome {
         file: outcome.file.clone(),
         calibration: outcome.calibration.clone(),
-        rows: 0,
+        rows: outcome.samples,
         duration_s: outcome.elapsed_s,
         duplicates: 0,
         moving: 0,

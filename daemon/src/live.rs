@@ -94,6 +94,8 @@ pub struct LiveOutcome {
     pub write: Option<WriteReport>,
     /// Device time spent collecting, seconds.
     pub elapsed_s: f64,
+    /// Samples received.
+    pub samples: u64,
     /// Device info.
     pub device: DeviceInfo,
 }
@@ -377,6 +379,7 @@ pub async fn calibrate_live(
         calibration,
         write,
         elapsed_s,
+        samples: u64::from(received),
         device,
     })
 }

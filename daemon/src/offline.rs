@@ -284,7 +284,7 @@ pub fn summary(o: &CalibrateOutcome) -> String {
     let field_unit = if c.is_relative() { "(relative)" } else { "µT" };
     let _ = writeln!(
         s,
-        "{} rows, {:.1} s; {} static poses ({} repeats and {} moving intervals skipped); {} used, {} rejected",
+        "{} samples, {:.1} s; {} static poses ({} repeats and {} moving intervals skipped); {} used, {} rejected",
         o.rows,
         o.duration_s,
         c.poses_total,
