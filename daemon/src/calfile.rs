@@ -322,6 +322,17 @@ impl CalibrationFile {
         format!("{:08x}", digest.finalize())
     }
 
+    /// Builds the file for a calibration computed now: the pose counts go into the conditions and the creation
+    /// time is the system clock's (UTC).
+    pub fn stamped(cal: &Calibration, mut conditions: Conditions) -> Option<Self> {
+        conditions.poses_total = cal.poses_total;
+        conditions.poses_used = cal.poses_used;
+        let created = time::OffsetDateTime::now_utc()
+            .format(&time::format_description::well_known::Rfc3339)
+            .unwrap_or_default();
+        Self::new(cal, conditions, created)
+    }
+
     /// TOML text with a header comment.
     pub fn to_toml(&self) -> Result<String, CalFileError> {
         let body = toml::to_string(self).map_err(|e| CalFileError::Parse(e.to_string()))?;

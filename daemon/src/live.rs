@@ -13,7 +13,7 @@ use thiserror::Error;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::{CalibrationFile, Conditions};
+use crate::calfile::CalibrationFile;
 use crate::link::{DeviceEvent, DeviceLink, LinkError};
 use crate::offline::{references, write_atomic, FieldSource, References};
 use crate::writeback::{image_for, write_image, WriteError, WriteReport};
@@ -347,13 +347,7 @@ pub async fn calibrate_live(
         Some(c) => c,
         None => calibrate(detector.poses(), &refs.settings)?,
     };
-    let mut conditions: Conditions = refs.conditions;
-    conditions.poses_total = calibration.poses_total;
-    conditions.poses_used = calibration.poses_used;
-    let created = time::OffsetDateTime::now_utc()
-        .format(&time::format_description::well_known::Rfc3339)
-        .unwrap_or_default();
-    let file = CalibrationFile::new(&calibration, conditions, created)
+    let file = CalibrationFile::stamped(&calibration, refs.conditions)
         .ok_or_else(|| LiveError::QualityGate("the calibration is singular".into()))?;
     let cal_path = opts.output_dir.join("calibration.toml");
     let text = file.to_toml().map_err(|e| io_err("calibration file", e))?;

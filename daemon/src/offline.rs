@@ -257,13 +257,7 @@ pub fn calibrate_recording(
             _ => OfflineError::Calibration(e),
         }
     })?;
-    let mut conditions = refs.conditions;
-    conditions.poses_total = calibration.poses_total;
-    conditions.poses_used = calibration.poses_used;
-    let created = time::OffsetDateTime::now_utc()
-        .format(&time::format_description::well_known::Rfc3339)
-        .unwrap_or_default();
-    let file = CalibrationFile::new(&calibration, conditions, created)
+    let file = CalibrationFile::stamped(&calibration, refs.conditions)
         .ok_or_else(|| OfflineError::Usage("the calibration is singular".into()))?;
     Ok(CalibrateOutcome {
         file,

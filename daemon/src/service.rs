@@ -563,14 +563,9 @@ impl Session<'_> {
             field_source: "given".into(),
             declination_deg: self.config.location.declination_deg,
             source: "compassd run (automatic)".into(),
-            poses_total: c.poses_total,
-            poses_used: c.poses_used,
             ..Conditions::default()
         };
-        let created = time::OffsetDateTime::now_utc()
-            .format(&time::format_description::well_known::Rfc3339)
-            .unwrap_or_default();
-        let file = CalibrationFile::new(&c, conditions, created)?;
+        let file = CalibrationFile::stamped(&c, conditions)?;
         let image = image_for(&file).ok()?;
         match write_image(link, &image).await {
             Ok(w) => {

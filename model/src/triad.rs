@@ -151,13 +151,20 @@ impl TriadParams {
 
 /// `M(φ, θ, ψ) = Rx(φ)·Ry(θ)·Rz(ψ)` written as frame rotations, eq. 4.
 pub fn misalignment_matrix(angles_rad: &Vector3<f64>) -> Matrix3<f64> {
+    let [rx, ry, rz] = elementary_rotations(angles_rad);
+    rx * ry * rz
+}
+
+/// The three frame rotations of eq. 4: `Rx(φ)`, `Ry(θ)`, `Rz(ψ)`.
+fn elementary_rotations(angles_rad: &Vector3<f64>) -> [Matrix3<f64>; 3] {
     let (sp, cp) = angles_rad.x.sin_cos();
     let (st, ct) = angles_rad.y.sin_cos();
     let (ss, cs) = angles_rad.z.sin_cos();
-    let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, cp, sp, 0.0, -sp, cp);
-    let ry = Matrix3::new(ct, 0.0, -st, 0.0, 1.0, 0.0, st, 0.0, ct);
-    let rz = Matrix3::new(cs, ss, 0.0, -ss, cs, 0.0, 0.0, 0.0, 1.0);
-    rx * ry * rz
+    [
+        Matrix3::new(1.0, 0.0, 0.0, 0.0, cp, sp, 0.0, -sp, cp),
+        Matrix3::new(ct, 0.0, -st, 0.0, 1.0, 0.0, st, 0.0, ct),
+        Matrix3::new(cs, ss, 0.0, -ss, cs, 0.0, 0.0, 0.0, 1.0),
+    ]
 }
 
 /// Derivatives of [`misalignment_matrix`] with respect to φ, θ and ψ.
@@ -165,9 +172,7 @@ pub(crate) fn misalignment_matrix_derivatives(angles_rad: &Vector3<f64>) -> [Mat
     let (sp, cp) = angles_rad.x.sin_cos();
     let (st, ct) = angles_rad.y.sin_cos();
     let (ss, cs) = angles_rad.z.sin_cos();
-    let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, cp, sp, 0.0, -sp, cp);
-    let ry = Matrix3::new(ct, 0.0, -st, 0.0, 1.0, 0.0, st, 0.0, ct);
-    let rz = Matrix3::new(cs, ss, 0.0, -ss, cs, 0.0, 0.0, 0.0, 1.0);
+    let [rx, ry, rz] = elementary_rotations(angles_rad);
     let drx = Matrix3::new(0.0, 0.0, 0.0, 0.0, -sp, cp, 0.0, -cp, -sp);
     let dry = Matrix3::new(-st, 0.0, -ct, 0.0, 0.0, 0.0, ct, 0.0, -st);
     let drz = Matrix3::new(-ss, cs, 0.0, -cs, -ss, 0.0, 0.0, 0.0, 0.0);

@@ -13,21 +13,7 @@ use tokio_util::sync::CancellationToken;
 use crate::common::{connect, read_truth, rms_max, start_sim};
 
 fn options(dir: &std::path::Path, field_ut: f64) -> LiveOptions {
-    LiveOptions {
-        field: FieldSource {
-            field_ut: Some(field_ut),
-            ..FieldSource::default()
-        },
-        dry_run: false,
-        output_dir: dir.join("out"),
-        target_heading_error_deg: 0.2,
-        max_heading_error_deg: 1.0,
-        max_residual_pct: 2.0,
-        min_poses: 24,
-        timeout_s: 3000.0,
-        rate_hz: 100,
-        source: "simulator".into(),
-    }
+    crate::common::live_options(dir, field_ut)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

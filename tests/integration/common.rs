@@ -142,3 +142,22 @@ pub fn nearest(truth: &[TimedTruth], t_s: f64) -> Option<TruthRow> {
         .map(|r| r.row)
         .next()
 }
+
+/// Live-calibration options for a simulated module with field `field_ut`, writing into `dir/out`.
+pub fn live_options(dir: &Path, field_ut: f64) -> compassd::live::LiveOptions {
+    compassd::live::LiveOptions {
+        field: compassd::offline::FieldSource {
+            field_ut: Some(field_ut),
+            ..compassd::offline::FieldSource::default()
+        },
+        dry_run: false,
+        output_dir: dir.join("out"),
+        target_heading_error_deg: 0.2,
+        max_heading_error_deg: 1.0,
+        max_residual_pct: 2.0,
+        min_poses: 24,
+        timeout_s: 3000.0,
+        rate_hz: 100,
+        source: "simulator".into(),
+    }
+}

@@ -4,8 +4,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use compassd::live::{calibrate_live, LiveOptions};
-use compassd::offline::FieldSource;
+use compassd::live::calibrate_live;
 use compassd::service;
 use compassd::transport::TransportSpec;
 use compassd_config::Config;
@@ -73,21 +72,9 @@ fn point_link(link: &Path, target: &Path) {
 
 async fn calibrate_module(sim: &Sim, dir: &Path) {
     let (mut link, mut events) = connect(sim);
-    let opts = LiveOptions {
-        field: FieldSource {
-            field_ut: Some(sim.scenario.truth_module().environment.field_ut),
-            ..FieldSource::default()
-        },
-        dry_run: false,
-        output_dir: dir.join("cal"),
-        target_heading_error_deg: 0.2,
-        max_heading_error_deg: 1.0,
-        max_residual_pct: 2.0,
-        min_poses: 24,
-        timeout_s: 3000.0,
-        rate_hz: 100,
-        source: "simulator".into(),
-    };
+    let mut opts =
+        crate::common::live_options(dir, sim.scenario.truth_module().environment.field_ut);
+    opts.output_dir = dir.join("cal");
     let out = calibrate_live(&mut link, &mut events, &opts, &CancellationToken::new())
         .await
         .unwrap();
