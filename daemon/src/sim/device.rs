@@ -388,11 +388,10 @@ impl Simulator {
         self.tx_seq = 0;
         self.counter = 0;
         self.streams = self.boot_streams;
-        if self.rate_hz != self.boot_rate_hz {
-            self.motion.set_rate(self.boot_rate_hz);
-            self.rate_hz = self.boot_rate_hz;
-            self.update_heading_decimation();
-        }
+        // The sampling timer starts at boot: the first measurement is now, at the power-up rate.
+        self.motion.restart_at(self.boot_rate_hz, self.now_us);
+        self.rate_hz = self.boot_rate_hz;
+        self.update_heading_decimation();
         self.samples_dropped = 0;
         self.dropped_since_sent = false;
         self.next_status_us = self.now_us.saturating_add(self.status_interval_us);

@@ -398,6 +398,10 @@ pub struct FaultCounters {
     pub garbage_fake_syncs: u64,
     /// Frames of which at least one byte was flipped, dropped or duplicated.
     pub frames_corrupted: u64,
+    /// Of the corrupted frames, those whose only damage is a duplicated first or last byte: the frame
+    /// itself arrives intact and a decoder accepts it (the extra byte is skipped). A host decoder
+    /// therefore accepts `frames_transmitted - frames_corrupted + frames_corrupted_decodable` frames.
+    pub frames_corrupted_decodable: u64,
     /// Stalls started.
     pub stalls: u64,
     /// Frames not sent because of a stall.
@@ -731,11 +735,15 @@ impl FaultState {
             out.extend_from_slice(frame);
             return true;
         }
-        let mut corrupted = false;
-        for &b in frame {
+        // Damage anywhere, and damage other than a duplicated first or last byte (which leaves the frame
+        // itself intact: a decoder skips the extra byte and still accepts it).
+        let (mut corrupted, mut destroyed) = (false, false);
+        let last = frame.len().saturating_sub(1);
+        for (i, &b) in frame.iter().enumerate() {
             if self.drop_rng.chance(drop) {
                 self.counters.bytes_dropped += 1;
                 corrupted = true;
+                destroyed = true;
                 continue;
             }
             let mut b = b;
@@ -743,16 +751,21 @@ impl FaultState {
                 b ^= 1 << self.bit_rng.below(8);
                 self.counters.bytes_flipped += 1;
                 corrupted = true;
+                destroyed = true;
             }
             out.push(b);
             if self.dup_rng.chance(dup) {
                 out.push(b);
                 self.counters.bytes_duplicated += 1;
                 corrupted = true;
+                destroyed |= i != 0 && i != last;
             }
         }
         if corrupted {
             self.counters.frames_corrupted += 1;
+            if !destroyed {
+                self.counters.frames_corrupted_decodable += 1;
+            }
         }
         true
     }

@@ -148,8 +148,19 @@ impl MotionSource {
         if rate_hz == self.rate_hz || rate_hz == 0 {
             return;
         }
+        self.restart_at(rate_hz, self.next_time_us());
+    }
+
+    /// Restarts the sampling grid at `t_us` (after the last measurement, at most the next one's time) at
+    /// `rate_hz`, as a device does when it boots: the first measurement is at `t_us`. Nothing changes when
+    /// the grid already has a measurement at `t_us` at that rate.
+    pub(crate) fn restart_at(&mut self, rate_hz: u16, t_us: u64) {
         let t_next = self.next_time_us();
-        let elapsed_s = self.index as f64 / f64::from(self.rate_hz.max(1));
+        if rate_hz == 0 || (rate_hz == self.rate_hz && t_next == t_us) {
+            return;
+        }
+        let t_us = t_us.min(t_next);
+        let elapsed_s = t_us.saturating_sub(self.base_us) as f64 / 1e6;
         let (first, stations) = remaining_stations(
             self.stream.stations(),
             self.scenario.motion_settings.move_s,
@@ -162,7 +173,7 @@ impl MotionSource {
             .unwrap_or_else(|| vec![self.pose_map.last().copied().unwrap_or(0); stations.len()]);
         self.rate_hz = rate_hz;
         self.seed = next_seed(self.seed);
-        self.restart(stations, map, t_next);
+        self.restart(stations, map, t_us);
     }
 
     fn restart(&mut self, stations: Vec<Station>, pose_map: Vec<usize>, base_us: u64) {
