@@ -5,3 +5,4 @@ mod calibrate;
 mod common;
 mod config;
 mod service;
+mod writeback;
