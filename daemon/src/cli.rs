@@ -317,6 +317,10 @@ pub struct SynthArgs {
     /// Write the simulated module's parameters (TOML).
     #[arg(long)]
     pub module_out: Option<PathBuf>,
+    /// With `--script turntable`: write the turntable format for `compassd report --turntable` (raw columns plus
+    /// ref_heading_deg, ref_roll_deg, ref_pitch_deg; 100 Hz).
+    #[arg(long)]
+    pub reference: bool,
 }
 
 fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
@@ -408,6 +412,18 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 temperature_c: a.temperature_c,
                 ..MotionSettings::default()
             };
+            if a.reference {
+                anyhow::ensure!(
+                    a.script == Script::Turntable,
+                    "--reference is for --script turntable (a recording at known headings and rolls)"
+                );
+                let mut out = create(&a.output)?;
+                let n = crate::report::write_turntable_recording(&module, a.seed, &mut out)
+                    .and_then(|n| out.flush().map(|()| n))
+                    .with_context(|| format!("{}: cannot write", a.output.display()))?;
+                eprintln!("{n} turntable samples written to {}", a.output.display());
+                return Ok(());
+            }
             let mut raw = create(&a.output)?;
             let mut truth = a.truth.as_ref().map(create).transpose()?;
             let n = crate::synth::write_recording(
