@@ -590,3 +590,92 @@ impl Session<'_> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+
+    /// The module's true calibration as the service would know it, with the field reference `field_ut`.
+    fn true_calibration(module: &TruthModule, field_ut: f64) -> ActiveCalibration {
+        let (mag, rot) = module.effective_mag().unwrap();
+        let accel = module.effective_accel();
+        ActiveCalibration {
+            corrector: Corrector {
+                accel_matrix: accel.correction().unwrap(),
+                accel_bias: accel.bias,
+                mag_matrix: rot.transpose() * mag.correction().unwrap(),
+                mag_bias: mag.bias,
+            },
+            in_module: true,
+            id: Some("test".into()),
+            declination_deg: None,
+            predicted_heading_error_deg: None,
+            field_ut: Some(field_ut),
+            dip_deg: Some(module.environment.dip_deg),
+        }
+    }
+
+    fn health_after(
+        module: &TruthModule,
+        cal: &ActiveCalibration,
+    ) -> (CalibrationHealth, Option<(f64, f64)>) {
+        let mut h = HealthMonitor::new(&Config::default());
+        let stream = SampleStream::new(
+            module.clone(),
+            &MotionScript::HandHeld { poses: 8 },
+            MotionSettings::default(),
+            3,
+        );
+        for s in stream {
+            let raw = s.raw;
+            h.push(
+                compassd_model::pose::Sample {
+                    t_s: raw.t_s,
+                    accel: raw.accel,
+                    mag: raw.mag.field_reading(),
+                    bridge_offset: Some(raw.mag.bridge_offset()),
+                    temperature_c: Some(raw.temperature_c),
+                },
+                Some(cal),
+            );
+        }
+        (h.state, h.last)
+    }
+
+    #[test]
+    fn health_is_ok_for_the_right_calibration_and_degraded_when_the_field_no_longer_fits() {
+        let module = TruthModule::random(3);
+        let q = module.environment.field_ut;
+        let (ok, _) = health_after(&module, &true_calibration(&module, q));
+        assert_eq!(ok, CalibrationHealth::Ok);
+        // New hard iron after the calibration (a steel bracket fitted): the field no longer fits.
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(4.0, -3.0, 2.0);
+        let (bad, last) = health_after(&changed, &true_calibration(&module, q));
+        assert_eq!(bad, CalibrationHealth::Degraded, "{last:?}");
+    }
+
+    #[test]
+    fn state_dir_keeps_the_current_calibration_and_its_history() {
+        let dir = tempfile::tempdir().unwrap();
+        let state = StateDir::open(dir.path()).unwrap();
+        assert!(state.current().is_none());
+        let input = std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../examples/handheld.csv"
+        ));
+        let source = crate::offline::FieldSource {
+            field_ut: Some(50.0),
+            ..Default::default()
+        };
+        let outcome = crate::offline::calibrate_recording(input, &source).unwrap();
+        state.save(&outcome.file).unwrap();
+        assert_eq!(state.current().map(|f| f.id), Some(outcome.file.id.clone()));
+        let history: Vec<_> = std::fs::read_dir(dir.path().join("history"))
+            .unwrap()
+            .collect();
+        assert_eq!(history.len(), 1);
+    }
+}
