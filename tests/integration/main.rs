@@ -4,5 +4,8 @@
 mod calibrate;
 mod common;
 mod config;
+mod errors;
+mod nasty;
 mod service;
+mod soak;
 mod writeback;

@@ -1,1 +1,3 @@
 //! Integration tests of compassd over a virtual serial port.
+
+pub mod soak;
