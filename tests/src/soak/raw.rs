@@ -66,15 +66,14 @@ pub struct RawReport {
 }
 
 impl RawReport {
-    /// Frames the decoder should accept by the simulator's own accounting: transmitted − corrupted +
-    /// corrupted_decodable − dropped in stalls − dropped while unplugged. Frames queued when a pty was
-    /// destroyed, and frames in flight at the start/end of the phase, make a small difference.
+    /// Frames the decoder should accept by the simulator's own accounting (scenarios/README.md):
+    /// frames_transmitted − frames_corrupted + frames_corrupted_decodable (frames lost in stalls or while
+    /// unplugged are not transmitted). Frames queued when a pty was destroyed, and frames in flight at the
+    /// end of the phase, make a small difference.
     pub fn expected_accepted(&self) -> i64 {
         let f = &self.faults;
         f.frames_transmitted as i64 - f.frames_corrupted as i64
             + f.frames_corrupted_decodable as i64
-            - f.frames_dropped_stall as i64
-            - f.frames_dropped_unplugged as i64
     }
 
     /// Accepted frames agree with the simulator's counters within the frames lost at pty destruction and at
@@ -107,8 +106,16 @@ struct Twin {
 }
 
 impl Twin {
-    fn new(scenario: &Scenario, seed: u64) -> Result<Self, SoakError> {
-        let config = SimConfig::new(without_link_faults(scenario), seed);
+    /// The twin boots from a copy of the faulty simulator's flash (the same committed image: the same
+    /// CALIBRATION_VALID flags and HEADING values); it is never written to.
+    fn new(scenario: &Scenario, seed: u64, flash: &std::path::Path) -> Result<Self, SoakError> {
+        let mut config = SimConfig::new(without_link_faults(scenario), seed);
+        if flash.exists() {
+            let copy = flash.with_file_name("twin-flash.bin");
+            std::fs::copy(flash, &copy)
+                .map_err(|e| SoakError::Io(format!("{}: {e}", copy.display())))?;
+            config.flash_path = Some(copy);
+        }
         Ok(Self {
             sim: Simulator::new(&config)?,
             decoder: Decoder::new(),
@@ -187,7 +194,7 @@ pub(crate) async fn run(
     budget: Duration,
     rss_warm_kb: &mut u64,
 ) -> Result<RawReport, SoakError> {
-    let mut twin = Twin::new(scenario, seed)?;
+    let mut twin = Twin::new(scenario, seed, &sim.flash)?;
     let phase_start = Instant::now();
     let deadline = phase_start + budget;
     let counters_start = sim.handle.fault_counters();

@@ -29,6 +29,8 @@ pub(crate) struct MainSim {
     /// Taken just before the simulator task started: its device time is at most `speed × (now − start)`.
     pub(crate) start: Instant,
     pub(crate) state_dir: PathBuf,
+    /// Its flash file (the twin of the raw phase boots from a copy).
+    pub(crate) flash: PathBuf,
 }
 
 /// What the service phase measured.
@@ -93,7 +95,7 @@ pub(crate) async fn start_main_sim(
         scenario: scenario.clone(),
         seed,
         speed,
-        flash_path: Some(flash),
+        flash_path: Some(flash.clone()),
         truth_path: None,
     };
     let shutdown = CancellationToken::new();
@@ -104,6 +106,7 @@ pub(crate) async fn start_main_sim(
         shutdown,
         start,
         state_dir,
+        flash,
     })
 }
 
