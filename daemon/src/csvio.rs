@@ -119,10 +119,37 @@ pub enum CsvError {
     },
 }
 
+/// Passes bytes through and remembers where the newlines are, so a record's line is counted from the bytes
+/// themselves (the csv crate's own line count is off with CRLF line ends and blank lines). Only newlines not
+/// yet passed by the parser are kept: memory stays bounded by the parser's buffer.
+#[derive(Debug)]
+struct LineCounter<R> {
+    inner: R,
+    offset: u64,
+    newlines: std::rc::Rc<std::cell::RefCell<std::collections::VecDeque<u64>>>,
+}
+
+impl<R: Read> Read for LineCounter<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        let mut nl = self.newlines.borrow_mut();
+        for (i, b) in buf.iter().take(n).enumerate() {
+            if *b == b'\n' {
+                nl.push_back(self.offset + i as u64);
+            }
+        }
+        self.offset += n as u64;
+        Ok(n)
+    }
+}
+
 /// A streaming reader of raw recordings.
 #[derive(Debug)]
 pub struct RawReader<R> {
-    reader: csv::Reader<R>,
+    reader: csv::Reader<LineCounter<R>>,
+    newlines: std::rc::Rc<std::cell::RefCell<std::collections::VecDeque<u64>>>,
+    /// Newlines the parser has passed.
+    lines_passed: u64,
     set_reset: bool,
     has_temperature: bool,
     columns: Vec<String>,
@@ -134,11 +161,17 @@ pub struct RawReader<R> {
 impl<R: Read> RawReader<R> {
     /// Reads and checks the header.
     pub fn new(input: R) -> Result<Self, CsvError> {
+        let newlines = std::rc::Rc::new(std::cell::RefCell::new(std::collections::VecDeque::new()));
+        let counter = LineCounter {
+            inner: input,
+            offset: 0,
+            newlines: newlines.clone(),
+        };
         let mut reader = csv::ReaderBuilder::new()
             .has_headers(true)
             .flexible(true)
             .trim(csv::Trim::All)
-            .from_reader(input);
+            .from_reader(counter);
         let header = reader
             .headers()
             .map_err(|e| CsvError::Io(e.to_string()))?
@@ -160,6 +193,8 @@ impl<R: Read> RawReader<R> {
         };
         Ok(Self {
             reader,
+            newlines,
+            lines_passed: 0,
             set_reset,
             has_temperature,
             columns,
@@ -246,7 +281,18 @@ impl<R: Read> Iterator for RawReader<R> {
         let result = match self.reader.read_record(&mut self.record) {
             Ok(false) => return None,
             Ok(true) => {
-                let line = self.record.position().map_or(0, csv::Position::line);
+                // The parser now stands just past this record's line end (or at the end of input). Its line is
+                // the number of newlines up to there, plus one if the last line has no newline.
+                let end = self.reader.position().byte();
+                let mut nl = self.newlines.borrow_mut();
+                let mut last = None;
+                while nl.front().is_some_and(|&o| o < end) {
+                    last = nl.pop_front();
+                    self.lines_passed += 1;
+                }
+                drop(nl);
+                let terminated = last.is_some_and(|o| o + 1 == end);
+                let line = self.lines_passed + u64::from(!terminated);
                 self.parse_row(line)
             }
             Err(e) => Err(CsvError::Io(e.to_string())),

@@ -43,7 +43,7 @@ pub enum DeviceEvent {
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum LinkError {
     /// No reply in time, after the retries.
-    #[error("the module did not answer {what} within {timeout_ms} ms ({attempts} attempts): check the cable, the port and that nothing else has it open")]
+    #[error("the module did not answer {what} ({attempts} attempts of {timeout_ms} ms each): check the cable, the port and that nothing else has it open")]
     Timeout {
         /// The command.
         what: String,

@@ -40,7 +40,7 @@ pub enum OfflineError {
         what: String,
     },
     /// A bad recording.
-    #[error("{path}:{source}")]
+    #[error("{path}: {source}")]
     Csv {
         /// The file.
         path: PathBuf,

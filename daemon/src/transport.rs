@@ -118,7 +118,11 @@ pub fn open_serial(path: &Path, baud: u32) -> Result<BoxedTransport, TransportEr
         }
         Err(e) => {
             let kind = match e.kind {
-                tokio_serial::ErrorKind::NoDevice => Some(ErrorKind::NotFound),
+                // The node exists (checked above), so "no device" here is the exclusive lock refusing us:
+                // another program has the port.
+                tokio_serial::ErrorKind::NoDevice => {
+                    return Err(TransportError::Busy(path.to_owned()))
+                }
                 tokio_serial::ErrorKind::Io(k) => Some(k),
                 _ => None,
             };

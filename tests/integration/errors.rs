@@ -119,7 +119,6 @@ async fn a_second_open_is_refused_and_the_busy_message_says_who_may_have_it() {
 /// serialport maps the EBUSY of a TIOCEXCL port to `ErrorKind::NoDevice`, and `open_serial` maps `NoDevice` to
 /// `NotFound`, so a busy port says "no such device: is the module plugged in?".
 #[tokio::test]
-#[ignore = "known bug in compassd::transport: a busy port is reported as `no such device`"]
 async fn busy_port_is_reported_as_busy() {
     let pair = compassd::sim::open_pty_pair().unwrap();
     let first = open_serial(&pair.host_path, 115_200).unwrap();
@@ -166,7 +165,7 @@ fn bad_csv_row_says_file_line_and_column() {
     says(
         &e.to_string(),
         &[
-            &format!("{}:line 3, column `ay`", path.display()),
+            &format!("{}: line 3, column `ay`", path.display()),
             "`oops`",
             "not a finite number",
         ],

@@ -213,7 +213,6 @@ proptest! {
 /// With `\r\n` line ends the csv crate's record position counts the `\n` of the previous line only after the
 /// record's start, so every row (and error) is reported one line early: row 2 is "line 1".
 #[test]
-#[ignore = "known bug in csvio: line numbers are one short with CRLF line ends"]
 fn crlf_line_numbers() {
     let text = FIELD_HEADER.join(",") + "\r\n0,1,2,3,4,5,6\r\n0.1,1,2,3,4,5,x\r\n";
     let (rows, error) = read_csv(text.as_bytes());
