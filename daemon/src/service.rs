@@ -419,6 +419,13 @@ impl Session<'_> {
         let rate = u16::try_from(self.config.device.sample_rate_hz).unwrap_or(100);
         link.start_stream(StreamSet::SAMPLE.union(StreamSet::HEADING), rate)
             .await?;
+        // What queued up before the stream was (re)started — a backlog the port buffered while nobody read it,
+        // headings that arrived while the committed image was being read — is stale: serve only fresh data.
+        let mut stale = 0usize;
+        while events.try_recv().is_ok() {
+            stale += 1;
+        }
+        tracing::debug!(stale, "discarded events queued before the stream start");
         let _ = notify::status(&format!(
             "streaming from {} serial {}; calibration {}",
             info.model_str().unwrap_or("?"),
