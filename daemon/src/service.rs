@@ -281,12 +281,34 @@ pub async fn run(
     }
 }
 
-/// Connect, serve, reconnect — until `shutdown`.
+/// Connect, serve, reconnect — until `shutdown`; then log what the outputs did, with the latency from a frame's
+/// arrival to its line on the socket.
 async fn serve_device(
     transport: TransportSpec,
     config: Config,
     state: StateDir,
     outputs: Outputs,
+    shutdown: CancellationToken,
+) {
+    serve_until_shutdown(transport, config, state, &outputs, shutdown).await;
+    let s = outputs.stats();
+    tracing::info!(
+        clients_accepted = s.accepted,
+        slow_disconnects = s.slow_disconnects,
+        lagged_messages = s.lagged_messages,
+        latency_samples = s.latency_samples,
+        latency_p50_us = s.latency_p50_us,
+        latency_p99_us = s.latency_p99_us,
+        latency_max_us = s.latency_max_us,
+        "outputs stopped; latency is from a frame's arrival to its line written to the socket"
+    );
+}
+
+async fn serve_until_shutdown(
+    transport: TransportSpec,
+    config: Config,
+    state: StateDir,
+    outputs: &Outputs,
     shutdown: CancellationToken,
 ) {
     let initial = Duration::from_millis(config.device.reconnect_initial_ms.max(10));
@@ -322,7 +344,7 @@ async fn serve_device(
                 let session = Session {
                     config: &config,
                     state: &state,
-                    outputs: &outputs,
+                    outputs,
                     shutdown: &shutdown,
                     ready: &mut ready,
                     watchdog,
@@ -455,7 +477,7 @@ impl Session<'_> {
                 Some(DeviceEvent::Status(s)) => {
                     tracing::debug!(?s, "module status");
                 }
-                Some(DeviceEvent::Heading(h, _)) => {
+                Some(DeviceEvent::Heading(h, arrived)) => {
                     let Some(c) = cal.as_ref().filter(|c| c.in_module) else {
                         continue;
                     };
@@ -467,6 +489,7 @@ impl Session<'_> {
                         SystemTime::now(),
                         HeadingSource::Module,
                     );
+                    r.received = Some(arrived.into_std());
                     r.heading_deg = Some(h.heading_deg());
                     r.roll_deg = Some(h.roll_deg());
                     r.pitch_deg = Some(h.pitch_deg());
@@ -489,7 +512,7 @@ impl Session<'_> {
                         let _ = notify::ready();
                     }
                 }
-                Some(DeviceEvent::Sample(s, _)) => {
+                Some(DeviceEvent::Sample(s, arrived)) => {
                     let t = clock.seconds(s.timestamp_us);
                     let sample = detector_sample(&s, t);
                     if health.push(sample, cal.as_ref()) {
@@ -521,6 +544,7 @@ impl Session<'_> {
                         ) {
                             let mut r =
                                 HeadingReport::new(t, SystemTime::now(), HeadingSource::Host);
+                            r.received = Some(arrived.into_std());
                             r.heading_deg = Some(at.heading_deg);
                             r.roll_deg = Some(at.roll_deg);
                             r.pitch_deg = Some(at.pitch_deg);

@@ -58,6 +58,8 @@ pub struct HeadingReport {
     pub device_time_s: f64,
     /// Host wall-clock time when the sample was received.
     pub host_time: SystemTime,
+    /// When the frame this report comes from arrived from the device (for the latency figures).
+    pub received: Option<std::time::Instant>,
     /// Magnetic heading (tilt-compensated, deviation corrected), degrees clockwise from magnetic north.
     pub heading_deg: Option<f64>,
     /// True heading; only meaningful when `declination_deg` is known (see [`Self::true_heading`]).
@@ -92,6 +94,7 @@ impl HeadingReport {
         Self {
             device_time_s,
             host_time,
+            received: None,
             heading_deg: None,
             true_heading_deg: None,
             declination_deg: None,

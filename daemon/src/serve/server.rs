@@ -4,7 +4,7 @@ use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use bytes::BytesMut;
 use compassd_config::OutputConfig;
@@ -29,7 +29,70 @@ const DISCARD_BUF: usize = 256;
 const ACCEPT_BACKOFF: Duration = Duration::from_millis(100);
 
 /// One published message: one or more complete lines.
-type Line = Arc<str>;
+/// A formatted line and when its frame arrived from the device.
+type Line = (Arc<str>, Option<Instant>);
+
+/// Latency histogram: quarter-octave buckets of microseconds, from frame arrival to the line handed to the
+/// socket (written to the kernel). Lock-free, fixed size.
+#[derive(Debug)]
+struct Latency {
+    buckets: [AtomicU64; LATENCY_BUCKETS],
+    max_us: AtomicU64,
+}
+
+const LATENCY_BUCKETS: usize = 128;
+
+impl Default for Latency {
+    fn default() -> Self {
+        Self {
+            buckets: std::array::from_fn(|_| AtomicU64::new(0)),
+            max_us: AtomicU64::new(0),
+        }
+    }
+}
+
+impl Latency {
+    fn bucket(us: u64) -> usize {
+        // 4 buckets per doubling: index = floor(4·log2(us + 1)).
+        let v = (us + 1) as f64;
+        ((v.log2() * 4.0) as usize).min(LATENCY_BUCKETS - 1)
+    }
+
+    fn upper_us(bucket: usize) -> u64 {
+        (2f64.powf((bucket + 1) as f64 / 4.0) - 1.0).ceil() as u64
+    }
+
+    fn record(&self, since: Instant) {
+        let us = u64::try_from(since.elapsed().as_micros()).unwrap_or(u64::MAX);
+        self.buckets[Self::bucket(us)].fetch_add(1, Ordering::Relaxed);
+        self.max_us.fetch_max(us, Ordering::Relaxed);
+    }
+
+    /// (samples, p50, p99) with the percentiles as bucket upper bounds, µs.
+    fn summary(&self) -> (u64, u64, u64) {
+        let counts: Vec<u64> = self
+            .buckets
+            .iter()
+            .map(|b| b.load(Ordering::Relaxed))
+            .collect();
+        let n: u64 = counts.iter().sum();
+        let pct = |q: f64| {
+            let target = (q * n as f64).ceil() as u64;
+            let mut acc = 0;
+            for (i, c) in counts.iter().enumerate() {
+                acc += c;
+                if acc >= target.max(1) {
+                    return Self::upper_us(i);
+                }
+            }
+            0
+        };
+        if n == 0 {
+            return (0, 0, 0);
+        }
+        (n, pct(0.5), pct(0.99))
+    }
+}
 
 /// The addresses the outputs actually use (useful with port 0).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -65,6 +128,14 @@ pub struct OutputStats {
     pub udp_errors: u64,
     /// Largest number of bytes any client had buffered.
     pub max_buffered_bytes: usize,
+    /// Lines whose latency was measured (frame arrival → line written to the socket).
+    pub latency_samples: u64,
+    /// Median of that latency, µs (upper bound of a quarter-octave bucket).
+    pub latency_p50_us: u64,
+    /// 99th percentile, µs (bucket upper bound).
+    pub latency_p99_us: u64,
+    /// Largest, µs.
+    pub latency_max_us: u64,
 }
 
 #[derive(Debug, Default)]
@@ -77,6 +148,7 @@ struct Counters {
     udp_datagrams: AtomicU64,
     udp_errors: AtomicU64,
     max_buffered_bytes: AtomicUsize,
+    latency: Latency,
 }
 
 /// The running outputs. Dropping it stops them (like cancelling the token given to
@@ -197,11 +269,11 @@ impl Outputs {
             let sentences = format_nmea(self.talker, report);
             if !sentences.is_empty() {
                 // An error only means that every receiver went away meanwhile.
-                let _ = tx.send(Arc::from(sentences));
+                let _ = tx.send((Arc::from(sentences), report.received));
             }
         }
         if let Some(tx) = self.json.as_ref().filter(|tx| tx.receiver_count() > 0) {
-            let _ = tx.send(Arc::from(format_json_line(report)));
+            let _ = tx.send((Arc::from(format_json_line(report)), report.received));
         }
     }
 
@@ -213,6 +285,7 @@ impl Outputs {
     /// A snapshot of the counters.
     pub fn stats(&self) -> OutputStats {
         let c = &self.counters;
+        let (latency_samples, latency_p50_us, latency_p99_us) = c.latency.summary();
         OutputStats {
             clients: c.clients.load(Ordering::Relaxed),
             accepted: c.accepted.load(Ordering::Relaxed),
@@ -222,6 +295,10 @@ impl Outputs {
             udp_datagrams: c.udp_datagrams.load(Ordering::Relaxed),
             udp_errors: c.udp_errors.load(Ordering::Relaxed),
             max_buffered_bytes: c.max_buffered_bytes.load(Ordering::Relaxed),
+            latency_samples,
+            latency_p50_us,
+            latency_p99_us,
+            latency_max_us: c.latency.max_us.load(Ordering::Relaxed),
         }
     }
 
@@ -374,20 +451,33 @@ where
     let mut pending = BytesMut::with_capacity(ctx.buffer_bytes.min(4096));
     let mut discard = [0u8; DISCARD_BUF];
     let mut sent = 0u64;
+    // Arrival time of the oldest line still (partly) in `pending`: its latency is taken when the buffer
+    // empties into the socket.
+    let mut oldest: Option<Instant> = None;
     loop {
         tokio::select! {
             biased;
             () = ctx.token.cancelled() => return (End::Shutdown, sent),
             res = writer.write_buf(&mut pending), if !pending.is_empty() => match res {
                 Ok(0) => return (End::ClientClosed, sent),
-                Ok(n) => sent += n as u64,
+                Ok(n) => {
+                    sent += n as u64;
+                    if pending.is_empty() {
+                        if let Some(t) = oldest.take() {
+                            ctx.counters.latency.record(t);
+                        }
+                    }
+                }
                 Err(e) => return (End::WriteError(e), sent),
             },
             msg = rx.recv() => match msg {
-                Ok(line) => {
+                Ok((line, received)) => {
                     // A line always fits an empty buffer; otherwise the client is too slow.
                     if !pending.is_empty() && pending.len() + line.len() > ctx.buffer_bytes {
                         return (End::Slow { buffered: pending.len() }, sent);
+                    }
+                    if pending.is_empty() {
+                        oldest = received;
                     }
                     pending.extend_from_slice(line.as_bytes());
                     ctx.counters.max_buffered_bytes.fetch_max(pending.len(), Ordering::Relaxed);
@@ -500,11 +590,14 @@ async fn udp_loop(
         };
         match msg {
             // One sentence per datagram: what OpenCPN, Signal K and gpsd expect.
-            Ok(text) => {
+            Ok((text, received)) => {
                 for sentence in text.split_inclusive('\n') {
                     match sock.send(sentence.as_bytes()).await {
                         Ok(_) => {
                             counters.udp_datagrams.fetch_add(1, Ordering::Relaxed);
+                            if let Some(t) = received {
+                                counters.latency.record(t);
+                            }
                             if failing {
                                 tracing::info!(output = "nmea_udp", %dest, "sending again");
                                 failing = false;
@@ -532,4 +625,35 @@ async fn udp_loop(
         }
     }
     tracing::debug!(output = "nmea_udp", "stopped");
+}
+
+#[cfg(test)]
+mod latency_tests {
+    use super::*;
+
+    #[test]
+    fn buckets_bound_the_value_and_percentiles_come_from_the_counts() {
+        for us in [0u64, 1, 7, 100, 999, 12_345, 1_000_000] {
+            let b = Latency::bucket(us);
+            assert!(
+                Latency::upper_us(b) >= us,
+                "{us} µs above its bucket's bound"
+            );
+            // Quarter-octave buckets: the bound is within 19 % (2^¼) of the value, plus rounding.
+            assert!(
+                Latency::upper_us(b) as f64 <= (us as f64 + 1.0) * 1.19 + 1.0,
+                "{us}"
+            );
+        }
+        let l = Latency::default();
+        assert_eq!(l.summary(), (0, 0, 0));
+        for _ in 0..99 {
+            l.buckets[Latency::bucket(100)].fetch_add(1, Ordering::Relaxed);
+        }
+        l.buckets[Latency::bucket(50_000)].fetch_add(1, Ordering::Relaxed);
+        let (n, p50, p99) = l.summary();
+        assert_eq!(n, 100);
+        assert!((100..=120).contains(&p50), "{p50}");
+        assert!((100..=120).contains(&p99), "{p99}");
+    }
 }
