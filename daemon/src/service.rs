@@ -63,6 +63,25 @@ struct ActiveCalibration {
     dip_deg: Option<f64>,
 }
 
+impl ActiveCalibration {
+    /// A report with what this calibration contributes to every heading: id, quality, declination, health.
+    fn report(
+        &self,
+        device_time_s: f64,
+        source: HeadingSource,
+        arrived: tokio::time::Instant,
+        health: CalibrationHealth,
+    ) -> HeadingReport {
+        let mut r = HeadingReport::new(device_time_s, SystemTime::now(), source);
+        r.received = Some(arrived.into_std());
+        r.declination_deg = self.declination_deg;
+        r.calibration_id = self.id.clone();
+        r.predicted_heading_error_deg = self.predicted_heading_error_deg;
+        r.health = health;
+        r
+    }
+}
+
 fn corrector_from_image(image: &ParamImage) -> Corrector {
     let m3 = |m: [[f32; 3]; 3]| Matrix3::from_fn(|i, j| f64::from(m[i][j]));
     let v3 = |v: [f32; 3]| Vector3::from(v.map(f64::from));
@@ -381,6 +400,15 @@ struct Session<'a> {
 }
 
 impl Session<'_> {
+    /// Publishes a heading; the first one tells systemd the service is ready.
+    fn publish(&mut self, r: &HeadingReport) {
+        self.outputs.publish(r);
+        if !*self.ready {
+            *self.ready = true;
+            let _ = notify::ready();
+        }
+    }
+
     /// Reads the module's committed image and decides which calibration serves heading.
     async fn active_calibration(
         &self,
@@ -425,7 +453,7 @@ impl Session<'_> {
     }
 
     async fn run(
-        self,
+        mut self,
         link: &mut DeviceLink,
         events: &mut mpsc::Receiver<DeviceEvent>,
         watchdog_tick: &mut tokio::time::Interval,
@@ -484,33 +512,25 @@ impl Session<'_> {
                     if !h.flags.contains(HeadingFlags::HEADING_VALID) {
                         continue;
                     }
-                    let mut r = HeadingReport::new(
+                    let mut r = c.report(
                         heading_clock.seconds(h.timestamp_us),
-                        SystemTime::now(),
                         HeadingSource::Module,
+                        arrived,
+                        health.state,
                     );
-                    r.received = Some(arrived.into_std());
                     r.heading_deg = Some(h.heading_deg());
                     r.roll_deg = Some(h.roll_deg());
                     r.pitch_deg = Some(h.pitch_deg());
                     r.field_ut = Some(h.field_ut());
                     r.dip_deg = Some(h.dip_deg());
-                    r.declination_deg = c.declination_deg;
                     r.true_heading_deg = h.true_heading_deg();
-                    r.calibration_id = c.id.clone();
-                    r.predicted_heading_error_deg = c.predicted_heading_error_deg;
-                    r.health = health.state;
                     r.device_flags = u32::from(h.flags.0);
                     r.device_status = if h.flags.contains(HeadingFlags::FIELD_ANOMALY) {
                         "field_anomaly".into()
                     } else {
                         "ok".into()
                     };
-                    self.outputs.publish(&r);
-                    if !*self.ready {
-                        *self.ready = true;
-                        let _ = notify::ready();
-                    }
+                    self.publish(&r);
                 }
                 Some(DeviceEvent::Sample(s, arrived)) => {
                     let t = clock.seconds(s.timestamp_us);
@@ -542,24 +562,14 @@ impl Session<'_> {
                             &c.corrector.accel(&sample.accel),
                             &c.corrector.mag(&sample.mag),
                         ) {
-                            let mut r =
-                                HeadingReport::new(t, SystemTime::now(), HeadingSource::Host);
-                            r.received = Some(arrived.into_std());
+                            let mut r = c.report(t, HeadingSource::Host, arrived, health.state);
                             r.heading_deg = Some(at.heading_deg);
                             r.roll_deg = Some(at.roll_deg);
                             r.pitch_deg = Some(at.pitch_deg);
                             r.field_ut = c.field_ut.map(|_| at.field);
                             r.dip_deg = Some(at.dip_deg);
-                            r.declination_deg = c.declination_deg;
-                            r.calibration_id = c.id.clone();
-                            r.predicted_heading_error_deg = c.predicted_heading_error_deg;
-                            r.health = health.state;
                             r.device_flags = u32::from(s.status.0);
-                            self.outputs.publish(&r);
-                            if !*self.ready {
-                                *self.ready = true;
-                                let _ = notify::ready();
-                            }
+                            self.publish(&r);
                         }
                     }
                 }
