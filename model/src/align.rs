@@ -16,7 +16,7 @@
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, OMatrix, OVector, Owned, Vector3, Vector4, U4};
 
-use crate::scalar::{invert_information, FitError};
+use crate::scalar::{invert_information, FitError, PoseResidual};
 use crate::triad::{
     misalignment_angles, misalignment_matrix, misalignment_matrix_derivatives, nearest_rotation,
     ScalarParams,
@@ -50,6 +50,8 @@ pub struct DipAlignment {
     pub normalized_residuals: Vec<f64>,
     /// Full 4×4 covariance of (φ, θ, ψ, sin δ).
     pub covariance: DMatrix<f64>,
+    /// `(JᵀJ)⁻¹` of the weighted residuals, not scaled by χ²: for leverages of poses in and out of the fit.
+    pub information_inv: DMatrix<f64>,
 }
 
 impl DipAlignment {
@@ -62,6 +64,32 @@ impl DipAlignment {
     pub fn mag_to_body(&self) -> Matrix3<f64> {
         self.m_matrix().transpose()
     }
+
+    /// Judges any pose, in the fit or not: its dip minus δ and the 1σ of that from its own noise, both in
+    /// degrees, and its leverage in the alignment fit.
+    pub fn judge(&self, pair: &DirectionPair) -> PoseResidual {
+        let mt = self.mag_to_body();
+        let dip = self.dip_deg.to_radians();
+        let pose_sin = pair.down.dot(&(mt * pair.field)).clamp(-1.0, 1.0);
+        let row = dip_jacobian_row(&self.angles_rad, pair);
+        let leverage = (row.transpose() * &self.information_inv * &row)[(0, 0)];
+        PoseResidual {
+            residual: (pose_sin.asin() - dip).to_degrees(),
+            sigma: (pair.sigma_rad / dip.cos().max(1e-9)).to_degrees(),
+            leverage: leverage.max(0.0),
+        }
+    }
+}
+
+/// One row of the alignment problem's Jacobian (see [`DipProblem`]'s `jacobian`).
+fn dip_jacobian_row(angles: &Vector3<f64>, p: &DirectionPair) -> DVector<f64> {
+    let dm = misalignment_matrix_derivatives(angles);
+    let mut row = DVector::zeros(4);
+    for (k, dmk) in dm.iter().enumerate() {
+        row[k] = p.down.dot(&(dmk.transpose() * p.field)) / p.sigma_rad;
+    }
+    row[3] = -1.0 / p.sigma_rad;
+    row
 }
 
 #[derive(Debug, Clone)]
@@ -102,13 +130,12 @@ impl LeastSquaresProblem<f64, Dyn, U4> for DipProblem<'_> {
 
     /// `∂rᵢ/∂angle_k = dᵢᵀ·(∂M/∂angle_k)ᵀ·nᵢ/σᵢ`, `∂rᵢ/∂ sin δ = −1/σᵢ`.
     fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U4>> {
-        let dm = misalignment_matrix_derivatives(&self.angles());
         let mut j = OMatrix::<f64, Dyn, U4>::zeros(self.pairs.len());
         for (i, p) in self.pairs.iter().enumerate() {
-            for (k, dmk) in dm.iter().enumerate() {
-                j[(i, k)] = p.down.dot(&(dmk.transpose() * p.field)) / p.sigma_rad;
+            let row = dip_jacobian_row(&self.angles(), p);
+            for k in 0..4 {
+                j[(i, k)] = row[k];
             }
-            j[(i, 3)] = -1.0 / p.sigma_rad;
         }
         Some(j)
     }
@@ -148,7 +175,7 @@ pub fn fit_dip_alignment(pairs: &[DirectionPair]) -> Result<DipAlignment, FitErr
     let jd = DMatrix::from_column_slice(j.nrows(), 4, j.as_slice());
     let (inv, _) = invert_information(&jd)?;
     let chi2 = r.norm_squared() / (pairs.len() - 4) as f64;
-    let covariance = inv * chi2.max(1.0);
+    let covariance = &inv * chi2.max(1.0);
     // Wrap the angles back to the principal range (LM may wander by 2π).
     let angles = misalignment_angles(&misalignment_matrix(&problem.angles()));
     let s = problem.x[3].clamp(-1.0, 1.0);
@@ -167,6 +194,7 @@ pub fn fit_dip_alignment(pairs: &[DirectionPair]) -> Result<DipAlignment, FitErr
         dip_residuals_deg,
         normalized_residuals: r.iter().copied().collect(),
         covariance,
+        information_inv: inv,
     })
 }
 

@@ -6,9 +6,10 @@
 //!    (yaw only) or stay in one plane, field directions in one plane — each a typed error naming the motion to do.
 //! 2. Fit the accelerometer (`Q₁` = gravity) and the magnetometer (`Q₂` = field, or 1 for a relative
 //!    calibration), then the alignment and the dip.
-//! 3. Reject poses whose `|u| − Q` (the paper's constraint against disturbance) or dip is an outlier, judged by
-//!    a robust spread (MAD) that never falls below the poses' own noise and with an absolute floor; refit; repeat.
-//!    Every rejected pose is listed with its reason.
+//! 3. Reject poses whose `|u| − Q` (the paper's constraint against disturbance) or dip disagrees with the fit by
+//!    more than [`CalibrationSettings::reject_sigma`] of the pose's own noise (studentized), starting from a
+//!    least-median consensus whenever the plain fit shows an outlier ([`crate::robust`]); refuse when the poses
+//!    left are not consistent with their noise (χ²). Every rejected pose is listed with its reason.
 //! 4. Quality: residual RMS (units and % of Q), 1σ of every parameter, condition number, a held-out residual
 //!    (every fifth pose left out of a second fit), and the heading error that the parameter covariance predicts
 //!    at the local dip.
@@ -19,7 +20,10 @@ use thiserror::Error;
 use crate::align::{fit_dip_alignment, DipAlignment, DirectionPair};
 use crate::heading::{attitude, heading_difference_deg, Attitude};
 use crate::pose::{Orientation, Pose};
-use crate::scalar::{ellipsoid_init, fit_scalar, FitError, Observation, ScalarFit, MIN_POSES};
+use crate::robust::{consensus_dip, consensus_scalar};
+use crate::scalar::{
+    ellipsoid_init, fit_scalar, sigma_of_magnitude, FitError, Observation, ScalarFit, MIN_POSES,
+};
 use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
 use crate::truth::{body_from_ned, field_ned};
 
@@ -91,16 +95,48 @@ pub struct CalibrationSettings {
     pub gravity_mps2: f64,
     /// `Q₂`.
     pub field: FieldReference,
-    /// Outlier threshold in robust standard deviations.
+    /// A pose is rejected when its studentized residual on any criterion (gravity magnitude, field
+    /// magnitude, dip) exceeds this, in units of the pose's own noise. 4.5 leaves a clean pose rejected with
+    /// probability 7·10⁻⁶ per criterion, so fewer than 1 % of calibrations of up to 400 poses lose a clean pose.
     pub reject_sigma: f64,
-    /// A magnitude outlier must also be at least this far from `Q`, % of `Q`.
-    pub reject_floor_pct: f64,
-    /// A dip outlier must also be at least this far from the dip, degrees.
-    pub reject_floor_dip_deg: f64,
     /// More rejected poses than this fraction means a disturbed place, not disturbed poses: refuse.
     pub max_rejected_fraction: f64,
     /// Every n-th pose is held out of a second fit to report a held-out residual.
     pub hold_out_every: usize,
+    /// Confidence of the χ² gate: the clean poses' χ² per degree of freedom must stay below this quantile of
+    /// its distribution under the poses' own noise.
+    pub chi2_confidence: Chi2Confidence,
+    /// Seed of the consensus subsets (the same data and seed give the same calibration).
+    pub seed: u64,
+}
+
+/// The quantiles the χ² gate can use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Chi2Confidence {
+    /// 99.9 %: a clean calibration is refused once in a thousand.
+    P999,
+    /// 99.99 %.
+    P9999,
+}
+
+impl Chi2Confidence {
+    /// The confidence, %.
+    pub fn percent(self) -> f64 {
+        match self {
+            Self::P999 => 99.9,
+            Self::P9999 => 99.99,
+        }
+    }
+}
+
+impl CalibrationSettings {
+    /// The standard-normal quantile of the χ² gate's confidence.
+    pub fn chi2_z(&self) -> f64 {
+        match self.chi2_confidence {
+            Chi2Confidence::P999 => 3.090,
+            Chi2Confidence::P9999 => 3.719,
+        }
+    }
 }
 
 impl Default for CalibrationSettings {
@@ -108,11 +144,11 @@ impl Default for CalibrationSettings {
         Self {
             gravity_mps2: crate::geo::STANDARD_GRAVITY_MPS2,
             field: FieldReference::Relative,
-            reject_sigma: 5.0,
-            reject_floor_pct: 0.1,
-            reject_floor_dip_deg: 0.1,
+            reject_sigma: 4.5,
             max_rejected_fraction: 0.34,
             hold_out_every: 5,
+            chi2_confidence: Chi2Confidence::P999,
+            seed: 0x5eed_c0ba,
         }
     }
 }
@@ -206,6 +242,25 @@ pub enum CalibrationError {
         /// Poses in all.
         total: usize,
     },
+    /// The clean poses disagree with each other by more than their own noise (a χ² test).
+    #[error(
+        "the {poses} clean poses disagree with each other by more than their noise: χ²/dof of the {criterion} \
+         is {chi2_reduced:.2}, above the limit {threshold:.2} (its {confidence_pct} % quantile); {cause}"
+    )]
+    Inconsistent {
+        /// The criterion that failed (the worst, relative to its limit).
+        criterion: Criterion,
+        /// Its χ² per degree of freedom.
+        chi2_reduced: f64,
+        /// The limit.
+        threshold: f64,
+        /// Poses used.
+        poses: usize,
+        /// The confidence of the limit, %.
+        confidence_pct: f64,
+        /// What probably caused it.
+        cause: LikelyCause,
+    },
 }
 
 /// Why a pose was left out of the calibration.
@@ -254,6 +309,8 @@ pub struct Rejection {
     pub t_start_s: f64,
     /// Why.
     pub reason: RejectReason,
+    /// The studentized residual that failed, in units of the pose's own noise.
+    pub score_sigma: f64,
 }
 
 /// Quality of one triad's calibration.
@@ -312,6 +369,12 @@ pub struct Calibration {
     pub poses_used: usize,
     /// Poses rejected, and why.
     pub rejected: Vec<Rejection>,
+    /// χ² per degree of freedom of the dip residuals of the poses used, against their own noise.
+    pub dip_chi2_reduced: f64,
+    /// The smallest disturbance the rejection would have caught at any pose used.
+    pub detectable: DetectableDisturbance,
+    /// The χ² gate's limits per degree of freedom (gravity magnitude, field magnitude, dip).
+    pub chi2_threshold: [f64; 3],
     /// The settings used (`Q` values).
     pub settings: CalibrationSettings,
 }
@@ -422,19 +485,6 @@ fn check_coverage(
     Ok(())
 }
 
-/// Median and 1.4826·MAD.
-fn robust_center_scale(v: &[f64]) -> (f64, f64) {
-    if v.is_empty() {
-        return (0.0, 0.0);
-    }
-    let mut s: Vec<f64> = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let med = s[s.len() / 2];
-    let mut dev: Vec<f64> = s.iter().map(|x| (x - med).abs()).collect();
-    dev.sort_by(f64::total_cmp);
-    (med, 1.4826 * dev[dev.len() / 2])
-}
-
 struct Fits {
     accel: ScalarFit,
     mag: ScalarFit,
@@ -520,34 +570,164 @@ fn direction_pairs(
         .collect()
 }
 
-fn fit_all(
-    poses: &[&Pose],
+/// The three tests every pose must pass, in the order of [`Calibration::detectable`]'s fields.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Criterion {
+    /// `|a| − g` (eq. 7 for the accelerometer).
+    GravityMagnitude,
+    /// `|m| − Q₂` (eq. 7 for the magnetometer).
+    FieldMagnitude,
+    /// The angle between gravity and the field (dip invariance).
+    Dip,
+}
+
+impl std::fmt::Display for Criterion {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::GravityMagnitude => "gravity magnitude",
+            Self::FieldMagnitude => "field magnitude",
+            Self::Dip => "dip",
+        })
+    }
+}
+
+/// Why the clean poses still disagree with each other by more than their noise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LikelyCause {
+    /// The field differs from pose to pose: steel, a magnet or a field gradient around the calibration spot.
+    FieldVaries,
+    /// The module moved or vibrated during the poses (gravity itself is the same everywhere).
+    ModuleMoved,
+}
+
+impl std::fmt::Display for LikelyCause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::FieldVaries => {
+                "the field differs from pose to pose (steel, a magnet or a field gradient nearby): move at least \
+                 2 m away from vehicles, steel furniture, reinforced floors and electronics, and calibrate again"
+            }
+            Self::ModuleMoved => {
+                "the module moved or vibrated during the poses: rest it on a steady support in each pose, away \
+                 from running engines, and calibrate again"
+            }
+        })
+    }
+}
+
+/// The smallest disturbance the rejection catches at every pose used, with the power
+/// [`DETECTION_POWER_SIGMA`] gives (Baarda's minimal detectable bias: `(k + z_β)·σᵢ/√(1 − hᵢ)`, the largest over
+/// the poses used, with `k` the rejection threshold, `σᵢ` the pose's own noise and `1 − hᵢ` its redundancy).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DetectableDisturbance {
+    /// Change of `|a|`, m/s².
+    pub gravity_mps2: f64,
+    /// Change of `|m|`, in the field's unit (µT, or relative).
+    pub field: f64,
+    /// Change of the dip, degrees.
+    pub dip_deg: f64,
+}
+
+/// `z_β` of the detectable-disturbance figure: a disturbance of that size is caught with probability
+/// Φ(3.09) = 99.9 %.
+pub const DETECTION_POWER_SIGMA: f64 = 3.09;
+
+/// Upper `p` quantile of χ² with `dof` degrees of freedom (Wilson-Hilferty; within 1 % for `dof ≥ 3` at the
+/// quantiles used here).
+pub fn chi2_quantile(dof: f64, z_p: f64) -> f64 {
+    let a = 2.0 / (9.0 * dof);
+    dof * (1.0 - a + z_p * a.sqrt()).powi(3)
+}
+
+/// How one pose fares against the three fits.
+#[derive(Debug, Clone, Copy)]
+struct Verdict {
+    /// Studentized residual per criterion.
+    t: [f64; 3],
+    /// The residual in its unit per criterion.
+    residual: [f64; 3],
+}
+
+impl Verdict {
+    fn worst(&self) -> (usize, f64) {
+        (0..3)
+            .map(|c| (c, self.t[c].abs()))
+            .fold((0, -1.0), |a, b| if b.1 > a.1 { b } else { a })
+    }
+}
+
+/// One triad's start for the joint iteration: the least-squares fit over every pose when it is consistent with
+/// the poses' noise, otherwise the least-median consensus refitted on the poses it explains.
+fn robust_triad_start(
+    triad: Triad,
+    obs: &[Observation],
+    q: f64,
     settings: &CalibrationSettings,
-    start: Option<&Fits>,
-) -> Result<Fits, CalibrationError> {
-    let accel = fit_triad(
-        Triad::Accelerometer,
-        &observations(poses, false),
-        settings.gravity_mps2,
-        start.map(|f| &f.accel.params),
-    )?;
-    let mag = fit_triad(
-        Triad::Magnetometer,
-        &observations(poses, true),
-        settings.field.magnitude(),
-        start.map(|f| &f.mag.params),
-    )?;
-    let pairs = direction_pairs(poses, &accel.params, &mag.params)
-        .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
-    let alignment = fit_dip_alignment(&pairs).map_err(CalibrationError::Alignment)?;
-    Ok(Fits {
-        accel,
-        mag,
-        alignment,
-    })
+) -> Result<ScalarParams, CalibrationError> {
+    // A fit over every pose can fail outright when a disturbance is as large as the field itself: then the
+    // consensus decides, and the plain fit's error is reported only if the consensus finds nothing either.
+    let ls = fit_triad(triad, obs, q, None);
+    if let Ok(ls) = &ls {
+        let clean = obs.iter().all(|o| {
+            ls.judge(o)
+                .is_some_and(|r| r.studentized(true).abs() <= settings.reject_sigma)
+        });
+        if clean {
+            return Ok(ls.params);
+        }
+    }
+    let seed = settings.seed ^ (triad as u64 + 1);
+    let Some(c) = consensus_scalar(obs, q, seed) else {
+        return ls.map(|f| f.params);
+    };
+    let used: Vec<Observation> = c.inliers.iter().map(|&i| obs[i]).collect();
+    if used.len() < MIN_CALIBRATION_POSES {
+        return Ok(c.estimate);
+    }
+    Ok(fit_triad(triad, &used, q, Some(&c.estimate)).map_or(c.estimate, |f| f.params))
+}
+
+/// The alignment fit on the poses of `set`: least squares, or — when a pose of the set fails the dip test —
+/// least squares restarted from the least-median consensus on the poses it explains. Returns the fit and the
+/// poses it was fitted on.
+fn robust_alignment(
+    pairs: &[DirectionPair],
+    set: &[usize],
+    settings: &CalibrationSettings,
+) -> Result<(DipAlignment, Vec<usize>), CalibrationError> {
+    let in_set: Vec<DirectionPair> = set.iter().map(|&i| pairs[i]).collect();
+    let ls = fit_dip_alignment(&in_set).map_err(CalibrationError::Alignment)?;
+    if in_set
+        .iter()
+        .all(|p| ls.judge(p).studentized(true).abs() <= settings.reject_sigma)
+    {
+        return Ok((ls, set.to_vec()));
+    }
+    let Some(c) = consensus_dip(&in_set, settings.seed ^ 7) else {
+        return Ok((ls, set.to_vec()));
+    };
+    let sub: Vec<usize> = c.inliers.iter().map(|&k| set[k]).collect();
+    let sub_pairs: Vec<DirectionPair> = sub.iter().map(|&i| pairs[i]).collect();
+    match fit_dip_alignment(&sub_pairs) {
+        Ok(a) => Ok((a, sub)),
+        Err(_) => Ok((ls, set.to_vec())),
+    }
 }
 
 /// Calibrates both triads from static poses.
+///
+/// Rejection has a breakdown point of 50 % in its consensus step (see [`crate::robust`]); a calibration with
+/// more than [`CalibrationSettings::max_rejected_fraction`] of its poses rejected is refused as a disturbed
+/// place. The steps:
+/// 1. each triad's least-squares fit (eq. 7) over every pose; if any pose's studentized residual exceeds
+///    [`CalibrationSettings::reject_sigma`], a least-median consensus over minimal subsets replaces it as the
+///    start;
+/// 2. from there, iterate: fit both triads and the alignment on the current clean set (the alignment itself
+///    restarted from a consensus when a pose of the set fails the dip test), judge **every** pose on all three
+///    criteria by its studentized residual against its own noise, and take the poses that pass as the next set,
+///    until the set no longer changes (a pose wrongly left out comes back);
+/// 3. refuse, with the likely cause, when the clean poses' χ² per degree of freedom exceeds its
+///    [`CalibrationSettings::chi2_confidence`] quantile: they disagree with each other by more than their noise.
 pub fn calibrate(
     poses: &[Pose],
     settings: &CalibrationSettings,
@@ -585,94 +765,159 @@ pub fn calibrate(
     }
     let q_a = settings.gravity_mps2;
     let q_m = settings.field.magnitude();
-    let mut active: Vec<usize> = (0..poses.len()).collect();
-    let mut rejected: Vec<Rejection> = Vec::new();
-    let mut fits: Option<Fits> = None;
-    for _ in 0..64 {
-        let used: Vec<&Pose> = active.iter().map(|&i| &poses[i]).collect();
-        let f = fit_all(&used, settings, fits.as_ref())?;
-        // Outlier scores of each criterion: distance from the median in robust σ (never below the noise σ),
-        // and only where the absolute deviation also exceeds its floor.
-        let criteria: [(&[f64], &[f64], f64); 3] = [
-            (
-                &f.accel.normalized_residuals,
-                &f.accel.residuals,
-                settings.reject_floor_pct / 100.0 * q_a,
-            ),
-            (
-                &f.mag.normalized_residuals,
-                &f.mag.residuals,
-                settings.reject_floor_pct / 100.0 * q_m,
-            ),
-            (
-                &f.alignment.normalized_residuals,
-                &f.alignment.dip_residuals_deg,
-                settings.reject_floor_dip_deg,
-            ),
-        ];
-        let mut worst: Vec<(usize, usize, f64)> = Vec::new(); // (active slot, criterion, score)
-        for (c, (z, abs, floor)) in criteria.iter().enumerate() {
-            let (med, scale) = robust_center_scale(z);
-            let scale = scale.max(1.0);
-            for (slot, (&zi, &ai)) in z.iter().zip(abs.iter()).enumerate() {
-                let score = (zi - med).abs() / (scale * settings.reject_sigma);
-                if score > 1.0 && ai.abs() > *floor {
-                    worst.push((slot, c, score));
-                }
-            }
+    let n = poses.len();
+    let all: Vec<&Pose> = poses.iter().collect();
+    let obs_a = observations(&all, false);
+    let obs_m = observations(&all, true);
+    let k = settings.reject_sigma;
+
+    let mut pa = robust_triad_start(Triad::Accelerometer, &obs_a, q_a, settings)?;
+    let mut pm = robust_triad_start(Triad::Magnetometer, &obs_m, q_m, settings)?;
+    // The first set: poses that both starts explain.
+    let mut set: Vec<usize> = (0..n)
+        .filter(|&i| {
+            let ok = |p: &ScalarParams, o: &Observation, q: f64| {
+                p.correction().is_some_and(|c| {
+                    let u = c * (o.reading - p.bias);
+                    ((u.norm() - q) / sigma_of_magnitude(&c, &u, &o.sigma, q)).abs() <= k
+                })
+            };
+            ok(&pa, &obs_a[i], q_a) && ok(&pm, &obs_m[i], q_m)
+        })
+        .collect();
+    let mut last = None;
+    for _ in 0..MAX_REJECTION_ROUNDS {
+        // The first sets can be smaller than the last (a pose wrongly left out comes back): only a set too
+        // small to fit stops the iteration; the share rejected is judged on the final set.
+        if set.len() < MIN_CALIBRATION_POSES {
+            return Err(CalibrationError::TooManyDisturbed {
+                rejected: n - set.len(),
+                total: n,
+            });
         }
-        if worst.is_empty() {
-            fits = Some(f);
+        let sub_a: Vec<Observation> = set.iter().map(|&i| obs_a[i]).collect();
+        let sub_m: Vec<Observation> = set.iter().map(|&i| obs_m[i]).collect();
+        let fa = fit_triad(Triad::Accelerometer, &sub_a, q_a, Some(&pa))?;
+        let fm = fit_triad(Triad::Magnetometer, &sub_m, q_m, Some(&pm))?;
+        pa = fa.params;
+        pm = fm.params;
+        let pairs = direction_pairs(&all, &pa, &pm)
+            .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
+        let (alignment, align_set) = robust_alignment(&pairs, &set, settings)?;
+        let mut in_set = vec![false; n];
+        let mut in_align = vec![false; n];
+        set.iter().for_each(|&i| in_set[i] = true);
+        align_set.iter().for_each(|&i| in_align[i] = true);
+        let mut verdicts = Vec::with_capacity(n);
+        for i in 0..n {
+            let (Some(ra), Some(rm)) = (fa.judge(&obs_a[i]), fm.judge(&obs_m[i])) else {
+                return Err(CalibrationError::Alignment(FitError::Degenerate));
+            };
+            let rd = alignment.judge(&pairs[i]);
+            verdicts.push((
+                Verdict {
+                    t: [
+                        ra.studentized(in_set[i]),
+                        rm.studentized(in_set[i]),
+                        rd.studentized(in_align[i]),
+                    ],
+                    residual: [ra.residual, rm.residual, rd.residual],
+                },
+                [ra, rm, rd],
+            ));
+        }
+        let next: Vec<usize> = (0..n).filter(|&i| verdicts[i].0.worst().1 <= k).collect();
+        let done = next == set;
+        last = Some((fa, fm, alignment, verdicts, set.clone()));
+        if done {
             break;
         }
-        let max_score = worst.iter().map(|w| w.2).fold(0.0, f64::max);
-        let mut drop: Vec<(usize, RejectReason)> = Vec::new();
-        for &(slot, c, score) in &worst {
-            if score < 0.5 * max_score || drop.iter().any(|d| d.0 == slot) {
-                continue;
-            }
-            let reason = match c {
-                0 => RejectReason::GravityMagnitude {
-                    residual_mps2: f.accel.residuals[slot],
-                },
-                1 => RejectReason::FieldMagnitude {
-                    residual: f.mag.residuals[slot],
-                },
-                _ => RejectReason::Dip {
-                    residual_deg: f.alignment.dip_residuals_deg[slot],
-                },
-            };
-            drop.push((slot, reason));
-        }
-        for (slot, reason) in &drop {
-            let i = active[*slot];
-            rejected.push(Rejection {
+        set = next;
+    }
+    let Some((fa, fm, alignment, verdicts, set)) = last else {
+        return Err(CalibrationError::TooManyDisturbed {
+            rejected: n,
+            total: n,
+        });
+    };
+    if n - set.len() > (settings.max_rejected_fraction * n as f64).floor() as usize {
+        return Err(CalibrationError::TooManyDisturbed {
+            rejected: n - set.len(),
+            total: n,
+        });
+    }
+    let mut rejected: Vec<Rejection> = (0..n)
+        .filter(|i| !set.contains(i))
+        .map(|i| {
+            let (c, score) = verdicts[i].0.worst();
+            let r = verdicts[i].0.residual[c];
+            Rejection {
                 pose_index: i,
                 t_start_s: poses[i].t_start_s,
-                reason: *reason,
-            });
-        }
-        let dropped: Vec<usize> = drop.iter().map(|d| active[d.0]).collect();
-        active.retain(|i| !dropped.contains(i));
-        if rejected.len() as f64 > settings.max_rejected_fraction * poses.len() as f64
-            || active.len() < MIN_CALIBRATION_POSES
-        {
-            return Err(CalibrationError::TooManyDisturbed {
-                rejected: rejected.len(),
-                total: poses.len(),
-            });
-        }
-        fits = Some(f);
-    }
-    let used: Vec<&Pose> = active.iter().map(|&i| &poses[i]).collect();
-    let f = match fits {
-        Some(f) if f.accel.residuals.len() == used.len() => f,
-        other => fit_all(&used, settings, other.as_ref())?,
-    };
+                reason: match c {
+                    0 => RejectReason::GravityMagnitude { residual_mps2: r },
+                    1 => RejectReason::FieldMagnitude { residual: r },
+                    _ => RejectReason::Dip { residual_deg: r },
+                },
+                score_sigma: score,
+            }
+        })
+        .collect();
     rejected.sort_by_key(|r| r.pose_index);
 
+    // χ² of the clean poses against their own noise, per criterion.
+    let z_gate = settings.chi2_z();
+    let mut detectable = [0.0f64; 3];
+    let mut chi2 = [0.0f64; 3];
+    for &i in &set {
+        for c in 0..3 {
+            let r = &verdicts[i].1[c];
+            chi2[c] += (r.residual / r.sigma).powi(2);
+            let mdb = (k + DETECTION_POWER_SIGMA) * r.sigma / r.redundancy().max(1e-3).sqrt();
+            detectable[c] = detectable[c].max(mdb);
+        }
+    }
+    let dofs = [
+        (set.len() - SCALAR_PARAM_COUNT) as f64,
+        (set.len() - SCALAR_PARAM_COUNT) as f64,
+        alignment.dip_residuals_deg.len().saturating_sub(4).max(1) as f64,
+    ];
+    let chi2_reduced: [f64; 3] = std::array::from_fn(|c| chi2[c] / dofs[c]);
+    let thresholds: [f64; 3] = std::array::from_fn(|c| chi2_quantile(dofs[c], z_gate) / dofs[c]);
+    let criteria = [
+        Criterion::GravityMagnitude,
+        Criterion::FieldMagnitude,
+        Criterion::Dip,
+    ];
+    if let Some(c) = (0..3)
+        .filter(|&c| chi2_reduced[c] > thresholds[c])
+        .max_by(|&a, &b| {
+            (chi2_reduced[a] / thresholds[a]).total_cmp(&(chi2_reduced[b] / thresholds[b]))
+        })
+    {
+        let cause = if chi2_reduced[0] > thresholds[0] {
+            LikelyCause::ModuleMoved
+        } else {
+            LikelyCause::FieldVaries
+        };
+        return Err(CalibrationError::Inconsistent {
+            criterion: criteria[c],
+            chi2_reduced: chi2_reduced[c],
+            threshold: thresholds[c],
+            poses: set.len(),
+            confidence_pct: settings.chi2_confidence.percent(),
+            cause,
+        });
+    }
+
+    let used: Vec<&Pose> = set.iter().map(|&i| &poses[i]).collect();
+    let f = Fits {
+        accel: fa,
+        mag: fm,
+        alignment,
+    };
     let (held_a, held_m, held_n) = held_out(&used, settings, &f);
-    let quality = |fit: &ScalarFit, q: f64, held: Option<f64>| {
+    let quality = |fit: &ScalarFit, q: f64, held: Option<f64>, chi2_reduced: f64| {
         let n = fit.residuals.len().max(1) as f64;
         let rms = (fit.residuals.iter().map(|r| r * r).sum::<f64>() / n).sqrt();
         TriadQuality {
@@ -682,7 +927,7 @@ pub fn calibrate(
             max_residual: fit.residuals.iter().fold(0.0, |m, r| m.max(r.abs())),
             held_out_rms: held,
             held_out_poses: if held.is_some() { held_n } else { 0 },
-            chi2_reduced: fit.chi2_reduced,
+            chi2_reduced,
             condition_number: fit.condition_number,
             sigma: fit.sigma(),
         }
@@ -690,12 +935,12 @@ pub fn calibrate(
     let accel = TriadCalibration {
         params: f.accel.params,
         covariance: f.accel.covariance,
-        quality: quality(&f.accel, q_a, held_a),
+        quality: quality(&f.accel, q_a, held_a, chi2_reduced[0]),
     };
     let mag = TriadCalibration {
         params: f.mag.params,
         covariance: f.mag.covariance,
-        quality: quality(&f.mag, q_m, held_m),
+        quality: quality(&f.mag, q_m, held_m, chi2_reduced[1]),
     };
     let dip_n = f.alignment.dip_residuals_deg.len().max(1) as f64;
     let dip_rms_residual_deg = (f
@@ -706,20 +951,30 @@ pub fn calibrate(
         .sum::<f64>()
         / dip_n)
         .sqrt();
-    let (all, level) = predicted_heading_error_deg(&accel, &mag, &f.alignment, q_a, q_m);
+    let (all_err, level) = predicted_heading_error_deg(&accel, &mag, &f.alignment, q_a, q_m);
     Ok(Calibration {
         accel,
         mag,
         alignment: f.alignment,
         dip_rms_residual_deg,
-        predicted_heading_error_deg: all,
+        dip_chi2_reduced: chi2_reduced[2],
+        predicted_heading_error_deg: all_err,
         predicted_heading_error_level_deg: level,
-        poses_total: poses.len(),
+        poses_total: n,
         poses_used: used.len(),
         rejected,
+        detectable: DetectableDisturbance {
+            gravity_mps2: detectable[0],
+            field: detectable[1],
+            dip_deg: detectable[2],
+        },
+        chi2_threshold: thresholds,
         settings: *settings,
     })
 }
+
+/// Rounds of the set iteration before the last set is taken as it is (it settles in two or three).
+const MAX_REJECTION_ROUNDS: usize = 12;
 
 /// RMS of `|u| − Q` on every n-th pose, from fits that left those poses out.
 fn held_out(

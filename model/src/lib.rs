@@ -14,9 +14,11 @@
 
 pub mod align;
 pub mod calibrate;
+pub mod evaluate;
 pub mod geo;
 pub mod heading;
 pub mod pose;
+pub mod robust;
 pub mod scalar;
 pub mod setreset;
 pub mod triad;

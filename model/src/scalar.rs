@@ -74,6 +74,10 @@ pub struct ScalarFit {
     pub condition_number: f64,
     /// Function evaluations the solver used.
     pub evaluations: usize,
+    /// `(JᵀJ)⁻¹` of the weighted residuals, not scaled by χ²: for leverages of poses in and out of the fit.
+    pub information_inv: SMatrix<f64, 9, 9>,
+    /// `Q` of the fit.
+    pub reference: f64,
 }
 
 impl ScalarFit {
@@ -81,6 +85,45 @@ impl ScalarFit {
     pub fn sigma(&self) -> [f64; SCALAR_PARAM_COUNT] {
         std::array::from_fn(|i| self.covariance[(i, i)].max(0.0).sqrt())
     }
+
+    /// Judges any pose, in the fit or not, against this fit; `None` when the estimate is singular.
+    pub fn judge(&self, obs: &Observation) -> Option<PoseResidual> {
+        judge(&self.params, &self.information_inv, obs, self.reference)
+    }
+}
+
+/// [`ScalarFit::judge`] for parameters and an information inverse.
+pub(crate) fn judge(
+    params: &ScalarParams,
+    information_inv: &SMatrix<f64, 9, 9>,
+    obs: &Observation,
+    q: f64,
+) -> Option<PoseResidual> {
+    let n_inv = params.correction()?;
+    let dn = sensitivity_derivatives(params)?;
+    let u = n_inv * (obs.reading - params.bias);
+    let sigma = sigma_of_magnitude(&n_inv, &u, &obs.sigma, q);
+    let row = jacobian_row(&n_inv, &dn, &u, 1.0 / sigma, q);
+    let leverage = (row.transpose() * information_inv * row)[(0, 0)];
+    Some(PoseResidual {
+        residual: u.norm() - q,
+        sigma,
+        leverage: leverage.max(0.0),
+    })
+}
+
+/// 1σ of `|u|` from the reading's per-axis noise through `N⁻¹` onto the direction of `u`, floored at `10⁻⁶·Q`
+/// so that a quantisation-limited pose (zero spread) does not take infinite weight.
+pub(crate) fn sigma_of_magnitude(
+    n_inv: &Matrix3<f64>,
+    u: &Vector3<f64>,
+    sigma: &Vector3<f64>,
+    q: f64,
+) -> f64 {
+    let dir = u.try_normalize(1e-300).unwrap_or_else(Vector3::x);
+    let g = n_inv.transpose() * dir; // ∂|u|/∂y
+    let var: f64 = (0..3).map(|j| (g[j] * sigma[j]).powi(2)).sum();
+    var.sqrt().max(1e-6 * q)
 }
 
 fn check_finite(obs: &[Observation]) -> Result<(), FitError> {
@@ -256,11 +299,7 @@ fn noise_weights(obs: &[Observation], params: &ScalarParams, q: f64) -> Vec<f64>
     obs.iter()
         .map(|o| {
             let u = n_inv * (o.reading - params.bias);
-            let dir = u.try_normalize(1e-300).unwrap_or_else(Vector3::x);
-            let g = n_inv.transpose() * dir; // ∂|u|/∂y
-            let var: f64 = (0..3).map(|j| (g[j] * o.sigma[j]).powi(2)).sum();
-            // A floor of 1e-6·Q keeps a quantisation-limited pose (zero spread) from taking infinite weight.
-            1.0 / var.sqrt().max(1e-6 * q)
+            1.0 / sigma_of_magnitude(&n_inv, &u, &o.sigma, q)
         })
         .collect()
 }
@@ -290,44 +329,96 @@ impl LeastSquaresProblem<f64, Dyn, U9> for ScalarProblem<'_> {
     }
 
     /// `∂rᵢ/∂p = wᵢ·uᵢᵀ·(∂uᵢ/∂p)/Q` with `∂u/∂p_L = −N⁻¹(∂N/∂p_L)u` for the entries of `N = S·T` and
-    /// `∂u/∂b = −N⁻¹`.
+    /// `∂u/∂b = −N⁻¹` (see [`jacobian_row`]).
     fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U9>> {
         let (n_inv, u) = self.physical()?;
-        let p = self.params();
-        let (s, c) = (p.scale, p.nonorthogonality_cos);
-        let t = p.t_matrix();
-        let sin_a = t[(1, 1)];
-        let t33 = t[(2, 2)];
-        if sin_a <= 0.0 || t33 <= 0.0 {
-            return None;
-        }
-        let row = |r: usize, v: [f64; 3]| {
-            let mut m = Matrix3::zeros();
-            m[(r, 0)] = v[0];
-            m[(r, 1)] = v[1];
-            m[(r, 2)] = v[2];
-            m
-        };
-        let dn: [Matrix3<f64>; 6] = [
-            row(0, [1.0, 0.0, 0.0]),
-            row(1, [c.x, sin_a, 0.0]),
-            row(2, [c.y, c.z, t33]),
-            row(1, [s.y, -s.y * c.x / sin_a, 0.0]),
-            row(2, [s.z, 0.0, -s.z * c.y / t33]),
-            row(2, [0.0, s.z, -s.z * c.z / t33]),
-        ];
+        let dn = sensitivity_derivatives(&self.params())?;
         let mut j = OMatrix::<f64, Dyn, U9>::zeros(u.len());
         for (i, (ui, w)) in u.iter().zip(&self.weights).enumerate() {
-            let k = w / self.q;
-            for (col, dnk) in dn.iter().enumerate() {
-                j[(i, col)] = -k * ui.dot(&(n_inv * (dnk * ui)));
-            }
-            let db = -(n_inv.transpose() * ui) * k;
-            for axis in 0..3 {
-                j[(i, 6 + axis)] = db[axis];
+            let row = jacobian_row(&n_inv, &dn, ui, *w, self.q);
+            for col in 0..SCALAR_PARAM_COUNT {
+                j[(i, col)] = row[col];
             }
         }
         Some(j)
+    }
+}
+
+/// `∂N/∂p` for the six entries of `N = S·T` that eq. 3 parametrises (scales, then cosines); `None` outside
+/// eq. 3's valid range.
+fn sensitivity_derivatives(p: &ScalarParams) -> Option<[Matrix3<f64>; 6]> {
+    let (s, c) = (p.scale, p.nonorthogonality_cos);
+    let t = p.t_matrix();
+    let sin_a = t[(1, 1)];
+    let t33 = t[(2, 2)];
+    if !(sin_a > 0.0 && t33 > 0.0) {
+        return None;
+    }
+    let row = |r: usize, v: [f64; 3]| {
+        let mut m = Matrix3::zeros();
+        m[(r, 0)] = v[0];
+        m[(r, 1)] = v[1];
+        m[(r, 2)] = v[2];
+        m
+    };
+    Some([
+        row(0, [1.0, 0.0, 0.0]),
+        row(1, [c.x, sin_a, 0.0]),
+        row(2, [c.y, c.z, t33]),
+        row(1, [s.y, -s.y * c.x / sin_a, 0.0]),
+        row(2, [s.z, 0.0, -s.z * c.y / t33]),
+        row(2, [0.0, s.z, -s.z * c.z / t33]),
+    ])
+}
+
+/// One row of the weighted Jacobian of eq. 7's residual `w·(|u|² − Q²)/(2Q)` at `u = N⁻¹(y − b)`.
+fn jacobian_row(
+    n_inv: &Matrix3<f64>,
+    dn: &[Matrix3<f64>; 6],
+    u: &Vector3<f64>,
+    w: f64,
+    q: f64,
+) -> SVector<f64, 9> {
+    let k = w / q;
+    let mut row = SVector::<f64, 9>::zeros();
+    for (col, dnk) in dn.iter().enumerate() {
+        row[col] = -k * u.dot(&(n_inv * (dnk * u)));
+    }
+    let db = -(n_inv.transpose() * u) * k;
+    for axis in 0..3 {
+        row[6 + axis] = db[axis];
+    }
+    row
+}
+
+/// One pose judged against a fit: its residual, in the unit of `Q` and in its own noise, and its leverage.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseResidual {
+    /// `|u| − Q`, unit of `Q`.
+    pub residual: f64,
+    /// 1σ of `|u|` from the pose's own noise, unit of `Q`.
+    pub sigma: f64,
+    /// Leverage `hᵢ = jᵢᵀ(JᵀJ)⁻¹jᵢ` of the pose in the fit (its redundancy is `1 − hᵢ`).
+    pub leverage: f64,
+}
+
+impl PoseResidual {
+    /// The residual in units of its own standard deviation: `(|u| − Q)/(σ·√(1 − h))` for a pose that took part
+    /// in the fit (the fit absorbed part of it), `(|u| − Q)/(σ·√(1 + h))` for one that did not (the fit's own
+    /// uncertainty adds to it). Under no disturbance it is standard normal either way.
+    pub fn studentized(&self, in_fit: bool) -> f64 {
+        let v = if in_fit {
+            (1.0 - self.leverage).max(1e-3)
+        } else {
+            1.0 + self.leverage
+        };
+        self.residual / (self.sigma * v.sqrt())
+    }
+
+    /// Redundancy `1 − h` of a pose in the fit: the share of a disturbance at this pose that shows in its own
+    /// residual.
+    pub fn redundancy(&self) -> f64 {
+        (1.0 - self.leverage).max(0.0)
     }
 }
 
@@ -369,8 +460,8 @@ pub fn fit_scalar(
     let chi2_reduced = r.norm_squared() / dof;
     let j = DMatrix::from_column_slice(j.nrows(), j.ncols(), j.as_slice());
     let (information_inv, condition_number) = invert_information(&j)?;
-    let covariance =
-        SMatrix::<f64, 9, 9>::from_fn(|i, k| information_inv[(i, k)]) * chi2_reduced.max(1.0);
+    let information_inv = SMatrix::<f64, 9, 9>::from_fn(|i, k| information_inv[(i, k)]);
+    let covariance = information_inv * chi2_reduced.max(1.0);
     let (_, u) = problem.physical().ok_or(FitError::Degenerate)?;
     let residuals: Vec<f64> = u.iter().map(|u| u.norm() - q).collect();
     let normalized_residuals = residuals
@@ -386,6 +477,8 @@ pub fn fit_scalar(
         chi2_reduced,
         condition_number,
         evaluations: report.number_of_evaluations,
+        information_inv,
+        reference: q,
     })
 }
 
