@@ -7,7 +7,13 @@
 //! applied to the same noisy data). Heading error is scored two ways: per sample (what a user of the compass
 //! output sees, sensor noise included) and per station average (the calibration's own error).
 //!
-//! `cargo run --release -p compassd-model --example accuracy [-- --modules N --poses P]`
+//! Then the robust-calibration batch: random modules and pose sets, a share of them with up to 30 % of their poses
+//! disturbed (0.3-60 µT, log-uniform, random directions, a third turning the field only). It counts the
+//! disturbed poses above the stated detectable size that were used, the runs that lost a clean pose, the heading
+//! against the true parameters (within 1.5× + 0.01°), and how often the real heading error exceeds 3× the
+//! predicted 1σ.
+//!
+//! `cargo run --release -p compassd-model --example accuracy [-- --modules N --poses P --batch RUNS]`
 
 use compassd_model::calibrate::{calibrate, CalibrationSettings, FieldReference};
 use compassd_model::heading::{attitude, heading_difference_deg};
@@ -319,4 +325,127 @@ fn main() {
     );
     println!("  disturbed poses injected: {disturbed}; poses compassd rejected: {rejected}");
     println!("\nPaper (Sun & Fang 2009, real module): uncalibrated 6°, calibrated 0.8° level, 1.3° max at 30° roll.");
+    let runs = arg("--batch", 1000);
+    robust_batch(runs, 30, 60);
+    robust_batch(runs, 20, 40);
+}
+
+/// The robust-calibration batch over `runs` random modules with `lo..=hi` poses.
+fn robust_batch(runs: u64, lo: usize, hi: usize) {
+    use compassd_model::evaluate::{
+        disturbed_trial, grid_heading_error_deg, oracle_corrector, rms,
+        turntable_station_errors_deg, TrialSettings,
+    };
+    let (mut refused, mut missed, mut lost_clean, mut heading_ok, mut clean_only_ok) =
+        (0, 0, 0, 0, 0);
+    let (mut calibrated, mut disturbed_total, mut rejected_total) = (0usize, 0usize, 0usize);
+    let mut ratios = Vec::new();
+    let mut detectable = (Vec::new(), Vec::new());
+    for seed in 1..=runs {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n = rng.random_range(lo..=hi);
+        let k = if seed % 4 == 0 {
+            0
+        } else {
+            rng.random_range(1..=(3 * n / 10))
+        };
+        let trial = disturbed_trial(
+            seed,
+            &TrialSettings {
+                poses: n,
+                disturbed: k,
+                ..TrialSettings::default()
+            },
+        );
+        let settings = CalibrationSettings {
+            gravity_mps2: trial.module.environment.gravity_mps2,
+            field: FieldReference::Absolute {
+                field_ut: trial.module.environment.field_ut,
+            },
+            ..CalibrationSettings::default()
+        };
+        let Ok(cal) = calibrate(&trial.poses, &settings) else {
+            refused += 1;
+            continue;
+        };
+        calibrated += 1;
+        disturbed_total += trial.disturbed.len();
+        rejected_total += cal.rejected.len();
+        let rejected: Vec<usize> = cal.rejected.iter().map(|r| r.pose_index).collect();
+        let dist: Vec<usize> = trial.disturbed.iter().map(|d| d.pose).collect();
+        missed += trial
+            .disturbed
+            .iter()
+            .filter(|d| {
+                (d.field_change_ut.abs() > cal.detectable.field
+                    || d.dip_change_deg.abs() > cal.detectable.dip_deg)
+                    && !rejected.contains(&d.pose)
+            })
+            .count();
+        lost_clean += usize::from(rejected.iter().any(|i| !dist.contains(i)));
+        detectable.0.push(cal.detectable.field);
+        detectable.1.push(cal.detectable.dip_deg);
+        let (Some(ours), Some(truth)) = (cal.corrector(), oracle_corrector(&trial.module)) else {
+            continue;
+        };
+        let clean: Vec<Pose> = trial
+            .poses
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !dist.contains(i))
+            .map(|(_, p)| *p)
+            .collect();
+        let clean_cal = calibrate(&clean, &settings)
+            .ok()
+            .and_then(|c| c.corrector());
+        let mut correctors = vec![&ours, &truth];
+        if let Some(c) = clean_cal.as_ref() {
+            correctors.push(c);
+        }
+        let e = turntable_station_errors_deg(&trial.module, &correctors, seed + 1000);
+        let limit = 1.5 * rms(&e[1]) + 0.01;
+        heading_ok += usize::from(rms(&e[0]) <= limit);
+        clean_only_ok += usize::from(e.get(2).is_some_and(|c| rms(c) <= limit));
+        if let Some(g) = grid_heading_error_deg(&trial.module, &ours) {
+            ratios.push(g / cal.predicted_heading_error_deg);
+        }
+    }
+    ratios.sort_by(f64::total_cmp);
+    let pct = |k: usize, of: usize| 100.0 * k as f64 / of.max(1) as f64;
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    println!(
+        "\nRobust batch: {runs} random modules, {lo}-{hi} hand-held poses, 3 runs in 4 with 1 to 30 % of the poses \
+         disturbed (0.3-60 µT log-uniform, random directions, a third turning the field only)"
+    );
+    println!("  refused by the χ² gate or as too disturbed: {refused}");
+    println!(
+        "  disturbed poses: {disturbed_total} injected, {rejected_total} rejected; above the stated detectable size \
+         and used: {missed}"
+    );
+    println!(
+        "  detectable size, median over runs: {:.3} µT of |m|, {:.3}° of dip",
+        median(&mut detectable.0),
+        median(&mut detectable.1)
+    );
+    println!(
+        "  runs that lost a clean pose: {lost_clean} of {calibrated} ({:.1} %)",
+        pct(lost_clean, calibrated)
+    );
+    println!(
+        "  turntable heading (station averages) within 1.5× the true parameters' + 0.01°: {:.1} % of runs \
+         (a fit on exactly the clean poses: {:.1} %)",
+        pct(heading_ok, calibrated),
+        pct(clean_only_ok, calibrated)
+    );
+    let over = ratios.iter().filter(|r| **r > 3.0).count();
+    println!(
+        "  real heading error over predicted 1σ: median {:.2}, 99th percentile {:.2}; above 3×: {over} of {} ({:.1} %)",
+        ratios.get(ratios.len() / 2).copied().unwrap_or(f64::NAN),
+        ratios.get(ratios.len() * 99 / 100).copied().unwrap_or(f64::NAN),
+        ratios.len(),
+        pct(over, ratios.len())
+    );
 }
