@@ -11,6 +11,21 @@ use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthMod
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use nalgebra::Vector3;
 
+/// `poses` with a magnet (2-20 µT, a fixed pseudo-random direction) at every fifth station: 20 % disturbed.
+fn disturbed(module: &TruthModule, n: usize, seed: u64) -> Vec<Pose> {
+    let mut rng = rand_chacha::rand_core::SeedableRng::seed_from_u64(seed);
+    let mut stations = MotionScript::HandHeld { poses: n }.stations(&mut rng);
+    for (i, s) in stations.iter_mut().enumerate().filter(|(i, _)| i % 5 == 2) {
+        let k = i as f64;
+        s.disturbance_ut = [
+            2.0 + 18.0 * (k * 0.37).sin().abs(),
+            -5.0 * (k * 1.3).cos(),
+            3.0 * (k * 0.7).sin(),
+        ];
+    }
+    poses(module, &MotionScript::Stations { stations }, seed)
+}
+
 fn poses(module: &TruthModule, script: &MotionScript, seed: u64) -> Vec<Pose> {
     let mut d = PoseDetector::new(DetectorSettings {
         min_separation_deg: 0.5,
@@ -50,6 +65,15 @@ fn bench_calibrate(c: &mut Criterion) {
         let p = poses(&module, &script, 7);
         group.throughput(Throughput::Elements(p.len() as u64));
         group.bench_with_input(BenchmarkId::new("poses", name), &p, |b, p| {
+            b.iter(|| calibrate(black_box(p), &settings))
+        });
+    }
+    // The robust path: 20 % of the poses disturbed, so the consensus runs for the magnetometer.
+    for n in [200, 2000] {
+        let p = disturbed(&module, n, 7);
+        assert!(calibrate(&p, &settings).is_ok_and(|c| !c.rejected.is_empty()));
+        group.throughput(Throughput::Elements(p.len() as u64));
+        group.bench_with_input(BenchmarkId::new("disturbed_poses", n), &p, |b, p| {
             b.iter(|| calibrate(black_box(p), &settings))
         });
     }

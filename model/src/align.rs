@@ -14,7 +14,9 @@
 //! of eq. 9.
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
-use nalgebra::{DMatrix, DVector, Dyn, Matrix3, OMatrix, OVector, Owned, Vector3, Vector4, U4};
+use nalgebra::{
+    DMatrix, DVector, Dyn, Matrix3, Matrix4, OMatrix, OVector, Owned, Vector3, Vector4, U4,
+};
 
 use crate::scalar::{invert_information, FitError, PoseResidual};
 use crate::triad::{
@@ -51,7 +53,7 @@ pub struct DipAlignment {
     /// Full 4×4 covariance of (φ, θ, ψ, sin δ).
     pub covariance: DMatrix<f64>,
     /// `(JᵀJ)⁻¹` of the weighted residuals, not scaled by χ²: for leverages of poses in and out of the fit.
-    pub information_inv: DMatrix<f64>,
+    pub information_inv: Matrix4<f64>,
 }
 
 impl DipAlignment {
@@ -68,23 +70,34 @@ impl DipAlignment {
     /// Judges any pose, in the fit or not: its dip minus δ and the 1σ of that from its own noise, both in
     /// degrees, and its leverage in the alignment fit.
     pub fn judge(&self, pair: &DirectionPair) -> PoseResidual {
+        self.judge_all(std::slice::from_ref(pair))[0]
+    }
+
+    /// [`DipAlignment::judge`] for many poses at once.
+    pub fn judge_all(&self, pairs: &[DirectionPair]) -> Vec<PoseResidual> {
         let mt = self.mag_to_body();
+        let dm = misalignment_matrix_derivatives(&self.angles_rad);
         let dip = self.dip_deg.to_radians();
-        let pose_sin = pair.down.dot(&(mt * pair.field)).clamp(-1.0, 1.0);
-        let row = dip_jacobian_row(&self.angles_rad, pair);
-        let leverage = (row.transpose() * &self.information_inv * &row)[(0, 0)];
-        PoseResidual {
-            residual: (pose_sin.asin() - dip).to_degrees(),
-            sigma: (pair.sigma_rad / dip.cos().max(1e-9)).to_degrees(),
-            leverage: leverage.max(0.0),
-        }
+        let cos_dip = dip.cos().max(1e-9);
+        pairs
+            .iter()
+            .map(|pair| {
+                let pose_sin = pair.down.dot(&(mt * pair.field)).clamp(-1.0, 1.0);
+                let row = dip_jacobian_row(&dm, pair);
+                let leverage = (row.transpose() * self.information_inv * row)[(0, 0)];
+                PoseResidual {
+                    residual: (pose_sin.asin() - dip).to_degrees(),
+                    sigma: (pair.sigma_rad / cos_dip).to_degrees(),
+                    leverage: leverage.max(0.0),
+                }
+            })
+            .collect()
     }
 }
 
-/// One row of the alignment problem's Jacobian (see [`DipProblem`]'s `jacobian`).
-fn dip_jacobian_row(angles: &Vector3<f64>, p: &DirectionPair) -> DVector<f64> {
-    let dm = misalignment_matrix_derivatives(angles);
-    let mut row = DVector::zeros(4);
+/// One row of the alignment problem's Jacobian (see [`DipProblem`]'s `jacobian`), from `∂M/∂angles`.
+fn dip_jacobian_row(dm: &[Matrix3<f64>; 3], p: &DirectionPair) -> Vector4<f64> {
+    let mut row = Vector4::zeros();
     for (k, dmk) in dm.iter().enumerate() {
         row[k] = p.down.dot(&(dmk.transpose() * p.field)) / p.sigma_rad;
     }
@@ -130,9 +143,10 @@ impl LeastSquaresProblem<f64, Dyn, U4> for DipProblem<'_> {
 
     /// `∂rᵢ/∂angle_k = dᵢᵀ·(∂M/∂angle_k)ᵀ·nᵢ/σᵢ`, `∂rᵢ/∂ sin δ = −1/σᵢ`.
     fn jacobian(&self) -> Option<OMatrix<f64, Dyn, U4>> {
+        let dm = misalignment_matrix_derivatives(&self.angles());
         let mut j = OMatrix::<f64, Dyn, U4>::zeros(self.pairs.len());
         for (i, p) in self.pairs.iter().enumerate() {
-            let row = dip_jacobian_row(&self.angles(), p);
+            let row = dip_jacobian_row(&dm, p);
             for k in 0..4 {
                 j[(i, k)] = row[k];
             }
@@ -193,8 +207,8 @@ pub fn fit_dip_alignment(pairs: &[DirectionPair]) -> Result<DipAlignment, FitErr
         dip_sigma_deg: (covariance[(3, 3)].max(0.0).sqrt() / cos_dip).to_degrees(),
         dip_residuals_deg,
         normalized_residuals: r.iter().copied().collect(),
+        information_inv: Matrix4::from_fn(|i, k| inv[(i, k)]),
         covariance,
-        information_inv: inv,
     })
 }
 

@@ -22,7 +22,8 @@ use crate::heading::{attitude, heading_difference_deg, Attitude};
 use crate::pose::{Orientation, Pose};
 use crate::robust::{consensus_dip, consensus_scalar};
 use crate::scalar::{
-    ellipsoid_init, fit_scalar, sigma_of_magnitude, FitError, Observation, ScalarFit, MIN_POSES,
+    ellipsoid_init, fit_scalar, sigma_of_magnitude, FitError, Observation, PoseResidual, ScalarFit,
+    MIN_POSES,
 };
 use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
 use crate::truth::{body_from_ned, field_ned};
@@ -658,33 +659,52 @@ impl Verdict {
 
 /// One triad's start for the joint iteration: the least-squares fit over every pose when it is consistent with
 /// the poses' noise, otherwise the least-median consensus refitted on the poses it explains.
+///
+/// Returns the start and, when the plain fit was consistent, that fit (the first round over all poses reuses it).
 fn robust_triad_start(
     triad: Triad,
     obs: &[Observation],
     q: f64,
     settings: &CalibrationSettings,
-) -> Result<ScalarParams, CalibrationError> {
+) -> Result<(ScalarParams, Option<ScalarFit>), CalibrationError> {
     // A fit over every pose can fail outright when a disturbance is as large as the field itself: then the
     // consensus decides, and the plain fit's error is reported only if the consensus finds nothing either.
     let ls = fit_triad(triad, obs, q, None);
-    if let Ok(ls) = &ls {
-        let clean = obs.iter().all(|o| {
-            ls.judge(o)
-                .is_some_and(|r| r.studentized(true).abs() <= settings.reject_sigma)
+    if let Ok(ls) = ls.as_ref() {
+        let clean = ls.judge_all(obs).is_some_and(|r| {
+            r.iter()
+                .all(|r| r.studentized(true).abs() <= settings.reject_sigma)
         });
         if clean {
-            return Ok(ls.params);
+            return Ok((ls.params, Some(ls.clone())));
+        }
+    }
+    // Poses that do not determine the parameters stay so whatever is left out: only a fit that failed to
+    // converge, or an ellipsoid that no longer exists (condition ∞), can be a disturbance's doing.
+    if let Err(CalibrationError::IllConditioned { condition, .. }) = &ls {
+        if condition.is_finite() {
+            return ls.map(|f| (f.params, None));
         }
     }
     let seed = settings.seed ^ (triad as u64 + 1);
     let Some(c) = consensus_scalar(obs, q, seed) else {
-        return ls.map(|f| f.params);
+        return ls.map(|f| (f.params, None));
     };
     let used: Vec<Observation> = c.inliers.iter().map(|&i| obs[i]).collect();
-    if used.len() < MIN_CALIBRATION_POSES {
-        return Ok(c.estimate);
+    let refined = if used.len() < MIN_CALIBRATION_POSES {
+        Err(CalibrationError::TooFewPoses {
+            have: used.len(),
+            need: MIN_CALIBRATION_POSES,
+        })
+    } else {
+        fit_triad(triad, &used, q, Some(&c.estimate))
+    };
+    match (refined, ls) {
+        (Ok(f), _) => Ok((f.params, None)),
+        // The plain fit's refusal says more than the consensus's.
+        (Err(_), Err(e)) => Err(e),
+        (Err(_), Ok(_)) => Ok((c.estimate, None)),
     }
-    Ok(fit_triad(triad, &used, q, Some(&c.estimate)).map_or(c.estimate, |f| f.params))
 }
 
 /// The alignment fit on the poses of `set`: least squares, or — when a pose of the set fails the dip test —
@@ -697,9 +717,10 @@ fn robust_alignment(
 ) -> Result<(DipAlignment, Vec<usize>), CalibrationError> {
     let in_set: Vec<DirectionPair> = set.iter().map(|&i| pairs[i]).collect();
     let ls = fit_dip_alignment(&in_set).map_err(CalibrationError::Alignment)?;
-    if in_set
+    if ls
+        .judge_all(&in_set)
         .iter()
-        .all(|p| ls.judge(p).studentized(true).abs() <= settings.reject_sigma)
+        .all(|r| r.studentized(true).abs() <= settings.reject_sigma)
     {
         return Ok((ls, set.to_vec()));
     }
@@ -771,8 +792,8 @@ pub fn calibrate(
     let obs_m = observations(&all, true);
     let k = settings.reject_sigma;
 
-    let mut pa = robust_triad_start(Triad::Accelerometer, &obs_a, q_a, settings)?;
-    let mut pm = robust_triad_start(Triad::Magnetometer, &obs_m, q_m, settings)?;
+    let (mut pa, mut ls_a) = robust_triad_start(Triad::Accelerometer, &obs_a, q_a, settings)?;
+    let (mut pm, mut ls_m) = robust_triad_start(Triad::Magnetometer, &obs_m, q_m, settings)?;
     // The first set: poses that both starts explain.
     let mut set: Vec<usize> = (0..n)
         .filter(|&i| {
@@ -797,8 +818,16 @@ pub fn calibrate(
         }
         let sub_a: Vec<Observation> = set.iter().map(|&i| obs_a[i]).collect();
         let sub_m: Vec<Observation> = set.iter().map(|&i| obs_m[i]).collect();
-        let fa = fit_triad(Triad::Accelerometer, &sub_a, q_a, Some(&pa))?;
-        let fm = fit_triad(Triad::Magnetometer, &sub_m, q_m, Some(&pm))?;
+        // Over every pose, a consistent plain fit is already this round's fit.
+        let whole = set.len() == n;
+        let fa = match ls_a.take().filter(|_| whole) {
+            Some(f) => f,
+            None => fit_triad(Triad::Accelerometer, &sub_a, q_a, Some(&pa))?,
+        };
+        let fm = match ls_m.take().filter(|_| whole) {
+            Some(f) => f,
+            None => fit_triad(Triad::Magnetometer, &sub_m, q_m, Some(&pm))?,
+        };
         pa = fa.params;
         pm = fm.params;
         let pairs = direction_pairs(&all, &pa, &pm)
@@ -808,24 +837,26 @@ pub fn calibrate(
         let mut in_align = vec![false; n];
         set.iter().for_each(|&i| in_set[i] = true);
         align_set.iter().for_each(|&i| in_align[i] = true);
-        let mut verdicts = Vec::with_capacity(n);
-        for i in 0..n {
-            let (Some(ra), Some(rm)) = (fa.judge(&obs_a[i]), fm.judge(&obs_m[i])) else {
-                return Err(CalibrationError::Alignment(FitError::Degenerate));
-            };
-            let rd = alignment.judge(&pairs[i]);
-            verdicts.push((
-                Verdict {
-                    t: [
-                        ra.studentized(in_set[i]),
-                        rm.studentized(in_set[i]),
-                        rd.studentized(in_align[i]),
-                    ],
-                    residual: [ra.residual, rm.residual, rd.residual],
-                },
-                [ra, rm, rd],
-            ));
-        }
+        let (Some(ja), Some(jm)) = (fa.judge_all(&obs_a), fm.judge_all(&obs_m)) else {
+            return Err(CalibrationError::Alignment(FitError::Degenerate));
+        };
+        let jd = alignment.judge_all(&pairs);
+        let verdicts: Vec<(Verdict, [PoseResidual; 3])> = (0..n)
+            .map(|i| {
+                let (ra, rm, rd) = (ja[i], jm[i], jd[i]);
+                (
+                    Verdict {
+                        t: [
+                            ra.studentized(in_set[i]),
+                            rm.studentized(in_set[i]),
+                            rd.studentized(in_align[i]),
+                        ],
+                        residual: [ra.residual, rm.residual, rd.residual],
+                    },
+                    [ra, rm, rd],
+                )
+            })
+            .collect();
         let next: Vec<usize> = (0..n).filter(|&i| verdicts[i].0.worst().1 <= k).collect();
         let done = next == set;
         last = Some((fa, fm, alignment, verdicts, set.clone()));

@@ -32,6 +32,9 @@ pub const CONFIDENCE: f64 = 0.999;
 /// Most subsets drawn for one estimate (bounds the time on pose sets with a large disturbed share).
 pub const MAX_TRIALS: usize = 600;
 
+/// Poses a candidate is ranked on, at most (see [`consensus_scalar`]).
+pub const RANKED_POSES: usize = 64;
+
 /// The clean share the number of subsets is planned for at least: 70 % (up to 30 % of poses disturbed). When the
 /// best candidate explains fewer poses, more subsets are drawn, up to [`MAX_TRIALS`].
 pub const DESIGN_CLEAN_SHARE: f64 = 0.7;
@@ -81,8 +84,8 @@ fn draw<const K: usize>(rng: &mut ChaCha8Rng, n: usize) -> [usize; K] {
 fn lmeds_order_statistic(v: &mut [f64], params: usize) -> (f64, usize) {
     let n = v.len();
     let h = h_of(n, params);
-    v.sort_by(f64::total_cmp);
-    (v[h - 1], h)
+    let (_, nth, _) = v.select_nth_unstable_by(h - 1, f64::total_cmp);
+    (*nth, h)
 }
 
 /// The order statistic a candidate is ranked by: `⌊(n + p + 1)/2⌋` (LMedS's best breakdown), but never more
@@ -187,6 +190,15 @@ pub fn consensus_scalar(obs: &[Observation], q: f64, seed: u64) -> Option<Consen
         return None;
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // Candidates are ranked on at most RANKED_POSES poses spread over the set: the order statistic of 64 poses
+    // ranks as well as that of 2000, at a thirtieth of the cost.
+    let ranked: Vec<Observation> = if n > RANKED_POSES {
+        (0..RANKED_POSES)
+            .map(|k| obs[k * n / RANKED_POSES])
+            .collect()
+    } else {
+        obs.to_vec()
+    };
     let mut best: Option<(f64, ScalarParams)> = None;
     let mut z = Vec::with_capacity(n);
     let mut scratch = Vec::with_capacity(n);
@@ -199,7 +211,7 @@ pub fn consensus_scalar(obs: &[Observation], q: f64, seed: u64) -> Option<Consen
         let Some(p) = ellipsoid_through(&points, q) else {
             continue;
         };
-        if !abs_z_scalar(obs, &p, q, &mut z) {
+        if !abs_z_scalar(&ranked, &p, q, &mut z) {
             continue;
         }
         scratch.clear();
@@ -207,20 +219,18 @@ pub fn consensus_scalar(obs: &[Observation], q: f64, seed: u64) -> Option<Consen
         let (med, h) = lmeds_order_statistic(&mut scratch, SCALAR_PARAM_COUNT);
         if best.as_ref().is_none_or(|(m, _)| med < *m) {
             best = Some((med, p));
-            let clean = lmeds_inliers(&z, med, h, SCALAR_PARAM_COUNT, 0.0).len() as f64 / n as f64;
+            let clean = lmeds_inliers(&z, med, h, SCALAR_PARAM_COUNT, 0.0).len() as f64
+                / ranked.len() as f64;
             needed = needed.max(trials_needed(clean, SCALAR_PARAM_COUNT));
         }
     }
-    let (med, estimate) = best?;
+    let (_, estimate) = best?;
     abs_z_scalar(obs, &estimate, q, &mut z);
+    scratch.clear();
+    scratch.extend_from_slice(&z);
+    let (med, h) = lmeds_order_statistic(&mut scratch, SCALAR_PARAM_COUNT);
     Some(Consensus {
-        inliers: lmeds_inliers(
-            &z,
-            med,
-            h_of(n, SCALAR_PARAM_COUNT),
-            SCALAR_PARAM_COUNT,
-            3.0,
-        ),
+        inliers: lmeds_inliers(&z, med, h, SCALAR_PARAM_COUNT, 3.0),
         estimate,
         median_abs_z: med,
         trials,

@@ -88,28 +88,47 @@ impl ScalarFit {
 
     /// Judges any pose, in the fit or not, against this fit; `None` when the estimate is singular.
     pub fn judge(&self, obs: &Observation) -> Option<PoseResidual> {
-        judge(&self.params, &self.information_inv, obs, self.reference)
+        Judge::new(&self.params, &self.information_inv, self.reference).map(|j| j.pose(obs))
+    }
+
+    /// [`ScalarFit::judge`] for many poses at once.
+    pub fn judge_all(&self, obs: &[Observation]) -> Option<Vec<PoseResidual>> {
+        let j = Judge::new(&self.params, &self.information_inv, self.reference)?;
+        Some(obs.iter().map(|o| j.pose(o)).collect())
     }
 }
 
-/// [`ScalarFit::judge`] for parameters and an information inverse.
-pub(crate) fn judge(
-    params: &ScalarParams,
-    information_inv: &SMatrix<f64, 9, 9>,
-    obs: &Observation,
+/// What judging poses against one estimate needs, computed once.
+struct Judge<'a> {
+    n_inv: Matrix3<f64>,
+    dn: [Matrix3<f64>; 6],
+    bias: Vector3<f64>,
+    information_inv: &'a SMatrix<f64, 9, 9>,
     q: f64,
-) -> Option<PoseResidual> {
-    let n_inv = params.correction()?;
-    let dn = sensitivity_derivatives(params)?;
-    let u = n_inv * (obs.reading - params.bias);
-    let sigma = sigma_of_magnitude(&n_inv, &u, &obs.sigma, q);
-    let row = jacobian_row(&n_inv, &dn, &u, 1.0 / sigma, q);
-    let leverage = (row.transpose() * information_inv * row)[(0, 0)];
-    Some(PoseResidual {
-        residual: u.norm() - q,
-        sigma,
-        leverage: leverage.max(0.0),
-    })
+}
+
+impl<'a> Judge<'a> {
+    fn new(params: &ScalarParams, information_inv: &'a SMatrix<f64, 9, 9>, q: f64) -> Option<Self> {
+        Some(Self {
+            n_inv: params.correction()?,
+            dn: sensitivity_derivatives(params)?,
+            bias: params.bias,
+            information_inv,
+            q,
+        })
+    }
+
+    fn pose(&self, obs: &Observation) -> PoseResidual {
+        let u = self.n_inv * (obs.reading - self.bias);
+        let sigma = sigma_of_magnitude(&self.n_inv, &u, &obs.sigma, self.q);
+        let row = jacobian_row(&self.n_inv, &self.dn, &u, 1.0 / sigma, self.q);
+        let leverage = (row.transpose() * self.information_inv * row)[(0, 0)];
+        PoseResidual {
+            residual: u.norm() - self.q,
+            sigma,
+            leverage: leverage.max(0.0),
+        }
+    }
 }
 
 /// 1σ of `|u|` from the reading's per-axis noise through `N⁻¹` onto the direction of `u`, floored at `10⁻⁶·Q`
