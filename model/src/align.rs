@@ -18,7 +18,7 @@ use nalgebra::{
     DMatrix, DVector, Dyn, Matrix3, Matrix4, OMatrix, OVector, Owned, Vector3, Vector4, U4,
 };
 
-use crate::scalar::{invert_information, FitError, PoseResidual};
+use crate::scalar::{invert_information, FitError, Influence, PoseResidual};
 use crate::triad::{
     misalignment_angles, misalignment_matrix, misalignment_matrix_derivatives, nearest_rotation,
     ScalarParams,
@@ -71,6 +71,19 @@ impl DipAlignment {
     /// degrees, and its leverage in the alignment fit.
     pub fn judge(&self, pair: &DirectionPair) -> PoseResidual {
         self.judge_all(std::slice::from_ref(pair))[0]
+    }
+
+    /// The shift of the three angles that a disturbance of one σ of its own noise at each pose causes (see
+    /// [`crate::scalar::ScalarFit::influence_all`]).
+    pub fn influence_all(&self, pairs: &[DirectionPair]) -> Vec<Influence<3>> {
+        let dm = misalignment_matrix_derivatives(&self.angles_rad);
+        pairs
+            .iter()
+            .map(|pair| {
+                let shift = -(self.information_inv * dip_jacobian_row(&dm, pair));
+                Influence([shift[0], shift[1], shift[2]])
+            })
+            .collect()
     }
 
     /// [`DipAlignment::judge`] for many poses at once.

@@ -364,6 +364,10 @@ pub struct Calibration {
     pub predicted_heading_error_deg: f64,
     /// The same, level only.
     pub predicted_heading_error_level_deg: f64,
+    /// External reliability: the largest heading error, degrees RMS over the same attitudes, that a disturbance
+    /// at any one pose used could cause while the test misses it one time in five (Baarda's minimal detectable
+    /// bias at 80 % power, [`RELIABILITY_POWER_SIGMA`]).
+    pub undetected_heading_effect_deg: f64,
     /// Poses given.
     pub poses_total: usize,
     /// Poses used.
@@ -376,6 +380,9 @@ pub struct Calibration {
     pub detectable: DetectableDisturbance,
     /// The χ² gate's limits per degree of freedom (gravity magnitude, field magnitude, dip).
     pub chi2_threshold: [f64; 3],
+    /// Smallest redundancy `1 − hᵢ` of a pose used, per criterion (gravity magnitude, field magnitude, dip): the
+    /// share of a disturbance at the least redundant pose that shows in its own residual.
+    pub min_redundancy: [f64; 3],
     /// The settings used (`Q` values).
     pub settings: CalibrationSettings,
 }
@@ -547,10 +554,14 @@ fn fit_triad(
     }
 }
 
+/// The unit directions of every pose for the alignment fit, with the 1σ of `down·field`: the poses' own noise
+/// and, when the triads' covariances are given, the uncertainty of the two scalar calibrations themselves
+/// (which matters with few poses, where the nine parameters are known to about the poses' own noise).
 fn direction_pairs(
     poses: &[&Pose],
     accel: &ScalarParams,
     mag: &ScalarParams,
+    covariances: Option<(&SMatrix<f64, 9, 9>, &SMatrix<f64, 9, 9>)>,
 ) -> Option<Vec<DirectionPair>> {
     let ca = accel.correction()?;
     let cm = mag.correction()?;
@@ -562,13 +573,47 @@ fn direction_pairs(
             // Angular noise of each direction: the per-axis noise through the correction, over the magnitude.
             let sa = (ca * p.accel_sigma).norm() / a.norm();
             let sm = (cm * p.mag_sigma).norm() / m.norm();
+            let down = (-a).try_normalize(1e-300)?;
+            let field = m.try_normalize(1e-300)?;
+            let mut var = sa * sa + sm * sm;
+            if let Some((cov_a, cov_m)) = covariances {
+                // ∂(d·n)/∂p through each direction: nᵀ·∂d/∂p_a and dᵀ·∂n/∂p_m.
+                let ga = direction_gradient(accel, &ca, &a, &(-field))?;
+                let gm = direction_gradient(mag, &cm, &m, &down)?;
+                var +=
+                    (ga.transpose() * cov_a * ga)[(0, 0)] + (gm.transpose() * cov_m * gm)[(0, 0)];
+            }
             Some(DirectionPair {
-                down: (-a).try_normalize(1e-300)?,
-                field: m.try_normalize(1e-300)?,
-                sigma_rad: (sa * sa + sm * sm).sqrt().max(1e-6),
+                down,
+                field,
+                sigma_rad: var.sqrt().max(1e-6),
             })
         })
         .collect()
+}
+
+/// `∂(wᵀû)/∂p` for `u = N⁻¹(y − b)` (`u` given) over the nine scalar parameters: `∂û = (I − ûûᵀ)/|u|·∂u` with
+/// `∂u/∂p_L = −N⁻¹(∂N/∂p_L)u` and `∂u/∂b = −N⁻¹`.
+fn direction_gradient(
+    params: &ScalarParams,
+    n_inv: &Matrix3<f64>,
+    u: &Vector3<f64>,
+    w: &Vector3<f64>,
+) -> Option<nalgebra::SVector<f64, 9>> {
+    let dn = crate::scalar::sensitivity_derivatives(params)?;
+    let norm = u.norm();
+    let uh = u / norm;
+    // wᵀ(I − ûûᵀ)/|u|, then through ∂u/∂p.
+    let wp = (w - uh * uh.dot(w)) / norm;
+    let mut g = nalgebra::SVector::<f64, 9>::zeros();
+    for (k, dnk) in dn.iter().enumerate() {
+        g[k] = -wp.dot(&(n_inv * (dnk * u)));
+    }
+    let db = -(n_inv.transpose() * wp);
+    for axis in 0..3 {
+        g[6 + axis] = db[axis];
+    }
+    Some(g)
 }
 
 /// The three tests every pose must pass, in the order of [`Calibration::detectable`]'s fields.
@@ -632,6 +677,10 @@ pub struct DetectableDisturbance {
 /// `z_β` of the detectable-disturbance figure: a disturbance of that size is caught with probability
 /// Φ(3.09) = 99.9 %.
 pub const DETECTION_POWER_SIGMA: f64 = 3.09;
+
+/// `z_β` of the external reliability ([`Calibration::undetected_heading_effect_deg`]): Baarda's conventional
+/// power of 80 % (Φ(0.84)), so the figure is the heading effect of a disturbance the test misses one time in five.
+pub const RELIABILITY_POWER_SIGMA: f64 = 0.84;
 
 /// Upper `p` quantile of χ² with `dof` degrees of freedom (Wilson-Hilferty; within 1 % for `dof ≥ 3` at the
 /// quantiles used here).
@@ -753,6 +802,18 @@ pub fn calibrate(
     poses: &[Pose],
     settings: &CalibrationSettings,
 ) -> Result<Calibration, CalibrationError> {
+    match calibrate_with_consistency(poses, settings)? {
+        (_, Some(inconsistent)) => Err(inconsistent),
+        (c, None) => Ok(c),
+    }
+}
+
+/// [`calibrate`], returning the calibration even when the χ² test fails, with that failure
+/// ([`CalibrationError::Inconsistent`]) beside it: the pipeline treats it as a gate that `--force` can pass.
+pub fn calibrate_with_consistency(
+    poses: &[Pose],
+    settings: &CalibrationSettings,
+) -> Result<(Calibration, Option<CalibrationError>), CalibrationError> {
     if let Some(index) = poses.iter().position(|p| {
         !p.accel
             .iter()
@@ -830,7 +891,7 @@ pub fn calibrate(
         };
         pa = fa.params;
         pm = fm.params;
-        let pairs = direction_pairs(&all, &pa, &pm)
+        let pairs = direction_pairs(&all, &pa, &pm, Some((&fa.covariance, &fm.covariance)))
             .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
         let (alignment, align_set) = robust_alignment(&pairs, &set, settings)?;
         let mut in_set = vec![false; n];
@@ -900,9 +961,11 @@ pub fn calibrate(
     let z_gate = settings.chi2_z();
     let mut detectable = [0.0f64; 3];
     let mut chi2 = [0.0f64; 3];
+    let mut min_redundancy = [1.0f64; 3];
     for &i in &set {
         for c in 0..3 {
             let r = &verdicts[i].1[c];
+            min_redundancy[c] = min_redundancy[c].min(r.redundancy());
             chi2[c] += (r.residual / r.sigma).powi(2);
             let mdb = (k + DETECTION_POWER_SIGMA) * r.sigma / r.redundancy().max(1e-3).sqrt();
             detectable[c] = detectable[c].max(mdb);
@@ -920,26 +983,24 @@ pub fn calibrate(
         Criterion::FieldMagnitude,
         Criterion::Dip,
     ];
-    if let Some(c) = (0..3)
-        .filter(|&c| chi2_reduced[c] > thresholds[c])
+    let inconsistent = (0..3)
+        .filter(|&c| !(chi2_reduced[c] <= thresholds[c]))
         .max_by(|&a, &b| {
             (chi2_reduced[a] / thresholds[a]).total_cmp(&(chi2_reduced[b] / thresholds[b]))
         })
-    {
-        let cause = if chi2_reduced[0] > thresholds[0] {
-            LikelyCause::ModuleMoved
-        } else {
-            LikelyCause::FieldVaries
-        };
-        return Err(CalibrationError::Inconsistent {
+        .map(|c| CalibrationError::Inconsistent {
             criterion: criteria[c],
             chi2_reduced: chi2_reduced[c],
             threshold: thresholds[c],
             poses: set.len(),
             confidence_pct: settings.chi2_confidence.percent(),
-            cause,
+            // Gravity is the same at every pose: when it disagrees, the module moved.
+            cause: if chi2_reduced[0] > thresholds[0] {
+                LikelyCause::ModuleMoved
+            } else {
+                LikelyCause::FieldVaries
+            },
         });
-    }
 
     let used: Vec<&Pose> = set.iter().map(|&i| &poses[i]).collect();
     let f = Fits {
@@ -982,8 +1043,38 @@ pub fn calibrate(
         .sum::<f64>()
         / dip_n)
         .sqrt();
-    let (all_err, level) = predicted_heading_error_deg(&accel, &mag, &f.alignment, q_a, q_m);
-    Ok(Calibration {
+    let gradients = HeadingGradients::new(&accel.params, &mag.params, &f.alignment, q_a, q_m);
+    let (all_err, level) =
+        gradients.predicted_error_deg(&accel.covariance, &mag.covariance, &f.alignment.covariance);
+    // External reliability: the largest heading change a disturbance the test misses one time in five could
+    // cause at one pose through each fit (its shift of the estimate, `(JᵀJ)⁻¹·jᵢ·(k + z_β)/√(1 − hᵢ)`).
+    let delta0 = k + RELIABILITY_POWER_SIGMA;
+    let (Some(inf_a), Some(inf_m)) = (
+        f.accel.influence_all(&observations(&used, false)),
+        f.mag.influence_all(&observations(&used, true)),
+    ) else {
+        return Err(CalibrationError::Alignment(FitError::Degenerate));
+    };
+    let used_pairs = direction_pairs(
+        &used,
+        &accel.params,
+        &mag.params,
+        Some((&accel.covariance, &mag.covariance)),
+    )
+    .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
+    let inf_d = f.alignment.influence_all(&used_pairs);
+    let mut undetected = 0.0f64;
+    for (slot, &i) in set.iter().enumerate() {
+        let scale = |c: usize| delta0 / verdicts[i].1[c].redundancy().max(1e-3).sqrt();
+        let da: [f64; 9] = std::array::from_fn(|j| inf_a[slot].0[j] * scale(0));
+        let dm: [f64; 9] = std::array::from_fn(|j| inf_m[slot].0[j] * scale(1));
+        let dal: [f64; 3] = std::array::from_fn(|j| inf_d[slot].0[j] * scale(2));
+        undetected = undetected
+            .max(gradients.shift_effect_deg(Some(&da), None, None))
+            .max(gradients.shift_effect_deg(None, Some(&dm), None))
+            .max(gradients.shift_effect_deg(None, None, Some(&dal)));
+    }
+    let calibration = Calibration {
         accel,
         mag,
         alignment: f.alignment,
@@ -991,6 +1082,7 @@ pub fn calibrate(
         dip_chi2_reduced: chi2_reduced[2],
         predicted_heading_error_deg: all_err,
         predicted_heading_error_level_deg: level,
+        undetected_heading_effect_deg: undetected,
         poses_total: n,
         poses_used: used.len(),
         rejected,
@@ -1000,8 +1092,10 @@ pub fn calibrate(
             dip_deg: detectable[2],
         },
         chi2_threshold: thresholds,
+        min_redundancy,
         settings: *settings,
-    })
+    };
+    Ok((calibration, inconsistent))
 }
 
 /// Rounds of the set iteration before the last set is taken as it is (it settles in two or three).
@@ -1041,117 +1135,213 @@ fn held_out(
     )
 }
 
-/// Propagates the parameter covariances (accelerometer 9, magnetometer 9, alignment 3; treated as independent)
-/// into heading: `σ²(ψ) = gᵀΣg` with `g = ∂ψ/∂p` by central differences, at 12 headings × {level, roll ±30°,
-/// pitch ±30°}. Returns (RMS over all, RMS level only), degrees.
-fn predicted_heading_error_deg(
-    accel: &TriadCalibration,
-    mag: &TriadCalibration,
-    alignment: &DipAlignment,
-    q_a: f64,
-    q_m: f64,
-) -> (f64, f64) {
-    let pa0 = accel.params.to_vector();
-    let pm0 = mag.params.to_vector();
-    let ang0 = alignment.angles_rad;
-    let m0 = alignment.m_matrix();
-    let field = field_ned(q_m, alignment.dip_deg);
-    let heading = |pa: &[f64; 9],
-                   pm: &[f64; 9],
-                   ang: &Vector3<f64>,
-                   ya: &Vector3<f64>,
-                   ym: &Vector3<f64>|
-     -> Option<f64> {
-        let a = ScalarParams::from_vector(pa);
-        let m = ScalarParams::from_vector(pm);
-        let au = a.correction()? * (ya - a.bias);
-        let mu =
-            crate::triad::misalignment_matrix(ang).transpose() * (m.correction()? * (ym - m.bias));
-        attitude(&au, &mu).map(|at| at.heading_deg)
-    };
-    let mut sum_all = 0.0;
-    let mut n_all = 0usize;
-    let mut sum_level = 0.0;
-    let mut n_level = 0usize;
-    let tilts: [(f64, f64); 5] = [
-        (0.0, 0.0),
-        (0.0, 30.0),
-        (0.0, -30.0),
-        (30.0, 0.0),
-        (-30.0, 0.0),
-    ];
-    for (ti, &(pitch, roll)) in tilts.iter().enumerate() {
-        for k in 0..12 {
-            let c = body_from_ned(f64::from(k) * 30.0, pitch, roll);
-            let ya =
-                accel.params.sensitivity() * (c * Vector3::new(0.0, 0.0, -q_a)) + accel.params.bias;
-            let ym = mag.params.sensitivity() * (m0 * (c * field)) + mag.params.bias;
-            let Some(h0) = heading(&pa0, &pm0, &ang0, &ya, &ym) else {
-                continue;
-            };
-            let mut var = 0.0;
-            // Accelerometer and magnetometer blocks.
-            for (block, p0, cov) in [(0, &pa0, &accel.covariance), (1, &pm0, &mag.covariance)] {
-                let mut g = [0.0; 9];
+/// `∂ψ/∂p` of the heading at each attitude of the prediction grid — 12 headings × {level, roll ±30°, pitch
+/// ±30°} at the estimated dip — for the accelerometer's nine parameters, the magnetometer's nine and the three
+/// alignment angles, by central differences.
+struct HeadingGradients {
+    accel: Vec<[f64; 9]>,
+    mag: Vec<[f64; 9]>,
+    align: Vec<[f64; 3]>,
+    level: Vec<bool>,
+}
+
+impl HeadingGradients {
+    fn new(
+        accel: &ScalarParams,
+        mag: &ScalarParams,
+        alignment: &DipAlignment,
+        q_a: f64,
+        q_m: f64,
+    ) -> Self {
+        let pa0 = accel.to_vector();
+        let pm0 = mag.to_vector();
+        let ang0 = alignment.angles_rad;
+        let m0 = alignment.m_matrix();
+        let field = field_ned(q_m, alignment.dip_deg);
+        let heading = |pa: &[f64; 9],
+                       pm: &[f64; 9],
+                       ang: &Vector3<f64>,
+                       ya: &Vector3<f64>,
+                       ym: &Vector3<f64>|
+         -> Option<f64> {
+            let a = ScalarParams::from_vector(pa);
+            let m = ScalarParams::from_vector(pm);
+            let au = a.correction()? * (ya - a.bias);
+            let mu = crate::triad::misalignment_matrix(ang).transpose()
+                * (m.correction()? * (ym - m.bias));
+            attitude(&au, &mu).map(|at| at.heading_deg)
+        };
+        let mut out = Self {
+            accel: Vec::new(),
+            mag: Vec::new(),
+            align: Vec::new(),
+            level: Vec::new(),
+        };
+        let tilts: [(f64, f64); 5] = [
+            (0.0, 0.0),
+            (0.0, 30.0),
+            (0.0, -30.0),
+            (30.0, 0.0),
+            (-30.0, 0.0),
+        ];
+        for (ti, &(pitch, roll)) in tilts.iter().enumerate() {
+            for k in 0..12 {
+                let c = body_from_ned(f64::from(k) * 30.0, pitch, roll);
+                let ya = accel.sensitivity() * (c * Vector3::new(0.0, 0.0, -q_a)) + accel.bias;
+                let ym = mag.sensitivity() * (m0 * (c * field)) + mag.bias;
+                if heading(&pa0, &pm0, &ang0, &ya, &ym).is_none() {
+                    continue;
+                }
+                let mut ga = [0.0; 9];
+                let mut gm = [0.0; 9];
                 for j in 0..9 {
-                    let h = 1e-6 * (1.0 + p0[j].abs());
-                    let (mut pp, mut pn) = (*p0, *p0);
-                    pp[j] += h;
-                    pn[j] -= h;
-                    let (hp, hn) = if block == 0 {
-                        (
-                            heading(&pp, &pm0, &ang0, &ya, &ym),
-                            heading(&pn, &pm0, &ang0, &ya, &ym),
-                        )
-                    } else {
-                        (
-                            heading(&pa0, &pp, &ang0, &ya, &ym),
-                            heading(&pa0, &pn, &ang0, &ya, &ym),
-                        )
-                    };
-                    if let (Some(hp), Some(hn)) = (hp, hn) {
-                        g[j] = heading_difference_deg(hp, hn) / (2.0 * h);
+                    for (g, p0, is_accel) in [(&mut ga, &pa0, true), (&mut gm, &pm0, false)] {
+                        let h = 1e-6 * (1.0 + p0[j].abs());
+                        let (mut pp, mut pn) = (*p0, *p0);
+                        pp[j] += h;
+                        pn[j] -= h;
+                        let (hp, hn) = if is_accel {
+                            (
+                                heading(&pp, &pm0, &ang0, &ya, &ym),
+                                heading(&pn, &pm0, &ang0, &ya, &ym),
+                            )
+                        } else {
+                            (
+                                heading(&pa0, &pp, &ang0, &ya, &ym),
+                                heading(&pa0, &pn, &ang0, &ya, &ym),
+                            )
+                        };
+                        if let (Some(hp), Some(hn)) = (hp, hn) {
+                            g[j] = heading_difference_deg(hp, hn) / (2.0 * h);
+                        }
                     }
                 }
-                for r in 0..9 {
-                    for s in 0..9 {
-                        var += g[r] * cov[(r, s)] * g[s];
+                let mut gal = [0.0; 3];
+                for (j, gj) in gal.iter_mut().enumerate() {
+                    let h = 1e-6;
+                    let (mut ap, mut an) = (ang0, ang0);
+                    ap[j] += h;
+                    an[j] -= h;
+                    if let (Some(hp), Some(hn)) = (
+                        heading(&pa0, &pm0, &ap, &ya, &ym),
+                        heading(&pa0, &pm0, &an, &ya, &ym),
+                    ) {
+                        *gj = heading_difference_deg(hp, hn) / (2.0 * h);
                     }
                 }
+                out.accel.push(ga);
+                out.mag.push(gm);
+                out.align.push(gal);
+                out.level.push(ti == 0);
             }
-            let mut g = [0.0; 3];
-            for (j, gj) in g.iter_mut().enumerate() {
-                let h = 1e-6;
-                let (mut ap, mut an) = (ang0, ang0);
-                ap[j] += h;
-                an[j] -= h;
-                if let (Some(hp), Some(hn)) = (
-                    heading(&pa0, &pm0, &ap, &ya, &ym),
-                    heading(&pa0, &pm0, &an, &ya, &ym),
-                ) {
-                    *gj = heading_difference_deg(hp, hn) / (2.0 * h);
-                }
-            }
+        }
+        out
+    }
+
+    /// Propagates the parameter covariances (accelerometer 9, magnetometer 9, alignment 3; treated as
+    /// independent) into heading, `σ²(ψ) = gᵀΣg`. Returns (RMS over all attitudes, RMS level only), degrees.
+    fn predicted_error_deg(
+        &self,
+        accel: &SMatrix<f64, 9, 9>,
+        mag: &SMatrix<f64, 9, 9>,
+        alignment: &nalgebra::DMatrix<f64>,
+    ) -> (f64, f64) {
+        let quad9 = |g: &[f64; 9], c: &SMatrix<f64, 9, 9>| {
+            let v = nalgebra::SVector::<f64, 9>::from(*g);
+            (v.transpose() * c * v)[(0, 0)]
+        };
+        let (mut sum_all, mut sum_level, mut n_level) = (0.0, 0.0, 0usize);
+        for k in 0..self.level.len() {
+            let g = &self.align[k];
+            let mut var = quad9(&self.accel[k], accel) + quad9(&self.mag[k], mag);
             for r in 0..3 {
                 for s in 0..3 {
-                    var += g[r] * alignment.covariance[(r, s)] * g[s];
+                    var += g[r] * alignment[(r, s)] * g[s];
                 }
             }
-            let _ = h0;
             sum_all += var;
-            n_all += 1;
-            if ti == 0 {
+            if self.level[k] {
                 sum_level += var;
                 n_level += 1;
             }
         }
+        let rms = |s: f64, n: usize| {
+            if n == 0 {
+                f64::NAN
+            } else {
+                (s / n as f64).sqrt()
+            }
+        };
+        (rms(sum_all, self.level.len()), rms(sum_level, n_level))
     }
-    let rms = |s: f64, n: usize| {
-        if n == 0 {
-            f64::NAN
-        } else {
-            (s / n as f64).sqrt()
+
+    /// RMS over the attitudes of the heading change that parameter shifts `d` cause, degrees.
+    fn shift_effect_deg(
+        &self,
+        da: Option<&[f64; 9]>,
+        dm: Option<&[f64; 9]>,
+        dal: Option<&[f64; 3]>,
+    ) -> f64 {
+        let dot = |g: &[f64], d: Option<&[f64]>| {
+            d.map_or(0.0, |d| g.iter().zip(d).map(|(a, b)| a * b).sum())
+        };
+        let n = self.level.len().max(1) as f64;
+        let sum: f64 = (0..self.level.len())
+            .map(|k| {
+                (dot(&self.accel[k], da.map(|d| &d[..]))
+                    + dot(&self.mag[k], dm.map(|d| &d[..]))
+                    + dot(&self.align[k], dal.map(|d| &d[..])))
+                .powi(2)
+            })
+            .sum();
+        (sum / n).sqrt()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// The analytic `∂(wᵀû)/∂p` of [`direction_gradient`] against central differences.
+    #[test]
+    fn direction_gradient_matches_central_differences() {
+        let p = ScalarParams {
+            scale: Vector3::new(1010.0, 990.0, 1003.0),
+            nonorthogonality_cos: Vector3::new(0.012, -0.009, 0.015),
+            bias: Vector3::new(30.0, -20.0, 12.0),
+        };
+        let y = Vector3::new(4000.0, -7000.0, 5200.0);
+        let w = Vector3::new(0.3, -0.5, 0.8).normalize();
+        let value = |q: &ScalarParams| {
+            let u = q.correction().unwrap() * (y - q.bias);
+            w.dot(&u.normalize())
+        };
+        let n_inv = p.correction().unwrap();
+        let g = direction_gradient(&p, &n_inv, &(n_inv * (y - p.bias)), &w).unwrap();
+        let x0 = p.to_vector();
+        for k in 0..9 {
+            let h = 1e-6 * (1.0 + x0[k].abs());
+            let (mut xp, mut xm) = (x0, x0);
+            xp[k] += h;
+            xm[k] -= h;
+            let numeric = (value(&ScalarParams::from_vector(&xp))
+                - value(&ScalarParams::from_vector(&xm)))
+                / (2.0 * h);
+            assert!(
+                (numeric - g[k]).abs() <= 1e-6 * (1.0 + numeric.abs()),
+                "parameter {k}: {numeric} vs {}",
+                g[k]
+            );
         }
-    };
-    (rms(sum_all, n_all), rms(sum_level, n_level))
+    }
+
+    #[test]
+    fn chi2_quantiles_match_tables() {
+        // χ²₀.₉₉₉: 27.88 (9 dof), 59.70 (30), 149.45 (100).
+        for (dof, want) in [(9.0, 27.88), (30.0, 59.70), (100.0, 149.45)] {
+            let got = chi2_quantile(dof, 3.090);
+            assert!((got / want - 1.0).abs() < 0.01, "{dof}: {got} vs {want}");
+        }
+    }
 }

@@ -398,6 +398,18 @@ impl PoseDetector {
             .position(|q| dir(q.accel - ca).dot(&a) > cos_min && dir(q.mag - cm).dot(&m) > cos_min)
     }
 
+    /// Takes a pose found elsewhere (another detector, a recording's poses) as if its interval had just closed
+    /// here: accepted unless it repeats an accepted pose.
+    pub fn accept(&mut self, pose: Pose) -> PoseEvent {
+        if let Some(of) = self.repeats(&pose) {
+            self.stats.duplicates += 1;
+            return PoseEvent::Duplicate { pose, of };
+        }
+        self.stats.accepted += 1;
+        self.accepted.push(pose);
+        PoseEvent::Accepted(pose)
+    }
+
     /// Which way of placing the module is still missing, judged from the gravity directions of the accepted
     /// poses in sensor axes; `None` once each of the six faces has been down at least once.
     pub fn missing_orientation(&self) -> Option<Orientation> {

@@ -91,12 +91,35 @@ impl ScalarFit {
         Judge::new(&self.params, &self.information_inv, self.reference).map(|j| j.pose(obs))
     }
 
+    /// The shift of the estimate (order of [`ScalarParams::to_vector`]) that a disturbance of one σ of its own
+    /// noise at each pose causes: `(JᵀJ)⁻¹·jᵢ`, with `jᵢ` the pose's weighted Jacobian row (Baarda's external
+    /// reliability, before scaling by the disturbance's size in σ).
+    pub fn influence_all(&self, obs: &[Observation]) -> Option<Vec<Influence<9>>> {
+        let j = Judge::new(&self.params, &self.information_inv, self.reference)?;
+        Some(
+            obs.iter()
+                .map(|o| {
+                    let u = j.n_inv * (o.reading - j.bias);
+                    let sigma = sigma_of_magnitude(&j.n_inv, &u, &o.sigma, j.q);
+                    let row = jacobian_row(&j.n_inv, &j.dn, &u, 1.0 / sigma, j.q);
+                    // The residual is `r = w·(…)`; a disturbance that raises it by one lowers the fit's
+                    // residual sum by moving the estimate against the row's gradient.
+                    Influence((-(self.information_inv * row)).into())
+                })
+                .collect(),
+        )
+    }
+
     /// [`ScalarFit::judge`] for many poses at once.
     pub fn judge_all(&self, obs: &[Observation]) -> Option<Vec<PoseResidual>> {
         let j = Judge::new(&self.params, &self.information_inv, self.reference)?;
         Some(obs.iter().map(|o| j.pose(o)).collect())
     }
 }
+
+/// A parameter shift per unit disturbance of one pose (see [`ScalarFit::influence_all`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Influence<const P: usize>(pub [f64; P]);
 
 /// What judging poses against one estimate needs, computed once.
 struct Judge<'a> {
@@ -365,7 +388,7 @@ impl LeastSquaresProblem<f64, Dyn, U9> for ScalarProblem<'_> {
 
 /// `∂N/∂p` for the six entries of `N = S·T` that eq. 3 parametrises (scales, then cosines); `None` outside
 /// eq. 3's valid range.
-fn sensitivity_derivatives(p: &ScalarParams) -> Option<[Matrix3<f64>; 6]> {
+pub(crate) fn sensitivity_derivatives(p: &ScalarParams) -> Option<[Matrix3<f64>; 6]> {
     let (s, c) = (p.scale, p.nonorthogonality_cos);
     let t = p.t_matrix();
     let sin_a = t[(1, 1)];

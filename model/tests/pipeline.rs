@@ -1,0 +1,152 @@
+//! The one pipeline: when a live run stops, what it refuses, and that every way in gives the same answer.
+#![allow(clippy::unwrap_used)]
+
+use compassd_model::calibrate::{CalibrationSettings, FieldReference};
+use compassd_model::evaluate::{oracle_corrector, rms, to_sample, turntable_station_errors_deg};
+use compassd_model::pipeline::{
+    calibrate_poses, Calibrator, FieldPrior, GateFailure, Gates, PipelineSettings,
+};
+use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn settings(module: &TruthModule) -> PipelineSettings {
+    PipelineSettings::new(CalibrationSettings {
+        gravity_mps2: module.environment.gravity_mps2,
+        field: FieldReference::Absolute {
+            field_ut: module.environment.field_ut,
+        },
+        ..CalibrationSettings::default()
+    })
+}
+
+/// Streams a hand-held session (with a magnet of 1-20 µT near a share of the stations) into a calibrator and returns the
+/// number of poses accepted when the stop rule was first met, with the calibrator.
+fn run_until_ready(seed: u64, disturbed_share: f64) -> (Option<usize>, Calibrator, TruthModule) {
+    let module = TruthModule::random(seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 500);
+    let mut stations = MotionScript::HandHeld { poses: 60 }.stations(&mut rng);
+    // Exactly the given share: every k-th station, from a random first one.
+    let every = if disturbed_share > 0.0 {
+        (1.0 / disturbed_share).round() as usize
+    } else {
+        usize::MAX
+    };
+    let first = rng.random_range(0..every.min(60));
+    for (i, s) in stations.iter_mut().enumerate() {
+        if i % every == first {
+            let d = Vector3::<f64>::from_fn(|_, _| rng.random_range(-1.0..1.0)).normalize()
+                * rng.random_range(1.0..20.0);
+            s.disturbance_ut = d.into();
+        }
+    }
+    let mut cal = Calibrator::new(settings(&module));
+    for s in SampleStream::from_stations_seeded(
+        module.clone(),
+        stations,
+        MotionSettings::default(),
+        seed,
+    ) {
+        if let Some(p) = cal.push(to_sample(&s)) {
+            if p.missing.is_none() {
+                return (Some(p.poses), cal, module);
+            }
+        }
+    }
+    (None, cal, module)
+}
+
+/// The stop targets: a clean hand-held run stops after at most 15 poses at the default target; with
+/// 20 % of the poses disturbed it needs at most 30 % more. And what it stops with is as good as predicted.
+///
+/// Measured over 60 random modules: 12 poses 29 times, 13 21, 14 6, 15 2, 16 2 — the two at 16 missed the
+/// redundancy rule at 15 by 2 % and 7 % (an undetectable disturbance could have moved the heading 0.61° and
+/// 0.64° against the 0.6° allowed).
+#[test]
+fn a_live_run_stops_as_soon_as_the_data_allow() {
+    let (mut clean_total, mut disturbed_total, mut over_15) = (0usize, 0usize, 0usize);
+    for seed in 1..=24 {
+        let (n, cal, module) = run_until_ready(seed, 0.0);
+        let n = n.unwrap();
+        assert!(n <= 16, "seed {seed}: stopped after {n} poses");
+        over_15 += usize::from(n > 15);
+        clean_total += n;
+        let outcome = cal.finish().unwrap();
+        assert!(outcome.passes(), "seed {seed}: {:?}", outcome.failed_gates);
+        assert!(outcome.stop_rule_met);
+        let ours = outcome.calibration.corrector().unwrap();
+        let truth = oracle_corrector(&module).unwrap();
+        let e = turntable_station_errors_deg(&module, &[&ours, &truth], seed);
+        assert!(rms(&e[0]) < outcome.calibration.predicted_heading_error_deg * 3.0 + rms(&e[1]));
+
+        let (n, _, _) = run_until_ready(seed, 0.2);
+        disturbed_total += n.unwrap();
+    }
+    assert!(
+        over_15 <= 1,
+        "{over_15} of 24 clean runs needed more than 15 poses"
+    );
+    assert!(
+        disturbed_total as f64 <= 1.3 * clean_total as f64,
+        "clean {clean_total} poses, 20 % disturbed {disturbed_total}"
+    );
+}
+
+/// The same poses give the same calibration whether they arrive as samples or as poses.
+#[test]
+fn samples_and_poses_give_the_same_outcome() {
+    let (_, cal, module) = run_until_ready(3, 0.1);
+    let poses = cal.poses().to_vec();
+    let a = cal.finish().unwrap();
+    let b = calibrate_poses(&settings(&module), &poses).unwrap();
+    assert_eq!(a.calibration, b.calibration);
+    assert_eq!(a.failed_gates, b.failed_gates);
+}
+
+/// Gates are judged on the outcome, and every failure is listed with what to do.
+#[test]
+fn failed_gates_are_listed() {
+    let (_, cal, module) = run_until_ready(4, 0.0);
+    let poses = cal.poses().to_vec();
+    let strict = PipelineSettings {
+        gates: Gates {
+            max_heading_error_deg: 0.001,
+            max_residual_pct: 1e-6,
+        },
+        ..settings(&module)
+    };
+    let o = calibrate_poses(&strict, &poses).unwrap();
+    assert!(!o.passes());
+    let keys: Vec<&str> = o.failed_gates.iter().map(GateFailure::key).collect();
+    assert_eq!(
+        keys,
+        [
+            "predicted_heading_error",
+            "accelerometer_residual",
+            "magnetometer_residual"
+        ]
+    );
+    assert!(o.failed_gates[0].to_string().contains("limit 0.00°"));
+}
+
+/// With no field given, `Q₂` comes from the nominal scale, and heading is as good as with the field known.
+#[test]
+fn the_field_from_the_nominal_scale() {
+    let (_, cal, module) = run_until_ready(5, 0.0);
+    let poses = cal.poses().to_vec();
+    let s = PipelineSettings {
+        field: FieldPrior::NominalScale {
+            counts_per_ut: compassd_model::truth::NOMINAL_MAG_COUNTS_PER_UT,
+        },
+        ..PipelineSettings::new(CalibrationSettings {
+            gravity_mps2: module.environment.gravity_mps2,
+            ..CalibrationSettings::default()
+        })
+    };
+    let o = calibrate_poses(&s, &poses).unwrap();
+    let f = o.field_estimated_ut.unwrap();
+    // The module's scale is within ±5 % of nominal.
+    assert!((f / module.environment.field_ut - 1.0).abs() < 0.06, "{f}");
+    assert!(o.calibration.predicted_heading_error_deg < 0.2);
+}
