@@ -17,6 +17,7 @@ pub mod calibrate;
 pub mod evaluate;
 pub mod geo;
 pub mod heading;
+pub mod install;
 pub mod pipeline;
 pub mod pose;
 pub mod robust;

@@ -1,0 +1,771 @@
+//! The installation layer: the vehicle's own hard and soft iron, estimated from what a vehicle can do — stop
+//! at many headings (or drive circles) on roughly level ground — with the field's intensity `F` and dip `I`
+//! known from the location or given. Conventions are those of the project's vehicle notes:
+//! `m_sensor = A·m_earth_body + h`, corrected as `m = A⁻¹·(m_sensor − h)`.
+//!
+//! ## What the data determine
+//! Each static pose gives two scalar equations, both free of the unknown heading: the corrected field has the
+//! intensity `F`, and its component along the down vector is `Z = F sin I`:
+//!
+//! ```text
+//! r₁ = (|m| − F)/σ₁,        r₂ = (d·m − F sin I)/σ₂,        m = A⁻¹(m_sensor − h)
+//! ```
+//!
+//! On level ground (`d = z` in every pose) `m_sensor = H cos ψ·a₁ − H sin ψ·a₂ + (Z·a₃ + h)`, so the data see
+//! the first two columns of `A` up to a common rotation about the vertical (a constant heading offset: the
+//! deviation coefficient A, needing a known heading) and only the sum `Z·a₃ + h`. Four of the twelve
+//! parameters are not determined: the rotation, and `a₃` against `h`. They are **held**: the upper 2×2 block of
+//! `A` is kept symmetric (no rotation about the vertical), and `a₃ = (0, 0, 1)` unless the tilts seen make it
+//! observable. With road slopes of a few degrees, `a₃` enters through `d`'s horizontal part, weakly: it is
+//! estimated when the Fisher information fixes each of its entries to better than [`A3_MAX_SIGMA`] (1σ), and
+//! held otherwise; [`Installation::held`] says which.
+//!
+//! Holding `a₃` at neutral is exact for level heading at every heading at this latitude: `h` then absorbs
+//! `Z·(a₃ − e_z)`. Under tilt, and at another dip, the held part shows as heading error; the result says so.
+
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use nalgebra::{DMatrix, DVector, Dyn, Matrix3, OMatrix, OVector, Owned, Vector3};
+use thiserror::Error;
+
+use crate::heading::{attitude, heading_difference_deg, wrap_360};
+use crate::scalar::{invert_information, FitError};
+
+/// A static pose of the vehicle as the installation fit sees it: the module's corrected readings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehiclePose {
+    /// Start of the pose, seconds.
+    pub t_start_s: f64,
+    /// Unit down vector, body axes (from the calibrated accelerometer).
+    pub down: Vector3<f64>,
+    /// Field from the module's calibration, µT, body axes: `m_sensor`.
+    pub field_ut: Vector3<f64>,
+    /// 1σ of each axis of `field_ut`, µT (the pose's averaged noise).
+    pub field_sigma_ut: f64,
+    /// 1σ of the down vector's direction, radians.
+    pub down_sigma_rad: f64,
+}
+
+/// The local field the installation is judged against.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalFieldRef {
+    /// Intensity `F`, µT.
+    pub field_ut: f64,
+    /// Dip `I`, degrees, positive down.
+    pub dip_deg: f64,
+}
+
+/// Largest 1σ of an entry of `a₃` (soft iron of the vertical field) for it to be estimated rather than held.
+pub const A3_MAX_SIGMA: f64 = 0.01;
+
+/// Sectors of heading a swing must cover, each 360°/[`HEADING_SECTORS`] wide.
+pub const HEADING_SECTORS: usize = 8;
+
+/// A parameter group held at its neutral value, and why.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Held {
+    /// Rotation about the vertical (a constant heading offset; deviation coefficient A): never seen by the
+    /// field alone.
+    HeadingOffset,
+    /// The third column of A, soft iron of the vertical field (heeling error): not separable from hard iron
+    /// without enough tilt.
+    VerticalSoftIron,
+}
+
+impl std::fmt::Display for Held {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::HeadingOffset => {
+                "rotation about the vertical (a constant heading offset, deviation coefficient A): held at 0°, \
+                 it needs a known heading"
+            }
+            Self::VerticalSoftIron => {
+                "soft iron of the vertical field (third column of A): held at (0, 0, 1), not separable from hard \
+                 iron on level ground; exact for level heading at this dip, not under tilt or at another latitude"
+            }
+        })
+    }
+}
+
+/// Why an installation could not be estimated.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum InstallError {
+    /// The headings seen do not go round.
+    #[error(
+        "the drive covers too few headings: still missing {}; drive a full circle, or stop at headings \
+         in those sectors",
+        .missing.iter().map(|(a, b)| format!("{a:.0}°-{b:.0}°")).collect::<Vec<_>>().join(", ")
+    )]
+    TooFewHeadings {
+        /// Compass-heading sectors `[from, to)` with no pose, degrees.
+        missing: Vec<(f64, f64)>,
+    },
+    /// Too few poses for the parameters.
+    #[error("only {have} static stops, at least {need} are needed: stop at more headings")]
+    TooFewPoses {
+        /// Poses given.
+        have: usize,
+        /// Needed.
+        need: usize,
+    },
+    /// A pose holds NaN or infinity.
+    #[error("stop {index} holds a value that is not a finite number: the recording is corrupt")]
+    NotFinite {
+        /// Index.
+        index: usize,
+    },
+    /// The fit failed.
+    #[error("the installation fit failed: {0}")]
+    Fit(#[source] FitError),
+}
+
+/// The estimated installation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Installation {
+    /// Soft iron `A`.
+    pub soft_iron: Matrix3<f64>,
+    /// Hard iron `h`, µT.
+    pub hard_iron_ut: Vector3<f64>,
+    /// Parameter groups held at neutral values.
+    pub held: Vec<Held>,
+    /// Covariance of the estimated parameters, in the order of [`Installation::parameter_names`].
+    pub covariance: DMatrix<f64>,
+    /// Names of the estimated parameters.
+    pub parameter_names: Vec<&'static str>,
+    /// RMS of `|m| − F` over the poses, µT.
+    pub field_rms_ut: f64,
+    /// RMS of `d·m − Z` over the poses, µT.
+    pub vertical_rms_ut: f64,
+    /// χ² per degree of freedom against the poses' own noise.
+    pub chi2_reduced: f64,
+    /// Largest tilt seen, degrees.
+    pub max_tilt_deg: f64,
+    /// Poses used.
+    pub poses: usize,
+    /// The local field used.
+    pub reference: LocalFieldRef,
+}
+
+impl Installation {
+    /// The neutral installation (`A = I`, `h = 0`).
+    pub fn neutral(reference: LocalFieldRef) -> Self {
+        Self {
+            soft_iron: Matrix3::identity(),
+            hard_iron_ut: Vector3::zeros(),
+            held: vec![Held::HeadingOffset, Held::VerticalSoftIron],
+            covariance: DMatrix::zeros(0, 0),
+            parameter_names: Vec::new(),
+            field_rms_ut: f64::NAN,
+            vertical_rms_ut: f64::NAN,
+            chi2_reduced: f64::NAN,
+            max_tilt_deg: 0.0,
+            poses: 0,
+            reference,
+        }
+    }
+
+    /// `m = A⁻¹(m_sensor − h)`; `None` when `A` is singular.
+    pub fn correct(&self, m_sensor: &Vector3<f64>) -> Option<Vector3<f64>> {
+        Some(self.soft_iron.try_inverse()? * (m_sensor - self.hard_iron_ut))
+    }
+}
+
+/// The twelve parameters `(A row-major, h)` as a linear image of the estimated ones: `full = N + B·x`.
+#[derive(Debug, Clone)]
+struct Parametrisation {
+    basis: DMatrix<f64>,
+    names: Vec<&'static str>,
+}
+
+impl Parametrisation {
+    /// Symmetric upper 2×2 block (A₁₁, A₁₂ = A₂₁, A₂₂), A₃₁, A₃₂, then `a₃` (A₁₃, A₂₃, A₃₃) if estimated, then h.
+    fn new(estimate_a3: bool) -> Self {
+        let mut cols: Vec<(Vec<(usize, f64)>, &'static str)> = vec![
+            (vec![(0, 1.0)], "A11"),
+            (vec![(1, 1.0), (3, 1.0)], "A12=A21"),
+            (vec![(4, 1.0)], "A22"),
+            (vec![(6, 1.0)], "A31"),
+            (vec![(7, 1.0)], "A32"),
+        ];
+        if estimate_a3 {
+            cols.push((vec![(2, 1.0)], "A13"));
+            cols.push((vec![(5, 1.0)], "A23"));
+            cols.push((vec![(8, 1.0)], "A33"));
+        }
+        cols.push((vec![(9, 1.0)], "hx_ut"));
+        cols.push((vec![(10, 1.0)], "hy_ut"));
+        cols.push((vec![(11, 1.0)], "hz_ut"));
+        let mut basis = DMatrix::zeros(12, cols.len());
+        for (j, (entries, _)) in cols.iter().enumerate() {
+            for &(i, v) in entries {
+                basis[(i, j)] = v;
+            }
+        }
+        Self {
+            names: cols.into_iter().map(|c| c.1).collect(),
+            basis,
+        }
+    }
+
+    fn full(&self, x: &DVector<f64>) -> (Matrix3<f64>, Vector3<f64>) {
+        let f = &self.basis * x;
+        let a = Matrix3::identity() + Matrix3::from_row_slice(&f.as_slice()[..9]);
+        (a, Vector3::new(f[9], f[10], f[11]))
+    }
+}
+
+/// The least-squares problem: two residuals per pose.
+#[derive(Debug, Clone)]
+struct InstallProblem<'a> {
+    poses: &'a [VehiclePose],
+    reference: LocalFieldRef,
+    param: &'a Parametrisation,
+    x: DVector<f64>,
+}
+
+impl InstallProblem<'_> {
+    fn sigmas(&self, p: &VehiclePose) -> (f64, f64) {
+        let h = self.reference.field_ut * self.reference.dip_deg.to_radians().cos();
+        let s1 = p.field_sigma_ut.max(1e-6);
+        let s2 = (p.field_sigma_ut.powi(2) + (h * p.down_sigma_rad).powi(2))
+            .sqrt()
+            .max(1e-6);
+        (s1, s2)
+    }
+}
+
+impl LeastSquaresProblem<f64, Dyn, Dyn> for InstallProblem<'_> {
+    type ResidualStorage = Owned<f64, Dyn>;
+    type JacobianStorage = Owned<f64, Dyn, Dyn>;
+    type ParameterStorage = Owned<f64, Dyn>;
+
+    fn set_params(&mut self, x: &DVector<f64>) {
+        self.x.copy_from(x);
+    }
+
+    fn params(&self) -> DVector<f64> {
+        self.x.clone()
+    }
+
+    fn residuals(&self) -> Option<OVector<f64, Dyn>> {
+        let (a, h) = self.param.full(&self.x);
+        let w = a.try_inverse()?;
+        let z = self.reference.field_ut * self.reference.dip_deg.to_radians().sin();
+        let mut r = DVector::zeros(2 * self.poses.len());
+        for (i, p) in self.poses.iter().enumerate() {
+            let m = w * (p.field_ut - h);
+            let (s1, s2) = self.sigmas(p);
+            r[2 * i] = (m.norm() - self.reference.field_ut) / s1;
+            r[2 * i + 1] = (p.down.dot(&m) - z) / s2;
+        }
+        Some(r)
+    }
+
+    /// With `W = A⁻¹` and `m = W(f − h)`: `∂m/∂A_jk = −W·e_j·m_k` and `∂m/∂h = −W`; then `∂r₁ = m̂ᵀ∂m/σ₁` and
+    /// `∂r₂ = dᵀ∂m/σ₂`, mapped through the parametrisation's basis.
+    fn jacobian(&self) -> Option<OMatrix<f64, Dyn, Dyn>> {
+        let (a, h) = self.param.full(&self.x);
+        let w = a.try_inverse()?;
+        let mut jf = DMatrix::zeros(2 * self.poses.len(), 12);
+        for (i, p) in self.poses.iter().enumerate() {
+            let m = w * (p.field_ut - h);
+            let (s1, s2) = self.sigmas(p);
+            let mh = m.try_normalize(1e-300)?;
+            for (row, v, s) in [(2 * i, mh, s1), (2 * i + 1, p.down, s2)] {
+                // vᵀ·∂m/∂A_jk = −(Wᵀv)_j·m_k.
+                let wv = w.transpose() * v;
+                for j in 0..3 {
+                    for k in 0..3 {
+                        jf[(row, 3 * j + k)] = -wv[j] * m[k] / s;
+                    }
+                }
+                for k in 0..3 {
+                    jf[(row, 9 + k)] = -wv[k] / s;
+                }
+            }
+        }
+        Some(jf * &self.param.basis)
+    }
+}
+
+/// Compass headings (module layer only) of the poses, degrees.
+fn compass_headings(poses: &[VehiclePose]) -> Vec<f64> {
+    poses
+        .iter()
+        .filter_map(|p| attitude(&(-p.down), &p.field_ut).map(|a| a.heading_deg))
+        .collect()
+}
+
+/// The heading sectors with no pose, `[from, to)` degrees.
+pub fn missing_heading_sectors(poses: &[VehiclePose]) -> Vec<(f64, f64)> {
+    let width = 360.0 / HEADING_SECTORS as f64;
+    let headings = compass_headings(poses);
+    (0..HEADING_SECTORS)
+        .map(|k| (k as f64 * width, (k + 1) as f64 * width))
+        .filter(|(a, b)| !headings.iter().any(|h| h >= a && h < b))
+        .collect()
+}
+
+fn solve(
+    poses: &[VehiclePose],
+    reference: LocalFieldRef,
+    param: &Parametrisation,
+) -> Result<(DVector<f64>, DMatrix<f64>, f64), FitError> {
+    let problem = InstallProblem {
+        poses,
+        reference,
+        param,
+        x: DVector::zeros(param.names.len()),
+    };
+    let (problem, report) = LevenbergMarquardt::new()
+        .with_patience(200)
+        .minimize(problem);
+    if !report.objective_function.is_finite() {
+        return Err(FitError::NoConvergence(format!("{:?}", report.termination)));
+    }
+    let (Some(r), Some(j)) = (problem.residuals(), problem.jacobian()) else {
+        return Err(FitError::Degenerate);
+    };
+    let dof = (r.len() as f64 - param.names.len() as f64).max(1.0);
+    let chi2 = r.norm_squared() / dof;
+    let (inv, _) = invert_information(&j)?;
+    Ok((problem.x.clone(), inv * chi2.max(1.0), chi2))
+}
+
+/// Estimates the installation from static poses at many headings.
+pub fn fit_installation(
+    poses: &[VehiclePose],
+    reference: LocalFieldRef,
+) -> Result<Installation, InstallError> {
+    if let Some(index) = poses.iter().position(|p| {
+        !(p.down
+            .iter()
+            .chain(p.field_ut.iter())
+            .all(|v| v.is_finite())
+            && p.field_sigma_ut.is_finite()
+            && p.down_sigma_rad.is_finite())
+    }) {
+        return Err(InstallError::NotFinite { index });
+    }
+    let missing = missing_heading_sectors(poses);
+    if !missing.is_empty() {
+        return Err(InstallError::TooFewHeadings { missing });
+    }
+    // Two equations per pose; eight parameters at least, and room to judge them.
+    let need = 8;
+    if poses.len() < need {
+        return Err(InstallError::TooFewPoses {
+            have: poses.len(),
+            need,
+        });
+    }
+    let max_tilt_deg = poses
+        .iter()
+        .map(|p| p.down.z.clamp(-1.0, 1.0).acos().to_degrees())
+        .fold(0.0, f64::max);
+    // Try a₃ free; keep it only where the information fixes it.
+    let with_a3 = Parametrisation::new(true);
+    let (param, (x, cov, chi2), held) = match solve(poses, reference, &with_a3) {
+        Ok((x, cov, chi2)) if (5..8).all(|k| cov[(k, k)].sqrt() <= A3_MAX_SIGMA) => {
+            (with_a3, (x, cov, chi2), vec![Held::HeadingOffset])
+        }
+        _ => {
+            let p = Parametrisation::new(false);
+            let s = solve(poses, reference, &p).map_err(InstallError::Fit)?;
+            (p, s, vec![Held::HeadingOffset, Held::VerticalSoftIron])
+        }
+    };
+    let (a, h) = param.full(&x);
+    let w = a
+        .try_inverse()
+        .ok_or(InstallError::Fit(FitError::Degenerate))?;
+    let z = reference.field_ut * reference.dip_deg.to_radians().sin();
+    let n = poses.len() as f64;
+    let (mut s1, mut s2) = (0.0, 0.0);
+    for p in poses {
+        let m = w * (p.field_ut - h);
+        s1 += (m.norm() - reference.field_ut).powi(2);
+        s2 += (p.down.dot(&m) - z).powi(2);
+    }
+    Ok(Installation {
+        soft_iron: a,
+        hard_iron_ut: h,
+        held,
+        covariance: cov,
+        parameter_names: param.names.clone(),
+        field_rms_ut: (s1 / n).sqrt(),
+        vertical_rms_ut: (s2 / n).sqrt(),
+        chi2_reduced: chi2,
+        max_tilt_deg,
+        poses: poses.len(),
+        reference,
+    })
+}
+
+/// Hard iron only, from stops at a known magnetic heading (a surveyed line, a dual-antenna GNSS): the field the
+/// module should see there, from the local field and each stop's tilt, is subtracted from what it sees. Soft
+/// iron stays neutral; the result is marked as such by `held`.
+pub fn hard_iron_from_known_heading(
+    poses: &[VehiclePose],
+    reference: LocalFieldRef,
+    magnetic_heading_deg: f64,
+) -> Result<Installation, InstallError> {
+    if poses.is_empty() {
+        return Err(InstallError::TooFewPoses { have: 0, need: 1 });
+    }
+    let mut sum = Vector3::zeros();
+    for (index, p) in poses.iter().enumerate() {
+        if !p
+            .down
+            .iter()
+            .chain(p.field_ut.iter())
+            .all(|v| v.is_finite())
+        {
+            return Err(InstallError::NotFinite { index });
+        }
+        sum += p.field_ut - expected_body_field(p.down, magnetic_heading_deg, reference);
+    }
+    let h = sum / poses.len() as f64;
+    let mut inst = Installation::neutral(reference);
+    inst.hard_iron_ut = h;
+    inst.poses = poses.len();
+    let sigma = poses.iter().map(|p| p.field_sigma_ut).sum::<f64>()
+        / poses.len() as f64
+        / (poses.len() as f64).sqrt();
+    inst.covariance = DMatrix::from_diagonal(&DVector::repeat(3, sigma * sigma));
+    inst.parameter_names = vec!["hx_ut", "hy_ut", "hz_ut"];
+    Ok(inst)
+}
+
+/// The Earth's field in body axes for a down vector and a magnetic heading: the body is turned to `heading`
+/// about the vertical, then tilted so that its down axis is `down`.
+pub fn expected_body_field(down: Vector3<f64>, heading_deg: f64, r: LocalFieldRef) -> Vector3<f64> {
+    let (si, ci) = r.dip_deg.to_radians().sin_cos();
+    let f_ned = Vector3::new(r.field_ut * ci, 0.0, r.field_ut * si);
+    // Level frame of the body: x forward horizontal at `heading`, z down.
+    let (sp, cp) = heading_deg.to_radians().sin_cos();
+    let level = Vector3::new(cp * f_ned.x, -sp * f_ned.x, f_ned.z);
+    // Tilt from level to `down`: the rotation that takes z onto `down` (smallest angle).
+    let z = Vector3::z();
+    let axis = z.cross(&down);
+    let angle = z.dot(&down).clamp(-1.0, 1.0).acos();
+    match nalgebra::Unit::try_new(axis, 1e-12) {
+        Some(axis) => nalgebra::Rotation3::from_axis_angle(&axis, angle) * level,
+        None => level,
+    }
+}
+
+/// The classic deviation card of a compass installation: `δ = magnetic − compass heading` every 15° of compass
+/// heading, before (module layer alone) and after (with the installation layer), and the coefficients of
+/// `δ(ψ) = A + B sin ψ + C cos ψ + D sin 2ψ + E cos 2ψ`, degrees, with 1σ.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviationCard {
+    /// Compass headings, degrees (0, 15, …, 345).
+    pub compass_heading_deg: Vec<f64>,
+    /// Deviation before, degrees.
+    pub before_deg: Vec<f64>,
+    /// Residual deviation after, degrees: 0 by construction for the estimate; see `after_sigma_deg`.
+    pub after_deg: Vec<f64>,
+    /// 1σ of the residual deviation after, from the installation's covariance, degrees.
+    pub after_sigma_deg: Vec<f64>,
+    /// A, B, C, D, E before, degrees.
+    pub coefficients_before: [f64; 5],
+    /// Their 1σ, degrees (from the installation's covariance).
+    pub coefficients_before_sigma: [f64; 5],
+    /// A, B, C, D, E after, degrees.
+    pub coefficients_after: [f64; 5],
+    /// Their 1σ, degrees.
+    pub coefficients_after_sigma: [f64; 5],
+    /// Whether A is known (a known heading took part); otherwise it is held at 0 and unknown.
+    pub a_observed: bool,
+}
+
+/// Least-squares A..E of a deviation curve sampled at `psi_deg`.
+fn coefficients(psi_deg: &[f64], delta_deg: &[f64]) -> [f64; 5] {
+    let rows = psi_deg.len();
+    let m = DMatrix::from_fn(rows, 5, |i, j| {
+        let p = psi_deg[i].to_radians();
+        match j {
+            0 => 1.0,
+            1 => p.sin(),
+            2 => p.cos(),
+            3 => (2.0 * p).sin(),
+            _ => (2.0 * p).cos(),
+        }
+    });
+    let b = DVector::from_column_slice(delta_deg);
+    let x = m
+        .svd(true, true)
+        .solve(&b, 1e-12)
+        .unwrap_or_else(|_| DVector::zeros(5));
+    [x[0], x[1], x[2], x[3], x[4]]
+}
+
+/// The deviation card of an installation, level, at its reference field.
+pub fn deviation_card(inst: &Installation) -> DeviationCard {
+    let r = inst.reference;
+    let psi: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+    // For each compass heading, find the magnetic heading the module layer reads as it (a fixed point:
+    // deviation is small) and the deviation there.
+    let compass_of = |inst: &Installation, magnetic: f64| -> Option<f64> {
+        let sensed =
+            inst.soft_iron * expected_body_field(Vector3::z(), magnetic, r) + inst.hard_iron_ut;
+        attitude(&Vector3::new(0.0, 0.0, -1.0), &sensed).map(|a| a.heading_deg)
+    };
+    let deviation = |inst: &Installation, compass: f64| -> f64 {
+        let mut magnetic = compass;
+        for _ in 0..30 {
+            let Some(c) = compass_of(inst, magnetic) else {
+                return f64::NAN;
+            };
+            let err = heading_difference_deg(compass, c);
+            magnetic = wrap_360(magnetic + err);
+            if err.abs() < 1e-9 {
+                break;
+            }
+        }
+        heading_difference_deg(magnetic, compass)
+    };
+    let before: Vec<f64> = psi.iter().map(|&c| deviation(inst, c)).collect();
+    // Sensitivity of each deviation to the estimated parameters, for the 1σ of before and after alike.
+    let param = if inst.held.contains(&Held::VerticalSoftIron) {
+        Parametrisation::new(false)
+    } else {
+        Parametrisation::new(true)
+    };
+    let k = inst.covariance.nrows();
+    let x0 = if k == param.names.len() {
+        // Recover x from A and h through the basis (least squares; exact for these bases).
+        let mut full = DVector::zeros(12);
+        let e = inst.soft_iron - Matrix3::identity();
+        for i in 0..9 {
+            full[i] = e[(i / 3, i % 3)];
+        }
+        for i in 0..3 {
+            full[9 + i] = inst.hard_iron_ut[i];
+        }
+        param.basis.clone().svd(true, true).solve(&full, 1e-12).ok()
+    } else {
+        None
+    };
+    let mut grads = DMatrix::zeros(psi.len(), k);
+    if let Some(x0) = &x0 {
+        for j in 0..k {
+            let step = 1e-6;
+            let mut xp = x0.clone();
+            xp[j] += step;
+            let mut xm = x0.clone();
+            xm[j] -= step;
+            let (ap, hp) = param.full(&xp);
+            let (am, hm) = param.full(&xm);
+            let ip = Installation {
+                soft_iron: ap,
+                hard_iron_ut: hp,
+                ..inst.clone()
+            };
+            let im = Installation {
+                soft_iron: am,
+                hard_iron_ut: hm,
+                ..inst.clone()
+            };
+            for (i, &c) in psi.iter().enumerate() {
+                grads[(i, j)] = (deviation(&ip, c) - deviation(&im, c)) / (2.0 * step);
+            }
+        }
+    } else if k == 3 {
+        // Hard iron only: the basis is h itself.
+        for j in 0..3 {
+            let step = 1e-6;
+            let mut ip = inst.clone();
+            ip.hard_iron_ut[j] += step;
+            let mut im = inst.clone();
+            im.hard_iron_ut[j] -= step;
+            for (i, &c) in psi.iter().enumerate() {
+                grads[(i, j)] = (deviation(&ip, c) - deviation(&im, c)) / (2.0 * step);
+            }
+        }
+    }
+    let cov_dev = &grads * &inst.covariance * grads.transpose();
+    let after_sigma: Vec<f64> = (0..psi.len())
+        .map(|i| cov_dev[(i, i)].max(0.0).sqrt())
+        .collect();
+    // Coefficients are a linear map of the curve: propagate its covariance.
+    let design = DMatrix::from_fn(psi.len(), 5, |i, j| {
+        let p = psi[i].to_radians();
+        match j {
+            0 => 1.0,
+            1 => p.sin(),
+            2 => p.cos(),
+            3 => (2.0 * p).sin(),
+            _ => (2.0 * p).cos(),
+        }
+    });
+    let pinv = (design.transpose() * &design)
+        .try_inverse()
+        .map(|i| i * design.transpose());
+    let coef_sigma = pinv.map_or([f64::NAN; 5], |p| {
+        let c = &p * &cov_dev * p.transpose();
+        std::array::from_fn(|j| c[(j, j)].max(0.0).sqrt())
+    });
+    DeviationCard {
+        before_deg: before.clone(),
+        after_deg: vec![0.0; psi.len()],
+        after_sigma_deg: after_sigma,
+        coefficients_before: coefficients(&psi, &before),
+        coefficients_before_sigma: coef_sigma,
+        coefficients_after: [0.0; 5],
+        coefficients_after_sigma: coef_sigma,
+        a_observed: !inst.held.contains(&Held::HeadingOffset),
+        compass_heading_deg: psi,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn reference() -> LocalFieldRef {
+        LocalFieldRef {
+            field_ut: 50.0,
+            dip_deg: 60.0,
+        }
+    }
+
+    fn poses(a: &Matrix3<f64>, h: &Vector3<f64>, tilt_deg: f64, n: usize) -> Vec<VehiclePose> {
+        (0..n)
+            .map(|k| {
+                let heading = k as f64 * 360.0 / n as f64 + 3.0;
+                let pitch = tilt_deg * (k as f64 * 1.7).sin();
+                let roll = tilt_deg * (k as f64 * 2.3).cos();
+                let c = crate::truth::body_from_ned(heading, pitch, roll);
+                let down = c * Vector3::z();
+                let r = reference();
+                let f = c * crate::truth::field_ned(r.field_ut, r.dip_deg);
+                VehiclePose {
+                    t_start_s: k as f64,
+                    down,
+                    field_ut: a * f + h,
+                    field_sigma_ut: 0.02,
+                    down_sigma_rad: 1e-4,
+                }
+            })
+            .collect()
+    }
+
+    fn sample_installation() -> (Matrix3<f64>, Vector3<f64>) {
+        (
+            Matrix3::new(1.03, 0.01, 0.02, 0.01, 0.98, -0.015, 0.012, -0.008, 1.01),
+            Vector3::new(8.0, -5.0, 12.0),
+        )
+    }
+
+    #[test]
+    fn level_data_fix_the_horizontal_columns_and_hold_the_rest() {
+        let (a, h) = sample_installation();
+        let inst = fit_installation(&poses(&a, &h, 0.0, 36), reference()).unwrap();
+        assert_eq!(inst.held, vec![Held::HeadingOffset, Held::VerticalSoftIron]);
+        // Level heading is exact at every heading: the corrected field's horizontal part points where the
+        // true one does, up to the held constant offset (here the true A's xy block is symmetric: zero).
+        for p in poses(&a, &h, 0.0, 24) {
+            let m = inst.correct(&p.field_ut).unwrap();
+            let truth = a.try_inverse().unwrap() * (p.field_ut - h);
+            let ht = attitude(&(-p.down), &truth).unwrap().heading_deg;
+            let hm = attitude(&(-p.down), &m).unwrap().heading_deg;
+            assert!(heading_difference_deg(ht, hm).abs() < 1e-6, "{ht} vs {hm}");
+        }
+        // The observable columns are the true ones.
+        for (i, j) in [(0, 0), (0, 1), (1, 1), (2, 0), (2, 1)] {
+            assert!((inst.soft_iron[(i, j)] - a[(i, j)]).abs() < 1e-6, "A{i}{j}");
+        }
+    }
+
+    #[test]
+    fn slopes_make_the_vertical_column_observable() {
+        let (a, h) = sample_installation();
+        let level = fit_installation(&poses(&a, &h, 0.0, 72), reference()).unwrap();
+        let sloped = fit_installation(&poses(&a, &h, 5.0, 72), reference()).unwrap();
+        assert!(level.held.contains(&Held::VerticalSoftIron));
+        assert_eq!(sloped.held, vec![Held::HeadingOffset]);
+        assert!((sloped.soft_iron - a).norm() < 1e-4, "{}", sloped.soft_iron);
+        assert!(
+            (sloped.hard_iron_ut - h).norm() < 1e-3,
+            "{}",
+            sloped.hard_iron_ut
+        );
+    }
+
+    #[test]
+    fn a_half_circle_is_refused_naming_the_headings() {
+        let (a, h) = sample_installation();
+        let half: Vec<VehiclePose> = poses(&a, &h, 0.0, 36).into_iter().take(18).collect();
+        let err = fit_installation(&half, reference()).unwrap_err();
+        assert!(matches!(err, InstallError::TooFewHeadings { .. }), "{err}");
+        assert!(err.to_string().contains("°-"), "{err}");
+    }
+
+    #[test]
+    fn the_jacobian_matches_central_differences() {
+        let (a, h) = sample_installation();
+        let p = poses(&a, &h, 4.0, 20);
+        let param = Parametrisation::new(true);
+        let mut problem = InstallProblem {
+            poses: &p,
+            reference: reference(),
+            param: &param,
+            x: DVector::from_fn(param.names.len(), |i, _| 0.01 * (i as f64 + 1.0)),
+        };
+        let j = problem.jacobian().unwrap();
+        let x0 = problem.x.clone();
+        for k in 0..x0.len() {
+            let step = 1e-6;
+            let mut xp = x0.clone();
+            xp[k] += step;
+            problem.set_params(&xp);
+            let rp = problem.residuals().unwrap();
+            let mut xm = x0.clone();
+            xm[k] -= step;
+            problem.set_params(&xm);
+            let rm = problem.residuals().unwrap();
+            problem.set_params(&x0);
+            for i in 0..rp.len() {
+                let numeric = (rp[i] - rm[i]) / (2.0 * step);
+                assert!(
+                    (numeric - j[(i, k)]).abs() <= 1e-4 * (1.0 + numeric.abs()),
+                    "row {i} column {k}: {numeric} vs {}",
+                    j[(i, k)]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_deviation_card_of_hard_iron_is_b_and_c() {
+        // A fore-aft hard iron hx deflects north-pointing by atan(hx/H) at ψ = 90°: mostly B.
+        let r = reference();
+        let mut inst = Installation::neutral(r);
+        inst.hard_iron_ut = Vector3::new(2.0, 0.0, 0.0);
+        let card = deviation_card(&inst);
+        let [a, b, c, d, e] = card.coefficients_before;
+        let horizontal = r.field_ut * r.dip_deg.to_radians().cos();
+        let expected_b = (2.0 / horizontal).asin().to_degrees();
+        assert!((b.abs() - expected_b).abs() < 0.1, "B {b} vs {expected_b}");
+        assert!(
+            a.abs() < 0.05 && c.abs() < 0.05 && d.abs() < 0.1 && e.abs() < 0.1,
+            "{a} {c} {d} {e}"
+        );
+    }
+
+    #[test]
+    fn the_expected_body_field_is_the_truth_models() {
+        let r = reference();
+        for (yaw, pitch, roll) in [(0.0, 0.0, 0.0), (123.0, 4.0, -3.0), (250.0, -5.0, 2.0)] {
+            let c = crate::truth::body_from_ned(yaw, pitch, roll);
+            let want = c * crate::truth::field_ned(r.field_ut, r.dip_deg);
+            // The heading the level frame uses is the body's heading after tilt: only equal when small tilts
+            // keep the yaw; compare the vertical component and magnitude, which do not depend on it.
+            let got = expected_body_field(c * Vector3::z(), yaw, r);
+            assert!((got.norm() - want.norm()).abs() < 1e-9);
+            assert!(((c * Vector3::z()).dot(&got) - (c * Vector3::z()).dot(&want)).abs() < 1e-9);
+        }
+    }
+}
