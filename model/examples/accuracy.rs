@@ -328,6 +328,86 @@ fn main() {
     let runs = arg("--batch", 1000);
     robust_batch(runs, 30, 60);
     robust_batch(runs, 20, 40);
+    vehicle_batch(arg("--vehicles", 20));
+}
+
+/// The installation layer on simulated vehicles: bench calibration of the module, then a drive of 40 stops on
+/// slopes up to ±5°, `fit_installation`, and the level heading error every 15° before and after.
+fn vehicle_batch(vehicles: u64) {
+    use compassd_model::evaluate::{level_heading_errors_deg, rms, vehicle_trial};
+    use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
+    let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+    let (mut before, mut after, mut held_a3, mut refused) = (Vec::new(), Vec::new(), 0, 0);
+    let mut b_coef = Vec::new();
+    for seed in 1..=vehicles {
+        let trial = vehicle_trial(seed, 40, 5.0);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed + 900);
+        let stations = MotionScript::HandHeld { poses: 30 }.stations(&mut rng);
+        let bench_poses = poses_of(SampleStream::from_stations_seeded(
+            trial.bench.clone(),
+            stations,
+            MotionSettings::default(),
+            seed,
+        ));
+        let env = trial.installed.environment;
+        let settings = CalibrationSettings {
+            gravity_mps2: env.gravity_mps2,
+            field: FieldReference::Absolute {
+                field_ut: env.field_ut,
+            },
+            ..CalibrationSettings::default()
+        };
+        let Some(bench) = calibrate(&bench_poses, &settings)
+            .ok()
+            .and_then(|c| c.corrector())
+        else {
+            refused += 1;
+            continue;
+        };
+        let reference = LocalFieldRef {
+            field_ut: env.field_ut,
+            dip_deg: env.dip_deg,
+        };
+        let Ok(inst) = fit_installation(&vehicle_poses(&bench, &trial.poses), reference) else {
+            refused += 1;
+            continue;
+        };
+        held_a3 += usize::from(inst.held.len() > 1);
+        let card = deviation_card(&inst);
+        b_coef.push(
+            card.coefficients_before[1]
+                .abs()
+                .max(card.coefficients_before[2].abs()),
+        );
+        before.extend(level_heading_errors_deg(
+            &trial.installed,
+            &headings,
+            |a, m| bench.attitude(a, m).map(|x| x.heading_deg),
+        ));
+        after.extend(level_heading_errors_deg(
+            &trial.installed,
+            &headings,
+            |a, m| {
+                let field = inst.correct(&bench.mag(m))?;
+                compassd_model::heading::attitude(&bench.accel(a), &field).map(|x| x.heading_deg)
+            },
+        ));
+    }
+    b_coef.sort_by(f64::total_cmp);
+    println!(
+        "\nVehicle swing: {vehicles} simulated vehicles (hard iron 2-20 µT, symmetric soft iron ±3 %), 40 stops \
+         on slopes up to ±5°, level heading every 15°"
+    );
+    println!("  refused: {refused}; vertical soft iron held (not observable from these slopes): {held_a3}");
+    println!(
+        "  level heading error, RMS over all headings and vehicles: before (module layer alone) {:.3}°, after {:.4}°",
+        rms(&before),
+        rms(&after)
+    );
+    println!(
+        "  largest of |B|, |C| before, median over vehicles: {:.2}°",
+        b_coef.get(b_coef.len() / 2).copied().unwrap_or(f64::NAN)
+    );
 }
 
 /// The robust-calibration batch over `runs` random modules with `lo..=hi` poses.

@@ -275,6 +275,99 @@ pub fn turntable_station_errors_deg(
         .collect()
 }
 
+/// A simulated vehicle: a module calibrated on the bench, then bolted into a vehicle whose iron adds soft iron
+/// `A` and hard iron `h` (body axes), driven to stops at random headings on roads sloping up to `slope_deg`,
+/// braking and cornering in between.
+#[derive(Debug, Clone)]
+pub struct VehicleTrial {
+    /// The module as installed: its own errors with the vehicle's iron folded in.
+    pub installed: TruthModule,
+    /// The module alone (what the bench calibration saw).
+    pub bench: TruthModule,
+    /// The vehicle's soft iron `A`.
+    pub soft_iron: Matrix3<f64>,
+    /// The vehicle's hard iron `h`, µT.
+    pub hard_iron_ut: Vector3<f64>,
+    /// The stops the detector found.
+    pub poses: Vec<Pose>,
+}
+
+/// A random vehicle installation (hard iron 2-20 µT, soft iron a few %) and a drive of `stops` stops.
+pub fn vehicle_trial(seed: u64, stops: usize, slope_deg: f64) -> VehicleTrial {
+    let bench = TruthModule::random(seed);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e41c1e);
+    let dir = Vector3::<f64>::from_fn(|_, _| rng.random_range(-1.0..1.0))
+        .try_normalize(1e-9)
+        .unwrap_or_else(Vector3::x);
+    let hard_iron_ut = dir * rng.random_range(2.0..20.0);
+    let sym = Matrix3::from_fn(|_, _| rng.random_range(-0.03..0.03));
+    let soft_iron = Matrix3::identity() + (sym + sym.transpose()) * 0.5;
+    // h_sensor = S·(A·m + h) + h₀: the installed module's soft iron S·A and hard iron S·h + h₀.
+    let mut installed = bench.clone();
+    installed.soft_iron = bench.soft_iron * soft_iron;
+    installed.hard_iron_ut = bench.soft_iron * hard_iron_ut + bench.hard_iron_ut;
+    // Stops at random headings, stratified so that a drive of a few dozen stops goes round.
+    let mut order: Vec<usize> = (0..stops).collect();
+    for i in (1..stops).rev() {
+        order.swap(i, rng.random_range(0..=i));
+    }
+    let stations: Vec<Station> = order
+        .into_iter()
+        .map(|k| {
+            Station::new(
+                (k as f64 + rng.random::<f64>()) * 360.0 / stops.max(1) as f64,
+                rng.random_range(-slope_deg..=slope_deg),
+                rng.random_range(-slope_deg..=slope_deg),
+                rng.random_range(2.0..4.0),
+            )
+        })
+        .collect();
+    let settings = MotionSettings {
+        move_s: 3.0,
+        move_accel_mps2: 2.5,
+        ..MotionSettings::default()
+    };
+    let mut detector = PoseDetector::new(DetectorSettings {
+        min_separation_deg: 2.0,
+        ..DetectorSettings::default()
+    });
+    for s in
+        SampleStream::from_stations_seeded(installed.clone(), stations, settings, seed ^ 0xd21e)
+    {
+        detector.push(to_sample(&s));
+    }
+    detector.finish();
+    VehicleTrial {
+        poses: detector.poses().to_vec(),
+        installed,
+        bench,
+        soft_iron,
+        hard_iron_ut,
+    }
+}
+
+/// Level heading error, degrees, at `headings` of the installed module read through `correct` (a function of
+/// the raw accelerometer and magnetometer readings giving the heading), noise-free.
+pub fn level_heading_errors_deg(
+    module: &TruthModule,
+    headings_deg: &[f64],
+    heading_of: impl Fn(&Vector3<f64>, &Vector3<f64>) -> Option<f64>,
+) -> Vec<f64> {
+    let env = module.environment;
+    let field = field_ned(env.field_ut, env.dip_deg);
+    headings_deg
+        .iter()
+        .filter_map(|&yaw| {
+            let c = body_from_ned(yaw, 0.0, 0.0);
+            let ya = module
+                .accel
+                .reading(&(c * Vector3::new(0.0, 0.0, -env.gravity_mps2)));
+            let ym = module.mag_reading(&(c * field), &Vector3::zeros());
+            heading_of(&ya, &ym).map(|h| heading_difference_deg(h, yaw))
+        })
+        .collect()
+}
+
 /// RMS of a list; NaN when empty.
 pub fn rms(v: &[f64]) -> f64 {
     if v.is_empty() {

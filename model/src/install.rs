@@ -287,6 +287,31 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for InstallProblem<'_> {
     }
 }
 
+/// The installation fit's view of static poses through the module's calibration.
+pub fn vehicle_poses(
+    module: &crate::calibrate::Corrector,
+    poses: &[crate::pose::Pose],
+) -> Vec<VehiclePose> {
+    poses
+        .iter()
+        .filter_map(|p| {
+            let a = module.accel(&p.accel);
+            let down = (-a).try_normalize(1e-300)?;
+            let field_ut = module.mag(&p.mag);
+            // Per-axis noise through the corrections: RMS of the three axes.
+            let field_sigma_ut = (module.mag_matrix * p.mag_sigma).norm() / 3f64.sqrt();
+            let down_sigma_rad = (module.accel_matrix * p.accel_sigma).norm() / a.norm();
+            Some(VehiclePose {
+                t_start_s: p.t_start_s,
+                down,
+                field_ut,
+                field_sigma_ut,
+                down_sigma_rad,
+            })
+        })
+        .collect()
+}
+
 /// Compass headings (module layer only) of the poses, degrees.
 fn compass_headings(poses: &[VehiclePose]) -> Vec<f64> {
     poses

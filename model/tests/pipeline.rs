@@ -150,3 +150,62 @@ fn the_field_from_the_nominal_scale() {
     assert!((f / module.environment.field_ut - 1.0).abs() < 0.06, "{f}");
     assert!(o.calibration.predicted_heading_error_deg < 0.2);
 }
+
+/// Issue 10's accuracy target: after a swing of the simulated vehicle (hard iron 2-20 µT, soft iron a few %,
+/// slopes up to ±5°, braking and cornering between stops), the residual deviation at level is at most 0.2° RMS
+/// over all headings; without the installation layer it is degrees.
+#[test]
+fn a_swing_removes_the_vehicles_deviation() {
+    use compassd_model::evaluate::{level_heading_errors_deg, vehicle_trial};
+    use compassd_model::install::{fit_installation, vehicle_poses, LocalFieldRef};
+    let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+    for seed in 1..=6 {
+        let trial = vehicle_trial(seed, 40, 5.0);
+        // The bench calibration of the module alone.
+        let bench = {
+            let (_, cal, _) = run_until_ready_module(&trial.bench, seed);
+            cal.finish().unwrap().calibration.corrector().unwrap()
+        };
+        let env = trial.installed.environment;
+        let reference = LocalFieldRef {
+            field_ut: env.field_ut,
+            dip_deg: env.dip_deg,
+        };
+        let inst = fit_installation(&vehicle_poses(&bench, &trial.poses), reference).unwrap();
+        let before = level_heading_errors_deg(&trial.installed, &headings, |a, m| {
+            bench.attitude(a, m).map(|x| x.heading_deg)
+        });
+        let after = level_heading_errors_deg(&trial.installed, &headings, |a, m| {
+            let field = inst.correct(&bench.mag(m))?;
+            compassd_model::heading::attitude(&bench.accel(a), &field).map(|x| x.heading_deg)
+        });
+        // A constant offset (the held rotation about the vertical) is not the installation's to see; the
+        // simulated vehicle's soft iron is symmetric, so there is none here.
+        assert!(
+            rms(&after) <= 0.2,
+            "seed {seed}: after {} (before {})",
+            rms(&after),
+            rms(&before)
+        );
+        assert!(rms(&before) > 1.0, "seed {seed}: before {}", rms(&before));
+    }
+}
+
+fn run_until_ready_module(module: &TruthModule, seed: u64) -> (Option<usize>, Calibrator, ()) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 900);
+    let stations = MotionScript::HandHeld { poses: 40 }.stations(&mut rng);
+    let mut cal = Calibrator::new(settings(module));
+    for s in SampleStream::from_stations_seeded(
+        module.clone(),
+        stations,
+        MotionSettings::default(),
+        seed,
+    ) {
+        if let Some(p) = cal.push(to_sample(&s)) {
+            if p.missing.is_none() {
+                return (Some(p.poses), cal, ());
+            }
+        }
+    }
+    (None, cal, ())
+}
