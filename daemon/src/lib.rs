@@ -6,6 +6,7 @@ pub mod calfile;
 pub mod cli;
 pub mod commands;
 pub mod csvio;
+pub mod gpsd;
 pub mod link;
 pub mod live;
 pub mod offline;

@@ -1,0 +1,258 @@
+//! The vehicle's position from a running gpsd, for the World Magnetic Model's declination and field.
+//!
+//! gpsd's JSON protocol: after `?WATCH={"enable":true,"json":true}` on its TCP port, it sends one JSON object
+//! per line; `TPV` objects carry `mode` (2 = 2-D fix, 3 = 3-D fix), `lat`, `lon` and `altHAE` (or `alt`).
+//! Only fixes with `mode ≥ 2` are used. The parsing and the decision to recompute the model are pure
+//! ([`parse_tpv`], [`PositionTracker`]); [`watch_gpsd`] is the thin async client around them.
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+use tokio::net::TcpStream;
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+
+/// gpsd's default address.
+pub const DEFAULT_GPSD: &str = "127.0.0.1:2947";
+
+/// The request that makes gpsd stream JSON reports.
+pub const WATCH_REQUEST: &[u8] = b"?WATCH={\"enable\":true,\"json\":true}\n";
+
+/// A position fix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    /// Latitude, degrees north.
+    pub latitude_deg: f64,
+    /// Longitude, degrees east.
+    pub longitude_deg: f64,
+    /// Height above the ellipsoid (or above mean sea level when gpsd gives no other), metres; 0 for a 2-D fix.
+    pub altitude_m: f64,
+}
+
+/// The fix in one line of gpsd's JSON, if the line is a `TPV` report with a 2-D or 3-D fix.
+pub fn parse_tpv(line: &str) -> Option<Fix> {
+    let v: serde_json::Value = serde_json::from_str(line).ok()?;
+    if v.get("class")?.as_str()? != "TPV" || v.get("mode")?.as_i64()? < 2 {
+        return None;
+    }
+    let latitude_deg = v.get("lat")?.as_f64()?;
+    let longitude_deg = v.get("lon")?.as_f64()?;
+    if !((-90.0..=90.0).contains(&latitude_deg) && (-180.0..=180.0).contains(&longitude_deg)) {
+        return None;
+    }
+    let altitude_m = v
+        .get("altHAE")
+        .or_else(|| v.get("alt"))
+        .and_then(serde_json::Value::as_f64)
+        .filter(|a| a.is_finite())
+        .unwrap_or(0.0);
+    Some(Fix {
+        latitude_deg,
+        longitude_deg,
+        altitude_m,
+    })
+}
+
+/// Great-circle distance, km (haversine on a 6371 km sphere: plenty for "has the vehicle moved").
+pub fn distance_km(a: &Fix, b: &Fix) -> f64 {
+    let (la1, la2) = (a.latitude_deg.to_radians(), b.latitude_deg.to_radians());
+    let dla = la2 - la1;
+    let dlo = (b.longitude_deg - a.longitude_deg).to_radians();
+    let h = (dla / 2.0).sin().powi(2) + la1.cos() * la2.cos() * (dlo / 2.0).sin().powi(2);
+    2.0 * 6371.0 * h.sqrt().min(1.0).asin()
+}
+
+/// What is known of the position, for the status.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PositionState {
+    /// No fix yet.
+    None,
+    /// A fix within the staleness limit.
+    Fresh(Fix),
+    /// The last fix is older than the limit: kept, and said so.
+    Stale {
+        /// The last fix.
+        fix: Fix,
+        /// Its age, seconds.
+        age_s: f64,
+    },
+}
+
+/// Keeps the last fix and says when the magnetic model must be recomputed: at the first fix, and whenever the
+/// vehicle has moved more than `recompute_km` from where the model was last computed (the declination changes
+/// by about 0.1° per 10 km at mid latitudes).
+#[derive(Debug, Clone)]
+pub struct PositionTracker {
+    recompute_km: f64,
+    stale_after: Duration,
+    last: Option<(Fix, Instant)>,
+    modelled_at: Option<Fix>,
+}
+
+impl PositionTracker {
+    /// A tracker that recomputes after `recompute_km` and calls a fix stale after `stale_after`.
+    pub fn new(recompute_km: f64, stale_after: Duration) -> Self {
+        Self {
+            recompute_km,
+            stale_after,
+            last: None,
+            modelled_at: None,
+        }
+    }
+
+    /// Takes a fix; `Some(fix)` when the model should be computed for it.
+    pub fn update(&mut self, fix: Fix, now: Instant) -> Option<Fix> {
+        self.last = Some((fix, now));
+        let moved = self
+            .modelled_at
+            .is_none_or(|at| distance_km(&at, &fix) > self.recompute_km);
+        moved.then(|| {
+            self.modelled_at = Some(fix);
+            fix
+        })
+    }
+
+    /// The position as known at `now`.
+    pub fn state(&self, now: Instant) -> PositionState {
+        match self.last {
+            None => PositionState::None,
+            Some((fix, at)) => {
+                let age = now.saturating_duration_since(at);
+                if age > self.stale_after {
+                    PositionState::Stale {
+                        fix,
+                        age_s: age.as_secs_f64(),
+                    }
+                } else {
+                    PositionState::Fresh(fix)
+                }
+            }
+        }
+    }
+}
+
+/// Streams fixes from gpsd at `addr` into `tx` until `shutdown`, reconnecting with a back-off of 1 s doubling
+/// to 30 s. A lost connection is logged once per outage, not at every retry.
+pub async fn watch_gpsd(
+    addr: SocketAddr,
+    tx: watch::Sender<Option<Fix>>,
+    shutdown: CancellationToken,
+) {
+    let mut delay = Duration::from_secs(1);
+    let mut reported = false;
+    loop {
+        let result = tokio::select! {
+            () = shutdown.cancelled() => return,
+            r = session(addr, &tx) => r,
+        };
+        match result {
+            Ok(()) => {
+                delay = Duration::from_secs(1);
+                if !reported {
+                    tracing::warn!(%addr, "gpsd closed the connection; keeping the last position");
+                    reported = true;
+                }
+            }
+            Err(e) => {
+                if !reported {
+                    tracing::warn!(%addr, error = %e, retry_in_s = delay.as_secs(), "gpsd is not reachable; keeping the last position and retrying");
+                    reported = true;
+                }
+            }
+        }
+        tokio::select! {
+            () = shutdown.cancelled() => return,
+            () = tokio::time::sleep(delay) => {}
+        }
+        delay = (delay * 2).min(Duration::from_secs(30));
+    }
+}
+
+async fn session(addr: SocketAddr, tx: &watch::Sender<Option<Fix>>) -> std::io::Result<()> {
+    let mut stream = TcpStream::connect(addr).await?;
+    stream.write_all(WATCH_REQUEST).await?;
+    let mut lines = BufReader::new(stream).lines();
+    let mut first = true;
+    while let Some(line) = lines.next_line().await? {
+        if let Some(fix) = parse_tpv(&line) {
+            if first {
+                tracing::info!(
+                    %addr,
+                    latitude_deg = fix.latitude_deg,
+                    longitude_deg = fix.longitude_deg,
+                    "position from gpsd"
+                );
+                first = false;
+            }
+            // A receiver gone (the service stopping) ends the session.
+            if tx.send(Some(fix)).is_err() {
+                return Ok(());
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn tpv_fixes_are_read_and_others_ignored() {
+        let tpv = r#"{"class":"TPV","device":"tcp://x","mode":3,"lat":60.5,"lon":10.25,"altHAE":30.0,"alt":10.0}"#;
+        assert_eq!(
+            parse_tpv(tpv),
+            Some(Fix {
+                latitude_deg: 60.5,
+                longitude_deg: 10.25,
+                altitude_m: 30.0
+            })
+        );
+        let two_d = r#"{"class":"TPV","mode":2,"lat":-33.0,"lon":151.0}"#;
+        assert_eq!(parse_tpv(two_d).map(|f| f.altitude_m), Some(0.0));
+        for line in [
+            r#"{"class":"TPV","mode":1,"lat":60.5,"lon":10.25}"#,
+            r#"{"class":"SKY","mode":3,"lat":60.5,"lon":10.25}"#,
+            r#"{"class":"TPV","mode":3,"lat":95.0,"lon":10.25}"#,
+            r#"{"class":"TPV","mode":3}"#,
+            "not json",
+        ] {
+            assert_eq!(parse_tpv(line), None, "{line}");
+        }
+    }
+
+    #[test]
+    fn the_model_is_recomputed_only_after_moving() {
+        let t0 = Instant::now();
+        let mut t = PositionTracker::new(5.0, Duration::from_secs(10));
+        assert_eq!(t.state(t0), PositionState::None);
+        let a = Fix {
+            latitude_deg: 60.0,
+            longitude_deg: 10.0,
+            altitude_m: 0.0,
+        };
+        assert_eq!(t.update(a, t0), Some(a));
+        // 0.03° of latitude ≈ 3.3 km: not yet.
+        let b = Fix {
+            latitude_deg: 60.03,
+            ..a
+        };
+        assert_eq!(t.update(b, t0), None);
+        let c = Fix {
+            latitude_deg: 60.06,
+            ..a
+        };
+        assert_eq!(t.update(c, t0), Some(c));
+        assert!((distance_km(&a, &c) - 6.67).abs() < 0.05);
+        assert_eq!(
+            t.state(t0 + Duration::from_secs(5)),
+            PositionState::Fresh(c)
+        );
+        assert!(matches!(
+            t.state(t0 + Duration::from_secs(11)),
+            PositionState::Stale { .. }
+        ));
+    }
+}
