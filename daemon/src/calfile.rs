@@ -6,9 +6,15 @@
 
 use compassd_model::calibrate::{Calibration, Corrector, RejectReason, TriadCalibration};
 use compassd_model::triad::{misalignment_matrix, ScalarParams};
+use compassd_protocol::{crc32c, ParamId, ParamImage};
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+
+/// Why a calibration cannot become a device image.
+#[derive(Debug, Clone, PartialEq, Error)]
+#[error("the calibration cannot be written to the module: {0}")]
+pub struct ImageError(String);
 
 /// The value of `schema`.
 pub const SCHEMA: &str = "compassd-calibration";
@@ -306,20 +312,73 @@ impl CalibrationFile {
         Some(file)
     }
 
-    /// CRC-32C over the matrix-form parameters (as f32 LE, the device's image order: accel bias, accel
-    /// matrix, mag bias, mag matrix), hex.
-    fn parameter_id(&self) -> String {
-        let crc = crc::Crc::<u32>::new(&crc::CRC_32_ISCSI);
-        let mut digest = crc.digest();
-        for (bias, m) in [
-            (&self.accel.bias_counts, &self.accel.correction_matrix),
-            (&self.mag.bias_counts, &self.mag.correction_matrix),
+    /// The matrix-form parameters in the device's image order (the parameter ids: accel bias, accel matrix,
+    /// mag bias, mag matrix, row by row). The one place that maps this file onto the device's parameters.
+    fn device_parameters(&self) -> Vec<(ParamId, f64)> {
+        let mut out = Vec::with_capacity(24);
+        for (bias, matrix, bias_id, matrix_id) in [
+            (
+                &self.accel.bias_counts,
+                &self.accel.correction_matrix,
+                ParamId::accel_bias as fn(u16) -> ParamId,
+                ParamId::accel_matrix as fn(u16, u16) -> ParamId,
+            ),
+            (
+                &self.mag.bias_counts,
+                &self.mag.correction_matrix,
+                ParamId::mag_bias,
+                ParamId::mag_matrix,
+            ),
         ] {
-            for v in bias.iter().chain(m.iter().flatten()) {
-                digest.update(&(*v as f32).to_le_bytes());
+            for (axis, b) in (0u16..).zip(bias) {
+                out.push((bias_id(axis), *b));
+            }
+            for (row, r) in (0u16..).zip(matrix) {
+                for (col, v) in (0u16..).zip(r) {
+                    out.push((matrix_id(row, col), *v));
+                }
             }
         }
-        format!("{:08x}", digest.finalize())
+        out.sort_by_key(|(id, _)| id.0);
+        out
+    }
+
+    /// CRC-32C (the protocol's) over the matrix-form parameters as f32 LE in the device's image order, hex.
+    fn parameter_id(&self) -> String {
+        let bytes: Vec<u8> = self
+            .device_parameters()
+            .iter()
+            .flat_map(|(_, v)| (*v as f32).to_le_bytes())
+            .collect();
+        format!("{:08x}", crc32c(&bytes))
+    }
+
+    /// The device image of this calibration, for a verified write-back.
+    pub fn device_image(&self) -> Result<ParamImage, ImageError> {
+        if self.relative_field {
+            return Err(ImageError(
+                "it is a relative calibration (no local field was given), and the module reports the field in µT: \
+                 calibrate again with --field-ut or --lat/--lon"
+                    .into(),
+            ));
+        }
+        let mut image = ParamImage::factory(1.0, 1.0);
+        let declination = (
+            ParamId::DECLINATION_DEG,
+            self.conditions.declination_deg.unwrap_or(f64::NAN),
+        );
+        for (id, v) in self.device_parameters().into_iter().chain([declination]) {
+            image.set(id, v as f32).map_err(|code| {
+                ImageError(format!(
+                    "parameter {} = {v} is outside the module's range ({code:?})",
+                    id.0
+                ))
+            })?;
+        }
+        let id = u32::from_str_radix(&self.id, 16)
+            .map_err(|_| ImageError(format!("calibration id `{}` is not 8 hex digits", self.id)))?;
+        image.set_calibration_id(id);
+        Ok(image)
     }
 
     /// Builds the file for a calibration computed now: the pose counts go into the conditions and the creation

@@ -1,13 +1,18 @@
-//! Command-line interface. `main` parses and calls [`run_cli`]; every command is a library function.
+//! Command-line interface, the only module that knows clap. `main` parses and calls [`run_cli`].
+//!
+//! Two stages, like ripgrep's low-level and high-level arguments: the clap structs here are what the user
+//! typed; [`run_cli`] turns them into the typed, validated options of [`crate::cmd`] (parsed dates and HID
+//! ids, checked ranges, resolved paths) and runs the command. Nothing below this module sees a clap type.
 
-use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use compassd_model::truth::{MotionScript, MotionSettings, TruthModule};
+use compassd_config::HidId;
+use compassd_model::truth::{MotionScript, MotionSettings};
 
-use crate::offline::{self, FieldSource};
+use crate::calsetup::{self, FieldSource};
+use crate::cmd::{self, DeviceOptions};
 
 /// compassd: calibrate an AMR compass module and serve its heading.
 #[derive(Debug, Parser)]
@@ -225,21 +230,6 @@ pub struct FieldArgs {
     pub declination_deg: Option<f64>,
 }
 
-impl FieldArgs {
-    /// The field source these options describe.
-    pub fn source(&self) -> anyhow::Result<FieldSource> {
-        Ok(FieldSource {
-            field_ut: self.field_ut,
-            location: self
-                .lat
-                .zip(self.lon)
-                .map(|(lat, lon)| (lat, lon, self.alt_m)),
-            date: self.date.as_deref().map(offline::parse_date).transpose()?,
-            declination_deg: self.declination_deg,
-        })
-    }
-}
-
 /// `compassd calibrate`.
 #[derive(Debug, Args)]
 pub struct CalibrateArgs {
@@ -323,128 +313,179 @@ pub struct SynthArgs {
     pub reference: bool,
 }
 
-fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
-    let f = std::fs::File::create(path)
-        .with_context(|| format!("{}: cannot create the file", path.display()))?;
-    Ok(std::io::BufWriter::new(f))
+/// Highest `synth --rate-hz`, Hz.
+const MAX_SYNTH_RATE_HZ: f64 = 10_000.0;
+
+impl DeviceArgs {
+    /// The typed device options: the HID id parsed, the port made absolute (but not resolved: a symlink is
+    /// followed anew at every reconnect).
+    fn options(&self) -> anyhow::Result<DeviceOptions> {
+        let port = match &self.port {
+            Some(p) if p.is_absolute() => Some(p.clone()),
+            Some(p) => Some(
+                std::env::current_dir()
+                    .context("cannot read the current directory")?
+                    .join(p),
+            ),
+            None => None,
+        };
+        let hid = match &self.hid {
+            Some(hid) => Some(hid.parse::<HidId>().map_err(|e| {
+                anyhow::anyhow!(
+                    "--hid {hid}: {e}; give the vendor and product id in hex, e.g. 1209:C0DE"
+                )
+            })?),
+            None => None,
+        };
+        Ok(DeviceOptions {
+            port,
+            hid,
+            config: self.config.clone(),
+        })
+    }
 }
 
-/// Runs the command line.
+impl FieldArgs {
+    /// The field source these options describe (the date parsed).
+    fn source(&self) -> anyhow::Result<FieldSource> {
+        Ok(FieldSource {
+            field_ut: self.field_ut,
+            location: self
+                .lat
+                .zip(self.lon)
+                .map(|(lat, lon)| (lat, lon, self.alt_m)),
+            date: self.date.as_deref().map(calsetup::parse_date).transpose()?,
+            declination_deg: self.declination_deg,
+        })
+    }
+}
+
+impl LiveArgs {
+    fn options(&self) -> anyhow::Result<cmd::calibrate_device::CalibrateDeviceOptions> {
+        let simulator_speed = if self.simulator {
+            compassd_sim::check_speed(self.sim_speed)?;
+            Some(self.sim_speed)
+        } else {
+            None
+        };
+        Ok(cmd::calibrate_device::CalibrateDeviceOptions {
+            device: self.device.options()?,
+            field: self.field.source()?,
+            dry_run: self.dry_run,
+            simulator_speed,
+            output_dir: self.output_dir.clone(),
+        })
+    }
+}
+
+impl SynthArgs {
+    fn options(self) -> anyhow::Result<cmd::synth::SynthOptions> {
+        let what = if self.reference {
+            anyhow::ensure!(
+                self.script == Script::Turntable,
+                "--reference is for --script turntable (a recording at known headings and rolls)"
+            );
+            cmd::synth::SynthOutput::Turntable
+        } else {
+            anyhow::ensure!(
+                self.rate_hz > 0.0 && self.rate_hz <= MAX_SYNTH_RATE_HZ,
+                "--rate-hz {}: give a rate between 0 and 10000 Hz",
+                self.rate_hz
+            );
+            let script = match self.script {
+                Script::HandHeld => MotionScript::HandHeld { poses: self.poses },
+                Script::Cube => MotionScript::Cube24,
+                Script::Car => MotionScript::CarCircles { stops: self.poses },
+                Script::Turntable => MotionScript::paper_turntable(),
+            };
+            cmd::synth::SynthOutput::Recording {
+                script,
+                settings: MotionSettings {
+                    rate_hz: self.rate_hz,
+                    temperature_c: self.temperature_c,
+                    ..MotionSettings::default()
+                },
+                truth: self.truth,
+            }
+        };
+        Ok(cmd::synth::SynthOptions {
+            module: self.module,
+            seed: self.seed,
+            what,
+            output: self.output,
+            module_out: self.module_out,
+        })
+    }
+}
+
+/// Runs the command line: converts the arguments into a command's options, then runs it.
 pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
     if cli.calibrate {
-        return crate::commands::block_on(crate::commands::calibrate_live(cli.live));
+        let opts = cli.live.options()?;
+        return cmd::block_on(cmd::calibrate_device::calibrate_device(opts));
     }
     let Some(command) = cli.command else {
         anyhow::bail!("nothing to do: give a command (see `compassd --help`), or --calibrate");
     };
     match command {
-        Command::Simulate(a) => crate::commands::block_on(crate::commands::simulate(a))?,
-        Command::Record(a) => crate::commands::block_on(crate::commands::record(a))?,
-        Command::Run(a) => crate::commands::block_on(crate::commands::run(a))?,
-        Command::Devices => crate::commands::block_on(crate::commands::devices())?,
-        Command::Config { action } => crate::commands::config(action)?,
-        Command::Report(a) => crate::commands::report(a)?,
+        Command::Simulate(a) => {
+            let opts = compassd_sim::SimulateOptions {
+                scenario: a.scenario,
+                seed: a.seed,
+                device_symlink: a.link,
+                speed: a.speed,
+                truth: a.truth,
+                flash: a.flash,
+            };
+            cmd::block_on(cmd::simulate::simulate(opts))
+        }
+        Command::Record(a) => {
+            let opts = cmd::record::RecordOptions {
+                device: a.device.options()?,
+                output: a.output,
+                seconds: a.seconds,
+            };
+            cmd::block_on(cmd::record::record(opts))
+        }
+        Command::Run(a) => {
+            let opts = cmd::run::RunOptions {
+                device: a.device.options()?,
+                nmea_tcp: a.nmea_tcp,
+                nmea_udp: a.nmea_udp,
+                json_tcp: a.json_tcp,
+                state_dir: a.state_dir,
+            };
+            cmd::block_on(cmd::run::run_service(opts))
+        }
+        Command::Devices => cmd::block_on(cmd::devices::list_devices()),
+        Command::Config { action } => cmd::config::config_command(match action {
+            ConfigAction::Default => cmd::config::ConfigCommand::PrintDefault,
+            ConfigAction::Check { file } => cmd::config::ConfigCommand::Check(file),
+        }),
+        Command::Report(a) => cmd::report::write_report_command(crate::report::ReportOptions {
+            calibration: a.calibration,
+            input: a.input,
+            turntable: a.turntable,
+            output: a.output,
+        }),
         Command::Calibrate(a) => {
-            let outcome = offline::calibrate_recording(&a.input, &a.field.source()?)?;
-            let text = outcome.file.to_toml()?;
-            offline::write_atomic(&a.output, text.as_bytes())?;
-            if a.json {
-                println!("{}", serde_json::to_string_pretty(&outcome.file)?);
-            } else {
-                print!("{}", offline::summary(&outcome));
-                println!(
-                    "calibration {} written to {}",
-                    outcome.file.id,
-                    a.output.display()
-                );
-            }
+            cmd::calibrate::calibrate_file(&cmd::calibrate::CalibrateOptions {
+                field: a.field.source()?,
+                input: a.input,
+                output: a.output,
+                json: a.json,
+            })
         }
-        Command::Apply(a) => {
-            let cal = offline::load_calibration(&a.calibration)?;
-            let n = match &a.output {
-                Some(p) => {
-                    let mut f = create(p)?;
-                    offline::apply(&cal, &a.input, &mut f, a.declination_deg)?
-                }
-                None => {
-                    let stdout = std::io::stdout();
-                    let mut lock = stdout.lock();
-                    offline::apply(&cal, &a.input, &mut lock, a.declination_deg)?
-                }
-            };
-            if cal.relative_field {
-                eprintln!("note: {} is a relative calibration: field columns are in units of the local field, not µT", a.calibration.display());
-            }
-            if let Some(p) = &a.output {
-                eprintln!("{n} rows written to {}", p.display());
-            }
-        }
-        Command::Score(a) => {
-            let s = offline::score(&a.heading, &a.truth)?;
-            println!(
-                "heading error on {} still samples: RMS {:.3}°, max {:.3}°, mean {:+.3}°",
-                s.rows, s.rms_deg, s.max_deg, s.mean_deg
-            );
-        }
-        Command::Synth(a) => {
-            let module = match &a.module {
-                Some(p) => {
-                    let text = std::fs::read_to_string(p)
-                        .with_context(|| format!("{}: cannot read", p.display()))?;
-                    toml::from_str::<TruthModule>(&text)
-                        .with_context(|| format!("{}: not a module file", p.display()))?
-                }
-                None => TruthModule::random(a.seed),
-            };
-            let script = match a.script {
-                Script::HandHeld => MotionScript::HandHeld { poses: a.poses },
-                Script::Cube => MotionScript::Cube24,
-                Script::Car => MotionScript::CarCircles { stops: a.poses },
-                Script::Turntable => MotionScript::paper_turntable(),
-            };
-            anyhow::ensure!(
-                a.rate_hz > 0.0 && a.rate_hz <= 10_000.0,
-                "--rate-hz {}: give a rate between 0 and 10000 Hz",
-                a.rate_hz
-            );
-            let settings = MotionSettings {
-                rate_hz: a.rate_hz,
-                temperature_c: a.temperature_c,
-                ..MotionSettings::default()
-            };
-            if a.reference {
-                anyhow::ensure!(
-                    a.script == Script::Turntable,
-                    "--reference is for --script turntable (a recording at known headings and rolls)"
-                );
-                let mut out = create(&a.output)?;
-                let n = crate::report::write_turntable_recording(&module, a.seed, &mut out)
-                    .and_then(|n| out.flush().map(|()| n))
-                    .with_context(|| format!("{}: cannot write", a.output.display()))?;
-                eprintln!("{n} turntable samples written to {}", a.output.display());
-                return Ok(());
-            }
-            let mut raw = create(&a.output)?;
-            let mut truth = a.truth.as_ref().map(create).transpose()?;
-            let n = crate::synth::write_recording(
-                &module,
-                &script,
-                settings,
-                a.seed,
-                &mut raw,
-                truth.as_mut().map(|t| t as &mut dyn Write),
-            )
-            .with_context(|| format!("{}: cannot write", a.output.display()))?;
-            raw.flush()?;
-            if let Some(t) = truth.as_mut() {
-                t.flush()?;
-            }
-            if let Some(p) = &a.module_out {
-                std::fs::write(p, toml::to_string(&module)?)
-                    .with_context(|| format!("{}: cannot write", p.display()))?;
-            }
-            eprintln!("{n} samples written to {}", a.output.display());
-        }
+        Command::Apply(a) => cmd::apply::apply_file(&cmd::apply::ApplyOptions {
+            calibration: a.calibration,
+            input: a.input,
+            output: a.output,
+            declination_deg: a.declination_deg,
+        }),
+        Command::Score(a) => cmd::score::score_heading(&cmd::score::ScoreOptions {
+            heading: a.heading,
+            truth: a.truth,
+        }),
+        Command::Synth(a) => cmd::synth::synthesize(&a.options()?),
     }
-    Ok(())
 }

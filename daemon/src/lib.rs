@@ -3,16 +3,14 @@
 //! The binary is a thin `main` over [`cli::run_cli`]; every command is a function here so tests can call it.
 
 pub mod calfile;
+pub mod calsetup;
 pub mod cli;
-pub mod commands;
+pub mod cmd;
 pub mod csvio;
-pub mod link;
 pub mod live;
 pub mod offline;
+pub mod rate;
 pub mod report;
 pub mod serve;
 pub mod service;
-pub mod sim;
 pub mod synth;
-pub mod transport;
-pub mod writeback;

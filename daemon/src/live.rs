@@ -1,6 +1,6 @@
 //! One-shot live calibration: stream from the module, detect poses, stop when the predicted heading error
 //! reaches the target, calibrate, check the quality gates, save everything, and write the calibration back
-//! with the verified procedure of [`crate::writeback`].
+//! with the verified procedure of [`compassd_host::writeback`].
 
 use std::fs::File;
 use std::io::{BufWriter, IsTerminal, Write};
@@ -10,13 +10,12 @@ use compassd_model::calibrate::{calibrate, Calibration, CalibrationError, MIN_CA
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
 use compassd_protocol::{DeviceInfo, Sample as WireSample, StreamSet};
 use thiserror::Error;
-use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::CalibrationFile;
-use crate::link::{DeviceEvent, DeviceLink, LinkError};
-use crate::offline::{references, write_atomic, FieldSource, References};
-use crate::writeback::{image_for, write_image, WriteError, WriteReport};
+use crate::calfile::{CalibrationFile, ImageError};
+use crate::calsetup::{references, write_atomic, FieldSource, References};
+use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
+use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
 use compassd_model::calibrate::FieldReference;
 use compassd_model::scalar::baseline::sphere;
 
@@ -72,6 +71,9 @@ pub enum LiveError {
         "the calibration does not pass the quality gates, nothing was written to the module: {0}"
     )]
     QualityGate(String),
+    /// The calibration cannot become a device image (relative field, out of the module's range).
+    #[error(transparent)]
+    Image(#[from] ImageError),
     /// The write to the module failed.
     #[error(transparent)]
     Write(#[from] WriteError),
@@ -91,7 +93,7 @@ pub struct LiveOutcome {
     /// The calibration.
     pub calibration: Calibration,
     /// The verified write, unless `dry_run`.
-    pub write: Option<WriteReport>,
+    pub write: Option<WriteOutcome>,
     /// Device time spent collecting, seconds.
     pub elapsed_s: f64,
     /// Samples received.
@@ -204,7 +206,7 @@ fn io_err(what: &str, e: impl std::fmt::Display) -> LiveError {
 /// Runs a live calibration on an open link.
 pub async fn calibrate_live(
     link: &mut DeviceLink,
-    events: &mut mpsc::Receiver<DeviceEvent>,
+    events: &mut EventReceiver,
     opts: &LiveOptions,
     shutdown: &CancellationToken,
 ) -> Result<LiveOutcome, LiveError> {
@@ -238,9 +240,7 @@ pub async fn calibrate_live(
     let progress = ProgressLine {
         terminal: std::io::stderr().is_terminal(),
     };
-    let mut t0 = None;
     let mut received: u32 = 0;
-    let mut t_last;
     let mut best: Option<Calibration> = None;
     let mut last_problem = String::from("hold the module still in a first orientation");
     loop {
@@ -265,8 +265,6 @@ pub async fn calibrate_live(
             Some(_) => continue,
         };
         let t_s = clock.seconds(sample.timestamp_us);
-        t0.get_or_insert(t_s);
-        t_last = t_s;
         // Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
         // opened it, or a gap, must not use up the timeout.
         received += 1;
@@ -358,14 +356,13 @@ pub async fn calibrate_live(
 
     let gate = quality_gate(&calibration, opts);
     let elapsed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
-    let _ = (t0, t_last);
     if let Some(why) = gate {
         return Err(LiveError::QualityGate(why));
     }
     let write = if opts.dry_run {
         None
     } else {
-        let image = image_for(&file)?;
+        let image = file.device_image()?;
         Some(write_image(link, &image).await?)
     };
     Ok(LiveOutcome {

@@ -1,32 +1,18 @@
-//! Offline commands on recorded CSV: `calibrate`, `apply` and `synth` (a recording from the truth model).
+//! Offline commands on recorded CSV: `calibrate`, `apply` and `score` (recordings from the truth model are
+//! [`crate::synth`]'s). The set-up they share with the live commands is [`crate::calsetup`].
 
 use std::fs::File;
 use std::io::{BufReader, BufWriter, IsTerminal, Read, Write};
 use std::path::{Path, PathBuf};
 
-use compassd_model::calibrate::{
-    calibrate, Calibration, CalibrationError, CalibrationSettings, FieldReference,
-};
-use compassd_model::geo::{local_field, normal_gravity_mps2, STANDARD_GRAVITY_MPS2};
+use compassd_model::calibrate::{calibrate, Calibration, CalibrationError};
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
 use compassd_model::triad::SCALAR_PARAM_NAMES;
 use thiserror::Error;
 
-use crate::calfile::{CalFileError, CalibrationFile, Conditions};
+use crate::calfile::CalibrationFile;
+use crate::calsetup::{references, FieldSource, SetupError};
 use crate::csvio::{CsvError, RawReader};
-
-/// Where `Q₂` (and the declination) come from.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct FieldSource {
-    /// Given intensity, µT.
-    pub field_ut: Option<f64>,
-    /// Location for WMM (and normal gravity): latitude, longitude (degrees), altitude (m).
-    pub location: Option<(f64, f64, f64)>,
-    /// WMM date `(year, month, day)`; today when `None`.
-    pub date: Option<(i32, u8, u8)>,
-    /// Given declination, degrees east (overrides WMM's).
-    pub declination_deg: Option<f64>,
-}
 
 /// Errors of the offline commands.
 #[derive(Debug, Error)]
@@ -47,14 +33,9 @@ pub enum OfflineError {
         /// What is wrong, with its line.
         source: CsvError,
     },
-    /// A bad calibration file.
-    #[error("{path}: {source}")]
-    CalFile {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        source: CalFileError,
-    },
+    /// The set-up failed (references, a calibration file, writing a file).
+    #[error(transparent)]
+    Setup(#[from] SetupError),
     /// Wrong arguments.
     #[error("{0}")]
     Usage(String),
@@ -68,91 +49,6 @@ fn file_err(path: &Path, e: impl std::fmt::Display) -> OfflineError {
         path: path.to_owned(),
         what: e.to_string(),
     }
-}
-
-/// Resolved references: gravity, field and declination, and the conditions to record.
-#[derive(Debug, Clone, PartialEq)]
-pub struct References {
-    /// The settings for the calibration.
-    pub settings: CalibrationSettings,
-    /// Conditions for the file.
-    pub conditions: Conditions,
-}
-
-/// Today's date (UTC) from the system clock.
-pub fn today() -> (i32, u8, u8) {
-    let d = time::OffsetDateTime::now_utc().date();
-    (d.year(), u8::from(d.month()), d.day())
-}
-
-/// Parses `YYYY-MM-DD`.
-pub fn parse_date(text: &str) -> Result<(i32, u8, u8), OfflineError> {
-    let bad = || {
-        OfflineError::Usage(format!(
-            "--date {text}: expected a date as YYYY-MM-DD, e.g. 2026-06-01"
-        ))
-    };
-    let mut it = text.split('-');
-    let (Some(y), Some(m), Some(d), None) = (it.next(), it.next(), it.next(), it.next()) else {
-        return Err(bad());
-    };
-    let y: i32 = y.parse().map_err(|_| bad())?;
-    let m: u8 = m.parse().map_err(|_| bad())?;
-    let d: u8 = d.parse().map_err(|_| bad())?;
-    Ok((y, m, d))
-}
-
-/// Resolves `Q₁`, `Q₂` and the declination.
-pub fn references(source: &FieldSource, input_name: &str) -> Result<References, OfflineError> {
-    let mut conditions = Conditions {
-        gravity_mps2: STANDARD_GRAVITY_MPS2,
-        source: input_name.to_owned(),
-        declination_deg: source.declination_deg,
-        ..Conditions::default()
-    };
-    let mut field = FieldReference::Relative;
-    conditions.field_source = "unknown".into();
-    if let Some((lat, lon, alt)) = source.location {
-        if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-            return Err(OfflineError::Usage(format!(
-                "--lat {lat} --lon {lon}: latitude must be within ±90° and longitude within ±180°"
-            )));
-        }
-        let date = source.date.unwrap_or_else(today);
-        let wmm =
-            local_field(lat, lon, alt, date).map_err(|e| OfflineError::Usage(e.to_string()))?;
-        conditions.gravity_mps2 = normal_gravity_mps2(lat, alt);
-        conditions.latitude_deg = Some(lat);
-        conditions.longitude_deg = Some(lon);
-        conditions.altitude_m = Some(alt);
-        conditions.date = Some(format!("{:04}-{:02}-{:02}", date.0, date.1, date.2));
-        conditions.wmm_dip_deg = Some(wmm.inclination_deg);
-        conditions.declination_deg = source.declination_deg.or(Some(wmm.declination_deg));
-        field = FieldReference::Absolute {
-            field_ut: wmm.intensity_ut,
-        };
-        conditions.field_source = "wmm".into();
-    }
-    if let Some(f) = source.field_ut {
-        if !(f.is_finite() && (1.0..=1000.0).contains(&f)) {
-            return Err(OfflineError::Usage(format!(
-                "--field-ut {f}: the local field must be between 1 and 1000 µT (Earth's is 25-65 µT)"
-            )));
-        }
-        field = FieldReference::Absolute { field_ut: f };
-        conditions.field_source = "given".into();
-    }
-    if let FieldReference::Absolute { field_ut } = field {
-        conditions.field_ut = Some(field_ut);
-    }
-    Ok(References {
-        settings: CalibrationSettings {
-            gravity_mps2: conditions.gravity_mps2,
-            field,
-            ..CalibrationSettings::default()
-        },
-        conditions,
-    })
 }
 
 fn open(path: &Path) -> Result<(Box<dyn Read>, u64), OfflineError> {
@@ -369,31 +265,6 @@ pub fn summary(o: &CalibrateOutcome) -> String {
     }
     let _ = SCALAR_PARAM_NAMES;
     s
-}
-
-/// Writes a file atomically: write to a temporary sibling, fsync, rename.
-pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), OfflineError> {
-    let tmp = path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("")
-    ));
-    let write = || -> std::io::Result<()> {
-        let mut f = File::create(&tmp)?;
-        f.write_all(contents)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    };
-    write().map_err(|e| file_err(path, format!("cannot write: {e}")))
-}
-
-/// Reads a calibration file.
-pub fn load_calibration(path: &Path) -> Result<CalibrationFile, OfflineError> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| file_err(path, format!("cannot read: {e}")))?;
-    CalibrationFile::from_toml(&text).map_err(|source| OfflineError::CalFile {
-        path: path.to_owned(),
-        source,
-    })
 }
 
 /// Applies a calibration to a recording, streaming, and returns the number of rows written.

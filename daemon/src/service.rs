@@ -1,4 +1,4 @@
-//! The vehicle service: `run(transport, config, shutdown)`.
+//! The vehicle service: [`serve_heading`]`(transport, config, config_path, shutdown)`.
 //!
 //! * Starts without the device and waits for it; reconnects with exponential backoff after an unplug or a
 //!   read error, opening the configured path anew each time (so a stable udev symlink that now points at a
@@ -22,16 +22,16 @@ use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
 use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
 use nalgebra::{Matrix3, Vector3};
 use thiserror::Error;
-use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use crate::calfile::{CalibrationFile, Conditions};
-use crate::link::{DeviceEvent, DeviceLink, LinkError};
+use crate::calsetup::write_atomic;
 use crate::live::{detector_sample, DeviceClock};
-use crate::offline::write_atomic;
+use crate::rate::{sample_rate_hz, RateError};
 use crate::serve::{notify, CalibrationHealth, HeadingReport, HeadingSource, Outputs};
-use crate::transport::{self, TransportSpec};
-use crate::writeback::{image_for, write_image};
+use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
+use compassd_host::transport::{self, TransportSpec};
+use compassd_host::writeback::write_image;
 
 /// Errors that stop the service (only at start-up: bad outputs, unusable state directory).
 #[derive(Debug, Error)]
@@ -39,6 +39,9 @@ pub enum ServiceError {
     /// The outputs could not be started (address in use, permission).
     #[error("cannot start the outputs: {0}")]
     Outputs(String),
+    /// `device.sample_rate_hz` does not fit the protocol.
+    #[error(transparent)]
+    Rate(#[from] RateError),
     /// The state directory is unusable.
     #[error("state directory {path}: {why}; create it or set service.state_dir")]
     StateDir {
@@ -237,7 +240,7 @@ impl HealthMonitor {
 }
 
 /// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
-pub async fn run(
+pub async fn serve_heading(
     transport: TransportSpec,
     config: Config,
     config_path: Option<PathBuf>,
@@ -253,9 +256,10 @@ pub async fn run(
             .await
             .map_err(|e| ServiceError::Outputs(e.to_string()))?;
         let state = StateDir::open(&config.service.state_dir)?;
+        let rate_hz = sample_rate_hz(&config.device)?;
         let task = {
             let (t, c, g) = (transport.clone(), config.clone(), generation.clone());
-            tokio::spawn(async move { serve_device(t, c, state, outputs, g).await })
+            tokio::spawn(async move { serve_device(t, c, rate_hz, state, outputs, g).await })
         };
         // Wait for shutdown or a reload request.
         let reload = loop {
@@ -305,11 +309,12 @@ pub async fn run(
 async fn serve_device(
     transport: TransportSpec,
     config: Config,
+    rate_hz: u16,
     state: StateDir,
     outputs: Outputs,
     shutdown: CancellationToken,
 ) {
-    serve_until_shutdown(transport, config, state, &outputs, shutdown).await;
+    serve_until_shutdown(transport, config, rate_hz, state, &outputs, shutdown).await;
     let s = outputs.stats();
     tracing::info!(
         clients_accepted = s.accepted,
@@ -326,6 +331,7 @@ async fn serve_device(
 async fn serve_until_shutdown(
     transport: TransportSpec,
     config: Config,
+    rate_hz: u16,
     state: StateDir,
     outputs: &Outputs,
     shutdown: CancellationToken,
@@ -362,6 +368,7 @@ async fn serve_until_shutdown(
                 let (mut link, mut events) = DeviceLink::new(io, timeout);
                 let session = Session {
                     config: &config,
+                    rate_hz,
                     state: &state,
                     outputs,
                     shutdown: &shutdown,
@@ -369,7 +376,7 @@ async fn serve_until_shutdown(
                     watchdog,
                 };
                 match session
-                    .run(&mut link, &mut events, &mut watchdog_tick)
+                    .stream(&mut link, &mut events, &mut watchdog_tick)
                     .await
                 {
                     Ok(()) => return,
@@ -392,6 +399,8 @@ async fn serve_until_shutdown(
 
 struct Session<'a> {
     config: &'a Config,
+    /// The SAMPLE rate, converted once from `config.device.sample_rate_hz`.
+    rate_hz: u16,
     state: &'a StateDir,
     outputs: &'a Outputs,
     shutdown: &'a CancellationToken,
@@ -452,10 +461,10 @@ impl Session<'_> {
         }))
     }
 
-    async fn run(
+    async fn stream(
         mut self,
         link: &mut DeviceLink,
-        events: &mut mpsc::Receiver<DeviceEvent>,
+        events: &mut EventReceiver,
         watchdog_tick: &mut tokio::time::Interval,
     ) -> Result<(), LinkError> {
         let info = link.device_info().await?;
@@ -466,13 +475,13 @@ impl Session<'_> {
             });
         }
         let mut cal = self.active_calibration(link).await?;
-        let rate = u16::try_from(self.config.device.sample_rate_hz).unwrap_or(100);
+        let rate = self.rate_hz;
         link.start_stream(StreamSet::SAMPLE.union(StreamSet::HEADING), rate)
             .await?;
         // What queued up before the stream was (re)started — a backlog the port buffered while nobody read it,
         // headings that arrived while the committed image was being read — is stale: serve only fresh data.
         let mut stale = 0usize;
-        while events.try_recv().is_ok() {
+        while events.try_recv().is_some() {
             stale += 1;
         }
         tracing::debug!(stale, "discarded events queued before the stream start");
@@ -607,7 +616,7 @@ impl Session<'_> {
             ..Conditions::default()
         };
         let file = CalibrationFile::stamped(&c, conditions)?;
-        let image = image_for(&file).ok()?;
+        let image = file.device_image().ok()?;
         match write_image(link, &image).await {
             Ok(w) => {
                 tracing::info!(id = %file.id, stored_crc = w.stored_crc, "automatic recalibration written and verified");
@@ -707,7 +716,7 @@ mod tests {
             env!("CARGO_MANIFEST_DIR"),
             "/../examples/handheld.csv"
         ));
-        let source = crate::offline::FieldSource {
+        let source = crate::calsetup::FieldSource {
             field_ut: Some(50.0),
             ..Default::default()
         };

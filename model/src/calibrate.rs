@@ -17,11 +17,11 @@ use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector3};
 use thiserror::Error;
 
 use crate::align::{fit_dip_alignment, DipAlignment, DirectionPair};
+use crate::frame::{body_from_ned, field_ned};
 use crate::heading::{attitude, heading_difference_deg, Attitude};
 use crate::pose::{Orientation, Pose};
 use crate::scalar::{ellipsoid_init, fit_scalar, FitError, Observation, ScalarFit, MIN_POSES};
 use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
-use crate::truth::{body_from_ned, field_ned};
 
 /// Poses needed for a full calibration: the scalar fit's minimum plus room for a held-out check.
 pub const MIN_CALIBRATION_POSES: usize = MIN_POSES + 2;

@@ -14,12 +14,14 @@
 
 pub mod align;
 pub mod calibrate;
+pub mod frame;
 pub mod geo;
 pub mod heading;
 pub mod pose;
 pub mod scalar;
 pub mod setreset;
 pub mod triad;
+#[cfg(feature = "truth")]
 pub mod truth;
 
 #[cfg(test)]

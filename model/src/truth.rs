@@ -3,13 +3,17 @@
 //! scripts made of static intervals joined by motion with linear acceleration.
 //!
 //! The simulator drives the same code, so what the tests score is what the simulator streams.
+//!
+//! Behind the `truth` feature: it brings the random-number crates, which the calibration maths does not need.
 
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, StandardNormal};
 use serde::{Deserialize, Serialize};
 
+// The frame helpers were born here; re-exported so callers of `truth::body_from_ned` keep working.
+pub use crate::frame::{body_from_ned, euler_deg, field_ned};
 use crate::geo::STANDARD_GRAVITY_MPS2;
 use crate::setreset::SetResetPair;
 use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
@@ -18,31 +22,6 @@ use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
 pub const NOMINAL_ACCEL_COUNTS_PER_MPS2: f64 = 16384.0 / STANDARD_GRAVITY_MPS2;
 /// Nominal magnetometer scale of the simulated module, counts per µT.
 pub const NOMINAL_MAG_COUNTS_PER_UT: f64 = 15.0;
-
-/// The rotation that takes a vector from the (magnetic) NED frame to body axes, for ZYX Euler angles in degrees.
-pub fn body_from_ned(yaw_deg: f64, pitch_deg: f64, roll_deg: f64) -> Matrix3<f64> {
-    let c_nb = Rotation3::from_euler_angles(
-        roll_deg.to_radians(),
-        pitch_deg.to_radians(),
-        yaw_deg.to_radians(),
-    );
-    c_nb.matrix().transpose()
-}
-
-/// ZYX Euler angles `(yaw, pitch, roll)` in degrees of a body-from-NED rotation; yaw in [0, 360).
-pub fn euler_deg(body_from_ned: &Matrix3<f64>) -> (f64, f64, f64) {
-    let c_nb = body_from_ned.transpose();
-    let yaw = c_nb[(1, 0)].atan2(c_nb[(0, 0)]).to_degrees();
-    let pitch = (-c_nb[(2, 0)]).clamp(-1.0, 1.0).asin().to_degrees();
-    let roll = c_nb[(2, 1)].atan2(c_nb[(2, 2)]).to_degrees();
-    (crate::heading::wrap_360(yaw), pitch, roll)
-}
-
-/// The Earth's field in magnetic NED for an intensity and a dip (positive down), in the intensity's unit.
-pub fn field_ned(intensity: f64, dip_deg: f64) -> Vector3<f64> {
-    let (s, c) = dip_deg.to_radians().sin_cos();
-    Vector3::new(intensity * c, 0.0, intensity * s)
-}
 
 /// Where the module is: the reference magnitudes and directions.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -2,12 +2,11 @@
 
 use std::time::Duration;
 
+use compassd::calsetup::FieldSource;
 use compassd::live::{calibrate_live, LiveError, LiveOptions};
-use compassd::offline::FieldSource;
-use compassd::sim::{BootImage, FlashStore};
-use compassd::writeback::image_for;
 use compassd_model::heading::heading_difference_deg;
 use compassd_protocol::{HeadingFlags, ParamId, StreamSet, PARAM_COUNT};
+use compassd_sim::{BootImage, FlashStore};
 use tokio_util::sync::CancellationToken;
 
 use crate::common::{connect, read_truth, rms_max, start_sim};
@@ -38,7 +37,7 @@ async fn one_shot_calibration_writes_exactly_the_host_parameters_and_the_module_
     assert!(outcome.calibration.poses_used >= 24);
 
     // The flash holds exactly the image computed from the calibration file, bit for bit.
-    let want = image_for(&outcome.file).unwrap();
+    let want = outcome.file.device_image().unwrap();
     match FlashStore::new(&sim.flash).boot() {
         BootImage::Valid { image, .. } => {
             for id in (0..PARAM_COUNT as u16).map(ParamId) {
@@ -64,11 +63,11 @@ async fn one_shot_calibration_writes_exactly_the_host_parameters_and_the_module_
             .await
             .unwrap()
         {
-            Some(compassd::link::DeviceEvent::Heading(h, _)) => {
+            Some(compassd_host::link::DeviceEvent::Heading(h, _)) => {
                 assert!(h.flags.contains(HeadingFlags::CALIBRATION_VALID));
                 headings.push(h);
             }
-            Some(compassd::link::DeviceEvent::Closed(why)) => panic!("link closed: {why}"),
+            Some(compassd_host::link::DeviceEvent::Closed(why)) => panic!("link closed: {why}"),
             _ => {}
         }
     }
@@ -157,6 +156,6 @@ fn a_relative_calibration_is_not_written() {
     ));
     let outcome = compassd::offline::calibrate_recording(input, &FieldSource::default()).unwrap();
     assert!(outcome.file.relative_field);
-    let err = image_for(&outcome.file).unwrap_err();
+    let err = outcome.file.device_image().unwrap_err();
     assert!(err.to_string().contains("--field-ut"), "{err}");
 }

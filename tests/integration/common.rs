@@ -4,9 +4,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use compassd::link::{DeviceEvent, DeviceLink};
-use compassd::sim::{run_on_pty, Scenario, SimConfig, SimHandle};
-use tokio::sync::mpsc;
+use compassd_host::link::{DeviceLink, EventReceiver};
+use compassd_sim::{run_on_pty, Scenario, SimConfig, SimHandle};
 use tokio_util::sync::CancellationToken;
 
 /// A running simulator and what it writes.
@@ -21,7 +20,7 @@ pub struct Sim {
 /// Starts the default (hand-held) scenario with a random module from `seed`, `speed` × real time.
 pub async fn start_sim(dir: &Path, seed: u64, speed: f64) -> Sim {
     let scenario = Scenario {
-        module: compassd::sim::ModuleSpec::Random {
+        module: compassd_sim::ModuleSpec::Random {
             random_seed: seed,
             environment: None,
         },
@@ -58,8 +57,8 @@ pub async fn start_scenario(dir: &Path, scenario: Scenario, seed: u64, speed: f6
 }
 
 /// Opens the simulator's device path as compassd opens a serial port.
-pub fn connect(sim: &Sim) -> (DeviceLink, mpsc::Receiver<DeviceEvent>) {
-    let io = compassd::transport::open_serial(&sim.handle.device_path(), 115_200).unwrap();
+pub fn connect(sim: &Sim) -> (DeviceLink, EventReceiver) {
+    let io = compassd_host::transport::open_serial(&sim.handle.device_path(), 115_200).unwrap();
     DeviceLink::new(io, Duration::from_millis(500))
 }
 
@@ -146,9 +145,9 @@ pub fn nearest(truth: &[TimedTruth], t_s: f64) -> Option<TruthRow> {
 /// Live-calibration options for a simulated module with field `field_ut`, writing into `dir/out`.
 pub fn live_options(dir: &Path, field_ut: f64) -> compassd::live::LiveOptions {
     compassd::live::LiveOptions {
-        field: compassd::offline::FieldSource {
+        field: compassd::calsetup::FieldSource {
             field_ut: Some(field_ut),
-            ..compassd::offline::FieldSource::default()
+            ..compassd::calsetup::FieldSource::default()
         },
         dry_run: false,
         output_dir: dir.join("out"),

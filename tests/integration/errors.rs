@@ -7,9 +7,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use compassd::link::{DeviceLink, LinkError};
 use compassd::live::LiveError;
-use compassd::transport::{open_serial, TransportError};
+use compassd_host::link::{DeviceLink, EventReceiver, LinkError};
+use compassd_host::transport::{open_serial, TransportError};
 use compassd_protocol::{
     encode, Decoder, DeviceInfo, FirmwareVersion, Message, Version, PARAM_COUNT,
     PARAM_SCHEMA_VERSION,
@@ -64,7 +64,7 @@ async fn missing_device_says_plug_it_in_and_how_to_list_devices() {
 async fn permission_denied_says_dialout_or_udev_rule() {
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let path = pair.host_path.clone();
     let before = std::fs::metadata(&path).unwrap().permissions();
     std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o000)).unwrap();
@@ -105,7 +105,7 @@ const BUSY_PARTS: &[&str] = &[
 /// may have it. What the refusal is reported as is checked by `busy_port_is_reported_as_busy`.
 #[tokio::test]
 async fn a_second_open_is_refused_and_the_busy_message_says_who_may_have_it() {
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let first = open_serial(&pair.host_path, 115_200).unwrap();
     let e = open_error(&pair.host_path);
     eprintln!("second open: {e}");
@@ -120,7 +120,7 @@ async fn a_second_open_is_refused_and_the_busy_message_says_who_may_have_it() {
 /// `NotFound`, so a busy port says "no such device: is the module plugged in?".
 #[tokio::test]
 async fn busy_port_is_reported_as_busy() {
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let first = open_serial(&pair.host_path, 115_200).unwrap();
     let e = open_error(&pair.host_path);
     assert_eq!(e, TransportError::Busy(pair.host_path.clone()));
@@ -157,7 +157,7 @@ fn bad_csv_row_says_file_line_and_column() {
         "t,ax,ay,az,mx,my,mz\n0,0,0,9.8,20,0,40\n0.01,0,oops,9.8,20,0,40\n",
     )
     .unwrap();
-    let source = compassd::offline::FieldSource {
+    let source = compassd::calsetup::FieldSource {
         field_ut: Some(50.0),
         ..Default::default()
     };
@@ -181,7 +181,7 @@ fn bad_csv_row_says_file_line_and_column() {
 #[tokio::test]
 async fn a_device_that_never_answers_says_check_the_cable() {
     // A pty with nothing behind it: the device end is never read.
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let io = open_serial(&pair.host_path, 115_200).unwrap();
     let (mut link, _events) = DeviceLink::new(io, Duration::from_millis(100));
     let e = link.device_info().await.unwrap_err();
@@ -199,7 +199,7 @@ async fn a_device_that_never_answers_says_check_the_cable() {
 }
 
 /// A fake module on an in-memory link that answers DEVICE_INFO with `info` and ignores everything else.
-fn fake_device(info: DeviceInfo) -> DeviceLink {
+fn fake_device(info: DeviceInfo) -> (DeviceLink, EventReceiver) {
     let (host, mut device) = tokio::io::duplex(4096);
     tokio::spawn(async move {
         let mut decoder = Decoder::new();
@@ -223,7 +223,7 @@ fn fake_device(info: DeviceInfo) -> DeviceLink {
             }
         }
     });
-    DeviceLink::new(Box::new(host), Duration::from_millis(500)).0
+    DeviceLink::new(Box::new(host), Duration::from_millis(500))
 }
 
 fn device_info(protocol: Version, schema: u16) -> DeviceInfo {
@@ -256,8 +256,7 @@ async fn an_incompatible_module_says_upgrade() {
         ),
     ];
     for (protocol, schema, said) in cases {
-        let mut link = fake_device(device_info(protocol, schema));
-        let (_tx, mut events) = tokio::sync::mpsc::channel(1);
+        let (mut link, mut events) = fake_device(device_info(protocol, schema));
         let e = compassd::live::calibrate_live(
             &mut link,
             &mut events,
@@ -288,7 +287,7 @@ fn a_newer_calibration_file_says_upgrade() {
         "schema = \"compassd-calibration\"\nversion = 2\nnew_section = { x = 1 }\n",
     )
     .unwrap();
-    let e = compassd::offline::load_calibration(&path).unwrap_err();
+    let e = compassd::calsetup::load_calibration(&path).unwrap_err();
     says(
         &e.to_string(),
         &[
@@ -306,7 +305,7 @@ fn a_relative_calibration_is_refused_for_write_back() {
     // No field given: the calibration is relative.
     let outcome = compassd::offline::calibrate_recording(&input, &Default::default()).unwrap();
     assert!(outcome.file.relative_field);
-    let e = compassd::writeback::image_for(&outcome.file).unwrap_err();
+    let e = outcome.file.device_image().unwrap_err();
     says(
         &e.to_string(),
         &[

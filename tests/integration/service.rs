@@ -6,8 +6,8 @@ use std::time::Duration;
 
 use compassd::live::calibrate_live;
 use compassd::service;
-use compassd::transport::TransportSpec;
 use compassd_config::Config;
+use compassd_host::transport::TransportSpec;
 use compassd_model::heading::heading_difference_deg;
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::net::TcpStream;
@@ -103,7 +103,7 @@ async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
         path: link.clone(),
         baud: 115_200,
     };
-    let service = tokio::spawn(service::run(spec, config, None, shutdown.clone()));
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
 
     let mut nmea = BufReader::new(connect_retry(nmea_port).await).lines();
     let mut json = BufReader::new(connect_retry(json_port).await).lines();

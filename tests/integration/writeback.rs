@@ -5,8 +5,8 @@ use std::path::Path;
 use std::time::Duration;
 
 use compassd::live::{calibrate_live, LiveError};
-use compassd::sim::{BootImage, FlashStore, Scenario};
 use compassd_protocol::{ParamId, ParamImage};
+use compassd_sim::{BootImage, FlashStore, Scenario};
 use tokio_util::sync::CancellationToken;
 
 use crate::common::{connect, live_options, start_scenario};

@@ -37,8 +37,8 @@ use nalgebra::Vector3;
 use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
+use crate::calsetup::{load_calibration, write_atomic, SetupError};
 use crate::csvio::RawReader;
-use crate::offline::OfflineError;
 
 pub use turntable::{
     evaluate_turntable, read_turntable, write_turntable_recording, RollSummary, TurntableError,
@@ -250,15 +250,13 @@ pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
 
 /// Reads the inputs, renders the report and writes it atomically.
 pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
-    let cal = crate::offline::load_calibration(&opts.calibration).map_err(|e| {
-        ReportError::Calibration {
-            path: opts.calibration.clone(),
-            reason: match e {
-                OfflineError::File { what, .. } => what,
-                OfflineError::CalFile { source, .. } => source.to_string(),
-                other => other.to_string(),
-            },
-        }
+    let cal = load_calibration(&opts.calibration).map_err(|e| ReportError::Calibration {
+        path: opts.calibration.clone(),
+        reason: match e {
+            SetupError::File { what, .. } => what,
+            SetupError::CalFile { source, .. } => source.to_string(),
+            other => other.to_string(),
+        },
     })?;
     let recording = read_recording(&opts.input)?;
     if recording.poses.len() != cal.conditions.poses_total {
@@ -288,14 +286,12 @@ pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> 
         &recording.samples,
         stations.as_deref(),
     )?;
-    crate::offline::write_atomic(&opts.output, html.as_bytes()).map_err(|e| {
-        ReportError::Output {
-            path: opts.output.clone(),
-            reason: match e {
-                OfflineError::File { what, .. } => what,
-                other => other.to_string(),
-            },
-        }
+    write_atomic(&opts.output, html.as_bytes()).map_err(|e| ReportError::Output {
+        path: opts.output.clone(),
+        reason: match e {
+            SetupError::File { what, .. } => what,
+            other => other.to_string(),
+        },
     })?;
     let turntable = stations.as_deref().map(|s| {
         let ev = evaluate_turntable(&cal, s);

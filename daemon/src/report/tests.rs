@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use compassd_model::truth::{MotionScript, MotionSettings, Station, TruthModule};
 
 use super::*;
-use crate::offline::{calibrate_recording, FieldSource};
+use crate::calsetup::FieldSource;
+use crate::offline::calibrate_recording;
 
 const MODULE_SEED: u64 = 3;
 

@@ -6,16 +6,15 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use compassd::calfile::CalibrationFile;
-use compassd::link::DeviceLink;
+use compassd::calsetup::FieldSource;
 use compassd::live::{calibrate_live, detector_sample, LiveError, LiveOptions};
-use compassd::offline::FieldSource;
-use compassd::sim::{
-    run_on_pty, BootImage, FaultCounters, FlashStore, Scenario, SimConfig, SimHandle,
-};
-use compassd::writeback::image_for;
+use compassd_host::link::DeviceLink;
 use compassd_model::calibrate::{calibrate, Calibration, MIN_CALIBRATION_POSES};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
 use compassd_protocol::{ParamImage, Sample, SampleStatus};
+use compassd_sim::{
+    run_on_pty, BootImage, FaultCounters, FlashStore, Scenario, SimConfig, SimHandle,
+};
 use tokio_util::sync::CancellationToken;
 
 use super::raw::sub_counters;
@@ -200,7 +199,7 @@ async fn attempt(
     opts: &LiveOptions,
     limit: Duration,
 ) -> Result<compassd::live::LiveOutcome, String> {
-    let io = compassd::transport::open_serial(&handle.device_path(), 115_200)
+    let io = compassd_host::transport::open_serial(&handle.device_path(), 115_200)
         .map_err(|e| format!("cannot open the simulator: {e}"))?;
     let (mut link, mut events) = DeviceLink::new(io, Duration::from_millis(500));
     match tokio::time::timeout(
@@ -280,7 +279,7 @@ pub(crate) async fn run(
         let new_image = std::fs::read_to_string(&cal_file)
             .ok()
             .and_then(|t| CalibrationFile::from_toml(&t).ok())
-            .and_then(|f| image_for(&f).ok());
+            .and_then(|f| f.device_image().ok());
         if new_image.is_some() {
             rep.last_calibration_file = Some(cal_file.clone());
         }

@@ -7,7 +7,7 @@
 //!    accepted calibration is checked against the truth's `disturbed` rows.
 //! 2. [`raw`]: a bare decoder on the faulty link, every accepted frame compared with the frames a fault-free
 //!    twin simulator emits; resynchronisation after skipped bytes.
-//! 3. [`svc`]: `service::run` on the same simulator through a symlink that follows unplug/replug, with an
+//! 3. [`svc`]: `service::serve_heading` on the same simulator through a symlink that follows unplug/replug, with an
 //!    NMEA and a JSON client on loopback: availability, reconnect times and latency.
 //!
 //! Resident memory (VmRSS) is sampled at the start, after a warm-up and at the end.
@@ -20,7 +20,7 @@ mod svc;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use compassd::sim::{Faults, Scenario};
+use compassd_sim::{Faults, Scenario};
 
 pub use cal::CalReport;
 pub use raw::{RawReport, ResyncStats};
@@ -140,7 +140,7 @@ pub enum SoakError {
     Options(String),
     /// The scenario could not be loaded.
     #[error(transparent)]
-    Sim(#[from] compassd::sim::SimError),
+    Sim(#[from] compassd_sim::SimError),
     /// File system.
     #[error("{0}")]
     Io(String),
@@ -188,7 +188,7 @@ pub async fn soak(opts: &SoakOptions) -> Result<SoakReport, SoakError> {
             opts.minutes
         )));
     }
-    compassd::sim::check_speed(opts.speed)?;
+    compassd_sim::check_speed(opts.speed)?;
     let scenario = Scenario::load(&opts.scenario)?;
     let seed = opts.seed.or(scenario.seed).unwrap_or(0);
     let tmp;

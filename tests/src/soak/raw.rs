@@ -4,8 +4,8 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
-use compassd::sim::{FaultCounters, Scenario, SimConfig, Simulator};
 use compassd_protocol::{Decoder, Frame, Message};
+use compassd_sim::{FaultCounters, Scenario, SimConfig, Simulator};
 use tokio::io::AsyncReadExt;
 
 use super::report::Percentiles;
@@ -199,7 +199,7 @@ pub(crate) async fn run(
     let deadline = phase_start + budget;
     let counters_start = sim.handle.fault_counters();
     let mut rep = RawReport::default();
-    let mut link = sim.handle.subscribe_link();
+    let mut link = sim.handle.subscribe_plug();
     let mut wall_ms = Vec::new();
     let mut skipped = Vec::new();
     let mut lost = Vec::new();
@@ -219,7 +219,7 @@ pub(crate) async fn run(
                 }
             }
         };
-        let Ok(mut io) = compassd::transport::open_serial(&state.path, 115_200) else {
+        let Ok(mut io) = compassd_host::transport::open_serial(&state.path, 115_200) else {
             tokio::time::sleep(Duration::from_millis(20)).await;
             continue;
         };

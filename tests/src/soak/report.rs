@@ -238,7 +238,7 @@ impl std::fmt::Display for SoakReport {
             r.resync.frames_lost.show("frames")
         );
         let v = &self.service;
-        let _ = writeln!(w, "\n[3] service (service::run) through a symlink that follows unplug/replug ({:.1} s wall)", v.wall_s);
+        let _ = writeln!(w, "\n[3] service (service::serve_heading) through a symlink that follows unplug/replug ({:.1} s wall)", v.wall_s);
         let _ = writeln!(
             w,
             "  NMEA sentences received                   {} ({} invalid)",

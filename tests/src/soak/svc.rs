@@ -1,4 +1,4 @@
-//! The service phase: `service::run` on the main simulator through a symlink that follows unplug/replug,
+//! The service phase: `service::serve_heading` on the main simulator through a symlink that follows unplug/replug,
 //! with an NMEA and a JSON client on loopback.
 
 use std::path::{Path, PathBuf};
@@ -6,9 +6,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use compassd::service;
-use compassd::sim::{run_on_pty, Scenario, SimConfig, SimHandle};
-use compassd::transport::TransportSpec;
 use compassd_config::{Config, HealthMode};
+use compassd_host::transport::TransportSpec;
+use compassd_sim::{run_on_pty, Scenario, SimConfig, SimHandle};
 use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::net::TcpStream;
 use tokio_util::sync::CancellationToken;
@@ -201,7 +201,7 @@ pub(crate) async fn run(
     let replugs: Arc<Mutex<Vec<Instant>>> = Arc::default();
     let unplugs = Arc::new(Mutex::new(0u64));
     let watcher = {
-        let mut rx = sim.handle.subscribe_link();
+        let mut rx = sim.handle.subscribe_plug();
         let (replugs, unplugs, link) = (replugs.clone(), unplugs.clone(), link.clone());
         tokio::spawn(async move {
             let mut last = rx.borrow_and_update().clone();
@@ -235,7 +235,7 @@ pub(crate) async fn run(
         path: link.clone(),
         baud: 115_200,
     };
-    let service = tokio::spawn(service::run(spec, config, None, shutdown.clone()));
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
 
     // Boots during the phase, as wall instants.
     let sim_s_at = |t: Instant| t.duration_since(sim.start).as_secs_f64() * speed;

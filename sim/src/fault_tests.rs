@@ -449,13 +449,13 @@ fn unplug_window_loses_frames() -> TestResult {
             "[[faults.unplug]]\nat_s = 1.0\nduration_s = 0.5\nreboot = {reboot}\n"
         ))?)?;
         let (before, _) = frames_of(&run_to(&mut s, 1_200_000));
-        assert!(!s.link_connected());
+        assert!(!s.plugged_in());
         assert!(samples(&before).iter().all(|x| x.timestamp_us < 1_000_000));
         assert!(s
             .handle_bytes(&cmd(&Message::DeviceInfoRequest, 1))
             .is_empty());
         let (after, _) = frames_of(&run_to(&mut s, 2_000_000));
-        assert!(s.link_connected());
+        assert!(s.plugged_in());
         let c = s.fault_counters();
         assert_eq!(c.unplugs, 1);
         assert_eq!(
@@ -725,7 +725,7 @@ async fn pty_unplug_ends_the_read_and_the_new_path_works() -> TestResult {
         token.clone(),
     )
     .await?;
-    let first = handle.link_state();
+    let first = handle.plug_state();
     assert!(first.connected && first.connections == 1);
     let mut port = tokio_serial::new(first.path.to_string_lossy(), 115_200).open_native_async()?;
     let n = read_until_gone(&mut port).await?;
@@ -764,13 +764,13 @@ async fn simulate_link_follows_an_unplug() -> TestResult {
     let task = tokio::spawn(simulate_command(
         SimulateOptions {
             scenario: Some(scenario),
-            link: Some(link.clone()),
+            device_symlink: Some(link.clone()),
             speed: 10.0,
             ..SimulateOptions::default()
         },
         token.clone(),
     ));
-    let wait_link = |present: bool| {
+    let wait_symlink = |present: bool| {
         let link = link.clone();
         tokio::time::timeout(WAIT, async move {
             while std::fs::metadata(&link).is_ok() != present {
@@ -778,11 +778,11 @@ async fn simulate_link_follows_an_unplug() -> TestResult {
             }
         })
     };
-    wait_link(true).await?;
+    wait_symlink(true).await?;
     let mut port = tokio_serial::new(link.to_string_lossy(), 115_200).open_native_async()?;
     read_until_gone(&mut port).await?;
     drop(port);
-    wait_link(true).await?;
+    wait_symlink(true).await?;
     // Bus powered: the module rebooted at the replug, its counter restarted.
     let s = first_sample(&link).await?;
     assert!(s.counter < 300, "counter {}", s.counter);

@@ -3,11 +3,13 @@
 //!
 //! One command is outstanding at a time (the protocol's replies to DEVICE_INFO, PARAM_GET and PARAM_COMMIT
 //! carry no sequence number, so they are matched by kind; ACK/NAK echo type and sequence and are matched
-//! exactly). Stream events go to a bounded channel; when the consumer falls behind, the oldest are not kept
-//! (they are counted), so a slow consumer never stalls the link.
+//! exactly). Stream events go to a bounded queue, [`EventReceiver`]; when the consumer falls behind, the
+//! **oldest** events are dropped (and counted), so a slow consumer never stalls the link and, once it catches
+//! up, it reads the freshest samples: for a heading service a stale heading is worth less than a new one.
 
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use compassd_protocol::{
@@ -16,7 +18,7 @@ use compassd_protocol::{
 };
 use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, Notify};
 use tokio::time::Instant;
 
 /// Anything frames can travel over: a serial port, a pty, a HID bridge, an in-memory duplex.
@@ -53,7 +55,7 @@ pub enum LinkError {
         attempts: u32,
     },
     /// The module refused the command.
-    #[error("the module refused {what}: {code:?}")]
+    #[error("the module refused {what}: {}", nak_text(*.code))]
     Nak {
         /// The command.
         what: String,
@@ -63,6 +65,15 @@ pub enum LinkError {
     /// The link is gone.
     #[error("the link to the module is closed: {0}")]
     Closed(String),
+    /// A command could not be encoded (a host bug, not a link failure: the link is still up).
+    #[error("cannot encode {what}: {source}")]
+    Encode {
+        /// The command.
+        what: String,
+        /// Why.
+        #[source]
+        source: compassd_protocol::EncodeError,
+    },
     /// The module replied something that does not fit.
     #[error("unexpected reply to {what}: {reply}")]
     Unexpected {
@@ -73,15 +84,100 @@ pub enum LinkError {
     },
 }
 
-/// Counters of the link.
-#[derive(Debug, Default)]
-pub struct LinkCounters {
-    /// Frames decoded.
-    pub frames: AtomicU64,
-    /// Decode errors (bad CRC, bad length, bad version, short payload).
-    pub decode_errors: AtomicU64,
-    /// Stream events not delivered because the consumer was behind.
-    pub events_dropped: AtomicU64,
+/// A readable reason for a NAK code: the protocol's meaning in words, then the code's name and number (the
+/// protocol crate gives the codes no `Display`).
+fn nak_text(code: ErrorCode) -> String {
+    let words = match code {
+        ErrorCode::Ok => "no error",
+        ErrorCode::UnknownMessage => "the message type is not implemented",
+        ErrorCode::MalformedPayload => "the payload is malformed",
+        ErrorCode::UnknownParam => "unknown parameter id",
+        ErrorCode::OutOfRange => "value outside the parameter's range",
+        ErrorCode::Busy => "the module is busy",
+        ErrorCode::WriteProtected => "the parameters are write-protected",
+        ErrorCode::CrcMismatch => "the CRC does not match the staged image",
+        ErrorCode::InvalidArgument => "a field holds a value that is not allowed",
+        ErrorCode::StorageFailure => {
+            "the module's storage failed (its previous image is still in force)"
+        }
+        ErrorCode::UnsupportedVersion => "the protocol version is not supported",
+        ErrorCode::Other(_) => "an unassigned error code",
+    };
+    format!("{words} ({code:?}, code {})", code.to_u8())
+}
+
+/// The queue shared by the reader task and the [`EventReceiver`].
+#[derive(Debug)]
+struct EventQueue {
+    events: Mutex<VecDeque<DeviceEvent>>,
+    ready: Notify,
+    closed: AtomicBool,
+    dropped: AtomicU64,
+}
+
+/// The reader task's end of the event queue: pushing never blocks; a full queue loses its oldest event.
+#[derive(Debug)]
+struct EventSender(Arc<EventQueue>);
+
+impl EventSender {
+    fn push(&self, event: DeviceEvent) {
+        let q = &self.0;
+        {
+            let mut events = q
+                .events
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            if events.len() >= EVENT_CAPACITY {
+                events.pop_front();
+                q.dropped.fetch_add(1, Ordering::Relaxed);
+            }
+            events.push_back(event);
+        }
+        q.ready.notify_one();
+    }
+}
+
+impl Drop for EventSender {
+    fn drop(&mut self) {
+        self.0.closed.store(true, Ordering::Release);
+        self.0.ready.notify_one();
+    }
+}
+
+/// The stream events of a [`DeviceLink`], oldest first. Bounded at [`EVENT_CAPACITY`]: a consumer that falls
+/// behind loses the oldest events, never the newest (see [`EventReceiver::dropped`]).
+#[derive(Debug)]
+pub struct EventReceiver(Arc<EventQueue>);
+
+impl EventReceiver {
+    /// The next event; `None` once the reader task has stopped and every event was read. Cancel-safe (an
+    /// event is only taken when it is returned), so it can sit in a `select!`.
+    pub async fn recv(&mut self) -> Option<DeviceEvent> {
+        loop {
+            if let Some(e) = self.try_recv() {
+                return Some(e);
+            }
+            if self.0.closed.load(Ordering::Acquire) {
+                // The sender may have pushed its last event just before closing.
+                return self.try_recv();
+            }
+            self.0.ready.notified().await;
+        }
+    }
+
+    /// The next event if one is queued now.
+    pub fn try_recv(&mut self) -> Option<DeviceEvent> {
+        self.0
+            .events
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .pop_front()
+    }
+
+    /// Events dropped so far because this receiver was behind (the oldest went).
+    pub fn dropped(&self) -> u64 {
+        self.0.dropped.load(Ordering::Relaxed)
+    }
 }
 
 /// The host end of a module link.
@@ -91,7 +187,6 @@ pub struct DeviceLink {
     seq: u16,
     timeout: Duration,
     attempts: u32,
-    counters: Arc<LinkCounters>,
     reader: tokio::task::JoinHandle<()>,
 }
 
@@ -114,12 +209,17 @@ pub const EVENT_CAPACITY: usize = 1024;
 
 impl DeviceLink {
     /// Starts the reader task on `io`; returns the link and the stream of events.
-    pub fn new(io: BoxedTransport, timeout: Duration) -> (Self, mpsc::Receiver<DeviceEvent>) {
+    pub fn new(io: BoxedTransport, timeout: Duration) -> (Self, EventReceiver) {
         let (mut rd, writer) = tokio::io::split(io);
         let (reply_tx, replies) = mpsc::channel(64);
-        let (event_tx, events) = mpsc::channel(EVENT_CAPACITY);
-        let counters = Arc::new(LinkCounters::default());
-        let c = counters.clone();
+        let queue = Arc::new(EventQueue {
+            events: Mutex::new(VecDeque::with_capacity(EVENT_CAPACITY)),
+            ready: Notify::new(),
+            closed: AtomicBool::new(false),
+            dropped: AtomicU64::new(0),
+        });
+        let events = EventReceiver(queue.clone());
+        let event_tx = EventSender(queue);
         let reader = tokio::spawn(async move {
             let mut decoder = Decoder::new();
             let mut buf = vec![0u8; 4096];
@@ -135,12 +235,11 @@ impl DeviceLink {
                     let frame = match item {
                         Ok(f) => f,
                         Err(e) => {
-                            c.decode_errors.fetch_add(1, Ordering::Relaxed);
+                            // The decoder's own stats count these.
                             tracing::debug!(error = %e, "frame rejected");
                             continue;
                         }
                     };
-                    c.frames.fetch_add(1, Ordering::Relaxed);
                     let event = match frame.message {
                         Message::Sample(s) => DeviceEvent::Sample(s, now),
                         Message::Heading(h) => DeviceEvent::Heading(h, now),
@@ -155,12 +254,11 @@ impl DeviceLink {
                             continue;
                         }
                     };
-                    if event_tx.try_send(event).is_err() {
-                        c.events_dropped.fetch_add(1, Ordering::Relaxed);
-                    }
+                    event_tx.push(event);
                 }
             };
-            let _ = event_tx.send(DeviceEvent::Closed(why)).await;
+            // The newest event: a full queue drops an old sample for it, never this.
+            event_tx.push(DeviceEvent::Closed(why));
         });
         (
             Self {
@@ -169,21 +267,18 @@ impl DeviceLink {
                 seq: 0,
                 timeout,
                 attempts: 3,
-                counters,
                 reader,
             },
             events,
         )
     }
 
-    /// The link's counters.
-    pub fn counters(&self) -> Arc<LinkCounters> {
-        self.counters.clone()
-    }
-
-    async fn send(&mut self, msg: &Message) -> Result<u16, LinkError> {
+    async fn send(&mut self, what: &str, msg: &Message) -> Result<u16, LinkError> {
         self.seq = self.seq.wrapping_add(1);
-        let bytes = encode(msg, self.seq).map_err(|e| LinkError::Closed(e.to_string()))?;
+        let bytes = encode(msg, self.seq).map_err(|source| LinkError::Encode {
+            what: what.to_owned(),
+            source,
+        })?;
         self.writer
             .write_all(&bytes)
             .await
@@ -207,7 +302,7 @@ impl DeviceLink {
         // Stale replies from an earlier, timed-out command must not answer this one.
         while self.replies.try_recv().is_ok() {}
         for _ in 0..self.attempts {
-            let seq = self.send(&msg).await?;
+            let seq = self.send(what, &msg).await?;
             let deadline = Instant::now() + self.timeout;
             loop {
                 match tokio::time::timeout_at(deadline, self.replies.recv()).await {
@@ -329,7 +424,7 @@ mod tests {
     /// A scripted device on an in-memory duplex: answers each command with `reply(msg, seq)`.
     fn scripted(
         reply: impl Fn(&Message, u16) -> Option<Message> + Send + 'static,
-    ) -> (DeviceLink, mpsc::Receiver<DeviceEvent>) {
+    ) -> (DeviceLink, EventReceiver) {
         let (host, mut dev) = tokio::io::duplex(4096);
         tokio::spawn(async move {
             let mut d = Decoder::new();

@@ -22,11 +22,7 @@ use super::flash::{BootImage, FlashStore};
 use super::motion::MotionSource;
 use super::truthlog::TruthLog;
 use super::{SimConfig, SimError};
-
-/// Lowest SAMPLE rate STREAM_CONTROL accepts, Hz.
-pub const MIN_RATE_HZ: u16 = 1;
-/// Highest SAMPLE rate STREAM_CONTROL accepts, Hz (what the simulated sensors can produce).
-pub const MAX_RATE_HZ: u16 = 1000;
+use crate::rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 
 /// Standard gravity, for the ACCEL_DYNAMIC flag (the device does not know local gravity).
 const G_MPS2: f64 = 9.80665;
@@ -218,7 +214,7 @@ impl Simulator {
 
     /// Whether the link is plugged in (false during a `faults.unplug` window). The pty runner closes the
     /// pseudo-terminal while it is false.
-    pub fn link_connected(&self) -> bool {
+    pub fn plugged_in(&self) -> bool {
         !self.faults.unplugged()
     }
 
@@ -260,7 +256,7 @@ impl Simulator {
     /// Feeds bytes received from the host; returns the replies to send, in order. A device that is off or
     /// unplugged hears nothing.
     pub fn handle_bytes(&mut self, bytes: &[u8]) -> Vec<u8> {
-        if !self.powered() || !self.link_connected() {
+        if !self.powered() || !self.plugged_in() {
             return Vec::new();
         }
         self.recent_rx.extend_from_slice(bytes);

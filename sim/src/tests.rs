@@ -789,7 +789,7 @@ async fn simulate_command_links_serves_and_cleans_up() -> TestResult {
     let token = CancellationToken::new();
     let opts = SimulateOptions {
         scenario: Some(scenario),
-        link: Some(link.clone()),
+        device_symlink: Some(link.clone()),
         speed: 10.0,
         flash: Some(dir.path().join("flash.bin")),
         ..SimulateOptions::default()
@@ -820,11 +820,11 @@ async fn simulate_command_links_serves_and_cleans_up() -> TestResult {
     // A regular file is never replaced.
     std::fs::write(&link, b"keep")?;
     let opts = SimulateOptions {
-        link: Some(link.clone()),
+        device_symlink: Some(link.clone()),
         ..SimulateOptions::default()
     };
     let r = simulate_command(opts, CancellationToken::new()).await;
-    assert!(matches!(r, Err(SimError::LinkOccupied(_))));
+    assert!(matches!(r, Err(SimError::SymlinkOccupied(_))));
     assert_eq!(std::fs::read(&link)?, b"keep");
     Ok(())
 }

@@ -1,4 +1,4 @@
-//! The module simulator: a device that behaves like the AMR compass module on a pseudo-terminal.
+//! compassd-sim, the module simulator: a device that behaves like the AMR compass module on a pseudo-terminal.
 //!
 //! * [`Simulator`] is the device state machine, free of I/O: feed it host bytes with
 //!   [`Simulator::handle_bytes`], advance device time with [`Simulator::tick`], send what they return. It
@@ -18,7 +18,9 @@ mod faults;
 mod flash;
 mod motion;
 mod pty;
+mod rates;
 mod scenario;
+mod seed;
 mod truthlog;
 
 #[cfg(test)]
@@ -29,7 +31,7 @@ mod tests;
 use std::path::PathBuf;
 
 pub use command::{simulate_command, SimulateOptions};
-pub use device::{DeviceStatus, Simulator, MAX_RATE_HZ, MIN_RATE_HZ};
+pub use device::{DeviceStatus, Simulator};
 pub use faults::{
     FaultCounters, FaultRate, Faults, GarbageFault, MagnetFault, PowerLossFault, PowerLossPoint,
     RebootFault, StallFault, UnplugFault, Window,
@@ -39,6 +41,7 @@ pub use pty::{
     check_speed, open_pty_pair, run_on_pty, PtyPair, SimHandle, SimSummary, MAX_PENDING_BYTES,
     MAX_SPEED, TICK,
 };
+pub use rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 pub use scenario::{DeviceSettings, ModuleSpec, MotionTiming, Scenario};
 pub use truthlog::TRUTH_HEADER;
 
@@ -106,17 +109,17 @@ pub enum SimError {
         "cannot open a pseudo-terminal pair: {0} (is /dev/ptmx available and devpts mounted?)"
     )]
     Pty(#[source] tokio_serial::Error),
-    /// The `--link` symlink could not be made or replaced.
+    /// The `--link` symlink to the device could not be made or replaced.
     #[error("cannot create the link {}: {source} (choose a writable path for --link)", path.display())]
-    Link {
-        /// The link path.
+    Symlink {
+        /// The symlink's path.
         path: PathBuf,
         /// The cause.
         source: std::io::Error,
     },
     /// `--link` names something that is not a symlink.
     #[error("{} exists and is not a symlink: refusing to replace it (remove it or choose another --link)", .0.display())]
-    LinkOccupied(PathBuf),
+    SymlinkOccupied(PathBuf),
     /// Reading or writing the pty failed.
     #[error("simulator I/O failed: {0}")]
     Io(#[from] std::io::Error),

@@ -9,7 +9,7 @@
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-use super::motion::next_seed;
+use crate::seed::{next_seed, SplitMix64};
 
 /// Probability of a per-event fault: a number in `0 ..= 1`, or `"always"` / `"never"`.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -429,7 +429,7 @@ pub struct FaultCounters {
 /// A small deterministic generator (SplitMix64): one per fault, seeded from the stream seed and the
 /// fault's name.
 #[derive(Debug, Clone)]
-pub(crate) struct FaultRng(u64);
+pub(crate) struct FaultRng(SplitMix64);
 
 impl FaultRng {
     pub(crate) fn new(seed: u64, name: &str) -> Self {
@@ -437,15 +437,11 @@ impl FaultRng {
         for b in name.bytes() {
             s = next_seed(s ^ u64::from(b));
         }
-        Self(s)
+        Self(SplitMix64::new(s))
     }
 
     pub(crate) fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in [0, 1).

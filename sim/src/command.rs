@@ -17,7 +17,7 @@ pub struct SimulateOptions {
     /// Stream seed; the scenario's `seed`, else 1, when `None`.
     pub seed: Option<u64>,
     /// Symlink to create to the device path (replacing a stale symlink; removed on shutdown).
-    pub link: Option<PathBuf>,
+    pub device_symlink: Option<PathBuf>,
     /// Device time runs this many times faster than wall time (1 ..= 10000).
     pub speed: f64,
     /// Truth CSV to write.
@@ -31,7 +31,7 @@ impl Default for SimulateOptions {
         Self {
             scenario: None,
             seed: None,
-            link: None,
+            device_symlink: None,
             speed: 1.0,
             truth: None,
             flash: None,
@@ -61,9 +61,9 @@ pub async fn simulate_command(
     };
     let handle = run_on_pty(config, shutdown.clone()).await?;
     let device = handle.device_path().to_path_buf();
-    let linked = match &args.link {
-        Some(link) => match make_link(link, &device) {
-            Ok(()) => Some(link.clone()),
+    let symlinked = match &args.device_symlink {
+        Some(device_symlink) => match make_device_symlink(device_symlink, &device) {
+            Ok(()) => Some(device_symlink.clone()),
             Err(e) => {
                 shutdown.cancel();
                 let _ = handle.join().await;
@@ -76,7 +76,7 @@ pub async fn simulate_command(
         let mut out = std::io::stdout().lock();
         let printed = writeln!(out, "{}", device.display()).and_then(|()| out.flush());
         if let Err(e) = printed {
-            // Without the path nobody can connect; still run (the link may be enough) but say so.
+            // Without the path nobody can connect; still run (the symlink may be enough) but say so.
             tracing::warn!("cannot print the device path: {e}");
         }
     }
@@ -86,8 +86,8 @@ pub async fn simulate_command(
         speed = args.speed,
         "simulator running; stop with Ctrl-C"
     );
-    let result = match &linked {
-        Some(link) => follow_link(handle, link).await,
+    let result = match &symlinked {
+        Some(device_symlink) => follow_device_symlink(handle, device_symlink).await,
         None => handle.join().await,
     };
     result.map(|_| ())
@@ -95,31 +95,34 @@ pub async fn simulate_command(
 
 /// Runs until the simulator stops, keeping `link` on the current pty: removed while unplugged (as udev
 /// removes a by-id link), re-pointed at the new pty at a replug, removed at the end.
-async fn follow_link(handle: SimHandle, link: &Path) -> Result<SimSummary, SimError> {
-    let mut states = handle.subscribe_link();
+async fn follow_device_symlink(
+    handle: SimHandle,
+    device_symlink: &Path,
+) -> Result<SimSummary, SimError> {
+    let mut states = handle.subscribe_plug();
     let mut current = handle.device_path();
     let join = handle.join();
     tokio::pin!(join);
     loop {
         tokio::select! {
             result = &mut join => {
-                remove_link(link, &current);
+                remove_device_symlink(device_symlink, &current);
                 return result;
             }
             changed = states.changed() => {
                 if changed.is_err() {
                     // The simulator is stopping; the join arm finishes.
                     let result = (&mut join).await;
-                    remove_link(link, &current);
+                    remove_device_symlink(device_symlink, &current);
                     return result;
                 }
                 let state = states.borrow_and_update().clone();
                 if !state.connected {
-                    remove_link(link, &current);
-                } else if state.path != current || std::fs::symlink_metadata(link).is_err() {
+                    remove_device_symlink(device_symlink, &current);
+                } else if state.path != current || std::fs::symlink_metadata(device_symlink).is_err() {
                     current = state.path.clone();
-                    if let Err(e) = repoint_link(link, &current) {
-                        tracing::warn!("cannot re-point the link {}: {e}", link.display());
+                    if let Err(e) = repoint_device_symlink(device_symlink, &current) {
+                        tracing::warn!("cannot re-point the link {}: {e}", device_symlink.display());
                     }
                     println!("{}", current.display());
                 }
@@ -129,46 +132,46 @@ async fn follow_link(handle: SimHandle, link: &Path) -> Result<SimSummary, SimEr
 }
 
 /// Points `link` at `target` atomically (a new symlink renamed over the old name).
-fn repoint_link(link: &Path, target: &Path) -> std::io::Result<()> {
-    let name = link
+fn repoint_device_symlink(device_symlink: &Path, target: &Path) -> std::io::Result<()> {
+    let name = device_symlink
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "link".into());
-    let tmp = link.with_file_name(format!(".{name}.new"));
+    let tmp = device_symlink.with_file_name(format!(".{name}.new"));
     let _ = std::fs::remove_file(&tmp);
     std::os::unix::fs::symlink(target, &tmp)?;
-    std::fs::rename(&tmp, link)
+    std::fs::rename(&tmp, device_symlink)
 }
 
 /// Creates `link` → `target`, replacing an existing symlink but never a regular file or directory.
-fn make_link(link: &Path, target: &Path) -> Result<(), SimError> {
-    match std::fs::symlink_metadata(link) {
+fn make_device_symlink(device_symlink: &Path, target: &Path) -> Result<(), SimError> {
+    match std::fs::symlink_metadata(device_symlink) {
         Ok(m) if m.file_type().is_symlink() => {
-            std::fs::remove_file(link).map_err(|source| SimError::Link {
-                path: link.to_path_buf(),
+            std::fs::remove_file(device_symlink).map_err(|source| SimError::Symlink {
+                path: device_symlink.to_path_buf(),
                 source,
             })?;
         }
-        Ok(_) => return Err(SimError::LinkOccupied(link.to_path_buf())),
+        Ok(_) => return Err(SimError::SymlinkOccupied(device_symlink.to_path_buf())),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
         Err(source) => {
-            return Err(SimError::Link {
-                path: link.to_path_buf(),
+            return Err(SimError::Symlink {
+                path: device_symlink.to_path_buf(),
                 source,
             })
         }
     }
-    std::os::unix::fs::symlink(target, link).map_err(|source| SimError::Link {
-        path: link.to_path_buf(),
+    std::os::unix::fs::symlink(target, device_symlink).map_err(|source| SimError::Symlink {
+        path: device_symlink.to_path_buf(),
         source,
     })
 }
 
 /// Removes `link` if it still points at `target` (another simulator may have taken the name over).
-fn remove_link(link: &Path, target: &Path) {
-    if std::fs::read_link(link).is_ok_and(|t| t == target) {
-        if let Err(e) = std::fs::remove_file(link) {
-            tracing::warn!("cannot remove the link {}: {e}", link.display());
+fn remove_device_symlink(device_symlink: &Path, target: &Path) {
+    if std::fs::read_link(device_symlink).is_ok_and(|t| t == target) {
+        if let Err(e) = std::fs::remove_file(device_symlink) {
+            tracing::warn!("cannot remove the link {}: {e}", device_symlink.display());
         }
     }
 }

@@ -8,18 +8,11 @@
 
 use compassd_model::truth::{MotionScript, SampleStream, Station, TruthModule, TruthSample};
 
-use super::scenario::Scenario;
+use crate::scenario::Scenario;
+use crate::seed::next_seed;
 
 /// How long the module is held at the last pose of a finished script before the next run starts, s.
 const CONTINUATION_HOLD_S: f64 = 0.5;
-
-/// A derived seed for the next stream (SplitMix64 step): deterministic and well mixed.
-pub(crate) fn next_seed(seed: u64) -> u64 {
-    let mut z = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
 
 /// Measurements of the truth module on the device clock.
 #[derive(Debug)]

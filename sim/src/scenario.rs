@@ -10,6 +10,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 
 use super::faults::Faults;
 use super::SimError;
+use crate::rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 
 /// Everything a simulated module needs except the stream seed and the run options.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,12 +78,10 @@ impl Scenario {
     /// Value checks serde cannot express.
     fn check(&self) -> Result<(), String> {
         let d = &self.device;
-        if !(super::device::MIN_RATE_HZ..=super::device::MAX_RATE_HZ).contains(&d.rate_hz) {
+        if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&d.rate_hz) {
             return Err(format!(
                 "device.rate_hz = {} is not supported: use {} ..= {}",
-                d.rate_hz,
-                super::device::MIN_RATE_HZ,
-                super::device::MAX_RATE_HZ
+                d.rate_hz, MIN_RATE_HZ, MAX_RATE_HZ
             ));
         }
         if !(d.heading_rate_hz.is_finite() && d.heading_rate_hz > 0.0) {

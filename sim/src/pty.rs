@@ -12,7 +12,7 @@
 //! 0) or `EIO`, a poll reports `POLLHUP`, writes fail with `EIO`, and the `/dev/pts/N` node disappears.
 //! Bytes queued for the host are lost. When the link comes back a **new** pty pair is opened (its number
 //! may differ: the old one stays allocated while a host still holds it), [`SimHandle::device_path`] and
-//! [`SimHandle::link_state`] report it, and `compassd simulate --link` re-points its symlink, so a host
+//! [`SimHandle::plug_state`] report it, and `compassd simulate --link` re-points its symlink, so a host
 //! that reopens the symlink reconnects. While unplugged the device keeps running (unless the unplug says
 //! `reboot = true`); its frames are lost and counted.
 //!
@@ -99,9 +99,9 @@ pub struct SimSummary {
     pub faults: FaultCounters,
 }
 
-/// The state of the simulator's link, as [`SimHandle`] reports it.
+/// Whether the simulated module is plugged in (its USB connection), as [`SimHandle`] reports it.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct LinkState {
+pub struct PlugState {
     /// The pty slave a host opens: the current one while connected, the last one while unplugged.
     pub path: PathBuf,
     /// A pty pair exists (false while unplugged).
@@ -113,7 +113,7 @@ pub struct LinkState {
 /// A simulator running in a tokio task.
 #[derive(Debug)]
 pub struct SimHandle {
-    link: watch::Receiver<LinkState>,
+    plug: watch::Receiver<PlugState>,
     counters: Arc<Mutex<FaultCounters>>,
     task: JoinHandle<Result<SimSummary, SimError>>,
 }
@@ -121,33 +121,33 @@ pub struct SimHandle {
 impl SimHandle {
     /// The serial device path a host opens (the current pty slave; it changes at a replug).
     pub fn device_path(&self) -> PathBuf {
-        self.link.borrow().path.clone()
+        self.plug.borrow().path.clone()
     }
 
-    /// The link now.
-    pub fn link_state(&self) -> LinkState {
-        self.link.borrow().clone()
+    /// The plug state now.
+    pub fn plug_state(&self) -> PlugState {
+        self.plug.borrow().clone()
     }
 
-    /// A receiver that sees every change of the link (to follow unplugs without polling).
-    pub fn subscribe_link(&self) -> watch::Receiver<LinkState> {
-        self.link.clone()
+    /// A receiver that sees every change of the plug state (to follow unplugs without polling).
+    pub fn subscribe_plug(&self) -> watch::Receiver<PlugState> {
+        self.plug.clone()
     }
 
-    /// Waits until the link is unplugged (at once if it is).
-    pub async fn wait_unplugged(&self) -> Result<LinkState, SimError> {
-        self.wait_link(|s| !s.connected).await
+    /// Waits until the module is unplugged (at once if it is).
+    pub async fn wait_unplugged(&self) -> Result<PlugState, SimError> {
+        self.wait_plug(|s| !s.connected).await
     }
 
     /// Waits until a pty pair number `connections` (1 = the first, 2 = after the first replug...) is
     /// connected, and returns it (its path is what a host opens).
-    pub async fn wait_replugged(&self, connections: u64) -> Result<LinkState, SimError> {
-        self.wait_link(|s| s.connected && s.connections >= connections)
+    pub async fn wait_replugged(&self, connections: u64) -> Result<PlugState, SimError> {
+        self.wait_plug(|s| s.connected && s.connections >= connections)
             .await
     }
 
-    async fn wait_link(&self, f: impl FnMut(&LinkState) -> bool) -> Result<LinkState, SimError> {
-        let mut rx = self.link.clone();
+    async fn wait_plug(&self, f: impl FnMut(&PlugState) -> bool) -> Result<PlugState, SimError> {
+        let mut rx = self.plug.clone();
         let state = rx
             .wait_for(f)
             .await
@@ -184,7 +184,7 @@ pub async fn run_on_pty(
     check_speed(config.speed)?;
     let sim = Simulator::new(&config)?;
     let pair = open_pty_pair()?;
-    let (link_tx, link) = watch::channel(LinkState {
+    let (plug_tx, plug) = watch::channel(PlugState {
         path: pair.host_path.clone(),
         connected: true,
         connections: 1,
@@ -195,11 +195,11 @@ pub async fn run_on_pty(
         pair,
         config.speed,
         shutdown,
-        link_tx,
+        plug_tx,
         counters.clone(),
     ));
     Ok(SimHandle {
-        link,
+        plug,
         counters,
         task,
     })
@@ -242,7 +242,7 @@ async fn run_loop(
     pair: PtyPair,
     speed: f64,
     shutdown: CancellationToken,
-    link: watch::Sender<LinkState>,
+    plug: watch::Sender<PlugState>,
     counters: Arc<Mutex<FaultCounters>>,
 ) -> Result<SimSummary, SimError> {
     let (rx, tx, keepalive) = halves(pair);
@@ -280,13 +280,13 @@ async fn run_loop(
                 let budget = MAX_PENDING_BYTES.saturating_sub(pending.len());
                 pending.extend(sim.tick_with_budget(now_us, budget));
                 *counters.lock().unwrap_or_else(|p| p.into_inner()) = sim.fault_counters();
-                match (rx.is_some(), sim.link_connected()) {
+                match (rx.is_some(), sim.plugged_in()) {
                     (true, false) => {
                         // Unplugged: destroy the pty pair; what was queued is lost with it.
                         (rx, tx, keepalive) = (None, None, None);
                         bytes_lost_unplugged += pending.len() as u64;
                         pending.clear();
-                        link.send_modify(|s| s.connected = false);
+                        plug.send_modify(|s| s.connected = false);
                         tracing::info!("simulated unplug: the pty is closed");
                     }
                     (false, true) => {
@@ -298,7 +298,7 @@ async fn run_loop(
                         let (r, t, k) = halves(pair);
                         (rx, tx, keepalive) = (Some(r), Some(t), Some(k));
                         tracing::info!(device = %path.display(), "simulated replug: a new pty");
-                        link.send_modify(|s| {
+                        plug.send_modify(|s| {
                             s.path = path;
                             s.connected = true;
                             s.connections += 1;

@@ -1,4 +1,4 @@
-//! Writing a calibration into the module, verified at every step, and never leaving it half-written.
+//! Writing a parameter image (a calibration, see the application's `CalibrationFile::device_image`) into the module, verified at every step, and never leaving it half-written.
 //!
 //! 1. Stage every parameter of the image (PARAM_SET).
 //! 2. Read every staged value back and compare bit for bit.
@@ -11,15 +11,11 @@
 use compassd_protocol::{ErrorCode, ParamBank, ParamId, ParamImage, PARAM_COUNT};
 use thiserror::Error;
 
-use crate::calfile::CalibrationFile;
 use crate::link::{DeviceLink, LinkError};
 
 /// Why a write failed. The `Display` text says what state the module is left in.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum WriteError {
-    /// The calibration cannot be written (relative field, out of the device's range).
-    #[error("the calibration cannot be written to the module: {0}")]
-    NotWritable(String),
     /// A step failed before the commit; the staged values were discarded.
     #[error("{step} failed: {source}; the staged values were discarded{discard}, the module keeps its previous calibration")]
     BeforeCommit {
@@ -53,56 +49,11 @@ pub enum WriteError {
 
 /// What a verified write did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct WriteReport {
+pub struct WriteOutcome {
     /// Parameters written and verified.
     pub parameters: usize,
     /// CRC-32C of the image now committed.
     pub stored_crc: u32,
-}
-
-/// The device image for a calibration file.
-pub fn image_for(file: &CalibrationFile) -> Result<ParamImage, WriteError> {
-    if file.relative_field {
-        return Err(WriteError::NotWritable(
-            "it is a relative calibration (no local field was given), and the module reports the field in µT: \
-             calibrate again with --field-ut or --lat/--lon"
-                .into(),
-        ));
-    }
-    let mut image = ParamImage::factory(1.0, 1.0);
-    let mut set = |id: ParamId, v: f64| -> Result<(), WriteError> {
-        image.set(id, v as f32).map_err(|code| {
-            WriteError::NotWritable(format!(
-                "parameter {} = {v} is outside the module's range ({code:?})",
-                id.0
-            ))
-        })
-    };
-    for axis in 0..3u16 {
-        let i = usize::from(axis);
-        set(ParamId::accel_bias(axis), file.accel.bias_counts[i])?;
-        set(ParamId::mag_bias(axis), file.mag.bias_counts[i])?;
-        for col in 0..3u16 {
-            let j = usize::from(col);
-            set(
-                ParamId::accel_matrix(axis, col),
-                file.accel.correction_matrix[i][j],
-            )?;
-            set(
-                ParamId::mag_matrix(axis, col),
-                file.mag.correction_matrix[i][j],
-            )?;
-        }
-    }
-    set(
-        ParamId::DECLINATION_DEG,
-        file.conditions.declination_deg.unwrap_or(f64::NAN),
-    )?;
-    let id = u32::from_str_radix(&file.id, 16).map_err(|_| {
-        WriteError::NotWritable(format!("calibration id `{}` is not 8 hex digits", file.id))
-    })?;
-    image.set_calibration_id(id);
-    Ok(image)
 }
 
 async fn discard_note(link: &mut DeviceLink) -> String {
@@ -116,7 +67,7 @@ async fn discard_note(link: &mut DeviceLink) -> String {
 pub async fn write_image(
     link: &mut DeviceLink,
     image: &ParamImage,
-) -> Result<WriteReport, WriteError> {
+) -> Result<WriteOutcome, WriteError> {
     let ids: Vec<ParamId> = (0..PARAM_COUNT as u16).map(ParamId).collect();
     let bits = |id: ParamId| image.get_bits(id).unwrap_or(0);
     for &id in &ids {
@@ -188,7 +139,7 @@ pub async fn write_image(
             }
         }
     }
-    Ok(WriteReport {
+    Ok(WriteOutcome {
         parameters: ids.len(),
         stored_crc: crc,
     })

@@ -1,0 +1,43 @@
+//! `compassd apply`: apply a calibration to a recorded CSV.
+
+use std::path::PathBuf;
+
+use super::create;
+use crate::calsetup::load_calibration;
+use crate::offline::apply;
+
+/// Options of `compassd apply`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ApplyOptions {
+    /// Calibration file (TOML).
+    pub calibration: PathBuf,
+    /// Raw recording (CSV).
+    pub input: PathBuf,
+    /// Output CSV; standard output when `None`.
+    pub output: Option<PathBuf>,
+    /// Magnetic declination, degrees east, for true heading (the calibration's, if known, when `None`).
+    pub declination_deg: Option<f64>,
+}
+
+/// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
+pub fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
+    let cal = load_calibration(&a.calibration)?;
+    let n = match &a.output {
+        Some(p) => {
+            let mut f = create(p)?;
+            apply(&cal, &a.input, &mut f, a.declination_deg)?
+        }
+        None => {
+            let stdout = std::io::stdout();
+            let mut lock = stdout.lock();
+            apply(&cal, &a.input, &mut lock, a.declination_deg)?
+        }
+    };
+    if cal.relative_field {
+        eprintln!("note: {} is a relative calibration: field columns are in units of the local field, not µT", a.calibration.display());
+    }
+    if let Some(p) = &a.output {
+        eprintln!("{n} rows written to {}", p.display());
+    }
+    Ok(())
+}

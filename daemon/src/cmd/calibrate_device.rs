@@ -1,0 +1,118 @@
+//! `compassd --calibrate`: the one-shot live calibration with verified write-back.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use compassd_host::transport::TransportSpec;
+use tokio_util::sync::CancellationToken;
+
+use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
+use crate::calsetup::FieldSource;
+use crate::live::{calibrate_live, LiveOptions};
+use crate::rate::sample_rate_hz;
+
+/// Options of `compassd --calibrate`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrateDeviceOptions {
+    /// The module.
+    pub device: DeviceOptions,
+    /// The local field (the configuration's location fills in what this leaves out).
+    pub field: FieldSource,
+    /// Do everything but the write to the module.
+    pub dry_run: bool,
+    /// Calibrate the built-in simulator, at this speed-up (checked), instead of a real module.
+    pub simulator_speed: Option<f64>,
+    /// Directory for the calibration file, the quality report, the raw recording and the HTML report.
+    pub output_dir: PathBuf,
+}
+
+/// `compassd --calibrate`: calibrates the module (or the built-in simulator) live and writes the result back.
+pub async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Result<()> {
+    let (config, _) = load_config(&args.device)?;
+    let sim_shutdown = CancellationToken::new();
+    let _stop_sim = sim_shutdown.clone().drop_guard();
+    let (spec, _sim) = if let Some(sim_speed) = args.simulator_speed {
+        std::fs::create_dir_all(&args.output_dir)
+            .with_context(|| format!("{}: cannot create", args.output_dir.display()))?;
+        let mut sim = compassd_sim::SimConfig::new(compassd_sim::Scenario::default(), 1);
+        sim.speed = sim_speed;
+        sim.flash_path = Some(args.output_dir.join("simulator-flash.bin"));
+        sim.truth_path = Some(args.output_dir.join("simulator-truth.csv"));
+        let handle = compassd_sim::run_on_pty(sim, sim_shutdown.clone()).await?;
+        eprintln!(
+            "simulator on {} at {}x real time (truth in {})",
+            handle.device_path().display(),
+            sim_speed,
+            args.output_dir.join("simulator-truth.csv").display()
+        );
+        let path = handle.device_path().to_path_buf();
+        // The simulator runs until this command ends (the drop guard cancels it).
+        (
+            TransportSpec::Serial {
+                path,
+                baud: 115_200,
+            },
+            Some(handle),
+        )
+    } else {
+        (TransportSpec::from(config.device.transport()), None)
+    };
+    let mut field = args.field.clone();
+    // The config's location fills in what the flags leave out.
+    if field.field_ut.is_none() && field.location.is_none() {
+        field.field_ut = config.location.field_ut;
+        field.location = config.location.position();
+    }
+    field.declination_deg = field.declination_deg.or(config.location.declination_deg);
+    let opts = LiveOptions {
+        field,
+        dry_run: args.dry_run || config.calibration.dry_run,
+        output_dir: args.output_dir.clone(),
+        target_heading_error_deg: config.calibration.target_heading_error_deg,
+        max_heading_error_deg: config.calibration.max_heading_error_deg,
+        max_residual_pct: config.calibration.max_residual_pct,
+        min_poses: config.calibration.min_poses as usize,
+        timeout_s: config.calibration.timeout_s as f64,
+        rate_hz: sample_rate_hz(&config.device)?,
+        source: spec.to_string(),
+    };
+    let shutdown = shutdown_on_signals();
+    let (mut link, mut events) = connect(&spec, &config).await?;
+    let started = std::time::Instant::now();
+    let outcome = calibrate_live(&mut link, &mut events, &opts, &shutdown).await?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let summary = crate::offline::CalibrateOutcome {
+        file: outcome.file.clone(),
+        calibration: outcome.calibration.clone(),
+        rows: outcome.samples,
+        duration_s: outcome.elapsed_s,
+        duplicates: 0,
+        moving: 0,
+    };
+    print!("{}", crate::offline::summary(&summary));
+    let report = crate::report::ReportOptions {
+        calibration: opts.output_dir.join("calibration.toml"),
+        input: opts.output_dir.join("raw.csv"),
+        turntable: None,
+        output: opts.output_dir.join("report.html"),
+    };
+    match crate::report::write_report(&report) {
+        Ok(_) => println!("report written to {}", report.output.display()),
+        Err(e) => eprintln!("warning: the HTML report could not be written: {e}"),
+    }
+    println!(
+        "calibration {} saved in {} ({:.0} s of data, {:.1} s wall time)",
+        outcome.file.id,
+        opts.output_dir.display(),
+        outcome.elapsed_s,
+        wall_s
+    );
+    match outcome.write {
+        Some(w) => println!(
+            "written to the module and verified: {} parameters, stored CRC-32C {:08x}",
+            w.parameters, w.stored_crc
+        ),
+        None => println!("dry run: nothing was written to the module"),
+    }
+    Ok(())
+}

@@ -1,0 +1,24 @@
+//! `compassd config`: the configuration file tools.
+
+use std::path::PathBuf;
+
+/// What `compassd config` does.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ConfigCommand {
+    /// Print a commented example configuration with every default.
+    PrintDefault,
+    /// Check a configuration file.
+    Check(PathBuf),
+}
+
+/// `compassd config ...`.
+pub fn config_command(action: ConfigCommand) -> anyhow::Result<()> {
+    match action {
+        ConfigCommand::PrintDefault => print!("{}", compassd_config::default_toml()),
+        ConfigCommand::Check(file) => {
+            compassd_config::load(&file)?;
+            println!("{}: ok", file.display());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,113 @@
+//! The commands, one file each. Every command takes typed, validated options (built from the command line by
+//! [`crate::cli`], the only module that knows clap), runs the library functions and reports to the user.
+//!
+//! This module holds what the device-facing commands share: the runtime, the shutdown signals, the
+//! configuration with the device flags applied, and the connection to the module.
+
+pub mod apply;
+pub mod calibrate;
+pub mod calibrate_device;
+pub mod config;
+pub mod devices;
+pub mod record;
+pub mod report;
+pub mod run;
+pub mod score;
+pub mod simulate;
+pub mod synth;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use compassd_config::{Config, HidId};
+use compassd_host::link::{DeviceLink, EventReceiver};
+use compassd_host::transport::{self, TransportSpec};
+use tokio_util::sync::CancellationToken;
+
+/// Where the module is, from the command line (overriding the configuration file).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DeviceOptions {
+    /// Serial device (or symlink, or pty), absolute.
+    pub port: Option<PathBuf>,
+    /// USB HID module.
+    pub hid: Option<HidId>,
+    /// Configuration file; the default path when it exists, else the defaults.
+    pub config: Option<PathBuf>,
+}
+
+/// Runs a future on a fresh multi-threaded runtime.
+pub fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(f: F) -> anyhow::Result<()> {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?
+        .block_on(f)
+}
+
+/// A token cancelled by SIGINT or SIGTERM.
+fn shutdown_on_signals() -> CancellationToken {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{signal, SignalKind};
+            let (Ok(mut term), Ok(mut int)) = (
+                signal(SignalKind::terminate()),
+                signal(SignalKind::interrupt()),
+            ) else {
+                return;
+            };
+            tokio::select! {
+                _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
+                _ = int.recv() => tracing::info!("SIGINT: shutting down"),
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+        t.cancel();
+    });
+    token
+}
+
+/// The config file (given, or the default path when it exists, or defaults) with device flags applied.
+fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Option<PathBuf>)> {
+    let path = device.config.clone().or_else(|| {
+        let p = PathBuf::from(compassd_config::DEFAULT_CONFIG_PATH);
+        p.exists().then_some(p)
+    });
+    let mut config = match &path {
+        Some(p) => compassd_config::load(p)?,
+        None => Config::default(),
+    };
+    if let Some(port) = &device.port {
+        config.device.port = Some(port.clone());
+        config.device.hid = None;
+    }
+    if let Some(id) = device.hid {
+        config.device.hid = Some(id);
+        config.device.port = None;
+    }
+    config.validate()?;
+    Ok((config, path))
+}
+
+async fn connect(
+    spec: &TransportSpec,
+    config: &Config,
+) -> anyhow::Result<(DeviceLink, EventReceiver)> {
+    let io = transport::open(spec)?;
+    Ok(DeviceLink::new(
+        io,
+        Duration::from_millis(config.device.request_timeout_ms.max(10)),
+    ))
+}
+
+/// Creates (truncating) an output file, buffered.
+fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
+    let f = std::fs::File::create(path)
+        .with_context(|| format!("{}: cannot create the file", path.display()))?;
+    Ok(std::io::BufWriter::new(f))
+}
