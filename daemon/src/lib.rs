@@ -1,16 +1,34 @@
-//! compassd: the host daemon and library for an AMR compass module.
+//! compassd: the application of the AMR compass module — the commands, the heading service and its outputs,
+//! the calibration file and the calibration report.
 //!
-//! The binary is a thin `main` over [`cli::run_cli`]; every command is a function here so tests can call it.
+//! The binary is a thin `main` over [`run_cli`]. The device link, transports and write-back are
+//! `compassd-host`'s; the simulator is `compassd-sim`'s; the maths is `compassd-model`'s. See
+//! `docs/architecture.md`.
+//!
+//! The public surface is the list below plus the modules the integration tests and the fuzz targets reach
+//! into ([`calfile`], [`calsetup`], [`csvio`], [`live`], [`offline`], [`service`]). The commands (`cmd`),
+//! the outputs (`serve`) and the HTML report (`report`) are internal.
+
+#![warn(missing_docs)]
 
 pub mod calfile;
 pub mod calsetup;
 pub mod cli;
-pub mod cmd;
+mod cmd;
 pub mod csvio;
 pub mod live;
 pub mod offline;
-pub mod rate;
-pub mod report;
-pub mod serve;
+mod rate;
+mod report;
+mod serve;
 pub mod service;
-pub mod synth;
+mod synth;
+
+pub use calfile::{CalibrationFile, ImageError};
+pub use calsetup::{FieldSource, SetupError};
+pub use cli::{run_cli, Cli};
+pub use live::{calibrate_live, LiveError, LiveOptions, LiveOutcome};
+pub use offline::{calibrate_recording, CalibrateOutcome, OfflineError};
+pub use report::{write_report, ReportError, ReportOptions, ReportSummary};
+pub use serve::{CalibrationHealth, HeadingOutput, HeadingSource, OutputStats, Outputs};
+pub use service::{serve_heading, ServiceError, StateDir};

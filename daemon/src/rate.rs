@@ -10,7 +10,7 @@ pub struct RateError(pub u32);
 
 /// The configured SAMPLE rate as the protocol's `u16` (the configuration validates 1 ..= 1000 Hz; this is
 /// the one place the conversion happens, and it refuses rather than clamps).
-pub fn sample_rate_hz(device: &DeviceConfig) -> Result<u16, RateError> {
+pub(crate) fn sample_rate_hz(device: &DeviceConfig) -> Result<u16, RateError> {
     u16::try_from(device.sample_rate_hz)
         .ok()
         .filter(|r| *r >= 1)

@@ -28,7 +28,7 @@ use crate::calfile::{CalibrationFile, Conditions};
 use crate::calsetup::write_atomic;
 use crate::live::{detector_sample, DeviceClock};
 use crate::rate::{sample_rate_hz, RateError};
-use crate::serve::{notify, CalibrationHealth, HeadingReport, HeadingSource, Outputs};
+use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
 use compassd_host::writeback::write_image;
@@ -74,8 +74,8 @@ impl ActiveCalibration {
         source: HeadingSource,
         arrived: tokio::time::Instant,
         health: CalibrationHealth,
-    ) -> HeadingReport {
-        let mut r = HeadingReport::new(device_time_s, SystemTime::now(), source);
+    ) -> HeadingOutput {
+        let mut r = HeadingOutput::new(device_time_s, SystemTime::now(), source);
         r.received = Some(arrived.into_std());
         r.declination_deg = self.declination_deg;
         r.calibration_id = self.id.clone();
@@ -410,7 +410,7 @@ struct Session<'a> {
 
 impl Session<'_> {
     /// Publishes a heading; the first one tells systemd the service is ready.
-    fn publish(&mut self, r: &HeadingReport) {
+    fn publish(&mut self, r: &HeadingOutput) {
         self.outputs.publish(r);
         if !*self.ready {
             *self.ready = true;

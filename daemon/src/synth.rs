@@ -8,7 +8,7 @@ use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthMod
 ///
 /// The truth CSV has `t,heading_deg,roll_deg,pitch_deg,still,disturbed`: true magnetic heading and attitude in
 /// degrees, `still` = 1 inside a static interval.
-pub fn write_recording(
+pub(crate) fn write_recording(
     module: &TruthModule,
     script: &MotionScript,
     settings: MotionSettings,

@@ -17,7 +17,8 @@ pub struct Sim {
     pub scenario: Scenario,
 }
 
-/// Starts the default (hand-held) scenario with a random module from `seed`, `speed` × real time.
+/// Starts the default (hand-held) scenario with a random module from `seed`, `speed` × real time. The flash
+/// file is `dir/flash.bin`: starting again in the same `dir` is the same module replugged, its flash kept.
 pub async fn start_sim(dir: &Path, seed: u64, speed: f64) -> Sim {
     let scenario = Scenario {
         module: compassd_sim::ModuleSpec::Random {
@@ -27,11 +28,6 @@ pub async fn start_sim(dir: &Path, seed: u64, speed: f64) -> Sim {
         ..Scenario::default()
     };
     start_scenario(dir, scenario, seed, speed).await
-}
-
-/// Starts the same module again on a new pty, keeping the flash (a replugged module).
-pub async fn start_sim_with_flash(dir: &Path, seed: u64, speed: f64) -> Sim {
-    start_sim(dir, seed, speed).await
 }
 
 /// Starts a given scenario.

@@ -179,7 +179,7 @@ async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
     // symlink is pointed at it, as udev would. The same TCP client must get sentences again.
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
-    let sim2 = crate::common::start_sim_with_flash(dir.path(), 31, 10.0).await;
+    let sim2 = crate::common::start_sim(dir.path(), 31, 10.0).await;
     point_link(&link, &sim2.handle.device_path());
     let mut resumed = 0;
     while resumed < 20 {

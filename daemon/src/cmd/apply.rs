@@ -8,7 +8,7 @@ use crate::offline::apply;
 
 /// Options of `compassd apply`.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ApplyOptions {
+pub(crate) struct ApplyOptions {
     /// Calibration file (TOML).
     pub calibration: PathBuf,
     /// Raw recording (CSV).
@@ -20,7 +20,7 @@ pub struct ApplyOptions {
 }
 
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
-pub fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
+pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let cal = load_calibration(&a.calibration)?;
     let n = match &a.output {
         Some(p) => {

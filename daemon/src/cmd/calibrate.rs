@@ -7,7 +7,7 @@ use crate::offline::{calibrate_recording, summary};
 
 /// Options of `compassd calibrate`.
 #[derive(Debug, Clone, PartialEq)]
-pub struct CalibrateOptions {
+pub(crate) struct CalibrateOptions {
     /// Raw recording (CSV).
     pub input: PathBuf,
     /// The local field.
@@ -19,7 +19,7 @@ pub struct CalibrateOptions {
 }
 
 /// Calibrates a recording, writes the calibration file and prints the summary (or the JSON report).
-pub fn calibrate_file(a: &CalibrateOptions) -> anyhow::Result<()> {
+pub(crate) fn calibrate_file(a: &CalibrateOptions) -> anyhow::Result<()> {
     let outcome = calibrate_recording(&a.input, &a.field)?;
     let text = outcome.file.to_toml()?;
     write_atomic(&a.output, text.as_bytes())?;

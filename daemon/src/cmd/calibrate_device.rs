@@ -13,7 +13,7 @@ use crate::rate::sample_rate_hz;
 
 /// Options of `compassd --calibrate`.
 #[derive(Debug, Clone, PartialEq)]
-pub struct CalibrateDeviceOptions {
+pub(crate) struct CalibrateDeviceOptions {
     /// The module.
     pub device: DeviceOptions,
     /// The local field (the configuration's location fills in what this leaves out).
@@ -27,7 +27,7 @@ pub struct CalibrateDeviceOptions {
 }
 
 /// `compassd --calibrate`: calibrates the module (or the built-in simulator) live and writes the result back.
-pub async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Result<()> {
+pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Result<()> {
     let (config, _) = load_config(&args.device)?;
     let sim_shutdown = CancellationToken::new();
     let _stop_sim = sim_shutdown.clone().drop_guard();

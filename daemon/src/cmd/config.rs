@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 /// What `compassd config` does.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub enum ConfigCommand {
+pub(crate) enum ConfigCommand {
     /// Print a commented example configuration with every default.
     PrintDefault,
     /// Check a configuration file.
@@ -12,7 +12,7 @@ pub enum ConfigCommand {
 }
 
 /// `compassd config ...`.
-pub fn config_command(action: ConfigCommand) -> anyhow::Result<()> {
+pub(crate) fn config_command(action: ConfigCommand) -> anyhow::Result<()> {
     match action {
         ConfigCommand::PrintDefault => print!("{}", compassd_config::default_toml()),
         ConfigCommand::Check(file) => {

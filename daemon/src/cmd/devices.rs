@@ -5,7 +5,7 @@ use std::time::Duration;
 use compassd_host::transport;
 
 /// `compassd devices`: serial ports and HID devices, marking those that answer like a compass module.
-pub async fn list_devices() -> anyhow::Result<()> {
+pub(crate) async fn list_devices() -> anyhow::Result<()> {
     let found = transport::list_devices(Duration::from_millis(300)).await;
     if found.is_empty() {
         println!("no serial ports or HID devices found");

@@ -4,17 +4,17 @@
 //! This module holds what the device-facing commands share: the runtime, the shutdown signals, the
 //! configuration with the device flags applied, and the connection to the module.
 
-pub mod apply;
-pub mod calibrate;
-pub mod calibrate_device;
-pub mod config;
-pub mod devices;
-pub mod record;
-pub mod report;
-pub mod run;
-pub mod score;
-pub mod simulate;
-pub mod synth;
+pub(crate) mod apply;
+pub(crate) mod calibrate;
+pub(crate) mod calibrate_device;
+pub(crate) mod config;
+pub(crate) mod devices;
+pub(crate) mod record;
+pub(crate) mod report;
+pub(crate) mod run;
+pub(crate) mod score;
+pub(crate) mod simulate;
+pub(crate) mod synth;
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -27,7 +27,7 @@ use tokio_util::sync::CancellationToken;
 
 /// Where the module is, from the command line (overriding the configuration file).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
-pub struct DeviceOptions {
+pub(crate) struct DeviceOptions {
     /// Serial device (or symlink, or pty), absolute.
     pub port: Option<PathBuf>,
     /// USB HID module.
@@ -37,7 +37,9 @@ pub struct DeviceOptions {
 }
 
 /// Runs a future on a fresh multi-threaded runtime.
-pub fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(f: F) -> anyhow::Result<()> {
+pub(crate) fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(
+    f: F,
+) -> anyhow::Result<()> {
     tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .enable_all()

@@ -13,7 +13,7 @@ use crate::rate::sample_rate_hz;
 
 /// Options of `compassd record`.
 #[derive(Debug, Clone, PartialEq)]
-pub struct RecordOptions {
+pub(crate) struct RecordOptions {
     /// The module.
     pub device: DeviceOptions,
     /// CSV to write.
@@ -23,7 +23,7 @@ pub struct RecordOptions {
 }
 
 /// `compassd record`: the module's raw stream to CSV until Ctrl-C or `seconds` of device time.
-pub async fn record(a: RecordOptions) -> anyhow::Result<()> {
+pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
     let (config, _) = load_config(&a.device)?;
     let spec = TransportSpec::from(config.device.transport());
     let shutdown = shutdown_on_signals();

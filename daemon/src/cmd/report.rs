@@ -3,7 +3,7 @@
 use crate::report::{write_report, ReportOptions};
 
 /// `compassd report`: the HTML report of a calibration.
-pub fn write_report_command(opts: ReportOptions) -> anyhow::Result<()> {
+pub(crate) fn write_report_command(opts: ReportOptions) -> anyhow::Result<()> {
     write_report(&opts)?;
     println!("report written to {}", opts.output.display());
     Ok(())

@@ -10,7 +10,7 @@ use crate::service::serve_heading;
 
 /// Options of `compassd run` (each output given here overrides the configuration's).
 #[derive(Debug, Clone, PartialEq)]
-pub struct RunOptions {
+pub(crate) struct RunOptions {
     /// The module.
     pub device: DeviceOptions,
     /// NMEA 0183 over TCP.
@@ -24,7 +24,7 @@ pub struct RunOptions {
 }
 
 /// `compassd run`: the heading service until SIGINT or SIGTERM.
-pub async fn run_service(a: RunOptions) -> anyhow::Result<()> {
+pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     let (mut config, path) = load_config(&a.device)?;
     if a.nmea_tcp.is_some() {
         config.output.nmea_tcp = a.nmea_tcp;

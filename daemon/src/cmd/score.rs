@@ -6,7 +6,7 @@ use crate::offline::score;
 
 /// Options of `compassd score`.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ScoreOptions {
+pub(crate) struct ScoreOptions {
     /// Output of `compassd apply`.
     pub heading: PathBuf,
     /// Truth CSV with `t,heading_deg,...,still`.
@@ -14,7 +14,7 @@ pub struct ScoreOptions {
 }
 
 /// Prints the RMS, maximum and mean heading error on the still rows.
-pub fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
+pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
     let s = score(&a.heading, &a.truth)?;
     println!(
         "heading error on {} still samples: RMS {:.3}°, max {:.3}°, mean {:+.3}°",

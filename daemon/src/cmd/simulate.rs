@@ -5,7 +5,7 @@ use compassd_sim::{simulate_command, SimulateOptions};
 use super::shutdown_on_signals;
 
 /// `compassd simulate`: the simulator crate's command, stopped by SIGINT or SIGTERM.
-pub async fn simulate(opts: SimulateOptions) -> anyhow::Result<()> {
+pub(crate) async fn simulate(opts: SimulateOptions) -> anyhow::Result<()> {
     let shutdown = shutdown_on_signals();
     simulate_command(opts, shutdown).await?;
     Ok(())

@@ -10,7 +10,7 @@ use super::create;
 
 /// What `compassd synth` writes.
 #[derive(Debug, Clone, PartialEq)]
-pub enum SynthOutput {
+pub(crate) enum SynthOutput {
     /// A raw recording of `script`, and the truth per sample when `truth` is given.
     Recording {
         /// The motion.
@@ -26,7 +26,7 @@ pub enum SynthOutput {
 
 /// Options of `compassd synth`.
 #[derive(Debug, Clone, PartialEq)]
-pub struct SynthOptions {
+pub(crate) struct SynthOptions {
     /// Module file (TOML written by `module_out`); random from `seed` when `None`.
     pub module: Option<PathBuf>,
     /// Seed of the module's random errors, the motion and the noise.
@@ -40,7 +40,7 @@ pub struct SynthOptions {
 }
 
 /// Writes the recording (and the truth and module files asked for).
-pub fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
+pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
     let module = match &a.module {
         Some(p) => {
             let text = std::fs::read_to_string(p)

@@ -26,7 +26,7 @@ mod html;
 mod plots;
 #[cfg(test)]
 mod tests;
-pub mod turntable;
+pub(crate) mod turntable;
 
 use std::fs::File;
 use std::io::BufReader;
@@ -40,16 +40,16 @@ use crate::calfile::CalibrationFile;
 use crate::calsetup::{load_calibration, write_atomic, SetupError};
 use crate::csvio::RawReader;
 
-pub use turntable::{
-    evaluate_turntable, read_turntable, write_turntable_recording, RollSummary, TurntableError,
-    TurntableEvaluation, TurntablePoint, TurntableStation,
+pub(crate) use turntable::TurntableError;
+pub(crate) use turntable::{
+    evaluate_turntable, read_turntable, write_turntable_recording, TurntableStation,
 };
 
 /// Raw samples drawn as dots at most.
-pub const MAX_PLOTTED_SAMPLES: usize = 2000;
+pub(crate) const MAX_PLOTTED_SAMPLES: usize = 2000;
 
 /// Every n-th used pose is held out of the calibration's second fit (`CalibrationSettings::hold_out_every`).
-pub const HOLD_OUT_EVERY: usize = 5;
+pub(crate) const HOLD_OUT_EVERY: usize = 5;
 
 /// What `compassd report` is given.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -160,7 +160,7 @@ pub enum ReportError {
 
 /// One raw sample as plotted: counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RawPoint {
+pub(crate) struct RawPoint {
     /// Time, seconds.
     pub t_s: f64,
     /// Accelerometer, counts.
@@ -171,7 +171,7 @@ pub struct RawPoint {
 
 /// A raw recording as the report needs it: the poses and a subsample.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Recording {
+pub(crate) struct Recording {
     /// Rows read.
     pub rows: u64,
     /// Static poses, as `compassd calibrate` finds them.
@@ -217,7 +217,7 @@ impl Subsampler {
 
 /// Reads a raw recording (streaming): detects the poses exactly as `compassd calibrate` does and keeps a
 /// subsample of the samples.
-pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
+pub(crate) fn read_recording(input: &Path) -> Result<Recording, ReportError> {
     let err = |reason: String| ReportError::Input {
         path: input.to_owned(),
         reason,
@@ -345,7 +345,7 @@ pub(crate) fn classify(cal: &CalibrationFile, n_poses: usize) -> Vec<PoseClass> 
 }
 
 /// Renders the report (pure: no files). `samples` beyond [`MAX_PLOTTED_SAMPLES`] are thinned evenly.
-pub fn render_report(
+pub(crate) fn render_report(
     cal: &CalibrationFile,
     poses: &[Pose],
     samples: &[RawPoint],

@@ -39,7 +39,8 @@ use crate::calfile::CalibrationFile;
 use crate::csvio::{FIELD_HEADER, SET_RESET_HEADER, TEMPERATURE_COLUMN};
 
 /// The reference columns that end every turntable recording.
-pub const REFERENCE_COLUMNS: [&str; 3] = ["ref_heading_deg", "ref_roll_deg", "ref_pitch_deg"];
+pub(crate) const REFERENCE_COLUMNS: [&str; 3] =
+    ["ref_heading_deg", "ref_roll_deg", "ref_pitch_deg"];
 
 /// What is wrong with a turntable recording.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -77,7 +78,7 @@ pub enum TurntableError {
 
 /// One static turntable position: the reference and the averaged raw readings.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TurntableStation {
+pub(crate) struct TurntableStation {
     /// Time of the first row, seconds.
     pub t_start_s: f64,
     /// Rows averaged.
@@ -95,7 +96,7 @@ pub struct TurntableStation {
 }
 
 /// Reads a turntable recording into its stations (streaming; one station in memory at a time).
-pub fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
+pub(crate) fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
     let mut reader = csv::ReaderBuilder::new()
         .has_headers(true)
         .flexible(true)
@@ -244,7 +245,7 @@ fn ref_angle(v: f64) -> String {
 /// Writes a turntable recording of `module` from the truth model following [`MotionScript::paper_turntable`]
 /// at 100 Hz (`seed` draws the noise and the motion). Only static samples carry the reference; samples while
 /// the table moves have empty reference fields. Returns the rows written.
-pub fn write_turntable_recording(
+pub(crate) fn write_turntable_recording(
     module: &TruthModule,
     seed: u64,
     out: &mut dyn Write,
@@ -288,7 +289,7 @@ pub fn write_turntable_recording(
 
 /// One station's heading errors (measured − reference, degrees in (−180, 180]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TurntablePoint {
+pub(crate) struct TurntablePoint {
     /// The station.
     pub station: TurntableStation,
     /// Before calibration: counts over the nominal scale, no bias; `None` where heading is undefined.
@@ -299,7 +300,7 @@ pub struct TurntablePoint {
 
 /// Heading errors at one roll angle, degrees.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RollSummary {
+pub(crate) struct RollSummary {
     /// Roll, degrees (rounded to 0.1°).
     pub roll_deg: f64,
     /// Stations at this roll.
@@ -316,7 +317,7 @@ pub struct RollSummary {
 
 /// The turntable panel's numbers.
 #[derive(Debug, Clone, PartialEq)]
-pub struct TurntableEvaluation {
+pub(crate) struct TurntableEvaluation {
     /// Per station.
     pub points: Vec<TurntablePoint>,
     /// Per roll, in increasing roll.
@@ -341,7 +342,7 @@ fn rms_max(v: &[f64]) -> (f64, f64) {
 
 /// Heading errors of each station before (nominal scale: counts over
 /// [`NOMINAL_ACCEL_COUNTS_PER_MPS2`] and [`NOMINAL_MAG_COUNTS_PER_UT`], no bias) and after calibration.
-pub fn evaluate_turntable(
+pub(crate) fn evaluate_turntable(
     cal: &CalibrationFile,
     stations: &[TurntableStation],
 ) -> TurntableEvaluation {

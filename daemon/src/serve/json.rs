@@ -14,7 +14,7 @@ use serde::Serialize;
 use time::format_description::well_known::Rfc3339;
 use time::OffsetDateTime;
 
-use super::report::{finite, CalibrationHealth, HeadingReport, HeadingSource};
+use super::heading::{finite, CalibrationHealth, HeadingOutput, HeadingSource};
 
 #[derive(Serialize)]
 struct JsonLine<'a> {
@@ -36,7 +36,7 @@ struct JsonLine<'a> {
 }
 
 /// The host time as RFC 3339 UTC with millisecond precision, e.g. `2024-05-01T12:00:00.123Z`.
-pub fn rfc3339_utc(time: std::time::SystemTime) -> Option<String> {
+pub(crate) fn rfc3339_utc(time: std::time::SystemTime) -> Option<String> {
     let dt = OffsetDateTime::from(time);
     let ms = dt.millisecond();
     let dt = dt.replace_millisecond(ms).ok()?;
@@ -44,7 +44,7 @@ pub fn rfc3339_utc(time: std::time::SystemTime) -> Option<String> {
 }
 
 /// The JSON line for the report, ending in `\n`.
-pub fn format_json_line(report: &HeadingReport) -> String {
+pub(crate) fn format_json_line(report: &HeadingOutput) -> String {
     let line = JsonLine {
         t: finite(Some(report.device_time_s)),
         time: rfc3339_utc(report.host_time),
@@ -78,7 +78,7 @@ mod tests {
 
     #[test]
     fn full_report() {
-        let mut r = HeadingReport::new(
+        let mut r = HeadingOutput::new(
             12.5,
             SystemTime::UNIX_EPOCH + Duration::from_millis(1_714_564_800_123),
             HeadingSource::Host,
@@ -117,7 +117,7 @@ mod tests {
 
     #[test]
     fn unknowns_are_null() {
-        let mut r = HeadingReport::new(f64::NAN, SystemTime::UNIX_EPOCH, HeadingSource::Module);
+        let mut r = HeadingOutput::new(f64::NAN, SystemTime::UNIX_EPOCH, HeadingSource::Module);
         r.roll_deg = Some(f64::INFINITY);
         r.true_heading_deg = Some(10.0); // without declination it is not reported
         let v: Value = serde_json::from_str(&format_json_line(&r)).expect("json");

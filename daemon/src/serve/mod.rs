@@ -1,6 +1,6 @@
 //! The service's outputs: heading as NMEA 0183 and JSON lines, plus systemd notifications.
 //!
-//! - [`HeadingReport`]: one sample, the input of every output.
+//! - [`HeadingOutput`]: one sample, the input of every output.
 //! - [`nmea`]: sans-IO `HDG`/`HDT` sentences; [`json`]: sans-IO JSON lines.
 //! - [`Outputs`]: the tokio servers built from [`OutputConfig`](compassd_config::OutputConfig):
 //!   NMEA over TCP (many clients) and UDP (to one destination), JSON lines over TCP and a Unix
@@ -23,10 +23,10 @@
 //! (1024 messages), the messages missed are dropped for that receiver only (counted in
 //! [`OutputStats::lagged_messages`]); the UDP output likewise drops, never blocks.
 
-pub mod json;
-pub mod nmea;
-pub mod notify;
-mod report;
+mod heading;
+pub(crate) mod json;
+pub(crate) mod nmea;
+pub(crate) mod notify;
 mod server;
 mod unix_socket;
 
@@ -37,10 +37,9 @@ use std::io;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-pub use json::format_json_line;
-pub use nmea::{format_hdg, format_hdt, format_nmea, nmea_checksum, InvalidTalker, Talker};
-pub use report::{CalibrationHealth, HeadingReport, HeadingSource};
-pub use server::{LocalAddrs, OutputStats, Outputs};
+pub use heading::{CalibrationHealth, HeadingOutput, HeadingSource};
+pub(crate) use nmea::InvalidTalker;
+pub use server::{OutputStats, Outputs};
 
 /// Errors starting the outputs.
 #[derive(Debug, thiserror::Error)]

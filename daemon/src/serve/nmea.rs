@@ -20,14 +20,14 @@
 
 use std::fmt::{self, Write as _};
 
-use super::report::{finite, HeadingReport};
+use super::heading::{finite, HeadingOutput};
 
 /// Longest sentence NMEA 0183 allows, including `$` and the final `\r\n`.
-pub const NMEA_MAX_SENTENCE_LEN: usize = 82;
+pub(crate) const NMEA_MAX_SENTENCE_LEN: usize = 82;
 
 /// A two-character NMEA talker ID (upper-case letters or digits), `HC` by default.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct Talker([u8; 2]);
+pub(crate) struct Talker([u8; 2]);
 
 /// Error for a talker ID that is not two upper-case ASCII letters or digits.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -36,10 +36,10 @@ pub struct InvalidTalker(pub String);
 
 impl Talker {
     /// `HC`: heading, magnetic compass.
-    pub const COMPASS: Self = Self(*b"HC");
+    pub(crate) const COMPASS: Self = Self(*b"HC");
 
     /// Validate a talker ID such as `"HC"` or `"II"`.
-    pub fn new(id: &str) -> Result<Self, InvalidTalker> {
+    pub(crate) fn new(id: &str) -> Result<Self, InvalidTalker> {
         match id.as_bytes() {
             &[a, b]
                 if [a, b]
@@ -53,7 +53,7 @@ impl Talker {
     }
 
     /// The ID as text.
-    pub fn as_str(&self) -> &str {
+    pub(crate) fn as_str(&self) -> &str {
         // Only ASCII bytes are ever stored.
         std::str::from_utf8(&self.0).unwrap_or("HC")
     }
@@ -72,7 +72,7 @@ impl fmt::Display for Talker {
 }
 
 /// XOR of all bytes (the bytes between `$` and `*` of a sentence).
-pub fn nmea_checksum(body: &[u8]) -> u8 {
+pub(crate) fn nmea_checksum(body: &[u8]) -> u8 {
     body.iter().fold(0, |acc, b| acc ^ b)
 }
 
@@ -100,7 +100,7 @@ fn heading_field(deg: f64) -> String {
 }
 
 /// `HDG` for the report, or `None` when the magnetic heading is unknown.
-pub fn format_hdg(talker: Talker, report: &HeadingReport) -> Option<String> {
+pub(crate) fn format_hdg(talker: Talker, report: &HeadingOutput) -> Option<String> {
     let heading = report.magnetic_heading()?;
     let variation = match finite(report.declination_deg) {
         Some(d) => {
@@ -118,7 +118,7 @@ pub fn format_hdg(talker: Talker, report: &HeadingReport) -> Option<String> {
 }
 
 /// `HDT` for the report, or `None` when the true heading is unknown (no declination or no heading).
-pub fn format_hdt(talker: Talker, report: &HeadingReport) -> Option<String> {
+pub(crate) fn format_hdt(talker: Talker, report: &HeadingOutput) -> Option<String> {
     let true_heading = report.true_heading()?;
     Some(sentence(&format!(
         "{talker}HDT,{},T",
@@ -128,7 +128,7 @@ pub fn format_hdt(talker: Talker, report: &HeadingReport) -> Option<String> {
 
 /// Every sentence for one report (`HDG`, then `HDT` when known), concatenated; empty when
 /// the heading is unknown.
-pub fn format_nmea(talker: Talker, report: &HeadingReport) -> String {
+pub(crate) fn format_nmea(talker: Talker, report: &HeadingOutput) -> String {
     let mut out = String::new();
     if let Some(hdg) = format_hdg(talker, report) {
         out.push_str(&hdg);
@@ -144,11 +144,11 @@ mod tests {
     use std::time::SystemTime;
 
     use super::*;
-    use crate::serve::report::HeadingSource;
+    use crate::serve::heading::HeadingSource;
     use crate::serve::tests::check_sentence;
 
-    fn report(heading: Option<f64>, declination: Option<f64>) -> HeadingReport {
-        let mut r = HeadingReport::new(12.5, SystemTime::UNIX_EPOCH, HeadingSource::Host);
+    fn report(heading: Option<f64>, declination: Option<f64>) -> HeadingOutput {
+        let mut r = HeadingOutput::new(12.5, SystemTime::UNIX_EPOCH, HeadingSource::Host);
         r.heading_deg = heading;
         r.declination_deg = declination;
         r

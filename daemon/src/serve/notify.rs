@@ -12,7 +12,7 @@ use std::time::Duration;
 
 /// One notification state; several can go in one datagram (one per line).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum NotifyState<'a> {
+pub(crate) enum NotifyState<'a> {
     /// `READY=1`: start-up finished (device open, outputs bound).
     Ready,
     /// `STATUS=...`: free-form status text shown by `systemctl status` (newlines become spaces).
@@ -27,7 +27,7 @@ pub enum NotifyState<'a> {
 }
 
 /// The datagram payload for `states`, one `KEY=VALUE` per line.
-pub fn notify_message(states: &[NotifyState<'_>]) -> String {
+pub(crate) fn notify_message(states: &[NotifyState<'_>]) -> String {
     let mut lines = Vec::with_capacity(states.len());
     for state in states {
         match state {
@@ -87,7 +87,7 @@ fn abstract_addr(_name: &[u8]) -> io::Result<SocketAddr> {
 }
 
 /// Send `states` to the notification socket `socket` (a `$NOTIFY_SOCKET` value).
-pub fn notify_to(socket: &OsStr, states: &[NotifyState<'_>]) -> io::Result<()> {
+pub(crate) fn notify_to(socket: &OsStr, states: &[NotifyState<'_>]) -> io::Result<()> {
     let addr = notify_addr(socket)?;
     let sock = UnixDatagram::unbound()?;
     let msg = notify_message(states);
@@ -103,7 +103,7 @@ pub fn notify_to(socket: &OsStr, states: &[NotifyState<'_>]) -> io::Result<()> {
 }
 
 /// Send `states` to `$NOTIFY_SOCKET`; `Ok(false)` when it is unset or empty.
-pub fn notify(states: &[NotifyState<'_>]) -> io::Result<bool> {
+pub(crate) fn notify(states: &[NotifyState<'_>]) -> io::Result<bool> {
     match std::env::var_os("NOTIFY_SOCKET") {
         Some(socket) if !socket.is_empty() => notify_to(&socket, states).map(|()| true),
         _ => Ok(false),
@@ -111,40 +111,40 @@ pub fn notify(states: &[NotifyState<'_>]) -> io::Result<bool> {
 }
 
 /// `READY=1`.
-pub fn ready() -> io::Result<bool> {
+pub(crate) fn ready() -> io::Result<bool> {
     notify(&[NotifyState::Ready])
 }
 
 /// `STATUS=<text>`.
-pub fn status(text: &str) -> io::Result<bool> {
+pub(crate) fn status(text: &str) -> io::Result<bool> {
     notify(&[NotifyState::Status(text)])
 }
 
 /// `WATCHDOG=1`.
-pub fn watchdog() -> io::Result<bool> {
+pub(crate) fn watchdog() -> io::Result<bool> {
     notify(&[NotifyState::Watchdog])
 }
 
 /// `STOPPING=1`.
-pub fn stopping() -> io::Result<bool> {
+pub(crate) fn stopping() -> io::Result<bool> {
     notify(&[NotifyState::Stopping])
 }
 
 /// `RELOADING=1` (with `MONOTONIC_USEC=`).
-pub fn reloading() -> io::Result<bool> {
+pub(crate) fn reloading() -> io::Result<bool> {
     notify(&[NotifyState::Reloading])
 }
 
 /// How often to send `WATCHDOG=1`: half of `$WATCHDOG_USEC`, or `None` when the watchdog is
 /// off or meant for another process (`$WATCHDOG_PID` set and not ours).
-pub fn watchdog_interval() -> Option<Duration> {
+pub(crate) fn watchdog_interval() -> Option<Duration> {
     let usec = std::env::var("WATCHDOG_USEC").ok();
     let pid = std::env::var("WATCHDOG_PID").ok();
     watchdog_interval_from(usec.as_deref(), pid.as_deref(), std::process::id())
 }
 
 /// [`watchdog_interval`] on explicit values of `$WATCHDOG_USEC`, `$WATCHDOG_PID` and our pid.
-pub fn watchdog_interval_from(
+pub(crate) fn watchdog_interval_from(
     watchdog_usec: Option<&str>,
     watchdog_pid: Option<&str>,
     own_pid: u32,

@@ -15,9 +15,9 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
+use super::heading::HeadingOutput;
 use super::json::format_json_line;
 use super::nmea::{format_nmea, Talker};
-use super::report::HeadingReport;
 use super::unix_socket::{self, SocketFile};
 use super::ServeError;
 
@@ -264,7 +264,7 @@ impl Outputs {
 
     /// Send one report to every output. Never blocks: it formats the lines and puts them in
     /// the broadcast channels; outputs without a consumer are skipped.
-    pub fn publish(&self, report: &HeadingReport) {
+    pub fn publish(&self, report: &HeadingOutput) {
         if let Some(tx) = self.nmea.as_ref().filter(|tx| tx.receiver_count() > 0) {
             let sentences = format_nmea(self.talker, report);
             if !sentences.is_empty() {

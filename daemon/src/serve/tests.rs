@@ -12,6 +12,8 @@ use tokio::time::timeout;
 use tokio_util::sync::CancellationToken;
 
 use super::nmea::NMEA_MAX_SENTENCE_LEN;
+use super::nmea::{format_hdg, format_hdt, format_nmea, Talker};
+use super::server::LocalAddrs;
 use super::*;
 
 /// Upper bound for any single awaited event.
@@ -63,8 +65,8 @@ fn config() -> OutputConfig {
     }
 }
 
-fn report(i: u32, declination: Option<f64>) -> HeadingReport {
-    let mut r = HeadingReport::new(f64::from(i) * 0.01, SystemTime::now(), HeadingSource::Host);
+fn report(i: u32, declination: Option<f64>) -> HeadingOutput {
+    let mut r = HeadingOutput::new(f64::from(i) * 0.01, SystemTime::now(), HeadingSource::Host);
     r.heading_deg = Some(f64::from(i % 3600) / 10.0);
     r.declination_deg = declination;
     r
@@ -364,7 +366,7 @@ async fn serve_json_lines_over_tcp_and_unix_socket() {
     full.roll_deg = Some(2.0);
     full.calibration_id = Some("cal-1".to_owned());
     full.health = CalibrationHealth::Ok;
-    let mut sparse = HeadingReport::new(3.5, SystemTime::now(), HeadingSource::Module);
+    let mut sparse = HeadingOutput::new(3.5, SystemTime::now(), HeadingSource::Module);
     sparse.device_status = "saturated".to_owned();
     outputs.publish(&full);
     outputs.publish(&sparse);

@@ -1,10 +1,10 @@
-//! [`HeadingReport`]: one heading sample as the outputs publish it.
+//! [`HeadingOutput`]: one heading sample as the outputs publish it.
 
 use std::time::SystemTime;
 
 use serde::Serialize;
 
-/// Who computed the heading in a [`HeadingReport`].
+/// Who computed the heading in a [`HeadingOutput`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum HeadingSource {
@@ -53,7 +53,7 @@ impl CalibrationHealth {
 /// Angles are degrees, field intensity microtesla. `None` means unknown and is written as an
 /// empty NMEA field or a JSON `null`; a non-finite value (NaN, ±inf) is treated as unknown too.
 #[derive(Debug, Clone, PartialEq)]
-pub struct HeadingReport {
+pub struct HeadingOutput {
     /// Device timestamp of the sample, seconds (the module's clock).
     pub device_time_s: f64,
     /// Host wall-clock time when the sample was received.
@@ -88,7 +88,7 @@ pub struct HeadingReport {
     pub health: CalibrationHealth,
 }
 
-impl HeadingReport {
+impl HeadingOutput {
     /// A report with every measured value unknown, status `"ok"`, flags 0 and health unknown.
     pub fn new(device_time_s: f64, host_time: SystemTime, source: HeadingSource) -> Self {
         Self {
@@ -157,7 +157,7 @@ mod tests {
 
     #[test]
     fn true_heading_needs_declination() {
-        let mut r = HeadingReport::new(1.0, SystemTime::UNIX_EPOCH, HeadingSource::Host);
+        let mut r = HeadingOutput::new(1.0, SystemTime::UNIX_EPOCH, HeadingSource::Host);
         r.heading_deg = Some(350.0);
         assert_eq!(r.true_heading(), None);
         r.true_heading_deg = Some(5.0);
