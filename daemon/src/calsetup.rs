@@ -29,15 +29,18 @@ pub struct FieldSource {
 #[derive(Debug, Error)]
 pub enum SetupError {
     /// A file could not be read or written.
-    #[error("{path}: {what}")]
+    #[error("{path}: {action}")]
     File {
         /// The file.
         path: PathBuf,
-        /// What went wrong.
-        what: String,
+        /// What was tried: "cannot read", "cannot write".
+        action: &'static str,
+        /// Why.
+        #[source]
+        source: std::io::Error,
     },
     /// A bad calibration file.
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     CalFile {
         /// The file.
         path: PathBuf,
@@ -49,10 +52,14 @@ pub enum SetupError {
     Usage(String),
 }
 
-fn file_err(path: &Path, e: impl std::fmt::Display) -> SetupError {
-    SetupError::File {
+fn file_err<'a>(
+    path: &'a Path,
+    action: &'static str,
+) -> impl FnOnce(std::io::Error) -> SetupError + 'a {
+    move |source| SetupError::File {
         path: path.to_owned(),
-        what: e.to_string(),
+        action,
+        source,
     }
 }
 
@@ -152,13 +159,12 @@ pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), SetupError> {
         f.sync_all()?;
         std::fs::rename(&tmp, path)
     };
-    write().map_err(|e| file_err(path, format!("cannot write: {e}")))
+    write().map_err(file_err(path, "cannot write"))
 }
 
 /// Reads a calibration file.
 pub fn load_calibration(path: &Path) -> Result<CalibrationFile, SetupError> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| file_err(path, format!("cannot read: {e}")))?;
+    let text = std::fs::read_to_string(path).map_err(file_err(path, "cannot read"))?;
     CalibrationFile::from_toml(&text).map_err(|source| SetupError::CalFile {
         path: path.to_owned(),
         source,

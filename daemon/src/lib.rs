@@ -29,6 +29,9 @@ pub use calsetup::{FieldSource, SetupError};
 pub use cli::{run_cli, Cli};
 pub use live::{calibrate_live, LiveError, LiveOptions, LiveOutcome};
 pub use offline::{calibrate_recording, CalibrateOutcome, OfflineError};
-pub use report::{write_report, ReportError, ReportOptions, ReportSummary};
-pub use serve::{CalibrationHealth, HeadingOutput, HeadingSource, OutputStats, Outputs};
+pub use report::{write_report, ReportError, ReportOptions, ReportSummary, TurntableError};
+pub use serve::{
+    CalibrationHealth, HeadingOutput, HeadingSource, InvalidTalker, OutputStats, Outputs,
+    ServeError,
+};
 pub use service::{serve_heading, ServiceError, StateDir};

@@ -13,7 +13,7 @@ use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
 use crate::calfile::{CalibrationFile, ImageError};
-use crate::calsetup::{references, write_atomic, FieldSource, References};
+use crate::calsetup::{references, write_atomic, FieldSource, References, SetupError};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
 use compassd_model::calibrate::FieldReference;
@@ -77,9 +77,27 @@ pub enum LiveError {
     /// The write to the module failed.
     #[error(transparent)]
     Write(#[from] WriteError),
-    /// Saving a file failed.
-    #[error("{0}")]
-    Io(String),
+    /// The references could not be resolved (a location, a date or a field out of range).
+    #[error(transparent)]
+    Setup(#[from] SetupError),
+    /// A file in the output directory could not be written.
+    #[error("{}: cannot write", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The results could not be serialized (a bug: the file's types always serialize).
+    #[error("cannot serialize the {what}")]
+    Serialize {
+        /// The calibration file or the quality report.
+        what: &'static str,
+        /// Why.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     /// Stopped by the user or a signal.
     #[error("calibration cancelled; nothing was written to the module")]
     Cancelled,
@@ -199,8 +217,11 @@ impl ProgressLine {
     }
 }
 
-fn io_err(what: &str, e: impl std::fmt::Display) -> LiveError {
-    LiveError::Io(format!("{what}: {e}"))
+fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LiveError + '_ {
+    move |source| LiveError::Io {
+        path: path.to_owned(),
+        source,
+    }
 }
 
 /// Runs a live calibration on an open link.
@@ -210,8 +231,7 @@ pub async fn calibrate_live(
     opts: &LiveOptions,
     shutdown: &CancellationToken,
 ) -> Result<LiveOutcome, LiveError> {
-    let mut refs =
-        references(&opts.field, &opts.source).map_err(|e| LiveError::Io(e.to_string()))?;
+    let mut refs = references(&opts.field, &opts.source)?;
     let device = link.device_info().await?;
     if !device.is_compatible() {
         return Err(LiveError::Incompatible(format!(
@@ -228,11 +248,9 @@ pub async fn calibrate_live(
         serial = device.serial,
         "module found"
     );
-    std::fs::create_dir_all(&opts.output_dir)
-        .map_err(|e| io_err(&opts.output_dir.display().to_string(), e))?;
+    std::fs::create_dir_all(&opts.output_dir).map_err(io_err(&opts.output_dir))?;
     let raw_path = opts.output_dir.join("raw.csv");
-    let mut recorder =
-        RawRecorder::create(&raw_path).map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+    let mut recorder = RawRecorder::create(&raw_path).map_err(io_err(&raw_path))?;
     link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
 
     let mut detector = PoseDetector::new(DetectorSettings::default());
@@ -269,9 +287,7 @@ pub async fn calibrate_live(
         // opened it, or a gap, must not use up the timeout.
         received += 1;
         let streamed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
-        recorder
-            .write(t_s, &sample)
-            .map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+        recorder.write(t_s, &sample).map_err(io_err(&raw_path))?;
         let accepted = matches!(
             detector.push(detector_sample(&sample, t_s)),
             Some(PoseEvent::Accepted(_))
@@ -338,9 +354,7 @@ pub async fn calibrate_live(
     }
     progress.done();
     let _ = link.stop_stream().await;
-    recorder
-        .flush()
-        .map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+    recorder.flush().map_err(io_err(&raw_path))?;
     let calibration = match best {
         Some(c) => c,
         None => calibrate(detector.poses(), &refs.settings)?,
@@ -348,11 +362,16 @@ pub async fn calibrate_live(
     let file = CalibrationFile::stamped(&calibration, refs.conditions)
         .ok_or_else(|| LiveError::QualityGate("the calibration is singular".into()))?;
     let cal_path = opts.output_dir.join("calibration.toml");
-    let text = file.to_toml().map_err(|e| io_err("calibration file", e))?;
-    write_atomic(&cal_path, text.as_bytes()).map_err(|e| LiveError::Io(e.to_string()))?;
-    let json = serde_json::to_string_pretty(&file).map_err(|e| io_err("quality report", e))?;
-    write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())
-        .map_err(|e| LiveError::Io(e.to_string()))?;
+    let text = file.to_toml().map_err(|e| LiveError::Serialize {
+        what: "calibration file",
+        source: Box::new(e),
+    })?;
+    write_atomic(&cal_path, text.as_bytes())?;
+    let json = serde_json::to_string_pretty(&file).map_err(|e| LiveError::Serialize {
+        what: "quality report",
+        source: Box::new(e),
+    })?;
+    write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())?;
 
     let gate = quality_gate(&calibration, opts);
     let elapsed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));

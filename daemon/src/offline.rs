@@ -18,15 +18,26 @@ use crate::csvio::{CsvError, RawReader};
 #[derive(Debug, Error)]
 pub enum OfflineError {
     /// A file could not be opened, read or written.
-    #[error("{path}: {what}")]
+    #[error("{path}: {action}")]
     File {
         /// The file.
         path: PathBuf,
-        /// What went wrong.
+        /// What was tried: "cannot open", "cannot write".
+        action: &'static str,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A CSV to score is not what `apply` and the truth log write.
+    #[error("{path}: {what}")]
+    Score {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, with its line.
         what: String,
     },
     /// A bad recording.
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Csv {
         /// The file.
         path: PathBuf,
@@ -44,15 +55,26 @@ pub enum OfflineError {
     Calibration(#[from] CalibrationError),
 }
 
-fn file_err(path: &Path, e: impl std::fmt::Display) -> OfflineError {
-    OfflineError::File {
+fn file_err<'a>(
+    path: &'a Path,
+    action: &'static str,
+) -> impl FnOnce(std::io::Error) -> OfflineError + 'a {
+    move |source| OfflineError::File {
         path: path.to_owned(),
-        what: e.to_string(),
+        action,
+        source,
+    }
+}
+
+fn score_err(path: &Path, what: impl std::fmt::Display) -> OfflineError {
+    OfflineError::Score {
+        path: path.to_owned(),
+        what: what.to_string(),
     }
 }
 
 fn open(path: &Path) -> Result<(Box<dyn Read>, u64), OfflineError> {
-    let f = File::open(path).map_err(|e| file_err(path, format!("cannot open: {e}")))?;
+    let f = File::open(path).map_err(file_err(path, "cannot open"))?;
     let len = f.metadata().map(|m| m.len()).unwrap_or(0);
     Ok((Box::new(BufReader::new(f)), len))
 }
@@ -284,7 +306,7 @@ pub fn apply(
     let declination = declination_deg.or(calibration.conditions.declination_deg);
     let relative = calibration.relative_field;
     let mut out = BufWriter::new(output);
-    let io = |e: std::io::Error| file_err(Path::new("output"), e);
+    let io = |e: std::io::Error| file_err(Path::new("output"), "cannot write")(e);
     let (m_prefix, field_col) = if relative {
         ("rel", "field_rel")
     } else {
@@ -350,16 +372,16 @@ pub struct Score {
 /// Scores `apply` output against truth, row by row (both files come from the same recording, so the times match).
 pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
     let open_csv = |p: &Path| -> Result<csv::Reader<File>, OfflineError> {
-        let f = File::open(p).map_err(|e| file_err(p, format!("cannot open: {e}")))?;
+        let f = File::open(p).map_err(file_err(p, "cannot open"))?;
         Ok(csv::ReaderBuilder::new()
             .trim(csv::Trim::All)
             .from_reader(f))
     };
     let column = |r: &mut csv::Reader<File>, p: &Path, name: &str| -> Result<usize, OfflineError> {
-        let h = r.headers().map_err(|e| file_err(p, e))?;
+        let h = r.headers().map_err(|e| score_err(p, e))?;
         h.iter()
             .position(|c| c == name)
-            .ok_or_else(|| file_err(p, format!("no `{name}` column in the header")))
+            .ok_or_else(|| score_err(p, format!("no `{name}` column in the header")))
     };
     let (mut a, mut t) = (open_csv(applied)?, open_csv(truth)?);
     let (a_t, a_h) = (
@@ -376,18 +398,18 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         let line = line + 2;
         let (ra, rt) = match pair {
             (Ok(ra), Ok(rt)) => (ra, rt),
-            (Err(e), _) => return Err(file_err(applied, format!("line {line}: {e}"))),
-            (_, Err(e)) => return Err(file_err(truth, format!("line {line}: {e}"))),
+            (Err(e), _) => return Err(score_err(applied, format!("line {line}: {e}"))),
+            (_, Err(e)) => return Err(score_err(truth, format!("line {line}: {e}"))),
         };
         let num = |r: &csv::StringRecord, i: usize| r.get(i).and_then(|v| v.parse::<f64>().ok());
         let (Some(ta), Some(tt)) = (num(&ra, a_t), num(&rt, t_t)) else {
-            return Err(file_err(
+            return Err(score_err(
                 applied,
                 format!("line {line}: `t` is not a number"),
             ));
         };
         if (ta - tt).abs() > 1e-3 {
-            return Err(file_err(
+            return Err(score_err(
                 applied,
                 format!("line {line}: t = {ta} s but the truth has {tt} s: the files are not from the same recording"),
             ));
@@ -400,7 +422,7 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         }
     }
     if errors.is_empty() {
-        return Err(file_err(truth, "no still rows with a heading to score"));
+        return Err(score_err(truth, "no still rows with a heading to score"));
     }
     let n = errors.len() as f64;
     Ok(Score {

@@ -25,10 +25,10 @@ use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
 use crate::calfile::{CalibrationFile, Conditions};
-use crate::calsetup::write_atomic;
+use crate::calsetup::{write_atomic, SetupError};
 use crate::live::{detector_sample, DeviceClock};
 use crate::rate::{sample_rate_hz, RateError};
-use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs};
+use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
 use compassd_host::writeback::write_image;
@@ -37,18 +37,19 @@ use compassd_host::writeback::write_image;
 #[derive(Debug, Error)]
 pub enum ServiceError {
     /// The outputs could not be started (address in use, permission).
-    #[error("cannot start the outputs: {0}")]
-    Outputs(String),
+    #[error("cannot start the outputs")]
+    Outputs(#[source] ServeError),
     /// `device.sample_rate_hz` does not fit the protocol.
     #[error(transparent)]
     Rate(#[from] RateError),
     /// The state directory is unusable.
-    #[error("state directory {path}: {why}; create it or set service.state_dir")]
+    #[error("state directory {path} is unusable; create it or set service.state_dir")]
     StateDir {
         /// The directory.
         path: PathBuf,
         /// Why.
-        why: String,
+        #[source]
+        source: std::io::Error,
     },
 }
 
@@ -105,9 +106,9 @@ pub struct StateDir {
 impl StateDir {
     /// Opens (creating) the directory.
     pub fn open(path: &Path) -> Result<Self, ServiceError> {
-        std::fs::create_dir_all(path.join("history")).map_err(|e| ServiceError::StateDir {
+        std::fs::create_dir_all(path.join("history")).map_err(|source| ServiceError::StateDir {
             path: path.to_owned(),
-            why: e.to_string(),
+            source,
         })?;
         Ok(Self {
             path: path.to_owned(),
@@ -127,8 +128,12 @@ impl StateDir {
     }
 
     /// Saves a calibration as current and in the history (atomic writes).
-    pub fn save(&self, file: &CalibrationFile) -> Result<(), String> {
-        let text = file.to_toml().map_err(|e| e.to_string())?;
+    pub fn save(&self, file: &CalibrationFile) -> Result<(), SetupError> {
+        let current = self.path.join("calibration.toml");
+        let text = file.to_toml().map_err(|source| SetupError::CalFile {
+            path: current.clone(),
+            source,
+        })?;
         let stamp: String = file
             .created_utc
             .chars()
@@ -140,10 +145,8 @@ impl StateDir {
                 .join("history")
                 .join(format!("{stamp}-{}.toml", file.id)),
             text.as_bytes(),
-        )
-        .map_err(|e| e.to_string())?;
-        write_atomic(&self.path.join("calibration.toml"), text.as_bytes())
-            .map_err(|e| e.to_string())
+        )?;
+        write_atomic(&current, text.as_bytes())
     }
 }
 
@@ -254,7 +257,7 @@ pub async fn serve_heading(
         let generation = shutdown.child_token();
         let outputs = Outputs::start(&config.output, generation.clone())
             .await
-            .map_err(|e| ServiceError::Outputs(e.to_string()))?;
+            .map_err(ServiceError::Outputs)?;
         let state = StateDir::open(&config.service.state_dir)?;
         let rate_hz = sample_rate_hz(&config.device)?;
         let task = {

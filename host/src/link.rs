@@ -66,7 +66,7 @@ pub enum LinkError {
     #[error("the link to the module is closed: {0}")]
     Closed(String),
     /// A command could not be encoded (a host bug, not a link failure: the link is still up).
-    #[error("cannot encode {what}: {source}")]
+    #[error("cannot encode {what}")]
     Encode {
         /// The command.
         what: String,

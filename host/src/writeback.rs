@@ -17,11 +17,12 @@ use crate::link::{DeviceLink, LinkError};
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum WriteError {
     /// A step failed before the commit; the staged values were discarded.
-    #[error("{step} failed: {source}; the staged values were discarded{discard}, the module keeps its previous calibration")]
+    #[error("{step} failed; the staged values were discarded{discard}, the module keeps its previous calibration")]
     BeforeCommit {
         /// The step.
         step: String,
         /// Why.
+        #[source]
         source: LinkError,
         /// Whether the discard itself worked (empty when it did).
         discard: String,
@@ -36,9 +37,25 @@ pub enum WriteError {
         /// Bits read.
         got: u32,
     },
-    /// The commit did not complete.
-    #[error("the commit failed ({0}); the module reports its previous calibration still in force")]
-    CommitFailed(String),
+    /// The commit got no answer or was refused; the module keeps its previous calibration.
+    #[error(
+        "the commit failed{discard}; the module reports its previous calibration still in force"
+    )]
+    CommitFailed {
+        /// Why.
+        #[source]
+        source: LinkError,
+        /// Whether the discard after it worked (empty when it did).
+        discard: String,
+    },
+    /// The module answered the commit with a failure status.
+    #[error("the commit failed (status {status:?}{discard}); the module reports its previous calibration still in force")]
+    CommitRefused {
+        /// The status of COMMIT_DONE.
+        status: ErrorCode,
+        /// Whether the discard after it worked (empty when it did).
+        discard: String,
+    },
     /// After the commit, the module holds something other than what was written.
     #[error("after the commit the module holds {what}; its calibration is NOT the one computed: recalibrate, or factory-reset the module")]
     VerifyFailed {
@@ -104,17 +121,17 @@ pub async fn write_image(
     let crc = image.crc32c();
     let done = match link.commit(crc).await {
         Ok(d) => d,
-        Err(e) => {
-            let note = discard_note(link).await;
-            return Err(WriteError::CommitFailed(format!("{e}{note}")));
+        Err(source) => {
+            let discard = discard_note(link).await;
+            return Err(WriteError::CommitFailed { source, discard });
         }
     };
     if done.status != ErrorCode::Ok {
-        let note = discard_note(link).await;
-        return Err(WriteError::CommitFailed(format!(
-            "status {:?}{note}",
-            done.status
-        )));
+        let discard = discard_note(link).await;
+        return Err(WriteError::CommitRefused {
+            status: done.status,
+            discard,
+        });
     }
     if done.stored_crc != crc {
         return Err(WriteError::VerifyFailed {

@@ -78,7 +78,7 @@ impl SimConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// The scenario file could not be read.
-    #[error("cannot read the scenario file {}: {source} (check the path given to --scenario)", path.display())]
+    #[error("cannot read the scenario file {} (check the path given to --scenario)", path.display())]
     ScenarioRead {
         /// The file.
         path: PathBuf,
@@ -86,7 +86,7 @@ pub enum SimError {
         source: std::io::Error,
     },
     /// The scenario file is not a valid scenario.
-    #[error("invalid scenario {}: {source} (see scenarios/README.md for the format)", path.display())]
+    #[error("invalid scenario {} (see scenarios/README.md for the format)", path.display())]
     ScenarioParse {
         /// The file.
         path: PathBuf,
@@ -97,7 +97,7 @@ pub enum SimError {
     #[error("--speed {0} is not supported: give a factor from 1 to {MAX_SPEED}")]
     InvalidSpeed(f64),
     /// The truth file could not be created.
-    #[error("cannot create the truth file {}: {source} (check that its directory exists and is writable)", path.display())]
+    #[error("cannot create the truth file {} (check that its directory exists and is writable)", path.display())]
     TruthFile {
         /// The file.
         path: PathBuf,
@@ -105,12 +105,10 @@ pub enum SimError {
         source: std::io::Error,
     },
     /// No pseudo-terminal could be opened.
-    #[error(
-        "cannot open a pseudo-terminal pair: {0} (is /dev/ptmx available and devpts mounted?)"
-    )]
+    #[error("cannot open a pseudo-terminal pair (is /dev/ptmx available and devpts mounted?)")]
     Pty(#[source] tokio_serial::Error),
     /// The `--link` symlink to the device could not be made or replaced.
-    #[error("cannot create the link {}: {source} (choose a writable path for --link)", path.display())]
+    #[error("cannot create the link {} (choose a writable path for --link)", path.display())]
     Symlink {
         /// The symlink's path.
         path: PathBuf,
@@ -121,7 +119,7 @@ pub enum SimError {
     #[error("{} exists and is not a symlink: refusing to replace it (remove it or choose another --link)", .0.display())]
     SymlinkOccupied(PathBuf),
     /// Reading or writing the pty failed.
-    #[error("simulator I/O failed: {0}")]
+    #[error("simulator I/O failed")]
     Io(#[from] std::io::Error),
     /// The simulator task panicked or was aborted.
     #[error("the simulator task failed: {0}")]

@@ -134,7 +134,7 @@ async fn a_timeout_says_what_is_missing() {
         .await
         .unwrap_err();
     assert!(matches!(err, LiveError::Timeout { .. }), "{err}");
-    let text = err.to_string();
+    let text = crate::common::chain(&err);
     assert!(
         text.contains("poses") && (text.contains("hold") || text.contains("turn")),
         "{text}"
@@ -157,5 +157,5 @@ fn a_relative_calibration_is_not_written() {
     let outcome = compassd::offline::calibrate_recording(input, &FieldSource::default()).unwrap();
     assert!(outcome.file.relative_field);
     let err = outcome.file.device_image().unwrap_err();
-    assert!(err.to_string().contains("--field-ut"), "{err}");
+    assert!(crate::common::chain(&err).contains("--field-ut"), "{err}");
 }

@@ -156,3 +156,15 @@ pub fn live_options(dir: &Path, field_ut: f64) -> compassd::live::LiveOptions {
         source: "simulator".into(),
     }
 }
+
+/// An error with its causes, as `compassd` prints it (`{:#}` of the error chain: `outer: cause: cause`).
+pub fn chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
+}

@@ -47,7 +47,7 @@ async fn missing_device_says_plug_it_in_and_how_to_list_devices() {
     let e = open_error(&path);
     assert_eq!(e, TransportError::NotFound(path.clone()));
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "/dev/compassd-test-no-such-port",
             "no such device",
@@ -75,7 +75,7 @@ async fn permission_denied_says_dialout_or_udev_rule() {
         Err(e) => {
             assert_eq!(e, TransportError::PermissionDenied(path.clone()));
             says(
-                &e.to_string(),
+                &crate::common::chain(&e),
                 &["permission denied", "`dialout` group", "99-compassd.rules"],
             );
         }
@@ -124,7 +124,7 @@ async fn busy_port_is_reported_as_busy() {
     let first = open_serial(&pair.host_path, 115_200).unwrap();
     let e = open_error(&pair.host_path);
     assert_eq!(e, TransportError::Busy(pair.host_path.clone()));
-    says(&e.to_string(), BUSY_PARTS);
+    says(&crate::common::chain(&e), BUSY_PARTS);
     drop(first);
 }
 
@@ -133,19 +133,28 @@ fn bad_config_says_file_line_column_key_and_what_is_expected() {
     let text = "[device]\nbaud = 115200\n\n[calibration]\nmin_poses = \"many\"\n";
     let e = compassd_config::parse_with_origin(text, "/etc/compassd/compassd.toml").unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &["/etc/compassd/compassd.toml:5:13: calibration.min_poses: expected"],
     );
     let e = compassd_config::parse("[device]\nbuad = 9600\n").unwrap_err();
-    says(&e.to_string(), &["config.toml:2:1: device.buad", "unknown"]);
+    says(
+        &crate::common::chain(&e),
+        &["config.toml:2:1: device.buad", "unknown"],
+    );
     let e = compassd_config::parse("[device]\nbaud = 300\n").unwrap_err();
-    says(&e.to_string(), &["config.toml:2:8: device.baud", "1200"]);
+    says(
+        &crate::common::chain(&e),
+        &["config.toml:2:8: device.baud", "1200"],
+    );
     let e = compassd_config::parse("[device\n").unwrap_err();
-    says(&e.to_string(), &["config.toml:1:"]);
+    says(&crate::common::chain(&e), &["config.toml:1:"]);
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("nope.toml");
     let e = compassd_config::load(&missing).unwrap_err();
-    says(&e.to_string(), &["nope.toml", "cannot read config file"]);
+    says(
+        &crate::common::chain(&e),
+        &["nope.toml", "cannot read config file"],
+    );
 }
 
 #[test]
@@ -163,7 +172,7 @@ fn bad_csv_row_says_file_line_and_column() {
     };
     let e = compassd::offline::calibrate_recording(&path, &source).unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             &format!("{}: line 3, column `ay`", path.display()),
             "`oops`",
@@ -173,7 +182,7 @@ fn bad_csv_row_says_file_line_and_column() {
     std::fs::write(&path, "time,x,y\n").unwrap();
     let e = compassd::offline::calibrate_recording(&path, &source).unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &["raw.csv", "line 1", "t,ax,ay,az,mx,my,mz"],
     );
 }
@@ -187,7 +196,7 @@ async fn a_device_that_never_answers_says_check_the_cable() {
     let e = link.device_info().await.unwrap_err();
     assert!(matches!(e, LinkError::Timeout { .. }), "{e:?}");
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "did not answer",
             "the device-info request",
@@ -267,7 +276,7 @@ async fn an_incompatible_module_says_upgrade() {
         .unwrap_err();
         assert!(matches!(e, LiveError::Incompatible(_)), "{e:?}");
         says(
-            &e.to_string(),
+            &crate::common::chain(&e),
             &[
                 "not compatible",
                 said,
@@ -289,7 +298,7 @@ fn a_newer_calibration_file_says_upgrade() {
     .unwrap();
     let e = compassd::calsetup::load_calibration(&path).unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "cal.toml",
             "version 2 is not supported",
@@ -307,7 +316,7 @@ fn a_relative_calibration_is_refused_for_write_back() {
     assert!(outcome.file.relative_field);
     let e = outcome.file.device_image().unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "cannot be written",
             "relative calibration",

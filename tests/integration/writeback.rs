@@ -59,7 +59,7 @@ fn assert_previous_kept(boot: BootImage, previous: &ParamImage) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_nak_keeps_the_previous_calibration() {
     let (err, boot, previous) = run_with("nak.toml").await;
-    let text = err.to_string();
+    let text = crate::common::chain(&err);
     assert!(matches!(err, LiveError::Write(_)), "{text}");
     assert!(
         text.contains("refused") && text.contains("previous calibration"),
@@ -71,7 +71,7 @@ async fn a_nak_keeps_the_previous_calibration() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_silent_commit_times_out_and_keeps_the_previous_calibration() {
     let (err, boot, previous) = run_with("silent.toml").await;
-    let text = err.to_string();
+    let text = crate::common::chain(&err);
     assert!(matches!(err, LiveError::Write(_)), "{text}");
     assert!(
         text.contains("did not answer") && text.contains("previous calibration"),
@@ -83,7 +83,7 @@ async fn a_silent_commit_times_out_and_keeps_the_previous_calibration() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn power_loss_between_stage_and_commit_keeps_the_previous_calibration() {
     let (err, boot, previous) = run_with("power_loss.toml").await;
-    let text = err.to_string();
+    let text = crate::common::chain(&err);
     assert!(matches!(err, LiveError::Write(_)), "{text}");
     assert!(text.contains("previous calibration"), "{text}");
     assert_previous_kept(boot, &previous);

@@ -40,7 +40,7 @@ use crate::calfile::CalibrationFile;
 use crate::calsetup::{load_calibration, write_atomic, SetupError};
 use crate::csvio::RawReader;
 
-pub(crate) use turntable::TurntableError;
+pub use turntable::TurntableError;
 pub(crate) use turntable::{
     evaluate_turntable, read_turntable, write_turntable_recording, TurntableStation,
 };
@@ -133,7 +133,7 @@ pub enum ReportError {
         source_name: String,
     },
     /// The turntable recording cannot be read.
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Turntable {
         /// The file.
         path: PathBuf,
@@ -253,7 +253,7 @@ pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> 
     let cal = load_calibration(&opts.calibration).map_err(|e| ReportError::Calibration {
         path: opts.calibration.clone(),
         reason: match e {
-            SetupError::File { what, .. } => what,
+            SetupError::File { action, source, .. } => format!("{action}: {source}"),
             SetupError::CalFile { source, .. } => source.to_string(),
             other => other.to_string(),
         },
@@ -289,7 +289,7 @@ pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> 
     write_atomic(&opts.output, html.as_bytes()).map_err(|e| ReportError::Output {
         path: opts.output.clone(),
         reason: match e {
-            SetupError::File { what, .. } => what,
+            SetupError::File { action, source, .. } => format!("{action}: {source}"),
             other => other.to_string(),
         },
     })?;

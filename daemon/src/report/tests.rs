@@ -316,7 +316,7 @@ fn errors_name_the_file_and_what_to_do() {
         output: fx.dir.join("r.html"),
     })
     .unwrap_err();
-    let text = e.to_string();
+    let text = chain(&e);
     assert!(
         text.contains("nope.toml") && text.contains("compassd calibrate"),
         "{text}"
@@ -343,7 +343,7 @@ fn errors_name_the_file_and_what_to_do() {
         output: fx.dir.join("r.html"),
     })
     .unwrap_err();
-    let text = e.to_string();
+    let text = chain(&e);
     assert!(
         text.contains("raw.csv") && text.contains("ref_heading_deg"),
         "{text}"
@@ -409,4 +409,16 @@ fn subsampler_keeps_at_most_the_cap_evenly() {
     );
     let dt: Vec<f64> = s.kept.windows(2).map(|w| w[1].t_s - w[0].t_s).collect();
     assert!(dt.iter().all(|&d| d == dt[0]));
+}
+
+/// An error with its causes, as `compassd` prints it (`{:#}`).
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
 }

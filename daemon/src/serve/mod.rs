@@ -38,7 +38,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 
 pub use heading::{CalibrationHealth, HeadingOutput, HeadingSource};
-pub(crate) use nmea::InvalidTalker;
+pub use nmea::InvalidTalker;
 pub use server::{OutputStats, Outputs};
 
 /// Errors starting the outputs.
@@ -48,7 +48,7 @@ pub enum ServeError {
     #[error("output.talker: {0}")]
     Talker(#[from] InvalidTalker),
     /// A TCP listener or the UDP socket could not be bound.
-    #[error("{output}: cannot bind {addr}: {source}")]
+    #[error("{output}: cannot bind {addr}")]
     Bind {
         /// Config key of the output, e.g. `output.nmea_tcp`.
         output: &'static str,
@@ -59,7 +59,7 @@ pub enum ServeError {
         source: io::Error,
     },
     /// The Unix socket could not be created.
-    #[error("output.json_unix: cannot create socket {path}: {source}")]
+    #[error("output.json_unix: cannot create socket {path}")]
     Unix {
         /// The socket path.
         path: PathBuf,
