@@ -1,4 +1,6 @@
-//! The raw-recording CSV formats, read as a stream (one row in memory at a time).
+//! The CSV formats compassd reads and writes: the raw recordings, read as a stream (one row in memory at a
+//! time), and one serde record type per written format (raw, synthetic truth, `apply` output, turntable),
+//! written with `csv::Writer` after the format's header constant.
 //!
 //! * `t,ax,ay,az,mx_set,my_set,mz_set,mx_reset,my_reset,mz_reset` — the module's raw counts with its
 //!   magnetometer set/reset pair;
@@ -7,11 +9,12 @@
 //! Either may end with a `temperature_c` column. `t` is in seconds and must increase; the accelerometer reports
 //! specific force. A row that does not parse is an error naming its line and column: nothing is guessed.
 
-use std::io::Read;
+use std::io::{Read, Write};
 
 use compassd_model::pose::Sample;
 use compassd_model::setreset::SetResetPair;
 use nalgebra::Vector3;
+use serde::{Serialize, Serializer};
 use thiserror::Error;
 
 /// Header of the set/reset format.
@@ -305,6 +308,215 @@ impl<R: Read> Iterator for RawReader<R> {
     }
 }
 
+/// Header of the synthetic truth file (`compassd synth --truth`).
+pub const SYNTH_TRUTH_HEADER: [&str; 6] = [
+    "t",
+    "heading_deg",
+    "roll_deg",
+    "pitch_deg",
+    "still",
+    "disturbed",
+];
+/// Header of the reference columns that end every turntable recording.
+pub const REFERENCE_COLUMNS: [&str; 3] = ["ref_heading_deg", "ref_roll_deg", "ref_pitch_deg"];
+
+/// A number written with a fixed number of decimals, the precision of its column (`Fixed(t, 3)` → `1.250`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fixed(pub f64, pub usize);
+
+impl Serialize for Fixed {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(&format_args!("{:.*}", self.1, self.0))
+    }
+}
+
+/// A number written as `Display` shows it: counts (`-123`) and times copied from an input.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shown(pub f64);
+
+impl Serialize for Shown {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(&self.0)
+    }
+}
+
+/// One row of the set/reset raw format with temperature ([`SET_RESET_HEADER`], then `temperature_c`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SetResetRecord {
+    /// Time, seconds.
+    pub t: Fixed,
+    /// Accelerometer, counts.
+    pub ax: Shown,
+    /// Accelerometer, counts.
+    pub ay: Shown,
+    /// Accelerometer, counts.
+    pub az: Shown,
+    /// Magnetometer after the set pulse, counts.
+    pub mx_set: Shown,
+    /// Magnetometer after the set pulse, counts.
+    pub my_set: Shown,
+    /// Magnetometer after the set pulse, counts.
+    pub mz_set: Shown,
+    /// Magnetometer after the reset pulse, counts.
+    pub mx_reset: Shown,
+    /// Magnetometer after the reset pulse, counts.
+    pub my_reset: Shown,
+    /// Magnetometer after the reset pulse, counts.
+    pub mz_reset: Shown,
+    /// Temperature, °C (2 decimals).
+    pub temperature_c: Fixed,
+}
+
+impl SetResetRecord {
+    /// A row from counts.
+    pub fn new(
+        t: Fixed,
+        accel: [f64; 3],
+        set: [f64; 3],
+        reset: [f64; 3],
+        temperature_c: f64,
+    ) -> Self {
+        let [ax, ay, az] = accel.map(Shown);
+        let [mx_set, my_set, mz_set] = set.map(Shown);
+        let [mx_reset, my_reset, mz_reset] = reset.map(Shown);
+        Self {
+            t,
+            ax,
+            ay,
+            az,
+            mx_set,
+            my_set,
+            mz_set,
+            mx_reset,
+            my_reset,
+            mz_reset,
+            temperature_c: Fixed(temperature_c, 2),
+        }
+    }
+}
+
+/// One row of a turntable recording: the set/reset columns without temperature, then the reference
+/// ([`REFERENCE_COLUMNS`], all three empty while the table moves).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TurntableRecord {
+    /// Time, seconds (3 decimals).
+    pub t: Fixed,
+    /// Accelerometer, counts.
+    pub ax: Shown,
+    /// Accelerometer, counts.
+    pub ay: Shown,
+    /// Accelerometer, counts.
+    pub az: Shown,
+    /// Magnetometer after the set pulse, counts.
+    pub mx_set: Shown,
+    /// Magnetometer after the set pulse, counts.
+    pub my_set: Shown,
+    /// Magnetometer after the set pulse, counts.
+    pub mz_set: Shown,
+    /// Magnetometer after the reset pulse, counts.
+    pub mx_reset: Shown,
+    /// Magnetometer after the reset pulse, counts.
+    pub my_reset: Shown,
+    /// Magnetometer after the reset pulse, counts.
+    pub mz_reset: Shown,
+    /// Reference magnetic heading, degrees.
+    pub ref_heading_deg: Option<String>,
+    /// Reference roll, degrees.
+    pub ref_roll_deg: Option<String>,
+    /// Reference pitch, degrees.
+    pub ref_pitch_deg: Option<String>,
+}
+
+/// One row of the synthetic truth file ([`SYNTH_TRUTH_HEADER`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SynthTruthRecord {
+    /// Time, seconds (3 decimals).
+    pub t: Fixed,
+    /// True magnetic heading, degrees (4 decimals).
+    pub heading_deg: Fixed,
+    /// True roll, degrees.
+    pub roll_deg: Fixed,
+    /// True pitch, degrees.
+    pub pitch_deg: Fixed,
+    /// 1 inside a static interval.
+    pub still: u8,
+    /// 1 while a magnet is near.
+    pub disturbed: u8,
+}
+
+/// One row of `compassd apply`'s output: corrected vectors, then the attitude (empty where the heading is
+/// undefined). The header names the field unit (see [`applied_header`]); a `true_heading_deg` column follows
+/// when a declination is known (the row is then written as `(record, true_heading_deg)`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AppliedRecord {
+    /// Time, seconds, as read.
+    pub t: Shown,
+    /// Corrected specific force, m/s² (5 decimals).
+    pub ax: Fixed,
+    /// Corrected specific force, m/s².
+    pub ay: Fixed,
+    /// Corrected specific force, m/s².
+    pub az: Fixed,
+    /// Corrected field, µT or relative (4 decimals).
+    pub mx: Fixed,
+    /// Corrected field.
+    pub my: Fixed,
+    /// Corrected field.
+    pub mz: Fixed,
+    /// Magnetic heading, degrees (3 decimals).
+    pub heading_deg: Option<Fixed>,
+    /// Roll, degrees.
+    pub roll_deg: Option<Fixed>,
+    /// Pitch, degrees.
+    pub pitch_deg: Option<Fixed>,
+    /// Dip, degrees.
+    pub dip_deg: Option<Fixed>,
+    /// Field magnitude, µT or relative (4 decimals).
+    pub field: Option<Fixed>,
+}
+
+/// The header of `apply`'s output: `mx..mz` and `field_ut`, or `mxrel..mzrel` and `field_rel` for a relative
+/// calibration; `true_heading_deg` last when a declination is known.
+pub fn applied_header(relative: bool, true_heading: bool) -> Vec<String> {
+    let (m, field) = if relative {
+        ("rel", "field_rel")
+    } else {
+        ("", "field_ut")
+    };
+    let mut h: Vec<String> = ["t", "ax", "ay", "az"].map(String::from).to_vec();
+    h.extend(["mx", "my", "mz"].map(|c| format!("{c}{m}")));
+    h.extend(["heading_deg", "roll_deg", "pitch_deg", "dip_deg", field].map(String::from));
+    if true_heading {
+        h.push("true_heading_deg".into());
+    }
+    h
+}
+
+/// A `csv::Writer` for one of the formats: writes `header` first (even if no row follows), then rows.
+pub fn writer_with_header<W: Write, H: AsRef<[u8]>>(
+    out: W,
+    header: impl IntoIterator<Item = H>,
+) -> csv::Result<csv::Writer<W>> {
+    let mut w = csv::WriterBuilder::new()
+        .has_headers(false)
+        .from_writer(out);
+    w.write_record(header)?;
+    Ok(w)
+}
+
+/// The header of the set/reset format with temperature.
+pub fn set_reset_temperature_header() -> impl Iterator<Item = &'static str> {
+    SET_RESET_HEADER.into_iter().chain([TEMPERATURE_COLUMN])
+}
+
+/// `csv::Error` as the `std::io::Error` the writers return (the formats' fields never fail to serialize).
+pub fn io_error(e: csv::Error) -> std::io::Error {
+    match e.into_kind() {
+        csv::ErrorKind::Io(e) => e,
+        other => std::io::Error::other(format!("{other:?}")),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -361,5 +573,72 @@ mod tests {
         assert!(matches!(e, Err(CsvError::NotANumber { line: 2, .. })));
         let e = rows("time,ax,ay,az\n");
         assert!(matches!(e, Err(CsvError::Header { .. })));
+    }
+}
+
+#[cfg(test)]
+mod writer_tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn written(header: Vec<String>, f: impl FnOnce(&mut csv::Writer<&mut Vec<u8>>)) -> String {
+        let mut buf = Vec::new();
+        {
+            let mut w = writer_with_header(&mut buf, header).unwrap();
+            f(&mut w);
+            w.flush().unwrap();
+        }
+        String::from_utf8(buf).unwrap()
+    }
+
+    /// The records write exactly what the hand-written `format!` strings they replace wrote.
+    #[test]
+    fn records_write_the_formats_bytes() {
+        let (t, a, st, r, temp) = (
+            1.5,
+            [-123.0, 4.0, 16012.0],
+            [2301.0, -410.0, 1220.0],
+            [-1899.0, 812.0, -790.0],
+            24.987,
+        );
+        let raw_header: Vec<String> = set_reset_temperature_header().map(String::from).collect();
+        let text = written(raw_header.clone(), |w| {
+            w.serialize(SetResetRecord::new(Fixed(t, 3), a, st, r, temp))
+                .unwrap()
+        });
+        let old = format!(
+            "{:.3},{},{},{},{},{},{},{},{},{},{:.2}",
+            t, a[0], a[1], a[2], st[0], st[1], st[2], r[0], r[1], r[2], temp
+        );
+        assert_eq!(text, format!("{}\n{old}\n", raw_header.join(",")));
+        let record = AppliedRecord {
+            t: Shown(0.01),
+            ax: Fixed(0.1, 5),
+            ay: Fixed(-0.2, 5),
+            az: Fixed(-9.81, 5),
+            mx: Fixed(20.0, 4),
+            my: Fixed(0.0, 4),
+            mz: Fixed(40.0, 4),
+            heading_deg: Some(Fixed(359.9996, 3)),
+            roll_deg: None,
+            pitch_deg: None,
+            dip_deg: None,
+            field: Some(Fixed(44.72136, 4)),
+        };
+        let text = written(applied_header(false, true), |w| {
+            w.serialize((record, Some(Fixed(1.25, 3)))).unwrap()
+        });
+        assert_eq!(
+            text,
+            "t,ax,ay,az,mx,my,mz,heading_deg,roll_deg,pitch_deg,dip_deg,field_ut,true_heading_deg\n0.01,0.10000,-0.20000,-9.81000,20.0000,0.0000,40.0000,360.000,,,,44.7214,1.250\n"
+        );
+        let text = written(applied_header(false, false), |w| {
+            w.serialize(record).unwrap()
+        });
+        assert!(text.ends_with(",,,44.7214\n"), "{text}");
+        assert_eq!(
+            applied_header(true, true).join(","),
+            "t,ax,ay,az,mxrel,myrel,mzrel,heading_deg,roll_deg,pitch_deg,dip_deg,field_rel,true_heading_deg"
+        );
     }
 }

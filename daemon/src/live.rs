@@ -3,7 +3,7 @@
 //! with the verified procedure of [`compassd_host::writeback`].
 
 use std::fs::File;
-use std::io::{BufWriter, IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use compassd_model::calibrate::{calibrate, Calibration, CalibrationError, MIN_CALIBRATION_POSES};
@@ -14,6 +14,9 @@ use tokio_util::sync::CancellationToken;
 
 use crate::calfile::{CalibrationFile, ImageError};
 use crate::calsetup::{references, write_atomic, FieldSource, References, SetupError};
+use crate::csvio::{
+    io_error, set_reset_temperature_header, writer_with_header, Fixed, SetResetRecord,
+};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
 use compassd_model::calibrate::FieldReference;
@@ -154,38 +157,29 @@ pub fn detector_sample(s: &WireSample, t_s: f64) -> compassd_model::pose::Sample
 
 /// Writes raw samples in the set/reset CSV format that `calibrate` and `apply` read.
 pub struct RawRecorder {
-    out: BufWriter<File>,
+    out: csv::Writer<File>,
 }
 
 impl RawRecorder {
     /// Creates the file and writes the header.
     pub fn create(path: &std::path::Path) -> std::io::Result<Self> {
-        let mut out = BufWriter::new(File::create(path)?);
-        writeln!(
-            out,
-            "{},temperature_c",
-            crate::csvio::SET_RESET_HEADER.join(",")
-        )?;
+        let out = writer_with_header(File::create(path)?, set_reset_temperature_header())
+            .map_err(io_error)?;
         Ok(Self { out })
     }
 
     /// Appends one sample.
     pub fn write(&mut self, t_s: f64, s: &WireSample) -> std::io::Result<()> {
-        let (a, st, r) = (s.accel_raw, s.mag_set_raw, s.mag_reset_raw);
-        writeln!(
-            self.out,
-            "{t_s:.6},{},{},{},{},{},{},{},{},{},{:.2}",
-            a[0],
-            a[1],
-            a[2],
-            st[0],
-            st[1],
-            st[2],
-            r[0],
-            r[1],
-            r[2],
-            s.temperature_c()
-        )
+        let counts = |v: [i16; 3]| v.map(f64::from);
+        self.out
+            .serialize(SetResetRecord::new(
+                Fixed(t_s, 6),
+                counts(s.accel_raw),
+                counts(s.mag_set_raw),
+                counts(s.mag_reset_raw),
+                s.temperature_c(),
+            ))
+            .map_err(io_error)
     }
 
     /// Flushes to disk.

@@ -2,7 +2,7 @@
 //! [`crate::synth`]'s). The set-up they share with the live commands is [`crate::calsetup`].
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter, IsTerminal, Read, Write};
+use std::io::{BufReader, IsTerminal, Read, Write};
 use std::path::{Path, PathBuf};
 
 use compassd_model::calibrate::{calibrate, Calibration, CalibrationError};
@@ -12,7 +12,9 @@ use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
 use crate::calsetup::{references, FieldSource, SetupError};
-use crate::csvio::{CsvError, RawReader};
+use crate::csvio::{
+    applied_header, io_error, writer_with_header, AppliedRecord, CsvError, Fixed, RawReader, Shown,
+};
 
 /// Errors of the offline commands.
 #[derive(Debug, Error)]
@@ -305,51 +307,41 @@ pub fn apply(
     let corrector = calibration.corrector();
     let declination = declination_deg.or(calibration.conditions.declination_deg);
     let relative = calibration.relative_field;
-    let mut out = BufWriter::new(output);
     let io = |e: std::io::Error| file_err(Path::new("output"), "cannot write")(e);
-    let (m_prefix, field_col) = if relative {
-        ("rel", "field_rel")
-    } else {
-        ("", "field_ut")
-    };
-    write!(
-        out,
-        "t,ax,ay,az,mx{m_prefix},my{m_prefix},mz{m_prefix},heading_deg,roll_deg,pitch_deg,dip_deg,{field_col}"
-    )
-    .map_err(io)?;
-    if declination.is_some() {
-        write!(out, ",true_heading_deg").map_err(io)?;
-    }
-    writeln!(out).map_err(io)?;
+    let mut out = writer_with_header(output, applied_header(relative, declination.is_some()))
+        .map_err(|e| io(io_error(e)))?;
     let mut n = 0;
     for row in rows {
         let row = row.map_err(csv_err)?;
         let a = corrector.accel(&row.accel);
         let m = corrector.mag(&row.field_reading());
-        write!(
-            out,
-            "{},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}",
-            row.t_s, a.x, a.y, a.z, m.x, m.y, m.z
-        )
-        .map_err(io)?;
-        match compassd_model::heading::attitude(&a, &m) {
-            Some(at) => {
-                write!(
-                    out,
-                    ",{:.3},{:.3},{:.3},{:.3},{:.4}",
-                    at.heading_deg, at.roll_deg, at.pitch_deg, at.dip_deg, at.field
-                )
-                .map_err(io)?;
-                if let Some(d) = declination {
-                    write!(out, ",{:.3}", at.true_heading_deg(d)).map_err(io)?;
-                }
-            }
-            // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number.
-            None => {
-                write!(out, ",,,,,{}", if declination.is_some() { "," } else { "" }).map_err(io)?
-            }
-        }
-        writeln!(out).map_err(io)?;
+        // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number.
+        let at = compassd_model::heading::attitude(&a, &m);
+        let deg = |f: fn(&compassd_model::heading::Attitude) -> f64| {
+            at.as_ref().map(|at| Fixed(f(at), 3))
+        };
+        let record = AppliedRecord {
+            t: Shown(row.t_s),
+            ax: Fixed(a.x, 5),
+            ay: Fixed(a.y, 5),
+            az: Fixed(a.z, 5),
+            mx: Fixed(m.x, 4),
+            my: Fixed(m.y, 4),
+            mz: Fixed(m.z, 4),
+            heading_deg: deg(|at| at.heading_deg),
+            roll_deg: deg(|at| at.roll_deg),
+            pitch_deg: deg(|at| at.pitch_deg),
+            dip_deg: deg(|at| at.dip_deg),
+            field: at.as_ref().map(|at| Fixed(at.field, 4)),
+        };
+        let written = match declination {
+            Some(d) => out.serialize((
+                record,
+                at.as_ref().map(|at| Fixed(at.true_heading_deg(d), 3)),
+            )),
+            None => out.serialize(record),
+        };
+        written.map_err(|e| io(io_error(e)))?;
         n += 1;
     }
     out.flush().map_err(io)?;

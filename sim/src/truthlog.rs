@@ -8,14 +8,45 @@
 //! and timestamp restart at each: join rows to frames by `boot` and `sample_counter`). Flushed at least once per second of device time and on shutdown, so a reader
 //! never waits long for rows of samples it has already received.
 
-use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use compassd_model::truth::TruthSample;
+use serde::{Serialize, Serializer};
 
 /// The CSV header line (without newline).
 pub const TRUTH_HEADER: &str =
     "sample_counter,t,heading_deg,roll_deg,pitch_deg,still,disturbed,temperature_c,boot";
+
+/// A number written with a fixed number of decimals (the column's precision).
+#[derive(Debug, Clone, Copy)]
+struct Fixed(f64, usize);
+
+impl Serialize for Fixed {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(&format_args!("{:.*}", self.1, self.0))
+    }
+}
+
+/// One row of the truth file, in [`TRUTH_HEADER`]'s order.
+#[derive(Debug, Clone, Copy, Serialize)]
+struct TruthRecord {
+    sample_counter: u32,
+    t: Fixed,
+    heading_deg: Fixed,
+    roll_deg: Fixed,
+    pitch_deg: Fixed,
+    still: u8,
+    disturbed: u8,
+    temperature_c: Fixed,
+    boot: u32,
+}
+
+fn io_error(e: csv::Error) -> std::io::Error {
+    match e.into_kind() {
+        csv::ErrorKind::Io(e) => e,
+        other => std::io::Error::other(format!("{other:?}")),
+    }
+}
 
 /// Flush period in device time, µs.
 const FLUSH_EVERY_US: u64 = 1_000_000;
@@ -23,14 +54,17 @@ const FLUSH_EVERY_US: u64 = 1_000_000;
 /// Writer of the truth file.
 #[derive(Debug)]
 pub(crate) struct TruthLog {
-    out: BufWriter<std::fs::File>,
+    out: csv::Writer<std::fs::File>,
     last_flush_us: u64,
 }
 
 impl TruthLog {
     pub(crate) fn create(path: &Path) -> std::io::Result<Self> {
-        let mut out = BufWriter::new(std::fs::File::create(path)?);
-        writeln!(out, "{TRUTH_HEADER}")?;
+        let mut out = csv::WriterBuilder::new()
+            .has_headers(false)
+            .from_writer(std::fs::File::create(path)?);
+        out.write_record(TRUTH_HEADER.split(','))
+            .map_err(io_error)?;
         out.flush()?;
         Ok(Self {
             out,
@@ -45,19 +79,19 @@ impl TruthLog {
         s: &TruthSample,
         boot: u32,
     ) -> std::io::Result<()> {
-        writeln!(
-            self.out,
-            "{},{:.6},{:.4},{:.4},{:.4},{},{},{:.2},{}",
-            counter,
-            t_us as f64 / 1e6,
-            s.heading_deg,
-            s.roll_deg,
-            s.pitch_deg,
-            u8::from(s.still),
-            u8::from(s.disturbed),
-            s.raw.temperature_c,
-            boot
-        )?;
+        self.out
+            .serialize(TruthRecord {
+                sample_counter: counter,
+                t: Fixed(t_us as f64 / 1e6, 6),
+                heading_deg: Fixed(s.heading_deg, 4),
+                roll_deg: Fixed(s.roll_deg, 4),
+                pitch_deg: Fixed(s.pitch_deg, 4),
+                still: u8::from(s.still),
+                disturbed: u8::from(s.disturbed),
+                temperature_c: Fixed(s.raw.temperature_c, 2),
+                boot,
+            })
+            .map_err(io_error)?;
         // The device clock restarts at a reboot.
         self.last_flush_us = self.last_flush_us.min(t_us);
         if t_us - self.last_flush_us >= FLUSH_EVERY_US {

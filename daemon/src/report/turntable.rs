@@ -36,11 +36,11 @@ use nalgebra::Vector3;
 use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
-use crate::csvio::{FIELD_HEADER, SET_RESET_HEADER, TEMPERATURE_COLUMN};
-
-/// The reference columns that end every turntable recording.
-pub(crate) const REFERENCE_COLUMNS: [&str; 3] =
-    ["ref_heading_deg", "ref_roll_deg", "ref_pitch_deg"];
+pub(crate) use crate::csvio::REFERENCE_COLUMNS;
+use crate::csvio::{
+    io_error, writer_with_header, Fixed, Shown, TurntableRecord, FIELD_HEADER, SET_RESET_HEADER,
+    TEMPERATURE_COLUMN,
+};
 
 /// What is wrong with a turntable recording.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -250,12 +250,8 @@ pub(crate) fn write_turntable_recording(
     seed: u64,
     out: &mut dyn Write,
 ) -> std::io::Result<u64> {
-    writeln!(
-        out,
-        "{},{}",
-        SET_RESET_HEADER.join(","),
-        REFERENCE_COLUMNS.join(",")
-    )?;
+    let mut out = writer_with_header(out, SET_RESET_HEADER.into_iter().chain(REFERENCE_COLUMNS))
+        .map_err(io_error)?;
     let mut n = 0;
     let stream = SampleStream::new(
         module.clone(),
@@ -266,24 +262,26 @@ pub(crate) fn write_turntable_recording(
     for s in stream {
         let r = s.raw;
         let (a, p) = (r.accel, r.mag);
-        write!(
-            out,
-            "{:.3},{},{},{},{},{},{},{},{},{}",
-            r.t_s, a.x, a.y, a.z, p.set.x, p.set.y, p.set.z, p.reset.x, p.reset.y, p.reset.z
-        )?;
-        if s.still {
-            writeln!(
-                out,
-                ",{},{},{}",
-                ref_angle(s.heading_deg),
-                ref_angle(s.roll_deg),
-                ref_angle(s.pitch_deg)
-            )?;
-        } else {
-            writeln!(out, ",,,")?;
-        }
+        let reference = |v: f64| s.still.then(|| ref_angle(v));
+        out.serialize(TurntableRecord {
+            t: Fixed(r.t_s, 3),
+            ax: Shown(a.x),
+            ay: Shown(a.y),
+            az: Shown(a.z),
+            mx_set: Shown(p.set.x),
+            my_set: Shown(p.set.y),
+            mz_set: Shown(p.set.z),
+            mx_reset: Shown(p.reset.x),
+            my_reset: Shown(p.reset.y),
+            mz_reset: Shown(p.reset.z),
+            ref_heading_deg: reference(s.heading_deg),
+            ref_roll_deg: reference(s.roll_deg),
+            ref_pitch_deg: reference(s.pitch_deg),
+        })
+        .map_err(io_error)?;
         n += 1;
     }
+    out.flush()?;
     Ok(n)
 }
 
