@@ -155,6 +155,8 @@ pub struct RawReader<R> {
     lines_passed: u64,
     set_reset: bool,
     has_temperature: bool,
+    /// Columns after the raw ones (and the temperature), e.g. a turntable recording's reference.
+    extra_columns: usize,
     columns: Vec<String>,
     record: csv::StringRecord,
     previous_t_s: Option<f64>,
@@ -164,6 +166,13 @@ pub struct RawReader<R> {
 impl<R: Read> RawReader<R> {
     /// Reads and checks the header.
     pub fn new(input: R) -> Result<Self, CsvError> {
+        Self::with_extra_columns(input, &[])
+    }
+
+    /// Reads and checks the header of a recording whose raw columns (and temperature) are followed by
+    /// `extra` columns, such as a turntable recording's reference; a row's extra fields are
+    /// [`RawReader::extra_fields`]. A header without them is a [`CsvError::Header`].
+    pub fn with_extra_columns(input: R, extra: &[&str]) -> Result<Self, CsvError> {
         let newlines = std::rc::Rc::new(std::cell::RefCell::new(std::collections::VecDeque::new()));
         let counter = LineCounter {
             inner: input,
@@ -181,25 +190,31 @@ impl<R: Read> RawReader<R> {
             .clone();
         let columns: Vec<String> = header.iter().map(str::to_owned).collect();
         let names: Vec<&str> = columns.iter().map(String::as_str).collect();
-        let (body, has_temperature) = match names.split_last() {
+        let bad_header = || CsvError::Header {
+            found: names.join(","),
+        };
+        let Some(raw) = names.strip_suffix(extra) else {
+            return Err(bad_header());
+        };
+        let (body, has_temperature) = match raw.split_last() {
             Some((&last, body)) if last == TEMPERATURE_COLUMN => (body, true),
-            _ => (names.as_slice(), false),
+            _ => (raw, false),
         };
         let set_reset = if body == SET_RESET_HEADER {
             true
         } else if body == FIELD_HEADER {
             false
         } else {
-            return Err(CsvError::Header {
-                found: names.join(","),
-            });
+            return Err(bad_header());
         };
+        let extra_columns = extra.len();
         Ok(Self {
             reader,
             newlines,
             lines_passed: 0,
             set_reset,
             has_temperature,
+            extra_columns,
             columns,
             record: csv::StringRecord::new(),
             previous_t_s: None,
@@ -210,6 +225,18 @@ impl<R: Read> RawReader<R> {
     /// Whether rows carry set/reset pairs.
     pub fn has_set_reset(&self) -> bool {
         self.set_reset
+    }
+
+    /// The extra columns' fields of the row [`Iterator::next`] returned last (see
+    /// [`RawReader::with_extra_columns`]), trimmed, possibly empty.
+    pub fn extra_fields(&self) -> impl Iterator<Item = &str> + '_ {
+        let start = self.columns.len() - self.extra_columns;
+        (start..self.columns.len()).map(|i| self.record.get(i).unwrap_or(""))
+    }
+
+    /// The names of the extra columns.
+    pub fn extra_column_names(&self) -> &[String] {
+        &self.columns[self.columns.len() - self.extra_columns..]
     }
 
     /// Bytes consumed so far (for progress).
@@ -250,7 +277,7 @@ impl<R: Read> RawReader<R> {
             MagReading::Field(v3(4)?)
         };
         let temperature_c = if self.has_temperature {
-            Some(value(self.columns.len() - 1)?)
+            Some(value(self.columns.len() - 1 - self.extra_columns)?)
         } else {
             None
         };

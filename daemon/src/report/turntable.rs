@@ -38,8 +38,8 @@ use thiserror::Error;
 use crate::calfile::CalibrationFile;
 pub(crate) use crate::csvio::REFERENCE_COLUMNS;
 use crate::csvio::{
-    io_error, writer_with_header, Fixed, Shown, TurntableRecord, FIELD_HEADER, SET_RESET_HEADER,
-    TEMPERATURE_COLUMN,
+    io_error, writer_with_header, CsvError, Fixed, RawReader, Shown, TurntableRecord, FIELD_HEADER,
+    SET_RESET_HEADER, TEMPERATURE_COLUMN,
 };
 
 /// What is wrong with a turntable recording.
@@ -95,89 +95,66 @@ pub(crate) struct TurntableStation {
     pub mag: Vector3<f64>,
 }
 
-/// Reads a turntable recording into its stations (streaming; one station in memory at a time).
+/// Reads a turntable recording into its stations (streaming; one station in memory at a time). The raw
+/// columns are read by [`RawReader`], the reference columns here.
 pub(crate) fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
-    let mut reader = csv::ReaderBuilder::new()
-        .has_headers(true)
-        .flexible(true)
-        .trim(csv::Trim::All)
-        .from_reader(input);
-    let header = reader
-        .headers()
-        .map_err(|e| TurntableError::Io(e.to_string()))?
-        .clone();
-    let names: Vec<&str> = header.iter().collect();
-    let bad_header = || TurntableError::Header {
-        found: names.join(","),
+    let from_csv = |e: CsvError| {
+        match e {
+        CsvError::Io(e) => TurntableError::Io(e),
+        CsvError::Header { found } => TurntableError::Header { found },
+        CsvError::FieldCount {
+            line,
+            expected,
+            found,
+        } => TurntableError::Row {
+            line,
+            what: format!("{found} fields, the header has {expected}"),
+        },
+        CsvError::NotANumber {
+            line,
+            column,
+            value,
+        } => TurntableError::Row {
+            line,
+            what: format!("column `{column}`: `{value}` is not a finite number"),
+        },
+        CsvError::TimeOrder {
+            line,
+            t_s,
+            previous_s,
+        } => TurntableError::Row {
+            line,
+            what: format!(
+                "t = {t_s} s does not come after the previous row's {previous_s} s; rows must be in time order"
+            ),
+        },
+    }
     };
-    let Some(body) = names.strip_suffix(&REFERENCE_COLUMNS[..]) else {
-        return Err(bad_header());
-    };
-    let body = match body.split_last() {
-        Some((&last, rest)) if last == TEMPERATURE_COLUMN => rest,
-        _ => body,
-    };
-    let set_reset = if body == SET_RESET_HEADER {
-        true
-    } else if body == FIELD_HEADER {
-        false
-    } else {
-        return Err(bad_header());
-    };
-    let ref_at = names.len() - 3;
+    let mut reader = RawReader::with_extra_columns(input, &REFERENCE_COLUMNS).map_err(from_csv)?;
     let mut stations = Vec::new();
     let mut current: Option<(TurntableStation, Vector3<f64>, Vector3<f64>)> = None;
-    let mut previous_t: Option<f64> = None;
-    let mut record = csv::StringRecord::new();
-    loop {
-        match reader.read_record(&mut record) {
-            Ok(false) => break,
-            Ok(true) => {}
-            Err(e) => return Err(TurntableError::Io(e.to_string())),
-        }
-        let line = record.position().map_or(0, csv::Position::line);
+    while let Some(row) = reader.next() {
+        let row = row.map_err(from_csv)?;
+        let (t, line, accel, mag) = (row.t_s, row.line, row.accel, row.field_reading());
         let row_err = |what: String| TurntableError::Row { line, what };
-        if record.len() != names.len() {
-            return Err(row_err(format!(
-                "{} fields, the header has {}",
-                record.len(),
-                names.len()
-            )));
-        }
-        let value = |i: usize| -> Result<f64, TurntableError> {
-            let text = record.get(i).unwrap_or("");
-            match text.parse::<f64>() {
-                Ok(v) if v.is_finite() => Ok(v),
-                _ => Err(row_err(format!(
-                    "column `{}`: `{text}` is not a finite number",
-                    names[i]
-                ))),
-            }
-        };
-        let v3 = |i: usize| -> Result<Vector3<f64>, TurntableError> {
-            Ok(Vector3::new(value(i)?, value(i + 1)?, value(i + 2)?))
-        };
-        let t = value(0)?;
-        if let Some(p) = previous_t {
-            if t <= p {
-                return Err(row_err(format!(
-                    "t = {t} s does not come after the previous row's {p} s; rows must be in time order"
-                )));
-            }
-        }
-        previous_t = Some(t);
-        let accel = v3(1)?;
-        let mag = if set_reset {
-            (v3(4)? - v3(7)?) / 2.0
-        } else {
-            v3(4)?
-        };
-        let empty = (ref_at..ref_at + 3)
-            .filter(|&i| record.get(i).is_none_or(str::is_empty))
-            .count();
+        let fields: Vec<&str> = reader.extra_fields().collect();
+        let empty = fields.iter().filter(|f| f.is_empty()).count();
         let reference = match empty {
             3 => None,
-            0 => Some([value(ref_at)?, value(ref_at + 1)?, value(ref_at + 2)?]),
+            0 => {
+                let mut r = [0.0; 3];
+                for ((v, text), name) in r.iter_mut().zip(&fields).zip(REFERENCE_COLUMNS) {
+                    *v = match text.parse::<f64>() {
+                        Ok(v) if v.is_finite() => v,
+                        _ => {
+                            return Err(row_err(format!(
+                                "column `{name}`: `{text}` is not a finite number"
+                            )))
+                        }
+                    };
+                }
+                Some(r)
+            }
             _ => {
                 return Err(row_err(format!(
                     "give all three of `{}` (the table is still) or none (it is moving)",
