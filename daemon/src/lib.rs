@@ -6,7 +6,7 @@
 //! `docs/architecture.md`.
 //!
 //! The public surface is the list below plus the modules the integration tests and the fuzz targets reach
-//! into ([`calfile`], [`calsetup`], [`csvio`], [`live`], [`offline`], [`service`]). The commands (`cmd`),
+//! into ([`calfile`], [`calsetup`], [`csvio`], [`live`], [`offline`], [`service`], [`stream`]). The commands (`cmd`),
 //! the outputs (`serve`) and the HTML report (`report`) are internal.
 
 #![warn(missing_docs)]
@@ -22,6 +22,7 @@ mod rate;
 mod report;
 mod serve;
 pub mod service;
+pub mod stream;
 mod synth;
 
 pub use calfile::{CalibrationFile, ImageError};
@@ -35,3 +36,4 @@ pub use serve::{
     ServeError,
 };
 pub use service::{serve_heading, ServiceError, StateDir};
+pub use stream::{detector_sample, DeviceClock, RawRecorder};

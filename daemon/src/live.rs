@@ -2,21 +2,18 @@
 //! reaches the target, calibrate, check the quality gates, save everything, and write the calibration back
 //! with the verified procedure of [`compassd_host::writeback`].
 
-use std::fs::File;
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use compassd_model::calibrate::{calibrate, Calibration, CalibrationError, MIN_CALIBRATION_POSES};
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
-use compassd_protocol::{DeviceInfo, Sample as WireSample, StreamSet};
+use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
 use crate::calfile::{CalibrationFile, ImageError};
 use crate::calsetup::{references, write_atomic, FieldSource, References, SetupError};
-use crate::csvio::{
-    io_error, set_reset_temperature_header, writer_with_header, Fixed, SetResetRecord,
-};
+use crate::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
 use compassd_model::calibrate::FieldReference;
@@ -121,71 +118,6 @@ pub struct LiveOutcome {
     pub samples: u64,
     /// Device info.
     pub device: DeviceInfo,
-}
-
-/// Unwraps the device's 32-bit µs clock into seconds.
-#[derive(Debug, Default)]
-pub struct DeviceClock {
-    last: Option<u32>,
-    wraps: u64,
-}
-
-impl DeviceClock {
-    /// Seconds since the clock's zero, counting wraps.
-    pub fn seconds(&mut self, timestamp_us: u32) -> f64 {
-        if let Some(last) = self.last {
-            if timestamp_us < last && last - timestamp_us > u32::MAX / 2 {
-                self.wraps += 1;
-            }
-        }
-        self.last = Some(timestamp_us);
-        ((self.wraps << 32) + u64::from(timestamp_us)) as f64 * 1e-6
-    }
-}
-
-/// The pose detector's view of a wire sample.
-pub fn detector_sample(s: &WireSample, t_s: f64) -> compassd_model::pose::Sample {
-    let a = s.accel_raw.map(f64::from);
-    compassd_model::pose::Sample {
-        t_s,
-        accel: nalgebra::Vector3::from(a),
-        mag: nalgebra::Vector3::from(s.mag_raw()),
-        bridge_offset: Some(nalgebra::Vector3::from(s.mag_offset_raw())),
-        temperature_c: Some(s.temperature_c()),
-    }
-}
-
-/// Writes raw samples in the set/reset CSV format that `calibrate` and `apply` read.
-pub struct RawRecorder {
-    out: csv::Writer<File>,
-}
-
-impl RawRecorder {
-    /// Creates the file and writes the header.
-    pub fn create(path: &std::path::Path) -> std::io::Result<Self> {
-        let out = writer_with_header(File::create(path)?, set_reset_temperature_header())
-            .map_err(io_error)?;
-        Ok(Self { out })
-    }
-
-    /// Appends one sample.
-    pub fn write(&mut self, t_s: f64, s: &WireSample) -> std::io::Result<()> {
-        let counts = |v: [i16; 3]| v.map(f64::from);
-        self.out
-            .serialize(SetResetRecord::new(
-                Fixed(t_s, 6),
-                counts(s.accel_raw),
-                counts(s.mag_set_raw),
-                counts(s.mag_reset_raw),
-                s.temperature_c(),
-            ))
-            .map_err(io_error)
-    }
-
-    /// Flushes to disk.
-    pub fn flush(&mut self) -> std::io::Result<()> {
-        self.out.flush()
-    }
 }
 
 struct ProgressLine {

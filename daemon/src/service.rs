@@ -26,9 +26,9 @@ use tokio_util::sync::CancellationToken;
 
 use crate::calfile::{CalibrationFile, Conditions};
 use crate::calsetup::{write_atomic, SetupError};
-use crate::live::{detector_sample, DeviceClock};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
+use crate::stream::{detector_sample, DeviceClock};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
 use compassd_host::writeback::write_image;

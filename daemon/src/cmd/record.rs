@@ -8,8 +8,8 @@ use compassd_host::link::DeviceEvent;
 use compassd_host::transport::TransportSpec;
 
 use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
-use crate::live::{DeviceClock, RawRecorder};
 use crate::rate::sample_rate_hz;
+use crate::stream::{DeviceClock, RawRecorder};
 
 /// Options of `compassd record`.
 #[derive(Debug, Clone, PartialEq)]

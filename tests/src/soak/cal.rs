@@ -7,7 +7,8 @@ use std::time::{Duration, Instant};
 
 use compassd::calfile::CalibrationFile;
 use compassd::calsetup::FieldSource;
-use compassd::live::{calibrate_live, detector_sample, LiveError, LiveOptions};
+use compassd::live::{calibrate_live, LiveError, LiveOptions};
+use compassd::stream::detector_sample;
 use compassd_host::link::DeviceLink;
 use compassd_model::calibrate::{calibrate, Calibration, MIN_CALIBRATION_POSES};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
