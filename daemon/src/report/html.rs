@@ -1,12 +1,11 @@
 //! The report's HTML: sections, tables and the charts of [`super::plots`].
 
-use std::fmt::Write as _;
-
 use compassd_model::pose::Pose;
 use compassd_model::triad::ScalarParams;
+use maud::{html, Markup, PreEscaped, DOCTYPE};
 use nalgebra::Vector3;
 
-use super::plots::{self, esc, legend_marker, Marker, Projection};
+use super::plots::{self, legend_marker, Marker, Projection};
 use super::turntable::{evaluate_turntable, TurntableStation};
 use super::{classify, PoseClass, RawPoint, ReportError, HOLD_OUT_EVERY, MAX_PLOTTED_SAMPLES};
 use crate::calfile::{CalibrationFile, TriadSection};
@@ -77,25 +76,41 @@ fn decimals_for(sigma: f64) -> usize {
     (1 - sigma.log10().floor() as i32).clamp(0, 8) as usize
 }
 
-/// A numeric cell holding the exact value in `data-value`.
-fn num(key: &str, v: f64, decimals: usize) -> String {
-    let shown = if v.is_finite() {
+/// A number as a cell shows it: `decimals` places, `n/a` when not finite.
+fn shown(v: f64, decimals: usize) -> String {
+    if v.is_finite() {
         format!("{v:.decimals$}")
     } else {
         "n/a".into()
-    };
-    format!(r#"<td class="num" data-key="{key}" data-value="{v}">{shown}</td>"#)
-}
-
-fn opt_num(key: &str, v: Option<f64>, decimals: usize) -> String {
-    match v {
-        Some(v) => num(key, v, decimals),
-        None => r#"<td class="num">—</td>"#.to_owned(),
     }
 }
 
-fn text_cell(key: &str, v: &str) -> String {
-    format!(r#"<td data-key="{key}" data-text="{0}">{0}</td>"#, esc(v))
+/// A numeric cell holding the exact value in `data-value`.
+fn num(key: &str, v: f64, decimals: usize) -> Markup {
+    html! { td.num data-key=(key) data-value=(v) { (shown(v, decimals)) } }
+}
+
+/// A numeric cell with its unit after the number.
+fn num_unit(key: &str, v: f64, decimals: usize, unit: &str) -> Markup {
+    html! { td.num data-key=(key) data-value=(v) { (shown(v, decimals)) " " (unit) } }
+}
+
+fn opt_num(key: &str, v: Option<f64>, decimals: usize) -> Markup {
+    match v {
+        Some(v) => num(key, v, decimals),
+        None => html! { td.num { "—" } },
+    }
+}
+
+fn opt_num_unit(key: &str, v: Option<f64>, decimals: usize, unit: &str) -> Markup {
+    match v {
+        Some(v) => num_unit(key, v, decimals, unit),
+        None => html! { td.num { "— " (unit) } },
+    }
+}
+
+fn text_cell(key: &str, v: &str) -> Markup {
+    html! { td data-key=(key) data-text=(v) { (v) } }
 }
 
 fn scalar_params(t: &TriadSection) -> ScalarParams {
@@ -159,27 +174,23 @@ fn projections(
     cal: &CalibrationFile,
     views: &[PoseView<'_>],
     t: &TriadView<'_>,
-) -> Result<String, ReportError> {
+) -> Result<Markup, ReportError> {
     let unit = short_unit(&t.section.unit);
     let n = scalar_params(t.section).sensitivity();
     let b = Vector3::from(t.section.bias_counts);
-    let mut out = String::new();
+    let mut blocks = Vec::new();
     for corrected in [false, true] {
-        let _ = write!(
-            out,
-            "<h3>{} {}</h3><div class=\"grid3\">",
-            t.name,
-            if corrected {
-                format!(
-                    "corrected, u = C·(y − b), {} — circle: |u| = Q = {:.4} {unit}",
-                    unit_label(&t.section.unit),
-                    t.q
-                )
-            } else {
-                "raw, counts — ellipse: outline of the fitted ellipsoid y = b + S·T·v, |v| = Q"
-                    .to_owned()
-            }
-        );
+        let heading = if corrected {
+            format!(
+                "corrected, u = C·(y − b), {} — circle: |u| = Q = {:.4} {unit}",
+                unit_label(&t.section.unit),
+                t.q
+            )
+        } else {
+            "raw, counts — ellipse: outline of the fitted ellipsoid y = b + S·T·v, |v| = Q"
+                .to_owned()
+        };
+        let mut charts = Vec::new();
         for &(i, j, plane) in &PLANES {
             let (pts, samples) = if corrected {
                 (&t.corrected_poses, &t.corrected_samples)
@@ -235,7 +246,7 @@ fn projections(
                     format!("{}{} (counts)", t.prefix, AXES[j]),
                 )
             };
-            out.push_str(&plots::projection(&Projection {
+            charts.push(plots::projection(&Projection {
                 title: format!(
                     "{} {}, {plane}",
                     t.name,
@@ -248,35 +259,34 @@ fn projections(
                 outline: &outline,
             })?);
         }
-        out.push_str("</div>");
+        blocks.push(html! {
+            h3 { (t.name) " " (heading) }
+            div.grid3 { @for c in &charts { (PreEscaped(c)) } }
+        });
     }
-    Ok(out)
+    Ok(html! { @for b in &blocks { (b) } })
 }
 
 /// The marker legend; with the number of samples drawn for the projections.
-fn legend(samples: Option<usize>) -> String {
+fn legend(samples: Option<usize>) -> Markup {
     let dots = samples.map_or(String::new(), |n| {
         format!(
             " — small grey dots: {n} raw samples (at most {MAX_PLOTTED_SAMPLES}); black line: the fit"
         )
     });
-    format!(
-        "<p class=\"legend\">{} used pose {} held-out pose (used; also left out of the check fit) {} rejected pose\
-         {dots}. Hover a marker for the pose's details.</p>",
-        legend_marker(PoseClass::Used),
-        legend_marker(PoseClass::HeldOut),
-        legend_marker(PoseClass::Rejected(0)),
-    )
+    html! {
+        p.legend {
+            (PreEscaped(legend_marker(PoseClass::Used))) " used pose "
+            (PreEscaped(legend_marker(PoseClass::HeldOut)))
+            " held-out pose (used; also left out of the check fit) "
+            (PreEscaped(legend_marker(PoseClass::Rejected(0)))) " rejected pose"
+            (dots) ". Hover a marker for the pose's details."
+        }
+    }
 }
 
-fn parameter_tables(cal: &CalibrationFile) -> String {
-    let mut s = String::new();
+fn parameter_tables(cal: &CalibrationFile) -> Markup {
     let (a, m) = (&cal.accel, &cal.mag);
-    let _ = write!(
-        s,
-        "<h3>Paper form (eq. 2): y = S·T·M·u + b</h3><table id=\"param-table\"><tr><th>parameter</th>\
-         <th>accelerometer</th><th>±1σ</th><th>unit</th><th>magnetometer</th><th>±1σ</th><th>unit</th></tr>"
-    );
     let rows: [(&str, usize, usize); 9] = [
         ("scale S<sub>x</sub>", 0, 0),
         ("scale S<sub>y</sub>", 0, 1),
@@ -288,115 +298,46 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
         ("bias b<sub>y</sub>", 2, 1),
         ("bias b<sub>z</sub>", 2, 2),
     ];
-    for (label, kind, k) in rows {
-        let _ = write!(s, "<tr><th>{label}</th>");
-        for (prefix, t) in [("accel", a), ("mag", m)] {
-            let (name, v, sigma, unit) = match kind {
-                0 => ("scale", t.scale[k], t.sigma.scale[k], scale_unit(&t.unit)),
-                1 => (
-                    "angle",
-                    t.nonorthogonality_deg[k],
-                    t.sigma.nonorthogonality_deg[k],
-                    "degrees (90 = orthogonal)".to_owned(),
-                ),
-                _ => (
-                    "bias",
-                    t.bias_counts[k],
-                    t.sigma.bias_counts[k],
-                    "counts".to_owned(),
-                ),
-            };
-            let d = decimals_for(sigma);
-            let _ = write!(
-                s,
-                "{}{}<td class=\"unit\">{unit}</td>",
-                num(&format!("{prefix}.{name}.{k}"), v, d),
-                num(
-                    &format!("{prefix}.{name}.{k}.sigma"),
-                    sigma,
-                    decimals_for(sigma / 10.0).min(d + 1)
-                )
-            );
+    let param_cells = |kind: usize, k: usize, prefix: &str, t: &TriadSection| -> Markup {
+        let (name, v, sigma, unit) = match kind {
+            0 => ("scale", t.scale[k], t.sigma.scale[k], scale_unit(&t.unit)),
+            1 => (
+                "angle",
+                t.nonorthogonality_deg[k],
+                t.sigma.nonorthogonality_deg[k],
+                "degrees (90 = orthogonal)".to_owned(),
+            ),
+            _ => (
+                "bias",
+                t.bias_counts[k],
+                t.sigma.bias_counts[k],
+                "counts".to_owned(),
+            ),
+        };
+        let d = decimals_for(sigma);
+        html! {
+            (num(&format!("{prefix}.{name}.{k}"), v, d))
+            (num(
+                &format!("{prefix}.{name}.{k}.sigma"),
+                sigma,
+                decimals_for(sigma / 10.0).min(d + 1)
+            ))
+            td.unit { (unit) }
         }
-        s.push_str("</tr>");
-    }
-    s.push_str("</table>");
-
-    let _ = write!(
-        s,
-        "<h3>Matrix form: u = C·(y − b) (magnetometer C includes the alignment into body axes)</h3><table id=\"matrix-table\">\
-         <tr><th>row</th><th colspan=\"3\">accelerometer C, m/s² per count</th><th colspan=\"3\">magnetometer C, {} per count</th></tr>",
-        short_unit(&m.unit)
-    );
-    for (r, axis) in AXES.iter().enumerate() {
-        let _ = write!(s, "<tr><th>{axis}</th>");
-        for (prefix, t) in [("accel", a), ("mag", m)] {
-            for c in 0..3 {
-                // `+ 0.0` shows an exact zero as 0, never -0.
-                let v = t.correction_matrix[r][c] + 0.0;
-                let _ = write!(s, "<td class=\"num\" data-key=\"{prefix}.c.{r}.{c}\" data-value=\"{v}\">{v:.6e}</td>");
-            }
-        }
-        s.push_str("</tr>");
-    }
-    s.push_str("</table>");
-
+    };
     let al = &cal.alignment;
-    let _ = write!(
-        s,
-        "<h3>Alignment of the magnetometer to the accelerometer (eq. 4), dip and heading</h3><table id=\"alignment-table\">\
-         <tr><th>quantity</th><th>value</th><th>±1σ</th><th>unit</th></tr>"
-    );
-    for (k, label) in ["φ", "θ", "ψ"].iter().enumerate() {
-        let sd = al.misalignment_sigma_deg[k];
-        let d = decimals_for(sd);
-        let _ = write!(
-            s,
-            "<tr><th>{label}</th>{}{}<td class=\"unit\">degrees</td></tr>",
-            num(&format!("alignment.angle.{k}"), al.misalignment_deg[k], d),
-            num(&format!("alignment.angle.{k}.sigma"), sd, d + 1)
-        );
-    }
-    let d = decimals_for(al.dip_sigma_deg);
-    let _ = write!(
-        s,
-        "<tr><th>dip (from the calibration)</th>{}{}<td class=\"unit\">degrees</td></tr>",
-        num("alignment.dip", al.dip_deg, d),
-        num("alignment.dip.sigma", al.dip_sigma_deg, d + 1)
-    );
-    let _ = write!(
-        s,
-        "<tr><th>dip predicted by the WMM</th>{}<td></td><td class=\"unit\">degrees</td></tr>",
-        opt_num("conditions.wmm_dip", cal.conditions.wmm_dip_deg, 3)
-    );
     let q = &cal.quality;
-    let _ = write!(
-        s,
-        "<tr><th>RMS of the poses' dip about the dip</th>{}<td></td><td class=\"unit\">degrees</td></tr>\
-         <tr><th>predicted heading error (1σ), level</th>{}<td></td><td class=\"unit\">degrees</td></tr>\
-         <tr><th>predicted heading error (1σ), level and ±30° roll/pitch</th>{}<td></td><td class=\"unit\">degrees</td></tr>\
-         <tr><th>method</th>{}<td></td><td></td></tr></table>",
-        num("quality.dip_rms", q.dip_rms_residual_deg, 4),
-        num("quality.heading_error_level", q.predicted_heading_error_level_deg, 4),
-        num("quality.heading_error", q.predicted_heading_error_deg, 4),
-        text_cell("alignment.method", &al.method)
-    );
-
-    let _ = write!(
-        s,
-        "<h3>Quality</h3><table id=\"quality-table\"><tr><th>figure</th><th>accelerometer</th><th>magnetometer</th></tr>"
-    );
     let (qa, qm) = (&q.accel, &q.mag);
     let (ua, um) = (short_unit(&a.unit), short_unit(&m.unit));
-    let rows: [(&str, &str, f64, f64, usize, String, String); 7] = [
+    let quality_rows: [(&str, &str, f64, f64, usize, &str, &str); 7] = [
         (
             "Q (reference magnitude)",
             "reference",
             qa.reference,
             qm.reference,
             5,
-            ua.to_owned(),
-            um.to_owned(),
+            ua,
+            um,
         ),
         (
             "RMS of |u| − Q",
@@ -404,8 +345,8 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
             qa.rms_residual,
             qm.rms_residual,
             5,
-            ua.to_owned(),
-            um.to_owned(),
+            ua,
+            um,
         ),
         (
             "RMS of |u| − Q, % of Q",
@@ -413,8 +354,8 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
             qa.rms_residual_pct,
             qm.rms_residual_pct,
             4,
-            "%".into(),
-            "%".into(),
+            "%",
+            "%",
         ),
         (
             "largest ||u| − Q|",
@@ -422,8 +363,8 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
             qa.max_residual,
             qm.max_residual,
             5,
-            ua.to_owned(),
-            um.to_owned(),
+            ua,
+            um,
         ),
         (
             "χ² per degree of freedom",
@@ -431,8 +372,8 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
             qa.chi2_reduced,
             qm.chi2_reduced,
             2,
-            String::new(),
-            String::new(),
+            "",
+            "",
         ),
         (
             "condition number",
@@ -440,8 +381,8 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
             qa.condition_number,
             qm.condition_number,
             1,
-            String::new(),
-            String::new(),
+            "",
+            "",
         ),
         (
             "held-out poses",
@@ -449,98 +390,170 @@ fn parameter_tables(cal: &CalibrationFile) -> String {
             qa.held_out_poses as f64,
             qm.held_out_poses as f64,
             0,
-            String::new(),
-            String::new(),
+            "",
+            "",
         ),
     ];
-    for (label, key, va, vm, d, ua, um) in rows {
-        let _ = write!(
-            s,
-            "<tr><th>{label}</th>{}{}</tr>",
-            num(&format!("quality.accel.{key}"), va, d).replace("</td>", &format!(" {ua}</td>")),
-            num(&format!("quality.mag.{key}"), vm, d).replace("</td>", &format!(" {um}</td>")),
-        );
-    }
-    let _ = write!(
-        s,
-        "<tr><th>held-out RMS of |u| − Q</th>{}{}</tr></table>",
-        opt_num("quality.accel.held_out_rms", qa.held_out_rms, 5)
-            .replace("</td>", &format!(" {ua}</td>")),
-        opt_num("quality.mag.held_out_rms", qm.held_out_rms, 5)
-            .replace("</td>", &format!(" {um}</td>")),
-    );
-
     let c = &cal.conditions;
-    let _ = write!(
-        s,
-        "<h3>Conditions</h3><table id=\"conditions-table\"><tr><th>item</th><th>value</th><th>unit</th></tr>\
-         <tr><th>calibration id</th>{}<td></td></tr>\
-         <tr><th>created</th>{}<td>UTC</td></tr>\
-         <tr><th>source</th>{}<td></td></tr>\
-         <tr><th>Q₁ (gravity)</th>{}<td class=\"unit\">m/s²</td></tr>\
-         <tr><th>Q₂ (field)</th>{}<td class=\"unit\">µT</td></tr>\
-         <tr><th>field source</th>{}<td></td></tr>\
-         <tr><th>relative field (unit = local field)</th>{}<td></td></tr>\
-         <tr><th>latitude</th>{}<td class=\"unit\">degrees N</td></tr>\
-         <tr><th>longitude</th>{}<td class=\"unit\">degrees E</td></tr>\
-         <tr><th>altitude</th>{}<td class=\"unit\">m (WGS 84)</td></tr>\
-         <tr><th>date (WMM)</th>{}<td></td></tr>\
-         <tr><th>declination</th>{}<td class=\"unit\">degrees E</td></tr>\
-         <tr><th>poses found</th>{}<td></td></tr>\
-         <tr><th>poses used</th>{}<td></td></tr>\
-         <tr><th>poses rejected</th>{}<td></td></tr></table>",
-        text_cell("id", &cal.id),
-        text_cell("created_utc", &cal.created_utc),
-        text_cell("conditions.source", &c.source),
-        num("conditions.gravity", c.gravity_mps2, 5),
-        opt_num("conditions.field", c.field_ut, 3),
-        text_cell("conditions.field_source", &c.field_source),
-        text_cell("relative_field", if cal.relative_field { "yes" } else { "no" }),
-        opt_num("conditions.latitude", c.latitude_deg, 5),
-        opt_num("conditions.longitude", c.longitude_deg, 5),
-        opt_num("conditions.altitude", c.altitude_m, 1),
-        text_cell("conditions.date", c.date.as_deref().unwrap_or("—")),
-        opt_num("conditions.declination", c.declination_deg, 3),
-        num("conditions.poses_total", c.poses_total as f64, 0),
-        num("conditions.poses_used", c.poses_used as f64, 0),
-        num("conditions.poses_rejected", cal.rejected.len() as f64, 0),
-    );
-    s
+    let dip_d = decimals_for(al.dip_sigma_deg);
+    html! {
+        h3 { "Paper form (eq. 2): y = S·T·M·u + b" }
+        table #param-table {
+            tr {
+                th { "parameter" } th { "accelerometer" } th { "±1σ" } th { "unit" }
+                th { "magnetometer" } th { "±1σ" } th { "unit" }
+            }
+            @for (label, kind, k) in rows {
+                tr {
+                    th { (PreEscaped(label)) }
+                    (param_cells(kind, k, "accel", a))
+                    (param_cells(kind, k, "mag", m))
+                }
+            }
+        }
+        h3 { "Matrix form: u = C·(y − b) (magnetometer C includes the alignment into body axes)" }
+        table #matrix-table {
+            tr {
+                th { "row" }
+                th colspan="3" { "accelerometer C, m/s² per count" }
+                th colspan="3" { "magnetometer C, " (short_unit(&m.unit)) " per count" }
+            }
+            @for (r, axis) in AXES.iter().enumerate() {
+                tr {
+                    th { (axis) }
+                    @for (prefix, t) in [("accel", a), ("mag", m)] {
+                        @for col in 0..3 {
+                            // `+ 0.0` shows an exact zero as 0, never -0.
+                            @let v = t.correction_matrix[r][col] + 0.0;
+                            td.num data-key=(format!("{prefix}.c.{r}.{col}")) data-value=(v) {
+                                (format!("{v:.6e}"))
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        h3 { "Alignment of the magnetometer to the accelerometer (eq. 4), dip and heading" }
+        table #alignment-table {
+            tr { th { "quantity" } th { "value" } th { "±1σ" } th { "unit" } }
+            @for (k, label) in ["φ", "θ", "ψ"].iter().enumerate() {
+                @let sd = al.misalignment_sigma_deg[k];
+                @let d = decimals_for(sd);
+                tr {
+                    th { (label) }
+                    (num(&format!("alignment.angle.{k}"), al.misalignment_deg[k], d))
+                    (num(&format!("alignment.angle.{k}.sigma"), sd, d + 1))
+                    td.unit { "degrees" }
+                }
+            }
+            tr {
+                th { "dip (from the calibration)" }
+                (num("alignment.dip", al.dip_deg, dip_d))
+                (num("alignment.dip.sigma", al.dip_sigma_deg, dip_d + 1))
+                td.unit { "degrees" }
+            }
+            tr {
+                th { "dip predicted by the WMM" }
+                (opt_num("conditions.wmm_dip", c.wmm_dip_deg, 3))
+                td {} td.unit { "degrees" }
+            }
+            tr {
+                th { "RMS of the poses' dip about the dip" }
+                (num("quality.dip_rms", q.dip_rms_residual_deg, 4))
+                td {} td.unit { "degrees" }
+            }
+            tr {
+                th { "predicted heading error (1σ), level" }
+                (num("quality.heading_error_level", q.predicted_heading_error_level_deg, 4))
+                td {} td.unit { "degrees" }
+            }
+            tr {
+                th { "predicted heading error (1σ), level and ±30° roll/pitch" }
+                (num("quality.heading_error", q.predicted_heading_error_deg, 4))
+                td {} td.unit { "degrees" }
+            }
+            tr { th { "method" } (text_cell("alignment.method", &al.method)) td {} td {} }
+        }
+        h3 { "Quality" }
+        table #quality-table {
+            tr { th { "figure" } th { "accelerometer" } th { "magnetometer" } }
+            @for (label, key, va, vm, d, ua, um) in quality_rows {
+                tr {
+                    th { (label) }
+                    (num_unit(&format!("quality.accel.{key}"), va, d, ua))
+                    (num_unit(&format!("quality.mag.{key}"), vm, d, um))
+                }
+            }
+            tr {
+                th { "held-out RMS of |u| − Q" }
+                (opt_num_unit("quality.accel.held_out_rms", qa.held_out_rms, 5, ua))
+                (opt_num_unit("quality.mag.held_out_rms", qm.held_out_rms, 5, um))
+            }
+        }
+        h3 { "Conditions" }
+        table #conditions-table {
+            tr { th { "item" } th { "value" } th { "unit" } }
+            tr { th { "calibration id" } (text_cell("id", &cal.id)) td {} }
+            tr { th { "created" } (text_cell("created_utc", &cal.created_utc)) td { "UTC" } }
+            tr { th { "source" } (text_cell("conditions.source", &c.source)) td {} }
+            tr { th { "Q₁ (gravity)" } (num("conditions.gravity", c.gravity_mps2, 5)) td.unit { "m/s²" } }
+            tr { th { "Q₂ (field)" } (opt_num("conditions.field", c.field_ut, 3)) td.unit { "µT" } }
+            tr { th { "field source" } (text_cell("conditions.field_source", &c.field_source)) td {} }
+            tr {
+                th { "relative field (unit = local field)" }
+                (text_cell("relative_field", if cal.relative_field { "yes" } else { "no" }))
+                td {}
+            }
+            tr { th { "latitude" } (opt_num("conditions.latitude", c.latitude_deg, 5)) td.unit { "degrees N" } }
+            tr { th { "longitude" } (opt_num("conditions.longitude", c.longitude_deg, 5)) td.unit { "degrees E" } }
+            tr { th { "altitude" } (opt_num("conditions.altitude", c.altitude_m, 1)) td.unit { "m (WGS 84)" } }
+            tr { th { "date (WMM)" } (text_cell("conditions.date", c.date.as_deref().unwrap_or("—"))) td {} }
+            tr {
+                th { "declination" }
+                (opt_num("conditions.declination", c.declination_deg, 3))
+                td.unit { "degrees E" }
+            }
+            tr { th { "poses found" } (num("conditions.poses_total", c.poses_total as f64, 0)) td {} }
+            tr { th { "poses used" } (num("conditions.poses_used", c.poses_used as f64, 0)) td {} }
+            tr {
+                th { "poses rejected" }
+                (num("conditions.poses_rejected", cal.rejected.len() as f64, 0))
+                td {}
+            }
+        }
+    }
 }
 
-fn rejected_table(cal: &CalibrationFile) -> String {
+fn rejected_table(cal: &CalibrationFile) -> Markup {
     if cal.rejected.is_empty() {
-        return "<p>No pose was rejected.</p>".into();
+        return html! { p { "No pose was rejected." } };
     }
-    let mut s = String::from(
-        "<table id=\"rejected-table\"><tr><th>pose</th><th>start, s</th><th>criterion</th><th>residual</th><th>reason</th></tr>",
-    );
-    for r in &cal.rejected {
-        let unit = match r.criterion.as_str() {
-            "gravity_magnitude" => "m/s²",
-            "field_magnitude" => short_unit(&cal.mag.unit),
-            "dip" => "degrees",
-            _ => "",
-        };
-        let _ = write!(
-            s,
-            "<tr class=\"rejected\" data-pose=\"{}\">{}{}{}{}{}</tr>",
-            r.pose_index,
-            num("rejected.pose_index", r.pose_index as f64, 0),
-            num("rejected.t_start", r.t_start_s, 2),
-            text_cell("rejected.criterion", &r.criterion),
-            num("rejected.residual", r.residual, 4).replace("</td>", &format!(" {unit}</td>")),
-            text_cell("rejected.reason", &r.reason),
-        );
+    html! {
+        table #rejected-table {
+            tr { th { "pose" } th { "start, s" } th { "criterion" } th { "residual" } th { "reason" } }
+            @for r in &cal.rejected {
+                @let unit = match r.criterion.as_str() {
+                    "gravity_magnitude" => "m/s²",
+                    "field_magnitude" => short_unit(&cal.mag.unit),
+                    "dip" => "degrees",
+                    _ => "",
+                };
+                tr.rejected data-pose=(r.pose_index) {
+                    (num("rejected.pose_index", r.pose_index as f64, 0))
+                    (num("rejected.t_start", r.t_start_s, 2))
+                    (text_cell("rejected.criterion", &r.criterion))
+                    (num_unit("rejected.residual", r.residual, 4, unit))
+                    (text_cell("rejected.reason", &r.reason))
+                }
+            }
+        }
     }
-    s.push_str("</table>");
-    s
 }
 
 fn turntable_section(
     cal: &CalibrationFile,
     stations: &[TurntableStation],
-) -> Result<String, ReportError> {
+) -> Result<Markup, ReportError> {
     let ev = evaluate_turntable(cal, stations);
     let series = |after: bool| -> Vec<(f64, Vec<(f64, f64)>)> {
         ev.per_roll
@@ -563,55 +576,58 @@ fn turntable_section(
             })
             .collect()
     };
-    let mut s = String::from(
-        "<section id=\"turntable\"><h2>Turntable: heading error against the reference</h2>\
-         <p>Each station's readings are averaged, then heading = tilt-compensated magnetic heading. \
-         <b>Before</b>: counts divided by the nominal scale (",
-    );
-    let _ = write!(
-        s,
-        "{:.2} counts/(m/s²), {:.1} counts/µT), no bias, no alignment. <b>After</b>: this calibration's matrix form. \
-         Error = measured − reference, degrees (as in the paper's Figs. 4 and 5).</p><div class=\"grid2\">",
-        compassd_model::truth::NOMINAL_ACCEL_COUNTS_PER_MPS2,
-        compassd_model::truth::NOMINAL_MAG_COUNTS_PER_UT
-    );
-    s.push_str(&plots::turntable_chart(
-        "Before calibration (nominal scale)",
-        &series(false),
-    )?);
-    s.push_str(&plots::turntable_chart("After calibration", &series(true))?);
-    s.push_str(
-        "</div><table id=\"turntable-table\"><tr><th>roll, degrees</th><th>stations</th><th>RMS before, degrees</th>\
-         <th>max before, degrees</th><th>RMS after, degrees</th><th>max after, degrees</th></tr>",
-    );
-    for (k, r) in ev.per_roll.iter().enumerate() {
-        let _ = write!(
-            s,
-            "<tr>{}{}{}{}{}{}</tr>",
-            num(&format!("turntable.{k}.roll"), r.roll_deg, 1),
-            num(&format!("turntable.{k}.stations"), r.stations as f64, 0),
-            num(&format!("turntable.{k}.rms_before"), r.rms_before_deg, 2),
-            num(&format!("turntable.{k}.max_before"), r.max_before_deg, 2),
-            num(&format!("turntable.{k}.rms_after"), r.rms_after_deg, 3),
-            num(&format!("turntable.{k}.max_after"), r.max_after_deg, 3),
-        );
-    }
-    let _ = write!(
-        s,
-        "<tr><th>all</th>{}{}{}{}{}</tr></table></section>",
-        num("turntable.stations", stations.len() as f64, 0),
-        num("turntable.rms_before", ev.rms_before_deg, 2),
-        num("turntable.max_before", ev.max_before_deg, 2),
-        num("turntable.rms_after", ev.rms_after_deg, 3),
-        num("turntable.max_after", ev.max_after_deg, 3),
-    );
-    Ok(s)
+    let before = plots::turntable_chart("Before calibration (nominal scale)", &series(false))?;
+    let after = plots::turntable_chart("After calibration", &series(true))?;
+    Ok(html! {
+        section #turntable {
+            h2 { "Turntable: heading error against the reference" }
+            p {
+                "Each station's readings are averaged, then heading = tilt-compensated magnetic heading. "
+                b { "Before" } ": counts divided by the nominal scale ("
+                (format!(
+                    "{:.2} counts/(m/s²), {:.1} counts/µT",
+                    compassd_model::truth::NOMINAL_ACCEL_COUNTS_PER_MPS2,
+                    compassd_model::truth::NOMINAL_MAG_COUNTS_PER_UT
+                ))
+                "), no bias, no alignment. " b { "After" } ": this calibration's matrix form. \
+                 Error = measured − reference, degrees (as in the paper's Figs. 4 and 5)."
+            }
+            div.grid2 { (PreEscaped(before)) (PreEscaped(after)) }
+            table #turntable-table {
+                tr {
+                    th { "roll, degrees" } th { "stations" } th { "RMS before, degrees" }
+                    th { "max before, degrees" } th { "RMS after, degrees" } th { "max after, degrees" }
+                }
+                @for (k, r) in ev.per_roll.iter().enumerate() {
+                    tr {
+                        (num(&format!("turntable.{k}.roll"), r.roll_deg, 1))
+                        (num(&format!("turntable.{k}.stations"), r.stations as f64, 0))
+                        (num(&format!("turntable.{k}.rms_before"), r.rms_before_deg, 2))
+                        (num(&format!("turntable.{k}.max_before"), r.max_before_deg, 2))
+                        (num(&format!("turntable.{k}.rms_after"), r.rms_after_deg, 3))
+                        (num(&format!("turntable.{k}.max_after"), r.max_after_deg, 3))
+                    }
+                }
+                tr {
+                    th { "all" }
+                    (num("turntable.stations", stations.len() as f64, 0))
+                    (num("turntable.rms_before", ev.rms_before_deg, 2))
+                    (num("turntable.max_before", ev.max_before_deg, 2))
+                    (num("turntable.rms_after", ev.rms_after_deg, 3))
+                    (num("turntable.max_after", ev.max_after_deg, 3))
+                }
+            }
+        }
+    })
 }
 
-fn card(label: &str, key: &str, v: f64, decimals: usize, unit: &str) -> String {
-    format!(
-        "<div class=\"card\"><div class=\"label\">{label}</div><div class=\"big\" data-key=\"{key}\" data-value=\"{v}\">{v:.decimals$} <small>{unit}</small></div></div>"
-    )
+fn card(label: &str, key: &str, v: f64, decimals: usize, unit: &str) -> Markup {
+    html! {
+        div.card {
+            div.label { (label) }
+            div.big data-key=(key) data-value=(v) { (format!("{v:.decimals$}")) " " small { (unit) } }
+        }
+    }
 }
 
 pub(super) fn render(
@@ -643,38 +659,7 @@ pub(super) fn render(
         .collect();
     let (ua, um) = (short_unit(&cal.accel.unit), short_unit(&cal.mag.unit));
 
-    let mut h = String::new();
-    let _ = write!(
-        h,
-        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\
-         <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\
-         <title>compassd calibration report {}</title><style>{CSS}</style></head><body>\
-         <header id=\"summary\"><h1>compassd calibration report</h1>\
-         <p class=\"meta\">calibration <b data-key=\"id\">{}</b>, created {} UTC, from <code>{}</code></p>",
-        esc(&cal.id),
-        esc(&cal.id),
-        esc(&cal.created_utc),
-        esc(&cal.conditions.source)
-    );
-    if cal.relative_field {
-        h.push_str(
-            "<p class=\"note\">The local field was not given, so the magnetometer calibration is <b>relative</b>: \
-             field values are in units of the local field (Q₂ = 1); headings are not affected.</p>",
-        );
-    }
     let q = &cal.quality;
-    let _ = write!(
-        h,
-        "<div class=\"cards\"><div class=\"card\"><div class=\"label\">poses used / found</div><div class=\"big\">{} / {}</div></div>\
-         <div class=\"card\"><div class=\"label\">poses rejected</div><div class=\"big\">{}</div></div>{}{}{}{}</div></header>",
-        cal.conditions.poses_used,
-        cal.conditions.poses_total,
-        cal.rejected.len(),
-        card("accelerometer |u| − Q RMS", "card.accel_rms", q.accel.rms_residual, 4, ua),
-        card("magnetometer |u| − Q RMS", "card.mag_rms", q.mag.rms_residual, 4, um),
-        card("predicted heading error 1σ (level, ±30° tilt)", "card.heading_error", q.predicted_heading_error_deg, 3, "°"),
-        card("dip", "card.dip", cal.alignment.dip_deg, 2, "°"),
-    );
 
     let triads = [
         TriadView {
@@ -698,18 +683,19 @@ pub(super) fn render(
             corrected_samples: samples.iter().map(|s| corrector.accel(&s.accel)).collect(),
         },
     ];
+    let mut projection_sections = Vec::new();
     for (t, id) in triads
         .iter()
         .zip(["field-projections", "accel-projections"])
     {
-        let _ = write!(
-            h,
-            "<section id=\"{id}\"><h2>{} readings in three projections</h2>{}",
-            t.name,
-            legend(Some(samples.len()))
-        );
-        h.push_str(&projections(cal, &views, t)?);
-        h.push_str("</section>");
+        let charts = projections(cal, &views, t)?;
+        projection_sections.push(html! {
+            section id=(id) {
+                h2 { (t.name) " readings in three projections" }
+                (legend(Some(samples.len())))
+                (charts)
+            }
+        });
     }
 
     // Pose map.
@@ -730,19 +716,7 @@ pub(super) fn render(
             })
         })
         .collect();
-    let _ = write!(
-        h,
-        "<section id=\"pose-map\"><h2>Poses on the sphere</h2>\
-         <p>Where gravity pointed in each pose: the down vector d = −a/|a| of the corrected accelerometer, in sensor \
-         axes. Well-spread poses cover the whole map; the labels mark the six faces.</p>{}<div class=\"grid\">{}</div></section>",
-        legend(None),
-        plots::pose_map(&map_markers)?
-    );
-    let _ = write!(
-        h,
-        "<section id=\"rejected-poses\"><h2>Rejected poses</h2>{}</section>",
-        rejected_table(cal)
-    );
+    let pose_map = plots::pose_map(&map_markers)?;
 
     // Residuals.
     let res_markers = |accel: bool| -> Vec<Marker> {
@@ -777,43 +751,109 @@ pub(super) fn render(
             })
             .collect()
     };
-    let _ = write!(
-        h,
-        "<section id=\"residuals\"><h2>Residuals |u| − Q per pose</h2>\
-         <p>The paper's constraint: a corrected vector has the reference magnitude Q. Rejected poses off the scale of \
-         the used ones are drawn at the edge (hover for the value). Histograms: used poses only.</p>{}\
-         <div class=\"grid\">{}{}</div><div class=\"grid\">{}{}</div></section>",
-        legend(None),
+    let residual_charts = [
         plots::residuals(
             "Accelerometer |u| − Q per pose",
             &format!("|u| − Q, {ua}"),
             &res_markers(true),
-            poses.len()
+            poses.len(),
         )?,
-        plots::histogram("Accelerometer |u| − Q, used poses", &format!("|u| − Q, {ua}"), &used(true))?,
+        plots::histogram(
+            "Accelerometer |u| − Q, used poses",
+            &format!("|u| − Q, {ua}"),
+            &used(true),
+        )?,
         plots::residuals(
             "Magnetometer |u| − Q per pose",
             &format!("|u| − Q, {um}"),
             &res_markers(false),
-            poses.len()
+            poses.len(),
         )?,
-        plots::histogram("Magnetometer |u| − Q, used poses", &format!("|u| − Q, {um}"), &used(false))?,
-    );
+        plots::histogram(
+            "Magnetometer |u| − Q, used poses",
+            &format!("|u| − Q, {um}"),
+            &used(false),
+        )?,
+    ];
+    let turntable = turntable
+        .map(|stations| turntable_section(cal, stations))
+        .transpose()?;
 
-    let _ = write!(
-        h,
-        "<section id=\"parameters\"><h2>Parameters</h2>{}</section>",
-        parameter_tables(cal)
-    );
-    if let Some(stations) = turntable {
-        h.push_str(&turntable_section(cal, stations)?);
-    }
-    let _ = writeln!(
-        h,
-        "<footer>Written by compassd {}. Units: accelerometer m/s², magnetometer {}, raw readings counts, angles degrees. \
-         The numbers are the calibration file's; data-value attributes hold them exactly.</footer></body></html>",
-        env!("CARGO_PKG_VERSION"),
-        unit_label(&cal.mag.unit)
-    );
+    let page = html! {
+        (DOCTYPE)
+        html lang="en" {
+            head {
+                meta charset="utf-8";
+                meta name="viewport" content="width=device-width, initial-scale=1";
+                title { "compassd calibration report " (cal.id) }
+                style { (PreEscaped(CSS)) }
+            }
+            body {
+                header #summary {
+                    h1 { "compassd calibration report" }
+                    p.meta {
+                        "calibration " b data-key="id" { (cal.id) } ", created " (cal.created_utc)
+                        " UTC, from " code { (cal.conditions.source) }
+                    }
+                    @if cal.relative_field {
+                        p.note {
+                            "The local field was not given, so the magnetometer calibration is " b { "relative" }
+                            ": field values are in units of the local field (Q₂ = 1); headings are not affected."
+                        }
+                    }
+                    div.cards {
+                        div.card {
+                            div.label { "poses used / found" }
+                            div.big { (cal.conditions.poses_used) " / " (cal.conditions.poses_total) }
+                        }
+                        div.card { div.label { "poses rejected" } div.big { (cal.rejected.len()) } }
+                        (card("accelerometer |u| − Q RMS", "card.accel_rms", q.accel.rms_residual, 4, ua))
+                        (card("magnetometer |u| − Q RMS", "card.mag_rms", q.mag.rms_residual, 4, um))
+                        (card(
+                            "predicted heading error 1σ (level, ±30° tilt)",
+                            "card.heading_error",
+                            q.predicted_heading_error_deg,
+                            3,
+                            "°"
+                        ))
+                        (card("dip", "card.dip", cal.alignment.dip_deg, 2, "°"))
+                    }
+                }
+                @for s in &projection_sections { (s) }
+                section #pose-map {
+                    h2 { "Poses on the sphere" }
+                    p {
+                        "Where gravity pointed in each pose: the down vector d = −a/|a| of the corrected \
+                         accelerometer, in sensor axes. Well-spread poses cover the whole map; the labels mark the \
+                         six faces."
+                    }
+                    (legend(None))
+                    div.grid { (PreEscaped(pose_map)) }
+                }
+                section #rejected-poses { h2 { "Rejected poses" } (rejected_table(cal)) }
+                section #residuals {
+                    h2 { "Residuals |u| − Q per pose" }
+                    p {
+                        "The paper's constraint: a corrected vector has the reference magnitude Q. Rejected poses \
+                         off the scale of the used ones are drawn at the edge (hover for the value). Histograms: \
+                         used poses only."
+                    }
+                    (legend(None))
+                    div.grid { (PreEscaped(&residual_charts[0])) (PreEscaped(&residual_charts[1])) }
+                    div.grid { (PreEscaped(&residual_charts[2])) (PreEscaped(&residual_charts[3])) }
+                }
+                section #parameters { h2 { "Parameters" } (parameter_tables(cal)) }
+                @if let Some(t) = &turntable { (t) }
+                footer {
+                    "Written by compassd " (env!("CARGO_PKG_VERSION"))
+                    ". Units: accelerometer m/s², magnetometer " (unit_label(&cal.mag.unit))
+                    ", raw readings counts, angles degrees. The numbers are the calibration file's; data-value \
+                     attributes hold them exactly."
+                }
+            }
+        }
+    };
+    let mut h = page.into_string();
+    h.push('\n');
     Ok(h)
 }

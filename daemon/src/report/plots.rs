@@ -1,7 +1,6 @@
 //! The report's charts: `plotters` SVG rendered into strings, with pose markers added as SVG groups that carry
 //! a `<title>` tooltip (plotters has none).
 
-use std::fmt::Write as _;
 use std::ops::Range;
 
 use plotters::coord::types::RangedCoordf64;
@@ -39,22 +38,6 @@ fn draw_err(panel: &str) -> impl Fn(String) -> ReportError + '_ {
         panel: panel.to_owned(),
         reason,
     }
-}
-
-/// Escapes text for HTML and SVG.
-pub(super) fn esc(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    for c in s.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\'' => out.push_str("&#39;"),
-            c => out.push(c),
-        }
-    }
-    out
 }
 
 /// SVG of one pose marker centred on pixel `(x, y)`.
@@ -101,14 +84,13 @@ fn inject_markers(svg: &mut String, markers: &[(i32, i32, &Marker)]) {
     let mut sorted: Vec<&(i32, i32, &Marker)> = markers.iter().collect();
     sorted.sort_by_key(|m| order(m.2));
     for (x, y, m) in sorted {
-        let _ = write!(
-            extra,
-            r#"<g class="pose {}" data-pose="{}"><title>{}</title>{}</g>"#,
-            class_name(m.class),
-            m.index,
-            esc(&m.title),
-            marker_svg(m.class, *x, *y)
-        );
+        let g = maud::html! {
+            g class={ "pose " (class_name(m.class)) } data-pose=(m.index) {
+                title { (m.title) }
+                (maud::PreEscaped(marker_svg(m.class, *x, *y)))
+            }
+        };
+        extra.push_str(&g.into_string());
     }
     match svg.rfind("</svg>") {
         Some(at) => svg.insert_str(at, &extra),

@@ -249,7 +249,7 @@ fn report_has_every_panel_and_the_calibration_files_numbers() {
     );
     let map = section(&html, "pose-map");
     for r in &cal.rejected {
-        assert!(rejected.contains(&super::plots::esc(&r.reason)));
+        assert!(rejected.contains(&maud::html! { (r.reason) }.into_string()));
         assert!(map.contains(&format!(
             "<g class=\"pose rejected\" data-pose=\"{}\">",
             r.pose_index
