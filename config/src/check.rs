@@ -9,82 +9,38 @@ use toml::de::{DeTable, DeValue};
 use toml::Spanned;
 
 use crate::error::{ConfigError, ErrorKind, Location};
-use crate::schema::Config;
+use crate::rule::{Number, Rule};
+use crate::schema::{
+    CalibrationConfig, Config, DeviceConfig, HealthConfig, LocationConfig, OutputConfig, Section,
+    ServiceConfig,
+};
 
-/// What a key accepts.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) enum Rule {
-    /// A table (`[name]`).
-    Table,
-    /// An integer in `min..=max`.
-    Int { min: i64, max: i64 },
-    /// A number (integer or float) in `min..=max`.
-    Float { min: f64, max: f64 },
-    /// Anything else, described in words.
-    Text(&'static str),
-}
-
-impl Rule {
-    pub(crate) fn describe(&self) -> String {
-        match self {
-            Rule::Table => "a table".to_owned(),
-            Rule::Int { min, max } => format!("an integer between {min} and {max}"),
-            Rule::Float { min, max } => format!("a number between {min} and {max}"),
-            Rule::Text(text) => (*text).to_owned(),
-        }
-    }
-}
-
-/// Every key of the schema with what it accepts, in documentation order.
-pub(crate) const SPECS: &[(&str, Rule)] = &[
-    ("device", Rule::Table),
-    ("device.port", Rule::Text("an absolute device path such as \"/dev/compass0\"")),
-    ("device.baud", Rule::Int { min: 1200, max: 4_000_000 }),
-    ("device.hid", Rule::Text("a USB \"VID:PID\" string of two 4-digit hex numbers such as \"1209:C0DE\"")),
-    ("device.sample_rate_hz", Rule::Int { min: 1, max: 1000 }),
-    ("device.reconnect_initial_ms", Rule::Int { min: 10, max: 60_000 }),
-    ("device.reconnect_max_ms", Rule::Int { min: 10, max: 3_600_000 }),
-    ("device.request_timeout_ms", Rule::Int { min: 10, max: 60_000 }),
-    ("location", Rule::Table),
-    ("location.latitude_deg", Rule::Float { min: -90.0, max: 90.0 }),
-    ("location.longitude_deg", Rule::Float { min: -180.0, max: 180.0 }),
-    ("location.altitude_m", Rule::Float { min: -1000.0, max: 850_000.0 }),
-    ("location.field_ut", Rule::Float { min: 1.0, max: 100.0 }),
-    ("location.declination_deg", Rule::Float { min: -180.0, max: 180.0 }),
-    ("calibration", Rule::Table),
-    ("calibration.target_heading_error_deg", Rule::Float { min: 0.01, max: 10.0 }),
-    ("calibration.max_residual_pct", Rule::Float { min: 0.01, max: 100.0 }),
-    ("calibration.max_heading_error_deg", Rule::Float { min: 0.01, max: 45.0 }),
-    ("calibration.min_poses", Rule::Int { min: 6, max: 1000 }),
-    ("calibration.timeout_s", Rule::Int { min: 10, max: 86_400 }),
-    ("calibration.dry_run", Rule::Text("true or false")),
-    ("health", Rule::Table),
-    ("health.mode", Rule::Text("one of \"off\", \"suggest\", \"auto\"")),
-    ("health.field_residual_warn_pct", Rule::Float { min: 0.01, max: 100.0 }),
-    ("health.dip_warn_deg", Rule::Float { min: 0.01, max: 90.0 }),
-    ("health.bridge_offset_drift_warn_counts", Rule::Int { min: 1, max: 1_000_000 }),
-    ("output", Rule::Table),
-    ("output.nmea_tcp", Rule::Text("an \"IP:port\" listen address such as \"127.0.0.1:10110\", or \"\" to disable")),
-    ("output.nmea_udp", Rule::Text("an \"IP:port\" destination address with a non-zero port such as \"192.168.1.255:10110\", or \"\" to disable")),
-    ("output.json_tcp", Rule::Text("an \"IP:port\" listen address such as \"127.0.0.1:10111\", or \"\" to disable")),
-    ("output.json_unix", Rule::Text("an absolute socket path of at most 107 bytes such as \"/run/compassd/compassd.sock\", or \"\" to disable")),
-    ("output.talker", Rule::Text("a two-letter uppercase NMEA talker ID such as \"HC\"")),
-    ("output.max_clients", Rule::Int { min: 1, max: 1024 }),
-    ("output.client_buffer_bytes", Rule::Int { min: 1024, max: 16_777_216 }),
-    ("service", Rule::Table),
-    ("service.state_dir", Rule::Text("an absolute directory path such as \"/var/lib/compassd\"")),
-    ("service.log_format", Rule::Text("one of \"text\", \"json\"")),
+/// Every table with its keys, in documentation order: the schema's own declarations.
+const SECTIONS: [(&str, &[(&str, Rule)]); 6] = [
+    (DeviceConfig::TABLE, DeviceConfig::KEYS),
+    (LocationConfig::TABLE, LocationConfig::KEYS),
+    (CalibrationConfig::TABLE, CalibrationConfig::KEYS),
+    (HealthConfig::TABLE, HealthConfig::KEYS),
+    (OutputConfig::TABLE, OutputConfig::KEYS),
+    (ServiceConfig::TABLE, ServiceConfig::KEYS),
 ];
 
+/// Every key (`table` and `table.key`) with what it accepts, in documentation order.
+pub(crate) fn specs() -> impl Iterator<Item = (&'static str, Rule)> {
+    SECTIONS
+        .into_iter()
+        .flat_map(|(table, keys)| std::iter::once((table, Rule::Table)).chain(keys.iter().copied()))
+}
+
 pub(crate) fn rule(path: &str) -> Option<Rule> {
-    SPECS.iter().find(|(p, _)| *p == path).map(|(_, r)| *r)
+    specs().find(|(p, _)| *p == path).map(|(_, r)| r)
 }
 
 /// The keys directly below `table` (`""` for the top level).
 pub(crate) fn children(table: &str) -> impl Iterator<Item = &'static str> + '_ {
-    SPECS.iter().filter_map(move |(path, _)| {
+    specs().filter_map(move |(path, _)| {
         let rest = if table.is_empty() {
-            Some(*path)
+            Some(path)
         } else {
             path.strip_prefix(table).and_then(|r| r.strip_prefix('.'))
         };
@@ -313,26 +269,21 @@ impl Checker {
         self.push(key, None, format!("expected {desc}, found {found}"));
     }
 
-    fn int(&mut self, key: &'static str, value: u64) {
-        if let Some(Rule::Int { min, max }) = rule(key) {
-            let v = i128::from(value);
-            if v < i128::from(min) || v > i128::from(max) {
-                self.expected(key, value.to_string());
+    /// The range rules of every numeric key of a section, from the schema's declarations.
+    fn ranges(&mut self, section: &impl Section) {
+        for (key, value) in section.numbers() {
+            let out_of_range = match (rule(key), value) {
+                (Some(Rule::Int { min, max }), Some(Number::Int(v))) => {
+                    (v < i128::from(min) || v > i128::from(max)).then(|| v.to_string())
+                }
+                (Some(Rule::Float { min, max }), Some(Number::Float(v))) => {
+                    (!(v >= min && v <= max)).then(|| v.to_string())
+                }
+                _ => None,
+            };
+            if let Some(found) = out_of_range {
+                self.expected(key, found);
             }
-        }
-    }
-
-    fn float(&mut self, key: &'static str, value: f64) {
-        if let Some(Rule::Float { min, max }) = rule(key) {
-            if !(value >= min && value <= max) {
-                self.expected(key, value.to_string());
-            }
-        }
-    }
-
-    fn opt_float(&mut self, key: &'static str, value: Option<f64>) {
-        if let Some(v) = value {
-            self.float(key, v);
         }
     }
 
@@ -356,6 +307,7 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     let mut c = Checker::default();
 
     let d = &config.device;
+    c.ranges(d);
     if let Some(port) = &d.port {
         c.abs_path("device.port", port);
     }
@@ -366,10 +318,6 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
             "`device.port` and `device.hid` are mutually exclusive; set only one".to_owned(),
         );
     }
-    c.int("device.baud", d.baud.into());
-    c.int("device.sample_rate_hz", d.sample_rate_hz.into());
-    c.int("device.reconnect_initial_ms", d.reconnect_initial_ms);
-    c.int("device.reconnect_max_ms", d.reconnect_max_ms);
     if d.reconnect_max_ms < d.reconnect_initial_ms {
         c.push(
             "device.reconnect_max_ms",
@@ -380,11 +328,9 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
             ),
         );
     }
-    c.int("device.request_timeout_ms", d.request_timeout_ms);
 
     let l = &config.location;
-    c.opt_float("location.latitude_deg", l.latitude_deg);
-    c.opt_float("location.longitude_deg", l.longitude_deg);
+    c.ranges(l);
     match (l.latitude_deg, l.longitude_deg) {
         (Some(_), None) => c.push(
             "location.latitude_deg",
@@ -398,17 +344,9 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
         ),
         _ => {}
     }
-    c.float("location.altitude_m", l.altitude_m);
-    c.opt_float("location.field_ut", l.field_ut);
-    c.opt_float("location.declination_deg", l.declination_deg);
 
     let k = &config.calibration;
-    c.float(
-        "calibration.target_heading_error_deg",
-        k.target_heading_error_deg,
-    );
-    c.float("calibration.max_residual_pct", k.max_residual_pct);
-    c.float("calibration.max_heading_error_deg", k.max_heading_error_deg);
+    c.ranges(k);
     if k.target_heading_error_deg > k.max_heading_error_deg {
         c.push(
             "calibration.target_heading_error_deg",
@@ -419,18 +357,12 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
             ),
         );
     }
-    c.int("calibration.min_poses", k.min_poses.into());
-    c.int("calibration.timeout_s", k.timeout_s);
 
     let h = &config.health;
-    c.float("health.field_residual_warn_pct", h.field_residual_warn_pct);
-    c.float("health.dip_warn_deg", h.dip_warn_deg);
-    c.int(
-        "health.bridge_offset_drift_warn_counts",
-        h.bridge_offset_drift_warn_counts.into(),
-    );
+    c.ranges(h);
 
     let o = &config.output;
+    c.ranges(o);
     if let Some(addr) = o.nmea_udp {
         if addr.port() == 0 || addr.ip().is_unspecified() {
             c.expected("output.nmea_udp", format!("\"{addr}\""));
@@ -456,12 +388,8 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     if o.talker.len() != 2 || !o.talker.bytes().all(|b| b.is_ascii_uppercase()) {
         c.expected("output.talker", format!("{:?}", o.talker));
     }
-    c.int("output.max_clients", o.max_clients.into());
-    c.int(
-        "output.client_buffer_bytes",
-        u64::try_from(o.client_buffer_bytes).unwrap_or(u64::MAX),
-    );
 
+    c.ranges(&config.service);
     c.abs_path("service.state_dir", &config.service.state_dir);
 
     c.out
@@ -475,7 +403,7 @@ mod tests {
     /// Every numeric key rejects values just outside its range, at the right line:column.
     #[test]
     fn every_numeric_range_is_enforced_and_located() {
-        for (path, rule) in SPECS {
+        for (path, rule) in specs() {
             let (bad_low, bad_high, ok) = match rule {
                 Rule::Int { min, max } => (
                     (min - 1).to_string(),
@@ -491,7 +419,7 @@ mod tests {
             };
             let (table, key) = path.split_once('.').unwrap();
             // Keys that must be accompanied by a compatible partner key.
-            let partner = match *path {
+            let partner = match path {
                 "location.latitude_deg" => "longitude_deg = 0\n",
                 "location.longitude_deg" => "latitude_deg = 0\n",
                 "device.reconnect_initial_ms" => "reconnect_max_ms = 3600000\n",
@@ -505,7 +433,7 @@ mod tests {
             for bad in [bad_low, bad_high] {
                 let doc = format!("# comment\n[{table}]\n{key} = {bad}\n{partner}");
                 let err = crate::parse(&doc).unwrap_err();
-                assert_eq!(err.key.as_deref(), Some(*path), "{doc}\n{err}");
+                assert_eq!(err.key.as_deref(), Some(path), "{doc}\n{err}");
                 assert_eq!(err.kind, ErrorKind::Invalid, "{doc}\n{err}");
                 assert_eq!(
                     err.location,

@@ -21,6 +21,7 @@
 
 mod check;
 mod error;
+mod rule;
 mod schema;
 
 use std::path::Path;

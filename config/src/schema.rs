@@ -7,6 +7,65 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
+use crate::rule::{AsNumber, Number, Rule};
+
+/// Declares one `[table]` of the configuration in one place: each key with its type, default, rule (type or
+/// range, used by the checks and the error messages) and doc. Generates the struct, its `Default` and
+/// [`Section`].
+macro_rules! section {
+    (
+        $(#[$smeta:meta])*
+        $name:ident = $table:literal {
+            $(
+                $(#[$fmeta:meta])*
+                $field:ident : $ty:ty = $default:expr, $rule:expr;
+            )*
+        }
+    ) => {
+        $(#[$smeta])*
+        #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+        #[serde(default, deny_unknown_fields)]
+        pub struct $name {
+            $(
+                $(#[$fmeta])*
+                pub $field: $ty,
+            )*
+        }
+
+        impl Default for $name {
+            fn default() -> Self {
+                Self {
+                    $($field: $default,)*
+                }
+            }
+        }
+
+        impl Section for $name {
+            const TABLE: &'static str = $table;
+            const KEYS: &'static [(&'static str, Rule)] =
+                &[$((concat!($table, ".", stringify!($field)), $rule),)*];
+
+            fn numbers(&self) -> Vec<(&'static str, Option<Number>)> {
+                vec![$((concat!($table, ".", stringify!($field)), self.$field.number()),)*]
+            }
+        }
+    };
+}
+
+impl AsNumber for Option<HidId> {}
+impl AsNumber for HealthMode {}
+impl AsNumber for LogFormat {}
+
+/// What the generic checks know of a `[table]` (implemented by [`section!`]).
+pub(crate) trait Section {
+    /// The table's name.
+    const TABLE: &'static str;
+    /// Every key (`table.key`) with what it accepts, in documentation order.
+    const KEYS: &'static [(&'static str, Rule)];
+    /// Every key's value as a number, for the range rules (`None` for the others).
+    fn numbers(&self) -> Vec<(&'static str, Option<Number>)>;
+}
+
 /// Serial device used when neither `device.port` nor `device.hid` is configured.
 pub const DEFAULT_PORT: &str = "/dev/compass0";
 /// Default NMEA 0183 TCP listen address (loopback, the conventional NMEA port 10110).
@@ -30,39 +89,25 @@ pub struct Config {
     pub service: ServiceConfig,
 }
 
-/// `[device]` table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct DeviceConfig {
-    /// Serial device path (a stable udev symlink is recommended). Mutually exclusive with `hid`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub port: Option<PathBuf>,
-    /// Serial baud rate.
-    pub baud: u32,
-    /// USB HID vendor/product ID instead of a serial port. Mutually exclusive with `port`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub hid: Option<HidId>,
-    /// Requested sensor sample rate in Hz.
-    pub sample_rate_hz: u32,
-    /// First reconnect delay in milliseconds (doubles on each failure).
-    pub reconnect_initial_ms: u64,
-    /// Upper bound of the reconnect delay in milliseconds.
-    pub reconnect_max_ms: u64,
-    /// Timeout for a single request/response exchange with the module, in milliseconds.
-    pub request_timeout_ms: u64,
-}
-
-impl Default for DeviceConfig {
-    fn default() -> Self {
-        Self {
-            port: None,
-            baud: 115_200,
-            hid: None,
-            sample_rate_hz: 100,
-            reconnect_initial_ms: 250,
-            reconnect_max_ms: 5_000,
-            request_timeout_ms: 500,
-        }
+section! {
+    /// `[device]` table.
+    DeviceConfig = "device" {
+        /// Serial device path (a stable udev symlink is recommended). Mutually exclusive with `hid`.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        port: Option<PathBuf> = None, Rule::Text("an absolute device path such as \"/dev/compass0\"");
+        /// Serial baud rate.
+        baud: u32 = 115_200, Rule::Int { min: 1200, max: 4_000_000 };
+        /// USB HID vendor/product ID instead of a serial port. Mutually exclusive with `port`.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        hid: Option<HidId> = None, Rule::Text("a USB \"VID:PID\" string of two 4-digit hex numbers such as \"1209:C0DE\"");
+        /// Requested sensor sample rate in Hz.
+        sample_rate_hz: u32 = 100, Rule::Int { min: 1, max: 1000 };
+        /// First reconnect delay in milliseconds (doubles on each failure).
+        reconnect_initial_ms: u64 = 250, Rule::Int { min: 10, max: 60_000 };
+        /// Upper bound of the reconnect delay in milliseconds.
+        reconnect_max_ms: u64 = 5_000, Rule::Int { min: 10, max: 3_600_000 };
+        /// Timeout for a single request/response exchange with the module, in milliseconds.
+        request_timeout_ms: u64 = 500, Rule::Int { min: 10, max: 60_000 };
     }
 }
 
@@ -151,38 +196,26 @@ impl fmt::Display for HidId {
     }
 }
 
-/// `[location]` table. Everything is optional.
-///
-/// With `latitude_deg`/`longitude_deg` the daemon derives field intensity and declination
-/// from the World Magnetic Model; `field_ut`/`declination_deg`, when set, override the model.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct LocationConfig {
-    /// Geodetic latitude in degrees, north positive. Requires `longitude_deg`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub latitude_deg: Option<f64>,
-    /// Longitude in degrees, east positive. Requires `latitude_deg`.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub longitude_deg: Option<f64>,
-    /// Height above the WGS-84 ellipsoid in metres.
-    pub altitude_m: f64,
-    /// Explicit local total field intensity in microtesla.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub field_ut: Option<f64>,
-    /// Explicit magnetic declination in degrees, east positive.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub declination_deg: Option<f64>,
-}
-
-impl Default for LocationConfig {
-    fn default() -> Self {
-        Self {
-            latitude_deg: None,
-            longitude_deg: None,
-            altitude_m: 0.0,
-            field_ut: None,
-            declination_deg: None,
-        }
+section! {
+    /// `[location]` table. Everything is optional.
+    ///
+    /// With `latitude_deg`/`longitude_deg` the daemon derives field intensity and declination
+    /// from the World Magnetic Model; `field_ut`/`declination_deg`, when set, override the model.
+    LocationConfig = "location" {
+        /// Geodetic latitude in degrees, north positive. Requires `longitude_deg`.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        latitude_deg: Option<f64> = None, Rule::Float { min: -90.0, max: 90.0 };
+        /// Longitude in degrees, east positive. Requires `latitude_deg`.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        longitude_deg: Option<f64> = None, Rule::Float { min: -180.0, max: 180.0 };
+        /// Height above the WGS-84 ellipsoid in metres.
+        altitude_m: f64 = 0.0, Rule::Float { min: -1000.0, max: 850_000.0 };
+        /// Explicit local total field intensity in microtesla.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        field_ut: Option<f64> = None, Rule::Float { min: 1.0, max: 100.0 };
+        /// Explicit magnetic declination in degrees, east positive.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        declination_deg: Option<f64> = None, Rule::Float { min: -180.0, max: 180.0 };
     }
 }
 
@@ -196,34 +229,21 @@ impl LocationConfig {
     }
 }
 
-/// `[calibration]` table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct CalibrationConfig {
-    /// Heading error in degrees at which a calibration run stops collecting poses.
-    pub target_heading_error_deg: f64,
-    /// Quality gate: largest acceptable RMS field-magnitude residual, in percent of the field.
-    pub max_residual_pct: f64,
-    /// Quality gate: largest acceptable estimated heading error in degrees.
-    pub max_heading_error_deg: f64,
-    /// Minimum number of distinct orientations before a fit is attempted.
-    pub min_poses: u32,
-    /// Give up a calibration run after this many seconds.
-    pub timeout_s: u64,
-    /// Compute and report a calibration but never write it to the device.
-    pub dry_run: bool,
-}
-
-impl Default for CalibrationConfig {
-    fn default() -> Self {
-        Self {
-            target_heading_error_deg: 0.2,
-            max_residual_pct: 2.0,
-            max_heading_error_deg: 1.0,
-            min_poses: 24,
-            timeout_s: 600,
-            dry_run: false,
-        }
+section! {
+    /// `[calibration]` table.
+    CalibrationConfig = "calibration" {
+        /// Heading error in degrees at which a calibration run stops collecting poses.
+        target_heading_error_deg: f64 = 0.2, Rule::Float { min: 0.01, max: 10.0 };
+        /// Quality gate: largest acceptable RMS field-magnitude residual, in percent of the field.
+        max_residual_pct: f64 = 2.0, Rule::Float { min: 0.01, max: 100.0 };
+        /// Quality gate: largest acceptable estimated heading error in degrees.
+        max_heading_error_deg: f64 = 1.0, Rule::Float { min: 0.01, max: 45.0 };
+        /// Minimum number of distinct orientations before a fit is attempted.
+        min_poses: u32 = 24, Rule::Int { min: 6, max: 1000 };
+        /// Give up a calibration run after this many seconds.
+        timeout_s: u64 = 600, Rule::Int { min: 10, max: 86_400 };
+        /// Compute and report a calibration but never write it to the device.
+        dry_run: bool = false, Rule::Text("true or false");
     }
 }
 
@@ -240,70 +260,45 @@ pub enum HealthMode {
     Auto,
 }
 
-/// `[health]` table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct HealthConfig {
-    /// Monitoring mode.
-    pub mode: HealthMode,
-    /// Warn when the field-magnitude residual exceeds this percentage of the expected field.
-    pub field_residual_warn_pct: f64,
-    /// Warn when the measured dip angle deviates from the expected one by more than this, in degrees.
-    pub dip_warn_deg: f64,
-    /// Warn when a bridge offset drifts by more than this many raw ADC counts.
-    pub bridge_offset_drift_warn_counts: u32,
-}
-
-impl Default for HealthConfig {
-    fn default() -> Self {
-        Self {
-            mode: HealthMode::Suggest,
-            field_residual_warn_pct: 3.0,
-            dip_warn_deg: 2.0,
-            bridge_offset_drift_warn_counts: 200,
-        }
+section! {
+    /// `[health]` table.
+    HealthConfig = "health" {
+        /// Monitoring mode.
+        mode: HealthMode = HealthMode::Suggest, Rule::Text("one of \"off\", \"suggest\", \"auto\"");
+        /// Warn when the field-magnitude residual exceeds this percentage of the expected field.
+        field_residual_warn_pct: f64 = 3.0, Rule::Float { min: 0.01, max: 100.0 };
+        /// Warn when the measured dip angle deviates from the expected one by more than this, in degrees.
+        dip_warn_deg: f64 = 2.0, Rule::Float { min: 0.01, max: 90.0 };
+        /// Warn when a bridge offset drifts by more than this many raw ADC counts.
+        bridge_offset_drift_warn_counts: u32 = 200, Rule::Int { min: 1, max: 1_000_000 };
     }
 }
 
-/// `[output]` table. Every endpoint accepts `""` meaning "disabled".
-///
-/// Only `nmea_tcp` is enabled by default, on loopback. Listening on a non-loopback
-/// address happens only if such an address is written explicitly in the config
-/// (see [`OutputConfig::non_loopback_listeners`]).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct OutputConfig {
-    /// TCP listen address for NMEA 0183 sentences.
-    #[serde(with = "opt_addr")]
-    pub nmea_tcp: Option<SocketAddr>,
-    /// UDP destination address (unicast or broadcast) for NMEA 0183 sentences.
-    #[serde(with = "opt_addr")]
-    pub nmea_udp: Option<SocketAddr>,
-    /// TCP listen address for JSON lines.
-    #[serde(with = "opt_addr")]
-    pub json_tcp: Option<SocketAddr>,
-    /// Unix socket path for JSON lines (created with mode 0660).
-    #[serde(with = "opt_path")]
-    pub json_unix: Option<PathBuf>,
-    /// Two-letter NMEA talker ID.
-    pub talker: String,
-    /// Maximum simultaneous clients per listener.
-    pub max_clients: u32,
-    /// Per-client output buffer in bytes; slower clients are disconnected.
-    pub client_buffer_bytes: usize,
-}
-
-impl Default for OutputConfig {
-    fn default() -> Self {
-        Self {
-            nmea_tcp: Some(DEFAULT_NMEA_TCP),
-            nmea_udp: None,
-            json_tcp: None,
-            json_unix: None,
-            talker: "HC".to_owned(),
-            max_clients: 16,
-            client_buffer_bytes: 65_536,
-        }
+section! {
+    /// `[output]` table. Every endpoint accepts `""` meaning "disabled".
+    ///
+    /// Only `nmea_tcp` is enabled by default, on loopback. Listening on a non-loopback
+    /// address happens only if such an address is written explicitly in the config
+    /// (see [`OutputConfig::non_loopback_listeners`]).
+    OutputConfig = "output" {
+        /// TCP listen address for NMEA 0183 sentences.
+        #[serde(with = "opt_addr")]
+        nmea_tcp: Option<SocketAddr> = Some(DEFAULT_NMEA_TCP), Rule::Text("an \"IP:port\" listen address such as \"127.0.0.1:10110\", or \"\" to disable");
+        /// UDP destination address (unicast or broadcast) for NMEA 0183 sentences.
+        #[serde(with = "opt_addr")]
+        nmea_udp: Option<SocketAddr> = None, Rule::Text("an \"IP:port\" destination address with a non-zero port such as \"192.168.1.255:10110\", or \"\" to disable");
+        /// TCP listen address for JSON lines.
+        #[serde(with = "opt_addr")]
+        json_tcp: Option<SocketAddr> = None, Rule::Text("an \"IP:port\" listen address such as \"127.0.0.1:10111\", or \"\" to disable");
+        /// Unix socket path for JSON lines (created with mode 0660).
+        #[serde(with = "opt_path")]
+        json_unix: Option<PathBuf> = None, Rule::Text("an absolute socket path of at most 107 bytes such as \"/run/compassd/compassd.sock\", or \"\" to disable");
+        /// Two-letter NMEA talker ID.
+        talker: String = "HC".to_owned(), Rule::Text("a two-letter uppercase NMEA talker ID such as \"HC\"");
+        /// Maximum simultaneous clients per listener.
+        max_clients: u32 = 16, Rule::Int { min: 1, max: 1024 };
+        /// Per-client output buffer in bytes; slower clients are disconnected.
+        client_buffer_bytes: usize = 65_536, Rule::Int { min: 1024, max: 16_777_216 };
     }
 }
 
@@ -334,22 +329,13 @@ pub enum LogFormat {
     Json,
 }
 
-/// `[service]` table.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ServiceConfig {
-    /// Directory for persistent state (calibration history, health baselines).
-    pub state_dir: PathBuf,
-    /// Log format.
-    pub log_format: LogFormat,
-}
-
-impl Default for ServiceConfig {
-    fn default() -> Self {
-        Self {
-            state_dir: PathBuf::from("/var/lib/compassd"),
-            log_format: LogFormat::Text,
-        }
+section! {
+    /// `[service]` table.
+    ServiceConfig = "service" {
+        /// Directory for persistent state (calibration history, health baselines).
+        state_dir: PathBuf = PathBuf::from("/var/lib/compassd"), Rule::Text("an absolute directory path such as \"/var/lib/compassd\"");
+        /// Log format.
+        log_format: LogFormat = LogFormat::Text, Rule::Text("one of \"text\", \"json\"");
     }
 }
 

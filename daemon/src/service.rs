@@ -378,10 +378,17 @@ async fn serve_until_shutdown(
                     ready: &mut ready,
                     watchdog,
                 };
-                match session
+                let result = session
                     .stream(&mut link, &mut events, &mut watchdog_tick)
-                    .await
-                {
+                    .await;
+                if events.dropped() > 0 {
+                    // The link keeps the freshest events when the service falls behind; say how many went.
+                    tracing::warn!(
+                        dropped = events.dropped(),
+                        "stream events dropped (oldest first) while the service lagged"
+                    );
+                }
+                match result {
                     Ok(()) => return,
                     Err(e) => {
                         tracing::warn!(device = %transport, error = %e, "lost the module; reconnecting");

@@ -474,6 +474,39 @@ mod tests {
         ));
     }
 
+    /// A consumer that falls behind loses the oldest events, keeps the newest, and the drops are counted.
+    #[tokio::test]
+    async fn a_full_queue_drops_the_oldest_event() {
+        let queue = Arc::new(EventQueue {
+            events: Mutex::new(VecDeque::new()),
+            ready: Notify::new(),
+            closed: AtomicBool::new(false),
+            dropped: AtomicU64::new(0),
+        });
+        let mut rx = EventReceiver(queue.clone());
+        let tx = EventSender(queue);
+        let extra = 5;
+        for i in 0..EVENT_CAPACITY + extra {
+            tx.push(DeviceEvent::Closed(i.to_string()));
+        }
+        drop(tx);
+        assert_eq!(rx.dropped(), extra as u64);
+        assert_eq!(
+            rx.recv().await,
+            Some(DeviceEvent::Closed(extra.to_string()))
+        );
+        let mut last = None;
+        while let Some(e) = rx.recv().await {
+            last = Some(e);
+        }
+        assert_eq!(
+            last,
+            Some(DeviceEvent::Closed(
+                (EVENT_CAPACITY + extra - 1).to_string()
+            ))
+        );
+    }
+
     #[tokio::test]
     async fn silence_is_a_timeout_after_retries() {
         let (mut link, _ev) = scripted(|_, _| None);
