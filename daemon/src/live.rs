@@ -1,22 +1,21 @@
 //! One-shot live calibration: stream from the module, detect poses, stop when the predicted heading error
 //! reaches the target, calibrate, check the quality gates, save everything, and write the calibration back
-//! with the verified procedure of [`crate::writeback`].
+//! with the verified procedure of [`compassd_host::writeback`].
 
-use std::fs::File;
-use std::io::{BufWriter, IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use compassd_model::calibrate::{calibrate, Calibration, CalibrationError, MIN_CALIBRATION_POSES};
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
-use compassd_protocol::{DeviceInfo, Sample as WireSample, StreamSet};
+use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
-use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::CalibrationFile;
-use crate::link::{DeviceEvent, DeviceLink, LinkError};
-use crate::offline::{references, write_atomic, FieldSource, References};
-use crate::writeback::{image_for, write_image, WriteError, WriteReport};
+use crate::calfile::{CalibrationFile, ImageError};
+use crate::calsetup::{references, write_atomic, FieldSource, References, SetupError};
+use crate::stream::{detector_sample, DeviceClock, RawRecorder};
+use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
+use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
 use compassd_model::calibrate::FieldReference;
 use compassd_model::scalar::baseline::sphere;
 
@@ -72,12 +71,33 @@ pub enum LiveError {
         "the calibration does not pass the quality gates, nothing was written to the module: {0}"
     )]
     QualityGate(String),
+    /// The calibration cannot become a device image (relative field, out of the module's range).
+    #[error(transparent)]
+    Image(#[from] ImageError),
     /// The write to the module failed.
     #[error(transparent)]
     Write(#[from] WriteError),
-    /// Saving a file failed.
-    #[error("{0}")]
-    Io(String),
+    /// The references could not be resolved (a location, a date or a field out of range).
+    #[error(transparent)]
+    Setup(#[from] SetupError),
+    /// A file in the output directory could not be written.
+    #[error("{}: cannot write", path.display())]
+    Io {
+        /// The file or directory.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The results could not be serialized (a bug: the file's types always serialize).
+    #[error("cannot serialize the {what}")]
+    Serialize {
+        /// The calibration file or the quality report.
+        what: &'static str,
+        /// Why.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     /// Stopped by the user or a signal.
     #[error("calibration cancelled; nothing was written to the module")]
     Cancelled,
@@ -91,87 +111,13 @@ pub struct LiveOutcome {
     /// The calibration.
     pub calibration: Calibration,
     /// The verified write, unless `dry_run`.
-    pub write: Option<WriteReport>,
+    pub write: Option<WriteOutcome>,
     /// Device time spent collecting, seconds.
     pub elapsed_s: f64,
     /// Samples received.
     pub samples: u64,
     /// Device info.
     pub device: DeviceInfo,
-}
-
-/// Unwraps the device's 32-bit µs clock into seconds.
-#[derive(Debug, Default)]
-pub struct DeviceClock {
-    last: Option<u32>,
-    wraps: u64,
-}
-
-impl DeviceClock {
-    /// Seconds since the clock's zero, counting wraps.
-    pub fn seconds(&mut self, timestamp_us: u32) -> f64 {
-        if let Some(last) = self.last {
-            if timestamp_us < last && last - timestamp_us > u32::MAX / 2 {
-                self.wraps += 1;
-            }
-        }
-        self.last = Some(timestamp_us);
-        ((self.wraps << 32) + u64::from(timestamp_us)) as f64 * 1e-6
-    }
-}
-
-/// The pose detector's view of a wire sample.
-pub fn detector_sample(s: &WireSample, t_s: f64) -> compassd_model::pose::Sample {
-    let a = s.accel_raw.map(f64::from);
-    compassd_model::pose::Sample {
-        t_s,
-        accel: nalgebra::Vector3::from(a),
-        mag: nalgebra::Vector3::from(s.mag_raw()),
-        bridge_offset: Some(nalgebra::Vector3::from(s.mag_offset_raw())),
-        temperature_c: Some(s.temperature_c()),
-    }
-}
-
-/// Writes raw samples in the set/reset CSV format that `calibrate` and `apply` read.
-pub struct RawRecorder {
-    out: BufWriter<File>,
-}
-
-impl RawRecorder {
-    /// Creates the file and writes the header.
-    pub fn create(path: &std::path::Path) -> std::io::Result<Self> {
-        let mut out = BufWriter::new(File::create(path)?);
-        writeln!(
-            out,
-            "{},temperature_c",
-            crate::csvio::SET_RESET_HEADER.join(",")
-        )?;
-        Ok(Self { out })
-    }
-
-    /// Appends one sample.
-    pub fn write(&mut self, t_s: f64, s: &WireSample) -> std::io::Result<()> {
-        let (a, st, r) = (s.accel_raw, s.mag_set_raw, s.mag_reset_raw);
-        writeln!(
-            self.out,
-            "{t_s:.6},{},{},{},{},{},{},{},{},{},{:.2}",
-            a[0],
-            a[1],
-            a[2],
-            st[0],
-            st[1],
-            st[2],
-            r[0],
-            r[1],
-            r[2],
-            s.temperature_c()
-        )
-    }
-
-    /// Flushes to disk.
-    pub fn flush(&mut self) -> std::io::Result<()> {
-        self.out.flush()
-    }
 }
 
 struct ProgressLine {
@@ -197,19 +143,21 @@ impl ProgressLine {
     }
 }
 
-fn io_err(what: &str, e: impl std::fmt::Display) -> LiveError {
-    LiveError::Io(format!("{what}: {e}"))
+fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LiveError + '_ {
+    move |source| LiveError::Io {
+        path: path.to_owned(),
+        source,
+    }
 }
 
 /// Runs a live calibration on an open link.
 pub async fn calibrate_live(
     link: &mut DeviceLink,
-    events: &mut mpsc::Receiver<DeviceEvent>,
+    events: &mut EventReceiver,
     opts: &LiveOptions,
     shutdown: &CancellationToken,
 ) -> Result<LiveOutcome, LiveError> {
-    let mut refs =
-        references(&opts.field, &opts.source).map_err(|e| LiveError::Io(e.to_string()))?;
+    let mut refs = references(&opts.field, &opts.source)?;
     let device = link.device_info().await?;
     if !device.is_compatible() {
         return Err(LiveError::Incompatible(format!(
@@ -226,11 +174,9 @@ pub async fn calibrate_live(
         serial = device.serial,
         "module found"
     );
-    std::fs::create_dir_all(&opts.output_dir)
-        .map_err(|e| io_err(&opts.output_dir.display().to_string(), e))?;
+    std::fs::create_dir_all(&opts.output_dir).map_err(io_err(&opts.output_dir))?;
     let raw_path = opts.output_dir.join("raw.csv");
-    let mut recorder =
-        RawRecorder::create(&raw_path).map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+    let mut recorder = RawRecorder::create(&raw_path).map_err(io_err(&raw_path))?;
     link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
 
     let mut detector = PoseDetector::new(DetectorSettings::default());
@@ -238,9 +184,7 @@ pub async fn calibrate_live(
     let progress = ProgressLine {
         terminal: std::io::stderr().is_terminal(),
     };
-    let mut t0 = None;
     let mut received: u32 = 0;
-    let mut t_last;
     let mut best: Option<Calibration> = None;
     let mut last_problem = String::from("hold the module still in a first orientation");
     loop {
@@ -265,15 +209,11 @@ pub async fn calibrate_live(
             Some(_) => continue,
         };
         let t_s = clock.seconds(sample.timestamp_us);
-        t0.get_or_insert(t_s);
-        t_last = t_s;
         // Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
         // opened it, or a gap, must not use up the timeout.
         received += 1;
         let streamed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
-        recorder
-            .write(t_s, &sample)
-            .map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+        recorder.write(t_s, &sample).map_err(io_err(&raw_path))?;
         let accepted = matches!(
             detector.push(detector_sample(&sample, t_s)),
             Some(PoseEvent::Accepted(_))
@@ -340,9 +280,7 @@ pub async fn calibrate_live(
     }
     progress.done();
     let _ = link.stop_stream().await;
-    recorder
-        .flush()
-        .map_err(|e| io_err(&raw_path.display().to_string(), e))?;
+    recorder.flush().map_err(io_err(&raw_path))?;
     let calibration = match best {
         Some(c) => c,
         None => calibrate(detector.poses(), &refs.settings)?,
@@ -350,22 +288,26 @@ pub async fn calibrate_live(
     let file = CalibrationFile::stamped(&calibration, refs.conditions)
         .ok_or_else(|| LiveError::QualityGate("the calibration is singular".into()))?;
     let cal_path = opts.output_dir.join("calibration.toml");
-    let text = file.to_toml().map_err(|e| io_err("calibration file", e))?;
-    write_atomic(&cal_path, text.as_bytes()).map_err(|e| LiveError::Io(e.to_string()))?;
-    let json = serde_json::to_string_pretty(&file).map_err(|e| io_err("quality report", e))?;
-    write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())
-        .map_err(|e| LiveError::Io(e.to_string()))?;
+    let text = file.to_toml().map_err(|e| LiveError::Serialize {
+        what: "calibration file",
+        source: Box::new(e),
+    })?;
+    write_atomic(&cal_path, text.as_bytes())?;
+    let json = serde_json::to_string_pretty(&file).map_err(|e| LiveError::Serialize {
+        what: "quality report",
+        source: Box::new(e),
+    })?;
+    write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())?;
 
     let gate = quality_gate(&calibration, opts);
     let elapsed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
-    let _ = (t0, t_last);
     if let Some(why) = gate {
         return Err(LiveError::QualityGate(why));
     }
     let write = if opts.dry_run {
         None
     } else {
-        let image = image_for(&file)?;
+        let image = file.device_image()?;
         Some(write_image(link, &image).await?)
     };
     Ok(LiveOutcome {

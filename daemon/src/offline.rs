@@ -1,60 +1,54 @@
-//! Offline commands on recorded CSV: `calibrate`, `apply` and `synth` (a recording from the truth model).
+//! Offline commands on recorded CSV: `calibrate`, `apply` and `score` (recordings from the truth model are
+//! [`crate::synth`]'s). The set-up they share with the live commands is [`crate::calsetup`].
 
 use std::fs::File;
-use std::io::{BufReader, BufWriter, IsTerminal, Read, Write};
+use std::io::{BufReader, IsTerminal, Read, Write};
 use std::path::{Path, PathBuf};
 
-use compassd_model::calibrate::{
-    calibrate, Calibration, CalibrationError, CalibrationSettings, FieldReference,
-};
-use compassd_model::geo::{local_field, normal_gravity_mps2, STANDARD_GRAVITY_MPS2};
+use compassd_model::calibrate::{calibrate, Calibration, CalibrationError};
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
 use compassd_model::triad::SCALAR_PARAM_NAMES;
 use thiserror::Error;
 
-use crate::calfile::{CalFileError, CalibrationFile, Conditions};
-use crate::csvio::{CsvError, RawReader};
-
-/// Where `Q₂` (and the declination) come from.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct FieldSource {
-    /// Given intensity, µT.
-    pub field_ut: Option<f64>,
-    /// Location for WMM (and normal gravity): latitude, longitude (degrees), altitude (m).
-    pub location: Option<(f64, f64, f64)>,
-    /// WMM date `(year, month, day)`; today when `None`.
-    pub date: Option<(i32, u8, u8)>,
-    /// Given declination, degrees east (overrides WMM's).
-    pub declination_deg: Option<f64>,
-}
+use crate::calfile::CalibrationFile;
+use crate::calsetup::{references, FieldSource, SetupError};
+use crate::csvio::{
+    applied_header, io_error, writer_with_header, AppliedRecord, CsvError, Fixed, RawReader, Shown,
+};
 
 /// Errors of the offline commands.
 #[derive(Debug, Error)]
 pub enum OfflineError {
     /// A file could not be opened, read or written.
-    #[error("{path}: {what}")]
+    #[error("{path}: {action}")]
     File {
         /// The file.
         path: PathBuf,
-        /// What went wrong.
+        /// What was tried: "cannot open", "cannot write".
+        action: &'static str,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A CSV to score is not what `apply` and the truth log write.
+    #[error("{path}: {what}")]
+    Score {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong, with its line.
         what: String,
     },
     /// A bad recording.
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Csv {
         /// The file.
         path: PathBuf,
         /// What is wrong, with its line.
         source: CsvError,
     },
-    /// A bad calibration file.
-    #[error("{path}: {source}")]
-    CalFile {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        source: CalFileError,
-    },
+    /// The set-up failed (references, a calibration file, writing a file).
+    #[error(transparent)]
+    Setup(#[from] SetupError),
     /// Wrong arguments.
     #[error("{0}")]
     Usage(String),
@@ -63,100 +57,26 @@ pub enum OfflineError {
     Calibration(#[from] CalibrationError),
 }
 
-fn file_err(path: &Path, e: impl std::fmt::Display) -> OfflineError {
-    OfflineError::File {
+fn file_err<'a>(
+    path: &'a Path,
+    action: &'static str,
+) -> impl FnOnce(std::io::Error) -> OfflineError + 'a {
+    move |source| OfflineError::File {
         path: path.to_owned(),
-        what: e.to_string(),
+        action,
+        source,
     }
 }
 
-/// Resolved references: gravity, field and declination, and the conditions to record.
-#[derive(Debug, Clone, PartialEq)]
-pub struct References {
-    /// The settings for the calibration.
-    pub settings: CalibrationSettings,
-    /// Conditions for the file.
-    pub conditions: Conditions,
-}
-
-/// Today's date (UTC) from the system clock.
-pub fn today() -> (i32, u8, u8) {
-    let d = time::OffsetDateTime::now_utc().date();
-    (d.year(), u8::from(d.month()), d.day())
-}
-
-/// Parses `YYYY-MM-DD`.
-pub fn parse_date(text: &str) -> Result<(i32, u8, u8), OfflineError> {
-    let bad = || {
-        OfflineError::Usage(format!(
-            "--date {text}: expected a date as YYYY-MM-DD, e.g. 2026-06-01"
-        ))
-    };
-    let mut it = text.split('-');
-    let (Some(y), Some(m), Some(d), None) = (it.next(), it.next(), it.next(), it.next()) else {
-        return Err(bad());
-    };
-    let y: i32 = y.parse().map_err(|_| bad())?;
-    let m: u8 = m.parse().map_err(|_| bad())?;
-    let d: u8 = d.parse().map_err(|_| bad())?;
-    Ok((y, m, d))
-}
-
-/// Resolves `Q₁`, `Q₂` and the declination.
-pub fn references(source: &FieldSource, input_name: &str) -> Result<References, OfflineError> {
-    let mut conditions = Conditions {
-        gravity_mps2: STANDARD_GRAVITY_MPS2,
-        source: input_name.to_owned(),
-        declination_deg: source.declination_deg,
-        ..Conditions::default()
-    };
-    let mut field = FieldReference::Relative;
-    conditions.field_source = "unknown".into();
-    if let Some((lat, lon, alt)) = source.location {
-        if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-            return Err(OfflineError::Usage(format!(
-                "--lat {lat} --lon {lon}: latitude must be within ±90° and longitude within ±180°"
-            )));
-        }
-        let date = source.date.unwrap_or_else(today);
-        let wmm =
-            local_field(lat, lon, alt, date).map_err(|e| OfflineError::Usage(e.to_string()))?;
-        conditions.gravity_mps2 = normal_gravity_mps2(lat, alt);
-        conditions.latitude_deg = Some(lat);
-        conditions.longitude_deg = Some(lon);
-        conditions.altitude_m = Some(alt);
-        conditions.date = Some(format!("{:04}-{:02}-{:02}", date.0, date.1, date.2));
-        conditions.wmm_dip_deg = Some(wmm.inclination_deg);
-        conditions.declination_deg = source.declination_deg.or(Some(wmm.declination_deg));
-        field = FieldReference::Absolute {
-            field_ut: wmm.intensity_ut,
-        };
-        conditions.field_source = "wmm".into();
+fn score_err(path: &Path, what: impl std::fmt::Display) -> OfflineError {
+    OfflineError::Score {
+        path: path.to_owned(),
+        what: what.to_string(),
     }
-    if let Some(f) = source.field_ut {
-        if !(f.is_finite() && (1.0..=1000.0).contains(&f)) {
-            return Err(OfflineError::Usage(format!(
-                "--field-ut {f}: the local field must be between 1 and 1000 µT (Earth's is 25-65 µT)"
-            )));
-        }
-        field = FieldReference::Absolute { field_ut: f };
-        conditions.field_source = "given".into();
-    }
-    if let FieldReference::Absolute { field_ut } = field {
-        conditions.field_ut = Some(field_ut);
-    }
-    Ok(References {
-        settings: CalibrationSettings {
-            gravity_mps2: conditions.gravity_mps2,
-            field,
-            ..CalibrationSettings::default()
-        },
-        conditions,
-    })
 }
 
 fn open(path: &Path) -> Result<(Box<dyn Read>, u64), OfflineError> {
-    let f = File::open(path).map_err(|e| file_err(path, format!("cannot open: {e}")))?;
+    let f = File::open(path).map_err(file_err(path, "cannot open"))?;
     let len = f.metadata().map(|m| m.len()).unwrap_or(0);
     Ok((Box::new(BufReader::new(f)), len))
 }
@@ -371,31 +291,6 @@ pub fn summary(o: &CalibrateOutcome) -> String {
     s
 }
 
-/// Writes a file atomically: write to a temporary sibling, fsync, rename.
-pub fn write_atomic(path: &Path, contents: &[u8]) -> Result<(), OfflineError> {
-    let tmp = path.with_extension(format!(
-        "{}.tmp",
-        path.extension().and_then(|e| e.to_str()).unwrap_or("")
-    ));
-    let write = || -> std::io::Result<()> {
-        let mut f = File::create(&tmp)?;
-        f.write_all(contents)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    };
-    write().map_err(|e| file_err(path, format!("cannot write: {e}")))
-}
-
-/// Reads a calibration file.
-pub fn load_calibration(path: &Path) -> Result<CalibrationFile, OfflineError> {
-    let text =
-        std::fs::read_to_string(path).map_err(|e| file_err(path, format!("cannot read: {e}")))?;
-    CalibrationFile::from_toml(&text).map_err(|source| OfflineError::CalFile {
-        path: path.to_owned(),
-        source,
-    })
-}
-
 /// Applies a calibration to a recording, streaming, and returns the number of rows written.
 pub fn apply(
     calibration: &CalibrationFile,
@@ -412,51 +307,41 @@ pub fn apply(
     let corrector = calibration.corrector();
     let declination = declination_deg.or(calibration.conditions.declination_deg);
     let relative = calibration.relative_field;
-    let mut out = BufWriter::new(output);
-    let io = |e: std::io::Error| file_err(Path::new("output"), e);
-    let (m_prefix, field_col) = if relative {
-        ("rel", "field_rel")
-    } else {
-        ("", "field_ut")
-    };
-    write!(
-        out,
-        "t,ax,ay,az,mx{m_prefix},my{m_prefix},mz{m_prefix},heading_deg,roll_deg,pitch_deg,dip_deg,{field_col}"
-    )
-    .map_err(io)?;
-    if declination.is_some() {
-        write!(out, ",true_heading_deg").map_err(io)?;
-    }
-    writeln!(out).map_err(io)?;
+    let io = |e: std::io::Error| file_err(Path::new("output"), "cannot write")(e);
+    let mut out = writer_with_header(output, applied_header(relative, declination.is_some()))
+        .map_err(|e| io(io_error(e)))?;
     let mut n = 0;
     for row in rows {
         let row = row.map_err(csv_err)?;
         let a = corrector.accel(&row.accel);
         let m = corrector.mag(&row.field_reading());
-        write!(
-            out,
-            "{},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4}",
-            row.t_s, a.x, a.y, a.z, m.x, m.y, m.z
-        )
-        .map_err(io)?;
-        match compassd_model::heading::attitude(&a, &m) {
-            Some(at) => {
-                write!(
-                    out,
-                    ",{:.3},{:.3},{:.3},{:.3},{:.4}",
-                    at.heading_deg, at.roll_deg, at.pitch_deg, at.dip_deg, at.field
-                )
-                .map_err(io)?;
-                if let Some(d) = declination {
-                    write!(out, ",{:.3}", at.true_heading_deg(d)).map_err(io)?;
-                }
-            }
-            // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number.
-            None => {
-                write!(out, ",,,,,{}", if declination.is_some() { "," } else { "" }).map_err(io)?
-            }
-        }
-        writeln!(out).map_err(io)?;
+        // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number.
+        let at = compassd_model::heading::attitude(&a, &m);
+        let deg = |f: fn(&compassd_model::heading::Attitude) -> f64| {
+            at.as_ref().map(|at| Fixed(f(at), 3))
+        };
+        let record = AppliedRecord {
+            t: Shown(row.t_s),
+            ax: Fixed(a.x, 5),
+            ay: Fixed(a.y, 5),
+            az: Fixed(a.z, 5),
+            mx: Fixed(m.x, 4),
+            my: Fixed(m.y, 4),
+            mz: Fixed(m.z, 4),
+            heading_deg: deg(|at| at.heading_deg),
+            roll_deg: deg(|at| at.roll_deg),
+            pitch_deg: deg(|at| at.pitch_deg),
+            dip_deg: deg(|at| at.dip_deg),
+            field: at.as_ref().map(|at| Fixed(at.field, 4)),
+        };
+        let written = match declination {
+            Some(d) => out.serialize((
+                record,
+                at.as_ref().map(|at| Fixed(at.true_heading_deg(d), 3)),
+            )),
+            None => out.serialize(record),
+        };
+        written.map_err(|e| io(io_error(e)))?;
         n += 1;
     }
     out.flush().map_err(io)?;
@@ -479,16 +364,16 @@ pub struct Score {
 /// Scores `apply` output against truth, row by row (both files come from the same recording, so the times match).
 pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
     let open_csv = |p: &Path| -> Result<csv::Reader<File>, OfflineError> {
-        let f = File::open(p).map_err(|e| file_err(p, format!("cannot open: {e}")))?;
+        let f = File::open(p).map_err(file_err(p, "cannot open"))?;
         Ok(csv::ReaderBuilder::new()
             .trim(csv::Trim::All)
             .from_reader(f))
     };
     let column = |r: &mut csv::Reader<File>, p: &Path, name: &str| -> Result<usize, OfflineError> {
-        let h = r.headers().map_err(|e| file_err(p, e))?;
+        let h = r.headers().map_err(|e| score_err(p, e))?;
         h.iter()
             .position(|c| c == name)
-            .ok_or_else(|| file_err(p, format!("no `{name}` column in the header")))
+            .ok_or_else(|| score_err(p, format!("no `{name}` column in the header")))
     };
     let (mut a, mut t) = (open_csv(applied)?, open_csv(truth)?);
     let (a_t, a_h) = (
@@ -505,18 +390,18 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         let line = line + 2;
         let (ra, rt) = match pair {
             (Ok(ra), Ok(rt)) => (ra, rt),
-            (Err(e), _) => return Err(file_err(applied, format!("line {line}: {e}"))),
-            (_, Err(e)) => return Err(file_err(truth, format!("line {line}: {e}"))),
+            (Err(e), _) => return Err(score_err(applied, format!("line {line}: {e}"))),
+            (_, Err(e)) => return Err(score_err(truth, format!("line {line}: {e}"))),
         };
         let num = |r: &csv::StringRecord, i: usize| r.get(i).and_then(|v| v.parse::<f64>().ok());
         let (Some(ta), Some(tt)) = (num(&ra, a_t), num(&rt, t_t)) else {
-            return Err(file_err(
+            return Err(score_err(
                 applied,
                 format!("line {line}: `t` is not a number"),
             ));
         };
         if (ta - tt).abs() > 1e-3 {
-            return Err(file_err(
+            return Err(score_err(
                 applied,
                 format!("line {line}: t = {ta} s but the truth has {tt} s: the files are not from the same recording"),
             ));
@@ -529,7 +414,7 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         }
     }
     if errors.is_empty() {
-        return Err(file_err(truth, "no still rows with a heading to score"));
+        return Err(score_err(truth, "no still rows with a heading to score"));
     }
     let n = errors.len() as f64;
     Ok(Score {

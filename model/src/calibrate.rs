@@ -18,6 +18,7 @@ use nalgebra::{Matrix3, SMatrix, SymmetricEigen, Vector3};
 use thiserror::Error;
 
 use crate::align::{fit_dip_alignment, DipAlignment, DirectionPair};
+use crate::frame::{body_from_ned, field_ned};
 use crate::heading::{attitude, heading_difference_deg, Attitude};
 use crate::pose::{Orientation, Pose};
 use crate::robust::{consensus_dip, consensus_scalar};
@@ -26,7 +27,6 @@ use crate::scalar::{
     MIN_POSES,
 };
 use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
-use crate::truth::{body_from_ned, field_ned};
 
 /// Poses needed for a full calibration: the scalar fit's minimum plus room for a held-out check.
 pub const MIN_CALIBRATION_POSES: usize = MIN_POSES + 2;

@@ -662,10 +662,10 @@ mod tests {
                 let heading = k as f64 * 360.0 / n as f64 + 3.0;
                 let pitch = tilt_deg * (k as f64 * 1.7).sin();
                 let roll = tilt_deg * (k as f64 * 2.3).cos();
-                let c = crate::truth::body_from_ned(heading, pitch, roll);
+                let c = crate::frame::body_from_ned(heading, pitch, roll);
                 let down = c * Vector3::z();
                 let r = reference();
-                let f = c * crate::truth::field_ned(r.field_ut, r.dip_deg);
+                let f = c * crate::frame::field_ned(r.field_ut, r.dip_deg);
                 VehiclePose {
                     t_start_s: k as f64,
                     down,
@@ -784,8 +784,8 @@ mod tests {
     fn the_expected_body_field_is_the_truth_models() {
         let r = reference();
         for (yaw, pitch, roll) in [(0.0, 0.0, 0.0), (123.0, 4.0, -3.0), (250.0, -5.0, 2.0)] {
-            let c = crate::truth::body_from_ned(yaw, pitch, roll);
-            let want = c * crate::truth::field_ned(r.field_ut, r.dip_deg);
+            let c = crate::frame::body_from_ned(yaw, pitch, roll);
+            let want = c * crate::frame::field_ned(r.field_ut, r.dip_deg);
             // The heading the level frame uses is the body's heading after tilt: only equal when small tilts
             // keep the yaw; compare the vertical component and magnitude, which do not depend on it.
             let got = expected_body_field(c * Vector3::z(), yaw, r);

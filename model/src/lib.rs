@@ -14,7 +14,9 @@
 
 pub mod align;
 pub mod calibrate;
+#[cfg(feature = "truth")]
 pub mod evaluate;
+pub mod frame;
 pub mod geo;
 pub mod heading;
 pub mod install;
@@ -24,6 +26,7 @@ pub mod robust;
 pub mod scalar;
 pub mod setreset;
 pub mod triad;
+#[cfg(feature = "truth")]
 pub mod truth;
 
 #[cfg(test)]

@@ -7,9 +7,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use compassd::link::{DeviceLink, LinkError};
 use compassd::live::LiveError;
-use compassd::transport::{open_serial, TransportError};
+use compassd_host::link::{DeviceLink, EventReceiver, LinkError};
+use compassd_host::transport::{open_serial, TransportError};
 use compassd_protocol::{
     encode, Decoder, DeviceInfo, FirmwareVersion, Message, Version, PARAM_COUNT,
     PARAM_SCHEMA_VERSION,
@@ -47,7 +47,7 @@ async fn missing_device_says_plug_it_in_and_how_to_list_devices() {
     let e = open_error(&path);
     assert_eq!(e, TransportError::NotFound(path.clone()));
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "/dev/compassd-test-no-such-port",
             "no such device",
@@ -64,7 +64,7 @@ async fn missing_device_says_plug_it_in_and_how_to_list_devices() {
 async fn permission_denied_says_dialout_or_udev_rule() {
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let path = pair.host_path.clone();
     let before = std::fs::metadata(&path).unwrap().permissions();
     std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o000)).unwrap();
@@ -75,7 +75,7 @@ async fn permission_denied_says_dialout_or_udev_rule() {
         Err(e) => {
             assert_eq!(e, TransportError::PermissionDenied(path.clone()));
             says(
-                &e.to_string(),
+                &crate::common::chain(&e),
                 &["permission denied", "`dialout` group", "99-compassd.rules"],
             );
         }
@@ -105,7 +105,7 @@ const BUSY_PARTS: &[&str] = &[
 /// may have it. What the refusal is reported as is checked by `busy_port_is_reported_as_busy`.
 #[tokio::test]
 async fn a_second_open_is_refused_and_the_busy_message_says_who_may_have_it() {
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let first = open_serial(&pair.host_path, 115_200).unwrap();
     let e = open_error(&pair.host_path);
     eprintln!("second open: {e}");
@@ -120,11 +120,11 @@ async fn a_second_open_is_refused_and_the_busy_message_says_who_may_have_it() {
 /// `NotFound`, so a busy port says "no such device: is the module plugged in?".
 #[tokio::test]
 async fn busy_port_is_reported_as_busy() {
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let first = open_serial(&pair.host_path, 115_200).unwrap();
     let e = open_error(&pair.host_path);
     assert_eq!(e, TransportError::Busy(pair.host_path.clone()));
-    says(&e.to_string(), BUSY_PARTS);
+    says(&crate::common::chain(&e), BUSY_PARTS);
     drop(first);
 }
 
@@ -133,19 +133,28 @@ fn bad_config_says_file_line_column_key_and_what_is_expected() {
     let text = "[device]\nbaud = 115200\n\n[calibration]\nmin_poses = \"many\"\n";
     let e = compassd_config::parse_with_origin(text, "/etc/compassd/compassd.toml").unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &["/etc/compassd/compassd.toml:5:13: calibration.min_poses: expected"],
     );
     let e = compassd_config::parse("[device]\nbuad = 9600\n").unwrap_err();
-    says(&e.to_string(), &["config.toml:2:1: device.buad", "unknown"]);
+    says(
+        &crate::common::chain(&e),
+        &["config.toml:2:1: device.buad", "unknown"],
+    );
     let e = compassd_config::parse("[device]\nbaud = 300\n").unwrap_err();
-    says(&e.to_string(), &["config.toml:2:8: device.baud", "1200"]);
+    says(
+        &crate::common::chain(&e),
+        &["config.toml:2:8: device.baud", "1200"],
+    );
     let e = compassd_config::parse("[device\n").unwrap_err();
-    says(&e.to_string(), &["config.toml:1:"]);
+    says(&crate::common::chain(&e), &["config.toml:1:"]);
     let dir = tempfile::tempdir().unwrap();
     let missing = dir.path().join("nope.toml");
     let e = compassd_config::load(&missing).unwrap_err();
-    says(&e.to_string(), &["nope.toml", "cannot read config file"]);
+    says(
+        &crate::common::chain(&e),
+        &["nope.toml", "cannot read config file"],
+    );
 }
 
 #[test]
@@ -157,13 +166,13 @@ fn bad_csv_row_says_file_line_and_column() {
         "t,ax,ay,az,mx,my,mz\n0,0,0,9.8,20,0,40\n0.01,0,oops,9.8,20,0,40\n",
     )
     .unwrap();
-    let source = compassd::offline::FieldSource {
+    let source = compassd::calsetup::FieldSource {
         field_ut: Some(50.0),
         ..Default::default()
     };
     let e = compassd::offline::calibrate_recording(&path, &source).unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             &format!("{}: line 3, column `ay`", path.display()),
             "`oops`",
@@ -173,7 +182,7 @@ fn bad_csv_row_says_file_line_and_column() {
     std::fs::write(&path, "time,x,y\n").unwrap();
     let e = compassd::offline::calibrate_recording(&path, &source).unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &["raw.csv", "line 1", "t,ax,ay,az,mx,my,mz"],
     );
 }
@@ -181,13 +190,13 @@ fn bad_csv_row_says_file_line_and_column() {
 #[tokio::test]
 async fn a_device_that_never_answers_says_check_the_cable() {
     // A pty with nothing behind it: the device end is never read.
-    let pair = compassd::sim::open_pty_pair().unwrap();
+    let pair = compassd_sim::open_pty_pair().unwrap();
     let io = open_serial(&pair.host_path, 115_200).unwrap();
     let (mut link, _events) = DeviceLink::new(io, Duration::from_millis(100));
     let e = link.device_info().await.unwrap_err();
     assert!(matches!(e, LinkError::Timeout { .. }), "{e:?}");
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "did not answer",
             "the device-info request",
@@ -199,7 +208,7 @@ async fn a_device_that_never_answers_says_check_the_cable() {
 }
 
 /// A fake module on an in-memory link that answers DEVICE_INFO with `info` and ignores everything else.
-fn fake_device(info: DeviceInfo) -> DeviceLink {
+fn fake_device(info: DeviceInfo) -> (DeviceLink, EventReceiver) {
     let (host, mut device) = tokio::io::duplex(4096);
     tokio::spawn(async move {
         let mut decoder = Decoder::new();
@@ -223,7 +232,7 @@ fn fake_device(info: DeviceInfo) -> DeviceLink {
             }
         }
     });
-    DeviceLink::new(Box::new(host), Duration::from_millis(500)).0
+    DeviceLink::new(Box::new(host), Duration::from_millis(500))
 }
 
 fn device_info(protocol: Version, schema: u16) -> DeviceInfo {
@@ -256,8 +265,7 @@ async fn an_incompatible_module_says_upgrade() {
         ),
     ];
     for (protocol, schema, said) in cases {
-        let mut link = fake_device(device_info(protocol, schema));
-        let (_tx, mut events) = tokio::sync::mpsc::channel(1);
+        let (mut link, mut events) = fake_device(device_info(protocol, schema));
         let e = compassd::live::calibrate_live(
             &mut link,
             &mut events,
@@ -268,7 +276,7 @@ async fn an_incompatible_module_says_upgrade() {
         .unwrap_err();
         assert!(matches!(e, LiveError::Incompatible(_)), "{e:?}");
         says(
-            &e.to_string(),
+            &crate::common::chain(&e),
             &[
                 "not compatible",
                 said,
@@ -288,9 +296,9 @@ fn a_newer_calibration_file_says_upgrade() {
         "schema = \"compassd-calibration\"\nversion = 2\nnew_section = { x = 1 }\n",
     )
     .unwrap();
-    let e = compassd::offline::load_calibration(&path).unwrap_err();
+    let e = compassd::calsetup::load_calibration(&path).unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "cal.toml",
             "version 2 is not supported",
@@ -306,9 +314,9 @@ fn a_relative_calibration_is_refused_for_write_back() {
     // No field given: the calibration is relative.
     let outcome = compassd::offline::calibrate_recording(&input, &Default::default()).unwrap();
     assert!(outcome.file.relative_field);
-    let e = compassd::writeback::image_for(&outcome.file).unwrap_err();
+    let e = outcome.file.device_image().unwrap_err();
     says(
-        &e.to_string(),
+        &crate::common::chain(&e),
         &[
             "cannot be written",
             "relative calibration",

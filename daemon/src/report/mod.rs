@@ -26,7 +26,7 @@ mod html;
 mod plots;
 #[cfg(test)]
 mod tests;
-pub mod turntable;
+pub(crate) mod turntable;
 
 use std::fs::File;
 use std::io::BufReader;
@@ -37,19 +37,19 @@ use nalgebra::Vector3;
 use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
+use crate::calsetup::{load_calibration, write_atomic, SetupError};
 use crate::csvio::RawReader;
-use crate::offline::OfflineError;
 
-pub use turntable::{
-    evaluate_turntable, read_turntable, write_turntable_recording, RollSummary, TurntableError,
-    TurntableEvaluation, TurntablePoint, TurntableStation,
+pub use turntable::TurntableError;
+pub(crate) use turntable::{
+    evaluate_turntable, read_turntable, write_turntable_recording, TurntableStation,
 };
 
 /// Raw samples drawn as dots at most.
-pub const MAX_PLOTTED_SAMPLES: usize = 2000;
+pub(crate) const MAX_PLOTTED_SAMPLES: usize = 2000;
 
 /// Every n-th used pose is held out of the calibration's second fit (`CalibrationSettings::hold_out_every`).
-pub const HOLD_OUT_EVERY: usize = 5;
+pub(crate) const HOLD_OUT_EVERY: usize = 5;
 
 /// What `compassd report` is given.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -133,7 +133,7 @@ pub enum ReportError {
         source_name: String,
     },
     /// The turntable recording cannot be read.
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Turntable {
         /// The file.
         path: PathBuf,
@@ -160,7 +160,7 @@ pub enum ReportError {
 
 /// One raw sample as plotted: counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RawPoint {
+pub(crate) struct RawPoint {
     /// Time, seconds.
     pub t_s: f64,
     /// Accelerometer, counts.
@@ -171,7 +171,7 @@ pub struct RawPoint {
 
 /// A raw recording as the report needs it: the poses and a subsample.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Recording {
+pub(crate) struct Recording {
     /// Rows read.
     pub rows: u64,
     /// Static poses, as `compassd calibrate` finds them.
@@ -217,7 +217,7 @@ impl Subsampler {
 
 /// Reads a raw recording (streaming): detects the poses exactly as `compassd calibrate` does and keeps a
 /// subsample of the samples.
-pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
+pub(crate) fn read_recording(input: &Path) -> Result<Recording, ReportError> {
     let err = |reason: String| ReportError::Input {
         path: input.to_owned(),
         reason,
@@ -250,15 +250,13 @@ pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
 
 /// Reads the inputs, renders the report and writes it atomically.
 pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
-    let cal = crate::offline::load_calibration(&opts.calibration).map_err(|e| {
-        ReportError::Calibration {
-            path: opts.calibration.clone(),
-            reason: match e {
-                OfflineError::File { what, .. } => what,
-                OfflineError::CalFile { source, .. } => source.to_string(),
-                other => other.to_string(),
-            },
-        }
+    let cal = load_calibration(&opts.calibration).map_err(|e| ReportError::Calibration {
+        path: opts.calibration.clone(),
+        reason: match e {
+            SetupError::File { action, source, .. } => format!("{action}: {source}"),
+            SetupError::CalFile { source, .. } => source.to_string(),
+            other => other.to_string(),
+        },
     })?;
     let recording = read_recording(&opts.input)?;
     if recording.poses.len() != cal.conditions.poses_total {
@@ -288,14 +286,12 @@ pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> 
         &recording.samples,
         stations.as_deref(),
     )?;
-    crate::offline::write_atomic(&opts.output, html.as_bytes()).map_err(|e| {
-        ReportError::Output {
-            path: opts.output.clone(),
-            reason: match e {
-                OfflineError::File { what, .. } => what,
-                other => other.to_string(),
-            },
-        }
+    write_atomic(&opts.output, html.as_bytes()).map_err(|e| ReportError::Output {
+        path: opts.output.clone(),
+        reason: match e {
+            SetupError::File { action, source, .. } => format!("{action}: {source}"),
+            other => other.to_string(),
+        },
     })?;
     let turntable = stations.as_deref().map(|s| {
         let ev = evaluate_turntable(&cal, s);
@@ -349,7 +345,7 @@ pub(crate) fn classify(cal: &CalibrationFile, n_poses: usize) -> Vec<PoseClass> 
 }
 
 /// Renders the report (pure: no files). `samples` beyond [`MAX_PLOTTED_SAMPLES`] are thinned evenly.
-pub fn render_report(
+pub(crate) fn render_report(
     cal: &CalibrationFile,
     poses: &[Pose],
     samples: &[RawPoint],

@@ -36,10 +36,11 @@ use nalgebra::Vector3;
 use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
-use crate::csvio::{FIELD_HEADER, SET_RESET_HEADER, TEMPERATURE_COLUMN};
-
-/// The reference columns that end every turntable recording.
-pub const REFERENCE_COLUMNS: [&str; 3] = ["ref_heading_deg", "ref_roll_deg", "ref_pitch_deg"];
+pub(crate) use crate::csvio::REFERENCE_COLUMNS;
+use crate::csvio::{
+    io_error, writer_with_header, CsvError, Fixed, RawReader, Shown, TurntableRecord, FIELD_HEADER,
+    SET_RESET_HEADER, TEMPERATURE_COLUMN,
+};
 
 /// What is wrong with a turntable recording.
 #[derive(Debug, Clone, PartialEq, Error)]
@@ -77,7 +78,7 @@ pub enum TurntableError {
 
 /// One static turntable position: the reference and the averaged raw readings.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TurntableStation {
+pub(crate) struct TurntableStation {
     /// Time of the first row, seconds.
     pub t_start_s: f64,
     /// Rows averaged.
@@ -94,89 +95,66 @@ pub struct TurntableStation {
     pub mag: Vector3<f64>,
 }
 
-/// Reads a turntable recording into its stations (streaming; one station in memory at a time).
-pub fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
-    let mut reader = csv::ReaderBuilder::new()
-        .has_headers(true)
-        .flexible(true)
-        .trim(csv::Trim::All)
-        .from_reader(input);
-    let header = reader
-        .headers()
-        .map_err(|e| TurntableError::Io(e.to_string()))?
-        .clone();
-    let names: Vec<&str> = header.iter().collect();
-    let bad_header = || TurntableError::Header {
-        found: names.join(","),
+/// Reads a turntable recording into its stations (streaming; one station in memory at a time). The raw
+/// columns are read by [`RawReader`], the reference columns here.
+pub(crate) fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
+    let from_csv = |e: CsvError| {
+        match e {
+        CsvError::Io(e) => TurntableError::Io(e),
+        CsvError::Header { found } => TurntableError::Header { found },
+        CsvError::FieldCount {
+            line,
+            expected,
+            found,
+        } => TurntableError::Row {
+            line,
+            what: format!("{found} fields, the header has {expected}"),
+        },
+        CsvError::NotANumber {
+            line,
+            column,
+            value,
+        } => TurntableError::Row {
+            line,
+            what: format!("column `{column}`: `{value}` is not a finite number"),
+        },
+        CsvError::TimeOrder {
+            line,
+            t_s,
+            previous_s,
+        } => TurntableError::Row {
+            line,
+            what: format!(
+                "t = {t_s} s does not come after the previous row's {previous_s} s; rows must be in time order"
+            ),
+        },
+    }
     };
-    let Some(body) = names.strip_suffix(&REFERENCE_COLUMNS[..]) else {
-        return Err(bad_header());
-    };
-    let body = match body.split_last() {
-        Some((&last, rest)) if last == TEMPERATURE_COLUMN => rest,
-        _ => body,
-    };
-    let set_reset = if body == SET_RESET_HEADER {
-        true
-    } else if body == FIELD_HEADER {
-        false
-    } else {
-        return Err(bad_header());
-    };
-    let ref_at = names.len() - 3;
+    let mut reader = RawReader::with_extra_columns(input, &REFERENCE_COLUMNS).map_err(from_csv)?;
     let mut stations = Vec::new();
     let mut current: Option<(TurntableStation, Vector3<f64>, Vector3<f64>)> = None;
-    let mut previous_t: Option<f64> = None;
-    let mut record = csv::StringRecord::new();
-    loop {
-        match reader.read_record(&mut record) {
-            Ok(false) => break,
-            Ok(true) => {}
-            Err(e) => return Err(TurntableError::Io(e.to_string())),
-        }
-        let line = record.position().map_or(0, csv::Position::line);
+    while let Some(row) = reader.next() {
+        let row = row.map_err(from_csv)?;
+        let (t, line, accel, mag) = (row.t_s, row.line, row.accel, row.field_reading());
         let row_err = |what: String| TurntableError::Row { line, what };
-        if record.len() != names.len() {
-            return Err(row_err(format!(
-                "{} fields, the header has {}",
-                record.len(),
-                names.len()
-            )));
-        }
-        let value = |i: usize| -> Result<f64, TurntableError> {
-            let text = record.get(i).unwrap_or("");
-            match text.parse::<f64>() {
-                Ok(v) if v.is_finite() => Ok(v),
-                _ => Err(row_err(format!(
-                    "column `{}`: `{text}` is not a finite number",
-                    names[i]
-                ))),
-            }
-        };
-        let v3 = |i: usize| -> Result<Vector3<f64>, TurntableError> {
-            Ok(Vector3::new(value(i)?, value(i + 1)?, value(i + 2)?))
-        };
-        let t = value(0)?;
-        if let Some(p) = previous_t {
-            if t <= p {
-                return Err(row_err(format!(
-                    "t = {t} s does not come after the previous row's {p} s; rows must be in time order"
-                )));
-            }
-        }
-        previous_t = Some(t);
-        let accel = v3(1)?;
-        let mag = if set_reset {
-            (v3(4)? - v3(7)?) / 2.0
-        } else {
-            v3(4)?
-        };
-        let empty = (ref_at..ref_at + 3)
-            .filter(|&i| record.get(i).is_none_or(str::is_empty))
-            .count();
+        let fields: Vec<&str> = reader.extra_fields().collect();
+        let empty = fields.iter().filter(|f| f.is_empty()).count();
         let reference = match empty {
             3 => None,
-            0 => Some([value(ref_at)?, value(ref_at + 1)?, value(ref_at + 2)?]),
+            0 => {
+                let mut r = [0.0; 3];
+                for ((v, text), name) in r.iter_mut().zip(&fields).zip(REFERENCE_COLUMNS) {
+                    *v = match text.parse::<f64>() {
+                        Ok(v) if v.is_finite() => v,
+                        _ => {
+                            return Err(row_err(format!(
+                                "column `{name}`: `{text}` is not a finite number"
+                            )))
+                        }
+                    };
+                }
+                Some(r)
+            }
             _ => {
                 return Err(row_err(format!(
                     "give all three of `{}` (the table is still) or none (it is moving)",
@@ -244,17 +222,13 @@ fn ref_angle(v: f64) -> String {
 /// Writes a turntable recording of `module` from the truth model following [`MotionScript::paper_turntable`]
 /// at 100 Hz (`seed` draws the noise and the motion). Only static samples carry the reference; samples while
 /// the table moves have empty reference fields. Returns the rows written.
-pub fn write_turntable_recording(
+pub(crate) fn write_turntable_recording(
     module: &TruthModule,
     seed: u64,
     out: &mut dyn Write,
 ) -> std::io::Result<u64> {
-    writeln!(
-        out,
-        "{},{}",
-        SET_RESET_HEADER.join(","),
-        REFERENCE_COLUMNS.join(",")
-    )?;
+    let mut out = writer_with_header(out, SET_RESET_HEADER.into_iter().chain(REFERENCE_COLUMNS))
+        .map_err(io_error)?;
     let mut n = 0;
     let stream = SampleStream::new(
         module.clone(),
@@ -265,30 +239,32 @@ pub fn write_turntable_recording(
     for s in stream {
         let r = s.raw;
         let (a, p) = (r.accel, r.mag);
-        write!(
-            out,
-            "{:.3},{},{},{},{},{},{},{},{},{}",
-            r.t_s, a.x, a.y, a.z, p.set.x, p.set.y, p.set.z, p.reset.x, p.reset.y, p.reset.z
-        )?;
-        if s.still {
-            writeln!(
-                out,
-                ",{},{},{}",
-                ref_angle(s.heading_deg),
-                ref_angle(s.roll_deg),
-                ref_angle(s.pitch_deg)
-            )?;
-        } else {
-            writeln!(out, ",,,")?;
-        }
+        let reference = |v: f64| s.still.then(|| ref_angle(v));
+        out.serialize(TurntableRecord {
+            t: Fixed(r.t_s, 3),
+            ax: Shown(a.x),
+            ay: Shown(a.y),
+            az: Shown(a.z),
+            mx_set: Shown(p.set.x),
+            my_set: Shown(p.set.y),
+            mz_set: Shown(p.set.z),
+            mx_reset: Shown(p.reset.x),
+            my_reset: Shown(p.reset.y),
+            mz_reset: Shown(p.reset.z),
+            ref_heading_deg: reference(s.heading_deg),
+            ref_roll_deg: reference(s.roll_deg),
+            ref_pitch_deg: reference(s.pitch_deg),
+        })
+        .map_err(io_error)?;
         n += 1;
     }
+    out.flush()?;
     Ok(n)
 }
 
 /// One station's heading errors (measured − reference, degrees in (−180, 180]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TurntablePoint {
+pub(crate) struct TurntablePoint {
     /// The station.
     pub station: TurntableStation,
     /// Before calibration: counts over the nominal scale, no bias; `None` where heading is undefined.
@@ -299,7 +275,7 @@ pub struct TurntablePoint {
 
 /// Heading errors at one roll angle, degrees.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RollSummary {
+pub(crate) struct RollSummary {
     /// Roll, degrees (rounded to 0.1°).
     pub roll_deg: f64,
     /// Stations at this roll.
@@ -316,7 +292,7 @@ pub struct RollSummary {
 
 /// The turntable panel's numbers.
 #[derive(Debug, Clone, PartialEq)]
-pub struct TurntableEvaluation {
+pub(crate) struct TurntableEvaluation {
     /// Per station.
     pub points: Vec<TurntablePoint>,
     /// Per roll, in increasing roll.
@@ -341,7 +317,7 @@ fn rms_max(v: &[f64]) -> (f64, f64) {
 
 /// Heading errors of each station before (nominal scale: counts over
 /// [`NOMINAL_ACCEL_COUNTS_PER_MPS2`] and [`NOMINAL_MAG_COUNTS_PER_UT`], no bias) and after calibration.
-pub fn evaluate_turntable(
+pub(crate) fn evaluate_turntable(
     cal: &CalibrationFile,
     stations: &[TurntableStation],
 ) -> TurntableEvaluation {

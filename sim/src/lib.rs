@@ -1,4 +1,4 @@
-//! The module simulator: a device that behaves like the AMR compass module on a pseudo-terminal.
+//! compassd-sim, the module simulator: a device that behaves like the AMR compass module on a pseudo-terminal.
 //!
 //! * [`Simulator`] is the device state machine, free of I/O: feed it host bytes with
 //!   [`Simulator::handle_bytes`], advance device time with [`Simulator::tick`], send what they return. It
@@ -18,7 +18,9 @@ mod faults;
 mod flash;
 mod motion;
 mod pty;
+mod rates;
 mod scenario;
+mod seed;
 mod truthlog;
 
 #[cfg(test)]
@@ -29,7 +31,7 @@ mod tests;
 use std::path::PathBuf;
 
 pub use command::{simulate_command, SimulateOptions};
-pub use device::{DeviceStatus, Simulator, MAX_RATE_HZ, MIN_RATE_HZ};
+pub use device::{DeviceStatus, Simulator};
 pub use faults::{
     FaultCounters, FaultRate, Faults, GarbageFault, MagnetFault, PowerLossFault, PowerLossPoint,
     RebootFault, StallFault, UnplugFault, Window,
@@ -39,6 +41,7 @@ pub use pty::{
     check_speed, open_pty_pair, run_on_pty, PtyPair, SimHandle, SimSummary, MAX_PENDING_BYTES,
     MAX_SPEED, TICK,
 };
+pub use rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 pub use scenario::{DeviceSettings, ModuleSpec, MotionTiming, Scenario};
 pub use truthlog::TRUTH_HEADER;
 
@@ -75,7 +78,7 @@ impl SimConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
     /// The scenario file could not be read.
-    #[error("cannot read the scenario file {}: {source} (check the path given to --scenario)", path.display())]
+    #[error("cannot read the scenario file {} (check the path given to --scenario)", path.display())]
     ScenarioRead {
         /// The file.
         path: PathBuf,
@@ -83,7 +86,7 @@ pub enum SimError {
         source: std::io::Error,
     },
     /// The scenario file is not a valid scenario.
-    #[error("invalid scenario {}: {source} (see scenarios/README.md for the format)", path.display())]
+    #[error("invalid scenario {} (see scenarios/README.md for the format)", path.display())]
     ScenarioParse {
         /// The file.
         path: PathBuf,
@@ -94,7 +97,7 @@ pub enum SimError {
     #[error("--speed {0} is not supported: give a factor from 1 to {MAX_SPEED}")]
     InvalidSpeed(f64),
     /// The truth file could not be created.
-    #[error("cannot create the truth file {}: {source} (check that its directory exists and is writable)", path.display())]
+    #[error("cannot create the truth file {} (check that its directory exists and is writable)", path.display())]
     TruthFile {
         /// The file.
         path: PathBuf,
@@ -102,23 +105,21 @@ pub enum SimError {
         source: std::io::Error,
     },
     /// No pseudo-terminal could be opened.
-    #[error(
-        "cannot open a pseudo-terminal pair: {0} (is /dev/ptmx available and devpts mounted?)"
-    )]
+    #[error("cannot open a pseudo-terminal pair (is /dev/ptmx available and devpts mounted?)")]
     Pty(#[source] tokio_serial::Error),
-    /// The `--link` symlink could not be made or replaced.
-    #[error("cannot create the link {}: {source} (choose a writable path for --link)", path.display())]
-    Link {
-        /// The link path.
+    /// The `--link` symlink to the device could not be made or replaced.
+    #[error("cannot create the link {} (choose a writable path for --link)", path.display())]
+    Symlink {
+        /// The symlink's path.
         path: PathBuf,
         /// The cause.
         source: std::io::Error,
     },
     /// `--link` names something that is not a symlink.
     #[error("{} exists and is not a symlink: refusing to replace it (remove it or choose another --link)", .0.display())]
-    LinkOccupied(PathBuf),
+    SymlinkOccupied(PathBuf),
     /// Reading or writing the pty failed.
-    #[error("simulator I/O failed: {0}")]
+    #[error("simulator I/O failed")]
     Io(#[from] std::io::Error),
     /// The simulator task panicked or was aborted.
     #[error("the simulator task failed: {0}")]
