@@ -3,12 +3,25 @@
 //! Checks the decoder's promises beyond "no panic": memory stays bounded,
 //! every byte is accounted for, every yielded frame re-encodes to a frame
 //! that decodes to itself, and the chunking does not change the result.
+//!
+//! The byte balance uses the decoder's own `bytes_in_frames` counter, not
+//! the re-encoded length of the yielded frames: a frame of a newer minor
+//! version may carry trailing payload bytes that this crate ignores, so
+//! re-encoding it gives a *shorter* frame (the first fuzz finding,
+//! `tests/corpus/protocol/fuzz-longer-payload-accounting.hex`).
 #![no_main]
 
-use compassd_protocol::{Decoder, Frame, MAX_FRAME_LEN};
+use compassd_protocol::{Decoder, Frame, FRAME_OVERHEAD, MAX_FRAME_LEN};
 use libfuzzer_sys::fuzz_target;
 
-fn run(data: &[u8], chunk: usize) -> (Vec<Frame>, u64, usize) {
+struct Run {
+    frames: Vec<Frame>,
+    skipped: u64,
+    in_frames: u64,
+    buffered: usize,
+}
+
+fn run(data: &[u8], chunk: usize) -> Run {
     let mut decoder = Decoder::new();
     let mut frames = Vec::new();
     for piece in data.chunks(chunk.max(1)) {
@@ -19,24 +32,40 @@ fn run(data: &[u8], chunk: usize) -> (Vec<Frame>, u64, usize) {
         }
         assert!(decoder.buffered_len() <= 2 * MAX_FRAME_LEN);
     }
-    (frames, decoder.stats().bytes_skipped(), decoder.buffered_len())
+    let stats = decoder.stats();
+    Run {
+        frames,
+        skipped: stats.bytes_skipped(),
+        in_frames: stats.bytes_in_frames(),
+        buffered: decoder.buffered_len(),
+    }
 }
 
 fuzz_target!(|input: &[u8]| {
     let Some((&chunk_byte, data)) = input.split_first() else {
         return;
     };
-    let (frames, skipped, buffered) = run(data, usize::from(chunk_byte));
-    let (whole, _, _) = run(data, data.len());
-    assert_eq!(frames, whole, "chunking changed the result");
+    let chunked = run(data, usize::from(chunk_byte));
+    let whole = run(data, data.len());
+    assert_eq!(chunked.frames, whole.frames, "chunking changed the result");
+    assert_eq!(chunked.skipped, whole.skipped, "chunking changed bytes_skipped");
 
-    let mut in_frames = 0usize;
-    for frame in &frames {
+    let mut reencoded = 0usize;
+    for frame in &chunked.frames {
         let bytes = frame.to_bytes().expect("a decoded frame re-encodes");
-        in_frames += bytes.len();
+        assert!(bytes.len() >= FRAME_OVERHEAD);
+        reencoded += bytes.len();
         let mut decoder = Decoder::new();
         let again: Vec<_> = decoder.feed(&bytes).collect();
         assert_eq!(again, vec![Ok(frame.clone())]);
     }
-    assert_eq!(skipped as usize + buffered + in_frames, data.len());
+    assert!(
+        reencoded as u64 <= chunked.in_frames,
+        "re-encoding grew the frames"
+    );
+    assert_eq!(
+        chunked.skipped as usize + chunked.buffered + chunked.in_frames as usize,
+        data.len(),
+        "byte balance: skipped + buffered + in frames"
+    );
 });

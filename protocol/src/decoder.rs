@@ -62,6 +62,7 @@ pub struct DecodeStats {
     unsupported_version: u64,
     payload_too_short: u64,
     bytes_skipped: u64,
+    bytes_in_frames: u64,
 }
 
 impl DecodeStats {
@@ -103,6 +104,15 @@ impl DecodeStats {
     /// buffered.
     pub fn bytes_skipped(&self) -> u64 {
         self.bytes_skipped
+    }
+
+    /// Bytes of the frames yielded as `Ok`, counted as they were on the wire
+    /// (sync to CRC). A frame of a newer minor version may carry payload
+    /// bytes this crate ignores, so this can exceed the sum of the yielded
+    /// frames' re-encoded lengths: only this counter closes the balance
+    /// `bytes_skipped + bytes_in_frames + buffered_len == bytes fed`.
+    pub fn bytes_in_frames(&self) -> u64 {
+        self.bytes_in_frames
     }
 }
 
@@ -283,6 +293,7 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
     let item = match Message::from_payload(header.msg_type, payload) {
         Ok(message) => {
             stats.frames_ok += 1;
+            stats.bytes_in_frames += total as u64;
             if matches!(message, Message::Unknown { .. }) {
                 stats.unknown_type += 1;
             }
