@@ -6,8 +6,8 @@
 
 use bytes::{Buf, BufMut, BytesMut};
 
-use crate::decoder::{DecodeError, DecodeStats, Decoder, Frame};
-use crate::encoder::EncodeError;
+use crate::decoder::{DecodeError, DecodeStats, Decoder};
+use crate::frame::{EncodeError, Frame};
 
 /// Codec for `FramedRead`/`FramedWrite`/`Framed` over a byte stream.
 #[derive(Debug, Clone, Default)]

@@ -12,23 +12,13 @@
 //! a frame whose tail was lost) is therefore still found, because its bytes
 //! are still in the buffer.
 
-use crate::frame::{
-    Header, Version, CRC_LEN, FLAGS_OFFSET, FRAME_CRC, FRAME_OVERHEAD, MAX_FRAME_LEN,
-    MAX_PAYLOAD_LEN, MSG_TYPE_OFFSET, PAYLOAD_LEN_OFFSET, PAYLOAD_OFFSET, SEQ_OFFSET, SYNC,
-    SYNC_LEN, VERSION_OFFSET,
-};
-use crate::message::Message;
+use crate::frame::{check_crc, payload_of, Frame, RawHeader, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC};
+use crate::message::{Message, PayloadError};
+use crate::version::Version;
 
 /// Buffer capacity. Twice the largest frame so several small frames can be
 /// accepted per `push` and compaction (a memmove) is rare.
 const BUF_CAP: usize = 2 * MAX_FRAME_LEN;
-
-/// A decoded frame: the header fields and the typed message.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Frame {
-    pub header: Header,
-    pub message: Message,
-}
 
 /// Why a candidate frame was rejected. These are reported as stream items;
 /// none of them stops the decoder.
@@ -240,11 +230,9 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         stats.bytes_skipped += sync_at as u64;
         return Step::Skip(sync_at);
     }
-    if avail.len() < PAYLOAD_OFFSET {
+    let Some(raw) = RawHeader::read(avail) else {
         return Step::NeedMore;
-    }
-    let byte = |i: usize| avail.get(i).copied().unwrap_or(0);
-    let le16 = |i: usize| u16::from_le_bytes([byte(i), byte(i + 1)]);
+    };
     // A false sync: drop just its first byte so the search resumes inside it.
     let reject = |stats: &mut DecodeStats, error: DecodeError| {
         stats.bytes_skipped += 1;
@@ -254,43 +242,29 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         }
     };
 
-    let version = Version(byte(VERSION_OFFSET));
-    if !version.is_supported() {
+    if !raw.version.is_supported() {
         stats.unsupported_version += 1;
+        let version = raw.version;
         return reject(stats, DecodeError::UnsupportedVersion { version });
     }
-    let len = usize::from(le16(PAYLOAD_LEN_OFFSET));
-    if len > MAX_PAYLOAD_LEN {
+    if raw.payload_len > MAX_PAYLOAD_LEN {
         stats.payload_too_long += 1;
+        let len = raw.payload_len;
         return reject(stats, DecodeError::PayloadTooLong { len });
     }
-    let total = FRAME_OVERHEAD + len;
-    let crc_offset = total - CRC_LEN;
-    if avail.len() < total {
-        return Step::NeedMore;
-    }
-    let (Some(covered), Some(payload)) = (
-        avail.get(SYNC_LEN..crc_offset),
-        avail.get(PAYLOAD_OFFSET..crc_offset),
-    ) else {
+    let total = raw.frame_len();
+    let Some(frame) = avail.get(..total) else {
         return Step::NeedMore;
     };
-    let computed = FRAME_CRC.checksum(covered);
-    let received = le16(crc_offset);
-    if computed != received {
+    if let Err((received, computed)) = check_crc(frame) {
         stats.bad_crc += 1;
         return reject(stats, DecodeError::BadCrc { received, computed });
     }
 
-    let header = Header {
-        version,
-        msg_type: byte(MSG_TYPE_OFFSET),
-        flags: byte(FLAGS_OFFSET),
-        seq: le16(SEQ_OFFSET),
-    };
+    let header = raw.header();
     // The CRC proved where this frame ends, so all of it is consumed even
     // when the payload is unusable.
-    let item = match Message::from_payload(header.msg_type, payload) {
+    let item = match Message::from_payload(header.msg_type, payload_of(frame)) {
         Ok(message) => {
             stats.frames_ok += 1;
             stats.bytes_in_frames += total as u64;
@@ -299,10 +273,14 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
             }
             Ok(Frame { header, message })
         }
-        Err(e) => {
+        Err(PayloadError::TooShort { len, expected }) => {
             stats.payload_too_short += 1;
             stats.bytes_skipped += total as u64;
-            Err(e)
+            Err(DecodeError::PayloadTooShort {
+                msg_type: header.msg_type,
+                len,
+                expected,
+            })
         }
     };
     Step::Yield {

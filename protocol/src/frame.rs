@@ -13,9 +13,14 @@
 //! ```
 //!
 //! Offsets are derived from the field lengths so that the table above, the
-//! decoder and the encoder cannot drift apart.
+//! decoder and the encoder cannot drift apart. This module owns the layout
+//! in both directions: [`Frame`] and its encoder, and [`RawHeader`], the
+//! header as the decoder reads it from the front of a candidate.
 
 use crc::{Crc, Table, CRC_16_XMODEM};
+
+use crate::message::Message;
+use crate::version::Version;
 
 /// The two bytes that start every frame. 0xC0 is rare in small
 /// little-endian sensor values and 0x4D is ASCII 'M' (magnetometer).
@@ -59,43 +64,6 @@ pub fn frame_crc(bytes: &[u8]) -> u16 {
     FRAME_CRC.checksum(bytes)
 }
 
-/// Protocol version byte: major in the high nibble, minor in the low nibble.
-///
-/// A different major version means the framing or a message layout changed
-/// incompatibly; a higher minor version only adds messages, fields at the
-/// end of payloads or flag bits, all of which an older receiver ignores.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct Version(pub u8);
-
-impl Version {
-    /// The version this crate speaks: 1.0.
-    pub const CURRENT: Version = Version::new(1, 0);
-
-    /// Builds a version byte; `major` and `minor` are truncated to 4 bits.
-    pub const fn new(major: u8, minor: u8) -> Self {
-        Version(((major & 0x0F) << 4) | (minor & 0x0F))
-    }
-
-    pub const fn major(self) -> u8 {
-        self.0 >> 4
-    }
-
-    pub const fn minor(self) -> u8 {
-        self.0 & 0x0F
-    }
-
-    /// Whether frames of this version can be decoded by this crate.
-    pub const fn is_supported(self) -> bool {
-        self.major() == Self::CURRENT.major()
-    }
-}
-
-impl std::fmt::Display for Version {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}.{}", self.major(), self.minor())
-    }
-}
-
 /// The fields of a frame header that survive decoding.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Header {
@@ -108,4 +76,167 @@ pub struct Header {
     pub flags: u8,
     /// Sender's sequence number; replies echo it in ACK/NAK.
     pub seq: u16,
+}
+
+/// A decoded frame: the header fields and the typed message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub header: Header,
+    pub message: Message,
+}
+
+/// The header fields of a candidate frame, read from the first
+/// [`PAYLOAD_OFFSET`] bytes before anything is known to be genuine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct RawHeader {
+    pub(crate) version: Version,
+    pub(crate) msg_type: u8,
+    pub(crate) flags: u8,
+    pub(crate) seq: u16,
+    pub(crate) payload_len: usize,
+}
+
+impl RawHeader {
+    /// Reads the header of the candidate at the front of `bytes`, which
+    /// starts with the sync; `None` until [`PAYLOAD_OFFSET`] bytes are there.
+    pub(crate) fn read(bytes: &[u8]) -> Option<Self> {
+        let head = bytes.get(..PAYLOAD_OFFSET)?;
+        let byte = |i: usize| head.get(i).copied().unwrap_or(0);
+        let le16 = |i: usize| u16::from_le_bytes([byte(i), byte(i + 1)]);
+        Some(Self {
+            version: Version(byte(VERSION_OFFSET)),
+            msg_type: byte(MSG_TYPE_OFFSET),
+            flags: byte(FLAGS_OFFSET),
+            seq: le16(SEQ_OFFSET),
+            payload_len: usize::from(le16(PAYLOAD_LEN_OFFSET)),
+        })
+    }
+
+    /// Length of the whole frame this header announces, sync to CRC.
+    pub(crate) fn frame_len(&self) -> usize {
+        FRAME_OVERHEAD + self.payload_len
+    }
+
+    pub(crate) fn header(&self) -> Header {
+        Header {
+            version: self.version,
+            msg_type: self.msg_type,
+            flags: self.flags,
+            seq: self.seq,
+        }
+    }
+}
+
+/// The CRC check of a complete candidate `frame` (sync to CRC, exactly
+/// `frame_len` bytes): `Err((received, computed))` on a mismatch.
+pub(crate) fn check_crc(frame: &[u8]) -> Result<(), (u16, u16)> {
+    let crc_offset = frame.len().saturating_sub(CRC_LEN);
+    let covered = frame.get(SYNC_LEN..crc_offset).unwrap_or_default();
+    let computed = FRAME_CRC.checksum(covered);
+    let tail = frame.get(crc_offset..).unwrap_or_default();
+    let received = match tail {
+        [lo, hi] => u16::from_le_bytes([*lo, *hi]),
+        _ => !computed,
+    };
+    if computed == received {
+        Ok(())
+    } else {
+        Err((received, computed))
+    }
+}
+
+/// The payload bytes of a complete frame.
+pub(crate) fn payload_of(frame: &[u8]) -> &[u8] {
+    frame
+        .get(PAYLOAD_OFFSET..frame.len().saturating_sub(CRC_LEN))
+        .unwrap_or_default()
+}
+
+/// Why a message could not be framed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum EncodeError {
+    /// Only possible for `Message::Unknown` with an oversize raw payload.
+    #[error("payload length {len} exceeds the maximum of {max}", max = MAX_PAYLOAD_LEN)]
+    PayloadTooLong { len: usize },
+}
+
+impl Frame {
+    /// A frame of the current protocol version with no flags set.
+    pub fn new(seq: u16, message: Message) -> Self {
+        Self {
+            header: Header {
+                version: Version::CURRENT,
+                msg_type: message.msg_type(),
+                flags: 0,
+                seq,
+            },
+            message,
+        }
+    }
+
+    /// Appends the encoded frame to `out` and returns its length. The type
+    /// code comes from the message; version, flags and sequence from the
+    /// header (so a received frame can be relayed unchanged).
+    pub fn encode_into(&self, out: &mut Vec<u8>) -> Result<usize, EncodeError> {
+        write_frame(
+            self.header.version,
+            self.header.flags,
+            self.header.seq,
+            &self.message,
+            out,
+        )
+    }
+
+    /// The encoded frame as a new vector.
+    pub fn to_bytes(&self) -> Result<Vec<u8>, EncodeError> {
+        let mut out = Vec::new();
+        self.encode_into(&mut out)?;
+        Ok(out)
+    }
+}
+
+/// Encodes `message` as a current-version frame with no flags and sequence
+/// `seq`, appending it to `out`; returns the frame length.
+pub fn encode_into(message: &Message, seq: u16, out: &mut Vec<u8>) -> Result<usize, EncodeError> {
+    write_frame(Version::CURRENT, 0, seq, message, out)
+}
+
+/// Encodes `message` as a current-version frame with sequence `seq`.
+pub fn encode(message: &Message, seq: u16) -> Result<Vec<u8>, EncodeError> {
+    let mut out = Vec::with_capacity(64);
+    encode_into(message, seq, &mut out)?;
+    Ok(out)
+}
+
+/// On error `out` is left exactly as it was.
+fn write_frame(
+    version: Version,
+    flags: u8,
+    seq: u16,
+    message: &Message,
+    out: &mut Vec<u8>,
+) -> Result<usize, EncodeError> {
+    let begin = out.len();
+    out.extend_from_slice(&SYNC);
+    out.push(version.0);
+    out.push(message.msg_type());
+    out.push(flags);
+    out.extend_from_slice(&seq.to_le_bytes());
+    out.extend_from_slice(&[0, 0]); // payload length, patched below
+    message.write_payload(out);
+
+    let len = out.len() - begin - PAYLOAD_OFFSET;
+    let len16 = match u16::try_from(len) {
+        Ok(l) if len <= MAX_PAYLOAD_LEN => l,
+        _ => {
+            out.truncate(begin);
+            return Err(EncodeError::PayloadTooLong { len });
+        }
+    };
+    if let Some(field) = out.get_mut(begin + PAYLOAD_LEN_OFFSET..begin + PAYLOAD_OFFSET) {
+        field.copy_from_slice(&len16.to_le_bytes());
+    }
+    let crc = FRAME_CRC.checksum(out.get(begin + SYNC_LEN..).unwrap_or_default());
+    out.extend_from_slice(&crc.to_le_bytes());
+    Ok(out.len() - begin)
 }

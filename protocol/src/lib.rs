@@ -24,34 +24,54 @@
 //! # Ok::<(), compassd_protocol::EncodeError>(())
 //! ```
 
-#[cfg(feature = "codec")]
-mod codec;
-mod decoder;
-mod encoder;
-mod frame;
-mod hid;
-mod message;
-mod params;
+// Modules in dependency order: each uses only those above it.
+//
+// * `macros`, `wire`, `version`, `code`: the bottom layer (coded-enum macros,
+//   little-endian field access, the version byte, the wire error code).
+// * `params`: schema v1 and the parameter image (validation answers with an
+//   `ErrorCode`).
+// * `message`: typed payloads; knows nothing of frames.
+// * `frame`: the frame layout in both directions: `Frame`, its encoder, the
+//   header reader and the CRC check.
+// * `decoder`: the streaming, resynchronising receiver built on `frame`.
+// * `hid`, `codec`: transports and adapters on top.
+mod macros;
+
+mod code;
+mod version;
 mod wire;
 
+mod params;
+
+mod message;
+
+mod frame;
+
+mod decoder;
+
+#[cfg(feature = "codec")]
+mod codec;
+mod hid;
+
+pub use code::ErrorCode;
 #[cfg(feature = "codec")]
 pub use codec::FrameCodec;
-pub use decoder::{DecodeError, DecodeStats, Decoder, Feed, Frame};
-pub use encoder::{encode, encode_into, EncodeError};
+pub use decoder::{DecodeError, DecodeStats, Decoder, Feed};
 pub use frame::{
-    frame_crc, Header, Version, FRAME_OVERHEAD, HEADER_LEN, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
+    encode, encode_into, frame_crc, EncodeError, Frame, Header, FRAME_OVERHEAD, HEADER_LEN,
+    MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
 };
 pub use hid::{
     hid_report_stream_bytes, hid_reports, HID_MAX_CHUNK, HID_REPORT_ID_IN, HID_REPORT_ID_OUT,
     HID_REPORT_LEN,
 };
 pub use message::{
-    Ack, CommitDone, DeviceError, DeviceInfo, ErrorCode, FactoryReset, FirmwareVersion, Heading,
-    HeadingFlags, Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamSet,
-    ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamControl, StreamSet, MODEL_LEN,
-    TRUE_HEADING_UNKNOWN,
+    Ack, CommitDone, DeviceError, DeviceInfo, FactoryReset, FirmwareVersion, Heading, HeadingFlags,
+    Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamSet, ParamValue, Sample,
+    SampleStatus, Status, StreamCommand, StreamControl, StreamSet, MODEL_LEN, TRUE_HEADING_UNKNOWN,
 };
 pub use params::{
     crc32c, ParamId, ParamImage, ParamInfo, ParamKind, MAX_BIAS_COUNTS, MAX_MATRIX_ELEMENT,
     PARAM_COUNT, PARAM_IMAGE_LEN, PARAM_SCHEMA, PARAM_SCHEMA_VERSION,
 };
+pub use version::Version;

@@ -7,9 +7,10 @@
 //! off the wire (`*_raw`); scaled accessors (`*_deg`, `*_c`, ...) sit next to
 //! them so no caller has to remember a scale factor.
 
-use crate::decoder::DecodeError;
-use crate::frame::Version;
+use crate::code::ErrorCode;
+use crate::macros::{code_enum, flag_set};
 use crate::params::ParamId;
+use crate::version::Version;
 use crate::wire::{Reader, Writer};
 
 /// Message type codes. The high nibble groups related messages.
@@ -92,95 +93,6 @@ impl MessageType {
             MessageType::Heading => Heading::WIRE_LEN,
             MessageType::Status => Status::WIRE_LEN,
         }
-    }
-}
-
-/// Declares a `u8`-coded enum whose unassigned codes are kept in `Other`,
-/// so decoding never fails on a value a newer peer introduced.
-macro_rules! code_enum {
-    ($(#[$meta:meta])* $name:ident { $($(#[$vmeta:meta])* $variant:ident = $code:literal,)* }) => {
-        $(#[$meta])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-        pub enum $name {
-            $($(#[$vmeta])* $variant,)*
-            /// A code this version does not assign.
-            Other(u8),
-        }
-
-        impl $name {
-            pub const fn from_u8(code: u8) -> Self {
-                match code {
-                    $($code => $name::$variant,)*
-                    other => $name::Other(other),
-                }
-            }
-
-            pub const fn to_u8(self) -> u8 {
-                match self {
-                    $($name::$variant => $code,)*
-                    $name::Other(other) => other,
-                }
-            }
-        }
-    };
-}
-
-/// Declares a bit-set newtype. Unknown bits are preserved but carry no
-/// meaning; senders must set them to 0.
-macro_rules! flag_set {
-    ($(#[$meta:meta])* $name:ident : $ty:ty { $($(#[$fmeta:meta])* $flag:ident = $bit:expr,)* }) => {
-        $(#[$meta])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
-        pub struct $name(pub $ty);
-
-        impl $name {
-            $($(#[$fmeta])* pub const $flag: $name = $name(1 << $bit);)*
-            /// No bits set.
-            pub const EMPTY: $name = $name(0);
-
-            pub const fn contains(self, other: $name) -> bool {
-                self.0 & other.0 == other.0
-            }
-
-            pub const fn union(self, other: $name) -> $name {
-                $name(self.0 | other.0)
-            }
-        }
-
-        impl std::ops::BitOr for $name {
-            type Output = $name;
-            fn bitor(self, rhs: $name) -> $name {
-                self.union(rhs)
-            }
-        }
-    };
-}
-
-code_enum! {
-    /// Reason code in NAK and status in COMMIT_DONE.
-    ErrorCode {
-        /// Success (only meaningful in COMMIT_DONE).
-        Ok = 0,
-        /// The message type is not implemented by the receiver.
-        UnknownMessage = 1,
-        /// Payload shorter than the type requires, or a field is malformed.
-        MalformedPayload = 2,
-        /// Parameter id not in the device's schema.
-        UnknownParam = 3,
-        /// Parameter value outside its schema range.
-        OutOfRange = 4,
-        /// Device cannot do this now (e.g. a commit is being written).
-        Busy = 5,
-        /// Parameters are write-protected (hardware strap or lock).
-        WriteProtected = 6,
-        /// PARAM_COMMIT's CRC does not match the staged image.
-        CrcMismatch = 7,
-        /// A field holds a value that is not allowed (bad command, bad key).
-        InvalidArgument = 8,
-        /// Non-volatile storage failed; the previous image is still in force.
-        StorageFailure = 9,
-        /// The frame's protocol version is not supported.
-        UnsupportedVersion = 10,
     }
 }
 
@@ -567,6 +479,15 @@ impl Status {
     pub const WIRE_LEN: usize = 1 + 4 * 5;
 }
 
+/// Why a CRC-valid payload could not be decoded. The frame decoder turns
+/// it into a [`DecodeError`](crate::DecodeError) with the header attached;
+/// this layer knows nothing about frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum PayloadError {
+    /// Shorter than the type's fixed wire length.
+    TooShort { len: usize, expected: usize },
+}
+
 /// Any message. `Unknown` carries a type this crate does not know (a newer
 /// minor version) with its raw payload, so callers can log or relay it.
 #[derive(Debug, Clone, PartialEq)]
@@ -692,7 +613,7 @@ impl Message {
     }
 
     /// Decodes a payload whose frame CRC has already been checked.
-    pub(crate) fn from_payload(msg_type: u8, payload: &[u8]) -> Result<Message, DecodeError> {
+    pub(crate) fn from_payload(msg_type: u8, payload: &[u8]) -> Result<Message, PayloadError> {
         let Some(known) = MessageType::from_u8(msg_type) else {
             return Ok(Message::Unknown {
                 msg_type,
@@ -701,8 +622,7 @@ impl Message {
         };
         let need = known.wire_len();
         if payload.len() < need {
-            return Err(DecodeError::PayloadTooShort {
-                msg_type,
+            return Err(PayloadError::TooShort {
                 len: payload.len(),
                 expected: need,
             });

@@ -17,7 +17,7 @@
 
 use crc::{Crc, CRC_32_ISCSI};
 
-use crate::message::ErrorCode;
+use crate::code::ErrorCode;
 
 /// Version of the parameter schema described here; reported in DEVICE_INFO.
 pub const PARAM_SCHEMA_VERSION: u16 = 1;
