@@ -11,10 +11,30 @@
 //! inside the false one (garbage that happened to contain the sync bytes, or
 //! a frame whose tail was lost) is therefore still found, because its bytes
 //! are still in the buffer.
+//!
+//! A false candidate whose length field is plausible waits for its
+//! announced bytes. While the line keeps carrying bytes that costs at most
+//! one maximum frame; on a quiet line (streams stopped, one reply expected)
+//! it would hold the reply forever. So the decoder also knows *time*, passed
+//! in by the caller and never read from a clock: a sender transmits a
+//! frame's bytes back to back, so an incomplete candidate followed by an
+//! idle gap of [`DEFAULT_IDLE_TIMEOUT`] is false (or lost its tail), and the
+//! buffered bytes are searched again from the byte after its sync
+//! ([`Decoder::handle_timeout`], `docs/protocol.md` 2.2).
 
 use crate::frame::{check_crc, payload_of, Frame, RawHeader, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC};
 use crate::message::{Message, PayloadError};
 use crate::version::Version;
+
+use std::time::{Duration, Instant};
+
+/// Idle gap after which an incomplete candidate is declared false
+/// (`docs/protocol.md` 2.2, `T_idle`). Senders keep a frame's bytes within
+/// 2 byte times of each other (174 µs at 115200 baud); the rest of the
+/// 50 ms covers what a host's transport adds on top (USB-serial latency
+/// timers of up to 16 ms, HID polling, scheduling) with a margin, and it is
+/// still short against the 500 ms a host waits for a reply.
+pub const DEFAULT_IDLE_TIMEOUT: Duration = Duration::from_millis(50);
 
 /// Buffer capacity. Twice the largest frame so several small frames can be
 /// accepted per `push` and compaction (a memmove) is rare.
@@ -33,6 +53,11 @@ pub enum DecodeError {
     /// The major version is not ours, so the rest of the header is meaningless.
     #[error("unsupported protocol version {version}")]
     UnsupportedVersion { version: Version },
+    /// An incomplete candidate was followed by an idle gap (2.2): it was a
+    /// false sync or a frame whose tail was lost. Its first byte is dropped
+    /// and the `buffered` bytes behind it are searched again.
+    #[error("incomplete frame of {buffered} buffered bytes abandoned after an idle gap")]
+    IdleTimeout { buffered: usize },
     /// A CRC-valid frame of a known type whose payload is too short for it.
     #[error("message type {msg_type:#04x}: payload of {len} bytes, need at least {expected}")]
     PayloadTooShort {
@@ -53,6 +78,7 @@ pub struct DecodeStats {
     payload_too_short: u64,
     bytes_skipped: u64,
     bytes_in_frames: u64,
+    idle_flushes: u64,
 }
 
 impl DecodeStats {
@@ -82,9 +108,19 @@ impl DecodeStats {
         self.payload_too_short
     }
 
+    /// Incomplete candidates abandoned after an idle gap
+    /// ([`DecodeError::IdleTimeout`]).
+    pub fn idle_flushes(&self) -> u64 {
+        self.idle_flushes
+    }
+
     /// Sum of all rejected candidates (every `Err` item yielded).
     pub fn errors(&self) -> u64 {
-        self.bad_crc + self.payload_too_long + self.unsupported_version + self.payload_too_short
+        self.bad_crc
+            + self.payload_too_long
+            + self.unsupported_version
+            + self.payload_too_short
+            + self.idle_flushes
     }
 
     /// Bytes discarded without becoming part of a yielded frame: those
@@ -116,6 +152,12 @@ pub struct Decoder {
     start: usize,
     end: usize,
     stats: DecodeStats,
+    idle_timeout: Duration,
+    /// When bytes were last handed in through the timed API.
+    last_rx: Option<Instant>,
+    /// Set once an idle gap has passed: every incomplete candidate now
+    /// buffered is stale and is abandoned by `next_frame`.
+    flushing: bool,
 }
 
 impl Default for Decoder {
@@ -126,11 +168,62 @@ impl Default for Decoder {
 
 impl Decoder {
     pub fn new() -> Self {
+        Self::with_idle_timeout(DEFAULT_IDLE_TIMEOUT)
+    }
+
+    /// A decoder whose idle gap is `idle_timeout` instead of
+    /// [`DEFAULT_IDLE_TIMEOUT`], for transports that batch bytes longer
+    /// (never shorter than the sender's guaranteed inter-byte gap).
+    pub fn with_idle_timeout(idle_timeout: Duration) -> Self {
         Self {
             buf: vec![0u8; BUF_CAP].into_boxed_slice(),
             start: 0,
             end: 0,
             stats: DecodeStats::default(),
+            idle_timeout,
+            last_rx: None,
+            flushing: false,
+        }
+    }
+
+    /// The idle gap this decoder applies.
+    pub fn idle_timeout(&self) -> Duration {
+        self.idle_timeout
+    }
+
+    /// Like [`feed`](Self::feed), for `input` received at `now`. If an
+    /// idle gap has passed since the previous bytes, the incomplete
+    /// candidates buffered before it are abandoned first (yielding
+    /// [`DecodeError::IdleTimeout`] and whatever frames lay behind them),
+    /// then `input` is decoded. Call it with the time the bytes were read;
+    /// `now` must not go backwards.
+    pub fn handle_bytes<'d, 'i>(&'d mut self, input: &'i [u8], now: Instant) -> Feed<'d, 'i> {
+        self.handle_timeout(now);
+        if !input.is_empty() {
+            self.last_rx = Some(now);
+        }
+        self.feed(input)
+    }
+
+    /// When [`handle_timeout`](Self::handle_timeout) should be called:
+    /// `idle_timeout` after the last bytes, while an incomplete candidate is
+    /// buffered. `None` when nothing is waiting (or only the untimed API
+    /// was used).
+    pub fn poll_timeout(&self) -> Option<Instant> {
+        if self.flushing || self.buffered_len() == 0 {
+            return None;
+        }
+        self.last_rx.map(|t| t + self.idle_timeout)
+    }
+
+    /// Tells the decoder that it is `now`. Once the idle gap has passed,
+    /// every incomplete candidate is stale: the following
+    /// [`next_frame`](Self::next_frame) calls drop each one's first byte,
+    /// yield [`DecodeError::IdleTimeout`], and deliver any frame found
+    /// behind it, until nothing is buffered.
+    pub fn handle_timeout(&mut self, now: Instant) {
+        if self.poll_timeout().is_some_and(|deadline| now >= deadline) {
+            self.flushing = true;
         }
     }
 
@@ -180,7 +273,17 @@ impl Decoder {
         loop {
             let avail = self.buf.get(self.start..self.end).unwrap_or_default();
             match step(avail, &mut self.stats) {
-                Step::NeedMore => return None,
+                Step::NeedMore if self.flushing && !avail.is_empty() => {
+                    let buffered = avail.len();
+                    self.stats.idle_flushes += 1;
+                    self.stats.bytes_skipped += 1;
+                    self.consume(1);
+                    return Some(Err(DecodeError::IdleTimeout { buffered }));
+                }
+                Step::NeedMore => {
+                    self.flushing = false;
+                    return None;
+                }
                 Step::Skip(n) => self.consume(n),
                 Step::Yield { consumed, item } => {
                     self.consume(consumed);

@@ -56,7 +56,7 @@ mod hid;
 pub use code::ErrorCode;
 #[cfg(feature = "codec")]
 pub use codec::FrameCodec;
-pub use decoder::{DecodeError, DecodeStats, Decoder, Feed};
+pub use decoder::{DecodeError, DecodeStats, Decoder, Feed, DEFAULT_IDLE_TIMEOUT};
 pub use frame::{
     encode, encode_into, frame_crc, EncodeError, Frame, Header, FRAME_OVERHEAD, HEADER_LEN,
     MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
