@@ -25,13 +25,15 @@ SYNC = b"\xc0\x4d"
 HEADER_LEN = 7  # version .. payload length, covered by the CRC
 FRAME_OVERHEAD = 11  # sync + header + CRC
 MAX_PAYLOAD = 512
+OWN_MAJOR, OWN_MINOR = 1, 1  # protocol 1.1
+IDLE_TIMEOUT_S = 0.050  # T_idle, section 2.2
 
 # Section 4: code -> (name, minimum payload length)
 TYPES = {
     0x01: ("ACK", 3),
     0x02: ("NAK", 4),
     0x10: ("DEVICE_INFO_REQUEST", 0),
-    0x11: ("DEVICE_INFO", 36),
+    0x11: ("DEVICE_INFO", 36),  # 38 from 1.1 (supported_rates)
     0x20: ("STREAM_CONTROL", 4),
     0x30: ("PARAM_SET", 6),
     0x31: ("PARAM_GET", 3),
@@ -44,6 +46,17 @@ TYPES = {
     0x41: ("HEADING", 22),
     0x50: ("STATUS", 21),
 }
+
+
+# Section 2.3: bits reserved in 1.0 and 1.1, per message type: (payload offset, field size, reserved mask).
+RESERVED = {
+    0x40: (28, 2, 0xFF80),  # SAMPLE status bits 7-15
+    0x41: (20, 2, 0xFFE0),  # HEADING flags bits 5-15
+    0x20: (1, 1, 0xFC),  # STREAM_CONTROL streams bits 2-7
+}
+
+# Section 4.4: supported_rates bit i -> Hz.
+RATE_TABLE = (1, 2, 5, 10, 20, 25, 40, 50, 80, 100, 125, 200, 250, 400, 500, 1000)
 
 
 def crc16_xmodem(data: bytes) -> int:
@@ -61,13 +74,19 @@ assert crc16_xmodem(b"123456789") == 0x31C3
 
 
 class Decoder:
-    """The resynchronising receiver of section 2.1: a rejected candidate drops only its first byte."""
+    """The resynchronising receiver of section 2.1: a rejected candidate drops only its first byte.
+
+    With a time passed to feed() it also applies the idle flush of section 2.2."""
 
     def __init__(self):
         self.buf = bytearray()
         self.counts = {}
         self.bad_crc = 0
-        self.unsupported_version = 0
+        self.bad_version = 0
+        self.unsupported_version = 0  # CRC-valid frames of the next major (a genuine foreign peer)
+        self.reserved_bits = 0
+        self.idle_flushes = 0
+        self.last_rx = None
         self.payload_too_long = 0
         self.payload_too_short = 0
         self.bytes_skipped = 0
@@ -78,9 +97,27 @@ class Decoder:
     def frames_ok(self) -> int:
         return sum(self.counts.values())
 
-    def feed(self, data: bytes):
-        """Appends bytes and returns the valid frames found, as (msg_type, seq, payload)."""
+    def feed(self, data: bytes, now=None):
+        """Appends bytes received at time `now` (seconds, or None for untimed input) and returns the valid
+        frames found, as (msg_type, seq, payload)."""
+        out = []
+        if now is not None and self.last_rx is not None and now - self.last_rx >= IDLE_TIMEOUT_S:
+            out += self.flush_idle()
+        if now is not None and data:
+            self.last_rx = now
         self.buf += data
+        return out + self._scan()
+
+    def flush_idle(self):
+        """Section 2.2: after an idle gap every incomplete candidate is false; rescan past each one."""
+        out = self._scan()
+        while self.buf:
+            self.idle_flushes += 1
+            self._reject()
+            out += self._scan()
+        return out
+
+    def _scan(self):
         out = []
         while True:
             start = self.buf.find(SYNC)
@@ -94,9 +131,10 @@ class Decoder:
             del self.buf[:start]
             if len(self.buf) < 9:
                 return out
-            version, msg_type, _flags, seq, length = struct.unpack_from("<BBBHH", self.buf, 2)
-            if version >> 4 != 1:
-                self.unsupported_version += 1
+            version, msg_type, flags, seq, length = struct.unpack_from("<BBBHH", self.buf, 2)
+            major, minor = version >> 4, version & 15
+            if not 1 <= major <= OWN_MAJOR + 1:
+                self.bad_version += 1
                 self._reject()
                 continue
             if length > MAX_PAYLOAD:
@@ -112,6 +150,16 @@ class Decoder:
                 self._reject()
                 continue
             payload = bytes(self.buf[9 : total - 2])
+            if major != OWN_MAJOR:
+                # Genuine frame of another major (section 6): consumed whole and reported.
+                self.unsupported_version += 1
+                self.bytes_skipped += total
+                del self.buf[:total]
+                continue
+            if minor <= OWN_MINOR and (flags != 0 or self._reserved(msg_type, payload)):
+                self.reserved_bits += 1
+                self._reject()
+                continue
             del self.buf[:total]
             known = TYPES.get(msg_type)
             if known is not None and len(payload) < known[1]:
@@ -123,6 +171,17 @@ class Decoder:
             if msg_type == 0x40:
                 self._sample(payload)
             out.append((msg_type, seq, payload))
+
+    @staticmethod
+    def _reserved(msg_type: int, payload: bytes) -> bool:
+        rule = RESERVED.get(msg_type)
+        if rule is None:
+            return False
+        offset, size, mask = rule
+        if len(payload) < offset + size:
+            return False  # too short: counted as such below
+        value = int.from_bytes(payload[offset : offset + size], "little")
+        return value & mask != 0
 
     def _reject(self):
         self.bytes_skipped += 1
@@ -158,8 +217,12 @@ def describe(msg_type: int, payload: bytes) -> str:
     if msg_type == 0x11:
         model = payload[:16].split(b"\0", 1)[0].decode("ascii", "replace")
         serial, fmaj, fmin, fpat, proto, acc, mag, schema, count = struct.unpack_from("<IBBBBffHH", payload, 16)
-        return "DEVICE_INFO model=%s serial=%d fw=%d.%d.%d protocol=%d.%d accel=%.1f mag=%.1f schema=%d params=%d" % (
-            model, serial, fmaj, fmin, fpat, proto >> 4, proto & 15, acc, mag, schema, count
+        rates = "unknown"  # a 1.0 device: the field is absent
+        if len(payload) >= 38:
+            (mask,) = struct.unpack_from("<H", payload, 36)
+            rates = ",".join(str(hz) for i, hz in enumerate(RATE_TABLE) if mask >> i & 1) or "unknown"
+        return "DEVICE_INFO model=%s serial=%d fw=%d.%d.%d protocol=%d.%d accel=%.1f mag=%.1f schema=%d params=%d rates=%s" % (
+            model, serial, fmaj, fmin, fpat, proto >> 4, proto & 15, acc, mag, schema, count, rates
         )
     name = TYPES.get(msg_type, ("UNKNOWN_0x%02X" % msg_type, 0))[0]
     return "%s %s" % (name, payload.hex())
@@ -193,7 +256,7 @@ def main(argv=None) -> int:
     deadline = time.monotonic() + args.seconds if args.seconds > 0 else None
     try:
         if args.request_info and args.device is not None:
-            header = struct.pack("<BBBHH", 0x10, 0x10, 0, 1, 0)
+            header = struct.pack("<BBBHH", OWN_MAJOR << 4 | OWN_MINOR, 0x10, 0, 1, 0)
             os.write(fd, SYNC + header + struct.pack("<H", crc16_xmodem(header)))
         while True:
             if args.frames > 0 and dec.frames_ok() >= args.frames:
@@ -203,8 +266,14 @@ def main(argv=None) -> int:
                 timeout = deadline - time.monotonic()
                 if timeout <= 0:
                     break
+            if dec.buf and dec.last_rx is not None:
+                timeout = min(timeout, max(0.0, dec.last_rx + IDLE_TIMEOUT_S - time.monotonic()))
             ready, _, _ = select.select([fd], [], [], timeout)
             if not ready:
+                if dec.buf and dec.last_rx is not None and time.monotonic() - dec.last_rx >= IDLE_TIMEOUT_S:
+                    for msg_type, seq, payload in dec.flush_idle():
+                        if args.verbose:
+                            print("seq=%5d %s" % (seq, describe(msg_type, payload)))
                 continue
             try:
                 data = os.read(fd, 4096)
@@ -212,7 +281,7 @@ def main(argv=None) -> int:
                 continue
             if not data:
                 break  # end of stdin
-            for msg_type, seq, payload in dec.feed(data):
+            for msg_type, seq, payload in dec.feed(data, time.monotonic()):
                 if args.verbose:
                     print("seq=%5d %s" % (seq, describe(msg_type, payload)))
     except KeyboardInterrupt:
@@ -227,7 +296,10 @@ def main(argv=None) -> int:
         print("%-20s %d" % (name, dec.counts[name]))
     print("frames_ok            %d" % dec.frames_ok())
     print("bad_crc              %d" % dec.bad_crc)
+    print("bad_version          %d" % dec.bad_version)
     print("unsupported_version  %d" % dec.unsupported_version)
+    print("reserved_bits        %d" % dec.reserved_bits)
+    print("idle_flushes         %d" % dec.idle_flushes)
     print("payload_too_long     %d" % dec.payload_too_long)
     print("payload_too_short    %d" % dec.payload_too_short)
     print("bytes_skipped        %d" % dec.bytes_skipped)

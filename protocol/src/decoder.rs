@@ -5,8 +5,8 @@
 //! at a *candidate* sync; everything before the first candidate is dropped
 //! (and counted) as soon as it is seen.
 //!
-//! When a candidate turns out to be false — unsupported major version,
-//! oversize length, or CRC mismatch — only its first byte is dropped and the
+//! When a candidate turns out to be false — oversize length, CRC mismatch,
+//! or reserved bits set — only its first byte is dropped and the
 //! search restarts from the next byte. A real frame that begins anywhere
 //! inside the false one (garbage that happened to contain the sync bytes, or
 //! a frame whose tail was lost) is therefore still found, because its bytes
@@ -50,9 +50,36 @@ pub enum DecodeError {
     /// The length field exceeds [`MAX_PAYLOAD_LEN`]; rejected before buffering.
     #[error("payload length {len} exceeds the maximum of {max}", max = MAX_PAYLOAD_LEN)]
     PayloadTooLong { len: usize },
-    /// The major version is not ours, so the rest of the header is meaningless.
-    #[error("unsupported protocol version {version}")]
-    UnsupportedVersion { version: Version },
+    /// The version byte names a major no peer of ours can speak (0, or more
+    /// than one beyond ours; spec 6): a false sync, rejected from the header.
+    #[error("version byte {version} cannot start a frame: false sync")]
+    BadVersion { version: Version },
+    /// A well-formed frame (valid CRC) of another major version: the
+    /// envelope (sync, version, type, sequence, length, CRC) is the same in
+    /// every major (spec 6), so the sender is a genuine peer that speaks
+    /// another protocol, not noise. A device answers NAK
+    /// `UNSUPPORTED_VERSION` echoing `msg_type` and `seq`; a host reports an
+    /// incompatible device. The whole frame is consumed.
+    #[error(
+        "protocol {version} frame (type {msg_type:#04x}, seq {seq}): unsupported major version"
+    )]
+    UnsupportedVersion {
+        version: Version,
+        msg_type: u8,
+        seq: u16,
+    },
+    /// A CRC-valid frame of a minor version this crate knows, with bits set
+    /// that the spec reserves (`field`: header flags, SAMPLE status, HEADING
+    /// flags or STREAM_CONTROL streams). A genuine sender never sets them,
+    /// so this is a corruption the CRC missed (or a false sync that matched
+    /// it): rejected like a false sync, one byte at a time.
+    #[error("message type {msg_type:#04x}, seq {seq}: reserved bits {bits:#06x} set in {field}")]
+    ReservedBits {
+        msg_type: u8,
+        seq: u16,
+        field: &'static str,
+        bits: u16,
+    },
     /// An incomplete candidate was followed by an idle gap (2.2): it was a
     /// false sync or a frame whose tail was lost. Its first byte is dropped
     /// and the `buffered` bytes behind it are searched again.
@@ -62,6 +89,8 @@ pub enum DecodeError {
     #[error("message type {msg_type:#04x}: payload of {len} bytes, need at least {expected}")]
     PayloadTooShort {
         msg_type: u8,
+        /// The frame's sequence number, for the NAK `MALFORMED_PAYLOAD`.
+        seq: u16,
         len: usize,
         expected: usize,
     },
@@ -79,6 +108,8 @@ pub struct DecodeStats {
     bytes_skipped: u64,
     bytes_in_frames: u64,
     idle_flushes: u64,
+    reserved_bits: u64,
+    bad_version: u64,
 }
 
 impl DecodeStats {
@@ -100,6 +131,11 @@ impl DecodeStats {
         self.payload_too_long
     }
 
+    /// CRC-valid frames of another (recognised) major version
+    /// ([`DecodeError::UnsupportedVersion`]): a genuine peer. Before
+    /// protocol 1.1 this counted every candidate with a foreign version
+    /// byte; noise now shows up as [`bad_version`](Self::bad_version) or
+    /// [`bad_crc`](Self::bad_crc).
     pub fn unsupported_version(&self) -> u64 {
         self.unsupported_version
     }
@@ -114,6 +150,18 @@ impl DecodeStats {
         self.idle_flushes
     }
 
+    /// Candidates rejected from the header for a version byte no peer can
+    /// send ([`DecodeError::BadVersion`]): noise.
+    pub fn bad_version(&self) -> u64 {
+        self.bad_version
+    }
+
+    /// CRC-valid frames rejected for reserved bits
+    /// ([`DecodeError::ReservedBits`]).
+    pub fn reserved_bits(&self) -> u64 {
+        self.reserved_bits
+    }
+
     /// Sum of all rejected candidates (every `Err` item yielded).
     pub fn errors(&self) -> u64 {
         self.bad_crc
@@ -121,6 +169,8 @@ impl DecodeStats {
             + self.unsupported_version
             + self.payload_too_short
             + self.idle_flushes
+            + self.reserved_bits
+            + self.bad_version
     }
 
     /// Bytes discarded without becoming part of a yielded frame: those
@@ -345,10 +395,10 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         }
     };
 
-    if !raw.version.is_supported() {
-        stats.unsupported_version += 1;
+    if !raw.version.is_recognised() {
+        stats.bad_version += 1;
         let version = raw.version;
-        return reject(stats, DecodeError::UnsupportedVersion { version });
+        return reject(stats, DecodeError::BadVersion { version });
     }
     if raw.payload_len > MAX_PAYLOAD_LEN {
         stats.payload_too_long += 1;
@@ -365,30 +415,81 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
     }
 
     let header = raw.header();
-    // The CRC proved where this frame ends, so all of it is consumed even
-    // when the payload is unusable.
-    let item = match Message::from_payload(header.msg_type, payload_of(frame)) {
+    let (msg_type, seq) = (header.msg_type, header.seq);
+    // The CRC proved where this frame ends, so all of it is consumed when
+    // it is genuine but unusable: another major, or a payload too short.
+    let drop_whole = |stats: &mut DecodeStats, error: DecodeError| {
+        stats.bytes_skipped += total as u64;
+        Step::Yield {
+            consumed: total,
+            item: Err(error),
+        }
+    };
+    if !header.version.is_supported() {
+        stats.unsupported_version += 1;
+        let version = header.version;
+        return drop_whole(
+            stats,
+            DecodeError::UnsupportedVersion {
+                version,
+                msg_type,
+                seq,
+            },
+        );
+    }
+    let known_minor = header.version.minor() <= Version::CURRENT.minor();
+    if known_minor && header.flags != 0 {
+        stats.reserved_bits += 1;
+        let bits = u16::from(header.flags);
+        let field = "header flags";
+        return reject(
+            stats,
+            DecodeError::ReservedBits {
+                msg_type,
+                seq,
+                field,
+                bits,
+            },
+        );
+    }
+    match Message::from_payload(header.version, msg_type, payload_of(frame)) {
         Ok(message) => {
             stats.frames_ok += 1;
             stats.bytes_in_frames += total as u64;
             if matches!(message, Message::Unknown { .. }) {
                 stats.unknown_type += 1;
             }
-            Ok(Frame { header, message })
+            Step::Yield {
+                consumed: total,
+                item: Ok(Frame { header, message }),
+            }
         }
         Err(PayloadError::TooShort { len, expected }) => {
             stats.payload_too_short += 1;
-            stats.bytes_skipped += total as u64;
-            Err(DecodeError::PayloadTooShort {
-                msg_type: header.msg_type,
-                len,
-                expected,
-            })
+            drop_whole(
+                stats,
+                DecodeError::PayloadTooShort {
+                    msg_type,
+                    seq,
+                    len,
+                    expected,
+                },
+            )
         }
-    };
-    Step::Yield {
-        consumed: total,
-        item,
+        // A corruption the CRC missed may also have hit the length field, so
+        // the frame's end is not proven: resume inside it, like a false sync.
+        Err(PayloadError::ReservedBits { field, bits }) => {
+            stats.reserved_bits += 1;
+            reject(
+                stats,
+                DecodeError::ReservedBits {
+                    msg_type,
+                    seq,
+                    field,
+                    bits,
+                },
+            )
+        }
     }
 }
 

@@ -67,8 +67,9 @@ pub use hid::{
 };
 pub use message::{
     Ack, CommitDone, DeviceError, DeviceInfo, FactoryReset, FirmwareVersion, Heading, HeadingFlags,
-    Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamSet, ParamValue, Sample,
-    SampleStatus, Status, StreamCommand, StreamControl, StreamSet, MODEL_LEN, TRUE_HEADING_UNKNOWN,
+    Incompatibility, Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamSet,
+    ParamValue, RateSet, Sample, SampleStatus, Status, StreamCommand, StreamControl, StreamSet,
+    MODEL_LEN, RATE_TABLE_HZ, TRUE_HEADING_UNKNOWN,
 };
 pub use params::{
     crc32c, ParamId, ParamImage, ParamInfo, ParamKind, MAX_BIAS_COUNTS, MAX_MATRIX_ELEMENT,

@@ -45,6 +45,14 @@ macro_rules! flag_set {
             $($(#[$fmeta])* pub const $flag: $name = $name(1 << $bit);)*
             /// No bits set.
             pub const EMPTY: $name = $name(0);
+            /// Every bit this version defines; the others are reserved.
+            pub const DEFINED: $name = $name(0 $(| (1 << $bit))*);
+
+            /// The bits set that this version reserves (must be 0 from a
+            /// sender of this minor version or an older one).
+            pub const fn reserved_bits(self) -> $ty {
+                self.0 & !Self::DEFINED.0
+            }
 
             pub const fn contains(self, other: $name) -> bool {
                 self.0 & other.0 == other.0

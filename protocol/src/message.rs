@@ -9,7 +9,7 @@
 
 use crate::code::ErrorCode;
 use crate::macros::{code_enum, flag_set};
-use crate::params::ParamId;
+use crate::params::{ParamId, PARAM_COUNT, PARAM_SCHEMA_VERSION};
 use crate::version::Version;
 use crate::wire::{Reader, Writer};
 
@@ -167,6 +167,64 @@ flag_set! {
     }
 }
 
+/// The thresholds behind HEADING's condition flags (`docs/protocol.md`
+/// 4.12.1), as functions so a device, the simulator and a host that
+/// recomputes the flags from SAMPLEs all draw the same lines.
+impl HeadingFlags {
+    /// g, m/s² (standard gravity).
+    pub const STANDARD_GRAVITY_MS2: f64 = 9.80665;
+    /// ACCEL_DYNAMIC when `| |a| - g |` exceeds this, m/s² (≈ 0.05 g: a
+    /// horizontal acceleration this large tilts the apparent vertical by
+    /// about 3°, which moves the heading by up to 3° · tan(dip)).
+    pub const ACCEL_DYNAMIC_MAGNITUDE_MS2: f64 = 0.5;
+    /// ACCEL_DYNAMIC also when the standard deviation of `|a|` over the last
+    /// [`ACCEL_DYNAMIC_WINDOW_S`](Self::ACCEL_DYNAMIC_WINDOW_S) exceeds this,
+    /// m/s² (a boat in a seaway, a car on a rough road: the mean can be g
+    /// while single samples are not).
+    pub const ACCEL_DYNAMIC_STD_MS2: f64 = 0.3;
+    /// Window of the `|a|` standard deviation, s.
+    pub const ACCEL_DYNAMIC_WINDOW_S: f64 = 1.0;
+    /// TILT_LIMIT when `|roll|` or `|pitch|` exceeds this, degrees: beyond
+    /// it the horizontal field is a small difference of large terms and an
+    /// error of 1° in tilt costs several degrees of heading.
+    pub const TILT_LIMIT_DEG: f64 = 70.0;
+    /// FIELD_ANOMALY when `| |m| - F_ref |` exceeds this fraction of `F_ref`.
+    pub const FIELD_ANOMALY_FRACTION: f64 = 0.10;
+    /// FIELD_ANOMALY when `|dip - dip_ref|` exceeds this, degrees.
+    pub const FIELD_ANOMALY_DIP_DEG: f64 = 5.0;
+    /// FIELD_ANOMALY whenever `|m|` is outside this range, µT (the
+    /// geomagnetic field is 22 to 67 µT everywhere on the surface).
+    pub const FIELD_PLAUSIBLE_UT: (f64, f64) = (20.0, 70.0);
+    /// Time constant of the running references `F_ref` and `dip_ref`, s.
+    pub const FIELD_REFERENCE_TAU_S: f64 = 60.0;
+
+    /// TILT_LIMIT for a solution's roll and pitch.
+    pub fn tilt_limit(roll_deg: f64, pitch_deg: f64) -> bool {
+        roll_deg.abs() > Self::TILT_LIMIT_DEG || pitch_deg.abs() > Self::TILT_LIMIT_DEG
+    }
+
+    /// ACCEL_DYNAMIC from this sample's `|a|` and the window's standard
+    /// deviation of `|a|` (both m/s²).
+    pub fn accel_dynamic(accel_norm_ms2: f64, window_std_ms2: f64) -> bool {
+        (accel_norm_ms2 - Self::STANDARD_GRAVITY_MS2).abs() > Self::ACCEL_DYNAMIC_MAGNITUDE_MS2
+            || window_std_ms2 > Self::ACCEL_DYNAMIC_STD_MS2
+    }
+
+    /// FIELD_ANOMALY from this sample's `|m|` and dip against the running
+    /// references (`None` until the device has one: only the plausible
+    /// range applies then).
+    pub fn field_anomaly(field_ut: f64, dip_deg: f64, reference: Option<(f64, f64)>) -> bool {
+        let (lo, hi) = Self::FIELD_PLAUSIBLE_UT;
+        if !(lo..=hi).contains(&field_ut) {
+            return true;
+        }
+        reference.is_some_and(|(f_ref, dip_ref)| {
+            (field_ut - f_ref).abs() > Self::FIELD_ANOMALY_FRACTION * f_ref
+                || (dip_deg - dip_ref).abs() > Self::FIELD_ANOMALY_DIP_DEG
+        })
+    }
+}
+
 flag_set! {
     /// Streams selected by STREAM_CONTROL.
     StreamSet: u8 {
@@ -224,10 +282,17 @@ pub struct DeviceInfo {
     pub mag_counts_per_ut: f32,
     pub param_schema_version: u16,
     pub param_count: u16,
+    /// Output rates STREAM_CONTROL accepts (protocol 1.1). `None` when the
+    /// payload ends before the field (a 1.0 device): the rates are then
+    /// unknown, and a host learns them only from NAK `INVALID_ARGUMENT`.
+    pub supported_rates: Option<RateSet>,
 }
 
 impl DeviceInfo {
+    /// Minimum payload: the 1.0 layout. 1.1 appends `supported_rates`.
     pub const WIRE_LEN: usize = MODEL_LEN + 4 + 3 + 1 + 4 + 4 + 2 + 2;
+    /// Payload length of a 1.1 DEVICE_INFO (with `supported_rates`).
+    pub const WIRE_LEN_V1_1: usize = Self::WIRE_LEN + 2;
 
     /// Packs `name` into the NUL-padded model field, truncating at 16 bytes.
     pub fn model_field(name: &str) -> [u8; MODEL_LEN] {
@@ -238,17 +303,123 @@ impl DeviceInfo {
         out
     }
 
-    /// Whether a host built on this crate may talk to the device: same
-    /// protocol major version and a parameter schema it knows.
+    /// Whether a host built on this crate may talk to the device; see
+    /// [`check_compatible`](Self::check_compatible) for the reason.
     pub fn is_compatible(&self) -> bool {
-        self.protocol_version.is_supported()
-            && self.param_schema_version == crate::params::PARAM_SCHEMA_VERSION
+        self.check_compatible().is_ok()
+    }
+
+    /// The check a host makes wherever it opens a device, before sending any
+    /// other command (`docs/protocol.md` 4.4): the same protocol major, a
+    /// parameter schema this crate knows, and the parameter count that
+    /// schema defines. A device that reports 27 parameters under schema 1
+    /// is not a schema-1 device, whatever it says, and writing a 26-slot
+    /// image to it would commit something neither side can describe.
+    pub fn check_compatible(&self) -> Result<(), Incompatibility> {
+        if !self.protocol_version.is_supported() {
+            return Err(Incompatibility::ProtocolMajor {
+                device: self.protocol_version,
+                host: Version::CURRENT,
+            });
+        }
+        if self.param_schema_version != PARAM_SCHEMA_VERSION {
+            return Err(Incompatibility::Schema {
+                device: self.param_schema_version,
+                host: PARAM_SCHEMA_VERSION,
+            });
+        }
+        if usize::from(self.param_count) != PARAM_COUNT {
+            return Err(Incompatibility::ParamCount {
+                schema: self.param_schema_version,
+                device: self.param_count,
+                expected: PARAM_COUNT as u16,
+            });
+        }
+        Ok(())
+    }
+
+    /// Whether the device produces `rate_hz`: `Some(true/false)` from a 1.1
+    /// device's `supported_rates`, `None` when it did not say (1.0, or an
+    /// empty set, which a 1.1 device must not send).
+    pub fn supports_rate(&self, rate_hz: u16) -> Option<bool> {
+        self.supported_rates
+            .filter(|r| !r.is_empty())
+            .map(|r| r.contains_hz(rate_hz))
     }
 
     /// Model name up to the first NUL; `None` if it is not UTF-8.
     pub fn model_str(&self) -> Option<&str> {
         let end = self.model.iter().position(|b| *b == 0).unwrap_or(MODEL_LEN);
         std::str::from_utf8(self.model.get(..end)?).ok()
+    }
+}
+
+/// Why a host must not talk to a device (beyond DEVICE_INFO).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum Incompatibility {
+    /// The device speaks another protocol major version.
+    #[error("the module speaks protocol {device}; this host speaks {host} (a different major)")]
+    ProtocolMajor { device: Version, host: Version },
+    /// The device's parameter schema is not one this host knows.
+    #[error("the module's parameter schema is {device}; this host knows schema {host}")]
+    Schema { device: u16, host: u16 },
+    /// The schema is known but the device reports a different parameter count.
+    #[error("the module reports {device} parameters under schema {schema}, which has {expected}")]
+    ParamCount {
+        schema: u16,
+        device: u16,
+        expected: u16,
+    },
+}
+
+/// The output rates a protocol 1.1 DEVICE_INFO can announce, in Hz, by bit
+/// position (bit `i` of [`RateSet`] is `RATE_TABLE_HZ[i]`). A fixed table
+/// keeps the field two bytes long and DEVICE_INFO of fixed length, so a
+/// later minor version can still append fields after it.
+pub const RATE_TABLE_HZ: [u16; 16] = [
+    1, 2, 5, 10, 20, 25, 40, 50, 80, 100, 125, 200, 250, 400, 500, 1000,
+];
+
+/// The set of output rates a device supports (DEVICE_INFO, protocol 1.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct RateSet(pub u16);
+
+impl RateSet {
+    /// The set holding exactly the listed rates; rates not in
+    /// [`RATE_TABLE_HZ`] are left out (they cannot be announced).
+    pub fn from_hz(rates: &[u16]) -> Self {
+        let mut bits = 0u16;
+        for (i, hz) in RATE_TABLE_HZ.iter().enumerate() {
+            if rates.contains(hz) {
+                bits |= 1 << i;
+            }
+        }
+        RateSet(bits)
+    }
+
+    pub const fn is_empty(self) -> bool {
+        self.0 == 0
+    }
+
+    /// Whether `rate_hz` is in the set.
+    pub fn contains_hz(self, rate_hz: u16) -> bool {
+        self.iter_hz().any(|hz| hz == rate_hz)
+    }
+
+    /// The rates in the set, ascending.
+    pub fn iter_hz(self) -> impl Iterator<Item = u16> {
+        RATE_TABLE_HZ
+            .into_iter()
+            .enumerate()
+            .filter(move |(i, _)| self.0 & (1 << i) != 0)
+            .map(|(_, hz)| hz)
+    }
+
+    /// The supported rate closest to `rate_hz` (the higher one on a tie), so
+    /// a host can say what it will use instead of being refused.
+    pub fn nearest(self, rate_hz: u16) -> Option<u16> {
+        self.iter_hz()
+            .min_by_key(|hz| (hz.abs_diff(rate_hz), std::cmp::Reverse(*hz)))
     }
 }
 
@@ -486,6 +657,8 @@ impl Status {
 pub(crate) enum PayloadError {
     /// Shorter than the type's fixed wire length.
     TooShort { len: usize, expected: usize },
+    /// A field has bits set that the frame's (known) minor version reserves.
+    ReservedBits { field: &'static str, bits: u16 },
 }
 
 /// Any message. `Unknown` carries a type this crate does not know (a newer
@@ -556,6 +729,9 @@ impl Message {
                     .f32(m.mag_counts_per_ut)
                     .u16(m.param_schema_version)
                     .u16(m.param_count);
+                if let Some(rates) = m.supported_rates {
+                    w.u16(rates.0);
+                }
             }
             Message::StreamControl(m) => {
                 w.u8(m.command.to_u8()).u8(m.streams.0).u16(m.rate_hz);
@@ -612,8 +788,40 @@ impl Message {
         }
     }
 
-    /// Decodes a payload whose frame CRC has already been checked.
-    pub(crate) fn from_payload(msg_type: u8, payload: &[u8]) -> Result<Message, PayloadError> {
+    /// Decodes a payload whose frame CRC has already been checked, sent in
+    /// a frame of `version` (whose major is ours). Reserved bits are checked
+    /// only for a minor version this crate knows: a newer minor may define
+    /// them.
+    pub(crate) fn from_payload(
+        version: Version,
+        msg_type: u8,
+        payload: &[u8],
+    ) -> Result<Message, PayloadError> {
+        let message = Self::from_payload_unchecked(msg_type, payload)?;
+        if version.minor() <= Version::CURRENT.minor() {
+            if let Some((field, bits)) = message.reserved_bits() {
+                return Err(PayloadError::ReservedBits { field, bits });
+            }
+        }
+        Ok(message)
+    }
+
+    /// The first field with reserved bits set (as of this crate's version),
+    /// by name, and those bits.
+    fn reserved_bits(&self) -> Option<(&'static str, u16)> {
+        let (field, bits) = match self {
+            Message::Sample(m) => ("SAMPLE status", m.status.reserved_bits()),
+            Message::Heading(m) => ("HEADING flags", m.flags.reserved_bits()),
+            Message::StreamControl(m) => (
+                "STREAM_CONTROL streams",
+                u16::from(m.streams.reserved_bits()),
+            ),
+            _ => return None,
+        };
+        (bits != 0).then_some((field, bits))
+    }
+
+    fn from_payload_unchecked(msg_type: u8, payload: &[u8]) -> Result<Message, PayloadError> {
         let Some(known) = MessageType::from_u8(msg_type) else {
             return Ok(Message::Unknown {
                 msg_type,
@@ -652,6 +860,8 @@ impl Message {
                 mag_counts_per_ut: r.f32(),
                 param_schema_version: r.u16(),
                 param_count: r.u16(),
+                supported_rates: (payload.len() >= DeviceInfo::WIRE_LEN_V1_1)
+                    .then(|| RateSet(r.u16())),
             }),
             MessageType::StreamControl => Message::StreamControl(StreamControl {
                 command: StreamCommand::from_u8(r.u8()),

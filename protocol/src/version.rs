@@ -13,8 +13,10 @@
 pub struct Version(pub u8);
 
 impl Version {
-    /// The version this crate speaks: 1.0.
-    pub const CURRENT: Version = Version::new(1, 0);
+    /// The version this crate speaks: 1.1 (1.0 plus DEVICE_INFO's
+    /// `supported_rates`, the reserved-bit rule and foreign-major frames;
+    /// `docs/protocol.md` 6).
+    pub const CURRENT: Version = Version::new(1, 1);
 
     /// Builds a version byte; `major` and `minor` are truncated to 4 bits.
     pub const fn new(major: u8, minor: u8) -> Self {
@@ -27,6 +29,16 @@ impl Version {
 
     pub const fn minor(self) -> u8 {
         self.0 & 0x0F
+    }
+
+    /// Whether a receiver of this crate's major can meet frames of this
+    /// version at all: majors 1 up to one beyond its own (spec 6). A
+    /// candidate with any other version byte is noise and is rejected from
+    /// the header alone, before waiting for its payload; one of a recognised
+    /// foreign major is CRC-checked, so a genuine peer that speaks the next
+    /// major is told apart from noise.
+    pub const fn is_recognised(self) -> bool {
+        self.major() >= 1 && self.major() <= Self::CURRENT.major() + 1
     }
 
     /// Whether frames of this version can be decoded by this crate.

@@ -10,8 +10,8 @@ use compassd_protocol::{
     crc32c as crate_crc32c, encode, encode_into, frame_crc, Ack, CommitDone, DecodeError, Decoder,
     DeviceError, DeviceInfo, EncodeError, ErrorCode, FactoryReset, FirmwareVersion, Frame, Heading,
     HeadingFlags, Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamId, ParamImage,
-    ParamSet, ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamControl, StreamSet,
-    Version, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, PARAM_COUNT, PARAM_IMAGE_LEN, PARAM_SCHEMA,
+    ParamSet, ParamValue, RateSet, Sample, SampleStatus, Status, StreamCommand, StreamControl,
+    StreamSet, Version, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, PARAM_COUNT, PARAM_IMAGE_LEN, PARAM_SCHEMA,
 };
 
 fn decode_all(bytes: &[u8]) -> (Vec<Result<Frame, DecodeError>>, Decoder) {
@@ -98,6 +98,38 @@ fn every_message_type_matches_hand_written_layout() {
                 mag_counts_per_ut: 100.0,
                 param_schema_version: 1,
                 param_count: 26,
+                supported_rates: None,
+            }),
+        ),
+        (
+            T_DEVICE_INFO,
+            Payload::default()
+                .bytes(&model)
+                .u32(0xDEAD_BEEF)
+                .u8(1)
+                .u8(2)
+                .u8(3)
+                .u8(0x11)
+                .f32(1670.7)
+                .f32(100.0)
+                .u16(1)
+                .u16(26)
+                .u16(0b0000_0010_1000_0000) // 50 and 100 Hz (bits 7 and 9)
+                .0,
+            Message::DeviceInfo(DeviceInfo {
+                model,
+                serial: 0xDEAD_BEEF,
+                firmware: FirmwareVersion {
+                    major: 1,
+                    minor: 2,
+                    patch: 3,
+                },
+                protocol_version: Version::new(1, 1),
+                accel_counts_per_ms2: 1670.7,
+                mag_counts_per_ut: 100.0,
+                param_schema_version: 1,
+                param_count: 26,
+                supported_rates: Some(RateSet::from_hz(&[50, 100])),
             }),
         ),
         (
@@ -204,12 +236,20 @@ fn every_message_type_matches_hand_written_layout() {
     ];
     assert_eq!(
         cases.len(),
-        MessageType::ALL.len(),
-        "one case per message type"
+        MessageType::ALL.len() + 1,
+        "one case per message type, two for DEVICE_INFO (1.0 and 1.1)"
     );
     for (i, (msg_type, payload, expected)) in cases.into_iter().enumerate() {
         let known = MessageType::from_u8(msg_type).unwrap();
-        assert_eq!(payload.len(), known.wire_len(), "{known:?} wire length");
+        // The minimum, or DEVICE_INFO's 1.1 length with `supported_rates`.
+        let full = match known {
+            MessageType::DeviceInfo => DeviceInfo::WIRE_LEN_V1_1,
+            _ => known.wire_len(),
+        };
+        assert!(
+            payload.len() == known.wire_len() || payload.len() == full,
+            "{known:?} wire length"
+        );
         let bytes = frame(msg_type, i as u16, &payload);
         let (items, decoder) = decode_all(&bytes);
         assert_eq!(items.len(), 1, "{known:?}");
@@ -266,6 +306,7 @@ fn scaled_accessors() {
         mag_counts_per_ut: 1.0,
         param_schema_version: 1,
         param_count: 26,
+        supported_rates: None,
     };
     assert_eq!(info.model_str(), Some("AMRC-3"));
     assert!(info.is_compatible());
@@ -454,19 +495,30 @@ fn maximum_payload_is_accepted() {
 }
 
 #[test]
-fn unsupported_major_version_is_counted_and_skipped() {
+fn well_formed_frame_of_another_major_is_surfaced_with_its_type_and_sequence() {
     let sample = SampleFields::example(4);
     let mut bytes = raw_frame(0x20, T_SAMPLE, 0, 1, &sample.payload());
-    bytes.extend(raw_frame(0x00, T_SAMPLE, 0, 2, &sample.payload()));
+    bytes.extend(raw_frame(0x00, T_DEVICE_INFO_REQUEST, 0x80, 2, &[]));
     bytes.extend(raw_frame(0x1F, T_SAMPLE, 0, 3, &sample.payload())); // minor 15: fine
     let (items, decoder) = decode_all(&bytes);
     assert_eq!(
         items[0],
         Err(DecodeError::UnsupportedVersion {
-            version: Version(0x20)
+            version: Version(0x20),
+            msg_type: T_SAMPLE,
+            seq: 1,
         })
     );
-    assert_eq!(decoder.stats().unsupported_version(), 2);
+    // Major 0 is never assigned: noise, rejected from the header alone.
+    assert_eq!(
+        items[1],
+        Err(DecodeError::BadVersion {
+            version: Version(0x00)
+        })
+    );
+    assert_eq!(decoder.stats().unsupported_version(), 1);
+    assert_eq!(decoder.stats().bad_version(), 1);
+    assert_eq!(decoder.stats().bad_crc(), 0);
     assert_eq!(messages(&items), vec![sample_message(&sample)]);
     let ok = items.iter().find_map(|r| r.as_ref().ok()).unwrap();
     assert_eq!(ok.header.version, Version::new(1, 15));
@@ -478,7 +530,8 @@ fn unknown_type_unknown_flags_and_trailing_bytes_are_tolerated() {
     let mut longer = sample.payload();
     longer.extend([1, 2, 3, 4]);
     let mut bytes = raw_frame(0x10, 0x7E, 0, 1, &[9, 8, 7]);
-    bytes.extend(raw_frame(0x10, T_SAMPLE, 0xFF, 2, &sample.payload()));
+    // Flags are reserved in 1.0 and 1.1, but a 1.2 sender may define them.
+    bytes.extend(raw_frame(0x12, T_SAMPLE, 0xFF, 2, &sample.payload()));
     bytes.extend(frame(T_SAMPLE, 3, &longer));
     let (items, decoder) = decode_all(&bytes);
     let frames: Vec<Frame> = items.into_iter().map(Result::unwrap).collect();
@@ -508,6 +561,7 @@ fn short_payload_for_known_type_is_an_error_item() {
         items[0],
         Err(DecodeError::PayloadTooShort {
             msg_type: T_SAMPLE,
+            seq: 1,
             len: 29,
             expected: 30
         })
@@ -516,6 +570,7 @@ fn short_payload_for_known_type_is_an_error_item() {
         items[1],
         Err(DecodeError::PayloadTooShort {
             msg_type: T_PARAM_SET,
+            seq: 2,
             len: 3,
             expected: 6
         })
@@ -583,7 +638,7 @@ fn counters_match_injected_faults() {
     assert_eq!(oks, injected[0]);
     assert_eq!(s.bad_crc(), injected[1]);
     assert_eq!(s.payload_too_long(), injected[2]);
-    assert_eq!(s.unsupported_version(), injected[3]);
+    assert_eq!(s.bad_version(), injected[3]); // major 3: beyond the next one, so noise
     assert_eq!(s.payload_too_short(), injected[4]);
     assert_eq!(s.errors(), errs);
     // Every byte not in a yielded frame is counted as skipped.

@@ -9,8 +9,8 @@ use compassd_protocol::ParamSet;
 use compassd_protocol::{
     encode, Ack, CommitDone, Decoder, DeviceError, DeviceInfo, ErrorCode, FactoryReset,
     FirmwareVersion, Frame, Heading, HeadingFlags, Message, MessageType, Nak, ParamBank,
-    ParamCommit, ParamGet, ParamId, ParamValue, Sample, SampleStatus, Status, StreamCommand,
-    StreamControl, StreamSet, Version, MAX_FRAME_LEN, MAX_PAYLOAD_LEN,
+    ParamCommit, ParamGet, ParamId, ParamValue, RateSet, Sample, SampleStatus, Status,
+    StreamCommand, StreamControl, StreamSet, Version, MAX_FRAME_LEN, MAX_PAYLOAD_LEN,
 };
 use proptest::prelude::*;
 use proptest::strategy::Union;
@@ -48,8 +48,9 @@ fn message() -> impl Strategy<Value = Message> {
             finite_f32(),
             any::<u16>(),
             any::<u16>(),
+            any::<Option<u16>>(),
         )
-            .prop_map(|(model, serial, fw, pv, acc, mag, schema, count)| {
+            .prop_map(|(model, serial, fw, pv, acc, mag, schema, count, rates)| {
                 Message::DeviceInfo(DeviceInfo {
                     model,
                     serial,
@@ -63,6 +64,7 @@ fn message() -> impl Strategy<Value = Message> {
                     mag_counts_per_ut: mag,
                     param_schema_version: schema,
                     param_count: count,
+                    supported_rates: rates.map(RateSet),
                 })
             })
             .boxed(),
@@ -70,7 +72,7 @@ fn message() -> impl Strategy<Value = Message> {
             .prop_map(|(c, s, rate_hz)| {
                 Message::StreamControl(StreamControl {
                     command: StreamCommand::from_u8(c),
-                    streams: StreamSet(s),
+                    streams: StreamSet(s & StreamSet::DEFINED.0),
                     rate_hz,
                 })
             })
@@ -127,7 +129,7 @@ fn message() -> impl Strategy<Value = Message> {
                     mag_set_raw: set,
                     mag_reset_raw: reset,
                     temperature_raw: temp,
-                    status: SampleStatus(status),
+                    status: SampleStatus(status & SampleStatus::DEFINED.0),
                 })
             })
             .boxed(),
@@ -152,7 +154,7 @@ fn message() -> impl Strategy<Value = Message> {
                     pitch_raw: p,
                     field_raw: f,
                     dip_raw: d,
-                    flags: HeadingFlags(fl),
+                    flags: HeadingFlags(fl & HeadingFlags::DEFINED.0),
                 })
             })
             .boxed(),
@@ -210,10 +212,11 @@ proptest! {
         let mut decoder = Decoder::new();
         let frames = decode_everything(&mut decoder, &garbage, chunk);
         prop_assert!(decoder.buffered_len() <= 2 * MAX_FRAME_LEN);
-        let in_frames: usize = frames.iter().map(|f| f.to_bytes().map_or(0, |b| b.len())).sum();
+        let reencoded: usize = frames.iter().map(|f| f.to_bytes().map_or(0, |b| b.len())).sum();
         let s = decoder.stats();
+        prop_assert!(reencoded as u64 <= s.bytes_in_frames());
         prop_assert_eq!(
-            s.bytes_skipped() as usize + decoder.buffered_len() + in_frames,
+            s.bytes_skipped() as usize + decoder.buffered_len() + s.bytes_in_frames() as usize,
             garbage.len()
         );
     }

@@ -14,10 +14,11 @@ mod common;
 use std::fmt::Write as _;
 
 use compassd_protocol::{
-    Ack, CommitDone, Decoder, DeviceError, DeviceInfo, ErrorCode, FactoryReset, FirmwareVersion,
-    Frame, Header, Heading, HeadingFlags, Message, MessageType, Nak, ParamBank, ParamCommit,
-    ParamGet, ParamId, ParamImage, ParamSet, ParamValue, Sample, SampleStatus, Status,
-    StreamCommand, StreamControl, StreamSet, Version, PARAM_COUNT, PARAM_SCHEMA_VERSION,
+    Ack, CommitDone, DecodeError, Decoder, DeviceError, DeviceInfo, ErrorCode, FactoryReset,
+    FirmwareVersion, Frame, Header, Heading, HeadingFlags, Message, MessageType, Nak, ParamBank,
+    ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, ParamValue, RateSet, Sample,
+    SampleStatus, Status, StreamCommand, StreamControl, StreamSet, Version, PARAM_COUNT,
+    PARAM_SCHEMA_VERSION,
 };
 
 const DOC: &str = include_str!("../../docs/protocol.md");
@@ -35,6 +36,9 @@ struct Vector {
     title: &'static str,
     note: String,
     frame: Frame,
+    /// `Some` when a receiver must *reject* these bytes with this error
+    /// item instead of delivering the frame.
+    rejected: Option<DecodeError>,
 }
 
 fn v(title: &'static str, note: &str, seq: u16, message: Message) -> Vector {
@@ -42,6 +46,47 @@ fn v(title: &'static str, note: &str, seq: u16, message: Message) -> Vector {
         title,
         note: note.to_string(),
         frame: Frame::new(seq, message),
+        rejected: None,
+    }
+}
+
+/// A vector whose header is given in full (another version, flags).
+fn raw(title: &'static str, note: &str, header: Header, message: Message) -> Vector {
+    Vector {
+        title,
+        note: note.to_string(),
+        frame: Frame { header, message },
+        rejected: None,
+    }
+}
+
+fn example_info() -> DeviceInfo {
+    DeviceInfo {
+        model: DeviceInfo::model_field("AMRC-3"),
+        serial: 0x00C0_FFEE,
+        firmware: FirmwareVersion {
+            major: 1,
+            minor: 2,
+            patch: 3,
+        },
+        protocol_version: Version::CURRENT,
+        accel_counts_per_ms2: ACCEL_SCALE,
+        mag_counts_per_ut: MAG_SCALE,
+        param_schema_version: PARAM_SCHEMA_VERSION,
+        param_count: PARAM_COUNT as u16,
+        supported_rates: Some(RateSet::from_hz(&[10, 25, 50, 100])),
+    }
+}
+
+fn example_sample(status: SampleStatus) -> Sample {
+    Sample {
+        timestamp_us: 1_000_000,
+        counter: 100,
+        accel_raw: [12, -34, -16_384],
+        mag_set_raw: [1200, -800, 2100],
+        mag_reset_raw: [-1100, 900, -1900],
+        temperature_raw: 2345,
+        status,
     }
 }
 
@@ -67,18 +112,21 @@ fn vectors() -> Vec<Vector> {
         v("DEVICE_INFO_REQUEST", "Empty payload.", 1, Message::DeviceInfoRequest),
         v(
             "DEVICE_INFO",
-            "Model \"AMRC-3\", serial 0x00C0FFEE, firmware 1.2.3, protocol 1.0, \
-             1670.7 counts per m/s², 100.0 counts per µT, schema 1 with 26 parameters.",
+            "Model \"AMRC-3\", serial 0x00C0FFEE, firmware 1.2.3, protocol 1.1, \
+             1670.7 counts per m/s², 100.0 counts per µT, schema 1 with 26 parameters, \
+             supported rates 10, 25, 50 and 100 Hz (bits 3, 5, 7, 9: `0x02a8`).",
             0x0100,
+            Message::DeviceInfo(example_info()),
+        ),
+        raw(
+            "DEVICE_INFO from a 1.0 device",
+            "The same device on firmware that speaks protocol 1.0: the payload ends after \
+             `param_count`, so `supported_rates` is `None` (unknown), and the host accepts it.",
+            Header { version: Version::new(1, 0), msg_type: 0x11, flags: 0, seq: 0x0100 },
             Message::DeviceInfo(DeviceInfo {
-                model: DeviceInfo::model_field("AMRC-3"),
-                serial: 0x00C0_FFEE,
-                firmware: FirmwareVersion { major: 1, minor: 2, patch: 3 },
-                protocol_version: Version::CURRENT,
-                accel_counts_per_ms2: ACCEL_SCALE,
-                mag_counts_per_ut: MAG_SCALE,
-                param_schema_version: PARAM_SCHEMA_VERSION,
-                param_count: PARAM_COUNT as u16,
+                protocol_version: Version::new(1, 0),
+                supported_rates: None,
+                ..example_info()
             }),
         ),
         v(
@@ -180,20 +228,58 @@ fn vectors() -> Vec<Vector> {
                 samples_dropped: 0,
             }),
         ),
+        raw(
+            "Unknown type (forward compatibility)",
+            "Version 1.2, type 0x7E, flag bit 7 set, payload 01 02 03. A 1.1 host yields it \
+             as `Message::Unknown` and ignores the flag: it cannot know what a newer minor \
+             defines.",
+            Header { version: Version::new(1, 2), msg_type: 0x7E, flags: 0x80, seq: 11 },
+            Message::Unknown { msg_type: 0x7E, payload: vec![1, 2, 3] },
+        ),
         Vector {
-            title: "Unknown type (forward compatibility)",
-            note: "Version 1.1, type 0x7E, flag bit 7 set, payload 01 02 03. A 1.0 host yields it \
-                   as `Message::Unknown` and ignores the flag."
-                .to_string(),
-            frame: Frame {
-                header: Header {
-                    version: Version::new(1, 1),
-                    msg_type: 0x7E,
-                    flags: 0x80,
-                    seq: 11,
-                },
-                message: Message::Unknown { msg_type: 0x7E, payload: vec![1, 2, 3] },
-            },
+            rejected: Some(DecodeError::UnsupportedVersion {
+                version: Version::new(2, 0),
+                msg_type: 0x10,
+                seq: 12,
+            }),
+            ..raw(
+                "Another major version (2.0)",
+                "A protocol 2.0 DEVICE_INFO_REQUEST. The envelope is the same in every major, \
+                 so its CRC verifies: a 1.x receiver reports it (`UnsupportedVersion` with its \
+                 type and sequence, counted as `unsupported_version`) instead of treating it \
+                 as noise. A 1.x device answers with the NAK below.",
+                Header { version: Version::new(2, 0), msg_type: 0x10, flags: 0, seq: 12 },
+                Message::DeviceInfoRequest,
+            )
+        },
+        v(
+            "NAK UNSUPPORTED_VERSION",
+            "The 1.1 device's answer to the 2.0 request above: type 0x10, sequence 12, \
+             code 10.",
+            0x0106,
+            Message::Nak(Nak {
+                msg_type: MessageType::DeviceInfoRequest as u8,
+                seq: 12,
+                code: ErrorCode::UnsupportedVersion,
+            }),
+        ),
+        Vector {
+            rejected: Some(DecodeError::ReservedBits {
+                msg_type: 0x40,
+                seq: 102,
+                field: "SAMPLE status",
+                bits: 0x8000,
+            }),
+            ..v(
+                "SAMPLE with a reserved status bit",
+                "The SAMPLE above with status bit 15 (reserved) set and a valid CRC, as a \
+                 corruption the CRC missed could leave it. A 1.1 receiver rejects it \
+                 (`ReservedBits`, counted as `reserved_bits`) and resynchronises one byte on.",
+                102,
+                Message::Sample(example_sample(SampleStatus(
+                    SampleStatus::CALIBRATION_VALID.0 | 0x8000,
+                ))),
+            )
         },
     ]
 }
@@ -236,7 +322,15 @@ fn generate_section() -> String {
             crc >> 8,
         )
         .unwrap();
-        writeln!(s, "Decoded:\n\n```text\n{:?}\n```", vector.frame).unwrap();
+        match &vector.rejected {
+            None => writeln!(s, "Decoded:\n\n```text\n{:?}\n```", vector.frame).unwrap(),
+            Some(e) => writeln!(
+                s,
+                "Rejected with:\n\n```text\n{e:?}\n```\n\nThe frame as encoded:\n\n```text\n{:?}\n```",
+                vector.frame
+            )
+            .unwrap(),
+        }
     }
     let image = factory_image();
     writeln!(
@@ -304,13 +398,16 @@ fn every_hex_block_in_the_doc_is_a_valid_frame_and_decodes_to_its_vector() {
         );
         let mut decoder = Decoder::new();
         let items: Vec<_> = decoder.feed(bytes).collect();
-        assert_eq!(items.len(), 1, "{}", vector.title);
-        assert_eq!(
-            items[0].as_ref().unwrap(),
-            &vector.frame,
-            "{}",
-            vector.title
-        );
+        assert_eq!(items.len(), 1, "{}: {items:?}", vector.title);
+        match &vector.rejected {
+            None => assert_eq!(
+                items[0].as_ref().unwrap(),
+                &vector.frame,
+                "{}",
+                vector.title
+            ),
+            Some(e) => assert_eq!(items[0].as_ref().unwrap_err(), e, "{}", vector.title),
+        }
         assert_eq!(decoder.buffered_len(), 0);
         assert_eq!(&vector.frame.to_bytes().unwrap(), bytes, "{}", vector.title);
     }

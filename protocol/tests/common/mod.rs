@@ -6,6 +6,8 @@
 
 pub const SYNC: [u8; 2] = [0xC0, 0x4D];
 pub const VERSION_1_0: u8 = 0x10;
+/// The version the crate's encoder writes.
+pub const VERSION_1_1: u8 = 0x11;
 
 pub const T_ACK: u8 = 0x01;
 pub const T_NAK: u8 = 0x02;
@@ -69,9 +71,9 @@ pub fn raw_frame(version: u8, msg_type: u8, flags: u8, seq: u16, payload: &[u8])
     out
 }
 
-/// Version-1.0 frame with no flags.
+/// Version-1.1 frame (what the crate's encoder writes) with no flags.
 pub fn frame(msg_type: u8, seq: u16, payload: &[u8]) -> Vec<u8> {
-    raw_frame(VERSION_1_0, msg_type, 0, seq, payload)
+    raw_frame(VERSION_1_1, msg_type, 0, seq, payload)
 }
 
 /// Little-endian payload writer, independent of the crate's.
