@@ -12,7 +12,12 @@
 //!   decoder regardless of length fields;
 //! * decode errors are items, never the end of a stream: the decoder
 //!   resynchronises one byte after a false sync, so no valid frame is lost;
-//! * every rejected candidate is counted in [`DecodeStats`].
+//! * every rejected candidate is counted in [`DecodeStats`];
+//! * time is an argument: the decoder's idle flush
+//!   ([`Decoder::handle_bytes`], [`Decoder::poll_timeout`]) and the host
+//!   [`Client`] (request/reply matching, retries, the verified write-back
+//!   whose [`WriteOutcome`] never misreports the committed image) take `now`
+//!   and return deadlines; nothing here reads a clock.
 //!
 //! ```
 //! use compassd_protocol::{encode, Decoder, Message, ParamCommit};
@@ -34,6 +39,7 @@
 // * `frame`: the frame layout in both directions: `Frame`, its encoder, the
 //   header reader and the CRC check.
 // * `decoder`: the streaming, resynchronising receiver built on `frame`.
+// * `client`: the sans-IO host client (request/reply, retries, write-back).
 // * `hid`, `codec`: transports and adapters on top.
 mod macros;
 
@@ -49,10 +55,15 @@ mod frame;
 
 mod decoder;
 
+mod client;
 #[cfg(feature = "codec")]
 mod codec;
 mod hid;
 
+pub use client::{
+    Client, ClientConfig, Event, RequestError, RequestId, Step, UnknownReason, WriteFailure,
+    WriteOutcome,
+};
 pub use code::ErrorCode;
 #[cfg(feature = "codec")]
 pub use codec::FrameCodec;

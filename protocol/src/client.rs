@@ -1,0 +1,705 @@
+//! A sans-IO host client: request/reply matching, retries, timeouts and the
+//! whole parameter write-back as an explicit state machine.
+//!
+//! Shaped like quinn-proto's `Connection`: the driver (a tokio task, a test,
+//! a simulator) moves bytes and time in and out, and the client never does
+//! I/O or reads a clock:
+//!
+//! * [`Client::send`] / [`Client::write_back`] start work and return a
+//!   [`RequestId`];
+//! * [`Client::handle_bytes`] takes received bytes with the time they came;
+//! * [`Client::poll_transmit`] yields bytes to write, [`Client::poll_event`]
+//!   what happened, [`Client::poll_timeout`] when to call
+//!   [`Client::handle_timeout`].
+//!
+//! One command is outstanding at a time, as the protocol expects. ACK and NAK
+//! echo the command's type and sequence and are matched exactly (against
+//! every sequence number the command was sent with, since a late reply to
+//! an earlier attempt of an idempotent command is as good as the last one);
+//! DEVICE_INFO, PARAM_VALUE (by id and bank) and COMMIT_DONE carry no
+//! sequence and are matched by kind. This is sound because a serial link
+//! delivers the device's replies in the order it sent them, and the device
+//! answers commands in order: a stale reply always arrives before the reply
+//! to any later command, and it is ignored or equivalent.
+//!
+//! # Write-back: truth after doubt
+//!
+//! [`Client::write_back`] reads the committed image (the baseline), then
+//! discards, stages every parameter, reads each staged value back, commits
+//! with the image CRC-32C and reads the committed bank back. Its final
+//! [`Event::WriteBack`] says exactly what is known ([`WriteOutcome`]):
+//!
+//! * after a clean run, the committed bank as read back;
+//! * after any unanswered, refused or ambiguous step (a lost COMMIT_DONE,
+//!   BUSY during a slow flash write, a lost read-back) it first sends
+//!   PARAM_DISCARD until it is acknowledged (an ACK means no write is in
+//!   progress and no commit sent earlier can still change the committed
+//!   image, `docs/protocol.md` 5.5), then reads the committed bank, and
+//!   concludes from what it read: the new image, the baseline, or neither;
+//! * if the module stops answering, [`WriteOutcome::Unknown`]. It never
+//!   reports the previous calibration without having read it.
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use crate::code::ErrorCode;
+use crate::decoder::{DecodeError, DecodeStats, Decoder};
+use crate::frame::{encode, Frame};
+use crate::message::{Message, ParamBank, ParamCommit, ParamGet, ParamSet};
+use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
+use crate::version::Version;
+
+/// Timing and retry policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClientConfig {
+    /// How long to wait for a reply before resending.
+    pub reply_timeout: Duration,
+    /// Transmissions per command before it counts as unanswered.
+    pub attempts: u32,
+    /// Transmissions per command of a write-back. More patient than
+    /// `attempts`: every command of it is idempotent, a write-back is some
+    /// 110 exchanges long, and giving up half-way on a noisy link (or on the
+    /// way to the truth after a doubt) wastes the work or leaves the user
+    /// with "unknown". At a frame loss of 15 % each way, 10 attempts keep a
+    /// whole write-back going through with a probability above 99 %. The
+    /// doubt path (discard, read the committed bank) gets twice as many.
+    pub write_back_attempts: u32,
+    /// After NAK `BUSY`, wait this long and resend (not counted as an attempt).
+    pub busy_retry: Duration,
+    /// Give up on a command that keeps answering `BUSY` for this long.
+    pub busy_limit: Duration,
+}
+
+impl Default for ClientConfig {
+    /// 500 ms × 3, as the daemon used (× 10 within a write-back); BUSY
+    /// is retried every 200 ms for up to 10 s, which covers any flash write a
+    /// module may take.
+    fn default() -> Self {
+        Self {
+            reply_timeout: Duration::from_millis(500),
+            attempts: 3,
+            write_back_attempts: 10,
+            busy_retry: Duration::from_millis(200),
+            busy_limit: Duration::from_secs(10),
+        }
+    }
+}
+
+/// Names one piece of work started with [`Client::send`] or
+/// [`Client::write_back`]; its final event carries the same id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RequestId(pub u64);
+
+/// Why a single command did not succeed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum RequestError {
+    /// The module refused it.
+    #[error("the module refused it: {code:?}")]
+    Nak { code: ErrorCode },
+    /// No reply after every attempt.
+    #[error("no reply after {attempts} attempts")]
+    NoReply { attempts: u32 },
+}
+
+/// The final word of a write-back on the module's committed image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WriteOutcome {
+    /// The committed bank, read back, is the new image.
+    NewInForce { crc: u32, calibration_id: u32 },
+    /// The committed bank, read back, is the image read before the write.
+    PreviousInForce {
+        crc: u32,
+        calibration_id: u32,
+        /// What went wrong with the write.
+        why: WriteFailure,
+    },
+    /// What the module holds is not known.
+    Unknown { reason: UnknownReason },
+}
+
+/// The step of a write-back that failed, when the previous image stayed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WriteFailure {
+    /// A command before the commit was refused or unanswered.
+    Staging { id: u16, error: RequestError },
+    /// A staged value read back differs from what was written.
+    ReadBackMismatch { id: u16, want: u32, got: u32 },
+    /// The commit was refused, failed in storage, or went unanswered.
+    Commit { error: RequestError },
+    /// COMMIT_DONE reported a status other than OK.
+    CommitStatus { status: ErrorCode },
+    /// The discard before staging failed.
+    Discard { error: RequestError },
+    /// The module's answers left the write unconfirmed (COMMIT_DONE named
+    /// another CRC, or the read-back after it was lost); the committed bank
+    /// read afterwards is the previous image.
+    Unconfirmed,
+}
+
+/// Why [`WriteOutcome::Unknown`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UnknownReason {
+    /// The module stopped answering before its committed image could be read.
+    NoAnswer { step: Step },
+    /// The committed bank holds an image that is neither the new one nor the
+    /// one read before the write (another host wrote it, or the baseline
+    /// could not be read).
+    Neither { crc: u32, calibration_id: u32 },
+}
+
+/// A step of the write-back, for reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    /// Reading the committed bank before writing.
+    Baseline { id: u16 },
+    /// PARAM_DISCARD after a doubt (the module never confirmed it was idle).
+    Discard,
+    /// Reading the committed bank to conclude.
+    ReadCommitted { id: u16 },
+}
+
+/// What the client reports.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    /// The reply to a [`Client::send`].
+    Reply { id: RequestId, message: Message },
+    /// A [`Client::send`] that did not succeed.
+    Failed { id: RequestId, error: RequestError },
+    /// The end of a [`Client::write_back`].
+    WriteBack {
+        id: RequestId,
+        outcome: WriteOutcome,
+    },
+    /// A frame that answers nothing outstanding: SAMPLE, HEADING, STATUS,
+    /// or a late reply.
+    Frame(Frame),
+    /// A CRC-valid frame of another major: the peer speaks an incompatible
+    /// protocol (`docs/protocol.md` 6).
+    ForeignVersion { version: Version },
+}
+
+/// One command in flight.
+#[derive(Debug, Clone)]
+struct Exchange {
+    message: Message,
+    /// Every sequence number it was sent with.
+    seqs: Vec<u16>,
+    sent: u32,
+    max_attempts: u32,
+    deadline: Instant,
+    busy_since: Option<Instant>,
+}
+
+enum Outcome {
+    Reply(Message),
+    Failed(RequestError),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    Baseline(u16),
+    Discard,
+    Stage(u16),
+    VerifyStaged(u16),
+    Commit,
+    ReadBack(u16),
+    DoubtDiscard,
+    DoubtRead(u16),
+}
+
+#[derive(Debug, Clone)]
+struct WriteBack {
+    image: ParamImage,
+    new_crc: u32,
+    baseline: Option<[u32; PARAM_COUNT]>,
+    read: [u32; PARAM_COUNT],
+    phase: Phase,
+    failure: Option<WriteFailure>,
+}
+
+#[derive(Debug, Clone)]
+enum Job {
+    Single(Message),
+    WriteBack(Box<WriteBack>),
+}
+
+/// The sans-IO host client. See the module documentation.
+#[derive(Debug)]
+pub struct Client {
+    config: ClientConfig,
+    decoder: Decoder,
+    seq: u16,
+    next_id: u64,
+    queue: VecDeque<(RequestId, Job)>,
+    active: Option<(RequestId, Job, Exchange)>,
+    transmits: VecDeque<Vec<u8>>,
+    events: VecDeque<Event>,
+}
+
+impl Default for Client {
+    fn default() -> Self {
+        Self::new(ClientConfig::default())
+    }
+}
+
+impl Client {
+    pub fn new(config: ClientConfig) -> Self {
+        Self {
+            config,
+            decoder: Decoder::new(),
+            seq: 0,
+            next_id: 0,
+            queue: VecDeque::new(),
+            active: None,
+            transmits: VecDeque::new(),
+            events: VecDeque::new(),
+        }
+    }
+
+    /// Counters of the receive side.
+    pub fn decoder_stats(&self) -> &DecodeStats {
+        self.decoder.stats()
+    }
+
+    /// Whether nothing is queued or in flight.
+    pub fn is_idle(&self) -> bool {
+        self.active.is_none() && self.queue.is_empty()
+    }
+
+    fn new_id(&mut self) -> RequestId {
+        self.next_id += 1;
+        RequestId(self.next_id)
+    }
+
+    /// Queues one command; its reply (or failure) comes as
+    /// [`Event::Reply`] / [`Event::Failed`].
+    pub fn send(&mut self, request: Message, now: Instant) -> RequestId {
+        let id = self.new_id();
+        self.queue.push_back((id, Job::Single(request)));
+        self.pump(now);
+        id
+    }
+
+    /// Queues a complete, verified write of `image`; it ends with
+    /// [`Event::WriteBack`].
+    pub fn write_back(&mut self, image: ParamImage, now: Instant) -> RequestId {
+        let id = self.new_id();
+        let wb = WriteBack {
+            image,
+            new_crc: image.crc32c(),
+            baseline: None,
+            read: [0; PARAM_COUNT],
+            phase: Phase::Baseline(0),
+            failure: None,
+        };
+        self.queue.push_back((id, Job::WriteBack(Box::new(wb))));
+        self.pump(now);
+        id
+    }
+
+    /// Bytes to write to the transport, in order.
+    pub fn poll_transmit(&mut self) -> Option<Vec<u8>> {
+        self.transmits.pop_front()
+    }
+
+    /// The next event.
+    pub fn poll_event(&mut self) -> Option<Event> {
+        self.events.pop_front()
+    }
+
+    /// When [`handle_timeout`](Self::handle_timeout) is due: a reply
+    /// deadline, a BUSY retry, or the decoder's idle flush.
+    pub fn poll_timeout(&self) -> Option<Instant> {
+        let exchange = self.active.as_ref().map(|(_, _, x)| x.deadline);
+        match (exchange, self.decoder.poll_timeout()) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
+    }
+
+    /// Bytes received at `now`.
+    pub fn handle_bytes(&mut self, bytes: &[u8], now: Instant) {
+        let items: Vec<_> = self.decoder.handle_bytes(bytes, now).collect();
+        for item in items {
+            self.handle_item(item, now);
+        }
+    }
+
+    /// It is `now`: flush the decoder after an idle gap, resend or give up
+    /// on an unanswered command.
+    pub fn handle_timeout(&mut self, now: Instant) {
+        self.decoder.handle_timeout(now);
+        while let Some(item) = self.decoder.next_frame() {
+            self.handle_item(item, now);
+        }
+        let due = self
+            .active
+            .as_ref()
+            .is_some_and(|(_, _, x)| now >= x.deadline);
+        if !due {
+            return;
+        }
+        let Some((id, job, mut x)) = self.active.take() else {
+            return;
+        };
+        if x.sent < x.max_attempts {
+            self.transmit(&mut x, now);
+            self.active = Some((id, job, x));
+        } else {
+            let attempts = x.sent;
+            self.finish_exchange(
+                id,
+                job,
+                Outcome::Failed(RequestError::NoReply { attempts }),
+                now,
+            );
+        }
+    }
+
+    fn handle_item(&mut self, item: Result<Frame, DecodeError>, now: Instant) {
+        match item {
+            Ok(frame) => self.handle_frame(frame, now),
+            Err(DecodeError::UnsupportedVersion { version, .. }) => {
+                self.events.push_back(Event::ForeignVersion { version });
+            }
+            Err(_) => {}
+        }
+    }
+
+    fn handle_frame(&mut self, frame: Frame, now: Instant) {
+        let Some((id, job, mut x)) = self.active.take() else {
+            self.events.push_back(Event::Frame(frame));
+            return;
+        };
+        match classify(&x, &frame.message) {
+            Match::No => {
+                self.active = Some((id, job, x));
+                self.events.push_back(Event::Frame(frame));
+            }
+            Match::Busy => {
+                let since = *x.busy_since.get_or_insert(now);
+                if now.saturating_duration_since(since) >= self.config.busy_limit {
+                    let code = ErrorCode::Busy;
+                    self.finish_exchange(id, job, Outcome::Failed(RequestError::Nak { code }), now);
+                } else {
+                    // Resend after the retry delay; BUSY is an answer, so the
+                    // attempts start afresh.
+                    x.sent = 0;
+                    x.deadline = now + self.config.busy_retry;
+                    self.active = Some((id, job, x));
+                }
+            }
+            Match::Nak(code) => {
+                self.finish_exchange(id, job, Outcome::Failed(RequestError::Nak { code }), now);
+            }
+            Match::Reply => {
+                self.finish_exchange(id, job, Outcome::Reply(frame.message), now);
+            }
+        }
+    }
+
+    /// Starts the next queued job if nothing is in flight.
+    fn pump(&mut self, now: Instant) {
+        while self.active.is_none() {
+            let Some((id, job)) = self.queue.pop_front() else {
+                return;
+            };
+            let (message, attempts) = match &job {
+                Job::Single(m) => (m.clone(), self.config.attempts),
+                Job::WriteBack(wb) => (wb.command(), wb.attempts(&self.config)),
+            };
+            self.start_exchange(id, job, message, attempts, now);
+        }
+    }
+
+    fn start_exchange(
+        &mut self,
+        id: RequestId,
+        job: Job,
+        message: Message,
+        max_attempts: u32,
+        now: Instant,
+    ) {
+        let mut x = Exchange {
+            message,
+            seqs: Vec::new(),
+            sent: 0,
+            max_attempts,
+            deadline: now,
+            busy_since: None,
+        };
+        self.transmit(&mut x, now);
+        self.active = Some((id, job, x));
+    }
+
+    fn transmit(&mut self, x: &mut Exchange, now: Instant) {
+        self.seq = self.seq.wrapping_add(1);
+        // Every message this client sends has a fixed, small payload.
+        if let Ok(bytes) = encode(&x.message, self.seq) {
+            self.transmits.push_back(bytes);
+        }
+        x.seqs.push(self.seq);
+        x.sent += 1;
+        x.deadline = now + self.config.reply_timeout;
+    }
+
+    fn finish_exchange(&mut self, id: RequestId, job: Job, outcome: Outcome, now: Instant) {
+        match job {
+            Job::Single(_) => {
+                self.events.push_back(match outcome {
+                    Outcome::Reply(message) => Event::Reply { id, message },
+                    Outcome::Failed(error) => Event::Failed { id, error },
+                });
+            }
+            Job::WriteBack(mut wb) => match wb.advance(outcome) {
+                Some(outcome) => self.events.push_back(Event::WriteBack { id, outcome }),
+                None => {
+                    let (message, attempts) = (wb.command(), wb.attempts(&self.config));
+                    self.start_exchange(id, Job::WriteBack(wb), message, attempts, now);
+                    return;
+                }
+            },
+        }
+        self.pump(now);
+    }
+}
+
+enum Match {
+    No,
+    Reply,
+    Nak(ErrorCode),
+    Busy,
+}
+
+/// Whether `reply` answers the command in flight.
+fn classify(x: &Exchange, reply: &Message) -> Match {
+    let msg_type = x.message.msg_type();
+    match reply {
+        Message::Nak(n) if n.msg_type == msg_type && x.seqs.contains(&n.seq) => {
+            if n.code == ErrorCode::Busy {
+                Match::Busy
+            } else {
+                Match::Nak(n.code)
+            }
+        }
+        Message::Ack(a) if a.msg_type == msg_type && x.seqs.contains(&a.seq) => {
+            if expects_ack(&x.message) {
+                Match::Reply
+            } else {
+                Match::No
+            }
+        }
+        Message::DeviceInfo(_) if matches!(x.message, Message::DeviceInfoRequest) => Match::Reply,
+        Message::ParamValue(v) => match &x.message {
+            Message::ParamGet(g) if g.id == v.id && g.bank == v.bank => Match::Reply,
+            _ => Match::No,
+        },
+        Message::CommitDone(_) if matches!(x.message, Message::ParamCommit(_)) => Match::Reply,
+        _ => Match::No,
+    }
+}
+
+fn expects_ack(command: &Message) -> bool {
+    !matches!(
+        command,
+        Message::DeviceInfoRequest | Message::ParamGet(_) | Message::ParamCommit(_)
+    )
+}
+
+fn image_crc(slots: &[u32; PARAM_COUNT]) -> u32 {
+    let mut bytes = [0u8; PARAM_IMAGE_LEN];
+    for (chunk, slot) in bytes.chunks_exact_mut(4).zip(slots) {
+        chunk.copy_from_slice(&slot.to_le_bytes());
+    }
+    crc32c(&bytes)
+}
+
+fn calibration_id(slots: &[u32; PARAM_COUNT]) -> u32 {
+    slots
+        .get(usize::from(ParamId::CALIBRATION_ID.0))
+        .copied()
+        .unwrap_or(0)
+}
+
+const LAST_ID: u16 = PARAM_COUNT as u16 - 1;
+
+impl WriteBack {
+    fn bits(&self, id: u16) -> u32 {
+        self.image.get_bits(ParamId(id)).unwrap_or(0)
+    }
+
+    /// Attempts for the current phase's command: twice as many on the doubt
+    /// path, the last chance to learn the truth before saying "unknown".
+    fn attempts(&self, config: &ClientConfig) -> u32 {
+        match self.phase {
+            Phase::DoubtDiscard | Phase::DoubtRead(_) => {
+                config.write_back_attempts.saturating_mul(2)
+            }
+            _ => config.write_back_attempts,
+        }
+    }
+
+    /// The command of the current phase.
+    fn command(&self) -> Message {
+        let get = |id: u16, bank| {
+            Message::ParamGet(ParamGet {
+                id: ParamId(id),
+                bank,
+            })
+        };
+        match self.phase {
+            Phase::Baseline(id) | Phase::ReadBack(id) | Phase::DoubtRead(id) => {
+                get(id, ParamBank::Committed)
+            }
+            Phase::Discard | Phase::DoubtDiscard => Message::ParamDiscard,
+            Phase::Stage(id) => Message::ParamSet(ParamSet {
+                id: ParamId(id),
+                value_bits: self.bits(id),
+            }),
+            Phase::VerifyStaged(id) => get(id, ParamBank::Staged),
+            Phase::Commit => Message::ParamCommit(ParamCommit {
+                image_crc: self.new_crc,
+            }),
+        }
+    }
+
+    /// Enters the doubt path: remember why, then discard and read.
+    fn doubt(&mut self, failure: Option<WriteFailure>) -> Option<WriteOutcome> {
+        if self.failure.is_none() {
+            self.failure = failure;
+        }
+        self.phase = Phase::DoubtDiscard;
+        None
+    }
+
+    fn store_read(&mut self, id: u16, message: &Message) {
+        if let (Message::ParamValue(v), Some(slot)) = (message, self.read.get_mut(usize::from(id)))
+        {
+            *slot = v.value_bits;
+        }
+    }
+
+    /// Concludes from the committed bank as read.
+    fn conclude(&self) -> WriteOutcome {
+        let crc = image_crc(&self.read);
+        let calibration_id = calibration_id(&self.read);
+        if crc == self.new_crc {
+            return WriteOutcome::NewInForce {
+                crc,
+                calibration_id,
+            };
+        }
+        match self.baseline.map(|b| image_crc(&b)) {
+            Some(prev) if prev == crc => WriteOutcome::PreviousInForce {
+                crc,
+                calibration_id,
+                why: self.failure.unwrap_or(WriteFailure::Unconfirmed),
+            },
+            _ => WriteOutcome::Unknown {
+                reason: UnknownReason::Neither {
+                    crc,
+                    calibration_id,
+                },
+            },
+        }
+    }
+
+    /// Applies the result of the current phase's command; `Some` when the
+    /// write-back is over.
+    fn advance(&mut self, outcome: Outcome) -> Option<WriteOutcome> {
+        let next = |id: u16| (id < LAST_ID).then_some(id + 1);
+        match (self.phase, outcome) {
+            (Phase::Baseline(id), Outcome::Reply(m)) => {
+                self.store_read(id, &m);
+                match next(id) {
+                    Some(n) => self.phase = Phase::Baseline(n),
+                    None => {
+                        self.baseline = Some(self.read);
+                        self.phase = Phase::Discard;
+                    }
+                }
+                None
+            }
+            // Nothing was changed yet, but nothing was read either.
+            (Phase::Baseline(id), Outcome::Failed(_)) => Some(WriteOutcome::Unknown {
+                reason: UnknownReason::NoAnswer {
+                    step: Step::Baseline { id },
+                },
+            }),
+            (Phase::Discard, Outcome::Reply(_)) => {
+                self.phase = Phase::Stage(0);
+                None
+            }
+            (Phase::Discard, Outcome::Failed(error)) => {
+                self.doubt(Some(WriteFailure::Discard { error }))
+            }
+            (Phase::Stage(id), Outcome::Reply(_)) => {
+                self.phase = next(id).map_or(Phase::VerifyStaged(0), Phase::Stage);
+                None
+            }
+            (Phase::Stage(id), Outcome::Failed(error)) => {
+                self.doubt(Some(WriteFailure::Staging { id, error }))
+            }
+            (Phase::VerifyStaged(id), Outcome::Reply(m)) => {
+                let got = match m {
+                    Message::ParamValue(v) => v.value_bits,
+                    _ => !self.bits(id),
+                };
+                let want = self.bits(id);
+                if got != want {
+                    return self.doubt(Some(WriteFailure::ReadBackMismatch { id, want, got }));
+                }
+                self.phase = next(id).map_or(Phase::Commit, Phase::VerifyStaged);
+                None
+            }
+            (Phase::VerifyStaged(id), Outcome::Failed(error)) => {
+                self.doubt(Some(WriteFailure::Staging { id, error }))
+            }
+            (Phase::Commit, Outcome::Reply(Message::CommitDone(done))) => {
+                if done.status == ErrorCode::Ok && done.stored_crc == self.new_crc {
+                    self.phase = Phase::ReadBack(0);
+                    None
+                } else if done.status == ErrorCode::Ok {
+                    // The module says it holds something else: read what.
+                    self.doubt(Some(WriteFailure::Unconfirmed))
+                } else {
+                    let status = done.status;
+                    self.doubt(Some(WriteFailure::CommitStatus { status }))
+                }
+            }
+            (Phase::Commit, Outcome::Reply(_)) => self.doubt(Some(WriteFailure::Unconfirmed)),
+            (Phase::Commit, Outcome::Failed(error)) => {
+                self.doubt(Some(WriteFailure::Commit { error }))
+            }
+            (Phase::ReadBack(id) | Phase::DoubtRead(id), Outcome::Reply(m)) => {
+                self.store_read(id, &m);
+                match next(id) {
+                    Some(n) => {
+                        self.phase = match self.phase {
+                            Phase::ReadBack(_) => Phase::ReadBack(n),
+                            _ => Phase::DoubtRead(n),
+                        };
+                        None
+                    }
+                    None => Some(self.conclude()),
+                }
+            }
+            // A lost read-back after COMMIT_DONE is a doubt like any other.
+            (Phase::ReadBack(_), Outcome::Failed(_)) => self.doubt(Some(WriteFailure::Unconfirmed)),
+            (Phase::DoubtDiscard, Outcome::Reply(_)) => {
+                self.phase = Phase::DoubtRead(0);
+                None
+            }
+            (Phase::DoubtDiscard, Outcome::Failed(_)) => Some(WriteOutcome::Unknown {
+                reason: UnknownReason::NoAnswer {
+                    step: Step::Discard,
+                },
+            }),
+            (Phase::DoubtRead(id), Outcome::Failed(_)) => Some(WriteOutcome::Unknown {
+                reason: UnknownReason::NoAnswer {
+                    step: Step::ReadCommitted { id },
+                },
+            }),
+        }
+    }
+}

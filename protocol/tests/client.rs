@@ -1,0 +1,749 @@
+//! The sans-IO client against a module emulator written from
+//! `docs/protocol.md` (3, 4, 5.5), over a simulated link and clock that lose,
+//! delay and duplicate replies.
+//!
+//! The invariant of every run: what the client reports about the committed
+//! image is what the emulator's flash holds once everything has settled, or
+//! `Unknown`. Single faults are tried exhaustively at every reply; many
+//! faults randomly (seeded).
+//!
+//! The link is FIFO, like a serial line: a delayed frame delays the frames
+//! behind it, and a duplicate follows its original.
+#![allow(clippy::unwrap_used)]
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use compassd_protocol::{
+    encode, Ack, Client, ClientConfig, CommitDone, Decoder, DeviceInfo, ErrorCode, Event,
+    FirmwareVersion, Message, Nak, ParamBank, ParamId, ParamImage, ParamValue, RateSet,
+    RequestError, Step, UnknownReason, Version, WriteFailure, WriteOutcome, PARAM_COUNT,
+    PARAM_SCHEMA_VERSION,
+};
+
+// ------------------------------------------------------------ emulator
+
+/// A module as the spec describes it: two banks, an atomic commit that takes
+/// `write_time`, and NAK BUSY to writes while it is being written.
+struct Module {
+    decoder: Decoder,
+    seq: u16,
+    committed: ParamImage,
+    staged: ParamImage,
+    /// A commit being written: when it completes, and the image.
+    writing: Option<(Instant, ParamImage)>,
+    write_time: Duration,
+    /// Ids whose PARAM_SET is refused (a write-protected slot, for tests).
+    refuse: Option<(u16, ErrorCode)>,
+    /// Stops answering (and writing) from this time on.
+    dies_at: Option<Instant>,
+}
+
+impl Module {
+    fn new(write_time: Duration) -> Self {
+        let mut committed = ParamImage::factory(1670.7, 100.0);
+        committed.set_calibration_id(0x1111_1111);
+        Self {
+            decoder: Decoder::new(),
+            seq: 0,
+            committed,
+            staged: committed,
+            writing: None,
+            write_time,
+            refuse: None,
+            dies_at: None,
+        }
+    }
+
+    fn dead(&self, now: Instant) -> bool {
+        self.dies_at.is_some_and(|t| now >= t)
+    }
+
+    fn frame(&mut self, m: &Message) -> Vec<u8> {
+        self.seq = self.seq.wrapping_add(1);
+        encode(m, self.seq).unwrap()
+    }
+
+    fn next_deadline(&self) -> Option<Instant> {
+        self.writing.map(|(t, _)| t)
+    }
+
+    /// Completes a write that is due; returns its COMMIT_DONE.
+    fn poll(&mut self, now: Instant) -> Vec<Vec<u8>> {
+        match self.writing {
+            Some((t, image)) if now >= t => {
+                self.writing = None;
+                if self.dead(now) {
+                    return Vec::new();
+                }
+                self.committed = image;
+                let done = Message::CommitDone(CommitDone {
+                    status: ErrorCode::Ok,
+                    stored_crc: image.crc32c(),
+                });
+                vec![self.frame(&done)]
+            }
+            _ => Vec::new(),
+        }
+    }
+
+    fn handle_bytes(&mut self, bytes: &[u8], now: Instant) -> Vec<Vec<u8>> {
+        if self.dead(now) {
+            return Vec::new();
+        }
+        let mut out = Vec::new();
+        let frames: Vec<_> = self.decoder.handle_bytes(bytes, now).collect();
+        for item in frames {
+            let Ok(frame) = item else { continue };
+            let (t, seq) = (frame.header.msg_type, frame.header.seq);
+            let ack = Message::Ack(Ack { msg_type: t, seq });
+            let nak = |code| {
+                Message::Nak(Nak {
+                    msg_type: t,
+                    seq,
+                    code,
+                })
+            };
+            let busy = self.writing.is_some();
+            let reply = match frame.message {
+                Message::DeviceInfoRequest => Message::DeviceInfo(DeviceInfo {
+                    model: DeviceInfo::model_field("EMU"),
+                    serial: 7,
+                    firmware: FirmwareVersion {
+                        major: 1,
+                        minor: 0,
+                        patch: 0,
+                    },
+                    protocol_version: Version::CURRENT,
+                    accel_counts_per_ms2: 1670.7,
+                    mag_counts_per_ut: 100.0,
+                    param_schema_version: PARAM_SCHEMA_VERSION,
+                    param_count: PARAM_COUNT as u16,
+                    supported_rates: Some(RateSet::from_hz(&[50])),
+                }),
+                _ if busy
+                    && matches!(
+                        frame.message,
+                        Message::ParamSet(_)
+                            | Message::ParamCommit(_)
+                            | Message::ParamDiscard
+                            | Message::FactoryReset(_)
+                    ) =>
+                {
+                    nak(ErrorCode::Busy)
+                }
+                Message::ParamSet(p) => match self.refuse {
+                    Some((id, code)) if id == p.id.0 => nak(code),
+                    _ => match self.staged.set_bits(p.id, p.value_bits) {
+                        Ok(()) => ack,
+                        Err(code) => nak(code),
+                    },
+                },
+                Message::ParamGet(g) => {
+                    let bank = match g.bank {
+                        ParamBank::Staged => &self.staged,
+                        ParamBank::Committed => &self.committed,
+                        ParamBank::Other(_) => {
+                            out.push(self.frame(&nak(ErrorCode::InvalidArgument)));
+                            continue;
+                        }
+                    };
+                    match bank.get_bits(g.id) {
+                        Some(value_bits) => Message::ParamValue(ParamValue {
+                            id: g.id,
+                            bank: g.bank,
+                            value_bits,
+                        }),
+                        None => nak(ErrorCode::UnknownParam),
+                    }
+                }
+                Message::ParamCommit(c) => {
+                    if c.image_crc != self.staged.crc32c() {
+                        nak(ErrorCode::CrcMismatch)
+                    } else {
+                        // COMMIT_DONE comes when the write is done.
+                        self.writing = Some((now + self.write_time, self.staged));
+                        continue;
+                    }
+                }
+                Message::ParamDiscard => {
+                    self.staged = self.committed;
+                    ack
+                }
+                Message::StreamControl(_) => ack,
+                _ => nak(ErrorCode::UnknownMessage),
+            };
+            out.push(self.frame(&reply));
+        }
+        out
+    }
+}
+
+// ------------------------------------------------------------ link
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Fault {
+    None,
+    Lose,
+    Delay(Duration),
+    Duplicate,
+}
+
+/// SplitMix64, for seeded random faults.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+}
+
+/// Which fault hits reply number `k` (device → host) or command number `k`
+/// (host → device).
+trait Plan {
+    fn reply(&mut self, k: usize) -> Fault;
+    fn command(&mut self, _k: usize) -> Fault {
+        Fault::None
+    }
+}
+
+struct Single(usize, Fault);
+
+impl Plan for Single {
+    fn reply(&mut self, k: usize) -> Fault {
+        if k == self.0 {
+            self.1
+        } else {
+            Fault::None
+        }
+    }
+}
+
+struct Random {
+    rng: Rng,
+    p: f64,
+}
+
+impl Random {
+    fn pick(&mut self) -> Fault {
+        let u = self.rng.unit();
+        if u < self.p {
+            Fault::Lose
+        } else if u < 1.5 * self.p {
+            Fault::Duplicate
+        } else if u < 1.6 * self.p {
+            Fault::Delay(Duration::from_millis(self.rng.next() % 1500))
+        } else {
+            Fault::None
+        }
+    }
+}
+
+impl Plan for Random {
+    fn reply(&mut self, _k: usize) -> Fault {
+        self.pick()
+    }
+    fn command(&mut self, _k: usize) -> Fault {
+        // Commands are lost only (a lost command and a lost reply differ).
+        match self.pick() {
+            Fault::Lose => Fault::Lose,
+            _ => Fault::None,
+        }
+    }
+}
+
+const LATENCY: Duration = Duration::from_millis(2);
+
+/// One direction of a FIFO link.
+#[derive(Default)]
+struct Pipe {
+    queue: VecDeque<(Instant, Vec<u8>)>,
+    free_at: Option<Instant>,
+}
+
+impl Pipe {
+    fn send(&mut self, bytes: Vec<u8>, now: Instant, fault: Fault) {
+        let mut at = (now + LATENCY).max(self.free_at.unwrap_or(now));
+        match fault {
+            Fault::Lose => return,
+            Fault::Delay(d) => at += d,
+            Fault::None | Fault::Duplicate => {}
+        }
+        if fault == Fault::Duplicate {
+            self.queue.push_back((at, bytes.clone()));
+        }
+        self.queue.push_back((at, bytes));
+        self.free_at = Some(at);
+    }
+
+    fn next_time(&self) -> Option<Instant> {
+        self.queue.front().map(|(t, _)| *t)
+    }
+
+    fn due(&mut self, now: Instant) -> Vec<Vec<u8>> {
+        let mut out = Vec::new();
+        while self.queue.front().is_some_and(|(t, _)| *t <= now) {
+            if let Some((_, b)) = self.queue.pop_front() {
+                out.push(b);
+            }
+        }
+        out
+    }
+}
+
+struct Run {
+    outcome: Option<WriteOutcome>,
+    /// The flash once everything settled.
+    flash_crc: u32,
+    baseline_crc: u32,
+    new_crc: u32,
+    replies: usize,
+}
+
+fn new_image() -> ParamImage {
+    let mut image = ParamImage::factory(1670.7, 100.0);
+    for i in 0..3u16 {
+        image
+            .set(ParamId::mag_bias(i), 10.0 + f32::from(i))
+            .unwrap();
+        image
+            .set(ParamId::accel_bias(i), -3.0 * f32::from(i))
+            .unwrap();
+    }
+    image.set(ParamId::DECLINATION_DEG, 2.5).unwrap();
+    image.set_calibration_id(0xC0FF_EE01);
+    image
+}
+
+fn run(module: &mut Module, plan: &mut dyn Plan, config: ClientConfig) -> Run {
+    let t0 = Instant::now();
+    let mut now = t0;
+    let baseline_crc = module.committed.crc32c();
+    let image = new_image();
+    let mut client = Client::new(config);
+    let id = client.write_back(image, now);
+    let (mut down, mut up) = (Pipe::default(), Pipe::default());
+    let (mut commands, mut replies) = (0, 0);
+    let mut outcome = None;
+    for _ in 0..200_000 {
+        while let Some(bytes) = client.poll_transmit() {
+            down.send(bytes, now, plan.command(commands));
+            commands += 1;
+        }
+        while let Some(event) = client.poll_event() {
+            if let Event::WriteBack {
+                id: done,
+                outcome: o,
+            } = event
+            {
+                assert_eq!(done, id);
+                assert!(outcome.is_none(), "two outcomes");
+                outcome = Some(o);
+            }
+        }
+        let next = [
+            client.poll_timeout(),
+            module.next_deadline(),
+            down.next_time(),
+            up.next_time(),
+        ]
+        .into_iter()
+        .flatten()
+        .min();
+        let Some(next) = next else { break };
+        assert!(next >= now, "time went backwards");
+        now = next;
+        if now > t0 + Duration::from_secs(600) {
+            break;
+        }
+        for bytes in down.due(now) {
+            for reply in module.handle_bytes(&bytes, now) {
+                up.send(reply, now, plan.reply(replies));
+                replies += 1;
+            }
+        }
+        for reply in module.poll(now) {
+            up.send(reply, now, plan.reply(replies));
+            replies += 1;
+        }
+        for bytes in up.due(now) {
+            client.handle_bytes(&bytes, now);
+        }
+        client.handle_timeout(now);
+    }
+    assert!(client.is_idle(), "the client never finished");
+    assert!(
+        module.writing.is_none(),
+        "a write still in progress at the end"
+    );
+    Run {
+        outcome,
+        flash_crc: module.committed.crc32c(),
+        baseline_crc,
+        new_crc: image.crc32c(),
+        replies,
+    }
+}
+
+/// The invariant: the report matches the flash, or says it does not know.
+fn check(r: &Run, what: &str) {
+    match r.outcome.unwrap_or_else(|| panic!("{what}: no outcome")) {
+        WriteOutcome::NewInForce {
+            crc,
+            calibration_id,
+        } => {
+            assert_eq!(crc, r.new_crc, "{what}");
+            assert_eq!(
+                r.flash_crc, crc,
+                "{what}: reported new, flash holds another"
+            );
+            assert_eq!(calibration_id, 0xC0FF_EE01);
+        }
+        WriteOutcome::PreviousInForce {
+            crc,
+            calibration_id,
+            ..
+        } => {
+            assert_eq!(crc, r.baseline_crc, "{what}");
+            assert_eq!(
+                r.flash_crc, crc,
+                "{what}: reported previous, flash holds another"
+            );
+            assert_eq!(calibration_id, 0x1111_1111);
+        }
+        WriteOutcome::Unknown { .. } => {}
+    }
+}
+
+fn fast() -> Module {
+    Module::new(Duration::from_millis(50))
+}
+
+fn slow() -> Module {
+    Module::new(Duration::from_millis(700))
+}
+
+#[test]
+fn a_clean_write_back_is_verified() {
+    let r = run(
+        &mut fast(),
+        &mut Single(usize::MAX, Fault::None),
+        ClientConfig::default(),
+    );
+    check(&r, "clean");
+    assert!(matches!(r.outcome, Some(WriteOutcome::NewInForce { .. })));
+    assert_eq!(r.flash_crc, r.new_crc);
+    // Baseline 26 + discard 1 + stage 26 + verify 26 + COMMIT_DONE 1 + read-back 26.
+    assert_eq!(r.replies, 4 * PARAM_COUNT + 2);
+}
+
+#[test]
+fn every_single_fault_at_every_reply_is_survived_and_never_misreported() {
+    let patient = ClientConfig::default();
+    // With 3 attempts a 3 s stall outlasts every retry: the doubt path runs.
+    let impatient = ClientConfig {
+        write_back_attempts: 3,
+        ..patient
+    };
+    let (mut doubts, mut verified_previous) = (0, 0);
+    for (name, module) in [
+        ("fast flash", fast as fn() -> Module),
+        ("0.7 s flash", slow),
+    ] {
+        for config in [patient, impatient] {
+            let clean = run(&mut module(), &mut Single(usize::MAX, Fault::None), config);
+            let faults = [
+                Fault::Lose,
+                Fault::Duplicate,
+                Fault::Delay(Duration::from_millis(700)),
+                Fault::Delay(Duration::from_millis(3000)),
+            ];
+            let mut runs = 0;
+            for k in 0..clean.replies + 2 {
+                for fault in faults {
+                    let what = format!(
+                        "{name}, {} attempts: {fault:?} at reply {k}",
+                        config.write_back_attempts
+                    );
+                    let r = run(&mut module(), &mut Single(k, fault), config);
+                    check(&r, &what);
+                    runs += 1;
+                    let long = matches!(fault, Fault::Delay(d)
+                        if d >= config.reply_timeout * config.write_back_attempts);
+                    if !long {
+                        assert!(
+                            matches!(r.outcome, Some(WriteOutcome::NewInForce { .. })),
+                            "{what}: {:?}",
+                            r.outcome
+                        );
+                        continue;
+                    }
+                    // The write may end early; the invariant (`check`) holds
+                    // whatever the outcome, and the doubt path usually ends
+                    // with a verified answer.
+                    doubts += 1;
+                    if matches!(r.outcome, Some(WriteOutcome::PreviousInForce { .. })) {
+                        verified_previous += 1;
+                    }
+                }
+            }
+            assert!(runs > 400, "{runs}");
+        }
+    }
+    assert!(doubts > 200, "{doubts}");
+    assert!(verified_previous > 50, "{verified_previous} of {doubts}");
+}
+
+#[test]
+fn many_random_faults_never_misreport() {
+    // Per p: [new, previous, unknown after writing, unknown before writing].
+    let mut tally = [[0usize; 4]; 3];
+    let ps = [0.02, 0.05, 0.15];
+    let config = ClientConfig::default();
+    for seed in 0..600u64 {
+        let which = (seed % 3) as usize;
+        let p = ps[which];
+        let mut plan = Random { rng: Rng(seed), p };
+        let mut module = if seed % 2 == 0 { fast() } else { slow() };
+        let r = run(&mut module, &mut plan, config);
+        check(&r, &format!("seed {seed}, p {p}"));
+        tally[which][match r.outcome {
+            Some(WriteOutcome::NewInForce { .. }) => 0,
+            Some(WriteOutcome::PreviousInForce { .. }) => 1,
+            Some(WriteOutcome::Unknown {
+                reason:
+                    UnknownReason::NoAnswer {
+                        step: Step::Baseline { .. },
+                    },
+            }) => 3,
+            _ => 2,
+        }] += 1;
+    }
+    eprintln!(
+        "per fault rate {ps:?}: [new, previous, unknown, no answer before writing] {tally:?}"
+    );
+    // Each command and each reply lost with probability p (and duplicated or
+    // delayed less often): up to 5 % every write goes through, and at 15 %
+    // (about the frame loss of a 10⁻² byte error rate) at least 90 %.
+    assert!(tally[0][0] == 200 && tally[1][0] == 200, "{tally:?}");
+    assert!(tally[2][0] >= 180, "{tally:?}");
+    // Once something was written, the answer is almost never "unknown".
+    assert!(tally[0][2] + tally[1][2] <= 2, "{tally:?}");
+}
+
+#[test]
+fn every_commit_done_lost_still_reports_the_new_image() {
+    // The first case: the module commits, but no COMMIT_DONE arrives.
+    struct LoseCommitDone;
+    impl Plan for LoseCommitDone {
+        fn reply(&mut self, k: usize) -> Fault {
+            // Reply 53 is the first COMMIT_DONE (after 26 + 1 + 26 + 26 - 26 ...);
+            // lose every reply from there until the retries are exhausted.
+            if (2 * PARAM_COUNT + PARAM_COUNT + 1..2 * PARAM_COUNT + PARAM_COUNT + 4).contains(&k) {
+                Fault::Lose
+            } else {
+                Fault::None
+            }
+        }
+    }
+    let r = run(&mut fast(), &mut LoseCommitDone, ClientConfig::default());
+    check(&r, "commit done lost");
+    assert!(
+        matches!(r.outcome, Some(WriteOutcome::NewInForce { .. })),
+        "{:?}",
+        r.outcome
+    );
+}
+
+#[test]
+fn a_slow_flash_answering_busy_reports_the_new_image() {
+    let r = run(
+        &mut Module::new(Duration::from_millis(2500)),
+        &mut Single(usize::MAX, Fault::None),
+        ClientConfig::default(),
+    );
+    check(&r, "2.5 s flash");
+    assert!(
+        matches!(r.outcome, Some(WriteOutcome::NewInForce { .. })),
+        "{:?}",
+        r.outcome
+    );
+}
+
+#[test]
+fn a_refused_parameter_leaves_the_previous_image_verified() {
+    let mut m = fast();
+    m.refuse = Some((5, ErrorCode::WriteProtected));
+    let r = run(
+        &mut m,
+        &mut Single(usize::MAX, Fault::None),
+        ClientConfig::default(),
+    );
+    check(&r, "refused");
+    match r.outcome {
+        Some(WriteOutcome::PreviousInForce { why, .. }) => assert_eq!(
+            why,
+            WriteFailure::Staging {
+                id: 5,
+                error: RequestError::Nak {
+                    code: ErrorCode::WriteProtected
+                }
+            }
+        ),
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn a_module_that_dies_after_the_commit_is_unknown() {
+    let mut m = slow();
+    // Alive through staging, dead before it could answer the read-back.
+    m.dies_at = Some(Instant::now() + Duration::from_millis(400));
+    let r = run(
+        &mut m,
+        &mut Single(usize::MAX, Fault::None),
+        ClientConfig::default(),
+    );
+    assert!(
+        matches!(
+            r.outcome,
+            Some(WriteOutcome::Unknown {
+                reason: UnknownReason::NoAnswer { .. }
+            })
+        ),
+        "{:?}",
+        r.outcome
+    );
+    let mut m = fast();
+    m.dies_at = Some(Instant::now());
+    let r = run(
+        &mut m,
+        &mut Single(usize::MAX, Fault::None),
+        ClientConfig::default(),
+    );
+    assert_eq!(
+        r.outcome,
+        Some(WriteOutcome::Unknown {
+            reason: UnknownReason::NoAnswer {
+                step: Step::Baseline { id: 0 }
+            }
+        })
+    );
+}
+
+#[test]
+fn single_requests_match_replies_retry_and_fail() {
+    let t0 = Instant::now();
+    let mut m = fast();
+    let mut client = Client::default();
+    let id = client.send(Message::DeviceInfoRequest, t0);
+    let bytes = client.poll_transmit().unwrap();
+    assert_eq!(client.poll_transmit(), None);
+    assert_eq!(client.poll_timeout(), Some(t0 + Duration::from_millis(500)));
+    // Lost: resent at the deadline with a new sequence number.
+    client.handle_timeout(t0 + Duration::from_millis(500));
+    let again = client.poll_transmit().unwrap();
+    assert_ne!(bytes, again);
+    let t = t0 + Duration::from_millis(510);
+    for reply in m.handle_bytes(&again, t) {
+        client.handle_bytes(&reply, t);
+    }
+    match client.poll_event() {
+        Some(Event::Reply {
+            id: got,
+            message: Message::DeviceInfo(info),
+        }) => {
+            assert_eq!(got, id);
+            assert_eq!(info.check_compatible(), Ok(()));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(client.is_idle());
+
+    // A NAK for the command's type and sequence fails it; nothing answers the next.
+    m.refuse = Some((3, ErrorCode::OutOfRange));
+    let id = client.send(
+        Message::ParamSet(compassd_protocol::ParamSet {
+            id: ParamId(3),
+            value_bits: 0,
+        }),
+        t,
+    );
+    let cmd = client.poll_transmit().unwrap();
+    for reply in m.handle_bytes(&cmd, t) {
+        client.handle_bytes(&reply, t);
+    }
+    assert_eq!(
+        client.poll_event(),
+        Some(Event::Failed {
+            id,
+            error: RequestError::Nak {
+                code: ErrorCode::OutOfRange
+            }
+        })
+    );
+    let id = client.send(Message::ParamDiscard, t);
+    let mut now = t;
+    while let Some(deadline) = client.poll_timeout() {
+        now = deadline;
+        client.handle_timeout(now);
+    }
+    assert_eq!(now, t + Duration::from_millis(1500));
+    assert_eq!(
+        client.poll_event(),
+        Some(Event::Failed {
+            id,
+            error: RequestError::NoReply { attempts: 3 }
+        })
+    );
+    let mut sent = 0;
+    while client.poll_transmit().is_some() {
+        sent += 1;
+    }
+    assert_eq!(sent, 3);
+}
+
+#[test]
+fn unsolicited_frames_and_foreign_majors_are_events() {
+    let t0 = Instant::now();
+    let mut client = Client::default();
+    let sample = encode(
+        &Message::StreamControl(compassd_protocol::StreamControl {
+            command: compassd_protocol::StreamCommand::Start,
+            streams: compassd_protocol::StreamSet::SAMPLE,
+            rate_hz: 50,
+        }),
+        1,
+    )
+    .unwrap();
+    client.handle_bytes(&sample, t0);
+    assert!(matches!(client.poll_event(), Some(Event::Frame(_))));
+    let foreign = compassd_protocol::Frame {
+        header: compassd_protocol::Header {
+            version: Version::new(2, 0),
+            msg_type: 0x02,
+            flags: 0,
+            seq: 9,
+        },
+        message: Message::Nak(Nak {
+            msg_type: 0x10,
+            seq: 1,
+            code: ErrorCode::UnsupportedVersion,
+        }),
+    };
+    client.handle_bytes(&foreign.to_bytes().unwrap(), t0);
+    assert_eq!(
+        client.poll_event(),
+        Some(Event::ForeignVersion {
+            version: Version::new(2, 0)
+        })
+    );
+}
