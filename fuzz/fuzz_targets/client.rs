@@ -1,0 +1,124 @@
+//! Drives a host `Client` through a write-back against a "module" whose every
+//! answer the fuzzer chooses: the right reply, a wrong value, a NAK, BUSY, a
+//! duplicate, silence, raw bytes, time passing.
+//!
+//! Beyond "no panic": a write-back ends exactly once, even if the module
+//! goes silent; and whatever the answers, the client never reports the new
+//! image under another CRC, nor "previous" for the image it wrote.
+#![no_main]
+
+use std::time::{Duration, Instant};
+
+use compassd_protocol::{
+    encode, Ack, Client, CommitDone, Decoder, ErrorCode, Event, Message, Nak, ParamId,
+    ParamImage, ParamValue, WriteOutcome,
+};
+use libfuzzer_sys::fuzz_target;
+
+/// The module's answer to `command` (sent with `seq`), as chosen by `op`.
+fn answer(command: &Message, seq: u16, op: u8, arg: u8, image: &ParamImage) -> Option<Message> {
+    let t = command.msg_type();
+    let value = |id: ParamId| {
+        let bits = image.get_bits(id).unwrap_or(0);
+        if op % 2 == 0 {
+            bits
+        } else {
+            bits ^ u32::from(arg)
+        }
+    };
+    Some(match (op % 8, command) {
+        (0..=3, Message::ParamGet(g)) => Message::ParamValue(ParamValue {
+            id: g.id,
+            bank: g.bank,
+            value_bits: value(g.id),
+        }),
+        (0..=3, Message::ParamCommit(c)) => Message::CommitDone(CommitDone {
+            status: ErrorCode::from_u8(if op % 2 == 0 { 0 } else { arg % 11 }),
+            stored_crc: if arg & 0x80 == 0 { c.image_crc } else { u32::from(arg) },
+        }),
+        (0..=3, _) => Message::Ack(Ack { msg_type: t, seq }),
+        (4, _) => Message::Nak(Nak {
+            msg_type: t,
+            seq,
+            code: ErrorCode::from_u8(arg % 12),
+        }),
+        (5, _) => Message::Nak(Nak { msg_type: t, seq, code: ErrorCode::Busy }),
+        // An ACK for another sequence, which must not count.
+        (6, _) => Message::Ack(Ack { msg_type: t, seq: seq.wrapping_add(u16::from(arg) + 1) }),
+        _ => return None,
+    })
+}
+
+fuzz_target!(|input: &[u8]| {
+    let t0 = Instant::now();
+    let mut now = t0;
+    let mut image = ParamImage::factory(1670.7, 100.0);
+    let _ = image.set(ParamId::MAG_BIAS_X, 12.5);
+    image.set_calibration_id(0xC0FF_EE01);
+    let new_crc = image.crc32c();
+    let mut client = Client::default();
+    let id = client.write_back(image, now);
+    // What the module "received": the client's commands, decoded.
+    let mut module_rx = Decoder::new();
+    let mut last: Option<(Message, u16)> = None;
+    let mut last_reply: Vec<u8> = Vec::new();
+    let mut module_seq = 0u16;
+    let mut outcomes = 0;
+    let check = |client: &mut Client, outcomes: &mut u32| {
+        while let Some(event) = client.poll_event() {
+            if let Event::WriteBack { id: got, outcome } = event {
+                assert_eq!(got, id);
+                *outcomes += 1;
+                match outcome {
+                    WriteOutcome::NewInForce { crc, .. } => assert_eq!(crc, new_crc),
+                    WriteOutcome::PreviousInForce { crc, .. } => assert_ne!(crc, new_crc),
+                    WriteOutcome::Unknown { .. } => {}
+                }
+            }
+        }
+        assert!(*outcomes <= 1, "two outcomes");
+    };
+    for step in input.chunks(2) {
+        let (op, arg) = (step[0], step.get(1).copied().unwrap_or(0));
+        while let Some(bytes) = client.poll_transmit() {
+            for frame in module_rx.feed(&bytes).flatten() {
+                last = Some((frame.message, frame.header.seq));
+            }
+        }
+        check(&mut client, &mut outcomes);
+        match op >> 4 {
+            // Time passes: up to 1 s.
+            0..=2 => {
+                now += Duration::from_millis(u64::from(arg) * 4);
+                client.handle_timeout(now);
+            }
+            // The previous reply again.
+            3 => client.handle_bytes(&last_reply.clone(), now),
+            // Raw bytes.
+            4 => client.handle_bytes(&[0xC0, 0x4D, arg, op], now),
+            // An answer to the last command.
+            _ => {
+                if let Some((command, seq)) = &last {
+                    if let Some(reply) = answer(command, *seq, op, arg, &image) {
+                        module_seq = module_seq.wrapping_add(1);
+                        if let Ok(bytes) = encode(&reply, module_seq) {
+                            client.handle_bytes(&bytes, now);
+                            last_reply = bytes;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // The module goes silent: every retry runs out and the write-back ends.
+    for _ in 0..100_000 {
+        while client.poll_transmit().is_some() {}
+        let Some(deadline) = client.poll_timeout() else { break };
+        assert!(deadline >= t0);
+        now = now.max(deadline);
+        client.handle_timeout(now);
+    }
+    check(&mut client, &mut outcomes);
+    assert_eq!(outcomes, 1, "a write-back must end exactly once");
+    assert!(client.is_idle());
+});
