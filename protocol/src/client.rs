@@ -170,6 +170,14 @@ pub enum Event {
         id: RequestId,
         outcome: WriteOutcome,
     },
+    /// The committed bank, read by [`Client::read_committed`] (a failure
+    /// comes as [`Event::Failed`]).
+    Committed {
+        id: RequestId,
+        image: ParamImage,
+        crc: u32,
+        calibration_id: u32,
+    },
     /// A frame that answers nothing outstanding: SAMPLE, HEADING, STATUS,
     /// or a late reply.
     Frame(Frame),
@@ -221,6 +229,8 @@ struct WriteBack {
 enum Job {
     Single(Message),
     WriteBack(Box<WriteBack>),
+    /// Reading the committed bank: the slots read so far, the next id.
+    ReadCommitted(Box<[u32; PARAM_COUNT]>, u16),
 }
 
 /// The sans-IO host client. See the module documentation.
@@ -293,6 +303,16 @@ impl Client {
             failure: None,
         };
         self.queue.push_back((id, Job::WriteBack(Box::new(wb))));
+        self.pump(now);
+        id
+    }
+
+    /// Reads the 26 slots of the committed bank: what the module holds, as
+    /// `compassd status` reports it. Ends with [`Event::Committed`].
+    pub fn read_committed(&mut self, now: Instant) -> RequestId {
+        let id = self.new_id();
+        self.queue
+            .push_back((id, Job::ReadCommitted(Box::new([0; PARAM_COUNT]), 0)));
         self.pump(now);
         id
     }
@@ -407,6 +427,7 @@ impl Client {
             let (message, attempts) = match &job {
                 Job::Single(m) => (m.clone(), self.config.attempts),
                 Job::WriteBack(wb) => (wb.command(), wb.attempts(&self.config)),
+                Job::ReadCommitted(_, next) => (read_committed(*next), self.config.attempts),
             };
             self.start_exchange(id, job, message, attempts, now);
         }
@@ -451,6 +472,28 @@ impl Client {
                     Outcome::Failed(error) => Event::Failed { id, error },
                 });
             }
+            Job::ReadCommitted(mut slots, next) => match outcome {
+                Outcome::Failed(error) => self.events.push_back(Event::Failed { id, error }),
+                Outcome::Reply(message) => {
+                    if let (Message::ParamValue(v), Some(slot)) =
+                        (&message, slots.get_mut(usize::from(next)))
+                    {
+                        *slot = v.value_bits;
+                    }
+                    if next < LAST_ID {
+                        let job = Job::ReadCommitted(slots, next + 1);
+                        let attempts = self.config.attempts;
+                        self.start_exchange(id, job, read_committed(next + 1), attempts, now);
+                        return;
+                    }
+                    self.events.push_back(Event::Committed {
+                        id,
+                        image: image_of(&slots),
+                        crc: image_crc(&slots),
+                        calibration_id: calibration_id(&slots),
+                    });
+                }
+            },
             Job::WriteBack(mut wb) => match wb.advance(outcome) {
                 Some(outcome) => self.events.push_back(Event::WriteBack { id, outcome }),
                 None => {
@@ -506,12 +549,27 @@ fn expects_ack(command: &Message) -> bool {
     )
 }
 
-fn image_crc(slots: &[u32; PARAM_COUNT]) -> u32 {
+fn read_committed(id: u16) -> Message {
+    Message::ParamGet(ParamGet {
+        id: ParamId(id),
+        bank: ParamBank::Committed,
+    })
+}
+
+fn image_bytes(slots: &[u32; PARAM_COUNT]) -> [u8; PARAM_IMAGE_LEN] {
     let mut bytes = [0u8; PARAM_IMAGE_LEN];
     for (chunk, slot) in bytes.chunks_exact_mut(4).zip(slots) {
         chunk.copy_from_slice(&slot.to_le_bytes());
     }
-    crc32c(&bytes)
+    bytes
+}
+
+fn image_crc(slots: &[u32; PARAM_COUNT]) -> u32 {
+    crc32c(&image_bytes(slots))
+}
+
+fn image_of(slots: &[u32; PARAM_COUNT]) -> ParamImage {
+    ParamImage::from_bytes(&image_bytes(slots))
 }
 
 fn calibration_id(slots: &[u32; PARAM_COUNT]) -> u32 {

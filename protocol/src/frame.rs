@@ -5,7 +5,7 @@
 //! 0       2     sync            0xC0 0x4D (not covered by the CRC)
 //! 2       1     version         major << 4 | minor
 //! 3       1     message type
-//! 4       1     flags           none defined in 1.x; send 0, ignore on receipt
+//! 4       1     flags           reserved in 1.0 and 1.1: send 0 (a receiver rejects them, spec 2.3)
 //! 5       2     sequence        u16 LE
 //! 7       2     payload length  u16 LE, at most MAX_PAYLOAD_LEN
 //! 9       n     payload
@@ -71,8 +71,9 @@ pub struct Header {
     pub version: Version,
     /// Raw message type code (see [`crate::MessageType`]).
     pub msg_type: u8,
-    /// Flag bits; none are defined in 1.x. Kept so a newer minor version's
-    /// bits are visible, but this crate attaches no meaning to them.
+    /// Flag bits; none are defined in 1.0 and 1.1, so a delivered frame of
+    /// those versions has 0 here. Kept so a newer minor version's bits are
+    /// visible, but this crate attaches no meaning to them.
     pub flags: u8,
     /// Sender's sequence number; replies echo it in ACK/NAK.
     pub seq: u16,

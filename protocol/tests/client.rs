@@ -747,3 +747,46 @@ fn unsolicited_frames_and_foreign_majors_are_events() {
         })
     );
 }
+
+#[test]
+fn read_committed_reports_what_the_module_holds() {
+    let t0 = Instant::now();
+    let mut m = fast();
+    let mut client = Client::default();
+    let id = client.read_committed(t0);
+    let mut now = t0;
+    let mut replies = 0;
+    loop {
+        while let Some(cmd) = client.poll_transmit() {
+            // Lose every fifth reply: the read retries and still completes.
+            for reply in m.handle_bytes(&cmd, now) {
+                replies += 1;
+                if replies % 5 != 0 {
+                    client.handle_bytes(&reply, now);
+                }
+            }
+        }
+        match client.poll_timeout() {
+            Some(t) => {
+                now = t;
+                client.handle_timeout(now);
+            }
+            None => break,
+        }
+    }
+    assert!(replies > PARAM_COUNT, "{replies}");
+    match client.poll_event() {
+        Some(Event::Committed {
+            id: got,
+            image,
+            crc,
+            calibration_id,
+        }) => {
+            assert_eq!(got, id);
+            assert_eq!(image, m.committed);
+            assert_eq!(crc, m.committed.crc32c());
+            assert_eq!(calibration_id, 0x1111_1111);
+        }
+        other => panic!("{other:?}"),
+    }
+}
