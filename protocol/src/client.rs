@@ -43,7 +43,7 @@ use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
 use crate::code::ErrorCode;
-use crate::decoder::{DecodeError, DecodeStats, Decoder};
+use crate::decoder::{DecodeError, DecodeStats, Decoder, DEFAULT_IDLE_TIMEOUT};
 use crate::frame::{encode, Frame};
 use crate::message::{Message, ParamBank, ParamCommit, ParamGet, ParamSet};
 use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
@@ -68,6 +68,8 @@ pub struct ClientConfig {
     pub busy_retry: Duration,
     /// Give up on a command that keeps answering `BUSY` for this long.
     pub busy_limit: Duration,
+    /// The receive decoder's idle gap (`docs/protocol.md` 2.2).
+    pub idle_timeout: Duration,
 }
 
 impl Default for ClientConfig {
@@ -81,6 +83,7 @@ impl Default for ClientConfig {
             write_back_attempts: 10,
             busy_retry: Duration::from_millis(200),
             busy_limit: Duration::from_secs(10),
+            idle_timeout: DEFAULT_IDLE_TIMEOUT,
         }
     }
 }
@@ -256,7 +259,7 @@ impl Client {
     pub fn new(config: ClientConfig) -> Self {
         Self {
             config,
-            decoder: Decoder::new(),
+            decoder: Decoder::with_idle_timeout(config.idle_timeout),
             seq: 0,
             next_id: 0,
             queue: VecDeque::new(),

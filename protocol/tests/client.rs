@@ -14,170 +14,13 @@
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
 
+mod emulator;
+
 use compassd_protocol::{
-    encode, Ack, Client, ClientConfig, CommitDone, Decoder, DeviceInfo, ErrorCode, Event,
-    FirmwareVersion, Message, Nak, ParamBank, ParamId, ParamImage, ParamValue, RateSet,
+    encode, Client, ClientConfig, ErrorCode, Event, Message, Nak, ParamId, ParamImage,
     RequestError, Step, UnknownReason, Version, WriteFailure, WriteOutcome, PARAM_COUNT,
-    PARAM_SCHEMA_VERSION,
 };
-
-// ------------------------------------------------------------ emulator
-
-/// A module as the spec describes it: two banks, an atomic commit that takes
-/// `write_time`, and NAK BUSY to writes while it is being written.
-struct Module {
-    decoder: Decoder,
-    seq: u16,
-    committed: ParamImage,
-    staged: ParamImage,
-    /// A commit being written: when it completes, and the image.
-    writing: Option<(Instant, ParamImage)>,
-    write_time: Duration,
-    /// Ids whose PARAM_SET is refused (a write-protected slot, for tests).
-    refuse: Option<(u16, ErrorCode)>,
-    /// Stops answering (and writing) from this time on.
-    dies_at: Option<Instant>,
-}
-
-impl Module {
-    fn new(write_time: Duration) -> Self {
-        let mut committed = ParamImage::factory(1670.7, 100.0);
-        committed.set_calibration_id(0x1111_1111);
-        Self {
-            decoder: Decoder::new(),
-            seq: 0,
-            committed,
-            staged: committed,
-            writing: None,
-            write_time,
-            refuse: None,
-            dies_at: None,
-        }
-    }
-
-    fn dead(&self, now: Instant) -> bool {
-        self.dies_at.is_some_and(|t| now >= t)
-    }
-
-    fn frame(&mut self, m: &Message) -> Vec<u8> {
-        self.seq = self.seq.wrapping_add(1);
-        encode(m, self.seq).unwrap()
-    }
-
-    fn next_deadline(&self) -> Option<Instant> {
-        self.writing.map(|(t, _)| t)
-    }
-
-    /// Completes a write that is due; returns its COMMIT_DONE.
-    fn poll(&mut self, now: Instant) -> Vec<Vec<u8>> {
-        match self.writing {
-            Some((t, image)) if now >= t => {
-                self.writing = None;
-                if self.dead(now) {
-                    return Vec::new();
-                }
-                self.committed = image;
-                let done = Message::CommitDone(CommitDone {
-                    status: ErrorCode::Ok,
-                    stored_crc: image.crc32c(),
-                });
-                vec![self.frame(&done)]
-            }
-            _ => Vec::new(),
-        }
-    }
-
-    fn handle_bytes(&mut self, bytes: &[u8], now: Instant) -> Vec<Vec<u8>> {
-        if self.dead(now) {
-            return Vec::new();
-        }
-        let mut out = Vec::new();
-        let frames: Vec<_> = self.decoder.handle_bytes(bytes, now).collect();
-        for item in frames {
-            let Ok(frame) = item else { continue };
-            let (t, seq) = (frame.header.msg_type, frame.header.seq);
-            let ack = Message::Ack(Ack { msg_type: t, seq });
-            let nak = |code| {
-                Message::Nak(Nak {
-                    msg_type: t,
-                    seq,
-                    code,
-                })
-            };
-            let busy = self.writing.is_some();
-            let reply = match frame.message {
-                Message::DeviceInfoRequest => Message::DeviceInfo(DeviceInfo {
-                    model: DeviceInfo::model_field("EMU"),
-                    serial: 7,
-                    firmware: FirmwareVersion {
-                        major: 1,
-                        minor: 0,
-                        patch: 0,
-                    },
-                    protocol_version: Version::CURRENT,
-                    accel_counts_per_ms2: 1670.7,
-                    mag_counts_per_ut: 100.0,
-                    param_schema_version: PARAM_SCHEMA_VERSION,
-                    param_count: PARAM_COUNT as u16,
-                    supported_rates: Some(RateSet::from_hz(&[50])),
-                }),
-                _ if busy
-                    && matches!(
-                        frame.message,
-                        Message::ParamSet(_)
-                            | Message::ParamCommit(_)
-                            | Message::ParamDiscard
-                            | Message::FactoryReset(_)
-                    ) =>
-                {
-                    nak(ErrorCode::Busy)
-                }
-                Message::ParamSet(p) => match self.refuse {
-                    Some((id, code)) if id == p.id.0 => nak(code),
-                    _ => match self.staged.set_bits(p.id, p.value_bits) {
-                        Ok(()) => ack,
-                        Err(code) => nak(code),
-                    },
-                },
-                Message::ParamGet(g) => {
-                    let bank = match g.bank {
-                        ParamBank::Staged => &self.staged,
-                        ParamBank::Committed => &self.committed,
-                        ParamBank::Other(_) => {
-                            out.push(self.frame(&nak(ErrorCode::InvalidArgument)));
-                            continue;
-                        }
-                    };
-                    match bank.get_bits(g.id) {
-                        Some(value_bits) => Message::ParamValue(ParamValue {
-                            id: g.id,
-                            bank: g.bank,
-                            value_bits,
-                        }),
-                        None => nak(ErrorCode::UnknownParam),
-                    }
-                }
-                Message::ParamCommit(c) => {
-                    if c.image_crc != self.staged.crc32c() {
-                        nak(ErrorCode::CrcMismatch)
-                    } else {
-                        // COMMIT_DONE comes when the write is done.
-                        self.writing = Some((now + self.write_time, self.staged));
-                        continue;
-                    }
-                }
-                Message::ParamDiscard => {
-                    self.staged = self.committed;
-                    ack
-                }
-                Message::StreamControl(_) => ack,
-                _ => nak(ErrorCode::UnknownMessage),
-            };
-            out.push(self.frame(&reply));
-        }
-        out
-    }
-}
+use emulator::{Module, Rng};
 
 // ------------------------------------------------------------ link
 
@@ -187,23 +30,6 @@ enum Fault {
     Lose,
     Delay(Duration),
     Duplicate,
-}
-
-/// SplitMix64, for seeded random faults.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
 }
 
 /// Which fault hits reply number `k` (device → host) or command number `k`
