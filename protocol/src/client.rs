@@ -102,6 +102,10 @@ pub enum RequestError {
     /// No reply after every attempt.
     #[error("no reply after {attempts} attempts")]
     NoReply { attempts: u32 },
+    /// The peer answered in another major version: it is incompatible
+    /// (typically NAK `UNSUPPORTED_VERSION` from a newer module).
+    #[error("the module speaks protocol {version}, an incompatible major version")]
+    ForeignVersion { version: Version },
 }
 
 /// The final word of a write-back on the module's committed image.
@@ -384,6 +388,14 @@ impl Client {
             Ok(frame) => self.handle_frame(frame, now),
             Err(DecodeError::UnsupportedVersion { version, .. }) => {
                 self.events.push_back(Event::ForeignVersion { version });
+                // A single command gets its answer now rather than a timeout;
+                // a write-back's steps go on (they are about the image).
+                if matches!(self.active, Some((_, Job::Single(_), _))) {
+                    if let Some((id, job, _)) = self.active.take() {
+                        let error = RequestError::ForeignVersion { version };
+                        self.finish_exchange(id, job, Outcome::Failed(error), now);
+                    }
+                }
             }
             Err(_) => {}
         }

@@ -572,6 +572,31 @@ fn unsolicited_frames_and_foreign_majors_are_events() {
             version: Version::new(2, 0)
         })
     );
+    // A pending request answered in 2.0 fails at once, not after the retries.
+    let id = client.send(Message::DeviceInfoRequest, t0);
+    while client.poll_transmit().is_some() {}
+    client.handle_bytes(&foreign.to_bytes().unwrap(), t0);
+    assert_eq!(
+        client.poll_event(),
+        Some(Event::ForeignVersion {
+            version: Version::new(2, 0)
+        })
+    );
+    assert_eq!(
+        client.poll_event(),
+        Some(Event::Failed {
+            id,
+            error: RequestError::ForeignVersion {
+                version: Version::new(2, 0)
+            }
+        })
+    );
+    assert!(client.is_idle());
+    // During a write-back, a foreign frame is only an event: the write goes on.
+    client.write_back(ParamImage::factory(1670.7, 100.0), t0);
+    client.handle_bytes(&foreign.to_bytes().unwrap(), t0);
+    assert!(!client.is_idle());
+    assert!(client.poll_timeout().is_some());
 }
 
 #[test]
