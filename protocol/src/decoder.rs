@@ -5,30 +5,40 @@
 //! at a *candidate* sync; everything before the first candidate is dropped
 //! (and counted) as soon as it is seen.
 //!
-//! When a candidate turns out to be false — unsupported major version,
-//! oversize length, or CRC mismatch — only its first byte is dropped and the
+//! When a candidate turns out to be false — oversize length, CRC mismatch,
+//! or reserved bits set — only its first byte is dropped and the
 //! search restarts from the next byte. A real frame that begins anywhere
 //! inside the false one (garbage that happened to contain the sync bytes, or
 //! a frame whose tail was lost) is therefore still found, because its bytes
 //! are still in the buffer.
+//!
+//! A false candidate whose length field is plausible waits for its
+//! announced bytes. While the line keeps carrying bytes that costs at most
+//! one maximum frame; on a quiet line (streams stopped, one reply expected)
+//! it would hold the reply forever. So the decoder also knows *time*, passed
+//! in by the caller and never read from a clock: a sender transmits a
+//! frame's bytes back to back, so an incomplete candidate followed by an
+//! idle gap of [`DEFAULT_IDLE_TIMEOUT`] is false (or lost its tail), and the
+//! buffered bytes are searched again from the byte after its sync
+//! ([`Decoder::handle_timeout`], `docs/protocol.md` 2.2).
 
-use crate::frame::{
-    Header, Version, CRC_LEN, FLAGS_OFFSET, FRAME_CRC, FRAME_OVERHEAD, MAX_FRAME_LEN,
-    MAX_PAYLOAD_LEN, MSG_TYPE_OFFSET, PAYLOAD_LEN_OFFSET, PAYLOAD_OFFSET, SEQ_OFFSET, SYNC,
-    SYNC_LEN, VERSION_OFFSET,
-};
-use crate::message::Message;
+use crate::frame::{check_crc, payload_of, Frame, RawHeader, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC};
+use crate::message::{Message, PayloadError};
+use crate::version::Version;
+
+use std::time::{Duration, Instant};
+
+/// Idle gap after which an incomplete candidate is declared false
+/// (`docs/protocol.md` 2.2, `T_idle`). Senders keep a frame's bytes within
+/// 2 byte times of each other (174 µs at 115200 baud); the rest of the
+/// 50 ms covers what a host's transport adds on top (USB-serial latency
+/// timers of up to 16 ms, HID polling, scheduling) with a margin, and it is
+/// still short against the 500 ms a host waits for a reply.
+pub const DEFAULT_IDLE_TIMEOUT: Duration = Duration::from_millis(50);
 
 /// Buffer capacity. Twice the largest frame so several small frames can be
 /// accepted per `push` and compaction (a memmove) is rare.
 const BUF_CAP: usize = 2 * MAX_FRAME_LEN;
-
-/// A decoded frame: the header fields and the typed message.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Frame {
-    pub header: Header,
-    pub message: Message,
-}
 
 /// Why a candidate frame was rejected. These are reported as stream items;
 /// none of them stops the decoder.
@@ -40,13 +50,47 @@ pub enum DecodeError {
     /// The length field exceeds [`MAX_PAYLOAD_LEN`]; rejected before buffering.
     #[error("payload length {len} exceeds the maximum of {max}", max = MAX_PAYLOAD_LEN)]
     PayloadTooLong { len: usize },
-    /// The major version is not ours, so the rest of the header is meaningless.
-    #[error("unsupported protocol version {version}")]
-    UnsupportedVersion { version: Version },
+    /// The version byte names a major no peer of ours can speak (0, or more
+    /// than one beyond ours; spec 6): a false sync, rejected from the header.
+    #[error("version byte {version} cannot start a frame: false sync")]
+    BadVersion { version: Version },
+    /// A well-formed frame (valid CRC) of another major version: the
+    /// envelope (sync, version, type, sequence, length, CRC) is the same in
+    /// every major (spec 6), so the sender is a genuine peer that speaks
+    /// another protocol, not noise. A device answers NAK
+    /// `UNSUPPORTED_VERSION` echoing `msg_type` and `seq`; a host reports an
+    /// incompatible device. The whole frame is consumed.
+    #[error(
+        "protocol {version} frame (type {msg_type:#04x}, seq {seq}): unsupported major version"
+    )]
+    UnsupportedVersion {
+        version: Version,
+        msg_type: u8,
+        seq: u16,
+    },
+    /// A CRC-valid frame of a minor version this crate knows, with bits set
+    /// that the spec reserves (`field`: header flags, SAMPLE status, HEADING
+    /// flags or STREAM_CONTROL streams). A genuine sender never sets them,
+    /// so this is a corruption the CRC missed (or a false sync that matched
+    /// it): rejected like a false sync, one byte at a time.
+    #[error("message type {msg_type:#04x}, seq {seq}: reserved bits {bits:#06x} set in {field}")]
+    ReservedBits {
+        msg_type: u8,
+        seq: u16,
+        field: &'static str,
+        bits: u16,
+    },
+    /// An incomplete candidate was followed by an idle gap (2.2): it was a
+    /// false sync or a frame whose tail was lost. Its first byte is dropped
+    /// and the `buffered` bytes behind it are searched again.
+    #[error("incomplete frame of {buffered} buffered bytes abandoned after an idle gap")]
+    IdleTimeout { buffered: usize },
     /// A CRC-valid frame of a known type whose payload is too short for it.
     #[error("message type {msg_type:#04x}: payload of {len} bytes, need at least {expected}")]
     PayloadTooShort {
         msg_type: u8,
+        /// The frame's sequence number, for the NAK `MALFORMED_PAYLOAD`.
+        seq: u16,
         len: usize,
         expected: usize,
     },
@@ -62,6 +106,10 @@ pub struct DecodeStats {
     unsupported_version: u64,
     payload_too_short: u64,
     bytes_skipped: u64,
+    bytes_in_frames: u64,
+    idle_flushes: u64,
+    reserved_bits: u64,
+    bad_version: u64,
 }
 
 impl DecodeStats {
@@ -83,6 +131,11 @@ impl DecodeStats {
         self.payload_too_long
     }
 
+    /// CRC-valid frames of another (recognised) major version
+    /// ([`DecodeError::UnsupportedVersion`]): a genuine peer. Before
+    /// protocol 1.1 this counted every candidate with a foreign version
+    /// byte; noise now shows up as [`bad_version`](Self::bad_version) or
+    /// [`bad_crc`](Self::bad_crc).
     pub fn unsupported_version(&self) -> u64 {
         self.unsupported_version
     }
@@ -91,9 +144,33 @@ impl DecodeStats {
         self.payload_too_short
     }
 
+    /// Incomplete candidates abandoned after an idle gap
+    /// ([`DecodeError::IdleTimeout`]).
+    pub fn idle_flushes(&self) -> u64 {
+        self.idle_flushes
+    }
+
+    /// Candidates rejected from the header for a version byte no peer can
+    /// send ([`DecodeError::BadVersion`]): noise.
+    pub fn bad_version(&self) -> u64 {
+        self.bad_version
+    }
+
+    /// CRC-valid frames rejected for reserved bits
+    /// ([`DecodeError::ReservedBits`]).
+    pub fn reserved_bits(&self) -> u64 {
+        self.reserved_bits
+    }
+
     /// Sum of all rejected candidates (every `Err` item yielded).
     pub fn errors(&self) -> u64 {
-        self.bad_crc + self.payload_too_long + self.unsupported_version + self.payload_too_short
+        self.bad_crc
+            + self.payload_too_long
+            + self.unsupported_version
+            + self.payload_too_short
+            + self.idle_flushes
+            + self.reserved_bits
+            + self.bad_version
     }
 
     /// Bytes discarded without becoming part of a yielded frame: those
@@ -103,6 +180,15 @@ impl DecodeStats {
     /// buffered.
     pub fn bytes_skipped(&self) -> u64 {
         self.bytes_skipped
+    }
+
+    /// Bytes of the frames yielded as `Ok`, counted as they were on the wire
+    /// (sync to CRC). A frame of a newer minor version may carry payload
+    /// bytes this crate ignores, so this can exceed the sum of the yielded
+    /// frames' re-encoded lengths: only this counter closes the balance
+    /// `bytes_skipped + bytes_in_frames + buffered_len == bytes fed`.
+    pub fn bytes_in_frames(&self) -> u64 {
+        self.bytes_in_frames
     }
 }
 
@@ -116,6 +202,12 @@ pub struct Decoder {
     start: usize,
     end: usize,
     stats: DecodeStats,
+    idle_timeout: Duration,
+    /// When bytes were last handed in through the timed API.
+    last_rx: Option<Instant>,
+    /// Set once an idle gap has passed: every incomplete candidate now
+    /// buffered is stale and is abandoned by `next_frame`.
+    flushing: bool,
 }
 
 impl Default for Decoder {
@@ -126,11 +218,62 @@ impl Default for Decoder {
 
 impl Decoder {
     pub fn new() -> Self {
+        Self::with_idle_timeout(DEFAULT_IDLE_TIMEOUT)
+    }
+
+    /// A decoder whose idle gap is `idle_timeout` instead of
+    /// [`DEFAULT_IDLE_TIMEOUT`], for transports that batch bytes longer
+    /// (never shorter than the sender's guaranteed inter-byte gap).
+    pub fn with_idle_timeout(idle_timeout: Duration) -> Self {
         Self {
             buf: vec![0u8; BUF_CAP].into_boxed_slice(),
             start: 0,
             end: 0,
             stats: DecodeStats::default(),
+            idle_timeout,
+            last_rx: None,
+            flushing: false,
+        }
+    }
+
+    /// The idle gap this decoder applies.
+    pub fn idle_timeout(&self) -> Duration {
+        self.idle_timeout
+    }
+
+    /// Like [`feed`](Self::feed), for `input` received at `now`. If an
+    /// idle gap has passed since the previous bytes, the incomplete
+    /// candidates buffered before it are abandoned first (yielding
+    /// [`DecodeError::IdleTimeout`] and whatever frames lay behind them),
+    /// then `input` is decoded. Call it with the time the bytes were read;
+    /// `now` must not go backwards.
+    pub fn handle_bytes<'d, 'i>(&'d mut self, input: &'i [u8], now: Instant) -> Feed<'d, 'i> {
+        self.handle_timeout(now);
+        if !input.is_empty() {
+            self.last_rx = Some(now);
+        }
+        self.feed(input)
+    }
+
+    /// When [`handle_timeout`](Self::handle_timeout) should be called:
+    /// `idle_timeout` after the last bytes, while an incomplete candidate is
+    /// buffered. `None` when nothing is waiting (or only the untimed API
+    /// was used).
+    pub fn poll_timeout(&self) -> Option<Instant> {
+        if self.flushing || self.buffered_len() == 0 {
+            return None;
+        }
+        self.last_rx.map(|t| t + self.idle_timeout)
+    }
+
+    /// Tells the decoder that it is `now`. Once the idle gap has passed,
+    /// every incomplete candidate is stale: the following
+    /// [`next_frame`](Self::next_frame) calls drop each one's first byte,
+    /// yield [`DecodeError::IdleTimeout`], and deliver any frame found
+    /// behind it, until nothing is buffered.
+    pub fn handle_timeout(&mut self, now: Instant) {
+        if self.poll_timeout().is_some_and(|deadline| now >= deadline) {
+            self.flushing = true;
         }
     }
 
@@ -180,7 +323,17 @@ impl Decoder {
         loop {
             let avail = self.buf.get(self.start..self.end).unwrap_or_default();
             match step(avail, &mut self.stats) {
-                Step::NeedMore => return None,
+                Step::NeedMore if self.flushing && !avail.is_empty() => {
+                    let buffered = avail.len();
+                    self.stats.idle_flushes += 1;
+                    self.stats.bytes_skipped += 1;
+                    self.consume(1);
+                    return Some(Err(DecodeError::IdleTimeout { buffered }));
+                }
+                Step::NeedMore => {
+                    self.flushing = false;
+                    return None;
+                }
                 Step::Skip(n) => self.consume(n),
                 Step::Yield { consumed, item } => {
                     self.consume(consumed);
@@ -230,11 +383,9 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         stats.bytes_skipped += sync_at as u64;
         return Step::Skip(sync_at);
     }
-    if avail.len() < PAYLOAD_OFFSET {
+    let Some(raw) = RawHeader::read(avail) else {
         return Step::NeedMore;
-    }
-    let byte = |i: usize| avail.get(i).copied().unwrap_or(0);
-    let le16 = |i: usize| u16::from_le_bytes([byte(i), byte(i + 1)]);
+    };
     // A false sync: drop just its first byte so the search resumes inside it.
     let reject = |stats: &mut DecodeStats, error: DecodeError| {
         stats.bytes_skipped += 1;
@@ -244,59 +395,101 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         }
     };
 
-    let version = Version(byte(VERSION_OFFSET));
-    if !version.is_supported() {
-        stats.unsupported_version += 1;
-        return reject(stats, DecodeError::UnsupportedVersion { version });
+    if !raw.version.is_recognised() {
+        stats.bad_version += 1;
+        let version = raw.version;
+        return reject(stats, DecodeError::BadVersion { version });
     }
-    let len = usize::from(le16(PAYLOAD_LEN_OFFSET));
-    if len > MAX_PAYLOAD_LEN {
+    if raw.payload_len > MAX_PAYLOAD_LEN {
         stats.payload_too_long += 1;
+        let len = raw.payload_len;
         return reject(stats, DecodeError::PayloadTooLong { len });
     }
-    let total = FRAME_OVERHEAD + len;
-    let crc_offset = total - CRC_LEN;
-    if avail.len() < total {
-        return Step::NeedMore;
-    }
-    let (Some(covered), Some(payload)) = (
-        avail.get(SYNC_LEN..crc_offset),
-        avail.get(PAYLOAD_OFFSET..crc_offset),
-    ) else {
+    let total = raw.frame_len();
+    let Some(frame) = avail.get(..total) else {
         return Step::NeedMore;
     };
-    let computed = FRAME_CRC.checksum(covered);
-    let received = le16(crc_offset);
-    if computed != received {
+    if let Err((received, computed)) = check_crc(frame) {
         stats.bad_crc += 1;
         return reject(stats, DecodeError::BadCrc { received, computed });
     }
 
-    let header = Header {
-        version,
-        msg_type: byte(MSG_TYPE_OFFSET),
-        flags: byte(FLAGS_OFFSET),
-        seq: le16(SEQ_OFFSET),
+    let header = raw.header();
+    let (msg_type, seq) = (header.msg_type, header.seq);
+    // The CRC proved where this frame ends, so all of it is consumed when
+    // it is genuine but unusable: another major, or a payload too short.
+    let drop_whole = |stats: &mut DecodeStats, error: DecodeError| {
+        stats.bytes_skipped += total as u64;
+        Step::Yield {
+            consumed: total,
+            item: Err(error),
+        }
     };
-    // The CRC proved where this frame ends, so all of it is consumed even
-    // when the payload is unusable.
-    let item = match Message::from_payload(header.msg_type, payload) {
+    if !header.version.is_supported() {
+        stats.unsupported_version += 1;
+        let version = header.version;
+        return drop_whole(
+            stats,
+            DecodeError::UnsupportedVersion {
+                version,
+                msg_type,
+                seq,
+            },
+        );
+    }
+    let known_minor = header.version.minor() <= Version::CURRENT.minor();
+    if known_minor && header.flags != 0 {
+        stats.reserved_bits += 1;
+        let bits = u16::from(header.flags);
+        let field = "header flags";
+        return reject(
+            stats,
+            DecodeError::ReservedBits {
+                msg_type,
+                seq,
+                field,
+                bits,
+            },
+        );
+    }
+    match Message::from_payload(header.version, msg_type, payload_of(frame)) {
         Ok(message) => {
             stats.frames_ok += 1;
+            stats.bytes_in_frames += total as u64;
             if matches!(message, Message::Unknown { .. }) {
                 stats.unknown_type += 1;
             }
-            Ok(Frame { header, message })
+            Step::Yield {
+                consumed: total,
+                item: Ok(Frame { header, message }),
+            }
         }
-        Err(e) => {
+        Err(PayloadError::TooShort { len, expected }) => {
             stats.payload_too_short += 1;
-            stats.bytes_skipped += total as u64;
-            Err(e)
+            drop_whole(
+                stats,
+                DecodeError::PayloadTooShort {
+                    msg_type,
+                    seq,
+                    len,
+                    expected,
+                },
+            )
         }
-    };
-    Step::Yield {
-        consumed: total,
-        item,
+        // A corruption the CRC missed may also have hit the length field, so
+        // the frame's end is not proven: resume inside it, like a false sync.
+        Err(PayloadError::ReservedBits { field, bits }) => {
+            stats.reserved_bits += 1;
+            reject(
+                stats,
+                DecodeError::ReservedBits {
+                    msg_type,
+                    seq,
+                    field,
+                    bits,
+                },
+            )
+        }
     }
 }
 

@@ -12,7 +12,12 @@
 //!   decoder regardless of length fields;
 //! * decode errors are items, never the end of a stream: the decoder
 //!   resynchronises one byte after a false sync, so no valid frame is lost;
-//! * every rejected candidate is counted in [`DecodeStats`].
+//! * every rejected candidate is counted in [`DecodeStats`];
+//! * time is an argument: the decoder's idle flush
+//!   ([`Decoder::handle_bytes`], [`Decoder::poll_timeout`]) and the host
+//!   [`Client`] (request/reply matching, retries, the verified write-back
+//!   whose [`WriteOutcome`] never misreports the committed image) take `now`
+//!   and return deadlines; nothing here reads a clock.
 //!
 //! ```
 //! use compassd_protocol::{encode, Decoder, Message, ParamCommit};
@@ -24,34 +29,61 @@
 //! # Ok::<(), compassd_protocol::EncodeError>(())
 //! ```
 
-#[cfg(feature = "codec")]
-mod codec;
-mod decoder;
-mod encoder;
-mod frame;
-mod hid;
-mod message;
-mod params;
+// Modules in dependency order: each uses only those above it.
+//
+// * `macros`, `wire`, `version`, `code`: the bottom layer (coded-enum macros,
+//   little-endian field access, the version byte, the wire error code).
+// * `params`: schema v1 and the parameter image (validation answers with an
+//   `ErrorCode`).
+// * `message`: typed payloads; knows nothing of frames.
+// * `frame`: the frame layout in both directions: `Frame`, its encoder, the
+//   header reader and the CRC check.
+// * `decoder`: the streaming, resynchronising receiver built on `frame`.
+// * `client`: the sans-IO host client (request/reply, retries, write-back).
+// * `hid`, `codec`: transports and adapters on top.
+mod macros;
+
+mod code;
+mod version;
 mod wire;
 
+mod params;
+
+mod message;
+
+mod frame;
+
+mod decoder;
+
+mod client;
+#[cfg(feature = "codec")]
+mod codec;
+mod hid;
+
+pub use client::{
+    Client, ClientConfig, Event, RequestError, RequestId, Step, UnknownReason, WriteFailure,
+    WriteOutcome,
+};
+pub use code::ErrorCode;
 #[cfg(feature = "codec")]
 pub use codec::FrameCodec;
-pub use decoder::{DecodeError, DecodeStats, Decoder, Feed, Frame};
-pub use encoder::{encode, encode_into, EncodeError};
+pub use decoder::{DecodeError, DecodeStats, Decoder, Feed, DEFAULT_IDLE_TIMEOUT};
 pub use frame::{
-    frame_crc, Header, Version, FRAME_OVERHEAD, HEADER_LEN, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
+    encode, encode_into, frame_crc, EncodeError, Frame, Header, FRAME_OVERHEAD, HEADER_LEN,
+    MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
 };
 pub use hid::{
     hid_report_stream_bytes, hid_reports, HID_MAX_CHUNK, HID_REPORT_ID_IN, HID_REPORT_ID_OUT,
     HID_REPORT_LEN,
 };
 pub use message::{
-    Ack, CommitDone, DeviceError, DeviceInfo, ErrorCode, FactoryReset, FirmwareVersion, Heading,
-    HeadingFlags, Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamSet,
-    ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamControl, StreamSet, MODEL_LEN,
-    TRUE_HEADING_UNKNOWN,
+    Ack, CommitDone, DeviceError, DeviceInfo, FactoryReset, FirmwareVersion, Heading, HeadingFlags,
+    Incompatibility, Message, MessageType, Nak, ParamBank, ParamCommit, ParamGet, ParamSet,
+    ParamValue, RateSet, Sample, SampleStatus, Status, StreamCommand, StreamControl, StreamSet,
+    MODEL_LEN, RATE_TABLE_HZ, TRUE_HEADING_UNKNOWN,
 };
 pub use params::{
     crc32c, ParamId, ParamImage, ParamInfo, ParamKind, MAX_BIAS_COUNTS, MAX_MATRIX_ELEMENT,
     PARAM_COUNT, PARAM_IMAGE_LEN, PARAM_SCHEMA, PARAM_SCHEMA_VERSION,
 };
+pub use version::Version;
