@@ -531,6 +531,7 @@ mod tests {
                 mag_counts_per_ut: 1.0,
                 param_schema_version: 1,
                 param_count: 26,
+                supported_rates: None,
             })),
             _ => None,
         });

@@ -113,6 +113,7 @@ impl Simulator {
             mag_counts_per_ut: NOMINAL_MAG_COUNTS_PER_UT as f32,
             param_schema_version: PARAM_SCHEMA_VERSION,
             param_count: PARAM_COUNT as u16,
+            supported_rates: Some(crate::rates::supported_rates()),
         };
         let factory = ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
         let flash = config.flash_path.as_ref().map(FlashStore::new);
@@ -601,7 +602,7 @@ impl Simulator {
                     self.reply_ack(&frame, out);
                 }
                 StreamCommand::Start => {
-                    if sc.rate_hz != 0 && !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&sc.rate_hz) {
+                    if sc.rate_hz != 0 && !crate::rates::supported_rates().contains_hz(sc.rate_hz) {
                         self.reply_nak(&frame, ErrorCode::InvalidArgument, out);
                         return;
                     }

@@ -249,6 +249,7 @@ fn device_info(protocol: Version, schema: u16) -> DeviceInfo {
         mag_counts_per_ut: 100.0,
         param_schema_version: schema,
         param_count: PARAM_COUNT as u16,
+        supported_rates: None,
     }
 }
 
