@@ -192,8 +192,11 @@ pub struct RejectedPose {
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum CalFileError {
     /// Not TOML, or not this schema.
-    #[error("not a valid calibration file: {0}")]
-    Parse(String),
+    #[error("not a valid calibration file")]
+    Parse(#[source] Box<toml::de::Error>),
+    /// The calibration could not be written as TOML (a bug: the file's types always serialize).
+    #[error("cannot write the calibration as TOML")]
+    Serialize(#[source] toml::ser::Error),
     /// Another schema or a newer version.
     #[error("calibration file schema `{schema}` version {version} is not supported (this compassd reads `{SCHEMA}` version {VERSION}); recalibrate or upgrade compassd")]
     Version {
@@ -394,7 +397,7 @@ impl CalibrationFile {
 
     /// TOML text with a header comment.
     pub fn to_toml(&self) -> Result<String, CalFileError> {
-        let body = toml::to_string(self).map_err(|e| CalFileError::Parse(e.to_string()))?;
+        let body = toml::to_string(self).map_err(CalFileError::Serialize)?;
         Ok(format!(
             "# compassd calibration (schema {SCHEMA} v{VERSION}); see README.md, \"Calibration file\".\n\
              # Apply either form: paper form u = M^-1 T^-1 S^-1 (y - b), or matrix form u = C (y - b).\n{body}"
@@ -408,12 +411,12 @@ impl CalibrationFile {
             schema: Option<String>,
             version: Option<u32>,
         }
-        let head: Head = toml::from_str(text).map_err(|e| CalFileError::Parse(e.to_string()))?;
+        let head: Head = toml::from_str(text).map_err(|e| CalFileError::Parse(Box::new(e)))?;
         let (schema, version) = (head.schema.unwrap_or_default(), head.version.unwrap_or(0));
         if schema != SCHEMA || version != VERSION {
             return Err(CalFileError::Version { schema, version });
         }
-        let file: Self = toml::from_str(text).map_err(|e| CalFileError::Parse(e.to_string()))?;
+        let file: Self = toml::from_str(text).map_err(|e| CalFileError::Parse(Box::new(e)))?;
         file.check()?;
         Ok(file)
     }

@@ -248,13 +248,26 @@ pub(crate) fn read_recording(input: &Path) -> Result<Recording, ReportError> {
     })
 }
 
+/// An error and its causes on one line (`error: cause: cause`), for a reason shown after the report's own
+/// context.
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
+}
+
 /// Reads the inputs, renders the report and writes it atomically.
 pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     let cal = load_calibration(&opts.calibration).map_err(|e| ReportError::Calibration {
         path: opts.calibration.clone(),
         reason: match e {
             SetupError::File { action, source, .. } => format!("{action}: {source}"),
-            SetupError::CalFile { source, .. } => source.to_string(),
+            SetupError::CalFile { source, .. } => error_chain(&source),
             other => other.to_string(),
         },
     })?;
