@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 
 use compassd_model::calibrate::{calibrate, Calibration, CalibrationError};
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
-use compassd_model::triad::SCALAR_PARAM_NAMES;
 use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
@@ -287,7 +286,6 @@ pub fn summary(o: &CalibrateOutcome) -> String {
              unaffected, field magnitudes are in units of the local field; give --field-ut or --lat/--lon for µT"
         );
     }
-    let _ = SCALAR_PARAM_NAMES;
     s
 }
 
