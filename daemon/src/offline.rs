@@ -52,7 +52,7 @@ pub enum OfflineError {
     #[error("{0}")]
     Usage(String),
     /// The calibration was refused.
-    #[error("{0}")]
+    #[error(transparent)]
     Calibration(#[from] CalibrationError),
 }
 

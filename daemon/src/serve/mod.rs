@@ -45,7 +45,7 @@ pub use server::{OutputStats, Outputs};
 #[derive(Debug, thiserror::Error)]
 pub enum ServeError {
     /// `output.talker` is not a valid NMEA talker ID.
-    #[error("output.talker: {0}")]
+    #[error("output.talker")]
     Talker(#[from] InvalidTalker),
     /// A TCP listener or the UDP socket could not be bound.
     #[error("{output}: cannot bind {addr}")]
