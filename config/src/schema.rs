@@ -232,14 +232,17 @@ impl LocationConfig {
 section! {
     /// `[calibration]` table.
     CalibrationConfig = "calibration" {
-        /// Heading error in degrees at which a calibration run stops collecting poses.
+        /// Heading error in degrees (predicted, 1σ) at which a calibration run stops collecting poses; it also
+        /// stops only once a disturbance the outlier test could miss at one pose moves the heading by at most
+        /// 3× this.
         target_heading_error_deg: f64 = 0.2, Rule::Float { min: 0.01, max: 10.0 };
         /// Quality gate: largest acceptable RMS field-magnitude residual, in percent of the field.
         max_residual_pct: f64 = 2.0, Rule::Float { min: 0.01, max: 100.0 };
         /// Quality gate: largest acceptable estimated heading error in degrees.
         max_heading_error_deg: f64 = 1.0, Rule::Float { min: 0.01, max: 45.0 };
-        /// Minimum number of distinct orientations before a fit is attempted.
-        min_poses: u32 = 24, Rule::Int { min: 6, max: 1000 };
+        /// Fewest poses used (after rejection) before a calibration run may stop; below 12 counts as 12 (nine
+        /// parameters per triad, one degree of freedom to judge them, one to hold out).
+        min_poses: u32 = 12, Rule::Int { min: 6, max: 1000 };
         /// Give up a calibration run after this many seconds.
         timeout_s: u64 = 600, Rule::Int { min: 10, max: 86_400 };
         /// Compute and report a calibration but never write it to the device.

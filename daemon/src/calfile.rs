@@ -170,6 +170,51 @@ pub struct QualitySection {
     pub accel: TriadQualitySection,
     /// Magnetometer.
     pub mag: TriadQualitySection,
+    /// The smallest disturbance the rejection caught at every pose used (99.9 % power).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub detectable: Option<DetectableSection>,
+    /// The largest heading error, degrees, that a disturbance the rejection misses one time in five could
+    /// cause at one pose (external reliability).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub undetected_heading_effect_deg: Option<f64>,
+    /// χ² per degree of freedom of the dip residuals against the poses' own noise.
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub dip_chi2_reduced: Option<f64>,
+    /// The gates this calibration failed; it was written anyway (`--force`). `apply` warns.
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub failed_gates: Vec<FailedGate>,
+}
+
+/// The smallest disturbance the rejection catches, per criterion.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DetectableSection {
+    /// Change of `|a|`, m/s².
+    pub gravity_mps2: f64,
+    /// Change of `|m|`, µT (or relative).
+    pub field: f64,
+    /// Change of the dip, degrees.
+    pub dip_deg: f64,
+}
+
+/// A quality gate a calibration failed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FailedGate {
+    /// `predicted_heading_error`, `accelerometer_residual`, `magnetometer_residual` or `chi2_consistency`.
+    pub gate: String,
+    /// What failed, with the figures.
+    pub reason: String,
+}
+
+impl FailedGate {
+    /// The entry for a gate failure of the pipeline.
+    pub fn from_gate(g: &compassd_model::pipeline::GateFailure) -> Self {
+        Self {
+            gate: g.key().to_owned(),
+            reason: g.to_string(),
+        }
+    }
 }
 
 /// A rejected pose.
@@ -289,6 +334,14 @@ impl CalibrationFile {
                 dip_rms_residual_deg: cal.dip_rms_residual_deg,
                 accel: quality_section(&cal.accel),
                 mag: quality_section(&cal.mag),
+                detectable: Some(DetectableSection {
+                    gravity_mps2: cal.detectable.gravity_mps2,
+                    field: cal.detectable.field,
+                    dip_deg: cal.detectable.dip_deg,
+                }),
+                undetected_heading_effect_deg: Some(cal.undetected_heading_effect_deg),
+                dip_chi2_reduced: Some(cal.dip_chi2_reduced),
+                failed_gates: Vec::new(),
             },
             rejected: cal
                 .rejected

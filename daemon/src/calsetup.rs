@@ -12,6 +12,27 @@ use thiserror::Error;
 
 use crate::calfile::{CalFileError, CalibrationFile, Conditions};
 
+/// The stop rule and the gates of the one calibration pipeline, from the `[calibration]` table: the same for
+/// `calibrate`, `--calibrate` and the service.
+pub fn pipeline_settings(
+    refs: &References,
+    cfg: &compassd_config::CalibrationConfig,
+) -> compassd_model::pipeline::PipelineSettings {
+    use compassd_model::pipeline::{Gates, PipelineSettings, StopRule};
+    PipelineSettings {
+        stop: StopRule {
+            target_heading_error_deg: cfg.target_heading_error_deg,
+            min_poses: usize::try_from(cfg.min_poses).unwrap_or(usize::MAX),
+            ..StopRule::default()
+        },
+        gates: Gates {
+            max_heading_error_deg: cfg.max_heading_error_deg,
+            max_residual_pct: cfg.max_residual_pct,
+        },
+        ..PipelineSettings::new(refs.settings)
+    }
+}
+
 /// Where `Q₂` (and the declination) come from.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct FieldSource {

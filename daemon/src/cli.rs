@@ -245,6 +245,14 @@ pub struct CalibrateArgs {
     /// Print the full quality report as JSON on standard output.
     #[arg(long)]
     pub json: bool,
+    /// Write the calibration even when it fails a quality gate; the file then records the gates it failed
+    /// and `apply` warns.
+    #[arg(long)]
+    pub force: bool,
+    /// Configuration whose `[calibration]` table sets the gates (default: /etc/compassd.toml when it exists,
+    /// else the built-in defaults), the same gates as `--calibrate`'s.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
 }
 
 /// `compassd apply`.
@@ -474,6 +482,8 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 input: a.input,
                 output: a.output,
                 json: a.json,
+                force: a.force,
+                calibration: cmd::calibration_config(a.config.as_deref())?,
             })
         }
         Command::Apply(a) => cmd::apply::apply_file(&cmd::apply::ApplyOptions {

@@ -1,23 +1,24 @@
-//! One-shot live calibration: stream from the module, detect poses, stop when the predicted heading error
-//! reaches the target, calibrate, check the quality gates, save everything, and write the calibration back
-//! with the verified procedure of [`compassd_host::writeback`].
+//! One-shot live calibration: stream from the module through the one calibration pipeline
+//! ([`compassd_model::pipeline::Calibrator`]), stop when its stop rule is met, check its gates, save
+//! everything, and write the calibration back with the verified procedure of [`compassd_host::writeback`].
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
-use compassd_model::calibrate::{calibrate, Calibration, CalibrationError, MIN_CALIBRATION_POSES};
-use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
+use compassd_config::CalibrationConfig;
+use compassd_model::calibrate::{Calibration, CalibrationError};
+use compassd_model::pipeline::{Calibrator, FieldPrior, GateFailure, Missing, Progress};
+use compassd_model::pose::PoseEvent;
 use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::{CalibrationFile, ImageError};
-use crate::calsetup::{references, write_atomic, FieldSource, References, SetupError};
+use crate::calfile::{CalibrationFile, FailedGate, ImageError};
+use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
 use crate::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
 use compassd_model::calibrate::FieldReference;
-use compassd_model::scalar::baseline::sphere;
 
 /// Settings of a live calibration.
 #[derive(Debug, Clone, PartialEq)]
@@ -28,14 +29,8 @@ pub struct LiveOptions {
     pub dry_run: bool,
     /// Where the calibration file, the quality report and the raw recording go.
     pub output_dir: PathBuf,
-    /// Stop collecting when the predicted heading error (1σ) is at most this, degrees.
-    pub target_heading_error_deg: f64,
-    /// Refuse to write when the predicted heading error is above this, degrees.
-    pub max_heading_error_deg: f64,
-    /// Refuse to write when either triad's RMS residual is above this, % of Q.
-    pub max_residual_pct: f64,
-    /// Minimum poses before stopping.
-    pub min_poses: usize,
+    /// The stop rule and the gates (`[calibration]`): those of every calibration.
+    pub calibration: CalibrationConfig,
     /// Give up after this much device time, seconds.
     pub timeout_s: f64,
     /// Sample rate to ask for, Hz.
@@ -68,9 +63,13 @@ pub enum LiveError {
     Calibration(#[from] CalibrationError),
     /// The calibration does not pass the quality gates; nothing was written.
     #[error(
-        "the calibration does not pass the quality gates, nothing was written to the module: {0}"
+        "the calibration does not pass the quality gates, nothing was written to the module: {}",
+        .0.iter().map(ToString::to_string).collect::<Vec<_>>().join("; ")
     )]
-    QualityGate(String),
+    GatesFailed(Vec<GateFailure>),
+    /// The calibration has no inverse (never for one the pipeline returns).
+    #[error("the calibration is singular; nothing was written to the module")]
+    Singular,
     /// The calibration cannot become a device image (relative field, out of the module's range).
     #[error(transparent)]
     Image(#[from] ImageError),
@@ -110,6 +109,10 @@ pub struct LiveOutcome {
     pub file: CalibrationFile,
     /// The calibration.
     pub calibration: Calibration,
+    /// Whether the run stopped because the stop rule was met.
+    pub stop_rule_met: bool,
+    /// Static poses found and kept by the detector, and intervals skipped (repeats, motion).
+    pub detector: compassd_model::pose::DetectorStats,
     /// The verified write, unless `dry_run`.
     pub write: Option<WriteOutcome>,
     /// Device time spent collecting, seconds.
@@ -124,15 +127,55 @@ struct ProgressLine {
     terminal: bool,
 }
 
+/// Columns of the terminal on standard error, when it is one.
+fn terminal_columns() -> Option<usize> {
+    let ws = rustix::termios::tcgetwinsize(std::io::stderr()).ok()?;
+    (ws.ws_col > 0).then_some(usize::from(ws.ws_col))
+}
+
+/// `text` cut to `width` characters (not bytes), with an ellipsis when cut.
+fn fit(text: &str, width: usize) -> String {
+    if text.chars().count() <= width {
+        return text.to_owned();
+    }
+    let mut s: String = text.chars().take(width.saturating_sub(1)).collect();
+    s.push('…');
+    s
+}
+
 impl ProgressLine {
-    fn show(&self, poses: usize, predicted: Option<f64>, target: f64, faces: usize, next: &str) {
-        let err = predicted.map_or("—".to_owned(), |p| format!("{p:.2}°"));
+    /// On a terminal, one line that fits its width, the instruction first; off a terminal, one log line per
+    /// accepted pose.
+    fn show(&self, p: &Progress, target_deg: f64) {
+        let instruction = match &p.missing {
+            None => "done: hold still".to_owned(),
+            Some(Missing::Poses { next: Some(o), .. }) => o.instruction().to_owned(),
+            Some(Missing::Poses { next: None, .. }) => {
+                "a new orientation (any tilt, any heading)".to_owned()
+            }
+            Some(m) => m.to_string(),
+        };
+        let err = p
+            .predicted_heading_error_deg
+            .map_or("—".to_owned(), |e| format!("{e:.2}°"));
+        let used = p.used.map_or(String::new(), |u| format!(" ({u} used)"));
+        let status = format!(
+            "{instruction} | poses {}{used} | heading error {err} (target {target_deg:.2}°) | faces {}/6",
+            p.poses, p.faces
+        );
         if self.terminal {
-            eprint!(
-                "\r\x1b[Kposes {poses:3} | predicted heading error {err} (target {target:.2}°) | faces {faces}/6 | next: {next}"
+            let width = terminal_columns().unwrap_or(80);
+            eprint!("\r\x1b[K{}", fit(&status, width.saturating_sub(1)));
+        } else if matches!(p.event, PoseEvent::Accepted(_)) {
+            tracing::info!(
+                poses = p.poses,
+                used = p.used,
+                predicted_heading_error = %err,
+                target_deg,
+                faces = p.faces,
+                next = %instruction,
+                "calibration progress"
             );
-        } else {
-            tracing::info!(poses, predicted_heading_error = %err, target_deg = target, faces, next, "calibration progress");
         }
     }
 
@@ -179,15 +222,20 @@ pub async fn calibrate_live(
     let mut recorder = RawRecorder::create(&raw_path).map_err(io_err(&raw_path))?;
     link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
 
-    let mut detector = PoseDetector::new(DetectorSettings::default());
+    let mut settings = pipeline_settings(&refs, &opts.calibration);
+    if matches!(refs.settings.field, FieldReference::Relative) {
+        settings.field = FieldPrior::NominalScale {
+            counts_per_ut: f64::from(device.mag_counts_per_ut),
+        };
+    }
+    let target_deg = settings.stop.target_heading_error_deg;
+    let mut calibrator = Calibrator::new(settings);
     let mut clock = DeviceClock::default();
     let progress = ProgressLine {
         terminal: std::io::stderr().is_terminal(),
     };
     let mut received: u32 = 0;
-    let mut best: Option<Calibration> = None;
-    let mut last_problem = String::from("hold the module still in a first orientation");
-    loop {
+    let stop_rule_met = loop {
         let event = tokio::select! {
             () = shutdown.cancelled() => {
                 let _ = link.stop_stream().await;
@@ -214,57 +262,10 @@ pub async fn calibrate_live(
         received += 1;
         let streamed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
         recorder.write(t_s, &sample).map_err(io_err(&raw_path))?;
-        let accepted = matches!(
-            detector.push(detector_sample(&sample, t_s)),
-            Some(PoseEvent::Accepted(_))
-        );
-        if accepted {
-            {
-                let n_poses = detector.poses().len();
-                if n_poses >= MIN_CALIBRATION_POSES {
-                    if matches!(refs.settings.field, FieldReference::Relative) {
-                        estimate_field(&mut refs, detector.poses(), &device);
-                    }
-                    match calibrate(detector.poses(), &refs.settings) {
-                        Ok(c) => {
-                            detector.set_centers(c.accel.params.bias, c.mag.params.bias);
-                            let done = c.predicted_heading_error_deg
-                                <= opts.target_heading_error_deg
-                                && n_poses >= opts.min_poses;
-                            last_problem = format!(
-                                "predicted heading error {:.2}° is above the target {:.2}°: keep turning the module to new orientations",
-                                c.predicted_heading_error_deg, opts.target_heading_error_deg
-                            );
-                            best = Some(c);
-                            if done {
-                                break;
-                            }
-                        }
-                        Err(e) => last_problem = e.to_string(),
-                    }
-                } else {
-                    last_problem = format!(
-                        "{} more poses needed; {}",
-                        MIN_CALIBRATION_POSES - n_poses,
-                        detector.missing_orientation().map_or(
-                            "turn the module to a new orientation and hold it still",
-                            |o| o.instruction()
-                        )
-                    );
-                }
-                let faces = detector.covered_orientations();
-                let next = detector
-                    .missing_orientation()
-                    .map_or("a new orientation (any tilt, any heading)", |o| {
-                        o.instruction()
-                    });
-                progress.show(
-                    detector.poses().len(),
-                    best.as_ref().map(|c| c.predicted_heading_error_deg),
-                    opts.target_heading_error_deg,
-                    faces,
-                    next,
-                );
+        if let Some(p) = calibrator.push(detector_sample(&sample, t_s)) {
+            progress.show(&p, target_deg);
+            if p.missing.is_none() {
+                break true;
             }
         }
         if streamed_s > opts.timeout_s {
@@ -273,20 +274,34 @@ pub async fn calibrate_live(
             let _ = recorder.flush();
             return Err(LiveError::Timeout {
                 elapsed_s: streamed_s,
-                poses: detector.poses().len(),
-                missing: last_problem,
+                poses: calibrator.poses().len(),
+                missing: calibrator.missing().map_or_else(
+                    || "nothing: the stop rule was met".to_owned(),
+                    |m| m.to_string(),
+                ),
             });
         }
-    }
+    };
     progress.done();
     let _ = link.stop_stream().await;
     recorder.flush().map_err(io_err(&raw_path))?;
-    let calibration = match best {
-        Some(c) => c,
-        None => calibrate(detector.poses(), &refs.settings)?,
-    };
-    let file = CalibrationFile::stamped(&calibration, refs.conditions)
-        .ok_or_else(|| LiveError::QualityGate("the calibration is singular".into()))?;
+    let outcome = calibrator.finish()?;
+    if let Some(field_ut) = outcome.field_estimated_ut {
+        tracing::warn!(
+            field_ut,
+            "no local field given (--field-ut or --lat/--lon): estimated from the module's nominal scale; field magnitudes are only as good as that scale"
+        );
+        refs.conditions.field_ut = Some(field_ut);
+        refs.conditions.field_source = "nominal_scale".into();
+    }
+    let calibration = outcome.calibration;
+    let mut file =
+        CalibrationFile::stamped(&calibration, refs.conditions).ok_or(LiveError::Singular)?;
+    file.quality.failed_gates = outcome
+        .failed_gates
+        .iter()
+        .map(FailedGate::from_gate)
+        .collect();
     let cal_path = opts.output_dir.join("calibration.toml");
     let text = file.to_toml().map_err(|e| LiveError::Serialize {
         what: "calibration file",
@@ -299,10 +314,9 @@ pub async fn calibrate_live(
     })?;
     write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())?;
 
-    let gate = quality_gate(&calibration, opts);
     let elapsed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
-    if let Some(why) = gate {
-        return Err(LiveError::QualityGate(why));
+    if !outcome.failed_gates.is_empty() {
+        return Err(LiveError::GatesFailed(outcome.failed_gates));
     }
     let write = if opts.dry_run {
         None
@@ -313,56 +327,11 @@ pub async fn calibrate_live(
     Ok(LiveOutcome {
         file,
         calibration,
+        stop_rule_met,
+        detector: outcome.detector,
         write,
         elapsed_s,
         samples: u64::from(received),
         device,
     })
-}
-
-/// With no local field given, `Q₂` is estimated from the module's nominal magnetometer scale: the radius of
-/// the readings' sphere fit over the nominal counts per µT. Heading does not depend on it; field magnitudes are
-/// then as good as the nominal scale (typically ±5 %), and the file says so (`field_source = "nominal_scale"`).
-fn estimate_field(
-    refs: &mut References,
-    poses: &[compassd_model::pose::Pose],
-    device: &DeviceInfo,
-) {
-    let readings: Vec<nalgebra::Vector3<f64>> = poses.iter().map(|p| p.mag).collect();
-    let nominal = f64::from(device.mag_counts_per_ut);
-    let Ok(fit) = sphere(&readings, 1.0) else {
-        return;
-    };
-    let radius_counts = 1.0 / fit.matrix[(0, 0)];
-    let field_ut = radius_counts / nominal;
-    if !(nominal > 0.0 && field_ut.is_finite() && (10.0..=200.0).contains(&field_ut)) {
-        return;
-    }
-    tracing::warn!(
-        field_ut,
-        "no local field given (--field-ut or --lat/--lon): estimated from the module's nominal scale; field magnitudes are only as good as that scale"
-    );
-    refs.settings.field = FieldReference::Absolute { field_ut };
-    refs.conditions.field_ut = Some(field_ut);
-    refs.conditions.field_source = "nominal_scale".into();
-}
-
-/// `Some(reason)` when the calibration must not be written.
-pub fn quality_gate(c: &Calibration, opts: &LiveOptions) -> Option<String> {
-    let mut why = Vec::new();
-    if c.predicted_heading_error_deg > opts.max_heading_error_deg {
-        why.push(format!(
-            "predicted heading error {:.2}° is above the limit {:.2}°",
-            c.predicted_heading_error_deg, opts.max_heading_error_deg
-        ));
-    }
-    for (name, t) in [("accelerometer", &c.accel), ("magnetometer", &c.mag)] {
-        if t.quality.rms_residual_pct > opts.max_residual_pct {
-            why.push(format!(
-                "{name} residual {:.2} % of Q is above the limit {:.2} %",
-                t.quality.rms_residual_pct, opts.max_residual_pct
-            ));
-        }
-    }
-    (!why.is_empty()).then(|| why.join("; "))
 }

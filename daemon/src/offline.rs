@@ -5,12 +5,14 @@ use std::fs::File;
 use std::io::{BufReader, IsTerminal, Read, Write};
 use std::path::{Path, PathBuf};
 
-use compassd_model::calibrate::{calibrate, Calibration, CalibrationError};
-use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
+use compassd_config::CalibrationConfig;
+use compassd_model::calibrate::{Calibration, CalibrationError};
+use compassd_model::pipeline::{Calibrator, GateFailure, Missing};
+use compassd_model::pose::PoseEvent;
 use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
-use crate::calsetup::{references, FieldSource, SetupError};
+use crate::calsetup::{pipeline_settings, references, FieldSource, SetupError};
 use crate::csvio::{
     applied_header, io_error, writer_with_header, AppliedRecord, CsvError, Fixed, RawReader, Shown,
 };
@@ -51,6 +53,20 @@ pub enum OfflineError {
     /// Wrong arguments.
     #[error("{0}")]
     Usage(String),
+    /// The calibration fails quality gates; nothing was written.
+    #[error(
+        "the calibration fails {} quality gate(s), so {} was not written: {}; calibrate again from \
+         better poses, or pass --force to write it anyway (the file then records the failed gates)",
+        .gates.len(),
+        .output.display(),
+        .gates.iter().map(ToString::to_string).collect::<Vec<_>>().join("; ")
+    )]
+    GatesFailed {
+        /// The gates failed.
+        gates: Vec<GateFailure>,
+        /// The file not written.
+        output: PathBuf,
+    },
     /// The calibration was refused.
     #[error(transparent)]
     Calibration(#[from] CalibrationError),
@@ -117,10 +133,12 @@ impl Progress {
 /// What `calibrate` found in a recording.
 #[derive(Debug)]
 pub struct CalibrateOutcome {
-    /// The calibration file.
+    /// The calibration file (its `[quality] failed_gates` empty until a caller writes it with `--force`).
     pub file: CalibrationFile,
     /// The calibration.
     pub calibration: Calibration,
+    /// The quality gates it failed (the same gates as `--calibrate`'s).
+    pub failed_gates: Vec<GateFailure>,
     /// Rows read.
     pub rows: u64,
     /// Duration of the recording, seconds.
@@ -131,10 +149,20 @@ pub struct CalibrateOutcome {
     pub moving: u64,
 }
 
-/// Detects the poses of a recording (streaming) and calibrates.
+/// [`calibrate_recording_with`] with the `[calibration]` table's defaults.
 pub fn calibrate_recording(
     input: &Path,
     source: &FieldSource,
+) -> Result<CalibrateOutcome, OfflineError> {
+    calibrate_recording_with(input, source, &CalibrationConfig::default())
+}
+
+/// Streams a recording through the one calibration pipeline (pose detector, robust calibration, gates) with
+/// the stop rule and gates of `cfg`.
+pub fn calibrate_recording_with(
+    input: &Path,
+    source: &FieldSource,
+    cfg: &CalibrationConfig,
 ) -> Result<CalibrateOutcome, OfflineError> {
     let refs = references(source, &input.display().to_string())?;
     let (reader, len) = open(input)?;
@@ -143,7 +171,7 @@ pub fn calibrate_recording(
         source,
     };
     let rows = RawReader::new(reader).map_err(csv_err)?;
-    let mut detector = PoseDetector::new(DetectorSettings::default());
+    let mut calibrator = Calibrator::new(pipeline_settings(&refs, cfg));
     let mut progress = Progress::new(len);
     let (mut n, mut first_t, mut last_t) = (0u64, None, 0.0);
     let mut rows = rows;
@@ -152,39 +180,39 @@ pub fn calibrate_recording(
         n += 1;
         first_t.get_or_insert(row.t_s);
         last_t = row.t_s;
-        if let Some(PoseEvent::Accepted(_)) = detector.push(row.sample()) {
-            tracing::debug!(
-                poses = detector.poses().len(),
-                t_s = row.t_s,
-                "pose accepted"
-            );
+        if let Some(p) = calibrator.push(row.sample()) {
+            if let PoseEvent::Accepted(_) = p.event {
+                tracing::debug!(poses = p.poses, t_s = row.t_s, "pose accepted");
+            }
         }
         if n % 4096 == 0 {
-            progress.update(rows.position_bytes(), detector.poses().len());
+            progress.update(rows.position_bytes(), calibrator.poses().len());
         }
     }
-    detector.finish();
     progress.done();
-    let poses = detector.poses();
-    let stats = detector.stats();
-    let calibration = calibrate(poses, &refs.settings).map_err(|e| {
+    let next = calibrator.missing().and_then(|m| match m {
+        Missing::Poses { next, .. } => next,
+        _ => None,
+    });
+    let outcome = calibrator.finish().map_err(|e| {
         // Add the orientation still missing when the detector can tell.
-        match (&e, detector.missing_orientation()) {
+        match (&e, next) {
             (CalibrationError::TooFewPoses { .. }, Some(o)) => {
                 OfflineError::Usage(format!("{e}; next: {}", o.instruction()))
             }
             _ => OfflineError::Calibration(e),
         }
     })?;
-    let file = CalibrationFile::stamped(&calibration, refs.conditions)
+    let file = CalibrationFile::stamped(&outcome.calibration, refs.conditions)
         .ok_or_else(|| OfflineError::Usage("the calibration is singular".into()))?;
     Ok(CalibrateOutcome {
         file,
-        calibration,
+        calibration: outcome.calibration,
+        failed_gates: outcome.failed_gates,
         rows: n,
         duration_s: first_t.map_or(0.0, |f| last_t - f),
-        duplicates: stats.duplicates,
-        moving: stats.moving,
+        duplicates: outcome.detector.duplicates,
+        moving: outcome.detector.moving,
     })
 }
 
@@ -272,12 +300,31 @@ pub fn summary(o: &CalibrateOutcome) -> String {
         "predicted heading error (1σ): {:.3}° level, {:.3}° over level and ±30° tilt",
         c.predicted_heading_error_level_deg, c.predicted_heading_error_deg
     );
+    let _ = writeln!(
+        s,
+        "rejection catches at every pose used: {:.3} {field_unit} of |m|, {:.4} m/s² of |a|, {:.3}° of dip; a \
+         disturbance it misses one time in five could move the heading by {:.3}° at most",
+        c.detectable.field, c.detectable.gravity_mps2, c.detectable.dip_deg, c.undetected_heading_effect_deg
+    );
+    let _ = writeln!(
+        s,
+        "consistency with the poses' own noise (χ²/dof, limit): gravity {:.2} ({:.2}), field {:.2} ({:.2}), dip {:.2} ({:.2})",
+        c.accel.quality.chi2_reduced,
+        c.chi2_threshold[0],
+        c.mag.quality.chi2_reduced,
+        c.chi2_threshold[1],
+        c.dip_chi2_reduced,
+        c.chi2_threshold[2]
+    );
     for r in &c.rejected {
         let _ = writeln!(
             s,
-            "rejected pose {} at {:.1} s: {}",
-            r.pose_index, r.t_start_s, r.reason
+            "rejected pose {} at {:.1} s: {} ({:.1}σ of its own noise)",
+            r.pose_index, r.t_start_s, r.reason, r.score_sigma
         );
+    }
+    for g in &o.failed_gates {
+        let _ = writeln!(s, "FAILED GATE {}: {g}", g.key());
     }
     if c.is_relative() {
         let _ = writeln!(

@@ -14,18 +14,17 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use compassd_config::{Config, HealthMode};
-use compassd_model::calibrate::{
-    calibrate, Calibration, CalibrationSettings, Corrector, FieldReference,
-};
+use compassd_model::calibrate::{Calibration, Corrector};
 use compassd_model::heading::attitude;
+use compassd_model::pipeline::calibrate_poses;
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
 use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
 use nalgebra::{Matrix3, Vector3};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::{CalibrationFile, Conditions};
-use crate::calsetup::{write_atomic, SetupError};
+use crate::calfile::CalibrationFile;
+use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
 use crate::stream::{detector_sample, DeviceClock};
@@ -602,29 +601,48 @@ impl Session<'_> {
         link: &mut DeviceLink,
         poses: &[Pose],
     ) -> Option<ActiveCalibration> {
-        let field_ut = self.config.location.field_ut?;
-        let settings = CalibrationSettings {
-            field: FieldReference::Absolute { field_ut },
-            ..CalibrationSettings::default()
+        // The same references, stop rule and gates as `--calibrate` and `calibrate`: the one pipeline.
+        let loc = &self.config.location;
+        let source = FieldSource {
+            field_ut: loc.field_ut,
+            location: loc.position(),
+            date: None,
+            declination_deg: loc.declination_deg,
         };
-        let c: Calibration = match calibrate(poses, &settings) {
-            Ok(c) => c,
+        let refs = match references(&source, "compassd run (automatic)") {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::info!(error = %e, "automatic recalibration not possible: the local field is not known");
+                return None;
+            }
+        };
+        let Some(field_ut) = refs.conditions.field_ut else {
+            tracing::info!("automatic recalibration needs the local field: set location.field_ut or latitude_deg/longitude_deg");
+            return None;
+        };
+        let settings = pipeline_settings(&refs, &self.config.calibration);
+        let outcome = match calibrate_poses(&settings, poses) {
+            Ok(o) => o,
             Err(e) => {
                 tracing::info!(error = %e, "automatic recalibration not possible yet");
                 return None;
             }
         };
-        if c.predicted_heading_error_deg > self.config.calibration.max_heading_error_deg {
+        if !outcome.stop_rule_met {
+            tracing::info!("automatic recalibration not possible yet: the poses do not meet the stop rule of --calibrate");
             return None;
         }
-        let conditions = Conditions {
-            gravity_mps2: settings.gravity_mps2,
-            field_ut: Some(field_ut),
-            field_source: "given".into(),
-            declination_deg: self.config.location.declination_deg,
-            source: "compassd run (automatic)".into(),
-            ..Conditions::default()
-        };
+        if !outcome.passes() {
+            let why: Vec<String> = outcome
+                .failed_gates
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            tracing::info!(gates = %why.join("; "), "automatic recalibration refused by the quality gates");
+            return None;
+        }
+        let c: Calibration = outcome.calibration;
+        let conditions = refs.conditions;
         let file = CalibrationFile::stamped(&c, conditions)?;
         let image = file.device_image().ok()?;
         match write_image(link, &image).await {

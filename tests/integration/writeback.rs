@@ -33,8 +33,8 @@ async fn run_with(scenario_file: &str) -> (LiveError, BootImage, ParamImage) {
     let field = sim.scenario.truth_module().environment.field_ut;
     let (mut link, mut events) = connect(&sim);
     let mut opts = live_options(dir.path(), field);
-    opts.min_poses = 12;
-    opts.target_heading_error_deg = 1.0;
+    opts.calibration.min_poses = 12;
+    opts.calibration.target_heading_error_deg = 1.0;
     let err = tokio::time::timeout(
         Duration::from_secs(120),
         calibrate_live(&mut link, &mut events, &opts, &CancellationToken::new()),

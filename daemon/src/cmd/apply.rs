@@ -22,6 +22,14 @@ pub(crate) struct ApplyOptions {
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
 pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let cal = load_calibration(&a.calibration)?;
+    for g in &cal.quality.failed_gates {
+        eprintln!(
+            "warning: {} was written with --force and fails the quality gate {}: {}",
+            a.calibration.display(),
+            g.gate,
+            g.reason
+        );
+    }
     let n = match &a.output {
         Some(p) => {
             let mut f = create(p)?;

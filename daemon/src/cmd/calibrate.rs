@@ -1,9 +1,12 @@
-//! `compassd calibrate`: calibrate from a recorded CSV.
+//! `compassd calibrate`: calibrate from a recorded CSV, through the same pipeline and gates as `--calibrate`.
 
 use std::path::PathBuf;
 
+use compassd_config::CalibrationConfig;
+
+use crate::calfile::FailedGate;
 use crate::calsetup::{write_atomic, FieldSource};
-use crate::offline::{calibrate_recording, summary};
+use crate::offline::{calibrate_recording_with, summary, OfflineError};
 
 /// Options of `compassd calibrate`.
 #[derive(Debug, Clone, PartialEq)]
@@ -16,17 +19,44 @@ pub(crate) struct CalibrateOptions {
     pub output: PathBuf,
     /// Print the full quality report as JSON on standard output instead of the summary.
     pub json: bool,
+    /// Write even when a gate fails (the file records which).
+    pub force: bool,
+    /// The stop rule and gates.
+    pub calibration: CalibrationConfig,
 }
 
-/// Calibrates a recording, writes the calibration file and prints the summary (or the JSON report).
+/// Calibrates a recording, writes the calibration file and prints the summary (or the JSON report). A
+/// calibration that fails a quality gate is printed, not written, and the command fails, unless `force`.
 pub(crate) fn calibrate_file(a: &CalibrateOptions) -> anyhow::Result<()> {
-    let outcome = calibrate_recording(&a.input, &a.field)?;
-    let text = outcome.file.to_toml()?;
-    write_atomic(&a.output, text.as_bytes())?;
+    let mut outcome = calibrate_recording_with(&a.input, &a.field, &a.calibration)?;
+    outcome.file.quality.failed_gates = outcome
+        .failed_gates
+        .iter()
+        .map(FailedGate::from_gate)
+        .collect();
     if a.json {
         println!("{}", serde_json::to_string_pretty(&outcome.file)?);
     } else {
         print!("{}", summary(&outcome));
+    }
+    if !outcome.failed_gates.is_empty() && !a.force {
+        return Err(OfflineError::GatesFailed {
+            gates: outcome.failed_gates,
+            output: a.output.clone(),
+        }
+        .into());
+    }
+    let text = outcome.file.to_toml()?;
+    write_atomic(&a.output, text.as_bytes())?;
+    if !outcome.failed_gates.is_empty() {
+        eprintln!(
+            "warning: --force: calibration {} written to {} although it failed {} quality gate(s); the file \
+             records them and `compassd apply` will warn",
+            outcome.file.id,
+            a.output.display(),
+            outcome.failed_gates.len()
+        );
+    } else if !a.json {
         println!(
             "calibration {} written to {}",
             outcome.file.id,

@@ -68,10 +68,7 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
         field,
         dry_run: args.dry_run || config.calibration.dry_run,
         output_dir: args.output_dir.clone(),
-        target_heading_error_deg: config.calibration.target_heading_error_deg,
-        max_heading_error_deg: config.calibration.max_heading_error_deg,
-        max_residual_pct: config.calibration.max_residual_pct,
-        min_poses: config.calibration.min_poses as usize,
+        calibration: config.calibration.clone(),
         timeout_s: config.calibration.timeout_s as f64,
         rate_hz: sample_rate_hz(&config.device)?,
         source: spec.to_string(),
@@ -84,10 +81,11 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
     let summary = crate::offline::CalibrateOutcome {
         file: outcome.file.clone(),
         calibration: outcome.calibration.clone(),
+        failed_gates: Vec::new(),
         rows: outcome.samples,
         duration_s: outcome.elapsed_s,
-        duplicates: 0,
-        moving: 0,
+        duplicates: outcome.detector.duplicates,
+        moving: outcome.detector.moving,
     };
     print!("{}", crate::offline::summary(&summary));
     let report = crate::report::ReportOptions {

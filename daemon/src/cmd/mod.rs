@@ -75,6 +75,20 @@ fn shutdown_on_signals() -> CancellationToken {
 }
 
 /// The config file (given, or the default path when it exists, or defaults) with device flags applied.
+/// The `[calibration]` table of `path`, or of the default configuration file when it exists, or the defaults.
+pub(crate) fn calibration_config(
+    path: Option<&std::path::Path>,
+) -> anyhow::Result<compassd_config::CalibrationConfig> {
+    let default = PathBuf::from(compassd_config::DEFAULT_CONFIG_PATH);
+    let path = path
+        .map(std::path::Path::to_path_buf)
+        .or_else(|| default.exists().then_some(default));
+    Ok(match path {
+        Some(p) => compassd_config::load(&p)?.calibration,
+        None => compassd_config::CalibrationConfig::default(),
+    })
+}
+
 fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Option<PathBuf>)> {
     let path = device.config.clone().or_else(|| {
         let p = PathBuf::from(compassd_config::DEFAULT_CONFIG_PATH);

@@ -185,10 +185,7 @@ fn live_options(out: &Path, field_ut: f64) -> LiveOptions {
         },
         dry_run: false,
         output_dir: out.to_path_buf(),
-        target_heading_error_deg: 0.2,
-        max_heading_error_deg: 1.0,
-        max_residual_pct: 2.0,
-        min_poses: 24,
+        calibration: compassd_config::CalibrationConfig::default(),
         timeout_s: 900.0,
         rate_hz: 100,
         source: "soak simulator".into(),
@@ -220,7 +217,7 @@ async fn attempt(
 
 fn classify(e: &LiveError) -> String {
     match e {
-        LiveError::QualityGate(w) => format!("quality: {w}"),
+        LiveError::GatesFailed(_) => format!("quality: {e}"),
         LiveError::Write(w) => format!("write: {w}"),
         other => format!("other: {other}"),
     }
