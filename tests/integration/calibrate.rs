@@ -159,3 +159,103 @@ fn a_relative_calibration_is_not_written() {
     let err = outcome.file.device_image().unwrap_err();
     assert!(crate::common::chain(&err).contains("--field-ut"), "{err}");
 }
+
+/// Writes a hand-held recording (offset-free `t,ax,ay,az,mx,my,mz` format) of a random module where the field
+/// differs from pose to pose by `spread_ut` (0 for a clean recording), and returns its path.
+fn recording(dir: &std::path::Path, seed: u64, spread_ut: f64) -> std::path::PathBuf {
+    use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+    let module = TruthModule::random(seed);
+    let mut stations = MotionScript::HandHeld { poses: 30 }.stations(
+        &mut <rand_chacha::ChaCha8Rng as rand_chacha::rand_core::SeedableRng>::seed_from_u64(
+            seed + 77,
+        ),
+    );
+    for (i, s) in stations.iter_mut().enumerate() {
+        // Deterministic, pose-to-pose different: a field gradient the module moves through.
+        let k = i as f64;
+        s.disturbance_ut = [
+            spread_ut * (1.3 * k).sin(),
+            spread_ut * (0.7 * k).cos(),
+            spread_ut * (2.1 * k).sin(),
+        ];
+    }
+    let path = dir.join(format!("rec-{seed}-{spread_ut}.csv"));
+    let mut out = String::from("t,ax,ay,az,mx,my,mz\n");
+    for s in SampleStream::from_stations_seeded(module, stations, MotionSettings::default(), seed) {
+        let m = s.raw.mag.field_reading();
+        out.push_str(&format!(
+            "{:.3},{},{},{},{},{},{}\n",
+            s.raw.t_s, s.raw.accel.x, s.raw.accel.y, s.raw.accel.z, m.x, m.y, m.z
+        ));
+    }
+    std::fs::write(&path, out).unwrap();
+    path
+}
+
+/// Issue 9: offline `calibrate` applies the gates of `--calibrate`. A recording in a field that differs from
+/// pose to pose fails the χ² gate: the command fails, naming the cause, and writes nothing; with `--force` it
+/// writes the file, which records the failed gate, and `apply` warns.
+#[test]
+fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
+    use clap::Parser;
+    let dir = tempfile::tempdir().unwrap();
+    let input = recording(dir.path(), 5, 0.02);
+    let output = dir.path().join("cal.toml");
+    let args = |force: bool| {
+        let mut a = vec![
+            "compassd".to_owned(),
+            "calibrate".into(),
+            "--input".into(),
+            input.display().to_string(),
+            "--field-ut".into(),
+            "50".into(),
+            "--output".into(),
+            output.display().to_string(),
+        ];
+        if force {
+            a.push("--force".into());
+        }
+        compassd::Cli::parse_from(a)
+    };
+    let err = compassd::run_cli(args(false)).unwrap_err();
+    let text = format!("{err:#}");
+    assert!(text.contains("--force"), "{text}");
+    assert!(
+        text.contains("steel") || text.contains("gradient"),
+        "{text}"
+    );
+    assert!(
+        matches!(
+            err.downcast_ref::<compassd::OfflineError>(),
+            Some(compassd::OfflineError::GatesFailed { .. })
+        ),
+        "{text}"
+    );
+    assert!(!output.exists(), "nothing may be written");
+
+    compassd::run_cli(args(true)).unwrap();
+    let file = compassd::calsetup::load_calibration(&output).unwrap();
+    assert_eq!(
+        file.quality.failed_gates.len(),
+        1,
+        "{:?}",
+        file.quality.failed_gates
+    );
+    assert_eq!(file.quality.failed_gates[0].gate, "chi2_consistency");
+
+    // The same module in an undisturbed place passes every gate and is written.
+    let clean = recording(dir.path(), 5, 0.0);
+    let outcome = compassd::offline::calibrate_recording(
+        &clean,
+        &FieldSource {
+            field_ut: Some(50.0),
+            ..FieldSource::default()
+        },
+    )
+    .unwrap();
+    assert!(
+        outcome.failed_gates.is_empty(),
+        "{:?}",
+        outcome.failed_gates
+    );
+}
