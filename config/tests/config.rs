@@ -60,7 +60,7 @@ fn default_values() {
     assert_eq!(c.calibration.target_heading_error_deg, 0.2);
     assert_eq!(c.calibration.max_residual_pct, 2.0);
     assert_eq!(c.calibration.max_heading_error_deg, 1.0);
-    assert_eq!(c.calibration.min_poses, 24);
+    assert_eq!(c.calibration.min_poses, 12);
     assert_eq!(c.calibration.timeout_s, 600);
     assert!(!c.calibration.dry_run);
     assert_eq!(c.health.mode, HealthMode::Suggest);
