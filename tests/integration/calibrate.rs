@@ -34,7 +34,14 @@ async fn one_shot_calibration_writes_exactly_the_host_parameters_and_the_module_
         .write
         .expect("not a dry run: the write must have happened");
     assert_eq!(written.parameters, PARAM_COUNT);
-    assert!(outcome.calibration.poses_used >= 24);
+    // The stop rule, not a fixed count, ended the run (issue 9: a clean hand-held run stops within 15 poses).
+    assert!(outcome.stop_rule_met);
+    assert!(outcome.calibration.poses_used >= 12);
+    assert!(
+        outcome.calibration.poses_total <= 15,
+        "stopped after {} poses",
+        outcome.calibration.poses_total
+    );
 
     // The flash holds exactly the image computed from the calibration file, bit for bit.
     let want = outcome.file.device_image().unwrap();
