@@ -122,23 +122,46 @@ pub enum CsvError {
     },
 }
 
-/// Passes bytes through and remembers where the newlines are, so a record's line is counted from the bytes
-/// themselves (the csv crate's own line count is off with CRLF line ends and blank lines). Only newlines not
-/// yet passed by the parser are kept: memory stays bounded by the parser's buffer.
+/// Passes bytes through and remembers where the line ends are, so a record's line is counted from the bytes
+/// themselves (the csv crate's own line count is off with CRLF line ends and blank lines). A line end is what
+/// the csv parser takes for one: LF, CR, or CR LF (counted once); each is kept as the offsets of its first
+/// and last byte. Only line ends not yet passed by the parser are kept: memory stays bounded by the parser's
+/// buffer.
 #[derive(Debug)]
 struct LineCounter<R> {
     inner: R,
     offset: u64,
-    newlines: std::rc::Rc<std::cell::RefCell<std::collections::VecDeque<u64>>>,
+    /// Offset of the last byte read when it was a CR (a following LF belongs to the same line end).
+    last_cr: Option<u64>,
+    newlines: LineEnds,
 }
+
+/// Line ends `(first byte, last byte)` not yet passed by the parser, shared by the counter and the reader.
+type LineEnds = std::rc::Rc<std::cell::RefCell<std::collections::VecDeque<(u64, u64)>>>;
 
 impl<R: Read> Read for LineCounter<R> {
     fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
         let n = self.inner.read(buf)?;
         let mut nl = self.newlines.borrow_mut();
         for (i, b) in buf.iter().take(n).enumerate() {
-            if *b == b'\n' {
-                nl.push_back(self.offset + i as u64);
+            let at = self.offset + i as u64;
+            match *b {
+                b'\r' => {
+                    nl.push_back((at, at));
+                    self.last_cr = Some(at);
+                }
+                b'\n' => {
+                    if self.last_cr.is_some_and(|cr| cr + 1 == at) {
+                        // CR LF: one line end; extend it unless the parser has passed it already.
+                        if let Some(end) = nl.back_mut().filter(|e| e.0 + 1 == at) {
+                            end.1 = at;
+                        }
+                    } else {
+                        nl.push_back((at, at));
+                    }
+                    self.last_cr = None;
+                }
+                _ => self.last_cr = None,
             }
         }
         self.offset += n as u64;
@@ -150,7 +173,7 @@ impl<R: Read> Read for LineCounter<R> {
 #[derive(Debug)]
 pub struct RawReader<R> {
     reader: csv::Reader<LineCounter<R>>,
-    newlines: std::rc::Rc<std::cell::RefCell<std::collections::VecDeque<u64>>>,
+    newlines: LineEnds,
     /// Newlines the parser has passed.
     lines_passed: u64,
     set_reset: bool,
@@ -173,10 +196,11 @@ impl<R: Read> RawReader<R> {
     /// `extra` columns, such as a turntable recording's reference; a row's extra fields are
     /// [`RawReader::extra_fields`]. A header without them is a [`CsvError::Header`].
     pub fn with_extra_columns(input: R, extra: &[&str]) -> Result<Self, CsvError> {
-        let newlines = std::rc::Rc::new(std::cell::RefCell::new(std::collections::VecDeque::new()));
+        let newlines = LineEnds::default();
         let counter = LineCounter {
             inner: input,
             offset: 0,
+            last_cr: None,
             newlines: newlines.clone(),
         };
         let mut reader = csv::ReaderBuilder::new()
@@ -316,12 +340,13 @@ impl<R: Read> Iterator for RawReader<R> {
                 let end = self.reader.position().byte();
                 let mut nl = self.newlines.borrow_mut();
                 let mut last = None;
-                while nl.front().is_some_and(|&o| o < end) {
+                while nl.front().is_some_and(|&(first, _)| first < end) {
                     last = nl.pop_front();
                     self.lines_passed += 1;
                 }
                 drop(nl);
-                let terminated = last.is_some_and(|o| o + 1 == end);
+                // The parser may stand after the CR of a CR LF or after its LF.
+                let terminated = last.is_some_and(|(first, l)| end == first + 1 || end == l + 1);
                 let line = self.lines_passed + u64::from(!terminated);
                 self.parse_row(line)
             }
@@ -569,6 +594,21 @@ mod tests {
         assert_eq!(b.len(), 2);
         assert_eq!(b[1].temperature_c, Some(25.5));
         assert_eq!(b[1].line, 3);
+    }
+
+    /// The csv parser ends a line at LF, CR or CR LF: so do the line numbers (a fuzzer's find: a header ended
+    /// by a lone CR gave its first row line 1).
+    #[test]
+    fn lone_cr_and_crlf_line_ends_count_once() {
+        let lone =
+            rows("t,ax,ay,az,mx,my,mz,temperature_c\r.01,1,2,3,4,5,6,20.5\r\n").unwrap_or_default();
+        assert_eq!(lone.len(), 1);
+        assert_eq!(lone[0].line, 2);
+        let mixed =
+            rows("t,ax,ay,az,mx,my,mz\r\n0,1,2,3,4,5,6\r0.1,1,2,3,4,5,6\n\n0.2,1,2,3,4,5,6")
+                .unwrap_or_default();
+        let lines: Vec<u64> = mixed.iter().map(|r| r.line).collect();
+        assert_eq!(lines, [2, 3, 5]);
     }
 
     #[test]
