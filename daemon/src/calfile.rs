@@ -48,6 +48,44 @@ pub struct CalibrationFile {
     /// Poses left out, and why.
     #[serde(default)]
     pub rejected: Vec<RejectedPose>,
+    /// The installation layer (the vehicle's hard and soft iron) on top of the module's calibration, when a
+    /// swing estimated it; applied after `[mag]` everywhere (`apply`, the device image, the service).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub installation: Option<InstallationSection>,
+}
+
+/// The installation layer: `m = A⁻¹·(m_sensor − h)` after the module's own correction.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InstallationSection {
+    /// `swing` (stops at many headings) or `known_heading` (hard iron only, from a known heading).
+    pub method: String,
+    /// Soft iron `A`, rows.
+    pub soft_iron: [[f64; 3]; 3],
+    /// Hard iron `h`, µT, body axes.
+    pub hard_iron_ut: [f64; 3],
+    /// Parameter groups held at neutral values because the data did not determine them, and why.
+    pub held: Vec<String>,
+    /// The local field it was estimated against, µT.
+    pub reference_field_ut: f64,
+    /// The local dip it was estimated against, degrees.
+    pub reference_dip_deg: f64,
+    /// Static stops used.
+    pub poses: usize,
+    /// Largest tilt among the stops, degrees.
+    pub max_tilt_deg: f64,
+    /// RMS of `|m| − F` over the stops, µT (absent for `known_heading`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub field_rms_ut: Option<f64>,
+    /// χ² per degree of freedom against the stops' own noise (absent for `known_heading`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub chi2_reduced: Option<f64>,
+    /// Deviation coefficients A, B, C, D, E before (module layer alone), degrees.
+    pub deviation_before_deg: [f64; 5],
+    /// Their 1σ, degrees.
+    pub deviation_before_sigma_deg: [f64; 5],
+    /// Largest 1σ of the residual deviation after, over the headings, degrees.
+    pub residual_deviation_sigma_deg: f64,
 }
 
 /// Conditions of the calibration.
@@ -363,6 +401,7 @@ impl CalibrationFile {
                     }
                 })
                 .collect(),
+            installation: None,
         };
         file.id = file.parameter_id();
         Some(file)
@@ -371,6 +410,9 @@ impl CalibrationFile {
     /// The matrix-form parameters in the device's image order (the parameter ids: accel bias, accel matrix,
     /// mag bias, mag matrix, row by row). The one place that maps this file onto the device's parameters.
     fn device_parameters(&self) -> Vec<(ParamId, f64)> {
+        let (m, b) = self.mag_correction();
+        let mag_matrix: [[f64; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
+        let mag_bias: [f64; 3] = b.into();
         let mut out = Vec::with_capacity(24);
         for (bias, matrix, bias_id, matrix_id) in [
             (
@@ -380,8 +422,8 @@ impl CalibrationFile {
                 ParamId::accel_matrix as fn(u16, u16) -> ParamId,
             ),
             (
-                &self.mag.bias_counts,
-                &self.mag.correction_matrix,
+                &mag_bias,
+                &mag_matrix,
                 ParamId::mag_bias,
                 ParamId::mag_matrix,
             ),
@@ -407,6 +449,13 @@ impl CalibrationFile {
             .flat_map(|(_, v)| (*v as f32).to_le_bytes())
             .collect();
         format!("{:08x}", crc32c(&bytes))
+    }
+
+    /// Adds (or replaces) the installation layer; the id then names the combined correction.
+    pub fn with_installation(mut self, installation: InstallationSection) -> Self {
+        self.installation = Some(installation);
+        self.id = self.parameter_id();
+        self
     }
 
     /// The device image of this calibration, for a verified write-back.
@@ -514,16 +563,59 @@ impl CalibrationFile {
                 )));
             }
         }
+        if let Some(inst) = &self.installation {
+            let a = from_rows(&inst.soft_iron);
+            let finite = a
+                .iter()
+                .chain(inst.hard_iron_ut.iter())
+                .all(|v| v.is_finite());
+            // A vehicle's soft iron is a few percent: a matrix far from the identity is a broken file.
+            if !finite || a.try_inverse().is_none() || (a - Matrix3::identity()).norm() > 0.5 {
+                return Err(CalFileError::Inconsistent(
+                    "[installation] soft_iron is singular, not finite or far from the identity: run \
+                     `compassd swing` again"
+                        .into(),
+                ));
+            }
+        }
         Ok(())
     }
 
-    /// The matrix-and-bias corrector.
+    /// The matrix-and-bias corrector, the installation layer included.
     pub fn corrector(&self) -> Corrector {
+        let (mag_matrix, mag_bias) = self.mag_correction();
+        Corrector {
+            accel_matrix: from_rows(&self.accel.correction_matrix),
+            accel_bias: Vector3::from(self.accel.bias_counts),
+            mag_matrix,
+            mag_bias,
+        }
+    }
+
+    /// The module layer alone (what the bench calibration gives, without the vehicle's iron).
+    pub fn module_corrector(&self) -> Corrector {
         Corrector {
             accel_matrix: from_rows(&self.accel.correction_matrix),
             accel_bias: Vector3::from(self.accel.bias_counts),
             mag_matrix: from_rows(&self.mag.correction_matrix),
             mag_bias: Vector3::from(self.mag.bias_counts),
+        }
+    }
+
+    /// The magnetometer's `C` and `b` with the installation composed in: `m = A⁻¹(C(y − b) − h)` is
+    /// `C' (y − b')` with `C' = A⁻¹C` and `b' = b + C⁻¹h`. The one place the two layers meet.
+    fn mag_correction(&self) -> (nalgebra::Matrix3<f64>, Vector3<f64>) {
+        let c = from_rows(&self.mag.correction_matrix);
+        let b = Vector3::from(self.mag.bias_counts);
+        let Some(inst) = &self.installation else {
+            return (c, b);
+        };
+        let a = from_rows(&inst.soft_iron);
+        let h = Vector3::from(inst.hard_iron_ut);
+        match (a.try_inverse(), c.try_inverse()) {
+            (Some(a_inv), Some(c_inv)) => (a_inv * c, b + c_inv * h),
+            // `load` refuses a singular installation; a file built in memory keeps the module layer.
+            _ => (c, b),
         }
     }
 }

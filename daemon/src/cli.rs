@@ -71,6 +71,9 @@ pub struct LiveArgs {
 pub enum Command {
     /// Calibrate from a recorded CSV (static poses are found automatically).
     Calibrate(CalibrateArgs),
+    /// The vehicle's own iron (installation layer) from a recorded drive, on top of a module calibration;
+    /// prints the deviation card.
+    Swing(SwingArgs),
     /// Apply a calibration to a recorded CSV: corrected vectors, heading, roll, pitch, dip, field.
     Apply(ApplyArgs),
     /// Write a recording made by the project's truth model (for trying compassd without hardware).
@@ -255,6 +258,78 @@ pub struct CalibrateArgs {
     pub config: Option<PathBuf>,
 }
 
+/// `compassd swing`.
+#[derive(Debug, Args)]
+pub struct SwingArgs {
+    /// The drive: stops at many headings (or circles) on roughly level ground, raw CSV.
+    #[arg(long, short)]
+    pub input: PathBuf,
+    /// The module's calibration file (from `calibrate` or `--calibrate`).
+    #[arg(long, short)]
+    pub calibration: PathBuf,
+    /// The local field (intensity from --field-ut with --dip-deg, or both from the World Magnetic Model at
+    /// --lat/--lon).
+    #[command(flatten)]
+    pub field: FieldArgs,
+    /// Local dip (inclination), degrees, positive down; with --field-ut.
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub dip_deg: Option<f64>,
+    /// The vehicle stood still at this magnetic heading (true heading minus declination) for the whole
+    /// recording: estimate hard iron only, as a quick calibration.
+    #[arg(long, value_name = "DEG")]
+    pub known_heading: Option<f64>,
+    /// Where to write the calibration with both layers (TOML).
+    #[arg(long, short, default_value = "installed.toml")]
+    pub output: PathBuf,
+    /// Print the result and the deviation card as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl SwingArgs {
+    fn options(&self) -> anyhow::Result<cmd::swing::SwingOptions> {
+        let source = self.field.source()?;
+        let reference = match (source.location, source.field_ut, self.dip_deg) {
+            (Some((lat, lon, alt)), _, _) => {
+                let date = source.date.unwrap_or_else(calsetup::today);
+                let wmm = compassd_model::geo::local_field(lat, lon, alt, date)?;
+                compassd_model::install::LocalFieldRef {
+                    field_ut: wmm.intensity_ut,
+                    dip_deg: self.dip_deg.unwrap_or(wmm.inclination_deg),
+                }
+            }
+            (None, Some(field_ut), Some(dip_deg)) => {
+                anyhow::ensure!(
+                    field_ut.is_finite() && (1.0..=1000.0).contains(&field_ut),
+                    "--field-ut {field_ut}: the local field must be between 1 and 1000 µT"
+                );
+                anyhow::ensure!(
+                    dip_deg.is_finite() && dip_deg.abs() < 90.0,
+                    "--dip-deg {dip_deg}: the dip must be between -90° and 90°"
+                );
+                compassd_model::install::LocalFieldRef { field_ut, dip_deg }
+            }
+            _ => anyhow::bail!(
+                "swing needs the local field: --lat/--lon (World Magnetic Model), or --field-ut with --dip-deg"
+            ),
+        };
+        if let Some(h) = self.known_heading {
+            anyhow::ensure!(
+                h.is_finite() && (0.0..360.0).contains(&h),
+                "--known-heading {h}: a heading is between 0° and 360°"
+            );
+        }
+        Ok(cmd::swing::SwingOptions {
+            input: self.input.clone(),
+            calibration: self.calibration.clone(),
+            reference,
+            known_heading_deg: self.known_heading,
+            output: self.output.clone(),
+            json: self.json,
+        })
+    }
+}
+
 /// `compassd apply`.
 #[derive(Debug, Args)]
 pub struct ApplyArgs {
@@ -283,6 +358,10 @@ pub enum Script {
     Car,
     /// The paper's turntable: 8 headings at 0°, 10°, 20°, 30° of roll.
     Turntable,
+    /// The same module bolted into a vehicle whose own iron (drawn from the seed: hard iron 2-20 µT, soft
+    /// iron up to ±3 %) adds to it, driven to --poses stops at random headings on slopes up to ±5°, braking
+    /// and cornering in between: a recording for `compassd swing`.
+    Vehicle,
 }
 
 /// `compassd synth`.
@@ -400,20 +479,40 @@ impl SynthArgs {
                 "--rate-hz {}: give a rate between 0 and 10000 Hz",
                 self.rate_hz
             );
-            let script = match self.script {
-                Script::HandHeld => MotionScript::HandHeld { poses: self.poses },
-                Script::Cube => MotionScript::Cube24,
-                Script::Car => MotionScript::CarCircles { stops: self.poses },
-                Script::Turntable => MotionScript::paper_turntable(),
+            let settings = MotionSettings {
+                rate_hz: self.rate_hz,
+                temperature_c: self.temperature_c,
+                ..MotionSettings::default()
+            };
+            let (script, settings, vehicle) = match self.script {
+                Script::HandHeld => (
+                    MotionScript::HandHeld { poses: self.poses },
+                    settings,
+                    false,
+                ),
+                Script::Cube => (MotionScript::Cube24, settings, false),
+                Script::Car => (
+                    MotionScript::CarCircles { stops: self.poses },
+                    settings,
+                    false,
+                ),
+                Script::Turntable => (MotionScript::paper_turntable(), settings, false),
+                Script::Vehicle => {
+                    let (stations, drive) =
+                        compassd_model::evaluate::vehicle_drive(self.seed, self.poses, 5.0);
+                    let settings = MotionSettings {
+                        move_s: drive.move_s,
+                        move_accel_mps2: drive.move_accel_mps2,
+                        ..settings
+                    };
+                    (MotionScript::Stations { stations }, settings, true)
+                }
             };
             cmd::synth::SynthOutput::Recording {
                 script,
-                settings: MotionSettings {
-                    rate_hz: self.rate_hz,
-                    temperature_c: self.temperature_c,
-                    ..MotionSettings::default()
-                },
+                settings,
                 truth: self.truth,
+                vehicle,
             }
         };
         Ok(cmd::synth::SynthOptions {
@@ -486,6 +585,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 calibration: cmd::calibration_config(a.config.as_deref())?,
             })
         }
+        Command::Swing(a) => cmd::swing::swing(&a.options()?),
         Command::Apply(a) => cmd::apply::apply_file(&cmd::apply::ApplyOptions {
             calibration: a.calibration,
             input: a.input,

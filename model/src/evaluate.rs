@@ -292,9 +292,13 @@ pub struct VehicleTrial {
     pub poses: Vec<Pose>,
 }
 
-/// A random vehicle installation (hard iron 2-20 µT, soft iron a few %) and a drive of `stops` stops.
-pub fn vehicle_trial(seed: u64, stops: usize, slope_deg: f64) -> VehicleTrial {
-    let bench = TruthModule::random(seed);
+/// A random vehicle installation drawn from `seed` (hard iron 2-20 µT in a random direction, symmetric soft
+/// iron up to ±3 %), folded into `bench`: `(installed module, A, h)`. With the module's own iron `S`, `h₀`:
+/// `h_sensor = S·(A·m + h) + h₀`, so the installed module has soft iron `S·A` and hard iron `S·h + h₀`.
+pub fn vehicle_installation(
+    seed: u64,
+    bench: &TruthModule,
+) -> (TruthModule, Matrix3<f64>, Vector3<f64>) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e41c1e);
     let dir = Vector3::<f64>::from_fn(|_, _| rng.random_range(-1.0..1.0))
         .try_normalize(1e-9)
@@ -302,16 +306,21 @@ pub fn vehicle_trial(seed: u64, stops: usize, slope_deg: f64) -> VehicleTrial {
     let hard_iron_ut = dir * rng.random_range(2.0..20.0);
     let sym = Matrix3::from_fn(|_, _| rng.random_range(-0.03..0.03));
     let soft_iron = Matrix3::identity() + (sym + sym.transpose()) * 0.5;
-    // h_sensor = S·(A·m + h) + h₀: the installed module's soft iron S·A and hard iron S·h + h₀.
     let mut installed = bench.clone();
     installed.soft_iron = bench.soft_iron * soft_iron;
     installed.hard_iron_ut = bench.soft_iron * hard_iron_ut + bench.hard_iron_ut;
-    // Stops at random headings, stratified so that a drive of a few dozen stops goes round.
+    (installed, soft_iron, hard_iron_ut)
+}
+
+/// A drive of `stops` stops at random headings (stratified, so a few dozen go round) on roads sloping up to
+/// `slope_deg`, 2-4 s each, with braking and cornering (3 s moves, 2.5 m/s² peaks) in between.
+pub fn vehicle_drive(seed: u64, stops: usize, slope_deg: f64) -> (Vec<Station>, MotionSettings) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd21e_5eed);
     let mut order: Vec<usize> = (0..stops).collect();
     for i in (1..stops).rev() {
         order.swap(i, rng.random_range(0..=i));
     }
-    let stations: Vec<Station> = order
+    let stations = order
         .into_iter()
         .map(|k| {
             Station::new(
@@ -327,6 +336,15 @@ pub fn vehicle_trial(seed: u64, stops: usize, slope_deg: f64) -> VehicleTrial {
         move_accel_mps2: 2.5,
         ..MotionSettings::default()
     };
+    (stations, settings)
+}
+
+/// A random vehicle installation and a drive of `stops` stops (see [`vehicle_installation`] and
+/// [`vehicle_drive`]), through the pose detector.
+pub fn vehicle_trial(seed: u64, stops: usize, slope_deg: f64) -> VehicleTrial {
+    let bench = TruthModule::random(seed);
+    let (installed, soft_iron, hard_iron_ut) = vehicle_installation(seed, &bench);
+    let (stations, settings) = vehicle_drive(seed, stops, slope_deg);
     let mut detector = PoseDetector::new(DetectorSettings {
         min_separation_deg: 2.0,
         ..DetectorSettings::default()

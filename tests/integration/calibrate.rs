@@ -266,3 +266,111 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
         outcome.failed_gates
     );
 }
+
+/// Issue 10, offline: a bench calibration, then the same module driven in a simulated vehicle, then `swing`:
+/// the file keeps both layers and `apply` then reads level heading at the sensor-noise level; a drive that
+/// covers too few headings is refused naming them.
+#[test]
+fn swing_adds_the_installation_layer() {
+    use clap::Parser;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let run = |args: &[&str]| {
+        let mut a = vec!["compassd"];
+        a.extend_from_slice(args);
+        compassd::run_cli(compassd::Cli::parse_from(a))
+    };
+    run(&[
+        "synth",
+        "--script",
+        "hand-held",
+        "--seed",
+        "3",
+        "--output",
+        &p("bench.csv"),
+    ])
+    .unwrap();
+    run(&[
+        "calibrate",
+        "--input",
+        &p("bench.csv"),
+        "--field-ut",
+        "50",
+        "--output",
+        &p("module.toml"),
+    ])
+    .unwrap();
+    run(&[
+        "synth",
+        "--script",
+        "vehicle",
+        "--poses",
+        "40",
+        "--seed",
+        "3",
+        "--output",
+        &p("drive.csv"),
+    ])
+    .unwrap();
+    run(&[
+        "swing",
+        "--input",
+        &p("drive.csv"),
+        "--calibration",
+        &p("module.toml"),
+        "--field-ut",
+        "50",
+        "--dip-deg",
+        "60",
+        "--output",
+        &p("installed.toml"),
+    ])
+    .unwrap();
+    let installed =
+        compassd::calsetup::load_calibration(std::path::Path::new(&p("installed.toml"))).unwrap();
+    let module =
+        compassd::calsetup::load_calibration(std::path::Path::new(&p("module.toml"))).unwrap();
+    let inst = installed
+        .installation
+        .as_ref()
+        .expect("the installation layer");
+    assert_eq!(inst.method, "swing");
+    assert!(inst.held.iter().any(|h| h.starts_with("heading_offset")));
+    assert_ne!(
+        installed.id, module.id,
+        "the id names the combined correction"
+    );
+    // The vehicle's deviation is degrees before (B or C), the residual's 1σ hundredths after.
+    assert!(
+        inst.deviation_before_deg[1]
+            .abs()
+            .max(inst.deviation_before_deg[2].abs())
+            > 1.0
+    );
+    assert!(inst.residual_deviation_sigma_deg < 0.1);
+
+    // Half a circle: refused, naming the headings still missing.
+    let half = std::fs::read_to_string(p("drive.csv")).unwrap();
+    let lines: Vec<&str> = half.lines().collect();
+    std::fs::write(p("short.csv"), lines[..lines.len() / 6].join("\n")).unwrap();
+    let err = run(&[
+        "swing",
+        "--input",
+        &p("short.csv"),
+        "--calibration",
+        &p("module.toml"),
+        "--field-ut",
+        "50",
+        "--dip-deg",
+        "60",
+        "--output",
+        &p("x.toml"),
+    ])
+    .unwrap_err();
+    let text = format!("{err:#}");
+    assert!(
+        text.contains("still missing") && text.contains("°-"),
+        "{text}"
+    );
+    assert!(!dir.path().join("x.toml").exists());
+}

@@ -19,6 +19,8 @@ pub(crate) enum SynthOutput {
         settings: MotionSettings,
         /// Truth CSV to write.
         truth: Option<PathBuf>,
+        /// Bolt the module into a simulated vehicle (installation iron from the seed) first.
+        vehicle: bool,
     },
     /// The turntable format for `compassd report --turntable`.
     Turntable,
@@ -41,7 +43,7 @@ pub(crate) struct SynthOptions {
 
 /// Writes the recording (and the truth and module files asked for).
 pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
-    let module = match &a.module {
+    let mut module = match &a.module {
         Some(p) => {
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("{}: cannot read", p.display()))?;
@@ -63,7 +65,24 @@ pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
             script,
             settings,
             truth,
-        } => (script, *settings, truth),
+            vehicle,
+        } => {
+            if *vehicle {
+                let (installed, a, h) =
+                    compassd_model::evaluate::vehicle_installation(a.seed, &module);
+                eprintln!(
+                    "vehicle: hard iron {:.2}, {:.2}, {:.2} µT; soft iron diagonal {:.4}, {:.4}, {:.4}",
+                    h.x,
+                    h.y,
+                    h.z,
+                    a[(0, 0)],
+                    a[(1, 1)],
+                    a[(2, 2)]
+                );
+                module = installed;
+            }
+            (script, *settings, truth)
+        }
     };
     let mut raw = create(&a.output)?;
     let mut truth = truth_path.as_ref().map(create).transpose()?;
