@@ -205,16 +205,16 @@ fn summary(inst: &Installation, card: &DeviationCard, method: &str) -> String {
     let names = ["A", "B", "C", "D", "E"];
     let mut before = String::new();
     let mut after = String::new();
-    for k in 0..5 {
+    for (k, name) in names.iter().enumerate() {
         let _ = write!(
             before,
-            " {} {:+.2} ± {:.2}°",
-            names[k], card.coefficients_before[k], card.coefficients_before_sigma[k]
+            " {name} {:+.2} ± {:.2}°",
+            card.coefficients_before[k], card.coefficients_before_sigma[k]
         );
         let _ = write!(
             after,
-            " {} {:+.2} ± {:.2}°",
-            names[k], card.coefficients_after[k], card.coefficients_after_sigma[k]
+            " {name} {:+.2} ± {:.2}°",
+            card.coefficients_after[k], card.coefficients_after_sigma[k]
         );
     }
     let _ = writeln!(s, "  before:{before}");
