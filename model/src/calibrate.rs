@@ -565,6 +565,14 @@ fn direction_pairs(
 ) -> Option<Vec<DirectionPair>> {
     let ca = accel.correction()?;
     let cm = mag.correction()?;
+    // `∂N/∂p` of each triad, once for all poses.
+    let dn = match covariances {
+        Some(_) => Some((
+            crate::scalar::sensitivity_derivatives(accel)?,
+            crate::scalar::sensitivity_derivatives(mag)?,
+        )),
+        None => None,
+    };
     poses
         .iter()
         .map(|p| {
@@ -576,10 +584,10 @@ fn direction_pairs(
             let down = (-a).try_normalize(1e-300)?;
             let field = m.try_normalize(1e-300)?;
             let mut var = sa * sa + sm * sm;
-            if let Some((cov_a, cov_m)) = covariances {
+            if let (Some((cov_a, cov_m)), Some((dn_a, dn_m))) = (covariances, dn.as_ref()) {
                 // ∂(d·n)/∂p through each direction: nᵀ·∂d/∂p_a and dᵀ·∂n/∂p_m.
-                let ga = direction_gradient(accel, &ca, &a, &(-field))?;
-                let gm = direction_gradient(mag, &cm, &m, &down)?;
+                let ga = direction_gradient(dn_a, &ca, &a, &(-field));
+                let gm = direction_gradient(dn_m, &cm, &m, &down);
                 var +=
                     (ga.transpose() * cov_a * ga)[(0, 0)] + (gm.transpose() * cov_m * gm)[(0, 0)];
             }
@@ -595,12 +603,11 @@ fn direction_pairs(
 /// `∂(wᵀû)/∂p` for `u = N⁻¹(y − b)` (`u` given) over the nine scalar parameters: `∂û = (I − ûûᵀ)/|u|·∂u` with
 /// `∂u/∂p_L = −N⁻¹(∂N/∂p_L)u` and `∂u/∂b = −N⁻¹`.
 fn direction_gradient(
-    params: &ScalarParams,
+    dn: &[Matrix3<f64>; 6],
     n_inv: &Matrix3<f64>,
     u: &Vector3<f64>,
     w: &Vector3<f64>,
-) -> Option<nalgebra::SVector<f64, 9>> {
-    let dn = crate::scalar::sensitivity_derivatives(params)?;
+) -> nalgebra::SVector<f64, 9> {
     let norm = u.norm();
     let uh = u / norm;
     // wᵀ(I − ûûᵀ)/|u|, then through ∂u/∂p.
@@ -613,7 +620,7 @@ fn direction_gradient(
     for axis in 0..3 {
         g[6 + axis] = db[axis];
     }
-    Some(g)
+    g
 }
 
 /// The three tests every pose must pass, in the order of [`Calibration::detectable`]'s fields.
@@ -938,8 +945,10 @@ pub fn calibrate_with_consistency(
             total: n,
         });
     }
+    let mut used_mask = vec![false; n];
+    set.iter().for_each(|&i| used_mask[i] = true);
     let mut rejected: Vec<Rejection> = (0..n)
-        .filter(|i| !set.contains(i))
+        .filter(|&i| !used_mask[i])
         .map(|i| {
             let (c, score) = verdicts[i].0.worst();
             let r = verdicts[i].0.residual[c];
@@ -1318,7 +1327,8 @@ mod tests {
             w.dot(&u.normalize())
         };
         let n_inv = p.correction().unwrap();
-        let g = direction_gradient(&p, &n_inv, &(n_inv * (y - p.bias)), &w).unwrap();
+        let dn = crate::scalar::sensitivity_derivatives(&p).unwrap();
+        let g = direction_gradient(&dn, &n_inv, &(n_inv * (y - p.bias)), &w);
         let x0 = p.to_vector();
         for k in 0..9 {
             let h = 1e-6 * (1.0 + x0[k].abs());
