@@ -621,6 +621,57 @@ fn turntable_section(
     })
 }
 
+/// The installation layer's deviation card: the deviation the vehicle's iron causes (before), from the
+/// coefficients A-E, and the residual's 1σ band after.
+fn deviation_section(inst: &crate::calfile::InstallationSection) -> Result<Markup, ReportError> {
+    let c = inst.deviation_before_deg;
+    let curve = |f: &dyn Fn(f64) -> f64| -> Vec<(f64, f64)> {
+        (0..=72)
+            .map(|k| f64::from(k) * 5.0)
+            .map(|h| (h, f(h)))
+            .collect()
+    };
+    let before = curve(&|h: f64| {
+        let p = h.to_radians();
+        c[0] + c[1] * p.sin() + c[2] * p.cos() + c[3] * (2.0 * p).sin() + c[4] * (2.0 * p).cos()
+    });
+    let s = inst.residual_deviation_sigma_deg;
+    let chart = plots::heading_chart(
+        "Deviation against compass heading (level)",
+        "compass heading, degrees",
+        "deviation δ = magnetic − compass, degrees",
+        &[
+            ("before (module layer alone)".to_owned(), before),
+            ("after, +1σ".to_owned(), curve(&|_| s)),
+            ("after, −1σ".to_owned(), curve(&|_| -s)),
+        ],
+    )?;
+    let names = ["A", "B", "C", "D", "E"];
+    Ok(html! {
+        section #deviation {
+            h2 { "Installation layer: deviation card" }
+            p {
+                "Method " b { (inst.method) } ", " (inst.poses) " stops, largest tilt "
+                (format!("{:.1}", inst.max_tilt_deg)) " degrees, against "
+                (format!("{:.2}", inst.reference_field_ut)) " µT and a dip of "
+                (format!("{:.2}", inst.reference_dip_deg)) " degrees. Held: "
+                @if inst.held.is_empty() { "nothing" } @else { (inst.held.join("; ")) }
+            }
+            (PreEscaped(chart))
+            table #deviation-table {
+                tr { th { "coefficient" } th { "before, degrees" } th { "1σ, degrees" } }
+                @for (k, name) in names.iter().enumerate() {
+                    tr {
+                        td { (name) }
+                        (num(&format!("deviation.{name}"), c[k], 2))
+                        (num(&format!("deviation.{name}.sigma"), inst.deviation_before_sigma_deg[k], 2))
+                    }
+                }
+            }
+        }
+    })
+}
+
 fn card(label: &str, key: &str, v: f64, decimals: usize, unit: &str) -> Markup {
     html! {
         div.card {
@@ -636,7 +687,8 @@ pub(super) fn render(
     samples: &[RawPoint],
     turntable: Option<&[TurntableStation]>,
 ) -> Result<String, ReportError> {
-    let corrector = cal.corrector();
+    // The panels show the module layer, the one these poses calibrated (an installation layer is its own section).
+    let corrector = cal.module_corrector();
     let classes = classify(cal, poses.len());
     let (qa, qm) = (cal.quality.accel.reference, cal.quality.mag.reference);
     let views: Vec<PoseView<'_>> = poses
@@ -683,6 +735,11 @@ pub(super) fn render(
             corrected_samples: samples.iter().map(|s| corrector.accel(&s.accel)).collect(),
         },
     ];
+    let deviation = cal
+        .installation
+        .as_ref()
+        .map(deviation_section)
+        .transpose()?;
     let mut projection_sections = Vec::new();
     for (t, id) in triads
         .iter()
@@ -843,6 +900,7 @@ pub(super) fn render(
                     div.grid { (PreEscaped(&residual_charts[2])) (PreEscaped(&residual_charts[3])) }
                 }
                 section #parameters { h2 { "Parameters" } (parameter_tables(cal)) }
+                @if let Some(d) = &deviation { (d) }
                 @if let Some(t) = &turntable { (t) }
                 footer {
                     "Written by compassd " (env!("CARGO_PKG_VERSION"))

@@ -453,7 +453,26 @@ pub(super) fn turntable_chart(
     title: &str,
     series: &[(f64, Vec<(f64, f64)>)],
 ) -> Result<String, ReportError> {
-    let fail = draw_err("turntable");
+    let labelled: Vec<(String, Vec<(f64, f64)>)> = series
+        .iter()
+        .map(|(roll, pts)| (format!("roll {roll:.0}°"), pts.clone()))
+        .collect();
+    heading_chart(
+        title,
+        "reference heading, degrees",
+        "heading error, degrees",
+        &labelled,
+    )
+}
+
+/// Lines (with markers) of a quantity in degrees against a heading in degrees, one per labelled series.
+pub(super) fn heading_chart(
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> Result<String, ReportError> {
+    let fail = draw_err("heading chart");
     let lim = series
         .iter()
         .flat_map(|s| s.1.iter().map(|p| p.1.abs()))
@@ -477,8 +496,8 @@ pub(super) fn turntable_chart(
             .map_err(|e| fail(e.to_string()))?;
         chart
             .configure_mesh()
-            .x_desc("reference heading, degrees")
-            .y_desc("heading error, degrees")
+            .x_desc(x_desc)
+            .y_desc(y_desc)
             .x_labels(10)
             .label_style((FONT, 13))
             .axis_desc_style((FONT, 14))
@@ -494,14 +513,14 @@ pub(super) fn turntable_chart(
             .y_label_formatter(&|v| tick(*v))
             .draw()
             .map_err(|e| fail(e.to_string()))?;
-        for (k, (roll, points)) in series.iter().enumerate() {
+        for (k, (label, points)) in series.iter().enumerate() {
             let colour = SERIES[k % SERIES.len()];
             let mut sorted = points.clone();
             sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
             chart
                 .draw_series(LineSeries::new(sorted.clone(), colour.stroke_width(2)))
                 .map_err(|e| fail(e.to_string()))?
-                .label(format!("roll {roll:.0}°"))
+                .label(label.clone())
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
                 });
