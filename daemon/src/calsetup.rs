@@ -33,6 +33,24 @@ pub fn pipeline_settings(
     }
 }
 
+/// The declination and the field the `[location]` table implies: the explicit values where given, otherwise
+/// the World Magnetic Model at the configured position on `date`. `(declination_deg, field_ut, dip_deg)`,
+/// each `None` when neither is known.
+pub fn location_field(
+    loc: &compassd_config::LocationConfig,
+    date: (i32, u8, u8),
+) -> (Option<f64>, Option<f64>, Option<f64>) {
+    let wmm = loc
+        .position()
+        .and_then(|(lat, lon, alt)| local_field(lat, lon, alt, date).ok());
+    (
+        loc.declination_deg
+            .or(wmm.as_ref().map(|w| w.declination_deg)),
+        loc.field_ut.or(wmm.as_ref().map(|w| w.intensity_ut)),
+        wmm.as_ref().map(|w| w.inclination_deg),
+    )
+}
+
 /// Where `Q₂` (and the declination) come from.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct FieldSource {
@@ -71,6 +89,34 @@ pub enum SetupError {
     /// Wrong arguments (a date, a location, a field out of range).
     #[error("{0}")]
     Usage(String),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The service's declination: the explicit one, else the World Magnetic Model's at the position.
+    #[test]
+    fn the_location_gives_declination_and_field() {
+        let mut loc = compassd_config::LocationConfig {
+            latitude_deg: Some(52.37),
+            longitude_deg: Some(4.90),
+            ..compassd_config::LocationConfig::default()
+        };
+        let date = (2026, 6, 1);
+        let wmm = local_field(52.37, 4.90, 0.0, date).ok();
+        let (d, f, i) = location_field(&loc, date);
+        assert_eq!(d, wmm.as_ref().map(|w| w.declination_deg));
+        assert_eq!(f, wmm.as_ref().map(|w| w.intensity_ut));
+        assert_eq!(i, wmm.as_ref().map(|w| w.inclination_deg));
+        assert!(d.is_some_and(|d| d > 0.0 && d < 5.0), "{d:?}");
+        loc.declination_deg = Some(-1.5);
+        assert_eq!(location_field(&loc, date).0, Some(-1.5));
+        assert_eq!(
+            location_field(&compassd_config::LocationConfig::default(), date),
+            (None, None, None)
+        );
+    }
 }
 
 fn file_err<'a>(

@@ -427,6 +427,12 @@ impl Session<'_> {
         }
     }
 
+    /// The declination at the configured location: `location.declination_deg`, else the World Magnetic
+    /// Model's at `latitude_deg`/`longitude_deg` today.
+    fn location_declination(&self) -> Option<f64> {
+        crate::calsetup::location_field(&self.config.location, crate::calsetup::today()).0
+    }
+
     /// Reads the module's committed image and decides which calibration serves heading.
     async fn active_calibration(
         &self,
@@ -446,23 +452,21 @@ impl Session<'_> {
             return Ok(Some(ActiveCalibration {
                 corrector: corrector_from_image(&image),
                 in_module: true,
-                declination_deg: image
-                    .declination_deg()
-                    .map(f64::from)
-                    .or(self.config.location.declination_deg),
+                // Where the vehicle is now beats where it was calibrated.
+                declination_deg: self
+                    .location_declination()
+                    .or(image.declination_deg().map(f64::from)),
                 predicted_heading_error_deg: known.map(|f| f.quality.predicted_heading_error_deg),
                 field_ut: known.and_then(|f| f.conditions.field_ut),
                 dip_deg: known.map(|f| f.alignment.dip_deg),
                 id: Some(id),
             }));
         }
+        let here = self.location_declination();
         Ok(host.map(|f| ActiveCalibration {
             corrector: f.corrector(),
             in_module: false,
-            declination_deg: f
-                .conditions
-                .declination_deg
-                .or(self.config.location.declination_deg),
+            declination_deg: here.or(f.conditions.declination_deg),
             predicted_heading_error_deg: Some(f.quality.predicted_heading_error_deg),
             field_ut: f.conditions.field_ut,
             dip_deg: Some(f.alignment.dip_deg),

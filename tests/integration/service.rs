@@ -196,3 +196,121 @@ async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
     sim2.shutdown.cancel();
     let _ = sim2.handle.join().await;
 }
+
+/// The gpsd binary: Debian's package puts it in /usr/sbin (`.ci/run` installs it when missing).
+fn gpsd_binary() -> std::path::PathBuf {
+    ["/usr/sbin/gpsd", "/usr/bin/gpsd", "/usr/local/sbin/gpsd"]
+        .iter()
+        .map(std::path::PathBuf::from)
+        .find(|p| p.exists())
+        .expect("gpsd is not installed: `apt-get install gpsd` (.ci/run does it)")
+}
+
+/// Issue 10: with a location (and no declination given), the service takes the declination from the World
+/// Magnetic Model, sends HDT and HDG's variation, and a real gpsd (Debian's, started here on loopback)
+/// reports `ATT.heading` from compassd's NMEA.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gpsd_reports_the_heading_with_the_declination_from_the_location() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 32, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+    let (nmea_port, gpsd_port) = (free_port(), free_port());
+    let mut config = Config::default();
+    config.device.port = Some(sim.handle.device_path().to_path_buf());
+    config.output.nmea_tcp = Some(format!("127.0.0.1:{nmea_port}").parse().unwrap());
+    config.location.latitude_deg = Some(52.37);
+    config.location.longitude_deg = Some(4.90);
+    config.service.state_dir = dir.path().join("state");
+    let (wmm_declination, _, _) =
+        compassd::calsetup::location_field(&config.location, compassd::calsetup::today());
+    let wmm_declination = wmm_declination.unwrap();
+    let shutdown = CancellationToken::new();
+    let spec = TransportSpec::Serial {
+        path: sim.handle.device_path().to_path_buf(),
+        baud: 115_200,
+    };
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
+
+    // Our own view of the stream: HDT values and HDG's variation.
+    let mut nmea = BufReader::new(connect_retry(nmea_port).await).lines();
+    let mut hdt: Vec<f64> = Vec::new();
+    while hdt.len() < 20 {
+        let line = tokio::time::timeout(Duration::from_secs(30), nmea.next_line())
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        let f = check_nmea(&format!("{line}\r\n")).unwrap();
+        match f[0].as_str() {
+            "HCHDG" => {
+                let v: f64 = f[4].parse().expect("HDG carries the variation");
+                let signed = if f[5] == "W" { -v } else { v };
+                assert!(
+                    (signed - wmm_declination).abs() < 0.06,
+                    "{line} vs WMM {wmm_declination}"
+                );
+            }
+            "HCHDT" => hdt.push(f[1].parse().unwrap()),
+            _ => {}
+        }
+    }
+
+    // gpsd reads compassd's NMEA as a read-only TCP source.
+    let pid_file = dir.path().join("gpsd.pid");
+    let mut gpsd = std::process::Command::new(gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+        .arg(&pid_file)
+        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts");
+    let result = async {
+        let stream = connect_retry(gpsd_port).await;
+        let (rd, mut wr) = stream.into_split();
+        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
+            .await
+            .unwrap();
+        let mut lines = BufReader::new(rd).lines();
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            // Keep our own HDT list fresh while waiting for gpsd.
+            while let Ok(Ok(Some(line))) =
+                tokio::time::timeout(Duration::from_millis(1), nmea.next_line()).await
+            {
+                if let Ok(f) = check_nmea(&format!("{line}\r\n")) {
+                    if f[0] == "HCHDT" {
+                        hdt.push(f[1].parse().unwrap());
+                    }
+                }
+            }
+            let line = tokio::time::timeout_at(deadline, lines.next_line())
+                .await
+                .expect("gpsd reported no ATT with a heading within 30 s")
+                .unwrap()
+                .expect("gpsd closed the connection");
+            let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+            if v["class"] == "ATT" {
+                if let Some(h) = v["heading"].as_f64() {
+                    return h;
+                }
+            }
+        }
+    }
+    .await;
+    // Stop gpsd by its pid before judging, so a failure leaves nothing running.
+    let _ = gpsd.kill();
+    let _ = gpsd.wait();
+    let nearest = hdt
+        .iter()
+        .map(|h| heading_difference_deg(*h, result).abs())
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        nearest < 0.06,
+        "gpsd's ATT.heading {result}° is none of compassd's HDT values"
+    );
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}
