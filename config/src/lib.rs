@@ -29,8 +29,8 @@ use std::path::Path;
 pub use error::{ConfigError, ErrorKind, Location};
 pub use schema::{
     CalibrationConfig, Config, DeviceConfig, HealthConfig, HealthMode, HidId, HidIdParseError,
-    LocationConfig, LogFormat, OutputConfig, ServiceConfig, Transport, DEFAULT_NMEA_TCP,
-    DEFAULT_PORT,
+    LocationConfig, LocationSource, LogFormat, OutputConfig, ServiceConfig, Transport,
+    DEFAULT_GPSD, DEFAULT_NMEA_TCP, DEFAULT_PORT,
 };
 
 /// Config file path used by the shipped systemd unit (`dist/compassd.service`).

@@ -54,6 +54,8 @@ macro_rules! section {
 
 impl AsNumber for Option<HidId> {}
 impl AsNumber for HealthMode {}
+impl AsNumber for LocationSource {}
+impl AsNumber for SocketAddr {}
 impl AsNumber for LogFormat {}
 
 /// What the generic checks know of a `[table]` (implemented by [`section!`]).
@@ -216,8 +218,27 @@ section! {
         /// Explicit magnetic declination in degrees, east positive.
         #[serde(skip_serializing_if = "Option::is_none")]
         declination_deg: Option<f64> = None, Rule::Float { min: -180.0, max: 180.0 };
+        /// Where the position comes from: "config" (latitude_deg/longitude_deg) or "gpsd" (a running gpsd;
+        /// the model is recomputed as the vehicle moves, and the configured position, if any, is the start).
+        source: LocationSource = LocationSource::Config, Rule::Text("one of \"config\", \"gpsd\"");
+        /// gpsd's address, with source = "gpsd".
+        gpsd: SocketAddr = DEFAULT_GPSD, Rule::Text("an \"IP:port\" address such as \"127.0.0.1:2947\"");
     }
 }
+
+/// Where the service takes the vehicle's position from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LocationSource {
+    /// `latitude_deg`/`longitude_deg` of the `[location]` table.
+    #[default]
+    Config,
+    /// A running gpsd's TPV reports.
+    Gpsd,
+}
+
+/// gpsd's default address.
+pub const DEFAULT_GPSD: SocketAddr = SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), 2947);
 
 impl LocationConfig {
     /// `(latitude_deg, longitude_deg, altitude_m)` if a position is configured.
