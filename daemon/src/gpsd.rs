@@ -169,6 +169,72 @@ pub async fn watch_gpsd(
     }
 }
 
+/// The local field at the vehicle's position, from gpsd: the World Magnetic Model at each fix that moved far
+/// enough (see [`PositionTracker`]), today's date.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldHere {
+    /// Where it was computed.
+    pub fix: Fix,
+    /// Declination, degrees east.
+    pub declination_deg: f64,
+    /// Intensity, µT.
+    pub field_ut: f64,
+    /// Dip, degrees.
+    pub dip_deg: f64,
+}
+
+/// Follows gpsd at `addr` and keeps the World Magnetic Model's field at the vehicle's position in the returned
+/// channel, starting from `start` (the configured position, if any) until the first fix. When gpsd goes
+/// away the last value stays (and the watcher says so once).
+pub fn follow_position(
+    addr: SocketAddr,
+    start: Option<Fix>,
+    shutdown: CancellationToken,
+) -> watch::Receiver<Option<FieldHere>> {
+    let model = |fix: Fix| {
+        compassd_model::geo::local_field(
+            fix.latitude_deg,
+            fix.longitude_deg,
+            fix.altitude_m,
+            crate::calsetup::today(),
+        )
+        .ok()
+        .map(|w| FieldHere {
+            fix,
+            declination_deg: w.declination_deg,
+            field_ut: w.intensity_ut,
+            dip_deg: w.inclination_deg,
+        })
+    };
+    let (field_tx, field_rx) = watch::channel(start.and_then(model));
+    let (fix_tx, mut fix_rx) = watch::channel(None);
+    tokio::spawn(watch_gpsd(addr, fix_tx, shutdown.clone()));
+    tokio::spawn(async move {
+        let mut tracker = PositionTracker::new(5.0, Duration::from_secs(10));
+        loop {
+            tokio::select! {
+                () = shutdown.cancelled() => return,
+                r = fix_rx.changed() => if r.is_err() { return },
+            }
+            let Some(fix) = *fix_rx.borrow_and_update() else {
+                continue;
+            };
+            if let Some(fix) = tracker.update(fix, Instant::now()) {
+                if let Some(here) = model(fix) {
+                    tracing::info!(
+                        latitude_deg = fix.latitude_deg,
+                        longitude_deg = fix.longitude_deg,
+                        declination_deg = here.declination_deg,
+                        "magnetic model recomputed for the position from gpsd"
+                    );
+                    let _ = field_tx.send(Some(here));
+                }
+            }
+        }
+    });
+    field_rx
+}
+
 async fn session(addr: SocketAddr, tx: &watch::Sender<Option<Fix>>) -> std::io::Result<()> {
     let mut stream = TcpStream::connect(addr).await?;
     stream.write_all(WATCH_REQUEST).await?;
