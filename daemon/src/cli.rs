@@ -16,7 +16,7 @@ use crate::cmd::{self, DeviceOptions};
 
 /// compassd: calibrate an AMR compass module and serve its heading.
 #[derive(Debug, Parser)]
-#[command(version, about, long_about = None, args_conflicts_with_subcommands = true)]
+#[command(version, about, long_about = None, args_conflicts_with_subcommands = true, after_help = crate::exit::HELP)]
 pub struct Cli {
     /// One-shot live calibration of the module, with verified write-back.
     #[arg(long)]

@@ -16,6 +16,7 @@ pub mod calsetup;
 pub mod cli;
 mod cmd;
 pub mod csvio;
+pub mod exit;
 pub mod gpsd;
 pub mod live;
 pub mod offline;
@@ -29,7 +30,7 @@ mod synth;
 pub use calfile::{CalibrationFile, ImageError};
 pub use calsetup::{FieldSource, SetupError};
 pub use cli::{run_cli, Cli};
-pub use live::{calibrate_live, LiveError, LiveOptions, LiveOutcome};
+pub use live::{calibrate_live, LiveError, LiveOptions, LiveOutcome, WriteFailed};
 pub use offline::{calibrate_recording, CalibrateOutcome, OfflineError};
 pub use report::{write_report, ReportError, ReportOptions, ReportSummary, TurntableError};
 pub use serve::{

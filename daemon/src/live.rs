@@ -15,7 +15,7 @@ use crate::calfile::{CalibrationFile, ImageError};
 use crate::calsetup::{references, write_atomic, FieldSource, References, SetupError};
 use crate::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
-use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
+use compassd_host::writeback::{write_image, Verified, WriteError};
 use compassd_model::calibrate::FieldReference;
 use compassd_model::scalar::baseline::sphere;
 
@@ -74,9 +74,10 @@ pub enum LiveError {
     /// The calibration cannot become a device image (relative field, out of the module's range).
     #[error(transparent)]
     Image(#[from] ImageError),
-    /// The write to the module failed.
+    /// The write to the module did not put the calibration in force; the error says what the module holds,
+    /// and carries everything else the calibration produced (to print its quality report anyway).
     #[error(transparent)]
-    Write(#[from] WriteError),
+    Write(Box<WriteFailed>),
     /// The references could not be resolved (a location, a date or a field out of range).
     #[error(transparent)]
     Setup(#[from] SetupError),
@@ -103,6 +104,17 @@ pub enum LiveError {
     Cancelled,
 }
 
+/// A calibration whose write-back failed: the verdict and the calibration (`outcome.write` is `None`).
+#[derive(Debug, Error)]
+#[error("{error}")]
+pub struct WriteFailed {
+    /// What the module holds.
+    #[source]
+    pub error: WriteError,
+    /// The calibration, its file and the data behind it.
+    pub outcome: LiveOutcome,
+}
+
 /// What a live calibration produced.
 #[derive(Debug)]
 pub struct LiveOutcome {
@@ -110,8 +122,9 @@ pub struct LiveOutcome {
     pub file: CalibrationFile,
     /// The calibration.
     pub calibration: Calibration,
-    /// The verified write, unless `dry_run`.
-    pub write: Option<WriteOutcome>,
+    /// The write, read back: the new calibration is in force (verified). `None` for a dry run; a write that
+    /// failed is [`LiveError::Write`].
+    pub write: Option<Verified>,
     /// Device time spent collecting, seconds.
     pub elapsed_s: f64,
     /// Samples received.
@@ -304,20 +317,31 @@ pub async fn calibrate_live(
     if let Some(why) = gate {
         return Err(LiveError::QualityGate(why));
     }
-    let write = if opts.dry_run {
+    let image = if opts.dry_run {
         None
     } else {
-        let image = file.device_image()?;
-        Some(write_image(link, &image).await?)
+        Some(file.device_image()?)
     };
-    Ok(LiveOutcome {
+    let mut outcome = LiveOutcome {
         file,
         calibration,
-        write,
+        write: None,
         elapsed_s,
         samples: u64::from(received),
         device,
-    })
+    };
+    if let Some(image) = image {
+        match write_image(link, &image).await {
+            Ok(w) => outcome.write = Some(w),
+            Err(e) => {
+                return Err(LiveError::Write(Box::new(WriteFailed {
+                    error: e.on_port(&opts.source),
+                    outcome,
+                })))
+            }
+        }
+    }
+    Ok(outcome)
 }
 
 /// With no local field given, `Q₂` is estimated from the module's nominal magnetometer scale: the radius of

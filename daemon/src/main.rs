@@ -1,4 +1,5 @@
-//! The `compassd` binary: parse the command line, run it, report errors with their causes.
+//! The `compassd` binary: parse the command line, run it, report errors with their causes and exit with the
+//! code `compassd::exit` assigns them.
 
 use std::io::IsTerminal;
 
@@ -13,11 +14,23 @@ fn main() -> std::process::ExitCode {
         .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr)
         .init();
-    match compassd::cli::run_cli(compassd::cli::Cli::parse()) {
+    let cli = match compassd::cli::Cli::try_parse() {
+        Ok(cli) => cli,
+        // --help and --version are not errors; a wrong command line is EX_USAGE, not clap's 2.
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() {
+                std::process::ExitCode::from(compassd::exit::USAGE)
+            } else {
+                std::process::ExitCode::SUCCESS
+            };
+        }
+    };
+    match compassd::cli::run_cli(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            std::process::ExitCode::from(compassd::exit::code_for(&e))
         }
     }
 }

@@ -644,7 +644,8 @@ impl Session<'_> {
                 })
             }
             Err(e) => {
-                tracing::error!(error = %e, "automatic recalibration write failed");
+                let port = TransportSpec::from(self.config.device.transport()).to_string();
+                tracing::error!(error = %e.on_port(&port), "automatic recalibration write failed");
                 None
             }
         }

@@ -1,24 +1,27 @@
-//! The host side of the module's protocol over any byte transport: a reader task that decodes frames and
-//! sorts them into replies and stream events, and a request/reply client with timeouts and retries.
+//! The host side of the module's protocol over any byte transport: a thin tokio driver of the sans-IO
+//! [`compassd_protocol::Client`], which owns request/reply matching, retries, timeouts, the decoder's idle
+//! flush and the whole verified write-back.
 //!
-//! One command is outstanding at a time (the protocol's replies to DEVICE_INFO, PARAM_GET and PARAM_COMMIT
-//! carry no sequence number, so they are matched by kind; ACK/NAK echo type and sequence and are matched
-//! exactly). Stream events go to a bounded queue, [`EventReceiver`]; when the consumer falls behind, the
+//! One task owns the client and the transport: it feeds every read to the client with its arrival time,
+//! sleeps until the client's next deadline, writes what the client transmits, hands each reply to the caller
+//! waiting for it (by [`RequestId`]) and each stream frame to the [`EventReceiver`]. It reads promptly: no
+//! caller can hold it up, which the idle flush (`docs/protocol.md` 2.2) relies on. Stream events go to a bounded queue, [`EventReceiver`]; when the consumer falls behind, the
 //! **oldest** events are dropped (and counted), so a slow consumer never stalls the link and, once it catches
 //! up, it reads the freshest samples: for a heading service a stale heading is worth less than a new one.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use compassd_protocol::{
-    encode, CommitDone, Decoder, DeviceInfo, ErrorCode, Heading, Message, ParamBank, ParamCommit,
-    ParamGet, ParamId, ParamSet, Sample, Status, StreamCommand, StreamControl, StreamSet,
+    Client, ClientConfig, CommitDone, DeviceInfo, ErrorCode, Event, Heading, Message, ParamBank,
+    ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, RequestError, RequestId, Sample, Status,
+    StreamCommand, StreamControl, StreamSet, Version, WriteOutcome,
 };
 use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
-use tokio::sync::{mpsc, Notify};
+use tokio::sync::{mpsc, oneshot, Notify};
 use tokio::time::Instant;
 
 /// Anything frames can travel over: a serial port, a pty, a HID bridge, an in-memory duplex.
@@ -73,6 +76,14 @@ pub enum LinkError {
         /// Why.
         #[source]
         source: compassd_protocol::EncodeError,
+    },
+    /// The module answered in another protocol major: it is incompatible.
+    #[error("the module answered {what} in protocol {version}, which this compassd does not speak: upgrade compassd or the module's firmware")]
+    ForeignVersion {
+        /// The command.
+        what: String,
+        /// The version of its answer.
+        version: Version,
     },
     /// The module replied something that does not fit.
     #[error("unexpected reply to {what}: {reply}")]
@@ -180,27 +191,53 @@ impl EventReceiver {
     }
 }
 
-/// The host end of a module link.
+/// What a caller asks the driver task for; the answer comes back on the oneshot.
+enum Command {
+    Send(Message, oneshot::Sender<Result<Message, RequestError>>),
+    WriteBack(ParamImage, oneshot::Sender<WriteOutcome>),
+    ReadCommitted(oneshot::Sender<Result<Committed, RequestError>>),
+}
+
+/// A waiting caller, by the [`RequestId`] the client gave its request.
+enum Waiter {
+    Reply(oneshot::Sender<Result<Message, RequestError>>),
+    WriteBack(oneshot::Sender<WriteOutcome>),
+    Committed(oneshot::Sender<Result<Committed, RequestError>>),
+}
+
+/// The module's committed bank as read by [`DeviceLink::read_committed`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Committed {
+    /// The 26 slots.
+    pub image: ParamImage,
+    /// CRC-32C of the image (what COMMIT_DONE reports).
+    pub crc: u32,
+    /// The `calibration_id` slot (0 = factory values).
+    pub calibration_id: u32,
+}
+
+/// The host end of a module link: a handle to the driver task, which owns the sans-IO
+/// [`compassd_protocol::Client`] and the transport.
 pub struct DeviceLink {
-    writer: tokio::io::WriteHalf<BoxedTransport>,
-    replies: mpsc::Receiver<Message>,
-    seq: u16,
+    commands: mpsc::Sender<Command>,
+    /// Why the driver stopped, once it has.
+    closed: Arc<Mutex<Option<String>>>,
     timeout: Duration,
     attempts: u32,
-    reader: tokio::task::JoinHandle<()>,
+    driver: tokio::task::JoinHandle<()>,
 }
 
 impl std::fmt::Debug for DeviceLink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("DeviceLink")
-            .field("seq", &self.seq)
+            .field("timeout", &self.timeout)
             .finish_non_exhaustive()
     }
 }
 
 impl Drop for DeviceLink {
     fn drop(&mut self) {
-        self.reader.abort();
+        self.driver.abort();
     }
 }
 
@@ -208,10 +245,14 @@ impl Drop for DeviceLink {
 pub const EVENT_CAPACITY: usize = 1024;
 
 impl DeviceLink {
-    /// Starts the reader task on `io`; returns the link and the stream of events.
+    /// Starts the driver task on `io`, with `timeout` per reply and 3 attempts per command (10 per step of a
+    /// write-back); returns the link and the stream of events.
     pub fn new(io: BoxedTransport, timeout: Duration) -> (Self, EventReceiver) {
-        let (mut rd, writer) = tokio::io::split(io);
-        let (reply_tx, replies) = mpsc::channel(64);
+        let config = ClientConfig {
+            reply_timeout: timeout,
+            ..ClientConfig::default()
+        };
+        let (tx, rx) = mpsc::channel(16);
         let queue = Arc::new(EventQueue {
             events: Mutex::new(VecDeque::with_capacity(EVENT_CAPACITY)),
             ready: Notify::new(),
@@ -219,138 +260,88 @@ impl DeviceLink {
             dropped: AtomicU64::new(0),
         });
         let events = EventReceiver(queue.clone());
-        let event_tx = EventSender(queue);
-        let reader = tokio::spawn(async move {
-            let mut decoder = Decoder::new();
-            let mut buf = vec![0u8; 4096];
-            let why = loop {
-                let n = match rd.read(&mut buf).await {
-                    Ok(0) => break "end of stream (device unplugged?)".to_owned(),
-                    Ok(n) => n,
-                    Err(e) => break format!("read error: {e}"),
-                };
-                let now = Instant::now();
-                let chunk = buf.get(..n).unwrap_or_default();
-                for item in decoder.feed(chunk) {
-                    let frame = match item {
-                        Ok(f) => f,
-                        Err(e) => {
-                            // The decoder's own stats count these.
-                            tracing::debug!(error = %e, "frame rejected");
-                            continue;
-                        }
-                    };
-                    let event = match frame.message {
-                        Message::Sample(s) => DeviceEvent::Sample(s, now),
-                        Message::Heading(h) => DeviceEvent::Heading(h, now),
-                        Message::Status(s) => DeviceEvent::Status(s),
-                        Message::Unknown { msg_type, .. } => {
-                            tracing::debug!(msg_type, "unknown message type ignored");
-                            continue;
-                        }
-                        reply => {
-                            // A reply nobody waits for (a late one after a timeout) is dropped.
-                            let _ = reply_tx.try_send(reply);
-                            continue;
-                        }
-                    };
-                    event_tx.push(event);
-                }
-            };
-            // The newest event: a full queue drops an old sample for it, never this.
-            event_tx.push(DeviceEvent::Closed(why));
-        });
+        let closed = Arc::new(Mutex::new(None));
+        let driver = tokio::spawn(drive(
+            io,
+            Client::new(config),
+            rx,
+            EventSender(queue),
+            closed.clone(),
+        ));
         (
             Self {
-                writer,
-                replies,
-                seq: 0,
+                commands: tx,
+                closed,
                 timeout,
-                attempts: 3,
-                reader,
+                attempts: config.attempts,
+                driver,
             },
             events,
         )
     }
 
-    async fn send(&mut self, what: &str, msg: &Message) -> Result<u16, LinkError> {
-        self.seq = self.seq.wrapping_add(1);
-        let bytes = encode(msg, self.seq).map_err(|source| LinkError::Encode {
-            what: what.to_owned(),
-            source,
-        })?;
-        self.writer
-            .write_all(&bytes)
-            .await
-            .map_err(|e| LinkError::Closed(format!("write error: {e}")))?;
-        self.writer
-            .flush()
-            .await
-            .map_err(|e| LinkError::Closed(format!("write error: {e}")))?;
-        Ok(self.seq)
+    fn closed_error(&self) -> LinkError {
+        let why = self
+            .closed
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone();
+        LinkError::Closed(why.unwrap_or_else(|| "the link's driver stopped".into()))
     }
 
-    /// Sends `msg` and waits for the reply that `accept` recognises (it returns `None` for replies that belong
-    /// to something else). Resends on timeout; every command of the protocol is idempotent.
-    async fn request<T>(
-        &mut self,
-        what: &str,
-        msg: Message,
-        accept: impl Fn(&Message, u8, u16) -> Option<Result<T, LinkError>>,
+    /// Hands `command` to the driver and waits for its answer.
+    async fn ask<T>(
+        &self,
+        command: impl FnOnce(oneshot::Sender<T>) -> Command,
     ) -> Result<T, LinkError> {
-        let msg_type = msg.msg_type();
-        // Stale replies from an earlier, timed-out command must not answer this one.
-        while self.replies.try_recv().is_ok() {}
-        for _ in 0..self.attempts {
-            let seq = self.send(what, &msg).await?;
-            let deadline = Instant::now() + self.timeout;
-            loop {
-                match tokio::time::timeout_at(deadline, self.replies.recv()).await {
-                    Err(_) => break,
-                    Ok(None) => return Err(LinkError::Closed("reader stopped".into())),
-                    Ok(Some(reply)) => {
-                        if let Message::Nak(n) = &reply {
-                            if n.msg_type == msg_type && n.seq == seq {
-                                return Err(LinkError::Nak {
-                                    what: what.to_owned(),
-                                    code: n.code,
-                                });
-                            }
-                            continue;
-                        }
-                        if let Some(r) = accept(&reply, msg_type, seq) {
-                            return r;
-                        }
-                    }
-                }
-            }
-            tracing::debug!(what, "no reply, resending");
+        let (tx, rx) = oneshot::channel();
+        if self.commands.send(command(tx)).await.is_err() {
+            return Err(self.closed_error());
         }
-        Err(LinkError::Timeout {
-            what: what.to_owned(),
-            timeout_ms: self.timeout.as_millis() as u64,
-            attempts: self.attempts,
-        })
+        rx.await.map_err(|_| self.closed_error())
     }
 
-    fn ack(reply: &Message, msg_type: u8, seq: u16) -> Option<Result<(), LinkError>> {
-        match reply {
-            Message::Ack(a) if a.msg_type == msg_type && a.seq == seq => Some(Ok(())),
-            _ => None,
+    /// Sends `msg` and waits for the reply the client matched to it.
+    async fn request(&mut self, what: &str, msg: Message) -> Result<Message, LinkError> {
+        self.ask(|tx| Command::Send(msg, tx))
+            .await?
+            .map_err(|e| self.request_error(what, e))
+    }
+
+    fn request_error(&self, what: &str, e: RequestError) -> LinkError {
+        let what = what.to_owned();
+        match e {
+            RequestError::Nak { code } => LinkError::Nak { what, code },
+            RequestError::NoReply { attempts } => LinkError::Timeout {
+                what,
+                timeout_ms: self.timeout.as_millis() as u64,
+                attempts,
+            },
+            RequestError::ForeignVersion { version } => LinkError::ForeignVersion { what, version },
+        }
+    }
+
+    fn unexpected(what: &str, reply: &Message) -> LinkError {
+        LinkError::Unexpected {
+            what: what.to_owned(),
+            reply: format!("{reply:?}"),
+        }
+    }
+
+    async fn ack(&mut self, what: &str, msg: Message) -> Result<(), LinkError> {
+        match self.request(what, msg).await? {
+            Message::Ack(_) => Ok(()),
+            other => Err(Self::unexpected(what, &other)),
         }
     }
 
     /// DEVICE_INFO.
     pub async fn device_info(&mut self) -> Result<DeviceInfo, LinkError> {
-        self.request(
-            "the device-info request",
-            Message::DeviceInfoRequest,
-            |r, _, _| match r {
-                Message::DeviceInfo(i) => Some(Ok(*i)),
-                _ => None,
-            },
-        )
-        .await
+        let what = "the device-info request";
+        match self.request(what, Message::DeviceInfoRequest).await? {
+            Message::DeviceInfo(i) => Ok(i),
+            other => Err(Self::unexpected(what, &other)),
+        }
     }
 
     /// Starts `streams` at `rate_hz`.
@@ -364,7 +355,7 @@ impl DeviceLink {
             streams,
             rate_hz,
         });
-        self.request("stream start", msg, Self::ack).await
+        self.ack("stream start", msg).await
     }
 
     /// Stops all streams.
@@ -374,44 +365,202 @@ impl DeviceLink {
             streams: StreamSet::EMPTY,
             rate_hz: 0,
         });
-        self.request("stream stop", msg, Self::ack).await
+        self.ack("stream stop", msg).await
     }
 
     /// Stages one parameter (raw bits).
     pub async fn param_set(&mut self, id: ParamId, value_bits: u32) -> Result<(), LinkError> {
         let msg = Message::ParamSet(ParamSet { id, value_bits });
-        self.request(&format!("PARAM_SET {}", id.0), msg, Self::ack)
-            .await
+        self.ack(&format!("PARAM_SET {}", id.0), msg).await
     }
 
     /// Reads one parameter's raw bits from a bank.
     pub async fn param_get(&mut self, id: ParamId, bank: ParamBank) -> Result<u32, LinkError> {
-        let msg = Message::ParamGet(ParamGet { id, bank });
-        self.request(
-            &format!("PARAM_GET {}", id.0),
-            msg,
-            move |r, _, _| match r {
-                Message::ParamValue(v) if v.id == id && v.bank == bank => Some(Ok(v.value_bits)),
-                _ => None,
-            },
-        )
-        .await
+        let what = format!("PARAM_GET {}", id.0);
+        match self
+            .request(&what, Message::ParamGet(ParamGet { id, bank }))
+            .await?
+        {
+            Message::ParamValue(v) => Ok(v.value_bits),
+            other => Err(Self::unexpected(&what, &other)),
+        }
     }
 
-    /// Commits the staged image, which must have CRC-32C `image_crc`.
+    /// Commits the staged image, which must have CRC-32C `image_crc`. A bare commit: a write-back goes
+    /// through [`write_back`](Self::write_back), which never misreports what the module holds.
     pub async fn commit(&mut self, image_crc: u32) -> Result<CommitDone, LinkError> {
-        let msg = Message::ParamCommit(ParamCommit { image_crc });
-        self.request("PARAM_COMMIT", msg, |r, _, _| match r {
-            Message::CommitDone(d) => Some(Ok(*d)),
-            _ => None,
-        })
-        .await
+        let what = "PARAM_COMMIT";
+        match self
+            .request(what, Message::ParamCommit(ParamCommit { image_crc }))
+            .await?
+        {
+            Message::CommitDone(d) => Ok(d),
+            other => Err(Self::unexpected(what, &other)),
+        }
     }
 
     /// Drops the staged values (staged := committed).
     pub async fn discard(&mut self) -> Result<(), LinkError> {
-        self.request("PARAM_DISCARD", Message::ParamDiscard, Self::ack)
-            .await
+        self.ack("PARAM_DISCARD", Message::ParamDiscard).await
+    }
+
+    /// The whole verified write-back of `image` ([`compassd_protocol::Client::write_back`]): its outcome says
+    /// exactly what the module holds. `Err` only when the link closed (then nothing is known either).
+    pub async fn write_back(&mut self, image: ParamImage) -> Result<WriteOutcome, LinkError> {
+        self.ask(|tx| Command::WriteBack(image, tx)).await
+    }
+
+    /// Reads the committed bank: what the module holds.
+    pub async fn read_committed(&mut self) -> Result<Committed, LinkError> {
+        let what = "reading the committed parameters";
+        self.ask(Command::ReadCommitted)
+            .await?
+            .map_err(|e| self.request_error(what, e))
+    }
+
+    /// Attempts per command (each waits the reply timeout).
+    pub fn attempts(&self) -> u32 {
+        self.attempts
+    }
+}
+
+/// Read buffer of the driver: more than a tick of samples at the highest rates.
+const READ_BUF: usize = 4096;
+
+/// The driver task: feeds the client every read with its arrival time, sleeps until the client's next
+/// deadline, writes what it transmits and dispatches its events. Reads are never held up by a caller: the
+/// only awaits besides the read are the client's (small) writes.
+async fn drive(
+    io: BoxedTransport,
+    mut client: Client,
+    mut commands: mpsc::Receiver<Command>,
+    events: EventSender,
+    closed: Arc<Mutex<Option<String>>>,
+) {
+    let (mut rd, mut wr) = tokio::io::split(io);
+    let mut waiters: HashMap<RequestId, Waiter> = HashMap::new();
+    let mut buf = vec![0u8; READ_BUF];
+    let why = 'run: loop {
+        while let Some(bytes) = client.poll_transmit() {
+            if let Err(e) = write_frame(&mut wr, &bytes).await {
+                break 'run format!("write error: {e}");
+            }
+        }
+        let now = Instant::now();
+        while let Some(event) = client.poll_event() {
+            dispatch(event, now, &mut waiters, &events);
+        }
+        let deadline = client.poll_timeout().map(Instant::from_std);
+        tokio::select! {
+            r = rd.read(&mut buf) => {
+                let n = match r {
+                    Ok(0) => break 'run "end of stream (device unplugged?)".to_owned(),
+                    Ok(n) => n,
+                    Err(e) => break 'run format!("read error: {e}"),
+                };
+                let chunk = buf.get(..n).unwrap_or_default();
+                client.handle_bytes(chunk, Instant::now().into_std());
+            }
+            () = sleep_until(deadline), if deadline.is_some() => {
+                client.handle_timeout(Instant::now().into_std());
+            }
+            command = commands.recv() => {
+                let Some(command) = command else {
+                    break 'run "the link was dropped".to_owned();
+                };
+                let now = Instant::now().into_std();
+                let (id, waiter) = match command {
+                    Command::Send(msg, tx) => (client.send(msg, now), Waiter::Reply(tx)),
+                    Command::WriteBack(image, tx) => (client.write_back(image, now), Waiter::WriteBack(tx)),
+                    Command::ReadCommitted(tx) => (client.read_committed(now), Waiter::Committed(tx)),
+                };
+                waiters.insert(id, waiter);
+            }
+        }
+    };
+    tracing::debug!(why, "link driver stopped");
+    *closed
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(why.clone());
+    // Waiters see their oneshot dropped, hence `Closed(why)`.
+    drop(waiters);
+    // The newest event: a full queue drops an old sample for it, never this.
+    events.push(DeviceEvent::Closed(why));
+}
+
+async fn sleep_until(deadline: Option<Instant>) {
+    match deadline {
+        Some(d) => tokio::time::sleep_until(d).await,
+        None => std::future::pending().await,
+    }
+}
+
+async fn write_frame(
+    wr: &mut tokio::io::WriteHalf<BoxedTransport>,
+    bytes: &[u8],
+) -> std::io::Result<()> {
+    wr.write_all(bytes).await?;
+    wr.flush().await
+}
+
+fn dispatch(
+    event: Event,
+    now: Instant,
+    waiters: &mut HashMap<RequestId, Waiter>,
+    events: &EventSender,
+) {
+    // A caller that stopped waiting (its future was dropped) is not an error: its send fails quietly.
+    match event {
+        Event::Reply { id, message } => {
+            if let Some(Waiter::Reply(tx)) = waiters.remove(&id) {
+                let _ = tx.send(Ok(message));
+            }
+        }
+        Event::Failed { id, error } => match waiters.remove(&id) {
+            Some(Waiter::Reply(tx)) => {
+                let _ = tx.send(Err(error));
+            }
+            Some(Waiter::Committed(tx)) => {
+                let _ = tx.send(Err(error));
+            }
+            Some(Waiter::WriteBack(_)) | None => {}
+        },
+        Event::WriteBack { id, outcome } => {
+            if let Some(Waiter::WriteBack(tx)) = waiters.remove(&id) {
+                let _ = tx.send(outcome);
+            }
+        }
+        Event::Committed {
+            id,
+            image,
+            crc,
+            calibration_id,
+        } => {
+            if let Some(Waiter::Committed(tx)) = waiters.remove(&id) {
+                let _ = tx.send(Ok(Committed {
+                    image,
+                    crc,
+                    calibration_id,
+                }));
+            }
+        }
+        Event::ForeignVersion { version } => {
+            tracing::debug!(%version, "a frame of another major version");
+        }
+        Event::Frame(frame) => {
+            let event = match frame.message {
+                Message::Sample(s) => DeviceEvent::Sample(s, now),
+                Message::Heading(h) => DeviceEvent::Heading(h, now),
+                Message::Status(s) => DeviceEvent::Status(s),
+                Message::Unknown { msg_type, .. } => {
+                    tracing::debug!(msg_type, "unknown message type ignored");
+                    return;
+                }
+                // A late reply nobody waits for.
+                _ => return,
+            };
+            events.push(event);
+        }
     }
 }
 
@@ -419,7 +568,7 @@ impl DeviceLink {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-    use compassd_protocol::{Ack, FirmwareVersion, Frame, Nak, Version};
+    use compassd_protocol::{encode, Ack, Decoder, FirmwareVersion, Frame, Nak, Version};
 
     /// A scripted device on an in-memory duplex: answers each command with `reply(msg, seq)`.
     fn scripted(

@@ -1,163 +1,166 @@
-//! Writing a parameter image (a calibration, see the application's `CalibrationFile::device_image`) into the module, verified at every step, and never leaving it half-written.
+//! Writing a parameter image (a calibration, see the application's `CalibrationFile::device_image`) into the
+//! module, and saying exactly what it holds afterwards.
 //!
-//! 1. Stage every parameter of the image (PARAM_SET).
-//! 2. Read every staged value back and compare bit for bit.
-//! 3. Commit with the image's CRC-32C; the module refuses a commit whose CRC does not match what it staged.
-//! 4. Read every committed value back and check the stored CRC.
+//! The procedure is [`compassd_protocol::Client::write_back`] (`docs/protocol.md` 5.5): read the committed
+//! bank (the baseline), discard, stage every parameter, read each staged value back, commit with the image's
+//! CRC-32C, read the committed bank back. After any unanswered, refused or ambiguous step it discards until
+//! acknowledged and reads the committed bank again before concluding, so the result is one of:
 //!
-//! Any NAK, timeout or mismatch before the commit discards the staged values, so the module keeps its
-//! previous calibration; the error says so. The protocol makes the commit atomic on the device side.
+//! * `Ok(`[`Verified`]`)`: the new calibration is in force (read back);
+//! * [`WriteError::PreviousInForce`]: the previous calibration is in force (read back), with why the write
+//!   failed;
+//! * [`WriteError::Unknown`]: the module stopped answering (or holds neither image): nothing is claimed.
 
-use compassd_protocol::{ErrorCode, ParamBank, ParamId, ParamImage, PARAM_COUNT};
+use compassd_protocol::{
+    ErrorCode, RequestError, Step, UnknownReason, WriteFailure, WriteOutcome, PARAM_COUNT,
+};
 use thiserror::Error;
 
-use crate::link::{DeviceLink, LinkError};
+use crate::link::DeviceLink;
 
-/// Why a write failed. The `Display` text says what state the module is left in.
-#[derive(Debug, Clone, PartialEq, Error)]
-pub enum WriteError {
-    /// A step failed before the commit; the staged values were discarded.
-    #[error("{step} failed; the staged values were discarded{discard}, the module keeps its previous calibration")]
-    BeforeCommit {
-        /// The step.
-        step: String,
-        /// Why.
-        #[source]
-        source: LinkError,
-        /// Whether the discard itself worked (empty when it did).
-        discard: String,
-    },
-    /// A staged value read back differs from what was written.
-    #[error("parameter {id} read back as {got:#010x}, written {want:#010x}; the staged values were discarded, the module keeps its previous calibration")]
-    ReadBackMismatch {
-        /// Parameter id.
-        id: u16,
-        /// Bits written.
-        want: u32,
-        /// Bits read.
-        got: u32,
-    },
-    /// The commit got no answer or was refused; the module keeps its previous calibration.
-    #[error(
-        "the commit failed{discard}; the module reports its previous calibration still in force"
-    )]
-    CommitFailed {
-        /// Why.
-        #[source]
-        source: LinkError,
-        /// Whether the discard after it worked (empty when it did).
-        discard: String,
-    },
-    /// The module answered the commit with a failure status.
-    #[error("the commit failed (status {status:?}{discard}); the module reports its previous calibration still in force")]
-    CommitRefused {
-        /// The status of COMMIT_DONE.
-        status: ErrorCode,
-        /// Whether the discard after it worked (empty when it did).
-        discard: String,
-    },
-    /// After the commit, the module holds something other than what was written.
-    #[error("after the commit the module holds {what}; its calibration is NOT the one computed: recalibrate, or factory-reset the module")]
-    VerifyFailed {
-        /// What differs.
-        what: String,
-    },
-}
-
-/// What a verified write did.
+/// A write whose result was read back: the new image is in force.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct WriteOutcome {
+pub struct Verified {
     /// Parameters written and verified.
     pub parameters: usize,
-    /// CRC-32C of the image now committed.
+    /// CRC-32C of the image now committed (read back).
     pub stored_crc: u32,
+    /// Its `calibration_id`.
+    pub calibration_id: u32,
 }
 
-async fn discard_note(link: &mut DeviceLink) -> String {
-    match link.discard().await {
-        Ok(()) => String::new(),
-        Err(e) => format!(" (the discard itself failed: {e}; a reset of the module drops them)"),
+/// A write that did not put the new image in force. The `Display` text says what the module holds.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum WriteError {
+    /// The committed bank, read after the failure, is the image that was there before.
+    #[error("the write failed: {why}; the previous calibration is in force (verified: committed CRC-32C {crc:08x}, calibration id {calibration_id:08x})")]
+    PreviousInForce {
+        /// CRC-32C of the committed image.
+        crc: u32,
+        /// Its `calibration_id`.
+        calibration_id: u32,
+        /// What went wrong, in words.
+        why: String,
+    },
+    /// What the module holds is not known.
+    #[error("unknown what the module holds: {reason}; run `compassd status --port {port}` when it is back")]
+    Unknown {
+        /// Why it is not known.
+        reason: String,
+        /// The module's port, for the advice (`PORT` until [`WriteError::on_port`] names it).
+        port: String,
+    },
+}
+
+impl WriteError {
+    /// Names the module's port in the advice of [`WriteError::Unknown`].
+    pub fn on_port(self, port: &str) -> Self {
+        match self {
+            Self::Unknown { reason, .. } => Self::Unknown {
+                reason,
+                port: port.to_owned(),
+            },
+            other => other,
+        }
     }
 }
 
-/// Writes `image` into the module with the verified procedure above.
+fn request_text(what: &str, e: RequestError) -> String {
+    match e {
+        RequestError::Nak { code } => format!("the module refused {what} ({})", code_text(code)),
+        RequestError::NoReply { attempts } => {
+            format!("the module did not answer {what} ({attempts} attempts)")
+        }
+        RequestError::ForeignVersion { version } => {
+            format!("the module answered {what} in protocol {version}")
+        }
+    }
+}
+
+fn code_text(code: ErrorCode) -> String {
+    format!("{code:?}, code {}", code.to_u8())
+}
+
+fn failure_text(f: WriteFailure) -> String {
+    match f {
+        WriteFailure::Staging { id, error } => {
+            request_text(&format!("staging parameter {id}"), error)
+        }
+        WriteFailure::ReadBackMismatch { id, want, got } => {
+            format!("staged parameter {id} read back as {got:#010x}, written {want:#010x}")
+        }
+        WriteFailure::Commit { error } => request_text("PARAM_COMMIT", error),
+        WriteFailure::CommitStatus { status } => {
+            format!(
+                "the module could not store the image ({})",
+                code_text(status)
+            )
+        }
+        WriteFailure::Discard { error } => request_text("PARAM_DISCARD", error),
+        WriteFailure::Unconfirmed => "the module's answers left the commit unconfirmed".to_owned(),
+    }
+}
+
+fn unknown_text(r: UnknownReason) -> String {
+    match r {
+        UnknownReason::NoAnswer { step } => {
+            let step = match step {
+                Step::Baseline { id } => {
+                    format!("reading the committed parameter {id} before the write")
+                }
+                Step::Discard => "PARAM_DISCARD after a doubt".to_owned(),
+                Step::ReadCommitted { id } => {
+                    format!("reading the committed parameter {id} after the write")
+                }
+            };
+            format!("the module stopped answering ({step})")
+        }
+        UnknownReason::Neither {
+            crc,
+            calibration_id,
+        } => format!(
+            "the module holds an image that is neither the new one nor the previous one (CRC-32C {crc:08x}, calibration id {calibration_id:08x})"
+        ),
+    }
+}
+
+/// The verdict of a write-back as a result.
+pub fn verdict(outcome: WriteOutcome) -> Result<Verified, WriteError> {
+    match outcome {
+        WriteOutcome::NewInForce {
+            crc,
+            calibration_id,
+        } => Ok(Verified {
+            parameters: PARAM_COUNT,
+            stored_crc: crc,
+            calibration_id,
+        }),
+        WriteOutcome::PreviousInForce {
+            crc,
+            calibration_id,
+            why,
+        } => Err(WriteError::PreviousInForce {
+            crc,
+            calibration_id,
+            why: failure_text(why),
+        }),
+        WriteOutcome::Unknown { reason } => Err(WriteError::Unknown {
+            reason: unknown_text(reason),
+            port: "PORT".into(),
+        }),
+    }
+}
+
+/// Writes `image` into the module with the procedure above.
 pub async fn write_image(
     link: &mut DeviceLink,
-    image: &ParamImage,
-) -> Result<WriteOutcome, WriteError> {
-    let ids: Vec<ParamId> = (0..PARAM_COUNT as u16).map(ParamId).collect();
-    let bits = |id: ParamId| image.get_bits(id).unwrap_or(0);
-    for &id in &ids {
-        if let Err(source) = link.param_set(id, bits(id)).await {
-            let discard = discard_note(link).await;
-            return Err(WriteError::BeforeCommit {
-                step: format!("staging parameter {}", id.0),
-                source,
-                discard,
-            });
-        }
+    image: &compassd_protocol::ParamImage,
+) -> Result<Verified, WriteError> {
+    match link.write_back(*image).await {
+        Ok(outcome) => verdict(outcome),
+        Err(e) => Err(WriteError::Unknown {
+            reason: e.to_string(),
+            port: "PORT".into(),
+        }),
     }
-    for &id in &ids {
-        match link.param_get(id, ParamBank::Staged).await {
-            Ok(got) if got == bits(id) => {}
-            Ok(got) => {
-                let _ = discard_note(link).await;
-                return Err(WriteError::ReadBackMismatch {
-                    id: id.0,
-                    want: bits(id),
-                    got,
-                });
-            }
-            Err(source) => {
-                let discard = discard_note(link).await;
-                return Err(WriteError::BeforeCommit {
-                    step: format!("reading back parameter {}", id.0),
-                    source,
-                    discard,
-                });
-            }
-        }
-    }
-    let crc = image.crc32c();
-    let done = match link.commit(crc).await {
-        Ok(d) => d,
-        Err(source) => {
-            let discard = discard_note(link).await;
-            return Err(WriteError::CommitFailed { source, discard });
-        }
-    };
-    if done.status != ErrorCode::Ok {
-        let discard = discard_note(link).await;
-        return Err(WriteError::CommitRefused {
-            status: done.status,
-            discard,
-        });
-    }
-    if done.stored_crc != crc {
-        return Err(WriteError::VerifyFailed {
-            what: format!(
-                "an image with CRC {:#010x}, not {crc:#010x}",
-                done.stored_crc
-            ),
-        });
-    }
-    for &id in &ids {
-        match link.param_get(id, ParamBank::Committed).await {
-            Ok(got) if got == bits(id) => {}
-            Ok(got) => {
-                return Err(WriteError::VerifyFailed {
-                    what: format!("parameter {} = {got:#010x}, not {:#010x}", id.0, bits(id)),
-                })
-            }
-            Err(e) => {
-                return Err(WriteError::VerifyFailed {
-                    what: format!("parameters that could not be read back ({e})"),
-                })
-            }
-        }
-    }
-    Ok(WriteOutcome {
-        parameters: ids.len(),
-        stored_crc: crc,
-    })
 }

@@ -8,7 +8,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
 use crate::calsetup::FieldSource;
-use crate::live::{calibrate_live, LiveOptions};
+use crate::live::{calibrate_live, LiveError, LiveOptions};
 use crate::rate::sample_rate_hz;
 
 /// Options of `compassd --calibrate`.
@@ -79,7 +79,16 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
     let shutdown = shutdown_on_signals();
     let (mut link, mut events) = connect(&spec, &config).await?;
     let started = std::time::Instant::now();
-    let outcome = calibrate_live(&mut link, &mut events, &opts, &shutdown).await?;
+    // A failed write still has a calibration behind it: print its report, then the verdict, then fail.
+    let (outcome, write_failure) =
+        match calibrate_live(&mut link, &mut events, &opts, &shutdown).await {
+            Ok(o) => (o, None),
+            Err(LiveError::Write(f)) => {
+                let f = *f;
+                (f.outcome, Some(f.error))
+            }
+            Err(e) => return Err(e.into()),
+        };
     let wall_s = started.elapsed().as_secs_f64();
     let summary = crate::offline::CalibrateOutcome {
         file: outcome.file.clone(),
@@ -107,10 +116,14 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
         outcome.elapsed_s,
         wall_s
     );
+    if let Some(e) = write_failure {
+        // main prints it as the error, with its exit code (79 previous in force, 80 unknown).
+        return Err(e.into());
+    }
     match outcome.write {
         Some(w) => println!(
-            "written to the module and verified: {} parameters, stored CRC-32C {:08x}",
-            w.parameters, w.stored_crc
+            "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
+            w.parameters, w.stored_crc, w.calibration_id
         ),
         None => println!("dry run: nothing was written to the module"),
     }

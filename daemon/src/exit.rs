@@ -1,0 +1,158 @@
+//! Process exit codes, sysexits-style, so scripts and systemd can tell failures apart.
+//!
+//! | code | name | when |
+//! |------|------|------|
+//! | 0  | OK | success |
+//! | 64 | USAGE | wrong command line |
+//! | 65 | DATAERR | bad input data: a bad CSV, a calibration refused, quality gates failed |
+//! | 66 | NOINPUT | an input file does not exist |
+//! | 69 | UNAVAILABLE | the module is not there, busy, not answering, or incompatible |
+//! | 70 | SOFTWARE | anything else (a bug, or an error not classified here) |
+//! | 73 | CANTCREAT | an output file or directory cannot be created |
+//! | 74 | IOERR | another I/O error |
+//! | 77 | NOPERM | permission denied (the port, a file) |
+//! | 78 | CONFIG | the configuration file is invalid |
+//! | 79 | PREVIOUS_IN_FORCE | a write-back failed; the module's previous calibration is in force (verified) |
+//! | 80 | UNKNOWN_IN_FORCE | a write-back failed; what the module holds is unknown (it stopped answering) |
+//!
+//! 79 and 80 are outside the sysexits range (64–78) on purpose: they are this program's own verdicts, not
+//! a reuse of a sysexits meaning.
+
+use compassd_host::link::LinkError;
+use compassd_host::transport::TransportError;
+use compassd_host::writeback::WriteError;
+
+/// Success.
+pub const OK: u8 = 0;
+/// Wrong command line.
+pub const USAGE: u8 = 64;
+/// Bad input data (CSV, calibration refused, quality gates).
+pub const DATAERR: u8 = 65;
+/// An input file does not exist.
+pub const NOINPUT: u8 = 66;
+/// The module is unavailable (absent, busy, silent, incompatible).
+pub const UNAVAILABLE: u8 = 69;
+/// Internal or unclassified error.
+pub const SOFTWARE: u8 = 70;
+/// An output cannot be created.
+pub const CANTCREAT: u8 = 73;
+/// Another I/O error.
+pub const IOERR: u8 = 74;
+/// Permission denied.
+pub const NOPERM: u8 = 77;
+/// Invalid configuration.
+pub const CONFIG: u8 = 78;
+/// Write-back failed, the previous calibration is in force (verified).
+pub const PREVIOUS_IN_FORCE: u8 = 79;
+/// Write-back failed, what the module holds is unknown.
+pub const UNKNOWN_IN_FORCE: u8 = 80;
+
+/// The table above, for `compassd --help`.
+pub const HELP: &str = "\
+Exit codes:
+  0   success
+  64  usage: wrong command line
+  65  data error: bad CSV, calibration refused, quality gates failed
+  66  no input: an input file does not exist
+  69  device unavailable: not found, busy, not answering, or incompatible
+  70  software error (anything not classified below)
+  73  cannot create an output file
+  74  other I/O error
+  77  permission denied
+  78  configuration file invalid
+  79  write-back failed: the previous calibration is in force (verified)
+  80  write-back failed: unknown what the module holds (run `compassd status --port PORT`)";
+
+/// The exit code for an error: the first cause in its chain (outermost first) that says more than
+/// "software error". The merging engineer adds `OfflineError::GatesFailed` / `LiveError::GatesFailed` → 65
+/// in [`classify`].
+pub fn code_for(e: &anyhow::Error) -> u8 {
+    e.chain().find_map(classify).unwrap_or(SOFTWARE)
+}
+
+fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
+    if let Some(w) = cause.downcast_ref::<WriteError>() {
+        return Some(match w {
+            WriteError::PreviousInForce { .. } => PREVIOUS_IN_FORCE,
+            WriteError::Unknown { .. } => UNKNOWN_IN_FORCE,
+        });
+    }
+    if cause.is::<compassd_config::ConfigError>() {
+        return Some(CONFIG);
+    }
+    if let Some(t) = cause.downcast_ref::<TransportError>() {
+        return Some(match t {
+            TransportError::NotFound(_)
+            | TransportError::Busy(_)
+            | TransportError::HidNotFound(_) => UNAVAILABLE,
+            TransportError::PermissionDenied(_) => NOPERM,
+            TransportError::Other { .. } => IOERR,
+        });
+    }
+    if let Some(l) = cause.downcast_ref::<LinkError>() {
+        return match l {
+            LinkError::Timeout { .. } | LinkError::Closed(_) | LinkError::ForeignVersion { .. } => {
+                Some(UNAVAILABLE)
+            }
+            _ => None,
+        };
+    }
+    if cause.is::<compassd_protocol::Incompatibility>() {
+        return Some(UNAVAILABLE);
+    }
+    if let Some(l) = cause.downcast_ref::<crate::live::LiveError>() {
+        return match l {
+            crate::live::LiveError::Incompatible(_) => Some(UNAVAILABLE),
+            crate::live::LiveError::QualityGate(_) | crate::live::LiveError::Timeout { .. } => {
+                Some(DATAERR)
+            }
+            crate::live::LiveError::Io { .. } => Some(CANTCREAT),
+            _ => None,
+        };
+    }
+    if let Some(o) = cause.downcast_ref::<crate::offline::OfflineError>() {
+        return match o {
+            crate::offline::OfflineError::Csv { .. }
+            | crate::offline::OfflineError::Score { .. } => Some(DATAERR),
+            crate::offline::OfflineError::Usage(_) => Some(USAGE),
+            _ => None,
+        };
+    }
+    if cause.is::<compassd_model::calibrate::CalibrationError>() {
+        return Some(DATAERR);
+    }
+    if let Some(io) = cause.downcast_ref::<std::io::Error>() {
+        return Some(match io.kind() {
+            std::io::ErrorKind::NotFound => NOINPUT,
+            std::io::ErrorKind::PermissionDenied => NOPERM,
+            _ => IOERR,
+        });
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn write_back_verdicts_and_transport_errors_have_their_codes() {
+        let e = anyhow::Error::new(WriteError::Unknown {
+            reason: "x".into(),
+            port: "p".into(),
+        })
+        .context("calibration");
+        assert_eq!(code_for(&e), UNKNOWN_IN_FORCE);
+        let e = anyhow::Error::new(WriteError::PreviousInForce {
+            crc: 1,
+            calibration_id: 2,
+            why: "y".into(),
+        });
+        assert_eq!(code_for(&e), PREVIOUS_IN_FORCE);
+        let e = anyhow::Error::new(TransportError::Busy("/dev/x".into()));
+        assert_eq!(code_for(&e), UNAVAILABLE);
+        let e = anyhow::Error::new(TransportError::PermissionDenied("/dev/x".into()));
+        assert_eq!(code_for(&e), NOPERM);
+        assert_eq!(code_for(&anyhow::anyhow!("something")), SOFTWARE);
+    }
+}
