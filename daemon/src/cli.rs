@@ -85,6 +85,8 @@ pub enum Command {
     Run(RunArgs),
     /// List serial ports and HID devices, marking those that answer like a compass module.
     Devices,
+    /// What the module holds: its info, the committed calibration's CRC-32C and id, its status flags.
+    Status(StatusArgs),
     /// Configuration file tools.
     Config {
         /// What to do.
@@ -142,6 +144,17 @@ pub struct RecordArgs {
     /// Stop after this many seconds of device time (default: until Ctrl-C).
     #[arg(long)]
     pub seconds: Option<f64>,
+}
+
+/// `compassd status`.
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    /// The module.
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `compassd run`.
@@ -458,6 +471,13 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             cmd::block_on(cmd::run::run_service(opts))
         }
         Command::Devices => cmd::block_on(cmd::devices::list_devices()),
+        Command::Status(a) => {
+            let opts = cmd::status::StatusOptions {
+                device: a.device.options()?,
+                json: a.json,
+            };
+            cmd::block_on(cmd::status::status(opts))
+        }
         Command::Config { action } => cmd::config::config_command(match action {
             ConfigAction::Default => cmd::config::ConfigCommand::PrintDefault,
             ConfigAction::Check { file } => cmd::config::ConfigCommand::Check(file),

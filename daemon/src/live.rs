@@ -171,15 +171,20 @@ pub async fn calibrate_live(
     shutdown: &CancellationToken,
 ) -> Result<LiveOutcome, LiveError> {
     let mut refs = references(&opts.field, &opts.source)?;
-    let device = link.device_info().await?;
-    if !device.is_compatible() {
+    let upgrade = "upgrade compassd or the module's firmware";
+    let device = match link.device_info().await {
+        Err(LinkError::ForeignVersion { version, .. }) => {
+            return Err(LiveError::Incompatible(format!(
+                "it answers in protocol {version}; this compassd speaks protocol {}.x: {upgrade}",
+                compassd_protocol::Version::CURRENT.major()
+            )))
+        }
+        r => r?,
+    };
+    if let Err(why) = device.check_compatible() {
         return Err(LiveError::Incompatible(format!(
-            "it speaks protocol {}.{} with parameter schema {}; this compassd speaks protocol {}.x, schema {}: upgrade compassd or the module's firmware",
-            device.protocol_version.major(),
-            device.protocol_version.minor(),
-            device.param_schema_version,
-            compassd_protocol::Version::CURRENT.major(),
-            compassd_protocol::PARAM_SCHEMA_VERSION
+            "{why} (it reports protocol {}, parameter schema {}, {} parameters): {upgrade}",
+            device.protocol_version, device.param_schema_version, device.param_count
         )));
     }
     tracing::info!(

@@ -348,6 +348,8 @@ async fn serve_until_shutdown(
     );
     let mut backoff = initial;
     let mut ready = false;
+    // The incompatibility being waited out: logged once when it starts, not at every poll.
+    let mut incompatible: Option<String> = None;
     let watchdog = notify::watchdog_interval();
     let mut watchdog_tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
     loop {
@@ -366,7 +368,11 @@ async fn serve_until_shutdown(
                 backoff = (backoff * 2).min(max);
             }
             Ok(io) => {
-                tracing::info!(device = %transport, "connected");
+                if incompatible.is_none() {
+                    tracing::info!(device = %transport, "connected");
+                } else {
+                    tracing::debug!(device = %transport, "connected (polling an incompatible module)");
+                }
                 let timeout = Duration::from_millis(config.device.request_timeout_ms.max(10));
                 let (mut link, mut events) = DeviceLink::new(io, timeout);
                 let session = Session {
@@ -388,9 +394,31 @@ async fn serve_until_shutdown(
                         "stream events dropped (oldest first) while the service lagged"
                     );
                 }
+                // Let the port go before it is opened again (it is opened exclusively).
+                link.close().await;
                 match result {
                     Ok(()) => return,
+                    Err(
+                        e @ (LinkError::Incompatible { .. }
+                        | LinkError::ForeignVersion { .. }
+                        | LinkError::RateNotSupported { .. }),
+                    ) => {
+                        // Nothing else is sent to it; poll DEVICE_INFO slowly until it changes.
+                        let text = chain_text(&e);
+                        if incompatible.as_deref() != Some(text.as_str()) {
+                            tracing::error!(device = %transport, error = %text, retry_every_ms = max.as_millis() as u64, "incompatible module: waiting for another one");
+                            let _ = notify::status(&format!(
+                                "incompatible module at {transport}: {text}"
+                            ));
+                            incompatible = Some(text);
+                        }
+                        tokio::select! {
+                            () = shutdown.cancelled() => return,
+                            () = tokio::time::sleep(max) => {}
+                        }
+                    }
                     Err(e) => {
+                        incompatible = None;
                         tracing::warn!(device = %transport, error = %e, "lost the module; reconnecting");
                         let _ = notify::status(&format!(
                             "lost the module at {transport}: {e}; reconnecting"
@@ -405,6 +433,18 @@ async fn serve_until_shutdown(
             }
         }
     }
+}
+
+/// An error and its causes on one line (`a: b: c`), as an incompatibility is logged.
+fn chain_text(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
 }
 
 struct Session<'a> {
@@ -477,13 +517,7 @@ impl Session<'_> {
         events: &mut EventReceiver,
         watchdog_tick: &mut tokio::time::Interval,
     ) -> Result<(), LinkError> {
-        let info = link.device_info().await?;
-        if !info.is_compatible() {
-            return Err(LinkError::Unexpected {
-                what: "device info".into(),
-                reply: "an incompatible protocol or parameter schema: upgrade compassd or the module's firmware".into(),
-            });
-        }
+        let info = link.device_info_compatible().await?;
         let mut cal = self.active_calibration(link).await?;
         let rate = self.rate_hz;
         link.start_stream(StreamSet::SAMPLE.union(StreamSet::HEADING), rate)

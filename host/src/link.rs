@@ -15,9 +15,9 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use compassd_protocol::{
-    Client, ClientConfig, CommitDone, DeviceInfo, ErrorCode, Event, Heading, Message, ParamBank,
-    ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, RequestError, RequestId, Sample, Status,
-    StreamCommand, StreamControl, StreamSet, Version, WriteOutcome,
+    Client, ClientConfig, CommitDone, DeviceInfo, ErrorCode, Event, Heading, Incompatibility,
+    Message, ParamBank, ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, RequestError,
+    RequestId, Sample, Status, StreamCommand, StreamControl, StreamSet, Version, WriteOutcome,
 };
 use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
@@ -85,6 +85,24 @@ pub enum LinkError {
         /// The version of its answer.
         version: Version,
     },
+    /// DEVICE_INFO says the module speaks another protocol major, schema or parameter count
+    /// (`docs/protocol.md` 4.4): no other command may be sent.
+    #[error("the module is not compatible: upgrade compassd or the module's firmware (it reports protocol {}, parameter schema {}, {} parameters)", info.protocol_version, info.param_schema_version, info.param_count)]
+    Incompatible {
+        /// What the module reported.
+        info: Box<DeviceInfo>,
+        /// The first check that failed.
+        #[source]
+        why: Incompatibility,
+    },
+    /// The module does not produce the requested output rate.
+    #[error("the module does not produce {rate_hz} Hz: {}", rates_advice(supported.as_deref()))]
+    RateNotSupported {
+        /// The rate asked for, Hz.
+        rate_hz: u16,
+        /// The rates it announces (protocol 1.1), Hz; `None` when it does not say (1.0).
+        supported: Option<Vec<u16>>,
+    },
     /// The module replied something that does not fit.
     #[error("unexpected reply to {what}: {reply}")]
     Unexpected {
@@ -93,6 +111,22 @@ pub enum LinkError {
         /// The reply.
         reply: String,
     },
+}
+
+fn rates_advice(supported: Option<&[u16]>) -> String {
+    let list = |r: &mut dyn Iterator<Item = u16>| {
+        r.map(|hz| hz.to_string()).collect::<Vec<_>>().join(", ")
+    };
+    match supported {
+        Some(r) => format!(
+            "it supports {} Hz; set device.sample_rate_hz to one of them",
+            list(&mut r.iter().copied())
+        ),
+        None => format!(
+            "it does not announce its rates (protocol 1.0); try one of the protocol's rates, {} Hz",
+            list(&mut compassd_protocol::RATE_TABLE_HZ.into_iter())
+        ),
+    }
 }
 
 /// A readable reason for a NAK code: the protocol's meaning in words, then the code's name and number (the
@@ -220,11 +254,13 @@ pub struct Committed {
 /// [`compassd_protocol::Client`] and the transport.
 pub struct DeviceLink {
     commands: mpsc::Sender<Command>,
+    /// The last DEVICE_INFO answer: its rates decide what [`DeviceLink::start_stream`] may ask for.
+    info: Option<DeviceInfo>,
     /// Why the driver stopped, once it has.
     closed: Arc<Mutex<Option<String>>>,
     timeout: Duration,
     attempts: u32,
-    driver: tokio::task::JoinHandle<()>,
+    driver: Option<tokio::task::JoinHandle<()>>,
 }
 
 impl std::fmt::Debug for DeviceLink {
@@ -237,7 +273,9 @@ impl std::fmt::Debug for DeviceLink {
 
 impl Drop for DeviceLink {
     fn drop(&mut self) {
-        self.driver.abort();
+        if let Some(d) = &self.driver {
+            d.abort();
+        }
     }
 }
 
@@ -271,10 +309,11 @@ impl DeviceLink {
         (
             Self {
                 commands: tx,
+                info: None,
                 closed,
                 timeout,
                 attempts: config.attempts,
-                driver,
+                driver: Some(driver),
             },
             events,
         )
@@ -339,23 +378,64 @@ impl DeviceLink {
     pub async fn device_info(&mut self) -> Result<DeviceInfo, LinkError> {
         let what = "the device-info request";
         match self.request(what, Message::DeviceInfoRequest).await? {
-            Message::DeviceInfo(i) => Ok(i),
+            Message::DeviceInfo(i) => {
+                self.info = Some(i);
+                Ok(i)
+            }
             other => Err(Self::unexpected(what, &other)),
         }
     }
 
-    /// Starts `streams` at `rate_hz`.
+    /// DEVICE_INFO and the compatibility check every opener makes before any other command
+    /// (`docs/protocol.md` 4.4): [`LinkError::Incompatible`] for another protocol major, schema or parameter
+    /// count, [`LinkError::ForeignVersion`] when the answer comes in another major.
+    pub async fn device_info_compatible(&mut self) -> Result<DeviceInfo, LinkError> {
+        let info = self.device_info().await?;
+        info.check_compatible()
+            .map_err(|why| LinkError::Incompatible {
+                info: Box::new(info),
+                why,
+            })?;
+        Ok(info)
+    }
+
+    /// Stops the driver and waits until it has let the transport go, so the port can be opened again at once
+    /// (a serial port is opened exclusively).
+    pub async fn close(mut self) {
+        if let Some(d) = self.driver.take() {
+            d.abort();
+            let _ = d.await;
+        }
+    }
+
+    /// Starts `streams` at `rate_hz`. A rate the module does not announce (protocol 1.1) is refused here,
+    /// without asking; a module that announces nothing (1.0) and answers NAK `INVALID_ARGUMENT` gets the same
+    /// error: [`LinkError::RateNotSupported`], naming the rates to try.
     pub async fn start_stream(
         &mut self,
         streams: StreamSet,
         rate_hz: u16,
     ) -> Result<(), LinkError> {
+        let announced = self
+            .info
+            .and_then(|i| i.supported_rates)
+            .filter(|r| !r.is_empty());
+        let supported = announced.map(|r| r.iter_hz().collect::<Vec<_>>());
+        if rate_hz != 0 && announced.is_some_and(|r| !r.contains_hz(rate_hz)) {
+            return Err(LinkError::RateNotSupported { rate_hz, supported });
+        }
         let msg = Message::StreamControl(StreamControl {
             command: StreamCommand::Start,
             streams,
             rate_hz,
         });
-        self.ack("stream start", msg).await
+        match self.ack("stream start", msg).await {
+            Err(LinkError::Nak {
+                code: ErrorCode::InvalidArgument,
+                ..
+            }) if rate_hz != 0 => Err(LinkError::RateNotSupported { rate_hz, supported }),
+            other => other,
+        }
     }
 
     /// Stops all streams.

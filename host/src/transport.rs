@@ -263,13 +263,28 @@ pub async fn list_devices(timeout: Duration) -> Vec<FoundDevice> {
 pub async fn probe(spec: &TransportSpec, timeout: Duration) -> Option<String> {
     let io = open(spec).ok()?;
     let (mut link, _events) = crate::link::DeviceLink::new(io, timeout);
-    let info = link.device_info().await.ok()?;
+    let info = match link.device_info().await {
+        Ok(info) => info,
+        Err(crate::link::LinkError::ForeignVersion { version, .. }) => {
+            return Some(format!(
+                "answers in protocol {version}, NOT COMPATIBLE: upgrade compassd"
+            ))
+        }
+        Err(_) => return None,
+    };
+    // The compatibility check of every opener (docs/protocol.md 4.4): an incompatible module is listed, and
+    // says why, but nothing else is sent to it.
+    let compat = match info.check_compatible() {
+        Ok(()) => String::new(),
+        Err(why) => format!(", NOT COMPATIBLE: {why}"),
+    };
     Some(format!(
-        "{} serial {} firmware {}.{}.{}",
+        "{} serial {} firmware {}.{}.{}, protocol {}{compat}",
         info.model_str().unwrap_or("?"),
         info.serial,
         info.firmware.major,
         info.firmware.minor,
-        info.firmware.patch
+        info.firmware.patch,
+        info.protocol_version
     ))
 }

@@ -28,7 +28,8 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
     let spec = TransportSpec::from(config.device.transport());
     let shutdown = shutdown_on_signals();
     let (mut link, mut events) = connect(&spec, &config).await?;
-    let info = link.device_info().await?;
+    // Nothing is recorded from a module this compassd cannot describe (docs/protocol.md 4.4).
+    let info = link.device_info_compatible().await?;
     let mut recorder = RawRecorder::create(&a.output)
         .with_context(|| format!("{}: cannot create", a.output.display()))?;
     link.start_stream(

@@ -1,0 +1,151 @@
+//! `compassd status`: what the module holds — its info, the committed image's CRC-32C and calibration id,
+//! and the status flags of one SAMPLE. The command to run when a write-back ended "unknown".
+
+use std::time::Duration;
+
+use compassd_host::link::DeviceEvent;
+use compassd_host::transport::TransportSpec;
+use compassd_protocol::{SampleStatus, StreamSet};
+
+use super::{connect, load_config, DeviceOptions};
+
+/// Options of `compassd status`.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct StatusOptions {
+    /// The module.
+    pub device: DeviceOptions,
+    /// One JSON object instead of text.
+    pub json: bool,
+}
+
+/// How long to wait for one SAMPLE (its status bits), and for the stream to start.
+const SAMPLE_WAIT: Duration = Duration::from_secs(2);
+
+const SAMPLE_FLAGS: [(SampleStatus, &str); 7] = [
+    (SampleStatus::ACCEL_SATURATED, "ACCEL_SATURATED"),
+    (SampleStatus::MAG_SATURATED, "MAG_SATURATED"),
+    (SampleStatus::SET_RESET_FAULT, "SET_RESET_FAULT"),
+    (SampleStatus::PARAMS_STAGED, "PARAMS_STAGED"),
+    (SampleStatus::CALIBRATION_VALID, "CALIBRATION_VALID"),
+    (SampleStatus::SAMPLES_DROPPED, "SAMPLES_DROPPED"),
+    (SampleStatus::TEMPERATURE_INVALID, "TEMPERATURE_INVALID"),
+];
+
+/// `compassd status`: reads and prints what the module holds.
+pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
+    let (config, _) = load_config(&a.device)?;
+    let spec = TransportSpec::from(config.device.transport());
+    let (mut link, mut events) = connect(&spec, &config).await?;
+    let info = link.device_info_compatible().await?;
+    let committed = link.read_committed().await?;
+    // One SAMPLE for its status bits: start the stream at the module's current rate (0 = keep), stop it after.
+    let mut flags: Option<SampleStatus> = None;
+    let mut device_status = None;
+    if link.start_stream(StreamSet::SAMPLE, 0).await.is_ok() {
+        let _ = tokio::time::timeout(SAMPLE_WAIT, async {
+            while let Some(e) = events.recv().await {
+                match e {
+                    DeviceEvent::Sample(s, _) => {
+                        flags = Some(s.status);
+                        return;
+                    }
+                    DeviceEvent::Status(s) => device_status = Some(s),
+                    DeviceEvent::Closed(_) => return,
+                    DeviceEvent::Heading(..) => {}
+                }
+            }
+        })
+        .await;
+        let _ = link.stop_stream().await;
+    }
+    let model = info.model_str().unwrap_or("?").to_owned();
+    let firmware = format!(
+        "{}.{}.{}",
+        info.firmware.major, info.firmware.minor, info.firmware.patch
+    );
+    let rates: Option<Vec<u16>> = info
+        .supported_rates
+        .filter(|r| !r.is_empty())
+        .map(|r| r.iter_hz().collect());
+    let declination = committed.image.declination_deg();
+    let flag_names: Option<Vec<&str>> = flags.map(|f| {
+        SAMPLE_FLAGS
+            .iter()
+            .filter(|(bit, _)| f.contains(*bit))
+            .map(|(_, name)| *name)
+            .collect()
+    });
+    if a.json {
+        let v = serde_json::json!({
+            "port": spec.to_string(),
+            "model": model,
+            "serial": info.serial,
+            "firmware": firmware,
+            "protocol": info.protocol_version.to_string(),
+            "param_schema": info.param_schema_version,
+            "param_count": info.param_count,
+            "supported_rates_hz": rates,
+            "accel_counts_per_ms2": info.accel_counts_per_ms2,
+            "mag_counts_per_ut": info.mag_counts_per_ut,
+            "committed_crc32c": format!("{:08x}", committed.crc),
+            "calibration_id": format!("{:08x}", committed.calibration_id),
+            "factory_values": committed.calibration_id == 0,
+            "declination_deg": declination,
+            "sample_status_bits": flags.map(|f| f.0),
+            "sample_status": flag_names,
+            "device_error": device_status.map(|s| format!("{:?}", s.error)),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("port          {spec}");
+    println!(
+        "module        {model}, serial {} (0x{:08x}), firmware {firmware}",
+        info.serial, info.serial
+    );
+    println!(
+        "protocol      {}, parameter schema {}, {} parameters (compatible)",
+        info.protocol_version, info.param_schema_version, info.param_count
+    );
+    match &rates {
+        Some(r) => println!(
+            "rates         {} Hz",
+            r.iter().map(u16::to_string).collect::<Vec<_>>().join(", ")
+        ),
+        None => println!("rates         unknown (the module does not announce them: protocol 1.0)"),
+    }
+    println!(
+        "sensitivity   accelerometer {} counts/(m/s²), magnetometer {} counts/µT (nominal)",
+        info.accel_counts_per_ms2, info.mag_counts_per_ut
+    );
+    println!(
+        "committed     CRC-32C {:08x}, calibration id {:08x}{}",
+        committed.crc,
+        committed.calibration_id,
+        if committed.calibration_id == 0 {
+            " (factory values)"
+        } else {
+            ""
+        }
+    );
+    match declination {
+        Some(d) => println!("declination   {d:.2}° east (committed)"),
+        None => println!("declination   unknown (committed NaN: no true heading)"),
+    }
+    match flag_names {
+        Some(names) if names.is_empty() => println!("sample status none set"),
+        Some(names) => println!("sample status {}", names.join(", ")),
+        None => println!(
+            "sample status not available (no SAMPLE within {} s)",
+            SAMPLE_WAIT.as_secs()
+        ),
+    }
+    if let Some(s) = device_status {
+        println!(
+            "device        error {:?}, up {} s, {} frames received, {} with bad CRC",
+            s.error, s.uptime_s, s.rx_frames_ok, s.rx_bad_crc
+        );
+    }
+    link.close().await;
+    Ok(())
+}
