@@ -47,6 +47,16 @@ pub struct Simulator {
     flash: Option<FlashStore>,
     error: DeviceError,
     write_protected: bool,
+    /// Duration of a commit's flash write, µs (0: synchronous).
+    flash_write_us: u64,
+    /// A commit being written: the image, when the write ends (µs), whether COMMIT_DONE is sent (an injected
+    /// silence keeps it).
+    writing: Option<(ParamImage, u64, bool)>,
+    /// The decoder's clock: device time `now_us` is `epoch + now_us` for its idle flush (docs/protocol.md 2.2).
+    epoch: std::time::Instant,
+    /// T_idle in device time: 50 ms of wall time × the runner's speed, so that a host's frame split across two
+    /// reads at a high speed-up is not taken for an idle gap.
+    idle_timeout: std::time::Duration,
 
     decoder: Decoder,
     /// Last received bytes, to recover the sequence number of a frame with a too-short payload (the
@@ -116,6 +126,8 @@ impl Simulator {
             supported_rates: Some(crate::rates::supported_rates()),
         };
         let factory = ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
+        let idle_timeout =
+            compassd_protocol::DEFAULT_IDLE_TIMEOUT.mul_f64(config.speed.clamp(1.0, 10_000.0));
         let flash = config.flash_path.as_ref().map(FlashStore::new);
         let (committed, generation, error) = boot_image(flash.as_ref(), factory);
         let truth = match &config.truth_path {
@@ -140,7 +152,11 @@ impl Simulator {
             flash,
             error,
             write_protected: dev.write_protected,
-            decoder: Decoder::new(),
+            flash_write_us: us_of(dev.flash_write_s),
+            writing: None,
+            epoch: std::time::Instant::now(),
+            idle_timeout,
+            decoder: Decoder::with_idle_timeout(idle_timeout),
             recent_rx: Vec::new(),
             tx_seq: 0,
             streams: boot_streams,
@@ -266,32 +282,55 @@ impl Simulator {
             let cut = self.recent_rx.len() - keep;
             self.recent_rx.drain(..cut);
         }
-        let mut items = Vec::new();
-        items.extend(self.decoder.feed(bytes));
+        let now = self.decoder_now();
+        let items: Vec<_> = self.decoder.handle_bytes(bytes, now).collect();
         let mut out = Vec::new();
         let boots = self.boots;
         for item in items {
             if !self.powered() || self.boots != boots {
                 break; // a power loss: the rest of the input went to a device that was resetting
             }
-            match item {
-                Ok(frame) => self.handle_frame(frame, &mut out),
-                Err(DecodeError::PayloadTooShort { msg_type, len, .. }) => {
-                    let seq = find_short_frame_seq(&self.recent_rx, msg_type, len).unwrap_or(0);
-                    self.send(
-                        &Message::Nak(Nak {
-                            msg_type,
-                            seq,
-                            code: ErrorCode::MalformedPayload,
-                        }),
-                        &mut out,
-                    );
-                }
-                // Bad CRC, oversize length, unknown version: counted by the decoder, never answered.
-                Err(_) => {}
-            }
+            self.handle_item(item, &mut out);
         }
         out
+    }
+
+    /// The decoder's idea of now: device time on the fixed epoch.
+    fn decoder_now(&self) -> std::time::Instant {
+        self.epoch + std::time::Duration::from_micros(self.now_us)
+    }
+
+    /// One decoded item: a frame to act on, or a rejection to answer (too short, another major) or only
+    /// count (bad CRC, oversize length, reserved bits, idle flush).
+    fn handle_item(&mut self, item: Result<Frame, DecodeError>, out: &mut Vec<u8>) {
+        match item {
+            Ok(frame) => self.handle_frame(frame, out),
+            Err(DecodeError::PayloadTooShort { msg_type, len, .. }) => {
+                let seq = find_short_frame_seq(&self.recent_rx, msg_type, len).unwrap_or(0);
+                self.send(
+                    &Message::Nak(Nak {
+                        msg_type,
+                        seq,
+                        code: ErrorCode::MalformedPayload,
+                    }),
+                    out,
+                );
+            }
+            // A CRC-valid frame of another major: answered in our own version, acted on in nothing
+            // else (docs/protocol.md 6).
+            Err(DecodeError::UnsupportedVersion { msg_type, seq, .. }) => {
+                self.send(
+                    &Message::Nak(Nak {
+                        msg_type,
+                        seq,
+                        code: ErrorCode::UnsupportedVersion,
+                    }),
+                    out,
+                );
+            }
+            // Bad CRC, oversize length, reserved bits, idle flushes: counted by the decoder, never answered.
+            Err(_) => {}
+        }
     }
 
     /// Advances device time to `now_us` and returns every frame due up to then (samples, headings, status),
@@ -315,10 +354,19 @@ impl Simulator {
             };
             let t_fault = self.faults.next_event_us();
             let t_boot = self.off_until_us.unwrap_or(u64::MAX);
-            if t_meas.min(t_status).min(t_fault).min(t_boot) > now_us {
+            let t_write = match self.writing {
+                Some((_, done_us, _)) if self.powered() => done_us,
+                _ => u64::MAX,
+            };
+            if t_meas.min(t_status).min(t_fault).min(t_boot).min(t_write) > now_us {
                 break;
             }
-            if t_fault <= t_meas.min(t_status).min(t_boot) {
+            if t_write <= t_meas.min(t_status).min(t_fault).min(t_boot) {
+                self.now_us = self.now_us.max(t_write);
+                if let Some((image, _, reply)) = self.writing.take() {
+                    self.finish_commit(image, reply, &mut out);
+                }
+            } else if t_fault <= t_meas.min(t_status).min(t_boot) {
                 self.now_us = self.now_us.max(t_fault);
                 for event in self.faults.take_events(t_fault, &mut out) {
                     match event {
@@ -351,6 +399,14 @@ impl Simulator {
             }
         }
         self.now_us = now_us;
+        // The idle flush of the receiver (docs/protocol.md 2.2): a false header stops holding the host's
+        // command once the line has been quiet for T_idle.
+        if self.powered() && self.plugged_in() {
+            self.decoder.handle_timeout(self.decoder_now());
+            while let Some(item) = self.decoder.next_frame() {
+                self.handle_item(item, &mut out);
+            }
+        }
         out
     }
 
@@ -369,6 +425,8 @@ impl Simulator {
     /// restart, streams restart at the power-up configuration, and a STATUS is sent at once.
     fn boot(&mut self, out: &mut Vec<u8>) {
         self.off_until_us = None;
+        // A write cut by the power loss never switched slots: the old image stays in force.
+        self.writing = None;
         self.boots = self.boots.wrapping_add(1);
         self.boot_us = self.now_us;
         if self.flash.is_some() {
@@ -380,7 +438,7 @@ impl Simulator {
             self.error = DeviceError::None;
         }
         self.staged = self.committed;
-        self.decoder = Decoder::new();
+        self.decoder = Decoder::with_idle_timeout(self.idle_timeout);
         self.recent_rx.clear();
         self.tx_seq = 0;
         self.counter = 0;
@@ -590,7 +648,42 @@ impl Simulator {
         Ok(())
     }
 
+    /// The end of a commit's flash write: the image is in force (or the write failed), COMMIT_DONE says so.
+    fn finish_commit(&mut self, image: ParamImage, reply: bool, out: &mut Vec<u8>) {
+        let status = match self.store(image) {
+            Ok(()) => ErrorCode::Ok,
+            Err(e) => {
+                tracing::warn!("simulated flash write failed: {e}");
+                ErrorCode::StorageFailure
+            }
+        };
+        let done = Message::CommitDone(CommitDone {
+            status,
+            stored_crc: self.committed.crc32c(),
+        });
+        if reply {
+            self.send(&done, out);
+        }
+        if status == ErrorCode::Ok {
+            self.set_error(DeviceError::None, out);
+        }
+    }
+
     fn handle_frame(&mut self, frame: Frame, out: &mut Vec<u8>) {
+        // While a commit is being written, nothing may change the images (docs/protocol.md 5.5); reads and
+        // DEVICE_INFO are still answered (the committed bank is the old image until the switch).
+        if self.writing.is_some()
+            && matches!(
+                frame.message,
+                Message::ParamSet(_)
+                    | Message::ParamCommit(_)
+                    | Message::ParamDiscard
+                    | Message::FactoryReset(_)
+            )
+        {
+            self.reply_nak(&frame, ErrorCode::Busy, out);
+            return;
+        }
         match &frame.message {
             Message::DeviceInfoRequest => {
                 let info = self.info;
@@ -695,23 +788,14 @@ impl Simulator {
                         return;
                     }
                 }
-                let status = match self.store(self.staged) {
-                    Ok(()) => ErrorCode::Ok,
-                    Err(e) => {
-                        tracing::warn!("simulated flash write failed: {e}");
-                        ErrorCode::StorageFailure
-                    }
-                };
-                let done = Message::CommitDone(CommitDone {
-                    status,
-                    stored_crc: self.committed.crc32c(),
-                });
-                if fault == CommandFault::None {
-                    self.send(&done, out);
+                let reply = fault == CommandFault::None;
+                if self.flash_write_us > 0 {
+                    // A slow flash: COMMIT_DONE comes from `tick` when the write is done.
+                    let done_us = self.now_us.saturating_add(self.flash_write_us);
+                    self.writing = Some((self.staged, done_us, reply));
+                    return;
                 }
-                if status == ErrorCode::Ok {
-                    self.set_error(DeviceError::None, out);
-                }
+                self.finish_commit(self.staged, reply, out);
             }
             Message::ParamDiscard => {
                 self.staged = self.committed;

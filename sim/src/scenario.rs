@@ -90,6 +90,9 @@ impl Scenario {
         if !(d.status_interval_s.is_finite() && d.status_interval_s > 0.0) {
             return Err("device.status_interval_s must be a positive number of seconds".into());
         }
+        if !(d.flash_write_s.is_finite() && (0.0..=60.0).contains(&d.flash_write_s)) {
+            return Err("device.flash_write_s must be 0 ..= 60 seconds".into());
+        }
         let m = &self.motion_settings;
         if !(m.move_s.is_finite() && m.move_s > 0.0) {
             return Err("motion_settings.move_s must be a positive number of seconds".into());
@@ -184,6 +187,10 @@ pub struct DeviceSettings {
     pub autostart: bool,
     /// Parameters locked: PARAM_SET, PARAM_COMMIT and FACTORY_RESET get NAK `WRITE_PROTECTED`.
     pub write_protected: bool,
+    /// How long a commit's flash write takes, seconds of device time (0 = at once). While it runs the device
+    /// answers PARAM_SET, PARAM_COMMIT, PARAM_DISCARD and FACTORY_RESET with NAK `BUSY`
+    /// (`docs/protocol.md` 5.5) and COMMIT_DONE comes when it is done.
+    pub flash_write_s: f64,
 }
 
 impl Default for DeviceSettings {
@@ -197,6 +204,7 @@ impl Default for DeviceSettings {
             status_interval_s: 10.0,
             autostart: true,
             write_protected: false,
+            flash_write_s: 0.0,
         }
     }
 }

@@ -8,9 +8,9 @@ use std::time::Duration;
 use compassd_model::heading::heading_difference_deg;
 use compassd_model::truth::{MotionScript, Station, TruthModule};
 use compassd_protocol::{
-    encode, Decoder, ErrorCode, FactoryReset, Frame, HeadingFlags, Message, ParamBank, ParamCommit,
-    ParamGet, ParamId, ParamImage, ParamSet, SampleStatus, StreamCommand, StreamControl, StreamSet,
-    MAX_FRAME_LEN,
+    encode, frame_crc, Decoder, ErrorCode, FactoryReset, Frame, HeadingFlags, Message, ParamBank,
+    ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, SampleStatus, StreamCommand,
+    StreamControl, StreamSet, Version, MAX_FRAME_LEN,
 };
 use nalgebra::Matrix3;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -826,5 +826,113 @@ async fn simulate_command_links_serves_and_cleans_up() -> TestResult {
     let r = simulate_command(opts, CancellationToken::new()).await;
     assert!(matches!(r, Err(SimError::SymlinkOccupied(_))));
     assert_eq!(std::fs::read(&link)?, b"keep");
+    Ok(())
+}
+
+/// A CRC-valid frame of the next major is answered NAK `UNSUPPORTED_VERSION` in the device's own version,
+/// echoing its type and sequence, and nothing else is done (docs/protocol.md 6).
+#[test]
+fn answers_a_foreign_major_with_unsupported_version() -> TestResult {
+    let mut sim = sim_with(Scenario {
+        device: DeviceSettings {
+            autostart: false,
+            ..DeviceSettings::default()
+        },
+        ..Scenario::default()
+    })?;
+    sim.tick(0);
+    let mut frame = cmd(&Message::DeviceInfoRequest, 12);
+    frame[2] = 0x20; // protocol 2.0
+    let n = frame.len();
+    let crc = frame_crc(&frame[2..n - 2]).to_le_bytes();
+    frame[n - 2..].copy_from_slice(&crc);
+    let r = decode_all(&sim.handle_bytes(&frame));
+    assert_eq!(r.len(), 1, "{r:?}");
+    assert_eq!(r[0].header.version, Version::CURRENT);
+    assert!(matches!(r[0].message,
+        Message::Nak(n) if n.msg_type == 0x10 && n.seq == 12 && n.code == ErrorCode::UnsupportedVersion));
+    Ok(())
+}
+
+/// A false header on a quiet line holds the command behind it only until T_idle = 50 ms has passed.
+#[test]
+fn a_false_header_is_flushed_after_the_idle_gap() -> TestResult {
+    let mut sim = sim_with(Scenario {
+        device: DeviceSettings {
+            autostart: false,
+            ..DeviceSettings::default()
+        },
+        ..Scenario::default()
+    })?;
+    sim.tick(0);
+    // A header announcing 64 payload bytes that never come, then a genuine request.
+    let mut bytes = vec![0xC0, 0x4D, 0x11, 0x10, 0x00, 0x01, 0x00, 0x40, 0x00];
+    bytes.extend(cmd(&Message::DeviceInfoRequest, 9));
+    assert!(
+        sim.handle_bytes(&bytes).is_empty(),
+        "held behind the false header"
+    );
+    assert!(decode_all(&sim.tick(20_000)).is_empty());
+    let r = decode_all(&sim.tick(80_000));
+    assert!(
+        r.iter()
+            .any(|f| matches!(f.message, Message::DeviceInfo(_))),
+        "{r:?}"
+    );
+    Ok(())
+}
+
+/// With a slow flash, a commit is answered when the write is done; meanwhile PARAM_SET, PARAM_DISCARD and
+/// PARAM_COMMIT get BUSY and the committed bank reads as the old image (docs/protocol.md 5.5).
+#[test]
+fn a_slow_flash_write_answers_busy_until_commit_done() -> TestResult {
+    let mut sim = sim_with(Scenario {
+        device: DeviceSettings {
+            autostart: false,
+            flash_write_s: 0.7,
+            ..DeviceSettings::default()
+        },
+        ..Scenario::default()
+    })?;
+    sim.tick(0);
+    let id = ParamId::CALIBRATION_ID;
+    let set = Message::ParamSet(ParamSet {
+        id,
+        value_bits: 0x1234,
+    });
+    let r = decode_all(&sim.handle_bytes(&cmd(&set, 1)));
+    assert!(matches!(r[0].message, Message::Ack(_)));
+    let crc = sim.staged().crc32c();
+    let commit = Message::ParamCommit(ParamCommit { image_crc: crc });
+    assert!(decode_all(&sim.handle_bytes(&cmd(&commit, 2))).is_empty());
+    for (seq, m) in [
+        (3, Message::ParamDiscard),
+        (4, set.clone()),
+        (5, commit.clone()),
+    ] {
+        let r = decode_all(&sim.handle_bytes(&cmd(&m, seq)));
+        assert!(
+            matches!(r[0].message, Message::Nak(n) if n.seq == seq && n.code == ErrorCode::Busy),
+            "{m:?}: {r:?}"
+        );
+    }
+    let get = Message::ParamGet(ParamGet {
+        id,
+        bank: ParamBank::Committed,
+    });
+    let r = decode_all(&sim.handle_bytes(&cmd(&get, 6)));
+    assert!(matches!(r[0].message, Message::ParamValue(v) if v.value_bits == 0));
+    assert!(decode_all(&sim.tick(600_000))
+        .iter()
+        .all(|f| !matches!(f.message, Message::CommitDone(_))));
+    let r = decode_all(&sim.tick(700_000));
+    assert!(
+        r.iter().any(|f| matches!(f.message,
+            Message::CommitDone(d) if d.status == ErrorCode::Ok && d.stored_crc == crc)),
+        "{r:?}"
+    );
+    assert_eq!(sim.committed().calibration_id(), 0x1234);
+    let r = decode_all(&sim.handle_bytes(&cmd(&Message::ParamDiscard, 7)));
+    assert!(matches!(r[0].message, Message::Ack(_)));
     Ok(())
 }
