@@ -30,6 +30,7 @@ mod synth;
 pub use calfile::{CalibrationFile, ImageError};
 pub use calsetup::{FieldSource, SetupError};
 pub use cli::{run_cli, Cli};
+pub use cmd::status::module_status;
 pub use live::{calibrate_live, LiveError, LiveOptions, LiveOutcome, WriteFailed};
 pub use offline::{calibrate_recording, CalibrateOutcome, OfflineError};
 pub use report::{write_report, ReportError, ReportOptions, ReportSummary, TurntableError};

@@ -8,4 +8,5 @@ mod errors;
 mod nasty;
 mod service;
 mod soak;
+mod wire;
 mod writeback;

@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use compassd_host::link::DeviceEvent;
+use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::TransportSpec;
 use compassd_protocol::{SampleStatus, StreamSet};
 
@@ -36,6 +36,22 @@ pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
     let (config, _) = load_config(&a.device)?;
     let spec = TransportSpec::from(config.device.transport());
     let (mut link, mut events) = connect(&spec, &config).await?;
+    let text = module_status(&mut link, &mut events, &spec.to_string(), a.json).await?;
+    print!("{text}");
+    link.close().await;
+    Ok(())
+}
+
+/// What the module holds, as `compassd status` prints it (text, or one JSON object with `json`): DEVICE_INFO
+/// (after the compatibility check), the committed bank's CRC-32C, calibration id and declination, and the
+/// status bits of one SAMPLE (the SAMPLE stream is started at the current rate and stopped again).
+pub async fn module_status(
+    link: &mut DeviceLink,
+    events: &mut EventReceiver,
+    port: &str,
+    json: bool,
+) -> Result<String, LinkError> {
+    use std::fmt::Write as _;
     let info = link.device_info_compatible().await?;
     let committed = link.read_committed().await?;
     // One SAMPLE for its status bits: start the stream at the module's current rate (0 = keep), stop it after.
@@ -75,9 +91,9 @@ pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
             .map(|(_, name)| *name)
             .collect()
     });
-    if a.json {
+    if json {
         let v = serde_json::json!({
-            "port": spec.to_string(),
+            "port": port,
             "model": model,
             "serial": info.serial,
             "firmware": firmware,
@@ -95,30 +111,38 @@ pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
             "sample_status": flag_names,
             "device_error": device_status.map(|s| format!("{:?}", s.error)),
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
-        return Ok(());
+        return Ok(format!("{v:#}\n"));
     }
-    println!("port          {spec}");
-    println!(
+    let mut out = String::new();
+    // Writing to a String cannot fail.
+    macro_rules! line {
+        ($($t:tt)*) => {{ let _ = writeln!(out, $($t)*); }};
+    }
+    line!("port          {port}");
+    line!(
         "module        {model}, serial {} (0x{:08x}), firmware {firmware}",
-        info.serial, info.serial
+        info.serial,
+        info.serial
     );
-    println!(
+    line!(
         "protocol      {}, parameter schema {}, {} parameters (compatible)",
-        info.protocol_version, info.param_schema_version, info.param_count
+        info.protocol_version,
+        info.param_schema_version,
+        info.param_count
     );
     match &rates {
-        Some(r) => println!(
+        Some(r) => line!(
             "rates         {} Hz",
             r.iter().map(u16::to_string).collect::<Vec<_>>().join(", ")
         ),
-        None => println!("rates         unknown (the module does not announce them: protocol 1.0)"),
+        None => line!("rates         unknown (the module does not announce them: protocol 1.0)"),
     }
-    println!(
+    line!(
         "sensitivity   accelerometer {} counts/(m/s²), magnetometer {} counts/µT (nominal)",
-        info.accel_counts_per_ms2, info.mag_counts_per_ut
+        info.accel_counts_per_ms2,
+        info.mag_counts_per_ut
     );
-    println!(
+    line!(
         "committed     CRC-32C {:08x}, calibration id {:08x}{}",
         committed.crc,
         committed.calibration_id,
@@ -129,23 +153,25 @@ pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
         }
     );
     match declination {
-        Some(d) => println!("declination   {d:.2}° east (committed)"),
-        None => println!("declination   unknown (committed NaN: no true heading)"),
+        Some(d) => line!("declination   {d:.2}° east (committed)"),
+        None => line!("declination   unknown (committed NaN: no true heading)"),
     }
     match flag_names {
-        Some(names) if names.is_empty() => println!("sample status none set"),
-        Some(names) => println!("sample status {}", names.join(", ")),
-        None => println!(
+        Some(names) if names.is_empty() => line!("sample status none set"),
+        Some(names) => line!("sample status {}", names.join(", ")),
+        None => line!(
             "sample status not available (no SAMPLE within {} s)",
             SAMPLE_WAIT.as_secs()
         ),
     }
     if let Some(s) = device_status {
-        println!(
+        line!(
             "device        error {:?}, up {} s, {} frames received, {} with bad CRC",
-            s.error, s.uptime_s, s.rx_frames_ok, s.rx_bad_crc
+            s.error,
+            s.uptime_s,
+            s.rx_frames_ok,
+            s.rx_bad_crc
         );
     }
-    link.close().await;
-    Ok(())
+    Ok(out)
 }

@@ -1,0 +1,407 @@
+//! The `DeviceLink` driver against the simulator's pure state machine behind an in-memory relay that loses
+//! chosen replies (issue 11's cases), and against fake modules that are not compatible. What compassd reports
+//! about the committed image is checked against the simulator's flash.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use compassd_host::link::{DeviceLink, EventReceiver};
+use compassd_host::writeback::{write_image, WriteError};
+use compassd_protocol::{
+    encode, frame_crc, Decoder, DeviceInfo, FirmwareVersion, Message, ParamBank, ParamId,
+    ParamImage, Version, PARAM_SCHEMA_VERSION,
+};
+use compassd_sim::{BootImage, DeviceSettings, FlashStore, Scenario, SimConfig, Simulator};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+/// What the relay does with one frame from the module.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Fate {
+    Pass,
+    Drop,
+}
+
+/// The previous calibration in the flash, and the new one to write.
+fn images() -> (ParamImage, ParamImage) {
+    let mut previous = ParamImage::factory(1670.0, 15.0);
+    previous.set_calibration_id(0x5eed_cafe);
+    let mut new = previous;
+    new.set_calibration_id(0x0bad_f00d);
+    let _ = new.set(ParamId::DECLINATION_DEG, 2.5);
+    (previous, new)
+}
+
+/// The pure simulator (previous image in its flash at `dir/flash.bin`, streams off) behind an in-memory link,
+/// ticked at wall time; `fate` decides every frame it sends.
+fn relay(
+    dir: &Path,
+    flash_write_s: f64,
+    timeout: Duration,
+    mut fate: impl FnMut(&Message) -> Fate + Send + 'static,
+) -> (DeviceLink, EventReceiver, PathBuf) {
+    let flash = dir.join("flash.bin");
+    FlashStore::new(&flash).write(&images().0, 1).unwrap();
+    let scenario = Scenario {
+        device: DeviceSettings {
+            autostart: false,
+            flash_write_s,
+            ..DeviceSettings::default()
+        },
+        ..Scenario::default()
+    };
+    let mut config = SimConfig::new(scenario, 3);
+    config.flash_path = Some(flash.clone());
+    let mut sim = Simulator::new(&config).unwrap();
+    let (host, mut dev) = tokio::io::duplex(64 * 1024);
+    tokio::spawn(async move {
+        let start = tokio::time::Instant::now();
+        let mut tick = tokio::time::interval(Duration::from_millis(5));
+        let mut decoder = Decoder::new();
+        let mut buf = vec![0u8; 4096];
+        loop {
+            let out = tokio::select! {
+                r = dev.read(&mut buf) => match r {
+                    Ok(0) | Err(_) => return,
+                    Ok(n) => sim.handle_bytes(&buf[..n]),
+                },
+                _ = tick.tick() => sim.tick(start.elapsed().as_micros() as u64),
+            };
+            let mut pass = Vec::new();
+            for f in decoder.feed(&out).filter_map(Result::ok) {
+                if fate(&f.message) == Fate::Pass {
+                    pass.extend(encode(&f.message, f.header.seq).unwrap());
+                }
+            }
+            if dev.write_all(&pass).await.is_err() {
+                return;
+            }
+        }
+    });
+    let (link, events) = DeviceLink::new(Box::new(host), timeout);
+    (link, events, flash)
+}
+
+fn flash_crc(flash: &Path) -> u32 {
+    match FlashStore::new(flash).boot() {
+        BootImage::Valid { image, .. } => image.crc32c(),
+        other => panic!("flash: {other:?}"),
+    }
+}
+
+fn exit_code(e: WriteError) -> u8 {
+    compassd::exit::code_for(&anyhow::Error::new(e))
+}
+
+/// Issue 11 case 1: every COMMIT_DONE lost. The module committed; compassd finds out and says so.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_commit_done_lost_reports_the_new_calibration_in_force() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut link, _ev, flash) = relay(dir.path(), 0.0, Duration::from_millis(100), |m| {
+        if matches!(m, Message::CommitDone(_)) {
+            Fate::Drop
+        } else {
+            Fate::Pass
+        }
+    });
+    let new = images().1;
+    let w = write_image(&mut link, &new).await.unwrap();
+    assert_eq!(w.stored_crc, new.crc32c());
+    assert_eq!(w.calibration_id, 0x0bad_f00d);
+    assert_eq!(flash_crc(&flash), new.crc32c());
+}
+
+/// Issue 11 case 2: a flash write of 0.7 s, with the usual 500 ms reply timeout: the resent commit and
+/// anything else meanwhile get BUSY; COMMIT_DONE comes, the read-back confirms.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_flash_write_reports_the_new_calibration_in_force() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut link, _ev, flash) = relay(dir.path(), 0.7, Duration::from_millis(500), |_| Fate::Pass);
+    let new = images().1;
+    let w = write_image(&mut link, &new).await.unwrap();
+    assert_eq!(w.stored_crc, new.crc32c());
+    assert_eq!(flash_crc(&flash), new.crc32c());
+}
+
+/// Issue 11 case 3: COMMIT_DONE OK arrives, then the read-back of the committed bank is lost for a while.
+/// compassd does not guess: it asks again and reports the new calibration, which the flash holds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_read_back_reports_the_new_calibration_in_force() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut committed, mut to_drop) = (false, 12);
+    let (mut link, _ev, flash) = relay(dir.path(), 0.0, Duration::from_millis(100), move |m| {
+        match m {
+            Message::CommitDone(_) => committed = true,
+            Message::ParamValue(v)
+                if committed && v.bank == ParamBank::Committed && to_drop > 0 =>
+            {
+                to_drop -= 1;
+                return Fate::Drop;
+            }
+            _ => {}
+        }
+        Fate::Pass
+    });
+    let new = images().1;
+    let w = write_image(&mut link, &new).await.unwrap();
+    assert_eq!(w.stored_crc, new.crc32c());
+    assert_eq!(flash_crc(&flash), new.crc32c());
+}
+
+/// The module stops answering after COMMIT_DONE: compassd does not claim either calibration (exit 80), and
+/// tells the user how to find out.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_module_that_goes_silent_after_the_commit_is_unknown() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut silent = false;
+    let (mut link, _ev, flash) = relay(dir.path(), 0.0, Duration::from_millis(20), move |m| {
+        if matches!(m, Message::CommitDone(_)) {
+            silent = true;
+        }
+        if silent {
+            Fate::Drop
+        } else {
+            Fate::Pass
+        }
+    });
+    let new = images().1;
+    let e = write_image(&mut link, &new)
+        .await
+        .unwrap_err()
+        .on_port("/dev/ttyACM0");
+    let text = e.to_string();
+    assert!(matches!(e, WriteError::Unknown { .. }), "{text}");
+    assert!(
+        text.contains("compassd status --port /dev/ttyACM0"),
+        "{text}"
+    );
+    assert_eq!(exit_code(e), compassd::exit::UNKNOWN_IN_FORCE);
+    // The truth it did not claim.
+    assert_eq!(flash_crc(&flash), new.crc32c());
+}
+
+/// Every PARAM_SET's ACK lost: nothing was committed; compassd read the previous image back (exit 79).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_failed_staging_reports_the_previous_calibration_verified() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut link, _ev, flash) = relay(dir.path(), 0.0, Duration::from_millis(20), |m| match m {
+        Message::Ack(a) if a.msg_type == 0x30 => Fate::Drop,
+        _ => Fate::Pass,
+    });
+    let (previous, new) = images();
+    let e = write_image(&mut link, &new).await.unwrap_err();
+    let text = e.to_string();
+    assert!(
+        matches!(e, WriteError::PreviousInForce { crc, .. } if crc == previous.crc32c()),
+        "{text}"
+    );
+    assert!(
+        text.contains("previous calibration is in force (verified"),
+        "{text}"
+    );
+    assert_eq!(exit_code(e), compassd::exit::PREVIOUS_IN_FORCE);
+    assert_eq!(flash_crc(&flash), previous.crc32c());
+}
+
+/// `compassd status` prints the committed CRC-32C that the simulator's flash holds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_prints_the_committed_crc_the_flash_holds() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut link, mut events, flash) =
+        relay(dir.path(), 0.0, Duration::from_millis(200), |_| Fate::Pass);
+    let crc = flash_crc(&flash);
+    let text = compassd::module_status(&mut link, &mut events, "sim", false)
+        .await
+        .unwrap();
+    assert!(text.contains(&format!("CRC-32C {crc:08x}")), "{text}");
+    assert!(text.contains("calibration id 5eedcafe"), "{text}");
+    assert!(text.contains("Hz"), "{text}");
+    let json = compassd::module_status(&mut link, &mut events, "sim", true)
+        .await
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+    assert_eq!(v["committed_crc32c"], format!("{crc:08x}"));
+}
+
+fn info(protocol: Version, schema: u16, count: u16) -> DeviceInfo {
+    DeviceInfo {
+        model: DeviceInfo::model_field("AMR-9000"),
+        serial: 42,
+        firmware: FirmwareVersion {
+            major: 9,
+            minor: 0,
+            patch: 0,
+        },
+        protocol_version: protocol,
+        accel_counts_per_ms2: 1000.0,
+        mag_counts_per_ut: 100.0,
+        param_schema_version: schema,
+        param_count: count,
+        supported_rates: None,
+    }
+}
+
+/// A fake module on a pty that answers DEVICE_INFO with `info` (in frames of major `header_major`) and
+/// counts (DEVICE_INFO requests, other commands). The returned file keeps the pty's slave open.
+fn fake_on_pty(
+    info: DeviceInfo,
+    header_major: u8,
+) -> (std::fs::File, PathBuf, Arc<Mutex<(u32, u32)>>) {
+    let pair = compassd_sim::open_pty_pair().unwrap();
+    let counts = Arc::new(Mutex::new((0u32, 0u32)));
+    let c = counts.clone();
+    let (mut rd, mut wr) = tokio::io::split(pair.device);
+    tokio::spawn(async move {
+        let mut decoder = Decoder::new();
+        let mut buf = [0u8; 512];
+        loop {
+            let n = match rd.read(&mut buf).await {
+                // No host has the slave open: wait for one.
+                Ok(0) => {
+                    tokio::time::sleep(Duration::from_millis(5)).await;
+                    continue;
+                }
+                Err(_) => return,
+                Ok(n) => n,
+            };
+            let frames: Vec<_> = decoder.feed(&buf[..n]).filter_map(Result::ok).collect();
+            for f in frames {
+                if f.message != Message::DeviceInfoRequest {
+                    c.lock().unwrap().1 += 1;
+                    continue;
+                }
+                c.lock().unwrap().0 += 1;
+                let mut reply = encode(&Message::DeviceInfo(info), f.header.seq).unwrap();
+                if header_major != Version::CURRENT.major() {
+                    reply[2] = header_major << 4;
+                    let n = reply.len();
+                    let crc = frame_crc(&reply[2..n - 2]).to_le_bytes();
+                    reply[n - 2..].copy_from_slice(&crc);
+                }
+                if wr.write_all(&reply).await.is_err() {
+                    return;
+                }
+            }
+        }
+    });
+    (pair.keepalive, pair.host_path, counts)
+}
+
+/// `record` against a module reporting protocol 2.0, schema 2, 27 parameters, or answering in 2.0 frames:
+/// a clear error, exit code 69 (unavailable), no CSV, and nothing sent but DEVICE_INFO_REQUEST.
+#[test]
+fn record_refuses_an_incompatible_module() {
+    let cases = [
+        (
+            info(Version::new(2, 0), PARAM_SCHEMA_VERSION, 26),
+            1,
+            "protocol 2.0",
+        ),
+        (info(Version::CURRENT, 2, 26), 1, "schema 2"),
+        (info(Version::CURRENT, 1, 27), 1, "27 parameters"),
+        (info(Version::CURRENT, 1, 26), 2, "protocol 2.0"),
+    ];
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    for (info, header_major, said) in cases {
+        let dir = tempfile::tempdir().unwrap();
+        let (_keep, path, counts) = rt.block_on(async { fake_on_pty(info, header_major) });
+        let out = dir.path().join("raw.csv");
+        let cli = <compassd::Cli as clap::Parser>::try_parse_from([
+            "compassd",
+            "record",
+            "--port",
+            path.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--seconds",
+            "1",
+        ])
+        .unwrap();
+        let e = compassd::run_cli(cli).unwrap_err();
+        let text = format!("{e:#}");
+        assert!(
+            text.contains("not compatible") || text.contains("does not speak"),
+            "{text}"
+        );
+        assert!(text.contains(said), "{said}: {text}");
+        assert!(text.contains("upgrade compassd"), "{text}");
+        assert_eq!(
+            compassd::exit::code_for(&e),
+            compassd::exit::UNAVAILABLE,
+            "{text}"
+        );
+        assert!(!out.exists());
+        assert_eq!(
+            counts.lock().unwrap().1,
+            0,
+            "a command other than DEVICE_INFO was sent"
+        );
+    }
+}
+
+/// Log lines, captured.
+#[derive(Clone, Default)]
+struct Captured(Arc<Mutex<Vec<u8>>>);
+
+impl std::io::Write for Captured {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+/// `run` against a module with parameter schema 2: it keeps polling DEVICE_INFO (and sends nothing else),
+/// and says so in one log line, not one per poll.
+#[test]
+fn run_waits_for_an_incompatible_module_with_one_log_line() {
+    let logs = Captured::default();
+    let writer = logs.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .with_max_level(tracing::Level::INFO)
+        .finish();
+    let _guard = tracing::subscriber::set_default(subscriber);
+    // One thread: every task logs through the subscriber set above.
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    rt.block_on(async {
+        let (_keep, path, counts) = fake_on_pty(info(Version::CURRENT, 2, 26), 1);
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap();
+        let mut config = compassd_config::Config::default();
+        config.device.port = Some(path.clone());
+        config.device.reconnect_initial_ms = 20;
+        config.device.reconnect_max_ms = 100;
+        config.output.nmea_tcp = Some(port);
+        config.service.state_dir = dir.path().join("state");
+        let shutdown = tokio_util::sync::CancellationToken::new();
+        let spec = compassd_host::transport::TransportSpec::Serial {
+            path,
+            baud: 115_200,
+        };
+        let service = tokio::spawn(compassd::service::serve_heading(
+            spec,
+            config,
+            None,
+            shutdown.clone(),
+        ));
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        shutdown.cancel();
+        let _ = service.await;
+        let (infos, others) = *counts.lock().unwrap();
+        assert!(infos >= 4, "it must keep polling DEVICE_INFO: {infos}");
+        assert_eq!(others, 0, "a command other than DEVICE_INFO was sent");
+    });
+    let text = String::from_utf8_lossy(&logs.0.lock().unwrap()).into_owned();
+    assert_eq!(text.matches("incompatible module").count(), 1, "{text}");
+    assert!(text.contains("schema 2"), "{text}");
+}
