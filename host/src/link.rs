@@ -774,4 +774,72 @@ mod tests {
         .await
         .is_ok());
     }
+
+    fn info_with_rates(rates: Option<compassd_protocol::RateSet>) -> DeviceInfo {
+        DeviceInfo {
+            model: DeviceInfo::model_field("TEST"),
+            serial: 7,
+            firmware: FirmwareVersion {
+                major: 1,
+                minor: 0,
+                patch: 0,
+            },
+            protocol_version: Version::CURRENT,
+            accel_counts_per_ms2: 1.0,
+            mag_counts_per_ut: 1.0,
+            param_schema_version: 1,
+            param_count: 26,
+            supported_rates: rates,
+        }
+    }
+
+    /// A 1.1 module that announces 50 Hz only: 100 Hz is refused without asking, naming 50 Hz; a 1.0 module
+    /// that NAKs the rate gets the protocol's table as the rates to try.
+    #[tokio::test]
+    async fn an_unsupported_rate_names_the_rates_to_use() {
+        let rates = Some(compassd_protocol::RateSet::from_hz(&[50]));
+        let (mut link, _ev) = scripted(move |m, seq| match m {
+            Message::DeviceInfoRequest => Some(Message::DeviceInfo(info_with_rates(rates))),
+            Message::StreamControl(_) => Some(Message::Ack(Ack {
+                msg_type: m.msg_type(),
+                seq,
+            })),
+            _ => None,
+        });
+        link.device_info().await.unwrap();
+        let e = link.start_stream(StreamSet::SAMPLE, 100).await.unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("does not produce 100 Hz: it supports 50 Hz"),
+            "{e}"
+        );
+        link.start_stream(StreamSet::SAMPLE, 50).await.unwrap();
+
+        let (mut link, _ev) = scripted(|m, seq| match m {
+            Message::DeviceInfoRequest => Some(Message::DeviceInfo(info_with_rates(None))),
+            Message::StreamControl(_) => Some(Message::Nak(Nak {
+                msg_type: m.msg_type(),
+                seq,
+                code: ErrorCode::InvalidArgument,
+            })),
+            _ => None,
+        });
+        link.device_info().await.unwrap();
+        let e = link.start_stream(StreamSet::SAMPLE, 30).await.unwrap_err();
+        assert!(
+            matches!(
+                e,
+                LinkError::RateNotSupported {
+                    rate_hz: 30,
+                    supported: None
+                }
+            ),
+            "{e}"
+        );
+        assert!(
+            e.to_string()
+                .contains("try one of the protocol's rates, 1, 2, 5"),
+            "{e}"
+        );
+    }
 }
