@@ -11,7 +11,7 @@
 //! | 73 | CANTCREAT | an output file or directory cannot be created |
 //! | 74 | IOERR | another I/O error |
 //! | 77 | NOPERM | permission denied (the port, a file) |
-//! | 78 | CONFIG | the configuration file is invalid |
+//! | 78 | CONFIG | the configuration file is invalid, or asks for a rate the module does not produce |
 //! | 79 | PREVIOUS_IN_FORCE | a write-back failed; the module's previous calibration is in force (verified) |
 //! | 80 | UNKNOWN_IN_FORCE | a write-back failed; what the module holds is unknown (it stopped answering) |
 //!
@@ -59,7 +59,7 @@ Exit codes:
   73  cannot create an output file
   74  other I/O error
   77  permission denied
-  78  configuration file invalid
+  78  configuration invalid, or a sample rate the module does not produce
   79  write-back failed: the previous calibration is in force (verified)
   80  write-back failed: unknown what the module holds (run `compassd status --port PORT`)";
 

@@ -24,14 +24,8 @@ use super::truthlog::TruthLog;
 use super::{SimConfig, SimError};
 use crate::rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 
-/// Standard gravity, for the ACCEL_DYNAMIC flag (the device does not know local gravity).
-const G_MPS2: f64 = 9.80665;
-/// |a| further than this from g sets ACCEL_DYNAMIC, m/s² (about 3 %).
-const ACCEL_DYNAMIC_MPS2: f64 = 0.3;
-/// |pitch| above this sets TILT_LIMIT and clears HEADING_VALID: heading is ill-conditioned near ±90°.
-const TILT_LIMIT_DEG: f64 = 80.0;
-/// A field magnitude outside this range (µT) sets FIELD_ANOMALY: the Earth's field is 22–67 µT everywhere.
-const FIELD_RANGE_UT: std::ops::RangeInclusive<f64> = 20.0..=70.0;
+/// HEADING_VALID is cleared when |pitch| is within this of 90°: heading is undefined there (4.12.1).
+const PITCH_UNDEFINED_DEG: f64 = 0.5;
 
 /// Snapshot of the device's counters, as STATUS reports them.
 pub type DeviceStatus = Status;
@@ -90,6 +84,11 @@ pub struct Simulator {
     boot_rate_hz: u16,
     /// Encoding buffer of one frame.
     scratch: Vec<u8>,
+    /// |a| (m/s², committed parameters) of the samples of the last second, for ACCEL_DYNAMIC (4.12.1).
+    accel_window: std::collections::VecDeque<(u64, f64)>,
+    /// The running references (F_ref µT, dip_ref °) of FIELD_ANOMALY, from the first sample without
+    /// ACCEL_DYNAMIC after power-up.
+    field_reference: Option<(f64, f64)>,
 }
 
 /// Reads the committed image as the device does at boot: (image, generation, error).
@@ -178,6 +177,8 @@ impl Simulator {
             boot_streams,
             boot_rate_hz: rate_hz,
             scratch: Vec::with_capacity(MAX_FRAME_LEN),
+            accel_window: std::collections::VecDeque::new(),
+            field_reference: None,
         };
         sim.update_heading_decimation();
         Ok(sim)
@@ -439,6 +440,8 @@ impl Simulator {
         }
         self.staged = self.committed;
         self.decoder = Decoder::with_idle_timeout(self.idle_timeout);
+        self.accel_window.clear();
+        self.field_reference = None;
         self.recent_rx.clear();
         self.tx_seq = 0;
         self.counter = 0;
@@ -477,6 +480,7 @@ impl Simulator {
             }
         }
         let sample = self.sample_of(t_us, counter, &truth);
+        let conditions = self.update_conditions(&sample);
         if self.streams.contains(StreamSet::SAMPLE) {
             if self.send_within(&Message::Sample(sample), budget, out) {
                 self.dropped_since_sent = false;
@@ -486,7 +490,7 @@ impl Simulator {
             }
         }
         if self.streams.contains(StreamSet::HEADING) && counter % self.heading_every == 0 {
-            let heading = self.heading_of(&sample);
+            let heading = self.heading_of(&sample, conditions);
             self.send_within(&Message::Heading(heading), budget, out);
         }
     }
@@ -527,13 +531,56 @@ impl Simulator {
         }
     }
 
-    /// Whether the committed image is a calibration rather than the factory values.
+    /// CALIBRATION_VALID (4.12.1): the committed image passed its CRC check (the flash boot, or the commit
+    /// that installed it) and its `calibration_id` is not 0.
     fn calibration_valid(&self) -> bool {
-        self.committed != self.factory && self.error != DeviceError::ParamStoreCorrupt
+        self.committed.calibration_id() != 0 && self.error != DeviceError::ParamStoreCorrupt
     }
 
-    /// The device's own solution for a sample, from the COMMITTED parameters only.
-    fn heading_of(&self, s: &Sample) -> Heading {
+    /// ACCEL_DYNAMIC for this sample, and the FIELD_ANOMALY references moved on (4.12.1): every sample
+    /// counts, HEADING or not, with the committed parameters.
+    fn update_conditions(&mut self, s: &Sample) -> (bool, Option<(f64, f64)>) {
+        let p = &self.committed;
+        let a = Vector3::from(p.correct_accel(s.accel_raw));
+        let m = Vector3::from(p.correct_mag(s.mag_set_raw, s.mag_reset_raw));
+        let t_us = u64::from(s.timestamp_us);
+        let window_us = (HeadingFlags::ACCEL_DYNAMIC_WINDOW_S * 1e6) as u64;
+        self.accel_window.push_back((t_us, a.norm()));
+        while self
+            .accel_window
+            .front()
+            .is_some_and(|(t, _)| t_us.saturating_sub(*t) > window_us || *t > t_us)
+        {
+            self.accel_window.pop_front();
+        }
+        let n = self.accel_window.len() as f64;
+        let mean = self.accel_window.iter().map(|(_, x)| x).sum::<f64>() / n;
+        let var = self
+            .accel_window
+            .iter()
+            .map(|(_, x)| (x - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        let dynamic = HeadingFlags::accel_dynamic(a.norm(), var.sqrt());
+        let reference = self.field_reference;
+        if !dynamic {
+            if let Some(att) = attitude(&a, &m) {
+                let alpha =
+                    (1.0 / f64::from(self.rate_hz.max(1))) / HeadingFlags::FIELD_REFERENCE_TAU_S;
+                self.field_reference = Some(match self.field_reference {
+                    None => (att.field, att.dip_deg),
+                    Some((f, d)) => (f + alpha * (att.field - f), d + alpha * (att.dip_deg - d)),
+                });
+            }
+        }
+        // The anomaly is judged against the references as they were before this sample.
+        (dynamic, reference)
+    }
+
+    /// The device's own solution for a sample, from the COMMITTED parameters only, with the condition flags
+    /// of 4.12.1 (`conditions` from [`update_conditions`](Self::update_conditions)).
+    fn heading_of(&self, s: &Sample, conditions: (bool, Option<(f64, f64)>)) -> Heading {
+        let (dynamic, reference) = conditions;
         let p = &self.committed;
         let a = Vector3::from(p.correct_accel(s.accel_raw));
         let m = Vector3::from(p.correct_mag(s.mag_set_raw, s.mag_reset_raw));
@@ -541,7 +588,7 @@ impl Simulator {
         if self.calibration_valid() {
             flags = flags | HeadingFlags::CALIBRATION_VALID;
         }
-        if (a.norm() - G_MPS2).abs() > ACCEL_DYNAMIC_MPS2 {
+        if dynamic {
             flags = flags | HeadingFlags::ACCEL_DYNAMIC;
         }
         let mut h = Heading {
@@ -558,12 +605,13 @@ impl Simulator {
         let Some(att) = attitude(&a, &m) else {
             return h;
         };
-        if att.pitch_deg.abs() > TILT_LIMIT_DEG {
+        if HeadingFlags::tilt_limit(att.roll_deg, att.pitch_deg) {
             flags = flags | HeadingFlags::TILT_LIMIT;
-        } else {
+        }
+        if 90.0 - att.pitch_deg.abs() > PITCH_UNDEFINED_DEG {
             flags = flags | HeadingFlags::HEADING_VALID;
         }
-        if !FIELD_RANGE_UT.contains(&att.field) {
+        if HeadingFlags::field_anomaly(att.field, att.dip_deg, reference) {
             flags = flags | HeadingFlags::FIELD_ANOMALY;
         }
         h.heading_raw = centideg_360(att.heading_deg);

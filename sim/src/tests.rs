@@ -936,3 +936,49 @@ fn a_slow_flash_write_answers_busy_until_commit_done() -> TestResult {
     assert!(matches!(r[0].message, Message::Ack(_)));
     Ok(())
 }
+
+/// CALIBRATION_VALID (4.12.1) follows the committed `calibration_id`, not "differs from the factory image":
+/// a committed image with id 0 is not a calibration.
+#[test]
+fn calibration_valid_follows_the_committed_calibration_id() -> TestResult {
+    let mut sim = sim_with(Scenario::default())?;
+    sim.tick(0);
+    let mut seq = 0;
+    let mut commit = |sim: &mut Simulator, id: u32| {
+        let mut image = *sim.factory_image();
+        let _ = image.set(ParamId::DECLINATION_DEG, 1.5);
+        image.set_calibration_id(id);
+        for pid in (0..compassd_protocol::PARAM_COUNT as u16).map(ParamId) {
+            seq += 1;
+            let bits = image.get_bits(pid).unwrap_or(0);
+            sim.handle_bytes(&cmd(
+                &Message::ParamSet(ParamSet {
+                    id: pid,
+                    value_bits: bits,
+                }),
+                seq,
+            ));
+        }
+        seq += 1;
+        let c = Message::ParamCommit(ParamCommit {
+            image_crc: image.crc32c(),
+        });
+        decode_all(&sim.handle_bytes(&cmd(&c, seq)));
+    };
+    let flags = |sim: &mut Simulator, t_us: u64| -> Vec<bool> {
+        decode_all(&sim.tick(t_us))
+            .iter()
+            .filter_map(|f| match f.message {
+                Message::Heading(h) => Some(h.flags.contains(HeadingFlags::CALIBRATION_VALID)),
+                _ => None,
+            })
+            .collect()
+    };
+    commit(&mut sim, 0);
+    let v = flags(&mut sim, 1_000_000);
+    assert!(!v.is_empty() && v.iter().all(|f| !f), "{v:?}");
+    commit(&mut sim, 7);
+    let v = flags(&mut sim, 2_000_000);
+    assert!(!v.is_empty() && v.iter().all(|f| *f), "{v:?}");
+    Ok(())
+}
