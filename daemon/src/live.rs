@@ -105,8 +105,9 @@ pub enum LiveError {
 }
 
 /// A calibration whose write-back failed: the verdict and the calibration (`outcome.write` is `None`).
+// The verdict is the source, not repeated in the message: `{:#}` prints each cause once.
 #[derive(Debug, Error)]
-#[error("{error}")]
+#[error("the calibration was computed and saved, but the module did not take it")]
 pub struct WriteFailed {
     /// What the module holds.
     #[source]

@@ -405,3 +405,44 @@ fn run_waits_for_an_incompatible_module_with_one_log_line() {
     assert_eq!(text.matches("incompatible module").count(), 1, "{text}");
     assert!(text.contains("schema 2"), "{text}");
 }
+
+/// A failed write's error chain names the verdict once (issue 11 item 10: no cause printed twice).
+#[test]
+fn a_failed_write_says_its_verdict_once() {
+    let e = compassd::live::LiveError::Write(Box::new(compassd::live::WriteFailed {
+        error: WriteError::PreviousInForce {
+            crc: 0x1234_5678,
+            calibration_id: 1,
+            why: "the module did not answer PARAM_COMMIT (10 attempts)".into(),
+        },
+        outcome: dummy_outcome(),
+    }));
+    let e = anyhow::Error::new(e);
+    let text = format!("{e:#}");
+    assert_eq!(
+        text.matches("previous calibration is in force").count(),
+        1,
+        "{text}"
+    );
+    assert_eq!(
+        compassd::exit::code_for(&e),
+        compassd::exit::PREVIOUS_IN_FORCE
+    );
+}
+
+fn dummy_outcome() -> compassd::LiveOutcome {
+    let input = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/handheld.csv");
+    let source = compassd::calsetup::FieldSource {
+        field_ut: Some(50.0),
+        ..Default::default()
+    };
+    let o = compassd::offline::calibrate_recording(&input, &source).unwrap();
+    compassd::LiveOutcome {
+        file: o.file,
+        calibration: o.calibration,
+        write: None,
+        elapsed_s: o.duration_s,
+        samples: o.rows,
+        device: info(Version::CURRENT, 1, 26),
+    }
+}
