@@ -100,8 +100,13 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
     if cause.is::<compassd_protocol::Incompatibility>() {
         return Some(UNAVAILABLE);
     }
+    // `#[error(transparent)]` variants forward their inner error's *source*, so the inner error itself is not
+    // in the chain: classify it here.
     if let Some(l) = cause.downcast_ref::<crate::live::LiveError>() {
         return match l {
+            crate::live::LiveError::Link(link) => classify(link),
+            crate::live::LiveError::Calibration(_) => Some(DATAERR),
+            crate::live::LiveError::Setup(crate::calsetup::SetupError::Usage(_)) => Some(USAGE),
             crate::live::LiveError::Incompatible(_) => Some(UNAVAILABLE),
             crate::live::LiveError::QualityGate(_) | crate::live::LiveError::Timeout { .. } => {
                 Some(DATAERR)
@@ -114,7 +119,11 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
         return match o {
             crate::offline::OfflineError::Csv { .. }
             | crate::offline::OfflineError::Score { .. } => Some(DATAERR),
-            crate::offline::OfflineError::Usage(_) => Some(USAGE),
+            crate::offline::OfflineError::Usage(_)
+            | crate::offline::OfflineError::Setup(crate::calsetup::SetupError::Usage(_)) => {
+                Some(USAGE)
+            }
+            crate::offline::OfflineError::Calibration(_) => Some(DATAERR),
             _ => None,
         };
     }
@@ -154,5 +163,13 @@ mod tests {
         let e = anyhow::Error::new(TransportError::PermissionDenied("/dev/x".into()));
         assert_eq!(code_for(&e), NOPERM);
         assert_eq!(code_for(&anyhow::anyhow!("something")), SOFTWARE);
+        // Through `#[error(transparent)]` variants.
+        let e = anyhow::Error::new(crate::live::LiveError::Link(LinkError::Closed("x".into())));
+        assert_eq!(code_for(&e), UNAVAILABLE);
+        let refused = compassd_model::calibrate::CalibrationError::TooFewPoses { have: 3, need: 6 };
+        let e = anyhow::Error::new(crate::offline::OfflineError::Calibration(refused.clone()));
+        assert_eq!(code_for(&e), DATAERR);
+        let e = anyhow::Error::new(crate::live::LiveError::Calibration(refused));
+        assert_eq!(code_for(&e), DATAERR);
     }
 }
