@@ -13,6 +13,7 @@ use compassd_model::truth::{MotionScript, MotionSettings};
 
 use crate::calsetup::{self, FieldSource};
 use crate::cmd::{self, DeviceOptions};
+use crate::exit::UsageError;
 
 /// compassd: calibrate an AMR compass module and serve its heading.
 #[derive(Debug, Parser)]
@@ -344,9 +345,9 @@ impl DeviceArgs {
         };
         let hid = match &self.hid {
             Some(hid) => Some(hid.parse::<HidId>().map_err(|e| {
-                anyhow::anyhow!(
+                anyhow::Error::new(UsageError(format!(
                     "--hid {hid}: {e}; give the vendor and product id in hex, e.g. 1209:C0DE"
-                )
+                )))
             })?),
             None => None,
         };
@@ -396,14 +397,19 @@ impl SynthArgs {
         let what = if self.reference {
             anyhow::ensure!(
                 self.script == Script::Turntable,
-                "--reference is for --script turntable (a recording at known headings and rolls)"
+                UsageError(
+                    "--reference is for --script turntable (a recording at known headings and rolls)"
+                        .into()
+                )
             );
             cmd::synth::SynthOutput::Turntable
         } else {
             anyhow::ensure!(
                 self.rate_hz > 0.0 && self.rate_hz <= MAX_SYNTH_RATE_HZ,
-                "--rate-hz {}: give a rate between 0 and 10000 Hz",
-                self.rate_hz
+                UsageError(format!(
+                    "--rate-hz {}: give a rate between 0 and 10000 Hz",
+                    self.rate_hz
+                ))
             );
             let script = match self.script {
                 Script::HandHeld => MotionScript::HandHeld { poses: self.poses },
@@ -438,7 +444,10 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
         return cmd::block_on(cmd::calibrate_device::calibrate_device(opts));
     }
     let Some(command) = cli.command else {
-        anyhow::bail!("nothing to do: give a command (see `compassd --help`), or --calibrate");
+        return Err(UsageError(
+            "nothing to do: give a command (see `compassd --help`), or --calibrate".into(),
+        )
+        .into());
     };
     match command {
         Command::Simulate(a) => {

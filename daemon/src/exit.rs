@@ -63,6 +63,11 @@ Exit codes:
   79  write-back failed: the previous calibration is in force (verified)
   80  write-back failed: unknown what the module holds (run `compassd status --port PORT`)";
 
+/// A wrong command line found after parsing (clap's own errors exit 64 in `main`).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct UsageError(pub String);
+
 /// The exit code for an error: the first cause in its chain (outermost first) that says more than
 /// "software error". The merging engineer adds `OfflineError::GatesFailed` / `LiveError::GatesFailed` → 65
 /// in [`classify`].
@@ -76,6 +81,9 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
             WriteError::PreviousInForce { .. } => PREVIOUS_IN_FORCE,
             WriteError::Unknown { .. } => UNKNOWN_IN_FORCE,
         });
+    }
+    if cause.is::<UsageError>() {
+        return Some(USAGE);
     }
     if cause.is::<compassd_config::ConfigError>() {
         return Some(CONFIG);
