@@ -96,7 +96,7 @@ pub enum LinkError {
         why: Incompatibility,
     },
     /// The module does not produce the requested output rate.
-    #[error("the module does not produce {rate_hz} Hz: {}", rates_advice(supported.as_deref()))]
+    #[error("the module does not produce {rate_hz} Hz: {}", rates_advice(*rate_hz, supported.as_deref()))]
     RateNotSupported {
         /// The rate asked for, Hz.
         rate_hz: u16,
@@ -113,15 +113,24 @@ pub enum LinkError {
     },
 }
 
-fn rates_advice(supported: Option<&[u16]>) -> String {
+/// Refusing, not picking the nearest rate silently: a recording's or a calibration's timing follows the
+/// configured rate, so the user chooses (the nearest is named).
+fn rates_advice(rate_hz: u16, supported: Option<&[u16]>) -> String {
     let list = |r: &mut dyn Iterator<Item = u16>| {
         r.map(|hz| hz.to_string()).collect::<Vec<_>>().join(", ")
     };
     match supported {
-        Some(r) => format!(
-            "it supports {} Hz; set device.sample_rate_hz to one of them",
-            list(&mut r.iter().copied())
-        ),
+        Some(r) => {
+            let nearest = r
+                .iter()
+                .copied()
+                .min_by_key(|hz| (hz.abs_diff(rate_hz), u16::MAX - hz));
+            format!(
+                "it supports {} Hz; set device.sample_rate_hz to one of them{}",
+                list(&mut r.iter().copied()),
+                nearest.map_or(String::new(), |n| format!(" (the nearest is {n} Hz)"))
+            )
+        }
         None => format!(
             "it does not announce its rates (protocol 1.0); try one of the protocol's rates, {} Hz",
             list(&mut compassd_protocol::RATE_TABLE_HZ.into_iter())
