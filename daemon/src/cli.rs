@@ -13,10 +13,11 @@ use compassd_model::truth::{MotionScript, MotionSettings};
 
 use crate::calsetup::{self, FieldSource};
 use crate::cmd::{self, DeviceOptions};
+use crate::exit::UsageError;
 
 /// compassd: calibrate an AMR compass module and serve its heading.
 #[derive(Debug, Parser)]
-#[command(version, about, long_about = None, args_conflicts_with_subcommands = true)]
+#[command(version, about, long_about = None, args_conflicts_with_subcommands = true, after_help = crate::exit::HELP)]
 pub struct Cli {
     /// One-shot live calibration of the module, with verified write-back.
     #[arg(long)]
@@ -88,6 +89,8 @@ pub enum Command {
     Run(RunArgs),
     /// List serial ports and HID devices, marking those that answer like a compass module.
     Devices,
+    /// What the module holds: its info, the committed calibration's CRC-32C and id, its status flags.
+    Status(StatusArgs),
     /// Configuration file tools.
     Config {
         /// What to do.
@@ -145,6 +148,17 @@ pub struct RecordArgs {
     /// Stop after this many seconds of device time (default: until Ctrl-C).
     #[arg(long)]
     pub seconds: Option<f64>,
+}
+
+/// `compassd status`.
+#[derive(Debug, Args)]
+pub struct StatusArgs {
+    /// The module.
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
 }
 
 /// `compassd run`.
@@ -418,9 +432,9 @@ impl DeviceArgs {
         };
         let hid = match &self.hid {
             Some(hid) => Some(hid.parse::<HidId>().map_err(|e| {
-                anyhow::anyhow!(
+                anyhow::Error::new(UsageError(format!(
                     "--hid {hid}: {e}; give the vendor and product id in hex, e.g. 1209:C0DE"
-                )
+                )))
             })?),
             None => None,
         };
@@ -470,14 +484,19 @@ impl SynthArgs {
         let what = if self.reference {
             anyhow::ensure!(
                 self.script == Script::Turntable,
-                "--reference is for --script turntable (a recording at known headings and rolls)"
+                UsageError(
+                    "--reference is for --script turntable (a recording at known headings and rolls)"
+                        .into()
+                )
             );
             cmd::synth::SynthOutput::Turntable
         } else {
             anyhow::ensure!(
                 self.rate_hz > 0.0 && self.rate_hz <= MAX_SYNTH_RATE_HZ,
-                "--rate-hz {}: give a rate between 0 and 10000 Hz",
-                self.rate_hz
+                UsageError(format!(
+                    "--rate-hz {}: give a rate between 0 and 10000 Hz",
+                    self.rate_hz
+                ))
             );
             let settings = MotionSettings {
                 rate_hz: self.rate_hz,
@@ -532,7 +551,10 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
         return cmd::block_on(cmd::calibrate_device::calibrate_device(opts));
     }
     let Some(command) = cli.command else {
-        anyhow::bail!("nothing to do: give a command (see `compassd --help`), or --calibrate");
+        return Err(UsageError(
+            "nothing to do: give a command (see `compassd --help`), or --calibrate".into(),
+        )
+        .into());
     };
     match command {
         Command::Simulate(a) => {
@@ -565,6 +587,13 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             cmd::block_on(cmd::run::run_service(opts))
         }
         Command::Devices => cmd::block_on(cmd::devices::list_devices()),
+        Command::Status(a) => {
+            let opts = cmd::status::StatusOptions {
+                device: a.device.options()?,
+                json: a.json,
+            };
+            cmd::block_on(cmd::status::status(opts))
+        }
         Command::Config { action } => cmd::config::config_command(match action {
             ConfigAction::Default => cmd::config::ConfigCommand::PrintDefault,
             ConfigAction::Check { file } => cmd::config::ConfigCommand::Check(file),

@@ -17,7 +17,7 @@ use crate::calfile::{CalibrationFile, FailedGate, ImageError};
 use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
 use crate::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
-use compassd_host::writeback::{write_image, WriteError, WriteOutcome};
+use compassd_host::writeback::{write_image, Verified, WriteError};
 use compassd_model::calibrate::FieldReference;
 
 /// Settings of a live calibration.
@@ -73,9 +73,10 @@ pub enum LiveError {
     /// The calibration cannot become a device image (relative field, out of the module's range).
     #[error(transparent)]
     Image(#[from] ImageError),
-    /// The write to the module failed.
+    /// The write to the module did not put the calibration in force; the error says what the module holds,
+    /// and carries everything else the calibration produced (to print its quality report anyway).
     #[error(transparent)]
-    Write(#[from] WriteError),
+    Write(Box<WriteFailed>),
     /// The references could not be resolved (a location, a date or a field out of range).
     #[error(transparent)]
     Setup(#[from] SetupError),
@@ -102,6 +103,18 @@ pub enum LiveError {
     Cancelled,
 }
 
+/// A calibration whose write-back failed: the verdict and the calibration (`outcome.write` is `None`).
+// The verdict is the source, not repeated in the message: `{:#}` prints each cause once.
+#[derive(Debug, Error)]
+#[error("the calibration was computed and saved, but the module did not take it")]
+pub struct WriteFailed {
+    /// What the module holds.
+    #[source]
+    pub error: WriteError,
+    /// The calibration, its file and the data behind it.
+    pub outcome: LiveOutcome,
+}
+
 /// What a live calibration produced.
 #[derive(Debug)]
 pub struct LiveOutcome {
@@ -113,8 +126,9 @@ pub struct LiveOutcome {
     pub stop_rule_met: bool,
     /// Static poses found and kept by the detector, and intervals skipped (repeats, motion).
     pub detector: compassd_model::pose::DetectorStats,
-    /// The verified write, unless `dry_run`.
-    pub write: Option<WriteOutcome>,
+    /// The write, read back: the new calibration is in force (verified). `None` for a dry run; a write that
+    /// failed is [`LiveError::Write`].
+    pub write: Option<Verified>,
     /// Device time spent collecting, seconds.
     pub elapsed_s: f64,
     /// Samples received.
@@ -201,15 +215,20 @@ pub async fn calibrate_live(
     shutdown: &CancellationToken,
 ) -> Result<LiveOutcome, LiveError> {
     let mut refs = references(&opts.field, &opts.source)?;
-    let device = link.device_info().await?;
-    if !device.is_compatible() {
+    let upgrade = "upgrade compassd or the module's firmware";
+    let device = match link.device_info().await {
+        Err(LinkError::ForeignVersion { version, .. }) => {
+            return Err(LiveError::Incompatible(format!(
+                "it answers in protocol {version}; this compassd speaks protocol {}.x: {upgrade}",
+                compassd_protocol::Version::CURRENT.major()
+            )))
+        }
+        r => r?,
+    };
+    if let Err(why) = device.check_compatible() {
         return Err(LiveError::Incompatible(format!(
-            "it speaks protocol {}.{} with parameter schema {}; this compassd speaks protocol {}.x, schema {}: upgrade compassd or the module's firmware",
-            device.protocol_version.major(),
-            device.protocol_version.minor(),
-            device.param_schema_version,
-            compassd_protocol::Version::CURRENT.major(),
-            compassd_protocol::PARAM_SCHEMA_VERSION
+            "{why} (it reports protocol {}, parameter schema {}, {} parameters): {upgrade}",
+            device.protocol_version, device.param_schema_version, device.param_count
         )));
     }
     tracing::info!(
@@ -318,20 +337,31 @@ pub async fn calibrate_live(
     if !outcome.failed_gates.is_empty() {
         return Err(LiveError::GatesFailed(outcome.failed_gates));
     }
-    let write = if opts.dry_run {
+    let image = if opts.dry_run {
         None
     } else {
-        let image = file.device_image()?;
-        Some(write_image(link, &image).await?)
+        Some(file.device_image()?)
     };
-    Ok(LiveOutcome {
+    let mut outcome = LiveOutcome {
         file,
         calibration,
         stop_rule_met,
         detector: outcome.detector,
-        write,
+        write: None,
         elapsed_s,
         samples: u64::from(received),
         device,
-    })
+    };
+    if let Some(image) = image {
+        match write_image(link, &image).await {
+            Ok(w) => outcome.write = Some(w),
+            Err(e) => {
+                return Err(LiveError::Write(Box::new(WriteFailed {
+                    error: e.on_port(&opts.source),
+                    outcome,
+                })))
+            }
+        }
+    }
+    Ok(outcome)
 }

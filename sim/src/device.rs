@@ -24,14 +24,8 @@ use super::truthlog::TruthLog;
 use super::{SimConfig, SimError};
 use crate::rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 
-/// Standard gravity, for the ACCEL_DYNAMIC flag (the device does not know local gravity).
-const G_MPS2: f64 = 9.80665;
-/// |a| further than this from g sets ACCEL_DYNAMIC, m/s² (about 3 %).
-const ACCEL_DYNAMIC_MPS2: f64 = 0.3;
-/// |pitch| above this sets TILT_LIMIT and clears HEADING_VALID: heading is ill-conditioned near ±90°.
-const TILT_LIMIT_DEG: f64 = 80.0;
-/// A field magnitude outside this range (µT) sets FIELD_ANOMALY: the Earth's field is 22–67 µT everywhere.
-const FIELD_RANGE_UT: std::ops::RangeInclusive<f64> = 20.0..=70.0;
+/// HEADING_VALID is cleared when |pitch| is within this of 90°: heading is undefined there (4.12.1).
+const PITCH_UNDEFINED_DEG: f64 = 0.5;
 
 /// Snapshot of the device's counters, as STATUS reports them.
 pub type DeviceStatus = Status;
@@ -47,6 +41,16 @@ pub struct Simulator {
     flash: Option<FlashStore>,
     error: DeviceError,
     write_protected: bool,
+    /// Duration of a commit's flash write, µs (0: synchronous).
+    flash_write_us: u64,
+    /// A commit being written: the image, when the write ends (µs), whether COMMIT_DONE is sent (an injected
+    /// silence keeps it).
+    writing: Option<(ParamImage, u64, bool)>,
+    /// The decoder's clock: device time `now_us` is `epoch + now_us` for its idle flush (docs/protocol.md 2.2).
+    epoch: std::time::Instant,
+    /// T_idle in device time: 50 ms of wall time × the runner's speed, so that a host's frame split across two
+    /// reads at a high speed-up is not taken for an idle gap.
+    idle_timeout: std::time::Duration,
 
     decoder: Decoder,
     /// Last received bytes, to recover the sequence number of a frame with a too-short payload (the
@@ -80,6 +84,11 @@ pub struct Simulator {
     boot_rate_hz: u16,
     /// Encoding buffer of one frame.
     scratch: Vec<u8>,
+    /// |a| (m/s², committed parameters) of the samples of the last second, for ACCEL_DYNAMIC (4.12.1).
+    accel_window: std::collections::VecDeque<(u64, f64)>,
+    /// The running references (F_ref µT, dip_ref °) of FIELD_ANOMALY, from the first sample without
+    /// ACCEL_DYNAMIC after power-up.
+    field_reference: Option<(f64, f64)>,
 }
 
 /// Reads the committed image as the device does at boot: (image, generation, error).
@@ -116,6 +125,8 @@ impl Simulator {
             supported_rates: Some(crate::rates::supported_rates()),
         };
         let factory = ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
+        let idle_timeout =
+            compassd_protocol::DEFAULT_IDLE_TIMEOUT.mul_f64(config.speed.clamp(1.0, 10_000.0));
         let flash = config.flash_path.as_ref().map(FlashStore::new);
         let (committed, generation, error) = boot_image(flash.as_ref(), factory);
         let truth = match &config.truth_path {
@@ -140,7 +151,11 @@ impl Simulator {
             flash,
             error,
             write_protected: dev.write_protected,
-            decoder: Decoder::new(),
+            flash_write_us: us_of(dev.flash_write_s),
+            writing: None,
+            epoch: std::time::Instant::now(),
+            idle_timeout,
+            decoder: Decoder::with_idle_timeout(idle_timeout),
             recent_rx: Vec::new(),
             tx_seq: 0,
             streams: boot_streams,
@@ -162,6 +177,8 @@ impl Simulator {
             boot_streams,
             boot_rate_hz: rate_hz,
             scratch: Vec::with_capacity(MAX_FRAME_LEN),
+            accel_window: std::collections::VecDeque::new(),
+            field_reference: None,
         };
         sim.update_heading_decimation();
         Ok(sim)
@@ -266,32 +283,55 @@ impl Simulator {
             let cut = self.recent_rx.len() - keep;
             self.recent_rx.drain(..cut);
         }
-        let mut items = Vec::new();
-        items.extend(self.decoder.feed(bytes));
+        let now = self.decoder_now();
+        let items: Vec<_> = self.decoder.handle_bytes(bytes, now).collect();
         let mut out = Vec::new();
         let boots = self.boots;
         for item in items {
             if !self.powered() || self.boots != boots {
                 break; // a power loss: the rest of the input went to a device that was resetting
             }
-            match item {
-                Ok(frame) => self.handle_frame(frame, &mut out),
-                Err(DecodeError::PayloadTooShort { msg_type, len, .. }) => {
-                    let seq = find_short_frame_seq(&self.recent_rx, msg_type, len).unwrap_or(0);
-                    self.send(
-                        &Message::Nak(Nak {
-                            msg_type,
-                            seq,
-                            code: ErrorCode::MalformedPayload,
-                        }),
-                        &mut out,
-                    );
-                }
-                // Bad CRC, oversize length, unknown version: counted by the decoder, never answered.
-                Err(_) => {}
-            }
+            self.handle_item(item, &mut out);
         }
         out
+    }
+
+    /// The decoder's idea of now: device time on the fixed epoch.
+    fn decoder_now(&self) -> std::time::Instant {
+        self.epoch + std::time::Duration::from_micros(self.now_us)
+    }
+
+    /// One decoded item: a frame to act on, or a rejection to answer (too short, another major) or only
+    /// count (bad CRC, oversize length, reserved bits, idle flush).
+    fn handle_item(&mut self, item: Result<Frame, DecodeError>, out: &mut Vec<u8>) {
+        match item {
+            Ok(frame) => self.handle_frame(frame, out),
+            Err(DecodeError::PayloadTooShort { msg_type, len, .. }) => {
+                let seq = find_short_frame_seq(&self.recent_rx, msg_type, len).unwrap_or(0);
+                self.send(
+                    &Message::Nak(Nak {
+                        msg_type,
+                        seq,
+                        code: ErrorCode::MalformedPayload,
+                    }),
+                    out,
+                );
+            }
+            // A CRC-valid frame of another major: answered in our own version, acted on in nothing
+            // else (docs/protocol.md 6).
+            Err(DecodeError::UnsupportedVersion { msg_type, seq, .. }) => {
+                self.send(
+                    &Message::Nak(Nak {
+                        msg_type,
+                        seq,
+                        code: ErrorCode::UnsupportedVersion,
+                    }),
+                    out,
+                );
+            }
+            // Bad CRC, oversize length, reserved bits, idle flushes: counted by the decoder, never answered.
+            Err(_) => {}
+        }
     }
 
     /// Advances device time to `now_us` and returns every frame due up to then (samples, headings, status),
@@ -315,10 +355,19 @@ impl Simulator {
             };
             let t_fault = self.faults.next_event_us();
             let t_boot = self.off_until_us.unwrap_or(u64::MAX);
-            if t_meas.min(t_status).min(t_fault).min(t_boot) > now_us {
+            let t_write = match self.writing {
+                Some((_, done_us, _)) if self.powered() => done_us,
+                _ => u64::MAX,
+            };
+            if t_meas.min(t_status).min(t_fault).min(t_boot).min(t_write) > now_us {
                 break;
             }
-            if t_fault <= t_meas.min(t_status).min(t_boot) {
+            if t_write <= t_meas.min(t_status).min(t_fault).min(t_boot) {
+                self.now_us = self.now_us.max(t_write);
+                if let Some((image, _, reply)) = self.writing.take() {
+                    self.finish_commit(image, reply, &mut out);
+                }
+            } else if t_fault <= t_meas.min(t_status).min(t_boot) {
                 self.now_us = self.now_us.max(t_fault);
                 for event in self.faults.take_events(t_fault, &mut out) {
                     match event {
@@ -351,6 +400,14 @@ impl Simulator {
             }
         }
         self.now_us = now_us;
+        // The idle flush of the receiver (docs/protocol.md 2.2): a false header stops holding the host's
+        // command once the line has been quiet for T_idle.
+        if self.powered() && self.plugged_in() {
+            self.decoder.handle_timeout(self.decoder_now());
+            while let Some(item) = self.decoder.next_frame() {
+                self.handle_item(item, &mut out);
+            }
+        }
         out
     }
 
@@ -369,6 +426,8 @@ impl Simulator {
     /// restart, streams restart at the power-up configuration, and a STATUS is sent at once.
     fn boot(&mut self, out: &mut Vec<u8>) {
         self.off_until_us = None;
+        // A write cut by the power loss never switched slots: the old image stays in force.
+        self.writing = None;
         self.boots = self.boots.wrapping_add(1);
         self.boot_us = self.now_us;
         if self.flash.is_some() {
@@ -380,7 +439,9 @@ impl Simulator {
             self.error = DeviceError::None;
         }
         self.staged = self.committed;
-        self.decoder = Decoder::new();
+        self.decoder = Decoder::with_idle_timeout(self.idle_timeout);
+        self.accel_window.clear();
+        self.field_reference = None;
         self.recent_rx.clear();
         self.tx_seq = 0;
         self.counter = 0;
@@ -419,6 +480,7 @@ impl Simulator {
             }
         }
         let sample = self.sample_of(t_us, counter, &truth);
+        let conditions = self.update_conditions(&sample);
         if self.streams.contains(StreamSet::SAMPLE) {
             if self.send_within(&Message::Sample(sample), budget, out) {
                 self.dropped_since_sent = false;
@@ -428,7 +490,7 @@ impl Simulator {
             }
         }
         if self.streams.contains(StreamSet::HEADING) && counter % self.heading_every == 0 {
-            let heading = self.heading_of(&sample);
+            let heading = self.heading_of(&sample, conditions);
             self.send_within(&Message::Heading(heading), budget, out);
         }
     }
@@ -469,13 +531,56 @@ impl Simulator {
         }
     }
 
-    /// Whether the committed image is a calibration rather than the factory values.
+    /// CALIBRATION_VALID (4.12.1): the committed image passed its CRC check (the flash boot, or the commit
+    /// that installed it) and its `calibration_id` is not 0.
     fn calibration_valid(&self) -> bool {
-        self.committed != self.factory && self.error != DeviceError::ParamStoreCorrupt
+        self.committed.calibration_id() != 0 && self.error != DeviceError::ParamStoreCorrupt
     }
 
-    /// The device's own solution for a sample, from the COMMITTED parameters only.
-    fn heading_of(&self, s: &Sample) -> Heading {
+    /// ACCEL_DYNAMIC for this sample, and the FIELD_ANOMALY references moved on (4.12.1): every sample
+    /// counts, HEADING or not, with the committed parameters.
+    fn update_conditions(&mut self, s: &Sample) -> (bool, Option<(f64, f64)>) {
+        let p = &self.committed;
+        let a = Vector3::from(p.correct_accel(s.accel_raw));
+        let m = Vector3::from(p.correct_mag(s.mag_set_raw, s.mag_reset_raw));
+        let t_us = u64::from(s.timestamp_us);
+        let window_us = (HeadingFlags::ACCEL_DYNAMIC_WINDOW_S * 1e6) as u64;
+        self.accel_window.push_back((t_us, a.norm()));
+        while self
+            .accel_window
+            .front()
+            .is_some_and(|(t, _)| t_us.saturating_sub(*t) > window_us || *t > t_us)
+        {
+            self.accel_window.pop_front();
+        }
+        let n = self.accel_window.len() as f64;
+        let mean = self.accel_window.iter().map(|(_, x)| x).sum::<f64>() / n;
+        let var = self
+            .accel_window
+            .iter()
+            .map(|(_, x)| (x - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        let dynamic = HeadingFlags::accel_dynamic(a.norm(), var.sqrt());
+        let reference = self.field_reference;
+        if !dynamic {
+            if let Some(att) = attitude(&a, &m) {
+                let alpha =
+                    (1.0 / f64::from(self.rate_hz.max(1))) / HeadingFlags::FIELD_REFERENCE_TAU_S;
+                self.field_reference = Some(match self.field_reference {
+                    None => (att.field, att.dip_deg),
+                    Some((f, d)) => (f + alpha * (att.field - f), d + alpha * (att.dip_deg - d)),
+                });
+            }
+        }
+        // The anomaly is judged against the references as they were before this sample.
+        (dynamic, reference)
+    }
+
+    /// The device's own solution for a sample, from the COMMITTED parameters only, with the condition flags
+    /// of 4.12.1 (`conditions` from [`update_conditions`](Self::update_conditions)).
+    fn heading_of(&self, s: &Sample, conditions: (bool, Option<(f64, f64)>)) -> Heading {
+        let (dynamic, reference) = conditions;
         let p = &self.committed;
         let a = Vector3::from(p.correct_accel(s.accel_raw));
         let m = Vector3::from(p.correct_mag(s.mag_set_raw, s.mag_reset_raw));
@@ -483,7 +588,7 @@ impl Simulator {
         if self.calibration_valid() {
             flags = flags | HeadingFlags::CALIBRATION_VALID;
         }
-        if (a.norm() - G_MPS2).abs() > ACCEL_DYNAMIC_MPS2 {
+        if dynamic {
             flags = flags | HeadingFlags::ACCEL_DYNAMIC;
         }
         let mut h = Heading {
@@ -500,12 +605,13 @@ impl Simulator {
         let Some(att) = attitude(&a, &m) else {
             return h;
         };
-        if att.pitch_deg.abs() > TILT_LIMIT_DEG {
+        if HeadingFlags::tilt_limit(att.roll_deg, att.pitch_deg) {
             flags = flags | HeadingFlags::TILT_LIMIT;
-        } else {
+        }
+        if 90.0 - att.pitch_deg.abs() > PITCH_UNDEFINED_DEG {
             flags = flags | HeadingFlags::HEADING_VALID;
         }
-        if !FIELD_RANGE_UT.contains(&att.field) {
+        if HeadingFlags::field_anomaly(att.field, att.dip_deg, reference) {
             flags = flags | HeadingFlags::FIELD_ANOMALY;
         }
         h.heading_raw = centideg_360(att.heading_deg);
@@ -590,7 +696,42 @@ impl Simulator {
         Ok(())
     }
 
+    /// The end of a commit's flash write: the image is in force (or the write failed), COMMIT_DONE says so.
+    fn finish_commit(&mut self, image: ParamImage, reply: bool, out: &mut Vec<u8>) {
+        let status = match self.store(image) {
+            Ok(()) => ErrorCode::Ok,
+            Err(e) => {
+                tracing::warn!("simulated flash write failed: {e}");
+                ErrorCode::StorageFailure
+            }
+        };
+        let done = Message::CommitDone(CommitDone {
+            status,
+            stored_crc: self.committed.crc32c(),
+        });
+        if reply {
+            self.send(&done, out);
+        }
+        if status == ErrorCode::Ok {
+            self.set_error(DeviceError::None, out);
+        }
+    }
+
     fn handle_frame(&mut self, frame: Frame, out: &mut Vec<u8>) {
+        // While a commit is being written, nothing may change the images (docs/protocol.md 5.5); reads and
+        // DEVICE_INFO are still answered (the committed bank is the old image until the switch).
+        if self.writing.is_some()
+            && matches!(
+                frame.message,
+                Message::ParamSet(_)
+                    | Message::ParamCommit(_)
+                    | Message::ParamDiscard
+                    | Message::FactoryReset(_)
+            )
+        {
+            self.reply_nak(&frame, ErrorCode::Busy, out);
+            return;
+        }
         match &frame.message {
             Message::DeviceInfoRequest => {
                 let info = self.info;
@@ -695,23 +836,14 @@ impl Simulator {
                         return;
                     }
                 }
-                let status = match self.store(self.staged) {
-                    Ok(()) => ErrorCode::Ok,
-                    Err(e) => {
-                        tracing::warn!("simulated flash write failed: {e}");
-                        ErrorCode::StorageFailure
-                    }
-                };
-                let done = Message::CommitDone(CommitDone {
-                    status,
-                    stored_crc: self.committed.crc32c(),
-                });
-                if fault == CommandFault::None {
-                    self.send(&done, out);
+                let reply = fault == CommandFault::None;
+                if self.flash_write_us > 0 {
+                    // A slow flash: COMMIT_DONE comes from `tick` when the write is done.
+                    let done_us = self.now_us.saturating_add(self.flash_write_us);
+                    self.writing = Some((self.staged, done_us, reply));
+                    return;
                 }
-                if status == ErrorCode::Ok {
-                    self.set_error(DeviceError::None, out);
-                }
+                self.finish_commit(self.staged, reply, out);
             }
             Message::ParamDiscard => {
                 self.staged = self.committed;

@@ -239,6 +239,11 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
         "{text}"
     );
     assert!(!output.exists(), "nothing may be written");
+    assert_eq!(
+        compassd::exit::code_for(&err),
+        compassd::exit::DATAERR,
+        "{text}"
+    );
 
     compassd::run_cli(args(true)).unwrap();
     let file = compassd::calsetup::load_calibration(&output).unwrap();
