@@ -261,7 +261,19 @@ pub async fn serve_heading(
         let rate_hz = sample_rate_hz(&config.device)?;
         let task = {
             let (t, c, g) = (transport.clone(), config.clone(), generation.clone());
-            tokio::spawn(async move { serve_device(t, c, rate_hz, state, outputs, g).await })
+            // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
+            let here = (c.location.source == compassd_config::LocationSource::Gpsd).then(|| {
+                let start = c
+                    .location
+                    .position()
+                    .map(|(lat, lon, alt)| crate::gpsd::Fix {
+                        latitude_deg: lat,
+                        longitude_deg: lon,
+                        altitude_m: alt,
+                    });
+                crate::gpsd::follow_position(c.location.gpsd, start, g.clone())
+            });
+            tokio::spawn(async move { serve_device(t, c, rate_hz, state, outputs, here, g).await })
         };
         // Wait for shutdown or a reload request.
         let reload = loop {
@@ -314,9 +326,10 @@ async fn serve_device(
     rate_hz: u16,
     state: StateDir,
     outputs: Outputs,
+    here: Option<FieldHereRx>,
     shutdown: CancellationToken,
 ) {
-    serve_until_shutdown(transport, config, rate_hz, state, &outputs, shutdown).await;
+    serve_until_shutdown(transport, config, rate_hz, state, &outputs, here, shutdown).await;
     let s = outputs.stats();
     tracing::info!(
         clients_accepted = s.accepted,
@@ -336,8 +349,12 @@ async fn serve_until_shutdown(
     rate_hz: u16,
     state: StateDir,
     outputs: &Outputs,
+    here: Option<FieldHereRx>,
     shutdown: CancellationToken,
 ) {
+    // The configured position's declination, computed once (explicit, else the World Magnetic Model's).
+    let configured_declination =
+        crate::calsetup::location_field(&config.location, crate::calsetup::today()).0;
     let initial = Duration::from_millis(config.device.reconnect_initial_ms.max(10));
     let max = Duration::from_millis(
         config
@@ -376,6 +393,8 @@ async fn serve_until_shutdown(
                 let (mut link, mut events) = DeviceLink::new(io, timeout);
                 let session = Session {
                     config: &config,
+                    here: here.as_ref(),
+                    configured_declination,
                     rate_hz,
                     state: &state,
                     outputs,
@@ -446,8 +465,15 @@ fn chain_text(e: &dyn std::error::Error) -> String {
     text
 }
 
+/// The World Magnetic Model's field at the vehicle's position from gpsd, as it moves.
+type FieldHereRx = tokio::sync::watch::Receiver<Option<crate::gpsd::FieldHere>>;
+
 struct Session<'a> {
     config: &'a Config,
+    /// The field at the position gpsd reports (`location.source = "gpsd"`).
+    here: Option<&'a FieldHereRx>,
+    /// `location.declination_deg`, else the World Magnetic Model's at the configured position.
+    configured_declination: Option<f64>,
     /// The SAMPLE rate, converted once from `config.device.sample_rate_hz`.
     rate_hz: u16,
     state: &'a StateDir,
@@ -458,19 +484,31 @@ struct Session<'a> {
 }
 
 impl Session<'_> {
-    /// Publishes a heading; the first one tells systemd the service is ready.
+    /// The declination now: `location.declination_deg` when given, else the World Magnetic Model's at the
+    /// position from gpsd (as the vehicle moves), else at the configured position.
+    fn declination_now(&self) -> Option<f64> {
+        self.config.location.declination_deg.or_else(|| {
+            self.here
+                .and_then(|rx| rx.borrow().map(|h| h.declination_deg))
+                .or(self.configured_declination)
+        })
+    }
+
+    /// Publishes a heading, with the declination where the vehicle is now (true heading follows it); the first
+    /// one tells systemd the service is ready.
     fn publish(&mut self, r: &HeadingOutput) {
-        self.outputs.publish(r);
+        let mut r = r.clone();
+        if let Some(d) = self.declination_now() {
+            r.declination_deg = Some(d);
+            r.true_heading_deg = r
+                .heading_deg
+                .map(|h| compassd_model::heading::wrap_360(h + d));
+        }
+        self.outputs.publish(&r);
         if !*self.ready {
             *self.ready = true;
             let _ = notify::ready();
         }
-    }
-
-    /// The declination at the configured location: `location.declination_deg`, else the World Magnetic
-    /// Model's at `latitude_deg`/`longitude_deg` today.
-    fn location_declination(&self) -> Option<f64> {
-        crate::calsetup::location_field(&self.config.location, crate::calsetup::today()).0
     }
 
     /// Reads the module's committed image and decides which calibration serves heading.
@@ -494,7 +532,7 @@ impl Session<'_> {
                 in_module: true,
                 // Where the vehicle is now beats where it was calibrated.
                 declination_deg: self
-                    .location_declination()
+                    .declination_now()
                     .or(image.declination_deg().map(f64::from)),
                 predicted_heading_error_deg: known.map(|f| f.quality.predicted_heading_error_deg),
                 field_ut: known.and_then(|f| f.conditions.field_ut),
@@ -502,7 +540,7 @@ impl Session<'_> {
                 id: Some(id),
             }));
         }
-        let here = self.location_declination();
+        let here = self.declination_now();
         Ok(host.map(|f| ActiveCalibration {
             corrector: f.corrector(),
             in_module: false,

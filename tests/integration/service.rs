@@ -314,3 +314,117 @@ async fn gpsd_reports_the_heading_with_the_declination_from_the_location() {
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
 }
+
+/// Reads NMEA until HDG's variation is within 0.06° of `want` (the service takes a few seconds to get a fix).
+async fn wait_for_variation(nmea: &mut tokio::io::Lines<BufReader<TcpStream>>, want: f64) {
+    loop {
+        let line = nmea.next_line().await.unwrap().unwrap();
+        let f = check_nmea(&format!("{line}\r\n")).unwrap();
+        if f[0] == "HCHDG" && !f[4].is_empty() {
+            let v: f64 = f[4].parse().unwrap();
+            let signed = if f[5] == "W" { -v } else { v };
+            if (signed - want).abs() < 0.06 {
+                return;
+            }
+        }
+    }
+}
+
+/// A GNSS receiver on loopback for gpsd: RMC and GGA at 4 Hz at the position in `at` (degrees).
+async fn fake_gnss(at: std::sync::Arc<std::sync::Mutex<(f64, f64)>>) -> u16 {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let port = listener.local_addr().unwrap().port();
+    tokio::spawn(async move {
+        while let Ok((mut sock, _)) = listener.accept().await {
+            let at = at.clone();
+            tokio::spawn(async move {
+                let nmea = |body: String| {
+                    let ck = body.bytes().fold(0u8, |a, b| a ^ b);
+                    format!("${body}*{ck:02X}\r\n")
+                };
+                let dm = |v: f64, pos: char, neg: char, width: usize| {
+                    let a = v.abs();
+                    let d = a.trunc();
+                    let m = (a - d) * 60.0;
+                    (
+                        format!("{:0width$}{:07.4}", d as u32, m, width = width),
+                        if v >= 0.0 { pos } else { neg },
+                    )
+                };
+                for k in 0u32.. {
+                    let (lat, lon) = *at.lock().unwrap();
+                    let (la, ns) = dm(lat, 'N', 'S', 2);
+                    let (lo, ew) = dm(lon, 'E', 'W', 3);
+                    let t = format!("12{:02}{:02}.00", (k / 240) % 60, (k / 4) % 60);
+                    let text = nmea(format!(
+                        "GPRMC,{t},A,{la},{ns},{lo},{ew},0.0,0.0,150626,,,A"
+                    )) + &nmea(format!(
+                        "GPGGA,{t},{la},{ns},{lo},{ew},1,08,0.9,10.0,M,20.0,M,,"
+                    ));
+                    if tokio::io::AsyncWriteExt::write_all(&mut sock, text.as_bytes())
+                        .await
+                        .is_err()
+                    {
+                        return;
+                    }
+                    tokio::time::sleep(Duration::from_millis(250)).await;
+                }
+            });
+        }
+    });
+    port
+}
+
+/// Issue 10: `location.source = "gpsd"`: the service follows the vehicle's position from a real gpsd (fed by a
+/// GNSS receiver on loopback) and HDG's variation is the World Magnetic Model's declination there, also after
+/// the vehicle has moved.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_declination_follows_the_position_from_gpsd() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 33, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+    // Oslo, then Boston: declinations of about +4° and -14°.
+    let (oslo, boston) = ((59.91, 10.75), (42.36, -71.06));
+    let at = std::sync::Arc::new(std::sync::Mutex::new(oslo));
+    let gnss_port = fake_gnss(at.clone()).await;
+    let (nmea_port, gpsd_port) = (free_port(), free_port());
+    let mut gpsd = std::process::Command::new(gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+        .arg(dir.path().join("gpsd.pid"))
+        .arg(format!("tcp://127.0.0.1:{gnss_port}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts");
+    let mut config = Config::default();
+    config.device.port = Some(sim.handle.device_path().to_path_buf());
+    config.output.nmea_tcp = Some(format!("127.0.0.1:{nmea_port}").parse().unwrap());
+    config.location.source = compassd_config::LocationSource::Gpsd;
+    config.location.gpsd = format!("127.0.0.1:{gpsd_port}").parse().unwrap();
+    config.service.state_dir = dir.path().join("state");
+    let shutdown = CancellationToken::new();
+    let spec = TransportSpec::Serial {
+        path: sim.handle.device_path().to_path_buf(),
+        baud: 115_200,
+    };
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
+    let wmm = |(lat, lon): (f64, f64)| {
+        compassd_model::geo::local_field(lat, lon, 0.0, compassd::calsetup::today())
+            .unwrap()
+            .declination_deg
+    };
+    let mut nmea = BufReader::new(connect_retry(nmea_port).await).lines();
+    let result = async {
+        wait_for_variation(&mut nmea, wmm(oslo)).await;
+        *at.lock().unwrap() = boston;
+        wait_for_variation(&mut nmea, wmm(boston)).await;
+    };
+    let outcome = tokio::time::timeout(Duration::from_secs(90), result).await;
+    let _ = gpsd.kill();
+    let _ = gpsd.wait();
+    outcome.expect("the declination did not follow the position");
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}
