@@ -27,7 +27,7 @@ use crate::calfile::CalibrationFile;
 use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
-use crate::stream::{detector_sample, DeviceClock};
+use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
 use compassd_host::writeback::write_image;
@@ -580,6 +580,7 @@ impl Session<'_> {
         ));
         let mut health = HealthMonitor::new(self.config);
         let mut clock = DeviceClock::default();
+        let mut spikes = SpikeFilter::default();
         let mut heading_clock = DeviceClock::default();
         loop {
             let event = tokio::select! {
@@ -627,6 +628,17 @@ impl Session<'_> {
                     self.publish(&r);
                 }
                 Some(DeviceEvent::Sample(s, arrived)) => {
+                    // A single sample that jumps against both neighbours is a corruption the CRC let
+                    // through: dropped (and counted), at the cost of one sample of delay.
+                    let Some((s, arrived)) = spikes.push(s, arrived) else {
+                        if spikes.dropped().is_power_of_two() {
+                            tracing::warn!(
+                                dropped = spikes.dropped(),
+                                "SAMPLE frames dropped as single-sample jumps (corrupted on the link)"
+                            );
+                        }
+                        continue;
+                    };
                     let t = clock.seconds(s.timestamp_us);
                     let sample = detector_sample(&s, t);
                     if health.push(sample, cal.as_ref()) {

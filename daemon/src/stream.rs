@@ -74,3 +74,122 @@ impl RawRecorder {
         self.out.flush()
     }
 }
+
+/// Drops a single SAMPLE that jumps against both its neighbours: what a corruption that escaped the CRC looks
+/// like (`docs/protocol.md` 2.3 states that rate: about one in half a million corrupted frames), since a real
+/// motion is continuous over 10 ms. It delays the stream by one sample to see the next one.
+///
+/// A sample `c` between `p` and `n` is dropped when, on any of the nine raw channels (accelerometer, set and
+/// reset magnetometer), `|c − (p + n)/2| > 8·|n − p| + floor`, with `floor` = 2 % of the channel's full scale
+/// (655 counts): a jump far beyond the motion the neighbours show. A jump that persists (the module really
+/// moved, or a magnet came) is a step, not a spike: it is kept. A counter gap between the three (lost frames)
+/// disables the test for them, since the neighbours are then not 10 ms apart.
+/// `T` travels with each sample (e.g. its arrival time).
+#[derive(Debug)]
+pub struct SpikeFilter<T = ()> {
+    prev: Option<WireSample>,
+    held: Option<(WireSample, T)>,
+    dropped: u64,
+}
+
+impl<T> Default for SpikeFilter<T> {
+    fn default() -> Self {
+        Self {
+            prev: None,
+            held: None,
+            dropped: 0,
+        }
+    }
+}
+
+/// Floor of the spike test, counts (2 % of an i16 channel's full scale).
+pub const SPIKE_FLOOR_COUNTS: f64 = 655.0;
+
+fn channels(s: &WireSample) -> [f64; 9] {
+    let mut out = [0.0; 9];
+    for (k, v) in s
+        .accel_raw
+        .iter()
+        .chain(&s.mag_set_raw)
+        .chain(&s.mag_reset_raw)
+        .enumerate()
+    {
+        out[k] = f64::from(*v);
+    }
+    out
+}
+
+impl<T> SpikeFilter<T> {
+    /// Takes the next sample; gives back the one before it, unless that one was a spike.
+    pub fn push(&mut self, next: WireSample, with: T) -> Option<(WireSample, T)> {
+        let (held, held_with) = self.held.replace((next, with))?;
+        if let Some(prev) = &self.prev {
+            if self.is_spike(prev, &held) {
+                self.dropped += 1;
+                return None;
+            }
+        }
+        self.prev = Some(held);
+        Some((held, held_with))
+    }
+
+    fn is_spike(&self, p: &WireSample, c: &WireSample) -> bool {
+        let Some((n, _)) = &self.held else {
+            return false;
+        };
+        let consecutive =
+            c.counter.wrapping_sub(p.counter) == 1 && n.counter.wrapping_sub(c.counter) == 1;
+        if !consecutive {
+            return false;
+        }
+        let (p, c, n) = (channels(p), channels(c), channels(n));
+        (0..9).any(|k| {
+            (c[k] - 0.5 * (p[k] + n[k])).abs() > 8.0 * (n[k] - p[k]).abs() + SPIKE_FLOOR_COUNTS
+        })
+    }
+
+    /// Samples dropped as spikes so far.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(counter: u32, ax: i16) -> WireSample {
+        WireSample {
+            timestamp_us: counter * 10_000,
+            counter,
+            accel_raw: [ax, 100, -16_000],
+            mag_set_raw: [300, -200, 500],
+            mag_reset_raw: [-280, 220, -480],
+            temperature_raw: 2500,
+            status: compassd_protocol::SampleStatus(0),
+        }
+    }
+
+    #[test]
+    fn a_single_jump_is_dropped_a_step_and_a_motion_are_kept() {
+        let mut f = SpikeFilter::<()>::default();
+        let mut out = Vec::new();
+        // Smooth motion, then one corrupted sample (bit 14 flipped), then a real step that persists.
+        let ax = [0i16, 10, 20, 30, 30 + 16_384, 40, 50, 5000, 5010, 5020];
+        for (i, &a) in ax.iter().enumerate() {
+            out.extend(f.push(sample(i as u32, a), ()).map(|(s, ())| s));
+        }
+        let kept: Vec<i16> = out.iter().map(|s| s.accel_raw[0]).collect();
+        assert_eq!(kept, [0, 10, 20, 30, 40, 50, 5000, 5010]);
+        assert_eq!(f.dropped(), 1);
+        // A gap in the counter (lost frames): no judgement.
+        let mut g = SpikeFilter::<()>::default();
+        let kept: Vec<i16> = [(0, 0), (1, 10), (5, 16_000), (6, 20), (7, 30)]
+            .iter()
+            .filter_map(|&(c, a)| g.push(sample(c, a), ()))
+            .map(|(s, ())| s.accel_raw[0])
+            .collect();
+        assert_eq!(kept, [0, 10, 16_000, 20]);
+        assert_eq!(g.dropped(), 0);
+    }
+}
