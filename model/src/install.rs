@@ -719,6 +719,35 @@ mod tests {
         );
     }
 
+    /// `--known-heading`: stopped at 123° (small tilts), hard iron only, soft iron neutral and marked so.
+    #[test]
+    fn hard_iron_from_a_known_heading() {
+        let h = Vector3::new(8.0, -5.0, 12.0);
+        let r = reference();
+        let stops: Vec<VehiclePose> = (0..5)
+            .map(|k| {
+                let c = crate::frame::body_from_ned(123.0, 0.5 * k as f64, -0.3 * k as f64);
+                VehiclePose {
+                    t_start_s: k as f64,
+                    down: c * Vector3::z(),
+                    field_ut: c * crate::frame::field_ned(r.field_ut, r.dip_deg) + h,
+                    field_sigma_ut: 0.02,
+                    down_sigma_rad: 1e-4,
+                }
+            })
+            .collect();
+        let inst = hard_iron_from_known_heading(&stops, r, 123.0).unwrap();
+        // The small-angle tilt frame of `expected_body_field` differs from ZYX Euler by ~pitch·roll/2.
+        assert!(
+            (inst.hard_iron_ut - h).norm() < 0.05,
+            "{}",
+            inst.hard_iron_ut
+        );
+        assert_eq!(inst.soft_iron, Matrix3::identity());
+        assert_eq!(inst.held, vec![Held::HeadingOffset, Held::VerticalSoftIron]);
+        assert_eq!(inst.parameter_names, ["hx_ut", "hy_ut", "hz_ut"]);
+    }
+
     #[test]
     fn a_half_circle_is_refused_naming_the_headings() {
         let (a, h) = sample_installation();
