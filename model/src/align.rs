@@ -86,12 +86,6 @@ impl DipAlignment {
             .collect()
     }
 
-    /// The weighted Jacobian row `∂rᵢ/∂(φ, θ, ψ, sin δ)` of each pose (the alignment problem's).
-    pub fn weighted_rows(&self, pairs: &[DirectionPair]) -> Vec<Vector4<f64>> {
-        let dm = misalignment_matrix_derivatives(&self.angles_rad);
-        pairs.iter().map(|p| dip_jacobian_row(&dm, p)).collect()
-    }
-
     /// [`DipAlignment::judge`] for many poses at once.
     pub fn judge_all(&self, pairs: &[DirectionPair]) -> Vec<PoseResidual> {
         let mt = self.mag_to_body();
@@ -108,7 +102,6 @@ impl DipAlignment {
                     residual: (pose_sin.asin() - dip).to_degrees(),
                     sigma: (pair.sigma_rad / cos_dip).to_degrees(),
                     leverage: leverage.max(0.0),
-                    extra_variance: 0.0,
                 }
             })
             .collect()

@@ -554,90 +554,48 @@ fn fit_triad(
     }
 }
 
-/// The unit directions of every pose for the alignment fit, with the 1σ of `down·field` from the pose's own
-/// noise (the scalar fits' uncertainty is added to the residual's variance where the poses are judged:
-/// [`dip_calibration_variance`]).
+/// The unit directions of every pose for the alignment fit, with the 1σ of `down·field`: the poses' own noise
+/// and, when the triads' covariances are given, the uncertainty of the two scalar calibrations themselves
+/// (which matters with few poses, where the nine parameters are known to about the poses' own noise).
 fn direction_pairs(
     poses: &[&Pose],
     accel: &ScalarParams,
     mag: &ScalarParams,
+    covariances: Option<(&SMatrix<f64, 9, 9>, &SMatrix<f64, 9, 9>)>,
 ) -> Option<Vec<DirectionPair>> {
     let ca = accel.correction()?;
     let cm = mag.correction()?;
+    // `∂N/∂p` of each triad, once for all poses.
+    let dn = match covariances {
+        Some(_) => Some((
+            crate::scalar::sensitivity_derivatives(accel)?,
+            crate::scalar::sensitivity_derivatives(mag)?,
+        )),
+        None => None,
+    };
     poses
         .iter()
         .map(|p| {
             let a = ca * (p.accel - accel.bias);
             let m = cm * (p.mag - mag.bias);
+            // Angular noise of each direction: the per-axis noise through the correction, over the magnitude.
+            let sa = (ca * p.accel_sigma).norm() / a.norm();
+            let sm = (cm * p.mag_sigma).norm() / m.norm();
             let down = (-a).try_normalize(1e-300)?;
             let field = m.try_normalize(1e-300)?;
-            // 1σ of s = d·n from each reading's per-axis noise, to first order: ∂s/∂a = −(I − ddᵀ)n/|a|,
-            // ∂s/∂m = (I − nnᵀ)d/|m|, through the corrections to the raw axes. Only the noise across each
-            // direction, in the plane of the two, moves the dip.
-            let ga = ca.transpose() * (-(field - down * down.dot(&field)) / a.norm());
-            let gm = cm.transpose() * ((down - field * field.dot(&down)) / m.norm());
-            let var: f64 = (0..3)
-                .map(|j| (ga[j] * p.accel_sigma[j]).powi(2) + (gm[j] * p.mag_sigma[j]).powi(2))
-                .sum();
+            let mut var = sa * sa + sm * sm;
+            if let (Some((cov_a, cov_m)), Some((dn_a, dn_m))) = (covariances, dn.as_ref()) {
+                // ∂(d·n)/∂p through each direction: nᵀ·∂d/∂p_a and dᵀ·∂n/∂p_m.
+                let ga = direction_gradient(dn_a, &ca, &a, &(-field));
+                let gm = direction_gradient(dn_m, &cm, &m, &down);
+                var +=
+                    (ga.transpose() * cov_a * ga)[(0, 0)] + (gm.transpose() * cov_m * gm)[(0, 0)];
+            }
             Some(DirectionPair {
                 down,
                 field,
                 sigma_rad: var.sqrt().max(1e-6),
             })
-        })
-        .collect()
-}
-
-/// Per pose, the variance the two scalar fits' own uncertainty adds to its dip residual, in units of its σ²:
-/// with `gᵢ = ∂sᵢ/∂(p_a, p_m)/σᵢ` (`sᵢ = dᵢᵀMᵀnᵢ`) and the alignment's weighted rows `jᵢ`, a parameter
-/// error `δp` moves the weighted residual by `qᵢᵀδp`, `qᵢ = gᵢ − (Σₖ jₖgₖᵀ)ᵀ C jᵢ` over the poses of the
-/// alignment fit (which absorbs the common part), `C` its `(JᵀJ)⁻¹`; its variance is `qᵢᵀ Σ qᵢ`.
-fn dip_calibration_variance(
-    poses: &[&Pose],
-    (accel, cov_a): (&ScalarParams, &SMatrix<f64, 9, 9>),
-    (mag, cov_m): (&ScalarParams, &SMatrix<f64, 9, 9>),
-    alignment: &DipAlignment,
-    pairs: &[DirectionPair],
-    fit_set: &[usize],
-) -> Vec<f64> {
-    let (Some(ca), Some(cm), Some(dn_a), Some(dn_m)) = (
-        accel.correction(),
-        mag.correction(),
-        crate::scalar::sensitivity_derivatives(accel),
-        crate::scalar::sensitivity_derivatives(mag),
-    ) else {
-        return vec![0.0; poses.len()];
-    };
-    let m = alignment.m_matrix();
-    let mt = m.transpose();
-    let g: Vec<nalgebra::SVector<f64, 18>> = poses
-        .iter()
-        .zip(pairs)
-        .map(|(p, pair)| {
-            let a = ca * (p.accel - accel.bias);
-            let f = cm * (p.mag - mag.bias);
-            // d = −â: ∂(dᵀMᵀn)/∂p_a = ∂(âᵀ(−Mᵀn)); ∂(dᵀMᵀn)/∂p_m = ∂(n̂ᵀ(M d)).
-            let ga = direction_gradient(&dn_a, &ca, &a, &(-(mt * pair.field)));
-            let gm = direction_gradient(&dn_m, &cm, &f, &(m * pair.down));
-            let mut out = nalgebra::SVector::<f64, 18>::zeros();
-            out.fixed_rows_mut::<9>(0).copy_from(&ga);
-            out.fixed_rows_mut::<9>(9).copy_from(&gm);
-            out / pair.sigma_rad
-        })
-        .collect();
-    let rows = alignment.weighted_rows(pairs);
-    let mut a = nalgebra::SMatrix::<f64, 4, 18>::zeros();
-    for &k in fit_set {
-        a += rows[k] * g[k].transpose();
-    }
-    let c = alignment.information_inv;
-    let ct_a = c * a; // 4×18
-    g.iter()
-        .zip(&rows)
-        .map(|(gi, ji)| {
-            let q = gi - ct_a.transpose() * ji;
-            let (qa, qm) = (q.fixed_rows::<9>(0), q.fixed_rows::<9>(9));
-            (qa.transpose() * cov_a * qa)[(0, 0)] + (qm.transpose() * cov_m * qm)[(0, 0)]
         })
         .collect()
 }
@@ -940,7 +898,7 @@ pub fn calibrate_with_consistency(
         };
         pa = fa.params;
         pm = fm.params;
-        let pairs = direction_pairs(&all, &pa, &pm)
+        let pairs = direction_pairs(&all, &pa, &pm, Some((&fa.covariance, &fm.covariance)))
             .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
         let (alignment, align_set) = robust_alignment(&pairs, &set, settings)?;
         let mut in_set = vec![false; n];
@@ -950,18 +908,7 @@ pub fn calibrate_with_consistency(
         let (Some(ja), Some(jm)) = (fa.judge_all(&obs_a), fm.judge_all(&obs_m)) else {
             return Err(CalibrationError::Alignment(FitError::Degenerate));
         };
-        let mut jd = alignment.judge_all(&pairs);
-        let extra = dip_calibration_variance(
-            &all,
-            (&pa, &fa.covariance),
-            (&pm, &fm.covariance),
-            &alignment,
-            &pairs,
-            &align_set,
-        );
-        for (r, e) in jd.iter_mut().zip(extra) {
-            r.extra_variance = e;
-        }
+        let jd = alignment.judge_all(&pairs);
         let verdicts: Vec<(Verdict, [PoseResidual; 3])> = (0..n)
             .map(|i| {
                 let (ra, rm, rd) = (ja[i], jm[i], jd[i]);
@@ -1023,15 +970,14 @@ pub fn calibrate_with_consistency(
     let z_gate = settings.chi2_z();
     let mut detectable = [0.0f64; 3];
     let mut chi2 = [0.0f64; 3];
-    let mut extra = [0.0f64; 3];
     let mut min_redundancy = [1.0f64; 3];
     for &i in &set {
         for c in 0..3 {
             let r = &verdicts[i].1[c];
             min_redundancy[c] = min_redundancy[c].min(r.redundancy());
             chi2[c] += (r.residual / r.sigma).powi(2);
-            extra[c] += r.extra_variance;
-            detectable[c] = detectable[c].max(r.detectable(k + DETECTION_POWER_SIGMA));
+            let mdb = (k + DETECTION_POWER_SIGMA) * r.sigma / r.redundancy().max(1e-3).sqrt();
+            detectable[c] = detectable[c].max(mdb);
         }
     }
     let dofs = [
@@ -1039,9 +985,7 @@ pub fn calibrate_with_consistency(
         (set.len() - SCALAR_PARAM_COUNT) as f64,
         alignment.dip_residuals_deg.len().saturating_sub(4).max(1) as f64,
     ];
-    // The extra variance (the dip's dependence on both scalar fits) raises the expected χ² from `dof` to
-    // `dof + Σ eᵢ`: scale it back so the gate keeps its confidence.
-    let chi2_reduced: [f64; 3] = std::array::from_fn(|c| chi2[c] / (dofs[c] + extra[c]));
+    let chi2_reduced: [f64; 3] = std::array::from_fn(|c| chi2[c] / dofs[c]);
     let thresholds: [f64; 3] = std::array::from_fn(|c| chi2_quantile(dofs[c], z_gate) / dofs[c]);
     let criteria = [
         Criterion::GravityMagnitude,
@@ -1120,8 +1064,13 @@ pub fn calibrate_with_consistency(
     ) else {
         return Err(CalibrationError::Alignment(FitError::Degenerate));
     };
-    let used_pairs = direction_pairs(&used, &accel.params, &mag.params)
-        .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
+    let used_pairs = direction_pairs(
+        &used,
+        &accel.params,
+        &mag.params,
+        Some((&accel.covariance, &mag.covariance)),
+    )
+    .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
     let inf_d = f.alignment.influence_all(&used_pairs);
     let mut undetected = 0.0f64;
     for (slot, &i) in set.iter().enumerate() {

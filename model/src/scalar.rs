@@ -150,7 +150,6 @@ impl<'a> Judge<'a> {
             residual: u.norm() - self.q,
             sigma,
             leverage: leverage.max(0.0),
-            extra_variance: 0.0,
         }
     }
 }
@@ -443,32 +442,19 @@ pub struct PoseResidual {
     pub sigma: f64,
     /// Leverage `hᵢ = jᵢᵀ(JᵀJ)⁻¹jᵢ` of the pose in the fit (its redundancy is `1 − hᵢ`).
     pub leverage: f64,
-    /// Variance of the residual beyond the pose's own noise, in units of `σ²`: what the uncertainty of other
-    /// estimates the residual depends on adds (the dip residual depends on both scalar fits). 0 for the
-    /// scalar fits' own residuals.
-    pub extra_variance: f64,
 }
 
 impl PoseResidual {
-    /// The residual in units of its own standard deviation: `(|u| − Q)/(σ·√(1 − h + e))` for a pose that took
-    /// part in the fit (the fit absorbed part of it), `(|u| − Q)/(σ·√(1 + h + e))` for one that did not (the
-    /// fit's own uncertainty adds to it), `e` the extra variance. Under no disturbance it is standard normal
-    /// either way.
+    /// The residual in units of its own standard deviation: `(|u| − Q)/(σ·√(1 − h))` for a pose that took part
+    /// in the fit (the fit absorbed part of it), `(|u| − Q)/(σ·√(1 + h))` for one that did not (the fit's own
+    /// uncertainty adds to it). Under no disturbance it is standard normal either way.
     pub fn studentized(&self, in_fit: bool) -> f64 {
         let v = if in_fit {
             (1.0 - self.leverage).max(1e-3)
         } else {
             1.0 + self.leverage
         };
-        self.residual / (self.sigma * (v + self.extra_variance).sqrt())
-    }
-
-    /// The smallest disturbance of this pose (in the residual's unit) that the test `|t| > k` catches with
-    /// `z_β` of power, `δ₀ = k + z_β`: it shows in the residual as `(1 − h)` of itself, against a standard
-    /// deviation `σ·√(1 − h + e)` (Baarda's minimal detectable bias).
-    pub fn detectable(&self, delta0: f64) -> f64 {
-        let r = self.redundancy().max(1e-3);
-        delta0 * self.sigma * (r + self.extra_variance).sqrt() / r
+        self.residual / (self.sigma * v.sqrt())
     }
 
     /// Redundancy `1 − h` of a pose in the fit: the share of a disturbance at this pose that shows in its own
