@@ -613,10 +613,12 @@ fn direction_gradient(
     // wᵀ(I − ûûᵀ)/|u|, then through ∂u/∂p.
     let wp = (w - uh * uh.dot(w)) / norm;
     let mut g = nalgebra::SVector::<f64, 9>::zeros();
+    // wpᵀN⁻¹(∂N)u = (N⁻ᵀwp)ᵀ(∂N)u: one product with N⁻ᵀ for all six entries.
+    let nw = n_inv.transpose() * wp;
     for (k, dnk) in dn.iter().enumerate() {
-        g[k] = -wp.dot(&(n_inv * (dnk * u)));
+        g[k] = -nw.dot(&(dnk * u));
     }
-    let db = -(n_inv.transpose() * wp);
+    let db = -nw;
     for axis in 0..3 {
         g[6 + axis] = db[axis];
     }

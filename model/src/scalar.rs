@@ -423,10 +423,12 @@ fn jacobian_row(
 ) -> SVector<f64, 9> {
     let k = w / q;
     let mut row = SVector::<f64, 9>::zeros();
+    // uᵀN⁻¹(∂N)u = (N⁻ᵀu)ᵀ(∂N)u: one product with N⁻ᵀ for all six entries.
+    let nu = n_inv.transpose() * u;
     for (col, dnk) in dn.iter().enumerate() {
-        row[col] = -k * u.dot(&(n_inv * (dnk * u)));
+        row[col] = -k * nu.dot(&(dnk * u));
     }
-    let db = -(n_inv.transpose() * u) * k;
+    let db = -nu * k;
     for axis in 0..3 {
         row[6 + axis] = db[axis];
     }
