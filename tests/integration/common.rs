@@ -165,3 +165,26 @@ pub fn chain(e: &dyn std::error::Error) -> String {
     }
     text
 }
+
+/// DEVICE_INFO of a fake module: protocol, parameter schema and parameter count as given.
+pub fn fake_device_info(
+    protocol: compassd_protocol::Version,
+    schema: u16,
+    count: u16,
+) -> compassd_protocol::DeviceInfo {
+    compassd_protocol::DeviceInfo {
+        model: compassd_protocol::DeviceInfo::model_field("AMR-9000"),
+        serial: 42,
+        firmware: compassd_protocol::FirmwareVersion {
+            major: 9,
+            minor: 0,
+            patch: 0,
+        },
+        protocol_version: protocol,
+        accel_counts_per_ms2: 1000.0,
+        mag_counts_per_ut: 100.0,
+        param_schema_version: schema,
+        param_count: count,
+        supported_rates: None,
+    }
+}

@@ -11,8 +11,7 @@ use compassd::live::LiveError;
 use compassd_host::link::{DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{open_serial, TransportError};
 use compassd_protocol::{
-    encode, Decoder, DeviceInfo, FirmwareVersion, Message, Version, PARAM_COUNT,
-    PARAM_SCHEMA_VERSION,
+    encode, Decoder, DeviceInfo, Message, Version, PARAM_COUNT, PARAM_SCHEMA_VERSION,
 };
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio_util::sync::CancellationToken;
@@ -236,21 +235,7 @@ fn fake_device(info: DeviceInfo) -> (DeviceLink, EventReceiver) {
 }
 
 fn device_info(protocol: Version, schema: u16) -> DeviceInfo {
-    DeviceInfo {
-        model: DeviceInfo::model_field("AMR-9000"),
-        serial: 42,
-        firmware: FirmwareVersion {
-            major: 9,
-            minor: 0,
-            patch: 0,
-        },
-        protocol_version: protocol,
-        accel_counts_per_ms2: 1000.0,
-        mag_counts_per_ut: 100.0,
-        param_schema_version: schema,
-        param_count: PARAM_COUNT as u16,
-        supported_rates: None,
-    }
+    crate::common::fake_device_info(protocol, schema, PARAM_COUNT as u16)
 }
 
 #[tokio::test]

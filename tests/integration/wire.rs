@@ -9,8 +9,8 @@ use std::time::Duration;
 use compassd_host::link::{DeviceLink, EventReceiver};
 use compassd_host::writeback::{write_image, WriteError};
 use compassd_protocol::{
-    encode, frame_crc, Decoder, DeviceInfo, FirmwareVersion, Message, ParamBank, ParamId,
-    ParamImage, Version, PARAM_SCHEMA_VERSION,
+    encode, frame_crc, Decoder, DeviceInfo, Message, ParamBank, ParamId, ParamImage, Version,
+    PARAM_SCHEMA_VERSION,
 };
 use compassd_sim::{BootImage, DeviceSettings, FlashStore, Scenario, SimConfig, Simulator};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -223,24 +223,6 @@ async fn status_prints_the_committed_crc_the_flash_holds() {
     assert_eq!(v["committed_crc32c"], format!("{crc:08x}"));
 }
 
-fn info(protocol: Version, schema: u16, count: u16) -> DeviceInfo {
-    DeviceInfo {
-        model: DeviceInfo::model_field("AMR-9000"),
-        serial: 42,
-        firmware: FirmwareVersion {
-            major: 9,
-            minor: 0,
-            patch: 0,
-        },
-        protocol_version: protocol,
-        accel_counts_per_ms2: 1000.0,
-        mag_counts_per_ut: 100.0,
-        param_schema_version: schema,
-        param_count: count,
-        supported_rates: None,
-    }
-}
-
 /// A fake module on a pty that answers DEVICE_INFO with `info` (in frames of major `header_major`) and
 /// counts (DEVICE_INFO requests, other commands). The returned file keeps the pty's slave open.
 fn fake_on_pty(
@@ -293,13 +275,25 @@ fn fake_on_pty(
 fn record_refuses_an_incompatible_module() {
     let cases = [
         (
-            info(Version::new(2, 0), PARAM_SCHEMA_VERSION, 26),
+            crate::common::fake_device_info(Version::new(2, 0), PARAM_SCHEMA_VERSION, 26),
             1,
             "protocol 2.0",
         ),
-        (info(Version::CURRENT, 2, 26), 1, "schema 2"),
-        (info(Version::CURRENT, 1, 27), 1, "27 parameters"),
-        (info(Version::CURRENT, 1, 26), 2, "protocol 2.0"),
+        (
+            crate::common::fake_device_info(Version::CURRENT, 2, 26),
+            1,
+            "schema 2",
+        ),
+        (
+            crate::common::fake_device_info(Version::CURRENT, 1, 27),
+            1,
+            "27 parameters",
+        ),
+        (
+            crate::common::fake_device_info(Version::CURRENT, 1, 26),
+            2,
+            "protocol 2.0",
+        ),
     ];
     let rt = tokio::runtime::Runtime::new().unwrap();
     for (info, header_major, said) in cases {
@@ -372,7 +366,8 @@ fn run_waits_for_an_incompatible_module_with_one_log_line() {
         .unwrap();
     let dir = tempfile::tempdir().unwrap();
     rt.block_on(async {
-        let (_keep, path, counts) = fake_on_pty(info(Version::CURRENT, 2, 26), 1);
+        let (_keep, path, counts) =
+            fake_on_pty(crate::common::fake_device_info(Version::CURRENT, 2, 26), 1);
         let port = std::net::TcpListener::bind("127.0.0.1:0")
             .unwrap()
             .local_addr()
@@ -445,6 +440,6 @@ fn dummy_outcome() -> compassd::LiveOutcome {
         write: None,
         elapsed_s: o.duration_s,
         samples: o.rows,
-        device: info(Version::CURRENT, 1, 26),
+        device: crate::common::fake_device_info(Version::CURRENT, 1, 26),
     }
 }
