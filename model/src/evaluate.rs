@@ -306,10 +306,25 @@ pub fn vehicle_installation(
     let hard_iron_ut = dir * rng.random_range(2.0..20.0);
     let sym = Matrix3::from_fn(|_, _| rng.random_range(-0.03..0.03));
     let soft_iron = Matrix3::identity() + (sym + sym.transpose()) * 0.5;
+    (
+        install_in_vehicle(bench, soft_iron, hard_iron_ut),
+        soft_iron,
+        hard_iron_ut,
+    )
+}
+
+/// `bench` bolted into a vehicle whose iron is `A` (`soft_iron`) and `h` (`hard_iron_ut`): with the module's own
+/// iron `S`, `h₀`, `h_sensor = S·(A·m + h) + h₀`, so the installed module has soft iron `S·A` and hard iron
+/// `S·h + h₀`.
+pub fn install_in_vehicle(
+    bench: &TruthModule,
+    soft_iron: Matrix3<f64>,
+    hard_iron_ut: Vector3<f64>,
+) -> TruthModule {
     let mut installed = bench.clone();
     installed.soft_iron = bench.soft_iron * soft_iron;
     installed.hard_iron_ut = bench.soft_iron * hard_iron_ut + bench.hard_iron_ut;
-    (installed, soft_iron, hard_iron_ut)
+    installed
 }
 
 /// A drive of `stops` stops at random headings (stratified, so a few dozen go round) on roads sloping up to

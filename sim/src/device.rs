@@ -130,10 +130,18 @@ impl Simulator {
         let flash = config.flash_path.as_ref().map(FlashStore::new);
         let (committed, generation, error) = boot_image(flash.as_ref(), factory);
         let truth = match &config.truth_path {
-            Some(p) => Some(TruthLog::create(p).map_err(|source| SimError::TruthFile {
-                path: p.clone(),
-                source,
-            })?),
+            Some(p) => Some(
+                TruthLog::create(
+                    p,
+                    scenario
+                        .vehicle
+                        .map(|v| (v, scenario.truth_module().environment)),
+                )
+                .map_err(|source| SimError::TruthFile {
+                    path: p.clone(),
+                    source,
+                })?,
+            ),
             None => None,
         };
         let rate_hz = dev.rate_hz.clamp(MIN_RATE_HZ, MAX_RATE_HZ);

@@ -42,7 +42,7 @@ pub use pty::{
     MAX_SPEED, TICK,
 };
 pub use rates::{MAX_RATE_HZ, MIN_RATE_HZ};
-pub use scenario::{DeviceSettings, ModuleSpec, MotionTiming, Scenario};
+pub use scenario::{DeviceSettings, ModuleSpec, MotionTiming, Scenario, VehicleSpec};
 pub use truthlog::TRUTH_HEADER;
 
 /// How a simulator is set up.

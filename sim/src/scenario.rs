@@ -34,6 +34,41 @@ pub struct Scenario {
     /// Fault injection; nothing is injected by default (see [`Faults`]).
     #[serde(default)]
     pub faults: Faults,
+    /// The vehicle the module is bolted into: its own iron on top of the module's. Absent = on the bench.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vehicle: Option<VehicleSpec>,
+}
+
+/// A vehicle's iron at the module (the installation layer of `../shared/docs/vehicle-notes.md`): the field the
+/// module sees is `A·m + h` for the Earth's field `m` in body axes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleSpec {
+    /// Hard iron `h` of the vehicle at the module, µT in body axes.
+    pub hard_iron_ut: nalgebra::Vector3<f64>,
+    /// Soft iron `A` of the vehicle (9 numbers, column-major; the identity is none).
+    pub soft_iron: nalgebra::Matrix3<f64>,
+}
+
+impl VehicleSpec {
+    /// The deviation the vehicle's iron causes, degrees (δ = magnetic − compass heading, east positive), for a
+    /// body at `body_from_ned` in the field of `env`: what a compass with a perfect module calibration but no
+    /// installation layer would be off by there.
+    pub fn deviation_deg(&self, body_from_ned: &nalgebra::Matrix3<f64>, env: &Environment) -> f64 {
+        use compassd_model::frame::field_ned;
+        use compassd_model::heading::{attitude, heading_difference_deg};
+        let accel = body_from_ned * nalgebra::Vector3::new(0.0, 0.0, -env.gravity_mps2);
+        let earth = body_from_ned * field_ned(env.field_ut, env.dip_deg);
+        match (
+            attitude(&accel, &earth),
+            attitude(&accel, &(self.soft_iron * earth + self.hard_iron_ut)),
+        ) {
+            (Some(truth), Some(compass)) => {
+                heading_difference_deg(truth.heading_deg, compass.heading_deg)
+            }
+            _ => f64::NAN,
+        }
+    }
 }
 
 fn default_motion() -> MotionScript {
@@ -49,6 +84,7 @@ impl Default for Scenario {
             motion: default_motion(),
             motion_settings: MotionTiming::default(),
             faults: Faults::default(),
+            vehicle: None,
         }
     }
 }
@@ -146,9 +182,16 @@ impl Scenario {
         Ok(())
     }
 
-    /// The truth module this scenario describes.
+    /// The truth module this scenario describes: the module, with the vehicle's iron folded in when it is
+    /// installed in one.
     pub fn truth_module(&self) -> TruthModule {
-        self.module.build()
+        let bench = self.module.build();
+        match &self.vehicle {
+            Some(v) => {
+                compassd_model::evaluate::install_in_vehicle(&bench, v.soft_iron, v.hard_iron_ut)
+            }
+            None => bench,
+        }
     }
 
     /// Motion settings at the device's current rate.

@@ -982,3 +982,59 @@ fn calibration_valid_follows_the_committed_calibration_id() -> TestResult {
     assert!(!v.is_empty() && v.iter().all(|f| *f), "{v:?}");
     Ok(())
 }
+
+/// A hard iron along the body's y axis (right) turns the field the module sees towards the right: at level,
+/// heading north, the compass reads `−θ` where `tan θ = h_y / H`, so the deviation (magnetic − compass) is `+θ`.
+#[test]
+fn vehicle_deviation_known_answer_and_the_scenario_folds_the_iron_in() -> TestResult {
+    let env = compassd_model::truth::Environment {
+        gravity_mps2: 9.81,
+        field_ut: 50.0,
+        dip_deg: 60.0,
+        declination_deg: 0.0,
+    };
+    let horizontal = 50.0 * 60f64.to_radians().cos();
+    let theta_deg: f64 = 10.0;
+    let v = VehicleSpec {
+        hard_iron_ut: nalgebra::Vector3::new(0.0, horizontal * theta_deg.to_radians().tan(), 0.0),
+        soft_iron: Matrix3::identity(),
+    };
+    let level_north = compassd_model::frame::body_from_ned(0.0, 0.0, 0.0);
+    let d = v.deviation_deg(&level_north, &env);
+    assert!((d - theta_deg).abs() < 1e-9, "deviation {d}°");
+    // No iron, no deviation, at any attitude.
+    let none = VehicleSpec {
+        hard_iron_ut: nalgebra::Vector3::zeros(),
+        soft_iron: Matrix3::identity(),
+    };
+    let tilted = compassd_model::frame::body_from_ned(123.0, 4.0, -3.0);
+    assert!(none.deviation_deg(&tilted, &env).abs() < 1e-9);
+
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios");
+    let car = Scenario::load(&dir.join("vehicle.toml"))?;
+    let bench = Scenario::load(&dir.join("vehicle-bench.toml"))?;
+    let vehicle = car.vehicle.ok_or("vehicle.toml has no [vehicle]")?;
+    assert!(bench.vehicle.is_none());
+    assert_eq!(
+        car.truth_module(),
+        compassd_model::evaluate::install_in_vehicle(
+            &bench.truth_module(),
+            vehicle.soft_iron,
+            vehicle.hard_iron_ut
+        )
+    );
+    // The car's iron is worth several degrees of deviation somewhere round the circle.
+    let env = car.truth_module().environment;
+    let worst = (0..24)
+        .map(|k| {
+            vehicle
+                .deviation_deg(
+                    &compassd_model::frame::body_from_ned(f64::from(k) * 15.0, 0.0, 0.0),
+                    &env,
+                )
+                .abs()
+        })
+        .fold(0.0, f64::max);
+    assert!(worst > 5.0, "largest deviation {worst}°");
+    Ok(())
+}

@@ -5,17 +5,21 @@
 //! `t` the device timestamp in seconds (not wrapped), angles the true magnetic attitude in degrees, `still` = 1
 //! inside a static interval, `disturbed` = 1 while a magnet (a station's `disturbance_ut` or an injected
 //! `faults.magnet`) is near, `boot` the number of reboots and power losses before the measurement (counter
-//! and timestamp restart at each: join rows to frames by `boot` and `sample_counter`). Flushed at least once per second of device time and on shutdown, so a reader
+//! and timestamp restart at each: join rows to frames by `boot` and `sample_counter`), `deviation_deg` the
+//! deviation that the scenario's `[vehicle]` iron causes at that attitude (magnetic − compass heading with a
+//! perfect module calibration and no installation layer; 0 without a vehicle). Flushed at least once per second of device time and on shutdown, so a reader
 //! never waits long for rows of samples it has already received.
 
 use std::path::Path;
 
-use compassd_model::truth::TruthSample;
+use compassd_model::truth::{Environment, TruthSample};
+
+use crate::scenario::VehicleSpec;
 use serde::{Serialize, Serializer};
 
 /// The CSV header line (without newline).
 pub const TRUTH_HEADER: &str =
-    "sample_counter,t,heading_deg,roll_deg,pitch_deg,still,disturbed,temperature_c,boot";
+    "sample_counter,t,heading_deg,roll_deg,pitch_deg,still,disturbed,temperature_c,boot,deviation_deg";
 
 /// A number written with a fixed number of decimals (the column's precision).
 #[derive(Debug, Clone, Copy)]
@@ -39,6 +43,7 @@ struct TruthRecord {
     disturbed: u8,
     temperature_c: Fixed,
     boot: u32,
+    deviation_deg: Fixed,
 }
 
 fn io_error(e: csv::Error) -> std::io::Error {
@@ -56,10 +61,15 @@ const FLUSH_EVERY_US: u64 = 1_000_000;
 pub(crate) struct TruthLog {
     out: csv::Writer<std::fs::File>,
     last_flush_us: u64,
+    /// The vehicle's iron and the field it distorts, for the deviation column.
+    vehicle: Option<(VehicleSpec, Environment)>,
 }
 
 impl TruthLog {
-    pub(crate) fn create(path: &Path) -> std::io::Result<Self> {
+    pub(crate) fn create(
+        path: &Path,
+        vehicle: Option<(VehicleSpec, Environment)>,
+    ) -> std::io::Result<Self> {
         let mut out = csv::WriterBuilder::new()
             .has_headers(false)
             .from_writer(std::fs::File::create(path)?);
@@ -69,6 +79,7 @@ impl TruthLog {
         Ok(Self {
             out,
             last_flush_us: 0,
+            vehicle,
         })
     }
 
@@ -90,6 +101,12 @@ impl TruthLog {
                 disturbed: u8::from(s.disturbed),
                 temperature_c: Fixed(s.raw.temperature_c, 2),
                 boot,
+                deviation_deg: Fixed(
+                    self.vehicle
+                        .as_ref()
+                        .map_or(0.0, |(v, env)| v.deviation_deg(&s.body_from_ned, env)),
+                    4,
+                ),
             })
             .map_err(io_error)?;
         // The device clock restarts at a reboot.
