@@ -91,6 +91,46 @@ pub enum SetupError {
     Usage(String),
 }
 
+/// The local field and dip for the installation layer: the World Magnetic Model's at the location (the dip
+/// overridable), or an explicit field with an explicit dip.
+pub fn local_field_ref(
+    source: &FieldSource,
+    dip_deg: Option<f64>,
+) -> Result<compassd_model::install::LocalFieldRef, SetupError> {
+    use compassd_model::install::LocalFieldRef;
+    if let Some(d) = dip_deg {
+        if !(d.is_finite() && d.abs() < 90.0) {
+            return Err(SetupError::Usage(format!(
+                "--dip-deg {d}: the dip must be between -90° and 90°"
+            )));
+        }
+    }
+    match (source.location, source.field_ut, dip_deg) {
+        (Some((lat, lon, alt)), _, _) => {
+            let date = source.date.unwrap_or_else(today);
+            let wmm = compassd_model::geo::local_field(lat, lon, alt, date)
+                .map_err(|e| SetupError::Usage(format!("the World Magnetic Model: {e}")))?;
+            Ok(LocalFieldRef {
+                field_ut: wmm.intensity_ut,
+                dip_deg: dip_deg.unwrap_or(wmm.inclination_deg),
+            })
+        }
+        (None, Some(field_ut), Some(dip_deg)) => {
+            if !(field_ut.is_finite() && (1.0..=1000.0).contains(&field_ut)) {
+                return Err(SetupError::Usage(format!(
+                    "--field-ut {field_ut}: the local field must be between 1 and 1000 µT"
+                )));
+            }
+            Ok(LocalFieldRef { field_ut, dip_deg })
+        }
+        _ => Err(SetupError::Usage(
+            "the installation layer needs the local field and dip: --lat/--lon (World Magnetic Model), or \
+             --field-ut with --dip-deg"
+                .into(),
+        )),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

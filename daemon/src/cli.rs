@@ -65,6 +65,26 @@ pub struct LiveArgs {
     /// Directory for the calibration file, the quality report, the raw recording and the HTML report.
     #[arg(long, value_name = "DIR", default_value = ".")]
     pub output_dir: PathBuf,
+    /// Calibrate the vehicle's own iron (the installation layer) while the vehicle drives and stops at many
+    /// headings on level ground, on top of the module's calibration; it says which headings are missing.
+    #[arg(long)]
+    pub vehicle: bool,
+    /// With --vehicle: the module's calibration file (default: calibration.toml in the service's state
+    /// directory, where --calibrate records it).
+    #[arg(long, value_name = "FILE", requires = "vehicle")]
+    pub calibration: Option<PathBuf>,
+    /// With --vehicle and --field-ut: the local dip (inclination), degrees, positive down.
+    #[arg(
+        long,
+        value_name = "DEG",
+        requires = "vehicle",
+        allow_negative_numbers = true
+    )]
+    pub dip_deg: Option<f64>,
+    /// With --simulator: the scenario to simulate (default: a hand-held module; with --vehicle,
+    /// scenarios/vehicle.toml).
+    #[arg(long, value_name = "FILE", requires = "simulator")]
+    pub sim_scenario: Option<PathBuf>,
 }
 
 /// Subcommands.
@@ -302,31 +322,7 @@ pub struct SwingArgs {
 
 impl SwingArgs {
     fn options(&self) -> anyhow::Result<cmd::swing::SwingOptions> {
-        let source = self.field.source()?;
-        let reference = match (source.location, source.field_ut, self.dip_deg) {
-            (Some((lat, lon, alt)), _, _) => {
-                let date = source.date.unwrap_or_else(calsetup::today);
-                let wmm = compassd_model::geo::local_field(lat, lon, alt, date)?;
-                compassd_model::install::LocalFieldRef {
-                    field_ut: wmm.intensity_ut,
-                    dip_deg: self.dip_deg.unwrap_or(wmm.inclination_deg),
-                }
-            }
-            (None, Some(field_ut), Some(dip_deg)) => {
-                anyhow::ensure!(
-                    field_ut.is_finite() && (1.0..=1000.0).contains(&field_ut),
-                    "--field-ut {field_ut}: the local field must be between 1 and 1000 µT"
-                );
-                anyhow::ensure!(
-                    dip_deg.is_finite() && dip_deg.abs() < 90.0,
-                    "--dip-deg {dip_deg}: the dip must be between -90° and 90°"
-                );
-                compassd_model::install::LocalFieldRef { field_ut, dip_deg }
-            }
-            _ => anyhow::bail!(
-                "swing needs the local field: --lat/--lon (World Magnetic Model), or --field-ut with --dip-deg"
-            ),
-        };
+        let reference = calsetup::local_field_ref(&self.field.source()?, self.dip_deg)?;
         if let Some(h) = self.known_heading {
             anyhow::ensure!(
                 h.is_finite() && (0.0..360.0).contains(&h),
@@ -479,6 +475,27 @@ impl LiveArgs {
     }
 }
 
+impl LiveArgs {
+    fn vehicle_options(&self) -> anyhow::Result<cmd::calibrate_vehicle::CalibrateVehicleOptions> {
+        let simulator_speed = if self.simulator {
+            compassd_sim::check_speed(self.sim_speed)?;
+            Some(self.sim_speed)
+        } else {
+            None
+        };
+        Ok(cmd::calibrate_vehicle::CalibrateVehicleOptions {
+            device: self.device.options()?,
+            field: self.field.source()?,
+            dip_deg: self.dip_deg,
+            calibration: self.calibration.clone(),
+            dry_run: self.dry_run,
+            simulator_speed,
+            sim_scenario: self.sim_scenario.clone(),
+            output_dir: self.output_dir.clone(),
+        })
+    }
+}
+
 impl SynthArgs {
     fn options(self) -> anyhow::Result<cmd::synth::SynthOptions> {
         let what = if self.reference {
@@ -546,6 +563,10 @@ impl SynthArgs {
 
 /// Runs the command line: converts the arguments into a command's options, then runs it.
 pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
+    if cli.calibrate && cli.live.vehicle {
+        let opts = cli.live.vehicle_options()?;
+        return cmd::block_on(cmd::calibrate_vehicle::calibrate_vehicle(opts));
+    }
     if cli.calibrate {
         let opts = cli.live.options()?;
         return cmd::block_on(cmd::calibrate_device::calibrate_device(opts));

@@ -82,7 +82,12 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
             WriteError::Unknown { .. } => UNKNOWN_IN_FORCE,
         });
     }
-    if cause.is::<UsageError>() {
+    if cause.is::<UsageError>()
+        || matches!(
+            cause.downcast_ref::<crate::calsetup::SetupError>(),
+            Some(crate::calsetup::SetupError::Usage(_))
+        )
+    {
         return Some(USAGE);
     }
     if cause.is::<compassd_config::ConfigError>() {
@@ -120,6 +125,16 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
             | crate::live::LiveError::Singular
             | crate::live::LiveError::Timeout { .. } => Some(DATAERR),
             crate::live::LiveError::Io { .. } => Some(CANTCREAT),
+            _ => None,
+        };
+    }
+    if let Some(v) = cause.downcast_ref::<crate::live_vehicle::VehicleError>() {
+        use crate::live_vehicle::VehicleError as V;
+        return match v {
+            V::Link(link) => classify(link),
+            V::Timeout { .. } | V::GatesFailed(_) => Some(DATAERR),
+            V::Setup(crate::calsetup::SetupError::Usage(_)) => Some(USAGE),
+            V::Setup(_) => Some(CANTCREAT),
             _ => None,
         };
     }

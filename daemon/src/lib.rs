@@ -6,7 +6,7 @@
 //! `docs/architecture.md`.
 //!
 //! The public surface is the list below plus the modules the integration tests and the fuzz targets reach
-//! into ([`calfile`], [`calsetup`], [`csvio`], [`live`], [`offline`], [`service`], [`stream`]). The commands (`cmd`),
+//! into ([`calfile`], [`calsetup`], [`csvio`], [`live`], [`live_vehicle`], [`offline`], [`service`], [`stream`]). The commands (`cmd`),
 //! the outputs (`serve`) and the HTML report (`report`) are internal.
 
 #![warn(missing_docs)]
@@ -19,6 +19,7 @@ pub mod csvio;
 pub mod exit;
 pub mod gpsd;
 pub mod live;
+pub mod live_vehicle;
 pub mod offline;
 mod rate;
 mod report;

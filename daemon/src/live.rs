@@ -142,13 +142,13 @@ struct ProgressLine {
 }
 
 /// Columns of the terminal on standard error, when it is one.
-fn terminal_columns() -> Option<usize> {
+pub(crate) fn terminal_columns() -> Option<usize> {
     let ws = rustix::termios::tcgetwinsize(std::io::stderr()).ok()?;
     (ws.ws_col > 0).then_some(usize::from(ws.ws_col))
 }
 
 /// `text` cut to `width` characters (not bytes), with an ellipsis when cut.
-fn fit(text: &str, width: usize) -> String {
+pub(crate) fn fit_to_terminal(text: &str, width: usize) -> String {
     if text.chars().count() <= width {
         return text.to_owned();
     }
@@ -179,7 +179,10 @@ impl ProgressLine {
         );
         if self.terminal {
             let width = terminal_columns().unwrap_or(80);
-            eprint!("\r\x1b[K{}", fit(&status, width.saturating_sub(1)));
+            eprint!(
+                "\r\x1b[K{}",
+                fit_to_terminal(&status, width.saturating_sub(1))
+            );
         } else if matches!(p.event, PoseEvent::Accepted(_)) {
             tracing::info!(
                 poses = p.poses,

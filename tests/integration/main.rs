@@ -8,5 +8,6 @@ mod errors;
 mod nasty;
 mod service;
 mod soak;
+mod vehicle;
 mod wire;
 mod writeback;

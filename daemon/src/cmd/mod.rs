@@ -7,6 +7,7 @@
 pub(crate) mod apply;
 pub(crate) mod calibrate;
 pub(crate) mod calibrate_device;
+pub(crate) mod calibrate_vehicle;
 pub(crate) mod config;
 pub(crate) mod devices;
 pub(crate) mod record;

@@ -95,21 +95,7 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
     let out = module.with_installation(section.clone());
     write_atomic(&a.output, out.to_toml()?.as_bytes())?;
     if a.json {
-        let json = serde_json::json!({
-            "calibration_id": out.id,
-            "installation": section,
-            "deviation_card": {
-                "compass_heading_deg": card.compass_heading_deg,
-                "before_deg": card.before_deg,
-                "after_deg": card.after_deg,
-                "after_sigma_deg": card.after_sigma_deg,
-                "coefficients_before_deg": card.coefficients_before,
-                "coefficients_before_sigma_deg": card.coefficients_before_sigma,
-                "coefficients_after_deg": card.coefficients_after,
-                "coefficients_after_sigma_deg": card.coefficients_after_sigma,
-                "a_observed": card.a_observed,
-            },
-        });
+        let json = card_json(&out.id, &section, &card);
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
         print!("{}", summary(&inst, &card, method));
@@ -122,6 +108,29 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The result and the deviation card as JSON (`swing --json`, `deviation.json` of `--calibrate --vehicle`).
+pub(crate) fn card_json(
+    calibration_id: &str,
+    section: &InstallationSection,
+    card: &DeviationCard,
+) -> serde_json::Value {
+    serde_json::json!({
+        "calibration_id": calibration_id,
+        "installation": section,
+        "deviation_card": {
+            "compass_heading_deg": card.compass_heading_deg,
+            "before_deg": card.before_deg,
+            "after_deg": card.after_deg,
+            "after_sigma_deg": card.after_sigma_deg,
+            "coefficients_before_deg": card.coefficients_before,
+            "coefficients_before_sigma_deg": card.coefficients_before_sigma,
+            "coefficients_after_deg": card.coefficients_after,
+            "coefficients_after_sigma_deg": card.coefficients_after_sigma,
+            "a_observed": card.a_observed,
+        },
+    })
+}
+
 fn held_key(h: Held) -> &'static str {
     match h {
         Held::HeadingOffset => "heading_offset",
@@ -129,7 +138,12 @@ fn held_key(h: Held) -> &'static str {
     }
 }
 
-fn section(inst: &Installation, card: &DeviationCard, method: &str) -> InstallationSection {
+/// The calibration file's `[installation]` section for an estimate and its card.
+pub(crate) fn section(
+    inst: &Installation,
+    card: &DeviationCard,
+    method: &str,
+) -> InstallationSection {
     let a = inst.soft_iron;
     InstallationSection {
         method: method.to_owned(),
@@ -153,7 +167,7 @@ fn section(inst: &Installation, card: &DeviationCard, method: &str) -> Installat
 }
 
 /// The human-readable result: the layer, what was held, and the deviation card.
-fn summary(inst: &Installation, card: &DeviationCard, method: &str) -> String {
+pub(crate) fn summary(inst: &Installation, card: &DeviationCard, method: &str) -> String {
     let mut s = String::new();
     let h = inst.hard_iron_ut;
     let _ = writeln!(

@@ -1,0 +1,146 @@
+//! `compassd --calibrate --vehicle`: the installation layer estimated live while driving, written back verified.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use compassd_host::transport::TransportSpec;
+use tokio_util::sync::CancellationToken;
+
+use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
+use crate::calsetup::{load_calibration, local_field_ref, FieldSource, SetupError};
+use crate::live_vehicle::{calibrate_vehicle_live, VehicleOptions};
+use crate::rate::sample_rate_hz;
+
+/// The simulated vehicle `--simulator --vehicle` drives when no scenario is given.
+const VEHICLE_SCENARIO: &str = include_str!("../../../scenarios/vehicle.toml");
+
+/// Options of `compassd --calibrate --vehicle`.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct CalibrateVehicleOptions {
+    /// The module.
+    pub device: DeviceOptions,
+    /// The local field (the configuration's location fills in what this leaves out).
+    pub field: FieldSource,
+    /// The local dip, with an explicit field.
+    pub dip_deg: Option<f64>,
+    /// The module's calibration file; `None`: the state directory's.
+    pub calibration: Option<PathBuf>,
+    /// Do everything but the write to the module.
+    pub dry_run: bool,
+    /// Drive the built-in simulator, at this speed-up (checked), instead of a real vehicle.
+    pub simulator_speed: Option<f64>,
+    /// The simulator's scenario (default: [`VEHICLE_SCENARIO`]).
+    pub sim_scenario: Option<PathBuf>,
+    /// Directory for the calibration with both layers, the deviation card and the drive's recording.
+    pub output_dir: PathBuf,
+}
+
+/// `compassd --calibrate --vehicle`.
+pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::Result<()> {
+    let (config, _) = load_config(&args.device)?;
+    let module_path = args
+        .calibration
+        .clone()
+        .unwrap_or_else(|| config.service.state_dir.join("calibration.toml"));
+    if args.calibration.is_none() && !module_path.exists() {
+        return Err(SetupError::Usage(format!(
+            "the installation layer goes on top of the module's calibration, and {} does not exist: \
+             give --calibration FILE (from `compassd --calibrate` or `compassd calibrate` on the bench)",
+            module_path.display()
+        ))
+        .into());
+    }
+    let module = load_calibration(&module_path)?;
+    let mut field = args.field.clone();
+    if field.field_ut.is_none() && field.location.is_none() {
+        field.field_ut = config.location.field_ut;
+        field.location = config.location.position();
+    }
+    let reference = local_field_ref(&field, args.dip_deg)?;
+    std::fs::create_dir_all(&args.output_dir)
+        .with_context(|| format!("{}: cannot create", args.output_dir.display()))?;
+    let sim_shutdown = CancellationToken::new();
+    let _stop_sim = sim_shutdown.clone().drop_guard();
+    let (spec, _sim) = if let Some(sim_speed) = args.simulator_speed {
+        let scenario = match &args.sim_scenario {
+            Some(p) => compassd_sim::Scenario::load(p)?,
+            None => compassd_sim::Scenario::from_toml_str(VEHICLE_SCENARIO)
+                .context("the built-in vehicle scenario")?,
+        };
+        let mut sim = compassd_sim::SimConfig::new(scenario, 1);
+        sim.speed = sim_speed;
+        sim.truth_path = Some(args.output_dir.join("simulator-truth.csv"));
+        let handle = compassd_sim::run_on_pty(sim, sim_shutdown.clone()).await?;
+        eprintln!(
+            "simulated vehicle on {} at {}x real time (truth, with the true deviation, in {})",
+            handle.device_path().display(),
+            sim_speed,
+            args.output_dir.join("simulator-truth.csv").display()
+        );
+        let path = handle.device_path().to_path_buf();
+        (
+            TransportSpec::Serial {
+                path,
+                baud: 115_200,
+            },
+            Some(handle),
+        )
+    } else {
+        (TransportSpec::from(config.device.transport()), None)
+    };
+    eprintln!(
+        "module calibration {} from {}; local field {:.2} µT, dip {:.2}°",
+        module.id,
+        module_path.display(),
+        reference.field_ut,
+        reference.dip_deg
+    );
+    let opts = VehicleOptions {
+        module,
+        reference,
+        dry_run: args.dry_run || config.calibration.dry_run,
+        output_dir: args.output_dir.clone(),
+        calibration: config.calibration.clone(),
+        rate_hz: sample_rate_hz(&config.device)?,
+        source: spec.to_string(),
+    };
+    let shutdown = shutdown_on_signals();
+    let (mut link, mut events) = connect(&spec, &config).await?;
+    let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &shutdown).await?;
+    print!(
+        "{}",
+        super::swing::summary(&outcome.installation, &outcome.card, "swing")
+    );
+    println!(
+        "calibration {} (module and installation) saved in {} ({:.0} s of driving)",
+        outcome.file.id,
+        opts.output_dir.join("installed.toml").display(),
+        outcome.elapsed_s
+    );
+    match outcome.write {
+        Some(w) => {
+            println!(
+                "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
+                w.parameters, w.stored_crc, w.calibration_id
+            );
+            // The service judges health against the calibration the module holds: record it there.
+            match crate::service::StateDir::open(&config.service.state_dir)
+                .map_err(anyhow::Error::from)
+                .and_then(|s| s.save(&outcome.file).map_err(anyhow::Error::from))
+            {
+                Ok(()) => println!(
+                    "recorded in the service's state directory {}",
+                    config.service.state_dir.display()
+                ),
+                Err(e) => eprintln!(
+                    "warning: not recorded in the service's state directory {} ({e:#}); copy {} to {}/calibration.toml",
+                    config.service.state_dir.display(),
+                    opts.output_dir.join("installed.toml").display(),
+                    config.service.state_dir.display()
+                ),
+            }
+        }
+        None => println!("dry run: nothing was written to the module"),
+    }
+    Ok(())
+}

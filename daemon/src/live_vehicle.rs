@@ -1,0 +1,368 @@
+//! `compassd --calibrate --vehicle`: the installation layer (the vehicle's own hard and soft iron) estimated live
+//! while the vehicle drives and stops at many headings, on top of the module calibration given in a file. It
+//! says which headings are still missing, stops when the predicted residual deviation reaches the target,
+//! checks the gates, and writes the combined correction back with the verified procedure of
+//! [`compassd_host::writeback`].
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use compassd_config::CalibrationConfig;
+use compassd_model::install::{
+    deviation_card, fit_installation, missing_heading_sectors, vehicle_poses, DeviationCard,
+    InstallError, Installation, LocalFieldRef,
+};
+use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
+use compassd_protocol::{DeviceInfo, StreamSet};
+use thiserror::Error;
+use tokio_util::sync::CancellationToken;
+
+use crate::calfile::{CalibrationFile, ImageError};
+use crate::calsetup::{write_atomic, SetupError};
+use crate::live::{fit_to_terminal, terminal_columns};
+use crate::stream::{detector_sample, DeviceClock, RawRecorder};
+use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
+use compassd_host::writeback::{write_image, Verified, WriteError};
+
+/// Settings of a live vehicle calibration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct VehicleOptions {
+    /// The module's own calibration (its installation layer, if any, is replaced).
+    pub module: CalibrationFile,
+    /// The local field and dip.
+    pub reference: LocalFieldRef,
+    /// Do everything but the write to the module.
+    pub dry_run: bool,
+    /// Where the calibration with both layers, the deviation card and the drive's recording go.
+    pub output_dir: PathBuf,
+    /// The stop rule and the gates (`[calibration]`): the target is the predicted residual deviation.
+    pub calibration: CalibrationConfig,
+    /// Sample rate to ask for, Hz.
+    pub rate_hz: u16,
+    /// Name of the device, for messages.
+    pub source: String,
+}
+
+/// Why a live vehicle calibration ended without a new installation layer in the module.
+#[derive(Debug, Error)]
+pub enum VehicleError {
+    /// The link failed.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// Not enough of a drive before the timeout.
+    #[error("no installation layer after {elapsed_s:.0} s of driving ({stops} stops): {missing}")]
+    Timeout {
+        /// Device time spent, seconds.
+        elapsed_s: f64,
+        /// Stops found.
+        stops: usize,
+        /// What was still missing.
+        missing: String,
+    },
+    /// The estimate failed its quality gates; nothing was written.
+    #[error("the installation layer does not pass the quality gates, nothing was written to the module: {0}")]
+    GatesFailed(String),
+    /// The combined calibration cannot become a device image.
+    #[error(transparent)]
+    Image(#[from] ImageError),
+    /// The write did not put the calibration in force; the error says what the module holds.
+    #[error(
+        "the installation layer was computed and saved in {saved}, but the module did not take it"
+    )]
+    Write {
+        /// Where the result was saved.
+        saved: PathBuf,
+        /// What the module holds.
+        #[source]
+        error: WriteError,
+    },
+    /// A file could not be written.
+    #[error(transparent)]
+    Setup(#[from] SetupError),
+    /// The results could not be serialized (a bug).
+    #[error("cannot serialize the {what}: {why}")]
+    Serialize {
+        /// What.
+        what: &'static str,
+        /// Why.
+        why: String,
+    },
+    /// Stopped by the user or a signal.
+    #[error("vehicle calibration cancelled; nothing was written to the module")]
+    Cancelled,
+}
+
+/// What a live vehicle calibration produced.
+#[derive(Debug)]
+pub struct VehicleOutcome {
+    /// Both layers (also saved in the output directory).
+    pub file: CalibrationFile,
+    /// The installation layer.
+    pub installation: Installation,
+    /// Its deviation card.
+    pub card: DeviationCard,
+    /// The write, read back; `None` for a dry run.
+    pub write: Option<Verified>,
+    /// Device time spent driving, seconds.
+    pub elapsed_s: f64,
+    /// The module.
+    pub device: DeviceInfo,
+}
+
+/// The state of the drive after a stop: what is missing, and the estimate when there is one.
+#[derive(Debug)]
+struct DriveState {
+    stops: usize,
+    missing: Vec<(f64, f64)>,
+    /// The installation and its card once the stops allow a fit.
+    estimate: Option<(Installation, DeviationCard)>,
+    /// The largest 1σ residual deviation over the card's headings, degrees.
+    predicted_deg: Option<f64>,
+}
+
+impl DriveState {
+    fn instruction(&self, target_deg: f64) -> String {
+        if !self.missing.is_empty() {
+            let sectors: Vec<String> = self
+                .missing
+                .iter()
+                .map(|(a, b)| format!("{a:.0}°-{b:.0}°"))
+                .collect();
+            return format!("drive and stop at headings {}", sectors.join(", "));
+        }
+        match self.predicted_deg {
+            Some(p) if p <= target_deg => "done: stay stopped".into(),
+            _ => "stop at more headings (any)".into(),
+        }
+    }
+
+    fn line(&self, target_deg: f64) -> String {
+        let predicted = self
+            .predicted_deg
+            .map_or("—".to_owned(), |p| format!("{p:.2}°"));
+        format!(
+            "{} | stops {} | residual deviation {predicted} (target {target_deg:.2}°)",
+            self.instruction(target_deg),
+            self.stops
+        )
+    }
+}
+
+fn drive_state(
+    module: &compassd_model::calibrate::Corrector,
+    detector: &PoseDetector,
+    reference: LocalFieldRef,
+) -> DriveState {
+    let stops = vehicle_poses(module, detector.poses());
+    let missing = missing_heading_sectors(&stops);
+    let estimate = match fit_installation(&stops, reference) {
+        Ok(inst) => {
+            let card = deviation_card(&inst);
+            Some((inst, card))
+        }
+        Err(InstallError::TooFewHeadings { .. } | InstallError::TooFewPoses { .. }) => None,
+        Err(e) => {
+            tracing::debug!(error = %e, "installation fit not possible yet");
+            None
+        }
+    };
+    let predicted_deg = estimate
+        .as_ref()
+        .map(|(_, card)| card.after_sigma_deg.iter().fold(0.0, |m: f64, v| m.max(*v)));
+    DriveState {
+        stops: stops.len(),
+        missing,
+        estimate,
+        predicted_deg,
+    }
+}
+
+/// The gates of every calibration, as they apply to the installation layer.
+fn gate_failures(
+    inst: &Installation,
+    predicted_deg: f64,
+    gates: &CalibrationConfig,
+) -> Vec<String> {
+    let mut failed = Vec::new();
+    let residual_pct = 100.0 * inst.field_rms_ut / inst.reference.field_ut;
+    // NaN (no residual) fails too.
+    if residual_pct.is_nan() || residual_pct > gates.max_residual_pct {
+        failed.push(format!(
+            "the field residual is {residual_pct:.2} % RMS (at most {:.2} %): a magnet or a disturbed place \
+             during the drive?",
+            gates.max_residual_pct
+        ));
+    }
+    if predicted_deg.is_nan() || predicted_deg > gates.max_heading_error_deg {
+        failed.push(format!(
+            "the predicted residual deviation is {predicted_deg:.2}° (at most {:.2}°): stop at more headings",
+            gates.max_heading_error_deg
+        ));
+    }
+    failed
+}
+
+/// Runs a live vehicle calibration on an open link.
+pub async fn calibrate_vehicle_live(
+    link: &mut DeviceLink,
+    events: &mut EventReceiver,
+    opts: &VehicleOptions,
+    shutdown: &CancellationToken,
+) -> Result<VehicleOutcome, VehicleError> {
+    let device = link.device_info_compatible().await?;
+    tracing::info!(
+        model = device.model_str().unwrap_or("?"),
+        serial = device.serial,
+        module_calibration = %opts.module.id,
+        "module found; drive and stop at many headings on level ground"
+    );
+    let io = |path: &std::path::Path| {
+        let path = path.to_owned();
+        move |source| {
+            VehicleError::Setup(SetupError::File {
+                path,
+                action: "cannot write",
+                source,
+            })
+        }
+    };
+    std::fs::create_dir_all(&opts.output_dir).map_err(io(&opts.output_dir))?;
+    let raw_path = opts.output_dir.join("drive.csv");
+    let mut recorder = RawRecorder::create(&raw_path).map_err(io(&raw_path))?;
+    link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
+
+    let corrector = opts.module.module_corrector();
+    // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
+    let mut detector = PoseDetector::new(DetectorSettings {
+        min_separation_deg: 2.0,
+        ..DetectorSettings::default()
+    });
+    let target_deg = opts.calibration.target_heading_error_deg;
+    let terminal = std::io::stderr().is_terminal();
+    let mut clock = DeviceClock::default();
+    let mut received: u64 = 0;
+    let rate = f64::from(opts.rate_hz.max(1));
+    let finish_line = || {
+        if terminal {
+            eprintln!();
+        }
+    };
+    let state = loop {
+        let event = tokio::select! {
+            () = shutdown.cancelled() => {
+                let _ = link.stop_stream().await;
+                finish_line();
+                return Err(VehicleError::Cancelled);
+            }
+            e = events.recv() => e,
+        };
+        let sample = match event {
+            Some(DeviceEvent::Sample(s, _)) => s,
+            Some(DeviceEvent::Closed(why)) => {
+                finish_line();
+                return Err(LinkError::Closed(why).into());
+            }
+            None => {
+                finish_line();
+                return Err(LinkError::Closed("link closed".into()).into());
+            }
+            Some(_) => continue,
+        };
+        let t_s = clock.seconds(sample.timestamp_us);
+        // Counted in samples received, as in `--calibrate`: a buffered backlog must not use up the timeout.
+        received += 1;
+        let streamed_s = received as f64 / rate;
+        recorder.write(t_s, &sample).map_err(io(&raw_path))?;
+        if let Some(PoseEvent::Accepted(_)) = detector.push(detector_sample(&sample, t_s)) {
+            let state = drive_state(&corrector, &detector, opts.reference);
+            let line = state.line(target_deg);
+            if terminal {
+                let width = terminal_columns().unwrap_or(80);
+                eprint!(
+                    "\r\x1b[K{}",
+                    fit_to_terminal(&line, width.saturating_sub(1))
+                );
+            } else {
+                tracing::info!(
+                    stops = state.stops,
+                    predicted_residual_deviation_deg = state.predicted_deg,
+                    target_deg,
+                    next = %state.instruction(target_deg),
+                    "vehicle calibration progress"
+                );
+            }
+            if state.missing.is_empty() && state.predicted_deg.is_some_and(|p| p <= target_deg) {
+                break state;
+            }
+        }
+        if streamed_s > opts.calibration.timeout_s as f64 {
+            finish_line();
+            let _ = link.stop_stream().await;
+            let _ = recorder.flush();
+            let state = drive_state(&corrector, &detector, opts.reference);
+            let missing = if state.missing.is_empty() {
+                format!(
+                    "every heading was covered, but the predicted residual deviation is {} (target {target_deg:.2}°): \
+                     stop at more headings",
+                    state
+                        .predicted_deg
+                        .map_or("not known yet".to_owned(), |p| format!("{p:.2}°"))
+                )
+            } else {
+                state.instruction(target_deg)
+            };
+            return Err(VehicleError::Timeout {
+                elapsed_s: streamed_s,
+                stops: state.stops,
+                missing,
+            });
+        }
+    };
+    finish_line();
+    let _ = link.stop_stream().await;
+    recorder.flush().map_err(io(&raw_path))?;
+    let elapsed_s = received as f64 / rate;
+    let (installation, card) = state
+        .estimate
+        .ok_or_else(|| VehicleError::GatesFailed("no estimate".into()))?;
+    let predicted = state.predicted_deg.unwrap_or(f64::INFINITY);
+    let section = crate::cmd::swing::section(&installation, &card, "swing");
+    let file = opts.module.clone().with_installation(section.clone());
+    let out_path = opts.output_dir.join("installed.toml");
+    let text = file.to_toml().map_err(|e| VehicleError::Serialize {
+        what: "calibration file",
+        why: e.to_string(),
+    })?;
+    write_atomic(&out_path, text.as_bytes())?;
+    let json = crate::cmd::swing::card_json(&file.id, &section, &card);
+    let json = serde_json::to_string_pretty(&json).map_err(|e| VehicleError::Serialize {
+        what: "deviation card",
+        why: e.to_string(),
+    })?;
+    write_atomic(&opts.output_dir.join("deviation.json"), json.as_bytes())?;
+    let failed = gate_failures(&installation, predicted, &opts.calibration);
+    if !failed.is_empty() {
+        return Err(VehicleError::GatesFailed(failed.join("; ")));
+    }
+    let mut outcome = VehicleOutcome {
+        file,
+        installation,
+        card,
+        write: None,
+        elapsed_s,
+        device,
+    };
+    if !opts.dry_run {
+        let image = outcome.file.device_image()?;
+        match write_image(link, &image).await {
+            Ok(w) => outcome.write = Some(w),
+            Err(e) => {
+                return Err(VehicleError::Write {
+                    saved: out_path,
+                    error: e.on_port(&opts.source),
+                })
+            }
+        }
+    }
+    Ok(outcome)
+}

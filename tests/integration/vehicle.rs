@@ -1,0 +1,270 @@
+//! Issue 10, live: the module calibrated on the bench, then bolted into a simulated car (`scenarios/vehicle.toml`:
+//! the car's iron and a drive of stops at random headings on sloping roads), then `--calibrate --vehicle`. The
+//! combined correction is written back verified and, checked against the simulator's truth, removes the car's
+//! deviation; a drive too short to go round is refused naming the headings still missing.
+
+use std::path::Path;
+
+use compassd::live_vehicle::{calibrate_vehicle_live, VehicleError, VehicleOptions};
+use compassd_model::evaluate::{level_heading_errors_deg, rms};
+use compassd_model::install::LocalFieldRef;
+use compassd_protocol::{ParamBank, ParamId};
+use compassd_sim::Scenario;
+use tokio_util::sync::CancellationToken;
+
+use crate::common::{connect, live_options, start_scenario};
+
+fn scenario(name: &str) -> Scenario {
+    Scenario::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../scenarios")
+            .join(name),
+    )
+    .unwrap()
+}
+
+/// The bench calibration of the car's module, from `vehicle-bench.toml`, live.
+async fn bench_calibration(dir: &Path) -> compassd::CalibrationFile {
+    std::fs::create_dir_all(dir).unwrap();
+    let sim = start_scenario(dir, scenario("vehicle-bench.toml"), 6, 40.0).await;
+    let (mut link, mut events) = connect(&sim);
+    let opts = compassd::LiveOptions {
+        rate_hz: 50,
+        ..live_options(dir, 48.5)
+    };
+    let outcome =
+        compassd::calibrate_live(&mut link, &mut events, &opts, &CancellationToken::new())
+            .await
+            .unwrap();
+    link.close().await;
+    sim.shutdown.cancel();
+    outcome.file
+}
+
+fn vehicle_options(dir: &Path, module: compassd::CalibrationFile) -> VehicleOptions {
+    VehicleOptions {
+        module,
+        reference: LocalFieldRef {
+            field_ut: 48.5,
+            dip_deg: 62.0,
+        },
+        dry_run: false,
+        output_dir: dir.join("car"),
+        calibration: compassd_config::CalibrationConfig::default(),
+        rate_hz: 50,
+        source: "simulator".into(),
+    }
+}
+
+/// Level heading error, degrees, of the installed module read through a corrector, at one heading.
+fn level_errors_at(
+    installed: &compassd_model::truth::TruthModule,
+    c: &compassd_model::calibrate::Corrector,
+    heading_deg: f64,
+) -> f64 {
+    level_heading_errors_deg(installed, &[heading_deg], |a, m| {
+        c.attitude(a, m).map(|at| at.heading_deg)
+    })
+    .first()
+    .copied()
+    .unwrap_or(f64::NAN)
+}
+
+/// Level heading error, degrees, of the installed module read through a corrector, at 24 headings.
+fn level_errors(
+    installed: &compassd_model::truth::TruthModule,
+    c: &compassd_model::calibrate::Corrector,
+) -> Vec<f64> {
+    let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+    level_heading_errors_deg(installed, &headings, |a, m| {
+        c.attitude(a, m).map(|at| at.heading_deg)
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibrate_vehicle_removes_the_cars_deviation_and_writes_it_back_verified() {
+    let dir = tempfile::tempdir().unwrap();
+    let module = bench_calibration(&dir.path().join("bench")).await;
+
+    let car_dir = dir.path().join("drive");
+    std::fs::create_dir_all(&car_dir).unwrap();
+    let car = scenario("vehicle.toml");
+    let installed_truth = car.truth_module();
+    let sim = start_scenario(&car_dir, car, 5, 40.0).await;
+    let (mut link, mut events) = connect(&sim);
+    let opts = vehicle_options(&car_dir, module.clone());
+    let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &CancellationToken::new())
+        .await
+        .unwrap();
+    let write = outcome.write.expect("written");
+    // What the module holds, read back independently of the write's own verification.
+    let id = link
+        .param_get(ParamId::CALIBRATION_ID, ParamBank::Committed)
+        .await
+        .unwrap();
+    link.close().await;
+    sim.shutdown.cancel();
+    assert_eq!(write.calibration_id, id);
+    assert_eq!(format!("{id:08x}"), outcome.file.id);
+    assert!(car_dir.join("car/installed.toml").exists());
+    assert!(car_dir.join("car/deviation.json").exists());
+    assert!(car_dir.join("car/drive.csv").exists());
+
+    // Against the truth: the module layer alone leaves the car's deviation (degrees), both layers remove it to
+    // the issue's 0.2° RMS at level over all headings.
+    let before = rms(&level_errors(&installed_truth, &module.corrector()));
+    let after = rms(&level_errors(&installed_truth, &outcome.file.corrector()));
+    eprintln!("level heading error over 24 headings: module layer only {before:.2}° RMS, both layers {after:.3}° RMS");
+    assert!(
+        before > 3.0,
+        "without the installation layer: {before:.2}° RMS"
+    );
+    assert!(
+        after <= 0.2,
+        "with it: {after:.3}° RMS (before {before:.2}°)"
+    );
+    let inst = outcome.file.installation.as_ref().unwrap();
+    assert!(
+        inst.held.iter().any(|h| h.starts_with("heading_offset")),
+        "{:?}",
+        inst.held
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_drive_that_does_not_go_round_is_refused_naming_the_missing_headings() {
+    let dir = tempfile::tempdir().unwrap();
+    let module = bench_calibration(&dir.path().join("bench")).await;
+    let car_dir = dir.path().join("drive");
+    std::fs::create_dir_all(&car_dir).unwrap();
+    let sim = start_scenario(&car_dir, scenario("vehicle.toml"), 5, 40.0).await;
+    let (mut link, mut events) = connect(&sim);
+    let mut opts = vehicle_options(&car_dir, module);
+    // 10 s of driving: two or three stops.
+    opts.calibration.timeout_s = 10;
+    let err = calibrate_vehicle_live(&mut link, &mut events, &opts, &CancellationToken::new())
+        .await
+        .unwrap_err();
+    link.close().await;
+    sim.shutdown.cancel();
+    let text = err.to_string();
+    assert!(matches!(err, VehicleError::Timeout { .. }), "{text}");
+    assert!(
+        text.contains("drive and stop at headings") && text.contains("°-"),
+        "{text}"
+    );
+    assert!(!car_dir.join("car/installed.toml").exists());
+}
+
+/// `swing --known-heading` from the command line: the car stands still at a surveyed magnetic heading (75°, on
+/// ±2° of slope); the hard iron alone is estimated, it matches the car's, and the result says how it was made.
+#[test]
+fn known_heading_gives_the_cars_hard_iron_from_the_command_line() {
+    use clap::Parser;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let module = rt.block_on(bench_calibration(&dir.path().join("bench")));
+    std::fs::write(p("module.toml"), module.to_toml().unwrap()).unwrap();
+    let mut parked = scenario("vehicle.toml");
+    let car = parked.vehicle.unwrap();
+    parked.motion = compassd_model::truth::MotionScript::Stations {
+        stations: [(1.5, -1.0), (-2.0, 0.5), (0.5, 2.0)]
+            .iter()
+            .map(|&(pitch, roll)| compassd_model::truth::Station::new(75.0, pitch, roll, 4.0))
+            .collect(),
+    };
+    let car_dir = dir.path().join("parked");
+    std::fs::create_dir_all(&car_dir).unwrap();
+    let sim = rt.block_on(start_scenario(&car_dir, parked, 9, 20.0));
+    let port = sim.handle.device_path().display().to_string();
+    let run = |args: &[&str]| {
+        let mut a = vec!["compassd"];
+        a.extend_from_slice(args);
+        compassd::run_cli(compassd::Cli::parse_from(a))
+    };
+    run(&[
+        "record",
+        "--port",
+        &port,
+        "--output",
+        &p("parked.csv"),
+        "--seconds",
+        "20",
+    ])
+    .unwrap();
+    sim.shutdown.cancel();
+    run(&[
+        "swing",
+        "--input",
+        &p("parked.csv"),
+        "--calibration",
+        &p("module.toml"),
+        "--field-ut",
+        "48.5",
+        "--dip-deg",
+        "62",
+        "--known-heading",
+        "75",
+        "--output",
+        &p("quick.toml"),
+    ])
+    .unwrap();
+    let quick = compassd::calsetup::load_calibration(Path::new(&p("quick.toml"))).unwrap();
+    let inst = quick.installation.as_ref().unwrap();
+    assert_eq!(inst.method, "known_heading");
+    // Soft iron is held neutral: the estimate is the hard iron plus what the car's soft iron adds at that
+    // heading, so it is the car's hard iron to within |A − I|·|m| (about 1 µT here) and exact in heading there.
+    let h = nalgebra::Vector3::from(inst.hard_iron_ut);
+    let soft_share_ut = (car.soft_iron - nalgebra::Matrix3::identity()).norm() * 48.5;
+    assert!(
+        (h - car.hard_iron_ut).norm() < soft_share_ut,
+        "hard iron {h:?} µT, the car's {:?} µT",
+        car.hard_iron_ut
+    );
+    let installed_truth = scenario("vehicle.toml").truth_module();
+    let before = level_errors_at(&installed_truth, &module.corrector(), 75.0);
+    let after = level_errors_at(&installed_truth, &quick.corrector(), 75.0);
+    assert!(
+        before.abs() > 3.0,
+        "module layer only, at 75°: {before:.2}°"
+    );
+    assert!(
+        after.abs() < 0.1,
+        "with the quick hard iron, at 75°: {after:.3}°"
+    );
+}
+
+/// `--calibrate --vehicle` without a module calibration: a usage error that says what to give, before any
+/// device is opened.
+#[test]
+fn calibrate_vehicle_without_a_module_calibration_says_what_to_give() {
+    use clap::Parser;
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("c.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[service]\nstate_dir = \"{}\"\n",
+            dir.path().join("state").display()
+        ),
+    )
+    .unwrap();
+    let err = compassd::run_cli(compassd::Cli::parse_from([
+        "compassd",
+        "--calibrate",
+        "--vehicle",
+        "--config",
+        &config.display().to_string(),
+        "--port",
+        "/dev/nonexistent-compass",
+        "--field-ut",
+        "48.5",
+        "--dip-deg",
+        "62",
+    ]))
+    .unwrap_err();
+    let text = format!("{err:#}");
+    assert!(text.contains("--calibration FILE"), "{text}");
+    assert_eq!(compassd::exit::code_for(&err), compassd::exit::USAGE);
+}
