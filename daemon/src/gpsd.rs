@@ -181,6 +181,9 @@ pub struct FieldHere {
     pub field_ut: f64,
     /// Dip, degrees.
     pub dip_deg: f64,
+    /// The position is no longer current: gpsd has sent no fix for longer than the staleness limit (or only
+    /// the configured start position is known). The last one is kept; this says so.
+    pub position_lost: bool,
 }
 
 /// Follows gpsd at `addr` and keeps the World Magnetic Model's field at the vehicle's position in the returned
@@ -204,23 +207,56 @@ pub fn follow_position(
             declination_deg: w.declination_deg,
             field_ut: w.intensity_ut,
             dip_deg: w.inclination_deg,
+            position_lost: false,
         })
     };
-    let (field_tx, field_rx) = watch::channel(start.and_then(model));
+    let (field_tx, field_rx) = watch::channel(start.and_then(model).map(|h| FieldHere {
+        // Configured, not measured: the status says so until gpsd gives a fix.
+        position_lost: true,
+        ..h
+    }));
     let (fix_tx, mut fix_rx) = watch::channel(None);
     tokio::spawn(watch_gpsd(addr, fix_tx, shutdown.clone()));
     tokio::spawn(async move {
-        let mut tracker = PositionTracker::new(5.0, Duration::from_secs(10));
+        let stale_after = Duration::from_secs(10);
+        let mut tracker = PositionTracker::new(5.0, stale_after);
+        // The position's freshness is checked on a tick as well: a gpsd that goes silent sends nothing.
+        let mut tick = tokio::time::interval(stale_after / 2);
+        let mut lost = false;
         loop {
             tokio::select! {
                 () = shutdown.cancelled() => return,
+                _ = tick.tick() => {
+                    if let PositionState::Stale { fix, age_s } = tracker.state(Instant::now()) {
+                        if !lost {
+                            lost = true;
+                            tracing::warn!(
+                                last_latitude_deg = fix.latitude_deg,
+                                last_longitude_deg = fix.longitude_deg,
+                                age_s,
+                                "position from gpsd lost: keeping the last one for declination and field"
+                            );
+                            field_tx.send_modify(|h| {
+                                if let Some(h) = h.as_mut() {
+                                    h.position_lost = true;
+                                }
+                            });
+                        }
+                    }
+                    continue;
+                }
                 r = fix_rx.changed() => if r.is_err() { return },
             }
             let Some(fix) = *fix_rx.borrow_and_update() else {
                 continue;
             };
-            if let Some(fix) = tracker.update(fix, Instant::now()) {
-                if let Some(here) = model(fix) {
+            let recompute = tracker.update(fix, Instant::now());
+            if lost {
+                lost = false;
+                tracing::info!("position from gpsd back");
+            }
+            match recompute.and_then(model) {
+                Some(here) => {
                     tracing::info!(
                         latitude_deg = fix.latitude_deg,
                         longitude_deg = fix.longitude_deg,
@@ -229,10 +265,33 @@ pub fn follow_position(
                     );
                     let _ = field_tx.send(Some(here));
                 }
+                None => {
+                    field_tx.send_if_modified(|h| match h.as_mut() {
+                        Some(h) if h.position_lost => {
+                            h.position_lost = false;
+                            true
+                        }
+                        _ => false,
+                    });
+                }
             }
         }
     });
     field_rx
+}
+
+/// The status line's note on the position, when the position comes from gpsd: `None` while it is current.
+pub fn position_note(here: Option<&FieldHere>) -> Option<String> {
+    match here {
+        None => Some(
+            "no position from gpsd yet: true heading and the expected field are not known".into(),
+        ),
+        Some(h) if h.position_lost => Some(format!(
+            "no current fix from gpsd: using the last known position ({:.4}° N, {:.4}° E)",
+            h.fix.latitude_deg, h.fix.longitude_deg
+        )),
+        Some(_) => None,
+    }
 }
 
 async fn session(addr: SocketAddr, tx: &watch::Sender<Option<Fix>>) -> std::io::Result<()> {
@@ -264,6 +323,53 @@ async fn session(addr: SocketAddr, tx: &watch::Sender<Option<Fix>>) -> std::io::
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    /// A gpsd that sends one fix and then goes silent (the receiver lost the sky): the field stays that of the
+    /// last fix, and is marked lost after the staleness limit (10 s), which the status line then says.
+    #[tokio::test]
+    async fn a_silent_gpsd_keeps_the_last_position_and_says_it_is_lost() {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let server = tokio::spawn(async move {
+            let (mut s, _) = listener.accept().await.unwrap();
+            let mut buf = [0u8; 64];
+            let _ = s.read(&mut buf).await;
+            s.write_all(
+                b"{\"class\":\"TPV\",\"mode\":3,\"lat\":52.37,\"lon\":4.9,\"altHAE\":0.0}\n",
+            )
+            .await
+            .unwrap();
+            // Silent from now on, connection open.
+            tokio::time::sleep(Duration::from_secs(60)).await;
+        });
+        let shutdown = CancellationToken::new();
+        let mut rx = follow_position(addr, None, shutdown.clone());
+        assert!(position_note(rx.borrow().as_ref()).is_some(), "no fix yet");
+        let fresh = tokio::time::timeout(Duration::from_secs(5), rx.wait_for(|h| h.is_some()))
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        assert!(!fresh.position_lost);
+        assert!(position_note(Some(&fresh)).is_none());
+        let lost = tokio::time::timeout(
+            Duration::from_secs(20),
+            rx.wait_for(|h| h.is_some_and(|h| h.position_lost)),
+        )
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+        assert_eq!(
+            lost.declination_deg, fresh.declination_deg,
+            "the last position is kept"
+        );
+        let note = position_note(Some(&lost)).unwrap();
+        assert!(note.contains("52.3700"), "{note}");
+        shutdown.cancel();
+        server.abort();
+    }
 
     #[test]
     fn tpv_fixes_are_read_and_others_ignored() {
