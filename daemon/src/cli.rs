@@ -458,31 +458,29 @@ impl FieldArgs {
 }
 
 impl LiveArgs {
+    /// `--sim-speed`, checked, with `--simulator`.
+    fn simulator_speed(&self) -> anyhow::Result<Option<f64>> {
+        if !self.simulator {
+            return Ok(None);
+        }
+        compassd_sim::check_speed(self.sim_speed)?;
+        Ok(Some(self.sim_speed))
+    }
+
     fn options(&self) -> anyhow::Result<cmd::calibrate_device::CalibrateDeviceOptions> {
-        let simulator_speed = if self.simulator {
-            compassd_sim::check_speed(self.sim_speed)?;
-            Some(self.sim_speed)
-        } else {
-            None
-        };
+        let simulator_speed = self.simulator_speed()?;
         Ok(cmd::calibrate_device::CalibrateDeviceOptions {
             device: self.device.options()?,
             field: self.field.source()?,
             dry_run: self.dry_run,
             simulator_speed,
+            sim_scenario: self.sim_scenario.clone(),
             output_dir: self.output_dir.clone(),
         })
     }
-}
 
-impl LiveArgs {
     fn vehicle_options(&self) -> anyhow::Result<cmd::calibrate_vehicle::CalibrateVehicleOptions> {
-        let simulator_speed = if self.simulator {
-            compassd_sim::check_speed(self.sim_speed)?;
-            Some(self.sim_speed)
-        } else {
-            None
-        };
+        let simulator_speed = self.simulator_speed()?;
         Ok(cmd::calibrate_vehicle::CalibrateVehicleOptions {
             device: self.device.options()?,
             field: self.field.source()?,

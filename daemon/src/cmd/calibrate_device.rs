@@ -2,11 +2,10 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
-use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
+use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
 use crate::calsetup::FieldSource;
 use crate::live::{calibrate_live, LiveError, LiveOptions};
 use crate::rate::sample_rate_hz;
@@ -22,6 +21,8 @@ pub(crate) struct CalibrateDeviceOptions {
     pub dry_run: bool,
     /// Calibrate the built-in simulator, at this speed-up (checked), instead of a real module.
     pub simulator_speed: Option<f64>,
+    /// The simulator's scenario (default: a hand-held module).
+    pub sim_scenario: Option<PathBuf>,
     /// Directory for the calibration file, the quality report, the raw recording and the HTML report.
     pub output_dir: PathBuf,
 }
@@ -32,28 +33,20 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
     let sim_shutdown = CancellationToken::new();
     let _stop_sim = sim_shutdown.clone().drop_guard();
     let (spec, _sim) = if let Some(sim_speed) = args.simulator_speed {
-        std::fs::create_dir_all(&args.output_dir)
-            .with_context(|| format!("{}: cannot create", args.output_dir.display()))?;
-        let mut sim = compassd_sim::SimConfig::new(compassd_sim::Scenario::default(), 1);
-        sim.speed = sim_speed;
-        sim.flash_path = Some(args.output_dir.join("simulator-flash.bin"));
-        sim.truth_path = Some(args.output_dir.join("simulator-truth.csv"));
-        let handle = compassd_sim::run_on_pty(sim, sim_shutdown.clone()).await?;
-        eprintln!(
-            "simulator on {} at {}x real time (truth in {})",
-            handle.device_path().display(),
-            sim_speed,
-            args.output_dir.join("simulator-truth.csv").display()
-        );
-        let path = handle.device_path().to_path_buf();
+        let scenario = match &args.sim_scenario {
+            Some(p) => compassd_sim::Scenario::load(p)?,
+            None => compassd_sim::Scenario::default(),
+        };
         // The simulator runs until this command ends (the drop guard cancels it).
-        (
-            TransportSpec::Serial {
-                path,
-                baud: 115_200,
-            },
-            Some(handle),
+        let (spec, handle) = start_simulator(
+            scenario,
+            sim_speed,
+            &args.output_dir,
+            true,
+            sim_shutdown.clone(),
         )
+        .await?;
+        (spec, Some(handle))
     } else {
         (TransportSpec::from(config.device.transport()), None)
     };

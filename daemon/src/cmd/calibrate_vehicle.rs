@@ -6,7 +6,7 @@ use anyhow::Context;
 use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
-use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
+use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
 use crate::calsetup::{load_calibration, local_field_ref, FieldSource, SetupError};
 use crate::live_vehicle::{calibrate_vehicle_live, VehicleOptions};
 use crate::rate::sample_rate_hz;
@@ -67,24 +67,15 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
             None => compassd_sim::Scenario::from_toml_str(VEHICLE_SCENARIO)
                 .context("the built-in vehicle scenario")?,
         };
-        let mut sim = compassd_sim::SimConfig::new(scenario, 1);
-        sim.speed = sim_speed;
-        sim.truth_path = Some(args.output_dir.join("simulator-truth.csv"));
-        let handle = compassd_sim::run_on_pty(sim, sim_shutdown.clone()).await?;
-        eprintln!(
-            "simulated vehicle on {} at {}x real time (truth, with the true deviation, in {})",
-            handle.device_path().display(),
+        let (spec, handle) = start_simulator(
+            scenario,
             sim_speed,
-            args.output_dir.join("simulator-truth.csv").display()
-        );
-        let path = handle.device_path().to_path_buf();
-        (
-            TransportSpec::Serial {
-                path,
-                baud: 115_200,
-            },
-            Some(handle),
+            &args.output_dir,
+            false,
+            sim_shutdown.clone(),
         )
+        .await?;
+        (spec, Some(handle))
     } else {
         (TransportSpec::from(config.device.transport()), None)
     };

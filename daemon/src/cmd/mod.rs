@@ -51,6 +51,38 @@ pub(crate) fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(
         .block_on(f)
 }
 
+/// Starts the built-in simulator of `scenario` on a pty at `speed` × real time, its truth (and, when given, its
+/// flash) in `output_dir`; it runs until `shutdown`. Returns the serial transport to open and the handle.
+async fn start_simulator(
+    scenario: compassd_sim::Scenario,
+    speed: f64,
+    output_dir: &std::path::Path,
+    flash: bool,
+    shutdown: CancellationToken,
+) -> anyhow::Result<(TransportSpec, compassd_sim::SimHandle)> {
+    std::fs::create_dir_all(output_dir)
+        .with_context(|| format!("{}: cannot create", output_dir.display()))?;
+    let truth = output_dir.join("simulator-truth.csv");
+    let mut sim = compassd_sim::SimConfig::new(scenario, 1);
+    sim.speed = speed;
+    sim.flash_path = flash.then(|| output_dir.join("simulator-flash.bin"));
+    sim.truth_path = Some(truth.clone());
+    let handle = compassd_sim::run_on_pty(sim, shutdown).await?;
+    eprintln!(
+        "simulator on {} at {speed}x real time (truth in {})",
+        handle.device_path().display(),
+        truth.display()
+    );
+    let path = handle.device_path().to_path_buf();
+    Ok((
+        TransportSpec::Serial {
+            path,
+            baud: 115_200,
+        },
+        handle,
+    ))
+}
+
 /// A token cancelled by SIGINT or SIGTERM.
 fn shutdown_on_signals() -> CancellationToken {
     let token = CancellationToken::new();
