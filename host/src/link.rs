@@ -756,21 +756,7 @@ mod tests {
     #[tokio::test]
     async fn device_info_round_trip_and_close_event() {
         let (mut link, mut ev) = scripted(|m, _| match m {
-            Message::DeviceInfoRequest => Some(Message::DeviceInfo(DeviceInfo {
-                model: DeviceInfo::model_field("TEST"),
-                serial: 7,
-                firmware: FirmwareVersion {
-                    major: 1,
-                    minor: 0,
-                    patch: 0,
-                },
-                protocol_version: Version::CURRENT,
-                accel_counts_per_ms2: 1.0,
-                mag_counts_per_ut: 1.0,
-                param_schema_version: 1,
-                param_count: 26,
-                supported_rates: None,
-            })),
+            Message::DeviceInfoRequest => Some(Message::DeviceInfo(info_with_rates(None))),
             _ => None,
         });
         let info = link.device_info().await.unwrap();

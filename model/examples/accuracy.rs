@@ -413,8 +413,7 @@ fn vehicle_batch(vehicles: u64) {
 /// The robust-calibration batch over `runs` random modules with `lo..=hi` poses.
 fn robust_batch(runs: u64, lo: usize, hi: usize) {
     use compassd_model::evaluate::{
-        disturbed_trial, grid_heading_error_deg, oracle_corrector, rms,
-        turntable_station_errors_deg, TrialSettings,
+        grid_heading_error_deg, oracle_corrector, property_trial, rms, turntable_station_errors_deg,
     };
     let (mut refused, mut missed, mut lost_clean, mut heading_ok, mut clean_only_ok) =
         (0, 0, 0, 0, 0);
@@ -422,21 +421,7 @@ fn robust_batch(runs: u64, lo: usize, hi: usize) {
     let mut ratios = Vec::new();
     let mut detectable = (Vec::new(), Vec::new());
     for seed in 1..=runs {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let n = rng.random_range(lo..=hi);
-        let k = if seed % 4 == 0 {
-            0
-        } else {
-            rng.random_range(1..=(3 * n / 10))
-        };
-        let trial = disturbed_trial(
-            seed,
-            &TrialSettings {
-                poses: n,
-                disturbed: k,
-                ..TrialSettings::default()
-            },
-        );
+        let trial = property_trial(seed, lo..=hi);
         let settings = CalibrationSettings {
             gravity_mps2: trial.module.environment.gravity_mps2,
             field: FieldReference::Absolute {

@@ -97,6 +97,26 @@ impl Default for TrialSettings {
     }
 }
 
+/// The robust calibration's property trial (issue 9): `n` poses drawn from `poses`, `k ≤ 0.3·n` of them
+/// disturbed, except one run in four (`seed % 4 == 0`) which is clean.
+pub fn property_trial(seed: u64, poses: std::ops::RangeInclusive<usize>) -> Trial {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n = rng.random_range(poses);
+    let k = if seed % 4 == 0 {
+        0
+    } else {
+        rng.random_range(1..=(3 * n / 10))
+    };
+    disturbed_trial(
+        seed,
+        &TrialSettings {
+            poses: n,
+            disturbed: k,
+            ..TrialSettings::default()
+        },
+    )
+}
+
 /// A random module (from `seed`) held by hand, with `settings.disturbed` poses disturbed at random.
 pub fn disturbed_trial(seed: u64, settings: &TrialSettings) -> Trial {
     let mut module = TruthModule::random(seed);

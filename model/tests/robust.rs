@@ -8,8 +8,8 @@ use compassd_model::calibrate::{
     LikelyCause,
 };
 use compassd_model::evaluate::{
-    disturbed_trial, grid_heading_error_deg, oracle_corrector, rms, turntable_station_errors_deg,
-    Trial, TrialSettings,
+    disturbed_trial, grid_heading_error_deg, oracle_corrector, property_trial, rms,
+    turntable_station_errors_deg, Trial, TrialSettings,
 };
 use compassd_model::robust::{consensus_dip, consensus_scalar};
 use compassd_model::scalar::Observation;
@@ -72,21 +72,7 @@ fn disturbed_poses_are_found_and_the_heading_stays_at_the_truths_level() {
     let (mut missed, mut runs_losing_clean, mut heading_fails, mut refused) = (0, 0, 0, 0);
     let mut ratios = Vec::new();
     for seed in 1..=RUNS {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let n = rng.random_range(30..=60);
-        let k = if seed % 4 == 0 {
-            0
-        } else {
-            rng.random_range(1..=(3 * n / 10))
-        };
-        let trial = disturbed_trial(
-            seed,
-            &TrialSettings {
-                poses: n,
-                disturbed: k,
-                ..TrialSettings::default()
-            },
-        );
+        let trial = property_trial(seed, 30..=60);
         let cal = match calibrate(&trial.poses, &settings_for(&trial)) {
             Ok(c) => c,
             Err(e) => {
