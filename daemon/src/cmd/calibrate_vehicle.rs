@@ -102,6 +102,19 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         "{}",
         super::swing::summary(&outcome.installation, &outcome.card, "swing")
     );
+    let report = crate::report::ReportOptions {
+        calibration: opts.output_dir.join("installed.toml"),
+        input: opts.output_dir.join("drive.csv"),
+        turntable: None,
+        output: opts.output_dir.join("report.html"),
+    };
+    match crate::report::write_report(&report) {
+        Ok(_) => println!(
+            "report (with the deviation card) written to {}",
+            report.output.display()
+        ),
+        Err(e) => eprintln!("warning: the HTML report could not be written: {e}"),
+    }
     println!(
         "calibration {} (module and installation) saved in {} ({:.0} s of driving)",
         outcome.file.id,
