@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use compassd_config::CalibrationConfig;
 use compassd_model::install::{
-    deviation_card, fit_installation, missing_heading_sectors, vehicle_poses, DeviationCard,
+    deviation_card, drive_poses, fit_installation, missing_heading_sectors, DeviationCard,
     InstallError, Installation, LocalFieldRef,
 };
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
@@ -113,6 +113,8 @@ pub struct VehicleOutcome {
 #[derive(Debug)]
 struct DriveState {
     stops: usize,
+    /// Readings taken while driving that fill the headings the stops miss.
+    driving: usize,
     missing: Vec<(f64, f64)>,
     /// The installation and its card once the stops allow a fit.
     estimate: Option<(Installation, DeviationCard)>,
@@ -140,8 +142,13 @@ impl DriveState {
         let predicted = self
             .predicted_deg
             .map_or("—".to_owned(), |p| format!("{p:.2}°"));
+        let driving = if self.driving > 0 {
+            format!(" (+{} while driving)", self.driving)
+        } else {
+            String::new()
+        };
         format!(
-            "{} | stops {} | residual deviation {predicted} (target {target_deg:.2}°)",
+            "{} | stops {}{driving} | residual deviation {predicted} (target {target_deg:.2}°)",
             self.instruction(target_deg),
             self.stops
         )
@@ -151,9 +158,11 @@ impl DriveState {
 fn drive_state(
     module: &compassd_model::calibrate::Corrector,
     detector: &PoseDetector,
+    samples: &[(f64, nalgebra::Vector3<f64>)],
     reference: LocalFieldRef,
 ) -> DriveState {
-    let stops = vehicle_poses(module, detector.poses());
+    // Where the stops do not go round, readings taken while driving fill in (intensity only).
+    let (stops, driving) = drive_poses(module, detector.poses(), samples);
     let missing = missing_heading_sectors(&stops);
     let estimate = match fit_installation(&stops, reference) {
         Ok(inst) => {
@@ -170,7 +179,8 @@ fn drive_state(
         .as_ref()
         .map(|(_, card)| card.after_sigma_deg.iter().fold(0.0, |m: f64, v| m.max(*v)));
     DriveState {
-        stops: stops.len(),
+        stops: stops.len() - driving,
+        driving,
         missing,
         estimate,
         predicted_deg,
@@ -242,6 +252,8 @@ pub async fn calibrate_vehicle_live(
     let mut clock = DeviceClock::default();
     let mut received: u64 = 0;
     let rate = f64::from(opts.rate_hz.max(1));
+    // Every magnetometer reading, for the headings the stops miss.
+    let mut samples = Vec::new();
     let finish_line = || {
         if terminal {
             eprintln!();
@@ -273,8 +285,10 @@ pub async fn calibrate_vehicle_live(
         received += 1;
         let streamed_s = received as f64 / rate;
         recorder.write(t_s, &sample).map_err(io(&raw_path))?;
-        if let Some(PoseEvent::Accepted(_)) = detector.push(detector_sample(&sample, t_s)) {
-            let state = drive_state(&corrector, &detector, opts.reference);
+        let sample = detector_sample(&sample, t_s);
+        samples.push((sample.t_s, sample.mag));
+        if let Some(PoseEvent::Accepted(_)) = detector.push(sample) {
+            let state = drive_state(&corrector, &detector, &samples, opts.reference);
             let line = state.line(target_deg);
             if terminal {
                 let width = terminal_columns().unwrap_or(80);
@@ -285,6 +299,7 @@ pub async fn calibrate_vehicle_live(
             } else {
                 tracing::info!(
                     stops = state.stops,
+                    driving_readings = state.driving,
                     predicted_residual_deviation_deg = state.predicted_deg,
                     target_deg,
                     next = %state.instruction(target_deg),
@@ -299,7 +314,7 @@ pub async fn calibrate_vehicle_live(
             finish_line();
             let _ = link.stop_stream().await;
             let _ = recorder.flush();
-            let state = drive_state(&corrector, &detector, opts.reference);
+            let state = drive_state(&corrector, &detector, &samples, opts.reference);
             let missing = if state.missing.is_empty() {
                 format!(
                     "every heading was covered, but the predicted residual deviation is {} (target {target_deg:.2}°): \

@@ -312,6 +312,104 @@ pub fn vehicle_poses(
         .collect()
 }
 
+/// Readings taken while the vehicle drives (circles between stops), for the headings its stops do not cover.
+///
+/// While the vehicle moves the accelerometer also measures its acceleration (braking, cornering), so there is
+/// no down vector; the magnetometer is unaffected. A driving reading therefore carries the intensity equation
+/// `r₁ = (|m| − F)/σ₁` only: it gets the stops' mean down vector (for its compass heading) with a 1 rad σ, which
+/// takes its `r₂` out of the fit. The vertical equations, which fix the split between the horizontal field and
+/// `Z`, come from the stops alone: at least [`MIN_STOPS_WITH_DRIVING`] of them are needed.
+///
+/// `samples` are `(t_s, magnetometer reading)` in time order; those inside a stop are skipped. One reading is
+/// kept per `step_deg` of compass heading (at most `per_step` per sector of that width over the drive), with the
+/// per-sample noise of the stops (their mean's σ times √samples). Returns nothing without enough stops.
+pub fn driving_readings(
+    module: &crate::calibrate::Corrector,
+    stops: &[crate::pose::Pose],
+    samples: &[(f64, Vector3<f64>)],
+    step_deg: f64,
+    per_step: usize,
+) -> Vec<VehiclePose> {
+    let seen = vehicle_poses(module, stops);
+    if seen.len() < MIN_STOPS_WITH_DRIVING || !(step_deg > 0.0) {
+        return Vec::new();
+    }
+    let Some(down) = seen
+        .iter()
+        .map(|p| p.down)
+        .sum::<Vector3<f64>>()
+        .try_normalize(1e-12)
+    else {
+        return Vec::new();
+    };
+    let mut sigmas: Vec<f64> = stops
+        .iter()
+        .map(|p| {
+            (module.mag_matrix * p.mag_sigma).norm() / 3f64.sqrt()
+                * (p.samples.max(1) as f64).sqrt()
+        })
+        .filter(|s| s.is_finite())
+        .collect();
+    sigmas.sort_by(f64::total_cmp);
+    let Some(&sample_sigma_ut) = sigmas.get(sigmas.len() / 2) else {
+        return Vec::new();
+    };
+    let bins = (360.0 / step_deg).ceil() as usize;
+    let mut counts = vec![0usize; bins.max(1)];
+    let mut last: Option<f64> = None;
+    let mut out = Vec::new();
+    for &(t_s, raw) in samples {
+        if stops.iter().any(|p| t_s >= p.t_start_s && t_s <= p.t_end_s) {
+            continue;
+        }
+        let field_ut = module.mag(&raw);
+        if !field_ut.iter().all(|v| v.is_finite()) {
+            continue;
+        }
+        let Some(heading) = attitude(&(-down), &field_ut).map(|a| a.heading_deg) else {
+            continue;
+        };
+        if last.is_some_and(|l| heading_difference_deg(heading, l).abs() < step_deg) {
+            continue;
+        }
+        let bin = ((heading / step_deg) as usize).min(counts.len() - 1);
+        if counts[bin] >= per_step {
+            continue;
+        }
+        counts[bin] += 1;
+        last = Some(heading);
+        out.push(VehiclePose {
+            t_start_s: t_s,
+            down,
+            field_ut,
+            field_sigma_ut: sample_sigma_ut,
+            down_sigma_rad: 1.0,
+        });
+    }
+    out
+}
+
+/// What the installation fit gets from a drive: the stops, and — only when the stops do not go round — the
+/// readings taken while driving ([`driving_readings`], one per 5° of heading, at most two per 5° sector).
+/// Returns the poses and how many of them are driving readings.
+pub fn drive_poses(
+    module: &crate::calibrate::Corrector,
+    stops: &[crate::pose::Pose],
+    samples: &[(f64, Vector3<f64>)],
+) -> (Vec<VehiclePose>, usize) {
+    let mut poses = vehicle_poses(module, stops);
+    if missing_heading_sectors(&poses).is_empty() {
+        return (poses, 0);
+    }
+    let driving = driving_readings(module, stops, samples, 5.0, 2);
+    let n = driving.len();
+    poses.extend(driving);
+    (poses, n)
+}
+
+/// Fewest stops for [`driving_readings`]: the vertical equations come from the stops only.
+pub const MIN_STOPS_WITH_DRIVING: usize = 3;
+
 /// Compass headings (module layer only) of the poses, degrees.
 fn compass_headings(poses: &[VehiclePose]) -> Vec<f64> {
     poses

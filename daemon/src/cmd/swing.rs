@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use compassd_model::install::{
-    deviation_card, fit_installation, hard_iron_from_known_heading, vehicle_poses, DeviationCard,
-    Held, Installation, LocalFieldRef,
+    deviation_card, drive_poses, fit_installation, hard_iron_from_known_heading, vehicle_poses,
+    DeviationCard, Held, Installation, LocalFieldRef,
 };
 use compassd_model::pose::{DetectorSettings, PoseDetector};
 
@@ -71,11 +71,18 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
         min_separation_deg: 2.0,
         ..DetectorSettings::default()
     });
+    // Every magnetometer reading too: where the stops do not go round, readings taken while driving fill in.
+    let mut samples = Vec::new();
     for row in rows {
-        detector.push(row.map_err(csv_err)?.sample());
+        let sample = row.map_err(csv_err)?.sample();
+        samples.push((sample.t_s, sample.mag));
+        detector.push(sample);
     }
     detector.finish();
-    let stops = vehicle_poses(&corrector, detector.poses());
+    let (stops, driving) = match a.known_heading_deg {
+        Some(_) => (vehicle_poses(&corrector, detector.poses()), 0),
+        None => drive_poses(&corrector, detector.poses(), &samples),
+    };
     let install_err = |source| SwingError::Install {
         path: a.input.clone(),
         source,
@@ -92,6 +99,13 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
     };
     let card = deviation_card(&inst);
     let section = section(&inst, &card, method);
+    if driving > 0 {
+        eprintln!(
+            "the stops do not go round: {driving} readings taken while driving fill the headings they miss \
+             (intensity only; the vertical comes from the {} stops)",
+            inst.poses - driving
+        );
+    }
     let out = module.with_installation(section.clone());
     write_atomic(&a.output, out.to_toml()?.as_bytes())?;
     if a.json {
@@ -172,7 +186,7 @@ pub(crate) fn summary(inst: &Installation, card: &DeviationCard, method: &str) -
     let h = inst.hard_iron_ut;
     let _ = writeln!(
         s,
-        "installation ({method}) from {} stops (largest tilt {:.1}°), against F = {:.2} µT, dip {:.2}°",
+        "installation ({method}) from {} poses (largest tilt {:.1}°), against F = {:.2} µT, dip {:.2}°",
         inst.poses, inst.max_tilt_deg, inst.reference.field_ut, inst.reference.dip_deg
     );
     if inst.field_rms_ut.is_finite() {
