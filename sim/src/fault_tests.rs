@@ -426,15 +426,18 @@ fn reboot_restarts_counters() -> TestResult {
     assert_eq!(s.fault_counters().reboots, 2);
     s.flush_truth()?;
     let text = std::fs::read_to_string(&truth)?;
-    let boots: Vec<&str> = text
-        .lines()
-        .skip(1)
-        .filter_map(|l| l.rsplit(',').next())
-        .collect();
-    assert!(boots.contains(&"0") && boots.contains(&"1") && boots.contains(&"2"));
+    // The `boot` column, found by its name in the header.
+    let column = crate::TRUTH_HEADER
+        .split(',')
+        .position(|c| c == "boot")
+        .ok_or("no boot column")?;
+    let boot_of = |l: &str| l.split(',').nth(column).map(str::to_owned);
+    let boots: Vec<String> = text.lines().skip(1).filter_map(boot_of).collect();
+    assert!(["0", "1", "2"].iter().all(|b| boots.iter().any(|x| x == b)));
     let row_after = text
         .lines()
-        .find(|l| l.ends_with(",1"))
+        .skip(1)
+        .find(|l| boot_of(l).as_deref() == Some("1"))
         .ok_or("no row after the reboot")?;
     assert!(row_after.starts_with("0,0.000000,"), "{row_after}");
     Ok(())

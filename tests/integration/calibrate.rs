@@ -354,10 +354,11 @@ fn swing_adds_the_installation_layer() {
     );
     assert!(inst.residual_deviation_sigma_deg < 0.1);
 
-    // Half a circle: refused, naming the headings still missing.
+    // The first two stops of the drive: too few for the readings taken while driving to fill in (at least
+    // three stops give the vertical), so refused, naming the headings still missing.
     let half = std::fs::read_to_string(p("drive.csv")).unwrap();
     let lines: Vec<&str> = half.lines().collect();
-    std::fs::write(p("short.csv"), lines[..lines.len() / 6].join("\n")).unwrap();
+    std::fs::write(p("short.csv"), lines[..lines.len() / 20].join("\n")).unwrap();
     let err = run(&[
         "swing",
         "--input",
