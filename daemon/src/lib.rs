@@ -18,6 +18,7 @@ mod cmd;
 pub mod csvio;
 pub mod exit;
 pub mod gpsd;
+mod health;
 pub mod live;
 pub mod offline;
 mod rate;
