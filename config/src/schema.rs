@@ -295,6 +295,14 @@ section! {
         dip_warn_deg: f64 = 2.0, Rule::Float { min: 0.01, max: 90.0 };
         /// Warn when a bridge offset drifts by more than this many raw ADC counts.
         bridge_offset_drift_warn_counts: u32 = 200, Rule::Int { min: 1, max: 1_000_000 };
+        /// The state changes only when this many consecutive poses disagree with it ...
+        confirm_poses: u32 = 3, Rule::Int { min: 1, max: 1000 };
+        /// ... and they span at least this much time, in seconds.
+        confirm_s: f64 = 10.0, Rule::Float { min: 0.0, max: 86_400.0 };
+        /// `auto`: a change must have lasted this long, in seconds, before a recalibration is written.
+        persist_s: f64 = 60.0, Rule::Float { min: 0.0, max: 604_800.0 };
+        /// `auto`: at most one automatic recalibration per this many seconds.
+        min_interval_s: f64 = 3600.0, Rule::Float { min: 0.0, max: 31_536_000.0 };
     }
 }
 

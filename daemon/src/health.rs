@@ -1,80 +1,308 @@
-//! Calibration health, judged on the static poses the service sees: |field| against Q, dip against the
-//! calibration's dip, bridge-offset drift.
+//! Calibration health, judged on the static poses the service sees (|field| against Q, dip against the
+//! calibration's dip, bridge-offset drift), and the decision to recalibrate automatically.
+//!
+//! * **Hysteresis.** The state changes only when `health.confirm_poses` consecutive poses disagree with it
+//!   *and* they span at least `health.confirm_s` of device time. One pose near a steel object, or two poses
+//!   taken in the same breath, never flip it; a hard-iron change shows at almost every orientation, so the run
+//!   of disagreeing poses builds up within a few poses.
+//! * **Change point.** When degraded, the pose sequence is split where the per-pose verdict changes from
+//!   "fits" to "off" (the maximum of the CUSUM of ±1 per pose: the split that leaves the fewest poses on the
+//!   wrong side; ties go to the later split). Only poses after the split are used, less the one at the split
+//!   (it may straddle the change). Poses from before and after a change are never mixed.
+//! * **Persistence.** Nothing is written before the change has lasted `health.persist_s`: a disturbance that
+//!   goes away again (a truck parked alongside) must not leave its calibration in the module.
+//! * **Never worse.** A candidate is calibrated by the one pipeline ([`calibrate_poses`]: the stop rule and
+//!   gates of `--calibrate`) from the post-change poses less the most recent [`HOLDOUT_POSES`], and judged
+//!   against the calibration in force on those held-out poses: it is written only if it fits them better
+//!   (field residual, dip, and the heading error the residual field-vector error implies) and within the
+//!   warning limits, and passes the gates.
+//! * **No flood.** "Not yet" is logged at most once per [`NOT_YET_INTERVAL_S`] of device time, as one line
+//!   with the count of times it applied; each refusal is logged once per episode.
 
-use compassd_config::Config;
-use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
+use std::collections::VecDeque;
+use std::path::Path;
+
+use compassd_config::{HealthConfig, HealthMode};
+use compassd_model::calibrate::{Corrector, MIN_CALIBRATION_POSES};
+use compassd_model::pipeline::{calibrate_poses, Outcome, PipelineSettings};
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
 use nalgebra::Vector3;
 
 use crate::serve::CalibrationHealth;
 use crate::service::ActiveCalibration;
 
+/// Poses kept for the health judgement and the change-point search.
+const HISTORY_POSES: usize = 240;
+
+/// Most recent post-change poses held out of the candidate's fit to compare it with the calibration in force.
+pub(crate) const HOLDOUT_POSES: usize = 4;
+
+/// Device time between two "not yet" lines, seconds.
+pub(crate) const NOT_YET_INTERVAL_S: f64 = 60.0;
+
+/// One static pose judged against the calibration in force.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Judged {
+    pub(crate) pose: Pose,
+    /// (|field| − Q) / Q, %.
+    pub(crate) field_pct: f64,
+    /// Dip − the calibration's dip, degrees.
+    pub(crate) dip_dev_deg: f64,
+}
+
+/// How well a calibration fits a set of poses: RMS field residual (% of Q), RMS dip deviation (°), and the RMS
+/// heading error that the smallest field-vector error explaining both would cause if it lay across the
+/// horizontal field (°).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Fit {
+    pub(crate) field_rms_pct: f64,
+    pub(crate) dip_rms_deg: f64,
+    pub(crate) heading_rms_deg: f64,
+}
+
+/// The fit of `corrector` to `poses` against the field `field_ut` and dip `dip_deg`; `None` when no pose
+/// gives an attitude.
+pub(crate) fn fit(
+    corrector: &Corrector,
+    field_ut: f64,
+    dip_deg: f64,
+    poses: &[Pose],
+) -> Option<Fit> {
+    let (mut f2, mut d2, mut h2, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let horizontal_ut = field_ut * dip_deg.to_radians().cos().abs().max(0.05);
+    for p in poses {
+        let Some(at) = corrector.attitude(&p.accel, &p.mag) else {
+            continue;
+        };
+        let ef = at.field - field_ut;
+        let ed = (at.dip_deg - dip_deg).to_radians() * field_ut;
+        f2 += (100.0 * ef / field_ut).powi(2);
+        d2 += (at.dip_deg - dip_deg).powi(2);
+        h2 += ((ef * ef + ed * ed).sqrt() / horizontal_ut)
+            .atan()
+            .to_degrees()
+            .powi(2);
+        n += 1;
+    }
+    (n > 0).then(|| {
+        let k = n as f64;
+        Fit {
+            field_rms_pct: (f2 / k).sqrt(),
+            dip_rms_deg: (d2 / k).sqrt(),
+            heading_rms_deg: (h2 / k).sqrt(),
+        }
+    })
+}
+
+/// Why the health of `cal` cannot be judged, with what to do; `None` when it can.
+pub(crate) fn cannot_judge(cal: Option<&ActiveCalibration>, state_dir: &Path) -> Option<String> {
+    let current = state_dir.join("calibration.toml");
+    let Some(cal) = cal else {
+        return Some(
+            "no calibration: the module holds none and the state directory has none; run `compassd --calibrate`"
+                .into(),
+        );
+    };
+    let id = cal.id.as_deref().unwrap_or("?");
+    if cal.dip_deg.is_none() {
+        return Some(format!(
+            "the module's calibration {id} is not in the state directory ({}): its field and dip are unknown; \
+             run `compassd --calibrate` with this configuration (it records it there), or copy the \
+             calibration.toml of that run to {}",
+            state_dir.display(),
+            current.display()
+        ));
+    }
+    if cal.field_ut.is_none() {
+        return Some(format!(
+            "calibration {id} was made without the local field: calibrate again with --field-ut or a location \
+             (--lat/--lon, or [location] in the configuration)"
+        ));
+    }
+    None
+}
+
+/// The `[health]` settings the monitor uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct HealthSettings {
+    pub(crate) mode: HealthMode,
+    pub(crate) field_residual_warn_pct: f64,
+    pub(crate) dip_warn_deg: f64,
+    pub(crate) offset_warn_counts: f64,
+    pub(crate) confirm_poses: usize,
+    pub(crate) confirm_s: f64,
+    pub(crate) persist_s: f64,
+    pub(crate) min_interval_s: f64,
+}
+
+impl HealthSettings {
+    pub(crate) fn new(c: &HealthConfig) -> Self {
+        Self {
+            mode: c.mode,
+            field_residual_warn_pct: c.field_residual_warn_pct,
+            dip_warn_deg: c.dip_warn_deg,
+            offset_warn_counts: f64::from(c.bridge_offset_drift_warn_counts),
+            confirm_poses: usize::try_from(c.confirm_poses).unwrap_or(1).max(1),
+            confirm_s: c.confirm_s,
+            persist_s: c.persist_s,
+            min_interval_s: c.min_interval_s,
+        }
+    }
+}
+
+/// What the monitor decided about an automatic recalibration at a new pose.
+#[derive(Debug)]
+pub(crate) enum Plan {
+    /// Nothing to do (not degraded, not `auto`, or waiting quietly).
+    Idle,
+    /// Write this candidate (it passed the gates and fits the held-out poses better).
+    Write(Box<Candidate>),
+}
+
+/// A calibration to write, and what it was made from.
+#[derive(Debug)]
+pub(crate) struct Candidate {
+    pub(crate) outcome: Outcome,
+    /// Device time of the first and last pose fitted, seconds.
+    pub(crate) first_pose_t_s: f64,
+    pub(crate) last_pose_t_s: f64,
+    pub(crate) poses: usize,
+    /// The fit on the held-out poses: of the calibration in force and of the candidate.
+    pub(crate) before: Fit,
+    pub(crate) after: Fit,
+}
+
+/// One episode of degraded health: from the state turning degraded to it turning ok again.
+#[derive(Debug, Default)]
+struct Episode {
+    /// Refusals already logged ("gates", "not better", "rate"), once per episode each.
+    logged: Vec<&'static str>,
+    /// `suggest`: the warning was given.
+    suggested: bool,
+}
+
+/// "Not yet" messages, folded: the first is logged, then at most one line per [`NOT_YET_INTERVAL_S`].
+#[derive(Debug, Default)]
+struct NotYet {
+    last_logged_t: Option<f64>,
+    since: u64,
+}
+
+impl NotYet {
+    fn note(&mut self, t: f64, why: &str) {
+        self.since += 1;
+        if self
+            .last_logged_t
+            .is_some_and(|last| t - last < NOT_YET_INTERVAL_S)
+        {
+            return;
+        }
+        tracing::info!(
+            times = self.since,
+            per_s = NOT_YET_INTERVAL_S,
+            "automatic recalibration not yet possible: {why}"
+        );
+        self.last_logged_t = Some(t);
+        self.since = 0;
+    }
+}
+
 /// Health of the calibration judged on the static poses the service sees.
 #[derive(Debug)]
 pub(crate) struct HealthMonitor {
+    settings: HealthSettings,
     detector: PoseDetector,
-    pub(crate) recent: Vec<Pose>,
-    field_residual_warn_pct: f64,
-    dip_warn_deg: f64,
-    offset_warn_counts: f64,
+    history: VecDeque<Judged>,
     offset_baseline: Option<Vector3<f64>>,
     pub(crate) state: CalibrationHealth,
-    /// Median-of-recent residuals: |field| − Q in % and dip deviation in degrees.
+    /// Why the state is unknown (what to do), or what was measured when degraded.
+    reason: Option<String>,
+    /// Consecutive poses disagreeing with the state: how many, the first one's start time, and whether they
+    /// are off.
+    run: Option<(usize, f64, bool)>,
+    /// The latest judged pose's residuals: field in %, dip deviation in degrees.
     pub(crate) last: Option<(f64, f64)>,
+    episode: Option<Episode>,
+    not_yet: NotYet,
+    /// Device time of the last automatic write, seconds.
+    last_write_t: Option<f64>,
 }
 
-/// Poses kept for health and automatic recalibration.
-const HEALTH_POSES: usize = 60;
-
 impl HealthMonitor {
-    pub(crate) fn new(config: &Config) -> Self {
+    /// A monitor for `cal`; `cannot` is why its health cannot be judged ([`cannot_judge`]).
+    pub(crate) fn new(settings: HealthSettings, cannot: Option<String>) -> Self {
         Self {
+            settings,
             detector: PoseDetector::new(DetectorSettings::default()),
-            recent: Vec::new(),
-            field_residual_warn_pct: config.health.field_residual_warn_pct,
-            dip_warn_deg: config.health.dip_warn_deg,
-            offset_warn_counts: f64::from(config.health.bridge_offset_drift_warn_counts),
+            history: VecDeque::new(),
             offset_baseline: None,
             state: CalibrationHealth::Unknown,
+            reason: Some(cannot.unwrap_or_else(|| "judging: waiting for static poses".into())),
+            run: None,
             last: None,
+            episode: None,
+            not_yet: NotYet::default(),
+            last_write_t: None,
         }
     }
 
-    /// Feeds a sample; returns true when the health state changed.
-    pub(crate) fn push(
-        &mut self,
-        sample: compassd_model::pose::Sample,
-        cal: Option<&ActiveCalibration>,
-    ) -> bool {
-        let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
-            return false;
-        };
-        // Keep a bounded window of poses; the detector's own list is bounded by resetting it.
-        self.recent.push(pose);
-        if self.recent.len() > HEALTH_POSES {
-            self.recent.remove(0);
+    /// Why the state is what it is, for the outputs and STATUS.
+    pub(crate) fn reason(&self) -> Option<&str> {
+        self.reason.as_deref()
+    }
+
+    /// `state` with its reason, for STATUS.
+    pub(crate) fn status_text(&self) -> String {
+        match self.reason() {
+            Some(r) => format!("health {}: {r}", self.state.as_str()),
+            None => format!("health {}", self.state.as_str()),
         }
-        if self.detector.poses().len() > 4 * HEALTH_POSES {
+    }
+
+    fn degraded(&self) -> bool {
+        matches!(
+            self.state,
+            CalibrationHealth::Degraded | CalibrationHealth::RecalibrationSuggested
+        )
+    }
+
+    /// Whether `j` is off by the warning limits.
+    fn is_off(&self, j: &Judged) -> bool {
+        j.field_pct.abs() > self.settings.field_residual_warn_pct
+            || j.dip_dev_deg.abs() > self.settings.dip_warn_deg
+    }
+
+    /// Feeds a sample; returns the newly accepted pose (judged against `cal` when it can be judged).
+    pub(crate) fn push(&mut self, sample: Sample, cal: Option<&ActiveCalibration>) -> Option<Pose> {
+        let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
+            return None;
+        };
+        // The detector's own list is bounded by resetting it.
+        if self.detector.poses().len() > HISTORY_POSES {
             self.detector = PoseDetector::new(DetectorSettings::default());
         }
-        let Some(cal) = cal else { return false };
+        self.check_offset(&pose);
+        let cal = cal?;
         let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
-            return false;
+            return Some(pose);
         };
-        let mut field_pct = Vec::new();
-        let mut dip_dev = Vec::new();
-        for p in self.recent.iter().rev().take(5) {
-            if let Some(at) = cal.corrector.attitude(&p.accel, &p.mag) {
-                field_pct.push(100.0 * (at.field - q) / q);
-                dip_dev.push(at.dip_deg - dip0);
-            }
+        let at = cal.corrector.attitude(&pose.accel, &pose.mag)?;
+        let j = Judged {
+            pose,
+            field_pct: 100.0 * (at.field - q) / q,
+            dip_dev_deg: at.dip_deg - dip0,
+        };
+        self.last = Some((j.field_pct, j.dip_dev_deg));
+        self.history.push_back(j);
+        if self.history.len() > HISTORY_POSES {
+            self.history.pop_front();
         }
-        let median = |v: &mut Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v.get(v.len() / 2).copied().unwrap_or(0.0)
-        };
-        let (f, d) = (median(&mut field_pct), median(&mut dip_dev));
-        self.last = Some((f, d));
-        let offset_drift = match (pose.bridge_offset, self.offset_baseline) {
+        self.hysteresis(&j);
+        Some(pose)
+    }
+
+    fn check_offset(&mut self, pose: &Pose) {
+        let drift = match (pose.bridge_offset, self.offset_baseline) {
             (Some(o), Some(base)) => (o - base).abs().max(),
             (Some(o), None) => {
                 self.offset_baseline = Some(o);
@@ -82,21 +310,295 @@ impl HealthMonitor {
             }
             _ => 0.0,
         };
-        if offset_drift > self.offset_warn_counts {
+        if drift > self.settings.offset_warn_counts {
             tracing::warn!(
-                offset_drift_counts = offset_drift,
+                offset_drift_counts = drift,
                 "bridge offset drifted (temperature?); the set/reset reading removes it"
             );
+            // Warned once per drift: the new level is the baseline from now on.
+            self.offset_baseline = pose.bridge_offset;
         }
-        let degraded = f.abs() > self.field_residual_warn_pct || d.abs() > self.dip_warn_deg;
-        let new = if degraded {
-            CalibrationHealth::Degraded
-        } else {
-            CalibrationHealth::Ok
+    }
+
+    /// Changes the state only on evidence that persists over `confirm_poses` poses and `confirm_s` seconds.
+    fn hysteresis(&mut self, j: &Judged) {
+        let off = self.is_off(j);
+        let agrees = self.state != CalibrationHealth::Unknown && off == self.degraded();
+        if agrees {
+            self.run = None;
+            if off {
+                self.reason = Some(self.measured());
+            }
+            return;
+        }
+        let (n, t0) = match self.run {
+            Some((n, t0, dir)) if dir == off => (n + 1, t0),
+            _ => (1, j.pose.t_start_s),
         };
-        let changed = new != self.state;
-        self.state = new;
-        changed
+        if n >= self.settings.confirm_poses && j.pose.t_end_s - t0 >= self.settings.confirm_s {
+            self.run = None;
+            self.enter(off);
+        } else {
+            self.run = Some((n, t0, off));
+        }
+    }
+
+    fn measured(&self) -> String {
+        let (f, d) = self.evidence();
+        format!("field residual {f:+.1} %, dip off by {d:+.1}° (median of the latest poses)")
+    }
+
+    /// Median of the latest `confirm_poses` residuals: field %, dip °.
+    fn evidence(&self) -> (f64, f64) {
+        let n = self.settings.confirm_poses.max(3);
+        let mut f: Vec<f64> = self
+            .history
+            .iter()
+            .rev()
+            .take(n)
+            .map(|j| j.field_pct)
+            .collect();
+        let mut d: Vec<f64> = self
+            .history
+            .iter()
+            .rev()
+            .take(n)
+            .map(|j| j.dip_dev_deg)
+            .collect();
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        (median(&mut f), median(&mut d))
+    }
+
+    fn enter(&mut self, off: bool) {
+        if !off {
+            if self.degraded() {
+                tracing::info!("calibration health ok again: the field fits the calibration");
+            } else {
+                tracing::info!(health = "ok", "calibration health");
+            }
+            self.state = CalibrationHealth::Ok;
+            self.reason = None;
+            self.episode = None;
+            return;
+        }
+        let (f, d) = self.evidence();
+        self.reason = Some(self.measured());
+        let mut episode = Episode::default();
+        if self.settings.mode == HealthMode::Suggest {
+            self.state = CalibrationHealth::RecalibrationSuggested;
+            episode.suggested = true;
+            tracing::warn!(
+                field_residual_pct = f,
+                dip_deviation_deg = d,
+                "calibration degraded (field residual {f:+.1} %, dip off by {d:+.1}°): recalibration suggested: \
+                 run `compassd --calibrate`, or set health.mode = \"auto\""
+            );
+        } else {
+            self.state = CalibrationHealth::Degraded;
+            tracing::warn!(
+                field_residual_pct = f,
+                dip_deviation_deg = d,
+                mode = ?self.settings.mode,
+                "calibration degraded (field residual {f:+.1} %, dip off by {d:+.1}°)"
+            );
+        }
+        self.episode = Some(episode);
+    }
+
+    /// The index of the first pose after the change point in `history` (see the module doc).
+    fn change_point(&self) -> usize {
+        // prefix(k) = Σ_{i<k} (+1 fits, −1 off); the split maximising it leaves the fewest poses misjudged.
+        let (mut best_k, mut best, mut sum) = (0usize, 0i64, 0i64);
+        for (i, j) in self.history.iter().enumerate() {
+            sum += if self.is_off(j) { -1 } else { 1 };
+            if sum >= best {
+                best = sum;
+                best_k = i + 1;
+            }
+        }
+        best_k
+    }
+
+    /// The poses after the change point, less the one at it when there are poses before (it may straddle).
+    pub(crate) fn post_change(&self) -> Vec<Pose> {
+        let k = self.change_point();
+        let skip = if k > 0 { k + 1 } else { 0 };
+        self.history.iter().skip(skip).map(|j| j.pose).collect()
+    }
+
+    /// Logs `why` once per episode under `key`.
+    fn refuse_once(&mut self, key: &'static str, why: &str) {
+        if let Some(e) = self.episode.as_mut() {
+            if !e.logged.contains(&key) {
+                e.logged.push(key);
+                tracing::info!("automatic recalibration refused: {why}");
+            }
+        }
+    }
+
+    /// At a new pose (`now_s`, device time): whether to write an automatic recalibration, and which.
+    pub(crate) fn plan(
+        &mut self,
+        now_s: f64,
+        settings: Option<&PipelineSettings>,
+        cal: &ActiveCalibration,
+    ) -> Plan {
+        if self.settings.mode != HealthMode::Auto || self.state != CalibrationHealth::Degraded {
+            return Plan::Idle;
+        }
+        let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
+            return Plan::Idle;
+        };
+        let Some(settings) = settings else {
+            self.refuse_once(
+                "field",
+                "the local field is not known: set location.field_ut or latitude_deg/longitude_deg",
+            );
+            return Plan::Idle;
+        };
+        if let Some(last) = self.last_write_t {
+            let wait = self.settings.min_interval_s - (now_s - last);
+            if wait > 0.0 {
+                self.not_yet.note(
+                    now_s,
+                    &format!(
+                        "at most one per health.min_interval_s = {:.0} s; the next in {wait:.0} s",
+                        self.settings.min_interval_s
+                    ),
+                );
+                return Plan::Idle;
+            }
+        }
+        let post = self.post_change();
+        let Some(first) = post.first() else {
+            self.not_yet.note(now_s, "no pose after the change yet");
+            return Plan::Idle;
+        };
+        let lasted = now_s - first.t_start_s;
+        if lasted < self.settings.persist_s {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "the change has lasted {lasted:.0} s of the {:.0} s it must last (health.persist_s)",
+                    self.settings.persist_s
+                ),
+            );
+            return Plan::Idle;
+        }
+        let need = settings.stop.min_poses.max(MIN_CALIBRATION_POSES) + HOLDOUT_POSES;
+        if post.len() < need {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "{} static poses since the change, {need} needed ({HOLDOUT_POSES} held out to check the result); \
+                     turn the module to new orientations",
+                    post.len()
+                ),
+            );
+            return Plan::Idle;
+        }
+        let (fit_poses, held_out) = post.split_at(post.len() - HOLDOUT_POSES);
+        let outcome = match calibrate_poses(settings, fit_poses) {
+            Ok(o) => o,
+            Err(e) => {
+                self.not_yet.note(
+                    now_s,
+                    &format!("{} poses since the change: {e}", fit_poses.len()),
+                );
+                return Plan::Idle;
+            }
+        };
+        if !outcome.stop_rule_met {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "the {} poses since the change do not meet the stop rule of --calibrate yet (predicted heading \
+                     error {:.2}°, target {:.2}°)",
+                    fit_poses.len(),
+                    outcome.calibration.predicted_heading_error_deg,
+                    settings.stop.target_heading_error_deg
+                ),
+            );
+            return Plan::Idle;
+        }
+        if !outcome.passes() {
+            let why: Vec<String> = outcome
+                .failed_gates
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            self.refuse_once("gates", &format!("the quality gates: {}", why.join("; ")));
+            return Plan::Idle;
+        }
+        let Some(candidate) = outcome.calibration.corrector() else {
+            return Plan::Idle;
+        };
+        let new_q = match settings.calibration.field {
+            compassd_model::calibrate::FieldReference::Absolute { field_ut } => field_ut,
+            compassd_model::calibrate::FieldReference::Relative => q,
+        };
+        let (Some(before), Some(after)) = (
+            fit(&cal.corrector, q, dip0, held_out),
+            fit(
+                &candidate,
+                new_q,
+                outcome.calibration.alignment.dip_deg,
+                held_out,
+            ),
+        ) else {
+            return Plan::Idle;
+        };
+        let better = after.field_rms_pct < before.field_rms_pct
+            && after.dip_rms_deg < before.dip_rms_deg
+            && after.heading_rms_deg < before.heading_rms_deg;
+        let healthy = after.field_rms_pct <= self.settings.field_residual_warn_pct
+            && after.dip_rms_deg <= self.settings.dip_warn_deg;
+        if !(better && healthy) {
+            self.refuse_once(
+                "worse",
+                &format!(
+                    "on the {HOLDOUT_POSES} latest poses (held out) the candidate fits with field residual {:.2} %, \
+                     dip {:.2}°, implied heading error {:.2}° RMS against {:.2} %, {:.2}°, {:.2}° for the \
+                     calibration in force: {}",
+                    after.field_rms_pct,
+                    after.dip_rms_deg,
+                    after.heading_rms_deg,
+                    before.field_rms_pct,
+                    before.dip_rms_deg,
+                    before.heading_rms_deg,
+                    if better {
+                        "better, but not within the health limits"
+                    } else {
+                        "not better"
+                    }
+                ),
+            );
+            return Plan::Idle;
+        }
+        Plan::Write(Box::new(Candidate {
+            first_pose_t_s: fit_poses.first().map_or(first.t_start_s, |p| p.t_start_s),
+            last_pose_t_s: fit_poses.last().map_or(first.t_end_s, |p| p.t_end_s),
+            poses: fit_poses.len(),
+            outcome,
+            before,
+            after,
+        }))
+    }
+
+    /// After a verified automatic write at `now_s`: judge the new calibration afresh (its poses are those after
+    /// the change; the history judged the old one).
+    pub(crate) fn written(&mut self, now_s: f64) {
+        let last_write_t = Some(now_s);
+        *self = Self::new(self.settings, None);
+        self.last_write_t = last_write_t;
+    }
+
+    /// A write that failed: counts against the rate limit too, so a module that refuses is not hammered.
+    pub(crate) fn write_failed(&mut self, now_s: f64) {
+        self.last_write_t = Some(now_s);
     }
 }
 
@@ -104,7 +606,7 @@ impl HealthMonitor {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-    use compassd_model::calibrate::Corrector;
+    use compassd_config::Config;
     use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
 
     /// The module's true calibration as the service would know it, with the field reference `field_ut`.
@@ -127,29 +629,37 @@ mod tests {
         }
     }
 
+    fn samples(module: &TruthModule, poses: usize, seed: u64) -> Vec<Sample> {
+        SampleStream::new(
+            module.clone(),
+            &MotionScript::HandHeld { poses },
+            MotionSettings::default(),
+            seed,
+        )
+        .map(|s| {
+            let raw = s.raw;
+            Sample {
+                t_s: raw.t_s,
+                accel: raw.accel,
+                mag: raw.mag.field_reading(),
+                bridge_offset: Some(raw.mag.bridge_offset()),
+                temperature_c: Some(raw.temperature_c),
+            }
+        })
+        .collect()
+    }
+
+    fn settings() -> HealthSettings {
+        HealthSettings::new(&Config::default().health)
+    }
+
     fn health_after(
         module: &TruthModule,
         cal: &ActiveCalibration,
     ) -> (CalibrationHealth, Option<(f64, f64)>) {
-        let mut h = HealthMonitor::new(&Config::default());
-        let stream = SampleStream::new(
-            module.clone(),
-            &MotionScript::HandHeld { poses: 8 },
-            MotionSettings::default(),
-            3,
-        );
-        for s in stream {
-            let raw = s.raw;
-            h.push(
-                compassd_model::pose::Sample {
-                    t_s: raw.t_s,
-                    accel: raw.accel,
-                    mag: raw.mag.field_reading(),
-                    bridge_offset: Some(raw.mag.bridge_offset()),
-                    temperature_c: Some(raw.temperature_c),
-                },
-                Some(cal),
-            );
+        let mut h = HealthMonitor::new(settings(), None);
+        for s in samples(module, 8, 3) {
+            h.push(s, Some(cal));
         }
         (h.state, h.last)
     }
@@ -164,6 +674,98 @@ mod tests {
         let mut changed = module.clone();
         changed.hard_iron_ut += nalgebra::Vector3::new(4.0, -3.0, 2.0);
         let (bad, last) = health_after(&changed, &true_calibration(&module, q));
-        assert_eq!(bad, CalibrationHealth::Degraded, "{last:?}");
+        assert_eq!(bad, CalibrationHealth::RecalibrationSuggested, "{last:?}");
+    }
+
+    /// One pose off (a magnet near one pose) does not flip the state: the evidence must persist.
+    #[test]
+    fn one_disturbed_pose_does_not_change_the_state() {
+        let module = TruthModule::random(4);
+        let cal = true_calibration(&module, module.environment.field_ut);
+        let mut h = HealthMonitor::new(settings(), None);
+        let mut states = Vec::new();
+        let mut poses = 0;
+        for mut s in samples(&module, 16, 5) {
+            // Pose 8 (by count of accepted poses) sees a magnet: its field is shifted by 10 µT worth of counts.
+            if poses == 8 {
+                s.mag += Vector3::new(800.0, -500.0, 300.0);
+            }
+            if h.push(s, Some(&cal)).is_some() {
+                poses += 1;
+                states.push(h.state);
+            }
+        }
+        assert!(poses >= 12, "{poses}");
+        let after_ok: Vec<_> = states
+            .iter()
+            .skip_while(|s| **s != CalibrationHealth::Ok)
+            .collect();
+        assert!(!after_ok.is_empty(), "{states:?}");
+        assert!(
+            after_ok.iter().all(|s| **s == CalibrationHealth::Ok),
+            "{states:?}"
+        );
+    }
+
+    /// The change point splits the poses where the verdict changes: only poses after it, never one from before.
+    #[test]
+    fn the_change_point_keeps_only_poses_after_the_change() {
+        let module = TruthModule::random(5);
+        let cal = true_calibration(&module, module.environment.field_ut);
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+        let mut h = HealthMonitor::new(
+            HealthSettings {
+                mode: HealthMode::Auto,
+                ..settings()
+            },
+            None,
+        );
+        let before = samples(&module, 10, 6);
+        let t_change = before.last().unwrap().t_s + 1.0;
+        for s in before {
+            h.push(s, Some(&cal));
+        }
+        assert_eq!(h.state, CalibrationHealth::Ok);
+        for mut s in samples(&changed, 10, 7) {
+            s.t_s += t_change;
+            h.push(s, Some(&cal));
+        }
+        assert_eq!(h.state, CalibrationHealth::Degraded);
+        let post = h.post_change();
+        assert!(post.len() >= 6, "{}", post.len());
+        assert!(
+            post.iter().all(|p| p.t_start_s > t_change),
+            "a pose from before the change"
+        );
+    }
+
+    /// The "not yet" line is folded: at most one per minute of device time.
+    #[test]
+    fn not_yet_is_logged_at_most_once_a_minute() {
+        let mut n = NotYet::default();
+        let mut logged = 0;
+        for i in 0..1000 {
+            let before = n.last_logged_t;
+            n.note(f64::from(i) * 0.5, "x");
+            if n.last_logged_t != before {
+                logged += 1;
+            }
+        }
+        // 500 s of device time: the first line, then one per 60 s.
+        assert_eq!(logged, 9);
+    }
+
+    #[test]
+    fn health_cannot_be_judged_without_the_calibration_file_and_says_what_to_do() {
+        let dir = std::path::Path::new("/var/lib/compassd");
+        let why = cannot_judge(None, dir).unwrap();
+        assert!(why.contains("compassd --calibrate"), "{why}");
+        let module = TruthModule::random(3);
+        let mut cal = true_calibration(&module, 48.0);
+        assert!(cannot_judge(Some(&cal), dir).is_none());
+        cal.dip_deg = None;
+        let why = cannot_judge(Some(&cal), dir).unwrap();
+        assert!(why.contains("/var/lib/compassd/calibration.toml"), "{why}");
     }
 }

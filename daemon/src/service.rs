@@ -16,16 +16,17 @@ use std::time::{Duration, SystemTime};
 use compassd_config::{Config, HealthMode};
 use compassd_model::calibrate::{Calibration, Corrector};
 use compassd_model::heading::attitude;
-use compassd_model::pipeline::calibrate_poses;
-use compassd_model::pose::Pose;
+use compassd_model::pipeline::PipelineSettings;
 use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
 use nalgebra::{Matrix3, Vector3};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
 use crate::calfile::CalibrationFile;
-use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
-use crate::health::HealthMonitor;
+use crate::calsetup::{
+    pipeline_settings, references, write_atomic, FieldSource, References, SetupError,
+};
+use crate::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Plan};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
 use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
@@ -487,7 +488,15 @@ impl Session<'_> {
                 .and_then(|c| c.id.clone())
                 .unwrap_or_else(|| "none".into())
         ));
-        let mut health = HealthMonitor::new(self.config);
+        // Health: judged when the calibration in force is known with its field and dip; otherwise said once,
+        // with what to do, and carried in every output and STATUS.
+        let cannot = cannot_judge(cal.as_ref(), &self.config.service.state_dir);
+        if let Some(why) = &cannot {
+            tracing::warn!("calibration health cannot be judged: {why}");
+        }
+        let mut health = HealthMonitor::new(HealthSettings::new(&self.config.health), cannot);
+        self.health_status(cal.as_ref(), &health);
+        let auto = self.auto_references();
         let mut clock = DeviceClock::default();
         let mut spikes = SpikeFilter::default();
         let mut heading_clock = DeviceClock::default();
@@ -522,6 +531,7 @@ impl Session<'_> {
                         arrived,
                         health.state,
                     );
+                    r.health_reason = health.reason().map(str::to_owned);
                     r.heading_deg = Some(h.heading_deg());
                     r.roll_deg = Some(h.roll_deg());
                     r.pitch_deg = Some(h.pitch_deg());
@@ -550,25 +560,24 @@ impl Session<'_> {
                     };
                     let t = clock.seconds(s.timestamp_us);
                     let sample = detector_sample(&s, t);
-                    if health.push(sample, cal.as_ref()) {
-                        match (health.state, health.last) {
-                            (CalibrationHealth::Degraded, Some((f, d))) => {
-                                tracing::warn!(field_residual_pct = f, dip_deviation_deg = d, mode = ?self.config.health.mode, "calibration degraded");
-                                if self.config.health.mode == HealthMode::Suggest {
-                                    tracing::warn!("recalibration suggested: run `compassd --calibrate`, or set health.mode = \"auto\"");
-                                }
-                            }
-                            (state, _) => {
-                                tracing::info!(health = state.as_str(), "calibration health")
-                            }
+                    let was = health.state;
+                    if health.push(sample, cal.as_ref()).is_some() {
+                        if health.state != was {
+                            self.health_status(cal.as_ref(), &health);
                         }
-                    }
-                    if health.state == CalibrationHealth::Degraded
-                        && self.config.health.mode == HealthMode::Auto
-                    {
-                        if let Some(new) = self.recalibrate(link, &health.recent).await {
-                            cal = Some(new);
-                            health = HealthMonitor::new(self.config);
+                        let plan = match cal.as_ref() {
+                            Some(c) => health.plan(t, auto.as_ref().map(|(s, _)| s), c),
+                            None => Plan::Idle,
+                        };
+                        if let (Plan::Write(candidate), Some((_, refs))) = (plan, auto.as_ref()) {
+                            match self.recalibrate(link, refs, &candidate).await {
+                                Some(new) => {
+                                    cal = Some(new);
+                                    health.written(t);
+                                    self.health_status(cal.as_ref(), &health);
+                                }
+                                None => health.write_failed(t),
+                            }
                         }
                     }
                     // Host-side heading when the module has no calibration of its own.
@@ -578,6 +587,7 @@ impl Session<'_> {
                             &c.corrector.mag(&sample.mag),
                         ) {
                             let mut r = c.report(t, HeadingSource::Host, arrived, health.state);
+                            r.health_reason = health.reason().map(str::to_owned);
                             r.heading_deg = Some(at.heading_deg);
                             r.roll_deg = Some(at.roll_deg);
                             r.pitch_deg = Some(at.pitch_deg);
@@ -592,13 +602,18 @@ impl Session<'_> {
         }
     }
 
-    /// Automatic recalibration from the poses seen; written back verified. `None` when it could not be done.
-    async fn recalibrate(
-        &self,
-        link: &mut DeviceLink,
-        poses: &[Pose],
-    ) -> Option<ActiveCalibration> {
-        // The same references, stop rule and gates as `--calibrate` and `calibrate`: the one pipeline.
+    /// STATUS: the calibration in force and its health (with why, when unknown or degraded).
+    fn health_status(&self, cal: Option<&ActiveCalibration>, health: &HealthMonitor) {
+        let id = cal.and_then(|c| c.id.as_deref()).unwrap_or("none");
+        let _ = notify::status(&format!("calibration {id}; {}", health.status_text()));
+    }
+
+    /// With `health.mode = "auto"`: the references and pipeline settings of an automatic recalibration (the
+    /// same stop rule and gates as `--calibrate`); `None`, said once, when the local field is not known.
+    fn auto_references(&self) -> Option<(PipelineSettings, References)> {
+        if self.config.health.mode != HealthMode::Auto {
+            return None;
+        }
         let loc = &self.config.location;
         let source = FieldSource {
             field_ut: loc.field_ut,
@@ -606,55 +621,63 @@ impl Session<'_> {
             date: None,
             declination_deg: loc.declination_deg,
         };
-        let refs = match references(&source, "compassd run (automatic)") {
-            Ok(r) => r,
+        match references(&source, "compassd run (automatic)") {
+            Ok(r) if r.conditions.field_ut.is_some() => {
+                Some((pipeline_settings(&r, &self.config.calibration), r))
+            }
+            Ok(_) => {
+                tracing::warn!("health.mode = \"auto\" cannot recalibrate: the local field is not known; set location.field_ut or latitude_deg/longitude_deg");
+                None
+            }
             Err(e) => {
-                tracing::info!(error = %e, "automatic recalibration not possible: the local field is not known");
+                tracing::warn!(error = %e, "health.mode = \"auto\" cannot recalibrate: the local field is not known");
+                None
+            }
+        }
+    }
+
+    /// Writes an automatic recalibration back with the verified procedure of `--calibrate`, and records it in
+    /// the state directory. `None` when the write did not put it in force.
+    async fn recalibrate(
+        &self,
+        link: &mut DeviceLink,
+        refs: &References,
+        candidate: &Candidate,
+    ) -> Option<ActiveCalibration> {
+        let c: &Calibration = &candidate.outcome.calibration;
+        let file = CalibrationFile::stamped(c, refs.conditions.clone())?;
+        let image = match file.device_image() {
+            Ok(i) => i,
+            Err(e) => {
+                tracing::warn!(error = %e, "automatic recalibration cannot become a device image; nothing written");
                 return None;
             }
         };
-        let Some(field_ut) = refs.conditions.field_ut else {
-            tracing::info!("automatic recalibration needs the local field: set location.field_ut or latitude_deg/longitude_deg");
-            return None;
-        };
-        let settings = pipeline_settings(&refs, &self.config.calibration);
-        let outcome = match calibrate_poses(&settings, poses) {
-            Ok(o) => o,
-            Err(e) => {
-                tracing::info!(error = %e, "automatic recalibration not possible yet");
-                return None;
-            }
-        };
-        if !outcome.stop_rule_met {
-            tracing::info!("automatic recalibration not possible yet: the poses do not meet the stop rule of --calibrate");
-            return None;
-        }
-        if !outcome.passes() {
-            let why: Vec<String> = outcome
-                .failed_gates
-                .iter()
-                .map(ToString::to_string)
-                .collect();
-            tracing::info!(gates = %why.join("; "), "automatic recalibration refused by the quality gates");
-            return None;
-        }
-        let c: Calibration = outcome.calibration;
-        let conditions = refs.conditions;
-        let file = CalibrationFile::stamped(&c, conditions)?;
-        let image = file.device_image().ok()?;
         match write_image(link, &image).await {
             Ok(w) => {
-                tracing::info!(id = %file.id, stored_crc = w.stored_crc, "automatic recalibration written and verified");
+                tracing::info!(
+                    id = %file.id,
+                    stored_crc = w.stored_crc,
+                    poses = candidate.poses,
+                    first_pose_t_s = candidate.first_pose_t_s,
+                    last_pose_t_s = candidate.last_pose_t_s,
+                    predicted_heading_error_deg = c.predicted_heading_error_deg,
+                    held_out_field_rms_pct = candidate.after.field_rms_pct,
+                    held_out_dip_rms_deg = candidate.after.dip_rms_deg,
+                    previous_field_rms_pct = candidate.before.field_rms_pct,
+                    previous_dip_rms_deg = candidate.before.dip_rms_deg,
+                    "automatic recalibration written and verified, from the poses after the change only"
+                );
                 if let Err(e) = self.state.save(&file) {
-                    tracing::warn!(error = %e, "could not save the calibration history");
+                    tracing::warn!(error = %e, "could not save the calibration in the state directory");
                 }
                 Some(ActiveCalibration {
-                    corrector: file.corrector(),
+                    corrector: corrector_from_image(&image),
                     in_module: true,
                     id: Some(file.id.clone()),
-                    declination_deg: file.conditions.declination_deg,
+                    declination_deg: self.declination_now().or(file.conditions.declination_deg),
                     predicted_heading_error_deg: Some(c.predicted_heading_error_deg),
-                    field_ut: Some(field_ut),
+                    field_ut: file.conditions.field_ut,
                     dip_deg: Some(c.alignment.dip_deg),
                 })
             }

@@ -119,11 +119,45 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
         return Err(e.into());
     }
     match outcome.write {
-        Some(w) => println!(
-            "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
-            w.parameters, w.stored_crc, w.calibration_id
-        ),
+        Some(w) => {
+            println!(
+                "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
+                w.parameters, w.stored_crc, w.calibration_id
+            );
+            record_for_the_service(&config.service.state_dir, &outcome.file, &opts.output_dir);
+        }
         None => println!("dry run: nothing was written to the module"),
     }
     Ok(())
+}
+
+/// Records the calibration now in force in the service's state directory: the service judges calibration
+/// health with its field and dip, and knows the module's calibration by its id. A directory it cannot write
+/// (not root, say) does not undo the write: it says what to do instead.
+fn record_for_the_service(
+    state_dir: &std::path::Path,
+    file: &crate::calfile::CalibrationFile,
+    output_dir: &std::path::Path,
+) {
+    let recorded = crate::service::StateDir::open(state_dir)
+        .map_err(anyhow::Error::new)
+        .and_then(|d| d.save(file).map_err(anyhow::Error::new))
+        .with_context(|| {
+            format!(
+                "cannot record the calibration in the service's state directory {} (create it, make it \
+                 writable, or set service.state_dir)",
+                state_dir.display()
+            )
+        });
+    match recorded {
+        Ok(()) => println!(
+            "recorded in the service's state directory {} (service.state_dir): `compassd run` judges its health",
+            state_dir.display()
+        ),
+        Err(e) => eprintln!(
+            "warning: {e:#}; the service cannot judge this calibration's health until {} is copied to {}",
+            output_dir.join("calibration.toml").display(),
+            state_dir.join("calibration.toml").display()
+        ),
+    }
 }

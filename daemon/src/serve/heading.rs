@@ -30,19 +30,23 @@ impl HeadingSource {
 pub enum CalibrationHealth {
     /// Field intensity and dip agree with the calibration.
     Ok,
-    /// The calibration no longer fits the measured field (recalibration suggested).
+    /// The calibration no longer fits the measured field.
     Degraded,
+    /// Degraded, with `health.mode = "suggest"`: a recalibration is suggested.
+    #[serde(rename = "recalibration_suggested")]
+    RecalibrationSuggested,
     /// Not enough information yet (no calibration, no reference field, warming up).
     #[default]
     Unknown,
 }
 
 impl CalibrationHealth {
-    /// `"ok"`, `"degraded"` or `"unknown"`, as written in JSON lines.
+    /// `"ok"`, `"degraded"`, `"recalibration_suggested"` or `"unknown"`, as written in JSON lines.
     pub fn as_str(self) -> &'static str {
         match self {
             Self::Ok => "ok",
             Self::Degraded => "degraded",
+            Self::RecalibrationSuggested => "recalibration_suggested",
             Self::Unknown => "unknown",
         }
     }
@@ -86,6 +90,8 @@ pub struct HeadingOutput {
     pub device_flags: u32,
     /// Calibration health.
     pub health: CalibrationHealth,
+    /// Why the health is what it is: what keeps it unknown (and what to do), or what was measured.
+    pub health_reason: Option<String>,
 }
 
 impl HeadingOutput {
@@ -108,6 +114,7 @@ impl HeadingOutput {
             device_status: "ok".to_owned(),
             device_flags: 0,
             health: CalibrationHealth::Unknown,
+            health_reason: None,
         }
     }
 

@@ -3,7 +3,7 @@
 //! ```text
 //! {"t":12.5,"time":"2024-05-01T12:00:00.123Z","heading_deg":123.4,"true_heading_deg":120.2,
 //!  "declination_deg":-3.2,"roll_deg":1.0,"pitch_deg":-0.5,"field_ut":49.1,"dip_deg":66.2,
-//!  "calibration_id":"c-7","predicted_heading_error_deg":0.8,"health":"ok","source":"host",
+//!  "calibration_id":"c-7","predicted_heading_error_deg":0.8,"health":"ok","health_reason":null,"source":"host",
 //!  "device_status":"ok","device_flags":0}
 //! ```
 //! (on one line). `time` is the host time in RFC 3339 UTC with milliseconds; `t` the device
@@ -30,6 +30,7 @@ struct JsonLine<'a> {
     calibration_id: Option<&'a str>,
     predicted_heading_error_deg: Option<f64>,
     health: CalibrationHealth,
+    health_reason: Option<&'a str>,
     source: HeadingSource,
     device_status: &'a str,
     device_flags: u32,
@@ -58,6 +59,7 @@ pub(crate) fn format_json_line(report: &HeadingOutput) -> String {
         calibration_id: report.calibration_id.as_deref(),
         predicted_heading_error_deg: finite(report.predicted_heading_error_deg),
         health: report.health,
+        health_reason: report.health_reason.as_deref(),
         source: report.source,
         device_status: &report.device_status,
         device_flags: report.device_flags,
@@ -133,12 +135,13 @@ mod tests {
             "dip_deg",
             "calibration_id",
             "predicted_heading_error_deg",
+            "health_reason",
         ] {
             assert!(obj.get(key).is_some_and(Value::is_null), "{key}: {v}");
         }
         assert_eq!(v["time"], "1970-01-01T00:00:00Z");
         assert_eq!(v["health"], "unknown");
         assert_eq!(v["source"], "module");
-        assert_eq!(obj.len(), 15);
+        assert_eq!(obj.len(), 16);
     }
 }
