@@ -24,7 +24,7 @@ use std::path::Path;
 
 use compassd_config::{HealthConfig, HealthMode};
 use compassd_model::calibrate::{Corrector, MIN_CALIBRATION_POSES};
-use compassd_model::pipeline::{calibrate_poses, Outcome, PipelineSettings};
+use compassd_model::pipeline::{calibrate_poses, Missing, Outcome, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
 use nalgebra::Vector3;
 
@@ -92,6 +92,34 @@ pub(crate) fn fit(
             heading_rms_deg: (h2 / k).sqrt(),
         }
     })
+}
+
+/// What keeps `outcome` from meeting the stop rule of `settings` (the same tests, in the same order, as
+/// [`compassd_model::pipeline::Calibrator::missing`]).
+fn stop_rule_missing(settings: &PipelineSettings, outcome: &Outcome) -> Missing {
+    let c = &outcome.calibration;
+    let stop = &settings.stop;
+    let need = stop.min_poses.max(MIN_CALIBRATION_POSES);
+    let limit_deg = stop.reliability_factor * stop.target_heading_error_deg;
+    if c.poses_used < need {
+        Missing::Poses {
+            have: c.poses_used,
+            need,
+            next: None,
+        }
+    } else if c.predicted_heading_error_deg > stop.target_heading_error_deg
+        || c.predicted_heading_error_deg.is_nan()
+    {
+        Missing::Accuracy {
+            predicted_deg: c.predicted_heading_error_deg,
+            target_deg: stop.target_heading_error_deg,
+        }
+    } else {
+        Missing::Redundancy {
+            effect_deg: c.undetected_heading_effect_deg,
+            limit_deg,
+        }
+    }
 }
 
 /// Why the health of `cal` cannot be judged, with what to do; `None` when it can.
@@ -198,8 +226,7 @@ impl NotYet {
             return;
         }
         tracing::info!(
-            times = self.since,
-            per_s = NOT_YET_INTERVAL_S,
+            times_since_last_line = self.since,
             "automatic recalibration not yet possible: {why}"
         );
         self.last_logged_t = Some(t);
@@ -512,14 +539,12 @@ impl HealthMonitor {
             }
         };
         if !outcome.stop_rule_met {
+            let why = stop_rule_missing(settings, &outcome);
             self.not_yet.note(
                 now_s,
                 &format!(
-                    "the {} poses since the change do not meet the stop rule of --calibrate yet (predicted heading \
-                     error {:.2}°, target {:.2}°)",
-                    fit_poses.len(),
-                    outcome.calibration.predicted_heading_error_deg,
-                    settings.stop.target_heading_error_deg
+                    "the {} poses since the change do not meet the stop rule of --calibrate yet: {why}",
+                    fit_poses.len()
                 ),
             );
             return Plan::Idle;

@@ -5,6 +5,7 @@ mod calibrate;
 mod common;
 mod config;
 mod errors;
+mod health;
 mod nasty;
 mod service;
 mod soak;
