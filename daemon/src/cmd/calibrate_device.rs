@@ -124,7 +124,10 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
                 "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
                 w.parameters, w.stored_crc, w.calibration_id
             );
-            record_for_the_service(&config.service.state_dir, &outcome.file, &opts.output_dir);
+            // The built-in simulator's module is not the one the service serves: its flash is in --output-dir.
+            if args.simulator_speed.is_none() {
+                record_for_the_service(&config.service.state_dir, &outcome.file, &opts.output_dir);
+            }
         }
         None => println!("dry run: nothing was written to the module"),
     }
