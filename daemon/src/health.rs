@@ -24,12 +24,25 @@ use std::path::Path;
 
 use compassd_config::{HealthConfig, HealthMode};
 use compassd_model::calibrate::{Corrector, MIN_CALIBRATION_POSES};
+use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
 use compassd_model::pipeline::{calibrate_poses, Missing, Outcome, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
 use nalgebra::Vector3;
 
+use crate::calfile::CalibrationFile;
+use crate::calsetup::References;
 use crate::serve::CalibrationHealth;
 use crate::service::ActiveCalibration;
+
+/// The pose detector of the health monitor: every static interval is a pose, including one at an orientation
+/// seen before. Health is judged over time, and a vehicle stops at the same headings again and again; the
+/// calibration pipeline applies its own repeat rule to the poses it is given.
+fn detector_settings() -> DetectorSettings {
+    DetectorSettings {
+        min_separation_deg: 0.0,
+        ..DetectorSettings::default()
+    }
+}
 
 /// Poses kept for the health judgement and the change-point search.
 const HISTORY_POSES: usize = 240;
@@ -187,10 +200,35 @@ pub(crate) enum Plan {
     Write(Box<Candidate>),
 }
 
+/// Which layers an automatic recalibration re-estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Layer {
+    /// The module's calibration (the 24 parameters), from poses at many orientations.
+    Full,
+    /// Only the vehicle's installation layer, from level stops at many headings (the module layer kept).
+    Installation,
+}
+
+impl Layer {
+    pub(crate) fn as_str(self) -> &'static str {
+        match self {
+            Self::Full => "module calibration",
+            Self::Installation => "installation layer only (level stops: a vehicle)",
+        }
+    }
+}
+
 /// A calibration to write, and what it was made from.
 #[derive(Debug)]
 pub(crate) struct Candidate {
-    pub(crate) outcome: Outcome,
+    /// The calibration file to write and record.
+    pub(crate) file: CalibrationFile,
+    pub(crate) layer: Layer,
+    /// Its field Q, µT, and dip, degrees: the health reference from now on.
+    pub(crate) field_ut: f64,
+    pub(crate) dip_deg: f64,
+    /// Its predicted 1σ heading error, degrees.
+    pub(crate) predicted_heading_error_deg: f64,
     /// Device time of the first and last pose fitted, seconds.
     pub(crate) first_pose_t_s: f64,
     pub(crate) last_pose_t_s: f64,
@@ -198,6 +236,52 @@ pub(crate) struct Candidate {
     /// The fit on the held-out poses: of the calibration in force and of the candidate.
     pub(crate) before: Fit,
     pub(crate) after: Fit,
+}
+
+/// The calibration in force as the comparison sees it.
+#[derive(Debug, Clone, Copy)]
+struct Reference<'a> {
+    corrector: &'a Corrector,
+    field_ut: f64,
+    dip_deg: f64,
+}
+
+/// A calibration proposed from `poses`, before the held-out comparison.
+struct Proposal<'a> {
+    file: CalibrationFile,
+    layer: Layer,
+    field_ut: f64,
+    dip_deg: f64,
+    predicted_heading_error_deg: f64,
+    poses: &'a [Pose],
+}
+
+/// Fewest stops for the installation fit (its eight parameters, with room to judge them).
+const INSTALLATION_MIN_STOPS: usize = 12;
+
+/// Largest spread of the down direction over poses that are "level" (a vehicle on roads of a few degrees of
+/// slope), degrees; hand-held poses spread over every orientation.
+const LEVEL_SPREAD_DEG: f64 = 12.0;
+
+/// Whether every pose's down direction is within [`LEVEL_SPREAD_DEG`] of their mean: a yaw-only vehicle.
+fn level(corrector: &Corrector, poses: &[Pose]) -> bool {
+    let downs: Vec<Vector3<f64>> = poses
+        .iter()
+        .filter_map(|p| corrector.accel(&p.accel).try_normalize(1e-12))
+        .collect();
+    let Some(mean) = downs.iter().sum::<Vector3<f64>>().try_normalize(1e-12) else {
+        return false;
+    };
+    let cos = LEVEL_SPREAD_DEG.to_radians().cos();
+    downs.len() >= 2 && downs.iter().all(|d| d.dot(&mean) >= cos)
+}
+
+/// The 99.9 % quantile of χ² over its degrees of freedom (Wilson-Hilferty), as the pipeline's consistency test.
+fn chi2_999_per_dof(dof: usize) -> f64 {
+    let k = dof.max(1) as f64;
+    let z = 3.090_232;
+    let a = 2.0 / (9.0 * k);
+    (1.0 - a + z * a.sqrt()).powi(3)
 }
 
 /// One episode of degraded health: from the state turning degraded to it turning ok again.
@@ -260,7 +344,7 @@ impl HealthMonitor {
     pub(crate) fn new(settings: HealthSettings, cannot: Option<String>) -> Self {
         Self {
             settings,
-            detector: PoseDetector::new(DetectorSettings::default()),
+            detector: PoseDetector::new(detector_settings()),
             history: VecDeque::new(),
             offset_baseline: None,
             state: CalibrationHealth::Unknown,
@@ -306,7 +390,7 @@ impl HealthMonitor {
         };
         // The detector's own list is bounded by resetting it.
         if self.detector.poses().len() > HISTORY_POSES {
-            self.detector = PoseDetector::new(DetectorSettings::default());
+            self.detector = PoseDetector::new(detector_settings());
         }
         self.check_offset(&pose);
         let cal = cal?;
@@ -466,12 +550,15 @@ impl HealthMonitor {
         }
     }
 
-    /// At a new pose (`now_s`, device time): whether to write an automatic recalibration, and which.
+    /// At a new pose (`now_s`, device time): whether to write an automatic recalibration, and which. `auto` is
+    /// the pipeline of `--calibrate` with its references; `file` the calibration file of the calibration in
+    /// force (its module layer is kept when only the installation is re-estimated).
     pub(crate) fn plan(
         &mut self,
         now_s: f64,
-        settings: Option<&PipelineSettings>,
+        auto: Option<&(PipelineSettings, References)>,
         cal: &ActiveCalibration,
+        file: Option<&CalibrationFile>,
     ) -> Plan {
         if self.settings.mode != HealthMode::Auto || self.state != CalibrationHealth::Degraded {
             return Plan::Idle;
@@ -479,7 +566,7 @@ impl HealthMonitor {
         let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
             return Plan::Idle;
         };
-        let Some(settings) = settings else {
+        let Some((settings, refs)) = auto else {
             self.refuse_once(
                 "field",
                 "the local field is not known: set location.field_ut or latitude_deg/longitude_deg",
@@ -514,6 +601,14 @@ impl HealthMonitor {
                 ),
             );
             return Plan::Idle;
+        }
+        let reference = Reference {
+            corrector: &cal.corrector,
+            field_ut: q,
+            dip_deg: dip0,
+        };
+        if level(&cal.corrector, &post) {
+            return self.plan_installation(now_s, settings, &post, reference, file);
         }
         let need = settings.stop.min_poses.max(MIN_CALIBRATION_POSES) + HOLDOUT_POSES;
         if post.len() < need {
@@ -558,21 +653,151 @@ impl HealthMonitor {
             self.refuse_once("gates", &format!("the quality gates: {}", why.join("; ")));
             return Plan::Idle;
         }
-        let Some(candidate) = outcome.calibration.corrector() else {
+        let c = &outcome.calibration;
+        let Some(new_file) = CalibrationFile::stamped(c, refs.conditions.clone()) else {
             return Plan::Idle;
         };
-        let new_q = match settings.calibration.field {
-            compassd_model::calibrate::FieldReference::Absolute { field_ut } => field_ut,
-            compassd_model::calibrate::FieldReference::Relative => q,
+        let new_q = refs.conditions.field_ut.unwrap_or(q);
+        self.judge(
+            reference,
+            Proposal {
+                file: new_file,
+                layer: Layer::Full,
+                field_ut: new_q,
+                dip_deg: c.alignment.dip_deg,
+                predicted_heading_error_deg: c.predicted_heading_error_deg,
+                poses: fit_poses,
+            },
+            held_out,
+        )
+    }
+
+    /// A yaw-only vehicle: only the installation layer is re-estimated (issue 10), on top of the module layer of
+    /// the calibration in force, from the stops after the change, with the stop rule and gates of `--calibrate`
+    /// in the installation's terms (the largest residual deviation 1σ as the predicted heading error, the
+    /// field residual, the χ² test).
+    fn plan_installation(
+        &mut self,
+        now_s: f64,
+        settings: &PipelineSettings,
+        post: &[Pose],
+        reference: Reference<'_>,
+        file: Option<&CalibrationFile>,
+    ) -> Plan {
+        let Some(file) = file else {
+            self.refuse_once(
+                "module file",
+                "the poses are level (a vehicle): only the installation can be re-estimated, and that needs the \
+                 calibration file of the module's calibration in the state directory",
+            );
+            return Plan::Idle;
         };
+        let need = INSTALLATION_MIN_STOPS + HOLDOUT_POSES;
+        if post.len() < need {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "{} stops since the change, {need} needed ({HOLDOUT_POSES} held out to check the result); \
+                     stop at more headings",
+                    post.len()
+                ),
+            );
+            return Plan::Idle;
+        }
+        let (fit_poses, held_out) = post.split_at(post.len() - HOLDOUT_POSES);
+        let module = file.module_corrector();
+        let stops = vehicle_poses(&module, fit_poses);
+        let local = LocalFieldRef {
+            field_ut: reference.field_ut,
+            dip_deg: reference.dip_deg,
+        };
+        let inst = match fit_installation(&stops, local) {
+            Ok(i) => i,
+            Err(e) => {
+                // Too few headings is also what a vehicle parked next to a disturbance sees: a disturbed place,
+                // not a changed vehicle, until it turns.
+                self.not_yet.note(
+                    now_s,
+                    &format!("{} stops since the change: {e}", stops.len()),
+                );
+                return Plan::Idle;
+            }
+        };
+        let card = deviation_card(&inst);
+        let predicted = card.after_sigma_deg.iter().fold(0.0, |m: f64, v| m.max(*v));
+        if predicted > settings.stop.target_heading_error_deg || predicted.is_nan() {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "the installation from the {} stops since the change has a residual deviation of {predicted:.2}° \
+                     (1σ), above the target {:.2}°: stop at more headings",
+                    stops.len(),
+                    settings.stop.target_heading_error_deg
+                ),
+            );
+            return Plan::Idle;
+        }
+        let residual_pct = 100.0 * inst.field_rms_ut / reference.field_ut;
+        let dof = (2 * stops.len())
+            .saturating_sub(inst.parameter_names.len())
+            .max(1);
+        let chi2_limit = chi2_999_per_dof(dof);
+        let mut failed = Vec::new();
+        if predicted > settings.gates.max_heading_error_deg {
+            failed.push(format!(
+                "residual deviation {predicted:.2}° above the limit {:.2}°",
+                settings.gates.max_heading_error_deg
+            ));
+        }
+        if residual_pct.is_nan() || residual_pct > settings.gates.max_residual_pct {
+            failed.push(format!(
+                "field residual {residual_pct:.2} % of F above the limit {:.2} %",
+                settings.gates.max_residual_pct
+            ));
+        }
+        if inst.chi2_reduced.is_nan() || inst.chi2_reduced > chi2_limit {
+            failed.push(format!(
+                "the stops disagree with their own noise (χ²/dof {:.2}, limit {chi2_limit:.2}): the field changes from \
+                 place to place (a disturbed place), not with the vehicle",
+                inst.chi2_reduced
+            ));
+        }
+        if !failed.is_empty() {
+            self.refuse_once(
+                "gates",
+                &format!("the installation's quality gates: {}", failed.join("; ")),
+            );
+            return Plan::Idle;
+        }
+        let new_file =
+            file.clone()
+                .with_installation(crate::cmd::swing::section(&inst, &card, "automatic"));
+        self.judge(
+            reference,
+            Proposal {
+                file: new_file,
+                layer: Layer::Installation,
+                field_ut: reference.field_ut,
+                dip_deg: reference.dip_deg,
+                predicted_heading_error_deg: predicted,
+                poses: fit_poses,
+            },
+            held_out,
+        )
+    }
+
+    /// Compares a proposal with the calibration in force on the held-out poses: a write only if it fits them
+    /// better and within the health limits; otherwise says why, once per episode.
+    fn judge(&mut self, reference: Reference<'_>, p: Proposal<'_>, held_out: &[Pose]) -> Plan {
+        let candidate = p.file.corrector();
         let (Some(before), Some(after)) = (
-            fit(&cal.corrector, q, dip0, held_out),
             fit(
-                &candidate,
-                new_q,
-                outcome.calibration.alignment.dip_deg,
+                reference.corrector,
+                reference.field_ut,
+                reference.dip_deg,
                 held_out,
             ),
+            fit(&candidate, p.field_ut, p.dip_deg, held_out),
         ) else {
             return Plan::Idle;
         };
@@ -604,10 +829,14 @@ impl HealthMonitor {
             return Plan::Idle;
         }
         Plan::Write(Box::new(Candidate {
-            first_pose_t_s: fit_poses.first().map_or(first.t_start_s, |p| p.t_start_s),
-            last_pose_t_s: fit_poses.last().map_or(first.t_end_s, |p| p.t_end_s),
-            poses: fit_poses.len(),
-            outcome,
+            first_pose_t_s: p.poses.first().map_or(f64::NAN, |x| x.t_start_s),
+            last_pose_t_s: p.poses.last().map_or(f64::NAN, |x| x.t_end_s),
+            poses: p.poses.len(),
+            file: p.file,
+            layer: p.layer,
+            field_ut: p.field_ut,
+            dip_deg: p.dip_deg,
+            predicted_heading_error_deg: p.predicted_heading_error_deg,
             before,
             after,
         }))

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use compassd_config::{Config, HealthMode};
-use compassd_model::calibrate::{Calibration, Corrector};
+use compassd_model::calibrate::Corrector;
 use compassd_model::heading::attitude;
 use compassd_model::pipeline::PipelineSettings;
 use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
@@ -497,6 +497,11 @@ impl Session<'_> {
         let mut health = HealthMonitor::new(HealthSettings::new(&self.config.health), cannot);
         self.health_status(cal.as_ref(), &health);
         let auto = self.auto_references();
+        // The calibration file of the calibration in force (its module layer, for the installation).
+        let mut file = self.state.current().filter(|f| {
+            cal.as_ref()
+                .is_some_and(|c| c.id.as_deref() == Some(f.id.as_str()))
+        });
         let mut clock = DeviceClock::default();
         let mut spikes = SpikeFilter::default();
         let mut heading_clock = DeviceClock::default();
@@ -566,13 +571,14 @@ impl Session<'_> {
                             self.health_status(cal.as_ref(), &health);
                         }
                         let plan = match cal.as_ref() {
-                            Some(c) => health.plan(t, auto.as_ref().map(|(s, _)| s), c),
+                            Some(c) => health.plan(t, auto.as_ref(), c, file.as_ref()),
                             None => Plan::Idle,
                         };
-                        if let (Plan::Write(candidate), Some((_, refs))) = (plan, auto.as_ref()) {
-                            match self.recalibrate(link, refs, &candidate).await {
+                        if let Plan::Write(candidate) = plan {
+                            match self.recalibrate(link, &candidate).await {
                                 Some(new) => {
                                     cal = Some(new);
+                                    file = Some(candidate.file.clone());
                                     health.written(t);
                                     self.health_status(cal.as_ref(), &health);
                                 }
@@ -641,11 +647,9 @@ impl Session<'_> {
     async fn recalibrate(
         &self,
         link: &mut DeviceLink,
-        refs: &References,
         candidate: &Candidate,
     ) -> Option<ActiveCalibration> {
-        let c: &Calibration = &candidate.outcome.calibration;
-        let file = CalibrationFile::stamped(c, refs.conditions.clone())?;
+        let file = &candidate.file;
         let image = match file.device_image() {
             Ok(i) => i,
             Err(e) => {
@@ -658,17 +662,18 @@ impl Session<'_> {
                 tracing::info!(
                     id = %file.id,
                     stored_crc = w.stored_crc,
+                    layer = candidate.layer.as_str(),
                     poses = candidate.poses,
                     first_pose_t_s = candidate.first_pose_t_s,
                     last_pose_t_s = candidate.last_pose_t_s,
-                    predicted_heading_error_deg = c.predicted_heading_error_deg,
+                    predicted_heading_error_deg = candidate.predicted_heading_error_deg,
                     held_out_field_rms_pct = candidate.after.field_rms_pct,
                     held_out_dip_rms_deg = candidate.after.dip_rms_deg,
                     previous_field_rms_pct = candidate.before.field_rms_pct,
                     previous_dip_rms_deg = candidate.before.dip_rms_deg,
                     "automatic recalibration written and verified, from the poses after the change only"
                 );
-                if let Err(e) = self.state.save(&file) {
+                if let Err(e) = self.state.save(file) {
                     tracing::warn!(error = %e, "could not save the calibration in the state directory");
                 }
                 Some(ActiveCalibration {
@@ -676,9 +681,9 @@ impl Session<'_> {
                     in_module: true,
                     id: Some(file.id.clone()),
                     declination_deg: self.declination_now().or(file.conditions.declination_deg),
-                    predicted_heading_error_deg: Some(c.predicted_heading_error_deg),
-                    field_ut: file.conditions.field_ut,
-                    dip_deg: Some(c.alignment.dip_deg),
+                    predicted_heading_error_deg: Some(candidate.predicted_heading_error_deg),
+                    field_ut: Some(candidate.field_ut),
+                    dip_deg: Some(candidate.dip_deg),
                 })
             }
             Err(e) => {

@@ -58,7 +58,18 @@ fn with_logs<F: std::future::Future<Output = ()>>(body: impl FnOnce(Captured) ->
         .enable_all()
         .build()
         .unwrap();
+    // A failing test shows what the service logged.
+    struct ShowOnPanic(Captured);
+    impl Drop for ShowOnPanic {
+        fn drop(&mut self) {
+            if std::thread::panicking() {
+                eprintln!("service log:\n{}", self.0.text());
+            }
+        }
+    }
+    let show = ShowOnPanic(logs.clone());
     rt.block_on(body(logs.clone()));
+    std::mem::forget(show);
     logs
 }
 
@@ -392,4 +403,60 @@ fn the_readme_flow_has_health_active_and_says_why_when_it_cannot() {
         "{}",
         logs.text()
     );
+}
+
+/// Issue 10 §4: on a yaw-only vehicle (car circles with stops, level), a persistent hard-iron change is
+/// corrected by re-estimating only the installation layer from the stops after the change: one verified
+/// write, the heading error after within 2× the figure before the change.
+#[test]
+fn a_vehicle_re_estimates_only_the_installation_after_a_hard_iron_change() {
+    let change_s = 60.0;
+    let logs = with_logs(|_| async move {
+        let dir = tempfile::tempdir().unwrap();
+        let seed = 44;
+        let q = calibrate(dir.path(), seed, &dir.path().join("state")).await;
+        let magnet = MagnetFault {
+            field_ut: [6.0, -4.0, 3.0],
+            at_s: Some(change_s),
+            duration_s: Some(1e6),
+            every_s: None,
+            poses: Vec::new(),
+        };
+        let mut car = scenario(seed, vec![magnet]);
+        car.motion = compassd_model::truth::MotionScript::CarCircles { stops: 40 };
+        let sim = start_scenario(dir.path(), car, seed, 10.0).await;
+        let lines = serve_until(&sim, auto_config(dir.path(), q), 330.0).await;
+        let first_id = lines[0].calibration_id.clone();
+        let write_at = lines
+            .iter()
+            .find(|l| l.calibration_id != first_id)
+            .map(|l| l.t)
+            .expect("no automatic re-estimation was written");
+        let (before, n_before) = heading_rms(&sim, &lines, 15.0, change_s);
+        let (after, n_after) = heading_rms(&sim, &lines, write_at + 2.0, f64::INFINITY);
+        println!(
+            "vehicle heading error vs truth: before the change {before:.3}° RMS ({n_before} lines), after the \
+             automatic re-estimation at {write_at:.1} s {after:.3}° RMS ({n_after} lines)"
+        );
+        assert!(n_before > 50 && n_after > 50, "{n_before} {n_after}");
+        assert!(
+            after <= 2.0 * before.max(0.05),
+            "after {after:.3}° vs before {before:.3}°"
+        );
+        assert_eq!(lines.last().unwrap().health, "ok");
+        stop(sim).await;
+    });
+    for l in logs.lines_with("compassd::health") {
+        println!("{l}");
+    }
+    let written = logs.lines_with("automatic recalibration written");
+    assert_eq!(written.len(), 1, "{}", logs.text());
+    assert!(
+        written[0].contains("installation layer only"),
+        "{}",
+        written[0]
+    );
+    let first_pose = field_of(&written[0], "first_pose_t_s");
+    assert!(first_pose > change_s, "{}", written[0]);
+    println!("{}", written[0]);
 }

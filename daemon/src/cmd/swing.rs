@@ -129,7 +129,12 @@ fn held_key(h: Held) -> &'static str {
     }
 }
 
-fn section(inst: &Installation, card: &DeviationCard, method: &str) -> InstallationSection {
+/// The calibration file's `[installation]` of an estimate (also the service's automatic re-estimation).
+pub(crate) fn section(
+    inst: &Installation,
+    card: &DeviationCard,
+    method: &str,
+) -> InstallationSection {
     let a = inst.soft_iron;
     InstallationSection {
         method: method.to_owned(),
