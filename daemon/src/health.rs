@@ -342,6 +342,11 @@ pub(crate) struct HealthMonitor {
 impl HealthMonitor {
     /// A monitor for `cal`; `cannot` is why its health cannot be judged ([`cannot_judge`]).
     pub(crate) fn new(settings: HealthSettings, cannot: Option<String>) -> Self {
+        let cannot = if settings.mode == HealthMode::Off {
+            Some("health monitoring is off (health.mode = \"off\")".to_owned())
+        } else {
+            cannot
+        };
         Self {
             settings,
             detector: PoseDetector::new(detector_settings()),
@@ -391,6 +396,9 @@ impl HealthMonitor {
         // The detector's own list is bounded by resetting it.
         if self.detector.poses().len() > HISTORY_POSES {
             self.detector = PoseDetector::new(detector_settings());
+        }
+        if self.settings.mode == HealthMode::Off {
+            return Some(pose);
         }
         self.check_offset(&pose);
         let cal = cal?;
@@ -560,6 +568,10 @@ impl HealthMonitor {
         cal: &ActiveCalibration,
         file: Option<&CalibrationFile>,
     ) -> Plan {
+        if self.state == CalibrationHealth::RecalibrationSuggested {
+            self.suggest_deviation(cal, file);
+            return Plan::Idle;
+        }
         if self.settings.mode != HealthMode::Auto || self.state != CalibrationHealth::Degraded {
             return Plan::Idle;
         }
@@ -670,6 +682,69 @@ impl HealthMonitor {
             },
             held_out,
         )
+    }
+
+    /// `suggest` on a level vehicle: once the stops since the change go round, logs (once per episode) the
+    /// deviation that the calibration in force now leaves: the installation those stops imply, against the one
+    /// in force (none: a neutral one), as the coefficients of δ(ψ) = A + B sin ψ + C cos ψ + D sin 2ψ + E cos 2ψ.
+    fn suggest_deviation(&mut self, cal: &ActiveCalibration, file: Option<&CalibrationFile>) {
+        let (Some(q), Some(dip0), Some(file)) = (cal.field_ut, cal.dip_deg, file) else {
+            return;
+        };
+        if self
+            .episode
+            .as_ref()
+            .is_none_or(|e| e.logged.contains(&"deviation"))
+        {
+            return;
+        }
+        let post = self.post_change();
+        if post.len() < INSTALLATION_MIN_STOPS || !level(&cal.corrector, &post) {
+            return;
+        }
+        let stops = vehicle_poses(&file.module_corrector(), &post);
+        let local = LocalFieldRef {
+            field_ut: q,
+            dip_deg: dip0,
+        };
+        let Ok(inst) = fit_installation(&stops, local) else {
+            return;
+        };
+        let now = deviation_card(&inst).coefficients_before;
+        let in_force = file
+            .installation
+            .as_ref()
+            .map_or([0.0; 5], |i| i.deviation_before_deg);
+        let d: Vec<f64> = now.iter().zip(in_force).map(|(n, f)| n - f).collect();
+        let max_deg = (0..360)
+            .map(|k| {
+                let psi = f64::from(k).to_radians();
+                (d[0]
+                    + d[1] * psi.sin()
+                    + d[2] * psi.cos()
+                    + d[3] * (2.0 * psi).sin()
+                    + d[4] * (2.0 * psi).cos())
+                .abs()
+            })
+            .fold(0.0, f64::max);
+        if let Some(e) = self.episode.as_mut() {
+            e.logged.push("deviation");
+        }
+        tracing::warn!(
+            stops = stops.len(),
+            max_deviation_deg = max_deg,
+            b_deg = d[1],
+            c_deg = d[2],
+            d_deg = d[3],
+            e_deg = d[4],
+            "the vehicle's deviation has changed: the calibration in force now leaves up to {max_deg:.1}° \
+             (B {:+.2}°, C {:+.2}°, D {:+.2}°, E {:+.2}°; A needs a known heading); run `compassd swing`, or set \
+             health.mode = \"auto\"",
+            d[1],
+            d[2],
+            d[3],
+            d[4]
+        );
     }
 
     /// A yaw-only vehicle: only the installation layer is re-estimated (issue 10), on top of the module layer of
@@ -1008,6 +1083,39 @@ mod tests {
         }
         // 500 s of device time: the first line, then one per 60 s.
         assert_eq!(logged, 9);
+    }
+
+    /// STATUS and the outputs carry the reason; with health.mode = "off" nothing is judged, and it says so.
+    #[test]
+    fn the_status_says_why_and_off_judges_nothing() {
+        let module = TruthModule::random(3);
+        let cal = true_calibration(&module, module.environment.field_ut);
+        let why = cannot_judge(None, Path::new("/var/lib/compassd"));
+        let h = HealthMonitor::new(settings(), why);
+        assert!(
+            h.status_text()
+                .starts_with("health unknown: no calibration"),
+            "{}",
+            h.status_text()
+        );
+        let mut off = HealthMonitor::new(
+            HealthSettings {
+                mode: HealthMode::Off,
+                ..settings()
+            },
+            None,
+        );
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+        for s in samples(&changed, 8, 3) {
+            off.push(s, Some(&cal));
+        }
+        assert_eq!(off.state, CalibrationHealth::Unknown);
+        assert!(
+            off.status_text().contains("health.mode"),
+            "{}",
+            off.status_text()
+        );
     }
 
     #[test]

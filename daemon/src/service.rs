@@ -491,7 +491,7 @@ impl Session<'_> {
         // Health: judged when the calibration in force is known with its field and dip; otherwise said once,
         // with what to do, and carried in every output and STATUS.
         let cannot = cannot_judge(cal.as_ref(), &self.config.service.state_dir);
-        if let Some(why) = &cannot {
+        if let (Some(why), false) = (&cannot, self.config.health.mode == HealthMode::Off) {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
         let mut health = HealthMonitor::new(HealthSettings::new(&self.config.health), cannot);

@@ -282,6 +282,13 @@ fn a_persistent_hard_iron_change_gives_exactly_one_write_from_post_change_poses(
     });
     let written = logs.lines_with("automatic recalibration written");
     assert_eq!(written.len(), 1, "{}", logs.text());
+    // No flapping: one episode, degraded once.
+    assert_eq!(
+        logs.lines_with("calibration degraded").len(),
+        1,
+        "{}",
+        logs.text()
+    );
     let first_pose = field_of(&written[0], "first_pose_t_s");
     assert!(
         first_pose > change_s,
@@ -459,4 +466,82 @@ fn a_vehicle_re_estimates_only_the_installation_after_a_hard_iron_change() {
     let first_pose = field_of(&written[0], "first_pose_t_s");
     assert!(first_pose > change_s, "{}", written[0]);
     println!("{}", written[0]);
+}
+
+/// `suggest` on a vehicle after a persistent hard-iron change: one warning for the episode with the measured
+/// residual and dip, `recalibration_suggested` in the JSON lines, one line with the deviation the calibration
+/// in force now leaves (checked against the truth's heading error), and nothing written.
+#[test]
+fn suggest_warns_once_with_the_measured_deviation_and_writes_nothing() {
+    let change_s = 60.0;
+    let measured = Arc::new(Mutex::new(0.0));
+    let got = measured.clone();
+    let logs = with_logs(|_| async move {
+        let dir = tempfile::tempdir().unwrap();
+        let seed = 45;
+        let q = calibrate(dir.path(), seed, &dir.path().join("state")).await;
+        let magnet = MagnetFault {
+            field_ut: [6.0, -4.0, 3.0],
+            at_s: Some(change_s),
+            duration_s: Some(1e6),
+            every_s: None,
+            poses: Vec::new(),
+        };
+        let mut car = scenario(seed, vec![magnet]);
+        car.motion = compassd_model::truth::MotionScript::CarCircles { stops: 40 };
+        let sim = start_scenario(dir.path(), car, seed, 10.0).await;
+        let mut config = auto_config(dir.path(), q);
+        config.health.mode = HealthMode::Suggest;
+        let lines = serve_until(&sim, config, 200.0).await;
+        let ids: std::collections::BTreeSet<_> =
+            lines.iter().map(|l| l.calibration_id.clone()).collect();
+        assert_eq!(ids.len(), 1, "{ids:?}");
+        assert_eq!(lines.last().unwrap().health, "recalibration_suggested");
+        let suggested = lines
+            .iter()
+            .find(|l| l.health == "recalibration_suggested")
+            .unwrap();
+        assert!(
+            suggested.health_reason.contains("field residual"),
+            "{suggested:?}"
+        );
+        // The served heading's error against the truth after the change, at the stops.
+        let truth = crate::common::read_truth_by_time(&sim.truth);
+        let worst = lines
+            .iter()
+            .filter(|l| l.t > change_s + 10.0)
+            .filter_map(|l| {
+                let row = crate::common::nearest(&truth, l.t)?;
+                let h = l.heading_deg?;
+                row.still
+                    .then(|| heading_difference_deg(h, row.heading_deg).abs())
+            })
+            .fold(0.0, f64::max);
+        *got.lock().unwrap() = worst;
+        stop(sim).await;
+    });
+    assert!(
+        logs.lines_with("automatic recalibration written")
+            .is_empty(),
+        "{}",
+        logs.text()
+    );
+    assert_eq!(
+        logs.lines_with("recalibration suggested").len(),
+        1,
+        "{}",
+        logs.text()
+    );
+    let deviation = logs.lines_with("deviation has changed");
+    assert_eq!(deviation.len(), 1, "{}", logs.text());
+    let said = field_of(&deviation[0], "max_deviation_deg");
+    let worst = *measured.lock().unwrap();
+    println!(
+        "suggest: the service measured up to {said:.2}° of deviation; the served heading was up to {worst:.2}° off \
+         the truth"
+    );
+    assert!(
+        said > 0.7 * worst && said < 1.3 * worst,
+        "said {said:.2}°, truth {worst:.2}°"
+    );
 }
