@@ -1069,6 +1069,111 @@ mod tests {
         );
     }
 
+    /// `auto`, driven pose by pose as the service drives it: the first write comes only after the change has
+    /// lasted `persist_s`, from poses after it; a proposal that fits the held-out poses worse than the
+    /// calibration in force is refused; a second write waits for `min_interval_s`.
+    #[test]
+    fn auto_writes_after_persistence_from_post_change_poses_never_worse_and_rate_limited() {
+        let module = TruthModule::random(6);
+        let q = module.environment.field_ut;
+        let cal = true_calibration(&module, q);
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+        let hs = HealthSettings {
+            mode: HealthMode::Auto,
+            min_interval_s: 1000.0,
+            ..settings()
+        };
+        let refs = crate::calsetup::references(
+            &crate::calsetup::FieldSource {
+                field_ut: Some(q),
+                ..Default::default()
+            },
+            "test",
+        )
+        .unwrap();
+        let auto = (
+            crate::calsetup::pipeline_settings(
+                &refs,
+                &compassd_config::CalibrationConfig::default(),
+            ),
+            refs,
+        );
+        let mut h = HealthMonitor::new(hs, None);
+        let before = samples(&module, 18, 8);
+        let t_change = before.last().unwrap().t_s + 1.0;
+        let mut before_poses = Vec::new();
+        for s in before {
+            if let Some(p) = h.push(s, Some(&cal)) {
+                before_poses.push(p);
+                assert!(matches!(
+                    h.plan(p.t_end_s, Some(&auto), &cal, None),
+                    Plan::Idle
+                ));
+            }
+        }
+        let mut written = None;
+        let mut after = samples(&changed, 40, 9).into_iter();
+        for mut s in after.by_ref() {
+            s.t_s += t_change;
+            if let Some(p) = h.push(s, Some(&cal)) {
+                if let Plan::Write(c) = h.plan(p.t_end_s, Some(&auto), &cal, None) {
+                    written = Some((p.t_end_s, c));
+                    break;
+                }
+            }
+        }
+        let (t_write, c) = written.expect("no write after a persistent change");
+        assert!(t_write - t_change >= hs.persist_s, "{t_write} {t_change}");
+        assert!(c.first_pose_t_s > t_change, "{}", c.first_pose_t_s);
+        assert!(
+            c.after.field_rms_pct < 0.5 && c.before.field_rms_pct > 3.0,
+            "{c:?}"
+        );
+
+        // The calibration of the module before the change, proposed against the new one: worse on the held-out
+        // (post-change) poses, refused.
+        let new_corrector = c.file.corrector();
+        let old = calibrate_poses(&auto.0, &before_poses).unwrap();
+        let old_file =
+            CalibrationFile::stamped(&old.calibration, auto.1.conditions.clone()).unwrap();
+        let post = h.post_change();
+        let held = &post[post.len() - HOLDOUT_POSES..];
+        h.episode = Some(Episode::default());
+        let plan = h.judge(
+            Reference {
+                corrector: &new_corrector,
+                field_ut: q,
+                dip_deg: c.dip_deg,
+            },
+            Proposal {
+                file: old_file,
+                layer: Layer::Full,
+                field_ut: q,
+                dip_deg: old.calibration.alignment.dip_deg,
+                predicted_heading_error_deg: old.calibration.predicted_heading_error_deg,
+                poses: &before_poses,
+            },
+            held,
+        );
+        assert!(matches!(plan, Plan::Idle));
+
+        // Written: a second automatic write waits for min_interval_s, however degraded the health.
+        h.written(t_write);
+        h.state = CalibrationHealth::Degraded;
+        h.episode = Some(Episode::default());
+        for mut s in after.take(3000) {
+            s.t_s += t_change;
+            if let Some(p) = h.push(s, Some(&cal)) {
+                h.state = CalibrationHealth::Degraded;
+                assert!(matches!(
+                    h.plan(p.t_end_s, Some(&auto), &cal, None),
+                    Plan::Idle
+                ));
+            }
+        }
+    }
+
     /// The "not yet" line is folded: at most one per minute of device time.
     #[test]
     fn not_yet_is_logged_at_most_once_a_minute() {
