@@ -37,9 +37,60 @@ pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
     let spec = TransportSpec::from(config.device.transport());
     let (mut link, mut events) = connect(&spec, &config).await?;
     let text = module_status(&mut link, &mut events, &spec.to_string(), a.json).await?;
-    print!("{text}");
+    // Whether the service can judge this calibration's health: it needs the calibration file by its id.
+    let health = match link.read_committed().await {
+        Ok(c) => Some(health_reference(
+            c.calibration_id,
+            &config.service.state_dir,
+        )),
+        Err(_) => None,
+    };
     link.close().await;
+    match (health, a.json) {
+        (Some((ok, why)), true) => {
+            let mut v: serde_json::Value = serde_json::from_str(&text)?;
+            v["service_health_judged"] = serde_json::Value::Bool(ok);
+            v["service_health_reason"] = serde_json::Value::String(why);
+            println!("{v:#}");
+        }
+        (Some((_, why)), false) => println!("{text}service health {why}"),
+        (None, _) => print!("{text}"),
+    }
     Ok(())
+}
+
+/// Whether `compassd run` can judge the health of calibration `id` (it needs its file, with the field and dip,
+/// in the state directory), and why, with what to do.
+fn health_reference(id: u32, state_dir: &std::path::Path) -> (bool, String) {
+    let current = state_dir.join("calibration.toml");
+    if id == 0 {
+        return (
+            false,
+            "not judged: the module holds factory values; run `compassd --calibrate`".into(),
+        );
+    }
+    let recorded = std::fs::read_to_string(&current)
+        .ok()
+        .and_then(|t| crate::calfile::CalibrationFile::from_toml(&t).ok());
+    match recorded {
+        Some(f) if f.id == format!("{id:08x}") && f.conditions.field_ut.is_some() => (
+            true,
+            format!("judged: calibration {id:08x} is recorded in {}", current.display()),
+        ),
+        Some(f) if f.id == format!("{id:08x}") => (
+            false,
+            format!(
+                "not judged: calibration {id:08x} was made without the local field; calibrate again with --field-ut or a location"
+            ),
+        ),
+        _ => (
+            false,
+            format!(
+                "not judged: calibration {id:08x} is not recorded in {} (service.state_dir); run `compassd --calibrate` with the service's configuration, or copy that run's calibration.toml there",
+                state_dir.display()
+            ),
+        ),
+    }
 }
 
 /// What the module holds, as `compassd status` prints it (text, or one JSON object with `json`): DEVICE_INFO
@@ -174,4 +225,36 @@ pub async fn module_status(
         );
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// `status` says whether the service can judge the module's calibration, and what to do when it cannot.
+    #[test]
+    fn status_says_whether_the_service_can_judge_health() {
+        let dir = tempfile::tempdir().unwrap();
+        let (ok, why) = health_reference(0, dir.path());
+        assert!(!ok && why.contains("--calibrate"), "{why}");
+        let input = std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../examples/handheld.csv"
+        ));
+        let source = crate::calsetup::FieldSource {
+            field_ut: Some(50.0),
+            ..Default::default()
+        };
+        let outcome = crate::offline::calibrate_recording(input, &source).unwrap();
+        let id = u32::from_str_radix(&outcome.file.id, 16).unwrap();
+        let (ok, why) = health_reference(id, dir.path());
+        assert!(!ok && why.contains("not recorded"), "{why}");
+        crate::service::StateDir::open(dir.path())
+            .unwrap()
+            .save(&outcome.file)
+            .unwrap();
+        let (ok, why) = health_reference(id, dir.path());
+        assert!(ok, "{why}");
+    }
 }
