@@ -18,6 +18,15 @@
 //!   warning limits, and passes the gates.
 //! * **No flood.** "Not yet" is logged at most once per [`NOT_YET_INTERVAL_S`] of device time, as one line
 //!   with the count of times it applied; each refusal is logged once per episode.
+//! * **Rate limit.** At most one automatic write per `health.min_interval_s` of device time (within one
+//!   connection: the monitor starts afresh when the module reconnects).
+//! * **A vehicle** (issue 10 §4). When every post-change pose is level (within [`LEVEL_SPREAD_DEG`]: yaw
+//!   only), the 24-parameter calibration is not determined, and only the installation layer is re-estimated
+//!   ([`fit_installation`], as `compassd swing`) on the module layer of the calibration in force, with the
+//!   residual deviation as the predicted heading error, the same field-residual gate and a χ² test at 99.9 %.
+//!   A vehicle parked beside a disturbance sees one heading and never gets there ("too few headings": a
+//!   disturbed place, not a changed vehicle); stops whose field changes from place to place fail the χ² test.
+//!   In `suggest` mode the deviation the calibration in force now leaves is logged once per episode.
 
 use std::collections::VecDeque;
 use std::path::Path;
@@ -49,6 +58,9 @@ const HISTORY_POSES: usize = 240;
 
 /// Most recent post-change poses held out of the candidate's fit to compare it with the calibration in force.
 pub(crate) const HOLDOUT_POSES: usize = 4;
+
+/// `conditions.source` of an automatic recalibration's file.
+pub(crate) const AUTO_SOURCE: &str = "compassd run (automatic)";
 
 /// Device time between two "not yet" lines, seconds.
 pub(crate) const NOT_YET_INTERVAL_S: f64 = 60.0;
@@ -337,6 +349,8 @@ pub(crate) struct HealthMonitor {
     not_yet: NotYet,
     /// Device time of the last automatic write, seconds.
     last_write_t: Option<f64>,
+    /// How long ago the calibration in force was written automatically (before this connection), seconds.
+    written_ago_s: Option<f64>,
 }
 
 impl HealthMonitor {
@@ -359,6 +373,7 @@ impl HealthMonitor {
             episode: None,
             not_yet: NotYet::default(),
             last_write_t: None,
+            written_ago_s: None,
         }
     }
 
@@ -585,6 +600,9 @@ impl HealthMonitor {
             );
             return Plan::Idle;
         };
+        if let (None, Some(age)) = (self.last_write_t, self.written_ago_s.take()) {
+            self.last_write_t = Some(now_s - age);
+        }
         if let Some(last) = self.last_write_t {
             let wait = self.settings.min_interval_s - (now_s - last);
             if wait > 0.0 {
@@ -923,6 +941,12 @@ impl HealthMonitor {
         let last_write_t = Some(now_s);
         *self = Self::new(self.settings, None);
         self.last_write_t = last_write_t;
+    }
+
+    /// The calibration in force was written automatically `age_s` seconds ago (wall clock, from its file): the
+    /// rate limit holds across a reconnection.
+    pub(crate) fn written_ago(&mut self, age_s: f64) {
+        self.written_ago_s = Some(age_s.max(0.0));
     }
 
     /// A write that failed: counts against the rate limit too, so a module that refuses is not hammered.

@@ -502,6 +502,19 @@ impl Session<'_> {
             cal.as_ref()
                 .is_some_and(|c| c.id.as_deref() == Some(f.id.as_str()))
         });
+        // An automatic write before a reconnection still counts against health.min_interval_s.
+        if let Some(f) = file
+            .as_ref()
+            .filter(|f| f.conditions.source == crate::health::AUTO_SOURCE)
+        {
+            let created = time::OffsetDateTime::parse(
+                &f.created_utc,
+                &time::format_description::well_known::Rfc3339,
+            );
+            if let Ok(created) = created {
+                health.written_ago((time::OffsetDateTime::now_utc() - created).as_seconds_f64());
+            }
+        }
         let mut clock = DeviceClock::default();
         let mut spikes = SpikeFilter::default();
         let mut heading_clock = DeviceClock::default();
@@ -627,7 +640,7 @@ impl Session<'_> {
             date: None,
             declination_deg: loc.declination_deg,
         };
-        match references(&source, "compassd run (automatic)") {
+        match references(&source, crate::health::AUTO_SOURCE) {
             Ok(r) if r.conditions.field_ut.is_some() => {
                 Some((pipeline_settings(&r, &self.config.calibration), r))
             }
