@@ -495,7 +495,12 @@ impl Session<'_> {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
         let mut health = HealthMonitor::new(HealthSettings::new(&self.config.health), cannot);
-        self.health_status(cal.as_ref(), &health);
+        let streaming = format!(
+            "streaming from {} serial {}",
+            info.model_str().unwrap_or("?"),
+            info.serial
+        );
+        self.health_status(&streaming, cal.as_ref(), &health);
         let auto = self.auto_references();
         // The calibration file of the calibration in force (its module layer, for the installation).
         let mut file = self.state.current().filter(|f| {
@@ -581,7 +586,7 @@ impl Session<'_> {
                     let was = health.state;
                     if health.push(sample, cal.as_ref()).is_some() {
                         if health.state != was {
-                            self.health_status(cal.as_ref(), &health);
+                            self.health_status(&streaming, cal.as_ref(), &health);
                         }
                         let plan = match cal.as_ref() {
                             Some(c) => health.plan(t, auto.as_ref(), c, file.as_ref()),
@@ -593,7 +598,7 @@ impl Session<'_> {
                                     cal = Some(new);
                                     file = Some(candidate.file.clone());
                                     health.written(t);
-                                    self.health_status(cal.as_ref(), &health);
+                                    self.health_status(&streaming, cal.as_ref(), &health);
                                 }
                                 None => health.write_failed(t),
                             }
@@ -621,10 +626,19 @@ impl Session<'_> {
         }
     }
 
-    /// STATUS: the calibration in force and its health (with why, when unknown or degraded).
-    fn health_status(&self, cal: Option<&ActiveCalibration>, health: &HealthMonitor) {
+    /// STATUS: what is streaming, the calibration in force and its health (with why, when unknown or
+    /// degraded).
+    fn health_status(
+        &self,
+        streaming: &str,
+        cal: Option<&ActiveCalibration>,
+        health: &HealthMonitor,
+    ) {
         let id = cal.and_then(|c| c.id.as_deref()).unwrap_or("none");
-        let _ = notify::status(&format!("calibration {id}; {}", health.status_text()));
+        let _ = notify::status(&format!(
+            "{streaming}; calibration {id}; {}",
+            health.status_text()
+        ));
     }
 
     /// With `health.mode = "auto"`: the references and pipeline settings of an automatic recalibration (the
