@@ -816,6 +816,25 @@ impl HealthMonitor {
                 return Plan::Idle;
             }
         };
+        let residual_pct = 100.0 * inst.field_rms_ut / reference.field_ut;
+        let dof = (2 * stops.len())
+            .saturating_sub(inst.parameter_names.len())
+            .max(1);
+        let chi2_limit = chi2_999_per_dof(dof);
+        // Stops that no one installation explains (χ² at 99.9 %): the field changes from place to place — a
+        // disturbed place, not a changed vehicle. Nothing is written however many stops follow.
+        if inst.chi2_reduced.is_nan() || inst.chi2_reduced > chi2_limit {
+            self.refuse_once(
+                "disturbed place",
+                &format!(
+                    "the {} stops since the change disagree with any one installation (χ²/dof {:.1}, limit \
+                     {chi2_limit:.2}): the field changes from place to place (a disturbed place), not with the vehicle",
+                    stops.len(),
+                    inst.chi2_reduced
+                ),
+            );
+            return Plan::Idle;
+        }
         let card = deviation_card(&inst);
         let predicted = card.after_sigma_deg.iter().fold(0.0, |m: f64, v| m.max(*v));
         if predicted > settings.stop.target_heading_error_deg || predicted.is_nan() {
@@ -830,11 +849,6 @@ impl HealthMonitor {
             );
             return Plan::Idle;
         }
-        let residual_pct = 100.0 * inst.field_rms_ut / reference.field_ut;
-        let dof = (2 * stops.len())
-            .saturating_sub(inst.parameter_names.len())
-            .max(1);
-        let chi2_limit = chi2_999_per_dof(dof);
         let mut failed = Vec::new();
         if predicted > settings.gates.max_heading_error_deg {
             failed.push(format!(
@@ -846,13 +860,6 @@ impl HealthMonitor {
             failed.push(format!(
                 "field residual {residual_pct:.2} % of F above the limit {:.2} %",
                 settings.gates.max_residual_pct
-            ));
-        }
-        if inst.chi2_reduced.is_nan() || inst.chi2_reduced > chi2_limit {
-            failed.push(format!(
-                "the stops disagree with their own noise (χ²/dof {:.2}, limit {chi2_limit:.2}): the field changes from \
-                 place to place (a disturbed place), not with the vehicle",
-                inst.chi2_reduced
             ));
         }
         if !failed.is_empty() {
@@ -1196,6 +1203,98 @@ mod tests {
                 ));
             }
         }
+    }
+
+    /// A vehicle whose every stop sees another disturbance (a disturbed place, not a changed vehicle): the health
+    /// turns degraded, but no installation is ever written: the stops disagree with any one installation.
+    #[test]
+    fn a_disturbed_place_is_not_taken_for_a_changed_vehicle() {
+        let module = TruthModule::random(7);
+        let q = module.environment.field_ut;
+        let refs = crate::calsetup::references(
+            &crate::calsetup::FieldSource {
+                field_ut: Some(q),
+                ..Default::default()
+            },
+            "test",
+        )
+        .unwrap();
+        let auto = (
+            crate::calsetup::pipeline_settings(
+                &refs,
+                &compassd_config::CalibrationConfig::default(),
+            ),
+            refs,
+        );
+        // The module layer, from a hand-held calibration.
+        let mut bench = PoseDetector::new(DetectorSettings::default());
+        for s in samples(&module, 24, 10) {
+            bench.push(s);
+        }
+        let outcome = calibrate_poses(&auto.0, bench.poses()).unwrap();
+        assert!(outcome.passes(), "{:?}", outcome.failed_gates);
+        let file =
+            CalibrationFile::stamped(&outcome.calibration, auto.1.conditions.clone()).unwrap();
+        let cal = ActiveCalibration {
+            corrector: file.corrector(),
+            in_module: true,
+            id: Some(file.id.clone()),
+            declination_deg: None,
+            predicted_heading_error_deg: None,
+            field_ut: Some(q),
+            dip_deg: Some(outcome.calibration.alignment.dip_deg),
+        };
+        let stream: Vec<Sample> = SampleStream::new(
+            module.clone(),
+            &MotionScript::CarCircles { stops: 60 },
+            MotionSettings::default(),
+            11,
+        )
+        .map(|s| {
+            let raw = s.raw;
+            Sample {
+                t_s: raw.t_s,
+                accel: raw.accel,
+                mag: raw.mag.field_reading(),
+                bridge_offset: Some(raw.mag.bridge_offset()),
+                temperature_c: Some(raw.temperature_c),
+            }
+        })
+        .collect();
+        let mut h = HealthMonitor::new(
+            HealthSettings {
+                mode: HealthMode::Auto,
+                persist_s: 0.0,
+                ..settings()
+            },
+            None,
+        );
+        // Another disturbance of some 10 µT at every stop (in counts: the module's scale is some 15 counts/µT).
+        let mut stop = 0u32;
+        let mut degraded = false;
+        let mut refused = false;
+        for mut s in stream {
+            let k = f64::from(stop);
+            s.mag += Vector3::new((k * 2.4).cos(), (k * 1.7).sin(), 0.6 * (k * 0.9).cos()) * 150.0;
+            if let Some(p) = h.push(s, Some(&cal)) {
+                stop += 1;
+                degraded |= h.state == CalibrationHealth::Degraded;
+                refused |= h
+                    .episode
+                    .as_ref()
+                    .is_some_and(|e| e.logged.contains(&"disturbed place"));
+                assert!(
+                    matches!(
+                        h.plan(p.t_end_s, Some(&auto), &cal, Some(&file)),
+                        Plan::Idle
+                    ),
+                    "an installation was written for a disturbed place"
+                );
+            }
+        }
+        assert!(stop >= 40, "{stop}");
+        assert!(degraded, "the disturbances were not seen");
+        assert!(refused, "not recognised as a disturbed place");
     }
 
     /// The "not yet" line is folded: at most one per minute of device time.
