@@ -420,7 +420,9 @@ impl HealthMonitor {
         let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
             return Some(pose);
         };
-        let at = cal.corrector.attitude(&pose.accel, &pose.mag)?;
+        let Some(at) = cal.corrector.attitude(&pose.accel, &pose.mag) else {
+            return Some(pose);
+        };
         let j = Judged {
             pose,
             field_pct: 100.0 * (at.field - q) / q,
