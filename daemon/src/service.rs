@@ -14,17 +14,19 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use compassd_config::{Config, HealthMode};
-use compassd_model::calibrate::{Calibration, Corrector};
+use compassd_model::calibrate::Corrector;
 use compassd_model::heading::attitude;
-use compassd_model::pipeline::calibrate_poses;
-use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
+use compassd_model::pipeline::PipelineSettings;
 use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
 use nalgebra::{Matrix3, Vector3};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
 use crate::calfile::CalibrationFile;
-use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
+use crate::calsetup::{
+    pipeline_settings, references, write_atomic, FieldSource, References, SetupError,
+};
+use crate::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Plan};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
 use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
@@ -54,16 +56,16 @@ pub enum ServiceError {
 
 /// The calibration the host knows the module to hold (read from its committed image), or its own.
 #[derive(Debug, Clone)]
-struct ActiveCalibration {
-    corrector: Corrector,
+pub(crate) struct ActiveCalibration {
+    pub(crate) corrector: Corrector,
     /// From the module's committed image: it applies the calibration itself.
-    in_module: bool,
-    id: Option<String>,
-    declination_deg: Option<f64>,
-    predicted_heading_error_deg: Option<f64>,
+    pub(crate) in_module: bool,
+    pub(crate) id: Option<String>,
+    pub(crate) declination_deg: Option<f64>,
+    pub(crate) predicted_heading_error_deg: Option<f64>,
     /// Q of the field, µT, and the dip at calibration, when known.
-    field_ut: Option<f64>,
-    dip_deg: Option<f64>,
+    pub(crate) field_ut: Option<f64>,
+    pub(crate) dip_deg: Option<f64>,
 }
 
 impl ActiveCalibration {
@@ -146,98 +148,6 @@ impl StateDir {
             text.as_bytes(),
         )?;
         write_atomic(&current, text.as_bytes())
-    }
-}
-
-/// Health of the calibration judged on the static poses the service sees.
-#[derive(Debug)]
-struct HealthMonitor {
-    detector: PoseDetector,
-    recent: Vec<Pose>,
-    field_residual_warn_pct: f64,
-    dip_warn_deg: f64,
-    offset_warn_counts: f64,
-    offset_baseline: Option<Vector3<f64>>,
-    state: CalibrationHealth,
-    /// Median-of-recent residuals: |field| − Q in % and dip deviation in degrees.
-    last: Option<(f64, f64)>,
-}
-
-/// Poses kept for health and automatic recalibration.
-const HEALTH_POSES: usize = 60;
-
-impl HealthMonitor {
-    fn new(config: &Config) -> Self {
-        Self {
-            detector: PoseDetector::new(DetectorSettings::default()),
-            recent: Vec::new(),
-            field_residual_warn_pct: config.health.field_residual_warn_pct,
-            dip_warn_deg: config.health.dip_warn_deg,
-            offset_warn_counts: f64::from(config.health.bridge_offset_drift_warn_counts),
-            offset_baseline: None,
-            state: CalibrationHealth::Unknown,
-            last: None,
-        }
-    }
-
-    /// Feeds a sample; returns true when the health state changed.
-    fn push(
-        &mut self,
-        sample: compassd_model::pose::Sample,
-        cal: Option<&ActiveCalibration>,
-    ) -> bool {
-        let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
-            return false;
-        };
-        // Keep a bounded window of poses; the detector's own list is bounded by resetting it.
-        self.recent.push(pose);
-        if self.recent.len() > HEALTH_POSES {
-            self.recent.remove(0);
-        }
-        if self.detector.poses().len() > 4 * HEALTH_POSES {
-            self.detector = PoseDetector::new(DetectorSettings::default());
-        }
-        let Some(cal) = cal else { return false };
-        let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
-            return false;
-        };
-        let mut field_pct = Vec::new();
-        let mut dip_dev = Vec::new();
-        for p in self.recent.iter().rev().take(5) {
-            if let Some(at) = cal.corrector.attitude(&p.accel, &p.mag) {
-                field_pct.push(100.0 * (at.field - q) / q);
-                dip_dev.push(at.dip_deg - dip0);
-            }
-        }
-        let median = |v: &mut Vec<f64>| {
-            v.sort_by(f64::total_cmp);
-            v.get(v.len() / 2).copied().unwrap_or(0.0)
-        };
-        let (f, d) = (median(&mut field_pct), median(&mut dip_dev));
-        self.last = Some((f, d));
-        let offset_drift = match (pose.bridge_offset, self.offset_baseline) {
-            (Some(o), Some(base)) => (o - base).abs().max(),
-            (Some(o), None) => {
-                self.offset_baseline = Some(o);
-                0.0
-            }
-            _ => 0.0,
-        };
-        if offset_drift > self.offset_warn_counts {
-            tracing::warn!(
-                offset_drift_counts = offset_drift,
-                "bridge offset drifted (temperature?); the set/reset reading removes it"
-            );
-        }
-        let degraded = f.abs() > self.field_residual_warn_pct || d.abs() > self.dip_warn_deg;
-        let new = if degraded {
-            CalibrationHealth::Degraded
-        } else {
-            CalibrationHealth::Ok
-        };
-        let changed = new != self.state;
-        self.state = new;
-        changed
     }
 }
 
@@ -578,7 +488,38 @@ impl Session<'_> {
                 .and_then(|c| c.id.clone())
                 .unwrap_or_else(|| "none".into())
         ));
-        let mut health = HealthMonitor::new(self.config);
+        // Health: judged when the calibration in force is known with its field and dip; otherwise said once,
+        // with what to do, and carried in every output and STATUS.
+        let cannot = cannot_judge(cal.as_ref(), &self.config.service.state_dir);
+        if let (Some(why), false) = (&cannot, self.config.health.mode == HealthMode::Off) {
+            tracing::warn!("calibration health cannot be judged: {why}");
+        }
+        let mut health = HealthMonitor::new(HealthSettings::new(&self.config.health), cannot);
+        let streaming = format!(
+            "streaming from {} serial {}",
+            info.model_str().unwrap_or("?"),
+            info.serial
+        );
+        self.health_status(&streaming, cal.as_ref(), &health);
+        let auto = self.auto_references();
+        // The calibration file of the calibration in force (its module layer, for the installation).
+        let mut file = self.state.current().filter(|f| {
+            cal.as_ref()
+                .is_some_and(|c| c.id.as_deref() == Some(f.id.as_str()))
+        });
+        // An automatic write before a reconnection still counts against health.min_interval_s.
+        if let Some(f) = file
+            .as_ref()
+            .filter(|f| f.conditions.source == crate::health::AUTO_SOURCE)
+        {
+            let created = time::OffsetDateTime::parse(
+                &f.created_utc,
+                &time::format_description::well_known::Rfc3339,
+            );
+            if let Ok(created) = created {
+                health.written_ago((time::OffsetDateTime::now_utc() - created).as_seconds_f64());
+            }
+        }
         let mut clock = DeviceClock::default();
         let mut spikes = SpikeFilter::default();
         let mut heading_clock = DeviceClock::default();
@@ -613,6 +554,7 @@ impl Session<'_> {
                         arrived,
                         health.state,
                     );
+                    r.health_reason = health.reason().map(str::to_owned);
                     r.heading_deg = Some(h.heading_deg());
                     r.roll_deg = Some(h.roll_deg());
                     r.pitch_deg = Some(h.pitch_deg());
@@ -641,25 +583,25 @@ impl Session<'_> {
                     };
                     let t = clock.seconds(s.timestamp_us);
                     let sample = detector_sample(&s, t);
-                    if health.push(sample, cal.as_ref()) {
-                        match (health.state, health.last) {
-                            (CalibrationHealth::Degraded, Some((f, d))) => {
-                                tracing::warn!(field_residual_pct = f, dip_deviation_deg = d, mode = ?self.config.health.mode, "calibration degraded");
-                                if self.config.health.mode == HealthMode::Suggest {
-                                    tracing::warn!("recalibration suggested: run `compassd --calibrate`, or set health.mode = \"auto\"");
-                                }
-                            }
-                            (state, _) => {
-                                tracing::info!(health = state.as_str(), "calibration health")
-                            }
+                    let was = health.state;
+                    if health.push(sample, cal.as_ref()).is_some() {
+                        if health.state != was {
+                            self.health_status(&streaming, cal.as_ref(), &health);
                         }
-                    }
-                    if health.state == CalibrationHealth::Degraded
-                        && self.config.health.mode == HealthMode::Auto
-                    {
-                        if let Some(new) = self.recalibrate(link, &health.recent).await {
-                            cal = Some(new);
-                            health = HealthMonitor::new(self.config);
+                        let plan = match cal.as_ref() {
+                            Some(c) => health.plan(t, auto.as_ref(), c, file.as_ref()),
+                            None => Plan::Idle,
+                        };
+                        if let Plan::Write(candidate) = plan {
+                            match self.recalibrate(link, &candidate).await {
+                                Some(new) => {
+                                    cal = Some(new);
+                                    file = Some(candidate.file.clone());
+                                    health.written(t);
+                                    self.health_status(&streaming, cal.as_ref(), &health);
+                                }
+                                None => health.write_failed(t),
+                            }
                         }
                     }
                     // Host-side heading when the module has no calibration of its own.
@@ -669,6 +611,7 @@ impl Session<'_> {
                             &c.corrector.mag(&sample.mag),
                         ) {
                             let mut r = c.report(t, HeadingSource::Host, arrived, health.state);
+                            r.health_reason = health.reason().map(str::to_owned);
                             r.heading_deg = Some(at.heading_deg);
                             r.roll_deg = Some(at.roll_deg);
                             r.pitch_deg = Some(at.pitch_deg);
@@ -683,13 +626,27 @@ impl Session<'_> {
         }
     }
 
-    /// Automatic recalibration from the poses seen; written back verified. `None` when it could not be done.
-    async fn recalibrate(
+    /// STATUS: what is streaming, the calibration in force and its health (with why, when unknown or
+    /// degraded).
+    fn health_status(
         &self,
-        link: &mut DeviceLink,
-        poses: &[Pose],
-    ) -> Option<ActiveCalibration> {
-        // The same references, stop rule and gates as `--calibrate` and `calibrate`: the one pipeline.
+        streaming: &str,
+        cal: Option<&ActiveCalibration>,
+        health: &HealthMonitor,
+    ) {
+        let id = cal.and_then(|c| c.id.as_deref()).unwrap_or("none");
+        let _ = notify::status(&format!(
+            "{streaming}; calibration {id}; {}",
+            health.status_text()
+        ));
+    }
+
+    /// With `health.mode = "auto"`: the references and pipeline settings of an automatic recalibration (the
+    /// same stop rule and gates as `--calibrate`); `None`, said once, when the local field is not known.
+    fn auto_references(&self) -> Option<(PipelineSettings, References)> {
+        if self.config.health.mode != HealthMode::Auto {
+            return None;
+        }
         let loc = &self.config.location;
         let source = FieldSource {
             field_ut: loc.field_ut,
@@ -697,56 +654,63 @@ impl Session<'_> {
             date: None,
             declination_deg: loc.declination_deg,
         };
-        let refs = match references(&source, "compassd run (automatic)") {
-            Ok(r) => r,
+        match references(&source, crate::health::AUTO_SOURCE) {
+            Ok(r) if r.conditions.field_ut.is_some() => {
+                Some((pipeline_settings(&r, &self.config.calibration), r))
+            }
+            Ok(_) => {
+                tracing::warn!("health.mode = \"auto\" cannot recalibrate: the local field is not known; set location.field_ut or latitude_deg/longitude_deg");
+                None
+            }
             Err(e) => {
-                tracing::info!(error = %e, "automatic recalibration not possible: the local field is not known");
+                tracing::warn!(error = %e, "health.mode = \"auto\" cannot recalibrate: the local field is not known");
+                None
+            }
+        }
+    }
+
+    /// Writes an automatic recalibration back with the verified procedure of `--calibrate`, and records it in
+    /// the state directory. `None` when the write did not put it in force.
+    async fn recalibrate(
+        &self,
+        link: &mut DeviceLink,
+        candidate: &Candidate,
+    ) -> Option<ActiveCalibration> {
+        let file = &candidate.file;
+        let image = match file.device_image() {
+            Ok(i) => i,
+            Err(e) => {
+                tracing::warn!(error = %e, "automatic recalibration cannot become a device image; nothing written");
                 return None;
             }
         };
-        let Some(field_ut) = refs.conditions.field_ut else {
-            tracing::info!("automatic recalibration needs the local field: set location.field_ut or latitude_deg/longitude_deg");
-            return None;
-        };
-        let settings = pipeline_settings(&refs, &self.config.calibration);
-        let outcome = match calibrate_poses(&settings, poses) {
-            Ok(o) => o,
-            Err(e) => {
-                tracing::info!(error = %e, "automatic recalibration not possible yet");
-                return None;
-            }
-        };
-        if !outcome.stop_rule_met {
-            tracing::info!("automatic recalibration not possible yet: the poses do not meet the stop rule of --calibrate");
-            return None;
-        }
-        if !outcome.passes() {
-            let why: Vec<String> = outcome
-                .failed_gates
-                .iter()
-                .map(ToString::to_string)
-                .collect();
-            tracing::info!(gates = %why.join("; "), "automatic recalibration refused by the quality gates");
-            return None;
-        }
-        let c: Calibration = outcome.calibration;
-        let conditions = refs.conditions;
-        let file = CalibrationFile::stamped(&c, conditions)?;
-        let image = file.device_image().ok()?;
         match write_image(link, &image).await {
             Ok(w) => {
-                tracing::info!(id = %file.id, stored_crc = w.stored_crc, "automatic recalibration written and verified");
-                if let Err(e) = self.state.save(&file) {
-                    tracing::warn!(error = %e, "could not save the calibration history");
+                tracing::info!(
+                    id = %file.id,
+                    stored_crc = w.stored_crc,
+                    layer = candidate.layer.as_str(),
+                    poses = candidate.poses,
+                    first_pose_t_s = candidate.first_pose_t_s,
+                    last_pose_t_s = candidate.last_pose_t_s,
+                    predicted_heading_error_deg = candidate.predicted_heading_error_deg,
+                    held_out_field_rms_pct = candidate.after.field_rms_pct,
+                    held_out_dip_rms_deg = candidate.after.dip_rms_deg,
+                    previous_field_rms_pct = candidate.before.field_rms_pct,
+                    previous_dip_rms_deg = candidate.before.dip_rms_deg,
+                    "automatic recalibration written and verified, from the poses after the change only"
+                );
+                if let Err(e) = self.state.save(file) {
+                    tracing::warn!(error = %e, "could not save the calibration in the state directory");
                 }
                 Some(ActiveCalibration {
-                    corrector: file.corrector(),
+                    corrector: corrector_from_image(&image),
                     in_module: true,
                     id: Some(file.id.clone()),
-                    declination_deg: file.conditions.declination_deg,
-                    predicted_heading_error_deg: Some(c.predicted_heading_error_deg),
-                    field_ut: Some(field_ut),
-                    dip_deg: Some(c.alignment.dip_deg),
+                    declination_deg: self.declination_now().or(file.conditions.declination_deg),
+                    predicted_heading_error_deg: Some(candidate.predicted_heading_error_deg),
+                    field_ut: Some(candidate.field_ut),
+                    dip_deg: Some(candidate.dip_deg),
                 })
             }
             Err(e) => {
@@ -762,67 +726,6 @@ impl Session<'_> {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-    use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
-
-    /// The module's true calibration as the service would know it, with the field reference `field_ut`.
-    fn true_calibration(module: &TruthModule, field_ut: f64) -> ActiveCalibration {
-        let (mag, rot) = module.effective_mag().unwrap();
-        let accel = module.effective_accel();
-        ActiveCalibration {
-            corrector: Corrector {
-                accel_matrix: accel.correction().unwrap(),
-                accel_bias: accel.bias,
-                mag_matrix: rot.transpose() * mag.correction().unwrap(),
-                mag_bias: mag.bias,
-            },
-            in_module: true,
-            id: Some("test".into()),
-            declination_deg: None,
-            predicted_heading_error_deg: None,
-            field_ut: Some(field_ut),
-            dip_deg: Some(module.environment.dip_deg),
-        }
-    }
-
-    fn health_after(
-        module: &TruthModule,
-        cal: &ActiveCalibration,
-    ) -> (CalibrationHealth, Option<(f64, f64)>) {
-        let mut h = HealthMonitor::new(&Config::default());
-        let stream = SampleStream::new(
-            module.clone(),
-            &MotionScript::HandHeld { poses: 8 },
-            MotionSettings::default(),
-            3,
-        );
-        for s in stream {
-            let raw = s.raw;
-            h.push(
-                compassd_model::pose::Sample {
-                    t_s: raw.t_s,
-                    accel: raw.accel,
-                    mag: raw.mag.field_reading(),
-                    bridge_offset: Some(raw.mag.bridge_offset()),
-                    temperature_c: Some(raw.temperature_c),
-                },
-                Some(cal),
-            );
-        }
-        (h.state, h.last)
-    }
-
-    #[test]
-    fn health_is_ok_for_the_right_calibration_and_degraded_when_the_field_no_longer_fits() {
-        let module = TruthModule::random(3);
-        let q = module.environment.field_ut;
-        let (ok, _) = health_after(&module, &true_calibration(&module, q));
-        assert_eq!(ok, CalibrationHealth::Ok);
-        // New hard iron after the calibration (a steel bracket fitted): the field no longer fits.
-        let mut changed = module.clone();
-        changed.hard_iron_ut += nalgebra::Vector3::new(4.0, -3.0, 2.0);
-        let (bad, last) = health_after(&changed, &true_calibration(&module, q));
-        assert_eq!(bad, CalibrationHealth::Degraded, "{last:?}");
-    }
 
     #[test]
     fn state_dir_keeps_the_current_calibration_and_its_history() {

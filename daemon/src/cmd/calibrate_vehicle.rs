@@ -127,21 +127,13 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
                 "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
                 w.parameters, w.stored_crc, w.calibration_id
             );
-            // The service judges health against the calibration the module holds: record it there.
-            match crate::service::StateDir::open(&config.service.state_dir)
-                .map_err(anyhow::Error::from)
-                .and_then(|s| s.save(&outcome.file).map_err(anyhow::Error::from))
-            {
-                Ok(()) => println!(
-                    "recorded in the service's state directory {}",
-                    config.service.state_dir.display()
-                ),
-                Err(e) => eprintln!(
-                    "warning: not recorded in the service's state directory {} ({e:#}); copy {} to {}/calibration.toml",
-                    config.service.state_dir.display(),
-                    opts.output_dir.join("installed.toml").display(),
-                    config.service.state_dir.display()
-                ),
+            // The simulated vehicle is not the module the service serves.
+            if args.simulator_speed.is_none() {
+                super::calibrate_device::record_for_the_service(
+                    &config.service.state_dir,
+                    &outcome.file,
+                    &opts.output_dir.join("installed.toml"),
+                );
             }
         }
         None => println!("dry run: nothing was written to the module"),

@@ -152,7 +152,8 @@ fn held_key(h: Held) -> &'static str {
     }
 }
 
-/// The calibration file's `[installation]` section for an estimate and its card.
+/// The calibration file's `[installation]` section for an estimate and its card (also the service's automatic
+/// re-estimation and `--calibrate --vehicle`).
 pub(crate) fn section(
     inst: &Installation,
     card: &DeviationCard,

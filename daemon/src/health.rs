@@ -1,0 +1,1363 @@
+//! Calibration health, judged on the static poses the service sees (|field| against Q, dip against the
+//! calibration's dip, bridge-offset drift), and the decision to recalibrate automatically.
+//!
+//! * **Hysteresis.** The state changes only when `health.confirm_poses` consecutive poses disagree with it
+//!   *and* they span at least `health.confirm_s` of device time. One pose near a steel object, or two poses
+//!   taken in the same breath, never flip it; a hard-iron change shows at almost every orientation, so the run
+//!   of disagreeing poses builds up within a few poses.
+//! * **Change point.** When degraded, the pose sequence is split where the per-pose verdict changes from
+//!   "fits" to "off" (the maximum of the CUSUM of ±1 per pose: the split that leaves the fewest poses on the
+//!   wrong side; ties go to the later split). Only poses after the split are used, less the one at the split
+//!   (it may straddle the change). Poses from before and after a change are never mixed.
+//! * **Persistence.** Nothing is written before the change has lasted `health.persist_s`: a disturbance that
+//!   goes away again (a truck parked alongside) must not leave its calibration in the module.
+//! * **Never worse.** A candidate is calibrated by the one pipeline ([`calibrate_poses`]: the stop rule and
+//!   gates of `--calibrate`) from the post-change poses less the most recent [`HOLDOUT_POSES`], and judged
+//!   against the calibration in force on those held-out poses: it is written only if it fits them better
+//!   (field residual, dip, and the heading error the residual field-vector error implies) and within the
+//!   warning limits, and passes the gates.
+//! * **No flood.** "Not yet" is logged at most once per [`NOT_YET_INTERVAL_S`] of device time, as one line
+//!   with the count of times it applied; each refusal is logged once per episode.
+//! * **Rate limit.** At most one automatic write per `health.min_interval_s` of device time (within one
+//!   connection: the monitor starts afresh when the module reconnects).
+//! * **A vehicle** (issue 10 §4). When every post-change pose is level (within [`LEVEL_SPREAD_DEG`]: yaw
+//!   only), the 24-parameter calibration is not determined, and only the installation layer is re-estimated
+//!   ([`fit_installation`], as `compassd swing`) on the module layer of the calibration in force, with the
+//!   residual deviation as the predicted heading error, the same field-residual gate and a χ² test at 99.9 %.
+//!   A vehicle parked beside a disturbance sees one heading and never gets there ("too few headings": a
+//!   disturbed place, not a changed vehicle); stops whose field changes from place to place fail the χ² test.
+//!   In `suggest` mode the deviation the calibration in force now leaves is logged once per episode.
+
+use std::collections::VecDeque;
+use std::path::Path;
+
+use compassd_config::{HealthConfig, HealthMode};
+use compassd_model::calibrate::{Corrector, MIN_CALIBRATION_POSES};
+use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
+use compassd_model::pipeline::{calibrate_poses, Missing, Outcome, PipelineSettings};
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
+use nalgebra::Vector3;
+
+use crate::calfile::CalibrationFile;
+use crate::calsetup::References;
+use crate::serve::CalibrationHealth;
+use crate::service::ActiveCalibration;
+
+/// The pose detector of the health monitor: every static interval is a pose, including one at an orientation
+/// seen before. Health is judged over time, and a vehicle stops at the same headings again and again; the
+/// calibration pipeline applies its own repeat rule to the poses it is given.
+fn detector_settings() -> DetectorSettings {
+    DetectorSettings {
+        min_separation_deg: 0.0,
+        ..DetectorSettings::default()
+    }
+}
+
+/// Poses kept for the health judgement and the change-point search.
+const HISTORY_POSES: usize = 240;
+
+/// Most recent post-change poses held out of the candidate's fit to compare it with the calibration in force.
+pub(crate) const HOLDOUT_POSES: usize = 4;
+
+/// `conditions.source` of an automatic recalibration's file.
+pub(crate) const AUTO_SOURCE: &str = "compassd run (automatic)";
+
+/// Device time between two "not yet" lines, seconds.
+pub(crate) const NOT_YET_INTERVAL_S: f64 = 60.0;
+
+/// One static pose judged against the calibration in force.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Judged {
+    pub(crate) pose: Pose,
+    /// (|field| − Q) / Q, %.
+    pub(crate) field_pct: f64,
+    /// Dip − the calibration's dip, degrees.
+    pub(crate) dip_dev_deg: f64,
+}
+
+/// How well a calibration fits a set of poses: RMS field residual (% of Q), RMS dip deviation (°), and the RMS
+/// heading error that the smallest field-vector error explaining both would cause if it lay across the
+/// horizontal field (°).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Fit {
+    pub(crate) field_rms_pct: f64,
+    pub(crate) dip_rms_deg: f64,
+    pub(crate) heading_rms_deg: f64,
+}
+
+/// The fit of `corrector` to `poses` against the field `field_ut` and dip `dip_deg`; `None` when no pose
+/// gives an attitude.
+pub(crate) fn fit(
+    corrector: &Corrector,
+    field_ut: f64,
+    dip_deg: f64,
+    poses: &[Pose],
+) -> Option<Fit> {
+    let (mut f2, mut d2, mut h2, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let horizontal_ut = field_ut * dip_deg.to_radians().cos().abs().max(0.05);
+    for p in poses {
+        let Some(at) = corrector.attitude(&p.accel, &p.mag) else {
+            continue;
+        };
+        let ef = at.field - field_ut;
+        let ed = (at.dip_deg - dip_deg).to_radians() * field_ut;
+        f2 += (100.0 * ef / field_ut).powi(2);
+        d2 += (at.dip_deg - dip_deg).powi(2);
+        h2 += ((ef * ef + ed * ed).sqrt() / horizontal_ut)
+            .atan()
+            .to_degrees()
+            .powi(2);
+        n += 1;
+    }
+    (n > 0).then(|| {
+        let k = n as f64;
+        Fit {
+            field_rms_pct: (f2 / k).sqrt(),
+            dip_rms_deg: (d2 / k).sqrt(),
+            heading_rms_deg: (h2 / k).sqrt(),
+        }
+    })
+}
+
+/// What keeps `outcome` from meeting the stop rule of `settings` (the same tests, in the same order, as
+/// [`compassd_model::pipeline::Calibrator::missing`]).
+fn stop_rule_missing(settings: &PipelineSettings, outcome: &Outcome) -> Missing {
+    let c = &outcome.calibration;
+    let stop = &settings.stop;
+    let need = stop.min_poses.max(MIN_CALIBRATION_POSES);
+    let limit_deg = stop.reliability_factor * stop.target_heading_error_deg;
+    if c.poses_used < need {
+        Missing::Poses {
+            have: c.poses_used,
+            need,
+            next: None,
+        }
+    } else if c.predicted_heading_error_deg > stop.target_heading_error_deg
+        || c.predicted_heading_error_deg.is_nan()
+    {
+        Missing::Accuracy {
+            predicted_deg: c.predicted_heading_error_deg,
+            target_deg: stop.target_heading_error_deg,
+        }
+    } else {
+        Missing::Redundancy {
+            effect_deg: c.undetected_heading_effect_deg,
+            limit_deg,
+        }
+    }
+}
+
+/// Why the health of `cal` cannot be judged, with what to do; `None` when it can.
+pub(crate) fn cannot_judge(cal: Option<&ActiveCalibration>, state_dir: &Path) -> Option<String> {
+    let current = state_dir.join("calibration.toml");
+    let Some(cal) = cal else {
+        return Some(
+            "no calibration: the module holds none and the state directory has none; run `compassd --calibrate`"
+                .into(),
+        );
+    };
+    let id = cal.id.as_deref().unwrap_or("?");
+    if cal.dip_deg.is_none() {
+        return Some(format!(
+            "the module's calibration {id} is not in the state directory ({}): its field and dip are unknown; \
+             run `compassd --calibrate` with this configuration (it records it there), or copy the \
+             calibration.toml of that run to {}",
+            state_dir.display(),
+            current.display()
+        ));
+    }
+    if cal.field_ut.is_none() {
+        return Some(format!(
+            "calibration {id} was made without the local field: calibrate again with --field-ut or a location \
+             (--lat/--lon, or [location] in the configuration)"
+        ));
+    }
+    None
+}
+
+/// The `[health]` settings the monitor uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct HealthSettings {
+    pub(crate) mode: HealthMode,
+    pub(crate) field_residual_warn_pct: f64,
+    pub(crate) dip_warn_deg: f64,
+    pub(crate) offset_warn_counts: f64,
+    pub(crate) confirm_poses: usize,
+    pub(crate) confirm_s: f64,
+    pub(crate) persist_s: f64,
+    pub(crate) min_interval_s: f64,
+}
+
+impl HealthSettings {
+    pub(crate) fn new(c: &HealthConfig) -> Self {
+        Self {
+            mode: c.mode,
+            field_residual_warn_pct: c.field_residual_warn_pct,
+            dip_warn_deg: c.dip_warn_deg,
+            offset_warn_counts: f64::from(c.bridge_offset_drift_warn_counts),
+            confirm_poses: usize::try_from(c.confirm_poses).unwrap_or(1).max(1),
+            confirm_s: c.confirm_s,
+            persist_s: c.persist_s,
+            min_interval_s: c.min_interval_s,
+        }
+    }
+}
+
+/// What the monitor decided about an automatic recalibration at a new pose.
+#[derive(Debug)]
+pub(crate) enum Plan {
+    /// Nothing to do (not degraded, not `auto`, or waiting quietly).
+    Idle,
+    /// Write this candidate (it passed the gates and fits the held-out poses better).
+    Write(Box<Candidate>),
+}
+
+/// Which layers an automatic recalibration re-estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Layer {
+    /// The module's calibration (the 24 parameters), from poses at many orientations.
+    Full,
+    /// Only the vehicle's installation layer, from level stops at many headings (the module layer kept).
+    Installation,
+}
+
+impl Layer {
+    pub(crate) fn as_str(self) -> &'static str {
+        match self {
+            Self::Full => "module calibration",
+            Self::Installation => "installation layer only (level stops: a vehicle)",
+        }
+    }
+}
+
+/// A calibration to write, and what it was made from.
+#[derive(Debug)]
+pub(crate) struct Candidate {
+    /// The calibration file to write and record.
+    pub(crate) file: CalibrationFile,
+    pub(crate) layer: Layer,
+    /// Its field Q, µT, and dip, degrees: the health reference from now on.
+    pub(crate) field_ut: f64,
+    pub(crate) dip_deg: f64,
+    /// Its predicted 1σ heading error, degrees.
+    pub(crate) predicted_heading_error_deg: f64,
+    /// Device time of the first and last pose fitted, seconds.
+    pub(crate) first_pose_t_s: f64,
+    pub(crate) last_pose_t_s: f64,
+    pub(crate) poses: usize,
+    /// The fit on the held-out poses: of the calibration in force and of the candidate.
+    pub(crate) before: Fit,
+    pub(crate) after: Fit,
+}
+
+/// The calibration in force as the comparison sees it.
+#[derive(Debug, Clone, Copy)]
+struct Reference<'a> {
+    corrector: &'a Corrector,
+    field_ut: f64,
+    dip_deg: f64,
+}
+
+/// A calibration proposed from `poses`, before the held-out comparison.
+struct Proposal<'a> {
+    file: CalibrationFile,
+    layer: Layer,
+    field_ut: f64,
+    dip_deg: f64,
+    predicted_heading_error_deg: f64,
+    poses: &'a [Pose],
+}
+
+/// Fewest stops for the installation fit (its eight parameters, with room to judge them).
+const INSTALLATION_MIN_STOPS: usize = 12;
+
+/// Largest spread of the down direction over poses that are "level" (a vehicle on roads of a few degrees of
+/// slope), degrees; hand-held poses spread over every orientation.
+const LEVEL_SPREAD_DEG: f64 = 12.0;
+
+/// Whether every pose's down direction is within [`LEVEL_SPREAD_DEG`] of their mean: a yaw-only vehicle.
+fn level(corrector: &Corrector, poses: &[Pose]) -> bool {
+    let downs: Vec<Vector3<f64>> = poses
+        .iter()
+        .filter_map(|p| corrector.accel(&p.accel).try_normalize(1e-12))
+        .collect();
+    let Some(mean) = downs.iter().sum::<Vector3<f64>>().try_normalize(1e-12) else {
+        return false;
+    };
+    let cos = LEVEL_SPREAD_DEG.to_radians().cos();
+    downs.len() >= 2 && downs.iter().all(|d| d.dot(&mean) >= cos)
+}
+
+/// The 99.9 % quantile of χ² over its degrees of freedom (Wilson-Hilferty), as the pipeline's consistency test.
+fn chi2_999_per_dof(dof: usize) -> f64 {
+    let k = dof.max(1) as f64;
+    let z = 3.090_232;
+    let a = 2.0 / (9.0 * k);
+    (1.0 - a + z * a.sqrt()).powi(3)
+}
+
+/// One episode of degraded health: from the state turning degraded to it turning ok again.
+#[derive(Debug, Default)]
+struct Episode {
+    /// Refusals already logged ("gates", "not better", "rate"), once per episode each.
+    logged: Vec<&'static str>,
+    /// `suggest`: the warning was given.
+    suggested: bool,
+}
+
+/// "Not yet" messages, folded: the first is logged, then at most one line per [`NOT_YET_INTERVAL_S`].
+#[derive(Debug, Default)]
+struct NotYet {
+    last_logged_t: Option<f64>,
+    since: u64,
+}
+
+impl NotYet {
+    fn note(&mut self, t: f64, why: &str) {
+        self.since += 1;
+        if self
+            .last_logged_t
+            .is_some_and(|last| t - last < NOT_YET_INTERVAL_S)
+        {
+            return;
+        }
+        tracing::info!(
+            times_since_last_line = self.since,
+            "automatic recalibration not yet possible: {why}"
+        );
+        self.last_logged_t = Some(t);
+        self.since = 0;
+    }
+}
+
+/// Health of the calibration judged on the static poses the service sees.
+#[derive(Debug)]
+pub(crate) struct HealthMonitor {
+    settings: HealthSettings,
+    detector: PoseDetector,
+    history: VecDeque<Judged>,
+    offset_baseline: Option<Vector3<f64>>,
+    pub(crate) state: CalibrationHealth,
+    /// Why the state is unknown (what to do), or what was measured when degraded.
+    reason: Option<String>,
+    /// Consecutive poses disagreeing with the state: how many, the first one's start time, and whether they
+    /// are off.
+    run: Option<(usize, f64, bool)>,
+    /// The latest judged pose's residuals: field in %, dip deviation in degrees.
+    pub(crate) last: Option<(f64, f64)>,
+    episode: Option<Episode>,
+    not_yet: NotYet,
+    /// Device time of the last automatic write, seconds.
+    last_write_t: Option<f64>,
+    /// How long ago the calibration in force was written automatically (before this connection), seconds.
+    written_ago_s: Option<f64>,
+}
+
+impl HealthMonitor {
+    /// A monitor for `cal`; `cannot` is why its health cannot be judged ([`cannot_judge`]).
+    pub(crate) fn new(settings: HealthSettings, cannot: Option<String>) -> Self {
+        let cannot = if settings.mode == HealthMode::Off {
+            Some("health monitoring is off (health.mode = \"off\")".to_owned())
+        } else {
+            cannot
+        };
+        Self {
+            settings,
+            detector: PoseDetector::new(detector_settings()),
+            history: VecDeque::new(),
+            offset_baseline: None,
+            state: CalibrationHealth::Unknown,
+            reason: Some(cannot.unwrap_or_else(|| "judging: waiting for static poses".into())),
+            run: None,
+            last: None,
+            episode: None,
+            not_yet: NotYet::default(),
+            last_write_t: None,
+            written_ago_s: None,
+        }
+    }
+
+    /// Why the state is what it is, for the outputs and STATUS.
+    pub(crate) fn reason(&self) -> Option<&str> {
+        self.reason.as_deref()
+    }
+
+    /// `state` with its reason, for STATUS.
+    pub(crate) fn status_text(&self) -> String {
+        match self.reason() {
+            Some(r) => format!("health {}: {r}", self.state.as_str()),
+            None => format!("health {}", self.state.as_str()),
+        }
+    }
+
+    fn degraded(&self) -> bool {
+        matches!(
+            self.state,
+            CalibrationHealth::Degraded | CalibrationHealth::RecalibrationSuggested
+        )
+    }
+
+    /// Whether `j` is off by the warning limits.
+    fn is_off(&self, j: &Judged) -> bool {
+        j.field_pct.abs() > self.settings.field_residual_warn_pct
+            || j.dip_dev_deg.abs() > self.settings.dip_warn_deg
+    }
+
+    /// Feeds a sample; returns the newly accepted pose (judged against `cal` when it can be judged).
+    pub(crate) fn push(&mut self, sample: Sample, cal: Option<&ActiveCalibration>) -> Option<Pose> {
+        let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
+            return None;
+        };
+        // The detector's own list is bounded by resetting it.
+        if self.detector.poses().len() > HISTORY_POSES {
+            self.detector = PoseDetector::new(detector_settings());
+        }
+        if self.settings.mode == HealthMode::Off {
+            return Some(pose);
+        }
+        self.check_offset(&pose);
+        let cal = cal?;
+        let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
+            return Some(pose);
+        };
+        let Some(at) = cal.corrector.attitude(&pose.accel, &pose.mag) else {
+            return Some(pose);
+        };
+        let j = Judged {
+            pose,
+            field_pct: 100.0 * (at.field - q) / q,
+            dip_dev_deg: at.dip_deg - dip0,
+        };
+        self.last = Some((j.field_pct, j.dip_dev_deg));
+        self.history.push_back(j);
+        if self.history.len() > HISTORY_POSES {
+            self.history.pop_front();
+        }
+        self.hysteresis(&j);
+        Some(pose)
+    }
+
+    fn check_offset(&mut self, pose: &Pose) {
+        let drift = match (pose.bridge_offset, self.offset_baseline) {
+            (Some(o), Some(base)) => (o - base).abs().max(),
+            (Some(o), None) => {
+                self.offset_baseline = Some(o);
+                0.0
+            }
+            _ => 0.0,
+        };
+        if drift > self.settings.offset_warn_counts {
+            tracing::warn!(
+                offset_drift_counts = drift,
+                "bridge offset drifted (temperature?); the set/reset reading removes it"
+            );
+            // Warned once per drift: the new level is the baseline from now on.
+            self.offset_baseline = pose.bridge_offset;
+        }
+    }
+
+    /// Changes the state only on evidence that persists over `confirm_poses` poses and `confirm_s` seconds.
+    fn hysteresis(&mut self, j: &Judged) {
+        let off = self.is_off(j);
+        let agrees = self.state != CalibrationHealth::Unknown && off == self.degraded();
+        if agrees {
+            self.run = None;
+            if off {
+                self.reason = Some(self.measured());
+            }
+            return;
+        }
+        let (n, t0) = match self.run {
+            Some((n, t0, dir)) if dir == off => (n + 1, t0),
+            _ => (1, j.pose.t_start_s),
+        };
+        if n >= self.settings.confirm_poses && j.pose.t_end_s - t0 >= self.settings.confirm_s {
+            self.run = None;
+            self.enter(off);
+        } else {
+            self.run = Some((n, t0, off));
+        }
+    }
+
+    fn measured(&self) -> String {
+        let (f, d) = self.evidence();
+        format!("field residual {f:+.1} %, dip off by {d:+.1}° (median of the latest poses)")
+    }
+
+    /// Median of the latest `confirm_poses` residuals: field %, dip °.
+    fn evidence(&self) -> (f64, f64) {
+        let n = self.settings.confirm_poses.max(3);
+        let mut f: Vec<f64> = self
+            .history
+            .iter()
+            .rev()
+            .take(n)
+            .map(|j| j.field_pct)
+            .collect();
+        let mut d: Vec<f64> = self
+            .history
+            .iter()
+            .rev()
+            .take(n)
+            .map(|j| j.dip_dev_deg)
+            .collect();
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        (median(&mut f), median(&mut d))
+    }
+
+    fn enter(&mut self, off: bool) {
+        if !off {
+            if self.degraded() {
+                tracing::info!("calibration health ok again: the field fits the calibration");
+            } else {
+                tracing::info!(health = "ok", "calibration health");
+            }
+            self.state = CalibrationHealth::Ok;
+            self.reason = None;
+            self.episode = None;
+            return;
+        }
+        let (f, d) = self.evidence();
+        self.reason = Some(self.measured());
+        let mut episode = Episode::default();
+        if self.settings.mode == HealthMode::Suggest {
+            self.state = CalibrationHealth::RecalibrationSuggested;
+            episode.suggested = true;
+            tracing::warn!(
+                field_residual_pct = f,
+                dip_deviation_deg = d,
+                "calibration degraded (field residual {f:+.1} %, dip off by {d:+.1}°): recalibration suggested: \
+                 run `compassd --calibrate`, or set health.mode = \"auto\""
+            );
+        } else {
+            self.state = CalibrationHealth::Degraded;
+            tracing::warn!(
+                field_residual_pct = f,
+                dip_deviation_deg = d,
+                mode = ?self.settings.mode,
+                "calibration degraded (field residual {f:+.1} %, dip off by {d:+.1}°)"
+            );
+        }
+        self.episode = Some(episode);
+    }
+
+    /// The index of the first pose after the change point in `history` (see the module doc).
+    fn change_point(&self) -> usize {
+        // prefix(k) = Σ_{i<k} (+1 fits, −1 off); the split maximising it leaves the fewest poses misjudged.
+        let (mut best_k, mut best, mut sum) = (0usize, 0i64, 0i64);
+        for (i, j) in self.history.iter().enumerate() {
+            sum += if self.is_off(j) { -1 } else { 1 };
+            if sum >= best {
+                best = sum;
+                best_k = i + 1;
+            }
+        }
+        best_k
+    }
+
+    /// The poses after the change point, less the one at it when there are poses before (it may straddle).
+    pub(crate) fn post_change(&self) -> Vec<Pose> {
+        let k = self.change_point();
+        let skip = if k > 0 { k + 1 } else { 0 };
+        self.history.iter().skip(skip).map(|j| j.pose).collect()
+    }
+
+    /// Logs `why` once per episode under `key`.
+    fn refuse_once(&mut self, key: &'static str, why: &str) {
+        if let Some(e) = self.episode.as_mut() {
+            if !e.logged.contains(&key) {
+                e.logged.push(key);
+                tracing::info!("automatic recalibration refused: {why}");
+            }
+        }
+    }
+
+    /// At a new pose (`now_s`, device time): whether to write an automatic recalibration, and which. `auto` is
+    /// the pipeline of `--calibrate` with its references; `file` the calibration file of the calibration in
+    /// force (its module layer is kept when only the installation is re-estimated).
+    pub(crate) fn plan(
+        &mut self,
+        now_s: f64,
+        auto: Option<&(PipelineSettings, References)>,
+        cal: &ActiveCalibration,
+        file: Option<&CalibrationFile>,
+    ) -> Plan {
+        if self.state == CalibrationHealth::RecalibrationSuggested {
+            self.suggest_deviation(cal, file);
+            return Plan::Idle;
+        }
+        if self.settings.mode != HealthMode::Auto || self.state != CalibrationHealth::Degraded {
+            return Plan::Idle;
+        }
+        let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
+            return Plan::Idle;
+        };
+        let Some((settings, refs)) = auto else {
+            self.refuse_once(
+                "field",
+                "the local field is not known: set location.field_ut or latitude_deg/longitude_deg",
+            );
+            return Plan::Idle;
+        };
+        if let (None, Some(age)) = (self.last_write_t, self.written_ago_s.take()) {
+            self.last_write_t = Some(now_s - age);
+        }
+        if let Some(last) = self.last_write_t {
+            let wait = self.settings.min_interval_s - (now_s - last);
+            if wait > 0.0 {
+                self.not_yet.note(
+                    now_s,
+                    &format!(
+                        "at most one per health.min_interval_s = {:.0} s; the next in {wait:.0} s",
+                        self.settings.min_interval_s
+                    ),
+                );
+                return Plan::Idle;
+            }
+        }
+        let post = self.post_change();
+        let Some(first) = post.first() else {
+            self.not_yet.note(now_s, "no pose after the change yet");
+            return Plan::Idle;
+        };
+        let lasted = now_s - first.t_start_s;
+        if lasted < self.settings.persist_s {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "the change has lasted {lasted:.0} s of the {:.0} s it must last (health.persist_s)",
+                    self.settings.persist_s
+                ),
+            );
+            return Plan::Idle;
+        }
+        let reference = Reference {
+            corrector: &cal.corrector,
+            field_ut: q,
+            dip_deg: dip0,
+        };
+        if level(&cal.corrector, &post) {
+            return self.plan_installation(now_s, settings, &post, reference, file);
+        }
+        let need = settings.stop.min_poses.max(MIN_CALIBRATION_POSES) + HOLDOUT_POSES;
+        if post.len() < need {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "{} static poses since the change, {need} needed ({HOLDOUT_POSES} held out to check the result); \
+                     turn the module to new orientations",
+                    post.len()
+                ),
+            );
+            return Plan::Idle;
+        }
+        let (fit_poses, held_out) = post.split_at(post.len() - HOLDOUT_POSES);
+        let outcome = match calibrate_poses(settings, fit_poses) {
+            Ok(o) => o,
+            Err(e) => {
+                self.not_yet.note(
+                    now_s,
+                    &format!("{} poses since the change: {e}", fit_poses.len()),
+                );
+                return Plan::Idle;
+            }
+        };
+        if !outcome.stop_rule_met {
+            let why = stop_rule_missing(settings, &outcome);
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "the {} poses since the change do not meet the stop rule of --calibrate yet: {why}",
+                    fit_poses.len()
+                ),
+            );
+            return Plan::Idle;
+        }
+        if !outcome.passes() {
+            let why: Vec<String> = outcome
+                .failed_gates
+                .iter()
+                .map(ToString::to_string)
+                .collect();
+            self.refuse_once("gates", &format!("the quality gates: {}", why.join("; ")));
+            return Plan::Idle;
+        }
+        let c = &outcome.calibration;
+        let Some(new_file) = CalibrationFile::stamped(c, refs.conditions.clone()) else {
+            return Plan::Idle;
+        };
+        let new_q = refs.conditions.field_ut.unwrap_or(q);
+        self.judge(
+            reference,
+            Proposal {
+                file: new_file,
+                layer: Layer::Full,
+                field_ut: new_q,
+                dip_deg: c.alignment.dip_deg,
+                predicted_heading_error_deg: c.predicted_heading_error_deg,
+                poses: fit_poses,
+            },
+            held_out,
+        )
+    }
+
+    /// `suggest` on a level vehicle: once the stops since the change go round, logs (once per episode) the
+    /// deviation that the calibration in force now leaves: the installation those stops imply, against the one
+    /// in force (none: a neutral one), as the coefficients of δ(ψ) = A + B sin ψ + C cos ψ + D sin 2ψ + E cos 2ψ.
+    fn suggest_deviation(&mut self, cal: &ActiveCalibration, file: Option<&CalibrationFile>) {
+        let (Some(q), Some(dip0), Some(file)) = (cal.field_ut, cal.dip_deg, file) else {
+            return;
+        };
+        if self
+            .episode
+            .as_ref()
+            .is_none_or(|e| e.logged.contains(&"deviation"))
+        {
+            return;
+        }
+        let post = self.post_change();
+        if post.len() < INSTALLATION_MIN_STOPS || !level(&cal.corrector, &post) {
+            return;
+        }
+        let stops = vehicle_poses(&file.module_corrector(), &post);
+        let local = LocalFieldRef {
+            field_ut: q,
+            dip_deg: dip0,
+        };
+        let Ok(inst) = fit_installation(&stops, local) else {
+            return;
+        };
+        let now = deviation_card(&inst).coefficients_before;
+        let in_force = file
+            .installation
+            .as_ref()
+            .map_or([0.0; 5], |i| i.deviation_before_deg);
+        let d: Vec<f64> = now.iter().zip(in_force).map(|(n, f)| n - f).collect();
+        let max_deg = (0..360)
+            .map(|k| {
+                let psi = f64::from(k).to_radians();
+                (d[0]
+                    + d[1] * psi.sin()
+                    + d[2] * psi.cos()
+                    + d[3] * (2.0 * psi).sin()
+                    + d[4] * (2.0 * psi).cos())
+                .abs()
+            })
+            .fold(0.0, f64::max);
+        if let Some(e) = self.episode.as_mut() {
+            e.logged.push("deviation");
+        }
+        tracing::warn!(
+            stops = stops.len(),
+            max_deviation_deg = max_deg,
+            b_deg = d[1],
+            c_deg = d[2],
+            d_deg = d[3],
+            e_deg = d[4],
+            "the vehicle's deviation has changed: the calibration in force now leaves up to {max_deg:.1}° \
+             (B {:+.2}°, C {:+.2}°, D {:+.2}°, E {:+.2}°; A needs a known heading); run `compassd swing`, or set \
+             health.mode = \"auto\"",
+            d[1],
+            d[2],
+            d[3],
+            d[4]
+        );
+    }
+
+    /// A yaw-only vehicle: only the installation layer is re-estimated (issue 10), on top of the module layer of
+    /// the calibration in force, from the stops after the change, with the stop rule and gates of `--calibrate`
+    /// in the installation's terms (the largest residual deviation 1σ as the predicted heading error, the
+    /// field residual, the χ² test).
+    fn plan_installation(
+        &mut self,
+        now_s: f64,
+        settings: &PipelineSettings,
+        post: &[Pose],
+        reference: Reference<'_>,
+        file: Option<&CalibrationFile>,
+    ) -> Plan {
+        let Some(file) = file else {
+            self.refuse_once(
+                "module file",
+                "the poses are level (a vehicle): only the installation can be re-estimated, and that needs the \
+                 calibration file of the module's calibration in the state directory",
+            );
+            return Plan::Idle;
+        };
+        let need = INSTALLATION_MIN_STOPS + HOLDOUT_POSES;
+        if post.len() < need {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "{} stops since the change, {need} needed ({HOLDOUT_POSES} held out to check the result); \
+                     stop at more headings",
+                    post.len()
+                ),
+            );
+            return Plan::Idle;
+        }
+        let (fit_poses, held_out) = post.split_at(post.len() - HOLDOUT_POSES);
+        let module = file.module_corrector();
+        let stops = vehicle_poses(&module, fit_poses);
+        let local = LocalFieldRef {
+            field_ut: reference.field_ut,
+            dip_deg: reference.dip_deg,
+        };
+        let inst = match fit_installation(&stops, local) {
+            Ok(i) => i,
+            Err(e) => {
+                // Too few headings is also what a vehicle parked next to a disturbance sees: a disturbed place,
+                // not a changed vehicle, until it turns.
+                self.not_yet.note(
+                    now_s,
+                    &format!("{} stops since the change: {e}", stops.len()),
+                );
+                return Plan::Idle;
+            }
+        };
+        let residual_pct = 100.0 * inst.field_rms_ut / reference.field_ut;
+        let dof = (2 * stops.len())
+            .saturating_sub(inst.parameter_names.len())
+            .max(1);
+        let chi2_limit = chi2_999_per_dof(dof);
+        // Stops that no one installation explains (χ² at 99.9 %): the field changes from place to place — a
+        // disturbed place, not a changed vehicle. Nothing is written however many stops follow.
+        if inst.chi2_reduced.is_nan() || inst.chi2_reduced > chi2_limit {
+            self.refuse_once(
+                "disturbed place",
+                &format!(
+                    "the {} stops since the change disagree with any one installation (χ²/dof {:.1}, limit \
+                     {chi2_limit:.2}): the field changes from place to place (a disturbed place), not with the vehicle",
+                    stops.len(),
+                    inst.chi2_reduced
+                ),
+            );
+            return Plan::Idle;
+        }
+        let card = deviation_card(&inst);
+        let predicted = card.after_sigma_deg.iter().fold(0.0, |m: f64, v| m.max(*v));
+        if predicted > settings.stop.target_heading_error_deg || predicted.is_nan() {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "the installation from the {} stops since the change has a residual deviation of {predicted:.2}° \
+                     (1σ), above the target {:.2}°: stop at more headings",
+                    stops.len(),
+                    settings.stop.target_heading_error_deg
+                ),
+            );
+            return Plan::Idle;
+        }
+        let mut failed = Vec::new();
+        if predicted > settings.gates.max_heading_error_deg {
+            failed.push(format!(
+                "residual deviation {predicted:.2}° above the limit {:.2}°",
+                settings.gates.max_heading_error_deg
+            ));
+        }
+        if residual_pct.is_nan() || residual_pct > settings.gates.max_residual_pct {
+            failed.push(format!(
+                "field residual {residual_pct:.2} % of F above the limit {:.2} %",
+                settings.gates.max_residual_pct
+            ));
+        }
+        if !failed.is_empty() {
+            self.refuse_once(
+                "gates",
+                &format!("the installation's quality gates: {}", failed.join("; ")),
+            );
+            return Plan::Idle;
+        }
+        let new_file =
+            file.clone()
+                .with_installation(crate::cmd::swing::section(&inst, &card, "automatic"));
+        self.judge(
+            reference,
+            Proposal {
+                file: new_file,
+                layer: Layer::Installation,
+                field_ut: reference.field_ut,
+                dip_deg: reference.dip_deg,
+                predicted_heading_error_deg: predicted,
+                poses: fit_poses,
+            },
+            held_out,
+        )
+    }
+
+    /// Compares a proposal with the calibration in force on the held-out poses: a write only if it fits them
+    /// better and within the health limits; otherwise says why, once per episode.
+    fn judge(&mut self, reference: Reference<'_>, p: Proposal<'_>, held_out: &[Pose]) -> Plan {
+        let candidate = p.file.corrector();
+        let (Some(before), Some(after)) = (
+            fit(
+                reference.corrector,
+                reference.field_ut,
+                reference.dip_deg,
+                held_out,
+            ),
+            fit(&candidate, p.field_ut, p.dip_deg, held_out),
+        ) else {
+            return Plan::Idle;
+        };
+        let better = after.field_rms_pct < before.field_rms_pct
+            && after.dip_rms_deg < before.dip_rms_deg
+            && after.heading_rms_deg < before.heading_rms_deg;
+        let healthy = after.field_rms_pct <= self.settings.field_residual_warn_pct
+            && after.dip_rms_deg <= self.settings.dip_warn_deg;
+        if !(better && healthy) {
+            self.refuse_once(
+                "worse",
+                &format!(
+                    "on the {HOLDOUT_POSES} latest poses (held out) the candidate fits with field residual {:.2} %, \
+                     dip {:.2}°, implied heading error {:.2}° RMS against {:.2} %, {:.2}°, {:.2}° for the \
+                     calibration in force: {}",
+                    after.field_rms_pct,
+                    after.dip_rms_deg,
+                    after.heading_rms_deg,
+                    before.field_rms_pct,
+                    before.dip_rms_deg,
+                    before.heading_rms_deg,
+                    if better {
+                        "better, but not within the health limits"
+                    } else {
+                        "not better"
+                    }
+                ),
+            );
+            return Plan::Idle;
+        }
+        Plan::Write(Box::new(Candidate {
+            first_pose_t_s: p.poses.first().map_or(f64::NAN, |x| x.t_start_s),
+            last_pose_t_s: p.poses.last().map_or(f64::NAN, |x| x.t_end_s),
+            poses: p.poses.len(),
+            file: p.file,
+            layer: p.layer,
+            field_ut: p.field_ut,
+            dip_deg: p.dip_deg,
+            predicted_heading_error_deg: p.predicted_heading_error_deg,
+            before,
+            after,
+        }))
+    }
+
+    /// After a verified automatic write at `now_s`: judge the new calibration afresh (its poses are those after
+    /// the change; the history judged the old one).
+    pub(crate) fn written(&mut self, now_s: f64) {
+        let last_write_t = Some(now_s);
+        *self = Self::new(self.settings, None);
+        self.last_write_t = last_write_t;
+    }
+
+    /// The calibration in force was written automatically `age_s` seconds ago (wall clock, from its file): the
+    /// rate limit holds across a reconnection.
+    pub(crate) fn written_ago(&mut self, age_s: f64) {
+        self.written_ago_s = Some(age_s.max(0.0));
+    }
+
+    /// A write that failed: counts against the rate limit too, so a module that refuses is not hammered.
+    pub(crate) fn write_failed(&mut self, now_s: f64) {
+        self.last_write_t = Some(now_s);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use compassd_config::Config;
+    use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+
+    /// The module's true calibration as the service would know it, with the field reference `field_ut`.
+    fn true_calibration(module: &TruthModule, field_ut: f64) -> ActiveCalibration {
+        let (mag, rot) = module.effective_mag().unwrap();
+        let accel = module.effective_accel();
+        ActiveCalibration {
+            corrector: Corrector {
+                accel_matrix: accel.correction().unwrap(),
+                accel_bias: accel.bias,
+                mag_matrix: rot.transpose() * mag.correction().unwrap(),
+                mag_bias: mag.bias,
+            },
+            in_module: true,
+            id: Some("test".into()),
+            declination_deg: None,
+            predicted_heading_error_deg: None,
+            field_ut: Some(field_ut),
+            dip_deg: Some(module.environment.dip_deg),
+        }
+    }
+
+    fn samples(module: &TruthModule, poses: usize, seed: u64) -> Vec<Sample> {
+        SampleStream::new(
+            module.clone(),
+            &MotionScript::HandHeld { poses },
+            MotionSettings::default(),
+            seed,
+        )
+        .map(|s| {
+            let raw = s.raw;
+            Sample {
+                t_s: raw.t_s,
+                accel: raw.accel,
+                mag: raw.mag.field_reading(),
+                bridge_offset: Some(raw.mag.bridge_offset()),
+                temperature_c: Some(raw.temperature_c),
+            }
+        })
+        .collect()
+    }
+
+    fn settings() -> HealthSettings {
+        HealthSettings::new(&Config::default().health)
+    }
+
+    fn health_after(
+        module: &TruthModule,
+        cal: &ActiveCalibration,
+    ) -> (CalibrationHealth, Option<(f64, f64)>) {
+        let mut h = HealthMonitor::new(settings(), None);
+        for s in samples(module, 8, 3) {
+            h.push(s, Some(cal));
+        }
+        (h.state, h.last)
+    }
+
+    #[test]
+    fn health_is_ok_for_the_right_calibration_and_degraded_when_the_field_no_longer_fits() {
+        let module = TruthModule::random(3);
+        let q = module.environment.field_ut;
+        let (ok, _) = health_after(&module, &true_calibration(&module, q));
+        assert_eq!(ok, CalibrationHealth::Ok);
+        // New hard iron after the calibration (a steel bracket fitted): the field no longer fits.
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(4.0, -3.0, 2.0);
+        let (bad, last) = health_after(&changed, &true_calibration(&module, q));
+        assert_eq!(bad, CalibrationHealth::RecalibrationSuggested, "{last:?}");
+    }
+
+    /// One pose off (a magnet near one pose) does not flip the state: the evidence must persist.
+    #[test]
+    fn one_disturbed_pose_does_not_change_the_state() {
+        let module = TruthModule::random(4);
+        let cal = true_calibration(&module, module.environment.field_ut);
+        let mut h = HealthMonitor::new(settings(), None);
+        let mut states = Vec::new();
+        let mut poses = 0;
+        for mut s in samples(&module, 16, 5) {
+            // Pose 8 (by count of accepted poses) sees a magnet: its field is shifted by 10 µT worth of counts.
+            if poses == 8 {
+                s.mag += Vector3::new(800.0, -500.0, 300.0);
+            }
+            if h.push(s, Some(&cal)).is_some() {
+                poses += 1;
+                states.push(h.state);
+            }
+        }
+        assert!(poses >= 12, "{poses}");
+        let after_ok: Vec<_> = states
+            .iter()
+            .skip_while(|s| **s != CalibrationHealth::Ok)
+            .collect();
+        assert!(!after_ok.is_empty(), "{states:?}");
+        assert!(
+            after_ok.iter().all(|s| **s == CalibrationHealth::Ok),
+            "{states:?}"
+        );
+    }
+
+    /// The change point splits the poses where the verdict changes: only poses after it, never one from before.
+    #[test]
+    fn the_change_point_keeps_only_poses_after_the_change() {
+        let module = TruthModule::random(5);
+        let cal = true_calibration(&module, module.environment.field_ut);
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+        let mut h = HealthMonitor::new(
+            HealthSettings {
+                mode: HealthMode::Auto,
+                ..settings()
+            },
+            None,
+        );
+        let before = samples(&module, 10, 6);
+        let t_change = before.last().unwrap().t_s + 1.0;
+        for s in before {
+            h.push(s, Some(&cal));
+        }
+        assert_eq!(h.state, CalibrationHealth::Ok);
+        for mut s in samples(&changed, 10, 7) {
+            s.t_s += t_change;
+            h.push(s, Some(&cal));
+        }
+        assert_eq!(h.state, CalibrationHealth::Degraded);
+        let post = h.post_change();
+        assert!(post.len() >= 6, "{}", post.len());
+        assert!(
+            post.iter().all(|p| p.t_start_s > t_change),
+            "a pose from before the change"
+        );
+    }
+
+    /// `auto`, driven pose by pose as the service drives it: the first write comes only after the change has
+    /// lasted `persist_s`, from poses after it; a proposal that fits the held-out poses worse than the
+    /// calibration in force is refused; a second write waits for `min_interval_s`.
+    #[test]
+    fn auto_writes_after_persistence_from_post_change_poses_never_worse_and_rate_limited() {
+        let module = TruthModule::random(6);
+        let q = module.environment.field_ut;
+        let cal = true_calibration(&module, q);
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+        let hs = HealthSettings {
+            mode: HealthMode::Auto,
+            min_interval_s: 1000.0,
+            ..settings()
+        };
+        let refs = crate::calsetup::references(
+            &crate::calsetup::FieldSource {
+                field_ut: Some(q),
+                ..Default::default()
+            },
+            "test",
+        )
+        .unwrap();
+        let auto = (
+            crate::calsetup::pipeline_settings(
+                &refs,
+                &compassd_config::CalibrationConfig::default(),
+            ),
+            refs,
+        );
+        let mut h = HealthMonitor::new(hs, None);
+        let before = samples(&module, 18, 8);
+        let t_change = before.last().unwrap().t_s + 1.0;
+        let mut before_poses = Vec::new();
+        for s in before {
+            if let Some(p) = h.push(s, Some(&cal)) {
+                before_poses.push(p);
+                assert!(matches!(
+                    h.plan(p.t_end_s, Some(&auto), &cal, None),
+                    Plan::Idle
+                ));
+            }
+        }
+        let mut written = None;
+        let mut after = samples(&changed, 40, 9).into_iter();
+        for mut s in after.by_ref() {
+            s.t_s += t_change;
+            if let Some(p) = h.push(s, Some(&cal)) {
+                if let Plan::Write(c) = h.plan(p.t_end_s, Some(&auto), &cal, None) {
+                    written = Some((p.t_end_s, c));
+                    break;
+                }
+            }
+        }
+        let (t_write, c) = written.expect("no write after a persistent change");
+        assert!(t_write - t_change >= hs.persist_s, "{t_write} {t_change}");
+        assert!(c.first_pose_t_s > t_change, "{}", c.first_pose_t_s);
+        assert!(
+            c.after.field_rms_pct < 0.5 && c.before.field_rms_pct > 3.0,
+            "{c:?}"
+        );
+
+        // The calibration of the module before the change, proposed against the new one: worse on the held-out
+        // (post-change) poses, refused.
+        let new_corrector = c.file.corrector();
+        let old = calibrate_poses(&auto.0, &before_poses).unwrap();
+        let old_file =
+            CalibrationFile::stamped(&old.calibration, auto.1.conditions.clone()).unwrap();
+        let post = h.post_change();
+        let held = &post[post.len() - HOLDOUT_POSES..];
+        h.episode = Some(Episode::default());
+        let plan = h.judge(
+            Reference {
+                corrector: &new_corrector,
+                field_ut: q,
+                dip_deg: c.dip_deg,
+            },
+            Proposal {
+                file: old_file,
+                layer: Layer::Full,
+                field_ut: q,
+                dip_deg: old.calibration.alignment.dip_deg,
+                predicted_heading_error_deg: old.calibration.predicted_heading_error_deg,
+                poses: &before_poses,
+            },
+            held,
+        );
+        assert!(matches!(plan, Plan::Idle));
+
+        // Written: a second automatic write waits for min_interval_s, however degraded the health.
+        h.written(t_write);
+        h.state = CalibrationHealth::Degraded;
+        h.episode = Some(Episode::default());
+        for mut s in after.take(3000) {
+            s.t_s += t_change;
+            if let Some(p) = h.push(s, Some(&cal)) {
+                h.state = CalibrationHealth::Degraded;
+                assert!(matches!(
+                    h.plan(p.t_end_s, Some(&auto), &cal, None),
+                    Plan::Idle
+                ));
+            }
+        }
+    }
+
+    /// A vehicle whose every stop sees another disturbance (a disturbed place, not a changed vehicle): the health
+    /// turns degraded, but no installation is ever written: the stops disagree with any one installation.
+    #[test]
+    fn a_disturbed_place_is_not_taken_for_a_changed_vehicle() {
+        let module = TruthModule::random(7);
+        let q = module.environment.field_ut;
+        let refs = crate::calsetup::references(
+            &crate::calsetup::FieldSource {
+                field_ut: Some(q),
+                ..Default::default()
+            },
+            "test",
+        )
+        .unwrap();
+        let auto = (
+            crate::calsetup::pipeline_settings(
+                &refs,
+                &compassd_config::CalibrationConfig::default(),
+            ),
+            refs,
+        );
+        // The module layer, from a hand-held calibration.
+        let mut bench = PoseDetector::new(DetectorSettings::default());
+        for s in samples(&module, 24, 10) {
+            bench.push(s);
+        }
+        let outcome = calibrate_poses(&auto.0, bench.poses()).unwrap();
+        assert!(outcome.passes(), "{:?}", outcome.failed_gates);
+        let file =
+            CalibrationFile::stamped(&outcome.calibration, auto.1.conditions.clone()).unwrap();
+        let cal = ActiveCalibration {
+            corrector: file.corrector(),
+            in_module: true,
+            id: Some(file.id.clone()),
+            declination_deg: None,
+            predicted_heading_error_deg: None,
+            field_ut: Some(q),
+            dip_deg: Some(outcome.calibration.alignment.dip_deg),
+        };
+        let stream: Vec<Sample> = SampleStream::new(
+            module.clone(),
+            &MotionScript::CarCircles { stops: 60 },
+            MotionSettings::default(),
+            11,
+        )
+        .map(|s| {
+            let raw = s.raw;
+            Sample {
+                t_s: raw.t_s,
+                accel: raw.accel,
+                mag: raw.mag.field_reading(),
+                bridge_offset: Some(raw.mag.bridge_offset()),
+                temperature_c: Some(raw.temperature_c),
+            }
+        })
+        .collect();
+        let mut h = HealthMonitor::new(
+            HealthSettings {
+                mode: HealthMode::Auto,
+                persist_s: 0.0,
+                ..settings()
+            },
+            None,
+        );
+        // Another disturbance of some 10 µT at every stop (in counts: the module's scale is some 15 counts/µT).
+        let mut stop = 0u32;
+        let mut degraded = false;
+        let mut refused = false;
+        for mut s in stream {
+            let k = f64::from(stop);
+            s.mag += Vector3::new((k * 2.4).cos(), (k * 1.7).sin(), 0.6 * (k * 0.9).cos()) * 150.0;
+            if let Some(p) = h.push(s, Some(&cal)) {
+                stop += 1;
+                degraded |= h.state == CalibrationHealth::Degraded;
+                refused |= h
+                    .episode
+                    .as_ref()
+                    .is_some_and(|e| e.logged.contains(&"disturbed place"));
+                assert!(
+                    matches!(
+                        h.plan(p.t_end_s, Some(&auto), &cal, Some(&file)),
+                        Plan::Idle
+                    ),
+                    "an installation was written for a disturbed place"
+                );
+            }
+        }
+        assert!(stop >= 40, "{stop}");
+        assert!(degraded, "the disturbances were not seen");
+        assert!(refused, "not recognised as a disturbed place");
+    }
+
+    /// The "not yet" line is folded: at most one per minute of device time.
+    #[test]
+    fn not_yet_is_logged_at_most_once_a_minute() {
+        let mut n = NotYet::default();
+        let mut logged = 0;
+        for i in 0..1000 {
+            let before = n.last_logged_t;
+            n.note(f64::from(i) * 0.5, "x");
+            if n.last_logged_t != before {
+                logged += 1;
+            }
+        }
+        // 500 s of device time: the first line, then one per 60 s.
+        assert_eq!(logged, 9);
+    }
+
+    /// STATUS and the outputs carry the reason; with health.mode = "off" nothing is judged, and it says so.
+    #[test]
+    fn the_status_says_why_and_off_judges_nothing() {
+        let module = TruthModule::random(3);
+        let cal = true_calibration(&module, module.environment.field_ut);
+        let why = cannot_judge(None, Path::new("/var/lib/compassd"));
+        let h = HealthMonitor::new(settings(), why);
+        assert!(
+            h.status_text()
+                .starts_with("health unknown: no calibration"),
+            "{}",
+            h.status_text()
+        );
+        let mut off = HealthMonitor::new(
+            HealthSettings {
+                mode: HealthMode::Off,
+                ..settings()
+            },
+            None,
+        );
+        let mut changed = module.clone();
+        changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+        for s in samples(&changed, 8, 3) {
+            off.push(s, Some(&cal));
+        }
+        assert_eq!(off.state, CalibrationHealth::Unknown);
+        assert!(
+            off.status_text().contains("health.mode"),
+            "{}",
+            off.status_text()
+        );
+    }
+
+    #[test]
+    fn health_cannot_be_judged_without_the_calibration_file_and_says_what_to_do() {
+        let dir = std::path::Path::new("/var/lib/compassd");
+        let why = cannot_judge(None, dir).unwrap();
+        assert!(why.contains("compassd --calibrate"), "{why}");
+        let module = TruthModule::random(3);
+        let mut cal = true_calibration(&module, 48.0);
+        assert!(cannot_judge(Some(&cal), dir).is_none());
+        cal.dip_deg = None;
+        let why = cannot_judge(Some(&cal), dir).unwrap();
+        assert!(why.contains("/var/lib/compassd/calibration.toml"), "{why}");
+    }
+}
