@@ -44,6 +44,11 @@ pub fn oracle_corrector(module: &TruthModule) -> Option<Corrector> {
     })
 }
 
+/// The true corrector of a module at a temperature (what a perfect temperature-compensated calibration gives).
+pub fn oracle_corrector_at(module: &TruthModule, temperature_c: f64) -> Option<Corrector> {
+    oracle_corrector(&module.at_temperature(temperature_c))
+}
+
 /// One disturbed pose and what its disturbance does to the two quantities calibration can see.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct InjectedDisturbance {

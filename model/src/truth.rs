@@ -1,6 +1,7 @@
 //! A truth model of the module for simulation and tests: chosen (or seeded random) errors of both triads,
-//! hard and soft iron, a bridge offset that drifts with temperature, noise and quantisation, and motion
-//! scripts made of static intervals joined by motion with linear acceleration.
+//! hard and soft iron, a bridge offset that drifts with temperature, first-order temperature coefficients of
+//! both triads' sensitivity and bias ([`TriadTempco`]), noise and quantisation, motion scripts made of static
+//! intervals joined by motion with linear acceleration, and temperature scripts ([`TemperatureScript`]).
 //!
 //! The simulator drives the same code, so what the tests score is what the simulator streams.
 //!
@@ -22,6 +23,149 @@ use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
 pub const NOMINAL_ACCEL_COUNTS_PER_MPS2: f64 = 16384.0 / STANDARD_GRAVITY_MPS2;
 /// Nominal magnetometer scale of the simulated module, counts per µT.
 pub const NOMINAL_MAG_COUNTS_PER_UT: f64 = 15.0;
+
+/// The temperature at which a [`TruthModule`]'s scales and biases are given, °C.
+pub const TRUTH_REFERENCE_TEMPERATURE_C: f64 = 25.0;
+
+/// First-order temperature coefficients of one triad about [`TRUTH_REFERENCE_TEMPERATURE_C`] (`T₀`):
+///
+/// ```text
+/// S(T) = S·(I + diag(k_s)·(T − T₀))        b(T) = b + k_b·(T − T₀)
+/// ```
+///
+/// so that the reading at temperature `T` is `y = S(T)·T·M·u + b(T)` (paper eq. 2 with `S` and `b` drifting).
+/// For the magnetometer `u` includes the hard iron, so the hard iron's share of the bias follows the sensitivity,
+/// and `k_b` is the electrical bias drift that survives set/reset.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct TriadTempco {
+    /// `k_s` per axis, fraction per °C (−0.003 is −0.3 %/°C).
+    pub scale_per_c: Vector3<f64>,
+    /// `k_b` per axis, counts per °C.
+    pub bias_counts_per_c: Vector3<f64>,
+}
+
+impl TriadTempco {
+    /// The triad's parameters at `temperature_c`.
+    pub fn apply(&self, params: &TriadParams, temperature_c: f64) -> TriadParams {
+        let dt = temperature_c - TRUTH_REFERENCE_TEMPERATURE_C;
+        let mut p = *params;
+        p.scalar.scale = params
+            .scalar
+            .scale
+            .component_mul(&self.scale_per_c.map(|k| 1.0 + k * dt));
+        p.scalar.bias = params.scalar.bias + self.bias_counts_per_c * dt;
+        p
+    }
+}
+
+/// How the module's temperature evolves, as a function of device time `t` (seconds since power-on).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TemperatureScript {
+    /// Self-heating after power-on: `T = ambient + rise·(1 − e^(−t/τ))`.
+    WarmUp {
+        /// Temperature at power-on, °C.
+        ambient_c: f64,
+        /// Rise at equilibrium, °C.
+        rise_c: f64,
+        /// Time constant τ, seconds.
+        time_constant_s: f64,
+    },
+    /// Sun on the dashboard from `start_s` on: `ambient` until then, then
+    /// `ambient + rise·(1 − e^(−(t − start)/τ))`.
+    Sun {
+        /// Temperature before the sun, °C.
+        ambient_c: f64,
+        /// Rise at equilibrium, °C.
+        rise_c: f64,
+        /// When the sun comes out, seconds.
+        start_s: f64,
+        /// Time constant τ, seconds.
+        time_constant_s: f64,
+    },
+    /// A heater or climate chamber: linear from `start_c` at `rate_c_per_s` until `end_c`, then held.
+    Heater {
+        /// Temperature at power-on, °C.
+        start_c: f64,
+        /// Temperature held at the end, °C.
+        end_c: f64,
+        /// Rate, °C per second (its sign is taken from `end_c − start_c`).
+        rate_c_per_s: f64,
+    },
+}
+
+impl TemperatureScript {
+    /// The temperature at device time `t_s`, °C.
+    pub fn temperature_at(&self, t_s: f64) -> f64 {
+        let t = t_s.max(0.0);
+        let rise = |rise_c: f64, tau_s: f64, t: f64| {
+            if tau_s > 0.0 {
+                rise_c * (1.0 - (-t / tau_s).exp())
+            } else {
+                rise_c
+            }
+        };
+        match *self {
+            Self::WarmUp {
+                ambient_c,
+                rise_c,
+                time_constant_s,
+            } => ambient_c + rise(rise_c, time_constant_s, t),
+            Self::Sun {
+                ambient_c,
+                rise_c,
+                start_s,
+                time_constant_s,
+            } => {
+                if t < start_s {
+                    ambient_c
+                } else {
+                    ambient_c + rise(rise_c, time_constant_s, t - start_s)
+                }
+            }
+            Self::Heater {
+                start_c,
+                end_c,
+                rate_c_per_s,
+            } => {
+                let span = end_c - start_c;
+                let done = rate_c_per_s.abs() * t;
+                if done >= span.abs() {
+                    end_c
+                } else {
+                    start_c + done * span.signum()
+                }
+            }
+        }
+    }
+
+    /// Whether every number is finite and every time constant and rate is non-negative.
+    pub fn is_valid(&self) -> bool {
+        match *self {
+            Self::WarmUp {
+                ambient_c,
+                rise_c,
+                time_constant_s,
+            } => ambient_c.is_finite() && rise_c.is_finite() && time_constant_s >= 0.0,
+            Self::Sun {
+                ambient_c,
+                rise_c,
+                start_s,
+                time_constant_s,
+            } => {
+                ambient_c.is_finite()
+                    && rise_c.is_finite()
+                    && start_s.is_finite()
+                    && time_constant_s >= 0.0
+            }
+            Self::Heater {
+                start_c,
+                end_c,
+                rate_c_per_s,
+            } => start_c.is_finite() && end_c.is_finite() && rate_c_per_s.is_finite(),
+        }
+    }
+}
 
 /// Where the module is: the reference magnitudes and directions.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -63,6 +207,12 @@ pub struct TruthModule {
     pub bridge_offset_counts: Vector3<f64>,
     /// Bridge-offset temperature coefficient, counts per °C.
     pub bridge_offset_tempco_counts_per_c: Vector3<f64>,
+    /// Accelerometer scale and bias temperature coefficients (zero: no drift).
+    #[serde(default)]
+    pub accel_tempco: TriadTempco,
+    /// Magnetometer sensitivity and (post-set/reset) bias temperature coefficients.
+    #[serde(default)]
+    pub mag_tempco: TriadTempco,
     /// Accelerometer noise per sample, counts (1σ).
     pub accel_noise_counts: f64,
     /// Noise of each set or reset reading, counts (1σ).
@@ -81,6 +231,8 @@ impl TruthModule {
             soft_iron: Matrix3::identity(),
             bridge_offset_counts: Vector3::zeros(),
             bridge_offset_tempco_counts_per_c: Vector3::zeros(),
+            accel_tempco: TriadTempco::default(),
+            mag_tempco: TriadTempco::default(),
             accel_noise_counts: 40.0,
             mag_noise_counts: 1.5,
             environment: Environment::default(),
@@ -89,9 +241,49 @@ impl TruthModule {
 
     /// A module with random errors of realistic size drawn from `seed`: scale ±5 %, axes off by up to 1°,
     /// accelerometer bias up to 50 mg, hard iron up to 30 µT, soft iron up to 3 %, magnetometer misaligned to
-    /// the accelerometer by up to 1.5°, bridge offset up to 100 µT with 2 counts/°C of drift.
+    /// the accelerometer by up to 1.5°, bridge offset up to 100 µT with 2 counts/°C of drift; and, datasheet-like,
+    /// AMR sensitivity tempco −0.30 ± 0.03 %/°C per axis, magnetometer bias drift after set/reset up to
+    /// 0.005 µT/°C, accelerometer scale tempco up to ±0.02 %/°C and bias tempco up to ±0.5 mg/°C per axis.
     /// The accelerometer defines the package axes (its misalignment is zero), as the notes' conventions assume.
+    ///
+    /// The temperature coefficients come from a second generator seeded from `seed`, so every other parameter
+    /// of a seed is what it was before they existed.
     pub fn random(seed: u64) -> Self {
+        let mut module = Self::random_at_reference(seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7e3c_0de5_7e3c_0de5);
+        let mut uniform_vec = |lo: f64, hi: f64| Vector3::from_fn(|_, _| rng.random_range(lo..=hi));
+        let mg_counts = 1e-3 * STANDARD_GRAVITY_MPS2 * NOMINAL_ACCEL_COUNTS_PER_MPS2;
+        module.mag_tempco = TriadTempco {
+            scale_per_c: uniform_vec(-0.0033, -0.0027),
+            bias_counts_per_c: uniform_vec(-0.005, 0.005) * NOMINAL_MAG_COUNTS_PER_UT,
+        };
+        module.accel_tempco = TriadTempco {
+            scale_per_c: uniform_vec(-0.0002, 0.0002),
+            bias_counts_per_c: uniform_vec(-0.5, 0.5) * mg_counts,
+        };
+        module
+    }
+
+    /// The module with no temperature coefficients at all (the bridge offset still drifts).
+    pub fn without_tempco(mut self) -> Self {
+        self.accel_tempco = TriadTempco::default();
+        self.mag_tempco = TriadTempco::default();
+        self
+    }
+
+    /// The module as it is at `temperature_c`: scales and biases moved by the temperature coefficients (the
+    /// coefficients kept), so that `at_temperature(t)` read at the reference temperature gives what this module
+    /// reads at `t`.
+    pub fn at_temperature(&self, temperature_c: f64) -> Self {
+        let mut m = self.clone();
+        m.accel = self.accel_tempco.apply(&self.accel, temperature_c);
+        m.mag = self.mag_tempco.apply(&self.mag, temperature_c);
+        m.accel_tempco = TriadTempco::default();
+        m.mag_tempco = TriadTempco::default();
+        m
+    }
+
+    fn random_at_reference(seed: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut uniform_vec = |r: f64| Vector3::from_fn(|_, _| rng.random_range(-r..=r));
         let accel = TriadParams {
@@ -139,7 +331,9 @@ impl TruthModule {
 
     /// The bridge offset at a temperature, counts.
     pub fn bridge_offset_at(&self, temperature_c: f64) -> Vector3<f64> {
-        self.bridge_offset_counts + self.bridge_offset_tempco_counts_per_c * (temperature_c - 25.0)
+        self.bridge_offset_counts
+            + self.bridge_offset_tempco_counts_per_c
+                * (temperature_c - TRUTH_REFERENCE_TEMPERATURE_C)
     }
 
     /// The noise-free differential field reading, counts, for the Earth's field `field_body_ut` plus an external
@@ -364,6 +558,23 @@ pub struct MotionSettings {
     pub temperature_c: f64,
     /// Temperature ramp, °C per second.
     pub temperature_ramp_c_per_s: f64,
+    /// A temperature script; replaces `temperature_c` and the ramp when given.
+    #[serde(default)]
+    pub temperature_script: Option<TemperatureScript>,
+    /// Device time at the stream's `t = 0`, seconds: where a chained stream starts on the temperature script.
+    #[serde(default)]
+    pub time_offset_s: f64,
+}
+
+impl MotionSettings {
+    /// The temperature at stream time `t_s`, °C.
+    pub fn temperature_at(&self, t_s: f64) -> f64 {
+        let t = self.time_offset_s + t_s;
+        match &self.temperature_script {
+            Some(script) => script.temperature_at(t),
+            None => self.temperature_c + self.temperature_ramp_c_per_s * t,
+        }
+    }
 }
 
 impl Default for MotionSettings {
@@ -374,6 +585,8 @@ impl Default for MotionSettings {
             move_accel_mps2: 1.5,
             temperature_c: 25.0,
             temperature_ramp_c_per_s: 0.0,
+            temperature_script: None,
+            time_offset_s: 0.0,
         }
     }
 }
@@ -503,8 +716,8 @@ impl SampleStream {
         let gravity_ned = Vector3::new(0.0, 0.0, env.gravity_mps2);
         let specific_force = body_from_ned * (lin_accel_ned - gravity_ned);
         let field_body = body_from_ned * field_ned(env.field_ut, env.dip_deg);
-        let temperature_c =
-            self.settings.temperature_c + self.settings.temperature_ramp_c_per_s * t;
+        let temperature_c = self.settings.temperature_at(t);
+        let at = self.module.at_temperature(temperature_c);
 
         let accel_noise = Normal::new(0.0, self.module.accel_noise_counts.max(0.0)).ok();
         let mag_noise = Normal::new(0.0, self.module.mag_noise_counts.max(0.0)).ok();
@@ -512,8 +725,8 @@ impl SampleStream {
         let mut noisy = |v: Vector3<f64>, n: Option<Normal<f64>>| {
             v.map(|x| (x + n.map_or(0.0, |n| n.sample(rng))).round())
         };
-        let accel = noisy(self.module.accel.reading(&specific_force), accel_noise);
-        let field_counts = self.module.mag_reading(&field_body, &disturbance);
+        let accel = noisy(at.accel.reading(&specific_force), accel_noise);
+        let field_counts = at.mag_reading(&field_body, &disturbance);
         let offset = self.module.bridge_offset_at(temperature_c);
         let pair = SetResetPair {
             set: noisy(offset + field_counts, mag_noise),
@@ -605,6 +818,110 @@ mod tests {
         );
         let expected = (stream.duration_s() * 100.0).round() as usize;
         assert!(a.len().abs_diff(expected) <= 1, "{} vs {expected}", a.len());
+    }
+
+    #[test]
+    fn random_tempcos_are_datasheet_like() {
+        for seed in 0..50 {
+            let m = TruthModule::random(seed);
+            let mg_counts = 1e-3 * STANDARD_GRAVITY_MPS2 * NOMINAL_ACCEL_COUNTS_PER_MPS2;
+            assert!(m
+                .mag_tempco
+                .scale_per_c
+                .iter()
+                .all(|k| (-0.0033..=-0.0027).contains(k)));
+            assert!(m
+                .accel_tempco
+                .bias_counts_per_c
+                .iter()
+                .all(|k| k.abs() <= 0.5 * mg_counts));
+            // The other parameters are those of the generator without temperature coefficients.
+            assert_eq!(
+                m.clone().without_tempco(),
+                TruthModule::random_at_reference(seed)
+            );
+        }
+    }
+
+    #[test]
+    fn a_warm_module_reads_a_smaller_field_and_a_moved_accelerometer_bias() {
+        let mut m = TruthModule::random(3);
+        m.accel_noise_counts = 0.0;
+        m.mag_noise_counts = 0.0;
+        let script = MotionScript::Stations {
+            stations: vec![Station::new(30.0, 10.0, -20.0, 1.0)],
+        };
+        let reading_at = |t_c: f64| {
+            let settings = MotionSettings {
+                temperature_c: t_c,
+                ..MotionSettings::default()
+            };
+            let s = SampleStream::new(m.clone(), &script, settings, 1)
+                .next()
+                .unwrap_or_else(|| panic!("no sample"));
+            (s.raw.accel, s.raw.mag.field_reading())
+        };
+        let (a25, m25) = reading_at(25.0);
+        let (a65, m65) = reading_at(65.0);
+        let (mag, _) = m.effective_mag().unwrap_or_else(|| panic!("singular"));
+        for k in 0..3 {
+            // Field part of the reading scales by (1 + k_s·40 °C); the bias (hard iron included) likewise,
+            // apart from the electrical bias: compare the de-biased readings.
+            let want = (m25[k] - m.mag.scalar.bias[k]) * (1.0 + 40.0 * m.mag_tempco.scale_per_c[k])
+                + m.mag.scalar.bias[k]
+                + 40.0 * m.mag_tempco.bias_counts_per_c[k];
+            assert!(
+                (m65[k] - want).abs() <= 1.5,
+                "axis {k}: {} vs {want}",
+                m65[k]
+            );
+            let want = (a25[k] - m.accel.scalar.bias[k])
+                * (1.0 + 40.0 * m.accel_tempco.scale_per_c[k])
+                + m.accel.scalar.bias[k]
+                + 40.0 * m.accel_tempco.bias_counts_per_c[k];
+            assert!(
+                (a65[k] - want).abs() <= 1.5,
+                "axis {k}: {} vs {want}",
+                a65[k]
+            );
+        }
+        assert!(mag.is_valid());
+    }
+
+    #[test]
+    fn temperature_scripts() {
+        let warm = TemperatureScript::WarmUp {
+            ambient_c: 20.0,
+            rise_c: 10.0,
+            time_constant_s: 100.0,
+        };
+        assert_eq!(warm.temperature_at(0.0), 20.0);
+        assert!(
+            (warm.temperature_at(100.0) - (20.0 + 10.0 * (1.0 - (-1.0f64).exp()))).abs() < 1e-12
+        );
+        let sun = TemperatureScript::Sun {
+            ambient_c: 20.0,
+            rise_c: 40.0,
+            start_s: 60.0,
+            time_constant_s: 0.0,
+        };
+        assert_eq!(sun.temperature_at(59.0), 20.0);
+        assert_eq!(sun.temperature_at(61.0), 60.0);
+        let heater = TemperatureScript::Heater {
+            start_c: -20.0,
+            end_c: 0.0,
+            rate_c_per_s: 0.5,
+        };
+        assert_eq!(heater.temperature_at(10.0), -15.0);
+        assert_eq!(heater.temperature_at(100.0), 0.0);
+        // A chained stream continues the script from its device time.
+        let settings = MotionSettings {
+            temperature_script: Some(heater),
+            time_offset_s: 20.0,
+            ..MotionSettings::default()
+        };
+        assert_eq!(settings.temperature_at(2.0), -9.0);
+        assert!(warm.is_valid() && sun.is_valid() && heater.is_valid());
     }
 
     #[test]

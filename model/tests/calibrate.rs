@@ -135,7 +135,8 @@ fn rms(v: &[f64]) -> f64 {
 
 #[test]
 fn calibrated_heading_is_accurate_and_ignores_bridge_offset_drift() {
-    let mut module = TruthModule::random(4);
+    // The bridge offset alone drifts here (sensitivity and bias tempcos have tests of their own).
+    let mut module = TruthModule::random(4).without_tempco();
     // A strong temperature coefficient: 10 counts/°C.
     module.bridge_offset_tempco_counts_per_c = Vector3::new(10.0, -8.0, 6.0);
     let cal = calibrate(&hand_held(&module, 60, 40), &settings(&module)).unwrap();

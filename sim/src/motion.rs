@@ -92,7 +92,8 @@ impl MotionSource {
             let fresh = SampleStream::new(
                 self.module.clone(),
                 &self.scenario.motion,
-                self.scenario.motion_settings(self.rate_hz),
+                self.scenario
+                    .motion_settings_from(self.rate_hz, t_us as f64 / 1e6),
                 self.seed,
             );
             let mut stations = vec![Station {
@@ -175,7 +176,8 @@ impl MotionSource {
         self.stream = SampleStream::new(
             self.module.clone(),
             &MotionScript::Stations { stations },
-            self.scenario.motion_settings(self.rate_hz),
+            self.scenario
+                .motion_settings_from(self.rate_hz, base_us as f64 / 1e6),
             self.seed,
         );
         self.base_us = base_us;
@@ -253,6 +255,35 @@ mod tests {
             }
         }
         assert!(saw_second_run);
+    }
+
+    #[test]
+    fn the_temperature_script_runs_on_device_time_across_restarts() -> Result<(), String> {
+        let scenario = Scenario::from_toml_str(
+            "[motion]\nkind = \"stations\"\n[[motion.stations]]\nyaw_pitch_roll_deg = [0.0, 0.0, 0.0]\n\
+             still_s = 0.5\ndisturbance_ut = [0.0, 0.0, 0.0]\n\
+             [motion_settings.temperature]\nkind = \"heater\"\nstart_c = -20.0\nend_c = 60.0\n\
+             rate_c_per_s = 2.0\n",
+        )
+        .map_err(|e| e.to_string())?;
+        let mut src = MotionSource::new(&scenario, 3, 100);
+        let mut last = (0, f64::NAN);
+        for i in 0..1000 {
+            if i == 333 {
+                src.set_rate(50);
+            }
+            let (t_us, s) = src.next();
+            let want = (-20.0 + 2.0 * t_us as f64 / 1e6).min(60.0);
+            assert!(
+                (s.raw.temperature_c - want).abs() < 1e-9,
+                "at {t_us} µs: {} °C, want {want}",
+                s.raw.temperature_c
+            );
+            last = (t_us, s.raw.temperature_c);
+        }
+        // Several runs of the script (0.5 s each plus holds) and a rate change went by.
+        assert!(last.0 > 10_000_000 && last.1 > 0.0, "{last:?}");
+        Ok(())
     }
 
     #[test]

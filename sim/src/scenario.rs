@@ -5,7 +5,9 @@
 
 use std::path::Path;
 
-use compassd_model::truth::{Environment, MotionScript, MotionSettings, TruthModule};
+use compassd_model::truth::{
+    Environment, MotionScript, MotionSettings, TemperatureScript, TruthModule,
+};
 use serde::{Deserialize, Deserializer, Serialize};
 
 use super::faults::Faults;
@@ -97,6 +99,21 @@ impl Scenario {
         if !(m.move_s.is_finite() && m.move_s > 0.0) {
             return Err("motion_settings.move_s must be a positive number of seconds".into());
         }
+        if let Some(script) = &m.temperature {
+            if !script.is_valid() {
+                return Err(
+                    "motion_settings.temperature: every value must be finite, and time constants \
+                            and rates at least 0"
+                        .into(),
+                );
+            }
+            if m.temperature_ramp_c_per_s != 0.0 || self.faults.temperature_ramp_c_per_s.is_some() {
+                return Err(
+                    "motion_settings.temperature replaces the temperature ramp: give one of them"
+                        .into(),
+                );
+            }
+        }
         let stations = match &self.motion {
             MotionScript::HandHeld { poses } => *poses,
             MotionScript::CarCircles { stops } => *stops,
@@ -163,6 +180,17 @@ impl Scenario {
                 .faults
                 .temperature_ramp_c_per_s
                 .unwrap_or(m.temperature_ramp_c_per_s),
+            temperature_script: m.temperature,
+            time_offset_s: 0.0,
+        }
+    }
+
+    /// [`Scenario::motion_settings`] for a stream that starts at device time `t0_s` (a restart or the next
+    /// run of the script), so that the temperature continues where it was.
+    pub fn motion_settings_from(&self, rate_hz: u16, t0_s: f64) -> MotionSettings {
+        MotionSettings {
+            time_offset_s: t0_s,
+            ..self.motion_settings(rate_hz)
         }
     }
 }
@@ -236,6 +264,9 @@ pub struct MotionTiming {
     pub temperature_c: f64,
     /// Temperature ramp, °C per second of device time.
     pub temperature_ramp_c_per_s: f64,
+    /// A temperature script over device time (`kind = "warm_up" | "sun" | "heater"`), replacing
+    /// `temperature_c` and the ramp.
+    pub temperature: Option<TemperatureScript>,
 }
 
 impl Default for MotionTiming {
@@ -246,6 +277,7 @@ impl Default for MotionTiming {
             move_accel_mps2: d.move_accel_mps2,
             temperature_c: d.temperature_c,
             temperature_ramp_c_per_s: d.temperature_ramp_c_per_s,
+            temperature: None,
         }
     }
 }
