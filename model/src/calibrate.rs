@@ -385,6 +385,9 @@ pub struct Calibration {
     pub min_redundancy: [f64; 3],
     /// The settings used (`Q` values).
     pub settings: CalibrationSettings,
+    /// The temperature model (the scalar parameters above hold at its reference temperature); `None` when the
+    /// poses had no temperature or the model was off ([`crate::temperature::calibrate_with_temperature`]).
+    pub temperature: Option<crate::temperature::TemperatureModel>,
 }
 
 impl Calibration {
@@ -396,6 +399,19 @@ impl Calibration {
             mag_matrix: self.alignment.mag_to_body() * self.mag.params.correction()?,
             mag_bias: self.mag.params.bias,
         })
+    }
+
+    /// The corrector at a temperature: the temperature model applied when there is one and a temperature is
+    /// given, else [`Calibration::corrector`]. The flag says whether the temperature is outside the calibrated
+    /// range (an extrapolation of the model).
+    pub fn corrector_at(&self, temperature_c: Option<f64>) -> Option<(Corrector, bool)> {
+        let base = self.corrector()?;
+        match (&self.temperature, temperature_c) {
+            (Some(model), Some(t)) => {
+                Some((model.corrector_at(&base, t)?, model.is_extrapolated(t)))
+            }
+            _ => Some((base, false)),
+        }
     }
 
     /// Whether field magnitudes are relative (no `Q₂` was known).
@@ -1105,6 +1121,7 @@ pub fn calibrate_with_consistency(
         chi2_threshold: thresholds,
         min_redundancy,
         settings: *settings,
+        temperature: None,
     };
     Ok((calibration, inconsistent))
 }

@@ -25,6 +25,7 @@ pub mod pose;
 pub mod robust;
 pub mod scalar;
 pub mod setreset;
+pub mod temperature;
 pub mod triad;
 #[cfg(feature = "truth")]
 pub mod truth;

@@ -23,13 +23,14 @@
 //! caller sees the same list.
 
 use crate::calibrate::{
-    calibrate_with_consistency, Calibration, CalibrationError, CalibrationSettings, FieldReference,
-    Triad, MIN_CALIBRATION_POSES,
+    Calibration, CalibrationError, CalibrationSettings, FieldReference, Triad,
+    MIN_CALIBRATION_POSES,
 };
 use crate::pose::{
     DetectorSettings, DetectorStats, Orientation, Pose, PoseDetector, PoseEvent, Sample,
 };
 use crate::scalar::baseline::sphere;
+use crate::temperature::{calibrate_with_temperature, TemperatureSettings};
 
 /// When a live run has enough data.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -164,6 +165,8 @@ pub struct PipelineSettings {
     pub stop: StopRule,
     /// What a calibration must meet to be written.
     pub gates: Gates,
+    /// The temperature model: its prior, and when the poses determine its coefficients.
+    pub temperature: TemperatureSettings,
 }
 
 impl PipelineSettings {
@@ -175,6 +178,7 @@ impl PipelineSettings {
             field: FieldPrior::AsSet,
             stop: StopRule::default(),
             gates: Gates::default(),
+            temperature: TemperatureSettings::default(),
         }
     }
 }
@@ -512,7 +516,8 @@ fn evaluate(settings: &PipelineSettings, poses: &[Pose]) -> Result<Evaluation, C
             field_estimated_ut = Some(field_ut);
         }
     }
-    let (calibration, inconsistent) = calibrate_with_consistency(poses, &cal)?;
+    let (calibration, inconsistent) =
+        calibrate_with_temperature(poses, &cal, &settings.temperature)?;
     Ok(Evaluation {
         calibration,
         inconsistent,

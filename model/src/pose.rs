@@ -65,6 +65,9 @@ pub struct DetectorSettings {
     pub mag_noise: Option<f64>,
     /// A pose is new when its gravity or field direction is at least this far from every accepted pose, degrees.
     pub min_separation_deg: f64,
+    /// … or when its temperature is at least this far from that of every accepted pose in the same direction,
+    /// °C: it then carries information on the temperature coefficients.
+    pub min_temperature_separation_c: f64,
 }
 
 impl Default for DetectorSettings {
@@ -76,6 +79,7 @@ impl Default for DetectorSettings {
             accel_noise: None,
             mag_noise: None,
             min_separation_deg: 8.0,
+            min_temperature_separation_c: 5.0,
         }
     }
 }
@@ -393,9 +397,16 @@ impl PoseDetector {
         let (ca, cm) = self.centers;
         let dir = |v: Vector3<f64>| v.try_normalize(1e-300).unwrap_or_else(Vector3::zeros);
         let (a, m) = (dir(p.accel - ca), dir(p.mag - cm));
-        self.accepted
-            .iter()
-            .position(|q| dir(q.accel - ca).dot(&a) > cos_min && dir(q.mag - cm).dot(&m) > cos_min)
+        let min_dt = self.settings.min_temperature_separation_c;
+        let same_temperature = |q: &Pose| match (p.temperature_c, q.temperature_c) {
+            (Some(a), Some(b)) => !((a - b).abs() >= min_dt),
+            _ => true,
+        };
+        self.accepted.iter().position(|q| {
+            dir(q.accel - ca).dot(&a) > cos_min
+                && dir(q.mag - cm).dot(&m) > cos_min
+                && same_temperature(q)
+        })
     }
 
     /// Takes a pose found elsewhere (another detector, a recording's poses) as if its interval had just closed

@@ -414,7 +414,7 @@ pub(crate) fn sensitivity_derivatives(p: &ScalarParams) -> Option<[Matrix3<f64>;
 }
 
 /// One row of the weighted Jacobian of eq. 7's residual `w·(|u|² − Q²)/(2Q)` at `u = N⁻¹(y − b)`.
-fn jacobian_row(
+pub(crate) fn jacobian_row(
     n_inv: &Matrix3<f64>,
     dn: &[Matrix3<f64>; 6],
     u: &Vector3<f64>,
