@@ -5,6 +5,9 @@
 //! that the two agree, so a hand-edited file cannot silently mean two things.
 
 use compassd_model::calibrate::{Calibration, Corrector, RejectReason, TriadCalibration};
+use compassd_model::temperature::{
+    Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
+};
 use compassd_model::triad::{misalignment_matrix, ScalarParams};
 use compassd_protocol::{crc32c, ParamId, ParamImage};
 use nalgebra::{Matrix3, Vector3};
@@ -52,6 +55,131 @@ pub struct CalibrationFile {
     /// swing estimated it; applied after `[mag]` everywhere (`apply`, the device image, the service).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub installation: Option<InstallationSection>,
+    /// The temperature model (`[accel]` and `[mag]` hold at its `reference_c`), when the recording had
+    /// temperatures.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temperature: Option<TemperatureSection>,
+}
+
+/// The first-order temperature model of both triads (`compassd_model::temperature`): per axis,
+/// `y = (1 + k_s·ΔT)·(N·u + b) + k_b·ΔT` with `ΔT = T − reference_c`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TemperatureSection {
+    /// `T₀`, °C.
+    pub reference_c: f64,
+    /// The lowest and highest temperature of the poses used, °C: outside, results are extrapolated.
+    pub range_c: [f64; 2],
+    /// Accelerometer coefficients.
+    pub accel: TempcoSection,
+    /// Magnetometer coefficients.
+    pub mag: TempcoSection,
+}
+
+/// One triad's coefficients, per axis x, y, z.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TempcoSection {
+    /// Sensitivity tempco `k_s`, ppm per °C (−3000 = −0.3 %/°C).
+    pub scale_ppm_per_c: [f64; 3],
+    /// Its 1σ, ppm per °C.
+    pub scale_sigma_ppm_per_c: [f64; 3],
+    /// `"fitted"` (from the poses) or `"prior"` (the poses did not determine it: the configured prior).
+    pub scale_source: [String; 3],
+    /// Bias tempco beyond the sensitivity's `k_b`, counts per °C.
+    pub bias_counts_per_c: [f64; 3],
+    /// Its 1σ, counts per °C.
+    pub bias_sigma_counts_per_c: [f64; 3],
+    /// `"fitted"` or `"prior"`.
+    pub bias_source: [String; 3],
+}
+
+impl TempcoSection {
+    fn new(t: &TriadTemperature) -> Self {
+        let c = t.coefficients();
+        Self {
+            scale_ppm_per_c: std::array::from_fn(|i| c[i].value * 1e6),
+            scale_sigma_ppm_per_c: std::array::from_fn(|i| c[i].sigma * 1e6),
+            scale_source: std::array::from_fn(|i| c[i].source.key().to_owned()),
+            bias_counts_per_c: std::array::from_fn(|i| c[3 + i].value),
+            bias_sigma_counts_per_c: std::array::from_fn(|i| c[3 + i].sigma),
+            bias_source: std::array::from_fn(|i| c[3 + i].source.key().to_owned()),
+        }
+    }
+
+    fn model(&self) -> Result<TriadTemperature, CalFileError> {
+        let source = |s: &str| match s {
+            "fitted" => Ok(CoefficientSource::Fitted),
+            "prior" => Ok(CoefficientSource::Prior),
+            other => Err(CalFileError::Inconsistent(format!(
+                "[temperature] source `{other}` is neither \"fitted\" nor \"prior\""
+            ))),
+        };
+        let coefficient = |value: f64, sigma: f64, s: &str| -> Result<Coefficient, CalFileError> {
+            if !(value.is_finite() && sigma >= 0.0) {
+                return Err(CalFileError::Inconsistent(
+                    "[temperature] a coefficient or its sigma is not a finite number: calibrate again".into(),
+                ));
+            }
+            Ok(Coefficient {
+                value,
+                sigma,
+                source: source(s)?,
+                predicted_sigma: f64::NAN,
+                span_needed_c: None,
+            })
+        };
+        let mut c = Vec::with_capacity(6);
+        for i in 0..3 {
+            c.push(coefficient(
+                self.scale_ppm_per_c[i] * 1e-6,
+                self.scale_sigma_ppm_per_c[i] * 1e-6,
+                &self.scale_source[i],
+            )?);
+        }
+        for i in 0..3 {
+            c.push(coefficient(
+                self.bias_counts_per_c[i],
+                self.bias_sigma_counts_per_c[i],
+                &self.bias_source[i],
+            )?);
+        }
+        Ok(TriadTemperature {
+            scale_per_c: [c[0], c[1], c[2]],
+            bias_counts_per_c: [c[3], c[4], c[5]],
+        })
+    }
+}
+
+impl TemperatureSection {
+    /// The section of a calibration's model.
+    pub fn new(m: &TemperatureModel) -> Self {
+        Self {
+            reference_c: m.reference_c,
+            range_c: [m.range_c.0, m.range_c.1],
+            accel: TempcoSection::new(&m.accel),
+            mag: TempcoSection::new(&m.mag),
+        }
+    }
+
+    /// The model back; an error names what is wrong.
+    pub fn model(&self) -> Result<TemperatureModel, CalFileError> {
+        if !(self.reference_c.is_finite()
+            && self.range_c.iter().all(|t| t.is_finite())
+            && self.range_c[0] <= self.range_c[1])
+        {
+            return Err(CalFileError::Inconsistent(
+                "[temperature] reference_c or range_c is not a finite, ordered temperature: calibrate again"
+                    .into(),
+            ));
+        }
+        Ok(TemperatureModel {
+            reference_c: self.reference_c,
+            range_c: (self.range_c[0], self.range_c[1]),
+            accel: self.accel.model()?,
+            mag: self.mag.model()?,
+        })
+    }
 }
 
 /// The installation layer: `m = A⁻¹·(m_sensor − h)` after the module's own correction.
@@ -402,6 +530,7 @@ impl CalibrationFile {
                 })
                 .collect(),
             installation: None,
+            temperature: cal.temperature.as_ref().map(TemperatureSection::new),
         };
         file.id = file.parameter_id();
         Some(file)
@@ -563,6 +692,9 @@ impl CalibrationFile {
                 )));
             }
         }
+        if let Some(t) = &self.temperature {
+            t.model()?;
+        }
         if let Some(inst) = &self.installation {
             let a = from_rows(&inst.soft_iron);
             let finite = a
@@ -592,6 +724,25 @@ impl CalibrationFile {
         }
     }
 
+    /// The temperature model, when the file has one (checked on loading).
+    pub fn temperature_model(&self) -> Option<TemperatureModel> {
+        self.temperature.as_ref().and_then(|t| t.model().ok())
+    }
+
+    /// [`CalibrationFile::corrector`] at a temperature, and whether that temperature is outside the calibrated
+    /// range (`None` when the file has no temperature model or no temperature is given: then the corrector is
+    /// the file's at its reference temperature).
+    pub fn corrector_at(&self, temperature_c: Option<f64>) -> (Corrector, Option<bool>) {
+        let base = self.corrector();
+        match (self.temperature_model(), temperature_c) {
+            (Some(m), Some(t)) => match m.corrector_at(&base, t) {
+                Some(c) => (c, Some(m.is_extrapolated(t))),
+                None => (base, Some(true)),
+            },
+            _ => (base, None),
+        }
+    }
+
     /// The module layer alone (what the bench calibration gives, without the vehicle's iron).
     pub fn module_corrector(&self) -> Corrector {
         Corrector {
@@ -617,5 +768,58 @@ impl CalibrationFile {
             // `load` refuses a singular installation; a file built in memory keeps the module layer.
             _ => (c, b),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use compassd_model::temperature::{CoefficientSource, TEMPCO_COUNT};
+
+    fn model() -> TemperatureModel {
+        let c = |value: f64, source: CoefficientSource| Coefficient {
+            value,
+            sigma: 1e-3,
+            source,
+            predicted_sigma: 1e-3,
+            span_needed_c: None,
+        };
+        let triad = |k: f64| TriadTemperature {
+            scale_per_c: [k, k * 1.1, k * 0.9].map(|v| c(v, CoefficientSource::Fitted)),
+            bias_counts_per_c: [0.5, -0.25, 0.0].map(|v| c(v, CoefficientSource::Prior)),
+        };
+        TemperatureModel {
+            reference_c: 20.0,
+            range_c: (0.0, 40.0),
+            accel: triad(1e-4),
+            mag: triad(-3e-3),
+        }
+    }
+
+    /// The `[temperature]` section gives back the model it was written from, sources included, and refuses a
+    /// source it does not know.
+    #[test]
+    fn temperature_section_round_trip() -> Result<(), CalFileError> {
+        let m = model();
+        let section = TemperatureSection::new(&m);
+        let text = toml::to_string(&section).map_err(CalFileError::Serialize)?;
+        let back: TemperatureSection =
+            toml::from_str(&text).map_err(|e| CalFileError::Parse(Box::new(e)))?;
+        let got = back.model()?;
+        assert_eq!(got.reference_c, 20.0);
+        assert_eq!(got.range_c, (0.0, 40.0));
+        for (a, b) in got
+            .mag
+            .coefficients()
+            .iter()
+            .zip(m.mag.coefficients().iter())
+            .take(TEMPCO_COUNT)
+        {
+            assert!((a.value - b.value).abs() < 1e-15 && a.source == b.source);
+        }
+        let mut bad = back;
+        bad.mag.scale_source[1] = "guessed".into();
+        assert!(matches!(bad.model(), Err(CalFileError::Inconsistent(_))));
+        Ok(())
     }
 }

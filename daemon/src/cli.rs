@@ -399,6 +399,9 @@ pub struct SynthArgs {
     /// Temperature, °C.
     #[arg(long, default_value_t = 25.0, allow_negative_numbers = true)]
     pub temperature_c: f64,
+    /// Temperature ramp from --temperature-c on, °C per second (a module warming or cooling while recorded).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub temperature_ramp_c_per_s: f64,
     /// Raw recording to write.
     #[arg(long, short)]
     pub output: PathBuf,
@@ -501,6 +504,7 @@ impl SynthArgs {
             let settings = MotionSettings {
                 rate_hz: self.rate_hz,
                 temperature_c: self.temperature_c,
+                temperature_ramp_c_per_s: self.temperature_ramp_c_per_s,
                 ..MotionSettings::default()
             };
             let (script, settings, vehicle) = match self.script {

@@ -316,6 +316,9 @@ pub fn summary(o: &CalibrateOutcome) -> String {
         c.dip_chi2_reduced,
         c.chi2_threshold[2]
     );
+    if let Some(t) = &c.temperature {
+        s.push_str(&temperature_summary(t, c));
+    }
     for r in &c.rejected {
         let _ = writeln!(
             s,
@@ -336,7 +339,90 @@ pub fn summary(o: &CalibrateOutcome) -> String {
     s
 }
 
-/// Applies a calibration to a recording, streaming, and returns the number of rows written.
+/// The temperature model's lines of [`summary`]: every coefficient with its 1σ and where it comes from, and
+/// for those held at the prior the temperature span that would determine them.
+pub fn temperature_summary(
+    t: &compassd_model::temperature::TemperatureModel,
+    c: &Calibration,
+) -> String {
+    use compassd_model::temperature::{CoefficientSource, TriadTemperature};
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "temperature model: parameters above at {:.1} °C, calibrated over {:.1} … {:.1} °C (outside: extrapolated); {}",
+        t.reference_c,
+        t.range_c.0,
+        t.range_c.1,
+        if t.any_fitted() {
+            "coefficients fitted where the poses determine them"
+        } else {
+            "the poses do not span enough temperature: every coefficient is the prior"
+        }
+    );
+    let field_unit = if c.is_relative() { "(relative)" } else { "µT" };
+    let triads: [(&str, &TriadTemperature, nalgebra::Vector3<f64>, f64, &str); 2] = [
+        (
+            "accelerometer",
+            &t.accel,
+            c.accel.params.scale,
+            1e3 / compassd_model::geo::STANDARD_GRAVITY_MPS2,
+            "mg",
+        ),
+        ("magnetometer", &t.mag, c.mag.params.scale, 1.0, field_unit),
+    ];
+    for (name, tt, scale, unit_factor, unit) in triads {
+        let describe =
+            |co: &compassd_model::temperature::Coefficient, value: f64, sigma: f64, u: &str| {
+                let src = match co.source {
+                    CoefficientSource::Fitted => "fitted".to_owned(),
+                    CoefficientSource::Prior => match co.span_needed_c {
+                        Some(span) if span.is_finite() => {
+                            format!("prior; a span of about {span:.0} °C would determine it")
+                        }
+                        _ => "prior; these poses carry no information on it".to_owned(),
+                    },
+                };
+                format!("{value:+.4} ± {sigma:.4} {u} ({src})")
+            };
+        let axes = ["x", "y", "z"];
+        let sens: Vec<String> = (0..3)
+            .map(|i| {
+                let co = &tt.scale_per_c[i];
+                format!(
+                    "{} {}",
+                    axes[i],
+                    describe(co, co.value * 100.0, co.sigma * 100.0, "%/°C")
+                )
+            })
+            .collect();
+        let bias: Vec<String> = (0..3)
+            .map(|i| {
+                let co = &tt.bias_counts_per_c[i];
+                let k = unit_factor / scale[i];
+                format!(
+                    "{} {}",
+                    axes[i],
+                    describe(co, co.value * k, co.sigma * k, &format!("{unit}/°C"))
+                )
+            })
+            .collect();
+        let _ = writeln!(s, "  {name} sensitivity tempco: {}", sens.join("; "));
+        let _ = writeln!(
+            s,
+            "  {name} bias tempco (beyond the sensitivity's): {}",
+            bias.join("; ")
+        );
+    }
+    s
+}
+
+/// The column `apply` adds when the calibration has a temperature model: 1 when the row's temperature is
+/// outside the calibrated range (the correction is an extrapolation), 0 inside, empty without a temperature.
+pub const EXTRAPOLATED_COLUMN: &str = "temperature_extrapolated";
+
+/// Applies a calibration to a recording, streaming, and returns the number of rows written. With a temperature
+/// model in the file, each row is corrected at its `temperature_c` (see [`EXTRAPOLATED_COLUMN`]).
 pub fn apply(
     calibration: &CalibrationFile,
     input: &Path,
@@ -349,15 +435,21 @@ pub fn apply(
         source,
     };
     let rows = RawReader::new(reader).map_err(csv_err)?;
-    let corrector = calibration.corrector();
     let declination = declination_deg.or(calibration.conditions.declination_deg);
     let relative = calibration.relative_field;
     let io = |e: std::io::Error| file_err(Path::new("output"), "cannot write")(e);
-    let mut out = writer_with_header(output, applied_header(relative, declination.is_some()))
-        .map_err(|e| io(io_error(e)))?;
+    // With a temperature model, each row is corrected at its own temperature and flagged when that is
+    // outside the calibrated range.
+    let tempered = calibration.temperature.is_some();
+    let mut header = applied_header(relative, declination.is_some());
+    if tempered {
+        header.push(EXTRAPOLATED_COLUMN.into());
+    }
+    let mut out = writer_with_header(output, header).map_err(|e| io(io_error(e)))?;
     let mut n = 0;
     for row in rows {
         let row = row.map_err(csv_err)?;
+        let (corrector, extrapolated) = calibration.corrector_at(row.temperature_c);
         let a = corrector.accel(&row.accel);
         let m = corrector.mag(&row.field_reading());
         // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number.
@@ -379,12 +471,15 @@ pub fn apply(
             dip_deg: deg(|at| at.dip_deg),
             field: at.as_ref().map(|at| Fixed(at.field, 4)),
         };
-        let written = match declination {
-            Some(d) => out.serialize((
-                record,
-                at.as_ref().map(|at| Fixed(at.true_heading_deg(d), 3)),
-            )),
-            None => out.serialize(record),
+        let true_heading =
+            declination.map(|d| at.as_ref().map(|at| Fixed(at.true_heading_deg(d), 3)));
+        // 1 outside the calibrated range, 0 inside, empty when the row has no temperature.
+        let flag = extrapolated.map(u8::from);
+        let written = match (true_heading, tempered) {
+            (Some(h), true) => out.serialize((record, h, flag)),
+            (Some(h), false) => out.serialize((record, h)),
+            (None, true) => out.serialize((record, flag)),
+            (None, false) => out.serialize(record),
         };
         written.map_err(|e| io(io_error(e)))?;
         n += 1;
