@@ -13,7 +13,14 @@
 //! against the true parameters (within 1.5× + 0.01°), and how often the real heading error exceeds 3× the
 //! predicted 1σ.
 //!
-//! `cargo run --release -p compassd-model --example accuracy [-- --modules N --poses P --batch RUNS]`
+//! Last, the temperature batch: modules with the datasheet-like temperature coefficients of
+//! `TruthModule::random` (AMR sensitivity −0.30 ± 0.03 %/°C per axis, accelerometer bias up to ±0.5 mg/°C per
+//! axis), calibrated from hand-held poses while the module warms from 0 °C to 40 °C, and scored on the paper's
+//! turntable at −20 °C, 25 °C and 60 °C against the true parameters at that temperature; also without the
+//! temperature model and with the prior only (poses at one temperature).
+//!
+//! `cargo run --release -p compassd-model --example accuracy [-- --modules N --poses P --batch RUNS
+//! --temperature-modules M]`; `-- --temperature-only` runs the temperature batch alone.
 
 use compassd_model::calibrate::{calibrate, CalibrationSettings, FieldReference};
 use compassd_model::heading::{attitude, heading_difference_deg};
@@ -285,6 +292,13 @@ fn arg(name: &str, default: u64) -> u64 {
 }
 
 fn main() {
+    if std::env::args().any(|a| a == "--temperature-only") {
+        temperature_batch(
+            arg("--temperature-modules", 20),
+            arg("--poses", 60) as usize,
+        );
+        return;
+    }
     let modules = arg("--modules", 10);
     let poses = arg("--poses", 60) as usize;
     println!(
@@ -329,6 +343,199 @@ fn main() {
     robust_batch(runs, 30, 60);
     robust_batch(runs, 20, 40);
     vehicle_batch(arg("--vehicles", 20));
+    temperature_batch(arg("--temperature-modules", 20), poses);
+}
+
+/// The temperature batch (see the module docs).
+fn temperature_batch(modules: u64, poses: usize) {
+    use compassd_model::calibrate::calibrate_with_consistency;
+    use compassd_model::evaluate::{oracle_corrector_at, turntable_station_errors_at_deg};
+    use compassd_model::temperature::{calibrate_with_temperature, TemperatureSettings};
+    use compassd_model::truth::TemperatureScript;
+    const TEMPS: [f64; 3] = [-20.0, 25.0, 60.0];
+    const NAMES: [&str; 4] = [
+        "temperature model, poses over 0-40 °C",
+        "no temperature model, poses at 25 °C",
+        "prior only (−0.3 %/°C AMR), poses at 25 °C",
+        "no temperature model, poses over 0-40 °C",
+    ];
+    // [method][temperature]: per-module station RMS, and the ratio to the true parameters'.
+    let mut rms_of: Vec<[Vec<f64>; 3]> = vec![Default::default(); NAMES.len()];
+    let mut ratio_of: Vec<[Vec<f64>; 3]> = vec![Default::default(); NAMES.len()];
+    let mut oracle_rms: [Vec<f64>; 3] = Default::default();
+    let mut refused = vec![0usize; NAMES.len()];
+    let (mut fitted, mut total) = (0usize, 0usize);
+    for seed in 1..=modules {
+        let module = TruthModule::random(seed);
+        let env = module.environment;
+        let settings = CalibrationSettings {
+            gravity_mps2: env.gravity_mps2,
+            field: FieldReference::Absolute {
+                field_ut: env.field_ut,
+            },
+            ..CalibrationSettings::default()
+        };
+        let script = MotionScript::HandHeld { poses };
+        // The same hand-held motion twice: once warming from 0 °C to 40 °C over the whole run, once at 25 °C.
+        let probe = SampleStream::new(
+            module.clone(),
+            &script,
+            MotionSettings::default(),
+            500 + seed,
+        );
+        let warming = MotionSettings {
+            temperature_script: Some(TemperatureScript::Heater {
+                start_c: 0.0,
+                end_c: 40.0,
+                rate_c_per_s: 40.0 / probe.duration_s().max(1.0),
+            }),
+            ..MotionSettings::default()
+        };
+        let warm = poses_of(SampleStream::new(
+            module.clone(),
+            &script,
+            warming,
+            500 + seed,
+        ));
+        let at25 = poses_of(SampleStream::new(
+            module.clone(),
+            &script,
+            MotionSettings::default(),
+            500 + seed,
+        ));
+        let off = TemperatureSettings {
+            enabled: false,
+            ..TemperatureSettings::default()
+        };
+        let runs = [
+            calibrate_with_temperature(&warm, &settings, &TemperatureSettings::default()),
+            calibrate_with_temperature(&at25, &settings, &off),
+            calibrate_with_temperature(&at25, &settings, &TemperatureSettings::default()),
+            calibrate_with_consistency(&warm, &settings),
+        ];
+        if let Ok((c, _)) = &runs[0] {
+            if let Some(t) = &c.temperature {
+                for co in t
+                    .accel
+                    .coefficients()
+                    .iter()
+                    .chain(t.mag.coefficients().iter())
+                {
+                    total += 1;
+                    fitted += usize::from(
+                        co.source == compassd_model::temperature::CoefficientSource::Fitted,
+                    );
+                }
+            }
+        }
+        for (ti, &temp) in TEMPS.iter().enumerate() {
+            let Some(oracle) = oracle_corrector_at(&module, temp) else {
+                continue;
+            };
+            let mut correctors = vec![oracle];
+            let mut which = Vec::new();
+            for (k, r) in runs.iter().enumerate() {
+                let corrector = r
+                    .as_ref()
+                    .ok()
+                    .and_then(|(c, _)| c.corrector_at(Some(temp)))
+                    .map(|(c, _)| c);
+                match corrector {
+                    Some(c) => {
+                        correctors.push(c);
+                        which.push(k);
+                    }
+                    None if ti == 0 => refused[k] += 1,
+                    None => {}
+                }
+            }
+            let refs: Vec<&compassd_model::calibrate::Corrector> = correctors.iter().collect();
+            let errs = turntable_station_errors_at_deg(&module, &refs, 77 + seed, temp);
+            let o = rms(&errs[0]);
+            oracle_rms[ti].push(o);
+            for (slot, &k) in which.iter().enumerate() {
+                let e = rms(&errs[slot + 1]);
+                rms_of[k][ti].push(e);
+                ratio_of[k][ti].push(e / o);
+            }
+        }
+    }
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    };
+    let worst = |v: &[f64]| v.iter().fold(f64::NAN, |m: f64, x| m.max(*x));
+    println!(
+        "\nTemperature: {modules} random modules (AMR sensitivity −0.30 ± 0.03 %/°C per axis, accelerometer bias \
+         tempco up to ±0.5 mg/°C and scale up to ±0.02 %/°C per axis), {poses} hand-held poses, scored on the \
+         paper's turntable (station RMS heading error, degrees; the true parameters at each temperature on the same \
+         noisy data as the reference). Coefficients fitted with the temperature model: {fitted} of {total}."
+    );
+    println!(
+        "{:<44} {:>26} {:>26} {:>26}",
+        "method",
+        "−20 °C RMS med/max (×true)",
+        "25 °C RMS med/max (×true)",
+        "60 °C RMS med/max (×true)"
+    );
+    let cell = |r: &[f64], q: &[f64]| {
+        if r.is_empty() {
+            return "refused".to_owned();
+        }
+        format!(
+            "{:.3}/{:.3}° ({:.2}/{:.2})",
+            median(r),
+            worst(r),
+            median(q),
+            worst(q)
+        )
+    };
+    println!(
+        "{:<44} {:>26} {:>26} {:>26}",
+        "true parameters at the temperature",
+        format!(
+            "{:.3}/{:.3}°",
+            median(&oracle_rms[0]),
+            worst(&oracle_rms[0])
+        ),
+        format!(
+            "{:.3}/{:.3}°",
+            median(&oracle_rms[1]),
+            worst(&oracle_rms[1])
+        ),
+        format!(
+            "{:.3}/{:.3}°",
+            median(&oracle_rms[2]),
+            worst(&oracle_rms[2])
+        )
+    );
+    for (k, name) in NAMES.iter().enumerate() {
+        println!(
+            "{:<44} {:>26} {:>26} {:>26}{}",
+            name,
+            cell(&rms_of[k][0], &ratio_of[k][0]),
+            cell(&rms_of[k][1], &ratio_of[k][1]),
+            cell(&rms_of[k][2], &ratio_of[k][2]),
+            if refused[k] > 0 {
+                format!("  (refused {} of {modules})", refused[k])
+            } else {
+                String::new()
+            }
+        );
+    }
+    let within: Vec<String> = TEMPS
+        .iter()
+        .enumerate()
+        .map(|(ti, t)| {
+            let n = ratio_of[0][ti].iter().filter(|r| **r <= 2.0).count();
+            format!("{t:.0} °C {n} of {}", ratio_of[0][ti].len())
+        })
+        .collect();
+    println!(
+        "  temperature model within 2× the true parameters' station RMS: {}",
+        within.join(", ")
+    );
 }
 
 /// The installation layer on simulated vehicles: bench calibration of the module, then a drive of 40 stops on

@@ -243,11 +243,29 @@ pub fn turntable_station_errors_deg(
     correctors: &[&Corrector],
     seed: u64,
 ) -> Vec<Vec<f64>> {
+    turntable_station_errors_at_deg(
+        module,
+        correctors,
+        seed,
+        MotionSettings::default().temperature_c,
+    )
+}
+
+/// [`turntable_station_errors_deg`] with the module held at `temperature_c` throughout.
+pub fn turntable_station_errors_at_deg(
+    module: &TruthModule,
+    correctors: &[&Corrector],
+    seed: u64,
+    temperature_c: f64,
+) -> Vec<Vec<f64>> {
     let stations: Vec<Station> = [0.0, 10.0, 20.0, 30.0]
         .iter()
         .flat_map(|&r| (0..8).map(move |k| Station::new(f64::from(k) * 45.0, 0.0, r, 3.0)))
         .collect();
-    let settings = MotionSettings::default();
+    let settings = MotionSettings {
+        temperature_c,
+        ..MotionSettings::default()
+    };
     let windows = station_windows(&stations, &settings);
     let mut sums = vec![(Vector3::zeros(), Vector3::zeros(), 0usize, 0.0); stations.len()];
     for s in SampleStream::from_stations_seeded(module.clone(), stations, settings, seed) {
