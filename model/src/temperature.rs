@@ -790,6 +790,84 @@ pub fn calibrate_with_temperature(
     Ok((cal, inconsistent))
 }
 
+/// What the health check of a pose sees once the temperature is accounted for (see [`health_at`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HealthExpectation {
+    /// `(|m| − Q)/Q` of the temperature-compensated field, %.
+    pub field_residual_pct: f64,
+    /// Dip of the compensated pose minus the calibration's dip, degrees.
+    pub dip_deviation_deg: f64,
+    /// The |field| a healthy module shows at this temperature through the uncompensated corrector (what the
+    /// service compared with `Q` before): `Q·|m₀|/|m_T|`, in the unit of `Q`.
+    pub expected_uncompensated_field: f64,
+    /// Likewise the dip a healthy module shows through the uncompensated corrector, degrees.
+    pub expected_uncompensated_dip_deg: f64,
+    /// What the model's own uncertainty allows on top of the warning limit, % of `Q`: `|ΔT|` times the RMS of
+    /// the sensitivity coefficients' 1σ over the axes (a prior's 0.05 %/°C gives 1.5 % at 30 °C from `T₀`).
+    pub field_tolerance_pct: f64,
+    /// The pose's temperature is outside the calibrated range.
+    pub extrapolated: bool,
+}
+
+/// Judges one static pose against the calibration with the temperature taken into account: the residuals of
+/// the field magnitude and the dip after the temperature model's correction at the pose's temperature
+/// (`u = C·D⁻¹·(y − D·b − k_b·ΔT)`), so that a healthy module reads `Q` and its dip at every temperature.
+///
+/// `base` is the calibration's corrector at `T₀`, `q` its field reference, `dip_deg` its dip. Without a
+/// model or a temperature the pose is judged uncompensated (`field_tolerance_pct` 0, not extrapolated). `None`
+/// when the attitude is undefined.
+pub fn health_at(
+    base: &Corrector,
+    model: Option<&TemperatureModel>,
+    pose: &Pose,
+    q: f64,
+    dip_deg: f64,
+) -> Option<HealthExpectation> {
+    let plain = base.attitude(&pose.accel, &pose.mag)?;
+    let (compensated, tolerance, extrapolated) = match (model, pose.temperature_c) {
+        (Some(m), Some(t)) => {
+            let c = m.corrector_at(base, t)?;
+            let dt = t - m.reference_c;
+            let ms = m.mag.scale_per_c.map(|c| c.sigma);
+            let rms_sigma = (ms.iter().map(|s| s * s).sum::<f64>() / 3.0).sqrt();
+            (
+                c.attitude(&pose.accel, &pose.mag)?,
+                100.0 * dt.abs() * rms_sigma,
+                m.is_extrapolated(t),
+            )
+        }
+        _ => (plain, 0.0, false),
+    };
+    Some(HealthExpectation {
+        field_residual_pct: 100.0 * (compensated.field - q) / q,
+        dip_deviation_deg: compensated.dip_deg - dip_deg,
+        expected_uncompensated_field: q * plain.field / compensated.field,
+        expected_uncompensated_dip_deg: dip_deg + (plain.dip_deg - compensated.dip_deg),
+        field_tolerance_pct: tolerance,
+        extrapolated,
+    })
+}
+
+impl TemperatureModel {
+    /// The prior alone about `reference_c` (for a calibration made without temperatures, e.g. an older file,
+    /// when the temperature it was made at is known or assumed), with the calibration's scales (counts per unit)
+    /// and `mag_unit_per_ut` (1 for µT, `1/Q` for a relative calibration). Its range is the reference alone.
+    pub fn from_prior(
+        reference_c: f64,
+        settings: &TemperatureSettings,
+        accel_scale: &Vector3<f64>,
+        mag_scale: &Vector3<f64>,
+        mag_unit_per_ut: f64,
+    ) -> Self {
+        Self {
+            reference_c,
+            range_c: (reference_c, reference_c),
+            accel: PriorCounts::new(&settings.accel, accel_scale, 1.0).model(),
+            mag: PriorCounts::new(&settings.mag, mag_scale, mag_unit_per_ut).model(),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
@@ -961,6 +1039,76 @@ mod tests {
         let c = model.corrector_at(&base, 20.0 + dt).unwrap();
         assert!((c.mag(&y) - u).norm() < 1e-9);
         assert!(model.is_extrapolated(55.0) && !model.is_extrapolated(40.0));
+    }
+
+    fn hand_held(
+        module: &TruthModule,
+        settings: MotionSettings,
+        poses: usize,
+        seed: u64,
+    ) -> Vec<Pose> {
+        let mut det = crate::pose::PoseDetector::new(crate::pose::DetectorSettings::default());
+        for s in SampleStream::new(
+            module.clone(),
+            &MotionScript::HandHeld { poses },
+            settings,
+            seed,
+        ) {
+            det.push(crate::evaluate::to_sample(&s));
+        }
+        det.finish();
+        det.poses().to_vec()
+    }
+
+    /// A healthy module calibrated at 25 °C (prior only) and then swung from −5 °C to 55 °C: judged without the
+    /// temperature its |field| leaves the service's 3 % limit; judged by [`health_at`] it stays within it, and
+    /// its dip within the 2° limit.
+    #[test]
+    fn no_false_alarm_across_a_60_degree_swing() {
+        let module = TruthModule::random(3);
+        let env = module.environment;
+        let settings = CalibrationSettings {
+            gravity_mps2: env.gravity_mps2,
+            field: FieldReference::Absolute {
+                field_ut: env.field_ut,
+            },
+            ..CalibrationSettings::default()
+        };
+        let poses = hand_held(&module, MotionSettings::default(), 40, 1);
+        let (cal, _) =
+            calibrate_with_temperature(&poses, &settings, &TemperatureSettings::default()).unwrap();
+        let model = cal.temperature.unwrap();
+        assert!(!model.any_fitted());
+        let base = cal.corrector().unwrap();
+        let swing = MotionSettings {
+            temperature_script: Some(TemperatureScript::Heater {
+                start_c: -5.0,
+                end_c: 55.0,
+                rate_c_per_s: 0.5,
+            }),
+            ..MotionSettings::default()
+        };
+        let (mut worst_plain, mut worst_field, mut worst_dip) = (0.0f64, 0.0f64, 0.0f64);
+        let judged = hand_held(&module, swing, 40, 2);
+        assert!(judged.iter().any(|p| p.temperature_c.unwrap() < 0.0));
+        assert!(judged.iter().any(|p| p.temperature_c.unwrap() > 50.0));
+        for p in &judged {
+            let h = health_at(&base, Some(&model), p, env.field_ut, cal.alignment.dip_deg).unwrap();
+            let plain = health_at(&base, None, p, env.field_ut, cal.alignment.dip_deg).unwrap();
+            worst_plain = worst_plain.max(plain.field_residual_pct.abs());
+            worst_field = worst_field.max(h.field_residual_pct.abs() - h.field_tolerance_pct);
+            worst_dip = worst_dip.max(h.dip_deviation_deg.abs());
+            // The expectation explains the uncompensated reading.
+            assert!(
+                (plain.field_residual_pct
+                    - 100.0 * (h.expected_uncompensated_field - env.field_ut) / env.field_ut)
+                    .abs()
+                    < 1.0 + h.field_residual_pct.abs()
+            );
+        }
+        assert!(worst_plain > 3.0, "uncompensated worst {worst_plain} %");
+        assert!(worst_field < 3.0, "compensated worst {worst_field} %");
+        assert!(worst_dip < 2.0, "dip worst {worst_dip}°");
     }
 
     /// The whole calibration: a module with temperature coefficients, hand-held over a heater's 0-40 °C.
