@@ -48,6 +48,8 @@ mod version;
 mod wire;
 
 mod params;
+// * `params_v2`: schema v2, v1 plus the temperature coefficients (docs/protocol.md 5.6).
+mod params_v2;
 
 mod message;
 
@@ -85,5 +87,10 @@ pub use message::{
 pub use params::{
     crc32c, ParamId, ParamImage, ParamInfo, ParamKind, MAX_BIAS_COUNTS, MAX_MATRIX_ELEMENT,
     PARAM_COUNT, PARAM_IMAGE_LEN, PARAM_SCHEMA, PARAM_SCHEMA_VERSION,
+};
+pub use params_v2::{
+    ParamImageV2, FACTORY_REFERENCE_C, MAX_BIAS_TEMPCO_COUNTS_PER_C, MAX_SCALE_TEMPCO_PER_C,
+    PARAM_COUNT_V2, PARAM_IMAGE_LEN_V2, PARAM_SCHEMA_VERSION_V2, REFERENCE_RANGE_C,
+    TEMPERATURE_SLOTS, TEMPERATURE_SLOT_NAMES,
 };
 pub use version::Version;
