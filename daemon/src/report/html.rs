@@ -672,6 +672,94 @@ fn deviation_section(inst: &crate::calfile::InstallationSection) -> Result<Marku
     })
 }
 
+/// The temperature section: the calibrated range, every coefficient with its 1σ and source, and the residuals
+/// of the poses against temperature before and after the model.
+fn temperature_section(
+    cal: &CalibrationFile,
+    model: &compassd_model::temperature::TemperatureModel,
+    poses: &[Pose],
+    base: &compassd_model::calibrate::Corrector,
+    (ua, um): (&str, &str),
+) -> Result<Markup, ReportError> {
+    let (qa, qm) = (cal.quality.accel.reference, cal.quality.mag.reference);
+    let points = |accel: bool| -> Vec<(f64, f64, f64)> {
+        poses
+            .iter()
+            .filter_map(|p| {
+                let t = p.temperature_c?;
+                let after = model.corrector_at(base, t)?;
+                Some(if accel {
+                    (
+                        t,
+                        base.accel(&p.accel).norm() - qa,
+                        after.accel(&p.accel).norm() - qa,
+                    )
+                } else {
+                    (
+                        t,
+                        base.mag(&p.mag).norm() - qm,
+                        after.mag(&p.mag).norm() - qm,
+                    )
+                })
+            })
+            .collect()
+    };
+    let charts = [
+        plots::temperature_residuals(
+            "Magnetometer |u| − Q against temperature",
+            &format!("|u| − Q, {um}"),
+            &points(false),
+            model.range_c,
+        )?,
+        plots::temperature_residuals(
+            "Accelerometer |u| − Q against temperature",
+            &format!("|u| − Q, {ua}"),
+            &points(true),
+            model.range_c,
+        )?,
+    ];
+    let rows = [
+        ("accelerometer", cal.temperature.as_ref().map(|t| &t.accel)),
+        ("magnetometer", cal.temperature.as_ref().map(|t| &t.mag)),
+    ];
+    Ok(html! {
+        section #temperature {
+            h2 { "Temperature" }
+            p {
+                "The parameters hold at "
+                b data-key="temperature.reference_c" data-value=(model.reference_c) { (shown(model.reference_c, 1)) " °C" }
+                "; the poses used span "
+                b data-key="temperature.range_low_c" data-value=(model.range_c.0) { (shown(model.range_c.0, 1)) " °C" }
+                " … "
+                b data-key="temperature.range_high_c" data-value=(model.range_c.1) { (shown(model.range_c.1, 1)) " °C" }
+                " (shaded): outside it the correction is an extrapolation. "
+                @if model.any_fitted() {
+                    "Coefficients marked prior were not determined by these poses and hold the configured prior."
+                } @else {
+                    "The poses do not span enough temperature: every coefficient is the configured prior."
+                }
+            }
+            table {
+                tr { th { "triad" } th { "axis" } th { "sensitivity tempco, ppm/°C" } th { "source" } th { "bias tempco, counts/°C" } th { "source" } }
+                @for (name, sec) in rows {
+                    @if let Some(sec) = sec {
+                        @for i in 0..3 {
+                            tr {
+                                td { (name) } td { (["x", "y", "z"][i]) }
+                                td.num { (format!("{:+.1} ± {:.1}", sec.scale_ppm_per_c[i], sec.scale_sigma_ppm_per_c[i])) }
+                                td { (sec.scale_source[i]) }
+                                td.num { (format!("{:+.4} ± {:.4}", sec.bias_counts_per_c[i], sec.bias_sigma_counts_per_c[i])) }
+                                td { (sec.bias_source[i]) }
+                            }
+                        }
+                    }
+                }
+            }
+            div.grid { (PreEscaped(&charts[0])) (PreEscaped(&charts[1])) }
+        }
+    })
+}
+
 fn card(label: &str, key: &str, v: f64, decimals: usize, unit: &str) -> Markup {
     html! {
         div.card {
@@ -687,8 +775,17 @@ pub(super) fn render(
     samples: &[RawPoint],
     turntable: Option<&[TurntableStation]>,
 ) -> Result<String, ReportError> {
-    // The panels show the module layer, the one these poses calibrated (an installation layer is its own section).
+    // The panels show the module layer, the one these poses calibrated (an installation layer is its own section);
+    // with a temperature model, each pose is corrected at its own temperature (the samples at the reference).
     let corrector = cal.module_corrector();
+    let model = cal.temperature_model();
+    let at_pose = |pose: &Pose| {
+        model
+            .as_ref()
+            .zip(pose.temperature_c)
+            .and_then(|(m, t)| m.corrector_at(&corrector, t))
+            .unwrap_or(corrector)
+    };
     let classes = classify(cal, poses.len());
     let (qa, qm) = (cal.quality.accel.reference, cal.quality.mag.reference);
     let views: Vec<PoseView<'_>> = poses
@@ -696,8 +793,9 @@ pub(super) fn render(
         .zip(&classes)
         .enumerate()
         .map(|(index, (pose, &class))| {
-            let accel = corrector.accel(&pose.accel);
-            let mag = corrector.mag(&pose.mag);
+            let c = at_pose(pose);
+            let accel = c.accel(&pose.accel);
+            let mag = c.mag(&pose.mag);
             PoseView {
                 pose,
                 index,
@@ -835,6 +933,10 @@ pub(super) fn render(
     let turntable = turntable
         .map(|stations| turntable_section(cal, stations))
         .transpose()?;
+    let temperature = model
+        .as_ref()
+        .map(|m| temperature_section(cal, m, poses, &corrector, (ua, um)))
+        .transpose()?;
 
     let page = html! {
         (DOCTYPE)
@@ -899,6 +1001,7 @@ pub(super) fn render(
                     div.grid { (PreEscaped(&residual_charts[0])) (PreEscaped(&residual_charts[1])) }
                     div.grid { (PreEscaped(&residual_charts[2])) (PreEscaped(&residual_charts[3])) }
                 }
+                @if let Some(t) = &temperature { (t) }
                 section #parameters { h2 { "Parameters" } (parameter_tables(cal)) }
                 @if let Some(d) = &deviation { (d) }
                 @if let Some(t) = &turntable { (t) }

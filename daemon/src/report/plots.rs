@@ -397,6 +397,97 @@ pub(super) fn residuals(
     Ok(svg)
 }
 
+/// Residual per pose against its temperature, before (the calibration at its reference temperature, grey
+/// rings) and after the temperature model (blue dots), with the calibrated range shaded.
+pub(super) fn temperature_residuals(
+    title: &str,
+    y_desc: &str,
+    points: &[(f64, f64, f64)],
+    range_c: (f64, f64),
+) -> Result<String, ReportError> {
+    let fail = draw_err("temperature residuals");
+    let x = padded(
+        points.iter().map(|p| p.0).chain([range_c.0, range_c.1]),
+        0.05,
+    );
+    // Poses at one temperature: a few degrees either side, so the axis reads in °C.
+    let x = if x.end - x.start < 2.0 {
+        let mid = 0.5 * (x.start + x.end);
+        (mid - 2.0)..(mid + 2.0)
+    } else {
+        x
+    };
+    let lim = points
+        .iter()
+        .flat_map(|p| [p.1.abs(), p.2.abs()])
+        .filter(|v| v.is_finite())
+        .fold(0.0, f64::max);
+    let lim = if lim > 0.0 { 1.15 * lim } else { 1.0 };
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, (660, 380)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, (FONT, 17))
+            .margin(12)
+            .x_label_area_size(45)
+            .y_label_area_size(80)
+            .build_cartesian_2d(x.clone(), -lim..lim)
+            .map_err(|e| fail(e.to_string()))?;
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(range_c.0, -lim), (range_c.1, lim)],
+                RGBColor(230, 240, 250).filled(),
+            )))
+            .map_err(|e| fail(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("temperature, °C")
+            .y_desc(y_desc)
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
+            .light_line_style(RGBColor(245, 245, 245))
+            .bold_line_style(RGBColor(225, 225, 225))
+            .x_label_formatter(&|v| format!("{v:.0}"))
+            .y_label_formatter(&|v| tick(*v))
+            .draw()
+            .map_err(|e| fail(e.to_string()))?;
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(x.start, 0.0), (x.end, 0.0)],
+                BLACK.stroke_width(1),
+            )))
+            .map_err(|e| fail(e.to_string()))?;
+        chart
+            .draw_series(
+                points
+                    .iter()
+                    .map(|p| Circle::new((p.0, p.1.clamp(-lim, lim)), 4, GREY_.stroke_width(1))),
+            )
+            .map_err(|e| fail(e.to_string()))?
+            .label("before (no temperature model)")
+            .legend(|(x, y)| Circle::new((x, y), 4, GREY_.stroke_width(1)));
+        chart
+            .draw_series(
+                points
+                    .iter()
+                    .map(|p| Circle::new((p.0, p.2.clamp(-lim, lim)), 3, BLUE_.filled())),
+            )
+            .map_err(|e| fail(e.to_string()))?
+            .label("after (temperature model)")
+            .legend(|(x, y)| Circle::new((x, y), 3, BLUE_.filled()));
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(200, 200, 200))
+            .label_font((FONT, 13))
+            .draw()
+            .map_err(|e| fail(e.to_string()))?;
+        root.present().map_err(|e| fail(e.to_string()))?;
+    }
+    Ok(svg)
+}
+
 /// Histogram of values (the used poses' residuals).
 pub(super) fn histogram(title: &str, x_desc: &str, values: &[f64]) -> Result<String, ReportError> {
     let fail = draw_err("histogram");

@@ -422,3 +422,62 @@ fn chain(e: &dyn std::error::Error) -> String {
     }
     text
 }
+
+/// A recording made while the module warmed from 5 °C to about 45 °C: the report has a temperature section with
+/// the calibrated range and both residual charts, and the residuals after the model are at the noise level.
+#[test]
+fn temperature_section_shows_the_range_and_the_residuals_before_and_after() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("warm.csv");
+    let stations: Vec<Station> = (0..40)
+        .map(|k| {
+            let k = k as f64;
+            let z = 1.0 - 2.0 * (k + 0.5) / 40.0;
+            Station::new(
+                (k * 137.5) % 360.0,
+                z.asin().to_degrees() * 0.95,
+                (k * 222.5) % 360.0 - 180.0,
+                2.5,
+            )
+        })
+        .collect();
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&raw).unwrap());
+    crate::synth::write_recording(
+        &TruthModule::random(MODULE_SEED),
+        &MotionScript::Stations { stations },
+        MotionSettings {
+            rate_hz: 50.0,
+            temperature_c: 5.0,
+            temperature_ramp_c_per_s: 0.25,
+            ..MotionSettings::default()
+        },
+        4,
+        &mut f,
+        None,
+    )
+    .unwrap();
+    f.flush().unwrap();
+    let outcome = calibrate_recording(
+        &raw,
+        &FieldSource {
+            field_ut: Some(50.0),
+            ..FieldSource::default()
+        },
+    )
+    .unwrap();
+    let t = outcome.file.temperature.clone().unwrap();
+    assert!(t.range_c[0] < 8.0 && t.range_c[1] > 40.0, "{:?}", t.range_c);
+    let recording = read_recording(&raw).unwrap();
+    let html = render_report(&outcome.file, &recording.poses, &recording.samples, None).unwrap();
+    let sec = section(&html, "temperature");
+    let v = values(sec);
+    assert!((one(&v, "temperature.range_low_c") - t.range_c[0]).abs() < 1e-9);
+    assert!((one(&v, "temperature.range_high_c") - t.range_c[1]).abs() < 1e-9);
+    assert_eq!(sec.matches("<svg").count(), 2);
+    assert!(
+        sec.contains("before (no temperature model)") && sec.contains("after (temperature model)")
+    );
+    // After the model the per-pose residuals (the residual panels) are at the noise level.
+    let rms = outcome.calibration.mag.quality.rms_residual_pct;
+    assert!(rms < 0.1, "magnetometer RMS residual {rms} % of Q");
+}
