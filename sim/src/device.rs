@@ -12,8 +12,9 @@ use compassd_model::truth::{
 use compassd_protocol::{
     encode_into, frame_crc, Ack, CommitDone, DecodeError, Decoder, DeviceError, DeviceInfo,
     ErrorCode, FirmwareVersion, Frame, Heading, HeadingFlags, Message, Nak, ParamBank, ParamGet,
-    ParamImage, ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamSet, Version,
-    FRAME_OVERHEAD, MAX_FRAME_LEN, PARAM_COUNT, PARAM_SCHEMA_VERSION, SYNC, TRUE_HEADING_UNKNOWN,
+    ParamImage, ParamImageV2, ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamSet,
+    Version, FRAME_OVERHEAD, MAX_FRAME_LEN, PARAM_COUNT, PARAM_COUNT_V2, PARAM_SCHEMA_VERSION,
+    PARAM_SCHEMA_VERSION_V2, SYNC, TRUE_HEADING_UNKNOWN,
 };
 use nalgebra::Vector3;
 
@@ -34,9 +35,13 @@ pub type DeviceStatus = Status;
 #[derive(Debug)]
 pub struct Simulator {
     info: DeviceInfo,
-    factory: ParamImage,
-    committed: ParamImage,
-    staged: ParamImage,
+    /// The images as schema v2 holds them; a schema-1 device keeps the temperature slots at factory values
+    /// and reports, checks and stores only the first 26.
+    factory: ParamImageV2,
+    committed: ParamImageV2,
+    staged: ParamImageV2,
+    /// The parameter schema the device implements (1 or 2, `device.param_schema`).
+    schema: u16,
     generation: u64,
     flash: Option<FlashStore>,
     error: DeviceError,
@@ -45,7 +50,7 @@ pub struct Simulator {
     flash_write_us: u64,
     /// A commit being written: the image, when the write ends (µs), whether COMMIT_DONE is sent (an injected
     /// silence keeps it).
-    writing: Option<(ParamImage, u64, bool)>,
+    writing: Option<(ParamImageV2, u64, bool)>,
     /// The decoder's clock: device time `now_us` is `epoch + now_us` for its idle flush (docs/protocol.md 2.2).
     epoch: std::time::Instant,
     /// T_idle in device time: 50 ms of wall time × the runner's speed, so that a host's frame split across two
@@ -91,11 +96,27 @@ pub struct Simulator {
     field_reference: Option<(f64, f64)>,
 }
 
-/// Reads the committed image as the device does at boot: (image, generation, error).
-fn boot_image(flash: Option<&FlashStore>, factory: ParamImage) -> (ParamImage, u64, DeviceError) {
+/// Reads the committed image as the device does at boot: (image, generation, error). A schema-2 device that
+/// finds a v1 image (its firmware was upgraded) keeps it with factory temperature slots; a schema-1 device
+/// keeps the first 26 slots of a v2 image.
+fn boot_image(
+    flash: Option<&FlashStore>,
+    factory: ParamImageV2,
+    schema: u16,
+) -> (ParamImageV2, u64, DeviceError) {
     match flash.map(FlashStore::boot) {
         None | Some(BootImage::Empty) => (factory, 0, DeviceError::None),
-        Some(BootImage::Valid { image, generation }) => (image, generation, DeviceError::None),
+        Some(BootImage::Valid {
+            image,
+            v2,
+            generation,
+        }) => {
+            let image = match v2 {
+                Some(v2) if schema >= PARAM_SCHEMA_VERSION_V2 => *v2,
+                _ => ParamImageV2::from_v1(image),
+            };
+            (image, generation, DeviceError::None)
+        }
         Some(BootImage::Corrupt) => {
             tracing::warn!("simulated flash is corrupt: factory parameters in use");
             (factory, 0, DeviceError::ParamStoreCorrupt)
@@ -120,15 +141,24 @@ impl Simulator {
             protocol_version: Version::CURRENT,
             accel_counts_per_ms2: NOMINAL_ACCEL_COUNTS_PER_MPS2 as f32,
             mag_counts_per_ut: NOMINAL_MAG_COUNTS_PER_UT as f32,
-            param_schema_version: PARAM_SCHEMA_VERSION,
-            param_count: PARAM_COUNT as u16,
+            param_schema_version: if dev.param_schema == PARAM_SCHEMA_VERSION_V2 {
+                PARAM_SCHEMA_VERSION_V2
+            } else {
+                PARAM_SCHEMA_VERSION
+            },
+            param_count: if dev.param_schema == PARAM_SCHEMA_VERSION_V2 {
+                PARAM_COUNT_V2 as u16
+            } else {
+                PARAM_COUNT as u16
+            },
             supported_rates: Some(crate::rates::supported_rates()),
         };
-        let factory = ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
+        let factory = ParamImageV2::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
+        let schema = info.param_schema_version;
         let idle_timeout =
             compassd_protocol::DEFAULT_IDLE_TIMEOUT.mul_f64(config.speed.clamp(1.0, 10_000.0));
         let flash = config.flash_path.as_ref().map(FlashStore::new);
-        let (committed, generation, error) = boot_image(flash.as_ref(), factory);
+        let (committed, generation, error) = boot_image(flash.as_ref(), factory, schema);
         let truth = match &config.truth_path {
             Some(p) => Some(TruthLog::create(p).map_err(|source| SimError::TruthFile {
                 path: p.clone(),
@@ -147,6 +177,7 @@ impl Simulator {
             factory,
             committed,
             staged: committed,
+            schema,
             generation,
             flash,
             error,
@@ -191,17 +222,31 @@ impl Simulator {
 
     /// The factory image of this device (section 5.4).
     pub fn factory_image(&self) -> &ParamImage {
-        &self.factory
+        &self.factory.v1
     }
 
     /// The committed image (used for HEADING).
     pub fn committed(&self) -> &ParamImage {
+        &self.committed.v1
+    }
+
+    /// The committed image with the temperature slots of schema v2 (factory values on a schema-1 device).
+    pub fn committed_v2(&self) -> &ParamImageV2 {
         &self.committed
     }
 
     /// The staged image (edited by PARAM_SET).
     pub fn staged(&self) -> &ParamImage {
-        &self.staged
+        &self.staged.v1
+    }
+
+    /// The image's CRC as this device's schema defines it (docs/protocol.md 5.3, 5.6).
+    fn image_crc(&self, image: &ParamImageV2) -> u32 {
+        if self.schema >= PARAM_SCHEMA_VERSION_V2 {
+            image.crc32c()
+        } else {
+            image.v1.crc32c()
+        }
     }
 
     /// The simulated module (the truth behind the samples).
@@ -431,7 +476,8 @@ impl Simulator {
         self.boots = self.boots.wrapping_add(1);
         self.boot_us = self.now_us;
         if self.flash.is_some() {
-            let (committed, generation, error) = boot_image(self.flash.as_ref(), self.factory);
+            let (committed, generation, error) =
+                boot_image(self.flash.as_ref(), self.factory, self.schema);
             self.committed = committed;
             self.generation = generation;
             self.error = error;
@@ -534,15 +580,16 @@ impl Simulator {
     /// CALIBRATION_VALID (4.12.1): the committed image passed its CRC check (the flash boot, or the commit
     /// that installed it) and its `calibration_id` is not 0.
     fn calibration_valid(&self) -> bool {
-        self.committed.calibration_id() != 0 && self.error != DeviceError::ParamStoreCorrupt
+        self.committed.v1.calibration_id() != 0 && self.error != DeviceError::ParamStoreCorrupt
     }
 
     /// ACCEL_DYNAMIC for this sample, and the FIELD_ANOMALY references moved on (4.12.1): every sample
     /// counts, HEADING or not, with the committed parameters.
     fn update_conditions(&mut self, s: &Sample) -> (bool, Option<(f64, f64)>) {
         let p = &self.committed;
-        let a = Vector3::from(p.correct_accel(s.accel_raw));
-        let m = Vector3::from(p.correct_mag(s.mag_set_raw, s.mag_reset_raw));
+        let t = s.temperature_c();
+        let a = Vector3::from(p.correct_accel_at(s.accel_raw, t));
+        let m = Vector3::from(p.correct_mag_at(s.mag_set_raw, s.mag_reset_raw, t));
         let t_us = u64::from(s.timestamp_us);
         let window_us = (HeadingFlags::ACCEL_DYNAMIC_WINDOW_S * 1e6) as u64;
         self.accel_window.push_back((t_us, a.norm()));
@@ -582,8 +629,9 @@ impl Simulator {
     fn heading_of(&self, s: &Sample, conditions: (bool, Option<(f64, f64)>)) -> Heading {
         let (dynamic, reference) = conditions;
         let p = &self.committed;
-        let a = Vector3::from(p.correct_accel(s.accel_raw));
-        let m = Vector3::from(p.correct_mag(s.mag_set_raw, s.mag_reset_raw));
+        let t = s.temperature_c();
+        let a = Vector3::from(p.correct_accel_at(s.accel_raw, t));
+        let m = Vector3::from(p.correct_mag_at(s.mag_set_raw, s.mag_reset_raw, t));
         let mut flags = HeadingFlags::EMPTY;
         if self.calibration_valid() {
             flags = flags | HeadingFlags::CALIBRATION_VALID;
@@ -615,7 +663,7 @@ impl Simulator {
             flags = flags | HeadingFlags::FIELD_ANOMALY;
         }
         h.heading_raw = centideg_360(att.heading_deg);
-        h.true_heading_raw = p.declination_deg().map_or(TRUE_HEADING_UNKNOWN, |d| {
+        h.true_heading_raw = p.v1.declination_deg().map_or(TRUE_HEADING_UNKNOWN, |d| {
             centideg_360(att.heading_deg + f64::from(d))
         });
         h.roll_raw = centi_i16(att.roll_deg, 18000);
@@ -684,12 +732,16 @@ impl Simulator {
     }
 
     /// Writes `image` as the new committed image (flash first, then RAM: a failed write changes nothing).
-    fn store(&mut self, image: ParamImage) -> Result<(), std::io::Error> {
+    fn store(&mut self, image: ParamImageV2) -> Result<(), std::io::Error> {
         if image == self.committed && self.error != DeviceError::ParamStoreCorrupt {
             return Ok(()); // committing what is in force is a no-op write
         }
         if let Some(flash) = &self.flash {
-            flash.write(&image, self.generation + 1)?;
+            if self.schema >= PARAM_SCHEMA_VERSION_V2 {
+                flash.write_v2(&image, self.generation + 1)?;
+            } else {
+                flash.write(&image.v1, self.generation + 1)?;
+            }
         }
         self.generation += 1;
         self.committed = image;
@@ -697,7 +749,7 @@ impl Simulator {
     }
 
     /// The end of a commit's flash write: the image is in force (or the write failed), COMMIT_DONE says so.
-    fn finish_commit(&mut self, image: ParamImage, reply: bool, out: &mut Vec<u8>) {
+    fn finish_commit(&mut self, image: ParamImageV2, reply: bool, out: &mut Vec<u8>) {
         let status = match self.store(image) {
             Ok(()) => ErrorCode::Ok,
             Err(e) => {
@@ -707,7 +759,7 @@ impl Simulator {
         };
         let done = Message::CommitDone(CommitDone {
             status,
-            stored_crc: self.committed.crc32c(),
+            stored_crc: self.image_crc(&self.committed),
         });
         if reply {
             self.send(&done, out);
@@ -783,7 +835,9 @@ impl Simulator {
                         return;
                     }
                 };
-                match image.get_bits(*id) {
+                let known =
+                    self.schema >= PARAM_SCHEMA_VERSION_V2 || usize::from(id.0) < PARAM_COUNT;
+                match image.get_bits(*id).filter(|_| known) {
                     Some(value_bits) => {
                         let pv = Message::ParamValue(ParamValue {
                             id: *id,
@@ -809,7 +863,7 @@ impl Simulator {
                     CommandFault::Silent => return,
                     CommandFault::None | CommandFault::SilentApplied => {}
                 }
-                if pc.image_crc != self.staged.crc32c() {
+                if pc.image_crc != self.image_crc(&self.staged) {
                     if fault == CommandFault::None {
                         self.reply_nak(&frame, ErrorCode::CrcMismatch, out);
                     }
@@ -826,9 +880,12 @@ impl Simulator {
                         self.faults.power_loss_done = true;
                         self.faults.counters.power_losses += 1;
                         if let Some(flash) = &self.flash {
-                            if let Err(e) =
-                                flash.write_interrupted(&self.staged, self.generation + 1)
-                            {
+                            let written = if self.schema >= PARAM_SCHEMA_VERSION_V2 {
+                                flash.write_interrupted_v2(&self.staged, self.generation + 1)
+                            } else {
+                                flash.write_interrupted(&self.staged.v1, self.generation + 1)
+                            };
+                            if let Err(e) = written {
                                 tracing::warn!("simulated interrupted flash write failed: {e}");
                             }
                         }
@@ -902,12 +959,23 @@ impl Simulator {
             CommandFault::Nak => self.reply_nak(frame, ErrorCode::Busy, out),
             CommandFault::Silent => {}
             CommandFault::SilentApplied => {
-                let _ = self.staged.set_bits(id, bits);
+                let _ = self.set_staged(id, bits);
             }
-            CommandFault::None => match self.staged.set_bits(id, bits) {
+            CommandFault::None => match self.set_staged(id, bits) {
                 Ok(()) => self.reply_ack(frame, out),
                 Err(code) => self.reply_nak(frame, code, out),
             },
+        }
+    }
+}
+
+impl Simulator {
+    /// PARAM_SET on the staged image as this device's schema allows: a schema-1 device knows ids 0..26 only.
+    fn set_staged(&mut self, id: compassd_protocol::ParamId, bits: u32) -> Result<(), ErrorCode> {
+        if self.schema >= PARAM_SCHEMA_VERSION_V2 {
+            self.staged.set_bits(id, bits)
+        } else {
+            self.staged.v1.set_bits(id, bits)
         }
     }
 }

@@ -570,7 +570,7 @@ fn magnets_by_window_and_by_pose() -> TestResult {
 }
 
 /// `faults.temperature_ramp_c_per_s`: the temperature rises and the bridge offset `(set + reset) / 2`
-/// follows the module's tempco, while `(set - reset) / 2` does not move.
+/// follows the module's tempco, while `(set - reset) / 2` moves only by the sensitivity and bias tempco.
 #[test]
 fn temperature_ramp_moves_the_bridge_offset() -> TestResult {
     let scenario = Scenario::from_toml_str(
@@ -595,7 +595,22 @@ fn temperature_ramp_moves_the_bridge_offset() -> TestResult {
             (got - want).abs() < 0.5,
             "axis {k}: offset moved {got}, want {want}"
         );
-        assert!((mean(late, &diff) - mean(early, &diff)).abs() < 0.5);
+        // The field reading moves only by the module's sensitivity and bias tempco (about 25 °C).
+        let temp = |xs: &[Sample]| mean(xs, &|x| f64::from(x.temperature_raw) / 100.0) - 25.0;
+        let (ks, kb, b) = (
+            module.mag_tempco.scale_per_c[k],
+            module.mag_tempco.bias_counts_per_c[k],
+            module.mag.scalar.bias[k],
+        );
+        let want_late = (mean(early, &diff) - b - kb * temp(early)) * (1.0 + ks * temp(late))
+            / (1.0 + ks * temp(early))
+            + b
+            + kb * temp(late);
+        assert!(
+            (mean(late, &diff) - want_late).abs() < 0.5,
+            "axis {k}: field reading {} at the end, want {want_late}",
+            mean(late, &diff)
+        );
     }
     // Both places at once with different values is refused.
     assert!(Scenario::from_toml_str(

@@ -92,6 +92,12 @@ impl Scenario {
         if !(d.status_interval_s.is_finite() && d.status_interval_s > 0.0) {
             return Err("device.status_interval_s must be a positive number of seconds".into());
         }
+        if !(d.param_schema == 1 || d.param_schema == 2) {
+            return Err(format!(
+                "device.param_schema = {}: the simulator implements schema 1 and 2",
+                d.param_schema
+            ));
+        }
         if !(d.flash_write_s.is_finite() && (0.0..=60.0).contains(&d.flash_write_s)) {
             return Err("device.flash_write_s must be 0 ..= 60 seconds".into());
         }
@@ -219,6 +225,9 @@ pub struct DeviceSettings {
     /// answers PARAM_SET, PARAM_COMMIT, PARAM_DISCARD and FACTORY_RESET with NAK `BUSY`
     /// (`docs/protocol.md` 5.5) and COMMIT_DONE comes when it is done.
     pub flash_write_s: f64,
+    /// Parameter schema the device implements: 1, or 2 (with the temperature coefficient slots of
+    /// docs/protocol.md 5.6, applied to every HEADING at the module's temperature).
+    pub param_schema: u16,
 }
 
 impl Default for DeviceSettings {
@@ -233,6 +242,7 @@ impl Default for DeviceSettings {
             autostart: true,
             write_protected: false,
             flash_write_s: 0.0,
+            param_schema: 1,
         }
     }
 }

@@ -982,3 +982,74 @@ fn calibration_valid_follows_the_committed_calibration_id() -> TestResult {
     assert!(!v.is_empty() && v.iter().all(|f| *f), "{v:?}");
     Ok(())
 }
+
+/// `device.param_schema = 2`: DEVICE_INFO says schema 2 with 39 parameters, the temperature slots are set,
+/// committed with the CRC of the 156-byte image and in force; a schema-1 device refuses the same ids.
+#[test]
+fn schema_2_device_commits_temperature_coefficients() -> Result<(), String> {
+    use compassd_protocol::ParamImageV2;
+    let scenario = |schema: u16| {
+        Scenario::from_toml_str(&format!("[device]\nparam_schema = {schema}\n"))
+            .map_err(|e| e.to_string())
+    };
+    let replies = |bytes: &[u8]| -> Vec<Message> {
+        decode_all(bytes).into_iter().map(|f| f.message).collect()
+    };
+    let set = |id: u16, value_bits: u32, seq: u16| {
+        cmd(
+            &Message::ParamSet(ParamSet {
+                id: ParamId(id),
+                value_bits,
+            }),
+            seq,
+        )
+    };
+    let mut v1 = sim_with(scenario(1)?).map_err(|e| e.to_string())?;
+    let out = v1.handle_bytes(&set(33, (-0.003f32).to_bits(), 1));
+    assert!(
+        replies(&out)
+            .iter()
+            .any(|m| matches!(m, Message::Nak(n) if n.code == ErrorCode::UnknownParam)),
+        "{:?}",
+        replies(&out)
+    );
+    assert!(Scenario::from_toml_str("[device]\nparam_schema = 3\n").is_err());
+
+    let mut sim = sim_with(scenario(2)?).map_err(|e| e.to_string())?;
+    assert_eq!(sim.device_info().param_schema_version, 2);
+    assert_eq!(sim.device_info().param_count, 39);
+    let module = sim.module().clone();
+    let mut image = *sim.committed_v2();
+    image
+        .set(ParamId::TEMPERATURE_REFERENCE_C, 20.0)
+        .map_err(|e| format!("{e:?}"))?;
+    for k in 0..3u16 {
+        image
+            .set(
+                ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + k),
+                module.mag_tempco.scale_per_c[usize::from(k)] as f32,
+            )
+            .map_err(|e| format!("{e:?}"))?;
+    }
+    let mut out = Vec::new();
+    for id in 26..39u16 {
+        let bits = image.get_bits(ParamId(id)).ok_or("slot")?;
+        out.extend(sim.handle_bytes(&set(id, bits, 10 + id)));
+    }
+    out.extend(sim.handle_bytes(&cmd(
+        &Message::ParamCommit(ParamCommit {
+            image_crc: image.crc32c(),
+        }),
+        60,
+    )));
+    let r = replies(&out);
+    assert!(
+        r.iter().any(|m| matches!(m, Message::CommitDone(d)
+            if d.status == ErrorCode::Ok && d.stored_crc == image.crc32c())),
+        "{r:?}"
+    );
+    assert!(!r.iter().any(|m| matches!(m, Message::Nak(_))), "{r:?}");
+    assert_eq!(sim.committed_v2(), &image);
+    assert_ne!(image, ParamImageV2::from_v1(image.v1));
+    Ok(())
+}
