@@ -9,7 +9,7 @@ use compassd_model::temperature::{
     Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
 };
 use compassd_model::triad::{misalignment_matrix, ScalarParams};
-use compassd_protocol::{crc32c, ParamId, ParamImage};
+use compassd_protocol::{crc32c, ParamId, ParamImage, ParamImageV2, PARAM_SCHEMA_VERSION_V2};
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -743,6 +743,86 @@ impl CalibrationFile {
         }
     }
 
+    /// The schema-v2 device image (docs/protocol.md 5.6): [`CalibrationFile::device_image`] and the temperature
+    /// slots from `[temperature]` (factory slots, reference 25 °C, when the file has none).
+    pub fn device_image_v2(&self) -> Result<ParamImageV2, ImageError> {
+        let mut image = ParamImageV2::from_v1(self.device_image()?);
+        let Some(m) = self.temperature_model() else {
+            return Ok(image);
+        };
+        let mut slots = vec![(ParamId::TEMPERATURE_REFERENCE_C, m.reference_c)];
+        for (k, v) in (0u16..).zip(m.accel.ks().iter()) {
+            slots.push((ParamId(ParamId::ACCEL_SCALE_TEMPCO_X.0 + k), *v));
+        }
+        for (k, v) in (0u16..).zip(m.accel.kb().iter()) {
+            slots.push((ParamId(ParamId::ACCEL_BIAS_TEMPCO_X.0 + k), *v));
+        }
+        for (k, v) in (0u16..).zip(m.mag.ks().iter()) {
+            slots.push((ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + k), *v));
+        }
+        for (k, v) in (0u16..).zip(m.mag.kb().iter()) {
+            slots.push((ParamId(ParamId::MAG_BIAS_TEMPCO_X.0 + k), *v));
+        }
+        for (id, v) in slots {
+            image.set(id, v as f32).map_err(|code| {
+                ImageError(format!(
+                    "temperature parameter {} = {v} is outside the module's range ({code:?})",
+                    id.0
+                ))
+            })?;
+        }
+        Ok(image)
+    }
+
+    /// Whether the host must compute heading from SAMPLE frames rather than forward the module's HEADING: the
+    /// file has a temperature model and the module (its DEVICE_INFO schema) cannot apply it (schema 1).
+    pub fn host_must_compensate(&self, device_schema: u16) -> bool {
+        self.temperature.is_some() && device_schema < PARAM_SCHEMA_VERSION_V2
+    }
+
+    /// The host's temperature-aware solution for one sample of a v1 module: attitude from raw accelerometer
+    /// counts and the offset-free field reading at `temperature_c`, and whether that temperature is outside the
+    /// calibrated range (`None` without a model or a temperature).
+    pub fn host_attitude_at(
+        &self,
+        accel: &Vector3<f64>,
+        mag: &Vector3<f64>,
+        temperature_c: Option<f64>,
+    ) -> Option<(compassd_model::heading::Attitude, Option<bool>)> {
+        let (c, extrapolated) = self.corrector_at(temperature_c);
+        Some((c.attitude(accel, mag)?, extrapolated))
+    }
+
+    /// Health of one static pose against the temperature-compensated expectation
+    /// ([`compassd_model::temperature::health_at`]): with the file's model, or, for a file without one, the
+    /// prior about `assumed_reference_c` (the temperature the calibration is taken to hold at, e.g. the first
+    /// pose's after the service started). `None` without a known field or an undefined attitude.
+    pub fn pose_health(
+        &self,
+        pose: &compassd_model::pose::Pose,
+        prior: &compassd_model::temperature::TemperatureSettings,
+        assumed_reference_c: Option<f64>,
+    ) -> Option<compassd_model::temperature::HealthExpectation> {
+        let q = self.conditions.field_ut?;
+        let model = self.temperature_model().or_else(|| {
+            let reference_c = assumed_reference_c?;
+            Some(TemperatureModel::from_prior(
+                reference_c,
+                prior,
+                &Vector3::from(self.accel.scale),
+                &Vector3::from(self.mag.scale),
+                1.0,
+            ))
+        });
+        compassd_model::temperature::health_at(
+            &self.corrector(),
+            model.as_ref(),
+            pose,
+            q,
+            self.alignment.dip_deg,
+        )
+    }
+
     /// The module layer alone (what the bench calibration gives, without the vehicle's iron).
     pub fn module_corrector(&self) -> Corrector {
         Corrector {
@@ -794,6 +874,80 @@ mod tests {
             accel: triad(1e-4),
             mag: triad(-3e-3),
         }
+    }
+
+    /// A calibration file computed from a recording made while the module warmed: the v2 image carries the
+    /// model's coefficients, a v1 module needs the host's correction, and health holds across 60 °C.
+    #[test]
+    fn v2_image_host_correction_and_health_from_a_warm_recording() {
+        use compassd_model::truth::{MotionScript, MotionSettings, TemperatureScript, TruthModule};
+        use std::io::Write;
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let raw = dir.path().join("warm.csv");
+        let module = TruthModule::random(9);
+        let mut f =
+            std::io::BufWriter::new(std::fs::File::create(&raw).unwrap_or_else(|e| panic!("{e}")));
+        crate::synth::write_recording(
+            &module,
+            &MotionScript::HandHeld { poses: 40 },
+            MotionSettings {
+                rate_hz: 50.0,
+                temperature_script: Some(TemperatureScript::Heater {
+                    start_c: 0.0,
+                    end_c: 40.0,
+                    rate_c_per_s: 0.25,
+                }),
+                ..MotionSettings::default()
+            },
+            3,
+            &mut f,
+            None,
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        f.flush().unwrap_or_else(|e| panic!("{e}"));
+        let outcome = crate::offline::calibrate_recording(
+            &raw,
+            &crate::calsetup::FieldSource {
+                field_ut: Some(module.environment.field_ut),
+                ..crate::calsetup::FieldSource::default()
+            },
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        let file = outcome.file;
+        let m = file
+            .temperature_model()
+            .unwrap_or_else(|| panic!("no model"));
+        let image = file.device_image_v2().unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(image.reference_c(), m.reference_c as f32);
+        assert_eq!(image.mag_tempco().0[1], m.mag.ks()[1] as f32);
+        assert_eq!(
+            image.v1,
+            file.device_image().unwrap_or_else(|e| panic!("{e}"))
+        );
+        assert!(file.host_must_compensate(1) && !file.host_must_compensate(2));
+        // The module's own v2 correction and the host's agree on a raw reading at 55 °C.
+        let (accel, set, reset) = (
+            [100i16, -200, -16000],
+            [400i16, 150, 700],
+            [-380i16, -170, -650],
+        );
+        let y_m = Vector3::from([0, 1, 2].map(|i| (f64::from(set[i]) - f64::from(reset[i])) / 2.0));
+        let y_a = Vector3::from(accel.map(f64::from));
+        let (host, extrapolated) = file
+            .host_attitude_at(&y_a, &y_m, Some(55.0))
+            .unwrap_or_else(|| panic!("no attitude"));
+        assert_eq!(extrapolated, Some(true));
+        let dev = compassd_model::heading::attitude(
+            &Vector3::from(image.correct_accel_at(accel, 55.0)),
+            &Vector3::from(image.correct_mag_at(set, reset, 55.0)),
+        )
+        .unwrap_or_else(|| panic!("no attitude"));
+        assert!(
+            (host.heading_deg - dev.heading_deg).abs() < 0.01,
+            "{} vs {}",
+            host.heading_deg,
+            dev.heading_deg
+        );
     }
 
     /// The `[temperature]` section gives back the model it was written from, sources included, and refuses a
