@@ -684,7 +684,9 @@ pub fn calibrate_with_temperature(
         Some((sphere(&ra, 1.0).ok()?, sphere(&rm, 1.0).ok()?))
     })();
     let mut first_poses = moved(&first)?;
-    if let Some((sa, sm)) = spheres {
+    // Poses at the reference temperature itself carry no temperature uncertainty to add.
+    let widened = spheres.is_some() && temps.iter().any(|t| *t != reference_c);
+    if let (Some((sa, sm)), true) = (spheres, widened) {
         let field_ut = match settings.field {
             FieldReference::Absolute { field_ut } => field_ut,
             FieldReference::Relative => NOMINAL_FIELD_UT,
@@ -716,7 +718,7 @@ pub fn calibrate_with_temperature(
             p.mag_sigma = widen(&p.mag_sigma, &p.mag, &sm, &temperature.mag, field_ut, dt);
         }
     }
-    let (cal1, _) = calibrate_with_consistency(&first_poses, settings)?;
+    let (cal1, inconsistent1) = calibrate_with_consistency(&first_poses, settings)?;
     // 2. The coefficients, on the poses the first pass used.
     let mut used_mask = vec![true; poses.len()];
     cal1.rejected
@@ -771,13 +773,14 @@ pub fn calibrate_with_temperature(
         accel,
         mag,
     };
-    // 3. Calibrate again with the model (unless it is the first pass's own).
-    let (mut cal, inconsistent) = if model.accel.ks() == first.accel.ks()
+    // 3. Calibrate again with the model, unless the first pass was already exactly that (same coefficients,
+    // noise not widened: every pose at the reference temperature).
+    let same = model.accel.ks() == first.accel.ks()
         && model.accel.kb() == first.accel.kb()
         && model.mag.ks() == first.mag.ks()
-        && model.mag.kb() == first.mag.kb()
-    {
-        calibrate_with_consistency(&moved(&first)?, settings)?
+        && model.mag.kb() == first.mag.kb();
+    let (mut cal, inconsistent) = if same && !widened {
+        (cal1, inconsistent1)
     } else {
         calibrate_with_consistency(&moved(&model)?, settings)?
     };
