@@ -6,8 +6,9 @@
 //!   magnetometer set/reset pair;
 //! * `t,ax,ay,az,mx,my,mz` — an offset-free field reading from any other magnetometer.
 //!
-//! Either may end with a `temperature_c` column. `t` is in seconds and must increase; the accelerometer reports
-//! specific force. A row that does not parse is an error naming its line and column: nothing is guessed.
+//! Either may end with a `temperature_c` column (`calibrate` then fits the temperature model, `apply` corrects
+//! each row at its temperature and adds `temperature_extrapolated`). `t` is in seconds and must increase; the
+//! accelerometer reports specific force. A row that does not parse is an error naming its line and column: nothing is guessed.
 
 use std::io::{Read, Write};
 
