@@ -237,8 +237,14 @@ impl EventReceiver {
 /// What a caller asks the driver task for; the answer comes back on the oneshot.
 enum Command {
     Send(Message, oneshot::Sender<Result<Message, RequestError>>),
-    WriteBack(ParamImage, oneshot::Sender<WriteOutcome>),
+    WriteBack(WriteImage, oneshot::Sender<WriteOutcome>),
     ReadCommitted(oneshot::Sender<Result<Committed, RequestError>>),
+}
+
+/// The image a write-back writes: schema 1's 26 slots, or schema 2's 39 (`docs/protocol.md` 5.6).
+enum WriteImage {
+    V1(ParamImage),
+    V2(Box<compassd_protocol::ParamImageV2>),
 }
 
 /// A waiting caller, by the [`RequestId`] the client gave its request.
@@ -495,8 +501,40 @@ impl DeviceLink {
 
     /// The whole verified write-back of `image` ([`compassd_protocol::Client::write_back`]): its outcome says
     /// exactly what the module holds. `Err` only when the link closed (then nothing is known either).
+    ///
+    /// To a schema-2 module (its DEVICE_INFO, once read) the image goes as a v2 image with factory temperature
+    /// slots (`docs/protocol.md` 5.6, rule 3), since a 26-slot image's CRC is not what such a module checks.
     pub async fn write_back(&mut self, image: ParamImage) -> Result<WriteOutcome, LinkError> {
+        let image = if self.schema_2() {
+            WriteImage::V2(Box::new(compassd_protocol::ParamImageV2::from_v1(image)))
+        } else {
+            WriteImage::V1(image)
+        };
         self.ask(|tx| Command::WriteBack(image, tx)).await
+    }
+
+    /// The verified write-back of a schema-v2 image, temperature coefficients included. To a schema-1 module
+    /// only its first 26 slots can go (the calibration at the reference temperature): the host must then
+    /// correct the temperature itself (rule 2 of 5.6), which [`DeviceLink::module_schema`] tells.
+    pub async fn write_back_v2(
+        &mut self,
+        image: compassd_protocol::ParamImageV2,
+    ) -> Result<WriteOutcome, LinkError> {
+        let image = if self.schema_2() {
+            WriteImage::V2(Box::new(image))
+        } else {
+            WriteImage::V1(image.v1)
+        };
+        self.ask(|tx| Command::WriteBack(image, tx)).await
+    }
+
+    /// The parameter schema the module reported in DEVICE_INFO, once read.
+    pub fn module_schema(&self) -> Option<u16> {
+        self.info.as_ref().map(|i| i.param_schema_version)
+    }
+
+    fn schema_2(&self) -> bool {
+        self.module_schema() == Some(compassd_protocol::PARAM_SCHEMA_VERSION_V2)
     }
 
     /// Reads the committed bank: what the module holds.
@@ -560,7 +598,12 @@ async fn drive(
                 let now = Instant::now().into_std();
                 let (id, waiter) = match command {
                     Command::Send(msg, tx) => (client.send(msg, now), Waiter::Reply(tx)),
-                    Command::WriteBack(image, tx) => (client.write_back(image, now), Waiter::WriteBack(tx)),
+                    Command::WriteBack(WriteImage::V1(image), tx) => {
+                        (client.write_back(image, now), Waiter::WriteBack(tx))
+                    }
+                    Command::WriteBack(WriteImage::V2(image), tx) => {
+                        (client.write_back_v2(&image, now), Waiter::WriteBack(tx))
+                    }
                     Command::ReadCommitted(tx) => (client.read_committed(now), Waiter::Committed(tx)),
                 };
                 waiters.insert(id, waiter);

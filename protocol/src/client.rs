@@ -47,6 +47,7 @@ use crate::decoder::{DecodeError, DecodeStats, Decoder, DEFAULT_IDLE_TIMEOUT};
 use crate::frame::{encode, Frame};
 use crate::message::{Message, ParamBank, ParamCommit, ParamGet, ParamSet};
 use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
+use crate::params_v2::{ParamImageV2, PARAM_COUNT_V2};
 use crate::version::Version;
 
 /// Timing and retry policy.
@@ -224,10 +225,11 @@ enum Phase {
 
 #[derive(Debug, Clone)]
 struct WriteBack {
-    image: ParamImage,
+    /// The new image's slots in id order: 26 (schema 1) or 39 (schema 2).
+    slots: Vec<u32>,
     new_crc: u32,
-    baseline: Option<[u32; PARAM_COUNT]>,
-    read: [u32; PARAM_COUNT],
+    baseline: Option<Vec<u32>>,
+    read: Vec<u32>,
     phase: Phase,
     failure: Option<WriteFailure>,
 }
@@ -300,12 +302,28 @@ impl Client {
     /// Queues a complete, verified write of `image`; it ends with
     /// [`Event::WriteBack`].
     pub fn write_back(&mut self, image: ParamImage, now: Instant) -> RequestId {
+        let slots = (0..PARAM_COUNT as u16)
+            .map(|i| image.get_bits(ParamId(i)).unwrap_or(0))
+            .collect();
+        self.queue_write_back(slots, image.crc32c(), now)
+    }
+
+    /// [`write_back`](Self::write_back) of a schema-v2 image to a schema-2 device (`docs/protocol.md` 5.6):
+    /// the same procedure over all 39 slots, with the CRC of the 156-byte image.
+    pub fn write_back_v2(&mut self, image: &ParamImageV2, now: Instant) -> RequestId {
+        let slots = (0..PARAM_COUNT_V2 as u16)
+            .map(|i| image.get_bits(ParamId(i)).unwrap_or(0))
+            .collect();
+        self.queue_write_back(slots, image.crc32c(), now)
+    }
+
+    fn queue_write_back(&mut self, slots: Vec<u32>, new_crc: u32, now: Instant) -> RequestId {
         let id = self.new_id();
         let wb = WriteBack {
-            image,
-            new_crc: image.crc32c(),
+            read: vec![0; slots.len()],
+            slots,
+            new_crc,
             baseline: None,
-            read: [0; PARAM_COUNT],
             phase: Phase::Baseline(0),
             failure: None,
         };
@@ -504,8 +522,8 @@ impl Client {
                     self.events.push_back(Event::Committed {
                         id,
                         image: image_of(&slots),
-                        crc: image_crc(&slots),
-                        calibration_id: calibration_id(&slots),
+                        crc: image_crc(&slots[..]),
+                        calibration_id: calibration_id(&slots[..]),
                     });
                 }
             },
@@ -579,15 +597,16 @@ fn image_bytes(slots: &[u32; PARAM_COUNT]) -> [u8; PARAM_IMAGE_LEN] {
     bytes
 }
 
-fn image_crc(slots: &[u32; PARAM_COUNT]) -> u32 {
-    crc32c(&image_bytes(slots))
+fn image_crc(slots: &[u32]) -> u32 {
+    let bytes: Vec<u8> = slots.iter().flat_map(|s| s.to_le_bytes()).collect();
+    crc32c(&bytes)
 }
 
 fn image_of(slots: &[u32; PARAM_COUNT]) -> ParamImage {
     ParamImage::from_bytes(&image_bytes(slots))
 }
 
-fn calibration_id(slots: &[u32; PARAM_COUNT]) -> u32 {
+fn calibration_id(slots: &[u32]) -> u32 {
     slots
         .get(usize::from(ParamId::CALIBRATION_ID.0))
         .copied()
@@ -598,7 +617,11 @@ const LAST_ID: u16 = PARAM_COUNT as u16 - 1;
 
 impl WriteBack {
     fn bits(&self, id: u16) -> u32 {
-        self.image.get_bits(ParamId(id)).unwrap_or(0)
+        self.slots.get(usize::from(id)).copied().unwrap_or(0)
+    }
+
+    fn last_id(&self) -> u16 {
+        u16::try_from(self.slots.len().saturating_sub(1)).unwrap_or(u16::MAX)
     }
 
     /// Attempts for the current phase's command: twice as many on the doubt
@@ -662,7 +685,7 @@ impl WriteBack {
                 calibration_id,
             };
         }
-        match self.baseline.map(|b| image_crc(&b)) {
+        match self.baseline.as_deref().map(image_crc) {
             Some(prev) if prev == crc => WriteOutcome::PreviousInForce {
                 crc,
                 calibration_id,
@@ -680,14 +703,15 @@ impl WriteBack {
     /// Applies the result of the current phase's command; `Some` when the
     /// write-back is over.
     fn advance(&mut self, outcome: Outcome) -> Option<WriteOutcome> {
-        let next = |id: u16| (id < LAST_ID).then_some(id + 1);
+        let last = self.last_id();
+        let next = |id: u16| (id < last).then_some(id + 1);
         match (self.phase, outcome) {
             (Phase::Baseline(id), Outcome::Reply(m)) => {
                 self.store_read(id, &m);
                 match next(id) {
                     Some(n) => self.phase = Phase::Baseline(n),
                     None => {
-                        self.baseline = Some(self.read);
+                        self.baseline = Some(self.read.clone());
                         self.phase = Phase::Discard;
                     }
                 }

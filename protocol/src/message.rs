@@ -311,8 +311,8 @@ impl DeviceInfo {
 
     /// The check a host makes wherever it opens a device, before sending any
     /// other command (`docs/protocol.md` 4.4): the same protocol major, a
-    /// parameter schema this crate knows, and the parameter count that
-    /// schema defines. A device that reports 27 parameters under schema 1
+    /// parameter schema this crate knows (1, or 2 of 5.6), and the parameter
+    /// count that schema defines. A device that reports 27 parameters under schema 1
     /// is not a schema-1 device, whatever it says, and writing a 26-slot
     /// image to it would commit something neither side can describe.
     pub fn check_compatible(&self) -> Result<(), Incompatibility> {
@@ -322,17 +322,22 @@ impl DeviceInfo {
                 host: Version::CURRENT,
             });
         }
-        if self.param_schema_version != PARAM_SCHEMA_VERSION {
-            return Err(Incompatibility::Schema {
-                device: self.param_schema_version,
-                host: PARAM_SCHEMA_VERSION,
-            });
-        }
-        if usize::from(self.param_count) != PARAM_COUNT {
+        // Schema 2 (docs/protocol.md 5.6) is schema 1 with the temperature slots appended.
+        let expected = match self.param_schema_version {
+            PARAM_SCHEMA_VERSION => PARAM_COUNT,
+            crate::params_v2::PARAM_SCHEMA_VERSION_V2 => crate::params_v2::PARAM_COUNT_V2,
+            _ => {
+                return Err(Incompatibility::Schema {
+                    device: self.param_schema_version,
+                    host: crate::params_v2::PARAM_SCHEMA_VERSION_V2,
+                })
+            }
+        };
+        if usize::from(self.param_count) != expected {
             return Err(Incompatibility::ParamCount {
                 schema: self.param_schema_version,
                 device: self.param_count,
-                expected: PARAM_COUNT as u16,
+                expected: expected as u16,
             });
         }
         Ok(())
@@ -361,7 +366,7 @@ pub enum Incompatibility {
     #[error("the module speaks protocol {device}; this host speaks {host} (a different major)")]
     ProtocolMajor { device: Version, host: Version },
     /// The device's parameter schema is not one this host knows.
-    #[error("the module's parameter schema is {device}; this host knows schema {host}")]
+    #[error("the module's parameter schema is {device}; this host knows schemas 1 to {host}")]
     Schema { device: u16, host: u16 },
     /// The schema is known but the device reports a different parameter count.
     #[error("the module reports {device} parameters under schema {schema}, which has {expected}")]

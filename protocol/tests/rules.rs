@@ -190,13 +190,32 @@ fn check_compatible_names_the_reason() {
             host: Version::CURRENT
         })
     );
+    // Schema 2 (5.6) is known, with its own count; schema 3 is not.
     let schema2 = DeviceInfo {
         param_schema_version: 2,
         ..info()
     };
     assert_eq!(
         schema2.check_compatible(),
-        Err(Incompatibility::Schema { device: 2, host: 1 })
+        Err(Incompatibility::ParamCount {
+            schema: 2,
+            device: 26,
+            expected: 39
+        })
+    );
+    let schema2 = DeviceInfo {
+        param_schema_version: 2,
+        param_count: 39,
+        ..info()
+    };
+    assert_eq!(schema2.check_compatible(), Ok(()));
+    let schema3 = DeviceInfo {
+        param_schema_version: 3,
+        ..info()
+    };
+    assert_eq!(
+        schema3.check_compatible(),
+        Err(Incompatibility::Schema { device: 3, host: 2 })
     );
     let count27 = DeviceInfo {
         param_count: 27,

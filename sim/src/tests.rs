@@ -1053,3 +1053,51 @@ fn schema_2_device_commits_temperature_coefficients() -> Result<(), String> {
     assert_ne!(image, ParamImageV2::from_v1(image.v1));
     Ok(())
 }
+
+/// The host's verified write-back of a schema-v2 image ([`compassd_protocol::Client::write_back_v2`]) against a
+/// schema-2 device: every slot staged, verified, committed with the 156-byte image's CRC and read back.
+#[test]
+fn host_write_back_v2_is_verified_on_a_schema_2_device() -> Result<(), String> {
+    use compassd_protocol::{Client, Event, ParamImageV2, WriteOutcome};
+    let scenario = Scenario::from_toml_str("[device]\nparam_schema = 2\nautostart = false\n")
+        .map_err(|e| e.to_string())?;
+    let mut sim = sim_with(scenario).map_err(|e| e.to_string())?;
+    let mut image = ParamImageV2::from_v1(*sim.factory_image());
+    image.v1.set_calibration_id(0xC0DE_0002);
+    image
+        .set(ParamId::TEMPERATURE_REFERENCE_C, 21.0)
+        .map_err(|e| format!("{e:?}"))?;
+    image
+        .set(ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + 2), -0.0031)
+        .map_err(|e| format!("{e:?}"))?;
+    image
+        .set(ParamId(ParamId::ACCEL_BIAS_TEMPCO_X.0), 7.5)
+        .map_err(|e| format!("{e:?}"))?;
+    let mut client = Client::default();
+    let now = std::time::Instant::now();
+    client.write_back_v2(&image, now);
+    let mut outcome = None;
+    for _ in 0..1000 {
+        while let Some(bytes) = client.poll_transmit() {
+            let reply = sim.handle_bytes(&bytes);
+            client.handle_bytes(&reply, now);
+        }
+        while let Some(e) = client.poll_event() {
+            if let Event::WriteBack { outcome: o, .. } = e {
+                outcome = Some(o);
+            }
+        }
+        if outcome.is_some() || client.is_idle() {
+            break;
+        }
+    }
+    assert_eq!(
+        outcome,
+        Some(WriteOutcome::NewInForce {
+            crc: image.crc32c(),
+            calibration_id: 0xC0DE_0002
+        })
+    );
+    assert_eq!(sim.committed_v2(), &image);
+    Ok(())
+}

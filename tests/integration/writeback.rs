@@ -88,3 +88,50 @@ async fn power_loss_between_stage_and_commit_keeps_the_previous_calibration() {
     assert!(text.contains("previous calibration"), "{text}");
     assert_previous_kept(boot, &previous);
 }
+
+/// A schema-2 module (docs/protocol.md 5.6) on a pty: the host finds it compatible, writes a v2 image with
+/// temperature coefficients through the verified write-back, and the module's flash holds exactly it; a v1
+/// image written to it goes with factory temperature slots.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_schema_2_module_takes_a_verified_v2_image() {
+    use compassd_protocol::{ParamImageV2, WriteOutcome};
+    let dir = tempfile::tempdir().unwrap();
+    let scenario = Scenario::from_toml_str("[device]\nparam_schema = 2\n").unwrap();
+    let sim = start_scenario(dir.path(), scenario, 5, 20.0).await;
+    let (mut link, _events) = connect(&sim);
+    let info = link.device_info_compatible().await.unwrap();
+    assert_eq!((info.param_schema_version, info.param_count), (2, 39));
+    assert_eq!(link.module_schema(), Some(2));
+    let mut image = ParamImageV2::from_v1(previous_image());
+    image.set(ParamId::TEMPERATURE_REFERENCE_C, 22.5).unwrap();
+    image
+        .set(ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + 1), -0.00305)
+        .unwrap();
+    let outcome = link.write_back_v2(image).await.unwrap();
+    assert_eq!(
+        outcome,
+        WriteOutcome::NewInForce {
+            crc: image.crc32c(),
+            calibration_id: 0x5eed_cafe
+        }
+    );
+    let mut v1 = previous_image();
+    v1.set_calibration_id(0x5eed_0001);
+    let outcome = link.write_back(v1).await.unwrap();
+    let as_v2 = ParamImageV2::from_v1(v1);
+    assert_eq!(
+        outcome,
+        WriteOutcome::NewInForce {
+            crc: as_v2.crc32c(),
+            calibration_id: 0x5eed_0001
+        }
+    );
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+    match FlashStore::new(&sim.flash).boot() {
+        BootImage::Valid {
+            v2: Some(stored), ..
+        } => assert_eq!(*stored, as_v2),
+        other => panic!("flash after the v2 writes: {other:?}"),
+    }
+}
