@@ -238,7 +238,7 @@ impl EventReceiver {
 enum Command {
     Send(Message, oneshot::Sender<Result<Message, RequestError>>),
     WriteBack(WriteImage, oneshot::Sender<WriteOutcome>),
-    ReadCommitted(oneshot::Sender<Result<Committed, RequestError>>),
+    ReadCommitted(bool, oneshot::Sender<Result<Committed, RequestError>>),
 }
 
 /// The image a write-back writes: schema 1's 26 slots, or schema 2's 39 (`docs/protocol.md` 5.6).
@@ -263,6 +263,8 @@ pub struct Committed {
     pub crc: u32,
     /// The `calibration_id` slot (0 = factory values).
     pub calibration_id: u32,
+    /// A schema-2 module's whole image, temperature slots included (then `crc` is the 156-byte image's).
+    pub v2: Option<compassd_protocol::ParamImageV2>,
 }
 
 /// The host end of a module link: a handle to the driver task, which owns the sans-IO
@@ -537,10 +539,12 @@ impl DeviceLink {
         self.module_schema() == Some(compassd_protocol::PARAM_SCHEMA_VERSION_V2)
     }
 
-    /// Reads the committed bank: what the module holds.
+    /// Reads the committed bank: what the module holds (all 39 slots of a schema-2 module, whose CRC then
+    /// covers them, as its COMMIT_DONE does).
     pub async fn read_committed(&mut self) -> Result<Committed, LinkError> {
         let what = "reading the committed parameters";
-        self.ask(Command::ReadCommitted)
+        let v2 = self.schema_2();
+        self.ask(|tx| Command::ReadCommitted(v2, tx))
             .await?
             .map_err(|e| self.request_error(what, e))
     }
@@ -604,7 +608,8 @@ async fn drive(
                     Command::WriteBack(WriteImage::V2(image), tx) => {
                         (client.write_back_v2(&image, now), Waiter::WriteBack(tx))
                     }
-                    Command::ReadCommitted(tx) => (client.read_committed(now), Waiter::Committed(tx)),
+                    Command::ReadCommitted(false, tx) => (client.read_committed(now), Waiter::Committed(tx)),
+                    Command::ReadCommitted(true, tx) => (client.read_committed_v2(now), Waiter::Committed(tx)),
                 };
                 waiters.insert(id, waiter);
             }
@@ -673,6 +678,22 @@ fn dispatch(
                     image,
                     crc,
                     calibration_id,
+                    v2: None,
+                }));
+            }
+        }
+        Event::CommittedV2 {
+            id,
+            image,
+            crc,
+            calibration_id,
+        } => {
+            if let Some(Waiter::Committed(tx)) = waiters.remove(&id) {
+                let _ = tx.send(Ok(Committed {
+                    image: image.v1,
+                    crc,
+                    calibration_id,
+                    v2: Some(image),
                 }));
             }
         }

@@ -47,7 +47,7 @@ use crate::decoder::{DecodeError, DecodeStats, Decoder, DEFAULT_IDLE_TIMEOUT};
 use crate::frame::{encode, Frame};
 use crate::message::{Message, ParamBank, ParamCommit, ParamGet, ParamSet};
 use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
-use crate::params_v2::{ParamImageV2, PARAM_COUNT_V2};
+use crate::params_v2::{ParamImageV2, PARAM_COUNT_V2, PARAM_IMAGE_LEN_V2};
 use crate::version::Version;
 
 /// Timing and retry policy.
@@ -189,6 +189,14 @@ pub enum Event {
     /// A frame that answers nothing outstanding: SAMPLE, HEADING, STATUS,
     /// or a late reply.
     Frame(Frame),
+    /// The committed bank of a schema-2 device, read by [`Client::read_committed_v2`]: all 39 slots and the
+    /// CRC of the 156-byte image (what its COMMIT_DONE reports).
+    CommittedV2 {
+        id: RequestId,
+        image: ParamImageV2,
+        crc: u32,
+        calibration_id: u32,
+    },
     /// A CRC-valid frame of another major: the peer speaks an incompatible
     /// protocol (`docs/protocol.md` 6).
     ForeignVersion { version: Version },
@@ -240,6 +248,8 @@ enum Job {
     WriteBack(Box<WriteBack>),
     /// Reading the committed bank: the slots read so far, the next id.
     ReadCommitted(Box<[u32; PARAM_COUNT]>, u16),
+    /// Reading a schema-2 device's committed bank (39 slots).
+    ReadCommittedV2(Vec<u32>, u16),
 }
 
 /// The sans-IO host client. See the module documentation.
@@ -338,6 +348,15 @@ impl Client {
         let id = self.new_id();
         self.queue
             .push_back((id, Job::ReadCommitted(Box::new([0; PARAM_COUNT]), 0)));
+        self.pump(now);
+        id
+    }
+
+    /// Reads the 39 slots of a schema-2 device's committed bank. Ends with [`Event::CommittedV2`].
+    pub fn read_committed_v2(&mut self, now: Instant) -> RequestId {
+        let id = self.new_id();
+        self.queue
+            .push_back((id, Job::ReadCommittedV2(vec![0; PARAM_COUNT_V2], 0)));
         self.pump(now);
         id
     }
@@ -460,7 +479,9 @@ impl Client {
             let (message, attempts) = match &job {
                 Job::Single(m) => (m.clone(), self.config.attempts),
                 Job::WriteBack(wb) => (wb.command(), wb.attempts(&self.config)),
-                Job::ReadCommitted(_, next) => (read_committed(*next), self.config.attempts),
+                Job::ReadCommitted(_, next) | Job::ReadCommittedV2(_, next) => {
+                    (read_committed(*next), self.config.attempts)
+                }
             };
             self.start_exchange(id, job, message, attempts, now);
         }
@@ -524,6 +545,32 @@ impl Client {
                         image: image_of(&slots),
                         crc: image_crc(&slots[..]),
                         calibration_id: calibration_id(&slots[..]),
+                    });
+                }
+            },
+            Job::ReadCommittedV2(mut slots, next) => match outcome {
+                Outcome::Failed(error) => self.events.push_back(Event::Failed { id, error }),
+                Outcome::Reply(message) => {
+                    if let (Message::ParamValue(v), Some(slot)) =
+                        (&message, slots.get_mut(usize::from(next)))
+                    {
+                        *slot = v.value_bits;
+                    }
+                    if usize::from(next) + 1 < slots.len() {
+                        let job = Job::ReadCommittedV2(slots, next + 1);
+                        let attempts = self.config.attempts;
+                        self.start_exchange(id, job, read_committed(next + 1), attempts, now);
+                        return;
+                    }
+                    let bytes: Vec<u8> = slots.iter().flat_map(|s| s.to_le_bytes()).collect();
+                    let image = <&[u8; PARAM_IMAGE_LEN_V2]>::try_from(bytes.as_slice())
+                        .map(ParamImageV2::from_bytes)
+                        .unwrap_or_else(|_| ParamImageV2::from_v1(image_of(&[0; PARAM_COUNT])));
+                    self.events.push_back(Event::CommittedV2 {
+                        id,
+                        image,
+                        crc: image_crc(&slots),
+                        calibration_id: calibration_id(&slots),
                     });
                 }
             },

@@ -126,6 +126,9 @@ async fn a_schema_2_module_takes_a_verified_v2_image() {
             calibration_id: 0x5eed_0001
         }
     );
+    let read = link.read_committed().await.unwrap();
+    assert_eq!(read.v2, Some(as_v2));
+    assert_eq!(read.crc, as_v2.crc32c());
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
     match FlashStore::new(&sim.flash).boot() {
