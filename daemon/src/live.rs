@@ -17,7 +17,7 @@ use crate::calfile::{CalibrationFile, FailedGate, ImageError};
 use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
 use crate::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
-use compassd_host::writeback::{write_image, Verified, WriteError};
+use compassd_host::writeback::{write_image_v2, Verified, WriteError};
 use compassd_model::calibrate::FieldReference;
 
 /// Settings of a live calibration.
@@ -337,10 +337,11 @@ pub async fn calibrate_live(
     if !outcome.failed_gates.is_empty() {
         return Err(LiveError::GatesFailed(outcome.failed_gates));
     }
+    // A schema-2 module takes the temperature coefficients too (docs/protocol.md 5.6).
     let image = if opts.dry_run {
         None
     } else {
-        Some(file.device_image()?)
+        Some(file.device_image_v2()?)
     };
     let mut outcome = LiveOutcome {
         file,
@@ -353,7 +354,7 @@ pub async fn calibrate_live(
         device,
     };
     if let Some(image) = image {
-        match write_image(link, &image).await {
+        match write_image_v2(link, &image).await {
             Ok(w) => outcome.write = Some(w),
             Err(e) => {
                 return Err(LiveError::Write(Box::new(WriteFailed {

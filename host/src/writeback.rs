@@ -126,12 +126,17 @@ fn unknown_text(r: UnknownReason) -> String {
 
 /// The verdict of a write-back as a result.
 pub fn verdict(outcome: WriteOutcome) -> Result<Verified, WriteError> {
+    verdict_of(outcome, PARAM_COUNT)
+}
+
+/// [`verdict`] of a write-back of `parameters` slots (39 for a schema-2 image).
+fn verdict_of(outcome: WriteOutcome, parameters: usize) -> Result<Verified, WriteError> {
     match outcome {
         WriteOutcome::NewInForce {
             crc,
             calibration_id,
         } => Ok(Verified {
-            parameters: PARAM_COUNT,
+            parameters,
             stored_crc: crc,
             calibration_id,
         }),
@@ -158,6 +163,27 @@ pub async fn write_image(
 ) -> Result<Verified, WriteError> {
     match link.write_back(*image).await {
         Ok(outcome) => verdict(outcome),
+        Err(e) => Err(WriteError::Unknown {
+            reason: e.to_string(),
+            port: "PORT".into(),
+        }),
+    }
+}
+
+/// Writes a schema-v2 image (`docs/protocol.md` 5.6) with the same procedure: all 39 slots to a schema-2
+/// module; to a schema-1 module only the first 26 (the calibration at its reference temperature; the host then
+/// corrects the temperature itself).
+pub async fn write_image_v2(
+    link: &mut DeviceLink,
+    image: &compassd_protocol::ParamImageV2,
+) -> Result<Verified, WriteError> {
+    let parameters = if link.module_schema() == Some(compassd_protocol::PARAM_SCHEMA_VERSION_V2) {
+        compassd_protocol::PARAM_COUNT_V2
+    } else {
+        PARAM_COUNT
+    };
+    match link.write_back_v2(*image).await {
+        Ok(outcome) => verdict_of(outcome, parameters),
         Err(e) => Err(WriteError::Unknown {
             reason: e.to_string(),
             port: "PORT".into(),
