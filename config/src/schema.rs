@@ -268,6 +268,16 @@ section! {
         timeout_s: u64 = 600, Rule::Int { min: 10, max: 86_400 };
         /// Compute and report a calibration but never write it to the device.
         dry_run: bool = false, Rule::Text("true or false");
+        /// Model temperature (first-order sensitivity and bias tempco per axis) when the poses have temperatures.
+        temperature_model: bool = true, Rule::Text("true or false");
+        /// Prior of the AMR sensitivity tempco, % per °C, every axis: held where the poses do not determine it.
+        prior_mag_scale_tempco_pct_per_c: f64 = -0.3, Rule::Float { min: -2.0, max: 2.0 };
+        /// 1σ of that prior, % per °C: a coefficient is fitted when the poses know it to half this.
+        prior_mag_scale_tempco_sigma_pct_per_c: f64 = 0.05, Rule::Float { min: 0.0001, max: 2.0 };
+        /// Prior of the accelerometer bias tempco, mg per °C, every axis.
+        prior_accel_bias_tempco_mg_per_c: f64 = 0.0, Rule::Float { min: -10.0, max: 10.0 };
+        /// 1σ of that prior, mg per °C.
+        prior_accel_bias_tempco_sigma_mg_per_c: f64 = 0.5, Rule::Float { min: 0.001, max: 10.0 };
     }
 }
 

@@ -29,8 +29,28 @@ pub fn pipeline_settings(
             max_heading_error_deg: cfg.max_heading_error_deg,
             max_residual_pct: cfg.max_residual_pct,
         },
+        temperature: temperature_settings(cfg),
         ..PipelineSettings::new(refs.settings)
     }
+}
+
+/// The temperature model's prior from the `[calibration]` table (the model's defaults for what it does not
+/// set: accelerometer sensitivity 0 ± 0.02 %/°C, magnetometer bias 0 ± 0.01 µT/°C beyond the sensitivity).
+pub fn temperature_settings(
+    cfg: &compassd_config::CalibrationConfig,
+) -> compassd_model::temperature::TemperatureSettings {
+    use compassd_model::temperature::TemperatureSettings;
+    let d = TemperatureSettings::default();
+    let mg = 1e-3 * STANDARD_GRAVITY_MPS2;
+    let mut t = TemperatureSettings {
+        enabled: cfg.temperature_model,
+        ..d
+    };
+    t.mag.scale_per_c = nalgebra::Vector3::repeat(cfg.prior_mag_scale_tempco_pct_per_c / 100.0);
+    t.mag.scale_sigma_per_c = cfg.prior_mag_scale_tempco_sigma_pct_per_c / 100.0;
+    t.accel.bias_per_c = nalgebra::Vector3::repeat(cfg.prior_accel_bias_tempco_mg_per_c * mg);
+    t.accel.bias_sigma_per_c = cfg.prior_accel_bias_tempco_sigma_mg_per_c * mg;
+    t
 }
 
 /// The declination and the field the `[location]` table implies: the explicit values where given, otherwise
@@ -236,4 +256,30 @@ pub fn load_calibration(path: &Path) -> Result<CalibrationFile, SetupError> {
         path: path.to_owned(),
         source,
     })
+}
+
+#[cfg(test)]
+mod temperature_tests {
+    use super::*;
+
+    /// The `[calibration]` defaults are the model's own prior; a table can change it or turn the model off.
+    #[test]
+    fn the_configured_prior_reaches_the_pipeline() {
+        use compassd_model::temperature::TemperatureSettings;
+        let d = TemperatureSettings::default();
+        let t = temperature_settings(&compassd_config::CalibrationConfig::default());
+        assert!(t.enabled);
+        assert!((t.mag.scale_per_c - d.mag.scale_per_c).norm() < 1e-15);
+        assert!((t.mag.scale_sigma_per_c - d.mag.scale_sigma_per_c).abs() < 1e-15);
+        assert!((t.accel.bias_sigma_per_c - d.accel.bias_sigma_per_c).abs() < 1e-15);
+        assert_eq!(t.accel.bias_per_c, d.accel.bias_per_c);
+        let cfg = compassd_config::CalibrationConfig {
+            temperature_model: false,
+            prior_mag_scale_tempco_pct_per_c: -0.25,
+            ..compassd_config::CalibrationConfig::default()
+        };
+        let t = temperature_settings(&cfg);
+        assert!(!t.enabled);
+        assert!((t.mag.scale_per_c.x + 0.0025).abs() < 1e-15);
+    }
 }
