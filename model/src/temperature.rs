@@ -627,7 +627,9 @@ fn observations(poses: &[&Pose], mag: bool) -> Vec<Observation> {
 ///    alignment, gates);
 /// 2. on the poses that calibration used, each triad's coefficients are fitted where the poses determine them
 ///    ([`fit_triad_temperature`]) and held at the prior otherwise;
-/// 3. every pose is moved to `T₀` with that model and calibrated again: the result, with
+/// 3. every pose is moved to `T₀` with that model and calibrated again; when that calibration uses other
+///    poses than the fit did (a disturbance the first pass's wider noise let through), steps 2 and 3 repeat on
+///    its poses until they no longer change (at most [`MAX_TEMPERATURE_ROUNDS`] more rounds). The result has
 ///    [`Calibration::temperature`] set and the range of the poses used.
 ///
 /// Without temperatures (or with the model off) it is [`calibrate_with_consistency`], and
@@ -719,79 +721,95 @@ pub fn calibrate_with_temperature(
         }
     }
     let (cal1, inconsistent1) = calibrate_with_consistency(&first_poses, settings)?;
-    // 2. The coefficients, on the poses the first pass used.
-    let mut used_mask = vec![true; poses.len()];
-    cal1.rejected
-        .iter()
-        .for_each(|r| used_mask[r.pose_index] = false);
-    let used: Vec<&Pose> = poses
-        .iter()
-        .zip(&used_mask)
-        .filter_map(|(p, u)| u.then_some(p))
-        .collect();
-    let dt: Vec<f64> = (0..poses.len())
-        .filter(|&i| used_mask[i])
-        .map(|i| temps[i] - reference_c)
-        .collect();
+    // 2. The coefficients, on the poses the previous pass used; 3. calibrate again with them. A disturbance
+    // the first pass's wider noise let through is caught by the next pass: then the coefficients are fitted
+    // again without it, until the poses used no longer change (a clean pose wrongly left out comes back).
+    let mask_of = |cal: &Calibration| {
+        let mut mask = vec![true; poses.len()];
+        cal.rejected.iter().for_each(|r| mask[r.pose_index] = false);
+        mask
+    };
     let prior_a = PriorCounts::new(&temperature.accel, &cal1.accel.params.scale, 1.0);
     let prior_m = PriorCounts::new(&temperature.mag, &cal1.mag.params.scale, mag_unit_per_ut);
-    let fit = |triad: Triad, mag: bool, q: f64, start: &ScalarParams, prior: &PriorCounts| {
-        fit_triad_temperature(
-            &observations(&used, mag),
-            &dt,
-            q,
-            start,
-            prior,
-            temperature.determined_ratio,
-        )
-        .map(|(t, _)| t)
-        .map_err(|e| CalibrationError::Fit {
-            triad,
-            source: match e {
-                TemperatureError::Fit { source } => source,
-                other => FitError::NoConvergence(other.to_string()),
-            },
+    let fit_on = |mask: &[bool],
+                  start: &Calibration|
+     -> Result<TemperatureModel, CalibrationError> {
+        let used: Vec<&Pose> = poses
+            .iter()
+            .zip(mask)
+            .filter_map(|(p, u)| u.then_some(p))
+            .collect();
+        let dt: Vec<f64> = (0..poses.len())
+            .filter(|&i| mask[i])
+            .map(|i| temps[i] - reference_c)
+            .collect();
+        let fit = |triad: Triad, mag: bool, q: f64, start: &ScalarParams, prior: &PriorCounts| {
+            fit_triad_temperature(
+                &observations(&used, mag),
+                &dt,
+                q,
+                start,
+                prior,
+                temperature.determined_ratio,
+            )
+            .map(|(t, _)| t)
+            .map_err(|e| CalibrationError::Fit {
+                triad,
+                source: match e {
+                    TemperatureError::Fit { source } => source,
+                    other => FitError::NoConvergence(other.to_string()),
+                },
+            })
+        };
+        Ok(TemperatureModel {
+            reference_c,
+            range_c: first.range_c,
+            accel: fit(
+                Triad::Accelerometer,
+                false,
+                settings.gravity_mps2,
+                &start.accel.params,
+                &prior_a,
+            )?,
+            mag: fit(
+                Triad::Magnetometer,
+                true,
+                start.mag.quality.reference,
+                &start.mag.params,
+                &prior_m,
+            )?,
         })
     };
-    let accel = fit(
-        Triad::Accelerometer,
-        false,
-        settings.gravity_mps2,
-        &cal1.accel.params,
-        &prior_a,
-    )?;
-    let mag = fit(
-        Triad::Magnetometer,
-        true,
-        cal1.mag.quality.reference,
-        &cal1.mag.params,
-        &prior_m,
-    )?;
-    let mut model = TemperatureModel {
-        reference_c,
-        range_c: first.range_c,
-        accel,
-        mag,
-    };
-    // 3. Calibrate again with the model, unless the first pass was already exactly that (same coefficients,
-    // noise not widened: every pose at the reference temperature).
+    let mut mask = mask_of(&cal1);
+    let mut model = fit_on(&mask, &cal1)?;
+    // Unless the first pass was already exactly this (same coefficients, noise not widened: every pose at the
+    // reference temperature).
     let same = model.accel.ks() == first.accel.ks()
         && model.accel.kb() == first.accel.kb()
         && model.mag.ks() == first.mag.ks()
         && model.mag.kb() == first.mag.kb();
-    let (mut cal, inconsistent) = if same && !widened {
+    let (mut cal, mut inconsistent) = if same && !widened {
         (cal1, inconsistent1)
     } else {
         calibrate_with_consistency(&moved(&model)?, settings)?
     };
-    let mut used_mask = vec![true; poses.len()];
-    cal.rejected
-        .iter()
-        .for_each(|r| used_mask[r.pose_index] = false);
-    model.range_c = range(&mut (0..poses.len()).filter(|&i| used_mask[i]));
+    for _ in 0..MAX_TEMPERATURE_ROUNDS {
+        let next = mask_of(&cal);
+        if next == mask {
+            break;
+        }
+        mask = next;
+        model = fit_on(&mask, &cal)?;
+        (cal, inconsistent) = calibrate_with_consistency(&moved(&model)?, settings)?;
+    }
+    let used = mask_of(&cal);
+    model.range_c = range(&mut (0..poses.len()).filter(|&i| used[i]));
     cal.temperature = Some(model);
     Ok((cal, inconsistent))
 }
+
+/// Rounds of "fit the coefficients on the poses used, calibrate again" after the first.
+pub const MAX_TEMPERATURE_ROUNDS: usize = 3;
 
 /// What the health check of a pose sees once the temperature is accounted for (see [`health_at`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -1112,6 +1130,54 @@ mod tests {
         assert!(worst_plain > 3.0, "uncompensated worst {worst_plain} %");
         assert!(worst_field < 3.0, "compensated worst {worst_field} %");
         assert!(worst_dip < 2.0, "dip worst {worst_dip}°");
+    }
+
+    /// Disturbed poses in a warming recording are still rejected (the first pass widens the noise by the prior's
+    /// uncertainty only), and the coefficients are still fitted from the clean ones.
+    #[test]
+    fn magnets_near_warming_poses_are_rejected() {
+        let module = TruthModule::random(22);
+        let env = module.environment;
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut stations = MotionScript::HandHeld { poses: 60 }.stations(&mut rng);
+        for i in [5, 23, 41] {
+            stations[i].disturbance_ut = [6.0, -4.0, 3.0];
+        }
+        let settings = MotionSettings {
+            temperature_script: Some(TemperatureScript::Heater {
+                start_c: 0.0,
+                end_c: 40.0,
+                rate_c_per_s: 0.15,
+            }),
+            rate_hz: 50.0,
+            ..MotionSettings::default()
+        };
+        let mut det = crate::pose::PoseDetector::new(crate::pose::DetectorSettings::default());
+        for s in SampleStream::from_stations_seeded(module.clone(), stations, settings, 6) {
+            det.push(crate::evaluate::to_sample(&s));
+        }
+        det.finish();
+        let poses = det.poses().to_vec();
+        assert_eq!(poses.len(), 60);
+        let cal_settings = CalibrationSettings {
+            gravity_mps2: env.gravity_mps2,
+            field: FieldReference::Absolute {
+                field_ut: env.field_ut,
+            },
+            ..CalibrationSettings::default()
+        };
+        let (cal, inconsistent) =
+            calibrate_with_temperature(&poses, &cal_settings, &TemperatureSettings::default())
+                .unwrap();
+        let rejected: Vec<usize> = cal.rejected.iter().map(|r| r.pose_index).collect();
+        assert_eq!(rejected, [5, 23, 41]);
+        assert!(inconsistent.is_none(), "{inconsistent:?}");
+        let t = cal.temperature.unwrap();
+        assert!(t
+            .mag
+            .scale_per_c
+            .iter()
+            .all(|c| c.source == CoefficientSource::Fitted));
     }
 
     /// The whole calibration: a module with temperature coefficients, hand-held over a heater's 0-40 °C.
