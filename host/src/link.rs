@@ -237,8 +237,14 @@ impl EventReceiver {
 /// What a caller asks the driver task for; the answer comes back on the oneshot.
 enum Command {
     Send(Message, oneshot::Sender<Result<Message, RequestError>>),
-    WriteBack(ParamImage, oneshot::Sender<WriteOutcome>),
-    ReadCommitted(oneshot::Sender<Result<Committed, RequestError>>),
+    WriteBack(WriteImage, oneshot::Sender<WriteOutcome>),
+    ReadCommitted(bool, oneshot::Sender<Result<Committed, RequestError>>),
+}
+
+/// The image a write-back writes: schema 1's 26 slots, or schema 2's 39 (`docs/protocol.md` 5.6).
+enum WriteImage {
+    V1(ParamImage),
+    V2(Box<compassd_protocol::ParamImageV2>),
 }
 
 /// A waiting caller, by the [`RequestId`] the client gave its request.
@@ -257,6 +263,8 @@ pub struct Committed {
     pub crc: u32,
     /// The `calibration_id` slot (0 = factory values).
     pub calibration_id: u32,
+    /// A schema-2 module's whole image, temperature slots included (then `crc` is the 156-byte image's).
+    pub v2: Option<compassd_protocol::ParamImageV2>,
 }
 
 /// The host end of a module link: a handle to the driver task, which owns the sans-IO
@@ -495,14 +503,48 @@ impl DeviceLink {
 
     /// The whole verified write-back of `image` ([`compassd_protocol::Client::write_back`]): its outcome says
     /// exactly what the module holds. `Err` only when the link closed (then nothing is known either).
+    ///
+    /// To a schema-2 module (its DEVICE_INFO, once read) the image goes as a v2 image with factory temperature
+    /// slots (`docs/protocol.md` 5.6, rule 3), since a 26-slot image's CRC is not what such a module checks.
     pub async fn write_back(&mut self, image: ParamImage) -> Result<WriteOutcome, LinkError> {
+        let image = if self.schema_2() {
+            WriteImage::V2(Box::new(compassd_protocol::ParamImageV2::from_v1(image)))
+        } else {
+            WriteImage::V1(image)
+        };
         self.ask(|tx| Command::WriteBack(image, tx)).await
     }
 
-    /// Reads the committed bank: what the module holds.
+    /// The verified write-back of a schema-v2 image, temperature coefficients included. To a schema-1 module
+    /// only its first 26 slots can go (the calibration at the reference temperature): the host must then
+    /// correct the temperature itself (rule 2 of 5.6), which [`DeviceLink::module_schema`] tells.
+    pub async fn write_back_v2(
+        &mut self,
+        image: compassd_protocol::ParamImageV2,
+    ) -> Result<WriteOutcome, LinkError> {
+        let image = if self.schema_2() {
+            WriteImage::V2(Box::new(image))
+        } else {
+            WriteImage::V1(image.v1)
+        };
+        self.ask(|tx| Command::WriteBack(image, tx)).await
+    }
+
+    /// The parameter schema the module reported in DEVICE_INFO, once read.
+    pub fn module_schema(&self) -> Option<u16> {
+        self.info.as_ref().map(|i| i.param_schema_version)
+    }
+
+    fn schema_2(&self) -> bool {
+        self.module_schema() == Some(compassd_protocol::PARAM_SCHEMA_VERSION_V2)
+    }
+
+    /// Reads the committed bank: what the module holds (all 39 slots of a schema-2 module, whose CRC then
+    /// covers them, as its COMMIT_DONE does).
     pub async fn read_committed(&mut self) -> Result<Committed, LinkError> {
         let what = "reading the committed parameters";
-        self.ask(Command::ReadCommitted)
+        let v2 = self.schema_2();
+        self.ask(|tx| Command::ReadCommitted(v2, tx))
             .await?
             .map_err(|e| self.request_error(what, e))
     }
@@ -560,8 +602,14 @@ async fn drive(
                 let now = Instant::now().into_std();
                 let (id, waiter) = match command {
                     Command::Send(msg, tx) => (client.send(msg, now), Waiter::Reply(tx)),
-                    Command::WriteBack(image, tx) => (client.write_back(image, now), Waiter::WriteBack(tx)),
-                    Command::ReadCommitted(tx) => (client.read_committed(now), Waiter::Committed(tx)),
+                    Command::WriteBack(WriteImage::V1(image), tx) => {
+                        (client.write_back(image, now), Waiter::WriteBack(tx))
+                    }
+                    Command::WriteBack(WriteImage::V2(image), tx) => {
+                        (client.write_back_v2(&image, now), Waiter::WriteBack(tx))
+                    }
+                    Command::ReadCommitted(false, tx) => (client.read_committed(now), Waiter::Committed(tx)),
+                    Command::ReadCommitted(true, tx) => (client.read_committed_v2(now), Waiter::Committed(tx)),
                 };
                 waiters.insert(id, waiter);
             }
@@ -630,6 +678,22 @@ fn dispatch(
                     image,
                     crc,
                     calibration_id,
+                    v2: None,
+                }));
+            }
+        }
+        Event::CommittedV2 {
+            id,
+            image,
+            crc,
+            calibration_id,
+        } => {
+            if let Some(Waiter::Committed(tx)) = waiters.remove(&id) {
+                let _ = tx.send(Ok(Committed {
+                    image: image.v1,
+                    crc,
+                    calibration_id,
+                    v2: Some(image),
                 }));
             }
         }

@@ -47,6 +47,7 @@ use crate::decoder::{DecodeError, DecodeStats, Decoder, DEFAULT_IDLE_TIMEOUT};
 use crate::frame::{encode, Frame};
 use crate::message::{Message, ParamBank, ParamCommit, ParamGet, ParamSet};
 use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
+use crate::params_v2::{ParamImageV2, PARAM_COUNT_V2, PARAM_IMAGE_LEN_V2};
 use crate::version::Version;
 
 /// Timing and retry policy.
@@ -188,6 +189,14 @@ pub enum Event {
     /// A frame that answers nothing outstanding: SAMPLE, HEADING, STATUS,
     /// or a late reply.
     Frame(Frame),
+    /// The committed bank of a schema-2 device, read by [`Client::read_committed_v2`]: all 39 slots and the
+    /// CRC of the 156-byte image (what its COMMIT_DONE reports).
+    CommittedV2 {
+        id: RequestId,
+        image: ParamImageV2,
+        crc: u32,
+        calibration_id: u32,
+    },
     /// A CRC-valid frame of another major: the peer speaks an incompatible
     /// protocol (`docs/protocol.md` 6).
     ForeignVersion { version: Version },
@@ -224,10 +233,11 @@ enum Phase {
 
 #[derive(Debug, Clone)]
 struct WriteBack {
-    image: ParamImage,
+    /// The new image's slots in id order: 26 (schema 1) or 39 (schema 2).
+    slots: Vec<u32>,
     new_crc: u32,
-    baseline: Option<[u32; PARAM_COUNT]>,
-    read: [u32; PARAM_COUNT],
+    baseline: Option<Vec<u32>>,
+    read: Vec<u32>,
     phase: Phase,
     failure: Option<WriteFailure>,
 }
@@ -238,6 +248,8 @@ enum Job {
     WriteBack(Box<WriteBack>),
     /// Reading the committed bank: the slots read so far, the next id.
     ReadCommitted(Box<[u32; PARAM_COUNT]>, u16),
+    /// Reading a schema-2 device's committed bank (39 slots).
+    ReadCommittedV2(Vec<u32>, u16),
 }
 
 /// The sans-IO host client. See the module documentation.
@@ -300,12 +312,28 @@ impl Client {
     /// Queues a complete, verified write of `image`; it ends with
     /// [`Event::WriteBack`].
     pub fn write_back(&mut self, image: ParamImage, now: Instant) -> RequestId {
+        let slots = (0..PARAM_COUNT as u16)
+            .map(|i| image.get_bits(ParamId(i)).unwrap_or(0))
+            .collect();
+        self.queue_write_back(slots, image.crc32c(), now)
+    }
+
+    /// [`write_back`](Self::write_back) of a schema-v2 image to a schema-2 device (`docs/protocol.md` 5.6):
+    /// the same procedure over all 39 slots, with the CRC of the 156-byte image.
+    pub fn write_back_v2(&mut self, image: &ParamImageV2, now: Instant) -> RequestId {
+        let slots = (0..PARAM_COUNT_V2 as u16)
+            .map(|i| image.get_bits(ParamId(i)).unwrap_or(0))
+            .collect();
+        self.queue_write_back(slots, image.crc32c(), now)
+    }
+
+    fn queue_write_back(&mut self, slots: Vec<u32>, new_crc: u32, now: Instant) -> RequestId {
         let id = self.new_id();
         let wb = WriteBack {
-            image,
-            new_crc: image.crc32c(),
+            read: vec![0; slots.len()],
+            slots,
+            new_crc,
             baseline: None,
-            read: [0; PARAM_COUNT],
             phase: Phase::Baseline(0),
             failure: None,
         };
@@ -320,6 +348,15 @@ impl Client {
         let id = self.new_id();
         self.queue
             .push_back((id, Job::ReadCommitted(Box::new([0; PARAM_COUNT]), 0)));
+        self.pump(now);
+        id
+    }
+
+    /// Reads the 39 slots of a schema-2 device's committed bank. Ends with [`Event::CommittedV2`].
+    pub fn read_committed_v2(&mut self, now: Instant) -> RequestId {
+        let id = self.new_id();
+        self.queue
+            .push_back((id, Job::ReadCommittedV2(vec![0; PARAM_COUNT_V2], 0)));
         self.pump(now);
         id
     }
@@ -442,7 +479,9 @@ impl Client {
             let (message, attempts) = match &job {
                 Job::Single(m) => (m.clone(), self.config.attempts),
                 Job::WriteBack(wb) => (wb.command(), wb.attempts(&self.config)),
-                Job::ReadCommitted(_, next) => (read_committed(*next), self.config.attempts),
+                Job::ReadCommitted(_, next) | Job::ReadCommittedV2(_, next) => {
+                    (read_committed(*next), self.config.attempts)
+                }
             };
             self.start_exchange(id, job, message, attempts, now);
         }
@@ -504,6 +543,32 @@ impl Client {
                     self.events.push_back(Event::Committed {
                         id,
                         image: image_of(&slots),
+                        crc: image_crc(&slots[..]),
+                        calibration_id: calibration_id(&slots[..]),
+                    });
+                }
+            },
+            Job::ReadCommittedV2(mut slots, next) => match outcome {
+                Outcome::Failed(error) => self.events.push_back(Event::Failed { id, error }),
+                Outcome::Reply(message) => {
+                    if let (Message::ParamValue(v), Some(slot)) =
+                        (&message, slots.get_mut(usize::from(next)))
+                    {
+                        *slot = v.value_bits;
+                    }
+                    if usize::from(next) + 1 < slots.len() {
+                        let job = Job::ReadCommittedV2(slots, next + 1);
+                        let attempts = self.config.attempts;
+                        self.start_exchange(id, job, read_committed(next + 1), attempts, now);
+                        return;
+                    }
+                    let bytes: Vec<u8> = slots.iter().flat_map(|s| s.to_le_bytes()).collect();
+                    let image = <&[u8; PARAM_IMAGE_LEN_V2]>::try_from(bytes.as_slice())
+                        .map(ParamImageV2::from_bytes)
+                        .unwrap_or_else(|_| ParamImageV2::from_v1(image_of(&[0; PARAM_COUNT])));
+                    self.events.push_back(Event::CommittedV2 {
+                        id,
+                        image,
                         crc: image_crc(&slots),
                         calibration_id: calibration_id(&slots),
                     });
@@ -579,15 +644,16 @@ fn image_bytes(slots: &[u32; PARAM_COUNT]) -> [u8; PARAM_IMAGE_LEN] {
     bytes
 }
 
-fn image_crc(slots: &[u32; PARAM_COUNT]) -> u32 {
-    crc32c(&image_bytes(slots))
+fn image_crc(slots: &[u32]) -> u32 {
+    let bytes: Vec<u8> = slots.iter().flat_map(|s| s.to_le_bytes()).collect();
+    crc32c(&bytes)
 }
 
 fn image_of(slots: &[u32; PARAM_COUNT]) -> ParamImage {
     ParamImage::from_bytes(&image_bytes(slots))
 }
 
-fn calibration_id(slots: &[u32; PARAM_COUNT]) -> u32 {
+fn calibration_id(slots: &[u32]) -> u32 {
     slots
         .get(usize::from(ParamId::CALIBRATION_ID.0))
         .copied()
@@ -598,7 +664,11 @@ const LAST_ID: u16 = PARAM_COUNT as u16 - 1;
 
 impl WriteBack {
     fn bits(&self, id: u16) -> u32 {
-        self.image.get_bits(ParamId(id)).unwrap_or(0)
+        self.slots.get(usize::from(id)).copied().unwrap_or(0)
+    }
+
+    fn last_id(&self) -> u16 {
+        u16::try_from(self.slots.len().saturating_sub(1)).unwrap_or(u16::MAX)
     }
 
     /// Attempts for the current phase's command: twice as many on the doubt
@@ -662,7 +732,7 @@ impl WriteBack {
                 calibration_id,
             };
         }
-        match self.baseline.map(|b| image_crc(&b)) {
+        match self.baseline.as_deref().map(image_crc) {
             Some(prev) if prev == crc => WriteOutcome::PreviousInForce {
                 crc,
                 calibration_id,
@@ -680,14 +750,15 @@ impl WriteBack {
     /// Applies the result of the current phase's command; `Some` when the
     /// write-back is over.
     fn advance(&mut self, outcome: Outcome) -> Option<WriteOutcome> {
-        let next = |id: u16| (id < LAST_ID).then_some(id + 1);
+        let last = self.last_id();
+        let next = |id: u16| (id < last).then_some(id + 1);
         match (self.phase, outcome) {
             (Phase::Baseline(id), Outcome::Reply(m)) => {
                 self.store_read(id, &m);
                 match next(id) {
                     Some(n) => self.phase = Phase::Baseline(n),
                     None => {
-                        self.baseline = Some(self.read);
+                        self.baseline = Some(self.read.clone());
                         self.phase = Phase::Discard;
                     }
                 }

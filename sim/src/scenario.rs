@@ -5,7 +5,9 @@
 
 use std::path::Path;
 
-use compassd_model::truth::{Environment, MotionScript, MotionSettings, TruthModule};
+use compassd_model::truth::{
+    Environment, MotionScript, MotionSettings, TemperatureScript, TruthModule,
+};
 use serde::{Deserialize, Deserializer, Serialize};
 
 use super::faults::Faults;
@@ -126,12 +128,33 @@ impl Scenario {
         if !(d.status_interval_s.is_finite() && d.status_interval_s > 0.0) {
             return Err("device.status_interval_s must be a positive number of seconds".into());
         }
+        if !(d.param_schema == 1 || d.param_schema == 2) {
+            return Err(format!(
+                "device.param_schema = {}: the simulator implements schema 1 and 2",
+                d.param_schema
+            ));
+        }
         if !(d.flash_write_s.is_finite() && (0.0..=60.0).contains(&d.flash_write_s)) {
             return Err("device.flash_write_s must be 0 ..= 60 seconds".into());
         }
         let m = &self.motion_settings;
         if !(m.move_s.is_finite() && m.move_s > 0.0) {
             return Err("motion_settings.move_s must be a positive number of seconds".into());
+        }
+        if let Some(script) = &m.temperature {
+            if !script.is_valid() {
+                return Err(
+                    "motion_settings.temperature: every value must be finite, and time constants \
+                            and rates at least 0"
+                        .into(),
+                );
+            }
+            if m.temperature_ramp_c_per_s != 0.0 || self.faults.temperature_ramp_c_per_s.is_some() {
+                return Err(
+                    "motion_settings.temperature replaces the temperature ramp: give one of them"
+                        .into(),
+                );
+            }
         }
         let stations = match &self.motion {
             MotionScript::HandHeld { poses } => *poses,
@@ -206,6 +229,17 @@ impl Scenario {
                 .faults
                 .temperature_ramp_c_per_s
                 .unwrap_or(m.temperature_ramp_c_per_s),
+            temperature_script: m.temperature,
+            time_offset_s: 0.0,
+        }
+    }
+
+    /// [`Scenario::motion_settings`] for a stream that starts at device time `t0_s` (a restart or the next
+    /// run of the script), so that the temperature continues where it was.
+    pub fn motion_settings_from(&self, rate_hz: u16, t0_s: f64) -> MotionSettings {
+        MotionSettings {
+            time_offset_s: t0_s,
+            ..self.motion_settings(rate_hz)
         }
     }
 }
@@ -234,6 +268,9 @@ pub struct DeviceSettings {
     /// answers PARAM_SET, PARAM_COMMIT, PARAM_DISCARD and FACTORY_RESET with NAK `BUSY`
     /// (`docs/protocol.md` 5.5) and COMMIT_DONE comes when it is done.
     pub flash_write_s: f64,
+    /// Parameter schema the device implements: 1, or 2 (with the temperature coefficient slots of
+    /// docs/protocol.md 5.6, applied to every HEADING at the module's temperature).
+    pub param_schema: u16,
 }
 
 impl Default for DeviceSettings {
@@ -248,6 +285,7 @@ impl Default for DeviceSettings {
             autostart: true,
             write_protected: false,
             flash_write_s: 0.0,
+            param_schema: 1,
         }
     }
 }
@@ -279,6 +317,9 @@ pub struct MotionTiming {
     pub temperature_c: f64,
     /// Temperature ramp, °C per second of device time.
     pub temperature_ramp_c_per_s: f64,
+    /// A temperature script over device time (`kind = "warm_up" | "sun" | "heater"`), replacing
+    /// `temperature_c` and the ramp.
+    pub temperature: Option<TemperatureScript>,
 }
 
 impl Default for MotionTiming {
@@ -289,6 +330,7 @@ impl Default for MotionTiming {
             move_accel_mps2: d.move_accel_mps2,
             temperature_c: d.temperature_c,
             temperature_ramp_c_per_s: d.temperature_ramp_c_per_s,
+            temperature: None,
         }
     }
 }
