@@ -12,17 +12,18 @@ use crate::error::{ConfigError, ErrorKind, Location};
 use crate::rule::{Number, Rule};
 use crate::schema::{
     CalibrationConfig, Config, DeviceConfig, HealthConfig, LocationConfig, OutputConfig, Section,
-    ServiceConfig,
+    ServiceConfig, TelemetryConfig,
 };
 
 /// Every table with its keys, in documentation order: the schema's own declarations.
-const SECTIONS: [(&str, &[(&str, Rule)]); 6] = [
+const SECTIONS: [(&str, &[(&str, Rule)]); 7] = [
     (DeviceConfig::TABLE, DeviceConfig::KEYS),
     (LocationConfig::TABLE, LocationConfig::KEYS),
     (CalibrationConfig::TABLE, CalibrationConfig::KEYS),
     (HealthConfig::TABLE, HealthConfig::KEYS),
     (OutputConfig::TABLE, OutputConfig::KEYS),
     (ServiceConfig::TABLE, ServiceConfig::KEYS),
+    (TelemetryConfig::TABLE, TelemetryConfig::KEYS),
 ];
 
 /// Every key (`table` and `table.key`) with what it accepts, in documentation order.
@@ -391,6 +392,23 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
 
     c.ranges(&config.service);
     c.abs_path("service.state_dir", &config.service.state_dir);
+    if let Some(path) = &config.service.control_socket {
+        if !path.is_absolute() || path.as_os_str().len() > MAX_UNIX_PATH {
+            c.expected(
+                "service.control_socket",
+                format!("{:?}", path.display().to_string()),
+            );
+        }
+    }
+
+    let t = &config.telemetry;
+    c.ranges(t);
+    if !t.mqtt.is_empty() && crate::schema::MqttUrl::parse(&t.mqtt).is_none() {
+        c.expected("telemetry.mqtt", format!("{:?}", t.mqtt));
+    }
+    if let Some(path) = &t.ca_file {
+        c.abs_path("telemetry.ca_file", path);
+    }
 
     c.out
 }
@@ -468,12 +486,13 @@ mod tests {
                 "calibration",
                 "health",
                 "output",
-                "service"
+                "service",
+                "telemetry"
             ]
         );
         assert_eq!(
             children("service").collect::<Vec<_>>(),
-            ["state_dir", "log_format"]
+            ["state_dir", "log_format", "log_repeat_s", "control_socket"]
         );
     }
 }

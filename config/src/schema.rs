@@ -89,6 +89,8 @@ pub struct Config {
     pub output: OutputConfig,
     /// `[service]`: daemon housekeeping.
     pub service: ServiceConfig,
+    /// `[telemetry]`: fleet telemetry over MQTT.
+    pub telemetry: TelemetryConfig,
 }
 
 section! {
@@ -323,6 +325,12 @@ section! {
         max_clients: u32 = 16, Rule::Int { min: 1, max: 1024 };
         /// Per-client output buffer in bytes; slower clients are disconnected.
         client_buffer_bytes: usize = 65_536, Rule::Int { min: 1024, max: 16_777_216 };
+        /// NMEA sentences per second (decimated from the heading rate by device time): NMEA 0183 listeners
+        /// expect a few sentences a second, not the sensor rate.
+        nmea_rate_hz: f64 = 10.0, Rule::Float { min: 0.1, max: 1000.0 };
+        /// JSON lines per second; unset, every heading is sent (the full rate).
+        #[serde(skip_serializing_if = "Option::is_none")]
+        json_rate_hz: Option<f64> = None, Rule::Float { min: 0.1, max: 1000.0 };
     }
 }
 
@@ -360,6 +368,28 @@ section! {
         state_dir: PathBuf = PathBuf::from("/var/lib/compassd"), Rule::Text("an absolute directory path such as \"/var/lib/compassd\"");
         /// Log format.
         log_format: LogFormat = LogFormat::Text, Rule::Text("one of \"text\", \"json\"");
+        /// A warning that repeats (a failing UDP send, a device retry) is logged once, then summarised with
+        /// its count at most once per this many seconds.
+        log_repeat_s: u64 = 60, Rule::Int { min: 1, max: 86_400 };
+        /// Read-only Unix control socket that `compassd status` asks (created with mode 0660).
+        #[serde(with = "opt_path")]
+        control_socket: Option<PathBuf> = Some(PathBuf::from(DEFAULT_CONTROL_SOCKET)), Rule::Text("an absolute socket path of at most 107 bytes such as \"/run/compassd/control.sock\", or \"\" to disable");
+    }
+}
+
+/// Where the service's control socket is by default (`RuntimeDirectory=compassd` in the unit).
+pub const DEFAULT_CONTROL_SOCKET: &str = "/run/compassd/control.sock";
+
+section! {
+    /// `[telemetry]` table: fleet telemetry to an MQTT broker (publish only; nothing is ever subscribed).
+    TelemetryConfig = "telemetry" {
+        /// Broker URL: `mqtt://host:port` (plain TCP) or `mqtts://host:port` (TLS); `""` disables telemetry.
+        mqtt: String = String::new(), Rule::Text("an \"mqtt://host:port\" or \"mqtts://host:port\" broker URL such as \"mqtt://127.0.0.1:1883\", or \"\" to disable");
+        /// Seconds between `health` messages (status and calibration are sent when they change).
+        interval_s: u64 = 60, Rule::Int { min: 1, max: 86_400 };
+        /// PEM file of the certificate authorities trusted for `mqtts://`; unset, the Mozilla roots.
+        #[serde(with = "opt_path")]
+        ca_file: Option<PathBuf> = None, Rule::Text("an absolute path of a PEM file, or \"\" for the built-in roots");
     }
 }
 
@@ -410,5 +440,50 @@ mod opt_path {
     ) -> Result<Option<PathBuf>, D::Error> {
         let text = String::deserialize(d)?;
         Ok((!text.is_empty()).then(|| PathBuf::from(text)))
+    }
+}
+
+/// A `telemetry.mqtt` broker URL, parsed: `mqtt://host[:port]` or `mqtts://host[:port]`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MqttUrl {
+    /// `mqtts://`: TLS.
+    pub tls: bool,
+    /// Host name or IP address (IPv6 without its brackets).
+    pub host: String,
+    /// TCP port (1883 for `mqtt://`, 8883 for `mqtts://` when not written).
+    pub port: u16,
+}
+
+impl MqttUrl {
+    /// The URL's parts, or `None` when it is not an `mqtt://` or `mqtts://` URL with a host.
+    pub fn parse(url: &str) -> Option<Self> {
+        let (tls, rest) = if let Some(r) = url.strip_prefix("mqtts://") {
+            (true, r)
+        } else {
+            (false, url.strip_prefix("mqtt://")?)
+        };
+        let rest = rest.strip_suffix('/').unwrap_or(rest);
+        let default_port = if tls { 8883 } else { 1883 };
+        let (host, port) = if let Some(v6) = rest.strip_prefix('[') {
+            let (host, after) = v6.split_once(']')?;
+            match after {
+                "" => (host, default_port),
+                p => (host, p.strip_prefix(':')?.parse().ok()?),
+            }
+        } else {
+            match rest.rsplit_once(':') {
+                Some((h, p)) => (h, p.parse().ok()?),
+                None => (rest, default_port),
+            }
+        };
+        let valid = !host.is_empty()
+            && port != 0
+            && !host.contains(['/', '@', '?', '#', ' '])
+            && (rest.starts_with('[') || !host.contains(':'));
+        valid.then(|| Self {
+            tls,
+            host: host.to_owned(),
+            port,
+        })
     }
 }

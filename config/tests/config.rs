@@ -140,6 +140,13 @@ fn default_toml_mentions_every_key() {
         "client_buffer_bytes",
         "state_dir",
         "log_format",
+        "nmea_rate_hz",
+        "json_rate_hz",
+        "log_repeat_s",
+        "control_socket",
+        "mqtt",
+        "interval_s",
+        "ca_file",
     ] {
         assert!(
             example.contains(&format!("\n{key} = ")) || example.contains(&format!("\n# {key} = ")),
@@ -156,7 +163,9 @@ fn commented_keys_in_example_parse_when_uncommented() {
         .replace("# longitude_deg =", "longitude_deg =")
         .replace("# field_ut =", "field_ut =")
         .replace("# declination_deg =", "declination_deg =")
-        .replace("# hid =", "hid =");
+        .replace("# hid =", "hid =")
+        .replace("# json_rate_hz =", "json_rate_hz =")
+        .replace("# ca_file =", "ca_file =");
     let c = parse(&text).unwrap();
     assert_eq!(c.location.position(), Some((52.37, 4.90, 0.0)));
     assert_eq!(
@@ -326,7 +335,7 @@ fn unknown_table_lists_valid_tables() {
     assert_eq!(
         e.message,
         "unknown table `outputs`, expected one of `device`, `location`, `calibration`, `health`, \
-         `output`, `service`"
+         `output`, `service`, `telemetry`"
     );
 }
 
@@ -857,4 +866,26 @@ proptest! {
             }
         }
     }
+}
+
+#[test]
+fn telemetry_urls_are_checked() {
+    use compassd_config::MqttUrl;
+    let u = MqttUrl::parse("mqtt://127.0.0.1:1883").unwrap();
+    assert_eq!((u.tls, u.host.as_str(), u.port), (false, "127.0.0.1", 1883));
+    let u = MqttUrl::parse("mqtts://broker.example").unwrap();
+    assert_eq!((u.tls, u.port), (true, 8883));
+    assert_eq!(MqttUrl::parse("mqtt://[::1]:1884").unwrap().host, "::1");
+    for bad in [
+        "http://x:1",
+        "mqtt://",
+        "mqtt://h:0",
+        "mqtt://h:port",
+        "mqtt://u@h:1",
+    ] {
+        assert!(MqttUrl::parse(bad).is_none(), "{bad}");
+    }
+    let e = parse("[telemetry]\nmqtt = \"tcp://127.0.0.1:1883\"\n").unwrap_err();
+    assert!(e.to_string().contains("telemetry.mqtt"), "{e}");
+    assert!(parse("[telemetry]\nmqtt = \"mqtt://127.0.0.1:1883\"\n").is_ok());
 }
