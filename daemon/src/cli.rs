@@ -87,8 +87,9 @@ pub enum Command {
     Record(RecordArgs),
     /// Run the heading service.
     Run(RunArgs),
-    /// List serial ports and HID devices, marking those that answer like a compass module.
-    Devices,
+    /// List serial ports and HID devices without writing to them; ask only those that can be the module
+    /// (its USB id, the configured port or udev symlink) who they are, or every one with --probe.
+    Devices(DevicesArgs),
     /// What the module holds: its info, the committed calibration's CRC-32C and id, its status flags.
     Status(StatusArgs),
     /// Configuration file tools.
@@ -161,6 +162,17 @@ pub struct StatusArgs {
     pub json: bool,
 }
 
+/// `compassd devices`.
+#[derive(Debug, Args)]
+pub struct DevicesArgs {
+    /// Where the module is configured (only it, and ports with the module's USB id, are asked).
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// Ask every serial port and HID device for its device info (this writes a request to each).
+    #[arg(long)]
+    pub probe: bool,
+}
+
 /// `compassd run`.
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -179,6 +191,57 @@ pub struct RunArgs {
     /// State directory (calibration history).
     #[arg(long, value_name = "DIR")]
     pub state_dir: Option<PathBuf>,
+    /// Latitude, degrees north (location.latitude_deg). With --lon, the World Magnetic Model gives the
+    /// declination, so true heading (HDT) is served.
+    #[arg(
+        long,
+        value_name = "DEG",
+        requires = "lon",
+        allow_negative_numbers = true
+    )]
+    pub lat: Option<f64>,
+    /// Longitude, degrees east (location.longitude_deg).
+    #[arg(
+        long,
+        value_name = "DEG",
+        requires = "lat",
+        allow_negative_numbers = true
+    )]
+    pub lon: Option<f64>,
+    /// Altitude above the WGS 84 ellipsoid, metres (location.altitude_m).
+    #[arg(
+        long,
+        value_name = "M",
+        requires = "lat",
+        allow_negative_numbers = true
+    )]
+    pub alt_m: Option<f64>,
+    /// Magnetic declination, degrees east (location.declination_deg; overrides the model's).
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub declination_deg: Option<f64>,
+}
+
+impl RunArgs {
+    /// The location options, checked against the configuration's ranges.
+    fn location(&self) -> anyhow::Result<cmd::run::RunLocation> {
+        let check = |flag: &str, v: Option<f64>, min: f64, max: f64| match v {
+            Some(x) if !(min..=max).contains(&x) => Err(anyhow::Error::new(UsageError(format!(
+                "{flag} {x}: expected a number between {min} and {max}"
+            )))),
+            _ => Ok(v),
+        };
+        Ok(cmd::run::RunLocation {
+            position: match (
+                check("--lat", self.lat, -90.0, 90.0)?,
+                check("--lon", self.lon, -180.0, 180.0)?,
+            ) {
+                (Some(lat), Some(lon)) => Some((lat, lon)),
+                _ => None,
+            },
+            altitude_m: check("--alt-m", self.alt_m, -1000.0, 850_000.0)?,
+            declination_deg: check("--declination-deg", self.declination_deg, -180.0, 180.0)?,
+        })
+    }
 }
 
 /// `compassd report`.
@@ -582,11 +645,22 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 nmea_tcp: a.nmea_tcp,
                 nmea_udp: a.nmea_udp,
                 json_tcp: a.json_tcp,
+                location: a.location()?,
                 state_dir: a.state_dir,
             };
             cmd::block_on(cmd::run::run_service(opts))
         }
-        Command::Devices => cmd::block_on(cmd::devices::list_devices()),
+        Command::Devices(a) => {
+            let device = a.device.options()?;
+            cmd::block_on(async move {
+                let (config, _) = cmd::load_config(&device)?;
+                cmd::devices::list_devices(cmd::devices::DevicesOptions {
+                    probe_all: a.probe,
+                    config,
+                })
+                .await
+            })
+        }
         Command::Status(a) => {
             let opts = cmd::status::StatusOptions {
                 device: a.device.options()?,
@@ -626,5 +700,32 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             truth: a.truth,
         }),
         Command::Synth(a) => cmd::synth::synthesize(&a.options()?),
+    }
+}
+
+/// The `compassd` program: logging, the command line, the command, and the exit code
+/// [`crate::exit::code_for`] assigns to its error. Nothing here fails because stdout or stderr is closed.
+pub fn main() -> std::process::ExitCode {
+    use std::io::Write as _;
+    use std::process::ExitCode;
+    crate::logging::init();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        // --help and --version are not errors; a wrong command line is EX_USAGE, not clap's 2.
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() {
+                ExitCode::from(crate::exit::USAGE)
+            } else {
+                ExitCode::SUCCESS
+            };
+        }
+    };
+    match run_cli(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            let _ = writeln!(std::io::stderr(), "error: {e:#}");
+            ExitCode::from(crate::exit::code_for(&e))
+        }
     }
 }

@@ -19,11 +19,15 @@ pub mod csvio;
 pub mod exit;
 pub mod gpsd;
 pub mod live;
+mod logging;
 pub mod offline;
 mod rate;
+mod repeat_log;
 mod report;
 mod serve;
 pub mod service;
+mod signals;
+mod status_board;
 pub mod stream;
 mod synth;
 

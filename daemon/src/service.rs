@@ -8,7 +8,8 @@
 //! * Watches calibration health on the static poses it sees (|field| against Q, dip against the calibration's
 //!   dip, bridge-offset drift), reports it in every output, and per `health.mode` suggests or performs a
 //!   recalibration (written back with the same verified procedure as `--calibrate`).
-//! * systemd: READY once the first heading is served, WATCHDOG pings, STATUS lines, STOPPING.
+//! * systemd: READY once the outputs listen (with or without the module), WATCHDOG pings from a task of the
+//!   service's own (not from the device loop), STATUS lines saying what it waits for or serves, STOPPING.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
@@ -26,7 +27,9 @@ use tokio_util::sync::CancellationToken;
 use crate::calfile::CalibrationFile;
 use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
 use crate::rate::{sample_rate_hz, RateError};
+use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
+use crate::status_board::{CalibrationState, LinkState, ModuleInfo, StatusBoard};
 use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
@@ -250,6 +253,11 @@ pub async fn serve_heading(
 ) -> Result<(), ServiceError> {
     let mut config = config;
     let mut transport = transport;
+    let board = StatusBoard::new(
+        transport.to_string(),
+        config.service.state_dir.display().to_string(),
+    );
+    crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     loop {
@@ -259,8 +267,11 @@ pub async fn serve_heading(
             .map_err(ServiceError::Outputs)?;
         let state = StateDir::open(&config.service.state_dir)?;
         let rate_hz = sample_rate_hz(&config.device)?;
+        // The outputs listen: ready, whether or not the module is there (the service waits for it).
+        let _ = notify::ready(&board.get().text());
         let task = {
             let (t, c, g) = (transport.clone(), config.clone(), generation.clone());
+            let b = board.clone();
             // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
             let here = (c.location.source == compassd_config::LocationSource::Gpsd).then(|| {
                 let start = c
@@ -273,7 +284,9 @@ pub async fn serve_heading(
                     });
                 crate::gpsd::follow_position(c.location.gpsd, start, g.clone())
             });
-            tokio::spawn(async move { serve_device(t, c, rate_hz, state, outputs, here, g).await })
+            tokio::spawn(
+                async move { serve_device(t, c, rate_hz, state, outputs, here, b, g).await },
+            )
         };
         // Wait for shutdown or a reload request.
         let reload = loop {
@@ -297,7 +310,7 @@ pub async fn serve_heading(
                         Some(Err(e)) => tracing::error!(error = %e, "SIGHUP: the new configuration is invalid; keeping the old one"),
                         None => tracing::info!("SIGHUP: no configuration file to reload"),
                     }
-                    let _ = notify::ready();
+                    let _ = notify::ready(&board.get().text());
                 }
             }
         };
@@ -312,7 +325,11 @@ pub async fn serve_heading(
                 tracing::info!("configuration reloaded");
                 transport = TransportSpec::from(c.device.transport());
                 config = c;
-                let _ = notify::ready();
+                crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
+                board.update(|s| {
+                    s.device = transport.to_string();
+                    s.state_dir = config.service.state_dir.display().to_string();
+                });
             }
         }
     }
@@ -320,6 +337,8 @@ pub async fn serve_heading(
 
 /// Connect, serve, reconnect — until `shutdown`; then log what the outputs did, with the latency from a frame's
 /// arrival to its line on the socket.
+// The service's parts, each handed down from `serve_heading`; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 async fn serve_device(
     transport: TransportSpec,
     config: Config,
@@ -327,9 +346,15 @@ async fn serve_device(
     state: StateDir,
     outputs: Outputs,
     here: Option<FieldHereRx>,
+    board: StatusBoard,
     shutdown: CancellationToken,
 ) {
-    serve_until_shutdown(transport, config, rate_hz, state, &outputs, here, shutdown).await;
+    // The watchdog pings while this task lives: a panic or a wedged runtime stops them, and systemd restarts us.
+    let _watchdog = notify::spawn_watchdog(shutdown.child_token());
+    serve_until_shutdown(
+        transport, config, rate_hz, state, &outputs, here, &board, shutdown,
+    )
+    .await;
     let s = outputs.stats();
     tracing::info!(
         clients_accepted = s.accepted,
@@ -343,6 +368,8 @@ async fn serve_device(
     );
 }
 
+// The service's parts, each handed down from `serve_heading`; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 async fn serve_until_shutdown(
     transport: TransportSpec,
     config: Config,
@@ -350,6 +377,7 @@ async fn serve_until_shutdown(
     state: StateDir,
     outputs: &Outputs,
     here: Option<FieldHereRx>,
+    board: &StatusBoard,
     shutdown: CancellationToken,
 ) {
     // The configured position's declination, computed once (explicit, else the World Magnetic Model's).
@@ -363,27 +391,49 @@ async fn serve_until_shutdown(
             .max(config.device.reconnect_initial_ms),
     );
     let mut backoff = initial;
-    let mut ready = false;
     // The incompatibility being waited out: logged once when it starts, not at every poll.
     let mut incompatible: Option<String> = None;
-    let watchdog = notify::watchdog_interval();
-    let mut watchdog_tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
+    // A module that stays away: the first failure in full, then a summary per service.log_repeat_s.
+    let mut absent = RateLimitedLog::new();
     loop {
         if shutdown.is_cancelled() {
             return;
         }
         match transport::open(&transport) {
             Err(e) => {
-                tracing::warn!(device = %transport, error = %e, retry_in_ms = backoff.as_millis() as u64, "device not available");
-                let _ = notify::status(&format!("waiting for the module at {transport}: {e}"));
+                let retry_in_ms = backoff.as_millis() as u64;
+                match absent.hit(std::time::Instant::now()) {
+                    Occurrence::First => {
+                        tracing::warn!(device = %transport, error = %e, retry_in_ms, "device not available; retrying with back-off")
+                    }
+                    Occurrence::Summary { repeated } => {
+                        tracing::warn!(device = %transport, error = %e, retry_in_ms, attempts = repeated, "device still not available")
+                    }
+                    Occurrence::Quiet => {
+                        tracing::debug!(device = %transport, error = %e, retry_in_ms, "device not available")
+                    }
+                }
+                board.update(|s| {
+                    s.link = LinkState::Waiting;
+                    s.link_error = Some(e.to_string());
+                    s.module = None;
+                    s.calibration = None;
+                });
+                // Only shutdown cuts the sleep short: the delay is the one logged.
                 tokio::select! {
                     () = shutdown.cancelled() => return,
                     () = tokio::time::sleep(backoff) => {}
-                    _ = watchdog_tick.tick(), if watchdog.is_some() => { let _ = notify::watchdog(); }
                 }
                 backoff = (backoff * 2).min(max);
             }
             Ok(io) => {
+                let failed = absent.reset();
+                if failed > 0 {
+                    tracing::debug!(
+                        attempts = failed,
+                        "attempts not logged while the module was away"
+                    );
+                }
                 if incompatible.is_none() {
                     tracing::info!(device = %transport, "connected");
                 } else {
@@ -399,12 +449,9 @@ async fn serve_until_shutdown(
                     state: &state,
                     outputs,
                     shutdown: &shutdown,
-                    ready: &mut ready,
-                    watchdog,
+                    board,
                 };
-                let result = session
-                    .stream(&mut link, &mut events, &mut watchdog_tick)
-                    .await;
+                let result = session.stream(&mut link, &mut events).await;
                 if events.dropped() > 0 {
                     // The link keeps the freshest events when the service falls behind; say how many went.
                     tracing::warn!(
@@ -425,9 +472,12 @@ async fn serve_until_shutdown(
                         let text = chain_text(&e);
                         if incompatible.as_deref() != Some(text.as_str()) {
                             tracing::error!(device = %transport, error = %text, retry_every_ms = max.as_millis() as u64, "incompatible module: waiting for another one");
-                            let _ = notify::status(&format!(
-                                "incompatible module at {transport}: {text}"
-                            ));
+                            board.update(|s| {
+                                s.link = LinkState::Incompatible;
+                                s.link_error = Some(text.clone());
+                                s.module = None;
+                                s.calibration = None;
+                            });
                             incompatible = Some(text);
                         }
                         tokio::select! {
@@ -437,10 +487,13 @@ async fn serve_until_shutdown(
                     }
                     Err(e) => {
                         incompatible = None;
-                        tracing::warn!(device = %transport, error = %e, "lost the module; reconnecting");
-                        let _ = notify::status(&format!(
-                            "lost the module at {transport}: {e}; reconnecting"
-                        ));
+                        tracing::warn!(device = %transport, error = %e, retry_in_ms = initial.as_millis() as u64, "lost the module; reconnecting");
+                        board.update(|s| {
+                            s.link = LinkState::Waiting;
+                            s.link_error = Some(format!("lost: {e}"));
+                            s.module = None;
+                            s.calibration = None;
+                        });
                         backoff = initial;
                         tokio::select! {
                             () = shutdown.cancelled() => return,
@@ -479,8 +532,7 @@ struct Session<'a> {
     state: &'a StateDir,
     outputs: &'a Outputs,
     shutdown: &'a CancellationToken,
-    ready: &'a mut bool,
-    watchdog: Option<Duration>,
+    board: &'a StatusBoard,
 }
 
 impl Session<'_> {
@@ -494,8 +546,8 @@ impl Session<'_> {
         })
     }
 
-    /// Publishes a heading, with the declination where the vehicle is now (true heading follows it); the first
-    /// one tells systemd the service is ready.
+    /// Publishes a heading, with the declination where the vehicle is now (true heading follows it); a change
+    /// of the calibration's health goes to the status board.
     fn publish(&mut self, r: &HeadingOutput) {
         let mut r = r.clone();
         if let Some(d) = self.declination_now() {
@@ -505,10 +557,49 @@ impl Session<'_> {
                 .map(|h| compassd_model::heading::wrap_360(h + d));
         }
         self.outputs.publish(&r);
-        if !*self.ready {
-            *self.ready = true;
-            let _ = notify::ready();
+        let health = r.health.as_str();
+        if self
+            .board
+            .get()
+            .calibration
+            .as_ref()
+            .is_some_and(|c| c.health != health)
+        {
+            self.board.update(|s| {
+                if let Some(c) = s.calibration.as_mut() {
+                    c.health = health;
+                }
+            });
         }
+    }
+
+    /// The module answered and `cal` (if any) serves heading: the status board, systemd's STATUS and, when
+    /// nothing can be served, the log say so.
+    fn show_connected(
+        &self,
+        info: &compassd_protocol::DeviceInfo,
+        cal: Option<&ActiveCalibration>,
+    ) {
+        let module = ModuleInfo {
+            model: info.model_str().unwrap_or("?").to_owned(),
+            serial: info.serial.to_string(),
+            firmware: format!(
+                "{}.{}.{}",
+                info.firmware.major, info.firmware.minor, info.firmware.patch
+            ),
+        };
+        tracing::info!(model = %module.model, serial = %module.serial, firmware = %module.firmware, calibration = cal.and_then(|c| c.id.as_deref()).unwrap_or("none"), "streaming");
+        self.board.update(|s| {
+            s.link = LinkState::Connected;
+            s.link_error = None;
+            s.module = Some(module);
+            s.calibration = cal.map(|c| CalibrationState {
+                id: c.id.clone(),
+                applied_by: if c.in_module { "module" } else { "host" },
+                predicted_heading_error_deg: c.predicted_heading_error_deg,
+                health: CalibrationHealth::Unknown.as_str(),
+            });
+        });
     }
 
     /// Reads the module's committed image and decides which calibration serves heading.
@@ -556,7 +647,6 @@ impl Session<'_> {
         mut self,
         link: &mut DeviceLink,
         events: &mut EventReceiver,
-        watchdog_tick: &mut tokio::time::Interval,
     ) -> Result<(), LinkError> {
         let info = link.device_info_compatible().await?;
         let mut cal = self.active_calibration(link).await?;
@@ -570,14 +660,7 @@ impl Session<'_> {
             stale += 1;
         }
         tracing::debug!(stale, "discarded events queued before the stream start");
-        let _ = notify::status(&format!(
-            "streaming from {} serial {}; calibration {}",
-            info.model_str().unwrap_or("?"),
-            info.serial,
-            cal.as_ref()
-                .and_then(|c| c.id.clone())
-                .unwrap_or_else(|| "none".into())
-        ));
+        self.show_connected(&info, cal.as_ref());
         let mut health = HealthMonitor::new(self.config);
         let mut clock = DeviceClock::default();
         let mut spikes = SpikeFilter::default();
@@ -587,10 +670,6 @@ impl Session<'_> {
                 () = self.shutdown.cancelled() => {
                     let _ = link.stop_stream().await;
                     return Ok(());
-                }
-                _ = watchdog_tick.tick(), if self.watchdog.is_some() => {
-                    let _ = notify::watchdog();
-                    continue;
                 }
                 e = events.recv() => e,
             };

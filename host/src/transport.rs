@@ -206,12 +206,24 @@ pub struct FoundDevice {
     pub spec: TransportSpec,
     /// What the system says it is.
     pub description: String,
+    /// Its USB vendor and product id, when it is a USB device.
+    pub usb_id: Option<HidId>,
     /// Its device-info answer, when it answered: model, serial, firmware.
     pub answer: Option<String>,
 }
 
 /// Lists serial ports and HID devices, asking each for its device info.
 pub async fn list_devices(timeout: Duration) -> Vec<FoundDevice> {
+    let mut found = enumerate_devices();
+    for f in &mut found {
+        f.answer = probe(&f.spec, timeout).await;
+    }
+    found
+}
+
+/// Lists serial ports and HID devices as the system describes them, without opening any (nothing is written
+/// to a port, its line settings are left alone).
+pub fn enumerate_devices() -> Vec<FoundDevice> {
     let mut found = Vec::new();
     if let Ok(ports) = tokio_serial::available_ports() {
         for p in ports {
@@ -225,7 +237,15 @@ pub async fn list_devices(timeout: Duration) -> Vec<FoundDevice> {
                 ),
                 other => format!("{other:?}"),
             };
+            let usb_id = match &p.port_type {
+                tokio_serial::SerialPortType::UsbPort(u) => Some(HidId {
+                    vendor_id: u.vid,
+                    product_id: u.pid,
+                }),
+                _ => None,
+            };
             found.push(FoundDevice {
+                usb_id,
                 spec: TransportSpec::Serial {
                     path: PathBuf::from(&p.port_name),
                     baud: 115_200,
@@ -249,12 +269,13 @@ pub async fn list_devices(timeout: Duration) -> Vec<FoundDevice> {
                     d.serial_number().unwrap_or("?"),
                     d.product_string().unwrap_or("")
                 ),
+                usb_id: Some(HidId {
+                    vendor_id: d.vendor_id(),
+                    product_id: d.product_id(),
+                }),
                 answer: None,
             });
         }
-    }
-    for f in &mut found {
-        f.answer = probe(&f.spec, timeout).await;
     }
     found
 }

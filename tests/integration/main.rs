@@ -6,6 +6,7 @@ mod common;
 mod config;
 mod errors;
 mod nasty;
+mod process;
 mod service;
 mod soak;
 mod wire;

@@ -50,30 +50,9 @@ pub(crate) fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(
         .block_on(f)
 }
 
-/// A token cancelled by SIGINT or SIGTERM.
+/// A token cancelled by SIGINT or SIGTERM (see [`crate::signals`]).
 fn shutdown_on_signals() -> CancellationToken {
-    let token = CancellationToken::new();
-    let t = token.clone();
-    tokio::spawn(async move {
-        #[cfg(unix)]
-        {
-            use tokio::signal::unix::{signal, SignalKind};
-            let (Ok(mut term), Ok(mut int)) = (
-                signal(SignalKind::terminate()),
-                signal(SignalKind::interrupt()),
-            ) else {
-                return;
-            };
-            tokio::select! {
-                _ = term.recv() => tracing::info!("SIGTERM: shutting down"),
-                _ = int.recv() => tracing::info!("SIGINT: shutting down"),
-            }
-        }
-        #[cfg(not(unix))]
-        let _ = tokio::signal::ctrl_c().await;
-        t.cancel();
-    });
-    token
+    crate::signals::shutdown_on_signals()
 }
 
 /// The config file (given, or the default path when it exists, or defaults) with device flags applied.
@@ -91,7 +70,7 @@ pub(crate) fn calibration_config(
     })
 }
 
-fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Option<PathBuf>)> {
+pub(crate) fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Option<PathBuf>)> {
     let path = device.config.clone().or_else(|| {
         let p = PathBuf::from(compassd_config::DEFAULT_CONFIG_PATH);
         p.exists().then_some(p)

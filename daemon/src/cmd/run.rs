@@ -19,8 +19,21 @@ pub(crate) struct RunOptions {
     pub nmea_udp: Option<SocketAddr>,
     /// JSON lines over TCP.
     pub json_tcp: Option<SocketAddr>,
+    /// Where the vehicle is (overrides `[location]`).
+    pub location: RunLocation,
     /// State directory (calibration history).
     pub state_dir: Option<PathBuf>,
+}
+
+/// `--lat/--lon`, `--alt-m` and `--declination-deg` of `compassd run`, checked against the config's ranges.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(crate) struct RunLocation {
+    /// Latitude and longitude, degrees.
+    pub position: Option<(f64, f64)>,
+    /// Altitude, metres.
+    pub altitude_m: Option<f64>,
+    /// Declination, degrees east.
+    pub declination_deg: Option<f64>,
 }
 
 /// `compassd run`: the heading service until SIGINT or SIGTERM.
@@ -38,7 +51,18 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     if let Some(d) = a.state_dir {
         config.service.state_dir = d;
     }
+    if let Some((lat, lon)) = a.location.position {
+        config.location.latitude_deg = Some(lat);
+        config.location.longitude_deg = Some(lon);
+    }
+    if let Some(alt) = a.location.altitude_m {
+        config.location.altitude_m = alt;
+    }
+    if a.location.declination_deg.is_some() {
+        config.location.declination_deg = a.location.declination_deg;
+    }
     config.validate()?;
+    crate::logging::set_format(config.service.log_format);
     for (name, addr) in config.output.non_loopback_listeners() {
         tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
     }

@@ -43,20 +43,34 @@ pub(crate) fn rfc3339_utc(time: std::time::SystemTime) -> Option<String> {
     dt.format(&Rfc3339).ok()
 }
 
+/// `v` rounded to `1 / per_unit`: the value's resolution, so that a time of 807.1 s is written `807.1`, not
+/// `807.0999999999999` (the shortest decimal that reads back as the rounded value is what serde_json writes).
+fn at_resolution(v: Option<f64>, per_unit: f64) -> Option<f64> {
+    finite(v).map(|x| (x * per_unit).round() / per_unit)
+}
+
+/// Device time: the module stamps microseconds.
+const PER_SECOND: f64 = 1e6;
+/// Angles: the module's HEADING frame carries hundredths of a degree.
+const PER_DEGREE: f64 = 100.0;
+/// Field intensity: hundredths of a microtesla, as in the HEADING frame.
+const PER_MICROTESLA: f64 = 100.0;
+
 /// The JSON line for the report, ending in `\n`.
 pub(crate) fn format_json_line(report: &HeadingOutput) -> String {
     let line = JsonLine {
-        t: finite(Some(report.device_time_s)),
+        t: at_resolution(Some(report.device_time_s), PER_SECOND),
         time: rfc3339_utc(report.host_time),
-        heading_deg: report.magnetic_heading(),
-        true_heading_deg: report.true_heading(),
-        declination_deg: report.declination(),
-        roll_deg: finite(report.roll_deg),
-        pitch_deg: finite(report.pitch_deg),
-        field_ut: finite(report.field_ut),
-        dip_deg: finite(report.dip_deg),
+        // A heading that rounds up to 360.00 is 0.00.
+        heading_deg: at_resolution(report.magnetic_heading(), PER_DEGREE).map(|h| h % 360.0),
+        true_heading_deg: at_resolution(report.true_heading(), PER_DEGREE).map(|h| h % 360.0),
+        declination_deg: at_resolution(report.declination(), PER_DEGREE),
+        roll_deg: at_resolution(report.roll_deg, PER_DEGREE),
+        pitch_deg: at_resolution(report.pitch_deg, PER_DEGREE),
+        field_ut: at_resolution(report.field_ut, PER_MICROTESLA),
+        dip_deg: at_resolution(report.dip_deg, PER_DEGREE),
         calibration_id: report.calibration_id.as_deref(),
-        predicted_heading_error_deg: finite(report.predicted_heading_error_deg),
+        predicted_heading_error_deg: at_resolution(report.predicted_heading_error_deg, PER_DEGREE),
         health: report.health,
         source: report.source,
         device_status: &report.device_status,
@@ -113,6 +127,33 @@ mod tests {
         assert_eq!(v["source"], "host");
         assert_eq!(v["device_status"], "ok");
         assert_eq!(v["device_flags"], 5);
+    }
+
+    #[test]
+    fn values_are_written_at_their_resolution() {
+        // 8071 samples at 100 Hz summed as floats: 80.70999999999..., the line says 80.71.
+        let t = (0..8071).fold(0.0, |t: f64, _| t + 0.01);
+        assert_ne!(t, 80.71);
+        let mut r = HeadingOutput::new(t, SystemTime::UNIX_EPOCH, HeadingSource::Host);
+        r.heading_deg = Some(359.996);
+        r.roll_deg = Some(0.1 + 0.2);
+        r.field_ut = Some(49.123_456);
+        r.predicted_heading_error_deg = Some(0.123_456);
+        let line = format_json_line(&r);
+        assert!(line.contains("\"t\":80.71,"), "{line}");
+        assert!(line.contains("\"heading_deg\":0.0,"), "{line}");
+        assert!(line.contains("\"roll_deg\":0.3,"), "{line}");
+        assert!(line.contains("\"field_ut\":49.12,"), "{line}");
+        assert!(
+            line.contains("\"predicted_heading_error_deg\":0.12,"),
+            "{line}"
+        );
+        let r = HeadingOutput::new(
+            807.099_999_999_999_9,
+            SystemTime::UNIX_EPOCH,
+            HeadingSource::Host,
+        );
+        assert!(format_json_line(&r).contains("\"t\":807.1,"));
     }
 
     #[test]

@@ -23,6 +23,7 @@
 //! (1024 messages), the messages missed are dropped for that receiver only (counted in
 //! [`OutputStats::lagged_messages`]); the UDP output likewise drops, never blocks.
 
+mod decimate;
 mod heading;
 pub(crate) mod json;
 pub(crate) mod nmea;

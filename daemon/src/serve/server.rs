@@ -3,7 +3,7 @@
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bytes::BytesMut;
@@ -15,11 +15,13 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
+use super::decimate::Decimator;
 use super::heading::HeadingOutput;
 use super::json::format_json_line;
 use super::nmea::{format_nmea, Talker};
 use super::unix_socket::{self, SocketFile};
 use super::ServeError;
+use crate::repeat_log::{Occurrence, RateLimitedLog};
 
 /// Messages the broadcast channel holds before a receiver that has not caught up loses lines.
 const CHANNEL_CAPACITY: usize = 1024;
@@ -157,6 +159,9 @@ struct Counters {
 #[derive(Debug)]
 pub struct Outputs {
     talker: Talker,
+    /// `output.nmea_rate_hz` and `output.json_rate_hz`, by device time.
+    nmea_rate: Mutex<Decimator>,
+    json_rate: Mutex<Decimator>,
     nmea: Option<broadcast::Sender<Line>>,
     json: Option<broadcast::Sender<Line>>,
     addrs: LocalAddrs,
@@ -253,6 +258,8 @@ impl Outputs {
 
         Ok(Self {
             talker,
+            nmea_rate: Mutex::new(Decimator::new(Some(cfg.nmea_rate_hz))),
+            json_rate: Mutex::new(Decimator::new(cfg.json_rate_hz)),
             nmea,
             json,
             addrs,
@@ -265,14 +272,29 @@ impl Outputs {
     /// Send one report to every output. Never blocks: it formats the lines and puts them in
     /// the broadcast channels; outputs without a consumer are skipped.
     pub fn publish(&self, report: &HeadingOutput) {
-        if let Some(tx) = self.nmea.as_ref().filter(|tx| tx.receiver_count() > 0) {
+        let due = |rate: &Mutex<Decimator>| {
+            rate.lock()
+                .map_or(true, |mut d| d.admit(report.device_time_s))
+        };
+        // The rate gates run whether or not anyone listens, so a client that connects joins the grid.
+        let nmea_due = due(&self.nmea_rate);
+        let json_due = due(&self.json_rate);
+        if let Some(tx) = self
+            .nmea
+            .as_ref()
+            .filter(|tx| nmea_due && tx.receiver_count() > 0)
+        {
             let sentences = format_nmea(self.talker, report);
             if !sentences.is_empty() {
                 // An error only means that every receiver went away meanwhile.
                 let _ = tx.send((Arc::from(sentences), report.received));
             }
         }
-        if let Some(tx) = self.json.as_ref().filter(|tx| tx.receiver_count() > 0) {
+        if let Some(tx) = self
+            .json
+            .as_ref()
+            .filter(|tx| json_due && tx.receiver_count() > 0)
+        {
             let _ = tx.send((Arc::from(format_json_line(report)), report.received));
         }
     }
@@ -582,7 +604,10 @@ async fn udp_loop(
     token: CancellationToken,
     counters: Arc<Counters>,
 ) {
-    let mut failing = false;
+    // Nobody listening at `dest` makes every other send fail (the ICMP error of the last datagram comes back
+    // on the next one): the first failure is logged, then a count per service.log_repeat_s.
+    let mut failures = RateLimitedLog::new();
+    let mut last_error = Instant::now();
     loop {
         let msg = tokio::select! {
             () = token.cancelled() => break,
@@ -598,16 +623,23 @@ async fn udp_loop(
                             if let Some(t) = received {
                                 counters.latency.record(t);
                             }
-                            if failing {
-                                tracing::info!(output = "nmea_udp", %dest, "sending again");
-                                failing = false;
+                            // Recovered only once a whole summary interval went by without an error.
+                            if failures.active() && last_error.elapsed() >= failures.interval() {
+                                let unlogged = failures.reset();
+                                tracing::info!(output = "nmea_udp", %dest, failures_not_logged = unlogged, "sending again");
                             }
                         }
                         Err(e) => {
                             counters.udp_errors.fetch_add(1, Ordering::Relaxed);
-                            if !failing {
-                                tracing::warn!(output = "nmea_udp", %dest, error = %e, "send failed");
-                                failing = true;
+                            last_error = Instant::now();
+                            match failures.hit(last_error) {
+                                Occurrence::First => {
+                                    tracing::warn!(output = "nmea_udp", %dest, error = %e, "send failed; further failures are counted")
+                                }
+                                Occurrence::Summary { repeated } => {
+                                    tracing::warn!(output = "nmea_udp", %dest, error = %e, failures = repeated, "sends still failing")
+                                }
+                                Occurrence::Quiet => {}
                             }
                         }
                     }

@@ -62,6 +62,9 @@ fn config() -> OutputConfig {
         talker: "HC".to_owned(),
         max_clients: 16,
         client_buffer_bytes: 65_536,
+        // Every report of these tests (100 Hz of device time) goes out; the rate has its own test.
+        nmea_rate_hz: 1000.0,
+        json_rate_hz: None,
     }
 }
 
@@ -494,4 +497,50 @@ async fn serve_dropping_outputs_stops_listeners() {
         0,
         "client closed when outputs dropped"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nmea_is_sent_at_nmea_rate_hz_and_json_at_the_full_rate() {
+    let mut cfg = config();
+    cfg.nmea_tcp = loopback0();
+    cfg.json_tcp = loopback0();
+    cfg.nmea_rate_hz = 10.0;
+    let outputs = Outputs::start(&cfg, CancellationToken::new())
+        .await
+        .expect("start");
+    let addrs = outputs.local_addrs().clone();
+    let nmea = TcpStream::connect(addrs.nmea_tcp.expect("nmea"))
+        .await
+        .expect("connect");
+    let json = TcpStream::connect(addrs.json_tcp.expect("json"))
+        .await
+        .expect("connect");
+    wait_stats(&outputs, "two clients", |s| s.clients == 2).await;
+    // 2 s of headings at 100 Hz of device time, then one marker line far later.
+    for i in 0..200 {
+        outputs.publish(&report(i, None));
+    }
+    outputs.publish(&report(100_000, None));
+    let mut nmea = BufReader::new(nmea);
+    let first = read_line(&mut nmea).await;
+    assert!(
+        first.starts_with("$HCHDG,0.0,"),
+        "the first heading goes out at once: {first}"
+    );
+    // Then i = 10, 20, ... 190 (headings 1.0° ... 19.0°), then the marker (280.0°).
+    let mut rest = 0;
+    while !read_line(&mut nmea).await.starts_with("$HCHDG,280.0,") {
+        rest += 1;
+    }
+    assert_eq!(
+        rest, 19,
+        "10 Hz of 100 Hz: 20 sentences in 2 s, then the marker"
+    );
+    let mut json = BufReader::new(json);
+    for i in 0..201 {
+        let line = read_line(&mut json).await;
+        let v: serde_json::Value = serde_json::from_str(&line).expect("json");
+        let want = if i < 200 { f64::from(i) * 0.01 } else { 1000.0 };
+        assert_eq!(v["t"].as_f64(), Some((want * 1e6).round() / 1e6), "{line}");
+    }
 }

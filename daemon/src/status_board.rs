@@ -1,0 +1,190 @@
+//! What the running service is doing, in one place: the device loop writes it; systemd's STATUS line, the
+//! control socket (`compassd status`) and the MQTT telemetry read it.
+//!
+//! Only what the service has seen is here: the module's identity as its DEVICE_INFO said, the calibration id
+//! as read back from its committed image or from the state directory, and the health the monitor judged.
+
+use serde::Serialize;
+use tokio::sync::watch;
+
+/// The link to the module.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum LinkState {
+    /// The port could not be opened (unplugged, no permission) or was lost: retrying.
+    Waiting,
+    /// A compatible module answers and streams.
+    Connected,
+    /// Something answers at the port that is not a module this build can talk to.
+    Incompatible,
+}
+
+/// The module, as its DEVICE_INFO answered.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub(crate) struct ModuleInfo {
+    /// Model name.
+    pub model: String,
+    /// Serial number.
+    pub serial: String,
+    /// Firmware version.
+    pub firmware: String,
+}
+
+/// The calibration that serves heading.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub(crate) struct CalibrationState {
+    /// Its id (`calibration_id` in the outputs).
+    pub id: Option<String>,
+    /// `module` (the module applies it) or `host` (compassd applies the state directory's).
+    pub applied_by: &'static str,
+    /// Predicted heading error of the calibration, degrees (1σ), when known.
+    pub predicted_heading_error_deg: Option<f64>,
+    /// `unknown`, `ok` or `degraded`, from the static poses seen since the module connected.
+    pub health: &'static str,
+}
+
+/// A snapshot of the service.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub(crate) struct ServiceStatus {
+    /// The configured port or HID id.
+    pub device: String,
+    /// The state directory (where `calibration.toml` is looked for).
+    pub state_dir: String,
+    /// The link.
+    pub link: LinkState,
+    /// Why the link is not connected, when it is not.
+    pub link_error: Option<String>,
+    /// The module, once it answered.
+    pub module: Option<ModuleInfo>,
+    /// The calibration serving heading; `None` when there is none (nothing is served).
+    pub calibration: Option<CalibrationState>,
+}
+
+impl ServiceStatus {
+    /// Why nothing is served, when that is so and the module is connected.
+    pub(crate) fn idle_reason(&self) -> Option<String> {
+        (self.link == LinkState::Connected && self.calibration.is_none()).then(|| {
+            format!(
+                "module connected but uncalibrated: run compassd --calibrate (the module holds no calibration \
+                 and there is none in {}/calibration.toml)",
+                self.state_dir
+            )
+        })
+    }
+
+    /// The one-line text for systemd's STATUS.
+    pub(crate) fn text(&self) -> String {
+        let err = self
+            .link_error
+            .as_deref()
+            .map(|e| format!(": {e}"))
+            .unwrap_or_default();
+        match self.link {
+            LinkState::Waiting => format!("waiting for the module at {}{err}", self.device),
+            LinkState::Incompatible => format!("incompatible module at {}{err}", self.device),
+            LinkState::Connected => match (&self.calibration, self.idle_reason()) {
+                (Some(c), _) => format!(
+                    "serving heading (calibration {}, applied by the {}, health {})",
+                    c.id.as_deref().unwrap_or("without id"),
+                    c.applied_by,
+                    c.health
+                ),
+                (None, Some(why)) => why,
+                (None, None) => "connected".to_owned(),
+            },
+        }
+    }
+}
+
+/// The shared status; cheap to clone (a watch channel).
+#[derive(Debug, Clone)]
+pub(crate) struct StatusBoard {
+    tx: watch::Sender<ServiceStatus>,
+}
+
+impl StatusBoard {
+    /// A board for the service of `device` with state directory `state_dir`, waiting for the module.
+    pub(crate) fn new(device: String, state_dir: String) -> Self {
+        let (tx, _) = watch::channel(ServiceStatus {
+            device,
+            state_dir,
+            link: LinkState::Waiting,
+            link_error: None,
+            module: None,
+            calibration: None,
+        });
+        Self { tx }
+    }
+
+    /// The current status.
+    pub(crate) fn get(&self) -> ServiceStatus {
+        self.tx.borrow().clone()
+    }
+
+    /// Changes the status; when its STATUS text changed, tells systemd, and when it now serves nothing
+    /// although connected, says why in the log. Returns whether anything changed.
+    pub(crate) fn update(&self, f: impl FnOnce(&mut ServiceStatus)) -> bool {
+        let before = self.get();
+        let mut changed = false;
+        self.tx.send_if_modified(|s| {
+            f(s);
+            changed = *s != before;
+            changed
+        });
+        if changed {
+            let now = self.get();
+            if now.text() != before.text() {
+                let _ = super::serve::notify::status(&now.text());
+            }
+            if let Some(why) = now.idle_reason().filter(|_| before.idle_reason().is_none()) {
+                tracing::warn!("serving no heading: {why}");
+            }
+        }
+        changed
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn status_text_says_what_the_service_waits_for_or_serves() {
+        let board = StatusBoard::new("/dev/compass0".into(), "/var/lib/compassd".into());
+        assert_eq!(
+            board.get().text(),
+            "waiting for the module at /dev/compass0"
+        );
+        board.update(|s| s.link_error = Some("No such file or directory".into()));
+        assert_eq!(
+            board.get().text(),
+            "waiting for the module at /dev/compass0: No such file or directory"
+        );
+        board.update(|s| {
+            s.link = LinkState::Connected;
+            s.link_error = None;
+        });
+        let idle = board.get().text();
+        assert!(
+            idle.starts_with("module connected but uncalibrated: run compassd --calibrate"),
+            "{idle}"
+        );
+        assert!(
+            idle.contains("/var/lib/compassd/calibration.toml"),
+            "{idle}"
+        );
+        board.update(|s| {
+            s.calibration = Some(CalibrationState {
+                id: Some("1a2b3c4d".into()),
+                applied_by: "module",
+                predicted_heading_error_deg: None,
+                health: "unknown",
+            })
+        });
+        assert_eq!(
+            board.get().text(),
+            "serving heading (calibration 1a2b3c4d, applied by the module, health unknown)"
+        );
+        assert!(!board.update(|_| {}), "no change, no update");
+    }
+}

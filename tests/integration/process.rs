@@ -1,0 +1,157 @@
+//! `compassd run` as systemd runs it, as a process: readiness and watchdog over a real notification socket
+//! (the sd_notify contract), and SIGTERM with the log pipe closed.
+
+use std::io::{BufRead as _, BufReader};
+use std::os::unix::net::UnixDatagram;
+use std::os::unix::process::ExitStatusExt as _;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// The compassd binary built with the suite.
+pub fn compassd_bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_compassd_under_test"))
+}
+
+/// A configuration for `compassd run` in `dir`: NMEA on a free loopback port, no control socket unless given.
+pub fn write_config(dir: &Path, extra: &str) -> PathBuf {
+    let path = dir.join("compassd.toml");
+    let text = format!(
+        "[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n[service]\nstate_dir = {:?}\ncontrol_socket = \"\"\n\n{extra}",
+        dir.join("state").display().to_string()
+    );
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Sends `signal` (a `kill` name such as `TERM`) to the child.
+pub fn signal(child: &Child, signal: &str) {
+    let ok = Command::new("kill")
+        .args([format!("-{signal}"), child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill -{signal} failed");
+}
+
+/// Waits for the child to exit, at most `limit` (then kills it and fails).
+pub fn wait_exit(child: &mut Child, limit: Duration, what: &str) -> std::process::ExitStatus {
+    let start = Instant::now();
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{what}: compassd was still running {limit:?} later");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn recv_text(sock: &UnixDatagram) -> String {
+    let mut buf = [0u8; 4096];
+    let n = sock
+        .recv(&mut buf)
+        .expect("a notification within the timeout");
+    String::from_utf8(buf[..n].to_vec()).unwrap()
+}
+
+#[test]
+fn ready_without_the_module_then_watchdog_pings_and_stopping() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), "");
+    let notify_path = dir.path().join("notify.sock");
+    let sock = UnixDatagram::bind(&notify_path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let missing = dir.path().join("compass0");
+    let mut child = Command::new(compassd_bin())
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(&missing)
+        .env("NOTIFY_SOCKET", &notify_path)
+        // Pings every 100 ms.
+        .env("WATCHDOG_USEC", "200000")
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // READY comes first, once the outputs listen, although the module is not there.
+    let first = recv_text(&sock);
+    assert!(first.starts_with("READY=1\n"), "{first:?}");
+    assert!(
+        first.contains(&format!(
+            "STATUS=waiting for the module at {}",
+            missing.display()
+        )),
+        "{first:?}"
+    );
+    // Then the watchdog, from the service itself: the module never came.
+    let mut watchdog = 0;
+    let mut status = Vec::new();
+    while watchdog < 3 {
+        let m = recv_text(&sock);
+        if m == "WATCHDOG=1\n" {
+            watchdog += 1;
+        } else {
+            assert!(m.starts_with("STATUS=waiting for the module at"), "{m:?}");
+            status.push(m);
+        }
+    }
+    signal(&child, "TERM");
+    let mut stopping = false;
+    while !stopping {
+        let m = recv_text(&sock);
+        stopping = m == "STOPPING=1\n";
+        assert!(
+            stopping || m == "WATCHDOG=1\n" || m.starts_with("STATUS="),
+            "{m:?}"
+        );
+    }
+    let status = wait_exit(&mut child, Duration::from_secs(10), "after SIGTERM");
+    assert!(status.success(), "{status:?}");
+}
+
+/// `compassd run … 2>&1 | head -1`: once the reader is gone, SIGTERM must still end the process, cleanly,
+/// and within the unit's TimeoutStopSec (10 s).
+#[test]
+fn sigterm_ends_the_service_after_its_log_pipe_closed() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), "");
+    let mut child = Command::new(compassd_bin())
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(dir.path().join("compass0"))
+        .env("RUST_LOG", "debug")
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Read the first log line (the outputs listen), then close both pipes as `head` does.
+    let stderr = child.stderr.take().unwrap();
+    let mut first = String::new();
+    BufReader::new(stderr).read_line(&mut first).unwrap();
+    assert!(first.contains("listening"), "{first:?}");
+    drop(child.stdout.take());
+    // The reader is dropped above (the BufReader owned it): every later log write is EPIPE, and at debug
+    // level the device retries keep logging.
+    signal(&child, "TERM");
+    let status = wait_exit(
+        &mut child,
+        Duration::from_secs(10),
+        "SIGTERM with a closed log pipe",
+    );
+    assert_eq!(status.signal(), None, "killed by a signal: {status:?}");
+    assert!(status.success(), "{status:?}");
+}
