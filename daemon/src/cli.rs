@@ -90,7 +90,8 @@ pub enum Command {
     /// List serial ports and HID devices without writing to them; ask only those that can be the module
     /// (its USB id, the configured port or udev symlink) who they are, or every one with --probe.
     Devices(DevicesArgs),
-    /// What the module holds: its info, the committed calibration's CRC-32C and id, its status flags.
+    /// What the running service does (device, calibration and health, clients, latency), from its control
+    /// socket; with --port or --hid, what the module holds (info, committed CRC-32C and id, status flags).
     Status(StatusArgs),
     /// Configuration file tools.
     Config {
@@ -154,9 +155,12 @@ pub struct RecordArgs {
 /// `compassd status`.
 #[derive(Debug, Args)]
 pub struct StatusArgs {
-    /// The module.
+    /// With --port or --hid: ask the module itself instead of the service.
     #[command(flatten)]
     pub device: DeviceArgs,
+    /// The running service's control socket (default: service.control_socket of the configuration).
+    #[arg(long, value_name = "PATH", conflicts_with_all = ["port", "hid"])]
+    pub socket: Option<PathBuf>,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -663,7 +667,9 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Status(a) => {
             let opts = cmd::status::StatusOptions {
+                ask_module: a.device.port.is_some() || a.device.hid.is_some(),
                 device: a.device.options()?,
+                socket: a.socket,
                 json: a.json,
             };
             cmd::block_on(cmd::status::status(opts))

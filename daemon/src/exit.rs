@@ -105,6 +105,19 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
             _ => None,
         };
     }
+    if let Some(e) = cause.downcast_ref::<crate::cmd::status::ServiceStatusError>() {
+        use crate::cmd::status::ServiceStatusError as E;
+        return Some(match e {
+            E::NotRunning { source, .. }
+                if source.kind() == std::io::ErrorKind::PermissionDenied =>
+            {
+                NOPERM
+            }
+            E::NotRunning { .. } => UNAVAILABLE,
+            E::Disabled => CONFIG,
+            E::Garbled { .. } => DATAERR,
+        });
+    }
     if cause.is::<compassd_protocol::Incompatibility>() {
         return Some(UNAVAILABLE);
     }

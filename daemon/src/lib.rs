@@ -30,6 +30,7 @@ mod signals;
 mod status_board;
 pub mod stream;
 mod synth;
+mod telemetry;
 
 pub use calfile::{CalibrationFile, ImageError};
 pub use calsetup::{FieldSource, SetupError};

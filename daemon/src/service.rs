@@ -258,6 +258,15 @@ pub async fn serve_heading(
         config.service.state_dir.display().to_string(),
     );
     crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
+    // Telemetry follows the service, across reloads, with the configuration it started with.
+    let telemetry =
+        match crate::telemetry::start(&config.telemetry, board.clone(), shutdown.clone()) {
+            Ok(t) => t,
+            Err(e) => {
+                tracing::error!(error = %chain_text(&e), "telemetry disabled");
+                None
+            }
+        };
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     loop {
@@ -267,6 +276,23 @@ pub async fn serve_heading(
             .map_err(ServiceError::Outputs)?;
         let state = StateDir::open(&config.service.state_dir)?;
         let rate_hz = sample_rate_hz(&config.device)?;
+        let mut control = None;
+        if let Some(path) = &config.service.control_socket {
+            match crate::serve::control::start(
+                path,
+                board.clone(),
+                outputs.view(),
+                generation.clone(),
+            ) {
+                Ok((p, t)) => {
+                    tracing::info!(path = %p.display(), "control socket listening (`compassd status` asks it)");
+                    control = Some(t);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %chain_text(&e), "no control socket: `compassd status` cannot ask this service; set service.control_socket to a writable path, or \"\" to disable it")
+                }
+            }
+        }
         // The outputs listen: ready, whether or not the module is there (the service waits for it).
         let _ = notify::ready(&board.get().text());
         let task = {
@@ -316,9 +342,16 @@ pub async fn serve_heading(
         };
         generation.cancel();
         let _ = task.await;
+        if let Some(c) = control {
+            let _ = c.await;
+        }
         match reload {
             None => {
                 let _ = notify::stopping();
+                if let Some(t) = telemetry {
+                    // It says "offline" before it goes (bounded: a second).
+                    let _ = t.await;
+                }
                 return Ok(());
             }
             Some(c) => {

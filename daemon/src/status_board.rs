@@ -61,6 +61,11 @@ pub(crate) struct ServiceStatus {
 }
 
 impl ServiceStatus {
+    /// Whether heading is being served.
+    pub(crate) fn serving(&self) -> bool {
+        self.link == LinkState::Connected && self.calibration.is_some()
+    }
+
     /// Why nothing is served, when that is so and the module is connected.
     pub(crate) fn idle_reason(&self) -> Option<String> {
         (self.link == LinkState::Connected && self.calibration.is_none()).then(|| {
@@ -119,6 +124,11 @@ impl StatusBoard {
     /// The current status.
     pub(crate) fn get(&self) -> ServiceStatus {
         self.tx.borrow().clone()
+    }
+
+    /// A receiver that sees every change.
+    pub(crate) fn subscribe(&self) -> watch::Receiver<ServiceStatus> {
+        self.tx.subscribe()
     }
 
     /// Changes the status; when its STATUS text changed, tells systemd, and when it now serves nothing

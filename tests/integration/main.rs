@@ -4,10 +4,13 @@
 mod calibrate;
 mod common;
 mod config;
+mod control;
 mod errors;
 mod nasty;
 mod process;
 mod service;
 mod soak;
+mod systemd;
+mod telemetry;
 mod wire;
 mod writeback;

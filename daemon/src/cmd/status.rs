@@ -1,6 +1,8 @@
-//! `compassd status`: what the module holds — its info, the committed image's CRC-32C and calibration id,
-//! and the status flags of one SAMPLE. The command to run when a write-back ended "unknown".
+//! `compassd status`: what the running service is doing, asked over its read-only control socket; or, with
+//! `--port`/`--hid`, what the module holds — its info, the committed image's CRC-32C and calibration id, and
+//! the status flags of one SAMPLE (the command to run when a write-back ended "unknown").
 
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
@@ -12,10 +14,43 @@ use super::{connect, load_config, DeviceOptions};
 /// Options of `compassd status`.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct StatusOptions {
-    /// The module.
+    /// The module (config file; with a port or HID id the module itself is asked).
     pub device: DeviceOptions,
+    /// Ask the module itself, not the service.
+    pub ask_module: bool,
+    /// The service's control socket (else `service.control_socket` of the configuration).
+    pub socket: Option<PathBuf>,
     /// One JSON object instead of text.
     pub json: bool,
+}
+
+/// Errors asking the service.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum ServiceStatusError {
+    /// Nothing answers at the socket.
+    #[error(
+        "no compassd service answers at {path}: is it running (`systemctl status compassd`)? \
+         `compassd status --port PATH` asks the module itself"
+    )]
+    NotRunning {
+        /// The socket.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// No socket configured.
+    #[error("service.control_socket is \"\" (disabled): give --socket PATH, or ask the module with --port")]
+    Disabled,
+    /// The answer is not the document the service writes.
+    #[error("{path}: the answer is not a compassd status document")]
+    Garbled {
+        /// The socket.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: serde_json::Error,
+    },
 }
 
 /// How long to wait for one SAMPLE (its status bits), and for the stream to start.
@@ -31,15 +66,141 @@ const SAMPLE_FLAGS: [(SampleStatus, &str); 7] = [
     (SampleStatus::TEMPERATURE_INVALID, "TEMPERATURE_INVALID"),
 ];
 
-/// `compassd status`: reads and prints what the module holds.
+/// `compassd status`: asks the service (or, with `ask_module`, the module) and prints the answer.
 pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
     let (config, _) = load_config(&a.device)?;
+    if !a.ask_module {
+        let path = a
+            .socket
+            .clone()
+            .or(config.service.control_socket.clone())
+            .ok_or(ServiceStatusError::Disabled)?;
+        let doc = ask_service(&path).await?;
+        let text = if a.json {
+            format!("{doc:#}\n")
+        } else {
+            service_text(&doc)
+        };
+        super::devices::print_quietly(&text);
+        return Ok(());
+    }
     let spec = TransportSpec::from(config.device.transport());
     let (mut link, mut events) = connect(&spec, &config).await?;
     let text = module_status(&mut link, &mut events, &spec.to_string(), a.json).await?;
     print!("{text}");
     link.close().await;
     Ok(())
+}
+
+/// The service's status document, read from its control socket.
+async fn ask_service(path: &Path) -> Result<serde_json::Value, ServiceStatusError> {
+    use tokio::io::AsyncReadExt as _;
+    let not_running = |source| ServiceStatusError::NotRunning {
+        path: path.to_owned(),
+        source,
+    };
+    let mut stream = tokio::net::UnixStream::connect(path)
+        .await
+        .map_err(not_running)?;
+    let mut text = String::new();
+    tokio::time::timeout(Duration::from_secs(5), stream.read_to_string(&mut text))
+        .await
+        .map_err(|_| not_running(std::io::ErrorKind::TimedOut.into()))?
+        .map_err(not_running)?;
+    serde_json::from_str(&text).map_err(|source| ServiceStatusError::Garbled {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// The service's status document as text; a value the service did not give is "unknown".
+fn service_text(d: &serde_json::Value) -> String {
+    use std::fmt::Write as _;
+    let s = |v: &serde_json::Value| match v {
+        serde_json::Value::String(t) => t.clone(),
+        serde_json::Value::Null => "unknown".to_owned(),
+        other => other.to_string(),
+    };
+    let mut out = String::new();
+    macro_rules! line {
+        ($($t:tt)*) => {{ let _ = writeln!(out, $($t)*); }};
+    }
+    let svc = &d["service"];
+    line!(
+        "service       pid {}, up {} s, compassd {}",
+        s(&svc["pid"]),
+        s(&svc["uptime_s"]),
+        s(&svc["version"])
+    );
+    line!("status        {}", s(&svc["status"]));
+    line!("device        {}: link {}", s(&d["device"]), s(&d["link"]));
+    let m = &d["module"];
+    if m.is_null() {
+        line!("module        not connected");
+    } else {
+        line!(
+            "module        {}, serial {}, firmware {}",
+            s(&m["model"]),
+            s(&m["serial"]),
+            s(&m["firmware"])
+        );
+    }
+    let c = &d["calibration"];
+    if c.is_null() {
+        line!(
+            "calibration   none serving (state directory {})",
+            s(&d["state_dir"])
+        );
+    } else {
+        let err = c["predicted_heading_error_deg"]
+            .as_f64()
+            .map_or("unknown".to_owned(), |e| format!("{e:.2}°"));
+        line!(
+            "calibration   {} (applied by the {}), predicted heading error {err}, health {}",
+            s(&c["id"]),
+            s(&c["applied_by"]),
+            s(&c["health"])
+        );
+    }
+    if let Some(outputs) = d["outputs"].as_object() {
+        for (name, o) in outputs {
+            if name == "nmea_udp" {
+                line!(
+                    "output        {name} to {}: {} datagrams sent, {} send errors",
+                    s(&o["destination"]),
+                    s(&o["datagrams"]),
+                    s(&o["errors"])
+                );
+            } else {
+                line!(
+                    "output        {name} {}: {} clients",
+                    s(&o["address"]),
+                    s(&o["clients"])
+                );
+            }
+        }
+    }
+    let k = &d["counters"];
+    line!(
+        "clients       {} accepted, {} refused (too many), {} disconnected as too slow, {} lines lost behind",
+        s(&k["accepted"]),
+        s(&k["refused"]),
+        s(&k["slow_disconnects"]),
+        s(&k["lagged_messages"])
+    );
+    let l = &d["latency_us"];
+    if l["samples"].as_u64().unwrap_or(0) == 0 {
+        line!("latency       no line sent yet");
+    } else {
+        line!(
+            "latency       p50 ≤ {} µs, p99 ≤ {} µs, max {} µs over {} lines (frame arrival to socket)",
+            s(&l["p50"]),
+            s(&l["p99"]),
+            s(&l["max"]),
+            s(&l["samples"])
+        );
+    }
+    out
 }
 
 /// What the module holds, as `compassd status` prints it (text, or one JSON object with `json`): DEVICE_INFO

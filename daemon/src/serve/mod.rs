@@ -23,6 +23,7 @@
 //! (1024 messages), the messages missed are dropped for that receiver only (counted in
 //! [`OutputStats::lagged_messages`]); the UDP output likewise drops, never blocks.
 
+pub(crate) mod control;
 mod decimate;
 mod heading;
 pub(crate) mod json;
@@ -59,9 +60,11 @@ pub enum ServeError {
         #[source]
         source: io::Error,
     },
-    /// The Unix socket could not be created.
-    #[error("output.json_unix: cannot create socket {path}")]
+    /// A Unix socket could not be created.
+    #[error("{key}: cannot create socket {path}")]
     Unix {
+        /// Config key of the socket (`output.json_unix`, `service.control_socket`).
+        key: &'static str,
         /// The socket path.
         path: PathBuf,
         /// The OS error.
@@ -69,14 +72,18 @@ pub enum ServeError {
         source: io::Error,
     },
     /// The Unix socket path is in use by a live server (another compassd?).
-    #[error("output.json_unix: {path} is in use by a running server")]
+    #[error("{key}: {path} is in use by a running server (another compassd?)")]
     UnixInUse {
+        /// Config key of the socket.
+        key: &'static str,
         /// The socket path.
         path: PathBuf,
     },
     /// The Unix socket path exists and is not a socket; it is never removed.
-    #[error("output.json_unix: {path} exists and is not a socket")]
+    #[error("{key}: {path} exists and is not a socket")]
     NotASocket {
+        /// Config key of the socket.
+        key: &'static str,
         /// The path.
         path: PathBuf,
     },

@@ -54,6 +54,16 @@ impl Default for Latency {
 }
 
 impl Latency {
+    /// The non-empty buckets as (upper bound µs, count), in order.
+    fn histogram(&self) -> Vec<(u64, u64)> {
+        self.buckets
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (Self::upper_us(i), b.load(Ordering::Relaxed)))
+            .filter(|(_, n)| *n > 0)
+            .collect()
+    }
+
     fn bucket(us: u64) -> usize {
         // 4 buckets per doubling: index = floor(4·log2(us + 1)).
         let v = (us + 1) as f64;
@@ -140,9 +150,14 @@ pub struct OutputStats {
     pub latency_max_us: u64,
 }
 
+/// The stream outputs, in the order of [`Counters::per_output`].
+pub(crate) const STREAM_OUTPUTS: [&str; 3] = ["nmea_tcp", "json_tcp", "json_unix"];
+
 #[derive(Debug, Default)]
 struct Counters {
     clients: AtomicUsize,
+    /// Clients connected now, per stream output ([`STREAM_OUTPUTS`]).
+    per_output: [AtomicUsize; 3],
     accepted: AtomicU64,
     refused: AtomicU64,
     slow_disconnects: AtomicU64,
@@ -151,6 +166,83 @@ struct Counters {
     udp_errors: AtomicU64,
     max_buffered_bytes: AtomicUsize,
     latency: Latency,
+}
+
+impl Counters {
+    fn output(&self, name: &str) -> Option<&AtomicUsize> {
+        let i = STREAM_OUTPUTS.iter().position(|o| *o == name)?;
+        Some(&self.per_output[i])
+    }
+}
+
+/// What the control socket reports of the outputs; outlives no one (a shared handle on the counters).
+#[derive(Debug, Clone)]
+pub(crate) struct OutputsView {
+    counters: Arc<Counters>,
+    addrs: LocalAddrs,
+}
+
+impl OutputsView {
+    /// The outputs' addresses, clients, counters and latency histogram, as JSON.
+    pub(crate) fn report(&self) -> serde_json::Value {
+        let c = &self.counters;
+        let addr = |name: &str| -> Option<String> {
+            match name {
+                "nmea_tcp" => self.addrs.nmea_tcp.map(|a| a.to_string()),
+                "json_tcp" => self.addrs.json_tcp.map(|a| a.to_string()),
+                _ => self
+                    .addrs
+                    .json_unix
+                    .as_ref()
+                    .map(|p| p.display().to_string()),
+            }
+        };
+        let mut outputs = serde_json::Map::new();
+        for (name, clients) in STREAM_OUTPUTS.iter().zip(&c.per_output) {
+            if let Some(a) = addr(name) {
+                outputs.insert(
+                    (*name).to_owned(),
+                    serde_json::json!({ "address": a, "clients": clients.load(Ordering::Relaxed) }),
+                );
+            }
+        }
+        if let Some(dest) = self.addrs.nmea_udp_peer {
+            outputs.insert(
+                "nmea_udp".to_owned(),
+                serde_json::json!({
+                    "destination": dest.to_string(),
+                    "datagrams": c.udp_datagrams.load(Ordering::Relaxed),
+                    "errors": c.udp_errors.load(Ordering::Relaxed),
+                }),
+            );
+        }
+        let (samples, p50, p99) = c.latency.summary();
+        let histogram: Vec<serde_json::Value> = c
+            .latency
+            .histogram()
+            .into_iter()
+            .map(|(le, n)| serde_json::json!({ "le_us": le, "count": n }))
+            .collect();
+        serde_json::json!({
+            "outputs": outputs,
+            "counters": {
+                "clients": c.clients.load(Ordering::Relaxed),
+                "accepted": c.accepted.load(Ordering::Relaxed),
+                "refused": c.refused.load(Ordering::Relaxed),
+                "slow_disconnects": c.slow_disconnects.load(Ordering::Relaxed),
+                "lagged_messages": c.lagged_messages.load(Ordering::Relaxed),
+                "max_buffered_bytes": c.max_buffered_bytes.load(Ordering::Relaxed),
+            },
+            "latency_us": {
+                "from": "frame arrival to line written to the socket",
+                "samples": samples,
+                "p50": p50,
+                "p99": p99,
+                "max": c.latency.max_us.load(Ordering::Relaxed),
+                "histogram": histogram,
+            },
+        })
+    }
 }
 
 /// The running outputs. Dropping it stops them (like cancelling the token given to
@@ -199,7 +291,7 @@ impl Outputs {
         let unix = cfg
             .json_unix
             .as_deref()
-            .map(unix_socket::bind)
+            .map(|p| unix_socket::bind("output.json_unix", p))
             .transpose()?;
 
         let mut addrs = LocalAddrs {
@@ -302,6 +394,14 @@ impl Outputs {
     /// The addresses actually bound (the real port when the config said port 0).
     pub fn local_addrs(&self) -> &LocalAddrs {
         &self.addrs
+    }
+
+    /// A handle for the control socket on the live counters.
+    pub(crate) fn view(&self) -> OutputsView {
+        OutputsView {
+            counters: Arc::clone(&self.counters),
+            addrs: self.addrs.clone(),
+        }
     }
 
     /// A snapshot of the counters.
@@ -407,9 +507,13 @@ impl ClientCtx {
         self.counters.accepted.fetch_add(1, Ordering::Relaxed);
         let guard = ClientGuard {
             counters: Arc::clone(&self.counters),
+            output: self.output,
             _permit: permit,
         };
         self.counters.clients.fetch_add(1, Ordering::Relaxed);
+        if let Some(n) = self.counters.output(self.output) {
+            n.fetch_add(1, Ordering::Relaxed);
+        }
         tracing::info!(output = self.output, %peer, "client connected");
         let ctx = self.clone();
         self.tasks.spawn(async move {
@@ -441,12 +545,16 @@ impl ClientCtx {
 /// Holds a client's slot and keeps `clients` right, even if the task panics.
 struct ClientGuard {
     counters: Arc<Counters>,
+    output: &'static str,
     _permit: OwnedSemaphorePermit,
 }
 
 impl Drop for ClientGuard {
     fn drop(&mut self) {
         self.counters.clients.fetch_sub(1, Ordering::Relaxed);
+        if let Some(n) = self.counters.output(self.output) {
+            n.fetch_sub(1, Ordering::Relaxed);
+        }
     }
 }
 

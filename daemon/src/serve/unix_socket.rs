@@ -24,20 +24,23 @@ pub(super) struct BoundUnix {
 /// live server, or a file that is not a socket, is an error. The socket is bound under a
 /// temporary name in the same directory, given its mode, then renamed over `path`, so it is
 /// never reachable at `path` with the wrong mode.
-pub(super) fn bind(path: &Path) -> Result<BoundUnix, ServeError> {
+pub(super) fn bind(key: &'static str, path: &Path) -> Result<BoundUnix, ServeError> {
     let err = |source: io::Error| ServeError::Unix {
+        key,
         path: path.to_owned(),
         source,
     };
     match fs::symlink_metadata(path) {
         Ok(meta) if !meta.file_type().is_socket() => {
             return Err(ServeError::NotASocket {
+                key,
                 path: path.to_owned(),
             })
         }
         Ok(_) => match std::os::unix::net::UnixStream::connect(path) {
             Ok(_) => {
                 return Err(ServeError::UnixInUse {
+                    key,
                     path: path.to_owned(),
                 })
             }

@@ -1,0 +1,266 @@
+//! Fleet telemetry: the service's status, health and calibration published to an MQTT broker
+//! (`[telemetry] mqtt = "mqtt://host:port"`), so a fleet's compasses can be watched in one place through a
+//! broker the operator already runs.
+//!
+//! Topics, under `compassd/<module serial>/` (the serial as the module's DEVICE_INFO gave it; nothing is
+//! published before a module has answered):
+//! - `status` (retained, QoS 1): `{"state":"online", ...}` at connect and on every change of the service's
+//!   status; `{"state":"offline"}` at shutdown, and as the broker-held last will when the process dies.
+//! - `health` (QoS 0), every `telemetry.interval_s`: calibration health, link, serving, latency.
+//! - `calibration` (QoS 1): the calibration serving heading, each time it changes (the history, as it goes).
+//!
+//! Publish only: compassd never subscribes, so nothing from the broker can reach the service or the module.
+//! TLS (`mqtts://`) is rustls with the Mozilla roots or `telemetry.ca_file`.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use compassd_config::{MqttUrl, TelemetryConfig};
+use rumqttc::{AsyncClient, Event, LastWill, MqttOptions, Packet, QoS, Transport};
+use thiserror::Error;
+use tokio_util::sync::CancellationToken;
+
+use crate::repeat_log::{Occurrence, RateLimitedLog};
+use crate::status_board::{ServiceStatus, StatusBoard};
+
+/// Errors setting telemetry up (at start: the URL or the CA file).
+#[derive(Debug, Error)]
+pub(crate) enum TelemetryError {
+    /// `telemetry.mqtt` is not a broker URL (the config check rejects it first).
+    #[error("telemetry.mqtt {0:?} is not an mqtt:// or mqtts:// URL")]
+    Url(String),
+    /// `telemetry.ca_file` cannot be read or holds no certificate.
+    #[error("telemetry.ca_file {path}: cannot read PEM certificates; give a PEM file of the broker's CA")]
+    CaFile {
+        /// The file.
+        path: std::path::PathBuf,
+        /// Why.
+        #[source]
+        source: rustls_pki_types::pem::Error,
+    },
+    /// rustls refused the configuration.
+    #[error("TLS configuration")]
+    Tls(#[source] rustls::Error),
+}
+
+/// The topic prefix of a module.
+pub(crate) fn topic(serial: &str, leaf: &str) -> String {
+    format!("compassd/{serial}/{leaf}")
+}
+
+const OFFLINE: &str = r#"{"state":"offline"}"#;
+
+/// The `status` payload.
+fn status_payload(s: &ServiceStatus) -> String {
+    serde_json::json!({
+        "state": "online",
+        "status": s.text(),
+        "serving": s.serving(),
+        "link": s.link,
+        "device": s.device,
+        "module": s.module,
+        "calibration": s.calibration,
+    })
+    .to_string()
+}
+
+/// The `health` payload.
+fn health_payload(s: &ServiceStatus) -> String {
+    serde_json::json!({
+        "health": s.calibration.as_ref().map(|c| c.health),
+        "calibration_id": s.calibration.as_ref().and_then(|c| c.id.clone()),
+        "serving": s.serving(),
+        "link": s.link,
+        "predicted_heading_error_deg": s.calibration.as_ref().and_then(|c| c.predicted_heading_error_deg),
+    })
+    .to_string()
+}
+
+/// The broker connection's options for `serial`.
+fn options(
+    url: &MqttUrl,
+    cfg: &TelemetryConfig,
+    serial: &str,
+) -> Result<MqttOptions, TelemetryError> {
+    let mut o = MqttOptions::new(format!("compassd-{serial}"), url.host.clone(), url.port);
+    o.set_keep_alive(Duration::from_secs(30));
+    o.set_last_will(LastWill::new(
+        topic(serial, "status"),
+        OFFLINE,
+        QoS::AtLeastOnce,
+        true,
+    ));
+    if url.tls {
+        o.set_transport(Transport::tls_with_config(
+            rumqttc::TlsConfiguration::Rustls(Arc::new(tls_config(cfg)?)),
+        ));
+    }
+    Ok(o)
+}
+
+/// rustls with ring, trusting `telemetry.ca_file` or the Mozilla roots.
+fn tls_config(cfg: &TelemetryConfig) -> Result<rustls::ClientConfig, TelemetryError> {
+    use rustls_pki_types::pem::PemObject as _;
+    let mut roots = rustls::RootCertStore::empty();
+    match &cfg.ca_file {
+        Some(path) => {
+            let ca_err = |source| TelemetryError::CaFile {
+                path: path.clone(),
+                source,
+            };
+            for cert in rustls_pki_types::CertificateDer::pem_file_iter(path).map_err(ca_err)? {
+                let _ = roots.add(cert.map_err(ca_err)?);
+            }
+            if roots.is_empty() {
+                return Err(ca_err(rustls_pki_types::pem::Error::NoItemsFound));
+            }
+        }
+        None => roots.extend(webpki_roots::TLS_SERVER_ROOTS.iter().cloned()),
+    }
+    // ring, not aws-lc-rs: no cmake/C build on the vehicle PC's toolchain. Its lack of post-quantum key
+    // exchange (the deprecation) is acceptable for telemetry that carries no secret.
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    Ok(rustls::ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .map_err(TelemetryError::Tls)?
+        .with_root_certificates(roots)
+        .with_no_client_auth())
+}
+
+/// Starts telemetry when `telemetry.mqtt` is set; the task ends after publishing "offline" once `token` is
+/// cancelled.
+pub(crate) fn start(
+    cfg: &TelemetryConfig,
+    board: StatusBoard,
+    token: CancellationToken,
+) -> Result<Option<tokio::task::JoinHandle<()>>, TelemetryError> {
+    if cfg.mqtt.is_empty() {
+        return Ok(None);
+    }
+    let url = MqttUrl::parse(&cfg.mqtt).ok_or_else(|| TelemetryError::Url(cfg.mqtt.clone()))?;
+    if url.tls {
+        // Fail at start, not at the first connection, on a bad CA file.
+        tls_config(cfg)?;
+    }
+    let cfg = cfg.clone();
+    Ok(Some(tokio::spawn(async move {
+        run(url, cfg, board, token).await;
+    })))
+}
+
+async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: CancellationToken) {
+    let mut changes = board.subscribe();
+    let every = Duration::from_secs(cfg.interval_s.max(1));
+    // Nothing is published before a module has said who it is: the topics are named after it.
+    let mut serial = loop {
+        if let Some(m) = board.get().module {
+            break m.serial;
+        }
+        tokio::select! {
+            () = token.cancelled() => return,
+            r = changes.changed() => if r.is_err() { return },
+        }
+    };
+    loop {
+        let opts = match options(&url, &cfg, &serial) {
+            Ok(o) => o,
+            Err(e) => {
+                tracing::error!(error = %e, "telemetry disabled");
+                return;
+            }
+        };
+        let (client, mut events) = AsyncClient::new(opts, 64);
+        let mut failures = RateLimitedLog::new();
+        let mut tick = tokio::time::interval(every);
+        let mut last_calibration = None;
+        let publish = |leaf: &str, qos: QoS, retain: bool, payload: String| {
+            // Never waits: with the broker away, what does not fit the queue is dropped (the status is sent
+            // again, retained, at the next connection).
+            let _ = client.try_publish(topic(&serial, leaf), qos, retain, payload);
+        };
+        let next = loop {
+            tokio::select! {
+                () = token.cancelled() => break None,
+                ev = events.poll() => match ev {
+                    Ok(Event::Incoming(Packet::ConnAck(_))) => {
+                        let lost = failures.reset();
+                        tracing::info!(broker = %cfg.mqtt, topics = %topic(&serial, "#"), failures_not_logged = lost, "telemetry connected");
+                        let s = board.get();
+                        publish("status", QoS::AtLeastOnce, true, status_payload(&s));
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        match failures.hit(std::time::Instant::now()) {
+                            Occurrence::First => tracing::warn!(broker = %cfg.mqtt, error = %e, "telemetry: broker not reachable; retrying"),
+                            Occurrence::Summary { repeated } => tracing::warn!(broker = %cfg.mqtt, error = %e, attempts = repeated, "telemetry: broker still not reachable"),
+                            Occurrence::Quiet => {}
+                        }
+                        tokio::select! {
+                            () = token.cancelled() => break None,
+                            () = tokio::time::sleep(Duration::from_secs(2)) => {}
+                        }
+                    }
+                },
+                r = changes.changed() => {
+                    if r.is_err() {
+                        break None;
+                    }
+                    let s = board.get();
+                    if let Some(m) = s.module.as_ref().filter(|m| m.serial != serial) {
+                        // Another module: its own topics and last will.
+                        break Some(m.serial.clone());
+                    }
+                    publish("status", QoS::AtLeastOnce, true, status_payload(&s));
+                    let cal = s.calibration.as_ref().map(|c| (c.id.clone(), c.applied_by));
+                    if cal.is_some() && cal != last_calibration {
+                        last_calibration = cal;
+                        publish("calibration", QoS::AtLeastOnce, false, serde_json::json!({
+                            "calibration": s.calibration,
+                            "state_dir": s.state_dir,
+                        }).to_string());
+                    }
+                }
+                _ = tick.tick() => {
+                    publish("health", QoS::AtMostOnce, false, health_payload(&board.get()));
+                }
+            }
+        };
+        // Offline, retained, then a clean disconnect: given a second to get out.
+        publish("status", QoS::AtLeastOnce, true, OFFLINE.to_owned());
+        let _ = client.try_disconnect();
+        let _ = tokio::time::timeout(Duration::from_secs(1), async {
+            while events.poll().await.is_ok() {}
+        })
+        .await;
+        match next {
+            Some(s) => serial = s,
+            None => return,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tls_needs_a_readable_ca_file_and_plain_needs_none() {
+        let mut cfg = TelemetryConfig {
+            mqtt: "mqtts://127.0.0.1:8883".into(),
+            ..TelemetryConfig::default()
+        };
+        assert!(tls_config(&cfg).is_ok(), "the Mozilla roots");
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
+        let bad = dir.path().join("ca.pem");
+        std::fs::write(&bad, "not a certificate").unwrap_or_else(|e| panic!("{e}"));
+        cfg.ca_file = Some(bad);
+        let e = tls_config(&cfg).err().map(|e| e.to_string());
+        assert!(
+            e.as_deref()
+                .is_some_and(|e| e.contains("telemetry.ca_file")),
+            "{e:?}"
+        );
+        assert_eq!(topic("1234", "status"), "compassd/1234/status");
+    }
+}
