@@ -1,8 +1,10 @@
 //! SIGINT and SIGTERM end the process within the unit's stop timeout, whatever else happens.
 //!
 //! The first signal cancels the shutdown token *before* anything is logged (a log write is the one thing that
-//! can go wrong on the way: stderr may be a closed pipe). A watchdog thread outside the runtime then gives
-//! the orderly shutdown [`STOP_GRACE`]; past it, or at a second signal, the process exits at once.
+//! can go wrong on the way: stderr may be a closed pipe). For the service, a thread outside the runtime then
+//! gives the orderly shutdown [`STOP_GRACE`]; past it, or at a second signal, the process exits at once.
+//! Commands that may be writing the module's flash (`--calibrate`) get no deadline: only a second signal
+//! cuts their write-back short.
 
 use std::time::Duration;
 
@@ -12,31 +14,34 @@ use tokio_util::sync::CancellationToken;
 /// SIGKILL.
 pub(crate) const STOP_GRACE: Duration = Duration::from_secs(8);
 
-/// A token cancelled by SIGINT or SIGTERM; a second one, or [`STOP_GRACE`] after the first, exits.
-pub(crate) fn shutdown_on_signals() -> CancellationToken {
+/// A token cancelled by SIGINT or SIGTERM; a second one, or `grace` (when given) after the first, exits.
+pub(crate) fn shutdown_on_signals(grace: Option<Duration>) -> CancellationToken {
+    use tokio::signal::unix::{signal, SignalKind};
     let token = CancellationToken::new();
+    // Installed here, before the caller starts anything: a SIGTERM during start-up is handled too.
+    let (Ok(mut term), Ok(mut int)) = (
+        signal(SignalKind::terminate()),
+        signal(SignalKind::interrupt()),
+    ) else {
+        tracing::error!(
+            "cannot install the SIGTERM/SIGINT handlers; stop the service with SIGKILL"
+        );
+        return token;
+    };
     let t = token.clone();
     tokio::spawn(async move {
-        use tokio::signal::unix::{signal, SignalKind};
-        let (Ok(mut term), Ok(mut int)) = (
-            signal(SignalKind::terminate()),
-            signal(SignalKind::interrupt()),
-        ) else {
-            tracing::error!(
-                "cannot install the SIGTERM/SIGINT handlers; stop the service with SIGKILL"
-            );
-            return;
-        };
         let name = tokio::select! {
             _ = term.recv() => "SIGTERM",
             _ = int.recv() => "SIGINT",
         };
         t.cancel();
-        std::thread::spawn(|| {
-            std::thread::sleep(STOP_GRACE);
-            // The orderly shutdown is stuck: end the process all the same.
-            std::process::exit(i32::from(crate::exit::SOFTWARE));
-        });
+        if let Some(grace) = grace {
+            std::thread::spawn(move || {
+                std::thread::sleep(grace);
+                // The orderly shutdown is stuck: end the process all the same.
+                std::process::exit(i32::from(crate::exit::SOFTWARE));
+            });
+        }
         tracing::info!("{name}: shutting down");
         tokio::select! {
             _ = term.recv() => {}

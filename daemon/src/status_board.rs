@@ -105,6 +105,9 @@ impl ServiceStatus {
 #[derive(Debug, Clone)]
 pub(crate) struct StatusBoard {
     tx: watch::Sender<ServiceStatus>,
+    /// The last reason for serving nothing that was logged: a module replugged in the same state is not
+    /// explained again.
+    explained: std::sync::Arc<std::sync::Mutex<Option<String>>>,
 }
 
 impl StatusBoard {
@@ -118,7 +121,10 @@ impl StatusBoard {
             module: None,
             calibration: None,
         });
-        Self { tx }
+        Self {
+            tx,
+            explained: std::sync::Arc::default(),
+        }
     }
 
     /// The current status.
@@ -146,8 +152,21 @@ impl StatusBoard {
             if now.text() != before.text() {
                 let _ = super::serve::notify::status(&now.text());
             }
-            if let Some(why) = now.idle_reason().filter(|_| before.idle_reason().is_none()) {
-                tracing::warn!("serving no heading: {why}");
+            if let Some(why) = now.idle_reason() {
+                let mut last = self
+                    .explained
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner);
+                if last.as_deref() != Some(why.as_str()) {
+                    tracing::warn!("serving no heading: {why}");
+                    *last = Some(why);
+                }
+            } else if now.serving() {
+                // Serving again: a later idle spell is news.
+                *self
+                    .explained
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner) = None;
             }
         }
         changed

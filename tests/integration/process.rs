@@ -155,3 +155,87 @@ fn sigterm_ends_the_service_after_its_log_pipe_closed() {
     assert_eq!(status.signal(), None, "killed by a signal: {status:?}");
     assert!(status.success(), "{status:?}");
 }
+
+/// Under systemd, stderr is the journal stream (`$JOURNAL_STREAM` = its device:inode). Where journald's
+/// native socket is missing (this machine) the stream gets the text, without compassd's timestamps (the
+/// journal stamps each line itself) and without colours.
+#[test]
+fn on_the_journal_stream_lines_carry_no_timestamp_of_their_own() {
+    use std::io::Read as _;
+    use std::os::fd::{AsRawFd as _, OwnedFd};
+    use std::os::unix::fs::MetadataExt as _;
+    if Path::new("/run/systemd/journal/socket").exists() {
+        println!("journald runs here: the native protocol is used, not the stream; skipped");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), "");
+    let (mut ours, theirs) = std::os::unix::net::UnixStream::pair().unwrap();
+    let meta = std::fs::metadata(format!("/proc/self/fd/{}", theirs.as_raw_fd())).unwrap();
+    let mut child = Command::new(compassd_bin())
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(dir.path().join("compass0"))
+        .env("JOURNAL_STREAM", format!("{}:{}", meta.dev(), meta.ino()))
+        .env("RUST_LOG", "info")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::from(OwnedFd::from(theirs)))
+        .spawn()
+        .unwrap();
+    ours.set_read_timeout(Some(Duration::from_secs(30)))
+        .unwrap();
+    let mut text = String::new();
+    let mut buf = [0u8; 4096];
+    while !text.contains("device not available") {
+        let n = ours.read(&mut buf).expect("log lines on the stream");
+        assert!(n > 0, "the stream closed: {text:?}");
+        text.push_str(&String::from_utf8_lossy(&buf[..n]));
+    }
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    for line in text.lines() {
+        assert!(
+            line.trim_start().starts_with("INFO") || line.trim_start().starts_with("WARN"),
+            "a line with something before its level (a timestamp?): {line:?}"
+        );
+        assert!(!line.contains('\u{1b}'), "colours on the journal: {line:?}");
+    }
+}
+
+/// `compassd devices` asks the configured port (here the simulator's pty behind a symlink, as udev makes
+/// /dev/compass0) and marks it as answering.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn devices_asks_the_configured_port_and_marks_the_module() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = crate::common::start_sim(dir.path(), 5, 10.0).await;
+    let link = dir.path().join("compass0");
+    std::os::unix::fs::symlink(sim.handle.device_path(), &link).unwrap();
+    let config = write_config(dir.path(), "");
+    let text = std::fs::read_to_string(&config).unwrap();
+    std::fs::write(
+        &config,
+        format!(
+            "[device]\nport = {:?}\n\n{text}",
+            link.display().to_string()
+        ),
+    )
+    .unwrap();
+    let mut cmd = Command::new(compassd_bin());
+    cmd.arg("devices").arg("--config").arg(&config);
+    let out = tokio::task::spawn_blocking(move || cmd.output().unwrap())
+        .await
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    let line = stdout
+        .lines()
+        .find(|l| l.contains(&format!("(configured as {})", link.display())))
+        .unwrap_or_else(|| panic!("the configured port is not listed:\n{stdout}"));
+    assert!(line.starts_with("* "), "it did not answer: {line}");
+    assert!(line.contains("serial"), "{line}");
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}

@@ -50,9 +50,9 @@ pub(crate) fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(
         .block_on(f)
 }
 
-/// A token cancelled by SIGINT or SIGTERM (see [`crate::signals`]).
+/// A token cancelled by SIGINT or SIGTERM; a second signal exits (see [`crate::signals`]).
 fn shutdown_on_signals() -> CancellationToken {
-    crate::signals::shutdown_on_signals()
+    crate::signals::shutdown_on_signals(None)
 }
 
 /// The config file (given, or the default path when it exists, or defaults) with device flags applied.

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use compassd_host::transport::TransportSpec;
 
-use super::{load_config, shutdown_on_signals, DeviceOptions};
+use super::{load_config, DeviceOptions};
 use crate::service::serve_heading;
 
 /// Options of `compassd run` (each output given here overrides the configuration's).
@@ -38,6 +38,8 @@ pub(crate) struct RunLocation {
 
 /// `compassd run`: the heading service until SIGINT or SIGTERM.
 pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
+    // First of all: a SIGTERM while starting ends the service in order too, within the unit's stop timeout.
+    let shutdown = crate::signals::shutdown_on_signals(Some(crate::signals::STOP_GRACE));
     let (mut config, path) = load_config(&a.device)?;
     if a.nmea_tcp.is_some() {
         config.output.nmea_tcp = a.nmea_tcp;
@@ -67,7 +69,6 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
         tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
     }
     let spec = TransportSpec::from(config.device.transport());
-    let shutdown = shutdown_on_signals();
     serve_heading(spec, config, path, shutdown).await?;
     Ok(())
 }
