@@ -591,13 +591,7 @@ impl Session<'_> {
         }
         self.outputs.publish(&r);
         let health = r.health.as_str();
-        if self
-            .board
-            .get()
-            .calibration
-            .as_ref()
-            .is_some_and(|c| c.health != health)
-        {
+        if self.board.calibration_health().is_some_and(|h| h != health) {
             self.board.update(|s| {
                 if let Some(c) = s.calibration.as_mut() {
                     c.health = health;

@@ -132,6 +132,11 @@ impl StatusBoard {
         self.tx.borrow().clone()
     }
 
+    /// The serving calibration's health, without copying the status (read at every heading).
+    pub(crate) fn calibration_health(&self) -> Option<&'static str> {
+        self.tx.borrow().calibration.as_ref().map(|c| c.health)
+    }
+
     /// A receiver that sees every change.
     pub(crate) fn subscribe(&self) -> watch::Receiver<ServiceStatus> {
         self.tx.subscribe()

@@ -170,8 +170,16 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
                 return;
             }
         };
-        let (client, mut events) = AsyncClient::new(opts, 64);
-        let mut failures = RateLimitedLog::new();
+        let (client, events) = AsyncClient::new(opts, 64);
+        // The event loop in a task of its own, polled and nothing else: a poll dropped half-way (as a
+        // `select!` with other branches would) drops the connection, and the broker publishes the last will.
+        let (connected_tx, mut connected) = tokio::sync::mpsc::unbounded_channel();
+        let poller = tokio::spawn(poll_broker(
+            events,
+            cfg.mqtt.clone(),
+            topic(&serial, "#"),
+            connected_tx,
+        ));
         let mut tick = tokio::time::interval(every);
         let mut last_calibration = None;
         let publish = |leaf: &str, qos: QoS, retain: bool, payload: String| {
@@ -182,26 +190,9 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
         let next = loop {
             tokio::select! {
                 () = token.cancelled() => break None,
-                ev = events.poll() => match ev {
-                    Ok(Event::Incoming(Packet::ConnAck(_))) => {
-                        let lost = failures.reset();
-                        tracing::info!(broker = %cfg.mqtt, topics = %topic(&serial, "#"), failures_not_logged = lost, "telemetry connected");
-                        let s = board.get();
-                        publish("status", QoS::AtLeastOnce, true, status_payload(&s));
-                    }
-                    Ok(_) => {}
-                    Err(e) => {
-                        match failures.hit(std::time::Instant::now()) {
-                            Occurrence::First => tracing::warn!(broker = %cfg.mqtt, error = %e, "telemetry: broker not reachable; retrying"),
-                            Occurrence::Summary { repeated } => tracing::warn!(broker = %cfg.mqtt, error = %e, attempts = repeated, "telemetry: broker still not reachable"),
-                            Occurrence::Quiet => {}
-                        }
-                        tokio::select! {
-                            () = token.cancelled() => break None,
-                            () = tokio::time::sleep(Duration::from_secs(2)) => {}
-                        }
-                    }
-                },
+                Some(()) = connected.recv() => {
+                    publish("status", QoS::AtLeastOnce, true, status_payload(&board.get()));
+                }
                 r = changes.changed() => {
                     if r.is_err() {
                         break None;
@@ -229,13 +220,50 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
         // Offline, retained, then a clean disconnect: given a second to get out.
         publish("status", QoS::AtLeastOnce, true, OFFLINE.to_owned());
         let _ = client.try_disconnect();
-        let _ = tokio::time::timeout(Duration::from_secs(1), async {
-            while events.poll().await.is_ok() {}
-        })
-        .await;
+        let mut poller = poller;
+        if tokio::time::timeout(Duration::from_secs(1), &mut poller)
+            .await
+            .is_err()
+        {
+            poller.abort();
+        }
         match next {
             Some(s) => serial = s,
             None => return,
+        }
+    }
+}
+
+/// Polls the broker connection until the DISCONNECT is out; reports each CONNACK. rumqttc reconnects at the
+/// next poll after an error.
+async fn poll_broker(
+    mut events: rumqttc::EventLoop,
+    broker: String,
+    topics: String,
+    connected: tokio::sync::mpsc::UnboundedSender<()>,
+) {
+    let mut failures = RateLimitedLog::new();
+    loop {
+        match events.poll().await {
+            Ok(Event::Incoming(Packet::ConnAck(_))) => {
+                let lost = failures.reset();
+                tracing::info!(%broker, %topics, failures_not_logged = lost, "telemetry connected");
+                let _ = connected.send(());
+            }
+            Ok(Event::Outgoing(rumqttc::Outgoing::Disconnect)) => return,
+            Ok(_) => {}
+            Err(e) => {
+                match failures.hit(std::time::Instant::now()) {
+                    Occurrence::First => {
+                        tracing::warn!(%broker, error = %e, "telemetry: broker not reachable; retrying")
+                    }
+                    Occurrence::Summary { repeated } => {
+                        tracing::warn!(%broker, error = %e, attempts = repeated, "telemetry: broker still not reachable")
+                    }
+                    Occurrence::Quiet => {}
+                }
+                tokio::time::sleep(Duration::from_secs(2)).await;
+            }
         }
     }
 }

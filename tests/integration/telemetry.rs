@@ -1,6 +1,7 @@
 //! Fleet telemetry against a real Mosquitto (Debian's `mosquitto`, started here on a free loopback port and
 //! stopped by pid): `compassd run` on the simulator publishes its retained status and its health under
-//! `compassd/<serial>/`, and when the process dies the broker publishes its last will, "offline".
+//! `compassd/<serial>/`, and when the process dies the broker publishes its last will, "offline". Over TLS
+//! too, with a CA made here by `openssl` (Debian's `openssl`, on every Debian machine).
 
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -11,6 +12,10 @@ use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 use crate::common::{connect, start_sim};
 use crate::process::{compassd_bin, signal, wait_exit, write_config};
 
+/// One broker test at a time: each picks its free ports by binding port 0 and letting go, and two tests doing
+/// that at once can pick the same port (then one subscribes on the other's broker).
+static ONE_BROKER: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 /// Debian's package puts it in /usr/sbin (`.ci/run` installs it when missing).
 fn mosquitto_binary() -> PathBuf {
     ["/usr/sbin/mosquitto", "/usr/bin/mosquitto"]
@@ -18,6 +23,58 @@ fn mosquitto_binary() -> PathBuf {
         .map(PathBuf::from)
         .find(|p| p.exists())
         .expect("mosquitto is not installed: apt-get install mosquitto (.ci/run does)")
+}
+
+/// A child process stopped (SIGTERM, then waited for) when the test ends, failed or not: no broker or
+/// service is left running for the next test to meet.
+struct Killed(std::process::Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            signal(&self.0, "TERM");
+            if self.0.try_wait().ok().flatten().is_none() {
+                let start = std::time::Instant::now();
+                while self.0.try_wait().ok().flatten().is_none() {
+                    if start.elapsed() > Duration::from_secs(10) {
+                        let _ = self.0.kill();
+                        let _ = self.0.wait();
+                        break;
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            }
+        }
+    }
+}
+
+/// Mosquitto with `conf`, once it listens on every port of `ports` (it fails fast if a port is taken).
+fn start_mosquitto(conf: &std::path::Path, ports: &[u16]) -> Killed {
+    let mut broker = Command::new(mosquitto_binary())
+        .arg("-c")
+        .arg(conf)
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while ports
+        .iter()
+        .any(|p| std::net::TcpStream::connect(("127.0.0.1", *p)).is_err())
+    {
+        let exited = broker.try_wait().unwrap();
+        assert!(
+            exited.is_none(),
+            "mosquitto exited: {exited:?} (a port taken?)"
+        );
+        assert!(
+            std::time::Instant::now() < deadline,
+            "mosquitto never listened"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Killed(broker)
 }
 
 fn free_port() -> u16 {
@@ -54,6 +111,7 @@ async fn subscriber(port: u16, id: &str) -> (AsyncClient, rumqttc::EventLoop) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
+    let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
     let port = free_port();
     let conf = dir.path().join("mosquitto.conf");
@@ -62,22 +120,7 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
         format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
     )
     .unwrap();
-    let mut broker = Command::new(mosquitto_binary())
-        .arg("-c")
-        .arg(&conf)
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "mosquitto never listened"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let broker = start_mosquitto(&conf, &[port]);
 
     let sim = start_sim(dir.path(), 11, 10.0).await;
     let serial = {
@@ -91,18 +134,20 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
         dir.path(),
         &format!("[telemetry]\nmqtt = \"mqtt://127.0.0.1:{port}\"\ninterval_s = 1\n"),
     );
-    let mut child = Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
-        .arg("--port")
-        .arg(sim.handle.device_path())
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = Killed(
+        Command::new(compassd_bin())
+            .arg("run")
+            .arg("--config")
+            .arg(&config)
+            .arg("--port")
+            .arg(sim.handle.device_path())
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let status_topic = format!("compassd/{serial}/status");
     let (status, _) = next_on(&mut events, &status_topic).await;
     let v: serde_json::Value = serde_json::from_str(&status).unwrap();
@@ -114,8 +159,8 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
     assert!(!retained);
 
     // The process dies without a word: the broker publishes the last will.
-    child.kill().unwrap();
-    let _ = child.wait();
+    child.0.kill().unwrap();
+    let _ = child.0.wait();
     loop {
         let (m, _) = next_on(&mut events, &status_topic).await;
         if m == r#"{"state":"offline"}"# {
@@ -129,26 +174,28 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
     assert!(retained);
 
     // A clean stop says offline too (without the last will).
-    let mut child = Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
-        .arg("--port")
-        .arg(sim.handle.device_path())
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = Killed(
+        Command::new(compassd_bin())
+            .arg("run")
+            .arg("--config")
+            .arg(&config)
+            .arg("--port")
+            .arg(sim.handle.device_path())
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     loop {
         let (m, _) = next_on(&mut events, &status_topic).await;
         if m.contains("\"online\"") {
             break;
         }
     }
-    signal(&child, "TERM");
-    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    signal(&child.0, "TERM");
+    assert!(wait_exit(&mut child.0, Duration::from_secs(10), "SIGTERM").success());
     loop {
         let (m, _) = next_on(&mut events, &status_topic).await;
         if m == r#"{"state":"offline"}"# {
@@ -158,6 +205,138 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
 
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
-    signal(&broker, "TERM");
-    let _ = wait_exit(&mut broker, Duration::from_secs(10), "mosquitto");
+    drop(broker);
+}
+
+/// `openssl` with `args` in `dir`.
+fn openssl(dir: &std::path::Path, args: &[&str]) {
+    let out = Command::new("openssl")
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("openssl (Debian package openssl)");
+    assert!(
+        out.status.success(),
+        "openssl {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
+    let _one = ONE_BROKER.lock().await;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // A CA, and a certificate for 127.0.0.1 that it signs.
+    openssl(
+        d,
+        &[
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.pem",
+            "-days",
+            "2",
+            "-subj",
+            "/CN=compassd test CA",
+        ],
+    );
+    openssl(
+        d,
+        &[
+            "req",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-keyout",
+            "server.key",
+            "-out",
+            "server.csr",
+            "-subj",
+            "/CN=127.0.0.1",
+        ],
+    );
+    std::fs::write(d.join("san.ext"), "subjectAltName=IP:127.0.0.1\n").unwrap();
+    openssl(
+        d,
+        &[
+            "x509",
+            "-req",
+            "-in",
+            "server.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            "server.pem",
+            "-days",
+            "2",
+            "-extfile",
+            "san.ext",
+        ],
+    );
+    let (plain, tls) = (free_port(), free_port());
+    let conf = d.join("mosquitto.conf");
+    std::fs::write(
+        &conf,
+        format!(
+            // `user root`: as root mosquitto would otherwise drop to user mosquitto, who cannot read the
+            // test's private directory; not root, it keeps the user it runs as anyway.
+            "user root\nper_listener_settings false\nallow_anonymous true\npersistence false\n\
+             listener {plain} 127.0.0.1\n\
+             listener {tls} 127.0.0.1\ncafile {ca}\ncertfile {cert}\nkeyfile {key}\n",
+            ca = d.join("ca.pem").display(),
+            cert = d.join("server.pem").display(),
+            key = d.join("server.key").display(),
+        ),
+    )
+    .unwrap();
+    let broker = start_mosquitto(&conf, &[plain, tls]);
+    let sim = start_sim(d, 12, 10.0).await;
+    let serial = {
+        let (mut link, _events) = connect(&sim);
+        let info = link.device_info().await.unwrap();
+        link.close().await;
+        info.serial.to_string()
+    };
+    let (_sub, mut events) = subscriber(plain, "dashboard").await;
+    let config = write_config(
+        d,
+        &format!(
+            "[telemetry]\nmqtt = \"mqtts://127.0.0.1:{tls}\"\nca_file = {:?}\n",
+            d.join("ca.pem").display().to_string()
+        ),
+    );
+    let mut child = Killed(
+        Command::new(compassd_bin())
+            .arg("run")
+            .arg("--config")
+            .arg(&config)
+            .arg("--port")
+            .arg(sim.handle.device_path())
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let (status, _) = next_on(&mut events, &format!("compassd/{serial}/status")).await;
+    assert!(status.contains("\"state\":\"online\""), "{status}");
+    signal(&child.0, "TERM");
+    assert!(wait_exit(&mut child.0, Duration::from_secs(10), "SIGTERM").success());
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+    drop(broker);
 }
