@@ -98,6 +98,8 @@ async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
     config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
     config.location.declination_deg = Some(3.5);
     config.service.state_dir = dir.path().join("state");
+    let control = dir.path().join("control.sock");
+    config.service.control_socket = Some(control.clone());
     let shutdown = CancellationToken::new();
     let spec = TransportSpec::Serial {
         path: link.clone(),
@@ -173,6 +175,32 @@ async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
     println!(
         "served heading vs truth: RMS {rms:.3}°, max {max:.3}° over {} lines",
         matched.len()
+    );
+    // What `compassd status` is told meanwhile: the module's calibration, applied by the module, and one
+    // client on each output.
+    let mut stream = tokio::net::UnixStream::connect(&control).await.unwrap();
+    let mut text = String::new();
+    tokio::io::AsyncReadExt::read_to_string(&mut stream, &mut text)
+        .await
+        .unwrap();
+    let doc: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let served_id =
+        serde_json::from_str::<serde_json::Value>(&lines[0]).unwrap()["calibration_id"].clone();
+    assert_eq!(doc["calibration"]["id"], served_id, "{doc:#}");
+    assert_eq!(doc["calibration"]["applied_by"], "module", "{doc:#}");
+    assert_eq!(doc["service"]["serving"], true, "{doc:#}");
+    assert!(
+        doc["service"]["status"]
+            .as_str()
+            .unwrap()
+            .starts_with("serving heading (calibration "),
+        "{doc:#}"
+    );
+    assert_eq!(doc["outputs"]["nmea_tcp"]["clients"], 1, "{doc:#}");
+    assert_eq!(doc["outputs"]["json_tcp"]["clients"], 1, "{doc:#}");
+    assert!(
+        doc["latency_us"]["samples"].as_u64().unwrap() > 0,
+        "{doc:#}"
     );
 
     // Unplug: the simulator goes away; a new one (same flash: the same calibrated module) appears and the
