@@ -239,3 +239,26 @@ async fn devices_asks_the_configured_port_and_marks_the_module() {
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
 }
+
+/// `run --lat/--lon/--declination-deg` are checked like the config keys they mirror: out of range is a usage
+/// error (64) that names the flag and the range.
+#[test]
+fn run_location_options_out_of_range_are_usage_errors() {
+    for (args, flag) in [
+        (&["--lat", "95", "--lon", "4.9"][..], "--lat 95"),
+        (&["--lat", "52", "--lon", "-181"][..], "--lon -181"),
+        (&["--declination-deg", "200"][..], "--declination-deg 200"),
+    ] {
+        let out = Command::new(compassd_bin())
+            .arg("run")
+            .args(args)
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(64), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(flag) && err.contains("expected a number between"),
+            "{err}"
+        );
+    }
+}

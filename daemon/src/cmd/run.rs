@@ -41,6 +41,19 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     // First of all: a SIGTERM while starting ends the service in order too, within the unit's stop timeout.
     let shutdown = crate::signals::shutdown_on_signals(Some(crate::signals::STOP_GRACE));
     let (mut config, path) = load_config(&a.device)?;
+    apply_options(&a, &mut config);
+    config.validate()?;
+    crate::logging::set_format(config.service.log_format);
+    for (name, addr) in config.output.non_loopback_listeners() {
+        tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
+    }
+    let spec = TransportSpec::from(config.device.transport());
+    serve_heading(spec, config, path, shutdown).await?;
+    Ok(())
+}
+
+/// The command line over the configuration: each option given replaces the config's key.
+fn apply_options(a: &RunOptions, config: &mut compassd_config::Config) {
     if a.nmea_tcp.is_some() {
         config.output.nmea_tcp = a.nmea_tcp;
     }
@@ -50,8 +63,8 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     if a.json_tcp.is_some() {
         config.output.json_tcp = a.json_tcp;
     }
-    if let Some(d) = a.state_dir {
-        config.service.state_dir = d;
+    if let Some(d) = &a.state_dir {
+        config.service.state_dir = d.clone();
     }
     if let Some((lat, lon)) = a.location.position {
         config.location.latitude_deg = Some(lat);
@@ -63,12 +76,44 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     if a.location.declination_deg.is_some() {
         config.location.declination_deg = a.location.declination_deg;
     }
-    config.validate()?;
-    crate::logging::set_format(config.service.log_format);
-    for (name, addr) in config.output.non_loopback_listeners() {
-        tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn location_options_mirror_the_config_keys() {
+        let mut config = compassd_config::Config::default();
+        config.location.declination_deg = Some(1.0);
+        let a = RunOptions {
+            device: DeviceOptions::default(),
+            nmea_tcp: None,
+            nmea_udp: None,
+            json_tcp: None,
+            location: RunLocation {
+                position: Some((52.37, 4.9)),
+                altitude_m: Some(12.0),
+                declination_deg: None,
+            },
+            state_dir: None,
+        };
+        apply_options(&a, &mut config);
+        assert_eq!(config.location.position(), Some((52.37, 4.9, 12.0)));
+        assert_eq!(
+            config.location.declination_deg,
+            Some(1.0),
+            "not given: the config's"
+        );
+        let a = RunOptions {
+            location: RunLocation {
+                declination_deg: Some(-3.5),
+                ..RunLocation::default()
+            },
+            ..a
+        };
+        apply_options(&a, &mut config);
+        assert_eq!(config.location.declination_deg, Some(-3.5));
+        assert!(config.validate().is_ok());
     }
-    let spec = TransportSpec::from(config.device.transport());
-    serve_heading(spec, config, path, shutdown).await?;
-    Ok(())
 }
