@@ -262,3 +262,48 @@ fn run_location_options_out_of_range_are_usage_errors() {
         );
     }
 }
+
+/// `service.log_format = "json"`: one JSON object per line on stderr, with the level and the fields.
+#[test]
+fn log_format_json_writes_one_object_per_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write_config(dir.path(), "");
+    let text = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace("[service]\n", "[service]\nlog_format = \"json\"\n");
+    std::fs::write(&config, text).unwrap();
+    let mut child = Command::new(compassd_bin())
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(dir.path().join("compass0"))
+        .env("RUST_LOG", "info")
+        .env_remove("JOURNAL_STREAM")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut seen = Vec::new();
+    while !seen.iter().any(|v: &serde_json::Value| {
+        v["message"]
+            .as_str()
+            .is_some_and(|m| m.starts_with("device not available"))
+    }) {
+        let line = lines.next().expect("a log line").unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line)
+            .unwrap_or_else(|e| panic!("not a JSON object ({e}): {line:?}"));
+        assert!(v["level"].is_string() && v["timestamp"].is_string(), "{v}");
+        seen.push(v);
+    }
+    let warn = seen.last().unwrap();
+    assert_eq!(warn["level"], "WARN", "{warn}");
+    assert!(
+        warn["retry_in_ms"].is_u64(),
+        "the fields are JSON fields: {warn}"
+    );
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+}

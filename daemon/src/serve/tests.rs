@@ -544,3 +544,54 @@ async fn nmea_is_sent_at_nmea_rate_hz_and_json_at_the_full_rate() {
         assert_eq!(v["t"].as_f64(), Some((want * 1e6).round() / 1e6), "{line}");
     }
 }
+
+/// Log lines written while a test runs on this thread (a current-thread runtime keeps its tasks here).
+#[derive(Clone, Default)]
+struct Captured(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for Captured {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().expect("log buffer").extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn a_udp_destination_nobody_listens_on_is_logged_once_not_per_datagram() {
+    let log = Captured::default();
+    let writer = log.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .finish();
+    let _guard = tracing::subscriber::set_default(subscriber);
+    // A port that was bound a moment ago and is closed now: every other send is refused (ICMP).
+    let closed = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let dest = closed.local_addr().expect("addr");
+    drop(closed);
+    let mut cfg = config();
+    cfg.nmea_udp = Some(dest);
+    let outputs = Outputs::start(&cfg, CancellationToken::new())
+        .await
+        .expect("start");
+    // 8 s of sentences at 100 Hz: what logged 800 lines before.
+    for i in 0..800 {
+        outputs.publish(&report(i, None));
+        if i % 50 == 0 {
+            tokio::task::yield_now().await;
+        }
+    }
+    wait_stats(&outputs, "100 refused sends", |s| s.udp_errors >= 100).await;
+    let text = String::from_utf8(log.0.lock().expect("log").clone()).expect("utf-8");
+    let failures = text.lines().filter(|l| l.contains("send failed")).count();
+    let summaries = text.lines().filter(|l| l.contains("still failing")).count();
+    assert_eq!(
+        (failures, summaries),
+        (1, 0),
+        "{} send errors: logged once, summarised after service.log_repeat_s:\n{text}",
+        outputs.stats().udp_errors
+    );
+}
