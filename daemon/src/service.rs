@@ -258,15 +258,8 @@ pub async fn serve_heading(
         config.service.state_dir.display().to_string(),
     );
     crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
-    // Telemetry follows the service, across reloads, with the configuration it started with.
-    let telemetry =
-        match crate::telemetry::start(&config.telemetry, board.clone(), shutdown.clone()) {
-            Ok(t) => t,
-            Err(e) => {
-                tracing::error!(error = %chain_text(&e), "telemetry disabled");
-                None
-            }
-        };
+    // Telemetry lives across reloads; a reload that changes `[telemetry]` restarts it.
+    let mut telemetry = start_telemetry(&config, &board, &shutdown);
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     loop {
@@ -348,7 +341,7 @@ pub async fn serve_heading(
         match reload {
             None => {
                 let _ = notify::stopping();
-                if let Some(t) = telemetry {
+                if let Some((_, t)) = telemetry {
                     // It says "offline" before it goes (bounded: a second).
                     let _ = t.await;
                 }
@@ -357,6 +350,13 @@ pub async fn serve_heading(
             Some(c) => {
                 tracing::info!("configuration reloaded");
                 transport = TransportSpec::from(c.device.transport());
+                if c.telemetry != config.telemetry {
+                    if let Some((token, t)) = telemetry.take() {
+                        token.cancel();
+                        let _ = t.await;
+                    }
+                    telemetry = start_telemetry(&c, &board, &shutdown);
+                }
                 config = c;
                 crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
                 board.update(|s| {
@@ -364,6 +364,23 @@ pub async fn serve_heading(
                     s.state_dir = config.service.state_dir.display().to_string();
                 });
             }
+        }
+    }
+}
+
+/// Telemetry per `[telemetry]` (none when it is off or cannot start: the heading service goes on), with the
+/// token that stops it.
+fn start_telemetry(
+    config: &Config,
+    board: &StatusBoard,
+    shutdown: &CancellationToken,
+) -> Option<(CancellationToken, tokio::task::JoinHandle<()>)> {
+    let token = shutdown.child_token();
+    match crate::telemetry::start(&config.telemetry, board.clone(), token.clone()) {
+        Ok(t) => t.map(|t| (token, t)),
+        Err(e) => {
+            tracing::error!(error = %chain_text(&e), "telemetry disabled; the heading service goes on without it");
+            None
         }
     }
 }

@@ -173,21 +173,36 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
     assert_eq!(m, r#"{"state":"offline"}"#);
     assert!(retained);
 
-    // A clean stop says offline too (without the last will).
+    // Started without telemetry, then given it by a reload (SIGHUP); a clean stop says offline too (without
+    // the last will).
+    let with_telemetry = std::fs::read_to_string(&config).unwrap();
+    let without = write_config(dir.path(), "");
     let mut child = Killed(
         Command::new(compassd_bin())
             .arg("run")
             .arg("--config")
-            .arg(&config)
+            .arg(&without)
             .arg("--port")
             .arg(sim.handle.device_path())
-            .env("RUST_LOG", "warn")
+            .env("RUST_LOG", "info")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
-            .stderr(Stdio::null())
+            .stderr(Stdio::piped())
             .spawn()
             .unwrap(),
     );
+    {
+        use std::io::BufRead as _;
+        // Once the outputs listen, SIGHUP is handled (its handler is installed before).
+        let mut log = std::io::BufReader::new(child.0.stderr.take().unwrap());
+        let mut line = String::new();
+        while !line.contains("listening") {
+            line.clear();
+            assert!(log.read_line(&mut line).unwrap() > 0, "compassd ended");
+        }
+    }
+    std::fs::write(&without, with_telemetry).unwrap();
+    signal(&child.0, "HUP");
     loop {
         let (m, _) = next_on(&mut events, &status_topic).await;
         if m.contains("\"online\"") {
