@@ -130,9 +130,11 @@ async fn serve_nmea_tcp_three_clients_get_the_same_lines() {
         clients.push(TcpStream::connect(addr).await.expect("connect"));
     }
     // One client chatters (like a gpsd-style "?WATCH" or an echoing plotter): it is ignored.
-    let chatter = {
+    // The writer task's handle is kept: the write half it returns lives until the end, so the chatter never
+    // closes its sending side (which the server takes as the client gone).
+    let (chatter, chatter_writer) = {
         let (r, mut w) = clients.remove(0).into_split();
-        tokio::spawn(async move {
+        let writer = tokio::spawn(async move {
             let junk = b"?WATCH={\"enable\":true};$GPRMC,garbage*00\r\n".repeat(2000);
             for _ in 0..20 {
                 if w.write_all(&junk).await.is_err() {
@@ -141,7 +143,7 @@ async fn serve_nmea_tcp_three_clients_get_the_same_lines() {
             }
             w
         });
-        r
+        (r, writer)
     };
     wait_stats(&outputs, "3 clients", |s| s.clients == 3).await;
 
@@ -174,6 +176,7 @@ async fn serve_nmea_tcp_three_clients_get_the_same_lines() {
     for reader in &mut readers {
         read_to_close(reader).await;
     }
+    drop(chatter_writer.await);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
