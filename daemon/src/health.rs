@@ -383,6 +383,7 @@ impl HealthMonitor {
     }
 
     /// `state` with its reason, for STATUS.
+    #[cfg(test)]
     pub(crate) fn status_text(&self) -> String {
         match self.reason() {
             Some(r) => format!("health {}: {r}", self.state.as_str()),

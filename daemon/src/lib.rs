@@ -21,13 +21,18 @@ pub mod gpsd;
 mod health;
 pub mod live;
 pub mod live_vehicle;
+mod logging;
 pub mod offline;
 mod rate;
+mod repeat_log;
 mod report;
 mod serve;
 pub mod service;
+mod signals;
+mod status_board;
 pub mod stream;
 mod synth;
+mod telemetry;
 
 pub use calfile::{CalibrationFile, ImageError};
 pub use calsetup::{FieldSource, SetupError};

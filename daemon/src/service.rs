@@ -8,7 +8,8 @@
 //! * Watches calibration health on the static poses it sees (|field| against Q, dip against the calibration's
 //!   dip, bridge-offset drift), reports it in every output, and per `health.mode` suggests or performs a
 //!   recalibration (written back with the same verified procedure as `--calibrate`).
-//! * systemd: READY once the first heading is served, WATCHDOG pings, STATUS lines, STOPPING.
+//! * systemd: READY once the outputs listen (with or without the module), WATCHDOG pings from a task of the
+//!   service's own (not from the device loop), STATUS lines saying what it waits for or serves, STOPPING.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
@@ -28,7 +29,9 @@ use crate::calsetup::{
 };
 use crate::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Plan};
 use crate::rate::{sample_rate_hz, RateError};
+use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
+use crate::status_board::{CalibrationState, LinkState, ModuleInfo, StatusBoard};
 use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
@@ -160,6 +163,13 @@ pub async fn serve_heading(
 ) -> Result<(), ServiceError> {
     let mut config = config;
     let mut transport = transport;
+    let board = StatusBoard::new(
+        transport.to_string(),
+        config.service.state_dir.display().to_string(),
+    );
+    crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
+    // Telemetry lives across reloads; a reload that changes `[telemetry]` restarts it.
+    let mut telemetry = start_telemetry(&config, &board, &shutdown);
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     loop {
@@ -169,8 +179,28 @@ pub async fn serve_heading(
             .map_err(ServiceError::Outputs)?;
         let state = StateDir::open(&config.service.state_dir)?;
         let rate_hz = sample_rate_hz(&config.device)?;
+        let mut control = None;
+        if let Some(path) = &config.service.control_socket {
+            match crate::serve::control::start(
+                path,
+                board.clone(),
+                outputs.view(),
+                generation.clone(),
+            ) {
+                Ok((p, t)) => {
+                    tracing::info!(path = %p.display(), "control socket listening (`compassd status` asks it)");
+                    control = Some(t);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %chain_text(&e), "no control socket: `compassd status` cannot ask this service; set service.control_socket to a writable path, or \"\" to disable it")
+                }
+            }
+        }
+        // The outputs listen: ready, whether or not the module is there (the service waits for it).
+        let _ = notify::ready(&board.get().text());
         let task = {
             let (t, c, g) = (transport.clone(), config.clone(), generation.clone());
+            let b = board.clone();
             // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
             let here = (c.location.source == compassd_config::LocationSource::Gpsd).then(|| {
                 let start = c
@@ -181,9 +211,13 @@ pub async fn serve_heading(
                         longitude_deg: lon,
                         altitude_m: alt,
                     });
-                crate::gpsd::follow_position(c.location.gpsd, start, g.clone())
+                let rx = crate::gpsd::follow_position(c.location.gpsd, start, g.clone());
+                tokio::spawn(show_position(rx.clone(), b.clone(), g.clone()));
+                rx
             });
-            tokio::spawn(async move { serve_device(t, c, rate_hz, state, outputs, here, g).await })
+            tokio::spawn(
+                async move { serve_device(t, c, rate_hz, state, outputs, here, b, g).await },
+            )
         };
         // Wait for shutdown or a reload request.
         let reload = loop {
@@ -207,29 +241,78 @@ pub async fn serve_heading(
                         Some(Err(e)) => tracing::error!(error = %e, "SIGHUP: the new configuration is invalid; keeping the old one"),
                         None => tracing::info!("SIGHUP: no configuration file to reload"),
                     }
-                    let _ = notify::ready();
+                    let _ = notify::ready(&board.get().text());
                 }
             }
         };
         generation.cancel();
         let _ = task.await;
+        if let Some(c) = control {
+            let _ = c.await;
+        }
         match reload {
             None => {
                 let _ = notify::stopping();
+                if let Some((_, t)) = telemetry {
+                    // It says "offline" before it goes (bounded: a second).
+                    let _ = t.await;
+                }
                 return Ok(());
             }
             Some(c) => {
                 tracing::info!("configuration reloaded");
                 transport = TransportSpec::from(c.device.transport());
+                if c.telemetry != config.telemetry {
+                    if let Some((token, t)) = telemetry.take() {
+                        token.cancel();
+                        let _ = t.await;
+                    }
+                    telemetry = start_telemetry(&c, &board, &shutdown);
+                }
                 config = c;
-                let _ = notify::ready();
+                crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
+                board.update(|s| {
+                    s.device = transport.to_string();
+                    s.state_dir = config.service.state_dir.display().to_string();
+                });
             }
+        }
+    }
+}
+
+/// Telemetry per `[telemetry]` (none when it is off or cannot start: the heading service goes on), with the
+/// token that stops it.
+fn start_telemetry(
+    config: &Config,
+    board: &StatusBoard,
+    shutdown: &CancellationToken,
+) -> Option<(CancellationToken, tokio::task::JoinHandle<()>)> {
+    let token = shutdown.child_token();
+    match crate::telemetry::start(&config.telemetry, board.clone(), token.clone()) {
+        Ok(t) => t.map(|t| (token, t)),
+        Err(e) => {
+            tracing::error!(error = %chain_text(&e), "telemetry disabled; the heading service goes on without it");
+            None
+        }
+    }
+}
+
+/// Keeps the status board's note on the position from gpsd current (no fix yet, or lost and the last one kept).
+async fn show_position(mut rx: FieldHereRx, board: StatusBoard, shutdown: CancellationToken) {
+    loop {
+        let note = crate::gpsd::position_note(rx.borrow_and_update().as_ref());
+        board.update(|s| s.position = note);
+        tokio::select! {
+            () = shutdown.cancelled() => return,
+            r = rx.changed() => if r.is_err() { return },
         }
     }
 }
 
 /// Connect, serve, reconnect — until `shutdown`; then log what the outputs did, with the latency from a frame's
 /// arrival to its line on the socket.
+// The service's parts, each handed down from `serve_heading`; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 async fn serve_device(
     transport: TransportSpec,
     config: Config,
@@ -237,9 +320,15 @@ async fn serve_device(
     state: StateDir,
     outputs: Outputs,
     here: Option<FieldHereRx>,
+    board: StatusBoard,
     shutdown: CancellationToken,
 ) {
-    serve_until_shutdown(transport, config, rate_hz, state, &outputs, here, shutdown).await;
+    // The watchdog pings while this task lives: a panic or a wedged runtime stops them, and systemd restarts us.
+    let _watchdog = notify::spawn_watchdog(shutdown.child_token());
+    serve_until_shutdown(
+        transport, config, rate_hz, state, &outputs, here, &board, shutdown,
+    )
+    .await;
     let s = outputs.stats();
     tracing::info!(
         clients_accepted = s.accepted,
@@ -253,6 +342,8 @@ async fn serve_device(
     );
 }
 
+// The service's parts, each handed down from `serve_heading`; a struct would only rename them.
+#[allow(clippy::too_many_arguments)]
 async fn serve_until_shutdown(
     transport: TransportSpec,
     config: Config,
@@ -260,6 +351,7 @@ async fn serve_until_shutdown(
     state: StateDir,
     outputs: &Outputs,
     here: Option<FieldHereRx>,
+    board: &StatusBoard,
     shutdown: CancellationToken,
 ) {
     // The configured position's declination, computed once (explicit, else the World Magnetic Model's).
@@ -273,27 +365,49 @@ async fn serve_until_shutdown(
             .max(config.device.reconnect_initial_ms),
     );
     let mut backoff = initial;
-    let mut ready = false;
     // The incompatibility being waited out: logged once when it starts, not at every poll.
     let mut incompatible: Option<String> = None;
-    let watchdog = notify::watchdog_interval();
-    let mut watchdog_tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
+    // A module that stays away: the first failure in full, then a summary per service.log_repeat_s.
+    let mut absent = RateLimitedLog::new();
     loop {
         if shutdown.is_cancelled() {
             return;
         }
         match transport::open(&transport) {
             Err(e) => {
-                tracing::warn!(device = %transport, error = %e, retry_in_ms = backoff.as_millis() as u64, "device not available");
-                let _ = notify::status(&format!("waiting for the module at {transport}: {e}"));
+                let retry_in_ms = backoff.as_millis() as u64;
+                match absent.hit(std::time::Instant::now()) {
+                    Occurrence::First => {
+                        tracing::warn!(device = %transport, error = %e, retry_in_ms, "device not available; retrying with back-off")
+                    }
+                    Occurrence::Summary { repeated } => {
+                        tracing::warn!(device = %transport, error = %e, retry_in_ms, attempts = repeated, "device still not available")
+                    }
+                    Occurrence::Quiet => {
+                        tracing::debug!(device = %transport, error = %e, retry_in_ms, "device not available")
+                    }
+                }
+                board.update(|s| {
+                    s.link = LinkState::Waiting;
+                    s.link_error = Some(e.to_string());
+                    s.module = None;
+                    s.calibration = None;
+                });
+                // Only shutdown cuts the sleep short: the delay is the one logged.
                 tokio::select! {
                     () = shutdown.cancelled() => return,
                     () = tokio::time::sleep(backoff) => {}
-                    _ = watchdog_tick.tick(), if watchdog.is_some() => { let _ = notify::watchdog(); }
                 }
                 backoff = (backoff * 2).min(max);
             }
             Ok(io) => {
+                let failed = absent.reset();
+                if failed > 0 {
+                    tracing::debug!(
+                        attempts = failed,
+                        "attempts not logged while the module was away"
+                    );
+                }
                 if incompatible.is_none() {
                     tracing::info!(device = %transport, "connected");
                 } else {
@@ -309,12 +423,9 @@ async fn serve_until_shutdown(
                     state: &state,
                     outputs,
                     shutdown: &shutdown,
-                    ready: &mut ready,
-                    watchdog,
+                    board,
                 };
-                let result = session
-                    .stream(&mut link, &mut events, &mut watchdog_tick)
-                    .await;
+                let result = session.stream(&mut link, &mut events).await;
                 if events.dropped() > 0 {
                     // The link keeps the freshest events when the service falls behind; say how many went.
                     tracing::warn!(
@@ -335,9 +446,12 @@ async fn serve_until_shutdown(
                         let text = chain_text(&e);
                         if incompatible.as_deref() != Some(text.as_str()) {
                             tracing::error!(device = %transport, error = %text, retry_every_ms = max.as_millis() as u64, "incompatible module: waiting for another one");
-                            let _ = notify::status(&format!(
-                                "incompatible module at {transport}: {text}"
-                            ));
+                            board.update(|s| {
+                                s.link = LinkState::Incompatible;
+                                s.link_error = Some(text.clone());
+                                s.module = None;
+                                s.calibration = None;
+                            });
                             incompatible = Some(text);
                         }
                         tokio::select! {
@@ -347,10 +461,13 @@ async fn serve_until_shutdown(
                     }
                     Err(e) => {
                         incompatible = None;
-                        tracing::warn!(device = %transport, error = %e, "lost the module; reconnecting");
-                        let _ = notify::status(&format!(
-                            "lost the module at {transport}: {e}; reconnecting"
-                        ));
+                        tracing::warn!(device = %transport, error = %e, retry_in_ms = initial.as_millis() as u64, "lost the module; reconnecting");
+                        board.update(|s| {
+                            s.link = LinkState::Waiting;
+                            s.link_error = Some(format!("lost: {e}"));
+                            s.module = None;
+                            s.calibration = None;
+                        });
                         backoff = initial;
                         tokio::select! {
                             () = shutdown.cancelled() => return,
@@ -389,8 +506,7 @@ struct Session<'a> {
     state: &'a StateDir,
     outputs: &'a Outputs,
     shutdown: &'a CancellationToken,
-    ready: &'a mut bool,
-    watchdog: Option<Duration>,
+    board: &'a StatusBoard,
 }
 
 impl Session<'_> {
@@ -404,8 +520,8 @@ impl Session<'_> {
         })
     }
 
-    /// Publishes a heading, with the declination where the vehicle is now (true heading follows it); the first
-    /// one tells systemd the service is ready.
+    /// Publishes a heading, with the declination where the vehicle is now (true heading follows it); a change
+    /// of the calibration's health goes to the status board.
     fn publish(&mut self, r: &HeadingOutput) {
         let mut r = r.clone();
         if let Some(d) = self.declination_now() {
@@ -415,10 +531,44 @@ impl Session<'_> {
                 .map(|h| compassd_model::heading::wrap_360(h + d));
         }
         self.outputs.publish(&r);
-        if !*self.ready {
-            *self.ready = true;
-            let _ = notify::ready();
+        let health = r.health.as_str();
+        if self.board.calibration_health().is_some_and(|h| h != health) {
+            self.board.update(|s| {
+                if let Some(c) = s.calibration.as_mut() {
+                    c.health = health;
+                }
+            });
         }
+    }
+
+    /// The module answered and `cal` (if any) serves heading: the status board, systemd's STATUS and, when
+    /// nothing can be served, the log say so.
+    fn show_connected(
+        &self,
+        info: &compassd_protocol::DeviceInfo,
+        cal: Option<&ActiveCalibration>,
+    ) {
+        let module = ModuleInfo {
+            model: info.model_str().unwrap_or("?").to_owned(),
+            serial: info.serial.to_string(),
+            firmware: format!(
+                "{}.{}.{}",
+                info.firmware.major, info.firmware.minor, info.firmware.patch
+            ),
+        };
+        tracing::info!(model = %module.model, serial = %module.serial, firmware = %module.firmware, calibration = cal.and_then(|c| c.id.as_deref()).unwrap_or("none"), "streaming");
+        self.board.update(|s| {
+            s.link = LinkState::Connected;
+            s.link_error = None;
+            s.module = Some(module);
+            s.calibration = cal.map(|c| CalibrationState {
+                id: c.id.clone(),
+                applied_by: if c.in_module { "module" } else { "host" },
+                predicted_heading_error_deg: c.predicted_heading_error_deg,
+                health: CalibrationHealth::Unknown.as_str(),
+                health_reason: None,
+            });
+        });
     }
 
     /// Reads the module's committed image and decides which calibration serves heading.
@@ -466,7 +616,6 @@ impl Session<'_> {
         mut self,
         link: &mut DeviceLink,
         events: &mut EventReceiver,
-        watchdog_tick: &mut tokio::time::Interval,
     ) -> Result<(), LinkError> {
         let info = link.device_info_compatible().await?;
         let mut cal = self.active_calibration(link).await?;
@@ -480,14 +629,7 @@ impl Session<'_> {
             stale += 1;
         }
         tracing::debug!(stale, "discarded events queued before the stream start");
-        let _ = notify::status(&format!(
-            "streaming from {} serial {}; calibration {}",
-            info.model_str().unwrap_or("?"),
-            info.serial,
-            cal.as_ref()
-                .and_then(|c| c.id.clone())
-                .unwrap_or_else(|| "none".into())
-        ));
+        self.show_connected(&info, cal.as_ref());
         // Health: judged when the calibration in force is known with its field and dip; otherwise said once,
         // with what to do, and carried in every output and STATUS.
         let cannot = cannot_judge(cal.as_ref(), &self.config.service.state_dir);
@@ -495,12 +637,7 @@ impl Session<'_> {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
         let mut health = HealthMonitor::new(HealthSettings::new(&self.config.health), cannot);
-        let streaming = format!(
-            "streaming from {} serial {}",
-            info.model_str().unwrap_or("?"),
-            info.serial
-        );
-        self.health_status(&streaming, cal.as_ref(), &health);
+        self.health_status(cal.as_ref(), &health);
         let auto = self.auto_references();
         // The calibration file of the calibration in force (its module layer, for the installation).
         let mut file = self.state.current().filter(|f| {
@@ -528,10 +665,6 @@ impl Session<'_> {
                 () = self.shutdown.cancelled() => {
                     let _ = link.stop_stream().await;
                     return Ok(());
-                }
-                _ = watchdog_tick.tick(), if self.watchdog.is_some() => {
-                    let _ = notify::watchdog();
-                    continue;
                 }
                 e = events.recv() => e,
             };
@@ -586,7 +719,7 @@ impl Session<'_> {
                     let was = health.state;
                     if health.push(sample, cal.as_ref()).is_some() {
                         if health.state != was {
-                            self.health_status(&streaming, cal.as_ref(), &health);
+                            self.health_status(cal.as_ref(), &health);
                         }
                         let plan = match cal.as_ref() {
                             Some(c) => health.plan(t, auto.as_ref(), c, file.as_ref()),
@@ -598,7 +731,7 @@ impl Session<'_> {
                                     cal = Some(new);
                                     file = Some(candidate.file.clone());
                                     health.written(t);
-                                    self.health_status(&streaming, cal.as_ref(), &health);
+                                    self.health_status(cal.as_ref(), &health);
                                 }
                                 None => health.write_failed(t),
                             }
@@ -626,19 +759,20 @@ impl Session<'_> {
         }
     }
 
-    /// STATUS: what is streaming, the calibration in force and its health (with why, when unknown or
-    /// degraded).
-    fn health_status(
-        &self,
-        streaming: &str,
-        cal: Option<&ActiveCalibration>,
-        health: &HealthMonitor,
-    ) {
-        let id = cal.and_then(|c| c.id.as_deref()).unwrap_or("none");
-        let _ = notify::status(&format!(
-            "{streaming}; calibration {id}; {}",
-            health.status_text()
-        ));
+    /// The calibration in force and its health (with why, when unknown or degraded) on the status board, which
+    /// tells systemd's STATUS and the control socket.
+    fn health_status(&self, cal: Option<&ActiveCalibration>, health: &HealthMonitor) {
+        if cal.is_none() {
+            return;
+        }
+        let state = health.state.as_str();
+        let reason = health.reason().map(str::to_owned);
+        self.board.update(|s| {
+            if let Some(c) = s.calibration.as_mut() {
+                c.health = state;
+                c.health_reason = reason;
+            }
+        });
     }
 
     /// With `health.mode = "auto"`: the references and pipeline settings of an automatic recalibration (the

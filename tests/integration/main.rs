@@ -4,11 +4,15 @@
 mod calibrate;
 mod common;
 mod config;
+mod control;
 mod errors;
 mod health;
 mod nasty;
+mod process;
 mod service;
 mod soak;
+mod systemd;
+mod telemetry;
 mod vehicle;
 mod wire;
 mod writeback;

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use compassd_host::transport::TransportSpec;
 
-use super::{load_config, shutdown_on_signals, DeviceOptions};
+use super::{load_config, DeviceOptions};
 use crate::service::serve_heading;
 
 /// Options of `compassd run` (each output given here overrides the configuration's).
@@ -19,13 +19,41 @@ pub(crate) struct RunOptions {
     pub nmea_udp: Option<SocketAddr>,
     /// JSON lines over TCP.
     pub json_tcp: Option<SocketAddr>,
+    /// Where the vehicle is (overrides `[location]`).
+    pub location: RunLocation,
     /// State directory (calibration history).
     pub state_dir: Option<PathBuf>,
 }
 
+/// `--lat/--lon`, `--alt-m` and `--declination-deg` of `compassd run`, checked against the config's ranges.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(crate) struct RunLocation {
+    /// Latitude and longitude, degrees.
+    pub position: Option<(f64, f64)>,
+    /// Altitude, metres.
+    pub altitude_m: Option<f64>,
+    /// Declination, degrees east.
+    pub declination_deg: Option<f64>,
+}
+
 /// `compassd run`: the heading service until SIGINT or SIGTERM.
 pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
+    // First of all: a SIGTERM while starting ends the service in order too, within the unit's stop timeout.
+    let shutdown = crate::signals::shutdown_on_signals(Some(crate::signals::STOP_GRACE));
     let (mut config, path) = load_config(&a.device)?;
+    apply_options(&a, &mut config);
+    config.validate()?;
+    crate::logging::set_format(config.service.log_format);
+    for (name, addr) in config.output.non_loopback_listeners() {
+        tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
+    }
+    let spec = TransportSpec::from(config.device.transport());
+    serve_heading(spec, config, path, shutdown).await?;
+    Ok(())
+}
+
+/// The command line over the configuration: each option given replaces the config's key.
+fn apply_options(a: &RunOptions, config: &mut compassd_config::Config) {
     if a.nmea_tcp.is_some() {
         config.output.nmea_tcp = a.nmea_tcp;
     }
@@ -35,15 +63,57 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     if a.json_tcp.is_some() {
         config.output.json_tcp = a.json_tcp;
     }
-    if let Some(d) = a.state_dir {
-        config.service.state_dir = d;
+    if let Some(d) = &a.state_dir {
+        config.service.state_dir = d.clone();
     }
-    config.validate()?;
-    for (name, addr) in config.output.non_loopback_listeners() {
-        tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
+    if let Some((lat, lon)) = a.location.position {
+        config.location.latitude_deg = Some(lat);
+        config.location.longitude_deg = Some(lon);
     }
-    let spec = TransportSpec::from(config.device.transport());
-    let shutdown = shutdown_on_signals();
-    serve_heading(spec, config, path, shutdown).await?;
-    Ok(())
+    if let Some(alt) = a.location.altitude_m {
+        config.location.altitude_m = alt;
+    }
+    if a.location.declination_deg.is_some() {
+        config.location.declination_deg = a.location.declination_deg;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn location_options_mirror_the_config_keys() {
+        let mut config = compassd_config::Config::default();
+        config.location.declination_deg = Some(1.0);
+        let a = RunOptions {
+            device: DeviceOptions::default(),
+            nmea_tcp: None,
+            nmea_udp: None,
+            json_tcp: None,
+            location: RunLocation {
+                position: Some((52.37, 4.9)),
+                altitude_m: Some(12.0),
+                declination_deg: None,
+            },
+            state_dir: None,
+        };
+        apply_options(&a, &mut config);
+        assert_eq!(config.location.position(), Some((52.37, 4.9, 12.0)));
+        assert_eq!(
+            config.location.declination_deg,
+            Some(1.0),
+            "not given: the config's"
+        );
+        let a = RunOptions {
+            location: RunLocation {
+                declination_deg: Some(-3.5),
+                ..RunLocation::default()
+            },
+            ..a
+        };
+        apply_options(&a, &mut config);
+        assert_eq!(config.location.declination_deg, Some(-3.5));
+        assert!(config.validate().is_ok());
+    }
 }

@@ -3,7 +3,7 @@
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bytes::BytesMut;
@@ -15,11 +15,13 @@ use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
+use super::decimate::Decimator;
 use super::heading::HeadingOutput;
 use super::json::format_json_line;
 use super::nmea::{format_nmea, Talker};
 use super::unix_socket::{self, SocketFile};
 use super::ServeError;
+use crate::repeat_log::{Occurrence, RateLimitedLog};
 
 /// Messages the broadcast channel holds before a receiver that has not caught up loses lines.
 const CHANNEL_CAPACITY: usize = 1024;
@@ -52,6 +54,16 @@ impl Default for Latency {
 }
 
 impl Latency {
+    /// The non-empty buckets as (upper bound µs, count), in order.
+    fn histogram(&self) -> Vec<(u64, u64)> {
+        self.buckets
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (Self::upper_us(i), b.load(Ordering::Relaxed)))
+            .filter(|(_, n)| *n > 0)
+            .collect()
+    }
+
     fn bucket(us: u64) -> usize {
         // 4 buckets per doubling: index = floor(4·log2(us + 1)).
         let v = (us + 1) as f64;
@@ -138,9 +150,14 @@ pub struct OutputStats {
     pub latency_max_us: u64,
 }
 
+/// The stream outputs, in the order of [`Counters::per_output`].
+pub(crate) const STREAM_OUTPUTS: [&str; 3] = ["nmea_tcp", "json_tcp", "json_unix"];
+
 #[derive(Debug, Default)]
 struct Counters {
     clients: AtomicUsize,
+    /// Clients connected now, per stream output ([`STREAM_OUTPUTS`]).
+    per_output: [AtomicUsize; 3],
     accepted: AtomicU64,
     refused: AtomicU64,
     slow_disconnects: AtomicU64,
@@ -151,12 +168,92 @@ struct Counters {
     latency: Latency,
 }
 
+impl Counters {
+    fn output(&self, name: &str) -> Option<&AtomicUsize> {
+        let i = STREAM_OUTPUTS.iter().position(|o| *o == name)?;
+        Some(&self.per_output[i])
+    }
+}
+
+/// What the control socket reports of the outputs; outlives no one (a shared handle on the counters).
+#[derive(Debug, Clone)]
+pub(crate) struct OutputsView {
+    counters: Arc<Counters>,
+    addrs: LocalAddrs,
+}
+
+impl OutputsView {
+    /// The outputs' addresses, clients, counters and latency histogram, as JSON.
+    pub(crate) fn report(&self) -> serde_json::Value {
+        let c = &self.counters;
+        let addr = |name: &str| -> Option<String> {
+            match name {
+                "nmea_tcp" => self.addrs.nmea_tcp.map(|a| a.to_string()),
+                "json_tcp" => self.addrs.json_tcp.map(|a| a.to_string()),
+                _ => self
+                    .addrs
+                    .json_unix
+                    .as_ref()
+                    .map(|p| p.display().to_string()),
+            }
+        };
+        let mut outputs = serde_json::Map::new();
+        for (name, clients) in STREAM_OUTPUTS.iter().zip(&c.per_output) {
+            if let Some(a) = addr(name) {
+                outputs.insert(
+                    (*name).to_owned(),
+                    serde_json::json!({ "address": a, "clients": clients.load(Ordering::Relaxed) }),
+                );
+            }
+        }
+        if let Some(dest) = self.addrs.nmea_udp_peer {
+            outputs.insert(
+                "nmea_udp".to_owned(),
+                serde_json::json!({
+                    "destination": dest.to_string(),
+                    "datagrams": c.udp_datagrams.load(Ordering::Relaxed),
+                    "errors": c.udp_errors.load(Ordering::Relaxed),
+                }),
+            );
+        }
+        let (samples, p50, p99) = c.latency.summary();
+        let histogram: Vec<serde_json::Value> = c
+            .latency
+            .histogram()
+            .into_iter()
+            .map(|(le, n)| serde_json::json!({ "le_us": le, "count": n }))
+            .collect();
+        serde_json::json!({
+            "outputs": outputs,
+            "counters": {
+                "clients": c.clients.load(Ordering::Relaxed),
+                "accepted": c.accepted.load(Ordering::Relaxed),
+                "refused": c.refused.load(Ordering::Relaxed),
+                "slow_disconnects": c.slow_disconnects.load(Ordering::Relaxed),
+                "lagged_messages": c.lagged_messages.load(Ordering::Relaxed),
+                "max_buffered_bytes": c.max_buffered_bytes.load(Ordering::Relaxed),
+            },
+            "latency_us": {
+                "from": "frame arrival to line written to the socket",
+                "samples": samples,
+                "p50": p50,
+                "p99": p99,
+                "max": c.latency.max_us.load(Ordering::Relaxed),
+                "histogram": histogram,
+            },
+        })
+    }
+}
+
 /// The running outputs. Dropping it stops them (like cancelling the token given to
 /// [`Outputs::start`]); [`Outputs::shutdown`] also waits until every task has ended and the
 /// Unix socket file is removed.
 #[derive(Debug)]
 pub struct Outputs {
     talker: Talker,
+    /// `output.nmea_rate_hz` and `output.json_rate_hz`, by device time.
+    nmea_rate: Mutex<Decimator>,
+    json_rate: Mutex<Decimator>,
     nmea: Option<broadcast::Sender<Line>>,
     json: Option<broadcast::Sender<Line>>,
     addrs: LocalAddrs,
@@ -194,7 +291,7 @@ impl Outputs {
         let unix = cfg
             .json_unix
             .as_deref()
-            .map(unix_socket::bind)
+            .map(|p| unix_socket::bind("output.json_unix", p))
             .transpose()?;
 
         let mut addrs = LocalAddrs {
@@ -253,6 +350,8 @@ impl Outputs {
 
         Ok(Self {
             talker,
+            nmea_rate: Mutex::new(Decimator::new(Some(cfg.nmea_rate_hz))),
+            json_rate: Mutex::new(Decimator::new(cfg.json_rate_hz)),
             nmea,
             json,
             addrs,
@@ -265,14 +364,29 @@ impl Outputs {
     /// Send one report to every output. Never blocks: it formats the lines and puts them in
     /// the broadcast channels; outputs without a consumer are skipped.
     pub fn publish(&self, report: &HeadingOutput) {
-        if let Some(tx) = self.nmea.as_ref().filter(|tx| tx.receiver_count() > 0) {
+        let due = |rate: &Mutex<Decimator>| {
+            rate.lock()
+                .map_or(true, |mut d| d.admit(report.device_time_s))
+        };
+        // The rate gates run whether or not anyone listens, so a client that connects joins the grid.
+        let nmea_due = due(&self.nmea_rate);
+        let json_due = due(&self.json_rate);
+        if let Some(tx) = self
+            .nmea
+            .as_ref()
+            .filter(|tx| nmea_due && tx.receiver_count() > 0)
+        {
             let sentences = format_nmea(self.talker, report);
             if !sentences.is_empty() {
                 // An error only means that every receiver went away meanwhile.
                 let _ = tx.send((Arc::from(sentences), report.received));
             }
         }
-        if let Some(tx) = self.json.as_ref().filter(|tx| tx.receiver_count() > 0) {
+        if let Some(tx) = self
+            .json
+            .as_ref()
+            .filter(|tx| json_due && tx.receiver_count() > 0)
+        {
             let _ = tx.send((Arc::from(format_json_line(report)), report.received));
         }
     }
@@ -280,6 +394,14 @@ impl Outputs {
     /// The addresses actually bound (the real port when the config said port 0).
     pub fn local_addrs(&self) -> &LocalAddrs {
         &self.addrs
+    }
+
+    /// A handle for the control socket on the live counters.
+    pub(crate) fn view(&self) -> OutputsView {
+        OutputsView {
+            counters: Arc::clone(&self.counters),
+            addrs: self.addrs.clone(),
+        }
     }
 
     /// A snapshot of the counters.
@@ -385,9 +507,13 @@ impl ClientCtx {
         self.counters.accepted.fetch_add(1, Ordering::Relaxed);
         let guard = ClientGuard {
             counters: Arc::clone(&self.counters),
+            output: self.output,
             _permit: permit,
         };
         self.counters.clients.fetch_add(1, Ordering::Relaxed);
+        if let Some(n) = self.counters.output(self.output) {
+            n.fetch_add(1, Ordering::Relaxed);
+        }
         tracing::info!(output = self.output, %peer, "client connected");
         let ctx = self.clone();
         self.tasks.spawn(async move {
@@ -419,12 +545,16 @@ impl ClientCtx {
 /// Holds a client's slot and keeps `clients` right, even if the task panics.
 struct ClientGuard {
     counters: Arc<Counters>,
+    output: &'static str,
     _permit: OwnedSemaphorePermit,
 }
 
 impl Drop for ClientGuard {
     fn drop(&mut self) {
         self.counters.clients.fetch_sub(1, Ordering::Relaxed);
+        if let Some(n) = self.counters.output(self.output) {
+            n.fetch_sub(1, Ordering::Relaxed);
+        }
     }
 }
 
@@ -582,7 +712,10 @@ async fn udp_loop(
     token: CancellationToken,
     counters: Arc<Counters>,
 ) {
-    let mut failing = false;
+    // Nobody listening at `dest` makes every other send fail (the ICMP error of the last datagram comes back
+    // on the next one): the first failure is logged, then a count per service.log_repeat_s.
+    let mut failures = RateLimitedLog::new();
+    let mut last_error = Instant::now();
     loop {
         let msg = tokio::select! {
             () = token.cancelled() => break,
@@ -598,16 +731,23 @@ async fn udp_loop(
                             if let Some(t) = received {
                                 counters.latency.record(t);
                             }
-                            if failing {
-                                tracing::info!(output = "nmea_udp", %dest, "sending again");
-                                failing = false;
+                            // Recovered only once a whole summary interval went by without an error.
+                            if failures.active() && last_error.elapsed() >= failures.interval() {
+                                let unlogged = failures.reset();
+                                tracing::info!(output = "nmea_udp", %dest, failures_not_logged = unlogged, "sending again");
                             }
                         }
                         Err(e) => {
                             counters.udp_errors.fetch_add(1, Ordering::Relaxed);
-                            if !failing {
-                                tracing::warn!(output = "nmea_udp", %dest, error = %e, "send failed");
-                                failing = true;
+                            last_error = Instant::now();
+                            match failures.hit(last_error) {
+                                Occurrence::First => {
+                                    tracing::warn!(output = "nmea_udp", %dest, error = %e, "send failed; further failures are counted")
+                                }
+                                Occurrence::Summary { repeated } => {
+                                    tracing::warn!(output = "nmea_udp", %dest, error = %e, failures = repeated, "sends still failing")
+                                }
+                                Occurrence::Quiet => {}
                             }
                         }
                     }

@@ -62,6 +62,9 @@ fn config() -> OutputConfig {
         talker: "HC".to_owned(),
         max_clients: 16,
         client_buffer_bytes: 65_536,
+        // Every report of these tests (100 Hz of device time) goes out; the rate has its own test.
+        nmea_rate_hz: 1000.0,
+        json_rate_hz: None,
     }
 }
 
@@ -127,9 +130,11 @@ async fn serve_nmea_tcp_three_clients_get_the_same_lines() {
         clients.push(TcpStream::connect(addr).await.expect("connect"));
     }
     // One client chatters (like a gpsd-style "?WATCH" or an echoing plotter): it is ignored.
-    let chatter = {
+    // The writer task's handle is kept: the write half it returns lives until the end, so the chatter never
+    // closes its sending side (which the server takes as the client gone).
+    let (chatter, chatter_writer) = {
         let (r, mut w) = clients.remove(0).into_split();
-        tokio::spawn(async move {
+        let writer = tokio::spawn(async move {
             let junk = b"?WATCH={\"enable\":true};$GPRMC,garbage*00\r\n".repeat(2000);
             for _ in 0..20 {
                 if w.write_all(&junk).await.is_err() {
@@ -138,7 +143,7 @@ async fn serve_nmea_tcp_three_clients_get_the_same_lines() {
             }
             w
         });
-        r
+        (r, writer)
     };
     wait_stats(&outputs, "3 clients", |s| s.clients == 3).await;
 
@@ -171,6 +176,7 @@ async fn serve_nmea_tcp_three_clients_get_the_same_lines() {
     for reader in &mut readers {
         read_to_close(reader).await;
     }
+    drop(chatter_writer.await);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -493,5 +499,102 @@ async fn serve_dropping_outputs_stops_listeners() {
         read_to_close(&mut client).await,
         0,
         "client closed when outputs dropped"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nmea_is_sent_at_nmea_rate_hz_and_json_at_the_full_rate() {
+    let mut cfg = config();
+    cfg.nmea_tcp = loopback0();
+    cfg.json_tcp = loopback0();
+    cfg.nmea_rate_hz = 10.0;
+    let outputs = Outputs::start(&cfg, CancellationToken::new())
+        .await
+        .expect("start");
+    let addrs = outputs.local_addrs().clone();
+    let nmea = TcpStream::connect(addrs.nmea_tcp.expect("nmea"))
+        .await
+        .expect("connect");
+    let json = TcpStream::connect(addrs.json_tcp.expect("json"))
+        .await
+        .expect("connect");
+    wait_stats(&outputs, "two clients", |s| s.clients == 2).await;
+    // 2 s of headings at 100 Hz of device time, then one marker line far later.
+    for i in 0..200 {
+        outputs.publish(&report(i, None));
+    }
+    outputs.publish(&report(100_000, None));
+    let mut nmea = BufReader::new(nmea);
+    let first = read_line(&mut nmea).await;
+    assert!(
+        first.starts_with("$HCHDG,0.0,"),
+        "the first heading goes out at once: {first}"
+    );
+    // Then i = 10, 20, ... 190 (headings 1.0° ... 19.0°), then the marker (280.0°).
+    let mut rest = 0;
+    while !read_line(&mut nmea).await.starts_with("$HCHDG,280.0,") {
+        rest += 1;
+    }
+    assert_eq!(
+        rest, 19,
+        "10 Hz of 100 Hz: 20 sentences in 2 s, then the marker"
+    );
+    let mut json = BufReader::new(json);
+    for i in 0..201 {
+        let line = read_line(&mut json).await;
+        let v: serde_json::Value = serde_json::from_str(&line).expect("json");
+        let want = if i < 200 { f64::from(i) * 0.01 } else { 1000.0 };
+        assert_eq!(v["t"].as_f64(), Some((want * 1e6).round() / 1e6), "{line}");
+    }
+}
+
+/// Log lines written while a test runs on this thread (a current-thread runtime keeps its tasks here).
+#[derive(Clone, Default)]
+struct Captured(std::sync::Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl std::io::Write for Captured {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().expect("log buffer").extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn a_udp_destination_nobody_listens_on_is_logged_once_not_per_datagram() {
+    let log = Captured::default();
+    let writer = log.clone();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(move || writer.clone())
+        .with_ansi(false)
+        .finish();
+    let _guard = tracing::subscriber::set_default(subscriber);
+    // A port that was bound a moment ago and is closed now: every other send is refused (ICMP).
+    let closed = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let dest = closed.local_addr().expect("addr");
+    drop(closed);
+    let mut cfg = config();
+    cfg.nmea_udp = Some(dest);
+    let outputs = Outputs::start(&cfg, CancellationToken::new())
+        .await
+        .expect("start");
+    // 8 s of sentences at 100 Hz: what logged 800 lines before.
+    for i in 0..800 {
+        outputs.publish(&report(i, None));
+        if i % 50 == 0 {
+            tokio::task::yield_now().await;
+        }
+    }
+    wait_stats(&outputs, "100 refused sends", |s| s.udp_errors >= 100).await;
+    let text = String::from_utf8(log.0.lock().expect("log").clone()).expect("utf-8");
+    let failures = text.lines().filter(|l| l.contains("send failed")).count();
+    let summaries = text.lines().filter(|l| l.contains("still failing")).count();
+    assert_eq!(
+        (failures, summaries),
+        (1, 0),
+        "{} send errors: logged once, summarised after service.log_repeat_s:\n{text}",
+        outputs.stats().udp_errors
     );
 }
