@@ -9,6 +9,7 @@ mod errors;
 mod health;
 mod nasty;
 mod process;
+mod progress;
 mod service;
 mod soak;
 mod systemd;
