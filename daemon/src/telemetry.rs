@@ -7,7 +7,8 @@
 //! - `status` (retained, QoS 1): `{"state":"online", ...}` at connect and on every change of the service's
 //!   status; `{"state":"offline"}` at shutdown, and as the broker-held last will when the process dies.
 //! - `health` (QoS 0), every `telemetry.interval_s`: calibration health, link, serving, latency.
-//! - `calibration` (QoS 1): the calibration serving heading, each time it changes (the history, as it goes).
+//! - `calibration` (QoS 1): the calibration serving heading, each time it changes (the history, as it goes),
+//!   with the deviation summary of its installation layer when the state directory holds its file.
 //!
 //! Publish only: compassd never subscribes, so nothing from the broker can reach the service or the module.
 //! TLS (`mqtts://`) is rustls with the Mozilla roots or `telemetry.ca_file`.
@@ -49,6 +50,29 @@ pub(crate) fn topic(serial: &str, leaf: &str) -> String {
 }
 
 const OFFLINE: &str = r#"{"state":"offline"}"#;
+
+/// The deviation card's summary of the calibration serving heading, when the state directory holds its file
+/// with an installation layer: the vehicle's deviation before (coefficients A-E of
+/// `δ(ψ) = A + B sin ψ + C cos ψ + D sin 2ψ + E cos 2ψ`, degrees, with 1σ) and the largest 1σ left after.
+/// `null` when there is none or the file is not that calibration's (nothing is said that was not measured).
+fn deviation_summary(s: &crate::status_board::ServiceStatus) -> serde_json::Value {
+    let id = s.calibration.as_ref().and_then(|c| c.id.as_deref());
+    let path = std::path::Path::new(&s.state_dir).join("calibration.toml");
+    let file = std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| crate::calfile::CalibrationFile::from_toml(&t).ok())
+        .filter(|f| Some(f.id.as_str()) == id);
+    match file.as_ref().and_then(|f| f.installation.as_ref()) {
+        Some(inst) => serde_json::json!({
+            "method": inst.method,
+            "coefficients_before_deg": inst.deviation_before_deg,
+            "coefficients_before_sigma_deg": inst.deviation_before_sigma_deg,
+            "residual_deviation_sigma_deg": inst.residual_deviation_sigma_deg,
+            "stops": inst.poses,
+        }),
+        None => serde_json::Value::Null,
+    }
+}
 
 /// The `status` payload.
 fn status_payload(s: &ServiceStatus) -> String {
@@ -209,6 +233,7 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
                         publish("calibration", QoS::AtLeastOnce, false, serde_json::json!({
                             "calibration": s.calibration,
                             "state_dir": s.state_dir,
+                            "deviation": deviation_summary(&s),
                         }).to_string());
                     }
                 }
@@ -271,6 +296,64 @@ async fn poll_broker(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The calibration topic's deviation summary: the installation layer of the state directory's file when it
+    /// is the calibration serving heading, nothing when it is another one or has no installation.
+    #[test]
+    #[allow(clippy::unwrap_used)]
+    fn the_deviation_summary_is_that_of_the_calibration_in_force_only() {
+        use compassd_model::install::{deviation_card, Installation, LocalFieldRef};
+        let dir = tempfile::tempdir().unwrap();
+        let input = std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../examples/handheld.csv"
+        ));
+        let source = crate::calsetup::FieldSource {
+            field_ut: Some(50.0),
+            ..Default::default()
+        };
+        let module = crate::offline::calibrate_recording(input, &source)
+            .unwrap()
+            .file;
+        let mut inst = Installation::neutral(LocalFieldRef {
+            field_ut: 50.0,
+            dip_deg: 60.0,
+        });
+        inst.hard_iron_ut = nalgebra::Vector3::new(0.0, 3.0, 0.0);
+        let card = deviation_card(&inst);
+        let installed = module.with_installation(crate::cmd::swing::section(&inst, &card, "swing"));
+        crate::service::StateDir::open(dir.path())
+            .unwrap()
+            .save(&installed)
+            .unwrap();
+        let board = crate::status_board::StatusBoard::new(
+            "/dev/compass0".into(),
+            dir.path().display().to_string(),
+        );
+        let serving = |id: &str| {
+            board.update(|s| {
+                s.calibration = Some(crate::status_board::CalibrationState {
+                    id: Some(id.to_owned()),
+                    applied_by: "module",
+                    predicted_heading_error_deg: None,
+                    health: "ok",
+                    health_reason: None,
+                });
+            });
+            deviation_summary(&board.get())
+        };
+        let summary = serving(&installed.id);
+        assert_eq!(summary["method"], "swing");
+        // The card of the file in force, as it is.
+        assert_eq!(
+            summary["coefficients_before_deg"][1].as_f64(),
+            Some(card.coefficients_before[1])
+        );
+        assert!(
+            serving("00000000").is_null(),
+            "another calibration: nothing said"
+        );
+    }
 
     #[test]
     fn tls_needs_a_readable_ca_file_and_plain_needs_none() {
