@@ -53,6 +53,11 @@ use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
 /// Temperature coefficients per triad: `k_s` x, y, z, then `k_b` x, y, z.
 pub const TEMPCO_COUNT: usize = 6;
 
+/// A denominator `1 + k_s·ΔT` at or below this on any axis of either triad means no solution at that
+/// temperature: `docs/protocol.md` 5.6 (the protocol crate's `MIN_TEMPERATURE_DENOMINATOR`), for the module
+/// and the host alike. Half the sensitivity is beyond any first-order model; near 0 the division explodes.
+pub const MIN_TEMPERATURE_DENOMINATOR: f64 = 0.5;
+
 /// Names of the six coefficients in the order of [`TriadTemperature::coefficients`].
 pub const TEMPCO_NAMES: [&str; TEMPCO_COUNT] = [
     "scale_x", "scale_y", "scale_z", "bias_x", "bias_y", "bias_z",
@@ -146,10 +151,13 @@ impl TriadTemperature {
         }
     }
 
-    /// `D(ΔT) = 1 + k_s·ΔT` per axis; `None` when an axis's sensitivity would vanish (ΔT absurdly large).
+    /// `D(ΔT) = 1 + k_s·ΔT` per axis; `None` when an axis is at or below [`MIN_TEMPERATURE_DENOMINATOR`] (the
+    /// module's rule, so that host and module agree on when there is no solution).
     fn d(&self, dt_c: f64) -> Option<Vector3<f64>> {
         let d = self.ks().map(|k| 1.0 + k * dt_c);
-        d.iter().all(|v| *v > 0.05).then_some(d)
+        d.iter()
+            .all(|v| *v > MIN_TEMPERATURE_DENOMINATOR)
+            .then_some(d)
     }
 
     /// The reading as it would be at the reference temperature: `D(ΔT)⁻¹·(y − k_b·ΔT)`.
@@ -1060,6 +1068,50 @@ mod tests {
         let c = model.corrector_at(&base, 20.0 + dt).unwrap();
         assert!((c.mag(&y) - u).norm() < 1e-9);
         assert!(model.is_extrapolated(55.0) && !model.is_extrapolated(40.0));
+    }
+
+    /// docs/protocol.md 5.6: no solution once `1 + k_s·ΔT` ≤ 0.5 on an axis of either triad, as on the module.
+    #[test]
+    fn no_corrector_once_a_denominator_reaches_one_half() {
+        let triad = |ks_z: f64| {
+            PriorCounts {
+                value: [0.0, 0.0, ks_z, 0.0, 0.0, 0.0],
+                sigma: [1.0; 6],
+            }
+            .model()
+        };
+        let model = |accel_ks_z: f64, mag_ks_z: f64| TemperatureModel {
+            reference_c: 25.0,
+            range_c: (0.0, 50.0),
+            accel: triad(accel_ks_z),
+            mag: triad(mag_ks_z),
+        };
+        let base = Corrector {
+            accel_matrix: Matrix3::identity(),
+            accel_bias: Vector3::zeros(),
+            mag_matrix: Matrix3::identity(),
+            mag_bias: Vector3::zeros(),
+        };
+        // k_s = −0.02 /°C: d = 0.5 at 50 °C.
+        assert!(model(0.0, -0.02).corrector_at(&base, 49.99).is_some());
+        assert!(model(0.0, -0.02).corrector_at(&base, 50.01).is_none());
+        assert!(model(-0.02, 0.0).corrector_at(&base, 50.01).is_none());
+        // d = 0.3 (once accepted by a looser guard) and d < 0 are refused too.
+        assert!(model(0.0, -0.02).corrector_at(&base, 60.0).is_none());
+        assert!(model(0.0, -0.02).corrector_at(&base, 100.0).is_none());
+        assert!(model(0.0, -0.02)
+            .compensate(&Pose {
+                t_start_s: 0.0,
+                t_end_s: 1.0,
+                samples: 10,
+                accel: Vector3::new(0.0, 0.0, -9.8),
+                accel_sigma: Vector3::repeat(0.01),
+                mag: Vector3::new(20.0, 0.0, 40.0),
+                mag_sigma: Vector3::repeat(0.1),
+                bridge_offset: None,
+                temperature_c: Some(60.0),
+            })
+            .is_none());
     }
 
     fn hand_held(

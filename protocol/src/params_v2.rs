@@ -9,9 +9,13 @@
 //! ```
 //!
 //! so v1's `b` and `C` hold at the reference temperature. Factory values (reference 25 °C, every coefficient
-//! 0) make a v2 module correct exactly as a v1 module with the same first 26 slots.
+//! 0) make a v2 module correct exactly as a v1 module with the same first 26 slots. A SAMPLE with
+//! TEMPERATURE_INVALID is corrected with `ΔT = 0`, and a denominator `1 + k_s·ΔT` at or below
+//! [`MIN_TEMPERATURE_DENOMINATOR`] on any axis of either triad leaves no solution
+//! ([`ParamImageV2::correct_sample`]).
 
 use crate::code::ErrorCode;
+use crate::message::{Sample, SampleStatus};
 use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
 
 /// Version number of this schema, as DEVICE_INFO reports it.
@@ -37,6 +41,12 @@ pub const MAX_SCALE_TEMPCO_PER_C: f32 = 0.02;
 
 /// Largest accepted bias tempco magnitude, counts per °C.
 pub const MAX_BIAS_TEMPCO_COUNTS_PER_C: f32 = 100.0;
+
+/// A sample whose denominator `d_i = 1 + k_s,i·ΔT` is at or below this on any axis of either triad has no
+/// valid solution (`docs/protocol.md` 5.6): HEADING_VALID clear, FIELD_ANOMALY set. Within the ranges
+/// (`|k_s| ≤ 0.02`, `ΔT` up to 160 °C) `d` can reach 0 or go negative, which would blow the reading up or flip
+/// its sign; a real sensor losing half its sensitivity is outside any first-order model anyway.
+pub const MIN_TEMPERATURE_DENOMINATOR: f64 = 0.5;
 
 /// The ids schema v2 adds.
 impl ParamId {
@@ -158,18 +168,58 @@ impl ParamImageV2 {
         )
     }
 
-    /// Corrected acceleration, m/s², at the module's temperature (5.6).
+    /// `ΔT = T − temperature_reference_c` for a SAMPLE, °C, with `T = temperature_raw / 100` of that same
+    /// sample; 0 when it has TEMPERATURE_INVALID (5.6), so the image's first 26 slots apply as they are.
+    pub fn delta_t_c(&self, sample: &Sample) -> f64 {
+        if sample.status.contains(SampleStatus::TEMPERATURE_INVALID) {
+            0.0
+        } else {
+            sample.temperature_c() - f64::from(self.reference_c())
+        }
+    }
+
+    /// The correction of 5.6 for one SAMPLE: `(a` in m/s², `m` in µT`)`, body frame, at
+    /// [`delta_t_c`](Self::delta_t_c). `None` when a denominator `1 + k_s,i·ΔT` of either triad is at or
+    /// below [`MIN_TEMPERATURE_DENOMINATOR`]: the device then sends HEADING with HEADING_VALID clear and
+    /// FIELD_ANOMALY set.
+    pub fn correct_sample(&self, sample: &Sample) -> Option<([f64; 3], [f64; 3])> {
+        let dt = self.delta_t_c(sample);
+        let (ks_a, _) = self.accel_tempco();
+        let (ks_m, _) = self.mag_tempco();
+        let ok = ks_a
+            .iter()
+            .chain(&ks_m)
+            .all(|k| 1.0 + f64::from(*k) * dt > MIN_TEMPERATURE_DENOMINATOR);
+        ok.then(|| {
+            (
+                self.accel_at_dt(sample.accel_raw, dt),
+                self.mag_at_dt(sample.mag_set_raw, sample.mag_reset_raw, dt),
+            )
+        })
+    }
+
+    /// Corrected acceleration, m/s², at the module's temperature (5.6), without the denominator check of
+    /// [`correct_sample`](Self::correct_sample).
     pub fn correct_accel_at(&self, raw: [i16; 3], temperature_c: f64) -> [f64; 3] {
+        self.accel_at_dt(raw, self.dt(temperature_c))
+    }
+
+    fn accel_at_dt(&self, raw: [i16; 3], dt: f64) -> [f64; 3] {
         let (ks, kb) = self.accel_tempco();
-        let y0 = to_reference(raw.map(f64::from), ks, kb, self.dt(temperature_c));
+        let y0 = to_reference(raw.map(f64::from), ks, kb, dt);
         correct(self.v1.accel_matrix(), self.v1.accel_bias(), y0)
     }
 
-    /// Corrected field, µT, at the module's temperature, from a set/reset pair (5.6).
+    /// Corrected field, µT, at the module's temperature, from a set/reset pair (5.6), without the denominator
+    /// check of [`correct_sample`](Self::correct_sample). `(set − reset)/2` is formed in real arithmetic.
     pub fn correct_mag_at(&self, set: [i16; 3], reset: [i16; 3], temperature_c: f64) -> [f64; 3] {
+        self.mag_at_dt(set, reset, self.dt(temperature_c))
+    }
+
+    fn mag_at_dt(&self, set: [i16; 3], reset: [i16; 3], dt: f64) -> [f64; 3] {
         let (ks, kb) = self.mag_tempco();
         let y = [0, 1, 2].map(|i| (f64::from(set[i]) - f64::from(reset[i])) / 2.0);
-        let y0 = to_reference(y, ks, kb, self.dt(temperature_c));
+        let y0 = to_reference(y, ks, kb, dt);
         correct(self.v1.mag_matrix(), self.v1.mag_bias(), y0)
     }
 
@@ -276,6 +326,62 @@ mod tests {
         let cold = v2.correct_accel_at([0, 0, 16000], 20.0);
         let warm = v2.correct_accel_at([0, 0, 16320], 60.0);
         assert!((cold[2] - warm[2]).abs() < 1e-6 * cold[2].abs());
+        Ok(())
+    }
+
+    fn sample(temperature_raw: i16, status: SampleStatus) -> Sample {
+        Sample {
+            timestamp_us: 0,
+            counter: 0,
+            accel_raw: [12, -34, -16_384],
+            mag_set_raw: [1200, -800, 2100],
+            mag_reset_raw: [-1100, 900, -1900],
+            temperature_raw,
+            status,
+        }
+    }
+
+    #[test]
+    fn no_solution_once_a_denominator_reaches_one_half() -> Result<(), ErrorCode> {
+        let mut v2 = ParamImageV2::factory(1670.7, 100.0);
+        // k_s = −0.02 /°C about 25 °C: d = 1 − 0.02·ΔT is 0.5 at 50 °C, 0 at 75 °C.
+        v2.set(ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + 2), -0.02)?;
+        let ok = SampleStatus::EMPTY;
+        assert!(v2.correct_sample(&sample(4999, ok)).is_some());
+        assert_eq!(v2.correct_sample(&sample(5001, ok)), None);
+        assert_eq!(v2.correct_sample(&sample(7500, ok)), None);
+        assert_eq!(v2.correct_sample(&sample(10_000, ok)), None);
+        // The accelerometer's denominators count too.
+        let mut v2 = ParamImageV2::factory(1670.7, 100.0);
+        v2.set(ParamId::ACCEL_SCALE_TEMPCO_X, 0.02)?;
+        // d = 1 + 0.02·ΔT is 0.5 at 0 °C.
+        assert!(v2.correct_sample(&sample(1, ok)).is_some());
+        assert_eq!(v2.correct_sample(&sample(-1, ok)), None);
+        Ok(())
+    }
+
+    #[test]
+    fn an_invalid_temperature_means_no_temperature_correction() -> Result<(), ErrorCode> {
+        let mut v2 = ParamImageV2::factory(1670.7, 100.0);
+        v2.set(ParamId::TEMPERATURE_REFERENCE_C, 20.0)?;
+        v2.set(ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + 1), -0.02)?;
+        v2.set(ParamId::ACCEL_BIAS_TEMPCO_X, 50.0)?;
+        // 327.67 °C is what a broken sensor might send: ΔT = 0 is used instead, so no guard trips either.
+        let s = sample(i16::MAX, SampleStatus::TEMPERATURE_INVALID);
+        assert_eq!(v2.delta_t_c(&s), 0.0);
+        let want = (
+            v2.v1.correct_accel(s.accel_raw),
+            v2.v1.correct_mag(s.mag_set_raw, s.mag_reset_raw),
+        );
+        assert_eq!(v2.correct_sample(&s), Some(want));
+        assert_eq!(
+            v2.correct_sample(&sample(i16::MAX, SampleStatus::EMPTY)),
+            None
+        );
+        assert_ne!(
+            v2.correct_sample(&sample(2345, SampleStatus::EMPTY)),
+            Some(want)
+        );
         Ok(())
     }
 

@@ -594,10 +594,11 @@ impl Simulator {
     /// ACCEL_DYNAMIC for this sample, and the FIELD_ANOMALY references moved on (4.12.1): every sample
     /// counts, HEADING or not, with the committed parameters.
     fn update_conditions(&mut self, s: &Sample) -> (bool, Option<(f64, f64)>) {
-        let p = &self.committed;
-        let t = s.temperature_c();
-        let a = Vector3::from(p.correct_accel_at(s.accel_raw, t));
-        let m = Vector3::from(p.correct_mag_at(s.mag_set_raw, s.mag_reset_raw, t));
+        // No solution (5.6: a temperature denominator ≤ 0.5): nothing to measure conditions with.
+        let Some((a, m)) = self.committed.correct_sample(s) else {
+            return (false, self.field_reference);
+        };
+        let (a, m) = (Vector3::from(a), Vector3::from(m));
         let t_us = u64::from(s.timestamp_us);
         let window_us = (HeadingFlags::ACCEL_DYNAMIC_WINDOW_S * 1e6) as u64;
         self.accel_window.push_back((t_us, a.norm()));
@@ -637,9 +638,7 @@ impl Simulator {
     fn heading_of(&self, s: &Sample, conditions: (bool, Option<(f64, f64)>)) -> Heading {
         let (dynamic, reference) = conditions;
         let p = &self.committed;
-        let t = s.temperature_c();
-        let a = Vector3::from(p.correct_accel_at(s.accel_raw, t));
-        let m = Vector3::from(p.correct_mag_at(s.mag_set_raw, s.mag_reset_raw, t));
+        let corrected = p.correct_sample(s);
         let mut flags = HeadingFlags::EMPTY;
         if self.calibration_valid() {
             flags = flags | HeadingFlags::CALIBRATION_VALID;
@@ -658,7 +657,12 @@ impl Simulator {
             dip_raw: 0,
             flags,
         };
-        let Some(att) = attitude(&a, &m) else {
+        // 5.6: a temperature denominator ≤ 0.5 leaves no solution: HEADING_VALID clear, FIELD_ANOMALY set.
+        let Some((a, m)) = corrected else {
+            h.flags = flags | HeadingFlags::FIELD_ANOMALY;
+            return h;
+        };
+        let Some(att) = attitude(&Vector3::from(a), &Vector3::from(m)) else {
             return h;
         };
         if HeadingFlags::tilt_limit(att.roll_deg, att.pitch_deg) {

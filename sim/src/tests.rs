@@ -8,8 +8,8 @@ use std::time::Duration;
 use compassd_model::heading::heading_difference_deg;
 use compassd_model::truth::{MotionScript, Station, TruthModule};
 use compassd_protocol::{
-    encode, frame_crc, Decoder, ErrorCode, FactoryReset, Frame, HeadingFlags, Message, ParamBank,
-    ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, SampleStatus, StreamCommand,
+    encode, frame_crc, Decoder, ErrorCode, FactoryReset, Frame, Heading, HeadingFlags, Message,
+    ParamBank, ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, SampleStatus, StreamCommand,
     StreamControl, StreamSet, Version, MAX_FRAME_LEN,
 };
 use nalgebra::Matrix3;
@@ -1155,5 +1155,62 @@ fn vehicle_deviation_known_answer_and_the_scenario_folds_the_iron_in() -> TestRe
         })
         .fold(0.0, f64::max);
     assert!(worst > 5.0, "largest deviation {worst}°");
+    Ok(())
+}
+
+/// 5.6: a temperature denominator `1 + k_s·ΔT` ≤ 0.5 leaves the device no solution: its HEADING has
+/// HEADING_VALID clear and FIELD_ANOMALY set (k_s = −0.02 /°C about 25 °C at 60 °C gives 0.3).
+#[test]
+fn schema_2_device_has_no_solution_below_half_sensitivity() -> Result<(), String> {
+    let scenario = Scenario::from_toml_str(
+        "[device]\nparam_schema = 2\n[motion_settings]\ntemperature_c = 60.0\n",
+    )
+    .map_err(|e| e.to_string())?;
+    let mut sim = sim_with(scenario).map_err(|e| e.to_string())?;
+    let headings = |frames: Vec<Frame>| -> Vec<Heading> {
+        frames
+            .into_iter()
+            .filter_map(|f| match f.message {
+                Message::Heading(h) => Some(h),
+                _ => None,
+            })
+            .collect()
+    };
+    let before = headings(decode_all(&sim.tick(999_999)));
+    assert!(!before.is_empty());
+    assert!(before
+        .iter()
+        .all(|h| h.flags.contains(HeadingFlags::HEADING_VALID)));
+
+    let mut image = *sim.committed_v2();
+    let id = ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + 2);
+    image.set(id, -0.02).map_err(|e| format!("{e:?}"))?;
+    let mut out = sim.handle_bytes(&cmd(
+        &Message::ParamSet(ParamSet {
+            id,
+            value_bits: (-0.02f32).to_bits(),
+        }),
+        1,
+    ));
+    out.extend(sim.handle_bytes(&cmd(
+        &Message::ParamCommit(ParamCommit {
+            image_crc: image.crc32c(),
+        }),
+        2,
+    )));
+    out.extend(sim.tick(1_000_000));
+    let r = decode_all(&out);
+    assert!(
+        r.iter().any(|f| matches!(f.message, Message::CommitDone(d)
+            if d.status == ErrorCode::Ok && d.stored_crc == image.crc32c())),
+        "{r:?}"
+    );
+    assert_eq!(sim.committed_v2(), &image);
+    let after = headings(decode_all(&sim.tick(1_999_999)));
+    assert!(!after.is_empty());
+    for h in &after {
+        assert!(!h.flags.contains(HeadingFlags::HEADING_VALID), "{h:?}");
+        assert!(h.flags.contains(HeadingFlags::FIELD_ANOMALY), "{h:?}");
+    }
     Ok(())
 }
