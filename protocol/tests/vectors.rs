@@ -16,9 +16,9 @@ use std::fmt::Write as _;
 use compassd_protocol::{
     Ack, CommitDone, DecodeError, Decoder, DeviceError, DeviceInfo, ErrorCode, FactoryReset,
     FirmwareVersion, Frame, Header, Heading, HeadingFlags, Message, MessageType, Nak, ParamBank,
-    ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, ParamValue, RateSet, Sample,
-    SampleStatus, Status, StreamCommand, StreamControl, StreamSet, Version, PARAM_COUNT,
-    PARAM_SCHEMA_VERSION,
+    ParamCommit, ParamGet, ParamId, ParamImage, ParamImageV2, ParamSet, ParamValue, RateSet,
+    Sample, SampleStatus, Status, StreamCommand, StreamControl, StreamSet, Version, PARAM_COUNT,
+    PARAM_COUNT_V2, PARAM_SCHEMA_VERSION, PARAM_SCHEMA_VERSION_V2,
 };
 
 const DOC: &str = include_str!("../../docs/protocol.md");
@@ -30,6 +30,24 @@ const MAG_SCALE: f32 = 100.0; // counts per µT
 
 fn factory_image() -> ParamImage {
     ParamImage::factory(ACCEL_SCALE, MAG_SCALE)
+}
+
+fn factory_image_v2() -> ParamImageV2 {
+    ParamImageV2::factory(ACCEL_SCALE, MAG_SCALE)
+}
+
+/// The worked example of the schema-2 correction: the factory image with a temperature model.
+fn example_image_v2() -> ParamImageV2 {
+    let mut image = factory_image_v2();
+    let mut set = |id: ParamId, v: f32| image.set(id, v).unwrap();
+    set(ParamId::TEMPERATURE_REFERENCE_C, 20.0);
+    for k in 0..3 {
+        set(ParamId(ParamId::ACCEL_SCALE_TEMPCO_X.0 + k), 1e-4);
+        set(ParamId(ParamId::ACCEL_BIAS_TEMPCO_X.0 + k), 2.0);
+        set(ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + k), -0.003);
+        set(ParamId(ParamId::MAG_BIAS_TEMPCO_X.0 + k), 5.0);
+    }
+    image
 }
 
 struct Vector {
@@ -92,6 +110,7 @@ fn example_sample(status: SampleStatus) -> Sample {
 
 fn vectors() -> Vec<Vector> {
     let image_crc = factory_image().crc32c();
+    let image_crc_v2 = factory_image_v2().crc32c();
     vec![
         v(
             "ACK",
@@ -281,6 +300,32 @@ fn vectors() -> Vec<Vector> {
                 ))),
             )
         },
+        v(
+            "DEVICE_INFO of a schema-2 module",
+            "The DEVICE_INFO above from a module with the temperature slots of 5.6: schema 2 with \
+             39 parameters (bytes 41..45 `02 00 27 00`), everything else unchanged.",
+            0x0100,
+            Message::DeviceInfo(DeviceInfo {
+                param_schema_version: PARAM_SCHEMA_VERSION_V2,
+                param_count: PARAM_COUNT_V2 as u16,
+                ..example_info()
+            }),
+        ),
+        v(
+            "PARAM_SET of a schema-2 slot",
+            "Stage mag_scale_tempco_y (id 34) = -0.003 per °C (`0xBB449BA6`).",
+            5,
+            Message::ParamSet(ParamSet::new(ParamId(34), -0.003)),
+        ),
+        v(
+            "PARAM_COMMIT of the schema-2 factory image",
+            &format!(
+                "Commit a staged image equal to the schema-2 factory image below; its CRC-32C (all \
+                 156 bytes) is 0x{image_crc_v2:08X}."
+            ),
+            8,
+            Message::ParamCommit(ParamCommit { image_crc: image_crc_v2 }),
+        ),
     ]
 }
 
@@ -339,6 +384,39 @@ fn generate_section() -> String {
          104 bytes, slot *i* at offset 4*i*; CRC-32C = 0x{:08X}.\n\n```text\n{}\n```",
         image.crc32c(),
         hex_lines(&image.to_bytes())
+    )
+    .unwrap();
+    let v2 = factory_image_v2();
+    writeln!(
+        s,
+        "\n#### Schema-2 parameter image: factory values for 1670.7 counts/(m/s²) and 100.0 counts/µT\n\n\
+         156 bytes: the schema-1 image above, then slot 26 = 25.0 (`00 00 c8 41`) and slots 27..38 = \
+         +0.0; CRC-32C = 0x{:08X}.\n\n```text\n{}\n```",
+        v2.crc32c(),
+        hex_lines(&v2.to_bytes())
+    )
+    .unwrap();
+    let ex = example_image_v2();
+    let sample = example_sample(SampleStatus::CALIBRATION_VALID);
+    let (a, m) = ex.correct_sample(&sample).unwrap();
+    writeln!(
+        s,
+        "\n#### Schema-2 correction: a worked example\n\n\
+         The schema-2 factory image above with temperature_reference_c = 20.0, \
+         accel_scale_tempco = 1e-4 (`0x38D1B717`), accel_bias_tempco = 2.0, \
+         mag_scale_tempco = -0.003 (`0xBB449BA6`) and mag_bias_tempco = 5.0 on every axis \
+         (image CRC-32C = 0x{:08X}), applied to the SAMPLE vector above \
+         (T = 2345 / 100 = 23.45 °C, ΔT = {:.2} °C; TEMPERATURE_INVALID clear), \
+         in binary64 from the `f32` slot values:\n\n```text\n\
+         a = ({:.6}, {:.6}, {:.6}) m/s²\nm = ({:.6}, {:.6}, {:.6}) µT\n```",
+        ex.crc32c(),
+        ex.delta_t_c(&sample),
+        a[0],
+        a[1],
+        a[2],
+        m[0],
+        m[1],
+        m[2],
     )
     .unwrap();
     s.push_str(END);
@@ -432,4 +510,31 @@ fn parameter_image_vector_crc_is_independent() {
     assert_eq!(image.crc32c(), common::crc32c(&image.to_bytes()));
     let marker = format!("CRC-32C = 0x{:08X}", image.crc32c());
     assert!(DOC.contains(&marker), "doc states the image CRC");
+}
+
+/// The schema-2 numbers of the spec against values computed independently of this crate (a Python
+/// implementation written from docs/protocol.md alone, /tmp/specreview), and the image CRC by the
+/// bit-at-a-time CRC-32C.
+#[test]
+fn schema_2_vectors_agree_with_an_independent_implementation() {
+    let v2 = factory_image_v2();
+    assert_eq!(v2.crc32c(), common::crc32c(&v2.to_bytes()));
+    assert_eq!(v2.crc32c(), 0x8EFD_CFB5);
+    assert_eq!(&v2.to_bytes()[..104], &factory_image().to_bytes()[..]);
+    assert!(
+        DOC.contains("CRC-32C = 0x8EFDCFB5"),
+        "doc states the v2 image CRC"
+    );
+    let ex = example_image_v2();
+    assert_eq!(ex.crc32c(), 0xA112_8C40);
+    assert_eq!(ex.crc32c(), common::crc32c(&ex.to_bytes()));
+    let (a, m) = ex
+        .correct_sample(&example_sample(SampleStatus::CALIBRATION_VALID))
+        .unwrap();
+    let want_a = [0.003_052, -0.024_472, -9.807_415];
+    let want_m = [11.445_965, -8.763_199, 20.034_860];
+    for i in 0..3 {
+        assert!((a[i] - want_a[i]).abs() < 1e-6, "a {a:?}");
+        assert!((m[i] - want_m[i]).abs() < 1e-6, "m {m:?}");
+    }
 }
