@@ -289,7 +289,7 @@ mod tests {
 
     #[test]
     fn factory_v2_corrects_as_v1_at_every_temperature() {
-        let v2 = ParamImageV2::factory(1670.7, 15.0);
+        let v2 = ParamImageV2::factory(1670.7, 100.0);
         let raw = [120, -3400, 16000];
         for t in [-40.0, 25.0, 85.0] {
             assert_eq!(v2.correct_accel_at(raw, t), v2.v1.correct_accel(raw));
@@ -298,7 +298,8 @@ mod tests {
                 v2.v1.correct_mag([300, 10, -200], [-280, 30, 220])
             );
         }
-        // Test vector of docs/protocol.md 5.6: the v1 bytes, then 25.0 and twelve zeros.
+        // Factory image of docs/protocol.md 5.6 (its vector in section 8): the v1 bytes, then 25.0 and twelve
+        // +0.0.
         let bytes = v2.to_bytes();
         assert_eq!(&bytes[..PARAM_IMAGE_LEN], &v2.v1.to_bytes()[..]);
         assert_eq!(
@@ -310,8 +311,8 @@ mod tests {
         assert_eq!(v2.crc32c(), FACTORY_V2_CRC);
     }
 
-    /// CRC-32C of the factory v2 image for 1670.7 counts/(m/s²) and 15.0 counts/µT (docs/protocol.md 5.6).
-    const FACTORY_V2_CRC: u32 = 0x37DD_13F2;
+    /// CRC-32C of the factory v2 image for 1670.7 counts/(m/s²) and 100.0 counts/µT (docs/protocol.md 8).
+    const FACTORY_V2_CRC: u32 = 0x8EFD_CFB5;
 
     #[test]
     fn the_coefficients_undo_a_drifting_reading() -> Result<(), ErrorCode> {
