@@ -178,8 +178,9 @@ pub enum Event {
         id: RequestId,
         outcome: WriteOutcome,
     },
-    /// The committed bank, read by [`Client::read_committed`] (a failure
-    /// comes as [`Event::Failed`]).
+    /// The committed bank of a schema-1 device, read by
+    /// [`Client::read_committed`] (a failure comes as [`Event::Failed`]);
+    /// `crc` is the 104-byte image's.
     Committed {
         id: RequestId,
         image: ParamImage,
@@ -342,8 +343,12 @@ impl Client {
         id
     }
 
-    /// Reads the 26 slots of the committed bank: what the module holds, as
-    /// `compassd status` reports it. Ends with [`Event::Committed`].
+    /// Reads the 26 slots of a **schema-1** device's committed bank: what the
+    /// module holds, with the CRC of its 104-byte image (what its COMMIT_DONE
+    /// reports). Ends with [`Event::Committed`]. A host reads all
+    /// `param_count` slots (`docs/protocol.md` 5.5): for a schema-2 device use
+    /// [`read_committed_v2`](Self::read_committed_v2), since ids 0–25 alone
+    /// have neither the image's CRC nor the temperature slots in force.
     pub fn read_committed(&mut self, now: Instant) -> RequestId {
         let id = self.new_id();
         self.queue
@@ -352,7 +357,8 @@ impl Client {
         id
     }
 
-    /// Reads the 39 slots of a schema-2 device's committed bank. Ends with [`Event::CommittedV2`].
+    /// Reads the 39 slots of a schema-2 device's committed bank, with the CRC of the 156-byte image
+    /// (`docs/protocol.md` 5.6). Ends with [`Event::CommittedV2`].
     pub fn read_committed_v2(&mut self, now: Instant) -> RequestId {
         let id = self.new_id();
         self.queue
