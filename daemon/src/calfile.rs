@@ -782,13 +782,19 @@ impl CalibrationFile {
 
     /// The host's temperature-aware solution for one sample of a v1 module: attitude from raw accelerometer
     /// counts and the offset-free field reading at `temperature_c`, and whether that temperature is outside the
-    /// calibrated range (`None` without a model or a temperature).
+    /// calibrated range (`None` without a model or a temperature). Pass the sample's
+    /// [`compassd_protocol::Sample::valid_temperature_c`]: with TEMPERATURE_INVALID no temperature correction
+    /// applies (`ΔT = 0`, docs/protocol.md 5.6). `None` when there is no solution: the attitude is undefined,
+    /// or a denominator `1 + k_s·ΔT` is ≤ 0.5 (5.6: report HEADING_VALID clear and FIELD_ANOMALY set).
     pub fn host_attitude_at(
         &self,
         accel: &Vector3<f64>,
         mag: &Vector3<f64>,
         temperature_c: Option<f64>,
     ) -> Option<(compassd_model::heading::Attitude, Option<bool>)> {
+        if let (Some(m), Some(t)) = (self.temperature_model(), temperature_c) {
+            m.corrector_at(&self.corrector(), t)?;
+        }
         let (c, extrapolated) = self.corrector_at(temperature_c);
         Some((c.attitude(accel, mag)?, extrapolated))
     }
@@ -948,6 +954,19 @@ mod tests {
             host.heading_deg,
             dev.heading_deg
         );
+        // 5.6: no solution once 1 + k_s·ΔT ≤ 0.5 (k_s ≈ −0.3 %/°C: far above the reference); an invalid
+        // temperature (None) is ΔT = 0, the calibration as it holds at its reference.
+        assert!(file
+            .host_attitude_at(&y_a, &y_m, Some(m.reference_c + 1000.0))
+            .is_none());
+        let (at_reference, _) = file
+            .host_attitude_at(&y_a, &y_m, None)
+            .unwrap_or_else(|| panic!("no attitude"));
+        let base = file
+            .corrector()
+            .attitude(&y_a, &y_m)
+            .unwrap_or_else(|| panic!("no attitude"));
+        assert_eq!(at_reference.heading_deg, base.heading_deg);
     }
 
     /// The `[temperature]` section gives back the model it was written from, sources included, and refuses a

@@ -38,7 +38,8 @@ pub fn detector_sample(s: &WireSample, t_s: f64) -> compassd_model::pose::Sample
         accel: nalgebra::Vector3::from(a),
         mag: nalgebra::Vector3::from(s.mag_raw()),
         bridge_offset: Some(nalgebra::Vector3::from(s.mag_offset_raw())),
-        temperature_c: Some(s.temperature_c()),
+        // A sample with TEMPERATURE_INVALID adds nothing to the pose's mean temperature.
+        temperature_c: s.valid_temperature_c(),
     }
 }
 

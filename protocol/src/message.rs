@@ -565,6 +565,12 @@ impl Sample {
         f64::from(self.temperature_raw) / 100.0
     }
 
+    /// [`temperature_c`](Self::temperature_c), or `None` when the sample has TEMPERATURE_INVALID: then no
+    /// temperature correction applies (`docs/protocol.md` 5.6: `ΔT = 0`).
+    pub fn valid_temperature_c(&self) -> Option<f64> {
+        (!self.status.contains(SampleStatus::TEMPERATURE_INVALID)).then(|| self.temperature_c())
+    }
+
     /// `y_m = (set - reset) / 2` in counts: the input to the mag correction.
     pub fn mag_raw(&self) -> [f64; 3] {
         [0, 1, 2].map(|i| (f64::from(self.mag_set_raw[i]) - f64::from(self.mag_reset_raw[i])) / 2.0)

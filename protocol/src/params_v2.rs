@@ -15,7 +15,7 @@
 //! ([`ParamImageV2::correct_sample`]).
 
 use crate::code::ErrorCode;
-use crate::message::{Sample, SampleStatus};
+use crate::message::Sample;
 use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
 
 /// Version number of this schema, as DEVICE_INFO reports it.
@@ -171,11 +171,9 @@ impl ParamImageV2 {
     /// `ΔT = T − temperature_reference_c` for a SAMPLE, °C, with `T = temperature_raw / 100` of that same
     /// sample; 0 when it has TEMPERATURE_INVALID (5.6), so the image's first 26 slots apply as they are.
     pub fn delta_t_c(&self, sample: &Sample) -> f64 {
-        if sample.status.contains(SampleStatus::TEMPERATURE_INVALID) {
-            0.0
-        } else {
-            sample.temperature_c() - f64::from(self.reference_c())
-        }
+        sample
+            .valid_temperature_c()
+            .map_or(0.0, |t| t - f64::from(self.reference_c()))
     }
 
     /// The correction of 5.6 for one SAMPLE: `(a` in m/s², `m` in µT`)`, body frame, at
@@ -286,6 +284,7 @@ fn correct(m: [[f32; 3]; 3], bias: [f32; 3], y: [f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::message::SampleStatus;
 
     #[test]
     fn factory_v2_corrects_as_v1_at_every_temperature() {
