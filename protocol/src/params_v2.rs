@@ -44,8 +44,9 @@ pub const MAX_BIAS_TEMPCO_COUNTS_PER_C: f32 = 100.0;
 
 /// A sample whose denominator `d_i = 1 + k_s,i·ΔT` is at or below this on any axis of either triad has no
 /// valid solution (`docs/protocol.md` 5.6): HEADING_VALID clear, FIELD_ANOMALY set. Within the ranges
-/// (`|k_s| ≤ 0.02`, `ΔT` up to 160 °C) `d` can reach 0 or go negative, which would blow the reading up or flip
-/// its sign; a real sensor losing half its sensitivity is outside any first-order model anyway.
+/// (`|k_s| ≤ 0.02`, reference −60 ..= 100 °C) `d` reaches 0 at 50 °C from the reference and then goes
+/// negative, which would blow the reading up or flip its sign; a real sensor losing half its sensitivity is
+/// outside any first-order model anyway.
 pub const MIN_TEMPERATURE_DENOMINATOR: f64 = 0.5;
 
 /// The ids schema v2 adds.
@@ -396,6 +397,14 @@ mod tests {
         assert_eq!(ok(36, 99.0), Ok(()));
         assert_eq!(ok(36, f32::INFINITY), Err(ErrorCode::OutOfRange));
         assert_eq!(ok(39, 0.0), Err(ErrorCode::UnknownParam));
+        // Bounds compared in f32 (docs/protocol.md 5.6): 0.02f32 itself passes, the next f32 does not.
+        assert_eq!(ok(27, f32::from_bits(0x3CA3_D70A)), Ok(()));
+        assert_eq!(
+            ok(27, f32::from_bits(0x3CA3_D70B)),
+            Err(ErrorCode::OutOfRange)
+        );
+        assert_eq!(ok(26, f32::NEG_INFINITY), Err(ErrorCode::OutOfRange));
+        assert_eq!(ok(30, -0.0), Ok(()));
         // v1's ids keep v1's checks.
         assert_eq!(ok(24, f32::NAN), Ok(()));
         assert_eq!(ok(0, 40000.0), Err(ErrorCode::OutOfRange));
