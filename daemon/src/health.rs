@@ -36,6 +36,7 @@ use compassd_model::calibrate::{Corrector, MIN_CALIBRATION_POSES};
 use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
 use compassd_model::pipeline::{calibrate_poses, Missing, Outcome, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
+use compassd_model::temperature::{health_at, TemperatureModel, TemperatureSettings};
 use nalgebra::Vector3;
 
 use crate::calfile::CalibrationFile;
@@ -73,6 +74,8 @@ pub(crate) struct Judged {
     pub(crate) field_pct: f64,
     /// Dip − the calibration's dip, degrees.
     pub(crate) dip_dev_deg: f64,
+    /// What the temperature model's own uncertainty adds to the field limit at this pose's temperature, %.
+    pub(crate) field_tolerance_pct: f64,
 }
 
 /// How well a calibration fits a set of poses: RMS field residual (% of Q), RMS dip deviation (°), and the RMS
@@ -186,6 +189,9 @@ pub(crate) struct HealthSettings {
     pub(crate) confirm_s: f64,
     pub(crate) persist_s: f64,
     pub(crate) min_interval_s: f64,
+    /// The temperature prior a calibration without a temperature model is judged with (about the first pose's
+    /// temperature); `None`: such a calibration is judged uncompensated.
+    pub(crate) prior: Option<TemperatureSettings>,
 }
 
 impl HealthSettings {
@@ -199,7 +205,14 @@ impl HealthSettings {
             confirm_s: c.confirm_s,
             persist_s: c.persist_s,
             min_interval_s: c.min_interval_s,
+            prior: None,
         }
+    }
+
+    /// With the temperature prior of `[calibration]` for calibrations that have no temperature model.
+    pub(crate) fn with_prior(mut self, prior: TemperatureSettings) -> Self {
+        self.prior = Some(prior);
+        self
     }
 }
 
@@ -351,6 +364,10 @@ pub(crate) struct HealthMonitor {
     last_write_t: Option<f64>,
     /// How long ago the calibration in force was written automatically (before this connection), seconds.
     written_ago_s: Option<f64>,
+    /// The temperature a calibration without a temperature model is taken to hold at (the first pose's), °C.
+    assumed_reference_c: Option<f64>,
+    /// The latest judged pose was outside the calibration's temperature range.
+    pub(crate) extrapolated: bool,
 }
 
 impl HealthMonitor {
@@ -374,6 +391,8 @@ impl HealthMonitor {
             not_yet: NotYet::default(),
             last_write_t: None,
             written_ago_s: None,
+            assumed_reference_c: None,
+            extrapolated: false,
         }
     }
 
@@ -398,9 +417,9 @@ impl HealthMonitor {
         )
     }
 
-    /// Whether `j` is off by the warning limits.
+    /// Whether `j` is off by the warning limits (the field's widened by the temperature model's uncertainty).
     fn is_off(&self, j: &Judged) -> bool {
-        j.field_pct.abs() > self.settings.field_residual_warn_pct
+        j.field_pct.abs() > self.settings.field_residual_warn_pct + j.field_tolerance_pct
             || j.dip_dev_deg.abs() > self.settings.dip_warn_deg
     }
 
@@ -421,14 +440,31 @@ impl HealthMonitor {
         let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
             return Some(pose);
         };
-        let Some(at) = cal.corrector.attitude(&pose.accel, &pose.mag) else {
+        // Against the temperature-compensated expectation: the calibration's own model, else the prior about
+        // the temperature of the first pose seen (the calibration is taken to hold there).
+        if self.assumed_reference_c.is_none() {
+            self.assumed_reference_c = pose.temperature_c;
+        }
+        let prior = match (&cal.temperature, self.settings.prior, cal.scales) {
+            (Some(_), _, _) => None,
+            (None, Some(prior), Some((accel_scale, mag_scale))) => {
+                self.assumed_reference_c.map(|reference_c| {
+                    TemperatureModel::from_prior(reference_c, &prior, &accel_scale, &mag_scale, 1.0)
+                })
+            }
+            _ => None,
+        };
+        let model = cal.temperature.as_ref().or(prior.as_ref());
+        let Some(e) = health_at(&cal.corrector, model, &pose, q, dip0) else {
             return Some(pose);
         };
         let j = Judged {
             pose,
-            field_pct: 100.0 * (at.field - q) / q,
-            dip_dev_deg: at.dip_deg - dip0,
+            field_pct: e.field_residual_pct,
+            dip_dev_deg: e.dip_deviation_deg,
+            field_tolerance_pct: e.field_tolerance_pct,
         };
+        self.extrapolated = e.extrapolated;
         self.last = Some((j.field_pct, j.dip_dev_deg));
         self.history.push_back(j);
         if self.history.len() > HISTORY_POSES {
@@ -989,6 +1025,8 @@ mod tests {
             predicted_heading_error_deg: None,
             field_ut: Some(field_ut),
             dip_deg: Some(module.environment.dip_deg),
+            temperature: None,
+            scales: Some((accel.scale, mag.scale)),
         }
     }
 
@@ -1246,6 +1284,11 @@ mod tests {
             predicted_heading_error_deg: None,
             field_ut: Some(q),
             dip_deg: Some(outcome.calibration.alignment.dip_deg),
+            temperature: file.temperature_model(),
+            scales: Some((
+                Vector3::from(file.accel.scale),
+                Vector3::from(file.mag.scale),
+            )),
         };
         let stream: Vec<Sample> = SampleStream::new(
             module.clone(),
@@ -1360,5 +1403,115 @@ mod tests {
         cal.dip_deg = None;
         let why = cannot_judge(Some(&cal), dir).unwrap();
         assert!(why.contains("/var/lib/compassd/calibration.toml"), "{why}");
+    }
+
+    /// Samples of `module` held in `poses` hand-held poses while a heater takes it from `from_c` to `to_c`
+    /// over the whole stream.
+    fn samples_over(module: &TruthModule, poses: usize, from_c: f64, to_c: f64) -> Vec<Sample> {
+        let duration_s = samples(module, poses, 21).last().map_or(1.0, |s| s.t_s);
+        let settings = MotionSettings {
+            temperature_script: Some(compassd_model::truth::TemperatureScript::Heater {
+                start_c: from_c,
+                end_c: to_c,
+                rate_c_per_s: (to_c - from_c).abs() / duration_s,
+            }),
+            ..MotionSettings::default()
+        };
+        SampleStream::new(
+            module.clone(),
+            &MotionScript::HandHeld { poses },
+            settings,
+            21,
+        )
+        .map(|s| {
+            let raw = s.raw;
+            Sample {
+                t_s: raw.t_s,
+                accel: raw.accel,
+                mag: raw.mag.field_reading(),
+                bridge_offset: Some(raw.mag.bridge_offset()),
+                temperature_c: Some(raw.temperature_c),
+            }
+        })
+        .collect()
+    }
+
+    /// Every state the monitor takes over `stream`, and the pose temperatures it judged, °C.
+    fn states(
+        settings: HealthSettings,
+        cal: &ActiveCalibration,
+        stream: &[Sample],
+    ) -> (Vec<CalibrationHealth>, Vec<f64>, f64) {
+        let mut h = HealthMonitor::new(settings, None);
+        let (mut seen, mut temps, mut worst_pct) = (Vec::new(), Vec::new(), 0.0f64);
+        for s in stream {
+            if let Some(p) = h.push(*s, Some(cal)) {
+                seen.push(h.state);
+                temps.extend(p.temperature_c);
+                worst_pct = worst_pct.max(h.last.map_or(0.0, |(f, _)| f.abs()));
+            }
+        }
+        (seen, temps, worst_pct)
+    }
+
+    fn degraded(states: &[CalibrationHealth]) -> bool {
+        states.iter().any(|s| {
+            matches!(
+                s,
+                CalibrationHealth::Degraded | CalibrationHealth::RecalibrationSuggested
+            )
+        })
+    }
+
+    /// Issue 14 §5: a healthy module (AMR sensitivity −0.30 ± 0.03 %/°C per axis, accelerometer bias up to
+    /// ±0.5 mg/°C) swung over 60 °C never reads "degraded" when judged against the temperature-compensated
+    /// expectation; judged as before (|field| against Q through the corrector at the calibration's
+    /// temperature) it does.
+    #[test]
+    fn a_healthy_module_is_never_degraded_across_a_60_c_swing() {
+        let module = TruthModule::random(11);
+        let q = module.environment.field_ut;
+        let truth = true_calibration(&module, q);
+        let (accel_scale, mag_scale) = truth.scales.unwrap();
+        let prior = crate::calsetup::temperature_settings(&Config::default().calibration);
+        // Calibrated at the truth's reference (25 °C) with poses at one temperature: the prior only.
+        let with_model = ActiveCalibration {
+            temperature: Some(TemperatureModel::from_prior(
+                compassd_model::truth::TRUTH_REFERENCE_TEMPERATURE_C,
+                &prior,
+                &accel_scale,
+                &mag_scale,
+                1.0,
+            )),
+            ..truth.clone()
+        };
+        let stream = samples_over(&module, 40, -5.0, 55.0);
+        let compensated = settings().with_prior(prior);
+        let (seen, temps, _) = states(compensated, &with_model, &stream);
+        let (lo, hi) = temps
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| {
+                (a.min(t), b.max(t))
+            });
+        assert!(hi - lo > 55.0, "poses from {lo:.1} to {hi:.1} °C");
+        assert!(seen.contains(&CalibrationHealth::Ok), "{seen:?}");
+        assert!(!degraded(&seen), "{seen:?} over {temps:?}");
+        // A calibration file without a model: the prior about the first pose's temperature (the heater starts
+        // at the calibration's temperature here, and swings 60 °C up).
+        let stream_up = samples_over(&module, 40, 25.0, 85.0);
+        let (seen, _, _) = states(compensated, &truth, &stream_up);
+        assert!(seen.contains(&CalibrationHealth::Ok), "{seen:?}");
+        assert!(!degraded(&seen), "{seen:?}");
+        // The judgement without the temperature: the same healthy module reads degraded.
+        let (seen, _, worst_pct) = states(settings(), &truth, &stream);
+        assert!(
+            degraded(&seen),
+            "{seen:?}, largest |field residual| {worst_pct:.1} %"
+        );
+        let (seen, _, worst_pct) = states(settings(), &truth, &stream_up);
+        assert!(
+            degraded(&seen),
+            "{seen:?}, largest |field residual| {worst_pct:.1} %"
+        );
     }
 }

@@ -16,8 +16,9 @@ use std::time::{Duration, SystemTime};
 
 use compassd_config::{Config, HealthMode};
 use compassd_model::calibrate::Corrector;
-use compassd_model::heading::attitude;
+use compassd_model::heading::Attitude;
 use compassd_model::pipeline::PipelineSettings;
+use compassd_model::temperature::TemperatureModel;
 use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
 use nalgebra::{Matrix3, Vector3};
 use thiserror::Error;
@@ -35,7 +36,7 @@ use crate::status_board::{CalibrationState, LinkState, ModuleInfo, StatusBoard};
 use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
-use compassd_host::writeback::write_image;
+use compassd_host::writeback::write_image_v2;
 
 /// Errors that stop the service (only at start-up: bad outputs, unusable state directory).
 #[derive(Debug, Error)]
@@ -69,9 +70,55 @@ pub(crate) struct ActiveCalibration {
     /// Q of the field, µT, and the dip at calibration, when known.
     pub(crate) field_ut: Option<f64>,
     pub(crate) dip_deg: Option<f64>,
+    /// The calibration's temperature model (from its file), when it has one.
+    pub(crate) temperature: Option<TemperatureModel>,
+    /// The calibration's scales, counts per unit (accelerometer, magnetometer), when its file is known: the
+    /// temperature prior of a calibration without a model is expressed in them.
+    pub(crate) scales: Option<(Vector3<f64>, Vector3<f64>)>,
 }
 
 impl ActiveCalibration {
+    /// What a calibration file gives besides the corrector: quality, field, dip, temperature model, scales.
+    fn from_file(f: &CalibrationFile, declination_deg: Option<f64>) -> Self {
+        Self {
+            corrector: f.corrector(),
+            in_module: false,
+            declination_deg: declination_deg.or(f.conditions.declination_deg),
+            predicted_heading_error_deg: Some(f.quality.predicted_heading_error_deg),
+            field_ut: f.conditions.field_ut,
+            dip_deg: Some(f.alignment.dip_deg),
+            id: Some(f.id.clone()),
+            temperature: f.temperature_model(),
+            scales: Some((Vector3::from(f.accel.scale), Vector3::from(f.mag.scale))),
+        }
+    }
+
+    /// Who applies the temperature model: the host when it serves heading, the module otherwise (only a
+    /// schema-2 module is left serving a calibration that has one: see [`Session::stream`]).
+    fn temperature_applied_by(&self) -> Option<&'static str> {
+        self.temperature
+            .as_ref()
+            .map(|_| if self.in_module { "module" } else { "host" })
+    }
+
+    /// The host's solution for one sample (raw accelerometer counts, offset-free field reading) at the
+    /// module's temperature, with the temperature model when there is one, and whether that temperature is
+    /// outside the calibrated range (`None` without a model or a temperature).
+    fn attitude_at(
+        &self,
+        accel: &Vector3<f64>,
+        mag: &Vector3<f64>,
+        temperature_c: Option<f64>,
+    ) -> Option<(Attitude, Option<bool>)> {
+        match (&self.temperature, temperature_c) {
+            (Some(m), Some(t)) => match m.corrector_at(&self.corrector, t) {
+                Some(c) => Some((c.attitude(accel, mag)?, Some(m.is_extrapolated(t)))),
+                None => Some((self.corrector.attitude(accel, mag)?, Some(true))),
+            },
+            _ => Some((self.corrector.attitude(accel, mag)?, None)),
+        }
+    }
+
     /// A report with what this calibration contributes to every heading: id, quality, declination, health.
     fn report(
         &self,
@@ -88,6 +135,19 @@ impl ActiveCalibration {
         r.health = health;
         r
     }
+}
+
+/// The calibration `f` in force in a module of parameter schema `module_schema` that holds it: the module
+/// applies it, unless `f` has a temperature model the module cannot apply (schema 1); then the host computes
+/// heading from SAMPLE frames with it.
+fn in_force(
+    f: &CalibrationFile,
+    module_schema: u16,
+    declination_deg: Option<f64>,
+) -> ActiveCalibration {
+    let mut c = ActiveCalibration::from_file(f, declination_deg);
+    c.in_module = !f.host_must_compensate(module_schema);
+    c
 }
 
 fn corrector_from_image(image: &ParamImage) -> Corrector {
@@ -531,6 +591,15 @@ impl Session<'_> {
                 .map(|h| compassd_model::heading::wrap_360(h + d));
         }
         self.outputs.publish(&r);
+        if r.temperature_extrapolated.is_some()
+            && self.board.temperature_extrapolated() != r.temperature_extrapolated
+        {
+            self.board.update(|s| {
+                if let Some(c) = s.calibration.as_mut() {
+                    c.temperature_extrapolated = r.temperature_extrapolated;
+                }
+            });
+        }
         let health = r.health.as_str();
         if self.board.calibration_health().is_some_and(|h| h != health) {
             self.board.update(|s| {
@@ -567,14 +636,19 @@ impl Session<'_> {
                 predicted_heading_error_deg: c.predicted_heading_error_deg,
                 health: CalibrationHealth::Unknown.as_str(),
                 health_reason: None,
+                temperature_applied_by: c.temperature_applied_by(),
+                temperature_extrapolated: None,
             });
         });
     }
 
     /// Reads the module's committed image and decides which calibration serves heading.
+    /// A module of parameter schema `module_schema` that cannot apply the calibration's temperature model
+    /// (schema 1) leaves heading to the host, which computes it from SAMPLE frames with the model.
     async fn active_calibration(
         &self,
         link: &mut DeviceLink,
+        module_schema: u16,
     ) -> Result<Option<ActiveCalibration>, LinkError> {
         let mut image = ParamImage::factory(1.0, 1.0);
         for id in (0..PARAM_COUNT as u16).map(ParamId) {
@@ -587,29 +661,27 @@ impl Session<'_> {
             let id = format!("{:08x}", image.calibration_id());
             // The host's copy of the same calibration (by id) gives Q, dip and quality for health checks.
             let known = host.as_ref().filter(|f| f.id == id);
-            return Ok(Some(ActiveCalibration {
-                corrector: corrector_from_image(&image),
-                in_module: true,
-                // Where the vehicle is now beats where it was calibrated.
-                declination_deg: self
-                    .declination_now()
-                    .or(image.declination_deg().map(f64::from)),
-                predicted_heading_error_deg: known.map(|f| f.quality.predicted_heading_error_deg),
-                field_ut: known.and_then(|f| f.conditions.field_ut),
-                dip_deg: known.map(|f| f.alignment.dip_deg),
-                id: Some(id),
+            // Where the vehicle is now beats where it was calibrated.
+            let declination_deg = self
+                .declination_now()
+                .or(image.declination_deg().map(f64::from));
+            return Ok(Some(match known {
+                Some(f) => in_force(f, module_schema, declination_deg),
+                None => ActiveCalibration {
+                    corrector: corrector_from_image(&image),
+                    in_module: true,
+                    declination_deg,
+                    predicted_heading_error_deg: None,
+                    field_ut: None,
+                    dip_deg: None,
+                    id: Some(id),
+                    temperature: None,
+                    scales: None,
+                },
             }));
         }
         let here = self.declination_now();
-        Ok(host.map(|f| ActiveCalibration {
-            corrector: f.corrector(),
-            in_module: false,
-            declination_deg: here.or(f.conditions.declination_deg),
-            predicted_heading_error_deg: Some(f.quality.predicted_heading_error_deg),
-            field_ut: f.conditions.field_ut,
-            dip_deg: Some(f.alignment.dip_deg),
-            id: Some(f.id.clone()),
-        }))
+        Ok(host.map(|f| ActiveCalibration::from_file(&f, here)))
     }
 
     async fn stream(
@@ -618,7 +690,9 @@ impl Session<'_> {
         events: &mut EventReceiver,
     ) -> Result<(), LinkError> {
         let info = link.device_info_compatible().await?;
-        let mut cal = self.active_calibration(link).await?;
+        let mut cal = self
+            .active_calibration(link, info.param_schema_version)
+            .await?;
         let rate = self.rate_hz;
         link.start_stream(StreamSet::SAMPLE.union(StreamSet::HEADING), rate)
             .await?;
@@ -636,7 +710,10 @@ impl Session<'_> {
         if let (Some(why), false) = (&cannot, self.config.health.mode == HealthMode::Off) {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
-        let mut health = HealthMonitor::new(HealthSettings::new(&self.config.health), cannot);
+        let settings = HealthSettings::new(&self.config.health).with_prior(
+            crate::calsetup::temperature_settings(&self.config.calibration),
+        );
+        let mut health = HealthMonitor::new(settings, cannot);
         self.health_status(cal.as_ref(), &health);
         let auto = self.auto_references();
         // The calibration file of the calibration in force (its module layer, for the installation).
@@ -726,7 +803,10 @@ impl Session<'_> {
                             None => Plan::Idle,
                         };
                         if let Plan::Write(candidate) = plan {
-                            match self.recalibrate(link, &candidate).await {
+                            match self
+                                .recalibrate(link, &candidate, info.param_schema_version)
+                                .await
+                            {
                                 Some(new) => {
                                     cal = Some(new);
                                     file = Some(candidate.file.clone());
@@ -737,13 +817,17 @@ impl Session<'_> {
                             }
                         }
                     }
-                    // Host-side heading when the module has no calibration of its own.
+                    // Host-side heading when the module has no calibration of its own, or cannot apply its
+                    // temperature model (schema 1): at the module's temperature.
                     if let Some(c) = cal.as_ref().filter(|c| !c.in_module) {
-                        if let Some(at) = attitude(
-                            &c.corrector.accel(&sample.accel),
-                            &c.corrector.mag(&sample.mag),
-                        ) {
+                        if let Some((at, extrapolated)) =
+                            c.attitude_at(&sample.accel, &sample.mag, sample.temperature_c)
+                        {
                             let mut r = c.report(t, HeadingSource::Host, arrived, health.state);
+                            if extrapolated.is_some() {
+                                r.temperature_c = sample.temperature_c;
+                            }
+                            r.temperature_extrapolated = extrapolated;
                             r.health_reason = health.reason().map(str::to_owned);
                             r.heading_deg = Some(at.heading_deg);
                             r.roll_deg = Some(at.roll_deg);
@@ -809,16 +893,19 @@ impl Session<'_> {
         &self,
         link: &mut DeviceLink,
         candidate: &Candidate,
+        module_schema: u16,
     ) -> Option<ActiveCalibration> {
         let file = &candidate.file;
-        let image = match file.device_image() {
+        // A schema-2 module takes the temperature coefficients too (docs/protocol.md 5.6); a schema-1 module
+        // the calibration at its reference temperature, and the host applies the model.
+        let image = match file.device_image_v2() {
             Ok(i) => i,
             Err(e) => {
                 tracing::warn!(error = %e, "automatic recalibration cannot become a device image; nothing written");
                 return None;
             }
         };
-        match write_image(link, &image).await {
+        match write_image_v2(link, &image).await {
             Ok(w) => {
                 tracing::info!(
                     id = %file.id,
@@ -837,15 +924,11 @@ impl Session<'_> {
                 if let Err(e) = self.state.save(file) {
                     tracing::warn!(error = %e, "could not save the calibration in the state directory");
                 }
-                Some(ActiveCalibration {
-                    corrector: corrector_from_image(&image),
-                    in_module: true,
-                    id: Some(file.id.clone()),
-                    declination_deg: self.declination_now().or(file.conditions.declination_deg),
-                    predicted_heading_error_deg: Some(candidate.predicted_heading_error_deg),
-                    field_ut: Some(candidate.field_ut),
-                    dip_deg: Some(candidate.dip_deg),
-                })
+                let mut c = in_force(file, module_schema, self.declination_now());
+                c.predicted_heading_error_deg = Some(candidate.predicted_heading_error_deg);
+                c.field_ut = Some(candidate.field_ut);
+                c.dip_deg = Some(candidate.dip_deg);
+                Some(c)
             }
             Err(e) => {
                 let port = TransportSpec::from(self.config.device.transport()).to_string();

@@ -44,6 +44,12 @@ pub(crate) struct CalibrationState {
     pub health: &'static str,
     /// Why health is what it is, when it is not simply ok (why it cannot be judged, what is off).
     pub health_reason: Option<String>,
+    /// Who applies the calibration's temperature model: `module` (a schema-2 module holds it) or `host`
+    /// (a schema-1 module cannot: compassd computes heading from SAMPLE frames); `None` without a model.
+    pub temperature_applied_by: Option<&'static str>,
+    /// The module's latest temperature is outside the calibration's temperature range (the correction
+    /// extrapolates); `None` until known.
+    pub temperature_extrapolated: Option<bool>,
 }
 
 /// A snapshot of the service.
@@ -100,9 +106,17 @@ impl ServiceStatus {
             LinkState::Incompatible => format!("incompatible module at {}{err}", self.device),
             LinkState::Connected => match (&self.calibration, self.idle_reason()) {
                 (Some(c), _) => format!(
-                    "serving heading (calibration {}, applied by the {}, health {}{})",
+                    "serving heading (calibration {}, applied by the {}{}{}, health {}{})",
                     c.id.as_deref().unwrap_or("without id"),
                     c.applied_by,
+                    c.temperature_applied_by
+                        .map(|by| format!(", temperature model applied by the {by}"))
+                        .unwrap_or_default(),
+                    if c.temperature_extrapolated == Some(true) {
+                        ", outside its temperature range (extrapolated)"
+                    } else {
+                        ""
+                    },
                     c.health,
                     c.health_reason
                         .as_deref()
@@ -152,6 +166,15 @@ impl StatusBoard {
     /// The serving calibration's health, without copying the status (read at every heading).
     pub(crate) fn calibration_health(&self) -> Option<&'static str> {
         self.tx.borrow().calibration.as_ref().map(|c| c.health)
+    }
+
+    /// Whether the calibration in force is outside its temperature range, as last said.
+    pub(crate) fn temperature_extrapolated(&self) -> Option<bool> {
+        self.tx
+            .borrow()
+            .calibration
+            .as_ref()
+            .and_then(|c| c.temperature_extrapolated)
     }
 
     /// A receiver that sees every change.
@@ -231,6 +254,8 @@ mod tests {
                 predicted_heading_error_deg: None,
                 health: "unknown",
                 health_reason: None,
+                temperature_applied_by: None,
+                temperature_extrapolated: None,
             })
         });
         assert_eq!(
@@ -249,6 +274,22 @@ mod tests {
             board.get().text(),
             "serving heading (calibration 1a2b3c4d, applied by the module, health unknown: calibration \
              1a2b3c4d is not recorded); no current fix from gpsd"
+        );
+        // A schema-1 module whose calibration has a temperature model: the host applies it, and says when it
+        // extrapolates.
+        board.update(|s| {
+            if let Some(c) = s.calibration.as_mut() {
+                c.applied_by = "host";
+                c.temperature_applied_by = Some("host");
+                c.temperature_extrapolated = Some(true);
+                c.health_reason = None;
+            }
+            s.position = None;
+        });
+        assert_eq!(
+            board.get().text(),
+            "serving heading (calibration 1a2b3c4d, applied by the host, temperature model applied by the host, \
+             outside its temperature range (extrapolated), health unknown)"
         );
     }
 }

@@ -92,6 +92,11 @@ pub struct HeadingOutput {
     pub health: CalibrationHealth,
     /// Why the health is what it is: what keeps it unknown (and what to do), or what was measured.
     pub health_reason: Option<String>,
+    /// The module's temperature the heading was computed at, °C (host-side heading only).
+    pub temperature_c: Option<f64>,
+    /// The temperature is outside the calibration's temperature range (the correction extrapolates); `None`
+    /// when no temperature model applies.
+    pub temperature_extrapolated: Option<bool>,
 }
 
 impl HeadingOutput {
@@ -115,6 +120,8 @@ impl HeadingOutput {
             device_flags: 0,
             health: CalibrationHealth::Unknown,
             health_reason: None,
+            temperature_c: None,
+            temperature_extrapolated: None,
         }
     }
 

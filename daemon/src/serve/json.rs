@@ -4,11 +4,14 @@
 //! {"t":12.5,"time":"2024-05-01T12:00:00.123Z","heading_deg":123.4,"true_heading_deg":120.2,
 //!  "declination_deg":-3.2,"roll_deg":1.0,"pitch_deg":-0.5,"field_ut":49.1,"dip_deg":66.2,
 //!  "calibration_id":"c-7","predicted_heading_error_deg":0.8,"health":"ok","health_reason":null,"source":"host",
-//!  "device_status":"ok","device_flags":0}
+//!  "temperature_c":31.25,"temperature_extrapolated":false,"device_status":"ok","device_flags":0}
 //! ```
 //! (on one line). `time` is the host time in RFC 3339 UTC with milliseconds; `t` the device
 //! time in seconds. `heading_deg` is magnetic; `true_heading_deg` is `null` unless the
-//! declination is known. Headings are normalised to `[0, 360)`.
+//! declination is known. Headings are normalised to `[0, 360)`. `source` says who computed the heading: the
+//! module (its HEADING frame) or the host (from SAMPLE frames, e.g. for a schema-1 module whose calibration
+//! has a temperature model it cannot apply); `temperature_c` and `temperature_extrapolated` (outside the
+//! calibration's temperature range) are given when the host applied a temperature model, `null` otherwise.
 
 use serde::Serialize;
 use time::format_description::well_known::Rfc3339;
@@ -32,6 +35,8 @@ struct JsonLine<'a> {
     health: CalibrationHealth,
     health_reason: Option<&'a str>,
     source: HeadingSource,
+    temperature_c: Option<f64>,
+    temperature_extrapolated: Option<bool>,
     device_status: &'a str,
     device_flags: u32,
 }
@@ -57,6 +62,9 @@ const PER_DEGREE: f64 = 100.0;
 /// Field intensity: hundredths of a microtesla, as in the HEADING frame.
 const PER_MICROTESLA: f64 = 100.0;
 
+/// Temperature: hundredths of a degree Celsius, as in the SAMPLE frame.
+const PER_CELSIUS: f64 = 100.0;
+
 /// The JSON line for the report, ending in `\n`.
 pub(crate) fn format_json_line(report: &HeadingOutput) -> String {
     let line = JsonLine {
@@ -75,6 +83,8 @@ pub(crate) fn format_json_line(report: &HeadingOutput) -> String {
         health: report.health,
         health_reason: report.health_reason.as_deref(),
         source: report.source,
+        temperature_c: at_resolution(report.temperature_c, PER_CELSIUS),
+        temperature_extrapolated: report.temperature_extrapolated,
         device_status: &report.device_status,
         device_flags: report.device_flags,
     };
