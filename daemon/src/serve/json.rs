@@ -119,6 +119,8 @@ mod tests {
         r.predicted_heading_error_deg = Some(0.8);
         r.health = CalibrationHealth::Ok;
         r.device_flags = 5;
+        r.temperature_c = Some(61.234_5);
+        r.temperature_extrapolated = Some(true);
         let line = format_json_line(&r);
         assert!(line.ends_with('\n'));
         assert_eq!(line.matches('\n').count(), 1);
@@ -133,6 +135,8 @@ mod tests {
         assert_eq!(v["pitch_deg"], -0.5);
         assert_eq!(v["field_ut"], 49.1);
         assert_eq!(v["dip_deg"], 66.2);
+        assert_eq!(v["temperature_c"], 61.23);
+        assert_eq!(v["temperature_extrapolated"], true);
         assert_eq!(v["calibration_id"], "cal-7");
         assert_eq!(v["predicted_heading_error_deg"], 0.8);
         assert_eq!(v["health"], "ok");
@@ -187,12 +191,14 @@ mod tests {
             "calibration_id",
             "predicted_heading_error_deg",
             "health_reason",
+            "temperature_c",
+            "temperature_extrapolated",
         ] {
             assert!(obj.get(key).is_some_and(Value::is_null), "{key}: {v}");
         }
         assert_eq!(v["time"], "1970-01-01T00:00:00Z");
         assert_eq!(v["health"], "unknown");
         assert_eq!(v["source"], "module");
-        assert_eq!(obj.len(), 16);
+        assert_eq!(obj.len(), 18);
     }
 }
