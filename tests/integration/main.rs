@@ -13,6 +13,7 @@ mod service;
 mod soak;
 mod systemd;
 mod telemetry;
+mod temperature;
 mod vehicle;
 mod wire;
 mod writeback;

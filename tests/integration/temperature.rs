@@ -1,0 +1,238 @@
+//! Issue 14 §4: a schema-1 module whose calibration has a temperature model. The module cannot apply the
+//! model, so the service computes heading on the host from SAMPLE frames at the module's temperature, says so
+//! (`"source":"host"`, `temperature_extrapolated`), and beats the module's own uncompensated HEADING at a
+//! temperature far from the calibration's. Over a pty on the simulator, checked against its truth.
+
+use std::path::Path;
+use std::time::Duration;
+
+use compassd::calsetup::{pipeline_settings, references, FieldSource};
+use compassd::{service, CalibrationFile, StateDir};
+use compassd_config::{CalibrationConfig, Config};
+use compassd_host::transport::TransportSpec;
+use compassd_host::writeback::write_image_v2;
+use compassd_model::heading::heading_difference_deg;
+use compassd_model::pipeline::calibrate_poses;
+use compassd_model::pose::{DetectorSettings, PoseDetector, Sample};
+use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TemperatureScript};
+use compassd_sim::{ModuleSpec, Scenario};
+use tokio::io::{AsyncBufReadExt, BufReader};
+use tokio::net::TcpStream;
+use tokio_util::sync::CancellationToken;
+
+use crate::common::{start_scenario, Sim};
+
+/// The temperature the module is served at, °C: 20 °C above the calibration's range.
+const SERVED_AT_C: f64 = 60.0;
+
+/// The module of `seed` (datasheet-like temperature coefficients), schema 1, held at `temperature_c`.
+fn scenario(seed: u64, temperature_c: f64) -> Scenario {
+    let mut s = Scenario {
+        module: ModuleSpec::Random {
+            random_seed: seed,
+            environment: None,
+        },
+        ..Scenario::default()
+    };
+    s.device.param_schema = 1;
+    s.motion_settings.temperature_c = temperature_c;
+    s
+}
+
+/// A calibration of the module of `scenario` from hand-held poses while a heater takes it from 0 to 40 °C
+/// (the truth model's samples, as the simulator streams them), through the pipeline `--calibrate` uses.
+fn calibrate_over_0_to_40_c(scenario: &Scenario, q: f64) -> CalibrationFile {
+    let refs = references(
+        &FieldSource {
+            field_ut: Some(q),
+            ..FieldSource::default()
+        },
+        "test: hand-held poses over 0-40 °C",
+    )
+    .unwrap();
+    let settings = pipeline_settings(&refs, &CalibrationConfig::default());
+    let motion = MotionSettings {
+        temperature_script: Some(TemperatureScript::Heater {
+            start_c: 0.0,
+            end_c: 40.0,
+            rate_c_per_s: 0.25,
+        }),
+        ..MotionSettings::default()
+    };
+    let mut detector = PoseDetector::new(DetectorSettings::default());
+    for s in SampleStream::new(
+        scenario.truth_module(),
+        &MotionScript::HandHeld { poses: 48 },
+        motion,
+        5,
+    ) {
+        let raw = s.raw;
+        detector.push(Sample {
+            t_s: raw.t_s,
+            accel: raw.accel,
+            mag: raw.mag.field_reading(),
+            bridge_offset: Some(raw.mag.bridge_offset()),
+            temperature_c: Some(raw.temperature_c),
+        });
+    }
+    let outcome = calibrate_poses(&settings, detector.poses()).unwrap();
+    assert!(outcome.passes(), "{:?}", outcome.failed_gates);
+    CalibrationFile::stamped(&outcome.calibration, refs.conditions).unwrap()
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+async fn connect_retry(port: u16) -> TcpStream {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(s) = TcpStream::connect(("127.0.0.1", port)).await {
+            return s;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the service never listened on {port}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// One JSON line of the service.
+#[derive(Debug, Clone)]
+struct Line {
+    t: f64,
+    heading_deg: Option<f64>,
+    source: String,
+    temperature_c: Option<f64>,
+    extrapolated: Option<bool>,
+}
+
+/// The service on `sim` with the state directory `state_dir`, for `span_s` of device time of JSON lines.
+async fn serve_for(sim: &Sim, state_dir: &Path, q: f64, span_s: f64) -> Vec<Line> {
+    let json_port = free_port();
+    let mut config = Config::default();
+    config.service.state_dir = state_dir.to_owned();
+    config.location.field_ut = Some(q);
+    config.device.port = Some(sim.handle.device_path().to_path_buf());
+    config.output.nmea_tcp = None;
+    config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
+    let shutdown = CancellationToken::new();
+    let spec = TransportSpec::Serial {
+        path: sim.handle.device_path().to_path_buf(),
+        baud: 115_200,
+    };
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
+    let mut json = BufReader::new(connect_retry(json_port).await).lines();
+    let mut lines: Vec<Line> = Vec::new();
+    loop {
+        let line = tokio::time::timeout(Duration::from_secs(30), json.next_line())
+            .await
+            .expect("no JSON line within 30 s")
+            .unwrap()
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        lines.push(Line {
+            t: v["t"].as_f64().unwrap_or(f64::NAN),
+            heading_deg: v["heading_deg"].as_f64(),
+            source: v["source"].as_str().unwrap_or("").to_owned(),
+            temperature_c: v["temperature_c"].as_f64(),
+            extrapolated: v["temperature_extrapolated"].as_bool(),
+        });
+        if matches!((lines.first(), lines.last()), (Some(a), Some(b)) if b.t - a.t >= span_s) {
+            break;
+        }
+    }
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    lines
+}
+
+/// RMS heading error (°) of the served lines against the still truth rows (pitch within 60°), and how many.
+fn heading_rms(sim: &Sim, lines: &[Line]) -> (f64, usize) {
+    let truth = crate::common::read_truth_by_time(&sim.truth);
+    let errors: Vec<f64> = lines
+        .iter()
+        .filter_map(|l| {
+            let row = crate::common::nearest(&truth, l.t)?;
+            let h = l.heading_deg?;
+            (row.still && row.pitch_deg.abs() <= 60.0)
+                .then(|| heading_difference_deg(h, row.heading_deg))
+        })
+        .collect();
+    (crate::common::rms_max(&errors).0, errors.len())
+}
+
+/// A schema-1 module with a calibration made over 0-40 °C (its temperature model in the state directory's
+/// file), served at 60 °C: heading comes from the host, flagged extrapolated, and is closer to the truth than
+/// the module's own HEADING with the same calibration (the file without its model: the module serves).
+#[test]
+fn a_schema_1_module_gets_host_side_temperature_compensated_heading() {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let dir = tempfile::tempdir().unwrap();
+        let seed = 23;
+        let sim = start_scenario(dir.path(), scenario(seed, SERVED_AT_C), seed, 10.0).await;
+        let q = sim.scenario.truth_module().environment.field_ut;
+        let file = calibrate_over_0_to_40_c(&sim.scenario, q);
+        let model = file.temperature_model().expect("a temperature model");
+        assert!(
+            model.range_c.0 < 5.0 && model.range_c.1 > 35.0,
+            "{:?}",
+            model.range_c
+        );
+        assert!(file.host_must_compensate(1));
+        // Written as `--calibrate` writes it: a schema-1 module takes the calibration at its reference.
+        let (mut link, _events) = crate::common::connect(&sim);
+        write_image_v2(&mut link, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        link.close().await;
+
+        let with_model = dir.path().join("state-with-model");
+        StateDir::open(&with_model).unwrap().save(&file).unwrap();
+        let host = serve_for(&sim, &with_model, q, 60.0).await;
+        assert!(host.iter().all(|l| l.source == "host"), "{:?}", &host[..3]);
+        assert!(host
+            .iter()
+            .all(|l| l.extrapolated == Some(true)
+                && l.temperature_c.is_some_and(|t| (t - SERVED_AT_C).abs() < 1.0)));
+
+        // The same calibration without its model: the module serves its own, uncompensated HEADING.
+        let mut plain = file.clone();
+        plain.temperature = None;
+        let without_model = dir.path().join("state-without-model");
+        StateDir::open(&without_model)
+            .unwrap()
+            .save(&plain)
+            .unwrap();
+        let module = serve_for(&sim, &without_model, q, 60.0).await;
+        assert!(module.iter().all(|l| l.source == "module"));
+        assert!(module.iter().all(|l| l.extrapolated.is_none()));
+
+        let (host_rms, n_host) = heading_rms(&sim, &host);
+        let (module_rms, n_module) = heading_rms(&sim, &module);
+        assert!(n_host > 200 && n_module > 20, "{n_host} {n_module}");
+        // Measured: 0.30° against 4.56°; at 20 °C (inside the range) 0.28° against 0.61°. A factor of 4 is far
+        // more than the module's own HEADING loses at its calibration temperature: the host's uncompensated
+        // solution would not pass.
+        assert!(
+            4.0 * host_rms < module_rms,
+            "at {SERVED_AT_C} °C: host-side heading RMS {host_rms:.3}° ({n_host} lines), the module's \
+             own {module_rms:.3}° ({n_module} lines)"
+        );
+        eprintln!(
+            "at {SERVED_AT_C} °C: host-side heading RMS {host_rms:.3}° ({n_host} lines), the module's own \
+             {module_rms:.3}° ({n_module} lines)"
+        );
+        sim.shutdown.cancel();
+        let _ = sim.handle.join().await;
+    });
+}
