@@ -19,7 +19,9 @@ use compassd_model::calibrate::Corrector;
 use compassd_model::heading::Attitude;
 use compassd_model::pipeline::PipelineSettings;
 use compassd_model::temperature::TemperatureModel;
-use compassd_protocol::{HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT};
+use compassd_protocol::{
+    HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT, PARAM_COUNT_V2,
+};
 use nalgebra::{Matrix3, Vector3};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
@@ -666,7 +668,18 @@ impl Session<'_> {
                 .declination_now()
                 .or(image.declination_deg().map(f64::from));
             return Ok(Some(match known {
-                Some(f) => in_force(f, module_schema, declination_deg),
+                Some(f) => {
+                    let mut c = in_force(f, module_schema, declination_deg);
+                    // Only a temperature model read back from the module counts as applied by it.
+                    if c.in_module && c.temperature.is_some() {
+                        let held = self.holds_temperature_slots(link, f).await?;
+                        if !held {
+                            tracing::info!(id = %id, "the module's temperature slots differ from the calibration file's: compassd applies the temperature model (heading from SAMPLE frames)");
+                        }
+                        c.in_module = held;
+                    }
+                    c
+                }
                 None => ActiveCalibration {
                     corrector: corrector_from_image(&image),
                     in_module: true,
@@ -682,6 +695,24 @@ impl Session<'_> {
         }
         let here = self.declination_now();
         Ok(host.map(|f| ActiveCalibration::from_file(&f, here)))
+    }
+
+    /// Whether the module's committed temperature slots (schema 2, docs/protocol.md 5.6) are those of `f`.
+    async fn holds_temperature_slots(
+        &self,
+        link: &mut DeviceLink,
+        f: &CalibrationFile,
+    ) -> Result<bool, LinkError> {
+        let Ok(want) = f.device_image_v2() else {
+            return Ok(false);
+        };
+        for id in (PARAM_COUNT as u16..PARAM_COUNT_V2 as u16).map(ParamId) {
+            let bits = link.param_get(id, ParamBank::Committed).await?;
+            if want.get_bits(id) != Some(bits) {
+                return Ok(false);
+            }
+        }
+        Ok(true)
     }
 
     async fn stream(
@@ -737,6 +768,8 @@ impl Session<'_> {
         let mut clock = DeviceClock::default();
         let mut spikes = SpikeFilter::default();
         let mut heading_clock = DeviceClock::default();
+        // The module's latest temperature (SAMPLE), for the range check of the module's own heading.
+        let mut last_temperature_c: Option<f64> = None;
         loop {
             let event = tokio::select! {
                 () = self.shutdown.cancelled() => {
@@ -771,6 +804,10 @@ impl Session<'_> {
                     r.field_ut = Some(h.field_ut());
                     r.dip_deg = Some(h.dip_deg());
                     r.true_heading_deg = h.true_heading_deg();
+                    if let (Some(m), Some(t)) = (&c.temperature, last_temperature_c) {
+                        r.temperature_c = Some(t);
+                        r.temperature_extrapolated = Some(m.is_extrapolated(t));
+                    }
                     r.device_flags = u32::from(h.flags.0);
                     r.device_status = if h.flags.contains(HeadingFlags::FIELD_ANOMALY) {
                         "field_anomaly".into()
@@ -793,6 +830,7 @@ impl Session<'_> {
                     };
                     let t = clock.seconds(s.timestamp_us);
                     let sample = detector_sample(&s, t);
+                    last_temperature_c = sample.temperature_c;
                     let was = health.state;
                     if health.push(sample, cal.as_ref()).is_some() {
                         if health.state != was {

@@ -191,6 +191,8 @@ fn a_schema_1_module_gets_host_side_temperature_compensated_heading() {
         assert!(file.host_must_compensate(1));
         // Written as `--calibrate` writes it: a schema-1 module takes the calibration at its reference.
         let (mut link, _events) = crate::common::connect(&sim);
+        // The link learns the module's schema from DEVICE_INFO, as `--calibrate` asks it first.
+        link.device_info_compatible().await.unwrap();
         write_image_v2(&mut link, &file.device_image_v2().unwrap())
             .await
             .unwrap();
@@ -220,9 +222,9 @@ fn a_schema_1_module_gets_host_side_temperature_compensated_heading() {
         let (host_rms, n_host) = heading_rms(&sim, &host);
         let (module_rms, n_module) = heading_rms(&sim, &module);
         assert!(n_host > 200 && n_module > 20, "{n_host} {n_module}");
-        // Measured: 0.30° against 4.56°; at 20 °C (inside the range) 0.28° against 0.61°. A factor of 4 is far
-        // more than the module's own HEADING loses at its calibration temperature: the host's uncompensated
-        // solution would not pass.
+        // Measured: 0.30° against 4.56° (at 20 °C, inside the range: 0.28° against 0.61°; a schema-2 module
+        // that applies the model itself: 0.30° at 60 °C). The module's error is the temperature's, so the
+        // host's solution without the model would not pass a factor of 4.
         assert!(
             4.0 * host_rms < module_rms,
             "at {SERVED_AT_C} °C: host-side heading RMS {host_rms:.3}° ({n_host} lines), the module's \
@@ -232,6 +234,45 @@ fn a_schema_1_module_gets_host_side_temperature_compensated_heading() {
             "at {SERVED_AT_C} °C: host-side heading RMS {host_rms:.3}° ({n_host} lines), the module's own \
              {module_rms:.3}° ({n_module} lines)"
         );
+        sim.shutdown.cancel();
+        let _ = sim.handle.join().await;
+    });
+}
+
+/// The same calibration in a schema-2 module: the module holds the temperature slots (read back), applies
+/// them itself, and the service forwards its HEADING (`"source":"module"`), flagged extrapolated at 60 °C.
+#[test]
+fn a_schema_2_module_that_holds_the_model_serves_its_own_heading() {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let dir = tempfile::tempdir().unwrap();
+        let seed = 23;
+        let mut s = scenario(seed, SERVED_AT_C);
+        s.device.param_schema = 2;
+        let sim = start_scenario(dir.path(), s, seed, 10.0).await;
+        let q = sim.scenario.truth_module().environment.field_ut;
+        let file = calibrate_over_0_to_40_c(&sim.scenario, q);
+        assert!(!file.host_must_compensate(2));
+        let (mut link, _events) = crate::common::connect(&sim);
+        // The link learns the module's schema from DEVICE_INFO, as `--calibrate` asks it first.
+        link.device_info_compatible().await.unwrap();
+        write_image_v2(&mut link, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        link.close().await;
+        let state = dir.path().join("state");
+        StateDir::open(&state).unwrap().save(&file).unwrap();
+        let lines = serve_for(&sim, &state, q, 60.0).await;
+        assert!(lines.iter().all(|l| l.source == "module"));
+        assert!(lines.iter().skip(1).all(|l| l.extrapolated == Some(true)));
+        let (rms, n) = heading_rms(&sim, &lines);
+        eprintln!(
+            "schema 2 at {SERVED_AT_C} °C: the module's own heading RMS {rms:.3}° ({n} lines)"
+        );
+        assert!(n > 20 && rms < 1.0, "{rms:.3}° over {n} lines");
         sim.shutdown.cancel();
         let _ = sim.handle.join().await;
     });
