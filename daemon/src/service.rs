@@ -4,7 +4,12 @@
 //!   read error, opening the configured path anew each time (so a stable udev symlink that now points at a
 //!   new node is followed). It never exits because the device went away; only `shutdown` ends it.
 //! * Serves heading from the module's own corrected output when the module holds a calibration; otherwise
-//!   from compassd's own correction of the raw samples with the calibration in the state directory.
+//!   from compassd's own correction of the raw samples with the calibration in the state directory. A
+//!   calibration with a temperature model that the module cannot apply (schema 1, or slots that do not read
+//!   back as the file's) is applied by the host from SAMPLE frames at the module's temperature; the outputs
+//!   say who computed the heading and whether the temperature is outside the calibrated range.
+//! * Health is judged against the temperature-compensated expectation (the calibration's model, or the
+//!   `[calibration]` prior about the first pose's temperature for a file without one).
 //! * Watches calibration health on the static poses it sees (|field| against Q, dip against the calibration's
 //!   dip, bridge-offset drift), reports it in every output, and per `health.mode` suggests or performs a
 //!   recalibration (written back with the same verified procedure as `--calibrate`).
