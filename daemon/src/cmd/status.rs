@@ -206,8 +206,19 @@ fn service_text(d: &serde_json::Value) -> String {
         let err = c["predicted_heading_error_deg"]
             .as_f64()
             .map_or("unknown".to_owned(), |e| format!("{e:.2}°"));
+        // Who applies the temperature model, and whether the temperature is outside its range, when it has one.
+        let temperature = match (
+            c["temperature_applied_by"].as_str(),
+            c["temperature_extrapolated"].as_bool(),
+        ) {
+            (Some(by), Some(true)) => {
+                format!(", temperature model applied by the {by}, outside its range (extrapolated)")
+            }
+            (Some(by), _) => format!(", temperature model applied by the {by}"),
+            (None, _) => String::new(),
+        };
         line!(
-            "calibration   {} (applied by the {}), predicted heading error {err}, health {}",
+            "calibration   {} (applied by the {}{temperature}), predicted heading error {err}, health {}",
             s(&c["id"]),
             s(&c["applied_by"]),
             s(&c["health"])
@@ -417,5 +428,28 @@ mod tests {
             .unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(ok, "{why}");
+    }
+
+    /// The calibration line says who applies the temperature model and when it extrapolates.
+    #[test]
+    fn the_calibration_line_says_who_applies_the_temperature_model() {
+        let d = serde_json::json!({
+            "calibration": {
+                "id": "1a2b3c4d", "applied_by": "host", "predicted_heading_error_deg": 0.2,
+                "health": "ok", "temperature_applied_by": "host", "temperature_extrapolated": true
+            }
+        });
+        let text = service_text(&d);
+        assert!(
+            text.contains(
+                "calibration   1a2b3c4d (applied by the host, temperature model applied by the host, outside \
+                 its range (extrapolated)), predicted heading error 0.20°, health ok"
+            ),
+            "{text}"
+        );
+        let d = serde_json::json!({"calibration": {"id": "1a2b3c4d", "applied_by": "module", "health": "ok"}});
+        assert!(
+            service_text(&d).contains("(applied by the module), predicted heading error unknown")
+        );
     }
 }
