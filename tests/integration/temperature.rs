@@ -110,14 +110,25 @@ struct Line {
     source: String,
     temperature_c: Option<f64>,
     extrapolated: Option<bool>,
+    health: String,
 }
 
 /// The service on `sim` with the state directory `state_dir`, for `span_s` of device time of JSON lines.
 async fn serve_for(sim: &Sim, state_dir: &Path, q: f64, span_s: f64) -> Vec<Line> {
-    let json_port = free_port();
     let mut config = Config::default();
     config.service.state_dir = state_dir.to_owned();
     config.location.field_ut = Some(q);
+    serve(
+        sim,
+        config,
+        |lines| matches!((lines.first(), lines.last()), (Some(a), Some(b)) if b.t - a.t >= span_s),
+    )
+    .await
+}
+
+/// The service on `sim` with `config` (device and outputs filled in), reading JSON lines until `done`.
+async fn serve(sim: &Sim, mut config: Config, done: impl Fn(&[Line]) -> bool) -> Vec<Line> {
+    let json_port = free_port();
     config.device.port = Some(sim.handle.device_path().to_path_buf());
     config.output.nmea_tcp = None;
     config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
@@ -142,8 +153,9 @@ async fn serve_for(sim: &Sim, state_dir: &Path, q: f64, span_s: f64) -> Vec<Line
             source: v["source"].as_str().unwrap_or("").to_owned(),
             temperature_c: v["temperature_c"].as_f64(),
             extrapolated: v["temperature_extrapolated"].as_bool(),
+            health: v["health"].as_str().unwrap_or("").to_owned(),
         });
-        if matches!((lines.first(), lines.last()), (Some(a), Some(b)) if b.t - a.t >= span_s) {
+        if done(&lines) {
             break;
         }
     }
@@ -275,5 +287,76 @@ fn a_schema_2_module_that_holds_the_model_serves_its_own_heading() {
         assert!(n > 20 && rms < 1.0, "{rms:.3}° over {n} lines");
         sim.shutdown.cancel();
         let _ = sim.handle.join().await;
+    });
+}
+
+/// Issue 14 §5 through the service: a healthy schema-1 module (AMR sensitivity −0.30 ± 0.03 %/°C) calibrated
+/// over 0-40 °C, heated from 0 °C to 60 °C while hand-held: health becomes "ok" and never "degraded" or
+/// "recalibration_suggested". The same module and calibration judged without the temperature (the file
+/// without its model, and a prior of 0 ± 0.0001 %/°C: the judgement before issue 14) goes degraded.
+#[test]
+fn health_stays_ok_over_a_60_c_warm_up() {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let run = |compensated: bool| async move {
+            let dir = tempfile::tempdir().unwrap();
+            let seed = 11;
+            let mut s = scenario(seed, 0.0);
+            s.motion = MotionScript::HandHeld { poses: 400 };
+            s.motion_settings.temperature = Some(TemperatureScript::Heater {
+                start_c: 0.0,
+                end_c: 60.0,
+                rate_c_per_s: 0.2,
+            });
+            let sim = start_scenario(dir.path(), s, seed, 10.0).await;
+            let q = sim.scenario.truth_module().environment.field_ut;
+            let mut file = calibrate_over_0_to_40_c(&sim.scenario, q);
+            let (mut link, _events) = crate::common::connect(&sim);
+            link.device_info_compatible().await.unwrap();
+            write_image_v2(&mut link, &file.device_image_v2().unwrap())
+                .await
+                .unwrap();
+            link.close().await;
+            let mut config = Config::default();
+            config.service.state_dir = dir.path().join("state");
+            config.location.field_ut = Some(q);
+            if !compensated {
+                file.temperature = None;
+                config.calibration.prior_mag_scale_tempco_pct_per_c = 0.0;
+                config.calibration.prior_mag_scale_tempco_sigma_pct_per_c = 0.0001;
+            }
+            StateDir::open(&config.service.state_dir)
+                .unwrap()
+                .save(&file)
+                .unwrap();
+            // The heater reaches 60 °C after 300 s of device time.
+            let lines = serve(&sim, config, |l| l.last().is_some_and(|l| l.t >= 320.0)).await;
+            sim.shutdown.cancel();
+            let _ = sim.handle.join().await;
+            lines
+        };
+        let lines = run(true).await;
+        let hot = lines
+            .iter()
+            .filter_map(|l| l.temperature_c)
+            .fold(f64::NEG_INFINITY, f64::max);
+        assert!(hot > 59.0, "reached {hot:.1} °C");
+        let states: std::collections::BTreeSet<&str> =
+            lines.iter().map(|l| l.health.as_str()).collect();
+        assert!(states.contains("ok"), "{states:?}");
+        assert!(
+            !states.contains("degraded") && !states.contains("recalibration_suggested"),
+            "{states:?}"
+        );
+        let lines = run(false).await;
+        let states: std::collections::BTreeSet<&str> =
+            lines.iter().map(|l| l.health.as_str()).collect();
+        assert!(
+            states.contains("degraded") || states.contains("recalibration_suggested"),
+            "judged without the temperature: {states:?}"
+        );
     });
 }
