@@ -366,8 +366,6 @@ pub(crate) struct HealthMonitor {
     written_ago_s: Option<f64>,
     /// The temperature a calibration without a temperature model is taken to hold at (the first pose's), °C.
     assumed_reference_c: Option<f64>,
-    /// The latest judged pose was outside the calibration's temperature range.
-    pub(crate) extrapolated: bool,
 }
 
 impl HealthMonitor {
@@ -392,7 +390,6 @@ impl HealthMonitor {
             last_write_t: None,
             written_ago_s: None,
             assumed_reference_c: None,
-            extrapolated: false,
         }
     }
 
@@ -464,7 +461,6 @@ impl HealthMonitor {
             dip_dev_deg: e.dip_deviation_deg,
             field_tolerance_pct: e.field_tolerance_pct,
         };
-        self.extrapolated = e.extrapolated;
         self.last = Some((j.field_pct, j.dip_dev_deg));
         self.history.push_back(j);
         if self.history.len() > HISTORY_POSES {
