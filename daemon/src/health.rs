@@ -1,6 +1,12 @@
 //! Calibration health, judged on the static poses the service sees (|field| against Q, dip against the
 //! calibration's dip, bridge-offset drift), and the decision to recalibrate automatically.
 //!
+//! * **Temperature.** Field and dip are judged against the temperature-compensated expectation
+//!   ([`health_at`]): the calibration's own temperature model, or, for a calibration without one, the
+//!   `[calibration]` prior about the first pose's temperature (the calibration is taken to hold there). The
+//!   field limit widens by what the model's own uncertainty allows at the pose's temperature. A healthy module
+//!   then reads ok across a 60 °C swing, where |field| against Q alone is off by over 10 %.
+//!
 //! * **Hysteresis.** The state changes only when `health.confirm_poses` consecutive poses disagree with it
 //!   *and* they span at least `health.confirm_s` of device time. One pose near a steel object, or two poses
 //!   taken in the same breath, never flip it; a hard-iron change shows at almost every orientation, so the run
