@@ -338,6 +338,8 @@ mod tests {
                     predicted_heading_error_deg: None,
                     health: "ok",
                     health_reason: None,
+                    temperature_applied_by: None,
+                    temperature_extrapolated: None,
                 });
             });
             deviation_summary(&board.get())
