@@ -564,3 +564,19 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         mean_deg: errors.iter().sum::<f64>() / n,
     })
 }
+
+/// The calibration of the shipped `examples/handheld.csv` against 50 µT: a real calibration file for unit
+/// tests.
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+pub(crate) fn example_calibration() -> crate::calfile::CalibrationFile {
+    let input = std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../examples/handheld.csv"
+    ));
+    let source = crate::calsetup::FieldSource {
+        field_ut: Some(50.0),
+        ..Default::default()
+    };
+    calibrate_recording(input, &source).unwrap().file
+}

@@ -992,17 +992,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let state = StateDir::open(dir.path()).unwrap();
         assert!(state.current().is_none());
-        let input = std::path::Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../examples/handheld.csv"
-        ));
-        let source = crate::calsetup::FieldSource {
-            field_ut: Some(50.0),
-            ..Default::default()
-        };
-        let outcome = crate::offline::calibrate_recording(input, &source).unwrap();
-        state.save(&outcome.file).unwrap();
-        assert_eq!(state.current().map(|f| f.id), Some(outcome.file.id.clone()));
+        let file = crate::offline::example_calibration();
+        state.save(&file).unwrap();
+        assert_eq!(state.current().map(|f| f.id), Some(file.id.clone()));
         let history: Vec<_> = std::fs::read_dir(dir.path().join("history"))
             .unwrap()
             .collect();

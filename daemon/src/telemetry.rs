@@ -304,17 +304,7 @@ mod tests {
     fn the_deviation_summary_is_that_of_the_calibration_in_force_only() {
         use compassd_model::install::{deviation_card, Installation, LocalFieldRef};
         let dir = tempfile::tempdir().unwrap();
-        let input = std::path::Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../examples/handheld.csv"
-        ));
-        let source = crate::calsetup::FieldSource {
-            field_ut: Some(50.0),
-            ..Default::default()
-        };
-        let module = crate::offline::calibrate_recording(input, &source)
-            .unwrap()
-            .file;
+        let module = crate::offline::example_calibration();
         let mut inst = Installation::neutral(LocalFieldRef {
             field_ut: 50.0,
             dip_deg: 60.0,

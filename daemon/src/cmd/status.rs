@@ -410,21 +410,13 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (ok, why) = health_reference(0, dir.path());
         assert!(!ok && why.contains("--calibrate"), "{why}");
-        let input = std::path::Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../examples/handheld.csv"
-        ));
-        let source = crate::calsetup::FieldSource {
-            field_ut: Some(50.0),
-            ..Default::default()
-        };
-        let outcome = crate::offline::calibrate_recording(input, &source).unwrap();
-        let id = u32::from_str_radix(&outcome.file.id, 16).unwrap();
+        let file = crate::offline::example_calibration();
+        let id = u32::from_str_radix(&file.id, 16).unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(!ok && why.contains("not recorded"), "{why}");
         crate::service::StateDir::open(dir.path())
             .unwrap()
-            .save(&outcome.file)
+            .save(&file)
             .unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(ok, "{why}");
