@@ -188,3 +188,88 @@ pub fn fake_device_info(
         supported_rates: None,
     }
 }
+
+/// A TCP port free on loopback now (for a service to bind next).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Connects to a loopback port, retrying for up to 30 s while the service starts.
+pub async fn connect_retry(port: u16) -> tokio::net::TcpStream {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Ok(s) = tokio::net::TcpStream::connect(("127.0.0.1", port)).await {
+            return s;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the service never listened on {port}"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// RMS (°) and count of the heading errors of served `(device time s, heading °)` lines against the truth
+/// rows nearest in time that are still with pitch within 60°.
+pub fn still_heading_rms(
+    sim: &Sim,
+    lines: impl Iterator<Item = (f64, Option<f64>)>,
+) -> (f64, usize) {
+    let truth = read_truth_by_time(&sim.truth);
+    let errors: Vec<f64> = lines
+        .filter_map(|(t, heading)| {
+            let row = nearest(&truth, t)?;
+            let h = heading?;
+            (row.still && row.pitch_deg.abs() <= 60.0)
+                .then(|| compassd_model::heading::heading_difference_deg(h, row.heading_deg))
+        })
+        .collect();
+    (rms_max(&errors).0, errors.len())
+}
+
+/// Runs `compassd run`'s service on `sim` with `config` (device and JSON output filled in), reading its JSON
+/// lines (each through `parse`) until `done`; then stops it.
+pub async fn serve_json<L>(
+    sim: &Sim,
+    mut config: compassd_config::Config,
+    parse: impl Fn(&serde_json::Value) -> L,
+    done: impl Fn(&[L]) -> bool,
+) -> Vec<L> {
+    use tokio::io::AsyncBufReadExt as _;
+    let json_port = free_port();
+    config.device.port = Some(sim.handle.device_path().to_path_buf());
+    config.output.nmea_tcp = None;
+    config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
+    let shutdown = CancellationToken::new();
+    let spec = compassd_host::transport::TransportSpec::Serial {
+        path: sim.handle.device_path().to_path_buf(),
+        baud: 115_200,
+    };
+    let service = tokio::spawn(compassd::service::serve_heading(
+        spec,
+        config,
+        None,
+        shutdown.clone(),
+    ));
+    let mut json = tokio::io::BufReader::new(connect_retry(json_port).await).lines();
+    let mut lines = Vec::new();
+    loop {
+        let line = tokio::time::timeout(Duration::from_secs(30), json.next_line())
+            .await
+            .expect("no JSON line within 30 s")
+            .unwrap()
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        lines.push(parse(&v));
+        if done(&lines) {
+            break;
+        }
+    }
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    lines
+}

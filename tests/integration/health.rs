@@ -4,15 +4,10 @@
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
-use compassd::service;
 use compassd_config::{Config, HealthMode};
-use compassd_host::transport::TransportSpec;
 use compassd_model::heading::heading_difference_deg;
 use compassd_sim::{MagnetFault, ModuleSpec, Scenario};
-use tokio::io::{AsyncBufReadExt, BufReader};
-use tokio::net::TcpStream;
 use tokio_util::sync::CancellationToken;
 
 use crate::common::{start_scenario, Sim};
@@ -71,28 +66,6 @@ fn with_logs<F: std::future::Future<Output = ()>>(body: impl FnOnce(Captured) ->
     rt.block_on(body(logs.clone()));
     std::mem::forget(show);
     logs
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-async fn connect_retry(port: u16) -> TcpStream {
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(s) = TcpStream::connect(("127.0.0.1", port)).await {
-            return s;
-        }
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "the service never listened on {port}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
 }
 
 /// The hand-held module of `seed` (its flash in `dir`), with `magnets`.
@@ -163,57 +136,26 @@ async fn serve_for(sim: &Sim, config: Config, span_s: f64) -> Vec<Line> {
 }
 
 /// A service on `sim` with `config` (outputs filled in); reads JSON lines until `done`.
-async fn serve(sim: &Sim, mut config: Config, done: impl Fn(&[Line]) -> bool) -> Vec<Line> {
-    let json_port = free_port();
-    config.device.port = Some(sim.handle.device_path().to_path_buf());
-    config.output.nmea_tcp = None;
-    config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
-    let shutdown = CancellationToken::new();
-    let spec = TransportSpec::Serial {
-        path: sim.handle.device_path().to_path_buf(),
-        baud: 115_200,
+async fn serve(sim: &Sim, config: Config, done: impl Fn(&[Line]) -> bool) -> Vec<Line> {
+    let parse = |v: &serde_json::Value| Line {
+        t: v["t"].as_f64().unwrap_or(f64::NAN),
+        heading_deg: v["heading_deg"].as_f64(),
+        calibration_id: v["calibration_id"].as_str().unwrap_or("").to_owned(),
+        health: v["health"].as_str().unwrap_or("").to_owned(),
+        health_reason: v["health_reason"].as_str().unwrap_or("").to_owned(),
     };
-    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
-    let mut json = BufReader::new(connect_retry(json_port).await).lines();
-    let mut lines = Vec::new();
-    loop {
-        let line = tokio::time::timeout(Duration::from_secs(30), json.next_line())
-            .await
-            .expect("no JSON line within 30 s")
-            .unwrap()
-            .unwrap();
-        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
-        let l = Line {
-            t: v["t"].as_f64().unwrap_or(f64::NAN),
-            heading_deg: v["heading_deg"].as_f64(),
-            calibration_id: v["calibration_id"].as_str().unwrap_or("").to_owned(),
-            health: v["health"].as_str().unwrap_or("").to_owned(),
-            health_reason: v["health_reason"].as_str().unwrap_or("").to_owned(),
-        };
-        lines.push(l);
-        if done(&lines) {
-            break;
-        }
-    }
-    shutdown.cancel();
-    service.await.unwrap().unwrap();
-    lines
+    crate::common::serve_json(sim, config, parse, done).await
 }
 
 /// RMS heading error (°) of the served lines in `[from_s, to_s)` against the still truth rows.
 fn heading_rms(sim: &Sim, lines: &[Line], from_s: f64, to_s: f64) -> (f64, usize) {
-    let truth = crate::common::read_truth_by_time(&sim.truth);
-    let errors: Vec<f64> = lines
-        .iter()
-        .filter(|l| l.t >= from_s && l.t < to_s)
-        .filter_map(|l| {
-            let row = crate::common::nearest(&truth, l.t)?;
-            let h = l.heading_deg?;
-            (row.still && row.pitch_deg.abs() <= 60.0)
-                .then(|| heading_difference_deg(h, row.heading_deg))
-        })
-        .collect();
-    (crate::common::rms_max(&errors).0, errors.len())
+    crate::common::still_heading_rms(
+        sim,
+        lines
+            .iter()
+            .filter(|l| l.t >= from_s && l.t < to_s)
+            .map(|l| (l.t, l.heading_deg)),
+    )
 }
 
 fn auto_config(dir: &Path, q: f64) -> Config {

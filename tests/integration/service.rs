@@ -13,16 +13,7 @@ use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio::net::TcpStream;
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{connect, start_sim, Sim};
-
-/// A port that was free a moment ago.
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use crate::common::{connect, connect_retry, free_port, start_sim, Sim};
 
 /// An NMEA 0183 sentence check written from the standard, independent of compassd: `$`, body, `*hh`, CRLF,
 /// at most 82 characters, checksum = XOR of the body.
@@ -47,20 +38,6 @@ fn check_nmea(line: &str) -> Result<Vec<String>, String> {
         ));
     }
     Ok(body.split(',').map(str::to_owned).collect())
-}
-
-async fn connect_retry(port: u16) -> TcpStream {
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(s) = TcpStream::connect(("127.0.0.1", port)).await {
-            return s;
-        }
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "the service never listened on {port}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
 }
 
 fn point_link(link: &Path, target: &Path) {

@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 
-use crate::common::{connect, start_sim};
+use crate::common::{connect, free_port, start_sim};
 use crate::process::{compassd_bin, signal, wait_exit, write_config};
 
 /// One broker test at a time: each picks its free ports by binding port 0 and letting go, and two tests doing
@@ -75,14 +75,6 @@ fn start_mosquitto(conf: &std::path::Path, ports: &[u16]) -> Killed {
         std::thread::sleep(Duration::from_millis(20));
     }
     Killed(broker)
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// The next PUBLISH on `topic`, as (payload, retained).

@@ -4,21 +4,15 @@
 //! temperature far from the calibration's. Over a pty on the simulator, checked against its truth.
 
 use std::path::Path;
-use std::time::Duration;
 
 use compassd::calsetup::{pipeline_settings, references, FieldSource};
-use compassd::{service, CalibrationFile, StateDir};
+use compassd::{CalibrationFile, StateDir};
 use compassd_config::{CalibrationConfig, Config};
-use compassd_host::transport::TransportSpec;
 use compassd_host::writeback::write_image_v2;
-use compassd_model::heading::heading_difference_deg;
 use compassd_model::pipeline::calibrate_poses;
 use compassd_model::pose::{DetectorSettings, PoseDetector, Sample};
 use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TemperatureScript};
 use compassd_sim::{ModuleSpec, Scenario};
-use tokio::io::{AsyncBufReadExt, BufReader};
-use tokio::net::TcpStream;
-use tokio_util::sync::CancellationToken;
 
 use crate::common::{start_scenario, Sim};
 
@@ -80,28 +74,6 @@ fn calibrate_over_0_to_40_c(scenario: &Scenario, q: f64) -> CalibrationFile {
     CalibrationFile::stamped(&outcome.calibration, refs.conditions).unwrap()
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-async fn connect_retry(port: u16) -> TcpStream {
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
-    loop {
-        if let Ok(s) = TcpStream::connect(("127.0.0.1", port)).await {
-            return s;
-        }
-        assert!(
-            tokio::time::Instant::now() < deadline,
-            "the service never listened on {port}"
-        );
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
 /// One JSON line of the service.
 #[derive(Debug, Clone)]
 struct Line {
@@ -127,56 +99,21 @@ async fn serve_for(sim: &Sim, state_dir: &Path, q: f64, span_s: f64) -> Vec<Line
 }
 
 /// The service on `sim` with `config` (device and outputs filled in), reading JSON lines until `done`.
-async fn serve(sim: &Sim, mut config: Config, done: impl Fn(&[Line]) -> bool) -> Vec<Line> {
-    let json_port = free_port();
-    config.device.port = Some(sim.handle.device_path().to_path_buf());
-    config.output.nmea_tcp = None;
-    config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
-    let shutdown = CancellationToken::new();
-    let spec = TransportSpec::Serial {
-        path: sim.handle.device_path().to_path_buf(),
-        baud: 115_200,
+async fn serve(sim: &Sim, config: Config, done: impl Fn(&[Line]) -> bool) -> Vec<Line> {
+    let parse = |v: &serde_json::Value| Line {
+        t: v["t"].as_f64().unwrap_or(f64::NAN),
+        heading_deg: v["heading_deg"].as_f64(),
+        source: v["source"].as_str().unwrap_or("").to_owned(),
+        temperature_c: v["temperature_c"].as_f64(),
+        extrapolated: v["temperature_extrapolated"].as_bool(),
+        health: v["health"].as_str().unwrap_or("").to_owned(),
     };
-    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
-    let mut json = BufReader::new(connect_retry(json_port).await).lines();
-    let mut lines: Vec<Line> = Vec::new();
-    loop {
-        let line = tokio::time::timeout(Duration::from_secs(30), json.next_line())
-            .await
-            .expect("no JSON line within 30 s")
-            .unwrap()
-            .unwrap();
-        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
-        lines.push(Line {
-            t: v["t"].as_f64().unwrap_or(f64::NAN),
-            heading_deg: v["heading_deg"].as_f64(),
-            source: v["source"].as_str().unwrap_or("").to_owned(),
-            temperature_c: v["temperature_c"].as_f64(),
-            extrapolated: v["temperature_extrapolated"].as_bool(),
-            health: v["health"].as_str().unwrap_or("").to_owned(),
-        });
-        if done(&lines) {
-            break;
-        }
-    }
-    shutdown.cancel();
-    service.await.unwrap().unwrap();
-    lines
+    crate::common::serve_json(sim, config, parse, done).await
 }
 
 /// RMS heading error (°) of the served lines against the still truth rows (pitch within 60°), and how many.
 fn heading_rms(sim: &Sim, lines: &[Line]) -> (f64, usize) {
-    let truth = crate::common::read_truth_by_time(&sim.truth);
-    let errors: Vec<f64> = lines
-        .iter()
-        .filter_map(|l| {
-            let row = crate::common::nearest(&truth, l.t)?;
-            let h = l.heading_deg?;
-            (row.still && row.pitch_deg.abs() <= 60.0)
-                .then(|| heading_difference_deg(h, row.heading_deg))
-        })
-        .collect();
-    (crate::common::rms_max(&errors).0, errors.len())
+    crate::common::still_heading_rms(sim, lines.iter().map(|l| (l.t, l.heading_deg)))
 }
 
 /// A schema-1 module with a calibration made over 0-40 °C (its temperature model in the state directory's
