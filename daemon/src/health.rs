@@ -33,6 +33,15 @@
 //!   A vehicle parked beside a disturbance sees one heading and never gets there ("too few headings": a
 //!   disturbed place, not a changed vehicle); stops whose field changes from place to place fail the χ² test.
 //!   In `suggest` mode the deviation the calibration in force now leaves is logged once per episode.
+//! * **Temperature over days** (issue 14 §3). While health is ok, the poses that fit are kept, spread over
+//!   temperature and across restarts ([`TemperatureStore`]). Every [`TEMPERATURE_TRY_EVERY`] new poses, with
+//!   `health.mode = "auto"`, the temperature coefficients are re-estimated from them with the rest of the
+//!   calibration held ([`refine_temperature`]: only the coefficients these poses determine better than the
+//!   calibration in force knows them; on a vehicle's level stops, what yaw-only data can see). Every
+//!   [`TEMPERATURE_HOLDOUT_EVERY`]-th pose in order of temperature is held out, and the candidate is written
+//!   (same verified write, same rate limit) only if, temperature-compensated, it fits those better than the
+//!   model in force. The calibration id is unchanged (it names the 24 parameters); the file's
+//!   `[temperature]` and a schema-2 module's temperature slots change.
 
 use std::collections::VecDeque;
 use std::path::Path;
@@ -43,12 +52,14 @@ use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, L
 use compassd_model::pipeline::{calibrate_poses, Missing, Outcome, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
 use compassd_model::temperature::{health_at, TemperatureModel, TemperatureSettings};
+use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
 use nalgebra::Vector3;
 
-use crate::calfile::CalibrationFile;
+use crate::calfile::{CalibrationFile, TemperatureSection};
 use crate::calsetup::References;
 use crate::serve::CalibrationHealth;
 use crate::service::ActiveCalibration;
+use crate::temperature_store::TemperatureStore;
 
 /// The pose detector of the health monitor: every static interval is a pose, including one at an orientation
 /// seen before. Health is judged over time, and a vehicle stops at the same headings again and again; the
@@ -72,6 +83,12 @@ pub(crate) const AUTO_SOURCE: &str = "compassd run (automatic)";
 /// Device time between two "not yet" lines, seconds.
 pub(crate) const NOT_YET_INTERVAL_S: f64 = 60.0;
 
+/// New poses kept between two tries of the temperature re-estimation.
+pub(crate) const TEMPERATURE_TRY_EVERY: usize = 20;
+
+/// Every this-many-th kept pose, in order of temperature, is held out of the temperature re-estimation.
+pub(crate) const TEMPERATURE_HOLDOUT_EVERY: usize = 5;
+
 /// One static pose judged against the calibration in force.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Judged {
@@ -94,10 +111,12 @@ pub(crate) struct Fit {
     pub(crate) heading_rms_deg: f64,
 }
 
-/// The fit of `corrector` to `poses` against the field `field_ut` and dip `dip_deg`; `None` when no pose
-/// gives an attitude.
+/// The fit of `corrector` to `poses` against the field `field_ut` and dip `dip_deg`, each pose corrected at its
+/// temperature with `model` when there is one (the comparison is of calibrations as they are applied); `None`
+/// when no pose gives an attitude.
 pub(crate) fn fit(
     corrector: &Corrector,
+    model: Option<&TemperatureModel>,
     field_ut: f64,
     dip_deg: f64,
     poses: &[Pose],
@@ -105,7 +124,11 @@ pub(crate) fn fit(
     let (mut f2, mut d2, mut h2, mut n) = (0.0, 0.0, 0.0, 0usize);
     let horizontal_ut = field_ut * dip_deg.to_radians().cos().abs().max(0.05);
     for p in poses {
-        let Some(at) = corrector.attitude(&p.accel, &p.mag) else {
+        let at_t = match (model, p.temperature_c) {
+            (Some(m), Some(t)) => m.corrector_at(corrector, t),
+            _ => Some(*corrector),
+        };
+        let Some(at) = at_t.and_then(|c| c.attitude(&p.accel, &p.mag)) else {
             continue;
         };
         let ef = at.field - field_ut;
@@ -238,6 +261,8 @@ pub(crate) enum Layer {
     Full,
     /// Only the vehicle's installation layer, from level stops at many headings (the module layer kept).
     Installation,
+    /// Only the temperature coefficients, from the poses kept over days (the 24 parameters kept).
+    Temperature,
 }
 
 impl Layer {
@@ -245,6 +270,7 @@ impl Layer {
         match self {
             Self::Full => "module calibration",
             Self::Installation => "installation layer only (level stops: a vehicle)",
+            Self::Temperature => "temperature coefficients only (poses kept over days)",
         }
     }
 }
@@ -273,6 +299,7 @@ pub(crate) struct Candidate {
 #[derive(Debug, Clone, Copy)]
 struct Reference<'a> {
     corrector: &'a Corrector,
+    temperature: Option<&'a TemperatureModel>,
     field_ut: f64,
     dip_deg: f64,
 }
@@ -372,6 +399,10 @@ pub(crate) struct HealthMonitor {
     written_ago_s: Option<f64>,
     /// The temperature a calibration without a temperature model is taken to hold at (the first pose's), °C.
     assumed_reference_c: Option<f64>,
+    /// The poses that fit the calibration in force, kept over temperature for its temperature model.
+    temperature: Option<TemperatureStore>,
+    /// Temperature re-estimation messages already logged at info level (then at debug).
+    temperature_logged: Vec<&'static str>,
 }
 
 impl HealthMonitor {
@@ -396,6 +427,30 @@ impl HealthMonitor {
             last_write_t: None,
             written_ago_s: None,
             assumed_reference_c: None,
+            temperature: None,
+            temperature_logged: Vec::new(),
+        }
+    }
+
+    /// Keeps the poses that fit in `store` (that of the calibration in force) for its temperature model.
+    pub(crate) fn with_temperature_store(mut self, store: TemperatureStore) -> Self {
+        self.temperature = Some(store);
+        self
+    }
+
+    /// The poses kept for the temperature model.
+    #[cfg(test)]
+    pub(crate) fn temperature_store(&self) -> Option<&TemperatureStore> {
+        self.temperature.as_ref()
+    }
+
+    /// Logs a temperature re-estimation message at info level the first time for `key`, at debug after.
+    fn temperature_note(&mut self, key: &'static str, why: &str) {
+        if self.temperature_logged.contains(&key) {
+            tracing::debug!("temperature model not re-estimated: {why}");
+        } else {
+            self.temperature_logged.push(key);
+            tracing::info!("temperature model not re-estimated: {why}");
         }
     }
 
@@ -473,6 +528,12 @@ impl HealthMonitor {
             self.history.pop_front();
         }
         self.hysteresis(&j);
+        // Only poses of a healthy module that fit the calibration in force tell its temperature behaviour.
+        if !self.is_off(&j) && !self.degraded() {
+            if let Some(store) = self.temperature.as_mut() {
+                store.add(pose);
+            }
+        }
         Some(pose)
     }
 
@@ -628,6 +689,9 @@ impl HealthMonitor {
             self.suggest_deviation(cal, file);
             return Plan::Idle;
         }
+        if self.settings.mode == HealthMode::Auto && self.state == CalibrationHealth::Ok {
+            return self.plan_temperature(now_s, auto, cal, file);
+        }
         if self.settings.mode != HealthMode::Auto || self.state != CalibrationHealth::Degraded {
             return Plan::Idle;
         }
@@ -675,6 +739,7 @@ impl HealthMonitor {
         }
         let reference = Reference {
             corrector: &cal.corrector,
+            temperature: cal.temperature.as_ref(),
             field_ut: q,
             dip_deg: dip0,
         };
@@ -931,14 +996,22 @@ impl HealthMonitor {
     /// better and within the health limits; otherwise says why, once per episode.
     fn judge(&mut self, reference: Reference<'_>, p: Proposal<'_>, held_out: &[Pose]) -> Plan {
         let candidate = p.file.corrector();
+        let candidate_model = p.file.temperature_model();
         let (Some(before), Some(after)) = (
             fit(
                 reference.corrector,
+                reference.temperature,
                 reference.field_ut,
                 reference.dip_deg,
                 held_out,
             ),
-            fit(&candidate, p.field_ut, p.dip_deg, held_out),
+            fit(
+                &candidate,
+                candidate_model.as_ref(),
+                p.field_ut,
+                p.dip_deg,
+                held_out,
+            ),
         ) else {
             return Plan::Idle;
         };
@@ -983,12 +1056,178 @@ impl HealthMonitor {
         }))
     }
 
-    /// After a verified automatic write at `now_s`: judge the new calibration afresh (its poses are those after
-    /// the change; the history judged the old one).
-    pub(crate) fn written(&mut self, now_s: f64) {
+    /// With health ok: every [`TEMPERATURE_TRY_EVERY`] kept poses, the temperature coefficients re-estimated
+    /// from the kept poses (module docs), and a write when the held-out poses say it is better.
+    fn plan_temperature(
+        &mut self,
+        now_s: f64,
+        auto: Option<&(PipelineSettings, References)>,
+        cal: &ActiveCalibration,
+        file: Option<&CalibrationFile>,
+    ) -> Plan {
+        let Some(store) = self.temperature.as_mut() else {
+            return Plan::Idle;
+        };
+        if store.since_attempt < TEMPERATURE_TRY_EVERY {
+            return Plan::Idle;
+        }
+        store.since_attempt = 0;
+        let mut poses = store.poses().to_vec();
+        let range = store.range_c();
+        let (Some((settings, _)), Some(file), Some(model), Some(q), Some(dip0)) = (
+            auto,
+            file,
+            cal.temperature.as_ref(),
+            cal.field_ut,
+            cal.dip_deg,
+        ) else {
+            self.temperature_note(
+                "needs",
+                "it needs the calibration's file with its temperature model (a calibration made from poses with \
+                 temperatures) and the local field",
+            );
+            return Plan::Idle;
+        };
+        if let Some(last) = self.last_write_t {
+            let wait = self.settings.min_interval_s - (now_s - last);
+            if wait > 0.0 {
+                self.temperature_note(
+                    "rate",
+                    &format!(
+                        "at most one automatic write per health.min_interval_s = {:.0} s; the next in {wait:.0} s",
+                        self.settings.min_interval_s
+                    ),
+                );
+                return Plan::Idle;
+            }
+        }
+        poses.sort_by(|a, b| {
+            a.temperature_c
+                .unwrap_or(f64::NAN)
+                .total_cmp(&b.temperature_c.unwrap_or(f64::NAN))
+        });
+        let (mut held_out, mut fit_poses) = (Vec::new(), Vec::new());
+        for (i, p) in poses.into_iter().enumerate() {
+            if i % TEMPERATURE_HOLDOUT_EVERY == TEMPERATURE_HOLDOUT_EVERY / 2 {
+                held_out.push(p);
+            } else {
+                fit_poses.push(p);
+            }
+        }
+        if held_out.len() < HOLDOUT_POSES {
+            return Plan::Idle;
+        }
+        let place = PlaceReference {
+            gravity_mps2: settings.calibration.gravity_mps2,
+            field: q,
+            dip_deg: dip0,
+        };
+        let refine = RefineSettings {
+            determined_ratio: settings.temperature.determined_ratio,
+            ..RefineSettings::default()
+        };
+        let refined = match refine_temperature(&cal.corrector, model, &fit_poses, place, &refine) {
+            Ok(r) => r,
+            Err(e) => {
+                let (lo, hi) = range.unwrap_or((f64::NAN, f64::NAN));
+                self.temperature_note(
+                    "undetermined",
+                    &format!(
+                        "{} poses kept ({lo:.1} to {hi:.1} °C; the calibration covers {:.1} to {:.1} °C): {e}",
+                        fit_poses.len() + held_out.len(),
+                        model.range_c.0,
+                        model.range_c.1
+                    ),
+                );
+                return Plan::Idle;
+            }
+        };
+        let (Some(before), Some(after)) = (
+            fit(&cal.corrector, Some(model), q, dip0, &held_out),
+            fit(&cal.corrector, Some(&refined.model), q, dip0, &held_out),
+        ) else {
+            return Plan::Idle;
+        };
+        // Better where it matters: the heading error that the field-vector error (magnitude and dip together)
+        // implies. A held z-axis combination may leave the magnitude a little worse while the dip, and with it
+        // the tilt and the heading, becomes much better.
+        let better = after.heading_rms_deg < before.heading_rms_deg;
+        // Within the health limits and the field-residual gate of `--calibrate`.
+        let healthy = after.field_rms_pct <= self.settings.field_residual_warn_pct
+            && after.dip_rms_deg <= self.settings.dip_warn_deg
+            && after.field_rms_pct <= settings.gates.max_residual_pct;
+        if !(better && healthy) {
+            self.temperature_note(
+                "worse",
+                &format!(
+                    "re-estimated {} from {} poses, but on the {} held out (every {TEMPERATURE_HOLDOUT_EVERY}th by \
+                     temperature) it fits with field residual {:.3} %, dip {:.3}°, implied heading error {:.3}° RMS \
+                     against {:.3} %, {:.3}°, {:.3}° for the model in force: not better (or not within the health limits); kept",
+                    refined.estimated_names().join(", "),
+                    refined.poses_used,
+                    held_out.len(),
+                    after.field_rms_pct,
+                    after.dip_rms_deg,
+                    after.heading_rms_deg,
+                    before.field_rms_pct,
+                    before.dip_rms_deg,
+                    before.heading_rms_deg
+                ),
+            );
+            return Plan::Idle;
+        }
+        let mut new_file = file.clone();
+        new_file.temperature = Some(TemperatureSection::new(&refined.model));
+        new_file.conditions.source = AUTO_SOURCE.to_owned();
+        new_file.created_utc = time::OffsetDateTime::now_utc()
+            .format(&time::format_description::well_known::Rfc3339)
+            .unwrap_or_default();
+        tracing::info!(
+            estimated = %refined.estimated_names().join(", "),
+            poses = refined.poses_used,
+            rejected = refined.rejected.len(),
+            poses_from_c = refined.poses_range_c.0,
+            poses_to_c = refined.poses_range_c.1,
+            "temperature model re-estimated from the poses kept over days; writing it"
+        );
+        let t = |f: fn(&Pose) -> f64| fit_poses.iter().map(f);
+        Plan::Write(Box::new(Candidate {
+            first_pose_t_s: t(|p| p.t_start_s).fold(f64::INFINITY, f64::min),
+            last_pose_t_s: t(|p| p.t_end_s).fold(f64::NEG_INFINITY, f64::max),
+            poses: refined.poses_used,
+            predicted_heading_error_deg: cal
+                .predicted_heading_error_deg
+                .unwrap_or(file.quality.predicted_heading_error_deg),
+            file: new_file,
+            layer: Layer::Temperature,
+            field_ut: q,
+            dip_deg: dip0,
+            before,
+            after,
+        }))
+    }
+
+    /// After a verified automatic write at `now_s` of `layer`: judge the new calibration afresh (its poses are
+    /// those after the change; the history judged the old one). The poses kept for the temperature model stay
+    /// when only it was re-estimated (they fit the same 24 parameters), and start afresh otherwise.
+    pub(crate) fn written(&mut self, now_s: f64, layer: Layer, id: &str) {
         let last_write_t = Some(now_s);
+        let mut store = self.temperature.take();
+        if let Some(s) = store.as_mut() {
+            if layer == Layer::Temperature {
+                s.since_attempt = 0;
+                s.save();
+            } else {
+                s.reset_for(id);
+            }
+        }
+        let logged = std::mem::take(&mut self.temperature_logged);
         *self = Self::new(self.settings, None);
         self.last_write_t = last_write_t;
+        self.temperature = store;
+        if layer == Layer::Temperature {
+            self.temperature_logged = logged;
+        }
     }
 
     /// The calibration in force was written automatically `age_s` seconds ago (wall clock, from its file): the
@@ -1008,6 +1247,7 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use compassd_config::Config;
+    use compassd_model::temperature::CoefficientSource;
     use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
 
     /// The module's true calibration as the service would know it, with the field reference `field_ut`.
@@ -1217,6 +1457,7 @@ mod tests {
         let plan = h.judge(
             Reference {
                 corrector: &new_corrector,
+                temperature: None,
                 field_ut: q,
                 dip_deg: c.dip_deg,
             },
@@ -1233,7 +1474,7 @@ mod tests {
         assert!(matches!(plan, Plan::Idle));
 
         // Written: a second automatic write waits for min_interval_s, however degraded the health.
-        h.written(t_write);
+        h.written(t_write, Layer::Full, "test");
         h.state = CalibrationHealth::Degraded;
         h.episode = Some(Episode::default());
         for mut s in after.take(3000) {
@@ -1515,5 +1756,269 @@ mod tests {
             degraded(&seen),
             "{seen:?}, largest |field residual| {worst_pct:.1} %"
         );
+    }
+
+    /// Samples of `module` on "days", each at one temperature, one after another in device time.
+    fn days(
+        module: &TruthModule,
+        script: &MotionScript,
+        temps_c: &[f64],
+        seed: u64,
+    ) -> Vec<Sample> {
+        let mut out: Vec<Sample> = Vec::new();
+        for (k, &t) in temps_c.iter().enumerate() {
+            let settings = MotionSettings {
+                temperature_c: t,
+                ..MotionSettings::default()
+            };
+            let offset_s = out.last().map_or(0.0, |s| s.t_s + 60.0);
+            out.extend(
+                SampleStream::new(module.clone(), script, settings, seed + k as u64).map(|s| {
+                    let raw = s.raw;
+                    Sample {
+                        t_s: raw.t_s + offset_s,
+                        accel: raw.accel,
+                        mag: raw.mag.field_reading(),
+                        bridge_offset: Some(raw.mag.bridge_offset()),
+                        temperature_c: Some(raw.temperature_c),
+                    }
+                }),
+            );
+        }
+        out
+    }
+
+    /// The calibration in force as the service holds it for `file` (the host applies it).
+    fn active(file: &CalibrationFile, q: f64) -> ActiveCalibration {
+        ActiveCalibration {
+            corrector: file.corrector(),
+            in_module: false,
+            id: Some(file.id.clone()),
+            declination_deg: None,
+            predicted_heading_error_deg: Some(file.quality.predicted_heading_error_deg),
+            field_ut: Some(q),
+            dip_deg: Some(file.alignment.dip_deg),
+            temperature: file.temperature_model(),
+            scales: Some((
+                Vector3::from(file.accel.scale),
+                Vector3::from(file.mag.scale),
+            )),
+        }
+    }
+
+    /// Drives `stream` through an `auto` monitor as the service does, applying every write; returns the
+    /// writes and the calibration file in force at the end.
+    fn drive_auto(
+        module: &TruthModule,
+        file: CalibrationFile,
+        stream: &[Sample],
+    ) -> (Vec<Candidate>, CalibrationFile, Vec<CalibrationHealth>) {
+        let q = module.environment.field_ut;
+        let refs = crate::calsetup::references(
+            &crate::calsetup::FieldSource {
+                field_ut: Some(q),
+                ..Default::default()
+            },
+            "test",
+        )
+        .unwrap();
+        let auto = (
+            crate::calsetup::pipeline_settings(
+                &refs,
+                &compassd_config::CalibrationConfig::default(),
+            ),
+            refs,
+        );
+        let hs = HealthSettings {
+            mode: HealthMode::Auto,
+            min_interval_s: 0.0,
+            ..settings()
+        };
+        let mut h = HealthMonitor::new(hs, None)
+            .with_temperature_store(TemperatureStore::new(&file.id, None));
+        let (mut file, mut cal) = (file.clone(), active(&file, q));
+        let (mut writes, mut seen) = (Vec::new(), Vec::new());
+        for s in stream {
+            if h.push(*s, Some(&cal)).is_none() {
+                continue;
+            }
+            seen.push(h.state);
+            if let Plan::Write(c) = h.plan(s.t_s, Some(&auto), &cal, Some(&file)) {
+                file = c.file.clone();
+                cal = active(&file, q);
+                h.written(s.t_s, c.layer, &c.file.id);
+                assert!(
+                    h.temperature_store().unwrap().len() > 0,
+                    "the kept poses stay"
+                );
+                writes.push(*c);
+            }
+        }
+        (writes, file, seen)
+    }
+
+    fn pipeline_file(module: &TruthModule, poses: &[Pose]) -> CalibrationFile {
+        let refs = crate::calsetup::references(
+            &crate::calsetup::FieldSource {
+                field_ut: Some(module.environment.field_ut),
+                ..Default::default()
+            },
+            "test",
+        )
+        .unwrap();
+        let settings = crate::calsetup::pipeline_settings(
+            &refs,
+            &compassd_config::CalibrationConfig::default(),
+        );
+        let outcome = calibrate_poses(&settings, poses).unwrap();
+        assert!(outcome.passes(), "{:?}", outcome.failed_gates);
+        CalibrationFile::stamped(&outcome.calibration, refs.conditions).unwrap()
+    }
+
+    /// Issue 14 §3: a module calibrated at 25 °C (the prior only), then used hand-held on days from −10 °C to
+    /// 50 °C with health ok: `auto` re-estimates the temperature coefficients from the poses kept, writes them
+    /// (same id: the 24 parameters are unchanged), never goes degraded, and the heading on the paper's
+    /// turntable at −20 °C and 60 °C comes within 2× of the true parameters' where the prior alone was worse.
+    #[test]
+    fn days_at_many_temperatures_refine_the_temperature_model() {
+        let module = TruthModule::random(21);
+        let mut det = PoseDetector::new(DetectorSettings::default());
+        for s in samples(&module, 40, 30) {
+            det.push(s);
+        }
+        let file = pipeline_file(&module, det.poses());
+        let start = file.temperature_model().unwrap();
+        assert!(!start.any_fitted(), "one temperature: the prior only");
+        let stream = days(
+            &module,
+            &MotionScript::HandHeld { poses: 12 },
+            &[-10.0, 0.0, 10.0, 20.0, 30.0, 40.0, 50.0],
+            31,
+        );
+        let (writes, end, seen) = drive_auto(&module, file.clone(), &stream);
+        assert!(!degraded(&seen), "{seen:?}");
+        assert!(
+            !writes.is_empty() && writes.len() <= 4,
+            "{} writes",
+            writes.len()
+        );
+        assert!(writes.iter().all(|w| w.layer == Layer::Temperature));
+        assert_eq!(end.id, file.id, "the 24 parameters are unchanged");
+        let model = end.temperature_model().unwrap();
+        assert!(model
+            .mag
+            .scale_per_c
+            .iter()
+            .all(|c| c.source == CoefficientSource::Fitted));
+        assert!(
+            model.range_c.0 < -5.0 && model.range_c.1 > 25.0,
+            "{:?}",
+            model.range_c
+        );
+        let base = end.corrector();
+        for t in [-20.0, 60.0] {
+            let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
+            let before = start.corrector_at(&base, t).unwrap();
+            let after = model.corrector_at(&base, t).unwrap();
+            let e = compassd_model::evaluate::turntable_station_errors_at_deg(
+                &module,
+                &[&truth, &before, &after],
+                5,
+                t,
+            );
+            let rms = |v: &[f64]| compassd_model::evaluate::rms(v);
+            let (et, eb, ea) = (rms(&e[0]), rms(&e[1]), rms(&e[2]));
+            eprintln!(
+                "{t} °C: true parameters {et:.3}°, prior only {eb:.3}°, re-estimated {ea:.3}° ({} writes)",
+                writes.len()
+            );
+            assert!(ea <= 2.0 * et.max(0.01), "{t} °C: {ea:.3}° vs {et:.3}°");
+            assert!(eb > 2.0 * ea, "{t} °C: prior {eb:.3}° vs {ea:.3}°");
+        }
+    }
+
+    /// The same on a vehicle (issue 14 §3 with issue 10): level stops on days from 0 °C to 50 °C; the
+    /// coefficients level stops determine are re-estimated, the others kept, and the level heading at 0 °C and
+    /// 50 °C improves.
+    #[test]
+    fn a_vehicle_refines_what_level_stops_determine() {
+        let bench = TruthModule::random(23);
+        let mut det = PoseDetector::new(DetectorSettings::default());
+        for s in samples(&bench, 40, 32) {
+            det.push(s);
+        }
+        let mut file = pipeline_file(&bench, det.poses());
+        let installed = compassd_model::evaluate::install_in_vehicle(
+            &bench,
+            nalgebra::Matrix3::new(1.02, 0.01, 0.0, 0.01, 0.98, 0.005, 0.0, 0.005, 1.01),
+            Vector3::new(8.0, -5.0, 3.0),
+        );
+        // The installation from a swing at 25 °C.
+        let swing = days(
+            &installed,
+            &MotionScript::CarCircles { stops: 24 },
+            &[25.0],
+            33,
+        );
+        let mut det = PoseDetector::new(DetectorSettings::default());
+        for s in &swing {
+            det.push(*s);
+        }
+        let stops = vehicle_poses(&file.module_corrector(), det.poses());
+        let local = LocalFieldRef {
+            field_ut: installed.environment.field_ut,
+            dip_deg: installed.environment.dip_deg,
+        };
+        let inst = fit_installation(&stops, local).unwrap();
+        file = file.with_installation(crate::cmd::swing::section(
+            &inst,
+            &deviation_card(&inst),
+            "test",
+        ));
+        let start = file.temperature_model().unwrap();
+        let stream = days(
+            &installed,
+            &MotionScript::CarCircles { stops: 16 },
+            &[0.0, 10.0, 20.0, 30.0, 40.0, 50.0],
+            34,
+        );
+        let (writes, end, seen) = drive_auto(&installed, file.clone(), &stream);
+        assert!(!degraded(&seen), "{seen:?}");
+        assert!(!writes.is_empty(), "no write");
+        assert!(writes.iter().all(|w| w.layer == Layer::Temperature));
+        let model = end.temperature_model().unwrap();
+        let fitted = |t: &compassd_model::temperature::TriadTemperature| {
+            t.coefficients()
+                .map(|c| c.source == CoefficientSource::Fitted)
+        };
+        eprintln!(
+            "fitted: accel {:?}, mag {:?}",
+            fitted(&model.accel),
+            fitted(&model.mag)
+        );
+        // Level: the accelerometer's x/y scale drift is invisible (those axes read about 0).
+        assert!(!fitted(&model.accel)[0] && !fitted(&model.accel)[1]);
+        assert!(
+            fitted(&model.accel)[3] && fitted(&model.accel)[4],
+            "accelerometer x/y bias drift"
+        );
+        let base = end.corrector();
+        for t in [0.0, 50.0] {
+            let m = installed.at_temperature(t);
+            let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+            let err = |c: &Corrector| {
+                compassd_model::evaluate::rms(&compassd_model::evaluate::level_heading_errors_deg(
+                    &m,
+                    &headings,
+                    |a, y| Some(c.attitude(a, y)?.heading_deg),
+                ))
+            };
+            let (eb, ea) = (
+                err(&start.corrector_at(&base, t).unwrap()),
+                err(&model.corrector_at(&base, t).unwrap()),
+            );
+            eprintln!("{t} °C: level heading, prior only {eb:.3}°, re-estimated {ea:.3}°");
+            assert!(ea < 0.5 * eb, "{t} °C: {ea:.3}° vs {eb:.3}°");
+        }
     }
 }

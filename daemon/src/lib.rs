@@ -33,6 +33,7 @@ mod status_board;
 pub mod stream;
 mod synth;
 mod telemetry;
+mod temperature_store;
 
 pub use calfile::{CalibrationFile, ImageError};
 pub use calsetup::{FieldSource, SetupError};

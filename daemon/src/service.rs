@@ -35,12 +35,13 @@ use crate::calfile::CalibrationFile;
 use crate::calsetup::{
     pipeline_settings, references, write_atomic, FieldSource, References, SetupError,
 };
-use crate::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Plan};
+use crate::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Layer, Plan};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
 use crate::status_board::{CalibrationState, LinkState, ModuleInfo, StatusBoard};
 use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
+use crate::temperature_store::TemperatureStore;
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
 use compassd_host::writeback::write_image_v2;
@@ -750,6 +751,10 @@ impl Session<'_> {
             crate::calsetup::temperature_settings(&self.config.calibration),
         );
         let mut health = HealthMonitor::new(settings, cannot);
+        if let Some(id) = cal.as_ref().and_then(|c| c.id.as_deref()) {
+            health = health
+                .with_temperature_store(TemperatureStore::load(&self.config.service.state_dir, id));
+        }
         self.health_status(cal.as_ref(), &health);
         let auto = self.auto_references();
         // The calibration file of the calibration in force (its module layer, for the installation).
@@ -853,7 +858,7 @@ impl Session<'_> {
                                 Some(new) => {
                                     cal = Some(new);
                                     file = Some(candidate.file.clone());
-                                    health.written(t);
+                                    health.written(t, candidate.layer, &candidate.file.id);
                                     self.health_status(cal.as_ref(), &health);
                                 }
                                 None => health.write_failed(t),
@@ -962,7 +967,12 @@ impl Session<'_> {
                     held_out_dip_rms_deg = candidate.after.dip_rms_deg,
                     previous_field_rms_pct = candidate.before.field_rms_pct,
                     previous_dip_rms_deg = candidate.before.dip_rms_deg,
-                    "automatic recalibration written and verified, from the poses after the change only"
+                    "automatic recalibration written and verified, {}",
+                    if candidate.layer == Layer::Temperature {
+                        "from the poses kept over temperature"
+                    } else {
+                        "from the poses after the change only"
+                    }
                 );
                 if let Err(e) = self.state.save(file) {
                     tracing::warn!(error = %e, "could not save the calibration in the state directory");

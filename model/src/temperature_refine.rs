@@ -29,9 +29,10 @@
 //! ∂|u| = û·∂u,   ∂(sin δ)/∂a = −(m̂ − (â·m̂)â)/|a|,   ∂(sin δ)/∂m = −(â − (â·m̂)m̂)/|m|,   ∂δ = ∂(sin δ)/cos δ
 //! ```
 //!
-//! **Which coefficients** — as in the calibration: a coefficient is estimated when its predicted 1σ from these
-//! poses is at most [`RefineSettings::determined_ratio`] × its 1σ in the calibration in force (the prior's for
-//! a held one, the fit's for a fitted one); the worst is held until every remaining one passes. On level
+//! **Which coefficients** — as in the calibration: a coefficient held at the prior is estimated when its
+//! predicted 1σ from these poses is at most [`RefineSettings::determined_ratio`] × the prior's 1σ, one already
+//! fitted when it is at most [`REFIT_RATIO`] × its fitted 1σ; the worst is held until every remaining one
+//! passes, and again after the fit with the 1σ scaled by the scatter. On level
 //! yaw-only poses that leaves the accelerometer's x/y bias drift, the magnetometer's x/y sensitivity and bias
 //! drift and the magnetometer's z terms where the dip separates them; the accelerometer's z scale and bias
 //! drift enter only as one combination and stay as they are (vehicle-notes: what yaw-only data can see).
@@ -56,6 +57,11 @@ pub const REFINE_PARAM_COUNT: usize = 2 * TEMPCO_COUNT;
 
 /// Fewest poses a re-estimation is tried with.
 pub const MIN_REFINE_POSES: usize = 8;
+
+/// A coefficient the calibration in force already fitted is re-estimated when the poses give it at most this
+/// fraction of its 1σ in force (the poses kept include those it may have been fitted from, so the new estimate
+/// replaces the old one rather than adding to it; a prior needs [`RefineSettings::determined_ratio`]).
+pub const REFIT_RATIO: f64 = 0.8;
 
 /// Rounds of "leave out the outliers, fit again" after the first fit.
 pub const MAX_REFINE_ROUNDS: usize = 3;
@@ -390,10 +396,31 @@ fn flatten(model: &TemperatureModel) -> [Coefficient; REFINE_PARAM_COUNT] {
     })
 }
 
-/// The predicted 1σ of the columns `free` from `j_all` (all 12 columns); `None` when singular.
-fn predicted(j_all: &DMatrix<f64>, free: &[usize]) -> Option<Vec<f64>> {
-    let sub = DMatrix::from_fn(j_all.nrows(), free.len(), |r, c| j_all[(r, free[c])]);
-    let (inv, _) = invert_information(&sub).ok()?;
+/// The predicted 1σ of the coefficients `free` from the poses' Jacobian `j_all` (all 12 columns), with the
+/// held coefficients' own uncertainty (their 1σ in force) taken into account rather than taken as exact: a
+/// coefficient that the poses see only in combination with a held one (a z axis's scale and bias drift on
+/// level stops) is then not determined by holding the other. `None` when singular.
+fn predicted(
+    j_all: &DMatrix<f64>,
+    free: &[usize],
+    in_force: &[Coefficient; REFINE_PARAM_COUNT],
+) -> Option<Vec<f64>> {
+    let held: Vec<usize> = (0..REFINE_PARAM_COUNT)
+        .filter(|c| !free.contains(c) && in_force[*c].sigma.is_finite() && in_force[*c].sigma > 0.0)
+        .collect();
+    let cols: Vec<usize> = free.iter().chain(&held).copied().collect();
+    // The prior on each held coefficient as one more row of the Jacobian: (θ − θ₀)/σ₀.
+    let n = j_all.nrows();
+    let j = DMatrix::from_fn(n + held.len(), cols.len(), |r, c| {
+        if r < n {
+            j_all[(r, cols[c])]
+        } else if c == free.len() + (r - n) {
+            1.0 / in_force[held[r - n]].sigma
+        } else {
+            0.0
+        }
+    });
+    let (inv, _) = invert_information(&j).ok()?;
     Some(
         (0..free.len())
             .map(|k| inv[(k, k)].max(0.0).sqrt())
@@ -401,8 +428,16 @@ fn predicted(j_all: &DMatrix<f64>, free: &[usize]) -> Option<Vec<f64>> {
     )
 }
 
-/// Chooses the coefficients to estimate: all of `candidates` whose predicted 1σ is at most `ratio` × their 1σ
-/// in force, holding the worst (or, when singular, the least informed) until the rest pass.
+/// The largest predicted 1σ, as a fraction of the 1σ in force, at which `c` is re-estimated.
+fn ratio_for(c: &Coefficient, determined_ratio: f64) -> f64 {
+    match c.source {
+        CoefficientSource::Prior => determined_ratio,
+        CoefficientSource::Fitted => REFIT_RATIO.min(determined_ratio.max(REFIT_RATIO)),
+    }
+}
+
+/// Chooses the coefficients to estimate: all whose predicted 1σ is at most [`ratio_for`] × their 1σ in force,
+/// holding the worst (or, when singular, the least informed) until the rest pass.
 fn choose_free(
     j_all: &DMatrix<f64>,
     in_force: &[Coefficient; REFINE_PARAM_COUNT],
@@ -413,7 +448,7 @@ fn choose_free(
         .filter(|&c| in_force[c].sigma > 0.0 && in_force[c].sigma.is_finite())
         .collect();
     while !free.is_empty() {
-        let worst = match predicted(j_all, &free) {
+        let worst = match predicted(j_all, &free, in_force) {
             Some(sig) => {
                 for (k, &c) in free.iter().enumerate() {
                     sigma_pred[c] = sig[k];
@@ -421,9 +456,12 @@ fn choose_free(
                 let (k, r) = sig
                     .iter()
                     .enumerate()
-                    .map(|(k, s)| (k, s / in_force[free[k]].sigma))
+                    .map(|(k, s)| {
+                        let c = &in_force[free[k]];
+                        (k, s / c.sigma / ratio_for(c, ratio))
+                    })
                     .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
-                if r <= ratio {
+                if r <= 1.0 {
                     break;
                 }
                 k
@@ -438,8 +476,7 @@ fn choose_free(
                     .0
             }
         };
-        let c = free.remove(worst);
-        sigma_pred[c] = sigma_pred[c].max(in_force[c].sigma / ratio);
+        free.remove(worst);
     }
     (free, sigma_pred)
 }
@@ -515,24 +552,31 @@ pub fn refine_temperature(
                     source: FitError::NoConvergence(format!("{:?}", report.termination)),
                 });
             }
-            let (r, j) = match (solved.residuals(), solved.jacobian()) {
-                (Some(r), Some(j)) => (r, j),
-                _ => {
-                    return Err(RefineError::Fit {
-                        source: FitError::NoConvergence("no solution at the estimate".into()),
-                    })
-                }
-            };
+            let r = solved.residuals().ok_or_else(|| RefineError::Fit {
+                source: FitError::NoConvergence("no solution at the estimate".into()),
+            })?;
             let dof = r.len().saturating_sub(free.len()).max(1) as f64;
             let chi2_reduced = r.norm_squared() / dof;
-            let (inv, _) = invert_information(&j).map_err(|source| RefineError::Fit { source })?;
-            let sigma: Vec<f64> = (0..free.len())
-                .map(|k| (inv[(k, k)].max(0.0) * chi2_reduced.max(1.0)).sqrt())
+            let j_all = solved.jacobian_of(&all).ok_or(RefineError::Fit {
+                source: FitError::Degenerate,
+            })?;
+            let sigma: Vec<f64> = predicted(&j_all, &free, &in_force)
+                .ok_or(RefineError::Fit {
+                    source: FitError::Degenerate,
+                })?
+                .iter()
+                .map(|s| s * chi2_reduced.max(1.0).sqrt())
                 .collect();
             let worst = (0..free.len())
-                .map(|k| (k, sigma[k] / in_force[free[k]].sigma))
+                .map(|k| {
+                    let c = &in_force[free[k]];
+                    (
+                        k,
+                        sigma[k] / c.sigma / ratio_for(c, settings.determined_ratio),
+                    )
+                })
                 .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
-            if worst.1 > settings.determined_ratio {
+            if worst.1 > 1.0 {
                 free.remove(worst.0);
                 continue;
             }
