@@ -190,3 +190,73 @@ pub async fn write_image_v2(
         }),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use compassd_protocol::PARAM_COUNT_V2;
+
+    fn previous(why: WriteFailure) -> WriteOutcome {
+        WriteOutcome::PreviousInForce {
+            crc: 0x1234_5678,
+            calibration_id: 0xC0DE_0001,
+            why,
+        }
+    }
+
+    /// A v2 write refused part-way (a temperature slot out of range, a CRC the module does not hold, a failed
+    /// flash write) is reported with the refused step and code, and as the previous calibration in force with
+    /// the CRC read back; a verified v2 write counts its 39 parameters.
+    #[test]
+    fn a_refused_v2_write_says_what_was_refused_and_what_is_in_force() {
+        let nak = |code| RequestError::Nak { code };
+        let cases = [
+            (
+                WriteFailure::Staging {
+                    id: 33,
+                    error: nak(ErrorCode::OutOfRange),
+                },
+                "the module refused staging parameter 33 (OutOfRange, code 4)",
+            ),
+            (
+                WriteFailure::Commit {
+                    error: nak(ErrorCode::CrcMismatch),
+                },
+                "the module refused PARAM_COMMIT (CrcMismatch, code 7)",
+            ),
+            (
+                WriteFailure::CommitStatus {
+                    status: ErrorCode::StorageFailure,
+                },
+                "the module could not store the image (StorageFailure, code 9)",
+            ),
+        ];
+        for (why, said) in cases {
+            let verdict = verdict_of(previous(why), PARAM_COUNT_V2);
+            let Err(e @ WriteError::PreviousInForce { .. }) = verdict else {
+                panic!("{why:?}: {verdict:?}");
+            };
+            assert_eq!(
+                e.to_string(),
+                format!(
+                    "the write failed: {said}; the previous calibration is in force (verified: \
+                     committed CRC-32C 12345678, calibration id c0de0001)"
+                )
+            );
+        }
+        assert_eq!(
+            verdict_of(
+                WriteOutcome::NewInForce {
+                    crc: 0x8EFD_CFB5,
+                    calibration_id: 7
+                },
+                PARAM_COUNT_V2
+            ),
+            Ok(Verified {
+                parameters: 39,
+                stored_crc: 0x8EFD_CFB5,
+                calibration_id: 7
+            })
+        );
+    }
+}

@@ -8,9 +8,9 @@ use std::time::Duration;
 use compassd_model::heading::heading_difference_deg;
 use compassd_model::truth::{MotionScript, Station, TruthModule};
 use compassd_protocol::{
-    encode, frame_crc, Decoder, ErrorCode, FactoryReset, Frame, Heading, HeadingFlags, Message,
-    ParamBank, ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, SampleStatus, StreamCommand,
-    StreamControl, StreamSet, Version, MAX_FRAME_LEN,
+    encode, frame_crc, Ack, Decoder, ErrorCode, FactoryReset, Frame, Heading, HeadingFlags,
+    Message, Nak, ParamBank, ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, SampleStatus,
+    StreamCommand, StreamControl, StreamSet, Version, MAX_FRAME_LEN,
 };
 use nalgebra::Matrix3;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -1212,5 +1212,550 @@ fn schema_2_device_has_no_solution_below_half_sensitivity() -> Result<(), String
         assert!(!h.flags.contains(HeadingFlags::HEADING_VALID), "{h:?}");
         assert!(h.flags.contains(HeadingFlags::FIELD_ANOMALY), "{h:?}");
     }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Schema 2: what a refusal part-way through a write leaves in the two banks (docs/protocol.md 4.6, 4.8,
+// 5.5, 5.6). Every bank is read back over the wire, all `param_count` slots, bit for bit.
+
+/// A device driven one command at a time, without streams, reading each command's single reply.
+struct Bench {
+    sim: Simulator,
+    seq: u16,
+}
+
+impl Bench {
+    fn new(schema: u16, flash_path: Option<PathBuf>) -> Result<Self, String> {
+        let scenario = Scenario::from_toml_str(&format!(
+            "[device]\nparam_schema = {schema}\nautostart = false\n"
+        ))
+        .map_err(|e| e.to_string())?;
+        let config = SimConfig {
+            flash_path,
+            ..SimConfig::new(scenario, 5)
+        };
+        let mut sim = Simulator::new(&config).map_err(|e| e.to_string())?;
+        sim.tick(0);
+        Ok(Self { sim, seq: 100 })
+    }
+
+    /// Sends `m` and returns its reply (the one frame that is not a stream frame or STATUS); a NAK must echo
+    /// the command's type and sequence.
+    fn ask(&mut self, m: &Message) -> Result<Message, String> {
+        self.seq = self.seq.wrapping_add(1);
+        let replies: Vec<Message> = decode_all(&self.sim.handle_bytes(&cmd(m, self.seq)))
+            .into_iter()
+            .map(|f| f.message)
+            .filter(|r| {
+                !matches!(
+                    r,
+                    Message::Sample(_) | Message::Heading(_) | Message::Status(_)
+                )
+            })
+            .collect();
+        match replies.as_slice() {
+            [Message::Nak(Nak { msg_type, seq, .. }) | Message::Ack(Ack { msg_type, seq })]
+                if (*msg_type, *seq) != (m.msg_type(), self.seq) =>
+            {
+                Err(format!(
+                    "{m:?}: the reply echoes another command: {replies:?}"
+                ))
+            }
+            [r] => Ok(r.clone()),
+            _ => Err(format!("{m:?}: expected one reply, got {replies:?}")),
+        }
+    }
+
+    fn set(&mut self, id: u16, value_bits: u32) -> Result<Message, String> {
+        self.ask(&Message::ParamSet(ParamSet {
+            id: ParamId(id),
+            value_bits,
+        }))
+    }
+
+    fn commit(&mut self, image_crc: u32) -> Result<Message, String> {
+        self.ask(&Message::ParamCommit(ParamCommit { image_crc }))
+    }
+
+    fn ack(&mut self, m: &Message) -> Result<(), String> {
+        match self.ask(m)? {
+            Message::Ack(_) => Ok(()),
+            other => Err(format!("{m:?}: {other:?}")),
+        }
+    }
+
+    /// Slot `id` of `bank`: `Ok(bits)` or the NAK code.
+    fn get(&mut self, id: u16, bank: ParamBank) -> Result<Result<u32, ErrorCode>, String> {
+        match self.ask(&Message::ParamGet(ParamGet {
+            id: ParamId(id),
+            bank,
+        }))? {
+            Message::ParamValue(v) if v.id == ParamId(id) && v.bank == bank => Ok(Ok(v.value_bits)),
+            Message::Nak(n) => Ok(Err(n.code)),
+            other => Err(format!("PARAM_GET {id}: {other:?}")),
+        }
+    }
+
+    /// Every slot of `bank` (ids 0 .. param_count).
+    fn bank(&mut self, bank: ParamBank) -> Result<Vec<u32>, String> {
+        (0..self.sim.device_info().param_count)
+            .map(|id| self.get(id, bank)?.map_err(|c| format!("slot {id}: {c:?}")))
+            .collect()
+    }
+
+    /// PARAM_DISCARD, every slot of `slots` ACKed, PARAM_COMMIT with `crc` answered by COMMIT_DONE OK.
+    fn write(&mut self, slots: &[u32], crc: u32) -> Result<(), String> {
+        self.ack(&Message::ParamDiscard)?;
+        for (id, bits) in (0u16..).zip(slots) {
+            self.ack(&Message::ParamSet(ParamSet {
+                id: ParamId(id),
+                value_bits: *bits,
+            }))?;
+        }
+        match self.commit(crc)? {
+            Message::CommitDone(d) if d.status == ErrorCode::Ok && d.stored_crc == crc => Ok(()),
+            other => Err(format!("commit {crc:08x}: {other:?}")),
+        }
+    }
+}
+
+/// The slots of a v2 image in id order.
+fn slots_v2(image: &compassd_protocol::ParamImageV2) -> Vec<u32> {
+    (0..compassd_protocol::PARAM_COUNT_V2 as u16)
+        .map(|id| image.get_bits(ParamId(id)).unwrap_or(0))
+        .collect()
+}
+
+/// A v2 image in which every slot differs from the factory image's (so "unchanged" is checked on every
+/// slot), all in range; `k` makes different images.
+fn v2_image(factory: &ParamImage, k: f32) -> Result<compassd_protocol::ParamImageV2, String> {
+    let mut image = compassd_protocol::ParamImageV2::from_v1(*factory);
+    let e = |e: ErrorCode| format!("{e:?}");
+    for i in 0..3u16 {
+        let f = f32::from(i);
+        image.set(ParamId::accel_bias(i), 10.0 * k + f).map_err(e)?;
+        image.set(ParamId::mag_bias(i), -20.0 * k - f).map_err(e)?;
+        for j in 0..3u16 {
+            let off = if i == j { 1.0 } else { 0.01 * k };
+            let a = factory.get(ParamId::accel_matrix(i, i)).unwrap_or(1.0);
+            let m = factory.get(ParamId::mag_matrix(i, i)).unwrap_or(1.0);
+            image
+                .set(ParamId::accel_matrix(i, j), a * (off + 0.001 * k))
+                .map_err(e)?;
+            image
+                .set(ParamId::mag_matrix(i, j), m * (off - 0.001 * k))
+                .map_err(e)?;
+        }
+        image
+            .set(
+                ParamId(ParamId::ACCEL_SCALE_TEMPCO_X.0 + i),
+                0.0001 * k + 0.00001 * f,
+            )
+            .map_err(e)?;
+        image
+            .set(ParamId(ParamId::ACCEL_BIAS_TEMPCO_X.0 + i), 1.5 * k - f)
+            .map_err(e)?;
+        image
+            .set(
+                ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + i),
+                -0.001 * k - 0.0001 * f,
+            )
+            .map_err(e)?;
+        image
+            .set(ParamId(ParamId::MAG_BIAS_TEMPCO_X.0 + i), -0.5 * k - f)
+            .map_err(e)?;
+    }
+    image.set(ParamId::DECLINATION_DEG, 2.5 * k).map_err(e)?;
+    image
+        .set(ParamId::TEMPERATURE_REFERENCE_C, 18.0 + k)
+        .map_err(e)?;
+    image.v1.set_calibration_id(0xC0DE_0000 + k as u32);
+    Ok(image)
+}
+
+/// The next `f32` away from zero: just beyond a bound that is itself accepted.
+fn beyond(bound: f32) -> u32 {
+    bound.to_bits() + 1
+}
+
+/// 4.6, 5.6: a PARAM_SET refused part-way through staging a v2 image (a value out of its slot's range, or an
+/// id beyond the 39 of schema 2) leaves the staged bank exactly as it was, the refused slot with its previous
+/// value, and the committed bank untouched; committing what the host meant to stage is then refused
+/// (CRC_MISMATCH), PARAM_DISCARD brings staged = committed back, and a correct write commits and reads back.
+#[test]
+fn schema_2_refused_param_set_changes_neither_bank() -> Result<(), String> {
+    let mut dev = Bench::new(2, None)?;
+    let factory = *dev.sim.factory_image();
+    let previous = v2_image(&factory, 1.0)?;
+    dev.write(&slots_v2(&previous), previous.crc32c())?;
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&previous));
+    let new = v2_image(&factory, 2.0)?;
+    let cases: [(u16, u32, ErrorCode); 14] = [
+        (26, f32::NAN.to_bits(), ErrorCode::OutOfRange),
+        (26, 0x7FC0_1234, ErrorCode::OutOfRange), // a NaN with a payload
+        (26, beyond(100.0), ErrorCode::OutOfRange),
+        (26, beyond(-60.0), ErrorCode::OutOfRange),
+        (26, f32::NEG_INFINITY.to_bits(), ErrorCode::OutOfRange),
+        (27, beyond(0.02), ErrorCode::OutOfRange),
+        (29, f32::INFINITY.to_bits(), ErrorCode::OutOfRange),
+        (31, beyond(-100.0), ErrorCode::OutOfRange),
+        (35, beyond(-0.02), ErrorCode::OutOfRange),
+        (38, beyond(100.0), ErrorCode::OutOfRange),
+        (12, 1.0e6f32.to_bits(), ErrorCode::OutOfRange), // a v1 id keeps v1's range
+        (39, 0, ErrorCode::UnknownParam),
+        (40, 25.0f32.to_bits(), ErrorCode::UnknownParam),
+        (u16::MAX, 0, ErrorCode::UnknownParam),
+    ];
+    for (n, (id, bits, code)) in cases.into_iter().enumerate() {
+        // Part-way: the first few slots of the new image are staged (ACKed), sometimes including the slot
+        // then refused, whose staged value is then the new image's.
+        dev.ack(&Message::ParamDiscard)?;
+        let staged_part = (7 * n + 1) % 40;
+        let mut want_staged = slots_v2(&previous);
+        for (i, bits) in slots_v2(&new).into_iter().enumerate().take(staged_part) {
+            dev.ack(&Message::ParamSet(ParamSet {
+                id: ParamId(i as u16),
+                value_bits: bits,
+            }))?;
+            want_staged[i] = bits;
+        }
+        let r = dev.set(id, bits)?;
+        assert!(
+            matches!(r, Message::Nak(k) if k.code == code),
+            "PARAM_SET {id} = {bits:#010x}: {r:?}"
+        );
+        assert_eq!(
+            dev.bank(ParamBank::Staged)?,
+            want_staged,
+            "staged after {id}"
+        );
+        assert_eq!(
+            dev.bank(ParamBank::Committed)?,
+            slots_v2(&previous),
+            "committed after {id}"
+        );
+        // An id beyond the schema stays unknown in both banks.
+        if code == ErrorCode::UnknownParam {
+            for bank in [ParamBank::Staged, ParamBank::Committed] {
+                assert_eq!(dev.get(id, bank)?, Err(ErrorCode::UnknownParam));
+            }
+        }
+    }
+    // The host believed the new image staged: its CRC no longer matches, nothing is committed.
+    let r = dev.commit(new.crc32c())?;
+    assert!(
+        matches!(r, Message::Nak(k) if k.code == ErrorCode::CrcMismatch),
+        "{r:?}"
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&previous));
+    dev.ack(&Message::ParamDiscard)?;
+    assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&previous));
+    // The following correct write.
+    dev.write(&slots_v2(&new), new.crc32c())?;
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&new));
+    assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&new));
+    assert_eq!(dev.sim.committed_v2(), &new);
+    Ok(())
+}
+
+/// 4.8, 5.5: PARAM_COMMIT with a CRC that is not the staged 156-byte image's (a flipped bit, the v1 CRC of
+/// the first 104 bytes, the committed image's) is refused with CRC_MISMATCH and changes nothing: the staged
+/// image is kept (not discarded) and the committed one stays; the right CRC then commits it.
+#[test]
+fn schema_2_commit_with_a_wrong_crc_changes_neither_bank() -> Result<(), String> {
+    let mut dev = Bench::new(2, None)?;
+    let factory = *dev.sim.factory_image();
+    let previous = v2_image(&factory, 3.0)?;
+    dev.write(&slots_v2(&previous), previous.crc32c())?;
+    let new = v2_image(&factory, 4.0)?;
+    dev.ack(&Message::ParamDiscard)?;
+    for (id, bits) in (0u16..).zip(slots_v2(&new)) {
+        dev.ack(&Message::ParamSet(ParamSet {
+            id: ParamId(id),
+            value_bits: bits,
+        }))?;
+    }
+    assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&new));
+    let wrong = [
+        new.crc32c() ^ 1,
+        new.crc32c() ^ 0x8000_0000,
+        new.v1.crc32c(),
+        previous.crc32c(),
+    ];
+    assert!(!wrong.contains(&new.crc32c()));
+    for crc in wrong {
+        let r = dev.commit(crc)?;
+        assert!(
+            matches!(r, Message::Nak(k) if k.code == ErrorCode::CrcMismatch),
+            "commit {crc:08x}: {r:?}"
+        );
+        assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&new), "{crc:08x}");
+        assert_eq!(
+            dev.bank(ParamBank::Committed)?,
+            slots_v2(&previous),
+            "{crc:08x}"
+        );
+    }
+    let r = dev.commit(new.crc32c())?;
+    assert!(
+        matches!(r, Message::CommitDone(d) if d.status == ErrorCode::Ok && d.stored_crc == new.crc32c()),
+        "{r:?}"
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&new));
+    assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&new));
+    Ok(())
+}
+
+/// 4.8, 5.5: a commit whose flash write fails answers COMMIT_DONE STORAGE_FAILURE with the CRC of the image
+/// still in force; the committed bank (and the flash) keep the previous image and the staged image is kept,
+/// so the same commit succeeds once the flash works again.
+#[test]
+fn schema_2_storage_failure_keeps_the_previous_image_and_the_staged_one() -> Result<(), String> {
+    let dir = tempfile::tempdir().map_err(|e| e.to_string())?;
+    // The flash file's directory does not exist yet: every write fails until it is created.
+    let flash_dir = dir.path().join("not-yet");
+    let flash = flash_dir.join("flash.bin");
+    let mut dev = Bench::new(2, Some(flash.clone()))?;
+    let factory = compassd_protocol::ParamImageV2::from_v1(*dev.sim.factory_image());
+    let new = v2_image(dev.sim.factory_image(), 5.0)?;
+    dev.ack(&Message::ParamDiscard)?;
+    for (id, bits) in (0u16..).zip(slots_v2(&new)) {
+        dev.ack(&Message::ParamSet(ParamSet {
+            id: ParamId(id),
+            value_bits: bits,
+        }))?;
+    }
+    let r = dev.commit(new.crc32c())?;
+    assert!(
+        matches!(r, Message::CommitDone(d)
+            if d.status == ErrorCode::StorageFailure && d.stored_crc == factory.crc32c()),
+        "{r:?}"
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&factory));
+    assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&new));
+    assert!(matches!(FlashStore::new(&flash).boot(), BootImage::Empty));
+    std::fs::create_dir(&flash_dir).map_err(|e| e.to_string())?;
+    let r = dev.commit(new.crc32c())?;
+    assert!(
+        matches!(r, Message::CommitDone(d) if d.status == ErrorCode::Ok && d.stored_crc == new.crc32c()),
+        "{r:?}"
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&new));
+    assert!(matches!(FlashStore::new(&flash).boot(),
+        BootImage::Valid { v2: Some(stored), .. } if *stored == new));
+    Ok(())
+}
+
+/// 5.6: the "no solution below half the sensitivity" rule is not a refusal. Each PARAM_SET is checked against
+/// its own slot's range only, so coefficients that put a denominator `1 + k_s·ΔT` at or below 0.5 over most
+/// of the temperature range (k_s,a,x = +0.02 about 100 °C: d ≤ 0.5 below 75 °C; k_s,m,z = −0.02: d = 0.5 at
+/// 125 °C) are ACKed, committed and read back bit for bit; the rule then acts on each sample (here at 25 °C:
+/// HEADING_VALID clear, FIELD_ANOMALY set).
+#[test]
+fn schema_2_temperature_guard_is_applied_per_sample_not_refused() -> Result<(), String> {
+    let mut dev = Bench::new(2, None)?;
+    let mut image = compassd_protocol::ParamImageV2::from_v1(*dev.sim.factory_image());
+    let e = |e: ErrorCode| format!("{e:?}");
+    image
+        .set(ParamId::TEMPERATURE_REFERENCE_C, 100.0)
+        .map_err(e)?;
+    image.set(ParamId::ACCEL_SCALE_TEMPCO_X, 0.02).map_err(e)?;
+    image
+        .set(ParamId(ParamId::MAG_SCALE_TEMPCO_X.0 + 2), -0.02)
+        .map_err(e)?;
+    image.v1.set_calibration_id(0x6A4D);
+    dev.write(&slots_v2(&image), image.crc32c())?;
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&image));
+    assert_eq!(dev.sim.committed_v2(), &image);
+    let start = Message::StreamControl(StreamControl {
+        command: StreamCommand::Start,
+        streams: StreamSet::SAMPLE | StreamSet::HEADING,
+        rate_hz: 0,
+    });
+    dev.ack(&start)?;
+    let frames = decode_all(&dev.sim.tick(1_000_000));
+    let mut headings = 0;
+    for f in &frames {
+        match &f.message {
+            // The simulator's module sits at 25 °C unless a scenario says otherwise.
+            Message::Sample(s) => {
+                assert!(s.valid_temperature_c().is_some_and(|t| t < 75.0), "{s:?}")
+            }
+            Message::Heading(h) => {
+                headings += 1;
+                assert!(!h.flags.contains(HeadingFlags::HEADING_VALID), "{h:?}");
+                assert!(h.flags.contains(HeadingFlags::FIELD_ANOMALY), "{h:?}");
+            }
+            _ => {}
+        }
+    }
+    assert!(headings > 0);
+    Ok(())
+}
+
+/// 5.2, 5.6 rule 2: a schema-1 module sent a whole v2 image refuses ids 26–38 with UNKNOWN_PARAM (its staged
+/// bank keeps the 26 slots it accepted, nothing more), refuses the 156-byte image's CRC with CRC_MISMATCH and
+/// keeps its committed image; after PARAM_DISCARD the image's first 26 slots with the 104-byte CRC (what a
+/// host writes to a v1 module) commit and read back.
+#[test]
+fn schema_1_device_refuses_a_v2_image_and_keeps_its_own() -> Result<(), String> {
+    let mut dev = Bench::new(1, None)?;
+    assert_eq!(dev.sim.device_info().param_count, 26);
+    let factory = *dev.sim.factory_image();
+    let previous = v2_image(&factory, 6.0)?.v1;
+    let v1_slots = |image: &ParamImage| -> Vec<u32> {
+        (0..26u16)
+            .map(|id| image.get_bits(ParamId(id)).unwrap_or(0))
+            .collect()
+    };
+    dev.write(&v1_slots(&previous), previous.crc32c())?;
+    assert_eq!(dev.bank(ParamBank::Committed)?, v1_slots(&previous));
+    let new = v2_image(&factory, 7.0)?;
+    assert_ne!(new.crc32c(), new.v1.crc32c());
+    dev.ack(&Message::ParamDiscard)?;
+    for (id, bits) in (0u16..).zip(slots_v2(&new)) {
+        let r = dev.set(id, bits)?;
+        if id < 26 {
+            assert!(matches!(r, Message::Ack(_)), "{id}: {r:?}");
+        } else {
+            assert!(
+                matches!(r, Message::Nak(k) if k.code == ErrorCode::UnknownParam),
+                "{id}: {r:?}"
+            );
+        }
+    }
+    assert_eq!(dev.bank(ParamBank::Staged)?, v1_slots(&new.v1));
+    for id in 26..39u16 {
+        for bank in [ParamBank::Staged, ParamBank::Committed] {
+            assert_eq!(dev.get(id, bank)?, Err(ErrorCode::UnknownParam), "{id}");
+        }
+    }
+    let r = dev.commit(new.crc32c())?;
+    assert!(
+        matches!(r, Message::Nak(k) if k.code == ErrorCode::CrcMismatch),
+        "{r:?}"
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, v1_slots(&previous));
+    assert_eq!(dev.bank(ParamBank::Staged)?, v1_slots(&new.v1));
+    dev.ack(&Message::ParamDiscard)?;
+    assert_eq!(dev.bank(ParamBank::Staged)?, v1_slots(&previous));
+    dev.write(&v1_slots(&new.v1), new.v1.crc32c())?;
+    assert_eq!(dev.bank(ParamBank::Committed)?, v1_slots(&new.v1));
+    assert_eq!(dev.sim.committed(), &new.v1);
+    Ok(())
+}
+
+/// Runs a host [`compassd_protocol::Client`] against the simulator until its write-back concludes.
+fn run_write_back(
+    sim: &mut Simulator,
+    client: &mut compassd_protocol::Client,
+) -> Option<compassd_protocol::WriteOutcome> {
+    let now = std::time::Instant::now();
+    for _ in 0..10_000 {
+        while let Some(bytes) = client.poll_transmit() {
+            let reply = sim.handle_bytes(&bytes);
+            client.handle_bytes(&reply, now);
+        }
+        while let Some(e) = client.poll_event() {
+            if let compassd_protocol::Event::WriteBack { outcome, .. } = e {
+                return Some(outcome);
+            }
+        }
+        if client.is_idle() {
+            break;
+        }
+    }
+    None
+}
+
+/// The host's write-back of a v2 image (`Client::write_back_v2`, what `write_image_v2` runs for a schema-2
+/// module) refused part-way by an out-of-range temperature slot: it reports the previous calibration in force
+/// with the refused slot, having discarded (staged = committed = previous, read over the wire); the next,
+/// correct image is then verified in force.
+#[test]
+fn host_write_back_v2_refused_part_way_reports_the_previous_image() -> Result<(), String> {
+    use compassd_protocol::{
+        Client, ParamImageV2, RequestError, WriteFailure, WriteOutcome, PARAM_IMAGE_LEN_V2,
+    };
+    let mut dev = Bench::new(2, None)?;
+    let factory = *dev.sim.factory_image();
+    let previous = v2_image(&factory, 8.0)?;
+    let mut client = Client::default();
+    client.write_back_v2(&previous, std::time::Instant::now());
+    assert_eq!(
+        run_write_back(&mut dev.sim, &mut client),
+        Some(WriteOutcome::NewInForce {
+            crc: previous.crc32c(),
+            calibration_id: previous.v1.calibration_id()
+        })
+    );
+    let new = v2_image(&factory, 9.0)?;
+    // The same image with slot 33 (k_s,m,x) just beyond 0.02 /°C; `from_bytes` does not validate.
+    let mut bytes: [u8; PARAM_IMAGE_LEN_V2] = new.to_bytes();
+    bytes[4 * 33..4 * 34].copy_from_slice(&beyond(0.02).to_le_bytes());
+    let bad = ParamImageV2::from_bytes(&bytes);
+    client.write_back_v2(&bad, std::time::Instant::now());
+    assert_eq!(
+        run_write_back(&mut dev.sim, &mut client),
+        Some(WriteOutcome::PreviousInForce {
+            crc: previous.crc32c(),
+            calibration_id: previous.v1.calibration_id(),
+            why: WriteFailure::Staging {
+                id: 33,
+                error: RequestError::Nak {
+                    code: ErrorCode::OutOfRange
+                }
+            }
+        })
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&previous));
+    assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&previous));
+    client.write_back_v2(&new, std::time::Instant::now());
+    assert_eq!(
+        run_write_back(&mut dev.sim, &mut client),
+        Some(WriteOutcome::NewInForce {
+            crc: new.crc32c(),
+            calibration_id: new.v1.calibration_id()
+        })
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&new));
+    assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&new));
+    Ok(())
+}
+
+/// To a schema-1 module the host must not run the 39-slot write-back (5.6 rules 1–2): if it does, the module
+/// refuses slot 26 of the baseline read and nothing is written or claimed (the outcome is "unknown", the
+/// banks are as before); the 26-slot write-back of the image's v1 part (what `write_image_v2` sends to a
+/// schema-1 module) is verified with the 104-byte CRC.
+#[test]
+fn host_write_back_to_a_schema_1_module_writes_only_the_v1_slots() -> Result<(), String> {
+    use compassd_protocol::{Client, WriteOutcome};
+    let mut dev = Bench::new(1, None)?;
+    let factory = *dev.sim.factory_image();
+    let v1_slots = |image: &ParamImage| -> Vec<u32> {
+        (0..26u16)
+            .map(|id| image.get_bits(ParamId(id)).unwrap_or(0))
+            .collect()
+    };
+    let new = v2_image(&factory, 10.0)?;
+    let mut client = Client::default();
+    client.write_back_v2(&new, std::time::Instant::now());
+    let outcome = run_write_back(&mut dev.sim, &mut client);
+    assert!(
+        matches!(outcome, Some(WriteOutcome::Unknown { .. })),
+        "{outcome:?}"
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, v1_slots(&factory));
+    assert_eq!(dev.bank(ParamBank::Staged)?, v1_slots(&factory));
+    client.write_back(new.v1, std::time::Instant::now());
+    assert_eq!(
+        run_write_back(&mut dev.sim, &mut client),
+        Some(WriteOutcome::NewInForce {
+            crc: new.v1.crc32c(),
+            calibration_id: new.v1.calibration_id()
+        })
+    );
+    assert_eq!(dev.bank(ParamBank::Committed)?, v1_slots(&new.v1));
     Ok(())
 }
