@@ -1227,8 +1227,18 @@ struct Bench {
 
 impl Bench {
     fn new(schema: u16, flash_path: Option<PathBuf>) -> Result<Self, String> {
+        Self::with(schema, "", "", flash_path)
+    }
+
+    /// With more `[device]` settings and more sections (e.g. `[faults]`).
+    fn with(
+        schema: u16,
+        device: &str,
+        sections: &str,
+        flash_path: Option<PathBuf>,
+    ) -> Result<Self, String> {
         let scenario = Scenario::from_toml_str(&format!(
-            "[device]\nparam_schema = {schema}\nautostart = false\n"
+            "[device]\nparam_schema = {schema}\nautostart = false\n{device}{sections}"
         ))
         .map_err(|e| e.to_string())?;
         let config = SimConfig {
@@ -1504,6 +1514,92 @@ fn schema_2_commit_with_a_wrong_crc_changes_neither_bank() -> Result<(), String>
     );
     assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&new));
     assert_eq!(dev.bank(ParamBank::Staged)?, slots_v2(&new));
+    Ok(())
+}
+
+/// 5.5: BUSY (injected at random on a third of the PARAM_SETs and half of the PARAM_COMMITs) and
+/// WRITE_PROTECTED are refusals like the others on a schema-2 device: a refused PARAM_SET leaves its slot's
+/// staged value as it was while the ACKed ones are staged, a refused commit changes neither bank, and the
+/// image staged through the refusals commits once accepted.
+#[test]
+fn schema_2_busy_and_write_protected_change_neither_bank() -> Result<(), String> {
+    let mut dev = Bench::with(
+        2,
+        "",
+        "[faults]\nnak_param_set = 0.3\nnak_commit = 0.5\n",
+        None,
+    )?;
+    let factory = compassd_protocol::ParamImageV2::from_v1(*dev.sim.factory_image());
+    let new = v2_image(dev.sim.factory_image(), 11.0)?;
+    let mut want_staged = slots_v2(&factory);
+    let (mut acked, mut busy) = (0, 0);
+    // Twice over the slots, so a slot refused the first time is staged the second.
+    for (id, bits) in (0u16..)
+        .zip(slots_v2(&new))
+        .chain((0u16..).zip(slots_v2(&new)))
+    {
+        match dev.set(id, bits)? {
+            Message::Ack(_) => {
+                want_staged[usize::from(id)] = bits;
+                acked += 1;
+            }
+            Message::Nak(n) if n.code == ErrorCode::Busy => busy += 1,
+            other => return Err(format!("PARAM_SET {id}: {other:?}")),
+        }
+        assert_eq!(dev.bank(ParamBank::Staged)?, want_staged, "after {id}");
+    }
+    assert!(acked > 39 && busy > 5, "{acked} ACKs, {busy} BUSY");
+    assert_eq!(dev.bank(ParamBank::Committed)?, slots_v2(&factory));
+    let staged = compassd_protocol::ParamImageV2::from_bytes(
+        &want_staged
+            .iter()
+            .flat_map(|b| b.to_le_bytes())
+            .collect::<Vec<u8>>()
+            .try_into()
+            .map_err(|_| "39 slots")?,
+    );
+    // Forty commits of the same image: before the first accepted one a BUSY leaves the factory image in
+    // force, after it the image (committing what is in force is allowed, a no-op write).
+    let (mut refused, mut in_force) = (0, false);
+    for _ in 0..40 {
+        match dev.commit(staged.crc32c())? {
+            Message::Nak(n) if n.code == ErrorCode::Busy => refused += 1,
+            Message::CommitDone(d) if d.status == ErrorCode::Ok => {
+                assert_eq!(d.stored_crc, staged.crc32c());
+                in_force = true;
+            }
+            other => return Err(format!("commit: {other:?}")),
+        }
+        let committed = if in_force {
+            want_staged.clone()
+        } else {
+            slots_v2(&factory)
+        };
+        assert_eq!(dev.bank(ParamBank::Committed)?, committed);
+        assert_eq!(dev.bank(ParamBank::Staged)?, want_staged);
+    }
+    assert!(in_force && refused > 5, "{refused} of 40 commits BUSY");
+    assert_eq!(dev.bank(ParamBank::Committed)?, want_staged);
+    assert_eq!(dev.sim.committed_v2(), &staged);
+
+    let mut dev = Bench::with(2, "write_protected = true\n", "", None)?;
+    for (id, bits) in (0u16..).zip(slots_v2(&new)) {
+        let r = dev.set(id, bits)?;
+        assert!(
+            matches!(r, Message::Nak(n) if n.code == ErrorCode::WriteProtected),
+            "{id}: {r:?}"
+        );
+    }
+    for crc in [new.crc32c(), factory.crc32c()] {
+        let r = dev.commit(crc)?;
+        assert!(
+            matches!(r, Message::Nak(n) if n.code == ErrorCode::WriteProtected),
+            "{r:?}"
+        );
+    }
+    for bank in [ParamBank::Staged, ParamBank::Committed] {
+        assert_eq!(dev.bank(bank)?, slots_v2(&factory));
+    }
     Ok(())
 }
 
