@@ -1690,10 +1690,10 @@ fn schema_2_temperature_guard_is_applied_per_sample_not_refused() -> Result<(), 
     Ok(())
 }
 
-/// 5.2, 5.6 rule 2: a schema-1 module sent a whole v2 image refuses ids 26–38 with UNKNOWN_PARAM (its staged
-/// bank keeps the 26 slots it accepted, nothing more), refuses the 156-byte image's CRC with CRC_MISMATCH and
-/// keeps its committed image; after PARAM_DISCARD the image's first 26 slots with the 104-byte CRC (what a
-/// host writes to a v1 module) commit and read back.
+/// 5.2, 5.6 rule 2: a schema-1 module sent a whole v2 image refuses ids 26–38 (and any id beyond) with
+/// UNKNOWN_PARAM (its staged bank keeps the 26 slots it accepted, nothing more), refuses the 156-byte image's
+/// CRC with CRC_MISMATCH and keeps its committed image; after PARAM_DISCARD the image's first 26 slots with
+/// the 104-byte CRC (what a host writes to a v1 module) commit and read back.
 #[test]
 fn schema_1_device_refuses_a_v2_image_and_keeps_its_own() -> Result<(), String> {
     let mut dev = Bench::new(1, None)?;
@@ -1721,8 +1721,16 @@ fn schema_1_device_refuses_a_v2_image_and_keeps_its_own() -> Result<(), String> 
             );
         }
     }
+    // Beyond the v2 count too.
+    for id in [39, 40, u16::MAX] {
+        let r = dev.set(id, 0)?;
+        assert!(
+            matches!(r, Message::Nak(k) if k.code == ErrorCode::UnknownParam),
+            "{id}: {r:?}"
+        );
+    }
     assert_eq!(dev.bank(ParamBank::Staged)?, v1_slots(&new.v1));
-    for id in 26..39u16 {
+    for id in (26..39u16).chain([39, u16::MAX]) {
         for bank in [ParamBank::Staged, ParamBank::Committed] {
             assert_eq!(dev.get(id, bank)?, Err(ErrorCode::UnknownParam), "{id}");
         }
