@@ -36,15 +36,6 @@ fn scenario(seed: u64, temperature_c: f64) -> Scenario {
 /// A calibration of the module of `scenario` from hand-held poses while a heater takes it from 0 to 40 °C
 /// (the truth model's samples, as the simulator streams them), through the pipeline `--calibrate` uses.
 fn calibrate_over_0_to_40_c(scenario: &Scenario, q: f64) -> CalibrationFile {
-    let refs = references(
-        &FieldSource {
-            field_ut: Some(q),
-            ..FieldSource::default()
-        },
-        "test: hand-held poses over 0-40 °C",
-    )
-    .unwrap();
-    let settings = pipeline_settings(&refs, &CalibrationConfig::default());
     let motion = MotionSettings {
         temperature_script: Some(TemperatureScript::Heater {
             start_c: 0.0,
@@ -53,6 +44,25 @@ fn calibrate_over_0_to_40_c(scenario: &Scenario, q: f64) -> CalibrationFile {
         }),
         ..MotionSettings::default()
     };
+    calibrate_hand_held(scenario, q, motion, "test: hand-held poses over 0-40 °C")
+}
+
+/// A calibration of the module of `scenario` from 48 hand-held poses under `motion`.
+fn calibrate_hand_held(
+    scenario: &Scenario,
+    q: f64,
+    motion: MotionSettings,
+    source: &str,
+) -> CalibrationFile {
+    let refs = references(
+        &FieldSource {
+            field_ut: Some(q),
+            ..FieldSource::default()
+        },
+        source,
+    )
+    .unwrap();
+    let settings = pipeline_settings(&refs, &CalibrationConfig::default());
     let mut detector = PoseDetector::new(DetectorSettings::default());
     for s in SampleStream::new(
         scenario.truth_module(),
@@ -295,5 +305,117 @@ fn health_stays_ok_over_a_60_c_warm_up() {
             states.contains("degraded") || states.contains("recalibration_suggested"),
             "judged without the temperature: {states:?}"
         );
+    });
+}
+
+/// Issue 14 §3 through the service, over two runs of it (a vehicle PC switched off in between): a schema-2
+/// module calibrated at 25 °C (the prior only), then hand-held while it warms from 0 °C to 50 °C, with
+/// `health.mode = "auto"`. The poses kept in the first run survive in the state directory; the service
+/// re-estimates the temperature coefficients, writes them with a verified write (the module's committed
+/// temperature slots read back as the new file's, the calibration id unchanged) and health never degrades. The
+/// model written beats the prior on the paper's turntable at 50 °C and −10 °C against the simulator's truth.
+#[test]
+fn the_service_re_estimates_the_temperature_model_over_days() {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let dir = tempfile::tempdir().unwrap();
+        let seed = 21;
+        let mut s = scenario(seed, 0.0);
+        s.device.param_schema = 2;
+        s.motion = MotionScript::HandHeld { poses: 400 };
+        s.motion_settings.temperature = Some(TemperatureScript::Heater {
+            start_c: 0.0,
+            end_c: 50.0,
+            rate_c_per_s: 0.15,
+        });
+        let sim = start_scenario(dir.path(), s, seed, 10.0).await;
+        let module = sim.scenario.truth_module();
+        let q = module.environment.field_ut;
+        let at_25 = MotionSettings {
+            temperature_c: 25.0,
+            ..MotionSettings::default()
+        };
+        let file = calibrate_hand_held(&sim.scenario, q, at_25, "test: hand-held poses at 25 °C");
+        let start = file.temperature_model().unwrap();
+        assert!(!start.any_fitted(), "one temperature: the prior only");
+        let (mut link, _events) = crate::common::connect(&sim);
+        link.device_info_compatible().await.unwrap();
+        write_image_v2(&mut link, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        link.close().await;
+        let state_dir = dir.path().join("state");
+        let mut config = Config::default();
+        config.service.state_dir = state_dir.clone();
+        config.location.field_ut = Some(q);
+        config.health.mode = compassd_config::HealthMode::Auto;
+        config.health.min_interval_s = 60.0;
+        StateDir::open(&state_dir).unwrap().save(&file).unwrap();
+        // Day 1: 0 → 18 °C (120 s of device time), then the service stops.
+        let day1 = serve(&sim, config.clone(), |l| l.last().is_some_and(|l| l.t >= 120.0)).await;
+        let kept = std::fs::read_to_string(state_dir.join("temperature_poses.csv")).unwrap();
+        assert!(
+            kept.starts_with(&format!("# calibration {}\n", file.id)),
+            "{}",
+            kept.lines().next().unwrap_or("")
+        );
+        let kept_day1 = kept.lines().count() - 2;
+        assert!(kept_day1 >= 10, "{kept_day1} poses kept on day 1");
+        // Day 2: the service starts again, on to 50 °C (device time 340 s).
+        let day2 = serve(&sim, config, |l| l.last().is_some_and(|l| l.t >= 340.0)).await;
+        let states: std::collections::BTreeSet<&str> = day1
+            .iter()
+            .chain(&day2)
+            .map(|l| l.health.as_str())
+            .collect();
+        assert!(
+            !states.contains("degraded") && !states.contains("recalibration_suggested"),
+            "{states:?}"
+        );
+        let end = StateDir::open(&state_dir).unwrap().current().unwrap();
+        assert_eq!(end.id, file.id, "the 24 parameters are unchanged");
+        assert_eq!(end.conditions.source, "compassd run (automatic)");
+        let model = end.temperature_model().unwrap();
+        assert!(model.any_fitted(), "no coefficient re-estimated");
+        // The module holds the new model: its committed temperature slots are the new file's, bit for bit.
+        let (mut link, _events) = crate::common::connect(&sim);
+        link.device_info_compatible().await.unwrap();
+        let want = end.device_image_v2().unwrap();
+        for id in (compassd_protocol::PARAM_COUNT as u16..compassd_protocol::PARAM_COUNT_V2 as u16)
+            .map(compassd_protocol::ParamId)
+        {
+            let bits = link
+                .param_get(id, compassd_protocol::ParamBank::Committed)
+                .await
+                .unwrap();
+            assert_eq!(Some(bits), want.get_bits(id), "slot {}", id.0);
+        }
+        link.close().await;
+        sim.shutdown.cancel();
+        let _ = sim.handle.join().await;
+        let base = end.corrector();
+        for t in [-10.0, 50.0] {
+            let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
+            let before = start.corrector_at(&base, t).unwrap();
+            let after = model.corrector_at(&base, t).unwrap();
+            let e = compassd_model::evaluate::turntable_station_errors_at_deg(
+                &module,
+                &[&truth, &before, &after],
+                5,
+                t,
+            );
+            let rms = |v: &[f64]| compassd_model::evaluate::rms(v);
+            let (et, eb, ea) = (rms(&e[0]), rms(&e[1]), rms(&e[2]));
+            eprintln!(
+                "{t} °C: true parameters {et:.3}°, prior only {eb:.3}°, re-estimated by the service {ea:.3}° \
+                 ({kept_day1} poses kept on day 1, model range {:.1} to {:.1} °C)",
+                model.range_c.0,
+                model.range_c.1
+            );
+            assert!(ea < 0.5 * eb, "{t} °C: {ea:.3}° vs prior {eb:.3}°");
+        }
     });
 }
