@@ -26,6 +26,7 @@ pub mod robust;
 pub mod scalar;
 pub mod setreset;
 pub mod temperature;
+pub mod temperature_error;
 pub mod triad;
 #[cfg(feature = "truth")]
 pub mod truth;
