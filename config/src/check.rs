@@ -359,6 +359,13 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
         );
     }
 
+    let [low, high] = k.operating_range_c;
+    let (min, max) = crate::schema::OPERATING_RANGE_LIMITS_C;
+    let within = |t: f64| t >= min && t <= max;
+    if !(within(low) && within(high) && low < high) {
+        c.expected("calibration.operating_range_c", format!("[{low}, {high}]"));
+    }
+
     let h = &config.health;
     c.ranges(h);
 

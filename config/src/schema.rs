@@ -57,6 +57,7 @@ impl AsNumber for HealthMode {}
 impl AsNumber for LocationSource {}
 impl AsNumber for SocketAddr {}
 impl AsNumber for LogFormat {}
+impl AsNumber for [f64; 2] {}
 
 /// What the generic checks know of a `[table]` (implemented by [`section!`]).
 pub(crate) trait Section {
@@ -280,8 +281,19 @@ section! {
         prior_accel_bias_tempco_mg_per_c: f64 = 0.0, Rule::Float { min: -10.0, max: 10.0 };
         /// 1σ of that prior, mg per °C.
         prior_accel_bias_tempco_sigma_mg_per_c: f64 = 0.5, Rule::Float { min: 0.001, max: 10.0 };
+        /// The temperatures the module will see in use, °C, the lower first: a calibration also reports the
+        /// heading error its temperature model's uncertainty leaves at both ends (information only, no gate).
+        #[serde(with = "two_numbers")]
+        operating_range_c: [f64; 2] = [-30.0, 70.0], Rule::Text(OPERATING_RANGE_RULE);
     }
 }
+
+/// What `calibration.operating_range_c` accepts (checked in `check.rs`: the bounds are [`OPERATING_RANGE_LIMITS_C`]).
+pub(crate) const OPERATING_RANGE_RULE: &str =
+    "two temperatures in °C, the lower first, each between -100 and 200, such as [-30.0, 70.0]";
+
+/// The lowest and highest temperature `calibration.operating_range_c` accepts, °C: beyond any first-order model.
+pub(crate) const OPERATING_RANGE_LIMITS_C: (f64, f64) = (-100.0, 200.0);
 
 /// What the health monitor does when the calibration looks stale.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -437,6 +449,21 @@ mod opt_addr {
         text.parse()
             .map(Some)
             .map_err(|_| D::Error::custom("invalid socket address"))
+    }
+}
+
+/// `[f64; 2]` as an array of exactly two numbers (serde's own would take the first two of a longer one).
+mod two_numbers {
+    use serde::{de::Error as _, Deserialize, Deserializer, Serialize, Serializer};
+
+    pub(super) fn serialize<S: Serializer>(v: &[f64; 2], s: S) -> Result<S::Ok, S::Error> {
+        v.serialize(s)
+    }
+
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        <[f64; 2]>::try_from(v.as_slice())
+            .map_err(|_| D::Error::custom(format!("expected two numbers, found {}", v.len())))
     }
 }
 

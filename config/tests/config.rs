@@ -127,6 +127,7 @@ fn default_toml_mentions_every_key() {
         "min_poses",
         "timeout_s",
         "dry_run",
+        "operating_range_c",
         "mode",
         "field_residual_warn_pct",
         "dip_warn_deg",
@@ -625,6 +626,45 @@ fn range_errors() {
         2,
         16,
     );
+}
+
+#[test]
+fn operating_range_is_two_ordered_temperatures() {
+    let c = parse("[calibration]\noperating_range_c = [-40, 85.5]\n").unwrap();
+    assert_eq!(c.calibration.operating_range_c, [-40.0, 85.5]);
+    assert_eq!(
+        Config::default().calibration.operating_range_c,
+        [-30.0, 70.0]
+    );
+    for bad in [
+        "[70.0, -30.0]",
+        "[10.0, 10.0]",
+        "[-150.0, 70.0]",
+        "[-30.0, 250.0]",
+        "[nan, 70.0]",
+    ] {
+        let e = assert_err(
+            &format!("[calibration]\noperating_range_c = {bad}\n"),
+            "calibration.operating_range_c",
+            ErrorKind::Invalid,
+            2,
+            21,
+        );
+        assert!(
+            e.message
+                .starts_with("expected two temperatures in °C, the lower first"),
+            "{e}"
+        );
+    }
+    for bad in ["[-30.0]", "\"cold\"", "[-30.0, 70.0, 90.0]"] {
+        assert_err(
+            &format!("[calibration]\noperating_range_c = {bad}\n"),
+            "calibration.operating_range_c",
+            ErrorKind::WrongType,
+            2,
+            21,
+        );
+    }
 }
 
 #[test]
