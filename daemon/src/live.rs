@@ -137,6 +137,24 @@ pub struct LiveOutcome {
     pub device: DeviceInfo,
 }
 
+impl LiveOutcome {
+    /// The final summary `--calibrate` prints: [`crate::offline::summary`] of this calibration (the samples
+    /// received as its rows), with the heading error the temperature model's uncertainty leaves at the ends of
+    /// the calibrated range and of `operating_range_c` (°C).
+    pub fn summary(&self, operating_range_c: [f64; 2]) -> String {
+        let o = crate::offline::CalibrateOutcome {
+            file: self.file.clone(),
+            calibration: self.calibration.clone(),
+            failed_gates: Vec::new(),
+            rows: self.samples,
+            duration_s: self.elapsed_s,
+            duplicates: self.detector.duplicates,
+            moving: self.detector.moving,
+        };
+        crate::offline::summary(&o, operating_range_c)
+    }
+}
+
 struct ProgressLine {
     terminal: bool,
 }
@@ -330,10 +348,14 @@ pub async fn calibrate_live(
         source: Box::new(e),
     })?;
     write_atomic(&cal_path, text.as_bytes())?;
-    let json = serde_json::to_string_pretty(&file).map_err(|e| LiveError::Serialize {
-        what: "quality report",
-        source: Box::new(e),
-    })?;
+    // The file as JSON, with the heading error the temperature model's uncertainty leaves over the operating
+    // range (information only).
+    let json = crate::offline::quality_json(&file, opts.calibration.operating_range_c)
+        .and_then(|v| serde_json::to_string_pretty(&v))
+        .map_err(|e| LiveError::Serialize {
+            what: "quality report",
+            source: Box::new(e),
+        })?;
     write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())?;
 
     let elapsed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
@@ -368,4 +390,79 @@ pub async fn calibrate_live(
         }
     }
     Ok(outcome)
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use compassd_protocol::{FirmwareVersion, Version};
+
+    /// The live final summary of a calibration at one temperature (the shipped hand-held recording, 25 °C, so
+    /// the temperature model is the prior only): the figure at −30 °C with its unit, far above the 0.00° at the
+    /// reference, and the advice.
+    #[test]
+    fn the_final_summary_gives_the_temperature_models_heading_error_over_the_operating_range() {
+        let input = std::path::Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../examples/handheld.csv"
+        ));
+        let source = FieldSource {
+            field_ut: Some(50.0),
+            ..Default::default()
+        };
+        let o = crate::offline::calibrate_recording(input, &source).unwrap();
+        let outcome = LiveOutcome {
+            file: o.file,
+            calibration: o.calibration,
+            stop_rule_met: true,
+            detector: compassd_model::pose::DetectorStats::default(),
+            write: None,
+            elapsed_s: o.duration_s,
+            samples: o.rows,
+            device: DeviceInfo {
+                model: DeviceInfo::model_field("test"),
+                serial: 1,
+                firmware: FirmwareVersion {
+                    major: 1,
+                    minor: 0,
+                    patch: 0,
+                },
+                protocol_version: Version::CURRENT,
+                accel_counts_per_ms2: 1670.0,
+                mag_counts_per_ut: 15.0,
+                param_schema_version: 1,
+                param_count: 0,
+                supported_rates: None,
+            },
+        };
+        let t = crate::offline::TemperatureHeadingErrors::of(&outcome.file, [-30.0, 70.0]).unwrap();
+        assert!(t.prior_only);
+        let fig = |c: f64| {
+            t.at.iter()
+                .find(|(tc, _)| (tc - c).abs() < 0.05)
+                .map(|(_, r)| r.clone().unwrap())
+                .unwrap()
+        };
+        let (cold, reference) = (fig(-30.0), fig(25.0));
+        assert!(
+            cold.rms_deg > 0.5 && reference.rms_deg < 0.01,
+            "{cold:?} {reference:?}"
+        );
+        assert!(cold.rms_deg > 100.0 * reference.rms_deg.max(1e-4));
+        let text = outcome.summary([-30.0, 70.0]);
+        for want in [
+            "predicted heading error from the temperature model's uncertainty (1σ".to_owned(),
+            format!("{:.2}° at -30.0 °C (extrapolated)", cold.rms_deg),
+            format!("{:.2}° at 25.0 °C,", reference.rms_deg),
+            format!("{:.2}° at 70.0 °C (extrapolated)", fig(70.0).rms_deg),
+            "prior only: calibrate over a wider temperature span to reduce it".to_owned(),
+        ] {
+            assert!(text.contains(&want), "{want:?} not in\n{text}");
+        }
+        // The configured range, not a fixed one.
+        assert!(outcome
+            .summary([-10.0, 40.0])
+            .contains("° at -10.0 °C (extrapolated)"));
+    }
 }

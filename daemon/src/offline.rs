@@ -9,6 +9,10 @@ use compassd_config::CalibrationConfig;
 use compassd_model::calibrate::{Calibration, CalibrationError};
 use compassd_model::pipeline::{Calibrator, GateFailure, Missing};
 use compassd_model::pose::PoseEvent;
+use compassd_model::temperature_error::{
+    heading_error_at, report_temperatures_c, HeadingGeometry, TemperatureHeadingError,
+    TemperatureHeadingErrorError, HEADINGS, TILT_DEG,
+};
 use thiserror::Error;
 
 use crate::calfile::CalibrationFile;
@@ -216,8 +220,120 @@ pub fn calibrate_recording_with(
     })
 }
 
-/// A human-readable summary of a calibration, every number with its unit.
-pub fn summary(o: &CalibrateOutcome) -> String {
+/// The predicted heading error (1σ) the temperature model's own uncertainty leaves, at the temperatures a
+/// calibration is reported at ([`report_temperatures_c`]: the calibrated range's ends and the operating range's,
+/// `[calibration] operating_range_c`). Information only: no gate depends on it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TemperatureHeadingErrors {
+    /// No coefficient was fitted: every figure is the prior's uncertainty alone.
+    pub prior_only: bool,
+    /// Per temperature (°C, ascending), the figure or why there is none there.
+    pub at: Vec<(
+        f64,
+        Result<TemperatureHeadingError, TemperatureHeadingErrorError>,
+    )>,
+}
+
+impl TemperatureHeadingErrors {
+    /// The figures of a calibration file (its corrector, installation layer included, `Q` values and dip), at
+    /// the ends of its calibrated range and of `operating_range_c`; `None` when it has no temperature model.
+    pub fn of(file: &CalibrationFile, operating_range_c: [f64; 2]) -> Option<Self> {
+        let model = file.temperature_model()?;
+        let geometry = HeadingGeometry {
+            gravity_mps2: file.quality.accel.reference,
+            field: file.quality.mag.reference,
+            dip_deg: file.alignment.dip_deg,
+        };
+        let base = file.corrector();
+        let at = report_temperatures_c(&model, (operating_range_c[0], operating_range_c[1]))
+            .into_iter()
+            .map(|t| (t, heading_error_at(&base, &model, &geometry, t)))
+            .collect();
+        Some(Self {
+            prior_only: !model.any_fitted(),
+            at,
+        })
+    }
+
+    /// One line for the summaries: `predicted heading error from the temperature model's uncertainty (1σ, …):
+    /// 0.00° at 25.0 °C, 3.14° at -30.0 °C (extrapolated), …`.
+    pub fn line(&self) -> String {
+        let figures: Vec<String> = self
+            .at
+            .iter()
+            .map(|(t, r)| match r {
+                Ok(e) => format!(
+                    "{:.2}° at {t:.1} °C{}",
+                    e.rms_deg,
+                    if e.extrapolated {
+                        " (extrapolated)"
+                    } else {
+                        ""
+                    }
+                ),
+                Err(e) => format!("none at {t:.1} °C ({e})"),
+            })
+            .collect();
+        format!(
+            "predicted heading error from the temperature model's uncertainty (1σ, RMS over {HEADINGS} headings \
+             level and ±{TILT_DEG:.0}° tilt): {}{}\n",
+            figures.join(", "),
+            if self.prior_only {
+                "; prior only: calibrate over a wider temperature span to reduce it"
+            } else {
+                ""
+            }
+        )
+    }
+
+    /// The JSON object of `compassd calibrate --json` and `quality.json` (`temperature_heading_error`).
+    pub fn json(&self) -> serde_json::Value {
+        let at: Vec<serde_json::Value> = self
+            .at
+            .iter()
+            .map(|(t, r)| match r {
+                Ok(e) => serde_json::json!({
+                    "temperature_c": t,
+                    "heading_error_deg": e.rms_deg,
+                    "level_heading_error_deg": e.level_rms_deg,
+                    "max_heading_error_deg": e.max_deg,
+                    "extrapolated": e.extrapolated,
+                }),
+                Err(e) => serde_json::json!({ "temperature_c": t, "error": e.to_string() }),
+            })
+            .collect();
+        serde_json::json!({
+            "basis": format!(
+                "1σ from the temperature coefficients' 1σ, RMS over {HEADINGS} headings level and ±{TILT_DEG:.0}° \
+                 of pitch and of roll; the calibration's own error at the reference temperature is \
+                 quality.predicted_heading_error_deg"
+            ),
+            "prior_only": self.prior_only,
+            "at": at,
+        })
+    }
+}
+
+/// The calibration file as JSON with [`TemperatureHeadingErrors::json`] added as `temperature_heading_error`
+/// (when it has a temperature model): what `compassd calibrate --json` prints and `--calibrate` saves as
+/// `quality.json`.
+pub fn quality_json(
+    file: &CalibrationFile,
+    operating_range_c: [f64; 2],
+) -> Result<serde_json::Value, serde_json::Error> {
+    let mut v = serde_json::to_value(file)?;
+    if let (Some(t), Some(obj)) = (
+        TemperatureHeadingErrors::of(file, operating_range_c),
+        v.as_object_mut(),
+    ) {
+        obj.insert("temperature_heading_error".into(), t.json());
+    }
+    Ok(v)
+}
+
+/// A human-readable summary of a calibration, every number with its unit; with a temperature model, the heading
+/// error its uncertainty leaves at the ends of the calibrated range and of `operating_range_c` (°C).
+pub fn summary(o: &CalibrateOutcome, operating_range_c: [f64; 2]) -> String {
     use std::fmt::Write as _;
     let c = &o.calibration;
     let f = &o.file;
@@ -318,6 +434,9 @@ pub fn summary(o: &CalibrateOutcome) -> String {
     );
     if let Some(t) = &c.temperature {
         s.push_str(&temperature_summary(t, c));
+    }
+    if let Some(t) = TemperatureHeadingErrors::of(f, operating_range_c) {
+        s.push_str(&t.line());
     }
     for r in &c.rejected {
         let _ = writeln!(
@@ -579,4 +698,91 @@ pub(crate) fn example_calibration() -> crate::calfile::CalibrationFile {
         ..Default::default()
     };
     calibrate_recording(input, &source).unwrap().file
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    fn handheld() -> CalibrateOutcome {
+        let input = Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../examples/handheld.csv"
+        ));
+        let source = FieldSource {
+            field_ut: Some(50.0),
+            ..Default::default()
+        };
+        calibrate_recording(input, &source).unwrap()
+    }
+
+    /// `compassd calibrate` of the shipped hand-held recording (every pose at 25 °C: the prior only): the text
+    /// summary gives the heading error the temperature model leaves at 25 °C and at both ends of the operating
+    /// range, in degrees, much larger at −30 °C than at the reference.
+    #[test]
+    fn the_text_summary_gives_the_temperature_models_heading_error() {
+        let o = handheld();
+        let model = o.calibration.temperature.unwrap();
+        assert!(!model.any_fitted());
+        let t = TemperatureHeadingErrors::of(&o.file, [-30.0, 70.0]).unwrap();
+        let temps: Vec<f64> = t.at.iter().map(|(t, _)| *t).collect();
+        assert_eq!(temps.len(), 3, "{temps:?}");
+        assert!(
+            (temps[1] - model.reference_c).abs() < 0.1 && temps[0] == -30.0 && temps[2] == 70.0
+        );
+        let figures: Vec<TemperatureHeadingError> =
+            t.at.iter().map(|(_, r)| r.clone().unwrap()).collect();
+        assert!(figures[0].rms_deg > 0.5, "{figures:?}");
+        assert!(
+            figures[1].rms_deg < 0.01 && !figures[1].extrapolated,
+            "{figures:?}"
+        );
+        assert!(figures[0].extrapolated && figures[2].extrapolated);
+        let text = summary(&o, [-30.0, 70.0]);
+        let line = text
+            .lines()
+            .find(|l| {
+                l.starts_with("predicted heading error from the temperature model's uncertainty")
+            })
+            .unwrap();
+        assert!(
+            line.contains(&format!(
+                "{:.2}° at -30.0 °C (extrapolated)",
+                figures[0].rms_deg
+            )) && line.contains(&format!(
+                "{:.2}° at {:.1} °C,",
+                figures[1].rms_deg, temps[1]
+            )) && line.contains(&format!(
+                "{:.2}° at 70.0 °C (extrapolated)",
+                figures[2].rms_deg
+            )) && line
+                .ends_with("prior only: calibrate over a wider temperature span to reduce it"),
+            "{line}"
+        );
+    }
+
+    /// `compassd calibrate --json`: the same figures under `temperature_heading_error`, units in the names.
+    #[test]
+    fn the_json_report_gives_the_temperature_models_heading_error() {
+        let o = handheld();
+        let v = quality_json(&o.file, [-30.0, 70.0]).unwrap();
+        let t = &v["temperature_heading_error"];
+        assert_eq!(t["prior_only"], serde_json::json!(true));
+        let at = t["at"].as_array().unwrap();
+        assert_eq!(at.len(), 3);
+        let cold = &at[0];
+        assert_eq!(cold["temperature_c"].as_f64(), Some(-30.0));
+        assert_eq!(cold["extrapolated"], serde_json::json!(true));
+        let cold_deg = cold["heading_error_deg"].as_f64().unwrap();
+        let reference_deg = at[1]["heading_error_deg"].as_f64().unwrap();
+        assert!(cold_deg > 0.5 && reference_deg < 0.01, "{t}");
+        assert_eq!(at[1]["extrapolated"], serde_json::json!(false));
+        for key in ["level_heading_error_deg", "max_heading_error_deg"] {
+            assert!(cold[key].as_f64().unwrap() > 0.0, "{key}");
+        }
+        // The file's own fields are all still there.
+        assert_eq!(v["id"], serde_json::json!(o.file.id));
+        assert!(v["temperature"].is_object());
+    }
 }

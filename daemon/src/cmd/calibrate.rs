@@ -6,7 +6,7 @@ use compassd_config::CalibrationConfig;
 
 use crate::calfile::FailedGate;
 use crate::calsetup::{write_atomic, FieldSource};
-use crate::offline::{calibrate_recording_with, summary, OfflineError};
+use crate::offline::{calibrate_recording_with, quality_json, summary, OfflineError};
 
 /// Options of `compassd calibrate`.
 #[derive(Debug, Clone, PartialEq)]
@@ -35,9 +35,10 @@ pub(crate) fn calibrate_file(a: &CalibrateOptions) -> anyhow::Result<()> {
         .map(FailedGate::from_gate)
         .collect();
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&outcome.file)?);
+        let json = quality_json(&outcome.file, a.calibration.operating_range_c)?;
+        println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
-        print!("{}", summary(&outcome));
+        print!("{}", summary(&outcome, a.calibration.operating_range_c));
     }
     if !outcome.failed_gates.is_empty() && !a.force {
         return Err(OfflineError::GatesFailed {

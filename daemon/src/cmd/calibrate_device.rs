@@ -81,23 +81,14 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
             Err(e) => return Err(e.into()),
         };
     let wall_s = started.elapsed().as_secs_f64();
-    let summary = crate::offline::CalibrateOutcome {
-        file: outcome.file.clone(),
-        calibration: outcome.calibration.clone(),
-        failed_gates: Vec::new(),
-        rows: outcome.samples,
-        duration_s: outcome.elapsed_s,
-        duplicates: outcome.detector.duplicates,
-        moving: outcome.detector.moving,
-    };
-    print!("{}", crate::offline::summary(&summary));
+    print!("{}", outcome.summary(opts.calibration.operating_range_c));
     let report = crate::report::ReportOptions {
         calibration: opts.output_dir.join("calibration.toml"),
         input: opts.output_dir.join("raw.csv"),
         turntable: None,
         output: opts.output_dir.join("report.html"),
     };
-    match crate::report::write_report(&report) {
+    match crate::report::write_report_in(&report, opts.calibration.operating_range_c) {
         Ok(_) => println!("report written to {}", report.output.display()),
         Err(e) => eprintln!("warning: the HTML report could not be written: {e}"),
     }

@@ -9,6 +9,8 @@ use super::plots::{self, legend_marker, Marker, Projection};
 use super::turntable::{evaluate_turntable, TurntableStation};
 use super::{classify, PoseClass, RawPoint, ReportError, HOLD_OUT_EVERY, MAX_PLOTTED_SAMPLES};
 use crate::calfile::{CalibrationFile, TriadSection};
+use crate::offline::TemperatureHeadingErrors;
+use compassd_model::temperature_error::{HEADINGS, TILT_DEG};
 
 const CSS: &str = r#"
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, Helvetica, Arial, sans-serif; margin: 0 auto;
@@ -680,7 +682,9 @@ fn temperature_section(
     poses: &[Pose],
     base: &compassd_model::calibrate::Corrector,
     (ua, um): (&str, &str),
+    operating_range_c: [f64; 2],
 ) -> Result<Markup, ReportError> {
+    let heading = TemperatureHeadingErrors::of(cal, operating_range_c);
     let (qa, qm) = (cal.quality.accel.reference, cal.quality.mag.reference);
     let points = |accel: bool| -> Vec<(f64, f64, f64)> {
         poses
@@ -755,6 +759,35 @@ fn temperature_section(
                     }
                 }
             }
+            @if let Some(h) = &heading {
+                h3 { "Heading error from the temperature model's uncertainty" }
+                p {
+                    "Predicted 1σ heading error that the coefficients' own 1σ (fitted or prior) leaves at each \
+                     temperature, RMS over " (HEADINGS) " headings at level and ±" (TILT_DEG) "° of pitch and of \
+                     roll; it is zero at the reference temperature and adds to the calibration's own figure \
+                     there. Information only: no gate depends on it."
+                    @if h.prior_only {
+                        " " b.note { "Prior only: calibrate over a wider temperature span to reduce it." }
+                    }
+                }
+                table #temperature-heading-error {
+                    tr { th { "temperature" } th { "heading error (1σ), RMS" } th { "level only" } th { "largest" } th { "" } }
+                    @for (k, (t, r)) in h.at.iter().enumerate() {
+                        tr {
+                            (num_unit(&format!("temperature.heading_error.{k}.temperature_c"), *t, 1, "°C"))
+                            @match r {
+                                Ok(e) => {
+                                    (num_unit(&format!("temperature.heading_error.{k}.heading_error_deg"), e.rms_deg, 2, "°"))
+                                    (num_unit(&format!("temperature.heading_error.{k}.level_heading_error_deg"), e.level_rms_deg, 2, "°"))
+                                    (num_unit(&format!("temperature.heading_error.{k}.max_heading_error_deg"), e.max_deg, 2, "°"))
+                                    td { @if e.extrapolated { "extrapolated (outside the calibrated range)" } @else { "within the calibrated range" } }
+                                }
+                                Err(e) => { td colspan="4" { "none: " (e.to_string()) } }
+                            }
+                        }
+                    }
+                }
+            }
             div.grid { (PreEscaped(&charts[0])) (PreEscaped(&charts[1])) }
         }
     })
@@ -774,6 +807,7 @@ pub(super) fn render(
     poses: &[Pose],
     samples: &[RawPoint],
     turntable: Option<&[TurntableStation]>,
+    operating_range_c: [f64; 2],
 ) -> Result<String, ReportError> {
     // The panels show the module layer, the one these poses calibrated (an installation layer is its own section);
     // with a temperature model, each pose is corrected at its own temperature (the samples at the reference).
@@ -935,7 +969,7 @@ pub(super) fn render(
         .transpose()?;
     let temperature = model
         .as_ref()
-        .map(|m| temperature_section(cal, m, poses, &corrector, (ua, um)))
+        .map(|m| temperature_section(cal, m, poses, &corrector, (ua, um), operating_range_c))
         .transpose()?;
 
     let page = html! {

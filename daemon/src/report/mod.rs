@@ -261,8 +261,21 @@ fn error_chain(e: &dyn std::error::Error) -> String {
     text
 }
 
-/// Reads the inputs, renders the report and writes it atomically.
+/// [`write_report_in`] with the default operating range (`[calibration] operating_range_c`).
 pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
+    write_report_in(
+        opts,
+        compassd_config::CalibrationConfig::default().operating_range_c,
+    )
+}
+
+/// Reads the inputs, renders the report and writes it atomically; the temperature section gives the heading
+/// error the temperature model's uncertainty leaves at the ends of the calibrated range and of
+/// `operating_range_c` (°C).
+pub(crate) fn write_report_in(
+    opts: &ReportOptions,
+    operating_range_c: [f64; 2],
+) -> Result<ReportSummary, ReportError> {
     let cal = load_calibration(&opts.calibration).map_err(|e| ReportError::Calibration {
         path: opts.calibration.clone(),
         reason: match e {
@@ -298,6 +311,7 @@ pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> 
         &recording.poses,
         &recording.samples,
         stations.as_deref(),
+        operating_range_c,
     )?;
     write_atomic(&opts.output, html.as_bytes()).map_err(|e| ReportError::Output {
         path: opts.output.clone(),
@@ -363,8 +377,9 @@ pub(crate) fn render_report(
     poses: &[Pose],
     samples: &[RawPoint],
     turntable: Option<&[TurntableStation]>,
+    operating_range_c: [f64; 2],
 ) -> Result<String, ReportError> {
     let stride = samples.len().div_ceil(MAX_PLOTTED_SAMPLES).max(1);
     let thinned: Vec<RawPoint> = samples.iter().step_by(stride).copied().collect();
-    html::render(cal, poses, &thinned, turntable)
+    html::render(cal, poses, &thinned, turntable, operating_range_c)
 }

@@ -297,8 +297,8 @@ fn no_turntable_panel_without_a_turntable_and_render_is_pure() {
     let rec = read_recording(&fx.raw).unwrap();
     assert_eq!(rec.poses.len(), fx.cal.conditions.poses_total);
     assert!(rec.samples.len() <= MAX_PLOTTED_SAMPLES);
-    let a = render_report(&fx.cal, &rec.poses, &rec.samples, None).unwrap();
-    let b = render_report(&fx.cal, &rec.poses, &rec.samples, None).unwrap();
+    let a = render_report(&fx.cal, &rec.poses, &rec.samples, None, [-30.0, 70.0]).unwrap();
+    let b = render_report(&fx.cal, &rec.poses, &rec.samples, None, [-30.0, 70.0]).unwrap();
     assert_eq!(a, b);
     assert!(!a.contains("id=\"turntable\""));
     assert!(a.contains("<section id=\"parameters\">"));
@@ -468,7 +468,14 @@ fn temperature_section_shows_the_range_and_the_residuals_before_and_after() {
     let t = outcome.file.temperature.clone().unwrap();
     assert!(t.range_c[0] < 8.0 && t.range_c[1] > 40.0, "{:?}", t.range_c);
     let recording = read_recording(&raw).unwrap();
-    let html = render_report(&outcome.file, &recording.poses, &recording.samples, None).unwrap();
+    let html = render_report(
+        &outcome.file,
+        &recording.poses,
+        &recording.samples,
+        None,
+        [-30.0, 70.0],
+    )
+    .unwrap();
     let sec = section(&html, "temperature");
     let v = values(sec);
     assert!((one(&v, "temperature.range_low_c") - t.range_c[0]).abs() < 1e-9);
@@ -480,4 +487,34 @@ fn temperature_section_shows_the_range_and_the_residuals_before_and_after() {
     // After the model the per-pose residuals (the residual panels) are at the noise level.
     let rms = outcome.calibration.mag.quality.rms_residual_pct;
     assert!(rms < 0.1, "magnetometer RMS residual {rms} % of Q");
+}
+
+/// A calibration at one temperature (the fixture's poses are all at 25 °C: the prior only): the temperature
+/// section tabulates the heading error the model's uncertainty leaves, in degrees at each temperature in °C,
+/// much larger at −30 °C than at the reference, and says what would reduce it.
+#[test]
+fn temperature_section_gives_the_heading_error_of_the_models_uncertainty() {
+    let fx = fixture();
+    let model = fx.cal.temperature_model().unwrap();
+    assert!(!model.any_fitted());
+    let recording = read_recording(&fx.raw).unwrap();
+    let html = render_report(
+        &fx.cal,
+        &recording.poses,
+        &recording.samples,
+        None,
+        [-30.0, 70.0],
+    )
+    .unwrap();
+    let sec = section(&html, "temperature");
+    let v = values(sec);
+    assert_eq!(one(&v, "temperature.heading_error.0.temperature_c"), -30.0);
+    assert!((one(&v, "temperature.heading_error.1.temperature_c") - model.reference_c).abs() < 0.1);
+    assert_eq!(one(&v, "temperature.heading_error.2.temperature_c"), 70.0);
+    let cold = one(&v, "temperature.heading_error.0.heading_error_deg");
+    let reference = one(&v, "temperature.heading_error.1.heading_error_deg");
+    assert!(cold > 0.5 && reference < 0.01, "{cold} {reference}");
+    assert!(sec.contains(&format!("{cold:.2} °")) && sec.contains("-30.0 °C"));
+    assert!(sec.contains("extrapolated (outside the calibrated range)"));
+    assert!(sec.contains("Prior only: calibrate over a wider temperature span to reduce it."));
 }
