@@ -764,8 +764,8 @@ fn temperature_section(
                 p {
                     "Predicted 1σ heading error that the coefficients' own 1σ (fitted or prior) leaves at each \
                      temperature, RMS over " (HEADINGS) " headings at level and ±" (TILT_DEG) "° of pitch and of \
-                     roll; it is zero at the reference temperature and adds to the calibration's own figure \
-                     there. Information only: no gate depends on it."
+                     roll. It is zero at the reference temperature and everywhere adds to the calibration's own \
+                     predicted heading error. Information only: no gate depends on it."
                     @if h.prior_only {
                         " " b.note { "Prior only: calibrate over a wider temperature span to reduce it." }
                     }
