@@ -598,6 +598,12 @@ mod tests {
         .unwrap();
         let model = cal.temperature.unwrap();
         assert!(!model.any_fitted());
+        let mut without = cal.clone();
+        without.temperature = None;
+        assert_eq!(
+            calibration_heading_error_at(&without, 0.0),
+            Err(TemperatureHeadingErrorError::NoModel)
+        );
         let at_ref = calibration_heading_error_at(&cal, model.reference_c).unwrap();
         let cold = calibration_heading_error_at(&cal, -30.0).unwrap();
         assert!(at_ref.rms_deg < 1e-9, "{at_ref:?}");
