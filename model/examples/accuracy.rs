@@ -17,10 +17,13 @@
 //! `TruthModule::random` (AMR sensitivity −0.30 ± 0.03 %/°C per axis, accelerometer bias up to ±0.5 mg/°C per
 //! axis), calibrated from hand-held poses while the module warms from 0 °C to 40 °C, and scored on the paper's
 //! turntable at −20 °C, 25 °C and 60 °C against the true parameters at that temperature; also without the
-//! temperature model and with the prior only (poses at one temperature).
+//! temperature model and with the prior only (poses at one temperature), and the prior-only calibration with its
+//! coefficients re-estimated afterwards from 12 hand-held poses on each of 7 days at −10 … 50 °C (what the
+//! service does over days). The vehicle batch likewise re-estimates them from level stops on days at 0 … 50 °C.
 //!
 //! `cargo run --release -p compassd-model --example accuracy [-- --modules N --poses P --batch RUNS
-//! --temperature-modules M]`; `-- --temperature-only` runs the temperature batch alone.
+//! --temperature-modules M --vehicles V]`; `-- --temperature-only` runs the temperature batch alone,
+//! `-- --vehicle-only` the vehicle batch alone.
 
 use compassd_model::calibrate::{calibrate, CalibrationSettings, FieldReference};
 use compassd_model::heading::{attitude, heading_difference_deg};
@@ -299,6 +302,10 @@ fn main() {
         );
         return;
     }
+    if std::env::args().any(|a| a == "--vehicle-only") {
+        vehicle_batch(arg("--vehicles", 20));
+        return;
+    }
     let modules = arg("--modules", 10);
     let poses = arg("--poses", 60) as usize;
     println!(
@@ -353,11 +360,13 @@ fn temperature_batch(modules: u64, poses: usize) {
     use compassd_model::temperature::{calibrate_with_temperature, TemperatureSettings};
     use compassd_model::truth::TemperatureScript;
     const TEMPS: [f64; 3] = [-20.0, 25.0, 60.0];
-    const NAMES: [&str; 4] = [
+    use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
+    const NAMES: [&str; 5] = [
         "temperature model, poses over 0-40 °C",
         "no temperature model, poses at 25 °C",
         "prior only (−0.3 %/°C AMR), poses at 25 °C",
         "no temperature model, poses over 0-40 °C",
+        "prior at 25 °C, re-estimated over 7 days",
     ];
     // [method][temperature]: per-module station RMS, and the ratio to the true parameters'.
     let mut rms_of: Vec<[Vec<f64>; 3]> = vec![Default::default(); NAMES.len()];
@@ -407,12 +416,52 @@ fn temperature_batch(modules: u64, poses: usize) {
             enabled: false,
             ..TemperatureSettings::default()
         };
-        let runs = [
+        let mut runs = vec![
             calibrate_with_temperature(&warm, &settings, &TemperatureSettings::default()),
             calibrate_with_temperature(&at25, &settings, &off),
             calibrate_with_temperature(&at25, &settings, &TemperatureSettings::default()),
             calibrate_with_consistency(&warm, &settings),
         ];
+        // What the service learns later: the prior-only calibration at 25 °C, then 12 hand-held poses on each
+        // of 7 days at −10 … 50 °C, the temperature coefficients re-estimated with the rest held.
+        let days: Vec<Pose> = (0..7u64)
+            .flat_map(|k| {
+                let day = MotionSettings {
+                    temperature_c: -10.0 + 10.0 * k as f64,
+                    ..MotionSettings::default()
+                };
+                poses_of(SampleStream::new(
+                    module.clone(),
+                    &MotionScript::HandHeld { poses: 12 },
+                    day,
+                    700 + 10 * seed + k,
+                ))
+            })
+            .collect();
+        let place = PlaceReference {
+            gravity_mps2: env.gravity_mps2,
+            field: env.field_ut,
+            dip_deg: env.dip_deg,
+        };
+        let refined = match &runs[2] {
+            Ok((c, inconsistent)) => match (c.corrector(), c.temperature.as_ref()) {
+                (Some(base), Some(m)) => {
+                    refine_temperature(&base, m, &days, place, &RefineSettings::default())
+                        .map(|r| {
+                            let mut c = c.clone();
+                            c.temperature = Some(r.model);
+                            (c, inconsistent.clone())
+                        })
+                        .map_err(|e| compassd_model::calibrate::CalibrationError::Fit {
+                            triad: compassd_model::calibrate::Triad::Magnetometer,
+                            source: compassd_model::scalar::FitError::NoConvergence(e.to_string()),
+                        })
+                }
+                _ => Err(compassd_model::calibrate::CalibrationError::NotFinite { index: 0 }),
+            },
+            Err(e) => Err(e.clone()),
+        };
+        runs.push(refined);
         if let Ok((c, _)) = &runs[0] {
             if let Some(t) = &c.temperature {
                 for co in t
@@ -524,18 +573,20 @@ fn temperature_batch(modules: u64, poses: usize) {
             }
         );
     }
-    let within: Vec<String> = TEMPS
-        .iter()
-        .enumerate()
-        .map(|(ti, t)| {
-            let n = ratio_of[0][ti].iter().filter(|r| **r <= 2.0).count();
-            format!("{t:.0} °C {n} of {}", ratio_of[0][ti].len())
-        })
-        .collect();
-    println!(
-        "  temperature model within 2× the true parameters' station RMS: {}",
-        within.join(", ")
-    );
+    for (k, what) in [(0, "temperature model"), (4, "re-estimated over days")] {
+        let within: Vec<String> = TEMPS
+            .iter()
+            .enumerate()
+            .map(|(ti, t)| {
+                let n = ratio_of[k][ti].iter().filter(|r| **r <= 2.0).count();
+                format!("{t:.0} °C {n} of {}", ratio_of[k][ti].len())
+            })
+            .collect();
+        println!(
+            "  {what} within 2× the true parameters' station RMS: {}",
+            within.join(", ")
+        );
+    }
 }
 
 /// The installation layer on simulated vehicles: bench calibration of the module, then a drive of 40 stops on
@@ -544,8 +595,13 @@ fn vehicle_batch(vehicles: u64) {
     use compassd_model::evaluate::{level_heading_errors_deg, rms, vehicle_trial};
     use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
     let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+    use compassd_model::temperature::{TemperatureModel, TemperatureSettings};
+    use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
     let (mut before, mut after, mut held_a3, mut refused) = (Vec::new(), Vec::new(), 0, 0);
     let mut b_coef = Vec::new();
+    // Over days at 0 … 50 °C: level heading at 0 °C and 50 °C, prior only and re-estimated; refusals.
+    let (mut days_prior, mut days_refined, mut days_refused) =
+        ([Vec::new(), Vec::new()], [Vec::new(), Vec::new()], 0usize);
     for seed in 1..=vehicles {
         let trial = vehicle_trial(seed, 40, 5.0);
         let mut rng = ChaCha8Rng::seed_from_u64(seed + 900);
@@ -564,9 +620,9 @@ fn vehicle_batch(vehicles: u64) {
             },
             ..CalibrationSettings::default()
         };
-        let Some(bench) = calibrate(&bench_poses, &settings)
+        let Some((bench, bench_cal)) = calibrate(&bench_poses, &settings)
             .ok()
-            .and_then(|c| c.corrector())
+            .and_then(|c| Some((c.corrector()?, c)))
         else {
             refused += 1;
             continue;
@@ -599,6 +655,66 @@ fn vehicle_batch(vehicles: u64) {
                 compassd_model::heading::attitude(&bench.accel(a), &field).map(|x| x.heading_deg)
             },
         ));
+        // The module and installation layers as one corrector (m = A⁻¹(C_m(y − b_m) − h)), with the prior
+        // about 25 °C; then 16 stops a day on days at 0 … 50 °C, slopes up to ±5°.
+        let Some(a_inv) = inst.soft_iron.try_inverse() else {
+            days_refused += 1;
+            continue;
+        };
+        let Some(c_inv) = bench.mag_matrix.try_inverse() else {
+            days_refused += 1;
+            continue;
+        };
+        let installed = compassd_model::calibrate::Corrector {
+            mag_matrix: a_inv * bench.mag_matrix,
+            mag_bias: bench.mag_bias + c_inv * inst.hard_iron_ut,
+            ..bench
+        };
+        let prior = TemperatureModel::from_prior(
+            25.0,
+            &TemperatureSettings::default(),
+            &bench_cal.accel.params.scale,
+            &bench_cal.mag.params.scale,
+            1.0,
+        );
+        let days: Vec<Pose> = (0..6u64)
+            .flat_map(|k| {
+                let (stations, mut motion) =
+                    compassd_model::evaluate::vehicle_drive(seed * 31 + k, 16, 5.0);
+                motion.temperature_c = 10.0 * k as f64;
+                poses_of(SampleStream::from_stations_seeded(
+                    trial.installed.clone(),
+                    stations,
+                    motion,
+                    seed * 17 + k,
+                ))
+            })
+            .collect();
+        let place = PlaceReference {
+            gravity_mps2: env.gravity_mps2,
+            field: env.field_ut,
+            dip_deg: env.dip_deg,
+        };
+        let Ok(r) =
+            refine_temperature(&installed, &prior, &days, place, &RefineSettings::default())
+        else {
+            days_refused += 1;
+            continue;
+        };
+        for (i, t) in [0.0, 50.0].into_iter().enumerate() {
+            let at = trial.installed.at_temperature(t);
+            for (model, out) in [
+                (&prior, &mut days_prior[i]),
+                (&r.model, &mut days_refined[i]),
+            ] {
+                let Some(c) = model.corrector_at(&installed, t) else {
+                    continue;
+                };
+                out.extend(level_heading_errors_deg(&at, &headings, |a, m| {
+                    c.attitude(a, m).map(|x| x.heading_deg)
+                }));
+            }
+        }
     }
     b_coef.sort_by(f64::total_cmp);
     println!(
@@ -614,6 +730,15 @@ fn vehicle_batch(vehicles: u64) {
     println!(
         "  largest of |B|, |C| before, median over vehicles: {:.2}°",
         b_coef.get(b_coef.len() / 2).copied().unwrap_or(f64::NAN)
+    );
+    println!(
+        "  then days at 0, 10, … 50 °C (16 stops a day, slopes up to ±5°), the temperature coefficients \
+         re-estimated with the rest held: level heading error RMS at 0 °C / 50 °C, prior only (−0.3 %/°C AMR) \
+         {:.3}° / {:.3}°, re-estimated {:.3}° / {:.3}°; not re-estimated: {days_refused}",
+        rms(&days_prior[0]),
+        rms(&days_prior[1]),
+        rms(&days_refined[0]),
+        rms(&days_refined[1])
     );
 }
 
