@@ -34,11 +34,18 @@
 //! fitted when it is at most [`REFIT_RATIO`] × its fitted 1σ; the worst is held until every remaining one
 //! passes, and again after the fit with the 1σ scaled by the scatter. On level
 //! yaw-only poses that leaves the accelerometer's x/y bias drift, the magnetometer's x/y sensitivity and bias
-//! drift and the magnetometer's z terms where the dip separates them; the accelerometer's z scale and bias
-//! drift enter only as one combination and stay as they are (vehicle-notes: what yaw-only data can see).
+//! drift and the magnetometer's z terms where the dip separates them; each z axis's scale and bias drift enter
+//! only as one combination, so at most one of them is estimated (vehicle-notes: what yaw-only data can see).
+//!
+//! **The place** — `F` and `δ₀` are the calibration's, but a vehicle travels: two constant terms, the field's
+//! relative offset `ε` (`F·(1 + ε)`) and the dip's offset `Δδ`, are fitted with the coefficients (no prior), so
+//! that only what changes with temperature reaches the coefficients, not a constant difference times the mean
+//! `ΔT` of the poses. The price: the coefficients come from the poses' spread of temperature, not from their
+//! distance to `T₀`.
 //!
 //! **Outliers** — poses whose χ² (3 residuals) exceeds [`RefineSettings::reject_chi2`] times the robust scale
-//! of all poses' χ² are left out and the fit repeated, at most [`MAX_REFINE_ROUNDS`] times.
+//! of all poses' χ² are left out and the fit repeated, at most [`MAX_REFINE_ROUNDS`] times; poses where the
+//! model in force has no solution are left out too.
 
 use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
 use nalgebra::{DMatrix, DVector, Dyn, Vector3};
@@ -62,6 +69,9 @@ pub const MIN_REFINE_POSES: usize = 8;
 /// fraction of its 1σ in force (the poses kept include those it may have been fitted from, so the new estimate
 /// replaces the old one rather than adding to it; a prior needs [`RefineSettings::determined_ratio`]).
 pub const REFIT_RATIO: f64 = 0.8;
+
+/// The place terms fitted with the coefficients: the field's relative offset `ε` and the dip's offset `Δδ`.
+pub const NUISANCE_COUNT: usize = 2;
 
 /// Rounds of "leave out the outliers, fit again" after the first fit.
 pub const MAX_REFINE_ROUNDS: usize = 3;
@@ -113,6 +123,13 @@ pub struct Refinement {
     pub model: TemperatureModel,
     /// Indices (into the poses given) of the poses left out as outliers.
     pub rejected: Vec<usize>,
+    /// Indices of the poses left out because the model in force has no solution at their temperature.
+    pub unsolvable: Vec<usize>,
+    /// How far this place's field is from the calibration's, % of `F` (fitted, so that a constant difference,
+    /// e.g. after the vehicle travelled, is not taken for a temperature effect).
+    pub field_offset_pct: f64,
+    /// Likewise for the dip, degrees.
+    pub dip_offset_deg: f64,
     /// Poses used.
     pub poses_used: usize,
     /// χ²/dof of the final fit.
@@ -149,18 +166,6 @@ pub enum RefineError {
     NoTemperature {
         /// The pose.
         index: usize,
-    },
-    /// At a pose's temperature the model in force has no solution (a denominator at or below 0.5), or its
-    /// attitude is undefined.
-    #[error(
-        "pose {index} at {temperature_c:.1} °C: the calibration in force gives no attitude there (a \
-         sensitivity denominator at or below {MIN_TEMPERATURE_DENOMINATOR}, or a zero reading)"
-    )]
-    NoSolution {
-        /// The pose.
-        index: usize,
-        /// Its temperature, °C.
-        temperature_c: f64,
     },
     /// The poses determine no coefficient better than the calibration in force already knows it.
     #[error(
@@ -274,7 +279,13 @@ impl<'a> RefineProblem<'a> {
                 w(vd, settings.dip_floor_deg.to_radians()),
             ]);
         }
-        let x = DVector::from_iterator(free.len(), free.iter().map(|&c| coefficients[c]));
+        // The free coefficients, then the two place terms (ε, Δδ), which start at 0.
+        let x = DVector::from_iterator(
+            free.len() + NUISANCE_COUNT,
+            free.iter()
+                .map(|&c| coefficients[c])
+                .chain(std::iter::repeat_n(0.0, NUISANCE_COUNT)),
+        );
         Some(Self {
             base,
             poses,
@@ -293,6 +304,22 @@ impl<'a> RefineProblem<'a> {
             c[i] = self.x[k];
         }
         c
+    }
+
+    /// `(ε, Δδ)`: the field's relative offset and the dip's offset (rad) of this place from the calibration's.
+    fn nuisance(&self) -> (f64, f64) {
+        let n = self.free.len();
+        (self.x[n], self.x[n + 1])
+    }
+
+    /// The Jacobian's columns of `(ε, Δδ)`.
+    fn nuisance_columns(&self) -> DMatrix<f64> {
+        let mut j = DMatrix::zeros(3 * self.poses.len(), NUISANCE_COUNT);
+        for (i, w) in self.weights.iter().enumerate() {
+            j[(3 * i + 1, 0)] = -w[1] * self.place.field;
+            j[(3 * i + 2, 1)] = -w[2];
+        }
+        j
     }
 
     fn rows(&self) -> Option<Vec<Corrected>> {
@@ -367,20 +394,27 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for RefineProblem<'_> {
 
     fn residuals(&self) -> Option<DVector<f64>> {
         let rows = self.rows()?;
-        let dip0 = self.place.dip_deg.to_radians();
+        let (eps, d_dip) = self.nuisance();
+        let dip0 = self.place.dip_deg.to_radians() + d_dip;
+        let field = self.place.field * (1.0 + eps);
         let mut r = DVector::zeros(3 * rows.len());
         for (i, k) in rows.iter().enumerate() {
             let w = self.weights[i];
             let (s, _, _) = sin_dip(&k.a, &k.m);
             r[3 * i] = w[0] * (k.a.norm() - self.place.gravity_mps2);
-            r[3 * i + 1] = w[1] * (k.m.norm() - self.place.field);
+            r[3 * i + 1] = w[1] * (k.m.norm() - field);
             r[3 * i + 2] = w[2] * (s.clamp(-1.0, 1.0).asin() - dip0);
         }
         Some(r)
     }
 
     fn jacobian(&self) -> Option<DMatrix<f64>> {
-        self.jacobian_of(&self.free)
+        let c = self.jacobian_of(&self.free)?;
+        let n = self.nuisance_columns();
+        let mut j = DMatrix::zeros(c.nrows(), c.ncols() + n.ncols());
+        j.columns_mut(0, c.ncols()).copy_from(&c);
+        j.columns_mut(c.ncols(), n.ncols()).copy_from(&n);
+        Some(j)
     }
 }
 
@@ -402,19 +436,27 @@ fn flatten(model: &TemperatureModel) -> [Coefficient; REFINE_PARAM_COUNT] {
 /// level stops) is then not determined by holding the other. `None` when singular.
 fn predicted(
     j_all: &DMatrix<f64>,
+    nuisance: &DMatrix<f64>,
     free: &[usize],
     in_force: &[Coefficient; REFINE_PARAM_COUNT],
 ) -> Option<Vec<f64>> {
     let held: Vec<usize> = (0..REFINE_PARAM_COUNT)
         .filter(|c| !free.contains(c) && in_force[*c].sigma.is_finite() && in_force[*c].sigma > 0.0)
         .collect();
-    let cols: Vec<usize> = free.iter().chain(&held).copied().collect();
-    // The prior on each held coefficient as one more row of the Jacobian: (θ − θ₀)/σ₀.
+    // Columns: the free coefficients, the place terms (no prior: the place may have changed), the held
+    // coefficients; the prior on each held one as one more row of the Jacobian: (θ − θ₀)/σ₀.
     let n = j_all.nrows();
-    let j = DMatrix::from_fn(n + held.len(), cols.len(), |r, c| {
+    let (nf, nn) = (free.len(), nuisance.ncols());
+    let j = DMatrix::from_fn(n + held.len(), nf + nn + held.len(), |r, c| {
         if r < n {
-            j_all[(r, cols[c])]
-        } else if c == free.len() + (r - n) {
+            if c < nf {
+                j_all[(r, free[c])]
+            } else if c < nf + nn {
+                nuisance[(r, c - nf)]
+            } else {
+                j_all[(r, held[c - nf - nn])]
+            }
+        } else if c == nf + nn + (r - n) {
             1.0 / in_force[held[r - n]].sigma
         } else {
             0.0
@@ -432,7 +474,7 @@ fn predicted(
 fn ratio_for(c: &Coefficient, determined_ratio: f64) -> f64 {
     match c.source {
         CoefficientSource::Prior => determined_ratio,
-        CoefficientSource::Fitted => REFIT_RATIO.min(determined_ratio.max(REFIT_RATIO)),
+        CoefficientSource::Fitted => REFIT_RATIO,
     }
 }
 
@@ -440,6 +482,7 @@ fn ratio_for(c: &Coefficient, determined_ratio: f64) -> f64 {
 /// holding the worst (or, when singular, the least informed) until the rest pass.
 fn choose_free(
     j_all: &DMatrix<f64>,
+    nuisance: &DMatrix<f64>,
     in_force: &[Coefficient; REFINE_PARAM_COUNT],
     ratio: f64,
 ) -> (Vec<usize>, [f64; REFINE_PARAM_COUNT]) {
@@ -448,7 +491,7 @@ fn choose_free(
         .filter(|&c| in_force[c].sigma > 0.0 && in_force[c].sigma.is_finite())
         .collect();
     while !free.is_empty() {
-        let worst = match predicted(j_all, &free, in_force) {
+        let worst = match predicted(j_all, nuisance, &free, in_force) {
             Some(sig) => {
                 for (k, &c) in free.iter().enumerate() {
                     sigma_pred[c] = sig[k];
@@ -507,15 +550,19 @@ pub fn refine_temperature(
     }
     let in_force = flatten(model);
     let start: [f64; REFINE_PARAM_COUNT] = std::array::from_fn(|i| in_force[i].value);
-    for (index, (p, &t)) in poses.iter().zip(&dt).enumerate() {
-        if correct(base, &start, p, t).is_none() {
-            return Err(RefineError::NoSolution {
-                index,
-                temperature_c: t + model.reference_c,
-            });
-        }
+    // A pose where the model in force has no solution (a denominator at or below 0.5) is left out.
+    let unsolvable: Vec<usize> = (0..poses.len())
+        .filter(|&i| correct(base, &start, &poses[i], dt[i]).is_none())
+        .collect();
+    let mut used: Vec<usize> = (0..poses.len())
+        .filter(|i| !unsolvable.contains(i))
+        .collect();
+    if used.len() < MIN_REFINE_POSES {
+        return Err(RefineError::TooFewPoses {
+            have: used.len(),
+            need: MIN_REFINE_POSES,
+        });
     }
-    let mut used: Vec<usize> = (0..poses.len()).collect();
     let all: Vec<usize> = (0..REFINE_PARAM_COUNT).collect();
     let mut last = None;
     for _ in 0..=MAX_REFINE_ROUNDS {
@@ -537,7 +584,12 @@ pub fn refine_temperature(
         let j_all = probe.jacobian_of(&all).ok_or(RefineError::Fit {
             source: FitError::Degenerate,
         })?;
-        let (mut free, sigma_pred) = choose_free(&j_all, &in_force, settings.determined_ratio);
+        let (mut free, sigma_pred) = choose_free(
+            &j_all,
+            &probe.nuisance_columns(),
+            &in_force,
+            settings.determined_ratio,
+        );
         // Fit; a coefficient whose σ after the fit (scaled by the scatter) no longer passes is held and the fit
         // repeated.
         let fitted = loop {
@@ -555,12 +607,12 @@ pub fn refine_temperature(
             let r = solved.residuals().ok_or_else(|| RefineError::Fit {
                 source: FitError::NoConvergence("no solution at the estimate".into()),
             })?;
-            let dof = r.len().saturating_sub(free.len()).max(1) as f64;
+            let dof = r.len().saturating_sub(free.len() + NUISANCE_COUNT).max(1) as f64;
             let chi2_reduced = r.norm_squared() / dof;
             let j_all = solved.jacobian_of(&all).ok_or(RefineError::Fit {
                 source: FitError::Degenerate,
             })?;
-            let sigma: Vec<f64> = predicted(&j_all, &free, &in_force)
+            let sigma: Vec<f64> = predicted(&j_all, &solved.nuisance_columns(), &free, &in_force)
                 .ok_or(RefineError::Fit {
                     source: FitError::Degenerate,
                 })?
@@ -583,6 +635,10 @@ pub fn refine_temperature(
             break Some((solved, sigma, chi2_reduced));
         };
         let Some((solved, sigma, chi2_reduced)) = fitted else {
+            if last.is_some() {
+                // Without this round's outliers nothing is determined any more: the previous round stands.
+                break;
+            }
             let (lo_c, hi_c) = range_of(used.iter().map(|&i| dt[i] + model.reference_c));
             return Err(RefineError::NotDetermined { lo_c, hi_c });
         };
@@ -608,13 +664,14 @@ pub fn refine_temperature(
             chi2_reduced,
             sigma_pred,
             used.clone(),
+            solved.nuisance(),
         ));
         if keep.len() == used.len() || keep.len() < MIN_REFINE_POSES {
             break;
         }
         used = keep;
     }
-    let Some((values, free, sigma, chi2_reduced, sigma_pred, used)) = last else {
+    let Some((values, free, sigma, chi2_reduced, sigma_pred, used, (eps, d_dip))) = last else {
         return Err(RefineError::Fit {
             source: FitError::Degenerate,
         });
@@ -634,7 +691,9 @@ pub fn refine_temperature(
         scale_per_c: [out[o], out[o + 1], out[o + 2]],
         bias_counts_per_c: [out[o + 3], out[o + 4], out[o + 5]],
     };
-    let rejected = (0..poses.len()).filter(|i| !used.contains(i)).collect();
+    let rejected = (0..poses.len())
+        .filter(|i| !used.contains(i) && !unsolvable.contains(i))
+        .collect();
     Ok(Refinement {
         model: TemperatureModel {
             reference_c: model.reference_c,
@@ -646,6 +705,9 @@ pub fn refine_temperature(
             mag: triad(TEMPCO_COUNT),
         },
         rejected,
+        unsolvable,
+        field_offset_pct: 100.0 * eps,
+        dip_offset_deg: d_dip.to_degrees(),
         poses_used: used.len(),
         chi2_reduced,
         estimated: free

@@ -90,11 +90,20 @@ fn jacobian_matches_finite_differences() {
         &all,
     )
     .unwrap();
+    // Away from zero for the place terms too.
+    let mut x = problem.params();
+    let n = x.len();
+    x[n - 2] = 0.01;
+    x[n - 1] = 0.003;
+    problem.set_params(&x);
     let analytic = problem.jacobian().unwrap();
     let numeric = central_difference_jacobian(&mut problem, 1e-6);
-    let scale = analytic.abs().max().max(1e-12);
-    let err = (&analytic - &numeric).abs().max() / scale;
-    assert!(err < 1e-5, "relative Jacobian error {err}");
+    // Column by column: the scale columns are some 10³ times the bias columns.
+    for c in 0..analytic.ncols() {
+        let scale = analytic.column(c).norm().max(1e-12);
+        let err = (analytic.column(c) - numeric.column(c)).norm() / scale;
+        assert!(err < 1e-5, "column {c}: relative Jacobian error {err}");
+    }
 }
 
 /// A module calibrated at one temperature (the prior only), then seen hand-held on days at −10 … 50 °C: every
@@ -204,6 +213,14 @@ fn a_vehicle_estimates_what_level_stops_determine_and_holds_the_rest() {
     .unwrap();
     let names = r.estimated_names();
     eprintln!("estimated: {names:?}");
+    // What is not estimated is exactly as it was.
+    for (after, before) in [(r.model.accel, model.accel), (r.model.mag, model.mag)] {
+        for (a, b) in after.coefficients().iter().zip(before.coefficients()) {
+            if a.source == CoefficientSource::Prior {
+                assert_eq!(*a, b);
+            }
+        }
+    }
     for want in [
         "accelerometer bias_x",
         "accelerometer bias_y",
@@ -310,10 +327,75 @@ fn typed_errors_for_what_the_poses_cannot_determine() {
         refine_temperature(&base, &model, &no_t, place(&module), &s),
         Err(RefineError::NoTemperature { index: 2 })
     );
-    let mut far = one_day;
-    far[4].temperature_c = Some(250.0);
-    assert!(matches!(
-        refine_temperature(&base, &model, &far, place(&module), &s),
-        Err(RefineError::NoSolution { index: 4, .. })
-    ));
+    // A pose where the model has no solution (250 °C: a denominator below 0.5) is left out, and said.
+    let mut days = sessions(
+        &module,
+        &MotionScript::HandHeld { poses: 10 },
+        &[0.0, 50.0],
+        2,
+    );
+    days[4].temperature_c = Some(250.0);
+    let r = refine_temperature(&base, &model, &days, place(&module), &s).unwrap();
+    assert_eq!(r.unsolvable, vec![4]);
+    assert!(!r.rejected.contains(&4));
+}
+
+/// The poses are taken where the field is 1.5 % stronger and the dip 0.5° steeper than at the calibration (the
+/// vehicle travelled): the place terms take that up, and the heading at −20 °C and 60 °C is as good as at home.
+#[test]
+fn a_constant_difference_of_place_is_not_taken_for_temperature() {
+    let module = TruthModule::random(21);
+    let base = oracle_corrector(&module).unwrap();
+    let model = prior_about(&base, 25.0);
+    let days = sessions(
+        &module,
+        &MotionScript::HandHeld { poses: 12 },
+        &[0.0, 10.0, 20.0, 30.0, 40.0],
+        9,
+    );
+    let home = refine_temperature(
+        &base,
+        &model,
+        &days,
+        place(&module),
+        &RefineSettings::default(),
+    )
+    .unwrap();
+    let away_place = PlaceReference {
+        field: module.environment.field_ut / 1.015,
+        dip_deg: module.environment.dip_deg - 0.5,
+        ..place(&module)
+    };
+    let away =
+        refine_temperature(&base, &model, &days, away_place, &RefineSettings::default()).unwrap();
+    assert!(
+        (away.field_offset_pct - 1.5).abs() < 0.1,
+        "{}",
+        away.field_offset_pct
+    );
+    assert!(
+        (away.dip_offset_deg - 0.5).abs() < 0.05,
+        "{}",
+        away.dip_offset_deg
+    );
+    assert!(home.field_offset_pct.abs() < 0.1 && home.dip_offset_deg.abs() < 0.05);
+    for t in [-20.0, 60.0] {
+        let truth = crate::evaluate::oracle_corrector_at(&module, t).unwrap();
+        let e = turntable_station_errors_at_deg(
+            &module,
+            &[
+                &truth,
+                &home.model.corrector_at(&base, t).unwrap(),
+                &away.model.corrector_at(&base, t).unwrap(),
+            ],
+            5,
+            t,
+        );
+        let (et, eh, ea) = (rms(&e[0]), rms(&e[1]), rms(&e[2]));
+        eprintln!("{t} °C: truth {et:.3}°, at home {eh:.3}°, away {ea:.3}°");
+        assert!(
+            ea <= 1.3 * eh + 0.005 && ea < 0.1,
+            "{t} °C: {ea:.3}° vs {eh:.3}° at home"
+        );
+    }
 }
