@@ -751,9 +751,15 @@ impl Session<'_> {
             crate::calsetup::temperature_settings(&self.config.calibration),
         );
         let mut health = HealthMonitor::new(settings, cannot);
-        if let Some(id) = cal.as_ref().and_then(|c| c.id.as_deref()) {
-            health = health
-                .with_temperature_store(TemperatureStore::load(&self.config.service.state_dir, id));
+        // Poses are kept for the temperature model only where they can be used: `auto`, and a calibration
+        // with a temperature model.
+        if let (HealthMode::Auto, Some(c)) = (self.config.health.mode, cal.as_ref()) {
+            if let (Some(id), Some(_)) = (c.id.as_deref(), c.temperature.as_ref()) {
+                health = health.with_temperature_store(TemperatureStore::load(
+                    &self.config.service.state_dir,
+                    id,
+                ));
+            }
         }
         self.health_status(cal.as_ref(), &health);
         let auto = self.auto_references();
@@ -763,10 +769,10 @@ impl Session<'_> {
                 .is_some_and(|c| c.id.as_deref() == Some(f.id.as_str()))
         });
         // An automatic write before a reconnection still counts against health.min_interval_s.
-        if let Some(f) = file
-            .as_ref()
-            .filter(|f| f.conditions.source == crate::health::AUTO_SOURCE)
-        {
+        if let Some(f) = file.as_ref().filter(|f| {
+            f.conditions.source == crate::health::AUTO_SOURCE
+                || f.conditions.source == crate::health::AUTO_TEMPERATURE_SOURCE
+        }) {
             let created = time::OffsetDateTime::parse(
                 &f.created_utc,
                 &time::format_description::well_known::Rfc3339,

@@ -8,9 +8,11 @@
 //! old one), and kept when only the temperature model was re-estimated (the module's 24 parameters, and so the
 //! calibration id, are unchanged).
 //!
-//! It lives in the state directory as `temperature_poses.csv` (first line `# calibration <id>`), written
-//! atomically every [`SAVE_EVERY`] poses and after a write, so that a vehicle PC that is switched off every day
-//! still accumulates its temperatures; up to `SAVE_EVERY − 1` poses are lost when it is switched off.
+//! It lives in the state directory as `temperature_poses-<id>.csv` (first line `# calibration <id>`), written
+//! atomically every [`SAVE_EVERY`] poses, after a write and when the monitor ends (the module disconnects, the
+//! service stops), so that a vehicle PC that is switched off every day still accumulates its temperatures;
+//! up to `SAVE_EVERY − 1` poses are lost at a power cut. Files of calibrations no longer in force stay (a few
+//! tens of kB each) until removed by hand.
 
 use std::path::{Path, PathBuf};
 
@@ -20,8 +22,19 @@ use serde::{Deserialize, Serialize};
 
 use crate::calsetup::write_atomic;
 
-/// File name in the state directory.
-pub(crate) const FILE_NAME: &str = "temperature_poses.csv";
+/// File name in the state directory for the calibration `id`: one file per calibration, so that another
+/// calibration in force for a while (a bench test, a swapped module) does not end the poses of this one.
+pub(crate) fn file_name(id: &str) -> String {
+    let safe: String = id.chars().filter(char::is_ascii_alphanumeric).collect();
+    format!("temperature_poses-{safe}.csv")
+}
+
+/// The temperature bin of a pose (`None` temperatures share one bin that is never filled: they are not kept).
+pub(crate) fn bin_of(pose: &Pose) -> i64 {
+    pose.temperature_c
+        .filter(|t| t.is_finite())
+        .map_or(i64::MIN, |t| (t / BIN_C).floor() as i64)
+}
 
 /// Width of a temperature bin, °C.
 pub(crate) const BIN_C: f64 = 2.0;
@@ -116,7 +129,7 @@ impl TemperatureStore {
             poses: Vec::new(),
             since_attempt: 0,
             unsaved: 0,
-            path: state_dir.map(|d| d.join(FILE_NAME)),
+            path: state_dir.map(|d| d.join(file_name(calibration_id))),
         }
     }
 
@@ -124,7 +137,7 @@ impl TemperatureStore {
     /// unreadable: said in the log) an empty one.
     pub(crate) fn load(state_dir: &Path, calibration_id: &str) -> Self {
         let mut store = Self::new(calibration_id, Some(state_dir));
-        let path = state_dir.join(FILE_NAME);
+        let path = state_dir.join(file_name(calibration_id));
         let text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return store,
@@ -155,6 +168,8 @@ impl TemperatureStore {
             tracing::warn!(path = %path.display(), bad_rows = bad, "rows of the kept poses could not be read and were dropped");
         }
         store.unsaved = 0;
+        // A service that is switched off before 20 new poses each time still gets to try.
+        store.since_attempt = store.len();
         tracing::info!(
             poses = store.len(),
             range_c = ?store.range_c(),
@@ -164,16 +179,12 @@ impl TemperatureStore {
     }
 
     fn insert(&mut self, pose: Pose) {
-        let Some(t) = pose.temperature_c.filter(|t| t.is_finite()) else {
+        if pose.temperature_c.is_none_or(|t| !t.is_finite()) {
             return;
-        };
-        let bin = (t / BIN_C).floor();
+        }
+        let bin = bin_of(&pose);
         let in_bin: Vec<usize> = (0..self.poses.len())
-            .filter(|&i| {
-                self.poses[i]
-                    .temperature_c
-                    .is_some_and(|u| (u / BIN_C).floor() == bin)
-            })
+            .filter(|&i| bin_of(&self.poses[i]) == bin)
             .collect();
         if in_bin.len() >= PER_BIN {
             self.poses.remove(in_bin[0]);
@@ -194,11 +205,14 @@ impl TemperatureStore {
         }
     }
 
-    /// Writes the store to the state directory (atomically); failures are logged.
+    /// Writes the store to the state directory (atomically) when something is unsaved; failures are logged.
     pub(crate) fn save(&mut self) {
         let Some(path) = &self.path else {
             return;
         };
+        if self.unsaved == 0 {
+            return;
+        }
         let mut w = csv::Writer::from_writer(Vec::new());
         let mut ok = true;
         for p in &self.poses {
@@ -218,12 +232,30 @@ impl TemperatureStore {
         }
     }
 
-    /// Empties the store for another calibration, `calibration_id`, and saves that.
+    /// Starts an empty store for another calibration, `calibration_id` (its own file; this one's stays).
     pub(crate) fn reset_for(&mut self, calibration_id: &str) {
+        if self.unsaved > 0 {
+            self.save();
+        }
         calibration_id.clone_into(&mut self.calibration_id);
+        self.path = self
+            .path
+            .as_ref()
+            .and_then(|p| p.parent())
+            .map(|d| d.join(file_name(calibration_id)));
         self.poses.clear();
         self.since_attempt = 0;
-        self.save();
+        self.unsaved = 0;
+    }
+
+    /// Forgets `poses` (found to be outliers), and saves.
+    pub(crate) fn remove(&mut self, poses: &[Pose]) {
+        let before = self.poses.len();
+        self.poses.retain(|p| !poses.contains(p));
+        if self.poses.len() != before {
+            self.unsaved += 1;
+            self.save();
+        }
     }
 
     /// The poses, oldest first within each temperature.
@@ -309,9 +341,18 @@ mod tests {
             TemperatureStore::load(&dir, "0badc0de").len(),
             2 * SAVE_EVERY + 3
         );
-        assert_eq!(TemperatureStore::load(&dir, "12345678").len(), 0);
+        // Another calibration in force for a while has its own file: this one's poses stay.
+        let mut other = TemperatureStore::load(&dir, "12345678");
+        assert_eq!(other.len(), 0);
+        other.add(pose(1.0, 5.0));
+        drop(other);
+        assert_eq!(
+            TemperatureStore::load(&dir, "0badc0de").len(),
+            2 * SAVE_EVERY + 3
+        );
+        assert_eq!(TemperatureStore::load(&dir, "12345678").len(), 1);
         std::fs::write(
-            dir.join(FILE_NAME),
+            dir.join(file_name("0badc0de")),
             "# calibration 0badc0de\nnot,a,csv\n1,2\n",
         )
         .unwrap();

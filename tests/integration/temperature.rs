@@ -356,7 +356,9 @@ fn the_service_re_estimates_the_temperature_model_over_days() {
         StateDir::open(&state_dir).unwrap().save(&file).unwrap();
         // Day 1: 0 → 18 °C (120 s of device time), then the service stops.
         let day1 = serve(&sim, config.clone(), |l| l.last().is_some_and(|l| l.t >= 120.0)).await;
-        let kept = std::fs::read_to_string(state_dir.join("temperature_poses.csv")).unwrap();
+        let kept =
+            std::fs::read_to_string(state_dir.join(format!("temperature_poses-{}.csv", file.id)))
+                .unwrap();
         assert!(
             kept.starts_with(&format!("# calibration {}\n", file.id)),
             "{}",
@@ -377,7 +379,10 @@ fn the_service_re_estimates_the_temperature_model_over_days() {
         );
         let end = StateDir::open(&state_dir).unwrap().current().unwrap();
         assert_eq!(end.id, file.id, "the 24 parameters are unchanged");
-        assert_eq!(end.conditions.source, "compassd run (automatic)");
+        assert_eq!(
+            end.conditions.source,
+            "compassd run (automatic: temperature model re-estimated over days)"
+        );
         let model = end.temperature_model().unwrap();
         assert!(model.any_fitted(), "no coefficient re-estimated");
         // The module holds the new model: its committed temperature slots are the new file's, bit for bit.
