@@ -1,7 +1,9 @@
 //! Fleet telemetry against a real Mosquitto (Debian's `mosquitto`, started here on a free loopback port and
 //! stopped by pid): `compassd run` on the simulator publishes its retained status and its health under
 //! `compassd/<serial>/`, and when the process dies the broker publishes its last will, "offline". Over TLS
-//! too, with a CA made here by `openssl` (Debian's `openssl`, on every Debian machine).
+//! too, with a CA made here by `openssl` (Debian's `openssl`, on every Debian machine). The retained status
+//! says who applies a calibration's temperature model and whether the module's temperature is outside its
+//! range.
 
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -9,7 +11,7 @@ use std::time::Duration;
 
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 
-use crate::common::{connect, free_port, start_sim};
+use crate::common::{connect, free_port, start_scenario, start_sim};
 use crate::process::{compassd_bin, signal, wait_exit, write_config};
 
 /// One broker test at a time: each picks its free ports by binding port 0 and letting go, and two tests doing
@@ -346,4 +348,122 @@ async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
     drop(broker);
+}
+
+/// A module of parameter schema `schema` whose calibration has a temperature model made over 0-40 °C, served
+/// at 60 °C by the service with telemetry to mosquitto: the retained status's calibration says the temperature
+/// model is applied by `applied_by` and that it extrapolates, as a dashboard connecting later reads it.
+async fn the_retained_status_says_who_applies_the_temperature_model(schema: u16, applied_by: &str) {
+    use compassd::StateDir;
+    use compassd_host::writeback::write_image_v2;
+
+    use crate::temperature::{calibrate_over_0_to_40_c, scenario, SERVED_AT_C};
+
+    let _one = ONE_BROKER.lock().await;
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let conf = dir.path().join("mosquitto.conf");
+    std::fs::write(
+        &conf,
+        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
+    )
+    .unwrap();
+    let broker = start_mosquitto(&conf, &[port]);
+
+    let seed = 23;
+    let mut s = scenario(seed, SERVED_AT_C);
+    s.device.param_schema = schema;
+    let sim = start_scenario(dir.path(), s, seed, 10.0).await;
+    let q = sim.scenario.truth_module().environment.field_ut;
+    let file = calibrate_over_0_to_40_c(&sim.scenario, q);
+    let model = file.temperature_model().expect("a temperature model");
+    assert!(
+        model.range_c.1 < SERVED_AT_C - 10.0,
+        "calibrated over {:?} °C",
+        model.range_c
+    );
+    assert_eq!(file.host_must_compensate(schema), applied_by == "host");
+    // Written as `--calibrate` writes it, and kept in the state directory.
+    let serial = {
+        let (mut link, _events) = connect(&sim);
+        let info = link.device_info_compatible().await.unwrap();
+        write_image_v2(&mut link, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        link.close().await;
+        info.serial.to_string()
+    };
+    let mut config = compassd_config::Config::default();
+    config.service.state_dir = dir.path().join("state");
+    config.service.control_socket = None;
+    config.location.field_ut = Some(q);
+    config.device.port = Some(sim.handle.device_path().to_path_buf());
+    config.output.nmea_tcp = None;
+    config.output.json_tcp = None;
+    config.telemetry.mqtt = format!("mqtt://127.0.0.1:{port}");
+    StateDir::open(&config.service.state_dir)
+        .unwrap()
+        .save(&file)
+        .unwrap();
+
+    let (_sub, mut events) = subscriber(port, "dashboard").await;
+    let shutdown = tokio_util::sync::CancellationToken::new();
+    let service = tokio::spawn(compassd::service::serve_heading(
+        compassd_host::transport::TransportSpec::Serial {
+            path: sim.handle.device_path().to_path_buf(),
+            baud: 115_200,
+        },
+        config,
+        None,
+        shutdown.clone(),
+    ));
+    // The first statuses may precede the first heading (whether it extrapolates is not known yet: null).
+    let status_topic = format!("compassd/{serial}/status");
+    let mut before = Vec::new();
+    while before.len() < 20 {
+        let (m, _) = next_on(&mut events, &status_topic).await;
+        let v: serde_json::Value = serde_json::from_str(&m).unwrap();
+        if !v["calibration"]["temperature_extrapolated"].is_null() {
+            break;
+        }
+        before.push(m);
+    }
+    // A dashboard connecting now gets the retained status.
+    let (_late, mut late_events) = subscriber(port, "late-dashboard").await;
+    let (m, retained) = next_on(&mut late_events, &status_topic).await;
+    assert!(retained, "{m}");
+    let v: serde_json::Value = serde_json::from_str(&m).unwrap();
+    let cal = &v["calibration"];
+    assert_eq!(v["state"], "online", "{m}");
+    assert_eq!(cal["id"], file.id.as_str(), "{m}");
+    assert_eq!(cal["applied_by"], applied_by, "{m}");
+    assert_eq!(cal["temperature_applied_by"], applied_by, "{m}");
+    assert_eq!(
+        cal["temperature_extrapolated"], true,
+        "{m} (after {before:?})"
+    );
+    let text = v["status"].as_str().unwrap_or_default();
+    assert!(
+        text.contains(&format!("temperature model applied by the {applied_by}"))
+            && text.contains("outside its temperature range (extrapolated)"),
+        "{text}"
+    );
+
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+    drop(broker);
+}
+
+/// Schema 1: the module cannot apply the model; compassd computes heading from SAMPLE frames with it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_retained_status_says_the_host_applies_the_temperature_model_and_60_c_extrapolates() {
+    the_retained_status_says_who_applies_the_temperature_model(1, "host").await;
+}
+
+/// Schema 2: the module holds the model and applies it itself.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_retained_status_says_the_module_applies_the_temperature_model_and_60_c_extrapolates() {
+    the_retained_status_says_who_applies_the_temperature_model(2, "module").await;
 }

@@ -17,10 +17,10 @@ use compassd_sim::{ModuleSpec, Scenario};
 use crate::common::{start_scenario, Sim};
 
 /// The temperature the module is served at, °C: 20 °C above the calibration's range.
-const SERVED_AT_C: f64 = 60.0;
+pub(crate) const SERVED_AT_C: f64 = 60.0;
 
 /// The module of `seed` (datasheet-like temperature coefficients), schema 1, held at `temperature_c`.
-fn scenario(seed: u64, temperature_c: f64) -> Scenario {
+pub(crate) fn scenario(seed: u64, temperature_c: f64) -> Scenario {
     let mut s = Scenario {
         module: ModuleSpec::Random {
             random_seed: seed,
@@ -35,7 +35,7 @@ fn scenario(seed: u64, temperature_c: f64) -> Scenario {
 
 /// A calibration of the module of `scenario` from hand-held poses while a heater takes it from 0 to 40 °C
 /// (the truth model's samples, as the simulator streams them), through the pipeline `--calibrate` uses.
-fn calibrate_over_0_to_40_c(scenario: &Scenario, q: f64) -> CalibrationFile {
+pub(crate) fn calibrate_over_0_to_40_c(scenario: &Scenario, q: f64) -> CalibrationFile {
     let motion = MotionSettings {
         temperature_script: Some(TemperatureScript::Heater {
             start_c: 0.0,
