@@ -6,6 +6,9 @@
 //! published before a module has answered):
 //! - `status` (retained, QoS 1): `{"state":"online", ...}` at connect and on every change of the service's
 //!   status; `{"state":"offline"}` at shutdown, and as the broker-held last will when the process dies.
+//!   Its `calibration` says, when the calibration in force has a temperature model, who applies it
+//!   (`temperature_applied_by`: `module` or `host`) and whether the module's temperature is outside the
+//!   model's range (`temperature_extrapolated`, `null` until the first heading).
 //! - `health` (QoS 0), every `telemetry.interval_s`: calibration health, link, serving, latency.
 //! - `calibration` (QoS 1): the calibration serving heading, each time it changes (the history, as it goes),
 //!   with the deviation summary of its installation layer when the state directory holds its file.
