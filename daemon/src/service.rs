@@ -599,15 +599,8 @@ impl Session<'_> {
                 .map(|h| compassd_model::heading::wrap_360(h + d));
         }
         self.outputs.publish(&r);
-        if r.temperature_extrapolated.is_some()
-            && self.board.temperature_extrapolated() != r.temperature_extrapolated
-        {
-            self.board.update(|s| {
-                if let Some(c) = s.calibration.as_mut() {
-                    c.temperature_extrapolated = r.temperature_extrapolated;
-                }
-            });
-        }
+        self.board
+            .note_temperature(r.temperature_extrapolated, r.temperature_c);
         let health = r.health.as_str();
         if self.board.calibration_health().is_some_and(|h| h != health) {
             self.board.update(|s| {
@@ -646,6 +639,7 @@ impl Session<'_> {
                 health_reason: None,
                 temperature_applied_by: c.temperature_applied_by(),
                 temperature_extrapolated: None,
+                temperature_c: None,
             });
         });
     }

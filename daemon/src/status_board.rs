@@ -50,6 +50,9 @@ pub(crate) struct CalibrationState {
     /// The module's latest temperature is outside the calibration's temperature range (the correction
     /// extrapolates); `None` until known.
     pub temperature_extrapolated: Option<bool>,
+    /// The module's temperature that was judged against the range, °C, to the whole degree (the status
+    /// changes when it moves to another degree, not at every sample); `None` until known or without a model.
+    pub temperature_c: Option<f64>,
 }
 
 /// A snapshot of the service.
@@ -168,13 +171,25 @@ impl StatusBoard {
         self.tx.borrow().calibration.as_ref().map(|c| c.health)
     }
 
-    /// Whether the calibration in force is outside its temperature range, as last said.
-    pub(crate) fn temperature_extrapolated(&self) -> Option<bool> {
-        self.tx
-            .borrow()
-            .calibration
-            .as_ref()
-            .and_then(|c| c.temperature_extrapolated)
+    /// The calibration in force was judged at the module's temperature `temperature_c` (°C) to extrapolate
+    /// or not: the board changes when the judgement does or the temperature reaches another whole degree, so
+    /// the status is not published again at every heading. Nothing without a judgement.
+    pub(crate) fn note_temperature(&self, extrapolated: Option<bool>, temperature_c: Option<f64>) {
+        if extrapolated.is_none() {
+            return;
+        }
+        let degree = temperature_c.map(f64::round);
+        let news = self.tx.borrow().calibration.as_ref().is_some_and(|c| {
+            (c.temperature_extrapolated, c.temperature_c) != (extrapolated, degree)
+        });
+        if news {
+            self.update(|s| {
+                if let Some(c) = s.calibration.as_mut() {
+                    c.temperature_extrapolated = extrapolated;
+                    c.temperature_c = degree;
+                }
+            });
+        }
     }
 
     /// A receiver that sees every change.
@@ -256,6 +271,7 @@ mod tests {
                 health_reason: None,
                 temperature_applied_by: None,
                 temperature_extrapolated: None,
+                temperature_c: None,
             })
         });
         assert_eq!(
@@ -291,5 +307,46 @@ mod tests {
             "serving heading (calibration 1a2b3c4d, applied by the host, temperature model applied by the host, \
              outside its temperature range (extrapolated), health unknown)"
         );
+    }
+
+    /// The temperature judgement reaches the board when it changes or the temperature moves to another whole
+    /// degree; a heading without one (no model) leaves it as it was.
+    #[test]
+    fn the_temperature_is_noted_to_the_whole_degree() {
+        let board = StatusBoard::new("/dev/compass0".into(), "/var/lib/compassd".into());
+        board.note_temperature(Some(true), Some(60.2));
+        assert_eq!(
+            board.get().calibration,
+            None,
+            "no calibration, nothing noted"
+        );
+        board.update(|s| {
+            s.link = LinkState::Connected;
+            s.calibration = Some(CalibrationState {
+                id: Some("1a2b3c4d".into()),
+                applied_by: "host",
+                predicted_heading_error_deg: None,
+                health: "unknown",
+                health_reason: None,
+                temperature_applied_by: Some("host"),
+                temperature_extrapolated: None,
+                temperature_c: None,
+            })
+        });
+        let mut changes = board.subscribe();
+        let noted = |changes: &mut watch::Receiver<ServiceStatus>| {
+            let c = changes.borrow_and_update().calibration.clone();
+            c.map(|c| (c.temperature_extrapolated, c.temperature_c))
+        };
+        board.note_temperature(Some(true), Some(60.2));
+        assert!(changes.has_changed().unwrap_or(false));
+        assert_eq!(noted(&mut changes), Some((Some(true), Some(60.0))));
+        board.note_temperature(Some(true), Some(60.4));
+        board.note_temperature(None, None);
+        assert!(!changes.has_changed().unwrap_or(true), "the same degree");
+        board.note_temperature(Some(true), Some(60.6));
+        assert_eq!(noted(&mut changes), Some((Some(true), Some(61.0))));
+        board.note_temperature(Some(false), Some(39.6));
+        assert_eq!(noted(&mut changes), Some((Some(false), Some(40.0))));
     }
 }

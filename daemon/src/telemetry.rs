@@ -7,8 +7,9 @@
 //! - `status` (retained, QoS 1): `{"state":"online", ...}` at connect and on every change of the service's
 //!   status; `{"state":"offline"}` at shutdown, and as the broker-held last will when the process dies.
 //!   Its `calibration` says, when the calibration in force has a temperature model, who applies it
-//!   (`temperature_applied_by`: `module` or `host`) and whether the module's temperature is outside the
-//!   model's range (`temperature_extrapolated`, `null` until the first heading).
+//!   (`temperature_applied_by`: `module` or `host`), whether the module's temperature is outside the
+//!   model's range (`temperature_extrapolated`) and that temperature (`temperature_c`, °C, to the whole
+//!   degree); both `null` until the first heading.
 //! - `health` (QoS 0), every `telemetry.interval_s`: calibration health, link, serving, latency.
 //! - `calibration` (QoS 1): the calibration serving heading, each time it changes (the history, as it goes),
 //!   with the deviation summary of its installation layer when the state directory holds its file.
@@ -333,6 +334,7 @@ mod tests {
                     health_reason: None,
                     temperature_applied_by: None,
                     temperature_extrapolated: None,
+                    temperature_c: None,
                 });
             });
             deviation_summary(&board.get())

@@ -352,7 +352,8 @@ async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
 
 /// A module of parameter schema `schema` whose calibration has a temperature model made over 0-40 °C, served
 /// at 60 °C by the service with telemetry to mosquitto: the retained status's calibration says the temperature
-/// model is applied by `applied_by` and that it extrapolates, as a dashboard connecting later reads it.
+/// model is applied by `applied_by`, that it extrapolates and at what temperature (°C), as a dashboard
+/// connecting later reads it.
 async fn the_retained_status_says_who_applies_the_temperature_model(schema: u16, applied_by: &str) {
     use compassd::StateDir;
     use compassd_host::writeback::write_image_v2;
@@ -441,6 +442,12 @@ async fn the_retained_status_says_who_applies_the_temperature_model(schema: u16,
     assert_eq!(
         cal["temperature_extrapolated"], true,
         "{m} (after {before:?})"
+    );
+    // The module's temperature, to the whole degree.
+    let t = cal["temperature_c"].as_f64();
+    assert!(
+        t.is_some_and(|t| (t - SERVED_AT_C).abs() <= 1.0 && t == t.round()),
+        "{m}"
     );
     let text = v["status"].as_str().unwrap_or_default();
     assert!(
