@@ -43,7 +43,7 @@ pub(crate) const BIN_C: f64 = 2.0;
 pub(crate) const PER_BIN: usize = 24;
 
 /// Poses added between two saves.
-pub(crate) const SAVE_EVERY: usize = 10;
+pub(crate) const SAVE_EVERY: usize = 25;
 
 /// One pose as a CSV row.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
