@@ -1361,6 +1361,25 @@ mod tests {
         HealthSettings::new(&Config::default().health)
     }
 
+    /// The pipeline of `--calibrate` and its references for a known field `q`, µT (what `auto` writes with).
+    fn auto_for(q: f64) -> (PipelineSettings, References) {
+        let refs = crate::calsetup::references(
+            &crate::calsetup::FieldSource {
+                field_ut: Some(q),
+                ..Default::default()
+            },
+            "test",
+        )
+        .unwrap();
+        (
+            crate::calsetup::pipeline_settings(
+                &refs,
+                &compassd_config::CalibrationConfig::default(),
+            ),
+            refs,
+        )
+    }
+
     fn health_after(
         module: &TruthModule,
         cal: &ActiveCalibration,
@@ -1463,21 +1482,7 @@ mod tests {
             min_interval_s: 1000.0,
             ..settings()
         };
-        let refs = crate::calsetup::references(
-            &crate::calsetup::FieldSource {
-                field_ut: Some(q),
-                ..Default::default()
-            },
-            "test",
-        )
-        .unwrap();
-        let auto = (
-            crate::calsetup::pipeline_settings(
-                &refs,
-                &compassd_config::CalibrationConfig::default(),
-            ),
-            refs,
-        );
+        let auto = auto_for(q);
         let mut h = HealthMonitor::new(hs, None);
         let before = samples(&module, 18, 8);
         let t_change = before.last().unwrap().t_s + 1.0;
@@ -1560,21 +1565,7 @@ mod tests {
     fn a_disturbed_place_is_not_taken_for_a_changed_vehicle() {
         let module = TruthModule::random(7);
         let q = module.environment.field_ut;
-        let refs = crate::calsetup::references(
-            &crate::calsetup::FieldSource {
-                field_ut: Some(q),
-                ..Default::default()
-            },
-            "test",
-        )
-        .unwrap();
-        let auto = (
-            crate::calsetup::pipeline_settings(
-                &refs,
-                &compassd_config::CalibrationConfig::default(),
-            ),
-            refs,
-        );
+        let auto = auto_for(q);
         // The module layer, from a hand-held calibration.
         let mut bench = PoseDetector::new(DetectorSettings::default());
         for s in samples(&module, 24, 10) {
@@ -1879,21 +1870,7 @@ mod tests {
         stream: &[Sample],
     ) -> (Vec<Candidate>, CalibrationFile, Vec<CalibrationHealth>) {
         let q = module.environment.field_ut;
-        let refs = crate::calsetup::references(
-            &crate::calsetup::FieldSource {
-                field_ut: Some(q),
-                ..Default::default()
-            },
-            "test",
-        )
-        .unwrap();
-        let auto = (
-            crate::calsetup::pipeline_settings(
-                &refs,
-                &compassd_config::CalibrationConfig::default(),
-            ),
-            refs,
-        );
+        let auto = auto_for(q);
         let hs = HealthSettings {
             mode: HealthMode::Auto,
             min_interval_s: 0.0,
@@ -1923,18 +1900,7 @@ mod tests {
     }
 
     fn pipeline_file(module: &TruthModule, poses: &[Pose]) -> CalibrationFile {
-        let refs = crate::calsetup::references(
-            &crate::calsetup::FieldSource {
-                field_ut: Some(module.environment.field_ut),
-                ..Default::default()
-            },
-            "test",
-        )
-        .unwrap();
-        let settings = crate::calsetup::pipeline_settings(
-            &refs,
-            &compassd_config::CalibrationConfig::default(),
-        );
+        let (settings, refs) = auto_for(module.environment.field_ut);
         let outcome = calibrate_poses(&settings, poses).unwrap();
         assert!(outcome.passes(), "{:?}", outcome.failed_gates);
         CalibrationFile::stamped(&outcome.calibration, refs.conditions).unwrap()
@@ -1988,14 +1954,13 @@ mod tests {
             let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
             let before = start.corrector_at(&base, t).unwrap();
             let after = model.corrector_at(&base, t).unwrap();
-            let e = compassd_model::evaluate::turntable_station_errors_at_deg(
+            let e = compassd_model::evaluate::turntable_rms_at_deg(
                 &module,
                 &[&truth, &before, &after],
                 5,
                 t,
             );
-            let rms = |v: &[f64]| compassd_model::evaluate::rms(v);
-            let (et, eb, ea) = (rms(&e[0]), rms(&e[1]), rms(&e[2]));
+            let (et, eb, ea) = (e[0], e[1], e[2]);
             eprintln!(
                 "{t} °C: true parameters {et:.3}°, prior only {eb:.3}°, re-estimated {ea:.3}° ({} writes, range \
                  {:.1} to {:.1} °C)",
@@ -2109,21 +2074,7 @@ mod tests {
         let mut file = pipeline_file(&module, det.poses());
         let id = file.id.clone();
         let dir = tempfile::tempdir().unwrap();
-        let refs = crate::calsetup::references(
-            &crate::calsetup::FieldSource {
-                field_ut: Some(q),
-                ..Default::default()
-            },
-            "test",
-        )
-        .unwrap();
-        let auto = (
-            crate::calsetup::pipeline_settings(
-                &refs,
-                &compassd_config::CalibrationConfig::default(),
-            ),
-            refs,
-        );
+        let auto = auto_for(q);
         let hs = HealthSettings {
             mode: HealthMode::Auto,
             ..settings()

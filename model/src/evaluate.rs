@@ -318,6 +318,20 @@ pub fn turntable_station_errors_at_deg(
         .collect()
 }
 
+/// The station RMS heading error, degrees, of each corrector on the paper's turntable with the module held at
+/// `temperature_c` ([`turntable_station_errors_at_deg`]), in order.
+pub fn turntable_rms_at_deg(
+    module: &TruthModule,
+    correctors: &[&Corrector],
+    seed: u64,
+    temperature_c: f64,
+) -> Vec<f64> {
+    turntable_station_errors_at_deg(module, correctors, seed, temperature_c)
+        .iter()
+        .map(|e| rms(e))
+        .collect()
+}
+
 /// A simulated vehicle: a module calibrated on the bench, then bolted into a vehicle whose iron adds soft iron
 /// `A` and hard iron `h` (body axes), driven to stops at random headings on roads sloping up to `slope_deg`,
 /// braking and cornering in between.

@@ -406,14 +406,13 @@ fn the_service_re_estimates_the_temperature_model_over_days() {
             let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
             let before = start.corrector_at(&base, t).unwrap();
             let after = model.corrector_at(&base, t).unwrap();
-            let e = compassd_model::evaluate::turntable_station_errors_at_deg(
+            let e = compassd_model::evaluate::turntable_rms_at_deg(
                 &module,
                 &[&truth, &before, &after],
                 5,
                 t,
             );
-            let rms = |v: &[f64]| compassd_model::evaluate::rms(v);
-            let (et, eb, ea) = (rms(&e[0]), rms(&e[1]), rms(&e[2]));
+            let (et, eb, ea) = (e[0], e[1], e[2]);
             eprintln!(
                 "{t} °C: true parameters {et:.3}°, prior only {eb:.3}°, re-estimated by the service {ea:.3}° \
                  ({kept_day1} poses kept on day 1, model range {:.1} to {:.1} °C)",

@@ -3,7 +3,7 @@ use super::*;
 use crate::calibrate::{CalibrationSettings, FieldReference};
 use crate::evaluate::{
     install_in_vehicle, level_heading_errors_deg, oracle_corrector, rms, to_sample,
-    turntable_station_errors_at_deg,
+    turntable_rms_at_deg,
 };
 use crate::pose::{DetectorSettings, PoseDetector};
 use crate::temperature::{calibrate_with_temperature, TemperatureSettings};
@@ -174,8 +174,8 @@ fn days_at_many_temperatures_determine_the_coefficients_of_a_hand_held_module() 
         let truth = crate::evaluate::oracle_corrector_at(&module, t).unwrap();
         let before = model.corrector_at(&base, t).unwrap();
         let after = r.model.corrector_at(&base, t).unwrap();
-        let e = turntable_station_errors_at_deg(&module, &[&truth, &before, &after], 5, t);
-        let (et, eb, ea) = (rms(&e[0]), rms(&e[1]), rms(&e[2]));
+        let e = turntable_rms_at_deg(&module, &[&truth, &before, &after], 5, t);
+        let (et, eb, ea) = (e[0], e[1], e[2]);
         eprintln!("{t} °C: truth {et:.3}°, prior only {eb:.3}°, refined {ea:.3}°");
         assert!(
             ea <= 2.0 * et.max(0.01),
@@ -381,7 +381,7 @@ fn a_constant_difference_of_place_is_not_taken_for_temperature() {
     assert!(home.field_offset_pct.abs() < 0.1 && home.dip_offset_deg.abs() < 0.05);
     for t in [-20.0, 60.0] {
         let truth = crate::evaluate::oracle_corrector_at(&module, t).unwrap();
-        let e = turntable_station_errors_at_deg(
+        let e = turntable_rms_at_deg(
             &module,
             &[
                 &truth,
@@ -391,7 +391,7 @@ fn a_constant_difference_of_place_is_not_taken_for_temperature() {
             5,
             t,
         );
-        let (et, eh, ea) = (rms(&e[0]), rms(&e[1]), rms(&e[2]));
+        let (et, eh, ea) = (e[0], e[1], e[2]);
         eprintln!("{t} °C: truth {et:.3}°, at home {eh:.3}°, away {ea:.3}°");
         assert!(
             ea <= 1.3 * eh + 0.005 && ea < 0.1,
