@@ -640,6 +640,10 @@ impl Session<'_> {
                 temperature_applied_by: c.temperature_applied_by(),
                 temperature_extrapolated: None,
                 temperature_c: None,
+                temperature_model: c
+                    .temperature
+                    .as_ref()
+                    .map(crate::status_board::describe_temperature_model),
             });
         });
     }
@@ -856,6 +860,20 @@ impl Session<'_> {
                                 .await
                             {
                                 Some(new) => {
+                                    // What serves heading now, as the board says it.
+                                    self.board.update(|s| {
+                                        if let Some(b) = s.calibration.as_mut() {
+                                            b.id.clone_from(&new.id);
+                                            b.applied_by =
+                                                if new.in_module { "module" } else { "host" };
+                                            b.predicted_heading_error_deg =
+                                                new.predicted_heading_error_deg;
+                                            b.temperature_applied_by = new.temperature_applied_by();
+                                            b.temperature_model = new.temperature.as_ref().map(
+                                                crate::status_board::describe_temperature_model,
+                                            );
+                                        }
+                                    });
                                     cal = Some(new);
                                     file = Some(candidate.file.clone());
                                     health.written(t, candidate.layer, &candidate.file.id);

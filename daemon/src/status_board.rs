@@ -53,6 +53,36 @@ pub(crate) struct CalibrationState {
     /// The module's temperature that was judged against the range, °C, to the whole degree (the status
     /// changes when it moves to another degree, not at every sample); `None` until known or without a model.
     pub temperature_c: Option<f64>,
+    /// What the temperature model knows ([`describe_temperature_model`]); `None` without a model.
+    pub temperature_model: Option<String>,
+}
+
+/// What a temperature model knows, for STATUS and the status outputs: how many of its 12 coefficients were
+/// fitted (the others are held at the datasheet prior) and the temperatures it was calibrated over.
+pub(crate) fn describe_temperature_model(
+    m: &compassd_model::temperature::TemperatureModel,
+) -> String {
+    use compassd_model::temperature::CoefficientSource;
+    let all: Vec<_> = m
+        .accel
+        .coefficients()
+        .into_iter()
+        .chain(m.mag.coefficients())
+        .collect();
+    let fitted = all
+        .iter()
+        .filter(|c| c.source == CoefficientSource::Fitted)
+        .count();
+    if fitted == 0 {
+        format!("prior only, at {:.1} °C", m.reference_c)
+    } else {
+        format!(
+            "{fitted} of {} coefficients fitted, {:.1} to {:.1} °C",
+            all.len(),
+            m.range_c.0,
+            m.range_c.1
+        )
+    }
 }
 
 /// A snapshot of the service.
@@ -113,7 +143,10 @@ impl ServiceStatus {
                     c.id.as_deref().unwrap_or("without id"),
                     c.applied_by,
                     c.temperature_applied_by
-                        .map(|by| format!(", temperature model applied by the {by}"))
+                        .map(|by| match &c.temperature_model {
+                            Some(m) => format!(", temperature model ({m}) applied by the {by}"),
+                            None => format!(", temperature model applied by the {by}"),
+                        })
                         .unwrap_or_default(),
                     if c.temperature_extrapolated == Some(true) {
                         ", outside its temperature range (extrapolated)"
@@ -272,6 +305,7 @@ mod tests {
                 temperature_applied_by: None,
                 temperature_extrapolated: None,
                 temperature_c: None,
+                temperature_model: None,
             })
         });
         assert_eq!(
@@ -298,14 +332,16 @@ mod tests {
                 c.applied_by = "host";
                 c.temperature_applied_by = Some("host");
                 c.temperature_extrapolated = Some(true);
+                c.temperature_model = Some("8 of 12 coefficients fitted, -10.0 to 50.0 °C".into());
                 c.health_reason = None;
             }
             s.position = None;
         });
         assert_eq!(
             board.get().text(),
-            "serving heading (calibration 1a2b3c4d, applied by the host, temperature model applied by the host, \
-             outside its temperature range (extrapolated), health unknown)"
+            "serving heading (calibration 1a2b3c4d, applied by the host, temperature model (8 of 12 coefficients \
+             fitted, -10.0 to 50.0 °C) applied by the host, outside its temperature range (extrapolated), health \
+             unknown)"
         );
     }
 
@@ -331,6 +367,7 @@ mod tests {
                 temperature_applied_by: Some("host"),
                 temperature_extrapolated: None,
                 temperature_c: None,
+                temperature_model: None,
             })
         });
         let mut changes = board.subscribe();
@@ -348,5 +385,29 @@ mod tests {
         assert_eq!(noted(&mut changes), Some((Some(true), Some(61.0))));
         board.note_temperature(Some(false), Some(39.6));
         assert_eq!(noted(&mut changes), Some((Some(false), Some(40.0))));
+    }
+
+    /// What the temperature model knows, in STATUS words: prior only, or how many coefficients were fitted over
+    /// which temperatures.
+    #[test]
+    fn the_temperature_model_is_described_by_what_it_knows() {
+        use compassd_model::temperature::{
+            CoefficientSource, TemperatureModel, TemperatureSettings,
+        };
+        let mut m = TemperatureModel::from_prior(
+            25.0,
+            &TemperatureSettings::default(),
+            &nalgebra::Vector3::repeat(1000.0),
+            &nalgebra::Vector3::repeat(15.0),
+            1.0,
+        );
+        assert_eq!(describe_temperature_model(&m), "prior only, at 25.0 °C");
+        m.mag.scale_per_c[0].source = CoefficientSource::Fitted;
+        m.accel.bias_counts_per_c[2].source = CoefficientSource::Fitted;
+        m.range_c = (-10.0, 50.0);
+        assert_eq!(
+            describe_temperature_model(&m),
+            "2 of 12 coefficients fitted, -10.0 to 50.0 °C"
+        );
     }
 }

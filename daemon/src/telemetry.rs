@@ -335,6 +335,7 @@ mod tests {
                     temperature_applied_by: None,
                     temperature_extrapolated: None,
                     temperature_c: None,
+                    temperature_model: None,
                 });
             });
             deviation_summary(&board.get())
