@@ -449,10 +449,17 @@ async fn the_retained_status_says_who_applies_the_temperature_model(schema: u16,
         t.is_some_and(|t| (t - SERVED_AT_C).abs() <= 1.0 && t == t.round()),
         "{m}"
     );
+    // What the model knows: calibrated over 0-40 °C, every coefficient fitted.
+    assert_eq!(
+        cal["temperature_model"].as_str(),
+        Some("12 of 12 coefficients fitted, 0.4 to 40.0 °C"),
+        "{m}"
+    );
     let text = v["status"].as_str().unwrap_or_default();
     assert!(
-        text.contains(&format!("temperature model applied by the {applied_by}"))
-            && text.contains("outside its temperature range (extrapolated)"),
+        text.contains(&format!(
+            "temperature model (12 of 12 coefficients fitted, 0.4 to 40.0 °C) applied by the {applied_by}"
+        )) && text.contains("outside its temperature range (extrapolated)"),
         "{text}"
     );
 
