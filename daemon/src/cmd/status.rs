@@ -207,14 +207,18 @@ fn service_text(d: &serde_json::Value) -> String {
             .as_f64()
             .map_or("unknown".to_owned(), |e| format!("{e:.2}°"));
         // Who applies the temperature model, and whether the temperature is outside its range, when it has one.
+        let knows = c["temperature_model"]
+            .as_str()
+            .map(|k| format!(" ({k})"))
+            .unwrap_or_default();
         let temperature = match (
             c["temperature_applied_by"].as_str(),
             c["temperature_extrapolated"].as_bool(),
         ) {
-            (Some(by), Some(true)) => {
-                format!(", temperature model applied by the {by}, outside its range (extrapolated)")
-            }
-            (Some(by), _) => format!(", temperature model applied by the {by}"),
+            (Some(by), Some(true)) => format!(
+                ", temperature model{knows} applied by the {by}, outside its range (extrapolated)"
+            ),
+            (Some(by), _) => format!(", temperature model{knows} applied by the {by}"),
             (None, _) => String::new(),
         };
         line!(
@@ -428,14 +432,16 @@ mod tests {
         let d = serde_json::json!({
             "calibration": {
                 "id": "1a2b3c4d", "applied_by": "host", "predicted_heading_error_deg": 0.2,
-                "health": "ok", "temperature_applied_by": "host", "temperature_extrapolated": true
+                "health": "ok", "temperature_applied_by": "host", "temperature_extrapolated": true,
+                "temperature_model": "8 of 12 coefficients fitted, -10.0 to 50.0 °C"
             }
         });
         let text = service_text(&d);
         assert!(
             text.contains(
-                "calibration   1a2b3c4d (applied by the host, temperature model applied by the host, outside \
-                 its range (extrapolated)), predicted heading error 0.20°, health ok"
+                "calibration   1a2b3c4d (applied by the host, temperature model (8 of 12 coefficients fitted, \
+                 -10.0 to 50.0 °C) applied by the host, outside its range (extrapolated)), predicted heading error \
+                 0.20°, health ok"
             ),
             "{text}"
         );
