@@ -1344,16 +1344,7 @@ mod tests {
             MotionSettings::default(),
             seed,
         )
-        .map(|s| {
-            let raw = s.raw;
-            Sample {
-                t_s: raw.t_s,
-                accel: raw.accel,
-                mag: raw.mag.field_reading(),
-                bridge_offset: Some(raw.mag.bridge_offset()),
-                temperature_c: Some(raw.temperature_c),
-            }
-        })
+        .map(|s| compassd_model::evaluate::to_sample(&s))
         .collect()
     }
 
@@ -1595,16 +1586,7 @@ mod tests {
             MotionSettings::default(),
             11,
         )
-        .map(|s| {
-            let raw = s.raw;
-            Sample {
-                t_s: raw.t_s,
-                accel: raw.accel,
-                mag: raw.mag.field_reading(),
-                bridge_offset: Some(raw.mag.bridge_offset()),
-                temperature_c: Some(raw.temperature_c),
-            }
-        })
+        .map(|s| compassd_model::evaluate::to_sample(&s))
         .collect();
         let mut h = HealthMonitor::new(
             HealthSettings {
@@ -1722,16 +1704,7 @@ mod tests {
             settings,
             21,
         )
-        .map(|s| {
-            let raw = s.raw;
-            Sample {
-                t_s: raw.t_s,
-                accel: raw.accel,
-                mag: raw.mag.field_reading(),
-                bridge_offset: Some(raw.mag.bridge_offset()),
-                temperature_c: Some(raw.temperature_c),
-            }
-        })
+        .map(|s| compassd_model::evaluate::to_sample(&s))
         .collect()
     }
 
@@ -1830,14 +1803,9 @@ mod tests {
             let offset_s = out.last().map_or(0.0, |s| s.t_s + 60.0);
             out.extend(
                 SampleStream::new(module.clone(), script, settings, seed + k as u64).map(|s| {
-                    let raw = s.raw;
-                    Sample {
-                        t_s: raw.t_s + offset_s,
-                        accel: raw.accel,
-                        mag: raw.mag.field_reading(),
-                        bridge_offset: Some(raw.mag.bridge_offset()),
-                        temperature_c: Some(raw.temperature_c),
-                    }
+                    let mut sample = compassd_model::evaluate::to_sample(&s);
+                    sample.t_s += offset_s;
+                    sample
                 }),
             );
         }

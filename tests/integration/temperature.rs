@@ -10,7 +10,7 @@ use compassd::{CalibrationFile, StateDir};
 use compassd_config::{CalibrationConfig, Config};
 use compassd_host::writeback::write_image_v2;
 use compassd_model::pipeline::calibrate_poses;
-use compassd_model::pose::{DetectorSettings, PoseDetector, Sample};
+use compassd_model::pose::{DetectorSettings, PoseDetector};
 use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TemperatureScript};
 use compassd_sim::{ModuleSpec, Scenario};
 
@@ -70,14 +70,7 @@ fn calibrate_hand_held(
         motion,
         5,
     ) {
-        let raw = s.raw;
-        detector.push(Sample {
-            t_s: raw.t_s,
-            accel: raw.accel,
-            mag: raw.mag.field_reading(),
-            bridge_offset: Some(raw.mag.bridge_offset()),
-            temperature_c: Some(raw.temperature_c),
-        });
+        detector.push(compassd_model::evaluate::to_sample(&s));
     }
     let outcome = calibrate_poses(&settings, detector.poses()).unwrap();
     assert!(outcome.passes(), "{:?}", outcome.failed_gates);

@@ -60,6 +60,16 @@ fn prior_about(base: &Corrector, reference_c: f64) -> TemperatureModel {
     )
 }
 
+/// [`refine_temperature`] with the default settings, which must succeed.
+fn refine(
+    base: &Corrector,
+    model: &TemperatureModel,
+    poses: &[Pose],
+    place: PlaceReference,
+) -> Refinement {
+    refine_temperature(base, model, poses, place, &RefineSettings::default()).unwrap()
+}
+
 #[test]
 fn jacobian_matches_finite_differences() {
     let module = TruthModule::random(3);
@@ -132,14 +142,7 @@ fn days_at_many_temperatures_determine_the_coefficients_of_a_hand_held_module() 
         &[-10.0, 0.0, 10.0, 20.0, 30.0, 40.0, 50.0],
         9,
     );
-    let r = refine_temperature(
-        &base,
-        &model,
-        &days,
-        place(&module),
-        &RefineSettings::default(),
-    )
-    .unwrap();
+    let r = refine(&base, &model, &days, place(&module));
     let names = r.estimated_names();
     for k in 0..3 {
         let c = r.model.mag.scale_per_c[k];
@@ -203,14 +206,7 @@ fn a_vehicle_estimates_what_level_stops_determine_and_holds_the_rest() {
         &[0.0, 10.0, 20.0, 30.0, 40.0, 50.0],
         2,
     );
-    let r = refine_temperature(
-        &base,
-        &model,
-        &days,
-        place(&installed),
-        &RefineSettings::default(),
-    )
-    .unwrap();
+    let r = refine(&base, &model, &days, place(&installed));
     let names = r.estimated_names();
     eprintln!("estimated: {names:?}");
     // What is not estimated is exactly as it was.
@@ -276,23 +272,9 @@ fn a_disturbed_pose_is_left_out() {
         &[0.0, 25.0, 50.0],
         3,
     );
-    let clean = refine_temperature(
-        &base,
-        &model,
-        &days,
-        place(&module),
-        &RefineSettings::default(),
-    )
-    .unwrap();
+    let clean = refine(&base, &model, &days, place(&module));
     days[7].mag += Vector3::new(40.0, -30.0, 20.0);
-    let r = refine_temperature(
-        &base,
-        &model,
-        &days,
-        place(&module),
-        &RefineSettings::default(),
-    )
-    .unwrap();
+    let r = refine(&base, &model, &days, place(&module));
     assert!(r.rejected.contains(&7), "{:?}", r.rejected);
     assert!(
         r.rejected.len() <= clean.rejected.len() + 2,
@@ -353,14 +335,7 @@ fn a_constant_difference_of_place_is_not_taken_for_temperature() {
         &[0.0, 10.0, 20.0, 30.0, 40.0],
         9,
     );
-    let home = refine_temperature(
-        &base,
-        &model,
-        &days,
-        place(&module),
-        &RefineSettings::default(),
-    )
-    .unwrap();
+    let home = refine(&base, &model, &days, place(&module));
     let away_place = PlaceReference {
         field: module.environment.field_ut / 1.015,
         dip_deg: module.environment.dip_deg - 0.5,
