@@ -303,6 +303,16 @@ async fn gpsd_reports_the_heading_with_the_declination_from_the_location() {
         }
     }
     .await;
+    // gpsd may report a sentence that our own reader has not read yet (both read the same stream, each at its
+    // own pace): keep reading compassd's HDT for 2 s after gpsd's ATT before comparing.
+    let drain_until = tokio::time::Instant::now() + Duration::from_secs(2);
+    while let Ok(Ok(Some(line))) = tokio::time::timeout_at(drain_until, nmea.next_line()).await {
+        if let Ok(f) = check_nmea(&format!("{line}\r\n")) {
+            if f[0] == "HCHDT" {
+                hdt.push(f[1].parse().unwrap());
+            }
+        }
+    }
     // Stop gpsd by its pid before judging, so a failure leaves nothing running.
     let _ = gpsd.kill();
     let _ = gpsd.wait();
