@@ -17,6 +17,7 @@ pub mod cli;
 mod cmd;
 pub mod csvio;
 pub mod exit;
+pub mod gnss_csv;
 pub mod gpsd;
 mod health;
 pub mod live;

@@ -18,6 +18,7 @@ pub mod calibrate;
 pub mod evaluate;
 pub mod frame;
 pub mod geo;
+pub mod gnss;
 pub mod heading;
 pub mod install;
 pub mod pipeline;
