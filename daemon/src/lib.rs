@@ -12,6 +12,7 @@
 #![warn(missing_docs)]
 
 pub mod calfile;
+pub mod attitude_setup;
 pub mod calsetup;
 pub mod cli;
 mod cmd;

@@ -540,13 +540,42 @@ pub fn temperature_summary(
 /// outside the calibrated range (the correction is an extrapolation), 0 inside, empty without a temperature.
 pub const EXTRAPOLATED_COLUMN: &str = "temperature_extrapolated";
 
+/// The columns `apply` adds after the others: the attitude estimator's 1σ and how the heading was made
+/// (`compassd_model::attitude`): `heading_sigma_deg`, `pitch_sigma_deg`, `roll_sigma_deg` (degrees),
+/// `attitude_quality` (`initialising`, `still`, `gnss_aided`, `unaided`, `carried`), `dynamic` and
+/// `gnss_aided` (0 or 1).
+pub const ATTITUDE_COLUMNS: [&str; 6] = [
+    "heading_sigma_deg",
+    "pitch_sigma_deg",
+    "roll_sigma_deg",
+    "attitude_quality",
+    "dynamic",
+    "gnss_aided",
+];
+
+/// The estimator's columns of one row (empty where the heading is undefined).
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+struct AttitudeColumns {
+    heading_sigma_deg: Option<Fixed>,
+    pitch_sigma_deg: Option<Fixed>,
+    roll_sigma_deg: Option<Fixed>,
+    attitude_quality: Option<&'static str>,
+    dynamic: Option<u8>,
+    gnss_aided: Option<u8>,
+}
+
 /// Applies a calibration to a recording, streaming, and returns the number of rows written. With a temperature
 /// model in the file, each row is corrected at its `temperature_c` (see [`EXTRAPOLATED_COLUMN`]).
+///
+/// Heading, roll and pitch are the attitude estimator's (`compassd_model::attitude`, the service's own), run
+/// over the rows in order and aided by `gnss` (fixes on the recording's clock) when given; its 1σ and quality
+/// follow in [`ATTITUDE_COLUMNS`]. Dip and field stay each row's own.
 pub fn apply(
     calibration: &CalibrationFile,
     input: &Path,
     output: &mut dyn Write,
     declination_deg: Option<f64>,
+    gnss: &[compassd_model::gnss::GnssFix],
 ) -> Result<u64, OfflineError> {
     let (reader, _) = open(input)?;
     let csv_err = |source| OfflineError::Csv {
@@ -564,18 +593,33 @@ pub fn apply(
     if tempered {
         header.push(EXTRAPOLATED_COLUMN.into());
     }
+    header.extend(ATTITUDE_COLUMNS.map(String::from));
     let mut out = writer_with_header(output, header).map_err(|e| io(io_error(e)))?;
+    let settings = crate::attitude_setup::attitude_settings(calibration, declination);
+    let mut estimator = AttitudeEstimator::new(settings).map_err(OfflineError::Attitude)?;
+    let mut fixes = gnss.iter().peekable();
     let mut n = 0;
     for row in rows {
         let row = row.map_err(csv_err)?;
         let (corrector, extrapolated) = calibration.corrector_at(row.temperature_c);
         let a = corrector.accel(&row.accel);
         let m = corrector.mag(&row.field_reading());
-        // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number.
+        // Fixes are handed over once their time has come, as a receiver would give them.
+        while let Some(f) = fixes.next_if(|f| f.t_s <= row.t_s) {
+            estimator.push_fix(*f);
+        }
+        // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number. A
+        // row the estimator refuses (out of order, not finite) is written with its own plain attitude's
+        // dip and field only.
         let at = compassd_model::heading::attitude(&a, &m);
-        let deg = |f: fn(&compassd_model::heading::Attitude) -> f64| {
-            at.as_ref().map(|at| Fixed(f(at), 3))
-        };
+        let est = estimator
+            .push_sample(AttitudeSample {
+                t_s: row.t_s,
+                accel_mps2: a,
+                field: m,
+            })
+            .ok()
+            .filter(|_| at.is_some());
         let record = AppliedRecord {
             t: Shown(row.t_s),
             ax: Fixed(a.x, 5),
@@ -584,21 +628,30 @@ pub fn apply(
             mx: Fixed(m.x, 4),
             my: Fixed(m.y, 4),
             mz: Fixed(m.z, 4),
-            heading_deg: deg(|at| at.heading_deg),
-            roll_deg: deg(|at| at.roll_deg),
-            pitch_deg: deg(|at| at.pitch_deg),
-            dip_deg: deg(|at| at.dip_deg),
+            heading_deg: est.map(|e| Fixed(e.heading_deg, 3)),
+            roll_deg: est.map(|e| Fixed(e.roll_deg, 3)),
+            pitch_deg: est.map(|e| Fixed(e.pitch_deg, 3)),
+            dip_deg: at.as_ref().map(|at| Fixed(at.dip_deg, 3)),
             field: at.as_ref().map(|at| Fixed(at.field, 4)),
         };
-        let true_heading =
-            declination.map(|d| at.as_ref().map(|at| Fixed(at.true_heading_deg(d), 3)));
+        let columns = AttitudeColumns {
+            heading_sigma_deg: est.map(|e| Fixed(e.heading_sigma_deg, 3)),
+            pitch_sigma_deg: est.map(|e| Fixed(e.pitch_sigma_deg, 3)),
+            roll_sigma_deg: est.map(|e| Fixed(e.roll_sigma_deg, 3)),
+            attitude_quality: est.map(|e| e.quality.as_str()),
+            dynamic: est.map(|e| u8::from(e.dynamic)),
+            gnss_aided: est.map(|e| u8::from(e.gnss_aided)),
+        };
+        let true_heading = declination.map(|d| {
+            est.map(|e| Fixed(compassd_model::heading::wrap_360(e.heading_deg + d), 3))
+        });
         // 1 outside the calibrated range, 0 inside, empty when the row has no temperature.
         let flag = extrapolated.map(u8::from);
         let written = match (true_heading, tempered) {
-            (Some(h), true) => out.serialize((record, h, flag)),
-            (Some(h), false) => out.serialize((record, h)),
-            (None, true) => out.serialize((record, flag)),
-            (None, false) => out.serialize(record),
+            (Some(h), true) => out.serialize((record, h, flag, columns)),
+            (Some(h), false) => out.serialize((record, h, columns)),
+            (None, true) => out.serialize((record, flag, columns)),
+            (None, false) => out.serialize((record, columns)),
         };
         written.map_err(|e| io(io_error(e)))?;
         n += 1;

@@ -13,6 +13,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod align;
+pub mod attitude;
 pub mod calibrate;
 #[cfg(feature = "truth")]
 pub mod evaluate;

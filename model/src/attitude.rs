@@ -1,0 +1,1002 @@
+//! The attitude of a moving vehicle from an accelerometer and a magnetometer, aided by GNSS velocity when there
+//! is one: heading, pitch and roll, each with a 1σ and a quality state. Sans-IO: samples and fixes in, with
+//! their times; no clock.
+//!
+//! # Why an estimator at all
+//! The plain tilt compensation ([`crate::heading::attitude`]) takes the accelerometer's direction for "down".
+//! A vehicle that accelerates by `a` reads a tilt of `a/g` radians, which becomes `a/g · tan(dip)` of heading
+//! error (about 1.7° per 0.1 g at 60° dip). There is no gyro, so the attitude cannot be carried through a
+//! manoeuvre by integrating rates; what can be done is to know the acceleration (from GNSS) or to notice it
+//! and hold the tilt (without GNSS).
+//!
+//! # The design: an error-state Kalman filter on the tilt, with the GNSS velocity as the second vector
+//! The heading needs only the direction "down" in body axes; given down and the field, the attitude follows
+//! by the two-vector (TRIAD) construction, as in [`crate::heading::attitude`]. So the filter estimates
+//! down and what moves it, and computes the heading from each sample's field with that down:
+//!
+//! * `d̂` — the down unit vector in body axes (the road's slope and the vehicle's trim); its error is a
+//!   2-vector `δ` in the tangent plane (basis `e₁, e₂`, `e₁` along the body x axis projected, `e₂ = d̂ × e₁`);
+//!   a random walk, faster while moving than at rest.
+//! * `K` — 2×2 compliance: the body's pitch and roll with the horizontal specific force (a suspension),
+//!   `δ_body = K · lp(f_t)` with `f_t` the tangent components of the specific force, low-passed with time
+//!   constant [`AttitudeSettings::compliance_time_constant_s`]. A general 2×2 so that a module turned in the
+//!   vehicle needs no declared mount.
+//! * `ψ₀` — the angle from the magnetometer's north to the GNSS's (true) north: declination plus the
+//!   module's yaw in the vehicle. Only the acceleration matching uses it; the heading served stays the
+//!   magnetometer's (the installation layer owns a yaw offset).
+//! * `v` — the horizontal velocity (north, east), integrated from the specific force rotated to the level
+//!   frame, `v̇ = (C_nb(d, m) · f)_horizontal` (gravity has no horizontal component), and measured by GNSS.
+//! * `τ` — the constant offset between the GNSS's validity times and the samples' clock: a fix stamped `t`
+//!   is the velocity at sample time `t + τ`. Observable whenever the acceleration changes; its prior is
+//!   `0 ± 0.15 s`, bounded by [`AttitudeSettings::max_time_offset_s`].
+//!
+//! The 10 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ]` are propagated at every sample with the
+//! Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal acceleration and velocity drift: that is how
+//! the GNSS velocity observes the tilt) and corrected by every fix, with a χ² gate (99.9 %).
+//! This was chosen over a two-vector solution with smoothed references because the velocity is measured
+//! directly (no differentiation of a noisy GNSS velocity), the time offset and the compliance enter as states
+//! with their own uncertainty, and the same filter carries the tilt through an outage with a 1σ that grows.
+//!
+//! # Delay
+//! The filter runs [`AttitudeSettings::lag_s`] behind the newest sample, so that every fix (late by the
+//! receiver's latency and the time offset) is applied at its own time. The heading of the newest sample uses
+//! the lagged `d̂` and `K` with the newest sample's specific force and field: no sample is delayed; the lag
+//! only adds its process noise to the 1σ.
+//!
+//! # Without GNSS
+//! Without a fix for [`AttitudeSettings::gnss_timeout_s`], the velocity is dropped and the tilt is corrected
+//! only by the pseudo-measurement "no horizontal acceleration" on 0.1 s blocks that look unaccelerated:
+//! `| |f| − g |`, the heading rate, the rate of the accelerometer's direction and (when the dip is known) the
+//! dip all small. A block that looks accelerated is not used: the tilt is carried as it was, its 1σ growing
+//! by the random walk, and the heading follows the field with the carried tilt (never a jump: the output is
+//! continuous in the state). Quiet blocks of a vehicle cruising still hide a small steady acceleration; their
+//! measurement noise (0.25 m/s²) says so.
+
+use std::collections::VecDeque;
+
+use nalgebra::{Matrix2, SMatrix, SVector, Vector2, Vector3};
+use thiserror::Error;
+
+use crate::gnss::GnssFix;
+use crate::heading::wrap_360;
+
+/// Number of error states.
+const N: usize = 10;
+const I_D1: usize = 0;
+const I_K: usize = 2;
+const I_PSI: usize = 6;
+const I_V: usize = 7;
+const I_TAU: usize = 9;
+
+type Mat = SMatrix<f64, N, N>;
+type Vec10 = SVector<f64, N>;
+
+/// χ² with 2 degrees of freedom at 99.9 %.
+const CHI2_2_999: f64 = 13.8155;
+/// χ² with 2 degrees of freedom at 99 % (the pseudo-measurement's gate: a doubtful block is not used).
+const CHI2_2_99: f64 = 9.2103;
+/// Time constant with which the served down follows the filter's, seconds.
+const OUTPUT_TIME_CONSTANT_S: f64 = 0.3;
+/// Length of a detector block, seconds.
+const BLOCK_S: f64 = 0.1;
+/// The pseudo-measurement's noise on a quiet block while moving (a steady acceleration hides in it), m/s².
+const QUIET_SIGMA_MPS2: f64 = 0.25;
+/// Blocks the detector's rates span.
+const HISTORY_BLOCKS: usize = 5;
+/// Fixes rejected in a row after which the velocity is re-initialised from the fix.
+const REJECTS_BEFORE_RESET: u32 = 5;
+/// A gap in the samples longer than this drops the velocity (it was not integrated).
+const MAX_SAMPLE_GAP_S: f64 = 0.5;
+
+/// Settings of the estimator; [`AttitudeSettings::road_vehicle`] gives the defaults.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeSettings {
+    /// Local gravity, m/s² (the accelerometer's calibrated magnitude).
+    pub gravity_mps2: f64,
+    /// The local field's dip, degrees, when known (the calibration's): used by the dynamic detector only.
+    pub dip_deg: Option<f64>,
+    /// Magnetic declination, degrees east, when known: the prior of `ψ₀` (else `0 ± 30°`).
+    pub declination_deg: Option<f64>,
+    /// How far the filter runs behind the newest sample, seconds (≥ the GNSS latency plus the time offset).
+    pub lag_s: f64,
+    /// 1σ of a GNSS velocity component, m/s.
+    pub gnss_velocity_sigma_mps: f64,
+    /// Without a fix for this long (filter time), the estimator runs unaided, seconds.
+    pub gnss_timeout_s: f64,
+    /// The largest |time offset| between GNSS and samples that is estimated, seconds.
+    pub max_time_offset_s: f64,
+    /// Random walk of the tilt while moving, degrees per √s.
+    pub tilt_walk_moving_deg_per_sqrt_s: f64,
+    /// Random walk of the tilt at rest, degrees per √s.
+    pub tilt_walk_still_deg_per_sqrt_s: f64,
+    /// Time constant of the specific force's low-pass for the compliance, seconds.
+    pub compliance_time_constant_s: f64,
+    /// Density of the unmodelled horizontal acceleration error (vibration, scale errors), m/s² per √Hz.
+    pub accel_noise_mps2_per_sqrt_hz: f64,
+    /// The heading's own 1σ from the calibration and the field (added in quadrature), degrees.
+    pub base_heading_sigma_deg: f64,
+}
+
+impl AttitudeSettings {
+    /// Defaults for a road vehicle (also sound for a boat).
+    pub fn road_vehicle(gravity_mps2: f64) -> Self {
+        Self {
+            gravity_mps2,
+            dip_deg: None,
+            declination_deg: None,
+            lag_s: 0.5,
+            gnss_velocity_sigma_mps: 0.08,
+            gnss_timeout_s: 2.5,
+            max_time_offset_s: 0.5,
+            tilt_walk_moving_deg_per_sqrt_s: 0.5,
+            tilt_walk_still_deg_per_sqrt_s: 0.02,
+            compliance_time_constant_s: 0.3,
+            accel_noise_mps2_per_sqrt_hz: 0.1,
+            base_heading_sigma_deg: 0.2,
+        }
+    }
+
+    fn check(&self) -> Result<(), AttitudeError> {
+        let positive = [
+            ("gravity_mps2", self.gravity_mps2),
+            ("gnss_velocity_sigma_mps", self.gnss_velocity_sigma_mps),
+            ("gnss_timeout_s", self.gnss_timeout_s),
+            (
+                "compliance_time_constant_s",
+                self.compliance_time_constant_s,
+            ),
+            (
+                "accel_noise_mps2_per_sqrt_hz",
+                self.accel_noise_mps2_per_sqrt_hz,
+            ),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(AttitudeError::Setting { name });
+            }
+        }
+        let non_negative = [
+            ("lag_s", self.lag_s),
+            ("max_time_offset_s", self.max_time_offset_s),
+            (
+                "tilt_walk_moving_deg_per_sqrt_s",
+                self.tilt_walk_moving_deg_per_sqrt_s,
+            ),
+            (
+                "tilt_walk_still_deg_per_sqrt_s",
+                self.tilt_walk_still_deg_per_sqrt_s,
+            ),
+            ("base_heading_sigma_deg", self.base_heading_sigma_deg),
+        ];
+        for (name, v) in non_negative {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(AttitudeError::Setting { name });
+            }
+        }
+        if self.max_time_offset_s > self.lag_s {
+            return Err(AttitudeError::Setting {
+                name: "max_time_offset_s (must not exceed lag_s)",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// What the estimator cannot do with its input.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum AttitudeError {
+    /// A setting is out of range.
+    #[error("attitude estimator setting `{name}` is not a finite number in range")]
+    Setting {
+        /// The setting.
+        name: &'static str,
+    },
+    /// A sample has a non-finite or zero vector.
+    #[error(
+        "the sample at t = {t_s} s has a non-finite or zero accelerometer or magnetometer vector"
+    )]
+    NotFinite {
+        /// The sample's time.
+        t_s: f64,
+    },
+    /// Samples must come in time order.
+    #[error("the sample at t = {t_s} s does not come after the previous one at {previous_s} s")]
+    TimeOrder {
+        /// This sample's time.
+        t_s: f64,
+        /// The previous sample's time.
+        previous_s: f64,
+    },
+    /// The field is along gravity: there is no heading.
+    #[error("the field is parallel to gravity at t = {t_s} s: heading is undefined")]
+    NoHeading {
+        /// The sample's time.
+        t_s: f64,
+    },
+}
+
+/// One sample: corrected vectors in body axes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeSample {
+    /// Time, seconds (the clock the fixes are stamped on).
+    pub t_s: f64,
+    /// Specific force, m/s² (level and still: `(0, 0, −g)`).
+    pub accel_mps2: Vector3<f64>,
+    /// Field, any unit (only its direction is used).
+    pub field: Vector3<f64>,
+}
+
+/// How the heading is being made.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum AttitudeQuality {
+    /// The first second: the tilt is the accelerometer's, not yet filtered.
+    Initialising,
+    /// At rest: the tilt is the accelerometer's, averaged.
+    Still,
+    /// Moving, GNSS velocity removes the acceleration.
+    GnssAided,
+    /// Moving without GNSS, the accelerometer looks unaccelerated: the tilt follows it, slowly.
+    Unaided,
+    /// Moving without GNSS and accelerating: the tilt is carried, its 1σ growing.
+    Carried,
+}
+
+impl AttitudeQuality {
+    /// The name used in the outputs.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Initialising => "initialising",
+            Self::Still => "still",
+            Self::GnssAided => "gnss_aided",
+            Self::Unaided => "unaided",
+            Self::Carried => "carried",
+        }
+    }
+}
+
+/// The attitude of one sample.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeEstimate {
+    /// The sample's time, seconds.
+    pub t_s: f64,
+    /// Magnetic heading, degrees in [0, 360).
+    pub heading_deg: f64,
+    /// Pitch, nose up positive, degrees.
+    pub pitch_deg: f64,
+    /// Roll, right side down positive, degrees.
+    pub roll_deg: f64,
+    /// 1σ of the heading, degrees.
+    pub heading_sigma_deg: f64,
+    /// 1σ of the pitch, degrees.
+    pub pitch_sigma_deg: f64,
+    /// 1σ of the roll, degrees.
+    pub roll_sigma_deg: f64,
+    /// How it was made.
+    pub quality: AttitudeQuality,
+    /// The accelerometer disagrees with the estimated attitude (the vehicle accelerates or turns).
+    pub dynamic: bool,
+    /// A GNSS velocity fix was used within the last [`AttitudeSettings::gnss_timeout_s`].
+    pub gnss_aided: bool,
+}
+
+/// What happened to a fix handed to [`AttitudeEstimator::push_fix`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FixDisposition {
+    /// Queued: it will be applied at its time.
+    Queued,
+    /// Not plausible (see [`GnssFix::implausible`]).
+    Implausible(&'static str),
+    /// Not after the previous fix.
+    OutOfOrder,
+    /// Its time has already passed the filter (later than the lag allows).
+    TooLate,
+    /// Moving without a track: no velocity vector.
+    NoVelocity,
+}
+
+/// Counters of what the estimator did with the fixes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FixCounts {
+    /// Fixes applied.
+    pub used: u64,
+    /// Fixes refused by the χ² gate.
+    pub gated: u64,
+    /// Fixes that arrived too late, were out of order, implausible or without a velocity.
+    pub dropped: u64,
+    /// Times the velocity was re-initialised after fixes refused in a row.
+    pub resets: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Buffered {
+    t_s: f64,
+    f: Vector3<f64>,
+    m: Vector3<f64>,
+}
+
+/// Geometry of one sample at a tilt: horizontal acceleration in the true level frame and the attitude.
+#[derive(Debug, Clone, Copy)]
+struct Solved {
+    a_ne: Vector2<f64>,
+    heading_rad: f64,
+    roll_rad: f64,
+    pitch_rad: f64,
+}
+
+/// The detector's accumulation over one block.
+#[derive(Debug, Clone, Copy, Default)]
+struct Block {
+    n: u32,
+    t0: f64,
+    f_sum: Vector3<f64>,
+    f_norm_sum: f64,
+    f_norm_sq: f64,
+    a_sum: Vector2<f64>,
+    h_sum: SMatrix<f64, 2, N>,
+    m_sum: Vector3<f64>,
+}
+
+/// The estimator. See the module documentation.
+#[derive(Debug, Clone)]
+pub struct AttitudeEstimator {
+    s: AttitudeSettings,
+    // Newest sample (output side).
+    last_t: Option<f64>,
+    first_t: f64,
+    out_lp: Vector2<f64>,
+    out_d: Option<Vector3<f64>>,
+    out_k: Matrix2<f64>,
+    out_prev_heading: Option<(f64, f64)>,
+    out_heading_rate: f64,
+    // Lagged filter.
+    buffer: VecDeque<Buffered>,
+    filter_t: Option<f64>,
+    d: Vector3<f64>,
+    k: Matrix2<f64>,
+    psi: f64,
+    v: Option<Vector2<f64>>,
+    tau: f64,
+    p: Mat,
+    lp: Vector2<f64>,
+    fixes: VecDeque<GnssFix>,
+    last_fix_t: Option<f64>,
+    last_fix_used_filter_t: Option<f64>,
+    rejected_in_row: u32,
+    counts: FixCounts,
+    block: Block,
+    /// The last blocks' mean specific force and heading, newest last (the detector's rates span them).
+    history: VecDeque<(Vector3<f64>, f64)>,
+    moving: bool,
+    carried: bool,
+}
+
+/// The tangent basis of a down vector: `e₁` is the body x axis (or y, when down is near x) projected on the
+/// plane normal to down, `e₂ = d × e₁`.
+fn basis(d: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let r = if d.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let e1 = (r - d * r.dot(d)).normalize();
+    let e2 = d.cross(&e1);
+    (e1, e2)
+}
+
+/// Down tilted by `delta` (radians, in the tangent basis).
+fn tilted(
+    d: &Vector3<f64>,
+    e: &(Vector3<f64>, Vector3<f64>),
+    delta: &Vector2<f64>,
+) -> Vector3<f64> {
+    (d + e.0 * delta.x + e.1 * delta.y).normalize()
+}
+
+/// The two-vector solution at a down vector: the specific force in the true level frame and the attitude
+/// (eq. of [`crate::heading::attitude`], with down given instead of taken from the accelerometer).
+fn solve(down: &Vector3<f64>, f: &Vector3<f64>, m: &Vector3<f64>, psi: f64) -> Option<Solved> {
+    let east = down.cross(m);
+    let en = east.norm();
+    if !(en > 1e-9 * m.norm()) {
+        return None;
+    }
+    let east = east / en;
+    let north = east.cross(down);
+    let (fnorth, feast) = (f.dot(&north), f.dot(&east));
+    let (s, c) = psi.sin_cos();
+    Some(Solved {
+        a_ne: Vector2::new(fnorth * c - feast * s, fnorth * s + feast * c),
+        heading_rad: east.x.atan2(north.x),
+        roll_rad: down.y.atan2(down.z),
+        pitch_rad: (-down.x).atan2(down.y.hypot(down.z)),
+    })
+}
+
+/// Smallest signed difference of two angles in radians.
+fn angle_diff(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(std::f64::consts::TAU);
+    if d > std::f64::consts::PI {
+        d - std::f64::consts::TAU
+    } else {
+        d
+    }
+}
+
+impl AttitudeEstimator {
+    /// A new estimator; the first sample sets the initial tilt.
+    pub fn new(settings: AttitudeSettings) -> Result<Self, AttitudeError> {
+        settings.check()?;
+        let mut p = Mat::zeros();
+        let tilt0 = 5f64.to_radians();
+        p[(0, 0)] = tilt0 * tilt0;
+        p[(1, 1)] = tilt0 * tilt0;
+        for i in I_K..I_K + 4 {
+            p[(i, i)] = 0.02f64.powi(2);
+        }
+        let psi_sigma = if settings.declination_deg.is_some() {
+            5f64.to_radians()
+        } else {
+            30f64.to_radians()
+        };
+        p[(I_PSI, I_PSI)] = psi_sigma * psi_sigma;
+        let tau_sigma = 0.15f64.min(settings.max_time_offset_s.max(1e-3));
+        p[(I_TAU, I_TAU)] = tau_sigma * tau_sigma;
+        Ok(Self {
+            s: settings,
+            last_t: None,
+            first_t: 0.0,
+            out_lp: Vector2::zeros(),
+            out_d: None,
+            out_k: Matrix2::zeros(),
+            out_prev_heading: None,
+            out_heading_rate: 0.0,
+            buffer: VecDeque::new(),
+            filter_t: None,
+            d: Vector3::z(),
+            k: Matrix2::zeros(),
+            psi: settings.declination_deg.unwrap_or(0.0).to_radians(),
+            v: None,
+            tau: 0.0,
+            p,
+            lp: Vector2::zeros(),
+            fixes: VecDeque::new(),
+            last_fix_t: None,
+            last_fix_used_filter_t: None,
+            rejected_in_row: 0,
+            counts: FixCounts::default(),
+            block: Block::default(),
+            history: VecDeque::new(),
+            moving: false,
+            carried: false,
+        })
+    }
+
+    /// The settings in use.
+    pub fn settings(&self) -> &AttitudeSettings {
+        &self.s
+    }
+
+    /// The estimated GNSS time offset `τ` and its 1σ, seconds (a fix stamped `t` is the velocity at `t + τ`).
+    pub fn time_offset_s(&self) -> (f64, f64) {
+        (self.tau, self.p[(I_TAU, I_TAU)].sqrt())
+    }
+
+    /// The estimated angle from magnetic to GNSS north (declination plus the module's yaw in the vehicle) and
+    /// its 1σ, degrees. Meaningful only after GNSS-aided manoeuvres.
+    pub fn heading_offset_deg(&self) -> (f64, f64) {
+        (
+            self.psi.to_degrees(),
+            self.p[(I_PSI, I_PSI)].sqrt().to_degrees(),
+        )
+    }
+
+    /// The compliance `K` (radians of tilt per m/s² of horizontal specific force, tangent basis).
+    pub fn compliance(&self) -> Matrix2<f64> {
+        self.k
+    }
+
+    /// What was done with the fixes so far.
+    pub fn fix_counts(&self) -> FixCounts {
+        self.counts
+    }
+
+    /// Hands a GNSS fix to the estimator; it is applied when the filter reaches its time.
+    pub fn push_fix(&mut self, fix: GnssFix) -> FixDisposition {
+        let disposition = self.queue_fix(fix);
+        if disposition != FixDisposition::Queued {
+            self.counts.dropped += 1;
+        }
+        disposition
+    }
+
+    fn queue_fix(&mut self, fix: GnssFix) -> FixDisposition {
+        if let Some(why) = fix.implausible() {
+            return FixDisposition::Implausible(why);
+        }
+        if fix.velocity_ne_mps().is_none() {
+            return FixDisposition::NoVelocity;
+        }
+        if self.last_fix_t.is_some_and(|p| !(fix.t_s > p)) {
+            return FixDisposition::OutOfOrder;
+        }
+        if self
+            .filter_t
+            .is_some_and(|ft| fix.t_s + self.s.max_time_offset_s < ft)
+        {
+            return FixDisposition::TooLate;
+        }
+        self.last_fix_t = Some(fix.t_s);
+        self.fixes.push_back(fix);
+        FixDisposition::Queued
+    }
+
+    /// One sample in, its attitude out.
+    pub fn push_sample(&mut self, s: AttitudeSample) -> Result<AttitudeEstimate, AttitudeError> {
+        let finite = s.t_s.is_finite()
+            && s.accel_mps2.iter().all(|x| x.is_finite())
+            && s.field.iter().all(|x| x.is_finite())
+            && s.accel_mps2.norm() > 0.0
+            && s.field.norm() > 0.0;
+        if !finite {
+            return Err(AttitudeError::NotFinite { t_s: s.t_s });
+        }
+        if let Some(prev) = self.last_t {
+            if !(s.t_s > prev) {
+                return Err(AttitudeError::TimeOrder {
+                    t_s: s.t_s,
+                    previous_s: prev,
+                });
+            }
+        }
+        let first = self.last_t.is_none();
+        if first {
+            let d0 = -s.accel_mps2.normalize();
+            if solve(&d0, &s.accel_mps2, &s.field, 0.0).is_none() {
+                return Err(AttitudeError::NoHeading { t_s: s.t_s });
+            }
+            self.d = d0;
+            self.first_t = s.t_s;
+        }
+        let dt = self.last_t.map_or(0.0, |p| s.t_s - p);
+        self.last_t = Some(s.t_s);
+        self.buffer.push_back(Buffered {
+            t_s: s.t_s,
+            f: s.accel_mps2,
+            m: s.field,
+        });
+        while let Some(b) = self.buffer.front().copied() {
+            if b.t_s > s.t_s - self.s.lag_s {
+                break;
+            }
+            self.buffer.pop_front();
+            self.filter_step(&b);
+        }
+        self.output(&s, dt)
+            .ok_or(AttitudeError::NoHeading { t_s: s.t_s })
+    }
+
+    /// The newest sample's attitude from the lagged state.
+    fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
+        // The served down follows the filter's with a time constant, so that a correction (a fix after an
+        // outage, the first still block after a manoeuvre) turns the heading smoothly instead of in one step;
+        // what is not yet followed is counted in the 1σ.
+        let frac = if dt > 0.0 {
+            dt / (OUTPUT_TIME_CONSTANT_S + dt)
+        } else {
+            0.0
+        };
+        let out_d = match self.out_d {
+            None => self.d,
+            Some(prev) => (prev + (self.d - prev) * frac).normalize(),
+        };
+        self.out_k += (self.k - self.out_k) * frac;
+        self.out_d = Some(out_d);
+        let behind = out_d.dot(&self.d).clamp(-1.0, 1.0).acos();
+        let e = basis(&out_d);
+        let ft = Vector2::new(s.accel_mps2.dot(&e.0), s.accel_mps2.dot(&e.1));
+        let alpha = if dt > 0.0 {
+            dt / (self.s.compliance_time_constant_s + dt)
+        } else {
+            1.0
+        };
+        self.out_lp += (ft - self.out_lp) * alpha;
+        let body = self.out_k * self.out_lp;
+        let behind = behind + ((self.k - self.out_k) * self.out_lp).norm();
+        let down = tilted(&out_d, &e, &body);
+        let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
+        // Sensitivities of heading, roll and pitch to the tilt error, by central differences.
+        let h = 1e-5;
+        let mut j = SMatrix::<f64, 3, 2>::zeros();
+        for c in 0..2 {
+            let mut dp = body;
+            dp[c] += h;
+            let mut dm = body;
+            dm[c] -= h;
+            let sp = solve(&tilted(&out_d, &e, &dp), &s.accel_mps2, &s.field, 0.0)?;
+            let sm = solve(&tilted(&out_d, &e, &dm), &s.accel_mps2, &s.field, 0.0)?;
+            j[(0, c)] = angle_diff(sp.heading_rad, sm.heading_rad) / (2.0 * h);
+            j[(1, c)] = angle_diff(sp.roll_rad, sm.roll_rad) / (2.0 * h);
+            j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
+        }
+        // The state's tilt covariance (road and compliance), plus the random walk over the lag.
+        let mut g = SMatrix::<f64, 2, 6>::zeros();
+        g[(0, 0)] = 1.0;
+        g[(1, 1)] = 1.0;
+        // ∂(K·lp)/∂K: row i takes lp into columns K_i1, K_i2.
+        g[(0, 2)] = self.out_lp.x;
+        g[(0, 3)] = self.out_lp.y;
+        g[(1, 4)] = self.out_lp.x;
+        g[(1, 5)] = self.out_lp.y;
+        let p6 = self.p.fixed_view::<6, 6>(0, 0);
+        let mut tilt_cov = g * p6 * g.transpose();
+        let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind;
+        tilt_cov[(0, 0)] += walk;
+        tilt_cov[(1, 1)] += walk;
+        let cov = j * tilt_cov * j.transpose();
+        let base = self.s.base_heading_sigma_deg.to_radians();
+        let heading_sigma = (cov[(0, 0)] + base * base).sqrt();
+        // The accelerometer against the estimated attitude, and the heading rate.
+        let apparent = -s.accel_mps2.normalize();
+        let disagreement = apparent.dot(&down).clamp(-1.0, 1.0).acos();
+        if let Some((t0, h0)) = self.out_prev_heading {
+            let span = s.t_s - t0;
+            if span >= BLOCK_S {
+                self.out_heading_rate = angle_diff(at.heading_rad, h0) / span;
+                self.out_prev_heading = Some((s.t_s, at.heading_rad));
+            }
+        } else {
+            self.out_prev_heading = Some((s.t_s, at.heading_rad));
+        }
+        let f_err = (s.accel_mps2.norm() - self.s.gravity_mps2).abs();
+        let dynamic = disagreement > 2f64.to_radians()
+            || self.out_heading_rate.abs() > 3f64.to_radians()
+            || f_err > 0.5;
+        let gnss_aided = self.v.is_some();
+        let quality = if s.t_s - self.first_t < 1.0 {
+            AttitudeQuality::Initialising
+        } else if !self.moving && !dynamic {
+            AttitudeQuality::Still
+        } else if gnss_aided {
+            AttitudeQuality::GnssAided
+        } else if self.carried || dynamic {
+            AttitudeQuality::Carried
+        } else {
+            AttitudeQuality::Unaided
+        };
+        Some(AttitudeEstimate {
+            t_s: s.t_s,
+            heading_deg: wrap_360(at.heading_rad.to_degrees()),
+            pitch_deg: at.pitch_rad.to_degrees(),
+            roll_deg: at.roll_rad.to_degrees(),
+            heading_sigma_deg: heading_sigma.to_degrees(),
+            pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
+            roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
+            quality,
+            dynamic,
+            gnss_aided,
+        })
+    }
+
+    fn walk_rad2_per_s(&self) -> f64 {
+        let w = if self.moving {
+            self.s.tilt_walk_moving_deg_per_sqrt_s
+        } else {
+            self.s.tilt_walk_still_deg_per_sqrt_s
+        };
+        w.to_radians().powi(2)
+    }
+
+    /// The horizontal acceleration of a buffered sample at the state, and its Jacobian with respect to the
+    /// error states `δ`, `K` and `ψ₀` (columns 0-6; the others are zero).
+    fn accel_and_jacobian(&self, b: &Buffered) -> Option<(Solved, SMatrix<f64, 2, N>)> {
+        let e = basis(&self.d);
+        let body = self.k * self.lp;
+        let s0 = solve(&tilted(&self.d, &e, &body), &b.f, &b.m, self.psi)?;
+        let h = 1e-5;
+        let mut j = SMatrix::<f64, 2, N>::zeros();
+        for c in 0..2 {
+            let mut dp = body;
+            dp[c] += h;
+            let sp = solve(&tilted(&self.d, &e, &dp), &b.f, &b.m, self.psi)?;
+            let col = (sp.a_ne - s0.a_ne) / h;
+            j[(0, I_D1 + c)] = col.x;
+            j[(1, I_D1 + c)] = col.y;
+        }
+        // δ_body = δ + K·lp: ∂a/∂K_ij = ∂a/∂δ_i · lp_j.
+        for i in 0..2 {
+            for jj in 0..2 {
+                let col = I_K + 2 * i + jj;
+                j[(0, col)] = j[(0, I_D1 + i)] * self.lp[jj];
+                j[(1, col)] = j[(1, I_D1 + i)] * self.lp[jj];
+            }
+        }
+        j[(0, I_PSI)] = -s0.a_ne.y;
+        j[(1, I_PSI)] = s0.a_ne.x;
+        Some((s0, j))
+    }
+
+    fn filter_step(&mut self, b: &Buffered) {
+        let dt = match self.filter_t {
+            None => 0.0,
+            Some(t) => b.t_s - t,
+        };
+        if dt > MAX_SAMPLE_GAP_S {
+            self.drop_velocity();
+        }
+        let dt = dt.min(MAX_SAMPLE_GAP_S);
+        self.filter_t = Some(b.t_s);
+        let e = basis(&self.d);
+        let ft = Vector2::new(b.f.dot(&e.0), b.f.dot(&e.1));
+        let alpha = if dt > 0.0 {
+            dt / (self.s.compliance_time_constant_s + dt)
+        } else {
+            1.0
+        };
+        self.lp += (ft - self.lp) * alpha;
+        let Some((s0, j)) = self.accel_and_jacobian(b) else {
+            return;
+        };
+        // Propagation: v̇ = a(x); F = I + dt·∂v̇/∂x on the velocity rows.
+        if let Some(v) = self.v.as_mut() {
+            *v += s0.a_ne * dt;
+        }
+        if dt > 0.0 {
+            self.propagate(&j, dt);
+        }
+        // Fixes whose time (with the estimated offset) has come.
+        while let Some(fix) = self.fixes.front().copied() {
+            if fix.t_s + self.tau > b.t_s {
+                break;
+            }
+            self.fixes.pop_front();
+            self.apply_fix(&fix, b.t_s, &s0);
+        }
+        if self
+            .last_fix_used_filter_t
+            .is_some_and(|t| b.t_s - t > self.s.gnss_timeout_s)
+        {
+            self.drop_velocity();
+        }
+        if self.v.is_none() {
+            self.detector(b, &s0, &j);
+        } else {
+            self.carried = false;
+        }
+    }
+
+    fn propagate(&mut self, j: &SMatrix<f64, 2, N>, dt: f64) {
+        let aided = self.v.is_some();
+        // F·P·Fᵀ with F = I except the velocity rows: F[v, c] += dt·J[c] for c in δ, K, ψ.
+        let mut p = self.p;
+        if aided {
+            let jd = j * dt;
+            // Rows.
+            let rows = jd * self.p; // 2×N
+            for r in 0..2 {
+                for c in 0..N {
+                    p[(I_V + r, c)] += rows[(r, c)];
+                }
+            }
+            // Columns.
+            let cols = p * jd.transpose(); // N×2
+            for r in 0..N {
+                for c in 0..2 {
+                    p[(r, I_V + c)] += cols[(r, c)];
+                }
+            }
+        }
+        let walk = self.walk_rad2_per_s() * dt;
+        p[(0, 0)] += walk;
+        p[(1, 1)] += walk;
+        for i in I_K..I_K + 4 {
+            p[(i, i)] += 1e-8 * dt;
+        }
+        p[(I_PSI, I_PSI)] += 1e-3f64.to_radians().powi(2) * dt;
+        if aided {
+            let q = self.s.accel_noise_mps2_per_sqrt_hz.powi(2) * dt;
+            p[(I_V, I_V)] += q;
+            p[(I_V + 1, I_V + 1)] += q;
+        }
+        p[(I_TAU, I_TAU)] += 1e-6 * dt;
+        self.p = (p + p.transpose()) * 0.5;
+    }
+
+    fn drop_velocity(&mut self) {
+        if self.v.take().is_some() {
+            for k in 0..N {
+                for r in I_V..I_V + 2 {
+                    self.p[(r, k)] = 0.0;
+                    self.p[(k, r)] = 0.0;
+                }
+            }
+        }
+        self.last_fix_used_filter_t = None;
+    }
+
+    fn apply_fix(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved) {
+        let Some((n, e)) = fix.velocity_ne_mps() else {
+            return;
+        };
+        let z = Vector2::new(n, e);
+        let sigma = self.s.gnss_velocity_sigma_mps;
+        // The fix's velocity at the filter's time: back by the acceleration over the little way past it.
+        let since = now_s - (fix.t_s + self.tau);
+        let Some(v) = self.v else {
+            // First fix (or after an outage): the velocity starts from it.
+            self.v = Some(z + s0.a_ne * since);
+            for k in 0..N {
+                for r in I_V..I_V + 2 {
+                    self.p[(r, k)] = 0.0;
+                    self.p[(k, r)] = 0.0;
+                }
+            }
+            self.p[(I_V, I_V)] = sigma * sigma;
+            self.p[(I_V + 1, I_V + 1)] = sigma * sigma;
+            self.last_fix_used_filter_t = Some(now_s);
+            self.counts.used += 1;
+            self.moving = fix.speed_mps >= crate::gnss::TRACK_MIN_SPEED_MPS;
+            return;
+        };
+        let hx = v - s0.a_ne * since;
+        let mut hm = SMatrix::<f64, 2, N>::zeros();
+        hm[(0, I_V)] = 1.0;
+        hm[(1, I_V + 1)] = 1.0;
+        hm[(0, I_TAU)] = s0.a_ne.x;
+        hm[(1, I_TAU)] = s0.a_ne.y;
+        let r = Matrix2::identity() * (sigma * sigma);
+        let y = z - hx;
+        let s = hm * self.p * hm.transpose() + r;
+        let Some(s_inv) = s.try_inverse() else {
+            return;
+        };
+        let chi2 = (y.transpose() * s_inv * y)[(0, 0)];
+        self.moving = fix.speed_mps >= crate::gnss::TRACK_MIN_SPEED_MPS;
+        if !(chi2 <= CHI2_2_999) {
+            self.counts.gated += 1;
+            self.rejected_in_row += 1;
+            if self.rejected_in_row >= REJECTS_BEFORE_RESET {
+                self.counts.resets += 1;
+                self.rejected_in_row = 0;
+                self.drop_velocity();
+                self.v = Some(z + s0.a_ne * since);
+                self.p[(I_V, I_V)] = sigma * sigma;
+                self.p[(I_V + 1, I_V + 1)] = sigma * sigma;
+                self.last_fix_used_filter_t = Some(now_s);
+            }
+            return;
+        }
+        self.rejected_in_row = 0;
+        let gain = self.p * hm.transpose() * s_inv;
+        let dx = gain * y;
+        let ikh = Mat::identity() - gain * hm;
+        self.p = ikh * self.p * ikh.transpose() + gain * r * gain.transpose();
+        self.inject(&dx);
+        self.last_fix_used_filter_t = Some(now_s);
+        self.counts.used += 1;
+    }
+
+    /// Adds an error-state correction to the nominal state (and resets the error to zero).
+    fn inject(&mut self, dx: &Vec10) {
+        let e = basis(&self.d);
+        self.d = tilted(&self.d, &e, &Vector2::new(dx[0], dx[1]));
+        self.k += Matrix2::new(dx[I_K], dx[I_K + 1], dx[I_K + 2], dx[I_K + 3]);
+        self.psi += dx[I_PSI];
+        if let Some(v) = self.v.as_mut() {
+            *v += Vector2::new(dx[I_V], dx[I_V + 1]);
+        }
+        let max = self.s.max_time_offset_s;
+        self.tau = (self.tau + dx[I_TAU]).clamp(-max, max);
+        self.p = (self.p + self.p.transpose()) * 0.5;
+    }
+
+    /// Without GNSS: the pseudo-measurement "no horizontal acceleration" on blocks that look unaccelerated.
+    fn detector(&mut self, b: &Buffered, s0: &Solved, j: &SMatrix<f64, 2, N>) {
+        let blk = &mut self.block;
+        if blk.n == 0 {
+            blk.t0 = b.t_s;
+        }
+        blk.n += 1;
+        blk.f_sum += b.f;
+        let fnorm = b.f.norm();
+        blk.f_norm_sum += fnorm;
+        blk.f_norm_sq += fnorm * fnorm;
+        blk.a_sum += s0.a_ne;
+        blk.h_sum += j;
+        blk.m_sum += b.m;
+        if b.t_s - blk.t0 < BLOCK_S {
+            return;
+        }
+        let blk = std::mem::take(&mut self.block);
+        let n = f64::from(blk.n);
+        let f = blk.f_sum / n;
+        let m = blk.m_sum / n;
+        let mean_norm = blk.f_norm_sum / n;
+        let var_norm = (blk.f_norm_sq / n - mean_norm * mean_norm).max(0.0);
+        let g = self.s.gravity_mps2;
+        let f_err = (f.norm() - g).abs();
+        // From the block alone (not the state), so that a correction of the state is not taken for a turn.
+        let heading = solve(&(-f.normalize()), &f, &m, 0.0).map(|s| s.heading_rad);
+        // Rates over the last half second: over one block the noise of a mean heading or force (vibration
+        // while moving) would look like a turn.
+        let (tilt_rate, heading_rate) = match (self.history.front(), heading) {
+            (Some((fp, hp)), Some(h)) => {
+                let span = BLOCK_S * self.history.len() as f64;
+                let cosang = (f.dot(fp) / (f.norm() * fp.norm())).clamp(-1.0, 1.0);
+                (cosang.acos() / span, angle_diff(h, *hp).abs() / span)
+            }
+            _ => (0.0, 0.0),
+        };
+        if let Some(h) = heading {
+            self.history.push_back((f, h));
+            if self.history.len() > HISTORY_BLOCKS {
+                self.history.pop_front();
+            }
+        }
+        let dip_err = self.s.dip_deg.map_or(0.0, |dip| {
+            let apparent = (-f.normalize()).dot(&m.normalize()).clamp(-1.0, 1.0).asin();
+            (apparent - dip.to_radians()).abs()
+        });
+        let deg = |x: f64| x.to_radians();
+        let still = f_err < 0.05
+            && var_norm.sqrt() < 0.05
+            && heading_rate < deg(0.5)
+            && tilt_rate < deg(1.0)
+            && dip_err < deg(1.0);
+        let quiet =
+            f_err < 0.15 && heading_rate < deg(3.0) && tilt_rate < deg(3.0) && dip_err < deg(2.0);
+        #[cfg(test)]
+        if std::env::var("ATT_DEBUG_BLOCKS").is_ok() {
+            println!(
+                "block {:.1}: still {still} quiet {quiet} f_err {f_err:.3} sd {:.3} hr {:.2} tr {:.2} dip {:.2}",
+                b.t_s,
+                var_norm.sqrt(),
+                heading_rate.to_degrees(),
+                tilt_rate.to_degrees(),
+                dip_err.to_degrees()
+            );
+        }
+        self.moving = !still;
+        if !(still || quiet) {
+            self.carried = true;
+            return;
+        }
+        let sigma = if still { 0.02 } else { QUIET_SIGMA_MPS2 };
+        let hx = blk.a_sum / n;
+        let mut hm = blk.h_sum / n;
+        // ψ₀ does not enter a zero-acceleration measurement.
+        hm[(0, I_PSI)] = 0.0;
+        hm[(1, I_PSI)] = 0.0;
+        let r = Matrix2::identity() * (sigma * sigma);
+        let y = -hx;
+        let mut s = hm * self.p * hm.transpose() + r;
+        let Some(mut s_inv) = s.try_inverse() else {
+            return;
+        };
+        let chi2 = (y.transpose() * s_inv * y)[(0, 0)];
+        if !(chi2 <= CHI2_2_99) {
+            if !still || !chi2.is_finite() {
+                self.carried = true;
+                return;
+            }
+            // At rest the accelerometer is right and the carried tilt is what was wrong, by more than its
+            // 1σ said: widen the tilt's uncertainty to the disagreement and take the block.
+            let widen = (y.norm() / self.s.gravity_mps2).powi(2);
+            self.p[(0, 0)] += widen;
+            self.p[(1, 1)] += widen;
+            s = hm * self.p * hm.transpose() + r;
+            let Some(inv) = s.try_inverse() else {
+                return;
+            };
+            s_inv = inv;
+        }
+        self.carried = false;
+        let gain = self.p * hm.transpose() * s_inv;
+        let dx = gain * y;
+        let ikh = Mat::identity() - gain * hm;
+        self.p = ikh * self.p * ikh.transpose() + gain * r * gain.transpose();
+        self.inject(&dx);
+    }
+}
+
+#[cfg(test)]
+mod tests;
