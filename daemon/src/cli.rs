@@ -422,6 +422,10 @@ pub struct ApplyArgs {
     /// Magnetic declination, degrees east, for true heading (default: the calibration's, if known).
     #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
     pub declination_deg: Option<f64>,
+    /// GNSS velocity recording (`t,speed_mps,track_deg,climb_mps`, `t` on the recording's clock) that aids
+    /// the attitude estimator while the vehicle moves.
+    #[arg(long, value_name = "FILE")]
+    pub gnss: Option<PathBuf>,
 }
 
 /// Motion scripts for `synth`.
@@ -723,6 +727,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             input: a.input,
             output: a.output,
             declination_deg: a.declination_deg,
+            gnss: a.gnss,
         }),
         Command::Score(a) => cmd::score::score_heading(&cmd::score::ScoreOptions {
             heading: a.heading,

@@ -165,7 +165,7 @@ pub fn read_gnss<R: Read>(mut input: R) -> Result<Vec<GnssFix>, GnssCsvError> {
             return Err(GnssCsvError::Implausible { line, why });
         }
         if let Some(p) = previous {
-            if !(fix.t_s > p) {
+            if fix.t_s.partial_cmp(&p) != Some(std::cmp::Ordering::Greater) {
                 return Err(GnssCsvError::TimeOrder {
                     line,
                     t_s: fix.t_s,

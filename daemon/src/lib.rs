@@ -11,14 +11,15 @@
 
 #![warn(missing_docs)]
 
-pub mod calfile;
 pub mod attitude_setup;
+pub mod calfile;
 pub mod calsetup;
 pub mod cli;
 mod cmd;
 pub mod csvio;
 pub mod exit;
 pub mod gnss_csv;
+pub mod gnss_velocity;
 pub mod gpsd;
 mod health;
 pub mod live;
@@ -45,8 +46,8 @@ pub use live::{calibrate_live, LiveError, LiveOptions, LiveOutcome, WriteFailed}
 pub use offline::{calibrate_recording, CalibrateOutcome, OfflineError};
 pub use report::{write_report, ReportError, ReportOptions, ReportSummary, TurntableError};
 pub use serve::{
-    CalibrationHealth, HeadingOutput, HeadingSource, InvalidTalker, OutputStats, Outputs,
-    ServeError,
+    AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, InvalidTalker, OutputStats,
+    Outputs, ServeError,
 };
 pub use service::{serve_heading, ServiceError, StateDir};
 pub use stream::{detector_sample, DeviceClock, RawRecorder};

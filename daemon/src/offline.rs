@@ -6,6 +6,7 @@ use std::io::{BufReader, IsTerminal, Read, Write};
 use std::path::{Path, PathBuf};
 
 use compassd_config::CalibrationConfig;
+use compassd_model::attitude::{AttitudeEstimator, AttitudeSample};
 use compassd_model::calibrate::{Calibration, CalibrationError};
 use compassd_model::pipeline::{Calibrator, GateFailure, Missing};
 use compassd_model::pose::PoseEvent;
@@ -74,6 +75,12 @@ pub enum OfflineError {
     /// The calibration was refused.
     #[error(transparent)]
     Calibration(#[from] CalibrationError),
+    /// The attitude estimator's settings from the calibration are out of range.
+    #[error("the calibration's references cannot set up the attitude estimator")]
+    Attitude(#[source] compassd_model::attitude::AttitudeError),
+    /// A bad GNSS recording.
+    #[error(transparent)]
+    Gnss(#[from] crate::gnss_csv::GnssCsvError),
 }
 
 fn file_err<'a>(
@@ -642,9 +649,8 @@ pub fn apply(
             dynamic: est.map(|e| u8::from(e.dynamic)),
             gnss_aided: est.map(|e| u8::from(e.gnss_aided)),
         };
-        let true_heading = declination.map(|d| {
-            est.map(|e| Fixed(compassd_model::heading::wrap_360(e.heading_deg + d), 3))
-        });
+        let true_heading = declination
+            .map(|d| est.map(|e| Fixed(compassd_model::heading::wrap_360(e.heading_deg + d), 3)));
         // 1 outside the calibrated range, 0 inside, empty when the row has no temperature.
         let flag = extrapolated.map(u8::from);
         let written = match (true_heading, tempered) {

@@ -20,6 +20,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use compassd_config::{Config, HealthMode};
+use compassd_model::attitude::{
+    AttitudeEstimate, AttitudeEstimator, AttitudeQuality, AttitudeSample, AttitudeSettings,
+};
 use compassd_model::calibrate::Corrector;
 use compassd_model::heading::Attitude;
 use compassd_model::pipeline::PipelineSettings;
@@ -38,7 +41,9 @@ use crate::calsetup::{
 use crate::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Layer, Plan};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::repeat_log::{Occurrence, RateLimitedLog};
-use crate::serve::{notify, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError};
+use crate::serve::{
+    notify, AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError,
+};
 use crate::status_board::{CalibrationState, LinkState, ModuleInfo, StatusBoard};
 use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
 use crate::temperature_store::TemperatureStore;
@@ -127,6 +132,22 @@ impl ActiveCalibration {
         }
     }
 
+    /// The corrected specific force (m/s²) and field of one sample at the module's temperature (the
+    /// temperature model's correction when there is one and it solves, else the calibration's own).
+    fn corrected_at(
+        &self,
+        accel: &Vector3<f64>,
+        mag: &Vector3<f64>,
+        temperature_c: Option<f64>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        if let (Some(m), Some(t)) = (&self.temperature, temperature_c) {
+            if let Some(c) = m.corrector_at(&self.corrector, t) {
+                return (c.accel(accel), c.mag(mag));
+            }
+        }
+        (self.corrector.accel(accel), self.corrector.mag(mag))
+    }
+
     /// A report with what this calibration contributes to every heading: id, quality, declination, health.
     fn report(
         &self,
@@ -156,6 +177,15 @@ fn in_force(
     let mut c = ActiveCalibration::from_file(f, declination_deg);
     c.in_module = !f.host_must_compensate(module_schema);
     c
+}
+
+/// The estimator, not the module's plain tilt compensation, makes the heading: the vehicle moves or
+/// accelerates.
+fn estimator_serves(e: &AttitudeEstimate) -> bool {
+    !matches!(
+        e.quality,
+        AttitudeQuality::Still | AttitudeQuality::Initialising
+    ) || e.dynamic
 }
 
 fn corrector_from_image(image: &ParamImage) -> Corrector {
@@ -782,6 +812,23 @@ impl Session<'_> {
         let mut clock = DeviceClock::default();
         let mut spikes = SpikeFilter::default();
         let mut heading_clock = DeviceClock::default();
+        // The attitude estimator on a vehicle (a swung calibration, or GNSS from gpsd): while the vehicle
+        // moves it makes the heading; at rest the module's own HEADING is served as before. Not on a module
+        // turned by hand, where its road-vehicle model does not hold.
+        let gpsd = self.config.location.source == compassd_config::LocationSource::Gpsd;
+        let vehicle = gpsd || file.as_ref().is_some_and(|f| f.installation.is_some());
+        let mut estimator = cal
+            .as_ref()
+            .filter(|_| vehicle)
+            .and_then(|c| self.new_estimator(c));
+        let velocity_stop = self.shutdown.child_token();
+        let _velocity_guard = velocity_stop.clone().drop_guard();
+        let mut velocity = (gpsd && estimator.is_some()).then(|| {
+            crate::gnss_velocity::follow_velocity(self.config.location.gpsd, velocity_stop)
+        });
+        let mut clock_map = crate::gnss_velocity::ClockMap::default();
+        // The estimator's latest state, for the module's HEADING frames served at rest.
+        let mut last_estimate: Option<compassd_model::attitude::AttitudeEstimate> = None;
         // The module's latest temperature (SAMPLE), for the range check of the module's own heading.
         let mut last_temperature_c: Option<f64> = None;
         loop {
@@ -791,6 +838,24 @@ impl Session<'_> {
                     return Ok(());
                 }
                 e = events.recv() => e,
+                changed = async {
+                    match velocity.as_mut() {
+                        Some(rx) => rx.changed().await.map(|()| *rx.borrow_and_update()),
+                        None => std::future::pending().await,
+                    }
+                } => {
+                    match changed {
+                        Ok(Some(fix)) => {
+                            if let (Some(e), Some(f)) = (estimator.as_mut(), clock_map.to_device(&fix)) {
+                                e.push_fix(f);
+                            }
+                        }
+                        Ok(None) => {}
+                        // gpsd's follower ended (the service stops): no more fixes.
+                        Err(_) => velocity = None,
+                    }
+                    continue;
+                }
             };
             match event {
                 None => return Err(LinkError::Closed("link closed".into())),
@@ -803,6 +868,9 @@ impl Session<'_> {
                         continue;
                     };
                     if !h.flags.contains(HeadingFlags::HEADING_VALID) {
+                        continue;
+                    }
+                    if last_estimate.is_some_and(|e| estimator_serves(&e)) {
                         continue;
                     }
                     let mut r = c.report(
@@ -828,6 +896,7 @@ impl Session<'_> {
                     } else {
                         "ok".into()
                     };
+                    r.attitude = last_estimate.as_ref().map(AttitudeInfo::of);
                     self.publish(&r);
                 }
                 Some(DeviceEvent::Sample(s, arrived)) => {
@@ -845,6 +914,18 @@ impl Session<'_> {
                     let t = clock.seconds(s.timestamp_us);
                     let sample = detector_sample(&s, t);
                     last_temperature_c = sample.temperature_c;
+                    if let (Some(e), Some(c)) = (estimator.as_mut(), cal.as_ref()) {
+                        clock_map.sample(t, SystemTime::now());
+                        let (a, m) =
+                            c.corrected_at(&sample.accel, &sample.mag, sample.temperature_c);
+                        last_estimate = e
+                            .push_sample(AttitudeSample {
+                                t_s: t,
+                                accel_mps2: a,
+                                field: m,
+                            })
+                            .ok();
+                    }
                     let was = health.state;
                     if health.push(sample, cal.as_ref()).is_some() {
                         if health.state != was {
@@ -874,6 +955,9 @@ impl Session<'_> {
                                             );
                                         }
                                     });
+                                    if estimator.is_some() {
+                                        estimator = self.new_estimator(&new);
+                                    }
                                     cal = Some(new);
                                     file = Some(candidate.file.clone());
                                     health.written(t, candidate.layer, &candidate.file.id);
@@ -885,7 +969,9 @@ impl Session<'_> {
                     }
                     // Host-side heading when the module has no calibration of its own, or cannot apply its
                     // temperature model (schema 1): at the module's temperature.
-                    if let Some(c) = cal.as_ref().filter(|c| !c.in_module) {
+                    // So does the estimator's while the vehicle moves.
+                    let serves = last_estimate.filter(estimator_serves);
+                    if let Some(c) = cal.as_ref().filter(|c| !c.in_module || serves.is_some()) {
                         if let Some((at, extrapolated)) =
                             c.attitude_at(&sample.accel, &sample.mag, sample.temperature_c)
                         {
@@ -898,6 +984,12 @@ impl Session<'_> {
                             r.heading_deg = Some(at.heading_deg);
                             r.roll_deg = Some(at.roll_deg);
                             r.pitch_deg = Some(at.pitch_deg);
+                            if let Some(e) = last_estimate.as_ref() {
+                                r.heading_deg = Some(e.heading_deg);
+                                r.roll_deg = Some(e.roll_deg);
+                                r.pitch_deg = Some(e.pitch_deg);
+                                r.attitude = Some(AttitudeInfo::of(e));
+                            }
                             r.field_ut = c.field_ut.map(|_| at.field);
                             r.dip_deg = Some(at.dip_deg);
                             r.device_flags = u32::from(s.status.0);
@@ -905,6 +997,30 @@ impl Session<'_> {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// An attitude estimator for the calibration in force: its dip, the declination where the vehicle is, the
+    /// calibration's predicted heading error as the heading's own 1σ.
+    fn new_estimator(&self, c: &ActiveCalibration) -> Option<AttitudeEstimator> {
+        let mut s = AttitudeSettings::road_vehicle(compassd_model::geo::normal_gravity_mps2(
+            self.config.location.latitude_deg.unwrap_or(45.0),
+            self.config.location.altitude_m,
+        ));
+        s.dip_deg = c.dip_deg.filter(|d| d.is_finite());
+        s.declination_deg = self.declination_now();
+        if let Some(p) = c
+            .predicted_heading_error_deg
+            .filter(|p| p.is_finite() && *p >= 0.0)
+        {
+            s.base_heading_sigma_deg = p;
+        }
+        match AttitudeEstimator::new(s) {
+            Ok(e) => Some(e),
+            Err(e) => {
+                tracing::warn!(error = %e, "no attitude estimator: the heading in motion is the plain tilt compensation");
+                None
             }
         }
     }

@@ -17,11 +17,20 @@ pub(crate) struct ApplyOptions {
     pub output: Option<PathBuf>,
     /// Magnetic declination, degrees east, for true heading (the calibration's, if known, when `None`).
     pub declination_deg: Option<f64>,
+    /// GNSS velocity recording (`t,speed_mps,track_deg,climb_mps`) that aids the attitude estimator.
+    pub gnss: Option<PathBuf>,
 }
 
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
 pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let cal = load_calibration(&a.calibration)?;
+    // The whole GNSS file is read and checked before anything is written.
+    let gnss = match &a.gnss {
+        Some(p) => {
+            crate::gnss_csv::read_gnss_file(p).map_err(crate::offline::OfflineError::from)?
+        }
+        None => Vec::new(),
+    };
     for g in &cal.quality.failed_gates {
         eprintln!(
             "warning: {} was written with --force and fails the quality gate {}: {}",
@@ -33,12 +42,12 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let n = match &a.output {
         Some(p) => {
             let mut f = create(p)?;
-            apply(&cal, &a.input, &mut f, a.declination_deg)?
+            apply(&cal, &a.input, &mut f, a.declination_deg, &gnss)?
         }
         None => {
             let stdout = std::io::stdout();
             let mut lock = stdout.lock();
-            apply(&cal, &a.input, &mut lock, a.declination_deg)?
+            apply(&cal, &a.input, &mut lock, a.declination_deg, &gnss)?
         }
     };
     if cal.relative_field {

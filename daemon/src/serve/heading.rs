@@ -97,6 +97,39 @@ pub struct HeadingOutput {
     /// The temperature is outside the calibration's temperature range (the correction extrapolates); `None`
     /// when no temperature model applies.
     pub temperature_extrapolated: Option<bool>,
+    /// How the attitude estimator made the heading (its 1σ and state); `None` when it did not run.
+    pub attitude: Option<AttitudeInfo>,
+}
+
+/// The attitude estimator's account of a heading (`compassd_model::attitude`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AttitudeInfo {
+    /// 1σ of the heading, degrees.
+    pub heading_sigma_deg: f64,
+    /// 1σ of the pitch, degrees.
+    pub pitch_sigma_deg: f64,
+    /// 1σ of the roll, degrees.
+    pub roll_sigma_deg: f64,
+    /// How it was made.
+    pub quality: compassd_model::attitude::AttitudeQuality,
+    /// The vehicle accelerates or turns.
+    pub dynamic: bool,
+    /// GNSS velocity aided it.
+    pub gnss_aided: bool,
+}
+
+impl AttitudeInfo {
+    /// The account of one estimate.
+    pub fn of(e: &compassd_model::attitude::AttitudeEstimate) -> Self {
+        Self {
+            heading_sigma_deg: e.heading_sigma_deg,
+            pitch_sigma_deg: e.pitch_sigma_deg,
+            roll_sigma_deg: e.roll_sigma_deg,
+            quality: e.quality,
+            dynamic: e.dynamic,
+            gnss_aided: e.gnss_aided,
+        }
+    }
 }
 
 impl HeadingOutput {
@@ -122,6 +155,7 @@ impl HeadingOutput {
             health_reason: None,
             temperature_c: None,
             temperature_extrapolated: None,
+            attitude: None,
         }
     }
 

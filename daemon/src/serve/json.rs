@@ -12,6 +12,9 @@
 //! module (its HEADING frame) or the host (from SAMPLE frames, e.g. for a schema-1 module whose calibration
 //! has a temperature model it cannot apply); `temperature_c` and `temperature_extrapolated` (outside the
 //! calibration's temperature range) are given when the host applied a temperature model, `null` otherwise.
+//! `heading_sigma_deg`, `pitch_sigma_deg`, `roll_sigma_deg` (1σ, degrees), `attitude_quality` (`initialising`,
+//! `still`, `gnss_aided`, `unaided`, `carried`), `dynamic` (the vehicle accelerates or turns) and
+//! `gnss_aided` follow from the attitude estimator, `null` when it did not make the heading.
 
 use serde::Serialize;
 use time::format_description::well_known::Rfc3339;
@@ -39,6 +42,12 @@ struct JsonLine<'a> {
     temperature_extrapolated: Option<bool>,
     device_status: &'a str,
     device_flags: u32,
+    heading_sigma_deg: Option<f64>,
+    pitch_sigma_deg: Option<f64>,
+    roll_sigma_deg: Option<f64>,
+    attitude_quality: Option<&'static str>,
+    dynamic: Option<bool>,
+    gnss_aided: Option<bool>,
 }
 
 /// The host time as RFC 3339 UTC with millisecond precision, e.g. `2024-05-01T12:00:00.123Z`.
@@ -87,6 +96,12 @@ pub(crate) fn format_json_line(report: &HeadingOutput) -> String {
         temperature_extrapolated: report.temperature_extrapolated,
         device_status: &report.device_status,
         device_flags: report.device_flags,
+        heading_sigma_deg: at_resolution(report.attitude.map(|a| a.heading_sigma_deg), PER_DEGREE),
+        pitch_sigma_deg: at_resolution(report.attitude.map(|a| a.pitch_sigma_deg), PER_DEGREE),
+        roll_sigma_deg: at_resolution(report.attitude.map(|a| a.roll_sigma_deg), PER_DEGREE),
+        attitude_quality: report.attitude.map(|a| a.quality.as_str()),
+        dynamic: report.attitude.map(|a| a.dynamic),
+        gnss_aided: report.attitude.map(|a| a.gnss_aided),
     };
     // Serialising this struct (plain fields, no maps) cannot fail; keep a valid line regardless.
     let mut s = serde_json::to_string(&line).unwrap_or_else(|_| "{}".to_owned());
@@ -193,12 +208,18 @@ mod tests {
             "health_reason",
             "temperature_c",
             "temperature_extrapolated",
+            "heading_sigma_deg",
+            "pitch_sigma_deg",
+            "roll_sigma_deg",
+            "attitude_quality",
+            "dynamic",
+            "gnss_aided",
         ] {
             assert!(obj.get(key).is_some_and(Value::is_null), "{key}: {v}");
         }
         assert_eq!(v["time"], "1970-01-01T00:00:00Z");
         assert_eq!(v["health"], "unknown");
         assert_eq!(v["source"], "module");
-        assert_eq!(obj.len(), 18);
+        assert_eq!(obj.len(), 24);
     }
 }

@@ -39,7 +39,7 @@ use std::io;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-pub use heading::{CalibrationHealth, HeadingOutput, HeadingSource};
+pub use heading::{AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource};
 pub use nmea::InvalidTalker;
 pub use server::{OutputStats, Outputs};
 

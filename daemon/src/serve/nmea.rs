@@ -5,6 +5,7 @@
 //! ```text
 //! $HCHDG,<heading>,<deviation>,<dev E/W>,<variation>,<var E/W>*hh\r\n
 //! $HCHDT,<true heading>,T*hh\r\n
+//! $HCTHS,<true heading>,<mode A/E/V>*hh\r\n
 //! ```
 //!
 //! - `HDG` heading is compassd's magnetic heading (already tilt-compensated and deviation
@@ -126,14 +127,44 @@ pub(crate) fn format_hdt(talker: Talker, report: &HeadingOutput) -> Option<Strin
     )))
 }
 
-/// Every sentence for one report (`HDG`, then `HDT` when known), concatenated; empty when
-/// the heading is unknown.
+/// `THS` (true heading and status) for a report the attitude estimator made, or `None` without a true
+/// heading or without the estimator. The mode indicator: `A` (autonomous: at rest, or moving with GNSS
+/// velocity), `E` (estimated: moving without GNSS, the tilt carried) or `V` (not valid: the heading's 1σ is
+/// above 5°).
+pub(crate) fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
+    let attitude = report.attitude?;
+    let true_heading = report.true_heading()?;
+    use compassd_model::attitude::AttitudeQuality as Q;
+    // A NaN 1σ is not valid either.
+    let valid = attitude.heading_sigma_deg <= THS_VALID_SIGMA_DEG;
+    let mode = if !valid {
+        'V'
+    } else {
+        match attitude.quality {
+            Q::Still | Q::GnssAided | Q::Initialising => 'A',
+            Q::Unaided | Q::Carried => 'E',
+        }
+    };
+    Some(sentence(&format!(
+        "{talker}THS,{},{mode}",
+        heading_field(true_heading)
+    )))
+}
+
+/// Above this heading 1σ a THS says "not valid".
+const THS_VALID_SIGMA_DEG: f64 = 5.0;
+
+/// Every sentence for one report (`HDG`, then `HDT` when known, then `THS` when the attitude estimator made
+/// it), concatenated; empty when the heading is unknown.
 pub(crate) fn format_nmea(talker: Talker, report: &HeadingOutput) -> String {
     let mut out = String::new();
     if let Some(hdg) = format_hdg(talker, report) {
         out.push_str(&hdg);
         if let Some(hdt) = format_hdt(talker, report) {
             out.push_str(&hdt);
+        }
+        if let Some(ths) = format_ths(talker, report) {
+            out.push_str(&ths);
         }
     }
     out
