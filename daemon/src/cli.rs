@@ -9,6 +9,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use compassd_config::HidId;
+use compassd_model::truth::drive::{DriveParams, GnssSettings};
+use compassd_model::truth::seaway::SeawayParams;
 use compassd_model::truth::{MotionScript, MotionSettings};
 
 use crate::calsetup::{self, FieldSource};
@@ -439,6 +441,14 @@ pub enum Script {
     /// iron up to ±3 %) adds to it, driven to --poses stops at random headings on slopes up to ±5°, braking
     /// and cornering in between: a recording for `compassd swing`.
     Vehicle,
+    /// The same module and vehicle iron on a road drive of --duration-s: straights at 5-25 m/s, accelerating
+    /// and braking at 1.5-3 m/s², bends and junctions (lateral 1.5-4 m/s², yaw rate ≤ 25 °/s), stops of 10-30 s,
+    /// slopes ±3°, body pitch and roll with the acceleration, road vibration; with --gnss the receiver's fixes.
+    Drive,
+    /// The same module and vehicle iron on a boat in a seaway for --duration-s: 2-8 m/s, course changes, roll
+    /// ±5-15° and pitch ±3-8° at wave periods of 4-10 s, the waves' orbits, the module 2.7 m from the centre of
+    /// rotation; with --gnss the receiver's fixes.
+    Seaway,
 }
 
 /// `compassd synth`.
@@ -478,6 +488,33 @@ pub struct SynthArgs {
     /// ref_heading_deg, ref_roll_deg, ref_pitch_deg; 100 Hz).
     #[arg(long)]
     pub reference: bool,
+    /// Drive: length, s (it ends at the end of the stop that follows).
+    #[arg(long, default_value_t = 240.0)]
+    pub duration_s: f64,
+    /// Drive: GNSS recording to write (t,speed_mps,track_deg,climb_mps on the raw CSV's clock).
+    #[arg(long, value_name = "PATH")]
+    pub gnss: Option<PathBuf>,
+    /// Drive: GNSS fixes per second, Hz.
+    #[arg(long, default_value_t = 5.0)]
+    pub gnss_rate_hz: f64,
+    /// Drive: GNSS time offset, s: a fix stamped t carries the velocity of true time t − offset.
+    #[arg(long, default_value_t = 0.08, allow_negative_numbers = true)]
+    pub gnss_offset_s: f64,
+    /// Drive: GNSS velocity noise, m/s (1σ per NED axis).
+    #[arg(long, default_value_t = 0.05)]
+    pub gnss_noise_mps: f64,
+    /// Drive: highest forward acceleration and braking, m/s² (default 3; the lowest is 1.5 or this).
+    #[arg(long, value_name = "MPS2")]
+    pub max_accel_mps2: Option<f64>,
+    /// Drive: largest road slope, degrees (default 3).
+    #[arg(long, value_name = "DEG")]
+    pub max_slope_deg: Option<f64>,
+    /// Drive: body pitch and roll per acceleration, °/(m/s²) (default 0.5).
+    #[arg(long, value_name = "DEG_PER_MPS2")]
+    pub compliance_deg_per_mps2: Option<f64>,
+    /// Drive: road vibration at 25 m/s, m/s² RMS per axis (default 0.45; scales with √speed).
+    #[arg(long, value_name = "MPS2")]
+    pub vibration_mps2: Option<f64>,
 }
 
 /// Highest `synth --rate-hz`, Hz.
@@ -565,7 +602,71 @@ impl LiveArgs {
 }
 
 impl SynthArgs {
+    /// The drive (or seaway) and the GNSS asked for, checked.
+    fn travel(&self, settings: MotionSettings) -> anyhow::Result<cmd::synth::SynthOutput> {
+        let d = DriveParams::default();
+        let params = DriveParams {
+            duration_s: self.duration_s,
+            max_accel_mps2: self.max_accel_mps2.unwrap_or(d.max_accel_mps2),
+            min_accel_mps2: d
+                .min_accel_mps2
+                .min(self.max_accel_mps2.unwrap_or(d.max_accel_mps2)),
+            max_slope_deg: self.max_slope_deg.unwrap_or(d.max_slope_deg),
+            compliance_deg_per_mps2: self
+                .compliance_deg_per_mps2
+                .unwrap_or(d.compliance_deg_per_mps2),
+            vibration_mps2: self.vibration_mps2.unwrap_or(d.vibration_mps2),
+            ..d
+        };
+        let gnss = GnssSettings {
+            rate_hz: self.gnss_rate_hz,
+            offset_s: self.gnss_offset_s,
+            noise_mps: self.gnss_noise_mps,
+        };
+        if let Some(why) = gnss.invalid() {
+            return Err(UsageError(format!(
+                "{why} (check --gnss-rate-hz, --gnss-offset-s, --gnss-noise-mps)"
+            ))
+            .into());
+        }
+        let motion = if self.script == Script::Seaway {
+            let p = SeawayParams {
+                duration_s: self.duration_s,
+                vibration_mps2: self
+                    .vibration_mps2
+                    .unwrap_or(SeawayParams::default().vibration_mps2),
+                ..SeawayParams::default()
+            };
+            if let Some(why) = p.invalid() {
+                return Err(UsageError(format!(
+                    "--script seaway: {why} (check --duration-s, --vibration-mps2)"
+                ))
+                .into());
+            }
+            cmd::synth::TravelMotion::Seaway(p)
+        } else {
+            if let Some(why) = params.invalid() {
+                return Err(UsageError(format!(
+                    "--script drive: {why} (check --duration-s, --max-accel-mps2, --max-slope-deg, \
+                     --compliance-deg-per-mps2, --vibration-mps2)"
+                ))
+                .into());
+            }
+            cmd::synth::TravelMotion::Drive(params)
+        };
+        Ok(cmd::synth::SynthOutput::Travel {
+            motion,
+            settings,
+            truth: self.truth.clone(),
+            gnss: self.gnss.clone().map(|p| (p, gnss)),
+        })
+    }
+
     fn options(self) -> anyhow::Result<cmd::synth::SynthOptions> {
+        anyhow::ensure!(
+            self.gnss.is_none() || matches!(self.script, Script::Drive | Script::Seaway),
+            UsageError("--gnss is for --script drive or seaway (a vehicle that travels)".into())
+        );
         let what = if self.reference {
             anyhow::ensure!(
                 self.script == Script::Turntable,
@@ -602,6 +703,15 @@ impl SynthArgs {
                     false,
                 ),
                 Script::Turntable => (MotionScript::paper_turntable(), settings, false),
+                Script::Drive | Script::Seaway => {
+                    return Ok(cmd::synth::SynthOptions {
+                        what: self.travel(settings)?,
+                        module: self.module,
+                        seed: self.seed,
+                        output: self.output,
+                        module_out: self.module_out,
+                    })
+                }
                 Script::Vehicle => {
                     let (stations, drive) =
                         compassd_model::evaluate::vehicle_drive(self.seed, self.poses, 5.0);

@@ -19,6 +19,9 @@ use crate::geo::STANDARD_GRAVITY_MPS2;
 use crate::setreset::SetResetPair;
 use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
 
+pub mod drive;
+pub mod seaway;
+
 /// Nominal accelerometer scale of the simulated module: 16384 counts per g.
 pub const NOMINAL_ACCEL_COUNTS_PER_MPS2: f64 = 16384.0 / STANDARD_GRAVITY_MPS2;
 /// Nominal magnetometer scale of the simulated module, counts per µT.
@@ -716,30 +719,18 @@ impl SampleStream {
         let gravity_ned = Vector3::new(0.0, 0.0, env.gravity_mps2);
         let specific_force = body_from_ned * (lin_accel_ned - gravity_ned);
         let field_body = body_from_ned * field_ned(env.field_ut, env.dip_deg);
-        let temperature_c = self.settings.temperature_at(t);
-        let at = self.module.at_temperature(temperature_c);
-
-        let accel_noise = Normal::new(0.0, self.module.accel_noise_counts.max(0.0)).ok();
-        let mag_noise = Normal::new(0.0, self.module.mag_noise_counts.max(0.0)).ok();
-        let rng = &mut self.rng;
-        let mut noisy = |v: Vector3<f64>, n: Option<Normal<f64>>| {
-            v.map(|x| (x + n.map_or(0.0, |n| n.sample(rng))).round())
-        };
-        let accel = noisy(at.accel.reading(&specific_force), accel_noise);
-        let field_counts = at.mag_reading(&field_body, &disturbance);
-        let offset = self.module.bridge_offset_at(temperature_c);
-        let pair = SetResetPair {
-            set: noisy(offset + field_counts, mag_noise),
-            reset: noisy(offset - field_counts, mag_noise),
-        };
+        let raw = sense(
+            &self.module,
+            &self.settings,
+            &mut self.rng,
+            t,
+            &specific_force,
+            &field_body,
+            &disturbance,
+        );
         let (heading_deg, pitch_deg, roll_deg) = euler_deg(&body_from_ned);
         Some(TruthSample {
-            raw: RawSample {
-                t_s: t,
-                accel,
-                mag: pair,
-                temperature_c,
-            },
+            raw,
             body_from_ned,
             heading_deg,
             roll_deg,
@@ -747,6 +738,41 @@ impl SampleStream {
             still: !self.moving,
             disturbed: disturbance.norm() > 0.0,
         })
+    }
+}
+
+/// The module's reading of a specific force and an Earth field (both in body axes) plus a disturbance at
+/// stream time `t`: the temperature of `settings` applied, noise drawn from `rng` (accelerometer x, y, z, then
+/// set x, y, z, then reset x, y, z), rounded to counts. Every motion (stations, drives, seaways) reads through
+/// this one sensor model.
+pub(crate) fn sense(
+    module: &TruthModule,
+    settings: &MotionSettings,
+    rng: &mut ChaCha8Rng,
+    t: f64,
+    specific_force: &Vector3<f64>,
+    field_body: &Vector3<f64>,
+    disturbance: &Vector3<f64>,
+) -> RawSample {
+    let temperature_c = settings.temperature_at(t);
+    let at = module.at_temperature(temperature_c);
+    let accel_noise = Normal::new(0.0, module.accel_noise_counts.max(0.0)).ok();
+    let mag_noise = Normal::new(0.0, module.mag_noise_counts.max(0.0)).ok();
+    let mut noisy = |v: Vector3<f64>, n: Option<Normal<f64>>| {
+        v.map(|x| (x + n.map_or(0.0, |n| n.sample(rng))).round())
+    };
+    let accel = noisy(at.accel.reading(specific_force), accel_noise);
+    let field_counts = at.mag_reading(field_body, disturbance);
+    let offset = module.bridge_offset_at(temperature_c);
+    let pair = SetResetPair {
+        set: noisy(offset + field_counts, mag_noise),
+        reset: noisy(offset - field_counts, mag_noise),
+    };
+    RawSample {
+        t_s: t,
+        accel,
+        mag: pair,
+        temperature_c,
     }
 }
 

@@ -1,0 +1,948 @@
+//! Vehicles that travel: a road drive with real manoeuvres ([`DriveParams`]) and a boat in a seaway
+//! ([`SeawayParams`]), as trajectories in the local level frame (magnetic NED, metres from the start), the
+//! module's readings along them through the truth model's one sensor model, and the GNSS velocity fixes a
+//! receiver on the vehicle reports ([`gnss_fixes`]).
+//!
+//! The accelerometer reads the specific force `f_b = R_bn·(a_n − g_n)` with `g_n = (0, 0, +g)`, so level and
+//! still it reads `(0, 0, −g)`; road vibration (or hull vibration) is added to it, broadband, per axis. The
+//! field is the Earth's field rotated into the body plus the module's and the installation's errors (the
+//! [`TruthModule`]).
+//!
+//! The trajectory's frame is the magnetic NED of the truth model (the heading is magnetic); a GNSS track is
+//! true, so [`gnss_fixes`] adds the declination.
+
+use std::f64::consts::TAU;
+
+use nalgebra::{Matrix3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::{Deserialize, Serialize};
+
+use super::{sense, MotionSettings, TruthModule, TruthSample};
+use crate::frame::{body_from_ned, euler_deg, field_ned};
+use crate::gnss::{GnssFix, TRACK_MIN_SPEED_MPS};
+use crate::heading::wrap_360;
+
+/// A vehicle counts as moving above this speed, m/s.
+pub const MOVING_SPEED_MPS: f64 = 0.1;
+/// … or above this acceleration, m/s².
+pub const MOVING_ACCEL_MPS2: f64 = 0.2;
+
+/// Step of the precomputed trajectory grid (distance, position, suspension), s. Speed, heading and the
+/// accelerations are closed-form at any time; only their integrals are on the grid, interpolated linearly.
+const GRID_S: f64 = 0.01;
+
+/// The road drive's parameters. Every speed, acceleration and time range is drawn uniformly per manoeuvre
+/// from the seed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DriveParams {
+    /// Length of the drive, s: manoeuvres are added until this time, then the vehicle stops (the drive ends
+    /// at the end of that last stop, so it is up to about a minute longer).
+    pub duration_s: f64,
+    /// Cruising speeds, m/s.
+    pub min_speed_mps: f64,
+    /// Highest cruising speed, m/s.
+    pub max_speed_mps: f64,
+    /// Forward acceleration and braking peaks, m/s² (lowest).
+    pub min_accel_mps2: f64,
+    /// Highest forward acceleration or braking peak, m/s².
+    pub max_accel_mps2: f64,
+    /// Cornering: peak lateral acceleration, m/s² (lowest).
+    pub min_lateral_mps2: f64,
+    /// Highest lateral acceleration, m/s².
+    pub max_lateral_mps2: f64,
+    /// Highest yaw rate, °/s (a slow corner is limited by this rather than by the lateral acceleration).
+    pub max_yaw_rate_deg_s: f64,
+    /// Stops: speed 0 for this long, s (shortest).
+    pub min_stop_s: f64,
+    /// Longest stop, s.
+    pub max_stop_s: f64,
+    /// Largest road slope along the road, degrees (a smooth function of distance, wavelengths 80-400 m).
+    pub max_slope_deg: f64,
+    /// Largest cross slope (camber) of the road, degrees.
+    pub max_cross_slope_deg: f64,
+    /// Body pitch per forward acceleration (nose up when accelerating) and roll per lateral acceleration
+    /// (outwards in a corner), °/(m/s²).
+    pub compliance_deg_per_mps2: f64,
+    /// Time constant of the suspension's first-order lag, s.
+    pub suspension_lag_s: f64,
+    /// Road vibration on the accelerometer at 25 m/s, m/s² RMS per axis; it scales with √(speed/25 m/s).
+    pub vibration_mps2: f64,
+    /// Engine vibration standing still, m/s² RMS per axis (added to the road's).
+    pub idle_vibration_mps2: f64,
+}
+
+impl Default for DriveParams {
+    fn default() -> Self {
+        Self {
+            duration_s: 240.0,
+            min_speed_mps: 5.0,
+            max_speed_mps: 25.0,
+            min_accel_mps2: 1.5,
+            max_accel_mps2: 3.0,
+            min_lateral_mps2: 1.5,
+            max_lateral_mps2: 4.0,
+            max_yaw_rate_deg_s: 25.0,
+            min_stop_s: 10.0,
+            max_stop_s: 30.0,
+            max_slope_deg: 3.0,
+            max_cross_slope_deg: 1.0,
+            compliance_deg_per_mps2: 0.5,
+            suspension_lag_s: 0.3,
+            vibration_mps2: 0.45,
+            idle_vibration_mps2: 0.02,
+        }
+    }
+}
+
+impl DriveParams {
+    /// What is wrong with these parameters, if anything (each range ordered, positive where it must be).
+    pub fn invalid(&self) -> Option<&'static str> {
+        let finite = [
+            self.duration_s,
+            self.min_speed_mps,
+            self.max_speed_mps,
+            self.min_accel_mps2,
+            self.max_accel_mps2,
+            self.min_lateral_mps2,
+            self.max_lateral_mps2,
+            self.max_yaw_rate_deg_s,
+            self.min_stop_s,
+            self.max_stop_s,
+            self.max_slope_deg,
+            self.max_cross_slope_deg,
+            self.compliance_deg_per_mps2,
+            self.suspension_lag_s,
+            self.vibration_mps2,
+            self.idle_vibration_mps2,
+        ];
+        if finite.iter().any(|v| !v.is_finite() || *v < 0.0) {
+            return Some("every drive parameter must be a finite number ≥ 0");
+        }
+        if !(self.duration_s > 0.0 && self.duration_s <= 36_000.0) {
+            return Some("the duration must be within 0-36000 s");
+        }
+        if !(self.min_speed_mps >= 1.0 && self.min_speed_mps <= self.max_speed_mps)
+            || self.max_speed_mps > 60.0
+        {
+            return Some("the speeds must be 1 ≤ min ≤ max ≤ 60 m/s");
+        }
+        if !(self.min_accel_mps2 >= 0.1 && self.min_accel_mps2 <= self.max_accel_mps2)
+            || self.max_accel_mps2 > 10.0
+        {
+            return Some("the accelerations must be 0.1 ≤ min ≤ max ≤ 10 m/s²");
+        }
+        if !(self.min_lateral_mps2 >= 0.1 && self.min_lateral_mps2 <= self.max_lateral_mps2)
+            || self.max_lateral_mps2 > 10.0
+        {
+            return Some("the lateral accelerations must be 0.1 ≤ min ≤ max ≤ 10 m/s²");
+        }
+        if !(self.max_yaw_rate_deg_s >= 1.0 && self.max_yaw_rate_deg_s <= 90.0) {
+            return Some("the yaw rate limit must be within 1-90 °/s");
+        }
+        if self.min_stop_s > self.max_stop_s {
+            return Some("the shortest stop must not be longer than the longest");
+        }
+        if self.max_slope_deg > 20.0 || self.max_cross_slope_deg > 10.0 {
+            return Some("the slope must be ≤ 20° and the cross slope ≤ 10°");
+        }
+        if self.compliance_deg_per_mps2 > 5.0 || self.suspension_lag_s > 5.0 {
+            return Some("the compliance must be ≤ 5 °/(m/s²) and the lag ≤ 5 s");
+        }
+        if self.vibration_mps2 > 5.0 || self.idle_vibration_mps2 > 5.0 {
+            return Some("the vibration must be ≤ 5 m/s² RMS");
+        }
+        None
+    }
+}
+
+/// A raised-cosine (Hann) pulse: `peak·(1 − cos 2πτ)/2` for `τ = (t − start)/duration` in [0, 1]: smooth
+/// (zero value and slope at both ends), so accelerations and yaw rates have no jumps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Pulse {
+    pub(crate) start_s: f64,
+    pub(crate) duration_s: f64,
+    pub(crate) peak: f64,
+}
+
+impl Pulse {
+    fn tau(&self, t: f64) -> f64 {
+        ((t - self.start_s) / self.duration_s).clamp(0.0, 1.0)
+    }
+
+    fn value(&self, t: f64) -> f64 {
+        self.peak * 0.5 * (1.0 - (TAU * self.tau(t)).cos())
+    }
+
+    /// The pulse's integral from its start to `t`.
+    fn integral(&self, t: f64) -> f64 {
+        let tau = self.tau(t);
+        self.peak * 0.5 * self.duration_s * (tau - (TAU * tau).sin() / TAU)
+    }
+
+    fn area(&self) -> f64 {
+        self.peak * 0.5 * self.duration_s
+    }
+}
+
+/// A quantity made of non-overlapping pulses in time order, and its integral from `initial` on.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub(crate) struct Channel {
+    pulses: Vec<Pulse>,
+    /// Integral of all pulses before pulse `k`.
+    before: Vec<f64>,
+    pub(crate) initial: f64,
+}
+
+impl Channel {
+    /// No pulses yet; the integral starts at `initial`.
+    pub(crate) fn starting_at(initial: f64) -> Self {
+        Self {
+            initial,
+            ..Self::default()
+        }
+    }
+
+    pub(crate) fn push(&mut self, p: Pulse) {
+        let before = self.before.last().copied().unwrap_or(0.0)
+            + self.pulses.last().map_or(0.0, Pulse::area);
+        self.pulses.push(p);
+        self.before.push(before);
+    }
+
+    /// The pulse in force at `t` (the last one started), if any.
+    fn at(&self, t: f64) -> Option<usize> {
+        self.pulses
+            .partition_point(|p| p.start_s <= t)
+            .checked_sub(1)
+    }
+
+    pub(crate) fn value(&self, t: f64) -> f64 {
+        self.at(t).map_or(0.0, |k| self.pulses[k].value(t))
+    }
+
+    /// Derivative of the value.
+    fn rate(&self, t: f64) -> f64 {
+        self.at(t).map_or(0.0, |k| {
+            let p = &self.pulses[k];
+            let tau = (t - p.start_s) / p.duration_s;
+            if (0.0..=1.0).contains(&tau) {
+                p.peak * 0.5 * TAU / p.duration_s * (TAU * tau).sin()
+            } else {
+                0.0
+            }
+        })
+    }
+
+    pub(crate) fn integral(&self, t: f64) -> f64 {
+        self.initial
+            + self
+                .at(t)
+                .map_or(0.0, |k| self.before[k] + self.pulses[k].integral(t))
+    }
+}
+
+/// A smooth random function of distance: three sines of wavelengths 80-400 m, scaled to peak at most at
+/// `amplitude` (their amplitudes sum to it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct RoadProfile {
+    /// (amplitude rad, wavenumber rad/m, phase rad)
+    terms: [(f64, f64, f64); 3],
+}
+
+impl RoadProfile {
+    fn random(rng: &mut ChaCha8Rng, amplitude_deg: f64) -> Self {
+        let w: [f64; 3] = std::array::from_fn(|_| rng.random_range(0.2..1.0));
+        let sum: f64 = w.iter().sum();
+        let terms = std::array::from_fn(|i| {
+            (
+                amplitude_deg.to_radians() * w[i] / sum,
+                TAU / rng.random_range(80.0..400.0),
+                rng.random_range(0.0..TAU),
+            )
+        });
+        Self { terms }
+    }
+
+    fn value_rad(&self, s_m: f64) -> f64 {
+        self.terms
+            .iter()
+            .map(|(a, k, p)| a * (k * s_m + p).sin())
+            .sum()
+    }
+
+    fn slope_rad_per_m(&self, s_m: f64) -> f64 {
+        self.terms
+            .iter()
+            .map(|(a, k, p)| a * k * (k * s_m + p).cos())
+            .sum()
+    }
+}
+
+/// A road drive: speed and heading from pulses of forward acceleration and yaw rate, slopes from distance.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Drive {
+    params: DriveParams,
+    accel: Channel,
+    yaw_rate: Channel,
+    slope: RoadProfile,
+    cross: RoadProfile,
+    duration_s: f64,
+    /// Per grid point: distance m, position NED m, suspension pitch and roll rad.
+    grid: Vec<[f64; 6]>,
+}
+
+/// Builds the manoeuvres of a drive.
+struct RouteBuilder<'a> {
+    rng: &'a mut ChaCha8Rng,
+    p: DriveParams,
+    t: f64,
+    v: f64,
+    accel: Channel,
+    yaw_rate: Channel,
+}
+
+impl RouteBuilder<'_> {
+    fn range(&mut self, lo: f64, hi: f64) -> f64 {
+        if hi > lo {
+            self.rng.random_range(lo..hi)
+        } else {
+            lo
+        }
+    }
+
+    fn speed_to(&mut self, v1: f64) {
+        let dv = v1 - self.v;
+        if dv.abs() < 1e-9 {
+            return;
+        }
+        let a = self.range(self.p.min_accel_mps2, self.p.max_accel_mps2);
+        let duration_s = 2.0 * dv.abs() / a;
+        self.accel.push(Pulse {
+            start_s: self.t,
+            duration_s,
+            peak: a * dv.signum(),
+        });
+        self.t += duration_s;
+        self.v = v1;
+    }
+
+    fn turn_deg(&mut self, angle_deg: f64) {
+        let a_lat = self.range(self.p.min_lateral_mps2, self.p.max_lateral_mps2);
+        let rate = (a_lat / self.v.max(0.5)).min(self.p.max_yaw_rate_deg_s.to_radians());
+        let duration_s = 2.0 * angle_deg.to_radians().abs() / rate;
+        self.yaw_rate.push(Pulse {
+            start_s: self.t,
+            duration_s,
+            peak: rate * angle_deg.signum(),
+        });
+        self.t += duration_s;
+    }
+
+    fn wait(&mut self, lo: f64, hi: f64) {
+        self.t += self.range(lo, hi);
+    }
+
+    fn cruise_speed(&mut self) -> f64 {
+        self.range(self.p.min_speed_mps, self.p.max_speed_mps)
+    }
+
+    fn sign(&mut self) -> f64 {
+        if self.rng.random_bool(0.5) {
+            1.0
+        } else {
+            -1.0
+        }
+    }
+}
+
+impl Drive {
+    /// A drive drawn from `seed` (different routes per seed), starting stopped at `initial_heading_deg`.
+    pub fn new(params: DriveParams, seed: u64, initial_heading_deg: f64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xd21e_0f0a_d5ee_d001);
+        let slope = RoadProfile::random(&mut rng, params.max_slope_deg);
+        let cross = RoadProfile::random(&mut rng, params.max_cross_slope_deg);
+        let mut b = RouteBuilder {
+            rng: &mut rng,
+            p: params,
+            t: 0.0,
+            v: 0.0,
+            accel: Channel::default(),
+            yaw_rate: Channel::starting_at(initial_heading_deg.to_radians()),
+        };
+        let (stop_lo, stop_hi) = (params.min_stop_s, params.max_stop_s);
+        b.wait(stop_lo, stop_hi);
+        while b.t < params.duration_s {
+            let v = b.cruise_speed();
+            b.speed_to(v);
+            let legs = b.rng.random_range(1..=3);
+            for _ in 0..legs {
+                b.wait(3.0, 12.0);
+                match b.rng.random_range(0..3) {
+                    // A bend at speed.
+                    0 => {
+                        let angle = b.sign() * b.range(15.0, 90.0);
+                        b.turn_deg(angle);
+                    }
+                    // A junction: brake, turn, accelerate away.
+                    1 => {
+                        let slow =
+                            b.range(params.min_speed_mps.min(5.0), params.min_speed_mps.max(8.0));
+                        b.speed_to(slow);
+                        let angle = b.sign() * b.range(60.0, 120.0);
+                        b.turn_deg(angle);
+                        let v = b.cruise_speed();
+                        b.speed_to(v);
+                    }
+                    // A new speed limit.
+                    _ => {
+                        let v = b.cruise_speed();
+                        b.speed_to(v);
+                    }
+                }
+            }
+            b.wait(3.0, 10.0);
+            b.speed_to(0.0);
+            b.wait(stop_lo, stop_hi);
+        }
+        let (duration_s, accel, yaw_rate) = (b.t, b.accel, b.yaw_rate);
+        let mut drive = Self {
+            params,
+            accel,
+            yaw_rate,
+            slope,
+            cross,
+            duration_s,
+            grid: Vec::new(),
+        };
+        drive.integrate();
+        drive
+    }
+
+    /// Distance, position and the suspension's lagged pitch and roll on the grid (midpoint rule; the lag's
+    /// exact discretisation for an input held at its midpoint value).
+    fn integrate(&mut self) {
+        let n = (self.duration_s / GRID_S).ceil() as usize + 2;
+        let mut grid = Vec::with_capacity(n);
+        let mut x = [0.0; 6];
+        grid.push(x);
+        let decay = if self.params.suspension_lag_s > 0.0 {
+            (-GRID_S / self.params.suspension_lag_s).exp()
+        } else {
+            0.0
+        };
+        let k = self.params.compliance_deg_per_mps2.to_radians();
+        for i in 1..n {
+            let tm = (i as f64 - 0.5) * GRID_S;
+            let v = self.speed_mps(tm);
+            let s_mid = x[0] + 0.5 * v * GRID_S;
+            let u = direction(self.yaw_rate.integral(tm), self.slope.value_rad(s_mid));
+            x[0] += v * GRID_S;
+            for j in 0..3 {
+                x[1 + j] += v * GRID_S * u[j];
+            }
+            let pitch_target = k * self.accel.value(tm);
+            let roll_target = -k * v * self.yaw_rate.value(tm);
+            x[4] = pitch_target + (x[4] - pitch_target) * decay;
+            x[5] = roll_target + (x[5] - roll_target) * decay;
+            grid.push(x);
+        }
+        self.grid = grid;
+    }
+
+    fn speed_mps(&self, t: f64) -> f64 {
+        self.accel.integral(t).max(0.0)
+    }
+
+    /// How long the drive lasts, s (it ends stopped).
+    pub fn duration_s(&self) -> f64 {
+        self.duration_s
+    }
+
+    /// The parameters it was drawn with.
+    pub fn params(&self) -> &DriveParams {
+        &self.params
+    }
+
+    fn grid_at(&self, t: f64) -> [f64; 6] {
+        let x = (t / GRID_S).max(0.0);
+        let i = (x.floor() as usize).min(self.grid.len().saturating_sub(2));
+        let f = (x - i as f64).clamp(0.0, 1.0);
+        match (self.grid.get(i), self.grid.get(i + 1)) {
+            (Some(a), Some(b)) => std::array::from_fn(|j| a[j] + (b[j] - a[j]) * f),
+            (Some(a), None) => *a,
+            _ => [0.0; 6],
+        }
+    }
+
+    /// The vehicle's state at `t` (clamped to the drive).
+    pub fn state_at(&self, t: f64) -> VehicleState {
+        let t = t.clamp(0.0, self.duration_s);
+        let g = self.grid_at(t);
+        let s = g[0];
+        let v = self.speed_mps(t);
+        let a_x = self.accel.value(t);
+        let psi = self.yaw_rate.integral(t);
+        let r = self.yaw_rate.value(t);
+        let theta = self.slope.value_rad(s);
+        let theta_rate = self.slope.slope_rad_per_m(s) * v;
+        let u = direction(psi, theta);
+        let (sp, cp) = psi.sin_cos();
+        let (st, ct) = theta.sin_cos();
+        let du_dpsi = Vector3::new(-ct * sp, ct * cp, 0.0);
+        let du_dtheta = Vector3::new(-st * cp, -st * sp, -ct);
+        let velocity = u * v;
+        let accel = u * a_x + v * (du_dpsi * r + du_dtheta * theta_rate);
+        let pitch = theta + g[4];
+        let roll = self.cross.value_rad(s) + g[5];
+        let body = body_from_ned(psi.to_degrees(), pitch.to_degrees(), roll.to_degrees());
+        let vibration = self.params.idle_vibration_mps2
+            + self.params.vibration_mps2 * (v / 25.0).clamp(0.0, 4.0).sqrt();
+        VehicleState {
+            t_s: t,
+            position_ned_m: Vector3::new(g[1], g[2], g[3]),
+            velocity_ned_mps: velocity,
+            accel_ned_mps2: accel,
+            module_accel_ned_mps2: accel,
+            body_from_ned: body,
+            moving: v > MOVING_SPEED_MPS || accel.norm() > MOVING_ACCEL_MPS2,
+            vibration_mps2: vibration,
+        }
+    }
+
+    /// Rate of change of the forward acceleration at `t`, m/s³ (for tests: jerk stays bounded).
+    pub fn jerk_mps3(&self, t: f64) -> f64 {
+        self.accel.rate(t)
+    }
+}
+
+/// Unit vector of travel for heading `psi` and climb angle `theta` (radians), NED.
+fn direction(psi: f64, theta: f64) -> Vector3<f64> {
+    let (sp, cp) = psi.sin_cos();
+    let (st, ct) = theta.sin_cos();
+    Vector3::new(ct * cp, ct * sp, -st)
+}
+
+/// The state of a travelling vehicle at one time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleState {
+    /// Time, s.
+    pub t_s: f64,
+    /// Position of the vehicle's reference point (where the GNSS antenna is), NED metres from the start.
+    pub position_ned_m: Vector3<f64>,
+    /// Velocity of the reference point, NED m/s (what the GNSS measures).
+    pub velocity_ned_mps: Vector3<f64>,
+    /// Acceleration of the reference point, NED m/s² (the derivative of `velocity_ned_mps`).
+    pub accel_ned_mps2: Vector3<f64>,
+    /// Acceleration at the module, NED m/s²: the reference point's plus the lever arm's (a boat's mast).
+    pub module_accel_ned_mps2: Vector3<f64>,
+    /// Body-from-NED rotation.
+    pub body_from_ned: Matrix3<f64>,
+    /// Speed above [`MOVING_SPEED_MPS`] or acceleration above [`MOVING_ACCEL_MPS2`].
+    pub moving: bool,
+    /// Vibration on the accelerometer now, m/s² RMS per axis.
+    pub vibration_mps2: f64,
+}
+
+/// A vehicle's motion: a road drive or a boat in a seaway.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Trajectory {
+    /// A road vehicle.
+    Drive(Drive),
+    /// A boat.
+    Seaway(super::seaway::Seaway),
+}
+
+impl Trajectory {
+    /// The state at `t`, clamped to the trajectory's span.
+    pub fn state_at(&self, t: f64) -> VehicleState {
+        match self {
+            Self::Drive(d) => d.state_at(t),
+            Self::Seaway(s) => s.state_at(t),
+        }
+    }
+
+    /// How long it lasts, s.
+    pub fn duration_s(&self) -> f64 {
+        match self {
+            Self::Drive(d) => d.duration_s(),
+            Self::Seaway(s) => s.duration_s(),
+        }
+    }
+}
+
+/// One sample of a travelling vehicle: what the module reports and the truth behind it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleSample {
+    /// The module's sample and its true attitude (`still` = not moving, `disturbed` = false).
+    pub sample: TruthSample,
+    /// The vehicle's state at the sample.
+    pub state: VehicleState,
+}
+
+/// The samples of a module riding a [`Trajectory`] at `settings.rate_hz` (its temperature settings apply; its
+/// move settings do not).
+#[derive(Debug, Clone)]
+pub struct VehicleStream {
+    module: TruthModule,
+    trajectory: Trajectory,
+    settings: MotionSettings,
+    rng: ChaCha8Rng,
+    vibration_rng: ChaCha8Rng,
+    index: u64,
+}
+
+impl VehicleStream {
+    /// The stream; `seed` draws the sensor noise and the vibration (the trajectory has its own seed).
+    pub fn new(
+        module: TruthModule,
+        trajectory: Trajectory,
+        settings: MotionSettings,
+        seed: u64,
+    ) -> Self {
+        Self {
+            module,
+            trajectory,
+            settings,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            vibration_rng: ChaCha8Rng::seed_from_u64(seed ^ 0x0b1b_ba7e_0b1b_ba7e),
+            index: 0,
+        }
+    }
+
+    /// The trajectory.
+    pub fn trajectory(&self) -> &Trajectory {
+        &self.trajectory
+    }
+
+    /// The module.
+    pub fn module(&self) -> &TruthModule {
+        &self.module
+    }
+
+    /// The sample at stream time `t` (no check that times increase: the simulator chains and retimes).
+    pub fn sample_at(&mut self, t: f64) -> VehicleSample {
+        let state = self.trajectory.state_at(t);
+        let env = self.module.environment;
+        let gravity = Vector3::new(0.0, 0.0, env.gravity_mps2);
+        let body = state.body_from_ned;
+        let vibration = Normal::new(0.0, state.vibration_mps2.max(0.0))
+            .map(|n| Vector3::from_fn(|_, _| n.sample(&mut self.vibration_rng)))
+            .unwrap_or_else(|_| Vector3::zeros());
+        let specific_force = body * (state.module_accel_ned_mps2 - gravity) + vibration;
+        let field_body = body * field_ned(env.field_ut, env.dip_deg);
+        let raw = sense(
+            &self.module,
+            &self.settings,
+            &mut self.rng,
+            t,
+            &specific_force,
+            &field_body,
+            &Vector3::zeros(),
+        );
+        let (heading_deg, pitch_deg, roll_deg) = euler_deg(&body);
+        VehicleSample {
+            sample: TruthSample {
+                raw,
+                body_from_ned: body,
+                heading_deg,
+                roll_deg,
+                pitch_deg,
+                still: !state.moving,
+                disturbed: false,
+            },
+            state,
+        }
+    }
+}
+
+impl Iterator for VehicleStream {
+    type Item = VehicleSample;
+    fn next(&mut self) -> Option<VehicleSample> {
+        let t = self.index as f64 / self.settings.rate_hz;
+        if t > self.trajectory.duration_s() {
+            return None;
+        }
+        self.index += 1;
+        Some(self.sample_at(t))
+    }
+}
+
+/// How a GNSS receiver on the vehicle reports.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GnssSettings {
+    /// Fixes per second, Hz (receivers give 1, 5 or 10).
+    pub rate_hz: f64,
+    /// Time offset, s: a fix stamped `t` carries the velocity of true time `t − offset_s` (a receiver's
+    /// latency when positive).
+    pub offset_s: f64,
+    /// Velocity noise, m/s (1σ per NED axis, independent per fix).
+    pub noise_mps: f64,
+}
+
+impl Default for GnssSettings {
+    fn default() -> Self {
+        Self {
+            rate_hz: 5.0,
+            offset_s: 0.08,
+            noise_mps: 0.05,
+        }
+    }
+}
+
+impl GnssSettings {
+    /// What is wrong with the settings, if anything.
+    pub fn invalid(&self) -> Option<&'static str> {
+        if !(self.rate_hz.is_finite() && (0.1..=50.0).contains(&self.rate_hz)) {
+            return Some("the GNSS rate must be within 0.1-50 Hz");
+        }
+        if !(self.offset_s.is_finite() && self.offset_s.abs() <= 2.0) {
+            return Some("the GNSS time offset must be within ±2 s");
+        }
+        if !(self.noise_mps.is_finite() && (0.0..=5.0).contains(&self.noise_mps)) {
+            return Some("the GNSS velocity noise must be within 0-5 m/s");
+        }
+        None
+    }
+}
+
+/// The fix a receiver reports at stamp `stamp_s` for the vehicle's true `state` (taken at
+/// `stamp_s − offset`): velocity plus `noise` (NED, m/s), speed and track over ground (track true: magnetic +
+/// `declination_deg`; `None` below [`TRACK_MIN_SPEED_MPS`] of measured speed), climb = −down velocity.
+pub fn fix_from_state(
+    state: &VehicleState,
+    stamp_s: f64,
+    noise_ned_mps: &Vector3<f64>,
+    declination_deg: f64,
+) -> GnssFix {
+    let v = state.velocity_ned_mps + noise_ned_mps;
+    let speed_mps = v.x.hypot(v.y);
+    let track_deg = (speed_mps >= TRACK_MIN_SPEED_MPS)
+        .then(|| wrap_360(v.y.atan2(v.x).to_degrees() + declination_deg));
+    GnssFix {
+        t_s: stamp_s,
+        speed_mps,
+        track_deg,
+        climb_mps: Some(-v.z),
+    }
+}
+
+/// Draws one fix's velocity noise, NED m/s.
+pub fn gnss_noise(rng: &mut ChaCha8Rng, noise_mps: f64) -> Vector3<f64> {
+    Normal::new(0.0, noise_mps.max(0.0))
+        .map(|n| Vector3::from_fn(|_, _| n.sample(rng)))
+        .unwrap_or_else(|_| Vector3::zeros())
+}
+
+/// The GNSS fixes over a trajectory: stamps `k / rate_hz` from 0 to its end on the samples' clock, each the
+/// velocity at `stamp − offset_s` (clamped to the trajectory) with noise drawn from `seed`.
+pub fn gnss_fixes(
+    trajectory: &Trajectory,
+    settings: &GnssSettings,
+    declination_deg: f64,
+    seed: u64,
+) -> Vec<GnssFix> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6e55_f1c5_6e55_f1c5);
+    let end = trajectory.duration_s();
+    (0..)
+        .map(|k| f64::from(k) / settings.rate_hz)
+        .take_while(|t| *t <= end)
+        .map(|stamp| {
+            let state = trajectory.state_at(stamp - settings.offset_s);
+            let noise = gnss_noise(&mut rng, settings.noise_mps);
+            fix_from_state(&state, stamp, &noise, declination_deg)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geo::STANDARD_GRAVITY_MPS2;
+
+    fn drive(seed: u64) -> Drive {
+        Drive::new(DriveParams::default(), seed, 0.0)
+    }
+
+    #[test]
+    fn pulses_integrate_in_closed_form() {
+        let mut c = Channel::default();
+        c.push(Pulse {
+            start_s: 1.0,
+            duration_s: 2.0,
+            peak: 3.0,
+        });
+        c.push(Pulse {
+            start_s: 5.0,
+            duration_s: 4.0,
+            peak: -1.5,
+        });
+        // Numerical integral against the closed form.
+        let mut sum = 0.0;
+        let h = 1e-4;
+        for i in 0..100_000 {
+            let t = (f64::from(i) + 0.5) * h;
+            sum += c.value(t) * h;
+        }
+        assert!((sum - c.integral(10.0)).abs() < 1e-6, "{sum}");
+        assert!((c.integral(10.0) - (3.0 - 3.0)).abs() < 1e-12);
+        assert!((c.integral(3.5) - 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn drives_differ_by_seed_and_keep_their_limits() {
+        let (a, b) = (drive(1), drive(2));
+        assert_ne!(a.duration_s(), b.duration_s());
+        for d in [&a, &b] {
+            assert!(d.duration_s() >= 240.0 && d.duration_s() < 400.0);
+            let (mut vmax, mut amax, mut latmax, mut ratemax, mut slopemax) =
+                (0.0_f64, 0.0_f64, 0.0_f64, 0.0_f64, 0.0_f64);
+            let (mut stops, mut was_moving, mut still_s) = (0, false, 0.0);
+            let mut headings = Vec::new();
+            let n = (d.duration_s() / 0.05) as usize;
+            for i in 0..n {
+                let t = i as f64 * 0.05;
+                let s = d.state_at(t);
+                let v = d.speed_mps(t);
+                vmax = vmax.max(v);
+                amax = amax.max(d.accel.value(t).abs());
+                latmax = latmax.max((v * d.yaw_rate.value(t)).abs());
+                ratemax = ratemax.max(d.yaw_rate.value(t).abs().to_degrees());
+                let (h, p, _) = euler_deg(&s.body_from_ned);
+                slopemax = slopemax.max(p.abs());
+                if s.moving {
+                    if !was_moving && still_s >= 10.0 {
+                        stops += 1;
+                    }
+                    still_s = 0.0;
+                } else {
+                    if still_s == 0.0 {
+                        headings.push(h);
+                    }
+                    still_s += 0.05;
+                }
+                was_moving = s.moving;
+            }
+            assert!(vmax > 10.0 && vmax <= 25.0 + 1e-9, "{vmax}");
+            assert!((1.5..=3.0 + 1e-9).contains(&amax), "{amax}");
+            assert!(latmax > 1.0 && latmax <= 4.0 + 1e-9, "{latmax}");
+            assert!(ratemax <= 25.0 + 1e-9, "{ratemax}");
+            // Road slope ≤ 3° plus the suspension's pitch (≤ 0.5°/(m/s²) × 3 m/s²).
+            assert!(slopemax <= 3.0 + 1.5 + 1e-6, "{slopemax}");
+            assert!(stops >= 3, "{stops} stops");
+            // Stops at different headings.
+            let spread = headings
+                .iter()
+                .map(|h| crate::heading::heading_difference_deg(*h, headings[0]).abs())
+                .fold(0.0, f64::max);
+            assert!(spread > 20.0, "{headings:?}");
+        }
+    }
+
+    #[test]
+    fn acceleration_is_the_derivative_of_velocity_and_position_of_velocity() {
+        let d = drive(3);
+        let h = 1e-3;
+        let mut worst_a = 0.0_f64;
+        let mut worst_v = 0.0_f64;
+        let mut t = 5.0;
+        while t < d.duration_s() - 5.0 {
+            let (a, b, c) = (d.state_at(t - h), d.state_at(t), d.state_at(t + h));
+            let num_a = (c.velocity_ned_mps - a.velocity_ned_mps) / (2.0 * h);
+            worst_a = worst_a.max((num_a - b.accel_ned_mps2).norm());
+            let (p0, p1) = (d.state_at(t - 0.05), d.state_at(t + 0.05));
+            let num_v = (p1.position_ned_m - p0.position_ned_m) / 0.1;
+            worst_v = worst_v.max((num_v - b.velocity_ned_mps).norm());
+            t += 0.37;
+        }
+        assert!(worst_a < 2e-3, "acceleration off by {worst_a} m/s²");
+        assert!(worst_v < 2e-2, "velocity off by {worst_v} m/s");
+    }
+
+    #[test]
+    fn still_and_level_the_specific_force_is_minus_g() {
+        let mut m = TruthModule::ideal();
+        m.accel_noise_counts = 0.0;
+        m.mag_noise_counts = 0.0;
+        let params = DriveParams {
+            max_slope_deg: 0.0,
+            max_cross_slope_deg: 0.0,
+            idle_vibration_mps2: 0.0,
+            ..DriveParams::default()
+        };
+        let d = Drive::new(params, 4, 30.0);
+        let mut stream = VehicleStream::new(
+            m.clone(),
+            Trajectory::Drive(d),
+            MotionSettings::default(),
+            1,
+        );
+        let s = stream.sample_at(1.0);
+        assert!(!s.state.moving && s.sample.still);
+        let f = s.sample.raw.accel / crate::truth::NOMINAL_ACCEL_COUNTS_PER_MPS2;
+        assert!(
+            (f - Vector3::new(0.0, 0.0, -STANDARD_GRAVITY_MPS2)).norm() < 1e-3,
+            "{f}"
+        );
+        assert!((s.sample.heading_deg - 30.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn accelerating_the_accelerometer_reads_forward_force_and_the_nose_rises() {
+        let params = DriveParams {
+            max_slope_deg: 0.0,
+            max_cross_slope_deg: 0.0,
+            ..DriveParams::default()
+        };
+        let d = Drive::new(params, 5, 0.0);
+        let p = d.accel.pulses[0];
+        let t = p.start_s + 0.5 * p.duration_s;
+        let s = d.state_at(t);
+        let f =
+            s.body_from_ned * (s.accel_ned_mps2 - Vector3::new(0.0, 0.0, STANDARD_GRAVITY_MPS2));
+        assert!(p.peak > 0.0);
+        // Forward force ≈ a·cos(pitch) + g·sin(pitch) with the nose up.
+        assert!(f.x > p.peak * 0.95, "{f} for {}", p.peak);
+        let (_, pitch, _) = euler_deg(&s.body_from_ned);
+        assert!(pitch > 0.2 && pitch < 0.5 * p.peak + 1e-6, "{pitch}");
+    }
+
+    #[test]
+    fn gnss_fixes_carry_the_delayed_velocity() {
+        let traj = Trajectory::Drive(drive(6));
+        let settings = GnssSettings {
+            noise_mps: 0.0,
+            ..GnssSettings::default()
+        };
+        let fixes = gnss_fixes(&traj, &settings, 2.0, 1);
+        assert!((fixes.len() as f64 - traj.duration_s() * 5.0).abs() <= 1.0);
+        for f in fixes.iter().filter(|f| f.t_s > 1.0).step_by(7) {
+            let s = traj.state_at(f.t_s - 0.08);
+            let v = s.velocity_ned_mps;
+            assert!((f.speed_mps - v.x.hypot(v.y)).abs() < 1e-9);
+            match f.track_deg {
+                Some(track) => {
+                    let want = wrap_360(v.y.atan2(v.x).to_degrees() + 2.0);
+                    assert!(crate::heading::heading_difference_deg(track, want).abs() < 1e-9);
+                }
+                None => assert!(f.speed_mps < TRACK_MIN_SPEED_MPS),
+            }
+        }
+        let noisy = gnss_fixes(&traj, &GnssSettings::default(), 0.0, 1);
+        let stopped: Vec<f64> = noisy
+            .iter()
+            .filter(|f| !traj.state_at(f.t_s - 0.08).moving)
+            .map(|f| f.speed_mps)
+            .collect();
+        // The horizontal speed of pure noise has a Rayleigh mean of σ·√(π/2) ≈ 0.063 m/s.
+        let mean = stopped.iter().sum::<f64>() / stopped.len() as f64;
+        assert!((mean - 0.0627).abs() < 0.01, "{mean}");
+        assert!(noisy
+            .iter()
+            .filter(|f| f.speed_mps < 0.5)
+            .all(|f| f.track_deg.is_none()));
+    }
+}
