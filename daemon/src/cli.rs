@@ -158,6 +158,10 @@ pub struct SimulateArgs {
     /// Flash file keeping committed parameters across restarts.
     #[arg(long, value_name = "PATH")]
     pub flash: Option<PathBuf>,
+    /// With a travelling scenario (a `[travel]` table: scenarios/drive.toml, scenarios/seaway.toml): a symlink
+    /// to a second pty on which the vehicle's GNSS receiver sends NMEA 0183 RMC, GGA and VTG.
+    #[arg(long, value_name = "PATH")]
+    pub gnss_link: Option<PathBuf>,
 }
 
 /// `compassd record`.
@@ -766,7 +770,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 truth: a.truth,
                 flash: a.flash,
             };
-            cmd::block_on(cmd::simulate::simulate(opts))
+            cmd::block_on(cmd::simulate::simulate(opts, a.gnss_link))
         }
         Command::Record(a) => {
             let opts = cmd::record::RecordOptions {

@@ -413,6 +413,11 @@ pub struct TruthSample {
     pub still: bool,
     /// A magnet is near (the field is disturbed).
     pub disturbed: bool,
+    /// The vehicle (or the hand) moves: speed above 0.1 m/s or acceleration above 0.2 m/s²; for the station
+    /// scripts, the complement of `still`.
+    pub moving: bool,
+    /// Velocity of the module (a travelling vehicle's reference point), NED m/s.
+    pub velocity_ned_mps: Vector3<f64>,
 }
 
 /// One static orientation of a motion script.
@@ -698,7 +703,7 @@ impl SampleStream {
         self.index += 1;
         let station = self.stations[self.segment];
         let tau = (t - self.segment_start_s) / self.settings.move_s;
-        let (q, lin_accel_ned, disturbance) = if self.moving {
+        let (q, lin_accel_ned, disturbance, velocity_ned_mps) = if self.moving {
             let next = self.stations[self.segment + 1];
             let s = tau * tau * (3.0 - 2.0 * tau);
             let q = station.rotation().slerp(&next.rotation(), s);
@@ -706,12 +711,19 @@ impl SampleStream {
             let a = self.move_accel_dir
                 * self.settings.move_accel_mps2
                 * (2.0 * std::f64::consts::PI * tau).sin();
-            (q, a, Vector3::zeros())
+            // Its integral over the move: zero at both ends.
+            let v = self.move_accel_dir
+                * self.settings.move_accel_mps2
+                * self.settings.move_s
+                * (1.0 - (2.0 * std::f64::consts::PI * tau).cos())
+                / (2.0 * std::f64::consts::PI);
+            (q, a, Vector3::zeros(), v)
         } else {
             (
                 station.rotation(),
                 Vector3::zeros(),
                 Vector3::from(station.disturbance_ut),
+                Vector3::zeros(),
             )
         };
         let body_from_ned = q.to_rotation_matrix().matrix().transpose();
@@ -737,6 +749,8 @@ impl SampleStream {
             pitch_deg,
             still: !self.moving,
             disturbed: disturbance.norm() > 0.0,
+            moving: self.moving,
+            velocity_ned_mps,
         })
     }
 }

@@ -16,11 +16,13 @@ mod command;
 mod device;
 mod faults;
 mod flash;
+mod gnss;
 mod motion;
 mod pty;
 mod rates;
 mod scenario;
 mod seed;
+mod travel;
 mod truthlog;
 
 #[cfg(test)]
@@ -37,12 +39,16 @@ pub use faults::{
     RebootFault, StallFault, UnplugFault, Window,
 };
 pub use flash::{BootImage, FlashStore};
+pub use gnss::{nmea_sentences, run_gnss_link, GnssLink};
 pub use pty::{
     check_speed, open_pty_pair, run_on_pty, PtyPair, SimHandle, SimSummary, MAX_PENDING_BYTES,
     MAX_SPEED, TICK,
 };
 pub use rates::{MAX_RATE_HZ, MIN_RATE_HZ};
-pub use scenario::{DeviceSettings, ModuleSpec, MotionTiming, Scenario, VehicleSpec};
+pub use scenario::{
+    DeviceSettings, ModuleSpec, MotionTiming, Scenario, TravelKind, TravelSpec, VehicleSpec,
+};
+pub use travel::TravelSource;
 pub use truthlog::TRUTH_HEADER;
 
 /// How a simulator is set up.
@@ -121,6 +127,9 @@ pub enum SimError {
     /// Reading or writing the pty failed.
     #[error("simulator I/O failed")]
     Io(#[from] std::io::Error),
+    /// `--gnss-link` with a scenario that does not travel.
+    #[error("the scenario has no [travel] table, so there is no GNSS to simulate (use scenarios/drive.toml or scenarios/seaway.toml, or drop --gnss-link)")]
+    NoTravel,
     /// The simulator task panicked or was aborted.
     #[error("the simulator task failed: {0}")]
     Task(String),

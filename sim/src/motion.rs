@@ -10,6 +10,7 @@ use compassd_model::truth::{MotionScript, SampleStream, Station, TruthModule, Tr
 
 use crate::scenario::Scenario;
 use crate::seed::next_seed;
+use crate::travel::TravelSource;
 
 /// How long the module is held at the last pose of a finished script before the next run starts, s.
 const CONTINUATION_HOLD_S: f64 = 0.5;
@@ -31,6 +32,8 @@ pub(crate) struct MotionSource {
     /// Segment cursor over the current stream, replicating [`SampleStream`]'s own: station, start of the
     /// segment (s), moving towards the next station.
     cursor: (usize, f64, bool),
+    /// A travelling vehicle (the scenario's `[travel]`): samples come from it instead of the stations.
+    travel: Option<TravelSource>,
 }
 
 impl MotionSource {
@@ -52,6 +55,7 @@ impl MotionSource {
             base_us: 0,
             index: 0,
             cursor: (0, 0.0, false),
+            travel: TravelSource::new(scenario, seed),
         }
     }
 
@@ -74,6 +78,12 @@ impl MotionSource {
     /// The next measurement, its device time, and the script index of the station the module is held
     /// still at (`None` while moving).
     pub(crate) fn next_with_pose(&mut self) -> (u64, TruthSample, Option<usize>) {
+        if let Some(travel) = self.travel.as_mut() {
+            // A function of device time: no stations to follow, no pose to be held at.
+            let t_us = self.base_us + self.index * 1_000_000 / u64::from(self.rate_hz.max(1));
+            self.index += 1;
+            return (t_us, travel.sample_at(t_us as f64 / 1e6).sample, None);
+        }
         loop {
             let t_us = self.next_time_us();
             if let Some(s) = self.stream.next_sample() {
@@ -154,6 +164,12 @@ impl MotionSource {
             return;
         }
         let t_us = t_us.min(t_next);
+        if self.travel.is_some() {
+            self.rate_hz = rate_hz;
+            self.base_us = t_us;
+            self.index = 0;
+            return;
+        }
         let elapsed_s = t_us.saturating_sub(self.base_us) as f64 / 1e6;
         let (first, stations) = remaining_stations(
             self.stream.stations(),

@@ -5,6 +5,8 @@
 
 use std::path::Path;
 
+use compassd_model::truth::drive::{DriveParams, GnssSettings};
+use compassd_model::truth::seaway::SeawayParams;
 use compassd_model::truth::{
     Environment, MotionScript, MotionSettings, TemperatureScript, TruthModule,
 };
@@ -39,6 +41,70 @@ pub struct Scenario {
     /// The vehicle the module is bolted into: its own iron on top of the module's. Absent = on the bench.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub vehicle: Option<VehicleSpec>,
+    /// A vehicle that travels (a road drive or a boat in a seaway) and its GNSS receiver: replaces `motion`
+    /// when given. Absent = the stations of `motion`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub travel: Option<TravelSpec>,
+}
+
+/// A travelling vehicle: `[travel]` with `[travel.vehicle]` (`kind = "drive" | "seaway"` and the parameters of
+/// [`DriveParams`] or [`SeawayParams`]) and `[travel.gnss]` ([`GnssSettings`]). The drive or seaway runs for its
+/// `duration_s`, then the next leg (drawn from the next seed) continues from where it ended.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TravelSpec {
+    /// The vehicle and its manoeuvres.
+    pub vehicle: TravelKind,
+    /// How its GNSS receiver reports (the `--gnss-link` pty).
+    #[serde(default)]
+    pub gnss: GnssSettings,
+    /// Where the trajectory starts, degrees north.
+    #[serde(default = "default_lat")]
+    pub start_lat_deg: f64,
+    /// Where it starts, degrees east.
+    #[serde(default = "default_lon")]
+    pub start_lon_deg: f64,
+    /// Altitude at the start, metres.
+    #[serde(default)]
+    pub start_alt_m: f64,
+}
+
+fn default_lat() -> f64 {
+    52.37
+}
+
+fn default_lon() -> f64 {
+    4.90
+}
+
+/// Which vehicle travels.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum TravelKind {
+    /// A road vehicle.
+    Drive(DriveParams),
+    /// A boat in a seaway.
+    Seaway(SeawayParams),
+}
+
+impl TravelSpec {
+    /// What is wrong with it, if anything.
+    pub fn invalid(&self) -> Option<String> {
+        let why = match &self.vehicle {
+            TravelKind::Drive(p) => p.invalid(),
+            TravelKind::Seaway(p) => p.invalid(),
+        };
+        if let Some(why) = why.or(self.gnss.invalid()) {
+            return Some(format!("travel: {why}"));
+        }
+        let inside = self.start_lat_deg.abs() <= 85.0 && self.start_lon_deg.abs() <= 180.0;
+        if !inside || !self.start_alt_m.is_finite() {
+            return Some(
+                "travel: the start must be within ±85° of latitude and ±180° of longitude".into(),
+            );
+        }
+        None
+    }
 }
 
 /// A vehicle's iron at the module (the installation layer of `../shared/docs/vehicle-notes.md`): the field the
@@ -87,6 +153,7 @@ impl Default for Scenario {
             motion_settings: MotionTiming::default(),
             faults: Faults::default(),
             vehicle: None,
+            travel: None,
         }
     }
 }
@@ -115,6 +182,9 @@ impl Scenario {
 
     /// Value checks serde cannot express.
     fn check(&self) -> Result<(), String> {
+        if let Some(why) = self.travel.as_ref().and_then(TravelSpec::invalid) {
+            return Err(why);
+        }
         let d = &self.device;
         if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&d.rate_hz) {
             return Err(format!(

@@ -19,7 +19,8 @@ use serde::{Serialize, Serializer};
 
 /// The CSV header line (without newline).
 pub const TRUTH_HEADER: &str =
-    "sample_counter,t,heading_deg,roll_deg,pitch_deg,still,disturbed,temperature_c,boot,deviation_deg";
+    "sample_counter,t,heading_deg,roll_deg,pitch_deg,still,disturbed,temperature_c,boot,deviation_deg,\
+moving,vel_n_mps,vel_e_mps,vel_d_mps";
 
 /// A number written with a fixed number of decimals (the column's precision).
 #[derive(Debug, Clone, Copy)]
@@ -44,6 +45,10 @@ struct TruthRecord {
     temperature_c: Fixed,
     boot: u32,
     deviation_deg: Fixed,
+    moving: u8,
+    vel_n_mps: Fixed,
+    vel_e_mps: Fixed,
+    vel_d_mps: Fixed,
 }
 
 fn io_error(e: csv::Error) -> std::io::Error {
@@ -107,6 +112,10 @@ impl TruthLog {
                         .map_or(0.0, |(v, env)| v.deviation_deg(&s.body_from_ned, env)),
                     4,
                 ),
+                moving: u8::from(s.moving),
+                vel_n_mps: Fixed(s.velocity_ned_mps.x, 4),
+                vel_e_mps: Fixed(s.velocity_ned_mps.y, 4),
+                vel_d_mps: Fixed(s.velocity_ned_mps.z, 4),
             })
             .map_err(io_error)?;
         // The device clock restarts at a reboot.

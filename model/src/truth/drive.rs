@@ -652,6 +652,8 @@ impl VehicleStream {
                 pitch_deg,
                 still: !state.moving,
                 disturbed: false,
+                moving: state.moving,
+                velocity_ned_mps: state.velocity_ned_mps,
             },
             state,
         }

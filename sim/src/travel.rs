@@ -1,0 +1,196 @@
+//! A travelling vehicle on the device clock: legs of a drive or a seaway chained for ever, each drawn from
+//! the next seed and starting where (position, heading) the previous one ended. The device's samples and the
+//! GNSS link's fixes both come from a `TravelSource` built from the same scenario and seed, so they agree.
+//!
+//! At a leg's join the new leg's road profile (or wave phases) starts afresh: a drive's pitch and roll may step
+//! there by up to the slope limits, while the vehicle stands still (every drive ends with a stop).
+
+use std::collections::VecDeque;
+
+use compassd_model::frame::euler_deg;
+use compassd_model::truth::drive::{Drive, Trajectory, VehicleSample, VehicleState, VehicleStream};
+use compassd_model::truth::seaway::Seaway;
+use compassd_model::truth::TruthModule;
+use nalgebra::Vector3;
+
+use crate::scenario::{Scenario, TravelKind, TravelSpec};
+use crate::seed::next_seed;
+
+/// Legs kept: the current one and two before it (the GNSS looks back by its latency).
+const LEGS_KEPT: usize = 3;
+
+#[derive(Debug, Clone)]
+struct Leg {
+    start_s: f64,
+    end_s: f64,
+    seed: u64,
+    origin_ned_m: Vector3<f64>,
+    stream: VehicleStream,
+}
+
+/// The vehicle's state and the module's samples at any device time.
+#[derive(Debug, Clone)]
+pub struct TravelSource {
+    spec: TravelSpec,
+    module: TruthModule,
+    scenario: Scenario,
+    legs: VecDeque<Leg>,
+}
+
+impl TravelSource {
+    /// The source of `scenario`'s `[travel]` (`None` without one), legs drawn from `seed` on.
+    pub fn new(scenario: &Scenario, seed: u64) -> Option<Self> {
+        let spec = scenario.travel?;
+        let mut s = Self {
+            spec,
+            module: scenario.truth_module(),
+            scenario: scenario.clone(),
+            legs: VecDeque::new(),
+        };
+        let first = s.leg(0.0, seed, 0.0, Vector3::zeros());
+        s.legs.push_back(first);
+        Some(s)
+    }
+
+    /// The travel description.
+    pub fn spec(&self) -> &TravelSpec {
+        &self.spec
+    }
+
+    fn leg(&self, start_s: f64, seed: u64, heading_deg: f64, origin_ned_m: Vector3<f64>) -> Leg {
+        let trajectory = match self.spec.vehicle {
+            TravelKind::Drive(p) => Trajectory::Drive(Drive::new(p, seed, heading_deg)),
+            TravelKind::Seaway(p) => Trajectory::Seaway(Seaway::new(p, seed, heading_deg)),
+        };
+        let end_s = start_s + trajectory.duration_s();
+        let settings = self
+            .scenario
+            .motion_settings_from(self.scenario.device.rate_hz, start_s);
+        Leg {
+            start_s,
+            end_s,
+            seed,
+            origin_ned_m,
+            stream: VehicleStream::new(self.module.clone(), trajectory, settings, seed),
+        }
+    }
+
+    /// The leg covering `t_s`, adding legs as time goes on (a time before the oldest kept leg gets it).
+    fn leg_at(&mut self, t_s: f64) -> &mut Leg {
+        while self.legs.back().is_some_and(|l| t_s >= l.end_s) {
+            let Some(last) = self.legs.back() else { break };
+            let end = last.stream.trajectory().state_at(f64::INFINITY);
+            let (heading, _, _) = euler_deg(&end.body_from_ned);
+            let next = self.leg(
+                last.end_s,
+                next_seed(last.seed),
+                heading,
+                last.origin_ned_m + end.position_ned_m,
+            );
+            self.legs.push_back(next);
+            if self.legs.len() > LEGS_KEPT {
+                self.legs.pop_front();
+            }
+        }
+        let k = self
+            .legs
+            .iter()
+            .rposition(|l| l.start_s <= t_s)
+            .unwrap_or(0);
+        &mut self.legs[k]
+    }
+
+    /// The vehicle's state at device time `t_s` (position from the start of the first leg).
+    pub fn state_at(&mut self, t_s: f64) -> VehicleState {
+        let leg = self.leg_at(t_s);
+        let mut s = leg.stream.trajectory().state_at(t_s - leg.start_s);
+        s.t_s = t_s;
+        s.position_ned_m += leg.origin_ned_m;
+        s
+    }
+
+    /// The module's sample at device time `t_s`.
+    pub fn sample_at(&mut self, t_s: f64) -> VehicleSample {
+        let leg = self.leg_at(t_s);
+        let (start, origin) = (leg.start_s, leg.origin_ned_m);
+        let mut s = leg.stream.sample_at(t_s - start);
+        s.sample.raw.t_s = t_s;
+        s.state.t_s = t_s;
+        s.state.position_ned_m += origin;
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use compassd_model::truth::drive::DriveParams;
+
+    #[test]
+    fn legs_chain_without_a_jump_in_position_or_heading() {
+        let scenario = Scenario {
+            travel: Some(TravelSpec {
+                vehicle: TravelKind::Drive(DriveParams {
+                    duration_s: 60.0,
+                    ..DriveParams::default()
+                }),
+                gnss: Default::default(),
+                start_lat_deg: 52.37,
+                start_lon_deg: 4.9,
+                start_alt_m: 0.0,
+            }),
+            ..Scenario::default()
+        };
+        let mut src = TravelSource::new(&scenario, 5).unwrap_or_else(|| panic!("no travel"));
+        let mut previous = src.state_at(0.0);
+        let mut joins = 0;
+        let mut t = 0.0;
+        while t < 600.0 {
+            t += 0.05;
+            let s = src.state_at(t);
+            let step = (s.position_ned_m - previous.position_ned_m).norm();
+            assert!(step < 0.05 * 30.0, "at {t} s the vehicle jumped {step} m");
+            let (h0, _, _) = euler_deg(&previous.body_from_ned);
+            let (h1, _, _) = euler_deg(&s.body_from_ned);
+            let dh = compassd_model::heading::heading_difference_deg(h1, h0).abs();
+            assert!(dh < 2.0, "at {t} s the heading jumped {dh}°");
+            previous = s;
+            joins = src
+                .legs
+                .back()
+                .map_or(0, |l| (l.start_s / 60.0) as usize)
+                .max(joins);
+        }
+        assert!(joins >= 3, "{joins}");
+        // The same scenario and seed give the same vehicle (the GNSS link's copy agrees with the device's).
+        let mut again = TravelSource::new(&scenario, 5).unwrap_or_else(|| panic!("no travel"));
+        assert_eq!(
+            again.state_at(590.0).position_ned_m,
+            src.state_at(590.0).position_ned_m
+        );
+    }
+}
+
+#[cfg(test)]
+mod scenario_tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_travel_scenarios_load_and_a_typo_is_refused() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios");
+        for name in ["drive.toml", "seaway.toml"] {
+            let s = Scenario::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let mut src = TravelSource::new(&s, 1).unwrap_or_else(|| panic!("{name}: no travel"));
+            assert!(src.sample_at(100.0).state.velocity_ned_mps.norm() >= 0.0);
+        }
+        let text = std::fs::read_to_string(dir.join("drive.toml")).unwrap_or_default();
+        let typo = text.replace("max_slope_deg", "max_slop_deg");
+        assert!(Scenario::from_toml_str(&typo).is_err());
+        let bad = text.replace("rate_hz = 5.0", "rate_hz = 500.0");
+        let e = match Scenario::from_toml_str(&bad) {
+            Ok(_) => String::from("accepted"),
+            Err(e) => e.to_string(),
+        };
+        assert!(e.contains("GNSS rate"), "{e}");
+    }
+}
