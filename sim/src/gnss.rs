@@ -159,14 +159,26 @@ pub async fn run_gnss_link(
     link: &Path,
     shutdown: CancellationToken,
 ) -> Result<(), SimError> {
+    let utc_start_s = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    run_gnss_link_from(scenario, seed, speed, link, utc_start_s, shutdown).await
+}
+
+/// [`run_gnss_link`] with the UTC of device time 0 given (Unix seconds): a test knows which fix is which.
+pub async fn run_gnss_link_from(
+    scenario: &Scenario,
+    seed: u64,
+    speed: f64,
+    link: &Path,
+    utc_start_s: f64,
+    shutdown: CancellationToken,
+) -> Result<(), SimError> {
     crate::pty::check_speed(speed)?;
     let mut gnss = GnssLink::new(scenario, seed).ok_or(SimError::NoTravel)?;
     let pair = open_pty_pair()?;
     replace_symlink(link, &pair.host_path)?;
     let epoch = Instant::now();
-    let utc_start_s = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0.0, |d| d.as_secs_f64());
     let (mut rx, mut tx) = tokio::io::split(pair.device);
     let _keepalive = pair.keepalive;
     let mut discard = [0u8; 256];

@@ -5,6 +5,7 @@ mod calibrate;
 mod common;
 mod config;
 mod control;
+mod drive;
 mod errors;
 mod health;
 mod nasty;
