@@ -1,6 +1,13 @@
 //! `compassd score`: the heading error of an `apply` output against a truth CSV.
+//!
+//! With a truth that has `moving` (a drive or a seaway: `synth --script drive|seaway`, `simulate --truth`) and
+//! an output that has `heading_sigma_deg`, it also prints the error on the moving and on the still samples
+//! (RMS, p95, max) and the fraction of moving samples whose error is within 2σ.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use compassd_model::evaluate::{score_moving, ErrorStats, HeadingOutput, HeadingTruth};
 
 use crate::offline::score;
 
@@ -13,12 +20,130 @@ pub(crate) struct ScoreOptions {
     pub truth: PathBuf,
 }
 
-/// Prints the RMS, maximum and mean heading error on the still rows.
+/// Prints the RMS, maximum and mean heading error on the still rows; with `moving` and `heading_sigma_deg`,
+/// the moving and still statistics and the 2σ coverage too.
 pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
-    let s = score(&a.heading, &a.truth)?;
-    println!(
-        "heading error on {} still samples: RMS {:.3}°, max {:.3}°, mean {:+.3}°",
-        s.rows, s.rms_deg, s.max_deg, s.mean_deg
-    );
+    let moving = moving_columns(&a.heading, &a.truth)?;
+    match (score(&a.heading, &a.truth), moving.is_some()) {
+        (Ok(s), _) => println!(
+            "heading error on {} still samples: RMS {:.3}°, max {:.3}°, mean {:+.3}°",
+            s.rows, s.rms_deg, s.max_deg, s.mean_deg
+        ),
+        (Err(e), false) => return Err(e.into()),
+        // A drive may have no still sample with a heading; the moving score follows.
+        (Err(_), true) => {}
+    }
+    if let Some((outputs, truth)) = moving {
+        let s = score_moving(&outputs, &truth)
+            .with_context(|| format!("{} against {}", a.heading.display(), a.truth.display()))?;
+        let line = |what: &str, e: Option<ErrorStats>| match e {
+            Some(e) => println!(
+                "heading error on {} {what} samples: RMS {:.3}°, p95 {:.3}°, max {:.3}°",
+                e.samples, e.rms_deg, e.p95_deg, e.max_deg
+            ),
+            None => println!("heading error on 0 {what} samples"),
+        };
+        line("moving", s.moving);
+        line("still", s.still);
+        if let Some(f) = s.moving_within_2sigma {
+            println!("moving samples with |error| ≤ 2σ: {:.1} %", 100.0 * f);
+        }
+    }
     Ok(())
+}
+
+/// The heading outputs and truth rows when the output has `heading_sigma_deg` and the truth `moving`.
+fn moving_columns(
+    heading: &Path,
+    truth: &Path,
+) -> anyhow::Result<Option<(Vec<HeadingOutput>, Vec<HeadingTruth>)>> {
+    let open = |p: &Path| -> anyhow::Result<csv::Reader<std::fs::File>> {
+        let f = std::fs::File::open(p).with_context(|| format!("{}: cannot open", p.display()))?;
+        Ok(csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(f))
+    };
+    let (mut h, mut t) = (open(heading)?, open(truth)?);
+    let index = |r: &mut csv::Reader<std::fs::File>, p: &Path, names: &[&str]| {
+        let header = r
+            .headers()
+            .with_context(|| format!("{}: cannot read the header", p.display()))?
+            .clone();
+        anyhow::Ok(
+            names
+                .iter()
+                .map(|n| header.iter().position(|c| c == *n))
+                .collect::<Option<Vec<usize>>>(),
+        )
+    };
+    let (Some(hc), Some(tc)) = (
+        index(&mut h, heading, &["t", "heading_deg", "heading_sigma_deg"])?,
+        index(&mut t, truth, &["t", "heading_deg", "moving"])?,
+    ) else {
+        return Ok(None);
+    };
+    let number = |r: &csv::StringRecord, i: usize| {
+        r.get(i)
+            .filter(|v| !v.is_empty())
+            .map_or(Ok(f64::NAN), str::parse::<f64>)
+    };
+    let mut outputs = Vec::new();
+    for (line, r) in h.records().enumerate() {
+        let r = r.with_context(|| format!("{}: line {}", heading.display(), line + 2))?;
+        let bad = || format!("{}: line {}: not a number", heading.display(), line + 2);
+        outputs.push(HeadingOutput {
+            t_s: number(&r, hc[0]).with_context(bad)?,
+            heading_deg: number(&r, hc[1]).with_context(bad)?,
+            heading_sigma_deg: number(&r, hc[2]).with_context(bad)?,
+        });
+    }
+    let mut rows = Vec::new();
+    for (line, r) in t.records().enumerate() {
+        let r = r.with_context(|| format!("{}: line {}", truth.display(), line + 2))?;
+        let bad = || format!("{}: line {}: not a number", truth.display(), line + 2);
+        rows.push(HeadingTruth {
+            t_s: number(&r, tc[0]).with_context(bad)?,
+            heading_deg: number(&r, tc[1]).with_context(bad)?,
+            moving: r.get(tc[2]) == Some("1"),
+        });
+    }
+    Ok(Some((outputs, rows)))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn moving_columns_are_read_only_when_both_files_have_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let (h, t, old) = (
+            dir.path().join("h.csv"),
+            dir.path().join("t.csv"),
+            dir.path().join("old.csv"),
+        );
+        std::fs::write(
+            &h,
+            "t,heading_deg,heading_sigma_deg\n0.00,10,1\n0.02,,1\n0.04,14,1\n",
+        )
+        .unwrap();
+        std::fs::write(
+            &t,
+            "t,heading_deg,still,moving\n0.00,10.5,1,0\n0.02,11,0,1\n0.04,11,0,1\n",
+        )
+        .unwrap();
+        std::fs::write(&old, "t,heading_deg,still\n0.00,10.5,1\n").unwrap();
+        let (outputs, truth) = moving_columns(&h, &t).unwrap().unwrap();
+        assert_eq!((outputs.len(), truth.len()), (3, 3));
+        assert!(outputs[1].heading_deg.is_nan() && truth[1].moving && !truth[0].moving);
+        let s = score_moving(&outputs, &truth).unwrap();
+        // One moving sample scored (3° off, σ 1°: outside 2σ), one still (0.5° off).
+        assert_eq!(s.moving.map(|m| m.samples), Some(1));
+        assert_eq!(s.moving_within_2sigma, Some(0.0));
+        assert!(moving_columns(&h, &old).unwrap().is_none());
+        std::fs::write(&h, "t,heading_deg,heading_sigma_deg\n0.00,x,1\n").unwrap();
+        let e = format!("{:#}", moving_columns(&h, &t).unwrap_err());
+        assert!(e.contains("line 2: not a number"), "{e}");
+    }
 }
