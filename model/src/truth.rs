@@ -19,6 +19,9 @@ use crate::geo::STANDARD_GRAVITY_MPS2;
 use crate::setreset::SetResetPair;
 use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
 
+pub mod drive;
+pub mod seaway;
+
 /// Nominal accelerometer scale of the simulated module: 16384 counts per g.
 pub const NOMINAL_ACCEL_COUNTS_PER_MPS2: f64 = 16384.0 / STANDARD_GRAVITY_MPS2;
 /// Nominal magnetometer scale of the simulated module, counts per µT.
@@ -410,6 +413,11 @@ pub struct TruthSample {
     pub still: bool,
     /// A magnet is near (the field is disturbed).
     pub disturbed: bool,
+    /// The vehicle (or the hand) moves: speed above 0.1 m/s or acceleration above 0.2 m/s²; for the station
+    /// scripts, the complement of `still`.
+    pub moving: bool,
+    /// Velocity of the module (a travelling vehicle's reference point), NED m/s.
+    pub velocity_ned_mps: Vector3<f64>,
 }
 
 /// One static orientation of a motion script.
@@ -695,7 +703,7 @@ impl SampleStream {
         self.index += 1;
         let station = self.stations[self.segment];
         let tau = (t - self.segment_start_s) / self.settings.move_s;
-        let (q, lin_accel_ned, disturbance) = if self.moving {
+        let (q, lin_accel_ned, disturbance, velocity_ned_mps) = if self.moving {
             let next = self.stations[self.segment + 1];
             let s = tau * tau * (3.0 - 2.0 * tau);
             let q = station.rotation().slerp(&next.rotation(), s);
@@ -703,12 +711,19 @@ impl SampleStream {
             let a = self.move_accel_dir
                 * self.settings.move_accel_mps2
                 * (2.0 * std::f64::consts::PI * tau).sin();
-            (q, a, Vector3::zeros())
+            // Its integral over the move: zero at both ends.
+            let v = self.move_accel_dir
+                * self.settings.move_accel_mps2
+                * self.settings.move_s
+                * (1.0 - (2.0 * std::f64::consts::PI * tau).cos())
+                / (2.0 * std::f64::consts::PI);
+            (q, a, Vector3::zeros(), v)
         } else {
             (
                 station.rotation(),
                 Vector3::zeros(),
                 Vector3::from(station.disturbance_ut),
+                Vector3::zeros(),
             )
         };
         let body_from_ned = q.to_rotation_matrix().matrix().transpose();
@@ -716,37 +731,62 @@ impl SampleStream {
         let gravity_ned = Vector3::new(0.0, 0.0, env.gravity_mps2);
         let specific_force = body_from_ned * (lin_accel_ned - gravity_ned);
         let field_body = body_from_ned * field_ned(env.field_ut, env.dip_deg);
-        let temperature_c = self.settings.temperature_at(t);
-        let at = self.module.at_temperature(temperature_c);
-
-        let accel_noise = Normal::new(0.0, self.module.accel_noise_counts.max(0.0)).ok();
-        let mag_noise = Normal::new(0.0, self.module.mag_noise_counts.max(0.0)).ok();
-        let rng = &mut self.rng;
-        let mut noisy = |v: Vector3<f64>, n: Option<Normal<f64>>| {
-            v.map(|x| (x + n.map_or(0.0, |n| n.sample(rng))).round())
-        };
-        let accel = noisy(at.accel.reading(&specific_force), accel_noise);
-        let field_counts = at.mag_reading(&field_body, &disturbance);
-        let offset = self.module.bridge_offset_at(temperature_c);
-        let pair = SetResetPair {
-            set: noisy(offset + field_counts, mag_noise),
-            reset: noisy(offset - field_counts, mag_noise),
-        };
+        let raw = sense(
+            &self.module,
+            &self.settings,
+            &mut self.rng,
+            t,
+            &specific_force,
+            &field_body,
+            &disturbance,
+        );
         let (heading_deg, pitch_deg, roll_deg) = euler_deg(&body_from_ned);
         Some(TruthSample {
-            raw: RawSample {
-                t_s: t,
-                accel,
-                mag: pair,
-                temperature_c,
-            },
+            raw,
             body_from_ned,
             heading_deg,
             roll_deg,
             pitch_deg,
             still: !self.moving,
             disturbed: disturbance.norm() > 0.0,
+            moving: self.moving,
+            velocity_ned_mps,
         })
+    }
+}
+
+/// The module's reading of a specific force and an Earth field (both in body axes) plus a disturbance at
+/// stream time `t`: the temperature of `settings` applied, noise drawn from `rng` (accelerometer x, y, z, then
+/// set x, y, z, then reset x, y, z), rounded to counts. Every motion (stations, drives, seaways) reads through
+/// this one sensor model.
+pub(crate) fn sense(
+    module: &TruthModule,
+    settings: &MotionSettings,
+    rng: &mut ChaCha8Rng,
+    t: f64,
+    specific_force: &Vector3<f64>,
+    field_body: &Vector3<f64>,
+    disturbance: &Vector3<f64>,
+) -> RawSample {
+    let temperature_c = settings.temperature_at(t);
+    let at = module.at_temperature(temperature_c);
+    let accel_noise = Normal::new(0.0, module.accel_noise_counts.max(0.0)).ok();
+    let mag_noise = Normal::new(0.0, module.mag_noise_counts.max(0.0)).ok();
+    let mut noisy = |v: Vector3<f64>, n: Option<Normal<f64>>| {
+        v.map(|x| (x + n.map_or(0.0, |n| n.sample(rng))).round())
+    };
+    let accel = noisy(at.accel.reading(specific_force), accel_noise);
+    let field_counts = at.mag_reading(field_body, disturbance);
+    let offset = module.bridge_offset_at(temperature_c);
+    let pair = SetResetPair {
+        set: noisy(offset + field_counts, mag_noise),
+        reset: noisy(offset - field_counts, mag_noise),
+    };
+    RawSample {
+        t_s: t,
+        accel,
+        mag: pair,
+        temperature_c,
     }
 }
 
