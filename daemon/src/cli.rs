@@ -733,7 +733,8 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
 }
 
 /// The `compassd` program: logging, the command line, the command, and the exit code
-/// [`crate::exit::code_for`] assigns to its error. Nothing here fails because stdout or stderr is closed.
+/// [`crate::exit::code_for`] assigns to its error. Nothing here fails because stdout or stderr is closed:
+/// a reader that went away (`compassd calibrate … | head -1`) ends the command with exit 0, as `head` asked.
 pub fn main() -> std::process::ExitCode {
     use std::io::Write as _;
     use std::process::ExitCode;
@@ -750,11 +751,44 @@ pub fn main() -> std::process::ExitCode {
             };
         }
     };
-    match run_cli(cli) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
+    // `println!` panics on a closed pipe (Rust ignores SIGPIPE, and `unsafe_code` is forbidden, so the default
+    // action cannot be restored): that panic is the reader's choice, not a bug, so it is silent and exits 0.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        if !is_closed_pipe_panic(info.payload()) {
+            default_hook(info);
+        }
+    }));
+    match std::panic::catch_unwind(move || run_cli(cli)) {
+        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Err(e)) if is_closed_pipe_error(&e) => ExitCode::SUCCESS,
+        Ok(Err(e)) => {
             let _ = writeln!(std::io::stderr(), "error: {e:#}");
             ExitCode::from(crate::exit::code_for(&e))
         }
+        Err(payload) if is_closed_pipe_panic(payload.as_ref()) => ExitCode::SUCCESS,
+        Err(payload) => std::panic::resume_unwind(payload),
     }
+}
+
+/// The panic of `print!`/`eprint!` on a closed pipe ("failed printing to stdout: Broken pipe (os error 32)").
+fn is_closed_pipe_panic(payload: &(dyn std::any::Any + Send)) -> bool {
+    let text = payload
+        .downcast_ref::<String>()
+        .map(String::as_str)
+        .or_else(|| payload.downcast_ref::<&str>().copied())
+        .unwrap_or("");
+    text.starts_with("failed printing to std") && text.contains("Broken pipe")
+}
+
+/// An error that is a write to a closed pipe: the commands other than `run` write to no socket, so this is
+/// their standard output (or error) closed by its reader (`compassd apply … | head`).
+fn is_closed_pipe_error(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            || c.downcast_ref::<csv::Error>().is_some_and(|e| {
+                matches!(e.kind(), csv::ErrorKind::Io(io) if io.kind() == std::io::ErrorKind::BrokenPipe)
+            })
+    })
 }

@@ -307,3 +307,101 @@ fn log_format_json_writes_one_object_per_line() {
     signal(&child, "TERM");
     assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
 }
+
+/// Runs `compassd args` with its standard output a pipe whose reader is already gone (`… | head` after head
+/// exited): returns the exit status and stderr.
+fn run_with_stdout_closed(args: &[&std::ffi::OsStr]) -> (std::process::ExitStatus, String) {
+    use std::io::Read as _;
+    let mut child = Command::new(compassd_bin())
+        .args(args)
+        .env_remove("JOURNAL_STREAM")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let mut err = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut err)
+        .unwrap();
+    (child.wait().unwrap(), err)
+}
+
+/// `compassd calibrate … | head -1`, `compassd apply … | head`: a reader that closes the pipe early is not a
+/// crash (it was exit 101, "failed printing to stdout: Broken pipe"). Every command that prints exits as it
+/// would with its output read (0 when it succeeds), without a panic, and `calibrate` still writes its file.
+#[test]
+fn a_closed_stdout_pipe_is_not_a_panic_for_any_command_that_prints() {
+    let dir = tempfile::tempdir().unwrap();
+    let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+    let input = examples.join("handheld.csv");
+    let cal = dir.path().join("cal.toml");
+    let json_cal = dir.path().join("json.toml");
+    let report = dir.path().join("report.html");
+    let config = write_config(dir.path(), "");
+    let missing = dir.path().join("compass0");
+    let o = |s: &str| std::ffi::OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let cases: Vec<Vec<std::ffi::OsString>> = vec![
+        vec![
+            o("calibrate"),
+            o("-i"),
+            p(&input),
+            o("--field-ut"),
+            o("50"),
+            o("-o"),
+            p(&cal),
+        ],
+        vec![
+            o("calibrate"),
+            o("-i"),
+            p(&input),
+            o("--field-ut"),
+            o("50"),
+            o("--json"),
+            o("-o"),
+            p(&json_cal),
+        ],
+        vec![o("apply"), o("-c"), p(&cal), o("-i"), p(&input)],
+        vec![
+            o("report"),
+            o("-c"),
+            p(&cal),
+            o("-i"),
+            p(&input),
+            o("-o"),
+            p(&report),
+        ],
+        vec![o("config"), o("default")],
+        vec![o("config"), o("check"), p(&config)],
+        vec![o("devices"), o("--config"), p(&config)],
+        vec![
+            o("status"),
+            o("--config"),
+            p(&config),
+            o("--port"),
+            p(&missing),
+        ],
+        vec![o("--help")],
+    ];
+    for args in &cases {
+        let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+        let (status, err) = run_with_stdout_closed(&args);
+        let read = Command::new(compassd_bin()).args(&args).output().unwrap();
+        eprintln!("{args:?}: closed pipe {status:?}, read {:?}", read.status);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert_ne!(status.code(), Some(101), "{args:?}: {err}");
+        assert_eq!(status.code(), read.status.code(), "{args:?}: {err}");
+        if args[0] == "calibrate" {
+            assert!(status.success(), "{args:?}: {err}");
+            assert!(
+                cal.exists() && json_cal.exists() == (args.len() > 7),
+                "{args:?}: the calibration file was not written"
+            );
+        }
+    }
+}

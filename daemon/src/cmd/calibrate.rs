@@ -34,21 +34,25 @@ pub(crate) fn calibrate_file(a: &CalibrateOptions) -> anyhow::Result<()> {
         .iter()
         .map(FailedGate::from_gate)
         .collect();
+    // The file first: a reader that closes standard output early (`| head -1`) must not cost the calibration.
+    let refused = !outcome.failed_gates.is_empty() && !a.force;
+    if !refused {
+        let text = outcome.file.to_toml()?;
+        write_atomic(&a.output, text.as_bytes())?;
+    }
     if a.json {
         let json = quality_json(&outcome.file, a.calibration.operating_range_c)?;
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
         print!("{}", summary(&outcome, a.calibration.operating_range_c));
     }
-    if !outcome.failed_gates.is_empty() && !a.force {
+    if refused {
         return Err(OfflineError::GatesFailed {
             gates: outcome.failed_gates,
             output: a.output.clone(),
         }
         .into());
     }
-    let text = outcome.file.to_toml()?;
-    write_atomic(&a.output, text.as_bytes())?;
     if !outcome.failed_gates.is_empty() {
         eprintln!(
             "warning: --force: calibration {} written to {} although it failed {} quality gate(s); the file \
