@@ -27,6 +27,17 @@ pub const FIELD_HEADER: [&str; 7] = ["t", "ax", "ay", "az", "mx", "my", "mz"];
 /// Optional last column.
 pub const TEMPERATURE_COLUMN: &str = "temperature_c";
 
+/// The largest raw count of the module's set/reset columns (16-bit signed).
+pub const MODULE_COUNT_LIMIT: f64 = 32_768.0;
+/// The largest raw count of the field format (any magnetometer: no ADC gives more than 24 bits).
+pub const WIDE_COUNT_LIMIT: f64 = 16_777_216.0;
+/// The largest |t| of a recording, seconds (a Unix time fits; 1e300 does not).
+pub const MAX_TIME_S: f64 = 1e10;
+/// The temperatures a recording may hold, °C (beyond any electronics' survival range).
+pub const MIN_TEMPERATURE_C: f64 = -100.0;
+/// See [`MIN_TEMPERATURE_C`].
+pub const MAX_TEMPERATURE_C: f64 = 200.0;
+
 /// The magnetometer part of a row.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum MagReading {
@@ -111,6 +122,34 @@ pub enum CsvError {
         /// The text found.
         value: String,
     },
+    /// A value is a number, but not one the column can hold (a raw count beyond any ADC, an impossible
+    /// temperature): the wrong file, a unit other than counts, or a corrupted row.
+    #[error(
+        "line {line}, column `{column}`: {} {unit} is out of range; expected {range}: is this the right file, \
+         in raw counts?",
+        shown_number(*.value)
+    )]
+    OutOfRange {
+        /// Line.
+        line: u64,
+        /// Column name.
+        column: String,
+        /// The value read.
+        value: f64,
+        /// Its unit.
+        unit: &'static str,
+        /// What the column holds.
+        range: &'static str,
+    },
+    /// The file ends inside a row: its last line has no line end, so its last number may be cut.
+    #[error(
+        "line {line}: the file ends inside this row (no line end after it), so the recording was cut off and its \
+         last number may be cut too; delete that line, or record again"
+    )]
+    Truncated {
+        /// Line.
+        line: u64,
+    },
     /// Time does not increase.
     #[error("line {line}: t = {t_s} s does not come after the previous row's {previous_s} s; rows must be in time order")]
     TimeOrder {
@@ -121,6 +160,15 @@ pub enum CsvError {
         /// The previous row's time.
         previous_s: f64,
     },
+}
+
+/// A number as a message shows it: as written for ordinary sizes, in exponent form beyond (1e300, not 301 digits).
+fn shown_number(v: f64) -> String {
+    if v.abs() >= 1e9 {
+        format!("{v:e}")
+    } else {
+        v.to_string()
+    }
 }
 
 /// Passes bytes through and remembers where the line ends are, so a record's line is counted from the bytes
@@ -288,10 +336,40 @@ impl<R: Read> RawReader<R> {
                 }),
             }
         };
+        // The module's set/reset columns are its 16-bit counts; another magnetometer's may be wider, but no
+        // sensor's ADC gives more than 24 bits. A value past that is not a reading (the wrong file, µT scaled
+        // to nT, a corrupted row) and would otherwise be misdiagnosed downstream as a motion problem.
+        let (limit, range) = if self.set_reset {
+            (MODULE_COUNT_LIMIT, "a 16-bit raw count, within ±32768")
+        } else {
+            (WIDE_COUNT_LIMIT, "a raw count within ±16777216 (24 bits)")
+        };
+        let counts = |i: usize| -> Result<f64, CsvError> {
+            let v = value(i)?;
+            if v.abs() > limit {
+                return Err(CsvError::OutOfRange {
+                    line,
+                    column: self.columns[i].clone(),
+                    value: v,
+                    unit: "counts",
+                    range,
+                });
+            }
+            Ok(v)
+        };
         let v3 = |i: usize| -> Result<Vector3<f64>, CsvError> {
-            Ok(Vector3::new(value(i)?, value(i + 1)?, value(i + 2)?))
+            Ok(Vector3::new(counts(i)?, counts(i + 1)?, counts(i + 2)?))
         };
         let t_s = value(0)?;
+        if t_s.abs() > MAX_TIME_S {
+            return Err(CsvError::OutOfRange {
+                line,
+                column: self.columns[0].clone(),
+                value: t_s,
+                unit: "s",
+                range: "a time in seconds within ±1e10 s (three centuries)",
+            });
+        }
         let accel = v3(1)?;
         let mag = if self.set_reset {
             MagReading::Pair(SetResetPair {
@@ -302,7 +380,18 @@ impl<R: Read> RawReader<R> {
             MagReading::Field(v3(4)?)
         };
         let temperature_c = if self.has_temperature {
-            Some(value(self.columns.len() - 1 - self.extra_columns)?)
+            let i = self.columns.len() - 1 - self.extra_columns;
+            let t = value(i)?;
+            if !(MIN_TEMPERATURE_C..=MAX_TEMPERATURE_C).contains(&t) {
+                return Err(CsvError::OutOfRange {
+                    line,
+                    column: self.columns[i].clone(),
+                    value: t,
+                    unit: "°C",
+                    range: "a temperature between -100 and 200 °C",
+                });
+            }
+            Some(t)
         } else {
             None
         };
@@ -349,7 +438,12 @@ impl<R: Read> Iterator for RawReader<R> {
                 // The parser may stand after the CR of a CR LF or after its LF.
                 let terminated = last.is_some_and(|(first, l)| end == first + 1 || end == l + 1);
                 let line = self.lines_passed + u64::from(!terminated);
-                self.parse_row(line)
+                if terminated {
+                    self.parse_row(line)
+                } else {
+                    // Only the last line can lack its line end: a row the writer did not finish.
+                    Err(CsvError::Truncated { line })
+                }
             }
             Err(e) => Err(CsvError::Io(e.to_string())),
         };
@@ -606,7 +700,7 @@ mod tests {
         assert_eq!(lone.len(), 1);
         assert_eq!(lone[0].line, 2);
         let mixed =
-            rows("t,ax,ay,az,mx,my,mz\r\n0,1,2,3,4,5,6\r0.1,1,2,3,4,5,6\n\n0.2,1,2,3,4,5,6")
+            rows("t,ax,ay,az,mx,my,mz\r\n0,1,2,3,4,5,6\r0.1,1,2,3,4,5,6\n\n0.2,1,2,3,4,5,6\r")
                 .unwrap_or_default();
         let lines: Vec<u64> = mixed.iter().map(|r| r.line).collect();
         assert_eq!(lines, [2, 3, 5]);
@@ -641,6 +735,82 @@ mod tests {
         assert!(matches!(e, Err(CsvError::NotANumber { line: 2, .. })));
         let e = rows("time,ax,ay,az\n");
         assert!(matches!(e, Err(CsvError::Header { .. })));
+    }
+
+    /// A recording cut while it was written ends without a line end, often inside a number (`12` of `1234`):
+    /// refused, naming the line, instead of taking the cut number as it is.
+    #[test]
+    fn a_file_cut_inside_its_last_row_is_refused_naming_the_line() {
+        let e = rows("t,ax,ay,az,mx,my,mz\n0,1,2,3,4,5,6\n0.1,1,2,3,4,5,6");
+        assert_eq!(e, Err(CsvError::Truncated { line: 3 }));
+        let text = e.err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(
+            text.starts_with("line 3: the file ends inside this row")
+                && text.contains("delete that line"),
+            "{text}"
+        );
+        // The same rows, each ended: read.
+        assert_eq!(
+            rows("t,ax,ay,az,mx,my,mz\n0,1,2,3,4,5,6\n0.1,1,2,3,4,5,6\n").map(|r| r.len()),
+            Ok(2)
+        );
+    }
+
+    /// Numbers no sensor produces are refused with the column, the line and the range, instead of reaching
+    /// the pose detector (which took 99999999 counts for a module turned about one axis).
+    #[test]
+    fn absurd_values_are_refused_naming_column_line_and_range() {
+        let sr = "t,ax,ay,az,mx_set,my_set,mz_set,mx_reset,my_reset,mz_reset,temperature_c\n";
+        let cases = [
+            (
+                format!(
+                    "{sr}0,1,2,3,10,20,30,-6,-16,-26,20\n0.1,1,2,3,99999999,20,30,-6,-16,-26,20\n"
+                ),
+                3,
+                "mx_set",
+                "±32768",
+            ),
+            (
+                format!("{sr}0,1e30,2,3,10,20,30,-6,-16,-26,20\n"),
+                2,
+                "ax",
+                "±32768",
+            ),
+            (
+                format!("{sr}0,1,2,3,10,20,30,-6,-16,-26,1e4\n"),
+                2,
+                "temperature_c",
+                "-100 and 200 °C",
+            ),
+            (
+                "t,ax,ay,az,mx,my,mz\n0,1,2,3,4,5,1e300\n".to_owned(),
+                2,
+                "mz",
+                "±16777216",
+            ),
+            (
+                "t,ax,ay,az,mx,my,mz\n1e300,1,2,3,4,5,6\n".to_owned(),
+                2,
+                "t",
+                "1e10 s",
+            ),
+        ];
+        for (text, line, column, range) in cases {
+            match rows(&text) {
+                Err(e @ CsvError::OutOfRange { .. }) => {
+                    let m = e.to_string();
+                    assert!(
+                        m.starts_with(&format!("line {line}, column `{column}`: "))
+                            && m.contains("out of range")
+                            && m.contains(range),
+                        "{m}"
+                    );
+                }
+                other => panic!("{column}: {other:?}"),
+            }
+        }
+        // The field format takes a wider magnetometer's counts.
+        assert!(rows("t,ax,ay,az,mx,my,mz\n0,1,2,3,400000,5,6\n").is_ok());
     }
 }
 

@@ -160,9 +160,29 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
                 Some(USAGE)
             }
             crate::offline::OfflineError::Calibration(_)
+            | crate::offline::OfflineError::Refused(_)
             | crate::offline::OfflineError::GatesFailed { .. } => Some(DATAERR),
             _ => None,
         };
+    }
+    // A file that cannot be written is an output that cannot be created (73), whatever the OS error, unless it
+    // is a permission (77): the missing directory of `-o no-dir/cal.toml` is not a missing input (66).
+    let written = match (
+        cause.downcast_ref::<crate::calsetup::SetupError>(),
+        cause.downcast_ref::<crate::offline::OfflineError>(),
+    ) {
+        (Some(crate::calsetup::SetupError::File { action, source, .. }), _)
+        | (_, Some(crate::offline::OfflineError::File { action, source, .. })) => {
+            action.contains("write").then_some(source)
+        }
+        _ => None,
+    };
+    if let Some(source) = written {
+        return Some(if source.kind() == std::io::ErrorKind::PermissionDenied {
+            NOPERM
+        } else {
+            CANTCREAT
+        });
     }
     if cause.is::<compassd_model::calibrate::CalibrationError>()
         || cause.is::<compassd_model::install::InstallError>()

@@ -74,6 +74,9 @@ pub enum OfflineError {
     /// The calibration was refused.
     #[error(transparent)]
     Calibration(#[from] CalibrationError),
+    /// The calibration was refused, with what to do next (too few poses, and the orientation missing).
+    #[error("{0}")]
+    Refused(String),
 }
 
 fn file_err<'a>(
@@ -202,13 +205,19 @@ pub fn calibrate_recording_with(
         // Add the orientation still missing when the detector can tell.
         match (&e, next) {
             (CalibrationError::TooFewPoses { .. }, Some(o)) => {
-                OfflineError::Usage(format!("{e}; next: {}", o.instruction()))
+                OfflineError::Refused(format!("{e}; next: {}", o.instruction()))
             }
             _ => OfflineError::Calibration(e),
         }
     })?;
     let file = CalibrationFile::stamped(&outcome.calibration, refs.conditions)
-        .ok_or_else(|| OfflineError::Usage("the calibration is singular".into()))?;
+        .ok_or_else(|| {
+            OfflineError::Refused(
+                "the calibration is singular (its matrices cannot be inverted); record again, turning the module \
+                 through many different orientations"
+                    .into(),
+            )
+        })?;
     Ok(CalibrateOutcome {
         file,
         calibration: outcome.calibration,

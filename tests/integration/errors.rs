@@ -310,3 +310,139 @@ fn a_relative_calibration_is_refused_for_write_back() {
         ],
     );
 }
+
+/// Runs the compassd binary; returns its exit code and stderr.
+fn exit_of(args: &[&std::ffi::OsStr]) -> (Option<i32>, String) {
+    let out = std::process::Command::new(crate::process::compassd_bin())
+        .args(args)
+        .env_remove("JOURNAL_STREAM")
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// The README's exit-code table, one class at a time, as a script meets it: the code, and a message that says
+/// what is wrong. (79 and 80 need a write-back that fails: `writeback.rs` provokes them on the simulator.)
+#[test]
+fn exit_codes_are_the_readmes_per_class() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let input = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/handheld.csv");
+    let head = std::fs::read_to_string(&input).unwrap();
+    let header = head.lines().next().unwrap().to_owned();
+    let second = head.lines().nth(1).unwrap().to_owned();
+    let write = |name: &str, text: &str| {
+        let p = d.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let header_only = write("header-only.csv", &format!("{header}\n"));
+    let few = write(
+        "few.csv",
+        &head
+            .lines()
+            .take(200)
+            .map(|l| format!("{l}\n"))
+            .collect::<String>(),
+    );
+    // The second row with its first magnetometer count made absurd, and the same row cut in its last number.
+    let mut fields: Vec<String> = second.split(',').map(str::to_owned).collect();
+    fields[4] = "99999999".into();
+    let absurd = write("absurd.csv", &format!("{header}\n{}\n", fields.join(",")));
+    fields[4] = "1e300".into();
+    let absurd300 = write(
+        "absurd300.csv",
+        &format!("{header}\n{}\n", fields.join(",")),
+    );
+    let cut = write(
+        "cut.csv",
+        &format!("{header}\n{second}\n{}", &second[..second.len() - 2]),
+    );
+    let bad_config = write("bad.toml", "[device]\nbaud = 300\n");
+    let cal = d.join("cal.toml");
+    let o = |s: &str| std::ffi::OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let calibrate = |i: &Path, out: &Path| {
+        vec![
+            o("calibrate"),
+            o("-i"),
+            p(i),
+            o("--field-ut"),
+            o("50"),
+            o("-o"),
+            p(out),
+        ]
+    };
+    let cases: Vec<(Vec<std::ffi::OsString>, i32, Vec<&str>)> = vec![
+        (calibrate(&input, &cal), 0, vec![]),
+        (
+            vec![o("calibrate"), o("--no-such-flag")],
+            64,
+            vec!["--no-such-flag"],
+        ),
+        (calibrate(&header_only, &d.join("x.toml")), 65, vec!["pose"]),
+        (calibrate(&few, &d.join("x.toml")), 65, vec!["pose"]),
+        (
+            calibrate(&absurd, &d.join("x.toml")),
+            65,
+            vec!["line 2, column `mx_set`", "99999999", "out of range"],
+        ),
+        (
+            calibrate(&absurd300, &d.join("x.toml")),
+            65,
+            vec!["line 2, column `mx_set`: 1e300 counts", "out of range"],
+        ),
+        (
+            calibrate(&cut, &d.join("x.toml")),
+            65,
+            vec!["line 3", "ends inside this row"],
+        ),
+        (
+            calibrate(&d.join("missing.csv"), &d.join("x.toml")),
+            66,
+            vec!["missing.csv"],
+        ),
+        (
+            vec![o("status"), o("--port"), p(&d.join("compass0"))],
+            69,
+            vec!["compass0"],
+        ),
+        (
+            calibrate(&input, &d.join("no-dir").join("x.toml")),
+            73,
+            vec!["no-dir"],
+        ),
+        (
+            vec![o("config"), o("check"), p(&bad_config)],
+            78,
+            vec!["bad.toml:2:8", "device.baud"],
+        ),
+    ];
+    for (args, code, parts) in &cases {
+        let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+        let (got, err) = exit_of(&args);
+        eprintln!("{args:?} → {got:?}: {}", err.lines().last().unwrap_or(""));
+        assert_eq!(got, Some(*code), "{args:?}: {err}");
+        for part in parts {
+            assert!(err.contains(part), "{args:?} does not say `{part}`: {err}");
+        }
+        assert!(
+            !err.contains("turned about one axis"),
+            "{args:?}: misdiagnosed: {err}"
+        );
+    }
+    // 77: an input nobody may read (root reads it anyway: then nothing to check).
+    if !bypasses_permissions(d) {
+        use std::os::unix::fs::PermissionsExt;
+        let locked = write("locked.csv", &head);
+        std::fs::set_permissions(&locked, std::fs::Permissions::from_mode(0o000)).unwrap();
+        let args = calibrate(&locked, &d.join("x.toml"));
+        let args: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
+        let (got, err) = exit_of(&args);
+        assert_eq!(got, Some(77), "{err}");
+    }
+}

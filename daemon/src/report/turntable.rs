@@ -128,6 +128,16 @@ pub(crate) fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, 
                 "t = {t_s} s does not come after the previous row's {previous_s} s; rows must be in time order"
             ),
         },
+        e @ (CsvError::OutOfRange { line, .. } | CsvError::Truncated { line }) => {
+            let text = e.to_string();
+            let prefix = format!("line {line}");
+            TurntableError::Row {
+                line,
+                what: text
+                    .strip_prefix(&prefix)
+                    .map_or(text.clone(), |t| t.trim_start_matches([',', ':', ' ']).to_owned()),
+            }
+        }
     }
     };
     let mut reader = RawReader::with_extra_columns(input, &REFERENCE_COLUMNS).map_err(from_csv)?;
