@@ -24,6 +24,7 @@ pub mod live;
 pub mod live_vehicle;
 mod logging;
 pub mod offline;
+mod port_watch;
 mod rate;
 mod repeat_log;
 mod report;

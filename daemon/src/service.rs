@@ -222,6 +222,13 @@ impl StateDir {
     }
 }
 
+/// What the command line set (`compassd run --port … --lat …`), applied again over the file at every reload:
+/// the command line keeps its precedence over the configuration file.
+pub type Overrides = std::sync::Arc<dyn Fn(&mut Config) + Send + Sync>;
+
+/// The outputs being served now; the device loop and the control socket follow a reload that replaces them.
+type OutputsRx = tokio::sync::watch::Receiver<std::sync::Arc<Outputs>>;
+
 /// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
 pub async fn serve_heading(
     transport: TransportSpec,
@@ -229,8 +236,40 @@ pub async fn serve_heading(
     config_path: Option<PathBuf>,
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
+    serve_heading_with(transport, config, config_path, None, shutdown).await
+}
+
+/// A part of the service that runs until its own token is cancelled.
+struct Part {
+    token: CancellationToken,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Part {
+    async fn stop(self) {
+        self.token.cancel();
+        let _ = self.task.await;
+    }
+}
+
+/// [`serve_heading`], with `overrides` (the command line's options) applied over the file at every reload.
+///
+/// A reload (SIGHUP) keeps every part whose settings did not change: the outputs and their clients (gpsd
+/// does not reconnect to a TCP source) unless `[output]` changed, the module link unless what it uses changed
+/// (`[device]`, `[location]`, `[health]`, `[calibration]`, `service.state_dir`), the control socket unless
+/// its path changed, telemetry unless `[telemetry]` changed; the log says which keys changed and what was
+/// restarted. A reload that cannot be applied (invalid file, unusable state directory, an address in use)
+/// keeps the old configuration whole.
+pub async fn serve_heading_with(
+    transport: TransportSpec,
+    config: Config,
+    config_path: Option<PathBuf>,
+    overrides: Option<Overrides>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
     let mut config = config;
     let mut transport = transport;
+    let started = std::time::Instant::now();
     let board = StatusBoard::new(
         transport.to_string(),
         config.service.state_dir.display().to_string(),
@@ -240,112 +279,293 @@ pub async fn serve_heading(
     let mut telemetry = start_telemetry(&config, &board, &shutdown);
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
+    let state = StateDir::open(&config.service.state_dir)?;
+    let rate_hz = sample_rate_hz(&config.device)?;
+    let mut outputs_token = shutdown.child_token();
+    let outputs = Outputs::start(&config.output, outputs_token.clone())
+        .await
+        .map_err(ServiceError::Outputs)?;
+    let (outputs_tx, outputs_rx) = tokio::sync::watch::channel(std::sync::Arc::new(outputs));
+    let mut control = start_control(&config, &board, &outputs_rx, started, &shutdown);
+    // The outputs listen: ready, whether or not the module is there (the service waits for it).
+    let _ = notify::ready(&board.get().text());
+    let mut device = start_device(
+        transport.clone(),
+        &config,
+        rate_hz,
+        state,
+        &outputs_rx,
+        &board,
+        &shutdown,
+    );
     loop {
-        let generation = shutdown.child_token();
-        let outputs = Outputs::start(&config.output, generation.clone())
-            .await
-            .map_err(ServiceError::Outputs)?;
-        let state = StateDir::open(&config.service.state_dir)?;
-        let rate_hz = sample_rate_hz(&config.device)?;
-        let mut control = None;
-        if let Some(path) = &config.service.control_socket {
-            match crate::serve::control::start(
-                path,
-                board.clone(),
-                outputs.view(),
-                generation.clone(),
-            ) {
-                Ok((p, t)) => {
-                    tracing::info!(path = %p.display(), "control socket listening (`compassd status` asks it)");
-                    control = Some(t);
+        // Wait for shutdown or a reload request.
+        #[cfg(unix)]
+        let hup_fut = async {
+            match hup.as_mut() {
+                Some(h) => {
+                    h.recv().await;
+                }
+                None => std::future::pending::<()>().await,
+            }
+        };
+        #[cfg(not(unix))]
+        let hup_fut = std::future::pending::<()>();
+        tokio::select! {
+            () = shutdown.cancelled() => break,
+            () = hup_fut => {}
+        }
+        let _ = notify::reloading();
+        let new = match reload(config_path.as_deref(), overrides.as_ref()) {
+            Ok(c) => c,
+            Err(why) => {
+                tracing::error!("SIGHUP: {why}; keeping the running configuration");
+                let _ = notify::ready(&board.get().text());
+                continue;
+            }
+        };
+        let changed = changed_keys(&config, &new);
+        if changed.is_empty() {
+            tracing::info!("SIGHUP: the configuration is unchanged; every output, client and the module link kept");
+            let _ = notify::ready(&board.get().text());
+            continue;
+        }
+        let device_changed = new.device != config.device
+            || new.location != config.location
+            || new.health != config.health
+            || new.calibration != config.calibration
+            || new.service.state_dir != config.service.state_dir;
+        // Whatever the new configuration needs is checked before anything running is stopped.
+        let checked = StateDir::open(&new.service.state_dir)
+            .map_err(|e| chain_text(&e))
+            .and_then(|st| Ok((st, sample_rate_hz(&new.device).map_err(|e| chain_text(&e))?)));
+        let (new_state, new_rate) = match checked {
+            Ok(x) => x,
+            Err(why) => {
+                tracing::error!("SIGHUP: {why}; keeping the running configuration");
+                let _ = notify::ready(&board.get().text());
+                continue;
+            }
+        };
+        let mut restarted = Vec::new();
+        if new.output != config.output {
+            // The old listeners go first: the new ones may bind some of the same addresses.
+            let old_token = std::mem::replace(&mut outputs_token, shutdown.child_token());
+            old_token.cancel();
+            log_output_stats(&outputs_tx.borrow());
+            match Outputs::start(&new.output, outputs_token.clone()).await {
+                Ok(o) => {
+                    outputs_tx.send_replace(std::sync::Arc::new(o));
+                    restarted.push("outputs");
                 }
                 Err(e) => {
-                    tracing::warn!(error = %chain_text(&e), "no control socket: `compassd status` cannot ask this service; set service.control_socket to a writable path, or \"\" to disable it")
-                }
-            }
-        }
-        // The outputs listen: ready, whether or not the module is there (the service waits for it).
-        let _ = notify::ready(&board.get().text());
-        let task = {
-            let (t, c, g) = (transport.clone(), config.clone(), generation.clone());
-            let b = board.clone();
-            // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
-            let here = (c.location.source == compassd_config::LocationSource::Gpsd).then(|| {
-                let start = c
-                    .location
-                    .position()
-                    .map(|(lat, lon, alt)| crate::gpsd::Fix {
-                        latitude_deg: lat,
-                        longitude_deg: lon,
-                        altitude_m: alt,
-                    });
-                let rx = crate::gpsd::follow_position(c.location.gpsd, start, g.clone());
-                tokio::spawn(show_position(rx.clone(), b.clone(), g.clone()));
-                rx
-            });
-            tokio::spawn(
-                async move { serve_device(t, c, rate_hz, state, outputs, here, b, g).await },
-            )
-        };
-        // Wait for shutdown or a reload request.
-        let reload = loop {
-            #[cfg(unix)]
-            let hup_fut = async {
-                match hup.as_mut() {
-                    Some(h) => {
-                        h.recv().await;
-                    }
-                    None => std::future::pending::<()>().await,
-                }
-            };
-            #[cfg(not(unix))]
-            let hup_fut = std::future::pending::<()>();
-            tokio::select! {
-                () = shutdown.cancelled() => break None,
-                () = hup_fut => {
-                    let _ = notify::reloading();
-                    match config_path.as_deref().map(compassd_config::load) {
-                        Some(Ok(c)) => break Some(c),
-                        Some(Err(e)) => tracing::error!(error = %e, "SIGHUP: the new configuration is invalid; keeping the old one"),
-                        None => tracing::info!("SIGHUP: no configuration file to reload"),
+                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; serving the old ones again with the running configuration");
+                    match Outputs::start(&config.output, outputs_token.clone()).await {
+                        Ok(o) => {
+                            outputs_tx.send_replace(std::sync::Arc::new(o));
+                        }
+                        Err(e) => return Err(ServiceError::Outputs(e)),
                     }
                     let _ = notify::ready(&board.get().text());
+                    continue;
                 }
             }
-        };
-        generation.cancel();
-        let _ = task.await;
-        if let Some(c) = control {
-            let _ = c.await;
         }
-        match reload {
-            None => {
-                let _ = notify::stopping();
-                if let Some((_, t)) = telemetry {
-                    // It says "offline" before it goes (bounded: a second).
-                    let _ = t.await;
-                }
-                return Ok(());
+        if device_changed {
+            device.stop().await;
+            transport = TransportSpec::from(new.device.transport());
+            device = start_device(
+                transport.clone(),
+                &new,
+                new_rate,
+                new_state,
+                &outputs_rx,
+                &board,
+                &shutdown,
+            );
+            restarted.push("module link");
+        }
+        if new.service.control_socket != config.service.control_socket {
+            if let Some(c) = control.take() {
+                c.stop().await;
             }
-            Some(c) => {
-                tracing::info!("configuration reloaded");
-                transport = TransportSpec::from(c.device.transport());
-                if c.telemetry != config.telemetry {
-                    if let Some((token, t)) = telemetry.take() {
-                        token.cancel();
-                        let _ = t.await;
-                    }
-                    telemetry = start_telemetry(&c, &board, &shutdown);
-                }
-                config = c;
-                crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
-                board.update(|s| {
-                    s.device = transport.to_string();
-                    s.state_dir = config.service.state_dir.display().to_string();
-                });
+            control = start_control(&new, &board, &outputs_rx, started, &shutdown);
+            restarted.push("control socket");
+        }
+        if new.telemetry != config.telemetry {
+            if let Some((token, t)) = telemetry.take() {
+                token.cancel();
+                let _ = t.await;
             }
+            telemetry = start_telemetry(&new, &board, &shutdown);
+            restarted.push("telemetry");
+        }
+        crate::logging::set_format(new.service.log_format);
+        crate::repeat_log::set_interval(Duration::from_secs(new.service.log_repeat_s));
+        tracing::info!(
+            changed = %changed.join(", "),
+            restarted = %if restarted.is_empty() { "nothing".to_owned() } else { restarted.join(", ") },
+            "configuration reloaded; what did not change kept running, clients connected"
+        );
+        config = new;
+        board.update(|s| {
+            s.device = transport.to_string();
+            s.state_dir = config.service.state_dir.display().to_string();
+        });
+        let _ = notify::ready(&board.get().text());
+    }
+    let _ = notify::stopping();
+    device.stop().await;
+    if let Some(c) = control {
+        c.stop().await;
+    }
+    outputs_token.cancel();
+    log_output_stats(&outputs_tx.borrow());
+    if let Some((_, t)) = telemetry {
+        // It says "offline" before it goes (bounded: a second).
+        let _ = t.await;
+    }
+    Ok(())
+}
+
+/// The configuration file again, with the command line's options over it, checked.
+fn reload(path: Option<&Path>, overrides: Option<&Overrides>) -> Result<Config, String> {
+    let Some(path) = path else {
+        return Err("no configuration file to reload".into());
+    };
+    let mut c = compassd_config::load(path)
+        .map_err(|e| format!("the new configuration is invalid: {}", chain_text(&e)))?;
+    if let Some(o) = overrides {
+        o(&mut c);
+    }
+    c.validate()
+        .map_err(|e| format!("the new configuration is invalid: {}", chain_text(&e)))?;
+    Ok(c)
+}
+
+/// The keys whose values differ between `old` and `new`, dotted (`output.nmea_tcp`), in file order.
+pub(crate) fn changed_keys(old: &Config, new: &Config) -> Vec<String> {
+    fn walk(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        use serde_json::Value;
+        match (a, b) {
+            (Value::Object(x), Value::Object(y)) => {
+                for (k, va) in x {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    walk(&key, va, y.get(k).unwrap_or(&Value::Null), out);
+                }
+                for (k, vb) in y.iter().filter(|(k, _)| !x.contains_key(*k)) {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    walk(&key, &Value::Null, vb, out);
+                }
+            }
+            _ if a != b => out.push(prefix.to_owned()),
+            _ => {}
         }
     }
+    let (Ok(a), Ok(b)) = (serde_json::to_value(old), serde_json::to_value(new)) else {
+        return if old == new {
+            Vec::new()
+        } else {
+            vec!["(unknown)".into()]
+        };
+    };
+    let mut out = Vec::new();
+    walk("", &a, &b, &mut out);
+    out
+}
+
+/// The control socket per `service.control_socket` (none when disabled, or said why when it cannot start).
+fn start_control(
+    config: &Config,
+    board: &StatusBoard,
+    outputs: &OutputsRx,
+    started: std::time::Instant,
+    shutdown: &CancellationToken,
+) -> Option<Part> {
+    let candidates = crate::serve::control::socket_candidates(
+        config.service.control_socket.as_deref(),
+        &config.service.state_dir,
+    );
+    let path = crate::serve::control::socket_to_bind(&candidates)
+        .or_else(|| candidates.first().cloned())?;
+    let token = shutdown.child_token();
+    match crate::serve::control::start(
+        &path,
+        board.clone(),
+        outputs.clone(),
+        started,
+        token.clone(),
+    ) {
+        Ok((p, task)) => {
+            tracing::info!(path = %p.display(), "control socket listening (`compassd status` asks it)");
+            Some(Part { token, task })
+        }
+        Err(e) => {
+            tracing::warn!(error = %chain_text(&e), "no control socket: `compassd status` cannot ask this service; set service.control_socket to a writable path, or \"\" to disable it");
+            None
+        }
+    }
+}
+
+/// The module link (and, with `location.source = "gpsd"`, the position from gpsd) until its token.
+fn start_device(
+    transport: TransportSpec,
+    config: &Config,
+    rate_hz: u16,
+    state: StateDir,
+    outputs: &OutputsRx,
+    board: &StatusBoard,
+    shutdown: &CancellationToken,
+) -> Part {
+    let token = shutdown.child_token();
+    let (c, g, b, o) = (
+        config.clone(),
+        token.clone(),
+        board.clone(),
+        outputs.clone(),
+    );
+    // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
+    let here = (c.location.source == compassd_config::LocationSource::Gpsd).then(|| {
+        let start = c
+            .location
+            .position()
+            .map(|(lat, lon, alt)| crate::gpsd::Fix {
+                latitude_deg: lat,
+                longitude_deg: lon,
+                altitude_m: alt,
+            });
+        let rx = crate::gpsd::follow_position(c.location.gpsd, start, g.clone());
+        tokio::spawn(show_position(rx.clone(), b.clone(), g.clone()));
+        rx
+    });
+    let task =
+        tokio::spawn(
+            async move { serve_device(transport, c, rate_hz, state, o, here, b, g).await },
+        );
+    Part { token, task }
+}
+
+/// What the outputs did, with the latency from a frame's arrival to its line on the socket.
+fn log_output_stats(outputs: &Outputs) {
+    let s = outputs.stats();
+    tracing::info!(
+        clients_accepted = s.accepted,
+        slow_disconnects = s.slow_disconnects,
+        lagged_messages = s.lagged_messages,
+        latency_samples = s.latency_samples,
+        latency_p50_us = s.latency_p50_us,
+        latency_p99_us = s.latency_p99_us,
+        latency_max_us = s.latency_max_us,
+        "outputs stopped; latency is from a frame's arrival to its line written to the socket"
+    );
 }
 
 /// Telemetry per `[telemetry]` (none when it is off or cannot start: the heading service goes on), with the
@@ -377,8 +597,7 @@ async fn show_position(mut rx: FieldHereRx, board: StatusBoard, shutdown: Cancel
     }
 }
 
-/// Connect, serve, reconnect — until `shutdown`; then log what the outputs did, with the latency from a frame's
-/// arrival to its line on the socket.
+/// Connect, serve, reconnect — until `shutdown`.
 // The service's parts, each handed down from `serve_heading`; a struct would only rename them.
 #[allow(clippy::too_many_arguments)]
 async fn serve_device(
@@ -386,7 +605,7 @@ async fn serve_device(
     config: Config,
     rate_hz: u16,
     state: StateDir,
-    outputs: Outputs,
+    outputs: OutputsRx,
     here: Option<FieldHereRx>,
     board: StatusBoard,
     shutdown: CancellationToken,
@@ -397,17 +616,6 @@ async fn serve_device(
         transport, config, rate_hz, state, &outputs, here, &board, shutdown,
     )
     .await;
-    let s = outputs.stats();
-    tracing::info!(
-        clients_accepted = s.accepted,
-        slow_disconnects = s.slow_disconnects,
-        lagged_messages = s.lagged_messages,
-        latency_samples = s.latency_samples,
-        latency_p50_us = s.latency_p50_us,
-        latency_p99_us = s.latency_p99_us,
-        latency_max_us = s.latency_max_us,
-        "outputs stopped; latency is from a frame's arrival to its line written to the socket"
-    );
 }
 
 // The service's parts, each handed down from `serve_heading`; a struct would only rename them.
@@ -417,7 +625,7 @@ async fn serve_until_shutdown(
     config: Config,
     rate_hz: u16,
     state: StateDir,
-    outputs: &Outputs,
+    outputs: &OutputsRx,
     here: Option<FieldHereRx>,
     board: &StatusBoard,
     shutdown: CancellationToken,
@@ -469,18 +677,11 @@ async fn serve_until_shutdown(
                 backoff = (backoff * 2).min(max);
             }
             Ok(io) => {
-                let failed = absent.reset();
-                if failed > 0 {
-                    tracing::debug!(
-                        attempts = failed,
-                        "attempts not logged while the module was away"
-                    );
-                }
-                if incompatible.is_none() {
-                    tracing::info!(device = %transport, "connected");
-                } else {
-                    tracing::debug!(device = %transport, "connected (polling an incompatible module)");
-                }
+                // Opened is not answered: "connected" is said once the module answers ("streaming").
+                tracing::debug!(device = %transport, "port opened");
+                let seen = std::sync::Arc::new(crate::port_watch::Seen::default());
+                let io: compassd_host::link::BoxedTransport =
+                    Box::new(crate::port_watch::Watched::new(io, seen.clone()));
                 let timeout = Duration::from_millis(config.device.request_timeout_ms.max(10));
                 let (mut link, mut events) = DeviceLink::new(io, timeout);
                 let session = Session {
@@ -527,21 +728,60 @@ async fn serve_until_shutdown(
                             () = tokio::time::sleep(max) => {}
                         }
                     }
-                    Err(e) => {
-                        incompatible = None;
-                        tracing::warn!(device = %transport, error = %e, retry_in_ms = initial.as_millis() as u64, "lost the module; reconnecting");
-                        board.update(|s| {
-                            s.link = LinkState::Waiting;
-                            s.link_error = Some(format!("lost: {e}"));
-                            s.module = None;
-                            s.calibration = None;
-                        });
-                        backoff = initial;
-                        tokio::select! {
-                            () = shutdown.cancelled() => return,
-                            () = tokio::time::sleep(backoff) => {}
+                    Err(e) => match seen.diagnosis(config.device.baud) {
+                        // Nothing at the port ever answered: not a lost module but a wrong port, baud rate or
+                        // a silent one. Said from what the decoder saw, with the back-off and the summaries
+                        // of a module that is away.
+                        Some(why) => {
+                            let retry_in_ms = backoff.as_millis() as u64;
+                            match absent.hit(std::time::Instant::now()) {
+                                Occurrence::First => {
+                                    // The link's own error ("check the cable") is what the diagnosis refines.
+                                    tracing::debug!(device = %transport, error = %e, "link error");
+                                    tracing::warn!(device = %transport, retry_in_ms, "no module answers at the port: {why}")
+                                }
+                                Occurrence::Summary { repeated } => {
+                                    tracing::warn!(device = %transport, retry_in_ms, attempts = repeated, "still no module answers at the port: {why}")
+                                }
+                                Occurrence::Quiet => {
+                                    tracing::debug!(device = %transport, error = %e, retry_in_ms, "no module answers: {why}")
+                                }
+                            }
+                            board.update(|s| {
+                                s.link = LinkState::Waiting;
+                                s.link_error = Some(why.clone());
+                                s.module = None;
+                                s.calibration = None;
+                            });
+                            tokio::select! {
+                                () = shutdown.cancelled() => return,
+                                () = tokio::time::sleep(backoff) => {}
+                            }
+                            backoff = (backoff * 2).min(max);
                         }
-                    }
+                        None => {
+                            let failed = absent.reset();
+                            if failed > 0 {
+                                tracing::debug!(
+                                    attempts = failed,
+                                    "attempts not logged while the module was away"
+                                );
+                            }
+                            incompatible = None;
+                            tracing::warn!(device = %transport, error = %e, retry_in_ms = initial.as_millis() as u64, "lost the module; reconnecting");
+                            board.update(|s| {
+                                s.link = LinkState::Waiting;
+                                s.link_error = Some(format!("lost: {e}"));
+                                s.module = None;
+                                s.calibration = None;
+                            });
+                            backoff = initial;
+                            tokio::select! {
+                                () = shutdown.cancelled() => return,
+                                () = tokio::time::sleep(backoff) => {}
+                            }
+                        }
+                    },
                 }
             }
         }
@@ -560,6 +800,9 @@ fn chain_text(e: &dyn std::error::Error) -> String {
     text
 }
 
+/// Static poses whose median dip becomes health's reference when no position gives the dip.
+const DIP_LEARNING_POSES: usize = 5;
+
 /// The World Magnetic Model's field at the vehicle's position from gpsd, as it moves.
 type FieldHereRx = tokio::sync::watch::Receiver<Option<crate::gpsd::FieldHere>>;
 
@@ -572,7 +815,8 @@ struct Session<'a> {
     /// The SAMPLE rate, converted once from `config.device.sample_rate_hz`.
     rate_hz: u16,
     state: &'a StateDir,
-    outputs: &'a Outputs,
+    /// The outputs now (a reload may replace them while the link stays).
+    outputs: &'a OutputsRx,
     shutdown: &'a CancellationToken,
     board: &'a StatusBoard,
 }
@@ -598,9 +842,11 @@ impl Session<'_> {
                 .heading_deg
                 .map(|h| compassd_model::heading::wrap_360(h + d));
         }
-        self.outputs.publish(&r);
+        self.outputs.borrow().publish(&r);
         self.board
             .note_temperature(r.temperature_extrapolated, r.temperature_c);
+        self.board
+            .note_true_heading(r.heading_deg.is_some() && r.true_heading_deg.is_none());
         let health = r.health.as_str();
         if self.board.calibration_health().is_some_and(|h| h != health) {
             self.board.update(|s| {
@@ -741,8 +987,23 @@ impl Session<'_> {
         self.show_connected(&info, cal.as_ref());
         // Health: judged when the calibration in force is known with its field and dip; otherwise said once,
         // with what to do, and carried in every output and STATUS.
-        let cannot = cannot_judge(cal.as_ref(), &self.config.service.state_dir);
-        if let (Some(why), false) = (&cannot, self.config.health.mode == HealthMode::Off) {
+        // Without the calibration's own record here, the configured place gives the reference.
+        let mut learn_dip = match cal.as_mut() {
+            Some(c) if self.config.health.mode != HealthMode::Off => self.reference_from_place(c),
+            _ => None,
+        };
+        let cannot = if learn_dip.is_some() {
+            Some(format!(
+                "judging: learning the dip from the first {DIP_LEARNING_POSES} static poses (no position known)"
+            ))
+        } else {
+            cannot_judge(cal.as_ref(), &self.config.service.state_dir)
+        };
+        if let (Some(why), false, None) = (
+            &cannot,
+            self.config.health.mode == HealthMode::Off,
+            &learn_dip,
+        ) {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
         let settings = HealthSettings::new(&self.config.health).with_prior(
@@ -846,7 +1107,31 @@ impl Session<'_> {
                     let sample = detector_sample(&s, t);
                     last_temperature_c = sample.temperature_c;
                     let was = health.state;
-                    if health.push(sample, cal.as_ref()).is_some() {
+                    let pushed = health.push(sample, cal.as_ref());
+                    if let (Some(pose), Some(dips), Some(c)) =
+                        (pushed.as_ref(), learn_dip.as_mut(), cal.as_mut())
+                    {
+                        if let Some(at) = c.corrector.attitude(&pose.accel, &pose.mag) {
+                            dips.push(at.dip_deg);
+                        }
+                        if dips.len() >= DIP_LEARNING_POSES {
+                            dips.sort_by(f64::total_cmp);
+                            let dip = dips[dips.len() / 2];
+                            c.dip_deg = Some(dip);
+                            tracing::info!(
+                                dip_deg = dip,
+                                poses = dips.len(),
+                                "calibration health: the dip was learnt from the first static poses (the median); \
+                                 health now judges changes since this start against it, not the calibration \
+                                 itself (give a position, [location] latitude_deg/longitude_deg, for the World \
+                                 Magnetic Model's dip)"
+                            );
+                            learn_dip = None;
+                            health = HealthMonitor::new(settings, None);
+                            self.health_status(cal.as_ref(), &health);
+                        }
+                    }
+                    if pushed.is_some() {
                         if health.state != was {
                             self.health_status(cal.as_ref(), &health);
                         }
@@ -906,6 +1191,44 @@ impl Session<'_> {
                     }
                 }
             }
+        }
+    }
+
+    /// Health's reference for a calibration whose own record (its file in the state directory, with the field
+    /// and dip it was made at) is not here: the configured place's field (`location.field_ut`, or the World
+    /// Magnetic Model's at the position) and dip (the model's). Without a position the dip is learnt from the
+    /// first static poses: returns the list to learn it in. Said in the log either way.
+    fn reference_from_place(&self, c: &mut ActiveCalibration) -> Option<Vec<f64>> {
+        if c.field_ut.is_some() && c.dip_deg.is_some() {
+            return None;
+        }
+        let (_, field_ut, dip_deg) =
+            crate::calsetup::location_field(&self.config.location, crate::calsetup::today());
+        let id = c.id.clone().unwrap_or_else(|| "without id".into());
+        match (c.field_ut.or(field_ut), c.dip_deg.or(dip_deg)) {
+            (Some(q), Some(dip)) => {
+                tracing::info!(
+                    calibration = %id,
+                    field_ut = q,
+                    dip_deg = dip,
+                    "calibration health judged against the configured place ([location], the World Magnetic \
+                     Model): the calibration's own record is not in the state directory"
+                );
+                c.field_ut = Some(q);
+                c.dip_deg = Some(dip);
+                None
+            }
+            (Some(q), None) => {
+                tracing::info!(
+                    calibration = %id,
+                    field_ut = q,
+                    "calibration health judged against location.field_ut; no position is known, so the dip is \
+                     learnt from the first {DIP_LEARNING_POSES} static poses"
+                );
+                c.field_ut = Some(q);
+                Some(Vec::new())
+            }
+            _ => None,
         }
     }
 

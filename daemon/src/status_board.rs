@@ -103,7 +103,15 @@ pub(crate) struct ServiceStatus {
     /// With `location.source = "gpsd"`: what is not current about the position (no fix yet, or lost and the
     /// last one kept); `None` while it is current or when the position is configured.
     pub position: Option<String>,
+    /// Heading is served without true heading (no declination known): what is missing and how to fix it
+    /// ([`NO_TRUE_HEADING`]); `None` while true heading is served or nothing is.
+    pub true_heading_warning: Option<String>,
 }
+
+/// Why no true heading is served, and the fix: gpsd ignores HDG, so without it gpsd has no heading at all.
+pub(crate) const NO_TRUE_HEADING: &str = "no true heading: no declination is known, so only magnetic heading \
+    (HDG) is served and gpsd and Signal K get no true heading; give the position (`compassd run --lat/--lon`, or \
+    `[location] latitude_deg/longitude_deg`) or the declination (`--declination-deg`, `location.declination_deg`)";
 
 impl ServiceStatus {
     /// Whether heading is being served.
@@ -163,7 +171,13 @@ impl ServiceStatus {
                 (None, None) => "connected".to_owned(),
             },
         };
-        text + &position
+        let warning = self
+            .true_heading_warning
+            .as_deref()
+            .filter(|_| self.serving())
+            .map(|w| format!("; {w}"))
+            .unwrap_or_default();
+        text + &position + &warning
     }
 }
 
@@ -187,6 +201,7 @@ impl StatusBoard {
             module: None,
             calibration: None,
             position: None,
+            true_heading_warning: None,
         });
         Self {
             tx,
@@ -223,6 +238,20 @@ impl StatusBoard {
                 }
             });
         }
+    }
+
+    /// A heading was served with (`missing` false) or without (`missing` true) true heading: the board, and
+    /// the log once per change, say so.
+    pub(crate) fn note_true_heading(&self, missing: bool) {
+        if self.tx.borrow().true_heading_warning.is_some() == missing {
+            return;
+        }
+        if missing {
+            tracing::warn!("{NO_TRUE_HEADING}");
+        } else {
+            tracing::info!("true heading served (the declination is known)");
+        }
+        self.update(|s| s.true_heading_warning = missing.then(|| NO_TRUE_HEADING.to_owned()));
     }
 
     /// A receiver that sees every change.

@@ -88,6 +88,7 @@ fn status_payload(s: &ServiceStatus) -> String {
         "device": s.device,
         "module": s.module,
         "calibration": s.calibration,
+        "true_heading_warning": s.true_heading_warning,
     })
     .to_string()
 }

@@ -3,7 +3,7 @@
 //! directory), the clients per output; and the exit code when no service runs.
 
 use std::os::unix::fs::PermissionsExt as _;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use compassd::service;
@@ -121,4 +121,150 @@ async fn status_asks_the_service_and_it_says_why_it_serves_nothing() {
     assert_eq!(code, 69);
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
+}
+
+/// Issue 21 item 3: the module calibrated with `--field-ut` and no position holds no declination, and the
+/// service is given none: it serves magnetic heading only (gpsd ignores HDG), and says so with the fix in the
+/// log, in its status (systemd's STATUS is the same text) and in `compassd status`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn no_true_heading_is_a_warning_naming_the_fix() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 8, 10.0).await;
+    crate::service::calibrate_module(&sim, dir.path()).await;
+    let socket = dir.path().join("control.sock");
+    let mut config = Config::default();
+    config.device.port = Some(sim.handle.device_path());
+    config.output.nmea_tcp = None;
+    config.service.state_dir = dir.path().join("state");
+    config.service.control_socket = Some(socket.clone());
+    let spec = TransportSpec::Serial {
+        path: sim.handle.device_path(),
+        baud: 115_200,
+    };
+    let shutdown = CancellationToken::new();
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    let doc = loop {
+        let (code, out) = status(&socket, &["--json"]).await;
+        if code == 0 {
+            let doc: serde_json::Value = serde_json::from_str(&out).unwrap();
+            if doc["true_heading_warning"].is_string() {
+                break doc;
+            }
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "no warning about true heading: {code} {out}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let w = doc["true_heading_warning"].as_str().unwrap();
+    for part in [
+        "no true heading",
+        "HDG",
+        "--lat/--lon",
+        "[location]",
+        "--declination-deg",
+    ] {
+        assert!(w.contains(part), "`{w}` does not say `{part}`");
+    }
+    let status_text = doc["service"]["status"].as_str().unwrap();
+    assert!(
+        status_text.starts_with("serving heading") && status_text.contains(w),
+        "{status_text}"
+    );
+    let (code, text) = status(&socket, &[]).await;
+    assert_eq!(code, 0);
+    assert!(text.contains(&format!("warning       {w}")), "{text}");
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}
+
+/// Issue 21 item 9: run by hand (no systemd, no /run/compassd) with the default `service.control_socket`, the
+/// socket goes to `$XDG_RUNTIME_DIR/compassd/`, or without it to the state directory; `compassd status` with
+/// the same environment and configuration finds it there. Under systemd, `$RUNTIME_DIRECTORY` comes first.
+#[test]
+fn the_control_socket_falls_back_by_hand_and_status_finds_it() {
+    use crate::process::{signal, wait_exit};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let config = d.join("compassd.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n[service]\nstate_dir = {:?}\n",
+            d.join("state").display().to_string()
+        ),
+    )
+    .unwrap();
+    let xdg = d.join("xdg");
+    std::fs::create_dir(&xdg).unwrap();
+    let runtime = d.join("runtime");
+    std::fs::create_dir(&runtime).unwrap();
+    let cases: [(&[(&str, &Path)], PathBuf); 3] = [
+        (
+            &[("RUNTIME_DIRECTORY", &runtime), ("XDG_RUNTIME_DIR", &xdg)],
+            runtime.join("control.sock"),
+        ),
+        (
+            &[("XDG_RUNTIME_DIR", &xdg)],
+            xdg.join("compassd").join("control.sock"),
+        ),
+        (&[], d.join("state").join("control.sock")),
+    ];
+    if Path::new("/run/compassd").exists() {
+        eprintln!("/run/compassd exists here: a compassd service's; the fallbacks are not reached, skipped");
+        return;
+    }
+    for (env, want) in cases {
+        let with_env = |cmd: &mut std::process::Command| {
+            cmd.env_remove("RUNTIME_DIRECTORY")
+                .env_remove("XDG_RUNTIME_DIR")
+                .env_remove("JOURNAL_STREAM")
+                .env_remove("NOTIFY_SOCKET");
+            for (k, v) in env {
+                cmd.env(k, v);
+            }
+        };
+        let mut run = std::process::Command::new(compassd_bin());
+        run.arg("run")
+            .arg("--config")
+            .arg(&config)
+            .arg("--port")
+            .arg(d.join("compass0"))
+            .stdin(std::process::Stdio::null())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null());
+        with_env(&mut run);
+        let mut child = run.spawn().unwrap();
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        while !want.exists() {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "no socket at {}",
+                want.display()
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let mut status = std::process::Command::new(compassd_bin());
+        status
+            .arg("status")
+            .arg("--json")
+            .arg("--config")
+            .arg(&config);
+        with_env(&mut status);
+        let out = status.output().unwrap();
+        signal(&child, "TERM");
+        assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+        assert!(
+            out.status.success(),
+            "{env:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let doc: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(doc["link"], "waiting", "{doc:#}");
+        assert!(!want.exists(), "{} is removed at shutdown", want.display());
+    }
 }

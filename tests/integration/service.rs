@@ -47,7 +47,7 @@ fn point_link(link: &Path, target: &Path) {
     std::fs::rename(&tmp, link).unwrap();
 }
 
-async fn calibrate_module(sim: &Sim, dir: &Path) {
+pub async fn calibrate_module(sim: &Sim, dir: &Path) {
     let (mut link, mut events) = connect(sim);
     let mut opts =
         crate::common::live_options(dir, sim.scenario.truth_module().environment.field_ut);
@@ -442,4 +442,284 @@ async fn the_declination_follows_the_position_from_gpsd() {
     service.await.unwrap().unwrap();
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
+}
+
+/// The lines of a child's stderr, collected by a thread as they come.
+fn collect_log(stderr: std::process::ChildStderr) -> std::sync::Arc<std::sync::Mutex<Vec<String>>> {
+    use std::io::BufRead as _;
+    let lines = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let sink = lines.clone();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stderr).lines() {
+            let Ok(line) = line else { return };
+            sink.lock().unwrap().push(line);
+        }
+    });
+    lines
+}
+
+/// Waits until a log line contains `what` (at most 30 s); returns it.
+async fn log_line(log: &std::sync::Mutex<Vec<String>>, what: &str, from: usize) -> String {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Some(l) = log
+            .lock()
+            .unwrap()
+            .iter()
+            .skip(from)
+            .find(|l| l.contains(what))
+        {
+            return l.clone();
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "no log line with `{what}`:\n{}",
+            log.lock().unwrap().join("\n")
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// gpsd's ATT reports with a heading within `limit` on its watch stream.
+async fn count_att(
+    lines: &mut tokio::io::Lines<BufReader<tokio::net::tcp::OwnedReadHalf>>,
+    want: usize,
+    limit: Duration,
+) -> usize {
+    let deadline = tokio::time::Instant::now() + limit;
+    let mut n = 0;
+    while n < want {
+        let Ok(line) = tokio::time::timeout_at(deadline, lines.next_line()).await else {
+            break;
+        };
+        let line = line.unwrap().expect("gpsd closed its client connection");
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+        if v["class"] == "ATT" && v["heading"].is_f64() {
+            n += 1;
+        }
+    }
+    n
+}
+
+/// The control socket's `service.uptime_s`.
+fn uptime_s(socket: &Path) -> u64 {
+    use std::io::Read as _;
+    let mut text = String::new();
+    std::os::unix::net::UnixStream::connect(socket)
+        .unwrap()
+        .read_to_string(&mut text)
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["service"]["uptime_s"].as_u64().unwrap()
+}
+
+/// Issue 21 items 1 and 2: `compassd run --port … --nmea-tcp P --lat --lon`, then SIGHUP (systemctl reload).
+/// The command line keeps its precedence over the file (which names another port and no position), nothing
+/// whose settings did not change is restarted: a real gpsd reading compassd's NMEA as a TCP client (it does
+/// not reconnect) keeps getting ATT, HDT goes on (the position is kept), the module link stays; the log says
+/// which key changed; the uptime goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
+    use crate::process::{compassd_bin, signal, wait_exit};
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 34, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+    let (nmea_port, gpsd_port) = (free_port(), free_port());
+    let control = dir.path().join("control.sock");
+    let config = dir.path().join("compassd.toml");
+    let text = |repeat_s: u32| {
+        format!(
+            "[device]\nport = \"/dev/compassd-test-not-this-one\"\n\n[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n\
+             [service]\nstate_dir = {:?}\ncontrol_socket = {:?}\nlog_repeat_s = {repeat_s}\n",
+            dir.path().join("state").display().to_string(),
+            control.display().to_string()
+        )
+    };
+    std::fs::write(&config, text(60)).unwrap();
+    let mut child = std::process::Command::new(compassd_bin())
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(sim.handle.device_path())
+        .args([
+            "--nmea-tcp",
+            &format!("127.0.0.1:{nmea_port}"),
+            "--lat",
+            "52.37",
+            "--lon",
+            "4.9",
+        ])
+        .env("RUST_LOG", "info")
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = collect_log(child.stderr.take().unwrap());
+    log_line(&log, "streaming", 0).await;
+    let mut gpsd = std::process::Command::new(gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+        .arg(dir.path().join("gpsd.pid"))
+        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts");
+    let result = async {
+        let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
+        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
+            .await
+            .unwrap();
+        let mut att = BufReader::new(rd).lines();
+        let before = count_att(&mut att, 10, Duration::from_secs(30)).await;
+        let up_before = uptime_s(&control);
+        // A key that restarts nothing changes; then a reload that changes nothing.
+        std::fs::write(&config, text(30)).unwrap();
+        let mark = log.lock().unwrap().len();
+        signal(&child, "HUP");
+        let reloaded = log_line(&log, "configuration reloaded", mark).await;
+        let after = count_att(&mut att, 10, Duration::from_secs(30)).await;
+        let mark2 = log.lock().unwrap().len();
+        signal(&child, "HUP");
+        let unchanged = log_line(&log, "unchanged", mark2).await;
+        let after2 = count_att(&mut att, 10, Duration::from_secs(30)).await;
+        // HDT (true heading: the position from the command line) still on the command line's port.
+        let mut nmea = BufReader::new(connect_retry(nmea_port).await).lines();
+        let mut hdt = 0;
+        while hdt < 3 {
+            let line = tokio::time::timeout(Duration::from_secs(30), nmea.next_line())
+                .await
+                .expect("no HDT after the reload")
+                .unwrap()
+                .unwrap();
+            hdt += usize::from(line.starts_with("$HCHDT"));
+        }
+        (
+            before,
+            after,
+            after2,
+            reloaded,
+            unchanged,
+            up_before,
+            uptime_s(&control),
+        )
+    }
+    .await;
+    let _ = gpsd.kill();
+    let _ = gpsd.wait();
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    let (before, after, after2, reloaded, unchanged, up_before, up_after) = result;
+    let text = log.lock().unwrap().join("\n");
+    eprintln!("ATT before {before}, after a reload {after}, after an unchanged reload {after2}\n{reloaded}\n{unchanged}");
+    assert_eq!((before, after, after2), (10, 10, 10), "{text}");
+    assert!(
+        reloaded.contains("service.log_repeat_s") && reloaded.contains("restarted=nothing"),
+        "{reloaded}"
+    );
+    assert!(
+        up_after >= up_before,
+        "uptime went back from {up_before} s to {up_after} s"
+    );
+    // One connection to the module, one set of listeners, the whole time.
+    assert_eq!(text.matches("streaming").count(), 1, "{text}");
+    assert_eq!(
+        text.matches("listening").count() - text.matches("control socket listening").count(),
+        1,
+        "{text}"
+    );
+    assert!(!text.contains("compassd-test-not-this-one"), "{text}");
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}
+
+/// Issue 21 item 5: a port that is not the module (a pty sending random bytes). The log says once, from what
+/// the decoder saw, that bytes arrive but no frame decodes (wrong baud rate or not a compassd module), not
+/// "connected" / "lost the module" at every attempt; the attempts back off exponentially; the status says it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_port_sending_noise_is_diagnosed_once_with_back_off() {
+    use crate::process::{compassd_bin, signal, wait_exit};
+    use tokio::io::AsyncWriteExt as _;
+    let dir = tempfile::tempdir().unwrap();
+    let mut pair = compassd_sim::open_pty_pair().unwrap();
+    let noise = tokio::spawn(async move {
+        let mut x = 0x9e37_79b9_7f4a_7c15_u64;
+        loop {
+            let chunk: Vec<u8> = (0..64)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    x as u8
+                })
+                .collect();
+            if pair.device.write_all(&chunk).await.is_err() {
+                return;
+            }
+            // About 5 kB/s, a 57600-baud device's worth.
+            tokio::time::sleep(Duration::from_millis(12)).await;
+        }
+    });
+    let control = dir.path().join("control.sock");
+    let config = dir.path().join("compassd.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[device]\nreconnect_initial_ms = 50\nreconnect_max_ms = 1600\nrequest_timeout_ms = 100\n\n\
+             [output]\nnmea_tcp = \"127.0.0.1:0\"\n\n[service]\nstate_dir = {:?}\ncontrol_socket = {:?}\n",
+            dir.path().join("state").display().to_string(),
+            control.display().to_string()
+        ),
+    )
+    .unwrap();
+    let mut child = std::process::Command::new(compassd_bin())
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(&pair.host_path)
+        .env("RUST_LOG", "info")
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = collect_log(child.stderr.take().unwrap());
+    let first = log_line(&log, "no module answers", 0).await;
+    // 6 s more: at 50 ms doubling to 1.6 s, about 6 more attempts, none of them logged.
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    let doc: serde_json::Value = {
+        use std::io::Read as _;
+        let mut text = String::new();
+        std::os::unix::net::UnixStream::connect(&control)
+            .unwrap()
+            .read_to_string(&mut text)
+            .unwrap();
+        serde_json::from_str(&text).unwrap()
+    };
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    noise.abort();
+    let text = log.lock().unwrap().join("\n");
+    eprintln!("{text}");
+    assert!(
+        first.contains("bytes arrive but no valid frame in")
+            && first.contains("wrong baud rate or not a compassd module"),
+        "{first}"
+    );
+    let device_lines = log
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|l| l.contains("WARN") || l.contains("connected") || l.contains("lost"))
+        .count();
+    assert_eq!(device_lines, 1, "one line, not one per attempt:\n{text}");
+    let link_error = doc["link_error"].as_str().unwrap_or_default();
+    assert!(link_error.contains("no valid frame in"), "{doc:#}");
+    assert_eq!(doc["link"], "waiting", "{doc:#}");
 }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use compassd_host::transport::TransportSpec;
 
 use super::{load_config, DeviceOptions};
-use crate::service::serve_heading;
+use crate::service::{serve_heading_with, Overrides};
 
 /// Options of `compassd run` (each output given here overrides the configuration's).
 #[derive(Debug, Clone, PartialEq)]
@@ -48,8 +48,28 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
         tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
     }
     let spec = TransportSpec::from(config.device.transport());
-    serve_heading(spec, config, path, shutdown).await?;
+    // A reload (SIGHUP) reads the file again and puts the command line back over it.
+    let overrides: Overrides = {
+        let a = a.clone();
+        std::sync::Arc::new(move |c: &mut compassd_config::Config| {
+            apply_device(&a.device, c);
+            apply_options(&a, c);
+        })
+    };
+    serve_heading_with(spec, config, path, Some(overrides), shutdown).await?;
     Ok(())
+}
+
+/// `--port`/`--hid` over the configuration, as [`load_config`] applies them at start.
+fn apply_device(d: &DeviceOptions, config: &mut compassd_config::Config) {
+    if let Some(port) = &d.port {
+        config.device.port = Some(port.clone());
+        config.device.hid = None;
+    }
+    if let Some(id) = d.hid {
+        config.device.hid = Some(id);
+        config.device.port = None;
+    }
 }
 
 /// The command line over the configuration: each option given replaces the config's key.

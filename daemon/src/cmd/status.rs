@@ -70,10 +70,21 @@ const SAMPLE_FLAGS: [(SampleStatus, &str); 7] = [
 pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
     let (config, _) = load_config(&a.device)?;
     if !a.ask_module {
+        // Looked for where the service puts it (see `serve::control::socket_candidates`).
+        let candidates = crate::serve::control::socket_candidates(
+            config.service.control_socket.as_deref(),
+            &config.service.state_dir,
+        );
         let path = a
             .socket
             .clone()
-            .or(config.service.control_socket.clone())
+            .or_else(|| {
+                candidates
+                    .iter()
+                    .find(|p| p.exists())
+                    .or(candidates.first())
+                    .cloned()
+            })
             .ok_or(ServiceStatusError::Disabled)?;
         let doc = ask_service(&path).await?;
         let text = if a.json {
@@ -184,6 +195,9 @@ fn service_text(d: &serde_json::Value) -> String {
         s(&svc["version"])
     );
     line!("status        {}", s(&svc["status"]));
+    if let Some(w) = d["true_heading_warning"].as_str() {
+        line!("warning       {w}");
+    }
     line!("device        {}: link {}", s(&d["device"]), s(&d["link"]));
     let m = &d["module"];
     if m.is_null() {

@@ -16,6 +16,64 @@ use super::unix_socket;
 use super::ServeError;
 use crate::status_board::StatusBoard;
 
+/// Where the control socket is, in the order it is looked for, when `service.control_socket` is left at its
+/// default ([`compassd_config::DEFAULT_CONTROL_SOCKET`]): `$RUNTIME_DIRECTORY` (systemd's
+/// `RuntimeDirectory=`), the default `/run/compassd` itself, `$XDG_RUNTIME_DIR/compassd` (run by hand in a
+/// login session), then the state directory. Another configured path is the only place; `None` (disabled)
+/// is none. The service binds the first it can use, `compassd status` asks the first that exists.
+pub(crate) fn socket_candidates(configured: Option<&Path>, state_dir: &Path) -> Vec<PathBuf> {
+    const NAME: &str = "control.sock";
+    let Some(configured) = configured else {
+        return Vec::new();
+    };
+    if configured != Path::new(compassd_config::DEFAULT_CONTROL_SOCKET) {
+        return vec![configured.to_owned()];
+    }
+    let env_dir = |name: &str| {
+        std::env::var_os(name)
+            .filter(|v| !v.is_empty())
+            // systemd lists several directories separated by ':' when the unit names several.
+            .and_then(|v| {
+                v.to_str()
+                    .and_then(|v| v.split(':').next())
+                    .map(PathBuf::from)
+            })
+    };
+    let mut out = Vec::new();
+    if let Some(d) = env_dir("RUNTIME_DIRECTORY") {
+        out.push(d.join(NAME));
+    }
+    out.push(configured.to_owned());
+    if let Some(d) = env_dir("XDG_RUNTIME_DIR") {
+        out.push(d.join("compassd").join(NAME));
+    }
+    out.push(state_dir.join(NAME));
+    out.dedup();
+    out
+}
+
+/// The first candidate whose directory exists or can be made (private to the user: mode 0700), for the
+/// service to bind; the default `/run/compassd` only when it exists (systemd makes it).
+pub(crate) fn socket_to_bind(candidates: &[PathBuf]) -> Option<PathBuf> {
+    use std::os::unix::fs::DirBuilderExt as _;
+    let default = Path::new(compassd_config::DEFAULT_CONTROL_SOCKET);
+    candidates.iter().find_map(|c| {
+        let dir = c.parent()?;
+        if dir.is_dir() {
+            return Some(c.clone());
+        }
+        if candidates.len() > 1 && c == default {
+            return None;
+        }
+        std::fs::DirBuilder::new()
+            .recursive(true)
+            .mode(0o700)
+            .create(dir)
+            .ok()
+            .map(|()| c.clone())
+    })
+}
+
 /// The document served, as JSON.
 pub(crate) fn document(
     board: &StatusBoard,
@@ -39,6 +97,7 @@ pub(crate) fn document(
         "calibration": status.calibration,
         "state_dir": status.state_dir,
         "position": status.position,
+        "true_heading_warning": status.true_heading_warning,
     });
     if let (Some(d), serde_json::Value::Object(o)) = (doc.as_object_mut(), outputs.report()) {
         d.extend(o);
@@ -46,17 +105,17 @@ pub(crate) fn document(
     doc
 }
 
-/// Binds `path` and serves the document to every client until `token` is cancelled; the socket file is
-/// removed when the returned task ends.
+/// Binds `path` and serves the document to every client until `token` is cancelled (the outputs as they are
+/// now, the uptime from `started`, the service's start); the socket file is removed when the returned task ends.
 pub(crate) fn start(
     path: &Path,
     board: StatusBoard,
-    outputs: OutputsView,
+    outputs: tokio::sync::watch::Receiver<std::sync::Arc<super::Outputs>>,
+    started: Instant,
     token: CancellationToken,
 ) -> Result<(PathBuf, tokio::task::JoinHandle<()>), ServeError> {
     let bound = unix_socket::bind("service.control_socket", path)?;
     let path = bound.path.clone();
-    let started = Instant::now();
     let task = tokio::spawn(async move {
         let (listener, file) = bound.into_parts();
         loop {
@@ -66,7 +125,8 @@ pub(crate) fn start(
             };
             match accepted {
                 Ok((mut stream, _)) => {
-                    let mut text = document(&board, &outputs, started).to_string();
+                    let view = outputs.borrow().view();
+                    let mut text = document(&board, &view, started).to_string();
                     text.push('\n');
                     // One small write per client; a client that does not read is dropped with it.
                     tokio::spawn(async move {
