@@ -355,6 +355,10 @@ section! {
         max_clients: u32 = 16, Rule::Int { min: 1, max: 1024 };
         /// Per-client output buffer in bytes; slower clients are disconnected.
         client_buffer_bytes: usize = 65_536, Rule::Int { min: 1024, max: 16_777_216 };
+        /// Also send `$PTNTHTM` (true heading, pitch, roll, dip, magnetometer status) after HDG and HDT: gpsd
+        /// reads it into its ATT report (pitch and roll, which no HDG/HDT carries). Off by default: Signal K's
+        /// and OpenCPN's handling of the proprietary sentence was not verified.
+        nmea_ptnthtm: bool = false, Rule::Text("true or false");
         /// NMEA sentences per second (decimated from the heading rate by device time): NMEA 0183 listeners
         /// expect a few sentences a second, not the sensor rate.
         nmea_rate_hz: f64 = 10.0, Rule::Float { min: 0.1, max: 1000.0 };

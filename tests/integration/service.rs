@@ -723,3 +723,102 @@ async fn a_port_sending_noise_is_diagnosed_once_with_back_off() {
     assert!(link_error.contains("no valid frame in"), "{doc:#}");
     assert_eq!(doc["link"], "waiting", "{doc:#}");
 }
+
+/// Issue 21 item 4: with `output.nmea_ptnthtm`, compassd's NMEA carries `$PTNTHTM` after HDG and HDT, and a
+/// real gpsd (3.22, its NMEA driver's processTNTHTM) reports ATT with pitch and roll besides the heading, as
+/// the JSON output gives them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 35, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+    let (nmea_port, json_port, gpsd_port) = (free_port(), free_port(), free_port());
+    let mut config = Config::default();
+    config.device.port = Some(sim.handle.device_path().to_path_buf());
+    config.output.nmea_tcp = Some(format!("127.0.0.1:{nmea_port}").parse().unwrap());
+    config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
+    config.output.nmea_ptnthtm = true;
+    config.location.declination_deg = Some(2.0);
+    config.service.state_dir = dir.path().join("state");
+    let shutdown = CancellationToken::new();
+    let spec = TransportSpec::Serial {
+        path: sim.handle.device_path().to_path_buf(),
+        baud: 115_200,
+    };
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
+    let mut json = BufReader::new(connect_retry(json_port).await).lines();
+    let mut gpsd = std::process::Command::new(gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+        .arg(dir.path().join("gpsd.pid"))
+        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts");
+    let att = async {
+        let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
+        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
+            .await
+            .unwrap();
+        let mut lines = BufReader::new(rd).lines();
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            let line = tokio::time::timeout_at(deadline, lines.next_line())
+                .await
+                .expect("gpsd reported no ATT with pitch and roll within 30 s")
+                .unwrap()
+                .expect("gpsd closed the connection");
+            let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+            if v["class"] == "ATT" && v["pitch"].is_f64() && v["roll"].is_f64() {
+                return v;
+            }
+        }
+    }
+    .await;
+    let _ = gpsd.kill();
+    let _ = gpsd.wait();
+    // compassd's own pitch and roll over the same seconds, from its JSON lines.
+    let mut ranges = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for _ in 0..200 {
+        let line = tokio::time::timeout(Duration::from_secs(30), json.next_line())
+            .await
+            .unwrap()
+            .unwrap()
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        if let (Some(p), Some(r)) = (v["pitch_deg"].as_f64(), v["roll_deg"].as_f64()) {
+            ranges = (
+                ranges.0.min(p),
+                ranges.1.max(p),
+                ranges.2.min(r),
+                ranges.3.max(r),
+            );
+        }
+    }
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+    eprintln!(
+        "gpsd ATT: {att}; compassd pitch {:.1}..{:.1}°, roll {:.1}..{:.1}°",
+        ranges.0, ranges.1, ranges.2, ranges.3
+    );
+    let (p, r) = (
+        att["pitch"].as_f64().unwrap(),
+        att["roll"].as_f64().unwrap(),
+    );
+    assert!(att["heading"].is_f64(), "{att}");
+    assert!(
+        (-90.0..=90.0).contains(&p) && (-180.0..=180.0).contains(&r),
+        "{att}"
+    );
+    assert!(
+        p != 0.0 || r != 0.0,
+        "pitch and roll both exactly 0: not read from the sentence? {att}"
+    );
+}

@@ -118,22 +118,82 @@ pub(crate) fn format_hdg(talker: Talker, report: &HeadingOutput) -> Option<Strin
 }
 
 /// `HDT` for the report, or `None` when the true heading is unknown (no declination or no heading).
+///
+/// With both HDG fields known, HDT is their sum as written (heading and variation each to 0.1°): a listener
+/// that derives true heading from HDG (Signal K does) gets the same value as HDT's, not one 0.1° apart.
 pub(crate) fn format_hdt(talker: Talker, report: &HeadingOutput) -> Option<String> {
-    let true_heading = report.true_heading()?;
     Some(sentence(&format!(
         "{talker}HDT,{},T",
-        heading_field(true_heading)
+        heading_field(written_true_heading(report)?)
+    )))
+}
+
+/// The true heading as the sentences carry it: HDG's heading plus its variation, each as written, when both
+/// are known; else the report's true heading.
+fn written_true_heading(report: &HeadingOutput) -> Option<f64> {
+    let true_heading = report.true_heading()?;
+    let written = |deg: f64| (deg * 10.0).round() / 10.0;
+    Some(
+        match (report.magnetic_heading(), finite(report.declination_deg)) {
+            (Some(m), Some(d)) => written(m.rem_euclid(360.0)) + d.signum() * written(d.abs()),
+            _ => true_heading,
+        },
+    )
+}
+
+/// A signed angle with one decimal (`-4.3`, `12.0`; `-0.04` is `0.0`).
+fn signed_tenths(deg: f64) -> String {
+    let text = tenths(deg);
+    if deg < 0.0 && text != "0.0" {
+        format!("-{text}")
+    } else {
+        text
+    }
+}
+
+/// `$PTNTHTM` (True North Technologies' attitude sentence, which gpsd's NMEA driver reads into its ATT
+/// report): true heading, magnetometer status, pitch, its status, roll, its status, dip; the ninth field
+/// (the horizontal field's relative magnitude, in the sensor's own units) is left empty. `None` unless the
+/// true heading, pitch and roll are all known. The status is `C` (calibration alarm) while the calibration's
+/// health is degraded or the module flags a field anomaly, `N` (normal) otherwise. Pitch is positive nose up
+/// and roll positive right side down, as the report's.
+pub(crate) fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
+    let heading = written_true_heading(report)?;
+    let pitch = finite(report.pitch_deg)?;
+    let roll = finite(report.roll_deg)?;
+    let alarm = matches!(
+        report.health,
+        super::CalibrationHealth::Degraded | super::CalibrationHealth::RecalibrationSuggested
+    ) || report.device_status == "field_anomaly";
+    let status = if alarm { 'C' } else { 'N' };
+    let dip = finite(report.dip_deg)
+        .map(signed_tenths)
+        .unwrap_or_default();
+    Some(sentence(&format!(
+        "PTNTHTM,{},{status},{},N,{},N,{dip},",
+        heading_field(heading),
+        signed_tenths(pitch),
+        signed_tenths(roll)
     )))
 }
 
 /// Every sentence for one report (`HDG`, then `HDT` when known), concatenated; empty when
 /// the heading is unknown.
+#[cfg(test)]
 pub(crate) fn format_nmea(talker: Talker, report: &HeadingOutput) -> String {
+    format_nmea_with(talker, report, false)
+}
+
+/// [`format_nmea`], then `$PTNTHTM` when `ptnthtm` (`output.nmea_ptnthtm`) and it is known.
+pub(crate) fn format_nmea_with(talker: Talker, report: &HeadingOutput, ptnthtm: bool) -> String {
     let mut out = String::new();
     if let Some(hdg) = format_hdg(talker, report) {
         out.push_str(&hdg);
         if let Some(hdt) = format_hdt(talker, report) {
             out.push_str(&hdt);
+        }
+        if let Some(htm) = ptnthtm.then(|| format_ptnthtm(report)).flatten() {
+            out.push_str(&htm);
         }
     }
     out
@@ -170,8 +230,9 @@ mod tests {
         let hdg = format_hdg(Talker::default(), &r).expect("hdg");
         assert_eq!(hdg, "$HCHDG,123.4,,,3.3,W*3F\r\n");
         let hdt = format_hdt(Talker::default(), &r).expect("hdt");
-        // 123.44 - 3.25 = 120.19
-        assert_eq!(hdt, "$HCHDT,120.2,T*28\r\n");
+        // HDG says 123.4 and 3.3 W: HDT is their difference as written, 120.1 (not 120.19 rounded to 120.2,
+        // which a listener adding HDG's fields would see 0.1° apart).
+        assert_eq!(hdt, "$HCHDT,120.1,T*2B\r\n");
         check_sentence(&hdg);
         check_sentence(&hdt);
         assert_eq!(format_nmea(Talker::default(), &r), format!("{hdg}{hdt}"));
@@ -255,6 +316,46 @@ mod tests {
         }
     }
 
+    /// gpsd's processTNTHTM (drivers/driver_nmea0183.c, 3.22) reads fields 1-8 as heading, its status
+    /// character, pitch, status, roll, status, dip and the horizontal magnitude.
+    #[test]
+    fn ptnthtm_carries_true_heading_pitch_roll_dip_and_status() {
+        let mut r = report(Some(123.44), Some(-3.25));
+        assert_eq!(format_ptnthtm(&r), None, "no pitch and roll: nothing");
+        r.pitch_deg = Some(-4.26);
+        r.roll_deg = Some(12.04);
+        r.dip_deg = Some(67.3);
+        let s = format_ptnthtm(&r).expect("ptnthtm");
+        // The nmea crate does not take proprietary sentences: framing and checksum checked here.
+        assert!(
+            s.len() <= NMEA_MAX_SENTENCE_LEN && s.ends_with("\r\n"),
+            "{s:?}"
+        );
+        let (body, hh) = s.trim_end().split_once('*').unwrap_or_default();
+        assert_eq!(body, "$PTNTHTM,120.1,N,-4.3,N,12.0,N,67.3,");
+        assert_eq!(hh, format!("{:02X}", nmea_checksum(&body.as_bytes()[1..])));
+        r.health = crate::serve::CalibrationHealth::Degraded;
+        assert!(format_ptnthtm(&r).is_some_and(|s| s.starts_with("$PTNTHTM,120.1,C,")));
+        // Only with a true heading (the field gpsd takes as heading is true heading).
+        let mut m = report(Some(10.0), None);
+        m.pitch_deg = Some(1.0);
+        m.roll_deg = Some(1.0);
+        assert_eq!(format_ptnthtm(&m), None);
+        // After HDG and HDT, and only when asked for.
+        assert_eq!(
+            format_nmea_with(Talker::default(), &r, false)
+                .lines()
+                .count(),
+            2
+        );
+        let all = format_nmea_with(Talker::default(), &r, true);
+        assert_eq!(all.lines().count(), 3);
+        assert!(all
+            .lines()
+            .nth(2)
+            .is_some_and(|l| l.starts_with("$PTNTHTM,")));
+    }
+
     #[test]
     fn every_sentence_over_a_sweep_is_valid() {
         for i in 0..3600 {
@@ -264,6 +365,18 @@ mod tests {
             for s in format_nmea(Talker::default(), &r).split_inclusive("\r\n") {
                 check_sentence(s);
             }
+            // HDT is HDG's heading plus its variation as written.
+            let text = format_nmea(Talker::default(), &r);
+            let f: Vec<&str> = text.split([',', '*']).collect();
+            let (hdg, var, ew, hdt): (f64, f64, &str, f64) = (
+                f[1].parse().unwrap_or(f64::NAN),
+                f[4].parse().unwrap_or(f64::NAN),
+                f[5],
+                f[7].parse().unwrap_or(f64::NAN),
+            );
+            let sum = (hdg + if ew == "W" { -var } else { var }).rem_euclid(360.0);
+            let diff = (sum - hdt).abs();
+            assert!(diff < 0.01 || (diff - 360.0).abs() < 0.01, "{text}");
         }
     }
 }

@@ -18,7 +18,7 @@ use tokio_util::task::TaskTracker;
 use super::decimate::Decimator;
 use super::heading::HeadingOutput;
 use super::json::format_json_line;
-use super::nmea::{format_nmea, Talker};
+use super::nmea::{format_nmea_with, Talker};
 use super::unix_socket::{self, SocketFile};
 use super::ServeError;
 use crate::repeat_log::{Occurrence, RateLimitedLog};
@@ -251,6 +251,8 @@ impl OutputsView {
 #[derive(Debug)]
 pub struct Outputs {
     talker: Talker,
+    /// `output.nmea_ptnthtm`: `$PTNTHTM` (attitude for gpsd) after HDG and HDT.
+    ptnthtm: bool,
     /// `output.nmea_rate_hz` and `output.json_rate_hz`, by device time.
     nmea_rate: Mutex<Decimator>,
     json_rate: Mutex<Decimator>,
@@ -350,6 +352,7 @@ impl Outputs {
 
         Ok(Self {
             talker,
+            ptnthtm: cfg.nmea_ptnthtm,
             nmea_rate: Mutex::new(Decimator::new(Some(cfg.nmea_rate_hz))),
             json_rate: Mutex::new(Decimator::new(cfg.json_rate_hz)),
             nmea,
@@ -376,7 +379,7 @@ impl Outputs {
             .as_ref()
             .filter(|tx| nmea_due && tx.receiver_count() > 0)
         {
-            let sentences = format_nmea(self.talker, report);
+            let sentences = format_nmea_with(self.talker, report, self.ptnthtm);
             if !sentences.is_empty() {
                 // An error only means that every receiver went away meanwhile.
                 let _ = tx.send((Arc::from(sentences), report.received));

@@ -64,6 +64,7 @@ fn config() -> OutputConfig {
         client_buffer_bytes: 65_536,
         // Every report of these tests (100 Hz of device time) goes out; the rate has its own test.
         nmea_rate_hz: 1000.0,
+        nmea_ptnthtm: false,
         json_rate_hz: None,
     }
 }
