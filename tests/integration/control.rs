@@ -268,3 +268,62 @@ fn the_control_socket_falls_back_by_hand_and_status_finds_it() {
         assert!(!want.exists(), "{} is removed at shutdown", want.display());
     }
 }
+
+/// Issue 21 item 10: the module calibrated elsewhere (`--calibrate --output-dir` another directory), the
+/// service's state directory without its record: health is judged from the configured place. With
+/// `location.field_ut` and no position the dip is learnt from the first static poses, and the log says so;
+/// the calibration's health is then judged (ok here), not "cannot be judged".
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_is_judged_from_the_configured_place_without_the_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 9, 10.0).await;
+    crate::service::calibrate_module(&sim, dir.path()).await;
+    let socket = dir.path().join("control.sock");
+    let mut config = Config::default();
+    config.device.port = Some(sim.handle.device_path());
+    config.output.nmea_tcp = None;
+    config.location.field_ut = Some(sim.scenario.truth_module().environment.field_ut);
+    config.service.state_dir = dir.path().join("state");
+    config.service.control_socket = Some(socket.clone());
+    let spec = TransportSpec::Serial {
+        path: sim.handle.device_path(),
+        baud: 115_200,
+    };
+    let shutdown = CancellationToken::new();
+    let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
+    let mut seen = Vec::new();
+    let doc = loop {
+        let (code, out) = status(&socket, &["--json"]).await;
+        if code == 0 {
+            let doc: serde_json::Value = serde_json::from_str(&out).unwrap();
+            let c = &doc["calibration"];
+            let reason = c["health_reason"].as_str().unwrap_or_default().to_owned();
+            if !seen.contains(&reason) {
+                seen.push(reason.clone());
+            }
+            assert!(
+                !reason.contains("cannot be judged") && !reason.contains("are unknown"),
+                "{doc:#}"
+            );
+            if c["health"] == "ok" {
+                break doc;
+            }
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "health never judged ok; reasons seen: {seen:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    eprintln!("reasons seen: {seen:?}\n{:#}", doc["calibration"]);
+    assert!(
+        seen.iter()
+            .any(|r| r.contains("learning the dip from the first")),
+        "{seen:?}"
+    );
+    shutdown.cancel();
+    service.await.unwrap().unwrap();
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}
