@@ -399,6 +399,10 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
 
     c.ranges(&config.service);
     c.abs_path("service.state_dir", &config.service.state_dir);
+    let t = &config.telemetry.topic_id;
+    if t.contains(['/', '+', '#']) || t.chars().any(char::is_control) {
+        c.expected("telemetry.topic_id", format!("{t:?}"));
+    }
     if let Some(path) = &config.service.control_socket {
         if !path.is_absolute() || path.as_os_str().len() > MAX_UNIX_PATH {
             c.expected(

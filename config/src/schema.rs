@@ -421,6 +421,10 @@ section! {
         mqtt: String = String::new(), Rule::Text("an \"mqtt://host:port\" or \"mqtts://host:port\" broker URL such as \"mqtt://127.0.0.1:1883\", or \"\" to disable");
         /// Seconds between `health` messages (status and calibration are sent when they change).
         interval_s: u64 = 60, Rule::Int { min: 1, max: 86_400 };
+        /// The topics' name, `compassd/<topic_id>/…`; `""`: the module's serial once it answered, and
+        /// `host-<hostname>` until then (so a service without its module is seen too). Give each one its own
+        /// when several share a serial (simulators).
+        topic_id: String = String::new(), Rule::Text("a topic level without '/', '+' or '#' such as \"van-12\", or \"\" for the module's serial");
         /// PEM file of the certificate authorities trusted for `mqtts://`; unset, the Mozilla roots.
         #[serde(with = "opt_path")]
         ca_file: Option<PathBuf> = None, Rule::Text("an absolute path of a PEM file, or \"\" for the built-in roots");

@@ -890,6 +890,8 @@ impl Session<'_> {
                     .temperature
                     .as_ref()
                     .map(crate::status_board::describe_temperature_model),
+                field_residual_pct: None,
+                dip_deviation_deg: None,
             });
         });
     }
@@ -1132,6 +1134,16 @@ impl Session<'_> {
                         }
                     }
                     if pushed.is_some() {
+                        // The latest judged pose's residuals, for telemetry and `compassd status`.
+                        if let Some((field_pct, dip_dev)) = health.last {
+                            let round = |v: f64| (v * 100.0).round() / 100.0;
+                            self.board.update(|s| {
+                                if let Some(b) = s.calibration.as_mut() {
+                                    b.field_residual_pct = Some(round(field_pct));
+                                    b.dip_deviation_deg = Some(round(dip_dev));
+                                }
+                            });
+                        }
                         if health.state != was {
                             self.health_status(cal.as_ref(), &health);
                         }

@@ -55,6 +55,10 @@ pub(crate) struct CalibrationState {
     pub temperature_c: Option<f64>,
     /// What the temperature model knows ([`describe_temperature_model`]); `None` without a model.
     pub temperature_model: Option<String>,
+    /// The latest judged static pose: |field| against the reference, %, to 0.01 (`None` until judged).
+    pub field_residual_pct: Option<f64>,
+    /// The latest judged static pose: dip against the reference, degrees, to 0.01.
+    pub dip_deviation_deg: Option<f64>,
 }
 
 /// What a temperature model knows, for STATUS and the status outputs: how many of its 12 coefficients were
@@ -335,6 +339,8 @@ mod tests {
                 temperature_extrapolated: None,
                 temperature_c: None,
                 temperature_model: None,
+                field_residual_pct: None,
+                dip_deviation_deg: None,
             })
         });
         assert_eq!(
@@ -397,6 +403,8 @@ mod tests {
                 temperature_extrapolated: None,
                 temperature_c: None,
                 temperature_model: None,
+                field_residual_pct: None,
+                dip_deviation_deg: None,
             })
         });
         let mut changes = board.subscribe();

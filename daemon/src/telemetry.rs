@@ -2,15 +2,18 @@
 //! (`[telemetry] mqtt = "mqtt://host:port"`), so a fleet's compasses can be watched in one place through a
 //! broker the operator already runs.
 //!
-//! Topics, under `compassd/<module serial>/` (the serial as the module's DEVICE_INFO gave it; nothing is
-//! published before a module has answered):
+//! Topics, under `compassd/<id>/`: `telemetry.topic_id`, else the module's serial as its DEVICE_INFO gave it,
+//! and `host-<hostname>` while no module has answered (that retained status is cleared when the module's
+//! topics take over). Every message carries `time_utc` (RFC 3339); `health` is published only while the
+//! broker is connected, so none queues up through an outage to arrive stale.
 //! - `status` (retained, QoS 1): `{"state":"online", ...}` at connect and on every change of the service's
 //!   status; `{"state":"offline"}` at shutdown, and as the broker-held last will when the process dies.
 //!   Its `calibration` says, when the calibration in force has a temperature model, who applies it
 //!   (`temperature_applied_by`: `module` or `host`), whether the module's temperature is outside the
 //!   model's range (`temperature_extrapolated`) and that temperature (`temperature_c`, °C, to the whole
 //!   degree); both `null` until the first heading.
-//! - `health` (QoS 0), every `telemetry.interval_s`: calibration health, link, serving, latency.
+//! - `health` (QoS 0), every `telemetry.interval_s`: calibration health and why, the latest pose's field
+//!   residual (`field_residual_pct`) and dip deviation (`dip_deviation_deg`), link, serving.
 //! - `calibration` (QoS 1): the calibration serving heading, each time it changes (the history, as it goes),
 //!   with the deviation summary of its installation layer when the state directory holds its file.
 //!
@@ -82,6 +85,7 @@ fn deviation_summary(s: &crate::status_board::ServiceStatus) -> serde_json::Valu
 fn status_payload(s: &ServiceStatus) -> String {
     serde_json::json!({
         "state": "online",
+        "time_utc": now_utc(),
         "status": s.text(),
         "serving": s.serving(),
         "link": s.link,
@@ -95,8 +99,15 @@ fn status_payload(s: &ServiceStatus) -> String {
 
 /// The `health` payload.
 fn health_payload(s: &ServiceStatus) -> String {
+    let c = s.calibration.as_ref();
     serde_json::json!({
-        "health": s.calibration.as_ref().map(|c| c.health),
+        "time_utc": now_utc(),
+        "health": c.map(|c| c.health),
+        "health_reason": c.and_then(|c| c.health_reason.clone()),
+        // The latest judged pose's residuals: |field| against the reference, %; dip against it, degrees.
+        "field_residual_pct": c.and_then(|c| c.field_residual_pct),
+        "dip_deviation_deg": c.and_then(|c| c.dip_deviation_deg),
+        "true_heading_warning": s.true_heading_warning,
         "calibration_id": s.calibration.as_ref().and_then(|c| c.id.clone()),
         "serving": s.serving(),
         "link": s.link,
@@ -178,19 +189,36 @@ pub(crate) fn start(
     })))
 }
 
+/// The topics' name: `telemetry.topic_id`, else the module's serial, else (no module yet) `host-<hostname>`.
+fn topic_id(cfg: &TelemetryConfig, s: &ServiceStatus) -> String {
+    if !cfg.topic_id.is_empty() {
+        return cfg.topic_id.clone();
+    }
+    match &s.module {
+        Some(m) => m.serial.clone(),
+        None => {
+            let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+            let host: String = host
+                .trim()
+                .chars()
+                .map(|c| {
+                    if c.is_ascii_alphanumeric() || c == '-' || c == '.' {
+                        c
+                    } else {
+                        '_'
+                    }
+                })
+                .collect();
+            format!("host-{}", if host.is_empty() { "unknown" } else { &host })
+        }
+    }
+}
+
 async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: CancellationToken) {
     let mut changes = board.subscribe();
     let every = Duration::from_secs(cfg.interval_s.max(1));
-    // Nothing is published before a module has said who it is: the topics are named after it.
-    let mut serial = loop {
-        if let Some(m) = board.get().module {
-            break m.serial;
-        }
-        tokio::select! {
-            () = token.cancelled() => return,
-            r = changes.changed() => if r.is_err() { return },
-        }
-    };
+    // Published from the start, with or without a module: under the module's serial once it answered.
+    let mut serial = topic_id(&cfg, &board.get());
     loop {
         let opts = match options(&url, &cfg, &serial) {
             Ok(o) => o,
@@ -203,11 +231,13 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
         // The event loop in a task of its own, polled and nothing else: a poll dropped half-way (as a
         // `select!` with other branches would) drops the connection, and the broker publishes the last will.
         let (connected_tx, mut connected) = tokio::sync::mpsc::unbounded_channel();
+        let online = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let poller = tokio::spawn(poll_broker(
             events,
             cfg.mqtt.clone(),
             topic(&serial, "#"),
             connected_tx,
+            online.clone(),
         ));
         let mut tick = tokio::time::interval(every);
         let mut last_calibration = None;
@@ -227,15 +257,17 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
                         break None;
                     }
                     let s = board.get();
-                    if let Some(m) = s.module.as_ref().filter(|m| m.serial != serial) {
-                        // Another module: its own topics and last will.
-                        break Some(m.serial.clone());
+                    let id = topic_id(&cfg, &s);
+                    if s.module.is_some() && id != serial {
+                        // A module answered, or another one: its own topics and last will.
+                        break Some(id);
                     }
                     publish("status", QoS::AtLeastOnce, true, status_payload(&s));
                     let cal = s.calibration.as_ref().map(|c| (c.id.clone(), c.applied_by));
                     if cal.is_some() && cal != last_calibration {
                         last_calibration = cal;
                         publish("calibration", QoS::AtLeastOnce, false, serde_json::json!({
+                            "time_utc": now_utc(),
                             "calibration": s.calibration,
                             "state_dir": s.state_dir,
                             "deviation": deviation_summary(&s),
@@ -243,12 +275,21 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
                     }
                 }
                 _ = tick.tick() => {
-                    publish("health", QoS::AtMostOnce, false, health_payload(&board.get()));
+                    // Only while connected: health queued through an outage would arrive in a stale burst.
+                    if online.load(std::sync::atomic::Ordering::Relaxed) {
+                        publish("health", QoS::AtMostOnce, false, health_payload(&board.get()));
+                    }
                 }
             }
         };
-        // Offline, retained, then a clean disconnect: given a second to get out.
-        publish("status", QoS::AtLeastOnce, true, OFFLINE.to_owned());
+        match &next {
+            // The host's name gives way to the module's: its retained status is cleared, not left "offline".
+            Some(_) if serial.starts_with("host-") && cfg.topic_id.is_empty() => {
+                publish("status", QoS::AtLeastOnce, true, String::new());
+            }
+            // Offline, retained, then a clean disconnect: given a second to get out.
+            _ => publish("status", QoS::AtLeastOnce, true, OFFLINE.to_owned()),
+        }
         let _ = client.try_disconnect();
         let mut poller = poller;
         if tokio::time::timeout(Duration::from_secs(1), &mut poller)
@@ -264,6 +305,13 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
     }
 }
 
+/// Now, UTC, RFC 3339 (`2026-12-18T23:45:00.123Z`): every message says when it was made.
+fn now_utc() -> String {
+    time::OffsetDateTime::now_utc()
+        .format(&time::format_description::well_known::Rfc3339)
+        .unwrap_or_default()
+}
+
 /// Polls the broker connection until the DISCONNECT is out; reports each CONNACK. rumqttc reconnects at the
 /// next poll after an error.
 async fn poll_broker(
@@ -271,6 +319,7 @@ async fn poll_broker(
     broker: String,
     topics: String,
     connected: tokio::sync::mpsc::UnboundedSender<()>,
+    online: Arc<std::sync::atomic::AtomicBool>,
 ) {
     let mut failures = RateLimitedLog::new();
     loop {
@@ -278,11 +327,13 @@ async fn poll_broker(
             Ok(Event::Incoming(Packet::ConnAck(_))) => {
                 let lost = failures.reset();
                 tracing::info!(%broker, %topics, failures_not_logged = lost, "telemetry connected");
+                online.store(true, std::sync::atomic::Ordering::Relaxed);
                 let _ = connected.send(());
             }
             Ok(Event::Outgoing(rumqttc::Outgoing::Disconnect)) => return,
             Ok(_) => {}
             Err(e) => {
+                online.store(false, std::sync::atomic::Ordering::Relaxed);
                 match failures.hit(std::time::Instant::now()) {
                     Occurrence::First => {
                         tracing::warn!(%broker, error = %e, "telemetry: broker not reachable; retrying")
@@ -337,6 +388,8 @@ mod tests {
                     temperature_extrapolated: None,
                     temperature_c: None,
                     temperature_model: None,
+                    field_residual_pct: None,
+                    dip_deviation_deg: None,
                 });
             });
             deviation_summary(&board.get())

@@ -481,3 +481,120 @@ async fn the_retained_status_says_the_host_applies_the_temperature_model_and_60_
 async fn the_retained_status_says_the_module_applies_the_temperature_model_and_60_c_extrapolates() {
     the_retained_status_says_who_applies_the_temperature_model(2, "module").await;
 }
+
+/// Issue 21 item 8, MQTT for a fleet: a service whose module is absent publishes its status anyway (under
+/// `host-<hostname>`, or `telemetry.topic_id` when given, as for simulators sharing a serial), every message
+/// carries `time_utc`, health carries the measured residuals' keys, and after a broker outage no stale
+/// health messages arrive in a burst (none is queued while the broker is away).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage() {
+    let _one = ONE_BROKER.lock().await;
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let conf = dir.path().join("mosquitto.conf");
+    std::fs::write(
+        &conf,
+        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
+    )
+    .unwrap();
+    let broker = start_mosquitto(&conf, &[port]);
+    let (_sub, mut events) = subscriber(port, "fleet").await;
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap();
+    // Without a module, without a topic id: the host's name.
+    let config = write_config(
+        dir.path(),
+        &format!("[telemetry]\nmqtt = \"mqtt://127.0.0.1:{port}\"\ninterval_s = 1\n"),
+    );
+    let mut child = Killed(
+        Command::new(compassd_bin())
+            .arg("run")
+            .arg("--config")
+            .arg(&config)
+            .arg("--port")
+            .arg(dir.path().join("compass0"))
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let id = format!("host-{}", host.trim());
+    let (status, _) = next_on(&mut events, &format!("compassd/{id}/status")).await;
+    let v: serde_json::Value = serde_json::from_str(&status).unwrap();
+    assert_eq!(v["state"], "online", "{status}");
+    assert!(v["module"].is_null(), "{status}");
+    assert!(
+        v["status"]
+            .as_str()
+            .unwrap()
+            .starts_with("waiting for the module"),
+        "{status}"
+    );
+    assert!(
+        v["time_utc"].as_str().is_some_and(|t| t.ends_with('Z')),
+        "{status}"
+    );
+    let (health, _) = next_on(&mut events, &format!("compassd/{id}/health")).await;
+    let h: serde_json::Value = serde_json::from_str(&health).unwrap();
+    for key in [
+        "time_utc",
+        "field_residual_pct",
+        "dip_deviation_deg",
+        "health_reason",
+    ] {
+        assert!(h.get(key).is_some(), "health has no {key}: {health}");
+    }
+    signal(&child.0, "TERM");
+    assert!(wait_exit(&mut child.0, Duration::from_secs(10), "SIGTERM").success());
+
+    // A topic id of its own; then the broker goes away for 5 intervals and comes back.
+    let named = write_config(
+        dir.path(),
+        &format!("[telemetry]\nmqtt = \"mqtt://127.0.0.1:{port}\"\ninterval_s = 1\ntopic_id = \"sim-a\"\n"),
+    );
+    let mut child = Killed(
+        Command::new(compassd_bin())
+            .arg("run")
+            .arg("--config")
+            .arg(&named)
+            .arg("--port")
+            .arg(dir.path().join("compass0"))
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let (status, _) = next_on(&mut events, "compassd/sim-a/status").await;
+    assert!(status.contains("\"online\""), "{status}");
+    let _ = next_on(&mut events, "compassd/sim-a/health").await;
+    drop(broker);
+    drop(events);
+    tokio::time::sleep(Duration::from_secs(5)).await;
+    let broker = start_mosquitto(&conf, &[port]);
+    let (_sub2, mut events) = subscriber(port, "fleet-again").await;
+    // The first health after the outage, then what follows within 0.5 s: no burst of queued ones.
+    let (first, _) = next_on(&mut events, "compassd/sim-a/health").await;
+    let arrived = std::time::Instant::now();
+    let mut burst = 0;
+    while let Ok(Ok(ev)) = tokio::time::timeout(Duration::from_millis(500), events.poll()).await {
+        if let Event::Incoming(Packet::Publish(p)) = ev {
+            burst += usize::from(p.topic == "compassd/sim-a/health");
+        }
+    }
+    let h: serde_json::Value = serde_json::from_str(&first).unwrap();
+    let stamp = h["time_utc"].as_str().unwrap().to_owned();
+    eprintln!(
+        "after the outage: first health {stamp}, {burst} more within 0.5 s (at {:?})",
+        arrived.elapsed()
+    );
+    assert!(
+        burst <= 1,
+        "{burst} health messages in a burst after the outage"
+    );
+    signal(&child.0, "TERM");
+    assert!(wait_exit(&mut child.0, Duration::from_secs(10), "SIGTERM").success());
+    drop(broker);
+}
