@@ -499,6 +499,23 @@ pub fn temperature_summary(
         ),
         ("magnetometer", &t.mag, c.mag.params.scale, 1.0, field_unit),
     ];
+    // One line, not twelve, when no coefficient can be told from these poses (one temperature).
+    let uninformed = |tt: &TriadTemperature| {
+        tt.scale_per_c
+            .iter()
+            .chain(tt.bias_counts_per_c.iter())
+            .all(|co| {
+                co.source == CoefficientSource::Prior && !co.span_needed_c.is_some_and(f64::is_finite)
+            })
+    };
+    if uninformed(&t.accel) && uninformed(&t.mag) {
+        let _ = writeln!(
+            s,
+            "  all 12 tempcos (sensitivity and bias, both sensors) are the prior: these poses carry no \
+             information on them; record over a span of temperatures to fit them"
+        );
+        return s;
+    }
     for (name, tt, scale, unit_factor, unit) in triads {
         let describe =
             |co: &compassd_model::temperature::Coefficient, value: f64, sigma: f64, u: &str| {

@@ -272,10 +272,15 @@ fn service_text(d: &serde_json::Value) -> String {
     if l["samples"].as_u64().unwrap_or(0) == 0 {
         line!("latency       no line sent yet");
     } else {
+        // The percentiles are histogram bucket bounds: never above the largest value measured.
+        let bound = |v: &serde_json::Value| match (v.as_u64(), l["max"].as_u64()) {
+            (Some(p), Some(m)) => p.min(m).to_string(),
+            _ => s(v),
+        };
         line!(
             "latency       p50 ≤ {} µs, p99 ≤ {} µs, max {} µs over {} lines (frame arrival to socket)",
-            s(&l["p50"]),
-            s(&l["p99"]),
+            bound(&l["p50"]),
+            bound(&l["p99"]),
             s(&l["max"]),
             s(&l["samples"])
         );
@@ -406,9 +411,13 @@ pub async fn module_status(
         ),
     }
     if let Some(s) = device_status {
+        // "error None" read as a missing value: say "no error".
+        let error = match s.error {
+            compassd_protocol::DeviceError::None => "no error".to_owned(),
+            e => format!("error {e:?}"),
+        };
         line!(
-            "device        error {:?}, up {} s, {} frames received, {} with bad CRC",
-            s.error,
+            "device        {error}, up {} s, {} frames received, {} with bad CRC",
             s.uptime_s,
             s.rx_frames_ok,
             s.rx_bad_crc
@@ -438,6 +447,22 @@ mod tests {
             .unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(ok, "{why}");
+    }
+
+    /// A percentile is a histogram bucket's upper bound: shown no higher than the largest latency measured
+    /// (it read "p99 ≤ 90 µs, max 80 µs"); the no-true-heading warning gets a line of its own.
+    #[test]
+    fn latency_percentiles_never_exceed_the_maximum() {
+        let d = serde_json::json!({
+            "latency_us": { "samples": 10, "p50": 64, "p99": 90, "max": 80 },
+            "true_heading_warning": "no true heading: …",
+        });
+        let text = service_text(&d);
+        assert!(
+            text.contains("latency       p50 ≤ 64 µs, p99 ≤ 80 µs, max 80 µs over 10 lines"),
+            "{text}"
+        );
+        assert!(text.contains("warning       no true heading: …"), "{text}");
     }
 
     /// The calibration line says who applies the temperature model and when it extrapolates.
