@@ -505,7 +505,8 @@ pub fn temperature_summary(
             .iter()
             .chain(tt.bias_counts_per_c.iter())
             .all(|co| {
-                co.source == CoefficientSource::Prior && !co.span_needed_c.is_some_and(f64::is_finite)
+                co.source == CoefficientSource::Prior
+                    && !co.span_needed_c.is_some_and(f64::is_finite)
             })
     };
     if uninformed(&t.accel) && uninformed(&t.mag) {
