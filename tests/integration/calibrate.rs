@@ -358,7 +358,7 @@ fn swing_adds_the_installation_layer() {
     // three stops give the vertical), so refused, naming the headings still missing.
     let half = std::fs::read_to_string(p("drive.csv")).unwrap();
     let lines: Vec<&str> = half.lines().collect();
-    std::fs::write(p("short.csv"), lines[..lines.len() / 20].join("\n")).unwrap();
+    std::fs::write(p("short.csv"), lines[..lines.len() / 20].join("\n") + "\n").unwrap();
     let err = run(&[
         "swing",
         "--input",

@@ -337,8 +337,13 @@ fn the_readme_flow_has_health_active_and_says_why_when_it_cannot() {
         assert_eq!(last.health, "ok", "{last:?}");
 
         // The calibration not recorded where the service looks: health unknown, and why, in every line.
+        // No place configured either (no field, no position): nothing to judge against. With a place, health
+        // is judged from it (`control::health_is_judged_from_the_configured_place_without_the_record`).
         let mut elsewhere = config;
         elsewhere.service.state_dir = dir.path().join("elsewhere");
+        elsewhere.location.field_ut = None;
+        elsewhere.location.latitude_deg = None;
+        elsewhere.location.longitude_deg = None;
         let lines = serve_for(&sim, elsewhere, 20.0).await;
         for l in &lines {
             assert_eq!(l.health, "unknown", "{l:?}");

@@ -139,6 +139,13 @@ fn broken_csv() -> impl Strategy<Value = (Vec<String>, Vec<Vec<String>>, bool)> 
 /// What the reader must report for these rows (header on line 1, row i on line i + 2).
 fn expected_error(header: &[String], rows: &[Vec<String>]) -> Option<(u64, String)> {
     let mut previous: Option<f64> = None;
+    // The reader's range checks (issue 21): counts of the module's 16 bits or any ADC's 24, |t| ≤ 1e10 s,
+    // −100…200 °C.
+    let limit = if header.iter().any(|c| c == "mx_set") {
+        compassd::csvio::MODULE_COUNT_LIMIT
+    } else {
+        compassd::csvio::WIDE_COUNT_LIMIT
+    };
     for (i, row) in rows.iter().enumerate() {
         let line = i as u64 + 2;
         if row.len() != header.len() {
@@ -148,6 +155,17 @@ fn expected_error(header: &[String], rows: &[Vec<String>]) -> Option<(u64, Strin
         for (j, field) in row.iter().enumerate() {
             match field.trim().parse::<f64>() {
                 Ok(v) if v.is_finite() => {
+                    let name = header[j].as_str();
+                    let in_range = match name {
+                        "t" => v.abs() <= compassd::csvio::MAX_TIME_S,
+                        "temperature_c" => (compassd::csvio::MIN_TEMPERATURE_C
+                            ..=compassd::csvio::MAX_TEMPERATURE_C)
+                            .contains(&v),
+                        _ => v.abs() <= limit,
+                    };
+                    if !in_range {
+                        return Some((line, format!("line {line}, column `{name}`")));
+                    }
                     if j == 0 {
                         t = v;
                     }
