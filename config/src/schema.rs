@@ -355,6 +355,10 @@ section! {
         max_clients: u32 = 16, Rule::Int { min: 1, max: 1024 };
         /// Per-client output buffer in bytes; slower clients are disconnected.
         client_buffer_bytes: usize = 65_536, Rule::Int { min: 1024, max: 16_777_216 };
+        /// Also send `$PTNTHTM` (true heading, pitch, roll, dip, magnetometer status) after HDG and HDT: gpsd
+        /// reads it into its ATT report (pitch and roll, which no HDG/HDT carries). Off by default: Signal K's
+        /// and OpenCPN's handling of the proprietary sentence was not verified.
+        nmea_ptnthtm: bool = false, Rule::Text("true or false");
         /// NMEA sentences per second (decimated from the heading rate by device time): NMEA 0183 listeners
         /// expect a few sentences a second, not the sensor rate.
         nmea_rate_hz: f64 = 10.0, Rule::Float { min: 0.1, max: 1000.0 };
@@ -417,6 +421,10 @@ section! {
         mqtt: String = String::new(), Rule::Text("an \"mqtt://host:port\" or \"mqtts://host:port\" broker URL such as \"mqtt://127.0.0.1:1883\", or \"\" to disable");
         /// Seconds between `health` messages (status and calibration are sent when they change).
         interval_s: u64 = 60, Rule::Int { min: 1, max: 86_400 };
+        /// The topics' name, `compassd/<topic_id>/…`; `""`: the module's serial once it answered, and
+        /// `host-<hostname>` until then (so a service without its module is seen too). Give each one its own
+        /// when several share a serial (simulators).
+        topic_id: String = String::new(), Rule::Text("a topic level without '/', '+' or '#' such as \"van-12\", or \"\" for the module's serial");
         /// PEM file of the certificate authorities trusted for `mqtts://`; unset, the Mozilla roots.
         #[serde(with = "opt_path")]
         ca_file: Option<PathBuf> = None, Rule::Text("an absolute path of a PEM file, or \"\" for the built-in roots");

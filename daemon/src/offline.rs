@@ -81,6 +81,9 @@ pub enum OfflineError {
     /// A bad GNSS recording.
     #[error(transparent)]
     Gnss(#[from] crate::gnss_csv::GnssCsvError),
+    /// The calibration was refused, with what to do next (too few poses, and the orientation missing).
+    #[error("{0}")]
+    Refused(String),
 }
 
 fn file_err<'a>(
@@ -209,13 +212,19 @@ pub fn calibrate_recording_with(
         // Add the orientation still missing when the detector can tell.
         match (&e, next) {
             (CalibrationError::TooFewPoses { .. }, Some(o)) => {
-                OfflineError::Usage(format!("{e}; next: {}", o.instruction()))
+                OfflineError::Refused(format!("{e}; next: {}", o.instruction()))
             }
             _ => OfflineError::Calibration(e),
         }
     })?;
     let file = CalibrationFile::stamped(&outcome.calibration, refs.conditions)
-        .ok_or_else(|| OfflineError::Usage("the calibration is singular".into()))?;
+        .ok_or_else(|| {
+            OfflineError::Refused(
+                "the calibration is singular (its matrices cannot be inverted); record again, turning the module \
+                 through many different orientations"
+                    .into(),
+            )
+        })?;
     Ok(CalibrateOutcome {
         file,
         calibration: outcome.calibration,
@@ -497,6 +506,24 @@ pub fn temperature_summary(
         ),
         ("magnetometer", &t.mag, c.mag.params.scale, 1.0, field_unit),
     ];
+    // One line, not twelve, when no coefficient can be told from these poses (one temperature).
+    let uninformed = |tt: &TriadTemperature| {
+        tt.scale_per_c
+            .iter()
+            .chain(tt.bias_counts_per_c.iter())
+            .all(|co| {
+                co.source == CoefficientSource::Prior
+                    && !co.span_needed_c.is_some_and(f64::is_finite)
+            })
+    };
+    if uninformed(&t.accel) && uninformed(&t.mag) {
+        let _ = writeln!(
+            s,
+            "  all 12 tempcos (sensitivity and bias, both sensors) are the prior: these poses carry no \
+             information on them; record over a span of temperatures to fit them"
+        );
+        return s;
+    }
     for (name, tt, scale, unit_factor, unit) in triads {
         let describe =
             |co: &compassd_model::temperature::Coefficient, value: f64, sigma: f64, u: &str| {

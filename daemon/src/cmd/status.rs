@@ -70,10 +70,21 @@ const SAMPLE_FLAGS: [(SampleStatus, &str); 7] = [
 pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
     let (config, _) = load_config(&a.device)?;
     if !a.ask_module {
+        // Looked for where the service puts it (see `serve::control::socket_candidates`).
+        let candidates = crate::serve::control::socket_candidates(
+            config.service.control_socket.as_deref(),
+            &config.service.state_dir,
+        );
         let path = a
             .socket
             .clone()
-            .or(config.service.control_socket.clone())
+            .or_else(|| {
+                candidates
+                    .iter()
+                    .find(|p| p.exists())
+                    .or(candidates.first())
+                    .cloned()
+            })
             .ok_or(ServiceStatusError::Disabled)?;
         let doc = ask_service(&path).await?;
         let text = if a.json {
@@ -184,6 +195,9 @@ fn service_text(d: &serde_json::Value) -> String {
         s(&svc["version"])
     );
     line!("status        {}", s(&svc["status"]));
+    if let Some(w) = d["true_heading_warning"].as_str() {
+        line!("warning       {w}");
+    }
     line!("device        {}: link {}", s(&d["device"]), s(&d["link"]));
     let m = &d["module"];
     if m.is_null() {
@@ -258,10 +272,15 @@ fn service_text(d: &serde_json::Value) -> String {
     if l["samples"].as_u64().unwrap_or(0) == 0 {
         line!("latency       no line sent yet");
     } else {
+        // The percentiles are histogram bucket bounds: never above the largest value measured.
+        let bound = |v: &serde_json::Value| match (v.as_u64(), l["max"].as_u64()) {
+            (Some(p), Some(m)) => p.min(m).to_string(),
+            _ => s(v),
+        };
         line!(
             "latency       p50 ≤ {} µs, p99 ≤ {} µs, max {} µs over {} lines (frame arrival to socket)",
-            s(&l["p50"]),
-            s(&l["p99"]),
+            bound(&l["p50"]),
+            bound(&l["p99"]),
             s(&l["max"]),
             s(&l["samples"])
         );
@@ -392,9 +411,13 @@ pub async fn module_status(
         ),
     }
     if let Some(s) = device_status {
+        // "error None" read as a missing value: say "no error".
+        let error = match s.error {
+            compassd_protocol::DeviceError::None => "no error".to_owned(),
+            e => format!("error {e:?}"),
+        };
         line!(
-            "device        error {:?}, up {} s, {} frames received, {} with bad CRC",
-            s.error,
+            "device        {error}, up {} s, {} frames received, {} with bad CRC",
             s.uptime_s,
             s.rx_frames_ok,
             s.rx_bad_crc
@@ -424,6 +447,22 @@ mod tests {
             .unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(ok, "{why}");
+    }
+
+    /// A percentile is a histogram bucket's upper bound: shown no higher than the largest latency measured
+    /// (it read "p99 ≤ 90 µs, max 80 µs"); the no-true-heading warning gets a line of its own.
+    #[test]
+    fn latency_percentiles_never_exceed_the_maximum() {
+        let d = serde_json::json!({
+            "latency_us": { "samples": 10, "p50": 64, "p99": 90, "max": 80 },
+            "true_heading_warning": "no true heading: …",
+        });
+        let text = service_text(&d);
+        assert!(
+            text.contains("latency       p50 ≤ 64 µs, p99 ≤ 80 µs, max 80 µs over 10 lines"),
+            "{text}"
+        );
+        assert!(text.contains("warning       no true heading: …"), "{text}");
     }
 
     /// The calibration line says who applies the temperature model and when it extrapolates.
