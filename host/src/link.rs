@@ -277,6 +277,7 @@ pub struct DeviceLink {
     closed: Arc<Mutex<Option<String>>>,
     timeout: Duration,
     attempts: u32,
+    handshake_attempts: u32,
     driver: Option<tokio::task::JoinHandle<()>>,
 }
 
@@ -300,8 +301,9 @@ impl Drop for DeviceLink {
 pub const EVENT_CAPACITY: usize = 1024;
 
 impl DeviceLink {
-    /// Starts the driver task on `io`, with `timeout` per reply and 3 attempts per command (10 per step of a
-    /// write-back); returns the link and the stream of events.
+    /// Starts the driver task on `io`, with `timeout` per reply and 3 attempts per command (10 for the
+    /// handshake, the STATUS request and per step of a write-back); returns the link and the stream of
+    /// events.
     pub fn new(io: BoxedTransport, timeout: Duration) -> (Self, EventReceiver) {
         let config = ClientConfig {
             reply_timeout: timeout,
@@ -330,6 +332,7 @@ impl DeviceLink {
                 closed,
                 timeout,
                 attempts: config.attempts,
+                handshake_attempts: config.write_back_attempts,
                 driver: Some(driver),
             },
             events,
@@ -549,9 +552,31 @@ impl DeviceLink {
             .map_err(|e| self.request_error(what, e))
     }
 
-    /// Attempts per command (each waits the reply timeout).
+    /// Attempts per command (each waits the reply timeout); the handshake (DEVICE_INFO) and the STATUS
+    /// request get [`DeviceLink::handshake_attempts`].
     pub fn attempts(&self) -> u32 {
         self.attempts
+    }
+
+    /// Attempts for DEVICE_INFO and STATUS requests, and per step of a write-back (10).
+    pub fn handshake_attempts(&self) -> u32 {
+        self.handshake_attempts
+    }
+
+    /// The module's STATUS now (`docs/protocol.md` 4.13): asked for with a STATUS_REQUEST, which a 1.2 module
+    /// answers. `Ok(None)` from a 1.0 or 1.1 module, which does not know the request (NAK
+    /// `UNKNOWN_MESSAGE`): its STATUS comes only every 10 s and when its error changes.
+    pub async fn status(&mut self) -> Result<Option<Status>, LinkError> {
+        let what = "the STATUS request";
+        match self.request(what, Message::StatusRequest).await {
+            Ok(Message::Status(s)) => Ok(Some(s)),
+            Ok(other) => Err(Self::unexpected(what, &other)),
+            Err(LinkError::Nak {
+                code: ErrorCode::UnknownMessage,
+                ..
+            }) => Ok(None),
+            Err(e) => Err(e),
+        }
     }
 }
 
@@ -812,9 +837,16 @@ mod tests {
     #[tokio::test]
     async fn silence_is_a_timeout_after_retries() {
         let (mut link, _ev) = scripted(|_, _| None);
-        let e = link.device_info().await.unwrap_err();
+        let e = link
+            .param_get(ParamId(3), ParamBank::Staged)
+            .await
+            .unwrap_err();
         assert!(matches!(e, LinkError::Timeout { attempts: 3, .. }), "{e}");
         assert!(e.to_string().contains("did not answer"));
+        // The handshake has the write-back's patience (issue 22).
+        let e = link.device_info().await.unwrap_err();
+        assert!(matches!(e, LinkError::Timeout { attempts: 10, .. }), "{e}");
+        assert_eq!(link.handshake_attempts(), 10);
     }
 
     #[tokio::test]

@@ -119,7 +119,10 @@ fn unknown_text(r: UnknownReason) -> String {
             crc,
             calibration_id,
         } => format!(
-            "the module holds an image that is neither the new one nor the previous one (CRC-32C {crc:08x}, calibration id {calibration_id:08x})"
+            "the module holds an image that is neither the new one nor the previous one (read twice: CRC-32C {crc:08x}, calibration id {calibration_id:08x})"
+        ),
+        UnknownReason::Unsettled { passes } => format!(
+            "{passes} readings of the committed parameters contradicted each other or what the module had said: the link passes old answers for new ones (a buffering radio or USB-serial bridge?); connect the module directly"
         ),
     }
 }

@@ -15,12 +15,17 @@
 //! One command is outstanding at a time, as the protocol expects. ACK and NAK
 //! echo the command's type and sequence and are matched exactly (against
 //! every sequence number the command was sent with, since a late reply to
-//! an earlier attempt of an idempotent command is as good as the last one);
-//! DEVICE_INFO, PARAM_VALUE (by id and bank) and COMMIT_DONE carry no
-//! sequence and are matched by kind. This is sound because a serial link
-//! delivers the device's replies in the order it sent them, and the device
-//! answers commands in order: a stale reply always arrives before the reply
-//! to any later command, and it is ignored or equivalent.
+//! an earlier attempt of an idempotent command is as good as the last one).
+//! A 1.2 module names the request in every reply (header flag `REPLY`, the
+//! header's sequence is the request's, `docs/protocol.md` 3.1): such a reply
+//! is matched by that sequence too, and a reply from it that names no request
+//! of the command in flight is discarded. A 1.0 or 1.1 module's DEVICE_INFO,
+//! PARAM_VALUE (by id and bank) and COMMIT_DONE carry no sequence and are
+//! matched by kind; since a link that buffers and replays (a radio, a
+//! USB-serial bridge) can then pass an old answer for a new one, the
+//! write-back treats every answer from such a module that contradicts what it
+//! already knows as doubt and reads again, up to a bound, before it claims
+//! anything (below).
 //!
 //! # Write-back: truth after doubt
 //!
@@ -38,6 +43,17 @@
 //!   concludes from what it read: the new image, the baseline, or neither;
 //! * if the module stops answering, [`WriteOutcome::Unknown`]. It never
 //!   reports the previous calibration without having read it.
+//!
+//! A reading of the committed bank is believed only when nothing contradicts
+//! it (`docs/protocol.md` 5.5.1): every reading that is neither image is read
+//! again and reported only when a second reading agrees; a reading of the
+//! previous image after COMMIT_DONE OK named the new CRC likewise. From a 1.0
+//! or 1.1 module (replies matched by kind) a reading is believed only after a
+//! command answered by sequence (PARAM_DISCARD's ACK) proves every earlier
+//! reply has arrived, and none of those late replies disagreed with a value
+//! the reading took; the previous image then needs two agreeing readings.
+//! After [`MAX_READ_PASSES`] readings without a believable one the outcome is
+//! [`UnknownReason::Unsettled`].
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -149,6 +165,10 @@ pub enum WriteFailure {
 pub enum UnknownReason {
     /// The module stopped answering before its committed image could be read.
     NoAnswer { step: Step },
+    /// Every reading of the committed bank (`passes` of them) was contradicted
+    /// by another answer, or disagreed with the reading before it: the link
+    /// passes old answers for new ones (`docs/protocol.md` 5.5.1).
+    Unsettled { passes: u32 },
     /// The committed bank holds an image that is neither the new one nor the
     /// one read before the write (another host wrote it, or the baseline
     /// could not be read).
@@ -216,9 +236,15 @@ struct Exchange {
 }
 
 enum Outcome {
-    Reply(Message),
+    /// The reply, and whether it named the request (a 1.2 reply).
+    Reply(Message, bool),
     Failed(RequestError),
 }
+
+/// Readings of the committed bank a write-back makes, before and after the
+/// commit each, before it gives up on a link whose answers keep
+/// contradicting each other.
+pub const MAX_READ_PASSES: u32 = 4;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Phase {
@@ -228,6 +254,10 @@ enum Phase {
     VerifyStaged(u16),
     Commit,
     ReadBack(u16),
+    /// After a reading matched by kind (1.0, 1.1): PARAM_DISCARD, whose ACK
+    /// (matched by sequence) proves every earlier reply has arrived, so a late
+    /// genuine reply can contradict the reading before it is believed.
+    Settle,
     DoubtDiscard,
     DoubtRead(u16),
 }
@@ -241,6 +271,20 @@ struct WriteBack {
     read: Vec<u32>,
     phase: Phase,
     failure: Option<WriteFailure>,
+    /// The committed-bank values this reading took, by id: a later answer
+    /// for the same id that differs contradicts the reading (1.0, 1.1).
+    seen: Vec<Option<u32>>,
+    /// A late answer contradicted this reading.
+    contradicted: bool,
+    /// Every reply of this reading named its request (1.2).
+    pass_named: bool,
+    /// COMMIT_DONE OK named the new image's CRC.
+    commit_confirmed: bool,
+    /// The CRC of the last uncontradicted reading after the commit.
+    last_pass: Option<u32>,
+    /// Readings of the baseline, and readings after the commit, so far.
+    baseline_passes: u32,
+    passes: u32,
 }
 
 #[derive(Debug, Clone)]
@@ -257,6 +301,11 @@ enum Job {
 #[derive(Debug)]
 pub struct Client {
     config: ClientConfig,
+    /// The protocol version the module's DEVICE_INFO reported.
+    peer_version: Option<Version>,
+    /// The module names the request in its replies (1.2): learnt from its
+    /// DEVICE_INFO or from any reply that does.
+    peer_names_requests: bool,
     decoder: Decoder,
     seq: u16,
     next_id: u64,
@@ -276,6 +325,8 @@ impl Client {
     pub fn new(config: ClientConfig) -> Self {
         Self {
             config,
+            peer_version: None,
+            peer_names_requests: false,
             decoder: Decoder::with_idle_timeout(config.idle_timeout),
             seq: 0,
             next_id: 0,
@@ -289,6 +340,18 @@ impl Client {
     /// Counters of the receive side.
     pub fn decoder_stats(&self) -> &DecodeStats {
         self.decoder.stats()
+    }
+
+    /// The protocol version the module reported in its last DEVICE_INFO.
+    pub fn peer_version(&self) -> Option<Version> {
+        self.peer_version
+    }
+
+    /// Whether the module names the request in its replies (protocol 1.2):
+    /// then a reply that names no request in flight is discarded, and
+    /// readings need no confirmation.
+    pub fn peer_names_requests(&self) -> bool {
+        self.peer_names_requests
     }
 
     /// Whether nothing is queued or in flight.
@@ -332,11 +395,18 @@ impl Client {
         let id = self.new_id();
         let wb = WriteBack {
             read: vec![0; slots.len()],
+            seen: vec![None; slots.len()],
             slots,
             new_crc,
             baseline: None,
             phase: Phase::Baseline(0),
             failure: None,
+            contradicted: false,
+            pass_named: true,
+            commit_confirmed: false,
+            last_pass: None,
+            baseline_passes: 0,
+            passes: 0,
         };
         self.queue.push_back((id, Job::WriteBack(Box::new(wb))));
         self.pump(now);
@@ -445,12 +515,21 @@ impl Client {
     }
 
     fn handle_frame(&mut self, frame: Frame, now: Instant) {
-        let Some((id, job, mut x)) = self.active.take() else {
+        // The flag is defined only in 1.2 frames, and the CRC vouches for it.
+        if frame.header.is_reply() {
+            self.peer_names_requests = true;
+        }
+        let Some((id, mut job, mut x)) = self.active.take() else {
             self.events.push_back(Event::Frame(frame));
             return;
         };
-        match classify(&x, &frame.message) {
+        match classify(&x, &frame, self.peer_names_requests) {
             Match::No => {
+                if let (Job::WriteBack(wb), Message::ParamValue(v)) = (&mut job, &frame.message) {
+                    if !frame.header.is_reply() {
+                        wb.observe_unmatched(v.id.0, v.bank, v.value_bits);
+                    }
+                }
                 self.active = Some((id, job, x));
                 self.events.push_back(Event::Frame(frame));
             }
@@ -471,7 +550,12 @@ impl Client {
                 self.finish_exchange(id, job, Outcome::Failed(RequestError::Nak { code }), now);
             }
             Match::Reply => {
-                self.finish_exchange(id, job, Outcome::Reply(frame.message), now);
+                if let Message::DeviceInfo(info) = &frame.message {
+                    self.peer_version = Some(info.protocol_version);
+                    self.peer_names_requests = info.protocol_version.names_requests();
+                }
+                let named = frame.header.is_reply();
+                self.finish_exchange(id, job, Outcome::Reply(frame.message, named), now);
             }
         }
     }
@@ -483,6 +567,12 @@ impl Client {
                 return;
             };
             let (message, attempts) = match &job {
+                // The handshake (and the STATUS request) gets the write-back's
+                // patience: on a noisy link it is the step every session starts
+                // with, and it is idempotent (issue 22).
+                Job::Single(m @ (Message::DeviceInfoRequest | Message::StatusRequest)) => {
+                    (m.clone(), self.config.write_back_attempts)
+                }
                 Job::Single(m) => (m.clone(), self.config.attempts),
                 Job::WriteBack(wb) => (wb.command(), wb.attempts(&self.config)),
                 Job::ReadCommitted(_, next) | Job::ReadCommittedV2(_, next) => {
@@ -528,13 +618,13 @@ impl Client {
         match job {
             Job::Single(_) => {
                 self.events.push_back(match outcome {
-                    Outcome::Reply(message) => Event::Reply { id, message },
+                    Outcome::Reply(message, _) => Event::Reply { id, message },
                     Outcome::Failed(error) => Event::Failed { id, error },
                 });
             }
             Job::ReadCommitted(mut slots, next) => match outcome {
                 Outcome::Failed(error) => self.events.push_back(Event::Failed { id, error }),
-                Outcome::Reply(message) => {
+                Outcome::Reply(message, _) => {
                     if let (Message::ParamValue(v), Some(slot)) =
                         (&message, slots.get_mut(usize::from(next)))
                     {
@@ -556,7 +646,7 @@ impl Client {
             },
             Job::ReadCommittedV2(mut slots, next) => match outcome {
                 Outcome::Failed(error) => self.events.push_back(Event::Failed { id, error }),
-                Outcome::Reply(message) => {
+                Outcome::Reply(message, _) => {
                     if let (Message::ParamValue(v), Some(slot)) =
                         (&message, slots.get_mut(usize::from(next)))
                     {
@@ -600,8 +690,26 @@ enum Match {
     Busy,
 }
 
-/// Whether `reply` answers the command in flight.
-fn classify(x: &Exchange, reply: &Message) -> Match {
+/// Whether `frame` answers the command in flight. `names_requests`: the
+/// module is known to name the request in its replies (1.2).
+fn classify(x: &Exchange, frame: &Frame, names_requests: bool) -> Match {
+    let reply = &frame.message;
+    let named = frame.header.is_reply();
+    if named && !x.seqs.contains(&frame.header.seq) {
+        // A reply to another request (late, duplicated or replayed).
+        return Match::No;
+    }
+    // From a module that names its requests, an unnamed reply is not one (a
+    // corruption the CRC missed at most). DEVICE_INFO is exempt: the
+    // handshake must find whatever module is there now. ACK and NAK carry
+    // the request inside.
+    let carries_its_own = matches!(
+        reply,
+        Message::Ack(_) | Message::Nak(_) | Message::DeviceInfo(_)
+    );
+    if !named && names_requests && !carries_its_own {
+        return Match::No;
+    }
     let msg_type = x.message.msg_type();
     match reply {
         Message::Nak(n) if n.msg_type == msg_type && x.seqs.contains(&n.seq) => {
@@ -624,6 +732,9 @@ fn classify(x: &Exchange, reply: &Message) -> Match {
             _ => Match::No,
         },
         Message::CommitDone(_) if matches!(x.message, Message::ParamCommit(_)) => Match::Reply,
+        // Only a STATUS that names the request answers it: the periodic ones
+        // are stream events.
+        Message::Status(_) if named && matches!(x.message, Message::StatusRequest) => Match::Reply,
         _ => Match::No,
     }
 }
@@ -631,7 +742,10 @@ fn classify(x: &Exchange, reply: &Message) -> Match {
 fn expects_ack(command: &Message) -> bool {
     !matches!(
         command,
-        Message::DeviceInfoRequest | Message::ParamGet(_) | Message::ParamCommit(_)
+        Message::DeviceInfoRequest
+            | Message::ParamGet(_)
+            | Message::ParamCommit(_)
+            | Message::StatusRequest
     )
 }
 
@@ -681,7 +795,7 @@ impl WriteBack {
     /// path, the last chance to learn the truth before saying "unknown".
     fn attempts(&self, config: &ClientConfig) -> u32 {
         match self.phase {
-            Phase::DoubtDiscard | Phase::DoubtRead(_) => {
+            Phase::DoubtDiscard | Phase::DoubtRead(_) | Phase::Settle => {
                 config.write_back_attempts.saturating_mul(2)
             }
             _ => config.write_back_attempts,
@@ -700,7 +814,7 @@ impl WriteBack {
             Phase::Baseline(id) | Phase::ReadBack(id) | Phase::DoubtRead(id) => {
                 get(id, ParamBank::Committed)
             }
-            Phase::Discard | Phase::DoubtDiscard => Message::ParamDiscard,
+            Phase::Discard | Phase::DoubtDiscard | Phase::Settle => Message::ParamDiscard,
             Phase::Stage(id) => Message::ParamSet(ParamSet {
                 id: ParamId(id),
                 value_bits: self.bits(id),
@@ -721,36 +835,85 @@ impl WriteBack {
         None
     }
 
-    fn store_read(&mut self, id: u16, message: &Message) {
+    /// Starts a reading of the committed bank.
+    fn start_pass(&mut self) {
+        self.seen.iter_mut().for_each(|s| *s = None);
+        self.contradicted = false;
+        self.pass_named = true;
+    }
+
+    fn store_read(&mut self, id: u16, message: &Message, named: bool) {
         if let (Message::ParamValue(v), Some(slot)) = (message, self.read.get_mut(usize::from(id)))
         {
             *slot = v.value_bits;
+            if let Some(seen) = self.seen.get_mut(usize::from(id)) {
+                *seen = Some(v.value_bits);
+            }
+        }
+        self.pass_named &= named;
+    }
+
+    /// A committed-bank value that answered nothing in flight (from a module
+    /// that does not name its requests): if this reading took another value
+    /// for the same id, one of the two is old, and the reading is in doubt.
+    fn observe_unmatched(&mut self, id: u16, bank: ParamBank, value_bits: u32) {
+        if bank != ParamBank::Committed {
+            return;
+        }
+        if let Some(Some(took)) = self.seen.get(usize::from(id)) {
+            if *took != value_bits {
+                self.contradicted = true;
+            }
         }
     }
 
-    /// Concludes from the committed bank as read.
-    fn conclude(&self) -> WriteOutcome {
+    /// Ends a reading after the commit: concludes when it is believable,
+    /// else reads again (up to [`MAX_READ_PASSES`]).
+    fn decide(&mut self) -> Option<WriteOutcome> {
+        self.passes += 1;
         let crc = image_crc(&self.read);
         let calibration_id = calibration_id(&self.read);
-        if crc == self.new_crc {
-            return WriteOutcome::NewInForce {
-                crc,
-                calibration_id,
-            };
-        }
-        match self.baseline.as_deref().map(image_crc) {
-            Some(prev) if prev == crc => WriteOutcome::PreviousInForce {
-                crc,
-                calibration_id,
-                why: self.failure.unwrap_or(WriteFailure::Unconfirmed),
-            },
-            _ => WriteOutcome::Unknown {
-                reason: UnknownReason::Neither {
+        if !self.contradicted {
+            if crc == self.new_crc {
+                // Only the module's committed bank ever held the new image's
+                // values, so no old answer can make it up.
+                return Some(WriteOutcome::NewInForce {
                     crc,
                     calibration_id,
-                },
-            },
+                });
+            }
+            let agreed = self.last_pass == Some(crc);
+            let is_baseline = self.baseline.as_deref().map(image_crc) == Some(crc);
+            // The previous image on one reading only when every reply named its
+            // request and nothing said otherwise; else two readings must agree.
+            if is_baseline && (agreed || (self.pass_named && !self.commit_confirmed)) {
+                return Some(WriteOutcome::PreviousInForce {
+                    crc,
+                    calibration_id,
+                    why: self.failure.unwrap_or(WriteFailure::Unconfirmed),
+                });
+            }
+            if !is_baseline && agreed {
+                return Some(WriteOutcome::Unknown {
+                    reason: UnknownReason::Neither {
+                        crc,
+                        calibration_id,
+                    },
+                });
+            }
+            self.last_pass = Some(crc);
+        } else {
+            self.last_pass = None;
         }
+        if self.passes >= MAX_READ_PASSES {
+            return Some(WriteOutcome::Unknown {
+                reason: UnknownReason::Unsettled {
+                    passes: self.passes,
+                },
+            });
+        }
+        self.phase = Phase::DoubtDiscard;
+        None
     }
 
     /// Applies the result of the current phase's command; `Some` when the
@@ -759,12 +922,14 @@ impl WriteBack {
         let last = self.last_id();
         let next = |id: u16| (id < last).then_some(id + 1);
         match (self.phase, outcome) {
-            (Phase::Baseline(id), Outcome::Reply(m)) => {
-                self.store_read(id, &m);
+            (Phase::Baseline(id), Outcome::Reply(m, named)) => {
+                self.store_read(id, &m, named);
                 match next(id) {
                     Some(n) => self.phase = Phase::Baseline(n),
                     None => {
+                        self.baseline_passes += 1;
                         self.baseline = Some(self.read.clone());
+                        // The discard's ACK is also the baseline's settle.
                         self.phase = Phase::Discard;
                     }
                 }
@@ -776,21 +941,38 @@ impl WriteBack {
                     step: Step::Baseline { id },
                 },
             }),
-            (Phase::Discard, Outcome::Reply(_)) => {
+            (Phase::Discard, Outcome::Reply(..)) => {
+                if self.contradicted {
+                    // A late answer disagreed with the baseline: read it again.
+                    if self.baseline_passes >= MAX_READ_PASSES {
+                        return Some(WriteOutcome::Unknown {
+                            reason: UnknownReason::Unsettled {
+                                passes: self.baseline_passes,
+                            },
+                        });
+                    }
+                    self.baseline = None;
+                    self.phase = Phase::Baseline(0);
+                    self.start_pass();
+                    return None;
+                }
                 self.phase = Phase::Stage(0);
                 None
             }
             (Phase::Discard, Outcome::Failed(error)) => {
+                if self.contradicted {
+                    self.baseline = None;
+                }
                 self.doubt(Some(WriteFailure::Discard { error }))
             }
-            (Phase::Stage(id), Outcome::Reply(_)) => {
+            (Phase::Stage(id), Outcome::Reply(..)) => {
                 self.phase = next(id).map_or(Phase::VerifyStaged(0), Phase::Stage);
                 None
             }
             (Phase::Stage(id), Outcome::Failed(error)) => {
                 self.doubt(Some(WriteFailure::Staging { id, error }))
             }
-            (Phase::VerifyStaged(id), Outcome::Reply(m)) => {
+            (Phase::VerifyStaged(id), Outcome::Reply(m, _)) => {
                 let got = match m {
                     Message::ParamValue(v) => v.value_bits,
                     _ => !self.bits(id),
@@ -805,9 +987,11 @@ impl WriteBack {
             (Phase::VerifyStaged(id), Outcome::Failed(error)) => {
                 self.doubt(Some(WriteFailure::Staging { id, error }))
             }
-            (Phase::Commit, Outcome::Reply(Message::CommitDone(done))) => {
+            (Phase::Commit, Outcome::Reply(Message::CommitDone(done), _)) => {
                 if done.status == ErrorCode::Ok && done.stored_crc == self.new_crc {
+                    self.commit_confirmed = true;
                     self.phase = Phase::ReadBack(0);
+                    self.start_pass();
                     None
                 } else if done.status == ErrorCode::Ok {
                     // The module says it holds something else: read what.
@@ -817,12 +1001,12 @@ impl WriteBack {
                     self.doubt(Some(WriteFailure::CommitStatus { status }))
                 }
             }
-            (Phase::Commit, Outcome::Reply(_)) => self.doubt(Some(WriteFailure::Unconfirmed)),
+            (Phase::Commit, Outcome::Reply(..)) => self.doubt(Some(WriteFailure::Unconfirmed)),
             (Phase::Commit, Outcome::Failed(error)) => {
                 self.doubt(Some(WriteFailure::Commit { error }))
             }
-            (Phase::ReadBack(id) | Phase::DoubtRead(id), Outcome::Reply(m)) => {
-                self.store_read(id, &m);
+            (Phase::ReadBack(id) | Phase::DoubtRead(id), Outcome::Reply(m, named)) => {
+                self.store_read(id, &m, named);
                 match next(id) {
                     Some(n) => {
                         self.phase = match self.phase {
@@ -831,13 +1015,25 @@ impl WriteBack {
                         };
                         None
                     }
-                    None => Some(self.conclude()),
+                    None if self.pass_named => self.decide(),
+                    None => {
+                        self.phase = Phase::Settle;
+                        None
+                    }
                 }
+            }
+            (Phase::Settle, Outcome::Reply(..)) => self.decide(),
+            // Without the settle the reading cannot be believed: read again.
+            (Phase::Settle, Outcome::Failed(_)) => {
+                self.passes += 1;
+                self.last_pass = None;
+                self.doubt(Some(WriteFailure::Unconfirmed))
             }
             // A lost read-back after COMMIT_DONE is a doubt like any other.
             (Phase::ReadBack(_), Outcome::Failed(_)) => self.doubt(Some(WriteFailure::Unconfirmed)),
-            (Phase::DoubtDiscard, Outcome::Reply(_)) => {
+            (Phase::DoubtDiscard, Outcome::Reply(..)) => {
                 self.phase = Phase::DoubtRead(0);
+                self.start_pass();
                 None
             }
             (Phase::DoubtDiscard, Outcome::Failed(_)) => Some(WriteOutcome::Unknown {

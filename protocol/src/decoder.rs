@@ -438,9 +438,10 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         );
     }
     let known_minor = header.version.minor() <= Version::CURRENT.minor();
-    if known_minor && header.flags != 0 {
+    let reserved_flags = header.flags & !header.version.defined_header_flags();
+    if known_minor && reserved_flags != 0 {
         stats.reserved_bits += 1;
-        let bits = u16::from(header.flags);
+        let bits = u16::from(reserved_flags);
         let field = "header flags";
         return reject(
             stats,

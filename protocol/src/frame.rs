@@ -5,7 +5,7 @@
 //! 0       2     sync            0xC0 0x4D (not covered by the CRC)
 //! 2       1     version         major << 4 | minor
 //! 3       1     message type
-//! 4       1     flags           reserved in 1.0 and 1.1: send 0 (a receiver rejects them, spec 2.3)
+//! 4       1     flags           1.2: bit 0 REPLY (the sequence is the request's); others reserved, send 0 (spec 2.3)
 //! 5       2     sequence        u16 LE
 //! 7       2     payload length  u16 LE, at most MAX_PAYLOAD_LEN
 //! 9       n     payload
@@ -71,12 +71,27 @@ pub struct Header {
     pub version: Version,
     /// Raw message type code (see [`crate::MessageType`]).
     pub msg_type: u8,
-    /// Flag bits; none are defined in 1.0 and 1.1, so a delivered frame of
-    /// those versions has 0 here. Kept so a newer minor version's bits are
-    /// visible, but this crate attaches no meaning to them.
+    /// Flag bits: 1.2 defines [`Header::REPLY`]; none are defined in 1.0 and
+    /// 1.1, so a delivered frame of those versions has 0 here. A newer minor
+    /// version's bits are kept visible, but this crate attaches no meaning
+    /// to them.
     pub flags: u8,
-    /// Sender's sequence number; replies echo it in ACK/NAK.
+    /// Sender's sequence number; in a 1.2 reply ([`Header::is_reply`]) the
+    /// sequence of the request it answers.
     pub seq: u16,
+}
+
+impl Header {
+    /// Header flag bit 0 (protocol 1.2): this frame answers the command
+    /// whose sequence number is in `seq` (`docs/protocol.md` 3.1).
+    pub const REPLY: u8 = 0x01;
+
+    /// Whether this frame names the request it answers: a frame of 1.2 or a
+    /// later minor with [`Header::REPLY`] set. Then `seq` is the request's
+    /// sequence number, not the sender's own counter.
+    pub const fn is_reply(&self) -> bool {
+        self.version.names_requests() && self.flags & Self::REPLY != 0
+    }
 }
 
 /// A decoded frame: the header fields and the typed message.
@@ -207,6 +222,34 @@ pub fn encode(message: &Message, seq: u16) -> Result<Vec<u8>, EncodeError> {
     let mut out = Vec::with_capacity(64);
     encode_into(message, seq, &mut out)?;
     Ok(out)
+}
+
+/// Encodes `message` as a current-version (1.2) **reply** to the command
+/// sent with sequence `request_seq`: header flag [`Header::REPLY`] set and
+/// the header's sequence equal to `request_seq` (`docs/protocol.md` 3.1).
+pub fn encode_reply(message: &Message, request_seq: u16) -> Result<Vec<u8>, EncodeError> {
+    let mut out = Vec::with_capacity(64);
+    write_frame(
+        Version::CURRENT,
+        Header::REPLY,
+        request_seq,
+        message,
+        &mut out,
+    )?;
+    Ok(out)
+}
+
+/// Encodes `message` with the given header fields, appending it to `out`;
+/// returns the frame length. For a peer of an older version (a simulator of
+/// 1.0 or 1.1 firmware) and for replies (`flags` = [`Header::REPLY`]).
+pub fn encode_as(
+    version: Version,
+    flags: u8,
+    seq: u16,
+    message: &Message,
+    out: &mut Vec<u8>,
+) -> Result<usize, EncodeError> {
+    write_frame(version, flags, seq, message, out)
 }
 
 /// On error `out` is left exactly as it was.

@@ -64,15 +64,15 @@ mod hid;
 
 pub use client::{
     Client, ClientConfig, Event, RequestError, RequestId, Step, UnknownReason, WriteFailure,
-    WriteOutcome,
+    WriteOutcome, MAX_READ_PASSES,
 };
 pub use code::ErrorCode;
 #[cfg(feature = "codec")]
 pub use codec::FrameCodec;
 pub use decoder::{DecodeError, DecodeStats, Decoder, Feed, DEFAULT_IDLE_TIMEOUT};
 pub use frame::{
-    encode, encode_into, frame_crc, EncodeError, Frame, Header, FRAME_OVERHEAD, HEADER_LEN,
-    MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
+    encode, encode_as, encode_into, encode_reply, frame_crc, EncodeError, Frame, Header,
+    FRAME_OVERHEAD, HEADER_LEN, MAX_FRAME_LEN, MAX_PAYLOAD_LEN, SYNC,
 };
 pub use hid::{
     hid_report_stream_bytes, hid_reports, HID_MAX_CHUNK, HID_REPORT_ID_IN, HID_REPORT_ID_OUT,

@@ -32,11 +32,13 @@ pub enum MessageType {
     Sample = 0x40,
     Heading = 0x41,
     Status = 0x50,
+    /// Protocol 1.2: asks for a STATUS now.
+    StatusRequest = 0x51,
 }
 
 impl MessageType {
     /// Every known type, in code order.
-    pub const ALL: [MessageType; 15] = [
+    pub const ALL: [MessageType; 16] = [
         MessageType::Ack,
         MessageType::Nak,
         MessageType::DeviceInfoRequest,
@@ -52,6 +54,7 @@ impl MessageType {
         MessageType::Sample,
         MessageType::Heading,
         MessageType::Status,
+        MessageType::StatusRequest,
     ];
 
     pub const fn from_u8(code: u8) -> Option<Self> {
@@ -71,6 +74,7 @@ impl MessageType {
             0x40 => MessageType::Sample,
             0x41 => MessageType::Heading,
             0x50 => MessageType::Status,
+            0x51 => MessageType::StatusRequest,
             _ => return None,
         })
     }
@@ -80,7 +84,9 @@ impl MessageType {
         match self {
             MessageType::Ack => Ack::WIRE_LEN,
             MessageType::Nak => Nak::WIRE_LEN,
-            MessageType::DeviceInfoRequest | MessageType::ParamDiscard => 0,
+            MessageType::DeviceInfoRequest
+            | MessageType::ParamDiscard
+            | MessageType::StatusRequest => 0,
             MessageType::DeviceInfo => DeviceInfo::WIRE_LEN,
             MessageType::StreamControl => StreamControl::WIRE_LEN,
             MessageType::ParamSet => ParamSet::WIRE_LEN,
@@ -691,7 +697,13 @@ pub enum Message {
     Sample(Sample),
     Heading(Heading),
     Status(Status),
-    Unknown { msg_type: u8, payload: Vec<u8> },
+    /// Protocol 1.2: asks for a STATUS now (a 1.1 module answers NAK
+    /// `UNKNOWN_MESSAGE`).
+    StatusRequest,
+    Unknown {
+        msg_type: u8,
+        payload: Vec<u8>,
+    },
 }
 
 impl Message {
@@ -713,6 +725,7 @@ impl Message {
             Message::Sample(_) => MessageType::Sample,
             Message::Heading(_) => MessageType::Heading,
             Message::Status(_) => MessageType::Status,
+            Message::StatusRequest => MessageType::StatusRequest,
             Message::Unknown { msg_type, .. } => return *msg_type,
         };
         t as u8
@@ -728,7 +741,7 @@ impl Message {
             Message::Nak(m) => {
                 w.u8(m.msg_type).u16(m.seq).u8(m.code.to_u8());
             }
-            Message::DeviceInfoRequest | Message::ParamDiscard => {}
+            Message::DeviceInfoRequest | Message::ParamDiscard | Message::StatusRequest => {}
             Message::DeviceInfo(m) => {
                 w.bytes(&m.model)
                     .u32(m.serial)
@@ -858,6 +871,7 @@ impl Message {
                 code: ErrorCode::from_u8(r.u8()),
             }),
             MessageType::DeviceInfoRequest => Message::DeviceInfoRequest,
+            MessageType::StatusRequest => Message::StatusRequest,
             MessageType::DeviceInfo => Message::DeviceInfo(DeviceInfo {
                 model: r.bytes(),
                 serial: r.u32(),

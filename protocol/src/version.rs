@@ -13,10 +13,11 @@
 pub struct Version(pub u8);
 
 impl Version {
-    /// The version this crate speaks: 1.1 (1.0 plus DEVICE_INFO's
+    /// The version this crate speaks: 1.2 (1.1 plus replies that name their
+    /// request and the STATUS request; 1.1 added DEVICE_INFO's
     /// `supported_rates`, the reserved-bit rule and foreign-major frames;
     /// `docs/protocol.md` 6).
-    pub const CURRENT: Version = Version::new(1, 1);
+    pub const CURRENT: Version = Version::new(1, 2);
 
     /// Builds a version byte; `major` and `minor` are truncated to 4 bits.
     pub const fn new(major: u8, minor: u8) -> Self {
@@ -39,6 +40,22 @@ impl Version {
     /// major is told apart from noise.
     pub const fn is_recognised(self) -> bool {
         self.major() >= 1 && self.major() <= Self::CURRENT.major() + 1
+    }
+
+    /// Whether a frame of this version may carry the header flag
+    /// [`Header::REPLY`](crate::Header::REPLY) (1.2 and later minors of major 1).
+    pub const fn names_requests(self) -> bool {
+        self.major() == 1 && self.minor() >= 2
+    }
+
+    /// The header flag bits defined in a frame of this version: a receiver
+    /// rejects any other bit in a frame of a minor it knows (spec 2.3).
+    pub const fn defined_header_flags(self) -> u8 {
+        if self.names_requests() {
+            0x01
+        } else {
+            0
+        }
     }
 
     /// Whether frames of this version can be decoded by this crate.

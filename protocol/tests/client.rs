@@ -149,7 +149,62 @@ fn new_image() -> ParamImage {
     image
 }
 
+/// A buffering relay in the device → host direction (issue 22): it can send
+/// every PARAM_VALUE it carried again after a COMMIT_DONE, and slip a late
+/// copy of an earlier PARAM_VALUE for one id in front of the first reply for
+/// that id after the commit.
+#[derive(Default)]
+struct Relay {
+    replay_after_commit: bool,
+    stale_before_read_back: Option<u16>,
+    log: Vec<Vec<u8>>,
+    committed: bool,
+    injected: usize,
+}
+
+const PARAM_VALUE: u8 = 0x32;
+const COMMIT_DONE: u8 = 0x34;
+
+impl Relay {
+    /// The frames to put on the link for one reply frame of the module.
+    fn pass(&mut self, frame: Vec<u8>) -> Vec<Vec<u8>> {
+        let kind = frame.get(3).copied();
+        let mut out = Vec::new();
+        if kind == Some(PARAM_VALUE) {
+            // Payload offset 9: id (u16 LE).
+            let id = frame.get(9..11).map(|b| u16::from_le_bytes([b[0], b[1]]));
+            if self.committed && id.is_some() && id == self.stale_before_read_back {
+                self.stale_before_read_back = None;
+                let old = self.log.iter().find(|f| f.get(9..11) == frame.get(9..11));
+                if let Some(old) = old {
+                    out.push(old.clone());
+                    self.injected += 1;
+                }
+            }
+            self.log.push(frame.clone());
+        }
+        out.push(frame);
+        if kind == Some(COMMIT_DONE) {
+            self.committed = true;
+            if self.replay_after_commit {
+                self.injected += self.log.len();
+                out.append(&mut self.log.clone());
+            }
+        }
+        out
+    }
+}
+
 fn run(module: &mut Module, plan: &mut dyn Plan, config: ClientConfig) -> Run {
+    run_relayed(module, plan, config, &mut Relay::default())
+}
+
+fn run_relayed(
+    module: &mut Module,
+    plan: &mut dyn Plan,
+    config: ClientConfig,
+    relay: &mut Relay,
+) -> Run {
     let t0 = Instant::now();
     let mut now = t0;
     let baseline_crc = module.committed.crc32c();
@@ -192,13 +247,17 @@ fn run(module: &mut Module, plan: &mut dyn Plan, config: ClientConfig) -> Run {
         }
         for bytes in down.due(now) {
             for reply in module.handle_bytes(&bytes, now) {
-                up.send(reply, now, plan.reply(replies));
-                replies += 1;
+                for frame in relay.pass(reply) {
+                    up.send(frame, now, plan.reply(replies));
+                    replies += 1;
+                }
             }
         }
         for reply in module.poll(now) {
-            up.send(reply, now, plan.reply(replies));
-            replies += 1;
+            for frame in relay.pass(reply) {
+                up.send(frame, now, plan.reply(replies));
+                replies += 1;
+            }
         }
         for bytes in up.due(now) {
             client.handle_bytes(&bytes, now);
@@ -251,6 +310,67 @@ fn check(r: &Run, what: &str) {
 
 fn fast() -> Module {
     Module::new(Duration::from_millis(50))
+}
+
+const V1_1: Version = Version::new(1, 1);
+const V1_2: Version = Version::new(1, 2);
+
+/// Issue 22, item 1: a relay replays every PARAM_VALUE after COMMIT_DONE OK
+/// (the new CRC); the flash holds the new image. compassd exited 79 "the
+/// previous calibration is in force (verified)".
+#[test]
+fn a_link_replaying_param_values_after_the_commit_never_misreports() {
+    for protocol in [V1_1, V1_2] {
+        for write_time in [0, 50, 700] {
+            let mut module = Module::new(Duration::from_millis(write_time)).speaking(protocol);
+            let mut relay = Relay {
+                replay_after_commit: true,
+                ..Relay::default()
+            };
+            let none = &mut Single(usize::MAX, Fault::None);
+            let r = run_relayed(&mut module, none, ClientConfig::default(), &mut relay);
+            let what = format!("protocol {protocol}, {write_time} ms flash, replayed");
+            assert!(
+                relay.injected >= 2 * PARAM_COUNT,
+                "{what}: {}",
+                relay.injected
+            );
+            check(&r, &what);
+            assert_eq!(r.flash_crc, r.new_crc, "{what}");
+            assert!(
+                matches!(r.outcome, Some(WriteOutcome::NewInForce { .. })),
+                "{what}: {:?}",
+                r.outcome
+            );
+        }
+    }
+}
+
+/// Issue 22, item 2: one late copy of a baseline PARAM_VALUE arrives during
+/// the read-back; compassd exited 80 "neither the new one nor the previous
+/// one" with the CRC of the new image with the stale value in it.
+#[test]
+fn a_late_baseline_copy_during_the_read_back_is_not_a_false_statement() {
+    for protocol in [V1_1, V1_2] {
+        // Every id the two images differ in, and one they share.
+        for id in [0u16, 12, 13, 14, 24, 25, 5] {
+            let mut module = fast().speaking(protocol);
+            let mut relay = Relay {
+                stale_before_read_back: Some(id),
+                ..Relay::default()
+            };
+            let none = &mut Single(usize::MAX, Fault::None);
+            let r = run_relayed(&mut module, none, ClientConfig::default(), &mut relay);
+            let what = format!("protocol {protocol}, a stale copy of id {id}");
+            assert_eq!(relay.injected, 1, "{what}");
+            check(&r, &what);
+            assert!(
+                matches!(r.outcome, Some(WriteOutcome::NewInForce { .. })),
+                "{what}: {:?}",
+                r.outcome
+            );
+        }
+    }
 }
 
 fn slow() -> Module {

@@ -233,6 +233,7 @@ fn every_message_type_matches_hand_written_layout() {
                 samples_dropped: 0,
             }),
         ),
+        (0x51, Vec::new(), Message::StatusRequest),
     ];
     assert_eq!(
         cases.len(),
@@ -530,8 +531,8 @@ fn unknown_type_unknown_flags_and_trailing_bytes_are_tolerated() {
     let mut longer = sample.payload();
     longer.extend([1, 2, 3, 4]);
     let mut bytes = raw_frame(0x10, 0x7E, 0, 1, &[9, 8, 7]);
-    // Flags are reserved in 1.0 and 1.1, but a 1.2 sender may define them.
-    bytes.extend(raw_frame(0x12, T_SAMPLE, 0xFF, 2, &sample.payload()));
+    // Flags are reserved up to 1.2 (but bit 0 in 1.2), yet a 1.3 sender may define them.
+    bytes.extend(raw_frame(0x13, T_SAMPLE, 0xFF, 2, &sample.payload()));
     bytes.extend(frame(T_SAMPLE, 3, &longer));
     let (items, decoder) = decode_all(&bytes);
     let frames: Vec<Frame> = items.into_iter().map(Result::unwrap).collect();
@@ -704,11 +705,11 @@ fn relayed_frame_keeps_its_header() {
     assert_eq!(frame.to_bytes().unwrap(), bytes);
     assert_eq!(
         Frame::new(77, Message::ParamDiscard).to_bytes().unwrap(),
-        frame_v10(77)
+        frame_current(77)
     );
 }
 
-fn frame_v10(seq: u16) -> Vec<u8> {
+fn frame_current(seq: u16) -> Vec<u8> {
     frame(T_PARAM_DISCARD, seq, &[])
 }
 

@@ -67,12 +67,12 @@ fn reserved_bits_are_rejected_for_known_minors_and_tolerated_for_newer_ones() {
             T_SAMPLE,
             SampleFields::example(2).payload(),
             "header flags",
-            0x01,
-            0x01,
+            0x02,
+            0x02,
         ),
     ];
     for (what, msg_type, payload, field, bits, flags) in cases {
-        for version in [0x10u8, 0x11] {
+        for version in [0x10u8, 0x11, 0x12] {
             let bytes = raw_frame(version, msg_type, flags, 9, &payload);
             let (items, d) = decode(&bytes);
             assert_eq!(
@@ -94,11 +94,40 @@ fn reserved_bits_are_rejected_for_known_minors_and_tolerated_for_newer_ones() {
             );
         }
         // A newer minor may define the bit: delivered.
-        let bytes = raw_frame(0x12, msg_type, flags, 9, &payload);
+        let bytes = raw_frame(0x13, msg_type, flags, 9, &payload);
         let (items, d) = decode(&bytes);
-        assert!(items[0].is_ok(), "{what} in 1.2: {items:?}");
+        assert!(items[0].is_ok(), "{what} in 1.3: {items:?}");
         assert_eq!(d.stats().reserved_bits(), 0);
     }
+}
+
+/// Header flag bit 0 (REPLY) is defined from 1.2 on (docs/protocol.md 3.1):
+/// reserved, hence rejected, in a 1.0 or 1.1 frame; in a 1.2 frame it makes
+/// the header's sequence the request's.
+#[test]
+fn the_reply_flag_is_defined_in_1_2_only() {
+    let payload = Payload::default().u16(12).u8(1).u32(0x4148_0000).0;
+    for version in [0x10u8, 0x11] {
+        let (items, d) = decode(&raw_frame(version, 0x32, 0x01, 7, &payload));
+        assert!(
+            matches!(
+                items.as_slice(),
+                [Err(DecodeError::ReservedBits {
+                    field: "header flags",
+                    bits: 0x01,
+                    ..
+                })]
+            ),
+            "{version:#04x}: {items:?}"
+        );
+        assert_eq!(d.stats().reserved_bits(), 1);
+    }
+    let (items, _) = decode(&raw_frame(0x12, 0x32, 0x01, 7, &payload));
+    let frame = items[0].clone().unwrap();
+    assert!(frame.header.is_reply());
+    assert_eq!(frame.header.seq, 7);
+    let (items, _) = decode(&raw_frame(0x12, 0x32, 0x00, 7, &payload));
+    assert!(!items[0].clone().unwrap().header.is_reply());
 }
 
 #[test]

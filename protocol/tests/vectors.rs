@@ -68,6 +68,25 @@ fn v(title: &'static str, note: &str, seq: u16, message: Message) -> Vector {
     }
 }
 
+/// A 1.2 reply to the command sent with `request_seq`: header flag REPLY,
+/// the header's sequence is the request's (3.1).
+fn reply(title: &'static str, note: &str, request_seq: u16, message: Message) -> Vector {
+    Vector {
+        title,
+        note: note.to_string(),
+        frame: Frame {
+            header: Header {
+                version: Version::CURRENT,
+                msg_type: message.msg_type(),
+                flags: Header::REPLY,
+                seq: request_seq,
+            },
+            message,
+        },
+        rejected: None,
+    }
+}
+
 /// A vector whose header is given in full (another version, flags).
 fn raw(title: &'static str, note: &str, header: Header, message: Message) -> Vector {
     Vector {
@@ -112,16 +131,18 @@ fn vectors() -> Vec<Vector> {
     let image_crc = factory_image().crc32c();
     let image_crc_v2 = factory_image_v2().crc32c();
     vec![
-        v(
+        reply(
             "ACK",
-            "Device accepts the PARAM_SET that the host sent with sequence 5.",
-            0x0101,
+            "Device accepts the PARAM_SET that the host sent with sequence 5: a 1.2 reply, so \
+             header flag REPLY (bit 0) is set and the header's sequence is 5, the request's, \
+             as is the payload's.",
+            5,
             Message::Ack(Ack { msg_type: MessageType::ParamSet as u8, seq: 5 }),
         ),
-        v(
+        reply(
             "NAK",
             "Device refuses the PARAM_SET with sequence 6: value out of range (code 4).",
-            0x0102,
+            6,
             Message::Nak(Nak {
                 msg_type: MessageType::ParamSet as u8,
                 seq: 6,
@@ -129,13 +150,38 @@ fn vectors() -> Vec<Vector> {
             }),
         ),
         v("DEVICE_INFO_REQUEST", "Empty payload.", 1, Message::DeviceInfoRequest),
-        v(
+        reply(
             "DEVICE_INFO",
-            "Model \"AMRC-3\", serial 0x00C0FFEE, firmware 1.2.3, protocol 1.1, \
+            "The answer to the DEVICE_INFO_REQUEST above (sequence 1). Model \"AMRC-3\", \
+             serial 0x00C0FFEE, firmware 1.2.3, protocol 1.2, \
              1670.7 counts per m/s², 100.0 counts per µT, schema 1 with 26 parameters, \
              supported rates 10, 25, 50 and 100 Hz (bits 3, 5, 7, 9: `0x02a8`).",
-            0x0100,
+            1,
             Message::DeviceInfo(example_info()),
+        ),
+        raw(
+            "DEVICE_INFO from a 1.1 device",
+            "The same device on firmware that speaks protocol 1.1: header and `protocol_version` \
+             `0x11`, no REPLY flag, the header's sequence is the device's own counter (256), so \
+             a host matches it by its type alone.",
+            Header { version: Version::new(1, 1), msg_type: 0x11, flags: 0, seq: 0x0100 },
+            Message::DeviceInfo(DeviceInfo {
+                protocol_version: Version::new(1, 1),
+                ..example_info()
+            }),
+        ),
+        raw(
+            "A 36-byte DEVICE_INFO in a 1.1 frame",
+            "A 1.1 frame whose DEVICE_INFO ends after `param_count` (a 1.1 firmware that omits \
+             `supported_rates`, 4.4). Accepted: what a receiver decodes depends on the payload \
+             length, never on the header's minor, so the rates are unknown (`None`), as from a \
+             1.0 device, and the host tries the rate it wants.",
+            Header { version: Version::new(1, 1), msg_type: 0x11, flags: 0, seq: 0x0100 },
+            Message::DeviceInfo(DeviceInfo {
+                protocol_version: Version::new(1, 1),
+                supported_rates: None,
+                ..example_info()
+            }),
         ),
         raw(
             "DEVICE_INFO from a 1.0 device",
@@ -170,10 +216,23 @@ fn vectors() -> Vec<Vector> {
             7,
             Message::ParamGet(ParamGet { id: ParamId::DECLINATION_DEG, bank: ParamBank::Committed }),
         ),
-        v(
+        reply(
             "PARAM_VALUE",
-            "Committed declination_deg is NaN (0x7FC00000): unknown, so true heading is unknown.",
-            0x0103,
+            "The answer to the PARAM_GET above (sequence 7): committed declination_deg is NaN \
+             (0x7FC00000): unknown, so true heading is unknown.",
+            7,
+            Message::ParamValue(ParamValue {
+                id: ParamId::DECLINATION_DEG,
+                bank: ParamBank::Committed,
+                value_bits: f32::NAN.to_bits(),
+            }),
+        ),
+        raw(
+            "PARAM_VALUE from a 1.1 device",
+            "The same answer from a 1.1 device: no REPLY flag, its own sequence 259. Nothing in \
+             it names the PARAM_GET, so a late copy of an earlier answer for the same id and bank \
+             looks the same (5.5.1).",
+            Header { version: Version::new(1, 1), msg_type: 0x32, flags: 0, seq: 0x0103 },
             Message::ParamValue(ParamValue {
                 id: ParamId::DECLINATION_DEG,
                 bank: ParamBank::Committed,
@@ -188,10 +247,11 @@ fn vectors() -> Vec<Vector> {
             8,
             Message::ParamCommit(ParamCommit { image_crc }),
         ),
-        v(
+        reply(
             "COMMIT_DONE",
-            "Commit written (status 0); the stored image has the CRC that was sent.",
-            0x0104,
+            "The answer to the PARAM_COMMIT above (sequence 8), once the write is done: status 0, \
+             the stored image has the CRC that was sent.",
+            8,
             Message::CommitDone(CommitDone { status: ErrorCode::Ok, stored_crc: image_crc }),
         ),
         v("PARAM_DISCARD", "Empty payload.", 9, Message::ParamDiscard),
@@ -235,8 +295,30 @@ fn vectors() -> Vec<Vector> {
             }),
         ),
         v(
+            "STATUS_REQUEST",
+            "Protocol 1.2: empty payload; a 1.1 device answers NAK `UNKNOWN_MESSAGE`.",
+            13,
+            Message::StatusRequest,
+        ),
+        reply(
+            "STATUS in answer to STATUS_REQUEST",
+            "The answer to the STATUS_REQUEST above (sequence 13): PARAM_STORE_CORRUPT (3), \
+             up 12 s, 3 frames received, none bad, 0 framing errors, 0 samples dropped.",
+            13,
+            Message::Status(Status {
+                error: DeviceError::ParamStoreCorrupt,
+                uptime_s: 12,
+                rx_frames_ok: 3,
+                rx_bad_crc: 0,
+                rx_framing_errors: 0,
+                samples_dropped: 0,
+            }),
+        ),
+        v(
             "STATUS",
-            "No error, up 3600 s, 42 frames received, 1 with bad CRC, 0 framing errors, 0 samples dropped.",
+            "Sent every 10 s and on a change of `error` (not a reply: no REPLY flag, the device's \
+             own sequence 261). No error, up 3600 s, 42 frames received, 1 with bad CRC, 0 framing \
+             errors, 0 samples dropped.",
             0x0105,
             Message::Status(Status {
                 error: DeviceError::None,
@@ -249,10 +331,10 @@ fn vectors() -> Vec<Vector> {
         ),
         raw(
             "Unknown type (forward compatibility)",
-            "Version 1.2, type 0x7E, flag bit 7 set, payload 01 02 03. A 1.1 host yields it \
+            "Version 1.3, type 0x7E, flag bit 7 set, payload 01 02 03. A 1.2 host yields it \
              as `Message::Unknown` and ignores the flag: it cannot know what a newer minor \
              defines.",
-            Header { version: Version::new(1, 2), msg_type: 0x7E, flags: 0x80, seq: 11 },
+            Header { version: Version::new(1, 3), msg_type: 0x7E, flags: 0x80, seq: 11 },
             Message::Unknown { msg_type: 0x7E, payload: vec![1, 2, 3] },
         ),
         Vector {
@@ -271,11 +353,11 @@ fn vectors() -> Vec<Vector> {
                 Message::DeviceInfoRequest,
             )
         },
-        v(
+        reply(
             "NAK UNSUPPORTED_VERSION",
-            "The 1.1 device's answer to the 2.0 request above: type 0x10, sequence 12, \
-             code 10.",
-            0x0106,
+            "The 1.2 device's answer to the 2.0 request above: type 0x10, sequence 12, \
+             code 10, in its own version, naming the request.",
+            12,
             Message::Nak(Nak {
                 msg_type: MessageType::DeviceInfoRequest as u8,
                 seq: 12,
@@ -292,7 +374,7 @@ fn vectors() -> Vec<Vector> {
             ..v(
                 "SAMPLE with a reserved status bit",
                 "The SAMPLE above with status bit 15 (reserved) set and a valid CRC, as a \
-                 corruption the CRC missed could leave it. A 1.1 receiver rejects it \
+                 corruption the CRC missed could leave it. A 1.2 receiver rejects it \
                  (`ReservedBits`, counted as `reserved_bits`) and resynchronises one byte on.",
                 102,
                 Message::Sample(example_sample(SampleStatus(
@@ -300,11 +382,29 @@ fn vectors() -> Vec<Vector> {
                 ))),
             )
         },
-        v(
+        Vector {
+            rejected: Some(DecodeError::ReservedBits {
+                msg_type: 0x40,
+                seq: 103,
+                field: "header flags",
+                bits: 0x02,
+            }),
+            ..raw(
+                "Reserved header bit and a too-short payload",
+                "A CRC-valid 1.2 frame of type SAMPLE with header flag bit 1 (reserved) set and \
+                 a 29-byte payload (one short). The header is checked before the payload \
+                 (2.1 step 5): the receiver reports `ReservedBits` (`reserved_bits`, one byte \
+                 dropped, the rest rescanned), not `PayloadTooShort`, and a device does not \
+                 answer it (a too-short payload alone gets NAK `MALFORMED_PAYLOAD`).",
+                Header { version: Version::CURRENT, msg_type: 0x40, flags: 0x02, seq: 103 },
+                Message::Unknown { msg_type: 0x40, payload: vec![0; 29] },
+            )
+        },
+        reply(
             "DEVICE_INFO of a schema-2 module",
             "The DEVICE_INFO above from a module with the temperature slots of 5.6: schema 2 with \
              39 parameters (bytes 41..45 `02 00 27 00`), everything else unchanged.",
-            0x0100,
+            1,
             Message::DeviceInfo(DeviceInfo {
                 param_schema_version: PARAM_SCHEMA_VERSION_V2,
                 param_count: PARAM_COUNT_V2 as u16,

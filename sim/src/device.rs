@@ -10,11 +10,11 @@ use compassd_model::truth::{
     TruthModule, TruthSample, NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT,
 };
 use compassd_protocol::{
-    encode_into, frame_crc, Ack, CommitDone, DecodeError, Decoder, DeviceError, DeviceInfo,
-    ErrorCode, FirmwareVersion, Frame, Heading, HeadingFlags, Message, Nak, ParamBank, ParamGet,
-    ParamImage, ParamImageV2, ParamValue, Sample, SampleStatus, Status, StreamCommand, StreamSet,
-    Version, FRAME_OVERHEAD, MAX_FRAME_LEN, PARAM_COUNT, PARAM_COUNT_V2, PARAM_SCHEMA_VERSION,
-    PARAM_SCHEMA_VERSION_V2, SYNC, TRUE_HEADING_UNKNOWN,
+    encode_as, frame_crc, Ack, CommitDone, DecodeError, Decoder, DeviceError, DeviceInfo,
+    ErrorCode, FirmwareVersion, Frame, Header, Heading, HeadingFlags, Message, Nak, ParamBank,
+    ParamGet, ParamImage, ParamImageV2, ParamValue, Sample, SampleStatus, Status, StreamCommand,
+    StreamSet, Version, FRAME_OVERHEAD, MAX_FRAME_LEN, PARAM_COUNT, PARAM_COUNT_V2,
+    PARAM_SCHEMA_VERSION, PARAM_SCHEMA_VERSION_V2, SYNC, TRUE_HEADING_UNKNOWN,
 };
 use nalgebra::Vector3;
 
@@ -58,6 +58,10 @@ pub struct Simulator {
     idle_timeout: std::time::Duration,
 
     decoder: Decoder,
+    /// The protocol version it speaks (`device.protocol`): 1.2 names the request in every reply.
+    protocol: Version,
+    /// The sequence number of the PARAM_COMMIT being written, for its COMMIT_DONE (1.2).
+    commit_seq: u16,
     /// Last received bytes, to recover the sequence number of a frame with a too-short payload (the
     /// decoder's error does not carry it, but the NAK must echo it).
     recent_rx: Vec<u8>,
@@ -130,6 +134,11 @@ impl Simulator {
         let scenario = &config.scenario;
         let dev = &scenario.device;
         let (major, minor, patch) = dev.firmware_version();
+        let protocol = match dev.protocol.as_str() {
+            "1.0" => Version::new(1, 0),
+            "1.1" => Version::new(1, 1),
+            _ => Version::CURRENT,
+        };
         let info = DeviceInfo {
             model: DeviceInfo::model_field(&dev.model),
             serial: dev.serial,
@@ -138,7 +147,7 @@ impl Simulator {
                 minor,
                 patch,
             },
-            protocol_version: Version::CURRENT,
+            protocol_version: protocol,
             accel_counts_per_ms2: NOMINAL_ACCEL_COUNTS_PER_MPS2 as f32,
             mag_counts_per_ut: NOMINAL_MAG_COUNTS_PER_UT as f32,
             param_schema_version: if dev.param_schema == PARAM_SCHEMA_VERSION_V2 {
@@ -151,12 +160,17 @@ impl Simulator {
             } else {
                 PARAM_COUNT as u16
             },
-            supported_rates: Some(crate::rates::supported_rates()),
+            // A 1.0 device's DEVICE_INFO ends after `param_count`.
+            supported_rates: (protocol.minor() >= 1).then(crate::rates::supported_rates),
         };
         let factory = ParamImageV2::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut);
         let schema = info.param_schema_version;
-        let idle_timeout =
-            compassd_protocol::DEFAULT_IDLE_TIMEOUT.mul_f64(config.speed.clamp(1.0, 10_000.0));
+        // 1.0 firmware has no idle flush (docs/protocol.md 2.2 came with 1.1): an hour is never.
+        let idle_timeout = if protocol.minor() >= 1 {
+            compassd_protocol::DEFAULT_IDLE_TIMEOUT.mul_f64(config.speed.clamp(1.0, 10_000.0))
+        } else {
+            std::time::Duration::from_secs(3600)
+        };
         let flash = config.flash_path.as_ref().map(FlashStore::new);
         let (committed, generation, error) = boot_image(flash.as_ref(), factory, schema);
         let truth = match &config.truth_path {
@@ -195,6 +209,8 @@ impl Simulator {
             epoch: std::time::Instant::now(),
             idle_timeout,
             decoder: Decoder::with_idle_timeout(idle_timeout),
+            protocol,
+            commit_seq: 0,
             recent_rx: Vec::new(),
             tx_seq: 0,
             streams: boot_streams,
@@ -299,6 +315,16 @@ impl Simulator {
         self.streams
     }
 
+    /// Frames the link sent again (`faults.replay_after_commit`, `faults.stale_reply_rate`).
+    pub fn frames_replayed(&self) -> u64 {
+        self.faults.frames_replayed
+    }
+
+    /// The protocol version the device speaks (`device.protocol`).
+    pub fn protocol_version(&self) -> Version {
+        self.protocol
+    }
+
     /// Measurement rate, Hz.
     pub fn rate_hz(&self) -> u16 {
         self.rate_hz
@@ -361,7 +387,8 @@ impl Simulator {
             Ok(frame) => self.handle_frame(frame, out),
             Err(DecodeError::PayloadTooShort { msg_type, len, .. }) => {
                 let seq = find_short_frame_seq(&self.recent_rx, msg_type, len).unwrap_or(0);
-                self.send(
+                self.reply(
+                    seq,
                     &Message::Nak(Nak {
                         msg_type,
                         seq,
@@ -373,7 +400,8 @@ impl Simulator {
             // A CRC-valid frame of another major: answered in our own version, acted on in nothing
             // else (docs/protocol.md 6).
             Err(DecodeError::UnsupportedVersion { msg_type, seq, .. }) => {
-                self.send(
+                self.reply(
+                    seq,
                     &Message::Nak(Nak {
                         msg_type,
                         seq,
@@ -707,7 +735,7 @@ impl Simulator {
         let mut frame = std::mem::take(&mut self.scratch);
         frame.clear();
         // Only an oversize `Unknown` payload can fail, and the device never sends one.
-        let sent = encode_into(message, self.tx_seq, &mut frame).is_ok()
+        let sent = encode_as(self.protocol, 0, self.tx_seq, message, &mut frame).is_ok()
             && out.len().saturating_add(frame.len()) <= budget;
         if sent {
             self.tx_seq = self.tx_seq.wrapping_add(1);
@@ -717,12 +745,37 @@ impl Simulator {
         sent
     }
 
+    /// Sends the reply to the command sent with sequence `request_seq`: a 1.2 device names it (header flag
+    /// REPLY, the header's sequence is the request's, docs/protocol.md 3.1) and spends none of its own
+    /// sequence numbers on it; a 1.0 or 1.1 device sends it like any frame.
+    fn reply(&mut self, request_seq: u16, message: &Message, out: &mut Vec<u8>) {
+        if !self.protocol.names_requests() {
+            self.send(message, out);
+            return;
+        }
+        let mut frame = std::mem::take(&mut self.scratch);
+        frame.clear();
+        // Only an oversize `Unknown` payload can fail, and the device never sends one.
+        if encode_as(
+            self.protocol,
+            Header::REPLY,
+            request_seq,
+            message,
+            &mut frame,
+        )
+        .is_ok()
+        {
+            self.faults.transmit(self.now_us, &frame, out);
+        }
+        self.scratch = frame;
+    }
+
     fn reply_ack(&mut self, frame: &Frame, out: &mut Vec<u8>) {
         let ack = Message::Ack(Ack {
             msg_type: frame.header.msg_type,
             seq: frame.header.seq,
         });
-        self.send(&ack, out);
+        self.reply(frame.header.seq, &ack, out);
     }
 
     fn reply_nak(&mut self, frame: &Frame, code: ErrorCode, out: &mut Vec<u8>) {
@@ -731,7 +784,7 @@ impl Simulator {
             seq: frame.header.seq,
             code,
         });
-        self.send(&nak, out);
+        self.reply(frame.header.seq, &nak, out);
     }
 
     /// Sets the device condition; a change is reported by an immediate STATUS (section 4.5).
@@ -774,7 +827,7 @@ impl Simulator {
             stored_crc: self.image_crc(&self.committed),
         });
         if reply {
-            self.send(&done, out);
+            self.reply(self.commit_seq, &done, out);
         }
         if status == ErrorCode::Ok {
             self.set_error(DeviceError::None, out);
@@ -799,7 +852,12 @@ impl Simulator {
         match &frame.message {
             Message::DeviceInfoRequest => {
                 let info = self.info;
-                self.send(&Message::DeviceInfo(info), out);
+                self.reply(frame.header.seq, &Message::DeviceInfo(info), out);
+            }
+            // 1.2: a STATUS now, naming the request; older firmware does not know the message.
+            Message::StatusRequest if self.protocol.names_requests() => {
+                let status = self.status();
+                self.reply(frame.header.seq, &Message::Status(status), out);
             }
             Message::StreamControl(sc) => match sc.command {
                 StreamCommand::Stop => {
@@ -856,7 +914,7 @@ impl Simulator {
                             bank: *bank,
                             value_bits,
                         });
-                        self.send(&pv, out);
+                        self.reply(frame.header.seq, &pv, out);
                     }
                     None => self.reply_nak(&frame, ErrorCode::UnknownParam, out),
                 }
@@ -882,6 +940,7 @@ impl Simulator {
                     return;
                 }
                 self.faults.commits_started = self.faults.commits_started.saturating_add(1);
+                self.commit_seq = frame.header.seq;
                 if let Some(pl) = self.faults.config.power_loss {
                     if pl.at == PowerLossPoint::DuringCommit
                         && !self.faults.power_loss_done
@@ -948,6 +1007,7 @@ impl Simulator {
             | Message::Sample(_)
             | Message::Heading(_)
             | Message::Status(_)
+            | Message::StatusRequest
             | Message::Unknown { .. } => self.reply_nak(&frame, ErrorCode::UnknownMessage, out),
         }
     }

@@ -245,6 +245,12 @@ pub struct Faults {
     /// Temperature ramp, °C per second, replacing `motion_settings.temperature_ramp_c_per_s`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub temperature_ramp_c_per_s: Option<f64>,
+    /// A buffering link (a radio, a USB-serial bridge): after each COMMIT_DONE it sends again every
+    /// PARAM_VALUE reply it carried since the previous COMMIT_DONE (issue 22, item 1).
+    pub replay_after_commit: bool,
+    /// Probability per PARAM_VALUE reply that a late copy of an earlier PARAM_VALUE reply (one of the last
+    /// 64, uniformly) goes just before it (issue 22, item 2).
+    pub stale_reply_rate: f64,
 }
 
 fn positive(x: f64) -> bool {
@@ -294,6 +300,12 @@ impl Faults {
                     "faults.{name} must be a probability 0 ..= 1 per byte"
                 ));
             }
+        }
+        let p = self.stale_reply_rate;
+        if !(p.is_finite() && (0.0..=1.0).contains(&p)) {
+            return Err(
+                "faults.stale_reply_rate must be a probability 0 ..= 1 per PARAM_VALUE".into(),
+            );
         }
         for (name, r) in [
             ("nak_param_set", self.nak_param_set),
@@ -538,7 +550,17 @@ pub(crate) struct FaultState {
     pub(crate) param_sets_seen: u32,
     pub(crate) commits_started: u32,
     pub(crate) power_loss_done: bool,
+    stale_rng: FaultRng,
+    /// PARAM_VALUE frames since the last COMMIT_DONE (`replay_after_commit`).
+    replay_log: Vec<Vec<u8>>,
+    /// The last PARAM_VALUE frames (`stale_reply_rate`).
+    stale_ring: std::collections::VecDeque<Vec<u8>>,
+    /// Frames sent again by `replay_after_commit` or `stale_reply_rate`.
+    pub(crate) frames_replayed: u64,
 }
+
+/// PARAM_VALUE frames a stale copy is drawn from.
+const STALE_RING: usize = 64;
 
 /// Whether an injected command fault applies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -590,6 +612,10 @@ impl FaultState {
             param_sets_seen: 0,
             commits_started: 0,
             power_loss_done: false,
+            stale_rng: FaultRng::new(seed, "stale_reply_rate"),
+            replay_log: Vec::new(),
+            stale_ring: std::collections::VecDeque::new(),
+            frames_replayed: 0,
         }
     }
 
@@ -710,9 +736,45 @@ impl FaultState {
         out.extend_from_slice(&burst);
     }
 
-    /// Passes one encoded frame through the link at simulation time `t_us`: lost in a stall or while
-    /// unplugged, else byte faults applied. Returns whether it was transmitted.
+    /// Passes one encoded frame through the link at simulation time `t_us`, with the replays of a buffering
+    /// link (a late copy of an earlier PARAM_VALUE before it, every PARAM_VALUE since the last COMMIT_DONE
+    /// after a COMMIT_DONE). Returns whether the frame itself was transmitted.
     pub(crate) fn transmit(&mut self, t_us: u64, frame: &[u8], out: &mut Vec<u8>) -> bool {
+        let kind = frame.get(3).copied();
+        let param_value = kind == Some(compassd_protocol::MessageType::ParamValue as u8);
+        if param_value {
+            let p = self.config.stale_reply_rate;
+            if p > 0.0 {
+                if !self.stale_ring.is_empty() && self.stale_rng.chance(p) {
+                    let k = self.stale_rng.below(self.stale_ring.len() as u64) as usize;
+                    if let Some(copy) = self.stale_ring.get(k).cloned() {
+                        self.frames_replayed += 1;
+                        self.transmit_one(t_us, &copy, out);
+                    }
+                }
+                if self.stale_ring.len() == STALE_RING {
+                    self.stale_ring.pop_front();
+                }
+                self.stale_ring.push_back(frame.to_vec());
+            }
+            if self.config.replay_after_commit {
+                self.replay_log.push(frame.to_vec());
+            }
+        }
+        let sent = self.transmit_one(t_us, frame, out);
+        if kind == Some(compassd_protocol::MessageType::CommitDone as u8)
+            && self.config.replay_after_commit
+        {
+            for copy in std::mem::take(&mut self.replay_log) {
+                self.frames_replayed += 1;
+                self.transmit_one(t_us, &copy, out);
+            }
+        }
+        sent
+    }
+
+    /// One frame through the link: lost in a stall or while unplugged, else byte faults applied.
+    fn transmit_one(&mut self, t_us: u64, frame: &[u8], out: &mut Vec<u8>) -> bool {
         if self.unplugged() {
             self.counters.frames_dropped_unplugged += 1;
             return false;

@@ -128,6 +128,12 @@ impl Scenario {
         if !(d.status_interval_s.is_finite() && d.status_interval_s > 0.0) {
             return Err("device.status_interval_s must be a positive number of seconds".into());
         }
+        if !matches!(d.protocol.as_str(), "1.0" | "1.1" | "1.2") {
+            return Err(format!(
+                "device.protocol = \"{}\": the simulator speaks \"1.0\", \"1.1\" and \"1.2\"",
+                d.protocol
+            ));
+        }
         if !(d.param_schema == 1 || d.param_schema == 2) {
             return Err(format!(
                 "device.param_schema = {}: the simulator implements schema 1 and 2",
@@ -271,6 +277,9 @@ pub struct DeviceSettings {
     /// Parameter schema the device implements: 1, or 2 (with the temperature coefficient slots of
     /// docs/protocol.md 5.6, applied to every HEADING at the module's temperature).
     pub param_schema: u16,
+    /// Protocol version the device speaks: "1.2" (replies name their request, STATUS request), "1.1" or
+    /// "1.0" (no `supported_rates`, no idle flush), as firmware of those versions does.
+    pub protocol: String,
 }
 
 impl Default for DeviceSettings {
@@ -286,6 +295,7 @@ impl Default for DeviceSettings {
             write_protected: false,
             flash_write_s: 0.0,
             param_schema: 1,
+            protocol: "1.2".into(),
         }
     }
 }

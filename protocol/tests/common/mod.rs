@@ -6,8 +6,9 @@
 
 pub const SYNC: [u8; 2] = [0xC0, 0x4D];
 pub const VERSION_1_0: u8 = 0x10;
-/// The version the crate's encoder writes.
 pub const VERSION_1_1: u8 = 0x11;
+/// The version the crate's encoder writes (1.2: replies name their request).
+pub const VERSION_1_2: u8 = 0x12;
 
 pub const T_ACK: u8 = 0x01;
 pub const T_NAK: u8 = 0x02;
@@ -73,7 +74,7 @@ pub fn raw_frame(version: u8, msg_type: u8, flags: u8, seq: u16, payload: &[u8])
 
 /// Version-1.1 frame (what the crate's encoder writes) with no flags.
 pub fn frame(msg_type: u8, seq: u16, payload: &[u8]) -> Vec<u8> {
-    raw_frame(VERSION_1_1, msg_type, 0, seq, payload)
+    raw_frame(VERSION_1_2, msg_type, 0, seq, payload)
 }
 
 /// Little-endian payload writer, independent of the crate's.

@@ -7,8 +7,8 @@
 use std::time::{Duration, Instant};
 
 use compassd_protocol::{
-    encode, Ack, CommitDone, Decoder, DeviceInfo, ErrorCode, FirmwareVersion, Message, Nak,
-    ParamBank, ParamImage, ParamValue, RateSet, Version, PARAM_COUNT, PARAM_SCHEMA_VERSION,
+    encode_as, Ack, CommitDone, Decoder, DeviceInfo, ErrorCode, FirmwareVersion, Header, Message,
+    Nak, ParamBank, ParamImage, ParamValue, RateSet, Version, PARAM_COUNT, PARAM_SCHEMA_VERSION,
 };
 
 /// A module as the spec describes it: two banks, an atomic commit that takes
@@ -25,6 +25,10 @@ pub struct Module {
     pub refuse: Option<(u16, ErrorCode)>,
     /// Stops answering (and writing) from this time on.
     pub dies_at: Option<Instant>,
+    /// The protocol it speaks: 1.2 names the request in every reply (`docs/protocol.md` 3.1).
+    pub protocol: Version,
+    /// The sequence of the PARAM_COMMIT being written.
+    commit_seq: u16,
 }
 
 impl Module {
@@ -40,16 +44,31 @@ impl Module {
             write_time,
             refuse: None,
             dies_at: None,
+            protocol: Version::CURRENT,
+            commit_seq: 0,
         }
+    }
+
+    /// The same module on firmware of an older minor (no request named in replies).
+    pub fn speaking(mut self, protocol: Version) -> Self {
+        self.protocol = protocol;
+        self
     }
 
     fn dead(&self, now: Instant) -> bool {
         self.dies_at.is_some_and(|t| now >= t)
     }
 
-    fn frame(&mut self, m: &Message) -> Vec<u8> {
-        self.seq = self.seq.wrapping_add(1);
-        encode(m, self.seq).unwrap()
+    /// The reply to the command sent with `request_seq`.
+    fn frame(&mut self, m: &Message, request_seq: u16) -> Vec<u8> {
+        let mut out = Vec::new();
+        if self.protocol.names_requests() {
+            encode_as(self.protocol, Header::REPLY, request_seq, m, &mut out).unwrap();
+        } else {
+            self.seq = self.seq.wrapping_add(1);
+            encode_as(self.protocol, 0, self.seq, m, &mut out).unwrap();
+        }
+        out
     }
 
     pub fn next_deadline(&self) -> Option<Instant> {
@@ -69,7 +88,7 @@ impl Module {
                     status: ErrorCode::Ok,
                     stored_crc: image.crc32c(),
                 });
-                vec![self.frame(&done)]
+                vec![self.frame(&done, self.commit_seq)]
             }
             _ => Vec::new(),
         }
@@ -102,7 +121,7 @@ impl Module {
                         minor: 0,
                         patch: 0,
                     },
-                    protocol_version: Version::CURRENT,
+                    protocol_version: self.protocol,
                     accel_counts_per_ms2: 1670.7,
                     mag_counts_per_ut: 100.0,
                     param_schema_version: PARAM_SCHEMA_VERSION,
@@ -132,7 +151,7 @@ impl Module {
                         ParamBank::Staged => &self.staged,
                         ParamBank::Committed => &self.committed,
                         ParamBank::Other(_) => {
-                            out.push(self.frame(&nak(ErrorCode::InvalidArgument)));
+                            out.push(self.frame(&nak(ErrorCode::InvalidArgument), seq));
                             continue;
                         }
                     };
@@ -151,6 +170,7 @@ impl Module {
                     } else {
                         // COMMIT_DONE comes when the write is done.
                         self.writing = Some((now + self.write_time, self.staged));
+                        self.commit_seq = seq;
                         continue;
                     }
                 }
@@ -161,7 +181,7 @@ impl Module {
                 Message::StreamControl(_) => ack,
                 _ => nak(ErrorCode::UnknownMessage),
             };
-            out.push(self.frame(&reply));
+            out.push(self.frame(&reply, seq));
         }
         out
     }
