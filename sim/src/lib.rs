@@ -26,6 +26,8 @@ mod truthlog;
 #[cfg(test)]
 mod fault_tests;
 #[cfg(test)]
+mod link_tests;
+#[cfg(test)]
 mod tests;
 
 use std::path::PathBuf;
