@@ -104,9 +104,12 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
     }
     if let Some(l) = cause.downcast_ref::<LinkError>() {
         return match l {
-            LinkError::Timeout { .. } | LinkError::Closed(_) | LinkError::ForeignVersion { .. } => {
-                Some(UNAVAILABLE)
-            }
+            LinkError::Timeout { .. }
+            | LinkError::Closed(_)
+            | LinkError::ForeignVersion { .. }
+            | LinkError::Incompatible { .. } => Some(UNAVAILABLE),
+            // The configured (or asked-for) rate is what is wrong: 78, as the README and --help say.
+            LinkError::RateNotSupported { .. } => Some(CONFIG),
             _ => None,
         };
     }
@@ -211,5 +214,43 @@ mod tests {
         assert_eq!(code_for(&e), DATAERR);
         let e = anyhow::Error::new(crate::live::LiveError::Calibration(refused));
         assert_eq!(code_for(&e), DATAERR);
+    }
+
+    /// Issue 22, item 4: an unsupported rate is a configuration error (78), however it reaches the edge.
+    #[test]
+    fn an_unsupported_rate_exits_78_and_every_link_error_has_its_class() {
+        let rate = || LinkError::RateNotSupported {
+            rate_hz: 33,
+            supported: Some(vec![10, 50, 100]),
+        };
+        assert_eq!(code_for(&anyhow::Error::new(rate())), CONFIG);
+        assert_eq!(CONFIG, 78);
+        let e = anyhow::Error::new(rate()).context("starting the streams");
+        assert_eq!(code_for(&e), CONFIG);
+        let e = anyhow::Error::new(crate::live::LiveError::Link(rate()));
+        assert_eq!(code_for(&e), CONFIG);
+        let e = anyhow::Error::new(crate::live_vehicle::VehicleError::Link(rate()));
+        assert_eq!(code_for(&e), CONFIG);
+        let unavailable = [
+            LinkError::Timeout {
+                what: "x".into(),
+                timeout_ms: 500,
+                attempts: 10,
+            },
+            LinkError::Closed("x".into()),
+            LinkError::ForeignVersion {
+                what: "x".into(),
+                version: compassd_protocol::Version::new(2, 0),
+            },
+        ];
+        for l in unavailable {
+            assert_eq!(code_for(&anyhow::Error::new(l.clone())), UNAVAILABLE, "{l}");
+        }
+        // A refusal or an unexpected reply is not classified: a software error.
+        let nak = LinkError::Nak {
+            what: "x".into(),
+            code: compassd_protocol::ErrorCode::Busy,
+        };
+        assert_eq!(code_for(&anyhow::Error::new(nak)), SOFTWARE);
     }
 }

@@ -38,7 +38,7 @@ fn relay(
     dir: &Path,
     flash_write_s: f64,
     timeout: Duration,
-    mut fate: impl FnMut(&Message) -> Fate + Send + 'static,
+    fate: impl FnMut(&Message) -> Fate + Send + 'static,
 ) -> (DeviceLink, EventReceiver, PathBuf) {
     let flash = dir.join("flash.bin");
     FlashStore::new(&flash).write(&images().0, 1).unwrap();
@@ -50,6 +50,17 @@ fn relay(
         },
         ..Scenario::default()
     };
+    relay_scenario(dir, scenario, timeout, fate)
+}
+
+/// [`relay`] of any scenario, with the flash at `dir/flash.bin` as it is.
+fn relay_scenario(
+    dir: &Path,
+    scenario: Scenario,
+    timeout: Duration,
+    mut fate: impl FnMut(&Message) -> Fate + Send + 'static,
+) -> (DeviceLink, EventReceiver, PathBuf) {
+    let flash = dir.join("flash.bin");
     let mut config = SimConfig::new(scenario, 3);
     config.flash_path = Some(flash.clone());
     let mut sim = Simulator::new(&config).unwrap();
@@ -70,7 +81,8 @@ fn relay(
             let mut pass = Vec::new();
             for f in decoder.feed(&out).filter_map(Result::ok) {
                 if fate(&f.message) == Fate::Pass {
-                    pass.extend(encode(&f.message, f.header.seq).unwrap());
+                    // As received: version, REPLY flag and sequence (1.2 names the request).
+                    pass.extend(f.to_bytes().unwrap());
                 }
             }
             if dev.write_all(&pass).await.is_err() {
@@ -201,6 +213,100 @@ async fn a_failed_staging_reports_the_previous_calibration_verified() {
     );
     assert_eq!(exit_code(e), compassd::exit::PREVIOUS_IN_FORCE);
     assert_eq!(flash_crc(&flash), previous.crc32c());
+}
+
+/// The previous image in the flash, the simulator speaking `protocol` with the link faults `faults`.
+fn relay_faulty(dir: &Path, protocol: &str, faults: &str) -> (DeviceLink, EventReceiver, PathBuf) {
+    let flash = dir.join("flash.bin");
+    FlashStore::new(&flash).write(&images().0, 1).unwrap();
+    let text =
+        format!("[device]\nautostart = false\nprotocol = \"{protocol}\"\n[faults]\n{faults}");
+    let scenario = Scenario::from_toml_str(&text).unwrap();
+    relay_scenario(dir, scenario, Duration::from_millis(200), |_| Fate::Pass)
+}
+
+/// Issue 22, item 1: a link that replays every PARAM_VALUE after COMMIT_DONE (a buffering bridge). compassd
+/// said "the previous calibration is in force (verified)", exit 79, with the new image in the flash. Now: the
+/// new calibration, verified, against a 1.2 module (the replays name old requests) and a 1.1 one (the
+/// contradiction is seen and the bank read again).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replaying_link_after_the_commit_reports_the_new_calibration() {
+    for protocol in ["1.2", "1.1"] {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut link, _ev, flash) =
+            relay_faulty(dir.path(), protocol, "replay_after_commit = true");
+        let info = link.device_info_compatible().await.unwrap();
+        assert_eq!(info.protocol_version.to_string(), protocol);
+        let new = images().1;
+        let w = write_image(&mut link, &new)
+            .await
+            .unwrap_or_else(|e| panic!("{protocol}: {e} (exit {})", exit_code(e.clone())));
+        assert_eq!(w.stored_crc, new.crc32c(), "{protocol}");
+        assert_eq!(flash_crc(&flash), new.crc32c(), "{protocol}");
+    }
+}
+
+/// Issue 22, item 2: late copies of earlier PARAM_VALUEs during the read-back. compassd said "neither the new
+/// one nor the previous one", exit 80, about a flash that held the new image.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn late_copies_during_the_read_back_are_no_false_statement() {
+    for protocol in ["1.2", "1.1"] {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut link, _ev, flash) = relay_faulty(dir.path(), protocol, "stale_reply_rate = 0.1");
+        link.device_info_compatible().await.unwrap();
+        let new = images().1;
+        match write_image(&mut link, &new).await {
+            Ok(w) => assert_eq!(w.stored_crc, new.crc32c(), "{protocol}"),
+            // Never a claim the flash contradicts: only "unknown" may stand instead.
+            Err(e @ WriteError::Unknown { .. }) => {
+                assert!(!e.to_string().contains("neither"), "{protocol}: {e}")
+            }
+            Err(e) => panic!("{protocol}: {e}"),
+        }
+        assert_eq!(flash_crc(&flash), new.crc32c(), "{protocol}");
+    }
+}
+
+/// Issue 22, item 5: a module whose store is corrupt (factory values, PARAM_STORE_CORRUPT) and that sends no
+/// STATUS while connected (every hour here): `status --port` asks it (protocol 1.2) and says so; of a 1.1
+/// module it says the error is unknown rather than implying there is none.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn status_port_always_knows_the_device_error_of_a_1_2_module() {
+    for protocol in ["1.2", "1.1"] {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("flash.bin"), [0x5a; 300]).unwrap();
+        let text = format!(
+            "[device]\nautostart = false\nstatus_interval_s = 3600\nprotocol = \"{protocol}\"\n"
+        );
+        let scenario = Scenario::from_toml_str(&text).unwrap();
+        let (mut link, mut events, _flash) =
+            relay_scenario(dir.path(), scenario, Duration::from_millis(200), move |m| {
+                // The power-up STATUS is lost: nothing tells the host unless it asks.
+                if matches!(m, Message::Status(_)) && protocol == "1.1" {
+                    Fate::Drop
+                } else {
+                    Fate::Pass
+                }
+            });
+        let text = compassd::module_status(&mut link, &mut events, "sim", false)
+            .await
+            .unwrap();
+        assert!(text.contains("calibration id 00000000"), "{text}");
+        if protocol == "1.2" {
+            assert!(text.contains("error ParamStoreCorrupt"), "{text}");
+            assert!(text.contains("parameter store is corrupt"), "{text}");
+        } else {
+            assert!(text.contains("error unknown"), "{text}");
+        }
+        let json = compassd::module_status(&mut link, &mut events, "sim", true)
+            .await
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        assert_eq!(v["device_status_asked"], protocol == "1.2", "{json}");
+        if protocol == "1.2" {
+            assert_eq!(v["device_error"], "ParamStoreCorrupt", "{json}");
+        }
+    }
 }
 
 /// `compassd status` prints the committed CRC-32C that the simulator's flash holds.

@@ -270,8 +270,10 @@ fn service_text(d: &serde_json::Value) -> String {
 }
 
 /// What the module holds, as `compassd status` prints it (text, or one JSON object with `json`): DEVICE_INFO
-/// (after the compatibility check), the committed bank's CRC-32C, calibration id and declination, and the
-/// status bits of one SAMPLE (the SAMPLE stream is started at the current rate and stopped again).
+/// (after the compatibility check), the committed bank's CRC-32C, calibration id and declination, the
+/// module's STATUS (asked for with a STATUS_REQUEST from a protocol-1.2 module, so its error flags are always
+/// known; from an older one only if it sends one while connected), and the status bits of one SAMPLE (the
+/// SAMPLE stream is started at the current rate and stopped again).
 pub async fn module_status(
     link: &mut DeviceLink,
     events: &mut EventReceiver,
@@ -281,9 +283,11 @@ pub async fn module_status(
     use std::fmt::Write as _;
     let info = link.device_info_compatible().await?;
     let committed = link.read_committed().await?;
+    // 1.2: the module's error flags now (issue 22, item 5); `None` from a 1.0 or 1.1 module.
+    let asked = link.status().await?;
     // One SAMPLE for its status bits: start the stream at the module's current rate (0 = keep), stop it after.
     let mut flags: Option<SampleStatus> = None;
-    let mut device_status = None;
+    let mut device_status = asked;
     if link.start_stream(StreamSet::SAMPLE, 0).await.is_ok() {
         let _ = tokio::time::timeout(SAMPLE_WAIT, async {
             while let Some(e) = events.recv().await {
@@ -292,7 +296,8 @@ pub async fn module_status(
                         flags = Some(s.status);
                         return;
                     }
-                    DeviceEvent::Status(s) => device_status = Some(s),
+                    DeviceEvent::Status(s) if asked.is_none() => device_status = Some(s),
+                    DeviceEvent::Status(_) => {}
                     DeviceEvent::Closed(_) => return,
                     DeviceEvent::Heading(..) => {}
                 }
@@ -337,6 +342,7 @@ pub async fn module_status(
             "sample_status_bits": flags.map(|f| f.0),
             "sample_status": flag_names,
             "device_error": device_status.map(|s| format!("{:?}", s.error)),
+            "device_status_asked": asked.is_some(),
         });
         return Ok(format!("{v:#}\n"));
     }
@@ -373,10 +379,12 @@ pub async fn module_status(
         "committed     CRC-32C {:08x}, calibration id {:08x}{}",
         committed.crc,
         committed.calibration_id,
-        if committed.calibration_id == 0 {
-            " (factory values)"
-        } else {
-            ""
+        match (committed.calibration_id, device_status.map(|s| s.error)) {
+            (0, Some(compassd_protocol::DeviceError::ParamStoreCorrupt)) => {
+                " (factory values: the module's parameter store is corrupt, run `compassd --calibrate`)"
+            }
+            (0, _) => " (factory values)",
+            _ => "",
         }
     );
     match declination {
@@ -391,14 +399,18 @@ pub async fn module_status(
             SAMPLE_WAIT.as_secs()
         ),
     }
-    if let Some(s) = device_status {
-        line!(
+    match device_status {
+        Some(s) => line!(
             "device        error {:?}, up {} s, {} frames received, {} with bad CRC",
             s.error,
             s.uptime_s,
             s.rx_frames_ok,
             s.rx_bad_crc
-        );
+        ),
+        None => line!(
+            "device        error unknown (a protocol {} module cannot be asked for STATUS and sent none while connected; it sends one every 10 s)",
+            info.protocol_version
+        ),
     }
     Ok(out)
 }
