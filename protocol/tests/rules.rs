@@ -313,3 +313,46 @@ fn heading_flag_thresholds() {
     assert!(HeadingFlags::field_anomaly(48.0, 67.1, r));
     assert_eq!(HeadingFlags::DEFINED, HeadingFlags(0x001F));
 }
+
+/// A lone trailing `C0` (docs/protocol.md 2.1 step 1): kept uncounted while it waits; discarded as one
+/// skipped byte when the next byte is not `4D`; dropped by the idle flush after `T_idle` on a quiet line;
+/// and a sync when its `4D` comes in the next read.
+#[test]
+fn a_lone_trailing_c0_waits_then_goes_one_byte_at_a_time() {
+    use compassd_protocol::{encode, Message, DEFAULT_IDLE_TIMEOUT};
+    let t0 = std::time::Instant::now();
+    // Quiet line: the idle flush drops it.
+    let mut d = Decoder::new();
+    assert_eq!(d.handle_bytes(&[0x01, 0xC0], t0).count(), 0);
+    assert_eq!((d.stats().bytes_skipped(), d.buffered_len()), (1, 1));
+    d.handle_timeout(t0 + DEFAULT_IDLE_TIMEOUT);
+    let items: Vec<_> = std::iter::from_fn(|| d.next_frame()).collect();
+    assert!(
+        matches!(
+            items.as_slice(),
+            [Err(DecodeError::IdleTimeout { buffered: 1 })]
+        ),
+        "{items:?}"
+    );
+    assert_eq!(
+        (d.stats().bytes_skipped(), d.stats().idle_flushes()),
+        (2, 1)
+    );
+    assert_eq!(d.buffered_len(), 0);
+    // Another byte: discarded as one skipped byte, the frame behind it delivered.
+    let mut d = Decoder::new();
+    assert_eq!(d.handle_bytes(&[0xC0], t0).count(), 0);
+    let frame = encode(&Message::ParamDiscard, 4).unwrap();
+    let mut next = vec![0x00];
+    next.extend(&frame);
+    let items: Vec<_> = d.handle_bytes(&next, t0).collect();
+    assert_eq!(items.len(), 1, "{items:?}");
+    assert!(items[0].is_ok());
+    assert_eq!(d.stats().bytes_skipped(), 2);
+    // Its partner in the next read: a sync.
+    let mut d = Decoder::new();
+    assert_eq!(d.handle_bytes(&frame[..1], t0).count(), 0);
+    let items: Vec<_> = d.handle_bytes(&frame[1..], t0).collect();
+    assert!(items.len() == 1 && items[0].is_ok(), "{items:?}");
+    assert_eq!(d.stats().bytes_skipped(), 0);
+}
