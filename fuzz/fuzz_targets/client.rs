@@ -1,6 +1,8 @@
 //! Drives a host `Client` through a write-back against a "module" whose every
 //! answer the fuzzer chooses: the right reply, a wrong value, a NAK, BUSY, a
-//! duplicate, silence, raw bytes, time passing.
+//! duplicate, a replay of any earlier reply, silence, raw bytes, time
+//! passing; each reply as a 1.1 module sends it (matched by kind) or as a 1.2
+//! one (naming its request, protocol 3.1), the fuzzer's choice.
 //!
 //! Beyond "no panic": a write-back ends exactly once, even if the module
 //! goes silent; and whatever the answers, the client never reports the new
@@ -10,8 +12,8 @@
 use std::time::{Duration, Instant};
 
 use compassd_protocol::{
-    encode, Ack, Client, CommitDone, Decoder, ErrorCode, Event, Message, Nak, ParamId,
-    ParamImage, ParamValue, WriteOutcome,
+    encode_as, Ack, Client, CommitDone, Decoder, ErrorCode, Event, Header, Message, Nak, ParamId,
+    ParamImage, ParamValue, Version, WriteOutcome,
 };
 use libfuzzer_sys::fuzz_target;
 
@@ -62,6 +64,8 @@ fuzz_target!(|input: &[u8]| {
     let mut module_rx = Decoder::new();
     let mut last: Option<(Message, u16)> = None;
     let mut last_reply: Vec<u8> = Vec::new();
+    // Every reply so far, for replays (a buffering link).
+    let mut history: Vec<Vec<u8>> = Vec::new();
     let mut module_seq = 0u16;
     let mut outcomes = 0;
     let check = |client: &mut Client, outcomes: &mut u32| {
@@ -92,17 +96,33 @@ fuzz_target!(|input: &[u8]| {
                 now += Duration::from_millis(u64::from(arg) * 4);
                 client.handle_timeout(now);
             }
-            // The previous reply again.
+            // The previous reply again (a duplicate).
             3 => client.handle_bytes(&last_reply.clone(), now),
             // Raw bytes.
             4 => client.handle_bytes(&[0xC0, 0x4D, arg, op], now),
+            // Any earlier reply again (a replay), alone or several in a burst.
+            5 if !history.is_empty() => {
+                let n = 1 + usize::from(op & 0x07);
+                let from = usize::from(arg) % history.len();
+                let burst: Vec<u8> = history.iter().cycle().skip(from).take(n).flatten().copied().collect();
+                client.handle_bytes(&burst, now);
+            }
             // An answer to the last command.
             _ => {
                 if let Some((command, seq)) = &last {
                     if let Some(reply) = answer(command, *seq, op, arg, &image) {
-                        module_seq = module_seq.wrapping_add(1);
-                        if let Ok(bytes) = encode(&reply, module_seq) {
+                        let mut bytes = Vec::new();
+                        // Bit 3: a 1.2 module names the request (bit 6 of arg: a wrong one).
+                        let encoded = if op & 0x08 != 0 {
+                            let named = if arg & 0x40 != 0 { seq.wrapping_add(1) } else { *seq };
+                            encode_as(Version::new(1, 2), Header::REPLY, named, &reply, &mut bytes)
+                        } else {
+                            module_seq = module_seq.wrapping_add(1);
+                            encode_as(Version::new(1, 1), 0, module_seq, &reply, &mut bytes)
+                        };
+                        if encoded.is_ok() {
                             client.handle_bytes(&bytes, now);
+                            history.push(bytes.clone());
                             last_reply = bytes;
                         }
                     }
