@@ -458,7 +458,9 @@ fn many_random_faults_never_misreport() {
         let which = (seed % 3) as usize;
         let p = ps[which];
         let mut plan = Random { rng: Rng(seed), p };
-        let mut module = if seed % 2 == 0 { fast() } else { slow() };
+        let module = if seed % 2 == 0 { fast() } else { slow() };
+        // Half of the runs against 1.1 firmware (replies matched by kind, the doubt rules of 5.5.1).
+        let mut module = module.speaking(if seed % 4 < 2 { V1_1 } else { V1_2 });
         let r = run(&mut module, &mut plan, config);
         check(&r, &format!("seed {seed}, p {p}"));
         tally[which][match r.outcome {
