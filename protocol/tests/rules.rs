@@ -67,12 +67,12 @@ fn reserved_bits_are_rejected_for_known_minors_and_tolerated_for_newer_ones() {
             T_SAMPLE,
             SampleFields::example(2).payload(),
             "header flags",
-            0x01,
-            0x01,
+            0x02,
+            0x02,
         ),
     ];
     for (what, msg_type, payload, field, bits, flags) in cases {
-        for version in [0x10u8, 0x11] {
+        for version in [0x10u8, 0x11, 0x12] {
             let bytes = raw_frame(version, msg_type, flags, 9, &payload);
             let (items, d) = decode(&bytes);
             assert_eq!(
@@ -94,11 +94,40 @@ fn reserved_bits_are_rejected_for_known_minors_and_tolerated_for_newer_ones() {
             );
         }
         // A newer minor may define the bit: delivered.
-        let bytes = raw_frame(0x12, msg_type, flags, 9, &payload);
+        let bytes = raw_frame(0x13, msg_type, flags, 9, &payload);
         let (items, d) = decode(&bytes);
-        assert!(items[0].is_ok(), "{what} in 1.2: {items:?}");
+        assert!(items[0].is_ok(), "{what} in 1.3: {items:?}");
         assert_eq!(d.stats().reserved_bits(), 0);
     }
+}
+
+/// Header flag bit 0 (REPLY) is defined from 1.2 on (docs/protocol.md 3.1):
+/// reserved, hence rejected, in a 1.0 or 1.1 frame; in a 1.2 frame it makes
+/// the header's sequence the request's.
+#[test]
+fn the_reply_flag_is_defined_in_1_2_only() {
+    let payload = Payload::default().u16(12).u8(1).u32(0x4148_0000).0;
+    for version in [0x10u8, 0x11] {
+        let (items, d) = decode(&raw_frame(version, 0x32, 0x01, 7, &payload));
+        assert!(
+            matches!(
+                items.as_slice(),
+                [Err(DecodeError::ReservedBits {
+                    field: "header flags",
+                    bits: 0x01,
+                    ..
+                })]
+            ),
+            "{version:#04x}: {items:?}"
+        );
+        assert_eq!(d.stats().reserved_bits(), 1);
+    }
+    let (items, _) = decode(&raw_frame(0x12, 0x32, 0x01, 7, &payload));
+    let frame = items[0].clone().unwrap();
+    assert!(frame.header.is_reply());
+    assert_eq!(frame.header.seq, 7);
+    let (items, _) = decode(&raw_frame(0x12, 0x32, 0x00, 7, &payload));
+    assert!(!items[0].clone().unwrap().header.is_reply());
 }
 
 #[test]
@@ -283,4 +312,47 @@ fn heading_flag_thresholds() {
     assert!(HeadingFlags::field_anomaly(52.9, 62.0, r));
     assert!(HeadingFlags::field_anomaly(48.0, 67.1, r));
     assert_eq!(HeadingFlags::DEFINED, HeadingFlags(0x001F));
+}
+
+/// A lone trailing `C0` (docs/protocol.md 2.1 step 1): kept uncounted while it waits; discarded as one
+/// skipped byte when the next byte is not `4D`; dropped by the idle flush after `T_idle` on a quiet line;
+/// and a sync when its `4D` comes in the next read.
+#[test]
+fn a_lone_trailing_c0_waits_then_goes_one_byte_at_a_time() {
+    use compassd_protocol::{encode, Message, DEFAULT_IDLE_TIMEOUT};
+    let t0 = std::time::Instant::now();
+    // Quiet line: the idle flush drops it.
+    let mut d = Decoder::new();
+    assert_eq!(d.handle_bytes(&[0x01, 0xC0], t0).count(), 0);
+    assert_eq!((d.stats().bytes_skipped(), d.buffered_len()), (1, 1));
+    d.handle_timeout(t0 + DEFAULT_IDLE_TIMEOUT);
+    let items: Vec<_> = std::iter::from_fn(|| d.next_frame()).collect();
+    assert!(
+        matches!(
+            items.as_slice(),
+            [Err(DecodeError::IdleTimeout { buffered: 1 })]
+        ),
+        "{items:?}"
+    );
+    assert_eq!(
+        (d.stats().bytes_skipped(), d.stats().idle_flushes()),
+        (2, 1)
+    );
+    assert_eq!(d.buffered_len(), 0);
+    // Another byte: discarded as one skipped byte, the frame behind it delivered.
+    let mut d = Decoder::new();
+    assert_eq!(d.handle_bytes(&[0xC0], t0).count(), 0);
+    let frame = encode(&Message::ParamDiscard, 4).unwrap();
+    let mut next = vec![0x00];
+    next.extend(&frame);
+    let items: Vec<_> = d.handle_bytes(&next, t0).collect();
+    assert_eq!(items.len(), 1, "{items:?}");
+    assert!(items[0].is_ok());
+    assert_eq!(d.stats().bytes_skipped(), 2);
+    // Its partner in the next read: a sync.
+    let mut d = Decoder::new();
+    assert_eq!(d.handle_bytes(&frame[..1], t0).count(), 0);
+    let items: Vec<_> = d.handle_bytes(&frame[1..], t0).collect();
+    assert!(items.len() == 1 && items[0].is_ok(), "{items:?}");
+    assert_eq!(d.stats().bytes_skipped(), 0);
 }

@@ -28,6 +28,8 @@ mod truthlog;
 #[cfg(test)]
 mod fault_tests;
 #[cfg(test)]
+mod link_tests;
+#[cfg(test)]
 mod tests;
 
 use std::path::PathBuf;
