@@ -92,12 +92,22 @@ pub enum InstallError {
     /// The headings seen do not go round.
     #[error(
         "the drive covers too few headings: still missing {}; drive a full circle, or stop at headings \
-         in those sectors",
-        .missing.iter().map(|(a, b)| format!("{a:.0}°-{b:.0}°")).collect::<Vec<_>>().join(", ")
+         in those sectors{}",
+        .missing.iter().map(|(a, b)| format!("{a:.0}°-{b:.0}°")).collect::<Vec<_>>().join(", "),
+        if *.hard_iron_dominates {
+            " (judged after the installation correction: the vehicle's hard iron exceeds the horizontal field, \
+             so the uncorrected heading is meaningless until the swing is done)"
+        } else {
+            ""
+        }
     )]
     TooFewHeadings {
-        /// Compass-heading sectors `[from, to)` with no pose, degrees.
+        /// Heading sectors `[from, to)` with no pose, degrees, in the installation-corrected frame when a
+        /// preliminary fit was possible (else as the module layer reads them).
         missing: Vec<(f64, f64)>,
+        /// The (preliminary) hard iron's horizontal part exceeds the horizontal field: the uncorrected heading
+        /// does not go round whatever the vehicle does.
+        hard_iron_dominates: bool,
     },
     /// Too few poses for the parameters.
     #[error("only {have} static stops, at least {need} are needed: stop at more headings")]
@@ -166,6 +176,13 @@ impl Installation {
     /// `m = A⁻¹(m_sensor − h)`; `None` when `A` is singular.
     pub fn correct(&self, m_sensor: &Vector3<f64>) -> Option<Vector3<f64>> {
         Some(self.soft_iron.try_inverse()? * (m_sensor - self.hard_iron_ut))
+    }
+
+    /// Whether the hard iron's horizontal part is larger than the horizontal field: then the heading without
+    /// this layer does not go round at all (it only swings about the hard iron's direction) and is meaningless.
+    pub fn hard_iron_dominates(&self) -> bool {
+        let horizontal = self.reference.field_ut * self.reference.dip_deg.to_radians().cos();
+        self.hard_iron_ut.xy().norm() > horizontal.abs()
     }
 }
 
@@ -330,6 +347,19 @@ pub fn driving_readings(
     step_deg: f64,
     per_step: usize,
 ) -> Vec<VehiclePose> {
+    driving_readings_in(module, stops, samples, step_deg, per_step, None)
+}
+
+/// [`driving_readings`] with the headings binned through `frame` (a preliminary installation) when given: with
+/// a large hard iron the module layer's heading does not go round, the corrected one does.
+pub fn driving_readings_in(
+    module: &crate::calibrate::Corrector,
+    stops: &[crate::pose::Pose],
+    samples: &[(f64, Vector3<f64>)],
+    step_deg: f64,
+    per_step: usize,
+    frame: Option<&Installation>,
+) -> Vec<VehiclePose> {
     let seen = vehicle_poses(module, stops);
     if seen.len() < MIN_STOPS_WITH_DRIVING || !(step_deg > 0.0) {
         return Vec::new();
@@ -366,7 +396,14 @@ pub fn driving_readings(
         if !field_ut.iter().all(|v| v.is_finite()) {
             continue;
         }
-        let Some(heading) = attitude(&(-down), &field_ut).map(|a| a.heading_deg) else {
+        let seen = match frame {
+            Some(f) => f.correct(&field_ut),
+            None => Some(field_ut),
+        };
+        let Some(heading) = seen
+            .and_then(|m| attitude(&(-down), &m))
+            .map(|a| a.heading_deg)
+        else {
             continue;
         };
         if last.is_some_and(|l| heading_difference_deg(heading, l).abs() < step_deg) {
@@ -390,18 +427,25 @@ pub fn driving_readings(
 }
 
 /// What the installation fit gets from a drive: the stops, and — only when the stops do not go round — the
-/// readings taken while driving ([`driving_readings`], one per 5° of heading, at most two per 5° sector).
-/// Returns the poses and how many of them are driving readings.
+/// readings taken while driving ([`driving_readings_in`], one per 5° of heading, at most two per 5° sector).
+/// Whether they go round is judged in the installation-corrected frame (a preliminary fit of the stops, or,
+/// with too few stops for one, the field centred on the drive's mean), so that a large hard iron does not hide
+/// headings the vehicle did drive. Returns the poses and how many of them are driving readings.
 pub fn drive_poses(
     module: &crate::calibrate::Corrector,
     stops: &[crate::pose::Pose],
     samples: &[(f64, Vector3<f64>)],
+    reference: LocalFieldRef,
 ) -> (Vec<VehiclePose>, usize) {
     let mut poses = vehicle_poses(module, stops);
-    if missing_heading_sectors(&poses).is_empty() {
+    let frame = preliminary_fit(&poses, reference).or_else(|| {
+        let all: Vec<Vector3<f64>> = samples.iter().map(|(_, m)| module.mag(m)).collect();
+        centred_frame(&poses, &all, reference)
+    });
+    if !poses.is_empty() && missing_heading_sectors_in(&poses, frame.as_ref()).is_empty() {
         return (poses, 0);
     }
-    let driving = driving_readings(module, stops, samples, 5.0, 2);
+    let driving = driving_readings_in(module, stops, samples, 5.0, 2, frame.as_ref());
     let n = driving.len();
     poses.extend(driving);
     (poses, n)
@@ -410,22 +454,87 @@ pub fn drive_poses(
 /// Fewest stops for [`driving_readings`]: the vertical equations come from the stops only.
 pub const MIN_STOPS_WITH_DRIVING: usize = 3;
 
-/// Compass headings (module layer only) of the poses, degrees.
-fn compass_headings(poses: &[VehiclePose]) -> Vec<f64> {
+/// Headings of the poses, degrees: through `frame` (an installation) when given, else as the module layer
+/// reads them.
+fn compass_headings(poses: &[VehiclePose], frame: Option<&Installation>) -> Vec<f64> {
     poses
         .iter()
-        .filter_map(|p| attitude(&(-p.down), &p.field_ut).map(|a| a.heading_deg))
+        .filter_map(|p| {
+            let m = match frame {
+                Some(f) => f.correct(&p.field_ut)?,
+                None => p.field_ut,
+            };
+            attitude(&(-p.down), &m).map(|a| a.heading_deg)
+        })
         .collect()
 }
 
-/// The heading sectors with no pose, `[from, to)` degrees.
+/// The heading sectors with no pose, `[from, to)` degrees, as the module layer reads the headings (before any
+/// installation correction: see [`missing_heading_sectors_in`]).
 pub fn missing_heading_sectors(poses: &[VehiclePose]) -> Vec<(f64, f64)> {
+    missing_heading_sectors_in(poses, None)
+}
+
+/// The heading sectors with no pose, `[from, to)` degrees, with the headings seen through `frame` (an
+/// installation estimate; `None`: the module layer alone).
+pub fn missing_heading_sectors_in(
+    poses: &[VehiclePose],
+    frame: Option<&Installation>,
+) -> Vec<(f64, f64)> {
     let width = 360.0 / HEADING_SECTORS as f64;
-    let headings = compass_headings(poses);
+    let headings = compass_headings(poses, frame);
     (0..HEADING_SECTORS)
         .map(|k| (k as f64 * width, (k + 1) as f64 * width))
         .filter(|(a, b)| !headings.iter().any(|h| h >= a && h < b))
         .collect()
+}
+
+/// A rough frame with no fit: hard iron only, the mean of the readings less the vertical field along the
+/// stops' mean down (exact for readings spread evenly round a level circle). `None` without stops or readings.
+fn centred_frame(
+    stops: &[VehiclePose],
+    readings: &[Vector3<f64>],
+    reference: LocalFieldRef,
+) -> Option<Installation> {
+    let down = stops
+        .iter()
+        .map(|p| p.down)
+        .sum::<Vector3<f64>>()
+        .try_normalize(1e-12)?;
+    let n = readings.len() + stops.len();
+    if n == 0 {
+        return None;
+    }
+    let mean = (readings.iter().sum::<Vector3<f64>>()
+        + stops.iter().map(|p| p.field_ut).sum::<Vector3<f64>>())
+        / n as f64;
+    let z = reference.field_ut * reference.dip_deg.to_radians().sin();
+    let mut inst = Installation::neutral(reference);
+    inst.hard_iron_ut = mean - z * down;
+    Some(inst)
+}
+
+/// The installation fit without the coverage judgement, as a frame to judge coverage in: `None` when it is not
+/// possible (too few poses, no convergence).
+fn preliminary_fit(poses: &[VehiclePose], reference: LocalFieldRef) -> Option<Installation> {
+    if poses.len() < MIN_POSES || !all_finite(poses) {
+        return None;
+    }
+    fit_unchecked(poses, reference).ok()
+}
+
+/// Fewest poses for the fit: two equations per pose, eight parameters at least, and room to judge them.
+const MIN_POSES: usize = 8;
+
+fn all_finite(poses: &[VehiclePose]) -> bool {
+    poses.iter().all(|p| {
+        p.down
+            .iter()
+            .chain(p.field_ut.iter())
+            .all(|v| v.is_finite())
+            && p.field_sigma_ut.is_finite()
+            && p.down_sigma_rad.is_finite()
+    })
 }
 
 fn solve(
@@ -433,11 +542,18 @@ fn solve(
     reference: LocalFieldRef,
     param: &Parametrisation,
 ) -> Result<(DVector<f64>, DMatrix<f64>, f64), FitError> {
+    // Start at the centred hard iron (the last three parameters are h): with a hard iron larger than the
+    // horizontal field a start at zero can fall into the mirror solution.
+    let mut x = DVector::zeros(param.names.len());
+    if let Some(start) = centred_frame(poses, &[], reference) {
+        let k = x.len();
+        x.rows_mut(k - 3, 3).copy_from(&start.hard_iron_ut);
+    }
     let problem = InstallProblem {
         poses,
         reference,
         param,
-        x: DVector::zeros(param.names.len()),
+        x,
     };
     let (problem, report) = LevenbergMarquardt::new()
         .with_patience(200)
@@ -455,32 +571,60 @@ fn solve(
 }
 
 /// Estimates the installation from static poses at many headings.
+///
+/// Whether the poses go round is judged in the frame of the fit itself (the headings corrected by the estimate),
+/// not as the module layer reads them: where the vehicle's hard iron exceeds the horizontal field the
+/// uncorrected heading never goes round, although the vehicle did.
 pub fn fit_installation(
     poses: &[VehiclePose],
     reference: LocalFieldRef,
 ) -> Result<Installation, InstallError> {
-    if let Some(index) = poses.iter().position(|p| {
-        !(p.down
-            .iter()
-            .chain(p.field_ut.iter())
-            .all(|v| v.is_finite())
-            && p.field_sigma_ut.is_finite()
-            && p.down_sigma_rad.is_finite())
-    }) {
+    if let Some(index) = poses
+        .iter()
+        .position(|p| !all_finite(std::slice::from_ref(p)))
+    {
         return Err(InstallError::NotFinite { index });
     }
-    let missing = missing_heading_sectors(poses);
-    if !missing.is_empty() {
-        return Err(InstallError::TooFewHeadings { missing });
-    }
-    // Two equations per pose; eight parameters at least, and room to judge them.
-    let need = 8;
-    if poses.len() < need {
+    let apparent = missing_heading_sectors(poses);
+    if poses.len() < MIN_POSES {
+        if !apparent.is_empty() {
+            return Err(InstallError::TooFewHeadings {
+                missing: apparent,
+                hard_iron_dominates: false,
+            });
+        }
         return Err(InstallError::TooFewPoses {
             have: poses.len(),
-            need,
+            need: MIN_POSES,
         });
     }
+    let inst = match fit_unchecked(poses, reference) {
+        Ok(inst) => inst,
+        Err(_) if !apparent.is_empty() => {
+            let dominates =
+                centred_frame(poses, &[], reference).is_some_and(|c| c.hard_iron_dominates());
+            return Err(InstallError::TooFewHeadings {
+                missing: apparent,
+                hard_iron_dominates: dominates,
+            });
+        }
+        Err(e) => return Err(e),
+    };
+    let missing = missing_heading_sectors_in(poses, Some(&inst));
+    if !missing.is_empty() {
+        return Err(InstallError::TooFewHeadings {
+            missing,
+            hard_iron_dominates: inst.hard_iron_dominates(),
+        });
+    }
+    Ok(inst)
+}
+
+/// The fit itself, whatever headings the poses cover.
+fn fit_unchecked(
+    poses: &[VehiclePose],
+    reference: LocalFieldRef,
+) -> Result<Installation, InstallError> {
     let max_tilt_deg = poses
         .iter()
         .map(|p| p.down.z.clamp(-1.0, 1.0).acos().to_degrees())
