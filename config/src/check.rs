@@ -11,12 +11,12 @@ use toml::Spanned;
 use crate::error::{ConfigError, ErrorKind, Location};
 use crate::rule::{Number, Rule};
 use crate::schema::{
-    CalibrationConfig, Config, DeviceConfig, HealthConfig, LocationConfig, OutputConfig, Section,
-    ServiceConfig, TelemetryConfig,
+    CalibrationConfig, Config, DeviceConfig, HealthConfig, InstallationConfig, LocationConfig,
+    OutputConfig, Section, ServiceConfig, TelemetryConfig,
 };
 
 /// Every table with its keys, in documentation order: the schema's own declarations.
-const SECTIONS: [(&str, &[(&str, Rule)]); 7] = [
+const SECTIONS: [(&str, &[(&str, Rule)]); 8] = [
     (DeviceConfig::TABLE, DeviceConfig::KEYS),
     (LocationConfig::TABLE, LocationConfig::KEYS),
     (CalibrationConfig::TABLE, CalibrationConfig::KEYS),
@@ -24,6 +24,7 @@ const SECTIONS: [(&str, &[(&str, Rule)]); 7] = [
     (OutputConfig::TABLE, OutputConfig::KEYS),
     (ServiceConfig::TABLE, ServiceConfig::KEYS),
     (TelemetryConfig::TABLE, TelemetryConfig::KEYS),
+    (InstallationConfig::TABLE, InstallationConfig::KEYS),
 ];
 
 /// Every key (`table` and `table.key`) with what it accepts, in documentation order.
@@ -494,7 +495,8 @@ mod tests {
                 "health",
                 "output",
                 "service",
-                "telemetry"
+                "telemetry",
+                "installation"
             ]
         );
         assert_eq!(

@@ -29,9 +29,9 @@ use std::path::Path;
 pub use error::{ConfigError, ErrorKind, Location};
 pub use schema::{
     CalibrationConfig, Config, DeviceConfig, HealthConfig, HealthMode, HidId, HidIdParseError,
-    LocationConfig, LocationSource, LogFormat, MqttUrl, OutputConfig, ServiceConfig,
-    TelemetryConfig, Transport, DEFAULT_CONTROL_SOCKET, DEFAULT_GPSD, DEFAULT_NMEA_TCP,
-    DEFAULT_PORT,
+    InstallationConfig, LocationConfig, LocationSource, LogFormat, MqttUrl, OutputConfig,
+    ServiceConfig, TelemetryConfig, Transport, DEFAULT_CONTROL_SOCKET, DEFAULT_GPSD,
+    DEFAULT_NMEA_TCP, DEFAULT_PORT,
 };
 
 /// Config file path used by the shipped systemd unit (`dist/compassd.service`).

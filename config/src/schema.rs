@@ -92,6 +92,19 @@ pub struct Config {
     pub service: ServiceConfig,
     /// `[telemetry]`: fleet telemetry over MQTT.
     pub telemetry: TelemetryConfig,
+    /// `[installation]`: how the module sits in the vehicle.
+    pub installation: InstallationConfig,
+}
+
+section! {
+    /// `[installation]` table.
+    InstallationConfig = "installation" {
+        /// How the module sits in the vehicle, module axes → vehicle axes: an ArduPilot AHRS_ORIENTATION name
+        /// ("None", "Yaw90": the module's x axis to the vehicle's right, "Roll180", …) or
+        /// "roll=DEG,pitch=DEG,yaw=DEG". The default of `compassd --calibrate --vehicle --mount`; the
+        /// calibration file then carries it (the daemon checks the name when it uses it).
+        mount: String = "None".to_owned(), Rule::Text("an ArduPilot AHRS_ORIENTATION name such as \"Yaw90\" or \"roll=0,pitch=0,yaw=3.5\"");
+    }
 }
 
 section! {

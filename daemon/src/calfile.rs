@@ -214,6 +214,57 @@ pub struct InstallationSection {
     pub deviation_before_sigma_deg: [f64; 5],
     /// Largest 1σ of the residual deviation after, over the headings, degrees.
     pub residual_deviation_sigma_deg: f64,
+    /// How the module sits in the vehicle ([`compassd_model::mount`]): an ArduPilot `AHRS_ORIENTATION` name
+    /// (`Yaw90`: the module's x axis to the vehicle's right) or `roll=R,pitch=P,yaw=Y` in degrees; it maps the
+    /// module's axes to the vehicle's and applies to both triads before `soft_iron` and `hard_iron_ut` (which are
+    /// in the vehicle's axes). Absent: kept from the section this one replaces ([`CalibrationFile::with_installation`]),
+    /// else `None`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mount: Option<String>,
+    /// The residual heading offset, deviation coefficient A (the lubber line), degrees: added to the heading
+    /// after everything else (`δ = magnetic − compass`; a module turned 3° clockwise has A = −3°). Absent: kept
+    /// from the section this one replaces, else 0 (unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_offset_deg: Option<f64>,
+    /// 1σ of `heading_offset_deg`, degrees (absent when set by hand).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_offset_sigma_deg: Option<f64>,
+    /// Where `heading_offset_deg` comes from: `gnss_course` (the drive's GNSS course while straight) or `by_hand`
+    /// (`--heading-offset-deg`); absent: unknown, held at 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_offset_source: Option<String>,
+}
+
+impl InstallationSection {
+    /// The mount (`None` when the section has none). A section that does not parse is refused by `load`.
+    pub fn mount(&self) -> compassd_model::mount::Mount {
+        self.mount
+            .as_deref()
+            .and_then(|m| compassd_model::mount::Mount::parse(m).ok())
+            .unwrap_or_default()
+    }
+
+    /// A and where it comes from, for messages: `-3.10° ± 0.20° (GNSS course)`, `+2.00° (by hand)` or
+    /// `unknown (held at 0°)`.
+    pub fn heading_offset_text(&self) -> String {
+        match (
+            self.heading_offset_deg,
+            self.heading_offset_source.as_deref(),
+        ) {
+            (Some(a), Some(src)) => {
+                let source = match src {
+                    "gnss_course" => "GNSS course",
+                    "by_hand" => "by hand",
+                    other => other,
+                };
+                match self.heading_offset_sigma_deg {
+                    Some(s) => format!("{a:+.2}° ± {s:.2}° ({source})"),
+                    None => format!("{a:+.2}° ({source})"),
+                }
+            }
+            _ => "unknown (held at 0°)".to_owned(),
+        }
+    }
 }
 
 /// Conditions of the calibration.
@@ -540,13 +591,14 @@ impl CalibrationFile {
     /// mag bias, mag matrix, row by row). The one place that maps this file onto the device's parameters.
     fn device_parameters(&self) -> Vec<(ParamId, f64)> {
         let (m, b) = self.mag_correction();
+        let accel_matrix = rows(&self.accel_correction());
         let mag_matrix: [[f64; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
         let mag_bias: [f64; 3] = b.into();
         let mut out = Vec::with_capacity(24);
         for (bias, matrix, bias_id, matrix_id) in [
             (
                 &self.accel.bias_counts,
-                &self.accel.correction_matrix,
+                &accel_matrix,
                 ParamId::accel_bias as fn(u16) -> ParamId,
                 ParamId::accel_matrix as fn(u16, u16) -> ParamId,
             ),
@@ -581,7 +633,22 @@ impl CalibrationFile {
     }
 
     /// Adds (or replaces) the installation layer; the id then names the combined correction.
-    pub fn with_installation(mut self, installation: InstallationSection) -> Self {
+    ///
+    /// A section without a mount or heading offset keeps those of the section it replaces (the service's
+    /// automatic re-estimate, estimated in the same mounted frame, changes the iron, not how the module sits).
+    pub fn with_installation(mut self, mut installation: InstallationSection) -> Self {
+        if let Some(old) = &self.installation {
+            if installation.mount.is_none() {
+                installation.mount.clone_from(&old.mount);
+            }
+            if installation.heading_offset_source.is_none() {
+                installation.heading_offset_deg = old.heading_offset_deg;
+                installation.heading_offset_sigma_deg = old.heading_offset_sigma_deg;
+                installation
+                    .heading_offset_source
+                    .clone_from(&old.heading_offset_source);
+            }
+        }
         self.installation = Some(installation);
         self.id = self.parameter_id();
         self
@@ -709,6 +776,21 @@ impl CalibrationFile {
                         .into(),
                 ));
             }
+            if let Some(m) = &inst.mount {
+                compassd_model::mount::Mount::parse(m).map_err(|e| {
+                    CalFileError::Inconsistent(format!("[installation] mount: {e}"))
+                })?;
+            }
+            if inst
+                .heading_offset_deg
+                .is_some_and(|a| !(a.is_finite() && a.abs() <= 180.0))
+            {
+                return Err(CalFileError::Inconsistent(
+                    "[installation] heading_offset_deg is not a number of degrees within ±180: set it again \
+                     with `compassd swing --heading-offset-deg` or `--gnss`"
+                        .into(),
+                ));
+            }
         }
         Ok(())
     }
@@ -717,7 +799,7 @@ impl CalibrationFile {
     pub fn corrector(&self) -> Corrector {
         let (mag_matrix, mag_bias) = self.mag_correction();
         Corrector {
-            accel_matrix: from_rows(&self.accel.correction_matrix),
+            accel_matrix: self.accel_correction(),
             accel_bias: Vector3::from(self.accel.bias_counts),
             mag_matrix,
             mag_bias,
@@ -829,8 +911,20 @@ impl CalibrationFile {
         )
     }
 
-    /// The module layer alone (what the bench calibration gives, without the vehicle's iron).
+    /// The module layer in the vehicle's axes (the file's mount applied, without the vehicle's iron and the
+    /// heading offset): the frame the installation layer is estimated in.
     pub fn module_corrector(&self) -> Corrector {
+        let r = self.mount_rotation();
+        let bench = self.bench_corrector();
+        Corrector {
+            accel_matrix: r * bench.accel_matrix,
+            mag_matrix: r * bench.mag_matrix,
+            ..bench
+        }
+    }
+
+    /// The module layer alone in the module's own axes (what the bench calibration gives).
+    pub fn bench_corrector(&self) -> Corrector {
         Corrector {
             accel_matrix: from_rows(&self.accel.correction_matrix),
             accel_bias: Vector3::from(self.accel.bias_counts),
@@ -839,20 +933,48 @@ impl CalibrationFile {
         }
     }
 
-    /// The magnetometer's `C` and `b` with the installation composed in: `m = A⁻¹(C(y − b) − h)` is
-    /// `C' (y − b')` with `C' = A⁻¹C` and `b' = b + C⁻¹h`. The one place the two layers meet.
+    /// The mount's `R` (module axes → vehicle axes); the identity without one.
+    fn mount_rotation(&self) -> Matrix3<f64> {
+        self.installation
+            .as_ref()
+            .map_or_else(Matrix3::identity, |i| i.mount().vehicle_from_module())
+    }
+
+    /// `Rz(−A)` of the heading offset; the identity without one.
+    fn heading_rotation(&self) -> Matrix3<f64> {
+        self.installation
+            .as_ref()
+            .and_then(|i| i.heading_offset_deg)
+            .map_or_else(
+                Matrix3::identity,
+                compassd_model::mount::heading_offset_rotation,
+            )
+    }
+
+    /// The accelerometer's `C` with the mount and the heading offset: `Rz(−A)·R·C`.
+    fn accel_correction(&self) -> Matrix3<f64> {
+        self.heading_rotation() * self.mount_rotation() * from_rows(&self.accel.correction_matrix)
+    }
+
+    /// The magnetometer's `C` and `b` with the mount, the installation and the heading offset composed in:
+    /// `m = Rz(−A)·S⁻¹(R·C(y − b) − h)` (`S` the soft iron) is `C' (y − b')` with `C' = Rz(−A)·S⁻¹·R·C` and
+    /// `b' = b + C⁻¹Rᵀh`. The one place the layers meet: the corrector, the device image and so the module's
+    /// own HEADING (its image holds full 3×3 matrices for both triads, so it carries the rotation) are the
+    /// vehicle's.
     fn mag_correction(&self) -> (nalgebra::Matrix3<f64>, Vector3<f64>) {
         let c = from_rows(&self.mag.correction_matrix);
         let b = Vector3::from(self.mag.bias_counts);
         let Some(inst) = &self.installation else {
             return (c, b);
         };
+        let r = self.mount_rotation();
+        let turn = self.heading_rotation();
         let a = from_rows(&inst.soft_iron);
         let h = Vector3::from(inst.hard_iron_ut);
         match (a.try_inverse(), c.try_inverse()) {
-            (Some(a_inv), Some(c_inv)) => (a_inv * c, b + c_inv * h),
+            (Some(a_inv), Some(c_inv)) => (turn * a_inv * r * c, b + c_inv * r.transpose() * h),
             // `load` refuses a singular installation; a file built in memory keeps the module layer.
-            _ => (c, b),
+            _ => (turn * r * c, b),
         }
     }
 }

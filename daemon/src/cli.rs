@@ -85,6 +85,11 @@ pub struct LiveArgs {
     /// scenarios/vehicle.toml).
     #[arg(long, value_name = "FILE", requires = "simulator")]
     pub sim_scenario: Option<PathBuf>,
+    /// With --vehicle: how the module sits in the vehicle, an ArduPilot AHRS_ORIENTATION name (None, Yaw90:
+    /// the module's x axis to the vehicle's right, Roll180, …) or roll=DEG,pitch=DEG,yaw=DEG (default: the
+    /// configuration's [installation] mount).
+    #[arg(long, value_name = "NAME", requires = "vehicle")]
+    pub mount: Option<compassd_model::mount::Mount>,
 }
 
 /// Subcommands.
@@ -385,6 +390,19 @@ pub struct SwingArgs {
     /// Print the result and the deviation card as JSON.
     #[arg(long)]
     pub json: bool,
+    /// How the module sits in the vehicle: an ArduPilot AHRS_ORIENTATION name (None, Yaw90: the module's x
+    /// axis to the vehicle's right, Roll180, Roll180Yaw90, Pitch90, …) or roll=DEG,pitch=DEG,yaw=DEG (module
+    /// axes → vehicle axes; default: the calibration file's, else None).
+    #[arg(long, value_name = "NAME")]
+    pub mount: Option<compassd_model::mount::Mount>,
+    /// The drive's GNSS recording (t,speed_mps,track_deg,climb_mps on the raw CSV's clock): the residual
+    /// heading offset A from the course while driving straight (a land vehicle; needs the declination).
+    #[arg(long, value_name = "FILE", conflicts_with_all = ["heading_offset_deg", "known_heading"])]
+    pub gnss: Option<PathBuf>,
+    /// The residual heading offset A by hand, degrees, added to the heading (δ = magnetic − compass: a module
+    /// turned 3° clockwise needs −3).
+    #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
+    pub heading_offset_deg: Option<f64>,
 }
 
 impl SwingArgs {
@@ -396,6 +414,27 @@ impl SwingArgs {
                 "--known-heading {h}: a heading is between 0° and 360°"
             );
         }
+        if let Some(a) = self.heading_offset_deg {
+            anyhow::ensure!(
+                a.is_finite() && a.abs() <= 180.0,
+                UsageError(format!(
+                    "--heading-offset-deg {a}: an offset is between -180° and 180°"
+                ))
+            );
+        }
+        let source = self.field.source()?;
+        let declination_deg = source.declination_deg.or_else(|| {
+            let (lat, lon, alt) = source.location?;
+            let date = source.date.unwrap_or_else(calsetup::today);
+            compassd_model::geo::local_field(lat, lon, alt, date)
+                .ok()
+                .map(|w| w.declination_deg)
+        });
+        let heading_offset = match (&self.gnss, self.heading_offset_deg) {
+            (Some(p), _) => cmd::swing::HeadingOffsetSource::Gnss(p.clone()),
+            (None, Some(a)) => cmd::swing::HeadingOffsetSource::ByHand(a),
+            (None, None) => cmd::swing::HeadingOffsetSource::Unknown,
+        };
         Ok(cmd::swing::SwingOptions {
             input: self.input.clone(),
             calibration: self.calibration.clone(),
@@ -403,6 +442,9 @@ impl SwingArgs {
             known_heading_deg: self.known_heading,
             output: self.output.clone(),
             json: self.json,
+            mount: self.mount,
+            heading_offset,
+            declination_deg,
         })
     }
 }
@@ -560,6 +602,7 @@ impl LiveArgs {
             simulator_speed,
             sim_scenario: self.sim_scenario.clone(),
             output_dir: self.output_dir.clone(),
+            mount: self.mount,
         })
     }
 }

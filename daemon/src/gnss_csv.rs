@@ -227,11 +227,26 @@ mod tests {
     fn bad_recordings_name_the_line() {
         let cases = [
             ("t,speed\n0,1\n", "line 1"),
-            ("t,speed_mps,track_deg,climb_mps\n0,1,2\n", "line 2: 3 fields"),
-            ("t,speed_mps,track_deg,climb_mps\n0,NaN,,\n", "line 2, column `speed_mps`"),
-            ("t,speed_mps,track_deg,climb_mps\n0,300,10,\n", "above 150 m/s"),
-            ("t,speed_mps,track_deg,climb_mps\n1,1,10,\n0.5,1,10,\n", "line 3: t = 0.5 s"),
-            ("t,speed_mps,track_deg,climb_mps\n1,1,10,\n2,1,1", "line 3: the file ends inside a row"),
+            (
+                "t,speed_mps,track_deg,climb_mps\n0,1,2\n",
+                "line 2: 3 fields",
+            ),
+            (
+                "t,speed_mps,track_deg,climb_mps\n0,NaN,,\n",
+                "line 2, column `speed_mps`",
+            ),
+            (
+                "t,speed_mps,track_deg,climb_mps\n0,300,10,\n",
+                "above 150 m/s",
+            ),
+            (
+                "t,speed_mps,track_deg,climb_mps\n1,1,10,\n0.5,1,10,\n",
+                "line 3: t = 0.5 s",
+            ),
+            (
+                "t,speed_mps,track_deg,climb_mps\n1,1,10,\n2,1,1",
+                "line 3: the file ends inside a row",
+            ),
             ("t,speed_mps,track_deg,climb_mps\n", "no fixes"),
         ];
         for (text, want) in cases {

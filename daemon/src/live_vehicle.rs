@@ -9,9 +9,10 @@ use std::path::PathBuf;
 
 use compassd_config::CalibrationConfig;
 use compassd_model::install::{
-    deviation_card, drive_poses, fit_installation, missing_heading_sectors, DeviationCard,
+    deviation_card, drive_poses, fit_installation, missing_heading_sectors_in, DeviationCard,
     InstallError, Installation, LocalFieldRef,
 };
+use compassd_model::mount::Mount;
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
 use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
@@ -41,6 +42,8 @@ pub struct VehicleOptions {
     pub rate_hz: u16,
     /// Name of the device, for messages.
     pub source: String,
+    /// How the module sits in the vehicle (module axes → vehicle axes).
+    pub mount: Mount,
 }
 
 /// Why a live vehicle calibration ended without a new installation layer in the module.
@@ -162,14 +165,22 @@ fn drive_state(
     reference: LocalFieldRef,
 ) -> DriveState {
     // Where the stops do not go round, readings taken while driving fill in (intensity only).
-    let (stops, driving) = drive_poses(module, detector.poses(), samples);
-    let missing = missing_heading_sectors(&stops);
+    let (stops, driving) = drive_poses(module, detector.poses(), samples, reference);
+    let mut missing = Vec::new();
     let estimate = match fit_installation(&stops, reference) {
         Ok(inst) => {
             let card = deviation_card(&inst);
             Some((inst, card))
         }
-        Err(InstallError::TooFewHeadings { .. } | InstallError::TooFewPoses { .. }) => None,
+        // Judged in the installation-corrected frame (a large hard iron hides headings the vehicle drove).
+        Err(InstallError::TooFewHeadings { missing: m, .. }) => {
+            missing = m;
+            None
+        }
+        Err(InstallError::TooFewPoses { .. }) => {
+            missing = missing_heading_sectors_in(&stops, None);
+            None
+        }
         Err(e) => {
             tracing::debug!(error = %e, "installation fit not possible yet");
             None
@@ -241,7 +252,10 @@ pub async fn calibrate_vehicle_live(
     let mut recorder = RawRecorder::create(&raw_path).map_err(io(&raw_path))?;
     link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
 
-    let corrector = opts.module.module_corrector();
+    if opts.module.installation.is_some() {
+        tracing::info!("the module file's installation layer is replaced by this drive's");
+    }
+    let corrector = crate::cmd::swing::mounted(&opts.module.bench_corrector(), &opts.mount);
     // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
     let mut detector = PoseDetector::new(DetectorSettings {
         min_separation_deg: 2.0,
@@ -341,8 +355,10 @@ pub async fn calibrate_vehicle_live(
         .estimate
         .ok_or_else(|| VehicleError::GatesFailed("no estimate".into()))?;
     let predicted = state.predicted_deg.unwrap_or(f64::INFINITY);
-    let section = crate::cmd::swing::section(&installation, &card, "swing");
+    let mut section = crate::cmd::swing::section(&installation, &card, "swing");
+    section.mount = Some(opts.mount.to_string());
     let file = opts.module.clone().with_installation(section.clone());
+    let section = file.installation.clone().unwrap_or(section);
     let out_path = opts.output_dir.join("installed.toml");
     let text = file.to_toml().map_err(|e| VehicleError::Serialize {
         what: "calibration file",

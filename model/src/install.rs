@@ -1034,6 +1034,111 @@ mod tests {
         }
     }
 
+    /// Level stops of a vehicle (iron `a`, `h` in its axes) as a module mounted with `mount`
+    /// reads them (identity bench calibration: readings in m/s² and µT).
+    fn mounted_stops(
+        mount: &crate::mount::Mount,
+        a: &Matrix3<f64>,
+        h: &Vector3<f64>,
+        n: usize,
+    ) -> Vec<crate::pose::Pose> {
+        let rt = mount.vehicle_from_module().transpose();
+        poses(a, h, 0.0, n)
+            .into_iter()
+            .map(|p| crate::pose::Pose {
+                t_start_s: p.t_start_s,
+                t_end_s: p.t_start_s + 0.5,
+                samples: 100,
+                accel: rt * (-9.80665 * p.down),
+                accel_sigma: Vector3::repeat(1e-4),
+                mag: rt * p.field_ut,
+                mag_sigma: Vector3::repeat(0.02),
+                bridge_offset: None,
+                temperature_c: None,
+            })
+            .collect()
+    }
+
+    /// A swing on each of the 24 standard mounts: declared, the module's readings are turned into the
+    /// vehicle's axes and the level heading is exact; undeclared, the stops' down names a mount with the same
+    /// down axis (or agrees, for the four yaws).
+    #[test]
+    fn a_swing_on_every_standard_mount() {
+        use crate::calibrate::Corrector;
+        use crate::mount::{mount_from_down, standard_mounts};
+        let (a, h) = sample_installation();
+        let identity = Corrector {
+            accel_matrix: Matrix3::identity(),
+            accel_bias: Vector3::zeros(),
+            mag_matrix: Matrix3::identity(),
+            mag_bias: Vector3::zeros(),
+        };
+        let mounts = standard_mounts();
+        assert_eq!(mounts.len(), 24);
+        for m in mounts {
+            let stops = mounted_stops(&m, &a, &h, 36);
+            let seen = vehicle_poses(&m.mounted_corrector(&identity), &stops);
+            let inst = fit_installation(&seen, reference()).unwrap();
+            for p in poses(&a, &h, 0.0, 24) {
+                let truth = a.try_inverse().unwrap() * (p.field_ut - h);
+                let ht = attitude(&(-p.down), &truth).unwrap().heading_deg;
+                let hm = attitude(&(-p.down), &inst.correct(&p.field_ut).unwrap())
+                    .unwrap()
+                    .heading_deg;
+                assert!(
+                    heading_difference_deg(ht, hm).abs() < 1e-6,
+                    "{m}: {ht} vs {hm}"
+                );
+            }
+            // Undeclared: the mean down of the stops in the module's axes.
+            let undeclared = vehicle_poses(&identity, &stops);
+            let mean: Vector3<f64> = undeclared.iter().map(|p| p.down).sum();
+            match mount_from_down(&mean, 20.0) {
+                None => assert!(m.vehicle_from_module()[(2, 2)] > 0.99, "{m}"),
+                Some((fit, _)) => {
+                    let d = fit.vehicle_from_module()
+                        * (m.vehicle_from_module().transpose() * Vector3::z());
+                    assert!((d - Vector3::z()).norm() < 1e-9, "{m}: {fit}");
+                }
+            }
+        }
+    }
+
+    /// A vehicle whose hard iron (40 µT horizontally) exceeds the horizontal field (25 µT): the module layer's
+    /// heading never goes round, the corrected one does; the drive is accepted and the note is given.
+    #[test]
+    fn a_hard_iron_larger_than_the_horizontal_field_is_swung() {
+        let a = Matrix3::new(1.06, 0.03, 0.0, 0.03, 0.93, 0.0, 0.02, -0.01, 1.0);
+        let h = Vector3::new(36.0, -18.0, 20.0);
+        let p = poses(&a, &h, 2.0, 20);
+        assert!(
+            !missing_heading_sectors(&p).is_empty(),
+            "the apparent heading goes round"
+        );
+        let inst = fit_installation(&p, reference()).unwrap();
+        assert!(inst.hard_iron_dominates());
+        assert!(
+            (inst.hard_iron_ut - h).xy().norm() < 0.01,
+            "{}",
+            inst.hard_iron_ut
+        );
+        assert!(missing_heading_sectors_in(&p, Some(&inst)).is_empty());
+        // A half circle is still refused, with the note.
+        let half: Vec<VehiclePose> = poses(&a, &h, 2.0, 40).into_iter().take(20).collect();
+        let err = fit_installation(&half, reference()).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                InstallError::TooFewHeadings {
+                    hard_iron_dominates: true,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(err.to_string().contains("meaningless"), "{err}");
+    }
+
     #[test]
     fn the_deviation_card_of_hard_iron_is_b_and_c() {
         // A fore-aft hard iron hx deflects north-pointing by atan(hx/H) at ψ = 90°: mostly B.

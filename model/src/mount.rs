@@ -194,6 +194,20 @@ impl Mount {
         .matrix()
     }
 
+    /// A corrector whose outputs are in the vehicle's axes: both triads turned by `R` (`v_vehicle = R·v_module`);
+    /// the biases (in counts, before the matrices) are unchanged.
+    pub fn mounted_corrector(
+        &self,
+        module: &crate::calibrate::Corrector,
+    ) -> crate::calibrate::Corrector {
+        let r = self.vehicle_from_module();
+        crate::calibrate::Corrector {
+            accel_matrix: r * module.accel_matrix,
+            mag_matrix: r * module.mag_matrix,
+            ..*module
+        }
+    }
+
     /// Whether the module's axes are the vehicle's.
     pub fn is_none(&self) -> bool {
         (self.vehicle_from_module() - Matrix3::identity()).norm() < 1e-12

@@ -191,6 +191,86 @@ fn a_swing_removes_the_vehicles_deviation() {
     }
 }
 
+/// Held-out trucks (issue 20): hard iron 20-40 µT in a random direction — up to more than the horizontal field,
+/// so the module layer's heading need not go round — and symmetric soft iron up to ±8 %, 20 stops spread round
+/// the circle on roads sloping up to ±3°. Every drive is accepted (coverage is judged after the installation
+/// correction), and the level heading every 15° is within 1.5× the true installation's RMS + 0.05°.
+#[test]
+fn trucks_are_swung_whatever_their_iron() {
+    use compassd_model::evaluate::{install_in_vehicle, level_heading_errors_deg, vehicle_drive};
+    use compassd_model::install::{fit_installation, vehicle_poses, LocalFieldRef};
+    use compassd_model::pose::{DetectorSettings, PoseDetector};
+    let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+    let mut dominated = 0;
+    for seed in 101..=110 {
+        let module = TruthModule::random(seed);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7bc4);
+        let dir = Vector3::<f64>::from_fn(|_, _| rng.random_range(-1.0..1.0)).normalize();
+        let h = dir * rng.random_range(20.0..40.0);
+        let sym = nalgebra::Matrix3::<f64>::from_fn(|_, _| rng.random_range(-0.08..0.08));
+        let a = nalgebra::Matrix3::identity() + (sym + sym.transpose()) * 0.5;
+        let installed = install_in_vehicle(&module, a, h);
+        let (stations, motion) = vehicle_drive(seed, 20, 3.0);
+        let mut detector = PoseDetector::new(DetectorSettings {
+            min_separation_deg: 2.0,
+            ..DetectorSettings::default()
+        });
+        for s in SampleStream::from_stations_seeded(installed.clone(), stations, motion, seed) {
+            detector.push(to_sample(&s));
+        }
+        detector.finish();
+        let bench = {
+            let (_, cal, _) = run_until_ready_module(&module, seed);
+            cal.finish().unwrap().calibration.corrector().unwrap()
+        };
+        let env = installed.environment;
+        let reference = LocalFieldRef {
+            field_ut: env.field_ut,
+            dip_deg: env.dip_deg,
+        };
+        let stops = vehicle_poses(&bench, detector.poses());
+        let inst = fit_installation(&stops, reference)
+            .unwrap_or_else(|e| panic!("seed {seed}: a drive round every heading refused: {e}"));
+        if inst.hard_iron_dominates() {
+            dominated += 1;
+        }
+        let ours = rms(&level_heading_errors_deg(
+            &installed,
+            &headings,
+            |acc, m| {
+                let field = inst.correct(&bench.mag(m))?;
+                compassd_model::heading::attitude(&bench.accel(acc), &field).map(|x| x.heading_deg)
+            },
+        ));
+        let a_inv = a.try_inverse().unwrap();
+        let truth = rms(&level_heading_errors_deg(
+            &installed,
+            &headings,
+            |acc, m| {
+                let field = a_inv * (bench.mag(m) - h);
+                compassd_model::heading::attitude(&bench.accel(acc), &field).map(|x| x.heading_deg)
+            },
+        ));
+        eprintln!(
+            "truck seed {seed}: |h| {:.1} µT ({:.1} µT horizontal; the field: 23 µT), apparent sectors missing {}, level heading RMS \
+             {ours:.3}° vs the true installation's {truth:.3}°",
+            h.norm(),
+            inst.hard_iron_ut.xy().norm(),
+            compassd_model::install::missing_heading_sectors(&stops).len()
+        );
+        // The soft iron drawn here is symmetric: no rotation about the vertical for the fit to miss.
+        assert!(
+            ours <= 1.5 * truth + 0.05,
+            "seed {seed}: level heading RMS {ours:.3}° vs the true installation's {truth:.3}°"
+        );
+    }
+    // The draw does reach hard iron beyond the horizontal field (about 23 µT here).
+    assert!(
+        dominated >= 2,
+        "only {dominated} of 10 trucks had a dominating hard iron"
+    );
+}
+
 fn run_until_ready_module(module: &TruthModule, seed: u64) -> (Option<usize>, Calibrator, ()) {
     let mut rng = ChaCha8Rng::seed_from_u64(seed + 900);
     let stations = MotionScript::HandHeld { poses: 40 }.stations(&mut rng);

@@ -33,6 +33,8 @@ pub(crate) struct CalibrateVehicleOptions {
     pub sim_scenario: Option<PathBuf>,
     /// Directory for the calibration with both layers, the deviation card and the drive's recording.
     pub output_dir: PathBuf,
+    /// How the module sits in the vehicle; `None`: the configuration's `[installation] mount`.
+    pub mount: Option<compassd_model::mount::Mount>,
 }
 
 /// `compassd --calibrate --vehicle`.
@@ -94,7 +96,13 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         calibration: config.calibration.clone(),
         rate_hz: sample_rate_hz(&config.device)?,
         source: spec.to_string(),
+        mount: match args.mount {
+            Some(m) => m,
+            None => compassd_model::mount::Mount::parse(&config.installation.mount)
+                .context("[installation] mount in the configuration")?,
+        },
     };
+    eprintln!("mount {} (module axes → vehicle axes)", opts.mount);
     let shutdown = shutdown_on_signals();
     let (mut link, mut events) = connect(&spec, &config).await?;
     let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &shutdown).await?;
@@ -102,6 +110,9 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         "{}",
         super::swing::summary(&outcome.installation, &outcome.card, "swing")
     );
+    if let Some(section) = &outcome.file.installation {
+        print!("{}", super::swing::mounting_summary(section));
+    }
     let report = crate::report::ReportOptions {
         calibration: opts.output_dir.join("installed.toml"),
         input: opts.output_dir.join("drive.csv"),

@@ -5,11 +5,15 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use anyhow::Context;
+use compassd_model::calibrate::Corrector;
+use compassd_model::heading_offset::{estimate_heading_offset, HeadingOffsetSettings};
 use compassd_model::install::{
     deviation_card, drive_poses, fit_installation, hard_iron_from_known_heading, vehicle_poses,
-    DeviationCard, Held, Installation, LocalFieldRef,
+    DeviationCard, Held, Installation, LocalFieldRef, VehiclePose,
 };
+use compassd_model::mount::{mount_from_down, Mount, NAMED_MOUNTS};
 use compassd_model::pose::{DetectorSettings, PoseDetector};
+use nalgebra::Matrix3;
 
 use crate::calfile::InstallationSection;
 use crate::calsetup::{load_calibration, write_atomic};
@@ -30,6 +34,24 @@ pub(crate) struct SwingOptions {
     pub output: PathBuf,
     /// Print the result and the deviation card as JSON.
     pub json: bool,
+    /// How the module sits in the vehicle; `None`: the calibration file's, else `None` (the vehicle's axes).
+    pub mount: Option<Mount>,
+    /// The residual heading offset A: from the drive's GNSS course, or by hand.
+    pub heading_offset: HeadingOffsetSource,
+    /// The declination at the drive, degrees east (for the GNSS course: true heading against course).
+    pub declination_deg: Option<f64>,
+}
+
+/// Where the residual heading offset A comes from.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub(crate) enum HeadingOffsetSource {
+    /// Not measured: kept from the file's installation, else held at 0.
+    #[default]
+    Unknown,
+    /// `--heading-offset-deg`.
+    ByHand(f64),
+    /// `--gnss FILE`: the drive's GNSS recording on the raw CSV's clock.
+    Gnss(PathBuf),
 }
 
 /// Why a swing cannot be made.
@@ -58,7 +80,11 @@ pub(crate) enum SwingError {
 /// Finds the stops of a drive, estimates the installation, prints the deviation card and writes the file.
 pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
     let module = load_calibration(&a.calibration)?;
-    let corrector = module.module_corrector();
+    let mount = a
+        .mount
+        .or_else(|| module.installation.as_ref().map(|i| i.mount()))
+        .unwrap_or_default();
+    let corrector = mounted(&module.bench_corrector(), &mount);
     let file = std::fs::File::open(&a.input)
         .with_context(|| format!("{}: cannot open", a.input.display()))?;
     let csv_err = |source| SwingError::Csv {
@@ -73,15 +99,18 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
     });
     // Every magnetometer reading too: where the stops do not go round, readings taken while driving fill in.
     let mut samples = Vec::new();
+    let mut raw = Vec::new();
     for row in rows {
         let sample = row.map_err(csv_err)?.sample();
         samples.push((sample.t_s, sample.mag));
+        raw.push((sample.t_s, sample.accel, sample.mag));
         detector.push(sample);
     }
     detector.finish();
+    check_down(&vehicle_poses(&corrector, detector.poses()), &mount)?;
     let (stops, driving) = match a.known_heading_deg {
         Some(_) => (vehicle_poses(&corrector, detector.poses()), 0),
-        None => drive_poses(&corrector, detector.poses(), &samples),
+        None => drive_poses(&corrector, detector.poses(), &samples, a.reference),
     };
     let install_err = |source| SwingError::Install {
         path: a.input.clone(),
@@ -98,7 +127,66 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
         ),
     };
     let card = deviation_card(&inst);
-    let section = section(&inst, &card, method);
+    let mut section = section(&inst, &card, method);
+    section.mount = Some(mount.to_string());
+    if inst.hard_iron_dominates() {
+        eprintln!(
+            "note: the vehicle's hard iron ({:.1} µT horizontally) exceeds the horizontal field ({:.1} µT): \
+             the heading without this installation layer was meaningless; with it, it is the vehicle's",
+            inst.hard_iron_ut.xy().norm(),
+            inst.reference.field_ut * inst.reference.dip_deg.to_radians().cos()
+        );
+    }
+    match &a.heading_offset {
+        HeadingOffsetSource::Unknown => {}
+        HeadingOffsetSource::ByHand(deg) => {
+            section.heading_offset_deg = Some(*deg);
+            section.heading_offset_sigma_deg = None;
+            section.heading_offset_source = Some("by_hand".into());
+        }
+        HeadingOffsetSource::Gnss(path) => {
+            let declination = a.declination_deg.ok_or_else(|| {
+                crate::calsetup::SetupError::Usage(
+                    "--gnss compares the GNSS course (true) with the compass heading (magnetic): it needs the \
+                     declination, from --lat/--lon (World Magnetic Model) or --declination-deg"
+                        .into(),
+                )
+            })?;
+            let fixes = crate::gnss_csv::read_gnss_file(path)?;
+            // The headings of the drive with the new layers but no offset yet.
+            let mut without = section.clone();
+            without.heading_offset_deg = None;
+            without.heading_offset_sigma_deg = None;
+            without.heading_offset_source = Some("unknown".into());
+            let mut base = module.clone();
+            base.installation = None;
+            let c = base.with_installation(without).corrector();
+            let headings: Vec<(f64, f64)> = raw
+                .iter()
+                .filter_map(|(t, acc, mag)| c.attitude(acc, mag).map(|h| (*t, h.heading_deg)))
+                .collect();
+            let est = estimate_heading_offset(
+                &fixes,
+                &headings,
+                declination,
+                &HeadingOffsetSettings::default(),
+            )
+            .with_context(|| {
+                format!(
+                    "{}: the heading offset from the GNSS course",
+                    path.display()
+                )
+            })?;
+            eprintln!(
+                "heading offset A {:+.2}° ± {:.2}° (1σ) from the GNSS course over {} straight fixes in {} \
+                 stretches (declination {declination:+.2}°; course taken as heading: a land vehicle)",
+                est.offset_deg, est.sigma_deg, est.fixes, est.stretches
+            );
+            section.heading_offset_deg = Some(est.offset_deg);
+            section.heading_offset_sigma_deg = Some(est.sigma_deg);
+            section.heading_offset_source = Some("gnss_course".into());
+        }
+    }
     if driving > 0 {
         eprintln!(
             "the stops do not go round: {driving} readings taken while driving fill the headings they miss \
@@ -107,12 +195,14 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
         );
     }
     let out = module.with_installation(section.clone());
+    let section = out.installation.clone().unwrap_or(section);
     write_atomic(&a.output, out.to_toml()?.as_bytes())?;
     if a.json {
         let json = card_json(&out.id, &section, &card);
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
         print!("{}", summary(&inst, &card, method));
+        print!("{}", mounting_summary(&section));
         println!(
             "calibration {} (module and installation) written to {}",
             out.id,
@@ -120,6 +210,63 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// A corrector in the vehicle's axes: both triads turned by the mount (`v_vehicle = R·v_module`).
+pub(crate) fn mounted(bench: &Corrector, mount: &Mount) -> Corrector {
+    mount.mounted_corrector(bench)
+}
+
+/// The name of a rotation (module → vehicle): the ArduPilot name when it is one, else custom angles.
+fn mount_of(r: &Matrix3<f64>) -> Mount {
+    for &(name, ..) in &NAMED_MOUNTS {
+        if let Ok(m) = Mount::parse(name) {
+            if (m.vehicle_from_module() - r).norm() < 1e-6 {
+                return m;
+            }
+        }
+    }
+    let (roll, pitch, yaw) = nalgebra::Rotation3::from_matrix(r).euler_angles();
+    Mount::custom(roll.to_degrees(), pitch.to_degrees(), yaw.to_degrees()).unwrap_or_default()
+}
+
+/// Why a drive does not fit the declared mount.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "the stops' down is {off_deg:.0}° from the vehicle's down with the mount {declared}: the module is not mounted \
+     as declared; give --mount {fits} (its heading about the vertical cannot be told from the stops: check the \
+     module's x arrow points forward)"
+)]
+pub(crate) struct MountMismatch {
+    off_deg: f64,
+    declared: Mount,
+    fits: Mount,
+}
+
+/// The stops of a vehicle are level on average: their mean down in the mounted frame must be the vehicle's
+/// `z`. When it is not (by more than road slopes explain), say which mount fits.
+pub(crate) fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMismatch> {
+    let mean = stops.iter().map(|p| p.down).sum::<nalgebra::Vector3<f64>>();
+    let Some((fit, _left)) = mount_from_down(&mean, 20.0) else {
+        return Ok(());
+    };
+    let off_deg = mean
+        .try_normalize(1e-12)
+        .map_or(f64::NAN, |d| d.z.clamp(-1.0, 1.0).acos().to_degrees());
+    Err(MountMismatch {
+        off_deg,
+        declared: *declared,
+        fits: mount_of(&(fit.vehicle_from_module() * declared.vehicle_from_module())),
+    })
+}
+
+/// How the module sits and its heading offset, for the summary.
+pub(crate) fn mounting_summary(section: &InstallationSection) -> String {
+    format!(
+        "mount {} (module axes → vehicle axes); heading offset A {}\n",
+        section.mount(),
+        section.heading_offset_text()
+    )
 }
 
 /// The result and the deviation card as JSON (`swing --json`, `deviation.json` of `--calibrate --vehicle`).
@@ -178,6 +325,11 @@ pub(crate) fn section(
         deviation_before_deg: card.coefficients_before,
         deviation_before_sigma_deg: card.coefficients_before_sigma,
         residual_deviation_sigma_deg: card.after_sigma_deg.iter().fold(0.0, |m, v| m.max(*v)),
+        // Kept from the section this one replaces unless the caller sets them (`with_installation`).
+        mount: None,
+        heading_offset_deg: None,
+        heading_offset_sigma_deg: None,
+        heading_offset_source: None,
     }
 }
 
@@ -252,7 +404,8 @@ pub(crate) fn summary(inst: &Installation, card: &DeviationCard, method: &str) -
         let _ = writeln!(
             s,
             "  A (a constant heading offset, e.g. the module's yaw in the vehicle) is not observable from the \
-             field alone: give --known-heading at a surveyed heading to measure it"
+             field alone: measure it from the GNSS course with --gnss FILE (a land vehicle driving straight), or \
+             give it with --heading-offset-deg"
         );
     }
     s
