@@ -336,7 +336,7 @@ fn unknown_table_lists_valid_tables() {
     assert_eq!(
         e.message,
         "unknown table `outputs`, expected one of `device`, `location`, `calibration`, `health`, \
-         `output`, `service`, `telemetry`"
+         `output`, `service`, `telemetry`, `installation`"
     );
 }
 
