@@ -1117,4 +1117,104 @@ mod tests {
         assert!(matches!(bad.model(), Err(CalFileError::Inconsistent(_))));
         Ok(())
     }
+
+    fn installation(mount: &str, offset: Option<f64>) -> InstallationSection {
+        InstallationSection {
+            method: "swing".into(),
+            soft_iron: [[1.02, 0.01, 0.0], [0.01, 0.97, 0.0], [0.0, 0.0, 1.0]],
+            hard_iron_ut: [6.0, -4.0, 3.0],
+            held: Vec::new(),
+            reference_field_ut: 50.0,
+            reference_dip_deg: 60.0,
+            poses: 20,
+            max_tilt_deg: 2.0,
+            field_rms_ut: None,
+            chi2_reduced: None,
+            deviation_before_deg: [0.0; 5],
+            deviation_before_sigma_deg: [0.0; 5],
+            residual_deviation_sigma_deg: 0.05,
+            mount: Some(mount.into()),
+            heading_offset_deg: offset,
+            heading_offset_sigma_deg: offset.map(|_| 0.2),
+            heading_offset_source: offset.map(|_| "gnss_course".into()),
+        }
+    }
+
+    /// A module turned 90° clockwise (`Yaw90`) and then 3° more (A = −3°) in a vehicle with iron: the file's
+    /// corrector and its device image give the vehicle's heading, pitch and roll.
+    #[test]
+    fn the_mount_and_heading_offset_make_the_vehicles_attitude() {
+        use compassd_model::heading::{attitude, heading_difference_deg};
+        use compassd_model::mount::{heading_offset_rotation, Mount};
+        let bench = crate::offline::example_calibration();
+        let inst = installation("Yaw90", Some(-3.0));
+        let file = bench.clone().with_installation(inst.clone());
+        let c_bench = bench.bench_corrector();
+        // The physical module sits at yaw 93° in the vehicle: vehicle = Rz(93°)·module.
+        let r_true =
+            heading_offset_rotation(-3.0) * Mount::parse("Yaw90").unwrap().vehicle_from_module();
+        let a = from_rows(&inst.soft_iron);
+        let h = Vector3::from(inst.hard_iron_ut);
+        let c = file.corrector();
+        let image = file.device_image().unwrap();
+        for (yaw, pitch, roll) in [(10.0, 2.0, -1.0), (135.0, -4.0, 3.0), (290.0, 0.5, 5.0)] {
+            let nb = compassd_model::frame::body_from_ned(yaw, pitch, roll);
+            let g_vehicle = nb * Vector3::new(0.0, 0.0, -9.80665);
+            // The vehicle's iron acts in the mounted frame (before A), as the swing estimates it.
+            let turn = heading_offset_rotation(-3.0);
+            let f_mounted =
+                a * (turn.transpose() * (nb * compassd_model::frame::field_ned(50.0, 60.0))) + h;
+            let f_module = Mount::parse("Yaw90")
+                .unwrap()
+                .vehicle_from_module()
+                .transpose()
+                * f_mounted;
+            let g_module = r_true.transpose() * g_vehicle;
+            // Raw counts of the module for those readings.
+            let y_a = c_bench.accel_matrix.try_inverse().unwrap() * g_module + c_bench.accel_bias;
+            let y_m = c_bench.mag_matrix.try_inverse().unwrap() * f_module + c_bench.mag_bias;
+            let att = c.attitude(&y_a, &y_m).unwrap();
+            assert!(
+                heading_difference_deg(att.heading_deg, yaw).abs() < 1e-6,
+                "{yaw}: {att:?}"
+            );
+            assert!(
+                (att.pitch_deg - pitch).abs() < 1e-6 && (att.roll_deg - roll).abs() < 1e-6,
+                "{att:?}"
+            );
+            // The device image holds the same matrices (f32): the module's own HEADING is the vehicle's.
+            let m = |id: ParamId| f64::from(image.get(id).unwrap());
+            let ca = Matrix3::from_fn(|r, k| m(ParamId::accel_matrix(r as u16, k as u16)));
+            let cm = Matrix3::from_fn(|r, k| m(ParamId::mag_matrix(r as u16, k as u16)));
+            let ba = Vector3::from_fn(|r, _| m(ParamId::accel_bias(r as u16)));
+            let bm = Vector3::from_fn(|r, _| m(ParamId::mag_bias(r as u16)));
+            let dev = attitude(&(ca * (y_a - ba)), &(cm * (y_m - bm))).unwrap();
+            assert!(
+                heading_difference_deg(dev.heading_deg, yaw).abs() < 0.01,
+                "{dev:?}"
+            );
+        }
+        // A re-estimate without a mount keeps the declared one and A; a bad mount is refused on loading.
+        let mut again = installation("None", None);
+        again.mount = None;
+        let kept = file.clone().with_installation(again);
+        let k = kept.installation.as_ref().unwrap();
+        assert_eq!(k.mount.as_deref(), Some("Yaw90"));
+        assert_eq!(k.heading_offset_deg, Some(-3.0));
+        assert!(
+            k.heading_offset_text().contains("GNSS course"),
+            "{}",
+            k.heading_offset_text()
+        );
+        let mut bad = file.clone();
+        if let Some(i) = bad.installation.as_mut() {
+            i.mount = Some("Yaw91".into());
+        }
+        let text = bad.to_toml().unwrap();
+        let err = CalibrationFile::from_toml(&text).unwrap_err();
+        assert!(err.to_string().contains("mount"), "{err}");
+        // Round trip.
+        let back = CalibrationFile::from_toml(&file.to_toml().unwrap()).unwrap();
+        assert_eq!(back, file);
+    }
 }

@@ -164,6 +164,25 @@ async fn ask_service(path: &Path) -> Result<serde_json::Value, ServiceStatusErro
     })
 }
 
+/// The installation of the calibration serving (`id`), when the state directory's file is that calibration and
+/// has one: the mount, the heading offset A with its source, and the residual deviation.
+fn installation_line(state_dir: &std::path::Path, id: &str) -> Option<String> {
+    let text = std::fs::read_to_string(state_dir.join("calibration.toml")).ok()?;
+    let file = crate::calfile::CalibrationFile::from_toml(&text).ok()?;
+    if file.id != id {
+        return None;
+    }
+    let inst = file.installation.as_ref()?;
+    Some(format!(
+        "installation  mount {}, heading offset A {}, residual deviation {:.2}° (largest 1σ), {} stops ({})",
+        inst.mount(),
+        inst.heading_offset_text(),
+        inst.residual_deviation_sigma_deg,
+        inst.poses,
+        inst.method
+    ))
+}
+
 /// The service's status document as text; a value the service did not give is "unknown".
 fn service_text(d: &serde_json::Value) -> String {
     use std::fmt::Write as _;
@@ -227,6 +246,11 @@ fn service_text(d: &serde_json::Value) -> String {
             s(&c["applied_by"]),
             s(&c["health"])
         );
+        if let (Some(dir), Some(id)) = (d["state_dir"].as_str(), c["id"].as_str()) {
+            if let Some(text) = installation_line(std::path::Path::new(dir), id) {
+                line!("{text}");
+            }
+        }
     }
     if let Some(outputs) = d["outputs"].as_object() {
         for (name, o) in outputs {

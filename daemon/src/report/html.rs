@@ -659,6 +659,11 @@ fn deviation_section(inst: &crate::calfile::InstallationSection) -> Result<Marku
                 (format!("{:.2}", inst.reference_dip_deg)) " degrees. Held: "
                 @if inst.held.is_empty() { "nothing" } @else { (inst.held.join("; ")) }
             }
+            p #mounting {
+                "Mount " b #mount { (inst.mount().to_string()) } " (module axes → vehicle axes, ArduPilot \
+                AHRS_ORIENTATION names); heading offset A " b #heading-offset { (inst.heading_offset_text()) }
+                "; residual deviation after, largest 1σ " (format!("{:.2}", s)) " degrees."
+            }
             (PreEscaped(chart))
             table #deviation-table {
                 tr { th { "coefficient" } th { "before, degrees" } th { "1σ, degrees" } }
@@ -811,7 +816,7 @@ pub(super) fn render(
 ) -> Result<String, ReportError> {
     // The panels show the module layer, the one these poses calibrated (an installation layer is its own section);
     // with a temperature model, each pose is corrected at its own temperature (the samples at the reference).
-    let corrector = cal.module_corrector();
+    let corrector = cal.bench_corrector();
     let model = cal.temperature_model();
     let at_pose = |pose: &Pose| {
         model
