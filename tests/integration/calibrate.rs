@@ -272,6 +272,117 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
     );
 }
 
+/// Issue 20, offline: `swing --mount` checks the declared mount against the stops' down and names the one that
+/// fits; `--heading-offset-deg` adds A to every heading, and the file says where A comes from.
+#[test]
+fn swing_takes_the_mount_and_the_heading_offset() {
+    use clap::Parser;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let run = |args: &[&str]| {
+        let mut a = vec!["compassd"];
+        a.extend_from_slice(args);
+        compassd::run_cli(compassd::Cli::parse_from(a))
+    };
+    run(&[
+        "synth",
+        "--script",
+        "hand-held",
+        "--seed",
+        "4",
+        "--output",
+        &p("bench.csv"),
+    ])
+    .unwrap();
+    run(&[
+        "calibrate",
+        "--input",
+        &p("bench.csv"),
+        "--field-ut",
+        "50",
+        "--output",
+        &p("module.toml"),
+    ])
+    .unwrap();
+    run(&[
+        "synth",
+        "--script",
+        "vehicle",
+        "--poses",
+        "30",
+        "--seed",
+        "4",
+        "--output",
+        &p("drive.csv"),
+    ])
+    .unwrap();
+    let swing = |extra: &[&str], out: &str| {
+        let mut a = vec![
+            "swing",
+            "--input",
+            &p("drive.csv"),
+            "--calibration",
+            &p("module.toml"),
+            "--field-ut",
+            "50",
+            "--dip-deg",
+            "60",
+            "--output",
+        ];
+        let out = p(out);
+        a.push(&out);
+        a.extend_from_slice(extra);
+        let owned: Vec<String> = a.iter().map(|s| s.to_string()).collect();
+        let refs: Vec<&str> = owned.iter().map(String::as_str).collect();
+        run(&refs)
+    };
+    // The module is upright in the car: declared upside down, the stops' down is 180° off.
+    let err = swing(&["--mount", "Roll180"], "upside.toml").unwrap_err();
+    let text = format!("{err:#}");
+    assert!(
+        text.contains("--mount None") && text.contains("not mounted as declared"),
+        "{text}"
+    );
+    swing(&["--mount", "None"], "plain.toml").unwrap();
+    swing(
+        &["--mount", "None", "--heading-offset-deg", "2.5"],
+        "offset.toml",
+    )
+    .unwrap();
+    let load =
+        |name: &str| compassd::calsetup::load_calibration(std::path::Path::new(&p(name))).unwrap();
+    let (plain, offset) = (load("plain.toml"), load("offset.toml"));
+    let inst = offset.installation.as_ref().unwrap();
+    assert_eq!(inst.mount.as_deref(), Some("None"));
+    assert_eq!(inst.heading_offset_deg, Some(2.5));
+    assert_eq!(inst.heading_offset_source.as_deref(), Some("by_hand"));
+    assert!(plain
+        .installation
+        .as_ref()
+        .unwrap()
+        .heading_offset_source
+        .is_none());
+    assert_ne!(
+        plain.id, offset.id,
+        "A is part of the correction the id names"
+    );
+    // Every heading is the plain swing's + 2.5°, the attitude otherwise the same.
+    let raw = std::fs::read_to_string(p("drive.csv")).unwrap();
+    let mut rows = compassd::csvio::RawReader::new(raw.as_bytes()).unwrap();
+    let sample = rows.next().unwrap().unwrap().sample();
+    let a = plain
+        .corrector()
+        .attitude(&sample.accel, &sample.mag)
+        .unwrap();
+    let b = offset
+        .corrector()
+        .attitude(&sample.accel, &sample.mag)
+        .unwrap();
+    let d = compassd_model::heading::heading_difference_deg(b.heading_deg, a.heading_deg);
+    assert!((d - 2.5).abs() < 1e-6, "{d}");
+    assert!((a.pitch_deg.hypot(a.roll_deg) - b.pitch_deg.hypot(b.roll_deg)).abs() < 1e-6);
+}
+
 /// Issue 10, offline: a bench calibration, then the same module driven in a simulated vehicle, then `swing`:
 /// the file keeps both layers and `apply` then reads level heading at the sensor-noise level; a drive that
 /// covers too few headings is refused naming them.

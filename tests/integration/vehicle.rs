@@ -53,6 +53,7 @@ fn vehicle_options(dir: &Path, module: compassd::CalibrationFile) -> VehicleOpti
         calibration: compassd_config::CalibrationConfig::default(),
         rate_hz: 50,
         source: "simulator".into(),
+        mount: compassd_model::mount::Mount::NONE,
     }
 }
 
