@@ -90,6 +90,9 @@ pub enum VehicleError {
         /// Why.
         why: String,
     },
+    /// The stops do not fit the declared mount; nothing was written.
+    #[error("{0}; nothing was written to the module")]
+    Mount(String),
     /// Stopped by the user or a signal.
     #[error("vehicle calibration cancelled; nothing was written to the module")]
     Cancelled,
@@ -302,6 +305,16 @@ pub async fn calibrate_vehicle_live(
         let sample = detector_sample(&sample, t_s);
         samples.push((sample.t_s, sample.mag));
         if let Some(PoseEvent::Accepted(_)) = detector.push(sample) {
+            // Three stops on roads are level on average: a down far from the vehicle's is a wrong mount.
+            if detector.poses().len() >= 3 {
+                let seen = compassd_model::install::vehicle_poses(&corrector, detector.poses());
+                if let Err(e) = crate::cmd::swing::check_down(&seen, &opts.mount) {
+                    finish_line();
+                    let _ = link.stop_stream().await;
+                    let _ = recorder.flush();
+                    return Err(VehicleError::Mount(e.to_string()));
+                }
+            }
             let state = drive_state(&corrector, &detector, &samples, opts.reference);
             let line = state.line(target_deg);
             if terminal {

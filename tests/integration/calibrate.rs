@@ -317,7 +317,7 @@ fn swing_takes_the_mount_and_the_heading_offset() {
     ])
     .unwrap();
     let swing = |extra: &[&str], out: &str| {
-        let mut a = vec![
+        let mut a: Vec<String> = [
             "swing",
             "--input",
             &p("drive.csv"),
@@ -328,12 +328,13 @@ fn swing_takes_the_mount_and_the_heading_offset() {
             "--dip-deg",
             "60",
             "--output",
-        ];
-        let out = p(out);
-        a.push(&out);
-        a.extend_from_slice(extra);
-        let owned: Vec<String> = a.iter().map(|s| s.to_string()).collect();
-        let refs: Vec<&str> = owned.iter().map(String::as_str).collect();
+            &p(out),
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        let refs: Vec<&str> = a.iter().map(String::as_str).collect();
         run(&refs)
     };
     // The module is upright in the car: declared upside down, the stops' down is 180° off.
@@ -366,7 +367,7 @@ fn swing_takes_the_mount_and_the_heading_offset() {
         plain.id, offset.id,
         "A is part of the correction the id names"
     );
-    // Every heading is the plain swing's + 2.5°, the attitude otherwise the same.
+    // Every heading is the plain swing's + 2.5°, the tilt the same.
     let raw = std::fs::read_to_string(p("drive.csv")).unwrap();
     let mut rows = compassd::csvio::RawReader::new(raw.as_bytes()).unwrap();
     let sample = rows.next().unwrap().unwrap().sample();
@@ -379,7 +380,8 @@ fn swing_takes_the_mount_and_the_heading_offset() {
         .attitude(&sample.accel, &sample.mag)
         .unwrap();
     let d = compassd_model::heading::heading_difference_deg(b.heading_deg, a.heading_deg);
-    assert!((d - 2.5).abs() < 1e-6, "{d}");
+    // A turns about the vehicle's down axis: exactly +2.5° level, within a few thousandths on a sloping road.
+    assert!((d - 2.5).abs() < 0.02, "{d}");
     assert!((a.pitch_deg.hypot(a.roll_deg) - b.pitch_deg.hypot(b.roll_deg)).abs() < 1e-6);
 }
 
