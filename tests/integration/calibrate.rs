@@ -382,7 +382,11 @@ fn swing_takes_the_mount_and_the_heading_offset() {
     let d = compassd_model::heading::heading_difference_deg(b.heading_deg, a.heading_deg);
     // A turns about the vehicle's down axis: exactly +2.5° level, within a few thousandths on a sloping road.
     assert!((d - 2.5).abs() < 0.02, "{d}");
-    assert!((a.pitch_deg.hypot(a.roll_deg) - b.pitch_deg.hypot(b.roll_deg)).abs() < 1e-6);
+    let tilt = |c: compassd_model::calibrate::Corrector| {
+        let g = c.accel(&sample.accel);
+        (-g.z / g.norm()).acos()
+    };
+    assert!((tilt(plain.corrector()) - tilt(offset.corrector())).abs() < 1e-9);
 }
 
 /// Issue 10, offline: a bench calibration, then the same module driven in a simulated vehicle, then `swing`:
