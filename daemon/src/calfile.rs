@@ -1143,6 +1143,7 @@ mod tests {
     /// A module turned 90° clockwise (`Yaw90`) and then 3° more (A = −3°) in a vehicle with iron: the file's
     /// corrector and its device image give the vehicle's heading, pitch and roll.
     #[test]
+    #[allow(clippy::unwrap_used)]
     fn the_mount_and_heading_offset_make_the_vehicles_attitude() {
         use compassd_model::heading::{attitude, heading_difference_deg};
         use compassd_model::mount::{heading_offset_rotation, Mount};
