@@ -272,6 +272,10 @@ mod tests {
                 estimate_heading_offset(&fixes, &headings, 4.5, &HeadingOffsetSettings::default())
                     .unwrap();
             let err = est.offset_deg - a;
+            eprintln!(
+                "seed {seed}: A {a:+.2}°, estimated {:+.3}° ± {:.3}° ({} fixes, {} stretches)",
+                est.offset_deg, est.sigma_deg, est.fixes, est.stretches
+            );
             assert!(err.abs() < 0.5, "seed {seed}: {est:?} vs {a}");
             assert!(est.sigma_deg > 0.0 && est.sigma_deg < 0.5, "{est:?}");
             z.push(err / est.sigma_deg);
