@@ -214,6 +214,57 @@ pub struct InstallationSection {
     pub deviation_before_sigma_deg: [f64; 5],
     /// Largest 1σ of the residual deviation after, over the headings, degrees.
     pub residual_deviation_sigma_deg: f64,
+    /// How the module sits in the vehicle ([`compassd_model::mount`]): an ArduPilot `AHRS_ORIENTATION` name
+    /// (`Yaw90`: the module's x axis to the vehicle's right) or `roll=R,pitch=P,yaw=Y` in degrees; it maps the
+    /// module's axes to the vehicle's and applies to both triads before `soft_iron` and `hard_iron_ut` (which are
+    /// in the vehicle's axes). Absent: kept from the section this one replaces ([`CalibrationFile::with_installation`]),
+    /// else `None`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mount: Option<String>,
+    /// The residual heading offset, deviation coefficient A (the lubber line), degrees: added to the heading
+    /// after everything else (`δ = magnetic − compass`; a module turned 3° clockwise has A = −3°). Absent: kept
+    /// from the section this one replaces, else 0 (unknown).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_offset_deg: Option<f64>,
+    /// 1σ of `heading_offset_deg`, degrees (absent when set by hand).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_offset_sigma_deg: Option<f64>,
+    /// Where `heading_offset_deg` comes from: `gnss_course` (the drive's GNSS course while straight) or `by_hand`
+    /// (`--heading-offset-deg`); absent: unknown, held at 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_offset_source: Option<String>,
+}
+
+impl InstallationSection {
+    /// The mount (`None` when the section has none). A section that does not parse is refused by `load`.
+    pub fn mount(&self) -> compassd_model::mount::Mount {
+        self.mount
+            .as_deref()
+            .and_then(|m| compassd_model::mount::Mount::parse(m).ok())
+            .unwrap_or_default()
+    }
+
+    /// A and where it comes from, for messages: `-3.10° ± 0.20° (GNSS course)`, `+2.00° (by hand)` or
+    /// `unknown (held at 0°)`.
+    pub fn heading_offset_text(&self) -> String {
+        match (
+            self.heading_offset_deg,
+            self.heading_offset_source.as_deref(),
+        ) {
+            (Some(a), Some(src)) => {
+                let source = match src {
+                    "gnss_course" => "GNSS course",
+                    "by_hand" => "by hand",
+                    other => other,
+                };
+                match self.heading_offset_sigma_deg {
+                    Some(s) => format!("{a:+.2}° ± {s:.2}° ({source})"),
+                    None => format!("{a:+.2}° ({source})"),
+                }
+            }
+            _ => "unknown (held at 0°)".to_owned(),
+        }
+    }
 }
 
 /// Conditions of the calibration.
@@ -540,13 +591,14 @@ impl CalibrationFile {
     /// mag bias, mag matrix, row by row). The one place that maps this file onto the device's parameters.
     fn device_parameters(&self) -> Vec<(ParamId, f64)> {
         let (m, b) = self.mag_correction();
+        let accel_matrix = rows(&self.accel_correction());
         let mag_matrix: [[f64; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
         let mag_bias: [f64; 3] = b.into();
         let mut out = Vec::with_capacity(24);
         for (bias, matrix, bias_id, matrix_id) in [
             (
                 &self.accel.bias_counts,
-                &self.accel.correction_matrix,
+                &accel_matrix,
                 ParamId::accel_bias as fn(u16) -> ParamId,
                 ParamId::accel_matrix as fn(u16, u16) -> ParamId,
             ),
@@ -581,7 +633,22 @@ impl CalibrationFile {
     }
 
     /// Adds (or replaces) the installation layer; the id then names the combined correction.
-    pub fn with_installation(mut self, installation: InstallationSection) -> Self {
+    ///
+    /// A section without a mount or heading offset keeps those of the section it replaces (the service's
+    /// automatic re-estimate, estimated in the same mounted frame, changes the iron, not how the module sits).
+    pub fn with_installation(mut self, mut installation: InstallationSection) -> Self {
+        if let Some(old) = &self.installation {
+            if installation.mount.is_none() {
+                installation.mount.clone_from(&old.mount);
+            }
+            if installation.heading_offset_source.is_none() {
+                installation.heading_offset_deg = old.heading_offset_deg;
+                installation.heading_offset_sigma_deg = old.heading_offset_sigma_deg;
+                installation
+                    .heading_offset_source
+                    .clone_from(&old.heading_offset_source);
+            }
+        }
         self.installation = Some(installation);
         self.id = self.parameter_id();
         self
@@ -709,6 +776,21 @@ impl CalibrationFile {
                         .into(),
                 ));
             }
+            if let Some(m) = &inst.mount {
+                compassd_model::mount::Mount::parse(m).map_err(|e| {
+                    CalFileError::Inconsistent(format!("[installation] mount: {e}"))
+                })?;
+            }
+            if inst
+                .heading_offset_deg
+                .is_some_and(|a| !(a.is_finite() && a.abs() <= 180.0))
+            {
+                return Err(CalFileError::Inconsistent(
+                    "[installation] heading_offset_deg is not a number of degrees within ±180: set it again \
+                     with `compassd swing --heading-offset-deg` or `--gnss`"
+                        .into(),
+                ));
+            }
         }
         Ok(())
     }
@@ -717,7 +799,7 @@ impl CalibrationFile {
     pub fn corrector(&self) -> Corrector {
         let (mag_matrix, mag_bias) = self.mag_correction();
         Corrector {
-            accel_matrix: from_rows(&self.accel.correction_matrix),
+            accel_matrix: self.accel_correction(),
             accel_bias: Vector3::from(self.accel.bias_counts),
             mag_matrix,
             mag_bias,
@@ -829,8 +911,20 @@ impl CalibrationFile {
         )
     }
 
-    /// The module layer alone (what the bench calibration gives, without the vehicle's iron).
+    /// The module layer in the vehicle's axes (the file's mount applied, without the vehicle's iron and the
+    /// heading offset): the frame the installation layer is estimated in.
     pub fn module_corrector(&self) -> Corrector {
+        let r = self.mount_rotation();
+        let bench = self.bench_corrector();
+        Corrector {
+            accel_matrix: r * bench.accel_matrix,
+            mag_matrix: r * bench.mag_matrix,
+            ..bench
+        }
+    }
+
+    /// The module layer alone in the module's own axes (what the bench calibration gives).
+    pub fn bench_corrector(&self) -> Corrector {
         Corrector {
             accel_matrix: from_rows(&self.accel.correction_matrix),
             accel_bias: Vector3::from(self.accel.bias_counts),
@@ -839,20 +933,48 @@ impl CalibrationFile {
         }
     }
 
-    /// The magnetometer's `C` and `b` with the installation composed in: `m = A⁻¹(C(y − b) − h)` is
-    /// `C' (y − b')` with `C' = A⁻¹C` and `b' = b + C⁻¹h`. The one place the two layers meet.
+    /// The mount's `R` (module axes → vehicle axes); the identity without one.
+    fn mount_rotation(&self) -> Matrix3<f64> {
+        self.installation
+            .as_ref()
+            .map_or_else(Matrix3::identity, |i| i.mount().vehicle_from_module())
+    }
+
+    /// `Rz(−A)` of the heading offset; the identity without one.
+    fn heading_rotation(&self) -> Matrix3<f64> {
+        self.installation
+            .as_ref()
+            .and_then(|i| i.heading_offset_deg)
+            .map_or_else(
+                Matrix3::identity,
+                compassd_model::mount::heading_offset_rotation,
+            )
+    }
+
+    /// The accelerometer's `C` with the mount and the heading offset: `Rz(−A)·R·C`.
+    fn accel_correction(&self) -> Matrix3<f64> {
+        self.heading_rotation() * self.mount_rotation() * from_rows(&self.accel.correction_matrix)
+    }
+
+    /// The magnetometer's `C` and `b` with the mount, the installation and the heading offset composed in:
+    /// `m = Rz(−A)·S⁻¹(R·C(y − b) − h)` (`S` the soft iron) is `C' (y − b')` with `C' = Rz(−A)·S⁻¹·R·C` and
+    /// `b' = b + C⁻¹Rᵀh`. The one place the layers meet: the corrector, the device image and so the module's
+    /// own HEADING (its image holds full 3×3 matrices for both triads, so it carries the rotation) are the
+    /// vehicle's.
     fn mag_correction(&self) -> (nalgebra::Matrix3<f64>, Vector3<f64>) {
         let c = from_rows(&self.mag.correction_matrix);
         let b = Vector3::from(self.mag.bias_counts);
         let Some(inst) = &self.installation else {
             return (c, b);
         };
+        let r = self.mount_rotation();
+        let turn = self.heading_rotation();
         let a = from_rows(&inst.soft_iron);
         let h = Vector3::from(inst.hard_iron_ut);
         match (a.try_inverse(), c.try_inverse()) {
-            (Some(a_inv), Some(c_inv)) => (a_inv * c, b + c_inv * h),
+            (Some(a_inv), Some(c_inv)) => (turn * a_inv * r * c, b + c_inv * r.transpose() * h),
             // `load` refuses a singular installation; a file built in memory keeps the module layer.
-            _ => (c, b),
+            _ => (turn * r * c, b),
         }
     }
 }
@@ -994,5 +1116,106 @@ mod tests {
         bad.mag.scale_source[1] = "guessed".into();
         assert!(matches!(bad.model(), Err(CalFileError::Inconsistent(_))));
         Ok(())
+    }
+
+    fn installation(mount: &str, offset: Option<f64>) -> InstallationSection {
+        InstallationSection {
+            method: "swing".into(),
+            soft_iron: [[1.02, 0.01, 0.0], [0.01, 0.97, 0.0], [0.0, 0.0, 1.0]],
+            hard_iron_ut: [6.0, -4.0, 3.0],
+            held: Vec::new(),
+            reference_field_ut: 50.0,
+            reference_dip_deg: 60.0,
+            poses: 20,
+            max_tilt_deg: 2.0,
+            field_rms_ut: None,
+            chi2_reduced: None,
+            deviation_before_deg: [0.0; 5],
+            deviation_before_sigma_deg: [0.0; 5],
+            residual_deviation_sigma_deg: 0.05,
+            mount: Some(mount.into()),
+            heading_offset_deg: offset,
+            heading_offset_sigma_deg: offset.map(|_| 0.2),
+            heading_offset_source: offset.map(|_| "gnss_course".into()),
+        }
+    }
+
+    /// A module turned 90° clockwise (`Yaw90`) and then 3° more (A = −3°) in a vehicle with iron: the file's
+    /// corrector and its device image give the vehicle's heading, pitch and roll.
+    #[test]
+    #[allow(clippy::unwrap_used)]
+    fn the_mount_and_heading_offset_make_the_vehicles_attitude() {
+        use compassd_model::heading::{attitude, heading_difference_deg};
+        use compassd_model::mount::{heading_offset_rotation, Mount};
+        let bench = crate::offline::example_calibration();
+        let inst = installation("Yaw90", Some(-3.0));
+        let file = bench.clone().with_installation(inst.clone());
+        let c_bench = bench.bench_corrector();
+        // The physical module sits at yaw 93° in the vehicle: vehicle = Rz(93°)·module.
+        let r_true =
+            heading_offset_rotation(-3.0) * Mount::parse("Yaw90").unwrap().vehicle_from_module();
+        let a = from_rows(&inst.soft_iron);
+        let h = Vector3::from(inst.hard_iron_ut);
+        let c = file.corrector();
+        let image = file.device_image().unwrap();
+        for (yaw, pitch, roll) in [(10.0, 2.0, -1.0), (135.0, -4.0, 3.0), (290.0, 0.5, 5.0)] {
+            let nb = compassd_model::frame::body_from_ned(yaw, pitch, roll);
+            let g_vehicle = nb * Vector3::new(0.0, 0.0, -9.80665);
+            // The vehicle's iron acts in the mounted frame (before A), as the swing estimates it.
+            let turn = heading_offset_rotation(-3.0);
+            let f_mounted =
+                a * (turn.transpose() * (nb * compassd_model::frame::field_ned(50.0, 60.0))) + h;
+            let f_module = Mount::parse("Yaw90")
+                .unwrap()
+                .vehicle_from_module()
+                .transpose()
+                * f_mounted;
+            let g_module = r_true.transpose() * g_vehicle;
+            // Raw counts of the module for those readings.
+            let y_a = c_bench.accel_matrix.try_inverse().unwrap() * g_module + c_bench.accel_bias;
+            let y_m = c_bench.mag_matrix.try_inverse().unwrap() * f_module + c_bench.mag_bias;
+            let att = c.attitude(&y_a, &y_m).unwrap();
+            assert!(
+                heading_difference_deg(att.heading_deg, yaw).abs() < 1e-6,
+                "{yaw}: {att:?}"
+            );
+            assert!(
+                (att.pitch_deg - pitch).abs() < 1e-6 && (att.roll_deg - roll).abs() < 1e-6,
+                "{att:?}"
+            );
+            // The device image holds the same matrices (f32): the module's own HEADING is the vehicle's.
+            let m = |id: ParamId| f64::from(image.get(id).unwrap());
+            let ca = Matrix3::from_fn(|r, k| m(ParamId::accel_matrix(r as u16, k as u16)));
+            let cm = Matrix3::from_fn(|r, k| m(ParamId::mag_matrix(r as u16, k as u16)));
+            let ba = Vector3::from_fn(|r, _| m(ParamId::accel_bias(r as u16)));
+            let bm = Vector3::from_fn(|r, _| m(ParamId::mag_bias(r as u16)));
+            let dev = attitude(&(ca * (y_a - ba)), &(cm * (y_m - bm))).unwrap();
+            assert!(
+                heading_difference_deg(dev.heading_deg, yaw).abs() < 0.01,
+                "{dev:?}"
+            );
+        }
+        // A re-estimate without a mount keeps the declared one and A; a bad mount is refused on loading.
+        let mut again = installation("None", None);
+        again.mount = None;
+        let kept = file.clone().with_installation(again);
+        let k = kept.installation.as_ref().unwrap();
+        assert_eq!(k.mount.as_deref(), Some("Yaw90"));
+        assert_eq!(k.heading_offset_deg, Some(-3.0));
+        assert!(
+            k.heading_offset_text().contains("GNSS course"),
+            "{}",
+            k.heading_offset_text()
+        );
+        let mut bad = file.clone();
+        if let Some(i) = bad.installation.as_mut() {
+            i.mount = Some("Yaw91".into());
+        }
+        let text = bad.to_toml().unwrap();
+        let err = CalibrationFile::from_toml(&text).unwrap_err();
+        assert!(err.to_string().contains("mount"), "{err}");
+        // Round trip.
+        let back = CalibrationFile::from_toml(&file.to_toml().unwrap()).unwrap();
+        assert_eq!(back, file);
     }
 }
