@@ -372,6 +372,10 @@ section! {
         /// reads it into its ATT report (pitch and roll, which no HDG/HDT carries). Off by default: Signal K's
         /// and OpenCPN's handling of the proprietary sentence was not verified.
         nmea_ptnthtm: bool = false, Rule::Text("true or false");
+        /// On a road vehicle (a swung calibration, or `location.source = "gpsd"`) the attitude estimator makes
+        /// the heading while it moves (GNSS velocity from gpsd when there is one); false: always the plain tilt
+        /// compensation. Set false on a boat: in a seaway the estimator's road-vehicle model is worse.
+        attitude_estimator: bool = true, Rule::Text("true or false");
         /// NMEA sentences per second (decimated from the heading rate by device time): NMEA 0183 listeners
         /// expect a few sentences a second, not the sensor rate.
         nmea_rate_hz: f64 = 10.0, Rule::Float { min: 0.1, max: 1000.0 };

@@ -1079,7 +1079,8 @@ impl Session<'_> {
         // moves it makes the heading; at rest the module's own HEADING is served as before. Not on a module
         // turned by hand, where its road-vehicle model does not hold.
         let gpsd = self.config.location.source == compassd_config::LocationSource::Gpsd;
-        let vehicle = gpsd || file.as_ref().is_some_and(|f| f.installation.is_some());
+        let vehicle = self.config.output.attitude_estimator
+            && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
         let mut estimator = cal
             .as_ref()
             .filter(|_| vehicle)

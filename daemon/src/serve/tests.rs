@@ -65,6 +65,7 @@ fn config() -> OutputConfig {
         // Every report of these tests (100 Hz of device time) goes out; the rate has its own test.
         nmea_rate_hz: 1000.0,
         nmea_ptnthtm: false,
+        attitude_estimator: true,
         json_rate_hz: None,
     }
 }
