@@ -191,8 +191,9 @@ impl ProgressLine {
             .predicted_heading_error_deg
             .map_or("—".to_owned(), |e| format!("{e:.2}°"));
         let used = p.used.map_or(String::new(), |u| format!(" ({u} used)"));
+        // The figures first: a narrow terminal cuts the instruction's end, not the numbers.
         let status = format!(
-            "{instruction} | poses {}{used} | heading error {err} (target {target_deg:.2}°) | faces {}/6",
+            "heading error {err} (target {target_deg:.2}°) | poses {}{used} | faces {}/6 | {instruction}",
             p.poses, p.faces
         );
         if self.terminal {

@@ -163,3 +163,137 @@ async fn gpsd_reads_the_simulated_drives_gnss() {
         "gpsd gave a climb on only {climbs} moving TPVs"
     );
 }
+
+/// One served JSON line, as the drive test reads it.
+struct Served {
+    t: f64,
+    heading_deg: Option<f64>,
+    sigma_deg: Option<f64>,
+    gnss_aided: bool,
+    quality: String,
+}
+
+/// Issue 19 item 6, end to end: the drive scenario in real time, its GNSS on the second pty read by a real
+/// gpsd, `compassd run` with `location.source = "gpsd"` (the module calibrated from hand-held poses, not
+/// swung), and the served JSON heading scored against the simulator's truth while the vehicle drives.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_service_serves_the_estimators_heading_while_driving() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenario_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/drive.toml");
+    let scenario = Scenario::load(&scenario_path).unwrap();
+    let seed = 7;
+    // Real time: the service puts gpsd's UTC fixes on the module's clock by the host's clock.
+    let speed = 1.0;
+    let q = scenario.truth_module().environment.field_ut;
+    let file = crate::temperature::calibrate_hand_held(
+        &scenario,
+        q,
+        compassd_model::truth::MotionSettings::default(),
+        "test: hand-held poses of the installed module",
+    );
+    let utc_start_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    let sim = crate::common::start_scenario(dir.path(), scenario.clone(), seed, speed).await;
+    let link = dir.path().join("gnss0");
+    let shutdown = CancellationToken::new();
+    let gnss_task = {
+        let (scenario, link, token) = (scenario.clone(), link.clone(), shutdown.clone());
+        tokio::spawn(async move {
+            run_gnss_link_from(&scenario, seed, speed, &link, utc_start_s, token).await
+        })
+    };
+    while std::fs::symlink_metadata(&link).is_err() {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    {
+        let (mut module, _events) = crate::common::connect(&sim);
+        module.device_info_compatible().await.unwrap();
+        compassd_host::writeback::write_image_v2(&mut module, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        module.close().await;
+    }
+    let state = dir.path().join("state");
+    compassd::StateDir::open(&state)
+        .unwrap()
+        .save(&file)
+        .unwrap();
+    let gpsd_port = free_port();
+    let mut gpsd = std::process::Command::new(gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+        .arg(dir.path().join("gpsd.pid"))
+        .arg(std::fs::canonicalize(&link).unwrap())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts");
+    let mut config = compassd_config::Config::default();
+    config.service.state_dir = state;
+    config.location.field_ut = Some(q);
+    config.location.source = compassd_config::LocationSource::Gpsd;
+    config.location.gpsd = format!("127.0.0.1:{gpsd_port}").parse().unwrap();
+    let parse = |v: &serde_json::Value| Served {
+        t: v["t"].as_f64().unwrap_or(f64::NAN),
+        heading_deg: v["heading_deg"].as_f64(),
+        sigma_deg: v["heading_sigma_deg"].as_f64(),
+        gnss_aided: v["gnss_aided"].as_bool().unwrap_or(false),
+        quality: v["attitude_quality"].as_str().unwrap_or("").to_owned(),
+    };
+    // 90 s of device time: the first stop (10-30 s) and a minute of driving.
+    let lines = crate::common::serve_json(
+        &sim,
+        config,
+        parse,
+        |l: &[Served]| matches!((l.first(), l.last()), (Some(a), Some(b)) if b.t - a.t >= 90.0),
+    )
+    .await;
+    let _ = gpsd.kill();
+    let _ = gpsd.wait();
+    shutdown.cancel();
+    let _ = gnss_task.await;
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+
+    let truth = crate::common::read_truth_by_time(&sim.truth);
+    let (mut moving, mut still, mut within, mut aided) = (vec![], vec![], 0usize, 0usize);
+    let first_t = lines.first().map_or(0.0, |l| l.t);
+    for l in lines.iter().filter(|l| l.t > first_t + 5.0) {
+        let (Some(h), Some(row)) = (l.heading_deg, crate::common::nearest(&truth, l.t)) else {
+            continue;
+        };
+        let e = heading_difference_deg(h, row.heading_deg);
+        if row.still {
+            still.push(e);
+        } else {
+            moving.push(e);
+            aided += usize::from(l.gnss_aided);
+            if l.sigma_deg.is_some_and(|s| e.abs() <= 2.0 * s) {
+                within += 1;
+            }
+        }
+    }
+    let (rms_moving, max_moving) = crate::common::rms_max(&moving);
+    let (rms_still, _) = crate::common::rms_max(&still);
+    let qualities: std::collections::BTreeSet<&str> =
+        lines.iter().map(|l| l.quality.as_str()).collect();
+    eprintln!(
+        "served while driving: {} moving lines, RMS {rms_moving:.2}°, max {max_moving:.2}°, {:.1} % within 2σ, {aided} GNSS-aided; {} still lines, RMS {rms_still:.2}°; qualities {qualities:?}",
+        moving.len(),
+        100.0 * within as f64 / moving.len().max(1) as f64,
+        still.len()
+    );
+    assert!(moving.len() > 500, "{} moving lines", moving.len());
+    assert!(
+        aided * 2 > moving.len(),
+        "{aided} of {} moving lines GNSS-aided",
+        moving.len()
+    );
+    assert!(rms_moving < 1.5, "moving heading RMS {rms_moving:.2}°");
+    assert!(
+        within * 10 >= moving.len() * 8,
+        "{within} of {} within 2σ",
+        moving.len()
+    );
+}

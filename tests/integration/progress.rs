@@ -1,5 +1,6 @@
 //! The `--calibrate` progress line as a user sees it: on a terminal of 80 and 120 columns (a real pty, made by
-//! util-linux `script`, which every Debian has) every update fits the width and starts with the instruction;
+//! util-linux `script`, which every Debian has) every update fits the width and starts
+//! with the figures (heading error, poses, faces);
 //! off a terminal, one log line per accepted pose.
 
 use std::process::Command;
@@ -30,7 +31,7 @@ fn progress_on_a_terminal(columns: u16) -> Vec<String> {
 }
 
 #[test]
-fn on_a_terminal_the_progress_line_fits_its_width_and_leads_with_the_instruction() {
+fn on_a_terminal_the_progress_line_fits_its_width_and_leads_with_the_figures() {
     for columns in [80u16, 120] {
         let lines = progress_on_a_terminal(columns);
         assert!(lines.len() >= 5, "{columns} columns: {lines:?}");
@@ -41,7 +42,11 @@ fn on_a_terminal_the_progress_line_fits_its_width_and_leads_with_the_instruction
                 "{columns} columns: {} characters: {l}",
                 l.chars().count()
             );
-            assert!(!l.starts_with("poses"), "the instruction comes first: {l}");
+            // The figures first, so that 80 columns cut the instruction's end, not the numbers.
+            assert!(
+                l.starts_with("heading error"),
+                "the figures come first: {l}"
+            );
         }
         assert!(
             lines.last().is_some_and(|l| l.starts_with("done")),

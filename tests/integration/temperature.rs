@@ -48,7 +48,7 @@ pub(crate) fn calibrate_over_0_to_40_c(scenario: &Scenario, q: f64) -> Calibrati
 }
 
 /// A calibration of the module of `scenario` from 48 hand-held poses under `motion`.
-fn calibrate_hand_held(
+pub(crate) fn calibrate_hand_held(
     scenario: &Scenario,
     q: f64,
     motion: MotionSettings,

@@ -448,7 +448,8 @@ pub(super) fn temperature_residuals(
             .axis_desc_style((FONT, 14))
             .light_line_style(RGBColor(245, 245, 245))
             .bold_line_style(RGBColor(225, 225, 225))
-            .x_label_formatter(&|v| format!("{v:.0}"))
+            // Whole degrees would repeat ("23,24,24,24,25") over a span of a few °C.
+            .x_label_formatter(&|v| tick(*v))
             .y_label_formatter(&|v| tick(*v))
             .draw()
             .map_err(|e| fail(e.to_string()))?;
