@@ -48,8 +48,9 @@ fn on_a_terminal_the_progress_line_fits_its_width_and_leads_with_the_figures() {
                 "the figures come first: {l}"
             );
         }
+        // The last update says it is done (after the figures; at 80 columns the instruction's end may be cut).
         assert!(
-            lines.last().is_some_and(|l| l.starts_with("done")),
+            lines.last().is_some_and(|l| l.contains("| done")),
             "{lines:?}"
         );
     }
