@@ -474,6 +474,21 @@ pub struct ApplyArgs {
     /// the attitude estimator while the vehicle moves.
     #[arg(long, value_name = "FILE")]
     pub gnss: Option<PathBuf>,
+    /// Who makes heading, roll and pitch: `auto` (the attitude estimator on a vehicle: the calibration has an
+    /// installation layer, or --gnss is given; else each row's own tilt compensation), `estimator`, `plain`.
+    #[arg(long, value_enum, default_value_t = ApplyAttitude::Auto)]
+    pub attitude: ApplyAttitude,
+}
+
+/// `apply --attitude`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ApplyAttitude {
+    /// The estimator on a vehicle, else plain.
+    Auto,
+    /// The attitude estimator (a road vehicle's model).
+    Estimator,
+    /// Each row's own tilt compensation (hand-held, turntable).
+    Plain,
 }
 
 /// Motion scripts for `synth`.
@@ -885,6 +900,11 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             output: a.output,
             declination_deg: a.declination_deg,
             gnss: a.gnss,
+            mode: match a.attitude {
+                ApplyAttitude::Auto => crate::offline::AttitudeMode::Auto,
+                ApplyAttitude::Estimator => crate::offline::AttitudeMode::Estimator,
+                ApplyAttitude::Plain => crate::offline::AttitudeMode::Plain,
+            },
         }),
         Command::Score(a) => cmd::score::score_heading(&cmd::score::ScoreOptions {
             heading: a.heading,

@@ -587,6 +587,9 @@ pub const ATTITUDE_COLUMNS: [&str; 6] = [
     "gnss_aided",
 ];
 
+/// `attitude_quality` of a row `apply` solved on its own (no estimator): see [`AttitudeMode::Plain`].
+pub const PLAIN_QUALITY: &str = "plain";
+
 /// The estimator's columns of one row (empty where the heading is undefined).
 #[derive(Debug, Clone, Copy, serde::Serialize)]
 struct AttitudeColumns {
@@ -598,19 +601,42 @@ struct AttitudeColumns {
     gnss_aided: Option<u8>,
 }
 
+/// Who makes `apply`'s heading, roll and pitch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum AttitudeMode {
+    /// The estimator on a vehicle (the calibration has an installation layer, or GNSS is given), else
+    /// the plain tilt compensation.
+    #[default]
+    Auto,
+    /// The attitude estimator (a road vehicle's model).
+    Estimator,
+    /// Each row's own tilt compensation (a module turned by hand, a turntable): the estimator's road model
+    /// would lag a hand's rotation.
+    Plain,
+}
+
 /// Applies a calibration to a recording, streaming, and returns the number of rows written. With a temperature
 /// model in the file, each row is corrected at its `temperature_c` (see [`EXTRAPOLATED_COLUMN`]).
 ///
-/// Heading, roll and pitch are the attitude estimator's (`compassd_model::attitude`, the service's own), run
-/// over the rows in order and aided by `gnss` (fixes on the recording's clock) when given; its 1σ and quality
-/// follow in [`ATTITUDE_COLUMNS`]. Dip and field stay each row's own.
+/// On a vehicle (see [`AttitudeMode`]) heading, roll and pitch are the attitude estimator's
+/// (`compassd_model::attitude`, the service's own), run over the rows in order and aided by `gnss` (fixes on
+/// the recording's clock) when given; its 1σ and quality follow in [`ATTITUDE_COLUMNS`]. Otherwise each row's
+/// own tilt compensation, with the calibration's predicted heading error as its 1σ and quality `plain`. Dip
+/// and field stay each row's own.
 pub fn apply(
     calibration: &CalibrationFile,
     input: &Path,
     output: &mut dyn Write,
     declination_deg: Option<f64>,
     gnss: &[compassd_model::gnss::GnssFix],
+    mode: AttitudeMode,
 ) -> Result<u64, OfflineError> {
+    let use_estimator = match mode {
+        AttitudeMode::Estimator => true,
+        AttitudeMode::Plain => false,
+        AttitudeMode::Auto => calibration.installation.is_some() || !gnss.is_empty(),
+    };
+    let predicted = calibration.quality.predicted_heading_error_deg;
     let (reader, _) = open(input)?;
     let csv_err = |source| OfflineError::Csv {
         path: input.to_owned(),
@@ -646,14 +672,31 @@ pub fn apply(
         // row the estimator refuses (out of order, not finite) is written with its own plain attitude's
         // dip and field only.
         let at = compassd_model::heading::attitude(&a, &m);
-        let est = estimator
-            .push_sample(AttitudeSample {
-                t_s: row.t_s,
-                accel_mps2: a,
-                field: m,
-            })
-            .ok()
-            .filter(|_| at.is_some());
+        let est = if use_estimator {
+            estimator
+                .push_sample(AttitudeSample {
+                    t_s: row.t_s,
+                    accel_mps2: a,
+                    field: m,
+                })
+                .ok()
+                .filter(|_| at.is_some())
+        } else {
+            // The row's own solution, with the calibration's predicted heading error as its 1σ.
+            at.as_ref()
+                .map(|at| compassd_model::attitude::AttitudeEstimate {
+                    t_s: row.t_s,
+                    heading_deg: at.heading_deg,
+                    pitch_deg: at.pitch_deg,
+                    roll_deg: at.roll_deg,
+                    heading_sigma_deg: predicted,
+                    pitch_sigma_deg: f64::NAN,
+                    roll_sigma_deg: f64::NAN,
+                    quality: compassd_model::attitude::AttitudeQuality::Still,
+                    dynamic: false,
+                    gnss_aided: false,
+                })
+        };
         let record = AppliedRecord {
             t: Shown(row.t_s),
             ax: Fixed(a.x, 5),
@@ -668,12 +711,19 @@ pub fn apply(
             dip_deg: at.as_ref().map(|at| Fixed(at.dip_deg, 3)),
             field: at.as_ref().map(|at| Fixed(at.field, 4)),
         };
+        let finite = |v: f64| v.is_finite().then_some(Fixed(v, 3));
         let columns = AttitudeColumns {
-            heading_sigma_deg: est.map(|e| Fixed(e.heading_sigma_deg, 3)),
-            pitch_sigma_deg: est.map(|e| Fixed(e.pitch_sigma_deg, 3)),
-            roll_sigma_deg: est.map(|e| Fixed(e.roll_sigma_deg, 3)),
-            attitude_quality: est.map(|e| e.quality.as_str()),
-            dynamic: est.map(|e| u8::from(e.dynamic)),
+            heading_sigma_deg: est.and_then(|e| finite(e.heading_sigma_deg)),
+            pitch_sigma_deg: est.and_then(|e| finite(e.pitch_sigma_deg)),
+            roll_sigma_deg: est.and_then(|e| finite(e.roll_sigma_deg)),
+            attitude_quality: est.map(|e| {
+                if use_estimator {
+                    e.quality.as_str()
+                } else {
+                    PLAIN_QUALITY
+                }
+            }),
+            dynamic: est.filter(|_| use_estimator).map(|e| u8::from(e.dynamic)),
             gnss_aided: est.map(|e| u8::from(e.gnss_aided)),
         };
         let true_heading = declination

@@ -19,6 +19,8 @@ pub(crate) struct ApplyOptions {
     pub declination_deg: Option<f64>,
     /// GNSS velocity recording (`t,speed_mps,track_deg,climb_mps`) that aids the attitude estimator.
     pub gnss: Option<PathBuf>,
+    /// Who makes the heading.
+    pub mode: crate::offline::AttitudeMode,
 }
 
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
@@ -42,12 +44,12 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let n = match &a.output {
         Some(p) => {
             let mut f = create(p)?;
-            apply(&cal, &a.input, &mut f, a.declination_deg, &gnss)?
+            apply(&cal, &a.input, &mut f, a.declination_deg, &gnss, a.mode)?
         }
         None => {
             let stdout = std::io::stdout();
             let mut lock = stdout.lock();
-            apply(&cal, &a.input, &mut lock, a.declination_deg, &gnss)?
+            apply(&cal, &a.input, &mut lock, a.declination_deg, &gnss, a.mode)?
         }
     };
     if cal.relative_field {
