@@ -649,6 +649,26 @@ async fn serve_device(
 }
 
 // The service's parts, each handed down from `serve_heading`; a struct would only rename them.
+/// The board says the service waits for the module (and why); then the back-off, which only shutdown cuts
+/// short, so that the delay is the one logged. `false` when shutdown came.
+async fn wait_for_module(
+    board: &StatusBoard,
+    why: String,
+    backoff: Duration,
+    shutdown: &CancellationToken,
+) -> bool {
+    board.update(|s| {
+        s.link = LinkState::Waiting;
+        s.link_error = Some(why);
+        s.module = None;
+        s.calibration = None;
+    });
+    tokio::select! {
+        () = shutdown.cancelled() => false,
+        () = tokio::time::sleep(backoff) => true,
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 async fn serve_until_shutdown(
     transport: TransportSpec,
@@ -693,16 +713,8 @@ async fn serve_until_shutdown(
                         tracing::debug!(device = %transport, error = %e, retry_in_ms, "device not available")
                     }
                 }
-                board.update(|s| {
-                    s.link = LinkState::Waiting;
-                    s.link_error = Some(e.to_string());
-                    s.module = None;
-                    s.calibration = None;
-                });
-                // Only shutdown cuts the sleep short: the delay is the one logged.
-                tokio::select! {
-                    () = shutdown.cancelled() => return,
-                    () = tokio::time::sleep(backoff) => {}
+                if !wait_for_module(board, e.to_string(), backoff, &shutdown).await {
+                    return;
                 }
                 backoff = (backoff * 2).min(max);
             }
@@ -777,15 +789,8 @@ async fn serve_until_shutdown(
                                     tracing::debug!(device = %transport, error = %e, retry_in_ms, "no module answers: {why}")
                                 }
                             }
-                            board.update(|s| {
-                                s.link = LinkState::Waiting;
-                                s.link_error = Some(why.clone());
-                                s.module = None;
-                                s.calibration = None;
-                            });
-                            tokio::select! {
-                                () = shutdown.cancelled() => return,
-                                () = tokio::time::sleep(backoff) => {}
+                            if !wait_for_module(board, why.clone(), backoff, &shutdown).await {
+                                return;
                             }
                             backoff = (backoff * 2).min(max);
                         }
