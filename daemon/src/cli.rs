@@ -13,9 +13,9 @@ use compassd_model::truth::drive::{DriveParams, GnssSettings};
 use compassd_model::truth::seaway::SeawayParams;
 use compassd_model::truth::{MotionScript, MotionSettings};
 
-use crate::calsetup::{self, FieldSource};
 use crate::cmd::{self, DeviceOptions};
 use crate::exit::UsageError;
+use compassd_core::calsetup::{self, FieldSource};
 
 /// compassd: calibrate an AMR compass module and serve its heading.
 #[derive(Debug, Parser)]
@@ -409,6 +409,14 @@ pub struct SwingArgs {
     /// turned 3° clockwise needs −3).
     #[arg(long, value_name = "DEG", allow_negative_numbers = true)]
     pub heading_offset_deg: Option<f64>,
+    /// Write the calibration even when the installation fails a quality gate (the stops disagree with one
+    /// installation, the residual deviation or the field residual above its limit).
+    #[arg(long)]
+    pub force: bool,
+    /// Configuration whose `[calibration]` table sets the gates (default: /etc/compassd.toml when it exists,
+    /// else the built-in defaults), the same gates as `--calibrate --vehicle`'s and the service's.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
 }
 
 impl SwingArgs {
@@ -451,6 +459,8 @@ impl SwingArgs {
             mount: self.mount,
             heading_offset,
             declination_deg,
+            force: self.force,
+            gates: cmd::calibration_config(self.config.as_deref())?,
         })
     }
 }
@@ -877,7 +887,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             ConfigAction::Default => cmd::config::ConfigCommand::PrintDefault,
             ConfigAction::Check { file } => cmd::config::ConfigCommand::Check(file),
         }),
-        Command::Report(a) => cmd::report::write_report_command(crate::report::ReportOptions {
+        Command::Report(a) => cmd::report::write_report_command(compassd_report::ReportOptions {
             calibration: a.calibration,
             input: a.input,
             turntable: a.turntable,
@@ -901,9 +911,9 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             declination_deg: a.declination_deg,
             gnss: a.gnss,
             mode: match a.attitude {
-                ApplyAttitude::Auto => crate::offline::AttitudeMode::Auto,
-                ApplyAttitude::Estimator => crate::offline::AttitudeMode::Estimator,
-                ApplyAttitude::Plain => crate::offline::AttitudeMode::Plain,
+                ApplyAttitude::Auto => compassd_core::offline::AttitudeMode::Auto,
+                ApplyAttitude::Estimator => compassd_core::offline::AttitudeMode::Estimator,
+                ApplyAttitude::Plain => compassd_core::offline::AttitudeMode::Plain,
             },
         }),
         Command::Score(a) => cmd::score::score_heading(&cmd::score::ScoreOptions {

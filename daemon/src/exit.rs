@@ -51,7 +51,7 @@ pub const UNKNOWN_IN_FORCE: u8 = 80;
 pub const HELP: &str = "\
 Exit codes:
   0   success
-  64  usage: wrong command line
+  64  usage: wrong command line, or a declared mount that the stops contradict
   65  data error: bad CSV, calibration refused, quality gates failed
   66  no input: an input file does not exist
   69  device unavailable: not found, busy, not answering, or incompatible
@@ -84,8 +84,8 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
     }
     if cause.is::<UsageError>()
         || matches!(
-            cause.downcast_ref::<crate::calsetup::SetupError>(),
-            Some(crate::calsetup::SetupError::Usage(_))
+            cause.downcast_ref::<compassd_core::calsetup::SetupError>(),
+            Some(compassd_core::calsetup::SetupError::Usage(_))
         )
     {
         return Some(USAGE);
@@ -135,7 +135,9 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
         return match l {
             crate::live::LiveError::Link(link) => classify(link),
             crate::live::LiveError::Calibration(_) => Some(DATAERR),
-            crate::live::LiveError::Setup(crate::calsetup::SetupError::Usage(_)) => Some(USAGE),
+            crate::live::LiveError::Setup(compassd_core::calsetup::SetupError::Usage(_)) => {
+                Some(USAGE)
+            }
             crate::live::LiveError::Incompatible(_) => Some(UNAVAILABLE),
             crate::live::LiveError::GatesFailed(_)
             | crate::live::LiveError::Singular
@@ -149,33 +151,46 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
         return match v {
             V::Link(link) => classify(link),
             V::Timeout { .. } | V::GatesFailed(_) => Some(DATAERR),
-            V::Setup(crate::calsetup::SetupError::Usage(_)) => Some(USAGE),
+            // The stops contradict the declared mount: the declaration (--mount, [installation] mount) is wrong.
+            V::Mount(_) => Some(USAGE),
+            V::Setup(compassd_core::calsetup::SetupError::Usage(_)) => Some(USAGE),
             V::Setup(_) => Some(CANTCREAT),
             _ => None,
         };
     }
-    if let Some(o) = cause.downcast_ref::<crate::offline::OfflineError>() {
+    if cause.is::<compassd_model::install_pipeline::MountMismatch>() {
+        return Some(USAGE);
+    }
+    if let Some(s) = cause.downcast_ref::<crate::cmd::swing::SwingError>() {
+        use crate::cmd::swing::SwingError as S;
+        return match s {
+            // The CSV's own error (a missing file, a bad row) classifies below.
+            S::Csv { .. } => None,
+            S::Install { .. } | S::GatesFailed { .. } => Some(DATAERR),
+        };
+    }
+    if let Some(o) = cause.downcast_ref::<compassd_core::offline::OfflineError>() {
         return match o {
-            crate::offline::OfflineError::Csv { .. }
-            | crate::offline::OfflineError::Score { .. } => Some(DATAERR),
-            crate::offline::OfflineError::Usage(_)
-            | crate::offline::OfflineError::Setup(crate::calsetup::SetupError::Usage(_)) => {
-                Some(USAGE)
-            }
-            crate::offline::OfflineError::Calibration(_)
-            | crate::offline::OfflineError::Refused(_)
-            | crate::offline::OfflineError::GatesFailed { .. } => Some(DATAERR),
+            compassd_core::offline::OfflineError::Csv { .. }
+            | compassd_core::offline::OfflineError::Score { .. } => Some(DATAERR),
+            compassd_core::offline::OfflineError::Usage(_)
+            | compassd_core::offline::OfflineError::Setup(
+                compassd_core::calsetup::SetupError::Usage(_),
+            ) => Some(USAGE),
+            compassd_core::offline::OfflineError::Calibration(_)
+            | compassd_core::offline::OfflineError::Refused(_)
+            | compassd_core::offline::OfflineError::GatesFailed { .. } => Some(DATAERR),
             _ => None,
         };
     }
     // A file that cannot be written is an output that cannot be created (73), whatever the OS error, unless it
     // is a permission (77): the missing directory of `-o no-dir/cal.toml` is not a missing input (66).
     let written = match (
-        cause.downcast_ref::<crate::calsetup::SetupError>(),
-        cause.downcast_ref::<crate::offline::OfflineError>(),
+        cause.downcast_ref::<compassd_core::calsetup::SetupError>(),
+        cause.downcast_ref::<compassd_core::offline::OfflineError>(),
     ) {
-        (Some(crate::calsetup::SetupError::File { action, source, .. }), _)
-        | (_, Some(crate::offline::OfflineError::File { action, source, .. })) => {
+        (Some(compassd_core::calsetup::SetupError::File { action, source, .. }), _)
+        | (_, Some(compassd_core::offline::OfflineError::File { action, source, .. })) => {
             action.contains("write").then_some(source)
         }
         _ => None,
@@ -189,7 +204,7 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
     }
     if cause.is::<compassd_model::calibrate::CalibrationError>()
         || cause.is::<compassd_model::install::InstallError>()
-        || cause.is::<crate::csvio::CsvError>()
+        || cause.is::<compassd_core::csvio::CsvError>()
     {
         return Some(DATAERR);
     }
@@ -230,7 +245,9 @@ mod tests {
         let e = anyhow::Error::new(crate::live::LiveError::Link(LinkError::Closed("x".into())));
         assert_eq!(code_for(&e), UNAVAILABLE);
         let refused = compassd_model::calibrate::CalibrationError::TooFewPoses { have: 3, need: 6 };
-        let e = anyhow::Error::new(crate::offline::OfflineError::Calibration(refused.clone()));
+        let e = anyhow::Error::new(compassd_core::offline::OfflineError::Calibration(
+            refused.clone(),
+        ));
         assert_eq!(code_for(&e), DATAERR);
         let e = anyhow::Error::new(crate::live::LiveError::Calibration(refused));
         assert_eq!(code_for(&e), DATAERR);

@@ -199,7 +199,7 @@ pub fn follow_position(
             fix.latitude_deg,
             fix.longitude_deg,
             fix.altitude_m,
-            crate::calsetup::today(),
+            compassd_core::calsetup::today(),
         )
         .ok()
         .map(|w| FieldHere {

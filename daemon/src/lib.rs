@@ -11,44 +11,28 @@
 
 #![warn(missing_docs)]
 
-pub mod attitude_setup;
-pub mod calfile;
-pub mod calsetup;
 pub mod cli;
 mod cmd;
-pub mod csvio;
 pub mod exit;
-pub mod gnss_csv;
 pub mod gnss_velocity;
 pub mod gpsd;
-mod health;
 pub mod live;
 pub mod live_vehicle;
 mod logging;
-pub mod offline;
 mod port_watch;
 mod rate;
 mod repeat_log;
-mod report;
 mod serve;
 pub mod service;
 mod signals;
 mod status_board;
-pub mod stream;
-mod synth;
 mod telemetry;
-mod temperature_store;
 
-pub use calfile::{CalibrationFile, ImageError};
-pub use calsetup::{FieldSource, SetupError};
 pub use cli::{run_cli, Cli};
 pub use cmd::status::module_status;
 pub use live::{calibrate_live, LiveError, LiveOptions, LiveOutcome, WriteFailed};
-pub use offline::{calibrate_recording, CalibrateOutcome, OfflineError};
-pub use report::{write_report, ReportError, ReportOptions, ReportSummary, TurntableError};
 pub use serve::{
     AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, InvalidTalker, OutputStats,
     Outputs, ServeError,
 };
 pub use service::{serve_heading, ServiceError, StateDir};
-pub use stream::{detector_sample, DeviceClock, RawRecorder};

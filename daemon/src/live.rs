@@ -13,9 +13,11 @@ use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::{CalibrationFile, FailedGate, ImageError};
-use crate::calsetup::{pipeline_settings, references, write_atomic, FieldSource, SetupError};
-use crate::stream::{detector_sample, DeviceClock, RawRecorder};
+use compassd_core::calfile::{CalibrationFile, FailedGate, ImageError};
+use compassd_core::calsetup::{
+    pipeline_settings, references, write_atomic, FieldSource, SetupError,
+};
+use compassd_core::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image_v2, Verified, WriteError};
 use compassd_model::calibrate::FieldReference;
@@ -138,11 +140,11 @@ pub struct LiveOutcome {
 }
 
 impl LiveOutcome {
-    /// The final summary `--calibrate` prints: [`crate::offline::summary`] of this calibration (the samples
+    /// The final summary `--calibrate` prints: [`compassd_core::offline::summary`] of this calibration (the samples
     /// received as its rows), with the heading error the temperature model's uncertainty leaves at the ends of
     /// the calibrated range and of `operating_range_c` (°C).
     pub fn summary(&self, operating_range_c: [f64; 2]) -> String {
-        let o = crate::offline::CalibrateOutcome {
+        let o = compassd_core::offline::CalibrateOutcome {
             file: self.file.clone(),
             calibration: self.calibration.clone(),
             failed_gates: Vec::new(),
@@ -151,7 +153,7 @@ impl LiveOutcome {
             duplicates: self.detector.duplicates,
             moving: self.detector.moving,
         };
-        crate::offline::summary(&o, operating_range_c)
+        compassd_core::offline::summary(&o, operating_range_c)
     }
 }
 
@@ -351,7 +353,7 @@ pub async fn calibrate_live(
     write_atomic(&cal_path, text.as_bytes())?;
     // The file as JSON, with the heading error the temperature model's uncertainty leaves over the operating
     // range (information only).
-    let json = crate::offline::quality_json(&file, opts.calibration.operating_range_c)
+    let json = compassd_core::offline::quality_json(&file, opts.calibration.operating_range_c)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .map_err(|e| LiveError::Serialize {
             what: "quality report",
@@ -412,7 +414,7 @@ mod tests {
             field_ut: Some(50.0),
             ..Default::default()
         };
-        let o = crate::offline::calibrate_recording(input, &source).unwrap();
+        let o = compassd_core::offline::calibrate_recording(input, &source).unwrap();
         let outcome = LiveOutcome {
             file: o.file,
             calibration: o.calibration,
@@ -437,7 +439,8 @@ mod tests {
                 supported_rates: None,
             },
         };
-        let t = crate::offline::TemperatureHeadingErrors::of(&outcome.file, [-30.0, 70.0]).unwrap();
+        let t = compassd_core::offline::TemperatureHeadingErrors::of(&outcome.file, [-30.0, 70.0])
+            .unwrap();
         assert!(t.prior_only);
         let fig = |c: f64| {
             t.at.iter()

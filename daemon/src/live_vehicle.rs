@@ -9,8 +9,8 @@ use std::path::PathBuf;
 
 use compassd_config::CalibrationConfig;
 use compassd_model::install::{
-    deviation_card, drive_poses, fit_installation, missing_heading_sectors_in, DeviationCard,
-    InstallError, Installation, LocalFieldRef,
+    drive_poses, missing_heading_sectors_in, DeviationCard, InstallError, Installation,
+    LocalFieldRef,
 };
 use compassd_model::mount::Mount;
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
@@ -18,12 +18,16 @@ use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::{CalibrationFile, ImageError};
-use crate::calsetup::{write_atomic, SetupError};
 use crate::live::{fit_to_terminal, terminal_columns};
-use crate::stream::{detector_sample, DeviceClock, RawRecorder};
+use compassd_core::calfile::{CalibrationFile, ImageError};
+use compassd_core::calsetup::{installation_settings, write_atomic, SetupError};
+use compassd_core::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image, Verified, WriteError};
+use compassd_model::install_pipeline::{
+    calibrate_installation, InstallationGateFailure, InstallationOutcome, InstallationSettings,
+    MountMismatch,
+};
 
 /// Settings of a live vehicle calibration.
 #[derive(Debug, Clone, PartialEq)]
@@ -63,8 +67,11 @@ pub enum VehicleError {
         missing: String,
     },
     /// The estimate failed its quality gates; nothing was written.
-    #[error("the installation layer does not pass the quality gates, nothing was written to the module: {0}")]
-    GatesFailed(String),
+    #[error(
+        "the installation layer does not pass the quality gates, nothing was written to the module: {}",
+        .0.iter().map(ToString::to_string).collect::<Vec<_>>().join("; ")
+    )]
+    GatesFailed(Vec<InstallationGateFailure>),
     /// The combined calibration cannot become a device image.
     #[error(transparent)]
     Image(#[from] ImageError),
@@ -92,7 +99,7 @@ pub enum VehicleError {
     },
     /// The stops do not fit the declared mount; nothing was written.
     #[error("{0}; nothing was written to the module")]
-    Mount(String),
+    Mount(#[source] MountMismatch),
     /// Stopped by the user or a signal.
     #[error("vehicle calibration cancelled; nothing was written to the module")]
     Cancelled,
@@ -122,14 +129,14 @@ struct DriveState {
     /// Readings taken while driving that fill the headings the stops miss.
     driving: usize,
     missing: Vec<(f64, f64)>,
-    /// The installation and its card once the stops allow a fit.
-    estimate: Option<(Installation, DeviationCard)>,
+    /// The installation judged by the stop rule and the gates, once the stops allow a fit.
+    estimate: Option<InstallationOutcome>,
     /// The largest 1σ residual deviation over the card's headings, degrees.
     predicted_deg: Option<f64>,
 }
 
 impl DriveState {
-    fn instruction(&self, target_deg: f64) -> String {
+    fn instruction(&self) -> String {
         if !self.missing.is_empty() {
             let sectors: Vec<String> = self
                 .missing
@@ -138,8 +145,8 @@ impl DriveState {
                 .collect();
             return format!("drive and stop at headings {}", sectors.join(", "));
         }
-        match self.predicted_deg {
-            Some(p) if p <= target_deg => "done: stay stopped".into(),
+        match &self.estimate {
+            Some(o) if o.short_of_target.is_none() => "done: stay stopped".into(),
             _ => "stop at more headings (any)".into(),
         }
     }
@@ -155,7 +162,7 @@ impl DriveState {
         };
         format!(
             "{} | stops {}{driving} | residual deviation {predicted} (target {target_deg:.2}°)",
-            self.instruction(target_deg),
+            self.instruction(),
             self.stops
         )
     }
@@ -166,15 +173,13 @@ fn drive_state(
     detector: &PoseDetector,
     samples: &[(f64, nalgebra::Vector3<f64>)],
     reference: LocalFieldRef,
+    settings: &InstallationSettings,
 ) -> DriveState {
     // Where the stops do not go round, readings taken while driving fill in (intensity only).
     let (stops, driving) = drive_poses(module, detector.poses(), samples, reference);
     let mut missing = Vec::new();
-    let estimate = match fit_installation(&stops, reference) {
-        Ok(inst) => {
-            let card = deviation_card(&inst);
-            Some((inst, card))
-        }
+    let estimate = match calibrate_installation(settings, &stops, reference) {
+        Ok(o) => Some(o),
         // Judged in the installation-corrected frame (a large hard iron hides headings the vehicle drove).
         Err(InstallError::TooFewHeadings { missing: m, .. }) => {
             missing = m;
@@ -189,41 +194,13 @@ fn drive_state(
             None
         }
     };
-    let predicted_deg = estimate
-        .as_ref()
-        .map(|(_, card)| card.after_sigma_deg.iter().fold(0.0, |m: f64, v| m.max(*v)));
     DriveState {
         stops: stops.len() - driving,
         driving,
         missing,
+        predicted_deg: estimate.as_ref().map(|o| o.predicted_deg),
         estimate,
-        predicted_deg,
     }
-}
-
-/// The gates of every calibration, as they apply to the installation layer.
-fn gate_failures(
-    inst: &Installation,
-    predicted_deg: f64,
-    gates: &CalibrationConfig,
-) -> Vec<String> {
-    let mut failed = Vec::new();
-    let residual_pct = 100.0 * inst.field_rms_ut / inst.reference.field_ut;
-    // NaN (no residual) fails too.
-    if residual_pct.is_nan() || residual_pct > gates.max_residual_pct {
-        failed.push(format!(
-            "the field residual is {residual_pct:.2} % RMS (at most {:.2} %): a magnet or a disturbed place \
-             during the drive?",
-            gates.max_residual_pct
-        ));
-    }
-    if predicted_deg.is_nan() || predicted_deg > gates.max_heading_error_deg {
-        failed.push(format!(
-            "the predicted residual deviation is {predicted_deg:.2}° (at most {:.2}°): stop at more headings",
-            gates.max_heading_error_deg
-        ));
-    }
-    failed
 }
 
 /// Runs a live vehicle calibration on an open link.
@@ -264,7 +241,8 @@ pub async fn calibrate_vehicle_live(
         min_separation_deg: 2.0,
         ..DetectorSettings::default()
     });
-    let target_deg = opts.calibration.target_heading_error_deg;
+    let settings = installation_settings(&opts.calibration);
+    let target_deg = settings.stop.target_heading_error_deg;
     let terminal = std::io::stderr().is_terminal();
     let mut clock = DeviceClock::default();
     let mut received: u64 = 0;
@@ -308,14 +286,14 @@ pub async fn calibrate_vehicle_live(
             // Three stops on roads are level on average: a down far from the vehicle's is a wrong mount.
             if detector.poses().len() >= 3 {
                 let seen = compassd_model::install::vehicle_poses(&corrector, detector.poses());
-                if let Err(e) = crate::cmd::swing::check_down(&seen, &opts.mount) {
+                if let Err(e) = compassd_model::install_pipeline::check_down(&seen, &opts.mount) {
                     finish_line();
                     let _ = link.stop_stream().await;
                     let _ = recorder.flush();
-                    return Err(VehicleError::Mount(e.to_string()));
+                    return Err(VehicleError::Mount(e));
                 }
             }
-            let state = drive_state(&corrector, &detector, &samples, opts.reference);
+            let state = drive_state(&corrector, &detector, &samples, opts.reference, &settings);
             let line = state.line(target_deg);
             if terminal {
                 let width = terminal_columns().unwrap_or(80);
@@ -329,11 +307,16 @@ pub async fn calibrate_vehicle_live(
                     driving_readings = state.driving,
                     predicted_residual_deviation_deg = state.predicted_deg,
                     target_deg,
-                    next = %state.instruction(target_deg),
+                    next = %state.instruction(),
                     "vehicle calibration progress"
                 );
             }
-            if state.missing.is_empty() && state.predicted_deg.is_some_and(|p| p <= target_deg) {
+            if state.missing.is_empty()
+                && state
+                    .estimate
+                    .as_ref()
+                    .is_some_and(|o| o.short_of_target.is_none())
+            {
                 break state;
             }
         }
@@ -341,7 +324,7 @@ pub async fn calibrate_vehicle_live(
             finish_line();
             let _ = link.stop_stream().await;
             let _ = recorder.flush();
-            let state = drive_state(&corrector, &detector, &samples, opts.reference);
+            let state = drive_state(&corrector, &detector, &samples, opts.reference, &settings);
             let missing = if state.missing.is_empty() {
                 format!(
                     "every heading was covered, but the predicted residual deviation is {} (target {target_deg:.2}°): \
@@ -351,7 +334,7 @@ pub async fn calibrate_vehicle_live(
                         .map_or("not known yet".to_owned(), |p| format!("{p:.2}°"))
                 )
             } else {
-                state.instruction(target_deg)
+                state.instruction()
             };
             return Err(VehicleError::Timeout {
                 elapsed_s: streamed_s,
@@ -364,11 +347,17 @@ pub async fn calibrate_vehicle_live(
     let _ = link.stop_stream().await;
     recorder.flush().map_err(io(&raw_path))?;
     let elapsed_s = received as f64 / rate;
-    let (installation, card) = state
-        .estimate
-        .ok_or_else(|| VehicleError::GatesFailed("no estimate".into()))?;
-    let predicted = state.predicted_deg.unwrap_or(f64::INFINITY);
-    let mut section = crate::cmd::swing::section(&installation, &card, "swing");
+    // The loop ends only with an estimate that meets the target.
+    let Some(judged) = state.estimate else {
+        return Err(VehicleError::Timeout {
+            elapsed_s: received as f64 / rate,
+            stops: state.stops,
+            missing: state.instruction(),
+        });
+    };
+    let (installation, card) = (judged.installation.clone(), judged.card.clone());
+    let mut section =
+        compassd_core::calfile::InstallationSection::from_estimate(&installation, &card, "swing");
     section.mount = Some(opts.mount.to_string());
     let file = opts.module.clone().with_installation(section.clone());
     let section = file.installation.clone().unwrap_or(section);
@@ -384,9 +373,8 @@ pub async fn calibrate_vehicle_live(
         why: e.to_string(),
     })?;
     write_atomic(&opts.output_dir.join("deviation.json"), json.as_bytes())?;
-    let failed = gate_failures(&installation, predicted, &opts.calibration);
-    if !failed.is_empty() {
-        return Err(VehicleError::GatesFailed(failed.join("; ")));
+    if !judged.passes() {
+        return Err(VehicleError::GatesFailed(judged.failed_gates));
     }
     let mut outcome = VehicleOutcome {
         file,

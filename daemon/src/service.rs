@@ -23,30 +23,27 @@ use compassd_config::{Config, HealthMode};
 use compassd_model::attitude::{
     AttitudeEstimate, AttitudeEstimator, AttitudeQuality, AttitudeSample, AttitudeSettings,
 };
-use compassd_model::calibrate::Corrector;
-use compassd_model::heading::Attitude;
 use compassd_model::pipeline::PipelineSettings;
-use compassd_model::temperature::TemperatureModel;
 use compassd_protocol::{
     HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT, PARAM_COUNT_V2,
 };
-use nalgebra::{Matrix3, Vector3};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
-use crate::calfile::CalibrationFile;
-use crate::calsetup::{
-    pipeline_settings, references, write_atomic, FieldSource, References, SetupError,
-};
-use crate::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Layer, Plan};
 use crate::rate::{sample_rate_hz, RateError};
 use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::serve::{
     notify, AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError,
 };
 use crate::status_board::{CalibrationState, LinkState, ModuleInfo, StatusBoard};
-use crate::stream::{detector_sample, DeviceClock, SpikeFilter};
-use crate::temperature_store::TemperatureStore;
+use compassd_core::active::{corrector_from_image, in_force, ActiveCalibration};
+use compassd_core::calfile::CalibrationFile;
+use compassd_core::calsetup::{
+    pipeline_settings, references, write_atomic, FieldSource, References, SetupError,
+};
+use compassd_core::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Layer, Plan};
+use compassd_core::stream::{detector_sample, DeviceClock, SpikeFilter};
+use compassd_core::temperature_store::TemperatureStore;
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
 use compassd_host::writeback::write_image_v2;
@@ -71,114 +68,6 @@ pub enum ServiceError {
     },
 }
 
-/// The calibration the host knows the module to hold (read from its committed image), or its own.
-#[derive(Debug, Clone)]
-pub(crate) struct ActiveCalibration {
-    pub(crate) corrector: Corrector,
-    /// From the module's committed image: it applies the calibration itself.
-    pub(crate) in_module: bool,
-    pub(crate) id: Option<String>,
-    pub(crate) declination_deg: Option<f64>,
-    pub(crate) predicted_heading_error_deg: Option<f64>,
-    /// Q of the field, µT, and the dip at calibration, when known.
-    pub(crate) field_ut: Option<f64>,
-    pub(crate) dip_deg: Option<f64>,
-    /// The calibration's temperature model (from its file), when it has one.
-    pub(crate) temperature: Option<TemperatureModel>,
-    /// The calibration's scales, counts per unit (accelerometer, magnetometer), when its file is known: the
-    /// temperature prior of a calibration without a model is expressed in them.
-    pub(crate) scales: Option<(Vector3<f64>, Vector3<f64>)>,
-}
-
-impl ActiveCalibration {
-    /// What a calibration file gives besides the corrector: quality, field, dip, temperature model, scales.
-    fn from_file(f: &CalibrationFile, declination_deg: Option<f64>) -> Self {
-        Self {
-            corrector: f.corrector(),
-            in_module: false,
-            declination_deg: declination_deg.or(f.conditions.declination_deg),
-            predicted_heading_error_deg: Some(f.quality.predicted_heading_error_deg),
-            field_ut: f.conditions.field_ut,
-            dip_deg: Some(f.alignment.dip_deg),
-            id: Some(f.id.clone()),
-            temperature: f.temperature_model(),
-            scales: Some((Vector3::from(f.accel.scale), Vector3::from(f.mag.scale))),
-        }
-    }
-
-    /// Who applies the temperature model: the host when it serves heading, the module otherwise (only a
-    /// schema-2 module is left serving a calibration that has one: see [`Session::stream`]).
-    fn temperature_applied_by(&self) -> Option<&'static str> {
-        self.temperature
-            .as_ref()
-            .map(|_| if self.in_module { "module" } else { "host" })
-    }
-
-    /// The host's solution for one sample (raw accelerometer counts, offset-free field reading) at the
-    /// module's temperature, with the temperature model when there is one, and whether that temperature is
-    /// outside the calibrated range (`None` without a model or a temperature).
-    fn attitude_at(
-        &self,
-        accel: &Vector3<f64>,
-        mag: &Vector3<f64>,
-        temperature_c: Option<f64>,
-    ) -> Option<(Attitude, Option<bool>)> {
-        match (&self.temperature, temperature_c) {
-            (Some(m), Some(t)) => match m.corrector_at(&self.corrector, t) {
-                Some(c) => Some((c.attitude(accel, mag)?, Some(m.is_extrapolated(t)))),
-                None => Some((self.corrector.attitude(accel, mag)?, Some(true))),
-            },
-            _ => Some((self.corrector.attitude(accel, mag)?, None)),
-        }
-    }
-
-    /// The corrected specific force (m/s²) and field of one sample at the module's temperature (the
-    /// temperature model's correction when there is one and it solves, else the calibration's own).
-    fn corrected_at(
-        &self,
-        accel: &Vector3<f64>,
-        mag: &Vector3<f64>,
-        temperature_c: Option<f64>,
-    ) -> (Vector3<f64>, Vector3<f64>) {
-        if let (Some(m), Some(t)) = (&self.temperature, temperature_c) {
-            if let Some(c) = m.corrector_at(&self.corrector, t) {
-                return (c.accel(accel), c.mag(mag));
-            }
-        }
-        (self.corrector.accel(accel), self.corrector.mag(mag))
-    }
-
-    /// A report with what this calibration contributes to every heading: id, quality, declination, health.
-    fn report(
-        &self,
-        device_time_s: f64,
-        source: HeadingSource,
-        arrived: tokio::time::Instant,
-        health: CalibrationHealth,
-    ) -> HeadingOutput {
-        let mut r = HeadingOutput::new(device_time_s, SystemTime::now(), source);
-        r.received = Some(arrived.into_std());
-        r.declination_deg = self.declination_deg;
-        r.calibration_id = self.id.clone();
-        r.predicted_heading_error_deg = self.predicted_heading_error_deg;
-        r.health = health;
-        r
-    }
-}
-
-/// The calibration `f` in force in a module of parameter schema `module_schema` that holds it: the module
-/// applies it, unless `f` has a temperature model the module cannot apply (schema 1); then the host computes
-/// heading from SAMPLE frames with it.
-fn in_force(
-    f: &CalibrationFile,
-    module_schema: u16,
-    declination_deg: Option<f64>,
-) -> ActiveCalibration {
-    let mut c = ActiveCalibration::from_file(f, declination_deg);
-    c.in_module = !f.host_must_compensate(module_schema);
-    c
-}
-
 /// The estimator, not the module's plain tilt compensation, makes the heading: the vehicle moves or
 /// accelerates.
 fn estimator_serves(e: &AttitudeEstimate) -> bool {
@@ -186,17 +75,6 @@ fn estimator_serves(e: &AttitudeEstimate) -> bool {
         e.quality,
         AttitudeQuality::Still | AttitudeQuality::Initialising
     ) || e.dynamic
-}
-
-fn corrector_from_image(image: &ParamImage) -> Corrector {
-    let m3 = |m: [[f32; 3]; 3]| Matrix3::from_fn(|i, j| f64::from(m[i][j]));
-    let v3 = |v: [f32; 3]| Vector3::from(v.map(f64::from));
-    Corrector {
-        accel_matrix: m3(image.accel_matrix()),
-        accel_bias: v3(image.accel_bias()),
-        mag_matrix: m3(image.mag_matrix()),
-        mag_bias: v3(image.mag_bias()),
-    }
 }
 
 /// The state directory: the current calibration and its history.
@@ -682,7 +560,8 @@ async fn serve_until_shutdown(
 ) {
     // The configured position's declination, computed once (explicit, else the World Magnetic Model's).
     let configured_declination =
-        crate::calsetup::location_field(&config.location, crate::calsetup::today()).0;
+        compassd_core::calsetup::location_field(&config.location, compassd_core::calsetup::today())
+            .0;
     let initial = Duration::from_millis(config.device.reconnect_initial_ms.max(10));
     let max = Duration::from_millis(
         config
@@ -1044,7 +923,7 @@ impl Session<'_> {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
         let settings = HealthSettings::new(&self.config.health).with_prior(
-            crate::calsetup::temperature_settings(&self.config.calibration),
+            compassd_core::calsetup::temperature_settings(&self.config.calibration),
         );
         let mut health = HealthMonitor::new(settings, cannot);
         // Poses are kept for the temperature model only where they can be used: `auto`, and a calibration
@@ -1066,8 +945,8 @@ impl Session<'_> {
         });
         // An automatic write before a reconnection still counts against health.min_interval_s.
         if let Some(f) = file.as_ref().filter(|f| {
-            f.conditions.source == crate::health::AUTO_SOURCE
-                || f.conditions.source == crate::health::AUTO_TEMPERATURE_SOURCE
+            f.conditions.source == compassd_core::health::AUTO_SOURCE
+                || f.conditions.source == compassd_core::health::AUTO_TEMPERATURE_SOURCE
         }) {
             let created = time::OffsetDateTime::parse(
                 &f.created_utc,
@@ -1145,7 +1024,7 @@ impl Session<'_> {
                     let mut r = c.report(
                         heading_clock.seconds(h.timestamp_us),
                         HeadingSource::Module,
-                        arrived,
+                        arrived.into_std(),
                         health.state,
                     );
                     r.health_reason = health.reason().map(str::to_owned);
@@ -1278,7 +1157,8 @@ impl Session<'_> {
                         if let Some((at, extrapolated)) =
                             c.attitude_at(&sample.accel, &sample.mag, sample.temperature_c)
                         {
-                            let mut r = c.report(t, HeadingSource::Host, arrived, health.state);
+                            let mut r =
+                                c.report(t, HeadingSource::Host, arrived.into_std(), health.state);
                             if extrapolated.is_some() {
                                 r.temperature_c = sample.temperature_c;
                             }
@@ -1336,8 +1216,10 @@ impl Session<'_> {
         if c.field_ut.is_some() && c.dip_deg.is_some() {
             return None;
         }
-        let (_, field_ut, dip_deg) =
-            crate::calsetup::location_field(&self.config.location, crate::calsetup::today());
+        let (_, field_ut, dip_deg) = compassd_core::calsetup::location_field(
+            &self.config.location,
+            compassd_core::calsetup::today(),
+        );
         let id = c.id.clone().unwrap_or_else(|| "without id".into());
         match (c.field_ut.or(field_ut), c.dip_deg.or(dip_deg)) {
             (Some(q), Some(dip)) => {
@@ -1395,7 +1277,7 @@ impl Session<'_> {
             date: None,
             declination_deg: loc.declination_deg,
         };
-        match references(&source, crate::health::AUTO_SOURCE) {
+        match references(&source, compassd_core::health::AUTO_SOURCE) {
             Ok(r) if r.conditions.field_ut.is_some() => {
                 Some((pipeline_settings(&r, &self.config.calibration), r))
             }
@@ -1477,7 +1359,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let state = StateDir::open(dir.path()).unwrap();
         assert!(state.current().is_none());
-        let file = crate::offline::example_calibration();
+        let file = compassd_core::offline::example_calibration();
         state.save(&file).unwrap();
         assert_eq!(state.current().map(|f| f.id), Some(file.id.clone()));
         let history: Vec<_> = std::fs::read_dir(dir.path().join("history"))

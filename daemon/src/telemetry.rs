@@ -67,7 +67,7 @@ fn deviation_summary(s: &crate::status_board::ServiceStatus) -> serde_json::Valu
     let path = std::path::Path::new(&s.state_dir).join("calibration.toml");
     let file = std::fs::read_to_string(path)
         .ok()
-        .and_then(|t| crate::calfile::CalibrationFile::from_toml(&t).ok())
+        .and_then(|t| compassd_core::calfile::CalibrationFile::from_toml(&t).ok())
         .filter(|f| Some(f.id.as_str()) == id);
     match file.as_ref().and_then(|f| f.installation.as_ref()) {
         Some(inst) => serde_json::json!({
@@ -360,14 +360,16 @@ mod tests {
     fn the_deviation_summary_is_that_of_the_calibration_in_force_only() {
         use compassd_model::install::{deviation_card, Installation, LocalFieldRef};
         let dir = tempfile::tempdir().unwrap();
-        let module = crate::offline::example_calibration();
+        let module = compassd_core::offline::example_calibration();
         let mut inst = Installation::neutral(LocalFieldRef {
             field_ut: 50.0,
             dip_deg: 60.0,
         });
         inst.hard_iron_ut = nalgebra::Vector3::new(0.0, 3.0, 0.0);
         let card = deviation_card(&inst);
-        let installed = module.with_installation(crate::cmd::swing::section(&inst, &card, "swing"));
+        let installed = module.with_installation(
+            compassd_core::calfile::InstallationSection::from_estimate(&inst, &card, "swing"),
+        );
         crate::service::StateDir::open(dir.path())
             .unwrap()
             .save(&installed)

@@ -5,7 +5,7 @@
 //! accepts increase.
 #![no_main]
 
-use compassd::csvio::{CsvError, RawReader};
+use compassd_core::csvio::{CsvError, RawReader};
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|input: &[u8]| {

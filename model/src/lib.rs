@@ -23,6 +23,7 @@ pub mod gnss;
 pub mod heading;
 pub mod heading_offset;
 pub mod install;
+pub mod install_pipeline;
 pub mod mount;
 pub mod pipeline;
 pub mod pose;

@@ -274,6 +274,8 @@ pub struct Outcome {
     pub failed_gates: Vec<GateFailure>,
     /// Whether the stop rule was met.
     pub stop_rule_met: bool,
+    /// What kept the run from meeting the stop rule ([`Calibrator::missing`] at the end), or `None`.
+    pub missing: Option<Missing>,
     /// `Q₂` estimated from the nominal scale, µT, when [`FieldPrior::NominalScale`] was used.
     pub field_estimated_ut: Option<f64>,
     /// What the detector saw.
@@ -435,13 +437,13 @@ impl Calibrator {
         if self.latest.is_none() || self.latest_at != self.poses().len() {
             self.evaluate();
         }
-        let stop_rule_met = self.is_ready();
+        let missing = self.missing();
         let detector = self.detector.stats();
         let ev = match self.latest {
             Some(r) => r?,
             None => evaluate(&self.settings, self.detector.poses())?,
         };
-        Ok(outcome(&self.settings, ev, stop_rule_met, detector))
+        Ok(outcome(&self.settings, ev, missing, detector))
     }
 }
 
@@ -460,7 +462,7 @@ pub fn calibrate_poses(
 fn outcome(
     settings: &PipelineSettings,
     ev: Evaluation,
-    stop_rule_met: bool,
+    missing: Option<Missing>,
     detector: DetectorStats,
 ) -> Outcome {
     let c = &ev.calibration;
@@ -490,7 +492,8 @@ fn outcome(
     Outcome {
         calibration: ev.calibration,
         failed_gates: failed,
-        stop_rule_met,
+        stop_rule_met: missing.is_none(),
+        missing,
         field_estimated_ut: ev.field_estimated_ut,
         detector,
     }

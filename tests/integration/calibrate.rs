@@ -2,8 +2,8 @@
 
 use std::time::Duration;
 
-use compassd::calsetup::FieldSource;
 use compassd::live::{calibrate_live, LiveError, LiveOptions};
+use compassd_core::calsetup::FieldSource;
 use compassd_model::heading::heading_difference_deg;
 use compassd_protocol::{HeadingFlags, ParamId, StreamSet, PARAM_COUNT};
 use compassd_sim::{BootImage, FlashStore};
@@ -161,7 +161,8 @@ fn a_relative_calibration_is_not_written() {
         env!("CARGO_MANIFEST_DIR"),
         "/../examples/handheld.csv"
     ));
-    let outcome = compassd::offline::calibrate_recording(input, &FieldSource::default()).unwrap();
+    let outcome =
+        compassd_core::offline::calibrate_recording(input, &FieldSource::default()).unwrap();
     assert!(outcome.file.relative_field);
     let err = outcome.file.device_image().unwrap_err();
     assert!(crate::common::chain(&err).contains("--field-ut"), "{err}");
@@ -233,8 +234,8 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
     );
     assert!(
         matches!(
-            err.downcast_ref::<compassd::OfflineError>(),
-            Some(compassd::OfflineError::GatesFailed { .. })
+            err.downcast_ref::<compassd_core::OfflineError>(),
+            Some(compassd_core::OfflineError::GatesFailed { .. })
         ),
         "{text}"
     );
@@ -246,7 +247,7 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
     );
 
     compassd::run_cli(args(true)).unwrap();
-    let file = compassd::calsetup::load_calibration(&output).unwrap();
+    let file = compassd_core::calsetup::load_calibration(&output).unwrap();
     assert_eq!(
         file.quality.failed_gates.len(),
         1,
@@ -257,7 +258,7 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
 
     // The same module in an undisturbed place passes every gate and is written.
     let clean = recording(dir.path(), 5, 0.0);
-    let outcome = compassd::offline::calibrate_recording(
+    let outcome = compassd_core::offline::calibrate_recording(
         &clean,
         &FieldSource {
             field_ut: Some(50.0),
@@ -350,8 +351,9 @@ fn swing_takes_the_mount_and_the_heading_offset() {
         "offset.toml",
     )
     .unwrap();
-    let load =
-        |name: &str| compassd::calsetup::load_calibration(std::path::Path::new(&p(name))).unwrap();
+    let load = |name: &str| {
+        compassd_core::calsetup::load_calibration(std::path::Path::new(&p(name))).unwrap()
+    };
     let (plain, offset) = (load("plain.toml"), load("offset.toml"));
     let inst = offset.installation.as_ref().unwrap();
     assert_eq!(inst.mount.as_deref(), Some("None"));
@@ -369,7 +371,7 @@ fn swing_takes_the_mount_and_the_heading_offset() {
     );
     // Every heading is the plain swing's + 2.5°, the tilt the same.
     let raw = std::fs::read_to_string(p("drive.csv")).unwrap();
-    let mut rows = compassd::csvio::RawReader::new(raw.as_bytes()).unwrap();
+    let mut rows = compassd_core::csvio::RawReader::new(raw.as_bytes()).unwrap();
     let sample = rows.next().unwrap().unwrap().sample();
     let a = plain
         .corrector()
@@ -449,9 +451,10 @@ fn swing_adds_the_installation_layer() {
     ])
     .unwrap();
     let installed =
-        compassd::calsetup::load_calibration(std::path::Path::new(&p("installed.toml"))).unwrap();
+        compassd_core::calsetup::load_calibration(std::path::Path::new(&p("installed.toml")))
+            .unwrap();
     let module =
-        compassd::calsetup::load_calibration(std::path::Path::new(&p("module.toml"))).unwrap();
+        compassd_core::calsetup::load_calibration(std::path::Path::new(&p("module.toml"))).unwrap();
     let inst = installed
         .installation
         .as_ref()

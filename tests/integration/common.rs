@@ -141,9 +141,9 @@ pub fn nearest(truth: &[TimedTruth], t_s: f64) -> Option<TruthRow> {
 /// Live-calibration options for a simulated module with field `field_ut`, writing into `dir/out`.
 pub fn live_options(dir: &Path, field_ut: f64) -> compassd::live::LiveOptions {
     compassd::live::LiveOptions {
-        field: compassd::calsetup::FieldSource {
+        field: compassd_core::calsetup::FieldSource {
             field_ut: Some(field_ut),
-            ..compassd::calsetup::FieldSource::default()
+            ..compassd_core::calsetup::FieldSource::default()
         },
         dry_run: false,
         output_dir: dir.join("out"),

@@ -165,11 +165,11 @@ fn bad_csv_row_says_file_line_and_column() {
         "t,ax,ay,az,mx,my,mz\n0,0,0,9.8,20,0,40\n0.01,0,oops,9.8,20,0,40\n",
     )
     .unwrap();
-    let source = compassd::calsetup::FieldSource {
+    let source = compassd_core::calsetup::FieldSource {
         field_ut: Some(50.0),
         ..Default::default()
     };
-    let e = compassd::offline::calibrate_recording(&path, &source).unwrap_err();
+    let e = compassd_core::offline::calibrate_recording(&path, &source).unwrap_err();
     says(
         &crate::common::chain(&e),
         &[
@@ -179,7 +179,7 @@ fn bad_csv_row_says_file_line_and_column() {
         ],
     );
     std::fs::write(&path, "time,x,y\n").unwrap();
-    let e = compassd::offline::calibrate_recording(&path, &source).unwrap_err();
+    let e = compassd_core::offline::calibrate_recording(&path, &source).unwrap_err();
     says(
         &crate::common::chain(&e),
         &["raw.csv", "line 1", "t,ax,ay,az,mx,my,mz"],
@@ -282,7 +282,7 @@ fn a_newer_calibration_file_says_upgrade() {
         "schema = \"compassd-calibration\"\nversion = 2\nnew_section = { x = 1 }\n",
     )
     .unwrap();
-    let e = compassd::calsetup::load_calibration(&path).unwrap_err();
+    let e = compassd_core::calsetup::load_calibration(&path).unwrap_err();
     says(
         &crate::common::chain(&e),
         &[
@@ -298,7 +298,7 @@ fn a_newer_calibration_file_says_upgrade() {
 fn a_relative_calibration_is_refused_for_write_back() {
     let input = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/handheld.csv");
     // No field given: the calibration is relative.
-    let outcome = compassd::offline::calibrate_recording(&input, &Default::default()).unwrap();
+    let outcome = compassd_core::offline::calibrate_recording(&input, &Default::default()).unwrap();
     assert!(outcome.file.relative_field);
     let e = outcome.file.device_image().unwrap_err();
     says(

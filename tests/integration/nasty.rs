@@ -10,14 +10,16 @@
 
 use std::path::{Path, PathBuf};
 
-use compassd::csvio::{CsvError, RawReader, FIELD_HEADER, SET_RESET_HEADER, TEMPERATURE_COLUMN};
+use compassd_core::csvio::{
+    CsvError, RawReader, FIELD_HEADER, SET_RESET_HEADER, TEMPERATURE_COLUMN,
+};
 use compassd_protocol::{frame_crc, Decoder, Frame, FRAME_OVERHEAD, MAX_FRAME_LEN, SYNC};
 use proptest::prelude::*;
 
 // ---------------------------------------------------------------- CSV
 
 /// Reads every row; the rows read and the first error.
-fn read_csv(bytes: &[u8]) -> (Vec<compassd::csvio::RawRow>, Option<CsvError>) {
+fn read_csv(bytes: &[u8]) -> (Vec<compassd_core::csvio::RawRow>, Option<CsvError>) {
     let reader = match RawReader::new(bytes) {
         Ok(r) => r,
         Err(e) => return (Vec::new(), Some(e)),
@@ -44,7 +46,7 @@ fn names_a_line(text: &str) -> bool {
     })
 }
 
-type CsvOutcome = (Vec<compassd::csvio::RawRow>, Option<CsvError>);
+type CsvOutcome = (Vec<compassd_core::csvio::RawRow>, Option<CsvError>);
 
 /// The invariants of any read: accepted rows are finite, after the header and in time and line order; an error
 /// names a line. `Err` says which one does not hold.
@@ -142,9 +144,9 @@ fn expected_error(header: &[String], rows: &[Vec<String>]) -> Option<(u64, Strin
     // The reader's range checks (issue 21): counts of the module's 16 bits or any ADC's 24, |t| ≤ 1e10 s,
     // −100…200 °C.
     let limit = if header.iter().any(|c| c == "mx_set") {
-        compassd::csvio::MODULE_COUNT_LIMIT
+        compassd_core::csvio::MODULE_COUNT_LIMIT
     } else {
-        compassd::csvio::WIDE_COUNT_LIMIT
+        compassd_core::csvio::WIDE_COUNT_LIMIT
     };
     for (i, row) in rows.iter().enumerate() {
         let line = i as u64 + 2;
@@ -157,9 +159,9 @@ fn expected_error(header: &[String], rows: &[Vec<String>]) -> Option<(u64, Strin
                 Ok(v) if v.is_finite() => {
                     let name = header[j].as_str();
                     let in_range = match name {
-                        "t" => v.abs() <= compassd::csvio::MAX_TIME_S,
-                        "temperature_c" => (compassd::csvio::MIN_TEMPERATURE_C
-                            ..=compassd::csvio::MAX_TEMPERATURE_C)
+                        "t" => v.abs() <= compassd_core::csvio::MAX_TIME_S,
+                        "temperature_c" => (compassd_core::csvio::MIN_TEMPERATURE_C
+                            ..=compassd_core::csvio::MAX_TEMPERATURE_C)
                             .contains(&v),
                         _ => v.abs() <= limit,
                     };

@@ -227,7 +227,7 @@ async fn gpsd_reports_the_heading_with_the_declination_from_the_location() {
     config.location.longitude_deg = Some(4.90);
     config.service.state_dir = dir.path().join("state");
     let (wmm_declination, _, _) =
-        compassd::calsetup::location_field(&config.location, compassd::calsetup::today());
+        compassd_core::calsetup::location_field(&config.location, compassd_core::calsetup::today());
     let wmm_declination = wmm_declination.unwrap();
     let shutdown = CancellationToken::new();
     let spec = TransportSpec::Serial {
@@ -424,7 +424,7 @@ async fn the_declination_follows_the_position_from_gpsd() {
     };
     let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
     let wmm = |(lat, lon): (f64, f64)| {
-        compassd_model::geo::local_field(lat, lon, 0.0, compassd::calsetup::today())
+        compassd_model::geo::local_field(lat, lon, 0.0, compassd_core::calsetup::today())
             .unwrap()
             .declination_deg
     };

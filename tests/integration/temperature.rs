@@ -5,9 +5,10 @@
 
 use std::path::Path;
 
-use compassd::calsetup::{pipeline_settings, references, FieldSource};
-use compassd::{CalibrationFile, StateDir};
+use compassd::StateDir;
 use compassd_config::{CalibrationConfig, Config};
+use compassd_core::calsetup::{pipeline_settings, references, FieldSource};
+use compassd_core::CalibrationFile;
 use compassd_host::writeback::write_image_v2;
 use compassd_model::pipeline::calibrate_poses;
 use compassd_model::pose::{DetectorSettings, PoseDetector};

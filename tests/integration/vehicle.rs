@@ -24,7 +24,7 @@ fn scenario(name: &str) -> Scenario {
 }
 
 /// The bench calibration of the car's module, from `vehicle-bench.toml`, live.
-async fn bench_calibration(dir: &Path) -> compassd::CalibrationFile {
+async fn bench_calibration(dir: &Path) -> compassd_core::CalibrationFile {
     std::fs::create_dir_all(dir).unwrap();
     let sim = start_scenario(dir, scenario("vehicle-bench.toml"), 6, 40.0).await;
     let (mut link, mut events) = connect(&sim);
@@ -41,7 +41,7 @@ async fn bench_calibration(dir: &Path) -> compassd::CalibrationFile {
     outcome.file
 }
 
-fn vehicle_options(dir: &Path, module: compassd::CalibrationFile) -> VehicleOptions {
+fn vehicle_options(dir: &Path, module: compassd_core::CalibrationFile) -> VehicleOptions {
     VehicleOptions {
         module,
         reference: LocalFieldRef {
@@ -211,7 +211,7 @@ fn known_heading_gives_the_cars_hard_iron_from_the_command_line() {
         &p("quick.toml"),
     ])
     .unwrap();
-    let quick = compassd::calsetup::load_calibration(Path::new(&p("quick.toml"))).unwrap();
+    let quick = compassd_core::calsetup::load_calibration(Path::new(&p("quick.toml"))).unwrap();
     let inst = quick.installation.as_ref().unwrap();
     assert_eq!(inst.method, "known_heading");
     // Soft iron is held neutral: the estimate is the hard iron plus what the car's soft iron adds at that

@@ -533,11 +533,11 @@ fn a_failed_write_says_its_verdict_once() {
 
 fn dummy_outcome() -> compassd::LiveOutcome {
     let input = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/handheld.csv");
-    let source = compassd::calsetup::FieldSource {
+    let source = compassd_core::calsetup::FieldSource {
         field_ut: Some(50.0),
         ..Default::default()
     };
-    let o = compassd::offline::calibrate_recording(&input, &source).unwrap();
+    let o = compassd_core::offline::calibrate_recording(&input, &source).unwrap();
     compassd::LiveOutcome {
         file: o.file,
         calibration: o.calibration,

@@ -3,8 +3,8 @@
 use std::path::PathBuf;
 
 use super::create;
-use crate::calsetup::load_calibration;
-use crate::offline::apply;
+use compassd_core::calsetup::load_calibration;
+use compassd_core::offline::apply;
 
 /// Options of `compassd apply`.
 #[derive(Debug, Clone, PartialEq)]
@@ -20,7 +20,7 @@ pub(crate) struct ApplyOptions {
     /// GNSS velocity recording (`t,speed_mps,track_deg,climb_mps`) that aids the attitude estimator.
     pub gnss: Option<PathBuf>,
     /// Who makes the heading.
-    pub mode: crate::offline::AttitudeMode,
+    pub mode: compassd_core::offline::AttitudeMode,
 }
 
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
@@ -28,9 +28,8 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let cal = load_calibration(&a.calibration)?;
     // The whole GNSS file is read and checked before anything is written.
     let gnss = match &a.gnss {
-        Some(p) => {
-            crate::gnss_csv::read_gnss_file(p).map_err(crate::offline::OfflineError::from)?
-        }
+        Some(p) => compassd_core::gnss_csv::read_gnss_file(p)
+            .map_err(compassd_core::offline::OfflineError::from)?,
         None => Vec::new(),
     };
     for g in &cal.quality.failed_gates {

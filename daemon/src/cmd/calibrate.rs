@@ -4,9 +4,9 @@ use std::path::PathBuf;
 
 use compassd_config::CalibrationConfig;
 
-use crate::calfile::FailedGate;
-use crate::calsetup::{write_atomic, FieldSource};
-use crate::offline::{calibrate_recording_with, quality_json, summary, OfflineError};
+use compassd_core::calfile::FailedGate;
+use compassd_core::calsetup::{write_atomic, FieldSource};
+use compassd_core::offline::{calibrate_recording_with, quality_json, summary, OfflineError};
 
 /// Options of `compassd calibrate`.
 #[derive(Debug, Clone, PartialEq)]

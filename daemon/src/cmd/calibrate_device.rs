@@ -7,9 +7,9 @@ use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
-use crate::calsetup::FieldSource;
 use crate::live::{calibrate_live, LiveError, LiveOptions};
 use crate::rate::sample_rate_hz;
+use compassd_core::calsetup::FieldSource;
 
 /// Options of `compassd --calibrate`.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,13 +82,13 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
         };
     let wall_s = started.elapsed().as_secs_f64();
     print!("{}", outcome.summary(opts.calibration.operating_range_c));
-    let report = crate::report::ReportOptions {
+    let report = compassd_report::ReportOptions {
         calibration: opts.output_dir.join("calibration.toml"),
         input: opts.output_dir.join("raw.csv"),
         turntable: None,
         output: opts.output_dir.join("report.html"),
     };
-    match crate::report::write_report_in(&report, opts.calibration.operating_range_c) {
+    match compassd_report::write_report_in(&report, opts.calibration.operating_range_c) {
         Ok(_) => println!("report written to {}", report.output.display()),
         Err(e) => eprintln!("warning: the HTML report could not be written: {e}"),
     }
@@ -128,7 +128,7 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
 /// (not root, say) does not undo the write: it says what to do instead.
 pub(crate) fn record_for_the_service(
     state_dir: &std::path::Path,
-    file: &crate::calfile::CalibrationFile,
+    file: &compassd_core::calfile::CalibrationFile,
     saved_as: &std::path::Path,
 ) {
     let recorded = crate::service::StateDir::open(state_dir)

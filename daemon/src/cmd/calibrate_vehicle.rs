@@ -7,9 +7,9 @@ use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
-use crate::calsetup::{load_calibration, local_field_ref, FieldSource, SetupError};
 use crate::live_vehicle::{calibrate_vehicle_live, VehicleOptions};
 use crate::rate::sample_rate_hz;
+use compassd_core::calsetup::{load_calibration, local_field_ref, FieldSource, SetupError};
 
 /// The simulated vehicle `--simulator --vehicle` drives when no scenario is given.
 const VEHICLE_SCENARIO: &str = include_str!("../../../scenarios/vehicle.toml");
@@ -113,13 +113,13 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     if let Some(section) = &outcome.file.installation {
         print!("{}", super::swing::mounting_summary(section));
     }
-    let report = crate::report::ReportOptions {
+    let report = compassd_report::ReportOptions {
         calibration: opts.output_dir.join("installed.toml"),
         input: opts.output_dir.join("drive.csv"),
         turntable: None,
         output: opts.output_dir.join("report.html"),
     };
-    match crate::report::write_report(&report) {
+    match compassd_report::write_report(&report) {
         Ok(_) => println!(
             "report (with the deviation card) written to {}",
             report.output.display()

@@ -9,7 +9,7 @@ use compassd_host::transport::TransportSpec;
 
 use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
 use crate::rate::sample_rate_hz;
-use crate::stream::{DeviceClock, RawRecorder};
+use compassd_core::stream::{DeviceClock, RawRecorder};
 
 /// Options of `compassd record`.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,6 +1,6 @@
 //! `compassd report`: write the HTML report of a calibration.
 
-use crate::report::{write_report, ReportOptions};
+use compassd_report::{write_report, ReportOptions};
 
 /// `compassd report`: the HTML report of a calibration.
 pub(crate) fn write_report_command(opts: ReportOptions) -> anyhow::Result<()> {

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use compassd_model::evaluate::{score_moving, ErrorStats, HeadingOutput, HeadingTruth};
 
-use crate::offline::score;
+use compassd_core::offline::score;
 
 /// Options of `compassd score`.
 #[derive(Debug, Clone, PartialEq, Eq)]

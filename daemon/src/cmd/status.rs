@@ -132,7 +132,7 @@ fn health_reference(id: u32, state_dir: &std::path::Path) -> (bool, String) {
     }
     let recorded = std::fs::read_to_string(&current)
         .ok()
-        .and_then(|t| crate::calfile::CalibrationFile::from_toml(&t).ok());
+        .and_then(|t| compassd_core::calfile::CalibrationFile::from_toml(&t).ok());
     match recorded {
         Some(f) if f.id == format!("{id:08x}") && f.conditions.field_ut.is_some() => (
             true,
@@ -179,7 +179,7 @@ async fn ask_service(path: &Path) -> Result<serde_json::Value, ServiceStatusErro
 /// has one: the mount, the heading offset A with its source, and the residual deviation.
 fn installation_line(state_dir: &std::path::Path, id: &str) -> Option<String> {
     let text = std::fs::read_to_string(state_dir.join("calibration.toml")).ok()?;
-    let file = crate::calfile::CalibrationFile::from_toml(&text).ok()?;
+    let file = compassd_core::calfile::CalibrationFile::from_toml(&text).ok()?;
     if file.id != id {
         return None;
     }
@@ -473,7 +473,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let (ok, why) = health_reference(0, dir.path());
         assert!(!ok && why.contains("--calibrate"), "{why}");
-        let file = crate::offline::example_calibration();
+        let file = compassd_core::offline::example_calibration();
         let id = u32::from_str_radix(&file.id, 16).unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(!ok && why.contains("not recorded"), "{why}");

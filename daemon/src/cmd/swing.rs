@@ -8,16 +8,17 @@ use anyhow::Context;
 use compassd_model::calibrate::Corrector;
 use compassd_model::heading_offset::{estimate_heading_offset, HeadingOffsetSettings};
 use compassd_model::install::{
-    deviation_card, drive_poses, fit_installation, hard_iron_from_known_heading, vehicle_poses,
-    DeviationCard, Held, Installation, LocalFieldRef, VehiclePose,
+    drive_poses, fit_installation, hard_iron_from_known_heading, vehicle_poses, DeviationCard,
+    Installation, LocalFieldRef,
 };
-use compassd_model::mount::{mount_from_down, Mount, NAMED_MOUNTS};
+use compassd_model::mount::Mount;
 use compassd_model::pose::{DetectorSettings, PoseDetector};
-use nalgebra::Matrix3;
 
-use crate::calfile::InstallationSection;
-use crate::calsetup::{load_calibration, write_atomic};
-use crate::csvio::RawReader;
+use compassd_config::CalibrationConfig;
+use compassd_core::calfile::InstallationSection;
+use compassd_core::calsetup::{installation_settings, load_calibration, write_atomic};
+use compassd_core::csvio::RawReader;
+use compassd_model::install_pipeline::{check_down, judge_installation, InstallationGateFailure};
 
 /// Options of `compassd swing`.
 #[derive(Debug, Clone, PartialEq)]
@@ -40,6 +41,10 @@ pub(crate) struct SwingOptions {
     pub heading_offset: HeadingOffsetSource,
     /// The declination at the drive, degrees east (for the GNSS course: true heading against course).
     pub declination_deg: Option<f64>,
+    /// Write even when a gate fails.
+    pub force: bool,
+    /// The stop rule and the gates (`[calibration]`).
+    pub gates: CalibrationConfig,
 }
 
 /// Where the residual heading offset A comes from.
@@ -64,7 +69,7 @@ pub(crate) enum SwingError {
         path: PathBuf,
         /// What is wrong.
         #[source]
-        source: crate::csvio::CsvError,
+        source: compassd_core::csvio::CsvError,
     },
     /// The estimate.
     #[error("{path}")]
@@ -74,6 +79,20 @@ pub(crate) enum SwingError {
         /// Why.
         #[source]
         source: compassd_model::install::InstallError,
+    },
+    /// The installation failed its quality gates; nothing was written.
+    #[error(
+        "{path}: the installation layer does not pass the quality gates, nothing was written to {output} \
+         (--force writes it anyway): {}",
+        .gates.iter().map(ToString::to_string).collect::<Vec<_>>().join("; ")
+    )]
+    GatesFailed {
+        /// The drive.
+        path: PathBuf,
+        /// Where it would have gone.
+        output: PathBuf,
+        /// The gates failed.
+        gates: Vec<InstallationGateFailure>,
     },
 }
 
@@ -126,8 +145,10 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
             "swing",
         ),
     };
-    let card = deviation_card(&inst);
-    let mut section = section(&inst, &card, method);
+    // The one installation pipeline's gates, as `--calibrate --vehicle` and the service judge them.
+    let judged = judge_installation(&installation_settings(&a.gates), inst);
+    let (inst, card) = (&judged.installation, &judged.card);
+    let mut section = InstallationSection::from_estimate(inst, card, method);
     section.mount = Some(mount.to_string());
     if inst.hard_iron_dominates() {
         eprintln!(
@@ -146,13 +167,13 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
         }
         HeadingOffsetSource::Gnss(path) => {
             let declination = a.declination_deg.ok_or_else(|| {
-                crate::calsetup::SetupError::Usage(
+                compassd_core::calsetup::SetupError::Usage(
                     "--gnss compares the GNSS course (true) with the compass heading (magnetic): it needs the \
                      declination, from --lat/--lon (World Magnetic Model) or --declination-deg"
                         .into(),
                 )
             })?;
-            let fixes = crate::gnss_csv::read_gnss_file(path)?;
+            let fixes = compassd_core::gnss_csv::read_gnss_file(path)?;
             // The headings of the drive with the new layers but no offset yet.
             let mut without = section.clone();
             without.heading_offset_deg = None;
@@ -194,14 +215,38 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
             inst.poses - driving
         );
     }
+    if !judged.passes() {
+        eprintln!(
+            "the installation fails its quality gates{}",
+            if a.force {
+                "; written anyway (--force)"
+            } else {
+                ""
+            }
+        );
+        if !a.force {
+            return Err(SwingError::GatesFailed {
+                path: a.input.clone(),
+                output: a.output.clone(),
+                gates: judged.failed_gates.clone(),
+            }
+            .into());
+        }
+    }
+    if let Some((predicted, target)) = judged.short_of_target {
+        eprintln!(
+            "note: the predicted residual deviation {predicted:.2}° (1σ) is above the target {target:.2}° that a \
+             live --calibrate --vehicle stops at: stop at more headings for a better card"
+        );
+    }
     let out = module.with_installation(section.clone());
     let section = out.installation.clone().unwrap_or(section);
     write_atomic(&a.output, out.to_toml()?.as_bytes())?;
     if a.json {
-        let json = card_json(&out.id, &section, &card);
+        let json = card_json(&out.id, &section, card);
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
-        print!("{}", summary(&inst, &card, method));
+        print!("{}", summary(inst, card, method));
         print!("{}", mounting_summary(&section));
         println!(
             "calibration {} (module and installation) written to {}",
@@ -215,49 +260,6 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
 /// A corrector in the vehicle's axes: both triads turned by the mount (`v_vehicle = R·v_module`).
 pub(crate) fn mounted(bench: &Corrector, mount: &Mount) -> Corrector {
     mount.mounted_corrector(bench)
-}
-
-/// The name of a rotation (module → vehicle): the ArduPilot name when it is one, else custom angles.
-fn mount_of(r: &Matrix3<f64>) -> Mount {
-    for &(name, ..) in &NAMED_MOUNTS {
-        if let Ok(m) = Mount::parse(name) {
-            if (m.vehicle_from_module() - r).norm() < 1e-6 {
-                return m;
-            }
-        }
-    }
-    let (roll, pitch, yaw) = nalgebra::Rotation3::from_matrix(r).euler_angles();
-    Mount::custom(roll.to_degrees(), pitch.to_degrees(), yaw.to_degrees()).unwrap_or_default()
-}
-
-/// Why a drive does not fit the declared mount.
-#[derive(Debug, thiserror::Error)]
-#[error(
-    "the stops' down is {off_deg:.0}° from the vehicle's down with the mount {declared}: the module is not mounted \
-     as declared; give --mount {fits} (its heading about the vertical cannot be told from the stops: check the \
-     module's x arrow points forward)"
-)]
-pub(crate) struct MountMismatch {
-    off_deg: f64,
-    declared: Mount,
-    fits: Mount,
-}
-
-/// The stops of a vehicle are level on average: their mean down in the mounted frame must be the vehicle's
-/// `z`. When it is not (by more than road slopes explain), say which mount fits.
-pub(crate) fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMismatch> {
-    let mean = stops.iter().map(|p| p.down).sum::<nalgebra::Vector3<f64>>();
-    let Some((fit, _left)) = mount_from_down(&mean, 20.0) else {
-        return Ok(());
-    };
-    let off_deg = mean
-        .try_normalize(1e-12)
-        .map_or(f64::NAN, |d| d.z.clamp(-1.0, 1.0).acos().to_degrees());
-    Err(MountMismatch {
-        off_deg,
-        declared: *declared,
-        fits: mount_of(&(fit.vehicle_from_module() * declared.vehicle_from_module())),
-    })
 }
 
 /// How the module sits and its heading offset, for the summary.
@@ -290,47 +292,6 @@ pub(crate) fn card_json(
             "a_observed": card.a_observed,
         },
     })
-}
-
-fn held_key(h: Held) -> &'static str {
-    match h {
-        Held::HeadingOffset => "heading_offset",
-        Held::VerticalSoftIron => "vertical_soft_iron",
-    }
-}
-
-/// The calibration file's `[installation]` section for an estimate and its card (also the service's automatic
-/// re-estimation and `--calibrate --vehicle`).
-pub(crate) fn section(
-    inst: &Installation,
-    card: &DeviationCard,
-    method: &str,
-) -> InstallationSection {
-    let a = inst.soft_iron;
-    InstallationSection {
-        method: method.to_owned(),
-        soft_iron: std::array::from_fn(|r| std::array::from_fn(|c| a[(r, c)])),
-        hard_iron_ut: inst.hard_iron_ut.into(),
-        held: inst
-            .held
-            .iter()
-            .map(|h| format!("{}: {h}", held_key(*h)))
-            .collect(),
-        reference_field_ut: inst.reference.field_ut,
-        reference_dip_deg: inst.reference.dip_deg,
-        poses: inst.poses,
-        max_tilt_deg: inst.max_tilt_deg,
-        field_rms_ut: inst.field_rms_ut.is_finite().then_some(inst.field_rms_ut),
-        chi2_reduced: inst.chi2_reduced.is_finite().then_some(inst.chi2_reduced),
-        deviation_before_deg: card.coefficients_before,
-        deviation_before_sigma_deg: card.coefficients_before_sigma,
-        residual_deviation_sigma_deg: card.after_sigma_deg.iter().fold(0.0, |m, v| m.max(*v)),
-        // Kept from the section this one replaces unless the caller sets them (`with_installation`).
-        mount: None,
-        heading_offset_deg: None,
-        heading_offset_sigma_deg: None,
-        heading_offset_source: None,
-    }
 }
 
 /// The human-readable result: the layer, what was held, and the deviation card.

@@ -88,7 +88,7 @@ pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
     let (script, settings, truth_path) = match &a.what {
         SynthOutput::Turntable => {
             let mut out = create(&a.output)?;
-            let n = crate::report::write_turntable_recording(&module, a.seed, &mut out)
+            let n = compassd_report::write_turntable_recording(&module, a.seed, &mut out)
                 .and_then(|n| out.flush().map(|()| n))
                 .with_context(|| format!("{}: cannot write", a.output.display()))?;
             eprintln!("{n} turntable samples written to {}", a.output.display());
@@ -114,7 +114,7 @@ pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
     };
     let mut raw = create(&a.output)?;
     let mut truth = truth_path.as_ref().map(create).transpose()?;
-    let n = crate::synth::write_recording(
+    let n = compassd_core::synth::write_recording(
         &module,
         script,
         settings,
@@ -165,13 +165,13 @@ fn synthesize_travel(
     let mut raw = create(&a.output)?;
     let mut truth = truth_path.map(create).transpose()?;
     let mut gnss_out = gnss.map(|(p, s)| create(p).map(|f| (f, *s))).transpose()?;
-    let (n, fixes) = crate::synth::write_travel_recording(
+    let (n, fixes) = compassd_core::synth::write_travel_recording(
         &module,
         trajectory,
         settings,
         a.seed,
         &mut raw,
-        crate::synth::TravelOutputs {
+        compassd_core::synth::TravelOutputs {
             truth: truth.as_mut().map(|t| t as &mut dyn Write),
             gnss: gnss_out.as_mut().map(|(f, s)| (f as &mut dyn Write, *s)),
         },

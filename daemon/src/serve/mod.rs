@@ -25,9 +25,6 @@
 
 pub(crate) mod control;
 mod decimate;
-mod heading;
-pub(crate) mod json;
-pub(crate) mod nmea;
 pub(crate) mod notify;
 mod server;
 mod unix_socket;
@@ -39,8 +36,9 @@ use std::io;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-pub use heading::{AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource};
-pub use nmea::InvalidTalker;
+pub use compassd_core::output::{
+    AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, InvalidTalker,
+};
 pub use server::{OutputStats, Outputs};
 
 /// Errors starting the outputs.

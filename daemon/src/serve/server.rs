@@ -16,12 +16,12 @@ use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
 use super::decimate::Decimator;
-use super::heading::HeadingOutput;
-use super::json::format_json_line;
-use super::nmea::{format_nmea_with, Talker};
 use super::unix_socket::{self, SocketFile};
 use super::ServeError;
 use crate::repeat_log::{Occurrence, RateLimitedLog};
+use compassd_core::output::json::format_json_line;
+use compassd_core::output::nmea::{format_nmea_with, Talker};
+use compassd_core::output::HeadingOutput;
 
 /// Messages the broadcast channel holds before a receiver that has not caught up loses lines.
 const CHANNEL_CAPACITY: usize = 1024;

@@ -11,43 +11,13 @@ use tokio::net::{TcpSocket, TcpStream, UdpSocket, UnixStream};
 use tokio::time::timeout;
 use tokio_util::sync::CancellationToken;
 
-use super::nmea::NMEA_MAX_SENTENCE_LEN;
-use super::nmea::{format_hdg, format_hdt, format_nmea, Talker};
 use super::server::LocalAddrs;
 use super::*;
+use compassd_core::output::nmea::testing::check_sentence;
+use compassd_core::output::nmea::{format_hdg, format_hdt, format_nmea, Talker};
 
 /// Upper bound for any single awaited event.
 const T: Duration = Duration::from_secs(30);
-
-/// Independent NMEA check: `$`, body, `*`, two upper-case hex digits equal to the XOR of
-/// the body, `\r\n`, at most 82 characters; and the `nmea` crate accepts it.
-pub(super) fn check_sentence(s: &str) {
-    assert!(s.len() <= NMEA_MAX_SENTENCE_LEN, "too long: {s:?}");
-    let line = s.strip_suffix("\r\n").expect("ends in CRLF");
-    assert!(!line.contains(['\r', '\n']), "one line: {s:?}");
-    let body_hh = line.strip_prefix('$').expect("starts with $");
-    let (body, hh) = body_hh.rsplit_once('*').expect("has *");
-    assert_eq!(hh.len(), 2, "{s:?}");
-    assert!(
-        hh.bytes()
-            .all(|c| c.is_ascii_digit() || (b'A'..=b'F').contains(&c)),
-        "{s:?}"
-    );
-    let mut x = 0u8;
-    for b in body.bytes() {
-        assert!(
-            b.is_ascii() && !b.is_ascii_control() && b != b'$' && b != b'*',
-            "{s:?}"
-        );
-        x ^= b;
-    }
-    assert_eq!(u8::from_str_radix(hh, 16).expect("hex"), x, "{s:?}");
-    // The nmea crate parses HDT and checks the framing and checksum of HDG (which it does not decode).
-    match ::nmea::parse_str(line) {
-        Ok(_) | Err(::nmea::Error::Unsupported(_)) => {}
-        Err(e) => panic!("nmea crate rejects {s:?}: {e:?}"),
-    }
-}
 
 fn loopback0() -> Option<SocketAddr> {
     Some(SocketAddr::from(([127, 0, 0, 1], 0)))

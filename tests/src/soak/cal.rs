@@ -5,10 +5,10 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use compassd::calfile::CalibrationFile;
-use compassd::calsetup::FieldSource;
 use compassd::live::{calibrate_live, LiveError, LiveOptions};
-use compassd::stream::detector_sample;
+use compassd_core::calfile::CalibrationFile;
+use compassd_core::calsetup::FieldSource;
+use compassd_core::stream::detector_sample;
 use compassd_host::link::DeviceLink;
 use compassd_model::calibrate::{calibrate, Calibration, MIN_CALIBRATION_POSES};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};

@@ -51,7 +51,7 @@ struct JsonLine<'a> {
 }
 
 /// The host time as RFC 3339 UTC with millisecond precision, e.g. `2024-05-01T12:00:00.123Z`.
-pub(crate) fn rfc3339_utc(time: std::time::SystemTime) -> Option<String> {
+pub fn rfc3339_utc(time: std::time::SystemTime) -> Option<String> {
     let dt = OffsetDateTime::from(time);
     let ms = dt.millisecond();
     let dt = dt.replace_millisecond(ms).ok()?;
@@ -75,7 +75,7 @@ const PER_MICROTESLA: f64 = 100.0;
 const PER_CELSIUS: f64 = 100.0;
 
 /// The JSON line for the report, ending in `\n`.
-pub(crate) fn format_json_line(report: &HeadingOutput) -> String {
+pub fn format_json_line(report: &HeadingOutput) -> String {
     let line = JsonLine {
         t: at_resolution(Some(report.device_time_s), PER_SECOND),
         time: rfc3339_utc(report.host_time),

@@ -196,7 +196,7 @@ pub fn calibrate_recording_with(
         last_t = row.t_s;
         if let Some(p) = calibrator.push(row.sample()) {
             if let PoseEvent::Accepted(_) = p.event {
-                tracing::debug!(poses = p.poses, t_s = row.t_s, "pose accepted");
+                tracing::debug!(target: "compassd::offline", poses = p.poses, t_s = row.t_s, "pose accepted");
             }
         }
         if n % 4096 == 0 {
@@ -822,9 +822,9 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
 
 /// The calibration of the shipped `examples/handheld.csv` against 50 µT: a real calibration file for unit
 /// tests.
-#[cfg(test)]
+#[cfg(any(test, feature = "test-support"))]
 #[allow(clippy::unwrap_used)]
-pub(crate) fn example_calibration() -> crate::calfile::CalibrationFile {
+pub fn example_calibration() -> crate::calfile::CalibrationFile {
     let input = std::path::Path::new(concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/../examples/handheld.csv"

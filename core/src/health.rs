@@ -51,16 +51,19 @@ use std::path::Path;
 use compassd_config::{HealthConfig, HealthMode};
 use compassd_model::calibrate::{Corrector, MIN_CALIBRATION_POSES};
 use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
-use compassd_model::pipeline::{calibrate_poses, Missing, Outcome, PipelineSettings};
+use compassd_model::install_pipeline::{
+    calibrate_installation, InstallationGateFailure, InstallationSettings,
+};
+use compassd_model::pipeline::{calibrate_poses, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
 use compassd_model::temperature::{health_at, TemperatureModel, TemperatureSettings};
 use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
 use nalgebra::Vector3;
 
-use crate::calfile::{CalibrationFile, TemperatureSection};
+use crate::active::ActiveCalibration;
+use crate::calfile::{CalibrationFile, InstallationSection, TemperatureSection};
 use crate::calsetup::References;
-use crate::serve::CalibrationHealth;
-use crate::service::ActiveCalibration;
+use crate::output::CalibrationHealth;
 use crate::temperature_store::TemperatureStore;
 
 /// The pose detector of the health monitor: every static interval is a pose, including one at an orientation
@@ -77,55 +80,59 @@ fn detector_settings() -> DetectorSettings {
 const HISTORY_POSES: usize = 240;
 
 /// Most recent post-change poses held out of the candidate's fit to compare it with the calibration in force.
-pub(crate) const HOLDOUT_POSES: usize = 4;
+pub const HOLDOUT_POSES: usize = 4;
 
 /// `conditions.source` of an automatic recalibration's file.
-pub(crate) const AUTO_SOURCE: &str = "compassd run (automatic)";
+pub const AUTO_SOURCE: &str = "compassd run (automatic)";
 
 /// `conditions.source` of a file whose temperature model alone was re-estimated automatically (its 24
 /// parameters are those of the calibration before).
-pub(crate) const AUTO_TEMPERATURE_SOURCE: &str =
+pub const AUTO_TEMPERATURE_SOURCE: &str =
     "compassd run (automatic: temperature model re-estimated over days)";
 
 /// A temperature re-estimate is written only when its implied heading error on the held-out poses is below
 /// this fraction of the model in force's.
-pub(crate) const TEMPERATURE_MARGIN: f64 = 0.9;
+pub const TEMPERATURE_MARGIN: f64 = 0.9;
 
 /// Device time between two "not yet" lines, seconds.
-pub(crate) const NOT_YET_INTERVAL_S: f64 = 60.0;
+pub const NOT_YET_INTERVAL_S: f64 = 60.0;
 
 /// New poses kept between two tries of the temperature re-estimation.
-pub(crate) const TEMPERATURE_TRY_EVERY: usize = 20;
+pub const TEMPERATURE_TRY_EVERY: usize = 20;
 
 /// Every this-many-th kept pose, in order of temperature, is held out of the temperature re-estimation.
-pub(crate) const TEMPERATURE_HOLDOUT_EVERY: usize = 5;
+pub const TEMPERATURE_HOLDOUT_EVERY: usize = 5;
 
 /// One static pose judged against the calibration in force.
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct Judged {
-    pub(crate) pose: Pose,
+pub struct Judged {
+    /// The pose.
+    pub pose: Pose,
     /// (|field| − Q) / Q, %.
-    pub(crate) field_pct: f64,
+    pub field_pct: f64,
     /// Dip − the calibration's dip, degrees.
-    pub(crate) dip_dev_deg: f64,
+    pub dip_dev_deg: f64,
     /// What the temperature model's own uncertainty adds to the field limit at this pose's temperature, %.
-    pub(crate) field_tolerance_pct: f64,
+    pub field_tolerance_pct: f64,
 }
 
 /// How well a calibration fits a set of poses: RMS field residual (% of Q), RMS dip deviation (°), and the RMS
 /// heading error that the smallest field-vector error explaining both would cause if it lay across the
 /// horizontal field (°).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Fit {
-    pub(crate) field_rms_pct: f64,
-    pub(crate) dip_rms_deg: f64,
-    pub(crate) heading_rms_deg: f64,
+pub struct Fit {
+    /// RMS of (|field| − Q) / Q, %.
+    pub field_rms_pct: f64,
+    /// RMS dip deviation, degrees.
+    pub dip_rms_deg: f64,
+    /// RMS heading error those imply, degrees.
+    pub heading_rms_deg: f64,
 }
 
 /// The fit of `corrector` to `poses` against the field `field_ut` and dip `dip_deg`, each pose corrected at its
 /// temperature with `model` when there is one (the comparison is of calibrations as they are applied); `None`
 /// when no pose gives an attitude.
-pub(crate) fn fit(
+pub fn fit(
     corrector: &Corrector,
     model: Option<&TemperatureModel>,
     field_ut: f64,
@@ -162,36 +169,8 @@ pub(crate) fn fit(
     })
 }
 
-/// What keeps `outcome` from meeting the stop rule of `settings` (the same tests, in the same order, as
-/// [`compassd_model::pipeline::Calibrator::missing`]).
-fn stop_rule_missing(settings: &PipelineSettings, outcome: &Outcome) -> Missing {
-    let c = &outcome.calibration;
-    let stop = &settings.stop;
-    let need = stop.min_poses.max(MIN_CALIBRATION_POSES);
-    let limit_deg = stop.reliability_factor * stop.target_heading_error_deg;
-    if c.poses_used < need {
-        Missing::Poses {
-            have: c.poses_used,
-            need,
-            next: None,
-        }
-    } else if c.predicted_heading_error_deg > stop.target_heading_error_deg
-        || c.predicted_heading_error_deg.is_nan()
-    {
-        Missing::Accuracy {
-            predicted_deg: c.predicted_heading_error_deg,
-            target_deg: stop.target_heading_error_deg,
-        }
-    } else {
-        Missing::Redundancy {
-            effect_deg: c.undetected_heading_effect_deg,
-            limit_deg,
-        }
-    }
-}
-
 /// Why the health of `cal` cannot be judged, with what to do; `None` when it can.
-pub(crate) fn cannot_judge(cal: Option<&ActiveCalibration>, state_dir: &Path) -> Option<String> {
+pub fn cannot_judge(cal: Option<&ActiveCalibration>, state_dir: &Path) -> Option<String> {
     let current = state_dir.join("calibration.toml");
     let Some(cal) = cal else {
         return Some(
@@ -220,22 +199,31 @@ pub(crate) fn cannot_judge(cal: Option<&ActiveCalibration>, state_dir: &Path) ->
 
 /// The `[health]` settings the monitor uses.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct HealthSettings {
-    pub(crate) mode: HealthMode,
-    pub(crate) field_residual_warn_pct: f64,
-    pub(crate) dip_warn_deg: f64,
-    pub(crate) offset_warn_counts: f64,
-    pub(crate) confirm_poses: usize,
-    pub(crate) confirm_s: f64,
-    pub(crate) persist_s: f64,
-    pub(crate) min_interval_s: f64,
+pub struct HealthSettings {
+    /// `health.mode`: off, report, suggest or auto.
+    pub mode: HealthMode,
+    /// `health.field_residual_warn_pct`: the field-intensity limit, % of Q.
+    pub field_residual_warn_pct: f64,
+    /// `health.dip_warn_deg`: the dip limit, degrees.
+    pub dip_warn_deg: f64,
+    /// `health.bridge_offset_drift_warn_counts`: the bridge-offset drift limit, counts.
+    pub offset_warn_counts: f64,
+    /// `health.confirm_poses`: consecutive poses that must agree before the state changes (at least 1).
+    pub confirm_poses: usize,
+    /// `health.confirm_s`: and the time they must span, seconds.
+    pub confirm_s: f64,
+    /// `health.persist_s`: how long degraded must last before a recalibration, seconds.
+    pub persist_s: f64,
+    /// `health.min_interval_s`: the least time between automatic writes, seconds.
+    pub min_interval_s: f64,
     /// The temperature prior a calibration without a temperature model is judged with (about the first pose's
     /// temperature); `None`: such a calibration is judged uncompensated.
-    pub(crate) prior: Option<TemperatureSettings>,
+    pub prior: Option<TemperatureSettings>,
 }
 
 impl HealthSettings {
-    pub(crate) fn new(c: &HealthConfig) -> Self {
+    /// The settings of a `[health]` section (no temperature prior).
+    pub fn new(c: &HealthConfig) -> Self {
         Self {
             mode: c.mode,
             field_residual_warn_pct: c.field_residual_warn_pct,
@@ -250,7 +238,7 @@ impl HealthSettings {
     }
 
     /// With the temperature prior of `[calibration]` for calibrations that have no temperature model.
-    pub(crate) fn with_prior(mut self, prior: TemperatureSettings) -> Self {
+    pub fn with_prior(mut self, prior: TemperatureSettings) -> Self {
         self.prior = Some(prior);
         self
     }
@@ -258,7 +246,7 @@ impl HealthSettings {
 
 /// What the monitor decided about an automatic recalibration at a new pose.
 #[derive(Debug)]
-pub(crate) enum Plan {
+pub enum Plan {
     /// Nothing to do (not degraded, not `auto`, or waiting quietly).
     Idle,
     /// Write this candidate (it passed the gates and fits the held-out poses better).
@@ -267,7 +255,7 @@ pub(crate) enum Plan {
 
 /// Which layers an automatic recalibration re-estimated.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Layer {
+pub enum Layer {
     /// The module's calibration (the 24 parameters), from poses at many orientations.
     Full,
     /// Only the vehicle's installation layer, from level stops at many headings (the module layer kept).
@@ -277,7 +265,8 @@ pub(crate) enum Layer {
 }
 
 impl Layer {
-    pub(crate) fn as_str(self) -> &'static str {
+    /// What the layer is, for logs and the status board.
+    pub fn as_str(self) -> &'static str {
         match self {
             Self::Full => "module calibration",
             Self::Installation => "installation layer only (level stops: a vehicle)",
@@ -288,22 +277,27 @@ impl Layer {
 
 /// A calibration to write, and what it was made from.
 #[derive(Debug)]
-pub(crate) struct Candidate {
+pub struct Candidate {
     /// The calibration file to write and record.
-    pub(crate) file: CalibrationFile,
-    pub(crate) layer: Layer,
+    pub file: CalibrationFile,
+    /// The layers it re-estimated.
+    pub layer: Layer,
     /// Its field Q, µT, and dip, degrees: the health reference from now on.
-    pub(crate) field_ut: f64,
-    pub(crate) dip_deg: f64,
+    pub field_ut: f64,
+    /// Its dip, degrees.
+    pub dip_deg: f64,
     /// Its predicted 1σ heading error, degrees.
-    pub(crate) predicted_heading_error_deg: f64,
+    pub predicted_heading_error_deg: f64,
     /// Device time of the first and last pose fitted, seconds.
-    pub(crate) first_pose_t_s: f64,
-    pub(crate) last_pose_t_s: f64,
-    pub(crate) poses: usize,
+    pub first_pose_t_s: f64,
+    /// Device time of the last pose fitted, seconds.
+    pub last_pose_t_s: f64,
+    /// Poses fitted.
+    pub poses: usize,
     /// The fit on the held-out poses: of the calibration in force and of the candidate.
-    pub(crate) before: Fit,
-    pub(crate) after: Fit,
+    pub before: Fit,
+    /// The candidate's fit on the same held-out poses.
+    pub after: Fit,
 }
 
 /// The calibration in force as the comparison sees it.
@@ -345,14 +339,6 @@ fn level(corrector: &Corrector, poses: &[Pose]) -> bool {
     downs.len() >= 2 && downs.iter().all(|d| d.dot(&mean) >= cos)
 }
 
-/// The 99.9 % quantile of χ² over its degrees of freedom (Wilson-Hilferty), as the pipeline's consistency test.
-fn chi2_999_per_dof(dof: usize) -> f64 {
-    let k = dof.max(1) as f64;
-    let z = 3.090_232;
-    let a = 2.0 / (9.0 * k);
-    (1.0 - a + z * a.sqrt()).powi(3)
-}
-
 /// One episode of degraded health: from the state turning degraded to it turning ok again.
 #[derive(Debug, Default)]
 struct Episode {
@@ -378,8 +364,7 @@ impl NotYet {
         {
             return;
         }
-        tracing::info!(
-            times_since_last_line = self.since,
+        tracing::info!(target: "compassd::health", times_since_last_line = self.since,
             "automatic recalibration not yet possible: {why}"
         );
         self.last_logged_t = Some(t);
@@ -389,19 +374,20 @@ impl NotYet {
 
 /// Health of the calibration judged on the static poses the service sees.
 #[derive(Debug)]
-pub(crate) struct HealthMonitor {
+pub struct HealthMonitor {
     settings: HealthSettings,
     detector: PoseDetector,
     history: VecDeque<Judged>,
     offset_baseline: Option<Vector3<f64>>,
-    pub(crate) state: CalibrationHealth,
+    /// The health the outputs report.
+    pub state: CalibrationHealth,
     /// Why the state is unknown (what to do), or what was measured when degraded.
     reason: Option<String>,
     /// Consecutive poses disagreeing with the state: how many, the first one's start time, and whether they
     /// are off.
     run: Option<(usize, f64, bool)>,
     /// The latest judged pose's residuals: field in %, dip deviation in degrees.
-    pub(crate) last: Option<(f64, f64)>,
+    pub last: Option<(f64, f64)>,
     episode: Option<Episode>,
     not_yet: NotYet,
     /// Device time of the last automatic write, seconds.
@@ -420,7 +406,7 @@ pub(crate) struct HealthMonitor {
 
 impl HealthMonitor {
     /// A monitor for `cal`; `cannot` is why its health cannot be judged ([`cannot_judge`]).
-    pub(crate) fn new(settings: HealthSettings, cannot: Option<String>) -> Self {
+    pub fn new(settings: HealthSettings, cannot: Option<String>) -> Self {
         let cannot = if settings.mode == HealthMode::Off {
             Some("health monitoring is off (health.mode = \"off\")".to_owned())
         } else {
@@ -447,35 +433,35 @@ impl HealthMonitor {
     }
 
     /// Keeps the poses that fit in `store` (that of the calibration in force) for its temperature model.
-    pub(crate) fn with_temperature_store(mut self, store: TemperatureStore) -> Self {
+    pub fn with_temperature_store(mut self, store: TemperatureStore) -> Self {
         self.temperature = Some(store);
         self
     }
 
     /// The poses kept for the temperature model.
     #[cfg(test)]
-    pub(crate) fn temperature_store(&self) -> Option<&TemperatureStore> {
+    pub fn temperature_store(&self) -> Option<&TemperatureStore> {
         self.temperature.as_ref()
     }
 
     /// Logs a temperature re-estimation message at info level the first time for `key`, at debug after.
     fn temperature_note(&mut self, key: &'static str, why: &str) {
         if self.temperature_logged.contains(&key) {
-            tracing::debug!("temperature model not re-estimated: {why}");
+            tracing::debug!(target: "compassd::health", "temperature model not re-estimated: {why}");
         } else {
             self.temperature_logged.push(key);
-            tracing::info!("temperature model not re-estimated: {why}");
+            tracing::info!(target: "compassd::health", "temperature model not re-estimated: {why}");
         }
     }
 
     /// Why the state is what it is, for the outputs and STATUS.
-    pub(crate) fn reason(&self) -> Option<&str> {
+    pub fn reason(&self) -> Option<&str> {
         self.reason.as_deref()
     }
 
     /// `state` with its reason, for STATUS.
     #[cfg(test)]
-    pub(crate) fn status_text(&self) -> String {
+    pub fn status_text(&self) -> String {
         match self.reason() {
             Some(r) => format!("health {}: {r}", self.state.as_str()),
             None => format!("health {}", self.state.as_str()),
@@ -496,7 +482,7 @@ impl HealthMonitor {
     }
 
     /// Feeds a sample; returns the newly accepted pose (judged against `cal` when it can be judged).
-    pub(crate) fn push(&mut self, sample: Sample, cal: Option<&ActiveCalibration>) -> Option<Pose> {
+    pub fn push(&mut self, sample: Sample, cal: Option<&ActiveCalibration>) -> Option<Pose> {
         let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
             return None;
         };
@@ -572,8 +558,7 @@ impl HealthMonitor {
             _ => 0.0,
         };
         if drift > self.settings.offset_warn_counts {
-            tracing::warn!(
-                offset_drift_counts = drift,
+            tracing::warn!(target: "compassd::health", offset_drift_counts = drift,
                 "bridge offset drifted (temperature?); the set/reset reading removes it"
             );
             // Warned once per drift: the new level is the baseline from now on.
@@ -636,9 +621,9 @@ impl HealthMonitor {
     fn enter(&mut self, off: bool) {
         if !off {
             if self.degraded() {
-                tracing::info!("calibration health ok again: the field fits the calibration");
+                tracing::info!(target: "compassd::health", "calibration health ok again: the field fits the calibration");
             } else {
-                tracing::info!(health = "ok", "calibration health");
+                tracing::info!(target: "compassd::health", health = "ok", "calibration health");
             }
             self.state = CalibrationHealth::Ok;
             self.reason = None;
@@ -652,16 +637,14 @@ impl HealthMonitor {
         if self.settings.mode == HealthMode::Suggest {
             self.state = CalibrationHealth::RecalibrationSuggested;
             episode.suggested = true;
-            tracing::warn!(
-                field_residual_pct = f,
+            tracing::warn!(target: "compassd::health", field_residual_pct = f,
                 dip_deviation_deg = d,
                 "calibration degraded (field residual {f:+.1} %, dip off by {d:+.1}°): recalibration suggested: \
                  run `compassd --calibrate`, or set health.mode = \"auto\""
             );
         } else {
             self.state = CalibrationHealth::Degraded;
-            tracing::warn!(
-                field_residual_pct = f,
+            tracing::warn!(target: "compassd::health", field_residual_pct = f,
                 dip_deviation_deg = d,
                 mode = ?self.settings.mode,
                 "calibration degraded (field residual {f:+.1} %, dip off by {d:+.1}°)"
@@ -685,7 +668,7 @@ impl HealthMonitor {
     }
 
     /// The poses after the change point, less the one at it when there are poses before (it may straddle).
-    pub(crate) fn post_change(&self) -> Vec<Pose> {
+    pub fn post_change(&self) -> Vec<Pose> {
         let k = self.change_point();
         let skip = if k > 0 { k + 1 } else { 0 };
         self.history.iter().skip(skip).map(|j| j.pose).collect()
@@ -696,7 +679,7 @@ impl HealthMonitor {
         if let Some(e) = self.episode.as_mut() {
             if !e.logged.contains(&key) {
                 e.logged.push(key);
-                tracing::info!("automatic recalibration refused: {why}");
+                tracing::info!(target: "compassd::health", "automatic recalibration refused: {why}");
             }
         }
     }
@@ -704,7 +687,7 @@ impl HealthMonitor {
     /// At a new pose (`now_s`, device time): whether to write an automatic recalibration, and which. `auto` is
     /// the pipeline of `--calibrate` with its references; `file` the calibration file of the calibration in
     /// force (its module layer is kept when only the installation is re-estimated).
-    pub(crate) fn plan(
+    pub fn plan(
         &mut self,
         now_s: f64,
         auto: Option<&(PipelineSettings, References)>,
@@ -796,8 +779,7 @@ impl HealthMonitor {
                 return Plan::Idle;
             }
         };
-        if !outcome.stop_rule_met {
-            let why = stop_rule_missing(settings, &outcome);
+        if let Some(why) = &outcome.missing {
             self.not_yet.note(
                 now_s,
                 &format!(
@@ -881,8 +863,7 @@ impl HealthMonitor {
         if let Some(e) = self.episode.as_mut() {
             e.logged.push("deviation");
         }
-        tracing::warn!(
-            stops = stops.len(),
+        tracing::warn!(target: "compassd::health", stops = stops.len(),
             max_deviation_deg = max_deg,
             b_deg = d[1],
             c_deg = d[2],
@@ -937,8 +918,12 @@ impl HealthMonitor {
             field_ut: reference.field_ut,
             dip_deg: reference.dip_deg,
         };
-        let inst = match fit_installation(&stops, local) {
-            Ok(i) => i,
+        let outcome = match calibrate_installation(
+            &InstallationSettings::from_pipeline(settings),
+            &stops,
+            local,
+        ) {
+            Ok(o) => o,
             Err(e) => {
                 // Too few headings is also what a vehicle parked next to a disturbance sees: a disturbed place,
                 // not a changed vehicle, until it turns.
@@ -949,62 +934,47 @@ impl HealthMonitor {
                 return Plan::Idle;
             }
         };
-        let residual_pct = 100.0 * inst.field_rms_ut / reference.field_ut;
-        let dof = (2 * stops.len())
-            .saturating_sub(inst.parameter_names.len())
-            .max(1);
-        let chi2_limit = chi2_999_per_dof(dof);
-        // Stops that no one installation explains (χ² at 99.9 %): the field changes from place to place — a
-        // disturbed place, not a changed vehicle. Nothing is written however many stops follow.
-        if inst.chi2_reduced.is_nan() || inst.chi2_reduced > chi2_limit {
-            self.refuse_once(
-                "disturbed place",
-                &format!(
-                    "the {} stops since the change disagree with any one installation (χ²/dof {:.1}, limit \
-                     {chi2_limit:.2}): the field changes from place to place (a disturbed place), not with the vehicle",
-                    stops.len(),
-                    inst.chi2_reduced
-                ),
-            );
+        // Stops that no one installation explains (the χ² gate): a disturbed place, not a changed vehicle.
+        // Nothing is written however many stops follow.
+        if let Some(g) = outcome
+            .failed_gates
+            .iter()
+            .find(|g| matches!(g, InstallationGateFailure::Inconsistent { .. }))
+        {
+            self.refuse_once("disturbed place", &g.to_string());
             return Plan::Idle;
         }
-        let card = deviation_card(&inst);
-        let predicted = card.after_sigma_deg.iter().fold(0.0, |m: f64, v| m.max(*v));
-        if predicted > settings.stop.target_heading_error_deg || predicted.is_nan() {
+        if let Some((predicted, target)) = outcome.short_of_target {
             self.not_yet.note(
                 now_s,
                 &format!(
                     "the installation from the {} stops since the change has a residual deviation of {predicted:.2}° \
-                     (1σ), above the target {:.2}°: stop at more headings",
+                     (1σ), above the target {target:.2}°: stop at more headings",
                     stops.len(),
-                    settings.stop.target_heading_error_deg
                 ),
             );
             return Plan::Idle;
         }
-        let mut failed = Vec::new();
-        if predicted > settings.gates.max_heading_error_deg {
-            failed.push(format!(
-                "residual deviation {predicted:.2}° above the limit {:.2}°",
-                settings.gates.max_heading_error_deg
-            ));
-        }
-        if residual_pct.is_nan() || residual_pct > settings.gates.max_residual_pct {
-            failed.push(format!(
-                "field residual {residual_pct:.2} % of F above the limit {:.2} %",
-                settings.gates.max_residual_pct
-            ));
-        }
-        if !failed.is_empty() {
+        if !outcome.passes() {
+            let failed: Vec<String> = outcome
+                .failed_gates
+                .iter()
+                .map(ToString::to_string)
+                .collect();
             self.refuse_once(
                 "gates",
                 &format!("the installation's quality gates: {}", failed.join("; ")),
             );
             return Plan::Idle;
         }
-        let new_file =
-            file.clone()
-                .with_installation(crate::cmd::swing::section(&inst, &card, "automatic"));
+        let (inst, card, predicted) = (outcome.installation, outcome.card, outcome.predicted_deg);
+        let new_file = file
+            .clone()
+            .with_installation(InstallationSection::from_estimate(
+                &inst,
+                &card,
+                "automatic",
+            ));
         self.judge(
             reference,
             Proposal {
@@ -1246,8 +1216,7 @@ impl HealthMonitor {
         new_file.created_utc = time::OffsetDateTime::now_utc()
             .format(&time::format_description::well_known::Rfc3339)
             .unwrap_or_default();
-        tracing::info!(
-            estimated = %refined.estimated_names().join(", "),
+        tracing::info!(target: "compassd::health", estimated = %refined.estimated_names().join(", "),
             poses = refined.poses_used,
             rejected = refined.rejected.len(),
             poses_from_c = refined.poses_range_c.0,
@@ -1275,7 +1244,7 @@ impl HealthMonitor {
     /// those after the change; the history judged the old one), unless only the temperature model was
     /// re-estimated. The poses kept for the temperature model stay in that case (they fit the same 24
     /// parameters), and start afresh otherwise.
-    pub(crate) fn written(&mut self, now_s: f64, layer: Layer, id: &str) {
+    pub fn written(&mut self, now_s: f64, layer: Layer, id: &str) {
         self.last_write_t = Some(now_s);
         if layer == Layer::Temperature {
             // The health of a module whose temperature model was refined stays what it was: its 24 parameters,
@@ -1297,12 +1266,12 @@ impl HealthMonitor {
 
     /// The calibration in force was written automatically `age_s` seconds ago (wall clock, from its file): the
     /// rate limit holds across a reconnection.
-    pub(crate) fn written_ago(&mut self, age_s: f64) {
+    pub fn written_ago(&mut self, age_s: f64) {
         self.written_ago_s = Some(age_s.max(0.0));
     }
 
     /// A write that failed: counts against the rate limit too, so a module that refuses is not hammered.
-    pub(crate) fn write_failed(&mut self, now_s: f64) {
+    pub fn write_failed(&mut self, now_s: f64) {
         self.last_write_t = Some(now_s);
     }
 }
@@ -1858,7 +1827,7 @@ mod tests {
                 cal = active(&file, q);
                 h.written(s.t_s, c.layer, &c.file.id);
                 assert!(
-                    h.temperature_store().unwrap().len() > 0,
+                    !h.temperature_store().unwrap().is_empty(),
                     "the kept poses stay"
                 );
                 writes.push(*c);
@@ -1976,7 +1945,7 @@ mod tests {
             dip_deg: installed.environment.dip_deg,
         };
         let inst = fit_installation(&stops, local).unwrap();
-        file = file.with_installation(crate::cmd::swing::section(
+        file = file.with_installation(InstallationSection::from_estimate(
             &inst,
             &deviation_card(&inst),
             "test",

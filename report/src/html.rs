@@ -8,8 +8,8 @@ use nalgebra::Vector3;
 use super::plots::{self, legend_marker, Marker, Projection};
 use super::turntable::{evaluate_turntable, TurntableStation};
 use super::{classify, PoseClass, RawPoint, ReportError, HOLD_OUT_EVERY, MAX_PLOTTED_SAMPLES};
-use crate::calfile::{CalibrationFile, TriadSection};
-use crate::offline::TemperatureHeadingErrors;
+use compassd_core::calfile::{CalibrationFile, TriadSection};
+use compassd_core::offline::TemperatureHeadingErrors;
 use compassd_model::temperature_error::{HEADINGS, TILT_DEG};
 
 const CSS: &str = r#"
@@ -625,7 +625,9 @@ fn turntable_section(
 
 /// The installation layer's deviation card: the deviation the vehicle's iron causes (before), from the
 /// coefficients A-E, and the residual's 1σ band after.
-fn deviation_section(inst: &crate::calfile::InstallationSection) -> Result<Markup, ReportError> {
+fn deviation_section(
+    inst: &compassd_core::calfile::InstallationSection,
+) -> Result<Markup, ReportError> {
     let c = inst.deviation_before_deg;
     let curve = |f: &dyn Fn(f64) -> f64| -> Vec<(f64, f64)> {
         (0..=72)

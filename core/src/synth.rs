@@ -15,7 +15,7 @@ use crate::csvio::{
 ///
 /// The truth CSV has `t,heading_deg,roll_deg,pitch_deg,still,disturbed`: true magnetic heading and attitude in
 /// degrees, `still` = 1 inside a static interval.
-pub(crate) fn write_recording(
+pub fn write_recording(
     module: &TruthModule,
     script: &MotionScript,
     settings: MotionSettings,
@@ -63,7 +63,7 @@ pub(crate) fn write_recording(
 /// Header of the truth file of a travelling vehicle (`synth --script drive|seaway --truth`): the columns of
 /// [`SYNTH_TRUTH_HEADER`] (`still` = not moving), then `moving` (speed > 0.1 m/s or acceleration > 0.2 m/s²)
 /// and the vehicle's NED velocity, m/s.
-pub(crate) const TRAVEL_TRUTH_HEADER: [&str; 10] = [
+pub const TRAVEL_TRUTH_HEADER: [&str; 10] = [
     "t",
     "heading_deg",
     "roll_deg",
@@ -92,7 +92,7 @@ struct TravelTruthRecord {
 }
 
 /// What a travelling recording writes besides the raw CSV.
-pub(crate) struct TravelOutputs<'a> {
+pub struct TravelOutputs<'a> {
     /// The truth per sample ([`TRAVEL_TRUTH_HEADER`]).
     pub truth: Option<&'a mut dyn Write>,
     /// The GNSS recording (`compassd::gnss_csv`) and how the receiver reports.
@@ -101,7 +101,7 @@ pub(crate) struct TravelOutputs<'a> {
 
 /// Writes the raw recording of `module` riding `trajectory` (same format as [`write_recording`]), the truth
 /// and the GNSS fixes (track true: the module's declination added); returns (samples, fixes).
-pub(crate) fn write_travel_recording(
+pub fn write_travel_recording(
     module: &TruthModule,
     trajectory: Trajectory,
     settings: MotionSettings,

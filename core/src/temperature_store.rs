@@ -24,26 +24,26 @@ use crate::calsetup::write_atomic;
 
 /// File name in the state directory for the calibration `id`: one file per calibration, so that another
 /// calibration in force for a while (a bench test, a swapped module) does not end the poses of this one.
-pub(crate) fn file_name(id: &str) -> String {
+pub fn file_name(id: &str) -> String {
     let safe: String = id.chars().filter(char::is_ascii_alphanumeric).collect();
     format!("temperature_poses-{safe}.csv")
 }
 
 /// The temperature bin of a pose (`None` temperatures share one bin that is never filled: they are not kept).
-pub(crate) fn bin_of(pose: &Pose) -> i64 {
+pub fn bin_of(pose: &Pose) -> i64 {
     pose.temperature_c
         .filter(|t| t.is_finite())
         .map_or(i64::MIN, |t| (t / BIN_C).floor() as i64)
 }
 
 /// Width of a temperature bin, °C.
-pub(crate) const BIN_C: f64 = 2.0;
+pub const BIN_C: f64 = 2.0;
 
 /// Poses kept per bin.
-pub(crate) const PER_BIN: usize = 24;
+pub const PER_BIN: usize = 24;
 
 /// Poses added between two saves.
-pub(crate) const SAVE_EVERY: usize = 25;
+pub const SAVE_EVERY: usize = 25;
 
 /// One pose as a CSV row.
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
@@ -111,19 +111,19 @@ impl Row {
 
 /// The poses of one calibration, spread over temperature.
 #[derive(Debug)]
-pub(crate) struct TemperatureStore {
+pub struct TemperatureStore {
     /// The calibration the poses fit.
-    pub(crate) calibration_id: String,
+    pub calibration_id: String,
     poses: Vec<Pose>,
     /// Poses added since the last re-estimation was tried.
-    pub(crate) since_attempt: usize,
+    pub since_attempt: usize,
     unsaved: usize,
     path: Option<PathBuf>,
 }
 
 impl TemperatureStore {
     /// An empty store for `calibration_id`, saved under `state_dir` when given.
-    pub(crate) fn new(calibration_id: &str, state_dir: Option<&Path>) -> Self {
+    pub fn new(calibration_id: &str, state_dir: Option<&Path>) -> Self {
         Self {
             calibration_id: calibration_id.to_owned(),
             poses: Vec::new(),
@@ -135,22 +135,21 @@ impl TemperatureStore {
 
     /// The store of `state_dir` when it belongs to `calibration_id`; otherwise (none, another calibration's,
     /// unreadable: said in the log) an empty one.
-    pub(crate) fn load(state_dir: &Path, calibration_id: &str) -> Self {
+    pub fn load(state_dir: &Path, calibration_id: &str) -> Self {
         let mut store = Self::new(calibration_id, Some(state_dir));
         let path = state_dir.join(file_name(calibration_id));
         let text = match std::fs::read_to_string(&path) {
             Ok(t) => t,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return store,
             Err(e) => {
-                tracing::warn!(path = %path.display(), error = %e, "cannot read the poses kept for the temperature model; starting afresh");
+                tracing::warn!(target: "compassd::temperature_store", path = %path.display(), error = %e, "cannot read the poses kept for the temperature model; starting afresh");
                 return store;
             }
         };
         let (first, body) = text.split_once('\n').unwrap_or((&text, ""));
         let owner = first.strip_prefix("# calibration ").map(str::trim);
         if owner != Some(calibration_id) {
-            tracing::info!(
-                path = %path.display(),
+            tracing::info!(target: "compassd::temperature_store", path = %path.display(),
                 kept_for = owner.unwrap_or("unknown"),
                 in_force = calibration_id,
                 "the poses kept for the temperature model belong to another calibration: starting afresh"
@@ -165,13 +164,12 @@ impl TemperatureStore {
             }
         }
         if bad > 0 {
-            tracing::warn!(path = %path.display(), bad_rows = bad, "rows of the kept poses could not be read and were dropped");
+            tracing::warn!(target: "compassd::temperature_store", path = %path.display(), bad_rows = bad, "rows of the kept poses could not be read and were dropped");
         }
         store.unsaved = 0;
         // A service that is switched off before 20 new poses each time still gets to try.
         store.since_attempt = store.len();
-        tracing::info!(
-            poses = store.len(),
+        tracing::info!(target: "compassd::temperature_store", poses = store.len(),
             range_c = ?store.range_c(),
             "poses kept for the temperature model loaded"
         );
@@ -193,7 +191,7 @@ impl TemperatureStore {
     }
 
     /// Keeps `pose` (one with a temperature); saves every [`SAVE_EVERY`] poses.
-    pub(crate) fn add(&mut self, pose: Pose) {
+    pub fn add(&mut self, pose: Pose) {
         if pose.temperature_c.is_none_or(|t| !t.is_finite()) {
             return;
         }
@@ -206,7 +204,7 @@ impl TemperatureStore {
     }
 
     /// Writes the store to the state directory (atomically) when something is unsaved; failures are logged.
-    pub(crate) fn save(&mut self) {
+    pub fn save(&mut self) {
         let Some(path) = &self.path else {
             return;
         };
@@ -226,14 +224,14 @@ impl TemperatureStore {
         match (ok, write_atomic(path, &text)) {
             (true, Ok(())) => self.unsaved = 0,
             (_, Err(e)) => {
-                tracing::warn!(path = %path.display(), error = %e, "cannot save the poses kept for the temperature model")
+                tracing::warn!(target: "compassd::temperature_store", path = %path.display(), error = %e, "cannot save the poses kept for the temperature model")
             }
             (false, Ok(())) => {}
         }
     }
 
     /// Starts an empty store for another calibration, `calibration_id` (its own file; this one's stays).
-    pub(crate) fn reset_for(&mut self, calibration_id: &str) {
+    pub fn reset_for(&mut self, calibration_id: &str) {
         if self.unsaved > 0 {
             self.save();
         }
@@ -249,7 +247,7 @@ impl TemperatureStore {
     }
 
     /// Forgets `poses` (found to be outliers), and saves.
-    pub(crate) fn remove(&mut self, poses: &[Pose]) {
+    pub fn remove(&mut self, poses: &[Pose]) {
         let before = self.poses.len();
         self.poses.retain(|p| !poses.contains(p));
         if self.poses.len() != before {
@@ -259,16 +257,22 @@ impl TemperatureStore {
     }
 
     /// The poses, oldest first within each temperature.
-    pub(crate) fn poses(&self) -> &[Pose] {
+    pub fn poses(&self) -> &[Pose] {
         &self.poses
     }
 
-    pub(crate) fn len(&self) -> usize {
+    /// How many poses are kept.
+    pub fn len(&self) -> usize {
         self.poses.len()
     }
 
+    /// Whether no pose is kept.
+    pub fn is_empty(&self) -> bool {
+        self.poses.is_empty()
+    }
+
     /// Lowest and highest temperature kept, °C.
-    pub(crate) fn range_c(&self) -> Option<(f64, f64)> {
+    pub fn range_c(&self) -> Option<(f64, f64)> {
         let t = self.poses.iter().filter_map(|p| p.temperature_c);
         let (lo, hi) = t.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
             (lo.min(t), hi.max(t))

@@ -3,7 +3,7 @@
 //!
 //! # Format
 //!
-//! CSV with a header. The columns of a raw recording (see [`crate::csvio`]): either the set/reset form
+//! CSV with a header. The columns of a raw recording (see [`compassd_core::csvio`]): either the set/reset form
 //! `t,ax,ay,az,mx_set,my_set,mz_set,mx_reset,my_reset,mz_reset` or the offset-free form `t,ax,ay,az,mx,my,mz`,
 //! optionally followed by `temperature_c`, and then always the three reference columns
 //! `ref_heading_deg,ref_roll_deg,ref_pitch_deg`:
@@ -35,9 +35,9 @@ use compassd_model::truth::{
 use nalgebra::Vector3;
 use thiserror::Error;
 
-use crate::calfile::CalibrationFile;
-pub(crate) use crate::csvio::REFERENCE_COLUMNS;
-use crate::csvio::{
+use compassd_core::calfile::CalibrationFile;
+pub use compassd_core::csvio::REFERENCE_COLUMNS;
+use compassd_core::csvio::{
     io_error, writer_with_header, CsvError, Fixed, RawReader, Shown, TurntableRecord, FIELD_HEADER,
     SET_RESET_HEADER, TEMPERATURE_COLUMN,
 };
@@ -78,7 +78,7 @@ pub enum TurntableError {
 
 /// One static turntable position: the reference and the averaged raw readings.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct TurntableStation {
+pub struct TurntableStation {
     /// Time of the first row, seconds.
     pub t_start_s: f64,
     /// Rows averaged.
@@ -97,7 +97,7 @@ pub(crate) struct TurntableStation {
 
 /// Reads a turntable recording into its stations (streaming; one station in memory at a time). The raw
 /// columns are read by [`RawReader`], the reference columns here.
-pub(crate) fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
+pub fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
     let from_csv = |e: CsvError| {
         match e {
         CsvError::Io(e) => TurntableError::Io(e),
@@ -232,7 +232,7 @@ fn ref_angle(v: f64) -> String {
 /// Writes a turntable recording of `module` from the truth model following [`MotionScript::paper_turntable`]
 /// at 100 Hz (`seed` draws the noise and the motion). Only static samples carry the reference; samples while
 /// the table moves have empty reference fields. Returns the rows written.
-pub(crate) fn write_turntable_recording(
+pub fn write_turntable_recording(
     module: &TruthModule,
     seed: u64,
     out: &mut dyn Write,
@@ -274,7 +274,7 @@ pub(crate) fn write_turntable_recording(
 
 /// One station's heading errors (measured − reference, degrees in (−180, 180]).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct TurntablePoint {
+pub struct TurntablePoint {
     /// The station.
     pub station: TurntableStation,
     /// Before calibration: counts over the nominal scale, no bias; `None` where heading is undefined.
@@ -285,7 +285,7 @@ pub(crate) struct TurntablePoint {
 
 /// Heading errors at one roll angle, degrees.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct RollSummary {
+pub struct RollSummary {
     /// Roll, degrees (rounded to 0.1°).
     pub roll_deg: f64,
     /// Stations at this roll.
@@ -302,7 +302,7 @@ pub(crate) struct RollSummary {
 
 /// The turntable panel's numbers.
 #[derive(Debug, Clone, PartialEq)]
-pub(crate) struct TurntableEvaluation {
+pub struct TurntableEvaluation {
     /// Per station.
     pub points: Vec<TurntablePoint>,
     /// Per roll, in increasing roll.
@@ -327,7 +327,7 @@ fn rms_max(v: &[f64]) -> (f64, f64) {
 
 /// Heading errors of each station before (nominal scale: counts over
 /// [`NOMINAL_ACCEL_COUNTS_PER_MPS2`] and [`NOMINAL_MAG_COUNTS_PER_UT`], no bias) and after calibration.
-pub(crate) fn evaluate_turntable(
+pub fn evaluate_turntable(
     cal: &CalibrationFile,
     stations: &[TurntableStation],
 ) -> TurntableEvaluation {

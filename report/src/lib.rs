@@ -1,3 +1,5 @@
+#![warn(missing_docs)]
+
 //! The calibration report: one self-contained HTML file (inline SVG and CSS, no scripts, nothing fetched) that
 //! shows what a calibration did and how good it is.
 //!
@@ -26,7 +28,7 @@ mod html;
 mod plots;
 #[cfg(test)]
 mod tests;
-pub(crate) mod turntable;
+pub mod turntable;
 
 use std::fs::File;
 use std::io::BufReader;
@@ -36,20 +38,20 @@ use compassd_model::pose::{DetectorSettings, Pose, PoseDetector};
 use nalgebra::Vector3;
 use thiserror::Error;
 
-use crate::calfile::CalibrationFile;
-use crate::calsetup::{load_calibration, write_atomic, SetupError};
-use crate::csvio::RawReader;
+use compassd_core::calfile::CalibrationFile;
+use compassd_core::calsetup::{load_calibration, write_atomic, SetupError};
+use compassd_core::csvio::RawReader;
 
 pub use turntable::TurntableError;
-pub(crate) use turntable::{
+pub use turntable::{
     evaluate_turntable, read_turntable, write_turntable_recording, TurntableStation,
 };
 
 /// Raw samples drawn as dots at most.
-pub(crate) const MAX_PLOTTED_SAMPLES: usize = 2000;
+pub const MAX_PLOTTED_SAMPLES: usize = 2000;
 
 /// Every n-th used pose is held out of the calibration's second fit (`CalibrationSettings::hold_out_every`).
-pub(crate) const HOLD_OUT_EVERY: usize = 5;
+pub const HOLD_OUT_EVERY: usize = 5;
 
 /// What `compassd report` is given.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -160,7 +162,7 @@ pub enum ReportError {
 
 /// One raw sample as plotted: counts.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct RawPoint {
+pub struct RawPoint {
     /// Time, seconds.
     pub t_s: f64,
     /// Accelerometer, counts.
@@ -171,7 +173,7 @@ pub(crate) struct RawPoint {
 
 /// A raw recording as the report needs it: the poses and a subsample.
 #[derive(Debug, Clone, PartialEq)]
-pub(crate) struct Recording {
+pub struct Recording {
     /// Rows read.
     pub rows: u64,
     /// Static poses, as `compassd calibrate` finds them.
@@ -217,7 +219,7 @@ impl Subsampler {
 
 /// Reads a raw recording (streaming): detects the poses exactly as `compassd calibrate` does and keeps a
 /// subsample of the samples.
-pub(crate) fn read_recording(input: &Path) -> Result<Recording, ReportError> {
+pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
     let err = |reason: String| ReportError::Input {
         path: input.to_owned(),
         reason,
@@ -272,7 +274,7 @@ pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> 
 /// Reads the inputs, renders the report and writes it atomically; the temperature section gives the heading
 /// error the temperature model's uncertainty leaves at the ends of the calibrated range and of
 /// `operating_range_c` (°C).
-pub(crate) fn write_report_in(
+pub fn write_report_in(
     opts: &ReportOptions,
     operating_range_c: [f64; 2],
 ) -> Result<ReportSummary, ReportError> {
@@ -342,7 +344,7 @@ pub(crate) fn write_report_in(
 
 /// How a pose took part in the calibration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum PoseClass {
+pub enum PoseClass {
     /// Used in the fit.
     Used,
     /// Used, and held out of the second fit that gives the held-out residual.
@@ -352,7 +354,7 @@ pub(crate) enum PoseClass {
 }
 
 /// The class of each pose, from the file's rejected list and the hold-out rule of `calibrate`.
-pub(crate) fn classify(cal: &CalibrationFile, n_poses: usize) -> Vec<PoseClass> {
+pub fn classify(cal: &CalibrationFile, n_poses: usize) -> Vec<PoseClass> {
     let held_out = cal.quality.accel.held_out_poses > 0 || cal.quality.mag.held_out_poses > 0;
     let mut used = 0;
     (0..n_poses)
@@ -372,7 +374,7 @@ pub(crate) fn classify(cal: &CalibrationFile, n_poses: usize) -> Vec<PoseClass> 
 }
 
 /// Renders the report (pure: no files). `samples` beyond [`MAX_PLOTTED_SAMPLES`] are thinned evenly.
-pub(crate) fn render_report(
+pub fn render_report(
     cal: &CalibrationFile,
     poses: &[Pose],
     samples: &[RawPoint],

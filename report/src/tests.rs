@@ -9,8 +9,8 @@ use std::path::{Path, PathBuf};
 use compassd_model::truth::{MotionScript, MotionSettings, Station, TruthModule};
 
 use super::*;
-use crate::calsetup::FieldSource;
-use crate::offline::calibrate_recording;
+use compassd_core::calsetup::FieldSource;
+use compassd_core::offline::calibrate_recording;
 
 const MODULE_SEED: u64 = 3;
 
@@ -32,7 +32,7 @@ fn write_raw(path: &Path, poses: usize, seed: u64) {
         }
     }
     let mut f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    crate::synth::write_recording(
+    compassd_core::synth::write_recording(
         &TruthModule::random(MODULE_SEED),
         &MotionScript::Stations { stations },
         MotionSettings {
@@ -442,7 +442,7 @@ fn temperature_section_shows_the_range_and_the_residuals_before_and_after() {
         })
         .collect();
     let mut f = std::io::BufWriter::new(std::fs::File::create(&raw).unwrap());
-    crate::synth::write_recording(
+    compassd_core::synth::write_recording(
         &TruthModule::random(MODULE_SEED),
         &MotionScript::Stations { stations },
         MotionSettings {

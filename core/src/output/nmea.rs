@@ -24,11 +24,11 @@ use std::fmt::{self, Write as _};
 use super::heading::{finite, HeadingOutput};
 
 /// Longest sentence NMEA 0183 allows, including `$` and the final `\r\n`.
-pub(crate) const NMEA_MAX_SENTENCE_LEN: usize = 82;
+pub const NMEA_MAX_SENTENCE_LEN: usize = 82;
 
 /// A two-character NMEA talker ID (upper-case letters or digits), `HC` by default.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub(crate) struct Talker([u8; 2]);
+pub struct Talker([u8; 2]);
 
 /// Error for a talker ID that is not two upper-case ASCII letters or digits.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -37,10 +37,10 @@ pub struct InvalidTalker(pub String);
 
 impl Talker {
     /// `HC`: heading, magnetic compass.
-    pub(crate) const COMPASS: Self = Self(*b"HC");
+    pub const COMPASS: Self = Self(*b"HC");
 
     /// Validate a talker ID such as `"HC"` or `"II"`.
-    pub(crate) fn new(id: &str) -> Result<Self, InvalidTalker> {
+    pub fn new(id: &str) -> Result<Self, InvalidTalker> {
         match id.as_bytes() {
             &[a, b]
                 if [a, b]
@@ -54,7 +54,7 @@ impl Talker {
     }
 
     /// The ID as text.
-    pub(crate) fn as_str(&self) -> &str {
+    pub fn as_str(&self) -> &str {
         // Only ASCII bytes are ever stored.
         std::str::from_utf8(&self.0).unwrap_or("HC")
     }
@@ -73,7 +73,7 @@ impl fmt::Display for Talker {
 }
 
 /// XOR of all bytes (the bytes between `$` and `*` of a sentence).
-pub(crate) fn nmea_checksum(body: &[u8]) -> u8 {
+pub fn nmea_checksum(body: &[u8]) -> u8 {
     body.iter().fold(0, |acc, b| acc ^ b)
 }
 
@@ -101,7 +101,7 @@ fn heading_field(deg: f64) -> String {
 }
 
 /// `HDG` for the report, or `None` when the magnetic heading is unknown.
-pub(crate) fn format_hdg(talker: Talker, report: &HeadingOutput) -> Option<String> {
+pub fn format_hdg(talker: Talker, report: &HeadingOutput) -> Option<String> {
     let heading = report.magnetic_heading()?;
     let variation = match finite(report.declination_deg) {
         Some(d) => {
@@ -122,7 +122,7 @@ pub(crate) fn format_hdg(talker: Talker, report: &HeadingOutput) -> Option<Strin
 ///
 /// With both HDG fields known, HDT is their sum as written (heading and variation each to 0.1°): a listener
 /// that derives true heading from HDG (Signal K does) gets the same value as HDT's, not one 0.1° apart.
-pub(crate) fn format_hdt(talker: Talker, report: &HeadingOutput) -> Option<String> {
+pub fn format_hdt(talker: Talker, report: &HeadingOutput) -> Option<String> {
     Some(sentence(&format!(
         "{talker}HDT,{},T",
         heading_field(written_true_heading(report)?)
@@ -158,7 +158,7 @@ fn signed_tenths(deg: f64) -> String {
 /// true heading, pitch and roll are all known. The status is `C` (calibration alarm) while the calibration's
 /// health is degraded or the module flags a field anomaly, `N` (normal) otherwise. Pitch is positive nose up
 /// and roll positive right side down, as the report's.
-pub(crate) fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
+pub fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
     let heading = written_true_heading(report)?;
     let pitch = finite(report.pitch_deg)?;
     let roll = finite(report.roll_deg)?;
@@ -182,7 +182,7 @@ pub(crate) fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
 /// heading or without the estimator. The mode indicator: `A` (autonomous: at rest, or moving with GNSS
 /// velocity), `E` (estimated: moving without GNSS, the tilt carried) or `V` (not valid: the heading's 1σ is
 /// above 5°).
-pub(crate) fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
+pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
     let attitude = report.attitude?;
     let true_heading = report.true_heading()?;
     use compassd_model::attitude::AttitudeQuality as Q;
@@ -207,13 +207,50 @@ const THS_VALID_SIGMA_DEG: f64 = 5.0;
 
 /// Every sentence for one report (`HDG`, then `HDT` when known, then `THS` when the attitude estimator made
 /// it), concatenated; empty when the heading is unknown.
-#[cfg(test)]
-pub(crate) fn format_nmea(talker: Talker, report: &HeadingOutput) -> String {
+/// Test support: an independent check of a sentence (also for other crates' tests, feature `test-support`).
+#[cfg(any(test, feature = "test-support"))]
+pub mod testing {
+    use super::NMEA_MAX_SENTENCE_LEN;
+
+    /// Independent NMEA check: `$`, body, `*`, two upper-case hex digits equal to the XOR of
+    /// the body, `\r\n`, at most 82 characters; and the `nmea` crate accepts it.
+    pub fn check_sentence(s: &str) {
+        assert!(s.len() <= NMEA_MAX_SENTENCE_LEN, "too long: {s:?}");
+        let line = s.strip_suffix("\r\n").expect("ends in CRLF");
+        assert!(!line.contains(['\r', '\n']), "one line: {s:?}");
+        let body_hh = line.strip_prefix('$').expect("starts with $");
+        let (body, hh) = body_hh.rsplit_once('*').expect("has *");
+        assert_eq!(hh.len(), 2, "{s:?}");
+        assert!(
+            hh.bytes()
+                .all(|c| c.is_ascii_digit() || (b'A'..=b'F').contains(&c)),
+            "{s:?}"
+        );
+        let mut x = 0u8;
+        for b in body.bytes() {
+            assert!(
+                b.is_ascii() && !b.is_ascii_control() && b != b'$' && b != b'*',
+                "{s:?}"
+            );
+            x ^= b;
+        }
+        assert_eq!(u8::from_str_radix(hh, 16).expect("hex"), x, "{s:?}");
+        // The nmea crate parses HDT and checks the framing and checksum of HDG (which it does not decode).
+        match ::nmea::parse_str(line) {
+            Ok(_) | Err(::nmea::Error::Unsupported(_)) => {}
+            Err(e) => panic!("nmea crate rejects {s:?}: {e:?}"),
+        }
+    }
+}
+
+#[cfg(any(test, feature = "test-support"))]
+/// Every sentence of one sample (HDG, HDT, THS), without the optional PTNTHTM.
+pub fn format_nmea(talker: Talker, report: &HeadingOutput) -> String {
     format_nmea_with(talker, report, false)
 }
 
 /// [`format_nmea`], then `$PTNTHTM` when `ptnthtm` (`output.nmea_ptnthtm`) and it is known.
-pub(crate) fn format_nmea_with(talker: Talker, report: &HeadingOutput, ptnthtm: bool) -> String {
+pub fn format_nmea_with(talker: Talker, report: &HeadingOutput, ptnthtm: bool) -> String {
     let mut out = String::new();
     if let Some(hdg) = format_hdg(talker, report) {
         out.push_str(&hdg);
@@ -235,8 +272,8 @@ mod tests {
     use std::time::SystemTime;
 
     use super::*;
-    use crate::serve::heading::HeadingSource;
-    use crate::serve::tests::check_sentence;
+    use crate::output::nmea::testing::check_sentence;
+    use crate::output::HeadingSource;
 
     fn report(heading: Option<f64>, declination: Option<f64>) -> HeadingOutput {
         let mut r = HeadingOutput::new(12.5, SystemTime::UNIX_EPOCH, HeadingSource::Host);
@@ -365,7 +402,7 @@ mod tests {
         let (body, hh) = s.trim_end().split_once('*').unwrap_or_default();
         assert_eq!(body, "$PTNTHTM,120.1,N,-4.3,N,12.0,N,67.3,");
         assert_eq!(hh, format!("{:02X}", nmea_checksum(&body.as_bytes()[1..])));
-        r.health = crate::serve::CalibrationHealth::Degraded;
+        r.health = crate::output::CalibrationHealth::Degraded;
         assert!(format_ptnthtm(&r).is_some_and(|s| s.starts_with("$PTNTHTM,120.1,C,")));
         // Only with a true heading (the field gpsd takes as heading is true heading).
         let mut m = report(Some(10.0), None);

@@ -34,6 +34,25 @@ pub fn pipeline_settings(
     }
 }
 
+/// The installation layer's stop rule and gates from the `[calibration]` table: those of `--calibrate`, the
+/// target and the heading gate on the predicted residual deviation (`swing`, `--calibrate --vehicle`, health).
+pub fn installation_settings(
+    cfg: &compassd_config::CalibrationConfig,
+) -> compassd_model::install_pipeline::InstallationSettings {
+    use compassd_model::pipeline::{Gates, StopRule};
+    compassd_model::install_pipeline::InstallationSettings {
+        stop: StopRule {
+            target_heading_error_deg: cfg.target_heading_error_deg,
+            ..StopRule::default()
+        },
+        gates: Gates {
+            max_heading_error_deg: cfg.max_heading_error_deg,
+            max_residual_pct: cfg.max_residual_pct,
+        },
+        calibration: compassd_model::calibrate::CalibrationSettings::default(),
+    }
+}
+
 /// The temperature model's prior from the `[calibration]` table (the model's defaults for what it does not
 /// set: accelerometer sensitivity 0 ± 0.02 %/°C, magnetometer bias 0 ± 0.01 µT/°C beyond the sensitivity).
 pub fn temperature_settings(

@@ -5,6 +5,7 @@
 //! that the two agree, so a hand-edited file cannot silently mean two things.
 
 use compassd_model::calibrate::{Calibration, Corrector, RejectReason, TriadCalibration};
+use compassd_model::install::{DeviationCard, Held, Installation};
 use compassd_model::temperature::{
     Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
 };
@@ -975,6 +976,45 @@ impl CalibrationFile {
             (Some(a_inv), Some(c_inv)) => (turn * a_inv * r * c, b + c_inv * r.transpose() * h),
             // `load` refuses a singular installation; a file built in memory keeps the module layer.
             _ => (turn * r * c, b),
+        }
+    }
+}
+
+fn held_key(h: Held) -> &'static str {
+    match h {
+        Held::HeadingOffset => "heading_offset",
+        Held::VerticalSoftIron => "vertical_soft_iron",
+    }
+}
+
+impl InstallationSection {
+    /// The calibration file's `[installation]` section for an estimate and its card (also the service's automatic
+    /// re-estimation and `--calibrate --vehicle`).
+    pub fn from_estimate(inst: &Installation, card: &DeviationCard, method: &str) -> Self {
+        let a = inst.soft_iron;
+        Self {
+            method: method.to_owned(),
+            soft_iron: std::array::from_fn(|r| std::array::from_fn(|c| a[(r, c)])),
+            hard_iron_ut: inst.hard_iron_ut.into(),
+            held: inst
+                .held
+                .iter()
+                .map(|h| format!("{}: {h}", held_key(*h)))
+                .collect(),
+            reference_field_ut: inst.reference.field_ut,
+            reference_dip_deg: inst.reference.dip_deg,
+            poses: inst.poses,
+            max_tilt_deg: inst.max_tilt_deg,
+            field_rms_ut: inst.field_rms_ut.is_finite().then_some(inst.field_rms_ut),
+            chi2_reduced: inst.chi2_reduced.is_finite().then_some(inst.chi2_reduced),
+            deviation_before_deg: card.coefficients_before,
+            deviation_before_sigma_deg: card.coefficients_before_sigma,
+            residual_deviation_sigma_deg: card.after_sigma_deg.iter().fold(0.0, |m, v| m.max(*v)),
+            // Kept from the section this one replaces unless the caller sets them (`with_installation`).
+            mount: None,
+            heading_offset_deg: None,
+            heading_offset_sigma_deg: None,
+            heading_offset_source: None,
         }
     }
 }

@@ -1,0 +1,238 @@
+//! The installation layer's one pipeline: the stop rule and the gates an installation estimate must meet,
+//! the same for `compassd swing`, `--calibrate --vehicle` and the service's automatic re-estimation.
+//!
+//! It is [`crate::pipeline`]'s in the installation's terms:
+//! - **stop rule**: the predicted heading error is the largest 1σ of the residual deviation over the
+//!   headings ([`DeviationCard::after_sigma_deg`]), at most [`StopRule::target_heading_error_deg`];
+//! - **gates**: that same figure at most [`Gates::max_heading_error_deg`], the RMS of `|m| − F` at most
+//!   [`Gates::max_residual_pct`] of `F`, and the stops consistent with one installation: their χ² per degree
+//!   of freedom (`2·stops − parameters`, [`Installation::chi2_reduced`]) below the
+//!   [`CalibrationSettings::chi2_confidence`] quantile, the module pipeline's χ² test
+//!   ([`chi2_quantile`]). Stops that fail it disagree with any one vehicle: the field changes from place to
+//!   place (a disturbed place), not with the vehicle.
+
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use thiserror::Error;
+
+use crate::calibrate::{chi2_quantile, CalibrationSettings};
+use crate::install::{
+    deviation_card, fit_installation, DeviationCard, InstallError, Installation, LocalFieldRef,
+    VehiclePose,
+};
+use crate::mount::{mount_from_down, Mount, NAMED_MOUNTS};
+use crate::pipeline::{Gates, PipelineSettings, StopRule};
+
+/// The stop rule and the gates of the installation layer (taken from the module pipeline's settings).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InstallationSettings {
+    /// Stop when the predicted residual deviation (1σ, the largest over the headings) is at most
+    /// [`StopRule::target_heading_error_deg`].
+    pub stop: StopRule,
+    /// What an installation must meet to be written.
+    pub gates: Gates,
+    /// The χ² test's confidence ([`CalibrationSettings::chi2_z`]).
+    pub calibration: CalibrationSettings,
+}
+
+impl InstallationSettings {
+    /// The installation's stop rule and gates from those of `--calibrate`.
+    pub fn from_pipeline(p: &PipelineSettings) -> Self {
+        Self {
+            stop: p.stop,
+            gates: p.gates,
+            calibration: p.calibration,
+        }
+    }
+
+    /// The upper limit of χ² per degree of freedom for `dof` degrees of freedom.
+    pub fn chi2_limit_per_dof(&self, dof: usize) -> f64 {
+        let k = dof.max(1) as f64;
+        chi2_quantile(k, self.calibration.chi2_z()) / k
+    }
+}
+
+/// A gate an installation estimate failed.
+#[derive(Debug, Clone, Copy, PartialEq, Error)]
+pub enum InstallationGateFailure {
+    /// The stops disagree with any one installation (χ² above its quantile).
+    #[error(
+        "the {stops} stops disagree with any one installation (χ²/dof {chi2_reduced:.1}, limit {limit:.2}): \
+         the field changes from place to place (a disturbed place), not with the vehicle"
+    )]
+    Inconsistent {
+        /// Stops fitted.
+        stops: usize,
+        /// χ² per degree of freedom.
+        chi2_reduced: f64,
+        /// Its limit.
+        limit: f64,
+    },
+    /// The predicted residual deviation is above the gate.
+    #[error("the predicted residual deviation is {predicted_deg:.2}° (at most {limit_deg:.2}°): stop at more headings")]
+    HeadingError {
+        /// Largest 1σ over the headings, degrees.
+        predicted_deg: f64,
+        /// The gate, degrees.
+        limit_deg: f64,
+    },
+    /// The field residual is above the gate.
+    #[error(
+        "the field residual is {residual_pct:.2} % RMS (at most {limit_pct:.2} %): a magnet or a disturbed \
+         place during the drive?"
+    )]
+    Residual {
+        /// RMS of `|m| − F`, % of `F`.
+        residual_pct: f64,
+        /// The gate, %.
+        limit_pct: f64,
+    },
+}
+
+/// An installation estimate judged by the stop rule and the gates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InstallationOutcome {
+    /// The estimate.
+    pub installation: Installation,
+    /// Its deviation card.
+    pub card: DeviationCard,
+    /// The predicted heading error: the largest 1σ of the residual deviation, degrees.
+    pub predicted_deg: f64,
+    /// RMS of `|m| − F`, % of `F`.
+    pub residual_pct: f64,
+    /// The stop rule: `None` when the predicted residual deviation meets the target, else (predicted, target),
+    /// degrees.
+    pub short_of_target: Option<(f64, f64)>,
+    /// The gates it failed, the χ² test first (empty: it may be written).
+    pub failed_gates: Vec<InstallationGateFailure>,
+}
+
+impl InstallationOutcome {
+    /// Whether every gate passed.
+    pub fn passes(&self) -> bool {
+        self.failed_gates.is_empty()
+    }
+
+    /// Whether the stops are consistent with one installation (the χ² gate passed).
+    pub fn consistent(&self) -> bool {
+        !self
+            .failed_gates
+            .iter()
+            .any(|g| matches!(g, InstallationGateFailure::Inconsistent { .. }))
+    }
+
+    /// Whether the stop rule is met and every gate passed.
+    pub fn ready(&self) -> bool {
+        self.short_of_target.is_none() && self.passes()
+    }
+}
+
+/// The installation layer (eqs. of [`crate::install`]) from `stops`, judged by the stop rule and the gates of
+/// `settings`.
+///
+/// # Errors
+/// What [`fit_installation`] cannot determine: too few stops, headings that do not go round, a corrupt stop.
+pub fn calibrate_installation(
+    settings: &InstallationSettings,
+    stops: &[VehiclePose],
+    local: LocalFieldRef,
+) -> Result<InstallationOutcome, InstallError> {
+    let installation = fit_installation(stops, local)?;
+    Ok(judge_installation(settings, installation))
+}
+
+/// Judges an installation already estimated (by [`fit_installation`] or a known heading's hard-iron fit).
+pub fn judge_installation(
+    settings: &InstallationSettings,
+    installation: Installation,
+) -> InstallationOutcome {
+    let card = deviation_card(&installation);
+    let predicted_deg =
+        card.after_sigma_deg.iter().fold(
+            0.0,
+            |m: f64, v| if v.is_nan() { f64::NAN } else { m.max(*v) },
+        );
+    let residual_pct = 100.0 * installation.field_rms_ut / installation.reference.field_ut;
+    let dof = (2 * installation.poses)
+        .saturating_sub(installation.parameter_names.len())
+        .max(1);
+    let limit = settings.chi2_limit_per_dof(dof);
+    let mut failed = Vec::new();
+    // NaN fails every test.
+    if !(installation.chi2_reduced <= limit) {
+        failed.push(InstallationGateFailure::Inconsistent {
+            stops: installation.poses,
+            chi2_reduced: installation.chi2_reduced,
+            limit,
+        });
+    }
+    if !(predicted_deg <= settings.gates.max_heading_error_deg) {
+        failed.push(InstallationGateFailure::HeadingError {
+            predicted_deg,
+            limit_deg: settings.gates.max_heading_error_deg,
+        });
+    }
+    if !(residual_pct <= settings.gates.max_residual_pct) {
+        failed.push(InstallationGateFailure::Residual {
+            residual_pct,
+            limit_pct: settings.gates.max_residual_pct,
+        });
+    }
+    let target = settings.stop.target_heading_error_deg;
+    InstallationOutcome {
+        short_of_target: (!(predicted_deg <= target)).then_some((predicted_deg, target)),
+        installation,
+        card,
+        predicted_deg,
+        residual_pct,
+        failed_gates: failed,
+    }
+}
+
+/// The name of a rotation (module → vehicle): the ArduPilot name when it is one, else custom angles.
+fn mount_of(r: &Matrix3<f64>) -> Mount {
+    for &(name, ..) in &NAMED_MOUNTS {
+        if let Ok(m) = Mount::parse(name) {
+            if (m.vehicle_from_module() - r).norm() < 1e-6 {
+                return m;
+            }
+        }
+    }
+    let (roll, pitch, yaw) = Rotation3::from_matrix(r).euler_angles();
+    Mount::custom(roll.to_degrees(), pitch.to_degrees(), yaw.to_degrees()).unwrap_or_default()
+}
+
+/// Why a drive does not fit the declared mount.
+#[derive(Debug, Clone, Copy, PartialEq, Error)]
+#[error(
+    "the stops' down is {off_deg:.0}° from the vehicle's down with the mount {declared}: the module is not mounted \
+     as declared; give --mount {fits} (its heading about the vertical cannot be told from the stops: check the \
+     module's x arrow points forward)"
+)]
+pub struct MountMismatch {
+    /// The angle between the stops' mean down and the vehicle's, degrees.
+    pub off_deg: f64,
+    /// The mount declared.
+    pub declared: Mount,
+    /// The standard mount that fits.
+    pub fits: Mount,
+}
+
+/// The stops of a vehicle are level on average: their mean down in the mounted frame must be the vehicle's
+/// `z`. When it is not (by more than road slopes explain), say which mount fits.
+pub fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMismatch> {
+    let mean = stops.iter().map(|p| p.down).sum::<Vector3<f64>>();
+    let Some((fit, _left)) = mount_from_down(&mean, 20.0) else {
+        return Ok(());
+    };
+    let off_deg = mean
+        .try_normalize(1e-12)
+        .map_or(f64::NAN, |d| d.z.clamp(-1.0, 1.0).acos().to_degrees());
+    Err(MountMismatch {
+        off_deg,
+        declared: *declared,
+        fits: mount_of(&(fit.vehicle_from_module() * declared.vehicle_from_module())),
+    })
+}
+
+#[cfg(test)]
+mod tests;

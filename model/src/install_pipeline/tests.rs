@@ -1,0 +1,175 @@
+#![allow(clippy::unwrap_used)]
+
+use nalgebra::{Matrix3, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use super::*;
+use crate::frame::{body_from_ned, field_ned};
+
+const SIGMA_UT: f64 = 0.05;
+
+fn reference() -> LocalFieldRef {
+    LocalFieldRef {
+        field_ut: 50.0,
+        dip_deg: 60.0,
+    }
+}
+
+/// `n` stops round the circle on ±`tilt_deg` slopes through a known installation, with seeded noise of
+/// `SIGMA_UT` per axis; `disturb(k)` adds a field of the place at stop `k`.
+fn stops(
+    seed: u64,
+    n: usize,
+    tilt_deg: f64,
+    disturb: impl Fn(usize) -> Vector3<f64>,
+) -> Vec<VehiclePose> {
+    let a = Matrix3::new(1.03, 0.01, 0.02, 0.01, 0.98, -0.015, 0.012, -0.008, 1.01);
+    let h = Vector3::new(8.0, -5.0, 12.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let noise = Normal::new(0.0, SIGMA_UT).unwrap();
+    (0..n)
+        .map(|k| {
+            let heading = k as f64 * 360.0 / n as f64 + 3.0;
+            let c = body_from_ned(
+                heading,
+                tilt_deg * (k as f64 * 1.7).sin(),
+                tilt_deg * (k as f64 * 2.3).cos(),
+            );
+            let r = reference();
+            let f = c * (field_ned(r.field_ut, r.dip_deg) + disturb(k));
+            let e = Vector3::from_fn(|_, _| noise.sample(&mut rng));
+            VehiclePose {
+                t_start_s: k as f64,
+                down: c * Vector3::z(),
+                field_ut: a * f + h + e,
+                field_sigma_ut: SIGMA_UT,
+                down_sigma_rad: 1e-4,
+            }
+        })
+        .collect()
+}
+
+fn settings() -> InstallationSettings {
+    InstallationSettings::from_pipeline(&PipelineSettings::new(CalibrationSettings::default()))
+}
+
+#[test]
+fn the_chi2_limit_is_the_tabulated_quantile() {
+    // χ²(0.999) per dof: 20 dof 45.315, 50 dof 86.661 (tables); Wilson-Hilferty within 1 %.
+    for (dof, table) in [(20, 45.315), (50, 86.661)] {
+        let got = settings().chi2_limit_per_dof(dof) * dof as f64;
+        assert!((got / table - 1.0).abs() < 0.01, "{dof}: {got} vs {table}");
+    }
+}
+
+#[test]
+fn a_clean_swing_meets_the_stop_rule_and_every_gate() {
+    for seed in 0..5 {
+        let o = calibrate_installation(
+            &settings(),
+            &stops(seed, 24, 4.0, |_| Vector3::zeros()),
+            reference(),
+        )
+        .unwrap();
+        assert!(
+            o.ready(),
+            "seed {seed}: {:?} {:?}",
+            o.short_of_target,
+            o.failed_gates
+        );
+        assert!(
+            (o.installation.hard_iron_ut - Vector3::new(8.0, -5.0, 12.0)).norm() < 0.3,
+            "{seed}"
+        );
+        assert!(
+            o.predicted_deg > 0.0 && o.predicted_deg < 0.2,
+            "{}",
+            o.predicted_deg
+        );
+        assert!(o.residual_pct < 0.5, "{}", o.residual_pct);
+    }
+}
+
+#[test]
+fn a_disturbed_place_fails_the_chi2_gate_first() {
+    // A third of the stops next to a steel hall: 2 µT more field there.
+    let o = calibrate_installation(
+        &settings(),
+        &stops(3, 24, 4.0, |k| {
+            if k % 3 == 0 {
+                Vector3::new(2.0, -1.0, 1.0)
+            } else {
+                Vector3::zeros()
+            }
+        }),
+        reference(),
+    )
+    .unwrap();
+    assert!(!o.consistent());
+    assert!(
+        matches!(
+            o.failed_gates[0],
+            InstallationGateFailure::Inconsistent { stops: 24, .. }
+        ),
+        "{:?}",
+        o.failed_gates
+    );
+    assert!(o.failed_gates[0].to_string().contains("disturbed place"));
+}
+
+#[test]
+fn the_gates_and_the_target_are_the_pipelines() {
+    let s = stops(1, 24, 4.0, |_| Vector3::zeros());
+    let mut tight = settings();
+    tight.gates.max_heading_error_deg = 1e-4;
+    tight.gates.max_residual_pct = 1e-6;
+    tight.stop.target_heading_error_deg = 1e-4;
+    let o = calibrate_installation(&tight, &s, reference()).unwrap();
+    assert!(o.consistent());
+    assert!(
+        matches!(
+            o.failed_gates[..],
+            [
+                InstallationGateFailure::HeadingError { .. },
+                InstallationGateFailure::Residual { .. }
+            ]
+        ),
+        "{:?}",
+        o.failed_gates
+    );
+    assert_eq!(o.short_of_target, Some((o.predicted_deg, 1e-4)));
+    assert!(!o.ready());
+}
+
+#[test]
+fn a_nan_figure_fails_every_test() {
+    let mut inst = fit_installation(&stops(2, 24, 4.0, |_| Vector3::zeros()), reference()).unwrap();
+    inst.chi2_reduced = f64::NAN;
+    inst.field_rms_ut = f64::NAN;
+    let o = judge_installation(&settings(), inst);
+    assert!(
+        matches!(
+            o.failed_gates[..],
+            [
+                InstallationGateFailure::Inconsistent { .. },
+                InstallationGateFailure::Residual { .. }
+            ]
+        ),
+        "{:?}",
+        o.failed_gates
+    );
+}
+
+#[test]
+fn too_few_headings_is_what_the_fit_cannot_determine() {
+    let half: Vec<VehiclePose> = stops(4, 24, 4.0, |_| Vector3::zeros())
+        .into_iter()
+        .take(12)
+        .collect();
+    assert!(matches!(
+        calibrate_installation(&settings(), &half, reference()),
+        Err(InstallError::TooFewHeadings { .. })
+    ));
+}
