@@ -237,6 +237,25 @@ pub struct InstallationSection {
 }
 
 impl InstallationSection {
+    /// The result and the deviation card as JSON (`swing --json`, `deviation.json` of `--calibrate --vehicle`).
+    pub fn card_json(&self, calibration_id: &str, card: &DeviationCard) -> serde_json::Value {
+        serde_json::json!({
+            "calibration_id": calibration_id,
+            "installation": self,
+            "deviation_card": {
+                "compass_heading_deg": card.compass_heading_deg,
+                "before_deg": card.before_deg,
+                "after_deg": card.after_deg,
+                "after_sigma_deg": card.after_sigma_deg,
+                "coefficients_before_deg": card.coefficients_before,
+                "coefficients_before_sigma_deg": card.coefficients_before_sigma,
+                "coefficients_after_deg": card.coefficients_after,
+                "coefficients_after_sigma_deg": card.coefficients_after_sigma,
+                "a_observed": card.a_observed,
+            },
+        })
+    }
+
     /// The mount (`None` when the section has none). A section that does not parse is refused by `load`.
     pub fn mount(&self) -> compassd_model::mount::Mount {
         self.mount

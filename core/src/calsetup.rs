@@ -18,19 +18,28 @@ pub fn pipeline_settings(
     refs: &References,
     cfg: &compassd_config::CalibrationConfig,
 ) -> compassd_model::pipeline::PipelineSettings {
-    use compassd_model::pipeline::{Gates, PipelineSettings, StopRule};
-    PipelineSettings {
-        stop: StopRule {
-            target_heading_error_deg: cfg.target_heading_error_deg,
-            min_poses: usize::try_from(cfg.min_poses).unwrap_or(usize::MAX),
-            ..StopRule::default()
-        },
-        gates: Gates {
-            max_heading_error_deg: cfg.max_heading_error_deg,
-            max_residual_pct: cfg.max_residual_pct,
-        },
+    compassd_model::pipeline::PipelineSettings {
+        stop: stop_rule(cfg),
+        gates: gates(cfg),
         temperature: temperature_settings(cfg),
-        ..PipelineSettings::new(refs.settings)
+        ..compassd_model::pipeline::PipelineSettings::new(refs.settings)
+    }
+}
+
+/// The stop rule of the `[calibration]` table (both layers: the installation's target is the same figure).
+fn stop_rule(cfg: &compassd_config::CalibrationConfig) -> compassd_model::pipeline::StopRule {
+    compassd_model::pipeline::StopRule {
+        target_heading_error_deg: cfg.target_heading_error_deg,
+        min_poses: usize::try_from(cfg.min_poses).unwrap_or(usize::MAX),
+        ..compassd_model::pipeline::StopRule::default()
+    }
+}
+
+/// The gates of the `[calibration]` table (both layers).
+fn gates(cfg: &compassd_config::CalibrationConfig) -> compassd_model::pipeline::Gates {
+    compassd_model::pipeline::Gates {
+        max_heading_error_deg: cfg.max_heading_error_deg,
+        max_residual_pct: cfg.max_residual_pct,
     }
 }
 
@@ -39,16 +48,10 @@ pub fn pipeline_settings(
 pub fn installation_settings(
     cfg: &compassd_config::CalibrationConfig,
 ) -> compassd_model::install_pipeline::InstallationSettings {
-    use compassd_model::pipeline::{Gates, StopRule};
+    // What the service's health uses too: `InstallationSettings::from_pipeline` of `pipeline_settings`.
     compassd_model::install_pipeline::InstallationSettings {
-        stop: StopRule {
-            target_heading_error_deg: cfg.target_heading_error_deg,
-            ..StopRule::default()
-        },
-        gates: Gates {
-            max_heading_error_deg: cfg.max_heading_error_deg,
-            max_residual_pct: cfg.max_residual_pct,
-        },
+        stop: stop_rule(cfg),
+        gates: gates(cfg),
         calibration: compassd_model::calibrate::CalibrationSettings::default(),
     }
 }

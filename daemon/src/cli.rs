@@ -925,7 +925,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
 }
 
 /// The `compassd` program: logging, the command line, the command, and the exit code
-/// [`crate::exit::code_for`] assigns to its error. Nothing here fails because stdout or stderr is closed:
+/// [`crate::exit_code::code_for`] assigns to its error. Nothing here fails because stdout or stderr is closed:
 /// a reader that went away (`compassd calibrate … | head -1`) ends the command with exit 0, as `head` asked.
 pub fn main() -> std::process::ExitCode {
     use std::io::Write as _;
@@ -956,7 +956,7 @@ pub fn main() -> std::process::ExitCode {
         Ok(Err(e)) if is_closed_pipe_error(&e) => ExitCode::SUCCESS,
         Ok(Err(e)) => {
             let _ = writeln!(std::io::stderr(), "error: {e:#}");
-            ExitCode::from(crate::exit::code_for(&e))
+            ExitCode::from(crate::exit_code::code_for(&e))
         }
         Err(payload) if is_closed_pipe_panic(payload.as_ref()) => ExitCode::SUCCESS,
         Err(payload) => std::panic::resume_unwind(payload),

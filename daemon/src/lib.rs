@@ -14,6 +14,7 @@
 pub mod cli;
 mod cmd;
 pub mod exit;
+pub mod exit_code;
 pub mod gnss_velocity;
 pub mod gpsd;
 pub mod live;

@@ -23,7 +23,7 @@ use compassd_core::calfile::{CalibrationFile, ImageError};
 use compassd_core::calsetup::{installation_settings, write_atomic, SetupError};
 use compassd_core::stream::{detector_sample, DeviceClock, RawRecorder};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
-use compassd_host::writeback::{write_image, Verified, WriteError};
+use compassd_host::writeback::{write_image_v2, Verified, WriteError};
 use compassd_model::install_pipeline::{
     calibrate_installation, InstallationGateFailure, InstallationOutcome, InstallationSettings,
     MountMismatch,
@@ -235,7 +235,7 @@ pub async fn calibrate_vehicle_live(
     if opts.module.installation.is_some() {
         tracing::info!("the module file's installation layer is replaced by this drive's");
     }
-    let corrector = crate::cmd::swing::mounted(&opts.module.bench_corrector(), &opts.mount);
+    let corrector = opts.mount.mounted_corrector(&opts.module.bench_corrector());
     // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
     let mut detector = PoseDetector::new(DetectorSettings {
         min_separation_deg: 2.0,
@@ -367,7 +367,7 @@ pub async fn calibrate_vehicle_live(
         why: e.to_string(),
     })?;
     write_atomic(&out_path, text.as_bytes())?;
-    let json = crate::cmd::swing::card_json(&file.id, &section, &card);
+    let json = section.card_json(&file.id, &card);
     let json = serde_json::to_string_pretty(&json).map_err(|e| VehicleError::Serialize {
         what: "deviation card",
         why: e.to_string(),
@@ -385,8 +385,10 @@ pub async fn calibrate_vehicle_live(
         device,
     };
     if !opts.dry_run {
-        let image = outcome.file.device_image()?;
-        match write_image(link, &image).await {
+        // The module layer's temperature coefficients go with it to a schema-2 module (docs/protocol.md 5.6),
+        // as `--calibrate` and the service write them: a v1 image would leave factory temperature slots.
+        let image = outcome.file.device_image_v2()?;
+        match write_image_v2(link, &image).await {
             Ok(w) => outcome.write = Some(w),
             Err(e) => {
                 return Err(VehicleError::Write {

@@ -19,7 +19,7 @@ use thiserror::Error;
 
 use crate::align::{fit_dip_alignment, DipAlignment, DirectionPair};
 use crate::frame::{body_from_ned, field_ned};
-use crate::heading::{attitude, heading_difference_deg, Attitude};
+use crate::heading::{attitude, heading_difference_deg};
 use crate::pose::{Orientation, Pose};
 use crate::robust::{consensus_dip, consensus_scalar};
 use crate::scalar::{
@@ -27,6 +27,11 @@ use crate::scalar::{
     MIN_POSES,
 };
 use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
+
+// The corrector and the temperature model are leaf types of their own modules so that this module and
+// `temperature` (which calibrates with this one) do not depend on each other.
+pub use crate::corrector::Corrector;
+use crate::temperature_model::TemperatureModel;
 
 /// Poses needed for a full calibration: the scalar fit's minimum plus room for a held-out check.
 pub const MIN_CALIBRATION_POSES: usize = MIN_POSES + 2;
@@ -387,7 +392,7 @@ pub struct Calibration {
     pub settings: CalibrationSettings,
     /// The temperature model (the scalar parameters above hold at its reference temperature); `None` when the
     /// poses had no temperature or the model was off ([`crate::temperature::calibrate_with_temperature`]).
-    pub temperature: Option<crate::temperature::TemperatureModel>,
+    pub temperature: Option<TemperatureModel>,
 }
 
 impl Calibration {
@@ -417,36 +422,6 @@ impl Calibration {
     /// Whether field magnitudes are relative (no `Q₂` was known).
     pub fn is_relative(&self) -> bool {
         matches!(self.settings.field, FieldReference::Relative)
-    }
-}
-
-/// The matrix-and-bias form of a calibration: `a = C_a·(y_a − b_a)` in m/s², `m = C_m·(y_m − b_m)` in body axes.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Corrector {
-    /// `C_a`, m/s² per count.
-    pub accel_matrix: Matrix3<f64>,
-    /// `b_a`, counts.
-    pub accel_bias: Vector3<f64>,
-    /// `C_m` (alignment included), field unit per count.
-    pub mag_matrix: Matrix3<f64>,
-    /// `b_m`, counts.
-    pub mag_bias: Vector3<f64>,
-}
-
-impl Corrector {
-    /// Corrected specific force, m/s², body axes.
-    pub fn accel(&self, y: &Vector3<f64>) -> Vector3<f64> {
-        self.accel_matrix * (y - self.accel_bias)
-    }
-
-    /// Corrected field, body axes.
-    pub fn mag(&self, y: &Vector3<f64>) -> Vector3<f64> {
-        self.mag_matrix * (y - self.mag_bias)
-    }
-
-    /// Heading, roll, pitch, dip and field from raw readings.
-    pub fn attitude(&self, accel: &Vector3<f64>, mag: &Vector3<f64>) -> Option<Attitude> {
-        attitude(&self.accel(accel), &self.mag(mag))
     }
 }
 

@@ -15,6 +15,7 @@
 pub mod align;
 pub mod attitude;
 pub mod calibrate;
+pub mod corrector;
 #[cfg(feature = "truth")]
 pub mod evaluate;
 pub mod frame;
@@ -32,6 +33,7 @@ pub mod scalar;
 pub mod setreset;
 pub mod temperature;
 pub mod temperature_error;
+pub mod temperature_model;
 pub mod temperature_refine;
 pub mod triad;
 #[cfg(feature = "truth")]

@@ -331,11 +331,11 @@ impl DeviceInfo {
         // Schema 2 (docs/protocol.md 5.6) is schema 1 with the temperature slots appended.
         let expected = match self.param_schema_version {
             PARAM_SCHEMA_VERSION => PARAM_COUNT,
-            crate::params_v2::PARAM_SCHEMA_VERSION_V2 => crate::params_v2::PARAM_COUNT_V2,
+            crate::params::PARAM_SCHEMA_VERSION_V2 => crate::params::PARAM_COUNT_V2,
             _ => {
                 return Err(Incompatibility::Schema {
                     device: self.param_schema_version,
-                    host: crate::params_v2::PARAM_SCHEMA_VERSION_V2,
+                    host: crate::params::PARAM_SCHEMA_VERSION_V2,
                 })
             }
         };

@@ -25,6 +25,15 @@ pub const PARAM_SCHEMA_VERSION: u16 = 1;
 /// Number of parameters in schema v1; ids are `0..PARAM_COUNT`.
 pub const PARAM_COUNT: usize = 26;
 
+/// Version number of schema v2 (docs/protocol.md 5.6), as DEVICE_INFO reports it.
+pub const PARAM_SCHEMA_VERSION_V2: u16 = 2;
+
+/// Temperature slots schema v2 adds after v1's.
+pub const TEMPERATURE_SLOTS: usize = 13;
+
+/// Number of parameters in schema v2; ids are `0..PARAM_COUNT_V2`.
+pub const PARAM_COUNT_V2: usize = PARAM_COUNT + TEMPERATURE_SLOTS;
+
 /// Bytes in a serialised parameter image: one 4-byte LE slot per id.
 pub const PARAM_IMAGE_LEN: usize = PARAM_COUNT * 4;
 

@@ -18,14 +18,9 @@ use crate::code::ErrorCode;
 use crate::message::Sample;
 use crate::params::{crc32c, ParamId, ParamImage, PARAM_COUNT, PARAM_IMAGE_LEN};
 
-/// Version number of this schema, as DEVICE_INFO reports it.
-pub const PARAM_SCHEMA_VERSION_V2: u16 = 2;
-
-/// Temperature slots schema v2 adds after v1's.
-pub const TEMPERATURE_SLOTS: usize = 13;
-
-/// Number of parameters in schema v2; ids are `0..PARAM_COUNT_V2`.
-pub const PARAM_COUNT_V2: usize = PARAM_COUNT + TEMPERATURE_SLOTS;
+// The schema's numbers live with schema 1's (`params`), which DEVICE_INFO's compatibility check reads
+// without depending on this module.
+pub use crate::params::{PARAM_COUNT_V2, PARAM_SCHEMA_VERSION_V2, TEMPERATURE_SLOTS};
 
 /// Bytes in a serialised v2 image.
 pub const PARAM_IMAGE_LEN_V2: usize = PARAM_COUNT_V2 * 4;

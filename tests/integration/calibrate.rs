@@ -241,7 +241,7 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
     );
     assert!(!output.exists(), "nothing may be written");
     assert_eq!(
-        compassd::exit::code_for(&err),
+        compassd::exit_code::code_for(&err),
         compassd::exit::DATAERR,
         "{text}"
     );

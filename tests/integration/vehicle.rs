@@ -267,5 +267,5 @@ fn calibrate_vehicle_without_a_module_calibration_says_what_to_give() {
     .unwrap_err();
     let text = format!("{err:#}");
     assert!(text.contains("--calibration FILE"), "{text}");
-    assert_eq!(compassd::exit::code_for(&err), compassd::exit::USAGE);
+    assert_eq!(compassd::exit_code::code_for(&err), compassd::exit::USAGE);
 }

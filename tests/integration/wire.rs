@@ -102,7 +102,7 @@ fn flash_crc(flash: &Path) -> u32 {
 }
 
 fn exit_code(e: WriteError) -> u8 {
-    compassd::exit::code_for(&anyhow::Error::new(e))
+    compassd::exit_code::code_for(&anyhow::Error::new(e))
 }
 
 /// Issue 11 case 1: every COMMIT_DONE lost. The module committed; compassd finds out and says so.
@@ -426,7 +426,7 @@ fn record_refuses_an_incompatible_module() {
         assert!(text.contains(said), "{said}: {text}");
         assert!(text.contains("upgrade compassd"), "{text}");
         assert_eq!(
-            compassd::exit::code_for(&e),
+            compassd::exit_code::code_for(&e),
             compassd::exit::UNAVAILABLE,
             "{text}"
         );
@@ -526,7 +526,7 @@ fn a_failed_write_says_its_verdict_once() {
         "{text}"
     );
     assert_eq!(
-        compassd::exit::code_for(&e),
+        compassd::exit_code::code_for(&e),
         compassd::exit::PREVIOUS_IN_FORCE
     );
 }

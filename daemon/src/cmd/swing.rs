@@ -243,7 +243,7 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
     let section = out.installation.clone().unwrap_or(section);
     write_atomic(&a.output, out.to_toml()?.as_bytes())?;
     if a.json {
-        let json = card_json(&out.id, &section, card);
+        let json = section.card_json(&out.id, card);
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
         print!("{}", summary(inst, card, method));
@@ -269,29 +269,6 @@ pub(crate) fn mounting_summary(section: &InstallationSection) -> String {
         section.mount(),
         section.heading_offset_text()
     )
-}
-
-/// The result and the deviation card as JSON (`swing --json`, `deviation.json` of `--calibrate --vehicle`).
-pub(crate) fn card_json(
-    calibration_id: &str,
-    section: &InstallationSection,
-    card: &DeviationCard,
-) -> serde_json::Value {
-    serde_json::json!({
-        "calibration_id": calibration_id,
-        "installation": section,
-        "deviation_card": {
-            "compass_heading_deg": card.compass_heading_deg,
-            "before_deg": card.before_deg,
-            "after_deg": card.after_deg,
-            "after_sigma_deg": card.after_sigma_deg,
-            "coefficients_before_deg": card.coefficients_before,
-            "coefficients_before_sigma_deg": card.coefficients_before_sigma,
-            "coefficients_after_deg": card.coefficients_after,
-            "coefficients_after_sigma_deg": card.coefficients_after_sigma,
-            "a_observed": card.a_observed,
-        },
-    })
 }
 
 /// The human-readable result: the layer, what was held, and the deviation card.

@@ -25,7 +25,9 @@ fn stops(
     tilt_deg: f64,
     disturb: impl Fn(usize) -> Vector3<f64>,
 ) -> Vec<VehiclePose> {
-    let a = Matrix3::new(1.03, 0.01, 0.02, 0.01, 0.98, -0.015, 0.012, -0.008, 1.01);
+    // Soft iron the stops can observe: a symmetric horizontal part (no rotation, which is the heading offset
+    // A, and no vertical column, which level stops hold).
+    let a = Matrix3::new(1.03, 0.01, 0.0, 0.01, 0.98, 0.0, 0.0, 0.0, 1.0);
     let h = Vector3::new(8.0, -5.0, 12.0);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let noise = Normal::new(0.0, SIGMA_UT).unwrap();
@@ -81,7 +83,9 @@ fn a_clean_swing_meets_the_stop_rule_and_every_gate() {
         );
         assert!(
             (o.installation.hard_iron_ut - Vector3::new(8.0, -5.0, 12.0)).norm() < 0.3,
-            "{seed}"
+            "{seed}: {:?} held {:?}",
+            o.installation.hard_iron_ut,
+            o.installation.held
         );
         assert!(
             o.predicted_deg > 0.0 && o.predicted_deg < 0.2,
