@@ -30,7 +30,7 @@ pub use error::{ConfigError, ErrorKind, Location};
 pub use schema::{
     CalibrationConfig, Config, DeviceConfig, HealthConfig, HealthMode, HidId, HidIdParseError,
     InstallationConfig, LocationConfig, LocationSource, LogFormat, MqttUrl, OutputConfig,
-    ServiceConfig, TelemetryConfig, Transport, DEFAULT_CONTROL_SOCKET, DEFAULT_GPSD,
+    ServiceConfig, TelemetryConfig, Transport, VehicleKind, DEFAULT_CONTROL_SOCKET, DEFAULT_GPSD,
     DEFAULT_NMEA_TCP, DEFAULT_PORT,
 };
 

@@ -55,6 +55,7 @@ macro_rules! section {
 impl AsNumber for Option<HidId> {}
 impl AsNumber for HealthMode {}
 impl AsNumber for LocationSource {}
+impl AsNumber for VehicleKind {}
 impl AsNumber for SocketAddr {}
 impl AsNumber for LogFormat {}
 impl AsNumber for [f64; 2] {}
@@ -104,7 +105,23 @@ section! {
         /// "roll=DEG,pitch=DEG,yaw=DEG". The default of `compassd --calibrate --vehicle --mount`; the
         /// calibration file then carries it (the daemon checks the name when it uses it).
         mount: String = "None".to_owned(), Rule::Text("an ArduPilot AHRS_ORIENTATION name such as \"Yaw90\" or \"roll=0,pitch=0,yaw=3.5\"");
+        /// What carries the module: "land" (a car, a truck: driving straight, the GNSS course is the heading,
+        /// so with location.source = "gpsd" the service learns the heading offset A from it and writes a
+        /// change through the gates and the verified write when health.mode = "auto") or "boat" (leeway and
+        /// current: course is not heading, A is never learnt from it).
+        vehicle: VehicleKind = VehicleKind::Land, Rule::Text("one of \"land\", \"boat\"");
     }
+}
+
+/// What carries the module, for what the GNSS course may teach.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VehicleKind {
+    /// A road vehicle: its course while driving straight is its heading.
+    #[default]
+    Land,
+    /// A boat: leeway and current make course differ from heading.
+    Boat,
 }
 
 section! {

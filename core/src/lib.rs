@@ -16,6 +16,7 @@ pub mod calfile;
 pub mod calsetup;
 pub mod csvio;
 pub mod gnss_csv;
+pub mod heading_offset_learning;
 pub mod health;
 pub mod offline;
 pub mod output;

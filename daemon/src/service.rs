@@ -19,7 +19,10 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
-use compassd_config::{Config, HealthMode};
+use compassd_config::{Config, HealthMode, VehicleKind};
+use compassd_core::heading_offset_learning::{
+    HeadingOffsetLearner, HeadingOffsetLearning, HeadingOffsetProposal,
+};
 use compassd_model::attitude::{
     AttitudeEstimate, AttitudeEstimator, AttitudeQuality, AttitudeSample, AttitudeSettings,
 };
@@ -963,15 +966,24 @@ impl Session<'_> {
         // moves it makes the heading; at rest the module's own HEADING is served as before. Not on a module
         // turned by hand, where its road-vehicle model does not hold.
         let gpsd = self.config.location.source == compassd_config::LocationSource::Gpsd;
+        let land = self.config.installation.vehicle == VehicleKind::Land;
+        // The road model does not hold in a seaway (README: worse than the plain tilt compensation there).
         let vehicle = self.config.output.attitude_estimator
+            && land
             && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
         let mut estimator = cal
             .as_ref()
             .filter(|_| vehicle)
             .and_then(|c| self.new_estimator(c));
+        // On land, a swung calibration's heading offset A is learnt from gpsd's course while driving straight.
+        let mut learner = file
+            .as_ref()
+            .filter(|_| gpsd && land)
+            .and_then(|f| f.installation.as_ref())
+            .map(|i| self.new_learner(i.heading_offset_deg.unwrap_or(0.0)));
         let velocity_stop = self.shutdown.child_token();
         let _velocity_guard = velocity_stop.clone().drop_guard();
-        let mut velocity = (gpsd && estimator.is_some()).then(|| {
+        let mut velocity = (gpsd && (estimator.is_some() || learner.is_some())).then(|| {
             crate::gnss_velocity::follow_velocity(self.config.location.gpsd, velocity_stop)
         });
         let mut clock_map = crate::gnss_velocity::ClockMap::default();
@@ -994,8 +1006,56 @@ impl Session<'_> {
                 } => {
                     match changed {
                         Ok(Some(fix)) => {
-                            if let (Some(e), Some(f)) = (estimator.as_mut(), clock_map.to_device(&fix)) {
+                            let Some(f) = clock_map.to_device(&fix) else { continue };
+                            if let Some(e) = estimator.as_mut() {
                                 e.push_fix(f);
+                            }
+                            let proposal = match (learner.as_mut(), self.declination_now()) {
+                                (Some(l), Some(d)) => l.plan(f.t_s, d),
+                                _ => None,
+                            };
+                            if let (Some(p), Some(l), Some(old)) = (proposal, learner.as_mut(), file.as_ref()) {
+                                if self.config.health.mode != HealthMode::Auto {
+                                    l.write_failed(f.t_s);
+                                    tracing::warn!(
+                                        heading_offset_deg = p.offset_deg, sigma_deg = p.sigma_deg,
+                                        change_deg = p.change_deg, stretches = p.estimate.stretches,
+                                        "the GNSS course shows the heading offset A changed; with health.mode = \"auto\" it \
+                                         would be written (or: compassd swing --heading-offset-deg)"
+                                    );
+                                    continue;
+                                }
+                                let Some(new_file) = with_heading_offset(old, &p) else { continue };
+                                match self.write_verified(link, &new_file, info.param_schema_version).await {
+                                    Some(mut new) => {
+                                        tracing::info!(
+                                            id = %new_file.id, heading_offset_deg = p.offset_deg,
+                                            sigma_deg = p.sigma_deg, change_deg = p.change_deg,
+                                            straight_fixes = p.estimate.fixes, stretches = p.estimate.stretches,
+                                            "heading offset A learnt from the GNSS course while driving straight, \
+                                             written and verified"
+                                        );
+                                        if let Some(c) = cal.as_ref() {
+                                            new.predicted_heading_error_deg = c.predicted_heading_error_deg;
+                                            new.field_ut = c.field_ut;
+                                            new.dip_deg = c.dip_deg;
+                                        }
+                                        l.written(f.t_s, p.offset_deg);
+                                        self.board.update(|s| {
+                                            if let Some(b) = s.calibration.as_mut() {
+                                                b.id.clone_from(&new.id);
+                                            }
+                                        });
+                                        if estimator.is_some() {
+                                            estimator = self.new_estimator(&new);
+                                        }
+                                        health.written(f.t_s, Layer::Installation, &new_file.id);
+                                        cal = Some(new);
+                                        file = Some(new_file);
+                                        self.health_status(cal.as_ref(), &health);
+                                    }
+                                    None => l.write_failed(f.t_s),
+                                }
                             }
                         }
                         Ok(None) => {}
@@ -1073,6 +1133,15 @@ impl Session<'_> {
                                 field: m,
                             })
                             .ok();
+                    }
+                    if let (Some(l), Some(c)) = (learner.as_mut(), cal.as_ref()) {
+                        let served = last_estimate.map(|e| e.heading_deg).or_else(|| {
+                            c.attitude_at(&sample.accel, &sample.mag, sample.temperature_c)
+                                .map(|(at, _)| at.heading_deg)
+                        });
+                        if let Some(h) = served {
+                            l.push_heading(t, h);
+                        }
                     }
                     let was = health.state;
                     let pushed = health.push(sample, cal.as_ref());
@@ -1301,52 +1370,89 @@ impl Session<'_> {
         module_schema: u16,
     ) -> Option<ActiveCalibration> {
         let file = &candidate.file;
+        let mut c = self.write_verified(link, file, module_schema).await?;
+        tracing::info!(
+            id = %file.id,
+            layer = candidate.layer.as_str(),
+            poses = candidate.poses,
+            first_pose_t_s = candidate.first_pose_t_s,
+            last_pose_t_s = candidate.last_pose_t_s,
+            predicted_heading_error_deg = candidate.predicted_heading_error_deg,
+            held_out_field_rms_pct = candidate.after.field_rms_pct,
+            held_out_dip_rms_deg = candidate.after.dip_rms_deg,
+            previous_field_rms_pct = candidate.before.field_rms_pct,
+            previous_dip_rms_deg = candidate.before.dip_rms_deg,
+            "automatic recalibration written and verified, {}",
+            if candidate.layer == Layer::Temperature {
+                "from the poses kept over temperature"
+            } else {
+                "from the poses after the change only"
+            }
+        );
+        c.predicted_heading_error_deg = Some(candidate.predicted_heading_error_deg);
+        c.field_ut = Some(candidate.field_ut);
+        c.dip_deg = Some(candidate.dip_deg);
+        Some(c)
+    }
+
+    /// Writes an automatic change (a recalibration, a learnt heading offset) back with the verified procedure
+    /// of `--calibrate` and records it in the state directory: the calibration in force after it, or `None`
+    /// when the write did not put it in force (said in the log).
+    async fn write_verified(
+        &self,
+        link: &mut DeviceLink,
+        file: &CalibrationFile,
+        module_schema: u16,
+    ) -> Option<ActiveCalibration> {
         // A schema-2 module takes the temperature coefficients too (docs/protocol.md 5.6); a schema-1 module
         // the calibration at its reference temperature, and the host applies the model.
         let image = match file.device_image_v2() {
             Ok(i) => i,
             Err(e) => {
-                tracing::warn!(error = %e, "automatic recalibration cannot become a device image; nothing written");
+                tracing::warn!(error = %e, "automatic change cannot become a device image; nothing written");
                 return None;
             }
         };
         match write_image_v2(link, &image).await {
             Ok(w) => {
-                tracing::info!(
-                    id = %file.id,
-                    stored_crc = w.stored_crc,
-                    layer = candidate.layer.as_str(),
-                    poses = candidate.poses,
-                    first_pose_t_s = candidate.first_pose_t_s,
-                    last_pose_t_s = candidate.last_pose_t_s,
-                    predicted_heading_error_deg = candidate.predicted_heading_error_deg,
-                    held_out_field_rms_pct = candidate.after.field_rms_pct,
-                    held_out_dip_rms_deg = candidate.after.dip_rms_deg,
-                    previous_field_rms_pct = candidate.before.field_rms_pct,
-                    previous_dip_rms_deg = candidate.before.dip_rms_deg,
-                    "automatic recalibration written and verified, {}",
-                    if candidate.layer == Layer::Temperature {
-                        "from the poses kept over temperature"
-                    } else {
-                        "from the poses after the change only"
-                    }
-                );
+                tracing::debug!(id = %file.id, stored_crc = w.stored_crc, "automatic change written and verified");
                 if let Err(e) = self.state.save(file) {
                     tracing::warn!(error = %e, "could not save the calibration in the state directory");
                 }
-                let mut c = in_force(file, module_schema, self.declination_now());
-                c.predicted_heading_error_deg = Some(candidate.predicted_heading_error_deg);
-                c.field_ut = Some(candidate.field_ut);
-                c.dip_deg = Some(candidate.dip_deg);
-                Some(c)
+                Some(in_force(file, module_schema, self.declination_now()))
             }
             Err(e) => {
                 let port = TransportSpec::from(self.config.device.transport()).to_string();
-                tracing::error!(error = %e.on_port(&port), "automatic recalibration write failed");
+                tracing::error!(error = %e.on_port(&port), "automatic change write failed");
                 None
             }
         }
     }
+
+    /// The heading-offset learner for a calibration whose A is `offset_deg`, rate-limited as every automatic
+    /// write is (`health.min_interval_s`).
+    fn new_learner(&self, offset_deg: f64) -> HeadingOffsetLearner {
+        HeadingOffsetLearner::new(
+            HeadingOffsetLearning {
+                min_interval_s: self.config.health.min_interval_s,
+                ..HeadingOffsetLearning::default()
+            },
+            offset_deg,
+        )
+    }
+}
+
+/// `old` with the heading offset A of `p`, learnt from the GNSS course (its id follows).
+/// `None` without an installation layer (the learner runs only on a swung calibration).
+fn with_heading_offset(
+    old: &CalibrationFile,
+    p: &HeadingOffsetProposal,
+) -> Option<CalibrationFile> {
+    let mut section = old.installation.clone()?;
+    section.heading_offset_deg = Some(p.offset_deg);
+    section.heading_offset_sigma_deg = Some(p.sigma_deg);
+    section.heading_offset_source = Some("gnss_course".into());
+    Some(old.clone().with_installation(section))
 }
 
 #[cfg(test)]

@@ -88,6 +88,12 @@ pub enum HeadingOffsetError {
     Declination(f64),
 }
 
+/// Half the span over which the course's and the compass heading's rates are taken, seconds.
+const RATE_HALF_SPAN_S: f64 = 1.0;
+
+/// Straight fixes within this much course of the stretch's last one, and within a gap, continue it, degrees.
+const STRETCH_COURSE_DEG: f64 = 3.0;
+
 /// The compass heading at `t_s`, interpolated between the time-ordered `(t_s, heading_deg)` around it (`None`
 /// in a gap of a second or more).
 fn heading_at(headings: &[(f64, f64)], t_s: f64) -> Option<f64> {
@@ -124,9 +130,19 @@ pub fn estimate_heading_offset(
     };
     // Residuals of the straight fixes, with the index of the stretch each belongs to.
     let mut stretches: Vec<Vec<f64>> = Vec::new();
-    let mut open = false;
-    for w in fixes.windows(3) {
-        let (a, f, b) = (&w[0], &w[1], &w[2]);
+    // The last straight fix of the open stretch: its time and course.
+    let mut last: Option<(f64, f64)> = None;
+    for i in 1..fixes.len().saturating_sub(1) {
+        let f = &fixes[i];
+        // The rates over at least ±RATE_HALF_SPAN_S (the neighbours at 1 Hz; more fixes at 5 or 10 Hz, whose
+        // course noise over 0.2 s would otherwise read as turning).
+        let lo = fixes[..i]
+            .partition_point(|x| x.t_s < f.t_s - RATE_HALF_SPAN_S)
+            .min(i - 1);
+        let hi = (i + 1 + fixes[i + 1..].partition_point(|x| x.t_s <= f.t_s + RATE_HALF_SPAN_S))
+            .saturating_sub(1)
+            .max(i + 1);
+        let (a, b) = (&fixes[lo], &fixes[hi]);
         let straight = (|| {
             if !(moving(a) && moving(f) && moving(b)) {
                 return None;
@@ -146,19 +162,25 @@ pub fn estimate_heading_offset(
                 return None;
             }
             let compass_true = heading_at(&headings, f.t_s)? + declination_deg;
-            Some(heading_difference_deg(f.track_deg?, compass_true))
+            Some((
+                f.track_deg?,
+                heading_difference_deg(f.track_deg?, compass_true),
+            ))
         })();
-        match straight {
-            Some(r) => {
-                if !open {
-                    stretches.push(Vec::new());
-                    open = true;
-                }
-                if let Some(s) = stretches.last_mut() {
-                    s.push(r);
-                }
+        if let Some((track, r)) = straight {
+            // A fix that missed the test does not split a stretch: the same road (within a gap and a few
+            // degrees of course) is one stretch, whose errors its fixes share.
+            let same = last.is_some_and(|(t, c)| {
+                f.t_s - t <= settings.max_gap_s
+                    && heading_difference_deg(track, c).abs() <= STRETCH_COURSE_DEG
+            });
+            if !same {
+                stretches.push(Vec::new());
             }
-            None => open = false,
+            if let Some(s) = stretches.last_mut() {
+                s.push(r);
+            }
+            last = Some((f.t_s, track));
         }
     }
     let n: usize = stretches.iter().map(Vec::len).sum();

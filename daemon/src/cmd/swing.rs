@@ -146,7 +146,18 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
         ),
     };
     // The one installation pipeline's gates, as `--calibrate --vehicle` and the service judge them.
-    let judged = judge_installation(&installation_settings(&a.gates), inst);
+    let mut judged = judge_installation(&installation_settings(&a.gates), inst);
+    if method == "known_heading" {
+        // One heading's stops fit the hard iron exactly: there is no redundancy to test, no χ² and no field
+        // residual to gate. Only the predicted deviation is judged; say what is not.
+        judged
+            .failed_gates
+            .retain(|g| matches!(g, InstallationGateFailure::HeadingError { .. }));
+        eprintln!(
+            "note: a known-heading quick calibration fits the hard iron to one heading exactly: its consistency \
+             cannot be tested (no χ², no field residual); swing a full circle for a checked installation"
+        );
+    }
     let (inst, card) = (&judged.installation, &judged.card);
     let mut section = InstallationSection::from_estimate(inst, card, method);
     section.mount = Some(mount.to_string());
