@@ -269,3 +269,97 @@ fn calibrate_vehicle_without_a_module_calibration_says_what_to_give() {
     assert!(text.contains("--calibration FILE"), "{text}");
     assert_eq!(compassd::exit_code::code_for(&err), compassd::exit::USAGE);
 }
+
+/// `swing --gnss` on the simulator's road drive (accelerating, braking, bends, stops; GNSS at 5 Hz with
+/// 0.05 m/s of noise and a 0.08 s latency) whose module sits turned in its bracket: the course shows A.
+/// The bracket is simulated by turning the recorded course (course = heading + A), which is what a module
+/// turned by −A reads against it.
+#[test]
+fn swing_finds_a_turned_bracket_from_the_drives_gnss_course() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let run = |args: &[&str]| {
+        let mut a = vec!["compassd"];
+        a.extend_from_slice(args);
+        compassd::run_cli(<compassd::Cli as clap::Parser>::parse_from(a))
+    };
+    run(&[
+        "synth",
+        "--script",
+        "drive",
+        "--seed",
+        "12",
+        "--duration-s",
+        "900",
+        "--output",
+        &p("drive.csv"),
+        "--gnss",
+        &p("gnss.csv"),
+        "--module-out",
+        &p("installed.toml"),
+    ])
+    .unwrap();
+    run(&[
+        "synth",
+        "--script",
+        "hand-held",
+        "--module",
+        &p("installed.toml"),
+        "--seed",
+        "3",
+        "--output",
+        &p("hand.csv"),
+    ])
+    .unwrap();
+    run(&[
+        "calibrate",
+        "--input",
+        &p("hand.csv"),
+        "--field-ut",
+        "50",
+        "--output",
+        &p("module.toml"),
+    ])
+    .unwrap();
+    let a_true = -4.5;
+    let fixes = compassd_core::gnss_csv::read_gnss_file(Path::new(&p("gnss.csv"))).unwrap();
+    let mut turned = Vec::new();
+    compassd_core::gnss_csv::write_gnss_header(&mut turned).unwrap();
+    for mut f in fixes {
+        f.track_deg = f.track_deg.map(|t| (t + a_true).rem_euclid(360.0));
+        compassd_core::gnss_csv::write_gnss_fix(&mut turned, &f).unwrap();
+    }
+    std::fs::write(p("turned.csv"), turned).unwrap();
+    run(&[
+        "swing",
+        "--input",
+        &p("drive.csv"),
+        "--calibration",
+        &p("module.toml"),
+        "--field-ut",
+        "50",
+        "--dip-deg",
+        "60",
+        "--gnss",
+        &p("turned.csv"),
+        "--declination-deg",
+        "0",
+        "--output",
+        &p("installed-a.toml"),
+    ])
+    .unwrap();
+    let file =
+        compassd_core::calsetup::load_calibration(Path::new(&p("installed-a.toml"))).unwrap();
+    let inst = file.installation.unwrap();
+    let (a, sigma) = (
+        inst.heading_offset_deg.unwrap(),
+        inst.heading_offset_sigma_deg.unwrap(),
+    );
+    println!("A {a:+.2}° ± {sigma:.2}° (true {a_true:+.1}°)");
+    assert_eq!(inst.heading_offset_source.as_deref(), Some("gnss_course"));
+    assert!(
+        (a - a_true).abs() < 0.3 && (a - a_true).abs() < 3.0 * sigma.max(0.05),
+        "A {a} ± {sigma}"
+    );
+    assert!(sigma < 0.3, "{sigma}");
+}

@@ -192,10 +192,31 @@ pub(crate) fn swing(a: &SwingOptions) -> anyhow::Result<()> {
             without.heading_offset_source = Some("unknown".into());
             let mut base = module.clone();
             base.installation = None;
-            let c = base.with_installation(without).corrector();
+            let layered = base.with_installation(without);
+            let c = layered.corrector();
+            // The attitude estimator's headings, aided by the same fixes (as `apply --gnss` and the service
+            // serve them): on a straight the plain tilt compensation reads the accelerating and braking as
+            // tilt, degrees of heading that average out but widen the stretches' scatter, so A's 1σ.
+            let mut estimator = compassd_model::attitude::AttitudeEstimator::new(
+                compassd_core::attitude_setup::attitude_settings(&layered, Some(declination)),
+            )?;
+            let mut next_fix = fixes.iter().peekable();
             let headings: Vec<(f64, f64)> = raw
                 .iter()
-                .filter_map(|(t, acc, mag)| c.attitude(acc, mag).map(|h| (*t, h.heading_deg)))
+                .filter_map(|(t, acc, mag)| {
+                    while let Some(f) = next_fix.next_if(|f| f.t_s <= *t) {
+                        estimator.push_fix(*f);
+                    }
+                    let sample = compassd_model::attitude::AttitudeSample {
+                        t_s: *t,
+                        accel_mps2: c.accel(acc),
+                        field: c.mag(mag),
+                    };
+                    estimator
+                        .push_sample(sample)
+                        .ok()
+                        .map(|e| (*t, e.heading_deg))
+                })
                 .collect();
             let est = estimate_heading_offset(
                 &fixes,
