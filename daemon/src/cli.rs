@@ -181,6 +181,10 @@ pub struct RecordArgs {
     /// Stop after this many seconds of device time (default: until Ctrl-C).
     #[arg(long)]
     pub seconds: Option<f64>,
+    /// With `location.source = "gpsd"`: the GNSS velocity recording to write beside the raw CSV, on its clock
+    /// (t,speed_mps,track_deg,climb_mps, for `apply --gnss` and `swing --gnss`; default <raw stem>-gnss.csv).
+    #[arg(long, value_name = "FILE")]
+    pub gnss_output: Option<PathBuf>,
 }
 
 /// `compassd status`.
@@ -849,6 +853,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 device: a.device.options()?,
                 output: a.output,
                 seconds: a.seconds,
+                gnss_output: a.gnss_output,
             };
             cmd::block_on(cmd::record::record(opts))
         }

@@ -35,7 +35,7 @@ use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::serve::{
     notify, AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError,
 };
-use crate::status_board::{CalibrationState, LinkState, ModuleInfo, StatusBoard};
+use crate::status_board::{CalibrationState, HeadingState, LinkState, ModuleInfo, StatusBoard};
 use compassd_core::active::{corrector_from_image, in_force, ActiveCalibration};
 use compassd_core::calfile::CalibrationFile;
 use compassd_core::calsetup::{
@@ -757,6 +757,7 @@ impl Session<'_> {
                 .map(|h| compassd_model::heading::wrap_360(h + d));
         }
         self.outputs.borrow().publish(&r);
+        self.board.note_heading(HeadingState::of(&r));
         self.board
             .note_temperature(r.temperature_extrapolated, r.temperature_c);
         self.board

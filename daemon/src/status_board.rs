@@ -61,6 +61,63 @@ pub(crate) struct CalibrationState {
     pub dip_deviation_deg: Option<f64>,
 }
 
+/// How the heading being served is made, from the latest heading published: one value that `compassd status`
+/// (the control document's `heading`) and MQTT (`health`, and `status` as of its latest change) both read.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub(crate) struct HeadingState {
+    /// `module` (the module's own tilt-compensated HEADING), `host` (compassd's correction of SAMPLE frames,
+    /// each sample's own tilt compensation) or `estimator` (the attitude estimator's, while a vehicle moves).
+    pub source: &'static str,
+    /// The attitude estimator runs (a vehicle: a swung calibration or gpsd), whichever source is served.
+    pub estimator: bool,
+    /// The estimator's quality state (`initialising`, `still`, `gnss_aided`, `unaided`, `carried`); `None`
+    /// without the estimator.
+    pub attitude_quality: Option<&'static str>,
+    /// GNSS velocity aids the estimator; `None` without it.
+    pub gnss_aided: Option<bool>,
+    /// The latest heading's 1σ, degrees, to 0.01: the estimator's, else the calibration's predicted heading
+    /// error (as `apply` says for a row solved on its own); `None` when neither is known.
+    pub heading_sigma_deg: Option<f64>,
+}
+
+impl HeadingState {
+    /// The state of one published heading.
+    pub(crate) fn of(r: &crate::serve::HeadingOutput) -> Self {
+        let a = r.attitude.as_ref();
+        let source = match (r.source, a) {
+            (crate::serve::HeadingSource::Module, _) => "module",
+            (crate::serve::HeadingSource::Host, Some(_)) => "estimator",
+            (crate::serve::HeadingSource::Host, None) => "host",
+        };
+        Self {
+            source,
+            estimator: a.is_some(),
+            attitude_quality: a.map(|a| a.quality.as_str()),
+            gnss_aided: a.map(|a| a.gnss_aided),
+            heading_sigma_deg: a
+                .map(|a| a.heading_sigma_deg)
+                .or(r.predicted_heading_error_deg)
+                .filter(|s| s.is_finite())
+                .map(|s| (s * 100.0).round() / 100.0),
+        }
+    }
+
+    /// A change worth publishing the status for: the source, the quality or the aiding; not the 1σ alone.
+    fn differs_in_kind(&self, other: &Self) -> bool {
+        (
+            self.source,
+            self.estimator,
+            self.attitude_quality,
+            self.gnss_aided,
+        ) != (
+            other.source,
+            other.estimator,
+            other.attitude_quality,
+            other.gnss_aided,
+        )
+    }
+}
+
 /// What a temperature model knows, for STATUS and the status outputs: how many of its 12 coefficients were
 /// fitted (the others are held at the datasheet prior) and the temperatures it was calibrated over.
 pub(crate) fn describe_temperature_model(
@@ -110,6 +167,8 @@ pub(crate) struct ServiceStatus {
     /// Heading is served without true heading (no declination known): what is missing and how to fix it
     /// ([`NO_TRUE_HEADING`]); `None` while true heading is served or nothing is.
     pub true_heading_warning: Option<String>,
+    /// How the latest heading served was made; `None` until one is.
+    pub heading: Option<HeadingState>,
 }
 
 /// Why no true heading is served, and the fix: gpsd ignores HDG, so without it gpsd has no heading at all.
@@ -206,6 +265,7 @@ impl StatusBoard {
             calibration: None,
             position: None,
             true_heading_warning: None,
+            heading: None,
         });
         Self {
             tx,
@@ -258,6 +318,17 @@ impl StatusBoard {
         self.update(|s| s.true_heading_warning = missing.then(|| NO_TRUE_HEADING.to_owned()));
     }
 
+    /// A heading was published, made as `h` says: on the board at every heading. Subscribers (the MQTT status)
+    /// are told only when the source, the quality or the aiding changed, not at every new 1σ; readers of the
+    /// board (`compassd status`, MQTT health) see the latest 1σ.
+    pub(crate) fn note_heading(&self, h: HeadingState) {
+        self.tx.send_if_modified(|s| {
+            let news = s.heading.is_none_or(|old| old.differs_in_kind(&h));
+            s.heading = Some(h);
+            news
+        });
+    }
+
     /// A receiver that sees every change.
     pub(crate) fn subscribe(&self) -> watch::Receiver<ServiceStatus> {
         self.tx.subscribe()
@@ -270,6 +341,10 @@ impl StatusBoard {
         let mut changed = false;
         self.tx.send_if_modified(|s| {
             f(s);
+            // Nothing served: no heading is being made.
+            if !s.serving() {
+                s.heading = None;
+            }
             changed = *s != before;
             changed
         });
@@ -378,6 +453,79 @@ mod tests {
              fitted, -10.0 to 50.0 °C) applied by the host, outside its temperature range (extrapolated), health \
              unknown)"
         );
+
+        // How the heading is made: on the board at every heading, the subscribers told only of a change of
+        // source, quality or aiding.
+        use crate::serve::{AttitudeInfo, HeadingOutput, HeadingSource};
+        use compassd_model::attitude::AttitudeQuality;
+        assert_eq!(board.get().heading, None);
+        let mut changes = board.subscribe();
+        let mut r = HeadingOutput::new(1.0, std::time::SystemTime::now(), HeadingSource::Host);
+        r.predicted_heading_error_deg = Some(0.3);
+        board.note_heading(HeadingState::of(&r));
+        assert!(changes.has_changed().unwrap_or(false));
+        let h = changes.borrow_and_update().heading;
+        assert_eq!(
+            h,
+            Some(HeadingState {
+                source: "host",
+                estimator: false,
+                attitude_quality: None,
+                gnss_aided: None,
+                heading_sigma_deg: Some(0.3),
+            }),
+            "the plain correction: the calibration's predicted error as its 1σ"
+        );
+        let mut info = AttitudeInfo {
+            heading_sigma_deg: 1.234,
+            pitch_sigma_deg: 0.5,
+            roll_sigma_deg: 0.5,
+            quality: AttitudeQuality::GnssAided,
+            dynamic: true,
+            gnss_aided: true,
+        };
+        r.attitude = Some(info);
+        board.note_heading(HeadingState::of(&r));
+        assert!(
+            changes.has_changed().unwrap_or(false),
+            "the estimator took over"
+        );
+        let h = changes.borrow_and_update().heading.unwrap();
+        assert_eq!(
+            (
+                h.source,
+                h.attitude_quality,
+                h.gnss_aided,
+                h.heading_sigma_deg
+            ),
+            ("estimator", Some("gnss_aided"), Some(true), Some(1.23))
+        );
+        info.heading_sigma_deg = 0.9;
+        r.attitude = Some(info);
+        board.note_heading(HeadingState::of(&r));
+        assert!(
+            !changes.has_changed().unwrap_or(true),
+            "only the 1σ: not published"
+        );
+        assert_eq!(
+            board.get().heading.unwrap().heading_sigma_deg,
+            Some(0.9),
+            "but read"
+        );
+        // At rest the module's own HEADING, with the estimator's state beside it.
+        info.quality = AttitudeQuality::Still;
+        info.gnss_aided = false;
+        let mut m = HeadingOutput::new(2.0, std::time::SystemTime::now(), HeadingSource::Module);
+        m.attitude = Some(info);
+        board.note_heading(HeadingState::of(&m));
+        let h = changes.borrow_and_update().heading.unwrap();
+        assert_eq!(
+            (h.source, h.estimator, h.attitude_quality, h.gnss_aided),
+            ("module", true, Some("still"), Some(false))
+        );
+        // The module gone: no heading is being made.
+        board.update(|s| s.link = LinkState::Waiting);
+        assert_eq!(board.get().heading, None);
     }
 
     /// The temperature judgement reaches the board when it changes or the temperature moves to another whole

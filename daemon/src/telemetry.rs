@@ -13,7 +13,10 @@
 //!   model's range (`temperature_extrapolated`) and that temperature (`temperature_c`, °C, to the whole
 //!   degree); both `null` until the first heading.
 //! - `health` (QoS 0), every `telemetry.interval_s`: calibration health and why, the latest pose's field
-//!   residual (`field_residual_pct`) and dip deviation (`dip_deviation_deg`), link, serving.
+//!   residual (`field_residual_pct`) and dip deviation (`dip_deviation_deg`), link, serving, and how the
+//!   heading is made (`heading`: `source` `module`/`host`/`estimator`, `estimator`, `attitude_quality`,
+//!   `gnss_aided`, `heading_sigma_deg`; `null` while none is served). `status` carries the same object as of
+//!   its latest publication (it is published again when the source, quality or aiding changes, not the 1σ).
 //! - `calibration` (QoS 1): the calibration serving heading, each time it changes (the history, as it goes),
 //!   with the deviation summary of its installation layer when the state directory holds its file.
 //!
@@ -93,6 +96,7 @@ fn status_payload(s: &ServiceStatus) -> String {
         "module": s.module,
         "calibration": s.calibration,
         "true_heading_warning": s.true_heading_warning,
+        "heading": s.heading,
     })
     .to_string()
 }
@@ -112,6 +116,8 @@ fn health_payload(s: &ServiceStatus) -> String {
         "serving": s.serving(),
         "link": s.link,
         "predicted_heading_error_deg": s.calibration.as_ref().and_then(|c| c.predicted_heading_error_deg),
+        // How the heading is made now: source, the estimator's quality and aiding, the latest 1σ.
+        "heading": s.heading,
     })
     .to_string()
 }
@@ -407,6 +413,34 @@ mod tests {
             serving("00000000").is_null(),
             "another calibration: nothing said"
         );
+        // The health payload says how the heading is made, as the board has it.
+        let health: serde_json::Value =
+            serde_json::from_str(&health_payload(&board.get())).unwrap();
+        assert!(health["heading"].is_null(), "no heading served yet");
+        board.update(|s| s.link = crate::status_board::LinkState::Connected);
+        let mut r = crate::serve::HeadingOutput::new(
+            1.0,
+            std::time::SystemTime::now(),
+            crate::serve::HeadingSource::Host,
+        );
+        r.attitude = Some(crate::serve::AttitudeInfo {
+            heading_sigma_deg: 1.5,
+            pitch_sigma_deg: 0.4,
+            roll_sigma_deg: 0.4,
+            quality: compassd_model::attitude::AttitudeQuality::Carried,
+            dynamic: true,
+            gnss_aided: false,
+        });
+        board.note_heading(crate::status_board::HeadingState::of(&r));
+        let s = board.get();
+        let health: serde_json::Value = serde_json::from_str(&health_payload(&s)).unwrap();
+        assert_eq!(
+            health["heading"],
+            serde_json::json!({"source": "estimator", "estimator": true, "attitude_quality": "carried",
+                "gnss_aided": false, "heading_sigma_deg": 1.5})
+        );
+        let status: serde_json::Value = serde_json::from_str(&status_payload(&s)).unwrap();
+        assert_eq!(status["heading"], health["heading"]);
     }
 
     #[test]

@@ -12,7 +12,7 @@ use tokio_util::sync::CancellationToken;
 use crate::common::{connect_retry, free_port};
 
 /// The gpsd binary: Debian's package puts it in /usr/sbin (`.ci/run` installs it when missing).
-fn gpsd_binary() -> std::path::PathBuf {
+pub(crate) fn gpsd_binary() -> std::path::PathBuf {
     ["/usr/sbin/gpsd", "/usr/bin/gpsd", "/usr/local/sbin/gpsd"]
         .iter()
         .map(std::path::PathBuf::from)

@@ -11,6 +11,7 @@ mod health;
 mod nasty;
 mod process;
 mod progress;
+mod record;
 mod service;
 mod soak;
 mod systemd;

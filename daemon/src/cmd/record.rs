@@ -1,13 +1,20 @@
-//! `compassd record`: record the module's raw stream in the format `calibrate` and `apply` read.
+//! `compassd record`: record the module's raw stream in the format `calibrate` and `apply` read; with a gpsd
+//! position source (`location.source = "gpsd"`), the GNSS velocity beside it on the same clock
+//! (`compassd_core::gnss_csv`), so a drive recorded once can be replayed with `compassd apply --gnss`.
 
-use std::io::IsTerminal;
-use std::path::PathBuf;
+use std::io::{IsTerminal, Write as _};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
 
 use anyhow::Context;
 use compassd_host::link::DeviceEvent;
 use compassd_host::transport::TransportSpec;
+use compassd_model::gnss::GnssFix;
+use tokio::sync::watch;
 
 use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
+use crate::exit::UsageError;
+use crate::gnss_velocity::{ClockMap, VelocityFix};
 use crate::rate::sample_rate_hz;
 use compassd_core::stream::{DeviceClock, RawRecorder};
 
@@ -20,11 +27,156 @@ pub(crate) struct RecordOptions {
     pub output: PathBuf,
     /// Stop after this many seconds of device time (until Ctrl-C when `None`).
     pub seconds: Option<f64>,
+    /// The GNSS recording to write (with `location.source = "gpsd"`; default [`default_gnss_output`]).
+    pub gnss_output: Option<PathBuf>,
 }
 
-/// `compassd record`: the module's raw stream to CSV until Ctrl-C or `seconds` of device time.
+/// The GNSS recording beside the raw CSV: `<raw stem>-gnss.csv` (`drive.csv` → `drive-gnss.csv`).
+pub(crate) fn default_gnss_output(raw: &Path) -> PathBuf {
+    let stem = raw
+        .file_stem()
+        .map_or_else(|| "record".into(), |s| s.to_string_lossy().into_owned());
+    raw.with_file_name(format!("{stem}-gnss.csv"))
+}
+
+/// How long without a fix before saying (once) that gpsd gives none.
+const NO_FIX_NOTICE: Duration = Duration::from_secs(5);
+
+/// The GNSS recording as it is made: whole rows appended to `<path>.part` as the fixes come (each flushed,
+/// so a crash leaves only whole lines), renamed to `path` at the end; nothing at `path` without a fix.
+struct GnssRecording {
+    path: PathBuf,
+    part: PathBuf,
+    file: std::fs::File,
+    clock: ClockMap,
+    /// The latest fix's validity time (UTC), to drop gpsd's repeats of an epoch.
+    last_utc: Option<SystemTime>,
+    /// Device times of the first and the latest fix written.
+    span: Option<(f64, f64)>,
+    fixes: u64,
+}
+
+impl GnssRecording {
+    fn create(path: PathBuf) -> anyhow::Result<Self> {
+        let mut part = path.clone().into_os_string();
+        part.push(".part");
+        let part = PathBuf::from(part);
+        let mut file = std::fs::File::create(&part)
+            .with_context(|| format!("{}: cannot create", part.display()))?;
+        let mut header = Vec::new();
+        compassd_core::gnss_csv::write_gnss_header(&mut header)?;
+        file.write_all(&header)
+            .with_context(|| format!("{}: cannot write", part.display()))?;
+        Ok(Self {
+            path,
+            part,
+            file,
+            clock: ClockMap::default(),
+            last_utc: None,
+            span: None,
+            fixes: 0,
+        })
+    }
+
+    /// One fix from gpsd, put on the samples' clock; dropped before the first sample (`start_s`), when it
+    /// repeats an epoch, would not come after the previous row, or is implausible.
+    fn fix(&mut self, fix: &VelocityFix, start_s: Option<f64>) -> anyhow::Result<()> {
+        if self.last_utc.is_some_and(|t| fix.time <= t) {
+            return Ok(());
+        }
+        self.last_utc = Some(fix.time);
+        let (Some(start), Some(g)) = (start_s, self.clock.to_device(fix)) else {
+            return Ok(());
+        };
+        // Written to 1 ms: a fix that would not come after the previous row's written time is not written.
+        let ms = |t: f64| (t * 1e3).round();
+        if g.t_s < start || self.span.is_some_and(|(_, last)| ms(g.t_s) <= ms(last)) {
+            return Ok(());
+        }
+        if g.implausible().is_some() {
+            return Ok(());
+        }
+        self.write(&g)
+            .with_context(|| format!("{}: cannot write", self.part.display()))?;
+        self.span = Some((self.span.map_or(g.t_s, |(first, _)| first), g.t_s));
+        self.fixes += 1;
+        Ok(())
+    }
+
+    /// One whole row, in one write.
+    fn write(&mut self, g: &GnssFix) -> std::io::Result<()> {
+        let mut row = Vec::new();
+        compassd_core::gnss_csv::write_gnss_fix(&mut row, g)?;
+        self.file.write_all(&row)?;
+        self.file.flush()
+    }
+
+    /// The file in place (with its fixes), or nothing written (none); says which on stderr.
+    fn finish(self, addr: std::net::SocketAddr) -> anyhow::Result<()> {
+        let Self {
+            path,
+            part,
+            file,
+            span,
+            fixes,
+            ..
+        } = self;
+        if fixes == 0 {
+            drop(file);
+            let _ = std::fs::remove_file(&part);
+            eprintln!("no GNSS fix from gpsd at {addr}: no GNSS recording written");
+            return Ok(());
+        }
+        file.sync_all()
+            .with_context(|| format!("{}: cannot write", part.display()))?;
+        drop(file);
+        std::fs::rename(&part, &path)
+            .with_context(|| format!("{}: cannot rename to {}", part.display(), path.display()))?;
+        let (first, last) = span.unwrap_or_default();
+        let rate = if last > first {
+            format!(", {:.1} Hz", (fixes - 1) as f64 / (last - first))
+        } else {
+            String::new()
+        };
+        eprintln!(
+            "{fixes} GNSS fixes from gpsd at {addr} ({first:.3} to {last:.3} s{rate}) written to {}",
+            path.display()
+        );
+        Ok(())
+    }
+}
+
+/// Why gpsd gives no fix, for the one notice.
+async fn why_no_fix(addr: std::net::SocketAddr) -> String {
+    match tokio::time::timeout(Duration::from_secs(1), tokio::net::TcpStream::connect(addr)).await {
+        Ok(Ok(_)) => "gpsd answers but reports no velocity fix (mode ≥ 2 with a speed)".into(),
+        Ok(Err(e)) => format!("gpsd does not answer: {e}"),
+        Err(_) => "gpsd does not answer (connection timed out)".into(),
+    }
+}
+
+/// `compassd record`: the module's raw stream to CSV until Ctrl-C or `seconds` of device time; with
+/// `location.source = "gpsd"` the GNSS recording beside it.
 pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
     let (config, _) = load_config(&a.device)?;
+    let gpsd = (config.location.source == compassd_config::LocationSource::Gpsd)
+        .then_some(config.location.gpsd);
+    if a.gnss_output.is_some() && gpsd.is_none() {
+        return Err(UsageError(
+            "--gnss-output needs gpsd as the position source: `[location] source = \"gpsd\"` (and `gpsd = \
+             \"IP:port\"`) in the configuration file"
+                .into(),
+        )
+        .into());
+    }
+    let gnss_path = gpsd.map(|_| {
+        a.gnss_output
+            .clone()
+            .unwrap_or_else(|| default_gnss_output(&a.output))
+    });
+    if gnss_path.as_deref() == Some(a.output.as_path()) {
+        return Err(UsageError("--gnss-output is the raw CSV --output".into()).into());
+    }
     let spec = TransportSpec::from(config.device.transport());
     let shutdown = shutdown_on_signals();
     let (mut link, mut events) = connect(&spec, &config).await?;
@@ -32,6 +184,11 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
     let info = link.device_info_compatible().await?;
     let mut recorder = RawRecorder::create(&a.output)
         .with_context(|| format!("{}: cannot create", a.output.display()))?;
+    let mut gnss = gnss_path.map(GnssRecording::create).transpose()?;
+    let follower_stop = shutdown.child_token();
+    let _follower_guard = follower_stop.clone().drop_guard();
+    let mut velocity: Option<watch::Receiver<Option<VelocityFix>>> =
+        gpsd.map(|addr| crate::gnss_velocity::follow_velocity(addr, follower_stop));
     link.start_stream(
         compassd_protocol::StreamSet::SAMPLE,
         sample_rate_hz(&config.device)?,
@@ -39,47 +196,161 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
     .await?;
     let terminal = std::io::stderr().is_terminal();
     eprintln!(
-        "recording {} serial {} to {} (Ctrl-C to stop)",
+        "recording {} serial {} to {}{} (Ctrl-C to stop)",
         info.model_str().unwrap_or("?"),
         info.serial,
-        a.output.display()
+        a.output.display(),
+        match (&gnss, gpsd) {
+            (Some(g), Some(addr)) => format!(", GNSS from gpsd at {addr} to {}", g.path.display()),
+            _ => String::new(),
+        }
     );
     let mut clock = DeviceClock::default();
     let (mut n, mut t0) = (0u64, None);
-    loop {
+    let no_fix_notice = tokio::time::sleep(NO_FIX_NOTICE);
+    tokio::pin!(no_fix_notice);
+    let mut noticed = gnss.is_none();
+    let result = loop {
         let ev = tokio::select! {
-            () = shutdown.cancelled() => break,
+            () = shutdown.cancelled() => break Ok(()),
             e = events.recv() => e,
+            changed = async {
+                match velocity.as_mut() {
+                    Some(rx) => rx.changed().await.map(|()| *rx.borrow_and_update()),
+                    None => std::future::pending().await,
+                }
+            } => {
+                match (changed, gnss.as_mut()) {
+                    (Ok(Some(fix)), Some(g)) => {
+                        if let Err(e) = g.fix(&fix, t0) {
+                            break Err(e);
+                        }
+                    }
+                    (Ok(_), _) => {}
+                    // The follower ended (shutdown): no more fixes.
+                    (Err(_), _) => velocity = None,
+                }
+                continue;
+            }
+            () = &mut no_fix_notice, if !noticed => {
+                noticed = true;
+                if let (Some(g), Some(addr)) = (gnss.as_ref(), gpsd) {
+                    if g.fixes == 0 {
+                        eprintln!(
+                            "no GNSS fix from gpsd at {addr} in {} s ({}); recording continues, fixes are \
+                             written when they come",
+                            NO_FIX_NOTICE.as_secs(),
+                            why_no_fix(addr).await
+                        );
+                    }
+                }
+                continue;
+            }
         };
         match ev {
             Some(DeviceEvent::Sample(s, _)) => {
                 let t = clock.seconds(s.timestamp_us);
+                if let Some(g) = gnss.as_mut() {
+                    g.clock.sample(t, SystemTime::now());
+                }
                 let start = *t0.get_or_insert(t);
-                recorder
+                if let Err(e) = recorder
                     .write(t, &s)
-                    .with_context(|| format!("{}: cannot write", a.output.display()))?;
+                    .with_context(|| format!("{}: cannot write", a.output.display()))
+                {
+                    break Err(e);
+                }
                 n += 1;
                 if terminal && n % 100 == 0 {
                     eprint!("\r{n} samples, {:.1} s", t - start);
                 }
                 if a.seconds.is_some_and(|limit| t - start >= limit) {
-                    break;
+                    break Ok(());
                 }
             }
             Some(DeviceEvent::Closed(why)) => {
-                anyhow::bail!("the module went away after {n} samples: {why}")
+                break Err(anyhow::anyhow!(
+                    "the module went away after {n} samples: {why}"
+                ))
             }
-            None => break,
+            None => break Ok(()),
             Some(_) => {}
         }
-    }
+    };
     let _ = link.stop_stream().await;
-    recorder
+    let flushed = recorder
         .flush()
-        .with_context(|| format!("{}: cannot write", a.output.display()))?;
+        .with_context(|| format!("{}: cannot write", a.output.display()));
     if terminal {
         eprintln!();
     }
     eprintln!("{n} samples written to {}", a.output.display());
+    // The fixes so far are kept whatever ended the recording: they lie on the raw CSV's clock.
+    if let (Some(g), Some(addr)) = (gnss, gpsd) {
+        g.finish(addr)?;
+    }
+    result?;
+    flushed?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn the_gnss_recording_goes_beside_the_raw_csv() {
+        assert_eq!(
+            default_gnss_output(Path::new("/data/drive.csv")),
+            Path::new("/data/drive-gnss.csv")
+        );
+        assert_eq!(
+            default_gnss_output(Path::new("raw")),
+            Path::new("raw-gnss.csv")
+        );
+    }
+
+    /// Fixes before the first sample, repeats of an epoch and fixes out of order are not written; what is
+    /// written reads back with `read_gnss`, and without a fix nothing is left at the path.
+    #[test]
+    fn the_gnss_recording_reads_back_and_is_never_half_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("drive-gnss.csv");
+        let mut g = GnssRecording::create(path.clone()).unwrap();
+        let utc0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        let fix = |ms: u64, speed: f64, track: Option<f64>| VelocityFix {
+            time: utc0 + Duration::from_millis(ms),
+            speed_mps: speed,
+            track_deg: track,
+            climb_mps: None,
+        };
+        // No sample yet: no clock, nothing written.
+        g.fix(&fix(0, 1.0, None), None).unwrap();
+        // The device clock is 5 s behind UTC 0 + 10 ms.
+        g.clock.sample(5.0, utc0 + Duration::from_millis(10));
+        g.fix(&fix(200, 2.0, Some(10.0)), Some(5.0)).unwrap();
+        g.fix(&fix(200, 2.0, Some(10.0)), Some(5.0)).unwrap();
+        g.fix(&fix(100, 2.0, Some(10.0)), Some(5.0)).unwrap();
+        g.fix(&fix(400, 0.1, None), Some(5.0)).unwrap();
+        // Before the recording's first sample: dropped.
+        let mut early = GnssRecording::create(dir.path().join("early.csv")).unwrap();
+        early.clock.sample(5.0, utc0 + Duration::from_millis(10));
+        early.fix(&fix(0, 1.0, None), Some(5.0)).unwrap();
+        assert_eq!(early.fixes, 0);
+        early.finish(compassd_config::DEFAULT_GPSD).unwrap();
+        assert!(!dir.path().join("early.csv").exists());
+        assert!(!dir.path().join("early.csv.part").exists());
+        // While recording, the rows so far are whole lines in the .part file.
+        let part = std::fs::read_to_string(dir.path().join("drive-gnss.csv.part")).unwrap();
+        assert!(part.ends_with('\n'), "{part:?}");
+        assert!(!path.exists());
+        g.finish(compassd_config::DEFAULT_GPSD).unwrap();
+        let fixes = compassd_core::gnss_csv::read_gnss_file(&path).unwrap();
+        assert_eq!(fixes.len(), 2, "{fixes:?}");
+        assert!((fixes[0].t_s - 5.19).abs() < 1e-6, "{}", fixes[0].t_s);
+        assert_eq!(fixes[0].track_deg, Some(10.0));
+        assert_eq!(fixes[1].track_deg, None);
+        assert!(!dir.path().join("drive-gnss.csv.part").exists());
+    }
 }

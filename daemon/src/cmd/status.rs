@@ -194,6 +194,33 @@ fn installation_line(state_dir: &std::path::Path, id: &str) -> Option<String> {
     ))
 }
 
+/// How the heading is made, from the document's `heading` (the status board's [`HeadingState`]):
+/// `heading       estimator (gnss_aided, GNSS-aided), 1σ 1.25°`; nothing while no heading is served.
+///
+/// [`HeadingState`]: crate::status_board::HeadingState
+fn heading_line(h: &serde_json::Value) -> Option<String> {
+    let source = h["source"].as_str()?;
+    let made = match source {
+        "module" => "the module's own tilt-compensated HEADING",
+        "host" => "compassd's correction, each sample's own tilt compensation",
+        "estimator" => "the attitude estimator",
+        other => other,
+    };
+    let mut t = format!("heading       {source}: {made}");
+    if let Some(q) = h["attitude_quality"].as_str() {
+        let aided = if h["gnss_aided"].as_bool() == Some(true) {
+            "GNSS-aided"
+        } else {
+            "no GNSS aiding"
+        };
+        t += &format!(" (estimator {q}, {aided})");
+    }
+    if let Some(s) = h["heading_sigma_deg"].as_f64() {
+        t += &format!(", 1σ {s:.2}°");
+    }
+    Some(t)
+}
+
 /// The service's status document as text; a value the service did not give is "unknown".
 fn service_text(d: &serde_json::Value) -> String {
     use std::fmt::Write as _;
@@ -265,6 +292,9 @@ fn service_text(d: &serde_json::Value) -> String {
                 line!("{text}");
             }
         }
+    }
+    if let Some(text) = heading_line(&d["heading"]) {
+        line!("{text}");
     }
     if let Some(outputs) = d["outputs"].as_object() {
         for (name, o) in outputs {
@@ -524,5 +554,22 @@ mod tests {
         assert!(
             service_text(&d).contains("(applied by the module), predicted heading error unknown")
         );
+        assert!(
+            !service_text(&d).contains("heading       "),
+            "no heading served: no line"
+        );
+        // How the heading is made: the estimator's state and 1σ as the board has them.
+        let d = serde_json::json!({"heading": {"source": "estimator", "estimator": true,
+            "attitude_quality": "gnss_aided", "gnss_aided": true, "heading_sigma_deg": 1.25}});
+        let text = service_text(&d);
+        assert!(
+            text.contains("heading       estimator: the attitude estimator (estimator gnss_aided, GNSS-aided), 1σ 1.25°"),
+            "{text}"
+        );
+        let d = serde_json::json!({"heading": {"source": "module", "estimator": true,
+            "attitude_quality": "still", "gnss_aided": false, "heading_sigma_deg": 0.3}});
+        assert!(service_text(&d).contains(
+            "heading       module: the module's own tilt-compensated HEADING (estimator still, no GNSS aiding), 1σ 0.30°"
+        ));
     }
 }

@@ -98,6 +98,7 @@ pub(crate) fn document(
         "state_dir": status.state_dir,
         "position": status.position,
         "true_heading_warning": status.true_heading_warning,
+        "heading": status.heading,
     });
     if let (Some(d), serde_json::Value::Object(o)) = (doc.as_object_mut(), outputs.report()) {
         d.extend(o);
