@@ -82,12 +82,12 @@ pub(crate) struct HeadingState {
 
 impl HeadingState {
     /// The state of one published heading.
-    pub(crate) fn of(r: &crate::serve::HeadingOutput) -> Self {
+    pub(crate) fn of(r: &compassd_core::output::HeadingOutput) -> Self {
         let a = r.attitude.as_ref();
         let source = match (r.source, a) {
-            (crate::serve::HeadingSource::Module, _) => "module",
-            (crate::serve::HeadingSource::Host, Some(_)) => "estimator",
-            (crate::serve::HeadingSource::Host, None) => "host",
+            (compassd_core::output::HeadingSource::Module, _) => "module",
+            (compassd_core::output::HeadingSource::Host, Some(_)) => "estimator",
+            (compassd_core::output::HeadingSource::Host, None) => "host",
         };
         Self {
             source,
@@ -457,7 +457,7 @@ mod tests {
 
         // How the heading is made: on the board at every heading, the subscribers told only of a change of
         // source, quality or aiding.
-        use crate::serve::{AttitudeInfo, HeadingOutput, HeadingSource};
+        use compassd_core::output::{AttitudeInfo, HeadingOutput, HeadingSource};
         use compassd_model::attitude::AttitudeQuality;
         assert_eq!(board.get().heading, None);
         let mut changes = board.subscribe();
