@@ -360,7 +360,10 @@ fn temperature_batch(modules: u64, poses: usize) {
     use compassd_model::temperature::{calibrate_with_temperature, TemperatureSettings};
     use compassd_model::truth::TemperatureScript;
     const TEMPS: [f64; 3] = [-20.0, 25.0, 60.0];
-    use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
+    use compassd_model::scalar::FitError;
+    use compassd_model::temperature_refine::{
+        refine_temperature, PlaceReference, RefineError, RefineSettings,
+    };
     const NAMES: [&str; 5] = [
         "temperature model, poses over 0-40 °C",
         "no temperature model, poses at 25 °C",
@@ -454,7 +457,16 @@ fn temperature_batch(modules: u64, poses: usize) {
                         })
                         .map_err(|e| compassd_model::calibrate::CalibrationError::Fit {
                             triad: compassd_model::calibrate::Triad::Magnetometer,
-                            source: compassd_model::scalar::FitError::NoConvergence(e.to_string()),
+                            source: match e {
+                                RefineError::Fit { source } => source,
+                                RefineError::TooFewPoses { have, need } => {
+                                    FitError::TooFew { have, need }
+                                }
+                                RefineError::NoTemperature { index } => {
+                                    FitError::NotFinite { index }
+                                }
+                                RefineError::NotDetermined { .. } => FitError::Degenerate,
+                            },
                         })
                 }
                 _ => Err(compassd_model::calibrate::CalibrationError::NotFinite { index: 0 }),

@@ -193,7 +193,7 @@ pub fn fit_dip_alignment(pairs: &[DirectionPair]) -> Result<DipAlignment, FitErr
         .with_patience(200)
         .minimize(problem);
     if !report.objective_function.is_finite() {
-        return Err(FitError::NoConvergence(format!("{:?}", report.termination)));
+        return Err(FitError::stopped(&report.termination));
     }
     let (r, j) = match (problem.residuals(), problem.jacobian()) {
         (Some(r), Some(j)) => (r, j),

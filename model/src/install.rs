@@ -559,7 +559,7 @@ fn solve(
         .with_patience(200)
         .minimize(problem);
     if !report.objective_function.is_finite() {
-        return Err(FitError::NoConvergence(format!("{:?}", report.termination)));
+        return Err(FitError::stopped(&report.termination));
     }
     let (Some(r), Some(j)) = (problem.residuals(), problem.jacobian()) else {
         return Err(FitError::Degenerate);

@@ -14,7 +14,7 @@
 //! and the start point comes from the data — an algebraic ellipsoid fit and its Cholesky factor, which is
 //! exactly `S·T` — so raw counts work without a nominal scale.
 
-use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt};
+use levenberg_marquardt::{LeastSquaresProblem, LevenbergMarquardt, TerminationReason};
 use nalgebra::{DMatrix, DVector, Dyn, Matrix3, OMatrix, OVector, SMatrix, SVector, Vector3, U9};
 use thiserror::Error;
 
@@ -53,8 +53,87 @@ pub enum FitError {
     #[error("the readings do not determine an ellipsoid (poses coplanar or too similar)")]
     Degenerate,
     /// The solver ended without a usable result.
-    #[error("the least-squares solver did not converge: {0}")]
-    NoConvergence(String),
+    #[error("the least-squares solver did not converge: {0} (check the poses: too few distinct orientations, or disturbed readings)")]
+    NoConvergence(SolverFailure),
+}
+
+/// Why the least-squares solver gave no usable result ([`FitError::NoConvergence`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Error)]
+pub enum SolverFailure {
+    /// The solver stopped, for this reason, at an objective that is not a finite number.
+    #[error("{0}")]
+    Stopped(Termination),
+    /// The estimate left the valid range of eq. 3.
+    #[error("the estimate left the valid range of eq. 3")]
+    OutOfRange,
+    /// The residuals or the Jacobian cannot be computed at the estimate.
+    #[error("singular estimate: no solution at the estimate")]
+    Singular,
+}
+
+/// Why `levenberg-marquardt` stopped: its [`TerminationReason`], one variant for each, mirrored here because
+/// that type is not `Clone` (0.15) and [`FitError`] is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Error)]
+pub enum Termination {
+    /// The residuals or the Jacobian could not be computed (the model returned `None`).
+    #[error("the model could not be evaluated ({0})")]
+    User(&'static str),
+    /// A NaN or an infinity was met.
+    #[error("a value became NaN or infinite ({0})")]
+    Numerical(&'static str),
+    /// The residuals are exactly zero.
+    #[error("the residuals are zero")]
+    ResidualsZero,
+    /// The residuals are (almost) orthogonal to the Jacobian's columns (`gtol`).
+    #[error("the residuals are orthogonal to the Jacobian (gtol)")]
+    Orthogonal,
+    /// The `ftol` or `xtol` criterion was met.
+    #[error("converged (ftol {ftol}, xtol {xtol})")]
+    Converged {
+        /// `ftol` was met.
+        ftol: bool,
+        /// `xtol` was met.
+        xtol: bool,
+    },
+    /// A tolerance is so small that machine precision passed it but the tolerance itself did not.
+    #[error("no improvement possible ({0}): a tolerance is below machine precision")]
+    NoImprovementPossible(&'static str),
+    /// The evaluation limit was reached.
+    #[error("the limit of function evaluations was reached")]
+    LostPatience,
+    /// There are no parameters.
+    #[error("there are no parameters")]
+    NoParameters,
+    /// There are no residuals.
+    #[error("there are no residuals")]
+    NoResiduals,
+    /// The residuals or the Jacobian have the wrong shape.
+    #[error("the residuals or the Jacobian have the wrong shape ({0})")]
+    WrongDimensions(&'static str),
+}
+
+impl From<&TerminationReason> for Termination {
+    fn from(reason: &TerminationReason) -> Self {
+        match *reason {
+            TerminationReason::User(w) => Self::User(w),
+            TerminationReason::Numerical(w) => Self::Numerical(w),
+            TerminationReason::ResidualsZero => Self::ResidualsZero,
+            TerminationReason::Orthogonal => Self::Orthogonal,
+            TerminationReason::Converged { ftol, xtol } => Self::Converged { ftol, xtol },
+            TerminationReason::NoImprovementPossible(w) => Self::NoImprovementPossible(w),
+            TerminationReason::LostPatience => Self::LostPatience,
+            TerminationReason::NoParameters => Self::NoParameters,
+            TerminationReason::NoResiduals => Self::NoResiduals,
+            TerminationReason::WrongDimensions(w) => Self::WrongDimensions(w),
+        }
+    }
+}
+
+impl FitError {
+    /// The solver stopped, for `reason`, without a usable result.
+    pub(crate) fn stopped(reason: &TerminationReason) -> Self {
+        Self::NoConvergence(SolverFailure::Stopped(reason.into()))
+    }
 }
 
 /// The result of a scalar fit.
@@ -488,17 +567,15 @@ pub fn fit_scalar(
         .with_patience(200)
         .minimize(problem);
     if !report.termination.was_successful() && report.objective_function.is_nan() {
-        return Err(FitError::NoConvergence(format!("{:?}", report.termination)));
+        return Err(FitError::stopped(&report.termination));
     }
     let params = problem.params();
     if !params.is_valid() {
-        return Err(FitError::NoConvergence(
-            "the estimate left the valid range of eq. 3".into(),
-        ));
+        return Err(FitError::NoConvergence(SolverFailure::OutOfRange));
     }
     let (r, j) = match (problem.residuals(), problem.jacobian()) {
         (Some(r), Some(j)) => (r, j),
-        _ => return Err(FitError::NoConvergence("singular estimate".into())),
+        _ => return Err(FitError::NoConvergence(SolverFailure::Singular)),
     };
     let dof = (obs.len() - SCALAR_PARAM_COUNT) as f64;
     let chi2_reduced = r.norm_squared() / dof;
@@ -636,6 +713,21 @@ mod tests {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
+
+    /// The solver's reason is kept typed, and still said.
+    #[test]
+    fn a_stopped_solver_keeps_its_reason() {
+        let e = FitError::stopped(&TerminationReason::Numerical("residuals"));
+        assert_eq!(
+            e,
+            FitError::NoConvergence(SolverFailure::Stopped(Termination::Numerical("residuals")))
+        );
+        let text = e.to_string();
+        assert!(
+            text.contains("did not converge") && text.contains("NaN"),
+            "{text}"
+        );
+    }
 
     fn truth() -> ScalarParams {
         ScalarParams {

@@ -46,7 +46,7 @@ use crate::pose::Pose;
 use crate::scalar::baseline::{sphere, Affine};
 use crate::scalar::{
     invert_information, jacobian_row, sensitivity_derivatives, sigma_of_magnitude, FitError,
-    Observation,
+    Observation, SolverFailure,
 };
 use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
 
@@ -422,19 +422,21 @@ pub fn fit_triad_temperature(
     let (problem, report) = LevenbergMarquardt::new()
         .with_patience(200)
         .minimize(problem);
-    let fit_error = |what: &str| TemperatureError::Fit {
-        source: FitError::NoConvergence(what.into()),
+    let fit_error = |why: SolverFailure| TemperatureError::Fit {
+        source: FitError::NoConvergence(why),
     };
     if !report.objective_function.is_finite() {
-        return Err(fit_error(&format!("{:?}", report.termination)));
+        return Err(TemperatureError::Fit {
+            source: FitError::stopped(&report.termination),
+        });
     }
     let scalar = problem.scalar();
     if !scalar.is_valid() {
-        return Err(fit_error("the estimate left the valid range of eq. 3"));
+        return Err(fit_error(SolverFailure::OutOfRange));
     }
     let (r, j) = match (problem.residuals(), problem.jacobian()) {
         (Some(r), Some(j)) => (r, j),
-        _ => return Err(fit_error("singular estimate")),
+        _ => return Err(fit_error(SolverFailure::Singular)),
     };
     let dof = obs.len().saturating_sub(j.ncols()).max(1) as f64;
     let chi2_reduced = r.norm_squared() / dof;
@@ -598,7 +600,10 @@ pub fn calibrate_with_temperature(
                 triad,
                 source: match e {
                     TemperatureError::Fit { source } => source,
-                    other => FitError::NoConvergence(other.to_string()),
+                    // Neither can happen here: `dt` is built from the same mask as the poses, of temperatures
+                    // already checked finite.
+                    TemperatureError::NotFinite { index } => FitError::NotFinite { index },
+                    TemperatureError::Mismatch { .. } => FitError::Degenerate,
                 },
             })
         };

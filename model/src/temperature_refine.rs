@@ -53,7 +53,7 @@ use thiserror::Error;
 
 use crate::calibrate::{Corrector, Triad};
 use crate::pose::Pose;
-use crate::scalar::{invert_information, FitError};
+use crate::scalar::{invert_information, FitError, SolverFailure};
 use crate::temperature::{
     Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
     MIN_TEMPERATURE_DENOMINATOR, TEMPCO_COUNT, TEMPCO_NAMES,
@@ -601,11 +601,11 @@ pub fn refine_temperature(
                 .minimize(problem(&free)?);
             if !report.objective_function.is_finite() {
                 return Err(RefineError::Fit {
-                    source: FitError::NoConvergence(format!("{:?}", report.termination)),
+                    source: FitError::stopped(&report.termination),
                 });
             }
             let r = solved.residuals().ok_or_else(|| RefineError::Fit {
-                source: FitError::NoConvergence("no solution at the estimate".into()),
+                source: FitError::NoConvergence(SolverFailure::Singular),
             })?;
             let dof = r.len().saturating_sub(free.len() + NUISANCE_COUNT).max(1) as f64;
             let chi2_reduced = r.norm_squared() / dof;
