@@ -40,8 +40,77 @@ pub enum DeviceEvent {
     Heading(Heading, Instant),
     /// A status report.
     Status(Status),
-    /// The link closed (unplugged, read error); the text says why.
-    Closed(String),
+    /// The link closed (unplugged, read error), for this reason.
+    Closed(CloseCause),
+}
+
+/// Why a link closed.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum CloseCause {
+    /// The transport reached end of stream: the device was unplugged, or the other end closed.
+    #[error("end of stream (device unplugged?)")]
+    EndOfStream,
+    /// Reading the transport failed.
+    #[error("read error: {0}")]
+    Read(IoFailure),
+    /// Writing to the transport failed.
+    #[error("write error: {0}")]
+    Write(IoFailure),
+    /// The [`DeviceLink`] was dropped, so its driver stopped.
+    #[error("the link was dropped")]
+    Dropped,
+    /// The link's driver task is gone and left no reason (it panicked or was aborted).
+    #[error("the link's driver stopped")]
+    DriverStopped,
+    /// A reason given only in words, by a caller outside this crate (see `From<&str>`): prefer a typed one.
+    #[error("{0}")]
+    Other(String),
+}
+
+/// For callers that name a closing in words only (the daemon's "link closed" when the event stream ends
+/// without a [`DeviceEvent::Closed`]); this crate itself always gives a typed cause.
+impl From<&str> for CloseCause {
+    fn from(why: &str) -> Self {
+        Self::Other(why.to_owned())
+    }
+}
+
+/// An I/O error of the transport, shared so that a [`CloseCause`] can be cloned (as [`DeviceEvent`] and
+/// [`LinkError`] are) and compared (by kind, OS error and text: `std::io::Error` is neither `Clone` nor
+/// `PartialEq`). Its `Display` is the error's; the error itself is [`IoFailure::error`].
+#[derive(Debug, Clone)]
+pub struct IoFailure(Arc<std::io::Error>);
+
+impl IoFailure {
+    /// The I/O error.
+    pub fn error(&self) -> &std::io::Error {
+        &self.0
+    }
+
+    /// Its kind.
+    pub fn kind(&self) -> std::io::ErrorKind {
+        self.0.kind()
+    }
+}
+
+impl From<std::io::Error> for IoFailure {
+    fn from(e: std::io::Error) -> Self {
+        Self(Arc::new(e))
+    }
+}
+
+impl PartialEq for IoFailure {
+    fn eq(&self, other: &Self) -> bool {
+        self.0.kind() == other.0.kind()
+            && self.0.raw_os_error() == other.0.raw_os_error()
+            && self.0.to_string() == other.0.to_string()
+    }
+}
+
+impl std::fmt::Display for IoFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
 }
 
 /// Why a command failed.
@@ -67,7 +136,7 @@ pub enum LinkError {
     },
     /// The link is gone.
     #[error("the link to the module is closed: {0}")]
-    Closed(String),
+    Closed(CloseCause),
     /// A command could not be encoded (a host bug, not a link failure: the link is still up).
     #[error("cannot encode {what}")]
     Encode {
@@ -274,7 +343,7 @@ pub struct DeviceLink {
     /// The last DEVICE_INFO answer: its rates decide what [`DeviceLink::start_stream`] may ask for.
     info: Option<DeviceInfo>,
     /// Why the driver stopped, once it has.
-    closed: Arc<Mutex<Option<String>>>,
+    closed: Arc<Mutex<Option<CloseCause>>>,
     timeout: Duration,
     attempts: u32,
     handshake_attempts: u32,
@@ -345,7 +414,7 @@ impl DeviceLink {
             .lock()
             .unwrap_or_else(std::sync::PoisonError::into_inner)
             .clone();
-        LinkError::Closed(why.unwrap_or_else(|| "the link's driver stopped".into()))
+        LinkError::Closed(why.unwrap_or(CloseCause::DriverStopped))
     }
 
     /// Hands `command` to the driver and waits for its answer.
@@ -591,7 +660,7 @@ async fn drive(
     mut client: Client,
     mut commands: mpsc::Receiver<Command>,
     events: EventSender,
-    closed: Arc<Mutex<Option<String>>>,
+    closed: Arc<Mutex<Option<CloseCause>>>,
 ) {
     let (mut rd, mut wr) = tokio::io::split(io);
     let mut waiters: HashMap<RequestId, Waiter> = HashMap::new();
@@ -599,7 +668,7 @@ async fn drive(
     let why = 'run: loop {
         while let Some(bytes) = client.poll_transmit() {
             if let Err(e) = write_frame(&mut wr, &bytes).await {
-                break 'run format!("write error: {e}");
+                break 'run CloseCause::Write(e.into());
             }
         }
         let now = Instant::now();
@@ -610,9 +679,9 @@ async fn drive(
         tokio::select! {
             r = rd.read(&mut buf) => {
                 let n = match r {
-                    Ok(0) => break 'run "end of stream (device unplugged?)".to_owned(),
+                    Ok(0) => break 'run CloseCause::EndOfStream,
                     Ok(n) => n,
-                    Err(e) => break 'run format!("read error: {e}"),
+                    Err(e) => break 'run CloseCause::Read(e.into()),
                 };
                 let chunk = buf.get(..n).unwrap_or_default();
                 client.handle_bytes(chunk, Instant::now().into_std());
@@ -622,7 +691,7 @@ async fn drive(
             }
             command = commands.recv() => {
                 let Some(command) = command else {
-                    break 'run "the link was dropped".to_owned();
+                    break 'run CloseCause::Dropped;
                 };
                 let now = Instant::now().into_std();
                 let (id, waiter) = match command {
@@ -640,7 +709,7 @@ async fn drive(
             }
         }
     };
-    tracing::debug!(why, "link driver stopped");
+    tracing::debug!(%why, "link driver stopped");
     *closed
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner) = Some(why.clone());
@@ -814,13 +883,13 @@ mod tests {
         let tx = EventSender(queue);
         let extra = 5;
         for i in 0..EVENT_CAPACITY + extra {
-            tx.push(DeviceEvent::Closed(i.to_string()));
+            tx.push(DeviceEvent::Closed(CloseCause::Other(i.to_string())));
         }
         drop(tx);
         assert_eq!(rx.dropped(), extra as u64);
         assert_eq!(
             rx.recv().await,
-            Some(DeviceEvent::Closed(extra.to_string()))
+            Some(DeviceEvent::Closed(CloseCause::Other(extra.to_string())))
         );
         let mut last = None;
         while let Some(e) = rx.recv().await {
@@ -828,9 +897,9 @@ mod tests {
         }
         assert_eq!(
             last,
-            Some(DeviceEvent::Closed(
+            Some(DeviceEvent::Closed(CloseCause::Other(
                 (EVENT_CAPACITY + extra - 1).to_string()
-            ))
+            )))
         );
     }
 
