@@ -71,6 +71,9 @@ pub enum TransportError {
     HidNotFound(HidId),
 }
 
+/// The OS error of a busy device ("Device or resource busy", 16 on Linux).
+const EBUSY: i32 = libc::EBUSY;
+
 fn classify(
     path: &Path,
     kind: Option<ErrorKind>,
@@ -84,8 +87,12 @@ fn classify(
         (Some(ErrorKind::PermissionDenied), _) | (_, Some(libc::EACCES)) => {
             TransportError::PermissionDenied(path.to_owned())
         }
-        (_, Some(libc::EBUSY)) => TransportError::Busy(path.to_owned()),
-        _ if text.contains("busy") || text.contains("Busy") => {
+        (Some(ErrorKind::ResourceBusy), _) | (_, Some(EBUSY)) => {
+            TransportError::Busy(path.to_owned())
+        }
+        // Last fallback, only when nothing typed came: serialport's `ErrorKind::Unknown` keeps the errno of an
+        // error it does not map only in its description (`Device or resource busy` for EBUSY).
+        (None, None) if text.contains("busy") || text.contains("Busy") => {
             TransportError::Busy(path.to_owned())
         }
         _ => TransportError::Other {
@@ -308,4 +315,29 @@ pub async fn probe(spec: &TransportSpec, timeout: Duration) -> Option<String> {
         info.firmware.patch,
         info.protocol_version
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A busy port is told by the typed error (the errno or the kind); the text only when nothing typed came.
+    #[test]
+    fn busy_is_told_by_the_typed_error() {
+        let p = Path::new("/dev/ttyACM0");
+        let busy = TransportError::Busy(p.to_owned());
+        assert_eq!(classify(p, None, Some(EBUSY), String::new()), busy);
+        assert_eq!(
+            classify(p, Some(ErrorKind::ResourceBusy), None, String::new()),
+            busy
+        );
+        assert_eq!(
+            classify(p, None, None, "Device or resource busy".into()),
+            busy
+        );
+        assert!(matches!(
+            classify(p, Some(ErrorKind::InvalidInput), None, "busy".into()),
+            TransportError::Other { .. }
+        ));
+    }
 }
