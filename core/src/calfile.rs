@@ -10,15 +10,48 @@ use compassd_model::temperature::{
     Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
 };
 use compassd_model::triad::{misalignment_matrix, ScalarParams};
-use compassd_protocol::{crc32c, ParamId, ParamImage, ParamImageV2, PARAM_SCHEMA_VERSION_V2};
+use compassd_protocol::{
+    crc32c, ErrorCode, ParamId, ParamImage, ParamImageV2, PARAM_SCHEMA_VERSION_V2,
+};
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 /// Why a calibration cannot become a device image.
 #[derive(Debug, Clone, PartialEq, Error)]
-#[error("the calibration cannot be written to the module: {0}")]
-pub struct ImageError(String);
+pub enum ImageError {
+    /// The calibration is relative (no local field was given); the module reports the field in µT.
+    #[error(
+        "the calibration cannot be written to the module: it is a relative calibration (no local field was \
+         given), and the module reports the field in µT: calibrate again with --field-ut or --lat/--lon"
+    )]
+    RelativeField,
+    /// A parameter of the schema-v1 image is refused by its range check (`ParamImage::set`).
+    #[error("the calibration cannot be written to the module: parameter {} = {value} is outside the module's range ({code:?})", id.0)]
+    OutOfRange {
+        /// The parameter.
+        id: ParamId,
+        /// Its value.
+        value: f64,
+        /// The image's verdict.
+        code: ErrorCode,
+    },
+    /// A temperature slot of the schema-v2 image is refused by its range check (`ParamImageV2::set`).
+    #[error("the calibration cannot be written to the module: temperature parameter {} = {value} is outside the module's range ({code:?})", id.0)]
+    TemperatureOutOfRange {
+        /// The parameter.
+        id: ParamId,
+        /// Its value.
+        value: f64,
+        /// The image's verdict.
+        code: ErrorCode,
+    },
+    /// The file's calibration id is not a 32-bit hexadecimal number.
+    #[error(
+        "the calibration cannot be written to the module: calibration id `{0}` is not 8 hex digits"
+    )]
+    BadId(String),
+}
 
 /// The value of `schema`.
 pub const SCHEMA: &str = "compassd-calibration";
@@ -677,11 +710,7 @@ impl CalibrationFile {
     /// The device image of this calibration, for a verified write-back.
     pub fn device_image(&self) -> Result<ParamImage, ImageError> {
         if self.relative_field {
-            return Err(ImageError(
-                "it is a relative calibration (no local field was given), and the module reports the field in µT: \
-                 calibrate again with --field-ut or --lat/--lon"
-                    .into(),
-            ));
+            return Err(ImageError::RelativeField);
         }
         let mut image = ParamImage::factory(1.0, 1.0);
         let declination = (
@@ -689,15 +718,12 @@ impl CalibrationFile {
             self.conditions.declination_deg.unwrap_or(f64::NAN),
         );
         for (id, v) in self.device_parameters().into_iter().chain([declination]) {
-            image.set(id, v as f32).map_err(|code| {
-                ImageError(format!(
-                    "parameter {} = {v} is outside the module's range ({code:?})",
-                    id.0
-                ))
-            })?;
+            image
+                .set(id, v as f32)
+                .map_err(|code| ImageError::OutOfRange { id, value: v, code })?;
         }
-        let id = u32::from_str_radix(&self.id, 16)
-            .map_err(|_| ImageError(format!("calibration id `{}` is not 8 hex digits", self.id)))?;
+        let id =
+            u32::from_str_radix(&self.id, 16).map_err(|_| ImageError::BadId(self.id.clone()))?;
         image.set_calibration_id(id);
         Ok(image)
     }
@@ -866,12 +892,9 @@ impl CalibrationFile {
             slots.push((ParamId(ParamId::MAG_BIAS_TEMPCO_X.0 + k), *v));
         }
         for (id, v) in slots {
-            image.set(id, v as f32).map_err(|code| {
-                ImageError(format!(
-                    "temperature parameter {} = {v} is outside the module's range ({code:?})",
-                    id.0
-                ))
-            })?;
+            image
+                .set(id, v as f32)
+                .map_err(|code| ImageError::TemperatureOutOfRange { id, value: v, code })?;
         }
         Ok(image)
     }
