@@ -438,17 +438,20 @@ impl Client {
     }
 
     /// Bytes to write to the transport, in order.
+    #[must_use = "a transmit not sent is a request lost"]
     pub fn poll_transmit(&mut self) -> Option<Vec<u8>> {
         self.transmits.pop_front()
     }
 
     /// The next event.
+    #[must_use = "an event not taken is a reply or a stream frame lost"]
     pub fn poll_event(&mut self) -> Option<Event> {
         self.events.pop_front()
     }
 
     /// When [`handle_timeout`](Self::handle_timeout) is due: a reply
     /// deadline, a BUSY retry, or the decoder's idle flush.
+    #[must_use = "a deadline not slept to is a timeout never handled"]
     pub fn poll_timeout(&self) -> Option<Instant> {
         let exchange = self.active.as_ref().map(|(_, _, x)| x.deadline);
         match (exchange, self.decoder.poll_timeout()) {

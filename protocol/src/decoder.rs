@@ -259,6 +259,7 @@ impl Decoder {
     /// `idle_timeout` after the last bytes, while an incomplete candidate is
     /// buffered. `None` when nothing is waiting (or only the untimed API
     /// was used).
+    #[must_use = "a deadline not slept to is an idle flush never done"]
     pub fn poll_timeout(&self) -> Option<Instant> {
         if self.flushing || self.buffered_len() == 0 {
             return None;
