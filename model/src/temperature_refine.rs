@@ -604,7 +604,7 @@ pub fn refine_temperature(
                     source: FitError::stopped(&report.termination),
                 });
             }
-            let r = solved.residuals().ok_or_else(|| RefineError::Fit {
+            let r = solved.residuals().ok_or(RefineError::Fit {
                 source: FitError::NoConvergence(SolverFailure::Singular),
             })?;
             let dof = r.len().saturating_sub(free.len() + NUISANCE_COUNT).max(1) as f64;
