@@ -184,7 +184,9 @@ mod tests {
         assert_eq!(code_for(&e), NOPERM);
         assert_eq!(code_for(&anyhow::anyhow!("something")), SOFTWARE);
         // Through `#[error(transparent)]` variants.
-        let e = anyhow::Error::new(crate::live::LiveError::Link(LinkError::Closed("x".into())));
+        let e = anyhow::Error::new(crate::live::LiveError::Link(LinkError::Closed(
+            compassd_host::link::CloseCause::EndOfStream,
+        )));
         assert_eq!(code_for(&e), UNAVAILABLE);
         let refused = compassd_model::calibrate::CalibrationError::TooFewPoses { have: 3, need: 6 };
         let e = anyhow::Error::new(compassd_core::offline::OfflineError::Calibration(
@@ -216,7 +218,7 @@ mod tests {
                 timeout_ms: 500,
                 attempts: 10,
             },
-            LinkError::Closed("x".into()),
+            LinkError::Closed(compassd_host::link::CloseCause::EndOfStream),
             LinkError::ForeignVersion {
                 what: "x".into(),
                 version: compassd_protocol::Version::new(2, 0),

@@ -295,7 +295,9 @@ pub async fn calibrate_live(
             }
             None => {
                 progress.done();
-                return Err(LiveError::Link(LinkError::Closed("link closed".into())));
+                return Err(LiveError::Link(LinkError::Closed(
+                    compassd_host::link::CloseCause::DriverStopped,
+                )));
             }
             Some(_) => continue,
         };

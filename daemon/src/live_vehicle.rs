@@ -271,7 +271,9 @@ pub async fn calibrate_vehicle_live(
             }
             None => {
                 finish_line();
-                return Err(LinkError::Closed("link closed".into()).into());
+                return Err(
+                    LinkError::Closed(compassd_host::link::CloseCause::DriverStopped).into(),
+                );
             }
             Some(_) => continue,
         };

@@ -1067,7 +1067,11 @@ impl Session<'_> {
                 }
             };
             match event {
-                None => return Err(LinkError::Closed("link closed".into())),
+                None => {
+                    return Err(LinkError::Closed(
+                        compassd_host::link::CloseCause::DriverStopped,
+                    ))
+                }
                 Some(DeviceEvent::Closed(why)) => return Err(LinkError::Closed(why)),
                 Some(DeviceEvent::Status(s)) => {
                     tracing::debug!(?s, "module status");

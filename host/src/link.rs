@@ -62,17 +62,6 @@ pub enum CloseCause {
     /// The link's driver task is gone and left no reason (it panicked or was aborted).
     #[error("the link's driver stopped")]
     DriverStopped,
-    /// A reason given only in words, by a caller outside this crate (see `From<&str>`): prefer a typed one.
-    #[error("{0}")]
-    Other(String),
-}
-
-/// For callers that name a closing in words only (the daemon's "link closed" when the event stream ends
-/// without a [`DeviceEvent::Closed`]); this crate itself always gives a typed cause.
-impl From<&str> for CloseCause {
-    fn from(why: &str) -> Self {
-        Self::Other(why.to_owned())
-    }
 }
 
 /// An I/O error of the transport, shared so that a [`CloseCause`] can be cloned (as [`DeviceEvent`] and
@@ -882,24 +871,22 @@ mod tests {
         let mut rx = EventReceiver(queue.clone());
         let tx = EventSender(queue);
         let extra = 5;
+        // Events told apart by a number in a read error's text.
+        let token =
+            |i: usize| CloseCause::Read(IoFailure::from(std::io::Error::other(i.to_string())));
         for i in 0..EVENT_CAPACITY + extra {
-            tx.push(DeviceEvent::Closed(CloseCause::Other(i.to_string())));
+            tx.push(DeviceEvent::Closed(token(i)));
         }
         drop(tx);
         assert_eq!(rx.dropped(), extra as u64);
-        assert_eq!(
-            rx.recv().await,
-            Some(DeviceEvent::Closed(CloseCause::Other(extra.to_string())))
-        );
+        assert_eq!(rx.recv().await, Some(DeviceEvent::Closed(token(extra))));
         let mut last = None;
         while let Some(e) = rx.recv().await {
             last = Some(e);
         }
         assert_eq!(
             last,
-            Some(DeviceEvent::Closed(CloseCause::Other(
-                (EVENT_CAPACITY + extra - 1).to_string()
-            )))
+            Some(DeviceEvent::Closed(token(EVENT_CAPACITY + extra - 1)))
         );
     }
 
