@@ -44,9 +44,12 @@ def crate_graph(src):
                 continue
             text = strip_tests(open(os.path.join(d, f)).read())
             deps = set(re.findall(r'\bcrate::([a-z_][a-z0-9_]*)', text))
-            # `use super::x` from a file directly under the crate root's module dir names a sibling.
-            if os.sep in rel and rel.count(os.sep) == 1:
-                pass
+            # `super::` that reaches the crate root names a top-level module too.
+            depth = rel.count(os.sep)
+            if depth == 0 or (depth == 1 and f == 'mod.rs'):
+                deps |= set(re.findall(r'\bsuper::([a-z_][a-z0-9_]*)', text))
+            elif depth == 1:
+                deps |= set(re.findall(r'\bsuper::super::([a-z_][a-z0-9_]*)', text))
             graph.setdefault(top, set()).update(x for x in deps if x != top)
     return graph
 

@@ -16,11 +16,14 @@ pub mod calfile;
 pub mod calsetup;
 pub mod csvio;
 pub mod gnss_csv;
+pub mod gpsd_json;
 pub mod heading_offset_learning;
 pub mod health;
 pub mod offline;
 pub mod output;
+pub mod status;
 pub mod stream;
+pub mod swing;
 pub mod synth;
 pub mod temperature_store;
 

@@ -424,7 +424,7 @@ pub struct SwingArgs {
 }
 
 impl SwingArgs {
-    fn options(&self) -> anyhow::Result<cmd::swing::SwingOptions> {
+    fn options(&self) -> anyhow::Result<compassd_core::swing::SwingOptions> {
         let reference = calsetup::local_field_ref(&self.field.source()?, self.dip_deg)?;
         if let Some(h) = self.known_heading {
             anyhow::ensure!(
@@ -449,17 +449,16 @@ impl SwingArgs {
                 .map(|w| w.declination_deg)
         });
         let heading_offset = match (&self.gnss, self.heading_offset_deg) {
-            (Some(p), _) => cmd::swing::HeadingOffsetSource::Gnss(p.clone()),
-            (None, Some(a)) => cmd::swing::HeadingOffsetSource::ByHand(a),
-            (None, None) => cmd::swing::HeadingOffsetSource::Unknown,
+            (Some(p), _) => compassd_core::swing::HeadingOffsetSource::Gnss(p.clone()),
+            (None, Some(a)) => compassd_core::swing::HeadingOffsetSource::ByHand(a),
+            (None, None) => compassd_core::swing::HeadingOffsetSource::Unknown,
         };
-        Ok(cmd::swing::SwingOptions {
+        Ok(compassd_core::swing::SwingOptions {
             input: self.input.clone(),
             calibration: self.calibration.clone(),
             reference,
             known_heading_deg: self.known_heading,
             output: self.output.clone(),
-            json: self.json,
             mount: self.mount,
             heading_offset,
             declination_deg,
@@ -908,7 +907,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 calibration: cmd::calibration_config(a.config.as_deref())?,
             })
         }
-        Command::Swing(a) => cmd::swing::swing(&a.options()?),
+        Command::Swing(a) => cmd::swing::swing(&a.options()?, a.json),
         Command::Apply(a) => cmd::apply::apply_file(&cmd::apply::ApplyOptions {
             calibration: a.calibration,
             input: a.input,

@@ -103,12 +103,17 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
     if cause.is::<compassd_model::install_pipeline::MountMismatch>() {
         return Some(USAGE);
     }
-    if let Some(s) = cause.downcast_ref::<crate::cmd::swing::SwingError>() {
-        use crate::cmd::swing::SwingError as S;
+    if let Some(s) = cause.downcast_ref::<compassd_core::swing::SwingError>() {
+        use compassd_core::swing::SwingError as S;
         return match s {
-            // The CSV's own error (a missing file, a bad row) classifies below.
-            S::Csv { .. } => None,
-            S::Install { .. } | S::GatesFailed { .. } => Some(DATAERR),
+            // Their own errors (a missing file, a bad row, an OS error) classify below.
+            S::Csv { .. } | S::Open { .. } | S::Gnss(_) => None,
+            S::Setup(compassd_core::calsetup::SetupError::Usage(_)) | S::Mount(_) => Some(USAGE),
+            S::Setup(_) => None,
+            S::Install { .. }
+            | S::GatesFailed { .. }
+            | S::HeadingOffset { .. }
+            | S::Attitude(_) => Some(DATAERR),
         };
     }
     if let Some(o) = cause.downcast_ref::<compassd_core::offline::OfflineError>() {

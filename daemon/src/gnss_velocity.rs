@@ -1,102 +1,21 @@
 //! The vehicle's velocity from a running gpsd, for the attitude estimator (`compassd_model::attitude`).
 //!
 //! gpsd's `TPV` carries `time` (the fix's validity time, RFC 3339 UTC), `speed` (m/s), `track` (degrees true,
-//! absent when slow) and `climb` (m/s) with `mode ≥ 2`. [`parse_tpv_velocity`] is pure; [`follow_velocity`]
-//! is the thin client (its own connection to gpsd, reconnecting with a back-off of 1 s doubling to 30 s).
+//! absent when slow) and `climb` (m/s) with `mode ≥ 2`. The parsing and [`ClockMap`] are pure and
+//! compassd-core's (`compassd_core::gpsd_json`); [`follow_velocity`] is the thin client (its own connection to gpsd, reconnecting with a back-off of 1 s doubling to 30 s).
 //! The service puts a fix on the module's clock by the offset between that clock and the host's (see
 //! [`ClockMap`]); what that leaves (the USB and gpsd's latency) is the constant offset the estimator
 //! estimates.
 
 use std::net::SocketAddr;
-use std::time::{Duration, SystemTime};
+use std::time::Duration;
 
-use compassd_model::gnss::GnssFix;
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
-/// A velocity fix at its validity time on the host's (UTC) clock.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct VelocityFix {
-    /// Validity time, UTC.
-    pub time: SystemTime,
-    /// Speed over ground, m/s.
-    pub speed_mps: f64,
-    /// Course over ground, degrees true, when gpsd gives one.
-    pub track_deg: Option<f64>,
-    /// Vertical speed, m/s up, when gpsd gives one.
-    pub climb_mps: Option<f64>,
-}
-
-/// The velocity in one line of gpsd's JSON, if it is a `TPV` with `mode ≥ 2`, a `time` and a `speed`.
-pub fn parse_tpv_velocity(line: &str) -> Option<VelocityFix> {
-    let v: serde_json::Value = serde_json::from_str(line).ok()?;
-    if v.get("class")?.as_str()? != "TPV" || v.get("mode")?.as_i64()? < 2 {
-        return None;
-    }
-    let time = time::OffsetDateTime::parse(
-        v.get("time")?.as_str()?,
-        &time::format_description::well_known::Rfc3339,
-    )
-    .ok()?;
-    let time = SystemTime::from(time);
-    let number = |k: &str| {
-        v.get(k)
-            .and_then(serde_json::Value::as_f64)
-            .filter(|x| x.is_finite())
-    };
-    Some(VelocityFix {
-        time,
-        speed_mps: number("speed")?,
-        track_deg: number("track"),
-        climb_mps: number("climb"),
-    })
-}
-
-/// Seconds since the Unix epoch (negative before it).
-fn unix_s(t: SystemTime) -> f64 {
-    match t.duration_since(SystemTime::UNIX_EPOCH) {
-        Ok(d) => d.as_secs_f64(),
-        Err(e) => -e.duration().as_secs_f64(),
-    }
-}
-
-/// The offset from the host's UTC clock to the module's sample clock, from the samples as they arrive: the
-/// largest `t_device − t_host` seen recently (the sample that came with the least delay), drifting down by
-/// 1 ms per second so that a clock step is followed.
-#[derive(Debug, Clone, Copy, Default)]
-pub struct ClockMap {
-    offset_s: Option<f64>,
-    last_host_s: f64,
-}
-
-impl ClockMap {
-    /// One sample at device time `device_s`, received at host time `host`.
-    pub fn sample(&mut self, device_s: f64, host: SystemTime) {
-        let h = unix_s(host);
-        let seen = device_s - h;
-        self.offset_s = Some(match self.offset_s {
-            None => seen,
-            Some(o) => {
-                let drifted = o - 1e-3 * (h - self.last_host_s).max(0.0);
-                drifted.max(seen)
-            }
-        });
-        self.last_host_s = h;
-    }
-
-    /// A fix on the device's clock, once a sample has been seen.
-    pub fn to_device(&self, fix: &VelocityFix) -> Option<GnssFix> {
-        let offset = self.offset_s?;
-        Some(GnssFix {
-            t_s: unix_s(fix.time) + offset,
-            speed_mps: fix.speed_mps,
-            track_deg: fix.track_deg,
-            climb_mps: fix.climb_mps,
-        })
-    }
-}
+pub use compassd_core::gpsd_json::{parse_tpv_velocity, ClockMap, VelocityFix};
 
 /// Follows gpsd's velocity fixes until `shutdown`; the latest is in the receiver.
 pub fn follow_velocity(
@@ -145,6 +64,7 @@ async fn session(addr: SocketAddr, tx: &watch::Sender<Option<VelocityFix>>) -> s
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+    use std::time::SystemTime;
 
     #[test]
     fn tpv_velocity_with_and_without_track() {

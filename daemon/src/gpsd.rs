@@ -2,8 +2,8 @@
 //!
 //! gpsd's JSON protocol: after `?WATCH={"enable":true,"json":true}` on its TCP port, it sends one JSON object
 //! per line; `TPV` objects carry `mode` (2 = 2-D fix, 3 = 3-D fix), `lat`, `lon` and `altHAE` (or `alt`).
-//! Only fixes with `mode ≥ 2` are used. The parsing and the decision to recompute the model are pure
-//! ([`parse_tpv`], [`PositionTracker`]); [`watch_gpsd`] is the thin async client around them.
+//! Only fixes with `mode ≥ 2` are used. The parsing and the decision to recompute the model are pure and
+//! compassd-core's (`compassd_core::gpsd_json`); [`watch_gpsd`] is the thin async client around them.
 
 use std::net::SocketAddr;
 use std::time::{Duration, Instant};
@@ -13,124 +13,10 @@ use tokio::net::TcpStream;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
-/// gpsd's default address.
-pub const DEFAULT_GPSD: &str = "127.0.0.1:2947";
-
-/// The request that makes gpsd stream JSON reports.
-pub const WATCH_REQUEST: &[u8] = b"?WATCH={\"enable\":true,\"json\":true}\n";
-
-/// A position fix.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Fix {
-    /// Latitude, degrees north.
-    pub latitude_deg: f64,
-    /// Longitude, degrees east.
-    pub longitude_deg: f64,
-    /// Height above the ellipsoid (or above mean sea level when gpsd gives no other), metres; 0 for a 2-D fix.
-    pub altitude_m: f64,
-}
-
-/// The fix in one line of gpsd's JSON, if the line is a `TPV` report with a 2-D or 3-D fix.
-pub fn parse_tpv(line: &str) -> Option<Fix> {
-    let v: serde_json::Value = serde_json::from_str(line).ok()?;
-    if v.get("class")?.as_str()? != "TPV" || v.get("mode")?.as_i64()? < 2 {
-        return None;
-    }
-    let latitude_deg = v.get("lat")?.as_f64()?;
-    let longitude_deg = v.get("lon")?.as_f64()?;
-    if !((-90.0..=90.0).contains(&latitude_deg) && (-180.0..=180.0).contains(&longitude_deg)) {
-        return None;
-    }
-    let altitude_m = v
-        .get("altHAE")
-        .or_else(|| v.get("alt"))
-        .and_then(serde_json::Value::as_f64)
-        .filter(|a| a.is_finite())
-        .unwrap_or(0.0);
-    Some(Fix {
-        latitude_deg,
-        longitude_deg,
-        altitude_m,
-    })
-}
-
-/// Great-circle distance, km (haversine on a 6371 km sphere: plenty for "has the vehicle moved").
-pub fn distance_km(a: &Fix, b: &Fix) -> f64 {
-    let (la1, la2) = (a.latitude_deg.to_radians(), b.latitude_deg.to_radians());
-    let dla = la2 - la1;
-    let dlo = (b.longitude_deg - a.longitude_deg).to_radians();
-    let h = (dla / 2.0).sin().powi(2) + la1.cos() * la2.cos() * (dlo / 2.0).sin().powi(2);
-    2.0 * 6371.0 * h.sqrt().min(1.0).asin()
-}
-
-/// What is known of the position, for the status.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum PositionState {
-    /// No fix yet.
-    None,
-    /// A fix within the staleness limit.
-    Fresh(Fix),
-    /// The last fix is older than the limit: kept, and said so.
-    Stale {
-        /// The last fix.
-        fix: Fix,
-        /// Its age, seconds.
-        age_s: f64,
-    },
-}
-
-/// Keeps the last fix and says when the magnetic model must be recomputed: at the first fix, and whenever the
-/// vehicle has moved more than `recompute_km` from where the model was last computed (the declination changes
-/// by about 0.1° per 10 km at mid latitudes).
-#[derive(Debug, Clone)]
-pub struct PositionTracker {
-    recompute_km: f64,
-    stale_after: Duration,
-    last: Option<(Fix, Instant)>,
-    modelled_at: Option<Fix>,
-}
-
-impl PositionTracker {
-    /// A tracker that recomputes after `recompute_km` and calls a fix stale after `stale_after`.
-    pub fn new(recompute_km: f64, stale_after: Duration) -> Self {
-        Self {
-            recompute_km,
-            stale_after,
-            last: None,
-            modelled_at: None,
-        }
-    }
-
-    /// Takes a fix; `Some(fix)` when the model should be computed for it.
-    pub fn update(&mut self, fix: Fix, now: Instant) -> Option<Fix> {
-        self.last = Some((fix, now));
-        let moved = self
-            .modelled_at
-            .is_none_or(|at| distance_km(&at, &fix) > self.recompute_km);
-        moved.then(|| {
-            self.modelled_at = Some(fix);
-            fix
-        })
-    }
-
-    /// The position as known at `now`.
-    pub fn state(&self, now: Instant) -> PositionState {
-        match self.last {
-            None => PositionState::None,
-            Some((fix, at)) => {
-                let age = now.saturating_duration_since(at);
-                if age > self.stale_after {
-                    PositionState::Stale {
-                        fix,
-                        age_s: age.as_secs_f64(),
-                    }
-                } else {
-                    PositionState::Fresh(fix)
-                }
-            }
-        }
-    }
-}
+pub use compassd_core::gpsd_json::{
+    distance_km, parse_tpv, position_note, FieldHere, Fix, PositionState, PositionTracker,
+    DEFAULT_GPSD, WATCH_REQUEST,
+};
 
 /// Streams fixes from gpsd at `addr` into `tx` until `shutdown`, reconnecting with a back-off of 1 s doubling
 /// to 30 s. A lost connection is logged once per outage, not at every retry.
@@ -167,23 +53,6 @@ pub async fn watch_gpsd(
         }
         delay = (delay * 2).min(Duration::from_secs(30));
     }
-}
-
-/// The local field at the vehicle's position, from gpsd: the World Magnetic Model at each fix that moved far
-/// enough (see [`PositionTracker`]), today's date.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FieldHere {
-    /// Where it was computed.
-    pub fix: Fix,
-    /// Declination, degrees east.
-    pub declination_deg: f64,
-    /// Intensity, µT.
-    pub field_ut: f64,
-    /// Dip, degrees.
-    pub dip_deg: f64,
-    /// The position is no longer current: gpsd has sent no fix for longer than the staleness limit (or only
-    /// the configured start position is known). The last one is kept; this says so.
-    pub position_lost: bool,
 }
 
 /// Follows gpsd at `addr` and keeps the World Magnetic Model's field at the vehicle's position in the returned
@@ -278,20 +147,6 @@ pub fn follow_position(
         }
     });
     field_rx
-}
-
-/// The status line's note on the position, when the position comes from gpsd: `None` while it is current.
-pub fn position_note(here: Option<&FieldHere>) -> Option<String> {
-    match here {
-        None => Some(
-            "no position from gpsd yet: true heading and the expected field are not known".into(),
-        ),
-        Some(h) if h.position_lost => Some(format!(
-            "no current fix from gpsd: using the last known position ({:.4}° N, {:.4}° E)",
-            h.fix.latitude_deg, h.fix.longitude_deg
-        )),
-        Some(_) => None,
-    }
 }
 
 async fn session(addr: SocketAddr, tx: &watch::Sender<Option<Fix>>) -> std::io::Result<()> {

@@ -1,13 +1,15 @@
-//! compassd: the application of the AMR compass module — the commands, the heading service and its outputs,
-//! the calibration file and the calibration report.
+//! compassd: the application of the AMR compass module — argument parsing, the commands, the heading
+//! service's tasks and its servers, the device link's use, printing.
 //!
-//! The binary is a thin `main` over [`run_cli`]. The device link, transports and write-back are
-//! `compassd-host`'s; the simulator is `compassd-sim`'s; the maths is `compassd-model`'s. See
-//! `docs/architecture.md`.
+//! The binary is a thin `main` over [`run_cli`]. The decisions are the libraries': the calibration file,
+//! the calibration in force, health, the stream's clock and filters, the CSV formats, offline calibration,
+//! the swing and the output formats are `compassd-core`'s (sans-IO); the maths `compassd-model`'s; the
+//! device link, transports and write-back `compassd-host`'s; the HTML report `compassd-report`'s; the
+//! simulator `compassd-sim`'s. See `docs/architecture.md`.
 //!
-//! The public surface is the list below plus the modules the integration tests and the fuzz targets reach
-//! into ([`calfile`], [`calsetup`], [`csvio`], [`live`], [`live_vehicle`], [`offline`], [`service`], [`stream`]). The commands (`cmd`),
-//! the outputs (`serve`) and the HTML report (`report`) are internal.
+//! The public surface is the list below plus the modules the integration tests reach into ([`exit`],
+//! [`exit_code`], [`gpsd`], [`gnss_velocity`], [`live`], [`live_vehicle`], [`service`]). The commands (`cmd`)
+//! and the servers (`serve`) are internal.
 
 #![warn(missing_docs)]
 
@@ -20,6 +22,7 @@ pub mod gpsd;
 pub mod live;
 pub mod live_vehicle;
 mod logging;
+mod notify;
 mod port_watch;
 mod rate;
 mod repeat_log;

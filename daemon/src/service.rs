@@ -33,10 +33,11 @@ use compassd_protocol::{
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
+use crate::notify;
 use crate::rate::{sample_rate_hz, RateError};
 use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::serve::{
-    notify, AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError,
+    AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError,
 };
 use crate::status_board::{CalibrationState, HeadingState, LinkState, ModuleInfo, StatusBoard};
 use compassd_core::active::{corrector_from_image, in_force, ActiveCalibration};

@@ -108,10 +108,10 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &shutdown).await?;
     print!(
         "{}",
-        super::swing::summary(&outcome.installation, &outcome.card, "swing")
+        compassd_core::swing::summary(&outcome.installation, &outcome.card, "swing")
     );
     if let Some(section) = &outcome.file.installation {
-        print!("{}", super::swing::mounting_summary(section));
+        print!("{}", compassd_core::swing::mounting_summary(section));
     }
     let report = compassd_report::ReportOptions {
         calibration: opts.output_dir.join("installed.toml"),

@@ -1,11 +1,10 @@
 //! The service's outputs: heading as NMEA 0183 and JSON lines, plus systemd notifications.
 //!
-//! - [`HeadingOutput`]: one sample, the input of every output.
-//! - [`nmea`]: sans-IO `HDG`/`HDT` sentences; [`json`]: sans-IO JSON lines.
+//! - [`HeadingOutput`]: one sample, the input of every output; its sans-IO formats (NMEA 0183 sentences,
+//!   JSON lines) are `compassd_core::output`'s.
 //! - [`Outputs`]: the tokio servers built from [`OutputConfig`](compassd_config::OutputConfig):
 //!   NMEA over TCP (many clients) and UDP (to one destination), JSON lines over TCP and a Unix
 //!   socket. [`Outputs::publish`] never blocks the heading loop.
-//! - [`notify`]: `sd_notify` (`READY=1`, `WATCHDOG=1`, ...).
 //!
 //! # Client policy
 //!
@@ -25,7 +24,6 @@
 
 pub(crate) mod control;
 mod decimate;
-pub(crate) mod notify;
 mod server;
 mod unix_socket;
 

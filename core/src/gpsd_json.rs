@@ -1,0 +1,245 @@
+//! gpsd's JSON reports, sans-IO: the position for the World Magnetic Model ([`parse_tpv`],
+//! [`PositionTracker`]: when to recompute it), the velocity for the attitude estimator
+//! ([`parse_tpv_velocity`]) and the host-UTC → device-clock mapping that puts a fix on the samples' clock
+//! ([`ClockMap`]). The application's clients (`compassd::gpsd`, `compassd::gnss_velocity`) carry the bytes.
+//!
+//! gpsd's JSON protocol: after [`WATCH_REQUEST`] on its TCP port, it sends one JSON object per line; `TPV`
+//! objects carry `mode` (2 = 2-D fix, 3 = 3-D fix), `lat`, `lon` and `altHAE` (or `alt`), `time` (the fix's
+//! validity time, RFC 3339 UTC), `speed` (m/s), `track` (degrees true, absent when slow) and `climb` (m/s).
+//! Only fixes with `mode ≥ 2` are used.
+
+use std::time::{Duration, Instant, SystemTime};
+
+use compassd_model::gnss::GnssFix;
+
+/// gpsd's default address.
+pub const DEFAULT_GPSD: &str = "127.0.0.1:2947";
+
+/// The request that makes gpsd stream JSON reports.
+pub const WATCH_REQUEST: &[u8] = b"?WATCH={\"enable\":true,\"json\":true}\n";
+
+/// A position fix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    /// Latitude, degrees north.
+    pub latitude_deg: f64,
+    /// Longitude, degrees east.
+    pub longitude_deg: f64,
+    /// Height above the ellipsoid (or above mean sea level when gpsd gives no other), metres; 0 for a 2-D fix.
+    pub altitude_m: f64,
+}
+
+/// The fix in one line of gpsd's JSON, if the line is a `TPV` report with a 2-D or 3-D fix.
+pub fn parse_tpv(line: &str) -> Option<Fix> {
+    let v: serde_json::Value = serde_json::from_str(line).ok()?;
+    if v.get("class")?.as_str()? != "TPV" || v.get("mode")?.as_i64()? < 2 {
+        return None;
+    }
+    let latitude_deg = v.get("lat")?.as_f64()?;
+    let longitude_deg = v.get("lon")?.as_f64()?;
+    if !((-90.0..=90.0).contains(&latitude_deg) && (-180.0..=180.0).contains(&longitude_deg)) {
+        return None;
+    }
+    let altitude_m = v
+        .get("altHAE")
+        .or_else(|| v.get("alt"))
+        .and_then(serde_json::Value::as_f64)
+        .filter(|a| a.is_finite())
+        .unwrap_or(0.0);
+    Some(Fix {
+        latitude_deg,
+        longitude_deg,
+        altitude_m,
+    })
+}
+
+/// Great-circle distance, km (haversine on a 6371 km sphere: plenty for "has the vehicle moved").
+pub fn distance_km(a: &Fix, b: &Fix) -> f64 {
+    let (la1, la2) = (a.latitude_deg.to_radians(), b.latitude_deg.to_radians());
+    let dla = la2 - la1;
+    let dlo = (b.longitude_deg - a.longitude_deg).to_radians();
+    let h = (dla / 2.0).sin().powi(2) + la1.cos() * la2.cos() * (dlo / 2.0).sin().powi(2);
+    2.0 * 6371.0 * h.sqrt().min(1.0).asin()
+}
+
+/// What is known of the position, for the status.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PositionState {
+    /// No fix yet.
+    None,
+    /// A fix within the staleness limit.
+    Fresh(Fix),
+    /// The last fix is older than the limit: kept, and said so.
+    Stale {
+        /// The last fix.
+        fix: Fix,
+        /// Its age, seconds.
+        age_s: f64,
+    },
+}
+
+/// Keeps the last fix and says when the magnetic model must be recomputed: at the first fix, and whenever the
+/// vehicle has moved more than `recompute_km` from where the model was last computed (the declination changes
+/// by about 0.1° per 10 km at mid latitudes).
+#[derive(Debug, Clone)]
+pub struct PositionTracker {
+    recompute_km: f64,
+    stale_after: Duration,
+    last: Option<(Fix, Instant)>,
+    modelled_at: Option<Fix>,
+}
+
+impl PositionTracker {
+    /// A tracker that recomputes after `recompute_km` and calls a fix stale after `stale_after`.
+    pub fn new(recompute_km: f64, stale_after: Duration) -> Self {
+        Self {
+            recompute_km,
+            stale_after,
+            last: None,
+            modelled_at: None,
+        }
+    }
+
+    /// Takes a fix; `Some(fix)` when the model should be computed for it.
+    pub fn update(&mut self, fix: Fix, now: Instant) -> Option<Fix> {
+        self.last = Some((fix, now));
+        let moved = self
+            .modelled_at
+            .is_none_or(|at| distance_km(&at, &fix) > self.recompute_km);
+        moved.then(|| {
+            self.modelled_at = Some(fix);
+            fix
+        })
+    }
+
+    /// The position as known at `now`.
+    pub fn state(&self, now: Instant) -> PositionState {
+        match self.last {
+            None => PositionState::None,
+            Some((fix, at)) => {
+                let age = now.saturating_duration_since(at);
+                if age > self.stale_after {
+                    PositionState::Stale {
+                        fix,
+                        age_s: age.as_secs_f64(),
+                    }
+                } else {
+                    PositionState::Fresh(fix)
+                }
+            }
+        }
+    }
+}
+
+/// The local field at the vehicle's position, from gpsd: the World Magnetic Model at each fix that moved far
+/// enough (see [`PositionTracker`]), today's date.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldHere {
+    /// Where it was computed.
+    pub fix: Fix,
+    /// Declination, degrees east.
+    pub declination_deg: f64,
+    /// Intensity, µT.
+    pub field_ut: f64,
+    /// Dip, degrees.
+    pub dip_deg: f64,
+    /// The position is no longer current: gpsd has sent no fix for longer than the staleness limit (or only
+    /// the configured start position is known). The last one is kept; this says so.
+    pub position_lost: bool,
+}
+
+/// The status line's note on the position, when the position comes from gpsd: `None` while it is current.
+pub fn position_note(here: Option<&FieldHere>) -> Option<String> {
+    match here {
+        None => Some(
+            "no position from gpsd yet: true heading and the expected field are not known".into(),
+        ),
+        Some(h) if h.position_lost => Some(format!(
+            "no current fix from gpsd: using the last known position ({:.4}° N, {:.4}° E)",
+            h.fix.latitude_deg, h.fix.longitude_deg
+        )),
+        Some(_) => None,
+    }
+}
+
+/// A velocity fix at its validity time on the host's (UTC) clock.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VelocityFix {
+    /// Validity time, UTC.
+    pub time: SystemTime,
+    /// Speed over ground, m/s.
+    pub speed_mps: f64,
+    /// Course over ground, degrees true, when gpsd gives one.
+    pub track_deg: Option<f64>,
+    /// Vertical speed, m/s up, when gpsd gives one.
+    pub climb_mps: Option<f64>,
+}
+
+/// The velocity in one line of gpsd's JSON, if it is a `TPV` with `mode ≥ 2`, a `time` and a `speed`.
+pub fn parse_tpv_velocity(line: &str) -> Option<VelocityFix> {
+    let v: serde_json::Value = serde_json::from_str(line).ok()?;
+    if v.get("class")?.as_str()? != "TPV" || v.get("mode")?.as_i64()? < 2 {
+        return None;
+    }
+    let time = time::OffsetDateTime::parse(
+        v.get("time")?.as_str()?,
+        &time::format_description::well_known::Rfc3339,
+    )
+    .ok()?;
+    let time = SystemTime::from(time);
+    let number = |k: &str| {
+        v.get(k)
+            .and_then(serde_json::Value::as_f64)
+            .filter(|x| x.is_finite())
+    };
+    Some(VelocityFix {
+        time,
+        speed_mps: number("speed")?,
+        track_deg: number("track"),
+        climb_mps: number("climb"),
+    })
+}
+
+/// Seconds since the Unix epoch (negative before it).
+fn unix_s(t: SystemTime) -> f64 {
+    match t.duration_since(SystemTime::UNIX_EPOCH) {
+        Ok(d) => d.as_secs_f64(),
+        Err(e) => -e.duration().as_secs_f64(),
+    }
+}
+
+/// The offset from the host's UTC clock to the module's sample clock, from the samples as they arrive: the
+/// largest `t_device − t_host` seen recently (the sample that came with the least delay), drifting down by
+/// 1 ms per second so that a clock step is followed.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ClockMap {
+    offset_s: Option<f64>,
+    last_host_s: f64,
+}
+
+impl ClockMap {
+    /// One sample at device time `device_s`, received at host time `host`.
+    pub fn sample(&mut self, device_s: f64, host: SystemTime) {
+        let h = unix_s(host);
+        let seen = device_s - h;
+        self.offset_s = Some(match self.offset_s {
+            None => seen,
+            Some(o) => {
+                let drifted = o - 1e-3 * (h - self.last_host_s).max(0.0);
+                drifted.max(seen)
+            }
+        });
+        self.last_host_s = h;
+    }
+
+    /// A fix on the device's clock, once a sample has been seen.
+    pub fn to_device(&self, fix: &VelocityFix) -> Option<GnssFix> {
+        let offset = self.offset_s?;
+        Some(GnssFix {
+            t_s: unix_s(fix.time) + offset,
+            speed_mps: fix.speed_mps,
+            track_deg: fix.track_deg,
+            climb_mps: fix.climb_mps,
+        })
+    }
+}

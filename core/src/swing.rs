@@ -1,0 +1,401 @@
+//! `compassd swing`'s computation, sans printing: the installation layer (the vehicle's hard and soft iron)
+//! from a recorded drive, on top of a module calibration, judged by the installation's one pipeline
+//! (`compassd_model::install_pipeline`), with the mount and the heading offset A (by hand, or from the
+//! drive's GNSS course through the attitude estimator's headings).
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+use compassd_model::heading_offset::{estimate_heading_offset, HeadingOffsetSettings};
+use compassd_model::install::{
+    drive_poses, fit_installation, hard_iron_from_known_heading, vehicle_poses, DeviationCard,
+    Installation, LocalFieldRef,
+};
+use compassd_model::mount::Mount;
+use compassd_model::pose::{DetectorSettings, PoseDetector};
+
+use crate::calfile::{CalibrationFile, InstallationSection};
+use crate::calsetup::{installation_settings, load_calibration, SetupError};
+use crate::csvio::RawReader;
+use crate::gnss_csv::GnssCsvError;
+use compassd_config::CalibrationConfig;
+use compassd_model::attitude::AttitudeError;
+use compassd_model::heading_offset::HeadingOffsetError;
+use compassd_model::install_pipeline::{
+    check_down, judge_installation, InstallationGateFailure, InstallationOutcome, MountMismatch,
+};
+
+/// Options of `compassd swing`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SwingOptions {
+    /// The drive (raw CSV).
+    pub input: PathBuf,
+    /// The module's calibration file (its installation layer, if any, is replaced).
+    pub calibration: PathBuf,
+    /// The local field and dip.
+    pub reference: LocalFieldRef,
+    /// A known magnetic heading of the vehicle during the whole recording: hard iron only.
+    pub known_heading_deg: Option<f64>,
+    /// Where the calibration with both layers goes.
+    pub output: PathBuf,
+    /// How the module sits in the vehicle; `None`: the calibration file's, else `None` (the vehicle's axes).
+    pub mount: Option<Mount>,
+    /// The residual heading offset A: from the drive's GNSS course, or by hand.
+    pub heading_offset: HeadingOffsetSource,
+    /// The declination at the drive, degrees east (for the GNSS course: true heading against course).
+    pub declination_deg: Option<f64>,
+    /// Write even when a gate fails.
+    pub force: bool,
+    /// The stop rule and the gates (`[calibration]`).
+    pub gates: CalibrationConfig,
+}
+
+/// Where the residual heading offset A comes from.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum HeadingOffsetSource {
+    /// Not measured: kept from the file's installation, else held at 0.
+    #[default]
+    Unknown,
+    /// `--heading-offset-deg`.
+    ByHand(f64),
+    /// `--gnss FILE`: the drive's GNSS recording on the raw CSV's clock.
+    Gnss(PathBuf),
+}
+
+/// Why a swing cannot be made.
+#[derive(Debug, thiserror::Error)]
+pub enum SwingError {
+    /// The recording.
+    #[error("{path}")]
+    Csv {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        #[source]
+        source: crate::csvio::CsvError,
+    },
+    /// The estimate.
+    #[error("{path}")]
+    Install {
+        /// The drive.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: compassd_model::install::InstallError,
+    },
+    /// The drive cannot be opened.
+    #[error("{path}: cannot open")]
+    Open {
+        /// The drive.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The calibration file, or what `--gnss` needs.
+    #[error(transparent)]
+    Setup(#[from] SetupError),
+    /// The stops contradict the declared mount.
+    #[error(transparent)]
+    Mount(#[from] MountMismatch),
+    /// The GNSS recording.
+    #[error(transparent)]
+    Gnss(#[from] GnssCsvError),
+    /// The attitude estimator for the GNSS course refused its settings.
+    #[error("the attitude estimator for the GNSS course")]
+    Attitude(#[source] AttitudeError),
+    /// No heading offset from the GNSS course.
+    #[error("{path}: the heading offset from the GNSS course")]
+    HeadingOffset {
+        /// The GNSS recording.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: HeadingOffsetError,
+    },
+    /// The installation failed its quality gates; nothing was written.
+    #[error(
+        "{path}: the installation layer does not pass the quality gates, nothing was written to {output} \
+         (--force writes it anyway): {}",
+        .gates.iter().map(ToString::to_string).collect::<Vec<_>>().join("; ")
+    )]
+    GatesFailed {
+        /// The drive.
+        path: PathBuf,
+        /// Where it would have gone.
+        output: PathBuf,
+        /// The gates failed.
+        gates: Vec<InstallationGateFailure>,
+    },
+}
+
+/// What a swing gives: the calibration with both layers, the judged installation, its method, and what to tell
+/// the user besides the card.
+#[derive(Debug, Clone)]
+pub struct SwingOutcome {
+    /// The module's calibration with the new `[installation]`.
+    pub file: CalibrationFile,
+    /// The installation judged by the stop rule and the gates.
+    pub judged: InstallationOutcome,
+    /// `swing` or `known_heading`.
+    pub method: &'static str,
+    /// Notes for the user (what was held, what could not be tested, A from the GNSS course).
+    pub notes: Vec<String>,
+}
+
+/// Finds the stops of a drive, estimates the installation and judges it; the caller writes the file unless a
+/// gate failed ([`SwingOutcome::judged`]).
+pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
+    let mut notes = Vec::new();
+    let module = load_calibration(&a.calibration)?;
+    let mount = a
+        .mount
+        .or_else(|| module.installation.as_ref().map(|i| i.mount()))
+        .unwrap_or_default();
+    let corrector = mount.mounted_corrector(&module.bench_corrector());
+    let file = std::fs::File::open(&a.input).map_err(|source| SwingError::Open {
+        path: a.input.clone(),
+        source,
+    })?;
+    let csv_err = |source| SwingError::Csv {
+        path: a.input.clone(),
+        source,
+    };
+    let rows = RawReader::new(std::io::BufReader::new(file)).map_err(csv_err)?;
+    // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
+    let mut detector = PoseDetector::new(DetectorSettings {
+        min_separation_deg: 2.0,
+        ..DetectorSettings::default()
+    });
+    // Every magnetometer reading too: where the stops do not go round, readings taken while driving fill in.
+    let mut samples = Vec::new();
+    let mut raw = Vec::new();
+    for row in rows {
+        let sample = row.map_err(csv_err)?.sample();
+        samples.push((sample.t_s, sample.mag));
+        raw.push((sample.t_s, sample.accel, sample.mag));
+        detector.push(sample);
+    }
+    detector.finish();
+    check_down(&vehicle_poses(&corrector, detector.poses()), &mount)?;
+    let (stops, driving) = match a.known_heading_deg {
+        Some(_) => (vehicle_poses(&corrector, detector.poses()), 0),
+        None => drive_poses(&corrector, detector.poses(), &samples, a.reference),
+    };
+    let install_err = |source| SwingError::Install {
+        path: a.input.clone(),
+        source,
+    };
+    let (inst, method) = match a.known_heading_deg {
+        Some(h) => (
+            hard_iron_from_known_heading(&stops, a.reference, h).map_err(install_err)?,
+            "known_heading",
+        ),
+        None => (
+            fit_installation(&stops, a.reference).map_err(install_err)?,
+            "swing",
+        ),
+    };
+    // The one installation pipeline's gates, as `--calibrate --vehicle` and the service judge them.
+    let mut judged = judge_installation(&installation_settings(&a.gates), inst);
+    if method == "known_heading" {
+        // One heading's stops fit the hard iron exactly: there is no redundancy to test, no χ² and no field
+        // residual to gate. Only the predicted deviation is judged; say what is not.
+        judged
+            .failed_gates
+            .retain(|g| matches!(g, InstallationGateFailure::HeadingError { .. }));
+        notes.push(
+            "note: a known-heading quick calibration fits the hard iron to one heading exactly: its consistency \
+             cannot be tested (no χ², no field residual); swing a full circle for a checked installation"
+                .into(),
+        );
+    }
+    let (inst, card) = (&judged.installation, &judged.card);
+    let mut section = InstallationSection::from_estimate(inst, card, method);
+    section.mount = Some(mount.to_string());
+    if inst.hard_iron_dominates() {
+        notes.push(format!(
+            "note: the vehicle's hard iron ({:.1} µT horizontally) exceeds the horizontal field ({:.1} µT): \
+             the heading without this installation layer was meaningless; with it, it is the vehicle's",
+            inst.hard_iron_ut.xy().norm(),
+            inst.reference.field_ut * inst.reference.dip_deg.to_radians().cos()
+        ));
+    }
+    match &a.heading_offset {
+        HeadingOffsetSource::Unknown => {}
+        HeadingOffsetSource::ByHand(deg) => {
+            section.heading_offset_deg = Some(*deg);
+            section.heading_offset_sigma_deg = None;
+            section.heading_offset_source = Some("by_hand".into());
+        }
+        HeadingOffsetSource::Gnss(path) => {
+            let declination = a.declination_deg.ok_or_else(|| {
+                SetupError::Usage(
+                    "--gnss compares the GNSS course (true) with the compass heading (magnetic): it needs the \
+                     declination, from --lat/--lon (World Magnetic Model) or --declination-deg"
+                        .into(),
+                )
+            })?;
+            let fixes = crate::gnss_csv::read_gnss_file(path)?;
+            // The headings of the drive with the new layers but no offset yet.
+            let mut without = section.clone();
+            without.heading_offset_deg = None;
+            without.heading_offset_sigma_deg = None;
+            without.heading_offset_source = Some("unknown".into());
+            let mut base = module.clone();
+            base.installation = None;
+            let layered = base.with_installation(without);
+            let c = layered.corrector();
+            // The attitude estimator's headings, aided by the same fixes (as `apply --gnss` and the service
+            // serve them): on a straight the plain tilt compensation reads the accelerating and braking as
+            // tilt, degrees of heading that average out but widen the stretches' scatter, so A's 1σ.
+            let mut estimator = compassd_model::attitude::AttitudeEstimator::new(
+                crate::attitude_setup::attitude_settings(&layered, Some(declination)),
+            )
+            .map_err(SwingError::Attitude)?;
+            let mut next_fix = fixes.iter().peekable();
+            let headings: Vec<(f64, f64)> = raw
+                .iter()
+                .filter_map(|(t, acc, mag)| {
+                    while let Some(f) = next_fix.next_if(|f| f.t_s <= *t) {
+                        estimator.push_fix(*f);
+                    }
+                    let sample = compassd_model::attitude::AttitudeSample {
+                        t_s: *t,
+                        accel_mps2: c.accel(acc),
+                        field: c.mag(mag),
+                    };
+                    estimator
+                        .push_sample(sample)
+                        .ok()
+                        .map(|e| (*t, e.heading_deg))
+                })
+                .collect();
+            let est = estimate_heading_offset(
+                &fixes,
+                &headings,
+                declination,
+                &HeadingOffsetSettings::default(),
+            )
+            .map_err(|source| SwingError::HeadingOffset {
+                path: path.clone(),
+                source,
+            })?;
+            notes.push(format!(
+                "heading offset A {:+.2}° ± {:.2}° (1σ) from the GNSS course over {} straight fixes in {} \
+                 stretches (declination {declination:+.2}°; course taken as heading: a land vehicle)",
+                est.offset_deg, est.sigma_deg, est.fixes, est.stretches
+            ));
+            section.heading_offset_deg = Some(est.offset_deg);
+            section.heading_offset_sigma_deg = Some(est.sigma_deg);
+            section.heading_offset_source = Some("gnss_course".into());
+        }
+    }
+    if driving > 0 {
+        notes.push(format!(
+            "the stops do not go round: {driving} readings taken while driving fill the headings they miss \
+             (intensity only; the vertical comes from the {} stops)",
+            inst.poses - driving
+        ));
+    }
+    if let Some((predicted, target)) = judged.short_of_target {
+        notes.push(format!(
+            "note: the predicted residual deviation {predicted:.2}° (1σ) is above the target {target:.2}° that a \
+             live --calibrate --vehicle stops at: stop at more headings for a better card"
+        ));
+    }
+    let file = module.with_installation(section);
+    Ok(SwingOutcome {
+        file,
+        judged,
+        method,
+        notes,
+    })
+}
+
+/// How the module sits and its heading offset, for the summary.
+pub fn mounting_summary(section: &InstallationSection) -> String {
+    format!(
+        "mount {} (module axes → vehicle axes); heading offset A {}\n",
+        section.mount(),
+        section.heading_offset_text()
+    )
+}
+
+/// The human-readable result: the layer, what was held, and the deviation card.
+pub fn summary(inst: &Installation, card: &DeviationCard, method: &str) -> String {
+    let mut s = String::new();
+    let h = inst.hard_iron_ut;
+    let _ = writeln!(
+        s,
+        "installation ({method}) from {} poses (largest tilt {:.1}°), against F = {:.2} µT, dip {:.2}°",
+        inst.poses, inst.max_tilt_deg, inst.reference.field_ut, inst.reference.dip_deg
+    );
+    if inst.field_rms_ut.is_finite() {
+        let _ = writeln!(
+            s,
+            "  residuals: |m| − F RMS {:.3} µT, vertical RMS {:.3} µT, χ²/dof {:.2}",
+            inst.field_rms_ut, inst.vertical_rms_ut, inst.chi2_reduced
+        );
+    }
+    let _ = writeln!(
+        s,
+        "  hard iron {:.2}, {:.2}, {:.2} µT (body x forward, y right, z down)",
+        h.x, h.y, h.z
+    );
+    let a = inst.soft_iron;
+    for r in 0..3 {
+        let _ = writeln!(
+            s,
+            "  soft iron row {}: {:.4} {:.4} {:.4}",
+            r + 1,
+            a[(r, 0)],
+            a[(r, 1)],
+            a[(r, 2)]
+        );
+    }
+    for held in &inst.held {
+        let _ = writeln!(s, "  held: {held}");
+    }
+    let _ = writeln!(
+        s,
+        "deviation card (δ = magnetic − compass heading, east positive, level):"
+    );
+    let _ = writeln!(s, "  compass °   before °   after ° (1σ)");
+    for i in 0..card.compass_heading_deg.len() {
+        let _ = writeln!(
+            s,
+            "  {:>9.0}   {:>+8.2}   {:>+6.2} ± {:.2}",
+            card.compass_heading_deg[i],
+            card.before_deg[i],
+            card.after_deg[i],
+            card.after_sigma_deg[i]
+        );
+    }
+    let names = ["A", "B", "C", "D", "E"];
+    let mut before = String::new();
+    let mut after = String::new();
+    for (k, name) in names.iter().enumerate() {
+        let _ = write!(
+            before,
+            " {name} {:+.2} ± {:.2}°",
+            card.coefficients_before[k], card.coefficients_before_sigma[k]
+        );
+        let _ = write!(
+            after,
+            " {name} {:+.2} ± {:.2}°",
+            card.coefficients_after[k], card.coefficients_after_sigma[k]
+        );
+    }
+    let _ = writeln!(s, "  before:{before}");
+    let _ = writeln!(s, "  after: {after}");
+    if !card.a_observed {
+        let _ = writeln!(
+            s,
+            "  A (a constant heading offset, e.g. the module's yaw in the vehicle) is not observable from the \
+             field alone: measure it from the GNSS course with --gnss FILE (a land vehicle driving straight), or \
+             give it with --heading-offset-deg"
+        );
+    }
+    s
+}
