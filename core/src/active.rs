@@ -6,6 +6,7 @@ use std::time::{Instant, SystemTime};
 use compassd_model::calibrate::Corrector;
 use compassd_model::heading::Attitude;
 use compassd_model::temperature::TemperatureModel;
+use compassd_model::temperature_model::corrector_at_temperature;
 use compassd_protocol::ParamImage;
 use nalgebra::{Matrix3, Vector3};
 
@@ -69,13 +70,11 @@ impl ActiveCalibration {
         mag: &Vector3<f64>,
         temperature_c: Option<f64>,
     ) -> Option<(Attitude, Option<bool>)> {
-        match (&self.temperature, temperature_c) {
-            (Some(m), Some(t)) => match m.corrector_at(&self.corrector, t) {
-                Some(c) => Some((c.attitude(accel, mag)?, Some(m.is_extrapolated(t)))),
-                None => Some((self.corrector.attitude(accel, mag)?, Some(true))),
-            },
-            _ => Some((self.corrector.attitude(accel, mag)?, None)),
-        }
+        let at =
+            corrector_at_temperature(&self.corrector, self.temperature.as_ref(), temperature_c);
+        // Where the model has no solution, the calibration at its reference temperature, flagged extrapolated.
+        let c = at.corrector.unwrap_or(self.corrector);
+        Some((c.attitude(accel, mag)?, at.extrapolated))
     }
 
     /// The corrected specific force (m/s²) and field of one sample at the module's temperature (the
@@ -86,12 +85,10 @@ impl ActiveCalibration {
         mag: &Vector3<f64>,
         temperature_c: Option<f64>,
     ) -> (Vector3<f64>, Vector3<f64>) {
-        if let (Some(m), Some(t)) = (&self.temperature, temperature_c) {
-            if let Some(c) = m.corrector_at(&self.corrector, t) {
-                return (c.accel(accel), c.mag(mag));
-            }
-        }
-        (self.corrector.accel(accel), self.corrector.mag(mag))
+        let c = corrector_at_temperature(&self.corrector, self.temperature.as_ref(), temperature_c)
+            .corrector
+            .unwrap_or(self.corrector);
+        (c.accel(accel), c.mag(mag))
     }
 
     /// A report with what this calibration contributes to every heading: id, quality, declination, health.

@@ -9,6 +9,7 @@ use compassd_model::install::{DeviationCard, Held, Installation};
 use compassd_model::temperature::{
     Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
 };
+use compassd_model::temperature_model::corrector_at_temperature;
 use compassd_model::triad::{misalignment_matrix, ScalarParams};
 use compassd_protocol::{
     crc32c, ErrorCode, ParamId, ParamImage, ParamImageV2, PARAM_SCHEMA_VERSION_V2,
@@ -862,13 +863,9 @@ impl CalibrationFile {
     /// the file's at its reference temperature).
     pub fn corrector_at(&self, temperature_c: Option<f64>) -> (Corrector, Option<bool>) {
         let base = self.corrector();
-        match (self.temperature_model(), temperature_c) {
-            (Some(m), Some(t)) => match m.corrector_at(&base, t) {
-                Some(c) => (c, Some(m.is_extrapolated(t))),
-                None => (base, Some(true)),
-            },
-            _ => (base, None),
-        }
+        let at = corrector_at_temperature(&base, self.temperature_model().as_ref(), temperature_c);
+        // Where the model has no solution, the calibration at its reference temperature.
+        (at.corrector.unwrap_or(base), at.extrapolated)
     }
 
     /// The schema-v2 device image (docs/protocol.md 5.6): [`CalibrationFile::device_image`] and the temperature
@@ -917,11 +914,13 @@ impl CalibrationFile {
         mag: &Vector3<f64>,
         temperature_c: Option<f64>,
     ) -> Option<(compassd_model::heading::Attitude, Option<bool>)> {
-        if let (Some(m), Some(t)) = (self.temperature_model(), temperature_c) {
-            m.corrector_at(&self.corrector(), t)?;
-        }
-        let (c, extrapolated) = self.corrector_at(temperature_c);
-        Some((c.attitude(accel, mag)?, extrapolated))
+        let at = corrector_at_temperature(
+            &self.corrector(),
+            self.temperature_model().as_ref(),
+            temperature_c,
+        );
+        // No solution at this temperature: no heading (5.6).
+        Some((at.corrector?.attitude(accel, mag)?, at.extrapolated))
     }
 
     /// Health of one static pose against the temperature-compensated expectation

@@ -57,6 +57,7 @@ use compassd_model::install_pipeline::{
 use compassd_model::pipeline::{calibrate_poses, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
 use compassd_model::temperature::{health_at, TemperatureModel, TemperatureSettings};
+use compassd_model::temperature_model::corrector_at_temperature;
 use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
 use nalgebra::Vector3;
 
@@ -142,10 +143,8 @@ pub fn fit(
     let (mut f2, mut d2, mut h2, mut n) = (0.0, 0.0, 0.0, 0usize);
     let horizontal_ut = field_ut * dip_deg.to_radians().cos().abs().max(0.05);
     for p in poses {
-        let at_t = match (model, p.temperature_c) {
-            (Some(m), Some(t)) => m.corrector_at(corrector, t),
-            _ => Some(*corrector),
-        };
+        // A pose where the model has no solution is left out.
+        let at_t = corrector_at_temperature(corrector, model, p.temperature_c).corrector;
         let Some(at) = at_t.and_then(|c| c.attitude(&p.accel, &p.mag)) else {
             continue;
         };

@@ -178,3 +178,40 @@ impl TemperatureModel {
         })
     }
 }
+
+/// The correction in force at a temperature ([`corrector_at_temperature`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AtTemperature {
+    /// The corrector at the temperature; `None` when the model has no solution there (a denominator
+    /// `1 + k_s·ΔT` at or below [`MIN_TEMPERATURE_DENOMINATOR`]: docs/protocol.md 5.6).
+    pub corrector: Option<Corrector>,
+    /// Whether the temperature is outside the calibrated range; `None` without a model or a temperature
+    /// (then the corrector is the calibration's at its reference temperature).
+    pub extrapolated: Option<bool>,
+}
+
+/// The one place a calibration is applied at a temperature: `base` (the calibration at `T₀`) with the
+/// temperature `model` at `temperature_c`. Each caller says what it does where there is no solution
+/// (the host's heading of a v1 module: none; a recording's row: `base`).
+pub fn corrector_at_temperature(
+    base: &Corrector,
+    model: Option<&TemperatureModel>,
+    temperature_c: Option<f64>,
+) -> AtTemperature {
+    match (model, temperature_c) {
+        (Some(m), Some(t)) => match m.corrector_at(base, t) {
+            Some(c) => AtTemperature {
+                corrector: Some(c),
+                extrapolated: Some(m.is_extrapolated(t)),
+            },
+            None => AtTemperature {
+                corrector: None,
+                extrapolated: Some(true),
+            },
+        },
+        _ => AtTemperature {
+            corrector: Some(*base),
+            extrapolated: None,
+        },
+    }
+}
