@@ -155,6 +155,38 @@ impl<T> SpikeFilter<T> {
     }
 }
 
+/// The one input path of SAMPLE frames, live and in the service: the spike filter, then the device clock.
+/// `T` travels with each sample (e.g. its arrival time).
+#[derive(Debug)]
+pub struct SampleInput<T = ()> {
+    spikes: SpikeFilter<T>,
+    clock: DeviceClock,
+}
+
+impl<T> Default for SampleInput<T> {
+    fn default() -> Self {
+        Self {
+            spikes: SpikeFilter::default(),
+            clock: DeviceClock::default(),
+        }
+    }
+}
+
+impl<T> SampleInput<T> {
+    /// Takes the next frame's sample; gives back the one before it with its device time, seconds, unless that
+    /// one was a spike ([`SpikeFilter`]: one sample of delay).
+    #[must_use = "a sample given back and not used is lost"]
+    pub fn push(&mut self, next: WireSample, with: T) -> Option<(f64, WireSample, T)> {
+        let (s, with) = self.spikes.push(next, with)?;
+        Some((self.clock.seconds(s.timestamp_us), s, with))
+    }
+
+    /// Samples dropped as spikes so far.
+    pub fn dropped(&self) -> u64 {
+        self.spikes.dropped()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

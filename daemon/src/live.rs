@@ -17,7 +17,7 @@ use compassd_core::calfile::{CalibrationFile, FailedGate, ImageError};
 use compassd_core::calsetup::{
     pipeline_settings, references, write_atomic, FieldSource, SetupError,
 };
-use compassd_core::stream::{detector_sample, DeviceClock, RawRecorder};
+use compassd_core::stream::{detector_sample, RawRecorder, SampleInput};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image_v2, Verified, WriteError};
 use compassd_model::calibrate::FieldReference;
@@ -273,7 +273,8 @@ pub async fn calibrate_live(
     }
     let target_deg = settings.stop.target_heading_error_deg;
     let mut calibrator = Calibrator::new(settings);
-    let mut clock = DeviceClock::default();
+    // The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
+    let mut input = SampleInput::default();
     let progress = ProgressLine {
         terminal: std::io::stderr().is_terminal(),
     };
@@ -287,8 +288,11 @@ pub async fn calibrate_live(
             }
             e = events.recv() => e,
         };
-        let sample = match event {
-            Some(DeviceEvent::Sample(s, _)) => s,
+        let (t_s, sample) = match event {
+            Some(DeviceEvent::Sample(s, _)) => match input.push(s, ()) {
+                Some((t_s, s, ())) => (t_s, s),
+                None => continue,
+            },
             Some(DeviceEvent::Closed(why)) => {
                 progress.done();
                 return Err(LiveError::Link(LinkError::Closed(why)));
@@ -301,7 +305,6 @@ pub async fn calibrate_live(
             }
             Some(_) => continue,
         };
-        let t_s = clock.seconds(sample.timestamp_us);
         // Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
         // opened it, or a gap, must not use up the timeout.
         received += 1;

@@ -21,7 +21,7 @@ use tokio_util::sync::CancellationToken;
 use crate::live::{fit_to_terminal, terminal_columns};
 use compassd_core::calfile::{CalibrationFile, ImageError};
 use compassd_core::calsetup::{installation_settings, write_atomic, SetupError};
-use compassd_core::stream::{detector_sample, DeviceClock, RawRecorder};
+use compassd_core::stream::{detector_sample, RawRecorder, SampleInput};
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image_v2, Verified, WriteError};
 use compassd_model::install_pipeline::{
@@ -244,7 +244,8 @@ pub async fn calibrate_vehicle_live(
     let settings = installation_settings(&opts.calibration);
     let target_deg = settings.stop.target_heading_error_deg;
     let terminal = std::io::stderr().is_terminal();
-    let mut clock = DeviceClock::default();
+    // The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
+    let mut input = SampleInput::default();
     let mut received: u64 = 0;
     let rate = f64::from(opts.rate_hz.max(1));
     // Every magnetometer reading, for the headings the stops miss.
@@ -263,8 +264,11 @@ pub async fn calibrate_vehicle_live(
             }
             e = events.recv() => e,
         };
-        let sample = match event {
-            Some(DeviceEvent::Sample(s, _)) => s,
+        let (t_s, sample) = match event {
+            Some(DeviceEvent::Sample(s, _)) => match input.push(s, ()) {
+                Some((t_s, s, ())) => (t_s, s),
+                None => continue,
+            },
             Some(DeviceEvent::Closed(why)) => {
                 finish_line();
                 return Err(LinkError::Closed(why).into());
@@ -277,7 +281,6 @@ pub async fn calibrate_vehicle_live(
             }
             Some(_) => continue,
         };
-        let t_s = clock.seconds(sample.timestamp_us);
         // Counted in samples received, as in `--calibrate`: a buffered backlog must not use up the timeout.
         received += 1;
         let streamed_s = received as f64 / rate;

@@ -46,7 +46,7 @@ use compassd_core::calsetup::{
     pipeline_settings, references, write_atomic, FieldSource, References, SetupError,
 };
 use compassd_core::health::{cannot_judge, Candidate, HealthMonitor, HealthSettings, Layer, Plan};
-use compassd_core::stream::{detector_sample, DeviceClock, SpikeFilter};
+use compassd_core::stream::{detector_sample, DeviceClock, SampleInput};
 use compassd_core::temperature_store::TemperatureStore;
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::{self, TransportSpec};
@@ -961,8 +961,7 @@ impl Session<'_> {
                 health.written_ago((time::OffsetDateTime::now_utc() - created).as_seconds_f64());
             }
         }
-        let mut clock = DeviceClock::default();
-        let mut spikes = SpikeFilter::default();
+        let mut input = SampleInput::default();
         let mut heading_clock = DeviceClock::default();
         // The attitude estimator on a vehicle (a swung calibration, or GNSS from gpsd): while the vehicle
         // moves it makes the heading; at rest the module's own HEADING is served as before. Not on a module
@@ -1116,16 +1115,15 @@ impl Session<'_> {
                 Some(DeviceEvent::Sample(s, arrived)) => {
                     // A single sample that jumps against both neighbours is a corruption the CRC let
                     // through: dropped (and counted), at the cost of one sample of delay.
-                    let Some((s, arrived)) = spikes.push(s, arrived) else {
-                        if spikes.dropped().is_power_of_two() {
+                    let Some((t, s, arrived)) = input.push(s, arrived) else {
+                        if input.dropped().is_power_of_two() {
                             tracing::warn!(
-                                dropped = spikes.dropped(),
+                                dropped = input.dropped(),
                                 "SAMPLE frames dropped as single-sample jumps (corrupted on the link)"
                             );
                         }
                         continue;
                     };
-                    let t = clock.seconds(s.timestamp_us);
                     let sample = detector_sample(&s, t);
                     last_temperature_c = sample.temperature_c;
                     if let (Some(e), Some(c)) = (estimator.as_mut(), cal.as_ref()) {
