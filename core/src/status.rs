@@ -60,6 +60,19 @@ pub struct CalibrationState {
     pub field_residual_pct: Option<f64>,
     /// The latest judged static pose: dip against the reference, degrees, to 0.01.
     pub dip_deviation_deg: Option<f64>,
+    /// How the module sits in the vehicle and its heading offset A with its source, from the calibration's
+    /// file ([`installation_text`]); `None` without an installation layer or without the file.
+    pub installation: Option<String>,
+}
+
+/// The installation's mount and heading offset A in words: "mount Yaw90; heading offset A +3.00° ± 0.14°
+/// (GNSS course)".
+pub fn installation_text(i: &crate::calfile::InstallationSection) -> String {
+    format!(
+        "mount {}; heading offset A {}",
+        i.mount(),
+        i.heading_offset_text()
+    )
 }
 
 /// How the heading being served is made, from the latest heading published: one value that `compassd status`

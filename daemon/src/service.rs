@@ -811,6 +811,16 @@ impl Session<'_> {
                     .map(crate::status_board::describe_temperature_model),
                 field_residual_pct: None,
                 dip_deviation_deg: None,
+                // Only the file of the calibration in force says how it is installed.
+                installation: self
+                    .state
+                    .current()
+                    .filter(|f| c.id.as_deref() == Some(f.id.as_str()))
+                    .and_then(|f| {
+                        f.installation
+                            .as_ref()
+                            .map(compassd_core::status::installation_text)
+                    }),
             });
         });
     }
@@ -1045,6 +1055,10 @@ impl Session<'_> {
                                         self.board.update(|s| {
                                             if let Some(b) = s.calibration.as_mut() {
                                                 b.id.clone_from(&new.id);
+                                                b.installation = new_file
+                                                    .installation
+                                                    .as_ref()
+                                                    .map(compassd_core::status::installation_text);
                                             }
                                         });
                                         if estimator.is_some() {
@@ -1208,6 +1222,11 @@ impl Session<'_> {
                                             b.temperature_model = new.temperature.as_ref().map(
                                                 crate::status_board::describe_temperature_model,
                                             );
+                                            b.installation = candidate
+                                                .file
+                                                .installation
+                                                .as_ref()
+                                                .map(compassd_core::status::installation_text);
                                         }
                                     });
                                     if estimator.is_some() {

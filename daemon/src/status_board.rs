@@ -184,6 +184,7 @@ mod tests {
                 temperature_model: None,
                 field_residual_pct: None,
                 dip_deviation_deg: None,
+                installation: None,
             })
         });
         assert_eq!(
@@ -321,6 +322,7 @@ mod tests {
                 temperature_model: None,
                 field_residual_pct: None,
                 dip_deviation_deg: None,
+                installation: None,
             })
         });
         let mut changes = board.subscribe();

@@ -398,6 +398,7 @@ mod tests {
                     temperature_model: None,
                     field_residual_pct: None,
                     dip_deviation_deg: None,
+                    installation: None,
                 });
             });
             deviation_summary(&board.get())
