@@ -1279,18 +1279,31 @@ impl Session<'_> {
     /// An attitude estimator for the calibration in force: its dip, the declination where the vehicle is, the
     /// calibration's predicted heading error as the heading's own 1σ.
     fn new_estimator(&self, c: &ActiveCalibration) -> Option<AttitudeEstimator> {
-        let mut s = AttitudeSettings::road_vehicle(compassd_model::geo::normal_gravity_mps2(
-            self.config.location.latitude_deg.unwrap_or(45.0),
-            self.config.location.altitude_m,
-        ));
-        s.dip_deg = c.dip_deg.filter(|d| d.is_finite());
-        s.declination_deg = self.declination_now();
-        if let Some(p) = c
-            .predicted_heading_error_deg
-            .filter(|p| p.is_finite() && *p >= 0.0)
-        {
-            s.base_heading_sigma_deg = p;
-        }
+        // With the calibration's file, `apply`'s settings (one estimator, one set of numbers): its gravity,
+        // the installation's reference dip, its predicted heading error.
+        let file = self
+            .state
+            .current()
+            .filter(|f| c.id.as_deref() == Some(f.id.as_str()));
+        let s = match file {
+            Some(f) => compassd_core::attitude_setup::attitude_settings(&f, self.declination_now()),
+            None => {
+                let mut s =
+                    AttitudeSettings::road_vehicle(compassd_model::geo::normal_gravity_mps2(
+                        self.config.location.latitude_deg.unwrap_or(45.0),
+                        self.config.location.altitude_m,
+                    ));
+                s.dip_deg = c.dip_deg.filter(|d| d.is_finite());
+                s.declination_deg = self.declination_now();
+                if let Some(p) = c
+                    .predicted_heading_error_deg
+                    .filter(|p| p.is_finite() && *p >= 0.0)
+                {
+                    s.base_heading_sigma_deg = p;
+                }
+                s
+            }
+        };
         match AttitudeEstimator::new(s) {
             Ok(e) => Some(e),
             Err(e) => {
