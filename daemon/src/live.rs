@@ -240,21 +240,22 @@ pub async fn calibrate_live(
 ) -> Result<LiveOutcome, LiveError> {
     let mut refs = references(&opts.field, &opts.source)?;
     let upgrade = "upgrade compassd or the module's firmware";
-    let device = match link.device_info().await {
+    // The check every opener makes (docs/protocol.md 4.4), in the words of a calibration refused.
+    let device = match link.device_info_compatible().await {
         Err(LinkError::ForeignVersion { version, .. }) => {
             return Err(LiveError::Incompatible(format!(
                 "it answers in protocol {version}; this compassd speaks protocol {}.x: {upgrade}",
                 compassd_protocol::Version::CURRENT.major()
             )))
         }
+        Err(LinkError::Incompatible { info, why }) => {
+            return Err(LiveError::Incompatible(format!(
+                "{why} (it reports protocol {}, parameter schema {}, {} parameters): {upgrade}",
+                info.protocol_version, info.param_schema_version, info.param_count
+            )))
+        }
         r => r?,
     };
-    if let Err(why) = device.check_compatible() {
-        return Err(LiveError::Incompatible(format!(
-            "{why} (it reports protocol {}, parameter schema {}, {} parameters): {upgrade}",
-            device.protocol_version, device.param_schema_version, device.param_count
-        )));
-    }
     tracing::info!(
         model = device.model_str().unwrap_or("?"),
         serial = device.serial,

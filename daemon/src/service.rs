@@ -28,7 +28,7 @@ use compassd_model::attitude::{
 };
 use compassd_model::pipeline::PipelineSettings;
 use compassd_protocol::{
-    HeadingFlags, ParamBank, ParamId, ParamImage, StreamSet, PARAM_COUNT, PARAM_COUNT_V2,
+    HeadingFlags, ParamId, ParamImageV2, StreamSet, PARAM_COUNT, PARAM_COUNT_V2,
 };
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
@@ -833,11 +833,9 @@ impl Session<'_> {
         link: &mut DeviceLink,
         module_schema: u16,
     ) -> Result<Option<ActiveCalibration>, LinkError> {
-        let mut image = ParamImage::factory(1.0, 1.0);
-        for id in (0..PARAM_COUNT as u16).map(ParamId) {
-            let bits = link.param_get(id, ParamBank::Committed).await?;
-            let _ = image.set_bits(id, bits);
-        }
+        // What `compassd status` reads too: the committed bank, all 39 slots of a schema-2 module.
+        let committed = link.read_committed().await?;
+        let image = committed.image;
         let host = self.state.current();
         let in_module = image.calibration_id() != 0;
         if in_module {
@@ -853,7 +851,7 @@ impl Session<'_> {
                     let mut c = in_force(f, module_schema, declination_deg);
                     // Only a temperature model read back from the module counts as applied by it.
                     if c.in_module && c.temperature.is_some() {
-                        let held = self.holds_temperature_slots(link, f).await?;
+                        let held = holds_temperature_slots(committed.v2.as_ref(), f);
                         if !held {
                             tracing::info!(id = %id, "the module's temperature slots differ from the calibration file's: compassd applies the temperature model (heading from SAMPLE frames)");
                         }
@@ -876,24 +874,6 @@ impl Session<'_> {
         }
         let here = self.declination_now();
         Ok(host.map(|f| ActiveCalibration::from_file(&f, here)))
-    }
-
-    /// Whether the module's committed temperature slots (schema 2, docs/protocol.md 5.6) are those of `f`.
-    async fn holds_temperature_slots(
-        &self,
-        link: &mut DeviceLink,
-        f: &CalibrationFile,
-    ) -> Result<bool, LinkError> {
-        let Ok(want) = f.device_image_v2() else {
-            return Ok(false);
-        };
-        for id in (PARAM_COUNT as u16..PARAM_COUNT_V2 as u16).map(ParamId) {
-            let bits = link.param_get(id, ParamBank::Committed).await?;
-            if want.get_bits(id) != Some(bits) {
-                return Ok(false);
-            }
-        }
-        Ok(true)
     }
 
     async fn stream(
@@ -1479,6 +1459,17 @@ impl Session<'_> {
 }
 
 /// `old` with the heading offset A of `p`, learnt from the GNSS course (its id follows).
+/// Whether a schema-2 module's committed temperature slots (docs/protocol.md 5.6) are those of `f`; `false`
+/// for a schema-1 module (no slots) or a file that cannot become an image.
+fn holds_temperature_slots(committed: Option<&ParamImageV2>, f: &CalibrationFile) -> bool {
+    let (Some(held), Ok(want)) = (committed, f.device_image_v2()) else {
+        return false;
+    };
+    (PARAM_COUNT as u16..PARAM_COUNT_V2 as u16)
+        .map(ParamId)
+        .all(|id| want.get_bits(id).is_some() && want.get_bits(id) == held.get_bits(id))
+}
+
 /// `None` without an installation layer (the learner runs only on a swung calibration).
 fn with_heading_offset(
     old: &CalibrationFile,
