@@ -23,6 +23,7 @@ mod check;
 mod error;
 mod rule;
 mod schema;
+mod settings;
 
 use std::path::Path;
 
@@ -32,6 +33,9 @@ pub use schema::{
     InstallationConfig, LocationConfig, LocationSource, LogFormat, MqttUrl, OutputConfig,
     ServiceConfig, TelemetryConfig, Transport, VehicleKind, DEFAULT_CONTROL_SOCKET, DEFAULT_GPSD,
     DEFAULT_NMEA_TCP, DEFAULT_PORT,
+};
+pub use settings::{
+    DeviceSettings, HealthPolicy, LinkTiming, RateError, ServiceSettings, Settings,
 };
 
 /// Config file path used by the shipped systemd unit (`dist/compassd.service`).

@@ -48,7 +48,7 @@
 use std::collections::VecDeque;
 use std::path::Path;
 
-use compassd_config::{HealthConfig, HealthMode};
+use compassd_config::{HealthMode, HealthPolicy};
 use compassd_model::calibrate::{Corrector, MIN_CALIBRATION_POSES};
 use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
 use compassd_model::install_pipeline::{
@@ -221,17 +221,17 @@ pub struct HealthSettings {
 }
 
 impl HealthSettings {
-    /// The settings of a `[health]` section (no temperature prior).
-    pub fn new(c: &HealthConfig) -> Self {
+    /// The settings of a `[health]` section's policy (no temperature prior).
+    pub fn new(c: &HealthPolicy) -> Self {
         Self {
             mode: c.mode,
             field_residual_warn_pct: c.field_residual_warn_pct,
             dip_warn_deg: c.dip_warn_deg,
-            offset_warn_counts: f64::from(c.bridge_offset_drift_warn_counts),
-            confirm_poses: usize::try_from(c.confirm_poses).unwrap_or(1).max(1),
-            confirm_s: c.confirm_s,
-            persist_s: c.persist_s,
-            min_interval_s: c.min_interval_s,
+            offset_warn_counts: c.offset_warn_counts,
+            confirm_poses: c.confirm_poses,
+            confirm_s: c.confirm.as_secs_f64(),
+            persist_s: c.persist.as_secs_f64(),
+            min_interval_s: c.min_interval.as_secs_f64(),
             prior: None,
         }
     }
@@ -1317,7 +1317,7 @@ mod tests {
     }
 
     fn settings() -> HealthSettings {
-        HealthSettings::new(&Config::default().health)
+        HealthSettings::new(&HealthPolicy::new(&Config::default().health))
     }
 
     /// The pipeline of `--calibrate` and its references for a known field `q`, µT (what `auto` writes with).

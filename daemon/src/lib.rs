@@ -24,7 +24,6 @@ pub mod live_vehicle;
 mod logging;
 mod notify;
 mod port_watch;
-mod rate;
 mod repeat_log;
 mod serve;
 pub mod service;

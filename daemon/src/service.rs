@@ -19,7 +19,9 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
-use compassd_config::{Config, HealthMode, VehicleKind};
+use compassd_config::{
+    Config, HealthMode, HealthPolicy, LinkTiming, RateError, ServiceSettings, Settings, VehicleKind,
+};
 use compassd_core::heading_offset_learning::{
     HeadingOffsetLearner, HeadingOffsetLearning, HeadingOffsetProposal,
 };
@@ -34,7 +36,6 @@ use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
 use crate::notify;
-use crate::rate::{sample_rate_hz, RateError};
 use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::serve::{
     AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, Outputs, ServeError,
@@ -186,13 +187,15 @@ pub async fn serve_heading_with(
         transport.to_string(),
         config.service.state_dir.display().to_string(),
     );
-    crate::repeat_log::set_interval(Duration::from_secs(config.service.log_repeat_s));
+    // The configuration's second stage: typed, validated once (and again at each reload).
+    let settings = Settings::new(&config)?;
+    crate::repeat_log::set_interval(settings.service.log_repeat);
     // Telemetry lives across reloads; a reload that changes `[telemetry]` restarts it.
     let mut telemetry = start_telemetry(&config, &board, &shutdown);
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     let state = StateDir::open(&config.service.state_dir)?;
-    let rate_hz = sample_rate_hz(&config.device)?;
+    let rate_hz = settings.device.sample_rate_hz;
     let mut outputs_token = shutdown.child_token();
     let outputs = Outputs::start(&config.output, outputs_token.clone())
         .await
@@ -250,7 +253,10 @@ pub async fn serve_heading_with(
         // Whatever the new configuration needs is checked before anything running is stopped.
         let checked = StateDir::open(&new.service.state_dir)
             .map_err(|e| chain_text(&e))
-            .and_then(|st| Ok((st, sample_rate_hz(&new.device).map_err(|e| chain_text(&e))?)));
+            .and_then(|st| {
+                let s = Settings::new(&new).map_err(|e| chain_text(&e))?;
+                Ok((st, s.device.sample_rate_hz))
+            });
         let (new_state, new_rate) = match checked {
             Ok(x) => x,
             Err(why) => {
@@ -313,7 +319,7 @@ pub async fn serve_heading_with(
             restarted.push("telemetry");
         }
         crate::logging::set_format(new.service.log_format);
-        crate::repeat_log::set_interval(Duration::from_secs(new.service.log_repeat_s));
+        crate::repeat_log::set_interval(ServiceSettings::new(&new.service).log_repeat);
         tracing::info!(
             changed = %changed.join(", "),
             restarted = %if restarted.is_empty() { "nothing".to_owned() } else { restarted.join(", ") },
@@ -566,13 +572,8 @@ async fn serve_until_shutdown(
     let configured_declination =
         compassd_core::calsetup::location_field(&config.location, compassd_core::calsetup::today())
             .0;
-    let initial = Duration::from_millis(config.device.reconnect_initial_ms.max(10));
-    let max = Duration::from_millis(
-        config
-            .device
-            .reconnect_max_ms
-            .max(config.device.reconnect_initial_ms),
-    );
+    let timing = LinkTiming::new(&config.device);
+    let (initial, max) = (timing.reconnect_initial, timing.reconnect_max);
     let mut backoff = initial;
     // The incompatibility being waited out: logged once when it starts, not at every poll.
     let mut incompatible: Option<String> = None;
@@ -607,8 +608,7 @@ async fn serve_until_shutdown(
                 let seen = std::sync::Arc::new(crate::port_watch::Seen::default());
                 let io: compassd_host::link::BoxedTransport =
                     Box::new(crate::port_watch::Watched::new(io, seen.clone()));
-                let timeout = Duration::from_millis(config.device.request_timeout_ms.max(10));
-                let (mut link, mut events) = DeviceLink::new(io, timeout);
+                let (mut link, mut events) = DeviceLink::new(io, timing.request_timeout);
                 let session = Session {
                     config: &config,
                     here: here.as_ref(),
@@ -917,7 +917,7 @@ impl Session<'_> {
         ) {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
-        let settings = HealthSettings::new(&self.config.health).with_prior(
+        let settings = HealthSettings::new(&HealthPolicy::new(&self.config.health)).with_prior(
             compassd_core::calsetup::temperature_settings(&self.config.calibration),
         );
         let mut health = HealthMonitor::new(settings, cannot);
@@ -1450,7 +1450,9 @@ impl Session<'_> {
     fn new_learner(&self, offset_deg: f64) -> HeadingOffsetLearner {
         HeadingOffsetLearner::new(
             HeadingOffsetLearning {
-                min_interval_s: self.config.health.min_interval_s,
+                min_interval_s: HealthPolicy::new(&self.config.health)
+                    .min_interval
+                    .as_secs_f64(),
                 ..HeadingOffsetLearning::default()
             },
             offset_deg,

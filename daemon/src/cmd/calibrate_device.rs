@@ -8,7 +8,6 @@ use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
 use crate::live::{calibrate_live, LiveError, LiveOptions};
-use crate::rate::sample_rate_hz;
 use compassd_core::calsetup::FieldSource;
 
 /// Options of `compassd --calibrate`.
@@ -64,7 +63,7 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
         output_dir: args.output_dir.clone(),
         calibration: config.calibration.clone(),
         timeout_s: config.calibration.timeout_s as f64,
-        rate_hz: sample_rate_hz(&config.device)?,
+        rate_hz: compassd_config::DeviceSettings::new(&config.device)?.sample_rate_hz,
         source: spec.to_string(),
     };
     let shutdown = shutdown_on_signals();

@@ -8,7 +8,6 @@ use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
 use crate::live_vehicle::{calibrate_vehicle_live, VehicleOptions};
-use crate::rate::sample_rate_hz;
 use compassd_core::calsetup::{load_calibration, local_field_ref, FieldSource, SetupError};
 
 /// The simulated vehicle `--simulator --vehicle` drives when no scenario is given.
@@ -94,7 +93,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         dry_run: args.dry_run || config.calibration.dry_run,
         output_dir: args.output_dir.clone(),
         calibration: config.calibration.clone(),
-        rate_hz: sample_rate_hz(&config.device)?,
+        rate_hz: compassd_config::DeviceSettings::new(&config.device)?.sample_rate_hz,
         source: spec.to_string(),
         mount: match args.mount {
             Some(m) => m,

@@ -20,7 +20,6 @@ pub(crate) mod swing;
 pub(crate) mod synth;
 
 use std::path::PathBuf;
-use std::time::Duration;
 
 use anyhow::Context;
 use compassd_config::{Config, HidId};
@@ -131,7 +130,7 @@ async fn connect(
     let io = transport::open(spec)?;
     Ok(DeviceLink::new(
         io,
-        Duration::from_millis(config.device.request_timeout_ms.max(10)),
+        compassd_config::LinkTiming::new(&config.device).request_timeout,
     ))
 }
 

@@ -15,7 +15,6 @@ use tokio::sync::watch;
 use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
 use crate::exit::UsageError;
 use crate::gnss_velocity::{ClockMap, VelocityFix};
-use crate::rate::sample_rate_hz;
 use compassd_core::stream::{DeviceClock, RawRecorder};
 
 /// Options of `compassd record`.
@@ -191,7 +190,7 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
         gpsd.map(|addr| crate::gnss_velocity::follow_velocity(addr, follower_stop));
     link.start_stream(
         compassd_protocol::StreamSet::SAMPLE,
-        sample_rate_hz(&config.device)?,
+        compassd_config::DeviceSettings::new(&config.device)?.sample_rate_hz,
     )
     .await?;
     let terminal = std::io::stderr().is_terminal();
