@@ -1,0 +1,54 @@
+#!/usr/bin/env python3
+"""Lines of code of a Rust source tree: non-blank, non-comment (`//`, `///`, `//!`), outside test code
+(`#[cfg(test)]` items and `tests.rs` / `*_tests.rs` files).
+
+Usage: python3 tools/loc.py DIR [--top N]     e.g. python3 tools/loc.py daemon/src --top 10
+"""
+import os
+import sys
+
+
+def count(path):
+    n, skip, depth, pending = 0, False, 0, False
+    for line in open(path).read().split('\n'):
+        s = line.strip()
+        if skip:
+            depth += line.count('{') - line.count('}')
+            if depth <= 0:
+                skip = False
+            continue
+        if s.startswith('#[cfg(test)]'):
+            pending = True
+            continue
+        if pending:
+            pending = False
+            if s.startswith('mod ') and s.endswith(';'):
+                continue
+            depth = line.count('{') - line.count('}')
+            if depth > 0:
+                skip = True
+            continue
+        if not s or s.startswith('//'):
+            continue
+        n += 1
+    return n
+
+
+def main():
+    args = sys.argv[1:]
+    if not args:
+        sys.exit(__doc__)
+    top = int(args[args.index('--top') + 1]) if '--top' in args else 0
+    root = args[0]
+    rows = []
+    for d, _, files in os.walk(root):
+        for f in files:
+            if f.endswith('.rs') and f != 'tests.rs' and not f.endswith('_tests.rs'):
+                p = os.path.join(d, f)
+                rows.append((count(p), p))
+    for c, p in sorted(rows, reverse=True)[:top]:
+        print(f'{c:6} {p}')
+    print(f'{sum(c for c, _ in rows)} lines of code in {root}')
+
+
+main()
