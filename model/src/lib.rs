@@ -39,6 +39,17 @@ pub mod triad;
 #[cfg(feature = "truth")]
 pub mod truth;
 
+// The entry points, one per layer: the module layer's pipeline, the installation layer's, the correction at
+// a temperature, the heading offset, the attitude in motion.
+pub use attitude::{AttitudeEstimate, AttitudeEstimator, AttitudeQuality, AttitudeSettings};
+pub use corrector::Corrector;
+pub use gnss::GnssFix;
+pub use heading_offset::{estimate_heading_offset, HeadingOffset};
+pub use install_pipeline::{calibrate_installation, InstallationOutcome, InstallationSettings};
+pub use mount::Mount;
+pub use pipeline::{calibrate_poses, Calibrator, Outcome, PipelineSettings};
+pub use temperature_model::{corrector_at_temperature, TemperatureModel};
+
 #[cfg(test)]
 pub(crate) mod testing {
     //! Helpers shared by the unit tests.
