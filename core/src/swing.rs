@@ -8,8 +8,8 @@ use std::path::PathBuf;
 
 use compassd_model::heading_offset::{estimate_heading_offset, HeadingOffsetSettings};
 use compassd_model::install::{
-    drive_poses, fit_installation, hard_iron_from_known_heading, vehicle_poses, DeviationCard,
-    Installation, LocalFieldRef,
+    drive_poses, hard_iron_from_known_heading, vehicle_poses, DeviationCard, Installation,
+    LocalFieldRef,
 };
 use compassd_model::mount::Mount;
 use compassd_model::pose::{DetectorSettings, PoseDetector};
@@ -22,7 +22,8 @@ use compassd_config::CalibrationConfig;
 use compassd_model::attitude::AttitudeError;
 use compassd_model::heading_offset::HeadingOffsetError;
 use compassd_model::install_pipeline::{
-    check_down, judge_installation, InstallationGateFailure, InstallationOutcome, MountMismatch,
+    calibrate_installation, check_down, judge_installation, InstallationGateFailure,
+    InstallationOutcome, MountMismatch,
 };
 
 /// Options of `compassd swing`.
@@ -188,16 +189,32 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
     };
     let (inst, method) = match a.known_heading_deg {
         Some(h) => (
-            hard_iron_from_known_heading(&stops, a.reference, h).map_err(install_err)?,
+            judge_installation(
+                &installation_settings(&a.gates),
+                hard_iron_from_known_heading(&stops, a.reference, h).map_err(install_err)?,
+            ),
             "known_heading",
         ),
-        None => (
-            fit_installation(&stops, a.reference).map_err(install_err)?,
-            "swing",
-        ),
+        None => {
+            // The one installation pipeline, as `--calibrate --vehicle` and the service run it.
+            let o = calibrate_installation(&installation_settings(&a.gates), &stops, a.reference)
+                .map_err(install_err)?;
+            if !o.rejected.is_empty() {
+                let at: Vec<String> = o
+                    .rejected
+                    .iter()
+                    .map(|&i| format!("{:.1} s", stops[i].t_start_s))
+                    .collect();
+                notes.push(format!(
+                    "{} stop(s) left out as disturbed (beyond their own noise against the others): at {}",
+                    o.rejected.len(),
+                    at.join(", ")
+                ));
+            }
+            (o, "swing")
+        }
     };
-    // The one installation pipeline's gates, as `--calibrate --vehicle` and the service judge them.
-    let mut judged = judge_installation(&installation_settings(&a.gates), inst);
+    let mut judged = inst;
     if method == "known_heading" {
         // One heading's stops fit the hard iron exactly: there is no redundancy to test, no χ² and no field
         // residual to gate. Only the predicted deviation is judged; say what is not.

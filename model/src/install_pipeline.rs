@@ -104,6 +104,8 @@ pub struct InstallationOutcome {
     pub short_of_target: Option<(f64, f64)>,
     /// The gates it failed, the χ² test first (empty: it may be written).
     pub failed_gates: Vec<InstallationGateFailure>,
+    /// Indices of the stops left out as disturbed ([`calibrate_installation`]), in the order they were.
+    pub rejected: Vec<usize>,
 }
 
 impl InstallationOutcome {
@@ -131,13 +133,76 @@ impl InstallationOutcome {
 ///
 /// # Errors
 /// What [`fit_installation`] cannot determine: too few stops, headings that do not go round, a corrupt stop.
+///
+/// A stop that one disturbance moved (a truck parked alongside, a magnet in the cab) fails the χ² test for all:
+/// while the test fails, the stop with the largest residual, if it is beyond
+/// [`CalibrationSettings::reject_sigma`] of its own noise, is left out and the rest refitted, up to
+/// [`MAX_REJECTED_FRACTION`] of the stops ([`InstallationOutcome::rejected`]). More disturbed stops than that
+/// are a disturbed place, and the χ² gate says so.
 pub fn calibrate_installation(
     settings: &InstallationSettings,
     stops: &[VehiclePose],
     local: LocalFieldRef,
 ) -> Result<InstallationOutcome, InstallError> {
-    let installation = fit_installation(stops, local)?;
-    Ok(judge_installation(settings, installation))
+    let mut kept: Vec<usize> = (0..stops.len()).collect();
+    let mut rejected = Vec::new();
+    let most = (MAX_REJECTED_FRACTION * stops.len() as f64).floor() as usize;
+    loop {
+        let poses: Vec<VehiclePose> = kept.iter().map(|&i| stops[i]).collect();
+        let fitted = match fit_installation(&poses, local) {
+            Ok(f) => f,
+            // Leaving a stop out must not cost the fit (headings, count): keep the last good one.
+            Err(e) if rejected.is_empty() => return Err(e),
+            Err(_) => {
+                if let Some(i) = rejected.pop() {
+                    kept.push(i);
+                    kept.sort_unstable();
+                }
+                let poses: Vec<VehiclePose> = kept.iter().map(|&i| stops[i]).collect();
+                let mut o = judge_installation(settings, fit_installation(&poses, local)?);
+                o.rejected = rejected;
+                return Ok(o);
+            }
+        };
+        let mut outcome = judge_installation(settings, fitted);
+        if outcome.consistent() || rejected.len() >= most {
+            outcome.rejected = rejected;
+            return Ok(outcome);
+        }
+        let worst = kept
+            .iter()
+            .enumerate()
+            .filter_map(|(k, &i)| Some((k, stop_residual_sigma(&outcome.installation, &stops[i])?)))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        match worst {
+            Some((k, r)) if r > settings.calibration.reject_sigma => rejected.push(kept.remove(k)),
+            // No stop stands out: the whole drive disagrees (a disturbed place).
+            _ => {
+                outcome.rejected = rejected;
+                return Ok(outcome);
+            }
+        }
+    }
+}
+
+/// At most this fraction of a drive's stops is left out as disturbed; more is a disturbed place.
+pub const MAX_REJECTED_FRACTION: f64 = 0.1;
+
+/// A stop's residual against an installation in units of its own noise: the larger of the intensity's
+/// `(|m| − F)/σ₁` and the vertical's `(d·m − Z)/σ₂` (the fit's own residuals and weights).
+fn stop_residual_sigma(inst: &Installation, p: &VehiclePose) -> Option<f64> {
+    let m = inst.correct(&p.field_ut)?;
+    let r = inst.reference;
+    let h = r.field_ut * r.dip_deg.to_radians().cos();
+    let z = r.field_ut * r.dip_deg.to_radians().sin();
+    let s1 = p.field_sigma_ut.max(1e-6);
+    let s2 = (p.field_sigma_ut.powi(2) + (h * p.down_sigma_rad).powi(2))
+        .sqrt()
+        .max(1e-6);
+    let v = ((m.norm() - r.field_ut) / s1)
+        .abs()
+        .max(((p.down.dot(&m) - z) / s2).abs());
+    v.is_finite().then_some(v)
 }
 
 /// Judges an installation already estimated (by [`fit_installation`] or a known heading's hard-iron fit).
@@ -185,6 +250,7 @@ pub fn judge_installation(
         predicted_deg,
         residual_pct,
         failed_gates: failed,
+        rejected: Vec::new(),
     }
 }
 

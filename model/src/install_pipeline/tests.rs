@@ -115,12 +115,14 @@ fn a_disturbed_place_fails_the_chi2_gate_first() {
     assert!(
         matches!(
             o.failed_gates[0],
-            InstallationGateFailure::Inconsistent { stops: 24, .. }
+            InstallationGateFailure::Inconsistent { stops: 22, .. }
         ),
         "{:?}",
         o.failed_gates
     );
     assert!(o.failed_gates[0].to_string().contains("disturbed place"));
+    // Only a tenth of the stops may be left out: 2 of 24, and the other 6 disturbed ones still disagree.
+    assert_eq!(o.rejected.len(), 2);
 }
 
 #[test]
@@ -176,4 +178,26 @@ fn too_few_headings_is_what_the_fit_cannot_determine() {
         calibrate_installation(&settings(), &half, reference()),
         Err(InstallError::TooFewHeadings { .. })
     ));
+}
+
+#[test]
+fn one_disturbed_stop_is_left_out_and_the_rest_passes() {
+    // A truck parked alongside one stop: 3 µT more field there.
+    let s = stops(6, 24, 4.0, |k| {
+        if k == 7 {
+            Vector3::new(3.0, 1.0, -1.0)
+        } else {
+            Vector3::zeros()
+        }
+    });
+    let all = judge_installation(&settings(), fit_installation(&s, reference()).unwrap());
+    assert!(
+        !all.consistent(),
+        "the disturbed stop fails the χ² test for all"
+    );
+    let o = calibrate_installation(&settings(), &s, reference()).unwrap();
+    assert_eq!(o.rejected, vec![7]);
+    assert!(o.ready(), "{:?}", o.failed_gates);
+    assert_eq!(o.installation.poses, 23);
+    assert!((o.installation.hard_iron_ut - Vector3::new(8.0, -5.0, 12.0)).norm() < 0.3);
 }
