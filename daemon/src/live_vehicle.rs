@@ -8,6 +8,8 @@ use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use compassd_config::CalibrationConfig;
+use compassd_core::attitude_setup::attitude_settings;
+use compassd_model::attitude::{AttitudeEstimator, AttitudeSample};
 use compassd_model::install::{
     drive_poses, missing_heading_sectors_in, DeviationCard, InstallError, Installation,
     LocalFieldRef,
@@ -250,6 +252,13 @@ pub async fn calibrate_vehicle_live(
     let rate = f64::from(opts.rate_hz.max(1));
     // Every magnetometer reading, for the headings the stops miss.
     let mut samples = Vec::new();
+    // The live display's heading: the attitude estimator (unaided: no GNSS here), on the module layer and,
+    // once the stops allow one, the drive's installation estimate, the frame the missing headings are named in.
+    let mut estimator = AttitudeEstimator::new(attitude_settings(&opts.module, None)).ok();
+    let mut layer: Option<Installation> = None;
+    let mut heading_text = String::new();
+    let mut last_line: Option<String> = None;
+    let mut shown_t = f64::NEG_INFINITY;
     let finish_line = || {
         if terminal {
             eprintln!();
@@ -287,6 +296,41 @@ pub async fn calibrate_vehicle_live(
         recorder.write(t_s, &sample).map_err(io(&raw_path))?;
         let sample = detector_sample(&sample, t_s);
         samples.push((sample.t_s, sample.mag));
+        if let Some(e) = estimator.as_mut() {
+            let field = corrector.mag(&sample.mag);
+            let field = layer
+                .as_ref()
+                .and_then(|i| i.correct(&field))
+                .unwrap_or(field);
+            let input = AttitudeSample {
+                t_s,
+                accel_mps2: corrector.accel(&sample.accel),
+                field,
+            };
+            if let Ok(est) = e.push_sample(input) {
+                heading_text = format!(
+                    " | heading {:.1}° ± {:.1}° ({})",
+                    est.heading_deg,
+                    est.heading_sigma_deg,
+                    if layer.is_some() {
+                        "with this drive's installation"
+                    } else {
+                        "module layer"
+                    }
+                );
+            }
+        }
+        // While driving, the heading once a second after the last stop's line.
+        if terminal && t_s - shown_t >= 1.0 {
+            if let Some(l) = last_line.as_ref() {
+                shown_t = t_s;
+                let width = terminal_columns().unwrap_or(80);
+                eprint!(
+                    "\r\x1b[K{}",
+                    fit_to_terminal(&format!("{l}{heading_text}"), width.saturating_sub(1))
+                );
+            }
+        }
         if let Some(PoseEvent::Accepted(_)) = detector.push(sample) {
             // Three stops on roads are level on average: a down far from the vehicle's is a wrong mount.
             if detector.poses().len() >= 3 {
@@ -299,7 +343,12 @@ pub async fn calibrate_vehicle_live(
                 }
             }
             let state = drive_state(&corrector, &detector, &samples, opts.reference, &settings);
-            let line = state.line(target_deg);
+            if let Some(o) = state.estimate.as_ref() {
+                layer = Some(o.installation.clone());
+            }
+            last_line = Some(state.line(target_deg));
+            shown_t = t_s;
+            let line = format!("{}{heading_text}", state.line(target_deg));
             if terminal {
                 let width = terminal_columns().unwrap_or(80);
                 eprint!(
@@ -313,6 +362,7 @@ pub async fn calibrate_vehicle_live(
                     predicted_residual_deviation_deg = state.predicted_deg,
                     target_deg,
                     next = %state.instruction(),
+                    heading = %heading_text.trim_start_matches(" | heading "),
                     "vehicle calibration progress"
                 );
             }
