@@ -112,19 +112,13 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     if let Some(section) = &outcome.file.installation {
         print!("{}", compassd_core::swing::mounting_summary(section));
     }
-    let report = compassd_report::ReportOptions {
-        calibration: opts.output_dir.join("installed.toml"),
-        input: opts.output_dir.join("drive.csv"),
-        turntable: None,
-        output: opts.output_dir.join("report.html"),
-    };
-    match compassd_report::write_report(&report) {
-        Ok(_) => println!(
-            "report (with the deviation card) written to {}",
-            report.output.display()
-        ),
-        Err(e) => eprintln!("warning: the HTML report could not be written: {e}"),
-    }
+    // The HTML report draws a module calibration over its own recording's poses: the drive is not that
+    // recording (its stops are level, at many headings), so there is none here; the card is deviation.json.
+    println!(
+        "deviation card written to {} (the HTML report is the bench calibration's: compassd report on its \
+         recording)",
+        opts.output_dir.join("deviation.json").display()
+    );
     println!(
         "calibration {} (module and installation) saved in {} ({:.0} s of driving)",
         outcome.file.id,
