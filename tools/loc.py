@@ -8,9 +8,10 @@ import os
 import sys
 
 
-def count(path):
-    n, skip, depth, pending = 0, False, 0, False
-    for line in open(path).read().split('\n'):
+def code_lines(text):
+    """The lines of `text` outside test code (`#[cfg(test)]` items), comments and blank lines dropped."""
+    out, skip, depth, pending = [], False, 0, False
+    for line in text.split('\n'):
         s = line.strip()
         if skip:
             depth += line.count('{') - line.count('}')
@@ -30,8 +31,12 @@ def count(path):
             continue
         if not s or s.startswith('//'):
             continue
-        n += 1
-    return n
+        out.append(line)
+    return out
+
+
+def count(path):
+    return len(code_lines(open(path).read()))
 
 
 def main():
@@ -51,4 +56,5 @@ def main():
     print(f'{sum(c for c, _ in rows)} lines of code in {root}')
 
 
-main()
+if __name__ == '__main__':
+    main()

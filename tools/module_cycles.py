@@ -7,30 +7,13 @@ Usage: python3 tools/module_cycles.py [crate-dir ...]   (default: every crate of
 """
 import os, re, sys
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from loc import code_lines  # noqa: E402  (one reading of "outside test code" for both tools)
+
+
 def strip_tests(text):
-    out, skip, depth, pending = [], False, 0, False
-    for line in text.split('\n'):
-        s = line.strip()
-        if skip:
-            depth += line.count('{') - line.count('}')
-            if depth <= 0:
-                skip = False
-            continue
-        if s.startswith('#[cfg(test)]'):
-            pending = True
-            continue
-        if pending:
-            pending = False
-            if s.startswith('mod ') and s.endswith(';'):
-                continue
-            depth = line.count('{') - line.count('}')
-            if depth > 0:
-                skip = True
-            continue
-        if s.startswith('//'):
-            continue
-        out.append(line)
-    return '\n'.join(out)
+    return '\n'.join(code_lines(text))
+
 
 def crate_graph(src):
     graph = {}

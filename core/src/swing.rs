@@ -6,13 +6,17 @@
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
+use compassd_model::calibrate::Corrector;
 use compassd_model::heading_offset::{estimate_heading_offset, HeadingOffsetSettings};
 use compassd_model::install::{
     drive_poses, hard_iron_from_known_heading, vehicle_poses, DeviationCard, Installation,
     LocalFieldRef,
 };
+use compassd_model::install::{missing_heading_sectors_in, InstallError};
+use compassd_model::install_pipeline::InstallationSettings;
 use compassd_model::mount::Mount;
-use compassd_model::pose::{DetectorSettings, PoseDetector};
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector};
+use nalgebra::Vector3;
 
 use crate::calfile::{CalibrationFile, InstallationSection};
 use crate::calsetup::{installation_settings, load_calibration, SetupError};
@@ -415,4 +419,91 @@ pub fn summary(inst: &Installation, card: &DeviationCard, method: &str) -> Strin
         );
     }
     s
+}
+
+/// The state of the drive after a stop: what is missing, and the estimate when there is one.
+#[derive(Debug)]
+pub struct DriveState {
+    /// Static stops (without the readings taken while driving).
+    pub stops: usize,
+    /// Readings taken while driving that fill the headings the stops miss.
+    pub driving: usize,
+    /// Heading sectors `[from, to)` with no stop, degrees.
+    pub missing: Vec<(f64, f64)>,
+    /// The installation judged by the stop rule and the gates, once the stops allow a fit.
+    pub estimate: Option<InstallationOutcome>,
+    /// The largest 1σ residual deviation over the card's headings, degrees.
+    pub predicted_deg: Option<f64>,
+}
+
+impl DriveState {
+    /// The state of a live swing after a stop: the stops so far (`poses`, on the module layer `module`), with
+    /// the readings taken while driving where the stops do not go round, judged by the installation pipeline.
+    pub fn after_stop(
+        module: &Corrector,
+        poses: &[Pose],
+        samples: &[(f64, Vector3<f64>)],
+        reference: LocalFieldRef,
+        settings: &InstallationSettings,
+    ) -> Self {
+        // Where the stops do not go round, readings taken while driving fill in (intensity only).
+        let (stops, driving) = drive_poses(module, poses, samples, reference);
+        let mut missing = Vec::new();
+        let estimate = match calibrate_installation(settings, &stops, reference) {
+            Ok(o) => Some(o),
+            // Judged in the installation-corrected frame (a large hard iron hides headings the vehicle drove).
+            Err(InstallError::TooFewHeadings { missing: m, .. }) => {
+                missing = m;
+                None
+            }
+            Err(InstallError::TooFewPoses { .. }) => {
+                missing = missing_heading_sectors_in(&stops, None);
+                None
+            }
+            Err(e) => {
+                tracing::debug!(error = %e, "installation fit not possible yet");
+                None
+            }
+        };
+        Self {
+            stops: stops.len() - driving,
+            driving,
+            missing,
+            predicted_deg: estimate.as_ref().map(|o| o.predicted_deg),
+            estimate,
+        }
+    }
+
+    /// What the driver should do next.
+    pub fn instruction(&self) -> String {
+        if !self.missing.is_empty() {
+            let sectors: Vec<String> = self
+                .missing
+                .iter()
+                .map(|(a, b)| format!("{a:.0}°-{b:.0}°"))
+                .collect();
+            return format!("drive and stop at headings {}", sectors.join(", "));
+        }
+        match &self.estimate {
+            Some(o) if o.short_of_target.is_none() => "done: stay stopped".into(),
+            _ => "stop at more headings (any)".into(),
+        }
+    }
+
+    /// The progress line.
+    pub fn line(&self, target_deg: f64) -> String {
+        let predicted = self
+            .predicted_deg
+            .map_or("—".to_owned(), |p| format!("{p:.2}°"));
+        let driving = if self.driving > 0 {
+            format!(" (+{} while driving)", self.driving)
+        } else {
+            String::new()
+        };
+        format!(
+            "{} | stops {}{driving} | residual deviation {predicted} (target {target_deg:.2}°)",
+            self.instruction(),
+            self.stops
+        )
+    }
 }

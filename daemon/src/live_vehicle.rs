@@ -10,10 +10,7 @@ use std::path::PathBuf;
 use compassd_config::CalibrationConfig;
 use compassd_core::attitude_setup::attitude_settings;
 use compassd_model::attitude::{AttitudeEstimator, AttitudeSample};
-use compassd_model::install::{
-    drive_poses, missing_heading_sectors_in, DeviationCard, InstallError, Installation,
-    LocalFieldRef,
-};
+use compassd_model::install::{DeviationCard, Installation, LocalFieldRef};
 use compassd_model::mount::Mount;
 use compassd_model::pose::{DetectorSettings, PoseDetector, PoseEvent};
 use compassd_protocol::{DeviceInfo, StreamSet};
@@ -24,12 +21,10 @@ use crate::live::{fit_to_terminal, terminal_columns};
 use compassd_core::calfile::{CalibrationFile, ImageError};
 use compassd_core::calsetup::{installation_settings, write_atomic, SetupError};
 use compassd_core::stream::{detector_sample, RawRecorder, SampleInput};
+use compassd_core::swing::DriveState;
 use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::writeback::{write_image_v2, Verified, WriteError};
-use compassd_model::install_pipeline::{
-    calibrate_installation, InstallationGateFailure, InstallationOutcome, InstallationSettings,
-    MountMismatch,
-};
+use compassd_model::install_pipeline::{InstallationGateFailure, MountMismatch};
 
 /// Settings of a live vehicle calibration.
 #[derive(Debug, Clone, PartialEq)]
@@ -122,87 +117,6 @@ pub struct VehicleOutcome {
     pub elapsed_s: f64,
     /// The module.
     pub device: DeviceInfo,
-}
-
-/// The state of the drive after a stop: what is missing, and the estimate when there is one.
-#[derive(Debug)]
-struct DriveState {
-    stops: usize,
-    /// Readings taken while driving that fill the headings the stops miss.
-    driving: usize,
-    missing: Vec<(f64, f64)>,
-    /// The installation judged by the stop rule and the gates, once the stops allow a fit.
-    estimate: Option<InstallationOutcome>,
-    /// The largest 1σ residual deviation over the card's headings, degrees.
-    predicted_deg: Option<f64>,
-}
-
-impl DriveState {
-    fn instruction(&self) -> String {
-        if !self.missing.is_empty() {
-            let sectors: Vec<String> = self
-                .missing
-                .iter()
-                .map(|(a, b)| format!("{a:.0}°-{b:.0}°"))
-                .collect();
-            return format!("drive and stop at headings {}", sectors.join(", "));
-        }
-        match &self.estimate {
-            Some(o) if o.short_of_target.is_none() => "done: stay stopped".into(),
-            _ => "stop at more headings (any)".into(),
-        }
-    }
-
-    fn line(&self, target_deg: f64) -> String {
-        let predicted = self
-            .predicted_deg
-            .map_or("—".to_owned(), |p| format!("{p:.2}°"));
-        let driving = if self.driving > 0 {
-            format!(" (+{} while driving)", self.driving)
-        } else {
-            String::new()
-        };
-        format!(
-            "{} | stops {}{driving} | residual deviation {predicted} (target {target_deg:.2}°)",
-            self.instruction(),
-            self.stops
-        )
-    }
-}
-
-fn drive_state(
-    module: &compassd_model::calibrate::Corrector,
-    detector: &PoseDetector,
-    samples: &[(f64, nalgebra::Vector3<f64>)],
-    reference: LocalFieldRef,
-    settings: &InstallationSettings,
-) -> DriveState {
-    // Where the stops do not go round, readings taken while driving fill in (intensity only).
-    let (stops, driving) = drive_poses(module, detector.poses(), samples, reference);
-    let mut missing = Vec::new();
-    let estimate = match calibrate_installation(settings, &stops, reference) {
-        Ok(o) => Some(o),
-        // Judged in the installation-corrected frame (a large hard iron hides headings the vehicle drove).
-        Err(InstallError::TooFewHeadings { missing: m, .. }) => {
-            missing = m;
-            None
-        }
-        Err(InstallError::TooFewPoses { .. }) => {
-            missing = missing_heading_sectors_in(&stops, None);
-            None
-        }
-        Err(e) => {
-            tracing::debug!(error = %e, "installation fit not possible yet");
-            None
-        }
-    };
-    DriveState {
-        stops: stops.len() - driving,
-        driving,
-        missing,
-        predicted_deg: estimate.as_ref().map(|o| o.predicted_deg),
-        estimate,
-    }
 }
 
 /// Runs a live vehicle calibration on an open link.
@@ -342,7 +256,13 @@ pub async fn calibrate_vehicle_live(
                     return Err(VehicleError::Mount(e));
                 }
             }
-            let state = drive_state(&corrector, &detector, &samples, opts.reference, &settings);
+            let state = DriveState::after_stop(
+                &corrector,
+                detector.poses(),
+                &samples,
+                opts.reference,
+                &settings,
+            );
             if let Some(o) = state.estimate.as_ref() {
                 layer = Some(o.installation.clone());
             }
@@ -379,7 +299,13 @@ pub async fn calibrate_vehicle_live(
             finish_line();
             let _ = link.stop_stream().await;
             let _ = recorder.flush();
-            let state = drive_state(&corrector, &detector, &samples, opts.reference, &settings);
+            let state = DriveState::after_stop(
+                &corrector,
+                detector.poses(),
+                &samples,
+                opts.reference,
+                &settings,
+            );
             let missing = if state.missing.is_empty() {
                 format!(
                     "every heading was covered, but the predicted residual deviation is {} (target {target_deg:.2}°): \
