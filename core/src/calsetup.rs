@@ -53,7 +53,17 @@ pub fn installation_settings(
         stop: stop_rule(cfg),
         gates: gates(cfg),
         calibration: compassd_model::calibrate::CalibrationSettings::default(),
+        module_field_sigma_ut: 0.0,
     }
+}
+
+/// The module layer's field error under an installation, µT: its calibration's RMS field residual (% of its
+/// Q) at the installation's field `field_ut` ([`InstallationSettings::with_module_field_sigma_ut`]).
+///
+/// [`InstallationSettings::with_module_field_sigma_ut`]:
+///     compassd_model::install_pipeline::InstallationSettings::with_module_field_sigma_ut
+pub fn module_field_sigma_ut(module: &CalibrationFile, field_ut: f64) -> f64 {
+    module.quality.mag.rms_residual_pct / 100.0 * field_ut
 }
 
 /// The temperature model's prior from the `[calibration]` table (the model's defaults for what it does not

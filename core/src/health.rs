@@ -918,7 +918,9 @@ impl HealthMonitor {
             dip_deg: reference.dip_deg,
         };
         let outcome = match calibrate_installation(
-            &InstallationSettings::from_pipeline(settings),
+            &InstallationSettings::from_pipeline(settings).with_module_field_sigma_ut(
+                crate::calsetup::module_field_sigma_ut(file, reference.field_ut),
+            ),
             &stops,
             local,
         ) {

@@ -201,8 +201,10 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
         ),
         None => {
             // The one installation pipeline, as `--calibrate --vehicle` and the service run it.
-            let o = calibrate_installation(&installation_settings(&a.gates), &stops, a.reference)
-                .map_err(install_err)?;
+            let settings = installation_settings(&a.gates).with_module_field_sigma_ut(
+                crate::calsetup::module_field_sigma_ut(&module, a.reference.field_ut),
+            );
+            let o = calibrate_installation(&settings, &stops, a.reference).map_err(install_err)?;
             if !o.rejected.is_empty() {
                 let at: Vec<String> = o
                     .rejected

@@ -157,7 +157,9 @@ pub async fn calibrate_vehicle_live(
         min_separation_deg: 2.0,
         ..DetectorSettings::default()
     });
-    let settings = installation_settings(&opts.calibration);
+    let settings = installation_settings(&opts.calibration).with_module_field_sigma_ut(
+        compassd_core::calsetup::module_field_sigma_ut(&opts.module, opts.reference.field_ut),
+    );
     let target_deg = settings.stop.target_heading_error_deg;
     let terminal = std::io::stderr().is_terminal();
     // The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.

@@ -30,8 +30,11 @@ pub struct InstallationSettings {
     pub stop: StopRule,
     /// What an installation must meet to be written.
     pub gates: Gates,
-    /// The χ² test's confidence ([`CalibrationSettings::chi2_z`]).
+    /// The χ² test's confidence ([`CalibrationSettings::chi2_z`]) and the rejection threshold.
     pub calibration: CalibrationSettings,
+    /// The module layer's own field error, µT (its calibration's RMS field residual): added in quadrature to
+    /// each stop's noise, so that neither the χ² test nor the card's 1σ takes the module layer for perfect.
+    pub module_field_sigma_ut: f64,
 }
 
 impl InstallationSettings {
@@ -41,7 +44,18 @@ impl InstallationSettings {
             stop: p.stop,
             gates: p.gates,
             calibration: p.calibration,
+            module_field_sigma_ut: 0.0,
         }
+    }
+
+    /// With the module layer's field error, µT (0 or more; a non-finite value is taken as 0).
+    pub fn with_module_field_sigma_ut(mut self, sigma_ut: f64) -> Self {
+        self.module_field_sigma_ut = if sigma_ut.is_finite() {
+            sigma_ut.max(0.0)
+        } else {
+            0.0
+        };
+        self
     }
 
     /// The upper limit of χ² per degree of freedom for `dof` degrees of freedom.
@@ -144,6 +158,15 @@ pub fn calibrate_installation(
     stops: &[VehiclePose],
     local: LocalFieldRef,
 ) -> Result<InstallationOutcome, InstallError> {
+    let m = settings.module_field_sigma_ut;
+    let widened: Vec<VehiclePose> = stops
+        .iter()
+        .map(|p| VehiclePose {
+            field_sigma_ut: p.field_sigma_ut.hypot(m),
+            ..*p
+        })
+        .collect();
+    let stops = &widened[..];
     let mut kept: Vec<usize> = (0..stops.len()).collect();
     let mut rejected = Vec::new();
     let most = (MAX_REJECTED_FRACTION * stops.len() as f64).floor() as usize;
