@@ -81,8 +81,10 @@ impl RawRecorder {
 /// motion is continuous over 10 ms. It delays the stream by one sample to see the next one.
 ///
 /// A sample `c` between `p` and `n` is dropped when, on any of the nine raw channels (accelerometer, set and
-/// reset magnetometer), `|c − (p + n)/2| > 8·|n − p| + floor`, with `floor` = 2 % of the channel's full scale
-/// (655 counts): a jump far beyond the motion the neighbours show. A jump that persists (the module really
+/// reset magnetometer), `|c − (p + n)/2| > 8·|n − p| + floor`: a jump far beyond the motion the neighbours
+/// show. `floor` is 2 % of the channel's full scale (655 counts), or [`SPIKE_NOISE_FACTOR`] times the
+/// channel's own recent RMS of `c − (p + n)/2` when that is larger: a road's vibration is not smooth over
+/// 10 ms, and the fixed floor alone dropped 2.7-3.4 % of a drive's samples as "corrupted". A jump that persists (the module really
 /// moved, or a magnet came) is a step, not a spike: it is kept. A counter gap between the three (lost frames)
 /// disables the test for them, since the neighbours are then not 10 ms apart.
 /// `T` travels with each sample (e.g. its arrival time).
@@ -91,6 +93,8 @@ pub struct SpikeFilter<T = ()> {
     prev: Option<WireSample>,
     held: Option<(WireSample, T)>,
     dropped: u64,
+    /// Per channel, the running mean of `(c − (p + n)/2)²` over the samples kept, counts².
+    noise: [f64; 9],
 }
 
 impl<T> Default for SpikeFilter<T> {
@@ -99,12 +103,19 @@ impl<T> Default for SpikeFilter<T> {
             prev: None,
             held: None,
             dropped: 0,
+            noise: [0.0; 9],
         }
     }
 }
 
 /// Floor of the spike test, counts (2 % of an i16 channel's full scale).
 pub const SPIKE_FLOOR_COUNTS: f64 = 655.0;
+
+/// The floor is at least this many times a channel's recent RMS of `c − (p + n)/2`.
+pub const SPIKE_NOISE_FACTOR: f64 = 6.0;
+
+/// Weight of each kept sample in the running noise (about the last 100 samples).
+const NOISE_WEIGHT: f64 = 0.01;
 
 fn channels(s: &WireSample) -> [f64; 9] {
     let mut out = [0.0; 9];
@@ -124,28 +135,44 @@ impl<T> SpikeFilter<T> {
     /// Takes the next sample; gives back the one before it, unless that one was a spike.
     pub fn push(&mut self, next: WireSample, with: T) -> Option<(WireSample, T)> {
         let (held, held_with) = self.held.replace((next, with))?;
-        if let Some(prev) = &self.prev {
-            if self.is_spike(prev, &held) {
-                self.dropped += 1;
-                return None;
+        if let Some(prev) = self.prev {
+            match self.deviations(&prev, &held) {
+                Some(d) if self.is_spike(&prev, &d) => {
+                    self.dropped += 1;
+                    return None;
+                }
+                Some(d) => {
+                    for (n, dk) in self.noise.iter_mut().zip(d) {
+                        *n += NOISE_WEIGHT * (dk * dk - *n);
+                    }
+                }
+                None => {}
             }
         }
         self.prev = Some(held);
         Some((held, held_with))
     }
 
-    fn is_spike(&self, p: &WireSample, c: &WireSample) -> bool {
-        let Some((n, _)) = &self.held else {
-            return false;
-        };
+    /// `c − (p + n)/2` per channel, when `p`, `c` and the held next sample are consecutive frames.
+    fn deviations(&self, p: &WireSample, c: &WireSample) -> Option<[f64; 9]> {
+        let (n, _) = self.held.as_ref()?;
         let consecutive =
             c.counter.wrapping_sub(p.counter) == 1 && n.counter.wrapping_sub(c.counter) == 1;
         if !consecutive {
-            return false;
+            return None;
         }
         let (p, c, n) = (channels(p), channels(c), channels(n));
+        Some(std::array::from_fn(|k| c[k] - 0.5 * (p[k] + n[k])))
+    }
+
+    fn is_spike(&self, p: &WireSample, d: &[f64; 9]) -> bool {
+        let Some((n, _)) = &self.held else {
+            return false;
+        };
+        let (p, n) = (channels(p), channels(n));
         (0..9).any(|k| {
-            (c[k] - 0.5 * (p[k] + n[k])).abs() > 8.0 * (n[k] - p[k]).abs() + SPIKE_FLOOR_COUNTS
+            let floor = SPIKE_FLOOR_COUNTS.max(SPIKE_NOISE_FACTOR * self.noise[k].sqrt());
+            d[k].abs() > 8.0 * (n[k] - p[k]).abs() + floor
         })
     }
 
@@ -224,5 +251,30 @@ mod tests {
             .collect();
         assert_eq!(kept, [0, 10, 16_000, 20]);
         assert_eq!(g.dropped(), 0);
+    }
+
+    #[test]
+    #[allow(clippy::unwrap_used)]
+    fn road_vibration_is_not_a_spike_and_a_corruption_in_it_still_is() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        // 0.55 m/s² RMS at 1570 counts per m/s²: a truck's vibration on the accelerometer, white at 100 Hz.
+        let vibration = Normal::new(0.0, 0.55 * 1570.0).unwrap();
+        let mut f = SpikeFilter::<()>::default();
+        let n = 20_000u32;
+        let mut kept = 0;
+        for i in 0..n {
+            let v: f64 = vibration.sample(&mut rng);
+            let mut ax = v.clamp(-30_000.0, 30_000.0) as i16;
+            if i == 15_000 {
+                // The sign bit flipped: a jump of 32 768 counts.
+                ax ^= i16::MIN;
+            }
+            kept += usize::from(f.push(sample(i, ax), ()).is_some());
+        }
+        // Only the corrupted sample goes (and the last, still held).
+        assert_eq!(f.dropped(), 1, "vibration taken for corruption");
+        assert_eq!(kept, n as usize - 2);
     }
 }
