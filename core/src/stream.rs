@@ -137,12 +137,12 @@ impl<T> SpikeFilter<T> {
         let (held, held_with) = self.held.replace((next, with))?;
         if let Some(prev) = self.prev {
             match self.deviations(&prev, &held) {
-                Some(d) if self.is_spike(&prev, &d) => {
+                Some(d) if self.is_spike(&d) => {
                     self.dropped += 1;
                     return None;
                 }
                 Some(d) => {
-                    for (n, dk) in self.noise.iter_mut().zip(d) {
+                    for (n, (dk, _)) in self.noise.iter_mut().zip(d) {
                         *n += NOISE_WEIGHT * (dk * dk - *n);
                     }
                 }
@@ -153,8 +153,9 @@ impl<T> SpikeFilter<T> {
         Some((held, held_with))
     }
 
-    /// `c − (p + n)/2` per channel, when `p`, `c` and the held next sample are consecutive frames.
-    fn deviations(&self, p: &WireSample, c: &WireSample) -> Option<[f64; 9]> {
+    /// Per channel, `c − (p + n)/2` and `|n − p|`, when `p`, `c` and the held next sample are consecutive
+    /// frames.
+    fn deviations(&self, p: &WireSample, c: &WireSample) -> Option<[(f64, f64); 9]> {
         let (n, _) = self.held.as_ref()?;
         let consecutive =
             c.counter.wrapping_sub(p.counter) == 1 && n.counter.wrapping_sub(c.counter) == 1;
@@ -162,17 +163,15 @@ impl<T> SpikeFilter<T> {
             return None;
         }
         let (p, c, n) = (channels(p), channels(c), channels(n));
-        Some(std::array::from_fn(|k| c[k] - 0.5 * (p[k] + n[k])))
+        Some(std::array::from_fn(|k| {
+            (c[k] - 0.5 * (p[k] + n[k]), (n[k] - p[k]).abs())
+        }))
     }
 
-    fn is_spike(&self, p: &WireSample, d: &[f64; 9]) -> bool {
-        let Some((n, _)) = &self.held else {
-            return false;
-        };
-        let (p, n) = (channels(p), channels(n));
+    fn is_spike(&self, d: &[(f64, f64); 9]) -> bool {
         (0..9).any(|k| {
             let floor = SPIKE_FLOOR_COUNTS.max(SPIKE_NOISE_FACTOR * self.noise[k].sqrt());
-            d[k].abs() > 8.0 * (n[k] - p[k]).abs() + floor
+            d[k].0.abs() > 8.0 * d[k].1 + floor
         })
     }
 

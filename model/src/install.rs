@@ -241,13 +241,19 @@ struct InstallProblem<'a> {
 
 impl InstallProblem<'_> {
     fn sigmas(&self, p: &VehiclePose) -> (f64, f64) {
-        let h = self.reference.field_ut * self.reference.dip_deg.to_radians().cos();
-        let s1 = p.field_sigma_ut.max(1e-6);
-        let s2 = (p.field_sigma_ut.powi(2) + (h * p.down_sigma_rad).powi(2))
-            .sqrt()
-            .max(1e-6);
-        (s1, s2)
+        stop_sigmas(self.reference, p)
     }
+}
+
+/// The 1σ of a stop's two residuals, µT: the intensity's `|m| − F` and the vertical's `d·m − Z` (its field
+/// noise, and for the vertical its down direction's noise across the horizontal field).
+pub(crate) fn stop_sigmas(reference: LocalFieldRef, p: &VehiclePose) -> (f64, f64) {
+    let h = reference.field_ut * reference.dip_deg.to_radians().cos();
+    let s1 = p.field_sigma_ut.max(1e-6);
+    let s2 = (p.field_sigma_ut.powi(2) + (h * p.down_sigma_rad).powi(2))
+        .sqrt()
+        .max(1e-6);
+    (s1, s2)
 }
 
 impl LeastSquaresProblem<f64, Dyn, Dyn> for InstallProblem<'_> {

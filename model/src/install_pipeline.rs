@@ -216,12 +216,8 @@ pub const MAX_REJECTED_FRACTION: f64 = 0.1;
 fn stop_residual_sigma(inst: &Installation, p: &VehiclePose) -> Option<f64> {
     let m = inst.correct(&p.field_ut)?;
     let r = inst.reference;
-    let h = r.field_ut * r.dip_deg.to_radians().cos();
     let z = r.field_ut * r.dip_deg.to_radians().sin();
-    let s1 = p.field_sigma_ut.max(1e-6);
-    let s2 = (p.field_sigma_ut.powi(2) + (h * p.down_sigma_rad).powi(2))
-        .sqrt()
-        .max(1e-6);
+    let (s1, s2) = crate::install::stop_sigmas(r, p);
     let v = ((m.norm() - r.field_ut) / s1)
         .abs()
         .max(((p.down.dot(&m) - z) / s2).abs());

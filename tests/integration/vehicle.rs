@@ -363,3 +363,72 @@ fn swing_finds_a_turned_bracket_from_the_drives_gnss_course() {
     );
     assert!(sigma < 0.3, "{sigma}");
 }
+
+/// A swing on another module's calibration (the bench file of the wrong module): the stops disagree with any
+/// one installation, so nothing is written, the exit code is 65 and the message says which gate.
+#[test]
+fn a_swing_on_the_wrong_modules_calibration_writes_nothing_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let run = |args: &[&str]| {
+        let mut a = vec!["compassd"];
+        a.extend_from_slice(args);
+        compassd::run_cli(<compassd::Cli as clap::Parser>::parse_from(a))
+    };
+    run(&[
+        "synth",
+        "--script",
+        "hand-held",
+        "--seed",
+        "5",
+        "--output",
+        &p("bench.csv"),
+    ])
+    .unwrap();
+    run(&[
+        "calibrate",
+        "--input",
+        &p("bench.csv"),
+        "--field-ut",
+        "50",
+        "--output",
+        &p("module5.toml"),
+    ])
+    .unwrap();
+    run(&[
+        "synth",
+        "--script",
+        "vehicle",
+        "--poses",
+        "40",
+        "--seed",
+        "6",
+        "--output",
+        &p("drive6.csv"),
+    ])
+    .unwrap();
+    let e = run(&[
+        "swing",
+        "--input",
+        &p("drive6.csv"),
+        "--calibration",
+        &p("module5.toml"),
+        "--field-ut",
+        "50",
+        "--dip-deg",
+        "60",
+        "--output",
+        &p("installed.toml"),
+    ])
+    .unwrap_err();
+    let text = format!("{e:#}");
+    assert_eq!(compassd::exit_code::code_for(&e), 65, "{text}");
+    assert!(
+        text.contains("disagree with any one installation") && text.contains("--force"),
+        "{text}"
+    );
+    assert!(
+        !dir.path().join("installed.toml").exists(),
+        "a refused swing wrote its file"
+    );
+}
