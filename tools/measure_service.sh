@@ -32,51 +32,10 @@ set -euo pipefail
 seconds=${1:-180}
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 bin=${COMPASSD:-${CARGO_TARGET_DIR:-$repo/target}/release/compassd}
-gpsd_bin=$(command -v gpsd || true)
-for g in /usr/sbin/gpsd /usr/bin/gpsd /usr/local/sbin/gpsd; do
-    [[ -z $gpsd_bin && -x $g ]] && gpsd_bin=$g
-done
 configs=${CONFIGS:-estimator plain plain-host}
 warmup=${WARMUP_S:-10}
 seed=${SEED:-7}
-[[ -x $bin ]] || { echo "no $bin: cargo build --release -p compassd (or COMPASSD=...)" >&2; exit 1; }
-[[ -n $gpsd_bin ]] || { echo "gpsd is not installed (apt-get install gpsd)" >&2; exit 1; }
-command -v python3 >/dev/null || { echo "python3 is needed" >&2; exit 1; }
-
-tmp=$(mktemp -d /tmp/compassd-measure.XXXXXX)
-pids=()
-cleanup() {
-    local p
-    for p in "${pids[@]}"; do
-        kill "$p" 2>/dev/null || true
-    done
-    for p in "${pids[@]}"; do
-        wait "$p" 2>/dev/null || true
-    done
-    pids=()
-    if [[ ${KEEP:-0} == 1 ]]; then echo "kept $tmp" >&2; else rm -rf "$tmp"; fi
-}
-trap cleanup EXIT
-# Stops the given pids (each started by this script) and forgets them.
-stop() {
-    local p q keep=()
-    for p in "$@"; do kill "$p" 2>/dev/null || true; done
-    for p in "$@"; do wait "$p" 2>/dev/null || true; done
-    for q in "${pids[@]}"; do
-        [[ " $* " == *" $q "* ]] || keep+=("$q")
-    done
-    pids=("${keep[@]}")
-}
-free_port() {
-    python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'
-}
-wait_for() { # wait_for SECONDS COMMAND...
-    local deadline=$((SECONDS + $1)); shift
-    until "$@" >/dev/null 2>&1; do
-        ((SECONDS < deadline)) || return 1
-        sleep 0.2
-    done
-}
+. "$repo/tools/service_lib.sh" measure
 
 # 1. The scenario at 100 Hz, and its hand-held twin for the calibration.
 python3 - "$repo/scenarios/drive.toml" "$tmp/drive100.toml" "$tmp/handheld100.toml" <<'EOF'
