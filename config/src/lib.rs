@@ -9,7 +9,9 @@
 //! ```
 //!
 //! The structs are plain data with public fields, so the daemon can apply command-line
-//! overrides and then call [`Config::validate`].
+//! overrides and then call [`Config::validate`]; [`Settings::new`] then makes the one typed value
+//! that the service and the commands read (the second stage: durations, parsed URLs, `None` for
+//! what is off).
 //!
 //! # Network exposure
 //!
@@ -35,7 +37,9 @@ pub use schema::{
     DEFAULT_NMEA_TCP, DEFAULT_PORT,
 };
 pub use settings::{
-    DeviceSettings, HealthPolicy, LinkTiming, RateError, ServiceSettings, Settings,
+    CalibrationPolicy, DeviceSettings, HealthPolicy, InstallationPolicy, LinkTiming,
+    LocationSettings, OutputSettings, RateError, ServiceSettings, Settings, SettingsError,
+    TelemetrySettings,
 };
 
 /// Config file path used by the shipped systemd unit (`dist/compassd.service`).

@@ -407,14 +407,7 @@ impl OutputConfig {
     ///
     /// These can only come from an explicit setting; the daemon should log them at startup.
     pub fn non_loopback_listeners(&self) -> Vec<(&'static str, SocketAddr)> {
-        [
-            ("output.nmea_tcp", self.nmea_tcp),
-            ("output.json_tcp", self.json_tcp),
-        ]
-        .into_iter()
-        .filter_map(|(key, addr)| addr.map(|a| (key, a)))
-        .filter(|(_, addr)| !addr.ip().is_loopback())
-        .collect()
+        crate::OutputSettings::new(self).non_loopback_listeners()
     }
 }
 
@@ -572,5 +565,17 @@ impl MqttUrl {
             host: host.to_owned(),
             port,
         })
+    }
+}
+
+impl fmt::Display for MqttUrl {
+    /// `mqtt://host:port` or `mqtts://host:port` (an IPv6 host in brackets).
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let scheme = if self.tls { "mqtts" } else { "mqtt" };
+        if self.host.contains(':') {
+            write!(f, "{scheme}://[{}]:{}", self.host, self.port)
+        } else {
+            write!(f, "{scheme}://{}:{}", self.host, self.port)
+        }
     }
 }

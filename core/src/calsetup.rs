@@ -16,7 +16,7 @@ use crate::calfile::{CalFileError, CalibrationFile, Conditions};
 /// `calibrate`, `--calibrate` and the service.
 pub fn pipeline_settings(
     refs: &References,
-    cfg: &compassd_config::CalibrationConfig,
+    cfg: &compassd_config::CalibrationPolicy,
 ) -> compassd_model::pipeline::PipelineSettings {
     compassd_model::pipeline::PipelineSettings {
         stop: stop_rule(cfg),
@@ -27,16 +27,16 @@ pub fn pipeline_settings(
 }
 
 /// The stop rule of the `[calibration]` table (both layers: the installation's target is the same figure).
-fn stop_rule(cfg: &compassd_config::CalibrationConfig) -> compassd_model::pipeline::StopRule {
+fn stop_rule(cfg: &compassd_config::CalibrationPolicy) -> compassd_model::pipeline::StopRule {
     compassd_model::pipeline::StopRule {
         target_heading_error_deg: cfg.target_heading_error_deg,
-        min_poses: usize::try_from(cfg.min_poses).unwrap_or(usize::MAX),
+        min_poses: cfg.min_poses,
         ..compassd_model::pipeline::StopRule::default()
     }
 }
 
 /// The gates of the `[calibration]` table (both layers).
-fn gates(cfg: &compassd_config::CalibrationConfig) -> compassd_model::pipeline::Gates {
+fn gates(cfg: &compassd_config::CalibrationPolicy) -> compassd_model::pipeline::Gates {
     compassd_model::pipeline::Gates {
         max_heading_error_deg: cfg.max_heading_error_deg,
         max_residual_pct: cfg.max_residual_pct,
@@ -46,7 +46,7 @@ fn gates(cfg: &compassd_config::CalibrationConfig) -> compassd_model::pipeline::
 /// The installation layer's stop rule and gates from the `[calibration]` table: those of `--calibrate`, the
 /// target and the heading gate on the predicted residual deviation (`swing`, `--calibrate --vehicle`, health).
 pub fn installation_settings(
-    cfg: &compassd_config::CalibrationConfig,
+    cfg: &compassd_config::CalibrationPolicy,
 ) -> compassd_model::install_pipeline::InstallationSettings {
     // What the service's health uses too: `InstallationSettings::from_pipeline` of `pipeline_settings`.
     compassd_model::install_pipeline::InstallationSettings {
@@ -69,7 +69,7 @@ pub fn module_field_sigma_ut(module: &CalibrationFile, field_ut: f64) -> f64 {
 /// The temperature model's prior from the `[calibration]` table (the model's defaults for what it does not
 /// set: accelerometer sensitivity 0 ± 0.02 %/°C, magnetometer bias 0 ± 0.01 µT/°C beyond the sensitivity).
 pub fn temperature_settings(
-    cfg: &compassd_config::CalibrationConfig,
+    cfg: &compassd_config::CalibrationPolicy,
 ) -> compassd_model::temperature::TemperatureSettings {
     use compassd_model::temperature::TemperatureSettings;
     let d = TemperatureSettings::default();
@@ -89,11 +89,11 @@ pub fn temperature_settings(
 /// the World Magnetic Model at the configured position on `date`. `(declination_deg, field_ut, dip_deg)`,
 /// each `None` when neither is known.
 pub fn location_field(
-    loc: &compassd_config::LocationConfig,
+    loc: &compassd_config::LocationSettings,
     date: (i32, u8, u8),
 ) -> (Option<f64>, Option<f64>, Option<f64>) {
     let wmm = loc
-        .position()
+        .position
         .and_then(|(lat, lon, alt)| local_field(lat, lon, alt, date).ok());
     (
         loc.declination_deg
@@ -190,10 +190,9 @@ mod tests {
     /// The service's declination: the explicit one, else the World Magnetic Model's at the position.
     #[test]
     fn the_location_gives_declination_and_field() {
-        let mut loc = compassd_config::LocationConfig {
-            latitude_deg: Some(52.37),
-            longitude_deg: Some(4.90),
-            ..compassd_config::LocationConfig::default()
+        let mut loc = compassd_config::LocationSettings {
+            position: Some((52.37, 4.90, 0.0)),
+            ..compassd_config::LocationSettings::default()
         };
         let date = (2026, 6, 1);
         let wmm = local_field(52.37, 4.90, 0.0, date).ok();
@@ -205,7 +204,7 @@ mod tests {
         loc.declination_deg = Some(-1.5);
         assert_eq!(location_field(&loc, date).0, Some(-1.5));
         assert_eq!(
-            location_field(&compassd_config::LocationConfig::default(), date),
+            location_field(&compassd_config::LocationSettings::default(), date),
             (None, None, None)
         );
     }
@@ -339,16 +338,16 @@ mod temperature_tests {
     fn the_configured_prior_reaches_the_pipeline() {
         use compassd_model::temperature::TemperatureSettings;
         let d = TemperatureSettings::default();
-        let t = temperature_settings(&compassd_config::CalibrationConfig::default());
+        let t = temperature_settings(&compassd_config::CalibrationPolicy::default());
         assert!(t.enabled);
         assert!((t.mag.scale_per_c - d.mag.scale_per_c).norm() < 1e-15);
         assert!((t.mag.scale_sigma_per_c - d.mag.scale_sigma_per_c).abs() < 1e-15);
         assert!((t.accel.bias_sigma_per_c - d.accel.bias_sigma_per_c).abs() < 1e-15);
         assert_eq!(t.accel.bias_per_c, d.accel.bias_per_c);
-        let cfg = compassd_config::CalibrationConfig {
+        let cfg = compassd_config::CalibrationPolicy {
             temperature_model: false,
             prior_mag_scale_tempco_pct_per_c: -0.25,
-            ..compassd_config::CalibrationConfig::default()
+            ..compassd_config::CalibrationPolicy::default()
         };
         let t = temperature_settings(&cfg);
         assert!(!t.enabled);

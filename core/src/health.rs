@@ -1335,7 +1335,7 @@ mod tests {
         (
             crate::calsetup::pipeline_settings(
                 &refs,
-                &compassd_config::CalibrationConfig::default(),
+                &compassd_config::CalibrationPolicy::default(),
             ),
             refs,
         )
@@ -1715,7 +1715,8 @@ mod tests {
         let q = module.environment.field_ut;
         let truth = true_calibration(&module, q);
         let (accel_scale, mag_scale) = truth.scales.unwrap();
-        let prior = crate::calsetup::temperature_settings(&Config::default().calibration);
+        let prior =
+            crate::calsetup::temperature_settings(&compassd_config::CalibrationPolicy::default());
         // Calibrated at the truth's reference (25 °C) with poses at one temperature: the prior only.
         let with_model = ActiveCalibration {
             temperature: Some(TemperatureModel::from_prior(

@@ -5,7 +5,7 @@ use std::fs::File;
 use std::io::{BufReader, IsTerminal, Read, Write};
 use std::path::{Path, PathBuf};
 
-use compassd_config::CalibrationConfig;
+use compassd_config::CalibrationPolicy;
 use compassd_model::attitude::{AttitudeEstimator, AttitudeSample};
 use compassd_model::calibrate::{Calibration, CalibrationError};
 use compassd_model::pipeline::{Calibrator, GateFailure, Missing};
@@ -168,7 +168,7 @@ pub fn calibrate_recording(
     input: &Path,
     source: &FieldSource,
 ) -> Result<CalibrateOutcome, OfflineError> {
-    calibrate_recording_with(input, source, &CalibrationConfig::default())
+    calibrate_recording_with(input, source, &CalibrationPolicy::default())
 }
 
 /// Streams a recording through the one calibration pipeline (pose detector, robust calibration, gates) with
@@ -176,7 +176,7 @@ pub fn calibrate_recording(
 pub fn calibrate_recording_with(
     input: &Path,
     source: &FieldSource,
-    cfg: &CalibrationConfig,
+    cfg: &CalibrationPolicy,
 ) -> Result<CalibrateOutcome, OfflineError> {
     let refs = references(source, &input.display().to_string())?;
     let (reader, len) = open(input)?;

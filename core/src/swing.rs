@@ -22,7 +22,7 @@ use crate::calfile::{CalibrationFile, InstallationSection};
 use crate::calsetup::{installation_settings, load_calibration, SetupError};
 use crate::csvio::RawReader;
 use crate::gnss_csv::GnssCsvError;
-use compassd_config::CalibrationConfig;
+use compassd_config::CalibrationPolicy;
 use compassd_model::attitude::AttitudeError;
 use compassd_model::heading_offset::HeadingOffsetError;
 use compassd_model::install_pipeline::{
@@ -52,7 +52,7 @@ pub struct SwingOptions {
     /// Write even when a gate fails.
     pub force: bool,
     /// The stop rule and the gates (`[calibration]`).
-    pub gates: CalibrationConfig,
+    pub gates: CalibrationPolicy,
 }
 
 /// Where the residual heading offset A comes from.

@@ -463,7 +463,7 @@ impl SwingArgs {
             heading_offset,
             declination_deg,
             force: self.force,
-            gates: cmd::calibration_config(self.config.as_deref())?,
+            gates: cmd::calibration_policy(self.config.as_deref())?,
         })
     }
 }
@@ -870,10 +870,10 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
         Command::Devices(a) => {
             let device = a.device.options()?;
             cmd::block_on(async move {
-                let (config, _) = cmd::load_config(&device)?;
+                let settings = cmd::load_settings(&device)?;
                 cmd::devices::list_devices(cmd::devices::DevicesOptions {
                     probe_all: a.probe,
-                    config,
+                    settings,
                 })
                 .await
             })
@@ -904,7 +904,7 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 output: a.output,
                 json: a.json,
                 force: a.force,
-                calibration: cmd::calibration_config(a.config.as_deref())?,
+                calibration: cmd::calibration_policy(a.config.as_deref())?,
             })
         }
         Command::Swing(a) => cmd::swing::swing(&a.options()?, a.json),

@@ -32,7 +32,7 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
     {
         return Some(USAGE);
     }
-    if cause.is::<compassd_config::ConfigError>() {
+    if cause.is::<compassd_config::ConfigError>() || cause.is::<compassd_config::SettingsError>() {
         return Some(CONFIG);
     }
     if let Some(t) = cause.downcast_ref::<TransportError>() {

@@ -5,7 +5,7 @@
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
-use compassd_config::CalibrationConfig;
+use compassd_config::CalibrationPolicy;
 use compassd_model::calibrate::{Calibration, CalibrationError};
 use compassd_model::pipeline::{Calibrator, FieldPrior, GateFailure, Missing, Progress};
 use compassd_model::pose::PoseEvent;
@@ -32,7 +32,7 @@ pub struct LiveOptions {
     /// Where the calibration file, the quality report and the raw recording go.
     pub output_dir: PathBuf,
     /// The stop rule and the gates (`[calibration]`): those of every calibration.
-    pub calibration: CalibrationConfig,
+    pub calibration: CalibrationPolicy,
     /// Give up after this much device time, seconds.
     pub timeout_s: f64,
     /// Sample rate to ask for, Hz.

@@ -7,7 +7,7 @@
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
-use compassd_config::CalibrationConfig;
+use compassd_config::CalibrationPolicy;
 use compassd_core::attitude_setup::attitude_settings;
 use compassd_model::attitude::{AttitudeEstimator, AttitudeSample};
 use compassd_model::install::{DeviationCard, Installation, LocalFieldRef};
@@ -38,7 +38,7 @@ pub struct VehicleOptions {
     /// Where the calibration with both layers, the deviation card and the drive's recording go.
     pub output_dir: PathBuf,
     /// The stop rule and the gates (`[calibration]`): the target is the predicted residual deviation.
-    pub calibration: CalibrationConfig,
+    pub calibration: CalibrationPolicy,
     /// Sample rate to ask for, Hz.
     pub rate_hz: u16,
     /// Name of the device, for messages.
@@ -297,7 +297,7 @@ pub async fn calibrate_vehicle_live(
                 break state;
             }
         }
-        if streamed_s > opts.calibration.timeout_s as f64 {
+        if streamed_s > opts.calibration.timeout.as_secs_f64() {
             finish_line();
             let _ = link.stop_stream().await;
             let _ = recorder.flush();

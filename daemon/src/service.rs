@@ -19,9 +19,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
-use compassd_config::{
-    Config, HealthMode, HealthPolicy, LinkTiming, RateError, ServiceSettings, Settings, VehicleKind,
-};
+use compassd_config::{Config, HealthMode, Settings, SettingsError, VehicleKind};
 use compassd_core::heading_offset_learning::{
     HeadingOffsetLearner, HeadingOffsetLearning, HeadingOffsetProposal,
 };
@@ -59,9 +57,9 @@ pub enum ServiceError {
     /// The outputs could not be started (address in use, permission).
     #[error("cannot start the outputs")]
     Outputs(#[source] ServeError),
-    /// `device.sample_rate_hz` does not fit the protocol.
+    /// The configuration does not become settings (a rate the protocol cannot carry, a broker URL).
     #[error(transparent)]
-    Rate(#[from] RateError),
+    Settings(#[from] SettingsError),
     /// The state directory is unusable.
     #[error("state directory {path} is unusable; create it or set service.state_dir")]
     StateDir {
@@ -181,33 +179,32 @@ pub async fn serve_heading_with(
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
     let mut config = config;
+    // The configuration's second stage: typed, validated once (and again at each reload). Every part reads
+    // `settings`; `config` stays only to name the keys a reload changes.
+    let mut settings = Settings::new(&config)?;
     let mut transport = transport;
     let started = std::time::Instant::now();
     let board = StatusBoard::new(
         transport.to_string(),
-        config.service.state_dir.display().to_string(),
+        settings.service.state_dir.display().to_string(),
     );
-    // The configuration's second stage: typed, validated once (and again at each reload).
-    let settings = Settings::new(&config)?;
     crate::repeat_log::set_interval(settings.service.log_repeat);
     // Telemetry lives across reloads; a reload that changes `[telemetry]` restarts it.
-    let mut telemetry = start_telemetry(&config, &board, &shutdown);
+    let mut telemetry = start_telemetry(&settings, &board, &shutdown);
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
-    let state = StateDir::open(&config.service.state_dir)?;
-    let rate_hz = settings.device.sample_rate_hz;
+    let state = StateDir::open(&settings.service.state_dir)?;
     let mut outputs_token = shutdown.child_token();
-    let outputs = Outputs::start(&config.output, outputs_token.clone())
+    let outputs = Outputs::start(&settings.output, outputs_token.clone())
         .await
         .map_err(ServiceError::Outputs)?;
     let (outputs_tx, outputs_rx) = tokio::sync::watch::channel(std::sync::Arc::new(outputs));
-    let mut control = start_control(&config, &board, &outputs_rx, started, &shutdown);
+    let mut control = start_control(&settings, &board, &outputs_rx, started, &shutdown);
     // The outputs listen: ready, whether or not the module is there (the service waits for it).
     let _ = notify::ready(&board.get().text());
     let mut device = start_device(
         transport.clone(),
-        &config,
-        rate_hz,
+        &settings,
         state,
         &outputs_rx,
         &board,
@@ -245,19 +242,14 @@ pub async fn serve_heading_with(
             let _ = notify::ready(&board.get().text());
             continue;
         }
-        let device_changed = new.device != config.device
-            || new.location != config.location
-            || new.health != config.health
-            || new.calibration != config.calibration
-            || new.service.state_dir != config.service.state_dir;
         // Whatever the new configuration needs is checked before anything running is stopped.
-        let checked = StateDir::open(&new.service.state_dir)
+        let checked = Settings::new(&new)
             .map_err(|e| chain_text(&e))
-            .and_then(|st| {
-                let s = Settings::new(&new).map_err(|e| chain_text(&e))?;
-                Ok((st, s.device.sample_rate_hz))
+            .and_then(|s| {
+                let st = StateDir::open(&s.service.state_dir).map_err(|e| chain_text(&e))?;
+                Ok((s, st))
             });
-        let (new_state, new_rate) = match checked {
+        let (new_settings, new_state) = match checked {
             Ok(x) => x,
             Err(why) => {
                 tracing::error!("SIGHUP: {why}; keeping the running configuration");
@@ -265,20 +257,27 @@ pub async fn serve_heading_with(
                 continue;
             }
         };
+        let device_changed = new_settings.device != settings.device
+            || new_settings.location != settings.location
+            || new_settings.health != settings.health
+            || new_settings.calibration != settings.calibration
+            || new_settings.installation != settings.installation
+            || new_settings.output.attitude_estimator != settings.output.attitude_estimator
+            || new_settings.service.state_dir != settings.service.state_dir;
         let mut restarted = Vec::new();
-        if new.output != config.output {
+        if new_settings.output != settings.output {
             // The old listeners go first: the new ones may bind some of the same addresses.
             let old_token = std::mem::replace(&mut outputs_token, shutdown.child_token());
             old_token.cancel();
             log_output_stats(&outputs_tx.borrow());
-            match Outputs::start(&new.output, outputs_token.clone()).await {
+            match Outputs::start(&new_settings.output, outputs_token.clone()).await {
                 Ok(o) => {
                     outputs_tx.send_replace(std::sync::Arc::new(o));
                     restarted.push("outputs");
                 }
                 Err(e) => {
                     tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; serving the old ones again with the running configuration");
-                    match Outputs::start(&config.output, outputs_token.clone()).await {
+                    match Outputs::start(&settings.output, outputs_token.clone()).await {
                         Ok(o) => {
                             outputs_tx.send_replace(std::sync::Arc::new(o));
                         }
@@ -291,11 +290,10 @@ pub async fn serve_heading_with(
         }
         if device_changed {
             device.stop().await;
-            transport = TransportSpec::from(new.device.transport());
+            transport = TransportSpec::from(new_settings.device.transport.clone());
             device = start_device(
                 transport.clone(),
-                &new,
-                new_rate,
+                &new_settings,
                 new_state,
                 &outputs_rx,
                 &board,
@@ -303,32 +301,33 @@ pub async fn serve_heading_with(
             );
             restarted.push("module link");
         }
-        if new.service.control_socket != config.service.control_socket {
+        if new_settings.service.control_socket != settings.service.control_socket {
             if let Some(c) = control.take() {
                 c.stop().await;
             }
-            control = start_control(&new, &board, &outputs_rx, started, &shutdown);
+            control = start_control(&new_settings, &board, &outputs_rx, started, &shutdown);
             restarted.push("control socket");
         }
-        if new.telemetry != config.telemetry {
+        if new_settings.telemetry != settings.telemetry {
             if let Some((token, t)) = telemetry.take() {
                 token.cancel();
                 let _ = t.await;
             }
-            telemetry = start_telemetry(&new, &board, &shutdown);
+            telemetry = start_telemetry(&new_settings, &board, &shutdown);
             restarted.push("telemetry");
         }
-        crate::logging::set_format(new.service.log_format);
-        crate::repeat_log::set_interval(ServiceSettings::new(&new.service).log_repeat);
+        crate::logging::set_format(new_settings.service.log_format);
+        crate::repeat_log::set_interval(new_settings.service.log_repeat);
         tracing::info!(
             changed = %changed.join(", "),
             restarted = %if restarted.is_empty() { "nothing".to_owned() } else { restarted.join(", ") },
             "configuration reloaded; what did not change kept running, clients connected"
         );
         config = new;
+        settings = new_settings;
         board.update(|s| {
             s.device = transport.to_string();
-            s.state_dir = config.service.state_dir.display().to_string();
+            s.state_dir = settings.service.state_dir.display().to_string();
         });
         let _ = notify::ready(&board.get().text());
     }
@@ -402,15 +401,15 @@ pub(crate) fn changed_keys(old: &Config, new: &Config) -> Vec<String> {
 
 /// The control socket per `service.control_socket` (none when disabled, or said why when it cannot start).
 fn start_control(
-    config: &Config,
+    settings: &Settings,
     board: &StatusBoard,
     outputs: &OutputsRx,
     started: std::time::Instant,
     shutdown: &CancellationToken,
 ) -> Option<Part> {
     let candidates = crate::serve::control::socket_candidates(
-        config.service.control_socket.as_deref(),
-        &config.service.state_dir,
+        settings.service.control_socket.as_deref(),
+        &settings.service.state_dir,
     );
     let path = crate::serve::control::socket_to_bind(&candidates)
         .or_else(|| candidates.first().cloned())?;
@@ -436,8 +435,7 @@ fn start_control(
 /// The module link (and, with `location.source = "gpsd"`, the position from gpsd) until its token.
 fn start_device(
     transport: TransportSpec,
-    config: &Config,
-    rate_hz: u16,
+    settings: &Settings,
     state: StateDir,
     outputs: &OutputsRx,
     board: &StatusBoard,
@@ -445,29 +443,23 @@ fn start_device(
 ) -> Part {
     let token = shutdown.child_token();
     let (c, g, b, o) = (
-        config.clone(),
+        settings.clone(),
         token.clone(),
         board.clone(),
         outputs.clone(),
     );
     // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
-    let here = (c.location.source == compassd_config::LocationSource::Gpsd).then(|| {
-        let start = c
-            .location
-            .position()
-            .map(|(lat, lon, alt)| crate::gpsd::Fix {
-                latitude_deg: lat,
-                longitude_deg: lon,
-                altitude_m: alt,
-            });
-        let rx = crate::gpsd::follow_position(c.location.gpsd, start, g.clone());
+    let here = c.location.gpsd.map(|gpsd| {
+        let start = c.location.position.map(|(lat, lon, alt)| crate::gpsd::Fix {
+            latitude_deg: lat,
+            longitude_deg: lon,
+            altitude_m: alt,
+        });
+        let rx = crate::gpsd::follow_position(gpsd, start, g.clone());
         tokio::spawn(show_position(rx.clone(), b.clone(), g.clone()));
         rx
     });
-    let task =
-        tokio::spawn(
-            async move { serve_device(transport, c, rate_hz, state, o, here, b, g).await },
-        );
+    let task = tokio::spawn(async move { serve_device(transport, c, state, o, here, b, g).await });
     Part { token, task }
 }
 
@@ -489,12 +481,12 @@ fn log_output_stats(outputs: &Outputs) {
 /// Telemetry per `[telemetry]` (none when it is off or cannot start: the heading service goes on), with the
 /// token that stops it.
 fn start_telemetry(
-    config: &Config,
+    settings: &Settings,
     board: &StatusBoard,
     shutdown: &CancellationToken,
 ) -> Option<(CancellationToken, tokio::task::JoinHandle<()>)> {
     let token = shutdown.child_token();
-    match crate::telemetry::start(&config.telemetry, board.clone(), token.clone()) {
+    match crate::telemetry::start(settings.telemetry.as_ref(), board.clone(), token.clone()) {
         Ok(t) => t.map(|t| (token, t)),
         Err(e) => {
             tracing::error!(error = %chain_text(&e), "telemetry disabled; the heading service goes on without it");
@@ -520,8 +512,7 @@ async fn show_position(mut rx: FieldHereRx, board: StatusBoard, shutdown: Cancel
 #[allow(clippy::too_many_arguments)]
 async fn serve_device(
     transport: TransportSpec,
-    config: Config,
-    rate_hz: u16,
+    settings: Settings,
     state: StateDir,
     outputs: OutputsRx,
     here: Option<FieldHereRx>,
@@ -530,10 +521,7 @@ async fn serve_device(
 ) {
     // The watchdog pings while this task lives: a panic or a wedged runtime stops them, and systemd restarts us.
     let _watchdog = notify::spawn_watchdog(shutdown.child_token());
-    serve_until_shutdown(
-        transport, config, rate_hz, state, &outputs, here, &board, shutdown,
-    )
-    .await;
+    serve_until_shutdown(transport, settings, state, &outputs, here, &board, shutdown).await;
 }
 
 // The service's parts, each handed down from `serve_heading`; a struct would only rename them.
@@ -560,8 +548,7 @@ async fn wait_for_module(
 #[allow(clippy::too_many_arguments)]
 async fn serve_until_shutdown(
     transport: TransportSpec,
-    config: Config,
-    rate_hz: u16,
+    settings: Settings,
     state: StateDir,
     outputs: &OutputsRx,
     here: Option<FieldHereRx>,
@@ -569,10 +556,12 @@ async fn serve_until_shutdown(
     shutdown: CancellationToken,
 ) {
     // The configured position's declination, computed once (explicit, else the World Magnetic Model's).
-    let configured_declination =
-        compassd_core::calsetup::location_field(&config.location, compassd_core::calsetup::today())
-            .0;
-    let timing = LinkTiming::new(&config.device);
+    let configured_declination = compassd_core::calsetup::location_field(
+        &settings.location,
+        compassd_core::calsetup::today(),
+    )
+    .0;
+    let timing = settings.device.timing;
     let (initial, max) = (timing.reconnect_initial, timing.reconnect_max);
     let mut backoff = initial;
     // The incompatibility being waited out: logged once when it starts, not at every poll.
@@ -610,10 +599,9 @@ async fn serve_until_shutdown(
                     Box::new(crate::port_watch::Watched::new(io, seen.clone()));
                 let (mut link, mut events) = DeviceLink::new(io, timing.request_timeout);
                 let session = Session {
-                    config: &config,
+                    settings: &settings,
                     here: here.as_ref(),
                     configured_declination,
-                    rate_hz,
                     state: &state,
                     outputs,
                     shutdown: &shutdown,
@@ -653,7 +641,7 @@ async fn serve_until_shutdown(
                             () = tokio::time::sleep(max) => {}
                         }
                     }
-                    Err(e) => match seen.diagnosis(config.device.baud) {
+                    Err(e) => match seen.diagnosis(settings.device.baud) {
                         // Nothing at the port ever answered: not a lost module but a wrong port, baud rate or
                         // a silent one. Said from what the decoder saw, with the back-off and the summaries
                         // of a module that is away.
@@ -725,13 +713,11 @@ const DIP_LEARNING_POSES: usize = 5;
 type FieldHereRx = tokio::sync::watch::Receiver<Option<crate::gpsd::FieldHere>>;
 
 struct Session<'a> {
-    config: &'a Config,
+    settings: &'a Settings,
     /// The field at the position gpsd reports (`location.source = "gpsd"`).
     here: Option<&'a FieldHereRx>,
     /// `location.declination_deg`, else the World Magnetic Model's at the configured position.
     configured_declination: Option<f64>,
-    /// The SAMPLE rate, converted once from `config.device.sample_rate_hz`.
-    rate_hz: u16,
     state: &'a StateDir,
     /// The outputs now (a reload may replace them while the link stays).
     outputs: &'a OutputsRx,
@@ -743,7 +729,7 @@ impl Session<'_> {
     /// The declination now: `location.declination_deg` when given, else the World Magnetic Model's at the
     /// position from gpsd (as the vehicle moves), else at the configured position.
     fn declination_now(&self) -> Option<f64> {
-        self.config.location.declination_deg.or_else(|| {
+        self.settings.location.declination_deg.or_else(|| {
             self.here
                 .and_then(|rx| rx.borrow().map(|h| h.declination_deg))
                 .or(self.configured_declination)
@@ -885,7 +871,7 @@ impl Session<'_> {
         let mut cal = self
             .active_calibration(link, info.param_schema_version)
             .await?;
-        let rate = self.rate_hz;
+        let rate = self.settings.device.sample_rate_hz;
         link.start_stream(StreamSet::SAMPLE.union(StreamSet::HEADING), rate)
             .await?;
         // What queued up before the stream was (re)started — a backlog the port buffered while nobody read it,
@@ -900,7 +886,7 @@ impl Session<'_> {
         // with what to do, and carried in every output and STATUS.
         // Without the calibration's own record here, the configured place gives the reference.
         let mut learn_dip = match cal.as_mut() {
-            Some(c) if self.config.health.mode != HealthMode::Off => self.reference_from_place(c),
+            Some(c) if self.settings.health.mode != HealthMode::Off => self.reference_from_place(c),
             _ => None,
         };
         let cannot = if learn_dip.is_some() {
@@ -908,25 +894,25 @@ impl Session<'_> {
                 "judging: learning the dip from the first {DIP_LEARNING_POSES} static poses (no position known)"
             ))
         } else {
-            cannot_judge(cal.as_ref(), &self.config.service.state_dir)
+            cannot_judge(cal.as_ref(), &self.settings.service.state_dir)
         };
         if let (Some(why), false, None) = (
             &cannot,
-            self.config.health.mode == HealthMode::Off,
+            self.settings.health.mode == HealthMode::Off,
             &learn_dip,
         ) {
             tracing::warn!("calibration health cannot be judged: {why}");
         }
-        let settings = HealthSettings::new(&HealthPolicy::new(&self.config.health)).with_prior(
-            compassd_core::calsetup::temperature_settings(&self.config.calibration),
+        let settings = HealthSettings::new(&self.settings.health).with_prior(
+            compassd_core::calsetup::temperature_settings(&self.settings.calibration),
         );
         let mut health = HealthMonitor::new(settings, cannot);
         // Poses are kept for the temperature model only where they can be used: `auto`, and a calibration
         // with a temperature model.
-        if let (HealthMode::Auto, Some(c)) = (self.config.health.mode, cal.as_ref()) {
+        if let (HealthMode::Auto, Some(c)) = (self.settings.health.mode, cal.as_ref()) {
             if let (Some(id), Some(_)) = (c.id.as_deref(), c.temperature.as_ref()) {
                 health = health.with_temperature_store(TemperatureStore::load(
-                    &self.config.service.state_dir,
+                    &self.settings.service.state_dir,
                     id,
                 ));
             }
@@ -956,10 +942,10 @@ impl Session<'_> {
         // The attitude estimator on a vehicle (a swung calibration, or GNSS from gpsd): while the vehicle
         // moves it makes the heading; at rest the module's own HEADING is served as before. Not on a module
         // turned by hand, where its road-vehicle model does not hold.
-        let gpsd = self.config.location.source == compassd_config::LocationSource::Gpsd;
-        let land = self.config.installation.vehicle == VehicleKind::Land;
+        let gpsd = self.settings.location.gpsd.is_some();
+        let land = self.settings.installation.vehicle == VehicleKind::Land;
         // The road model does not hold in a seaway (README: worse than the plain tilt compensation there).
-        let vehicle = self.config.output.attitude_estimator
+        let vehicle = self.settings.output.attitude_estimator
             && land
             && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
         let mut estimator = cal
@@ -974,9 +960,12 @@ impl Session<'_> {
             .map(|i| self.new_learner(i.heading_offset_deg.unwrap_or(0.0)));
         let velocity_stop = self.shutdown.child_token();
         let _velocity_guard = velocity_stop.clone().drop_guard();
-        let mut velocity = (gpsd && (estimator.is_some() || learner.is_some())).then(|| {
-            crate::gnss_velocity::follow_velocity(self.config.location.gpsd, velocity_stop)
-        });
+        let mut velocity = self
+            .settings
+            .location
+            .gpsd
+            .filter(|_| estimator.is_some() || learner.is_some())
+            .map(|gpsd| crate::gnss_velocity::follow_velocity(gpsd, velocity_stop));
         let mut clock_map = crate::gnss_velocity::ClockMap::default();
         // The estimator's latest state, for the module's HEADING frames served at rest.
         let mut last_estimate: Option<compassd_model::attitude::AttitudeEstimate> = None;
@@ -1006,7 +995,7 @@ impl Session<'_> {
                                 _ => None,
                             };
                             if let (Some(p), Some(l), Some(old)) = (proposal, learner.as_mut(), file.as_ref()) {
-                                if self.config.health.mode != HealthMode::Auto {
+                                if self.settings.health.mode != HealthMode::Auto {
                                     l.write_failed(f.t_s);
                                     tracing::warn!(
                                         heading_offset_deg = p.offset_deg, sigma_deg = p.sigma_deg,
@@ -1268,11 +1257,15 @@ impl Session<'_> {
         let s = match file {
             Some(f) => compassd_core::attitude_setup::attitude_settings(&f, self.declination_now()),
             None => {
-                let mut s =
-                    AttitudeSettings::road_vehicle(compassd_model::geo::normal_gravity_mps2(
-                        self.config.location.latitude_deg.unwrap_or(45.0),
-                        self.config.location.altitude_m,
-                    ));
+                // Without a position, normal gravity at 45° and sea level.
+                let (lat, alt) = self
+                    .settings
+                    .location
+                    .position
+                    .map_or((45.0, 0.0), |(lat, _, alt)| (lat, alt));
+                let mut s = AttitudeSettings::road_vehicle(
+                    compassd_model::geo::normal_gravity_mps2(lat, alt),
+                );
                 s.dip_deg = c.dip_deg.filter(|d| d.is_finite());
                 s.declination_deg = self.declination_now();
                 if let Some(p) = c
@@ -1302,7 +1295,7 @@ impl Session<'_> {
             return None;
         }
         let (_, field_ut, dip_deg) = compassd_core::calsetup::location_field(
-            &self.config.location,
+            &self.settings.location,
             compassd_core::calsetup::today(),
         );
         let id = c.id.clone().unwrap_or_else(|| "without id".into());
@@ -1352,19 +1345,19 @@ impl Session<'_> {
     /// With `health.mode = "auto"`: the references and pipeline settings of an automatic recalibration (the
     /// same stop rule and gates as `--calibrate`); `None`, said once, when the local field is not known.
     fn auto_references(&self) -> Option<(PipelineSettings, References)> {
-        if self.config.health.mode != HealthMode::Auto {
+        if self.settings.health.mode != HealthMode::Auto {
             return None;
         }
-        let loc = &self.config.location;
+        let loc = &self.settings.location;
         let source = FieldSource {
             field_ut: loc.field_ut,
-            location: loc.position(),
+            location: loc.position,
             date: None,
             declination_deg: loc.declination_deg,
         };
         match references(&source, compassd_core::health::AUTO_SOURCE) {
             Ok(r) if r.conditions.field_ut.is_some() => {
-                Some((pipeline_settings(&r, &self.config.calibration), r))
+                Some((pipeline_settings(&r, &self.settings.calibration), r))
             }
             Ok(_) => {
                 tracing::warn!("health.mode = \"auto\" cannot recalibrate: the local field is not known; set location.field_ut or latitude_deg/longitude_deg");
@@ -1438,7 +1431,7 @@ impl Session<'_> {
                 Some(in_force(file, module_schema, self.declination_now()))
             }
             Err(e) => {
-                let port = TransportSpec::from(self.config.device.transport()).to_string();
+                let port = TransportSpec::from(self.settings.device.transport.clone()).to_string();
                 tracing::error!(error = %e.on_port(&port), "automatic change write failed");
                 None
             }
@@ -1450,9 +1443,7 @@ impl Session<'_> {
     fn new_learner(&self, offset_deg: f64) -> HeadingOffsetLearner {
         HeadingOffsetLearner::new(
             HeadingOffsetLearning {
-                min_interval_s: HealthPolicy::new(&self.config.health)
-                    .min_interval
-                    .as_secs_f64(),
+                min_interval_s: self.settings.health.min_interval.as_secs_f64(),
                 ..HeadingOffsetLearning::default()
             },
             offset_deg,

@@ -26,7 +26,7 @@
 use std::sync::Arc;
 use std::time::Duration;
 
-use compassd_config::{MqttUrl, TelemetryConfig};
+use compassd_config::TelemetrySettings;
 use rumqttc::{AsyncClient, Event, LastWill, MqttOptions, Packet, QoS, Transport};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
@@ -34,12 +34,9 @@ use tokio_util::sync::CancellationToken;
 use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::status_board::{ServiceStatus, StatusBoard};
 
-/// Errors setting telemetry up (at start: the URL or the CA file).
+/// Errors setting telemetry up (at start: the CA file).
 #[derive(Debug, Error)]
 pub(crate) enum TelemetryError {
-    /// `telemetry.mqtt` is not a broker URL (the config check rejects it first).
-    #[error("telemetry.mqtt {0:?} is not an mqtt:// or mqtts:// URL")]
-    Url(String),
     /// `telemetry.ca_file` cannot be read or holds no certificate.
     #[error("telemetry.ca_file {path}: cannot read PEM certificates; give a PEM file of the broker's CA")]
     CaFile {
@@ -123,11 +120,8 @@ fn health_payload(s: &ServiceStatus) -> String {
 }
 
 /// The broker connection's options for `serial`.
-fn options(
-    url: &MqttUrl,
-    cfg: &TelemetryConfig,
-    serial: &str,
-) -> Result<MqttOptions, TelemetryError> {
+fn options(cfg: &TelemetrySettings, serial: &str) -> Result<MqttOptions, TelemetryError> {
+    let url = &cfg.broker;
     let mut o = MqttOptions::new(format!("compassd-{serial}"), url.host.clone(), url.port);
     o.set_keep_alive(Duration::from_secs(30));
     o.set_last_will(LastWill::new(
@@ -145,7 +139,7 @@ fn options(
 }
 
 /// rustls with ring, trusting `telemetry.ca_file` or the Mozilla roots.
-fn tls_config(cfg: &TelemetryConfig) -> Result<rustls::ClientConfig, TelemetryError> {
+fn tls_config(cfg: &TelemetrySettings) -> Result<rustls::ClientConfig, TelemetryError> {
     use rustls_pki_types::pem::PemObject as _;
     let mut roots = rustls::RootCertStore::empty();
     match &cfg.ca_file {
@@ -174,31 +168,30 @@ fn tls_config(cfg: &TelemetryConfig) -> Result<rustls::ClientConfig, TelemetryEr
         .with_no_client_auth())
 }
 
-/// Starts telemetry when `telemetry.mqtt` is set; the task ends after publishing "offline" once `token` is
-/// cancelled.
+/// Starts telemetry when it is on (`telemetry.mqtt` set); the task ends after publishing "offline" once
+/// `token` is cancelled.
 pub(crate) fn start(
-    cfg: &TelemetryConfig,
+    cfg: Option<&TelemetrySettings>,
     board: StatusBoard,
     token: CancellationToken,
 ) -> Result<Option<tokio::task::JoinHandle<()>>, TelemetryError> {
-    if cfg.mqtt.is_empty() {
+    let Some(cfg) = cfg else {
         return Ok(None);
-    }
-    let url = MqttUrl::parse(&cfg.mqtt).ok_or_else(|| TelemetryError::Url(cfg.mqtt.clone()))?;
-    if url.tls {
+    };
+    if cfg.broker.tls {
         // Fail at start, not at the first connection, on a bad CA file.
         tls_config(cfg)?;
     }
     let cfg = cfg.clone();
     Ok(Some(tokio::spawn(async move {
-        run(url, cfg, board, token).await;
+        run(cfg, board, token).await;
     })))
 }
 
 /// The topics' name: `telemetry.topic_id`, else the module's serial, else (no module yet) `host-<hostname>`.
-fn topic_id(cfg: &TelemetryConfig, s: &ServiceStatus) -> String {
-    if !cfg.topic_id.is_empty() {
-        return cfg.topic_id.clone();
+fn topic_id(cfg: &TelemetrySettings, s: &ServiceStatus) -> String {
+    if let Some(id) = &cfg.topic_id {
+        return id.clone();
     }
     match &s.module {
         Some(m) => m.serial.clone(),
@@ -220,13 +213,13 @@ fn topic_id(cfg: &TelemetryConfig, s: &ServiceStatus) -> String {
     }
 }
 
-async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: CancellationToken) {
+async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToken) {
     let mut changes = board.subscribe();
-    let every = Duration::from_secs(cfg.interval_s.max(1));
+    let every = cfg.interval;
     // Published from the start, with or without a module: under the module's serial once it answered.
     let mut serial = topic_id(&cfg, &board.get());
     loop {
-        let opts = match options(&url, &cfg, &serial) {
+        let opts = match options(&cfg, &serial) {
             Ok(o) => o,
             Err(e) => {
                 tracing::error!(error = %e, "telemetry disabled");
@@ -240,7 +233,7 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
         let online = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let poller = tokio::spawn(poll_broker(
             events,
-            cfg.mqtt.clone(),
+            cfg.broker.to_string(),
             topic(&serial, "#"),
             connected_tx,
             online.clone(),
@@ -290,7 +283,7 @@ async fn run(url: MqttUrl, cfg: TelemetryConfig, board: StatusBoard, token: Canc
         };
         match &next {
             // The host's name gives way to the module's: its retained status is cleared, not left "offline".
-            Some(_) if serial.starts_with("host-") && cfg.topic_id.is_empty() => {
+            Some(_) if serial.starts_with("host-") && cfg.topic_id.is_none() => {
                 publish("status", QoS::AtLeastOnce, true, String::new());
             }
             // Offline, retained, then a clean disconnect: given a second to get out.
@@ -446,10 +439,13 @@ mod tests {
 
     #[test]
     fn tls_needs_a_readable_ca_file_and_plain_needs_none() {
-        let mut cfg = TelemetryConfig {
+        let mut cfg = TelemetrySettings::new(&compassd_config::TelemetryConfig {
             mqtt: "mqtts://127.0.0.1:8883".into(),
-            ..TelemetryConfig::default()
-        };
+            ..compassd_config::TelemetryConfig::default()
+        })
+        .ok()
+        .flatten()
+        .unwrap_or_else(|| panic!("a valid broker URL"));
         assert!(tls_config(&cfg).is_ok(), "the Mozilla roots");
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let bad = dir.path().join("ca.pem");

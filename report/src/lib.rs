@@ -267,7 +267,7 @@ fn error_chain(e: &dyn std::error::Error) -> String {
 pub fn write_report(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     write_report_in(
         opts,
-        compassd_config::CalibrationConfig::default().operating_range_c,
+        compassd_config::CalibrationPolicy::default().operating_range_c,
     )
 }
 

@@ -147,7 +147,7 @@ pub fn live_options(dir: &Path, field_ut: f64) -> compassd::live::LiveOptions {
         },
         dry_run: false,
         output_dir: dir.join("out"),
-        calibration: compassd_config::CalibrationConfig::default(),
+        calibration: compassd_config::CalibrationPolicy::default(),
         timeout_s: 3000.0,
         rate_hz: 100,
         source: "simulator".into(),

@@ -226,8 +226,10 @@ async fn gpsd_reports_the_heading_with_the_declination_from_the_location() {
     config.location.latitude_deg = Some(52.37);
     config.location.longitude_deg = Some(4.90);
     config.service.state_dir = dir.path().join("state");
-    let (wmm_declination, _, _) =
-        compassd_core::calsetup::location_field(&config.location, compassd_core::calsetup::today());
+    let (wmm_declination, _, _) = compassd_core::calsetup::location_field(
+        &compassd_config::LocationSettings::new(&config.location),
+        compassd_core::calsetup::today(),
+    );
     let wmm_declination = wmm_declination.unwrap();
     let shutdown = CancellationToken::new();
     let spec = TransportSpec::Serial {

@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use compassd::StateDir;
-use compassd_config::{CalibrationConfig, Config};
+use compassd_config::{CalibrationPolicy, Config};
 use compassd_core::calsetup::{pipeline_settings, references, FieldSource};
 use compassd_core::CalibrationFile;
 use compassd_host::writeback::write_image_v2;
@@ -63,7 +63,7 @@ pub(crate) fn calibrate_hand_held(
         source,
     )
     .unwrap();
-    let settings = pipeline_settings(&refs, &CalibrationConfig::default());
+    let settings = pipeline_settings(&refs, &CalibrationPolicy::default());
     let mut detector = PoseDetector::new(DetectorSettings::default());
     for s in SampleStream::new(
         scenario.truth_module(),

@@ -50,7 +50,7 @@ fn vehicle_options(dir: &Path, module: compassd_core::CalibrationFile) -> Vehicl
         },
         dry_run: false,
         output_dir: dir.join("car"),
-        calibration: compassd_config::CalibrationConfig::default(),
+        calibration: compassd_config::CalibrationPolicy::default(),
         rate_hz: 50,
         source: "simulator".into(),
         mount: compassd_model::mount::Mount::NONE,
@@ -142,7 +142,7 @@ async fn a_drive_that_does_not_go_round_is_refused_naming_the_missing_headings()
     let (mut link, mut events) = connect(&sim);
     let mut opts = vehicle_options(&car_dir, module);
     // 10 s of driving: two or three stops.
-    opts.calibration.timeout_s = 10;
+    opts.calibration.timeout = std::time::Duration::from_secs(10);
     let err = calibrate_vehicle_live(&mut link, &mut events, &opts, &CancellationToken::new())
         .await
         .unwrap_err();

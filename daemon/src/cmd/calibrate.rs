@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use compassd_config::CalibrationConfig;
+use compassd_config::CalibrationPolicy;
 
 use compassd_core::calfile::FailedGate;
 use compassd_core::calsetup::{write_atomic, FieldSource};
@@ -22,7 +22,7 @@ pub(crate) struct CalibrateOptions {
     /// Write even when a gate fails (the file records which).
     pub force: bool,
     /// The stop rule and gates.
-    pub calibration: CalibrationConfig,
+    pub calibration: CalibrationPolicy,
 }
 
 /// Calibrates a recording, writes the calibration file and prints the summary (or the JSON report). A

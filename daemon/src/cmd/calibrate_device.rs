@@ -6,7 +6,7 @@ use anyhow::Context;
 use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
-use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
+use super::{connect, load_settings, shutdown_on_signals, start_simulator, DeviceOptions};
 use crate::live::{calibrate_live, LiveError, LiveOptions};
 use compassd_core::calsetup::FieldSource;
 
@@ -29,7 +29,7 @@ pub(crate) struct CalibrateDeviceOptions {
 
 /// `compassd --calibrate`: calibrates the module (or the built-in simulator) live and writes the result back.
 pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Result<()> {
-    let (config, _) = load_config(&args.device)?;
+    let settings = load_settings(&args.device)?;
     let sim_shutdown = CancellationToken::new();
     let _stop_sim = sim_shutdown.clone().drop_guard();
     let (spec, _sim) = if let Some(sim_speed) = args.simulator_speed {
@@ -48,26 +48,26 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
         .await?;
         (spec, Some(handle))
     } else {
-        (TransportSpec::from(config.device.transport()), None)
+        (TransportSpec::from(settings.device.transport.clone()), None)
     };
     let mut field = args.field.clone();
     // The config's location fills in what the flags leave out.
     if field.field_ut.is_none() && field.location.is_none() {
-        field.field_ut = config.location.field_ut;
-        field.location = config.location.position();
+        field.field_ut = settings.location.field_ut;
+        field.location = settings.location.position;
     }
-    field.declination_deg = field.declination_deg.or(config.location.declination_deg);
+    field.declination_deg = field.declination_deg.or(settings.location.declination_deg);
     let opts = LiveOptions {
         field,
-        dry_run: args.dry_run || config.calibration.dry_run,
+        dry_run: args.dry_run || settings.calibration.dry_run,
         output_dir: args.output_dir.clone(),
-        calibration: config.calibration.clone(),
-        timeout_s: config.calibration.timeout_s as f64,
-        rate_hz: compassd_config::DeviceSettings::new(&config.device)?.sample_rate_hz,
+        calibration: settings.calibration,
+        timeout_s: settings.calibration.timeout.as_secs_f64(),
+        rate_hz: settings.device.sample_rate_hz,
         source: spec.to_string(),
     };
     let shutdown = shutdown_on_signals();
-    let (mut link, mut events) = connect(&spec, &config).await?;
+    let (mut link, mut events) = connect(&spec, &settings).await?;
     let started = std::time::Instant::now();
     // A failed write still has a calibration behind it: print its report, then the verdict, then fail.
     let (outcome, write_failure) =
@@ -111,7 +111,7 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
             // The built-in simulator's module is not the one the service serves: its flash is in --output-dir.
             if args.simulator_speed.is_none() {
                 record_for_the_service(
-                    &config.service.state_dir,
+                    &settings.service.state_dir,
                     &outcome.file,
                     &opts.output_dir.join("calibration.toml"),
                 );

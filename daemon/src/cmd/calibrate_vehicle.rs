@@ -6,7 +6,7 @@ use anyhow::Context;
 use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
-use super::{connect, load_config, shutdown_on_signals, start_simulator, DeviceOptions};
+use super::{connect, load_settings, shutdown_on_signals, start_simulator, DeviceOptions};
 use crate::live_vehicle::{calibrate_vehicle_live, VehicleOptions};
 use compassd_core::calsetup::{load_calibration, local_field_ref, FieldSource, SetupError};
 
@@ -38,11 +38,11 @@ pub(crate) struct CalibrateVehicleOptions {
 
 /// `compassd --calibrate --vehicle`.
 pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::Result<()> {
-    let (config, _) = load_config(&args.device)?;
+    let settings = load_settings(&args.device)?;
     let module_path = args
         .calibration
         .clone()
-        .unwrap_or_else(|| config.service.state_dir.join("calibration.toml"));
+        .unwrap_or_else(|| settings.service.state_dir.join("calibration.toml"));
     if args.calibration.is_none() && !module_path.exists() {
         return Err(SetupError::Usage(format!(
             "the installation layer goes on top of the module's calibration, and {} does not exist: \
@@ -54,8 +54,8 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     let module = load_calibration(&module_path)?;
     let mut field = args.field.clone();
     if field.field_ut.is_none() && field.location.is_none() {
-        field.field_ut = config.location.field_ut;
-        field.location = config.location.position();
+        field.field_ut = settings.location.field_ut;
+        field.location = settings.location.position;
     }
     let reference = local_field_ref(&field, args.dip_deg)?;
     std::fs::create_dir_all(&args.output_dir)
@@ -78,7 +78,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         .await?;
         (spec, Some(handle))
     } else {
-        (TransportSpec::from(config.device.transport()), None)
+        (TransportSpec::from(settings.device.transport.clone()), None)
     };
     eprintln!(
         "module calibration {} from {}; local field {:.2} µT, dip {:.2}°",
@@ -90,20 +90,20 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     let opts = VehicleOptions {
         module,
         reference,
-        dry_run: args.dry_run || config.calibration.dry_run,
+        dry_run: args.dry_run || settings.calibration.dry_run,
         output_dir: args.output_dir.clone(),
-        calibration: config.calibration.clone(),
-        rate_hz: compassd_config::DeviceSettings::new(&config.device)?.sample_rate_hz,
+        calibration: settings.calibration,
+        rate_hz: settings.device.sample_rate_hz,
         source: spec.to_string(),
         mount: match args.mount {
             Some(m) => m,
-            None => compassd_model::mount::Mount::parse(&config.installation.mount)
+            None => compassd_model::mount::Mount::parse(&settings.installation.mount)
                 .context("[installation] mount in the configuration")?,
         },
     };
     eprintln!("mount {} (module axes → vehicle axes)", opts.mount);
     let shutdown = shutdown_on_signals();
-    let (mut link, mut events) = connect(&spec, &config).await?;
+    let (mut link, mut events) = connect(&spec, &settings).await?;
     let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &shutdown).await?;
     print!(
         "{}",
@@ -134,7 +134,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
             // The simulated vehicle is not the module the service serves.
             if args.simulator_speed.is_none() {
                 super::calibrate_device::record_for_the_service(
-                    &config.service.state_dir,
+                    &settings.service.state_dir,
                     &outcome.file,
                     &opts.output_dir.join("installed.toml"),
                 );

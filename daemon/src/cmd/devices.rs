@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use compassd_config::{Config, HidId};
+use compassd_config::{HidId, Settings, Transport};
 use compassd_host::transport::{self, FoundDevice, TransportSpec};
 
 /// The module's own USB id (pid.codes), as its firmware enumerates.
@@ -23,21 +23,21 @@ pub(crate) const MODULE_USB_ID: HidId = HidId {
 pub(crate) struct DevicesOptions {
     /// Ask every port, not only those that can be the module.
     pub probe_all: bool,
-    /// The configuration (its `device.port` and `device.hid` say where the module is).
-    pub config: Config,
+    /// The settings (their transport, from `device.port` or `device.hid`, says where the module is).
+    pub settings: Settings,
 }
 
 /// Why a device is asked, or `None` when it is only listed.
 fn probe_reason(
     f: &FoundDevice,
-    config: &Config,
+    configured: &Transport,
     symlink: Option<&(PathBuf, PathBuf)>,
 ) -> Option<String> {
     if let Some(id) = f.usb_id {
         if id == MODULE_USB_ID {
             return Some(format!("the module's USB id {id}"));
         }
-        if config.device.hid == Some(id) {
+        if *configured == Transport::Hid(id) {
             return Some(format!("device.hid {id}"));
         }
     }
@@ -49,23 +49,18 @@ fn probe_reason(
 }
 
 /// The configured serial port (`device.port`, else `/dev/compass0`) and what it resolves to.
-fn configured_port(config: &Config) -> Option<(PathBuf, PathBuf)> {
-    if config.device.hid.is_some() {
+fn configured_port(configured: &Transport) -> Option<(PathBuf, PathBuf)> {
+    let Transport::Serial { path: link, .. } = configured else {
         return None;
-    }
-    let link = config
-        .device
-        .port
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(compassd_config::DEFAULT_PORT));
-    let target = std::fs::canonicalize(&link).ok()?;
-    Some((link, target))
+    };
+    let target = std::fs::canonicalize(link).ok()?;
+    Some((link.clone(), target))
 }
 
 /// `compassd devices`: serial ports and HID devices; those that can be the module are asked who they are.
 pub(crate) async fn list_devices(opts: DevicesOptions) -> anyhow::Result<()> {
     let mut found = transport::enumerate_devices();
-    let symlink = configured_port(&opts.config);
+    let symlink = configured_port(&opts.settings.device.transport);
     // The configured port may be a pty or a device the system does not enumerate (the simulator's link).
     if let Some((link, target)) = &symlink {
         let listed = found.iter().any(|f| {
@@ -75,7 +70,7 @@ pub(crate) async fn list_devices(opts: DevicesOptions) -> anyhow::Result<()> {
             found.push(FoundDevice {
                 spec: TransportSpec::Serial {
                     path: target.clone(),
-                    baud: opts.config.device.baud,
+                    baud: opts.settings.device.baud,
                 },
                 description: format!("(configured as {})", link.display()),
                 usb_id: None,
@@ -88,7 +83,7 @@ pub(crate) async fn list_devices(opts: DevicesOptions) -> anyhow::Result<()> {
         out.push_str("no serial ports or HID devices found\n");
     }
     for f in &mut found {
-        let reason = probe_reason(f, &opts.config, symlink.as_ref());
+        let reason = probe_reason(f, &opts.settings.device.transport, symlink.as_ref());
         let note = match (&reason, opts.probe_all) {
             (Some(_), _) | (None, true) => {
                 f.answer = transport::probe(&f.spec, Duration::from_millis(300)).await;
@@ -141,7 +136,7 @@ mod tests {
 
     #[test]
     fn only_ports_that_can_be_the_module_are_asked() {
-        let config = Config::default();
+        let config = Settings::default().device.transport;
         let link = (
             PathBuf::from("/dev/compass0"),
             PathBuf::from("/dev/ttyUSB1"),
@@ -163,12 +158,11 @@ mod tests {
             probe_reason(&via_link, &config, Some(&link)).as_deref(),
             Some("/dev/compass0 points to it")
         );
-        let mut hid_config = Config::default();
         let id = HidId {
             vendor_id: 0x0403,
             product_id: 0x6015,
         };
-        hid_config.device.hid = Some(id);
+        let hid_config = Transport::Hid(id);
         assert!(probe_reason(&ftdi, &hid_config, None).is_some());
     }
 }

@@ -22,7 +22,7 @@ pub(crate) mod synth;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use compassd_config::{Config, HidId};
+use compassd_config::{Config, HidId, Settings};
 use compassd_host::link::{DeviceLink, EventReceiver};
 use compassd_host::transport::{self, TransportSpec};
 use tokio_util::sync::CancellationToken;
@@ -87,21 +87,30 @@ fn shutdown_on_signals() -> CancellationToken {
     crate::signals::shutdown_on_signals(None)
 }
 
-/// The config file (given, or the default path when it exists, or defaults) with device flags applied.
-/// The `[calibration]` table of `path`, or of the default configuration file when it exists, or the defaults.
-pub(crate) fn calibration_config(
+/// The `[calibration]` settings of `path`, or of the default configuration file when it exists, or the
+/// defaults.
+pub(crate) fn calibration_policy(
     path: Option<&std::path::Path>,
-) -> anyhow::Result<compassd_config::CalibrationConfig> {
+) -> anyhow::Result<compassd_config::CalibrationPolicy> {
     let default = PathBuf::from(compassd_config::DEFAULT_CONFIG_PATH);
     let path = path
         .map(std::path::Path::to_path_buf)
         .or_else(|| default.exists().then_some(default));
     Ok(match path {
-        Some(p) => compassd_config::load(&p)?.calibration,
-        None => compassd_config::CalibrationConfig::default(),
+        Some(p) => compassd_config::CalibrationPolicy::new(&compassd_config::load(&p)?.calibration),
+        None => compassd_config::CalibrationPolicy::default(),
     })
 }
 
+/// The settings of a device-facing command: the config file (given, or the default path when it exists, or
+/// the defaults) with the device flags applied, checked, typed.
+pub(crate) fn load_settings(device: &DeviceOptions) -> anyhow::Result<Settings> {
+    let (config, _) = load_config(device)?;
+    Ok(Settings::new(&config)?)
+}
+
+/// The config file (given, or the default path when it exists, or the defaults) with the device flags
+/// applied and checked, and its path: what the service reloads from.
 pub(crate) fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Option<PathBuf>)> {
     let path = device.config.clone().or_else(|| {
         let p = PathBuf::from(compassd_config::DEFAULT_CONFIG_PATH);
@@ -125,13 +134,10 @@ pub(crate) fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Opt
 
 async fn connect(
     spec: &TransportSpec,
-    config: &Config,
+    settings: &Settings,
 ) -> anyhow::Result<(DeviceLink, EventReceiver)> {
     let io = transport::open(spec)?;
-    Ok(DeviceLink::new(
-        io,
-        compassd_config::LinkTiming::new(&config.device).request_timeout,
-    ))
+    Ok(DeviceLink::new(io, settings.device.timing.request_timeout))
 }
 
 /// Creates (truncating) an output file, buffered.

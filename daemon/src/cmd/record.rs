@@ -12,7 +12,7 @@ use compassd_host::transport::TransportSpec;
 use compassd_model::gnss::GnssFix;
 use tokio::sync::watch;
 
-use super::{connect, load_config, shutdown_on_signals, DeviceOptions};
+use super::{connect, load_settings, shutdown_on_signals, DeviceOptions};
 use crate::exit::UsageError;
 use crate::gnss_velocity::{ClockMap, VelocityFix};
 use compassd_core::stream::{DeviceClock, RawRecorder};
@@ -157,9 +157,8 @@ async fn why_no_fix(addr: std::net::SocketAddr) -> String {
 /// `compassd record`: the module's raw stream to CSV until Ctrl-C or `seconds` of device time; with
 /// `location.source = "gpsd"` the GNSS recording beside it.
 pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
-    let (config, _) = load_config(&a.device)?;
-    let gpsd = (config.location.source == compassd_config::LocationSource::Gpsd)
-        .then_some(config.location.gpsd);
+    let settings = load_settings(&a.device)?;
+    let gpsd = settings.location.gpsd;
     if a.gnss_output.is_some() && gpsd.is_none() {
         return Err(UsageError(
             "--gnss-output needs gpsd as the position source: `[location] source = \"gpsd\"` (and `gpsd = \
@@ -176,9 +175,9 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
     if gnss_path.as_deref() == Some(a.output.as_path()) {
         return Err(UsageError("--gnss-output is the raw CSV --output".into()).into());
     }
-    let spec = TransportSpec::from(config.device.transport());
+    let spec = TransportSpec::from(settings.device.transport.clone());
     let shutdown = shutdown_on_signals();
-    let (mut link, mut events) = connect(&spec, &config).await?;
+    let (mut link, mut events) = connect(&spec, &settings).await?;
     // Nothing is recorded from a module this compassd cannot describe (docs/protocol.md 4.4).
     let info = link.device_info_compatible().await?;
     let mut recorder = RawRecorder::create(&a.output)
@@ -190,7 +189,7 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
         gpsd.map(|addr| crate::gnss_velocity::follow_velocity(addr, follower_stop));
     link.start_stream(
         compassd_protocol::StreamSet::SAMPLE,
-        compassd_config::DeviceSettings::new(&config.device)?.sample_rate_hz,
+        settings.device.sample_rate_hz,
     )
     .await?;
     let terminal = std::io::stderr().is_terminal();

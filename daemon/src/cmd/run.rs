@@ -43,11 +43,10 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     let (mut config, path) = load_config(&a.device)?;
     apply_options(&a, &mut config);
     config.validate()?;
-    crate::logging::set_format(config.service.log_format);
-    for (name, addr) in config.output.non_loopback_listeners() {
-        tracing::warn!(output = name, %addr, "listening beyond loopback, as configured");
-    }
-    let spec = TransportSpec::from(config.device.transport());
+    let settings = compassd_config::Settings::new(&config)?;
+    crate::logging::set_format(settings.service.log_format);
+    // (The outputs warn of a listener beyond loopback when they start, here and at each reload.)
+    let spec = TransportSpec::from(settings.device.transport);
     // A reload (SIGHUP) reads the file again and puts the command line back over it.
     let overrides: Overrides = {
         let a = a.clone();

@@ -9,7 +9,7 @@ use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::TransportSpec;
 use compassd_protocol::{SampleStatus, StreamSet};
 
-use super::{connect, load_config, DeviceOptions};
+use super::{connect, load_settings, DeviceOptions};
 
 /// Options of `compassd status`.
 #[derive(Debug, Clone, PartialEq)]
@@ -68,12 +68,12 @@ const SAMPLE_FLAGS: [(SampleStatus, &str); 7] = [
 
 /// `compassd status`: asks the service (or, with `ask_module`, the module) and prints the answer.
 pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
-    let (config, _) = load_config(&a.device)?;
+    let settings = load_settings(&a.device)?;
     if !a.ask_module {
         // Looked for where the service puts it (see `serve::control::socket_candidates`).
         let candidates = crate::serve::control::socket_candidates(
-            config.service.control_socket.as_deref(),
-            &config.service.state_dir,
+            settings.service.control_socket.as_deref(),
+            &settings.service.state_dir,
         );
         let path = a
             .socket
@@ -95,14 +95,14 @@ pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
         super::devices::print_quietly(&text);
         return Ok(());
     }
-    let spec = TransportSpec::from(config.device.transport());
-    let (mut link, mut events) = connect(&spec, &config).await?;
+    let spec = TransportSpec::from(settings.device.transport.clone());
+    let (mut link, mut events) = connect(&spec, &settings).await?;
     let text = module_status(&mut link, &mut events, &spec.to_string(), a.json).await?;
     // Whether the service can judge this calibration's health: it needs the calibration file by its id.
     let health = match link.read_committed().await {
         Ok(c) => Some(health_reference(
             c.calibration_id,
-            &config.service.state_dir,
+            &settings.service.state_dir,
         )),
         Err(_) => None,
     };

@@ -2,7 +2,7 @@
 //!
 //! - [`HeadingOutput`]: one sample, the input of every output; its sans-IO formats (NMEA 0183 sentences,
 //!   JSON lines) are `compassd_core::output`'s.
-//! - [`Outputs`]: the tokio servers built from [`OutputConfig`](compassd_config::OutputConfig):
+//! - [`Outputs`]: the tokio servers built from [`OutputSettings`](compassd_config::OutputSettings):
 //!   NMEA over TCP (many clients) and UDP (to one destination), JSON lines over TCP and a Unix
 //!   socket. [`Outputs::publish`] never blocks the heading loop.
 //!

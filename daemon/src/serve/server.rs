@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use bytes::BytesMut;
-use compassd_config::OutputConfig;
+use compassd_config::OutputSettings;
 use tokio::io::{AsyncRead, AsyncReadExt as _, AsyncWrite, AsyncWriteExt as _};
 use tokio::net::{TcpListener, UdpSocket, UnixListener};
 use tokio::sync::broadcast::{self, error::RecvError};
@@ -270,7 +270,7 @@ impl Outputs {
     /// Everything is bound before anything is spawned, so on error nothing keeps running.
     /// Cancelling `shutdown` stops all outputs and closes every client.
     pub async fn start(
-        cfg: &OutputConfig,
+        cfg: &OutputSettings,
         shutdown: CancellationToken,
     ) -> Result<Self, ServeError> {
         let talker = Talker::new(&cfg.talker)?;
@@ -307,9 +307,7 @@ impl Outputs {
             |enabled: bool| enabled.then(|| broadcast::channel::<Line>(CHANNEL_CAPACITY).0);
         let nmea = channel(nmea_tcp.is_some() || udp.is_some());
         let json = channel(json_tcp.is_some() || unix.is_some());
-        let max_clients = usize::try_from(cfg.max_clients)
-            .unwrap_or(usize::MAX)
-            .min(Semaphore::MAX_PERMITS);
+        let max_clients = cfg.max_clients.min(Semaphore::MAX_PERMITS);
         let ctx = |output: &'static str, tx: &broadcast::Sender<Line>| ClientCtx {
             output,
             tx: tx.clone(),

@@ -4,7 +4,7 @@ use std::net::SocketAddr;
 use std::os::unix::fs::{FileTypeExt as _, PermissionsExt as _};
 use std::time::{Duration, SystemTime};
 
-use compassd_config::OutputConfig;
+use compassd_config::OutputSettings;
 use serde_json::Value;
 use tokio::io::{AsyncBufReadExt as _, AsyncReadExt as _, AsyncWriteExt as _, BufReader};
 use tokio::net::{TcpSocket, TcpStream, UdpSocket, UnixStream};
@@ -23,8 +23,8 @@ fn loopback0() -> Option<SocketAddr> {
     Some(SocketAddr::from(([127, 0, 0, 1], 0)))
 }
 
-fn config() -> OutputConfig {
-    OutputConfig {
+fn config() -> OutputSettings {
+    OutputSettings {
         nmea_tcp: None,
         nmea_udp: None,
         json_tcp: None,

@@ -185,7 +185,7 @@ fn live_options(out: &Path, field_ut: f64) -> LiveOptions {
         },
         dry_run: false,
         output_dir: out.to_path_buf(),
-        calibration: compassd_config::CalibrationConfig::default(),
+        calibration: compassd_config::CalibrationPolicy::default(),
         timeout_s: 900.0,
         rate_hz: 100,
         source: "soak simulator".into(),
