@@ -1,4 +1,5 @@
-//! NMEA 0183 sentences, sans-IO: `HDG` (magnetic heading, variation) and `HDT` (true heading).
+//! NMEA 0183 sentences, sans-IO: `HDG` (magnetic heading, variation), `HDT` (true heading), `THS` (true
+//! heading and its mode, when the attitude estimator made the report) and, on request, `$PTNTHTM`.
 //!
 //! Layout (talker `HC`, "heading – magnetic compass", by default):
 //!
@@ -11,7 +12,12 @@
 //! - `HDG` heading is compassd's magnetic heading (already tilt-compensated and deviation
 //!   corrected), so the deviation fields are always empty. Variation is the declination,
 //!   `E` when east (positive) and `W` when west; both fields are empty when it is unknown.
-//! - `HDT` is sent only when the declination is known.
+//! - `HDT` is sent only when the declination is known. `THS` carries the same true heading as `HDT` (HDG's
+//!   heading plus its variation, each as written), so a listener taking either sees one value.
+//! - Who reads `THS` (checked in their sources): OpenCPN from 5.14 (mode `A` only; its heading priority
+//!   keeps the first heading sentence of a connection, our `HDG`, unless the user raises `THS`), Signal K's
+//!   nmea0183-signalk after 3.20.1 (every mode but `V`, to `navigation.headingTrue`), gpsd from 3.24 (parsed
+//!   and logged, not reported); gpsd 3.22/3.23 and older OpenCPN and Signal K ignore it.
 //! - When the heading itself is unknown nothing is sent at all: an `HDG` with an empty
 //!   heading field is legal NMEA but gpsd, OpenCPN and Signal K's parser treat it as an error
 //!   or as a heading of 0, so silence (their usual "no data" timeout) is the safer signal.
@@ -184,7 +190,8 @@ pub fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
 /// above 5°).
 pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
     let attitude = report.attitude?;
-    let true_heading = report.true_heading()?;
+    // HDT's value, not the report's unrounded sum: the two sentences of one report never disagree.
+    let true_heading = written_true_heading(report)?;
     use compassd_model::attitude::AttitudeQuality as Q;
     // A NaN 1σ is not valid either.
     let valid = attitude.heading_sigma_deg <= THS_VALID_SIGMA_DEG;
@@ -205,8 +212,6 @@ pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
 /// Above this heading 1σ a THS says "not valid".
 const THS_VALID_SIGMA_DEG: f64 = 5.0;
 
-/// Every sentence for one report (`HDG`, then `HDT` when known, then `THS` when the attitude estimator made
-/// it), concatenated; empty when the heading is unknown.
 /// Test support: an independent check of a sentence (also for other crates' tests, feature `test-support`).
 #[cfg(any(test, feature = "test-support"))]
 pub mod testing {
@@ -243,8 +248,9 @@ pub mod testing {
     }
 }
 
+/// Every sentence for one report (`HDG`, then `HDT` when known, then `THS` when the attitude estimator made
+/// it), concatenated, without the optional PTNTHTM; empty when the heading is unknown.
 #[cfg(any(test, feature = "test-support"))]
-/// Every sentence of one sample (HDG, HDT, THS), without the optional PTNTHTM.
 pub fn format_nmea(talker: Talker, report: &HeadingOutput) -> String {
     format_nmea_with(talker, report, false)
 }
@@ -422,6 +428,79 @@ mod tests {
             .lines()
             .nth(2)
             .is_some_and(|l| l.starts_with("$PTNTHTM,")));
+    }
+
+    fn estimated(
+        heading: f64,
+        declination: f64,
+        quality: compassd_model::attitude::AttitudeQuality,
+        sigma_deg: f64,
+    ) -> HeadingOutput {
+        let mut r = report(Some(heading), Some(declination));
+        r.attitude = Some(crate::output::heading::AttitudeInfo {
+            heading_sigma_deg: sigma_deg,
+            pitch_sigma_deg: 0.2,
+            roll_sigma_deg: 0.2,
+            quality,
+            dynamic: true,
+            gnss_aided: quality == compassd_model::attitude::AttitudeQuality::GnssAided,
+        });
+        r
+    }
+
+    #[test]
+    fn ths_says_the_estimators_mode() {
+        use compassd_model::attitude::AttitudeQuality as Q;
+        let t = Talker::default();
+        // Checksums from an independent XOR (Python: functools.reduce(operator.xor, b"HCTHS,120.1,A")).
+        assert_eq!(
+            format_ths(t, &estimated(123.44, -3.25, Q::GnssAided, 0.8)).as_deref(),
+            Some("$HCTHS,120.1,A*29\r\n")
+        );
+        assert_eq!(
+            format_ths(t, &estimated(123.44, -3.25, Q::Carried, 2.0)).as_deref(),
+            Some("$HCTHS,120.1,E*2D\r\n")
+        );
+        for (q, mode) in [
+            (Q::Still, 'A'),
+            (Q::Initialising, 'A'),
+            (Q::GnssAided, 'A'),
+            (Q::Unaided, 'E'),
+            (Q::Carried, 'E'),
+        ] {
+            let s = format_ths(t, &estimated(10.0, 2.0, q, 1.0)).unwrap_or_default();
+            check_sentence(&s);
+            assert!(s.starts_with(&format!("$HCTHS,12.0,{mode}*")), "{q:?}: {s}");
+        }
+        // A 1σ above 5°, or none that is a number: not valid.
+        for sigma in [5.01, f64::NAN] {
+            let s = format_ths(t, &estimated(10.0, 2.0, Q::GnssAided, sigma)).unwrap_or_default();
+            assert!(s.starts_with("$HCTHS,12.0,V*"), "{sigma}: {s}");
+        }
+        // Not the estimator's report, or no declination: no THS.
+        assert_eq!(format_ths(t, &report(Some(10.0), Some(2.0))), None);
+        let mut no_declination = estimated(10.0, 2.0, Q::GnssAided, 1.0);
+        no_declination.declination_deg = None;
+        no_declination.true_heading_deg = None;
+        assert_eq!(format_ths(t, &no_declination), None);
+    }
+
+    #[test]
+    fn ths_and_hdt_of_one_report_carry_the_same_heading() {
+        use compassd_model::attitude::AttitudeQuality as Q;
+        for i in 0..3600 {
+            let h = f64::from(i) * 0.1 + 0.049;
+            let d = f64::from(i % 361) * 0.137 - 24.6;
+            let text = format_nmea(Talker::default(), &estimated(h, d, Q::GnssAided, 1.0));
+            let lines: Vec<&str> = text.split_inclusive("\r\n").collect();
+            assert_eq!(lines.len(), 3, "{text}");
+            for l in &lines {
+                check_sentence(l);
+            }
+            let field = |l: &str| l.split([',', '*']).nth(1).map(str::to_owned);
+            assert!(lines[1].starts_with("$HCHDT,") && lines[2].starts_with("$HCTHS,"));
+            assert_eq!(field(lines[1]), field(lines[2]), "{text}");
+        }
     }
 
     #[test]
