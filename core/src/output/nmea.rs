@@ -241,9 +241,16 @@ pub mod testing {
         }
         assert_eq!(u8::from_str_radix(hh, 16).expect("hex"), x, "{s:?}");
         // The nmea crate parses HDT and checks the framing and checksum of HDG (which it does not decode).
-        match ::nmea::parse_str(line) {
-            Ok(_) | Err(::nmea::Error::Unsupported(_)) => {}
-            Err(e) => panic!("nmea crate rejects {s:?}: {e:?}"),
+        // It has no THS in its list of sentence types (and the proprietary PTNTHTM is none): for those the
+        // checks above are the whole check.
+        let known = body
+            .get(2..5)
+            .is_some_and(|t| ::nmea::SentenceType::try_from(t).is_ok());
+        if known {
+            match ::nmea::parse_str(line) {
+                Ok(_) | Err(::nmea::Error::Unsupported(_)) => {}
+                Err(e) => panic!("nmea crate rejects {s:?}: {e:?}"),
+            }
         }
     }
 }
