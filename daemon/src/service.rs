@@ -167,7 +167,8 @@ impl Part {
 ///
 /// A reload (SIGHUP) keeps every part whose settings did not change: the outputs and their clients (gpsd
 /// does not reconnect to a TCP source) unless `[output]` changed, the module link unless what it uses changed
-/// (`[device]`, `[location]`, `[health]`, `[calibration]`, `service.state_dir`), the control socket unless
+/// (`[device]`, `[location]`, `[health]`, `[calibration]`, `[installation]`, `output.attitude_estimator`,
+/// `service.state_dir`), the control socket unless
 /// its path changed, telemetry unless `[telemetry]` changed; the log says which keys changed and what was
 /// restarted. A reload that cannot be applied (invalid file, unusable state directory, an address in use)
 /// keeps the old configuration whole.
