@@ -529,14 +529,16 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
     let (nmea_port, gpsd_port) = (free_port(), free_port());
     let control = dir.path().join("control.sock");
     let config = dir.path().join("compassd.toml");
-    let text = |repeat_s: u32| {
+    let text_with = |repeat_s: u32, vehicle: &str| {
         format!(
             "[device]\nport = \"/dev/compassd-test-not-this-one\"\n\n[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n\
-             [service]\nstate_dir = {:?}\ncontrol_socket = {:?}\nlog_repeat_s = {repeat_s}\n",
+             [service]\nstate_dir = {:?}\ncontrol_socket = {:?}\nlog_repeat_s = {repeat_s}\n\n\
+             [installation]\nvehicle = \"{vehicle}\"\n",
             dir.path().join("state").display().to_string(),
             control.display().to_string()
         )
     };
+    let text = |repeat_s: u32| text_with(repeat_s, "land");
     std::fs::write(&config, text(60)).unwrap();
     let mut child = std::process::Command::new(compassd_bin())
         .arg("run")
@@ -599,14 +601,18 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
                 .unwrap();
             hdt += usize::from(line.starts_with("$HCHDT"));
         }
+        let up_after = uptime_s(&control);
+        // What the module link reads when the module answers (here: a boat gets no estimator) restarts it.
+        let mark3 = log.lock().unwrap().len();
+        std::fs::write(&config, text_with(30, "boat")).unwrap();
+        signal(&child, "HUP");
+        let relinked = log_line(&log, "configuration reloaded", mark3).await;
+        let streaming_again = log_line(&log, "streaming", mark3).await;
         (
-            before,
-            after,
-            after2,
-            reloaded,
-            unchanged,
-            up_before,
-            uptime_s(&control),
+            (before, after, after2),
+            (reloaded, unchanged, relinked, streaming_again),
+            (up_before, up_after),
+            mark3,
         )
     }
     .await;
@@ -614,8 +620,14 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
     let _ = gpsd.wait();
     signal(&child, "TERM");
     assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
-    let (before, after, after2, reloaded, unchanged, up_before, up_after) = result;
-    let text = log.lock().unwrap().join("\n");
+    let (
+        (before, after, after2),
+        (reloaded, unchanged, relinked, streaming_again),
+        (up_before, up_after),
+        mark3,
+    ) = result;
+    // The first two reloads' log (the third restarts the link on purpose).
+    let text = log.lock().unwrap()[..mark3].join("\n");
     eprintln!("ATT before {before}, after a reload {after}, after an unchanged reload {after2}\n{reloaded}\n{unchanged}");
     assert_eq!((before, after, after2), (10, 10, 10), "{text}");
     assert!(
@@ -634,6 +646,11 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
         "{text}"
     );
     assert!(!text.contains("compassd-test-not-this-one"), "{text}");
+    assert!(
+        relinked.contains("installation.vehicle") && relinked.contains("restarted=module link"),
+        "{relinked}"
+    );
+    assert!(streaming_again.contains("streaming"), "{streaming_again}");
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
 }
