@@ -29,10 +29,22 @@
 //! * `τ` — the constant offset between the GNSS's validity times and the samples' clock: a fix stamped `t`
 //!   is the velocity at sample time `t + τ`. Observable whenever the acceleration changes; its prior is
 //!   `0 ± 0.15 s`, bounded by [`AttitudeSettings::max_time_offset_s`].
+//! * `μ` — the elevation of the velocity out of the body's xy plane (the module's pitch in the vehicle and
+//!   the vehicle's trim, along the direction of travel), prior `0 ± 3°`.
 //!
-//! The 10 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ]` are propagated at every sample with the
-//! Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal acceleration and velocity drift: that is how
-//! the GNSS velocity observes the tilt) and corrected by every fix, with a χ² gate (99.9 %).
+//! The 11 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ, μ]` are propagated at every sample with
+//! the Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal acceleration and velocity drift: that is
+//! how the GNSS velocity observes the tilt) and corrected by every fix, with a χ² gate (99.9 %).
+//!
+//! A fix with a climb, above 3 m/s, also measures the road's slope along the direction of
+//! travel directly: a wheeled vehicle moves along its own floor, so the velocity's angle above the level
+//! plane, `atan2(climb, speed)`, is `−asin(d̂ · ŵ)` with `ŵ` the velocity's direction in body axes (azimuth
+//! from the track, the heading and `ψ₀`; elevation `μ`). Without it the slope is seen only through the
+//! integral of the velocity error, about a second late: on a road whose slope changes (wavelengths of 80-400 m
+//! at 25 m/s) that lag was most of the heading error's tail. `d̂` here is the road's down, without the
+//! compliance (the body pitches against the road; the velocity does not). Its noise is the velocity's 1σ over
+//! the speed; the χ² gate (99.9 %) refuses a climb that disagrees (a boat's pitch in waves is not the slope
+//! of its track).
 //! This was chosen over a two-vector solution with smoothed references because the velocity is measured
 //! directly (no differentiation of a noisy GNSS velocity), the time offset and the compliance enter as states
 //! with their own uncertainty, and the same filter carries the tilt through an outage with a 1σ that grows.
@@ -61,18 +73,25 @@ use crate::gnss::GnssFix;
 use crate::heading::wrap_360;
 
 /// Number of error states.
-const N: usize = 10;
+const N: usize = 11;
 const I_D1: usize = 0;
 const I_K: usize = 2;
 const I_PSI: usize = 6;
 const I_V: usize = 7;
 const I_TAU: usize = 9;
+const I_MU: usize = 10;
 
 type Mat = SMatrix<f64, N, N>;
-type Vec10 = SVector<f64, N>;
+type VecN = SVector<f64, N>;
 
 /// χ² with 2 degrees of freedom at 99.9 %.
 const CHI2_2_999: f64 = 13.8155;
+/// χ² with 1 degree of freedom at 99.9 %.
+const CHI2_1_999: f64 = 10.828;
+/// Below this horizontal speed the climb angle is not used (its noise grows as 1/speed), m/s.
+const CLIMB_MIN_SPEED_MPS: f64 = 3.0;
+/// Prior 1σ of `μ`, the velocity's elevation out of the body's xy plane (mount pitch and trim), radians.
+const MU_PRIOR_RAD: f64 = 0.05;
 /// χ² with 2 degrees of freedom at 99 % (the pseudo-measurement's gate: a doubtful block is not used).
 const CHI2_2_99: f64 = 9.2103;
 /// Time constant with which the served down follows the filter's, seconds.
@@ -356,6 +375,7 @@ pub struct AttitudeEstimator {
     psi: f64,
     v: Option<Vector2<f64>>,
     tau: f64,
+    mu: f64,
     p: Mat,
     lp: Vector2<f64>,
     fixes: VecDeque<GnssFix>,
@@ -433,6 +453,7 @@ impl AttitudeEstimator {
         for i in I_K..I_K + 4 {
             p[(i, i)] = 0.02f64.powi(2);
         }
+
         let psi_sigma = if settings.declination_deg.is_some() {
             5f64.to_radians()
         } else {
@@ -441,6 +462,7 @@ impl AttitudeEstimator {
         p[(I_PSI, I_PSI)] = psi_sigma * psi_sigma;
         let tau_sigma = 0.15f64.min(settings.max_time_offset_s.max(1e-3));
         p[(I_TAU, I_TAU)] = tau_sigma * tau_sigma;
+        p[(I_MU, I_MU)] = MU_PRIOR_RAD * MU_PRIOR_RAD;
         Ok(Self {
             s: settings,
             last_t: None,
@@ -457,6 +479,7 @@ impl AttitudeEstimator {
             psi: settings.declination_deg.unwrap_or(0.0).to_radians(),
             v: None,
             tau: 0.0,
+            mu: 0.0,
             p,
             lp: Vector2::zeros(),
             fixes: VecDeque::new(),
@@ -798,6 +821,7 @@ impl AttitudeEstimator {
             p[(I_V + 1, I_V + 1)] += q;
         }
         p[(I_TAU, I_TAU)] += 1e-6 * dt;
+        p[(I_MU, I_MU)] += 1e-3f64.to_radians().powi(2) * dt;
         self.p = (p + p.transpose()) * 0.5;
     }
 
@@ -873,10 +897,56 @@ impl AttitudeEstimator {
         self.inject(&dx);
         self.last_fix_used_filter_t = Some(now_s);
         self.counts.used += 1;
+        self.apply_climb(fix, s0);
+    }
+
+    /// The fix's climb angle against the road's: a wheeled vehicle moves along its own floor, so the angle of
+    /// its velocity above the level plane is the pitch of the road along the velocity, `−asin(d̂ · ŵ)`, with
+    /// `ŵ` the velocity's direction in body axes: its azimuth from the fix's track, the heading and `ψ₀`, its
+    /// elevation out of the body's xy plane `μ` (the module's pitch in the vehicle and the vehicle's trim, a
+    /// state). The road down `d̂` (without the compliance: the body pitches against the road, the velocity
+    /// does not) is measured directly, instead of through the velocity's integral.
+    fn apply_climb(&mut self, fix: &GnssFix, s0: &Solved) {
+        let (Some(climb), Some((n, e))) = (fix.climb_mps, fix.velocity_ne_mps()) else {
+            return;
+        };
+        let vh = n.hypot(e);
+        if !(vh >= CLIMB_MIN_SPEED_MPS) {
+            return;
+        }
+        let z = climb.atan2(vh);
+        let beta = e.atan2(n) - self.psi - s0.heading_rad;
+        let (sb, cb) = beta.sin_cos();
+        let gamma = |d: &Vector3<f64>, mu: f64| {
+            let w = Vector3::new(cb, sb, -mu);
+            -(d.dot(&w) / w.norm()).clamp(-1.0, 1.0).asin()
+        };
+        let hx = gamma(&self.d, self.mu);
+        let basis_d = basis(&self.d);
+        let h = 1e-6;
+        let mut hm = SMatrix::<f64, 1, N>::zeros();
+        for c in 0..2 {
+            let mut dp = Vector2::zeros();
+            dp[c] = h;
+            hm[(0, I_D1 + c)] = (gamma(&tilted(&self.d, &basis_d, &dp), self.mu) - hx) / h;
+        }
+        hm[(0, I_MU)] = (gamma(&self.d, self.mu + h) - hx) / h;
+        let sigma = self.s.gnss_velocity_sigma_mps / vh;
+        let r = sigma * sigma;
+        let y = z - hx;
+        let s = (hm * self.p * hm.transpose())[(0, 0)] + r;
+        if !(s > 0.0) || !(y * y / s <= CHI2_1_999) {
+            return;
+        }
+        let gain = self.p * hm.transpose() / s;
+        let dx = gain * y;
+        let ikh = Mat::identity() - gain * hm;
+        self.p = ikh * self.p * ikh.transpose() + gain * gain.transpose() * r;
+        self.inject(&dx);
     }
 
     /// Adds an error-state correction to the nominal state (and resets the error to zero).
-    fn inject(&mut self, dx: &Vec10) {
+    fn inject(&mut self, dx: &VecN) {
         let e = basis(&self.d);
         self.d = tilted(&self.d, &e, &Vector2::new(dx[0], dx[1]));
         self.k += Matrix2::new(dx[I_K], dx[I_K + 1], dx[I_K + 2], dx[I_K + 3]);
@@ -886,6 +956,7 @@ impl AttitudeEstimator {
         }
         let max = self.s.max_time_offset_s;
         self.tau = (self.tau + dx[I_TAU]).clamp(-max, max);
+        self.mu += dx[I_MU];
         self.p = (self.p + self.p.transpose()) * 0.5;
     }
 

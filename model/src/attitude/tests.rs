@@ -20,6 +20,8 @@ struct Drive {
     moving: Vec<bool>,
     /// NED velocity at each sample's time.
     vel: Vec<Vector3<f64>>,
+    /// Road pitch and bank, radians, per sample (the body's own tilt excluded).
+    road: Vec<(f64, f64)>,
 }
 
 #[derive(Clone, Copy)]
@@ -154,6 +156,7 @@ fn drive(spec: DriveSpec) -> Drive {
     let noise = Normal::new(0.0, 1.0).unwrap();
     let m_ned = field_ned(50.0, DIP_DEG);
     let mut body_lp = Vector2::zeros();
+    let mut road = Vec::with_capacity(n);
     for i in 0..n {
         let (ip, im) = (i.saturating_sub(1), (i + 1).min(n - 1));
         let span = (im - ip) as f64 * dt;
@@ -167,6 +170,7 @@ fn drive(spec: DriveSpec) -> Drive {
         let target = Vector2::new(k * a_long, -k * a_lat);
         body_lp += (target - body_lp) * (dt / (0.25 + dt));
         let (road_pitch, road_bank) = slope(dist[i]);
+        road.push((road_pitch, road_bank));
         let pitch = road_pitch + body_lp.x;
         let roll = road_bank + body_lp.y;
         let yaw_deg = wrap_360(yaws[i].to_degrees());
@@ -189,6 +193,7 @@ fn drive(spec: DriveSpec) -> Drive {
         truth,
         moving,
         vel,
+        road,
     }
 }
 
@@ -455,7 +460,7 @@ fn check_columns(est: &AttitudeEstimator, b: &Buffered, tolerance: f64) {
     for col in 0..I_V {
         let mut plus = est.clone();
         let mut minus = est.clone();
-        let mut dx = Vec10::zeros();
+        let mut dx = VecN::zeros();
         dx[col] = h;
         plus.inject(&dx);
         dx[col] = -h;
@@ -525,4 +530,253 @@ fn bad_input_is_a_typed_error() {
         }),
         FixDisposition::Implausible("the speed is above 150 m/s")
     );
+}
+
+/// Where the tail of the moving heading error comes from: per manoeuvre phase, and split into the served
+/// road tilt's error, the body (compliance) tilt's error and the rest (field noise), each mapped to heading
+/// by the sensitivity of the two-vector solution. Not an assertion: run with
+/// `ATT_TAIL_SEEDS=1-12 cargo test --release -p compassd-model --lib attitude::tests::tail -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn tail_analysis() {
+    let seeds = std::env::var("ATT_TAIL_SEEDS").unwrap_or_else(|_| "1-12".into());
+    let (a, b) = seeds.split_once('-').unwrap_or((&seeds, &seeds));
+    let (a, b): (u64, u64) = (a.parse().unwrap(), b.parse().unwrap());
+    const PHASES: [&str; 6] = ["slow<3", "onset", "corner", "accel", "cruise", "all"];
+    // Per phase: n, sum e², tail n, tail sums of (road², body², rest²), and road² with the filter's own d
+    // (no output smoothing) and with the filter's d of the same time (no lag: non-causal).
+    let mut tot = [[0f64; 9]; 6];
+    for seed in a..=b {
+        let d = drive(DriveSpec::car(seed));
+        let fixes = gnss(&d, 5.0, 0.05, -0.08, seed);
+        let mut est = AttitudeEstimator::new(settings()).unwrap();
+        let mut next_fix = 0;
+        let n = d.samples.len();
+        let dt = d.samples[1].t_s - d.samples[0].t_s;
+        let lag_n = (settings().lag_s / dt).round() as usize;
+        let mut rows = Vec::with_capacity(n);
+        let mut filt_d = Vec::with_capacity(n);
+        let mut fstats = Vec::with_capacity(n);
+        let mut sens_v = Vec::with_capacity(n);
+        for (i, s) in d.samples.iter().enumerate() {
+            while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+                est.push_fix(fixes[next_fix]);
+                next_fix += 1;
+            }
+            let out = est.push_sample(*s).unwrap();
+            filt_d.push(est.d);
+            let mut fstat = [0f64; 8];
+            if i >= lag_n {
+                let k = i - lag_n;
+                let sb = d.samples[k];
+                let b = Buffered {
+                    t_s: sb.t_s,
+                    f: sb.accel_mps2,
+                    m: sb.field,
+                };
+                if let Some((s0, _)) = est.accel_and_jacobian(&b) {
+                    let (kp, km) = (k.saturating_sub(1), (k + 1).min(n - 1));
+                    let a_true = (d.vel[km] - d.vel[kp]) / ((km - kp) as f64 * dt);
+                    let yaw = d.truth[k].0.to_radians();
+                    let ae = s0.a_ne - a_true.xy();
+                    fstat = [
+                        s0.pitch_rad.to_degrees() - d.truth[k].1,
+                        s0.roll_rad.to_degrees() - d.truth[k].2,
+                        heading_difference_deg(wrap_360(s0.heading_rad.to_degrees()), d.truth[k].0),
+                        ae.x * yaw.cos() + ae.y * yaw.sin(),
+                        -ae.x * yaw.sin() + ae.y * yaw.cos(),
+                        est.psi.to_degrees(),
+                        est.tau,
+                        est.k[(1, 1)].to_degrees(),
+                    ];
+                }
+            }
+            fstats.push(fstat);
+            let err = heading_difference_deg(out.heading_deg, d.truth[i].0);
+            let (yaw, pitch, roll) = d.truth[i];
+            let c = body_from_ned(yaw, pitch, roll);
+            let d_true = c * Vector3::z();
+            let (rp, rb) = d.road[i];
+            let d_road = body_from_ned(yaw, rp.to_degrees(), rb.to_degrees()) * Vector3::z();
+            let out_d = est.out_d.unwrap();
+            let e = basis(&out_d);
+            let body_est = est.out_k * est.out_lp;
+            let proj = |v: Vector3<f64>| Vector2::new(v.dot(&e.0), v.dot(&e.1));
+            let road_err = -proj(d_road - out_d);
+            let body_err = body_est - proj(d_true - d_road);
+            let down = tilted(&out_d, &e, &body_est);
+            let h0 = solve(&down, &s.accel_mps2, &s.field, 0.0)
+                .unwrap()
+                .heading_rad;
+            let mut jh = Vector2::zeros();
+            for k in 0..2 {
+                let mut dp = body_est;
+                dp[k] += 1e-5;
+                let hp = solve(&tilted(&out_d, &e, &dp), &s.accel_mps2, &s.field, 0.0)
+                    .unwrap()
+                    .heading_rad;
+                jh[k] = angle_diff(hp, h0) / 1e-5;
+            }
+            let floor = heading_difference_deg(
+                wrap_360(
+                    solve(&d_true, &s.accel_mps2, &s.field, 0.0)
+                        .unwrap()
+                        .heading_rad
+                        .to_degrees(),
+                ),
+                yaw,
+            );
+            // How well the velocity sees the heading's tilt direction at this sample: |∂a/∂δ · J/|J||, m/s² per rad.
+            let sens = {
+                let b = Buffered {
+                    t_s: s.t_s,
+                    f: s.accel_mps2,
+                    m: s.field,
+                };
+                let (_, jj) = est.accel_and_jacobian(&b).unwrap();
+                let u = jh / jh.norm();
+                (Vector2::new(jj[(0, 0)], jj[(1, 0)]) * u.x
+                    + Vector2::new(jj[(0, 1)], jj[(1, 1)]) * u.y)
+                    .norm()
+            };
+            sens_v.push((sens, out.heading_sigma_deg));
+            // Road error with the filter's current d.
+            let fd_err = -proj(d_road - est.d);
+            rows.push((
+                err,
+                jh.dot(&road_err).to_degrees(),
+                jh.dot(&body_err).to_degrees(),
+                floor,
+                jh,
+                fd_err,
+                e,
+                d_road,
+            ));
+        }
+        let mut per = [[0f64; 9]; 6];
+        let mut still = Vec::new();
+        let mut moving = Vec::new();
+        let mut within = 0usize;
+        for i in 0..n {
+            if d.samples[i].t_s >= 5.0 {
+                if d.moving[i] {
+                    moving.push(rows[i].0);
+                    within += usize::from(rows[i].0.abs() <= 2.0 * sens_v[i].1);
+                } else {
+                    still.push(rows[i].0);
+                }
+            }
+        }
+        for i in 0..n {
+            if d.samples[i].t_s < 5.0 || !d.moving[i] {
+                continue;
+            }
+            let (err, road, body, floor, jh, fd_err, e, d_road) = rows[i];
+            let nolag = filt_d[(i + lag_n).min(n - 1)];
+            let proj = |v: Vector3<f64>| Vector2::new(v.dot(&e.0), v.dot(&e.1));
+            let nolag_road = jh.dot(&-proj(d_road - nolag)).to_degrees();
+            let now_road = jh.dot(&fd_err).to_degrees();
+            let (ip, im) = (i.saturating_sub(10), (i + 10).min(n - 1));
+            let acc = |k: usize| {
+                let (kp, km) = (k.saturating_sub(1), (k + 1).min(n - 1));
+                (d.vel[km] - d.vel[kp]) / ((km - kp) as f64 * dt)
+            };
+            let a_i = acc(i);
+            let jerk = (acc(im) - acc(ip)).xy().norm() / ((im - ip) as f64 * dt);
+            let speed = d.vel[i].xy().norm();
+            let yaw_rate = heading_difference_deg(d.truth[im].0, d.truth[ip].0).to_radians()
+                / ((im - ip) as f64 * dt);
+            let a_lat = speed * yaw_rate;
+            let a_long = (a_i.xy().norm_squared() - a_lat * a_lat).max(0.0).sqrt();
+            let ph = if speed < 3.0 {
+                0
+            } else if jerk > 1.5 {
+                1
+            } else if a_lat.abs() > 1.0 {
+                2
+            } else if a_long > 1.0 {
+                3
+            } else {
+                4
+            };
+            if let Ok(dir) = std::env::var("ATT_TAIL_DUMP") {
+                use std::io::Write;
+                let path = format!("{dir}/tail_{seed}.csv");
+                let mut f = std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(path)
+                    .unwrap();
+                let sig = sens_v[i].1;
+                let sens = sens_v[i].0;
+                writeln!(f, "{:.2},{err:.3},{road:.3},{body:.3},{now_road:.3},{nolag_road:.3},{speed:.2},{a_lat:.3},{a_long:.3},{jerk:.3},{ph},{:.3},{:.3},{sig:.3},{sens:.3}", d.samples[i].t_s, jh.x, jh.y).unwrap();
+                if i + lag_n < n {
+                    let fs = fstats[i + lag_n];
+                    let path = format!("{dir}/filt_{seed}.csv");
+                    let mut f = std::fs::OpenOptions::new()
+                        .create(true)
+                        .append(true)
+                        .open(path)
+                        .unwrap();
+                    writeln!(
+                        f,
+                        "{:.2},{:.3},{:.3},{:.3},{:.4},{:.4},{:.3},{:.4},{:.4}",
+                        d.samples[i].t_s, fs[0], fs[1], fs[2], fs[3], fs[4], fs[5], fs[6], fs[7]
+                    )
+                    .unwrap();
+                }
+            }
+            for p in [ph, 5] {
+                let r = &mut per[p];
+                r[0] += 1.0;
+                r[1] += err * err;
+                if err.abs() > 2.0 {
+                    r[2] += 1.0;
+                    r[3] += road * road;
+                    r[4] += body * body;
+                    r[5] += (err - road - body).powi(2);
+                    r[6] += now_road * now_road;
+                    r[7] += nolag_road * nolag_road;
+                    r[8] += floor * floor;
+                }
+            }
+        }
+        let all = per[5];
+        println!(
+            "seed {seed}: moving n {} RMS {:.3}° p95 {:.2}° max {:.2}°, > 2°: {:.1} %, within 2σ {:.1} %, still RMS {:.3}°",
+            all[0],
+            (all[1] / all[0]).sqrt(),
+            p95(&moving),
+            moving.iter().fold(0f64, |a, b| a.max(b.abs())),
+            100.0 * all[2] / all[0],
+            100.0 * within as f64 / moving.len() as f64,
+            rms(&still)
+        );
+        for p in 0..6 {
+            for k in 0..9 {
+                tot[p][k] += per[p][k];
+            }
+        }
+    }
+    let all_n = tot[5][0];
+    let all_tail = tot[5][2];
+    println!("phase: share of moving, RMS, % > 2°, share of the > 2° samples; in the tail RMS of road / body / rest / floor contributions, road with the filter's own d, road without lag");
+    for p in 0..6 {
+        let r = tot[p];
+        let t = r[2].max(1.0);
+        println!(
+            "{:>7}: {:5.1} % of moving, RMS {:.2}°, {:5.1} % > 2°, {:5.1} % of tail | road {:.2}° body {:.2}° rest {:.2}° floor {:.2}° | road(filter d) {:.2}° road(no lag) {:.2}°",
+            PHASES[p],
+            100.0 * r[0] / all_n,
+            (r[1] / r[0].max(1.0)).sqrt(),
+            100.0 * r[2] / r[0].max(1.0),
+            100.0 * r[2] / all_tail.max(1.0),
+            (r[3] / t).sqrt(),
+            (r[4] / t).sqrt(),
+            (r[5] / t).sqrt(),
+            (r[8] / t).sqrt(),
+            (r[6] / t).sqrt(),
+            (r[7] / t).sqrt(),
+        );
+    }
 }
