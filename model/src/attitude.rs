@@ -90,6 +90,11 @@ const CHI2_2_999: f64 = 13.8155;
 const CHI2_1_999: f64 = 10.828;
 /// Below this horizontal speed the climb angle is not used (its noise grows as 1/speed), m/s.
 const CLIMB_MIN_SPEED_MPS: f64 = 3.0;
+/// Time over which the climb's innovations are averaged to find noise beyond the predicted, seconds.
+const CLIMB_EXCESS_TIME_S: f64 = 5.0;
+/// Above this RMS excess of the climb's innovations the vehicle does not move along its floor (a wheeled
+/// vehicle's bumps and heave are far smaller), radians.
+const CLIMB_EXCESS_MAX_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
 /// Prior 1σ of `μ`, the velocity's elevation out of the body's xy plane (mount pitch and trim), radians.
 const MU_PRIOR_RAD: f64 = 0.05;
 /// χ² with 2 degrees of freedom at 99 % (the pseudo-measurement's gate: a doubtful block is not used).
@@ -376,6 +381,9 @@ pub struct AttitudeEstimator {
     v: Option<Vector2<f64>>,
     tau: f64,
     mu: f64,
+    /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
+    climb_excess: f64,
+    climb_t: Option<f64>,
     p: Mat,
     lp: Vector2<f64>,
     fixes: VecDeque<GnssFix>,
@@ -480,6 +488,8 @@ impl AttitudeEstimator {
             v: None,
             tau: 0.0,
             mu: 0.0,
+            climb_excess: 0.0,
+            climb_t: None,
             p,
             lp: Vector2::zeros(),
             fixes: VecDeque::new(),
@@ -897,7 +907,7 @@ impl AttitudeEstimator {
         self.inject(&dx);
         self.last_fix_used_filter_t = Some(now_s);
         self.counts.used += 1;
-        self.apply_climb(fix, s0);
+        self.apply_climb(fix, now_s, s0);
     }
 
     /// The fix's climb angle against the road's: a wheeled vehicle moves along its own floor, so the angle of
@@ -906,7 +916,7 @@ impl AttitudeEstimator {
     /// elevation out of the body's xy plane `μ` (the module's pitch in the vehicle and the vehicle's trim, a
     /// state). The road down `d̂` (without the compliance: the body pitches against the road, the velocity
     /// does not) is measured directly, instead of through the velocity's integral.
-    fn apply_climb(&mut self, fix: &GnssFix, s0: &Solved) {
+    fn apply_climb(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved) {
         let (Some(climb), Some((n, e))) = (fix.climb_mps, fix.velocity_ne_mps()) else {
             return;
         };
@@ -932,9 +942,26 @@ impl AttitudeEstimator {
         }
         hm[(0, I_MU)] = (gamma(&self.d, self.mu + h) - hx) / h;
         let sigma = self.s.gnss_velocity_sigma_mps / vh;
-        let r = sigma * sigma;
         let y = z - hx;
-        let s = (hm * self.p * hm.transpose())[(0, 0)] + r;
+        let predicted = (hm * self.p * hm.transpose())[(0, 0)];
+        // Covariance matching: where the vehicle does not move along its floor (a boat in waves, whose track
+        // is level while it pitches), the innovations are larger than predicted. Their excess, averaged over
+        // CLIMB_EXCESS_TIME_S, is added to the noise; above CLIMB_EXCESS_MAX_RAD the climb is not used at all
+        // (its error is not white: even a small weight would pull the tilt along with the waves). Measured:
+        // on the truth model's road drives the excess stays below 0.6° but for moments, on its seaway it is
+        // 5-19° RMS.
+        let frac = self
+            .climb_t
+            .map_or(1.0, |t| ((now_s - t) / CLIMB_EXCESS_TIME_S).clamp(0.0, 1.0));
+        self.climb_t = Some(now_s);
+        if y.is_finite() && predicted.is_finite() {
+            self.climb_excess += (y * y - predicted - sigma * sigma - self.climb_excess) * frac;
+        }
+        if self.climb_excess > CLIMB_EXCESS_MAX_RAD * CLIMB_EXCESS_MAX_RAD {
+            return;
+        }
+        let r = sigma * sigma + self.climb_excess.max(0.0);
+        let s = predicted + r;
         if !(s > 0.0) || !(y * y / s <= CHI2_1_999) {
             return;
         }

@@ -426,6 +426,69 @@ fn an_outage_grows_the_sigma_and_makes_no_jump() {
     assert!(s.max_step_deg < 3.0, "a jump of {:.2}°", s.max_step_deg);
 }
 
+/// The drive as seen by a module mounted at `(yaw, pitch, roll)` degrees in the vehicle: vectors and truth in
+/// the module's axes.
+fn mounted(d: &Drive, yaw: f64, pitch: f64, roll: f64) -> Drive {
+    let r = body_from_ned(yaw, pitch, roll);
+    let samples = d
+        .samples
+        .iter()
+        .map(|s| AttitudeSample {
+            accel_mps2: r * s.accel_mps2,
+            field: r * s.field,
+            ..*s
+        })
+        .collect();
+    let truth = d
+        .truth
+        .iter()
+        .map(|&(h, p, ro)| crate::frame::euler_deg(&(r * body_from_ned(h, p, ro))))
+        .collect();
+    Drive {
+        samples,
+        truth,
+        moving: d.moving.clone(),
+        vel: d.vel.clone(),
+        road: d.road.clone(),
+    }
+}
+
+#[test]
+fn the_climb_learns_the_modules_pitch_in_the_vehicle_and_is_optional() {
+    // The velocity then leaves the body's xy plane by the mount's pitch (3° below it: the module's nose is
+    // up): μ takes it, the targets hold.
+    let base = drive(DriveSpec::car(5));
+    let d = mounted(&base, 0.0, 3.0, 1.5);
+    let fixes = gnss(&d, 5.0, 0.05, -0.08, 5);
+    let (s, est) = run(&d, &fixes, settings());
+    print("module pitched 3° and rolled 1.5° in the vehicle", &s);
+    println!(
+        "  mu {:.2}° ± {:.2}°",
+        est.mu.to_degrees(),
+        est.p[(I_MU, I_MU)].sqrt().to_degrees()
+    );
+    assert!(s.moving_rms <= 1.0, "moving RMS {:.2}°", s.moving_rms);
+    assert!(s.moving_p95 <= 2.0, "moving p95 {:.2}°", s.moving_p95);
+    assert!(s.within_2sigma >= 0.9);
+    assert!(
+        (est.mu.to_degrees() + 3.0).abs() < 0.5,
+        "mu {}",
+        est.mu.to_degrees()
+    );
+    // A receiver without a climb: the road's slope only through the velocity, as before.
+    let no_climb: Vec<GnssFix> = fixes
+        .iter()
+        .map(|f| GnssFix {
+            climb_mps: None,
+            ..*f
+        })
+        .collect();
+    let (s, _) = run(&d, &no_climb, settings());
+    print("the same without climb", &s);
+    assert!(s.moving_rms <= 1.3, "moving RMS {:.2}°", s.moving_rms);
+    assert!(s.within_2sigma >= 0.9);
+}
+
 #[test]
 fn the_jacobian_matches_numeric_differences() {
     let d = drive(DriveSpec::car(2));
