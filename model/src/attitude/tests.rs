@@ -475,6 +475,22 @@ fn the_climb_learns_the_modules_pitch_in_the_vehicle_and_is_optional() {
         "mu {}",
         est.mu.to_degrees()
     );
+    // Turned 20° in the vehicle (declination unknown, so ψ₀'s prior is wide): the compliance is R·K·Rᵀ, still
+    // symmetric, and the climb's direction in body axes follows from the track.
+    let turned = mounted(&base, 20.0, 0.0, 0.0);
+    let fixes_t = gnss(&turned, 5.0, 0.05, -0.08, 5);
+    let wide = AttitudeSettings {
+        declination_deg: None,
+        ..settings()
+    };
+    let (s_t, est_t) = run(&turned, &fixes_t, wide);
+    print("module turned 20° in the vehicle", &s_t);
+    println!(
+        "  psi0 {:.2}° (the declination: the field, not the module, defines the level frame)",
+        est_t.psi.to_degrees()
+    );
+    assert!(s_t.moving_rms <= 1.0, "moving RMS {:.2}°", s_t.moving_rms);
+    assert!(s_t.moving_p95 <= 2.0, "moving p95 {:.2}°", s_t.moving_p95);
     // A receiver without a climb: the road's slope only through the velocity, as before.
     let no_climb: Vec<GnssFix> = fixes
         .iter()
