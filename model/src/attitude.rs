@@ -53,7 +53,9 @@
 //! The filter runs [`AttitudeSettings::lag_s`] behind the newest sample, so that every fix (late by the
 //! receiver's latency and the time offset) is applied at its own time. The heading of the newest sample uses
 //! the lagged `d̂` and `K` with the newest sample's specific force and field: no sample is delayed; the lag
-//! only adds its process noise to the 1σ.
+//! only adds its process noise to the 1σ. The served `d̂` follows the filter's at most 5°/s (a correction
+//! after an outage turns the heading smoothly; a fix's small correction passes at once), the served `K` with a
+//! 0.3 s time constant.
 //!
 //! # Without GNSS
 //! Without a fix for [`AttitudeSettings::gnss_timeout_s`], the velocity is dropped and the tilt is corrected
@@ -99,8 +101,10 @@ const CLIMB_EXCESS_MAX_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
 const MU_PRIOR_RAD: f64 = 0.05;
 /// χ² with 2 degrees of freedom at 99 % (the pseudo-measurement's gate: a doubtful block is not used).
 const CHI2_2_99: f64 = 9.2103;
-/// Time constant with which the served down follows the filter's, seconds.
+/// Time constant with which the served compliance follows the filter's, seconds.
 const OUTPUT_TIME_CONSTANT_S: f64 = 0.3;
+/// The fastest the served down follows the filter's, degrees per second.
+const OUTPUT_MAX_TILT_RATE_DEG_S: f64 = 5.0;
 /// Length of a detector block, seconds.
 const BLOCK_S: f64 = 0.1;
 /// The pseudo-measurement's noise on a quiet block while moving (a steady acceleration hides in it), m/s².
@@ -610,19 +614,34 @@ impl AttitudeEstimator {
 
     /// The newest sample's attitude from the lagged state.
     fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
-        // The served down follows the filter's with a time constant, so that a correction (a fix after an
+        // The served down follows the filter's at a bounded rate, so that a correction (a fix after an
         // outage, the first still block after a manoeuvre) turns the heading smoothly instead of in one step;
-        // what is not yet followed is counted in the 1σ.
-        let frac = if dt > 0.0 {
-            dt / (OUTPUT_TIME_CONSTANT_S + dt)
-        } else {
-            0.0
+        // what is not yet followed is counted in the 1σ. A bound on the rate rather than a time constant: the
+        // road's own slope changes (up to a few degrees per second) and the small corrections of every fix
+        // pass at once, where a low-pass delayed them all.
+        let frac = match self.out_d {
+            Some(prev) if dt > 0.0 => {
+                let apart = prev.dot(&self.d).clamp(-1.0, 1.0).acos();
+                let step = OUTPUT_MAX_TILT_RATE_DEG_S.to_radians() * dt;
+                if apart > step {
+                    step / apart
+                } else {
+                    1.0
+                }
+            }
+            _ => 0.0,
         };
         let out_d = match self.out_d {
             None => self.d,
             Some(prev) => (prev + (self.d - prev) * frac).normalize(),
         };
-        self.out_k += (self.k - self.out_k) * frac;
+        // The compliance's corrections (large while it is learnt) follow with a time constant.
+        let frac_k = if dt > 0.0 {
+            dt / (OUTPUT_TIME_CONSTANT_S + dt)
+        } else {
+            0.0
+        };
+        self.out_k += (self.k - self.out_k) * frac_k;
         self.out_d = Some(out_d);
         let behind = out_d.dot(&self.d).clamp(-1.0, 1.0).acos();
         let e = basis(&out_d);
