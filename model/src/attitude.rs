@@ -53,9 +53,11 @@
 //! The filter runs [`AttitudeSettings::lag_s`] behind the newest sample, so that every fix (late by the
 //! receiver's latency and the time offset) is applied at its own time. The heading of the newest sample uses
 //! the lagged `d̂` and `K` with the newest sample's specific force and field: no sample is delayed; the lag
-//! only adds its process noise to the 1σ. The served `d̂` follows the filter's at most 5°/s (a correction
-//! after an outage turns the heading smoothly; a fix's small correction passes at once), the served `K` with a
-//! 0.3 s time constant.
+//! only adds its process noise to the 1σ. While GNSS-aided and moving, the filter's `d̂` is carried over the
+//! lag at its own rate of the last second (the road's slope changes during the lag: at 20-25 m/s on
+//! 80-400 m wavelengths, by up to a degree). The served `d̂` follows that at most 5°/s (a correction after an
+//! outage turns the heading smoothly; a fix's small correction passes at once), the served `K` with a 0.3 s
+//! time constant.
 //!
 //! # Without GNSS
 //! Without a fix for [`AttitudeSettings::gnss_timeout_s`], the velocity is dropped and the tilt is corrected
@@ -103,6 +105,9 @@ const MU_PRIOR_RAD: f64 = 0.05;
 const CHI2_2_99: f64 = 9.2103;
 /// Time constant with which the served compliance follows the filter's, seconds.
 const OUTPUT_TIME_CONSTANT_S: f64 = 0.3;
+/// The span over which the filter's down gives the rate that carries it over the lag, seconds (0.5 s: noisier,
+/// measured 0.768° against 0.744° moving RMS on the truth model's drives, seeds 1-12; 1.5 s: 0.749°).
+const D_RATE_SPAN_S: f64 = 1.0;
 /// The fastest the served down follows the filter's, degrees per second.
 const OUTPUT_MAX_TILT_RATE_DEG_S: f64 = 5.0;
 /// Length of a detector block, seconds.
@@ -385,6 +390,8 @@ pub struct AttitudeEstimator {
     v: Option<Vector2<f64>>,
     tau: f64,
     mu: f64,
+    /// The filter's down at past filter times (one per detector block), for its rate.
+    d_history: VecDeque<(f64, Vector3<f64>)>,
     /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
     climb_excess: f64,
     climb_t: Option<f64>,
@@ -492,6 +499,7 @@ impl AttitudeEstimator {
             v: None,
             tau: 0.0,
             mu: 0.0,
+            d_history: VecDeque::new(),
             climb_excess: 0.0,
             climb_t: None,
             p,
@@ -619,9 +627,30 @@ impl AttitudeEstimator {
         // what is not yet followed is counted in the 1σ. A bound on the rate rather than a time constant: the
         // road's own slope changes (up to a few degrees per second) and the small corrections of every fix
         // pass at once, where a low-pass delayed them all.
+        // The road's slope keeps changing over the filter's lag: carry the filter's down forward to this
+        // sample at its own rate over the last D_RATE_SPAN_S, while GNSS-aided and moving (the aided down
+        // follows the road; unaided, its changes are corrections, not a trend).
+        let span = D_RATE_SPAN_S;
+        let target = match (self.filter_t, self.d_history.front()) {
+            (Some(ft), Some(&(t0, d0))) if self.v.is_some() && self.moving => {
+                let old = self
+                    .d_history
+                    .iter()
+                    .find(|(t, _)| ft - t <= span + 1e-9)
+                    .copied()
+                    .unwrap_or((t0, d0));
+                if ft - old.0 >= 0.5 * span {
+                    let rate = (self.d - old.1) / (ft - old.0);
+                    (self.d + rate * (s.t_s - ft)).normalize()
+                } else {
+                    self.d
+                }
+            }
+            _ => self.d,
+        };
         let frac = match self.out_d {
             Some(prev) if dt > 0.0 => {
-                let apart = prev.dot(&self.d).clamp(-1.0, 1.0).acos();
+                let apart = prev.dot(&target).clamp(-1.0, 1.0).acos();
                 let step = OUTPUT_MAX_TILT_RATE_DEG_S.to_radians() * dt;
                 if apart > step {
                     step / apart
@@ -632,8 +661,8 @@ impl AttitudeEstimator {
             _ => 0.0,
         };
         let out_d = match self.out_d {
-            None => self.d,
-            Some(prev) => (prev + (self.d - prev) * frac).normalize(),
+            None => target,
+            Some(prev) => (prev + (target - prev) * frac).normalize(),
         };
         // The compliance's corrections (large while it is learnt) follow with a time constant.
         let frac_k = if dt > 0.0 {
@@ -643,7 +672,7 @@ impl AttitudeEstimator {
         };
         self.out_k += (self.k - self.out_k) * frac_k;
         self.out_d = Some(out_d);
-        let behind = out_d.dot(&self.d).clamp(-1.0, 1.0).acos();
+        let behind = out_d.dot(&target).clamp(-1.0, 1.0).acos();
         let e = basis(&out_d);
         let ft = Vector2::new(s.accel_mps2.dot(&e.0), s.accel_mps2.dot(&e.1));
         let alpha = if dt > 0.0 {
@@ -777,6 +806,16 @@ impl AttitudeEstimator {
         }
         let dt = dt.min(MAX_SAMPLE_GAP_S);
         self.filter_t = Some(b.t_s);
+        if self
+            .d_history
+            .back()
+            .is_none_or(|(t, _)| b.t_s - t >= BLOCK_S)
+        {
+            self.d_history.push_back((b.t_s, self.d));
+            while self.d_history.len() > (D_RATE_SPAN_S / BLOCK_S) as usize + 2 {
+                self.d_history.pop_front();
+            }
+        }
         let e = basis(&self.d);
         let ft = Vector2::new(b.f.dot(&e.0), b.f.dot(&e.1));
         let alpha = if dt > 0.0 {
