@@ -29,10 +29,22 @@
 //! * `τ` — the constant offset between the GNSS's validity times and the samples' clock: a fix stamped `t`
 //!   is the velocity at sample time `t + τ`. Observable whenever the acceleration changes; its prior is
 //!   `0 ± 0.15 s`, bounded by [`AttitudeSettings::max_time_offset_s`].
+//! * `μ` — the elevation of the velocity out of the body's xy plane (the module's pitch in the vehicle and
+//!   the vehicle's trim, along the direction of travel), prior `0 ± 3°`.
 //!
-//! The 10 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ]` are propagated at every sample with the
-//! Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal acceleration and velocity drift: that is how
-//! the GNSS velocity observes the tilt) and corrected by every fix, with a χ² gate (99.9 %).
+//! The 11 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ, μ]` are propagated at every sample with
+//! the Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal acceleration and velocity drift: that is
+//! how the GNSS velocity observes the tilt) and corrected by every fix, with a χ² gate (99.9 %).
+//!
+//! A fix with a climb, above 3 m/s, also measures the road's slope along the direction of
+//! travel directly: a wheeled vehicle moves along its own floor, so the velocity's angle above the level
+//! plane, `atan2(climb, speed)`, is `−asin(d̂ · ŵ)` with `ŵ` the velocity's direction in body axes (azimuth
+//! from the track, the heading and `ψ₀`; elevation `μ`). Without it the slope is seen only through the
+//! integral of the velocity error, about a second late: on a road whose slope changes (wavelengths of 80-400 m
+//! at 25 m/s) that lag was most of the heading error's tail. `d̂` here is the road's down, without the
+//! compliance (the body pitches against the road; the velocity does not). Its noise is the velocity's 1σ over
+//! the speed; the χ² gate (99.9 %) refuses a climb that disagrees (a boat's pitch in waves is not the slope
+//! of its track).
 //! This was chosen over a two-vector solution with smoothed references because the velocity is measured
 //! directly (no differentiation of a noisy GNSS velocity), the time offset and the compliance enter as states
 //! with their own uncertainty, and the same filter carries the tilt through an outage with a 1σ that grows.
@@ -41,7 +53,11 @@
 //! The filter runs [`AttitudeSettings::lag_s`] behind the newest sample, so that every fix (late by the
 //! receiver's latency and the time offset) is applied at its own time. The heading of the newest sample uses
 //! the lagged `d̂` and `K` with the newest sample's specific force and field: no sample is delayed; the lag
-//! only adds its process noise to the 1σ.
+//! only adds its process noise to the 1σ. While GNSS-aided and moving, the filter's `d̂` is carried over the
+//! lag at its own rate of the last second (the road's slope changes during the lag: at 20-25 m/s on
+//! 80-400 m wavelengths, by up to a degree). The served `d̂` follows that at most 5°/s (a correction after an
+//! outage turns the heading smoothly; a fix's small correction passes at once), the served `K` with a 0.3 s
+//! time constant.
 //!
 //! # Without GNSS
 //! Without a fix for [`AttitudeSettings::gnss_timeout_s`], the velocity is dropped and the tilt is corrected
@@ -61,22 +77,39 @@ use crate::gnss::GnssFix;
 use crate::heading::wrap_360;
 
 /// Number of error states.
-const N: usize = 10;
+const N: usize = 11;
 const I_D1: usize = 0;
 const I_K: usize = 2;
 const I_PSI: usize = 6;
 const I_V: usize = 7;
 const I_TAU: usize = 9;
+const I_MU: usize = 10;
 
 type Mat = SMatrix<f64, N, N>;
-type Vec10 = SVector<f64, N>;
+type VecN = SVector<f64, N>;
 
 /// χ² with 2 degrees of freedom at 99.9 %.
 const CHI2_2_999: f64 = 13.8155;
+/// χ² with 1 degree of freedom at 99.9 %.
+const CHI2_1_999: f64 = 10.828;
+/// Below this horizontal speed the climb angle is not used (its noise grows as 1/speed), m/s.
+const CLIMB_MIN_SPEED_MPS: f64 = 3.0;
+/// Time over which the climb's innovations are averaged to find noise beyond the predicted, seconds.
+const CLIMB_EXCESS_TIME_S: f64 = 5.0;
+/// Above this RMS excess of the climb's innovations the vehicle does not move along its floor (a wheeled
+/// vehicle's bumps and heave are far smaller), radians.
+const CLIMB_EXCESS_MAX_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
+/// Prior 1σ of `μ`, the velocity's elevation out of the body's xy plane (mount pitch and trim), radians.
+const MU_PRIOR_RAD: f64 = 0.05;
 /// χ² with 2 degrees of freedom at 99 % (the pseudo-measurement's gate: a doubtful block is not used).
 const CHI2_2_99: f64 = 9.2103;
-/// Time constant with which the served down follows the filter's, seconds.
+/// Time constant with which the served compliance follows the filter's, seconds.
 const OUTPUT_TIME_CONSTANT_S: f64 = 0.3;
+/// The span over which the filter's down gives the rate that carries it over the lag, seconds (0.5 s: noisier,
+/// measured 0.768° against 0.744° moving RMS on the truth model's drives, seeds 1-12; 1.5 s: 0.749°).
+const D_RATE_SPAN_S: f64 = 1.0;
+/// The fastest the served down follows the filter's, degrees per second.
+const OUTPUT_MAX_TILT_RATE_DEG_S: f64 = 5.0;
 /// Length of a detector block, seconds.
 const BLOCK_S: f64 = 0.1;
 /// The pseudo-measurement's noise on a quiet block while moving (a steady acceleration hides in it), m/s².
@@ -356,6 +389,12 @@ pub struct AttitudeEstimator {
     psi: f64,
     v: Option<Vector2<f64>>,
     tau: f64,
+    mu: f64,
+    /// The filter's down at past filter times (one per detector block), for its rate.
+    d_history: VecDeque<(f64, Vector3<f64>)>,
+    /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
+    climb_excess: f64,
+    climb_t: Option<f64>,
     p: Mat,
     lp: Vector2<f64>,
     fixes: VecDeque<GnssFix>,
@@ -433,6 +472,7 @@ impl AttitudeEstimator {
         for i in I_K..I_K + 4 {
             p[(i, i)] = 0.02f64.powi(2);
         }
+
         let psi_sigma = if settings.declination_deg.is_some() {
             5f64.to_radians()
         } else {
@@ -441,6 +481,7 @@ impl AttitudeEstimator {
         p[(I_PSI, I_PSI)] = psi_sigma * psi_sigma;
         let tau_sigma = 0.15f64.min(settings.max_time_offset_s.max(1e-3));
         p[(I_TAU, I_TAU)] = tau_sigma * tau_sigma;
+        p[(I_MU, I_MU)] = MU_PRIOR_RAD * MU_PRIOR_RAD;
         Ok(Self {
             s: settings,
             last_t: None,
@@ -457,6 +498,10 @@ impl AttitudeEstimator {
             psi: settings.declination_deg.unwrap_or(0.0).to_radians(),
             v: None,
             tau: 0.0,
+            mu: 0.0,
+            d_history: VecDeque::new(),
+            climb_excess: 0.0,
+            climb_t: None,
             p,
             lp: Vector2::zeros(),
             fixes: VecDeque::new(),
@@ -577,21 +622,57 @@ impl AttitudeEstimator {
 
     /// The newest sample's attitude from the lagged state.
     fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
-        // The served down follows the filter's with a time constant, so that a correction (a fix after an
+        // The served down follows the filter's at a bounded rate, so that a correction (a fix after an
         // outage, the first still block after a manoeuvre) turns the heading smoothly instead of in one step;
-        // what is not yet followed is counted in the 1σ.
-        let frac = if dt > 0.0 {
+        // what is not yet followed is counted in the 1σ. A bound on the rate rather than a time constant: the
+        // road's own slope changes (up to a few degrees per second) and the small corrections of every fix
+        // pass at once, where a low-pass delayed them all.
+        // The road's slope keeps changing over the filter's lag: carry the filter's down forward to this
+        // sample at its own rate over the last D_RATE_SPAN_S, while GNSS-aided and moving (the aided down
+        // follows the road; unaided, its changes are corrections, not a trend).
+        let span = D_RATE_SPAN_S;
+        let target = match (self.filter_t, self.d_history.front()) {
+            (Some(ft), Some(&(t0, d0))) if self.v.is_some() && self.moving => {
+                let old = self
+                    .d_history
+                    .iter()
+                    .find(|(t, _)| ft - t <= span + 1e-9)
+                    .copied()
+                    .unwrap_or((t0, d0));
+                if ft - old.0 >= 0.5 * span {
+                    let rate = (self.d - old.1) / (ft - old.0);
+                    (self.d + rate * (s.t_s - ft)).normalize()
+                } else {
+                    self.d
+                }
+            }
+            _ => self.d,
+        };
+        let frac = match self.out_d {
+            Some(prev) if dt > 0.0 => {
+                let apart = prev.dot(&target).clamp(-1.0, 1.0).acos();
+                let step = OUTPUT_MAX_TILT_RATE_DEG_S.to_radians() * dt;
+                if apart > step {
+                    step / apart
+                } else {
+                    1.0
+                }
+            }
+            _ => 0.0,
+        };
+        let out_d = match self.out_d {
+            None => target,
+            Some(prev) => (prev + (target - prev) * frac).normalize(),
+        };
+        // The compliance's corrections (large while it is learnt) follow with a time constant.
+        let frac_k = if dt > 0.0 {
             dt / (OUTPUT_TIME_CONSTANT_S + dt)
         } else {
             0.0
         };
-        let out_d = match self.out_d {
-            None => self.d,
-            Some(prev) => (prev + (self.d - prev) * frac).normalize(),
-        };
-        self.out_k += (self.k - self.out_k) * frac;
+        self.out_k += (self.k - self.out_k) * frac_k;
         self.out_d = Some(out_d);
-        let behind = out_d.dot(&self.d).clamp(-1.0, 1.0).acos();
+        let behind = out_d.dot(&target).clamp(-1.0, 1.0).acos();
         let e = basis(&out_d);
         let ft = Vector2::new(s.accel_mps2.dot(&e.0), s.accel_mps2.dot(&e.1));
         let alpha = if dt > 0.0 {
@@ -725,6 +806,16 @@ impl AttitudeEstimator {
         }
         let dt = dt.min(MAX_SAMPLE_GAP_S);
         self.filter_t = Some(b.t_s);
+        if self
+            .d_history
+            .back()
+            .is_none_or(|(t, _)| b.t_s - t >= BLOCK_S)
+        {
+            self.d_history.push_back((b.t_s, self.d));
+            while self.d_history.len() > (D_RATE_SPAN_S / BLOCK_S) as usize + 2 {
+                self.d_history.pop_front();
+            }
+        }
         let e = basis(&self.d);
         let ft = Vector2::new(b.f.dot(&e.0), b.f.dot(&e.1));
         let alpha = if dt > 0.0 {
@@ -798,6 +889,7 @@ impl AttitudeEstimator {
             p[(I_V + 1, I_V + 1)] += q;
         }
         p[(I_TAU, I_TAU)] += 1e-6 * dt;
+        p[(I_MU, I_MU)] += 1e-3f64.to_radians().powi(2) * dt;
         self.p = (p + p.transpose()) * 0.5;
     }
 
@@ -873,10 +965,73 @@ impl AttitudeEstimator {
         self.inject(&dx);
         self.last_fix_used_filter_t = Some(now_s);
         self.counts.used += 1;
+        self.apply_climb(fix, now_s, s0);
+    }
+
+    /// The fix's climb angle against the road's: a wheeled vehicle moves along its own floor, so the angle of
+    /// its velocity above the level plane is the pitch of the road along the velocity, `−asin(d̂ · ŵ)`, with
+    /// `ŵ` the velocity's direction in body axes: its azimuth from the fix's track, the heading and `ψ₀`, its
+    /// elevation out of the body's xy plane `μ` (the module's pitch in the vehicle and the vehicle's trim, a
+    /// state). The road down `d̂` (without the compliance: the body pitches against the road, the velocity
+    /// does not) is measured directly, instead of through the velocity's integral.
+    fn apply_climb(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved) {
+        let (Some(climb), Some((n, e))) = (fix.climb_mps, fix.velocity_ne_mps()) else {
+            return;
+        };
+        let vh = n.hypot(e);
+        if !(vh >= CLIMB_MIN_SPEED_MPS) {
+            return;
+        }
+        let z = climb.atan2(vh);
+        let beta = e.atan2(n) - self.psi - s0.heading_rad;
+        let (sb, cb) = beta.sin_cos();
+        let gamma = |d: &Vector3<f64>, mu: f64| {
+            let w = Vector3::new(cb, sb, -mu);
+            -(d.dot(&w) / w.norm()).clamp(-1.0, 1.0).asin()
+        };
+        let hx = gamma(&self.d, self.mu);
+        let basis_d = basis(&self.d);
+        let h = 1e-6;
+        let mut hm = SMatrix::<f64, 1, N>::zeros();
+        for c in 0..2 {
+            let mut dp = Vector2::zeros();
+            dp[c] = h;
+            hm[(0, I_D1 + c)] = (gamma(&tilted(&self.d, &basis_d, &dp), self.mu) - hx) / h;
+        }
+        hm[(0, I_MU)] = (gamma(&self.d, self.mu + h) - hx) / h;
+        let sigma = self.s.gnss_velocity_sigma_mps / vh;
+        let y = z - hx;
+        let predicted = (hm * self.p * hm.transpose())[(0, 0)];
+        // Covariance matching: where the vehicle does not move along its floor (a boat in waves, whose track
+        // is level while it pitches), the innovations are larger than predicted. Their excess, averaged over
+        // CLIMB_EXCESS_TIME_S, is added to the noise; above CLIMB_EXCESS_MAX_RAD the climb is not used at all
+        // (its error is not white: even a small weight would pull the tilt along with the waves). Measured:
+        // on the truth model's road drives the excess stays below 0.6° but for moments, on its seaway it is
+        // 5-19° RMS.
+        let frac = self
+            .climb_t
+            .map_or(1.0, |t| ((now_s - t) / CLIMB_EXCESS_TIME_S).clamp(0.0, 1.0));
+        self.climb_t = Some(now_s);
+        if y.is_finite() && predicted.is_finite() {
+            self.climb_excess += (y * y - predicted - sigma * sigma - self.climb_excess) * frac;
+        }
+        if self.climb_excess > CLIMB_EXCESS_MAX_RAD * CLIMB_EXCESS_MAX_RAD {
+            return;
+        }
+        let r = sigma * sigma + self.climb_excess.max(0.0);
+        let s = predicted + r;
+        if !(s > 0.0) || !(y * y / s <= CHI2_1_999) {
+            return;
+        }
+        let gain = self.p * hm.transpose() / s;
+        let dx = gain * y;
+        let ikh = Mat::identity() - gain * hm;
+        self.p = ikh * self.p * ikh.transpose() + gain * gain.transpose() * r;
+        self.inject(&dx);
     }
 
     /// Adds an error-state correction to the nominal state (and resets the error to zero).
-    fn inject(&mut self, dx: &Vec10) {
+    fn inject(&mut self, dx: &VecN) {
         let e = basis(&self.d);
         self.d = tilted(&self.d, &e, &Vector2::new(dx[0], dx[1]));
         self.k += Matrix2::new(dx[I_K], dx[I_K + 1], dx[I_K + 2], dx[I_K + 3]);
@@ -886,6 +1041,7 @@ impl AttitudeEstimator {
         }
         let max = self.s.max_time_offset_s;
         self.tau = (self.tau + dx[I_TAU]).clamp(-max, max);
+        self.mu += dx[I_MU];
         self.p = (self.p + self.p.transpose()) * 0.5;
     }
 
