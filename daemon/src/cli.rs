@@ -489,6 +489,7 @@ pub struct ApplyArgs {
     pub gnss: Option<PathBuf>,
     /// Who makes heading, roll and pitch: `auto` (the attitude estimator on a vehicle: the calibration has an
     /// installation layer, or --gnss is given; else each row's own tilt compensation), `estimator`, `plain`.
+    /// On a boat give `plain`: in a seaway the estimator's road model is worse than the plain compensation.
     #[arg(long, value_enum, default_value_t = ApplyAttitude::Auto)]
     pub attitude: ApplyAttitude,
 }
@@ -500,7 +501,7 @@ pub enum ApplyAttitude {
     Auto,
     /// The attitude estimator (a road vehicle's model).
     Estimator,
-    /// Each row's own tilt compensation (hand-held, turntable).
+    /// Each row's own tilt compensation (hand-held, turntable, a boat).
     Plain,
 }
 
