@@ -16,7 +16,7 @@
 //!
 //! * `d̂` — the down unit vector in body axes (the road's slope and the vehicle's trim); its error is a
 //!   2-vector `δ` in the tangent plane (basis `e₁, e₂`, `e₁` along the body x axis projected, `e₂ = d̂ × e₁`);
-//!   a random walk, faster while moving than at rest.
+//!   a random walk, faster while moving than at rest, plus the road's curvature over the way travelled.
 //! * `K` — 2×2 compliance: the body's pitch and roll with the horizontal specific force (a suspension),
 //!   `δ_body = K · lp(f_t)` with `f_t` the tangent components of the specific force, low-passed with time
 //!   constant [`AttitudeSettings::compliance_time_constant_s`]. A general 2×2 so that a module turned in the
@@ -31,8 +31,15 @@
 //!   `0 ± 0.15 s`, bounded by [`AttitudeSettings::max_time_offset_s`].
 //! * `μ` — the elevation of the velocity out of the body's xy plane (the module's pitch in the vehicle and
 //!   the vehicle's trim, along the direction of travel), prior `0 ± 3°`.
+//! * `κ` — the road's curvature: the rate of `d̂` along the way, rad/m in the tangent basis (`δ̇ = κ·|v|`), a
+//!   first-order Gauss-Markov process along the way (1σ 0.05°/m, correlation 20 m). A road's slope is
+//!   spatial: its rate scales with the speed, and where it changes steadily (a crest, a sag) a random walk on
+//!   `d̂` lags it and under-predicts it (the climb's guard then took the road's own slope for a boat's waves,
+//!   and the 1σ was too small). It moves `d̂` only where the climb says the vehicle moves along its floor
+//!   (a climb used within the last second, its excess below the guard's bound); elsewhere (a boat, a
+//!   receiver without climb, below 3 m/s, without GNSS) it is forgotten and `d̂` is the random walk alone.
 //!
-//! The 11 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ, μ]` are propagated at every sample with
+//! The 13 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ, μ, κ₁, κ₂]` are propagated at every sample with
 //! the Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal acceleration and velocity drift: that is
 //! how the GNSS velocity observes the tilt) and corrected by every fix, with a χ² gate (99.9 %).
 //!
@@ -53,9 +60,10 @@
 //! The filter runs [`AttitudeSettings::lag_s`] behind the newest sample, so that every fix (late by the
 //! receiver's latency and the time offset) is applied at its own time. The heading of the newest sample uses
 //! the lagged `d̂` and `K` with the newest sample's specific force and field: no sample is delayed; the lag
-//! only adds its process noise to the 1σ. While GNSS-aided and moving, the filter's `d̂` is carried over the
-//! lag at its own rate of the last second (the road's slope changes during the lag: at 20-25 m/s on
-//! 80-400 m wavelengths, by up to a degree). The served `d̂` follows that at most 5°/s (a correction after an
+//! only adds its process noise to the 1σ (and the curvature's uncertainty over the lag's distance). While
+//! GNSS-aided and moving, the filter's `d̂` is carried over the lag (the road's slope changes during the lag:
+//! at 20-25 m/s on 80-400 m wavelengths, by up to a degree): by the curvature over the lag's distance on the
+//! floor, else at its own rate of the last second. The served `d̂` follows that at most 5°/s (a correction after an
 //! outage turns the heading smoothly; a fix's small correction passes at once), the served `K` with a 0.3 s
 //! time constant.
 //!
@@ -77,13 +85,14 @@ use crate::gnss::GnssFix;
 use crate::heading::wrap_360;
 
 /// Number of error states.
-const N: usize = 11;
+const N: usize = 13;
 const I_D1: usize = 0;
 const I_K: usize = 2;
 const I_PSI: usize = 6;
 const I_V: usize = 7;
 const I_TAU: usize = 9;
 const I_MU: usize = 10;
+const I_W: usize = 11;
 
 type Mat = SMatrix<f64, N, N>;
 type VecN = SVector<f64, N>;
@@ -110,6 +119,16 @@ const OUTPUT_TIME_CONSTANT_S: f64 = 0.3;
 const D_RATE_SPAN_S: f64 = 1.0;
 /// The fastest the served down follows the filter's, degrees per second.
 const OUTPUT_MAX_TILT_RATE_DEG_S: f64 = 5.0;
+/// Stationary 1σ of the road's curvature `κ` (the rate of its slope along the way), degrees per metre: a
+/// slope of 3° over a quarter wavelength of 20-100 m changes by 0.03-0.15°/m.
+const CURVATURE_SIGMA_DEG_PER_M: f64 = 0.05;
+/// Correlation length of the road's curvature (first-order Gauss-Markov along the way), metres. Measured on
+/// the truth model's drives, seeds 1-12 (moving RMS): 12 m 0.737°, 18 m 0.719°, 25 m 0.723°, 50 m 0.739°,
+/// 100 m 0.762°; 1σ 0.04°/m 0.721°, 0.06°/m 0.725° (at 18 m).
+const CURVATURE_LENGTH_M: f64 = 20.0;
+/// The curvature moves the down only while the climb was used this recently (a fix with a climb above
+/// CLIMB_MIN_SPEED_MPS and a small excess: the vehicle moves along its floor), seconds.
+const CLIMB_RECENT_S: f64 = 1.0;
 /// Length of a detector block, seconds.
 const BLOCK_S: f64 = 0.1;
 /// The pseudo-measurement's noise on a quiet block while moving (a steady acceleration hides in it), m/s².
@@ -390,6 +409,8 @@ pub struct AttitudeEstimator {
     v: Option<Vector2<f64>>,
     tau: f64,
     mu: f64,
+    /// The road's curvature: the rate of the down along the way, in its tangent basis, rad/m.
+    w: Vector2<f64>,
     /// The filter's down at past filter times (one per detector block), for its rate.
     d_history: VecDeque<(f64, Vector3<f64>)>,
     /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
@@ -482,6 +503,9 @@ impl AttitudeEstimator {
         let tau_sigma = 0.15f64.min(settings.max_time_offset_s.max(1e-3));
         p[(I_TAU, I_TAU)] = tau_sigma * tau_sigma;
         p[(I_MU, I_MU)] = MU_PRIOR_RAD * MU_PRIOR_RAD;
+        let w0 = CURVATURE_SIGMA_DEG_PER_M.to_radians();
+        p[(I_W, I_W)] = w0 * w0;
+        p[(I_W + 1, I_W + 1)] = w0 * w0;
         Ok(Self {
             s: settings,
             last_t: None,
@@ -499,6 +523,7 @@ impl AttitudeEstimator {
             v: None,
             tau: 0.0,
             mu: 0.0,
+            w: Vector2::zeros(),
             d_history: VecDeque::new(),
             climb_excess: 0.0,
             climb_t: None,
@@ -632,6 +657,11 @@ impl AttitudeEstimator {
         // follows the road; unaided, its changes are corrections, not a trend).
         let span = D_RATE_SPAN_S;
         let target = match (self.filter_t, self.d_history.front()) {
+            (Some(ft), _) if self.speed() > 0.0 => tilted(
+                &self.d,
+                &basis(&self.d),
+                &(self.w * (self.speed() * (s.t_s - ft))),
+            ),
             (Some(ft), Some(&(t0, d0))) if self.v.is_some() && self.moving => {
                 let old = self
                     .d_history
@@ -700,16 +730,20 @@ impl AttitudeEstimator {
             j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
         }
         // The state's tilt covariance (road and compliance), plus the random walk over the lag.
-        let mut g = SMatrix::<f64, 2, 6>::zeros();
+        let ahead = self.filter_t.map_or(0.0, |ft| (s.t_s - ft) * self.speed());
+        let mut g = SMatrix::<f64, 2, 8>::zeros();
         g[(0, 0)] = 1.0;
         g[(1, 1)] = 1.0;
+        g[(0, 6)] = ahead;
+        g[(1, 7)] = ahead;
         // ∂(K·lp)/∂K: row i takes lp into columns K_i1, K_i2.
         g[(0, 2)] = self.out_lp.x;
         g[(0, 3)] = self.out_lp.y;
         g[(1, 4)] = self.out_lp.x;
         g[(1, 5)] = self.out_lp.y;
-        let p6 = self.p.fixed_view::<6, 6>(0, 0);
-        let mut tilt_cov = g * p6 * g.transpose();
+        const IDX: [usize; 8] = [0, 1, 2, 3, 4, 5, I_W, I_W + 1];
+        let p8 = SMatrix::<f64, 8, 8>::from_fn(|r, c| self.p[(IDX[r], IDX[c])]);
+        let mut tilt_cov = g * p8 * g.transpose();
         let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind;
         tilt_cov[(0, 0)] += walk;
         tilt_cov[(1, 1)] += walk;
@@ -756,6 +790,38 @@ impl AttitudeEstimator {
             dynamic,
             gnss_aided,
         })
+    }
+
+    /// The speed that moves the down along the road's curvature: the horizontal velocity's while moving
+    /// and GNSS-aided, else zero.
+    fn speed(&self) -> f64 {
+        match self.v {
+            Some(v) if self.moving && self.on_floor() => v.norm(),
+            _ => 0.0,
+        }
+    }
+
+    /// Whether the vehicle moves along its floor, by the climb's innovations (see [`Self::apply_climb`]).
+    fn on_floor(&self) -> bool {
+        let recent = match (self.climb_t, self.filter_t) {
+            (Some(c), Some(f)) => f - c <= CLIMB_RECENT_S,
+            _ => false,
+        };
+        recent && self.climb_excess <= CLIMB_EXCESS_MAX_RAD * CLIMB_EXCESS_MAX_RAD
+    }
+
+    /// Off a road (a boat in waves) the road's curvature means nothing: it is forgotten.
+    fn forget_curvature(&mut self) {
+        self.w = Vector2::zeros();
+        for k in 0..N {
+            for r in I_W..I_W + 2 {
+                self.p[(r, k)] = 0.0;
+                self.p[(k, r)] = 0.0;
+            }
+        }
+        let w0 = CURVATURE_SIGMA_DEG_PER_M.to_radians();
+        self.p[(I_W, I_W)] = w0 * w0;
+        self.p[(I_W + 1, I_W + 1)] = w0 * w0;
     }
 
     fn walk_rad2_per_s(&self) -> f64 {
@@ -806,6 +872,16 @@ impl AttitudeEstimator {
         }
         let dt = dt.min(MAX_SAMPLE_GAP_S);
         self.filter_t = Some(b.t_s);
+        if !self.on_floor() {
+            self.forget_curvature();
+        }
+        // The road's slope changes along the way: the down moves by the curvature over the distance.
+        let ds = self.speed() * dt;
+        if ds > 0.0 {
+            let e = basis(&self.d);
+            self.d = tilted(&self.d, &e, &(self.w * ds));
+            self.w *= (-ds / CURVATURE_LENGTH_M).exp();
+        }
         if self
             .d_history
             .back()
@@ -857,25 +933,38 @@ impl AttitudeEstimator {
 
     fn propagate(&mut self, j: &SMatrix<f64, 2, N>, dt: f64) {
         let aided = self.v.is_some();
-        // F·P·Fᵀ with F = I except the velocity rows: F[v, c] += dt·J[c] for c in δ, K, ψ.
-        let mut p = self.p;
-        if aided {
-            let jd = j * dt;
-            // Rows.
-            let rows = jd * self.p; // 2×N
+        // F·P·Fᵀ with F = I + A: the velocity rows A[v, c] = dt·J[c] for c in δ, K, ψ (when aided); the tilt
+        // rows A[δ, ω] = dt·I; the rate rows A[ω, ω] = (φ − 1)·I, φ = exp(−dt/T).
+        let ds = self.speed() * dt;
+        let phi = (-ds / CURVATURE_LENGTH_M).exp();
+        let apply_rows = |src: &Mat, dst: &mut Mat| {
+            if aided {
+                let rows = (j * dt) * src; // 2×N
+                for r in 0..2 {
+                    for c in 0..N {
+                        dst[(I_V + r, c)] += rows[(r, c)];
+                    }
+                }
+            }
             for r in 0..2 {
                 for c in 0..N {
-                    p[(I_V + r, c)] += rows[(r, c)];
+                    dst[(I_D1 + r, c)] += ds * src[(I_W + r, c)];
+                    dst[(I_W + r, c)] += (phi - 1.0) * src[(I_W + r, c)];
                 }
             }
-            // Columns.
-            let cols = p * jd.transpose(); // N×2
-            for r in 0..N {
-                for c in 0..2 {
-                    p[(r, I_V + c)] += cols[(r, c)];
-                }
-            }
-        }
+        };
+        // Rows: P₁ = F·P.
+        let mut p1 = self.p;
+        apply_rows(&self.p, &mut p1);
+        // Columns: P₂ = P₁·Fᵀ = (F·P₁ᵀ)ᵀ.
+        let p1t = p1.transpose();
+        let mut p2t = p1t;
+        apply_rows(&p1t, &mut p2t);
+        let mut p = p2t.transpose();
+        // The curvature's noise along the way: 2σ²/L per metre keeps its 1σ at σ.
+        let qw = 2.0 * CURVATURE_SIGMA_DEG_PER_M.to_radians().powi(2) / CURVATURE_LENGTH_M * ds;
+        p[(I_W, I_W)] += qw;
+        p[(I_W + 1, I_W + 1)] += qw;
         let walk = self.walk_rad2_per_s() * dt;
         p[(0, 0)] += walk;
         p[(1, 1)] += walk;
@@ -1042,6 +1131,7 @@ impl AttitudeEstimator {
         let max = self.s.max_time_offset_s;
         self.tau = (self.tau + dx[I_TAU]).clamp(-max, max);
         self.mu += dx[I_MU];
+        self.w += Vector2::new(dx[I_W], dx[I_W + 1]);
         self.p = (self.p + self.p.transpose()) * 0.5;
     }
 

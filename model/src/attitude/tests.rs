@@ -859,3 +859,84 @@ fn tail_analysis() {
         );
     }
 }
+
+#[test]
+fn the_curvature_moves_the_down_along_the_way_and_its_covariance_is_f_p_ft() {
+    let d = drive(DriveSpec::car(2));
+    let fixes = gnss(&d, 5.0, 0.05, -0.08, 2);
+    let mut est = AttitudeEstimator::new(settings()).unwrap();
+    let mut fi = 0;
+    for s in d.samples.iter().take(9000) {
+        while fi < fixes.len() && fixes[fi].t_s <= s.t_s {
+            est.push_fix(fixes[fi]);
+            fi += 1;
+        }
+        est.push_sample(*s).unwrap();
+    }
+    // Aided, moving at 20 m/s, the climb just used with no excess: on the floor.
+    est.v = Some(Vector2::new(12.0, 16.0));
+    est.moving = true;
+    est.climb_t = est.filter_t;
+    est.climb_excess = 0.0;
+    assert!(est.on_floor());
+    assert!((est.speed() - 20.0).abs() < 1e-12);
+    // A full, well-conditioned covariance.
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let a = Mat::from_fn(|_, _| rng.random_range(-0.01..0.01));
+    est.p = a * a.transpose() + Mat::identity() * 1e-6;
+    let b = Buffered {
+        t_s: 0.0,
+        f: Vector3::new(1.5, -2.0, -9.6),
+        m: Vector3::new(18.0, -7.0, 44.0),
+    };
+    let (_, j) = est.accel_and_jacobian(&b).unwrap();
+    let dt = 0.01;
+    let ds = 20.0 * dt;
+    let mut f = Mat::identity();
+    for r in 0..2 {
+        for c in 0..N {
+            f[(I_V + r, c)] += dt * j[(r, c)];
+        }
+        f[(I_D1 + r, I_W + r)] = ds;
+        f[(I_W + r, I_W + r)] = (-ds / CURVATURE_LENGTH_M).exp();
+    }
+    let expected = f * est.p * f.transpose();
+    let mut prop = est.clone();
+    prop.propagate(&j, dt);
+    let q = prop.p - expected;
+    for r in 0..N {
+        for c in 0..N {
+            // Only the diagonal's process noise remains.
+            if r != c {
+                assert!(q[(r, c)].abs() < 1e-15, "({r}, {c}): {}", q[(r, c)]);
+            }
+        }
+    }
+    let qw = 2.0 * CURVATURE_SIGMA_DEG_PER_M.to_radians().powi(2) / CURVATURE_LENGTH_M * ds;
+    assert!((q[(I_W, I_W)] - qw).abs() < 1e-15);
+    // The nominal down moves by the curvature over the distance: 0.1°/m over 0.2 m.
+    est.w = Vector2::new(0.1f64.to_radians(), 0.0);
+    let d0 = est.d;
+    let e = basis(&d0);
+    let t = est.filter_t.unwrap();
+    est.filter_step(&Buffered {
+        t_s: t + dt,
+        f: -d0 * G,
+        m: Vector3::new(18.0, -7.0, 44.0),
+    });
+    let moved = (est.d - d0).dot(&e.0);
+    assert!(
+        (moved - 0.02f64.to_radians()).abs() < 1e-3 * 0.02f64.to_radians(),
+        "moved {moved}"
+    );
+    // Where the climb says the vehicle does not move along its floor, the curvature is forgotten.
+    est.climb_excess = 4f64.to_radians().powi(2);
+    est.filter_step(&Buffered {
+        t_s: t + 2.0 * dt,
+        f: -d0 * G,
+        m: Vector3::new(18.0, -7.0, 44.0),
+    });
+    assert_eq!(est.w, Vector2::zeros());
+    assert_eq!(est.speed(), 0.0);
+    assert_eq!(est.p[(I_D1, I_W)], 0.0);
+}
