@@ -32,7 +32,8 @@
 //! * `μ` — the elevation of the velocity out of the body's xy plane (the module's pitch in the vehicle and
 //!   the vehicle's trim, along the direction of travel), prior `0 ± 3°`.
 //! * `κ` — the road's curvature: the rate of `d̂` along the way, rad/m in the tangent basis (`δ̇ = κ·|v|`), a
-//!   first-order Gauss-Markov process along the way (1σ 0.05°/m, correlation 20 m). A road's slope is
+//!   first-order Gauss-Markov process along the way (1σ 0.05°/m, correlation 20 m), driven only in the
+//!   slope along the direction of travel (the climb's; the bank's changes are not modelled). A road's slope is
 //!   spatial: its rate scales with the speed, and where it changes steadily (a crest, a sag) a random walk on
 //!   `d̂` lags it and under-predicts it (the climb's guard then took the road's own slope for a boat's waves,
 //!   and the 1σ was too small). It moves `d̂` only where the climb says the vehicle moves along its floor
@@ -908,7 +909,19 @@ impl AttitudeEstimator {
             *v += s0.a_ne * dt;
         }
         if dt > 0.0 {
-            self.propagate(&j, dt);
+            // The direction of travel in the tangent basis (azimuth from the velocity, the heading and ψ₀).
+            let u = match self.v {
+                Some(v) if v.norm() > 0.0 => {
+                    let beta = v.y.atan2(v.x) - self.psi - s0.heading_rad;
+                    let wb = Vector3::new(beta.cos(), beta.sin(), 0.0);
+                    let e = basis(&self.d);
+                    Vector2::new(wb.dot(&e.0), wb.dot(&e.1))
+                        .try_normalize(1e-9)
+                        .unwrap_or_else(Vector2::x)
+                }
+                _ => Vector2::x(),
+            };
+            self.propagate(&j, dt, &u);
         }
         // Fixes whose time (with the estimated offset) has come.
         while let Some(fix) = self.fixes.front().copied() {
@@ -931,7 +944,8 @@ impl AttitudeEstimator {
         }
     }
 
-    fn propagate(&mut self, j: &SMatrix<f64, 2, N>, dt: f64) {
+    /// Propagates the covariance over `dt`; `u` is the direction of travel in the tangent basis (unit).
+    fn propagate(&mut self, j: &SMatrix<f64, 2, N>, dt: f64, u: &Vector2<f64>) {
         let aided = self.v.is_some();
         // F·P·Fᵀ with F = I + A: the velocity rows A[v, c] = dt·J[c] for c in δ, K, ψ (when aided); the tilt
         // rows A[δ, ω] = dt·I; the rate rows A[ω, ω] = (φ − 1)·I, φ = exp(−dt/T).
@@ -961,10 +975,17 @@ impl AttitudeEstimator {
         let mut p2t = p1t;
         apply_rows(&p1t, &mut p2t);
         let mut p = p2t.transpose();
-        // The curvature's noise along the way: 2σ²/L per metre keeps its 1σ at σ.
+        // The curvature's noise along the way, 2σ²/L per metre (keeps its 1σ at σ), and only in the slope
+        // along the direction of travel (the one the climb sees): a noise across it too, i.e. in the road's
+        // bank, took the body's roll in a fast corner for the road's (truth-model drives seeds 1-12, moving
+        // RMS: 0.720° with it isotropic, 0.719° with 30 % of it across, 0.708° without).
         let qw = 2.0 * CURVATURE_SIGMA_DEG_PER_M.to_radians().powi(2) / CURVATURE_LENGTH_M * ds;
-        p[(I_W, I_W)] += qw;
-        p[(I_W + 1, I_W + 1)] += qw;
+        let qm = u * u.transpose();
+        for r in 0..2 {
+            for c in 0..2 {
+                p[(I_W + r, I_W + c)] += qw * qm[(r, c)];
+            }
+        }
         let walk = self.walk_rad2_per_s() * dt;
         p[(0, 0)] += walk;
         p[(1, 1)] += walk;

@@ -901,19 +901,21 @@ fn the_curvature_moves_the_down_along_the_way_and_its_covariance_is_f_p_ft() {
         f[(I_W + r, I_W + r)] = (-ds / CURVATURE_LENGTH_M).exp();
     }
     let expected = f * est.p * f.transpose();
+    let u = Vector2::new(0.6, -0.8);
     let mut prop = est.clone();
-    prop.propagate(&j, dt);
+    prop.propagate(&j, dt, &u);
     let q = prop.p - expected;
     for r in 0..N {
         for c in 0..N {
-            // Only the diagonal's process noise remains.
-            if r != c {
+            // Only the diagonal's process noise remains, and the curvature's along the travel.
+            if r != c && !(r >= I_W && c >= I_W) {
                 assert!(q[(r, c)].abs() < 1e-15, "({r}, {c}): {}", q[(r, c)]);
             }
         }
     }
     let qw = 2.0 * CURVATURE_SIGMA_DEG_PER_M.to_radians().powi(2) / CURVATURE_LENGTH_M * ds;
-    assert!((q[(I_W, I_W)] - qw).abs() < 1e-15);
+    let qu = q.fixed_view::<2, 2>(I_W, I_W);
+    assert!((qu - u * u.transpose() * qw).norm() < 1e-15, "{qu}");
     // The nominal down moves by the curvature over the distance: 0.1°/m over 0.2 m.
     est.w = Vector2::new(0.1f64.to_radians(), 0.0);
     let d0 = est.d;
