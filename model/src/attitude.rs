@@ -948,33 +948,46 @@ impl AttitudeEstimator {
     fn propagate(&mut self, j: &SMatrix<f64, 2, N>, dt: f64, u: &Vector2<f64>) {
         let aided = self.v.is_some();
         // F·P·Fᵀ with F = I + A: the velocity rows A[v, c] = dt·J[c] for c in δ, K, ψ (when aided); the tilt
-        // rows A[δ, ω] = dt·I; the rate rows A[ω, ω] = (φ − 1)·I, φ = exp(−dt/T).
+        // rows A[δ, κ] = ds·I; the curvature's rows A[κ, κ] = (φ − 1)·I, φ = exp(−ds/L), ds the way travelled.
         let ds = self.speed() * dt;
         let phi = (-ds / CURVATURE_LENGTH_M).exp();
-        let apply_rows = |src: &Mat, dst: &mut Mat| {
-            if aided {
-                let rows = (j * dt) * src; // 2×N
-                for r in 0..2 {
-                    for c in 0..N {
-                        dst[(I_V + r, c)] += rows[(r, c)];
-                    }
-                }
-            }
+        let jd = j * dt;
+        let mut p = self.p;
+        // Rows: P₁ = F·P (the velocity rows from P's δ, K, ψ rows; then the tilt's from the curvature's).
+        if aided {
+            let rows = jd * self.p; // 2×N
             for r in 0..2 {
                 for c in 0..N {
-                    dst[(I_D1 + r, c)] += ds * src[(I_W + r, c)];
-                    dst[(I_W + r, c)] += (phi - 1.0) * src[(I_W + r, c)];
+                    p[(I_V + r, c)] += rows[(r, c)];
                 }
             }
-        };
-        // Rows: P₁ = F·P.
-        let mut p1 = self.p;
-        apply_rows(&self.p, &mut p1);
-        // Columns: P₂ = P₁·Fᵀ = (F·P₁ᵀ)ᵀ.
-        let p1t = p1.transpose();
-        let mut p2t = p1t;
-        apply_rows(&p1t, &mut p2t);
-        let mut p = p2t.transpose();
+        }
+        if ds > 0.0 {
+            for r in 0..2 {
+                for c in 0..N {
+                    p[(I_D1 + r, c)] += ds * self.p[(I_W + r, c)];
+                    p[(I_W + r, c)] *= phi;
+                }
+            }
+        }
+        // Columns: P₂ = P₁·Fᵀ.
+        if aided {
+            let cols = p * jd.transpose(); // N×2
+            for r in 0..N {
+                for c in 0..2 {
+                    p[(r, I_V + c)] += cols[(r, c)];
+                }
+            }
+        }
+        if ds > 0.0 {
+            for r in 0..N {
+                for c in 0..2 {
+                    let w = p[(r, I_W + c)];
+                    p[(r, I_D1 + c)] += ds * w;
+                    p[(r, I_W + c)] = w * phi;
+                }
+            }
+        }
         // The curvature's noise along the way, 2σ²/L per metre (keeps its 1σ at σ), and only in the slope
         // along the direction of travel (the one the climb sees): a noise across it too, i.e. in the road's
         // bank, took the body's roll in a fast corner for the road's (truth-model drives seeds 1-12, moving
