@@ -2,9 +2,10 @@
 //! overrides already applied to it, becomes one validated, typed value once, at start and at each reload.
 //! Durations are [`Duration`]s, counts are `usize`, the sample rate is the protocol's `u16`, an endpoint that
 //! is off is `None`, the broker URL is parsed: a key reaches its user in two hops (file → [`Settings`] →
-//! user), and nothing downstream converts, clamps or parses again. The service and every command take a
-//! [`Settings`]; [`Config`] is only the file's image (for `compassd config`, and for naming the keys a reload
-//! changed).
+//! user). What stays with the user is what only the user knows (the NMEA talker's type, the mount's
+//! parsing in the model, the server's semaphore bound). The service and every command take a [`Settings`];
+//! [`Config`] is the file's image: where the command line's overrides are applied and checked, what
+//! `compassd config` prints, and what names the keys a reload changed.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -124,6 +125,8 @@ impl DeviceSettings {
 pub struct LocationSettings {
     /// `(latitude_deg, longitude_deg, altitude_m)` when both coordinates are configured.
     pub position: Option<(f64, f64, f64)>,
+    /// `altitude_m`, also without a position (normal gravity's height).
+    pub altitude_m: f64,
     /// `field_ut`: the local total field, µT, over the World Magnetic Model's.
     pub field_ut: Option<f64>,
     /// `declination_deg`, east positive, over the World Magnetic Model's.
@@ -137,6 +140,7 @@ impl LocationSettings {
     pub fn new(l: &LocationConfig) -> Self {
         Self {
             position: l.position(),
+            altitude_m: l.altitude_m,
             field_ut: l.field_ut,
             declination_deg: l.declination_deg,
             gpsd: (l.source == LocationSource::Gpsd).then_some(l.gpsd),
@@ -474,6 +478,10 @@ mod tests {
         assert_eq!(t.interval, Duration::from_secs(30));
         assert_eq!(t.topic_id, None);
         assert_eq!(s.installation.vehicle, VehicleKind::Boat);
+        // An altitude without a position still reaches normal gravity.
+        let c = crate::parse("[location]\naltitude_m = 2500.0\nsource = \"gpsd\"\n").unwrap();
+        let l = Settings::new(&c).unwrap().location;
+        assert_eq!((l.position, l.altitude_m), (None, 2500.0));
         assert_eq!(Settings::default().telemetry, None);
         assert_eq!(Settings::default().location.gpsd, None);
     }

@@ -1258,14 +1258,11 @@ impl Session<'_> {
         let s = match file {
             Some(f) => compassd_core::attitude_setup::attitude_settings(&f, self.declination_now()),
             None => {
-                // Without a position, normal gravity at 45° and sea level.
-                let (lat, alt) = self
-                    .settings
-                    .location
-                    .position
-                    .map_or((45.0, 0.0), |(lat, _, alt)| (lat, alt));
+                // Without a position, normal gravity at 45° (at the configured altitude).
+                let location = &self.settings.location;
+                let lat = location.position.map_or(45.0, |(lat, _, _)| lat);
                 let mut s = AttitudeSettings::road_vehicle(
-                    compassd_model::geo::normal_gravity_mps2(lat, alt),
+                    compassd_model::geo::normal_gravity_mps2(lat, location.altitude_m),
                 );
                 s.dip_deg = c.dip_deg.filter(|d| d.is_finite());
                 s.declination_deg = self.declination_now();

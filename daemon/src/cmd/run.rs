@@ -45,7 +45,8 @@ pub(crate) async fn run_service(a: RunOptions) -> anyhow::Result<()> {
     config.validate()?;
     let settings = compassd_config::Settings::new(&config)?;
     crate::logging::set_format(settings.service.log_format);
-    // (The outputs warn of a listener beyond loopback when they start, here and at each reload.)
+    // (The outputs warn of a listener beyond loopback whenever they start: here, and at a reload that
+    // restarts them.)
     let spec = TransportSpec::from(settings.device.transport);
     // A reload (SIGHUP) reads the file again and puts the command line back over it.
     let overrides: Overrides = {
