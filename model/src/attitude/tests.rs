@@ -505,8 +505,9 @@ fn the_climb_learns_the_modules_pitch_in_the_vehicle_and_is_optional() {
     assert!(s.within_2sigma >= 0.9);
 }
 
-#[test]
-fn the_jacobian_matches_numeric_differences() {
+/// The estimator after 90 s (9000 samples) of the seed-2 car with 5 Hz GNSS: a state with every part
+/// exercised, for the tests that check its internals.
+fn aided_car_after_90_s() -> AttitudeEstimator {
     let d = drive(DriveSpec::car(2));
     let fixes = gnss(&d, 5.0, 0.05, -0.08, 2);
     let mut est = AttitudeEstimator::new(settings()).unwrap();
@@ -518,6 +519,12 @@ fn the_jacobian_matches_numeric_differences() {
         }
         est.push_sample(*s).unwrap();
     }
+    est
+}
+
+#[test]
+fn the_jacobian_matches_numeric_differences() {
+    let mut est = aided_car_after_90_s();
     // Give the state a compliance and a low-passed force so every column is exercised.
     est.k = Matrix2::new(0.01, -0.002, 0.003, -0.008);
     est.lp = Vector2::new(1.7, -2.4);
@@ -862,17 +869,7 @@ fn tail_analysis() {
 
 #[test]
 fn the_curvature_moves_the_down_along_the_way_and_its_covariance_is_f_p_ft() {
-    let d = drive(DriveSpec::car(2));
-    let fixes = gnss(&d, 5.0, 0.05, -0.08, 2);
-    let mut est = AttitudeEstimator::new(settings()).unwrap();
-    let mut fi = 0;
-    for s in d.samples.iter().take(9000) {
-        while fi < fixes.len() && fixes[fi].t_s <= s.t_s {
-            est.push_fix(fixes[fi]);
-            fi += 1;
-        }
-        est.push_sample(*s).unwrap();
-    }
+    let mut est = aided_car_after_90_s();
     // Aided, moving at 20 m/s, the climb just used with no excess: on the floor.
     est.v = Some(Vector2::new(12.0, 16.0));
     est.moving = true;
