@@ -25,7 +25,9 @@
 # 4 `compassd run`; 5 gpsd with the GNSS receiver and compassd's NMEA; 6 gpspipe: ATT with heading, pitch and
 # roll, and `compassd status` for how the heading is made.
 # Environment: COMPASSD (the binary; default $CARGO_TARGET_DIR or target, release), LAT and LON (the position,
-# default 45.76, 4.84), SEED (the drive's, default 7), OFFLINE_SWING (default 1: also try record + swing), KEEP=1 keeps the temporary directory.
+# default 45.76, 4.84), SEED (the drive's, default 7), OFFLINE_SWING (default 1: also try record + swing),
+# GPSD_FIRST=1 (gpsd started before compassd, then `gpsdctl add` hands it compassd's source: docs/vehicle.md step
+# 5's remedy), KEEP=1 keeps the temporary directory.
 set -euo pipefail
 
 seconds=${1:-60}
@@ -33,9 +35,11 @@ repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 bin=${COMPASSD:-${CARGO_TARGET_DIR:-$repo/target}/release/compassd}
 seed=${SEED:-7}
 offline_swing=${OFFLINE_SWING:-1}
+gpsd_first=${GPSD_FIRST:-0}
 . "$repo/tools/service_lib.sh" recipe
 gpspipe_bin=$(command -v gpspipe || true)
 [[ -n $gpspipe_bin ]] || { echo "gpspipe is not installed (apt-get install gpsd-clients)" >&2; exit 1; }
+gpsdctl_bin=$(command -v gpsdctl || echo /usr/sbin/gpsdctl)
 # The recipe's position (docs/vehicle.md), where the simulated drive starts too. Lyon's World Magnetic Model field
 # (47.7 µT, dip 61.7°) is near the vehicle scenarios' own (48.5 µT, 62°); at Amsterdam's (LAT=52.37 LON=4.90: 49.6 µT,
 # dip 67.5°) the live swing of scenarios/vehicle.toml ends short of its target (0.27° after its 36 stops, target
@@ -148,24 +152,39 @@ grep -E "in force|stops|residual deviation|exit" "$tmp/car.log" | tail -5 || tru
 check "the installation is in force (verified)" grep -q "in force (verified)" "$tmp/car.log"
 check "--calibrate --vehicle wrote car/installed.toml" test -s "$tmp/car/installed.toml"
 
-step "4. compassd run (the drive in real time, its GNSS receiver on a second pty)"
 rm -f "$dev"
 "$bin" simulate --scenario "$tmp/drive.toml" --seed "$seed" --speed 1 --link "$dev" --gnss-link "$tmp/gnss0" \
     --flash "$tmp/flash.bin" --truth "$tmp/truth.csv" >>"$tmp/sim.log" 2>&1 &
 pids+=("$!")
 wait_for 30 test -e "$tmp/gnss0"
 wait_for 30 test -e "$dev"
-"$bin" run --config "$cfg" >"$tmp/run.log" 2>&1 &
-run_pid=$!; pids+=("$run_pid")
-check "compassd's NMEA port listens" wait_for 30 bash -c "exec 3<>/dev/tcp/127.0.0.1/$nmea_port"
-
-step "5. gpsd with the GNSS receiver and compassd's NMEA"
 gnss_dev=$(readlink -f "$tmp/gnss0")
-echo "$gpsd_bin -N -n -b -S $gpsd_port -P $tmp/gpsd.pid $gnss_dev tcp://127.0.0.1:$nmea_port"
-"$gpsd_bin" -N -n -b -S "$gpsd_port" -P "$tmp/gpsd.pid" "$gnss_dev" "tcp://127.0.0.1:$nmea_port" \
-    >"$tmp/gpsd.log" 2>&1 &
-pids+=("$!")
-check "gpsd listens" wait_for 30 bash -c "exec 3<>/dev/tcp/127.0.0.1/$gpsd_port"
+start_run() {
+    step "4. compassd run (the drive in real time, its GNSS receiver on a second pty)"
+    "$bin" run --config "$cfg" >"$tmp/run.log" 2>&1 &
+    run_pid=$!; pids+=("$run_pid")
+    check "compassd's NMEA port listens" wait_for 30 bash -c "exec 3<>/dev/tcp/127.0.0.1/$nmea_port"
+}
+start_gpsd() {
+    step "5. gpsd with the GNSS receiver and compassd's NMEA"
+    echo "$gpsd_bin -N -n -b -F $tmp/gpsd.sock -S $gpsd_port -P $tmp/gpsd.pid $gnss_dev tcp://127.0.0.1:$nmea_port"
+    "$gpsd_bin" -N -n -b -F "$tmp/gpsd.sock" -S "$gpsd_port" -P "$tmp/gpsd.pid" "$gnss_dev" \
+        "tcp://127.0.0.1:$nmea_port" >"$tmp/gpsd.log" 2>&1 &
+    pids+=("$!")
+    check "gpsd listens" wait_for 30 bash -c "exec 3<>/dev/tcp/127.0.0.1/$gpsd_port"
+}
+if [[ $gpsd_first == 1 ]]; then
+    # The wrong order, and its remedy: gpsd first (it drops the tcp:// source it cannot open), then compassd,
+    # then the source handed to the running gpsd.
+    start_gpsd
+    sleep 5
+    start_run
+    step "5b. gpsdctl add tcp://127.0.0.1:$nmea_port (gpsd was started first)"
+    check "gpsdctl add" env GPSD_SOCKET="$tmp/gpsd.sock" "$gpsdctl_bin" add "tcp://127.0.0.1:$nmea_port"
+else
+    start_run
+    start_gpsd
+fi
 
 step "6. gpspipe: ATT from compassd, TPV from the receiver (${seconds} s)"
 timeout "$seconds" "$gpspipe_bin" -w "127.0.0.1:$gpsd_port" >"$tmp/gpspipe.jsonl" 2>"$tmp/gpspipe.err" || true
