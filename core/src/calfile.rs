@@ -1089,15 +1089,15 @@ mod tests {
     /// model's coefficients, a v1 module needs the host's correction, and health holds across 60 °C.
     #[test]
     fn v2_image_host_correction_and_health_from_a_warm_recording() {
-        use compassd_model::truth::{MotionScript, MotionSettings, TemperatureScript, TruthModule};
+        use compassd_truth::{MotionScript, MotionSettings, TemperatureScript, TruthModule};
         use std::io::Write;
         let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("{e}"));
         let raw = dir.path().join("warm.csv");
         let module = TruthModule::random(9);
         let mut f =
             std::io::BufWriter::new(std::fs::File::create(&raw).unwrap_or_else(|e| panic!("{e}")));
-        crate::synth::write_recording(
-            &module,
+        let stream = compassd_truth::SampleStream::new(
+            module.clone(),
             &MotionScript::HandHeld { poses: 40 },
             MotionSettings {
                 rate_hz: 50.0,
@@ -1109,8 +1109,15 @@ mod tests {
                 ..MotionSettings::default()
             },
             3,
+        );
+        crate::csvio::write_set_reset_recording(
+            stream.map(|s| crate::csvio::SetResetSample {
+                t_s: s.raw.t_s,
+                accel: s.raw.accel,
+                mag: s.raw.mag,
+                temperature_c: s.raw.temperature_c,
+            }),
             &mut f,
-            None,
         )
         .unwrap_or_else(|e| panic!("{e}"));
         f.flush().unwrap_or_else(|e| panic!("{e}"));

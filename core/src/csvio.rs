@@ -656,6 +656,42 @@ pub fn set_reset_temperature_header() -> impl Iterator<Item = &'static str> {
     SET_RESET_HEADER.into_iter().chain([TEMPERATURE_COLUMN])
 }
 
+/// One sample of a raw recording in the set/reset form, with its temperature.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SetResetSample {
+    /// Time, s.
+    pub t_s: f64,
+    /// Accelerometer, counts.
+    pub accel: Vector3<f64>,
+    /// Magnetometer after a set and after a reset pulse, counts.
+    pub mag: SetResetPair,
+    /// Temperature, °C.
+    pub temperature_c: f64,
+}
+
+/// Writes a raw recording of `samples` in the set/reset form with temperature (what `compassd record` writes
+/// and [`RawReader`] reads); returns the rows written.
+pub fn write_set_reset_recording(
+    samples: impl IntoIterator<Item = SetResetSample>,
+    out: &mut dyn Write,
+) -> std::io::Result<u64> {
+    let mut raw = writer_with_header(out, set_reset_temperature_header()).map_err(io_error)?;
+    let mut n = 0;
+    for s in samples {
+        raw.serialize(SetResetRecord::new(
+            Fixed(s.t_s, 3),
+            s.accel.into(),
+            s.mag.set.into(),
+            s.mag.reset.into(),
+            s.temperature_c,
+        ))
+        .map_err(io_error)?;
+        n += 1;
+    }
+    raw.flush()?;
+    Ok(n)
+}
+
 /// `csv::Error` as the `std::io::Error` the writers return (the formats' fields never fail to serialize).
 pub fn io_error(e: csv::Error) -> std::io::Error {
     match e.into_kind() {

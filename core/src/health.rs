@@ -1283,7 +1283,7 @@ mod tests {
     use super::*;
     use compassd_config::Config;
     use compassd_model::temperature::CoefficientSource;
-    use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+    use compassd_truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
 
     /// The module's true calibration as the service would know it, with the field reference `field_ut`.
     fn true_calibration(module: &TruthModule, field_ut: f64) -> ActiveCalibration {
@@ -1314,7 +1314,7 @@ mod tests {
             MotionSettings::default(),
             seed,
         )
-        .map(|s| compassd_model::evaluate::to_sample(&s))
+        .map(|s| compassd_truth::evaluate::to_sample(&s))
         .collect()
     }
 
@@ -1556,7 +1556,7 @@ mod tests {
             MotionSettings::default(),
             11,
         )
-        .map(|s| compassd_model::evaluate::to_sample(&s))
+        .map(|s| compassd_truth::evaluate::to_sample(&s))
         .collect();
         let mut h = HealthMonitor::new(
             HealthSettings {
@@ -1661,7 +1661,7 @@ mod tests {
     fn samples_over(module: &TruthModule, poses: usize, from_c: f64, to_c: f64) -> Vec<Sample> {
         let duration_s = samples(module, poses, 21).last().map_or(1.0, |s| s.t_s);
         let settings = MotionSettings {
-            temperature_script: Some(compassd_model::truth::TemperatureScript::Heater {
+            temperature_script: Some(compassd_truth::TemperatureScript::Heater {
                 start_c: from_c,
                 end_c: to_c,
                 rate_c_per_s: (to_c - from_c).abs() / duration_s,
@@ -1674,7 +1674,7 @@ mod tests {
             settings,
             21,
         )
-        .map(|s| compassd_model::evaluate::to_sample(&s))
+        .map(|s| compassd_truth::evaluate::to_sample(&s))
         .collect()
     }
 
@@ -1720,7 +1720,7 @@ mod tests {
         // Calibrated at the truth's reference (25 °C) with poses at one temperature: the prior only.
         let with_model = ActiveCalibration {
             temperature: Some(TemperatureModel::from_prior(
-                compassd_model::truth::TRUTH_REFERENCE_TEMPERATURE_C,
+                compassd_truth::TRUTH_REFERENCE_TEMPERATURE_C,
                 &prior,
                 &accel_scale,
                 &mag_scale,
@@ -1774,7 +1774,7 @@ mod tests {
             let offset_s = out.last().map_or(0.0, |s| s.t_s + 60.0);
             out.extend(
                 SampleStream::new(module.clone(), script, settings, seed + k as u64).map(|s| {
-                    let mut sample = compassd_model::evaluate::to_sample(&s);
+                    let mut sample = compassd_truth::evaluate::to_sample(&s);
                     sample.t_s += offset_s;
                     sample
                 }),
@@ -1890,10 +1890,10 @@ mod tests {
         // Within 2× the true parameters inside the range the model was re-estimated over; beyond it (extrapolated),
         // still five times better than the prior.
         for t in [-20.0, -10.0, 50.0, 60.0] {
-            let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
+            let truth = compassd_truth::evaluate::oracle_corrector_at(&module, t).unwrap();
             let before = start.corrector_at(&base, t).unwrap();
             let after = model.corrector_at(&base, t).unwrap();
-            let e = compassd_model::evaluate::turntable_rms_at_deg(
+            let e = compassd_truth::evaluate::turntable_rms_at_deg(
                 &module,
                 &[&truth, &before, &after],
                 5,
@@ -1925,7 +1925,7 @@ mod tests {
             det.push(s);
         }
         let mut file = pipeline_file(&bench, det.poses());
-        let installed = compassd_model::evaluate::install_in_vehicle(
+        let installed = compassd_truth::evaluate::install_in_vehicle(
             &bench,
             nalgebra::Matrix3::new(1.02, 0.01, 0.0, 0.01, 0.98, 0.005, 0.0, 0.005, 1.01),
             Vector3::new(8.0, -5.0, 3.0),
@@ -1984,7 +1984,7 @@ mod tests {
             let m = installed.at_temperature(t);
             let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
             let err = |c: &Corrector| {
-                compassd_model::evaluate::rms(&compassd_model::evaluate::level_heading_errors_deg(
+                compassd_truth::evaluate::rms(&compassd_truth::evaluate::level_heading_errors_deg(
                     &m,
                     &headings,
                     |a, y| Some(c.attitude(a, y)?.heading_deg),

@@ -24,7 +24,6 @@ pub mod output;
 pub mod status;
 pub mod stream;
 pub mod swing;
-pub mod synth;
 pub mod temperature_store;
 
 pub use active::ActiveCalibration;

@@ -9,9 +9,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use compassd_config::HidId;
-use compassd_model::truth::drive::{DriveParams, GnssSettings};
-use compassd_model::truth::seaway::SeawayParams;
-use compassd_model::truth::{MotionScript, MotionSettings};
+use compassd_truth::drive::{DriveParams, GnssSettings};
+use compassd_truth::seaway::SeawayParams;
+use compassd_truth::{MotionScript, MotionSettings};
 
 use crate::cmd::{self, DeviceOptions};
 use crate::exit::UsageError;
@@ -794,7 +794,7 @@ impl SynthArgs {
                 }
                 Script::Vehicle => {
                     let (stations, drive) =
-                        compassd_model::evaluate::vehicle_drive(self.seed, self.poses, 5.0);
+                        compassd_truth::evaluate::vehicle_drive(self.seed, self.poses, 5.0);
                     let settings = MotionSettings {
                         move_s: drive.move_s,
                         move_accel_mps2: drive.move_accel_mps2,

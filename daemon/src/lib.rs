@@ -29,6 +29,7 @@ mod serve;
 pub mod service;
 mod signals;
 mod status_board;
+mod synth;
 mod telemetry;
 
 pub use cli::{run_cli, Cli};

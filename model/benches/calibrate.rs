@@ -8,15 +8,13 @@
 use std::hint::black_box;
 
 use compassd_model::calibrate::{calibrate, CalibrationSettings, FieldReference};
-use compassd_model::evaluate::to_sample;
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, Sample};
 use compassd_model::temperature::{
     calibrate_with_temperature, CoefficientSource, TemperatureSettings,
 };
 use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
-use compassd_model::truth::{
-    MotionScript, MotionSettings, SampleStream, TemperatureScript, TruthModule,
-};
+use compassd_truth::evaluate::to_sample;
+use compassd_truth::{MotionScript, MotionSettings, SampleStream, TemperatureScript, TruthModule};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use nalgebra::Vector3;
 

@@ -29,7 +29,7 @@ use compassd_model::calibrate::{calibrate, CalibrationSettings, FieldReference};
 use compassd_model::heading::{attitude, heading_difference_deg};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, Sample};
 use compassd_model::scalar::baseline::{self, Affine};
-use compassd_model::truth::{
+use compassd_truth::{
     MotionScript, MotionSettings, SampleStream, Station, TruthModule,
     NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT,
 };
@@ -356,9 +356,9 @@ fn main() {
 /// The temperature batch (see the module docs).
 fn temperature_batch(modules: u64, poses: usize) {
     use compassd_model::calibrate::calibrate_with_consistency;
-    use compassd_model::evaluate::{oracle_corrector_at, turntable_station_errors_at_deg};
     use compassd_model::temperature::{calibrate_with_temperature, TemperatureSettings};
-    use compassd_model::truth::TemperatureScript;
+    use compassd_truth::evaluate::{oracle_corrector_at, turntable_station_errors_at_deg};
+    use compassd_truth::TemperatureScript;
     const TEMPS: [f64; 3] = [-20.0, 25.0, 60.0];
     use compassd_model::scalar::FitError;
     use compassd_model::temperature_refine::{
@@ -604,8 +604,8 @@ fn temperature_batch(modules: u64, poses: usize) {
 /// The installation layer on simulated vehicles: bench calibration of the module, then a drive of 40 stops on
 /// slopes up to ±5°, `fit_installation`, and the level heading error every 15° before and after.
 fn vehicle_batch(vehicles: u64) {
-    use compassd_model::evaluate::{level_heading_errors_deg, rms, vehicle_trial};
     use compassd_model::install::{deviation_card, fit_installation, vehicle_poses, LocalFieldRef};
+    use compassd_truth::evaluate::{level_heading_errors_deg, rms, vehicle_trial};
     let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
     use compassd_model::temperature::{TemperatureModel, TemperatureSettings};
     use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
@@ -692,7 +692,7 @@ fn vehicle_batch(vehicles: u64) {
         let days: Vec<Pose> = (0..6u64)
             .flat_map(|k| {
                 let (stations, mut motion) =
-                    compassd_model::evaluate::vehicle_drive(seed * 31 + k, 16, 5.0);
+                    compassd_truth::evaluate::vehicle_drive(seed * 31 + k, 16, 5.0);
                 motion.temperature_c = 10.0 * k as f64;
                 poses_of(SampleStream::from_stations_seeded(
                     trial.installed.clone(),
@@ -756,7 +756,7 @@ fn vehicle_batch(vehicles: u64) {
 
 /// The robust-calibration batch over `runs` random modules with `lo..=hi` poses.
 fn robust_batch(runs: u64, lo: usize, hi: usize) {
-    use compassd_model::evaluate::{
+    use compassd_truth::evaluate::{
         grid_heading_error_deg, oracle_corrector, property_trial, rms, turntable_station_errors_deg,
     };
     let (mut refused, mut missed, mut lost_clean, mut heading_ok, mut clean_only_ok) =

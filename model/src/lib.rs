@@ -16,8 +16,6 @@ pub mod align;
 pub mod attitude;
 pub mod calibrate;
 pub mod corrector;
-#[cfg(feature = "truth")]
-pub mod evaluate;
 pub mod frame;
 pub mod geo;
 pub mod gnss;
@@ -30,14 +28,25 @@ pub mod pipeline;
 pub mod pose;
 pub mod robust;
 pub mod scalar;
+pub mod score;
 pub mod setreset;
 pub mod temperature;
 pub mod temperature_error;
 pub mod temperature_model;
 pub mod temperature_refine;
 pub mod triad;
-#[cfg(feature = "truth")]
-pub mod truth;
+
+// The unit tests make their data with the truth model, which is its own crate (`compassd-truth`, above this
+// one). A dev-dependency on it would link a second compassd-model whose types are not the ones under test, so
+// the unit tests compile its source as a module of theirs; `compassd_model` names this crate inside it.
+#[cfg(test)]
+extern crate self as compassd_model;
+#[cfg(test)]
+#[allow(dead_code, unreachable_pub, unused_imports)]
+#[path = "../../truth/src/lib.rs"]
+mod truth;
+#[cfg(test)]
+use truth::evaluate;
 
 // The entry points, one per layer: the module layer's pipeline, the installation layer's, the correction at
 // a temperature, the heading offset, the attitude in motion.

@@ -20,6 +20,11 @@
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 
+/// The module's nominal accelerometer scale (its datasheet's, and the simulated module's): 16384 counts per g.
+pub const NOMINAL_ACCEL_COUNTS_PER_MPS2: f64 = 16384.0 / crate::geo::STANDARD_GRAVITY_MPS2;
+/// The module's nominal magnetometer scale, counts per µT.
+pub const NOMINAL_MAG_COUNTS_PER_UT: f64 = 15.0;
+
 /// Number of parameters estimated by scalar calibration per triad: `S` (3), `T` (3), `b` (3).
 pub const SCALAR_PARAM_COUNT: usize = 9;
 

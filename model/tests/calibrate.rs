@@ -7,7 +7,7 @@ use compassd_model::calibrate::{
 };
 use compassd_model::heading::heading_difference_deg;
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, Sample};
-use compassd_model::truth::{
+use compassd_truth::{
     MotionScript, MotionSettings, SampleStream, Station, TruthModule, TruthSample,
 };
 use nalgebra::Vector3;

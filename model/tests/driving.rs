@@ -2,15 +2,15 @@
 //! cover the headings the stops miss (intensity equation only), the stops give the vertical.
 #![allow(clippy::unwrap_used)]
 
-use compassd_model::evaluate::{
-    level_heading_errors_deg, oracle_corrector, rms, to_sample, vehicle_installation,
-};
 use compassd_model::install::{
     driving_readings, fit_installation, vehicle_poses, InstallError, LocalFieldRef,
     MIN_STOPS_WITH_DRIVING,
 };
 use compassd_model::pose::{DetectorSettings, PoseDetector};
-use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+use compassd_truth::evaluate::{
+    level_heading_errors_deg, oracle_corrector, rms, to_sample, vehicle_installation,
+};
+use compassd_truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
 
 /// Four stops of a car turning circles (137.5° of yaw between stops, so they leave sectors uncovered), through
 /// the detector, with every raw magnetometer reading of the drive.

@@ -2,11 +2,11 @@
 #![allow(clippy::unwrap_used)]
 
 use compassd_model::calibrate::{CalibrationSettings, FieldReference};
-use compassd_model::evaluate::{oracle_corrector, rms, to_sample, turntable_station_errors_deg};
 use compassd_model::pipeline::{
     calibrate_poses, Calibrator, FieldPrior, GateFailure, Gates, PipelineSettings,
 };
-use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+use compassd_truth::evaluate::{oracle_corrector, rms, to_sample, turntable_station_errors_deg};
+use compassd_truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -137,7 +137,7 @@ fn the_field_from_the_nominal_scale() {
     let poses = cal.poses().to_vec();
     let s = PipelineSettings {
         field: FieldPrior::NominalScale {
-            counts_per_ut: compassd_model::truth::NOMINAL_MAG_COUNTS_PER_UT,
+            counts_per_ut: compassd_truth::NOMINAL_MAG_COUNTS_PER_UT,
         },
         ..PipelineSettings::new(CalibrationSettings {
             gravity_mps2: module.environment.gravity_mps2,
@@ -156,8 +156,8 @@ fn the_field_from_the_nominal_scale() {
 /// over all headings; without the installation layer it is degrees.
 #[test]
 fn a_swing_removes_the_vehicles_deviation() {
-    use compassd_model::evaluate::{level_heading_errors_deg, vehicle_trial};
     use compassd_model::install::{fit_installation, vehicle_poses, LocalFieldRef};
+    use compassd_truth::evaluate::{level_heading_errors_deg, vehicle_trial};
     let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
     for seed in 1..=6 {
         let trial = vehicle_trial(seed, 40, 5.0);
@@ -197,9 +197,9 @@ fn a_swing_removes_the_vehicles_deviation() {
 /// correction), and the level heading every 15° is within 1.5× the true installation's RMS + 0.05°.
 #[test]
 fn trucks_are_swung_whatever_their_iron() {
-    use compassd_model::evaluate::{install_in_vehicle, level_heading_errors_deg, vehicle_drive};
     use compassd_model::install::{fit_installation, vehicle_poses, LocalFieldRef};
     use compassd_model::pose::{DetectorSettings, PoseDetector};
+    use compassd_truth::evaluate::{install_in_vehicle, level_heading_errors_deg, vehicle_drive};
     let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
     let mut dominated = 0;
     for seed in 101..=110 {

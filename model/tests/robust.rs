@@ -7,13 +7,13 @@ use compassd_model::calibrate::{
     calibrate, Calibration, CalibrationError, CalibrationSettings, Criterion, FieldReference,
     LikelyCause,
 };
-use compassd_model::evaluate::{
-    disturbed_trial, grid_heading_error_deg, oracle_corrector, property_trial, rms,
-    turntable_station_errors_deg, Trial, TrialSettings,
-};
 use compassd_model::robust::{consensus_dip, consensus_scalar};
 use compassd_model::scalar::Observation;
 use compassd_model::triad::ScalarParams;
+use compassd_truth::evaluate::{
+    disturbed_trial, grid_heading_error_deg, oracle_corrector, property_trial, rms,
+    turntable_station_errors_deg, Trial, TrialSettings,
+};
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -250,7 +250,7 @@ fn the_dip_consensus_ignores_30_percent_of_turned_fields() {
     let mut pairs = Vec::new();
     let bad: Vec<usize> = (0..8).map(|k| k * 3).collect();
     for i in 0..26 {
-        let c = compassd_model::truth::body_from_ned(
+        let c = compassd_truth::body_from_ned(
             rng.random_range(0.0..360.0),
             rng.random_range(-80.0..80.0),
             rng.random_range(-180.0..180.0),

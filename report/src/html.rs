@@ -588,8 +588,8 @@ fn turntable_section(
                 b { "Before" } ": counts divided by the nominal scale ("
                 (format!(
                     "{:.2} counts/(m/s²), {:.1} counts/µT",
-                    compassd_model::truth::NOMINAL_ACCEL_COUNTS_PER_MPS2,
-                    compassd_model::truth::NOMINAL_MAG_COUNTS_PER_UT
+                    compassd_model::triad::NOMINAL_ACCEL_COUNTS_PER_MPS2,
+                    compassd_model::triad::NOMINAL_MAG_COUNTS_PER_UT
                 ))
                 "), no bias, no alignment. " b { "After" } ": this calibration's matrix form. \
                  Error = measured − reference, degrees (as in the paper's Figs. 4 and 5)."

@@ -44,7 +44,7 @@ use compassd_core::csvio::RawReader;
 
 pub use turntable::TurntableError;
 pub use turntable::{
-    evaluate_turntable, read_turntable, write_turntable_recording, TurntableStation,
+    evaluate_turntable, read_turntable, write_turntable_recording, TurntableRow, TurntableStation,
 };
 
 /// Raw samples drawn as dots at most.

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use compassd_model::truth::{MotionScript, MotionSettings, Station, TruthModule};
+use compassd_truth::{MotionScript, MotionSettings, Station, TruthModule};
 
 use super::*;
 use compassd_core::calsetup::FieldSource;
@@ -32,7 +32,7 @@ fn write_raw(path: &Path, poses: usize, seed: u64) {
         }
     }
     let mut f = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
-    compassd_core::synth::write_recording(
+    write_raw_recording(
         &TruthModule::random(MODULE_SEED),
         &MotionScript::Stations { stations },
         MotionSettings {
@@ -41,7 +41,6 @@ fn write_raw(path: &Path, poses: usize, seed: u64) {
         },
         seed,
         &mut f,
-        None,
     )
     .unwrap();
     f.flush().unwrap();
@@ -126,7 +125,11 @@ fn report_has_every_panel_and_the_calibration_files_numbers() {
     );
     let turntable = fx.dir.join("turntable.csv");
     let mut f = std::io::BufWriter::new(std::fs::File::create(&turntable).unwrap());
-    let rows = write_turntable_recording(&TruthModule::random(MODULE_SEED), 5, &mut f).unwrap();
+    let rows = write_turntable_recording(
+        paper_turntable(&TruthModule::random(MODULE_SEED), 5),
+        &mut f,
+    )
+    .unwrap();
     f.flush().unwrap();
     drop(f);
     assert!(rows > 10_000);
@@ -353,7 +356,8 @@ fn errors_name_the_file_and_what_to_do() {
 #[test]
 fn turntable_recording_round_trips_into_its_stations() {
     let mut buf = Vec::new();
-    let rows = write_turntable_recording(&TruthModule::ideal(), 1, &mut buf).unwrap();
+    let rows =
+        write_turntable_recording(paper_turntable(&TruthModule::ideal(), 1), &mut buf).unwrap();
     let text = String::from_utf8(buf).unwrap();
     assert_eq!(text.lines().count() as u64, rows + 1);
     assert!(text.starts_with(
@@ -442,7 +446,7 @@ fn temperature_section_shows_the_range_and_the_residuals_before_and_after() {
         })
         .collect();
     let mut f = std::io::BufWriter::new(std::fs::File::create(&raw).unwrap());
-    compassd_core::synth::write_recording(
+    write_raw_recording(
         &TruthModule::random(MODULE_SEED),
         &MotionScript::Stations { stations },
         MotionSettings {
@@ -453,7 +457,6 @@ fn temperature_section_shows_the_range_and_the_residuals_before_and_after() {
         },
         4,
         &mut f,
-        None,
     )
     .unwrap();
     f.flush().unwrap();
@@ -517,4 +520,44 @@ fn temperature_section_gives_the_heading_error_of_the_models_uncertainty() {
     assert!(sec.contains(&format!("{cold:.2} °")) && sec.contains("-30.0 °C"));
     assert!(sec.contains("extrapolated (outside the calibrated range)"));
     assert!(sec.contains("Prior only: calibrate over a wider temperature span to reduce it."));
+}
+
+/// The truth model's paper turntable as rows of a turntable recording (as `compassd synth turntable` writes it).
+fn paper_turntable(module: &TruthModule, seed: u64) -> impl Iterator<Item = crate::TurntableRow> {
+    compassd_truth::SampleStream::new(
+        module.clone(),
+        &MotionScript::paper_turntable(),
+        MotionSettings::default(),
+        seed,
+    )
+    .map(|s| crate::TurntableRow {
+        t_s: s.raw.t_s,
+        accel: s.raw.accel,
+        mag: s.raw.mag,
+        reference_deg: s.still.then_some([s.heading_deg, s.roll_deg, s.pitch_deg]),
+    })
+}
+
+/// A raw recording (set/reset form with temperature) of `module` following `script`, as `compassd synth`
+/// writes it (without the truth file: the report reads only the recording).
+fn write_raw_recording(
+    module: &TruthModule,
+    script: &MotionScript,
+    settings: MotionSettings,
+    seed: u64,
+    out: &mut dyn Write,
+) -> std::io::Result<u64> {
+    let stream = compassd_truth::SampleStream::new(module.clone(), script, settings, seed);
+    compassd_core::csvio::write_set_reset_recording(
+        stream.map(|s| {
+            let r = s.raw;
+            compassd_core::csvio::SetResetSample {
+                t_s: r.t_s,
+                accel: r.accel,
+                mag: r.mag,
+                temperature_c: r.temperature_c,
+            }
+        }),
+        out,
+    )
 }

@@ -22,16 +22,14 @@
 //! * consecutive rows with the same reference form one station: their readings are averaged and one heading is
 //!   computed per station.
 //!
-//! [`write_turntable_recording`] writes this format from the truth model following
-//! [`MotionScript::paper_turntable`] (8 headings × rolls of 0°, 10°, 20°, 30°, 100 Hz).
+//! [`write_turntable_recording`] writes this format from [`TurntableRow`]s (`compassd synth turntable` gives it
+//! the truth model's paper turntable: 8 headings × rolls of 0°, 10°, 20°, 30°, 100 Hz).
 
 use std::io::{Read, Write};
 
 use compassd_model::heading::{attitude, heading_difference_deg};
-use compassd_model::truth::{
-    MotionScript, MotionSettings, SampleStream, TruthModule, NOMINAL_ACCEL_COUNTS_PER_MPS2,
-    NOMINAL_MAG_COUNTS_PER_UT,
-};
+use compassd_model::setreset::SetResetPair;
+use compassd_model::triad::{NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT};
 use nalgebra::Vector3;
 use thiserror::Error;
 
@@ -229,29 +227,34 @@ fn ref_angle(v: f64) -> String {
     format!("{r:.3}")
 }
 
-/// Writes a turntable recording of `module` from the truth model following [`MotionScript::paper_turntable`]
-/// at 100 Hz (`seed` draws the noise and the motion). Only static samples carry the reference; samples while
-/// the table moves have empty reference fields. Returns the rows written.
+/// One row of a turntable recording: the module's raw sample and, while the table stands at a station, its
+/// attitude.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TurntableRow {
+    /// Time, s.
+    pub t_s: f64,
+    /// Accelerometer, counts.
+    pub accel: Vector3<f64>,
+    /// Magnetometer after a set and after a reset pulse, counts.
+    pub mag: SetResetPair,
+    /// The table's magnetic heading, roll and pitch, degrees; `None` while it moves.
+    pub reference_deg: Option<[f64; 3]>,
+}
+
+/// Writes a turntable recording of `rows` (in time order). Only rows with a reference carry one; the others
+/// have empty reference fields. Returns the rows written.
 pub fn write_turntable_recording(
-    module: &TruthModule,
-    seed: u64,
+    rows: impl IntoIterator<Item = TurntableRow>,
     out: &mut dyn Write,
 ) -> std::io::Result<u64> {
     let mut out = writer_with_header(out, SET_RESET_HEADER.into_iter().chain(REFERENCE_COLUMNS))
         .map_err(io_error)?;
     let mut n = 0;
-    let stream = SampleStream::new(
-        module.clone(),
-        &MotionScript::paper_turntable(),
-        MotionSettings::default(),
-        seed,
-    );
-    for s in stream {
-        let r = s.raw;
-        let (a, p) = (r.accel, r.mag);
-        let reference = |v: f64| s.still.then(|| ref_angle(v));
+    for row in rows {
+        let (a, p) = (row.accel, row.mag);
+        let reference = |k: usize| row.reference_deg.map(|r| ref_angle(r[k]));
         out.serialize(TurntableRecord {
-            t: Fixed(r.t_s, 3),
+            t: Fixed(row.t_s, 3),
             ax: Shown(a.x),
             ay: Shown(a.y),
             az: Shown(a.z),
@@ -261,9 +264,9 @@ pub fn write_turntable_recording(
             mx_reset: Shown(p.reset.x),
             my_reset: Shown(p.reset.y),
             mz_reset: Shown(p.reset.z),
-            ref_heading_deg: reference(s.heading_deg),
-            ref_roll_deg: reference(s.roll_deg),
-            ref_pitch_deg: reference(s.pitch_deg),
+            ref_heading_deg: reference(0),
+            ref_roll_deg: reference(1),
+            ref_pitch_deg: reference(2),
         })
         .map_err(io_error)?;
         n += 1;

@@ -6,15 +6,15 @@
 //! synchronously, as a device's own flash write would block its main loop.
 
 use compassd_model::heading::{attitude, wrap_360};
-use compassd_model::truth::{
-    TruthModule, TruthSample, NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT,
-};
 use compassd_protocol::{
     encode_as, frame_crc, Ack, CommitDone, DecodeError, Decoder, DeviceError, DeviceInfo,
     ErrorCode, FirmwareVersion, Frame, Header, Heading, HeadingFlags, Message, Nak, ParamBank,
     ParamGet, ParamImage, ParamImageV2, ParamValue, Sample, SampleStatus, Status, StreamCommand,
     StreamSet, Version, FRAME_OVERHEAD, MAX_FRAME_LEN, PARAM_COUNT, PARAM_COUNT_V2,
     PARAM_SCHEMA_VERSION, PARAM_SCHEMA_VERSION_V2, SYNC, TRUE_HEADING_UNKNOWN,
+};
+use compassd_truth::{
+    TruthModule, TruthSample, NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT,
 };
 use nalgebra::Vector3;
 

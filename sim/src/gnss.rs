@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use compassd_model::truth::drive::{fix_from_state, gnss_noise, GnssSettings};
+use compassd_truth::drive::{fix_from_state, gnss_noise, GnssSettings};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};

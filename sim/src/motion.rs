@@ -6,7 +6,7 @@
 //! last pose so the module never jumps; on a rate change the remaining stations continue at the new rate.
 //! Device time is kept here, in integer microseconds, so it is strictly monotonic across every restart.
 
-use compassd_model::truth::{MotionScript, SampleStream, Station, TruthModule, TruthSample};
+use compassd_truth::{MotionScript, SampleStream, Station, TruthModule, TruthSample};
 
 use crate::scenario::Scenario;
 use crate::seed::next_seed;

@@ -5,11 +5,9 @@
 
 use std::path::Path;
 
-use compassd_model::truth::drive::{DriveParams, GnssSettings};
-use compassd_model::truth::seaway::SeawayParams;
-use compassd_model::truth::{
-    Environment, MotionScript, MotionSettings, TemperatureScript, TruthModule,
-};
+use compassd_truth::drive::{DriveParams, GnssSettings};
+use compassd_truth::seaway::SeawayParams;
+use compassd_truth::{Environment, MotionScript, MotionSettings, TemperatureScript, TruthModule};
 use serde::{Deserialize, Deserializer, Serialize};
 
 use super::faults::Faults;
@@ -287,7 +285,7 @@ impl Scenario {
         let bench = self.module.build();
         match &self.vehicle {
             Some(v) => {
-                compassd_model::evaluate::install_in_vehicle(&bench, v.soft_iron, v.hard_iron_ut)
+                compassd_truth::evaluate::install_in_vehicle(&bench, v.soft_iron, v.hard_iron_ut)
             }
             None => bench,
         }

@@ -6,12 +6,12 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use compassd_model::heading::heading_difference_deg;
-use compassd_model::truth::{MotionScript, Station, TruthModule};
 use compassd_protocol::{
     encode, frame_crc, Ack, Decoder, ErrorCode, FactoryReset, Frame, Heading, HeadingFlags,
     Message, Nak, ParamBank, ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, SampleStatus,
     StreamCommand, StreamControl, StreamSet, Version, MAX_FRAME_LEN,
 };
+use compassd_truth::{MotionScript, Station, TruthModule};
 use nalgebra::Matrix3;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio_serial::SerialPortBuilderExt;
@@ -1106,7 +1106,7 @@ fn host_write_back_v2_is_verified_on_a_schema_2_device() -> Result<(), String> {
 /// heading north, the compass reads `−θ` where `tan θ = h_y / H`, so the deviation (magnetic − compass) is `+θ`.
 #[test]
 fn vehicle_deviation_known_answer_and_the_scenario_folds_the_iron_in() -> TestResult {
-    let env = compassd_model::truth::Environment {
+    let env = compassd_truth::Environment {
         gravity_mps2: 9.81,
         field_ut: 50.0,
         dip_deg: 60.0,
@@ -1136,7 +1136,7 @@ fn vehicle_deviation_known_answer_and_the_scenario_folds_the_iron_in() -> TestRe
     assert!(bench.vehicle.is_none());
     assert_eq!(
         car.truth_module(),
-        compassd_model::evaluate::install_in_vehicle(
+        compassd_truth::evaluate::install_in_vehicle(
             &bench.truth_module(),
             vehicle.soft_iron,
             vehicle.hard_iron_ut

@@ -8,9 +8,9 @@
 use std::collections::VecDeque;
 
 use compassd_model::frame::euler_deg;
-use compassd_model::truth::drive::{Drive, Trajectory, VehicleSample, VehicleState, VehicleStream};
-use compassd_model::truth::seaway::Seaway;
-use compassd_model::truth::TruthModule;
+use compassd_truth::drive::{Drive, Trajectory, VehicleSample, VehicleState, VehicleStream};
+use compassd_truth::seaway::Seaway;
+use compassd_truth::TruthModule;
 use nalgebra::Vector3;
 
 use crate::scenario::{Scenario, TravelKind, TravelSpec};
@@ -124,7 +124,7 @@ impl TravelSource {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use compassd_model::truth::drive::DriveParams;
+    use compassd_truth::drive::DriveParams;
 
     #[test]
     fn legs_chain_without_a_jump_in_position_or_heading() {

@@ -12,7 +12,7 @@
 
 use std::path::Path;
 
-use compassd_model::truth::{Environment, TruthSample};
+use compassd_truth::{Environment, TruthSample};
 
 use crate::scenario::VehicleSpec;
 use serde::{Serialize, Serializer};

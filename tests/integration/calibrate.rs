@@ -171,7 +171,7 @@ fn a_relative_calibration_is_not_written() {
 /// Writes a hand-held recording (offset-free `t,ax,ay,az,mx,my,mz` format) of a random module where the field
 /// differs from pose to pose by `spread_ut` (0 for a clean recording), and returns its path.
 fn recording(dir: &std::path::Path, seed: u64, spread_ut: f64) -> std::path::PathBuf {
-    use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+    use compassd_truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
     let module = TruthModule::random(seed);
     let mut stations = MotionScript::HandHeld { poses: 30 }.stations(
         &mut <rand_chacha::ChaCha8Rng as rand_chacha::rand_core::SeedableRng>::seed_from_u64(

@@ -188,7 +188,7 @@ async fn the_service_serves_the_estimators_heading_while_driving() {
     let file = crate::temperature::calibrate_hand_held(
         &scenario,
         q,
-        compassd_model::truth::MotionSettings::default(),
+        compassd_truth::MotionSettings::default(),
         "test: hand-held poses of the installed module",
     );
     let utc_start_s = std::time::SystemTime::now()

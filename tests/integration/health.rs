@@ -377,7 +377,7 @@ fn a_vehicle_re_estimates_only_the_installation_after_a_hard_iron_change() {
             poses: Vec::new(),
         };
         let mut car = scenario(seed, vec![magnet]);
-        car.motion = compassd_model::truth::MotionScript::CarCircles { stops: 40 };
+        car.motion = compassd_truth::MotionScript::CarCircles { stops: 40 };
         let sim = start_scenario(dir.path(), car, seed, 10.0).await;
         let lines = serve_until(&sim, auto_config(dir.path(), q), 330.0).await;
         let first_id = lines[0].calibration_id.clone();
@@ -435,7 +435,7 @@ fn suggest_warns_once_with_the_measured_deviation_and_writes_nothing() {
             poses: Vec::new(),
         };
         let mut car = scenario(seed, vec![magnet]);
-        car.motion = compassd_model::truth::MotionScript::CarCircles { stops: 40 };
+        car.motion = compassd_truth::MotionScript::CarCircles { stops: 40 };
         let sim = start_scenario(dir.path(), car, seed, 10.0).await;
         let mut config = auto_config(dir.path(), q);
         config.health.mode = HealthMode::Suggest;

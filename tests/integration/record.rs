@@ -206,7 +206,7 @@ fn record_writes_the_gnss_beside_the_raw_csv_and_apply_replays_them() {
     let file = crate::temperature::calibrate_hand_held(
         &scenario,
         q,
-        compassd_model::truth::MotionSettings::default(),
+        compassd_truth::MotionSettings::default(),
         "test: hand-held poses of the installed module",
     );
     let cal = dir.path().join("cal.toml");

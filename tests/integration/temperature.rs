@@ -12,8 +12,8 @@ use compassd_core::CalibrationFile;
 use compassd_host::writeback::write_image_v2;
 use compassd_model::pipeline::calibrate_poses;
 use compassd_model::pose::{DetectorSettings, PoseDetector};
-use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TemperatureScript};
 use compassd_sim::{ModuleSpec, Scenario};
+use compassd_truth::{MotionScript, MotionSettings, SampleStream, TemperatureScript};
 
 use crate::common::{start_scenario, Sim};
 
@@ -71,7 +71,7 @@ pub(crate) fn calibrate_hand_held(
         motion,
         5,
     ) {
-        detector.push(compassd_model::evaluate::to_sample(&s));
+        detector.push(compassd_truth::evaluate::to_sample(&s));
     }
     let outcome = calibrate_poses(&settings, detector.poses()).unwrap();
     assert!(outcome.passes(), "{:?}", outcome.failed_gates);
@@ -397,10 +397,10 @@ fn the_service_re_estimates_the_temperature_model_over_days() {
         let _ = sim.handle.join().await;
         let base = end.corrector();
         for t in [-10.0, 50.0] {
-            let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
+            let truth = compassd_truth::evaluate::oracle_corrector_at(&module, t).unwrap();
             let before = start.corrector_at(&base, t).unwrap();
             let after = model.corrector_at(&base, t).unwrap();
-            let e = compassd_model::evaluate::turntable_rms_at_deg(
+            let e = compassd_truth::evaluate::turntable_rms_at_deg(
                 &module,
                 &[&truth, &before, &after],
                 5,

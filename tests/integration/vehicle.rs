@@ -6,10 +6,10 @@
 use std::path::Path;
 
 use compassd::live_vehicle::{calibrate_vehicle_live, VehicleError, VehicleOptions};
-use compassd_model::evaluate::{level_heading_errors_deg, rms};
 use compassd_model::install::LocalFieldRef;
 use compassd_protocol::{ParamBank, ParamId};
 use compassd_sim::Scenario;
+use compassd_truth::evaluate::{level_heading_errors_deg, rms};
 use tokio_util::sync::CancellationToken;
 
 use crate::common::{connect, live_options, start_scenario};
@@ -59,7 +59,7 @@ fn vehicle_options(dir: &Path, module: compassd_core::CalibrationFile) -> Vehicl
 
 /// Level heading error, degrees, of the installed module read through a corrector, at one heading.
 fn level_errors_at(
-    installed: &compassd_model::truth::TruthModule,
+    installed: &compassd_truth::TruthModule,
     c: &compassd_model::calibrate::Corrector,
     heading_deg: f64,
 ) -> f64 {
@@ -73,7 +73,7 @@ fn level_errors_at(
 
 /// Level heading error, degrees, of the installed module read through a corrector, at 24 headings.
 fn level_errors(
-    installed: &compassd_model::truth::TruthModule,
+    installed: &compassd_truth::TruthModule,
     c: &compassd_model::calibrate::Corrector,
 ) -> Vec<f64> {
     let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
@@ -169,10 +169,10 @@ fn known_heading_gives_the_cars_hard_iron_from_the_command_line() {
     std::fs::write(p("module.toml"), module.to_toml().unwrap()).unwrap();
     let mut parked = scenario("vehicle.toml");
     let car = parked.vehicle.unwrap();
-    parked.motion = compassd_model::truth::MotionScript::Stations {
+    parked.motion = compassd_truth::MotionScript::Stations {
         stations: [(1.5, -1.0), (-2.0, 0.5), (0.5, 2.0)]
             .iter()
-            .map(|&(pitch, roll)| compassd_model::truth::Station::new(75.0, pitch, roll, 4.0))
+            .map(|&(pitch, roll)| compassd_truth::Station::new(75.0, pitch, roll, 4.0))
             .collect(),
     };
     let car_dir = dir.path().join("parked");

@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use compassd_model::evaluate::{score_moving, ErrorStats, HeadingOutput, HeadingTruth};
+use compassd_model::score::{score_moving, ErrorStats, HeadingOutput, HeadingTruth};
 
 use compassd_core::offline::score;
 

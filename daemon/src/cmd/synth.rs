@@ -4,9 +4,9 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use compassd_model::truth::drive::{Drive, DriveParams, GnssSettings, Trajectory};
-use compassd_model::truth::seaway::{Seaway, SeawayParams};
-use compassd_model::truth::{MotionScript, MotionSettings, TruthModule};
+use compassd_truth::drive::{Drive, DriveParams, GnssSettings, Trajectory};
+use compassd_truth::seaway::{Seaway, SeawayParams};
+use compassd_truth::{MotionScript, MotionSettings, TruthModule};
 
 use super::create;
 
@@ -88,9 +88,12 @@ pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
     let (script, settings, truth_path) = match &a.what {
         SynthOutput::Turntable => {
             let mut out = create(&a.output)?;
-            let n = compassd_report::write_turntable_recording(&module, a.seed, &mut out)
-                .and_then(|n| out.flush().map(|()| n))
-                .with_context(|| format!("{}: cannot write", a.output.display()))?;
+            let n = compassd_report::write_turntable_recording(
+                crate::synth::turntable_rows(&module, a.seed),
+                &mut out,
+            )
+            .and_then(|n| out.flush().map(|()| n))
+            .with_context(|| format!("{}: cannot write", a.output.display()))?;
             eprintln!("{n} turntable samples written to {}", a.output.display());
             return Ok(());
         }
@@ -114,7 +117,7 @@ pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
     };
     let mut raw = create(&a.output)?;
     let mut truth = truth_path.as_ref().map(create).transpose()?;
-    let n = compassd_core::synth::write_recording(
+    let n = crate::synth::write_recording(
         &module,
         script,
         settings,
@@ -137,7 +140,7 @@ pub(crate) fn synthesize(a: &SynthOptions) -> anyhow::Result<()> {
 
 /// The module bolted into a vehicle whose iron is drawn from `seed` (said on stderr).
 fn install(seed: u64, module: &TruthModule) -> TruthModule {
-    let (installed, a, h) = compassd_model::evaluate::vehicle_installation(seed, module);
+    let (installed, a, h) = compassd_truth::evaluate::vehicle_installation(seed, module);
     eprintln!(
         "vehicle: hard iron {:.2}, {:.2}, {:.2} µT; soft iron diagonal {:.4}, {:.4}, {:.4}",
         h.x,
@@ -165,13 +168,13 @@ fn synthesize_travel(
     let mut raw = create(&a.output)?;
     let mut truth = truth_path.map(create).transpose()?;
     let mut gnss_out = gnss.map(|(p, s)| create(p).map(|f| (f, *s))).transpose()?;
-    let (n, fixes) = compassd_core::synth::write_travel_recording(
+    let (n, fixes) = crate::synth::write_travel_recording(
         &module,
         trajectory,
         settings,
         a.seed,
         &mut raw,
-        compassd_core::synth::TravelOutputs {
+        crate::synth::TravelOutputs {
             truth: truth.as_mut().map(|t| t as &mut dyn Write),
             gnss: gnss_out.as_mut().map(|(f, s)| (f as &mut dyn Write, *s)),
         },

@@ -13,21 +13,18 @@
 
 use std::f64::consts::TAU;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
+use super::vehicle::{Channel, Pulse};
+pub use super::vehicle::{VehicleState, MOVING_ACCEL_MPS2, MOVING_SPEED_MPS};
 use super::{sense, MotionSettings, TruthModule, TruthSample};
-use crate::frame::{body_from_ned, euler_deg, field_ned};
-use crate::gnss::{GnssFix, TRACK_MIN_SPEED_MPS};
-use crate::heading::wrap_360;
-
-/// A vehicle counts as moving above this speed, m/s.
-pub const MOVING_SPEED_MPS: f64 = 0.1;
-/// … or above this acceleration, m/s².
-pub const MOVING_ACCEL_MPS2: f64 = 0.2;
+use compassd_model::frame::{body_from_ned, euler_deg, field_ned};
+use compassd_model::gnss::{GnssFix, TRACK_MIN_SPEED_MPS};
+use compassd_model::heading::wrap_360;
 
 /// Step of the precomputed trajectory grid (distance, position, suspension), s. Speed, heading and the
 /// accelerations are closed-form at any time; only their integrals are on the grid, interpolated linearly.
@@ -155,92 +152,6 @@ impl DriveParams {
             return Some("the vibration must be ≤ 5 m/s² RMS");
         }
         None
-    }
-}
-
-/// A raised-cosine (Hann) pulse: `peak·(1 − cos 2πτ)/2` for `τ = (t − start)/duration` in [0, 1]: smooth
-/// (zero value and slope at both ends), so accelerations and yaw rates have no jumps.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Pulse {
-    pub(crate) start_s: f64,
-    pub(crate) duration_s: f64,
-    pub(crate) peak: f64,
-}
-
-impl Pulse {
-    fn tau(&self, t: f64) -> f64 {
-        ((t - self.start_s) / self.duration_s).clamp(0.0, 1.0)
-    }
-
-    fn value(&self, t: f64) -> f64 {
-        self.peak * 0.5 * (1.0 - (TAU * self.tau(t)).cos())
-    }
-
-    /// The pulse's integral from its start to `t`.
-    fn integral(&self, t: f64) -> f64 {
-        let tau = self.tau(t);
-        self.peak * 0.5 * self.duration_s * (tau - (TAU * tau).sin() / TAU)
-    }
-
-    fn area(&self) -> f64 {
-        self.peak * 0.5 * self.duration_s
-    }
-}
-
-/// A quantity made of non-overlapping pulses in time order, and its integral from `initial` on.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub(crate) struct Channel {
-    pulses: Vec<Pulse>,
-    /// Integral of all pulses before pulse `k`.
-    before: Vec<f64>,
-    pub(crate) initial: f64,
-}
-
-impl Channel {
-    /// No pulses yet; the integral starts at `initial`.
-    pub(crate) fn starting_at(initial: f64) -> Self {
-        Self {
-            initial,
-            ..Self::default()
-        }
-    }
-
-    pub(crate) fn push(&mut self, p: Pulse) {
-        let before = self.before.last().copied().unwrap_or(0.0)
-            + self.pulses.last().map_or(0.0, Pulse::area);
-        self.pulses.push(p);
-        self.before.push(before);
-    }
-
-    /// The pulse in force at `t` (the last one started), if any.
-    fn at(&self, t: f64) -> Option<usize> {
-        self.pulses
-            .partition_point(|p| p.start_s <= t)
-            .checked_sub(1)
-    }
-
-    pub(crate) fn value(&self, t: f64) -> f64 {
-        self.at(t).map_or(0.0, |k| self.pulses[k].value(t))
-    }
-
-    /// Derivative of the value.
-    fn rate(&self, t: f64) -> f64 {
-        self.at(t).map_or(0.0, |k| {
-            let p = &self.pulses[k];
-            let tau = (t - p.start_s) / p.duration_s;
-            if (0.0..=1.0).contains(&tau) {
-                p.peak * 0.5 * TAU / p.duration_s * (TAU * tau).sin()
-            } else {
-                0.0
-            }
-        })
-    }
-
-    pub(crate) fn integral(&self, t: f64) -> f64 {
-        self.initial
-            + self
-                .at(t)
-                .map_or(0.0, |k| self.before[k] + self.pulses[k].integral(t))
     }
 }
 
@@ -525,27 +436,6 @@ fn direction(psi: f64, theta: f64) -> Vector3<f64> {
     Vector3::new(ct * cp, ct * sp, -st)
 }
 
-/// The state of a travelling vehicle at one time.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct VehicleState {
-    /// Time, s.
-    pub t_s: f64,
-    /// Position of the vehicle's reference point (where the GNSS antenna is), NED metres from the start.
-    pub position_ned_m: Vector3<f64>,
-    /// Velocity of the reference point, NED m/s (what the GNSS measures).
-    pub velocity_ned_mps: Vector3<f64>,
-    /// Acceleration of the reference point, NED m/s² (the derivative of `velocity_ned_mps`).
-    pub accel_ned_mps2: Vector3<f64>,
-    /// Acceleration at the module, NED m/s²: the reference point's plus the lever arm's (a boat's mast).
-    pub module_accel_ned_mps2: Vector3<f64>,
-    /// Body-from-NED rotation.
-    pub body_from_ned: Matrix3<f64>,
-    /// Speed above [`MOVING_SPEED_MPS`] or acceleration above [`MOVING_ACCEL_MPS2`].
-    pub moving: bool,
-    /// Vibration on the accelerometer now, m/s² RMS per axis.
-    pub vibration_mps2: f64,
-}
-
 /// A vehicle's motion: a road drive or a boat in a seaway.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Trajectory {
@@ -763,7 +653,7 @@ pub fn gnss_fixes(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geo::STANDARD_GRAVITY_MPS2;
+    use compassd_model::geo::STANDARD_GRAVITY_MPS2;
 
     fn drive(seed: u64) -> Drive {
         Drive::new(DriveParams::default(), seed, 0.0)
@@ -838,7 +728,7 @@ mod tests {
             // Stops at different headings.
             let spread = headings
                 .iter()
-                .map(|h| crate::heading::heading_difference_deg(*h, headings[0]).abs())
+                .map(|h| compassd_model::heading::heading_difference_deg(*h, headings[0]).abs())
                 .fold(0.0, f64::max);
             assert!(spread > 20.0, "{headings:?}");
         }
@@ -884,7 +774,7 @@ mod tests {
         );
         let s = stream.sample_at(1.0);
         assert!(!s.state.moving && s.sample.still);
-        let f = s.sample.raw.accel / crate::truth::NOMINAL_ACCEL_COUNTS_PER_MPS2;
+        let f = s.sample.raw.accel / super::super::NOMINAL_ACCEL_COUNTS_PER_MPS2;
         assert!(
             (f - Vector3::new(0.0, 0.0, -STANDARD_GRAVITY_MPS2)).norm() < 1e-3,
             "{f}"
@@ -928,7 +818,9 @@ mod tests {
             match f.track_deg {
                 Some(track) => {
                     let want = wrap_360(v.y.atan2(v.x).to_degrees() + 2.0);
-                    assert!(crate::heading::heading_difference_deg(track, want).abs() < 1e-9);
+                    assert!(
+                        compassd_model::heading::heading_difference_deg(track, want).abs() < 1e-9
+                    );
                 }
                 None => assert!(f.speed_mps < TRACK_MIN_SPEED_MPS),
             }

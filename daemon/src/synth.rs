@@ -3,10 +3,10 @@
 
 use std::io::Write;
 
-use compassd_model::truth::drive::{gnss_fixes, GnssSettings, Trajectory, VehicleStream};
-use compassd_model::truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
+use compassd_truth::drive::{gnss_fixes, GnssSettings, Trajectory, VehicleStream};
+use compassd_truth::{MotionScript, MotionSettings, SampleStream, TruthModule};
 
-use crate::csvio::{
+use compassd_core::csvio::{
     io_error, set_reset_temperature_header, writer_with_header, Fixed, SetResetRecord,
     SynthTruthRecord, SYNTH_TRUTH_HEADER,
 };
@@ -15,7 +15,7 @@ use crate::csvio::{
 ///
 /// The truth CSV has `t,heading_deg,roll_deg,pitch_deg,still,disturbed`: true magnetic heading and attitude in
 /// degrees, `still` = 1 inside a static interval.
-pub fn write_recording(
+pub(crate) fn write_recording(
     module: &TruthModule,
     script: &MotionScript,
     settings: MotionSettings,
@@ -63,7 +63,7 @@ pub fn write_recording(
 /// Header of the truth file of a travelling vehicle (`synth --script drive|seaway --truth`): the columns of
 /// [`SYNTH_TRUTH_HEADER`] (`still` = not moving), then `moving` (speed > 0.1 m/s or acceleration > 0.2 m/s²)
 /// and the vehicle's NED velocity, m/s.
-pub const TRAVEL_TRUTH_HEADER: [&str; 10] = [
+pub(crate) const TRAVEL_TRUTH_HEADER: [&str; 10] = [
     "t",
     "heading_deg",
     "roll_deg",
@@ -92,16 +92,16 @@ struct TravelTruthRecord {
 }
 
 /// What a travelling recording writes besides the raw CSV.
-pub struct TravelOutputs<'a> {
+pub(crate) struct TravelOutputs<'a> {
     /// The truth per sample ([`TRAVEL_TRUTH_HEADER`]).
-    pub truth: Option<&'a mut dyn Write>,
+    pub(crate) truth: Option<&'a mut dyn Write>,
     /// The GNSS recording (`compassd::gnss_csv`) and how the receiver reports.
-    pub gnss: Option<(&'a mut dyn Write, GnssSettings)>,
+    pub(crate) gnss: Option<(&'a mut dyn Write, GnssSettings)>,
 }
 
 /// Writes the raw recording of `module` riding `trajectory` (same format as [`write_recording`]), the truth
 /// and the GNSS fixes (track true: the module's declination added); returns (samples, fixes).
-pub fn write_travel_recording(
+pub(crate) fn write_travel_recording(
     module: &TruthModule,
     trajectory: Trajectory,
     settings: MotionSettings,
@@ -112,9 +112,9 @@ pub fn write_travel_recording(
     let mut fixes_written = 0;
     if let Some((mut out, gnss)) = outputs.gnss {
         let fixes = gnss_fixes(&trajectory, &gnss, module.environment.declination_deg, seed);
-        crate::gnss_csv::write_gnss_header(&mut out)?;
+        compassd_core::gnss_csv::write_gnss_header(&mut out)?;
         for f in &fixes {
-            crate::gnss_csv::write_gnss_fix(&mut out, f)?;
+            compassd_core::gnss_csv::write_gnss_fix(&mut out, f)?;
         }
         out.flush()?;
         fixes_written = fixes.len() as u64;
@@ -161,11 +161,31 @@ pub fn write_travel_recording(
     Ok((n, fixes_written))
 }
 
+/// The paper's turntable ([`MotionScript::paper_turntable`]) as turntable rows for
+/// [`compassd_report::write_turntable_recording`]: `seed` draws the noise and the motion.
+pub(crate) fn turntable_rows(
+    module: &TruthModule,
+    seed: u64,
+) -> impl Iterator<Item = compassd_report::TurntableRow> {
+    SampleStream::new(
+        module.clone(),
+        &MotionScript::paper_turntable(),
+        MotionSettings::default(),
+        seed,
+    )
+    .map(|s| compassd_report::TurntableRow {
+        t_s: s.raw.t_s,
+        accel: s.raw.accel,
+        mag: s.raw.mag,
+        reference_deg: s.still.then_some([s.heading_deg, s.roll_deg, s.pitch_deg]),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-    use compassd_model::truth::drive::{Drive, DriveParams};
+    use compassd_truth::drive::{Drive, DriveParams};
 
     #[test]
     fn a_drive_writes_raw_truth_and_gnss_on_one_clock() {
@@ -201,7 +221,7 @@ mod tests {
         // Moving and still both occur, and `still` is the complement of `moving`.
         assert!(rows.iter().any(|r| r[6] == "1") && rows.iter().any(|r| r[6] == "0"));
         assert!(rows.iter().all(|r| (r[4] == "1") != (r[6] == "1")));
-        let read = crate::gnss_csv::read_gnss(&gnss[..]).unwrap();
+        let read = compassd_core::gnss_csv::read_gnss(&gnss[..]).unwrap();
         assert_eq!(read.len() as u64, fixes);
         assert!((read[read.len() - 1].t_s - duration_s).abs() <= 0.2);
         assert!(read

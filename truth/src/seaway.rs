@@ -14,8 +14,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::drive::{Channel, Pulse, VehicleState, MOVING_ACCEL_MPS2, MOVING_SPEED_MPS};
-use crate::frame::body_from_ned;
+use super::vehicle::{Channel, Pulse, VehicleState, MOVING_ACCEL_MPS2, MOVING_SPEED_MPS};
+use compassd_model::frame::body_from_ned;
 
 /// Step of the course grid (position of the cruise), s.
 const GRID_S: f64 = 0.05;
@@ -350,7 +350,7 @@ impl Seaway {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::frame::euler_deg;
+    use compassd_model::frame::euler_deg;
 
     #[test]
     fn rolls_and_pitches_at_wave_periods_within_the_limits() {

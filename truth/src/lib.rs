@@ -5,7 +5,9 @@
 //!
 //! The simulator drives the same code, so what the tests score is what the simulator streams.
 //!
-//! Behind the `truth` feature: it brings the random-number crates, which the calibration maths does not need.
+//! Its own crate (`compassd-truth`): the simulator, the tests, the benchmarks and `compassd synth` use it; no
+//! library that serves a user depends on it (it brings the random-number crates, which the maths does not
+//! need). compassd-model's own unit tests compile this source as a module of theirs (see model's `lib.rs`).
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -13,19 +15,17 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-// The frame helpers were born here; re-exported so callers of `truth::body_from_ned` keep working.
-pub use crate::frame::{body_from_ned, euler_deg, field_ned};
-use crate::geo::STANDARD_GRAVITY_MPS2;
-use crate::setreset::SetResetPair;
-use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
+// The frame helpers and the nominal scales were born here; re-exported so callers keep one path.
+pub use compassd_model::frame::{body_from_ned, euler_deg, field_ned};
+use compassd_model::geo::STANDARD_GRAVITY_MPS2;
+use compassd_model::setreset::SetResetPair;
+use compassd_model::triad::{nearest_rotation, ScalarParams, TriadParams};
+pub use compassd_model::triad::{NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT};
 
 pub mod drive;
+pub mod evaluate;
 pub mod seaway;
-
-/// Nominal accelerometer scale of the simulated module: 16384 counts per g.
-pub const NOMINAL_ACCEL_COUNTS_PER_MPS2: f64 = 16384.0 / STANDARD_GRAVITY_MPS2;
-/// Nominal magnetometer scale of the simulated module, counts per µT.
-pub const NOMINAL_MAG_COUNTS_PER_UT: f64 = 15.0;
+mod vehicle;
 
 /// The temperature at which a [`TruthModule`]'s scales and biases are given, °C.
 pub const TRUTH_REFERENCE_TEMPERATURE_C: f64 = 25.0;
