@@ -13,7 +13,7 @@
 //! | 77 | NOPERM | permission denied (the port, a file) |
 //! | 78 | CONFIG | the configuration file is invalid, or asks for a rate the module does not produce |
 //! | 79 | PREVIOUS_IN_FORCE | a write-back failed; the module's previous calibration is in force (verified) |
-//! | 80 | UNKNOWN_IN_FORCE | a write-back failed; what the module holds is unknown (it stopped answering) |
+//! | 80 | UNKNOWN_IN_FORCE | a write-back failed; what the module holds is unknown (it stopped answering, the link lost its replies, or its answers disagree) |
 //!
 //! 79 and 80 are outside the sysexits range (64–78) on purpose: they are this program's own verdicts, not
 //! a reuse of a sysexits meaning. Which error gets which code is [`crate::exit_code::code_for`]'s.

@@ -222,6 +222,7 @@ mod tests {
                 what: "x".into(),
                 timeout_ms: 500,
                 attempts: 10,
+                heard: compassd_protocol::LinkFaults::default(),
             },
             LinkError::Closed(compassd_host::link::CloseCause::EndOfStream),
             LinkError::ForeignVersion {

@@ -4,16 +4,22 @@
 //! passing; each reply as a 1.1 module sends it (matched by kind) or as a 1.2
 //! one (naming its request, protocol 3.1), the fuzzer's choice.
 //!
+//! The session's first sequence number comes from the input's first two
+//! bytes (a host draws it at random, protocol 3), and the "module" can name
+//! a sequence number from before it (a reply of an earlier session).
+//!
 //! Beyond "no panic": a write-back ends exactly once, even if the module
-//! goes silent; and whatever the answers, the client never reports the new
-//! image under another CRC, nor "previous" for the image it wrote.
+//! goes silent; whatever the answers, the client never reports the new
+//! image under another CRC, nor "previous" for the image it wrote; and a
+//! reply naming a sequence number the session never sent is counted as
+//! another session's, never as this one's.
 #![no_main]
 
 use std::time::{Duration, Instant};
 
 use compassd_protocol::{
-    encode_as, Ack, Client, CommitDone, Decoder, ErrorCode, Event, Header, Message, Nak, ParamId,
-    ParamImage, ParamValue, Version, WriteOutcome,
+    encode_as, Ack, Client, ClientConfig, CommitDone, Decoder, ErrorCode, Event, Header, Message,
+    Nak, ParamId, ParamImage, ParamValue, Version, WriteOutcome,
 };
 use libfuzzer_sys::fuzz_target;
 
@@ -52,13 +58,17 @@ fn answer(command: &Message, seq: u16, op: u8, arg: u8, image: &ParamImage) -> O
 }
 
 fuzz_target!(|input: &[u8]| {
+    let (first_seq, input) = match input {
+        [a, b, rest @ ..] => (u16::from_le_bytes([*a, *b]), rest),
+        _ => (1, input),
+    };
     let t0 = Instant::now();
     let mut now = t0;
     let mut image = ParamImage::factory(1670.7, 100.0);
     let _ = image.set(ParamId::MAG_BIAS_X, 12.5);
     image.set_calibration_id(0xC0FF_EE01);
     let new_crc = image.crc32c();
-    let mut client = Client::default();
+    let mut client = Client::new(ClientConfig::default(), first_seq);
     let id = client.write_back(image, now);
     // What the module "received": the client's commands, decoded.
     let mut module_rx = Decoder::new();
@@ -70,7 +80,7 @@ fuzz_target!(|input: &[u8]| {
     let mut outcomes = 0;
     let check = |client: &mut Client, outcomes: &mut u32| {
         while let Some(event) = client.poll_event() {
-            if let Event::WriteBack { id: got, outcome } = event {
+            if let Event::WriteBack { id: got, outcome, .. } = event {
                 assert_eq!(got, id);
                 *outcomes += 1;
                 match outcome {
@@ -112,16 +122,29 @@ fuzz_target!(|input: &[u8]| {
                 if let Some((command, seq)) = &last {
                     if let Some(reply) = answer(command, *seq, op, arg, &image) {
                         let mut bytes = Vec::new();
-                        // Bit 3: a 1.2 module names the request (bit 6 of arg: a wrong one).
+                        // Bit 3: a 1.2 module names the request (bit 6 of arg: a wrong one;
+                        // with bit 5 too, one from before this session's first).
                         let encoded = if op & 0x08 != 0 {
-                            let named = if arg & 0x40 != 0 { seq.wrapping_add(1) } else { *seq };
+                            let named = if arg & 0x60 == 0x60 {
+                                first_seq.wrapping_sub(1 + u16::from(arg & 0x1F))
+                            } else if arg & 0x40 != 0 {
+                                seq.wrapping_add(1)
+                            } else {
+                                *seq
+                            };
                             encode_as(Version::new(1, 2), Header::REPLY, named, &reply, &mut bytes)
                         } else {
                             module_seq = module_seq.wrapping_add(1);
                             encode_as(Version::new(1, 1), 0, module_seq, &reply, &mut bytes)
                         };
                         if encoded.is_ok() {
+                            let before = client.link_faults().other_session;
                             client.handle_bytes(&bytes, now);
+                            // A name from before the session (and not reached by wrapping
+                            // around: fewer than 65 000 frames sent) is another session's.
+                            if op & 0x08 != 0 && arg & 0x60 == 0x60 {
+                                assert_eq!(client.link_faults().other_session, before + 1);
+                            }
                             history.push(bytes.clone());
                             last_reply = bytes;
                         }

@@ -16,8 +16,9 @@ use std::time::Duration;
 
 use compassd_protocol::{
     Client, ClientConfig, CommitDone, DeviceInfo, ErrorCode, Event, Heading, Incompatibility,
-    Message, ParamBank, ParamCommit, ParamGet, ParamId, ParamImage, ParamSet, RequestError,
-    RequestId, Sample, Status, StreamCommand, StreamControl, StreamSet, Version, WriteOutcome,
+    LinkFaults, Message, ParamBank, ParamCommit, ParamGet, ParamId, ParamImage, ParamSet,
+    RequestError, RequestId, Sample, Status, StreamCommand, StreamControl, StreamSet, Version,
+    WriteOutcome,
 };
 use thiserror::Error;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
@@ -105,8 +106,8 @@ impl std::fmt::Display for IoFailure {
 /// Why a command failed.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum LinkError {
-    /// No reply in time, after the retries.
-    #[error("the module did not answer {what} ({attempts} attempts of {timeout_ms} ms each): check the cable, the port and that nothing else has it open")]
+    /// No reply in time, after the retries; `heard` is what arrived meanwhile, which names the cause.
+    #[error("{}", no_reply_text(what, &format!("{attempts} attempts of {timeout_ms} ms each"), heard))]
     Timeout {
         /// The command.
         what: String,
@@ -114,6 +115,8 @@ pub enum LinkError {
         timeout_ms: u64,
         /// Attempts made.
         attempts: u32,
+        /// What the link delivered while the host waited.
+        heard: LinkFaults,
     },
     /// The module refused the command.
     #[error("the module refused {what}: {}", nak_text(*.code))]
@@ -169,6 +172,57 @@ pub enum LinkError {
         /// The reply.
         reply: String,
     },
+}
+
+/// A request that got no accepted reply, with the cause the host saw (`heard`) and what to do about it: nothing
+/// arrived; only damaged frames; frames but no reply; replies naming other requests (late, duplicated) or
+/// another session (replayed by a buffering link).
+pub fn no_reply_text(what: &str, tries: &str, heard: &LinkFaults) -> String {
+    let LinkFaults {
+        frames,
+        rejected,
+        other_request,
+        other_session,
+        unmatched,
+        ..
+    } = *heard;
+    if other_session > 0 {
+        return format!(
+            "no reply to {what} was accepted ({tries}): {other_session} replies named requests of an earlier \
+             session, so a link that buffers and replays frames (a radio, a USB-serial bridge, a relay) sits \
+             between the module and this host; connect the module directly or power-cycle the adapter"
+        );
+    }
+    if other_request > 0 {
+        return format!(
+            "no reply to {what} was accepted ({tries}): the module answered, but its {other_request} replies named \
+             other requests (late or duplicated: the link delays frames); connect the module directly, or raise \
+             device.request_timeout_ms"
+        );
+    }
+    if unmatched > 0 {
+        return format!(
+            "no reply to {what} was accepted ({tries}): {unmatched} replies arrived that answered no request in \
+             flight (late copies: the link delays or repeats frames); connect the module directly"
+        );
+    }
+    if rejected > 0 {
+        return format!(
+            "the module did not answer {what} ({tries}): {rejected} damaged frames arrived ({frames} good ones, \
+             none a reply), so the line corrupts or loses bytes; check the cable (length, connectors, shielding) \
+             and the baud rate"
+        );
+    }
+    if frames > 0 {
+        return format!(
+            "the module did not answer {what} ({tries}) although it is sending ({frames} frames arrived): the link \
+             loses the replies or the module ignores the request; check the cable, then the module's firmware"
+        );
+    }
+    format!(
+        "the module did not answer {what} ({tries}): nothing arrived from it; check the cable, the port and that \
+         nothing else has it open"
+    )
 }
 
 /// Refusing, not picking the nearest rate silently: a recording's or a calibration's timing follows the
@@ -295,7 +349,7 @@ impl EventReceiver {
 /// What a caller asks the driver task for; the answer comes back on the oneshot.
 enum Command {
     Send(Message, oneshot::Sender<Result<Message, RequestError>>),
-    WriteBack(WriteImage, oneshot::Sender<WriteOutcome>),
+    WriteBack(WriteImage, oneshot::Sender<(WriteOutcome, LinkFaults)>),
     ReadCommitted(bool, oneshot::Sender<Result<Committed, RequestError>>),
 }
 
@@ -308,7 +362,7 @@ enum WriteImage {
 /// A waiting caller, by the [`RequestId`] the client gave its request.
 enum Waiter {
     Reply(oneshot::Sender<Result<Message, RequestError>>),
-    WriteBack(oneshot::Sender<WriteOutcome>),
+    WriteBack(oneshot::Sender<(WriteOutcome, LinkFaults)>),
     Committed(oneshot::Sender<Result<Committed, RequestError>>),
 }
 
@@ -336,6 +390,8 @@ pub struct DeviceLink {
     timeout: Duration,
     attempts: u32,
     handshake_attempts: u32,
+    /// What the link delivered during the last write-back.
+    last_write_link: Option<LinkFaults>,
     driver: Option<tokio::task::JoinHandle<()>>,
 }
 
@@ -359,9 +415,9 @@ impl Drop for DeviceLink {
 pub const EVENT_CAPACITY: usize = 1024;
 
 impl DeviceLink {
-    /// Starts the driver task on `io`, with `timeout` per reply and 3 attempts per command (10 for the
-    /// handshake, the STATUS request and per step of a write-back); returns the link and the stream of
-    /// events.
+    /// Starts the driver task on `io`, with `timeout` per reply and 10 attempts per command (the handshake, the
+    /// STATUS request, a stream start, each step of a write-back), and a first sequence number from the OS RNG;
+    /// returns the link and the stream of events.
     pub fn new(io: BoxedTransport, timeout: Duration) -> (Self, EventReceiver) {
         let config = ClientConfig {
             reply_timeout: timeout,
@@ -378,7 +434,7 @@ impl DeviceLink {
         let closed = Arc::new(Mutex::new(None));
         let driver = tokio::spawn(drive(
             io,
-            Client::new(config),
+            Client::new(config, first_seq()),
             rx,
             EventSender(queue),
             closed.clone(),
@@ -391,6 +447,7 @@ impl DeviceLink {
                 timeout,
                 attempts: config.attempts,
                 handshake_attempts: config.write_back_attempts,
+                last_write_link: None,
                 driver: Some(driver),
             },
             events,
@@ -429,10 +486,11 @@ impl DeviceLink {
         let what = what.to_owned();
         match e {
             RequestError::Nak { code } => LinkError::Nak { what, code },
-            RequestError::NoReply { attempts } => LinkError::Timeout {
+            RequestError::NoReply { attempts, heard } => LinkError::Timeout {
                 what,
                 timeout_ms: self.timeout.as_millis() as u64,
                 attempts,
+                heard,
             },
             RequestError::ForeignVersion { version } => LinkError::ForeignVersion { what, version },
         }
@@ -573,7 +631,19 @@ impl DeviceLink {
         } else {
             WriteImage::V1(image)
         };
-        self.ask(|tx| Command::WriteBack(image, tx)).await
+        self.write(image).await
+    }
+
+    async fn write(&mut self, image: WriteImage) -> Result<WriteOutcome, LinkError> {
+        let (outcome, link) = self.ask(|tx| Command::WriteBack(image, tx)).await?;
+        self.last_write_link = Some(link);
+        Ok(outcome)
+    }
+
+    /// What the link delivered during the last write-back (`None` before one ended): with a 1.2 module, replies
+    /// that named no request of the session are a link fault worth reporting even when the write verified.
+    pub fn last_write_back_link(&self) -> Option<LinkFaults> {
+        self.last_write_link
     }
 
     /// The verified write-back of a schema-v2 image, temperature coefficients included. To a schema-1 module
@@ -588,7 +658,7 @@ impl DeviceLink {
         } else {
             WriteImage::V1(image.v1)
         };
-        self.ask(|tx| Command::WriteBack(image, tx)).await
+        self.write(image).await
     }
 
     /// The parameter schema the module reported in DEVICE_INFO, once read.
@@ -610,8 +680,8 @@ impl DeviceLink {
             .map_err(|e| self.request_error(what, e))
     }
 
-    /// Attempts per command (each waits the reply timeout); the handshake (DEVICE_INFO) and the STATUS
-    /// request get [`DeviceLink::handshake_attempts`].
+    /// Attempts per command (each waits the reply timeout): the same for every command, the handshake's
+    /// (`docs/protocol.md` 3).
     pub fn attempts(&self) -> u32 {
         self.attempts
     }
@@ -634,6 +704,22 @@ impl DeviceLink {
                 ..
             }) => Ok(None),
             Err(e) => Err(e),
+        }
+    }
+}
+
+/// A session's first sequence number, drawn from the OS RNG so that no reply of an earlier session (replayed by
+/// a buffering link) names a request of this one (`docs/protocol.md` 3).
+fn first_seq() -> u16 {
+    match getrandom::u32() {
+        Ok(r) => (r >> 16) as u16,
+        Err(e) => {
+            // No OS RNG (never seen on Linux): the clock's nanoseconds still differ between sessions.
+            tracing::warn!(error = %e, "no OS random numbers: the session's first sequence number comes from the clock");
+            let nanos = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.subsec_nanos() ^ (d.as_secs() as u32));
+            (nanos ^ (nanos >> 16) ^ std::process::id()) as u16
         }
     }
 }
@@ -745,9 +831,9 @@ fn dispatch(
             }
             Some(Waiter::WriteBack(_)) | None => {}
         },
-        Event::WriteBack { id, outcome } => {
+        Event::WriteBack { id, outcome, link } => {
             if let Some(Waiter::WriteBack(tx)) = waiters.remove(&id) {
-                let _ = tx.send(outcome);
+                let _ = tx.send((outcome, link));
             }
         }
         Event::Committed {
@@ -810,6 +896,13 @@ mod tests {
     fn scripted(
         reply: impl Fn(&Message, u16) -> Option<Message> + Send + 'static,
     ) -> (DeviceLink, EventReceiver) {
+        scripted_named(move |m, seq| reply(m, seq).map(|r| (r, None)))
+    }
+
+    /// [`scripted`], where a reply may be a 1.2 one naming the request of a given sequence number.
+    fn scripted_named(
+        reply: impl Fn(&Message, u16) -> Option<(Message, Option<u16>)> + Send + 'static,
+    ) -> (DeviceLink, EventReceiver) {
         let (host, mut dev) = tokio::io::duplex(4096);
         tokio::spawn(async move {
             let mut d = Decoder::new();
@@ -822,9 +915,22 @@ mod tests {
                 };
                 let frames: Vec<Frame> = d.feed(&buf[..n]).filter_map(Result::ok).collect();
                 for f in frames {
-                    if let Some(r) = reply(&f.message, f.header.seq) {
+                    if let Some((r, named)) = reply(&f.message, f.header.seq) {
                         out_seq = out_seq.wrapping_add(1);
-                        let bytes = encode(&r, out_seq).unwrap();
+                        let bytes = match named {
+                            None => encode(&r, out_seq).unwrap(),
+                            Some(seq) => Frame {
+                                header: compassd_protocol::Header {
+                                    version: Version::CURRENT,
+                                    msg_type: r.msg_type(),
+                                    flags: compassd_protocol::Header::REPLY,
+                                    seq,
+                                },
+                                message: r,
+                            }
+                            .to_bytes()
+                            .unwrap(),
+                        };
                         if dev.write_all(&bytes).await.is_err() {
                             return;
                         }
@@ -897,12 +1003,68 @@ mod tests {
             .param_get(ParamId(3), ParamBank::Staged)
             .await
             .unwrap_err();
-        assert!(matches!(e, LinkError::Timeout { attempts: 3, .. }), "{e}");
+        // Every command has the handshake's patience (issue 31): a stream start too.
+        assert!(matches!(e, LinkError::Timeout { attempts: 10, .. }), "{e}");
         assert!(e.to_string().contains("did not answer"));
-        // The handshake has the write-back's patience (issue 22).
+        assert!(e.to_string().contains("nothing arrived from it"), "{e}");
         let e = link.device_info().await.unwrap_err();
         assert!(matches!(e, LinkError::Timeout { attempts: 10, .. }), "{e}");
+        let e = link.start_stream(StreamSet::SAMPLE, 0).await.unwrap_err();
+        assert!(matches!(e, LinkError::Timeout { attempts: 10, .. }), "{e}");
+        assert_eq!(link.attempts(), 10);
         assert_eq!(link.handshake_attempts(), 10);
+    }
+
+    /// Issue 31, item 3: a module that answers, but with replies naming another request (late, or replayed from
+    /// an earlier session), is not "did not answer": the message names what was seen.
+    #[tokio::test]
+    async fn replies_naming_other_requests_are_named_as_the_cause() {
+        // Every DEVICE_INFO names a sequence number this session never sent (an earlier session's).
+        let (mut link, _ev) = scripted_named(|m, seq| match m {
+            Message::DeviceInfoRequest => Some((
+                Message::DeviceInfo(info_with_rates(None)),
+                Some(seq ^ 0x8000),
+            )),
+            _ => None,
+        });
+        let e = link.device_info().await.unwrap_err();
+        let LinkError::Timeout { heard, .. } = &e else {
+            panic!("{e:?}");
+        };
+        assert_eq!((heard.other_session, heard.other_request), (10, 0), "{e}");
+        let text = e.to_string();
+        assert!(!text.contains("did not answer"), "{text}");
+        assert!(text.contains("earlier session"), "{text}");
+        // Every DEVICE_INFO names the stream stop answered before it: a request of this session, not this one.
+        let stop = Arc::new(std::sync::atomic::AtomicU32::new(u32::MAX));
+        let seen = stop.clone();
+        let (mut link, _ev) = scripted_named(move |m, seq| match m {
+            Message::StreamControl(_) => {
+                seen.store(u32::from(seq), Ordering::SeqCst);
+                Some((
+                    Message::Ack(Ack {
+                        msg_type: m.msg_type(),
+                        seq,
+                    }),
+                    Some(seq),
+                ))
+            }
+            Message::DeviceInfoRequest => {
+                let named = seen.load(Ordering::SeqCst) as u16;
+                Some((Message::DeviceInfo(info_with_rates(None)), Some(named)))
+            }
+            _ => None,
+        });
+        link.stop_stream().await.unwrap();
+        let e = link.device_info().await.unwrap_err();
+        let LinkError::Timeout { heard, .. } = &e else {
+            panic!("{e:?}");
+        };
+        assert_eq!((heard.other_session, heard.other_request), (0, 10), "{e}");
+        let text = e.to_string();
+        assert!(text.contains("the module answered"), "{text}");
+        assert!(text.contains("named other requests"), "{text}");
+        assert_ne!(stop.load(Ordering::SeqCst), u32::MAX);
     }
 
     #[tokio::test]

@@ -12,7 +12,8 @@
 //! * [`WriteError::Unknown`]: the module stopped answering (or holds neither image): nothing is claimed.
 
 use compassd_protocol::{
-    ErrorCode, RequestError, Step, UnknownReason, WriteFailure, WriteOutcome, PARAM_COUNT,
+    ErrorCode, LinkFaults, ReadingDoubt, RequestError, Step, UnknownReason, WriteFailure,
+    WriteOutcome, PARAM_COUNT,
 };
 use thiserror::Error;
 
@@ -27,6 +28,46 @@ pub struct Verified {
     pub stored_crc: u32,
     /// Its `calibration_id`.
     pub calibration_id: u32,
+    /// What the link delivered during the write (replies naming no request of the session are a link fault to
+    /// report even though every claim above was read back; [`Verified::link_warning`]).
+    pub link: LinkFaults,
+}
+
+impl Verified {
+    /// A warning about the link, when replies arrived that named no request of this session or answered
+    /// nothing: the write verified regardless, but the link is not sound.
+    pub fn link_warning(&self) -> Option<String> {
+        link_fault_text(&self.link)
+    }
+}
+
+/// Replies that named no request in flight, as a link fault with what to do; `None` when there were none.
+fn link_fault_text(link: &LinkFaults) -> Option<String> {
+    let mut parts = Vec::new();
+    if link.other_session > 0 {
+        parts.push(format!(
+            "{} replies named requests of an earlier session (a buffering link replays old frames)",
+            link.other_session
+        ));
+    }
+    if link.other_request > 0 {
+        parts.push(format!(
+            "{} replies named other requests of this session (late or duplicated)",
+            link.other_request
+        ));
+    }
+    if link.unmatched > 0 {
+        parts.push(format!(
+            "{} replies answered no request in flight (late copies)",
+            link.unmatched
+        ));
+    }
+    (!parts.is_empty()).then(|| {
+        format!(
+            "link fault: {}; connect the module directly, without adapters or relays that buffer frames",
+            parts.join(", ")
+        )
+    })
 }
 
 /// A write that did not put the new image in force. The `Display` text says what the module holds.
@@ -68,8 +109,8 @@ impl WriteError {
 fn request_text(what: &str, e: RequestError) -> String {
     match e {
         RequestError::Nak { code } => format!("the module refused {what} ({})", code_text(code)),
-        RequestError::NoReply { attempts } => {
-            format!("the module did not answer {what} ({attempts} attempts)")
+        RequestError::NoReply { attempts, heard } => {
+            crate::link::no_reply_text(what, &format!("{attempts} attempts"), &heard)
         }
         RequestError::ForeignVersion { version } => {
             format!("the module answered {what} in protocol {version}")
@@ -97,13 +138,21 @@ fn failure_text(f: WriteFailure) -> String {
             )
         }
         WriteFailure::Discard { error } => request_text("PARAM_DISCARD", error),
-        WriteFailure::Unconfirmed => "the module's answers left the commit unconfirmed".to_owned(),
+        WriteFailure::CommitOtherCrc { stored_crc } => format!(
+            "COMMIT_DONE reported success but CRC-32C {stored_crc:08x}, not the new image's"
+        ),
+        WriteFailure::NotKept { reported_crc } => format!(
+            "COMMIT_DONE reported the new image in force (CRC-32C {reported_crc:08x}), but two readings of the \
+             committed parameters found the previous one: the module did not keep the write (its storage?); \
+             write again, and if it recurs, have the module checked"
+        ),
+        WriteFailure::Unconfirmed => "no COMMIT_DONE confirmed the new image".to_owned(),
     }
 }
 
 fn unknown_text(r: UnknownReason) -> String {
     match r {
-        UnknownReason::NoAnswer { step } => {
+        UnknownReason::NoAnswer { step, error } => {
             let step = match step {
                 Step::Baseline { id } => {
                     format!("reading the committed parameter {id} before the write")
@@ -113,7 +162,7 @@ fn unknown_text(r: UnknownReason) -> String {
                     format!("reading the committed parameter {id} after the write")
                 }
             };
-            format!("the module stopped answering ({step})")
+            request_text(&step, error)
         }
         UnknownReason::Neither {
             crc,
@@ -122,18 +171,56 @@ fn unknown_text(r: UnknownReason) -> String {
             "the module holds an image that is neither the new one nor the previous one (read twice: CRC-32C {crc:08x}, calibration id {calibration_id:08x})"
         ),
         UnknownReason::Unsettled { passes } => format!(
-            "{passes} readings of the committed parameters contradicted each other or what the module had said: the link passes old answers for new ones (a buffering radio or USB-serial bridge?); connect the module directly"
+            "{passes} readings of the committed parameters before the write were contradicted by late answers: the link passes old answers for new ones (a buffering radio or USB-serial bridge?); nothing was written; connect the module directly"
         ),
+        UnknownReason::Contradicted {
+            commit_reported,
+            readings,
+        } => {
+            let list: Vec<String> = readings
+                .iter()
+                .map(|r| {
+                    let doubt = match r.doubt {
+                        None => "",
+                        Some(ReadingDoubt::LateAnswer) => ", contradicted by a late answer",
+                        Some(ReadingDoubt::Unsettled) => ", not confirmed complete",
+                    };
+                    format!(
+                        "CRC-32C {:08x} calibration id {:08x}{doubt}",
+                        r.crc, r.calibration_id
+                    )
+                })
+                .collect();
+            let commit = commit_reported.map_or(String::new(), |c| {
+                format!("COMMIT_DONE reported the new image (CRC-32C {c:08x}), but ")
+            });
+            format!(
+                "the module answered, but its answers disagree: {commit}{} readings of the committed parameters \
+                 read {}; a link that passes old answers for new ones (a buffering radio, a USB-serial bridge, a \
+                 relay) sits in between; connect the module directly and read it",
+                readings.len(),
+                list.join("; ")
+            )
+        }
     }
 }
 
 /// The verdict of a write-back as a result.
 pub fn verdict(outcome: WriteOutcome) -> Result<Verified, WriteError> {
-    verdict_of(outcome, PARAM_COUNT)
+    verdict_of(outcome, PARAM_COUNT, LinkFaults::default())
 }
 
-/// [`verdict`] of a write-back of `parameters` slots (39 for a schema-2 image).
-fn verdict_of(outcome: WriteOutcome, parameters: usize) -> Result<Verified, WriteError> {
+/// [`verdict`] of a write-back of `parameters` slots (39 for a schema-2 image), with what the link delivered
+/// during it.
+fn verdict_of(
+    outcome: WriteOutcome,
+    parameters: usize,
+    link: LinkFaults,
+) -> Result<Verified, WriteError> {
+    let with_link = |text: String| match link_fault_text(&link) {
+        Some(fault) => format!("{text}; {fault}"),
+        None => text,
+    };
     match outcome {
         WriteOutcome::NewInForce {
             crc,
@@ -142,6 +229,7 @@ fn verdict_of(outcome: WriteOutcome, parameters: usize) -> Result<Verified, Writ
             parameters,
             stored_crc: crc,
             calibration_id,
+            link,
         }),
         WriteOutcome::PreviousInForce {
             crc,
@@ -150,10 +238,10 @@ fn verdict_of(outcome: WriteOutcome, parameters: usize) -> Result<Verified, Writ
         } => Err(WriteError::PreviousInForce {
             crc,
             calibration_id,
-            why: failure_text(why),
+            why: with_link(failure_text(why)),
         }),
         WriteOutcome::Unknown { reason } => Err(WriteError::Unknown {
-            reason: unknown_text(reason),
+            reason: with_link(unknown_text(reason)),
             port: "PORT".into(),
         }),
     }
@@ -165,7 +253,11 @@ pub async fn write_image(
     image: &compassd_protocol::ParamImage,
 ) -> Result<Verified, WriteError> {
     match link.write_back(*image).await {
-        Ok(outcome) => verdict(outcome),
+        Ok(outcome) => verdict_of(
+            outcome,
+            PARAM_COUNT,
+            link.last_write_back_link().unwrap_or_default(),
+        ),
         Err(e) => Err(WriteError::Unknown {
             reason: e.to_string(),
             port: "PORT".into(),
@@ -186,7 +278,11 @@ pub async fn write_image_v2(
         PARAM_COUNT
     };
     match link.write_back_v2(*image).await {
-        Ok(outcome) => verdict_of(outcome, parameters),
+        Ok(outcome) => verdict_of(
+            outcome,
+            parameters,
+            link.last_write_back_link().unwrap_or_default(),
+        ),
         Err(e) => Err(WriteError::Unknown {
             reason: e.to_string(),
             port: "PORT".into(),
@@ -235,7 +331,7 @@ mod tests {
             ),
         ];
         for (why, said) in cases {
-            let verdict = verdict_of(previous(why), PARAM_COUNT_V2);
+            let verdict = verdict_of(previous(why), PARAM_COUNT_V2, LinkFaults::default());
             let Err(e @ WriteError::PreviousInForce { .. }) = verdict else {
                 panic!("{why:?}: {verdict:?}");
             };
@@ -253,12 +349,14 @@ mod tests {
                     crc: 0x8EFD_CFB5,
                     calibration_id: 7
                 },
-                PARAM_COUNT_V2
+                PARAM_COUNT_V2,
+                LinkFaults::default()
             ),
             Ok(Verified {
                 parameters: 39,
                 stored_crc: 0x8EFD_CFB5,
-                calibration_id: 7
+                calibration_id: 7,
+                link: LinkFaults::default()
             })
         );
     }

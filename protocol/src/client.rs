@@ -12,6 +12,15 @@
 //!   what happened, [`Client::poll_timeout`] when to call
 //!   [`Client::handle_timeout`].
 //!
+//! A session starts at the sequence number the caller passes to
+//! [`Client::new`], drawn at random per session (`docs/protocol.md` 3), so a
+//! reply replayed from an earlier session names no request of this one. Every
+//! command gets the same tries ([`ClientConfig::attempts`], the handshake's).
+//! What the link delivers besides the answers (replies naming other requests
+//! or another session, unmatched replies, rejected frames, unanswered tries)
+//! is counted ([`LinkFaults`]) and given with each failure, so that the host
+//! can name the cause it saw (`docs/protocol.md` 3.2).
+//!
 //! One command is outstanding at a time, as the protocol expects. ACK and NAK
 //! echo the command's type and sequence and are matched exactly (against
 //! every sequence number the command was sent with, since a late reply to
@@ -51,9 +60,13 @@
 //! or 1.1 module (replies matched by kind) a reading is believed only after a
 //! command answered by sequence (PARAM_DISCARD's ACK) proves every earlier
 //! reply has arrived, and none of those late replies disagreed with a value
-//! the reading took; the previous image then needs two agreeing readings.
-//! After [`MAX_READ_PASSES`] readings without a believable one the outcome is
-//! [`UnknownReason::Unsettled`].
+//! the reading took; the previous image then needs two agreeing readings. A
+//! contradiction is never resolved into a verification: once such a module's
+//! readings after the commit disagree (with each other, with a late answer, or
+//! with COMMIT_DONE OK), only an uncontradicted reading of the new image ends
+//! the write as verified; otherwise, after [`MAX_READ_PASSES`] readings, the
+//! outcome is [`UnknownReason::Contradicted`] with the readings listed
+//! (`docs/protocol.md` 5.5.1 rule 3(d)).
 
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
@@ -71,7 +84,9 @@ use crate::version::Version;
 pub struct ClientConfig {
     /// How long to wait for a reply before resending.
     pub reply_timeout: Duration,
-    /// Transmissions per command before it counts as unanswered.
+    /// Transmissions per command before it counts as unanswered: every
+    /// command outside a write-back (the handshake, STATUS_REQUEST,
+    /// STREAM_CONTROL, a single PARAM_GET, ...), `docs/protocol.md` 3.
     pub attempts: u32,
     /// Transmissions per command of a write-back. More patient than
     /// `attempts`: every command of it is idempotent, a write-back is some
@@ -90,13 +105,14 @@ pub struct ClientConfig {
 }
 
 impl Default for ClientConfig {
-    /// 500 ms × 3, as the daemon used (× 10 within a write-back); BUSY
-    /// is retried every 200 ms for up to 10 s, which covers any flash write a
-    /// module may take.
+    /// 500 ms × 10 for every command, as for each step of a write-back (at
+    /// 10⁻² byte errors both ways 3 tries lost a request in a few runs in a
+    /// hundred, issue 31); BUSY is retried every 200 ms for up to 10 s, which
+    /// covers any flash write a module may take.
     fn default() -> Self {
         Self {
             reply_timeout: Duration::from_millis(500),
-            attempts: 3,
+            attempts: 10,
             write_back_attempts: 10,
             busy_retry: Duration::from_millis(200),
             busy_limit: Duration::from_secs(10),
@@ -116,13 +132,78 @@ pub enum RequestError {
     /// The module refused it.
     #[error("the module refused it: {code:?}")]
     Nak { code: ErrorCode },
-    /// No reply after every attempt.
-    #[error("no reply after {attempts} attempts")]
-    NoReply { attempts: u32 },
+    /// No reply after every attempt; `heard` is what arrived meanwhile (the
+    /// cause the host saw: nothing at all, damaged frames, or replies that
+    /// named other requests or another session).
+    #[error("no reply after {attempts} attempts ({heard})")]
+    NoReply { attempts: u32, heard: LinkFaults },
     /// The peer answered in another major version: it is incompatible
     /// (typically NAK `UNSUPPORTED_VERSION` from a newer module).
     #[error("the module speaks protocol {version}, an incompatible major version")]
     ForeignVersion { version: Version },
+}
+
+/// What the link delivered while the client waited, as counts: the cause of
+/// a lost exchange as the host saw it (`docs/protocol.md` 3.2). Over a whole
+/// session from [`Client::link_faults`]; over one exchange in
+/// [`RequestError::NoReply`]; over a write-back in [`Event::WriteBack`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkFaults {
+    /// CRC-valid frames received (streams and replies alike).
+    pub frames: u32,
+    /// Receive errors: bad CRC, false syncs, reserved bits, idle flushes.
+    pub rejected: u32,
+    /// Transmissions that got no answer in time.
+    pub unanswered: u32,
+    /// Replies naming a request this session sent, but not the one in flight
+    /// (late, duplicated), or whose header and payload named different
+    /// requests.
+    pub other_request: u32,
+    /// Replies naming a sequence number this session never sent: replayed
+    /// from an earlier session (a buffering link) or another host's.
+    pub other_session: u32,
+    /// Replies without a name (1.0, 1.1) that answered nothing in flight.
+    pub unmatched: u32,
+}
+
+impl LinkFaults {
+    /// Replies that named no request in flight: a link fault when a 1.2
+    /// module is behind it (it names every reply).
+    pub fn misdirected(&self) -> u32 {
+        self.other_request.saturating_add(self.other_session)
+    }
+
+    /// Whether anything but clean frames arrived.
+    pub fn any(&self) -> bool {
+        self.rejected > 0 || self.unanswered > 0 || self.misdirected() > 0 || self.unmatched > 0
+    }
+
+    fn since(&self, start: &LinkFaults) -> LinkFaults {
+        LinkFaults {
+            frames: self.frames.wrapping_sub(start.frames),
+            rejected: self.rejected.wrapping_sub(start.rejected),
+            unanswered: self.unanswered.wrapping_sub(start.unanswered),
+            other_request: self.other_request.wrapping_sub(start.other_request),
+            other_session: self.other_session.wrapping_sub(start.other_session),
+            unmatched: self.unmatched.wrapping_sub(start.unmatched),
+        }
+    }
+}
+
+impl std::fmt::Display for LinkFaults {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} frames received, {} rejected, {} attempts unanswered, {} replies to other requests, \
+             {} replies of another session, {} unmatched replies",
+            self.frames,
+            self.rejected,
+            self.unanswered,
+            self.other_request,
+            self.other_session,
+            self.unmatched
+        )
+    }
 }
 
 /// The final word of a write-back on the module's committed image.
@@ -154,25 +235,94 @@ pub enum WriteFailure {
     CommitStatus { status: ErrorCode },
     /// The discard before staging failed.
     Discard { error: RequestError },
-    /// The module's answers left the write unconfirmed (COMMIT_DONE named
-    /// another CRC, or the read-back after it was lost); the committed bank
-    /// read afterwards is the previous image.
+    /// COMMIT_DONE reported status OK but another image's CRC.
+    CommitOtherCrc { stored_crc: u32 },
+    /// COMMIT_DONE OK reported the new image (`reported_crc`), but the
+    /// committed bank, read twice from a module that names its replies,
+    /// holds the previous one: the module did not keep the write.
+    NotKept { reported_crc: u32 },
+    /// No COMMIT_DONE confirmed the new image (none came, or the exchange
+    /// after it failed before one did).
     Unconfirmed,
 }
 
 /// Why [`WriteOutcome::Unknown`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum UnknownReason {
-    /// The module stopped answering before its committed image could be read.
-    NoAnswer { step: Step },
-    /// Every reading of the committed bank (`passes` of them) was contradicted
-    /// by another answer, or disagreed with the reading before it: the link
-    /// passes old answers for new ones (`docs/protocol.md` 5.5.1).
+    /// A step needed to read the committed image failed: `error` says how
+    /// (no reply, with what arrived meanwhile; or a refusal).
+    NoAnswer { step: Step, error: RequestError },
+    /// Every reading of the baseline before the write (`passes` of them) was
+    /// contradicted by a late answer: nothing was written.
     Unsettled { passes: u32 },
+    /// The readings after the commit (listed) contradicted each other, a late
+    /// answer, or the module's COMMIT_DONE (`commit_reported`: the CRC its
+    /// COMMIT_DONE OK named), and none read the new image uncontradicted
+    /// (`docs/protocol.md` 5.5.1). The module answered, but its answers
+    /// disagree: what it holds is not known.
+    Contradicted {
+        commit_reported: Option<u32>,
+        readings: Readings,
+    },
     /// The committed bank holds an image that is neither the new one nor the
     /// one read before the write (another host wrote it, or the baseline
     /// could not be read).
     Neither { crc: u32, calibration_id: u32 },
+}
+
+/// One reading of the committed bank after the commit, for reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Reading {
+    /// CRC-32C of the image read.
+    pub crc: u32,
+    /// Its `calibration_id`.
+    pub calibration_id: u32,
+    /// Why it could not be believed on its own, if it could not.
+    pub doubt: Option<ReadingDoubt>,
+}
+
+/// Why a [`Reading`] was not believed on its own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ReadingDoubt {
+    /// A late answer for one of its slots disagreed with the value taken.
+    LateAnswer,
+    /// The PARAM_DISCARD that proves every reply has arrived (1.0, 1.1) went
+    /// unanswered.
+    Unsettled,
+}
+
+/// The readings a write-back made after its commit, in order (at most
+/// [`MAX_READ_PASSES`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Readings {
+    list: [Option<Reading>; MAX_READ_PASSES as usize],
+}
+
+impl Readings {
+    /// The readings, oldest first.
+    pub fn iter(&self) -> impl Iterator<Item = &Reading> {
+        self.list.iter().flatten()
+    }
+
+    /// How many.
+    pub fn len(&self) -> usize {
+        self.iter().count()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    fn last(&self) -> Option<&Reading> {
+        self.iter().last()
+    }
+
+    fn push(&mut self, reading: Reading) {
+        if let Some(slot) = self.list.iter_mut().find(|r| r.is_none()) {
+            *slot = Some(reading);
+        }
+    }
 }
 
 /// A step of the write-back, for reports.
@@ -193,10 +343,12 @@ pub enum Event {
     Reply { id: RequestId, message: Message },
     /// A [`Client::send`] that did not succeed.
     Failed { id: RequestId, error: RequestError },
-    /// The end of a [`Client::write_back`].
+    /// The end of a [`Client::write_back`], with what the link delivered
+    /// during it (replies naming no request of this session among them).
     WriteBack {
         id: RequestId,
         outcome: WriteOutcome,
+        link: LinkFaults,
     },
     /// The committed bank of a schema-1 device, read by
     /// [`Client::read_committed`] (a failure comes as [`Event::Failed`]);
@@ -233,6 +385,10 @@ struct Exchange {
     max_attempts: u32,
     deadline: Instant,
     busy_since: Option<Instant>,
+    /// Waiting out a BUSY: the deadline is the resend, not a lost reply.
+    busy_wait: bool,
+    /// The link's counts when the exchange started.
+    faults_at_start: LinkFaults,
 }
 
 enum Outcome {
@@ -282,6 +438,15 @@ struct WriteBack {
     commit_confirmed: bool,
     /// The CRC of the last uncontradicted reading after the commit.
     last_pass: Option<u32>,
+    /// The readings after the commit.
+    readings: Readings,
+    /// From a module that cannot name its replies (1.0, 1.1), the readings
+    /// after the commit disagreed with each other, with a late answer or
+    /// with COMMIT_DONE OK: only an uncontradicted reading of the new image
+    /// can end it now, else "unknown" (`docs/protocol.md` 5.5.1 rule 3(d)).
+    disputed: bool,
+    /// The client's link counts when the write-back started.
+    faults_at_start: Option<LinkFaults>,
     /// Readings of the baseline, and readings after the commit, so far.
     baseline_passes: u32,
     passes: u32,
@@ -307,7 +472,14 @@ pub struct Client {
     /// DEVICE_INFO or from any reply that does.
     peer_names_requests: bool,
     decoder: Decoder,
+    /// The sequence number of the last frame sent.
     seq: u16,
+    /// The sequence number of this session's first frame (`docs/protocol.md` 3).
+    first_seq: u16,
+    /// Frames sent in this session (saturating: past 65536 every sequence
+    /// number is this session's).
+    sent: u32,
+    faults: LinkFaults,
     next_id: u64,
     queue: VecDeque<(RequestId, Job)>,
     active: Option<(RequestId, Job, Exchange)>,
@@ -315,20 +487,22 @@ pub struct Client {
     events: VecDeque<Event>,
 }
 
-impl Default for Client {
-    fn default() -> Self {
-        Self::new(ClientConfig::default())
-    }
-}
-
 impl Client {
-    pub fn new(config: ClientConfig) -> Self {
+    /// A client for one session whose first frame goes with sequence number
+    /// `first_seq`. Draw it at random for every session, from a source no
+    /// earlier session can predict (the host uses the OS RNG): then no reply
+    /// of an earlier session names a request of this one, except by a chance
+    /// of about (frames of both sessions) / 65536 (`docs/protocol.md` 3).
+    pub fn new(config: ClientConfig, first_seq: u16) -> Self {
         Self {
             config,
             peer_version: None,
             peer_names_requests: false,
             decoder: Decoder::with_idle_timeout(config.idle_timeout),
-            seq: 0,
+            seq: first_seq.wrapping_sub(1),
+            first_seq,
+            sent: 0,
+            faults: LinkFaults::default(),
             next_id: 0,
             queue: VecDeque::new(),
             active: None,
@@ -352,6 +526,21 @@ impl Client {
     /// readings need no confirmation.
     pub fn peer_names_requests(&self) -> bool {
         self.peer_names_requests
+    }
+
+    /// The sequence number of this session's first frame.
+    pub fn first_seq(&self) -> u16 {
+        self.first_seq
+    }
+
+    /// What the link delivered over the whole session so far.
+    pub fn link_faults(&self) -> LinkFaults {
+        self.faults
+    }
+
+    /// Whether this session sent a frame with sequence number `seq`.
+    fn sent_in_session(&self, seq: u16) -> bool {
+        u32::from(seq.wrapping_sub(self.first_seq)) < self.sent
     }
 
     /// Whether nothing is queued or in flight.
@@ -405,6 +594,9 @@ impl Client {
             pass_named: true,
             commit_confirmed: false,
             last_pass: None,
+            readings: Readings::default(),
+            disputed: false,
+            faults_at_start: None,
             baseline_passes: 0,
             passes: 0,
         };
@@ -485,15 +677,19 @@ impl Client {
         let Some((id, job, mut x)) = self.active.take() else {
             return;
         };
+        if !x.busy_wait {
+            self.faults.unanswered = self.faults.unanswered.saturating_add(1);
+        }
         if x.sent < x.max_attempts {
             self.transmit(&mut x, now);
             self.active = Some((id, job, x));
         } else {
             let attempts = x.sent;
+            let heard = self.faults.since(&x.faults_at_start);
             self.finish_exchange(
                 id,
                 job,
-                Outcome::Failed(RequestError::NoReply { attempts }),
+                Outcome::Failed(RequestError::NoReply { attempts, heard }),
                 now,
             );
         }
@@ -513,21 +709,43 @@ impl Client {
                     }
                 }
             }
-            Err(_) => {}
+            Err(_) => self.faults.rejected = self.faults.rejected.saturating_add(1),
+        }
+    }
+
+    /// Counts a reply that answered nothing in flight: by the request it
+    /// names (one of this session's, or a sequence number it never sent), or
+    /// as unmatched when it names none.
+    fn count_stray(&mut self, frame: &Frame) {
+        let ours = self.sent_in_session(frame.header.seq);
+        let f = &mut self.faults;
+        if frame.header.is_reply() {
+            if ours {
+                f.other_request = f.other_request.saturating_add(1);
+            } else {
+                f.other_session = f.other_session.saturating_add(1);
+            }
+        } else if is_reply_kind(&frame.message) {
+            f.unmatched = f.unmatched.saturating_add(1);
         }
     }
 
     fn handle_frame(&mut self, frame: Frame, now: Instant) {
-        // The flag is defined only in 1.2 frames, and the CRC vouches for it.
+        self.faults.frames = self.faults.frames.saturating_add(1);
+        // The flag is defined only in 1.2 frames, and the CRC vouches for it:
+        // the module is known to name its replies from now until a
+        // DEVICE_INFO says otherwise (`docs/protocol.md` 3.1).
         if frame.header.is_reply() {
             self.peer_names_requests = true;
         }
         let Some((id, mut job, mut x)) = self.active.take() else {
+            self.count_stray(&frame);
             self.events.push_back(Event::Frame(frame));
             return;
         };
         match classify(&x, &frame, self.peer_names_requests) {
             Match::No => {
+                self.count_stray(&frame);
                 if let (Job::WriteBack(wb), Message::ParamValue(v)) = (&mut job, &frame.message) {
                     if !frame.header.is_reply() {
                         wb.observe_unmatched(v.id.0, v.bank, v.value_bits);
@@ -545,6 +763,7 @@ impl Client {
                     // Resend after the retry delay; BUSY is an answer, so the
                     // attempts start afresh.
                     x.sent = 0;
+                    x.busy_wait = true;
                     x.deadline = now + self.config.busy_retry;
                     self.active = Some((id, job, x));
                 }
@@ -569,15 +788,16 @@ impl Client {
             let Some((id, job)) = self.queue.pop_front() else {
                 return;
             };
-            let (message, attempts) = match &job {
-                // The handshake (and the STATUS request) gets the write-back's
-                // patience: on a noisy link it is the step every session starts
-                // with, and it is idempotent (issue 22).
-                Job::Single(m @ (Message::DeviceInfoRequest | Message::StatusRequest)) => {
-                    (m.clone(), self.config.write_back_attempts)
-                }
+            let mut job = job;
+            let (message, attempts) = match &mut job {
+                // Every command gets the same tries (the handshake's, issue
+                // 31): each is idempotent, and on a noisy link a lost stream
+                // start is as fatal as a lost handshake.
                 Job::Single(m) => (m.clone(), self.config.attempts),
-                Job::WriteBack(wb) => (wb.command(), wb.attempts(&self.config)),
+                Job::WriteBack(wb) => {
+                    wb.faults_at_start.get_or_insert(self.faults);
+                    (wb.command(), wb.attempts(&self.config))
+                }
                 Job::ReadCommitted(_, next) | Job::ReadCommittedV2(_, next) => {
                     (read_committed(*next), self.config.attempts)
                 }
@@ -601,13 +821,18 @@ impl Client {
             max_attempts,
             deadline: now,
             busy_since: None,
+            busy_wait: false,
+            faults_at_start: self.faults,
         };
         self.transmit(&mut x, now);
         self.active = Some((id, job, x));
     }
 
     fn transmit(&mut self, x: &mut Exchange, now: Instant) {
+        // The first frame goes with `first_seq` (`seq` starts one below it).
         self.seq = self.seq.wrapping_add(1);
+        self.sent = self.sent.saturating_add(1);
+        x.busy_wait = false;
         // Every message this client sends has a fixed, small payload.
         if let Ok(bytes) = encode(&x.message, self.seq) {
             self.transmits.push_back(bytes);
@@ -674,7 +899,12 @@ impl Client {
                 }
             },
             Job::WriteBack(mut wb) => match wb.advance(outcome) {
-                Some(outcome) => self.events.push_back(Event::WriteBack { id, outcome }),
+                Some(outcome) => {
+                    let start = wb.faults_at_start.unwrap_or_default();
+                    let link = self.faults.since(&start);
+                    self.events
+                        .push_back(Event::WriteBack { id, outcome, link });
+                }
                 None => {
                     let (message, attempts) = (wb.command(), wb.attempts(&self.config));
                     self.start_exchange(id, Job::WriteBack(wb), message, attempts, now);
@@ -701,6 +931,18 @@ fn classify(x: &Exchange, frame: &Frame, names_requests: bool) -> Match {
     if named && !x.seqs.contains(&frame.header.seq) {
         // A reply to another request (late, duplicated or replayed).
         return Match::No;
+    }
+    // A named ACK or NAK names its request twice: both must agree, or it is
+    // not a genuine answer to either (`docs/protocol.md` 3.1).
+    if named {
+        let echoed = match reply {
+            Message::Ack(a) => Some(a.seq),
+            Message::Nak(n) => Some(n.seq),
+            _ => None,
+        };
+        if echoed.is_some_and(|seq| seq != frame.header.seq) {
+            return Match::No;
+        }
     }
     // From a module that names its requests, an unnamed reply is not one (a
     // corruption the CRC missed at most). DEVICE_INFO is exempt: the
@@ -740,6 +982,19 @@ fn classify(x: &Exchange, frame: &Frame, names_requests: bool) -> Match {
         Message::Status(_) if named && matches!(x.message, Message::StatusRequest) => Match::Reply,
         _ => Match::No,
     }
+}
+
+/// Whether `message` is of a kind that answers a command (not a stream frame
+/// or the periodic STATUS).
+fn is_reply_kind(message: &Message) -> bool {
+    matches!(
+        message,
+        Message::Ack(_)
+            | Message::Nak(_)
+            | Message::DeviceInfo(_)
+            | Message::ParamValue(_)
+            | Message::CommitDone(_)
+    )
 }
 
 fn expects_ack(command: &Message) -> bool {
@@ -870,30 +1125,62 @@ impl WriteBack {
         }
     }
 
-    /// Ends a reading after the commit: concludes when it is believable,
+    /// Ends a reading after the commit (`settled`: every reply to it is known
+    /// to have arrived, or it was named): concludes when it is believable,
     /// else reads again (up to [`MAX_READ_PASSES`]).
-    fn decide(&mut self) -> Option<WriteOutcome> {
+    fn decide(&mut self, settled: bool) -> Option<WriteOutcome> {
         self.passes += 1;
         let crc = image_crc(&self.read);
         let calibration_id = calibration_id(&self.read);
-        if !self.contradicted {
-            if crc == self.new_crc {
-                // Only the module's committed bank ever held the new image's
-                // values, so no old answer can make it up.
-                return Some(WriteOutcome::NewInForce {
-                    crc,
-                    calibration_id,
-                });
-            }
+        let doubt = if self.contradicted {
+            Some(ReadingDoubt::LateAnswer)
+        } else if !settled {
+            Some(ReadingDoubt::Unsettled)
+        } else {
+            None
+        };
+        let before = self.readings.last().map(|r| r.crc);
+        self.readings.push(Reading {
+            crc,
+            calibration_id,
+            doubt,
+        });
+        let believable = doubt.is_none();
+        if believable && crc == self.new_crc {
+            // Within this session only the module's committed bank held the new
+            // image's values, and late answers of it were waited for (settle).
+            return Some(WriteOutcome::NewInForce {
+                crc,
+                calibration_id,
+            });
+        }
+        let is_baseline = self.baseline.as_deref().map(image_crc) == Some(crc);
+        if !self.pass_named
+            && (!believable
+                || (self.commit_confirmed && is_baseline)
+                || before.is_some_and(|b| b != crc))
+        {
+            // Replies matched by kind that disagree: a link that passes old
+            // answers for new ones. No further reading of the same kind can
+            // outvote the disagreement (rule 3(d)).
+            self.disputed = true;
+        }
+        if believable && !self.disputed {
             let agreed = self.last_pass == Some(crc);
-            let is_baseline = self.baseline.as_deref().map(image_crc) == Some(crc);
             // The previous image on one reading only when every reply named its
             // request and nothing said otherwise; else two readings must agree.
             if is_baseline && (agreed || (self.pass_named && !self.commit_confirmed)) {
+                let why = if self.commit_confirmed {
+                    WriteFailure::NotKept {
+                        reported_crc: self.new_crc,
+                    }
+                } else {
+                    self.failure.unwrap_or(WriteFailure::Unconfirmed)
+                };
                 return Some(WriteOutcome::PreviousInForce {
                     crc,
                     calibration_id,
-                    why: self.failure.unwrap_or(WriteFailure::Unconfirmed),
+                    why,
                 });
             }
             if !is_baseline && agreed {
@@ -904,14 +1191,13 @@ impl WriteBack {
                     },
                 });
             }
-            self.last_pass = Some(crc);
-        } else {
-            self.last_pass = None;
         }
+        self.last_pass = believable.then_some(crc);
         if self.passes >= MAX_READ_PASSES {
             return Some(WriteOutcome::Unknown {
-                reason: UnknownReason::Unsettled {
-                    passes: self.passes,
+                reason: UnknownReason::Contradicted {
+                    commit_reported: self.commit_confirmed.then_some(self.new_crc),
+                    readings: self.readings,
                 },
             });
         }
@@ -939,9 +1225,10 @@ impl WriteBack {
                 None
             }
             // Nothing was changed yet, but nothing was read either.
-            (Phase::Baseline(id), Outcome::Failed(_)) => Some(WriteOutcome::Unknown {
+            (Phase::Baseline(id), Outcome::Failed(error)) => Some(WriteOutcome::Unknown {
                 reason: UnknownReason::NoAnswer {
                     step: Step::Baseline { id },
+                    error,
                 },
             }),
             (Phase::Discard, Outcome::Reply(..)) => {
@@ -998,7 +1285,8 @@ impl WriteBack {
                     None
                 } else if done.status == ErrorCode::Ok {
                     // The module says it holds something else: read what.
-                    self.doubt(Some(WriteFailure::Unconfirmed))
+                    let stored_crc = done.stored_crc;
+                    self.doubt(Some(WriteFailure::CommitOtherCrc { stored_crc }))
                 } else {
                     let status = done.status;
                     self.doubt(Some(WriteFailure::CommitStatus { status }))
@@ -1018,20 +1306,16 @@ impl WriteBack {
                         };
                         None
                     }
-                    None if self.pass_named => self.decide(),
+                    None if self.pass_named => self.decide(true),
                     None => {
                         self.phase = Phase::Settle;
                         None
                     }
                 }
             }
-            (Phase::Settle, Outcome::Reply(..)) => self.decide(),
+            (Phase::Settle, Outcome::Reply(..)) => self.decide(true),
             // Without the settle the reading cannot be believed: read again.
-            (Phase::Settle, Outcome::Failed(_)) => {
-                self.passes += 1;
-                self.last_pass = None;
-                self.doubt(Some(WriteFailure::Unconfirmed))
-            }
+            (Phase::Settle, Outcome::Failed(_)) => self.decide(false),
             // A lost read-back after COMMIT_DONE is a doubt like any other.
             (Phase::ReadBack(_), Outcome::Failed(_)) => self.doubt(Some(WriteFailure::Unconfirmed)),
             (Phase::DoubtDiscard, Outcome::Reply(..)) => {
@@ -1039,14 +1323,16 @@ impl WriteBack {
                 self.start_pass();
                 None
             }
-            (Phase::DoubtDiscard, Outcome::Failed(_)) => Some(WriteOutcome::Unknown {
+            (Phase::DoubtDiscard, Outcome::Failed(error)) => Some(WriteOutcome::Unknown {
                 reason: UnknownReason::NoAnswer {
                     step: Step::Discard,
+                    error,
                 },
             }),
-            (Phase::DoubtRead(id), Outcome::Failed(_)) => Some(WriteOutcome::Unknown {
+            (Phase::DoubtRead(id), Outcome::Failed(error)) => Some(WriteOutcome::Unknown {
                 reason: UnknownReason::NoAnswer {
                     step: Step::ReadCommitted { id },
+                    error,
                 },
             }),
         }

@@ -63,8 +63,8 @@ mod codec;
 mod hid;
 
 pub use client::{
-    Client, ClientConfig, Event, RequestError, RequestId, Step, UnknownReason, WriteFailure,
-    WriteOutcome, MAX_READ_PASSES,
+    Client, ClientConfig, Event, LinkFaults, Reading, ReadingDoubt, Readings, RequestError,
+    RequestId, Step, UnknownReason, WriteFailure, WriteOutcome, MAX_READ_PASSES,
 };
 pub use code::ErrorCode;
 #[cfg(feature = "codec")]

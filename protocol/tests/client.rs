@@ -18,7 +18,8 @@ mod emulator;
 
 use compassd_protocol::{
     encode, Client, ClientConfig, ErrorCode, Event, Message, Nak, ParamId, ParamImage,
-    RequestError, Step, UnknownReason, Version, WriteFailure, WriteOutcome, PARAM_COUNT,
+    RequestError, Step, UnknownReason, Version, WriteFailure, WriteOutcome, MAX_READ_PASSES,
+    PARAM_COUNT,
 };
 use emulator::{Module, Rng};
 
@@ -157,6 +158,9 @@ fn new_image() -> ParamImage {
 struct Relay {
     replay_after_commit: bool,
     stale_before_read_back: Option<u16>,
+    /// After COMMIT_DONE, every committed-bank PARAM_VALUE is dropped and the first one the relay carried for
+    /// the same id (the baseline's) goes in its place: a replaying link that also loses the genuine answers.
+    substitute_after_commit: bool,
     log: Vec<Vec<u8>>,
     committed: bool,
     injected: usize,
@@ -171,7 +175,14 @@ impl Relay {
         let kind = frame.get(3).copied();
         let mut out = Vec::new();
         if kind == Some(PARAM_VALUE) {
-            // Payload offset 9: id (u16 LE).
+            // Payload offset 9: id (u16 LE); 11: bank (1 = committed).
+            if self.committed && self.substitute_after_commit && frame.get(11) == Some(&1) {
+                let old = self.log.iter().find(|f| f.get(9..12) == frame.get(9..12));
+                if let Some(old) = old {
+                    self.injected += 1;
+                    return vec![old.clone()];
+                }
+            }
             let id = frame.get(9..11).map(|b| u16::from_le_bytes([b[0], b[1]]));
             if self.committed && id.is_some() && id == self.stale_before_read_back {
                 self.stale_before_read_back = None;
@@ -209,7 +220,7 @@ fn run_relayed(
     let mut now = t0;
     let baseline_crc = module.committed.crc32c();
     let image = new_image();
-    let mut client = Client::new(config);
+    let mut client = Client::new(config, FIRST_SEQ);
     let id = client.write_back(image, now);
     let (mut down, mut up) = (Pipe::default(), Pipe::default());
     let (mut commands, mut replies) = (0, 0);
@@ -223,6 +234,7 @@ fn run_relayed(
             if let Event::WriteBack {
                 id: done,
                 outcome: o,
+                ..
             } = event
             {
                 assert_eq!(done, id);
@@ -312,6 +324,9 @@ fn fast() -> Module {
     Module::new(Duration::from_millis(50))
 }
 
+/// The first sequence number of the tests' sessions: any value will do.
+const FIRST_SEQ: u16 = 0xA5A5;
+
 const V1_1: Version = Version::new(1, 1);
 const V1_2: Version = Version::new(1, 2);
 
@@ -373,8 +388,222 @@ fn a_late_baseline_copy_during_the_read_back_is_not_a_false_statement() {
     }
 }
 
+/// Issue 31, item 2: after COMMIT_DONE OK (the new CRC), a link passes the baseline's answers for every
+/// committed slot and loses the module's own. A 1.1 or 1.0 module cannot name its replies, so every reading is
+/// the previous image and nothing contradicts it from inside: compassd reported "the previous calibration is in
+/// force (verified)" (exit 79) while the flash held the new image. A reading that contradicts COMMIT_DONE OK is
+/// now a dispute, and the write ends "unknown" with the readings listed. A 1.2 module's replies name their
+/// requests, so the replayed ones answer nothing and the write ends unknown too (no answer).
+#[test]
+fn replayed_answers_contradicting_commit_done_end_unknown_with_the_readings() {
+    for protocol in [Version::new(1, 0), V1_1, V1_2] {
+        let mut module = fast().speaking(protocol);
+        let mut relay = Relay {
+            substitute_after_commit: true,
+            ..Relay::default()
+        };
+        let none = &mut Single(usize::MAX, Fault::None);
+        let r = run_relayed(&mut module, none, ClientConfig::default(), &mut relay);
+        let what = format!("protocol {protocol}");
+        assert!(relay.injected >= PARAM_COUNT, "{what}: {}", relay.injected);
+        assert_eq!(
+            r.flash_crc, r.new_crc,
+            "{what}: the module holds the new image"
+        );
+        check(&r, &what);
+        match r.outcome {
+            Some(WriteOutcome::Unknown {
+                reason:
+                    UnknownReason::Contradicted {
+                        commit_reported,
+                        readings,
+                    },
+            }) if protocol != V1_2 => {
+                assert_eq!(commit_reported, Some(r.new_crc), "{what}");
+                assert_eq!(readings.len(), MAX_READ_PASSES as usize, "{what}");
+                assert!(
+                    readings.iter().all(|x| x.crc == r.baseline_crc),
+                    "{what}: {readings:?}"
+                );
+            }
+            Some(WriteOutcome::Unknown {
+                reason: UnknownReason::NoAnswer { error, .. },
+            }) if protocol == V1_2 => {
+                // The replayed answers named the baseline's requests: counted, not taken.
+                let RequestError::NoReply { heard, .. } = error else {
+                    panic!("{what}: {error:?}");
+                };
+                assert!(heard.other_request > 0, "{what}: {heard}");
+            }
+            other => panic!("{what}: {other:?}"),
+        }
+    }
+}
+
 fn slow() -> Module {
     Module::new(Duration::from_millis(700))
+}
+
+/// One exchange by hand: the client's transmitted frames, decoded.
+fn sent_frames(client: &mut Client) -> Vec<compassd_protocol::Frame> {
+    let mut d = compassd_protocol::Decoder::new();
+    let mut out = Vec::new();
+    while let Some(bytes) = client.poll_transmit() {
+        out.extend(d.feed(&bytes).filter_map(Result::ok));
+    }
+    out
+}
+
+fn named(msg: Message, seq: u16, version: Version) -> Vec<u8> {
+    compassd_protocol::Frame {
+        header: compassd_protocol::Header {
+            version,
+            msg_type: msg.msg_type(),
+            flags: if version.names_requests() {
+                compassd_protocol::Header::REPLY
+            } else {
+                0
+            },
+            seq,
+        },
+        message: msg,
+    }
+    .to_bytes()
+    .unwrap()
+}
+
+/// Issue 31, item 1 (`docs/protocol.md` 3): the first frame of a session goes with the first sequence number
+/// the caller drew, and the count wraps from 65535 to 0; a reply naming a number from before it is another
+/// session's.
+#[test]
+fn a_session_starts_at_its_first_sequence_number() {
+    let t0 = Instant::now();
+    let mut client = Client::new(ClientConfig::default(), 0xFFFF);
+    assert_eq!(client.first_seq(), 0xFFFF);
+    client.send(Message::ParamDiscard, t0);
+    let first = sent_frames(&mut client);
+    assert_eq!(first[0].header.seq, 0xFFFF);
+    // An ACK of an earlier session that began at 1 (what every session did before): another session's.
+    let old = named(
+        Message::Ack(compassd_protocol::Ack {
+            msg_type: 0x35,
+            seq: 1,
+        }),
+        1,
+        V1_2,
+    );
+    client.handle_bytes(&old, t0);
+    assert_eq!(client.link_faults().other_session, 1);
+    assert!(
+        !client.is_idle(),
+        "an earlier session's ACK answered this one"
+    );
+    let ack = named(
+        Message::Ack(compassd_protocol::Ack {
+            msg_type: 0x35,
+            seq: 0xFFFF,
+        }),
+        0xFFFF,
+        V1_2,
+    );
+    client.handle_bytes(&ack, t0);
+    assert!(client.is_idle());
+    client.send(Message::ParamDiscard, t0);
+    assert_eq!(sent_frames(&mut client)[0].header.seq, 0);
+}
+
+/// `docs/protocol.md` 3.1: a module is known to name its replies from a DEVICE_INFO reporting 1.2 or from any
+/// named reply, until a later DEVICE_INFO reports an older minor.
+#[test]
+fn known_to_speak_1_2_until_a_device_info_says_otherwise() {
+    let t0 = Instant::now();
+    let mut m = fast();
+    let mut client = Client::new(ClientConfig::default(), FIRST_SEQ);
+    assert!(!client.peer_names_requests());
+    client.send(Message::DeviceInfoRequest, t0);
+    for cmd in std::iter::from_fn(|| client.poll_transmit()).collect::<Vec<_>>() {
+        for reply in m.handle_bytes(&cmd, t0) {
+            client.handle_bytes(&reply, t0);
+        }
+    }
+    assert!(client.peer_names_requests(), "a 1.2 DEVICE_INFO");
+    // Another module on the port, a 1.1 one.
+    let mut older = fast().speaking(V1_1);
+    client.send(Message::DeviceInfoRequest, t0);
+    for cmd in std::iter::from_fn(|| client.poll_transmit()).collect::<Vec<_>>() {
+        for reply in older.handle_bytes(&cmd, t0) {
+            client.handle_bytes(&reply, t0);
+        }
+    }
+    assert!(!client.peer_names_requests(), "a 1.1 DEVICE_INFO");
+    // Any named reply says so again.
+    let ack = named(
+        Message::Ack(compassd_protocol::Ack {
+            msg_type: 0x35,
+            seq: 3,
+        }),
+        3,
+        V1_2,
+    );
+    client.handle_bytes(&ack, t0);
+    assert!(client.peer_names_requests(), "a named reply");
+}
+
+/// `docs/protocol.md` 3.1: a DEVICE_INFO naming another request, and an ACK whose header and payload name
+/// different requests, answer nothing: they are counted, and the command stays in flight until its own answer.
+#[test]
+fn named_replies_that_name_another_request_answer_nothing() {
+    let t0 = Instant::now();
+    let mut m = fast();
+    let mut client = Client::new(ClientConfig::default(), FIRST_SEQ);
+    let id = client.send(Message::DeviceInfoRequest, t0);
+    let seq = sent_frames(&mut client)[0].header.seq;
+    assert_eq!(seq, FIRST_SEQ);
+    let info = match m.handle_bytes(&encode(&Message::DeviceInfoRequest, seq).unwrap(), t0)[..] {
+        [ref reply] => {
+            compassd_protocol::Decoder::new()
+                .feed(reply)
+                .find_map(Result::ok)
+                .unwrap()
+                .message
+        }
+        ref other => panic!("{other:?}"),
+    };
+    // Named for a sequence number this session sent for nothing yet: it never sent FIRST_SEQ + 5.
+    client.handle_bytes(&named(info.clone(), seq.wrapping_add(5), V1_2), t0);
+    assert!(!client.is_idle());
+    assert_eq!(client.link_faults().other_session, 1);
+    client.handle_bytes(&named(info.clone(), seq, V1_2), t0);
+    let events: Vec<_> = std::iter::from_fn(|| client.poll_event()).collect();
+    // The discarded one is only a frame event; the named one is the reply.
+    assert!(
+        matches!(events[..], [Event::Frame(_), Event::Reply { id: got, .. }] if got == id),
+        "{events:?}"
+    );
+    // A PARAM_DISCARD: a named ACK whose payload names the request before it is not its answer.
+    client.send(Message::ParamDiscard, t0);
+    let seq = sent_frames(&mut client)[0].header.seq;
+    let bad = named(
+        Message::Ack(compassd_protocol::Ack {
+            msg_type: 0x35,
+            seq: seq.wrapping_sub(1),
+        }),
+        seq,
+        V1_2,
+    );
+    client.handle_bytes(&bad, t0);
+    assert!(!client.is_idle(), "an ACK naming two requests answered one");
+    assert_eq!(client.link_faults().other_request, 1);
+    let good = named(
+        Message::Ack(compassd_protocol::Ack {
+            msg_type: 0x35,
+            seq,
+        }),
+        seq,
+        V1_2,
+    );
+    client.handle_bytes(&good, t0);
+    assert!(client.is_idle());
 }
 
 #[test]
@@ -470,6 +699,7 @@ fn many_random_faults_never_misreport() {
                 reason:
                     UnknownReason::NoAnswer {
                         step: Step::Baseline { .. },
+                        ..
                     },
             }) => 3,
             _ => 2,
@@ -577,21 +807,31 @@ fn a_module_that_dies_after_the_commit_is_unknown() {
         &mut Single(usize::MAX, Fault::None),
         ClientConfig::default(),
     );
-    assert_eq!(
-        r.outcome,
+    // Nothing at all came back: the cause the host saw.
+    match r.outcome {
         Some(WriteOutcome::Unknown {
-            reason: UnknownReason::NoAnswer {
-                step: Step::Baseline { id: 0 }
-            }
-        })
-    );
+            reason:
+                UnknownReason::NoAnswer {
+                    step: Step::Baseline { id: 0 },
+                    error:
+                        RequestError::NoReply {
+                            attempts: 10,
+                            heard,
+                        },
+                },
+        }) => {
+            assert_eq!(heard.frames, 0, "{heard}");
+            assert_eq!(heard.unanswered, 10, "{heard}");
+        }
+        other => panic!("{other:?}"),
+    }
 }
 
 #[test]
 fn single_requests_match_replies_retry_and_fail() {
     let t0 = Instant::now();
     let mut m = fast();
-    let mut client = Client::default();
+    let mut client = Client::new(ClientConfig::default(), FIRST_SEQ);
     let id = client.send(Message::DeviceInfoRequest, t0);
     let bytes = client.poll_transmit().unwrap();
     assert_eq!(client.poll_transmit(), None);
@@ -644,25 +884,34 @@ fn single_requests_match_replies_retry_and_fail() {
         now = deadline;
         client.handle_timeout(now);
     }
-    assert_eq!(now, t + Duration::from_millis(1500));
-    assert_eq!(
-        client.poll_event(),
+    // Every command gets the handshake's 10 tries (issue 31).
+    assert_eq!(now, t + Duration::from_millis(5000));
+    match client.poll_event() {
         Some(Event::Failed {
-            id,
-            error: RequestError::NoReply { attempts: 3 }
-        })
-    );
+            id: got,
+            error:
+                RequestError::NoReply {
+                    attempts: 10,
+                    heard,
+                },
+        }) => {
+            assert_eq!(got, id);
+            assert_eq!(heard.unanswered, 10, "{heard}");
+            assert_eq!(heard.frames, 0, "{heard}");
+        }
+        other => panic!("{other:?}"),
+    }
     let mut sent = 0;
     while client.poll_transmit().is_some() {
         sent += 1;
     }
-    assert_eq!(sent, 3);
+    assert_eq!(sent, 10);
 }
 
 #[test]
 fn unsolicited_frames_and_foreign_majors_are_events() {
     let t0 = Instant::now();
-    let mut client = Client::default();
+    let mut client = Client::new(ClientConfig::default(), FIRST_SEQ);
     let sample = encode(
         &Message::StreamControl(compassd_protocol::StreamControl {
             command: compassd_protocol::StreamCommand::Start,
@@ -725,7 +974,7 @@ fn unsolicited_frames_and_foreign_majors_are_events() {
 fn read_committed_reports_what_the_module_holds() {
     let t0 = Instant::now();
     let mut m = fast();
-    let mut client = Client::default();
+    let mut client = Client::new(ClientConfig::default(), FIRST_SEQ);
     let id = client.read_committed(t0);
     let mut now = t0;
     let mut replies = 0;

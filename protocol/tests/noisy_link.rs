@@ -99,7 +99,8 @@ fn write_back(seed: u64, p: f64, idle_flush: bool) -> (WriteOutcome, bool) {
         idle_timeout: idle,
         ..ClientConfig::default()
     };
-    let mut client = Client::new(config);
+    // A different first sequence number per run, as a host draws one per session.
+    let mut client = Client::new(config, (seed as u16).wrapping_mul(40_503));
     let image = image();
     client.write_back(image, now);
     let mut down = Line::new(seed.wrapping_mul(2) + 1, p, t0);

@@ -159,6 +159,31 @@ fn vectors() -> Vec<Vector> {
             1,
             Message::DeviceInfo(example_info()),
         ),
+        v(
+            "DEVICE_INFO_REQUEST opening a session",
+            "The first frame of a session whose host drew the sequence number 0x9D2E (3: every \
+             session starts at a random one, so no reply of an earlier session names a request of \
+             this one); its next command goes with 0x9D2F.",
+            0x9D2E,
+            Message::DeviceInfoRequest,
+        ),
+        reply(
+            "DEVICE_INFO naming the session's first request",
+            "The 1.2 answer to the request above: REPLY set, the header's sequence 0x9D2E. The \
+             DEVICE_INFO above (naming sequence 1), replayed into this session by a buffering link, \
+             names a sequence number this session never sent: the host discards it and counts it \
+             as another session's (3.2).",
+            0x9D2E,
+            Message::DeviceInfo(example_info()),
+        ),
+        reply(
+            "ACK whose header and payload name different requests",
+            "A 1.2 ACK with REPLY set, header sequence 5, payload sequence 6. A genuine reply names \
+             its request twice, alike; this one answers neither request: the host discards it and \
+             counts it as a reply to another request (3.1).",
+            5,
+            Message::Ack(Ack { msg_type: MessageType::ParamSet as u8, seq: 6 }),
+        ),
         raw(
             "DEVICE_INFO from a 1.1 device",
             "The same device on firmware that speaks protocol 1.1: header and `protocol_version` \

@@ -98,6 +98,8 @@ pub struct Simulator {
     /// The running references (F_ref µT, dip_ref °) of FIELD_ANOMALY, from the first sample without
     /// ACCEL_DYNAMIC after power-up.
     field_reference: Option<(f64, f64)>,
+    /// Sequence numbers of the last DEVICE_INFO_REQUESTs (`handshake_seqs`).
+    handshake_seqs: Vec<u16>,
 }
 
 /// Reads the committed image as the device does at boot: (image, generation, error). A schema-2 device that
@@ -234,6 +236,7 @@ impl Simulator {
             scratch: Vec::with_capacity(MAX_FRAME_LEN),
             accel_window: std::collections::VecDeque::new(),
             field_reference: None,
+            handshake_seqs: Vec::new(),
         };
         sim.update_heading_decimation();
         Ok(sim)
@@ -313,6 +316,23 @@ impl Simulator {
     /// Running streams.
     pub fn streams(&self) -> StreamSet {
         self.streams
+    }
+
+    /// The FIELD_ANOMALY references (|m| µT, dip °) as they stand (4.12.1); `None` before the first sample
+    /// without ACCEL_DYNAMIC since power-up.
+    pub fn field_reference(&self) -> Option<(f64, f64)> {
+        self.field_reference
+    }
+
+    /// The ACCEL_DYNAMIC window (4.12.1): the samples of the last second, as (timestamp µs, |a| m/s²).
+    pub fn accel_window(&self) -> impl Iterator<Item = (u64, f64)> + '_ {
+        self.accel_window.iter().copied()
+    }
+
+    /// The sequence numbers of the DEVICE_INFO_REQUESTs received, oldest first (the last 64): each host session
+    /// starts with one, at its own random sequence number (docs/protocol.md 3).
+    pub fn handshake_seqs(&self) -> &[u16] {
+        &self.handshake_seqs
     }
 
     /// Frames the link sent again (`faults.replay_after_commit`, `faults.stale_reply_rate`).
@@ -661,6 +681,13 @@ impl Simulator {
         (dynamic, reference)
     }
 
+    /// [`heading_of`](Self::heading_of) without condition history (no ACCEL_DYNAMIC, no references yet), for
+    /// the tests of the solution's own rules.
+    #[cfg(test)]
+    pub(crate) fn heading_without_history(&self, s: &Sample) -> Heading {
+        self.heading_of(s, (false, None))
+    }
+
     /// The device's own solution for a sample, from the COMMITTED parameters only, with the condition flags
     /// of 4.12.1 (`conditions` from [`update_conditions`](Self::update_conditions)).
     fn heading_of(&self, s: &Sample, conditions: (bool, Option<(f64, f64)>)) -> Heading {
@@ -851,6 +878,10 @@ impl Simulator {
         }
         match &frame.message {
             Message::DeviceInfoRequest => {
+                if self.handshake_seqs.len() == 64 {
+                    self.handshake_seqs.remove(0);
+                }
+                self.handshake_seqs.push(frame.header.seq);
                 let info = self.info;
                 self.reply(frame.header.seq, &Message::DeviceInfo(info), out);
             }

@@ -30,6 +30,8 @@ mod fault_tests;
 #[cfg(test)]
 mod link_tests;
 #[cfg(test)]
+mod spec_tests;
+#[cfg(test)]
 mod tests;
 
 use std::path::PathBuf;

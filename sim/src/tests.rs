@@ -1073,7 +1073,7 @@ fn host_write_back_v2_is_verified_on_a_schema_2_device() -> Result<(), String> {
     image
         .set(ParamId(ParamId::ACCEL_BIAS_TEMPCO_X.0), 7.5)
         .map_err(|e| format!("{e:?}"))?;
-    let mut client = Client::default();
+    let mut client = Client::new(compassd_protocol::ClientConfig::default(), 0x3C5A);
     let now = std::time::Instant::now();
     client.write_back_v2(&image, now);
     let mut outcome = None;
@@ -1785,7 +1785,7 @@ fn host_write_back_v2_refused_part_way_reports_the_previous_image() -> Result<()
     let mut dev = Bench::new(2, None)?;
     let factory = *dev.sim.factory_image();
     let previous = v2_image(&factory, 8.0)?;
-    let mut client = Client::default();
+    let mut client = Client::new(compassd_protocol::ClientConfig::default(), 0x3C5A);
     client.write_back_v2(&previous, std::time::Instant::now());
     assert_eq!(
         run_write_back(&mut dev.sim, &mut client),
@@ -1843,7 +1843,7 @@ fn host_write_back_to_a_schema_1_module_writes_only_the_v1_slots() -> Result<(),
             .collect()
     };
     let new = v2_image(&factory, 10.0)?;
-    let mut client = Client::default();
+    let mut client = Client::new(compassd_protocol::ClientConfig::default(), 0x3C5A);
     client.write_back_v2(&new, std::time::Instant::now());
     let outcome = run_write_back(&mut dev.sim, &mut client);
     assert!(

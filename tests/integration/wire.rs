@@ -549,3 +549,123 @@ fn dummy_outcome() -> compassd::LiveOutcome {
         device: crate::common::fake_device_info(Version::CURRENT, 1, 26),
     }
 }
+
+/// One host session against a shared simulated module, through a link that records the module's replies
+/// (`playing` false) or plays the recorded ones back, each ahead of the module's own reply (`playing` true): a
+/// buffering adapter or relay that delivers an earlier session's replies into this one.
+fn replaying_session(
+    sim: Arc<Mutex<Simulator>>,
+    recorded: Arc<Mutex<std::collections::VecDeque<Vec<u8>>>>,
+    playing: bool,
+    start: tokio::time::Instant,
+) -> (DeviceLink, EventReceiver) {
+    let (host, mut dev) = tokio::io::duplex(64 * 1024);
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_millis(5));
+        let mut buf = vec![0u8; 4096];
+        loop {
+            let (reply, streamed) = tokio::select! {
+                r = dev.read(&mut buf) => match r {
+                    Ok(0) | Err(_) => return,
+                    Ok(n) => (sim.lock().unwrap().handle_bytes(&buf[..n]), Vec::new()),
+                },
+                _ = tick.tick() => (Vec::new(), sim.lock().unwrap().tick(start.elapsed().as_micros() as u64)),
+            };
+            let mut out = streamed;
+            if !reply.is_empty() {
+                let mut recorded = recorded.lock().unwrap();
+                if playing {
+                    out.extend(recorded.pop_front().unwrap_or_default());
+                } else {
+                    recorded.push_back(reply.clone());
+                }
+            }
+            out.extend(reply);
+            if dev.write_all(&out).await.is_err() {
+                return;
+            }
+        }
+    });
+    DeviceLink::new(Box::new(host), Duration::from_millis(100))
+}
+
+/// Issue 31: the replies of an earlier session, recorded by a link and played back ahead of the module's own
+/// in the next one, never produce a false verdict, on 1.2, 1.1 and 1.0 modules: "verified" (new, exit 0, or
+/// previous, 79) is what the flash holds, or the verdict is "unknown" (80). Each `DeviceLink` draws its first
+/// sequence number from the OS RNG. Before, every session began at 1, and on a 1.2 module this relay made
+/// compassd exit 80 "neither the new one nor the previous one" while the flash held the previous image
+/// (`compassd-sim` `link_tests::the_relay_fools_sessions_that_share_their_sequence_numbers`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replies_replayed_from_an_earlier_session_give_no_false_verdict() {
+    let (previous, new) = images();
+    let mut other = new;
+    other.set_calibration_id(0x0bad_0002);
+    let _ = other.set(ParamId::mag_bias(1), 7.5);
+    for protocol in ["1.2", "1.1", "1.0"] {
+        let dir = tempfile::tempdir().unwrap();
+        let flash = dir.path().join("flash.bin");
+        FlashStore::new(&flash).write(&previous, 1).unwrap();
+        let scenario = Scenario::from_toml_str(&format!(
+            "[device]\nautostart = false\nprotocol = \"{protocol}\"\n"
+        ))
+        .unwrap();
+        let mut config = SimConfig::new(scenario, 3);
+        config.flash_path = Some(flash.clone());
+        let sim = Arc::new(Mutex::new(Simulator::new(&config).unwrap()));
+        let recorded = Arc::new(Mutex::new(std::collections::VecDeque::new()));
+        let start = tokio::time::Instant::now();
+        let (mut link, _ev) = replaying_session(sim.clone(), recorded.clone(), false, start);
+        link.device_info_compatible().await.unwrap();
+        let first = write_image(&mut link, &new).await.unwrap();
+        assert_eq!(
+            first.stored_crc,
+            new.crc32c(),
+            "{protocol}: the recording session"
+        );
+        link.close().await;
+        let played_before = recorded.lock().unwrap().len();
+        assert!(
+            played_before > 80,
+            "{protocol}: {played_before} replies recorded"
+        );
+        let (mut link, _ev) = replaying_session(sim.clone(), recorded.clone(), true, start);
+        let verdict = match link.device_info_compatible().await {
+            Ok(_) => Some(write_image(&mut link, &other).await),
+            // A handshake that never accepts a reply writes nothing: no claim.
+            Err(e) => {
+                eprintln!("{protocol}: handshake: {e}");
+                None
+            }
+        };
+        link.close().await;
+        let held = flash_crc(&flash);
+        match verdict {
+            Some(Ok(v)) => {
+                assert_eq!(
+                    v.stored_crc, held,
+                    "{protocol}: verified, but the flash holds another"
+                );
+                assert_eq!(held, other.crc32c(), "{protocol}");
+            }
+            Some(Err(e @ WriteError::PreviousInForce { crc, .. })) => {
+                assert_eq!(crc, held, "{protocol}: {e}");
+                assert_eq!(exit_code(e), 79);
+            }
+            Some(Err(e @ WriteError::Unknown { .. })) => {
+                let text = e.to_string();
+                // An "unknown" that names an image must name the one the flash holds.
+                assert!(
+                    !text.contains("neither") || text.contains(&format!("{held:08x}")),
+                    "{protocol}: {text}"
+                );
+                eprintln!("{protocol}: {text}");
+                assert_eq!(exit_code(e), 80);
+            }
+            None => {}
+        }
+        assert!(
+            recorded.lock().unwrap().len() < played_before,
+            "{protocol}: the relay played nothing back"
+        );
+    }
+}

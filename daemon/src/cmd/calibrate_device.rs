@@ -108,6 +108,11 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
                 "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
                 w.parameters, w.stored_crc, w.calibration_id
             );
+            // Verified regardless (every claim was read back), but a link that replays or delays frames is worth
+            // knowing about before the next write.
+            if let Some(warning) = w.link_warning() {
+                eprintln!("warning: {warning}");
+            }
             // The built-in simulator's module is not the one the service serves: its flash is in --output-dir.
             if args.simulator_speed.is_none() {
                 record_for_the_service(
