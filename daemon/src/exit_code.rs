@@ -172,7 +172,10 @@ mod tests {
     #[test]
     fn write_back_verdicts_and_transport_errors_have_their_codes() {
         let e = anyhow::Error::new(WriteError::Unknown {
-            reason: "x".into(),
+            reason: compassd_host::UnknownCause::Write(
+                compassd_protocol::UnknownReason::Unsettled { passes: 4 },
+            ),
+            link: compassd_protocol::LinkFaults::default(),
             port: "p".into(),
         })
         .context("calibration");
@@ -180,7 +183,8 @@ mod tests {
         let e = anyhow::Error::new(WriteError::PreviousInForce {
             crc: 1,
             calibration_id: 2,
-            why: "y".into(),
+            why: compassd_protocol::WriteFailure::Unconfirmed,
+            link: compassd_protocol::LinkFaults::default(),
         });
         assert_eq!(code_for(&e), PREVIOUS_IN_FORCE);
         let e = anyhow::Error::new(TransportError::Busy("/dev/x".into()));

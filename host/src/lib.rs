@@ -16,4 +16,4 @@ pub use link::{
     BoxedTransport, ByteTransport, Committed, DeviceEvent, DeviceLink, EventReceiver, LinkError,
 };
 pub use transport::{open, open_hid, open_serial, FoundDevice, TransportError, TransportSpec};
-pub use writeback::{verdict, write_image, Verified, WriteError};
+pub use writeback::{verdict, write_image, UnknownCause, Verified, WriteError};

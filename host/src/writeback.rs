@@ -70,38 +70,76 @@ fn link_fault_text(link: &LinkFaults) -> Option<String> {
     })
 }
 
-/// A write that did not put the new image in force. The `Display` text says what the module holds.
-#[derive(Debug, Clone, PartialEq, Eq, Error)]
+/// A write that did not put the new image in force. The `Display` text says what the module holds, why the
+/// write failed and what the link delivered besides the answers (a link fault, when there was one).
+#[derive(Debug, Clone, PartialEq, Error)]
 pub enum WriteError {
     /// The committed bank, read after the failure, is the image that was there before.
-    #[error("the write failed: {why}; the previous calibration is in force (verified: committed CRC-32C {crc:08x}, calibration id {calibration_id:08x})")]
+    #[error("the write failed: {}{}; the previous calibration is in force (verified: committed CRC-32C {crc:08x}, calibration id {calibration_id:08x})", failure_text(*why), link_suffix(link))]
     PreviousInForce {
         /// CRC-32C of the committed image.
         crc: u32,
         /// Its `calibration_id`.
         calibration_id: u32,
-        /// What went wrong, in words.
-        why: String,
+        /// What went wrong.
+        why: WriteFailure,
+        /// What the link delivered during the write.
+        link: LinkFaults,
     },
     /// What the module holds is not known.
-    #[error("unknown what the module holds: {reason}; run `compassd status --port {port}` when it is back")]
+    #[error(
+        "unknown what the module holds: {}{}; run `compassd status --port {port}` when it is back",
+        unknown_cause_text(reason),
+        link_suffix(link)
+    )]
     Unknown {
         /// Why it is not known.
-        reason: String,
+        reason: UnknownCause,
+        /// What the link delivered during the write.
+        link: LinkFaults,
         /// The module's port, for the advice (`PORT` until [`WriteError::on_port`] names it).
         port: String,
     },
+}
+
+/// Why [`WriteError::Unknown`].
+#[derive(Debug, Clone, PartialEq)]
+pub enum UnknownCause {
+    /// The write-back's own verdict.
+    Write(UnknownReason),
+    /// The link closed before the write-back ended.
+    LinkClosed(crate::link::LinkError),
+}
+
+fn unknown_cause_text(c: &UnknownCause) -> String {
+    match c {
+        UnknownCause::Write(r) => unknown_text(*r),
+        UnknownCause::LinkClosed(e) => e.to_string(),
+    }
+}
+
+fn link_suffix(link: &LinkFaults) -> String {
+    link_fault_text(link).map_or(String::new(), |t| format!("; {t}"))
 }
 
 impl WriteError {
     /// Names the module's port in the advice of [`WriteError::Unknown`].
     pub fn on_port(self, port: &str) -> Self {
         match self {
-            Self::Unknown { reason, .. } => Self::Unknown {
+            Self::Unknown { reason, link, .. } => Self::Unknown {
                 reason,
+                link,
                 port: port.to_owned(),
             },
             other => other,
+        }
+    }
+
+    fn closed(e: crate::link::LinkError) -> Self {
+        Self::Unknown {
+            reason: UnknownCause::LinkClosed(e),
+            link: LinkFaults::default(),
+            port: "PORT".into(),
         }
     }
 }
@@ -217,10 +255,6 @@ fn verdict_of(
     parameters: usize,
     link: LinkFaults,
 ) -> Result<Verified, WriteError> {
-    let with_link = |text: String| match link_fault_text(&link) {
-        Some(fault) => format!("{text}; {fault}"),
-        None => text,
-    };
     match outcome {
         WriteOutcome::NewInForce {
             crc,
@@ -238,10 +272,12 @@ fn verdict_of(
         } => Err(WriteError::PreviousInForce {
             crc,
             calibration_id,
-            why: with_link(failure_text(why)),
+            why,
+            link,
         }),
         WriteOutcome::Unknown { reason } => Err(WriteError::Unknown {
-            reason: with_link(unknown_text(reason)),
+            reason: UnknownCause::Write(reason),
+            link,
             port: "PORT".into(),
         }),
     }
@@ -258,10 +294,7 @@ pub async fn write_image(
             PARAM_COUNT,
             link.last_write_back_link().unwrap_or_default(),
         ),
-        Err(e) => Err(WriteError::Unknown {
-            reason: e.to_string(),
-            port: "PORT".into(),
-        }),
+        Err(e) => Err(WriteError::closed(e)),
     }
 }
 
@@ -283,10 +316,7 @@ pub async fn write_image_v2(
             parameters,
             link.last_write_back_link().unwrap_or_default(),
         ),
-        Err(e) => Err(WriteError::Unknown {
-            reason: e.to_string(),
-            port: "PORT".into(),
-        }),
+        Err(e) => Err(WriteError::closed(e)),
     }
 }
 
@@ -358,6 +388,116 @@ mod tests {
                 calibration_id: 7,
                 link: LinkFaults::default()
             })
+        );
+    }
+
+    /// Issue 31, item 3: the three messages that blamed the wrong cause. A read-back lost while the module kept
+    /// sending is not "the module stopped answering"; a write COMMIT_DONE OK confirmed is not "left the commit
+    /// unconfirmed"; answers that disagree are listed, with what to do; a link fault is named even when the
+    /// write verified.
+    #[test]
+    #[allow(clippy::unwrap_used)]
+    fn the_messages_name_the_cause_the_host_saw() {
+        let sending = LinkFaults {
+            frames: 40,
+            unanswered: 20,
+            ..LinkFaults::default()
+        };
+        let lost = WriteOutcome::Unknown {
+            reason: UnknownReason::NoAnswer {
+                step: Step::ReadCommitted { id: 3 },
+                error: RequestError::NoReply {
+                    attempts: 20,
+                    heard: sending,
+                },
+            },
+        };
+        let text = verdict(lost).unwrap_err().to_string();
+        assert!(!text.contains("stopped answering"), "{text}");
+        assert!(
+            text.contains("although it is sending (40 frames arrived)"),
+            "{text}"
+        );
+        assert!(text.contains("the link loses the replies"), "{text}");
+        let silent = WriteOutcome::Unknown {
+            reason: UnknownReason::NoAnswer {
+                step: Step::Discard,
+                error: RequestError::NoReply {
+                    attempts: 20,
+                    heard: LinkFaults {
+                        unanswered: 20,
+                        ..LinkFaults::default()
+                    },
+                },
+            },
+        };
+        let text = verdict(silent).unwrap_err().to_string();
+        assert!(text.contains("nothing arrived from it"), "{text}");
+
+        let kept_not = previous(WriteFailure::NotKept {
+            reported_crc: 0xABCD_0001,
+        });
+        let text = verdict(kept_not).unwrap_err().to_string();
+        assert!(!text.contains("unconfirmed"), "{text}");
+        assert!(
+            text.contains("COMMIT_DONE reported the new image in force (CRC-32C abcd0001)"),
+            "{text}"
+        );
+
+        let reading = |crc, doubt| compassd_protocol::Reading {
+            crc,
+            calibration_id: 0x5EED,
+            doubt,
+        };
+        let readings = [
+            reading(0x1111_2222, None),
+            reading(0x3333_4444, Some(ReadingDoubt::LateAnswer)),
+        ]
+        .into_iter()
+        .collect();
+        let disputed = WriteOutcome::Unknown {
+            reason: UnknownReason::Contradicted {
+                commit_reported: Some(0xABCD_0001),
+                readings,
+            },
+        };
+        let text = verdict(disputed).unwrap_err().to_string();
+        assert!(
+            text.contains("the module answered, but its answers disagree"),
+            "{text}"
+        );
+        assert!(
+            text.contains("COMMIT_DONE reported the new image (CRC-32C abcd0001)"),
+            "{text}"
+        );
+        assert!(text.contains("connect the module directly"), "{text}");
+        assert!(text.contains("2 readings of the committed parameters read CRC-32C 11112222 calibration id 00005eed; CRC-32C 33334444 calibration id 00005eed, contradicted by a late answer"), "{text}");
+
+        let replayed = LinkFaults {
+            other_session: 12,
+            ..LinkFaults::default()
+        };
+        let ok = verdict_of(
+            WriteOutcome::NewInForce {
+                crc: 1,
+                calibration_id: 2,
+            },
+            PARAM_COUNT,
+            replayed,
+        )
+        .unwrap();
+        let warning = ok.link_warning().unwrap_or_default();
+        assert!(
+            warning.contains("12 replies named requests of an earlier session"),
+            "{warning}"
+        );
+        assert_eq!(
+            verdict(WriteOutcome::NewInForce {
+                crc: 1,
+                calibration_id: 2
+            })
+            .map(|v| v.link_warning()),
+            Ok(None)
         );
     }
 }

@@ -325,6 +325,17 @@ impl Readings {
     }
 }
 
+/// The first [`MAX_READ_PASSES`] readings of an iterator (more are dropped).
+impl FromIterator<Reading> for Readings {
+    fn from_iter<I: IntoIterator<Item = Reading>>(iter: I) -> Self {
+        let mut readings = Readings::default();
+        for r in iter.into_iter().take(MAX_READ_PASSES as usize) {
+            readings.push(r);
+        }
+        readings
+    }
+}
+
 /// A step of the write-back, for reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Step {

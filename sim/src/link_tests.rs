@@ -480,9 +480,9 @@ fn the_relay_fools_sessions_that_share_their_sequence_numbers() {
 /// The measurement of issue 31: verified write-backs out of N at random byte error rates 10⁻³ and 10⁻² both
 /// ways (each byte replaced with probability 0.8·p, lost with 0.2·p), handshake included, on 1.2, 1.1 and 1.0
 /// modules, schemas 1 and 2; every claim is checked against the module (0 misreports or the test fails).
-/// `cargo test -p compassd-sim --release --lib link_tests::byte_error_rate_measurement -- --ignored --nocapture`
+/// `cargo test -p compassd-sim --lib link_tests::byte_error_rate_measurement -- --ignored --nocapture`
 #[test]
-#[ignore = "a measurement (about a minute in release): run with --ignored --nocapture"]
+#[ignore = "a measurement (about a minute): run with --ignored --nocapture"]
 fn byte_error_rate_measurement() {
     for p in [1e-3, 1e-2] {
         for protocol in ["1.2", "1.1", "1.0"] {

@@ -514,7 +514,13 @@ fn a_failed_write_says_its_verdict_once() {
         error: WriteError::PreviousInForce {
             crc: 0x1234_5678,
             calibration_id: 1,
-            why: "the module did not answer PARAM_COMMIT (10 attempts)".into(),
+            why: compassd_protocol::WriteFailure::Commit {
+                error: compassd_protocol::RequestError::NoReply {
+                    attempts: 10,
+                    heard: compassd_protocol::LinkFaults::default(),
+                },
+            },
+            link: compassd_protocol::LinkFaults::default(),
         },
         outcome: dummy_outcome(),
     }));
@@ -641,6 +647,11 @@ async fn replies_replayed_from_an_earlier_session_give_no_false_verdict() {
         let held = flash_crc(&flash);
         match verdict {
             Some(Ok(v)) => {
+                eprintln!(
+                    "{protocol}: verified {:08x}; {:?}",
+                    v.stored_crc,
+                    v.link_warning()
+                );
                 assert_eq!(
                     v.stored_crc, held,
                     "{protocol}: verified, but the flash holds another"
