@@ -309,9 +309,17 @@ fn runs(protocol: &str, schema: u16, faults: &str, p: f64, n: u64) -> Vec<RunRes
         );
     }
     let handshakes = runs.iter().filter(|r| r.end == End::Handshake).count();
+    let previous = runs
+        .iter()
+        .filter(|r| matches!(r.end, End::Write(WriteOutcome::PreviousInForce { .. })))
+        .count();
+    let unknown = runs
+        .iter()
+        .filter(|r| matches!(r.end, End::Write(WriteOutcome::Unknown { .. })))
+        .count();
     eprintln!(
         "protocol {protocol}, schema {schema}, byte error rate {p:e} both ways, faults {faults:?}: verified {}/{n}, \
-         handshake failed {handshakes}, 0 misreports",
+         previous (verified) {previous}, unknown {unknown}, handshake failed {handshakes}, 0 misreports",
         verified(&runs)
     );
     runs
