@@ -115,6 +115,35 @@ pub fn load(path: &Path) -> Result<Config, ConfigError> {
     parse_with_origin(&text, &origin)
 }
 
+/// Why the configuration could not be read again (the service's reload on SIGHUP).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ReloadError {
+    /// The service was started without a configuration file.
+    #[error(
+        "no configuration file to reload (the service started without one: give --config FILE, or write \
+         {DEFAULT_CONFIG_PATH})"
+    )]
+    NoFile,
+    /// The file, with the command line's options over it, does not pass its checks.
+    #[error("the new configuration is invalid")]
+    Invalid(#[source] ConfigError),
+}
+
+/// The configuration file at `path` again, with the command line's options (`overrides`) applied over it, and
+/// checked: what the service runs on after a reload.
+pub fn reload(
+    path: Option<&Path>,
+    overrides: Option<&dyn Fn(&mut Config)>,
+) -> Result<Config, ReloadError> {
+    let path = path.ok_or(ReloadError::NoFile)?;
+    let mut c = load(path).map_err(ReloadError::Invalid)?;
+    if let Some(o) = overrides {
+        o(&mut c);
+    }
+    c.validate().map_err(ReloadError::Invalid)?;
+    Ok(c)
+}
+
 impl Config {
     /// Check ranges and cross-field rules (e.g. after applying command-line overrides).
     ///

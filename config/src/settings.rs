@@ -27,8 +27,11 @@ pub enum SettingsError {
     #[error(transparent)]
     Rate(#[from] RateError),
     /// `telemetry.mqtt` is not a broker URL.
-    #[error("telemetry.mqtt = {0:?} is not a broker URL: give \"mqtt://host:port\" or \"mqtts://host:port\", or \"\" to disable telemetry")]
-    BrokerUrl(String),
+    #[error("telemetry.mqtt = {url:?} is not a broker URL: give \"mqtt://host:port\" or \"mqtts://host:port\", or \"\" to disable telemetry")]
+    BrokerUrl {
+        /// The value given.
+        url: String,
+    },
 }
 
 /// `device.sample_rate_hz` does not fit the protocol's rate field.
@@ -299,8 +302,9 @@ impl TelemetrySettings {
         if t.mqtt.is_empty() {
             return Ok(None);
         }
-        let broker =
-            MqttUrl::parse(&t.mqtt).ok_or_else(|| SettingsError::BrokerUrl(t.mqtt.clone()))?;
+        let broker = MqttUrl::parse(&t.mqtt).ok_or_else(|| SettingsError::BrokerUrl {
+            url: t.mqtt.clone(),
+        })?;
         Ok(Some(Self {
             broker,
             interval: Duration::from_secs(t.interval_s.max(1)),
@@ -492,7 +496,9 @@ mod tests {
         c.telemetry.mqtt = "http://x".into();
         assert_eq!(
             Settings::new(&c),
-            Err(SettingsError::BrokerUrl("http://x".into()))
+            Err(SettingsError::BrokerUrl {
+                url: "http://x".into()
+            })
         );
     }
 

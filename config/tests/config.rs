@@ -4,8 +4,8 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use compassd_config::{
-    default_toml, load, parse, parse_with_origin, Config, ConfigError, ErrorKind, HealthMode,
-    HidId, Location, LogFormat, Transport,
+    default_toml, load, parse, parse_with_origin, reload, Config, ConfigError, ErrorKind,
+    HealthMode, HidId, Location, LogFormat, ReloadError, Transport,
 };
 use proptest::prelude::*;
 
@@ -291,6 +291,34 @@ fn load_reads_a_file() {
     );
     std::fs::write(&path, default_toml()).unwrap();
     assert_eq!(load(&path).unwrap(), Config::default());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The service's reload: the file again with the command line's options over it, checked; each failure typed.
+#[test]
+fn reload_reads_the_file_applies_the_overrides_and_checks_them() {
+    let dir = std::env::temp_dir().join(format!("compassd-reload-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("c.toml");
+    assert_eq!(reload(None, None), Err(ReloadError::NoFile));
+    std::fs::write(&path, "[device]\nbaud = 5\n").unwrap();
+    match reload(Some(&path), None) {
+        Err(ReloadError::Invalid(e)) => assert_eq!(e.key.as_deref(), Some("device.baud"), "{e}"),
+        other => panic!("{other:?}"),
+    }
+    std::fs::write(&path, "[device]\nbaud = 9600\n").unwrap();
+    let faster = |c: &mut Config| c.device.baud = 230_400;
+    assert_eq!(
+        reload(Some(&path), Some(&faster)).unwrap().device.baud,
+        230_400
+    );
+    assert_eq!(reload(Some(&path), None).unwrap().device.baud, 9600);
+    // An override the checks refuse is refused as the file's own value would be.
+    let slow = |c: &mut Config| c.device.baud = 5;
+    match reload(Some(&path), Some(&slow)) {
+        Err(ReloadError::Invalid(e)) => assert_eq!(e.key.as_deref(), Some("device.baud"), "{e}"),
+        other => panic!("{other:?}"),
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -63,7 +63,10 @@ impl ActiveCalibration {
 
     /// The host's solution for one sample (raw accelerometer counts, offset-free field reading) at the
     /// module's temperature, with the temperature model when there is one, and whether that temperature is
-    /// outside the calibrated range (`None` without a model or a temperature).
+    /// outside the calibrated range (`None` without a model or a temperature). Pass the sample's
+    /// [`compassd_protocol::Sample::valid_temperature_c`]: with TEMPERATURE_INVALID no temperature correction
+    /// applies (`ΔT = 0`, docs/protocol.md 5.6). `None` when there is no solution: the attitude is undefined,
+    /// or a denominator `1 + k_s·ΔT` is ≤ 0.5 (5.6: HEADING_VALID clear, so no heading is served).
     pub fn attitude_at(
         &self,
         accel: &Vector3<f64>,
@@ -71,24 +74,22 @@ impl ActiveCalibration {
         temperature_c: Option<f64>,
     ) -> Option<(Attitude, Option<bool>)> {
         let at =
-            corrector_at_temperature(&self.corrector, self.temperature.as_ref(), temperature_c);
-        // Where the model has no solution, the calibration at its reference temperature, flagged extrapolated.
-        let c = at.corrector.unwrap_or(self.corrector);
-        Some((c.attitude(accel, mag)?, at.extrapolated))
+            corrector_at_temperature(&self.corrector, self.temperature.as_ref(), temperature_c)?;
+        Some((at.corrector.attitude(accel, mag)?, at.extrapolated))
     }
 
     /// The corrected specific force (m/s²) and field of one sample at the module's temperature (the
-    /// temperature model's correction when there is one and it solves, else the calibration's own).
+    /// temperature model's correction when there is one). `None` where the model has no solution (5.6: the
+    /// sample moves nothing downstream).
     pub fn corrected_at(
         &self,
         accel: &Vector3<f64>,
         mag: &Vector3<f64>,
         temperature_c: Option<f64>,
-    ) -> (Vector3<f64>, Vector3<f64>) {
-        let c = corrector_at_temperature(&self.corrector, self.temperature.as_ref(), temperature_c)
-            .corrector
-            .unwrap_or(self.corrector);
-        (c.accel(accel), c.mag(mag))
+    ) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let at =
+            corrector_at_temperature(&self.corrector, self.temperature.as_ref(), temperature_c)?;
+        Some((at.corrector.accel(accel), at.corrector.mag(mag)))
     }
 
     /// A report with what this calibration contributes to every heading: id, quality, declination, health.
@@ -131,5 +132,82 @@ pub fn corrector_from_image(image: &ParamImage) -> Corrector {
         accel_bias: v3(image.accel_bias()),
         mag_matrix: m3(image.mag_matrix()),
         mag_bias: v3(image.mag_bias()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use compassd_model::temperature::{
+        Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
+    };
+
+    use super::*;
+
+    /// A host-served calibration (a schema-1 module) whose magnetometer loses half its sensitivity 40 °C
+    /// above the reference: `1 + k_s·ΔT` = 0.5 at 60 °C.
+    fn host_served() -> ActiveCalibration {
+        let c = |value| Coefficient {
+            value,
+            sigma: 0.0,
+            source: CoefficientSource::Fitted,
+            predicted_sigma: 0.0,
+            span_needed_c: None,
+        };
+        let triad = |ks| TriadTemperature {
+            scale_per_c: [c(ks); 3],
+            bias_counts_per_c: [c(0.0); 3],
+        };
+        ActiveCalibration {
+            corrector: Corrector {
+                accel_matrix: Matrix3::identity() * 0.01,
+                accel_bias: Vector3::zeros(),
+                mag_matrix: Matrix3::identity() * 0.1,
+                mag_bias: Vector3::zeros(),
+            },
+            in_module: false,
+            id: Some("0badcafe".into()),
+            declination_deg: None,
+            predicted_heading_error_deg: Some(0.5),
+            field_ut: Some(50.0),
+            dip_deg: Some(60.0),
+            temperature: Some(TemperatureModel {
+                reference_c: 20.0,
+                range_c: (0.0, 40.0),
+                accel: triad(0.0),
+                mag: triad(-0.0125),
+            }),
+            scales: None,
+        }
+    }
+
+    /// docs/protocol.md 5.6: where the temperature model has no solution the service's host-side path gives no
+    /// heading and no corrected reading (HEADING_VALID clear), rather than the calibration at its reference
+    /// temperature; a temperature it can solve, or none (TEMPERATURE_INVALID: `ΔT = 0`), gives one.
+    #[test]
+    fn no_heading_where_the_temperature_model_has_no_solution() {
+        let cal = host_served();
+        let (accel, mag) = (
+            Vector3::new(0.0, 0.0, -981.0),
+            Vector3::new(250.0, 0.0, 433.0),
+        );
+        let (at_59, extrapolated) = cal
+            .attitude_at(&accel, &mag, Some(59.0))
+            .unwrap_or_else(|| panic!("a solution at 59 °C"));
+        assert_eq!(extrapolated, Some(true));
+        assert!(at_59.heading_deg.is_finite());
+        assert!(cal.corrected_at(&accel, &mag, Some(59.0)).is_some());
+        for t in [60.5, 100.0, 400.0] {
+            assert!(cal.attitude_at(&accel, &mag, Some(t)).is_none(), "{t} °C");
+            assert!(cal.corrected_at(&accel, &mag, Some(t)).is_none(), "{t} °C");
+        }
+        let (at_reference, extrapolated) = cal
+            .attitude_at(&accel, &mag, None)
+            .unwrap_or_else(|| panic!("a solution without a temperature"));
+        assert_eq!(extrapolated, None);
+        let base = cal
+            .corrector
+            .attitude(&accel, &mag)
+            .unwrap_or_else(|| panic!("a solution"));
+        assert_eq!(at_reference.heading_deg, base.heading_deg);
     }
 }

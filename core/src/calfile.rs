@@ -49,9 +49,12 @@ pub enum ImageError {
     },
     /// The file's calibration id is not a 32-bit hexadecimal number.
     #[error(
-        "the calibration cannot be written to the module: calibration id `{0}` is not 8 hex digits"
+        "the calibration cannot be written to the module: calibration id `{id}` is not 8 hex digits"
     )]
-    BadId(String),
+    BadId {
+        /// The file's id.
+        id: String,
+    },
 }
 
 /// The value of `schema`.
@@ -146,14 +149,16 @@ impl TempcoSection {
         let source = |s: &str| match s {
             "fitted" => Ok(CoefficientSource::Fitted),
             "prior" => Ok(CoefficientSource::Prior),
-            other => Err(CalFileError::Inconsistent(format!(
-                "[temperature] source `{other}` is neither \"fitted\" nor \"prior\""
-            ))),
+            other => Err(CalFileError::Inconsistent(
+                Inconsistency::TemperatureSource {
+                    found: other.to_owned(),
+                },
+            )),
         };
         let coefficient = |value: f64, sigma: f64, s: &str| -> Result<Coefficient, CalFileError> {
             if !(value.is_finite() && sigma >= 0.0) {
                 return Err(CalFileError::Inconsistent(
-                    "[temperature] a coefficient or its sigma is not a finite number: calibrate again".into(),
+                    Inconsistency::TemperatureCoefficient,
                 ));
             }
             Ok(Coefficient {
@@ -203,10 +208,7 @@ impl TemperatureSection {
             && self.range_c.iter().all(|t| t.is_finite())
             && self.range_c[0] <= self.range_c[1])
         {
-            return Err(CalFileError::Inconsistent(
-                "[temperature] reference_c or range_c is not a finite, ordered temperature: calibrate again"
-                    .into(),
-            ));
+            return Err(CalFileError::Inconsistent(Inconsistency::TemperatureRange));
         }
         Ok(TemperatureModel {
             reference_c: self.reference_c,
@@ -523,7 +525,53 @@ pub enum CalFileError {
     },
     /// The paper form and the matrix form disagree, or the parameters are impossible.
     #[error("the calibration file is inconsistent: {0}; it was edited by hand or is corrupt: recalibrate")]
-    Inconsistent(String),
+    Inconsistent(Inconsistency),
+}
+
+/// What in a calibration file contradicts itself or is impossible (shown inside [`CalFileError::Inconsistent`]).
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum Inconsistency {
+    /// A triad's scale or angles give no correction.
+    #[error("[{section}] scale or angles are impossible")]
+    ImpossibleTriad {
+        /// `accel` or `mag`.
+        section: &'static str,
+    },
+    /// A triad's matrix form is not its paper form.
+    #[error(
+        "[{section}] correction_matrix does not match scale, nonorthogonality_deg{}",
+        if *.section == "mag" { " and the alignment" } else { "" }
+    )]
+    CorrectionMatrix {
+        /// `accel` or `mag`.
+        section: &'static str,
+    },
+    /// `[temperature]` names a source other than `fitted` or `prior`.
+    #[error("[temperature] source `{found}` is neither \"fitted\" nor \"prior\"")]
+    TemperatureSource {
+        /// What the file says.
+        found: String,
+    },
+    /// A temperature coefficient or its 1σ is not a finite number.
+    #[error("[temperature] a coefficient or its sigma is not a finite number: calibrate again")]
+    TemperatureCoefficient,
+    /// The reference or the range of the temperature model.
+    #[error("[temperature] reference_c or range_c is not a finite, ordered temperature: calibrate again")]
+    TemperatureRange,
+    /// The installation's soft iron.
+    #[error(
+        "[installation] soft_iron is singular, not finite or far from the identity: run `compassd swing` again"
+    )]
+    SoftIron,
+    /// The installation's mount is not one.
+    #[error("[installation] mount: {0}")]
+    Mount(compassd_model::mount::MountError),
+    /// The installation's heading offset A.
+    #[error(
+        "[installation] heading_offset_deg is not a number of degrees within ±180: set it again with \
+         `compassd swing --heading-offset-deg` or `--gnss`"
+    )]
+    HeadingOffset,
 }
 
 fn triad_section(t: &TriadCalibration, unit: &str, correction: &Matrix3<f64>) -> TriadSection {
@@ -723,8 +771,9 @@ impl CalibrationFile {
                 .set(id, v as f32)
                 .map_err(|code| ImageError::OutOfRange { id, value: v, code })?;
         }
-        let id =
-            u32::from_str_radix(&self.id, 16).map_err(|_| ImageError::BadId(self.id.clone()))?;
+        let id = u32::from_str_radix(&self.id, 16).map_err(|_| ImageError::BadId {
+            id: self.id.clone(),
+        })?;
         image.set_calibration_id(id);
         Ok(image)
     }
@@ -788,22 +837,17 @@ impl CalibrationFile {
         ];
         for (name, t, rotation) in checks {
             let p = Self::scalar(t);
-            let correction = p.correction().ok_or_else(|| {
-                CalFileError::Inconsistent(format!("[{name}] scale or angles are impossible"))
-            })?;
+            let correction = p.correction().ok_or(CalFileError::Inconsistent(
+                Inconsistency::ImpossibleTriad { section: name },
+            ))?;
             let expected = rotation * correction;
             let given = from_rows(&t.correction_matrix);
             if !given.iter().all(|v| v.is_finite())
                 || (given - expected).norm() > 1e-6 * expected.norm()
             {
-                return Err(CalFileError::Inconsistent(format!(
-                    "[{name}] correction_matrix does not match scale, nonorthogonality_deg{}",
-                    if name == "mag" {
-                        " and the alignment"
-                    } else {
-                        ""
-                    }
-                )));
+                return Err(CalFileError::Inconsistent(
+                    Inconsistency::CorrectionMatrix { section: name },
+                ));
             }
         }
         if let Some(t) = &self.temperature {
@@ -817,26 +861,17 @@ impl CalibrationFile {
                 .all(|v| v.is_finite());
             // A vehicle's soft iron is a few percent: a matrix far from the identity is a broken file.
             if !finite || a.try_inverse().is_none() || (a - Matrix3::identity()).norm() > 0.5 {
-                return Err(CalFileError::Inconsistent(
-                    "[installation] soft_iron is singular, not finite or far from the identity: run \
-                     `compassd swing` again"
-                        .into(),
-                ));
+                return Err(CalFileError::Inconsistent(Inconsistency::SoftIron));
             }
             if let Some(m) = &inst.mount {
-                compassd_model::mount::Mount::parse(m).map_err(|e| {
-                    CalFileError::Inconsistent(format!("[installation] mount: {e}"))
-                })?;
+                compassd_model::mount::Mount::parse(m)
+                    .map_err(|e| CalFileError::Inconsistent(Inconsistency::Mount(e)))?;
             }
             if inst
                 .heading_offset_deg
                 .is_some_and(|a| !(a.is_finite() && a.abs() <= 180.0))
             {
-                return Err(CalFileError::Inconsistent(
-                    "[installation] heading_offset_deg is not a number of degrees within ±180: set it again \
-                     with `compassd swing --heading-offset-deg` or `--gnss`"
-                        .into(),
-                ));
+                return Err(CalFileError::Inconsistent(Inconsistency::HeadingOffset));
             }
         }
         Ok(())
@@ -858,14 +893,17 @@ impl CalibrationFile {
         self.temperature.as_ref().and_then(|t| t.model().ok())
     }
 
-    /// [`CalibrationFile::corrector`] at a temperature, and whether that temperature is outside the calibrated
-    /// range (`None` when the file has no temperature model or no temperature is given: then the corrector is
-    /// the file's at its reference temperature).
-    pub fn corrector_at(&self, temperature_c: Option<f64>) -> (Corrector, Option<bool>) {
-        let base = self.corrector();
-        let at = corrector_at_temperature(&base, self.temperature_model().as_ref(), temperature_c);
-        // Where the model has no solution, the calibration at its reference temperature.
-        (at.corrector.unwrap_or(base), at.extrapolated)
+    /// [`CalibrationFile::corrector`] at a temperature ([`corrector_at_temperature`]), and whether that
+    /// temperature is outside the calibrated range (`None` when the file has no temperature model or no
+    /// temperature is given: then the corrector is the file's at its reference temperature). `None` where the
+    /// model has no solution (docs/protocol.md 5.6).
+    pub fn corrector_at(&self, temperature_c: Option<f64>) -> Option<(Corrector, Option<bool>)> {
+        let at = corrector_at_temperature(
+            &self.corrector(),
+            self.temperature_model().as_ref(),
+            temperature_c,
+        )?;
+        Some((at.corrector, at.extrapolated))
     }
 
     /// The schema-v2 device image (docs/protocol.md 5.6): [`CalibrationFile::device_image`] and the temperature
@@ -900,27 +938,6 @@ impl CalibrationFile {
     /// file has a temperature model and the module (its DEVICE_INFO schema) cannot apply it (schema 1).
     pub fn host_must_compensate(&self, device_schema: u16) -> bool {
         self.temperature.is_some() && device_schema < PARAM_SCHEMA_VERSION_V2
-    }
-
-    /// The host's temperature-aware solution for one sample of a v1 module: attitude from raw accelerometer
-    /// counts and the offset-free field reading at `temperature_c`, and whether that temperature is outside the
-    /// calibrated range (`None` without a model or a temperature). Pass the sample's
-    /// [`compassd_protocol::Sample::valid_temperature_c`]: with TEMPERATURE_INVALID no temperature correction
-    /// applies (`ΔT = 0`, docs/protocol.md 5.6). `None` when there is no solution: the attitude is undefined,
-    /// or a denominator `1 + k_s·ΔT` is ≤ 0.5 (5.6: report HEADING_VALID clear and FIELD_ANOMALY set).
-    pub fn host_attitude_at(
-        &self,
-        accel: &Vector3<f64>,
-        mag: &Vector3<f64>,
-        temperature_c: Option<f64>,
-    ) -> Option<(compassd_model::heading::Attitude, Option<bool>)> {
-        let at = corrector_at_temperature(
-            &self.corrector(),
-            self.temperature_model().as_ref(),
-            temperature_c,
-        );
-        // No solution at this temperature: no heading (5.6).
-        Some((at.corrector?.attitude(accel, mag)?, at.extrapolated))
     }
 
     /// Health of one static pose against the temperature-compensated expectation
@@ -1142,8 +1159,10 @@ mod tests {
         );
         let y_m = Vector3::from([0, 1, 2].map(|i| (f64::from(set[i]) - f64::from(reset[i])) / 2.0));
         let y_a = Vector3::from(accel.map(f64::from));
-        let (host, extrapolated) = file
-            .host_attitude_at(&y_a, &y_m, Some(55.0))
+        // The service's path: the host's solution for a v1 module (docs/protocol.md 5.6 rule 2).
+        let host_solution = crate::active::ActiveCalibration::from_file(&file, None);
+        let (host, extrapolated) = host_solution
+            .attitude_at(&y_a, &y_m, Some(55.0))
             .unwrap_or_else(|| panic!("no attitude"));
         assert_eq!(extrapolated, Some(true));
         let dev = compassd_model::heading::attitude(
@@ -1159,11 +1178,11 @@ mod tests {
         );
         // 5.6: no solution once 1 + k_s·ΔT ≤ 0.5 (k_s ≈ −0.3 %/°C: far above the reference); an invalid
         // temperature (None) is ΔT = 0, the calibration as it holds at its reference.
-        assert!(file
-            .host_attitude_at(&y_a, &y_m, Some(m.reference_c + 1000.0))
+        assert!(host_solution
+            .attitude_at(&y_a, &y_m, Some(m.reference_c + 1000.0))
             .is_none());
-        let (at_reference, _) = file
-            .host_attitude_at(&y_a, &y_m, None)
+        let (at_reference, _) = host_solution
+            .attitude_at(&y_a, &y_m, None)
             .unwrap_or_else(|| panic!("no attitude"));
         let base = file
             .corrector()

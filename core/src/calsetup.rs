@@ -139,8 +139,66 @@ pub enum SetupError {
         source: CalFileError,
     },
     /// Wrong arguments (a date, a location, a field out of range).
-    #[error("{0}")]
-    Usage(String),
+    #[error(transparent)]
+    Usage(#[from] ArgumentError),
+}
+
+/// What is wrong with the arguments that give the references: which one, its value, what to give.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ArgumentError {
+    /// `--dip-deg` outside ±90°.
+    #[error("--dip-deg {dip_deg}: the dip must be between -90° and 90°")]
+    Dip {
+        /// The dip given, degrees.
+        dip_deg: f64,
+    },
+    /// `--field-ut` outside 1-1000 µT.
+    #[error("--field-ut {field_ut}: the local field must be between 1 and 1000 µT (Earth's is 25-65 µT)")]
+    Field {
+        /// The field given, µT.
+        field_ut: f64,
+    },
+    /// `--lat`/`--lon` outside the globe.
+    #[error(
+        "--lat {latitude_deg} --lon {longitude_deg}: latitude must be within ±90° and longitude within ±180°"
+    )]
+    Position {
+        /// The latitude given, degrees.
+        latitude_deg: f64,
+        /// The longitude given, degrees.
+        longitude_deg: f64,
+    },
+    /// `--date` is not `YYYY-MM-DD`.
+    #[error("--date {text}: expected a date as YYYY-MM-DD, e.g. 2026-06-01")]
+    Date {
+        /// What was given.
+        text: String,
+    },
+    /// The World Magnetic Model cannot give the field for the date or place.
+    #[error(transparent)]
+    Wmm(#[from] compassd_model::geo::FieldError),
+    /// The installation layer has neither a position nor an explicit field with a dip.
+    #[error(
+        "the installation layer needs the local field and dip: --lat/--lon (World Magnetic Model), or \
+         --field-ut with --dip-deg"
+    )]
+    NoLocalField,
+    /// `--gnss` without a declination.
+    #[error(
+        "--gnss compares the GNSS course (true) with the compass heading (magnetic): it needs the \
+         declination, from --lat/--lon (World Magnetic Model) or --declination-deg"
+    )]
+    GnssWithoutDeclination,
+    /// The installation layer without the module's calibration under it.
+    #[error(
+        "the installation layer goes on top of the module's calibration, and {} does not exist: \
+         give --calibration FILE (from `compassd --calibrate` or `compassd calibrate` on the bench)",
+        .path.display()
+    )]
+    NoModuleCalibration {
+        /// Where it was looked for.
+        path: PathBuf,
+    },
 }
 
 /// The local field and dip for the installation layer: the World Magnetic Model's at the location (the dip
@@ -152,16 +210,14 @@ pub fn local_field_ref(
     use compassd_model::install::LocalFieldRef;
     if let Some(d) = dip_deg {
         if !(d.is_finite() && d.abs() < 90.0) {
-            return Err(SetupError::Usage(format!(
-                "--dip-deg {d}: the dip must be between -90° and 90°"
-            )));
+            return Err(ArgumentError::Dip { dip_deg: d }.into());
         }
     }
     match (source.location, source.field_ut, dip_deg) {
         (Some((lat, lon, alt)), _, _) => {
             let date = source.date.unwrap_or_else(today);
             let wmm = compassd_model::geo::local_field(lat, lon, alt, date)
-                .map_err(|e| SetupError::Usage(format!("the World Magnetic Model: {e}")))?;
+                .map_err(ArgumentError::Wmm)?;
             Ok(LocalFieldRef {
                 field_ut: wmm.intensity_ut,
                 dip_deg: dip_deg.unwrap_or(wmm.inclination_deg),
@@ -169,17 +225,11 @@ pub fn local_field_ref(
         }
         (None, Some(field_ut), Some(dip_deg)) => {
             if !(field_ut.is_finite() && (1.0..=1000.0).contains(&field_ut)) {
-                return Err(SetupError::Usage(format!(
-                    "--field-ut {field_ut}: the local field must be between 1 and 1000 µT"
-                )));
+                return Err(ArgumentError::Field { field_ut }.into());
             }
             Ok(LocalFieldRef { field_ut, dip_deg })
         }
-        _ => Err(SetupError::Usage(
-            "the installation layer needs the local field and dip: --lat/--lon (World Magnetic Model), or \
-             --field-ut with --dip-deg"
-                .into(),
-        )),
+        _ => Err(ArgumentError::NoLocalField.into()),
     }
 }
 
@@ -239,9 +289,9 @@ pub fn today() -> (i32, u8, u8) {
 /// Parses `YYYY-MM-DD`.
 pub fn parse_date(text: &str) -> Result<(i32, u8, u8), SetupError> {
     let bad = || {
-        SetupError::Usage(format!(
-            "--date {text}: expected a date as YYYY-MM-DD, e.g. 2026-06-01"
-        ))
+        SetupError::from(ArgumentError::Date {
+            text: text.to_owned(),
+        })
     };
     let mut it = text.split('-');
     let (Some(y), Some(m), Some(d), None) = (it.next(), it.next(), it.next(), it.next()) else {
@@ -265,12 +315,14 @@ pub fn references(source: &FieldSource, input_name: &str) -> Result<References, 
     conditions.field_source = "unknown".into();
     if let Some((lat, lon, alt)) = source.location {
         if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-            return Err(SetupError::Usage(format!(
-                "--lat {lat} --lon {lon}: latitude must be within ±90° and longitude within ±180°"
-            )));
+            return Err(ArgumentError::Position {
+                latitude_deg: lat,
+                longitude_deg: lon,
+            }
+            .into());
         }
         let date = source.date.unwrap_or_else(today);
-        let wmm = local_field(lat, lon, alt, date).map_err(|e| SetupError::Usage(e.to_string()))?;
+        let wmm = local_field(lat, lon, alt, date).map_err(ArgumentError::Wmm)?;
         conditions.gravity_mps2 = normal_gravity_mps2(lat, alt);
         conditions.latitude_deg = Some(lat);
         conditions.longitude_deg = Some(lon);
@@ -285,9 +337,7 @@ pub fn references(source: &FieldSource, input_name: &str) -> Result<References, 
     }
     if let Some(f) = source.field_ut {
         if !(f.is_finite() && (1.0..=1000.0).contains(&f)) {
-            return Err(SetupError::Usage(format!(
-                "--field-ut {f}: the local field must be between 1 and 1000 µT (Earth's is 25-65 µT)"
-            )));
+            return Err(ArgumentError::Field { field_ut: f }.into());
         }
         field = FieldReference::Absolute { field_ut: f };
         conditions.field_source = "given".into();

@@ -86,12 +86,43 @@ impl RawRow {
     }
 }
 
+/// Why the reader could not read on (an OS error, bytes that are not UTF-8), shared so that [`CsvError`] stays
+/// `Clone`; two are equal when they are the same failure.
+#[derive(Debug, Clone)]
+pub struct ReadFailure(std::sync::Arc<csv::Error>);
+
+impl ReadFailure {
+    pub(crate) fn new(e: csv::Error) -> Self {
+        Self(std::sync::Arc::new(e))
+    }
+
+    /// The reader's error.
+    pub fn csv_error(&self) -> &csv::Error {
+        &self.0
+    }
+}
+
+impl PartialEq for ReadFailure {
+    fn eq(&self, other: &Self) -> bool {
+        std::sync::Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+impl std::fmt::Display for ReadFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        self.0.fmt(f)
+    }
+}
+
+// The csv error's text already holds its cause (the OS error), so the chain ends here.
+impl std::error::Error for ReadFailure {}
+
 /// What is wrong with a recording.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum CsvError {
     /// The file could not be read.
-    #[error("cannot read the recording: {0}")]
-    Io(String),
+    #[error("cannot read the recording")]
+    Io(#[source] ReadFailure),
     /// The header is not one of the formats.
     #[error(
         "line 1: the header `{found}` is not a compassd recording; expected `{}` or `{}` (optionally followed by `,{TEMPERATURE_COLUMN}`)",
@@ -259,7 +290,7 @@ impl<R: Read> RawReader<R> {
             .from_reader(counter);
         let header = reader
             .headers()
-            .map_err(|e| CsvError::Io(e.to_string()))?
+            .map_err(|e| CsvError::Io(ReadFailure::new(e)))?
             .clone();
         let columns: Vec<String> = header.iter().map(str::to_owned).collect();
         let names: Vec<&str> = columns.iter().map(String::as_str).collect();
@@ -445,7 +476,7 @@ impl<R: Read> Iterator for RawReader<R> {
                     Err(CsvError::Truncated { line })
                 }
             }
-            Err(e) => Err(CsvError::Io(e.to_string())),
+            Err(e) => Err(CsvError::Io(ReadFailure::new(e))),
         };
         match &result {
             Ok(row) => self.previous_t_s = Some(row.t_s),
@@ -598,18 +629,18 @@ pub struct SynthTruthRecord {
 pub struct AppliedRecord {
     /// Time, seconds, as read.
     pub t: Shown,
-    /// Corrected specific force, m/s² (5 decimals).
-    pub ax: Fixed,
+    /// Corrected specific force, m/s² (5 decimals); empty where the temperature model has no solution.
+    pub ax: Option<Fixed>,
     /// Corrected specific force, m/s².
-    pub ay: Fixed,
+    pub ay: Option<Fixed>,
     /// Corrected specific force, m/s².
-    pub az: Fixed,
-    /// Corrected field, µT or relative (4 decimals).
-    pub mx: Fixed,
+    pub az: Option<Fixed>,
+    /// Corrected field, µT or relative (4 decimals); empty where the temperature model has no solution.
+    pub mx: Option<Fixed>,
     /// Corrected field.
-    pub my: Fixed,
+    pub my: Option<Fixed>,
     /// Corrected field.
-    pub mz: Fixed,
+    pub mz: Option<Fixed>,
     /// Magnetic heading, degrees (3 decimals).
     pub heading_deg: Option<Fixed>,
     /// Roll, degrees.
@@ -658,9 +689,13 @@ pub fn set_reset_temperature_header() -> impl Iterator<Item = &'static str> {
 
 /// `csv::Error` as the `std::io::Error` the writers return (the formats' fields never fail to serialize).
 pub fn io_error(e: csv::Error) -> std::io::Error {
+    if !e.is_io_error() {
+        return std::io::Error::other(e);
+    }
     match e.into_kind() {
         csv::ErrorKind::Io(e) => e,
-        other => std::io::Error::other(format!("{other:?}")),
+        // `is_io_error` said it is one.
+        _ => std::io::ErrorKind::Other.into(),
     }
 }
 
@@ -851,12 +886,12 @@ mod writer_tests {
         assert_eq!(text, format!("{}\n{old}\n", raw_header.join(",")));
         let record = AppliedRecord {
             t: Shown(0.01),
-            ax: Fixed(0.1, 5),
-            ay: Fixed(-0.2, 5),
-            az: Fixed(-9.81, 5),
-            mx: Fixed(20.0, 4),
-            my: Fixed(0.0, 4),
-            mz: Fixed(40.0, 4),
+            ax: Some(Fixed(0.1, 5)),
+            ay: Some(Fixed(-0.2, 5)),
+            az: Some(Fixed(-9.81, 5)),
+            mx: Some(Fixed(20.0, 4)),
+            my: Some(Fixed(0.0, 4)),
+            mz: Some(Fixed(40.0, 4)),
             heading_deg: Some(Fixed(359.9996, 3)),
             roll_deg: None,
             pitch_deg: None,

@@ -144,8 +144,8 @@ pub fn fit(
     let horizontal_ut = field_ut * dip_deg.to_radians().cos().abs().max(0.05);
     for p in poses {
         // A pose where the model has no solution is left out.
-        let at_t = corrector_at_temperature(corrector, model, p.temperature_c).corrector;
-        let Some(at) = at_t.and_then(|c| c.attitude(&p.accel, &p.mag)) else {
+        let at_t = corrector_at_temperature(corrector, model, p.temperature_c);
+        let Some(at) = at_t.and_then(|at_t| at_t.corrector.attitude(&p.accel, &p.mag)) else {
             continue;
         };
         let ef = at.field - field_ut;
@@ -1161,10 +1161,10 @@ impl HealthMonitor {
         let both: Vec<Pose> = held_out
             .iter()
             .filter(|p| {
-                p.temperature_c.is_some_and(|t| {
-                    model.corrector_at(&cal.corrector, t).is_some()
-                        && refined.model.corrector_at(&cal.corrector, t).is_some()
-                })
+                p.temperature_c.is_some()
+                    && [model, &refined.model].into_iter().all(|m| {
+                        corrector_at_temperature(&cal.corrector, Some(m), p.temperature_c).is_some()
+                    })
             })
             .copied()
             .collect();
@@ -1891,8 +1891,12 @@ mod tests {
         // still five times better than the prior.
         for t in [-20.0, -10.0, 50.0, 60.0] {
             let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
-            let before = start.corrector_at(&base, t).unwrap();
-            let after = model.corrector_at(&base, t).unwrap();
+            let before = corrector_at_temperature(&base, Some(&start), Some(t))
+                .unwrap()
+                .corrector;
+            let after = corrector_at_temperature(&base, Some(&model), Some(t))
+                .unwrap()
+                .corrector;
             let e = compassd_model::evaluate::turntable_rms_at_deg(
                 &module,
                 &[&truth, &before, &after],
@@ -1991,8 +1995,12 @@ mod tests {
                 ))
             };
             let (eb, ea) = (
-                err(&start.corrector_at(&base, t).unwrap()),
-                err(&model.corrector_at(&base, t).unwrap()),
+                err(&corrector_at_temperature(&base, Some(&start), Some(t))
+                    .unwrap()
+                    .corrector),
+                err(&corrector_at_temperature(&base, Some(&model), Some(t))
+                    .unwrap()
+                    .corrector),
             );
             eprintln!("{t} °C: level heading, prior only {eb:.3}°, re-estimated {ea:.3}°");
             assert!(ea < 0.5 * eb, "{t} °C: {ea:.3}° vs {eb:.3}°");

@@ -37,12 +37,12 @@ pub enum OfflineError {
         source: std::io::Error,
     },
     /// A CSV to score is not what `apply` and the truth log write.
-    #[error("{path}: {what}")]
+    #[error("{path}: {problem}")]
     Score {
         /// The file.
         path: PathBuf,
         /// What is wrong, with its line.
-        what: String,
+        problem: ScoreProblem,
     },
     /// A bad recording.
     #[error("{path}")]
@@ -55,9 +55,6 @@ pub enum OfflineError {
     /// The set-up failed (references, a calibration file, writing a file).
     #[error(transparent)]
     Setup(#[from] SetupError),
-    /// Wrong arguments.
-    #[error("{0}")]
-    Usage(String),
     /// The calibration fails quality gates; nothing was written.
     #[error(
         "the calibration fails {} quality gate(s), so {} was not written: {}; calibrate again from \
@@ -81,9 +78,20 @@ pub enum OfflineError {
     /// A bad GNSS recording.
     #[error(transparent)]
     Gnss(#[from] crate::gnss_csv::GnssCsvError),
-    /// The calibration was refused, with what to do next (too few poses, and the orientation missing).
-    #[error("{0}")]
-    Refused(String),
+    /// Too few poses, and the detector can tell which orientation is missing: what to do next.
+    #[error("{refusal}; next: {}", .next.instruction())]
+    TooFewPoses {
+        /// The calibration's refusal ([`CalibrationError::TooFewPoses`]; the message, not a cause).
+        refusal: CalibrationError,
+        /// The orientation still missing.
+        next: compassd_model::pose::Orientation,
+    },
+    /// The calibration's matrices cannot be inverted.
+    #[error(
+        "the calibration is singular (its matrices cannot be inverted); record again, turning the module \
+         through many different orientations"
+    )]
+    Singular,
 }
 
 fn file_err<'a>(
@@ -97,10 +105,54 @@ fn file_err<'a>(
     }
 }
 
-fn score_err(path: &Path, what: impl std::fmt::Display) -> OfflineError {
+/// What is wrong with a file `score` reads (shown inside [`OfflineError::Score`]).
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ScoreProblem {
+    /// The CSV reader failed on the header (an OS error, bytes that are not UTF-8).
+    #[error("the header: {failure}")]
+    Header {
+        /// The reader's error.
+        failure: crate::csvio::ReadFailure,
+    },
+    /// The CSV reader failed on a row (an OS error, a row of another length, bytes that are not UTF-8).
+    #[error("line {line}: {failure}")]
+    Row {
+        /// The line.
+        line: usize,
+        /// The reader's error.
+        failure: crate::csvio::ReadFailure,
+    },
+    /// A column the score needs is missing.
+    #[error("no `{name}` column in the header")]
+    NoColumn {
+        /// The column.
+        name: &'static str,
+    },
+    /// A row's time is not a number.
+    #[error("line {line}: `t` is not a number")]
+    Time {
+        /// The line.
+        line: usize,
+    },
+    /// The two files' times differ.
+    #[error("line {line}: t = {applied_s} s but the truth has {truth_s} s: the files are not from the same recording")]
+    Mismatch {
+        /// The line.
+        line: usize,
+        /// The applied row's time, s.
+        applied_s: f64,
+        /// The truth row's time, s.
+        truth_s: f64,
+    },
+    /// Nothing to score.
+    #[error("no still rows with a heading to score")]
+    NoStillRows,
+}
+
+fn score_err(path: &Path, problem: ScoreProblem) -> OfflineError {
     OfflineError::Score {
         path: path.to_owned(),
-        what: what.to_string(),
+        problem,
     }
 }
 
@@ -211,20 +263,14 @@ pub fn calibrate_recording_with(
     let outcome = calibrator.finish().map_err(|e| {
         // Add the orientation still missing when the detector can tell.
         match (&e, next) {
-            (CalibrationError::TooFewPoses { .. }, Some(o)) => {
-                OfflineError::Refused(format!("{e}; next: {}", o.instruction()))
+            (CalibrationError::TooFewPoses { .. }, Some(next)) => {
+                OfflineError::TooFewPoses { refusal: e, next }
             }
             _ => OfflineError::Calibration(e),
         }
     })?;
     let file = CalibrationFile::stamped(&outcome.calibration, refs.conditions)
-        .ok_or_else(|| {
-            OfflineError::Refused(
-                "the calibration is singular (its matrices cannot be inverted); record again, turning the module \
-                 through many different orientations"
-                    .into(),
-            )
-        })?;
+        .ok_or(OfflineError::Singular)?;
     Ok(CalibrateOutcome {
         file,
         calibration: outcome.calibration,
@@ -661,9 +707,17 @@ pub fn apply(
     let mut n = 0;
     for row in rows {
         let row = row.map_err(csv_err)?;
-        let (corrector, extrapolated) = calibration.corrector_at(row.temperature_c);
-        let a = corrector.accel(&row.accel);
-        let m = corrector.mag(&row.field_reading());
+        // No solution at the row's temperature (docs/protocol.md 5.6): empty corrected fields and no heading,
+        // as the service serves none; the estimator does not see the row.
+        let corrected = calibration
+            .corrector_at(row.temperature_c)
+            .map(|(c, extrapolated)| {
+                (
+                    c.accel(&row.accel),
+                    c.mag(&row.field_reading()),
+                    extrapolated,
+                )
+            });
         // Fixes are handed over once their time has come, as a receiver would give them.
         while let Some(f) = fixes.next_if(|f| f.t_s <= row.t_s) {
             estimator.push_fix(*f);
@@ -671,15 +725,18 @@ pub fn apply(
         // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number. A
         // row the estimator refuses (out of order, not finite) is written with its own plain attitude's
         // dip and field only.
-        let at = compassd_model::heading::attitude(&a, &m);
+        let at = corrected.and_then(|(a, m, _)| compassd_model::heading::attitude(&a, &m));
         let est = if use_estimator {
-            estimator
-                .push_sample(AttitudeSample {
-                    t_s: row.t_s,
-                    accel_mps2: a,
-                    field: m,
+            corrected
+                .and_then(|(a, m, _)| {
+                    estimator
+                        .push_sample(AttitudeSample {
+                            t_s: row.t_s,
+                            accel_mps2: a,
+                            field: m,
+                        })
+                        .ok()
                 })
-                .ok()
                 .filter(|_| at.is_some())
         } else {
             // The row's own solution, with the calibration's predicted heading error as its 1σ.
@@ -699,12 +756,12 @@ pub fn apply(
         };
         let record = AppliedRecord {
             t: Shown(row.t_s),
-            ax: Fixed(a.x, 5),
-            ay: Fixed(a.y, 5),
-            az: Fixed(a.z, 5),
-            mx: Fixed(m.x, 4),
-            my: Fixed(m.y, 4),
-            mz: Fixed(m.z, 4),
+            ax: corrected.map(|(a, _, _)| Fixed(a.x, 5)),
+            ay: corrected.map(|(a, _, _)| Fixed(a.y, 5)),
+            az: corrected.map(|(a, _, _)| Fixed(a.z, 5)),
+            mx: corrected.map(|(_, m, _)| Fixed(m.x, 4)),
+            my: corrected.map(|(_, m, _)| Fixed(m.y, 4)),
+            mz: corrected.map(|(_, m, _)| Fixed(m.z, 4)),
             heading_deg: est.map(|e| Fixed(e.heading_deg, 3)),
             roll_deg: est.map(|e| Fixed(e.roll_deg, 3)),
             pitch_deg: est.map(|e| Fixed(e.pitch_deg, 3)),
@@ -728,8 +785,12 @@ pub fn apply(
         };
         let true_heading = declination
             .map(|d| est.map(|e| Fixed(compassd_model::heading::wrap_360(e.heading_deg + d), 3)));
-        // 1 outside the calibrated range, 0 inside, empty when the row has no temperature.
-        let flag = extrapolated.map(u8::from);
+        // 1 outside the calibrated range, 0 inside, empty when the row has no temperature. A row without a
+        // solution is far outside it.
+        let flag = match corrected {
+            Some((_, _, extrapolated)) => extrapolated.map(u8::from),
+            None => Some(1),
+        };
         let written = match (true_heading, tempered) {
             (Some(h), true) => out.serialize((record, h, flag, columns)),
             (Some(h), false) => out.serialize((record, h, columns)),
@@ -764,12 +825,23 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
             .trim(csv::Trim::All)
             .from_reader(f))
     };
-    let column = |r: &mut csv::Reader<File>, p: &Path, name: &str| -> Result<usize, OfflineError> {
-        let h = r.headers().map_err(|e| score_err(p, e))?;
-        h.iter()
-            .position(|c| c == name)
-            .ok_or_else(|| score_err(p, format!("no `{name}` column in the header")))
-    };
+    fn read(p: &Path, line: Option<usize>, e: csv::Error) -> OfflineError {
+        let failure = crate::csvio::ReadFailure::new(e);
+        score_err(
+            p,
+            match line {
+                Some(line) => ScoreProblem::Row { line, failure },
+                None => ScoreProblem::Header { failure },
+            },
+        )
+    }
+    let column =
+        |r: &mut csv::Reader<File>, p: &Path, name: &'static str| -> Result<usize, OfflineError> {
+            let h = r.headers().map_err(|e| read(p, None, e))?;
+            h.iter()
+                .position(|c| c == name)
+                .ok_or_else(|| score_err(p, ScoreProblem::NoColumn { name }))
+        };
     let (mut a, mut t) = (open_csv(applied)?, open_csv(truth)?);
     let (a_t, a_h) = (
         column(&mut a, applied, "t")?,
@@ -785,20 +857,21 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         let line = line + 2;
         let (ra, rt) = match pair {
             (Ok(ra), Ok(rt)) => (ra, rt),
-            (Err(e), _) => return Err(score_err(applied, format!("line {line}: {e}"))),
-            (_, Err(e)) => return Err(score_err(truth, format!("line {line}: {e}"))),
+            (Err(e), _) => return Err(read(applied, Some(line), e)),
+            (_, Err(e)) => return Err(read(truth, Some(line), e)),
         };
         let num = |r: &csv::StringRecord, i: usize| r.get(i).and_then(|v| v.parse::<f64>().ok());
         let (Some(ta), Some(tt)) = (num(&ra, a_t), num(&rt, t_t)) else {
-            return Err(score_err(
-                applied,
-                format!("line {line}: `t` is not a number"),
-            ));
+            return Err(score_err(applied, ScoreProblem::Time { line }));
         };
         if (ta - tt).abs() > 1e-3 {
             return Err(score_err(
                 applied,
-                format!("line {line}: t = {ta} s but the truth has {tt} s: the files are not from the same recording"),
+                ScoreProblem::Mismatch {
+                    line,
+                    applied_s: ta,
+                    truth_s: tt,
+                },
             ));
         }
         if rt.get(t_s) != Some("1") {
@@ -809,7 +882,7 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         }
     }
     if errors.is_empty() {
-        return Err(score_err(truth, "no still rows with a heading to score"));
+        return Err(score_err(truth, ScoreProblem::NoStillRows));
     }
     let n = errors.len() as f64;
     Ok(Score {

@@ -19,7 +19,7 @@ use compassd_model::pose::{DetectorSettings, Pose, PoseDetector};
 use nalgebra::Vector3;
 
 use crate::calfile::{CalibrationFile, InstallationSection};
-use crate::calsetup::{installation_settings, load_calibration, SetupError};
+use crate::calsetup::{installation_settings, load_calibration, ArgumentError, SetupError};
 use crate::csvio::RawReader;
 use crate::gnss_csv::GnssCsvError;
 use compassd_config::CalibrationPolicy;
@@ -252,13 +252,9 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
             section.heading_offset_source = Some("by_hand".into());
         }
         HeadingOffsetSource::Gnss(path) => {
-            let declination = a.declination_deg.ok_or_else(|| {
-                SetupError::Usage(
-                    "--gnss compares the GNSS course (true) with the compass heading (magnetic): it needs the \
-                     declination, from --lat/--lon (World Magnetic Model) or --declination-deg"
-                        .into(),
-                )
-            })?;
+            let declination = a
+                .declination_deg
+                .ok_or(SetupError::Usage(ArgumentError::GnssWithoutDeclination))?;
             let fixes = crate::gnss_csv::read_gnss_file(path)?;
             // The headings of the drive with the new layers but no offset yet.
             let mut without = section.clone();

@@ -120,12 +120,12 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
         return match o {
             compassd_core::offline::OfflineError::Csv { .. }
             | compassd_core::offline::OfflineError::Score { .. } => Some(DATAERR),
-            compassd_core::offline::OfflineError::Usage(_)
-            | compassd_core::offline::OfflineError::Setup(
+            compassd_core::offline::OfflineError::Setup(
                 compassd_core::calsetup::SetupError::Usage(_),
             ) => Some(USAGE),
             compassd_core::offline::OfflineError::Calibration(_)
-            | compassd_core::offline::OfflineError::Refused(_)
+            | compassd_core::offline::OfflineError::TooFewPoses { .. }
+            | compassd_core::offline::OfflineError::Singular
             | compassd_core::offline::OfflineError::GatesFailed { .. } => Some(DATAERR),
             _ => None,
         };

@@ -232,6 +232,7 @@ pub async fn serve_heading_with(
         let new = match reload(config_path.as_deref(), overrides.as_ref()) {
             Ok(c) => c,
             Err(why) => {
+                let why = chain_text(&why);
                 tracing::error!("SIGHUP: {why}; keeping the running configuration");
                 let _ = notify::ready(&board.get().text());
                 continue;
@@ -347,18 +348,11 @@ pub async fn serve_heading_with(
 }
 
 /// The configuration file again, with the command line's options over it, checked.
-fn reload(path: Option<&Path>, overrides: Option<&Overrides>) -> Result<Config, String> {
-    let Some(path) = path else {
-        return Err("no configuration file to reload".into());
-    };
-    let mut c = compassd_config::load(path)
-        .map_err(|e| format!("the new configuration is invalid: {}", chain_text(&e)))?;
-    if let Some(o) = overrides {
-        o(&mut c);
-    }
-    c.validate()
-        .map_err(|e| format!("the new configuration is invalid: {}", chain_text(&e)))?;
-    Ok(c)
+fn reload(
+    path: Option<&Path>,
+    overrides: Option<&Overrides>,
+) -> Result<Config, compassd_config::ReloadError> {
+    compassd_config::reload(path, overrides.map(|o| &**o as &dyn Fn(&mut Config)))
 }
 
 /// The keys whose values differ between `old` and `new`, dotted (`output.nmea_tcp`), in file order.
@@ -1112,15 +1106,17 @@ impl Session<'_> {
                     last_temperature_c = sample.temperature_c;
                     if let (Some(e), Some(c)) = (estimator.as_mut(), cal.as_ref()) {
                         clock_map.sample(t, SystemTime::now());
-                        let (a, m) =
-                            c.corrected_at(&sample.accel, &sample.mag, sample.temperature_c);
-                        last_estimate = e
-                            .push_sample(AttitudeSample {
-                                t_s: t,
-                                accel_mps2: a,
-                                field: m,
-                            })
-                            .ok();
+                        // No solution at this temperature (docs/protocol.md 5.6): no estimate, no heading.
+                        last_estimate = c
+                            .corrected_at(&sample.accel, &sample.mag, sample.temperature_c)
+                            .and_then(|(a, m)| {
+                                e.push_sample(AttitudeSample {
+                                    t_s: t,
+                                    accel_mps2: a,
+                                    field: m,
+                                })
+                                .ok()
+                            });
                     }
                     if let (Some(l), Some(c)) = (learner.as_mut(), cal.as_ref()) {
                         let served = last_estimate.map(|e| e.heading_deg).or_else(|| {

@@ -719,7 +719,10 @@ fn vehicle_batch(vehicles: u64) {
                 (&prior, &mut days_prior[i]),
                 (&r.model, &mut days_refined[i]),
             ] {
-                let Some(c) = model.corrector_at(&installed, t) else {
+                let Some(c) =
+                    compassd_model::corrector_at_temperature(&installed, Some(model), Some(t))
+                        .map(|at| at.corrector)
+                else {
                     continue;
                 };
                 out.extend(level_heading_errors_deg(&at, &headings, |a, m| {

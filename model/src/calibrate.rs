@@ -406,17 +406,17 @@ impl Calibration {
         })
     }
 
-    /// The corrector at a temperature: the temperature model applied when there is one and a temperature is
-    /// given, else [`Calibration::corrector`]. The flag says whether the temperature is outside the calibrated
-    /// range (an extrapolation of the model).
+    /// The corrector at a temperature ([`crate::temperature_model::corrector_at_temperature`]): the
+    /// temperature model applied when there is one and a temperature is given, else
+    /// [`Calibration::corrector`]. The flag says whether the temperature is outside the calibrated range (an
+    /// extrapolation of the model). `None` without a correction or where the model has no solution.
     pub fn corrector_at(&self, temperature_c: Option<f64>) -> Option<(Corrector, bool)> {
-        let base = self.corrector()?;
-        match (&self.temperature, temperature_c) {
-            (Some(model), Some(t)) => {
-                Some((model.corrector_at(&base, t)?, model.is_extrapolated(t)))
-            }
-            _ => Some((base, false)),
-        }
+        let at = crate::temperature_model::corrector_at_temperature(
+            &self.corrector()?,
+            self.temperature.as_ref(),
+            temperature_c,
+        )?;
+        Some((at.corrector, at.extrapolated.unwrap_or(false)))
     }
 
     /// Whether field magnitudes are relative (no `Q₂` was known).

@@ -44,11 +44,18 @@ pub struct LocalField {
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum FieldError {
     /// The date is not a calendar date.
-    #[error("{0} is not a valid date: give it as YYYY-MM-DD")]
-    BadDate(String),
+    #[error("{year:04}-{month:02}-{day:02} is not a valid date: give it as YYYY-MM-DD")]
+    BadDate {
+        /// The year given.
+        year: i32,
+        /// The month given, 1 ..= 12 if valid.
+        month: u8,
+        /// The day given.
+        day: u8,
+    },
     /// WMM refused the inputs (date outside the model epochs, latitude out of range, ...).
-    #[error("the World Magnetic Model cannot be evaluated there: {0}; give --field-ut instead")]
-    Model(String),
+    #[error("the World Magnetic Model cannot be evaluated there (give --field-ut instead)")]
+    Model(#[source] world_magnetic_model::Error),
 }
 
 /// Evaluates WMM at a location (degrees, metres above the WGS 84 ellipsoid) and date `(year, month, day)`.
@@ -58,7 +65,7 @@ pub fn local_field(
     altitude_m: f64,
     (year, month, day): (i32, u8, u8),
 ) -> Result<LocalField, FieldError> {
-    let bad_date = || FieldError::BadDate(format!("{year:04}-{month:02}-{day:02}"));
+    let bad_date = || FieldError::BadDate { year, month, day };
     let month = Month::try_from(month).map_err(|_| bad_date())?;
     let date = Date::from_calendar_date(year, month, day).map_err(|_| bad_date())?;
     let f = GeomagneticField::new(
@@ -67,7 +74,7 @@ pub fn local_field(
         Angle::new::<degree>(longitude_deg as f32),
         date,
     )
-    .map_err(|e| FieldError::Model(e.to_string()))?;
+    .map_err(FieldError::Model)?;
     Ok(LocalField {
         intensity_ut: f64::from(f.f().get::<microtesla>()),
         inclination_deg: f64::from(f.inclination().get::<degree>()),
@@ -108,7 +115,7 @@ mod tests {
     fn wmm_errors_are_typed() {
         assert!(matches!(
             local_field(0.0, 0.0, 0.0, (2026, 2, 30)),
-            Err(FieldError::BadDate(_))
+            Err(FieldError::BadDate { .. })
         ));
         assert!(matches!(
             local_field(0.0, 0.0, 0.0, (1990, 1, 1)),

@@ -76,10 +76,13 @@ pub const NAMED_MOUNTS: [(&str, u8, f64, f64, f64); 41] = [
 pub enum MountError {
     /// Neither a name of [`NAMED_MOUNTS`] nor `roll=…,pitch=…,yaw=…`.
     #[error(
-        "`{0}` is not a mount: give an ArduPilot AHRS_ORIENTATION name (None, Yaw90, Roll180, Roll180Yaw90, \
+        "`{given}` is not a mount: give an ArduPilot AHRS_ORIENTATION name (None, Yaw90, Roll180, Roll180Yaw90, \
          Pitch90, …) or a custom `roll=DEG,pitch=DEG,yaw=DEG`"
     )]
-    Unknown(String),
+    Unknown {
+        /// What was given.
+        given: String,
+    },
     /// An angle is not a finite number.
     #[error("the mount's {axis} angle `{value}` is not a finite number of degrees")]
     NotFinite {
@@ -157,18 +160,24 @@ impl Mount {
             });
         }
         if !text.contains('=') {
-            return Err(MountError::Unknown(text.to_owned()));
+            return Err(MountError::Unknown {
+                given: text.to_owned(),
+            });
         }
         let (mut roll, mut pitch, mut yaw) = (0.0, 0.0, 0.0);
         for part in text.split(',') {
-            let (k, v) = part
-                .split_once('=')
-                .ok_or_else(|| MountError::Unknown(text.to_owned()))?;
+            let (k, v) = part.split_once('=').ok_or_else(|| MountError::Unknown {
+                given: text.to_owned(),
+            })?;
             let axis = match k.trim().to_ascii_lowercase().as_str() {
                 "roll" | "roll_deg" => "roll",
                 "pitch" | "pitch_deg" => "pitch",
                 "yaw" | "yaw_deg" => "yaw",
-                _ => return Err(MountError::Unknown(text.to_owned())),
+                _ => {
+                    return Err(MountError::Unknown {
+                        given: text.to_owned(),
+                    })
+                }
             };
             let value: f64 = v.trim().parse().map_err(|_| MountError::NotFinite {
                 axis,

@@ -53,6 +53,7 @@ use crate::triad::{ScalarParams, SCALAR_PARAM_COUNT};
 /// The field intensity used to express a magnetometer prior given in µT when the calibration is relative, µT.
 pub const NOMINAL_FIELD_UT: f64 = 50.0;
 
+use crate::temperature_model::corrector_at_temperature;
 pub use crate::temperature_model::{
     Coefficient, CoefficientSource, TemperatureModel, TriadTemperature,
     MIN_TEMPERATURE_DENOMINATOR, TEMPCO_COUNT, TEMPCO_NAMES,
@@ -682,7 +683,7 @@ pub struct HealthExpectation {
 ///
 /// `base` is the calibration's corrector at `T₀`, `q` its field reference, `dip_deg` its dip. Without a
 /// model or a temperature the pose is judged uncompensated (`field_tolerance_pct` 0, not extrapolated). `None`
-/// when the attitude is undefined.
+/// when the attitude is undefined or the model has no solution at the pose's temperature.
 pub fn health_at(
     base: &Corrector,
     model: Option<&TemperatureModel>,
@@ -691,20 +692,18 @@ pub fn health_at(
     dip_deg: f64,
 ) -> Option<HealthExpectation> {
     let plain = base.attitude(&pose.accel, &pose.mag)?;
-    let (compensated, tolerance, extrapolated) = match (model, pose.temperature_c) {
+    // No solution at this temperature (docs/protocol.md 5.6): nothing to judge.
+    let at = corrector_at_temperature(base, model, pose.temperature_c)?;
+    let compensated = at.corrector.attitude(&pose.accel, &pose.mag)?;
+    let tolerance = match (model, pose.temperature_c) {
         (Some(m), Some(t)) => {
-            let c = m.corrector_at(base, t)?;
-            let dt = t - m.reference_c;
             let ms = m.mag.scale_per_c.map(|c| c.sigma);
             let rms_sigma = (ms.iter().map(|s| s * s).sum::<f64>() / 3.0).sqrt();
-            (
-                c.attitude(&pose.accel, &pose.mag)?,
-                100.0 * dt.abs() * rms_sigma,
-                m.is_extrapolated(t),
-            )
+            100.0 * (t - m.reference_c).abs() * rms_sigma
         }
-        _ => (plain, 0.0, false),
+        _ => 0.0,
     };
+    let extrapolated = at.extrapolated.unwrap_or(false);
     Some(HealthExpectation {
         field_residual_pct: 100.0 * (compensated.field - q) / q,
         dip_deviation_deg: compensated.dip_deg - dip_deg,
@@ -739,6 +738,7 @@ impl TemperatureModel {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+    use crate::temperature_model::AtTemperature;
     use crate::truth::{
         random_rotation, MotionScript, MotionSettings, SampleStream, TemperatureScript, TruthModule,
     };
@@ -950,6 +950,39 @@ mod tests {
                 temperature_c: Some(60.0),
             })
             .is_none());
+        // The one correction at a temperature says the same, and so does the health check built on it: no
+        // fallback to the calibration at its reference temperature.
+        let m = model(0.0, -0.02);
+        assert_eq!(corrector_at_temperature(&base, Some(&m), Some(50.01)), None);
+        let inside = corrector_at_temperature(&base, Some(&m), Some(49.0));
+        assert_eq!(inside.map(|at| at.extrapolated), Some(Some(false)));
+        // Without a temperature (TEMPERATURE_INVALID: ΔT = 0) or a model: the calibration as it is.
+        for at in [
+            corrector_at_temperature(&base, Some(&m), None),
+            corrector_at_temperature(&base, None, Some(60.0)),
+        ] {
+            assert_eq!(
+                at,
+                Some(AtTemperature {
+                    corrector: base,
+                    extrapolated: None
+                })
+            );
+        }
+        let pose = |temperature_c| Pose {
+            t_start_s: 0.0,
+            t_end_s: 1.0,
+            samples: 10,
+            accel: Vector3::new(0.0, 0.0, -9.8),
+            accel_sigma: Vector3::repeat(0.01),
+            mag: Vector3::new(20.0, 0.0, 40.0),
+            mag_sigma: Vector3::repeat(0.1),
+            bridge_offset: None,
+            temperature_c: Some(temperature_c),
+        };
+        let q = 20f64.hypot(40.0);
+        assert!(health_at(&base, Some(&m), &pose(49.0), q, 63.4).is_some());
+        assert_eq!(health_at(&base, Some(&m), &pose(60.0), q, 63.4), None);
     }
 
     fn hand_held(

@@ -30,6 +30,7 @@ use crate::calibrate::{Calibration, Corrector};
 use crate::frame::{body_from_ned, field_ned};
 use crate::heading::heading_difference_deg;
 use crate::temperature::{TemperatureModel, TriadTemperature, MIN_TEMPERATURE_DENOMINATOR};
+use crate::temperature_model::corrector_at_temperature;
 
 /// Headings of the attitude grid, one every [`HEADING_STEP_DEG`].
 pub const HEADINGS: usize = 24;
@@ -294,8 +295,8 @@ pub fn heading_error_at(
         return Err(E::Singular);
     };
     let heading = |m: &TemperatureModel, ya: &Vector3<f64>, ym: &Vector3<f64>| {
-        m.corrector_at(base, temperature_c)
-            .and_then(|c| c.attitude(ya, ym))
+        corrector_at_temperature(base, Some(m), Some(temperature_c))
+            .and_then(|at| at.corrector.attitude(ya, ym))
             .map(|a| a.heading_deg)
     };
     let (mut sum_all, mut n_all, mut sum_level, mut n_level, mut max_deg) =

@@ -143,8 +143,9 @@ pub struct TemperatureModel {
 
 impl TemperatureModel {
     /// The corrector at `temperature_c` from the calibration's corrector at `T₀`:
-    /// `u = C·D⁻¹·(y − (D·b + k_b·ΔT))`. `None` when the sensitivity would vanish.
-    pub fn corrector_at(&self, base: &Corrector, temperature_c: f64) -> Option<Corrector> {
+    /// `u = C·D⁻¹·(y − (D·b + k_b·ΔT))`. `None` when the sensitivity would vanish. Callers outside this
+    /// crate go through [`corrector_at_temperature`].
+    pub(crate) fn corrector_at(&self, base: &Corrector, temperature_c: f64) -> Option<Corrector> {
         let dt = temperature_c - self.reference_c;
         let (da, dm) = (self.accel.d(dt)?, self.mag.d(dt)?);
         Some(Corrector {
@@ -182,36 +183,33 @@ impl TemperatureModel {
 /// The correction in force at a temperature ([`corrector_at_temperature`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AtTemperature {
-    /// The corrector at the temperature; `None` when the model has no solution there (a denominator
-    /// `1 + k_s·ΔT` at or below [`MIN_TEMPERATURE_DENOMINATOR`]: docs/protocol.md 5.6).
-    pub corrector: Option<Corrector>,
+    /// The corrector at the temperature.
+    pub corrector: Corrector,
     /// Whether the temperature is outside the calibrated range; `None` without a model or a temperature
     /// (then the corrector is the calibration's at its reference temperature).
     pub extrapolated: Option<bool>,
 }
 
 /// The one place a calibration is applied at a temperature: `base` (the calibration at `T₀`) with the
-/// temperature `model` at `temperature_c`. Each caller says what it does where there is no solution
-/// (the host's heading of a v1 module: none; a recording's row: `base`).
+/// temperature `model` at `temperature_c` (eq. 2 with `D(ΔT)` and `k_b·ΔT`, docs/protocol.md 5.6). Without a
+/// model or a temperature (TEMPERATURE_INVALID: `ΔT = 0`) it is `base`.
+///
+/// `None` when the model has no solution there: a denominator `1 + k_s·ΔT` at or below
+/// [`MIN_TEMPERATURE_DENOMINATOR`] on any axis of either triad. That sample then has no corrected reading and
+/// no heading (5.6: HEADING_VALID clear), for every caller alike: none falls back to `base`.
 pub fn corrector_at_temperature(
     base: &Corrector,
     model: Option<&TemperatureModel>,
     temperature_c: Option<f64>,
-) -> AtTemperature {
+) -> Option<AtTemperature> {
     match (model, temperature_c) {
-        (Some(m), Some(t)) => match m.corrector_at(base, t) {
-            Some(c) => AtTemperature {
-                corrector: Some(c),
-                extrapolated: Some(m.is_extrapolated(t)),
-            },
-            None => AtTemperature {
-                corrector: None,
-                extrapolated: Some(true),
-            },
-        },
-        _ => AtTemperature {
-            corrector: Some(*base),
+        (Some(m), Some(t)) => Some(AtTemperature {
+            corrector: m.corrector_at(base, t)?,
+            extrapolated: Some(m.is_extrapolated(t)),
+        }),
+        _ => Some(AtTemperature {
+            corrector: *base,
             extrapolated: None,
-        },
+        }),
     }
 }

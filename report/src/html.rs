@@ -11,6 +11,7 @@ use super::{classify, PoseClass, RawPoint, ReportError, HOLD_OUT_EVERY, MAX_PLOT
 use compassd_core::calfile::{CalibrationFile, TriadSection};
 use compassd_core::offline::TemperatureHeadingErrors;
 use compassd_model::temperature_error::{HEADINGS, TILT_DEG};
+use compassd_model::temperature_model::corrector_at_temperature;
 
 const CSS: &str = r#"
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, Helvetica, Arial, sans-serif; margin: 0 auto;
@@ -698,7 +699,7 @@ fn temperature_section(
             .iter()
             .filter_map(|p| {
                 let t = p.temperature_c?;
-                let after = model.corrector_at(base, t)?;
+                let after = corrector_at_temperature(base, Some(model), Some(t))?.corrector;
                 Some(if accel {
                     (
                         t,
@@ -820,12 +821,11 @@ pub(super) fn render(
     // with a temperature model, each pose is corrected at its own temperature (the samples at the reference).
     let corrector = cal.bench_corrector();
     let model = cal.temperature_model();
+    // A pose where the model has no solution (docs/protocol.md 5.6) has no corrected reading: it is left out of
+    // the panels (the model was fitted on these poses, so it takes one far outside its range).
     let at_pose = |pose: &Pose| {
-        model
-            .as_ref()
-            .zip(pose.temperature_c)
-            .and_then(|(m, t)| m.corrector_at(&corrector, t))
-            .unwrap_or(corrector)
+        corrector_at_temperature(&corrector, model.as_ref(), pose.temperature_c)
+            .map(|at| at.corrector)
     };
     let classes = classify(cal, poses.len());
     let (qa, qm) = (cal.quality.accel.reference, cal.quality.mag.reference);
@@ -833,11 +833,11 @@ pub(super) fn render(
         .iter()
         .zip(&classes)
         .enumerate()
-        .map(|(index, (pose, &class))| {
-            let c = at_pose(pose);
+        .filter_map(|(index, (pose, &class))| {
+            let c = at_pose(pose)?;
             let accel = c.accel(&pose.accel);
             let mag = c.mag(&pose.mag);
-            PoseView {
+            Some(PoseView {
                 pose,
                 index,
                 class,
@@ -845,7 +845,7 @@ pub(super) fn render(
                 mag,
                 accel_residual: accel.norm() - qa,
                 mag_residual: mag.norm() - qm,
-            }
+            })
         })
         .collect();
     let (ua, um) = (short_unit(&cal.accel.unit), short_unit(&cal.mag.unit));
@@ -858,7 +858,7 @@ pub(super) fn render(
             prefix: "m",
             section: &cal.mag,
             q: qm,
-            raw_poses: poses.iter().map(|p| p.mag).collect(),
+            raw_poses: views.iter().map(|v| v.pose.mag).collect(),
             corrected_poses: views.iter().map(|v| v.mag).collect(),
             raw_samples: samples.iter().map(|s| s.mag).collect(),
             corrected_samples: samples.iter().map(|s| corrector.mag(&s.mag)).collect(),
@@ -868,7 +868,7 @@ pub(super) fn render(
             prefix: "a",
             section: &cal.accel,
             q: qa,
-            raw_poses: poses.iter().map(|p| p.accel).collect(),
+            raw_poses: views.iter().map(|v| v.pose.accel).collect(),
             corrected_poses: views.iter().map(|v| v.accel).collect(),
             raw_samples: samples.iter().map(|s| s.accel).collect(),
             corrected_samples: samples.iter().map(|s| corrector.accel(&s.accel)).collect(),

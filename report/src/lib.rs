@@ -38,9 +38,9 @@ use compassd_model::pose::{DetectorSettings, Pose, PoseDetector};
 use nalgebra::Vector3;
 use thiserror::Error;
 
-use compassd_core::calfile::CalibrationFile;
+use compassd_core::calfile::{CalFileError, CalibrationFile};
 use compassd_core::calsetup::{load_calibration, write_atomic, SetupError};
-use compassd_core::csvio::RawReader;
+use compassd_core::csvio::{CsvError, RawReader};
 
 pub use turntable::TurntableError;
 pub use turntable::{
@@ -101,21 +101,52 @@ pub struct TurntableSummary {
 /// Why a report could not be made.
 #[derive(Debug, Error)]
 pub enum ReportError {
-    /// The calibration file cannot be read or used.
-    #[error("{path}: not a usable calibration file: {reason}; give the TOML file written by `compassd calibrate`")]
+    /// The calibration file cannot be read.
+    #[error("{path}: cannot read the calibration file (give the TOML file written by `compassd calibrate`)")]
+    CalibrationRead {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The calibration file cannot be used.
+    #[error(
+        "{path}: not a usable calibration file (give the TOML file written by `compassd calibrate`)"
+    )]
     Calibration {
         /// The file.
         path: PathBuf,
         /// What is wrong.
-        reason: String,
+        #[source]
+        source: CalFileError,
+    },
+    /// The raw recording cannot be opened.
+    #[error("{path}: cannot open the raw recording")]
+    InputOpen {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
     },
     /// The raw recording cannot be read.
-    #[error("{path}: {reason}; give the raw recording (CSV) the calibration was computed from")]
+    #[error(
+        "{path}: not a raw recording the report can read (give the raw recording, CSV, the calibration was \
+         computed from)"
+    )]
     Input {
         /// The file.
         path: PathBuf,
         /// What is wrong.
-        reason: String,
+        #[source]
+        source: CsvError,
+    },
+    /// The raw recording has no rows.
+    #[error("{path}: the recording has no rows; give the raw recording (CSV) the calibration was computed from")]
+    EmptyInput {
+        /// The file.
+        path: PathBuf,
     },
     /// The raw recording is not the one the calibration was computed from.
     #[error(
@@ -134,6 +165,15 @@ pub enum ReportError {
         /// The calibration's `conditions.source`.
         source_name: String,
     },
+    /// The turntable recording cannot be opened.
+    #[error("{path}: cannot open the turntable recording")]
+    TurntableOpen {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
     /// The turntable recording cannot be read.
     #[error("{path}")]
     Turntable {
@@ -143,20 +183,25 @@ pub enum ReportError {
         source: TurntableError,
     },
     /// The report cannot be written.
-    #[error("{path}: cannot write the report: {reason}; check that the directory exists and is writable")]
+    #[error("{path}: cannot write the report (check that the directory exists and is writable)")]
     Output {
         /// The file.
         path: PathBuf,
-        /// What went wrong.
-        reason: String,
+        /// Why.
+        #[source]
+        source: std::io::Error,
     },
+    /// Another failure of the set-up (reading the calibration, writing the file).
+    #[error(transparent)]
+    Setup(SetupError),
     /// A panel could not be drawn (a bug: please report it with the calibration file).
-    #[error("cannot draw the {panel} panel: {reason}; this is a bug in compassd, please report it with the calibration file")]
+    #[error("cannot draw the {panel} panel (a bug in compassd: please report it with the calibration file)")]
     Render {
         /// The panel.
-        panel: String,
+        panel: &'static str,
         /// What went wrong.
-        reason: String,
+        #[source]
+        source: plotters::drawing::DrawingAreaErrorKind<std::io::Error>,
     },
 }
 
@@ -220,17 +265,21 @@ impl Subsampler {
 /// Reads a raw recording (streaming): detects the poses exactly as `compassd calibrate` does and keeps a
 /// subsample of the samples.
 pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
-    let err = |reason: String| ReportError::Input {
-        path: input.to_owned(),
-        reason,
+    let path = || input.to_owned();
+    let csv = |source| ReportError::Input {
+        path: path(),
+        source,
     };
-    let file = File::open(input).map_err(|e| err(format!("cannot open: {e}")))?;
-    let rows = RawReader::new(BufReader::new(file)).map_err(|e| err(e.to_string()))?;
+    let file = File::open(input).map_err(|source| ReportError::InputOpen {
+        path: path(),
+        source,
+    })?;
+    let rows = RawReader::new(BufReader::new(file)).map_err(csv)?;
     let mut detector = PoseDetector::new(DetectorSettings::default());
     let mut sub = Subsampler::new(MAX_PLOTTED_SAMPLES);
     let mut n = 0;
     for row in rows {
-        let row = row.map_err(|e| err(e.to_string()))?;
+        let row = row.map_err(csv)?;
         n += 1;
         let _ = detector.push(row.sample());
         sub.push(RawPoint {
@@ -241,26 +290,13 @@ pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
     }
     detector.finish();
     if n == 0 {
-        return Err(err("the recording has no rows".into()));
+        return Err(ReportError::EmptyInput { path: path() });
     }
     Ok(Recording {
         rows: n,
         poses: detector.poses().to_vec(),
         samples: sub.kept,
     })
-}
-
-/// An error and its causes on one line (`error: cause: cause`), for a reason shown after the report's own
-/// context.
-fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut text = e.to_string();
-    let mut source = e.source();
-    while let Some(s) = source {
-        text.push_str(": ");
-        text.push_str(&s.to_string());
-        source = s.source();
-    }
-    text
 }
 
 /// [`write_report_in`] with the default operating range (`[calibration] operating_range_c`).
@@ -278,13 +314,11 @@ pub fn write_report_in(
     opts: &ReportOptions,
     operating_range_c: [f64; 2],
 ) -> Result<ReportSummary, ReportError> {
-    let cal = load_calibration(&opts.calibration).map_err(|e| ReportError::Calibration {
-        path: opts.calibration.clone(),
-        reason: match e {
-            SetupError::File { action, source, .. } => format!("{action}: {source}"),
-            SetupError::CalFile { source, .. } => error_chain(&source),
-            other => other.to_string(),
-        },
+    let path = opts.calibration.clone();
+    let cal = load_calibration(&opts.calibration).map_err(|e| match e {
+        SetupError::File { source, .. } => ReportError::CalibrationRead { path, source },
+        SetupError::CalFile { source, .. } => ReportError::Calibration { path, source },
+        other => ReportError::Setup(other),
     })?;
     let recording = read_recording(&opts.input)?;
     if recording.poses.len() != cal.conditions.poses_total {
@@ -302,8 +336,10 @@ pub fn write_report_in(
                 path: path.clone(),
                 source,
             };
-            let f = File::open(path)
-                .map_err(|e| turntable_err(TurntableError::Io(format!("cannot open: {e}"))))?;
+            let f = File::open(path).map_err(|source| ReportError::TurntableOpen {
+                path: path.clone(),
+                source,
+            })?;
             Some(read_turntable(BufReader::new(f)).map_err(turntable_err)?)
         }
         None => None,
@@ -315,12 +351,12 @@ pub fn write_report_in(
         stations.as_deref(),
         operating_range_c,
     )?;
-    write_atomic(&opts.output, html.as_bytes()).map_err(|e| ReportError::Output {
-        path: opts.output.clone(),
-        reason: match e {
-            SetupError::File { action, source, .. } => format!("{action}: {source}"),
-            other => other.to_string(),
+    write_atomic(&opts.output, html.as_bytes()).map_err(|e| match e {
+        SetupError::File { source, .. } => ReportError::Output {
+            path: opts.output.clone(),
+            source,
         },
+        other => ReportError::Setup(other),
     })?;
     let turntable = stations.as_deref().map(|s| {
         let ev = evaluate_turntable(&cal, s);

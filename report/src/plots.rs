@@ -33,11 +33,10 @@ pub(super) struct Marker {
     pub(super) title: String,
 }
 
-fn draw_err(panel: &str) -> impl Fn(String) -> ReportError + '_ {
-    move |reason| ReportError::Render {
-        panel: panel.to_owned(),
-        reason,
-    }
+fn draw_err(
+    panel: &'static str,
+) -> impl Fn(plotters::drawing::DrawingAreaErrorKind<std::io::Error>) -> ReportError {
+    move |source| ReportError::Render { panel, source }
 }
 
 /// SVG of one pose marker centred on pixel `(x, y)`.
@@ -135,10 +134,8 @@ pub(super) fn projection(p: &Projection<'_>) -> Result<String, ReportError> {
     let pixels: Vec<(i32, i32)>;
     {
         let root = SVGBackend::with_string(&mut svg, (PROJ_W, PROJ_H)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
-        let area = root
-            .titled(&p.title, (FONT, 17))
-            .map_err(|e| fail(e.to_string()))?;
+        root.fill(&WHITE).map_err(&fail)?;
+        let area = root.titled(&p.title, (FONT, 17)).map_err(&fail)?;
         let xs = p
             .dots
             .iter()
@@ -170,7 +167,7 @@ pub(super) fn projection(p: &Projection<'_>) -> Result<String, ReportError> {
             .x_label_area_size(x_label)
             .y_label_area_size(y_label)
             .build_cartesian_2d(xr, yr)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .configure_mesh()
             .x_desc(p.x_desc.as_str())
@@ -184,27 +181,27 @@ pub(super) fn projection(p: &Projection<'_>) -> Result<String, ReportError> {
             .x_label_formatter(&|v| tick(*v))
             .y_label_formatter(&|v| tick(*v))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .draw_series(
                 p.dots
                     .iter()
                     .map(|&(x, y)| Circle::new((x, y), 1, GREY_.mix(0.7).filled())),
             )
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         if !p.outline.is_empty() {
             let mut closed = p.outline.to_vec();
             closed.push(p.outline[0]);
             chart
                 .draw_series(LineSeries::new(closed, BLACK.stroke_width(2)))
-                .map_err(|e| fail(e.to_string()))?;
+                .map_err(&fail)?;
         }
         pixels = p
             .markers
             .iter()
             .map(|m| chart.backend_coord(&(m.x, m.y)))
             .collect();
-        root.present().map_err(|e| fail(e.to_string()))?;
+        root.present().map_err(&fail)?;
     }
     let with: Vec<(i32, i32, &Marker)> = pixels
         .iter()
@@ -242,7 +239,7 @@ pub(super) fn pose_map(markers: &[Marker]) -> Result<String, ReportError> {
     let pixels: Vec<(i32, i32)>;
     {
         let root = SVGBackend::with_string(&mut svg, (980, 520)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+        root.fill(&WHITE).map_err(&fail)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(
                 "Down direction of each pose in sensor axes (equirectangular)",
@@ -252,7 +249,7 @@ pub(super) fn pose_map(markers: &[Marker]) -> Result<String, ReportError> {
             .x_label_area_size(45)
             .y_label_area_size(60)
             .build_cartesian_2d(-180.0..180.0, -90.0..90.0)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .configure_mesh()
             .x_desc("azimuth of down = atan2(d_y, d_x), degrees")
@@ -266,7 +263,7 @@ pub(super) fn pose_map(markers: &[Marker]) -> Result<String, ReportError> {
             .x_label_formatter(&|v| format!("{v:.0}°"))
             .y_label_formatter(&|v| format!("{v:.0}°"))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         // The six faces: which sensor axis points down.
         let faces: [(&str, f64, f64); 7] = [
             ("+z down (level)", 0.0, 84.0),
@@ -290,7 +287,7 @@ pub(super) fn pose_map(markers: &[Marker]) -> Result<String, ReportError> {
                     6,
                     RGBColor(150, 150, 150).stroke_width(1),
                 )))
-                .map_err(|e| fail(e.to_string()))?;
+                .map_err(&fail)?;
             // Labels at ±180° sit inside the plot.
             let (lx, anchor) = match i {
                 5 => (178.0, plotters::style::text_anchor::HPos::Right),
@@ -308,13 +305,13 @@ pub(super) fn pose_map(markers: &[Marker]) -> Result<String, ReportError> {
                     (lx, ly),
                     style,
                 )))
-                .map_err(|e| fail(e.to_string()))?;
+                .map_err(&fail)?;
         }
         pixels = markers
             .iter()
             .map(|m| chart.backend_coord(&(m.x, m.y)))
             .collect();
-        root.present().map_err(|e| fail(e.to_string()))?;
+        root.present().map_err(&fail)?;
     }
     let with: Vec<(i32, i32, &Marker)> = pixels
         .iter()
@@ -343,7 +340,7 @@ pub(super) fn residuals(
     let pixels: Vec<(i32, i32)>;
     {
         let root = SVGBackend::with_string(&mut svg, (660, 380)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+        root.fill(&WHITE).map_err(&fail)?;
         let x_max = (n_poses.max(1) as f64) - 0.5;
         let mut chart = ChartBuilder::on(&root)
             .caption(title, (FONT, 17))
@@ -351,7 +348,7 @@ pub(super) fn residuals(
             .x_label_area_size(45)
             .y_label_area_size(80)
             .build_cartesian_2d(-0.5..x_max, -lim..lim)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .configure_mesh()
             .x_desc("pose index")
@@ -363,13 +360,13 @@ pub(super) fn residuals(
             .x_label_formatter(&|v| format!("{v:.0}"))
             .y_label_formatter(&|v| tick(*v))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .draw_series(std::iter::once(PathElement::new(
                 vec![(-0.5, 0.0), (x_max, 0.0)],
                 BLACK.stroke_width(1),
             )))
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         // Stems from zero, so the sign and size read at a glance.
         chart
             .draw_series(markers.iter().map(|m| {
@@ -381,12 +378,12 @@ pub(super) fn residuals(
                 };
                 PathElement::new(vec![(m.x, 0.0), (m.x, y)], colour.stroke_width(2))
             }))
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         pixels = markers
             .iter()
             .map(|m| chart.backend_coord(&(m.x, m.y.clamp(-lim, lim))))
             .collect();
-        root.present().map_err(|e| fail(e.to_string()))?;
+        root.present().map_err(&fail)?;
     }
     let with: Vec<(i32, i32, &Marker)> = pixels
         .iter()
@@ -426,20 +423,20 @@ pub(super) fn temperature_residuals(
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (660, 380)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+        root.fill(&WHITE).map_err(&fail)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(title, (FONT, 17))
             .margin(12)
             .x_label_area_size(45)
             .y_label_area_size(80)
             .build_cartesian_2d(x.clone(), -lim..lim)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .draw_series(std::iter::once(Rectangle::new(
                 [(range_c.0, -lim), (range_c.1, lim)],
                 RGBColor(230, 240, 250).filled(),
             )))
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .configure_mesh()
             .x_desc("temperature, °C")
@@ -452,20 +449,20 @@ pub(super) fn temperature_residuals(
             .x_label_formatter(&|v| tick(*v))
             .y_label_formatter(&|v| tick(*v))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .draw_series(std::iter::once(PathElement::new(
                 vec![(x.start, 0.0), (x.end, 0.0)],
                 BLACK.stroke_width(1),
             )))
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .draw_series(
                 points
                     .iter()
                     .map(|p| Circle::new((p.0, p.1.clamp(-lim, lim)), 4, GREY_.stroke_width(1))),
             )
-            .map_err(|e| fail(e.to_string()))?
+            .map_err(&fail)?
             .label("before (no temperature model)")
             .legend(|(x, y)| Circle::new((x, y), 4, GREY_.stroke_width(1)));
         chart
@@ -474,7 +471,7 @@ pub(super) fn temperature_residuals(
                     .iter()
                     .map(|p| Circle::new((p.0, p.2.clamp(-lim, lim)), 3, BLUE_.filled())),
             )
-            .map_err(|e| fail(e.to_string()))?
+            .map_err(&fail)?
             .label("after (temperature model)")
             .legend(|(x, y)| Circle::new((x, y), 3, BLUE_.filled()));
         chart
@@ -483,8 +480,8 @@ pub(super) fn temperature_residuals(
             .border_style(RGBColor(200, 200, 200))
             .label_font((FONT, 13))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
-        root.present().map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
+        root.present().map_err(&fail)?;
     }
     Ok(svg)
 }
@@ -505,14 +502,14 @@ pub(super) fn histogram(title: &str, x_desc: &str, values: &[f64]) -> Result<Str
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (440, 380)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+        root.fill(&WHITE).map_err(&fail)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(title, (FONT, 17))
             .margin(12)
             .x_label_area_size(45)
             .y_label_area_size(50)
             .build_cartesian_2d(-lim..lim, 0.0..top)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .configure_mesh()
             .x_desc(x_desc)
@@ -525,7 +522,7 @@ pub(super) fn histogram(title: &str, x_desc: &str, values: &[f64]) -> Result<Str
             .x_label_formatter(&|v| tick(*v))
             .y_label_formatter(&|v| format!("{v:.0}"))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .draw_series(counts.iter().enumerate().map(|(k, &c)| {
                 let x0 = -lim + k as f64 * width;
@@ -534,8 +531,8 @@ pub(super) fn histogram(title: &str, x_desc: &str, values: &[f64]) -> Result<Str
                     BLUE_.mix(0.75).filled(),
                 )
             }))
-            .map_err(|e| fail(e.to_string()))?;
-        root.present().map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
+        root.present().map_err(&fail)?;
     }
     Ok(svg)
 }
@@ -573,7 +570,7 @@ pub(super) fn heading_chart(
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (660, 420)).into_drawing_area();
-        root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+        root.fill(&WHITE).map_err(&fail)?;
         let mut chart: ChartContext<
             '_,
             SVGBackend<'_>,
@@ -585,7 +582,7 @@ pub(super) fn heading_chart(
             .y_label_area_size(70)
             // Room on the right for the legend, clear of the data.
             .build_cartesian_2d(-10.0..445.0, -lim..lim)
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         chart
             .configure_mesh()
             .x_desc(x_desc)
@@ -604,14 +601,14 @@ pub(super) fn heading_chart(
             })
             .y_label_formatter(&|v| tick(*v))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
         for (k, (label, points)) in series.iter().enumerate() {
             let colour = SERIES[k % SERIES.len()];
             let mut sorted = points.clone();
             sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
             chart
                 .draw_series(LineSeries::new(sorted.clone(), colour.stroke_width(2)))
-                .map_err(|e| fail(e.to_string()))?
+                .map_err(&fail)?
                 .label(label.clone())
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
@@ -622,7 +619,7 @@ pub(super) fn heading_chart(
                         .iter()
                         .map(|&(x, y)| Circle::new((x, y), 4, colour.filled())),
                 )
-                .map_err(|e| fail(e.to_string()))?;
+                .map_err(&fail)?;
         }
         chart
             .configure_series_labels()
@@ -631,8 +628,8 @@ pub(super) fn heading_chart(
             .background_style(WHITE.mix(0.85))
             .border_style(RGBColor(180, 180, 180))
             .draw()
-            .map_err(|e| fail(e.to_string()))?;
-        root.present().map_err(|e| fail(e.to_string()))?;
+            .map_err(&fail)?;
+        root.present().map_err(&fail)?;
     }
     Ok(svg)
 }

@@ -38,16 +38,16 @@ use thiserror::Error;
 use compassd_core::calfile::CalibrationFile;
 pub use compassd_core::csvio::REFERENCE_COLUMNS;
 use compassd_core::csvio::{
-    io_error, writer_with_header, CsvError, Fixed, RawReader, Shown, TurntableRecord, FIELD_HEADER,
-    SET_RESET_HEADER, TEMPERATURE_COLUMN,
+    io_error, writer_with_header, CsvError, Fixed, RawReader, ReadFailure, Shown, TurntableRecord,
+    FIELD_HEADER, SET_RESET_HEADER, TEMPERATURE_COLUMN,
 };
 
 /// What is wrong with a turntable recording.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum TurntableError {
     /// The file could not be read.
-    #[error("cannot read the turntable recording: {0}")]
-    Io(String),
+    #[error("cannot read the turntable recording")]
+    Io(#[source] ReadFailure),
     /// The header is not the turntable format.
     #[error(
         "line 1: the header `{found}` is not a turntable recording; expected the raw recording's columns \
@@ -60,13 +60,16 @@ pub enum TurntableError {
         /// The header found.
         found: String,
     },
-    /// A row that cannot be used.
-    #[error("line {line}: {what}; fix or remove the row")]
+    /// A row whose raw columns cannot be used (the raw recording's own checks).
+    #[error("{0}; fix or remove the row")]
+    Raw(CsvError),
+    /// A row whose reference columns cannot be used.
+    #[error("line {line}: {problem}; fix or remove the row")]
     Row {
         /// Line.
         line: u64,
         /// What is wrong.
-        what: String,
+        problem: RowProblem,
     },
     /// No row carries a reference.
     #[error(
@@ -74,6 +77,25 @@ pub enum TurntableError {
         REFERENCE_COLUMNS.join(",")
     )]
     NoStations,
+}
+
+/// What is wrong with a row's reference columns (shown inside [`TurntableError::Row`]).
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum RowProblem {
+    /// A reference that is not a number.
+    #[error("column `{column}`: `{text}` is not a finite number")]
+    Reference {
+        /// The column.
+        column: &'static str,
+        /// What it holds.
+        text: String,
+    },
+    /// One or two of the three references.
+    #[error(
+        "give all three of `{}` (the table is still) or none (it is moving)",
+        REFERENCE_COLUMNS.join(",")
+    )]
+    Partial,
 }
 
 /// One static turntable position: the reference and the averaged raw readings.
@@ -98,47 +120,10 @@ pub struct TurntableStation {
 /// Reads a turntable recording into its stations (streaming; one station in memory at a time). The raw
 /// columns are read by [`RawReader`], the reference columns here.
 pub fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, TurntableError> {
-    let from_csv = |e: CsvError| {
-        match e {
+    let from_csv = |e: CsvError| match e {
         CsvError::Io(e) => TurntableError::Io(e),
         CsvError::Header { found } => TurntableError::Header { found },
-        CsvError::FieldCount {
-            line,
-            expected,
-            found,
-        } => TurntableError::Row {
-            line,
-            what: format!("{found} fields, the header has {expected}"),
-        },
-        CsvError::NotANumber {
-            line,
-            column,
-            value,
-        } => TurntableError::Row {
-            line,
-            what: format!("column `{column}`: `{value}` is not a finite number"),
-        },
-        CsvError::TimeOrder {
-            line,
-            t_s,
-            previous_s,
-        } => TurntableError::Row {
-            line,
-            what: format!(
-                "t = {t_s} s does not come after the previous row's {previous_s} s; rows must be in time order"
-            ),
-        },
-        e @ (CsvError::OutOfRange { line, .. } | CsvError::Truncated { line }) => {
-            let text = e.to_string();
-            let prefix = format!("line {line}");
-            TurntableError::Row {
-                line,
-                what: text
-                    .strip_prefix(&prefix)
-                    .map_or(text.clone(), |t| t.trim_start_matches([',', ':', ' ']).to_owned()),
-            }
-        }
-    }
+        other => TurntableError::Raw(other),
     };
     let mut reader = RawReader::with_extra_columns(input, &REFERENCE_COLUMNS).map_err(from_csv)?;
     let mut stations = Vec::new();
@@ -146,7 +131,7 @@ pub fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, Turntab
     while let Some(row) = reader.next() {
         let row = row.map_err(from_csv)?;
         let (t, line, accel, mag) = (row.t_s, row.line, row.accel, row.field_reading());
-        let row_err = |what: String| TurntableError::Row { line, what };
+        let row_err = |problem| TurntableError::Row { line, problem };
         let fields: Vec<&str> = reader.extra_fields().collect();
         let empty = fields.iter().filter(|f| f.is_empty()).count();
         let reference = match empty {
@@ -157,20 +142,16 @@ pub fn read_turntable(input: impl Read) -> Result<Vec<TurntableStation>, Turntab
                     *v = match text.parse::<f64>() {
                         Ok(v) if v.is_finite() => v,
                         _ => {
-                            return Err(row_err(format!(
-                                "column `{name}`: `{text}` is not a finite number"
-                            )))
+                            return Err(row_err(RowProblem::Reference {
+                                column: name,
+                                text: (*text).to_owned(),
+                            }))
                         }
                     };
                 }
                 Some(r)
             }
-            _ => {
-                return Err(row_err(format!(
-                    "give all three of `{}` (the table is still) or none (it is moving)",
-                    REFERENCE_COLUMNS.join(",")
-                )))
-            }
+            _ => return Err(row_err(RowProblem::Partial)),
         };
         let same = |s: &TurntableStation, r: &[f64; 3]| {
             s.ref_heading_deg == r[0] && s.ref_roll_deg == r[1] && s.ref_pitch_deg == r[2]

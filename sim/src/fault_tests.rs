@@ -19,7 +19,7 @@ type TestResult = Result<(), Box<dyn std::error::Error>>;
 
 const WAIT: Duration = Duration::from_secs(20);
 
-fn scenario_with(faults: &str) -> Result<Scenario, toml::de::Error> {
+fn scenario_with(faults: &str) -> Result<Scenario, crate::ScenarioError> {
     Scenario::from_toml_str(&format!("[faults]\n{faults}"))
 }
 

@@ -9,6 +9,7 @@
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
+use crate::scenario::InvalidScenario;
 use crate::seed::{next_seed, SplitMix64};
 
 /// Probability of a per-event fault: a number in `0 ..= 1`, or `"always"` / `"never"`.
@@ -61,11 +62,16 @@ impl<'de> Deserialize<'de> for FaultRate {
             Repr::Number(p) => Ok(FaultRate::Probability(p)),
             Repr::Word(w) if w == "always" => Ok(FaultRate::Always),
             Repr::Word(w) if w == "never" => Ok(FaultRate::Never),
-            Repr::Word(w) => Err(serde::de::Error::custom(format!(
-                "`{w}` is not a rate: give a probability 0 ..= 1, \"always\" or \"never\""
-            ))),
+            Repr::Word(word) => Err(serde::de::Error::custom(NotARate { word })),
         }
     }
+}
+
+/// A fault rate given as a word that is not one.
+#[derive(Debug, thiserror::Error)]
+#[error("`{word}` is not a rate: give a probability 0 ..= 1, \"always\" or \"never\"")]
+struct NotARate {
+    word: String,
 }
 
 /// Random events in time: a Poisson process of `rate_per_s` events per second.
@@ -261,18 +267,21 @@ fn non_negative(x: f64) -> bool {
     x.is_finite() && x >= 0.0
 }
 
-fn check_window(w: &Window, what: &str) -> Result<(), String> {
+fn check_window(w: &Window, table: &'static str) -> Result<(), InvalidScenario> {
+    let bad = |field, requirement| InvalidScenario::WindowValue {
+        table,
+        field,
+        requirement,
+    };
     if !non_negative(w.at_s) {
-        return Err(format!("{what}.at_s must be a time >= 0 s"));
+        return Err(bad("at_s", "a time >= 0 s"));
     }
     if !positive(w.duration_s) {
-        return Err(format!(
-            "{what}.duration_s must be a positive number of seconds"
-        ));
+        return Err(bad("duration_s", "a positive number of seconds"));
     }
     if let Some(e) = w.every_s {
         if !(e.is_finite() && e > w.duration_s) {
-            return Err(format!("{what}.every_s must be longer than duration_s"));
+            return Err(bad("every_s", "longer than duration_s"));
         }
     }
     Ok(())
@@ -289,79 +298,86 @@ impl Faults {
     }
 
     /// Value checks serde cannot express.
-    pub(crate) fn check(&self) -> Result<(), String> {
-        for (name, p) in [
-            ("bit_error_rate", self.bit_error_rate),
-            ("drop_byte_rate", self.drop_byte_rate),
-            ("duplicate_byte_rate", self.duplicate_byte_rate),
+    pub(crate) fn check(&self) -> Result<(), InvalidScenario> {
+        let value = |key, requirement| InvalidScenario::Value { key, requirement };
+        for (key, p) in [
+            ("faults.bit_error_rate", self.bit_error_rate),
+            ("faults.drop_byte_rate", self.drop_byte_rate),
+            ("faults.duplicate_byte_rate", self.duplicate_byte_rate),
         ] {
             if !(p.is_finite() && (0.0..=1.0).contains(&p)) {
-                return Err(format!(
-                    "faults.{name} must be a probability 0 ..= 1 per byte"
-                ));
+                return Err(value(key, "a probability 0 ..= 1 per byte"));
             }
         }
         let p = self.stale_reply_rate;
         if !(p.is_finite() && (0.0..=1.0).contains(&p)) {
-            return Err(
-                "faults.stale_reply_rate must be a probability 0 ..= 1 per PARAM_VALUE".into(),
-            );
+            return Err(value(
+                "faults.stale_reply_rate",
+                "a probability 0 ..= 1 per PARAM_VALUE",
+            ));
         }
-        for (name, r) in [
-            ("nak_param_set", self.nak_param_set),
-            ("silent_param_set", self.silent_param_set),
-            ("nak_commit", self.nak_commit),
-            ("silent_commit", self.silent_commit),
+        for (key, r) in [
+            ("faults.nak_param_set", self.nak_param_set),
+            ("faults.silent_param_set", self.silent_param_set),
+            ("faults.nak_commit", self.nak_commit),
+            ("faults.silent_commit", self.silent_commit),
         ] {
             if !r.is_valid() {
-                return Err(format!(
-                    "faults.{name} must be a probability 0 ..= 1, \"always\" or \"never\""
-                ));
+                return Err(value(key, "a probability 0 ..= 1, \"always\" or \"never\""));
             }
         }
         if let Some(g) = &self.garbage_burst {
             if !non_negative(g.rate_per_s) {
-                return Err("faults.garbage_burst.rate_per_s must be >= 0".into());
+                return Err(value("faults.garbage_burst.rate_per_s", ">= 0"));
             }
             if !(1..=4096).contains(&g.max_len) {
-                return Err("faults.garbage_burst.max_len must be 1 ..= 4096 bytes".into());
+                return Err(value("faults.garbage_burst.max_len", "1 ..= 4096 bytes"));
             }
             if !(g.sync_probability.is_finite() && (0.0..=1.0).contains(&g.sync_probability)) {
-                return Err("faults.garbage_burst.sync_probability must be 0 ..= 1".into());
+                return Err(value("faults.garbage_burst.sync_probability", "0 ..= 1"));
             }
         }
         if let Some(s) = &self.stall {
             if !non_negative(s.rate_per_s) {
-                return Err("faults.stall.rate_per_s must be >= 0".into());
+                return Err(value("faults.stall.rate_per_s", ">= 0"));
             }
             if !positive(s.duration_s) {
-                return Err("faults.stall.duration_s must be a positive number of seconds".into());
+                return Err(value(
+                    "faults.stall.duration_s",
+                    "a positive number of seconds",
+                ));
             }
         }
         for u in &self.unplug {
             check_window(&u.window(), "faults.unplug")?;
         }
         for r in &self.reboot {
-            if !non_negative(r.at_s) || !non_negative(r.off_s) {
-                return Err("faults.reboot: at_s and off_s must be times >= 0 s".into());
+            if !non_negative(r.at_s) {
+                return Err(value("faults.reboot.at_s", "a time >= 0 s"));
+            }
+            if !non_negative(r.off_s) {
+                return Err(value("faults.reboot.off_s", "a time >= 0 s"));
             }
             if let Some(e) = r.every_s {
                 if !(e.is_finite() && e > r.off_s && e > 0.0) {
-                    return Err("faults.reboot.every_s must be longer than off_s".into());
+                    return Err(value("faults.reboot.every_s", "longer than off_s"));
                 }
             }
         }
         if let Some(p) = &self.power_loss {
             if !non_negative(p.off_s) {
-                return Err("faults.power_loss.off_s must be a time >= 0 s".into());
+                return Err(value("faults.power_loss.off_s", "a time >= 0 s"));
             }
-            if p.param_set == 0 || p.commit == 0 {
-                return Err("faults.power_loss: param_set and commit count from 1".into());
+            if p.param_set == 0 {
+                return Err(value("faults.power_loss.param_set", "counted from 1"));
+            }
+            if p.commit == 0 {
+                return Err(value("faults.power_loss.commit", "counted from 1"));
             }
         }
         for m in &self.magnet {
             if m.field_ut.iter().any(|x| !x.is_finite()) {
-                return Err("faults.magnet.field_ut must be 3 finite numbers (µT)".into());
+                return Err(value("faults.magnet.field_ut", "3 finite numbers (µT)"));
             }
             match (m.at_s, m.duration_s, m.poses.is_empty()) {
                 (Some(at_s), Some(duration_s), true) => check_window(
@@ -373,18 +389,12 @@ impl Faults {
                     "faults.magnet",
                 )?,
                 (None, None, false) if m.every_s.is_none() => {}
-                _ => {
-                    return Err(
-                        "faults.magnet: give either at_s and duration_s (and optionally \
-                                every_s), or poses"
-                            .into(),
-                    )
-                }
+                _ => return Err(InvalidScenario::MagnetWhen),
             }
         }
         if let Some(r) = self.temperature_ramp_c_per_s {
             if !r.is_finite() {
-                return Err("faults.temperature_ramp_c_per_s must be a finite number".into());
+                return Err(value("faults.temperature_ramp_c_per_s", "a finite number"));
             }
         }
         Ok(())

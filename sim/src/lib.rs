@@ -48,7 +48,8 @@ pub use pty::{
 };
 pub use rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 pub use scenario::{
-    DeviceSettings, ModuleSpec, MotionTiming, Scenario, TravelKind, TravelSpec, VehicleSpec,
+    DeviceSettings, InvalidScenario, ModuleSpec, MotionTiming, Scenario, ScenarioError, TravelKind,
+    TravelSpec, VehicleSpec,
 };
 pub use travel::TravelSource;
 pub use truthlog::TRUTH_HEADER;
@@ -99,7 +100,7 @@ pub enum SimError {
         /// The file.
         path: PathBuf,
         /// The cause.
-        source: Box<toml::de::Error>,
+        source: Box<ScenarioError>,
     },
     /// Speed out of range.
     #[error("--speed {0} is not supported: give a factor from 1 to {MAX_SPEED}")]
@@ -133,6 +134,9 @@ pub enum SimError {
     #[error("the scenario has no [travel] table, so there is no GNSS to simulate (use scenarios/drive.toml or scenarios/seaway.toml, or drop --gnss-link)")]
     NoTravel,
     /// The simulator task panicked or was aborted.
-    #[error("the simulator task failed: {0}")]
-    Task(String),
+    #[error("the simulator task failed")]
+    Task(#[source] tokio::task::JoinError),
+    /// The simulator stopped while its plug state was awaited.
+    #[error("the simulator stopped")]
+    Stopped,
 }

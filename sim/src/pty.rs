@@ -148,10 +148,7 @@ impl SimHandle {
 
     async fn wait_plug(&self, f: impl FnMut(&PlugState) -> bool) -> Result<PlugState, SimError> {
         let mut rx = self.plug.clone();
-        let state = rx
-            .wait_for(f)
-            .await
-            .map_err(|_| SimError::Task("the simulator stopped".into()))?;
+        let state = rx.wait_for(f).await.map_err(|_| SimError::Stopped)?;
         Ok(state.clone())
     }
 
@@ -162,7 +159,7 @@ impl SimHandle {
 
     /// Waits for the simulator to stop (after its shutdown token was cancelled, or on an I/O error).
     pub async fn join(self) -> Result<SimSummary, SimError> {
-        self.task.await.map_err(|e| SimError::Task(e.to_string()))?
+        self.task.await.map_err(SimError::Task)?
     }
 }
 

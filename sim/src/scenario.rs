@@ -16,6 +16,116 @@ use super::faults::Faults;
 use super::SimError;
 use crate::rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 
+/// Why a scenario text is not a scenario.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    /// Not TOML, or not this format (a key the format does not know, a value of the wrong type).
+    #[error(transparent)]
+    Toml(#[from] toml::de::Error),
+    /// Well-formed, but a value the simulator cannot use.
+    #[error(transparent)]
+    Invalid(#[from] InvalidScenario),
+}
+
+/// A scenario value the simulator cannot use: which key, and what it must be.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum InvalidScenario {
+    /// A value outside its range.
+    #[error("{key} must be {requirement}")]
+    Value {
+        /// The key, dotted (`faults.stall.duration_s`).
+        key: &'static str,
+        /// What it must be.
+        requirement: &'static str,
+    },
+    /// A value outside its range in a table that repeats (`[[faults.unplug]]`, `[[faults.magnet]]`).
+    #[error("{table}.{field} must be {requirement}")]
+    WindowValue {
+        /// The table, dotted.
+        table: &'static str,
+        /// The field.
+        field: &'static str,
+        /// What it must be.
+        requirement: &'static str,
+    },
+    /// `device.rate_hz` outside the simulator's rates.
+    #[error("device.rate_hz = {rate_hz} is not supported: use {MIN_RATE_HZ} ..= {MAX_RATE_HZ}")]
+    Rate {
+        /// The rate given, Hz.
+        rate_hz: u16,
+    },
+    /// `device.protocol` is not one the simulator speaks.
+    #[error("device.protocol = \"{protocol}\": the simulator speaks \"1.0\", \"1.1\" and \"1.2\"")]
+    Protocol {
+        /// The version given.
+        protocol: String,
+    },
+    /// `device.param_schema` is not 1 or 2.
+    #[error("device.param_schema = {schema}: the simulator implements schema 1 and 2")]
+    Schema {
+        /// The schema given.
+        schema: u16,
+    },
+    /// Both a temperature script and a ramp.
+    #[error("motion_settings.temperature replaces the temperature ramp: give one of them")]
+    ScriptAndRamp,
+    /// The ramp twice, with different values.
+    #[error(
+        "the temperature ramp is given both in motion_settings and in faults with different values: give it \
+         in one place"
+    )]
+    TwoRamps,
+    /// A magnet names a station the motion script does not have.
+    #[error(
+        "faults.magnet.poses: station {station} does not exist (the script has {stations}, counted from 0)"
+    )]
+    MagnetStation {
+        /// The station named.
+        station: usize,
+        /// Stations in the script.
+        stations: usize,
+    },
+    /// A magnet with neither a time window nor poses, or both.
+    #[error("faults.magnet: give either at_s and duration_s (and optionally every_s), or poses")]
+    MagnetWhen,
+    /// Nothing to stream.
+    #[error("the motion script has no stations: the simulator would have nothing to stream")]
+    NoStations,
+    /// `[travel]`'s vehicle or GNSS parameters (the truth model's own check).
+    #[error("travel: {reason}")]
+    Travel {
+        /// What is wrong.
+        reason: &'static str,
+    },
+    /// `[travel]` starts off the globe.
+    #[error("travel: the start must be within ±85° of latitude and ±180° of longitude")]
+    TravelStart,
+    /// A key the module's format does not have.
+    #[error("unknown field `{path}`")]
+    UnknownField {
+        /// The key, dotted.
+        path: String,
+    },
+    /// `module.environment` is not an environment.
+    #[error("module.environment: {0}")]
+    Environment(toml::de::Error),
+    /// An explicit module that is not one.
+    #[error("module: {0} (or give `random_seed = N`)")]
+    Module(toml::de::Error),
+    /// `module.random_seed` is not a seed.
+    #[error("module.random_seed must be an integer >= 0")]
+    Seed,
+    /// `module.random_seed` with other module keys.
+    #[error(
+        "module.{key}: with random_seed only `environment` may be given (or drop random_seed and give every \
+         field of the module)"
+    )]
+    WithSeed {
+        /// The other key.
+        key: String,
+    },
+}
+
 /// Everything a simulated module needs except the stream seed and the run options.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -89,19 +199,17 @@ pub enum TravelKind {
 
 impl TravelSpec {
     /// What is wrong with it, if anything.
-    pub fn invalid(&self) -> Option<String> {
+    pub fn invalid(&self) -> Option<InvalidScenario> {
         let why = match &self.vehicle {
             TravelKind::Drive(p) => p.invalid(),
             TravelKind::Seaway(p) => p.invalid(),
         };
-        if let Some(why) = why.or(self.gnss.invalid()) {
-            return Some(format!("travel: {why}"));
+        if let Some(reason) = why.or(self.gnss.invalid()) {
+            return Some(InvalidScenario::Travel { reason });
         }
         let inside = self.start_lat_deg.abs() <= 85.0 && self.start_lon_deg.abs() <= 180.0;
         if !inside || !self.start_alt_m.is_finite() {
-            return Some(
-                "travel: the start must be within ±85° of latitude and ±180° of longitude".into(),
-            );
+            return Some(InvalidScenario::TravelStart);
         }
         None
     }
@@ -160,11 +268,9 @@ impl Default for Scenario {
 
 impl Scenario {
     /// Parses a scenario from TOML text and checks its values.
-    pub fn from_toml_str(text: &str) -> Result<Self, toml::de::Error> {
+    pub fn from_toml_str(text: &str) -> Result<Self, ScenarioError> {
         let scenario: Scenario = toml::from_str(text)?;
-        scenario
-            .check()
-            .map_err(<toml::de::Error as serde::de::Error>::custom)?;
+        scenario.check()?;
         Ok(scenario)
     }
 
@@ -181,55 +287,54 @@ impl Scenario {
     }
 
     /// Value checks serde cannot express.
-    fn check(&self) -> Result<(), String> {
+    fn check(&self) -> Result<(), InvalidScenario> {
+        use InvalidScenario as E;
+        let value = |key, requirement| E::Value { key, requirement };
         if let Some(why) = self.travel.as_ref().and_then(TravelSpec::invalid) {
             return Err(why);
         }
         let d = &self.device;
         if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&d.rate_hz) {
-            return Err(format!(
-                "device.rate_hz = {} is not supported: use {} ..= {}",
-                d.rate_hz, MIN_RATE_HZ, MAX_RATE_HZ
-            ));
+            return Err(E::Rate { rate_hz: d.rate_hz });
         }
         if !(d.heading_rate_hz.is_finite() && d.heading_rate_hz > 0.0) {
-            return Err("device.heading_rate_hz must be a positive number of Hz".into());
+            return Err(value("device.heading_rate_hz", "a positive number of Hz"));
         }
         if !(d.status_interval_s.is_finite() && d.status_interval_s > 0.0) {
-            return Err("device.status_interval_s must be a positive number of seconds".into());
+            return Err(value(
+                "device.status_interval_s",
+                "a positive number of seconds",
+            ));
         }
         if !matches!(d.protocol.as_str(), "1.0" | "1.1" | "1.2") {
-            return Err(format!(
-                "device.protocol = \"{}\": the simulator speaks \"1.0\", \"1.1\" and \"1.2\"",
-                d.protocol
-            ));
+            return Err(E::Protocol {
+                protocol: d.protocol.clone(),
+            });
         }
         if !(d.param_schema == 1 || d.param_schema == 2) {
-            return Err(format!(
-                "device.param_schema = {}: the simulator implements schema 1 and 2",
-                d.param_schema
-            ));
+            return Err(E::Schema {
+                schema: d.param_schema,
+            });
         }
         if !(d.flash_write_s.is_finite() && (0.0..=60.0).contains(&d.flash_write_s)) {
-            return Err("device.flash_write_s must be 0 ..= 60 seconds".into());
+            return Err(value("device.flash_write_s", "0 ..= 60 seconds"));
         }
         let m = &self.motion_settings;
         if !(m.move_s.is_finite() && m.move_s > 0.0) {
-            return Err("motion_settings.move_s must be a positive number of seconds".into());
+            return Err(value(
+                "motion_settings.move_s",
+                "a positive number of seconds",
+            ));
         }
         if let Some(script) = &m.temperature {
             if !script.is_valid() {
-                return Err(
-                    "motion_settings.temperature: every value must be finite, and time constants \
-                            and rates at least 0"
-                        .into(),
-                );
+                return Err(value(
+                    "motion_settings.temperature",
+                    "finite in every value, with time constants and rates at least 0",
+                ));
             }
             if m.temperature_ramp_c_per_s != 0.0 || self.faults.temperature_ramp_c_per_s.is_some() {
-                return Err(
-                    "motion_settings.temperature replaces the temperature ramp: give one of them"
-                        .into(),
-                );
+                return Err(E::ScriptAndRamp);
             }
         }
         let stations = match &self.motion {
@@ -245,7 +350,10 @@ impl Scenario {
                     .iter()
                     .any(|s| !(s.still_s.is_finite() && s.still_s >= 0.0))
                 {
-                    return Err("every station needs a finite still_s >= 0".into());
+                    return Err(value(
+                        "motion.stations.still_s",
+                        "a finite time >= 0 s at every station",
+                    ));
                 }
                 stations.len()
             }
@@ -253,30 +361,20 @@ impl Scenario {
         self.faults.check()?;
         if let Some(r) = self.faults.temperature_ramp_c_per_s {
             if m.temperature_ramp_c_per_s != 0.0 && m.temperature_ramp_c_per_s != r {
-                return Err(
-                    "the temperature ramp is given both in motion_settings and in faults \
-                            with different values: give it in one place"
-                        .into(),
-                );
+                return Err(E::TwoRamps);
             }
         }
-        if let Some(bad) = self
+        if let Some(&station) = self
             .faults
             .magnet
             .iter()
             .flat_map(|mg| mg.poses.iter())
             .find(|&&p| p >= stations)
         {
-            return Err(format!(
-                "faults.magnet.poses: station {bad} does not exist (the script has {stations}, \
-                 counted from 0)"
-            ));
+            return Err(E::MagnetStation { station, stations });
         }
         if stations == 0 {
-            return Err(
-                "the motion script has no stations: the simulator would have nothing to stream"
-                    .into(),
-            );
+            return Err(E::NoStations);
         }
         Ok(())
     }
@@ -470,11 +568,11 @@ impl<'de> Deserialize<'de> for ModuleSpec {
             let random_seed = seed
                 .as_integer()
                 .and_then(|s| u64::try_from(s).ok())
-                .ok_or_else(|| D::Error::custom("module.random_seed must be an integer >= 0"))?;
+                .ok_or_else(|| D::Error::custom(InvalidScenario::Seed))?;
             let environment = match table.get("environment") {
                 Some(v) => Some(
                     Environment::deserialize(v.clone())
-                        .map_err(|e| D::Error::custom(format!("module.environment: {e}")))?,
+                        .map_err(|e| D::Error::custom(InvalidScenario::Environment(e)))?,
                 ),
                 None => None,
             };
@@ -482,10 +580,9 @@ impl<'de> Deserialize<'de> for ModuleSpec {
                 .keys()
                 .find(|k| *k != "random_seed" && *k != "environment")
             {
-                return Err(D::Error::custom(format!(
-                    "module.{extra}: with random_seed only `environment` may be given \
-                     (or drop random_seed and give every field of the module)"
-                )));
+                return Err(D::Error::custom(InvalidScenario::WithSeed {
+                    key: extra.clone(),
+                }));
             }
             if let Some(env) = table.get("environment") {
                 check_known_keys(
@@ -502,7 +599,7 @@ impl<'de> Deserialize<'de> for ModuleSpec {
         }
         let value = toml::Value::Table(table);
         let module = TruthModule::deserialize(value.clone())
-            .map_err(|e| D::Error::custom(format!("module: {e} (or give `random_seed = N`)")))?;
+            .map_err(|e| D::Error::custom(InvalidScenario::Module(e)))?;
         let back = toml::Value::try_from(&module).map_err(D::Error::custom)?;
         check_known_keys(&value, &back, "module").map_err(D::Error::custom)?;
         Ok(ModuleSpec::Explicit(Box::new(module)))
@@ -510,13 +607,17 @@ impl<'de> Deserialize<'de> for ModuleSpec {
 }
 
 /// Every key of `input` (recursively through tables) must exist in `known`.
-fn check_known_keys(input: &toml::Value, known: &toml::Value, path: &str) -> Result<(), String> {
+fn check_known_keys(
+    input: &toml::Value,
+    known: &toml::Value,
+    path: &str,
+) -> Result<(), InvalidScenario> {
     if let (Some(i), Some(k)) = (input.as_table(), known.as_table()) {
         for (key, v) in i {
             let sub = format!("{path}.{key}");
             match k.get(key) {
                 Some(kv) => check_known_keys(v, kv, &sub)?,
-                None => return Err(format!("unknown field `{sub}`")),
+                None => return Err(InvalidScenario::UnknownField { path: sub }),
             }
         }
     }

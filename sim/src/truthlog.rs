@@ -52,9 +52,13 @@ struct TruthRecord {
 }
 
 fn io_error(e: csv::Error) -> std::io::Error {
+    if !e.is_io_error() {
+        return std::io::Error::other(e);
+    }
     match e.into_kind() {
         csv::ErrorKind::Io(e) => e,
-        other => std::io::Error::other(format!("{other:?}")),
+        // `is_io_error` said it is one.
+        _ => std::io::ErrorKind::Other.into(),
     }
 }
 

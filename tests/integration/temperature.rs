@@ -192,6 +192,69 @@ fn a_schema_1_module_gets_host_side_temperature_compensated_heading() {
     });
 }
 
+/// docs/protocol.md 5.6: a schema-1 module whose calibration's temperature model has no solution at the
+/// module's temperature (a magnetometer sensitivity `1 + k_s·ΔT` at or below 0.5) gets no heading from the
+/// service there, not the calibration at its reference temperature; once the module has cooled to where the
+/// model solves, the host serves again.
+#[test]
+fn no_heading_is_served_where_the_temperature_model_has_no_solution() {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let dir = tempfile::tempdir().unwrap();
+        let seed = 23;
+        let mut scenario = scenario(seed, 20.0);
+        let q = scenario.truth_module().environment.field_ut;
+        let mut file = calibrate_over_0_to_40_c(&scenario, q);
+        let section = file.temperature.as_mut().expect("a temperature model");
+        let t0 = section.reference_c;
+        // The magnetometer loses half its sensitivity 40 °C above the reference: 1 − 0.0125·ΔT.
+        section.mag.scale_ppm_per_c = [-12_500.0; 3];
+        let no_solution_from_c = t0 + 40.0;
+        // The module cools from 20 °C above that to 10 °C below it at 0.2 °C/s: its first 100 s have none.
+        scenario.motion_settings.temperature = Some(TemperatureScript::Heater {
+            start_c: no_solution_from_c + 20.0,
+            end_c: no_solution_from_c - 10.0,
+            rate_c_per_s: 0.2,
+        });
+        let sim = start_scenario(dir.path(), scenario, seed, 10.0).await;
+        assert!(file.host_must_compensate(1));
+        let (mut link, _events) = crate::common::connect(&sim);
+        link.device_info_compatible().await.unwrap();
+        write_image_v2(&mut link, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        link.close().await;
+        let state = dir.path().join("state");
+        StateDir::open(&state).unwrap().save(&file).unwrap();
+        let mut config = Config::default();
+        config.service.state_dir = state;
+        config.location.field_ut = Some(q);
+        let lines = serve(&sim, config, |lines| lines.len() >= 50).await;
+        let temperatures: Vec<f64> = lines.iter().filter_map(|l| l.temperature_c).collect();
+        assert!(lines.iter().all(|l| l.source == "host"), "{:?}", &lines[..3]);
+        assert_eq!(temperatures.len(), lines.len(), "{:?}", &lines[..3]);
+        // No line where the model has no solution ...
+        let hottest = temperatures.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        assert!(
+            hottest < no_solution_from_c,
+            "a heading at {hottest:.2} °C, where the model has no solution (from {no_solution_from_c:.2} °C)"
+        );
+        // ... and the first as soon as it has one: the service was serving while the module was hotter.
+        assert!(
+            temperatures[0] > no_solution_from_c - 1.0,
+            "the first heading at {:.2} °C, {:.2} °C below where the model solves again",
+            temperatures[0],
+            no_solution_from_c - temperatures[0]
+        );
+        assert!(lines.iter().all(|l| l.heading_deg.is_some()));
+        sim.shutdown.cancel();
+        let _ = sim.handle.join().await;
+    });
+}
+
 /// The same calibration in a schema-2 module: the module holds the temperature slots (read back), applies
 /// them itself, and the service forwards its HEADING (`"source":"module"`), flagged extrapolated at 60 °C.
 #[test]
@@ -398,8 +461,12 @@ fn the_service_re_estimates_the_temperature_model_over_days() {
         let base = end.corrector();
         for t in [-10.0, 50.0] {
             let truth = compassd_model::evaluate::oracle_corrector_at(&module, t).unwrap();
-            let before = start.corrector_at(&base, t).unwrap();
-            let after = model.corrector_at(&base, t).unwrap();
+            let before = compassd_model::corrector_at_temperature(&base, Some(&start), Some(t))
+                .unwrap()
+                .corrector;
+            let after = compassd_model::corrector_at_temperature(&base, Some(&model), Some(t))
+                .unwrap()
+                .corrector;
             let e = compassd_model::evaluate::turntable_rms_at_deg(
                 &module,
                 &[&truth, &before, &after],

@@ -89,7 +89,10 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
     };
     match compassd_report::write_report_in(&report, opts.calibration.operating_range_c) {
         Ok(_) => println!("report written to {}", report.output.display()),
-        Err(e) => eprintln!("warning: the HTML report could not be written: {e}"),
+        Err(e) => eprintln!(
+            "warning: the HTML report could not be written: {:#}",
+            anyhow::Error::new(e)
+        ),
     }
     println!(
         "calibration {} saved in {} ({:.0} s of data, {:.1} s wall time)",

@@ -8,7 +8,9 @@ use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_settings, shutdown_on_signals, start_simulator, DeviceOptions};
 use crate::live_vehicle::{calibrate_vehicle_live, VehicleOptions};
-use compassd_core::calsetup::{load_calibration, local_field_ref, FieldSource, SetupError};
+use compassd_core::calsetup::{
+    load_calibration, local_field_ref, ArgumentError, FieldSource, SetupError,
+};
 
 /// The simulated vehicle `--simulator --vehicle` drives when no scenario is given.
 const VEHICLE_SCENARIO: &str = include_str!("../../../scenarios/vehicle.toml");
@@ -44,12 +46,9 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         .clone()
         .unwrap_or_else(|| settings.service.state_dir.join("calibration.toml"));
     if args.calibration.is_none() && !module_path.exists() {
-        return Err(SetupError::Usage(format!(
-            "the installation layer goes on top of the module's calibration, and {} does not exist: \
-             give --calibration FILE (from `compassd --calibrate` or `compassd calibrate` on the bench)",
-            module_path.display()
-        ))
-        .into());
+        return Err(
+            SetupError::from(ArgumentError::NoModuleCalibration { path: module_path }).into(),
+        );
     }
     let module = load_calibration(&module_path)?;
     let mut field = args.field.clone();
