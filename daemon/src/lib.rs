@@ -24,6 +24,7 @@ pub mod live_vehicle;
 mod logging;
 mod notify;
 mod port_watch;
+mod quality_hold;
 mod repeat_log;
 mod serve;
 pub mod service;

@@ -137,7 +137,7 @@ impl StateDir {
 /// the command line keeps its precedence over the configuration file.
 pub type Overrides = std::sync::Arc<dyn Fn(&mut Config) + Send + Sync>;
 
-/// The outputs being served now; the device loop and the control socket follow a reload that replaces them.
+/// The outputs being served (one value for the service's life: a reload changes it in place).
 type OutputsRx = tokio::sync::watch::Receiver<std::sync::Arc<Outputs>>;
 
 /// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
@@ -165,8 +165,9 @@ impl Part {
 
 /// [`serve_heading`], with `overrides` (the command line's options) applied over the file at every reload.
 ///
-/// A reload (SIGHUP) keeps every part whose settings did not change: the outputs and their clients (gpsd
-/// does not reconnect to a TCP source) unless `[output]` changed, the module link unless what it uses changed
+/// A reload (SIGHUP) keeps every part whose settings did not change: every output listener whose address
+/// did not change, with its clients (gpsd does not reconnect to a TCP source by itself) — rates, sentence
+/// set, talker and client limits change in place; the module link unless what it uses changed
 /// (`[device]`, `[location]`, `[health]`, `[calibration]`, `[installation]`, `output.attitude_estimator`,
 /// `service.state_dir`), the control socket unless
 /// its path changed, telemetry unless `[telemetry]` changed; the log says which keys changed and what was
@@ -195,7 +196,7 @@ pub async fn serve_heading_with(
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     let state = StateDir::open(&settings.service.state_dir)?;
-    let mut outputs_token = shutdown.child_token();
+    let outputs_token = shutdown.child_token();
     let outputs = Outputs::start(&settings.output, outputs_token.clone())
         .await
         .map_err(ServiceError::Outputs)?;
@@ -267,23 +268,19 @@ pub async fn serve_heading_with(
             || new_settings.service.state_dir != settings.service.state_dir;
         let mut restarted = Vec::new();
         if new_settings.output != settings.output {
-            // The old listeners go first: the new ones may bind some of the same addresses.
-            let old_token = std::mem::replace(&mut outputs_token, shutdown.child_token());
-            old_token.cancel();
-            log_output_stats(&outputs_tx.borrow());
-            match Outputs::start(&new_settings.output, outputs_token.clone()).await {
-                Ok(o) => {
-                    outputs_tx.send_replace(std::sync::Arc::new(o));
-                    restarted.push("outputs");
+            // In place: a listener whose address did not change keeps its clients (gpsd does not reconnect
+            // to a TCP source by itself); rates, sentences, talker and limits change at the next line.
+            let outputs = std::sync::Arc::clone(&outputs_tx.borrow());
+            match outputs.reconfigure(&new_settings.output).await {
+                Ok(moved) => {
+                    if moved.is_empty() {
+                        restarted.push("nothing of the outputs (changed in place)".to_owned());
+                    } else {
+                        restarted.push(format!("outputs {}", moved.join(", ")));
+                    }
                 }
                 Err(e) => {
-                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; serving the old ones again with the running configuration");
-                    match Outputs::start(&settings.output, outputs_token.clone()).await {
-                        Ok(o) => {
-                            outputs_tx.send_replace(std::sync::Arc::new(o));
-                        }
-                        Err(e) => return Err(ServiceError::Outputs(e)),
-                    }
+                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; keeping the running configuration, every output and client as it was");
                     let _ = notify::ready(&board.get().text());
                     continue;
                 }
@@ -300,14 +297,14 @@ pub async fn serve_heading_with(
                 &board,
                 &shutdown,
             );
-            restarted.push("module link");
+            restarted.push("module link".to_owned());
         }
         if new_settings.service.control_socket != settings.service.control_socket {
             if let Some(c) = control.take() {
                 c.stop().await;
             }
             control = start_control(&new_settings, &board, &outputs_rx, started, &shutdown);
-            restarted.push("control socket");
+            restarted.push("control socket".to_owned());
         }
         if new_settings.telemetry != settings.telemetry {
             if let Some((token, t)) = telemetry.take() {
@@ -315,7 +312,7 @@ pub async fn serve_heading_with(
                 let _ = t.await;
             }
             telemetry = start_telemetry(&new_settings, &board, &shutdown);
-            restarted.push("telemetry");
+            restarted.push("telemetry".to_owned());
         }
         crate::logging::set_format(new_settings.service.log_format);
         crate::repeat_log::set_interval(new_settings.service.log_repeat);
@@ -970,6 +967,9 @@ impl Session<'_> {
         let mut clock_map = crate::gnss_velocity::ClockMap::default();
         // The estimator's latest state, for the module's HEADING frames served at rest.
         let mut last_estimate: Option<compassd_model::attitude::AttitudeEstimate> = None;
+        // What the outputs say of it: its quality held against flapping (the estimate itself is per sample).
+        let mut hold = crate::quality_hold::QualityHold::default();
+        let mut said: Option<AttitudeInfo> = None;
         // The module's latest temperature (SAMPLE), for the range check of the module's own heading.
         let mut last_temperature_c: Option<f64> = None;
         loop {
@@ -1093,7 +1093,7 @@ impl Session<'_> {
                     } else {
                         "ok".into()
                     };
-                    r.attitude = last_estimate.as_ref().map(AttitudeInfo::of);
+                    r.attitude = said;
                     self.publish(&r);
                 }
                 Some(DeviceEvent::Sample(s, arrived)) => {
@@ -1121,6 +1121,14 @@ impl Session<'_> {
                                 field: m,
                             })
                             .ok();
+                        said = last_estimate.as_ref().map(|e| {
+                            let valid = e.heading_sigma_deg
+                                <= compassd_core::output::nmea::THS_VALID_SIGMA_DEG;
+                            AttitudeInfo {
+                                quality: hold.push(e.t_s, e.quality, valid),
+                                ..AttitudeInfo::of(e)
+                            }
+                        });
                     }
                     if let (Some(l), Some(c)) = (learner.as_mut(), cal.as_ref()) {
                         let served = last_estimate.map(|e| e.heading_deg).or_else(|| {
@@ -1233,7 +1241,7 @@ impl Session<'_> {
                                 r.heading_deg = Some(e.heading_deg);
                                 r.roll_deg = Some(e.roll_deg);
                                 r.pitch_deg = Some(e.pitch_deg);
-                                r.attitude = Some(AttitudeInfo::of(e));
+                                r.attitude = said;
                             }
                             r.field_ut = c.field_ut.map(|_| at.field);
                             r.dip_deg = Some(at.dip_deg);

@@ -6,8 +6,9 @@
 //! and `host-<hostname>` while no module has answered (that retained status is cleared when the module's
 //! topics take over). Every message carries `time_utc` (RFC 3339); `health` is published only while the
 //! broker is connected, so none queues up through an outage to arrive stale.
-//! - `status` (retained, QoS 1): `{"state":"online", ...}` at connect and on every change of the service's
-//!   status; `{"state":"offline"}` at shutdown, and as the broker-held last will when the process dies.
+//! - `status` (retained, QoS 1): `{"state":"online", ...}` at connect and when what the service's status
+//!   says changes, at most once a second (a change within the second goes out at its end, as the status
+//!   then is); `{"state":"offline"}` at shutdown, and as the broker-held last will when the process dies.
 //!   Its `calibration` says, when the calibration in force has a temperature model, who applies it
 //!   (`temperature_applied_by`: `module` or `host`), whether the module's temperature is outside the
 //!   model's range (`temperature_extrapolated`) and that temperature (`temperature_c`, °C, to the whole
@@ -96,6 +97,25 @@ fn status_payload(s: &ServiceStatus) -> String {
         "heading": s.heading,
     })
     .to_string()
+}
+
+/// The retained status at most this often (a state that flaps is told once a second, not at each flap).
+const STATUS_EVERY: Duration = Duration::from_secs(1);
+
+/// What the status says, without its time and the heading's 1σ: published again only when this changes.
+fn status_content(s: &ServiceStatus) -> String {
+    let mut v: serde_json::Value = serde_json::from_str(&status_payload(s)).unwrap_or_default();
+    if let Some(o) = v.as_object_mut() {
+        o.remove("time_utc");
+        // The 1σ alone is no news (the health topic carries it).
+        if let Some(h) = o
+            .get_mut("heading")
+            .and_then(serde_json::Value::as_object_mut)
+        {
+            h.remove("heading_sigma_deg");
+        }
+    }
+    v.to_string()
 }
 
 /// The `health` payload.
@@ -240,16 +260,37 @@ async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToke
         ));
         let mut tick = tokio::time::interval(every);
         let mut last_calibration = None;
+        // The retained status: published on a change of what it says, at most once per STATUS_EVERY; a
+        // change inside that second goes out at its end (the latest status then).
+        let mut last_status: Option<(tokio::time::Instant, String)> = None;
+        let mut status_due = false;
         let publish = |leaf: &str, qos: QoS, retain: bool, payload: String| {
             // Never waits: with the broker away, what does not fit the queue is dropped (the status is sent
             // again, retained, at the next connection).
             let _ = client.try_publish(topic(&serial, leaf), qos, retain, payload);
         };
+        let publish_status =
+            |s: &ServiceStatus, last: &mut Option<(tokio::time::Instant, String)>, force: bool| {
+                let content = status_content(s);
+                if force || last.as_ref().is_none_or(|(_, c)| *c != content) {
+                    publish("status", QoS::AtLeastOnce, true, status_payload(s));
+                    *last = Some((tokio::time::Instant::now(), content));
+                }
+            };
         let next = loop {
+            let status_at = last_status
+                .as_ref()
+                .map_or_else(tokio::time::Instant::now, |(at, _)| *at + STATUS_EVERY);
             tokio::select! {
                 () = token.cancelled() => break None,
                 Some(()) = connected.recv() => {
-                    publish("status", QoS::AtLeastOnce, true, status_payload(&board.get()));
+                    // A new connection: the broker is told whatever the last publication was.
+                    publish_status(&board.get(), &mut last_status, true);
+                    status_due = false;
+                }
+                () = tokio::time::sleep_until(status_at), if status_due => {
+                    status_due = false;
+                    publish_status(&board.get(), &mut last_status, false);
                 }
                 r = changes.changed() => {
                     if r.is_err() {
@@ -261,7 +302,11 @@ async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToke
                         // A module answered, or another one: its own topics and last will.
                         break Some(id);
                     }
-                    publish("status", QoS::AtLeastOnce, true, status_payload(&s));
+                    if tokio::time::Instant::now() >= status_at {
+                        publish_status(&s, &mut last_status, false);
+                    } else {
+                        status_due = true;
+                    }
                     let cal = s.calibration.as_ref().map(|c| (c.id.clone(), c.applied_by));
                     if cal.is_some() && cal != last_calibration {
                         last_calibration = cal;

@@ -209,8 +209,8 @@ pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
     )))
 }
 
-/// Above this heading 1σ a THS says "not valid".
-const THS_VALID_SIGMA_DEG: f64 = 5.0;
+/// Above this heading 1σ a THS says "not valid" (and the service says a change of quality at once).
+pub const THS_VALID_SIGMA_DEG: f64 = 5.0;
 
 /// Test support: an independent check of a sentence (also for other crates' tests, feature `test-support`).
 #[cfg(any(test, feature = "test-support"))]

@@ -11,7 +11,6 @@ use compassd_config::OutputSettings;
 use tokio::io::{AsyncRead, AsyncReadExt as _, AsyncWrite, AsyncWriteExt as _};
 use tokio::net::{TcpListener, UdpSocket, UnixListener};
 use tokio::sync::broadcast::{self, error::RecvError};
-use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 
@@ -179,22 +178,22 @@ impl Counters {
 #[derive(Debug, Clone)]
 pub(crate) struct OutputsView {
     counters: Arc<Counters>,
-    addrs: LocalAddrs,
+    addrs: Arc<Mutex<LocalAddrs>>,
 }
 
 impl OutputsView {
     /// The outputs' addresses, clients, counters and latency histogram, as JSON.
     pub(crate) fn report(&self) -> serde_json::Value {
         let c = &self.counters;
+        let addrs = self
+            .addrs
+            .lock()
+            .map_or_else(|p| p.into_inner().clone(), |a| a.clone());
         let addr = |name: &str| -> Option<String> {
             match name {
-                "nmea_tcp" => self.addrs.nmea_tcp.map(|a| a.to_string()),
-                "json_tcp" => self.addrs.json_tcp.map(|a| a.to_string()),
-                _ => self
-                    .addrs
-                    .json_unix
-                    .as_ref()
-                    .map(|p| p.display().to_string()),
+                "nmea_tcp" => addrs.nmea_tcp.map(|a| a.to_string()),
+                "json_tcp" => addrs.json_tcp.map(|a| a.to_string()),
+                _ => addrs.json_unix.as_ref().map(|p| p.display().to_string()),
             }
         };
         let mut outputs = serde_json::Map::new();
@@ -206,7 +205,7 @@ impl OutputsView {
                 );
             }
         }
-        if let Some(dest) = self.addrs.nmea_udp_peer {
+        if let Some(dest) = addrs.nmea_udp_peer {
             outputs.insert(
                 "nmea_udp".to_owned(),
                 serde_json::json!({
@@ -247,21 +246,120 @@ impl OutputsView {
 
 /// The running outputs. Dropping it stops them (like cancelling the token given to
 /// [`Outputs::start`]); [`Outputs::shutdown`] also waits until every task has ended and the
-/// Unix socket file is removed.
+/// Unix socket file is removed. [`Outputs::reconfigure`] applies a reload in place.
 #[derive(Debug)]
 pub struct Outputs {
+    /// What each report becomes: talker, sentence set, rates; changed in place by a reload.
+    format: Mutex<Format>,
+    /// The NMEA and JSON channels: made once, so a reload's new listener joins the same stream.
+    nmea: broadcast::Sender<Line>,
+    json: broadcast::Sender<Line>,
+    /// The listeners and the UDP sender, one token each; a reload stops only those whose address changed.
+    units: tokio::sync::Mutex<Units>,
+    /// The settings in force.
+    settings: Mutex<OutputSettings>,
+    addrs: Arc<Mutex<LocalAddrs>>,
+    limits: Arc<Limits>,
+    counters: Arc<Counters>,
+    token: CancellationToken,
+    tasks: TaskTracker,
+}
+
+/// What a report becomes, per the settings in force.
+#[derive(Debug)]
+struct Format {
     talker: Talker,
     /// `output.nmea_ptnthtm`: `$PTNTHTM` (attitude for gpsd) after HDG and HDT.
     ptnthtm: bool,
     /// `output.nmea_rate_hz` and `output.json_rate_hz`, by device time.
-    nmea_rate: Mutex<Decimator>,
-    json_rate: Mutex<Decimator>,
-    nmea: Option<broadcast::Sender<Line>>,
-    json: Option<broadcast::Sender<Line>>,
-    addrs: LocalAddrs,
-    counters: Arc<Counters>,
+    nmea_rate_hz: f64,
+    json_rate_hz: Option<f64>,
+    nmea_rate: Decimator,
+    json_rate: Decimator,
+}
+
+/// The client limits every listener reads at each new client (and each line): a reload changes them in
+/// place, for the clients already connected too.
+#[derive(Debug)]
+struct Limits {
+    max_clients: AtomicUsize,
+    buffer_bytes: AtomicUsize,
+}
+
+/// One running output (a listener with its clients, or the UDP sender): stopped by its own token.
+#[derive(Debug)]
+struct Unit {
     token: CancellationToken,
-    tasks: TaskTracker,
+}
+
+impl Drop for Unit {
+    fn drop(&mut self) {
+        self.token.cancel();
+    }
+}
+
+#[derive(Debug, Default)]
+struct Units {
+    nmea_tcp: Option<Unit>,
+    json_tcp: Option<Unit>,
+    json_unix: Option<Unit>,
+    nmea_udp: Option<Unit>,
+}
+
+/// The sockets of the outputs a (re)configuration starts, bound before anything running is touched.
+#[derive(Default)]
+struct Bound {
+    nmea_tcp: Option<(TcpListener, SocketAddr)>,
+    json_tcp: Option<(TcpListener, SocketAddr)>,
+    json_unix: Option<unix_socket::BoundUnix>,
+    nmea_udp: Option<(UdpSocket, SocketAddr, SocketAddr)>,
+}
+
+/// Which outputs a new configuration starts anew: those whose address changed (or that appear).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+struct Moved {
+    nmea_tcp: bool,
+    json_tcp: bool,
+    json_unix: bool,
+    nmea_udp: bool,
+}
+
+impl Moved {
+    fn between(old: Option<&OutputSettings>, new: &OutputSettings) -> Self {
+        match old {
+            None => Self {
+                nmea_tcp: true,
+                json_tcp: true,
+                json_unix: true,
+                nmea_udp: true,
+            },
+            Some(o) => Self {
+                nmea_tcp: o.nmea_tcp != new.nmea_tcp,
+                json_tcp: o.json_tcp != new.json_tcp,
+                json_unix: o.json_unix != new.json_unix,
+                nmea_udp: o.nmea_udp != new.nmea_udp,
+            },
+        }
+    }
+}
+
+/// Binds the outputs of `cfg` that `moved` names, all or none.
+async fn bind_moved(cfg: &OutputSettings, moved: Moved) -> Result<Bound, ServeError> {
+    let mut b = Bound::default();
+    if let (true, Some(addr)) = (moved.nmea_tcp, cfg.nmea_tcp) {
+        b.nmea_tcp = Some(bind_tcp("output.nmea_tcp", addr).await?);
+    }
+    if let (true, Some(addr)) = (moved.json_tcp, cfg.json_tcp) {
+        b.json_tcp = Some(bind_tcp("output.json_tcp", addr).await?);
+    }
+    if let (true, Some(dest)) = (moved.nmea_udp, cfg.nmea_udp) {
+        let (sock, local) = bind_udp(dest).await?;
+        b.nmea_udp = Some((sock, local, dest));
+    }
+    if let (true, Some(path)) = (moved.json_unix, cfg.json_unix.as_deref()) {
+        b.json_unix = Some(unix_socket::bind("output.json_unix", path)?);
+    }
+    Ok(b)
 }
 
 impl Outputs {
@@ -274,134 +372,222 @@ impl Outputs {
         shutdown: CancellationToken,
     ) -> Result<Self, ServeError> {
         let talker = Talker::new(&cfg.talker)?;
+        let moved = Moved::between(None, cfg);
+        let bound = bind_moved(cfg, moved).await?;
+        let outputs = Self {
+            format: Mutex::new(Format {
+                talker,
+                ptnthtm: cfg.nmea_ptnthtm,
+                nmea_rate_hz: cfg.nmea_rate_hz,
+                json_rate_hz: cfg.json_rate_hz,
+                nmea_rate: Decimator::new(Some(cfg.nmea_rate_hz)),
+                json_rate: Decimator::new(cfg.json_rate_hz),
+            }),
+            nmea: broadcast::channel::<Line>(CHANNEL_CAPACITY).0,
+            json: broadcast::channel::<Line>(CHANNEL_CAPACITY).0,
+            units: tokio::sync::Mutex::new(Units::default()),
+            settings: Mutex::new(cfg.clone()),
+            addrs: Arc::new(Mutex::new(LocalAddrs::default())),
+            limits: Arc::new(Limits {
+                max_clients: AtomicUsize::new(cfg.max_clients),
+                buffer_bytes: AtomicUsize::new(cfg.client_buffer_bytes),
+            }),
+            counters: Arc::new(Counters::default()),
+            token: shutdown.child_token(),
+            tasks: TaskTracker::new(),
+        };
         for (key, addr) in cfg.non_loopback_listeners() {
             tracing::warn!(output = key, %addr, "listening on a non-loopback address");
         }
+        let mut units = outputs.units.lock().await;
+        outputs.spawn_moved(&mut units, cfg, moved, bound);
+        drop(units);
+        outputs.tasks.close();
+        Ok(outputs)
+    }
 
-        let nmea_tcp = match cfg.nmea_tcp {
-            Some(addr) => Some(bind_tcp("output.nmea_tcp", addr).await?),
-            None => None,
-        };
-        let json_tcp = match cfg.json_tcp {
-            Some(addr) => Some(bind_tcp("output.json_tcp", addr).await?),
-            None => None,
-        };
-        let udp = match cfg.nmea_udp {
-            Some(dest) => Some(bind_udp(dest).await?),
-            None => None,
-        };
-        let unix = cfg
-            .json_unix
-            .as_deref()
-            .map(|p| unix_socket::bind("output.json_unix", p))
-            .transpose()?;
+    /// Applies new output settings in place (a reload): an output whose address did not change keeps its
+    /// listener and its clients; the talker, the sentence set, the rates and the client limits change for
+    /// every client at the next line. An output whose address changed is bound anew first and its old
+    /// listener closed with its clients; an output removed is closed. On an error (an address in use)
+    /// nothing was changed. Returns what was restarted, as config keys (empty: everything kept).
+    pub async fn reconfigure(&self, new: &OutputSettings) -> Result<Vec<&'static str>, ServeError> {
+        let talker = Talker::new(&new.talker)?;
+        let mut units = self.units.lock().await;
+        let old = self
+            .settings
+            .lock()
+            .map_or_else(|p| p.into_inner().clone(), |s| s.clone());
+        let moved = Moved::between(Some(&old), new);
+        // All or nothing: every new socket is bound before a running output is stopped.
+        let bound = bind_moved(new, moved).await?;
+        let mut restarted = Vec::new();
+        for (key, was, now) in [
+            ("output.nmea_tcp", moved.nmea_tcp, new.nmea_tcp.is_some()),
+            ("output.json_tcp", moved.json_tcp, new.json_tcp.is_some()),
+            ("output.json_unix", moved.json_unix, new.json_unix.is_some()),
+            ("output.nmea_udp", moved.nmea_udp, new.nmea_udp.is_some()),
+        ] {
+            if was {
+                restarted.push(key);
+                if now {
+                    tracing::info!(
+                        output = key,
+                        "address changed: the old one closes with its clients"
+                    );
+                }
+            }
+        }
+        for (key, addr) in new.non_loopback_listeners() {
+            if (key == "output.nmea_tcp" && moved.nmea_tcp)
+                || (key == "output.json_tcp" && moved.json_tcp)
+            {
+                tracing::warn!(output = key, %addr, "listening on a non-loopback address");
+            }
+        }
+        self.spawn_moved(&mut units, new, moved, bound);
+        self.limits
+            .max_clients
+            .store(new.max_clients, Ordering::Relaxed);
+        self.limits
+            .buffer_bytes
+            .store(new.client_buffer_bytes, Ordering::Relaxed);
+        if let Ok(mut f) = self.format.lock() {
+            f.talker = talker;
+            f.ptnthtm = new.nmea_ptnthtm;
+            // A rate that did not change keeps its grid.
+            if f.nmea_rate_hz != new.nmea_rate_hz {
+                f.nmea_rate_hz = new.nmea_rate_hz;
+                f.nmea_rate = Decimator::new(Some(new.nmea_rate_hz));
+            }
+            if f.json_rate_hz != new.json_rate_hz {
+                f.json_rate_hz = new.json_rate_hz;
+                f.json_rate = Decimator::new(new.json_rate_hz);
+            }
+        }
+        if let Ok(mut s) = self.settings.lock() {
+            *s = new.clone();
+        }
+        Ok(restarted)
+    }
 
-        let mut addrs = LocalAddrs {
-            nmea_udp_peer: cfg.nmea_udp,
-            ..LocalAddrs::default()
-        };
-        let token = shutdown.child_token();
-        let tasks = TaskTracker::new();
-        let counters = Arc::new(Counters::default());
-        let channel =
-            |enabled: bool| enabled.then(|| broadcast::channel::<Line>(CHANNEL_CAPACITY).0);
-        let nmea = channel(nmea_tcp.is_some() || udp.is_some());
-        let json = channel(json_tcp.is_some() || unix.is_some());
-        let max_clients = cfg.max_clients.min(Semaphore::MAX_PERMITS);
-        let ctx = |output: &'static str, tx: &broadcast::Sender<Line>| ClientCtx {
+    /// Stops the outputs `moved` names and starts those of them `bound` holds.
+    fn spawn_moved(&self, units: &mut Units, cfg: &OutputSettings, moved: Moved, bound: Bound) {
+        let mut addrs = self
+            .addrs
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let ctx = |output: &'static str,
+                   tx: &broadcast::Sender<Line>,
+                   token: &CancellationToken| ClientCtx {
             output,
             tx: tx.clone(),
-            slots: Arc::new(Semaphore::new(max_clients)),
-            max_clients,
-            buffer_bytes: cfg.client_buffer_bytes,
-            counters: Arc::clone(&counters),
+            connected: Arc::new(AtomicUsize::new(0)),
+            limits: Arc::clone(&self.limits),
+            counters: Arc::clone(&self.counters),
             token: token.clone(),
-            tasks: tasks.clone(),
+            tasks: self.tasks.clone(),
         };
-
-        if let (Some((listener, addr)), Some(tx)) = (nmea_tcp, &nmea) {
-            addrs.nmea_tcp = Some(addr);
-            tracing::info!(output = "nmea_tcp", %addr, "listening");
-            tasks.spawn(tcp_accept_loop(listener, ctx("nmea_tcp", tx)));
+        if moved.nmea_tcp {
+            units.nmea_tcp = None;
+            addrs.nmea_tcp = None;
+            if let Some((listener, addr)) = bound.nmea_tcp {
+                let token = self.token.child_token();
+                addrs.nmea_tcp = Some(addr);
+                tracing::info!(output = "nmea_tcp", %addr, "listening");
+                self.tasks.spawn(tcp_accept_loop(
+                    listener,
+                    ctx("nmea_tcp", &self.nmea, &token),
+                ));
+                units.nmea_tcp = Some(Unit { token });
+            }
         }
-        if let (Some((listener, addr)), Some(tx)) = (json_tcp, &json) {
-            addrs.json_tcp = Some(addr);
-            tracing::info!(output = "json_tcp", %addr, "listening");
-            tasks.spawn(tcp_accept_loop(listener, ctx("json_tcp", tx)));
+        if moved.json_tcp {
+            units.json_tcp = None;
+            addrs.json_tcp = None;
+            if let Some((listener, addr)) = bound.json_tcp {
+                let token = self.token.child_token();
+                addrs.json_tcp = Some(addr);
+                tracing::info!(output = "json_tcp", %addr, "listening");
+                self.tasks.spawn(tcp_accept_loop(
+                    listener,
+                    ctx("json_tcp", &self.json, &token),
+                ));
+                units.json_tcp = Some(Unit { token });
+            }
         }
-        if let (Some(bound), Some(tx)) = (unix, &json) {
-            addrs.json_unix = Some(bound.path.clone());
-            tracing::info!(output = "json_unix", path = %bound.path.display(), "listening");
-            let (listener, file) = bound.into_parts();
-            tasks.spawn(unix_accept_loop(listener, file, ctx("json_unix", tx)));
+        if moved.json_unix {
+            units.json_unix = None;
+            addrs.json_unix = None;
+            if let Some(b) = bound.json_unix {
+                let token = self.token.child_token();
+                addrs.json_unix = Some(b.path.clone());
+                tracing::info!(output = "json_unix", path = %b.path.display(), "listening");
+                let (listener, file) = b.into_parts();
+                self.tasks.spawn(unix_accept_loop(
+                    listener,
+                    file,
+                    ctx("json_unix", &self.json, &token),
+                ));
+                units.json_unix = Some(Unit { token });
+            }
         }
-        if let (Some((sock, local)), Some(tx), Some(dest)) = (udp, &nmea, cfg.nmea_udp) {
-            addrs.nmea_udp_local = Some(local);
-            tracing::info!(output = "nmea_udp", %local, %dest, "sending");
-            tasks.spawn(udp_loop(
-                sock,
-                dest,
-                tx.subscribe(),
-                token.clone(),
-                Arc::clone(&counters),
-            ));
+        if moved.nmea_udp {
+            units.nmea_udp = None;
+            addrs.nmea_udp_local = None;
+            addrs.nmea_udp_peer = cfg.nmea_udp;
+            if let Some((sock, local, dest)) = bound.nmea_udp {
+                let token = self.token.child_token();
+                addrs.nmea_udp_local = Some(local);
+                tracing::info!(output = "nmea_udp", %local, %dest, "sending");
+                self.tasks.spawn(udp_loop(
+                    sock,
+                    dest,
+                    self.nmea.subscribe(),
+                    token.clone(),
+                    Arc::clone(&self.counters),
+                ));
+                units.nmea_udp = Some(Unit { token });
+            }
         }
-        tasks.close();
-
-        Ok(Self {
-            talker,
-            ptnthtm: cfg.nmea_ptnthtm,
-            nmea_rate: Mutex::new(Decimator::new(Some(cfg.nmea_rate_hz))),
-            json_rate: Mutex::new(Decimator::new(cfg.json_rate_hz)),
-            nmea,
-            json,
-            addrs,
-            counters,
-            token,
-            tasks,
-        })
     }
 
     /// Send one report to every output. Never blocks: it formats the lines and puts them in
     /// the broadcast channels; outputs without a consumer are skipped.
     pub fn publish(&self, report: &HeadingOutput) {
-        let due = |rate: &Mutex<Decimator>| {
-            rate.lock()
-                .map_or(true, |mut d| d.admit(report.device_time_s))
+        let Ok(mut f) = self.format.lock() else {
+            return;
         };
         // The rate gates run whether or not anyone listens, so a client that connects joins the grid.
-        let nmea_due = due(&self.nmea_rate);
-        let json_due = due(&self.json_rate);
-        if let Some(tx) = self
-            .nmea
-            .as_ref()
-            .filter(|tx| nmea_due && tx.receiver_count() > 0)
-        {
-            let sentences = format_nmea_with(self.talker, report, self.ptnthtm);
+        let nmea_due = f.nmea_rate.admit(report.device_time_s);
+        let json_due = f.json_rate.admit(report.device_time_s);
+        if nmea_due && self.nmea.receiver_count() > 0 {
+            let sentences = format_nmea_with(f.talker, report, f.ptnthtm);
             if !sentences.is_empty() {
                 // An error only means that every receiver went away meanwhile.
-                let _ = tx.send((Arc::from(sentences), report.received));
+                let _ = self.nmea.send((Arc::from(sentences), report.received));
             }
         }
-        if let Some(tx) = self
-            .json
-            .as_ref()
-            .filter(|tx| json_due && tx.receiver_count() > 0)
-        {
-            let _ = tx.send((Arc::from(format_json_line(report)), report.received));
+        drop(f);
+        if json_due && self.json.receiver_count() > 0 {
+            let _ = self
+                .json
+                .send((Arc::from(format_json_line(report)), report.received));
         }
     }
 
     /// The addresses actually bound (the real port when the config said port 0).
-    pub fn local_addrs(&self) -> &LocalAddrs {
-        &self.addrs
+    pub fn local_addrs(&self) -> LocalAddrs {
+        self.addrs
+            .lock()
+            .map_or_else(|p| p.into_inner().clone(), |a| a.clone())
     }
 
     /// A handle for the control socket on the live counters.
     pub(crate) fn view(&self) -> OutputsView {
         OutputsView {
             counters: Arc::clone(&self.counters),
-            addrs: self.addrs.clone(),
+            addrs: Arc::clone(&self.addrs),
         }
     }
 
@@ -483,33 +669,41 @@ async fn bind_udp(dest: SocketAddr) -> Result<(UdpSocket, SocketAddr), ServeErro
 struct ClientCtx {
     output: &'static str,
     tx: broadcast::Sender<Line>,
-    slots: Arc<Semaphore>,
-    max_clients: usize,
-    buffer_bytes: usize,
+    /// This listener's clients now.
+    connected: Arc<AtomicUsize>,
+    limits: Arc<Limits>,
     counters: Arc<Counters>,
+    /// The listener's: its clients close with it.
     token: CancellationToken,
     tasks: TaskTracker,
 }
 
 impl ClientCtx {
+    /// `client_buffer_bytes` now.
+    fn buffer_bytes(&self) -> usize {
+        self.limits.buffer_bytes.load(Ordering::Relaxed)
+    }
+
     /// Start serving a client, or refuse it (return `false`) when the listener is full.
     fn admit<R, W>(&self, peer: String, reader: R, writer: W) -> bool
     where
         R: AsyncRead + Unpin + Send + 'static,
         W: AsyncWrite + Unpin + Send + 'static,
     {
-        let Ok(permit) = Arc::clone(&self.slots).try_acquire_owned() else {
+        let max_clients = self.limits.max_clients.load(Ordering::Relaxed);
+        if self.connected.fetch_add(1, Ordering::AcqRel) >= max_clients {
+            self.connected.fetch_sub(1, Ordering::AcqRel);
             self.counters.refused.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(output = self.output, %peer, max_clients = self.max_clients, "refusing client: too many clients");
+            tracing::warn!(output = self.output, %peer, max_clients, "refusing client: too many clients");
             return false;
-        };
+        }
         // Subscribe before counting the client: once `clients` shows it, it gets every line.
         let rx = self.tx.subscribe();
         self.counters.accepted.fetch_add(1, Ordering::Relaxed);
         let guard = ClientGuard {
             counters: Arc::clone(&self.counters),
             output: self.output,
-            _permit: permit,
+            connected: Arc::clone(&self.connected),
         };
         self.counters.clients.fetch_add(1, Ordering::Relaxed);
         if let Some(n) = self.counters.output(self.output) {
@@ -533,7 +727,7 @@ impl ClientCtx {
                         %peer,
                         sent,
                         buffered,
-                        limit = ctx.buffer_bytes,
+                        limit = ctx.buffer_bytes(),
                         "disconnecting slow client: output buffer full"
                     );
                 }
@@ -543,15 +737,16 @@ impl ClientCtx {
     }
 }
 
-/// Holds a client's slot and keeps `clients` right, even if the task panics.
+/// Holds a client's place and keeps `clients` right, even if the task panics.
 struct ClientGuard {
     counters: Arc<Counters>,
     output: &'static str,
-    _permit: OwnedSemaphorePermit,
+    connected: Arc<AtomicUsize>,
 }
 
 impl Drop for ClientGuard {
     fn drop(&mut self) {
+        self.connected.fetch_sub(1, Ordering::AcqRel);
         self.counters.clients.fetch_sub(1, Ordering::Relaxed);
         if let Some(n) = self.counters.output(self.output) {
             n.fetch_sub(1, Ordering::Relaxed);
@@ -579,7 +774,7 @@ where
     R: AsyncRead + Unpin,
     W: AsyncWrite + Unpin,
 {
-    let mut pending = BytesMut::with_capacity(ctx.buffer_bytes.min(4096));
+    let mut pending = BytesMut::with_capacity(ctx.buffer_bytes().min(4096));
     let mut discard = [0u8; DISCARD_BUF];
     let mut sent = 0u64;
     // Arrival time of the oldest line still (partly) in `pending`: its latency is taken when the buffer
@@ -604,7 +799,7 @@ where
             msg = rx.recv() => match msg {
                 Ok((line, received)) => {
                     // A line always fits an empty buffer; otherwise the client is too slow.
-                    if !pending.is_empty() && pending.len() + line.len() > ctx.buffer_bytes {
+                    if !pending.is_empty() && pending.len() + line.len() > ctx.buffer_bytes() {
                         return (End::Slow { buffered: pending.len() }, sent);
                     }
                     if pending.is_empty() {
@@ -660,7 +855,7 @@ async fn tcp_accept_loop(listener: TcpListener, ctx: ClientCtx) {
             Ok((stream, peer)) => {
                 // Heading lines are small and latency matters.
                 let _ = stream.set_nodelay(true);
-                limit_kernel_buffer(&stream, ctx.output, ctx.buffer_bytes);
+                limit_kernel_buffer(&stream, ctx.output, ctx.buffer_bytes());
                 let (reader, writer) = stream.into_split();
                 // A refused client's stream is dropped here, which closes it.
                 ctx.admit(peer.to_string(), reader, writer);
@@ -690,7 +885,7 @@ async fn unix_accept_loop(listener: UnixListener, file: SocketFile, ctx: ClientC
                     },
                     Err(_) => "unknown".to_owned(),
                 };
-                limit_kernel_buffer(&stream, ctx.output, ctx.buffer_bytes);
+                limit_kernel_buffer(&stream, ctx.output, ctx.buffer_bytes());
                 let (reader, writer) = stream.into_split();
                 ctx.admit(peer, reader, writer);
             }

@@ -452,7 +452,7 @@ async fn serve_start_errors() {
         .await
         .expect("start");
     outputs.publish(&report(1, Some(1.0)));
-    assert_eq!(outputs.local_addrs(), &LocalAddrs::default());
+    assert_eq!(outputs.local_addrs(), LocalAddrs::default());
     timeout(T, outputs.shutdown()).await.expect("shutdown");
 }
 
@@ -569,4 +569,84 @@ async fn a_udp_destination_nobody_listens_on_is_logged_once_not_per_datagram() {
         "{} send errors: logged once, summarised after service.log_repeat_s:\n{text}",
         outputs.stats().udp_errors
     );
+}
+
+/// A reload changes the talker, the sentence set, the rate and the limits in place: the client connected
+/// before it reads on, the next lines in the new form; a listener that moves is bound anew, its old address
+/// closes with its clients; an address that cannot be bound changes nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reconfigure_keeps_a_listener_whose_address_did_not_change() {
+    let mut cfg = config();
+    cfg.nmea_tcp = loopback0();
+    cfg.json_tcp = loopback0();
+    let outputs = Outputs::start(&cfg, CancellationToken::new())
+        .await
+        .expect("start");
+    let nmea = outputs.local_addrs().nmea_tcp.expect("nmea");
+    let json = outputs.local_addrs().json_tcp.expect("json");
+    let mut client = BufReader::new(TcpStream::connect(nmea).await.expect("connect"));
+    let mut json_client = BufReader::new(TcpStream::connect(json).await.expect("connect"));
+    wait_stats(&outputs, "2 clients", |s| s.clients == 2).await;
+    outputs.publish(&report(1, Some(2.0)));
+    assert!(read_line(&mut client).await.starts_with("$HCHDG,"));
+    assert!(read_line(&mut client).await.starts_with("$HCHDT,"));
+    read_line(&mut json_client).await;
+
+    // Another talker, PTNTHTM on, 10 Hz, fewer clients: nothing restarted.
+    let mut next = cfg.clone();
+    next.talker = "II".into();
+    next.nmea_ptnthtm = true;
+    next.nmea_rate_hz = 10.0;
+    next.max_clients = 4;
+    let restarted = outputs.reconfigure(&next).await.expect("reconfigure");
+    assert!(restarted.is_empty(), "{restarted:?}");
+    assert_eq!(outputs.local_addrs().nmea_tcp, Some(nmea));
+    // 100 reports 0.01 s apart at 10 Hz: 10 go out, in the new talker's sentences with PTNTHTM.
+    for i in 100..200 {
+        let mut r = report(i, Some(2.0));
+        r.pitch_deg = Some(1.0);
+        r.roll_deg = Some(-2.0);
+        outputs.publish(&r);
+    }
+    let mut lines = Vec::new();
+    for _ in 0..30 {
+        lines.push(read_line(&mut client).await);
+    }
+    assert!(lines[0].starts_with("$IIHDG,"), "{lines:?}");
+    assert!(lines[1].starts_with("$IIHDT,"), "{lines:?}");
+    assert!(lines[2].starts_with("$PTNTHTM,"), "{lines:?}");
+    assert_eq!(lines.iter().filter(|l| l.contains("HDG,")).count(), 10);
+    assert_eq!(outputs.stats().clients, 2, "both clients kept");
+    assert_eq!(outputs.stats().accepted, 2, "no reconnection");
+
+    // The JSON listener moves: the NMEA client stays, the JSON client is closed, the new address serves.
+    let mut moved = next.clone();
+    moved.json_tcp = Some(SocketAddr::from(([127, 0, 0, 2], 0)));
+    let restarted = outputs.reconfigure(&moved).await.expect("reconfigure");
+    assert_eq!(restarted, vec!["output.json_tcp"]);
+    read_to_close(&mut json_client).await;
+    let json2 = outputs.local_addrs().json_tcp.expect("json moved");
+    assert_ne!(json2, json);
+    assert_eq!(outputs.local_addrs().nmea_tcp, Some(nmea));
+
+    // An address in use: an error, and everything as it was.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let mut bad = moved.clone();
+    bad.nmea_tcp = Some(taken.local_addr().expect("addr"));
+    bad.talker = "GP".into();
+    assert!(matches!(
+        outputs.reconfigure(&bad).await,
+        Err(ServeError::Bind {
+            output: "output.nmea_tcp",
+            ..
+        })
+    ));
+    assert_eq!(outputs.local_addrs().nmea_tcp, Some(nmea));
+    outputs.publish(&report(1000, Some(2.0)));
+    assert!(
+        read_line(&mut client).await.starts_with("$IIHDG,"),
+        "the old talker"
+    );
+    assert_eq!(outputs.stats().accepted, 2);
+    outputs.shutdown().await;
 }
