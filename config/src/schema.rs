@@ -385,10 +385,11 @@ section! {
         max_clients: u32 = 16, Rule::Int { min: 1, max: 1024 };
         /// Per-client output buffer in bytes; slower clients are disconnected.
         client_buffer_bytes: usize = 65_536, Rule::Int { min: 1024, max: 16_777_216 };
-        /// Also send `$PTNTHTM` (true heading, pitch, roll, dip, magnetometer status) after HDG and HDT: gpsd
-        /// reads it into its ATT report (pitch and roll, which no HDG/HDT carries). Off by default: Signal K's
-        /// and OpenCPN's handling of the proprietary sentence was not verified.
-        nmea_ptnthtm: bool = false, Rule::Text("true or false");
+        /// Also send `$PTNTHTM` (true heading, pitch, roll, dip and status letters: N good, M no GNSS, L
+        /// degraded, C calibration alarm) after HDG and HDT: gpsd reads it into its ATT report (pitch, roll
+        /// and a quality, which no HDG/HDT carries). On by default: Signal K's nmea0183-signalk and OpenCPN
+        /// ignore it (checked), so it reaches only gpsd.
+        nmea_ptnthtm: bool = true, Rule::Text("true or false");
         /// On a road vehicle (a swung calibration, or `location.source = "gpsd"`) the attitude estimator makes
         /// the heading while it moves (GNSS velocity from gpsd when there is one); false: always the plain tilt
         /// compensation. Set false on a boat: in a seaway the estimator's road-vehicle model is worse.

@@ -188,6 +188,18 @@ pub const NO_TRUE_HEADING: &str = "no true heading: no declination is known, so 
     (HDG) is served and gpsd and Signal K get no true heading; give the position (`compassd run --lat/--lon`, or \
     `[location] latitude_deg/longitude_deg`) or the declination (`--declination-deg`, `location.declination_deg`)";
 
+/// [`NO_TRUE_HEADING`] when the position comes from gpsd at `gpsd` (`location.source = "gpsd"`), which has
+/// given no fix within the wait: what to check there, and the same fixes that need no gpsd.
+pub fn no_true_heading_from_gpsd(gpsd: &str, waited_s: f64) -> String {
+    format!(
+        "no true heading: gpsd at {gpsd} (location.source = \"gpsd\") has given no fix in {waited_s:.0} s, so no \
+         declination is known and only magnetic heading (HDG) is served (gpsd and Signal K get no true heading); \
+         check that gpsd reads the GNSS receiver and has a fix (`gpspipe -w` shows TPV with mode 2 or 3), or give \
+         a position until it has one (`[location] latitude_deg/longitude_deg`) or the declination \
+         (`location.declination_deg`)"
+    )
+}
+
 impl ServiceStatus {
     /// Whether heading is being served.
     pub fn serving(&self) -> bool {

@@ -41,7 +41,8 @@ pub struct DeviceArgs {
     /// USB HID module by VID:PID (hex), e.g. 1209:C0DE.
     #[arg(long, value_name = "VID:PID")]
     pub hid: Option<String>,
-    /// Configuration file (TOML; `compassd config default` prints an example).
+    /// Configuration file (TOML; `compassd config default` prints an example; default:
+    /// /etc/compassd/compassd.toml when it exists, else the built-in defaults).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
 }
@@ -67,12 +68,17 @@ pub struct LiveArgs {
     /// Directory for the calibration file, the quality report, the raw recording and the HTML report.
     #[arg(long, value_name = "DIR", default_value = ".")]
     pub output_dir: PathBuf,
+    /// The service's state directory: where the calibration is recorded for `compassd run` (and, with
+    /// --vehicle, where the module's calibration is read) (default: service.state_dir of --config, else
+    /// /var/lib/compassd).
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
     /// Calibrate the vehicle's own iron (the installation layer) while the vehicle drives and stops at many
     /// headings on level ground, on top of the module's calibration; it says which headings are missing.
     #[arg(long)]
     pub vehicle: bool,
     /// With --vehicle: the module's calibration file (default: calibration.toml in the service's state
-    /// directory, where --calibrate records it).
+    /// directory, --state-dir, where --calibrate records it).
     #[arg(long, value_name = "FILE", requires = "vehicle")]
     pub calibration: Option<PathBuf>,
     /// With --vehicle and --field-ut: the local dip (inclination), degrees, positive down.
@@ -118,7 +124,8 @@ pub enum Command {
     /// (its USB id, the configured port or udev symlink) who they are, or every one with --probe.
     Devices(DevicesArgs),
     /// What the running service does (device, calibration and health, clients, latency), from its control
-    /// socket; with --port or --hid, what the module holds (info, committed CRC-32C and id, status flags).
+    /// socket, found as the service of --config (the file the service runs with) places it; with --port or
+    /// --hid, what the module holds (info, committed CRC-32C and id, status flags).
     Status(StatusArgs),
     /// Configuration file tools.
     Config {
@@ -193,7 +200,8 @@ pub struct StatusArgs {
     /// With --port or --hid: ask the module itself instead of the service.
     #[command(flatten)]
     pub device: DeviceArgs,
-    /// The running service's control socket (default: service.control_socket of the configuration).
+    /// The running service's control socket (default: where the service of --config puts it, tried in its
+    /// order: $RUNTIME_DIRECTORY, service.control_socket, $XDG_RUNTIME_DIR/compassd, service.state_dir).
     #[arg(long, value_name = "PATH", conflicts_with_all = ["port", "hid"])]
     pub socket: Option<PathBuf>,
     /// Print one JSON object instead of text.
@@ -368,8 +376,8 @@ pub struct CalibrateArgs {
     /// and `apply` warns.
     #[arg(long)]
     pub force: bool,
-    /// Configuration whose `[calibration]` table sets the gates (default: /etc/compassd.toml when it exists,
-    /// else the built-in defaults), the same gates as `--calibrate`'s.
+    /// Configuration whose `[calibration]` table sets the gates (default: /etc/compassd/compassd.toml when it
+    /// exists, else the built-in defaults), the same gates as `--calibrate`'s.
     #[arg(long)]
     pub config: Option<PathBuf>,
 }
@@ -417,8 +425,8 @@ pub struct SwingArgs {
     /// installation, the residual deviation or the field residual above its limit).
     #[arg(long)]
     pub force: bool,
-    /// Configuration whose `[calibration]` table sets the gates (default: /etc/compassd.toml when it exists,
-    /// else the built-in defaults), the same gates as `--calibrate --vehicle`'s and the service's.
+    /// Configuration whose `[calibration]` table sets the gates (default: /etc/compassd/compassd.toml when it
+    /// exists, else the built-in defaults), the same gates as `--calibrate --vehicle`'s and the service's.
     #[arg(long)]
     pub config: Option<PathBuf>,
 }
@@ -662,6 +670,7 @@ impl LiveArgs {
             simulator_speed,
             sim_scenario: self.sim_scenario.clone(),
             output_dir: self.output_dir.clone(),
+            state_dir: self.state_dir.clone(),
         })
     }
 
@@ -676,6 +685,7 @@ impl LiveArgs {
             simulator_speed,
             sim_scenario: self.sim_scenario.clone(),
             output_dir: self.output_dir.clone(),
+            state_dir: self.state_dir.clone(),
             mount: self.mount,
         })
     }

@@ -64,6 +64,11 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
                 NOPERM
             }
             E::NotRunning { .. } => UNAVAILABLE,
+            E::NotFound {
+                source: Some(source),
+                ..
+            } if source.kind() == std::io::ErrorKind::PermissionDenied => NOPERM,
+            E::NotFound { .. } => UNAVAILABLE,
             E::Disabled => CONFIG,
             E::Garbled { .. } => DATAERR,
         });

@@ -167,8 +167,8 @@ impl Part {
 ///
 /// A reload (SIGHUP) keeps every part whose settings did not change: every output listener whose address
 /// did not change, with its clients (gpsd does not reconnect to a TCP source by itself) — rates, sentence
-/// set, talker and client limits change in place; the module link unless what it uses changed
-/// (`[device]`, `[location]`, `[health]`, `[calibration]`, `[installation]`, `output.attitude_estimator`,
+/// set, talker, client limits and `output.attitude_estimator` change in place; the module link unless what
+/// it uses changed (`[device]`, `[location]`, `[health]`, `[calibration]`, `[installation]`,
 /// `service.state_dir`), the control socket unless
 /// its path changed, telemetry unless `[telemetry]` changed; the log says which keys changed and what was
 /// restarted. A reload that cannot be applied (invalid file, unusable state directory, an address in use)
@@ -264,7 +264,6 @@ pub async fn serve_heading_with(
             || new_settings.health != settings.health
             || new_settings.calibration != settings.calibration
             || new_settings.installation != settings.installation
-            || new_settings.output.attitude_estimator != settings.output.attitude_estimator
             || new_settings.service.state_dir != settings.service.state_dir;
         let mut restarted = Vec::new();
         if new_settings.output != settings.output {
@@ -561,6 +560,8 @@ async fn serve_until_shutdown(
     .0;
     let timing = settings.device.timing;
     let (initial, max) = (timing.reconnect_initial, timing.reconnect_max);
+    // gpsd's first fix is awaited from the start of this link (a reload that changes [location] starts anew).
+    let waiting_since = std::time::Instant::now();
     let mut backoff = initial;
     // The incompatibility being waited out: logged once when it starts, not at every poll.
     let mut incompatible: Option<String> = None;
@@ -599,6 +600,7 @@ async fn serve_until_shutdown(
                 let session = Session {
                     settings: &settings,
                     here: here.as_ref(),
+                    gpsd_first_fix: settings.location.gpsd.map(|a| (a, waiting_since)),
                     configured_declination,
                     state: &state,
                     outputs,
@@ -710,10 +712,17 @@ const DIP_LEARNING_POSES: usize = 5;
 /// The World Magnetic Model's field at the vehicle's position from gpsd, as it moves.
 type FieldHereRx = tokio::sync::watch::Receiver<Option<crate::gpsd::FieldHere>>;
 
+/// How long the service waits for gpsd's first fix (`location.source = "gpsd"`, no position configured)
+/// before it warns that no true heading is served: a receiver that already has a fix gives one in seconds; a
+/// cold start takes up to about half a minute.
+const GPSD_FIRST_FIX_WAIT: Duration = Duration::from_secs(30);
+
 struct Session<'a> {
     settings: &'a Settings,
     /// The field at the position gpsd reports (`location.source = "gpsd"`).
     here: Option<&'a FieldHereRx>,
+    /// gpsd's address and since when its first fix is awaited (`location.source = "gpsd"`).
+    gpsd_first_fix: Option<(std::net::SocketAddr, std::time::Instant)>,
     /// `location.declination_deg`, else the World Magnetic Model's at the configured position.
     configured_declination: Option<f64>,
     state: &'a StateDir,
@@ -748,8 +757,27 @@ impl Session<'_> {
         self.board.note_heading(HeadingState::of(&r));
         self.board
             .note_temperature(r.temperature_extrapolated, r.temperature_c);
-        self.board
-            .note_true_heading(r.heading_deg.is_some() && r.true_heading_deg.is_none());
+        if r.heading_deg.is_some() && r.true_heading_deg.is_none() {
+            match self.gpsd_first_fix {
+                // gpsd gives the position and has given no fix yet: wait for it (bounded) before warning.
+                Some((gpsd, since)) if self.here.is_some_and(|rx| rx.borrow().is_none()) => {
+                    let waited = since.elapsed();
+                    if waited >= GPSD_FIRST_FIX_WAIT {
+                        self.board.note_true_heading(Some(
+                            &crate::status_board::no_true_heading_from_gpsd(
+                                &gpsd.to_string(),
+                                waited.as_secs_f64(),
+                            ),
+                        ));
+                    }
+                }
+                _ => self
+                    .board
+                    .note_true_heading(Some(crate::status_board::NO_TRUE_HEADING)),
+            }
+        } else {
+            self.board.note_true_heading(None);
+        }
         let health = r.health.as_str();
         if self.board.calibration_health().is_some_and(|h| h != health) {
             self.board.update(|s| {
@@ -943,12 +971,14 @@ impl Session<'_> {
         let gpsd = self.settings.location.gpsd.is_some();
         let land = self.settings.installation.vehicle == VehicleKind::Land;
         // The road model does not hold in a seaway (README: worse than the plain tilt compensation there).
-        let vehicle = self.settings.output.attitude_estimator
-            && land
-            && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
+        // `output.attitude_estimator` is read at every sample: a reload turns the estimator on or off in place,
+        // the module link kept.
+        let vehicle = land && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
+        let wanted = |outputs: &OutputsRx| vehicle && outputs.borrow().attitude_estimator();
+        let mut estimator_on = wanted(self.outputs);
         let mut estimator = cal
             .as_ref()
-            .filter(|_| vehicle)
+            .filter(|_| estimator_on)
             .and_then(|c| self.new_estimator(c));
         // On land, a swung calibration's heading offset A is learnt from gpsd's course while driving straight.
         let mut learner = file
@@ -962,7 +992,7 @@ impl Session<'_> {
             .settings
             .location
             .gpsd
-            .filter(|_| estimator.is_some() || learner.is_some())
+            .filter(|_| vehicle || learner.is_some())
             .map(|gpsd| crate::gnss_velocity::follow_velocity(gpsd, velocity_stop));
         let mut clock_map = crate::gnss_velocity::ClockMap::default();
         // The estimator's latest state, for the module's HEADING frames served at rest.
@@ -1110,6 +1140,19 @@ impl Session<'_> {
                     };
                     let sample = detector_sample(&s, t);
                     last_temperature_c = sample.temperature_c;
+                    if wanted(self.outputs) != estimator_on {
+                        estimator_on = !estimator_on;
+                        estimator = match cal.as_ref().filter(|_| estimator_on) {
+                            Some(c) => self.new_estimator(c),
+                            None => {
+                                last_estimate = None;
+                                said = None;
+                                hold = crate::quality_hold::QualityHold::default();
+                                None
+                            }
+                        };
+                        tracing::info!(on = estimator_on, "output.attitude_estimator changed: the estimator follows, the module link kept");
+                    }
                     if let (Some(e), Some(c)) = (estimator.as_mut(), cal.as_ref()) {
                         clock_map.sample(t, SystemTime::now());
                         let (a, m) =

@@ -7,8 +7,8 @@
 use tokio::sync::watch;
 
 pub(crate) use compassd_core::status::{
-    describe_temperature_model, CalibrationState, HeadingState, LinkState, ModuleInfo,
-    ServiceStatus, NO_TRUE_HEADING,
+    describe_temperature_model, no_true_heading_from_gpsd, CalibrationState, HeadingState,
+    LinkState, ModuleInfo, ServiceStatus, NO_TRUE_HEADING,
 };
 
 /// The shared status; cheap to clone (a watch channel).
@@ -71,18 +71,18 @@ impl StatusBoard {
         }
     }
 
-    /// A heading was served with (`missing` false) or without (`missing` true) true heading: the board, and
-    /// the log once per change, say so.
-    pub(crate) fn note_true_heading(&self, missing: bool) {
-        if self.tx.borrow().true_heading_warning.is_some() == missing {
+    /// A heading was served with true heading (`missing` `None`) or without it, `missing` saying why and what
+    /// to do ([`NO_TRUE_HEADING`] or [`no_true_heading_from_gpsd`]): the board, and the log once per change,
+    /// say so.
+    pub(crate) fn note_true_heading(&self, missing: Option<&str>) {
+        if self.tx.borrow().true_heading_warning.as_deref() == missing {
             return;
         }
-        if missing {
-            tracing::warn!("{NO_TRUE_HEADING}");
-        } else {
-            tracing::info!("true heading served (the declination is known)");
+        match missing {
+            Some(why) => tracing::warn!("{why}"),
+            None => tracing::info!("true heading served (the declination is known)"),
         }
-        self.update(|s| s.true_heading_warning = missing.then(|| NO_TRUE_HEADING.to_owned()));
+        self.update(|s| s.true_heading_warning = missing.map(str::to_owned));
     }
 
     /// A heading was published, made as `h` says: on the board at every heading. Subscribers (the MQTT status)

@@ -260,10 +260,13 @@ async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToke
         ));
         let mut tick = tokio::time::interval(every);
         let mut last_calibration = None;
-        // The retained status: published on a change of what it says, at most once per STATUS_EVERY; a
-        // change inside that second goes out at its end (the latest status then).
+        // The retained status: at each connection, then on a change of what it says, at most once per
+        // STATUS_EVERY (a change inside that second goes out at its end, as the status is then); nothing is
+        // queued while the broker is away (the next connection tells the status as it is then).
         let mut last_status: Option<(tokio::time::Instant, String)> = None;
         let mut status_due = false;
+        // The status due goes out even unchanged (a new connection).
+        let mut status_forced = false;
         let publish = |leaf: &str, qos: QoS, retain: bool, payload: String| {
             // Never waits: with the broker away, what does not fit the queue is dropped (the status is sent
             // again, retained, at the next connection).
@@ -284,13 +287,21 @@ async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToke
             tokio::select! {
                 () = token.cancelled() => break None,
                 Some(()) = connected.recv() => {
-                    // A new connection: the broker is told whatever the last publication was.
-                    publish_status(&board.get(), &mut last_status, true);
-                    status_due = false;
+                    // A new connection: the broker is told the status, whatever was published before (within
+                    // the second's limit).
+                    if tokio::time::Instant::now() >= status_at {
+                        publish_status(&board.get(), &mut last_status, true);
+                    } else {
+                        status_due = true;
+                        status_forced = true;
+                    }
                 }
                 () = tokio::time::sleep_until(status_at), if status_due => {
                     status_due = false;
-                    publish_status(&board.get(), &mut last_status, false);
+                    if online.load(std::sync::atomic::Ordering::Relaxed) {
+                        publish_status(&board.get(), &mut last_status, status_forced);
+                        status_forced = false;
+                    }
                 }
                 r = changes.changed() => {
                     if r.is_err() {
@@ -302,7 +313,9 @@ async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToke
                         // A module answered, or another one: its own topics and last will.
                         break Some(id);
                     }
-                    if tokio::time::Instant::now() >= status_at {
+                    if !online.load(std::sync::atomic::Ordering::Relaxed) {
+                        // Not connected: the connection, when it comes, publishes the status as it is then.
+                    } else if tokio::time::Instant::now() >= status_at {
                         publish_status(&s, &mut last_status, false);
                     } else {
                         status_due = true;

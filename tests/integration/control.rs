@@ -327,3 +327,86 @@ async fn health_is_judged_from_the_configured_place_without_the_record() {
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
 }
+
+/// Issue 32 item 4: a service run by hand with its own state directory (no systemd, no `$XDG_RUNTIME_DIR`):
+/// `compassd status` without its configuration does not find it and says where it looked (the default
+/// configuration's places, each absent) and what to pass (`--config`, `--socket`), exit 69; with `--config`
+/// it finds it.
+#[test]
+fn status_without_the_services_configuration_says_where_it_looked_and_what_to_pass() {
+    use crate::process::{signal, wait_exit};
+    if Path::new(compassd_config::DEFAULT_CONFIG_PATH).exists()
+        || Path::new("/run/compassd").exists()
+        || Path::new("/var/lib/compassd/control.sock").exists()
+    {
+        eprintln!("a compassd installation is here (its configuration or sockets): skipped");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let config = d.join("compassd.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n[service]\nstate_dir = {:?}\n",
+            d.join("state").display().to_string()
+        ),
+    )
+    .unwrap();
+    let by_hand = |cmd: &mut std::process::Command| {
+        cmd.env_remove("RUNTIME_DIRECTORY")
+            .env_remove("XDG_RUNTIME_DIR")
+            .env_remove("JOURNAL_STREAM")
+            .env_remove("NOTIFY_SOCKET");
+    };
+    let mut run = std::process::Command::new(compassd_bin());
+    run.arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(d.join("compass0"))
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+    by_hand(&mut run);
+    let mut child = run.spawn().unwrap();
+    let socket = d.join("state").join("control.sock");
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while !socket.exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no socket at {}",
+            socket.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let status = |args: &[&std::ffi::OsStr]| {
+        let mut cmd = std::process::Command::new(compassd_bin());
+        cmd.arg("status").args(args);
+        by_hand(&mut cmd);
+        cmd.output().unwrap()
+    };
+    let without = status(&[]);
+    let with = status(&["--json".as_ref(), "--config".as_ref(), config.as_os_str()]);
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    let err = String::from_utf8_lossy(&without.stderr);
+    eprintln!("{err}");
+    assert_eq!(without.status.code(), Some(69), "{err}");
+    for said in [
+        "/run/compassd/control.sock (absent)",
+        "/var/lib/compassd/control.sock (absent)",
+        "--config FILE",
+        "--socket PATH",
+        compassd_config::DEFAULT_CONFIG_PATH,
+    ] {
+        assert!(err.contains(said), "`{said}` not in: {err}");
+    }
+    assert!(
+        with.status.success(),
+        "{}",
+        String::from_utf8_lossy(&with.stderr)
+    );
+    let doc: serde_json::Value = serde_json::from_slice(&with.stdout).unwrap();
+    assert_eq!(doc["link"], "waiting", "{doc:#}");
+}

@@ -21,7 +21,7 @@ pub(crate) fn gpsd_binary() -> std::path::PathBuf {
 }
 
 /// Unix seconds of an ISO 8601 UTC time as gpsd writes it (`2026-12-19T00:35:03.370Z`).
-fn unix_s(iso: &str) -> Option<f64> {
+pub(crate) fn unix_s(iso: &str) -> Option<f64> {
     let (date, time) = iso.trim_end_matches('Z').split_once('T')?;
     let mut d = date.split('-').map(|x| x.parse::<i64>());
     let (y, m, day) = (d.next()?.ok()?, d.next()?.ok()?, d.next()?.ok()?);
@@ -295,5 +295,34 @@ async fn the_service_serves_the_estimators_heading_while_driving() {
         within * 10 >= moving.len() * 8,
         "{within} of {} within 2σ",
         moving.len()
+    );
+}
+
+/// Issue 32 item 6: the drive scenario's declination is the World Magnetic Model's at its start position
+/// (what compassd computes from gpsd's fix there, and gpsd's own magvar), so HDT matches the simulated truth.
+/// The model's secular change there is about 0.2° a year: the file gives the value for 2026-12 and this
+/// allows 0.5°, a couple of years' drift, before the file wants the new value.
+#[test]
+fn the_drive_scenarios_declination_is_the_world_magnetic_models_at_its_position() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/drive.toml");
+    let scenario = Scenario::load(&path).unwrap();
+    let src = TravelSource::new(&scenario, 1).unwrap();
+    let spec = src.spec();
+    let wmm = compassd_model::geo::local_field(
+        spec.start_lat_deg,
+        spec.start_lon_deg,
+        spec.start_alt_m,
+        compassd_core::calsetup::today(),
+    )
+    .unwrap();
+    let file = scenario.truth_module().environment.declination_deg;
+    eprintln!(
+        "drive.toml: declination {file}°; World Magnetic Model at {} N, {} E today: {:.2}° (field {:.1} µT, dip {:.1}°)",
+        spec.start_lat_deg, spec.start_lon_deg, wmm.declination_deg, wmm.intensity_ut, wmm.inclination_deg
+    );
+    assert!(
+        (file - wmm.declination_deg).abs() <= 0.5,
+        "drive.toml's declination {file}° is not the World Magnetic Model's {:.2}° at its position",
+        wmm.declination_deg
     );
 }

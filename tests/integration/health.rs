@@ -492,3 +492,37 @@ fn suggest_warns_once_with_the_measured_deviation_and_writes_nothing() {
         "said {said:.2}°, truth {worst:.2}°"
     );
 }
+
+/// Issue 32 item 5: `compassd --calibrate --state-dir DIR` (no configuration file) records the calibration in
+/// DIR for the service, as `service.state_dir` would, not in /var/lib/compassd.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibrate_records_in_the_state_dir_given_on_the_command_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let seed = 44;
+    let sim = start_scenario(dir.path(), scenario(seed, Vec::new()), seed, 10.0).await;
+    let q = sim.scenario.truth_module().environment.field_ut;
+    let state = dir.path().join("given-state");
+    let args: Vec<String> = vec![
+        "compassd".into(),
+        "--calibrate".into(),
+        "--port".into(),
+        sim.handle.device_path().display().to_string(),
+        "--field-ut".into(),
+        q.to_string(),
+        "--output-dir".into(),
+        dir.path().join("out").display().to_string(),
+        "--state-dir".into(),
+        state.display().to_string(),
+    ];
+    tokio::task::spawn_blocking(move || {
+        compassd::run_cli(<compassd::Cli as clap::Parser>::parse_from(args))
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    let recorded = compassd::StateDir::open(&state).unwrap().current();
+    let written = std::fs::read_to_string(dir.path().join("out").join("calibration.toml")).unwrap();
+    let written = compassd_core::calfile::CalibrationFile::from_toml(&written).unwrap();
+    assert_eq!(recorded.map(|f| f.id), Some(written.id));
+    stop(sim).await;
+}

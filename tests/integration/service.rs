@@ -394,7 +394,8 @@ async fn fake_gnss(at: std::sync::Arc<std::sync::Mutex<(f64, f64)>>) -> u16 {
 
 /// Issue 10: `location.source = "gpsd"`: the service follows the vehicle's position from a real gpsd (fed by a
 /// GNSS receiver on loopback) and HDG's variation is the World Magnetic Model's declination there, also after
-/// the vehicle has moved.
+/// the vehicle has moved. Issue 32 item 5: until gpsd's first fix the service does not warn "no true heading"
+/// (it waits for the fix, up to 30 s): the control socket never shows the warning.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_declination_follows_the_position_from_gpsd() {
     let dir = tempfile::tempdir().unwrap();
@@ -419,12 +420,34 @@ async fn the_declination_follows_the_position_from_gpsd() {
     config.location.source = compassd_config::LocationSource::Gpsd;
     config.location.gpsd = format!("127.0.0.1:{gpsd_port}").parse().unwrap();
     config.service.state_dir = dir.path().join("state");
+    let control = dir.path().join("control.sock");
+    config.service.control_socket = Some(control.clone());
     let shutdown = CancellationToken::new();
     let spec = TransportSpec::Serial {
         path: sim.handle.device_path().to_path_buf(),
         baud: 115_200,
     };
     let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
+    // Every 50 ms until the end: the warnings the control socket showed, and whether a heading was served.
+    let warned = std::sync::Arc::new(std::sync::Mutex::new((Vec::<String>::new(), 0usize)));
+    let watcher = {
+        let (warned, control) = (warned.clone(), control.clone());
+        tokio::spawn(async move {
+            loop {
+                if let Ok(mut s) = tokio::net::UnixStream::connect(&control).await {
+                    let mut text = String::new();
+                    let _ = tokio::io::AsyncReadExt::read_to_string(&mut s, &mut text).await;
+                    let doc: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+                    let mut w = warned.lock().unwrap();
+                    if let Some(t) = doc["true_heading_warning"].as_str() {
+                        w.0.push(t.to_owned());
+                    }
+                    w.1 += usize::from(doc["heading"].is_object());
+                }
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        })
+    };
     let wmm = |(lat, lon): (f64, f64)| {
         compassd_model::geo::local_field(lat, lon, 0.0, compassd_core::calsetup::today())
             .unwrap()
@@ -440,6 +463,17 @@ async fn the_declination_follows_the_position_from_gpsd() {
     let _ = gpsd.kill();
     let _ = gpsd.wait();
     outcome.expect("the declination did not follow the position");
+    watcher.abort();
+    let (warnings, served) = warned.lock().unwrap().clone();
+    assert!(
+        served > 0,
+        "the control socket never showed a heading served"
+    );
+    assert!(
+        warnings.is_empty(),
+        "warned before gpsd's first fix: {:?}",
+        warnings.first()
+    );
     shutdown.cancel();
     service.await.unwrap().unwrap();
     sim.shutdown.cancel();
@@ -743,9 +777,10 @@ async fn a_port_sending_noise_is_diagnosed_once_with_back_off() {
     assert_eq!(doc["link"], "waiting", "{doc:#}");
 }
 
-/// Issue 21 item 4: with `output.nmea_ptnthtm`, compassd's NMEA carries `$PTNTHTM` after HDG and HDT, and a
-/// real gpsd (3.22, its NMEA driver's processTNTHTM) reports ATT with pitch and roll besides the heading, as
-/// the JSON output gives them.
+/// Issue 21 item 4, issue 32 item 3: by default (`output.nmea_ptnthtm` is on) compassd's NMEA carries
+/// `$PTNTHTM` after HDG and HDT, and a real gpsd (3.22, its NMEA driver's processTNTHTM) reports ATT with
+/// pitch and roll besides the heading, as the JSON output gives them, and the status letters: here the plain
+/// tilt compensation, `N` (normal) for the tilt.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
     let dir = tempfile::tempdir().unwrap();
@@ -756,7 +791,6 @@ async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
     config.device.port = Some(sim.handle.device_path().to_path_buf());
     config.output.nmea_tcp = Some(format!("127.0.0.1:{nmea_port}").parse().unwrap());
     config.output.json_tcp = Some(format!("127.0.0.1:{json_port}").parse().unwrap());
-    config.output.nmea_ptnthtm = true;
     config.location.declination_deg = Some(2.0);
     config.service.state_dir = dir.path().join("state");
     let shutdown = CancellationToken::new();
@@ -832,6 +866,15 @@ async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
         att["roll"].as_f64().unwrap(),
     );
     assert!(att["heading"].is_f64(), "{att}");
+    // The tilt's letters: the plain tilt compensation, N. The heading's: N, or C when the module flags a field
+    // anomaly or health doubts the calibration (a hand-held module turned through every attitude).
+    for status in ["pitch_st", "roll_st"] {
+        assert_eq!(att[status], "N", "{status}: {att}");
+    }
+    assert!(
+        att["mag_st"] == "N" || att["mag_st"] == "C",
+        "mag_st: {att}"
+    );
     assert!(
         (-90.0..=90.0).contains(&p) && (-180.0..=180.0).contains(&r),
         "{att}"
@@ -840,4 +883,182 @@ async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
         p != 0.0 || r != 0.0,
         "pitch and roll both exactly 0: not read from the sentence? {att}"
     );
+}
+
+/// Issue 32 item 1: a real gpsd reads compassd's NMEA as a TCP source (it does not reconnect by itself) while
+/// each `[output]` key is changed in turn by SIGHUP: the NMEA listener, whose address stays, keeps gpsd's
+/// connection (one client accepted the whole time, none disconnected), gpsd's ATT goes on with no gap over
+/// 1 s, the module link is never restarted, and each reload's log names the key and what was restarted.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reload_changing_each_output_key_keeps_gpsd_and_its_att() {
+    use crate::process::{compassd_bin, signal, wait_exit};
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 36, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+    let (nmea_port, json_port, udp_port, gpsd_port) =
+        (free_port(), free_port(), free_port(), free_port());
+    let control = dir.path().join("control.sock");
+    let config = dir.path().join("compassd.toml");
+    let base = format!(
+        "[device]\nport = {:?}\n\n[location]\nlatitude_deg = 52.37\nlongitude_deg = 4.9\n\n\
+         [service]\nstate_dir = {:?}\ncontrol_socket = {:?}\n\n[output]\nnmea_tcp = \"127.0.0.1:{nmea_port}\"\n",
+        sim.handle.device_path().display().to_string(),
+        dir.path().join("state").display().to_string(),
+        control.display().to_string()
+    );
+    // Each step changes one key more (the keys before it stay as changed).
+    let defaults = Config::default().output;
+    let steps: Vec<(&str, String)> = vec![
+        ("output.nmea_rate_hz", "nmea_rate_hz = 5.0".into()),
+        ("output.talker", "talker = \"II\"".into()),
+        (
+            "output.nmea_ptnthtm",
+            format!("nmea_ptnthtm = {}", !defaults.nmea_ptnthtm),
+        ),
+        (
+            "output.json_tcp",
+            format!("json_tcp = \"127.0.0.1:{json_port}\""),
+        ),
+        ("output.json_rate_hz", "json_rate_hz = 5.0".into()),
+        (
+            "output.json_unix",
+            format!(
+                "json_unix = {:?}",
+                dir.path().join("json.sock").display().to_string()
+            ),
+        ),
+        (
+            "output.nmea_udp",
+            format!("nmea_udp = \"127.0.0.1:{udp_port}\""),
+        ),
+        ("output.max_clients", "max_clients = 8".into()),
+        (
+            "output.client_buffer_bytes",
+            "client_buffer_bytes = 32768".into(),
+        ),
+        (
+            "output.attitude_estimator",
+            format!("attitude_estimator = {}", !defaults.attitude_estimator),
+        ),
+    ];
+    std::fs::write(&config, &base).unwrap();
+    let mut child = std::process::Command::new(compassd_bin())
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .env("RUST_LOG", "info")
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = collect_log(child.stderr.take().unwrap());
+    log_line(&log, "streaming", 0).await;
+    let mut gpsd = std::process::Command::new(gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+        .arg(dir.path().join("gpsd.pid"))
+        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts");
+    let result = async {
+        let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
+        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
+            .await
+            .unwrap();
+        let mut att = BufReader::new(rd).lines();
+        assert_eq!(count_att(&mut att, 10, Duration::from_secs(30)).await, 10);
+        // From here every ATT's arrival is kept, by a task of its own.
+        let times = std::sync::Arc::new(std::sync::Mutex::new(vec![std::time::Instant::now()]));
+        let sink = times.clone();
+        let reader = tokio::spawn(async move {
+            while let Ok(Some(line)) = att.next_line().await {
+                let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_default();
+                if v["class"] == "ATT" && v["heading"].is_f64() {
+                    sink.lock().unwrap().push(std::time::Instant::now());
+                }
+            }
+        });
+        let mut text = base.clone();
+        let mut reloads = Vec::new();
+        for (key, line) in &steps {
+            text.push_str(line);
+            text.push('\n');
+            std::fs::write(&config, &text).unwrap();
+            let mark = log.lock().unwrap().len();
+            let seen = times.lock().unwrap().len();
+            signal(&child, "HUP");
+            let reloaded = log_line(&log, "configuration reloaded", mark).await;
+            // Twenty ATT after the reload, at most 30 s.
+            let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+            while times.lock().unwrap().len() < seen + 20 && tokio::time::Instant::now() < deadline
+            {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            reloads.push((*key, reloaded));
+        }
+        let doc = {
+            use std::io::Read as _;
+            let mut t = String::new();
+            std::os::unix::net::UnixStream::connect(&control)
+                .unwrap()
+                .read_to_string(&mut t)
+                .unwrap();
+            serde_json::from_str::<serde_json::Value>(&t).unwrap()
+        };
+        reader.abort();
+        let times = times.lock().unwrap().clone();
+        // The log up to here: gpsd's connection closes when it is stopped below.
+        let end = log.lock().unwrap().len();
+        (reloads, times, doc, end)
+    }
+    .await;
+    let _ = gpsd.kill();
+    let _ = gpsd.wait();
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    let (reloads, times, doc, end) = result;
+    let text = log.lock().unwrap()[..end].join("\n");
+    let gaps: Vec<f64> = times
+        .windows(2)
+        .map(|w| (w[1] - w[0]).as_secs_f64())
+        .collect();
+    let largest = gaps.iter().copied().fold(0.0, f64::max);
+    eprintln!(
+        "{} ATT over {} reloads, largest gap {largest:.3} s; control: {}",
+        times.len(),
+        reloads.len(),
+        doc["outputs"]
+    );
+    for (key, line) in &reloads {
+        eprintln!("{line}");
+        assert!(line.contains(key), "{key}: {line}");
+        assert!(!line.contains("module link"), "{key}: {line}");
+    }
+    assert!(
+        largest <= 1.0,
+        "gpsd's ATT stopped for {largest:.3} s during the reloads\n{text}"
+    );
+    assert!(times.len() > 20 * steps.len(), "{} ATT", times.len());
+    // gpsd's one connection, kept the whole time.
+    assert_eq!(doc["outputs"]["nmea_tcp"]["clients"], 1, "{doc:#}");
+    assert_eq!(text.matches("streaming").count(), 1, "{text}");
+    assert!(
+        !text
+            .lines()
+            .any(|l| l.contains("nmea_tcp") && l.contains("client disconnected")),
+        "{text}"
+    );
+    assert_eq!(
+        text.lines()
+            .filter(|l| l.contains("nmea_tcp") && l.contains("client connected"))
+            .count(),
+        1,
+        "{text}"
+    );
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
 }

@@ -598,3 +598,182 @@ async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage(
     assert!(wait_exit(&mut child.0, Duration::from_secs(10), "SIGTERM").success());
     drop(broker);
 }
+
+/// Issue 32 item 2, end to end: the drive scenario in real time (its first stop, a minute of driving, a 20 s
+/// stop), its GNSS read by a real gpsd, the service with `location.source = "gpsd"` and telemetry to a real Mosquitto. While the
+/// vehicle stands, the served `attitude_quality` switches at most twice (it flapped `still` ↔ `gnss_aided`
+/// 99 times in a 20 s stop); the retained status is published on change only, never twice within a second
+/// (by its own `time_utc`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_quality_holds_through_a_stop_and_the_status_is_published_at_most_once_a_second() {
+    let _one = ONE_BROKER.lock().await;
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let conf = dir.path().join("mosquitto.conf");
+    std::fs::write(
+        &conf,
+        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
+    )
+    .unwrap();
+    let broker = start_mosquitto(&conf, &[port]);
+    let scenario_path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/drive.toml");
+    let scenario = compassd_sim::Scenario::load(&scenario_path).unwrap();
+    let seed = 7;
+    let q = scenario.truth_module().environment.field_ut;
+    let file = crate::temperature::calibrate_hand_held(
+        &scenario,
+        q,
+        compassd_model::truth::MotionSettings::default(),
+        "test: hand-held poses of the installed module",
+    );
+    let utc_start_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    let sim = start_scenario(dir.path(), scenario.clone(), seed, 1.0).await;
+    let link = dir.path().join("gnss0");
+    let stop_gnss = tokio_util::sync::CancellationToken::new();
+    let gnss_task = {
+        let (scenario, link, token) = (scenario.clone(), link.clone(), stop_gnss.clone());
+        tokio::spawn(async move {
+            compassd_sim::run_gnss_link_from(&scenario, seed, 1.0, &link, utc_start_s, token).await
+        })
+    };
+    while std::fs::symlink_metadata(&link).is_err() {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    {
+        let (mut module, _events) = connect(&sim);
+        module.device_info_compatible().await.unwrap();
+        compassd_host::writeback::write_image_v2(&mut module, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        module.close().await;
+    }
+    let state = dir.path().join("state");
+    compassd::StateDir::open(&state)
+        .unwrap()
+        .save(&file)
+        .unwrap();
+    let gpsd_port = free_port();
+    let _gpsd = Killed(
+        Command::new(crate::drive::gpsd_binary())
+            .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+            .arg(dir.path().join("gpsd.pid"))
+            .arg(std::fs::canonicalize(&link).unwrap())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("gpsd starts"),
+    );
+    let mut config = compassd_config::Config::default();
+    config.service.state_dir = state;
+    config.service.control_socket = None;
+    config.location.field_ut = Some(q);
+    config.location.source = compassd_config::LocationSource::Gpsd;
+    config.location.gpsd = format!("127.0.0.1:{gpsd_port}").parse().unwrap();
+    config.telemetry.mqtt = format!("mqtt://127.0.0.1:{port}");
+    config.telemetry.topic_id = "drive".into();
+    // Every status the broker gets, with the time compassd made it.
+    let (_sub, mut events) = subscriber(port, "dashboard").await;
+    let statuses = std::sync::Arc::new(std::sync::Mutex::new(Vec::<serde_json::Value>::new()));
+    let collector = {
+        let statuses = statuses.clone();
+        tokio::spawn(async move {
+            while let Ok(ev) = events.poll().await {
+                if let Event::Incoming(Packet::Publish(p)) = ev {
+                    if p.topic == "compassd/drive/status" {
+                        let v = serde_json::from_slice(&p.payload).unwrap_or_default();
+                        statuses.lock().unwrap().push(v);
+                    }
+                }
+            }
+        })
+    };
+    // The estimator's own per-sample `dynamic` rides along in the quality's text: its flips in a stop are what
+    // made the unheld quality flap (still when not dynamic, gnss_aided when dynamic).
+    let parse = |v: &serde_json::Value| {
+        (
+            v["t"].as_f64().unwrap_or(f64::NAN),
+            v["attitude_quality"].as_str().unwrap_or("").to_owned(),
+            v["dynamic"].as_bool(),
+        )
+    };
+    // 110 s of device time: seed 7 stands 21 s, drives a minute and stops for 20 s at 82-103 s.
+    let lines = crate::common::serve_json(&sim, config, parse, |l: &[(f64, String, Option<bool>)]| {
+        matches!((l.first(), l.last()), (Some(a), Some(b)) if b.0 - a.0 >= 110.0)
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    collector.abort();
+    stop_gnss.cancel();
+    let _ = gnss_task.await;
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+    drop(broker);
+
+    // The stops, by the truth: each stretch of lines the vehicle stands through.
+    let truth = crate::common::read_truth_by_time(&sim.truth);
+    let mut stops: Vec<Vec<&(f64, String, Option<bool>)>> = Vec::new();
+    let mut was_still = false;
+    for l in lines.iter().filter(|l| !l.1.is_empty()) {
+        let still = crate::common::nearest(&truth, l.0).is_some_and(|r| r.still);
+        match (still, was_still) {
+            (true, false) => stops.push(vec![l]),
+            (true, true) => stops.last_mut().unwrap().push(l),
+            _ => {}
+        }
+        was_still = still;
+    }
+    let switches =
+        |s: &[&(f64, String, Option<bool>)]| s.windows(2).filter(|w| w[0].1 != w[1].1).count();
+    let flips =
+        |s: &[&(f64, String, Option<bool>)]| s.windows(2).filter(|w| w[0].2 != w[1].2).count();
+    for s in &stops {
+        eprintln!(
+            "stop {:.1}-{:.1} s: {} lines, {} quality switches ({} flips of the estimator's dynamic), said: {:?}",
+            s[0].0,
+            s[s.len() - 1].0,
+            s.len(),
+            switches(s),
+            flips(s),
+            s.iter()
+                .map(|l| l.1.as_str())
+                .collect::<std::collections::BTreeSet<_>>()
+        );
+    }
+    // The stop after driving (the first one is the start, before any GNSS velocity).
+    let first_t = lines.first().map_or(0.0, |l| l.0);
+    let longest = stops
+        .iter()
+        .filter(|s| s[0].0 > first_t + 30.0)
+        .max_by_key(|s| s.len())
+        .expect("no stop after driving seen");
+    let span = longest[longest.len() - 1].0 - longest[0].0;
+    assert!(span >= 15.0, "the stop after driving lasted {span:.1} s");
+    assert!(
+        switches(longest) <= 2,
+        "{} quality switches in a {span:.1} s stop",
+        switches(longest)
+    );
+    // The retained status: never twice within a second, each one a change.
+    let statuses = statuses.lock().unwrap().clone();
+    let times: Vec<f64> = statuses
+        .iter()
+        .filter(|v| v["state"] == "online")
+        .filter_map(|v| v["time_utc"].as_str().and_then(crate::drive::unix_s))
+        .collect();
+    let gaps: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    let closest = gaps.iter().copied().fold(f64::INFINITY, f64::min);
+    let wall = lines.last().map_or(0.0, |l| l.0) - lines.first().map_or(0.0, |l| l.0);
+    eprintln!(
+        "{} status publications over {wall:.0} s of driving; closest two {closest:.3} s apart",
+        times.len()
+    );
+    assert!(times.len() >= 2, "{statuses:?}");
+    assert!(
+        closest >= 0.99,
+        "two statuses {closest:.3} s apart: {statuses:#?}"
+    );
+}

@@ -1,5 +1,6 @@
 //! NMEA 0183 sentences, sans-IO: `HDG` (magnetic heading, variation), `HDT` (true heading), `THS` (true
-//! heading and its mode, when the attitude estimator made the report) and, on request, `$PTNTHTM`.
+//! heading and its mode, when the attitude estimator made the report) and `$PTNTHTM` (attitude and its
+//! quality for gpsd; `output.nmea_ptnthtm`, on by default).
 //!
 //! Layout (talker `HC`, "heading – magnetic compass", by default):
 //!
@@ -161,9 +162,24 @@ fn signed_tenths(deg: f64) -> String {
 /// `$PTNTHTM` (True North Technologies' attitude sentence, which gpsd's NMEA driver reads into its ATT
 /// report): true heading, magnetometer status, pitch, its status, roll, its status, dip; the ninth field
 /// (the horizontal field's relative magnitude, in the sensor's own units) is left empty. `None` unless the
-/// true heading, pitch and roll are all known. The status is `C` (calibration alarm) while the calibration's
-/// health is degraded or the module flags a field anomaly, `N` (normal) otherwise. Pitch is positive nose up
-/// and roll positive right side down, as the report's.
+/// true heading, pitch and roll are all known. Pitch is positive nose up and roll positive right side down,
+/// as the report's.
+///
+/// The status letters are TNT's (gpsd's `processTNTHTM` copies them into ATT's `mag_st`, `pitch_st`,
+/// `roll_st`): they carry the attitude's quality, as THS's mode does ([`ptnthtm_status`]):
+///
+/// | letter | TNT's meaning | compassd's |
+/// |---|---|---|
+/// | `N` | normal | good: the heading valid (1σ ≤ 5°) and, with the attitude estimator, at rest or aided by GNSS velocity (THS `A`); the plain tilt compensation without the estimator |
+/// | `M` | low warning | no GNSS: moving without GNSS velocity, the tilt carried by the estimator (THS `E`) |
+/// | `L` | low alarm | degraded: the heading's 1σ above 5° (THS `V`) |
+/// | `C` | calibration alarm | (heading status only, before the others) the calibration's health is degraded or recalibration is suggested, or the module flags a field anomaly |
+///
+/// Who reads it (checked in their sources and, for Signal K, by running its parser): gpsd 3.22 (ATT heading,
+/// pitch, roll, dip and the three status letters); Signal K's nmea0183-signalk 3.20.1 has no hook for it
+/// and returns nothing (no path is set); OpenCPN dispatches NMEA 0183 by the sentence type after a
+/// two-letter talker (`NTH` for `$PTNTHTM`), which none of its listeners takes, and its older parser files
+/// every proprietary sentence under `P`, which it has no parser for: ignored.
 pub fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
     let heading = written_true_heading(report)?;
     let pitch = finite(report.pitch_deg)?;
@@ -172,16 +188,34 @@ pub fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
         report.health,
         super::CalibrationHealth::Degraded | super::CalibrationHealth::RecalibrationSuggested
     ) || report.device_status == "field_anomaly";
-    let status = if alarm { 'C' } else { 'N' };
+    let quality = ptnthtm_status(report);
+    let heading_status = if alarm { 'C' } else { quality };
     let dip = finite(report.dip_deg)
         .map(signed_tenths)
         .unwrap_or_default();
     Some(sentence(&format!(
-        "PTNTHTM,{},{status},{},N,{},N,{dip},",
+        "PTNTHTM,{},{heading_status},{},{quality},{},{quality},{dip},",
         heading_field(heading),
         signed_tenths(pitch),
         signed_tenths(roll)
     )))
+}
+
+/// The TNT status letter of the report's attitude: `N` good, `M` no GNSS, `L` degraded (see
+/// [`format_ptnthtm`]); `N` without the attitude estimator.
+pub fn ptnthtm_status(report: &HeadingOutput) -> char {
+    use compassd_model::attitude::AttitudeQuality as Q;
+    let Some(a) = report.attitude else {
+        return 'N';
+    };
+    // A NaN 1σ is not valid either.
+    if a.heading_sigma_deg.is_nan() || a.heading_sigma_deg > THS_VALID_SIGMA_DEG {
+        return 'L';
+    }
+    match a.quality {
+        Q::Still | Q::GnssAided | Q::Initialising => 'N',
+        Q::Unaided | Q::Carried => 'M',
+    }
 }
 
 /// `THS` (true heading and status) for a report the attitude estimator made, or `None` without a true
@@ -490,6 +524,47 @@ mod tests {
         no_declination.declination_deg = None;
         no_declination.true_heading_deg = None;
         assert_eq!(format_ths(t, &no_declination), None);
+    }
+
+    /// The TNT status letters say the attitude's quality as THS's mode does (N good, M no GNSS, L degraded),
+    /// the heading's letter C first when the calibration is in doubt.
+    #[test]
+    fn ptnthtm_status_letters_carry_the_quality() {
+        use compassd_model::attitude::AttitudeQuality as Q;
+        let with = |q: Q, sigma: f64| {
+            let mut r = estimated(123.44, -3.25, q, sigma);
+            r.pitch_deg = Some(1.0);
+            r.roll_deg = Some(-1.0);
+            r
+        };
+        let letters = |r: &HeadingOutput| {
+            let s = format_ptnthtm(r).unwrap_or_default();
+            let f: Vec<&str> = s.split([',', '*']).collect();
+            (f[2].to_owned(), f[4].to_owned(), f[6].to_owned())
+        };
+        let n = |c: &str| (c.to_owned(), c.to_owned(), c.to_owned());
+        for (q, sigma, want) in [
+            (Q::GnssAided, 0.8, "N"),
+            (Q::Still, 0.8, "N"),
+            (Q::Initialising, 1.0, "N"),
+            (Q::Unaided, 2.0, "M"),
+            (Q::Carried, 3.0, "M"),
+            (Q::GnssAided, 5.5, "L"),
+            (Q::Carried, f64::NAN, "L"),
+        ] {
+            let r = with(q, sigma);
+            assert_eq!(letters(&r), n(want), "{q:?} {sigma}");
+            assert_eq!(ptnthtm_status(&r), want.chars().next().unwrap_or('?'));
+        }
+        // The calibration in doubt: the heading's letter C, the tilt's its quality.
+        let mut r = with(Q::Carried, 3.0);
+        r.health = crate::output::CalibrationHealth::RecalibrationSuggested;
+        assert_eq!(letters(&r), ("C".into(), "M".into(), "M".into()));
+        // Without the estimator: N (the plain tilt compensation).
+        let mut plain = report(Some(10.0), Some(1.0));
+        plain.pitch_deg = Some(0.5);
+        plain.roll_deg = Some(0.5);
+        assert_eq!(letters(&plain), n("N"));
     }
 
     #[test]

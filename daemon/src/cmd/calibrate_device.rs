@@ -25,11 +25,16 @@ pub(crate) struct CalibrateDeviceOptions {
     pub sim_scenario: Option<PathBuf>,
     /// Directory for the calibration file, the quality report, the raw recording and the HTML report.
     pub output_dir: PathBuf,
+    /// The service's state directory (`--state-dir`), over the configuration's `service.state_dir`.
+    pub state_dir: Option<PathBuf>,
 }
 
 /// `compassd --calibrate`: calibrates the module (or the built-in simulator) live and writes the result back.
 pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Result<()> {
-    let settings = load_settings(&args.device)?;
+    let mut settings = load_settings(&args.device)?;
+    if let Some(d) = &args.state_dir {
+        settings.service.state_dir.clone_from(d);
+    }
     let sim_shutdown = CancellationToken::new();
     let _stop_sim = sim_shutdown.clone().drop_guard();
     let (spec, _sim) = if let Some(sim_speed) = args.simulator_speed {

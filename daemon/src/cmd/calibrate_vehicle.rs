@@ -32,13 +32,18 @@ pub(crate) struct CalibrateVehicleOptions {
     pub sim_scenario: Option<PathBuf>,
     /// Directory for the calibration with both layers, the deviation card and the drive's recording.
     pub output_dir: PathBuf,
+    /// The service's state directory (`--state-dir`), over the configuration's `service.state_dir`.
+    pub state_dir: Option<PathBuf>,
     /// How the module sits in the vehicle; `None`: the configuration's `[installation] mount`.
     pub mount: Option<compassd_model::mount::Mount>,
 }
 
 /// `compassd --calibrate --vehicle`.
 pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::Result<()> {
-    let settings = load_settings(&args.device)?;
+    let mut settings = load_settings(&args.device)?;
+    if let Some(d) = &args.state_dir {
+        settings.service.state_dir.clone_from(d);
+    }
     let module_path = args
         .calibration
         .clone()

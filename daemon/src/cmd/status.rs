@@ -9,7 +9,9 @@ use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::TransportSpec;
 use compassd_protocol::{SampleStatus, StreamSet};
 
-use super::{connect, load_settings, DeviceOptions};
+use compassd_config::Settings;
+
+use super::{connect, DeviceOptions};
 
 /// Options of `compassd status`.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +44,23 @@ pub(crate) enum ServiceStatusError {
     /// No socket configured.
     #[error("service.control_socket is \"\" (disabled): give --socket PATH, or ask the module with --port")]
     Disabled,
+    /// No service answers at any place the service would have put its socket.
+    #[error(
+        "no compassd service answers; looked where a service with {config} puts its control socket: {looked}. \
+         A service run with another configuration is found with `compassd status --config FILE` (the file it \
+         runs with: its service.state_dir and service.control_socket say where), or `--socket PATH` (the path \
+         its log gives at start: \"control socket listening\"); `systemctl status compassd` says whether the \
+         unit runs; `compassd status --port PATH` asks the module itself"
+    )]
+    NotFound {
+        /// Which configuration the places came from.
+        config: String,
+        /// Each place and what was there.
+        looked: String,
+        /// Why the last place that exists did not answer (none when no place exists).
+        #[source]
+        source: Option<std::io::Error>,
+    },
     /// The answer is not the document the service writes.
     #[error("{path}: the answer is not a compassd status document")]
     Garbled {
@@ -68,25 +87,27 @@ const SAMPLE_FLAGS: [(SampleStatus, &str); 7] = [
 
 /// `compassd status`: asks the service (or, with `ask_module`, the module) and prints the answer.
 pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
-    let settings = load_settings(&a.device)?;
+    let (config, config_path) = super::load_config(&a.device)?;
+    let settings = Settings::new(&config)?;
     if !a.ask_module {
-        // Looked for where the service puts it (see `serve::control::socket_candidates`).
-        let candidates = crate::serve::control::socket_candidates(
-            settings.service.control_socket.as_deref(),
-            &settings.service.state_dir,
-        );
-        let path = a
-            .socket
-            .clone()
-            .or_else(|| {
-                candidates
-                    .iter()
-                    .find(|p| p.exists())
-                    .or(candidates.first())
-                    .cloned()
-            })
-            .ok_or(ServiceStatusError::Disabled)?;
-        let doc = ask_service(&path).await?;
+        let doc = match a.socket.as_deref() {
+            Some(path) => ask_service(path).await?,
+            None => {
+                // Looked for where the service puts it (see `serve::control::socket_candidates`).
+                let candidates = crate::serve::control::socket_candidates(
+                    settings.service.control_socket.as_deref(),
+                    &settings.service.state_dir,
+                );
+                let which = match &config_path {
+                    Some(p) => format!("the configuration {}", p.display()),
+                    None => format!(
+                        "the default configuration ({} does not exist)",
+                        compassd_config::DEFAULT_CONFIG_PATH
+                    ),
+                };
+                find_service(&candidates, which).await?
+            }
+        };
         let text = if a.json {
             format!("{doc:#}\n")
         } else {
@@ -152,6 +173,45 @@ fn health_reference(id: u32, state_dir: &std::path::Path) -> (bool, String) {
             ),
         ),
     }
+}
+
+/// The first of `candidates` (in the service's order) at which a service answers; or where it looked.
+async fn find_service(
+    candidates: &[PathBuf],
+    config: String,
+) -> Result<serde_json::Value, ServiceStatusError> {
+    if candidates.is_empty() {
+        return Err(ServiceStatusError::Disabled);
+    }
+    let mut looked = Vec::new();
+    let mut last = None;
+    for path in candidates {
+        if !path.exists() {
+            looked.push(format!("{} (absent)", path.display()));
+            continue;
+        }
+        match ask_service(path).await {
+            Ok(doc) => return Ok(doc),
+            // A stale socket, or one not ours to read: said, and the next place tried.
+            Err(ServiceStatusError::NotRunning { source, .. }) => {
+                looked.push(format!("{} ({source})", path.display()));
+                last = Some(source);
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    // One place only, which exists but does not answer: the plain "not running", with its cause and exit code.
+    if let ([path], Some(source)) = (candidates, last.take()) {
+        return Err(ServiceStatusError::NotRunning {
+            path: path.clone(),
+            source,
+        });
+    }
+    Err(ServiceStatusError::NotFound {
+        config,
+        looked: looked.join(", "),
+        source: last,
+    })
 }
 
 /// The service's status document, read from its control socket.

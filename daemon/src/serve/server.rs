@@ -278,8 +278,9 @@ struct Format {
     json_rate: Decimator,
 }
 
-/// The client limits every listener reads at each new client (and each line): a reload changes them in
-/// place, for the clients already connected too.
+/// The client limits every listener reads at each new client (`max_clients`: clients connected beyond a
+/// lowered limit stay) and each line (`client_buffer_bytes`, for the clients already connected too; their
+/// kernel send buffer keeps its size): a reload changes them in place.
 #[derive(Debug)]
 struct Limits {
     max_clients: AtomicUsize,
@@ -574,6 +575,11 @@ impl Outputs {
                 .json
                 .send((Arc::from(format_json_line(report)), report.received));
         }
+    }
+
+    /// `output.attitude_estimator` now (a reload changes it; the module link reads it at every sample).
+    pub fn attitude_estimator(&self) -> bool {
+        self.settings.lock().map_or(true, |s| s.attitude_estimator)
     }
 
     /// The addresses actually bound (the real port when the config said port 0).
