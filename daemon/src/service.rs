@@ -137,7 +137,7 @@ impl StateDir {
 /// the command line keeps its precedence over the configuration file.
 pub type Overrides = std::sync::Arc<dyn Fn(&mut Config) + Send + Sync>;
 
-/// The outputs being served now; the device loop and the control socket follow a reload that replaces them.
+/// The outputs being served (one value for the service's life: a reload changes it in place).
 type OutputsRx = tokio::sync::watch::Receiver<std::sync::Arc<Outputs>>;
 
 /// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
@@ -165,9 +165,10 @@ impl Part {
 
 /// [`serve_heading`], with `overrides` (the command line's options) applied over the file at every reload.
 ///
-/// A reload (SIGHUP) keeps every part whose settings did not change: the outputs and their clients (gpsd
-/// does not reconnect to a TCP source) unless `[output]` changed, the module link unless what it uses changed
-/// (`[device]`, `[location]`, `[health]`, `[calibration]`, `[installation]`, `output.attitude_estimator`,
+/// A reload (SIGHUP) keeps every part whose settings did not change: every output listener whose address
+/// did not change, with its clients (gpsd does not reconnect to a TCP source by itself) — rates, sentence
+/// set, talker, client limits and `output.attitude_estimator` change in place; the module link unless what
+/// it uses changed (`[device]`, `[location]`, `[health]`, `[calibration]`, `[installation]`,
 /// `service.state_dir`), the control socket unless
 /// its path changed, telemetry unless `[telemetry]` changed; the log says which keys changed and what was
 /// restarted. A reload that cannot be applied (invalid file, unusable state directory, an address in use)
@@ -195,7 +196,7 @@ pub async fn serve_heading_with(
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     let state = StateDir::open(&settings.service.state_dir)?;
-    let mut outputs_token = shutdown.child_token();
+    let outputs_token = shutdown.child_token();
     let outputs = Outputs::start(&settings.output, outputs_token.clone())
         .await
         .map_err(ServiceError::Outputs)?;
@@ -264,27 +265,22 @@ pub async fn serve_heading_with(
             || new_settings.health != settings.health
             || new_settings.calibration != settings.calibration
             || new_settings.installation != settings.installation
-            || new_settings.output.attitude_estimator != settings.output.attitude_estimator
             || new_settings.service.state_dir != settings.service.state_dir;
         let mut restarted = Vec::new();
         if new_settings.output != settings.output {
-            // The old listeners go first: the new ones may bind some of the same addresses.
-            let old_token = std::mem::replace(&mut outputs_token, shutdown.child_token());
-            old_token.cancel();
-            log_output_stats(&outputs_tx.borrow());
-            match Outputs::start(&new_settings.output, outputs_token.clone()).await {
-                Ok(o) => {
-                    outputs_tx.send_replace(std::sync::Arc::new(o));
-                    restarted.push("outputs");
+            // In place: a listener whose address did not change keeps its clients (gpsd does not reconnect
+            // to a TCP source by itself); rates, sentences, talker and limits change at the next line.
+            let outputs = std::sync::Arc::clone(&outputs_tx.borrow());
+            match outputs.reconfigure(&new_settings.output).await {
+                Ok(moved) => {
+                    if moved.is_empty() {
+                        restarted.push("nothing of the outputs (changed in place)".to_owned());
+                    } else {
+                        restarted.push(format!("outputs {}", moved.join(", ")));
+                    }
                 }
                 Err(e) => {
-                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; serving the old ones again with the running configuration");
-                    match Outputs::start(&settings.output, outputs_token.clone()).await {
-                        Ok(o) => {
-                            outputs_tx.send_replace(std::sync::Arc::new(o));
-                        }
-                        Err(e) => return Err(ServiceError::Outputs(e)),
-                    }
+                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; keeping the running configuration, every output and client as it was");
                     let _ = notify::ready(&board.get().text());
                     continue;
                 }
@@ -301,14 +297,14 @@ pub async fn serve_heading_with(
                 &board,
                 &shutdown,
             );
-            restarted.push("module link");
+            restarted.push("module link".to_owned());
         }
         if new_settings.service.control_socket != settings.service.control_socket {
             if let Some(c) = control.take() {
                 c.stop().await;
             }
             control = start_control(&new_settings, &board, &outputs_rx, started, &shutdown);
-            restarted.push("control socket");
+            restarted.push("control socket".to_owned());
         }
         if new_settings.telemetry != settings.telemetry {
             if let Some((token, t)) = telemetry.take() {
@@ -316,7 +312,7 @@ pub async fn serve_heading_with(
                 let _ = t.await;
             }
             telemetry = start_telemetry(&new_settings, &board, &shutdown);
-            restarted.push("telemetry");
+            restarted.push("telemetry".to_owned());
         }
         crate::logging::set_format(new_settings.service.log_format);
         crate::repeat_log::set_interval(new_settings.service.log_repeat);
@@ -558,6 +554,8 @@ async fn serve_until_shutdown(
     .0;
     let timing = settings.device.timing;
     let (initial, max) = (timing.reconnect_initial, timing.reconnect_max);
+    // gpsd's first fix is awaited from the start of this link (a reload that changes [location] starts anew).
+    let waiting_since = std::time::Instant::now();
     let mut backoff = initial;
     // The incompatibility being waited out: logged once when it starts, not at every poll.
     let mut incompatible: Option<String> = None;
@@ -596,6 +594,7 @@ async fn serve_until_shutdown(
                 let session = Session {
                     settings: &settings,
                     here: here.as_ref(),
+                    gpsd_first_fix: settings.location.gpsd.map(|a| (a, waiting_since)),
                     configured_declination,
                     state: &state,
                     outputs,
@@ -707,10 +706,17 @@ const DIP_LEARNING_POSES: usize = 5;
 /// The World Magnetic Model's field at the vehicle's position from gpsd, as it moves.
 type FieldHereRx = tokio::sync::watch::Receiver<Option<crate::gpsd::FieldHere>>;
 
+/// How long the service waits for gpsd's first fix (`location.source = "gpsd"`, no position configured)
+/// before it warns that no true heading is served: a receiver that already has a fix gives one in seconds; a
+/// cold start takes up to about half a minute.
+const GPSD_FIRST_FIX_WAIT: Duration = Duration::from_secs(30);
+
 struct Session<'a> {
     settings: &'a Settings,
     /// The field at the position gpsd reports (`location.source = "gpsd"`).
     here: Option<&'a FieldHereRx>,
+    /// gpsd's address and since when its first fix is awaited (`location.source = "gpsd"`).
+    gpsd_first_fix: Option<(std::net::SocketAddr, std::time::Instant)>,
     /// `location.declination_deg`, else the World Magnetic Model's at the configured position.
     configured_declination: Option<f64>,
     state: &'a StateDir,
@@ -745,8 +751,27 @@ impl Session<'_> {
         self.board.note_heading(HeadingState::of(&r));
         self.board
             .note_temperature(r.temperature_extrapolated, r.temperature_c);
-        self.board
-            .note_true_heading(r.heading_deg.is_some() && r.true_heading_deg.is_none());
+        if r.heading_deg.is_some() && r.true_heading_deg.is_none() {
+            match self.gpsd_first_fix {
+                // gpsd gives the position and has given no fix yet: wait for it (bounded) before warning.
+                Some((gpsd, since)) if self.here.is_some_and(|rx| rx.borrow().is_none()) => {
+                    let waited = since.elapsed();
+                    if waited >= GPSD_FIRST_FIX_WAIT {
+                        self.board.note_true_heading(Some(
+                            &crate::status_board::no_true_heading_from_gpsd(
+                                &gpsd.to_string(),
+                                waited.as_secs_f64(),
+                            ),
+                        ));
+                    }
+                }
+                _ => self
+                    .board
+                    .note_true_heading(Some(crate::status_board::NO_TRUE_HEADING)),
+            }
+        } else {
+            self.board.note_true_heading(None);
+        }
         let health = r.health.as_str();
         if self.board.calibration_health().is_some_and(|h| h != health) {
             self.board.update(|s| {
@@ -940,12 +965,14 @@ impl Session<'_> {
         let gpsd = self.settings.location.gpsd.is_some();
         let land = self.settings.installation.vehicle == VehicleKind::Land;
         // The road model does not hold in a seaway (README: worse than the plain tilt compensation there).
-        let vehicle = self.settings.output.attitude_estimator
-            && land
-            && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
+        // `output.attitude_estimator` is read at every sample: a reload turns the estimator on or off in place,
+        // the module link kept.
+        let vehicle = land && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
+        let wanted = |outputs: &OutputsRx| vehicle && outputs.borrow().attitude_estimator();
+        let mut estimator_on = wanted(self.outputs);
         let mut estimator = cal
             .as_ref()
-            .filter(|_| vehicle)
+            .filter(|_| estimator_on)
             .and_then(|c| self.new_estimator(c));
         // On land, a swung calibration's heading offset A is learnt from gpsd's course while driving straight.
         let mut learner = file
@@ -959,11 +986,14 @@ impl Session<'_> {
             .settings
             .location
             .gpsd
-            .filter(|_| estimator.is_some() || learner.is_some())
+            .filter(|_| vehicle || learner.is_some())
             .map(|gpsd| crate::gnss_velocity::follow_velocity(gpsd, velocity_stop));
         let mut clock_map = crate::gnss_velocity::ClockMap::default();
         // The estimator's latest state, for the module's HEADING frames served at rest.
         let mut last_estimate: Option<compassd_model::attitude::AttitudeEstimate> = None;
+        // What the outputs say of it: its quality held against flapping (the estimate itself is per sample).
+        let mut hold = crate::quality_hold::QualityHold::default();
+        let mut said: Option<AttitudeInfo> = None;
         // The module's latest temperature (SAMPLE), for the range check of the module's own heading.
         let mut last_temperature_c: Option<f64> = None;
         loop {
@@ -1087,7 +1117,7 @@ impl Session<'_> {
                     } else {
                         "ok".into()
                     };
-                    r.attitude = last_estimate.as_ref().map(AttitudeInfo::of);
+                    r.attitude = said;
                     self.publish(&r);
                 }
                 Some(DeviceEvent::Sample(s, arrived)) => {
@@ -1104,6 +1134,19 @@ impl Session<'_> {
                     };
                     let sample = detector_sample(&s, t);
                     last_temperature_c = sample.temperature_c;
+                    if wanted(self.outputs) != estimator_on {
+                        estimator_on = !estimator_on;
+                        estimator = match cal.as_ref().filter(|_| estimator_on) {
+                            Some(c) => self.new_estimator(c),
+                            None => {
+                                last_estimate = None;
+                                said = None;
+                                hold = crate::quality_hold::QualityHold::default();
+                                None
+                            }
+                        };
+                        tracing::info!(on = estimator_on, "output.attitude_estimator changed: the estimator follows, the module link kept");
+                    }
                     if let (Some(e), Some(c)) = (estimator.as_mut(), cal.as_ref()) {
                         clock_map.sample(t, SystemTime::now());
                         // No solution at this temperature (docs/protocol.md 5.6): no estimate, no heading.
@@ -1117,6 +1160,14 @@ impl Session<'_> {
                                 })
                                 .ok()
                             });
+                        said = last_estimate.as_ref().map(|e| {
+                            let valid = e.heading_sigma_deg
+                                <= compassd_core::output::nmea::THS_VALID_SIGMA_DEG;
+                            AttitudeInfo {
+                                quality: hold.push(e.t_s, e.quality, valid),
+                                ..AttitudeInfo::of(e)
+                            }
+                        });
                     }
                     if let (Some(l), Some(c)) = (learner.as_mut(), cal.as_ref()) {
                         let served = last_estimate.map(|e| e.heading_deg).or_else(|| {
@@ -1229,7 +1280,7 @@ impl Session<'_> {
                                 r.heading_deg = Some(e.heading_deg);
                                 r.roll_deg = Some(e.roll_deg);
                                 r.pitch_deg = Some(e.pitch_deg);
-                                r.attitude = Some(AttitudeInfo::of(e));
+                                r.attitude = said;
                             }
                             r.field_ut = c.field_ut.map(|_| at.field);
                             r.dip_deg = Some(at.dip_deg);
