@@ -128,6 +128,26 @@ pub enum Command {
     },
     /// Write an HTML report of a calibration.
     Report(ReportArgs),
+    /// Put a calibration file (from `calibrate` or `swing`) in force on the module: verified write-back, then
+    /// recorded in the service's state directory.
+    Write(WriteArgs),
+}
+
+/// `compassd write`.
+#[derive(Debug, Args)]
+pub struct WriteArgs {
+    /// The module.
+    #[command(flatten)]
+    pub device: DeviceArgs,
+    /// The calibration file to write (e.g. installed.toml from `compassd swing`).
+    #[arg(long, short, value_name = "FILE")]
+    pub calibration: PathBuf,
+    /// The service's state directory, where the file is recorded (default: service.state_dir).
+    #[arg(long, value_name = "DIR")]
+    pub state_dir: Option<PathBuf>,
+    /// Write a file that records failed quality gates (made with --force).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// `compassd config ...`.
@@ -926,6 +946,14 @@ pub fn run_cli(cli: Cli) -> anyhow::Result<()> {
             truth: a.truth,
         }),
         Command::Synth(a) => cmd::synth::synthesize(&a.options()?),
+        Command::Write(a) => {
+            cmd::block_on(cmd::write::write_calibration(cmd::write::WriteOptions {
+                device: a.device.options()?,
+                calibration: a.calibration,
+                state_dir: a.state_dir,
+                force: a.force,
+            }))
+        }
     }
 }
 

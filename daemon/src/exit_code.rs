@@ -100,6 +100,9 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
             _ => None,
         };
     }
+    if cause.is::<crate::cmd::write::WriteFileError>() {
+        return Some(DATAERR);
+    }
     if cause.is::<compassd_model::install_pipeline::MountMismatch>() {
         return Some(USAGE);
     }

@@ -19,4 +19,5 @@ mod telemetry;
 mod temperature;
 mod vehicle;
 mod wire;
+mod write;
 mod writeback;

@@ -18,6 +18,7 @@ pub(crate) mod simulate;
 pub(crate) mod status;
 pub(crate) mod swing;
 pub(crate) mod synth;
+pub(crate) mod write;
 
 use std::path::PathBuf;
 
