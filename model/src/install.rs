@@ -240,9 +240,27 @@ struct InstallProblem<'a> {
 }
 
 impl InstallProblem<'_> {
-    fn sigmas(&self, p: &VehiclePose) -> (f64, f64) {
-        stop_sigmas(self.reference, p)
+    /// The whitening of a stop's pair `(|m| − F, d·m − Z)`: `(1/σ₁, k, 1/σ₂')` with `w₁ = r₁/σ₁`,
+    /// `w₂ = (r₂ − k·r₁)/σ₂'` ([`stop_whitening`]).
+    fn whitening(&self, p: &VehiclePose) -> (f64, f64, f64) {
+        stop_whitening(self.reference, p)
     }
+}
+
+/// The two residuals of a stop share its field noise: the intensity's `|m| − F` sees it along `m̂`, the
+/// vertical's `d·m − Z` along `d`, and at the reference `m̂·d = sin I` (0.87 at a dip of 60°). Weighting them
+/// as independent counts the vertical noise twice and the horizontal information (which fixes the hard iron
+/// across the vertical) at a fraction of its worth, and the covariance says so: at 60° of dip it gave the
+/// horizontal hard iron 2.8× the σ repeated swings show. With `cov = [[σ₁², c], [c, σ₂²]]`, `c = σ_f² sin I`:
+/// `w₁ = r₁/σ₁`, `w₂ = (r₂ − (c/σ₁²)·r₁)/√(σ₂² − c²/σ₁²)`, independent and of unit variance. Returns
+/// `(1/σ₁, c/σ₁², 1/√(σ₂² − c²/σ₁²))`.
+pub(crate) fn stop_whitening(reference: LocalFieldRef, p: &VehiclePose) -> (f64, f64, f64) {
+    let (s1, s2) = stop_sigmas(reference, p);
+    let c = p.field_sigma_ut.max(1e-6).powi(2) * reference.dip_deg.to_radians().sin();
+    let k = c / (s1 * s1);
+    // σ₂'² = σ₂² − c²/σ₁² ≥ σ_f² cos² I + (H σ_d)² > 0; floored for a dip of ±90°.
+    let s2w = (s2 * s2 - c * k).max(1e-12 * s2 * s2).sqrt();
+    (1.0 / s1, k, 1.0 / s2w)
 }
 
 /// The 1σ of a stop's two residuals, µT: the intensity's `|m| − F` and the vertical's `d·m − Z` (its field
@@ -276,34 +294,38 @@ impl LeastSquaresProblem<f64, Dyn, Dyn> for InstallProblem<'_> {
         let mut r = DVector::zeros(2 * self.poses.len());
         for (i, p) in self.poses.iter().enumerate() {
             let m = w * (p.field_ut - h);
-            let (s1, s2) = self.sigmas(p);
-            r[2 * i] = (m.norm() - self.reference.field_ut) / s1;
-            r[2 * i + 1] = (p.down.dot(&m) - z) / s2;
+            let (u1, k, u2) = self.whitening(p);
+            let (r1, r2) = (m.norm() - self.reference.field_ut, p.down.dot(&m) - z);
+            r[2 * i] = r1 * u1;
+            r[2 * i + 1] = (r2 - k * r1) * u2;
         }
         Some(r)
     }
 
-    /// With `W = A⁻¹` and `m = W(f − h)`: `∂m/∂A_jk = −W·e_j·m_k` and `∂m/∂h = −W`; then `∂r₁ = m̂ᵀ∂m/σ₁` and
-    /// `∂r₂ = dᵀ∂m/σ₂`, mapped through the parametrisation's basis.
+    /// With `W = A⁻¹` and `m = W(f − h)`: `∂m/∂A_jk = −W·e_j·m_k` and `∂m/∂h = −W`; then `∂r₁ = m̂ᵀ∂m` and
+    /// `∂r₂ = dᵀ∂m`, whitened as the residuals (`∂w₁ = ∂r₁/σ₁`, `∂w₂ = (∂r₂ − k∂r₁)/σ₂'`), mapped through the
+    /// parametrisation's basis.
     fn jacobian(&self) -> Option<OMatrix<f64, Dyn, Dyn>> {
         let (a, h) = self.param.full(&self.x);
         let w = a.try_inverse()?;
         let mut jf = DMatrix::zeros(2 * self.poses.len(), 12);
         for (i, p) in self.poses.iter().enumerate() {
             let m = w * (p.field_ut - h);
-            let (s1, s2) = self.sigmas(p);
+            let (u1, kw, u2) = self.whitening(p);
             let mh = m.try_normalize(1e-300)?;
-            for (row, v, s) in [(2 * i, mh, s1), (2 * i + 1, p.down, s2)] {
-                // vᵀ·∂m/∂A_jk = −(Wᵀv)_j·m_k.
-                let wv = w.transpose() * v;
-                for j in 0..3 {
-                    for k in 0..3 {
-                        jf[(row, 3 * j + k)] = -wv[j] * m[k] / s;
-                    }
-                }
+            // vᵀ·∂m/∂A_jk = −(Wᵀv)_j·m_k, for v = m̂ (r₁) and v = d (r₂).
+            let (w1, w2) = (w.transpose() * mh, w.transpose() * p.down);
+            for j in 0..3 {
                 for k in 0..3 {
-                    jf[(row, 9 + k)] = -wv[k] / s;
+                    let (d1, d2) = (-w1[j] * m[k], -w2[j] * m[k]);
+                    jf[(2 * i, 3 * j + k)] = d1 * u1;
+                    jf[(2 * i + 1, 3 * j + k)] = (d2 - kw * d1) * u2;
                 }
+            }
+            for k in 0..3 {
+                let (d1, d2) = (-w1[k], -w2[k]);
+                jf[(2 * i, 9 + k)] = d1 * u1;
+                jf[(2 * i + 1, 9 + k)] = (d2 - kw * d1) * u2;
             }
         }
         Some(jf * &self.param.basis)
@@ -734,13 +756,14 @@ pub fn expected_body_field(down: Vector3<f64>, heading_deg: f64, r: LocalFieldRe
 pub struct DeviationCard {
     /// Compass headings, degrees (0, 15, …, 345).
     pub compass_heading_deg: Vec<f64>,
-    /// Deviation before, degrees.
+    /// Deviation before, degrees; NaN where the compass does not read that heading exactly once (a hard iron
+    /// beyond the horizontal field: it never goes round).
     pub before_deg: Vec<f64>,
     /// Residual deviation after, degrees: 0 by construction for the estimate; see `after_sigma_deg`.
     pub after_deg: Vec<f64>,
     /// 1σ of the residual deviation after, from the installation's covariance, degrees.
     pub after_sigma_deg: Vec<f64>,
-    /// A, B, C, D, E before, degrees.
+    /// A, B, C, D, E before, degrees; NaN when any of `before_deg` is.
     pub coefficients_before: [f64; 5],
     /// Their 1σ, degrees (from the installation's covariance).
     pub coefficients_before_sigma: [f64; 5],
@@ -752,116 +775,24 @@ pub struct DeviationCard {
     pub a_observed: bool,
 }
 
-/// Least-squares A..E of a deviation curve sampled at `psi_deg`.
-fn coefficients(psi_deg: &[f64], delta_deg: &[f64]) -> [f64; 5] {
-    let rows = psi_deg.len();
-    let m = DMatrix::from_fn(rows, 5, |i, j| {
-        let p = psi_deg[i].to_radians();
-        match j {
-            0 => 1.0,
-            1 => p.sin(),
-            2 => p.cos(),
-            3 => (2.0 * p).sin(),
-            _ => (2.0 * p).cos(),
-        }
-    });
-    let b = DVector::from_column_slice(delta_deg);
-    let x = m
-        .svd(true, true)
-        .solve(&b, 1e-12)
-        .unwrap_or_else(|_| DVector::zeros(5));
-    [x[0], x[1], x[2], x[3], x[4]]
-}
-
 /// The deviation card of an installation, level, at its reference field.
+///
+/// `before` is the exact deviation of the module layer alone: for each compass heading the magnetic heading
+/// it is read at is found by bracketing on a 0.5° grid and bisection (no small-deviation fixed point, which
+/// diverges at 30-60° of deviation); where the vehicle's hard iron exceeds the horizontal field the compass
+/// reads some headings twice and others never, and those entries (and then the coefficients) are NaN.
+///
+/// The 1σ (`after_sigma_deg`, `coefficients_*_sigma`) propagate the fit's covariance through the exact
+/// functions, not their linearisation: the parameters are moved ±1σ along each principal axis of the
+/// covariance and the functions evaluated there, `σ² = Σⱼ ((f(x + sⱼ) − f(x))² + (f(x − sⱼ) − f(x))²)/2`
+/// (exactly `gᵀPg` for a linear `f`). The residual deviation after, at magnetic heading ψ, is the heading the
+/// moved installation reads from the field the estimate itself predicts there, less ψ.
 pub fn deviation_card(inst: &Installation) -> DeviationCard {
-    let r = inst.reference;
     let psi: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
-    // For each compass heading, find the magnetic heading the module layer reads as it (a fixed point:
-    // deviation is small) and the deviation there.
-    let compass_of = |inst: &Installation, magnetic: f64| -> Option<f64> {
-        let sensed =
-            inst.soft_iron * expected_body_field(Vector3::z(), magnetic, r) + inst.hard_iron_ut;
-        attitude(&Vector3::new(0.0, 0.0, -1.0), &sensed).map(|a| a.heading_deg)
-    };
-    let deviation = |inst: &Installation, compass: f64| -> f64 {
-        let mut magnetic = compass;
-        for _ in 0..30 {
-            let Some(c) = compass_of(inst, magnetic) else {
-                return f64::NAN;
-            };
-            let err = heading_difference_deg(compass, c);
-            magnetic = wrap_360(magnetic + err);
-            if err.abs() < 1e-9 {
-                break;
-            }
-        }
-        heading_difference_deg(magnetic, compass)
-    };
-    let before: Vec<f64> = psi.iter().map(|&c| deviation(inst, c)).collect();
-    // Sensitivity of each deviation to the estimated parameters, for the 1σ of before and after alike.
-    let param = if inst.held.contains(&Held::VerticalSoftIron) {
-        Parametrisation::new(false)
-    } else {
-        Parametrisation::new(true)
-    };
-    let k = inst.covariance.nrows();
-    let x0 = if k == param.names.len() {
-        // Recover x from A and h through the basis (least squares; exact for these bases).
-        let mut full = DVector::zeros(12);
-        let e = inst.soft_iron - Matrix3::identity();
-        for i in 0..9 {
-            full[i] = e[(i / 3, i % 3)];
-        }
-        for i in 0..3 {
-            full[9 + i] = inst.hard_iron_ut[i];
-        }
-        param.basis.clone().svd(true, true).solve(&full, 1e-12).ok()
-    } else {
-        None
-    };
-    let mut grads = DMatrix::zeros(psi.len(), k);
-    if let Some(x0) = &x0 {
-        for j in 0..k {
-            let step = 1e-6;
-            let mut xp = x0.clone();
-            xp[j] += step;
-            let mut xm = x0.clone();
-            xm[j] -= step;
-            let (ap, hp) = param.full(&xp);
-            let (am, hm) = param.full(&xm);
-            let ip = Installation {
-                soft_iron: ap,
-                hard_iron_ut: hp,
-                ..inst.clone()
-            };
-            let im = Installation {
-                soft_iron: am,
-                hard_iron_ut: hm,
-                ..inst.clone()
-            };
-            for (i, &c) in psi.iter().enumerate() {
-                grads[(i, j)] = (deviation(&ip, c) - deviation(&im, c)) / (2.0 * step);
-            }
-        }
-    } else if k == 3 {
-        // Hard iron only: the basis is h itself.
-        for j in 0..3 {
-            let step = 1e-6;
-            let mut ip = inst.clone();
-            ip.hard_iron_ut[j] += step;
-            let mut im = inst.clone();
-            im.hard_iron_ut[j] -= step;
-            for (i, &c) in psi.iter().enumerate() {
-                grads[(i, j)] = (deviation(&ip, c) - deviation(&im, c)) / (2.0 * step);
-            }
-        }
-    }
-    let cov_dev = &grads * &inst.covariance * grads.transpose();
-    let after_sigma: Vec<f64> = (0..psi.len())
-        .map(|i| cov_dev[(i, i)].max(0.0).sqrt())
-        .collect();
-    // Coefficients are a linear map of the curve: propagate its covariance.
+    let before = deviation_before(inst, &psi);
+    let moved = principal_moves(inst);
+    let zero_at = vec![0.0; psi.len()];
+    let after_sigma = spread(&moved, &zero_at, |m| residual_after(inst, m, &psi));
     let design = DMatrix::from_fn(psi.len(), 5, |i, j| {
         let p = psi[i].to_radians();
         match j {
@@ -875,21 +806,174 @@ pub fn deviation_card(inst: &Installation) -> DeviationCard {
     let pinv = (design.transpose() * &design)
         .try_inverse()
         .map(|i| i * design.transpose());
-    let coef_sigma = pinv.map_or([f64::NAN; 5], |p| {
-        let c = &p * &cov_dev * p.transpose();
-        std::array::from_fn(|j| c[(j, j)].max(0.0).sqrt())
-    });
+    let coefs = |curve: &[f64]| -> Vec<f64> {
+        match &pinv {
+            Some(p) if curve.iter().all(|v| v.is_finite()) => {
+                (p * DVector::from_column_slice(curve))
+                    .iter()
+                    .copied()
+                    .collect()
+            }
+            _ => vec![f64::NAN; 5],
+        }
+    };
+    let before_coef = coefs(&before);
+    let before_sigma = spread(&moved, &before_coef, |m| coefs(&deviation_before(m, &psi)));
+    // After: the card's coefficients of the residual (0 for the estimate), with the residual's own spread.
+    let after_sigma_coef = spread(&moved, &[0.0; 5], |m| coefs(&residual_after(inst, m, &psi)));
+    let arr =
+        |v: &[f64]| -> [f64; 5] { std::array::from_fn(|j| v.get(j).copied().unwrap_or(f64::NAN)) };
     DeviationCard {
-        before_deg: before.clone(),
+        before_deg: before,
         after_deg: vec![0.0; psi.len()],
         after_sigma_deg: after_sigma,
-        coefficients_before: coefficients(&psi, &before),
-        coefficients_before_sigma: coef_sigma,
+        coefficients_before: arr(&before_coef),
+        coefficients_before_sigma: arr(&before_sigma),
         coefficients_after: [0.0; 5],
-        coefficients_after_sigma: coef_sigma,
+        coefficients_after_sigma: arr(&after_sigma_coef),
         a_observed: !inst.held.contains(&Held::HeadingOffset),
         compass_heading_deg: psi,
     }
+}
+
+/// The compass heading the module layer reads, level, at magnetic heading `magnetic_deg`, with `inst` the
+/// vehicle's iron; `None` where the sensed field is vertical.
+fn compass_reading_deg(inst: &Installation, magnetic_deg: f64) -> Option<f64> {
+    let sensed = inst.soft_iron * expected_body_field(Vector3::z(), magnetic_deg, inst.reference)
+        + inst.hard_iron_ut;
+    attitude(&Vector3::new(0.0, 0.0, -1.0), &sensed).map(|a| a.heading_deg)
+}
+
+/// `δ = magnetic − compass` at each compass heading in `compass_deg`: the magnetic heading where the compass
+/// reads it, bracketed on a 0.5° grid and bisected; NaN where it is not unique (or never read).
+fn deviation_before(inst: &Installation, compass_deg: &[f64]) -> Vec<f64> {
+    const STEPS: usize = 720;
+    let step = 360.0 / STEPS as f64;
+    let grid: Vec<Option<f64>> = (0..=STEPS)
+        .map(|k| compass_reading_deg(inst, k as f64 * step))
+        .collect();
+    compass_deg
+        .iter()
+        .map(|&c| {
+            let g = |r: Option<f64>| r.map(|r| heading_difference_deg(r, c));
+            let mut root = None;
+            for k in 0..STEPS {
+                let (Some(g0), Some(g1)) = (g(grid[k]), g(grid[k + 1])) else {
+                    return f64::NAN;
+                };
+                // A sign change across 0, not the wrap at ±180°.
+                let crosses = (g0 <= 0.0 && g1 > 0.0) || (g0 >= 0.0 && g1 < 0.0);
+                if !crosses || (g1 - g0).abs() > 180.0 {
+                    continue;
+                }
+                if root.is_some() {
+                    return f64::NAN;
+                }
+                let (mut lo, mut hi, mut glo) = (k as f64 * step, (k + 1) as f64 * step, g0);
+                for _ in 0..60 {
+                    let mid = 0.5 * (lo + hi);
+                    let Some(gm) = g(compass_reading_deg(inst, mid)) else {
+                        return f64::NAN;
+                    };
+                    if (gm <= 0.0) == (glo <= 0.0) {
+                        (lo, glo) = (mid, gm);
+                    } else {
+                        hi = mid;
+                    }
+                }
+                root = Some(0.5 * (lo + hi));
+            }
+            root.map_or(f64::NAN, |m| heading_difference_deg(wrap_360(m), c))
+        })
+        .collect()
+}
+
+/// The residual deviation at magnetic headings `psi_deg` when `moved` corrects the field the estimate `inst`
+/// predicts: the heading `moved` reads, less ψ, degrees.
+fn residual_after(inst: &Installation, moved: &Installation, psi_deg: &[f64]) -> Vec<f64> {
+    psi_deg
+        .iter()
+        .map(|&psi| {
+            let sensed = inst.soft_iron * expected_body_field(Vector3::z(), psi, inst.reference)
+                + inst.hard_iron_ut;
+            moved
+                .correct(&sensed)
+                .and_then(|m| attitude(&Vector3::new(0.0, 0.0, -1.0), &m))
+                .map_or(f64::NAN, |a| heading_difference_deg(a.heading_deg, psi))
+        })
+        .collect()
+}
+
+/// The installation moved by ±1σ along each principal axis of its covariance, in pairs; empty without a
+/// covariance that matches its parameters.
+fn principal_moves(inst: &Installation) -> Vec<(Installation, Installation)> {
+    let k = inst.covariance.nrows();
+    if k == 0 || inst.covariance.ncols() != k || !inst.covariance.iter().all(|v| v.is_finite()) {
+        return Vec::new();
+    }
+    // The parameters as a linear image of the estimated ones (`full = N + B·x`), and x itself.
+    let basis = if k == 3 && inst.parameter_names.first() == Some(&"hx_ut") {
+        // Hard iron only (a known heading's fit): the basis is h itself.
+        let mut b = DMatrix::zeros(12, 3);
+        for j in 0..3 {
+            b[(9 + j, j)] = 1.0;
+        }
+        b
+    } else {
+        let param = Parametrisation::new(!inst.held.contains(&Held::VerticalSoftIron));
+        if param.names.len() != k {
+            return Vec::new();
+        }
+        param.basis
+    };
+    let sym = (&inst.covariance + inst.covariance.transpose()) * 0.5;
+    let eig = sym.symmetric_eigen();
+    let mut out = Vec::with_capacity(k);
+    for j in 0..k {
+        let lambda = eig.eigenvalues[j];
+        if !(lambda > 0.0) {
+            continue;
+        }
+        let dx = eig.eigenvectors.column(j) * lambda.sqrt();
+        let df = &basis * dx;
+        let moved = |sign: f64| {
+            let mut m = inst.clone();
+            for i in 0..9 {
+                m.soft_iron[(i / 3, i % 3)] += sign * df[i];
+            }
+            for i in 0..3 {
+                m.hard_iron_ut[i] += sign * df[9 + i];
+            }
+            m
+        };
+        out.push((moved(1.0), moved(-1.0)));
+    }
+    out
+}
+
+/// The 1σ of each output of `f` about `at` (its value at the estimate) from the ±1σ moves: NaN where any move
+/// gives NaN; 0 with no moves (no covariance).
+fn spread(
+    moves: &[(Installation, Installation)],
+    at: &[f64],
+    f: impl Fn(&Installation) -> Vec<f64>,
+) -> Vec<f64> {
+    let mut var = vec![0.0; at.len()];
+    for (plus, minus) in moves {
+        for v in [f(plus), f(minus)] {
+            for (i, s) in var.iter_mut().enumerate() {
+                let d = v.get(i).copied().unwrap_or(f64::NAN) - at[i];
+                // Headings: the smallest difference.
+                let d = if d.is_finite() {
+                    heading_difference_deg(d, 0.0)
+                } else {
+                    f64::NAN
+                };
+                *s += 0.5 * d * d;
+            }
+        }
+    }
+    var.into_iter().map(f64::sqrt).collect()
 }
 
 #[cfg(test)]
@@ -1143,6 +1227,145 @@ mod tests {
             "{err}"
         );
         assert!(err.to_string().contains("meaningless"), "{err}");
+    }
+
+    /// Level stops of an installation `(a, h)` at `n` headings with white noise of `sigma_ut` per axis on the
+    /// field (the stops' averaged noise, as declared to the fit).
+    fn noisy_level_poses(
+        a: &Matrix3<f64>,
+        h: &Vector3<f64>,
+        n: usize,
+        sigma_ut: f64,
+        rng: &mut rand_chacha::ChaCha8Rng,
+    ) -> Vec<VehiclePose> {
+        use rand_distr::{Distribution, Normal};
+        let noise = Normal::new(0.0, sigma_ut).unwrap();
+        poses(a, h, 0.0, n)
+            .into_iter()
+            .map(|mut p| {
+                p.field_ut += Vector3::from_fn(|_, _| noise.sample(rng));
+                p.field_sigma_ut = sigma_ut;
+                p
+            })
+            .collect()
+    }
+
+    /// The card's 1σ of the residual deviation against the error itself over many noisy repetitions of the
+    /// same swing (20 level stops): within 2× either way at every heading, for a car's small iron and for
+    /// trucks' (hard iron 20-40 µT, beyond the horizontal field of 25 µT in two of them, soft iron ±8 %), where
+    /// deviation reaches 30-60° and more. Before the σ went through the exact deviation function the trucks'
+    /// was thousands of degrees.
+    #[test]
+    fn the_residual_deviation_sigma_is_the_error_of_repeated_swings() {
+        use rand::SeedableRng;
+        let cases = [
+            ("car", sample_installation().0, sample_installation().1),
+            (
+                "truck, h beyond H",
+                Matrix3::new(1.07, -0.05, 0.03, -0.05, 0.93, 0.06, 0.03, 0.06, 1.04),
+                Vector3::new(28.0, -17.0, 22.0),
+            ),
+            (
+                "truck, h below H",
+                Matrix3::new(0.92, 0.06, -0.04, 0.06, 1.08, 0.02, -0.04, 0.02, 0.95),
+                Vector3::new(-12.0, 15.0, -30.0),
+            ),
+            (
+                "truck, h 40 µT",
+                Matrix3::new(1.08, 0.02, 0.0, 0.02, 1.05, -0.07, 0.0, -0.07, 0.96),
+                Vector3::new(-20.0, -30.0, 17.0),
+            ),
+        ];
+        let reps = 150;
+        for (name, a, h) in cases {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
+            let r = reference();
+            let horizontal = r.field_ut * r.dip_deg.to_radians().cos();
+            let psi: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+            let truth = Installation {
+                soft_iron: a,
+                hard_iron_ut: h,
+                ..Installation::neutral(r)
+            };
+            let mut sq = vec![0.0; psi.len()];
+            let mut predicted = vec![0.0; psi.len()];
+            let mut judged = 0;
+            let mut largest_deviation: f64 = 0.0;
+            for rep in 0..reps {
+                let inst =
+                    fit_installation(&noisy_level_poses(&a, &h, 20, 0.05, &mut rng), r).unwrap();
+                // The error of the fitted installation on the true (noise-free, level) field.
+                for (i, e) in residual_after(&truth, &inst, &psi).iter().enumerate() {
+                    sq[i] += e * e;
+                }
+                if rep % 15 == 0 {
+                    let card = deviation_card(&inst);
+                    for (p, s) in predicted.iter_mut().zip(&card.after_sigma_deg) {
+                        *p += s;
+                    }
+                    judged += 1;
+                    largest_deviation = card
+                        .before_deg
+                        .iter()
+                        .filter(|v| v.is_finite())
+                        .fold(largest_deviation, |m, v| m.max(v.abs()));
+                }
+            }
+            let dominates = h.xy().norm() > horizontal;
+            // The trucks' iron deviates the compass by 30° and more (or takes it round no more).
+            assert!(
+                name == "car" || dominates || largest_deviation > 30.0,
+                "{name}: {largest_deviation}°"
+            );
+            let ratios: Vec<f64> = (0..psi.len())
+                .map(|i| predicted[i] / f64::from(judged) / (sq[i] / f64::from(reps)).sqrt())
+                .collect();
+            eprintln!(
+                "{name}: predicted / actual residual deviation over {reps} swings, every 15°: {:.2} to {:.2}; \
+                 largest predicted {:.4}°, largest deviation {largest_deviation:.1}°",
+                ratios.iter().copied().fold(f64::INFINITY, f64::min),
+                ratios.iter().copied().fold(0.0, f64::max),
+                predicted.iter().copied().fold(0.0, f64::max) / f64::from(judged)
+            );
+            for i in 0..psi.len() {
+                let actual = (sq[i] / f64::from(reps)).sqrt();
+                let pred = predicted[i] / f64::from(judged);
+                assert!(
+                    pred <= 2.0 * actual && actual <= 2.0 * pred,
+                    "{name} at {}°: predicted {pred:.4}° vs {actual:.4}° RMS over {reps} swings",
+                    psi[i]
+                );
+            }
+        }
+    }
+
+    /// The card's exact deviation: a pure fore-aft hard iron of 20 µT against a horizontal field of 25 µT
+    /// deflects the compass by `asin(h/H·sin ψ)`-like amounts up to 53°; the card's δ at each compass heading
+    /// is the one that, added to it, gives the magnetic heading that reads there.
+    #[test]
+    fn the_card_is_exact_at_large_deviation() {
+        let r = reference();
+        let mut inst = Installation::neutral(r);
+        inst.hard_iron_ut = Vector3::new(20.0, 0.0, 0.0);
+        let card = deviation_card(&inst);
+        let mut largest: f64 = 0.0;
+        for (c, d) in card.compass_heading_deg.iter().zip(&card.before_deg) {
+            assert!(d.is_finite(), "{c}°: {d}");
+            let read = compass_reading_deg(&inst, wrap_360(c + d)).unwrap();
+            assert!(
+                heading_difference_deg(read, *c).abs() < 1e-9,
+                "{c}°: reads {read}"
+            );
+            largest = largest.max(d.abs());
+        }
+        // asin(20/25) = 53.1°: the largest deviation of a circle offset by 0.8 of its radius (the card samples
+        // it every 15° of compass heading).
+        assert!(largest > 45.0 && largest <= 53.14, "{largest}");
+        // A hard iron beyond the horizontal field: the compass never reads some headings, the card says so.
+        inst.hard_iron_ut = Vector3::new(30.0, 0.0, 0.0);
+        let card = deviation_card(&inst);
+        assert!(card.before_deg.iter().any(|d| d.is_nan()));
+        assert!(card.coefficients_before.iter().all(|v| v.is_nan()));
     }
 
     #[test]

@@ -20,6 +20,7 @@ use crate::setreset::SetResetPair;
 use crate::triad::{nearest_rotation, ScalarParams, TriadParams};
 
 pub mod drive;
+pub mod iron;
 pub mod seaway;
 
 /// Nominal accelerometer scale of the simulated module: 16384 counts per g.

@@ -289,3 +289,37 @@ fn run_until_ready_module(module: &TruthModule, seed: u64) -> (Option<usize>, Ca
     }
     (None, cal, ())
 }
+
+/// Issue 29, held-out big iron (seeds 201-210, not looked at while the σ was made): trucks, tractors, steel
+/// boats with hard iron 20-60 µT — mostly beyond the horizontal field — and soft iron up to ±10 %, a 20-stop
+/// swing on slopes up to ±3°, through the installation pipeline and its gates as `compassd swing` runs it.
+/// At least 9 of 10 are accepted (the gates judge the true σ: it was thousands of degrees for such iron), each
+/// within 1.5× the true installation's level heading RMS + 0.05°.
+#[test]
+fn big_iron_is_accepted_by_the_installation_pipeline() {
+    use compassd_model::truth::iron::{big_iron_swing, BigIron};
+    let mut accepted = 0;
+    for seed in 201..=210 {
+        let s = big_iron_swing(seed, &BigIron::truck()).unwrap();
+        eprintln!(
+            "big iron seed {seed}: |h| {:.1} µT, accepted {} {}, predicted {:.3}°, level RMS {:.3}° (oracle \
+             {:.3}°)",
+            s.hard_iron_ut.norm(),
+            s.accepted,
+            s.refused,
+            s.predicted_deg,
+            s.rms_deg,
+            s.oracle_rms_deg
+        );
+        accepted += usize::from(s.accepted);
+        if s.accepted {
+            assert!(
+                s.rms_deg <= 1.5 * s.oracle_rms_deg + 0.05,
+                "seed {seed}: level heading RMS {:.3}° vs the true installation's {:.3}°",
+                s.rms_deg,
+                s.oracle_rms_deg
+            );
+        }
+    }
+    assert!(accepted >= 9, "{accepted} of 10 accepted");
+}
