@@ -33,6 +33,14 @@
 //!   A vehicle parked beside a disturbance sees one heading and never gets there ("too few headings": a
 //!   disturbed place, not a changed vehicle); stops whose field changes from place to place fail the χ² test.
 //!   In `suggest` mode the deviation the calibration in force now leaves is logged once per episode.
+//! * **An installation never swung** (issue 29 §4). A module in a vehicle whose calibration has no
+//!   installation layer ([`HealthSettings::in_vehicle`]) has its field judged on every sample, driving too
+//!   (the magnetometer does not feel the vehicle's acceleration): once the median of `(|field| − Q)/Q` over
+//!   [`UNSWUNG_WINDOW_S`] (or a static pose's dip) is beyond the warning limits, health is degraded at once,
+//!   "installation not calibrated", with the swing as the advice; the heading's 1σ covers the deviation such
+//!   iron can cause ([`unswung_heading_sigma_deg`]), and before any evidence the deviation of the largest iron
+//!   the limits would not show ([`HealthMonitor::unswung_sigma_deg`]). A module in a vehicle is never advised
+//!   the hand-held calibration.
 //! * **Temperature over days** (issue 14 §3). While health is ok, the poses that fit are kept, spread over
 //!   temperature and across restarts ([`TemperatureStore`]). Every [`TEMPERATURE_TRY_EVERY`] new poses, with
 //!   `health.mode = "auto"`, the temperature coefficients are re-estimated from them with the rest of the
@@ -218,6 +226,12 @@ pub struct HealthSettings {
     /// The temperature prior a calibration without a temperature model is judged with (about the first pose's
     /// temperature); `None`: such a calibration is judged uncompensated.
     pub prior: Option<TemperatureSettings>,
+    /// The module sits in a vehicle (a mount, or `installation.vehicle`): the advice is the swing, never the
+    /// hand-held calibration.
+    pub vehicle: bool,
+    /// In a vehicle, and the calibration in force has no installation layer: the field is judged on every
+    /// sample, driving too ([`HealthMonitor::unswung`]).
+    pub unswung_check: bool,
 }
 
 impl HealthSettings {
@@ -233,6 +247,25 @@ impl HealthSettings {
             persist_s: c.persist.as_secs_f64(),
             min_interval_s: c.min_interval.as_secs_f64(),
             prior: None,
+            vehicle: false,
+            unswung_check: false,
+        }
+    }
+
+    /// For a module in a vehicle (`vehicle`), whose calibration in force has an installation layer
+    /// (`swung`) or not: without one, the check of an installation never swung.
+    pub fn in_vehicle(mut self, vehicle: bool, swung: bool) -> Self {
+        self.vehicle = vehicle;
+        self.unswung_check = vehicle && !swung;
+        self
+    }
+
+    /// What to run to recalibrate: the swing for a module in a vehicle, else the hand-held calibration.
+    fn advice(&self) -> &'static str {
+        if self.vehicle {
+            "swing the vehicle: `compassd --calibrate --vehicle` or `compassd swing`"
+        } else {
+            "run `compassd --calibrate`"
         }
     }
 
@@ -371,6 +404,74 @@ impl NotYet {
     }
 }
 
+/// Device time over which the field of every sample (driving too: the magnetometer does not feel the
+/// vehicle's acceleration) is judged for an installation never swung, seconds.
+pub const UNSWUNG_WINDOW_S: f64 = 10.0;
+
+/// Fewest samples in [`UNSWUNG_WINDOW_S`] for a judgement.
+const UNSWUNG_MIN_SAMPLES: usize = 20;
+
+/// The 1σ of a heading that could be anywhere (uniform on the circle: 180°/√3), degrees.
+pub const UNKNOWN_HEADING_SIGMA_DEG: f64 = 103.92;
+
+/// A module in a vehicle whose installation was never swung, and whose field disagrees with its calibration's:
+/// the vehicle's own iron is there and uncorrected.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Unswung {
+    /// Median of (|field| − Q)/Q over the latest [`UNSWUNG_WINDOW_S`], %.
+    pub field_pct: f64,
+    /// The latest static pose's dip − the calibration's, degrees (0 before any).
+    pub dip_dev_deg: f64,
+    /// The 1σ heading error such iron can cause, degrees ([`unswung_heading_sigma_deg`]).
+    pub heading_sigma_deg: f64,
+}
+
+/// The heading error an uncorrected iron can cause when the field disagrees with the calibration's by
+/// `field_pct` % in intensity and `dip_dev_deg` in dip, against `field_ut` and `dip_deg`: the smallest field
+/// error explaining both (`√(ΔF² + (F·Δdip)²)`, µT) is a hard iron at least that large, which turns a compass
+/// by up to `asin(h/H)` wherever it lies across the horizontal field `H`. Beyond `H` the heading is not known
+/// at all: [`UNKNOWN_HEADING_SIGMA_DEG`].
+pub fn unswung_heading_sigma_deg(
+    field_ut: f64,
+    dip_deg: f64,
+    field_pct: f64,
+    dip_dev_deg: f64,
+) -> f64 {
+    let horizontal = field_ut * dip_deg.to_radians().cos().abs();
+    let h = (field_pct / 100.0 * field_ut).hypot(field_ut * dip_dev_deg.to_radians());
+    // NaN too: not known at all.
+    match (h / horizontal).partial_cmp(&1.0) {
+        Some(std::cmp::Ordering::Less) => (h / horizontal).asin().to_degrees(),
+        _ => UNKNOWN_HEADING_SIGMA_DEG,
+    }
+}
+
+/// The field of every sample of a module whose installation was never swung, over [`UNSWUNG_WINDOW_S`].
+#[derive(Debug, Default)]
+struct UnswungCheck {
+    /// `(t_s, (|field| − Q)/Q %)`, oldest first.
+    window: VecDeque<(f64, f64)>,
+    /// The latest static pose's dip deviation, degrees.
+    dip_dev_deg: Option<f64>,
+    /// The calibration's field Q, µT, and dip, degrees, as last judged against.
+    reference: Option<(f64, f64)>,
+    /// Once flagged.
+    flagged: Option<Unswung>,
+}
+
+impl UnswungCheck {
+    /// The window's median, % (`None` while it spans less than the window or has too few samples).
+    fn median_pct(&self) -> Option<f64> {
+        let (first, last) = (self.window.front()?, self.window.back()?);
+        if self.window.len() < UNSWUNG_MIN_SAMPLES || last.0 - first.0 < 0.9 * UNSWUNG_WINDOW_S {
+            return None;
+        }
+        let mut v: Vec<f64> = self.window.iter().map(|w| w.1).collect();
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied()
+    }
+}
+
 /// Health of the calibration judged on the static poses the service sees.
 #[derive(Debug)]
 pub struct HealthMonitor {
@@ -401,6 +502,8 @@ pub struct HealthMonitor {
     temperature_logged: Vec<&'static str>,
     /// Poses that fit, waiting for `confirm_poses` later ones to agree before they are kept.
     pending: VecDeque<Pose>,
+    /// The check of an installation never swung (`settings.unswung_check`).
+    unswung: Option<UnswungCheck>,
 }
 
 impl HealthMonitor {
@@ -428,6 +531,117 @@ impl HealthMonitor {
             temperature: None,
             temperature_logged: Vec::new(),
             pending: VecDeque::new(),
+            unswung: (settings.unswung_check && settings.mode != HealthMode::Off)
+                .then(UnswungCheck::default),
+        }
+    }
+
+    /// The installation was never swung and the field disagrees with the calibration's beyond its limits:
+    /// what was measured and the heading's 1σ that the vehicle's iron can cause (served headings widen their
+    /// σ by it).
+    pub fn unswung(&self) -> Option<Unswung> {
+        self.unswung.as_ref().and_then(|u| u.flagged)
+    }
+
+    /// The 1σ heading error of an installation never swung, degrees: once flagged, what the field shows
+    /// ([`Unswung::heading_sigma_deg`]); before, the deviation of the largest iron the warning limits would not
+    /// show (`health.field_residual_warn_pct` and `health.dip_warn_deg` together: 5° at the defaults and a
+    /// dip of 60°). An unswung installation is never confident. `None`: swung, not in a vehicle, or no
+    /// sample judged yet.
+    pub fn unswung_sigma_deg(&self) -> Option<f64> {
+        let u = self.unswung.as_ref()?;
+        let (q, dip) = u.reference?;
+        let floor = unswung_heading_sigma_deg(
+            q,
+            dip,
+            self.settings.field_residual_warn_pct,
+            self.settings.dip_warn_deg,
+        );
+        Some(u.flagged.map_or(floor, |f| f.heading_sigma_deg.max(floor)))
+    }
+
+    /// A served heading's 1σ, degrees, widened by [`HealthMonitor::unswung_sigma_deg`] (in quadrature).
+    pub fn widened_heading_sigma_deg(&self, sigma_deg: f64) -> f64 {
+        self.unswung_sigma_deg()
+            .map_or(sigma_deg, |u| sigma_deg.hypot(u))
+    }
+
+    /// New settings (the vehicle known only once the calibration file is): the check of an installation never
+    /// swung starts afresh, or stops.
+    pub fn set_settings(&mut self, settings: HealthSettings) {
+        self.settings = settings;
+        self.unswung = (settings.unswung_check && settings.mode != HealthMode::Off)
+            .then(UnswungCheck::default);
+    }
+
+    /// Judges the field of one sample for an installation never swung; flags it once the window's median (or
+    /// a static pose's dip) is beyond the warning limits.
+    fn check_unswung(&mut self, sample: &Sample, cal: Option<&ActiveCalibration>) {
+        let (Some(u), Some(c)) = (self.unswung.as_mut(), cal) else {
+            return;
+        };
+        let (Some(q), Some(dip0)) = (c.field_ut, c.dip_deg) else {
+            return;
+        };
+        u.reference = Some((q, dip0));
+        let (_, m) = c.corrected_at(&sample.accel, &sample.mag, sample.temperature_c);
+        let pct = 100.0 * (m.norm() - q) / q;
+        if !pct.is_finite() {
+            return;
+        }
+        u.window.push_back((sample.t_s, pct));
+        while u
+            .window
+            .front()
+            .is_some_and(|w| sample.t_s - w.0 > UNSWUNG_WINDOW_S)
+        {
+            u.window.pop_front();
+        }
+        let Some(field_pct) = u.median_pct() else {
+            return;
+        };
+        let dip_dev_deg = u.dip_dev_deg.unwrap_or(0.0);
+        let off = field_pct.abs() > self.settings.field_residual_warn_pct
+            || dip_dev_deg.abs() > self.settings.dip_warn_deg;
+        if !off {
+            return;
+        }
+        let sigma = unswung_heading_sigma_deg(q, dip0, field_pct, dip_dev_deg);
+        // The σ follows the largest disagreement seen: the iron does not go away while driving.
+        let grows = u.flagged.is_none_or(|f| sigma > f.heading_sigma_deg);
+        let first = u.flagged.is_none();
+        if grows {
+            u.flagged = Some(Unswung {
+                field_pct,
+                dip_dev_deg,
+                heading_sigma_deg: sigma,
+            });
+        }
+        if first {
+            tracing::warn!(target: "compassd::health", field_residual_pct = field_pct,
+                dip_deviation_deg = dip_dev_deg, heading_sigma_deg = sigma,
+                "installation not calibrated: the field is {field_pct:+.1} % off the calibration's while the \
+                 vehicle drives (its own iron, never swung); the heading may be off by {sigma:.0}° (1σ): swing \
+                 the vehicle with `compassd --calibrate --vehicle` (live) or `compassd swing` (a recorded drive)"
+            );
+        }
+        self.state = CalibrationHealth::Degraded;
+        self.reason = Some(self.unswung_reason());
+        if self.episode.is_none() {
+            self.episode = Some(Episode::default());
+        }
+    }
+
+    /// The reason of an unswung installation, with what to do.
+    fn unswung_reason(&self) -> String {
+        match self.unswung() {
+            Some(u) => format!(
+                "installation not calibrated: field residual {:+.1} % while driving, dip off by {:+.1}° (the \
+                 vehicle's own iron, never swung; heading 1σ {:.0}°): swing the vehicle, `compassd --calibrate \
+                 --vehicle` or `compassd swing`",
+                u.field_pct, u.dip_dev_deg, u.heading_sigma_deg
+            ),
+            None => self.measured(),
         }
     }
 
@@ -482,6 +696,7 @@ impl HealthMonitor {
 
     /// Feeds a sample; returns the newly accepted pose (judged against `cal` when it can be judged).
     pub fn push(&mut self, sample: Sample, cal: Option<&ActiveCalibration>) -> Option<Pose> {
+        self.check_unswung(&sample, cal);
         let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
             return None;
         };
@@ -522,6 +737,9 @@ impl HealthMonitor {
             field_tolerance_pct: e.field_tolerance_pct,
         };
         self.last = Some((j.field_pct, j.dip_dev_deg));
+        if let Some(u) = self.unswung.as_mut() {
+            u.dip_dev_deg = Some(j.dip_dev_deg);
+        }
         self.history.push_back(j);
         if self.history.len() > HISTORY_POSES {
             self.history.pop_front();
@@ -567,6 +785,14 @@ impl HealthMonitor {
 
     /// Changes the state only on evidence that persists over `confirm_poses` poses and `confirm_s` seconds.
     fn hysteresis(&mut self, j: &Judged) {
+        // An installation never swung stays flagged: a pose at a heading where its iron happens to fit is no
+        // evidence that it went away.
+        if self.unswung().is_some() {
+            self.run = None;
+            self.state = CalibrationHealth::Degraded;
+            self.reason = Some(self.unswung_reason());
+            return;
+        }
         let off = self.is_off(j);
         let agrees = self.state != CalibrationHealth::Unknown && off == self.degraded();
         if agrees {
@@ -639,7 +865,7 @@ impl HealthMonitor {
             tracing::warn!(target: "compassd::health", field_residual_pct = f,
                 dip_deviation_deg = d,
                 "calibration degraded (field residual {f:+.1} %, dip off by {d:+.1}°): recalibration suggested: \
-                 run `compassd --calibrate`, or set health.mode = \"auto\""
+                 {}, or set health.mode = \"auto\"", self.settings.advice()
             );
         } else {
             self.state = CalibrationHealth::Degraded;
@@ -1260,6 +1486,10 @@ impl HealthMonitor {
         if let Some(s) = store.as_mut() {
             s.reset_for(id);
         }
+        if layer == Layer::Installation {
+            // The installation is in force now: swung.
+            self.settings.unswung_check = false;
+        }
         *self = Self::new(self.settings, None);
         self.last_write_t = Some(now_s);
         self.temperature = store;
@@ -1592,6 +1822,106 @@ mod tests {
         assert!(stop >= 40, "{stop}");
         assert!(degraded, "the disturbances were not seen");
         assert!(refused, "not recognised as a disturbed place");
+    }
+
+    /// Issue 29 §4: a module calibrated on the bench, bolted into a car (hard iron 2-20 µT, soft iron ±3 %) and
+    /// never swung. Driving, the field disagrees with the calibration's: health flags "installation not
+    /// calibrated" within 30 s of device time (not after minutes of static poses), the advice is the swing,
+    /// and the heading 1σ it gives covers the car's deviation (level, every 15°) within 2σ at 90 % of the
+    /// headings or more. The same module without the car's iron is never flagged.
+    #[test]
+    fn an_unswung_installation_is_flagged_while_driving_and_its_sigma_covers_the_deviation() {
+        use compassd_model::evaluate::{
+            level_heading_errors_deg, vehicle_drive, vehicle_installation,
+        };
+        let (mut covered, mut flagged) = ((0usize, 0usize), 0);
+        for seed in [3u64, 8, 21, 30] {
+            let module = TruthModule::random(seed);
+            let q = module.environment.field_ut;
+            let auto = auto_for(q);
+            let mut bench = PoseDetector::new(DetectorSettings::default());
+            for s in samples(&module, 24, seed) {
+                bench.push(s);
+            }
+            let outcome = calibrate_poses(&auto.0, bench.poses()).unwrap();
+            let file =
+                CalibrationFile::stamped(&outcome.calibration, auto.1.conditions.clone()).unwrap();
+            let cal = ActiveCalibration {
+                corrector: file.corrector(),
+                in_module: true,
+                id: Some(file.id.clone()),
+                declination_deg: None,
+                predicted_heading_error_deg: None,
+                field_ut: Some(q),
+                dip_deg: Some(outcome.calibration.alignment.dip_deg),
+                temperature: file.temperature_model(),
+                scales: None,
+            };
+            let (installed, _, h_ut) = vehicle_installation(seed, &module);
+            let (stations, motion) = vehicle_drive(seed, 20, 3.0);
+            for (truck, m) in [(true, installed.clone()), (false, module.clone())] {
+                let mut h = HealthMonitor::new(settings().in_vehicle(true, false), None);
+                let mut flagged_at = None;
+                let mut t0 = None;
+                for s in SampleStream::from_stations_seeded(m, stations.clone(), motion, seed) {
+                    let sample = compassd_model::evaluate::to_sample(&s);
+                    let t = sample.t_s;
+                    t0.get_or_insert(t);
+                    h.push(sample, Some(&cal));
+                    if flagged_at.is_none() && h.unswung().is_some() {
+                        flagged_at = Some(t - t0.unwrap_or(t));
+                    }
+                }
+                if !truck {
+                    assert!(
+                        flagged_at.is_none(),
+                        "seed {seed}: the module without iron was flagged"
+                    );
+                    assert!(h.unswung().is_none());
+                    continue;
+                }
+                let sigma = h.unswung_sigma_deg().unwrap();
+                let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
+                let errors = level_heading_errors_deg(&installed, &headings, |a, m| {
+                    cal.corrector.attitude(a, m).map(|x| x.heading_deg)
+                });
+                let within = errors.iter().filter(|e| e.abs() <= 2.0 * sigma).count();
+                eprintln!(
+                    "seed {seed}: |h| {:.1} µT, flagged after {flagged_at:?} s, σ {sigma:.1}°, level deviation \
+                     RMS {:.1}° (largest {:.1}°), {within} of {} within 2σ",
+                    h_ut.norm(),
+                    compassd_model::evaluate::rms(&errors),
+                    errors.iter().fold(0.0, |m: f64, e| m.max(e.abs())),
+                    errors.len()
+                );
+                covered.0 += within;
+                covered.1 += errors.len();
+                // Iron that shows beyond the warning limits is flagged; smaller iron keeps the σ floor.
+                if h_ut.norm() < 10.0 {
+                    continue;
+                }
+                flagged += 1;
+                let at = flagged_at.unwrap_or_else(|| panic!("seed {seed}: never flagged"));
+                assert!(at <= 30.0, "seed {seed}: flagged after {at:.1} s");
+                assert_eq!(h.state, CalibrationHealth::Degraded);
+                let why = h.reason().unwrap().to_owned();
+                assert!(
+                    why.contains("installation not calibrated")
+                        && why.contains("compassd --calibrate --vehicle")
+                        && why.contains("compassd swing"),
+                    "{why}"
+                );
+                let u = h.unswung().unwrap();
+                assert!(sigma >= u.heading_sigma_deg);
+            }
+        }
+        assert!(flagged >= 1, "no seed had iron beyond the limits");
+        assert!(
+            covered.0 * 10 >= covered.1 * 9,
+            "{} of {} headings within 2σ",
+            covered.0,
+            covered.1
+        );
     }
 
     /// The "not yet" line is folded: at most one per minute of device time.

@@ -109,6 +109,27 @@ pub enum SwingError {
     /// The attitude estimator for the GNSS course refused its settings.
     #[error("the attitude estimator for the GNSS course")]
     Attitude(#[source] AttitudeError),
+    /// The GNSS recording is not of this drive.
+    #[error(
+        "{path}: its fixes ({gnss_from_s:.1}-{gnss_to_s:.1} s) cover {overlap_pct:.0} % of the drive \
+         ({drive_from_s:.1}-{drive_to_s:.1} s, the raw CSV's clock); nothing was written: give the GNSS \
+         recording made with this drive, on the same clock (`compassd record` with location.source = \"gpsd\" \
+         writes it beside the raw CSV)"
+    )]
+    GnssNotOverlapping {
+        /// The GNSS recording.
+        path: PathBuf,
+        /// Its first and last fix, s.
+        gnss_from_s: f64,
+        /// Last fix, s.
+        gnss_to_s: f64,
+        /// The drive's first and last sample, s.
+        drive_from_s: f64,
+        /// Last sample, s.
+        drive_to_s: f64,
+        /// The share of the drive's span the fixes cover, %.
+        overlap_pct: f64,
+    },
     /// No heading offset from the GNSS course.
     #[error("{path}: the heading offset from the GNSS course")]
     HeadingOffset {
@@ -260,6 +281,7 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
                 )
             })?;
             let fixes = crate::gnss_csv::read_gnss_file(path)?;
+            check_overlap(path, &fixes, &raw)?;
             // The headings of the drive with the new layers but no offset yet.
             let mut without = section.clone();
             without.heading_offset_deg = None;
@@ -336,6 +358,43 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
     })
 }
 
+/// Least share of the drive's span a GNSS recording must cover to be the drive's.
+pub const MIN_GNSS_OVERLAP: f64 = 0.5;
+
+/// The GNSS recording `fixes` must be this drive's (`raw`: its samples): its fixes cover at least
+/// [`MIN_GNSS_OVERLAP`] of the drive's span on the same clock. Another drive's file, or one on another clock
+/// (wall time), would otherwise read as too little straight driving.
+fn check_overlap(
+    path: &std::path::Path,
+    fixes: &[compassd_model::gnss::GnssFix],
+    raw: &[(f64, Vector3<f64>, Vector3<f64>)],
+) -> Result<(), SwingError> {
+    let span = |mut it: Box<dyn Iterator<Item = f64> + '_>| {
+        let first = it.next().unwrap_or(f64::NAN);
+        it.fold((first, first), |(a, b), t| (a.min(t), b.max(t)))
+    };
+    let (g0, g1) = span(Box::new(fixes.iter().map(|f| f.t_s)));
+    let (d0, d1) = span(Box::new(raw.iter().map(|r| r.0)));
+    // (f64::min and max pass a NaN over: no fixes cover nothing.)
+    let covered = if fixes.is_empty() {
+        0.0
+    } else {
+        (g1.min(d1) - g0.max(d0)).max(0.0)
+    };
+    let share = if d1 > d0 { covered / (d1 - d0) } else { 0.0 };
+    if share >= MIN_GNSS_OVERLAP {
+        return Ok(());
+    }
+    Err(SwingError::GnssNotOverlapping {
+        path: path.to_path_buf(),
+        gnss_from_s: g0,
+        gnss_to_s: g1,
+        drive_from_s: d0,
+        drive_to_s: d1,
+        overlap_pct: 100.0 * if share.is_finite() { share } else { 0.0 },
+    })
+}
+
 /// How the module sits and its heading offset, for the summary.
 pub fn mounting_summary(section: &InstallationSection) -> String {
     format!(
@@ -345,8 +404,30 @@ pub fn mounting_summary(section: &InstallationSection) -> String {
     )
 }
 
-/// The human-readable result: the layer, what was held, and the deviation card.
+/// How `compassd swing` measures the heading offset A.
+pub const SWING_A_ADVICE: &str =
+    "measure it from the GNSS course with --gnss FILE (a land vehicle driving \
+     straight), or give it with --heading-offset-deg";
+
+/// How A is measured after `compassd --calibrate --vehicle`, which has no GNSS of its own.
+pub const LIVE_A_ADVICE: &str = "the service learns it from gpsd's course while the vehicle drives straight \
+     (location.source = \"gpsd\"; health.mode = \"auto\" writes it), or measure it with `compassd swing \
+     --input drive.csv --gnss drive-gnss.csv` on a drive recorded with `compassd record` (with location.source = \
+     \"gpsd\" it writes the GNSS beside the raw CSV, on its clock)";
+
+/// The human-readable result: the layer, what was held, and the deviation card (A's advice: `compassd
+/// swing`'s).
 pub fn summary(inst: &Installation, card: &DeviationCard, method: &str) -> String {
+    summary_with(inst, card, method, SWING_A_ADVICE)
+}
+
+/// [`summary`] with the advice on measuring A that the command can follow (`a_advice`).
+pub fn summary_with(
+    inst: &Installation,
+    card: &DeviationCard,
+    method: &str,
+    a_advice: &str,
+) -> String {
     let mut s = String::new();
     let h = inst.hard_iron_ut;
     let _ = writeln!(
@@ -416,8 +497,7 @@ pub fn summary(inst: &Installation, card: &DeviationCard, method: &str) -> Strin
         let _ = writeln!(
             s,
             "  A (a constant heading offset, e.g. the module's yaw in the vehicle) is not observable from the \
-             field alone: measure it from the GNSS course with --gnss FILE (a land vehicle driving straight), or \
-             give it with --heading-offset-deg"
+             field alone: {a_advice}"
         );
     }
     s
@@ -507,5 +587,53 @@ impl DriveState {
             self.instruction(),
             self.stops
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use compassd_model::gnss::GnssFix;
+
+    fn fixes(from_s: f64, to_s: f64) -> Vec<GnssFix> {
+        (0..)
+            .map(|k| from_s + f64::from(k))
+            .take_while(|t| *t <= to_s)
+            .map(|t_s| GnssFix {
+                t_s,
+                speed_mps: 10.0,
+                track_deg: Some(90.0),
+                climb_mps: None,
+            })
+            .collect()
+    }
+
+    fn drive(from_s: f64, to_s: f64) -> Vec<(f64, Vector3<f64>, Vector3<f64>)> {
+        (0..)
+            .map(|k| from_s + 0.1 * f64::from(k))
+            .take_while(|t| *t <= to_s)
+            .map(|t| (t, Vector3::z(), Vector3::x()))
+            .collect()
+    }
+
+    /// Issue 29 §5: a GNSS file that is not the drive's (another drive, or wall-clock times) is refused with
+    /// the spans and the fix; the drive's own is taken.
+    #[test]
+    fn a_gnss_file_that_does_not_overlap_the_drive_is_refused_saying_why() {
+        let path = std::path::Path::new("gnss.csv");
+        let d = drive(100.0, 700.0);
+        assert!(check_overlap(path, &fixes(110.0, 690.0), &d).is_ok());
+        for (from, to) in [(800.0, 1400.0), (1.7e9, 1.7e9 + 600.0), (600.0, 1200.0)] {
+            let err = check_overlap(path, &fixes(from, to), &d).unwrap_err();
+            let text = err.to_string();
+            assert!(
+                matches!(err, SwingError::GnssNotOverlapping { .. })
+                    && text.contains("nothing was written")
+                    && text.contains("same clock"),
+                "{text}"
+            );
+        }
+        assert!(check_overlap(path, &[], &d).is_err());
     }
 }

@@ -113,6 +113,7 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
             S::Install { .. }
             | S::GatesFailed { .. }
             | S::HeadingOffset { .. }
+            | S::GnssNotOverlapping { .. }
             | S::Attitude(_) => Some(DATAERR),
         };
     }

@@ -949,6 +949,13 @@ impl Session<'_> {
         let vehicle = self.settings.output.attitude_estimator
             && land
             && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some()));
+        // A module in a vehicle (the estimator's, a mount, an installation layer) is swung, never hand-held;
+        // never swung, its field is watched while driving and its heading's σ covers the iron it may have.
+        let mounted = compassd_model::mount::Mount::parse(&self.settings.installation.mount)
+            .is_ok_and(|m| m != compassd_model::mount::Mount::NONE);
+        let swung = file.as_ref().is_some_and(|f| f.installation.is_some());
+        let settings = settings.in_vehicle(vehicle || mounted || swung, swung);
+        health.set_settings(settings);
         let mut estimator = cal
             .as_ref()
             .filter(|_| vehicle)
@@ -1094,6 +1101,7 @@ impl Session<'_> {
                         "ok".into()
                     };
                     r.attitude = last_estimate.as_ref().map(AttitudeInfo::of);
+                    widen_for_unswung(&mut r, &health);
                     self.publish(&r);
                 }
                 Some(DeviceEvent::Sample(s, arrived)) => {
@@ -1133,6 +1141,10 @@ impl Session<'_> {
                     }
                     let was = health.state;
                     let pushed = health.push(sample, cal.as_ref());
+                    // Judged on every sample too (an installation never swung, while driving).
+                    if pushed.is_none() && health.state != was {
+                        self.health_status(cal.as_ref(), &health);
+                    }
                     if let (Some(pose), Some(dips), Some(c)) =
                         (pushed.as_ref(), learn_dip.as_mut(), cal.as_mut())
                     {
@@ -1238,6 +1250,7 @@ impl Session<'_> {
                             r.field_ut = c.field_ut.map(|_| at.field);
                             r.dip_deg = Some(at.dip_deg);
                             r.device_flags = u32::from(s.status.0);
+                            widen_for_unswung(&mut r, &health);
                             self.publish(&r);
                         }
                     }
@@ -1471,6 +1484,19 @@ fn with_heading_offset(
     section.heading_offset_sigma_deg = Some(p.sigma_deg);
     section.heading_offset_source = Some("gnss_course".into());
     Some(old.clone().with_installation(section))
+}
+
+/// A heading of an installation never swung is never confident: its σ and the predicted heading error widen by
+/// the deviation the vehicle's iron can cause ([`HealthMonitor::unswung_sigma_deg`]).
+fn widen_for_unswung(r: &mut HeadingOutput, health: &HealthMonitor) {
+    if health.unswung_sigma_deg().is_none() {
+        return;
+    }
+    if let Some(a) = r.attitude.as_mut() {
+        a.heading_sigma_deg = health.widened_heading_sigma_deg(a.heading_sigma_deg);
+    }
+    r.predicted_heading_error_deg =
+        Some(health.widened_heading_sigma_deg(r.predicted_heading_error_deg.unwrap_or(0.0)));
 }
 
 #[cfg(test)]

@@ -107,7 +107,12 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &shutdown).await?;
     print!(
         "{}",
-        compassd_core::swing::summary(&outcome.installation, &outcome.card, "swing")
+        compassd_core::swing::summary_with(
+            &outcome.installation,
+            &outcome.card,
+            "swing",
+            compassd_core::swing::LIVE_A_ADVICE
+        )
     );
     if let Some(section) = &outcome.file.installation {
         print!("{}", compassd_core::swing::mounting_summary(section));
