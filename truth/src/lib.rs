@@ -24,6 +24,7 @@ pub use compassd_model::triad::{NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNT
 
 pub mod drive;
 pub mod evaluate;
+pub mod iron;
 pub mod seaway;
 mod vehicle;
 
