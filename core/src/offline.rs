@@ -576,7 +576,7 @@ pub const EXTRAPOLATED_COLUMN: &str = "temperature_extrapolated";
 
 /// The columns `apply` adds after the others: the attitude estimator's 1σ and how the heading was made
 /// (`compassd_model::attitude`): `heading_sigma_deg`, `pitch_sigma_deg`, `roll_sigma_deg` (degrees),
-/// `attitude_quality` (`initialising`, `still`, `gnss_aided`, `unaided`, `carried`), `dynamic` and
+/// `attitude_quality` (`initialising`, `still`, `gnss_aided`, `unaided`, `carried`, `seaway`), `dynamic` and
 /// `gnss_aided` (0 or 1).
 pub const ATTITUDE_COLUMNS: [&str; 6] = [
     "heading_sigma_deg",

@@ -140,6 +140,39 @@ const HISTORY_BLOCKS: usize = 5;
 const REJECTS_BEFORE_RESET: u32 = 5;
 /// A gap in the samples longer than this drops the velocity (it was not integrated).
 const MAX_SAMPLE_GAP_S: f64 = 0.5;
+/// The newest samples over which the output sees a stop, seconds (two halves: the rates compare them).
+const STILL_WINDOW_S: f64 = 0.4;
+/// A stop's specific force: `| |mean f| − g |` below this, m/s².
+const STILL_MAX_FORCE_ERR_MPS2: f64 = 0.05;
+/// A stop's vibration: the sd of `|f|` below this without GNSS (an idling engine; a rolling vehicle shakes
+/// more), m/s². With a GNSS speed that agrees, [`STILL_MAX_SD_GNSS_MPS2`].
+const STILL_MAX_SD_MPS2: f64 = 0.08;
+/// The sd of `|f|` tolerated at a stop that the GNSS speed confirms, m/s².
+const STILL_MAX_SD_GNSS_MPS2: f64 = 0.3;
+/// A stop's accelerometer direction changes slower than this (the suspension settling), degrees per second.
+const STILL_MAX_TILT_RATE_DEG_S: f64 = 2.0;
+/// A stop's field direction changes slower than this (no turn), degrees per second.
+const STILL_MAX_FIELD_RATE_DEG_S: f64 = 1.0;
+/// A GNSS speed that agrees with a stop: below this, m/s, plus what braking at [`STOP_DECEL_MPS2`] removes
+/// since the fix.
+const STILL_MAX_GNSS_SPEED_MPS: f64 = 0.3;
+/// The hardest braking assumed when a fix's speed is judged against a stop after it, m/s².
+const STOP_DECEL_MPS2: f64 = 4.0;
+/// At a stop the served down turns to the accelerometer's this fast at most, degrees per second.
+const STILL_MAX_TILT_RATE_OUT_DEG_S: f64 = 30.0;
+/// Time constant of the velocity innovations' normalised square's running mean (the hull detector), s.
+const NIS_TIME_S: f64 = 5.0;
+/// Above this running mean of the velocity fixes' normalised innovation square (2 degrees of freedom: 2 when
+/// the model holds) the road model does not hold: a hull in a seaway. Measured on the truth model: see the
+/// README's "Heading in motion".
+const SEAWAY_NIS_ON: f64 = 12.0;
+/// A seaway is not detected within this time of a stop, s.
+const SEAWAY_NO_STOP_S: f64 = 30.0;
+/// Above this RMS excess of the climb's innovations (see [`CLIMB_EXCESS_MAX_RAD`]; measured 5-19° in the
+/// truth model's seaway, below 0.6° on its roads) the vehicle is a hull in a seaway, radians.
+const SEAWAY_CLIMB_EXCESS_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
+/// Time constant of the accelerometer's mean direction in a seaway (the waves average out), s.
+const SEAWAY_MEAN_TIME_S: f64 = 10.0;
 
 /// Settings of the estimator; [`AttitudeSettings::road_vehicle`] gives the defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -168,6 +201,21 @@ pub struct AttitudeSettings {
     pub accel_noise_mps2_per_sqrt_hz: f64,
     /// The heading's own 1σ from the calibration and the field (added in quadrature), degrees.
     pub base_heading_sigma_deg: f64,
+    /// Which motion model serves: detected from the road model's innovations, or declared.
+    pub vehicle: VehicleModel,
+}
+
+/// Which motion model serves the heading.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum VehicleModel {
+    /// The road model, until the velocity fixes' innovations say a hull in a seaway (then the plain tilt
+    /// compensation, [`AttitudeQuality::Seaway`], until they settle again).
+    #[default]
+    Auto,
+    /// The road model always.
+    Land,
+    /// A boat: the plain tilt compensation always (`installation.vehicle = "boat"`).
+    Boat,
 }
 
 impl AttitudeSettings {
@@ -186,6 +234,7 @@ impl AttitudeSettings {
             compliance_time_constant_s: 0.3,
             accel_noise_mps2_per_sqrt_hz: 0.1,
             base_heading_sigma_deg: 0.2,
+            vehicle: VehicleModel::Auto,
         }
     }
 
@@ -292,6 +341,9 @@ pub enum AttitudeQuality {
     Unaided,
     /// Moving without GNSS and accelerating: the tilt is carried, its 1σ growing.
     Carried,
+    /// A boat in a seaway (declared, or the road model's innovations say so): the plain tilt compensation,
+    /// its 1σ from the accelerometer's spread about its mean direction.
+    Seaway,
 }
 
 impl AttitudeQuality {
@@ -303,6 +355,7 @@ impl AttitudeQuality {
             Self::GnssAided => "gnss_aided",
             Self::Unaided => "unaided",
             Self::Carried => "carried",
+            Self::Seaway => "seaway",
         }
     }
 }
@@ -401,6 +454,24 @@ pub struct AttitudeEstimator {
     out_k: Matrix2<f64>,
     out_prev_heading: Option<(f64, f64)>,
     out_heading_rate: f64,
+    /// The newest samples, for the output's stop detector.
+    recent: Recent,
+    /// The newest fix pushed: its time on the samples' clock and its speed.
+    newest_fix: Option<(f64, f64)>,
+    /// Running mean of the velocity fixes' normalised innovation square, and whether a seaway is detected.
+    nis_mean: f64,
+    seaway: bool,
+    nis_t: Option<f64>,
+    /// Filter time of the last slow fix (a stop: a hull at sea does not stop).
+    slow_fix_t: Option<f64>,
+    /// Test-only switches (bits) that turn single changes off, for measuring each.
+    #[cfg(test)]
+    toggles: u32,
+    /// Since when the output sees a stop (sample time of the first sample that saw it).
+    stop_since: Option<f64>,
+    /// In a seaway: the accelerometer's mean direction (slow) and the mean square angle from it, rad².
+    sea_down: Option<Vector3<f64>>,
+    sea_spread: f64,
     // Lagged filter.
     buffer: VecDeque<Buffered>,
     filter_t: Option<f64>,
@@ -429,6 +500,117 @@ pub struct AttitudeEstimator {
     history: VecDeque<(Vector3<f64>, f64)>,
     moving: bool,
     carried: bool,
+}
+
+/// One half of the output's window: samples and their sums.
+#[derive(Debug, Clone, Default)]
+struct Half {
+    q: VecDeque<(f64, Vector3<f64>, Vector3<f64>)>,
+    f: Vector3<f64>,
+    m: Vector3<f64>,
+    norm: f64,
+    norm_sq: f64,
+}
+
+impl Half {
+    fn push(&mut self, x: (f64, Vector3<f64>, Vector3<f64>)) {
+        let n = x.1.norm();
+        self.f += x.1;
+        self.m += x.2;
+        self.norm += n;
+        self.norm_sq += n * n;
+        self.q.push_back(x);
+    }
+
+    fn pop(&mut self) -> Option<(f64, Vector3<f64>, Vector3<f64>)> {
+        let x = self.q.pop_front()?;
+        let n = x.1.norm();
+        self.f -= x.1;
+        self.m -= x.2;
+        self.norm -= n;
+        self.norm_sq -= n * n;
+        if self.q.is_empty() {
+            // No rounding left behind.
+            *self = Self::default();
+        }
+        Some(x)
+    }
+}
+
+/// The newest [`STILL_WINDOW_S`] of samples in two halves, with running sums (constant cost per sample).
+#[derive(Debug, Clone, Default)]
+struct Recent {
+    new: Half,
+    old: Half,
+}
+
+/// What the newest samples say about a stop.
+#[derive(Debug, Clone, Copy)]
+struct RecentStats {
+    /// Mean specific force, m/s².
+    f: Vector3<f64>,
+    /// The sd of `|f|`, m/s².
+    sd: f64,
+    /// Rates of the accelerometer's and the field's directions between the halves, rad/s.
+    tilt_rate: f64,
+    field_rate: f64,
+    /// Samples in the window.
+    n: f64,
+    /// The window's first sample time, s.
+    t0: f64,
+}
+
+impl Recent {
+    fn push(&mut self, t: f64, f: Vector3<f64>, m: Vector3<f64>) {
+        self.new.push((t, f, m));
+        while self
+            .new
+            .q
+            .front()
+            .is_some_and(|x| x.0 <= t - 0.5 * STILL_WINDOW_S)
+        {
+            if let Some(x) = self.new.pop() {
+                self.old.push(x);
+            }
+        }
+        while self
+            .old
+            .q
+            .front()
+            .is_some_and(|x| x.0 <= t - STILL_WINDOW_S)
+        {
+            self.old.pop();
+        }
+    }
+
+    fn stats(&self) -> Option<RecentStats> {
+        let (a, b) = (&self.old, &self.new);
+        let (na, nb) = (a.q.len() as f64, b.q.len() as f64);
+        let t0 = a.q.front()?.0;
+        let t1 = b.q.back()?.0;
+        if na < 2.0 || nb < 2.0 || t1 - t0 < 0.8 * STILL_WINDOW_S {
+            return None;
+        }
+        let n = na + nb;
+        let mean_norm = (a.norm + b.norm) / n;
+        let sd = ((a.norm_sq + b.norm_sq) / n - mean_norm * mean_norm)
+            .max(0.0)
+            .sqrt();
+        let angle = |x: &Vector3<f64>, y: &Vector3<f64>| {
+            (x.dot(y) / (x.norm() * y.norm()).max(1e-300))
+                .clamp(-1.0, 1.0)
+                .acos()
+        };
+        let half = 0.5 * (t1 - t0);
+        Some(RecentStats {
+            f: (a.f + b.f) / n,
+            sd,
+            tilt_rate: angle(&a.f, &b.f) / half,
+            field_rate: angle(&a.m, &b.m) / half,
+            n,
+            t0,
+        })
+    }
 }
 
 /// The tangent basis of a down vector: `e₁` is the body x axis (or y, when down is near x) projected on the
@@ -516,6 +698,20 @@ impl AttitudeEstimator {
             out_k: Matrix2::zeros(),
             out_prev_heading: None,
             out_heading_rate: 0.0,
+            recent: Recent::default(),
+            newest_fix: None,
+            nis_mean: 2.0,
+            seaway: settings.vehicle == VehicleModel::Boat,
+            nis_t: None,
+            slow_fix_t: None,
+            stop_since: None,
+            #[cfg(test)]
+            toggles: std::env::var("ATT_TOGGLES")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0),
+            sea_down: None,
+            sea_spread: 0.0,
             buffer: VecDeque::new(),
             filter_t: None,
             d: Vector3::z(),
@@ -597,6 +793,7 @@ impl AttitudeEstimator {
             return FixDisposition::TooLate;
         }
         self.last_fix_t = Some(fix.t_s);
+        self.newest_fix = Some((fix.t_s + self.tau, fix.speed_mps));
         self.fixes.push_back(fix);
         FixDisposition::Queued
     }
@@ -648,6 +845,26 @@ impl AttitudeEstimator {
 
     /// The newest sample's attitude from the lagged state.
     fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
+        self.recent.push(s.t_s, s.accel_mps2, s.field);
+        if self.seaway {
+            return self.output_seaway(s, dt);
+        }
+        self.sea_down = None;
+        // A stop seen on the newest samples (not the lagged filter's): the accelerometer then measures down
+        // itself, and the served down turns to it within a fraction of a second.
+        // Only until the lagged filter has seen the stop too (it then takes still blocks of its own, and its
+        // down is the accelerometer's at rest): at a start the output must not keep the accelerometer's down,
+        // which then includes the first acceleration the window does not yet see.
+        let stop = self.stop_at_output(s.t_s);
+        self.stop_since = match (stop, self.stop_since) {
+            (None, _) => None,
+            (Some(_), None) => Some(s.t_s),
+            (Some(_), since @ Some(_)) => since,
+        };
+        let stop = stop.filter(|_| {
+            self.stop_since
+                .is_some_and(|t0| s.t_s - t0 < self.s.lag_s + STILL_WINDOW_S)
+        });
         // The served down follows the filter's at a bounded rate, so that a correction (a fix after an
         // outage, the first still block after a manoeuvre) turns the heading smoothly instead of in one step;
         // what is not yet followed is counted in the 1σ. A bound on the rate rather than a time constant: the
@@ -658,6 +875,7 @@ impl AttitudeEstimator {
         // follows the road; unaided, its changes are corrections, not a trend).
         let span = D_RATE_SPAN_S;
         let target = match (self.filter_t, self.d_history.front()) {
+            _ if stop.is_some() => stop.map_or(self.d, |st| -st.f.normalize()),
             (Some(ft), _) if self.speed() > 0.0 => tilted(
                 &self.d,
                 &basis(&self.d),
@@ -682,7 +900,12 @@ impl AttitudeEstimator {
         let frac = match self.out_d {
             Some(prev) if dt > 0.0 => {
                 let apart = prev.dot(&target).clamp(-1.0, 1.0).acos();
-                let step = OUTPUT_MAX_TILT_RATE_DEG_S.to_radians() * dt;
+                let rate = if stop.is_some() {
+                    STILL_MAX_TILT_RATE_OUT_DEG_S
+                } else {
+                    OUTPUT_MAX_TILT_RATE_DEG_S
+                };
+                let step = rate.to_radians() * dt;
                 if apart > step {
                     step / apart
                 } else {
@@ -712,7 +935,12 @@ impl AttitudeEstimator {
             1.0
         };
         self.out_lp += (ft - self.out_lp) * alpha;
-        let body = self.out_k * self.out_lp;
+        // At a stop the accelerometer's down includes the body's tilt: no compliance on top.
+        let body = if stop.is_some() {
+            Vector2::zeros()
+        } else {
+            self.out_k * self.out_lp
+        };
         let behind = behind + ((self.k - self.out_k) * self.out_lp).norm();
         let down = tilted(&out_d, &e, &body);
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
@@ -744,10 +972,21 @@ impl AttitudeEstimator {
         g[(1, 5)] = self.out_lp.y;
         const IDX: [usize; 8] = [0, 1, 2, 3, 4, 5, I_W, I_W + 1];
         let p8 = SMatrix::<f64, 8, 8>::from_fn(|r, c| self.p[(IDX[r], IDX[c])]);
-        let mut tilt_cov = g * p8 * g.transpose();
-        let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind;
-        tilt_cov[(0, 0)] += walk;
-        tilt_cov[(1, 1)] += walk;
+        let tilt_cov = match stop {
+            // At a stop: the window's mean direction's noise (vibration and the accelerometer's own, over
+            // the samples averaged), and what the served down has not yet followed.
+            Some(st) => {
+                let v = (st.sd / self.s.gravity_mps2).powi(2) / st.n + behind * behind;
+                Matrix2::identity() * v
+            }
+            None => {
+                let mut c = g * p8 * g.transpose();
+                let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind;
+                c[(0, 0)] += walk;
+                c[(1, 1)] += walk;
+                c
+            }
+        };
         let cov = j * tilt_cov * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
         let heading_sigma = (cov[(0, 0)] + base * base).sqrt();
@@ -770,7 +1009,7 @@ impl AttitudeEstimator {
         let gnss_aided = self.v.is_some();
         let quality = if s.t_s - self.first_t < 1.0 {
             AttitudeQuality::Initialising
-        } else if !self.moving && !dynamic {
+        } else if (stop.is_some() || !self.moving) && !dynamic {
             AttitudeQuality::Still
         } else if gnss_aided {
             AttitudeQuality::GnssAided
@@ -791,6 +1030,135 @@ impl AttitudeEstimator {
             dynamic,
             gnss_aided,
         })
+    }
+
+    /// A stop on the newest samples: the specific force is gravity's (its magnitude, little vibration, its
+    /// direction and the field's steady over [`STILL_WINDOW_S`]) and a recent GNSS speed agrees (or there is
+    /// none): the window's statistics, else `None`.
+    fn stop_at_output(&self, now_s: f64) -> Option<RecentStats> {
+        let st = self.recent.stats()?;
+        let gnss = self
+            .newest_fix
+            .filter(|(t, _)| now_s - t <= self.s.gnss_timeout_s);
+        let agrees = gnss
+            .map(|(t, v)| v <= STILL_MAX_GNSS_SPEED_MPS + STOP_DECEL_MPS2 * (st.t0 - t).max(0.0));
+        if agrees == Some(false) {
+            return None;
+        }
+        let sd_max = if agrees == Some(true) {
+            STILL_MAX_SD_GNSS_MPS2
+        } else {
+            STILL_MAX_SD_MPS2
+        };
+        let still = (st.f.norm() - self.s.gravity_mps2).abs() < STILL_MAX_FORCE_ERR_MPS2
+            && st.sd < sd_max
+            && st.tilt_rate < STILL_MAX_TILT_RATE_DEG_S.to_radians()
+            && st.field_rate < STILL_MAX_FIELD_RATE_DEG_S.to_radians();
+        still.then_some(st)
+    }
+
+    /// A boat in a seaway: each sample's own tilt compensation (the road model's random walk cannot follow
+    /// the waves' roll, and a hull does not move along its floor), with the tilt's 1σ from the accelerometer's
+    /// spread about its slow mean direction (the waves' tilt and their acceleration: an upper bound).
+    fn output_seaway(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
+        let down = -s.accel_mps2.normalize();
+        let frac = (dt / SEAWAY_MEAN_TIME_S).clamp(0.0, 1.0);
+        let mean = match self.sea_down {
+            None => down,
+            Some(m) => (m + (down - m) * frac).normalize(),
+        };
+        let off = mean.dot(&down).clamp(-1.0, 1.0).acos();
+        self.sea_spread = if self.sea_down.is_none() {
+            off * off
+        } else {
+            self.sea_spread + (off * off - self.sea_spread) * frac
+        };
+        self.sea_down = Some(mean);
+        self.out_d = Some(down);
+        let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
+        let e = basis(&down);
+        let h = 1e-5;
+        let mut j = SMatrix::<f64, 3, 2>::zeros();
+        for c in 0..2 {
+            let mut dp = Vector2::zeros();
+            dp[c] = h;
+            let sp = solve(&tilted(&down, &e, &dp), &s.accel_mps2, &s.field, 0.0)?;
+            let sm = solve(&tilted(&down, &e, &-dp), &s.accel_mps2, &s.field, 0.0)?;
+            j[(0, c)] = angle_diff(sp.heading_rad, sm.heading_rad) / (2.0 * h);
+            j[(1, c)] = angle_diff(sp.roll_rad, sm.roll_rad) / (2.0 * h);
+            j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
+        }
+        let cov = j * (Matrix2::identity() * self.sea_spread) * j.transpose();
+        let base = self.s.base_heading_sigma_deg.to_radians();
+        Some(AttitudeEstimate {
+            t_s: s.t_s,
+            heading_deg: wrap_360(at.heading_rad.to_degrees()),
+            pitch_deg: at.pitch_rad.to_degrees(),
+            roll_deg: at.roll_rad.to_degrees(),
+            heading_sigma_deg: (cov[(0, 0)] + base * base).sqrt().to_degrees(),
+            pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
+            roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
+            quality: AttitudeQuality::Seaway,
+            dynamic: true,
+            gnss_aided: self.v.is_some(),
+        })
+    }
+
+    /// A stop ends a detected seaway (a hull at sea does not stop): the road model restarts from the
+    /// accelerometer's mean down, its tilt uncertain again.
+    fn leave_seaway(&mut self) {
+        if !(self.seaway && self.s.vehicle == VehicleModel::Auto) {
+            return;
+        }
+        self.seaway = false;
+        self.nis_mean = 2.0;
+        if let Some(d) = self.sea_down {
+            self.d = d;
+        }
+        let tilt0 = 5f64.to_radians();
+        for k in 0..N {
+            for r in 0..2 {
+                self.p[(r, k)] = 0.0;
+                self.p[(k, r)] = 0.0;
+            }
+        }
+        self.p[(0, 0)] = tilt0 * tilt0;
+        self.p[(1, 1)] = tilt0 * tilt0;
+    }
+
+    /// Whether the plain tilt compensation serves (a boat, declared or detected; see [`VehicleModel`]).
+    pub fn seaway(&self) -> bool {
+        self.seaway
+    }
+
+    /// Follows the velocity fixes' normalised innovation square and switches the seaway model on or off
+    /// (with hysteresis), unless the vehicle is declared.
+    fn track_nis(&mut self, chi2: f64, dt_s: f64) {
+        if !chi2.is_finite() {
+            return;
+        }
+        let frac = (dt_s / NIS_TIME_S).clamp(0.0, 1.0);
+        // One wild fix must not count for ten seconds: each is capped at the gate's χ².
+        self.nis_mean += (chi2.min(4.0 * CHI2_2_999) - self.nis_mean) * frac;
+        // A hull at sea does not stop: no seaway within SEAWAY_NO_STOP_S of a slow fix (a yard's tight
+        // manoeuvres between stops also strain the road model).
+        let stopped = match (self.slow_fix_t, self.nis_t) {
+            (Some(a), Some(b)) => b - a < SEAWAY_NO_STOP_S,
+            _ => false,
+        };
+        match self.s.vehicle {
+            // Latched until a stop (`leave_seaway`): in a seaway the road model's own innovations stay
+            // large, whatever the sea does.
+            VehicleModel::Auto => {
+                let climb_off =
+                    self.climb_excess > SEAWAY_CLIMB_EXCESS_RAD * SEAWAY_CLIMB_EXCESS_RAD;
+                if (self.nis_mean > SEAWAY_NIS_ON || climb_off) && !stopped {
+                    self.seaway = true;
+                }
+            }
+            VehicleModel::Land => self.seaway = false,
+            VehicleModel::Boat => self.seaway = true,
+        }
     }
 
     /// The speed that moves the down along the road's curvature: the horizontal velocity's while moving
@@ -937,6 +1305,9 @@ impl AttitudeEstimator {
         {
             self.drop_velocity();
         }
+        // GNSS-aided, still blocks are not taken as well: at a start the first second rolls below the
+        // track's speed with an acceleration that a block cannot see (measured on the truth model's roads,
+        // seeds 1-6: moving RMS 0.668° without them, 0.805° with; still 0.196° against 0.379°).
         if self.v.is_none() {
             self.detector(b, &s0, &j);
         } else {
@@ -1058,6 +1429,19 @@ impl AttitudeEstimator {
         hm[(1, I_V + 1)] = 1.0;
         hm[(0, I_TAU)] = s0.a_ne.x;
         hm[(1, I_TAU)] = s0.a_ne.y;
+        #[cfg(test)]
+        let speed_only = self.toggles & 1 == 0;
+        #[cfg(not(test))]
+        let speed_only = true;
+        if speed_only
+            && (fix.track_deg.is_none() || fix.speed_mps < crate::gnss::TRACK_MIN_SPEED_MPS)
+        {
+            self.apply_slow_fix(fix.speed_mps, now_s, &hx, &hm);
+            return;
+        }
+        if fix.speed_mps < crate::gnss::TRACK_MIN_SPEED_MPS {
+            self.leave_seaway();
+        }
         let r = Matrix2::identity() * (sigma * sigma);
         let y = z - hx;
         let s = hm * self.p * hm.transpose() + r;
@@ -1065,6 +1449,9 @@ impl AttitudeEstimator {
             return;
         };
         let chi2 = (y.transpose() * s_inv * y)[(0, 0)];
+        let since_nis = self.nis_t.map_or(0.0, |t| now_s - t);
+        self.nis_t = Some(now_s);
+        self.track_nis(chi2, since_nis);
         self.moving = fix.speed_mps >= crate::gnss::TRACK_MIN_SPEED_MPS;
         if !(chi2 <= CHI2_2_999) {
             self.counts.gated += 1;
@@ -1091,6 +1478,63 @@ impl AttitudeEstimator {
         self.apply_climb(fix, now_s, s0);
     }
 
+    /// A fix without a track (slow: a receiver gives none below [`crate::gnss::TRACK_MIN_SPEED_MPS`]) measures
+    /// the speed only, not a zero velocity: the vehicle starting or stopping rolls at up to that speed in a
+    /// direction the fix does not give. `hx` is the predicted velocity at the fix, `hm` its Jacobian (2×N).
+    /// Where the prediction is itself slow (within 2σ of zero) the direction is undefined and the fix is a
+    /// zero velocity with its speed added to the noise.
+    fn apply_slow_fix(
+        &mut self,
+        speed: f64,
+        now_s: f64,
+        hx: &Vector2<f64>,
+        hm: &SMatrix<f64, 2, N>,
+    ) {
+        let sigma = self.s.gnss_velocity_sigma_mps;
+        self.moving = false;
+        self.last_fix_used_filter_t = Some(now_s);
+        self.slow_fix_t = Some(now_s);
+        self.leave_seaway();
+        let pn = hx.norm();
+        let (dx, ikh, gain_r) = if pn > 2.0 * sigma {
+            let u = hx / pn;
+            let h = u.transpose() * hm;
+            let r = sigma * sigma;
+            let y = speed - pn;
+            let s = (h * self.p * h.transpose())[(0, 0)] + r;
+            if !(s > 0.0) || !(y * y / s <= CHI2_1_999) {
+                self.counts.gated += 1;
+                return;
+            }
+            let gain = self.p * h.transpose() / s;
+            (
+                gain * y,
+                Mat::identity() - gain * h,
+                gain * gain.transpose() * r,
+            )
+        } else {
+            let r = Matrix2::identity() * (sigma * sigma + 0.5 * speed * speed);
+            let y = -hx;
+            let s = hm * self.p * hm.transpose() + r;
+            let Some(s_inv) = s.try_inverse() else {
+                return;
+            };
+            if !((y.transpose() * s_inv * y)[(0, 0)] <= CHI2_2_999) {
+                self.counts.gated += 1;
+                return;
+            }
+            let gain = self.p * hm.transpose() * s_inv;
+            (
+                gain * y,
+                Mat::identity() - gain * hm,
+                gain * r * gain.transpose(),
+            )
+        };
+        self.p = ikh * self.p * ikh.transpose() + gain_r;
+        self.inject(&dx);
+        self.counts.used += 1;
+    }
+
     /// The fix's climb angle against the road's: a wheeled vehicle moves along its own floor, so the angle of
     /// its velocity above the level plane is the pitch of the road along the velocity, `−asin(d̂ · ŵ)`, with
     /// `ŵ` the velocity's direction in body axes: its azimuth from the fix's track, the heading and `ψ₀`, its
@@ -1109,7 +1553,8 @@ impl AttitudeEstimator {
         let beta = e.atan2(n) - self.psi - s0.heading_rad;
         let (sb, cb) = beta.sin_cos();
         let gamma = |d: &Vector3<f64>, mu: f64| {
-            let w = Vector3::new(cb, sb, -mu);
+            // μ tilts the forward direction; reversing, the velocity leaves the xy plane the other way.
+            let w = Vector3::new(cb, sb, -mu * cb);
             -(d.dot(&w) / w.norm()).clamp(-1.0, 1.0).asin()
         };
         let hx = gamma(&self.d, self.mu);
@@ -1217,8 +1662,8 @@ impl AttitudeEstimator {
             (apparent - dip.to_radians()).abs()
         });
         let deg = |x: f64| x.to_radians();
-        let still = f_err < 0.05
-            && var_norm.sqrt() < 0.05
+        let still = f_err < STILL_MAX_FORCE_ERR_MPS2
+            && var_norm.sqrt() < STILL_MAX_SD_MPS2
             && heading_rate < deg(0.5)
             && tilt_rate < deg(1.0)
             && dip_err < deg(1.0);
@@ -1240,7 +1685,12 @@ impl AttitudeEstimator {
             self.carried = true;
             return;
         }
-        let sigma = if still { 0.02 } else { QUIET_SIGMA_MPS2 };
+        // A still block's noise: its mean's, from the vibration over its samples, at least 0.02 m/s².
+        let sigma = if still {
+            (1.5 * var_norm.sqrt() / n.sqrt()).max(0.02)
+        } else {
+            QUIET_SIGMA_MPS2
+        };
         let hx = blk.a_sum / n;
         let mut hm = blk.h_sum / n;
         // ψ₀ does not enter a zero-acceleration measurement.

@@ -199,7 +199,8 @@ pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
         'V'
     } else {
         match attitude.quality {
-            Q::Still | Q::GnssAided | Q::Initialising => 'A',
+            // The seaway's plain tilt compensation is measured, not carried: its 1σ decides `V`.
+            Q::Still | Q::GnssAided | Q::Initialising | Q::Seaway => 'A',
             Q::Unaided | Q::Carried => 'E',
         }
     };

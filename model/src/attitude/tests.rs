@@ -939,3 +939,242 @@ fn the_curvature_moves_the_down_along_the_way_and_its_covariance_is_f_p_ft() {
     assert_eq!(est.speed(), 0.0);
     assert_eq!(est.p[(I_D1, I_W)], 0.0);
 }
+
+/// A kind of travel of the truth model (`crate::truth::drive`, `crate::truth::seaway`): not this file's drives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum TruthKind {
+    Road,
+    Yard,
+    Seaway,
+}
+
+/// How the truth model's receiver reports: fix rate, the delay before a fix reaches the estimator, the
+/// stamp's offset (`GnssSettings::offset_s`) and the velocity noise.
+#[derive(Debug, Clone, Copy)]
+struct TruthGnss {
+    rate_hz: f64,
+    latency_s: f64,
+    offset_s: f64,
+    noise_mps: f64,
+}
+
+impl TruthGnss {
+    fn hz(rate_hz: f64) -> Self {
+        Self {
+            rate_hz,
+            latency_s: 0.2,
+            offset_s: 0.08,
+            noise_mps: 0.05,
+        }
+    }
+}
+
+/// The errors of one truth-model run, degrees.
+#[derive(Debug, Default)]
+struct TruthScore {
+    moving: Vec<f64>,
+    moving_sigma: Vec<f64>,
+    /// Still samples from 0.5 s after the stop on.
+    still: Vec<f64>,
+    still_sigma: Vec<f64>,
+    /// The true calibration's plain tilt compensation on the same still samples.
+    plain_still: Vec<f64>,
+    plain_moving: Vec<f64>,
+    /// The largest heading step beyond the true one, degrees.
+    max_step: f64,
+    /// Moving samples served by the seaway model.
+    seaway: usize,
+}
+
+impl TruthScore {
+    fn within_2sigma(&self) -> f64 {
+        let n = self
+            .moving
+            .iter()
+            .zip(&self.moving_sigma)
+            .filter(|(e, s)| e.abs() <= 2.0 * **s)
+            .count();
+        n as f64 / self.moving.len().max(1) as f64
+    }
+
+    /// How conservative the 1σ is at rest: the RMS of the 1σ over the RMS error.
+    fn still_sigma_ratio(&self) -> f64 {
+        rms(&self.still_sigma) / rms(&self.still).max(1e-9)
+    }
+
+    fn line(&self) -> String {
+        format!(
+            "moving RMS {:.3}° p95 {:.2}° max {:.2}°, within 2σ {:.1} %; still from 0.5 s {:.3}° (true calibration plain {:.3}°, ×{:.2}), σ/err at rest {:.2}; plain moving {:.2}°; largest step {:.2}°; seaway model {:.1} % of moving",
+            rms(&self.moving),
+            p95(&self.moving),
+            self.moving.iter().fold(0f64, |a, b| a.max(b.abs())),
+            100.0 * self.within_2sigma(),
+            rms(&self.still),
+            rms(&self.plain_still),
+            rms(&self.still) / rms(&self.plain_still).max(1e-9),
+            self.still_sigma_ratio(),
+            rms(&self.plain_moving),
+            self.max_step,
+            100.0 * self.seaway as f64 / self.moving.len().max(1) as f64,
+        )
+    }
+}
+
+/// One run of the estimator over the truth model's `kind` drawn from `seed`, with the module's true
+/// calibration (so what is left is the estimator's own error and the sensors' noise).
+fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore {
+    use crate::truth::drive::{
+        gnss_fixes, Drive, DriveParams, GnssSettings, Trajectory, VehicleStream,
+    };
+    use crate::truth::seaway::{Seaway, SeawayParams};
+    use crate::truth::{MotionSettings, TruthModule};
+    let module = TruthModule::random(seed);
+    let env = module.environment;
+    let motion = MotionSettings::default();
+    let corrector = crate::evaluate::oracle_corrector_at(&module, motion.temperature_c).unwrap();
+    // `ATT_TRUTH_IDLE`: the engine's vibration at a stop, m/s² RMS per axis (the truth model's 0.02 unless
+    // given).
+    let idle = |p: DriveParams| DriveParams {
+        idle_vibration_mps2: std::env::var("ATT_TRUTH_IDLE")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(p.idle_vibration_mps2),
+        ..p
+    };
+    let trajectory = match kind {
+        TruthKind::Road => Trajectory::Drive(Drive::new(idle(DriveParams::default()), seed, 0.0)),
+        TruthKind::Yard => Trajectory::Drive(Drive::new(idle(DriveParams::yard()), seed, 0.0)),
+        TruthKind::Seaway => Trajectory::Seaway(Seaway::new(SeawayParams::default(), seed, 0.0)),
+    };
+    let fixes = gnss.map_or_else(Vec::new, |g| {
+        gnss_fixes(
+            &trajectory,
+            &GnssSettings {
+                rate_hz: g.rate_hz,
+                offset_s: g.offset_s,
+                noise_mps: g.noise_mps,
+            },
+            env.declination_deg,
+            seed,
+        )
+    });
+    let latency = gnss.map_or(0.0, |g| g.latency_s);
+    let settings = AttitudeSettings {
+        dip_deg: Some(env.dip_deg),
+        declination_deg: Some(env.declination_deg),
+        ..AttitudeSettings::road_vehicle(env.gravity_mps2)
+    };
+    let mut est = AttitudeEstimator::new(settings).unwrap();
+    let mut score = TruthScore::default();
+    let mut next_fix = 0;
+    let mut still_since: Option<f64> = None;
+    let mut prev: Option<(f64, f64)> = None;
+    for vs in VehicleStream::new(module.clone(), trajectory, motion, seed) {
+        let t = vs.sample.raw.t_s;
+        while next_fix < fixes.len() && fixes[next_fix].t_s + latency <= t {
+            est.push_fix(fixes[next_fix]);
+            next_fix += 1;
+        }
+        let a = corrector.accel(&vs.sample.raw.accel);
+        let m = corrector.mag(&vs.sample.raw.mag.field_reading());
+        let out = est
+            .push_sample(AttitudeSample {
+                t_s: t,
+                accel_mps2: a,
+                field: m,
+            })
+            .unwrap();
+        let truth = vs.sample.heading_deg;
+        let err = heading_difference_deg(out.heading_deg, truth);
+        if let Some((h, tr)) = prev.filter(|_| t >= 5.0) {
+            let step = (heading_difference_deg(out.heading_deg, h)
+                - heading_difference_deg(truth, tr))
+            .abs();
+            if step > 2.0 && std::env::var("ATT_DEBUG_STEP").is_ok() {
+                println!("step {step:.2}° at {t:.2} s: err {err:.2}° {out:?}");
+            }
+            score.max_step = score.max_step.max(step);
+        }
+        prev = Some((out.heading_deg, truth));
+        let plain = crate::heading::attitude(&a, &m).unwrap();
+        let plain_err = heading_difference_deg(plain.heading_deg, truth);
+        if vs.state.moving {
+            still_since = None;
+        } else if still_since.is_none() {
+            still_since = Some(t);
+        }
+        if t < 5.0 {
+            continue;
+        }
+        match still_since {
+            None => {
+                score.seaway += usize::from(out.quality == AttitudeQuality::Seaway);
+                score.moving.push(err);
+                score.moving_sigma.push(out.heading_sigma_deg);
+                score.plain_moving.push(plain_err);
+            }
+            Some(t0) if t - t0 >= 0.5 => {
+                score.still.push(err);
+                score.still_sigma.push(out.heading_sigma_deg);
+                score.plain_still.push(plain_err);
+            }
+            Some(_) => {}
+        }
+    }
+    score
+}
+
+/// The truth model's drives through the estimator, per seed and pooled. Not an assertion: run with
+/// `ATT_TRUTH=yard ATT_TRUTH_SEEDS=1-10 ATT_TRUTH_GNSS=5 cargo test --release -p compassd-model --lib
+/// attitude::tests::truth_model -- --ignored --nocapture` (`ATT_TRUTH` road, yard or seaway; `ATT_TRUTH_GNSS`
+/// none, or `rate[,latency_s[,offset_s[,noise_mps]]]`).
+#[test]
+#[ignore]
+fn truth_model() {
+    let kind = match std::env::var("ATT_TRUTH").as_deref() {
+        Ok("yard") => TruthKind::Yard,
+        Ok("seaway") => TruthKind::Seaway,
+        _ => TruthKind::Road,
+    };
+    let seeds = std::env::var("ATT_TRUTH_SEEDS").unwrap_or_else(|_| "1-10".into());
+    let (a, b) = seeds.split_once('-').unwrap_or((&seeds, &seeds));
+    let (a, b): (u64, u64) = (a.parse().unwrap(), b.parse().unwrap());
+    let gnss_spec = std::env::var("ATT_TRUTH_GNSS").unwrap_or_else(|_| "5".into());
+    let gnss = (gnss_spec != "none").then(|| {
+        let v: Vec<f64> = gnss_spec.split(',').map(|x| x.parse().unwrap()).collect();
+        let mut g = TruthGnss::hz(v[0]);
+        if let Some(x) = v.get(1) {
+            g.latency_s = *x;
+        }
+        if let Some(x) = v.get(2) {
+            g.offset_s = *x;
+        }
+        if let Some(x) = v.get(3) {
+            g.noise_mps = *x;
+        }
+        g
+    });
+    let mut all = TruthScore::default();
+    let mut p95s = Vec::new();
+    let mut worst_within = 1.0f64;
+    for seed in a..=b {
+        let s = truth_run(kind, seed, gnss);
+        println!("{kind:?} seed {seed}: {}", s.line());
+        p95s.push(p95(&s.moving));
+        worst_within = worst_within.min(s.within_2sigma());
+        all.max_step = all.max_step.max(s.max_step);
+        all.seaway += s.seaway;
+        all.moving.extend(s.moving);
+        all.moving_sigma.extend(s.moving_sigma);
+        all.still.extend(s.still);
+        all.still_sigma.extend(s.still_sigma);
+        all.plain_still.extend(s.plain_still);
+        all.plain_moving.extend(s.plain_moving);
+    }
+    println!(
+        "{kind:?} seeds {seeds}, GNSS {gnss_spec}: pooled {}; mean p95 {:.2}°, worst seed within 2σ {:.1} %",
+        all.line(),
+        p95s.iter().sum::<f64>() / p95s.len().max(1) as f64,
+        100.0 * worst_within
+    );
+}

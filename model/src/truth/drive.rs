@@ -72,6 +72,21 @@ pub struct DriveParams {
     pub vibration_mps2: f64,
     /// Engine vibration standing still, m/s² RMS per axis (added to the road's).
     pub idle_vibration_mps2: f64,
+    /// What kind of driving: a road's cruising and corners, or a yard's short tight manoeuvres.
+    pub style: DriveStyle,
+}
+
+/// The kind of driving a [`Drive`] draws.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DriveStyle {
+    /// Cruising at `min_speed_mps`-`max_speed_mps` with bends, junctions and speed changes between stops.
+    #[default]
+    Road,
+    /// A yard, a car park, a forklift's or delivery robot's cycle: stops of `min_stop_s`-`max_stop_s`, then a
+    /// few seconds that accelerate to `min_speed_mps`-`max_speed_mps` and brake again while turning up to
+    /// 180°; reversing, and three-point turns (forward, back, forward, each turning the same way).
+    Yard,
 }
 
 impl Default for DriveParams {
@@ -93,6 +108,28 @@ impl Default for DriveParams {
             suspension_lag_s: 0.3,
             vibration_mps2: 0.45,
             idle_vibration_mps2: 0.02,
+            style: DriveStyle::Road,
+        }
+    }
+}
+
+impl DriveParams {
+    /// A yard cycle's defaults: 1-6 m/s, 1.5-3 m/s² forward and sideways, stops of 2-5 s, yaw rates up to
+    /// 60°/s, a nearly flat yard (slope 1°, cross slope 0.5°), the road's suspension and vibration.
+    pub fn yard() -> Self {
+        Self {
+            duration_s: 240.0,
+            min_speed_mps: 1.0,
+            max_speed_mps: 6.0,
+            min_lateral_mps2: 1.5,
+            max_lateral_mps2: 3.0,
+            max_yaw_rate_deg_s: 60.0,
+            min_stop_s: 2.0,
+            max_stop_s: 5.0,
+            max_slope_deg: 1.0,
+            max_cross_slope_deg: 0.5,
+            style: DriveStyle::Yard,
+            ..Self::default()
         }
     }
 }
@@ -345,6 +382,74 @@ impl RouteBuilder<'_> {
         self.t += self.range(lo, hi);
     }
 
+    /// From a stop: accelerate to `v1` (negative: reversing), hold it `hold_s`, brake to a stop, and turn by
+    /// up to `angle_deg` from a third into the acceleration until near the end of the braking (braking while
+    /// still turning, as in a yard). The turn is limited so that at the peak speed the lateral acceleration
+    /// stays within the drawn one and the yaw rate within `max_yaw_rate_deg_s`.
+    fn dash(&mut self, v1: f64, hold_s: f64, angle_deg: f64) {
+        let t0 = self.t;
+        self.speed_to(v1);
+        let t_up = self.t - t0;
+        self.t += hold_s;
+        let t_brake = self.t;
+        self.speed_to(0.0);
+        let t_down = self.t - t_brake;
+        let (start_s, end_s) = (t0 + 0.35 * t_up, self.t - 0.2 * t_down);
+        let duration_s = end_s - start_s;
+        if !(duration_s > 0.0) || angle_deg == 0.0 {
+            return;
+        }
+        let a_lat = self.range(self.p.min_lateral_mps2, self.p.max_lateral_mps2);
+        let rate_max = (a_lat / v1.abs().max(0.5)).min(self.p.max_yaw_rate_deg_s.to_radians());
+        let angle = angle_deg
+            .abs()
+            .to_radians()
+            .min(0.5 * rate_max * duration_s);
+        self.yaw_rate.push(Pulse {
+            start_s,
+            duration_s,
+            peak: 2.0 * angle / duration_s * angle_deg.signum(),
+        });
+    }
+
+    /// A yard's cycle until `duration_s`: from a stop, a dash forward turning up to 180°, a reversing turn, or a
+    /// three-point turn (forward, back, forward, each turning the same way), then a stop.
+    fn yard(&mut self, duration_s: f64) {
+        let (stop_lo, stop_hi) = (self.p.min_stop_s, self.p.max_stop_s);
+        self.wait(stop_lo, stop_hi);
+        while self.t < duration_s {
+            let kind = self.rng.random_range(0..10);
+            let sign = self.sign();
+            match kind {
+                0..=5 => {
+                    let v = self.cruise_speed();
+                    let hold = self.range(0.0, 1.5);
+                    let angle = self.range(30.0, 180.0);
+                    self.dash(v, hold, sign * angle);
+                }
+                6 | 7 => {
+                    let v = self.range(self.p.min_speed_mps, self.p.max_speed_mps.min(3.0));
+                    let hold = self.range(0.0, 1.0);
+                    let angle = self.range(0.0, 90.0);
+                    self.dash(-v, hold, sign * angle);
+                }
+                _ => {
+                    for leg in 0..3 {
+                        let hi = self.p.max_speed_mps.min(2.5);
+                        let v = self.range(self.p.min_speed_mps.min(hi), hi);
+                        let angle = self.range(45.0, 70.0);
+                        let v = if leg == 1 { -v } else { v };
+                        self.dash(v, 0.0, sign * angle);
+                        if leg < 2 {
+                            self.wait(0.5, 1.5);
+                        }
+                    }
+                }
+            }
+            self.wait(stop_lo, stop_hi);
+        }
+    }
+
     fn cruise_speed(&mut self) -> f64 {
         self.range(self.p.min_speed_mps, self.p.max_speed_mps)
     }
@@ -373,8 +478,12 @@ impl Drive {
             yaw_rate: Channel::starting_at(initial_heading_deg.to_radians()),
         };
         let (stop_lo, stop_hi) = (params.min_stop_s, params.max_stop_s);
-        b.wait(stop_lo, stop_hi);
-        while b.t < params.duration_s {
+        if params.style == DriveStyle::Yard {
+            b.yard(params.duration_s);
+        } else {
+            b.wait(stop_lo, stop_hi);
+        }
+        while params.style == DriveStyle::Road && b.t < params.duration_s {
             let v = b.cruise_speed();
             b.speed_to(v);
             let legs = b.rng.random_range(1..=3);
@@ -452,8 +561,14 @@ impl Drive {
         self.grid = grid;
     }
 
+    /// Signed speed along the body's x axis, m/s (negative: reversing, in a yard only; on a road the
+    /// rounding of the pulses' sum is kept off the negative side).
     fn speed_mps(&self, t: f64) -> f64 {
-        self.accel.integral(t).max(0.0)
+        let v = self.accel.integral(t);
+        match self.params.style {
+            DriveStyle::Road => v.max(0.0),
+            DriveStyle::Yard => v,
+        }
     }
 
     /// How long the drive lasts, s (it ends stopped).
@@ -499,7 +614,7 @@ impl Drive {
         let roll = self.cross.value_rad(s) + g[5];
         let body = body_from_ned(psi.to_degrees(), pitch.to_degrees(), roll.to_degrees());
         let vibration = self.params.idle_vibration_mps2
-            + self.params.vibration_mps2 * (v / 25.0).clamp(0.0, 4.0).sqrt();
+            + self.params.vibration_mps2 * (v.abs() / 25.0).clamp(0.0, 4.0).sqrt();
         VehicleState {
             t_s: t,
             position_ned_m: Vector3::new(g[1], g[2], g[3]),
@@ -507,7 +622,7 @@ impl Drive {
             accel_ned_mps2: accel,
             module_accel_ned_mps2: accel,
             body_from_ned: body,
-            moving: v > MOVING_SPEED_MPS || accel.norm() > MOVING_ACCEL_MPS2,
+            moving: v.abs() > MOVING_SPEED_MPS || accel.norm() > MOVING_ACCEL_MPS2,
             vibration_mps2: vibration,
         }
     }
@@ -842,6 +957,59 @@ mod tests {
                 .fold(0.0, f64::max);
             assert!(spread > 20.0, "{headings:?}");
         }
+    }
+
+    #[test]
+    fn a_yard_cycle_stops_often_reverses_and_turns_tightly_within_its_limits() {
+        for seed in [1, 2] {
+            let d = Drive::new(DriveParams::yard(), seed, 0.0);
+            let p = DriveParams::yard();
+            let (mut vmax, mut vmin, mut latmax, mut ratemax) =
+                (0.0_f64, 0.0_f64, 0.0_f64, 0.0_f64);
+            let (mut stops, mut still_s, mut turned_in_one) = (0, 0.0, 0.0_f64);
+            let mut heading_at_stop = 0.0;
+            let n = (d.duration_s() / 0.02) as usize;
+            for i in 0..n {
+                let t = i as f64 * 0.02;
+                let s = d.state_at(t);
+                let v = d.speed_mps(t);
+                vmax = vmax.max(v);
+                vmin = vmin.min(v);
+                latmax = latmax.max((v * d.yaw_rate.value(t)).abs());
+                ratemax = ratemax.max(d.yaw_rate.value(t).abs().to_degrees());
+                let psi = d.yaw_rate.integral(t).to_degrees();
+                if s.moving {
+                    turned_in_one = turned_in_one.max((psi - heading_at_stop).abs());
+                    still_s = 0.0;
+                } else {
+                    if still_s == 0.0 {
+                        stops += 1;
+                        heading_at_stop = psi;
+                    }
+                    still_s += 0.02;
+                }
+            }
+            assert!(vmax > 3.0 && vmax <= p.max_speed_mps + 1e-9, "{vmax}");
+            assert!((-3.0 - 1e-9..-0.9).contains(&vmin), "reversing {vmin}");
+            assert!(
+                latmax > 1.0 && latmax <= p.max_lateral_mps2 + 1e-9,
+                "{latmax}"
+            );
+            assert!(ratemax <= p.max_yaw_rate_deg_s + 1e-9, "{ratemax}");
+            // Stops every 5-15 s, and a manoeuvre that turns by more than 90°.
+            assert!(stops as f64 > d.duration_s() / 15.0, "{stops} stops");
+            assert!(turned_in_one > 90.0, "{turned_in_one}");
+        }
+        let d = Drive::new(DriveParams::yard(), 3, 0.0);
+        let (h, mut worst) = (1e-3, 0.0_f64);
+        let mut t = 1.0;
+        while t < d.duration_s() - 1.0 {
+            let (a, b, c) = (d.state_at(t - h), d.state_at(t), d.state_at(t + h));
+            let num_a = (c.velocity_ned_mps - a.velocity_ned_mps) / (2.0 * h);
+            worst = worst.max((num_a - b.accel_ned_mps2).norm());
+            t += 0.13;
+        }
+        assert!(worst < 2e-3, "acceleration off by {worst} m/s²");
     }
 
     #[test]
