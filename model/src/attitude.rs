@@ -150,7 +150,7 @@ const STILL_MAX_SD_MPS2: f64 = 0.08;
 /// The sd of `|f|` tolerated at a stop that the GNSS speed confirms, m/s².
 const STILL_MAX_SD_GNSS_MPS2: f64 = 0.3;
 /// A stop's accelerometer direction changes slower than this (the suspension settling), degrees per second.
-const STILL_MAX_TILT_RATE_DEG_S: f64 = 2.0;
+const STILL_MAX_TILT_RATE_DEG_S: f64 = 1.5;
 /// A stop's field direction changes slower than this (no turn), degrees per second.
 const STILL_MAX_FIELD_RATE_DEG_S: f64 = 1.0;
 /// A GNSS speed that agrees with a stop: below this, m/s, plus what braking at [`STOP_DECEL_MPS2`] removes
@@ -158,6 +158,13 @@ const STILL_MAX_FIELD_RATE_DEG_S: f64 = 1.0;
 const STILL_MAX_GNSS_SPEED_MPS: f64 = 0.3;
 /// The hardest braking assumed when a fix's speed is judged against a stop after it, m/s².
 const STOP_DECEL_MPS2: f64 = 4.0;
+/// A stop counts once the window has shown it this long (a braking's end can pass the tests for a sample or
+/// two), seconds.
+const STOP_CONFIRM_S: f64 = 0.1;
+/// The compliance's share of the served down fades out at a stop and in after it over this time, seconds.
+const STOP_FADE_S: f64 = 0.2;
+/// A stop's horizontal acceleration that the window's tests cannot see (a braking's last creep), 1σ, m/s².
+const STOP_HIDDEN_ACCEL_MPS2: f64 = 0.02;
 /// At a stop the served down turns to the accelerometer's this fast at most, degrees per second.
 const STILL_MAX_TILT_RATE_OUT_DEG_S: f64 = 30.0;
 /// Time constant of the velocity innovations' normalised square's running mean (the hull detector), s.
@@ -467,6 +474,8 @@ pub struct AttitudeEstimator {
     /// Test-only switches (bits) that turn single changes off, for measuring each.
     #[cfg(test)]
     toggles: u32,
+    /// The compliance's share of the served down (faded at a stop).
+    out_body_w: f64,
     /// Since when the output sees a stop (sample time of the first sample that saw it).
     stop_since: Option<f64>,
     /// In a seaway: the accelerometer's mean direction (slow) and the mean square angle from it, rad².
@@ -705,6 +714,7 @@ impl AttitudeEstimator {
             nis_t: None,
             slow_fix_t: None,
             stop_since: None,
+            out_body_w: 1.0,
             #[cfg(test)]
             toggles: std::env::var("ATT_TOGGLES")
                 .ok()
@@ -862,8 +872,9 @@ impl AttitudeEstimator {
             (Some(_), since @ Some(_)) => since,
         };
         let stop = stop.filter(|_| {
-            self.stop_since
-                .is_some_and(|t0| s.t_s - t0 < self.s.lag_s + STILL_WINDOW_S)
+            self.stop_since.is_some_and(|t0| {
+                s.t_s - t0 >= STOP_CONFIRM_S && s.t_s - t0 < self.s.lag_s + STILL_WINDOW_S
+            })
         });
         // The served down follows the filter's at a bounded rate, so that a correction (a fix after an
         // outage, the first still block after a manoeuvre) turns the heading smoothly instead of in one step;
@@ -936,11 +947,14 @@ impl AttitudeEstimator {
         };
         self.out_lp += (ft - self.out_lp) * alpha;
         // At a stop the accelerometer's down includes the body's tilt: no compliance on top.
-        let body = if stop.is_some() {
-            Vector2::zeros()
+        // Faded out and in over STOP_FADE_S: a stop seen and lost again must not jump the heading.
+        let fade = if dt > 0.0 { dt / STOP_FADE_S } else { 0.0 };
+        self.out_body_w = if stop.is_some() {
+            (self.out_body_w - fade).max(0.0)
         } else {
-            self.out_k * self.out_lp
+            (self.out_body_w + fade).min(1.0)
         };
+        let body = self.out_k * self.out_lp * self.out_body_w;
         let behind = behind + ((self.k - self.out_k) * self.out_lp).norm();
         let down = tilted(&out_d, &e, &body);
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
@@ -976,7 +990,10 @@ impl AttitudeEstimator {
             // At a stop: the window's mean direction's noise (vibration and the accelerometer's own, over
             // the samples averaged), and what the served down has not yet followed.
             Some(st) => {
-                let v = (st.sd / self.s.gravity_mps2).powi(2) / st.n + behind * behind;
+                let g2 = self.s.gravity_mps2.powi(2);
+                let v = st.sd.powi(2) / st.n / g2
+                    + STOP_HIDDEN_ACCEL_MPS2.powi(2) / g2
+                    + behind * behind;
                 Matrix2::identity() * v
             }
             None => {
@@ -1305,13 +1322,20 @@ impl AttitudeEstimator {
         {
             self.drop_velocity();
         }
-        // GNSS-aided, still blocks are not taken as well: at a start the first second rolls below the
-        // track's speed with an acceleration that a block cannot see (measured on the truth model's roads,
-        // seeds 1-6: moving RMS 0.668° without them, 0.805° with; still 0.196° against 0.379°).
+        // GNSS-aided, a still block is taken only inside a stop that the newest samples still see (the
+        // lag looks ahead): at a start the first second rolls below the track's speed with an acceleration
+        // that a block cannot see (measured on the truth model's roads, seeds 1-6, with every slow aided
+        // block taken: moving RMS 0.805° against 0.668° without them; still 0.379° against 0.196°).
+        let in_stop = self.stop_since.is_some_and(|t0| b.t_s >= t0);
         if self.v.is_none() {
-            self.detector(b, &s0, &j);
+            self.detector(b, &s0, &j, false);
+        } else if !self.moving && in_stop {
+            self.carried = false;
+            self.detector(b, &s0, &j, true);
         } else {
             self.carried = false;
+            self.block = Block::default();
+            self.history.clear();
         }
     }
 
@@ -1615,7 +1639,7 @@ impl AttitudeEstimator {
     }
 
     /// Without GNSS: the pseudo-measurement "no horizontal acceleration" on blocks that look unaccelerated.
-    fn detector(&mut self, b: &Buffered, s0: &Solved, j: &SMatrix<f64, 2, N>) {
+    fn detector(&mut self, b: &Buffered, s0: &Solved, j: &SMatrix<f64, 2, N>, aided: bool) {
         let blk = &mut self.block;
         if blk.n == 0 {
             blk.t0 = b.t_s;
@@ -1662,8 +1686,13 @@ impl AttitudeEstimator {
             (apparent - dip.to_radians()).abs()
         });
         let deg = |x: f64| x.to_radians();
+        let sd_max = if aided {
+            STILL_MAX_SD_GNSS_MPS2
+        } else {
+            STILL_MAX_SD_MPS2
+        };
         let still = f_err < STILL_MAX_FORCE_ERR_MPS2
-            && var_norm.sqrt() < STILL_MAX_SD_MPS2
+            && var_norm.sqrt() < sd_max
             && heading_rate < deg(0.5)
             && tilt_rate < deg(1.0)
             && dip_err < deg(1.0);
@@ -1680,10 +1709,17 @@ impl AttitudeEstimator {
                 dip_err.to_degrees()
             );
         }
-        self.moving = !still;
-        if !(still || quiet) {
-            self.carried = true;
-            return;
+        if aided {
+            // Inside a stop the GNSS confirms: only a still block is taken; the GNSS keeps `moving`.
+            if !still {
+                return;
+            }
+        } else {
+            self.moving = !still;
+            if !(still || quiet) {
+                self.carried = true;
+                return;
+            }
         }
         // A still block's noise: its mean's, from the vibration over its samples, at least 0.02 m/s².
         let sigma = if still {
@@ -1705,7 +1741,7 @@ impl AttitudeEstimator {
         let chi2 = (y.transpose() * s_inv * y)[(0, 0)];
         if !(chi2 <= CHI2_2_99) {
             if !still || !chi2.is_finite() {
-                self.carried = true;
+                self.carried = !aided;
                 return;
             }
             // At rest the accelerometer is right and the carried tilt is what was wrong, by more than its
