@@ -584,7 +584,10 @@ impl HealthMonitor {
             return;
         };
         u.reference = Some((q, dip0));
-        let (_, m) = c.corrected_at(&sample.accel, &sample.mag, sample.temperature_c);
+        // No solution at this temperature (docs/protocol.md 5.6): nothing to judge.
+        let Some((_, m)) = c.corrected_at(&sample.accel, &sample.mag, sample.temperature_c) else {
+            return;
+        };
         let pct = 100.0 * (m.norm() - q) / q;
         if !pct.is_finite() {
             return;

@@ -6,15 +6,15 @@ use nalgebra::{Matrix3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use compassd_model::calibrate::{CalibrationSettings, FieldReference};
 use super::evaluate::{
     install_in_vehicle, level_heading_errors_deg, rms, to_sample, vehicle_drive,
 };
+use super::{MotionScript, MotionSettings, SampleStream, TruthModule};
+use compassd_model::calibrate::{CalibrationSettings, FieldReference};
 use compassd_model::install::{drive_poses, LocalFieldRef};
 use compassd_model::install_pipeline::{calibrate_installation, InstallationSettings};
 use compassd_model::pipeline::{Calibrator, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, PoseDetector};
-use super::{MotionScript, MotionSettings, SampleStream, TruthModule};
 
 /// What is drawn and driven.
 #[derive(Debug, Clone, PartialEq)]

@@ -201,7 +201,8 @@ pub fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
     )))
 }
 
-/// The TNT status letter of the report's attitude: `N` good, `M` no GNSS, `L` degraded (see
+/// The TNT status letter of the report's attitude: `N` good, `M` not GNSS-aided (no GNSS, or a seaway's plain
+/// tilt compensation), `L` degraded (see
 /// [`format_ptnthtm`]); `N` without the attitude estimator.
 pub fn ptnthtm_status(report: &HeadingOutput) -> char {
     use compassd_model::attitude::AttitudeQuality as Q;
@@ -214,7 +215,8 @@ pub fn ptnthtm_status(report: &HeadingOutput) -> char {
     }
     match a.quality {
         Q::Still | Q::GnssAided | Q::Initialising => 'N',
-        Q::Unaided | Q::Carried => 'M',
+        // The seaway's plain tilt compensation is not GNSS-aided.
+        Q::Unaided | Q::Carried | Q::Seaway => 'M',
     }
 }
 
