@@ -175,3 +175,51 @@ fn each_session_starts_at_its_own_sequence_number() -> TestResult {
     assert_eq!(sim.handshake_seqs(), &[0x1D3A, 0xF00D]);
     Ok(())
 }
+
+/// 3.1: a PARAM_COMMIT resent while the write is in progress is answered NAK `BUSY` naming the resend (header
+/// and payload), and the COMMIT_DONE names the first PARAM_COMMIT of the write.
+#[test]
+fn a_commit_resent_during_the_write_gets_busy_under_its_own_number() -> TestResult {
+    use compassd_protocol::{ErrorCode, ParamCommit, ParamId, ParamSet};
+    let mut sim = sim_of(
+        "autostart = false\nprotocol = \"1.2\"\nflash_write_s = 0.5",
+        6,
+    )?;
+    let _ = sim.tick(0);
+    let mut image = *sim.committed();
+    image
+        .set(ParamId::MAG_BIAS_X, 1.0)
+        .map_err(|c| format!("{c:?}"))?;
+    let set = Message::ParamSet(ParamSet {
+        id: ParamId::MAG_BIAS_X,
+        value_bits: 1.0f32.to_bits(),
+    });
+    let _ = sim.handle_bytes(&encode(&set, 0x7000)?);
+    let commit = Message::ParamCommit(ParamCommit {
+        image_crc: image.crc32c(),
+    });
+    assert!(decode_all(&sim.handle_bytes(&encode(&commit, 0x7001)?)).is_empty());
+    let busy = decode_all(&sim.handle_bytes(&encode(&commit, 0x7002)?));
+    match &busy[..] {
+        [f] => {
+            assert!(f.header.is_reply() && f.header.seq == 0x7002, "{f:?}");
+            assert!(
+                matches!(f.message, Message::Nak(n) if n.seq == 0x7002 && n.code == ErrorCode::Busy),
+                "{f:?}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+    let done = decode_all(&sim.tick(1_000_000));
+    let done: Vec<_> = done
+        .iter()
+        .filter(|f| matches!(f.message, Message::CommitDone(_)))
+        .collect();
+    assert_eq!(done.len(), 1);
+    assert!(
+        done[0].header.is_reply() && done[0].header.seq == 0x7001,
+        "{:?}",
+        done[0]
+    );
+    Ok(())
+}
