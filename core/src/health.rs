@@ -1069,6 +1069,10 @@ impl HealthMonitor {
             return;
         };
         let now = deviation_card(&inst).coefficients_before;
+        // A hard iron beyond the horizontal field: the module layer's heading does not go round, no card.
+        if !now.iter().all(|v| v.is_finite()) {
+            return;
+        }
         let in_force = file
             .installation
             .as_ref()

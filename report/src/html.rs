@@ -645,7 +645,11 @@ fn deviation_section(
         "compass heading, degrees",
         "deviation δ = magnetic − compass, degrees",
         &[
-            ("before (module layer alone)".to_owned(), before),
+            // NaN coefficients: a hard iron beyond the horizontal field, whose compass never goes round.
+            (
+                "before (module layer alone)".to_owned(),
+                before.into_iter().filter(|p| p.1.is_finite()).collect(),
+            ),
             ("after, +1σ".to_owned(), curve(&|_| s)),
             ("after, −1σ".to_owned(), curve(&|_| -s)),
         ],
