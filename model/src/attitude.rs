@@ -161,6 +161,8 @@ const STOP_DECEL_MPS2: f64 = 4.0;
 /// A stop counts once the window has shown it this long (a braking's end can pass the tests for a sample or
 /// two), seconds.
 const STOP_CONFIRM_S: f64 = 0.1;
+/// The output keeps a stop's own down at most this long when the filter takes no still block of it, s.
+const STOP_HOLD_MAX_S: f64 = 5.0;
 /// The compliance's share of the served down fades out at a stop and in after it over this time, seconds.
 const STOP_FADE_S: f64 = 0.2;
 /// A stop's horizontal acceleration that the window's tests cannot see (a braking's last creep), 1σ, m/s².
@@ -474,6 +476,8 @@ pub struct AttitudeEstimator {
     /// Test-only switches (bits) that turn single changes off, for measuring each.
     #[cfg(test)]
     toggles: u32,
+    /// Filter time of the last still block taken.
+    still_block_t: Option<f64>,
     /// The compliance's share of the served down (faded at a stop).
     out_body_w: f64,
     /// Since when the output sees a stop (sample time of the first sample that saw it).
@@ -715,6 +719,7 @@ impl AttitudeEstimator {
             slow_fix_t: None,
             stop_since: None,
             out_body_w: 1.0,
+            still_block_t: None,
             #[cfg(test)]
             toggles: std::env::var("ATT_TOGGLES")
                 .ok()
@@ -866,14 +871,19 @@ impl AttitudeEstimator {
         // down is the accelerometer's at rest): at a start the output must not keep the accelerometer's down,
         // which then includes the first acceleration the window does not yet see.
         let stop = self.stop_at_output(s.t_s);
+        let at_rest = stop;
         self.stop_since = match (stop, self.stop_since) {
             (None, _) => None,
             (Some(_), None) => Some(s.t_s),
             (Some(_), since @ Some(_)) => since,
         };
+        let filter_has_it = |t0: f64| self.still_block_t.is_some_and(|t| t >= t0);
         let stop = stop.filter(|_| {
             self.stop_since.is_some_and(|t0| {
-                s.t_s - t0 >= STOP_CONFIRM_S && s.t_s - t0 < self.s.lag_s + STILL_WINDOW_S
+                let held = s.t_s - t0;
+                held >= STOP_CONFIRM_S
+                    && (held < self.s.lag_s + STILL_WINDOW_S || !filter_has_it(t0))
+                    && held < STOP_HOLD_MAX_S
             })
         });
         // The served down follows the filter's at a bounded rate, so that a correction (a fix after an
@@ -986,13 +996,17 @@ impl AttitudeEstimator {
         g[(1, 5)] = self.out_lp.y;
         const IDX: [usize; 8] = [0, 1, 2, 3, 4, 5, I_W, I_W + 1];
         let p8 = SMatrix::<f64, 8, 8>::from_fn(|r, c| self.p[(IDX[r], IDX[c])]);
-        let tilt_cov = match stop {
-            // At a stop: the window's mean direction's noise (vibration and the accelerometer's own, over
-            // the samples averaged), and what the served down has not yet followed.
+        // At a stop (the window's own down served, or the filter's after it has taken the stop): the
+        // window's mean direction's noise (vibration and the accelerometer's own, over the samples
+        // averaged), what its tests cannot see, and how far the served down is from it. The filter's
+        // covariance after a manoeuvre says nothing of a down the accelerometer measures at rest.
+        let tilt_cov = match at_rest {
             Some(st) => {
                 let g2 = self.s.gravity_mps2.powi(2);
+                let off = down.dot(&-st.f.normalize()).clamp(-1.0, 1.0).acos();
                 let v = st.sd.powi(2) / st.n / g2
                     + STOP_HIDDEN_ACCEL_MPS2.powi(2) / g2
+                    + off * off
                     + behind * behind;
                 Matrix2::identity() * v
             }
@@ -1026,7 +1040,7 @@ impl AttitudeEstimator {
         let gnss_aided = self.v.is_some();
         let quality = if s.t_s - self.first_t < 1.0 {
             AttitudeQuality::Initialising
-        } else if (stop.is_some() || !self.moving) && !dynamic {
+        } else if (at_rest.is_some() || !self.moving) && !dynamic {
             AttitudeQuality::Still
         } else if gnss_aided {
             AttitudeQuality::GnssAided
@@ -1211,6 +1225,9 @@ impl AttitudeEstimator {
     }
 
     fn walk_rad2_per_s(&self) -> f64 {
+        // A larger walk while moving unaided (1.5°/√s while carried) brought the truth model's road drives
+        // without GNSS from 76 % to 90 % within 2σ, but this file's car seed 1 from 3.77° to 4.60° moving
+        // RMS (the quiet blocks then weigh more, steady accelerations hidden in them too): not taken.
         let w = if self.moving {
             self.s.tilt_walk_moving_deg_per_sqrt_s
         } else {
@@ -1639,6 +1656,7 @@ impl AttitudeEstimator {
     }
 
     /// Without GNSS: the pseudo-measurement "no horizontal acceleration" on blocks that look unaccelerated.
+    /// `aided`: GNSS-aided (only still blocks are taken).
     fn detector(&mut self, b: &Buffered, s0: &Solved, j: &SMatrix<f64, 2, N>, aided: bool) {
         let blk = &mut self.block;
         if blk.n == 0 {
@@ -1756,6 +1774,9 @@ impl AttitudeEstimator {
             s_inv = inv;
         }
         self.carried = false;
+        if still {
+            self.still_block_t = Some(b.t_s);
+        }
         let gain = self.p * hm.transpose() * s_inv;
         let dx = gain * y;
         let ikh = Mat::identity() - gain * hm;

@@ -1114,6 +1114,19 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
                 score.plain_moving.push(plain_err);
             }
             Some(t0) if t - t0 >= 0.5 => {
+                if out.heading_sigma_deg > 1.0 && std::env::var("ATT_DEBUG_STILL").is_ok() {
+                    let st = est.recent.stats().unwrap();
+                    println!(
+                        "still {:.2} s after the stop at {t:.2}: err {err:.2}° σ {:.2}° {:?}; window |f|-g {:.4} sd {:.4} tilt {:.3}°/s field {:.3}°/s",
+                        t - t0,
+                        out.heading_sigma_deg,
+                        out.quality,
+                        st.f.norm() - est.s.gravity_mps2,
+                        st.sd,
+                        st.tilt_rate.to_degrees(),
+                        st.field_rate.to_degrees()
+                    );
+                }
                 score.still.push(err);
                 score.still_sigma.push(out.heading_sigma_deg);
                 score.plain_still.push(plain_err);
