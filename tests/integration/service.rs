@@ -110,6 +110,15 @@ async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
                 assert_eq!(fields[2], "T");
                 hdt += 1;
             }
+            // On by default (issue 32): attitude and its status letters for gpsd.
+            "PTNTHTM" => {
+                for i in [2, 4, 6] {
+                    assert!(
+                        matches!(fields[i].as_str(), "N" | "M" | "L" | "C"),
+                        "{line}"
+                    );
+                }
+            }
             other => panic!("unexpected sentence {other}: {line}"),
         }
     }
