@@ -20,9 +20,9 @@
 //! * `turntable` (only with a turntable recording): heading error against the reference heading, one series per
 //!   roll, before calibration (nominal scale, no bias) and after, with RMS and maximum per roll.
 //!
-//! The poses are detected again from the raw recording exactly as `compassd calibrate` does
-//! ([`PoseDetector::new`] with [`DetectorSettings::default`]), so pose indices match the file's
-//! `rejected[].pose_index`. The turntable format is described in [`turntable`].
+//! The poses are detected again from the raw recording exactly as `compassd calibrate` and `--calibrate` do
+//! (through a [`Calibrator`] with the file's references, see [`read_recording`]), so pose indices match the
+//! file's `rejected[].pose_index`. The turntable format is described in [`turntable`].
 
 mod html;
 mod plots;
@@ -34,7 +34,9 @@ use std::fs::File;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use compassd_model::pose::{DetectorSettings, Pose, PoseDetector};
+use compassd_model::calibrate::{CalibrationSettings, FieldReference};
+use compassd_model::pipeline::{Calibrator, PipelineSettings};
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent};
 use nalgebra::Vector3;
 use thiserror::Error;
 
@@ -217,35 +219,77 @@ impl Subsampler {
     }
 }
 
-/// Reads a raw recording (streaming): detects the poses exactly as `compassd calibrate` does and keeps a
-/// subsample of the samples.
-pub fn read_recording(input: &Path) -> Result<Recording, ReportError> {
+/// The pipeline settings `cal` was computed with under the `[calibration]` policy `policy`: its gravity and
+/// field references from its conditions. A calibration whose field came from the module's nominal scale
+/// (`field_source = "nominal_scale"`) is taken as relative: the nominal scale is not in the file.
+pub fn pipeline_settings_of(
+    cal: &CalibrationFile,
+    policy: &compassd_config::CalibrationPolicy,
+) -> PipelineSettings {
+    let field = match (
+        cal.conditions.field_ut,
+        cal.conditions.field_source.as_str(),
+    ) {
+        (Some(field_ut), source) if source != "nominal_scale" => {
+            FieldReference::Absolute { field_ut }
+        }
+        _ => FieldReference::Relative,
+    };
+    let refs = compassd_core::calsetup::References {
+        settings: CalibrationSettings {
+            gravity_mps2: cal.conditions.gravity_mps2,
+            field,
+            ..CalibrationSettings::default()
+        },
+        conditions: cal.conditions.clone(),
+    };
+    compassd_core::calsetup::pipeline_settings(&refs, policy)
+}
+
+/// Reads a raw recording (streaming): detects the poses exactly as `compassd calibrate` does under `settings`
+/// ([`pipeline_settings_of`]) and keeps a subsample of the samples.
+///
+/// The calibration's detector judges a repeated pose around the centres (biases) of its latest provisional
+/// calibration, not around zero (`Calibrator::evaluate`): a bare [`PoseDetector`] takes a different set of
+/// poses as duplicates when the module has much hard iron. So the still intervals are found by a detector
+/// that judges no duplicates (that judgement changes nothing else in it) and go through a [`Calibrator`],
+/// which judges them as the calibration's did.
+pub fn read_recording(input: &Path, settings: &PipelineSettings) -> Result<Recording, ReportError> {
     let err = |reason: String| ReportError::Input {
         path: input.to_owned(),
         reason,
     };
     let file = File::open(input).map_err(|e| err(format!("cannot open: {e}")))?;
     let rows = RawReader::new(BufReader::new(file)).map_err(|e| err(e.to_string()))?;
-    let mut detector = PoseDetector::new(DetectorSettings::default());
+    let mut intervals = PoseDetector::new(DetectorSettings {
+        // Every comparison with NaN is false: no interval is judged a repeat here.
+        min_separation_deg: f64::NAN,
+        ..settings.detector
+    });
+    let mut calibrator = Calibrator::new(*settings);
     let mut sub = Subsampler::new(MAX_PLOTTED_SAMPLES);
     let mut n = 0;
     for row in rows {
         let row = row.map_err(|e| err(e.to_string()))?;
         n += 1;
-        let _ = detector.push(row.sample());
+        if let Some(PoseEvent::Accepted(pose)) = intervals.push(row.sample()) {
+            let _ = calibrator.push_pose(pose);
+        }
         sub.push(RawPoint {
             t_s: row.t_s,
             accel: row.accel,
             mag: row.field_reading(),
         });
     }
-    detector.finish();
+    if let Some(PoseEvent::Accepted(pose)) = intervals.finish() {
+        let _ = calibrator.push_pose(pose);
+    }
     if n == 0 {
         return Err(err("the recording has no rows".into()));
     }
     Ok(Recording {
         rows: n,
-        poses: detector.poses().to_vec(),
+        poses: calibrator.poses().to_vec(),
         samples: sub.kept,
     })
 }
@@ -278,6 +322,22 @@ pub fn write_report_in(
     opts: &ReportOptions,
     operating_range_c: [f64; 2],
 ) -> Result<ReportSummary, ReportError> {
+    write_report_with(
+        opts,
+        &compassd_config::CalibrationPolicy {
+            operating_range_c,
+            ..compassd_config::CalibrationPolicy::default()
+        },
+    )
+}
+
+/// [`write_report_in`] for a calibration computed under the `[calibration]` policy `policy` (its temperature
+/// prior shapes the provisional calibrations the pose detection follows), with its operating range.
+pub fn write_report_with(
+    opts: &ReportOptions,
+    policy: &compassd_config::CalibrationPolicy,
+) -> Result<ReportSummary, ReportError> {
+    let operating_range_c = policy.operating_range_c;
     let cal = load_calibration(&opts.calibration).map_err(|e| ReportError::Calibration {
         path: opts.calibration.clone(),
         reason: match e {
@@ -286,7 +346,7 @@ pub fn write_report_in(
             other => other.to_string(),
         },
     })?;
-    let recording = read_recording(&opts.input)?;
+    let recording = read_recording(&opts.input, &pipeline_settings_of(&cal, policy))?;
     if recording.poses.len() != cal.conditions.poses_total {
         return Err(ReportError::Mismatch {
             input: opts.input.clone(),

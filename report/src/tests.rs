@@ -14,6 +14,11 @@ use compassd_core::offline::calibrate_recording;
 
 const MODULE_SEED: u64 = 3;
 
+/// The settings `calibrate_recording` uses, for `cal`.
+fn default_settings(cal: &CalibrationFile) -> PipelineSettings {
+    pipeline_settings_of(cal, &compassd_config::CalibrationPolicy::default())
+}
+
 /// Hand-held poses, two of them with a magnet nearby.
 fn write_raw(path: &Path, poses: usize, seed: u64) {
     // Spread over the sphere: a Fibonacci spiral of down directions, headings by the golden angle.
@@ -294,7 +299,7 @@ fn report_has_every_panel_and_the_calibration_files_numbers() {
 #[test]
 fn no_turntable_panel_without_a_turntable_and_render_is_pure() {
     let fx = fixture();
-    let rec = read_recording(&fx.raw).unwrap();
+    let rec = read_recording(&fx.raw, &default_settings(&fx.cal)).unwrap();
     assert_eq!(rec.poses.len(), fx.cal.conditions.poses_total);
     assert!(rec.samples.len() <= MAX_PLOTTED_SAMPLES);
     let a = render_report(&fx.cal, &rec.poses, &rec.samples, None, [-30.0, 70.0]).unwrap();
@@ -467,7 +472,7 @@ fn temperature_section_shows_the_range_and_the_residuals_before_and_after() {
     .unwrap();
     let t = outcome.file.temperature.clone().unwrap();
     assert!(t.range_c[0] < 8.0 && t.range_c[1] > 40.0, "{:?}", t.range_c);
-    let recording = read_recording(&raw).unwrap();
+    let recording = read_recording(&raw, &default_settings(&outcome.file)).unwrap();
     let html = render_report(
         &outcome.file,
         &recording.poses,
@@ -497,7 +502,7 @@ fn temperature_section_gives_the_heading_error_of_the_models_uncertainty() {
     let fx = fixture();
     let model = fx.cal.temperature_model().unwrap();
     assert!(!model.any_fitted());
-    let recording = read_recording(&fx.raw).unwrap();
+    let recording = read_recording(&fx.raw, &default_settings(&fx.cal)).unwrap();
     let html = render_report(
         &fx.cal,
         &recording.poses,
@@ -517,4 +522,66 @@ fn temperature_section_gives_the_heading_error_of_the_models_uncertainty() {
     assert!(sec.contains(&format!("{cold:.2} °")) && sec.contains("-30.0 °C"));
     assert!(sec.contains("extrapolated (outside the calibrated range)"));
     assert!(sec.contains("Prior only: calibrate over a wider temperature span to reduce it."));
+}
+
+/// `compassd synth --script hand-held` modules with much hard iron (seeds 8, 9, 14, 15 of 1-16 looked at, the
+/// ones a bare detector got wrong): the report finds the poses the calibration was computed from, because it
+/// judges repeated poses around the provisional calibrations' centres as the calibration did. The old report's
+/// bare `PoseDetector` (centres at zero) found another number of poses, and no report was written.
+#[test]
+fn the_report_finds_the_calibrations_poses_when_a_bare_detector_would_not() {
+    for seed in [8, 9, 14, 15] {
+        let dir = tempfile::tempdir().unwrap();
+        let raw = dir.path().join("raw.csv");
+        let mut f = std::io::BufWriter::new(std::fs::File::create(&raw).unwrap());
+        compassd_core::synth::write_recording(
+            &TruthModule::random(seed),
+            &MotionScript::HandHeld { poses: 60 },
+            MotionSettings {
+                rate_hz: 50.0,
+                ..MotionSettings::default()
+            },
+            seed,
+            &mut f,
+            None,
+        )
+        .unwrap();
+        f.flush().unwrap();
+        drop(f);
+        let outcome = calibrate_recording(
+            &raw,
+            &FieldSource {
+                field_ut: Some(50.0),
+                ..FieldSource::default()
+            },
+        )
+        .unwrap();
+        let cal_path = dir.path().join("cal.toml");
+        std::fs::write(&cal_path, outcome.file.to_toml().unwrap()).unwrap();
+        // The bare detector of the old report: a different count, or the same count of other poses.
+        let mut bare = PoseDetector::new(DetectorSettings::default());
+        for row in RawReader::new(BufReader::new(File::open(&raw).unwrap())).unwrap() {
+            let _ = bare.push(row.unwrap().sample());
+        }
+        bare.finish();
+        let rec = read_recording(&raw, &default_settings(&outcome.file)).unwrap();
+        assert_eq!(
+            rec.poses.len(),
+            outcome.file.conditions.poses_total,
+            "seed {seed}"
+        );
+        // What the old report did: it refused with "N static poses found, but … computed from M poses".
+        assert_ne!(
+            bare.poses().len(),
+            outcome.file.conditions.poses_total,
+            "seed {seed}: the bare detector agrees"
+        );
+        let summary = write_report(&ReportOptions {
+            calibration: cal_path,
+            input: raw,
+            turntable: None,
+            output: dir.path().join("report.html"),
+        });
+        assert!(summary.is_ok(), "seed {seed}: {:?}", summary.err());
+    }
 }

@@ -87,7 +87,7 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
         turntable: None,
         output: opts.output_dir.join("report.html"),
     };
-    match compassd_report::write_report_in(&report, opts.calibration.operating_range_c) {
+    match compassd_report::write_report_with(&report, &opts.calibration) {
         Ok(_) => println!("report written to {}", report.output.display()),
         Err(e) => eprintln!("warning: the HTML report could not be written: {e}"),
     }
