@@ -9,6 +9,9 @@
 //! library that serves a user depends on it (it brings the random-number crates, which the maths does not
 //! need). compassd-model's own unit tests compile this source as a module of theirs (see model's `lib.rs`).
 
+// `!(x > y)` is deliberate, as in compassd-model: a NaN must fail every range check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
