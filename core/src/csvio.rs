@@ -120,9 +120,9 @@ impl std::error::Error for ReadFailure {}
 /// What is wrong with a recording.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum CsvError {
-    /// The file could not be read.
-    #[error("cannot read the recording")]
-    Io(#[source] ReadFailure),
+    /// The file could not be read (the reader's text names the line: shown, not a separate cause).
+    #[error("cannot read the recording: {0}")]
+    Io(ReadFailure),
     /// The header is not one of the formats.
     #[error(
         "line 1: the header `{found}` is not a compassd recording; expected `{}` or `{}` (optionally followed by `,{TEMPERATURE_COLUMN}`)",

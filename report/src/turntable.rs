@@ -46,8 +46,8 @@ use compassd_core::csvio::{
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum TurntableError {
     /// The file could not be read.
-    #[error("cannot read the turntable recording")]
-    Io(#[source] ReadFailure),
+    #[error("cannot read the turntable recording: {0}")]
+    Io(ReadFailure),
     /// The header is not the turntable format.
     #[error(
         "line 1: the header `{found}` is not a turntable recording; expected the raw recording's columns \
