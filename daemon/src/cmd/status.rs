@@ -186,9 +186,19 @@ async fn find_service(
     let mut looked = Vec::new();
     let mut last = None;
     for path in candidates {
-        if !path.exists() {
-            looked.push(format!("{} (absent)", path.display()));
-            continue;
+        match path.try_exists() {
+            Ok(true) => {}
+            Ok(false) => {
+                looked.push(format!("{} (absent)", path.display()));
+                continue;
+            }
+            // A directory this user may not search (the unit's /run/compassd is 0750, group compassd): the
+            // socket may be there. Said with its cause, which gives the exit code when nothing else answers.
+            Err(source) => {
+                looked.push(format!("{} ({source})", path.display()));
+                last = Some(source);
+                continue;
+            }
         }
         match ask_service(path).await {
             Ok(doc) => return Ok(doc),

@@ -91,6 +91,11 @@ pub(crate) async fn write_calibration(args: WriteOptions) -> anyhow::Result<()> 
         "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
         w.parameters, w.stored_crc, w.calibration_id
     );
+    // As after `--calibrate`: verified regardless, but a link that replays or delays frames is worth knowing
+    // about before the next write.
+    if let Some(warning) = w.link_warning() {
+        eprintln!("warning: {warning}");
+    }
     if file.temperature_model().is_some()
         && schema != Some(compassd_protocol::PARAM_SCHEMA_VERSION_V2)
     {
