@@ -78,6 +78,9 @@ fuzz_target!(|input: &[u8]| {
     let mut history: Vec<Vec<u8>> = Vec::new();
     let mut module_seq = 0u16;
     let mut outcomes = 0;
+    // Raw bytes can leave the client's decoder inside a false frame, which may swallow the next reply's
+    // bytes until it resynchronises: after them a reply is not sure to be decoded when it is fed.
+    let mut raw_fed = false;
     let check = |client: &mut Client, outcomes: &mut u32| {
         while let Some(event) = client.poll_event() {
             if let Event::WriteBack { id: got, outcome, .. } = event {
@@ -109,7 +112,10 @@ fuzz_target!(|input: &[u8]| {
             // The previous reply again (a duplicate).
             3 => client.handle_bytes(&last_reply.clone(), now),
             // Raw bytes.
-            4 => client.handle_bytes(&[0xC0, 0x4D, arg, op], now),
+            4 => {
+                raw_fed = true;
+                client.handle_bytes(&[0xC0, 0x4D, arg, op], now);
+            }
             // Any earlier reply again (a replay), alone or several in a burst.
             5 if !history.is_empty() => {
                 let n = 1 + usize::from(op & 0x07);
@@ -142,7 +148,7 @@ fuzz_target!(|input: &[u8]| {
                             client.handle_bytes(&bytes, now);
                             // A name from before the session (and not reached by wrapping
                             // around: fewer than 65 000 frames sent) is another session's.
-                            if op & 0x08 != 0 && arg & 0x60 == 0x60 {
+                            if op & 0x08 != 0 && arg & 0x60 == 0x60 && !raw_fed {
                                 assert_eq!(client.link_faults().other_session, before + 1);
                             }
                             history.push(bytes.clone());
