@@ -1040,7 +1040,9 @@ impl AttitudeEstimator {
         let gnss_aided = self.v.is_some();
         let quality = if s.t_s - self.first_t < 1.0 {
             AttitudeQuality::Initialising
-        } else if (at_rest.is_some() || !self.moving) && !dynamic {
+        // A stop the newest window sees (its whole 0.4 s steady, the GNSS speed agreeing) is standing still
+        // whatever one sample's `dynamic` says: at idle that flag flips with the vibration, and the quality with it.
+        } else if at_rest.is_some() || (!self.moving && !dynamic) {
             AttitudeQuality::Still
         } else if gnss_aided {
             AttitudeQuality::GnssAided
