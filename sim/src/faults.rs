@@ -9,7 +9,7 @@
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-use crate::scenario::InvalidScenario;
+use crate::invalid::InvalidScenario;
 use crate::seed::{next_seed, SplitMix64};
 
 /// Probability of a per-event fault: a number in `0 ..= 1`, or `"always"` / `"never"`.

@@ -17,6 +17,7 @@ mod device;
 mod faults;
 mod flash;
 mod gnss;
+mod invalid;
 mod motion;
 mod pty;
 mod rates;
@@ -44,14 +45,15 @@ pub use faults::{
 };
 pub use flash::{BootImage, FlashStore};
 pub use gnss::{nmea_sentences, run_gnss_link, run_gnss_link_from, GnssLink};
+pub use invalid::InvalidScenario;
 pub use pty::{
     check_speed, open_pty_pair, run_on_pty, PtyPair, SimHandle, SimSummary, MAX_PENDING_BYTES,
     MAX_SPEED, TICK,
 };
 pub use rates::{MAX_RATE_HZ, MIN_RATE_HZ};
 pub use scenario::{
-    DeviceSettings, InvalidScenario, ModuleSpec, MotionTiming, Scenario, ScenarioError, TravelKind,
-    TravelSpec, VehicleSpec,
+    DeviceSettings, ModuleSpec, MotionTiming, Scenario, ScenarioError, TravelKind, TravelSpec,
+    VehicleSpec,
 };
 pub use travel::TravelSource;
 pub use truthlog::TRUTH_HEADER;
