@@ -348,6 +348,20 @@ impl<R: Read> RawReader<R> {
         self.reader.position().byte()
     }
 
+    /// Checks a temperature cell's value against the range a recording may hold.
+    fn temperature(&self, line: u64, i: usize, t: f64) -> Result<f64, CsvError> {
+        if !(MIN_TEMPERATURE_C..=MAX_TEMPERATURE_C).contains(&t) {
+            return Err(CsvError::OutOfRange {
+                line,
+                column: self.columns[i].clone(),
+                value: t,
+                unit: "°C",
+                range: "a temperature between -100 and 200 °C",
+            });
+        }
+        Ok(t)
+    }
+
     fn parse_row(&self, line: u64) -> Result<RawRow, CsvError> {
         if self.record.len() != self.columns.len() {
             return Err(CsvError::FieldCount {
@@ -412,17 +426,13 @@ impl<R: Read> RawReader<R> {
         };
         let temperature_c = if self.has_temperature {
             let i = self.columns.len() - 1 - self.extra_columns;
-            let t = value(i)?;
-            if !(MIN_TEMPERATURE_C..=MAX_TEMPERATURE_C).contains(&t) {
-                return Err(CsvError::OutOfRange {
-                    line,
-                    column: self.columns[i].clone(),
-                    value: t,
-                    unit: "°C",
-                    range: "a temperature between -100 and 200 °C",
-                });
+            // An empty cell is a sample the module flagged TEMPERATURE_INVALID (`RawRecorder` writes it so):
+            // the row has no temperature, as in a file without the column.
+            if self.record.get(i).is_some_and(str::is_empty) {
+                None
+            } else {
+                Some(self.temperature(line, i, value(i)?)?)
             }
-            Some(t)
         } else {
             None
         };
@@ -541,8 +551,8 @@ pub struct SetResetRecord {
     pub my_reset: Shown,
     /// Magnetometer after the reset pulse, counts.
     pub mz_reset: Shown,
-    /// Temperature, °C (2 decimals).
-    pub temperature_c: Fixed,
+    /// Temperature, °C (2 decimals); empty for a sample without one (TEMPERATURE_INVALID).
+    pub temperature_c: Option<Fixed>,
 }
 
 impl SetResetRecord {
@@ -552,7 +562,7 @@ impl SetResetRecord {
         accel: [f64; 3],
         set: [f64; 3],
         reset: [f64; 3],
-        temperature_c: f64,
+        temperature_c: impl Into<Option<f64>>,
     ) -> Self {
         let [ax, ay, az] = accel.map(Shown);
         let [mx_set, my_set, mz_set] = set.map(Shown);
@@ -568,7 +578,7 @@ impl SetResetRecord {
             mx_reset,
             my_reset,
             mz_reset,
-            temperature_c: Fixed(temperature_c, 2),
+            temperature_c: temperature_c.into().map(|t| Fixed(t, 2)),
         }
     }
 }

@@ -56,7 +56,7 @@ impl RawRecorder {
         Ok(Self { out })
     }
 
-    /// Appends one sample.
+    /// Appends one sample; its temperature cell is empty when the module flagged TEMPERATURE_INVALID.
     pub fn write(&mut self, t_s: f64, s: &WireSample) -> std::io::Result<()> {
         let counts = |v: [i16; 3]| v.map(f64::from);
         self.out
@@ -65,7 +65,8 @@ impl RawRecorder {
                 counts(s.accel_raw),
                 counts(s.mag_set_raw),
                 counts(s.mag_reset_raw),
-                s.temperature_c(),
+                // Empty for TEMPERATURE_INVALID: the raw field is then no reading (often out of range).
+                s.valid_temperature_c(),
             ))
             .map_err(io_error)
     }
@@ -227,6 +228,30 @@ mod tests {
             temperature_raw: 2500,
             status: compassd_protocol::SampleStatus(0),
         }
+    }
+
+    /// A sample the module flags TEMPERATURE_INVALID carries no reading in its temperature field (here the
+    /// i16 maximum, 327.67 °C, past the range a recording may hold): the recorder leaves the cell empty, and the
+    /// recording reads back whole, that row without a temperature.
+    #[test]
+    fn an_invalid_temperature_is_recorded_empty_and_read_back_as_none() {
+        let dir = tempfile::tempdir().unwrap_or_else(|e| panic!("tempdir: {e}"));
+        let path = dir.path().join("raw.csv");
+        let mut invalid = sample(1, 12);
+        invalid.temperature_raw = i16::MAX;
+        invalid.status = compassd_protocol::SampleStatus::TEMPERATURE_INVALID;
+        let mut r = RawRecorder::create(&path).unwrap_or_else(|e| panic!("create: {e}"));
+        for (t, s) in [(0.0, sample(0, 10)), (0.01, invalid)] {
+            r.write(t, &s).unwrap_or_else(|e| panic!("write: {e}"));
+        }
+        r.flush().unwrap_or_else(|e| panic!("flush: {e}"));
+        let file = File::open(&path).unwrap_or_else(|e| panic!("open: {e}"));
+        let rows: Vec<_> = crate::csvio::RawReader::new(file)
+            .unwrap_or_else(|e| panic!("header: {e}"))
+            .collect::<Result<_, _>>()
+            .unwrap_or_else(|e| panic!("rows: {e}"));
+        let temperatures: Vec<Option<f64>> = rows.iter().map(|r| r.temperature_c).collect();
+        assert_eq!(temperatures, [Some(25.0), None]);
     }
 
     #[test]
