@@ -40,7 +40,8 @@ pub(crate) enum WriteFileError {
         gates: Vec<FailedGate>,
     },
     /// The file has no device image (a relative calibration, a value out of the module's range).
-    #[error("{}: not written to the module", path.display())]
+    // The source says "cannot be written to the module" and why.
+    #[error("{}", path.display())]
     Image {
         /// The file.
         path: PathBuf,
