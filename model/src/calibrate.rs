@@ -814,6 +814,33 @@ pub fn calibrate_with_consistency(
     poses: &[Pose],
     settings: &CalibrationSettings,
 ) -> Result<(Calibration, Option<CalibrationError>), CalibrationError> {
+    check_poses(poses)?;
+    let all: Vec<&Pose> = poses.iter().collect();
+    let fitted = FittedPoses {
+        obs_a: observations(&all, false),
+        obs_m: observations(&all, true),
+        all,
+        q_a: settings.gravity_mps2,
+        q_m: settings.field.magnitude(),
+    };
+    let n = poses.len();
+    let round = settle_clean_set(&fitted, settings)?;
+    if n - round.set.len() > (settings.max_rejected_fraction * n as f64).floor() as usize {
+        return Err(CalibrationError::TooManyDisturbed {
+            rejected: n - round.set.len(),
+            total: n,
+        });
+    }
+    let rejected = rejections(poses, &round);
+    let consistency = Consistency::of(&round, settings);
+    let inconsistent = consistency.failure(round.set.len(), settings);
+    let calibration = calibration_of(poses, &fitted, round, rejected, &consistency, settings)?;
+    Ok((calibration, inconsistent))
+}
+
+/// Refuses poses that cannot calibrate: a reading that is not finite, motion that is missing (checked before
+/// the count: what motion is missing matters more to the user than how many poses), too few poses.
+fn check_poses(poses: &[Pose]) -> Result<(), CalibrationError> {
     if let Some(index) = poses.iter().position(|p| {
         !p.accel
             .iter()
@@ -824,7 +851,6 @@ pub fn calibrate_with_consistency(
     }) {
         return Err(CalibrationError::NotFinite { index });
     }
-    // What motion is missing matters more to the user than how many poses: check it first.
     if poses.len() >= 3 {
         let accel_dirs: Vec<Vector3<f64>> = poses.iter().map(|p| p.accel.normalize()).collect();
         check_coverage(Triad::Accelerometer, &accel_dirs, false)?;
@@ -845,26 +871,52 @@ pub fn calibrate_with_consistency(
             need: MIN_CALIBRATION_POSES,
         });
     }
-    let q_a = settings.gravity_mps2;
-    let q_m = settings.field.magnitude();
-    let n = poses.len();
-    let all: Vec<&Pose> = poses.iter().collect();
-    let obs_a = observations(&all, false);
-    let obs_m = observations(&all, true);
-    let k = settings.reject_sigma;
+    Ok(())
+}
 
-    let (mut pa, mut ls_a) = robust_triad_start(Triad::Accelerometer, &obs_a, q_a, settings)?;
-    let (mut pm, mut ls_m) = robust_triad_start(Triad::Magnetometer, &obs_m, q_m, settings)?;
+/// Every pose as the fits see it: each triad's observations and reference magnitude `Q`.
+struct FittedPoses<'a> {
+    all: Vec<&'a Pose>,
+    obs_a: Vec<Observation>,
+    obs_m: Vec<Observation>,
+    q_a: f64,
+    q_m: f64,
+}
+
+/// A pose's verdict against one round's fits, with its residual per criterion (gravity, field, dip).
+type Judged = (Verdict, [PoseResidual; 3]);
+
+/// One round of the set iteration: the fits on `set` and every pose judged against them.
+struct Round {
+    accel: ScalarFit,
+    mag: ScalarFit,
+    alignment: DipAlignment,
+    /// Every pose, not only those of `set`.
+    verdicts: Vec<Judged>,
+    /// The poses the fits were made on.
+    set: Vec<usize>,
+}
+
+/// Step 2 of [`calibrate`]: from the robust starts, fit and judge until the set of poses that pass no longer
+/// changes; the last round.
+fn settle_clean_set(
+    p: &FittedPoses<'_>,
+    settings: &CalibrationSettings,
+) -> Result<Round, CalibrationError> {
+    let n = p.all.len();
+    let k = settings.reject_sigma;
+    let (mut pa, mut ls_a) = robust_triad_start(Triad::Accelerometer, &p.obs_a, p.q_a, settings)?;
+    let (mut pm, mut ls_m) = robust_triad_start(Triad::Magnetometer, &p.obs_m, p.q_m, settings)?;
     // The first set: poses that both starts explain.
     let mut set: Vec<usize> = (0..n)
         .filter(|&i| {
-            let ok = |p: &ScalarParams, o: &Observation, q: f64| {
-                p.correction().is_some_and(|c| {
-                    let u = c * (o.reading - p.bias);
+            let ok = |params: &ScalarParams, o: &Observation, q: f64| {
+                params.correction().is_some_and(|c| {
+                    let u = c * (o.reading - params.bias);
                     ((u.norm() - q) / sigma_of_magnitude(&c, &u, &o.sigma, q)).abs() <= k
                 })
             };
-            ok(&pa, &obs_a[i], q_a) && ok(&pm, &obs_m[i], q_m)
+            ok(&pa, &p.obs_a[i], p.q_a) && ok(&pm, &p.obs_m[i], p.q_m)
         })
         .collect();
     let mut last = None;
@@ -877,74 +929,104 @@ pub fn calibrate_with_consistency(
                 total: n,
             });
         }
-        let sub_a: Vec<Observation> = set.iter().map(|&i| obs_a[i]).collect();
-        let sub_m: Vec<Observation> = set.iter().map(|&i| obs_m[i]).collect();
         // Over every pose, a consistent plain fit is already this round's fit.
         let whole = set.len() == n;
-        let fa = match ls_a.take().filter(|_| whole) {
-            Some(f) => f,
-            None => fit_triad(Triad::Accelerometer, &sub_a, q_a, Some(&pa))?,
-        };
-        let fm = match ls_m.take().filter(|_| whole) {
-            Some(f) => f,
-            None => fit_triad(Triad::Magnetometer, &sub_m, q_m, Some(&pm))?,
-        };
-        pa = fa.params;
-        pm = fm.params;
-        let pairs = direction_pairs(&all, &pa, &pm, Some((&fa.covariance, &fm.covariance)))
-            .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
-        let (alignment, align_set) = robust_alignment(&pairs, &set, settings)?;
-        let mut in_set = vec![false; n];
-        let mut in_align = vec![false; n];
-        set.iter().for_each(|&i| in_set[i] = true);
-        align_set.iter().for_each(|&i| in_align[i] = true);
-        let (Some(ja), Some(jm)) = (fa.judge_all(&obs_a), fm.judge_all(&obs_m)) else {
-            return Err(CalibrationError::Alignment(FitError::Degenerate));
-        };
-        let jd = alignment.judge_all(&pairs);
-        let verdicts: Vec<(Verdict, [PoseResidual; 3])> = (0..n)
-            .map(|i| {
-                let (ra, rm, rd) = (ja[i], jm[i], jd[i]);
-                (
-                    Verdict {
-                        t: [
-                            ra.studentized(in_set[i]),
-                            rm.studentized(in_set[i]),
-                            rd.studentized(in_align[i]),
-                        ],
-                        residual: [ra.residual, rm.residual, rd.residual],
-                    },
-                    [ra, rm, rd],
-                )
-            })
+        let round = fit_and_judge(
+            p,
+            &set,
+            (&pa, ls_a.take().filter(|_| whole)),
+            (&pm, ls_m.take().filter(|_| whole)),
+            settings,
+        )?;
+        pa = round.accel.params;
+        pm = round.mag.params;
+        let next: Vec<usize> = (0..n)
+            .filter(|&i| round.verdicts[i].0.worst().1 <= k)
             .collect();
-        let next: Vec<usize> = (0..n).filter(|&i| verdicts[i].0.worst().1 <= k).collect();
         let done = next == set;
-        last = Some((fa, fm, alignment, verdicts, set.clone()));
+        last = Some(round);
         if done {
             break;
         }
         set = next;
     }
-    let Some((fa, fm, alignment, verdicts, set)) = last else {
-        return Err(CalibrationError::TooManyDisturbed {
-            rejected: n,
-            total: n,
-        });
+    last.ok_or(CalibrationError::TooManyDisturbed {
+        rejected: n,
+        total: n,
+    })
+}
+
+/// One round: both triads (from `start`, or the plain fit given beside it) and the alignment fitted on `set`,
+/// then **every** pose judged on all three criteria by its studentized residual against its own noise.
+fn fit_and_judge(
+    p: &FittedPoses<'_>,
+    set: &[usize],
+    accel_start: (&ScalarParams, Option<ScalarFit>),
+    mag_start: (&ScalarParams, Option<ScalarFit>),
+    settings: &CalibrationSettings,
+) -> Result<Round, CalibrationError> {
+    let n = p.all.len();
+    let sub_a: Vec<Observation> = set.iter().map(|&i| p.obs_a[i]).collect();
+    let sub_m: Vec<Observation> = set.iter().map(|&i| p.obs_m[i]).collect();
+    let fa = match accel_start.1 {
+        Some(f) => f,
+        None => fit_triad(Triad::Accelerometer, &sub_a, p.q_a, Some(accel_start.0))?,
     };
-    if n - set.len() > (settings.max_rejected_fraction * n as f64).floor() as usize {
-        return Err(CalibrationError::TooManyDisturbed {
-            rejected: n - set.len(),
-            total: n,
-        });
-    }
+    let fm = match mag_start.1 {
+        Some(f) => f,
+        None => fit_triad(Triad::Magnetometer, &sub_m, p.q_m, Some(mag_start.0))?,
+    };
+    let pairs = direction_pairs(
+        &p.all,
+        &fa.params,
+        &fm.params,
+        Some((&fa.covariance, &fm.covariance)),
+    )
+    .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
+    let (alignment, align_set) = robust_alignment(&pairs, set, settings)?;
+    let mut in_set = vec![false; n];
+    let mut in_align = vec![false; n];
+    set.iter().for_each(|&i| in_set[i] = true);
+    align_set.iter().for_each(|&i| in_align[i] = true);
+    let (Some(ja), Some(jm)) = (fa.judge_all(&p.obs_a), fm.judge_all(&p.obs_m)) else {
+        return Err(CalibrationError::Alignment(FitError::Degenerate));
+    };
+    let jd = alignment.judge_all(&pairs);
+    let verdicts: Vec<Judged> = (0..n)
+        .map(|i| {
+            let (ra, rm, rd) = (ja[i], jm[i], jd[i]);
+            (
+                Verdict {
+                    t: [
+                        ra.studentized(in_set[i]),
+                        rm.studentized(in_set[i]),
+                        rd.studentized(in_align[i]),
+                    ],
+                    residual: [ra.residual, rm.residual, rd.residual],
+                },
+                [ra, rm, rd],
+            )
+        })
+        .collect();
+    Ok(Round {
+        accel: fa,
+        mag: fm,
+        alignment,
+        verdicts,
+        set: set.to_vec(),
+    })
+}
+
+/// The poses the last round left out, each with the criterion it failed worst, in pose order.
+fn rejections(poses: &[Pose], round: &Round) -> Vec<Rejection> {
+    let n = poses.len();
     let mut used_mask = vec![false; n];
-    set.iter().for_each(|&i| used_mask[i] = true);
+    round.set.iter().for_each(|&i| used_mask[i] = true);
     let mut rejected: Vec<Rejection> = (0..n)
         .filter(|&i| !used_mask[i])
         .map(|i| {
-            let (c, score) = verdicts[i].0.worst();
-            let r = verdicts[i].0.residual[c];
+            let (c, score) = round.verdicts[i].0.worst();
+            let r = round.verdicts[i].0.residual[c];
             Rejection {
                 pose_index: i,
                 t_start_s: poses[i].t_start_s,
@@ -958,52 +1040,101 @@ pub fn calibrate_with_consistency(
         })
         .collect();
     rejected.sort_by_key(|r| r.pose_index);
+    rejected
+}
 
-    // χ² of the clean poses against their own noise, per criterion.
-    let z_gate = settings.chi2_z();
-    let mut detectable = [0.0f64; 3];
-    let mut chi2 = [0.0f64; 3];
-    let mut min_redundancy = [1.0f64; 3];
-    for &i in &set {
-        for c in 0..3 {
-            let r = &verdicts[i].1[c];
-            min_redundancy[c] = min_redundancy[c].min(r.redundancy());
-            chi2[c] += (r.residual / r.sigma).powi(2);
-            let mdb = (k + DETECTION_POWER_SIGMA) * r.sigma / r.redundancy().max(1e-3).sqrt();
-            detectable[c] = detectable[c].max(mdb);
+/// Step 3 of [`calibrate`]: the clean poses' χ² against their own noise per criterion (gravity, field, dip),
+/// its gate, and the smallest disturbance per criterion the rejection test detects.
+struct Consistency {
+    chi2_reduced: [f64; 3],
+    thresholds: [f64; 3],
+    detectable: [f64; 3],
+    min_redundancy: [f64; 3],
+}
+
+impl Consistency {
+    fn of(round: &Round, settings: &CalibrationSettings) -> Self {
+        let k = settings.reject_sigma;
+        let z_gate = settings.chi2_z();
+        let mut detectable = [0.0f64; 3];
+        let mut chi2 = [0.0f64; 3];
+        let mut min_redundancy = [1.0f64; 3];
+        for &i in &round.set {
+            for c in 0..3 {
+                let r = &round.verdicts[i].1[c];
+                min_redundancy[c] = min_redundancy[c].min(r.redundancy());
+                chi2[c] += (r.residual / r.sigma).powi(2);
+                let mdb = (k + DETECTION_POWER_SIGMA) * r.sigma / r.redundancy().max(1e-3).sqrt();
+                detectable[c] = detectable[c].max(mdb);
+            }
+        }
+        let dofs = [
+            (round.set.len() - SCALAR_PARAM_COUNT) as f64,
+            (round.set.len() - SCALAR_PARAM_COUNT) as f64,
+            round
+                .alignment
+                .dip_residuals_deg
+                .len()
+                .saturating_sub(4)
+                .max(1) as f64,
+        ];
+        Consistency {
+            chi2_reduced: std::array::from_fn(|c| chi2[c] / dofs[c]),
+            thresholds: std::array::from_fn(|c| chi2_quantile(dofs[c], z_gate) / dofs[c]),
+            detectable,
+            min_redundancy,
         }
     }
-    let dofs = [
-        (set.len() - SCALAR_PARAM_COUNT) as f64,
-        (set.len() - SCALAR_PARAM_COUNT) as f64,
-        alignment.dip_residuals_deg.len().saturating_sub(4).max(1) as f64,
-    ];
-    let chi2_reduced: [f64; 3] = std::array::from_fn(|c| chi2[c] / dofs[c]);
-    let thresholds: [f64; 3] = std::array::from_fn(|c| chi2_quantile(dofs[c], z_gate) / dofs[c]);
-    let criteria = [
-        Criterion::GravityMagnitude,
-        Criterion::FieldMagnitude,
-        Criterion::Dip,
-    ];
-    let inconsistent = (0..3)
-        .filter(|&c| !(chi2_reduced[c] <= thresholds[c]))
-        .max_by(|&a, &b| {
-            (chi2_reduced[a] / thresholds[a]).total_cmp(&(chi2_reduced[b] / thresholds[b]))
-        })
-        .map(|c| CalibrationError::Inconsistent {
-            criterion: criteria[c],
-            chi2_reduced: chi2_reduced[c],
-            threshold: thresholds[c],
-            poses: set.len(),
-            confidence_pct: settings.chi2_confidence.percent(),
-            // Gravity is the same at every pose: when it disagrees, the module moved.
-            cause: if chi2_reduced[0] > thresholds[0] {
-                LikelyCause::ModuleMoved
-            } else {
-                LikelyCause::FieldVaries
-            },
-        });
 
+    /// The gate's refusal when the clean poses (`poses` of them) disagree with each other by more than their
+    /// noise: the criterion furthest over its threshold, with the likely cause.
+    fn failure(&self, poses: usize, settings: &CalibrationSettings) -> Option<CalibrationError> {
+        let (chi2_reduced, thresholds) = (&self.chi2_reduced, &self.thresholds);
+        let criteria = [
+            Criterion::GravityMagnitude,
+            Criterion::FieldMagnitude,
+            Criterion::Dip,
+        ];
+        (0..3)
+            .filter(|&c| !(chi2_reduced[c] <= thresholds[c]))
+            .max_by(|&a, &b| {
+                (chi2_reduced[a] / thresholds[a]).total_cmp(&(chi2_reduced[b] / thresholds[b]))
+            })
+            .map(|c| CalibrationError::Inconsistent {
+                criterion: criteria[c],
+                chi2_reduced: chi2_reduced[c],
+                threshold: thresholds[c],
+                poses,
+                confidence_pct: settings.chi2_confidence.percent(),
+                // Gravity is the same at every pose: when it disagrees, the module moved.
+                cause: if chi2_reduced[0] > thresholds[0] {
+                    LikelyCause::ModuleMoved
+                } else {
+                    LikelyCause::FieldVaries
+                },
+            })
+    }
+}
+
+/// The calibration from the last round's fits: quality figures (held-out residuals too), the predicted heading
+/// error and what an undetected disturbance could do to it.
+fn calibration_of(
+    poses: &[Pose],
+    fitted: &FittedPoses<'_>,
+    round: Round,
+    rejected: Vec<Rejection>,
+    consistency: &Consistency,
+    settings: &CalibrationSettings,
+) -> Result<Calibration, CalibrationError> {
+    let (q_a, q_m) = (fitted.q_a, fitted.q_m);
+    let Round {
+        accel: fa,
+        mag: fm,
+        alignment,
+        verdicts,
+        set,
+    } = round;
+    let chi2_reduced = consistency.chi2_reduced;
     let used: Vec<&Pose> = set.iter().map(|&i| &poses[i]).collect();
     let f = Fits {
         accel: fa,
@@ -1011,30 +1142,15 @@ pub fn calibrate_with_consistency(
         alignment,
     };
     let (held_a, held_m, held_n) = held_out(&used, settings, &f);
-    let quality = |fit: &ScalarFit, q: f64, held: Option<f64>, chi2_reduced: f64| {
-        let n = fit.residuals.len().max(1) as f64;
-        let rms = (fit.residuals.iter().map(|r| r * r).sum::<f64>() / n).sqrt();
-        TriadQuality {
-            reference: q,
-            rms_residual: rms,
-            rms_residual_pct: 100.0 * rms / q,
-            max_residual: fit.residuals.iter().fold(0.0, |m, r| m.max(r.abs())),
-            held_out_rms: held,
-            held_out_poses: if held.is_some() { held_n } else { 0 },
-            chi2_reduced,
-            condition_number: fit.condition_number,
-            sigma: fit.sigma(),
-        }
-    };
     let accel = TriadCalibration {
         params: f.accel.params,
         covariance: f.accel.covariance,
-        quality: quality(&f.accel, q_a, held_a, chi2_reduced[0]),
+        quality: triad_quality(&f.accel, q_a, held_a, held_n, chi2_reduced[0]),
     };
     let mag = TriadCalibration {
         params: f.mag.params,
         covariance: f.mag.covariance,
-        quality: quality(&f.mag, q_m, held_m, chi2_reduced[1]),
+        quality: triad_quality(&f.mag, q_m, held_m, held_n, chi2_reduced[1]),
     };
     let dip_n = f.alignment.dip_residuals_deg.len().max(1) as f64;
     let dip_rms_residual_deg = (f
@@ -1048,20 +1164,78 @@ pub fn calibrate_with_consistency(
     let gradients = HeadingGradients::new(&accel.params, &mag.params, &f.alignment, q_a, q_m);
     let (all_err, level) =
         gradients.predicted_error_deg(&accel.covariance, &mag.covariance, &f.alignment.covariance);
-    // External reliability: the largest heading change a disturbance the test misses one time in five could
-    // cause at one pose through each fit (its shift of the estimate, `(JᵀJ)⁻¹·jᵢ·(k + z_β)/√(1 − hᵢ)`).
-    let delta0 = k + RELIABILITY_POWER_SIGMA;
+    let undetected =
+        undetected_heading_effect_deg(&used, &set, &verdicts, &f, &gradients, settings)?;
+    Ok(Calibration {
+        accel,
+        mag,
+        alignment: f.alignment,
+        dip_rms_residual_deg,
+        dip_chi2_reduced: chi2_reduced[2],
+        predicted_heading_error_deg: all_err,
+        predicted_heading_error_level_deg: level,
+        undetected_heading_effect_deg: undetected,
+        poses_total: poses.len(),
+        poses_used: used.len(),
+        rejected,
+        detectable: DetectableDisturbance {
+            gravity_mps2: consistency.detectable[0],
+            field: consistency.detectable[1],
+            dip_deg: consistency.detectable[2],
+        },
+        chi2_threshold: consistency.thresholds,
+        min_redundancy: consistency.min_redundancy,
+        settings: *settings,
+        temperature: None,
+    })
+}
+
+/// One triad's quality figures from its fit on the clean poses.
+fn triad_quality(
+    fit: &ScalarFit,
+    q: f64,
+    held: Option<f64>,
+    held_n: usize,
+    chi2_reduced: f64,
+) -> TriadQuality {
+    let n = fit.residuals.len().max(1) as f64;
+    let rms = (fit.residuals.iter().map(|r| r * r).sum::<f64>() / n).sqrt();
+    TriadQuality {
+        reference: q,
+        rms_residual: rms,
+        rms_residual_pct: 100.0 * rms / q,
+        max_residual: fit.residuals.iter().fold(0.0, |m, r| m.max(r.abs())),
+        held_out_rms: held,
+        held_out_poses: if held.is_some() { held_n } else { 0 },
+        chi2_reduced,
+        condition_number: fit.condition_number,
+        sigma: fit.sigma(),
+    }
+}
+
+/// External reliability: the largest heading change a disturbance the test misses one time in five could
+/// cause at one pose of `set` (poses `used`) through each fit (its shift of the estimate,
+/// `(JᵀJ)⁻¹·jᵢ·(k + z_β)/√(1 − hᵢ)`).
+fn undetected_heading_effect_deg(
+    used: &[&Pose],
+    set: &[usize],
+    verdicts: &[Judged],
+    f: &Fits,
+    gradients: &HeadingGradients,
+    settings: &CalibrationSettings,
+) -> Result<f64, CalibrationError> {
+    let delta0 = settings.reject_sigma + RELIABILITY_POWER_SIGMA;
     let (Some(inf_a), Some(inf_m)) = (
-        f.accel.influence_all(&observations(&used, false)),
-        f.mag.influence_all(&observations(&used, true)),
+        f.accel.influence_all(&observations(used, false)),
+        f.mag.influence_all(&observations(used, true)),
     ) else {
         return Err(CalibrationError::Alignment(FitError::Degenerate));
     };
     let used_pairs = direction_pairs(
-        &used,
-        &accel.params,
-        &mag.params,
-        Some((&accel.covariance, &mag.covariance)),
+        used,
+        &f.accel.params,
+        &f.mag.params,
+        Some((&f.accel.covariance, &f.mag.covariance)),
     )
     .ok_or(CalibrationError::Alignment(FitError::Degenerate))?;
     let inf_d = f.alignment.influence_all(&used_pairs);
@@ -1076,29 +1250,7 @@ pub fn calibrate_with_consistency(
             .max(gradients.shift_effect_deg(None, Some(&dm), None))
             .max(gradients.shift_effect_deg(None, None, Some(&dal)));
     }
-    let calibration = Calibration {
-        accel,
-        mag,
-        alignment: f.alignment,
-        dip_rms_residual_deg,
-        dip_chi2_reduced: chi2_reduced[2],
-        predicted_heading_error_deg: all_err,
-        predicted_heading_error_level_deg: level,
-        undetected_heading_effect_deg: undetected,
-        poses_total: n,
-        poses_used: used.len(),
-        rejected,
-        detectable: DetectableDisturbance {
-            gravity_mps2: detectable[0],
-            field: detectable[1],
-            dip_deg: detectable[2],
-        },
-        chi2_threshold: thresholds,
-        min_redundancy,
-        settings: *settings,
-        temperature: None,
-    };
-    Ok((calibration, inconsistent))
+    Ok(undetected)
 }
 
 /// Rounds of the set iteration before the last set is taken as it is (it settles in two or three).

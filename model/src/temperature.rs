@@ -492,100 +492,186 @@ pub fn calibrate_with_temperature(
         _ => return calibrate_with_consistency(poses, settings),
     };
     let reference_c = temps.iter().sum::<f64>() / temps.len() as f64;
-    let range = |idx: &mut dyn Iterator<Item = usize>| {
-        idx.map(|i| temps[i])
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
-                (lo.min(t), hi.max(t))
-            })
-    };
-    let mag_unit_per_ut = match settings.field {
-        FieldReference::Absolute { .. } => 1.0,
-        FieldReference::Relative => 1.0 / NOMINAL_FIELD_UT,
-    };
     // 1. The prior's sensitivity part needs no scale; its bias part is expressed in counts once the scales
     // are known, so the first pass uses the sensitivity prior alone. What the prior leaves uncertain is added
-    // to each pose's noise there (`ΔT` times each coefficient's prior 1σ, through a sphere fit's scale and
-    // centre), so that the rejection does not take the temperature effect itself for a disturbance.
+    // to each pose's noise there, so that the rejection does not take the temperature effect itself for a
+    // disturbance.
     let sensitivity_only = |p: &TriadPrior| PriorCounts::new(p, &Vector3::zeros(), 0.0).model();
     let first = TemperatureModel {
         reference_c,
-        range_c: range(&mut (0..poses.len())),
+        range_c: range_of(&temps, 0..poses.len()),
         accel: sensitivity_only(&temperature.accel),
         mag: sensitivity_only(&temperature.mag),
     };
-    let moved = |model: &TemperatureModel| -> Result<Vec<Pose>, CalibrationError> {
-        poses
-            .iter()
-            .enumerate()
-            .map(|(index, p)| {
-                model
-                    .compensate(p)
-                    .ok_or(CalibrationError::NotFinite { index })
-            })
-            .collect()
-    };
-    let spheres = (|| {
-        let ra: Vec<Vector3<f64>> = poses.iter().map(|p| p.accel).collect();
-        let rm: Vec<Vector3<f64>> = poses.iter().map(|p| p.mag).collect();
-        Some((sphere(&ra, 1.0).ok()?, sphere(&rm, 1.0).ok()?))
-    })();
-    let mut first_poses = moved(&first)?;
-    // Poses at the reference temperature itself carry no temperature uncertainty to add.
-    let widened = spheres.is_some() && temps.iter().any(|t| *t != reference_c);
-    if let (Some((sa, sm)), true) = (spheres, widened) {
-        let field_ut = match settings.field {
-            FieldReference::Absolute { field_ut } => field_ut,
-            FieldReference::Relative => NOMINAL_FIELD_UT,
-        };
-        // `q_physical`: Q in the prior's unit (m/s², µT); the sphere's radius over it is counts per unit.
-        let widen = |sigma: &Vector3<f64>,
-                     y: &Vector3<f64>,
-                     s: &Affine,
-                     p: &TriadPrior,
-                     q_physical: f64,
-                     dt: f64| {
-            let counts_per_unit = 1.0 / s.matrix[(0, 0)] / q_physical;
-            Vector3::from_fn(|i, _| {
-                let scale = dt * p.scale_sigma_per_c * (y[i] - s.center[i]);
-                let bias = dt * p.bias_sigma_per_c * counts_per_unit;
-                (sigma[i].powi(2) + scale.powi(2) + bias.powi(2)).sqrt()
-            })
-        };
-        for (p, t) in first_poses.iter_mut().zip(&temps) {
-            let dt = t - reference_c;
-            p.accel_sigma = widen(
-                &p.accel_sigma,
-                &p.accel,
-                &sa,
-                &temperature.accel,
-                settings.gravity_mps2,
-                dt,
-            );
-            p.mag_sigma = widen(&p.mag_sigma, &p.mag, &sm, &temperature.mag, field_ut, dt);
-        }
-    }
+    let mut first_poses = moved_to_reference(poses, &first)?;
+    let widened = widen_by_prior(
+        &mut first_poses,
+        poses,
+        &temps,
+        reference_c,
+        settings,
+        temperature,
+    );
     let (cal1, inconsistent1) = calibrate_with_consistency(&first_poses, settings)?;
     // 2. The coefficients, on the poses the previous pass used; 3. calibrate again with them. A disturbance
     // the first pass's wider noise let through is caught by the next pass: then the coefficients are fitted
     // again without it, until the poses used no longer change (a clean pose wrongly left out comes back).
-    let mask_of = |cal: &Calibration| {
-        let mut mask = vec![true; poses.len()];
-        cal.rejected.iter().for_each(|r| mask[r.pose_index] = false);
-        mask
+    let mag_unit_per_ut = match settings.field {
+        FieldReference::Absolute { .. } => 1.0,
+        FieldReference::Relative => 1.0 / NOMINAL_FIELD_UT,
     };
-    let prior_a = PriorCounts::new(&temperature.accel, &cal1.accel.params.scale, 1.0);
-    let prior_m = PriorCounts::new(&temperature.mag, &cal1.mag.params.scale, mag_unit_per_ut);
-    let fit_on = |mask: &[bool],
-                  start: &Calibration|
-     -> Result<TemperatureModel, CalibrationError> {
-        let used: Vec<&Pose> = poses
+    let coefficients = CoefficientFit {
+        poses,
+        temps: &temps,
+        first: &first,
+        prior_a: PriorCounts::new(&temperature.accel, &cal1.accel.params.scale, 1.0),
+        prior_m: PriorCounts::new(&temperature.mag, &cal1.mag.params.scale, mag_unit_per_ut),
+        settings,
+        determined_ratio: temperature.determined_ratio,
+    };
+    let mut mask = used_mask(poses.len(), &cal1);
+    let mut model = coefficients.fit_on(&mask, &cal1)?;
+    // Unless the first pass was already exactly this (same coefficients, noise not widened: every pose at the
+    // reference temperature).
+    let same = model.accel.ks() == first.accel.ks()
+        && model.accel.kb() == first.accel.kb()
+        && model.mag.ks() == first.mag.ks()
+        && model.mag.kb() == first.mag.kb();
+    let (mut cal, mut inconsistent) = if same && !widened {
+        (cal1, inconsistent1)
+    } else {
+        calibrate_with_consistency(&moved_to_reference(poses, &model)?, settings)?
+    };
+    for _ in 0..MAX_TEMPERATURE_ROUNDS {
+        let next = used_mask(poses.len(), &cal);
+        if next == mask {
+            break;
+        }
+        mask = next;
+        model = coefficients.fit_on(&mask, &cal)?;
+        (cal, inconsistent) =
+            calibrate_with_consistency(&moved_to_reference(poses, &model)?, settings)?;
+    }
+    let used = used_mask(poses.len(), &cal);
+    model.range_c = range_of(&temps, (0..poses.len()).filter(|&i| used[i]));
+    cal.temperature = Some(model);
+    Ok((cal, inconsistent))
+}
+
+/// The lowest and highest of the temperatures `temps` at the indices `idx`, °C.
+fn range_of(temps: &[f64], idx: impl Iterator<Item = usize>) -> (f64, f64) {
+    idx.map(|i| temps[i])
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| {
+            (lo.min(t), hi.max(t))
+        })
+}
+
+/// Every pose moved to the reference temperature with `model`.
+fn moved_to_reference(
+    poses: &[Pose],
+    model: &TemperatureModel,
+) -> Result<Vec<Pose>, CalibrationError> {
+    poses
+        .iter()
+        .enumerate()
+        .map(|(index, p)| {
+            model
+                .compensate(p)
+                .ok_or(CalibrationError::NotFinite { index })
+        })
+        .collect()
+}
+
+/// Which poses `cal` used.
+fn used_mask(n: usize, cal: &Calibration) -> Vec<bool> {
+    let mut mask = vec![true; n];
+    cal.rejected.iter().for_each(|r| mask[r.pose_index] = false);
+    mask
+}
+
+/// Adds to the noise of each of `moved` (the poses `raw` moved to the reference) what the prior leaves
+/// uncertain at its temperature (`ΔT` times each coefficient's prior 1σ, through a sphere fit's scale and
+/// centre), for the first pass. Returns whether any noise was widened: poses at the reference temperature
+/// itself carry no temperature uncertainty to add.
+fn widen_by_prior(
+    moved: &mut [Pose],
+    raw: &[Pose],
+    temps: &[f64],
+    reference_c: f64,
+    settings: &CalibrationSettings,
+    temperature: &TemperatureSettings,
+) -> bool {
+    let spheres = (|| {
+        let ra: Vec<Vector3<f64>> = raw.iter().map(|p| p.accel).collect();
+        let rm: Vec<Vector3<f64>> = raw.iter().map(|p| p.mag).collect();
+        Some((sphere(&ra, 1.0).ok()?, sphere(&rm, 1.0).ok()?))
+    })();
+    let widened = spheres.is_some() && temps.iter().any(|t| *t != reference_c);
+    let (Some((sa, sm)), true) = (spheres, widened) else {
+        return widened;
+    };
+    let field_ut = match settings.field {
+        FieldReference::Absolute { field_ut } => field_ut,
+        FieldReference::Relative => NOMINAL_FIELD_UT,
+    };
+    // `q_physical`: Q in the prior's unit (m/s², µT); the sphere's radius over it is counts per unit.
+    let widen = |sigma: &Vector3<f64>,
+                 y: &Vector3<f64>,
+                 s: &Affine,
+                 p: &TriadPrior,
+                 q_physical: f64,
+                 dt: f64| {
+        let counts_per_unit = 1.0 / s.matrix[(0, 0)] / q_physical;
+        Vector3::from_fn(|i, _| {
+            let scale = dt * p.scale_sigma_per_c * (y[i] - s.center[i]);
+            let bias = dt * p.bias_sigma_per_c * counts_per_unit;
+            (sigma[i].powi(2) + scale.powi(2) + bias.powi(2)).sqrt()
+        })
+    };
+    for (p, t) in moved.iter_mut().zip(temps) {
+        let dt = t - reference_c;
+        p.accel_sigma = widen(
+            &p.accel_sigma,
+            &p.accel,
+            &sa,
+            &temperature.accel,
+            settings.gravity_mps2,
+            dt,
+        );
+        p.mag_sigma = widen(&p.mag_sigma, &p.mag, &sm, &temperature.mag, field_ut, dt);
+    }
+    widened
+}
+
+/// Step 2 of [`calibrate_with_temperature`]: both triads' coefficients fitted on the poses of a mask.
+struct CoefficientFit<'a> {
+    poses: &'a [Pose],
+    temps: &'a [f64],
+    /// The first pass's model: its reference and range.
+    first: &'a TemperatureModel,
+    prior_a: PriorCounts,
+    prior_m: PriorCounts,
+    settings: &'a CalibrationSettings,
+    determined_ratio: f64,
+}
+
+impl CoefficientFit<'_> {
+    /// The model fitted on the poses `mask` marks, from the scalar parameters of `start`.
+    fn fit_on(
+        &self,
+        mask: &[bool],
+        start: &Calibration,
+    ) -> Result<TemperatureModel, CalibrationError> {
+        let reference_c = self.first.reference_c;
+        let used: Vec<&Pose> = self
+            .poses
             .iter()
             .zip(mask)
             .filter_map(|(p, u)| u.then_some(p))
             .collect();
-        let dt: Vec<f64> = (0..poses.len())
+        let dt: Vec<f64> = (0..self.poses.len())
             .filter(|&i| mask[i])
-            .map(|i| temps[i] - reference_c)
+            .map(|i| self.temps[i] - reference_c)
             .collect();
         let fit = |triad: Triad, mag: bool, q: f64, start: &ScalarParams, prior: &PriorCounts| {
             fit_triad_temperature(
@@ -594,7 +680,7 @@ pub fn calibrate_with_temperature(
                 q,
                 start,
                 prior,
-                temperature.determined_ratio,
+                self.determined_ratio,
             )
             .map(|(t, _)| t)
             .map_err(|e| CalibrationError::Fit {
@@ -610,49 +696,23 @@ pub fn calibrate_with_temperature(
         };
         Ok(TemperatureModel {
             reference_c,
-            range_c: first.range_c,
+            range_c: self.first.range_c,
             accel: fit(
                 Triad::Accelerometer,
                 false,
-                settings.gravity_mps2,
+                self.settings.gravity_mps2,
                 &start.accel.params,
-                &prior_a,
+                &self.prior_a,
             )?,
             mag: fit(
                 Triad::Magnetometer,
                 true,
                 start.mag.quality.reference,
                 &start.mag.params,
-                &prior_m,
+                &self.prior_m,
             )?,
         })
-    };
-    let mut mask = mask_of(&cal1);
-    let mut model = fit_on(&mask, &cal1)?;
-    // Unless the first pass was already exactly this (same coefficients, noise not widened: every pose at the
-    // reference temperature).
-    let same = model.accel.ks() == first.accel.ks()
-        && model.accel.kb() == first.accel.kb()
-        && model.mag.ks() == first.mag.ks()
-        && model.mag.kb() == first.mag.kb();
-    let (mut cal, mut inconsistent) = if same && !widened {
-        (cal1, inconsistent1)
-    } else {
-        calibrate_with_consistency(&moved(&model)?, settings)?
-    };
-    for _ in 0..MAX_TEMPERATURE_ROUNDS {
-        let next = mask_of(&cal);
-        if next == mask {
-            break;
-        }
-        mask = next;
-        model = fit_on(&mask, &cal)?;
-        (cal, inconsistent) = calibrate_with_consistency(&moved(&model)?, settings)?;
     }
-    let used = mask_of(&cal);
-    model.range_c = range(&mut (0..poses.len()).filter(|&i| used[i]));
-    cal.temperature = Some(model);
-    Ok((cal, inconsistent))
 }
 
 /// Rounds of "fit the coefficients on the poses used, calibrate again" after the first.

@@ -554,7 +554,7 @@ pub fn refine_temperature(
     let unsolvable: Vec<usize> = (0..poses.len())
         .filter(|&i| correct(base, &start, &poses[i], dt[i]).is_none())
         .collect();
-    let mut used: Vec<usize> = (0..poses.len())
+    let used: Vec<usize> = (0..poses.len())
         .filter(|i| !unsolvable.contains(i))
         .collect();
     if used.len() < MIN_REFINE_POSES {
@@ -563,42 +563,126 @@ pub fn refine_temperature(
             need: MIN_REFINE_POSES,
         });
     }
-    let all: Vec<usize> = (0..REFINE_PARAM_COUNT).collect();
-    let mut last = None;
-    for _ in 0..=MAX_REFINE_ROUNDS {
-        let problem = |free: &[usize]| {
-            RefineProblem::new(
-                *base,
-                used.iter().map(|&i| &poses[i]).collect(),
-                used.iter().map(|&i| dt[i]).collect(),
-                place,
-                settings,
-                start,
-                free,
-            )
-            .ok_or(RefineError::Fit {
-                source: FitError::Degenerate,
-            })
-        };
-        let probe = problem(&all)?;
-        let j_all = probe.jacobian_of(&all).ok_or(RefineError::Fit {
-            source: FitError::Degenerate,
-        })?;
-        let (mut free, sigma_pred) = choose_free(
-            &j_all,
-            &probe.nuisance_columns(),
-            &in_force,
-            settings.determined_ratio,
-        );
-        // Fit; a coefficient whose σ after the fit (scaled by the scatter) no longer passes is held and the fit
-        // repeated.
-        let fitted = loop {
+    let inputs = RefineInputs {
+        base,
+        poses,
+        dt,
+        place,
+        settings,
+        in_force,
+        start,
+    };
+    let last = inputs.refine_rounds(model.reference_c, used)?;
+    Ok(inputs.refinement_of(model, &unsolvable, last))
+}
+
+/// What every round of [`refine_temperature`] fits against: the poses, their `ΔT`, the model in force.
+struct RefineInputs<'a> {
+    base: &'a Corrector,
+    poses: &'a [Pose],
+    dt: Vec<f64>,
+    place: PlaceReference,
+    settings: &'a RefineSettings,
+    in_force: [Coefficient; REFINE_PARAM_COUNT],
+    start: [f64; REFINE_PARAM_COUNT],
+}
+
+/// The fit of the last round of [`RefineInputs::refine_rounds`].
+struct RefineRound {
+    values: [f64; REFINE_PARAM_COUNT],
+    free: Vec<usize>,
+    /// 1σ of each free coefficient after the fit, scaled by the scatter.
+    sigma: Vec<f64>,
+    chi2_reduced: f64,
+    /// 1σ of every coefficient predicted before the fit (∞ where not predicted).
+    sigma_pred: [f64; REFINE_PARAM_COUNT],
+    used: Vec<usize>,
+    /// The place terms (ε, Δδ).
+    nuisance: (f64, f64),
+}
+
+fn degenerate() -> RefineError {
+    RefineError::Fit {
+        source: FitError::Degenerate,
+    }
+}
+
+impl<'a> RefineInputs<'a> {
+    /// The problem over the poses `used` with the coefficients `free` free, from the model in force.
+    fn problem(&self, used: &[usize], free: &[usize]) -> Result<RefineProblem<'a>, RefineError> {
+        RefineProblem::new(
+            *self.base,
+            used.iter().map(|&i| &self.poses[i]).collect(),
+            used.iter().map(|&i| self.dt[i]).collect(),
+            self.place,
+            self.settings,
+            self.start,
+            free,
+        )
+        .ok_or_else(degenerate)
+    }
+
+    /// Rounds of: choose the determined coefficients, fit them, leave out the poses beyond the χ² gate; until
+    /// none is left out (at most [`MAX_REFINE_ROUNDS`] rounds after the first).
+    fn refine_rounds(
+        &self,
+        reference_c: f64,
+        mut used: Vec<usize>,
+    ) -> Result<RefineRound, RefineError> {
+        let all: Vec<usize> = (0..REFINE_PARAM_COUNT).collect();
+        let mut last = None;
+        for _ in 0..=MAX_REFINE_ROUNDS {
+            let probe = self.problem(&used, &all)?;
+            let j_all = probe.jacobian_of(&all).ok_or_else(degenerate)?;
+            let (free, sigma_pred) = choose_free(
+                &j_all,
+                &probe.nuisance_columns(),
+                &self.in_force,
+                self.settings.determined_ratio,
+            );
+            let Some((solved, sigma, chi2_reduced)) = self.fit_holding(&used, free)? else {
+                if last.is_some() {
+                    // Without this round's outliers nothing is determined any more: the previous round stands.
+                    break;
+                }
+                let (lo_c, hi_c) = range_of(used.iter().map(|&i| self.dt[i] + reference_c));
+                return Err(RefineError::NotDetermined { lo_c, hi_c });
+            };
+            let chi2 = solved.pose_chi2().ok_or_else(degenerate)?;
+            let keep = within_gate(&used, &chi2, self.settings.reject_chi2);
+            last = Some(RefineRound {
+                values: solved.coefficients_now(),
+                free: solved.free.clone(),
+                sigma,
+                chi2_reduced,
+                sigma_pred,
+                used: used.clone(),
+                nuisance: solved.nuisance(),
+            });
+            if keep.len() == used.len() || keep.len() < MIN_REFINE_POSES {
+                break;
+            }
+            used = keep;
+        }
+        last.ok_or_else(degenerate)
+    }
+
+    /// Fits the coefficients `free` on the poses `used`; a coefficient whose σ after the fit (scaled by the
+    /// scatter) no longer passes is held and the fit repeated. The solved problem, the free coefficients' σ and
+    /// χ²/dof; `None` when every coefficient ends up held.
+    fn fit_holding(
+        &self,
+        used: &[usize],
+        mut free: Vec<usize>,
+    ) -> Result<Option<(RefineProblem<'a>, Vec<f64>, f64)>, RefineError> {
+        let all: Vec<usize> = (0..REFINE_PARAM_COUNT).collect();
+        loop {
             if free.is_empty() {
-                break None;
+                return Ok(None);
             }
             let (solved, report) = LevenbergMarquardt::new()
                 .with_patience(200)
-                .minimize(problem(&free)?);
+                .minimize(self.problem(used, &free)?);
             if !report.objective_function.is_finite() {
                 return Err(RefineError::Fit {
                     source: FitError::stopped(&report.termination),
@@ -609,22 +693,19 @@ pub fn refine_temperature(
             })?;
             let dof = r.len().saturating_sub(free.len() + NUISANCE_COUNT).max(1) as f64;
             let chi2_reduced = r.norm_squared() / dof;
-            let j_all = solved.jacobian_of(&all).ok_or(RefineError::Fit {
-                source: FitError::Degenerate,
-            })?;
-            let sigma: Vec<f64> = predicted(&j_all, &solved.nuisance_columns(), &free, &in_force)
-                .ok_or(RefineError::Fit {
-                    source: FitError::Degenerate,
-                })?
-                .iter()
-                .map(|s| s * chi2_reduced.max(1.0).sqrt())
-                .collect();
+            let j_all = solved.jacobian_of(&all).ok_or_else(degenerate)?;
+            let sigma: Vec<f64> =
+                predicted(&j_all, &solved.nuisance_columns(), &free, &self.in_force)
+                    .ok_or_else(degenerate)?
+                    .iter()
+                    .map(|s| s * chi2_reduced.max(1.0).sqrt())
+                    .collect();
             let worst = (0..free.len())
                 .map(|k| {
-                    let c = &in_force[free[k]];
+                    let c = &self.in_force[free[k]];
                     (
                         k,
-                        sigma[k] / c.sigma / ratio_for(c, settings.determined_ratio),
+                        sigma[k] / c.sigma / ratio_for(c, self.settings.determined_ratio),
                     )
                 })
                 .fold((0, f64::NEG_INFINITY), |a, b| if b.1 > a.1 { b } else { a });
@@ -632,97 +713,88 @@ pub fn refine_temperature(
                 free.remove(worst.0);
                 continue;
             }
-            break Some((solved, sigma, chi2_reduced));
-        };
-        let Some((solved, sigma, chi2_reduced)) = fitted else {
-            if last.is_some() {
-                // Without this round's outliers nothing is determined any more: the previous round stands.
-                break;
-            }
-            let (lo_c, hi_c) = range_of(used.iter().map(|&i| dt[i] + model.reference_c));
-            return Err(RefineError::NotDetermined { lo_c, hi_c });
-        };
-        let chi2 = solved.pose_chi2().ok_or(RefineError::Fit {
-            source: FitError::Degenerate,
-        })?;
-        let mut sorted = chi2.clone();
-        sorted.sort_by(f64::total_cmp);
-        // The median of χ²₃ is 2.366: the scatter's scale, robust to the outliers themselves.
-        let scale = (sorted[sorted.len() / 2] / 2.366).max(1.0);
-        let keep: Vec<usize> = used
-            .iter()
-            .zip(&chi2)
-            .filter(|(_, c)| **c <= settings.reject_chi2 * scale)
-            .map(|(i, _)| *i)
-            .collect();
-        let values = solved.coefficients_now();
-        let free_now = solved.free.clone();
-        last = Some((
+            return Ok(Some((solved, sigma, chi2_reduced)));
+        }
+    }
+
+    /// The model in force with the last round's coefficients in place, and what the round used and left out.
+    fn refinement_of(
+        &self,
+        model: &TemperatureModel,
+        unsolvable: &[usize],
+        last: RefineRound,
+    ) -> Refinement {
+        let RefineRound {
             values,
-            free_now,
+            free,
             sigma,
             chi2_reduced,
             sigma_pred,
-            used.clone(),
-            solved.nuisance(),
-        ));
-        if keep.len() == used.len() || keep.len() < MIN_REFINE_POSES {
-            break;
+            used,
+            nuisance: (eps, d_dip),
+        } = last;
+        let mut out = self.in_force;
+        for (k, &c) in free.iter().enumerate() {
+            out[c] = Coefficient {
+                value: values[c],
+                sigma: sigma[k],
+                source: CoefficientSource::Fitted,
+                predicted_sigma: sigma_pred[c],
+                span_needed_c: None,
+            };
         }
-        used = keep;
-    }
-    let Some((values, free, sigma, chi2_reduced, sigma_pred, used, (eps, d_dip))) = last else {
-        return Err(RefineError::Fit {
-            source: FitError::Degenerate,
-        });
-    };
-    let mut out = in_force;
-    for (k, &c) in free.iter().enumerate() {
-        out[c] = Coefficient {
-            value: values[c],
-            sigma: sigma[k],
-            source: CoefficientSource::Fitted,
-            predicted_sigma: sigma_pred[c],
-            span_needed_c: None,
+        let poses_range_c = range_of(used.iter().map(|&i| self.dt[i] + model.reference_c));
+        let triad = |o: usize| TriadTemperature {
+            scale_per_c: [out[o], out[o + 1], out[o + 2]],
+            bias_counts_per_c: [out[o + 3], out[o + 4], out[o + 5]],
         };
+        let rejected = (0..self.poses.len())
+            .filter(|i| !used.contains(i) && !unsolvable.contains(i))
+            .collect();
+        Refinement {
+            model: TemperatureModel {
+                reference_c: model.reference_c,
+                range_c: (
+                    model.range_c.0.min(poses_range_c.0),
+                    model.range_c.1.max(poses_range_c.1),
+                ),
+                accel: triad(0),
+                mag: triad(TEMPCO_COUNT),
+            },
+            rejected,
+            unsolvable: unsolvable.to_vec(),
+            field_offset_pct: 100.0 * eps,
+            dip_offset_deg: d_dip.to_degrees(),
+            poses_used: used.len(),
+            chi2_reduced,
+            estimated: free
+                .iter()
+                .map(|&c| {
+                    let t = if c < TEMPCO_COUNT {
+                        Triad::Accelerometer
+                    } else {
+                        Triad::Magnetometer
+                    };
+                    (t, c % TEMPCO_COUNT)
+                })
+                .collect(),
+            poses_range_c,
+        }
     }
-    let poses_range_c = range_of(used.iter().map(|&i| dt[i] + model.reference_c));
-    let triad = |o: usize| TriadTemperature {
-        scale_per_c: [out[o], out[o + 1], out[o + 2]],
-        bias_counts_per_c: [out[o + 3], out[o + 4], out[o + 5]],
-    };
-    let rejected = (0..poses.len())
-        .filter(|i| !used.contains(i) && !unsolvable.contains(i))
-        .collect();
-    Ok(Refinement {
-        model: TemperatureModel {
-            reference_c: model.reference_c,
-            range_c: (
-                model.range_c.0.min(poses_range_c.0),
-                model.range_c.1.max(poses_range_c.1),
-            ),
-            accel: triad(0),
-            mag: triad(TEMPCO_COUNT),
-        },
-        rejected,
-        unsolvable,
-        field_offset_pct: 100.0 * eps,
-        dip_offset_deg: d_dip.to_degrees(),
-        poses_used: used.len(),
-        chi2_reduced,
-        estimated: free
-            .iter()
-            .map(|&c| {
-                let t = if c < TEMPCO_COUNT {
-                    Triad::Accelerometer
-                } else {
-                    Triad::Magnetometer
-                };
-                (t, c % TEMPCO_COUNT)
-            })
-            .collect(),
-        poses_range_c,
-    })
+}
+
+/// The poses of `used` whose χ² (`chi2`, one per pose of `used`) is within `reject_chi2` times the scatter's
+/// scale.
+fn within_gate(used: &[usize], chi2: &[f64], reject_chi2: f64) -> Vec<usize> {
+    let mut sorted = chi2.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    // The median of χ²₃ is 2.366: the scatter's scale, robust to the outliers themselves.
+    let scale = (sorted[sorted.len() / 2] / 2.366).max(1.0);
+    used.iter()
+        .zip(chi2)
+        .filter(|(_, c)| **c <= reject_chi2 * scale)
+        .map(|(i, _)| *i)
+        .collect()
 }
 
 fn range_of(t: impl Iterator<Item = f64>) -> (f64, f64) {
