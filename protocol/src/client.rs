@@ -1216,23 +1216,17 @@ impl WriteBack {
         None
     }
 
+    /// The id after `id` in this write-back, `None` after the last.
+    fn next_id(&self, id: u16) -> Option<u16> {
+        (id < self.last_id()).then_some(id + 1)
+    }
+
     /// Applies the result of the current phase's command; `Some` when the
     /// write-back is over.
     fn advance(&mut self, outcome: Outcome) -> Option<WriteOutcome> {
-        let last = self.last_id();
-        let next = |id: u16| (id < last).then_some(id + 1);
         match (self.phase, outcome) {
             (Phase::Baseline(id), Outcome::Reply(m, named)) => {
-                self.store_read(id, &m, named);
-                match next(id) {
-                    Some(n) => self.phase = Phase::Baseline(n),
-                    None => {
-                        self.baseline_passes += 1;
-                        self.baseline = Some(self.read.clone());
-                        // The discard's ACK is also the baseline's settle.
-                        self.phase = Phase::Discard;
-                    }
-                }
+                self.baseline_read(id, &m, named);
                 None
             }
             // Nothing was changed yet, but nothing was read either.
@@ -1242,24 +1236,7 @@ impl WriteBack {
                     error,
                 },
             }),
-            (Phase::Discard, Outcome::Reply(..)) => {
-                if self.contradicted {
-                    // A late answer disagreed with the baseline: read it again.
-                    if self.baseline_passes >= MAX_READ_PASSES {
-                        return Some(WriteOutcome::Unknown {
-                            reason: UnknownReason::Unsettled {
-                                passes: self.baseline_passes,
-                            },
-                        });
-                    }
-                    self.baseline = None;
-                    self.phase = Phase::Baseline(0);
-                    self.start_pass();
-                    return None;
-                }
-                self.phase = Phase::Stage(0);
-                None
-            }
+            (Phase::Discard, Outcome::Reply(..)) => self.discarded(),
             (Phase::Discard, Outcome::Failed(error)) => {
                 if self.contradicted {
                     self.baseline = None;
@@ -1267,62 +1244,27 @@ impl WriteBack {
                 self.doubt(Some(WriteFailure::Discard { error }))
             }
             (Phase::Stage(id), Outcome::Reply(..)) => {
-                self.phase = next(id).map_or(Phase::VerifyStaged(0), Phase::Stage);
+                self.phase = self
+                    .next_id(id)
+                    .map_or(Phase::VerifyStaged(0), Phase::Stage);
                 None
             }
             (Phase::Stage(id), Outcome::Failed(error)) => {
                 self.doubt(Some(WriteFailure::Staging { id, error }))
             }
-            (Phase::VerifyStaged(id), Outcome::Reply(m, _)) => {
-                let got = match m {
-                    Message::ParamValue(v) => v.value_bits,
-                    _ => !self.bits(id),
-                };
-                let want = self.bits(id);
-                if got != want {
-                    return self.doubt(Some(WriteFailure::ReadBackMismatch { id, want, got }));
-                }
-                self.phase = next(id).map_or(Phase::Commit, Phase::VerifyStaged);
-                None
-            }
+            (Phase::VerifyStaged(id), Outcome::Reply(m, _)) => self.staged_read(id, &m),
             (Phase::VerifyStaged(id), Outcome::Failed(error)) => {
                 self.doubt(Some(WriteFailure::Staging { id, error }))
             }
             (Phase::Commit, Outcome::Reply(Message::CommitDone(done), _)) => {
-                if done.status == ErrorCode::Ok && done.stored_crc == self.new_crc {
-                    self.commit_confirmed = true;
-                    self.phase = Phase::ReadBack(0);
-                    self.start_pass();
-                    None
-                } else if done.status == ErrorCode::Ok {
-                    // The module says it holds something else: read what.
-                    let stored_crc = done.stored_crc;
-                    self.doubt(Some(WriteFailure::CommitOtherCrc { stored_crc }))
-                } else {
-                    let status = done.status;
-                    self.doubt(Some(WriteFailure::CommitStatus { status }))
-                }
+                self.commit_done(done.status, done.stored_crc)
             }
             (Phase::Commit, Outcome::Reply(..)) => self.doubt(Some(WriteFailure::Unconfirmed)),
             (Phase::Commit, Outcome::Failed(error)) => {
                 self.doubt(Some(WriteFailure::Commit { error }))
             }
             (Phase::ReadBack(id) | Phase::DoubtRead(id), Outcome::Reply(m, named)) => {
-                self.store_read(id, &m, named);
-                match next(id) {
-                    Some(n) => {
-                        self.phase = match self.phase {
-                            Phase::ReadBack(_) => Phase::ReadBack(n),
-                            _ => Phase::DoubtRead(n),
-                        };
-                        None
-                    }
-                    None if self.pass_named => self.decide(true),
-                    None => {
-                        self.phase = Phase::Settle;
-                        None
-                    }
-                }
+                self.committed_read(id, &m, named)
             }
             (Phase::Settle, Outcome::Reply(..)) => self.decide(true),
             // Without the settle the reading cannot be believed: read again.
@@ -1346,6 +1288,93 @@ impl WriteBack {
                     error,
                 },
             }),
+        }
+    }
+
+    /// A baseline reading of `id`: the next id, or after the last the
+    /// baseline is taken and the staging area discarded.
+    fn baseline_read(&mut self, id: u16, m: &Message, named: bool) {
+        self.store_read(id, m, named);
+        match self.next_id(id) {
+            Some(n) => self.phase = Phase::Baseline(n),
+            None => {
+                self.baseline_passes += 1;
+                self.baseline = Some(self.read.clone());
+                // The discard's ACK is also the baseline's settle.
+                self.phase = Phase::Discard;
+            }
+        }
+    }
+
+    /// The discard before staging was acknowledged: stage, unless a late
+    /// answer disagreed with the baseline (then read it again).
+    fn discarded(&mut self) -> Option<WriteOutcome> {
+        if self.contradicted {
+            if self.baseline_passes >= MAX_READ_PASSES {
+                return Some(WriteOutcome::Unknown {
+                    reason: UnknownReason::Unsettled {
+                        passes: self.baseline_passes,
+                    },
+                });
+            }
+            self.baseline = None;
+            self.phase = Phase::Baseline(0);
+            self.start_pass();
+            return None;
+        }
+        self.phase = Phase::Stage(0);
+        None
+    }
+
+    /// A staged value read back: the next id, the commit after the last, a
+    /// doubt when it is not what was staged.
+    fn staged_read(&mut self, id: u16, m: &Message) -> Option<WriteOutcome> {
+        let got = match m {
+            Message::ParamValue(v) => v.value_bits,
+            _ => !self.bits(id),
+        };
+        let want = self.bits(id);
+        if got != want {
+            return self.doubt(Some(WriteFailure::ReadBackMismatch { id, want, got }));
+        }
+        self.phase = self.next_id(id).map_or(Phase::Commit, Phase::VerifyStaged);
+        None
+    }
+
+    /// COMMIT_DONE: read back what was confirmed, or find out what the
+    /// module holds when it says something else.
+    fn commit_done(&mut self, status: ErrorCode, stored_crc: u32) -> Option<WriteOutcome> {
+        if status == ErrorCode::Ok && stored_crc == self.new_crc {
+            self.commit_confirmed = true;
+            self.phase = Phase::ReadBack(0);
+            self.start_pass();
+            None
+        } else if status == ErrorCode::Ok {
+            // The module says it holds something else: read what.
+            self.doubt(Some(WriteFailure::CommitOtherCrc { stored_crc }))
+        } else {
+            self.doubt(Some(WriteFailure::CommitStatus { status }))
+        }
+    }
+
+    /// A committed value read (after COMMIT_DONE or on the doubt path): the
+    /// next id; after the last, the decision, or the settle first when a
+    /// reply of the pass did not name its request.
+    fn committed_read(&mut self, id: u16, m: &Message, named: bool) -> Option<WriteOutcome> {
+        self.store_read(id, m, named);
+        match self.next_id(id) {
+            Some(n) => {
+                self.phase = match self.phase {
+                    Phase::ReadBack(_) => Phase::ReadBack(n),
+                    _ => Phase::DoubtRead(n),
+                };
+                None
+            }
+            None if self.pass_named => self.decide(true),
+            None => {
+                self.phase = Phase::Settle;
+                None
+            }
         }
     }
 }

@@ -387,24 +387,8 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
     let Some(raw) = RawHeader::read(avail) else {
         return Step::NeedMore;
     };
-    // A false sync: drop just its first byte so the search resumes inside it.
-    let reject = |stats: &mut DecodeStats, error: DecodeError| {
-        stats.bytes_skipped += 1;
-        Step::Yield {
-            consumed: 1,
-            item: Err(error),
-        }
-    };
-
-    if !raw.version.is_recognised() {
-        stats.bad_version += 1;
-        let version = raw.version;
-        return reject(stats, DecodeError::BadVersion { version });
-    }
-    if raw.payload_len > MAX_PAYLOAD_LEN {
-        stats.payload_too_long += 1;
-        let len = raw.payload_len;
-        return reject(stats, DecodeError::PayloadTooLong { len });
+    if let Some(rejected) = reject_raw_header(&raw, stats) {
+        return rejected;
     }
     let total = raw.frame_len();
     let Some(frame) = avail.get(..total) else {
@@ -412,25 +396,58 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
     };
     if let Err((received, computed)) = check_crc(frame) {
         stats.bad_crc += 1;
-        return reject(stats, DecodeError::BadCrc { received, computed });
+        return false_sync(stats, DecodeError::BadCrc { received, computed });
     }
+    decode_genuine(&raw, frame, stats)
+}
 
+/// A false sync: drop just its first byte so the search resumes inside it.
+fn false_sync(stats: &mut DecodeStats, error: DecodeError) -> Step {
+    stats.bytes_skipped += 1;
+    Step::Yield {
+        consumed: 1,
+        item: Err(error),
+    }
+}
+
+/// A genuine but unusable frame (another major, or a payload too short): the
+/// CRC proved where it ends, so all of its `total` bytes are consumed.
+fn drop_frame(stats: &mut DecodeStats, total: usize, error: DecodeError) -> Step {
+    stats.bytes_skipped += total as u64;
+    Step::Yield {
+        consumed: total,
+        item: Err(error),
+    }
+}
+
+/// What the header alone proves false before the frame is complete: a
+/// version byte no release uses, or a length over the limit.
+fn reject_raw_header(raw: &RawHeader, stats: &mut DecodeStats) -> Option<Step> {
+    if !raw.version.is_recognised() {
+        stats.bad_version += 1;
+        let version = raw.version;
+        return Some(false_sync(stats, DecodeError::BadVersion { version }));
+    }
+    if raw.payload_len > MAX_PAYLOAD_LEN {
+        stats.payload_too_long += 1;
+        let len = raw.payload_len;
+        return Some(false_sync(stats, DecodeError::PayloadTooLong { len }));
+    }
+    None
+}
+
+/// Decodes `frame`, whose CRC holds: its version and header flags, then
+/// its payload.
+fn decode_genuine(raw: &RawHeader, frame: &[u8], stats: &mut DecodeStats) -> Step {
+    let total = frame.len();
     let header = raw.header();
     let (msg_type, seq) = (header.msg_type, header.seq);
-    // The CRC proved where this frame ends, so all of it is consumed when
-    // it is genuine but unusable: another major, or a payload too short.
-    let drop_whole = |stats: &mut DecodeStats, error: DecodeError| {
-        stats.bytes_skipped += total as u64;
-        Step::Yield {
-            consumed: total,
-            item: Err(error),
-        }
-    };
     if !header.version.is_supported() {
         stats.unsupported_version += 1;
         let version = header.version;
-        return drop_whole(
+        return drop_frame(
             stats,
+            total,
             DecodeError::UnsupportedVersion {
                 version,
                 msg_type,
@@ -444,7 +461,7 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         stats.reserved_bits += 1;
         let bits = u16::from(reserved_flags);
         let field = "header flags";
-        return reject(
+        return false_sync(
             stats,
             DecodeError::ReservedBits {
                 msg_type,
@@ -468,8 +485,9 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         }
         Err(PayloadError::TooShort { len, expected }) => {
             stats.payload_too_short += 1;
-            drop_whole(
+            drop_frame(
                 stats,
+                total,
                 DecodeError::PayloadTooShort {
                     msg_type,
                     seq,
@@ -482,7 +500,7 @@ fn step(avail: &[u8], stats: &mut DecodeStats) -> Step {
         // the frame's end is not proven: resume inside it, like a false sync.
         Err(PayloadError::ReservedBits { field, bits }) => {
             stats.reserved_bits += 1;
-            reject(
+            false_sync(
                 stats,
                 DecodeError::ReservedBits {
                     msg_type,
