@@ -890,28 +890,7 @@ impl Simulator {
                 let status = self.status();
                 self.reply(frame.header.seq, &Message::Status(status), out);
             }
-            Message::StreamControl(sc) => match sc.command {
-                StreamCommand::Stop => {
-                    self.streams = StreamSet::EMPTY;
-                    self.reply_ack(&frame, out);
-                }
-                StreamCommand::Start => {
-                    if sc.rate_hz != 0 && !crate::rates::supported_rates().contains_hz(sc.rate_hz) {
-                        self.reply_nak(&frame, ErrorCode::InvalidArgument, out);
-                        return;
-                    }
-                    if sc.rate_hz != 0 && sc.rate_hz != self.rate_hz {
-                        self.motion.set_rate(sc.rate_hz);
-                        self.rate_hz = sc.rate_hz;
-                        self.update_heading_decimation();
-                    }
-                    // Undefined stream bits are ignored (section 1).
-                    self.streams =
-                        StreamSet(sc.streams.0 & (StreamSet::SAMPLE | StreamSet::HEADING).0);
-                    self.reply_ack(&frame, out);
-                }
-                StreamCommand::Other(_) => self.reply_nak(&frame, ErrorCode::InvalidArgument, out),
-            },
+            Message::StreamControl(sc) => self.stream_control(&frame, sc, out),
             Message::ParamSet(ps) => {
                 self.faults.param_sets_seen = self.faults.param_sets_seen.saturating_add(1);
                 self.param_set(&frame, ps.id, ps.value_bits, out);
@@ -927,108 +906,13 @@ impl Simulator {
                     }
                 }
             }
-            Message::ParamGet(ParamGet { id, bank }) => {
-                let image = match bank {
-                    ParamBank::Staged => self.staged,
-                    ParamBank::Committed => self.committed,
-                    ParamBank::Other(_) => {
-                        self.reply_nak(&frame, ErrorCode::InvalidArgument, out);
-                        return;
-                    }
-                };
-                let known =
-                    self.schema >= PARAM_SCHEMA_VERSION_V2 || usize::from(id.0) < PARAM_COUNT;
-                match image.get_bits(*id).filter(|_| known) {
-                    Some(value_bits) => {
-                        let pv = Message::ParamValue(ParamValue {
-                            id: *id,
-                            bank: *bank,
-                            value_bits,
-                        });
-                        self.reply(frame.header.seq, &pv, out);
-                    }
-                    None => self.reply_nak(&frame, ErrorCode::UnknownParam, out),
-                }
-            }
-            Message::ParamCommit(pc) => {
-                if self.write_protected {
-                    self.reply_nak(&frame, ErrorCode::WriteProtected, out);
-                    return;
-                }
-                let fault = self.faults.command_fault(true);
-                match fault {
-                    CommandFault::Nak => {
-                        self.reply_nak(&frame, ErrorCode::Busy, out);
-                        return;
-                    }
-                    CommandFault::Silent => return,
-                    CommandFault::None | CommandFault::SilentApplied => {}
-                }
-                if pc.image_crc != self.image_crc(&self.staged) {
-                    if fault == CommandFault::None {
-                        self.reply_nak(&frame, ErrorCode::CrcMismatch, out);
-                    }
-                    return;
-                }
-                self.faults.commits_started = self.faults.commits_started.saturating_add(1);
-                self.commit_seq = frame.header.seq;
-                if let Some(pl) = self.faults.config.power_loss {
-                    if pl.at == PowerLossPoint::DuringCommit
-                        && !self.faults.power_loss_done
-                        && self.faults.commits_started == pl.commit
-                    {
-                        // The new image is half written to the spare slot when power goes: the old
-                        // image stays in force and no COMMIT_DONE is ever sent.
-                        self.faults.power_loss_done = true;
-                        self.faults.counters.power_losses += 1;
-                        if let Some(flash) = &self.flash {
-                            let written = if self.schema >= PARAM_SCHEMA_VERSION_V2 {
-                                flash.write_interrupted_v2(&self.staged, self.generation + 1)
-                            } else {
-                                flash.write_interrupted(&self.staged.v1, self.generation + 1)
-                            };
-                            if let Err(e) = written {
-                                tracing::warn!("simulated interrupted flash write failed: {e}");
-                            }
-                        }
-                        self.power_off(us_of(pl.off_s), out);
-                        return;
-                    }
-                }
-                let reply = fault == CommandFault::None;
-                if self.flash_write_us > 0 {
-                    // A slow flash: COMMIT_DONE comes from `tick` when the write is done.
-                    let done_us = self.now_us.saturating_add(self.flash_write_us);
-                    self.writing = Some((self.staged, done_us, reply));
-                    return;
-                }
-                self.finish_commit(self.staged, reply, out);
-            }
+            Message::ParamGet(ParamGet { id, bank }) => self.param_get(&frame, *id, *bank, out),
+            Message::ParamCommit(pc) => self.param_commit(&frame, pc.image_crc, out),
             Message::ParamDiscard => {
                 self.staged = self.committed;
                 self.reply_ack(&frame, out);
             }
-            Message::FactoryReset(fr) => {
-                if self.write_protected {
-                    self.reply_nak(&frame, ErrorCode::WriteProtected, out);
-                    return;
-                }
-                if !fr.is_confirmed() {
-                    self.reply_nak(&frame, ErrorCode::InvalidArgument, out);
-                    return;
-                }
-                match self.store(self.factory) {
-                    Ok(()) => {
-                        self.staged = self.committed;
-                        self.reply_ack(&frame, out);
-                        self.set_error(DeviceError::None, out);
-                    }
-                    Err(e) => {
-                        tracing::warn!("simulated flash write failed: {e}");
-                        self.reply_nak(&frame, ErrorCode::StorageFailure, out);
-                    }
-                }
-            }
+            Message::FactoryReset(fr) => self.factory_reset(&frame, fr.is_confirmed(), out),
             // Device-to-host messages and types this device does not know.
             Message::Ack(_)
             | Message::Nak(_)
@@ -1040,6 +924,155 @@ impl Simulator {
             | Message::Status(_)
             | Message::StatusRequest
             | Message::Unknown { .. } => self.reply_nak(&frame, ErrorCode::UnknownMessage, out),
+        }
+    }
+
+    /// STREAM_CONTROL: stop, or start at a supported rate (0 keeps the rate).
+    fn stream_control(
+        &mut self,
+        frame: &Frame,
+        sc: &compassd_protocol::StreamControl,
+        out: &mut Vec<u8>,
+    ) {
+        match sc.command {
+            StreamCommand::Stop => {
+                self.streams = StreamSet::EMPTY;
+                self.reply_ack(frame, out);
+            }
+            StreamCommand::Start => {
+                if sc.rate_hz != 0 && !crate::rates::supported_rates().contains_hz(sc.rate_hz) {
+                    self.reply_nak(frame, ErrorCode::InvalidArgument, out);
+                    return;
+                }
+                if sc.rate_hz != 0 && sc.rate_hz != self.rate_hz {
+                    self.motion.set_rate(sc.rate_hz);
+                    self.rate_hz = sc.rate_hz;
+                    self.update_heading_decimation();
+                }
+                // Undefined stream bits are ignored (section 1).
+                self.streams = StreamSet(sc.streams.0 & (StreamSet::SAMPLE | StreamSet::HEADING).0);
+                self.reply_ack(frame, out);
+            }
+            StreamCommand::Other(_) => self.reply_nak(frame, ErrorCode::InvalidArgument, out),
+        }
+    }
+
+    /// PARAM_GET: the value of `id` in `bank`; a schema-1 device knows only the first [`PARAM_COUNT`].
+    fn param_get(
+        &mut self,
+        frame: &Frame,
+        id: compassd_protocol::ParamId,
+        bank: ParamBank,
+        out: &mut Vec<u8>,
+    ) {
+        let image = match bank {
+            ParamBank::Staged => self.staged,
+            ParamBank::Committed => self.committed,
+            ParamBank::Other(_) => {
+                self.reply_nak(frame, ErrorCode::InvalidArgument, out);
+                return;
+            }
+        };
+        let known = self.schema >= PARAM_SCHEMA_VERSION_V2 || usize::from(id.0) < PARAM_COUNT;
+        match image.get_bits(id).filter(|_| known) {
+            Some(value_bits) => {
+                let pv = Message::ParamValue(ParamValue {
+                    id,
+                    bank,
+                    value_bits,
+                });
+                self.reply(frame.header.seq, &pv, out);
+            }
+            None => self.reply_nak(frame, ErrorCode::UnknownParam, out),
+        }
+    }
+
+    /// PARAM_COMMIT of the staged image whose CRC the host gives, with the injected faults: a NAK, silence,
+    /// a power loss during the write, a slow flash.
+    fn param_commit(&mut self, frame: &Frame, image_crc: u32, out: &mut Vec<u8>) {
+        if self.write_protected {
+            self.reply_nak(frame, ErrorCode::WriteProtected, out);
+            return;
+        }
+        let fault = self.faults.command_fault(true);
+        match fault {
+            CommandFault::Nak => {
+                self.reply_nak(frame, ErrorCode::Busy, out);
+                return;
+            }
+            CommandFault::Silent => return,
+            CommandFault::None | CommandFault::SilentApplied => {}
+        }
+        if image_crc != self.image_crc(&self.staged) {
+            if fault == CommandFault::None {
+                self.reply_nak(frame, ErrorCode::CrcMismatch, out);
+            }
+            return;
+        }
+        self.faults.commits_started = self.faults.commits_started.saturating_add(1);
+        self.commit_seq = frame.header.seq;
+        if self.power_loss_during_commit(out) {
+            return;
+        }
+        let reply = fault == CommandFault::None;
+        if self.flash_write_us > 0 {
+            // A slow flash: COMMIT_DONE comes from `tick` when the write is done.
+            let done_us = self.now_us.saturating_add(self.flash_write_us);
+            self.writing = Some((self.staged, done_us, reply));
+            return;
+        }
+        self.finish_commit(self.staged, reply, out);
+    }
+
+    /// The configured power loss during this commit, if it is the one: the new image is half written to the
+    /// spare slot when power goes, the old image stays in force and no COMMIT_DONE is ever sent. `true` when
+    /// the power went.
+    fn power_loss_during_commit(&mut self, out: &mut Vec<u8>) -> bool {
+        let Some(pl) = self.faults.config.power_loss else {
+            return false;
+        };
+        if pl.at != PowerLossPoint::DuringCommit
+            || self.faults.power_loss_done
+            || self.faults.commits_started != pl.commit
+        {
+            return false;
+        }
+        self.faults.power_loss_done = true;
+        self.faults.counters.power_losses += 1;
+        if let Some(flash) = &self.flash {
+            let written = if self.schema >= PARAM_SCHEMA_VERSION_V2 {
+                flash.write_interrupted_v2(&self.staged, self.generation + 1)
+            } else {
+                flash.write_interrupted(&self.staged.v1, self.generation + 1)
+            };
+            if let Err(e) = written {
+                tracing::warn!("simulated interrupted flash write failed: {e}");
+            }
+        }
+        self.power_off(us_of(pl.off_s), out);
+        true
+    }
+
+    /// FACTORY_RESET (when `confirmed`): the factory image committed and staged.
+    fn factory_reset(&mut self, frame: &Frame, confirmed: bool, out: &mut Vec<u8>) {
+        if self.write_protected {
+            self.reply_nak(frame, ErrorCode::WriteProtected, out);
+            return;
+        }
+        if !confirmed {
+            self.reply_nak(frame, ErrorCode::InvalidArgument, out);
+            return;
+        }
+        match self.store(self.factory) {
+            Ok(()) => {
+                self.staged = self.committed;
+                self.reply_ack(frame, out);
+                self.set_error(DeviceError::None, out);
+            }
+            Err(e) => {
+                tracing::warn!("simulated flash write failed: {e}");
+                self.reply_nak(frame, ErrorCode::StorageFailure, out);
+            }
         }
     }
 }
