@@ -288,7 +288,20 @@ fn legend(samples: Option<usize>) -> Markup {
     }
 }
 
+/// The calibration file's numbers: the paper's form, the matrix form, the alignment, the quality figures and
+/// the conditions.
 fn parameter_tables(cal: &CalibrationFile) -> Markup {
+    html! {
+        (paper_form_table(cal))
+        (matrix_table(cal))
+        (alignment_table(cal))
+        (quality_table(cal))
+        (conditions_table(cal))
+    }
+}
+
+/// Eq. 2's parameters of both triads with their 1σ.
+fn paper_form_table(cal: &CalibrationFile) -> Markup {
     let (a, m) = (&cal.accel, &cal.mag);
     let rows: [(&str, usize, usize); 9] = [
         ("scale S<sub>x</sub>", 0, 0),
@@ -328,7 +341,107 @@ fn parameter_tables(cal: &CalibrationFile) -> Markup {
             td.unit { (unit) }
         }
     };
+    html! {
+        h3 { "Paper form (eq. 2): y = S·T·M·u + b" }
+        table #param-table {
+            tr {
+                th { "parameter" } th { "accelerometer" } th { "±1σ" } th { "unit" }
+                th { "magnetometer" } th { "±1σ" } th { "unit" }
+            }
+            @for (label, kind, k) in rows {
+                tr {
+                    th { (PreEscaped(label)) }
+                    (param_cells(kind, k, "accel", a))
+                    (param_cells(kind, k, "mag", m))
+                }
+            }
+        }
+    }
+}
+
+/// The correction matrices `C` of `u = C·(y − b)`.
+fn matrix_table(cal: &CalibrationFile) -> Markup {
+    let (a, m) = (&cal.accel, &cal.mag);
+    html! {
+        h3 { "Matrix form: u = C·(y − b) (magnetometer C includes the alignment into body axes)" }
+        table #matrix-table {
+            tr {
+                th { "row" }
+                th colspan="3" { "accelerometer C, m/s² per count" }
+                th colspan="3" { "magnetometer C, " (short_unit(&m.unit)) " per count" }
+            }
+            @for (r, axis) in AXES.iter().enumerate() {
+                tr {
+                    th { (axis) }
+                    @for (prefix, t) in [("accel", a), ("mag", m)] {
+                        @for col in 0..3 {
+                            // `+ 0.0` shows an exact zero as 0, never -0.
+                            @let v = t.correction_matrix[r][col] + 0.0;
+                            td.num data-key=(format!("{prefix}.c.{r}.{col}")) data-value=(v) {
+                                (format!("{v:.6e}"))
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The magnetometer's alignment to the accelerometer (eq. 4), the dip and the predicted heading error.
+fn alignment_table(cal: &CalibrationFile) -> Markup {
     let al = &cal.alignment;
+    let q = &cal.quality;
+    let c = &cal.conditions;
+    let dip_d = decimals_for(al.dip_sigma_deg);
+    html! {
+        h3 { "Alignment of the magnetometer to the accelerometer (eq. 4), dip and heading" }
+        table #alignment-table {
+            tr { th { "quantity" } th { "value" } th { "±1σ" } th { "unit" } }
+            @for (k, label) in ["φ", "θ", "ψ"].iter().enumerate() {
+                @let sd = al.misalignment_sigma_deg[k];
+                @let d = decimals_for(sd);
+                tr {
+                    th { (label) }
+                    (num(&format!("alignment.angle.{k}"), al.misalignment_deg[k], d))
+                    (num(&format!("alignment.angle.{k}.sigma"), sd, d + 1))
+                    td.unit { "degrees" }
+                }
+            }
+            tr {
+                th { "dip (from the calibration)" }
+                (num("alignment.dip", al.dip_deg, dip_d))
+                (num("alignment.dip.sigma", al.dip_sigma_deg, dip_d + 1))
+                td.unit { "degrees" }
+            }
+            tr {
+                th { "dip predicted by the WMM" }
+                (opt_num("conditions.wmm_dip", c.wmm_dip_deg, 3))
+                td {} td.unit { "degrees" }
+            }
+            tr {
+                th { "RMS of the poses' dip about the dip" }
+                (num("quality.dip_rms", q.dip_rms_residual_deg, 4))
+                td {} td.unit { "degrees" }
+            }
+            tr {
+                th { "predicted heading error (1σ), level" }
+                (num("quality.heading_error_level", q.predicted_heading_error_level_deg, 4))
+                td {} td.unit { "degrees" }
+            }
+            tr {
+                th { "predicted heading error (1σ), level and ±30° roll/pitch" }
+                (num("quality.heading_error", q.predicted_heading_error_deg, 4))
+                td {} td.unit { "degrees" }
+            }
+            tr { th { "method" } (text_cell("alignment.method", &al.method)) td {} td {} }
+        }
+    }
+}
+
+/// Both triads' fit quality.
+fn quality_table(cal: &CalibrationFile) -> Markup {
+    let (a, m) = (&cal.accel, &cal.mag);
     let q = &cal.quality;
     let (qa, qm) = (&q.accel, &q.mag);
     let (ua, um) = (short_unit(&a.unit), short_unit(&m.unit));
@@ -397,86 +510,7 @@ fn parameter_tables(cal: &CalibrationFile) -> Markup {
             "",
         ),
     ];
-    let c = &cal.conditions;
-    let dip_d = decimals_for(al.dip_sigma_deg);
     html! {
-        h3 { "Paper form (eq. 2): y = S·T·M·u + b" }
-        table #param-table {
-            tr {
-                th { "parameter" } th { "accelerometer" } th { "±1σ" } th { "unit" }
-                th { "magnetometer" } th { "±1σ" } th { "unit" }
-            }
-            @for (label, kind, k) in rows {
-                tr {
-                    th { (PreEscaped(label)) }
-                    (param_cells(kind, k, "accel", a))
-                    (param_cells(kind, k, "mag", m))
-                }
-            }
-        }
-        h3 { "Matrix form: u = C·(y − b) (magnetometer C includes the alignment into body axes)" }
-        table #matrix-table {
-            tr {
-                th { "row" }
-                th colspan="3" { "accelerometer C, m/s² per count" }
-                th colspan="3" { "magnetometer C, " (short_unit(&m.unit)) " per count" }
-            }
-            @for (r, axis) in AXES.iter().enumerate() {
-                tr {
-                    th { (axis) }
-                    @for (prefix, t) in [("accel", a), ("mag", m)] {
-                        @for col in 0..3 {
-                            // `+ 0.0` shows an exact zero as 0, never -0.
-                            @let v = t.correction_matrix[r][col] + 0.0;
-                            td.num data-key=(format!("{prefix}.c.{r}.{col}")) data-value=(v) {
-                                (format!("{v:.6e}"))
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        h3 { "Alignment of the magnetometer to the accelerometer (eq. 4), dip and heading" }
-        table #alignment-table {
-            tr { th { "quantity" } th { "value" } th { "±1σ" } th { "unit" } }
-            @for (k, label) in ["φ", "θ", "ψ"].iter().enumerate() {
-                @let sd = al.misalignment_sigma_deg[k];
-                @let d = decimals_for(sd);
-                tr {
-                    th { (label) }
-                    (num(&format!("alignment.angle.{k}"), al.misalignment_deg[k], d))
-                    (num(&format!("alignment.angle.{k}.sigma"), sd, d + 1))
-                    td.unit { "degrees" }
-                }
-            }
-            tr {
-                th { "dip (from the calibration)" }
-                (num("alignment.dip", al.dip_deg, dip_d))
-                (num("alignment.dip.sigma", al.dip_sigma_deg, dip_d + 1))
-                td.unit { "degrees" }
-            }
-            tr {
-                th { "dip predicted by the WMM" }
-                (opt_num("conditions.wmm_dip", c.wmm_dip_deg, 3))
-                td {} td.unit { "degrees" }
-            }
-            tr {
-                th { "RMS of the poses' dip about the dip" }
-                (num("quality.dip_rms", q.dip_rms_residual_deg, 4))
-                td {} td.unit { "degrees" }
-            }
-            tr {
-                th { "predicted heading error (1σ), level" }
-                (num("quality.heading_error_level", q.predicted_heading_error_level_deg, 4))
-                td {} td.unit { "degrees" }
-            }
-            tr {
-                th { "predicted heading error (1σ), level and ±30° roll/pitch" }
-                (num("quality.heading_error", q.predicted_heading_error_deg, 4))
-                td {} td.unit { "degrees" }
-            }
-            tr { th { "method" } (text_cell("alignment.method", &al.method)) td {} td {} }
-        }
         h3 { "Quality" }
         table #quality-table {
             tr { th { "figure" } th { "accelerometer" } th { "magnetometer" } }
@@ -493,6 +527,13 @@ fn parameter_tables(cal: &CalibrationFile) -> Markup {
                 (opt_num_unit("quality.mag.held_out_rms", qm.held_out_rms, 5, um))
             }
         }
+    }
+}
+
+/// Where, when and from what the calibration was made.
+fn conditions_table(cal: &CalibrationFile) -> Markup {
+    let c = &cal.conditions;
+    html! {
         h3 { "Conditions" }
         table #conditions-table {
             tr { th { "item" } th { "value" } th { "unit" } }
@@ -825,15 +866,72 @@ pub(super) fn render(
     // with a temperature model, each pose is corrected at its own temperature (the samples at the reference).
     let corrector = cal.bench_corrector();
     let model = cal.temperature_model();
-    // A pose where the model has no solution (docs/protocol.md 5.6) has no corrected reading: it is left out of
-    // the panels (the model was fitted on these poses, so it takes one far outside its range).
+    let views = pose_views(cal, poses, &corrector, model.as_ref());
+    let (ua, um) = (short_unit(&cal.accel.unit), short_unit(&cal.mag.unit));
+    let deviation = cal
+        .installation
+        .as_ref()
+        .map(deviation_section)
+        .transpose()?;
+    let projection_sections = projection_sections(cal, &views, samples, &corrector)?;
+    let pose_map = pose_map_section(cal, &views)?;
+    let residuals = residuals_section(cal, &views, poses.len(), (ua, um))?;
+    let turntable = turntable
+        .map(|stations| turntable_section(cal, stations))
+        .transpose()?;
+    let temperature = model
+        .as_ref()
+        .map(|m| temperature_section(cal, m, poses, &corrector, (ua, um), operating_range_c))
+        .transpose()?;
+
+    let page = html! {
+        (DOCTYPE)
+        html lang="en" {
+            head {
+                meta charset="utf-8";
+                meta name="viewport" content="width=device-width, initial-scale=1";
+                title { "compassd calibration report " (cal.id) }
+                style { (PreEscaped(CSS)) }
+            }
+            body {
+                (summary_header(cal, (ua, um)))
+                @for s in &projection_sections { (s) }
+                (pose_map)
+                section #rejected-poses { h2 { "Rejected poses" } (rejected_table(cal)) }
+                (residuals)
+                @if let Some(t) = &temperature { (t) }
+                section #parameters { h2 { "Parameters" } (parameter_tables(cal)) }
+                @if let Some(d) = &deviation { (d) }
+                @if let Some(t) = &turntable { (t) }
+                footer {
+                    "Written by compassd " (env!("CARGO_PKG_VERSION"))
+                    ". Units: accelerometer m/s², magnetometer " (unit_label(&cal.mag.unit))
+                    ", raw readings counts, angles degrees. The numbers are the calibration file's; data-value \
+                     attributes hold them exactly."
+                }
+            }
+        }
+    };
+    let mut h = page.into_string();
+    h.push('\n');
+    Ok(h)
+}
+
+/// Each pose corrected at its own temperature, with its class and residuals. A pose where the model has no
+/// solution (docs/protocol.md 5.6) has no corrected reading: it is left out of the panels (the model was fitted
+/// on these poses, so it takes one far outside its range).
+fn pose_views<'a>(
+    cal: &CalibrationFile,
+    poses: &'a [Pose],
+    corrector: &compassd_model::calibrate::Corrector,
+    model: Option<&compassd_model::temperature::TemperatureModel>,
+) -> Vec<PoseView<'a>> {
     let at_pose = |pose: &Pose| {
-        corrector_at_temperature(&corrector, model.as_ref(), pose.temperature_c)
-            .map(|at| at.corrector)
+        corrector_at_temperature(corrector, model, pose.temperature_c).map(|at| at.corrector)
     };
     let classes = classify(cal, poses.len());
     let (qa, qm) = (cal.quality.accel.reference, cal.quality.mag.reference);
-    let views: Vec<PoseView<'_>> = poses
+    poses
         .iter()
         .zip(&classes)
         .enumerate()
@@ -851,11 +949,18 @@ pub(super) fn render(
                 mag_residual: mag.norm() - qm,
             })
         })
-        .collect();
-    let (ua, um) = (short_unit(&cal.accel.unit), short_unit(&cal.mag.unit));
+        .collect()
+}
 
-    let q = &cal.quality;
-
+/// The readings of each triad in three projections, raw and corrected (the samples at the reference
+/// temperature, through `corrector`).
+fn projection_sections(
+    cal: &CalibrationFile,
+    views: &[PoseView<'_>],
+    samples: &[RawPoint],
+    corrector: &compassd_model::calibrate::Corrector,
+) -> Result<Vec<Markup>, ReportError> {
+    let (qa, qm) = (cal.quality.accel.reference, cal.quality.mag.reference);
     let triads = [
         TriadView {
             name: "Magnetometer",
@@ -878,18 +983,13 @@ pub(super) fn render(
             corrected_samples: samples.iter().map(|s| corrector.accel(&s.accel)).collect(),
         },
     ];
-    let deviation = cal
-        .installation
-        .as_ref()
-        .map(deviation_section)
-        .transpose()?;
-    let mut projection_sections = Vec::new();
+    let mut sections = Vec::new();
     for (t, id) in triads
         .iter()
         .zip(["field-projections", "accel-projections"])
     {
-        let charts = projections(cal, &views, t)?;
-        projection_sections.push(html! {
+        let charts = projections(cal, views, t)?;
+        sections.push(html! {
             section id=(id) {
                 h2 { (t.name) " readings in three projections" }
                 (legend(Some(samples.len())))
@@ -897,8 +997,11 @@ pub(super) fn render(
             }
         });
     }
+    Ok(sections)
+}
 
-    // Pose map.
+/// Where gravity pointed in each pose, on a map of the sphere.
+fn pose_map_section(cal: &CalibrationFile, views: &[PoseView<'_>]) -> Result<Markup, ReportError> {
     let map_markers: Vec<Marker> = views
         .iter()
         .filter_map(|v| {
@@ -917,8 +1020,27 @@ pub(super) fn render(
         })
         .collect();
     let pose_map = plots::pose_map(&map_markers)?;
+    Ok(html! {
+        section #pose-map {
+            h2 { "Poses on the sphere" }
+            p {
+                "Where gravity pointed in each pose: the down vector d = −a/|a| of the corrected \
+                 accelerometer, in sensor axes. Well-spread poses cover the whole map; the labels mark the \
+                 six faces."
+            }
+            (legend(None))
+            div.grid { (PreEscaped(pose_map)) }
+        }
+    })
+}
 
-    // Residuals.
+/// `|u| − Q` per pose for both triads, and its histogram over the used poses (`n_poses` found in all).
+fn residuals_section(
+    cal: &CalibrationFile,
+    views: &[PoseView<'_>],
+    n_poses: usize,
+    (ua, um): (&str, &str),
+) -> Result<Markup, ReportError> {
     let res_markers = |accel: bool| -> Vec<Marker> {
         views
             .iter()
@@ -956,7 +1078,7 @@ pub(super) fn render(
             "Accelerometer |u| − Q per pose",
             &format!("|u| − Q, {ua}"),
             &res_markers(true),
-            poses.len(),
+            n_poses,
         )?,
         plots::histogram(
             "Accelerometer |u| − Q, used poses",
@@ -967,7 +1089,7 @@ pub(super) fn render(
             "Magnetometer |u| − Q per pose",
             &format!("|u| − Q, {um}"),
             &res_markers(false),
-            poses.len(),
+            n_poses,
         )?,
         plots::histogram(
             "Magnetometer |u| − Q, used poses",
@@ -975,91 +1097,54 @@ pub(super) fn render(
             &used(false),
         )?,
     ];
-    let turntable = turntable
-        .map(|stations| turntable_section(cal, stations))
-        .transpose()?;
-    let temperature = model
-        .as_ref()
-        .map(|m| temperature_section(cal, m, poses, &corrector, (ua, um), operating_range_c))
-        .transpose()?;
-
-    let page = html! {
-        (DOCTYPE)
-        html lang="en" {
-            head {
-                meta charset="utf-8";
-                meta name="viewport" content="width=device-width, initial-scale=1";
-                title { "compassd calibration report " (cal.id) }
-                style { (PreEscaped(CSS)) }
+    Ok(html! {
+        section #residuals {
+            h2 { "Residuals |u| − Q per pose" }
+            p {
+                "The paper's constraint: a corrected vector has the reference magnitude Q. Rejected poses \
+                 off the scale of the used ones are drawn at the edge (hover for the value). Histograms: \
+                 used poses only."
             }
-            body {
-                header #summary {
-                    h1 { "compassd calibration report" }
-                    p.meta {
-                        "calibration " b data-key="id" { (cal.id) } ", created " (cal.created_utc)
-                        " UTC, from " code { (cal.conditions.source) }
-                    }
-                    @if cal.relative_field {
-                        p.note {
-                            "The local field was not given, so the magnetometer calibration is " b { "relative" }
-                            ": field values are in units of the local field (Q₂ = 1); headings are not affected."
-                        }
-                    }
-                    div.cards {
-                        div.card {
-                            div.label { "poses used / found" }
-                            div.big { (cal.conditions.poses_used) " / " (cal.conditions.poses_total) }
-                        }
-                        div.card { div.label { "poses rejected" } div.big { (cal.rejected.len()) } }
-                        (card("accelerometer |u| − Q RMS", "card.accel_rms", q.accel.rms_residual, 4, ua))
-                        (card("magnetometer |u| − Q RMS", "card.mag_rms", q.mag.rms_residual, 4, um))
-                        (card(
-                            "predicted heading error 1σ (level, ±30° tilt)",
-                            "card.heading_error",
-                            q.predicted_heading_error_deg,
-                            3,
-                            "°"
-                        ))
-                        (card("dip", "card.dip", cal.alignment.dip_deg, 2, "°"))
-                    }
+            (legend(None))
+            div.grid { (PreEscaped(&residual_charts[0])) (PreEscaped(&residual_charts[1])) }
+            div.grid { (PreEscaped(&residual_charts[2])) (PreEscaped(&residual_charts[3])) }
+        }
+    })
+}
+
+/// The page's head: what was calibrated from what, and the figures a reader looks at first.
+fn summary_header(cal: &CalibrationFile, (ua, um): (&str, &str)) -> Markup {
+    let q = &cal.quality;
+    html! {
+        header #summary {
+            h1 { "compassd calibration report" }
+            p.meta {
+                "calibration " b data-key="id" { (cal.id) } ", created " (cal.created_utc)
+                " UTC, from " code { (cal.conditions.source) }
+            }
+            @if cal.relative_field {
+                p.note {
+                    "The local field was not given, so the magnetometer calibration is " b { "relative" }
+                    ": field values are in units of the local field (Q₂ = 1); headings are not affected."
                 }
-                @for s in &projection_sections { (s) }
-                section #pose-map {
-                    h2 { "Poses on the sphere" }
-                    p {
-                        "Where gravity pointed in each pose: the down vector d = −a/|a| of the corrected \
-                         accelerometer, in sensor axes. Well-spread poses cover the whole map; the labels mark the \
-                         six faces."
-                    }
-                    (legend(None))
-                    div.grid { (PreEscaped(pose_map)) }
+            }
+            div.cards {
+                div.card {
+                    div.label { "poses used / found" }
+                    div.big { (cal.conditions.poses_used) " / " (cal.conditions.poses_total) }
                 }
-                section #rejected-poses { h2 { "Rejected poses" } (rejected_table(cal)) }
-                section #residuals {
-                    h2 { "Residuals |u| − Q per pose" }
-                    p {
-                        "The paper's constraint: a corrected vector has the reference magnitude Q. Rejected poses \
-                         off the scale of the used ones are drawn at the edge (hover for the value). Histograms: \
-                         used poses only."
-                    }
-                    (legend(None))
-                    div.grid { (PreEscaped(&residual_charts[0])) (PreEscaped(&residual_charts[1])) }
-                    div.grid { (PreEscaped(&residual_charts[2])) (PreEscaped(&residual_charts[3])) }
-                }
-                @if let Some(t) = &temperature { (t) }
-                section #parameters { h2 { "Parameters" } (parameter_tables(cal)) }
-                @if let Some(d) = &deviation { (d) }
-                @if let Some(t) = &turntable { (t) }
-                footer {
-                    "Written by compassd " (env!("CARGO_PKG_VERSION"))
-                    ". Units: accelerometer m/s², magnetometer " (unit_label(&cal.mag.unit))
-                    ", raw readings counts, angles degrees. The numbers are the calibration file's; data-value \
-                     attributes hold them exactly."
-                }
+                div.card { div.label { "poses rejected" } div.big { (cal.rejected.len()) } }
+                (card("accelerometer |u| − Q RMS", "card.accel_rms", q.accel.rms_residual, 4, ua))
+                (card("magnetometer |u| − Q RMS", "card.mag_rms", q.mag.rms_residual, 4, um))
+                (card(
+                    "predicted heading error 1σ (level, ±30° tilt)",
+                    "card.heading_error",
+                    q.predicted_heading_error_deg,
+                    3,
+                    "°"
+                ))
+                (card("dip", "card.dip", cal.alignment.dip_deg, 2, "°"))
             }
         }
-    };
-    let mut h = page.into_string();
-    h.push('\n');
-    Ok(h)
+    }
 }
