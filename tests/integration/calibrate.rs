@@ -9,7 +9,10 @@ use compassd_protocol::{HeadingFlags, ParamId, StreamSet, PARAM_COUNT};
 use compassd_sim::{BootImage, FlashStore};
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{connect, read_truth, rms_max, start_sim};
+use crate::common::{
+    calibrate_at_50_ut, compassd_cli, connect, read_truth, rms_max, start_sim, swing_at_50_ut,
+    synth_hand_held, synth_vehicle,
+};
 
 fn options(dir: &std::path::Path, field_ut: f64) -> LiveOptions {
     crate::common::live_options(dir, field_ut)
@@ -277,46 +280,11 @@ fn offline_calibrate_refuses_a_failed_gate_unless_forced() {
 /// fits; `--heading-offset-deg` adds A to every heading, and the file says where A comes from.
 #[test]
 fn swing_takes_the_mount_and_the_heading_offset() {
-    use clap::Parser;
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).display().to_string();
-    let run = |args: &[&str]| {
-        let mut a = vec!["compassd"];
-        a.extend_from_slice(args);
-        compassd::run_cli(compassd::Cli::parse_from(a))
-    };
-    run(&[
-        "synth",
-        "--script",
-        "hand-held",
-        "--seed",
-        "4",
-        "--output",
-        &p("bench.csv"),
-    ])
-    .unwrap();
-    run(&[
-        "calibrate",
-        "--input",
-        &p("bench.csv"),
-        "--field-ut",
-        "50",
-        "--output",
-        &p("module.toml"),
-    ])
-    .unwrap();
-    run(&[
-        "synth",
-        "--script",
-        "vehicle",
-        "--poses",
-        "30",
-        "--seed",
-        "4",
-        "--output",
-        &p("drive.csv"),
-    ])
-    .unwrap();
+    synth_hand_held(dir.path(), 4, None, "bench.csv");
+    calibrate_at_50_ut(dir.path(), "bench.csv", "module.toml");
+    synth_vehicle(dir.path(), 4, 30, "drive.csv", None);
     let swing = |extra: &[&str], out: &str| {
         let mut a: Vec<String> = [
             "swing",
@@ -336,7 +304,7 @@ fn swing_takes_the_mount_and_the_heading_offset() {
         .collect();
         a.extend(extra.iter().map(|s| s.to_string()));
         let refs: Vec<&str> = a.iter().map(String::as_str).collect();
-        run(&refs)
+        compassd_cli(&refs)
     };
     // The module is upright in the car: declared upside down, the stops' down is 180° off.
     let err = swing(&["--mount", "Roll180"], "upside.toml").unwrap_err();
@@ -396,60 +364,12 @@ fn swing_takes_the_mount_and_the_heading_offset() {
 /// covers too few headings is refused naming them.
 #[test]
 fn swing_adds_the_installation_layer() {
-    use clap::Parser;
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).display().to_string();
-    let run = |args: &[&str]| {
-        let mut a = vec!["compassd"];
-        a.extend_from_slice(args);
-        compassd::run_cli(compassd::Cli::parse_from(a))
-    };
-    run(&[
-        "synth",
-        "--script",
-        "hand-held",
-        "--seed",
-        "3",
-        "--output",
-        &p("bench.csv"),
-    ])
-    .unwrap();
-    run(&[
-        "calibrate",
-        "--input",
-        &p("bench.csv"),
-        "--field-ut",
-        "50",
-        "--output",
-        &p("module.toml"),
-    ])
-    .unwrap();
-    run(&[
-        "synth",
-        "--script",
-        "vehicle",
-        "--poses",
-        "40",
-        "--seed",
-        "3",
-        "--output",
-        &p("drive.csv"),
-    ])
-    .unwrap();
-    run(&[
-        "swing",
-        "--input",
-        &p("drive.csv"),
-        "--calibration",
-        &p("module.toml"),
-        "--field-ut",
-        "50",
-        "--dip-deg",
-        "60",
-        "--output",
-        &p("installed.toml"),
-    ])
-    .unwrap();
+    synth_hand_held(dir.path(), 3, None, "bench.csv");
+    calibrate_at_50_ut(dir.path(), "bench.csv", "module.toml");
+    synth_vehicle(dir.path(), 3, 40, "drive.csv", None);
+    swing_at_50_ut(dir.path(), "drive.csv", "module.toml", "installed.toml").unwrap();
     let installed =
         compassd_core::calsetup::load_calibration(std::path::Path::new(&p("installed.toml")))
             .unwrap();
@@ -479,20 +399,7 @@ fn swing_adds_the_installation_layer() {
     let half = std::fs::read_to_string(p("drive.csv")).unwrap();
     let lines: Vec<&str> = half.lines().collect();
     std::fs::write(p("short.csv"), lines[..lines.len() / 20].join("\n") + "\n").unwrap();
-    let err = run(&[
-        "swing",
-        "--input",
-        &p("short.csv"),
-        "--calibration",
-        &p("module.toml"),
-        "--field-ut",
-        "50",
-        "--dip-deg",
-        "60",
-        "--output",
-        &p("x.toml"),
-    ])
-    .unwrap_err();
+    let err = swing_at_50_ut(dir.path(), "short.csv", "module.toml", "x.toml").unwrap_err();
     let text = format!("{err:#}");
     assert!(
         text.contains("still missing") && text.contains("°-"),

@@ -273,3 +273,141 @@ pub async fn serve_json<L>(
     service.await.unwrap().unwrap();
     lines
 }
+
+/// `compassd run --config <config>` as the tests start it: logging at `log` (`RUST_LOG`), stdin, stdout and
+/// stderr closed. The caller adds the port and its own arguments, and pipes what it reads.
+pub fn compassd_run(config: &Path, log: &str) -> std::process::Command {
+    let mut run = std::process::Command::new(crate::process::compassd_bin());
+    run.arg("run")
+        .arg("--config")
+        .arg(config)
+        .env("RUST_LOG", log)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+    run
+}
+
+/// A real gpsd (Debian's) in the foreground on loopback port `port`, reading `source` (a device path or
+/// `tcp://host:port`), its pid file at `pid_file`, quiet.
+pub fn start_gpsd(
+    port: u16,
+    pid_file: &Path,
+    source: impl AsRef<std::ffi::OsStr>,
+) -> std::process::Child {
+    std::process::Command::new(crate::drive::gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &port.to_string(), "-P"])
+        .arg(pid_file)
+        .arg(source)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts")
+}
+
+/// `compassd <args>` run in this process, as the command line parses them.
+pub fn compassd_cli(args: &[&str]) -> anyhow::Result<()> {
+    let mut a = vec!["compassd"];
+    a.extend_from_slice(args);
+    compassd::run_cli(<compassd::Cli as clap::Parser>::parse_from(a))
+}
+
+/// `compassd synth --script hand-held` of the module of `seed` (or of the module file `module` in `dir`) to
+/// `output` in `dir`.
+pub fn synth_hand_held(dir: &Path, seed: u64, module: Option<&str>, output: &str) {
+    let p = |name: &str| dir.join(name).display().to_string();
+    let mut args = vec!["synth".to_owned(), "--script".into(), "hand-held".into()];
+    if let Some(m) = module {
+        args.extend(["--module".into(), p(m)]);
+    }
+    args.extend([
+        "--seed".into(),
+        seed.to_string(),
+        "--output".into(),
+        p(output),
+    ]);
+    compassd_cli(&args.iter().map(String::as_str).collect::<Vec<_>>()).unwrap();
+}
+
+/// `compassd calibrate` of the recording `input` in `dir` at the synthetic field (50 µT) to `output` in `dir`.
+pub fn calibrate_at_50_ut(dir: &Path, input: &str, output: &str) {
+    let p = |name: &str| dir.join(name).display().to_string();
+    compassd_cli(&[
+        "calibrate",
+        "--input",
+        &p(input),
+        "--field-ut",
+        "50",
+        "--output",
+        &p(output),
+    ])
+    .unwrap();
+}
+
+/// Writes `file` to the module of `sim` as `--calibrate` does: the link learns the module's schema from
+/// DEVICE_INFO first. Returns that DEVICE_INFO.
+pub async fn write_calibration(
+    sim: &Sim,
+    file: &compassd_core::CalibrationFile,
+) -> compassd_protocol::DeviceInfo {
+    let (mut link, _events) = connect(sim);
+    let info = link.device_info_compatible().await.unwrap();
+    compassd_host::writeback::write_image_v2(&mut link, &file.device_image_v2().unwrap())
+        .await
+        .unwrap();
+    link.close().await;
+    info
+}
+
+impl Sim {
+    /// Stops the simulator and waits for it.
+    pub async fn stop(self) {
+        self.shutdown.cancel();
+        let _ = self.handle.join().await;
+    }
+}
+
+/// `compassd synth --script vehicle` of `poses` stops, seed `seed`, to `output` in `dir` (and the installed
+/// module to `module_out` in `dir` when given).
+pub fn synth_vehicle(dir: &Path, seed: u64, poses: usize, output: &str, module_out: Option<&str>) {
+    let p = |name: &str| dir.join(name).display().to_string();
+    let mut args = vec![
+        "synth".to_owned(),
+        "--script".into(),
+        "vehicle".into(),
+        "--poses".into(),
+        poses.to_string(),
+        "--seed".into(),
+        seed.to_string(),
+        "--output".into(),
+        p(output),
+    ];
+    if let Some(m) = module_out {
+        args.extend(["--module-out".into(), p(m)]);
+    }
+    compassd_cli(&args.iter().map(String::as_str).collect::<Vec<_>>()).unwrap();
+}
+
+/// `compassd swing` of the drive `input` on the calibration `calibration` at the synthetic field (50 µT, dip
+/// 60°) to `output`, all in `dir`.
+pub fn swing_at_50_ut(
+    dir: &Path,
+    input: &str,
+    calibration: &str,
+    output: &str,
+) -> anyhow::Result<()> {
+    let p = |name: &str| dir.join(name).display().to_string();
+    compassd_cli(&[
+        "swing",
+        "--input",
+        &p(input),
+        "--calibration",
+        &p(calibration),
+        "--field-ut",
+        "50",
+        "--dip-deg",
+        "60",
+        "--output",
+        &p(output),
+    ])
+}

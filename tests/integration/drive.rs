@@ -70,14 +70,8 @@ async fn gpsd_reads_the_simulated_drives_gnss() {
     }
     let gpsd_port = free_port();
     let pid_file = dir.path().join("gpsd.pid");
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(&pid_file)
-        .arg(std::fs::canonicalize(&link).unwrap())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd =
+        crate::common::start_gpsd(gpsd_port, &pid_file, std::fs::canonicalize(&link).unwrap());
     let tpvs = async {
         let stream = connect_retry(gpsd_port).await;
         let (rd, mut wr) = stream.into_split();
@@ -221,14 +215,11 @@ async fn the_service_serves_the_estimators_heading_while_driving() {
         .save(&file)
         .unwrap();
     let gpsd_port = free_port();
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(std::fs::canonicalize(&link).unwrap())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        std::fs::canonicalize(&link).unwrap(),
+    );
     let mut config = compassd_config::Config::default();
     config.service.state_dir = state;
     config.location.field_ut = Some(q);

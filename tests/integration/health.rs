@@ -68,6 +68,18 @@ fn with_logs<F: std::future::Future<Output = ()>>(body: impl FnOnce(Captured) ->
     logs
 }
 
+/// A magnet of (6, −4, 3) µT near the module from `at_s` on, for `duration_s` (a new hard iron when that is
+/// longer than the run).
+fn magnet_near(at_s: f64, duration_s: f64) -> MagnetFault {
+    MagnetFault {
+        field_ut: [6.0, -4.0, 3.0],
+        at_s: Some(at_s),
+        duration_s: Some(duration_s),
+        every_s: None,
+        poses: Vec::new(),
+    }
+}
+
 /// The hand-held module of `seed` (its flash in `dir`), with `magnets`.
 fn scenario(seed: u64, magnets: Vec<MagnetFault>) -> Scenario {
     let mut s = Scenario {
@@ -189,13 +201,7 @@ fn a_persistent_hard_iron_change_gives_exactly_one_write_from_post_change_poses(
         let dir = tempfile::tempdir().unwrap();
         let seed = 41;
         let q = calibrate(dir.path(), seed, &dir.path().join("state")).await;
-        let magnet = MagnetFault {
-            field_ut: [6.0, -4.0, 3.0],
-            at_s: Some(change_s),
-            duration_s: Some(1e6),
-            every_s: None,
-            poses: Vec::new(),
-        };
+        let magnet = magnet_near(change_s, 1e6);
         let sim = start_scenario(dir.path(), scenario(seed, vec![magnet]), seed, 10.0).await;
         let lines = serve_until(&sim, auto_config(dir.path(), q), 330.0).await;
         let first_id = lines[0].calibration_id.clone();
@@ -252,13 +258,7 @@ fn a_magnet_for_20_s_leads_to_no_write_and_health_back_to_ok() {
         let dir = tempfile::tempdir().unwrap();
         let seed = 42;
         let q = calibrate(dir.path(), seed, &dir.path().join("state")).await;
-        let magnet = MagnetFault {
-            field_ut: [6.0, -4.0, 3.0],
-            at_s: Some(50.0),
-            duration_s: Some(20.0),
-            every_s: None,
-            poses: Vec::new(),
-        };
+        let magnet = magnet_near(50.0, 20.0);
         let sim = start_scenario(dir.path(), scenario(seed, vec![magnet]), seed, 10.0).await;
         let lines = serve_until(&sim, auto_config(dir.path(), q), 200.0).await;
         let ids: std::collections::BTreeSet<_> =
@@ -369,13 +369,7 @@ fn a_vehicle_re_estimates_only_the_installation_after_a_hard_iron_change() {
         let dir = tempfile::tempdir().unwrap();
         let seed = 44;
         let q = calibrate(dir.path(), seed, &dir.path().join("state")).await;
-        let magnet = MagnetFault {
-            field_ut: [6.0, -4.0, 3.0],
-            at_s: Some(change_s),
-            duration_s: Some(1e6),
-            every_s: None,
-            poses: Vec::new(),
-        };
+        let magnet = magnet_near(change_s, 1e6);
         let mut car = scenario(seed, vec![magnet]);
         car.motion = compassd_truth::MotionScript::CarCircles { stops: 40 };
         let sim = start_scenario(dir.path(), car, seed, 10.0).await;
@@ -427,13 +421,7 @@ fn suggest_warns_once_with_the_measured_deviation_and_writes_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let seed = 45;
         let q = calibrate(dir.path(), seed, &dir.path().join("state")).await;
-        let magnet = MagnetFault {
-            field_ut: [6.0, -4.0, 3.0],
-            at_s: Some(change_s),
-            duration_s: Some(1e6),
-            every_s: None,
-            poses: Vec::new(),
-        };
+        let magnet = magnet_near(change_s, 1e6);
         let mut car = scenario(seed, vec![magnet]);
         car.motion = compassd_truth::MotionScript::CarCircles { stops: 40 };
         let sim = start_scenario(dir.path(), car, seed, 10.0).await;

@@ -67,19 +67,12 @@ fn ready_without_the_module_then_watchdog_pings_and_stopping() {
     sock.set_read_timeout(Some(Duration::from_secs(30)))
         .unwrap();
     let missing = dir.path().join("compass0");
-    let mut child = Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
+    let mut child = crate::common::compassd_run(&config, "warn")
         .arg("--port")
         .arg(&missing)
         .env("NOTIFY_SOCKET", &notify_path)
         // Pings every 100 ms.
         .env("WATCHDOG_USEC", "200000")
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
         .spawn()
         .unwrap();
     // READY comes first, once the outputs listen, although the module is not there.
@@ -124,16 +117,11 @@ fn ready_without_the_module_then_watchdog_pings_and_stopping() {
 fn sigterm_ends_the_service_after_its_log_pipe_closed() {
     let dir = tempfile::tempdir().unwrap();
     let config = write_config(dir.path(), "");
-    let mut child = Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
+    let mut child = crate::common::compassd_run(&config, "debug")
         .arg("--port")
         .arg(dir.path().join("compass0"))
-        .env("RUST_LOG", "debug")
         .env_remove("JOURNAL_STREAM")
         .env_remove("NOTIFY_SOCKET")
-        .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
@@ -172,16 +160,10 @@ fn on_the_journal_stream_lines_carry_no_timestamp_of_their_own() {
     let config = write_config(dir.path(), "");
     let (mut ours, theirs) = std::os::unix::net::UnixStream::pair().unwrap();
     let meta = std::fs::metadata(format!("/proc/self/fd/{}", theirs.as_raw_fd())).unwrap();
-    let mut child = Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
+    let mut child = crate::common::compassd_run(&config, "info")
         .arg("--port")
         .arg(dir.path().join("compass0"))
         .env("JOURNAL_STREAM", format!("{}:{}", meta.dev(), meta.ino()))
-        .env("RUST_LOG", "info")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
         .stderr(Stdio::from(OwnedFd::from(theirs)))
         .spawn()
         .unwrap();
@@ -272,16 +254,10 @@ fn log_format_json_writes_one_object_per_line() {
         .unwrap()
         .replace("[service]\n", "[service]\nlog_format = \"json\"\n");
     std::fs::write(&config, text).unwrap();
-    let mut child = Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
+    let mut child = crate::common::compassd_run(&config, "info")
         .arg("--port")
         .arg(dir.path().join("compass0"))
-        .env("RUST_LOG", "info")
         .env_remove("JOURNAL_STREAM")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();

@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 use compassd_model::heading::heading_difference_deg;
 
 use crate::common::free_port;
-use crate::drive::gpsd_binary;
 use crate::process::{compassd_bin, signal, wait_exit};
 
 /// Seconds of device time recorded.
@@ -87,14 +86,11 @@ fn record_writes_the_gnss_beside_the_raw_csv_and_apply_replays_them() {
         std::thread::sleep(Duration::from_millis(10));
     }
     let gpsd_port = free_port();
-    let mut gpsd = Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(std::fs::canonicalize(&gnss_link).unwrap())
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        std::fs::canonicalize(&gnss_link).unwrap(),
+    );
     let config = dir.path().join("compassd.toml");
     std::fs::write(
         &config,

@@ -211,15 +211,6 @@ async fn serves_valid_nmea_matching_the_truth_and_survives_an_unplug() {
     let _ = sim2.handle.join().await;
 }
 
-/// The gpsd binary: Debian's package puts it in /usr/sbin (`.ci/run` installs it when missing).
-fn gpsd_binary() -> std::path::PathBuf {
-    ["/usr/sbin/gpsd", "/usr/bin/gpsd", "/usr/local/sbin/gpsd"]
-        .iter()
-        .map(std::path::PathBuf::from)
-        .find(|p| p.exists())
-        .expect("gpsd is not installed: `apt-get install gpsd` (.ci/run does it)")
-}
-
 /// Issue 10: with a location (and no declination given), the service takes the declination from the World
 /// Magnetic Model, sends HDT and HDG's variation, and a real gpsd (Debian's, started here on loopback)
 /// reports `ATT.heading` from compassd's NMEA.
@@ -273,14 +264,8 @@ async fn gpsd_reports_the_heading_with_the_declination_from_the_location() {
 
     // gpsd reads compassd's NMEA as a read-only TCP source.
     let pid_file = dir.path().join("gpsd.pid");
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(&pid_file)
-        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd =
+        crate::common::start_gpsd(gpsd_port, &pid_file, format!("tcp://127.0.0.1:{nmea_port}"));
     let result = async {
         let stream = connect_retry(gpsd_port).await;
         let (rd, mut wr) = stream.into_split();
@@ -415,14 +400,11 @@ async fn the_declination_follows_the_position_from_gpsd() {
     let at = std::sync::Arc::new(std::sync::Mutex::new(oslo));
     let gnss_port = fake_gnss(at.clone()).await;
     let (nmea_port, gpsd_port) = (free_port(), free_port());
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(format!("tcp://127.0.0.1:{gnss_port}"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        format!("tcp://127.0.0.1:{gnss_port}"),
+    );
     let mut config = Config::default();
     config.device.port = Some(sim.handle.device_path().to_path_buf());
     config.output.nmea_tcp = Some(format!("127.0.0.1:{nmea_port}").parse().unwrap());
@@ -565,7 +547,7 @@ fn uptime_s(socket: &Path) -> u64 {
 /// which key changed; the uptime goes on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
-    use crate::process::{compassd_bin, signal, wait_exit};
+    use crate::process::{signal, wait_exit};
     let dir = tempfile::tempdir().unwrap();
     let sim = start_sim(dir.path(), 34, 10.0).await;
     calibrate_module(&sim, dir.path()).await;
@@ -583,10 +565,7 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
     };
     let text = |repeat_s: u32| text_with(repeat_s, "land");
     std::fs::write(&config, text(60)).unwrap();
-    let mut child = std::process::Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
+    let mut child = crate::common::compassd_run(&config, "info")
         .arg("--port")
         .arg(sim.handle.device_path())
         .args([
@@ -597,24 +576,18 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
             "--lon",
             "4.9",
         ])
-        .env("RUST_LOG", "info")
         .env_remove("JOURNAL_STREAM")
         .env_remove("NOTIFY_SOCKET")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
     let log = collect_log(child.stderr.take().unwrap());
     log_line(&log, "streaming", 0).await;
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        format!("tcp://127.0.0.1:{nmea_port}"),
+    );
     let result = async {
         let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
         tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
@@ -703,7 +676,7 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
 /// "connected" / "lost the module" at every attempt; the attempts back off exponentially; the status says it.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_port_sending_noise_is_diagnosed_once_with_back_off() {
-    use crate::process::{compassd_bin, signal, wait_exit};
+    use crate::process::{signal, wait_exit};
     use tokio::io::AsyncWriteExt as _;
     let dir = tempfile::tempdir().unwrap();
     let mut pair = compassd_sim::open_pty_pair().unwrap();
@@ -737,17 +710,11 @@ async fn a_port_sending_noise_is_diagnosed_once_with_back_off() {
         ),
     )
     .unwrap();
-    let mut child = std::process::Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
+    let mut child = crate::common::compassd_run(&config, "info")
         .arg("--port")
         .arg(&pair.host_path)
-        .env("RUST_LOG", "info")
         .env_remove("JOURNAL_STREAM")
         .env_remove("NOTIFY_SOCKET")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -809,14 +776,11 @@ async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
     };
     let service = tokio::spawn(service::serve_heading(spec, config, None, shutdown.clone()));
     let mut json = BufReader::new(connect_retry(json_port).await).lines();
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        format!("tcp://127.0.0.1:{nmea_port}"),
+    );
     let att = async {
         let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
         tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
@@ -900,7 +864,7 @@ async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
 /// 1 s, the module link is never restarted, and each reload's log names the key and what was restarted.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_reload_changing_each_output_key_keeps_gpsd_and_its_att() {
-    use crate::process::{compassd_bin, signal, wait_exit};
+    use crate::process::{signal, wait_exit};
     let dir = tempfile::tempdir().unwrap();
     let sim = start_sim(dir.path(), 36, 10.0).await;
     calibrate_module(&sim, dir.path()).await;
@@ -951,28 +915,19 @@ async fn a_reload_changing_each_output_key_keeps_gpsd_and_its_att() {
         ),
     ];
     std::fs::write(&config, &base).unwrap();
-    let mut child = std::process::Command::new(compassd_bin())
-        .arg("run")
-        .arg("--config")
-        .arg(&config)
-        .env("RUST_LOG", "info")
+    let mut child = crate::common::compassd_run(&config, "info")
         .env_remove("JOURNAL_STREAM")
         .env_remove("NOTIFY_SOCKET")
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
     let log = collect_log(child.stderr.take().unwrap());
     log_line(&log, "streaming", 0).await;
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(format!("tcp://127.0.0.1:{nmea_port}"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        format!("tcp://127.0.0.1:{nmea_port}"),
+    );
     let result = async {
         let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
         tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)

@@ -12,7 +12,7 @@ use std::time::Duration;
 use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 
 use crate::common::{connect, free_port, start_scenario, start_sim};
-use crate::process::{compassd_bin, signal, wait_exit, write_config};
+use crate::process::{signal, wait_exit, write_config};
 
 /// One broker test at a time: each picks its free ports by binding port 0 and letting go, and two tests doing
 /// that at once can pick the same port (then one subscribes on the other's broker).
@@ -94,6 +94,20 @@ async fn next_on(events: &mut rumqttc::EventLoop, topic: &str) -> (String, bool)
     }
 }
 
+/// A broker on a free loopback port, anonymous and without persistence, its configuration in
+/// `dir/mosquitto.conf` (to start it again): the port and the broker.
+fn plain_broker(dir: &std::path::Path) -> (u16, Killed) {
+    let port = free_port();
+    let conf = dir.join("mosquitto.conf");
+    std::fs::write(
+        &conf,
+        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
+    )
+    .unwrap();
+    let broker = start_mosquitto(&conf, &[port]);
+    (port, broker)
+}
+
 async fn subscriber(port: u16, id: &str) -> (AsyncClient, rumqttc::EventLoop) {
     let (client, events) = AsyncClient::new(MqttOptions::new(id, "127.0.0.1", port), 64);
     client
@@ -107,14 +121,7 @@ async fn subscriber(port: u16, id: &str) -> (AsyncClient, rumqttc::EventLoop) {
 async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
     let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let conf = dir.path().join("mosquitto.conf");
-    std::fs::write(
-        &conf,
-        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
-    )
-    .unwrap();
-    let broker = start_mosquitto(&conf, &[port]);
+    let (port, broker) = plain_broker(dir.path());
 
     let sim = start_sim(dir.path(), 11, 10.0).await;
     let serial = {
@@ -129,16 +136,9 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
         &format!("[telemetry]\nmqtt = \"mqtt://127.0.0.1:{port}\"\ninterval_s = 1\n"),
     );
     let mut child = Killed(
-        Command::new(compassd_bin())
-            .arg("run")
-            .arg("--config")
-            .arg(&config)
+        crate::common::compassd_run(&config, "warn")
             .arg("--port")
             .arg(sim.handle.device_path())
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
             .spawn()
             .unwrap(),
     );
@@ -172,15 +172,9 @@ async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
     let with_telemetry = std::fs::read_to_string(&config).unwrap();
     let without = write_config(dir.path(), "");
     let mut child = Killed(
-        Command::new(compassd_bin())
-            .arg("run")
-            .arg("--config")
-            .arg(&without)
+        crate::common::compassd_run(&without, "info")
             .arg("--port")
             .arg(sim.handle.device_path())
-            .env("RUST_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap(),
@@ -328,16 +322,9 @@ async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
         ),
     );
     let mut child = Killed(
-        Command::new(compassd_bin())
-            .arg("run")
-            .arg("--config")
-            .arg(&config)
+        crate::common::compassd_run(&config, "warn")
             .arg("--port")
             .arg(sim.handle.device_path())
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
             .spawn()
             .unwrap(),
     );
@@ -356,20 +343,12 @@ async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
 /// connecting later reads it.
 async fn the_retained_status_says_who_applies_the_temperature_model(schema: u16, applied_by: &str) {
     use compassd::StateDir;
-    use compassd_host::writeback::write_image_v2;
 
     use crate::temperature::{calibrate_over_0_to_40_c, scenario, SERVED_AT_C};
 
     let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let conf = dir.path().join("mosquitto.conf");
-    std::fs::write(
-        &conf,
-        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
-    )
-    .unwrap();
-    let broker = start_mosquitto(&conf, &[port]);
+    let (port, broker) = plain_broker(dir.path());
 
     let seed = 23;
     let mut s = scenario(seed, SERVED_AT_C);
@@ -386,12 +365,7 @@ async fn the_retained_status_says_who_applies_the_temperature_model(schema: u16,
     assert_eq!(file.host_must_compensate(schema), applied_by == "host");
     // Written as `--calibrate` writes it, and kept in the state directory.
     let serial = {
-        let (mut link, _events) = connect(&sim);
-        let info = link.device_info_compatible().await.unwrap();
-        write_image_v2(&mut link, &file.device_image_v2().unwrap())
-            .await
-            .unwrap();
-        link.close().await;
+        let info = crate::common::write_calibration(&sim, &file).await;
         info.serial.to_string()
     };
     let mut config = compassd_config::Config::default();
@@ -490,14 +464,7 @@ async fn the_retained_status_says_the_module_applies_the_temperature_model_and_6
 async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage() {
     let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let conf = dir.path().join("mosquitto.conf");
-    std::fs::write(
-        &conf,
-        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
-    )
-    .unwrap();
-    let broker = start_mosquitto(&conf, &[port]);
+    let (port, broker) = plain_broker(dir.path());
     let (_sub, mut events) = subscriber(port, "fleet").await;
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap();
     // Without a module, without a topic id: the host's name.
@@ -506,16 +473,9 @@ async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage(
         &format!("[telemetry]\nmqtt = \"mqtt://127.0.0.1:{port}\"\ninterval_s = 1\n"),
     );
     let mut child = Killed(
-        Command::new(compassd_bin())
-            .arg("run")
-            .arg("--config")
-            .arg(&config)
+        crate::common::compassd_run(&config, "warn")
             .arg("--port")
             .arg(dir.path().join("compass0"))
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
             .spawn()
             .unwrap(),
     );
@@ -554,16 +514,9 @@ async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage(
         &format!("[telemetry]\nmqtt = \"mqtt://127.0.0.1:{port}\"\ninterval_s = 1\ntopic_id = \"sim-a\"\n"),
     );
     let mut child = Killed(
-        Command::new(compassd_bin())
-            .arg("run")
-            .arg("--config")
-            .arg(&named)
+        crate::common::compassd_run(&named, "warn")
             .arg("--port")
             .arg(dir.path().join("compass0"))
-            .env("RUST_LOG", "warn")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
             .spawn()
             .unwrap(),
     );
@@ -573,7 +526,7 @@ async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage(
     drop(broker);
     drop(events);
     tokio::time::sleep(Duration::from_secs(5)).await;
-    let broker = start_mosquitto(&conf, &[port]);
+    let broker = start_mosquitto(&dir.path().join("mosquitto.conf"), &[port]);
     let (_sub2, mut events) = subscriber(port, "fleet-again").await;
     // The first health after the outage, then what follows within 0.5 s: no burst of queued ones.
     let (first, _) = next_on(&mut events, "compassd/sim-a/health").await;
@@ -608,14 +561,7 @@ async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage(
 async fn the_quality_holds_through_a_stop_and_the_status_is_published_at_most_once_a_second() {
     let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let port = free_port();
-    let conf = dir.path().join("mosquitto.conf");
-    std::fs::write(
-        &conf,
-        format!("listener {port} 127.0.0.1\nallow_anonymous true\npersistence false\n"),
-    )
-    .unwrap();
-    let broker = start_mosquitto(&conf, &[port]);
+    let (port, broker) = plain_broker(dir.path());
     let scenario_path =
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/drive.toml");
     let scenario = compassd_sim::Scenario::load(&scenario_path).unwrap();
@@ -657,16 +603,11 @@ async fn the_quality_holds_through_a_stop_and_the_status_is_published_at_most_on
         .save(&file)
         .unwrap();
     let gpsd_port = free_port();
-    let _gpsd = Killed(
-        Command::new(crate::drive::gpsd_binary())
-            .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-            .arg(dir.path().join("gpsd.pid"))
-            .arg(std::fs::canonicalize(&link).unwrap())
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("gpsd starts"),
-    );
+    let _gpsd = Killed(crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        std::fs::canonicalize(&link).unwrap(),
+    ));
     let mut config = compassd_config::Config::default();
     config.service.state_dir = state;
     config.service.control_socket = None;

@@ -9,7 +9,6 @@ use compassd::StateDir;
 use compassd_config::{CalibrationPolicy, Config};
 use compassd_core::calsetup::{pipeline_settings, references, FieldSource};
 use compassd_core::CalibrationFile;
-use compassd_host::writeback::write_image_v2;
 use compassd_model::pipeline::calibrate_poses;
 use compassd_model::pose::{DetectorSettings, PoseDetector};
 use compassd_sim::{ModuleSpec, Scenario};
@@ -143,13 +142,7 @@ fn a_schema_1_module_gets_host_side_temperature_compensated_heading() {
         );
         assert!(file.host_must_compensate(1));
         // Written as `--calibrate` writes it: a schema-1 module takes the calibration at its reference.
-        let (mut link, _events) = crate::common::connect(&sim);
-        // The link learns the module's schema from DEVICE_INFO, as `--calibrate` asks it first.
-        link.device_info_compatible().await.unwrap();
-        write_image_v2(&mut link, &file.device_image_v2().unwrap())
-            .await
-            .unwrap();
-        link.close().await;
+        crate::common::write_calibration(&sim, &file).await;
 
         let with_model = dir.path().join("state-with-model");
         StateDir::open(&with_model).unwrap().save(&file).unwrap();
@@ -187,8 +180,7 @@ fn a_schema_1_module_gets_host_side_temperature_compensated_heading() {
             "at {SERVED_AT_C} °C: host-side heading RMS {host_rms:.3}° ({n_host} lines), the module's own \
              {module_rms:.3}° ({n_module} lines)"
         );
-        sim.shutdown.cancel();
-        let _ = sim.handle.join().await;
+        sim.stop().await;
     });
 }
 
@@ -221,12 +213,7 @@ fn no_heading_is_served_where_the_temperature_model_has_no_solution() {
         });
         let sim = start_scenario(dir.path(), scenario, seed, 10.0).await;
         assert!(file.host_must_compensate(1));
-        let (mut link, _events) = crate::common::connect(&sim);
-        link.device_info_compatible().await.unwrap();
-        write_image_v2(&mut link, &file.device_image_v2().unwrap())
-            .await
-            .unwrap();
-        link.close().await;
+        crate::common::write_calibration(&sim, &file).await;
         let state = dir.path().join("state");
         StateDir::open(&state).unwrap().save(&file).unwrap();
         let mut config = Config::default();
@@ -250,8 +237,7 @@ fn no_heading_is_served_where_the_temperature_model_has_no_solution() {
             no_solution_from_c - temperatures[0]
         );
         assert!(lines.iter().all(|l| l.heading_deg.is_some()));
-        sim.shutdown.cancel();
-        let _ = sim.handle.join().await;
+        sim.stop().await;
     });
 }
 
@@ -272,13 +258,7 @@ fn a_schema_2_module_that_holds_the_model_serves_its_own_heading() {
         let q = sim.scenario.truth_module().environment.field_ut;
         let file = calibrate_over_0_to_40_c(&sim.scenario, q);
         assert!(!file.host_must_compensate(2));
-        let (mut link, _events) = crate::common::connect(&sim);
-        // The link learns the module's schema from DEVICE_INFO, as `--calibrate` asks it first.
-        link.device_info_compatible().await.unwrap();
-        write_image_v2(&mut link, &file.device_image_v2().unwrap())
-            .await
-            .unwrap();
-        link.close().await;
+        crate::common::write_calibration(&sim, &file).await;
         let state = dir.path().join("state");
         StateDir::open(&state).unwrap().save(&file).unwrap();
         let lines = serve_for(&sim, &state, q, 60.0).await;
@@ -289,8 +269,7 @@ fn a_schema_2_module_that_holds_the_model_serves_its_own_heading() {
             "schema 2 at {SERVED_AT_C} °C: the module's own heading RMS {rms:.3}° ({n} lines)"
         );
         assert!(n > 20 && rms < 1.0, "{rms:.3}° over {n} lines");
-        sim.shutdown.cancel();
-        let _ = sim.handle.join().await;
+        sim.stop().await;
     });
 }
 
@@ -318,12 +297,7 @@ fn health_stays_ok_over_a_60_c_warm_up() {
             let sim = start_scenario(dir.path(), s, seed, 10.0).await;
             let q = sim.scenario.truth_module().environment.field_ut;
             let mut file = calibrate_over_0_to_40_c(&sim.scenario, q);
-            let (mut link, _events) = crate::common::connect(&sim);
-            link.device_info_compatible().await.unwrap();
-            write_image_v2(&mut link, &file.device_image_v2().unwrap())
-                .await
-                .unwrap();
-            link.close().await;
+            crate::common::write_calibration(&sim, &file).await;
             let mut config = Config::default();
             config.service.state_dir = dir.path().join("state");
             config.location.field_ut = Some(q);
@@ -338,8 +312,7 @@ fn health_stays_ok_over_a_60_c_warm_up() {
                 .unwrap();
             // The heater reaches 60 °C after 300 s of device time.
             let lines = serve(&sim, config, |l| l.last().is_some_and(|l| l.t >= 320.0)).await;
-            sim.shutdown.cancel();
-            let _ = sim.handle.join().await;
+            sim.stop().await;
             lines
         };
         let lines = run(true).await;
@@ -398,12 +371,7 @@ fn the_service_re_estimates_the_temperature_model_over_days() {
         let file = calibrate_hand_held(&sim.scenario, q, at_25, "test: hand-held poses at 25 °C");
         let start = file.temperature_model().unwrap();
         assert!(!start.any_fitted(), "one temperature: the prior only");
-        let (mut link, _events) = crate::common::connect(&sim);
-        link.device_info_compatible().await.unwrap();
-        write_image_v2(&mut link, &file.device_image_v2().unwrap())
-            .await
-            .unwrap();
-        link.close().await;
+        crate::common::write_calibration(&sim, &file).await;
         let state_dir = dir.path().join("state");
         let mut config = Config::default();
         config.service.state_dir = state_dir.clone();
@@ -456,8 +424,7 @@ fn the_service_re_estimates_the_temperature_model_over_days() {
             assert_eq!(Some(bits), want.get_bits(id), "slot {}", id.0);
         }
         link.close().await;
-        sim.shutdown.cancel();
-        let _ = sim.handle.join().await;
+        sim.stop().await;
         let base = end.corrector();
         for t in [-10.0, 50.0] {
             let truth = compassd_truth::evaluate::oracle_corrector_at(&module, t).unwrap();

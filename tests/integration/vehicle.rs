@@ -12,7 +12,10 @@ use compassd_sim::Scenario;
 use compassd_truth::evaluate::{level_heading_errors_deg, rms};
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{connect, live_options, start_scenario};
+use crate::common::{
+    calibrate_at_50_ut, compassd_cli, connect, live_options, start_scenario, swing_at_50_ut,
+    synth_hand_held, synth_vehicle,
+};
 
 fn scenario(name: &str) -> Scenario {
     Scenario::load(
@@ -161,7 +164,6 @@ async fn a_drive_that_does_not_go_round_is_refused_naming_the_missing_headings()
 /// ±2° of slope); the hard iron alone is estimated, it matches the car's, and the result says how it was made.
 #[test]
 fn known_heading_gives_the_cars_hard_iron_from_the_command_line() {
-    use clap::Parser;
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).display().to_string();
     let rt = tokio::runtime::Runtime::new().unwrap();
@@ -179,12 +181,7 @@ fn known_heading_gives_the_cars_hard_iron_from_the_command_line() {
     std::fs::create_dir_all(&car_dir).unwrap();
     let sim = rt.block_on(start_scenario(&car_dir, parked, 9, 20.0));
     let port = sim.handle.device_path().display().to_string();
-    let run = |args: &[&str]| {
-        let mut a = vec!["compassd"];
-        a.extend_from_slice(args);
-        compassd::run_cli(compassd::Cli::parse_from(a))
-    };
-    run(&[
+    compassd_cli(&[
         "record",
         "--port",
         &port,
@@ -195,7 +192,7 @@ fn known_heading_gives_the_cars_hard_iron_from_the_command_line() {
     ])
     .unwrap();
     sim.shutdown.cancel();
-    run(&[
+    compassd_cli(&[
         "swing",
         "--input",
         &p("parked.csv"),
@@ -278,12 +275,7 @@ fn calibrate_vehicle_without_a_module_calibration_says_what_to_give() {
 fn swing_finds_a_turned_bracket_from_the_drives_gnss_course() {
     let dir = tempfile::tempdir().unwrap();
     let p = |name: &str| dir.path().join(name).display().to_string();
-    let run = |args: &[&str]| {
-        let mut a = vec!["compassd"];
-        a.extend_from_slice(args);
-        compassd::run_cli(<compassd::Cli as clap::Parser>::parse_from(a))
-    };
-    run(&[
+    compassd_cli(&[
         "synth",
         "--script",
         "drive",
@@ -299,28 +291,8 @@ fn swing_finds_a_turned_bracket_from_the_drives_gnss_course() {
         &p("installed.toml"),
     ])
     .unwrap();
-    run(&[
-        "synth",
-        "--script",
-        "hand-held",
-        "--module",
-        &p("installed.toml"),
-        "--seed",
-        "3",
-        "--output",
-        &p("hand.csv"),
-    ])
-    .unwrap();
-    run(&[
-        "calibrate",
-        "--input",
-        &p("hand.csv"),
-        "--field-ut",
-        "50",
-        "--output",
-        &p("module.toml"),
-    ])
-    .unwrap();
+    synth_hand_held(dir.path(), 3, Some("installed.toml"), "hand.csv");
+    calibrate_at_50_ut(dir.path(), "hand.csv", "module.toml");
     let a_true = -4.5;
     let fixes = compassd_core::gnss_csv::read_gnss_file(Path::new(&p("gnss.csv"))).unwrap();
     let mut turned = Vec::new();
@@ -330,7 +302,7 @@ fn swing_finds_a_turned_bracket_from_the_drives_gnss_course() {
         compassd_core::gnss_csv::write_gnss_fix(&mut turned, &f).unwrap();
     }
     std::fs::write(p("turned.csv"), turned).unwrap();
-    run(&[
+    compassd_cli(&[
         "swing",
         "--input",
         &p("drive.csv"),
@@ -369,58 +341,10 @@ fn swing_finds_a_turned_bracket_from_the_drives_gnss_course() {
 #[test]
 fn a_swing_on_the_wrong_modules_calibration_writes_nothing_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
-    let p = |name: &str| dir.path().join(name).display().to_string();
-    let run = |args: &[&str]| {
-        let mut a = vec!["compassd"];
-        a.extend_from_slice(args);
-        compassd::run_cli(<compassd::Cli as clap::Parser>::parse_from(a))
-    };
-    run(&[
-        "synth",
-        "--script",
-        "hand-held",
-        "--seed",
-        "5",
-        "--output",
-        &p("bench.csv"),
-    ])
-    .unwrap();
-    run(&[
-        "calibrate",
-        "--input",
-        &p("bench.csv"),
-        "--field-ut",
-        "50",
-        "--output",
-        &p("module5.toml"),
-    ])
-    .unwrap();
-    run(&[
-        "synth",
-        "--script",
-        "vehicle",
-        "--poses",
-        "40",
-        "--seed",
-        "6",
-        "--output",
-        &p("drive6.csv"),
-    ])
-    .unwrap();
-    let e = run(&[
-        "swing",
-        "--input",
-        &p("drive6.csv"),
-        "--calibration",
-        &p("module5.toml"),
-        "--field-ut",
-        "50",
-        "--dip-deg",
-        "60",
-        "--output",
-        &p("installed.toml"),
-    ])
-    .unwrap_err();
+    synth_hand_held(dir.path(), 5, None, "bench.csv");
+    calibrate_at_50_ut(dir.path(), "bench.csv", "module5.toml");
+    synth_vehicle(dir.path(), 6, 40, "drive6.csv", None);
+    let e = swing_at_50_ut(dir.path(), "drive6.csv", "module5.toml", "installed.toml").unwrap_err();
     let text = format!("{e:#}");
     assert_eq!(compassd::exit_code::code_for(&e), 65, "{text}");
     assert!(

@@ -6,68 +6,18 @@ use std::path::Path;
 use compassd_protocol::ParamImage;
 use compassd_sim::{BootImage, FlashStore, Scenario};
 
-use crate::common::{start_scenario, start_sim};
-
-fn run(args: &[&str]) -> anyhow::Result<()> {
-    let mut a = vec!["compassd"];
-    a.extend_from_slice(args);
-    compassd::run_cli(<compassd::Cli as clap::Parser>::parse_from(a))
-}
+use crate::common::{
+    calibrate_at_50_ut, compassd_cli, start_scenario, start_sim, swing_at_50_ut, synth_hand_held,
+    synth_vehicle,
+};
 
 /// A swung calibration (module and installation layers) made offline from synthetic recordings: the car's
 /// drive, the module's bench recording, `calibrate`, `swing`. Returns its path.
 fn swung_file(dir: &Path) -> std::path::PathBuf {
-    let p = |name: &str| dir.join(name).display().to_string();
-    run(&[
-        "synth",
-        "--script",
-        "vehicle",
-        "--poses",
-        "40",
-        "--seed",
-        "6",
-        "--output",
-        &p("drive.csv"),
-        "--module-out",
-        &p("truth.toml"),
-    ])
-    .unwrap();
-    run(&[
-        "synth",
-        "--script",
-        "hand-held",
-        "--module",
-        &p("truth.toml"),
-        "--seed",
-        "6",
-        "--output",
-        &p("hand.csv"),
-    ])
-    .unwrap();
-    run(&[
-        "calibrate",
-        "--input",
-        &p("hand.csv"),
-        "--field-ut",
-        "50",
-        "--output",
-        &p("module.toml"),
-    ])
-    .unwrap();
-    run(&[
-        "swing",
-        "--input",
-        &p("drive.csv"),
-        "--calibration",
-        &p("module.toml"),
-        "--field-ut",
-        "50",
-        "--dip-deg",
-        "60",
-        "--output",
-        &p("installed.toml"),
-    ])
-    .unwrap();
+    synth_vehicle(dir, 6, 40, "drive.csv", Some("truth.toml"));
+    synth_hand_held(dir, 6, Some("truth.toml"), "hand.csv");
+    calibrate_at_50_ut(dir, "hand.csv", "module.toml");
+    swing_at_50_ut(dir, "drive.csv", "module.toml", "installed.toml").unwrap();
     dir.join("installed.toml")
 }
 
@@ -92,7 +42,7 @@ fn write_puts_a_swung_calibration_in_force_and_records_it_for_the_service() {
     std::fs::create_dir_all(&sim_dir).unwrap();
     let sim = rt.block_on(start_sim(&sim_dir, 3, 20.0));
     let port = sim.handle.device_path().display().to_string();
-    run(&[
+    compassd_cli(&[
         "write",
         "--calibration",
         &installed.display().to_string(),
@@ -158,7 +108,7 @@ fn a_refused_write_keeps_the_previous_calibration_and_exits_79() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     let sim = rt.block_on(start_scenario(&sim_dir, scenario, 5, 20.0));
     let port = sim.handle.device_path().display().to_string();
-    let err = run(&[
+    let err = compassd_cli(&[
         "write",
         "--calibration",
         &installed.display().to_string(),
