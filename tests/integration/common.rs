@@ -411,3 +411,19 @@ pub fn swing_at_50_ut(
         &p(output),
     ])
 }
+
+/// A client of the gpsd on loopback `port` that has asked it to `?WATCH` (JSON): gpsd's lines, and the write
+/// half, to keep for as long as the lines are read.
+pub async fn gpsd_watch(
+    port: u16,
+) -> (
+    tokio::io::Lines<tokio::io::BufReader<tokio::net::tcp::OwnedReadHalf>>,
+    tokio::net::tcp::OwnedWriteHalf,
+) {
+    use tokio::io::AsyncBufReadExt as _;
+    let (rd, mut wr) = connect_retry(port).await.into_split();
+    tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
+        .await
+        .unwrap();
+    (tokio::io::BufReader::new(rd).lines(), wr)
+}

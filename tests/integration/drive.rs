@@ -6,10 +6,9 @@ use std::time::Duration;
 
 use compassd_model::heading::heading_difference_deg;
 use compassd_sim::{run_gnss_link_from, Scenario, TravelSource};
-use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{connect_retry, free_port};
+use crate::common::free_port;
 
 /// The gpsd binary: Debian's package puts it in /usr/sbin (`.ci/run` installs it when missing).
 pub(crate) fn gpsd_binary() -> std::path::PathBuf {
@@ -73,12 +72,7 @@ async fn gpsd_reads_the_simulated_drives_gnss() {
     let mut gpsd =
         crate::common::start_gpsd(gpsd_port, &pid_file, std::fs::canonicalize(&link).unwrap());
     let tpvs = async {
-        let stream = connect_retry(gpsd_port).await;
-        let (rd, mut wr) = stream.into_split();
-        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
-            .await
-            .unwrap();
-        let mut lines = BufReader::new(rd).lines();
+        let (mut lines, _watch) = crate::common::gpsd_watch(gpsd_port).await;
         let mut tpvs = Vec::new();
         // Until 60 s of device time are past (the drive's first stop ends within 30 s).
         let deadline = tokio::time::Instant::now() + Duration::from_secs(30);

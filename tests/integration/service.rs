@@ -267,12 +267,7 @@ async fn gpsd_reports_the_heading_with_the_declination_from_the_location() {
     let mut gpsd =
         crate::common::start_gpsd(gpsd_port, &pid_file, format!("tcp://127.0.0.1:{nmea_port}"));
     let result = async {
-        let stream = connect_retry(gpsd_port).await;
-        let (rd, mut wr) = stream.into_split();
-        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
-            .await
-            .unwrap();
-        let mut lines = BufReader::new(rd).lines();
+        let (mut lines, _watch) = crate::common::gpsd_watch(gpsd_port).await;
         let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
         loop {
             // Keep our own HDT list fresh while waiting for gpsd.
@@ -589,11 +584,7 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
         format!("tcp://127.0.0.1:{nmea_port}"),
     );
     let result = async {
-        let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
-        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
-            .await
-            .unwrap();
-        let mut att = BufReader::new(rd).lines();
+        let (mut att, _watch) = crate::common::gpsd_watch(gpsd_port).await;
         let before = count_att(&mut att, 10, Duration::from_secs(30)).await;
         let up_before = uptime_s(&control);
         // A key that restarts nothing changes; then a reload that changes nothing.
@@ -782,11 +773,7 @@ async fn gpsd_gets_pitch_and_roll_from_ptnthtm() {
         format!("tcp://127.0.0.1:{nmea_port}"),
     );
     let att = async {
-        let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
-        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
-            .await
-            .unwrap();
-        let mut lines = BufReader::new(rd).lines();
+        let (mut lines, _watch) = crate::common::gpsd_watch(gpsd_port).await;
         let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
         loop {
             let line = tokio::time::timeout_at(deadline, lines.next_line())
@@ -929,11 +916,7 @@ async fn a_reload_changing_each_output_key_keeps_gpsd_and_its_att() {
         format!("tcp://127.0.0.1:{nmea_port}"),
     );
     let result = async {
-        let (rd, mut wr) = connect_retry(gpsd_port).await.into_split();
-        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
-            .await
-            .unwrap();
-        let mut att = BufReader::new(rd).lines();
+        let (mut att, _watch) = crate::common::gpsd_watch(gpsd_port).await;
         assert_eq!(count_att(&mut att, 10, Duration::from_secs(30)).await, 10);
         // From here every ATT's arrival is kept, by a task of its own.
         let times = std::sync::Arc::new(std::sync::Mutex::new(vec![std::time::Instant::now()]));
