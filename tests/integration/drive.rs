@@ -6,10 +6,9 @@ use std::time::Duration;
 
 use compassd_model::heading::heading_difference_deg;
 use compassd_sim::{run_gnss_link_from, Scenario, TravelSource};
-use tokio::io::{AsyncBufReadExt, BufReader};
 use tokio_util::sync::CancellationToken;
 
-use crate::common::{connect_retry, free_port};
+use crate::common::free_port;
 
 /// The gpsd binary: Debian's package puts it in /usr/sbin (`.ci/run` installs it when missing).
 pub(crate) fn gpsd_binary() -> std::path::PathBuf {
@@ -70,21 +69,10 @@ async fn gpsd_reads_the_simulated_drives_gnss() {
     }
     let gpsd_port = free_port();
     let pid_file = dir.path().join("gpsd.pid");
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(&pid_file)
-        .arg(std::fs::canonicalize(&link).unwrap())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd =
+        crate::common::start_gpsd(gpsd_port, &pid_file, std::fs::canonicalize(&link).unwrap());
     let tpvs = async {
-        let stream = connect_retry(gpsd_port).await;
-        let (rd, mut wr) = stream.into_split();
-        tokio::io::AsyncWriteExt::write_all(&mut wr, compassd::gpsd::WATCH_REQUEST)
-            .await
-            .unwrap();
-        let mut lines = BufReader::new(rd).lines();
+        let (mut lines, _watch) = crate::common::gpsd_watch(gpsd_port).await;
         let mut tpvs = Vec::new();
         // Until 60 s of device time are past (the drive's first stop ends within 30 s).
         let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
@@ -221,14 +209,11 @@ async fn the_service_serves_the_estimators_heading_while_driving() {
         .save(&file)
         .unwrap();
     let gpsd_port = free_port();
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(std::fs::canonicalize(&link).unwrap())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        std::fs::canonicalize(&link).unwrap(),
+    );
     let mut config = compassd_config::Config::default();
     config.service.state_dir = state;
     config.location.field_ut = Some(q);
