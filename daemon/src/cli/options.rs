@@ -1,0 +1,433 @@
+//! The second stage: the flags of [`super::flags`] turned into the typed, validated options of
+//! [`crate::cmd`] (dates and HID ids parsed, ranges checked, paths made absolute), one [`Job`] per command
+//! line. A wrong value is a [`UsageError`] that names the flag and says what it takes.
+
+use anyhow::Context;
+use compassd_config::HidId;
+use compassd_core::calsetup::{self, FieldSource};
+use compassd_truth::drive::{DriveParams, GnssSettings};
+use compassd_truth::seaway::SeawayParams;
+use compassd_truth::{MotionScript, MotionSettings};
+
+use super::flags::{
+    ApplyAttitude, Cli, Command, ConfigAction, DeviceArgs, FieldArgs, LiveArgs, RunArgs, Script,
+    SwingArgs, SynthArgs,
+};
+use crate::cmd::{self, DeviceOptions};
+use crate::exit::UsageError;
+
+/// What a command line asks for, every option checked: [`super::run_cli`] runs it.
+pub(super) enum Job {
+    CalibrateVehicle(cmd::calibrate_vehicle::CalibrateVehicleOptions),
+    CalibrateDevice(cmd::calibrate_device::CalibrateDeviceOptions),
+    Simulate(compassd_sim::SimulateOptions, Option<std::path::PathBuf>),
+    Record(cmd::record::RecordOptions),
+    Run(cmd::run::RunOptions),
+    /// The configuration is read when the job runs (it is the command's first step).
+    Devices {
+        device: DeviceOptions,
+        probe_all: bool,
+    },
+    Status(cmd::status::StatusOptions),
+    Config(cmd::config::ConfigCommand),
+    Report(compassd_report::ReportOptions),
+    Calibrate(cmd::calibrate::CalibrateOptions),
+    Swing(compassd_core::swing::SwingOptions, bool),
+    Apply(cmd::apply::ApplyOptions),
+    Score(cmd::score::ScoreOptions),
+    Synth(cmd::synth::SynthOptions),
+    Write(cmd::write::WriteOptions),
+}
+
+impl Cli {
+    /// The job this command line asks for, its options checked.
+    pub(super) fn job(self) -> anyhow::Result<Job> {
+        if self.calibrate && self.live.vehicle {
+            return Ok(Job::CalibrateVehicle(self.live.vehicle_options()?));
+        }
+        if self.calibrate {
+            return Ok(Job::CalibrateDevice(self.live.options()?));
+        }
+        let Some(command) = self.command else {
+            return Err(UsageError(
+                "nothing to do: give a command (see `compassd --help`), or --calibrate".into(),
+            )
+            .into());
+        };
+        Ok(match command {
+            Command::Simulate(a) => Job::Simulate(
+                compassd_sim::SimulateOptions {
+                    scenario: a.scenario,
+                    seed: a.seed,
+                    device_symlink: a.link,
+                    speed: a.speed,
+                    truth: a.truth,
+                    flash: a.flash,
+                },
+                a.gnss_link,
+            ),
+            Command::Record(a) => Job::Record(cmd::record::RecordOptions {
+                device: a.device.options()?,
+                output: a.output,
+                seconds: a.seconds,
+                gnss_output: a.gnss_output,
+            }),
+            Command::Run(a) => Job::Run(cmd::run::RunOptions {
+                device: a.device.options()?,
+                nmea_tcp: a.nmea_tcp,
+                nmea_udp: a.nmea_udp,
+                json_tcp: a.json_tcp,
+                location: a.location()?,
+                state_dir: a.state_dir,
+            }),
+            Command::Devices(a) => Job::Devices {
+                device: a.device.options()?,
+                probe_all: a.probe,
+            },
+            Command::Status(a) => Job::Status(cmd::status::StatusOptions {
+                ask_module: a.device.port.is_some() || a.device.hid.is_some(),
+                device: a.device.options()?,
+                socket: a.socket,
+                json: a.json,
+            }),
+            Command::Config { action } => Job::Config(match action {
+                ConfigAction::Default => cmd::config::ConfigCommand::PrintDefault,
+                ConfigAction::Check { file } => cmd::config::ConfigCommand::Check(file),
+            }),
+            Command::Report(a) => Job::Report(compassd_report::ReportOptions {
+                calibration: a.calibration,
+                input: a.input,
+                turntable: a.turntable,
+                output: a.output,
+            }),
+            Command::Calibrate(a) => Job::Calibrate(cmd::calibrate::CalibrateOptions {
+                field: a.field.source()?,
+                input: a.input,
+                output: a.output,
+                json: a.json,
+                force: a.force,
+                calibration: cmd::calibration_policy(a.config.as_deref())?,
+            }),
+            Command::Swing(a) => Job::Swing(a.options()?, a.json),
+            Command::Apply(a) => Job::Apply(cmd::apply::ApplyOptions {
+                calibration: a.calibration,
+                input: a.input,
+                output: a.output,
+                declination_deg: a.declination_deg,
+                gnss: a.gnss,
+                mode: match a.attitude {
+                    ApplyAttitude::Auto => compassd_core::offline::AttitudeMode::Auto,
+                    ApplyAttitude::Estimator => compassd_core::offline::AttitudeMode::Estimator,
+                    ApplyAttitude::Plain => compassd_core::offline::AttitudeMode::Plain,
+                },
+            }),
+            Command::Score(a) => Job::Score(cmd::score::ScoreOptions {
+                heading: a.heading,
+                truth: a.truth,
+            }),
+            Command::Synth(a) => Job::Synth(a.options()?),
+            Command::Write(a) => Job::Write(cmd::write::WriteOptions {
+                device: a.device.options()?,
+                calibration: a.calibration,
+                state_dir: a.state_dir,
+                force: a.force,
+            }),
+        })
+    }
+}
+
+impl RunArgs {
+    /// The location options, checked against the configuration's ranges.
+    fn location(&self) -> anyhow::Result<cmd::run::RunLocation> {
+        let check = |flag: &str, v: Option<f64>, min: f64, max: f64| match v {
+            Some(x) if !(min..=max).contains(&x) => Err(anyhow::Error::new(UsageError(format!(
+                "{flag} {x}: expected a number between {min} and {max}"
+            )))),
+            _ => Ok(v),
+        };
+        let p = &self.position;
+        Ok(cmd::run::RunLocation {
+            position: match (
+                check("--lat", p.lat, -90.0, 90.0)?,
+                check("--lon", p.lon, -180.0, 180.0)?,
+            ) {
+                (Some(lat), Some(lon)) => Some((lat, lon)),
+                _ => None,
+            },
+            altitude_m: check("--alt-m", p.alt_m, -1000.0, 850_000.0)?,
+            declination_deg: check("--declination-deg", p.declination_deg, -180.0, 180.0)?,
+        })
+    }
+}
+
+impl SwingArgs {
+    fn options(&self) -> anyhow::Result<compassd_core::swing::SwingOptions> {
+        let reference = calsetup::local_field_ref(&self.field.source()?, self.dip_deg)?;
+        if let Some(h) = self.known_heading {
+            anyhow::ensure!(
+                h.is_finite() && (0.0..360.0).contains(&h),
+                "--known-heading {h}: a heading is between 0° and 360°"
+            );
+        }
+        if let Some(a) = self.heading_offset_deg {
+            anyhow::ensure!(
+                a.is_finite() && a.abs() <= 180.0,
+                UsageError(format!(
+                    "--heading-offset-deg {a}: an offset is between -180° and 180°"
+                ))
+            );
+        }
+        let source = self.field.source()?;
+        let declination_deg = source.declination_deg.or_else(|| {
+            let (lat, lon, alt) = source.location?;
+            let date = source.date.unwrap_or_else(calsetup::today);
+            compassd_model::geo::local_field(lat, lon, alt, date)
+                .ok()
+                .map(|w| w.declination_deg)
+        });
+        let heading_offset = match (&self.gnss, self.heading_offset_deg) {
+            (Some(p), _) => compassd_core::swing::HeadingOffsetSource::Gnss(p.clone()),
+            (None, Some(a)) => compassd_core::swing::HeadingOffsetSource::ByHand(a),
+            (None, None) => compassd_core::swing::HeadingOffsetSource::Unknown,
+        };
+        Ok(compassd_core::swing::SwingOptions {
+            input: self.input.clone(),
+            calibration: self.calibration.clone(),
+            reference,
+            known_heading_deg: self.known_heading,
+            output: self.output.clone(),
+            mount: self.mount,
+            heading_offset,
+            declination_deg,
+            force: self.force,
+            gates: cmd::calibration_policy(self.config.as_deref())?,
+        })
+    }
+}
+
+/// Highest `synth --rate-hz`, Hz.
+const MAX_SYNTH_RATE_HZ: f64 = 10_000.0;
+
+impl DeviceArgs {
+    /// The typed device options: the HID id parsed, the port made absolute (but not resolved: a symlink is
+    /// followed anew at every reconnect).
+    fn options(&self) -> anyhow::Result<DeviceOptions> {
+        let port = match &self.port {
+            Some(p) if p.is_absolute() => Some(p.clone()),
+            Some(p) => Some(
+                std::env::current_dir()
+                    .context("cannot read the current directory")?
+                    .join(p),
+            ),
+            None => None,
+        };
+        let hid = match &self.hid {
+            Some(hid) => Some(hid.parse::<HidId>().map_err(|e| {
+                anyhow::Error::new(UsageError(format!(
+                    "--hid {hid}: {e}; give the vendor and product id in hex, e.g. 1209:C0DE"
+                )))
+            })?),
+            None => None,
+        };
+        Ok(DeviceOptions {
+            port,
+            hid,
+            config: self.config.clone(),
+        })
+    }
+}
+
+impl FieldArgs {
+    /// The field source these options describe (the date parsed).
+    fn source(&self) -> anyhow::Result<FieldSource> {
+        let p = &self.position;
+        Ok(FieldSource {
+            field_ut: self.field_ut,
+            location: p
+                .lat
+                .zip(p.lon)
+                .map(|(lat, lon)| (lat, lon, p.alt_m.unwrap_or(0.0))),
+            date: self.date.as_deref().map(calsetup::parse_date).transpose()?,
+            declination_deg: p.declination_deg,
+        })
+    }
+}
+
+impl LiveArgs {
+    /// `--sim-speed`, checked, with `--simulator`.
+    fn simulator_speed(&self) -> anyhow::Result<Option<f64>> {
+        if !self.simulator {
+            return Ok(None);
+        }
+        compassd_sim::check_speed(self.sim_speed)?;
+        Ok(Some(self.sim_speed))
+    }
+
+    fn options(&self) -> anyhow::Result<cmd::calibrate_device::CalibrateDeviceOptions> {
+        let simulator_speed = self.simulator_speed()?;
+        Ok(cmd::calibrate_device::CalibrateDeviceOptions {
+            device: self.device.options()?,
+            field: self.field.source()?,
+            dry_run: self.dry_run,
+            simulator_speed,
+            sim_scenario: self.sim_scenario.clone(),
+            output_dir: self.output_dir.clone(),
+            state_dir: self.state_dir.clone(),
+        })
+    }
+
+    fn vehicle_options(&self) -> anyhow::Result<cmd::calibrate_vehicle::CalibrateVehicleOptions> {
+        let simulator_speed = self.simulator_speed()?;
+        Ok(cmd::calibrate_vehicle::CalibrateVehicleOptions {
+            device: self.device.options()?,
+            field: self.field.source()?,
+            dip_deg: self.dip_deg,
+            calibration: self.calibration.clone(),
+            dry_run: self.dry_run,
+            simulator_speed,
+            sim_scenario: self.sim_scenario.clone(),
+            output_dir: self.output_dir.clone(),
+            state_dir: self.state_dir.clone(),
+            mount: self.mount,
+        })
+    }
+}
+
+impl SynthArgs {
+    /// The drive (or seaway) and the GNSS asked for, checked.
+    fn travel(&self, settings: MotionSettings) -> anyhow::Result<cmd::synth::SynthOutput> {
+        let d = DriveParams::default();
+        let params = DriveParams {
+            duration_s: self.duration_s,
+            max_accel_mps2: self.max_accel_mps2.unwrap_or(d.max_accel_mps2),
+            min_accel_mps2: d
+                .min_accel_mps2
+                .min(self.max_accel_mps2.unwrap_or(d.max_accel_mps2)),
+            max_slope_deg: self.max_slope_deg.unwrap_or(d.max_slope_deg),
+            compliance_deg_per_mps2: self
+                .compliance_deg_per_mps2
+                .unwrap_or(d.compliance_deg_per_mps2),
+            vibration_mps2: self.vibration_mps2.unwrap_or(d.vibration_mps2),
+            ..d
+        };
+        let gnss = GnssSettings {
+            rate_hz: self.gnss_rate_hz,
+            offset_s: self.gnss_offset_s,
+            noise_mps: self.gnss_noise_mps,
+        };
+        if let Some(why) = gnss.invalid() {
+            return Err(UsageError(format!(
+                "{why} (check --gnss-rate-hz, --gnss-offset-s, --gnss-noise-mps)"
+            ))
+            .into());
+        }
+        let motion = if self.script == Script::Seaway {
+            let p = SeawayParams {
+                duration_s: self.duration_s,
+                vibration_mps2: self
+                    .vibration_mps2
+                    .unwrap_or(SeawayParams::default().vibration_mps2),
+                ..SeawayParams::default()
+            };
+            if let Some(why) = p.invalid() {
+                return Err(UsageError(format!(
+                    "--script seaway: {why} (check --duration-s, --vibration-mps2)"
+                ))
+                .into());
+            }
+            cmd::synth::TravelMotion::Seaway(p)
+        } else {
+            if let Some(why) = params.invalid() {
+                return Err(UsageError(format!(
+                    "--script drive: {why} (check --duration-s, --max-accel-mps2, --max-slope-deg, \
+                     --compliance-deg-per-mps2, --vibration-mps2)"
+                ))
+                .into());
+            }
+            cmd::synth::TravelMotion::Drive(params)
+        };
+        Ok(cmd::synth::SynthOutput::Travel {
+            motion,
+            settings,
+            truth: self.truth.clone(),
+            gnss: self.gnss.clone().map(|p| (p, gnss)),
+        })
+    }
+
+    fn options(self) -> anyhow::Result<cmd::synth::SynthOptions> {
+        anyhow::ensure!(
+            self.gnss.is_none() || matches!(self.script, Script::Drive | Script::Seaway),
+            UsageError("--gnss is for --script drive or seaway (a vehicle that travels)".into())
+        );
+        let what = if self.reference {
+            anyhow::ensure!(
+                self.script == Script::Turntable,
+                UsageError(
+                    "--reference is for --script turntable (a recording at known headings and rolls)"
+                        .into()
+                )
+            );
+            cmd::synth::SynthOutput::Turntable
+        } else {
+            anyhow::ensure!(
+                self.rate_hz > 0.0 && self.rate_hz <= MAX_SYNTH_RATE_HZ,
+                UsageError(format!(
+                    "--rate-hz {}: give a rate between 0 and 10000 Hz",
+                    self.rate_hz
+                ))
+            );
+            let settings = MotionSettings {
+                rate_hz: self.rate_hz,
+                temperature_c: self.temperature_c,
+                temperature_ramp_c_per_s: self.temperature_ramp_c_per_s,
+                ..MotionSettings::default()
+            };
+            let (script, settings, vehicle) = match self.script {
+                Script::HandHeld => (
+                    MotionScript::HandHeld { poses: self.poses },
+                    settings,
+                    false,
+                ),
+                Script::Cube => (MotionScript::Cube24, settings, false),
+                Script::Car => (
+                    MotionScript::CarCircles { stops: self.poses },
+                    settings,
+                    false,
+                ),
+                Script::Turntable => (MotionScript::paper_turntable(), settings, false),
+                Script::Drive | Script::Seaway => {
+                    return Ok(cmd::synth::SynthOptions {
+                        what: self.travel(settings)?,
+                        module: self.module,
+                        seed: self.seed,
+                        output: self.output,
+                        module_out: self.module_out,
+                    })
+                }
+                Script::Vehicle => {
+                    let (stations, drive) =
+                        compassd_truth::evaluate::vehicle_drive(self.seed, self.poses, 5.0);
+                    let settings = MotionSettings {
+                        move_s: drive.move_s,
+                        move_accel_mps2: drive.move_accel_mps2,
+                        ..settings
+                    };
+                    (MotionScript::Stations { stations }, settings, true)
+                }
+            };
+            cmd::synth::SynthOutput::Recording {
+                script,
+                settings,
+                truth: self.truth,
+                vehicle,
+            }
+        };
+        Ok(cmd::synth::SynthOptions {
+            module: self.module,
+            seed: self.seed,
+            what,
+            output: self.output,
+            module_out: self.module_out,
+        })
+    }
+}
