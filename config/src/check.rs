@@ -1,6 +1,5 @@
 //! Key schema, unknown-key detection, error re-location and validation.
 
-use std::fmt::Write as _;
 use std::net::SocketAddr;
 use std::ops::Range;
 use std::path::Path;
@@ -8,7 +7,7 @@ use std::path::Path;
 use toml::de::{DeTable, DeValue};
 use toml::Spanned;
 
-use crate::error::{ConfigError, ErrorKind, Location};
+use crate::error::{ConfigError, ErrorKind, Location, Problem};
 use crate::rule::{Number, Rule};
 use crate::schema::{
     CalibrationConfig, Config, DeviceConfig, HealthConfig, InstallationConfig, LocationConfig,
@@ -90,34 +89,31 @@ pub(crate) fn located(
     offset: Option<usize>,
     key: Option<String>,
     kind: ErrorKind,
-    message: String,
+    problem: Problem,
 ) -> ConfigError {
     ConfigError {
-        origin: origin.to_owned(),
+        origin: (!origin.is_empty()).then(|| origin.into()),
         location: offset.map(|o| Location::from_offset(text, o)),
         key,
         kind,
-        message,
+        problem: Box::new(problem),
     }
 }
 
 /// The first (in document order) key that the schema does not know.
 pub(crate) fn unknown_key(origin: &str, text: &str, root: &DeTable<'_>) -> Option<ConfigError> {
-    let mut found: Option<(usize, String, String)> = None;
+    let mut found: Option<(usize, String, Problem)> = None;
     let mut note = |span: Range<usize>, path: String, table: &str| {
         if found
             .as_ref()
             .is_none_or(|(start, _, _)| span.start < *start)
         {
-            let mut valid = String::new();
-            for (i, key) in children(table).enumerate() {
-                let sep = if i == 0 { "" } else { ", " };
-                let _ = write!(valid, "{sep}`{key}`");
-            }
-            let name = path.rsplit('.').next().unwrap_or(&path).to_owned();
-            let what = if table.is_empty() { "table" } else { "key" };
-            let msg = format!("unknown {what} `{name}`, expected one of {valid}");
-            found = Some((span.start, path, msg));
+            let problem = Problem::UnknownKey {
+                name: path.rsplit('.').next().unwrap_or(&path).to_owned(),
+                top_level: table.is_empty(),
+                expected: children(table).collect(),
+            };
+            found = Some((span.start, path, problem));
         }
     };
     for (key, value) in root.iter() {
@@ -137,14 +133,14 @@ pub(crate) fn unknown_key(origin: &str, text: &str, root: &DeTable<'_>) -> Optio
             Some(_) => {}
         }
     }
-    found.map(|(start, path, msg)| {
+    found.map(|(start, path, problem)| {
         located(
             origin,
             text,
             Some(start),
             Some(path),
             ErrorKind::UnknownKey,
-            msg,
+            problem,
         )
     })
 }
@@ -196,35 +192,29 @@ pub(crate) fn map_de_error(
     let span = err.span();
     if let Some((path, value)) = span.as_ref().and_then(|s| key_at(root, "", s.start)) {
         let value_span = value.span();
-        if let Some(rule) = rule(&path) {
-            let message = format!("expected {}, found {}", rule.describe(), found(text, value));
-            return located(
-                origin,
-                text,
-                Some(value_span.start),
-                Some(path),
-                ErrorKind::WrongType,
-                message,
-            );
-        }
-        let message = err.message().to_owned();
+        let problem = match rule(&path) {
+            Some(expected) => Problem::Expected {
+                expected,
+                found: found(text, value),
+            },
+            None => Problem::Mistyped(err.clone()),
+        };
         return located(
             origin,
             text,
             Some(value_span.start),
             Some(path),
             ErrorKind::WrongType,
-            message,
+            problem,
         );
     }
-    let message = err.message().to_owned();
     located(
         origin,
         text,
         span.map(|s| s.start),
         None,
         ErrorKind::WrongType,
-        message,
+        Problem::Mistyped(err.clone()),
     )
 }
 
@@ -253,7 +243,7 @@ pub(crate) struct Violation {
     pub(crate) key: &'static str,
     /// A related key to point at if `key` is not written in the document.
     pub(crate) alt: Option<&'static str>,
-    pub(crate) message: String,
+    pub(crate) problem: Problem,
 }
 
 #[derive(Default)]
@@ -262,13 +252,13 @@ struct Checker {
 }
 
 impl Checker {
-    fn push(&mut self, key: &'static str, alt: Option<&'static str>, message: String) {
-        self.out.push(Violation { key, alt, message });
+    fn push(&mut self, key: &'static str, alt: Option<&'static str>, problem: Problem) {
+        self.out.push(Violation { key, alt, problem });
     }
 
     fn expected(&mut self, key: &'static str, found: String) {
-        let desc = rule(key).map_or_else(|| "a valid value".to_owned(), |r| r.describe());
-        self.push(key, None, format!("expected {desc}, found {found}"));
+        let expected = rule(key).unwrap_or(Rule::Text("a valid value"));
+        self.push(key, None, Problem::Expected { expected, found });
     }
 
     /// The range rules of every numeric key of a section, from the schema's declarations.
@@ -317,17 +307,21 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
         c.push(
             "device.hid",
             Some("device.port"),
-            "`device.port` and `device.hid` are mutually exclusive; set only one".to_owned(),
+            Problem::Exclusive {
+                first: "device.port",
+                second: "device.hid",
+            },
         );
     }
     if d.reconnect_max_ms < d.reconnect_initial_ms {
         c.push(
             "device.reconnect_max_ms",
             Some("device.reconnect_initial_ms"),
-            format!(
-                "expected a value not less than device.reconnect_initial_ms ({}), found {}",
-                d.reconnect_initial_ms, d.reconnect_max_ms
-            ),
+            Problem::NotLessThan {
+                other: "device.reconnect_initial_ms",
+                bound: Number::Int(d.reconnect_initial_ms.into()),
+                found: Number::Int(d.reconnect_max_ms.into()),
+            },
         );
     }
 
@@ -337,12 +331,18 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
         (Some(_), None) => c.push(
             "location.latitude_deg",
             None,
-            "`location.longitude_deg` must be set together with `location.latitude_deg`".to_owned(),
+            Problem::Together {
+                set: "location.latitude_deg",
+                missing: "location.longitude_deg",
+            },
         ),
         (None, Some(_)) => c.push(
             "location.longitude_deg",
             None,
-            "`location.latitude_deg` must be set together with `location.longitude_deg`".to_owned(),
+            Problem::Together {
+                set: "location.longitude_deg",
+                missing: "location.latitude_deg",
+            },
         ),
         _ => {}
     }
@@ -353,10 +353,11 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
         c.push(
             "calibration.target_heading_error_deg",
             Some("calibration.max_heading_error_deg"),
-            format!(
-                "expected a value not greater than calibration.max_heading_error_deg ({}), found {}",
-                k.max_heading_error_deg, k.target_heading_error_deg
-            ),
+            Problem::NotGreaterThan {
+                other: "calibration.max_heading_error_deg",
+                bound: Number::Float(k.max_heading_error_deg),
+                found: Number::Float(k.target_heading_error_deg),
+            },
         );
     }
 
@@ -382,7 +383,11 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
             c.push(
                 "output.json_tcp",
                 Some("output.nmea_tcp"),
-                format!("\"{b}\" conflicts with output.nmea_tcp (\"{a}\"); use a different port"),
+                Problem::SameListener {
+                    addr: b,
+                    other: "output.nmea_tcp",
+                    other_addr: a,
+                },
             );
         }
     }
@@ -474,8 +479,13 @@ mod tests {
                     "{doc}\n{err}"
                 );
                 assert!(
-                    err.message
-                        .starts_with(&format!("expected {}", rule.describe())),
+                    matches!(*err.problem, Problem::Expected { expected, .. } if expected == rule),
+                    "{err}"
+                );
+                assert!(
+                    err.problem
+                        .to_string()
+                        .starts_with(&format!("expected {rule}")),
                     "{err}"
                 );
             }

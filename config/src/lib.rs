@@ -29,7 +29,8 @@ mod settings;
 
 use std::path::Path;
 
-pub use error::{ConfigError, ErrorKind, Location};
+pub use error::{ConfigError, ErrorKind, IoFailure, Location, Problem};
+pub use rule::{Number, Rule};
 pub use schema::{
     CalibrationConfig, Config, DeviceConfig, HealthConfig, HealthMode, HidId, HidIdParseError,
     InstallationConfig, LocationConfig, LocationSource, LogFormat, MqttUrl, OutputConfig,
@@ -69,7 +70,7 @@ pub fn parse_with_origin(text: &str, origin: &str) -> Result<Config, ConfigError
             err.span().map(|s| s.start),
             None,
             ErrorKind::Syntax,
-            err.message().to_owned(),
+            Problem::Syntax(err),
         )
     })?;
     let root = root.get_ref();
@@ -90,7 +91,7 @@ pub fn parse_with_origin(text: &str, origin: &str) -> Result<Config, ConfigError
                 span.map(|s| s.start),
                 Some(v.key.to_owned()),
                 ErrorKind::Invalid,
-                v.message,
+                v.problem,
             )
         })
         .collect();
@@ -106,17 +107,19 @@ pub fn parse_with_origin(text: &str, origin: &str) -> Result<Config, ConfigError
 pub fn load(path: &Path) -> Result<Config, ConfigError> {
     let origin = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|err| ConfigError {
-        origin: origin.clone(),
+        origin: Some(path.to_owned()),
         location: None,
         key: None,
         kind: ErrorKind::Io,
-        message: format!("cannot read config file: {err}"),
+        problem: Box::new(Problem::Unreadable(error::IoFailure(std::sync::Arc::new(
+            err,
+        )))),
     })?;
     parse_with_origin(&text, &origin)
 }
 
 /// Why the configuration could not be read again (the service's reload on SIGHUP).
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ReloadError {
     /// The service was started without a configuration file.
     #[error(
@@ -151,11 +154,11 @@ impl Config {
     pub fn validate(&self) -> Result<(), ConfigError> {
         match check::validate(self).into_iter().next() {
             Some(v) => Err(ConfigError {
-                origin: String::new(),
+                origin: None,
                 location: None,
                 key: Some(v.key.to_owned()),
                 kind: ErrorKind::Invalid,
-                message: v.message,
+                problem: Box::new(v.problem),
             }),
             None => Ok(()),
         }

@@ -4,37 +4,56 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-/// What a key accepts.
+/// What a key accepts; displays as the words an error says it expected ("an integer between 1 and 1000").
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) enum Rule {
+pub enum Rule {
     /// A table (`[name]`).
     Table,
     /// An integer in `min..=max`.
-    Int { min: i64, max: i64 },
+    Int {
+        /// The lowest value accepted.
+        min: i64,
+        /// The highest value accepted.
+        max: i64,
+    },
     /// A number (integer or float) in `min..=max`.
-    Float { min: f64, max: f64 },
+    Float {
+        /// The lowest value accepted.
+        min: f64,
+        /// The highest value accepted.
+        max: f64,
+    },
     /// Anything else, described in words.
     Text(&'static str),
 }
 
-impl Rule {
-    pub(crate) fn describe(&self) -> String {
+impl std::fmt::Display for Rule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Rule::Table => "a table".to_owned(),
-            Rule::Int { min, max } => format!("an integer between {min} and {max}"),
-            Rule::Float { min, max } => format!("a number between {min} and {max}"),
-            Rule::Text(text) => (*text).to_owned(),
+            Rule::Table => f.write_str("a table"),
+            Rule::Int { min, max } => write!(f, "an integer between {min} and {max}"),
+            Rule::Float { min, max } => write!(f, "a number between {min} and {max}"),
+            Rule::Text(text) => f.write_str(text),
         }
     }
 }
 
-/// A value the range rules check.
+/// A numeric key's value.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) enum Number {
+pub enum Number {
     /// An integer key's value.
     Int(i128),
     /// A float key's value.
     Float(f64),
+}
+
+impl std::fmt::Display for Number {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Number::Int(v) => v.fmt(f),
+            Number::Float(v) => v.fmt(f),
+        }
+    }
 }
 
 /// A key's value as a [`Number`], when it is one.

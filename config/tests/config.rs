@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use compassd_config::{
     default_toml, load, parse, parse_with_origin, reload, Config, ConfigError, ErrorKind,
-    HealthMode, HidId, Location, LogFormat, ReloadError, Transport,
+    HealthMode, HidId, Location, LogFormat, Number, Problem, ReloadError, Rule, Transport,
 };
 use proptest::prelude::*;
 
@@ -250,7 +250,7 @@ fn columns_count_characters_not_bytes() {
         10,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected a two-letter uppercase NMEA talker ID such as \"HC\", found \"é\""
     );
     let e = assert_err(
@@ -260,7 +260,7 @@ fn columns_count_characters_not_bytes() {
         2,
         8,
     );
-    assert!(e.message.ends_with("found \"µ\""));
+    assert!(e.problem.to_string().ends_with("found \"µ\""));
 }
 
 #[test]
@@ -362,7 +362,7 @@ fn unknown_table_lists_valid_tables() {
         4,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "unknown table `outputs`, expected one of `device`, `location`, `calibration`, `health`, \
          `output`, `service`, `telemetry`, `installation`"
     );
@@ -413,7 +413,10 @@ fn wrong_types() {
         2,
         11,
     );
-    assert_eq!(e.message, "expected true or false, found \"yes\"");
+    assert_eq!(
+        e.problem.to_string(),
+        "expected true or false, found \"yes\""
+    );
     let e = assert_err(
         "[device]\nbaud = 115200.0\n",
         "device.baud",
@@ -422,7 +425,7 @@ fn wrong_types() {
         8,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected an integer between 1200 and 4000000, found 115200.0"
     );
     let e = assert_err(
@@ -433,7 +436,7 @@ fn wrong_types() {
         8,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected an integer between 1200 and 4000000, found -1"
     );
     let e = assert_err(
@@ -444,7 +447,7 @@ fn wrong_types() {
         8,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected an integer between 1200 and 4000000, found 99999999999"
     );
     let e = assert_err(
@@ -455,7 +458,7 @@ fn wrong_types() {
         8,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected one of \"off\", \"suggest\", \"auto\", found \"always\""
     );
     assert_err(
@@ -473,7 +476,7 @@ fn wrong_types() {
         16,
     );
     let e = assert_err("device = 5\n", "device", ErrorKind::WrongType, 1, 10);
-    assert_eq!(e.message, "expected a table, found 5");
+    assert_eq!(e.problem.to_string(), "expected a table, found 5");
     assert_err(
         "[output]\ntalker = 42\n",
         "output.talker",
@@ -502,7 +505,9 @@ fn bad_hid_id() {
         let text = format!("[device]\nhid = {bad}\n");
         let e = assert_err(&text, "device.hid", ErrorKind::WrongType, 2, 7);
         assert!(
-            e.message.starts_with("expected a USB \"VID:PID\" string"),
+            e.problem
+                .to_string()
+                .starts_with("expected a USB \"VID:PID\" string"),
             "{e}"
         );
     }
@@ -520,8 +525,14 @@ fn bad_socket_addresses() {
                 2,
                 key.len() + 4,
             );
-            assert!(e.message.starts_with("expected an \"IP:port\""), "{e}");
-            assert!(e.message.ends_with(&format!("found \"{bad}\"")), "{e}");
+            assert!(
+                e.problem.to_string().starts_with("expected an \"IP:port\""),
+                "{e}"
+            );
+            assert!(
+                e.problem.to_string().ends_with(&format!("found \"{bad}\"")),
+                "{e}"
+            );
         }
     }
 }
@@ -538,7 +549,7 @@ fn port_and_hid_are_exclusive() {
         7,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "`device.port` and `device.hid` are mutually exclusive; set only one"
     );
 }
@@ -553,7 +564,7 @@ fn relative_paths_rejected() {
         8,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected an absolute device path such as \"/dev/compass0\", found \"ttyUSB0\""
     );
     assert_err(
@@ -602,7 +613,7 @@ fn range_errors() {
         16,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected a number between -90 and 90, found 91.5"
     );
     assert_err(
@@ -679,7 +690,8 @@ fn operating_range_is_two_ordered_temperatures() {
             21,
         );
         assert!(
-            e.message
+            e.problem
+                .to_string()
                 .starts_with("expected two temperatures in °C, the lower first"),
             "{e}"
         );
@@ -705,7 +717,7 @@ fn latitude_and_longitude_come_together() {
         16,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "`location.longitude_deg` must be set together with `location.latitude_deg`"
     );
     assert_err(
@@ -729,7 +741,7 @@ fn cross_field_rules_locate_the_written_key() {
         20,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected a value not less than device.reconnect_initial_ms (250), found 100"
     );
     // Only the other key is written: point at it.
@@ -748,7 +760,7 @@ fn cross_field_rules_locate_the_written_key() {
         25,
     );
     assert_eq!(
-        e.message,
+        e.problem.to_string(),
         "expected a value not greater than calibration.max_heading_error_deg (0.1), found 0.2"
     );
 }
@@ -762,7 +774,7 @@ fn output_rules() {
         3,
         12,
     );
-    assert_eq!(e.message, "\"127.0.0.1:10110\" conflicts with output.nmea_tcp (\"0.0.0.0:10110\"); use a different port");
+    assert_eq!(e.problem.to_string(), "\"127.0.0.1:10110\" conflicts with output.nmea_tcp (\"0.0.0.0:10110\"); use a different port");
     assert!(parse("[output]\njson_tcp = \"127.0.0.1:10111\"\n").is_ok());
     assert!(parse("[output]\nnmea_tcp = \"127.0.0.1:0\"\njson_tcp = \"127.0.0.1:0\"\n").is_ok());
     assert_err(
@@ -956,4 +968,74 @@ fn telemetry_urls_are_checked() {
     let e = parse("[telemetry]\nmqtt = \"tcp://127.0.0.1:1883\"\n").unwrap_err();
     assert!(e.to_string().contains("telemetry.mqtt"), "{e}");
     assert!(parse("[telemetry]\nmqtt = \"mqtt://127.0.0.1:1883\"\n").is_ok());
+}
+
+// ---------------------------------------------------------------- typed problems
+
+/// Each problem is a typed value a caller can match on (not a sentence to parse), and says in words what is
+/// wrong and what to give.
+#[test]
+fn errors_carry_typed_problems() {
+    let e = err("[output]\nnmea_tcp = \"0.0.0.0:10110\"\njson_tcp = \"127.0.0.1:10110\"\n");
+    assert_eq!(
+        *e.problem,
+        Problem::SameListener {
+            addr: "127.0.0.1:10110".parse().unwrap(),
+            other: "output.nmea_tcp",
+            other_addr: "0.0.0.0:10110".parse().unwrap(),
+        }
+    );
+    let e = err("[device]\nreconnect_initial_ms = 5000\nreconnect_max_ms = 100\n");
+    assert_eq!(
+        *e.problem,
+        Problem::NotLessThan {
+            other: "device.reconnect_initial_ms",
+            bound: Number::Int(5000),
+            found: Number::Int(100),
+        }
+    );
+    let e = err("[device]\nbaudd = 9600\n");
+    match &*e.problem {
+        Problem::UnknownKey {
+            name,
+            top_level,
+            expected,
+        } => {
+            assert_eq!((name.as_str(), *top_level), ("baudd", false));
+            assert!(expected.contains(&"baud"), "{expected:?}");
+        }
+        other => panic!("{other:?}"),
+    }
+    let e = err("[device]\nbaud = \"fast\"\n");
+    assert_eq!(
+        *e.problem,
+        Problem::Expected {
+            expected: Rule::Int {
+                min: 1200,
+                max: 4_000_000
+            },
+            found: "\"fast\"".into(),
+        }
+    );
+    let path = std::path::Path::new("/nonexistent-compassd/compassd.toml");
+    let e = load(path).unwrap_err();
+    assert_eq!(e.origin.as_deref(), Some(path));
+    assert!(
+        matches!(&*e.problem, Problem::Unreadable(io) if io.0.kind() == std::io::ErrorKind::NotFound),
+        "{e}"
+    );
+    assert!(
+        e.to_string()
+            .starts_with("/nonexistent-compassd/compassd.toml: cannot read config file: "),
+        "{e}"
+    );
+    // No origin: `validate` of a configuration built in code.
+    let mut c = Config::default();
+    c.location.latitude_deg = Some(52.0);
+    let e = c.validate().unwrap_err();
+    assert_eq!(e.origin, None);
+    assert_eq!(
+        e.to_string(),
+        "location.latitude_deg: `location.longitude_deg` must be set together with `location.latitude_deg`"
+    );
 }

@@ -1,6 +1,7 @@
 //! Which exit code an error gets ([`crate::exit`]'s classes): the first cause in its chain that says more
 //! than "software error". It knows the error types of every command, so it sits above them, beside `cli`.
 
+use compassd_core::calsetup::SetupError;
 use compassd_host::link::LinkError;
 use compassd_host::transport::TransportError;
 use compassd_host::writeback::WriteError;
@@ -17,161 +18,212 @@ pub fn code_for(e: &anyhow::Error) -> u8 {
     e.chain().find_map(classify).unwrap_or(SOFTWARE)
 }
 
-fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
-    if let Some(w) = cause.downcast_ref::<WriteError>() {
-        return Some(match w {
-            WriteError::PreviousInForce { .. } => PREVIOUS_IN_FORCE,
-            WriteError::Unknown { .. } => UNKNOWN_IN_FORCE,
-        });
-    }
-    if cause.is::<UsageError>()
-        || matches!(
-            cause.downcast_ref::<compassd_core::calsetup::SetupError>(),
-            Some(compassd_core::calsetup::SetupError::Usage(_))
-        )
-    {
-        return Some(USAGE);
-    }
-    if cause.is::<compassd_config::ConfigError>() || cause.is::<compassd_config::SettingsError>() {
-        return Some(CONFIG);
-    }
-    if let Some(t) = cause.downcast_ref::<TransportError>() {
-        return Some(match t {
-            TransportError::NotFound(_)
-            | TransportError::Busy(_)
-            | TransportError::HidNotFound(_) => UNAVAILABLE,
-            TransportError::PermissionDenied(_) => NOPERM,
-            TransportError::Other { .. } => IOERR,
-        });
-    }
-    if let Some(l) = cause.downcast_ref::<LinkError>() {
-        return match l {
-            LinkError::Timeout { .. }
-            | LinkError::Closed(_)
-            | LinkError::ForeignVersion { .. }
-            | LinkError::Incompatible { .. } => Some(UNAVAILABLE),
-            // The configured (or asked-for) rate is what is wrong: 78, as the README and --help say.
-            LinkError::RateNotSupported { .. } => Some(CONFIG),
-            _ => None,
-        };
-    }
-    if let Some(e) = cause.downcast_ref::<crate::cmd::status::ServiceStatusError>() {
-        use crate::cmd::status::ServiceStatusError as E;
-        return Some(match e {
-            E::NotRunning { source, .. }
-                if source.kind() == std::io::ErrorKind::PermissionDenied =>
-            {
-                NOPERM
-            }
-            E::NotRunning { .. } => UNAVAILABLE,
-            E::NotFound {
-                source: Some(source),
-                ..
-            } if source.kind() == std::io::ErrorKind::PermissionDenied => NOPERM,
-            E::NotFound { .. } => UNAVAILABLE,
-            E::Disabled => CONFIG,
-            E::Garbled { .. } => DATAERR,
-        });
-    }
-    if cause.is::<compassd_protocol::Incompatibility>() {
-        return Some(UNAVAILABLE);
-    }
-    // `#[error(transparent)]` variants forward their inner error's *source*, so the inner error itself is not
-    // in the chain: classify it here.
-    if let Some(l) = cause.downcast_ref::<crate::live::LiveError>() {
-        return match l {
-            crate::live::LiveError::Link(link) => classify(link),
-            crate::live::LiveError::Calibration(_) => Some(DATAERR),
-            crate::live::LiveError::Setup(compassd_core::calsetup::SetupError::Usage(_)) => {
-                Some(USAGE)
-            }
-            crate::live::LiveError::Incompatible(_) => Some(UNAVAILABLE),
-            crate::live::LiveError::GatesFailed(_)
-            | crate::live::LiveError::Singular
-            | crate::live::LiveError::Timeout { .. } => Some(DATAERR),
-            crate::live::LiveError::Io { .. } => Some(CANTCREAT),
-            _ => None,
-        };
-    }
-    if let Some(v) = cause.downcast_ref::<crate::live_vehicle::VehicleError>() {
-        use crate::live_vehicle::VehicleError as V;
-        return match v {
-            V::Link(link) => classify(link),
-            V::Timeout { .. } | V::GatesFailed(_) => Some(DATAERR),
-            // The stops contradict the declared mount: the declaration (--mount, [installation] mount) is wrong.
-            V::Mount(_) => Some(USAGE),
-            V::Setup(compassd_core::calsetup::SetupError::Usage(_)) => Some(USAGE),
-            V::Setup(_) => Some(CANTCREAT),
-            _ => None,
-        };
-    }
-    if cause.is::<crate::cmd::write::WriteFileError>() {
-        return Some(DATAERR);
-    }
-    if cause.is::<compassd_model::install_pipeline::MountMismatch>() {
-        return Some(USAGE);
-    }
-    if let Some(s) = cause.downcast_ref::<compassd_core::swing::SwingError>() {
-        use compassd_core::swing::SwingError as S;
-        return match s {
-            // Their own errors (a missing file, a bad row, an OS error) classify below.
-            S::Csv { .. } | S::Open { .. } | S::Gnss(_) => None,
-            S::Setup(compassd_core::calsetup::SetupError::Usage(_)) | S::Mount(_) => Some(USAGE),
-            S::Setup(_) => None,
-            S::Install { .. }
-            | S::GatesFailed { .. }
-            | S::HeadingOffset { .. }
-            | S::GnssNotOverlapping { .. }
-            | S::Attitude(_) => Some(DATAERR),
-        };
-    }
-    if let Some(o) = cause.downcast_ref::<compassd_core::offline::OfflineError>() {
-        return match o {
-            compassd_core::offline::OfflineError::Csv { .. }
-            | compassd_core::offline::OfflineError::Score { .. } => Some(DATAERR),
-            compassd_core::offline::OfflineError::Setup(
-                compassd_core::calsetup::SetupError::Usage(_),
-            ) => Some(USAGE),
-            compassd_core::offline::OfflineError::Calibration(_)
-            | compassd_core::offline::OfflineError::TooFewPoses { .. }
-            | compassd_core::offline::OfflineError::Singular
-            | compassd_core::offline::OfflineError::GatesFailed { .. } => Some(DATAERR),
-            _ => None,
-        };
-    }
-    // A file that cannot be written is an output that cannot be created (73), whatever the OS error, unless it
-    // is a permission (77): the missing directory of `-o no-dir/cal.toml` is not a missing input (66).
-    let written = match (
-        cause.downcast_ref::<compassd_core::calsetup::SetupError>(),
-        cause.downcast_ref::<compassd_core::offline::OfflineError>(),
-    ) {
-        (Some(compassd_core::calsetup::SetupError::File { action, source, .. }), _)
-        | (_, Some(compassd_core::offline::OfflineError::File { action, source, .. })) => {
-            action.contains("write").then_some(source)
+/// One cause of an error chain.
+type Cause = dyn std::error::Error + 'static;
+
+/// The first class that knows `cause`'s type and says more than "software error".
+fn classify(cause: &Cause) -> Option<u8> {
+    CLASSES.iter().find_map(|class| class(cause))
+}
+
+/// One function per error type (or family), each mapping its variants to their codes; a cause is one type, so
+/// at most one of them knows it, except that a file error one of them leaves unclassified may still be a
+/// file that could not be written ([`file_not_written`]).
+const CLASSES: [fn(&Cause) -> Option<u8>; 16] = [
+    write_back,
+    usage,
+    config,
+    transport,
+    link,
+    service_status,
+    incompatible,
+    live,
+    vehicle,
+    write_file,
+    mount_mismatch,
+    swing,
+    offline,
+    file_not_written,
+    bad_data,
+    io,
+];
+
+/// What the module holds after a failed write-back.
+fn write_back(cause: &Cause) -> Option<u8> {
+    Some(match cause.downcast_ref::<WriteError>()? {
+        WriteError::PreviousInForce { .. } => PREVIOUS_IN_FORCE,
+        WriteError::Unknown { .. } => UNKNOWN_IN_FORCE,
+    })
+}
+
+/// A wrong command line: the edge's own checks and the references' arguments.
+fn usage(cause: &Cause) -> Option<u8> {
+    let setup = matches!(
+        cause.downcast_ref::<SetupError>(),
+        Some(SetupError::Usage(_))
+    );
+    (cause.is::<UsageError>() || setup).then_some(USAGE)
+}
+
+fn config(cause: &Cause) -> Option<u8> {
+    (cause.is::<compassd_config::ConfigError>() || cause.is::<compassd_config::SettingsError>())
+        .then_some(CONFIG)
+}
+
+fn transport(cause: &Cause) -> Option<u8> {
+    Some(match cause.downcast_ref::<TransportError>()? {
+        TransportError::NotFound(_) | TransportError::Busy(_) | TransportError::HidNotFound(_) => {
+            UNAVAILABLE
         }
+        TransportError::PermissionDenied(_) => NOPERM,
+        TransportError::Other { .. } => IOERR,
+    })
+}
+
+/// A refusal or an unexpected reply is not classified: a software error.
+fn link(cause: &Cause) -> Option<u8> {
+    match cause.downcast_ref::<LinkError>()? {
+        LinkError::Timeout { .. }
+        | LinkError::Closed(_)
+        | LinkError::ForeignVersion { .. }
+        | LinkError::Incompatible { .. } => Some(UNAVAILABLE),
+        // The configured (or asked-for) rate is what is wrong: 78, as the README and --help say.
+        LinkError::RateNotSupported { .. } => Some(CONFIG),
         _ => None,
+    }
+}
+
+/// `compassd status` asking the service.
+fn service_status(cause: &Cause) -> Option<u8> {
+    use crate::cmd::status::ServiceStatusError as E;
+    let denied = |e: &std::io::Error| e.kind() == std::io::ErrorKind::PermissionDenied;
+    Some(match cause.downcast_ref::<E>()? {
+        E::NotRunning { source, .. } if denied(source) => NOPERM,
+        E::NotRunning { .. } => UNAVAILABLE,
+        E::NotFound {
+            source: Some(source),
+            ..
+        } if denied(source) => NOPERM,
+        E::NotFound { .. } => UNAVAILABLE,
+        E::Disabled => CONFIG,
+        E::Garbled { .. } => DATAERR,
+    })
+}
+
+fn incompatible(cause: &Cause) -> Option<u8> {
+    cause
+        .is::<compassd_protocol::Incompatibility>()
+        .then_some(UNAVAILABLE)
+}
+
+// `#[error(transparent)]` variants forward their inner error's *source*, so the inner error itself is not in
+// the chain: `live` and `vehicle` classify it themselves.
+
+/// `--calibrate`.
+fn live(cause: &Cause) -> Option<u8> {
+    use crate::live::LiveError as L;
+    match cause.downcast_ref::<L>()? {
+        L::Link(link) => classify(link),
+        L::Setup(SetupError::Usage(_)) => Some(USAGE),
+        L::Incompatible(_) => Some(UNAVAILABLE),
+        L::Calibration(_) | L::GatesFailed(_) | L::Singular | L::Timeout { .. } => Some(DATAERR),
+        L::Io { .. } => Some(CANTCREAT),
+        _ => None,
+    }
+}
+
+/// `--calibrate --vehicle`.
+fn vehicle(cause: &Cause) -> Option<u8> {
+    use crate::live_vehicle::VehicleError as V;
+    match cause.downcast_ref::<V>()? {
+        V::Link(link) => classify(link),
+        V::Timeout { .. } | V::GatesFailed(_) => Some(DATAERR),
+        // The stops contradict the declared mount: the declaration (--mount, [installation] mount) is wrong.
+        V::Mount(_) => Some(USAGE),
+        V::Setup(SetupError::Usage(_)) => Some(USAGE),
+        V::Setup(_) => Some(CANTCREAT),
+        _ => None,
+    }
+}
+
+/// `compassd write` refusing the file.
+fn write_file(cause: &Cause) -> Option<u8> {
+    cause
+        .is::<crate::cmd::write::WriteFileError>()
+        .then_some(DATAERR)
+}
+
+fn mount_mismatch(cause: &Cause) -> Option<u8> {
+    cause
+        .is::<compassd_model::install_pipeline::MountMismatch>()
+        .then_some(USAGE)
+}
+
+/// `compassd swing`.
+fn swing(cause: &Cause) -> Option<u8> {
+    use compassd_core::swing::SwingError as S;
+    match cause.downcast_ref::<S>()? {
+        S::Setup(SetupError::Usage(_)) | S::Mount(_) => Some(USAGE),
+        // Their own errors (a missing file, a bad row, an OS error) classify further down the chain.
+        S::Csv { .. } | S::Open { .. } | S::Gnss(_) | S::Setup(_) => None,
+        S::Install { .. }
+        | S::GatesFailed { .. }
+        | S::HeadingOffset { .. }
+        | S::GnssNotOverlapping { .. }
+        | S::Attitude(_) => Some(DATAERR),
+    }
+}
+
+/// `compassd calibrate`, `apply`, `score`.
+fn offline(cause: &Cause) -> Option<u8> {
+    use compassd_core::offline::OfflineError as O;
+    match cause.downcast_ref::<O>()? {
+        O::Setup(SetupError::Usage(_)) => Some(USAGE),
+        O::Csv { .. }
+        | O::Score { .. }
+        | O::Calibration(_)
+        | O::TooFewPoses { .. }
+        | O::Singular
+        | O::GatesFailed { .. } => Some(DATAERR),
+        _ => None,
+    }
+}
+
+/// A file that cannot be written is an output that cannot be created (73), whatever the OS error, unless it
+/// is a permission (77): the missing directory of `-o no-dir/cal.toml` is not a missing input (66).
+fn file_not_written(cause: &Cause) -> Option<u8> {
+    use compassd_core::offline::OfflineError;
+    let (action, source) = match (
+        cause.downcast_ref::<SetupError>(),
+        cause.downcast_ref::<OfflineError>(),
+    ) {
+        (Some(SetupError::File { action, source, .. }), _)
+        | (_, Some(OfflineError::File { action, source, .. })) => (action, source),
+        _ => return None,
     };
-    if let Some(source) = written {
-        return Some(if source.kind() == std::io::ErrorKind::PermissionDenied {
+    action
+        .contains("write")
+        .then_some(if source.kind() == std::io::ErrorKind::PermissionDenied {
             NOPERM
         } else {
             CANTCREAT
-        });
-    }
-    if cause.is::<compassd_model::calibrate::CalibrationError>()
+        })
+}
+
+/// A recording or a calibration that is not good enough.
+fn bad_data(cause: &Cause) -> Option<u8> {
+    (cause.is::<compassd_model::calibrate::CalibrationError>()
         || cause.is::<compassd_model::install::InstallError>()
-        || cause.is::<compassd_core::csvio::CsvError>()
-    {
-        return Some(DATAERR);
-    }
-    if let Some(io) = cause.downcast_ref::<std::io::Error>() {
-        return Some(match io.kind() {
-            std::io::ErrorKind::NotFound => NOINPUT,
-            std::io::ErrorKind::PermissionDenied => NOPERM,
-            _ => IOERR,
-        });
-    }
-    None
+        || cause.is::<compassd_core::csvio::CsvError>())
+    .then_some(DATAERR)
+}
+
+fn io(cause: &Cause) -> Option<u8> {
+    Some(match cause.downcast_ref::<std::io::Error>()?.kind() {
+        std::io::ErrorKind::NotFound => NOINPUT,
+        std::io::ErrorKind::PermissionDenied => NOPERM,
+        _ => IOERR,
+    })
 }
 
 #[cfg(test)]
@@ -232,14 +284,14 @@ mod tests {
         assert_eq!(code_for(&e), CONFIG);
         let unavailable = [
             LinkError::Timeout {
-                what: "x".into(),
+                what: compassd_host::Request::Status,
                 timeout_ms: 500,
                 attempts: 10,
                 heard: compassd_protocol::LinkFaults::default(),
             },
             LinkError::Closed(compassd_host::link::CloseCause::EndOfStream),
             LinkError::ForeignVersion {
-                what: "x".into(),
+                what: compassd_host::Request::DeviceInfo,
                 version: compassd_protocol::Version::new(2, 0),
             },
         ];
@@ -248,9 +300,34 @@ mod tests {
         }
         // A refusal or an unexpected reply is not classified: a software error.
         let nak = LinkError::Nak {
-            what: "x".into(),
+            what: compassd_host::Request::Commit,
             code: compassd_protocol::ErrorCode::Busy,
         };
         assert_eq!(code_for(&anyhow::Error::new(nak)), SOFTWARE);
+    }
+
+    /// An output file `apply` cannot write is 73 (or 77), as the setup's are: the class of offline errors
+    /// used to leave it to its OS error (66 for a missing directory, as if an input were missing).
+    #[test]
+    fn an_output_file_that_cannot_be_written_is_73_whichever_command_wrote_it() {
+        use compassd_core::offline::OfflineError;
+        let written = |kind: std::io::ErrorKind| {
+            anyhow::Error::new(OfflineError::File {
+                path: "no-dir/out.csv".into(),
+                action: "cannot write",
+                source: std::io::Error::from(kind),
+            })
+        };
+        assert_eq!(code_for(&written(std::io::ErrorKind::NotFound)), CANTCREAT);
+        assert_eq!(
+            code_for(&written(std::io::ErrorKind::PermissionDenied)),
+            NOPERM
+        );
+        let read = anyhow::Error::new(OfflineError::File {
+            path: "in.csv".into(),
+            action: "cannot open",
+            source: std::io::Error::from(std::io::ErrorKind::NotFound),
+        });
+        assert_eq!(code_for(&read), NOINPUT);
     }
 }

@@ -14,6 +14,9 @@ pub mod writeback;
 
 pub use link::{
     BoxedTransport, ByteTransport, Committed, DeviceEvent, DeviceLink, EventReceiver, LinkError,
+    Request,
 };
-pub use transport::{open, open_hid, open_serial, FoundDevice, TransportError, TransportSpec};
+pub use transport::{
+    open, open_hid, open_serial, Device, FoundDevice, TransportError, TransportSpec,
+};
 pub use writeback::{verdict, write_image, UnknownCause, Verified, WriteError};

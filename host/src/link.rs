@@ -103,6 +103,45 @@ impl std::fmt::Display for IoFailure {
     }
 }
 
+/// The request a [`LinkError`] is about; displays as the errors name it ("PARAM_SET 5").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Request {
+    /// DEVICE_INFO_REQUEST.
+    DeviceInfo,
+    /// STREAM_CONTROL start.
+    StreamStart,
+    /// STREAM_CONTROL stop.
+    StreamStop,
+    /// PARAM_SET of one parameter.
+    ParamSet(ParamId),
+    /// PARAM_GET of one parameter.
+    ParamGet(ParamId),
+    /// PARAM_COMMIT.
+    Commit,
+    /// PARAM_DISCARD.
+    Discard,
+    /// The PARAM_GETs that read the committed bank.
+    ReadCommitted,
+    /// STATUS_REQUEST.
+    Status,
+}
+
+impl std::fmt::Display for Request {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Request::DeviceInfo => f.write_str("the device-info request"),
+            Request::StreamStart => f.write_str("stream start"),
+            Request::StreamStop => f.write_str("stream stop"),
+            Request::ParamSet(id) => write!(f, "PARAM_SET {}", id.0),
+            Request::ParamGet(id) => write!(f, "PARAM_GET {}", id.0),
+            Request::Commit => f.write_str("PARAM_COMMIT"),
+            Request::Discard => f.write_str("PARAM_DISCARD"),
+            Request::ReadCommitted => f.write_str("reading the committed parameters"),
+            Request::Status => f.write_str("the STATUS request"),
+        }
+    }
+}
+
 /// Why a command failed.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum LinkError {
@@ -110,7 +149,7 @@ pub enum LinkError {
     #[error("{}", no_reply_text(what, &format!("{attempts} attempts of {timeout_ms} ms each"), heard))]
     Timeout {
         /// The command.
-        what: String,
+        what: Request,
         /// Timeout per attempt.
         timeout_ms: u64,
         /// Attempts made.
@@ -122,7 +161,7 @@ pub enum LinkError {
     #[error("the module refused {what}: {}", nak_text(*.code))]
     Nak {
         /// The command.
-        what: String,
+        what: Request,
         /// Its reason.
         code: ErrorCode,
     },
@@ -133,7 +172,7 @@ pub enum LinkError {
     #[error("cannot encode {what}")]
     Encode {
         /// The command.
-        what: String,
+        what: Request,
         /// Why.
         #[source]
         source: compassd_protocol::EncodeError,
@@ -142,7 +181,7 @@ pub enum LinkError {
     #[error("the module answered {what} in protocol {version}, which this compassd does not speak: upgrade compassd or the module's firmware")]
     ForeignVersion {
         /// The command.
-        what: String,
+        what: Request,
         /// The version of its answer.
         version: Version,
     },
@@ -165,19 +204,19 @@ pub enum LinkError {
         supported: Option<Vec<u16>>,
     },
     /// The module replied something that does not fit.
-    #[error("unexpected reply to {what}: {reply}")]
+    #[error("unexpected reply to {what}: {reply:?}")]
     Unexpected {
         /// The command.
-        what: String,
+        what: Request,
         /// The reply.
-        reply: String,
+        reply: Box<Message>,
     },
 }
 
 /// A request that got no accepted reply, with the cause the host saw (`heard`) and what to do about it: nothing
 /// arrived; only damaged frames; frames but no reply; replies naming other requests (late, duplicated) or
 /// another session (replayed by a buffering link).
-pub fn no_reply_text(what: &str, tries: &str, heard: &LinkFaults) -> String {
+pub fn no_reply_text(what: &dyn std::fmt::Display, tries: &str, heard: &LinkFaults) -> String {
     let LinkFaults {
         frames,
         rejected,
@@ -476,14 +515,13 @@ impl DeviceLink {
     }
 
     /// Sends `msg` and waits for the reply the client matched to it.
-    async fn request(&mut self, what: &str, msg: Message) -> Result<Message, LinkError> {
+    async fn request(&mut self, what: Request, msg: Message) -> Result<Message, LinkError> {
         self.ask(|tx| Command::Send(msg, tx))
             .await?
             .map_err(|e| self.request_error(what, e))
     }
 
-    fn request_error(&self, what: &str, e: RequestError) -> LinkError {
-        let what = what.to_owned();
+    fn request_error(&self, what: Request, e: RequestError) -> LinkError {
         match e {
             RequestError::Nak { code } => LinkError::Nak { what, code },
             RequestError::NoReply { attempts, heard } => LinkError::Timeout {
@@ -496,29 +534,29 @@ impl DeviceLink {
         }
     }
 
-    fn unexpected(what: &str, reply: &Message) -> LinkError {
+    fn unexpected(what: Request, reply: Message) -> LinkError {
         LinkError::Unexpected {
-            what: what.to_owned(),
-            reply: format!("{reply:?}"),
+            what,
+            reply: Box::new(reply),
         }
     }
 
-    async fn ack(&mut self, what: &str, msg: Message) -> Result<(), LinkError> {
+    async fn ack(&mut self, what: Request, msg: Message) -> Result<(), LinkError> {
         match self.request(what, msg).await? {
             Message::Ack(_) => Ok(()),
-            other => Err(Self::unexpected(what, &other)),
+            other => Err(Self::unexpected(what, other)),
         }
     }
 
     /// DEVICE_INFO.
     pub async fn device_info(&mut self) -> Result<DeviceInfo, LinkError> {
-        let what = "the device-info request";
+        let what = Request::DeviceInfo;
         match self.request(what, Message::DeviceInfoRequest).await? {
             Message::DeviceInfo(i) => {
                 self.info = Some(i);
                 Ok(i)
             }
-            other => Err(Self::unexpected(what, &other)),
+            other => Err(Self::unexpected(what, other)),
         }
     }
 
@@ -565,7 +603,7 @@ impl DeviceLink {
             streams,
             rate_hz,
         });
-        match self.ack("stream start", msg).await {
+        match self.ack(Request::StreamStart, msg).await {
             Err(LinkError::Nak {
                 code: ErrorCode::InvalidArgument,
                 ..
@@ -581,43 +619,43 @@ impl DeviceLink {
             streams: StreamSet::EMPTY,
             rate_hz: 0,
         });
-        self.ack("stream stop", msg).await
+        self.ack(Request::StreamStop, msg).await
     }
 
     /// Stages one parameter (raw bits).
     pub async fn param_set(&mut self, id: ParamId, value_bits: u32) -> Result<(), LinkError> {
         let msg = Message::ParamSet(ParamSet { id, value_bits });
-        self.ack(&format!("PARAM_SET {}", id.0), msg).await
+        self.ack(Request::ParamSet(id), msg).await
     }
 
     /// Reads one parameter's raw bits from a bank.
     pub async fn param_get(&mut self, id: ParamId, bank: ParamBank) -> Result<u32, LinkError> {
-        let what = format!("PARAM_GET {}", id.0);
+        let what = Request::ParamGet(id);
         match self
-            .request(&what, Message::ParamGet(ParamGet { id, bank }))
+            .request(what, Message::ParamGet(ParamGet { id, bank }))
             .await?
         {
             Message::ParamValue(v) => Ok(v.value_bits),
-            other => Err(Self::unexpected(&what, &other)),
+            other => Err(Self::unexpected(what, other)),
         }
     }
 
     /// Commits the staged image, which must have CRC-32C `image_crc`. A bare commit: a write-back goes
     /// through [`write_back`](Self::write_back), which never misreports what the module holds.
     pub async fn commit(&mut self, image_crc: u32) -> Result<CommitDone, LinkError> {
-        let what = "PARAM_COMMIT";
+        let what = Request::Commit;
         match self
             .request(what, Message::ParamCommit(ParamCommit { image_crc }))
             .await?
         {
             Message::CommitDone(d) => Ok(d),
-            other => Err(Self::unexpected(what, &other)),
+            other => Err(Self::unexpected(what, other)),
         }
     }
 
     /// Drops the staged values (staged := committed).
     pub async fn discard(&mut self) -> Result<(), LinkError> {
-        self.ack("PARAM_DISCARD", Message::ParamDiscard).await
+        self.ack(Request::Discard, Message::ParamDiscard).await
     }
 
     /// The whole verified write-back of `image` ([`compassd_protocol::Client::write_back`]): its outcome says
@@ -673,7 +711,7 @@ impl DeviceLink {
     /// Reads the committed bank: what the module holds (all 39 slots of a schema-2 module, whose CRC then
     /// covers them, as its COMMIT_DONE does).
     pub async fn read_committed(&mut self) -> Result<Committed, LinkError> {
-        let what = "reading the committed parameters";
+        let what = Request::ReadCommitted;
         let v2 = self.schema_2();
         self.ask(|tx| Command::ReadCommitted(v2, tx))
             .await?
@@ -695,10 +733,10 @@ impl DeviceLink {
     /// answers. `Ok(None)` from a 1.0 or 1.1 module, which does not know the request (NAK
     /// `UNKNOWN_MESSAGE`): its STATUS comes only every 10 s and when its error changes.
     pub async fn status(&mut self) -> Result<Option<Status>, LinkError> {
-        let what = "the STATUS request";
+        let what = Request::Status;
         match self.request(what, Message::StatusRequest).await {
             Ok(Message::Status(s)) => Ok(Some(s)),
-            Ok(other) => Err(Self::unexpected(what, &other)),
+            Ok(other) => Err(Self::unexpected(what, other)),
             Err(LinkError::Nak {
                 code: ErrorCode::UnknownMessage,
                 ..

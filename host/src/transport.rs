@@ -44,6 +44,24 @@ impl From<compassd_config::Transport> for TransportSpec {
     }
 }
 
+/// The device a [`TransportError`] is about.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Device {
+    /// A serial device (or pty) by path.
+    Serial(PathBuf),
+    /// A USB HID device by id.
+    Hid(HidId),
+}
+
+impl std::fmt::Display for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Serial(path) => write!(f, "{}", path.display()),
+            Self::Hid(id) => write!(f, "HID {id}"),
+        }
+    }
+}
+
 /// Why a transport could not be opened; each says what to do.
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum TransportError {
@@ -59,11 +77,11 @@ pub enum TransportError {
     #[error("{0}: the port is busy: another program (ModemManager, a terminal, another compassd) has it open; stop it and try again")]
     Busy(PathBuf),
     /// Any other failure.
-    #[error("{path}: cannot open: {why}")]
+    #[error("{device}: cannot open: {why}")]
     Other {
-        /// Path or device.
-        path: String,
-        /// Why.
+        /// The device.
+        device: Device,
+        /// Why, in the serial or HID library's words.
         why: String,
     },
     /// No HID device with that id.
@@ -96,7 +114,7 @@ fn classify(
             TransportError::Busy(path.to_owned())
         }
         _ => TransportError::Other {
-            path: path.display().to_string(),
+            device: Device::Serial(path.to_owned()),
             why: text,
         },
     }
@@ -150,7 +168,7 @@ pub fn open(spec: &TransportSpec) -> Result<BoxedTransport, TransportError> {
 /// blocking), a task moves bytes between it and the duplex end the link uses.
 pub fn open_hid(id: HidId) -> Result<BoxedTransport, TransportError> {
     let api = hidapi::HidApi::new().map_err(|e| TransportError::Other {
-        path: format!("HID {id}"),
+        device: Device::Hid(id),
         why: e.to_string(),
     })?;
     let device = api

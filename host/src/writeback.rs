@@ -148,7 +148,7 @@ fn request_text(what: &str, e: RequestError) -> String {
     match e {
         RequestError::Nak { code } => format!("the module refused {what} ({})", code_text(code)),
         RequestError::NoReply { attempts, heard } => {
-            crate::link::no_reply_text(what, &format!("{attempts} attempts"), &heard)
+            crate::link::no_reply_text(&what, &format!("{attempts} attempts"), &heard)
         }
         RequestError::ForeignVersion { version } => {
             format!("the module answered {what} in protocol {version}")
