@@ -66,7 +66,9 @@ use compassd_model::pipeline::{calibrate_poses, PipelineSettings};
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, PoseEvent, Sample};
 use compassd_model::temperature::{health_at, TemperatureModel, TemperatureSettings};
 use compassd_model::temperature_model::corrector_at_temperature;
-use compassd_model::temperature_refine::{refine_temperature, PlaceReference, RefineSettings};
+use compassd_model::temperature_refine::{
+    refine_temperature, PlaceReference, RefineSettings, Refinement,
+};
 use nalgebra::Vector3;
 
 use crate::active::ActiveCalibration;
@@ -936,6 +938,26 @@ impl HealthMonitor {
         if self.settings.mode != HealthMode::Auto || self.state != CalibrationHealth::Degraded {
             return Plan::Idle;
         }
+        self.plan_recalibration(now_s, auto, cal, file)
+    }
+
+    /// How long until the rate limit (`health.min_interval_s`) allows the next automatic write, s; `None`
+    /// when it allows one now.
+    fn rate_limit_wait_s(&self, now_s: f64) -> Option<f64> {
+        let last = self.last_write_t?;
+        let wait = self.settings.min_interval_s - (now_s - last);
+        (wait > 0.0).then_some(wait)
+    }
+
+    /// With health degraded: once the change has lasted `health.persist_s`, the installation re-estimated (a
+    /// level vehicle) or the whole calibration from the poses since the change.
+    fn plan_recalibration(
+        &mut self,
+        now_s: f64,
+        auto: Option<&(PipelineSettings, References)>,
+        cal: &ActiveCalibration,
+        file: Option<&CalibrationFile>,
+    ) -> Plan {
         let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
             return Plan::Idle;
         };
@@ -946,18 +968,15 @@ impl HealthMonitor {
             );
             return Plan::Idle;
         };
-        if let Some(last) = self.last_write_t {
-            let wait = self.settings.min_interval_s - (now_s - last);
-            if wait > 0.0 {
-                self.not_yet.note(
-                    now_s,
-                    &format!(
-                        "at most one per health.min_interval_s = {:.0} s; the next in {wait:.0} s",
-                        self.settings.min_interval_s
-                    ),
-                );
-                return Plan::Idle;
-            }
+        if let Some(wait) = self.rate_limit_wait_s(now_s) {
+            self.not_yet.note(
+                now_s,
+                &format!(
+                    "at most one per health.min_interval_s = {:.0} s; the next in {wait:.0} s",
+                    self.settings.min_interval_s
+                ),
+            );
+            return Plan::Idle;
         }
         let post = self.post_change();
         let Some(first) = post.first() else {
@@ -984,6 +1003,19 @@ impl HealthMonitor {
         if level(&cal.corrector, &post) {
             return self.plan_installation(now_s, settings, &post, reference, file);
         }
+        self.plan_full(now_s, settings, refs, &post, reference)
+    }
+
+    /// The whole calibration from the poses since the change (`post`), as `--calibrate` makes it, the latest
+    /// [`HOLDOUT_POSES`] held out to judge it against the calibration in force.
+    fn plan_full(
+        &mut self,
+        now_s: f64,
+        settings: &PipelineSettings,
+        refs: &References,
+        post: &[Pose],
+        reference: Reference<'_>,
+    ) -> Plan {
         let need = settings.stop.min_poses.max(MIN_CALIBRATION_POSES) + HOLDOUT_POSES;
         if post.len() < need {
             self.not_yet.note(
@@ -1030,7 +1062,7 @@ impl HealthMonitor {
         let Some(new_file) = CalibrationFile::stamped(c, refs.conditions.clone()) else {
             return Plan::Idle;
         };
-        let new_q = refs.conditions.field_ut.unwrap_or(q);
+        let new_q = refs.conditions.field_ut.unwrap_or(reference.field_ut);
         self.judge(
             reference,
             Proposal {
@@ -1303,7 +1335,7 @@ impl HealthMonitor {
             return Plan::Idle;
         }
         store.since_attempt = 0;
-        let mut poses = store.poses().to_vec();
+        let poses = store.poses().to_vec();
         let range = store.range_c();
         let (Some((settings, _)), Some(file), Some(model), Some(q), Some(dip0)) = (
             auto,
@@ -1319,45 +1351,19 @@ impl HealthMonitor {
             );
             return Plan::Idle;
         };
-        if let Some(last) = self.last_write_t {
-            let wait = self.settings.min_interval_s - (now_s - last);
-            if wait > 0.0 {
-                self.temperature_note(
-                    "rate",
-                    &format!(
-                        "at most one automatic write per health.min_interval_s = {:.0} s; the next in {wait:.0} s",
-                        self.settings.min_interval_s
-                    ),
-                );
-                return Plan::Idle;
-            }
-        }
-        // Held out: 2 °C bins of temperature, whole (the re-estimate must carry to temperatures it was not
-        // fitted at).
-        let bins: Vec<i64> = {
-            let mut b: Vec<i64> = poses.iter().map(crate::temperature_store::bin_of).collect();
-            b.sort_unstable();
-            b.dedup();
-            b
-        };
-        // The coldest and the warmest bin, and every 5th between: the candidate must carry beyond the
-        // temperatures it was fitted at, where the model in force was extrapolating too.
-        if bins.len() < 4 {
+        if let Some(wait) = self.rate_limit_wait_s(now_s) {
+            self.temperature_note(
+                "rate",
+                &format!(
+                    "at most one automatic write per health.min_interval_s = {:.0} s; the next in {wait:.0} s",
+                    self.settings.min_interval_s
+                ),
+            );
             return Plan::Idle;
         }
-        let held_bins: Vec<i64> = bins
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| {
-                *i == 0
-                    || *i + 1 == bins.len()
-                    || i % TEMPERATURE_HOLDOUT_EVERY == TEMPERATURE_HOLDOUT_EVERY / 2
-            })
-            .map(|(_, b)| *b)
-            .collect();
-        let (held_out, fit_poses): (Vec<Pose>, Vec<Pose>) = std::mem::take(&mut poses)
-            .into_iter()
-            .partition(|p| held_bins.contains(&crate::temperature_store::bin_of(p)));
+        let Some((held_out, fit_poses)) = hold_out_temperature_bins(poses) else {
+            return Plan::Idle;
+        };
         let place = PlaceReference {
             gravity_mps2: settings.calibration.gravity_mps2,
             field: q,
@@ -1390,7 +1396,49 @@ impl HealthMonitor {
                 store.remove(&out);
             }
         }
-        // Both models on the same held-out poses: those both can correct.
+        let Some((before, after)) =
+            self.judge_temperature(cal, model, &refined, settings, &held_out, (q, dip0))
+        else {
+            return Plan::Idle;
+        };
+        // It carries: the model written is fitted on every kept pose, held-out ones included.
+        let all: Vec<Pose> = fit_poses.iter().chain(&held_out).copied().collect();
+        let refined = match refine_temperature(&cal.corrector, model, &all, place, &refine) {
+            Ok(r) => r,
+            Err(e) => {
+                self.temperature_note("final", &format!("the fit on all {} poses: {e}", all.len()));
+                return Plan::Idle;
+            }
+        };
+        let t = |f: fn(&Pose) -> f64| fit_poses.iter().map(f);
+        Plan::Write(Box::new(Candidate {
+            first_pose_t_s: t(|p| p.t_start_s).fold(f64::INFINITY, f64::min),
+            last_pose_t_s: t(|p| p.t_end_s).fold(f64::NEG_INFINITY, f64::max),
+            poses: refined.poses_used,
+            predicted_heading_error_deg: cal
+                .predicted_heading_error_deg
+                .unwrap_or(file.quality.predicted_heading_error_deg),
+            file: with_temperature_model(file, &refined),
+            layer: Layer::Temperature,
+            field_ut: q,
+            dip_deg: dip0,
+            before,
+            after,
+        }))
+    }
+
+    /// The model in force and the re-estimate (`refined`) on the same held-out poses, those both can correct:
+    /// `(before, after)` when the re-estimate is better by the margin and healthy; otherwise says why (once).
+    /// `place` is the local field, µT, and dip, degrees.
+    fn judge_temperature(
+        &mut self,
+        cal: &ActiveCalibration,
+        model: &TemperatureModel,
+        refined: &Refinement,
+        settings: &PipelineSettings,
+        held_out: &[Pose],
+        (q, dip0): (f64, f64),
+    ) -> Option<(Fit, Fit)> {
         let both: Vec<Pose> = held_out
             .iter()
             .filter(|p| {
@@ -1401,12 +1449,8 @@ impl HealthMonitor {
             })
             .copied()
             .collect();
-        let (Some(before), Some(after)) = (
-            fit(&cal.corrector, Some(model), q, dip0, &both),
-            fit(&cal.corrector, Some(&refined.model), q, dip0, &both),
-        ) else {
-            return Plan::Idle;
-        };
+        let before = fit(&cal.corrector, Some(model), q, dip0, &both)?;
+        let after = fit(&cal.corrector, Some(&refined.model), q, dip0, &both)?;
         // Better where it matters, by a margin: the heading error that the field-vector error (magnitude and dip
         // together) implies. A held z-axis combination may leave the magnitude a little worse while the dip, and
         // with it the tilt and the heading, becomes much better.
@@ -1415,63 +1459,27 @@ impl HealthMonitor {
         let healthy = after.field_rms_pct <= self.settings.field_residual_warn_pct
             && after.dip_rms_deg <= self.settings.dip_warn_deg
             && after.field_rms_pct <= settings.gates.max_residual_pct;
-        if !(better && healthy) {
-            self.temperature_note(
-                "worse",
-                &format!(
-                    "re-estimated {} from {} poses, but on the {} held out (the coldest, the warmest and every \
-                     {TEMPERATURE_HOLDOUT_EVERY}th 2 °C bin) it fits with field residual {:.3} %, dip {:.3}°, implied heading error {:.3}° RMS \
-                     against {:.3} %, {:.3}°, {:.3}° for the model in force: not better (or not within the health limits); kept",
-                    refined.estimated_names().join(", "),
-                    refined.poses_used,
-                    held_out.len(),
-                    after.field_rms_pct,
-                    after.dip_rms_deg,
-                    after.heading_rms_deg,
-                    before.field_rms_pct,
-                    before.dip_rms_deg,
-                    before.heading_rms_deg
-                ),
-            );
-            return Plan::Idle;
+        if better && healthy {
+            return Some((before, after));
         }
-        // It carries: the model written is fitted on every kept pose, held-out ones included.
-        let all: Vec<Pose> = fit_poses.iter().chain(&held_out).copied().collect();
-        let refined = match refine_temperature(&cal.corrector, model, &all, place, &refine) {
-            Ok(r) => r,
-            Err(e) => {
-                self.temperature_note("final", &format!("the fit on all {} poses: {e}", all.len()));
-                return Plan::Idle;
-            }
-        };
-        let mut new_file = file.clone();
-        new_file.temperature = Some(TemperatureSection::new(&refined.model));
-        new_file.conditions.source = AUTO_TEMPERATURE_SOURCE.to_owned();
-        new_file.created_utc = time::OffsetDateTime::now_utc()
-            .format(&time::format_description::well_known::Rfc3339)
-            .unwrap_or_default();
-        tracing::info!(target: "compassd::health", estimated = %refined.estimated_names().join(", "),
-            poses = refined.poses_used,
-            rejected = refined.rejected.len(),
-            poses_from_c = refined.poses_range_c.0,
-            poses_to_c = refined.poses_range_c.1,
-            "temperature model re-estimated from the poses kept over days; writing it"
+        self.temperature_note(
+            "worse",
+            &format!(
+                "re-estimated {} from {} poses, but on the {} held out (the coldest, the warmest and every \
+                 {TEMPERATURE_HOLDOUT_EVERY}th 2 °C bin) it fits with field residual {:.3} %, dip {:.3}°, implied heading error {:.3}° RMS \
+                 against {:.3} %, {:.3}°, {:.3}° for the model in force: not better (or not within the health limits); kept",
+                refined.estimated_names().join(", "),
+                refined.poses_used,
+                held_out.len(),
+                after.field_rms_pct,
+                after.dip_rms_deg,
+                after.heading_rms_deg,
+                before.field_rms_pct,
+                before.dip_rms_deg,
+                before.heading_rms_deg
+            ),
         );
-        let t = |f: fn(&Pose) -> f64| fit_poses.iter().map(f);
-        Plan::Write(Box::new(Candidate {
-            first_pose_t_s: t(|p| p.t_start_s).fold(f64::INFINITY, f64::min),
-            last_pose_t_s: t(|p| p.t_end_s).fold(f64::NEG_INFINITY, f64::max),
-            poses: refined.poses_used,
-            predicted_heading_error_deg: cal
-                .predicted_heading_error_deg
-                .unwrap_or(file.quality.predicted_heading_error_deg),
-            file: new_file,
-            layer: Layer::Temperature,
-            field_ut: q,
-            dip_deg: dip0,
-            before,
-            after,
-        }))
+        None
     }
 
     /// After a verified automatic write at `now_s` of `layer`: judge the new calibration afresh (its poses are
@@ -1512,6 +1520,51 @@ impl HealthMonitor {
     pub fn write_failed(&mut self, now_s: f64) {
         self.last_write_t = Some(now_s);
     }
+}
+
+/// The kept poses split `(held_out, fit)` by 2 °C bins of temperature, whole: the coldest and the warmest bin,
+/// and every [`TEMPERATURE_HOLDOUT_EVERY`]th between, are held out, so the re-estimate must carry beyond the
+/// temperatures it was fitted at, where the model in force was extrapolating too. `None` below 4 bins.
+fn hold_out_temperature_bins(poses: Vec<Pose>) -> Option<(Vec<Pose>, Vec<Pose>)> {
+    let mut bins: Vec<i64> = poses.iter().map(crate::temperature_store::bin_of).collect();
+    bins.sort_unstable();
+    bins.dedup();
+    if bins.len() < 4 {
+        return None;
+    }
+    let held_bins: Vec<i64> = bins
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| {
+            *i == 0
+                || *i + 1 == bins.len()
+                || i % TEMPERATURE_HOLDOUT_EVERY == TEMPERATURE_HOLDOUT_EVERY / 2
+        })
+        .map(|(_, b)| *b)
+        .collect();
+    Some(
+        poses
+            .into_iter()
+            .partition(|p| held_bins.contains(&crate::temperature_store::bin_of(p))),
+    )
+}
+
+/// `file` with the re-estimated temperature model, stamped as made by the service now.
+fn with_temperature_model(file: &CalibrationFile, refined: &Refinement) -> CalibrationFile {
+    let mut new_file = file.clone();
+    new_file.temperature = Some(TemperatureSection::new(&refined.model));
+    new_file.conditions.source = AUTO_TEMPERATURE_SOURCE.to_owned();
+    new_file.created_utc = time::OffsetDateTime::now_utc()
+        .format(&time::format_description::well_known::Rfc3339)
+        .unwrap_or_default();
+    tracing::info!(target: "compassd::health", estimated = %refined.estimated_names().join(", "),
+        poses = refined.poses_used,
+        rejected = refined.rejected.len(),
+        poses_from_c = refined.poses_range_c.0,
+        poses_to_c = refined.poses_range_c.1,
+        "temperature model re-estimated from the poses kept over days; writing it"
+    );
+    new_file
 }
 
 #[cfg(test)]

@@ -24,6 +24,7 @@
 //! Publish only: compassd never subscribes, so nothing from the broker can reach the service or the module.
 //! TLS (`mqtts://`) is rustls with the Mozilla roots or `telemetry.ca_file`.
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -235,7 +236,6 @@ fn topic_id(cfg: &TelemetrySettings, s: &ServiceStatus) -> String {
 
 async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToken) {
     let mut changes = board.subscribe();
-    let every = cfg.interval;
     // Published from the start, with or without a module: under the module's serial once it answered.
     let mut serial = topic_id(&cfg, &board.get());
     loop {
@@ -250,105 +250,33 @@ async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToke
         // The event loop in a task of its own, polled and nothing else: a poll dropped half-way (as a
         // `select!` with other branches would) drops the connection, and the broker publishes the last will.
         let (connected_tx, mut connected) = tokio::sync::mpsc::unbounded_channel();
-        let online = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let poller = tokio::spawn(poll_broker(
+        let online = Arc::new(AtomicBool::new(false));
+        let mut poller = tokio::spawn(poll_broker(
             events,
             cfg.broker.to_string(),
             topic(&serial, "#"),
             connected_tx,
             online.clone(),
         ));
-        let mut tick = tokio::time::interval(every);
-        let mut last_calibration = None;
-        // The retained status: at each connection, then on a change of what it says, at most once per
-        // STATUS_EVERY (a change inside that second goes out at its end, as the status is then); nothing is
-        // queued while the broker is away (the next connection tells the status as it is then).
-        let mut last_status: Option<(tokio::time::Instant, String)> = None;
-        let mut status_due = false;
-        // The status due goes out even unchanged (a new connection).
-        let mut status_forced = false;
-        let publish = |leaf: &str, qos: QoS, retain: bool, payload: String| {
-            // Never waits: with the broker away, what does not fit the queue is dropped (the status is sent
-            // again, retained, at the next connection).
-            let _ = client.try_publish(topic(&serial, leaf), qos, retain, payload);
-        };
-        let publish_status =
-            |s: &ServiceStatus, last: &mut Option<(tokio::time::Instant, String)>, force: bool| {
-                let content = status_content(s);
-                if force || last.as_ref().is_none_or(|(_, c)| *c != content) {
-                    publish("status", QoS::AtLeastOnce, true, status_payload(s));
-                    *last = Some((tokio::time::Instant::now(), content));
-                }
-            };
+        let mut publisher = Publisher::new(&client, &serial, online, cfg.interval);
         let next = loop {
-            let status_at = last_status
-                .as_ref()
-                .map_or_else(tokio::time::Instant::now, |(at, _)| *at + STATUS_EVERY);
-            tokio::select! {
+            let event = tokio::select! {
                 () = token.cancelled() => break None,
-                Some(()) = connected.recv() => {
-                    // A new connection: the broker is told the status, whatever was published before (within
-                    // the second's limit).
-                    if tokio::time::Instant::now() >= status_at {
-                        publish_status(&board.get(), &mut last_status, true);
-                    } else {
-                        status_due = true;
-                        status_forced = true;
-                    }
-                }
-                () = tokio::time::sleep_until(status_at), if status_due => {
-                    status_due = false;
-                    if online.load(std::sync::atomic::Ordering::Relaxed) {
-                        publish_status(&board.get(), &mut last_status, status_forced);
-                        status_forced = false;
-                    }
-                }
-                r = changes.changed() => {
-                    if r.is_err() {
-                        break None;
-                    }
-                    let s = board.get();
-                    let id = topic_id(&cfg, &s);
-                    if s.module.is_some() && id != serial {
-                        // A module answered, or another one: its own topics and last will.
-                        break Some(id);
-                    }
-                    if !online.load(std::sync::atomic::Ordering::Relaxed) {
-                        // Not connected: the connection, when it comes, publishes the status as it is then.
-                    } else if tokio::time::Instant::now() >= status_at {
-                        publish_status(&s, &mut last_status, false);
-                    } else {
-                        status_due = true;
-                    }
-                    let cal = s.calibration.as_ref().map(|c| (c.id.clone(), c.applied_by));
-                    if cal.is_some() && cal != last_calibration {
-                        last_calibration = cal;
-                        publish("calibration", QoS::AtLeastOnce, false, serde_json::json!({
-                            "time_utc": now_utc(),
-                            "calibration": s.calibration,
-                            "state_dir": s.state_dir,
-                            "deviation": deviation_summary(&s),
-                        }).to_string());
-                    }
-                }
-                _ = tick.tick() => {
-                    // Only while connected: health queued through an outage would arrive in a stale burst.
-                    if online.load(std::sync::atomic::Ordering::Relaxed) {
-                        publish("health", QoS::AtMostOnce, false, health_payload(&board.get()));
-                    }
-                }
+                Some(()) = connected.recv() => Wake::Connected,
+                () = tokio::time::sleep_until(publisher.status_at()), if publisher.status_due => Wake::StatusDue,
+                r = changes.changed() => match r {
+                    Ok(()) => Wake::Changed,
+                    Err(_) => break None,
+                },
+                _ = publisher.tick.tick() => Wake::Tick,
+            };
+            if let Some(id) = publisher.wake(event, &cfg, &board) {
+                break Some(id);
             }
         };
-        match &next {
-            // The host's name gives way to the module's: its retained status is cleared, not left "offline".
-            Some(_) if serial.starts_with("host-") && cfg.topic_id.is_none() => {
-                publish("status", QoS::AtLeastOnce, true, String::new());
-            }
-            // Offline, retained, then a clean disconnect: given a second to get out.
-            _ => publish("status", QoS::AtLeastOnce, true, OFFLINE.to_owned()),
-        }
+        // The host's name gives way to the module's: its retained status is cleared, not left "offline".
+        publisher.close(next.is_some() && serial.starts_with("host-") && cfg.topic_id.is_none());
         let _ = client.try_disconnect();
-        let mut poller = poller;
         if tokio::time::timeout(Duration::from_secs(1), &mut poller)
             .await
             .is_err()
@@ -359,6 +287,170 @@ async fn run(cfg: TelemetrySettings, board: StatusBoard, token: CancellationToke
             Some(s) => serial = s,
             None => return,
         }
+    }
+}
+
+/// What woke the publisher.
+enum Wake {
+    /// A new connection to the broker.
+    Connected,
+    /// The status held back by the once-a-second limit is due.
+    StatusDue,
+    /// The service's status changed.
+    Changed,
+    /// Time for the health message.
+    Tick,
+}
+
+/// Publishing under one topic id (one MQTT client): what was published last and what is due.
+struct Publisher<'a> {
+    client: &'a AsyncClient,
+    serial: &'a str,
+    /// Whether the broker acknowledged the connection (and it has not dropped since).
+    online: Arc<AtomicBool>,
+    /// The health message's interval.
+    tick: tokio::time::Interval,
+    /// The retained status: at each connection, then on a change of what it says, at most once per
+    /// STATUS_EVERY (a change inside that second goes out at its end, as the status is then); nothing is
+    /// queued while the broker is away (the next connection tells the status as it is then).
+    last_status: Option<(tokio::time::Instant, String)>,
+    status_due: bool,
+    /// The status due goes out even unchanged (a new connection).
+    status_forced: bool,
+    last_calibration: Option<(Option<String>, &'static str)>,
+}
+
+impl<'a> Publisher<'a> {
+    fn new(
+        client: &'a AsyncClient,
+        serial: &'a str,
+        online: Arc<AtomicBool>,
+        every: Duration,
+    ) -> Self {
+        Self {
+            client,
+            serial,
+            online,
+            tick: tokio::time::interval(every),
+            last_status: None,
+            status_due: false,
+            status_forced: false,
+            last_calibration: None,
+        }
+    }
+
+    /// Never waits: with the broker away, what does not fit the queue is dropped (the status is sent again,
+    /// retained, at the next connection).
+    fn publish(&self, leaf: &str, qos: QoS, retain: bool, payload: String) {
+        let _ = self
+            .client
+            .try_publish(topic(self.serial, leaf), qos, retain, payload);
+    }
+
+    fn online(&self) -> bool {
+        self.online.load(Ordering::Relaxed)
+    }
+
+    /// When the next status may go out (once per STATUS_EVERY).
+    fn status_at(&self) -> tokio::time::Instant {
+        self.last_status
+            .as_ref()
+            .map_or_else(tokio::time::Instant::now, |(at, _)| *at + STATUS_EVERY)
+    }
+
+    /// The retained status, when what it says changed (or `force`).
+    fn publish_status(&mut self, s: &ServiceStatus, force: bool) {
+        let content = status_content(s);
+        if force || self.last_status.as_ref().is_none_or(|(_, c)| *c != content) {
+            self.publish("status", QoS::AtLeastOnce, true, status_payload(s));
+            self.last_status = Some((tokio::time::Instant::now(), content));
+        }
+    }
+
+    /// Publishes what `event` calls for; `Some(id)` when a module answered, or another one, whose own topics
+    /// (and last will) the next client takes.
+    fn wake(
+        &mut self,
+        event: Wake,
+        cfg: &TelemetrySettings,
+        board: &StatusBoard,
+    ) -> Option<String> {
+        match event {
+            Wake::Connected => {
+                // A new connection: the broker is told the status, whatever was published before (within the
+                // second's limit).
+                if tokio::time::Instant::now() >= self.status_at() {
+                    self.publish_status(&board.get(), true);
+                } else {
+                    self.status_due = true;
+                    self.status_forced = true;
+                }
+            }
+            Wake::StatusDue => {
+                self.status_due = false;
+                if self.online() {
+                    self.publish_status(&board.get(), self.status_forced);
+                    self.status_forced = false;
+                }
+            }
+            Wake::Changed => return self.changed(cfg, &board.get()),
+            Wake::Tick => {
+                // Only while connected: health queued through an outage would arrive in a stale burst.
+                if self.online() {
+                    self.publish(
+                        "health",
+                        QoS::AtMostOnce,
+                        false,
+                        health_payload(&board.get()),
+                    );
+                }
+            }
+        }
+        None
+    }
+
+    /// The service's status changed: the status (now, or when the second's limit allows) and a new
+    /// calibration.
+    fn changed(&mut self, cfg: &TelemetrySettings, s: &ServiceStatus) -> Option<String> {
+        let id = topic_id(cfg, s);
+        if s.module.is_some() && id != self.serial {
+            return Some(id);
+        }
+        if !self.online() {
+            // Not connected: the connection, when it comes, publishes the status as it is then.
+        } else if tokio::time::Instant::now() >= self.status_at() {
+            self.publish_status(s, false);
+        } else {
+            self.status_due = true;
+        }
+        let cal = s.calibration.as_ref().map(|c| (c.id.clone(), c.applied_by));
+        if cal.is_some() && cal != self.last_calibration {
+            self.last_calibration = cal;
+            self.publish(
+                "calibration",
+                QoS::AtLeastOnce,
+                false,
+                serde_json::json!({
+                    "time_utc": now_utc(),
+                    "calibration": s.calibration,
+                    "state_dir": s.state_dir,
+                    "deviation": deviation_summary(s),
+                })
+                .to_string(),
+            );
+        }
+        None
+    }
+
+    /// The last retained status of this topic id: cleared (`clear`), else offline, given a second to get out
+    /// before the clean disconnect.
+    fn close(&self, clear: bool) {
+        let payload = if clear {
+            String::new()
+        } else {
+            OFFLINE.to_owned()
+        };
+        self.publish("status", QoS::AtLeastOnce, true, payload);
     }
 }
 

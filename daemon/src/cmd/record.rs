@@ -159,7 +159,50 @@ async fn why_no_fix(addr: std::net::SocketAddr) -> String {
 pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
     let settings = load_settings(&a.device)?;
     let gpsd = settings.location.gpsd;
-    if a.gnss_output.is_some() && gpsd.is_none() {
+    let gnss_path = gnss_destination(&a, gpsd.is_some())?;
+    let spec = TransportSpec::from(settings.device.transport.clone());
+    let shutdown = shutdown_on_signals();
+    let (mut link, mut events) = connect(&spec, &settings).await?;
+    // Nothing is recorded from a module this compassd cannot describe (docs/protocol.md 4.4).
+    let info = link.device_info_compatible().await?;
+    let mut rec = Recording {
+        raw: RawRecorder::create(&a.output)
+            .with_context(|| format!("{}: cannot create", a.output.display()))?,
+        output: &a.output,
+        seconds: a.seconds,
+        gnss: gnss_path.map(GnssRecording::create).transpose()?.zip(gpsd),
+        clock: DeviceClock::default(),
+        samples: 0,
+        t0: None,
+        terminal: std::io::stderr().is_terminal(),
+    };
+    let follower_stop = shutdown.child_token();
+    let _follower_guard = follower_stop.clone().drop_guard();
+    let velocity = gpsd.map(|addr| crate::gnss_velocity::follow_velocity(addr, follower_stop));
+    link.start_stream(
+        compassd_protocol::StreamSet::SAMPLE,
+        settings.device.sample_rate_hz,
+    )
+    .await?;
+    eprintln!(
+        "recording {} serial {} to {}{} (Ctrl-C to stop)",
+        info.model_str().unwrap_or("?"),
+        info.serial,
+        a.output.display(),
+        match &rec.gnss {
+            Some((g, addr)) => format!(", GNSS from gpsd at {addr} to {}", g.path.display()),
+            None => String::new(),
+        }
+    );
+    let result = rec.run(&shutdown, &mut events, velocity).await;
+    let _ = link.stop_stream().await;
+    rec.finish(result)
+}
+
+/// Where the GNSS recording goes, when gpsd is the position source; `--gnss-output` without gpsd, or naming
+/// the raw CSV itself, is a usage error.
+fn gnss_destination(a: &RecordOptions, gpsd: bool) -> anyhow::Result<Option<PathBuf>> {
+    if a.gnss_output.is_some() && !gpsd {
         return Err(UsageError(
             "--gnss-output needs gpsd as the position source: `[location] source = \"gpsd\"` (and `gpsd = \
              \"IP:port\"`) in the configuration file"
@@ -167,129 +210,138 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
         )
         .into());
     }
-    let gnss_path = gpsd.map(|_| {
+    let path = gpsd.then(|| {
         a.gnss_output
             .clone()
             .unwrap_or_else(|| default_gnss_output(&a.output))
     });
-    if gnss_path.as_deref() == Some(a.output.as_path()) {
+    if path.as_deref() == Some(a.output.as_path()) {
         return Err(UsageError("--gnss-output is the raw CSV --output".into()).into());
     }
-    let spec = TransportSpec::from(settings.device.transport.clone());
-    let shutdown = shutdown_on_signals();
-    let (mut link, mut events) = connect(&spec, &settings).await?;
-    // Nothing is recorded from a module this compassd cannot describe (docs/protocol.md 4.4).
-    let info = link.device_info_compatible().await?;
-    let mut recorder = RawRecorder::create(&a.output)
-        .with_context(|| format!("{}: cannot create", a.output.display()))?;
-    let mut gnss = gnss_path.map(GnssRecording::create).transpose()?;
-    let follower_stop = shutdown.child_token();
-    let _follower_guard = follower_stop.clone().drop_guard();
-    let mut velocity: Option<watch::Receiver<Option<VelocityFix>>> =
-        gpsd.map(|addr| crate::gnss_velocity::follow_velocity(addr, follower_stop));
-    link.start_stream(
-        compassd_protocol::StreamSet::SAMPLE,
-        settings.device.sample_rate_hz,
-    )
-    .await?;
-    let terminal = std::io::stderr().is_terminal();
-    eprintln!(
-        "recording {} serial {} to {}{} (Ctrl-C to stop)",
-        info.model_str().unwrap_or("?"),
-        info.serial,
-        a.output.display(),
-        match (&gnss, gpsd) {
-            (Some(g), Some(addr)) => format!(", GNSS from gpsd at {addr} to {}", g.path.display()),
-            _ => String::new(),
-        }
-    );
-    let mut clock = DeviceClock::default();
-    let (mut n, mut t0) = (0u64, None);
-    let no_fix_notice = tokio::time::sleep(NO_FIX_NOTICE);
-    tokio::pin!(no_fix_notice);
-    let mut noticed = gnss.is_none();
-    let result = loop {
-        let ev = tokio::select! {
-            () = shutdown.cancelled() => break Ok(()),
-            e = events.recv() => e,
-            changed = async {
-                match velocity.as_mut() {
-                    Some(rx) => rx.changed().await.map(|()| *rx.borrow_and_update()),
-                    None => std::future::pending().await,
-                }
-            } => {
-                match (changed, gnss.as_mut()) {
-                    (Ok(Some(fix)), Some(g)) => {
-                        if let Err(e) = g.fix(&fix, t0) {
-                            break Err(e);
-                        }
+    Ok(path)
+}
+
+/// A recording under way: the raw CSV, the GNSS one beside it (with gpsd's address), the device clock.
+struct Recording<'a> {
+    raw: RawRecorder,
+    output: &'a Path,
+    seconds: Option<f64>,
+    gnss: Option<(GnssRecording, std::net::SocketAddr)>,
+    clock: DeviceClock,
+    samples: u64,
+    /// Device time of the first sample, s.
+    t0: Option<f64>,
+    /// Whether stderr shows the running count.
+    terminal: bool,
+}
+
+impl Recording<'_> {
+    /// Records until Ctrl-C, the end of the stream, or `seconds` of device time; `Err` when a write fails
+    /// or the module goes away.
+    async fn run(
+        &mut self,
+        shutdown: &tokio_util::sync::CancellationToken,
+        events: &mut compassd_host::link::EventReceiver,
+        mut velocity: Option<watch::Receiver<Option<VelocityFix>>>,
+    ) -> anyhow::Result<()> {
+        let no_fix_notice = tokio::time::sleep(NO_FIX_NOTICE);
+        tokio::pin!(no_fix_notice);
+        let mut noticed = self.gnss.is_none();
+        loop {
+            let ev = tokio::select! {
+                () = shutdown.cancelled() => return Ok(()),
+                e = events.recv() => e,
+                changed = async {
+                    match velocity.as_mut() {
+                        Some(rx) => rx.changed().await.map(|()| *rx.borrow_and_update()),
+                        None => std::future::pending().await,
                     }
-                    (Ok(_), _) => {}
-                    // The follower ended (shutdown): no more fixes.
-                    (Err(_), _) => velocity = None,
+                } => {
+                    match (changed, self.gnss.as_mut()) {
+                        (Ok(Some(fix)), Some((g, _))) => g.fix(&fix, self.t0)?,
+                        (Ok(_), _) => {}
+                        // The follower ended (shutdown): no more fixes.
+                        (Err(_), _) => velocity = None,
+                    }
+                    continue;
                 }
-                continue;
-            }
-            () = &mut no_fix_notice, if !noticed => {
-                noticed = true;
-                if let (Some(g), Some(addr)) = (gnss.as_ref(), gpsd) {
-                    if g.fixes == 0 {
-                        eprintln!(
-                            "no GNSS fix from gpsd at {addr} in {} s ({}); recording continues, fixes are \
-                             written when they come",
-                            NO_FIX_NOTICE.as_secs(),
-                            why_no_fix(addr).await
-                        );
+                () = &mut no_fix_notice, if !noticed => {
+                    noticed = true;
+                    self.notice_no_fix().await;
+                    continue;
+                }
+            };
+            match ev {
+                Some(DeviceEvent::Sample(s, _)) => {
+                    if self.sample(&s)? {
+                        return Ok(());
                     }
                 }
-                continue;
+                Some(DeviceEvent::Closed(why)) => {
+                    return Err(anyhow::anyhow!(
+                        "the module went away after {} samples: {why}",
+                        self.samples
+                    ))
+                }
+                None => return Ok(()),
+                Some(_) => {}
             }
-        };
-        match ev {
-            Some(DeviceEvent::Sample(s, _)) => {
-                let t = clock.seconds(s.timestamp_us);
-                if let Some(g) = gnss.as_mut() {
-                    g.clock.sample(t, SystemTime::now());
-                }
-                let start = *t0.get_or_insert(t);
-                if let Err(e) = recorder
-                    .write(t, &s)
-                    .with_context(|| format!("{}: cannot write", a.output.display()))
-                {
-                    break Err(e);
-                }
-                n += 1;
-                if terminal && n % 100 == 0 {
-                    eprint!("\r{n} samples, {:.1} s", t - start);
-                }
-                if a.seconds.is_some_and(|limit| t - start >= limit) {
-                    break Ok(());
-                }
-            }
-            Some(DeviceEvent::Closed(why)) => {
-                break Err(anyhow::anyhow!(
-                    "the module went away after {n} samples: {why}"
-                ))
-            }
-            None => break Ok(()),
-            Some(_) => {}
         }
-    };
-    let _ = link.stop_stream().await;
-    let flushed = recorder
-        .flush()
-        .with_context(|| format!("{}: cannot write", a.output.display()));
-    if terminal {
-        eprintln!();
     }
-    eprintln!("{n} samples written to {}", a.output.display());
-    // The fixes so far are kept whatever ended the recording: they lie on the raw CSV's clock.
-    if let (Some(g), Some(addr)) = (gnss, gpsd) {
-        g.finish(addr)?;
+
+    /// One sample written; `true` when `seconds` of device time are recorded.
+    fn sample(&mut self, s: &compassd_protocol::Sample) -> anyhow::Result<bool> {
+        let t = self.clock.seconds(s.timestamp_us);
+        if let Some((g, _)) = self.gnss.as_mut() {
+            g.clock.sample(t, SystemTime::now());
+        }
+        let start = *self.t0.get_or_insert(t);
+        self.raw
+            .write(t, s)
+            .with_context(|| format!("{}: cannot write", self.output.display()))?;
+        self.samples += 1;
+        if self.terminal && self.samples % 100 == 0 {
+            eprint!("\r{} samples, {:.1} s", self.samples, t - start);
+        }
+        Ok(self.seconds.is_some_and(|limit| t - start >= limit))
     }
-    result?;
-    flushed?;
-    Ok(())
+
+    /// Says once, when gpsd has given no fix for [`NO_FIX_NOTICE`], why.
+    async fn notice_no_fix(&self) {
+        if let Some((g, addr)) = &self.gnss {
+            if g.fixes == 0 {
+                eprintln!(
+                    "no GNSS fix from gpsd at {addr} in {} s ({}); recording continues, fixes are \
+                     written when they come",
+                    NO_FIX_NOTICE.as_secs(),
+                    why_no_fix(*addr).await
+                );
+            }
+        }
+    }
+
+    /// The raw CSV flushed and the GNSS recording put in place, whatever ended the recording (`result`): the
+    /// fixes so far lie on the raw CSV's clock. Then the recording's own error, if any.
+    fn finish(mut self, result: anyhow::Result<()>) -> anyhow::Result<()> {
+        let flushed = self
+            .raw
+            .flush()
+            .with_context(|| format!("{}: cannot write", self.output.display()));
+        if self.terminal {
+            eprintln!();
+        }
+        eprintln!(
+            "{} samples written to {}",
+            self.samples,
+            self.output.display()
+        );
+        if let Some((g, addr)) = self.gnss {
+            g.finish(addr)?;
+        }
+        result?;
+        flushed?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]

@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use compassd_host::link::{DeviceEvent, DeviceLink, EventReceiver, LinkError};
+use compassd_host::link::{Committed, DeviceEvent, DeviceLink, EventReceiver, LinkError};
 use compassd_host::transport::TransportSpec;
-use compassd_protocol::{SampleStatus, StreamSet};
+use compassd_protocol::{DeviceInfo, SampleStatus, Status, StreamSet};
 
 use compassd_config::Settings;
 
@@ -423,143 +423,197 @@ pub async fn module_status(
     port: &str,
     json: bool,
 ) -> Result<String, LinkError> {
-    use std::fmt::Write as _;
-    let info = link.device_info_compatible().await?;
-    let committed = link.read_committed().await?;
-    // 1.2: the module's error flags now (issue 22, item 5); `None` from a 1.0 or 1.1 module.
-    let asked = link.status().await?;
-    // One SAMPLE for its status bits: start the stream at the module's current rate (0 = keep), stop it after.
-    let mut flags: Option<SampleStatus> = None;
-    let mut device_status = asked;
-    if link.start_stream(StreamSet::SAMPLE, 0).await.is_ok() {
-        let _ = tokio::time::timeout(SAMPLE_WAIT, async {
-            while let Some(e) = events.recv().await {
-                match e {
-                    DeviceEvent::Sample(s, _) => {
-                        flags = Some(s.status);
-                        return;
+    let reading = ModuleReading::read(link, events).await?;
+    Ok(if json {
+        reading.json(port)
+    } else {
+        reading.text(port)
+    })
+}
+
+/// What was read from the module for `compassd status`.
+struct ModuleReading {
+    info: DeviceInfo,
+    committed: Committed,
+    /// The STATUS a 1.2 module answered to STATUS_REQUEST; `None` from a 1.0 or 1.1 module.
+    asked: Option<Status>,
+    /// The asked STATUS, else one the module sent while the SAMPLE was awaited.
+    device_status: Option<Status>,
+    /// The status bits of one SAMPLE; `None` when none came within [`SAMPLE_WAIT`].
+    flags: Option<SampleStatus>,
+}
+
+impl ModuleReading {
+    async fn read(link: &mut DeviceLink, events: &mut EventReceiver) -> Result<Self, LinkError> {
+        let info = link.device_info_compatible().await?;
+        let committed = link.read_committed().await?;
+        // 1.2: the module's error flags now (issue 22, item 5); `None` from a 1.0 or 1.1 module.
+        let asked = link.status().await?;
+        // One SAMPLE for its status bits: start the stream at the module's current rate (0 = keep), stop it after.
+        let mut flags: Option<SampleStatus> = None;
+        let mut device_status = asked;
+        if link.start_stream(StreamSet::SAMPLE, 0).await.is_ok() {
+            let _ = tokio::time::timeout(SAMPLE_WAIT, async {
+                while let Some(e) = events.recv().await {
+                    match e {
+                        DeviceEvent::Sample(s, _) => {
+                            flags = Some(s.status);
+                            return;
+                        }
+                        DeviceEvent::Status(s) if asked.is_none() => device_status = Some(s),
+                        DeviceEvent::Status(_) => {}
+                        DeviceEvent::Closed(_) => return,
+                        DeviceEvent::Heading(..) => {}
                     }
-                    DeviceEvent::Status(s) if asked.is_none() => device_status = Some(s),
-                    DeviceEvent::Status(_) => {}
-                    DeviceEvent::Closed(_) => return,
-                    DeviceEvent::Heading(..) => {}
                 }
-            }
+            })
+            .await;
+            let _ = link.stop_stream().await;
+        }
+        Ok(Self {
+            info,
+            committed,
+            asked,
+            device_status,
+            flags,
         })
-        .await;
-        let _ = link.stop_stream().await;
     }
-    let model = info.model_str().unwrap_or("?").to_owned();
-    let firmware = format!(
-        "{}.{}.{}",
-        info.firmware.major, info.firmware.minor, info.firmware.patch
-    );
-    let rates: Option<Vec<u16>> = info
-        .supported_rates
-        .filter(|r| !r.is_empty())
-        .map(|r| r.iter_hz().collect());
-    let declination = committed.image.declination_deg();
-    let flag_names: Option<Vec<&str>> = flags.map(|f| {
-        SAMPLE_FLAGS
-            .iter()
-            .filter(|(bit, _)| f.contains(*bit))
-            .map(|(_, name)| *name)
-            .collect()
-    });
-    if json {
+
+    fn model(&self) -> &str {
+        self.info.model_str().unwrap_or("?")
+    }
+
+    fn firmware(&self) -> String {
+        let f = &self.info.firmware;
+        format!("{}.{}.{}", f.major, f.minor, f.patch)
+    }
+
+    /// The output rates the module announces, Hz (`None` from a 1.0 module).
+    fn rates(&self) -> Option<Vec<u16>> {
+        self.info
+            .supported_rates
+            .filter(|r| !r.is_empty())
+            .map(|r| r.iter_hz().collect())
+    }
+
+    /// The names of the SAMPLE status bits set.
+    fn flag_names(&self) -> Option<Vec<&'static str>> {
+        self.flags.map(|f| {
+            SAMPLE_FLAGS
+                .iter()
+                .filter(|(bit, _)| f.contains(*bit))
+                .map(|(_, name)| *name)
+                .collect()
+        })
+    }
+
+    fn json(&self, port: &str) -> String {
+        let (info, committed) = (&self.info, &self.committed);
         let v = serde_json::json!({
             "port": port,
-            "model": model,
+            "model": self.model(),
             "serial": info.serial,
-            "firmware": firmware,
+            "firmware": self.firmware(),
             "protocol": info.protocol_version.to_string(),
             "param_schema": info.param_schema_version,
             "param_count": info.param_count,
-            "supported_rates_hz": rates,
+            "supported_rates_hz": self.rates(),
             "accel_counts_per_ms2": info.accel_counts_per_ms2,
             "mag_counts_per_ut": info.mag_counts_per_ut,
             "committed_crc32c": format!("{:08x}", committed.crc),
             "calibration_id": format!("{:08x}", committed.calibration_id),
             "factory_values": committed.calibration_id == 0,
-            "declination_deg": declination,
-            "sample_status_bits": flags.map(|f| f.0),
-            "sample_status": flag_names,
-            "device_error": device_status.map(|s| format!("{:?}", s.error)),
-            "device_status_asked": asked.is_some(),
+            "declination_deg": committed.image.declination_deg(),
+            "sample_status_bits": self.flags.map(|f| f.0),
+            "sample_status": self.flag_names(),
+            "device_error": self.device_status.map(|s| format!("{:?}", s.error)),
+            "device_status_asked": self.asked.is_some(),
         });
-        return Ok(format!("{v:#}\n"));
+        format!("{v:#}\n")
     }
-    let mut out = String::new();
-    // Writing to a String cannot fail.
-    macro_rules! line {
-        ($($t:tt)*) => {{ let _ = writeln!(out, $($t)*); }};
-    }
-    line!("port          {port}");
-    line!(
-        "module        {model}, serial {} (0x{:08x}), firmware {firmware}",
-        info.serial,
-        info.serial
-    );
-    line!(
-        "protocol      {}, parameter schema {}, {} parameters (compatible)",
-        info.protocol_version,
-        info.param_schema_version,
-        info.param_count
-    );
-    match &rates {
-        Some(r) => line!(
-            "rates         {} Hz",
-            r.iter().map(u16::to_string).collect::<Vec<_>>().join(", ")
-        ),
-        None => line!("rates         unknown (the module does not announce them: protocol 1.0)"),
-    }
-    line!(
-        "sensitivity   accelerometer {} counts/(m/s²), magnetometer {} counts/µT (nominal)",
-        info.accel_counts_per_ms2,
-        info.mag_counts_per_ut
-    );
-    line!(
-        "committed     CRC-32C {:08x}, calibration id {:08x}{}",
-        committed.crc,
-        committed.calibration_id,
-        match (committed.calibration_id, device_status.map(|s| s.error)) {
-            (0, Some(compassd_protocol::DeviceError::ParamStoreCorrupt)) => {
-                " (factory values: the module's parameter store is corrupt, run `compassd --calibrate`)"
-            }
-            (0, _) => " (factory values)",
-            _ => "",
+
+    fn text(&self, port: &str) -> String {
+        use std::fmt::Write as _;
+        let (info, committed) = (&self.info, &self.committed);
+        let mut out = String::new();
+        // Writing to a String cannot fail.
+        macro_rules! line {
+            ($($t:tt)*) => {{ let _ = writeln!(out, $($t)*); }};
         }
-    );
-    match declination {
-        Some(d) => line!("declination   {d:.2}° east (committed)"),
-        None => line!("declination   unknown (committed NaN: no true heading)"),
+        line!("port          {port}");
+        line!(
+            "module        {}, serial {} (0x{:08x}), firmware {}",
+            self.model(),
+            info.serial,
+            info.serial,
+            self.firmware()
+        );
+        line!(
+            "protocol      {}, parameter schema {}, {} parameters (compatible)",
+            info.protocol_version,
+            info.param_schema_version,
+            info.param_count
+        );
+        match self.rates() {
+            Some(r) => line!(
+                "rates         {} Hz",
+                r.iter().map(u16::to_string).collect::<Vec<_>>().join(", ")
+            ),
+            None => {
+                line!("rates         unknown (the module does not announce them: protocol 1.0)")
+            }
+        }
+        line!(
+            "sensitivity   accelerometer {} counts/(m/s²), magnetometer {} counts/µT (nominal)",
+            info.accel_counts_per_ms2,
+            info.mag_counts_per_ut
+        );
+        line!(
+            "committed     CRC-32C {:08x}, calibration id {:08x}{}",
+            committed.crc,
+            committed.calibration_id,
+            match (
+                committed.calibration_id,
+                self.device_status.map(|s| s.error)
+            ) {
+                (0, Some(compassd_protocol::DeviceError::ParamStoreCorrupt)) => {
+                    " (factory values: the module's parameter store is corrupt, run `compassd --calibrate`)"
+                }
+                (0, _) => " (factory values)",
+                _ => "",
+            }
+        );
+        match committed.image.declination_deg() {
+            Some(d) => line!("declination   {d:.2}° east (committed)"),
+            None => line!("declination   unknown (committed NaN: no true heading)"),
+        }
+        match self.flag_names() {
+            Some(names) if names.is_empty() => line!("sample status none set"),
+            Some(names) => line!("sample status {}", names.join(", ")),
+            None => line!(
+                "sample status not available (no SAMPLE within {} s)",
+                SAMPLE_WAIT.as_secs()
+            ),
+        }
+        match self.device_status {
+            Some(s) => line!(
+                "device        {}, up {} s, {} frames received, {} with bad CRC",
+                // "error None" read as a missing value: say "no error".
+                match s.error {
+                    compassd_protocol::DeviceError::None => "no error".to_owned(),
+                    e => format!("error {e:?}"),
+                },
+                s.uptime_s,
+                s.rx_frames_ok,
+                s.rx_bad_crc
+            ),
+            None => line!(
+                "device        error unknown (a protocol {} module cannot be asked for STATUS and sent none while connected; it sends one every 10 s)",
+                info.protocol_version
+            ),
+        }
+        out
     }
-    match flag_names {
-        Some(names) if names.is_empty() => line!("sample status none set"),
-        Some(names) => line!("sample status {}", names.join(", ")),
-        None => line!(
-            "sample status not available (no SAMPLE within {} s)",
-            SAMPLE_WAIT.as_secs()
-        ),
-    }
-    match device_status {
-        Some(s) => line!(
-            "device        {}, up {} s, {} frames received, {} with bad CRC",
-            // "error None" read as a missing value: say "no error".
-            match s.error {
-                compassd_protocol::DeviceError::None => "no error".to_owned(),
-                e => format!("error {e:?}"),
-            },
-            s.uptime_s,
-            s.rx_frames_ok,
-            s.rx_bad_crc
-        ),
-        None => line!(
-            "device        error unknown (a protocol {} module cannot be asked for STATUS and sent none while connected; it sends one every 10 s)",
-            info.protocol_version
-        ),
-    }
-    Ok(out)
 }
 
 #[cfg(test)]
