@@ -7,7 +7,7 @@
 //! and nothing is half-written.
 
 use std::io::{Read, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use compassd_model::gnss::GnssFix;
 use thiserror::Error;
@@ -19,10 +19,13 @@ pub const GNSS_HEADER: [&str; 4] = ["t", "speed_mps", "track_deg", "climb_mps"];
 #[derive(Debug, Error)]
 pub enum GnssCsvError {
     /// The file could not be opened or read.
-    #[error("cannot read the GNSS recording {path}")]
+    #[error(
+        "cannot read the GNSS recording{}",
+        .path.as_ref().map_or_else(String::new, |p| format!(" {}", p.display()))
+    )]
     Io {
-        /// The file.
-        path: String,
+        /// The file (`None` for [`read_gnss`] on a stream).
+        path: Option<PathBuf>,
         /// Why.
         #[source]
         source: std::io::Error,
@@ -85,12 +88,12 @@ pub enum GnssCsvError {
 /// Reads a whole GNSS recording from a file.
 pub fn read_gnss_file(path: &Path) -> Result<Vec<GnssFix>, GnssCsvError> {
     let f = std::fs::File::open(path).map_err(|source| GnssCsvError::Io {
-        path: path.display().to_string(),
+        path: Some(path.to_owned()),
         source,
     })?;
     read_gnss(f).map_err(|e| match e {
         GnssCsvError::Io { source, .. } => GnssCsvError::Io {
-            path: path.display().to_string(),
+            path: Some(path.to_owned()),
             source,
         },
         other => other,
@@ -103,10 +106,7 @@ pub fn read_gnss<R: Read>(mut input: R) -> Result<Vec<GnssFix>, GnssCsvError> {
     let mut text = String::new();
     input
         .read_to_string(&mut text)
-        .map_err(|source| GnssCsvError::Io {
-            path: String::new(),
-            source,
-        })?;
+        .map_err(|source| GnssCsvError::Io { path: None, source })?;
     let mut lines = text.split_inclusive('\n');
     let header = lines.next().unwrap_or("");
     let header_text = header.trim_end_matches(['\r', '\n']);

@@ -370,7 +370,7 @@ fn check_config(text: &str) -> Result<(), compassd_config::ConfigError> {
     let result = compassd_config::parse(text).map(|_| ());
     if let Err(e) = &result {
         let shown = e.to_string();
-        assert!(!e.message.is_empty(), "empty message: {shown}");
+        assert!(!e.problem.to_string().is_empty(), "empty message: {shown}");
         let loc = e
             .location
             .unwrap_or_else(|| panic!("no line:column in `{shown}` for\n{text}"));
