@@ -189,17 +189,12 @@ fn offline(cause: &Cause) -> Option<u8> {
     }
 }
 
-/// A file that cannot be written is an output that cannot be created (73), whatever the OS error, unless it
-/// is a permission (77): the missing directory of `-o no-dir/cal.toml` is not a missing input (66).
+/// A file the set-up cannot write is an output that cannot be created (73), whatever the OS error, unless it
+/// is a permission (77): the missing directory of `-o no-dir/cal.toml` is not a missing input (66). (The
+/// offline commands' own file errors are classified by their OS error, further down the chain.)
 fn file_not_written(cause: &Cause) -> Option<u8> {
-    use compassd_core::offline::OfflineError;
-    let (action, source) = match (
-        cause.downcast_ref::<SetupError>(),
-        cause.downcast_ref::<OfflineError>(),
-    ) {
-        (Some(SetupError::File { action, source, .. }), _)
-        | (_, Some(OfflineError::File { action, source, .. })) => (action, source),
-        _ => return None,
+    let Some(SetupError::File { action, source, .. }) = cause.downcast_ref::<SetupError>() else {
+        return None;
     };
     action
         .contains("write")
@@ -306,28 +301,37 @@ mod tests {
         assert_eq!(code_for(&anyhow::Error::new(nak)), SOFTWARE);
     }
 
-    /// An output file `apply` cannot write is 73 (or 77), as the setup's are: the class of offline errors
-    /// used to leave it to its OS error (66 for a missing directory, as if an input were missing).
+    /// A file the set-up cannot write is 73 (77 for a permission), not its OS error's class; the offline
+    /// commands' file errors keep their OS error's (as before the classes became a table).
     #[test]
-    fn an_output_file_that_cannot_be_written_is_73_whichever_command_wrote_it() {
+    fn a_file_the_setup_cannot_write_is_73_and_offline_file_errors_keep_their_os_class() {
         use compassd_core::offline::OfflineError;
-        let written = |kind: std::io::ErrorKind| {
-            anyhow::Error::new(OfflineError::File {
-                path: "no-dir/out.csv".into(),
+        let setup = |kind: std::io::ErrorKind| {
+            anyhow::Error::new(SetupError::File {
+                path: "no-dir/cal.toml".into(),
                 action: "cannot write",
                 source: std::io::Error::from(kind),
             })
         };
-        assert_eq!(code_for(&written(std::io::ErrorKind::NotFound)), CANTCREAT);
+        assert_eq!(code_for(&setup(std::io::ErrorKind::NotFound)), CANTCREAT);
         assert_eq!(
-            code_for(&written(std::io::ErrorKind::PermissionDenied)),
+            code_for(&setup(std::io::ErrorKind::PermissionDenied)),
             NOPERM
         );
-        let read = anyhow::Error::new(OfflineError::File {
-            path: "in.csv".into(),
-            action: "cannot open",
-            source: std::io::Error::from(std::io::ErrorKind::NotFound),
-        });
-        assert_eq!(code_for(&read), NOINPUT);
+        let offline = |action, kind: std::io::ErrorKind| {
+            anyhow::Error::new(OfflineError::File {
+                path: "f.csv".into(),
+                action,
+                source: std::io::Error::from(kind),
+            })
+        };
+        assert_eq!(
+            code_for(&offline("cannot open", std::io::ErrorKind::NotFound)),
+            NOINPUT
+        );
+        assert_eq!(
+            code_for(&offline("cannot write", std::io::ErrorKind::StorageFull)),
+            IOERR
+        );
     }
 }
