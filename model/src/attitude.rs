@@ -180,6 +180,14 @@ const SEAWAY_NO_STOP_S: f64 = 30.0;
 /// Above this RMS excess of the climb's innovations (see [`CLIMB_EXCESS_MAX_RAD`]; measured 5-19° in the
 /// truth model's seaway, below 0.6° on its roads) the vehicle is a hull in a seaway, radians.
 const SEAWAY_CLIMB_EXCESS_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
+/// Without GNSS, moving: the horizontal acceleration that the accelerometer cannot tell from a slope (the
+/// quiet blocks admit up to 1.7 m/s² of it, `| |f| − g |` being of second order), 1σ, m/s².
+const UNAIDED_HIDDEN_ACCEL_MPS2: f64 = 0.6;
+/// The time after a stop over which that acceleration's share of the tilt's variance builds up, seconds.
+const UNAIDED_HIDDEN_RAMP_S: f64 = 30.0;
+/// Time over which the served down turns from the road model's to the accelerometer's when a seaway is
+/// detected (no jump of the heading), seconds.
+const SEAWAY_BLEND_S: f64 = 2.0;
 /// Time constant of the accelerometer's mean direction in a seaway (the waves average out), s.
 const SEAWAY_MEAN_TIME_S: f64 = 10.0;
 
@@ -470,6 +478,8 @@ pub struct AttitudeEstimator {
     /// Running mean of the velocity fixes' normalised innovation square, and whether a seaway is detected.
     nis_mean: f64,
     seaway: bool,
+    /// The seaway was detected without GNSS, by the swell's rotation (see [`swell`]).
+    seaway_by_swell: bool,
     nis_t: Option<f64>,
     /// Filter time of the last slow fix (a stop: a hull at sea does not stop).
     slow_fix_t: Option<f64>,
@@ -482,9 +492,15 @@ pub struct AttitudeEstimator {
     out_body_w: f64,
     /// Since when the output sees a stop (sample time of the first sample that saw it).
     stop_since: Option<f64>,
+    /// The last sample time at which the output saw a stop.
+    last_stop_t: Option<f64>,
     /// In a seaway: the accelerometer's mean direction (slow) and the mean square angle from it, rad².
     sea_down: Option<Vector3<f64>>,
     sea_spread: f64,
+    /// Entering a seaway: the road model's served down less the accelerometer's, faded out over
+    /// SEAWAY_BLEND_S, and how far that fade is (0 … 1).
+    sea_offset: Vector3<f64>,
+    sea_blend: f64,
     // Lagged filter.
     buffer: VecDeque<Buffered>,
     filter_t: Option<f64>,
@@ -513,6 +529,8 @@ pub struct AttitudeEstimator {
     history: VecDeque<(Vector3<f64>, f64)>,
     moving: bool,
     carried: bool,
+    /// The accelerometer's and the field's swing (a hull in a seaway without GNSS).
+    swell: swell::Swell,
 }
 
 /// One half of the output's window: samples and their sums.
@@ -715,9 +733,11 @@ impl AttitudeEstimator {
             newest_fix: None,
             nis_mean: 2.0,
             seaway: settings.vehicle == VehicleModel::Boat,
+            seaway_by_swell: false,
             nis_t: None,
             slow_fix_t: None,
             stop_since: None,
+            last_stop_t: None,
             out_body_w: 1.0,
             still_block_t: None,
             #[cfg(test)]
@@ -727,6 +747,8 @@ impl AttitudeEstimator {
                 .unwrap_or(0),
             sea_down: None,
             sea_spread: 0.0,
+            sea_offset: Vector3::zeros(),
+            sea_blend: 1.0,
             buffer: VecDeque::new(),
             filter_t: None,
             d: Vector3::z(),
@@ -750,6 +772,7 @@ impl AttitudeEstimator {
             history: VecDeque::new(),
             moving: false,
             carried: false,
+            swell: swell::Swell::default(),
         })
     }
 
@@ -872,6 +895,9 @@ impl AttitudeEstimator {
         // which then includes the first acceleration the window does not yet see.
         let stop = self.stop_at_output(s.t_s);
         let at_rest = stop;
+        if at_rest.is_some() {
+            self.last_stop_t = Some(s.t_s);
+        }
         self.stop_since = match (stop, self.stop_since) {
             (None, _) => None,
             (Some(_), None) => Some(s.t_s),
@@ -1012,7 +1038,22 @@ impl AttitudeEstimator {
             }
             None => {
                 let mut c = g * p8 * g.transpose();
-                let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind;
+                // Without GNSS a steady horizontal acceleration is a slope to the accelerometer: what the
+                // quiet blocks cannot see is in the 1σ, not in the filter (it is not white: weighting the
+                // blocks by it made the tilt worse).
+                // From a stop (where the accelerometer measured the down) it builds up as the quiet blocks
+                // pull the tilt towards it: its 1σ in proportion to the time, up to UNAIDED_HIDDEN_RAMP_S.
+                let hidden = if self.v.is_none() && self.moving {
+                    let since = self.last_stop_t.map_or(1.0, |t0| {
+                        ((s.t_s - t0) / UNAIDED_HIDDEN_RAMP_S)
+                            .clamp(0.0, 1.0)
+                            .powi(2)
+                    });
+                    (UNAIDED_HIDDEN_ACCEL_MPS2 / self.s.gravity_mps2).powi(2) * since
+                } else {
+                    0.0
+                };
+                let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind + hidden;
                 c[(0, 0)] += walk;
                 c[(1, 1)] += walk;
                 c
@@ -1094,13 +1135,21 @@ impl AttitudeEstimator {
     /// the waves' roll, and a hull does not move along its floor), with the tilt's 1σ from the accelerometer's
     /// spread about its slow mean direction (the waves' tilt and their acceleration: an upper bound).
     fn output_seaway(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
-        let down = -s.accel_mps2.normalize();
+        let plain = -s.accel_mps2.normalize();
+        if self.sea_down.is_none() {
+            // Entering: from the down served last, without a jump.
+            self.sea_offset = self.out_d.map_or(Vector3::zeros(), |d| d - plain);
+            self.sea_blend = 0.0;
+        }
+        self.sea_blend = (self.sea_blend + dt / SEAWAY_BLEND_S).min(1.0);
+        let down = (plain + self.sea_offset * (1.0 - self.sea_blend)).normalize();
         let frac = (dt / SEAWAY_MEAN_TIME_S).clamp(0.0, 1.0);
         let mean = match self.sea_down {
-            None => down,
-            Some(m) => (m + (down - m) * frac).normalize(),
+            None => plain,
+            Some(m) => (m + (plain - m) * frac).normalize(),
         };
-        let off = mean.dot(&down).clamp(-1.0, 1.0).acos();
+        let off = mean.dot(&plain).clamp(-1.0, 1.0).acos();
+        let blending = (self.sea_offset * (1.0 - self.sea_blend)).norm();
         self.sea_spread = if self.sea_down.is_none() {
             off * off
         } else {
@@ -1121,7 +1170,8 @@ impl AttitudeEstimator {
             j[(1, c)] = angle_diff(sp.roll_rad, sm.roll_rad) / (2.0 * h);
             j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
         }
-        let cov = j * (Matrix2::identity() * self.sea_spread) * j.transpose();
+        let cov =
+            j * (Matrix2::identity() * (self.sea_spread + blending * blending)) * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
         Some(AttitudeEstimate {
             t_s: s.t_s,
@@ -1144,6 +1194,7 @@ impl AttitudeEstimator {
             return;
         }
         self.seaway = false;
+        self.seaway_by_swell = false;
         self.nis_mean = 2.0;
         if let Some(d) = self.sea_down {
             self.d = d;
@@ -1191,6 +1242,30 @@ impl AttitudeEstimator {
             }
             VehicleModel::Land => self.seaway = false,
             VehicleModel::Boat => self.seaway = true,
+        }
+    }
+
+    /// Without GNSS, a hull in a seaway is told by its swing (the field turning with the accelerometer, see
+    /// [`swell`]): the plain tilt compensation then serves, until the swing is no longer a rotation or the
+    /// vehicle stops. A fix's innovations ([`Self::track_nis`]) decide while there is GNSS.
+    fn track_swell(&mut self, now_s: f64) {
+        if self.s.vehicle != VehicleModel::Auto || self.v.is_some() {
+            return;
+        }
+        #[cfg(test)]
+        if self.toggles & 2 != 0 {
+            return;
+        }
+        let stopped = self
+            .still_block_t
+            .into_iter()
+            .chain(self.slow_fix_t)
+            .any(|t| now_s - t < SEAWAY_NO_STOP_S);
+        if !self.seaway && !stopped && self.swell.looks_like_a_seaway() {
+            self.seaway = true;
+            self.seaway_by_swell = true;
+        } else if self.seaway && self.seaway_by_swell && self.swell.no_longer_a_seaway() {
+            self.leave_seaway();
         }
     }
 
@@ -1277,6 +1352,27 @@ impl AttitudeEstimator {
         }
         let dt = dt.min(MAX_SAMPLE_GAP_S);
         self.filter_t = Some(b.t_s);
+        self.swell.push(b.t_s, &b.f, &b.m);
+        #[cfg(test)]
+        if std::env::var("ATT_DEBUG_SWELL").is_ok() && (b.t_s * 100.0).round() as i64 % 100 == 0 {
+            let sw = &self.swell;
+            println!(
+                "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2}",
+                b.t_s,
+                sw.swing2.sqrt().to_degrees(),
+                sw.dip2.sqrt().to_degrees(),
+                sw.f_rate2.sqrt().to_degrees(),
+                sw.m_rate2.sqrt().to_degrees(),
+                (sw.dip2 / sw.swing2.max(1e-12)).sqrt(),
+                (sw.m_rate2 / sw.f_rate2.max(1e-12)).sqrt(),
+                self.v.is_some(),
+                sw.em2.sqrt().to_degrees(),
+                sw.ed2.sqrt().to_degrees(),
+                sw.em2 / sw.ed2.max(1e-12),
+                sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12)
+            );
+        }
+        self.track_swell(b.t_s);
         if !self.on_floor() {
             self.forget_curvature();
         }
@@ -1778,6 +1874,8 @@ impl AttitudeEstimator {
         self.carried = false;
         if still {
             self.still_block_t = Some(b.t_s);
+            // A hull at sea does not stop.
+            self.leave_seaway();
         }
         let gain = self.p * hm.transpose() * s_inv;
         let dx = gain * y;
@@ -1786,6 +1884,8 @@ impl AttitudeEstimator {
         self.inject(&dx);
     }
 }
+
+mod swell;
 
 #[cfg(test)]
 mod tests;

@@ -984,6 +984,8 @@ struct TruthScore {
     max_step: f64,
     /// Moving samples served by the seaway model.
     seaway: usize,
+    /// Moving errors and 1σ by the quality that served them.
+    by_quality: std::collections::BTreeMap<&'static str, (Vec<f64>, Vec<f64>)>,
 }
 
 impl TruthScore {
@@ -1109,6 +1111,9 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         match still_since {
             None => {
                 score.seaway += usize::from(out.quality == AttitudeQuality::Seaway);
+                let q = score.by_quality.entry(out.quality.as_str()).or_default();
+                q.0.push(err);
+                q.1.push(out.heading_sigma_deg);
                 score.moving.push(err);
                 score.moving_sigma.push(out.heading_sigma_deg);
                 score.plain_moving.push(plain_err);
@@ -1183,6 +1188,25 @@ fn truth_model() {
         all.still_sigma.extend(s.still_sigma);
         all.plain_still.extend(s.plain_still);
         all.plain_moving.extend(s.plain_moving);
+        for (k, (e, sg)) in s.by_quality {
+            let q = all.by_quality.entry(k).or_default();
+            q.0.extend(e);
+            q.1.extend(sg);
+        }
+    }
+    for (k, (e, sg)) in &all.by_quality {
+        let within = e
+            .iter()
+            .zip(sg)
+            .filter(|(e, s)| e.abs() <= 2.0 * **s)
+            .count();
+        println!(
+            "  {k}: {} moving samples, RMS {:.2}°, RMS 1σ {:.2}°, within 2σ {:.1} %",
+            e.len(),
+            rms(e),
+            rms(sg),
+            100.0 * within as f64 / e.len().max(1) as f64
+        );
     }
     println!(
         "{kind:?} seeds {seeds}, GNSS {gnss_spec}: pooled {}; mean p95 {:.2}°, worst seed within 2σ {:.1} %",
@@ -1279,4 +1303,32 @@ fn a_fix_without_a_track_measures_the_speed_not_a_zero_velocity() {
     );
     let v2 = est.v.unwrap();
     assert!(v2.x < 0.4 - 0.05 && v2.y.abs() < 0.02, "{v2}");
+}
+
+#[test]
+fn without_gnss_a_seaway_is_told_by_its_swing_and_a_road_is_not() {
+    // The truth model's boat (seed 2, a tuning seed) without GNSS: the field turns with the accelerometer,
+    // so the swing is the hull's roll and the plain tilt compensation serves (before: the road model carried
+    // its tilt through the waves, 11.2° RMS against the plain's 5.0°; measured 5.4°).
+    let s = truth_run(TruthKind::Seaway, 2, None);
+    println!("seaway seed 2, no GNSS: {}", s.line());
+    let share = s.seaway as f64 / s.moving.len() as f64;
+    assert!(
+        share > 0.9,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
+    assert!(
+        rms(&s.moving) <= 1.15 * rms(&s.plain_moving),
+        "{:.2}° against plain {:.2}°",
+        rms(&s.moving),
+        rms(&s.plain_moving)
+    );
+    assert!(s.max_step < 10.0, "a jump of {:.2}°", s.max_step);
+    // A road's accelerations turn the accelerometer alone: never a seaway; and the 1σ holds what the
+    // accelerometer cannot tell from a slope (before: 77.3 % within 2σ; measured 95 %).
+    let r = truth_run(TruthKind::Road, 2, None);
+    println!("road seed 2, no GNSS: {}", r.line());
+    assert_eq!(r.seaway, 0);
+    assert!(r.within_2sigma() >= 0.9, "{:.3}", r.within_2sigma());
 }

@@ -1,0 +1,207 @@
+//! A hull in a seaway told from the accelerometer and the magnetometer alone (no GNSS).
+//!
+//! The road model without GNSS carries its tilt through what looks accelerated: right for a vehicle whose
+//! accelerometer turns because it accelerates, wrong for a hull whose accelerometer turns because the hull
+//! rolls. The two differ in what the field does. A real rotation turns the field in body axes with the
+//! accelerometer and keeps the angle between them (the apparent dip): an acceleration turns the
+//! accelerometer alone, and changes that angle by its component in the plane of the field. So a seaway is:
+//! the accelerometer's direction swinging about its mean by degrees for many seconds, the field's direction
+//! moving as fast as the accelerometer's (not much faster: a turn; not much slower: an acceleration), and
+//! the apparent dip steady against the swing. Statistics on 0.1 s blocks, running means over
+//! [`VAR_TIME_S`].
+
+use nalgebra::Vector3;
+
+/// Length of a block, seconds.
+const BLOCK_S: f64 = 0.1;
+/// Time constant of the mean direction and mean dip that the swing is measured from, seconds.
+const MEAN_TIME_S: f64 = 10.0;
+/// Time constant of the mean squares (the swing, the dip's variation, the rates), seconds.
+pub(super) const VAR_TIME_S: f64 = 20.0;
+/// The statistics must have run this long before they say a seaway, seconds.
+const DETECT_AGE_S: f64 = 10.0;
+/// The means' warm-up before the swing about them is counted, seconds.
+const WARM_S: f64 = 3.0;
+/// The down's swing along the field that a seaway has at least (RMS), radians.
+const SWING_MIN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
+/// Above this correlation of the field's elevation with the down's swing, the swing is the hull's rotation.
+/// Measured on the truth model (seeds 1-6, 20 s running means, from 30 s on): 0.72-1.0 in its seaways but
+/// one (0.33-0.89), at most 0.65 on its roads, at most 0.21 in its yards.
+const CORRELATION_ON: f64 = 0.7;
+/// Below this correlation a seaway detected by the correlation ends.
+const CORRELATION_OFF: f64 = 0.3;
+/// Span of the directions' rates, seconds (shorter: the vibration's noise looks like a rate).
+const RATE_SPAN_S: f64 = 0.5;
+
+/// Per-block statistics of the accelerometer's and the field's directions.
+#[derive(Debug, Clone, Default)]
+pub(super) struct Swell {
+    /// Sums over the current block: samples, specific force, field.
+    n: u32,
+    t0: f64,
+    f_sum: Vector3<f64>,
+    m_sum: Vector3<f64>,
+    /// Since when the statistics run, seconds.
+    since: Option<f64>,
+    last_t: f64,
+    /// Slow mean of the accelerometer's direction, and of the apparent dip (radians).
+    f_mean: Option<Vector3<f64>>,
+    dip_mean: f64,
+    /// Block directions of the last `RATE_SPAN_S` (accelerometer, field), oldest first.
+    recent: std::collections::VecDeque<(Vector3<f64>, Vector3<f64>)>,
+    /// Running mean squares: the accelerometer's angle from its mean, the dip's deviation from its mean,
+    /// the accelerometer's and the field's rates (rad², rad²/s²).
+    pub(super) swing2: f64,
+    pub(super) dip2: f64,
+    pub(super) f_rate2: f64,
+    pub(super) m_rate2: f64,
+    /// Slow mean of the field's direction.
+    m_mean: Option<Vector3<f64>>,
+    /// Slow means of the field's elevation from the plane normal to the mean down, and of the down's
+    /// angle towards magnetic north from the mean down (radians).
+    em_mean: f64,
+    ed_mean: f64,
+    /// Running mean squares of their deviations and of their product.
+    pub(super) em2: f64,
+    pub(super) ed2: f64,
+    pub(super) emd: f64,
+}
+
+impl Swell {
+    /// One sample (specific force and field, body axes); the statistics move once per block.
+    pub(super) fn push(&mut self, t: f64, f: &Vector3<f64>, m: &Vector3<f64>) {
+        if self.n == 0 {
+            self.t0 = t;
+        }
+        self.n += 1;
+        self.f_sum += f;
+        self.m_sum += m;
+        if t - self.t0 < BLOCK_S {
+            return;
+        }
+        let (Some(fh), Some(mh)) = (
+            self.f_sum.try_normalize(1e-12),
+            self.m_sum.try_normalize(1e-12),
+        ) else {
+            self.n = 0;
+            self.f_sum = Vector3::zeros();
+            self.m_sum = Vector3::zeros();
+            return;
+        };
+        self.n = 0;
+        self.f_sum = Vector3::zeros();
+        self.m_sum = Vector3::zeros();
+        // The apparent dip: the field's angle below the plane normal to the accelerometer's down.
+        let dip = (-fh).dot(&mh).clamp(-1.0, 1.0).asin();
+        let dt = if self.since.is_some() {
+            (t - self.last_t).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        self.last_t = t;
+        let since = *self.since.get_or_insert(t);
+        let mean = match self.f_mean {
+            None => {
+                self.dip_mean = dip;
+                fh
+            }
+            Some(p) => {
+                let frac = self.mean_frac(dt, t - since);
+                self.dip_mean += (dip - self.dip_mean) * frac;
+                (p + (fh - p) * frac).normalize()
+            }
+        };
+        self.f_mean = Some(mean);
+        let m_mean = match self.m_mean {
+            None => mh,
+            Some(p) => (p + (mh - p) * self.mean_frac(dt, t - since)).normalize(),
+        };
+        self.m_mean = Some(m_mean);
+        // About the mean down: the field's elevation changes only with a rotation about the horizontal axis
+        // normal to the field (not with a yaw, not with an acceleration); the down's angle along the field's
+        // horizontal direction changes with that rotation too, and with an acceleration along it.
+        let down_mean = -mean;
+        let north = (m_mean - down_mean * m_mean.dot(&down_mean)).try_normalize(1e-9);
+        let (em, ed) = match north {
+            Some(n) => (mh.dot(&down_mean).clamp(-1.0, 1.0).asin(), (-fh).dot(&n)),
+            None => (0.0, 0.0),
+        };
+        let first = self.em2 == 0.0 && self.ed2 == 0.0 && t - since < BLOCK_S * 1.5;
+        if first {
+            self.em_mean = em;
+            self.ed_mean = ed;
+        } else {
+            let frac = self.mean_frac(dt, t - since);
+            self.em_mean += (em - self.em_mean) * frac;
+            self.ed_mean += (ed - self.ed_mean) * frac;
+        }
+        let (dem, ded) = (em - self.em_mean, ed - self.ed_mean);
+        let angle = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).clamp(-1.0, 1.0).acos();
+        let k = ((RATE_SPAN_S / BLOCK_S).round() as usize).max(1);
+        let rates = (self.recent.len() >= k).then(|| {
+            let (f0, m0) = self.recent[self.recent.len() - k];
+            let span = k as f64 * BLOCK_S;
+            (angle(&fh, &f0) / span, angle(&mh, &m0) / span)
+        });
+        self.recent.push_back((fh, mh));
+        while self.recent.len() > k {
+            self.recent.pop_front();
+        }
+        // The means need a few seconds before the swing about them means anything; then the mean squares
+        // average over all blocks so far until that span reaches VAR_TIME_S.
+        let age = t - since;
+        let frac = if age < WARM_S {
+            0.0
+        } else {
+            (dt / VAR_TIME_S.min(age - WARM_S + dt)).min(1.0)
+        };
+        let swing = angle(&fh, &mean);
+        let ddip = dip - self.dip_mean;
+        self.swing2 += (swing * swing - self.swing2) * frac;
+        self.dip2 += (ddip * ddip - self.dip2) * frac;
+        self.em2 += (dem * dem - self.em2) * frac;
+        self.ed2 += (ded * ded - self.ed2) * frac;
+        self.emd += (dem * ded - self.emd) * frac;
+        if let Some((rf, rm)) = rates {
+            self.f_rate2 += (rf * rf - self.f_rate2) * frac;
+            self.m_rate2 += (rm * rm - self.m_rate2) * frac;
+        }
+    }
+
+    /// The means' weight of a new block: a running average over all blocks until MEAN_TIME_S is reached.
+    fn mean_frac(&self, dt: f64, age: f64) -> f64 {
+        (dt / MEAN_TIME_S.min(age + dt)).min(1.0)
+    }
+
+    /// How long the statistics have run, seconds.
+    pub(super) fn age_s(&self) -> f64 {
+        self.since.map_or(0.0, |s| self.last_t - s)
+    }
+
+    /// The correlation of the field's elevation with the down's swing along the field (1: every swing a
+    /// rotation of the body; 0: accelerations, or the field moved by yaw alone). A rigid rotation of both
+    /// vectors by φ towards the field's horizontal moves the down's angle by +φ and the field's elevation by
+    /// −φ, whatever the dip's sign: hence the minus.
+    pub(super) fn rotation_correlation(&self) -> f64 {
+        let den = (self.em2 * self.ed2).sqrt();
+        if den > 0.0 {
+            -self.emd / den
+        } else {
+            0.0
+        }
+    }
+
+    /// The hull-in-a-seaway test: for at least [`DETECT_AGE_S`] the down swings along the field by more than
+    /// [`SWING_MIN_RAD`] RMS and the field's elevation follows it ([`CORRELATION_ON`]).
+    pub(super) fn looks_like_a_seaway(&self) -> bool {
+        self.age_s() >= DETECT_AGE_S
+            && self.ed2 > SWING_MIN_RAD * SWING_MIN_RAD
+            && self.rotation_correlation() > CORRELATION_ON
+    }
+
+    /// The swing is no longer a rotation ([`CORRELATION_OFF`]): a seaway detected by [`Self::looks_like_a_seaway`]
+    /// ends.
+    pub(super) fn no_longer_a_seaway(&self) -> bool {
+        self.rotation_correlation() < CORRELATION_OFF
+    }
+}
