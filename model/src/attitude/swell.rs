@@ -19,9 +19,9 @@ const MEAN_TIME_S: f64 = 10.0;
 /// Time constant of the mean squares (the swing, the dip's variation, the rates), seconds.
 pub(super) const VAR_TIME_S: f64 = 20.0;
 /// The statistics must have run this long before they say a seaway, seconds.
-const DETECT_AGE_S: f64 = 10.0;
+const DETECT_AGE_S: f64 = 5.0;
 /// The means' warm-up before the swing about them is counted, seconds.
-const WARM_S: f64 = 3.0;
+const WARM_S: f64 = 2.0;
 /// The down's swing along the field that a seaway has at least (RMS), radians.
 const SWING_MIN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
 /// Above this correlation of the field's elevation with the down's swing, the swing is the hull's rotation.
