@@ -446,6 +446,17 @@ struct Solved {
     pitch_rad: f64,
 }
 
+/// What the detector makes of a block.
+#[derive(Debug, Clone, Copy)]
+struct BlockLook {
+    /// At rest: the accelerometer measures the down.
+    still: bool,
+    /// Moving but without a sign of acceleration.
+    quiet: bool,
+    /// The variance of `|f|` over the block's samples, m²/s⁴.
+    var_norm: f64,
+}
+
 /// The detector's accumulation over one block.
 #[derive(Debug, Clone, Copy, Default)]
 struct Block {
@@ -686,6 +697,30 @@ fn solve(down: &Vector3<f64>, f: &Vector3<f64>, m: &Vector3<f64>, psi: f64) -> O
     })
 }
 
+/// Sensitivities of heading, roll and pitch (rows) to the tilt (columns, tangent basis `e` of `base`) at
+/// the tilt `body` from `base`, by central differences.
+fn sensitivities(
+    base: &Vector3<f64>,
+    e: &(Vector3<f64>, Vector3<f64>),
+    body: &Vector2<f64>,
+    s: &AttitudeSample,
+) -> Option<SMatrix<f64, 3, 2>> {
+    let h = 1e-5;
+    let mut j = SMatrix::<f64, 3, 2>::zeros();
+    for c in 0..2 {
+        let mut dp = *body;
+        dp[c] += h;
+        let mut dm = *body;
+        dm[c] -= h;
+        let sp = solve(&tilted(base, e, &dp), &s.accel_mps2, &s.field, 0.0)?;
+        let sm = solve(&tilted(base, e, &dm), &s.accel_mps2, &s.field, 0.0)?;
+        j[(0, c)] = angle_diff(sp.heading_rad, sm.heading_rad) / (2.0 * h);
+        j[(1, c)] = angle_diff(sp.roll_rad, sm.roll_rad) / (2.0 * h);
+        j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
+    }
+    Some(j)
+}
+
 /// Smallest signed difference of two angles in radians.
 fn angle_diff(a: f64, b: f64) -> f64 {
     let d = (a - b).rem_euclid(std::f64::consts::TAU);
@@ -888,45 +923,77 @@ impl AttitudeEstimator {
             return self.output_seaway(s, dt);
         }
         self.sea_down = None;
-        // A stop seen on the newest samples (not the lagged filter's): the accelerometer then measures down
-        // itself, and the served down turns to it within a fraction of a second.
-        // Only until the lagged filter has seen the stop too (it then takes still blocks of its own, and its
-        // down is the accelerometer's at rest): at a start the output must not keep the accelerometer's down,
-        // which then includes the first acceleration the window does not yet see.
-        let stop = self.stop_at_output(s.t_s);
+        let (at_rest, stop) = self.served_stop(s.t_s);
+        let target = self.target_down(s.t_s, stop.as_ref());
+        let (out_d, behind) = self.follow_down(&target, stop.is_some(), dt);
+        let (e, body, behind) = self.served_body(s, &out_d, stop.is_some(), dt, behind);
+        let down = tilted(&out_d, &e, &body);
+        let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
+        let j = sensitivities(&out_d, &e, &body, s)?;
+        let tilt_cov = match at_rest {
+            Some(st) => self.rest_tilt_cov(&st, &down, behind),
+            None => self.moving_tilt_cov(s.t_s, behind),
+        };
+        let cov = j * tilt_cov * j.transpose();
+        let base = self.s.base_heading_sigma_deg.to_radians();
+        let heading_sigma = (cov[(0, 0)] + base * base).sqrt();
+        let dynamic = self.dynamic(s, &down, &at);
+        let quality = self.quality(s.t_s, at_rest.is_some(), dynamic);
+        Some(AttitudeEstimate {
+            t_s: s.t_s,
+            heading_deg: wrap_360(at.heading_rad.to_degrees()),
+            pitch_deg: at.pitch_rad.to_degrees(),
+            roll_deg: at.roll_rad.to_degrees(),
+            heading_sigma_deg: heading_sigma.to_degrees(),
+            pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
+            roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
+            quality,
+            dynamic,
+            gnss_aided: self.v.is_some(),
+        })
+    }
+
+    /// A stop seen on the newest samples (not the lagged filter's): the accelerometer then measures down
+    /// itself, and the served down turns to it within a fraction of a second. Returns the window's
+    /// statistics at rest, and those the served down takes: only until the lagged filter has seen the stop
+    /// too (it then takes still blocks of its own, and its down is the accelerometer's at rest): at a start
+    /// the output must not keep the accelerometer's down, which then includes the first acceleration the
+    /// window does not yet see.
+    fn served_stop(&mut self, now_s: f64) -> (Option<RecentStats>, Option<RecentStats>) {
+        let stop = self.stop_at_output(now_s);
         let at_rest = stop;
         if at_rest.is_some() {
-            self.last_stop_t = Some(s.t_s);
+            self.last_stop_t = Some(now_s);
         }
         self.stop_since = match (stop, self.stop_since) {
             (None, _) => None,
-            (Some(_), None) => Some(s.t_s),
+            (Some(_), None) => Some(now_s),
             (Some(_), since @ Some(_)) => since,
         };
         let filter_has_it = |t0: f64| self.still_block_t.is_some_and(|t| t >= t0);
         let stop = stop.filter(|_| {
             self.stop_since.is_some_and(|t0| {
-                let held = s.t_s - t0;
+                let held = now_s - t0;
                 held >= STOP_CONFIRM_S
                     && (held < self.s.lag_s + STILL_WINDOW_S || !filter_has_it(t0))
                     && held < STOP_HOLD_MAX_S
             })
         });
-        // The served down follows the filter's at a bounded rate, so that a correction (a fix after an
-        // outage, the first still block after a manoeuvre) turns the heading smoothly instead of in one step;
-        // what is not yet followed is counted in the 1σ. A bound on the rate rather than a time constant: the
-        // road's own slope changes (up to a few degrees per second) and the small corrections of every fix
-        // pass at once, where a low-pass delayed them all.
-        // The road's slope keeps changing over the filter's lag: carry the filter's down forward to this
-        // sample at its own rate over the last D_RATE_SPAN_S, while GNSS-aided and moving (the aided down
-        // follows the road; unaided, its changes are corrections, not a trend).
+        (at_rest, stop)
+    }
+
+    /// The down the served one moves to: a stop's own, else the filter's carried over its lag. The road's
+    /// slope keeps changing over the filter's lag: the filter's down is carried forward to this sample by
+    /// the road's curvature over the way, or at its own rate over the last D_RATE_SPAN_S, while GNSS-aided
+    /// and moving (the aided down follows the road; unaided, its changes are corrections, not a trend).
+    fn target_down(&self, now_s: f64, stop: Option<&RecentStats>) -> Vector3<f64> {
         let span = D_RATE_SPAN_S;
-        let target = match (self.filter_t, self.d_history.front()) {
+        match (self.filter_t, self.d_history.front()) {
             _ if stop.is_some() => stop.map_or(self.d, |st| -st.f.normalize()),
             (Some(ft), _) if self.speed() > 0.0 => tilted(
                 &self.d,
                 &basis(&self.d),
-                &(self.w * (self.speed() * (s.t_s - ft))),
+                &(self.w * (self.speed() * (now_s - ft))),
             ),
             (Some(ft), Some(&(t0, d0))) if self.v.is_some() && self.moving => {
                 let old = self
@@ -937,17 +1004,25 @@ impl AttitudeEstimator {
                     .unwrap_or((t0, d0));
                 if ft - old.0 >= 0.5 * span {
                     let rate = (self.d - old.1) / (ft - old.0);
-                    (self.d + rate * (s.t_s - ft)).normalize()
+                    (self.d + rate * (now_s - ft)).normalize()
                 } else {
                     self.d
                 }
             }
             _ => self.d,
-        };
+        }
+    }
+
+    /// The served down follows the target at a bounded rate, so that a correction (a fix after an outage,
+    /// the first still block after a manoeuvre) turns the heading smoothly instead of in one step; what is
+    /// not yet followed (returned, radians) is counted in the 1σ. A bound on the rate rather than a time
+    /// constant: the road's own slope changes (up to a few degrees per second) and the small corrections of
+    /// every fix pass at once, where a low-pass delayed them all. The served compliance follows too.
+    fn follow_down(&mut self, target: &Vector3<f64>, stop: bool, dt: f64) -> (Vector3<f64>, f64) {
         let frac = match self.out_d {
             Some(prev) if dt > 0.0 => {
-                let apart = prev.dot(&target).clamp(-1.0, 1.0).acos();
-                let rate = if stop.is_some() {
+                let apart = prev.dot(target).clamp(-1.0, 1.0).acos();
+                let rate = if stop {
                     STILL_MAX_TILT_RATE_OUT_DEG_S
                 } else {
                     OUTPUT_MAX_TILT_RATE_DEG_S
@@ -962,7 +1037,7 @@ impl AttitudeEstimator {
             _ => 0.0,
         };
         let out_d = match self.out_d {
-            None => target,
+            None => *target,
             Some(prev) => (prev + (target - prev) * frac).normalize(),
         };
         // The compliance's corrections (large while it is learnt) follow with a time constant.
@@ -973,8 +1048,21 @@ impl AttitudeEstimator {
         };
         self.out_k += (self.k - self.out_k) * frac_k;
         self.out_d = Some(out_d);
-        let behind = out_d.dot(&target).clamp(-1.0, 1.0).acos();
-        let e = basis(&out_d);
+        (out_d, out_d.dot(target).clamp(-1.0, 1.0).acos())
+    }
+
+    /// The body's tilt on its suspension at this sample (the served compliance times the low-passed
+    /// specific force, in the tangent basis `e` of the served down), with `behind` grown by what the
+    /// served compliance has not yet followed.
+    fn served_body(
+        &mut self,
+        s: &AttitudeSample,
+        out_d: &Vector3<f64>,
+        stop: bool,
+        dt: f64,
+        behind: f64,
+    ) -> ((Vector3<f64>, Vector3<f64>), Vector2<f64>, f64) {
+        let e = basis(out_d);
         let ft = Vector2::new(s.accel_mps2.dot(&e.0), s.accel_mps2.dot(&e.1));
         let alpha = if dt > 0.0 {
             dt / (self.s.compliance_time_constant_s + dt)
@@ -985,31 +1073,35 @@ impl AttitudeEstimator {
         // At a stop the accelerometer's down includes the body's tilt: no compliance on top.
         // Faded out and in over STOP_FADE_S: a stop seen and lost again must not jump the heading.
         let fade = if dt > 0.0 { dt / STOP_FADE_S } else { 0.0 };
-        self.out_body_w = if stop.is_some() {
+        self.out_body_w = if stop {
             (self.out_body_w - fade).max(0.0)
         } else {
             (self.out_body_w + fade).min(1.0)
         };
         let body = self.out_k * self.out_lp * self.out_body_w;
         let behind = behind + ((self.k - self.out_k) * self.out_lp).norm();
-        let down = tilted(&out_d, &e, &body);
-        let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
-        // Sensitivities of heading, roll and pitch to the tilt error, by central differences.
-        let h = 1e-5;
-        let mut j = SMatrix::<f64, 3, 2>::zeros();
-        for c in 0..2 {
-            let mut dp = body;
-            dp[c] += h;
-            let mut dm = body;
-            dm[c] -= h;
-            let sp = solve(&tilted(&out_d, &e, &dp), &s.accel_mps2, &s.field, 0.0)?;
-            let sm = solve(&tilted(&out_d, &e, &dm), &s.accel_mps2, &s.field, 0.0)?;
-            j[(0, c)] = angle_diff(sp.heading_rad, sm.heading_rad) / (2.0 * h);
-            j[(1, c)] = angle_diff(sp.roll_rad, sm.roll_rad) / (2.0 * h);
-            j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
-        }
-        // The state's tilt covariance (road and compliance), plus the random walk over the lag.
-        let ahead = self.filter_t.map_or(0.0, |ft| (s.t_s - ft) * self.speed());
+        (e, body, behind)
+    }
+
+    /// At a stop (the window's own down served, or the filter's after it has taken the stop): the tilt's
+    /// covariance from the window's mean direction's noise (vibration and the accelerometer's own, over the
+    /// samples averaged), what its tests cannot see, and how far the served down is from it. The filter's
+    /// covariance after a manoeuvre says nothing of a down the accelerometer measures at rest.
+    fn rest_tilt_cov(&self, st: &RecentStats, down: &Vector3<f64>, behind: f64) -> Matrix2<f64> {
+        let g2 = self.s.gravity_mps2.powi(2);
+        let off = down.dot(&-st.f.normalize()).clamp(-1.0, 1.0).acos();
+        let v = st.sd.powi(2) / st.n / g2
+            + STOP_HIDDEN_ACCEL_MPS2.powi(2) / g2
+            + off * off
+            + behind * behind;
+        Matrix2::identity() * v
+    }
+
+    /// Moving: the state's tilt covariance (road and compliance, and the curvature over the way the lag
+    /// spans), plus the random walk over the lag, what the served down has not yet followed, and without
+    /// GNSS the acceleration that the accelerometer cannot tell from a slope.
+    fn moving_tilt_cov(&self, now_s: f64, behind: f64) -> Matrix2<f64> {
+        let ahead = self.filter_t.map_or(0.0, |ft| (now_s - ft) * self.speed());
         let mut g = SMatrix::<f64, 2, 8>::zeros();
         g[(0, 0)] = 1.0;
         g[(1, 1)] = 1.0;
@@ -1022,49 +1114,33 @@ impl AttitudeEstimator {
         g[(1, 5)] = self.out_lp.y;
         const IDX: [usize; 8] = [0, 1, 2, 3, 4, 5, I_W, I_W + 1];
         let p8 = SMatrix::<f64, 8, 8>::from_fn(|r, c| self.p[(IDX[r], IDX[c])]);
-        // At a stop (the window's own down served, or the filter's after it has taken the stop): the
-        // window's mean direction's noise (vibration and the accelerometer's own, over the samples
-        // averaged), what its tests cannot see, and how far the served down is from it. The filter's
-        // covariance after a manoeuvre says nothing of a down the accelerometer measures at rest.
-        let tilt_cov = match at_rest {
-            Some(st) => {
-                let g2 = self.s.gravity_mps2.powi(2);
-                let off = down.dot(&-st.f.normalize()).clamp(-1.0, 1.0).acos();
-                let v = st.sd.powi(2) / st.n / g2
-                    + STOP_HIDDEN_ACCEL_MPS2.powi(2) / g2
-                    + off * off
-                    + behind * behind;
-                Matrix2::identity() * v
-            }
-            None => {
-                let mut c = g * p8 * g.transpose();
-                // Without GNSS a steady horizontal acceleration is a slope to the accelerometer: what the
-                // quiet blocks cannot see is in the 1σ, not in the filter (it is not white: weighting the
-                // blocks by it made the tilt worse).
-                // From a stop (where the accelerometer measured the down) it builds up as the quiet blocks
-                // pull the tilt towards it: its 1σ in proportion to the time, up to UNAIDED_HIDDEN_RAMP_S.
-                let hidden = if self.v.is_none() && self.moving {
-                    let since = self.last_stop_t.map_or(1.0, |t0| {
-                        ((s.t_s - t0) / UNAIDED_HIDDEN_RAMP_S)
-                            .clamp(0.0, 1.0)
-                            .powi(2)
-                    });
-                    (UNAIDED_HIDDEN_ACCEL_MPS2 / self.s.gravity_mps2).powi(2) * since
-                } else {
-                    0.0
-                };
-                let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind + hidden;
-                c[(0, 0)] += walk;
-                c[(1, 1)] += walk;
-                c
-            }
+        let mut c = g * p8 * g.transpose();
+        // Without GNSS a steady horizontal acceleration is a slope to the accelerometer: what the quiet
+        // blocks cannot see is in the 1σ, not in the filter (it is not white: weighting the blocks by it
+        // made the tilt worse). From a stop (where the accelerometer measured the down) it builds up as the
+        // quiet blocks pull the tilt towards it: its 1σ in proportion to the time, up to
+        // UNAIDED_HIDDEN_RAMP_S.
+        let hidden = if self.v.is_none() && self.moving {
+            let since = self.last_stop_t.map_or(1.0, |t0| {
+                ((now_s - t0) / UNAIDED_HIDDEN_RAMP_S)
+                    .clamp(0.0, 1.0)
+                    .powi(2)
+            });
+            (UNAIDED_HIDDEN_ACCEL_MPS2 / self.s.gravity_mps2).powi(2) * since
+        } else {
+            0.0
         };
-        let cov = j * tilt_cov * j.transpose();
-        let base = self.s.base_heading_sigma_deg.to_radians();
-        let heading_sigma = (cov[(0, 0)] + base * base).sqrt();
-        // The accelerometer against the estimated attitude, and the heading rate.
+        let walk = self.walk_rad2_per_s() * self.s.lag_s + behind * behind + hidden;
+        c[(0, 0)] += walk;
+        c[(1, 1)] += walk;
+        c
+    }
+
+    /// The accelerometer disagrees with the served down by more than 2°, the heading turns faster than
+    /// 3°/s, or the specific force is 0.5 m/s² off gravity's.
+    fn dynamic(&mut self, s: &AttitudeSample, down: &Vector3<f64>, at: &Solved) -> bool {
         let apparent = -s.accel_mps2.normalize();
-        let disagreement = apparent.dot(&down).clamp(-1.0, 1.0).acos();
+        let disagreement = apparent.dot(down).clamp(-1.0, 1.0).acos();
         if let Some((t0, h0)) = self.out_prev_heading {
             let span = s.t_s - t0;
             if span >= BLOCK_S {
@@ -1075,35 +1151,26 @@ impl AttitudeEstimator {
             self.out_prev_heading = Some((s.t_s, at.heading_rad));
         }
         let f_err = (s.accel_mps2.norm() - self.s.gravity_mps2).abs();
-        let dynamic = disagreement > 2f64.to_radians()
+        disagreement > 2f64.to_radians()
             || self.out_heading_rate.abs() > 3f64.to_radians()
-            || f_err > 0.5;
-        let gnss_aided = self.v.is_some();
-        let quality = if s.t_s - self.first_t < 1.0 {
+            || f_err > 0.5
+    }
+
+    /// How the heading is being made (the road model's states; the seaway's is its own).
+    fn quality(&self, now_s: f64, at_rest: bool, dynamic: bool) -> AttitudeQuality {
+        if now_s - self.first_t < 1.0 {
             AttitudeQuality::Initialising
         // A stop the newest window sees (its whole 0.4 s steady, the GNSS speed agreeing) is standing still
         // whatever one sample's `dynamic` says: at idle that flag flips with the vibration, and the quality with it.
-        } else if at_rest.is_some() || (!self.moving && !dynamic) {
+        } else if at_rest || (!self.moving && !dynamic) {
             AttitudeQuality::Still
-        } else if gnss_aided {
+        } else if self.v.is_some() {
             AttitudeQuality::GnssAided
         } else if self.carried || dynamic {
             AttitudeQuality::Carried
         } else {
             AttitudeQuality::Unaided
-        };
-        Some(AttitudeEstimate {
-            t_s: s.t_s,
-            heading_deg: wrap_360(at.heading_rad.to_degrees()),
-            pitch_deg: at.pitch_rad.to_degrees(),
-            roll_deg: at.roll_rad.to_degrees(),
-            heading_sigma_deg: heading_sigma.to_degrees(),
-            pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
-            roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
-            quality,
-            dynamic,
-            gnss_aided,
-        })
+        }
     }
 
     /// A stop on the newest samples: the specific force is gravity's (its magnitude, little vibration, its
@@ -1158,18 +1225,7 @@ impl AttitudeEstimator {
         self.sea_down = Some(mean);
         self.out_d = Some(down);
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
-        let e = basis(&down);
-        let h = 1e-5;
-        let mut j = SMatrix::<f64, 3, 2>::zeros();
-        for c in 0..2 {
-            let mut dp = Vector2::zeros();
-            dp[c] = h;
-            let sp = solve(&tilted(&down, &e, &dp), &s.accel_mps2, &s.field, 0.0)?;
-            let sm = solve(&tilted(&down, &e, &-dp), &s.accel_mps2, &s.field, 0.0)?;
-            j[(0, c)] = angle_diff(sp.heading_rad, sm.heading_rad) / (2.0 * h);
-            j[(1, c)] = angle_diff(sp.roll_rad, sm.roll_rad) / (2.0 * h);
-            j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
-        }
+        let j = sensitivities(&down, &basis(&down), &Vector2::zeros(), s)?;
         let cov =
             j * (Matrix2::identity() * (self.sea_spread + blending * blending)) * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
@@ -1756,6 +1812,32 @@ impl AttitudeEstimator {
     /// Without GNSS: the pseudo-measurement "no horizontal acceleration" on blocks that look unaccelerated.
     /// `aided`: GNSS-aided (only still blocks are taken).
     fn detector(&mut self, b: &Buffered, s0: &Solved, j: &SMatrix<f64, 2, N>, aided: bool) {
+        let Some(blk) = self.accumulate_block(b, s0, j) else {
+            return;
+        };
+        let look = self.look_at_block(&blk, b.t_s, aided);
+        if aided {
+            // Inside a stop the GNSS confirms: only a still block is taken; the GNSS keeps `moving`.
+            if !look.still {
+                return;
+            }
+        } else {
+            self.moving = !look.still;
+            if !(look.still || look.quiet) {
+                self.carried = true;
+                return;
+            }
+        }
+        self.take_block(&blk, &look, b.t_s, aided);
+    }
+
+    /// Adds a sample to the detector's block; the block when it is complete ([`BLOCK_S`]).
+    fn accumulate_block(
+        &mut self,
+        b: &Buffered,
+        s0: &Solved,
+        j: &SMatrix<f64, 2, N>,
+    ) -> Option<Block> {
         let blk = &mut self.block;
         if blk.n == 0 {
             blk.t0 = b.t_s;
@@ -1769,9 +1851,14 @@ impl AttitudeEstimator {
         blk.h_sum += j;
         blk.m_sum += b.m;
         if b.t_s - blk.t0 < BLOCK_S {
-            return;
+            return None;
         }
-        let blk = std::mem::take(&mut self.block);
+        Some(std::mem::take(&mut self.block))
+    }
+
+    /// Whether a block looks still or quiet: its specific force against gravity, its vibration, and the
+    /// rates of its heading and of the accelerometer's direction over the last blocks, and the dip.
+    fn look_at_block(&mut self, blk: &Block, t_s: f64, aided: bool) -> BlockLook {
         let n = f64::from(blk.n);
         let f = blk.f_sum / n;
         let m = blk.m_sum / n;
@@ -1817,29 +1904,29 @@ impl AttitudeEstimator {
         #[cfg(test)]
         if std::env::var("ATT_DEBUG_BLOCKS").is_ok() {
             println!(
-                "block {:.1}: still {still} quiet {quiet} f_err {f_err:.3} sd {:.3} hr {:.2} tr {:.2} dip {:.2}",
-                b.t_s,
+                "block {t_s:.1}: still {still} quiet {quiet} f_err {f_err:.3} sd {:.3} hr {:.2} tr {:.2} dip {:.2}",
                 var_norm.sqrt(),
                 heading_rate.to_degrees(),
                 tilt_rate.to_degrees(),
                 dip_err.to_degrees()
             );
         }
-        if aided {
-            // Inside a stop the GNSS confirms: only a still block is taken; the GNSS keeps `moving`.
-            if !still {
-                return;
-            }
-        } else {
-            self.moving = !still;
-            if !(still || quiet) {
-                self.carried = true;
-                return;
-            }
+        #[cfg(not(test))]
+        let _ = t_s;
+        BlockLook {
+            still,
+            quiet,
+            var_norm,
         }
+    }
+
+    /// The pseudo-measurement "no horizontal acceleration" of a still or quiet block, gated (χ² 99 %).
+    fn take_block(&mut self, blk: &Block, look: &BlockLook, t_s: f64, aided: bool) {
+        let n = f64::from(blk.n);
+        let still = look.still;
         // A still block's noise: its mean's, from the vibration over its samples, at least 0.02 m/s².
         let sigma = if still {
-            (1.5 * var_norm.sqrt() / n.sqrt()).max(0.02)
+            (1.5 * look.var_norm.sqrt() / n.sqrt()).max(0.02)
         } else {
             QUIET_SIGMA_MPS2
         };
@@ -1873,7 +1960,7 @@ impl AttitudeEstimator {
         }
         self.carried = false;
         if still {
-            self.still_block_t = Some(b.t_s);
+            self.still_block_t = Some(t_s);
             // A hull at sea does not stop.
             self.leave_seaway();
         }
