@@ -489,8 +489,6 @@ pub struct AttitudeEstimator {
     /// Running mean of the velocity fixes' normalised innovation square, and whether a seaway is detected.
     nis_mean: f64,
     seaway: bool,
-    /// The seaway was detected without GNSS, by the swell's rotation (see [`swell`]).
-    seaway_by_swell: bool,
     nis_t: Option<f64>,
     /// Filter time of the last slow fix (a stop: a hull at sea does not stop).
     slow_fix_t: Option<f64>,
@@ -512,6 +510,8 @@ pub struct AttitudeEstimator {
     /// SEAWAY_BLEND_S, and how far that fade is (0 … 1).
     sea_offset: Vector3<f64>,
     sea_blend: f64,
+    /// The down served last (with the body's tilt).
+    out_served: Option<Vector3<f64>>,
     // Lagged filter.
     buffer: VecDeque<Buffered>,
     filter_t: Option<f64>,
@@ -768,7 +768,6 @@ impl AttitudeEstimator {
             newest_fix: None,
             nis_mean: 2.0,
             seaway: settings.vehicle == VehicleModel::Boat,
-            seaway_by_swell: false,
             nis_t: None,
             slow_fix_t: None,
             stop_since: None,
@@ -784,6 +783,7 @@ impl AttitudeEstimator {
             sea_spread: 0.0,
             sea_offset: Vector3::zeros(),
             sea_blend: 1.0,
+            out_served: None,
             buffer: VecDeque::new(),
             filter_t: None,
             d: Vector3::z(),
@@ -928,6 +928,7 @@ impl AttitudeEstimator {
         let (out_d, behind) = self.follow_down(&target, stop.is_some(), dt);
         let (e, body, behind) = self.served_body(s, &out_d, stop.is_some(), dt, behind);
         let down = tilted(&out_d, &e, &body);
+        self.out_served = Some(down);
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
         let j = sensitivities(&out_d, &e, &body, s)?;
         let tilt_cov = match at_rest {
@@ -1205,11 +1206,12 @@ impl AttitudeEstimator {
         let plain = -s.accel_mps2.normalize();
         if self.sea_down.is_none() {
             // Entering: from the down served last, without a jump.
-            self.sea_offset = self.out_d.map_or(Vector3::zeros(), |d| d - plain);
+            self.sea_offset = self.out_served.map_or(Vector3::zeros(), |d| d - plain);
             self.sea_blend = 0.0;
         }
         self.sea_blend = (self.sea_blend + dt / SEAWAY_BLEND_S).min(1.0);
         let down = (plain + self.sea_offset * (1.0 - self.sea_blend)).normalize();
+        self.out_served = Some(down);
         let frac = (dt / SEAWAY_MEAN_TIME_S).clamp(0.0, 1.0);
         let mean = match self.sea_down {
             None => plain,
@@ -1250,7 +1252,6 @@ impl AttitudeEstimator {
             return;
         }
         self.seaway = false;
-        self.seaway_by_swell = false;
         self.nis_mean = 2.0;
         if let Some(d) = self.sea_down {
             self.d = d;
@@ -1302,8 +1303,9 @@ impl AttitudeEstimator {
     }
 
     /// Without GNSS, a hull in a seaway is told by its swing (the field turning with the accelerometer, see
-    /// [`swell`]): the plain tilt compensation then serves, until the swing is no longer a rotation or the
-    /// vehicle stops. A fix's innovations ([`Self::track_nis`]) decide while there is GNSS.
+    /// [`swell`]): the plain tilt compensation then serves until the vehicle stops (a hull at sea does not;
+    /// as with the GNSS's detection, a calm spell does not end it: the road model then has no tilt to
+    /// carry). A fix's innovations ([`Self::track_nis`]) decide while there is GNSS.
     fn track_swell(&mut self, now_s: f64) {
         if self.s.vehicle != VehicleModel::Auto || self.v.is_some() {
             return;
@@ -1319,9 +1321,6 @@ impl AttitudeEstimator {
             .any(|t| now_s - t < SEAWAY_NO_STOP_S);
         if !self.seaway && !stopped && self.swell.looks_like_a_seaway() {
             self.seaway = true;
-            self.seaway_by_swell = true;
-        } else if self.seaway && self.seaway_by_swell && self.swell.no_longer_a_seaway() {
-            self.leave_seaway();
         }
     }
 

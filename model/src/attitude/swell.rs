@@ -28,8 +28,6 @@ const SWING_MIN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
 /// Measured on the truth model (seeds 1-6, 20 s running means, from 30 s on): 0.72-1.0 in its seaways but
 /// one (0.33-0.89), at most 0.65 on its roads, at most 0.21 in its yards.
 const CORRELATION_ON: f64 = 0.7;
-/// Below this correlation a seaway detected by the correlation ends.
-const CORRELATION_OFF: f64 = 0.3;
 /// Span of the directions' rates, seconds (shorter: the vibration's noise looks like a rate).
 const RATE_SPAN_S: f64 = 0.5;
 
@@ -197,11 +195,5 @@ impl Swell {
         self.age_s() >= DETECT_AGE_S
             && self.ed2 > SWING_MIN_RAD * SWING_MIN_RAD
             && self.rotation_correlation() > CORRELATION_ON
-    }
-
-    /// The swing is no longer a rotation ([`CORRELATION_OFF`]): a seaway detected by [`Self::looks_like_a_seaway`]
-    /// ends.
-    pub(super) fn no_longer_a_seaway(&self) -> bool {
-        self.rotation_correlation() < CORRELATION_OFF
     }
 }
