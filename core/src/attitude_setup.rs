@@ -1,7 +1,8 @@
 //! The attitude estimator's settings from a calibration file: one place, so that `apply`, the service and the
 //! live vehicle display run the same estimator with the same references.
 
-use compassd_model::attitude::AttitudeSettings;
+use compassd_config::VehicleKind;
+use compassd_model::attitude::{AttitudeSettings, VehicleModel};
 
 use crate::calfile::CalibrationFile;
 
@@ -22,4 +23,39 @@ pub fn attitude_settings(cal: &CalibrationFile, declination_deg: Option<f64>) ->
         s.base_heading_sigma_deg = predicted;
     }
     s
+}
+
+/// The estimator's motion model for `installation.vehicle`: a boat forces the seaway model (the plain tilt
+/// compensation with its 1σ, quality `seaway`, whatever the innovations say); a land vehicle keeps the
+/// detection (`Auto`: the road model until a seaway is detected, with GNSS by the fixes' innovations, without
+/// by the swing).
+pub fn vehicle_model(kind: VehicleKind) -> VehicleModel {
+    match kind {
+        VehicleKind::Land => VehicleModel::Auto,
+        VehicleKind::Boat => VehicleModel::Boat,
+    }
+}
+
+/// [`attitude_settings`] for a vehicle of the given kind ([`vehicle_model`]).
+pub fn attitude_settings_for(
+    cal: &CalibrationFile,
+    declination_deg: Option<f64>,
+    kind: VehicleKind,
+) -> AttitudeSettings {
+    AttitudeSettings {
+        vehicle: vehicle_model(kind),
+        ..attitude_settings(cal, declination_deg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_declared_boat_forces_the_seaway_model_and_land_keeps_the_detection() {
+        assert_eq!(vehicle_model(VehicleKind::Boat), VehicleModel::Boat);
+        assert_eq!(vehicle_model(VehicleKind::Land), VehicleModel::Auto);
+        assert_eq!(vehicle_model(VehicleKind::default()), VehicleModel::Auto);
+    }
 }
