@@ -2,7 +2,8 @@
 //! RMC, GGA and VTG per fix at the scenario's `[travel.gnss]` rate, checksummed, talker `GP`.
 //!
 //! Fix `k` is stamped device time `t_k = k / rate_hz` and sent when the device clock reaches `t_k`; it
-//! carries the velocity (plus `noise_mps` per NED axis) and the position of device time `t_k − offset_s`.
+//! carries the velocity (plus `noise_mps` per NED axis) and the position of device time `t_k − offset_s`, of
+//! the antenna (`[travel] antenna_m` from the vehicle's reference point; the reference point by default).
 //! Its UTC time is the UTC at the simulator's start plus `t_k` (device seconds, so at `--speed 1` it is the
 //! wall clock's). The position moves with the trajectory from `start_lat_deg`/`start_lon_deg` (a sphere of
 //! 6371 km: metres to degrees), the GGA altitude is `start_alt_m` minus the down position (to 1 mm, so that
@@ -61,7 +62,7 @@ impl GnssLink {
     pub fn next_sentences(&mut self, utc_start_s: f64) -> String {
         let stamp = self.next_stamp_s();
         self.k += 1;
-        let state = self.source.state_at(stamp - self.settings.offset_s);
+        let state = self.source.antenna_state_at(stamp - self.settings.offset_s);
         let noise = gnss_noise(&mut self.rng, self.settings.noise_mps);
         let fix = fix_from_state(&state, stamp, &noise, self.declination_deg);
         let spec = *self.source.spec();

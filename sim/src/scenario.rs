@@ -68,6 +68,12 @@ pub struct TravelSpec {
     /// How its GNSS receiver reports (the `--gnss-link` pty).
     #[serde(default)]
     pub gnss: GnssSettings,
+    /// Where the GNSS antenna is from the vehicle's reference point (a drive's, a seaway's centre of rotation),
+    /// body axes (x forward, y starboard, z down), m: the receiver reports the antenna's velocity and position,
+    /// which on a rolling hull swing with the waves. `[0, 0, 0]` (the default) is the reference point; a
+    /// seaway's `lever_arm_m` puts the antenna at the module.
+    #[serde(default)]
+    pub antenna_m: [f64; 3],
     /// Where the trajectory starts, degrees north.
     #[serde(default = "default_lat")]
     pub start_lat_deg: f64,
@@ -106,6 +112,15 @@ impl TravelSpec {
         };
         if let Some(reason) = why.or(self.gnss.invalid()) {
             return Some(InvalidScenario::Travel { reason });
+        }
+        if self
+            .antenna_m
+            .iter()
+            .any(|v| !v.is_finite() || v.abs() > 50.0)
+        {
+            return Some(InvalidScenario::Travel {
+                reason: "the GNSS antenna's offset (antenna_m) must be finite numbers within ±50 m",
+            });
         }
         let inside = self.start_lat_deg.abs() <= 85.0 && self.start_lon_deg.abs() <= 180.0;
         if !inside || !self.start_alt_m.is_finite() {

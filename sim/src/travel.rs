@@ -109,6 +109,24 @@ impl TravelSource {
         s
     }
 
+    /// The GNSS antenna's state at device time `t_s`: [`Self::state_at`] with the position and velocity of the
+    /// point `antenna_m` (body axes) from the reference point, `p + R_nbᵀ·r` and `v + d(R_nbᵀ·r)/dt` (a central
+    /// difference of the attitude over ±1 ms; the drive's and seaway's attitudes are smooth). The same state
+    /// when the antenna is at the reference point.
+    pub fn antenna_state_at(&mut self, t_s: f64) -> VehicleState {
+        let r = Vector3::from(self.spec.antenna_m);
+        let mut s = self.state_at(t_s);
+        if r == Vector3::zeros() {
+            return s;
+        }
+        const H_S: f64 = 1e-3;
+        let arm = |b: &VehicleState| b.body_from_ned.transpose() * r;
+        let (before, after) = (self.state_at(t_s - H_S), self.state_at(t_s + H_S));
+        s.position_ned_m += arm(&s);
+        s.velocity_ned_mps += (arm(&after) - arm(&before)) / (2.0 * H_S);
+        s
+    }
+
     /// The module's sample at device time `t_s`.
     pub fn sample_at(&mut self, t_s: f64) -> VehicleSample {
         let leg = self.leg_at(t_s);
@@ -135,6 +153,7 @@ mod tests {
                     ..DriveParams::default()
                 }),
                 gnss: Default::default(),
+                antenna_m: [0.0; 3],
                 start_lat_deg: 52.37,
                 start_lon_deg: 4.9,
                 start_alt_m: 0.0,
@@ -178,7 +197,7 @@ mod scenario_tests {
     #[test]
     fn the_shipped_travel_scenarios_load_and_a_typo_is_refused() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios");
-        for name in ["drive.toml", "seaway.toml"] {
+        for name in ["drive.toml", "seaway.toml", "yard.toml"] {
             let s = Scenario::load(&dir.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
             let mut src = TravelSource::new(&s, 1).unwrap_or_else(|| panic!("{name}: no travel"));
             assert!(src.sample_at(100.0).state.velocity_ned_mps.norm() >= 0.0);
@@ -192,5 +211,54 @@ mod scenario_tests {
             Err(e) => e.to_string(),
         };
         assert!(e.contains("GNSS rate"), "{e}");
+        let far = text.replace(
+            "start_alt_m = 2.0",
+            "start_alt_m = 2.0\nantenna_m = [0.0, 0.0, -80.0]",
+        );
+        let e = match Scenario::from_toml_str(&far) {
+            Ok(_) => String::from("accepted"),
+            Err(e) => e.to_string(),
+        };
+        assert!(e.contains("antenna_m"), "{e}");
+    }
+
+    #[test]
+    fn the_yard_scenario_is_the_truth_models_yard() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/yard.toml");
+        let s = Scenario::load(&path).unwrap_or_else(|e| panic!("{e}"));
+        let vehicle = s.travel.map(|t| t.vehicle);
+        assert_eq!(
+            vehicle,
+            Some(TravelKind::Drive(compassd_truth::drive::DriveParams::yard()))
+        );
+    }
+
+    #[test]
+    fn the_seaways_antenna_reports_the_velocity_of_its_own_point() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/seaway.toml");
+        let s = Scenario::load(&path).unwrap_or_else(|e| panic!("{e}"));
+        let arm = s.travel.map(|t| t.antenna_m);
+        assert_eq!(arm, Some([1.0, 0.0, -2.5]), "the antenna beside the module");
+        let mut src = TravelSource::new(&s, 3).unwrap_or_else(|| panic!("no travel"));
+        let (mut worst, mut swing_sq, mut n) = (0.0_f64, 0.0, 0.0);
+        let mut t = 1.0;
+        while t < 120.0 {
+            let (a, b, c) = (
+                src.antenna_state_at(t - 0.01),
+                src.antenna_state_at(t),
+                src.antenna_state_at(t + 0.01),
+            );
+            // The antenna's velocity is its position's derivative.
+            let num = (c.position_ned_m - a.position_ned_m) / 0.02;
+            worst = worst.max((num - b.velocity_ned_mps).norm());
+            swing_sq += (b.velocity_ned_mps - src.state_at(t).velocity_ned_mps).norm_squared();
+            n += 1.0;
+            t += 0.37;
+        }
+        assert!(worst < 0.01, "{worst} m/s");
+        // 2.7 m up, rolling ±5-15° at 4-10 s: the antenna swings by tenths of a m/s more than the hull.
+        let swing = (swing_sq / n).sqrt();
+        assert!((0.05..2.0).contains(&swing), "{swing} m/s");
     }
 }
