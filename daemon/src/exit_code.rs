@@ -17,6 +17,15 @@ pub fn code_for(e: &anyhow::Error) -> u8 {
     e.chain().find_map(classify).unwrap_or(SOFTWARE)
 }
 
+/// A bad GNSS recording (`apply --gnss`, `swing --gnss`) is bad input (65); one that cannot be read classifies
+/// by its OS error (the next cause in the chain).
+fn gnss_code(g: &compassd_core::gnss_csv::GnssCsvError) -> Option<u8> {
+    match g {
+        compassd_core::gnss_csv::GnssCsvError::Io { .. } => None,
+        _ => Some(DATAERR),
+    }
+}
+
 fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
     if let Some(w) = cause.downcast_ref::<WriteError>() {
         return Some(match w {
@@ -115,7 +124,8 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
         use compassd_core::swing::SwingError as S;
         return match s {
             // Their own errors (a missing file, a bad row, an OS error) classify below.
-            S::Csv { .. } | S::Open { .. } | S::Gnss(_) => None,
+            S::Csv { .. } | S::Open { .. } => None,
+            S::Gnss(g) => gnss_code(g),
             S::Setup(compassd_core::calsetup::SetupError::Usage(_)) | S::Mount(_) => Some(USAGE),
             S::Setup(_) => None,
             S::Install { .. }
@@ -136,6 +146,8 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
             | compassd_core::offline::OfflineError::TooFewPoses { .. }
             | compassd_core::offline::OfflineError::Singular
             | compassd_core::offline::OfflineError::GatesFailed { .. } => Some(DATAERR),
+            // `#[error(transparent)]`: the GNSS error itself is not in the chain.
+            compassd_core::offline::OfflineError::Gnss(g) => gnss_code(g),
             _ => None,
         };
     }
@@ -157,6 +169,9 @@ fn classify(cause: &(dyn std::error::Error + 'static)) -> Option<u8> {
         } else {
             CANTCREAT
         });
+    }
+    if let Some(g) = cause.downcast_ref::<compassd_core::gnss_csv::GnssCsvError>() {
+        return gnss_code(g);
     }
     if cause.is::<compassd_model::calibrate::CalibrationError>()
         || cause.is::<compassd_model::install::InstallError>()
@@ -201,6 +216,19 @@ mod tests {
         let e = anyhow::Error::new(TransportError::PermissionDenied("/dev/x".into()));
         assert_eq!(code_for(&e), NOPERM);
         assert_eq!(code_for(&anyhow::anyhow!("something")), SOFTWARE);
+        // A bad GNSS recording is bad data (it was 70, a software error); an unreadable one is its OS error.
+        let gnss = "t,speed_mps,track_deg,climb_mps\n1,NaN,,\n";
+        let Err(bad) = compassd_core::gnss_csv::read_gnss(gnss.as_bytes()) else {
+            panic!("a NaN speed was read");
+        };
+        let e = anyhow::Error::new(compassd_core::offline::OfflineError::from(bad));
+        assert_eq!(code_for(&e), DATAERR);
+        let path = std::path::Path::new("/nonexistent/gnss.csv");
+        let Err(missing) = compassd_core::gnss_csv::read_gnss_file(path) else {
+            panic!("a missing file was read");
+        };
+        let e = anyhow::Error::new(compassd_core::offline::OfflineError::from(missing));
+        assert_eq!(code_for(&e), NOINPUT);
         // Through `#[error(transparent)]` variants.
         let e = anyhow::Error::new(crate::live::LiveError::Link(LinkError::Closed(
             compassd_host::link::CloseCause::EndOfStream,
