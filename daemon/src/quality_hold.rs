@@ -4,7 +4,10 @@
 //! times a second (its `dynamic` test trips on a vibration): 99 switches in a 20 s stop. What is said is
 //! held instead: a state holds at least [`HOLD_S`] of device time, and is then left only for a state the
 //! estimator was in for at least [`SHARE`] of the last [`HOLD_S`]. A change of the heading's validity (its
-//! 1σ crossing THS's limit, [`compassd_core::output::nmea::THS_VALID_SIGMA_DEG`]) is said at once.
+//! 1σ crossing THS's limit, [`compassd_core::output::nmea::THS_VALID_SIGMA_DEG`]) is said at once, and so is a
+//! change between GNSS-aided and not (`gnss_aided` ↔ `unaided` or `carried`): the GNSS going away (or coming
+//! back) is not a flap, and held it said `gnss_aided` beside `"gnss_aided":false` for up to 1.7 s after the
+//! estimator lost the GNSS (the yard end to end, GNSS stopped mid-drive).
 //!
 //! Only the word changes: the heading, its 1σ and who serves it stay the estimator's, per sample.
 
@@ -41,9 +44,15 @@ impl QualityHold {
         }
         let validity_changed = self.valid.is_some_and(|v| v != valid);
         self.valid = Some(valid);
+        let unaided =
+            |q: AttitudeQuality| matches!(q, AttitudeQuality::Unaided | AttitudeQuality::Carried);
+        let aiding_changed = self.said.is_some_and(|(q, _)| {
+            (q == AttitudeQuality::GnssAided && unaided(raw))
+                || (unaided(q) && raw == AttitudeQuality::GnssAided)
+        });
         let said = match self.said {
             None => (raw, t_s),
-            Some(_) if validity_changed => (raw, t_s),
+            Some(_) if validity_changed || aiding_changed => (raw, t_s),
             Some((q, since)) if q != raw && t_s - since >= HOLD_S => match self.dominant() {
                 Some(d) if d != q => (d, t_s),
                 _ => (q, since),
@@ -151,5 +160,24 @@ mod tests {
         assert_eq!(h.push(1.88, Q::Carried, false), Q::Unaided);
         // A clock that went back starts over.
         assert_eq!(h.push(0.5, Q::Still, true), Q::Still);
+    }
+
+    /// The GNSS going away or coming back is said at once, whatever the hold; a stop's flaps are still held.
+    #[test]
+    fn losing_or_regaining_the_gnss_is_said_at_once() {
+        let mut h = QualityHold::default();
+        for i in 0..100 {
+            h.push(f64::from(i) * 0.02, Q::GnssAided, true);
+        }
+        // Just after a stop's first flap: held as before.
+        assert_eq!(h.push(2.0, Q::Still, true), Q::GnssAided);
+        assert_eq!(h.push(2.02, Q::Carried, true), Q::Carried);
+        assert_eq!(
+            h.push(2.04, Q::Unaided, true),
+            Q::Carried,
+            "unaided ↔ carried is held"
+        );
+        assert_eq!(h.push(2.06, Q::GnssAided, true), Q::GnssAided);
+        assert_eq!(h.push(2.08, Q::Unaided, true), Q::Unaided);
     }
 }
