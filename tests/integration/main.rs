@@ -1,6 +1,7 @@
 //! compassd end to end, over the module simulator on a pseudo-terminal (one test binary).
 #![allow(clippy::unwrap_used, unreachable_pub)]
 
+mod bad_gnss;
 mod calibrate;
 mod common;
 mod config;
@@ -12,6 +13,7 @@ mod nasty;
 mod process;
 mod progress;
 mod record;
+mod scenarios;
 mod service;
 mod soak;
 mod systemd;
