@@ -762,6 +762,30 @@ async fn a_gnss_that_stops_mid_drive_degrades_to_unaided_and_says_so() {
         after.moving.len()
     );
     assert_eq!(after.aided, 0, "GNSS-aided lines after the GNSS stopped");
+    // Said as soon as it is so: from the estimator's first line without GNSS on, the word agrees with the flag
+    // (held, the word said `gnss_aided` beside `"gnss_aided":false` for up to 1.7 s).
+    let lost = o
+        .lines
+        .iter()
+        .find(|l| l.t >= stop_s && !l.gnss_aided)
+        .map_or(f64::INFINITY, |l| l.t);
+    assert!(
+        lost < stop_s + 4.0,
+        "still GNSS-aided {:.1} s after the GNSS stopped",
+        lost - stop_s
+    );
+    let contradicting: Vec<f64> = o
+        .lines
+        .iter()
+        .filter(|l| l.t >= lost && !l.gnss_aided && l.quality == "gnss_aided")
+        .map(|l| l.t)
+        .collect();
+    assert!(
+        contradicting.is_empty(),
+        "{} lines from {:?} s say gnss_aided with \"gnss_aided\":false",
+        contradicting.len(),
+        contradicting.first()
+    );
     assert!(
         !after.qualities.contains("gnss_aided"),
         "`gnss_aided` said after the GNSS stopped: {:?}",
