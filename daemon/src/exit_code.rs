@@ -165,7 +165,8 @@ fn swing(cause: &Cause) -> Option<u8> {
     match cause.downcast_ref::<S>()? {
         S::Setup(SetupError::Usage(_)) | S::Mount(_) => Some(USAGE),
         // Their own errors (a missing file, a bad row, an OS error) classify further down the chain.
-        S::Csv { .. } | S::Open { .. } | S::Gnss(_) | S::Setup(_) => None,
+        S::Csv { .. } | S::Open { .. } | S::Setup(_) => None,
+        S::Gnss(g) => gnss_code(g),
         S::Install { .. }
         | S::GatesFailed { .. }
         | S::HeadingOffset { .. }
@@ -185,7 +186,18 @@ fn offline(cause: &Cause) -> Option<u8> {
         | O::TooFewPoses { .. }
         | O::Singular
         | O::GatesFailed { .. } => Some(DATAERR),
+        // `#[error(transparent)]`: the GNSS error itself is not in the chain.
+        O::Gnss(g) => gnss_code(g),
         _ => None,
+    }
+}
+
+/// A bad GNSS recording (`apply --gnss`, `swing --gnss`) is bad input (65); one that cannot be read classifies
+/// by its OS error (the next cause in the chain).
+fn gnss_code(g: &compassd_core::gnss_csv::GnssCsvError) -> Option<u8> {
+    match g {
+        compassd_core::gnss_csv::GnssCsvError::Io { .. } => None,
+        _ => Some(DATAERR),
     }
 }
 
@@ -207,6 +219,9 @@ fn file_not_written(cause: &Cause) -> Option<u8> {
 
 /// A recording or a calibration that is not good enough.
 fn bad_data(cause: &Cause) -> Option<u8> {
+    if let Some(g) = cause.downcast_ref::<compassd_core::gnss_csv::GnssCsvError>() {
+        return gnss_code(g);
+    }
     (cause.is::<compassd_model::calibrate::CalibrationError>()
         || cause.is::<compassd_model::install::InstallError>()
         || cause.is::<compassd_core::csvio::CsvError>())
@@ -248,6 +263,19 @@ mod tests {
         let e = anyhow::Error::new(TransportError::PermissionDenied("/dev/x".into()));
         assert_eq!(code_for(&e), NOPERM);
         assert_eq!(code_for(&anyhow::anyhow!("something")), SOFTWARE);
+        // A bad GNSS recording is bad data (it was 70, a software error); an unreadable one is its OS error.
+        let gnss = "t,speed_mps,track_deg,climb_mps\n1,NaN,,\n";
+        let Err(bad) = compassd_core::gnss_csv::read_gnss(gnss.as_bytes()) else {
+            panic!("a NaN speed was read");
+        };
+        let e = anyhow::Error::new(compassd_core::offline::OfflineError::from(bad));
+        assert_eq!(code_for(&e), DATAERR);
+        let path = std::path::Path::new("/nonexistent/gnss.csv");
+        let Err(missing) = compassd_core::gnss_csv::read_gnss_file(path) else {
+            panic!("a missing file was read");
+        };
+        let e = anyhow::Error::new(compassd_core::offline::OfflineError::from(missing));
+        assert_eq!(code_for(&e), NOINPUT);
         // Through `#[error(transparent)]` variants.
         let e = anyhow::Error::new(crate::live::LiveError::Link(LinkError::Closed(
             compassd_host::link::CloseCause::EndOfStream,
