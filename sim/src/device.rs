@@ -313,6 +313,11 @@ impl Simulator {
         self.faults.counters
     }
 
+    /// Counts `frames` transmitted frames that an unplug destroyed in the host-side queue.
+    pub fn count_frames_lost_queued(&mut self, frames: u64) {
+        self.faults.counters.frames_lost_queued += frames;
+    }
+
     /// Running streams.
     pub fn streams(&self) -> StreamSet {
         self.streams

@@ -446,6 +446,9 @@ pub struct FaultCounters {
     pub commit_silenced: u64,
     /// Measurements taken with an injected magnet near the module.
     pub magnet_samples: u64,
+    /// Of the frames transmitted, the whole ones still queued for the host when an unplug destroyed the pty
+    /// (the pty runner counts them): a host that reads slower than the simulator sends never sees them.
+    pub frames_lost_queued: u64,
 }
 
 /// A small deterministic generator (SplitMix64): one per fault, seeded from the stream seed and the

@@ -282,6 +282,7 @@ async fn run_loop(
                         // Unplugged: destroy the pty pair; what was queued is lost with it.
                         (rx, tx, keepalive) = (None, None, None);
                         bytes_lost_unplugged += pending.len() as u64;
+                        sim.count_frames_lost_queued(whole_frames(&pending));
                         pending.clear();
                         plug.send_modify(|s| s.connected = false);
                         tracing::info!("simulated unplug: the pty is closed");
@@ -321,6 +322,24 @@ async fn run_loop(
         bytes_lost_unplugged,
         faults: sim.fault_counters(),
     })
+}
+
+/// The frames a decoder accepts in `bytes`: what of a destroyed queue the host would have read (a frame cut by
+/// an earlier partial write is no frame to it either).
+fn whole_frames(bytes: &[u8]) -> u64 {
+    let mut decoder = compassd_protocol::Decoder::new();
+    let mut rest = bytes;
+    let mut frames = 0;
+    loop {
+        let taken = decoder.push(rest);
+        rest = rest.get(taken..).unwrap_or_default();
+        while let Some(item) = decoder.next_frame() {
+            frames += u64::from(item.is_ok());
+        }
+        if rest.is_empty() || taken == 0 {
+            break frames;
+        }
+    }
 }
 
 fn is_transient(e: &std::io::Error) -> bool {

@@ -82,7 +82,7 @@ impl SoakReport {
                 format!("{}", self.raw.corrupted_accepted),
             ),
             Check::new(
-                "frames accepted = transmitted - corrupted + corrupted_decodable, within 0.5 % or 200 (raw link)",
+                "frames accepted = transmitted - corrupted + corrupted_decodable - lost in the queue at unplugs, within 0.5 % or 200 (raw link)",
                 self.raw.accepted_vs_counters_consistent(),
                 self.raw.consistency_text(),
             ),

@@ -67,13 +67,15 @@ pub struct RawReport {
 
 impl RawReport {
     /// Frames the decoder should accept by the simulator's own accounting (scenarios/README.md):
-    /// frames_transmitted − frames_corrupted + frames_corrupted_decodable (frames lost in stalls or while
-    /// unplugged are not transmitted). Frames queued when a pty was destroyed, and frames in flight at the
-    /// end of the phase, make a small difference.
+    /// frames_transmitted − frames_corrupted + frames_corrupted_decodable − frames_lost_queued (frames lost in
+    /// stalls or while unplugged are not transmitted; those still queued when an unplug destroyed the pty were,
+    /// and a reader slower than the simulator leaves up to its 256 KiB queue there). Frames in the kernel's pty
+    /// buffer at an unplug, and frames in flight at the end of the phase, make a small difference.
     pub fn expected_accepted(&self) -> i64 {
         let f = &self.faults;
         f.frames_transmitted as i64 - f.frames_corrupted as i64
             + f.frames_corrupted_decodable as i64
+            - f.frames_lost_queued as i64
     }
 
     /// Accepted frames agree with the simulator's counters within the frames lost at pty destruction and at
@@ -168,6 +170,7 @@ pub(crate) fn sub_counters(a: &FaultCounters, b: &FaultCounters) -> FaultCounter
         commit_naks: a.commit_naks - b.commit_naks,
         commit_silenced: a.commit_silenced - b.commit_silenced,
         magnet_samples: a.magnet_samples - b.magnet_samples,
+        frames_lost_queued: a.frames_lost_queued - b.frames_lost_queued,
     }
 }
 

@@ -213,9 +213,9 @@ impl std::fmt::Display for SoakReport {
             r.reopens
         );
         let f = &r.faults;
-        let _ = writeln!(w, "  simulator over the phase: frames_transmitted {}, frames_corrupted {}, frames_corrupted_decodable {}, bytes flipped/dropped/duplicated {}/{}/{}, garbage bursts {} ({} B, {} fake syncs), stalls {} ({} frames), unplugs {} ({} frames), reboots {}",
+        let _ = writeln!(w, "  simulator over the phase: frames_transmitted {}, frames_corrupted {}, frames_corrupted_decodable {}, bytes flipped/dropped/duplicated {}/{}/{}, garbage bursts {} ({} B, {} fake syncs), stalls {} ({} frames), unplugs {} ({} frames produced unplugged, {} queued frames lost), reboots {}",
             f.frames_transmitted, f.frames_corrupted, f.frames_corrupted_decodable, f.bytes_flipped, f.bytes_dropped, f.bytes_duplicated,
-            f.garbage_bursts, f.garbage_bytes, f.garbage_fake_syncs, f.stalls, f.frames_dropped_stall, f.unplugs, f.frames_dropped_unplugged, f.reboots);
+            f.garbage_bursts, f.garbage_bytes, f.garbage_fake_syncs, f.stalls, f.frames_dropped_stall, f.unplugs, f.frames_dropped_unplugged, f.frames_lost_queued, f.reboots);
         let _ = writeln!(
             w,
             "  accepted vs simulator accounting          {}",
