@@ -92,15 +92,17 @@ impl ActiveCalibration {
         Some((at.corrector.accel(accel), at.corrector.mag(mag)))
     }
 
-    /// A report with what this calibration contributes to every heading: id, quality, declination, health.
+    /// A report with what this calibration contributes to every heading: id, quality, declination, health;
+    /// made at the wall-clock time `now`.
     pub fn report(
         &self,
         device_time_s: f64,
+        now: SystemTime,
         source: HeadingSource,
         arrived: Instant,
         health: CalibrationHealth,
     ) -> HeadingOutput {
-        let mut r = HeadingOutput::new(device_time_s, SystemTime::now(), source);
+        let mut r = HeadingOutput::new(device_time_s, now, source);
         r.received = Some(arrived);
         r.declination_deg = self.declination_deg;
         r.calibration_id = self.id.clone();

@@ -1,7 +1,8 @@
 //! The sans-IO core of compassd, under every command: the calibration file and its device image, the
 //! calibration in force, calibration health and its plans, the stream's clock and spike filter, the CSV
 //! formats (raw samples, set/reset, GNSS), the temperature store's logic, offline calibration of a
-//! recording, and the outputs' formats (NMEA 0183, JSON lines).
+//! recording, the outputs' formats (NMEA 0183, JSON lines), and the service's session with a module
+//! (`session`: frames, fixes and link events in; headings to publish, status and writes out).
 //!
 //! No sockets, no tasks, no clock: time comes in as device seconds or a `now` argument. Files are read and
 //! written only by the functions that take a path (a recording, the state directory's calibration and
@@ -21,6 +22,7 @@ pub mod heading_offset_learning;
 pub mod health;
 pub mod offline;
 pub mod output;
+pub mod session;
 pub mod status;
 pub mod stream;
 pub mod swing;
@@ -31,4 +33,5 @@ pub use calfile::{CalibrationFile, ImageError};
 pub use calsetup::{FieldSource, SetupError};
 pub use offline::{calibrate_recording, CalibrateOutcome, OfflineError};
 pub use output::{AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource};
+pub use session::{Command, Connected, Event, Reload, Session, WriteReason, WriteResult};
 pub use stream::{detector_sample, DeviceClock, RawRecorder};

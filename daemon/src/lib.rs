@@ -15,6 +15,7 @@
 
 pub mod cli;
 mod cmd;
+mod device_loop;
 pub mod exit;
 pub mod exit_code;
 pub mod gnss_velocity;
@@ -24,7 +25,6 @@ pub mod live_vehicle;
 mod logging;
 mod notify;
 mod port_watch;
-mod quality_hold;
 mod repeat_log;
 mod serve;
 pub mod service;

@@ -13,6 +13,7 @@ use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
+use crate::device_loop::Flow;
 use compassd_core::calfile::{CalibrationFile, FailedGate, ImageError};
 use compassd_core::calsetup::{
     pipeline_settings, references, write_atomic, FieldSource, SetupError,
@@ -239,23 +240,7 @@ pub async fn calibrate_live(
     shutdown: &CancellationToken,
 ) -> Result<LiveOutcome, LiveError> {
     let mut refs = references(&opts.field, &opts.source)?;
-    let upgrade = "upgrade compassd or the module's firmware";
-    // The check every opener makes (docs/protocol.md 4.4), in the words of a calibration refused.
-    let device = match link.device_info_compatible().await {
-        Err(LinkError::ForeignVersion { version, .. }) => {
-            return Err(LiveError::Incompatible(format!(
-                "it answers in protocol {version}; this compassd speaks protocol {}.x: {upgrade}",
-                compassd_protocol::Version::CURRENT.major()
-            )))
-        }
-        Err(LinkError::Incompatible { info, why }) => {
-            return Err(LiveError::Incompatible(format!(
-                "{why} (it reports protocol {}, parameter schema {}, {} parameters): {upgrade}",
-                info.protocol_version, info.param_schema_version, info.param_count
-            )))
-        }
-        r => r?,
-    };
+    let device = compatible_module(link).await?;
     tracing::info!(
         model = device.model_str().unwrap_or("?"),
         serial = device.serial,
@@ -263,7 +248,7 @@ pub async fn calibrate_live(
     );
     std::fs::create_dir_all(&opts.output_dir).map_err(io_err(&opts.output_dir))?;
     let raw_path = opts.output_dir.join("raw.csv");
-    let mut recorder = RawRecorder::create(&raw_path).map_err(io_err(&raw_path))?;
+    let recorder = RawRecorder::create(&raw_path).map_err(io_err(&raw_path))?;
     link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
 
     let mut settings = pipeline_settings(&refs, &opts.calibration);
@@ -272,69 +257,24 @@ pub async fn calibrate_live(
             counts_per_ut: f64::from(device.mag_counts_per_ut),
         };
     }
-    let target_deg = settings.stop.target_heading_error_deg;
-    let mut calibrator = Calibrator::new(settings);
-    // The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
-    let mut input = SampleInput::default();
-    let progress = ProgressLine {
-        terminal: std::io::stderr().is_terminal(),
+    let mut run = LiveRun {
+        opts,
+        target_deg: settings.stop.target_heading_error_deg,
+        calibrator: Calibrator::new(settings),
+        input: SampleInput::default(),
+        progress: ProgressLine {
+            terminal: std::io::stderr().is_terminal(),
+        },
+        recorder,
+        raw_path,
+        received: 0,
     };
-    let mut received: u32 = 0;
-    let stop_rule_met = loop {
-        let event = tokio::select! {
-            () = shutdown.cancelled() => {
-                let _ = link.stop_stream().await;
-                progress.done();
-                return Err(LiveError::Cancelled);
-            }
-            e = events.recv() => e,
-        };
-        let (t_s, sample) = match event {
-            Some(DeviceEvent::Sample(s, _)) => match input.push(s, ()) {
-                Some((t_s, s, ())) => (t_s, s),
-                None => continue,
-            },
-            Some(DeviceEvent::Closed(why)) => {
-                progress.done();
-                return Err(LiveError::Link(LinkError::Closed(why)));
-            }
-            None => {
-                progress.done();
-                return Err(LiveError::Link(LinkError::Closed(
-                    compassd_host::link::CloseCause::DriverStopped,
-                )));
-            }
-            Some(_) => continue,
-        };
-        // Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
-        // opened it, or a gap, must not use up the timeout.
-        received += 1;
-        let streamed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
-        recorder.write(t_s, &sample).map_err(io_err(&raw_path))?;
-        if let Some(p) = calibrator.push(detector_sample(&sample, t_s)) {
-            progress.show(&p, target_deg);
-            if p.missing.is_none() {
-                break true;
-            }
-        }
-        if streamed_s > opts.timeout_s {
-            progress.done();
-            let _ = link.stop_stream().await;
-            let _ = recorder.flush();
-            return Err(LiveError::Timeout {
-                elapsed_s: streamed_s,
-                poses: calibrator.poses().len(),
-                missing: calibrator.missing().map_or_else(
-                    || "nothing: the stop rule was met".to_owned(),
-                    |m| m.to_string(),
-                ),
-            });
-        }
-    };
-    progress.done();
+    crate::device_loop::run(link, events, shutdown, &mut run).await?;
+    run.progress.done();
     let _ = link.stop_stream().await;
-    recorder.flush().map_err(io_err(&raw_path))?;
-    let outcome = calibrator.finish()?;
+    run.recorder.flush().map_err(io_err(&run.raw_path))?;
+    let elapsed_s = run.streamed_s();
+    let outcome = run.calibrator.finish()?;
     if let Some(field_ut) = outcome.field_estimated_ut {
         tracing::warn!(
             field_ut,
@@ -351,54 +291,156 @@ pub async fn calibrate_live(
         .iter()
         .map(FailedGate::from_gate)
         .collect();
+    save_results(&file, opts)?;
+    if !outcome.failed_gates.is_empty() {
+        return Err(LiveError::GatesFailed(outcome.failed_gates));
+    }
+    let outcome = LiveOutcome {
+        file,
+        calibration,
+        stop_rule_met: true,
+        detector: outcome.detector,
+        write: None,
+        elapsed_s,
+        samples: u64::from(run.received),
+        device,
+    };
+    write_back(link, outcome, opts).await
+}
+
+/// The check every opener makes (docs/protocol.md 4.4), in the words of a calibration refused.
+async fn compatible_module(link: &mut DeviceLink) -> Result<DeviceInfo, LiveError> {
+    let upgrade = "upgrade compassd or the module's firmware";
+    match link.device_info_compatible().await {
+        Err(LinkError::ForeignVersion { version, .. }) => Err(LiveError::Incompatible(format!(
+            "it answers in protocol {version}; this compassd speaks protocol {}.x: {upgrade}",
+            compassd_protocol::Version::CURRENT.major()
+        ))),
+        Err(LinkError::Incompatible { info, why }) => Err(LiveError::Incompatible(format!(
+            "{why} (it reports protocol {}, parameter schema {}, {} parameters): {upgrade}",
+            info.protocol_version, info.param_schema_version, info.param_count
+        ))),
+        r => Ok(r?),
+    }
+}
+
+/// `calibration.toml` and `quality.json` in the output directory: the file as JSON, with the heading error
+/// the temperature model's uncertainty leaves over the operating range (information only).
+fn save_results(file: &CalibrationFile, opts: &LiveOptions) -> Result<(), LiveError> {
     let cal_path = opts.output_dir.join("calibration.toml");
     let text = file.to_toml().map_err(|e| LiveError::Serialize {
         what: "calibration file",
         source: Box::new(e),
     })?;
     write_atomic(&cal_path, text.as_bytes())?;
-    // The file as JSON, with the heading error the temperature model's uncertainty leaves over the operating
-    // range (information only).
-    let json = compassd_core::offline::quality_json(&file, opts.calibration.operating_range_c)
+    let json = compassd_core::offline::quality_json(file, opts.calibration.operating_range_c)
         .and_then(|v| serde_json::to_string_pretty(&v))
         .map_err(|e| LiveError::Serialize {
             what: "quality report",
             source: Box::new(e),
         })?;
     write_atomic(&opts.output_dir.join("quality.json"), json.as_bytes())?;
+    Ok(())
+}
 
-    let elapsed_s = f64::from(received) / f64::from(opts.rate_hz.max(1));
-    if !outcome.failed_gates.is_empty() {
-        return Err(LiveError::GatesFailed(outcome.failed_gates));
+/// The calibration written back (not on a dry run) with the verified procedure; a schema-2 module takes
+/// the temperature coefficients too (docs/protocol.md 5.6).
+async fn write_back(
+    link: &mut DeviceLink,
+    mut outcome: LiveOutcome,
+    opts: &LiveOptions,
+) -> Result<LiveOutcome, LiveError> {
+    if opts.dry_run {
+        return Ok(outcome);
     }
-    // A schema-2 module takes the temperature coefficients too (docs/protocol.md 5.6).
-    let image = if opts.dry_run {
-        None
-    } else {
-        Some(file.device_image_v2()?)
-    };
-    let mut outcome = LiveOutcome {
-        file,
-        calibration,
-        stop_rule_met,
-        detector: outcome.detector,
-        write: None,
-        elapsed_s,
-        samples: u64::from(received),
-        device,
-    };
-    if let Some(image) = image {
-        match write_image_v2(link, &image).await {
-            Ok(w) => outcome.write = Some(w),
-            Err(e) => {
-                return Err(LiveError::Write(Box::new(WriteFailed {
-                    error: e.on_port(&opts.source),
-                    outcome,
-                })))
-            }
+    let image = outcome.file.device_image_v2()?;
+    match write_image_v2(link, &image).await {
+        Ok(w) => outcome.write = Some(w),
+        Err(e) => {
+            return Err(LiveError::Write(Box::new(WriteFailed {
+                error: e.on_port(&opts.source),
+                outcome,
+            })))
         }
     }
     Ok(outcome)
+}
+
+/// A live calibration's samples until the stop rule is met: recorded, fed to the calibrator, the progress
+/// shown.
+struct LiveRun<'a> {
+    opts: &'a LiveOptions,
+    target_deg: f64,
+    calibrator: Calibrator,
+    /// The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
+    input: SampleInput,
+    progress: ProgressLine,
+    recorder: RawRecorder,
+    raw_path: PathBuf,
+    received: u32,
+}
+
+impl LiveRun<'_> {
+    /// Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
+    /// opened it, or a gap, must not use up the timeout.
+    fn streamed_s(&self) -> f64 {
+        f64::from(self.received) / f64::from(self.opts.rate_hz.max(1))
+    }
+}
+
+impl crate::device_loop::DeviceHandler for LiveRun<'_> {
+    type Done = ();
+    type Error = LiveError;
+    type Side = ();
+
+    async fn on_event(
+        &mut self,
+        link: &mut DeviceLink,
+        event: DeviceEvent,
+    ) -> Result<Flow<()>, LiveError> {
+        let DeviceEvent::Sample(s, _) = event else {
+            return Ok(Flow::Go);
+        };
+        let Some((t_s, sample, ())) = self.input.push(s, ()) else {
+            return Ok(Flow::Go);
+        };
+        self.received += 1;
+        self.recorder
+            .write(t_s, &sample)
+            .map_err(io_err(&self.raw_path))?;
+        if let Some(p) = self.calibrator.push(detector_sample(&sample, t_s)) {
+            self.progress.show(&p, self.target_deg);
+            if p.missing.is_none() {
+                return Ok(Flow::Done(()));
+            }
+        }
+        let streamed_s = self.streamed_s();
+        if streamed_s <= self.opts.timeout_s {
+            return Ok(Flow::Go);
+        }
+        self.progress.done();
+        let _ = link.stop_stream().await;
+        let _ = self.recorder.flush();
+        Err(LiveError::Timeout {
+            elapsed_s: streamed_s,
+            poses: self.calibrator.poses().len(),
+            missing: self.calibrator.missing().map_or_else(
+                || "nothing: the stop rule was met".to_owned(),
+                |m| m.to_string(),
+            ),
+        })
+    }
+
+    async fn cancelled(&mut self, link: &mut DeviceLink) -> Result<(), LiveError> {
+        let _ = link.stop_stream().await;
+        self.progress.done();
+        Err(LiveError::Cancelled)
+    }
+
+    fn closed(&mut self, why: compassd_host::link::CloseCause) -> LiveError {
+        self.progress.done();
+        LiveError::Link(LinkError::Closed(why))
+    }
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@ use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
 use tokio_util::sync::CancellationToken;
 
+use crate::device_loop::Flow;
 use crate::live::{fit_to_terminal, terminal_columns};
 use compassd_core::calfile::{CalibrationFile, ImageError};
 use compassd_core::calsetup::{installation_settings, write_atomic, SetupError};
@@ -133,229 +134,30 @@ pub async fn calibrate_vehicle_live(
         module_calibration = %opts.module.id,
         "module found; drive and stop at many headings on level ground"
     );
-    let io = |path: &std::path::Path| {
-        let path = path.to_owned();
-        move |source| {
-            VehicleError::Setup(SetupError::File {
-                path,
-                action: "cannot write",
-                source,
-            })
-        }
-    };
     std::fs::create_dir_all(&opts.output_dir).map_err(io(&opts.output_dir))?;
     let raw_path = opts.output_dir.join("drive.csv");
-    let mut recorder = RawRecorder::create(&raw_path).map_err(io(&raw_path))?;
+    let recorder = RawRecorder::create(&raw_path).map_err(io(&raw_path))?;
     link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
 
     if opts.module.installation.is_some() {
         tracing::info!("the module file's installation layer is replaced by this drive's");
     }
-    let corrector = opts.mount.mounted_corrector(&opts.module.bench_corrector());
-    // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
-    let mut detector = PoseDetector::new(DetectorSettings {
-        min_separation_deg: 2.0,
-        ..DetectorSettings::default()
-    });
-    let settings = installation_settings(&opts.calibration).with_module_field_sigma_ut(
-        compassd_core::calsetup::module_field_sigma_ut(&opts.module, opts.reference.field_ut),
-    );
-    let target_deg = settings.stop.target_heading_error_deg;
-    let terminal = std::io::stderr().is_terminal();
-    // The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
-    let mut input = SampleInput::default();
-    let mut received: u64 = 0;
-    let rate = f64::from(opts.rate_hz.max(1));
-    // Every magnetometer reading, for the headings the stops miss.
-    let mut samples = Vec::new();
-    // The live display's heading: the attitude estimator (unaided: no GNSS here), on the module layer and,
-    // once the stops allow one, the drive's installation estimate, the frame the missing headings are named in.
-    let mut estimator = AttitudeEstimator::new(attitude_settings(&opts.module, None)).ok();
-    let mut layer: Option<Installation> = None;
-    let mut heading_text = String::new();
-    let mut last_line: Option<String> = None;
-    let mut shown_t = f64::NEG_INFINITY;
-    let finish_line = || {
-        if terminal {
-            eprintln!();
-        }
-    };
-    let state = loop {
-        let event = tokio::select! {
-            () = shutdown.cancelled() => {
-                let _ = link.stop_stream().await;
-                finish_line();
-                return Err(VehicleError::Cancelled);
-            }
-            e = events.recv() => e,
-        };
-        let (t_s, sample) = match event {
-            Some(DeviceEvent::Sample(s, _)) => match input.push(s, ()) {
-                Some((t_s, s, ())) => (t_s, s),
-                None => continue,
-            },
-            Some(DeviceEvent::Closed(why)) => {
-                finish_line();
-                return Err(LinkError::Closed(why).into());
-            }
-            None => {
-                finish_line();
-                return Err(
-                    LinkError::Closed(compassd_host::link::CloseCause::DriverStopped).into(),
-                );
-            }
-            Some(_) => continue,
-        };
-        // Counted in samples received, as in `--calibrate`: a buffered backlog must not use up the timeout.
-        received += 1;
-        let streamed_s = received as f64 / rate;
-        recorder.write(t_s, &sample).map_err(io(&raw_path))?;
-        let sample = detector_sample(&sample, t_s);
-        samples.push((sample.t_s, sample.mag));
-        if let Some(e) = estimator.as_mut() {
-            let field = corrector.mag(&sample.mag);
-            let field = layer
-                .as_ref()
-                .and_then(|i| i.correct(&field))
-                .unwrap_or(field);
-            let input = AttitudeSample {
-                t_s,
-                accel_mps2: corrector.accel(&sample.accel),
-                field,
-            };
-            if let Ok(est) = e.push_sample(input) {
-                heading_text = format!(
-                    " | heading {:.1}° ± {:.1}° ({})",
-                    est.heading_deg,
-                    est.heading_sigma_deg,
-                    if layer.is_some() {
-                        "with this drive's installation"
-                    } else {
-                        "module layer"
-                    }
-                );
-            }
-        }
-        // While driving, the heading once a second after the last stop's line.
-        if terminal && t_s - shown_t >= 1.0 {
-            if let Some(l) = last_line.as_ref() {
-                shown_t = t_s;
-                let width = terminal_columns().unwrap_or(80);
-                eprint!(
-                    "\r\x1b[K{}",
-                    fit_to_terminal(&format!("{l}{heading_text}"), width.saturating_sub(1))
-                );
-            }
-        }
-        if let Some(PoseEvent::Accepted(_)) = detector.push(sample) {
-            // Three stops on roads are level on average: a down far from the vehicle's is a wrong mount.
-            if detector.poses().len() >= 3 {
-                let seen = compassd_model::install::vehicle_poses(&corrector, detector.poses());
-                if let Err(e) = compassd_model::install_pipeline::check_down(&seen, &opts.mount) {
-                    finish_line();
-                    let _ = link.stop_stream().await;
-                    let _ = recorder.flush();
-                    return Err(VehicleError::Mount(e));
-                }
-            }
-            let state = DriveState::after_stop(
-                &corrector,
-                detector.poses(),
-                &samples,
-                opts.reference,
-                &settings,
-            );
-            if let Some(o) = state.estimate.as_ref() {
-                layer = Some(o.installation.clone());
-            }
-            last_line = Some(state.line(target_deg));
-            shown_t = t_s;
-            let line = format!("{}{heading_text}", state.line(target_deg));
-            if terminal {
-                let width = terminal_columns().unwrap_or(80);
-                eprint!(
-                    "\r\x1b[K{}",
-                    fit_to_terminal(&line, width.saturating_sub(1))
-                );
-            } else {
-                tracing::info!(
-                    stops = state.stops,
-                    driving_readings = state.driving,
-                    predicted_residual_deviation_deg = state.predicted_deg,
-                    target_deg,
-                    next = %state.instruction(),
-                    heading = %heading_text.trim_start_matches(" | heading "),
-                    "vehicle calibration progress"
-                );
-            }
-            if state.missing.is_empty()
-                && state
-                    .estimate
-                    .as_ref()
-                    .is_some_and(|o| o.short_of_target.is_none())
-            {
-                break state;
-            }
-        }
-        if streamed_s > opts.calibration.timeout.as_secs_f64() {
-            finish_line();
-            let _ = link.stop_stream().await;
-            let _ = recorder.flush();
-            let state = DriveState::after_stop(
-                &corrector,
-                detector.poses(),
-                &samples,
-                opts.reference,
-                &settings,
-            );
-            let missing = if state.missing.is_empty() {
-                format!(
-                    "every heading was covered, but the predicted residual deviation is {} (target {target_deg:.2}°): \
-                     stop at more headings",
-                    state
-                        .predicted_deg
-                        .map_or("not known yet".to_owned(), |p| format!("{p:.2}°"))
-                )
-            } else {
-                state.instruction()
-            };
-            return Err(VehicleError::Timeout {
-                elapsed_s: streamed_s,
-                stops: state.stops,
-                missing,
-            });
-        }
-    };
-    finish_line();
+    let mut run = VehicleRun::new(opts, recorder, raw_path);
+    let state = crate::device_loop::run(link, events, shutdown, &mut run).await?;
+    run.finish_line();
     let _ = link.stop_stream().await;
-    recorder.flush().map_err(io(&raw_path))?;
-    let elapsed_s = received as f64 / rate;
+    run.recorder.flush().map_err(io(&run.raw_path))?;
+    let elapsed_s = run.streamed_s();
     // The loop ends only with an estimate that meets the target.
     let Some(judged) = state.estimate else {
         return Err(VehicleError::Timeout {
-            elapsed_s: received as f64 / rate,
+            elapsed_s,
             stops: state.stops,
             missing: state.instruction(),
         });
     };
     let (installation, card) = (judged.installation.clone(), judged.card.clone());
-    let mut section =
-        compassd_core::calfile::InstallationSection::from_estimate(&installation, &card, "swing");
-    section.mount = Some(opts.mount.to_string());
-    let file = opts.module.clone().with_installation(section.clone());
-    let section = file.installation.clone().unwrap_or(section);
-    let out_path = opts.output_dir.join("installed.toml");
-    let text = file.to_toml().map_err(|e| VehicleError::Serialize {
-        what: "calibration file",
-        why: e.to_string(),
-    })?;
-    write_atomic(&out_path, text.as_bytes())?;
-    let json = section.card_json(&file.id, &card);
-    let json = serde_json::to_string_pretty(&json).map_err(|e| VehicleError::Serialize {
-        what: "deviation card",
-        why: e.to_string(),
-    })?;
-    write_atomic(&opts.output_dir.join("deviation.json"), json.as_bytes())?;
+    let (file, out_path) = save_installation(opts, &installation, &card)?;
     if !judged.passes() {
         return Err(VehicleError::GatesFailed(judged.failed_gates));
     }
@@ -382,4 +184,290 @@ pub async fn calibrate_vehicle_live(
         }
     }
     Ok(outcome)
+}
+
+/// A file that cannot be written, as the vehicle calibration says it.
+fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> VehicleError {
+    let path = path.to_owned();
+    move |source| {
+        VehicleError::Setup(SetupError::File {
+            path,
+            action: "cannot write",
+            source,
+        })
+    }
+}
+
+/// Both layers in `installed.toml` and the deviation card in `deviation.json`; the file and its path.
+// The command's own error (as `calibrate_vehicle_live` returns it), not boxed here alone.
+#[allow(clippy::result_large_err)]
+fn save_installation(
+    opts: &VehicleOptions,
+    installation: &Installation,
+    card: &DeviationCard,
+) -> Result<(CalibrationFile, PathBuf), VehicleError> {
+    let mut section =
+        compassd_core::calfile::InstallationSection::from_estimate(installation, card, "swing");
+    section.mount = Some(opts.mount.to_string());
+    let file = opts.module.clone().with_installation(section.clone());
+    let section = file.installation.clone().unwrap_or(section);
+    let out_path = opts.output_dir.join("installed.toml");
+    let text = file.to_toml().map_err(|e| VehicleError::Serialize {
+        what: "calibration file",
+        why: e.to_string(),
+    })?;
+    write_atomic(&out_path, text.as_bytes())?;
+    let json = section.card_json(&file.id, card);
+    let json = serde_json::to_string_pretty(&json).map_err(|e| VehicleError::Serialize {
+        what: "deviation card",
+        why: e.to_string(),
+    })?;
+    write_atomic(&opts.output_dir.join("deviation.json"), json.as_bytes())?;
+    Ok((file, out_path))
+}
+
+/// A drive's samples until the stops give an installation that meets the target: recorded, the stops
+/// found and fitted, the heading and the missing headings shown.
+struct VehicleRun<'a> {
+    opts: &'a VehicleOptions,
+    corrector: compassd_model::corrector::Corrector,
+    detector: PoseDetector,
+    settings: compassd_model::install_pipeline::InstallationSettings,
+    target_deg: f64,
+    terminal: bool,
+    /// The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
+    input: SampleInput,
+    received: u64,
+    /// Every magnetometer reading, for the headings the stops miss.
+    samples: Vec<(f64, nalgebra::Vector3<f64>)>,
+    /// The live display's heading: the attitude estimator (unaided: no GNSS here), on the module layer and,
+    /// once the stops allow one, the drive's installation estimate, the frame the missing headings are
+    /// named in.
+    estimator: Option<AttitudeEstimator>,
+    layer: Option<Installation>,
+    heading_text: String,
+    last_line: Option<String>,
+    shown_t: f64,
+    recorder: RawRecorder,
+    raw_path: PathBuf,
+}
+
+impl<'a> VehicleRun<'a> {
+    fn new(opts: &'a VehicleOptions, recorder: RawRecorder, raw_path: PathBuf) -> Self {
+        let settings = installation_settings(&opts.calibration).with_module_field_sigma_ut(
+            compassd_core::calsetup::module_field_sigma_ut(&opts.module, opts.reference.field_ut),
+        );
+        Self {
+            opts,
+            corrector: opts.mount.mounted_corrector(&opts.module.bench_corrector()),
+            // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
+            detector: PoseDetector::new(DetectorSettings {
+                min_separation_deg: 2.0,
+                ..DetectorSettings::default()
+            }),
+            target_deg: settings.stop.target_heading_error_deg,
+            settings,
+            terminal: std::io::stderr().is_terminal(),
+            input: SampleInput::default(),
+            received: 0,
+            samples: Vec::new(),
+            estimator: AttitudeEstimator::new(attitude_settings(&opts.module, None)).ok(),
+            layer: None,
+            heading_text: String::new(),
+            last_line: None,
+            shown_t: f64::NEG_INFINITY,
+            recorder,
+            raw_path,
+        }
+    }
+
+    /// Counted in samples received, as in `--calibrate`: a buffered backlog must not use up the timeout.
+    fn streamed_s(&self) -> f64 {
+        self.received as f64 / f64::from(self.opts.rate_hz.max(1))
+    }
+
+    fn finish_line(&self) {
+        if self.terminal {
+            eprintln!();
+        }
+    }
+
+    fn state(&self) -> DriveState {
+        DriveState::after_stop(
+            &self.corrector,
+            self.detector.poses(),
+            &self.samples,
+            self.opts.reference,
+            &self.settings,
+        )
+    }
+
+    /// The live heading, from the estimator on the module layer (and the drive's installation once known).
+    fn show_heading(&mut self, t_s: f64, sample: &compassd_model::pose::Sample) {
+        if let Some(e) = self.estimator.as_mut() {
+            let field = self.corrector.mag(&sample.mag);
+            let field = self
+                .layer
+                .as_ref()
+                .and_then(|i| i.correct(&field))
+                .unwrap_or(field);
+            let input = AttitudeSample {
+                t_s,
+                accel_mps2: self.corrector.accel(&sample.accel),
+                field,
+            };
+            if let Ok(est) = e.push_sample(input) {
+                self.heading_text = format!(
+                    " | heading {:.1}° ± {:.1}° ({})",
+                    est.heading_deg,
+                    est.heading_sigma_deg,
+                    if self.layer.is_some() {
+                        "with this drive's installation"
+                    } else {
+                        "module layer"
+                    }
+                );
+            }
+        }
+        // While driving, the heading once a second after the last stop's line.
+        if self.terminal && t_s - self.shown_t >= 1.0 {
+            if let Some(l) = self.last_line.as_ref() {
+                self.shown_t = t_s;
+                let width = terminal_columns().unwrap_or(80);
+                eprint!(
+                    "\r\x1b[K{}",
+                    fit_to_terminal(
+                        &format!("{l}{}", self.heading_text),
+                        width.saturating_sub(1)
+                    )
+                );
+            }
+        }
+    }
+
+    /// A stop was accepted at `t_s`: the mount checked, the installation fitted, the progress shown; the
+    /// state when it meets the target.
+    // The command's own error (as `calibrate_vehicle_live` returns it), not boxed here alone.
+    #[allow(clippy::result_large_err)]
+    fn after_stop(&mut self, t_s: f64) -> Result<Option<DriveState>, VehicleError> {
+        // Three stops on roads are level on average: a down far from the vehicle's is a wrong mount.
+        if self.detector.poses().len() >= 3 {
+            let seen =
+                compassd_model::install::vehicle_poses(&self.corrector, self.detector.poses());
+            if let Err(e) = compassd_model::install_pipeline::check_down(&seen, &self.opts.mount) {
+                return Err(VehicleError::Mount(e));
+            }
+        }
+        let state = self.state();
+        if let Some(o) = state.estimate.as_ref() {
+            self.layer = Some(o.installation.clone());
+        }
+        let target_deg = self.target_deg;
+        self.last_line = Some(state.line(target_deg));
+        self.shown_t = t_s;
+        let line = format!("{}{}", state.line(target_deg), self.heading_text);
+        if self.terminal {
+            let width = terminal_columns().unwrap_or(80);
+            eprint!(
+                "\r\x1b[K{}",
+                fit_to_terminal(&line, width.saturating_sub(1))
+            );
+        } else {
+            tracing::info!(
+                stops = state.stops,
+                driving_readings = state.driving,
+                predicted_residual_deviation_deg = state.predicted_deg,
+                target_deg,
+                next = %state.instruction(),
+                heading = %self.heading_text.trim_start_matches(" | heading "),
+                "vehicle calibration progress"
+            );
+        }
+        let done = state.missing.is_empty()
+            && state
+                .estimate
+                .as_ref()
+                .is_some_and(|o| o.short_of_target.is_none());
+        Ok(done.then_some(state))
+    }
+
+    /// The timeout passed: what is still missing.
+    fn timed_out(&self, elapsed_s: f64) -> VehicleError {
+        let state = self.state();
+        let target_deg = self.target_deg;
+        let missing = if state.missing.is_empty() {
+            format!(
+                "every heading was covered, but the predicted residual deviation is {} (target {target_deg:.2}°): \
+                 stop at more headings",
+                state
+                    .predicted_deg
+                    .map_or("not known yet".to_owned(), |p| format!("{p:.2}°"))
+            )
+        } else {
+            state.instruction()
+        };
+        VehicleError::Timeout {
+            elapsed_s,
+            stops: state.stops,
+            missing,
+        }
+    }
+
+    /// Ends the run with an error: the line finished, the stream stopped, the recording flushed.
+    async fn abort(&mut self, link: &mut DeviceLink, e: VehicleError) -> VehicleError {
+        self.finish_line();
+        let _ = link.stop_stream().await;
+        let _ = self.recorder.flush();
+        e
+    }
+}
+
+impl crate::device_loop::DeviceHandler for VehicleRun<'_> {
+    type Done = DriveState;
+    type Error = VehicleError;
+    type Side = ();
+
+    async fn on_event(
+        &mut self,
+        link: &mut DeviceLink,
+        event: DeviceEvent,
+    ) -> Result<Flow<DriveState>, VehicleError> {
+        let DeviceEvent::Sample(s, _) = event else {
+            return Ok(Flow::Go);
+        };
+        let Some((t_s, sample, ())) = self.input.push(s, ()) else {
+            return Ok(Flow::Go);
+        };
+        self.received += 1;
+        let streamed_s = self.streamed_s();
+        self.recorder
+            .write(t_s, &sample)
+            .map_err(io(&self.raw_path))?;
+        let sample = detector_sample(&sample, t_s);
+        self.samples.push((sample.t_s, sample.mag));
+        self.show_heading(t_s, &sample);
+        if let Some(PoseEvent::Accepted(_)) = self.detector.push(sample) {
+            match self.after_stop(t_s) {
+                Ok(Some(state)) => return Ok(Flow::Done(state)),
+                Ok(None) => {}
+                Err(e) => return Err(self.abort(link, e).await),
+            }
+        }
+        if streamed_s > self.opts.calibration.timeout.as_secs_f64() {
+            let e = self.timed_out(streamed_s);
+            return Err(self.abort(link, e).await);
+        }
+        Ok(Flow::Go)
+    }
+
+    async fn cancelled(&mut self, link: &mut DeviceLink) -> Result<DriveState, VehicleError> {
+        let _ = link.stop_stream().await;
+        self.finish_line();
+        Err(VehicleError::Cancelled)
+    }
+
+    fn closed(&mut self, why: compassd_host::link::CloseCause) -> VehicleError {
+        self.finish_line();
+        LinkError::Closed(why).into()
+    }
 }

@@ -6,9 +6,10 @@
 
 use tokio::sync::watch;
 
+#[cfg(test)]
+pub(crate) use compassd_core::status::{describe_temperature_model, CalibrationState};
 pub(crate) use compassd_core::status::{
-    describe_temperature_model, no_true_heading_from_gpsd, CalibrationState, HeadingState,
-    LinkState, ModuleInfo, ServiceStatus, NO_TRUE_HEADING,
+    no_true_heading_from_gpsd, HeadingState, LinkState, ServiceStatus, NO_TRUE_HEADING,
 };
 
 /// The shared status; cheap to clone (a watch channel).

@@ -4,7 +4,7 @@
 //! times a second (its `dynamic` test trips on a vibration): 99 switches in a 20 s stop. What is said is
 //! held instead: a state holds at least [`HOLD_S`] of device time, and is then left only for a state the
 //! estimator was in for at least [`SHARE`] of the last [`HOLD_S`]. A change of the heading's validity (its
-//! 1σ crossing THS's limit, [`compassd_core::output::nmea::THS_VALID_SIGMA_DEG`]) is said at once.
+//! 1σ crossing THS's limit, [`crate::output::nmea::THS_VALID_SIGMA_DEG`]) is said at once.
 //!
 //! Only the word changes: the heading, its 1σ and who serves it stay the estimator's, per sample.
 

@@ -1,0 +1,510 @@
+//! The session driven with no link, socket, pty or clock: the truth model's module on a drive with its GNSS
+//! fixes, an unplug and a reconnection, a new hard iron, a reload, a declared boat.
+#![allow(clippy::unwrap_used)]
+
+use std::time::{Duration, Instant, SystemTime};
+
+use compassd_model::attitude::AttitudeQuality;
+use compassd_model::pose::{DetectorSettings, PoseDetector};
+use compassd_protocol::{
+    DeviceInfo, FirmwareVersion, ParamImage, Sample as WireSample, SampleStatus, Version,
+};
+use compassd_truth::drive::{
+    gnss_fixes, Drive, DriveParams, GnssSettings, Trajectory, VehicleStream,
+};
+use compassd_truth::{MotionScript, MotionSettings, RawSample, SampleStream, TruthModule};
+
+use super::*;
+use crate::calfile::CalibrationFile;
+use crate::gpsd_json::VelocityFix;
+use crate::output::HeadingSource;
+
+const RATE_HZ: f64 = 50.0;
+
+/// The module's frame for a truth sample: counts rounded, as the simulator sends them.
+fn wire(raw: &RawSample, t_us: u64) -> WireSample {
+    let counts = |v: &nalgebra::Vector3<f64>| {
+        [0, 1, 2].map(|i| v[i].round().clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16)
+    };
+    WireSample {
+        timestamp_us: t_us as u32,
+        counter: (t_us / 20_000) as u32,
+        accel_raw: counts(&raw.accel),
+        mag_set_raw: counts(&raw.mag.set),
+        mag_reset_raw: counts(&raw.mag.reset),
+        temperature_raw: (raw.temperature_c * 100.0).round() as i16,
+        status: SampleStatus::EMPTY,
+    }
+}
+
+/// The wall clock of a sample at device time `t_s` (the host's clock runs 1000 s ahead, 5 ms behind the
+/// frame).
+fn host_time(t_s: f64) -> SystemTime {
+    SystemTime::UNIX_EPOCH + Duration::from_secs_f64(1000.0 + t_s + 0.005)
+}
+
+/// The module's hand-held calibration (`--calibrate` at the truth's field), as its file.
+fn hand_held_file(module: &TruthModule, seed: u64) -> CalibrationFile {
+    let refs = crate::calsetup::references(
+        &crate::calsetup::FieldSource {
+            field_ut: Some(module.environment.field_ut),
+            declination_deg: Some(module.environment.declination_deg),
+            ..Default::default()
+        },
+        "test",
+    )
+    .unwrap();
+    let settings =
+        crate::calsetup::pipeline_settings(&refs, &compassd_config::CalibrationPolicy::default());
+    let mut detector = PoseDetector::new(DetectorSettings::default());
+    for s in SampleStream::new(
+        module.clone(),
+        &MotionScript::HandHeld { poses: 24 },
+        MotionSettings::default(),
+        seed,
+    ) {
+        detector.push(compassd_truth::evaluate::to_sample(&s));
+    }
+    let outcome = compassd_model::pipeline::calibrate_poses(&settings, detector.poses()).unwrap();
+    assert!(outcome.passes(), "{:?}", outcome.failed_gates);
+    CalibrationFile::stamped(&outcome.calibration, refs.conditions).unwrap()
+}
+
+fn settings(extra: &str) -> Settings {
+    let config = compassd_config::parse(&format!(
+        "[service]\nstate_dir = {:?}\n\n{extra}",
+        std::env::temp_dir()
+            .join("compassd-session-tests-unused")
+            .display()
+            .to_string()
+    ))
+    .unwrap();
+    Settings::new(&config).unwrap()
+}
+
+fn device_info() -> DeviceInfo {
+    DeviceInfo {
+        model: DeviceInfo::model_field("test"),
+        serial: 7,
+        firmware: FirmwareVersion {
+            major: 1,
+            minor: 2,
+            patch: 0,
+        },
+        protocol_version: Version::CURRENT,
+        accel_counts_per_ms2: compassd_truth::NOMINAL_ACCEL_COUNTS_PER_MPS2 as f32,
+        mag_counts_per_ut: compassd_truth::NOMINAL_MAG_COUNTS_PER_UT as f32,
+        param_schema_version: 2,
+        param_count: 39,
+        supported_rates: None,
+    }
+}
+
+/// A module that holds no calibration (id 0) and a state directory with `file`: the host serves.
+fn connected(file: &CalibrationFile) -> Connected {
+    let info = device_info();
+    Connected {
+        image: ParamImage::factory(info.accel_counts_per_ms2, info.mag_counts_per_ut),
+        image_v2: None,
+        info,
+        state_file: Some(file.clone()),
+        now_utc: time::OffsetDateTime::UNIX_EPOCH + time::Duration::days(20_000),
+    }
+}
+
+/// What one drive gives: the headings published with the truth's heading at their sample, and whether the
+/// vehicle moved then.
+#[derive(Default)]
+struct Served {
+    headings: Vec<(HeadingOutput, f64, bool)>,
+    events: Vec<Event>,
+    commands: Vec<Command>,
+}
+
+impl Served {
+    fn qualities(&self) -> Vec<Option<AttitudeQuality>> {
+        self.headings
+            .iter()
+            .map(|(r, _, _)| r.attitude.map(|a| a.quality))
+            .collect()
+    }
+
+    /// RMS of the published heading's error while moving, degrees.
+    fn moving_rms_deg(&self) -> f64 {
+        let e: Vec<f64> = self
+            .headings
+            .iter()
+            .filter(|(_, _, moving)| *moving)
+            .filter_map(|(r, truth, _)| {
+                r.heading_deg
+                    .map(|h| compassd_model::heading::heading_difference_deg(h, *truth))
+            })
+            .collect();
+        assert!(!e.is_empty(), "no heading while moving");
+        (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt()
+    }
+}
+
+/// Drives `session` over the drive of `seed` from `from_s` to `to_s` (device time `t + clock_s`), with
+/// its GNSS fixes when `gnss`; collects what it says and does (every write verified).
+struct DriveRun {
+    module: TruthModule,
+    stream: VehicleStream,
+    fixes: Vec<compassd_model::gnss::GnssFix>,
+}
+
+impl DriveRun {
+    fn new(module: &TruthModule, seed: u64) -> Self {
+        let trajectory = Trajectory::Drive(Drive::new(DriveParams::default(), seed, 30.0));
+        let fixes = gnss_fixes(
+            &trajectory,
+            &GnssSettings::default(),
+            module.environment.declination_deg,
+            seed,
+        );
+        let motion = MotionSettings {
+            rate_hz: RATE_HZ,
+            ..MotionSettings::default()
+        };
+        Self {
+            module: module.clone(),
+            stream: VehicleStream::new(module.clone(), trajectory, motion, seed),
+            fixes,
+        }
+    }
+
+    fn run(
+        &mut self,
+        session: &mut Session,
+        from_s: f64,
+        to_s: f64,
+        clock_s: f64,
+        gnss: bool,
+    ) -> Served {
+        let _ = &self.module;
+        let mut served = Served::default();
+        let mut next_fix = self.fixes.partition_point(|f| f.t_s < from_s);
+        let n0 = (from_s * RATE_HZ).round() as u64;
+        let n1 = (to_s * RATE_HZ).round() as u64;
+        for n in n0..n1 {
+            let t = n as f64 / RATE_HZ;
+            let vs = self.stream.sample_at(t);
+            let device_t = t + clock_s;
+            session.handle_sample(
+                wire(&vs.sample.raw, (device_t * 1e6) as u64),
+                Instant::now(),
+                host_time(device_t),
+            );
+            while gnss && next_fix < self.fixes.len() && self.fixes[next_fix].t_s <= t {
+                let f = self.fixes[next_fix];
+                session.handle_fix(&VelocityFix {
+                    time: host_time(f.t_s + clock_s),
+                    speed_mps: f.speed_mps,
+                    track_deg: f.track_deg,
+                    climb_mps: f.climb_mps,
+                });
+                next_fix += 1;
+            }
+            drain(
+                session,
+                &mut served,
+                Some((vs.sample.heading_deg, vs.state.moving)),
+            );
+        }
+        served
+    }
+}
+
+/// Takes every command (a write is verified) and event; a published heading is kept with `truth`.
+fn drain(session: &mut Session, served: &mut Served, truth: Option<(f64, bool)>) {
+    loop {
+        if let Some(c) = session.poll_command() {
+            if let Command::Write { file, reason } = &c {
+                session.handle_write_result(file, reason, WriteResult::Verified);
+            }
+            served.commands.push(c);
+            continue;
+        }
+        match session.poll_event() {
+            Some(Event::Publish(r)) => {
+                let (h, moving) = truth.unwrap_or((f64::NAN, false));
+                served.headings.push((*r, h, moving));
+            }
+            Some(e) => served.events.push(e),
+            None => return,
+        }
+    }
+}
+
+fn gpsd_drive_settings(module: &TruthModule, extra: &str) -> Settings {
+    settings(&format!(
+        "[location]\nsource = \"gpsd\"\ngpsd = \"127.0.0.1:2947\"\nfield_ut = {}\ndeclination_deg = {}\n\n{extra}",
+        module.environment.field_ut, module.environment.declination_deg
+    ))
+}
+
+/// A drive with gpsd's fixes: the stream is asked for, the host serves the estimator's heading (the module
+/// holds no calibration), GNSS-aided while moving and within a degree RMS of the truth, `still` at the stops,
+/// with the declination applied.
+#[test]
+fn a_drive_serves_the_estimators_heading_gnss_aided() {
+    let module = TruthModule::random(21);
+    let file = hand_held_file(&module, 22);
+    let mut session = Session::new(gpsd_drive_settings(&module, ""), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    let mut served = Served::default();
+    drain(&mut session, &mut served, None);
+    assert!(
+        matches!(served.commands.first(), Some(Command::StartStream { streams, rate_hz: 100 }) if streams.contains(StreamSet::SAMPLE) && streams.contains(StreamSet::HEADING)),
+        "{:?}",
+        served.commands
+    );
+    assert!(
+        matches!(&served.events[0], Event::Connected { calibration: Some(c), .. } if c.applied_by == "host" && c.id.as_deref() == Some(file.id.as_str())),
+        "{:?}",
+        served.events
+    );
+    assert!(session.wants_velocity());
+    let served = DriveRun::new(&module, 23).run(&mut session, 0.0, 150.0, 0.0, true);
+    let q = served.qualities();
+    let aided = q
+        .iter()
+        .filter(|q| **q == Some(AttitudeQuality::GnssAided))
+        .count();
+    assert!(aided > 1000, "{aided} GNSS-aided headings");
+    assert!(q.contains(&Some(AttitudeQuality::Still)), "never still");
+    let rms = served.moving_rms_deg();
+    assert!(rms < 1.0, "moving RMS {rms:.2} deg");
+    let (r, _, _) = &served.headings[served.headings.len() / 2];
+    assert_eq!(r.source, HeadingSource::Host);
+    assert_eq!(r.declination_deg, Some(module.environment.declination_deg));
+    let true_heading = compassd_model::heading::wrap_360(
+        r.heading_deg.unwrap() + module.environment.declination_deg,
+    );
+    assert!((r.true_heading_deg.unwrap() - true_heading).abs() < 1e-9);
+}
+
+/// Unplugged mid-drive: nothing is served until a module answers again; the next link starts afresh (its
+/// own stream request, a new estimator: `initialising` again, a module clock that restarted).
+#[test]
+fn an_unplug_serves_nothing_and_the_reconnection_starts_afresh() {
+    let module = TruthModule::random(24);
+    let file = hand_held_file(&module, 25);
+    let mut session = Session::new(gpsd_drive_settings(&module, ""), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let mut drive = DriveRun::new(&module, 26);
+    let before = drive.run(&mut session, 0.0, 60.0, 0.0, true);
+    assert!(
+        before
+            .qualities()
+            .last()
+            .unwrap()
+            .is_some_and(|q| q != AttitudeQuality::Initialising),
+        "{:?}",
+        before.qualities().last()
+    );
+    session.handle_unplugged();
+    let away = drive.run(&mut session, 60.0, 70.0, 0.0, true);
+    assert!(away.headings.is_empty() && away.events.is_empty() && away.commands.is_empty());
+    assert!(!session.wants_velocity());
+    // Another module (or the same one, restarted): its clock starts again near zero.
+    session.handle_connected(connected(&file));
+    let mut again = Served::default();
+    drain(&mut session, &mut again, None);
+    assert!(matches!(again.commands[..], [Command::StartStream { .. }]));
+    let after = drive.run(&mut session, 70.0, 100.0, -69.0, true);
+    let first = &after.headings[0].0;
+    assert!(first.device_time_s < 1.5, "{}", first.device_time_s);
+    assert_eq!(
+        first.attitude.map(|a| a.quality),
+        Some(AttitudeQuality::Initialising)
+    );
+    // Started again while moving, the new estimator converges within seconds.
+    let settled = Served {
+        headings: after.headings[(5.0 * RATE_HZ) as usize..].to_vec(),
+        ..Served::default()
+    };
+    assert!(
+        settled.moving_rms_deg() < 1.5,
+        "{:.2}",
+        settled.moving_rms_deg()
+    );
+}
+
+/// A steel bracket fitted after the calibration (new hard iron) with `health.mode = "auto"`: health turns
+/// degraded and plans a recalibration; the session commands its write; verified, the new calibration is in
+/// force (the board is told, the module applies it, so its HEADING frames serve), and the sample that waited
+/// for the write has its heading.
+#[test]
+fn a_new_hard_iron_is_recalibrated_by_a_commanded_write() {
+    let module = TruthModule::random(6);
+    let file = hand_held_file(&module, 27);
+    let mut changed = module.clone();
+    changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+    let s = settings(&format!(
+        "[location]\nfield_ut = {}\n\n[health]\nmode = \"auto\"\n",
+        module.environment.field_ut
+    ));
+    let mut session = Session::new(s, (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    let mut served = Served::default();
+    drain(&mut session, &mut served, None);
+    let mut t_end = 0.0;
+    for (m, seed, poses) in [(&module, 28, 10), (&changed, 29, 40)] {
+        let base = t_end + 1.0;
+        for s in SampleStream::new(
+            m.clone(),
+            &MotionScript::HandHeld { poses },
+            MotionSettings::default(),
+            seed,
+        ) {
+            let t = base + s.raw.t_s;
+            session.handle_sample(wire(&s.raw, (t * 1e6) as u64), Instant::now(), host_time(t));
+            drain(&mut session, &mut served, None);
+            t_end = t;
+            if served
+                .commands
+                .iter()
+                .any(|c| matches!(c, Command::Write { .. }))
+            {
+                break;
+            }
+        }
+    }
+    let healths: Vec<_> = served
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Health { state, .. } => Some(*state),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        healths.contains(&CalibrationHealth::Degraded),
+        "{healths:?}"
+    );
+    let Some(Command::Write {
+        file: written,
+        reason,
+    }) = served
+        .commands
+        .iter()
+        .find(|c| matches!(c, Command::Write { .. }))
+    else {
+        panic!(
+            "no write commanded after a new hard iron: {:?}",
+            served.events
+        );
+    };
+    assert!(matches!(reason, WriteReason::Recalibration(_)));
+    assert_ne!(written.id, file.id);
+    let change = served.events.iter().find_map(|e| match e {
+        Event::CalibrationChanged(c) => Some(c.clone()),
+        _ => None,
+    });
+    let change = change.expect("the board is not told of the new calibration");
+    assert_eq!(change.id.as_deref(), Some(written.id.as_str()));
+    assert_eq!(change.applied_by, "module");
+    // The new calibration corrects the changed module: its field at the truth's |field|.
+    let c = written.corrector();
+    let probe = SampleStream::new(
+        changed.clone(),
+        &MotionScript::HandHeld { poses: 2 },
+        MotionSettings::default(),
+        30,
+    )
+    .next()
+    .unwrap();
+    let field = c
+        .mag(&compassd_truth::evaluate::to_sample(&probe).mag)
+        .norm();
+    assert!(
+        (field / module.environment.field_ut - 1.0).abs() < 0.02,
+        "{field} µT"
+    );
+    // The module now applies it: the host's own heading from SAMPLE frames stops.
+    let n = served.headings.len();
+    let last = served.headings.last().map(|(r, _, _)| r.source);
+    assert_eq!(
+        last,
+        Some(HeadingSource::Host),
+        "the waiting sample's heading"
+    );
+    for k in 0..50u32 {
+        let t = t_end + f64::from(k + 1) / RATE_HZ;
+        session.handle_sample(
+            wire(&probe.raw, (t * 1e6) as u64),
+            Instant::now(),
+            host_time(t),
+        );
+    }
+    drain(&mut session, &mut served, None);
+    assert_eq!(served.headings.len(), n, "the host still serves");
+}
+
+/// A reload that turns `output.attitude_estimator` off mid-drive: the heading is the plain tilt compensation
+/// at once (no attitude), the link kept; on again, a new estimator (`initialising`).
+#[test]
+fn a_reload_turns_the_estimator_off_and_on_in_place() {
+    let module = TruthModule::random(31);
+    let file = hand_held_file(&module, 32);
+    let mut session = Session::new(gpsd_drive_settings(&module, ""), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let mut drive = DriveRun::new(&module, 33);
+    let on = drive.run(&mut session, 0.0, 40.0, 0.0, true);
+    assert!(on.qualities().iter().all(Option::is_some));
+    session.handle_reload(Reload {
+        attitude_estimator: false,
+    });
+    let off = drive.run(&mut session, 40.0, 60.0, 0.0, true);
+    assert!(!off.headings.is_empty(), "nothing served");
+    assert!(
+        off.qualities().iter().all(Option::is_none),
+        "still the estimator's"
+    );
+    assert!(off.commands.is_empty(), "{:?}", off.commands);
+    session.handle_reload(Reload {
+        attitude_estimator: true,
+    });
+    let again = drive.run(&mut session, 60.0, 80.0, 0.0, true);
+    assert_eq!(
+        again.qualities()[0],
+        Some(AttitudeQuality::Initialising),
+        "not a new estimator"
+    );
+    assert!(again.qualities().iter().all(Option::is_some));
+}
+
+/// `installation.vehicle` reaches the estimator (issue 28): a declared boat is served the plain tilt
+/// compensation as the estimator's seaway model says it (`seaway`, with its 1σ), even on a calm drive; "land"
+/// keeps the road model.
+#[test]
+fn installation_vehicle_chooses_the_estimators_motion_model() {
+    assert_eq!(vehicle_model(VehicleKind::Land), VehicleModel::Auto);
+    assert_eq!(vehicle_model(VehicleKind::Boat), VehicleModel::Boat);
+    let module = TruthModule::random(34);
+    let file = hand_held_file(&module, 35);
+    let mut qualities = Vec::new();
+    for vehicle in ["land", "boat"] {
+        let extra = format!("[installation]\nvehicle = \"{vehicle}\"\n");
+        let mut session = Session::new(gpsd_drive_settings(&module, &extra), (2026, 12, 24));
+        session.handle_connected(connected(&file));
+        drain(&mut session, &mut Served::default(), None);
+        let served = DriveRun::new(&module, 36).run(&mut session, 0.0, 60.0, 0.0, true);
+        qualities.push(served.qualities());
+    }
+    let seaway = |q: &[Option<AttitudeQuality>]| {
+        q.iter()
+            .filter(|q| **q == Some(AttitudeQuality::Seaway))
+            .count()
+    };
+    assert_eq!(seaway(&qualities[0]), 0);
+    assert!(
+        seaway(&qualities[1]) > qualities[1].len() / 2,
+        "a boat: {} of {} seaway",
+        seaway(&qualities[1]),
+        qualities[1].len()
+    );
+}

@@ -1,0 +1,509 @@
+//! The vehicle service: [`serve_heading`]`(transport, config, config_path, shutdown)`.
+//!
+//! * Starts without the device and waits for it; reconnects with exponential backoff after an unplug or a
+//!   read error, opening the configured path anew each time (so a stable udev symlink that now points at a
+//!   new node is followed). It never exits because the device went away; only `shutdown` ends it.
+//! * Serves heading from the module's own corrected output when the module holds a calibration; otherwise
+//!   from compassd's own correction of the raw samples with the calibration in the state directory. A
+//!   calibration with a temperature model that the module cannot apply (schema 1, or slots that do not read
+//!   back as the file's) is applied by the host from SAMPLE frames at the module's temperature; the outputs
+//!   say who computed the heading and whether the temperature is outside the calibrated range.
+//! * Health is judged against the temperature-compensated expectation (the calibration's model, or the
+//!   `[calibration]` prior about the first pose's temperature for a file without one).
+//! * Watches calibration health on the static poses it sees (|field| against Q, dip against the calibration's
+//!   dip, bridge-offset drift), reports it in every output, and per `health.mode` suggests or performs a
+//!   recalibration (written back with the same verified procedure as `--calibrate`).
+//! * systemd: READY once the outputs listen (with or without the module), WATCHDOG pings from a task of the
+//!   service's own (not from the device loop), STATUS lines saying what it waits for or serves, STOPPING.
+
+use std::path::{Path, PathBuf};
+
+use compassd_config::{Config, Settings, SettingsError};
+use thiserror::Error;
+use tokio_util::sync::CancellationToken;
+
+use crate::notify;
+use crate::serve::{Outputs, ServeError};
+use crate::status_board::StatusBoard;
+use compassd_core::calfile::CalibrationFile;
+use compassd_core::calsetup::{write_atomic, SetupError};
+use compassd_host::transport::TransportSpec;
+
+mod driver;
+mod reconnect;
+
+/// Errors that stop the service (only at start-up: bad outputs, unusable state directory).
+#[derive(Debug, Error)]
+pub enum ServiceError {
+    /// The outputs could not be started (address in use, permission).
+    #[error("cannot start the outputs")]
+    Outputs(#[source] ServeError),
+    /// The configuration does not become settings (a rate the protocol cannot carry, a broker URL).
+    #[error(transparent)]
+    Settings(#[from] SettingsError),
+    /// The state directory is unusable.
+    #[error("state directory {path} is unusable; create it or set service.state_dir")]
+    StateDir {
+        /// The directory.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// The state directory: the current calibration and its history.
+#[derive(Debug, Clone)]
+pub struct StateDir {
+    path: PathBuf,
+}
+
+impl StateDir {
+    /// Opens (creating) the directory.
+    pub fn open(path: &Path) -> Result<Self, ServiceError> {
+        std::fs::create_dir_all(path.join("history")).map_err(|source| ServiceError::StateDir {
+            path: path.to_owned(),
+            source,
+        })?;
+        Ok(Self {
+            path: path.to_owned(),
+        })
+    }
+
+    /// The current calibration, if one was saved.
+    pub fn current(&self) -> Option<CalibrationFile> {
+        let text = std::fs::read_to_string(self.path.join("calibration.toml")).ok()?;
+        match CalibrationFile::from_toml(&text) {
+            Ok(f) => Some(f),
+            Err(e) => {
+                tracing::warn!(error = %e, "ignoring the state directory's calibration.toml");
+                None
+            }
+        }
+    }
+
+    /// Saves a calibration as current and in the history (atomic writes).
+    pub fn save(&self, file: &CalibrationFile) -> Result<(), SetupError> {
+        let current = self.path.join("calibration.toml");
+        let text = file.to_toml().map_err(|source| SetupError::CalFile {
+            path: current.clone(),
+            source,
+        })?;
+        let stamp: String = file
+            .created_utc
+            .chars()
+            .filter(char::is_ascii_alphanumeric)
+            .collect();
+        write_atomic(
+            &self
+                .path
+                .join("history")
+                .join(format!("{stamp}-{}.toml", file.id)),
+            text.as_bytes(),
+        )?;
+        write_atomic(&current, text.as_bytes())
+    }
+}
+
+/// What the command line set (`compassd run --port … --lat …`), applied again over the file at every reload:
+/// the command line keeps its precedence over the configuration file.
+pub type Overrides = std::sync::Arc<dyn Fn(&mut Config) + Send + Sync>;
+
+/// The outputs being served (one value for the service's life: a reload changes it in place).
+type OutputsRx = tokio::sync::watch::Receiver<std::sync::Arc<Outputs>>;
+
+/// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
+pub async fn serve_heading(
+    transport: TransportSpec,
+    config: Config,
+    config_path: Option<PathBuf>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    serve_heading_with(transport, config, config_path, None, shutdown).await
+}
+
+/// A part of the service that runs until its own token is cancelled.
+struct Part {
+    token: CancellationToken,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Part {
+    async fn stop(self) {
+        self.token.cancel();
+        let _ = self.task.await;
+    }
+}
+
+/// [`serve_heading`], with `overrides` (the command line's options) applied over the file at every reload.
+///
+/// A reload (SIGHUP) keeps every part whose settings did not change: every output listener whose address
+/// did not change, with its clients (gpsd does not reconnect to a TCP source by itself) — rates, sentence
+/// set, talker, client limits and `output.attitude_estimator` change in place; the module link unless what
+/// it uses changed (`[device]`, `[location]`, `[health]`, `[calibration]`, `[installation]`,
+/// `service.state_dir`), the control socket unless
+/// its path changed, telemetry unless `[telemetry]` changed; the log says which keys changed and what was
+/// restarted. A reload that cannot be applied (invalid file, unusable state directory, an address in use)
+/// keeps the old configuration whole.
+pub async fn serve_heading_with(
+    transport: TransportSpec,
+    config: Config,
+    config_path: Option<PathBuf>,
+    overrides: Option<Overrides>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    let mut config = config;
+    // The configuration's second stage: typed, validated once (and again at each reload). Every part reads
+    // `settings`; `config` stays only to name the keys a reload changes.
+    let mut settings = Settings::new(&config)?;
+    let mut transport = transport;
+    let started = std::time::Instant::now();
+    let board = StatusBoard::new(
+        transport.to_string(),
+        settings.service.state_dir.display().to_string(),
+    );
+    crate::repeat_log::set_interval(settings.service.log_repeat);
+    // Telemetry lives across reloads; a reload that changes `[telemetry]` restarts it.
+    let mut telemetry = start_telemetry(&settings, &board, &shutdown);
+    #[cfg(unix)]
+    let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
+    let state = StateDir::open(&settings.service.state_dir)?;
+    let outputs_token = shutdown.child_token();
+    let outputs = Outputs::start(&settings.output, outputs_token.clone())
+        .await
+        .map_err(ServiceError::Outputs)?;
+    let (outputs_tx, outputs_rx) = tokio::sync::watch::channel(std::sync::Arc::new(outputs));
+    let mut control = start_control(&settings, &board, &outputs_rx, started, &shutdown);
+    // The outputs listen: ready, whether or not the module is there (the service waits for it).
+    let _ = notify::ready(&board.get().text());
+    let mut device = start_device(
+        transport.clone(),
+        &settings,
+        state,
+        &outputs_rx,
+        &board,
+        &shutdown,
+    );
+    loop {
+        // Wait for shutdown or a reload request.
+        #[cfg(unix)]
+        let hup_fut = async {
+            match hup.as_mut() {
+                Some(h) => {
+                    h.recv().await;
+                }
+                None => std::future::pending::<()>().await,
+            }
+        };
+        #[cfg(not(unix))]
+        let hup_fut = std::future::pending::<()>();
+        tokio::select! {
+            () = shutdown.cancelled() => break,
+            () = hup_fut => {}
+        }
+        let _ = notify::reloading();
+        let new = match reload(config_path.as_deref(), overrides.as_ref()) {
+            Ok(c) => c,
+            Err(why) => {
+                let why = chain_text(&why);
+                tracing::error!("SIGHUP: {why}; keeping the running configuration");
+                let _ = notify::ready(&board.get().text());
+                continue;
+            }
+        };
+        let changed = changed_keys(&config, &new);
+        if changed.is_empty() {
+            tracing::info!("SIGHUP: the configuration is unchanged; every output, client and the module link kept");
+            let _ = notify::ready(&board.get().text());
+            continue;
+        }
+        // Whatever the new configuration needs is checked before anything running is stopped.
+        let checked = Settings::new(&new)
+            .map_err(|e| chain_text(&e))
+            .and_then(|s| {
+                let st = StateDir::open(&s.service.state_dir).map_err(|e| chain_text(&e))?;
+                Ok((s, st))
+            });
+        let (new_settings, new_state) = match checked {
+            Ok(x) => x,
+            Err(why) => {
+                tracing::error!("SIGHUP: {why}; keeping the running configuration");
+                let _ = notify::ready(&board.get().text());
+                continue;
+            }
+        };
+        let device_changed = new_settings.device != settings.device
+            || new_settings.location != settings.location
+            || new_settings.health != settings.health
+            || new_settings.calibration != settings.calibration
+            || new_settings.installation != settings.installation
+            || new_settings.service.state_dir != settings.service.state_dir;
+        let mut restarted = Vec::new();
+        if new_settings.output != settings.output {
+            // In place: a listener whose address did not change keeps its clients (gpsd does not reconnect
+            // to a TCP source by itself); rates, sentences, talker and limits change at the next line.
+            let outputs = std::sync::Arc::clone(&outputs_tx.borrow());
+            match outputs.reconfigure(&new_settings.output).await {
+                Ok(moved) => {
+                    if moved.is_empty() {
+                        restarted.push("nothing of the outputs (changed in place)".to_owned());
+                    } else {
+                        restarted.push(format!("outputs {}", moved.join(", ")));
+                    }
+                }
+                Err(e) => {
+                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; keeping the running configuration, every output and client as it was");
+                    let _ = notify::ready(&board.get().text());
+                    continue;
+                }
+            }
+        }
+        if device_changed {
+            device.stop().await;
+            transport = TransportSpec::from(new_settings.device.transport.clone());
+            device = start_device(
+                transport.clone(),
+                &new_settings,
+                new_state,
+                &outputs_rx,
+                &board,
+                &shutdown,
+            );
+            restarted.push("module link".to_owned());
+        }
+        if new_settings.service.control_socket != settings.service.control_socket {
+            if let Some(c) = control.take() {
+                c.stop().await;
+            }
+            control = start_control(&new_settings, &board, &outputs_rx, started, &shutdown);
+            restarted.push("control socket".to_owned());
+        }
+        if new_settings.telemetry != settings.telemetry {
+            if let Some((token, t)) = telemetry.take() {
+                token.cancel();
+                let _ = t.await;
+            }
+            telemetry = start_telemetry(&new_settings, &board, &shutdown);
+            restarted.push("telemetry".to_owned());
+        }
+        crate::logging::set_format(new_settings.service.log_format);
+        crate::repeat_log::set_interval(new_settings.service.log_repeat);
+        tracing::info!(
+            changed = %changed.join(", "),
+            restarted = %if restarted.is_empty() { "nothing".to_owned() } else { restarted.join(", ") },
+            "configuration reloaded; what did not change kept running, clients connected"
+        );
+        config = new;
+        settings = new_settings;
+        board.update(|s| {
+            s.device = transport.to_string();
+            s.state_dir = settings.service.state_dir.display().to_string();
+        });
+        let _ = notify::ready(&board.get().text());
+    }
+    let _ = notify::stopping();
+    device.stop().await;
+    if let Some(c) = control {
+        c.stop().await;
+    }
+    outputs_token.cancel();
+    log_output_stats(&outputs_tx.borrow());
+    if let Some((_, t)) = telemetry {
+        // It says "offline" before it goes (bounded: a second).
+        let _ = t.await;
+    }
+    Ok(())
+}
+
+/// The configuration file again, with the command line's options over it, checked.
+fn reload(
+    path: Option<&Path>,
+    overrides: Option<&Overrides>,
+) -> Result<Config, compassd_config::ReloadError> {
+    compassd_config::reload(path, overrides.map(|o| &**o as &dyn Fn(&mut Config)))
+}
+
+/// The keys whose values differ between `old` and `new`, dotted (`output.nmea_tcp`), in file order.
+pub(crate) fn changed_keys(old: &Config, new: &Config) -> Vec<String> {
+    fn walk(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        use serde_json::Value;
+        match (a, b) {
+            (Value::Object(x), Value::Object(y)) => {
+                for (k, va) in x {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    walk(&key, va, y.get(k).unwrap_or(&Value::Null), out);
+                }
+                for (k, vb) in y.iter().filter(|(k, _)| !x.contains_key(*k)) {
+                    let key = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    walk(&key, &Value::Null, vb, out);
+                }
+            }
+            _ if a != b => out.push(prefix.to_owned()),
+            _ => {}
+        }
+    }
+    let (Ok(a), Ok(b)) = (serde_json::to_value(old), serde_json::to_value(new)) else {
+        return if old == new {
+            Vec::new()
+        } else {
+            vec!["(unknown)".into()]
+        };
+    };
+    let mut out = Vec::new();
+    walk("", &a, &b, &mut out);
+    out
+}
+
+/// The control socket per `service.control_socket` (none when disabled, or said why when it cannot start).
+fn start_control(
+    settings: &Settings,
+    board: &StatusBoard,
+    outputs: &OutputsRx,
+    started: std::time::Instant,
+    shutdown: &CancellationToken,
+) -> Option<Part> {
+    let candidates = crate::serve::control::socket_candidates(
+        settings.service.control_socket.as_deref(),
+        &settings.service.state_dir,
+    );
+    let path = crate::serve::control::socket_to_bind(&candidates)
+        .or_else(|| candidates.first().cloned())?;
+    let token = shutdown.child_token();
+    match crate::serve::control::start(
+        &path,
+        board.clone(),
+        outputs.clone(),
+        started,
+        token.clone(),
+    ) {
+        Ok((p, task)) => {
+            tracing::info!(path = %p.display(), "control socket listening (`compassd status` asks it)");
+            Some(Part { token, task })
+        }
+        Err(e) => {
+            tracing::warn!(error = %chain_text(&e), "no control socket: `compassd status` cannot ask this service; set service.control_socket to a writable path, or \"\" to disable it");
+            None
+        }
+    }
+}
+
+/// The module link (and, with `location.source = "gpsd"`, the position from gpsd) until its token.
+fn start_device(
+    transport: TransportSpec,
+    settings: &Settings,
+    state: StateDir,
+    outputs: &OutputsRx,
+    board: &StatusBoard,
+    shutdown: &CancellationToken,
+) -> Part {
+    let token = shutdown.child_token();
+    let (c, g, b, o) = (
+        settings.clone(),
+        token.clone(),
+        board.clone(),
+        outputs.clone(),
+    );
+    // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
+    let here = c.location.gpsd.map(|gpsd| {
+        let start = c.location.position.map(|(lat, lon, alt)| crate::gpsd::Fix {
+            latitude_deg: lat,
+            longitude_deg: lon,
+            altitude_m: alt,
+        });
+        let rx = crate::gpsd::follow_position(gpsd, start, g.clone());
+        tokio::spawn(show_position(rx.clone(), b.clone(), g.clone()));
+        rx
+    });
+    let task =
+        tokio::spawn(
+            async move { reconnect::serve_device(transport, c, state, o, here, b, g).await },
+        );
+    Part { token, task }
+}
+
+/// What the outputs did, with the latency from a frame's arrival to its line on the socket.
+fn log_output_stats(outputs: &Outputs) {
+    let s = outputs.stats();
+    tracing::info!(
+        clients_accepted = s.accepted,
+        slow_disconnects = s.slow_disconnects,
+        lagged_messages = s.lagged_messages,
+        latency_samples = s.latency_samples,
+        latency_p50_us = s.latency_p50_us,
+        latency_p99_us = s.latency_p99_us,
+        latency_max_us = s.latency_max_us,
+        "outputs stopped; latency is from a frame's arrival to its line written to the socket"
+    );
+}
+
+/// Telemetry per `[telemetry]` (none when it is off or cannot start: the heading service goes on), with the
+/// token that stops it.
+fn start_telemetry(
+    settings: &Settings,
+    board: &StatusBoard,
+    shutdown: &CancellationToken,
+) -> Option<(CancellationToken, tokio::task::JoinHandle<()>)> {
+    let token = shutdown.child_token();
+    match crate::telemetry::start(settings.telemetry.as_ref(), board.clone(), token.clone()) {
+        Ok(t) => t.map(|t| (token, t)),
+        Err(e) => {
+            tracing::error!(error = %chain_text(&e), "telemetry disabled; the heading service goes on without it");
+            None
+        }
+    }
+}
+
+/// Keeps the status board's note on the position from gpsd current (no fix yet, or lost and the last one kept).
+async fn show_position(mut rx: FieldHereRx, board: StatusBoard, shutdown: CancellationToken) {
+    loop {
+        let note = crate::gpsd::position_note(rx.borrow_and_update().as_ref());
+        board.update(|s| s.position = note);
+        tokio::select! {
+            () = shutdown.cancelled() => return,
+            r = rx.changed() => if r.is_err() { return },
+        }
+    }
+}
+
+/// An error and its causes on one line (`a: b: c`), as an incompatibility is logged.
+fn chain_text(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        text.push_str(": ");
+        text.push_str(&s.to_string());
+        source = s.source();
+    }
+    text
+}
+
+/// The World Magnetic Model's field at the vehicle's position from gpsd, as it moves.
+type FieldHereRx = tokio::sync::watch::Receiver<Option<crate::gpsd::FieldHere>>;
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn state_dir_keeps_the_current_calibration_and_its_history() {
+        let dir = tempfile::tempdir().unwrap();
+        let state = StateDir::open(dir.path()).unwrap();
+        assert!(state.current().is_none());
+        let file = compassd_core::offline::example_calibration();
+        state.save(&file).unwrap();
+        assert_eq!(state.current().map(|f| f.id), Some(file.id.clone()));
+        let history: Vec<_> = std::fs::read_dir(dir.path().join("history"))
+            .unwrap()
+            .collect();
+        assert_eq!(history.len(), 1);
+    }
+}
