@@ -412,6 +412,37 @@ pub fn summary(o: &CalibrateOutcome, operating_range_c: [f64; 2]) -> String {
         c.poses_used,
         c.rejected.len()
     );
+    sensor_lines(&mut s, c, f, field_unit);
+    heading_lines(&mut s, c, f, field_unit);
+    if let Some(t) = &c.temperature {
+        s.push_str(&temperature_summary(t, c));
+    }
+    if let Some(t) = TemperatureHeadingErrors::of(f, operating_range_c) {
+        s.push_str(&t.line());
+    }
+    for r in &c.rejected {
+        let _ = writeln!(
+            s,
+            "rejected pose {} at {:.1} s: {} ({:.1}σ of its own noise)",
+            r.pose_index, r.t_start_s, r.reason, r.score_sigma
+        );
+    }
+    for g in &o.failed_gates {
+        let _ = writeln!(s, "FAILED GATE {}: {g}", g.key());
+    }
+    if c.is_relative() {
+        let _ = writeln!(
+            s,
+            "note: the local field was not given, so the magnetometer calibration is RELATIVE: headings are \
+             unaffected, field magnitudes are in units of the local field; give --field-ut or --lat/--lon for µT"
+        );
+    }
+    s
+}
+
+/// [`summary`]'s lines of each sensor: its residuals, scale, axes and bias with their 1σ.
+fn sensor_lines(s: &mut String, c: &Calibration, f: &CalibrationFile, field_unit: &str) {
+    use std::fmt::Write as _;
     for (name, t, unit, count_unit) in [
         ("accelerometer", &c.accel, "m/s²", "counts/(m/s²)"),
         ("magnetometer", &c.mag, field_unit, "counts/µT"),
@@ -453,6 +484,12 @@ pub fn summary(o: &CalibrateOutcome, operating_range_c: [f64; 2]) -> String {
             p[6], q.sigma[6], p[7], q.sigma[7], p[8], q.sigma[8]
         );
     }
+}
+
+/// [`summary`]'s lines of the alignment, the dip, the predicted heading error, what rejection catches and
+/// the consistency.
+fn heading_lines(s: &mut String, c: &Calibration, f: &CalibrationFile, field_unit: &str) {
+    use std::fmt::Write as _;
     let a = &f.alignment;
     let _ = writeln!(
         s,
@@ -494,30 +531,6 @@ pub fn summary(o: &CalibrateOutcome, operating_range_c: [f64; 2]) -> String {
         c.dip_chi2_reduced,
         c.chi2_threshold[2]
     );
-    if let Some(t) = &c.temperature {
-        s.push_str(&temperature_summary(t, c));
-    }
-    if let Some(t) = TemperatureHeadingErrors::of(f, operating_range_c) {
-        s.push_str(&t.line());
-    }
-    for r in &c.rejected {
-        let _ = writeln!(
-            s,
-            "rejected pose {} at {:.1} s: {} ({:.1}σ of its own noise)",
-            r.pose_index, r.t_start_s, r.reason, r.score_sigma
-        );
-    }
-    for g in &o.failed_gates {
-        let _ = writeln!(s, "FAILED GATE {}: {g}", g.key());
-    }
-    if c.is_relative() {
-        let _ = writeln!(
-            s,
-            "note: the local field was not given, so the magnetometer calibration is RELATIVE: headings are \
-             unaffected, field magnitudes are in units of the local field; give --field-ut or --lat/--lon for µT"
-        );
-    }
-    s
 }
 
 /// The temperature model's lines of [`summary`]: every coefficient with its 1σ and where it comes from, and
@@ -682,7 +695,6 @@ pub fn apply(
         AttitudeMode::Plain => false,
         AttitudeMode::Auto => calibration.installation.is_some() || !gnss.is_empty(),
     };
-    let predicted = calibration.quality.predicted_heading_error_deg;
     let (reader, _) = open(input)?;
     let csv_err = |source| OfflineError::Csv {
         path: input.to_owned(),
@@ -690,46 +702,77 @@ pub fn apply(
     };
     let rows = RawReader::new(reader).map_err(csv_err)?;
     let declination = declination_deg.or(calibration.conditions.declination_deg);
-    let relative = calibration.relative_field;
-    let io = |e: std::io::Error| file_err(Path::new("output"), "cannot write")(e);
     // With a temperature model, each row is corrected at its own temperature and flagged when that is
     // outside the calibrated range.
     let tempered = calibration.temperature.is_some();
-    let mut header = applied_header(relative, declination.is_some());
+    let mut header = applied_header(calibration.relative_field, declination.is_some());
     if tempered {
         header.push(EXTRAPOLATED_COLUMN.into());
     }
     header.extend(ATTITUDE_COLUMNS.map(String::from));
-    let mut out = writer_with_header(output, header).map_err(|e| io(io_error(e)))?;
+    let out = writer_with_header(output, header).map_err(|e| output_err(io_error(e)))?;
     let settings = crate::attitude_setup::attitude_settings(calibration, declination);
-    let mut estimator = AttitudeEstimator::new(settings).map_err(OfflineError::Attitude)?;
-    let mut fixes = gnss.iter().peekable();
+    let mut applier = Applier {
+        calibration,
+        declination,
+        tempered,
+        use_estimator,
+        estimator: AttitudeEstimator::new(settings).map_err(OfflineError::Attitude)?,
+        fixes: gnss.iter().peekable(),
+        out,
+    };
     let mut n = 0;
     for row in rows {
-        let row = row.map_err(csv_err)?;
+        applier.row(&row.map_err(csv_err)?)?;
+        n += 1;
+    }
+    applier.out.flush().map_err(output_err)?;
+    Ok(n)
+}
+
+/// An output that cannot be written.
+fn output_err(e: std::io::Error) -> OfflineError {
+    file_err(Path::new("output"), "cannot write")(e)
+}
+
+/// `apply`'s state over the rows: the estimator, the fixes not yet handed over, the output.
+struct Applier<'a, 'g, W: Write> {
+    calibration: &'a CalibrationFile,
+    declination: Option<f64>,
+    tempered: bool,
+    use_estimator: bool,
+    estimator: AttitudeEstimator,
+    fixes: std::iter::Peekable<std::slice::Iter<'g, compassd_model::gnss::GnssFix>>,
+    out: csv::Writer<W>,
+}
+
+impl<W: Write> Applier<'_, '_, W> {
+    /// One row corrected, its attitude made and written.
+    fn row(&mut self, row: &crate::csvio::RawRow) -> Result<(), OfflineError> {
         // No solution at the row's temperature (docs/protocol.md 5.6): empty corrected fields and no heading,
         // as the service serves none; the estimator does not see the row.
-        let corrected = calibration
-            .corrector_at(row.temperature_c)
-            .map(|(c, extrapolated)| {
-                (
-                    c.accel(&row.accel),
-                    c.mag(&row.field_reading()),
-                    extrapolated,
-                )
-            });
+        let corrected =
+            self.calibration
+                .corrector_at(row.temperature_c)
+                .map(|(c, extrapolated)| {
+                    (
+                        c.accel(&row.accel),
+                        c.mag(&row.field_reading()),
+                        extrapolated,
+                    )
+                });
         // Fixes are handed over once their time has come, as a receiver would give them.
-        while let Some(f) = fixes.next_if(|f| f.t_s <= row.t_s) {
-            estimator.push_fix(*f);
+        while let Some(f) = self.fixes.next_if(|f| f.t_s <= row.t_s) {
+            self.estimator.push_fix(*f);
         }
         // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number. A
         // row the estimator refuses (out of order, not finite) is written with its own plain attitude's
         // dip and field only.
         let at = corrected.and_then(|(a, m, _)| compassd_model::heading::attitude(&a, &m));
-        let est = if use_estimator {
+        let est = if self.use_estimator {
             corrected
                 .and_then(|(a, m, _)| {
-                    estimator
+                    self.estimator
                         .push_sample(AttitudeSample {
                             t_s: row.t_s,
                             accel_mps2: a,
@@ -739,20 +782,7 @@ pub fn apply(
                 })
                 .filter(|_| at.is_some())
         } else {
-            // The row's own solution, with the calibration's predicted heading error as its 1σ.
-            at.as_ref()
-                .map(|at| compassd_model::attitude::AttitudeEstimate {
-                    t_s: row.t_s,
-                    heading_deg: at.heading_deg,
-                    pitch_deg: at.pitch_deg,
-                    roll_deg: at.roll_deg,
-                    heading_sigma_deg: predicted,
-                    pitch_sigma_deg: f64::NAN,
-                    roll_sigma_deg: f64::NAN,
-                    quality: compassd_model::attitude::AttitudeQuality::Still,
-                    dynamic: false,
-                    gnss_aided: false,
-                })
+            at.as_ref().map(|at| self.plain(row.t_s, at))
         };
         let record = AppliedRecord {
             t: Shown(row.t_s),
@@ -768,7 +798,45 @@ pub fn apply(
             dip_deg: at.as_ref().map(|at| Fixed(at.dip_deg, 3)),
             field: at.as_ref().map(|at| Fixed(at.field, 4)),
         };
+        // 1 outside the calibrated range, 0 inside, empty when the row has no temperature. A row without a
+        // solution is far outside it.
+        let flag = match corrected {
+            Some((_, _, extrapolated)) => extrapolated.map(u8::from),
+            None => Some(1),
+        };
+        self.write(record, est.as_ref(), flag)
+    }
+
+    /// The row's own solution, with the calibration's predicted heading error as its 1σ.
+    fn plain(
+        &self,
+        t_s: f64,
+        at: &compassd_model::heading::Attitude,
+    ) -> compassd_model::attitude::AttitudeEstimate {
+        compassd_model::attitude::AttitudeEstimate {
+            t_s,
+            heading_deg: at.heading_deg,
+            pitch_deg: at.pitch_deg,
+            roll_deg: at.roll_deg,
+            heading_sigma_deg: self.calibration.quality.predicted_heading_error_deg,
+            pitch_sigma_deg: f64::NAN,
+            roll_sigma_deg: f64::NAN,
+            quality: compassd_model::attitude::AttitudeQuality::Still,
+            dynamic: false,
+            gnss_aided: false,
+        }
+    }
+
+    /// The row's record with its true heading, extrapolation flag and attitude columns, as the header has
+    /// them.
+    fn write(
+        &mut self,
+        record: AppliedRecord,
+        est: Option<&compassd_model::attitude::AttitudeEstimate>,
+        flag: Option<u8>,
+    ) -> Result<(), OfflineError> {
         let finite = |v: f64| v.is_finite().then_some(Fixed(v, 3));
+        let use_estimator = self.use_estimator;
         let columns = AttitudeColumns {
             heading_sigma_deg: est.and_then(|e| finite(e.heading_sigma_deg)),
             pitch_sigma_deg: est.and_then(|e| finite(e.pitch_sigma_deg)),
@@ -783,25 +851,17 @@ pub fn apply(
             dynamic: est.filter(|_| use_estimator).map(|e| u8::from(e.dynamic)),
             gnss_aided: est.map(|e| u8::from(e.gnss_aided)),
         };
-        let true_heading = declination
+        let true_heading = self
+            .declination
             .map(|d| est.map(|e| Fixed(compassd_model::heading::wrap_360(e.heading_deg + d), 3)));
-        // 1 outside the calibrated range, 0 inside, empty when the row has no temperature. A row without a
-        // solution is far outside it.
-        let flag = match corrected {
-            Some((_, _, extrapolated)) => extrapolated.map(u8::from),
-            None => Some(1),
+        let written = match (true_heading, self.tempered) {
+            (Some(h), true) => self.out.serialize((record, h, flag, columns)),
+            (Some(h), false) => self.out.serialize((record, h, columns)),
+            (None, true) => self.out.serialize((record, flag, columns)),
+            (None, false) => self.out.serialize((record, columns)),
         };
-        let written = match (true_heading, tempered) {
-            (Some(h), true) => out.serialize((record, h, flag, columns)),
-            (Some(h), false) => out.serialize((record, h, columns)),
-            (None, true) => out.serialize((record, flag, columns)),
-            (None, false) => out.serialize((record, columns)),
-        };
-        written.map_err(|e| io(io_error(e)))?;
-        n += 1;
+        written.map_err(|e| output_err(io_error(e)))
     }
-    out.flush().map_err(io)?;
-    Ok(n)
 }
 
 /// Heading error of an `apply` output against a truth CSV (`t,heading_deg,...,still`), on still rows.

@@ -152,11 +152,9 @@ pub async fn serve_heading_with(
     overrides: Option<Overrides>,
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
-    let mut config = config;
     // The configuration's second stage: typed, validated once (and again at each reload). Every part reads
     // `settings`; `config` stays only to name the keys a reload changes.
-    let mut settings = Settings::new(&config)?;
-    let mut transport = transport;
+    let settings = Settings::new(&config)?;
     let started = std::time::Instant::now();
     let board = StatusBoard::new(
         transport.to_string(),
@@ -164,7 +162,7 @@ pub async fn serve_heading_with(
     );
     crate::repeat_log::set_interval(settings.service.log_repeat);
     // Telemetry lives across reloads; a reload that changes `[telemetry]` restarts it.
-    let mut telemetry = start_telemetry(&settings, &board, &shutdown);
+    let telemetry = start_telemetry(&settings, &board, &shutdown);
     #[cfg(unix)]
     let mut hup = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok();
     let state = StateDir::open(&settings.service.state_dir)?;
@@ -173,10 +171,10 @@ pub async fn serve_heading_with(
         .await
         .map_err(ServiceError::Outputs)?;
     let (outputs_tx, outputs_rx) = tokio::sync::watch::channel(std::sync::Arc::new(outputs));
-    let mut control = start_control(&settings, &board, &outputs_rx, started, &shutdown);
+    let control = start_control(&settings, &board, &outputs_rx, started, &shutdown);
     // The outputs listen: ready, whether or not the module is there (the service waits for it).
     let _ = notify::ready(&board.get().text());
-    let mut device = start_device(
+    let device = start_device(
         transport.clone(),
         &settings,
         state,
@@ -184,6 +182,18 @@ pub async fn serve_heading_with(
         &board,
         &shutdown,
     );
+    let mut running = Running {
+        config,
+        settings,
+        transport,
+        board,
+        outputs_tx,
+        outputs_rx,
+        started,
+        device: Some(device),
+        control,
+        telemetry,
+    };
     loop {
         // Wait for shutdown or a reload request.
         #[cfg(unix)]
@@ -202,20 +212,64 @@ pub async fn serve_heading_with(
             () = hup_fut => {}
         }
         let _ = notify::reloading();
-        let new = match reload(config_path.as_deref(), overrides.as_ref()) {
+        running
+            .reload(config_path.as_deref(), overrides.as_ref(), &shutdown)
+            .await;
+        let _ = notify::ready(&running.board.get().text());
+    }
+    let _ = notify::stopping();
+    if let Some(d) = running.device {
+        d.stop().await;
+    }
+    if let Some(c) = running.control {
+        c.stop().await;
+    }
+    outputs_token.cancel();
+    log_output_stats(&running.outputs_tx.borrow());
+    if let Some((_, t)) = running.telemetry {
+        // It says "offline" before it goes (bounded: a second).
+        let _ = t.await;
+    }
+    Ok(())
+}
+
+/// The service's parts as they run, with the configuration they run with.
+struct Running {
+    config: Config,
+    settings: Settings,
+    transport: TransportSpec,
+    board: StatusBoard,
+    outputs_tx: tokio::sync::watch::Sender<std::sync::Arc<Outputs>>,
+    outputs_rx: OutputsRx,
+    started: std::time::Instant,
+    /// The module link (`None` only while a reload restarts it).
+    device: Option<Part>,
+    control: Option<Part>,
+    telemetry: Option<(CancellationToken, tokio::task::JoinHandle<()>)>,
+}
+
+impl Running {
+    /// A reload (SIGHUP): the file read again and checked whole before anything running is stopped; only
+    /// the parts whose settings changed restart. One that cannot be applied keeps the running configuration
+    /// (said in the log).
+    async fn reload(
+        &mut self,
+        config_path: Option<&Path>,
+        overrides: Option<&Overrides>,
+        shutdown: &CancellationToken,
+    ) {
+        let new = match reload(config_path, overrides) {
             Ok(c) => c,
             Err(why) => {
                 let why = chain_text(&why);
                 tracing::error!("SIGHUP: {why}; keeping the running configuration");
-                let _ = notify::ready(&board.get().text());
-                continue;
+                return;
             }
         };
-        let changed = changed_keys(&config, &new);
+        let changed = changed_keys(&self.config, &new);
         if changed.is_empty() {
             tracing::info!("SIGHUP: the configuration is unchanged; every output, client and the module link kept");
-            let _ = notify::ready(&board.get().text());
-            continue;
+            return;
         }
         // Whatever the new configuration needs is checked before anything running is stopped.
         let checked = Settings::new(&new)
@@ -228,64 +282,15 @@ pub async fn serve_heading_with(
             Ok(x) => x,
             Err(why) => {
                 tracing::error!("SIGHUP: {why}; keeping the running configuration");
-                let _ = notify::ready(&board.get().text());
-                continue;
+                return;
             }
         };
-        let device_changed = new_settings.device != settings.device
-            || new_settings.location != settings.location
-            || new_settings.health != settings.health
-            || new_settings.calibration != settings.calibration
-            || new_settings.installation != settings.installation
-            || new_settings.service.state_dir != settings.service.state_dir;
-        let mut restarted = Vec::new();
-        if new_settings.output != settings.output {
-            // In place: a listener whose address did not change keeps its clients (gpsd does not reconnect
-            // to a TCP source by itself); rates, sentences, talker and limits change at the next line.
-            let outputs = std::sync::Arc::clone(&outputs_tx.borrow());
-            match outputs.reconfigure(&new_settings.output).await {
-                Ok(moved) => {
-                    if moved.is_empty() {
-                        restarted.push("nothing of the outputs (changed in place)".to_owned());
-                    } else {
-                        restarted.push(format!("outputs {}", moved.join(", ")));
-                    }
-                }
-                Err(e) => {
-                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; keeping the running configuration, every output and client as it was");
-                    let _ = notify::ready(&board.get().text());
-                    continue;
-                }
-            }
-        }
-        if device_changed {
-            device.stop().await;
-            transport = TransportSpec::from(new_settings.device.transport.clone());
-            device = start_device(
-                transport.clone(),
-                &new_settings,
-                new_state,
-                &outputs_rx,
-                &board,
-                &shutdown,
-            );
-            restarted.push("module link".to_owned());
-        }
-        if new_settings.service.control_socket != settings.service.control_socket {
-            if let Some(c) = control.take() {
-                c.stop().await;
-            }
-            control = start_control(&new_settings, &board, &outputs_rx, started, &shutdown);
-            restarted.push("control socket".to_owned());
-        }
-        if new_settings.telemetry != settings.telemetry {
-            if let Some((token, t)) = telemetry.take() {
-                token.cancel();
-                let _ = t.await;
-            }
-            telemetry = start_telemetry(&new_settings, &board, &shutdown);
-            restarted.push("telemetry".to_owned());
-        }
+        let Some(restarted) = self
+            .restart_changed(&new_settings, new_state, shutdown)
+            .await
+        else {
+            return;
+        };
         crate::logging::set_format(new_settings.service.log_format);
         crate::repeat_log::set_interval(new_settings.service.log_repeat);
         tracing::info!(
@@ -293,26 +298,84 @@ pub async fn serve_heading_with(
             restarted = %if restarted.is_empty() { "nothing".to_owned() } else { restarted.join(", ") },
             "configuration reloaded; what did not change kept running, clients connected"
         );
-        config = new;
-        settings = new_settings;
-        board.update(|s| {
-            s.device = transport.to_string();
-            s.state_dir = settings.service.state_dir.display().to_string();
+        self.config = new;
+        self.settings = new_settings;
+        let (transport, state_dir) = (
+            self.transport.to_string(),
+            self.settings.service.state_dir.display().to_string(),
+        );
+        self.board.update(|s| {
+            s.device = transport;
+            s.state_dir = state_dir;
         });
-        let _ = notify::ready(&board.get().text());
     }
-    let _ = notify::stopping();
-    device.stop().await;
-    if let Some(c) = control {
-        c.stop().await;
+
+    /// Changes the outputs in place and restarts the module link, the control socket and telemetry when
+    /// what each reads changed; what was restarted, or `None` when the new outputs cannot start (nothing
+    /// changed then).
+    async fn restart_changed(
+        &mut self,
+        new: &Settings,
+        new_state: StateDir,
+        shutdown: &CancellationToken,
+    ) -> Option<Vec<String>> {
+        let old = &self.settings;
+        let device_changed = new.device != old.device
+            || new.location != old.location
+            || new.health != old.health
+            || new.calibration != old.calibration
+            || new.installation != old.installation
+            || new.service.state_dir != old.service.state_dir;
+        let mut restarted = Vec::new();
+        if new.output != old.output {
+            // In place: a listener whose address did not change keeps its clients (gpsd does not reconnect
+            // to a TCP source by itself); rates, sentences, talker and limits change at the next line.
+            let outputs = std::sync::Arc::clone(&self.outputs_tx.borrow());
+            match outputs.reconfigure(&new.output).await {
+                Ok(moved) if moved.is_empty() => {
+                    restarted.push("nothing of the outputs (changed in place)".to_owned());
+                }
+                Ok(moved) => restarted.push(format!("outputs {}", moved.join(", "))),
+                Err(e) => {
+                    tracing::error!(error = %chain_text(&e), "SIGHUP: the new outputs cannot start; keeping the running configuration, every output and client as it was");
+                    return None;
+                }
+            }
+        }
+        if device_changed {
+            // The port is opened exclusively: the old link lets it go first.
+            if let Some(device) = self.device.take() {
+                device.stop().await;
+            }
+            self.transport = TransportSpec::from(new.device.transport.clone());
+            self.device = Some(start_device(
+                self.transport.clone(),
+                new,
+                new_state,
+                &self.outputs_rx,
+                &self.board,
+                shutdown,
+            ));
+            restarted.push("module link".to_owned());
+        }
+        if new.service.control_socket != self.settings.service.control_socket {
+            if let Some(c) = self.control.take() {
+                c.stop().await;
+            }
+            self.control =
+                start_control(new, &self.board, &self.outputs_rx, self.started, shutdown);
+            restarted.push("control socket".to_owned());
+        }
+        if new.telemetry != self.settings.telemetry {
+            if let Some((token, t)) = self.telemetry.take() {
+                token.cancel();
+                let _ = t.await;
+            }
+            self.telemetry = start_telemetry(new, &self.board, shutdown);
+            restarted.push("telemetry".to_owned());
+        }
+        Some(restarted)
     }
-    outputs_token.cancel();
-    log_output_stats(&outputs_tx.borrow());
-    if let Some((_, t)) = telemetry {
-        // It says "offline" before it goes (bounded: a second).
-        let _ = t.await;
-    }
-    Ok(())
 }
 
 /// The configuration file again, with the command line's options over it, checked.
