@@ -2,7 +2,7 @@
 //! [`crate::synth`]'s). The set-up they share with the live commands is [`crate::calsetup`].
 
 use std::fs::File;
-use std::io::{BufReader, IsTerminal, Read, Write};
+use std::io::{BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 
 use compassd_config::CalibrationPolicy;
@@ -162,38 +162,15 @@ fn open(path: &Path) -> Result<(Box<dyn Read>, u64), OfflineError> {
     Ok((Box::new(BufReader::new(f)), len))
 }
 
-/// Shows progress on a terminal for large inputs.
-struct Progress {
-    total_bytes: u64,
-    shown_pct: u64,
-    enabled: bool,
-}
-
-impl Progress {
-    fn new(total_bytes: u64) -> Self {
-        Self {
-            total_bytes,
-            shown_pct: 0,
-            enabled: total_bytes > 4 << 20 && std::io::stderr().is_terminal(),
-        }
-    }
-
-    fn update(&mut self, bytes: u64, poses: usize) {
-        if !self.enabled || self.total_bytes == 0 {
-            return;
-        }
-        let pct = bytes * 100 / self.total_bytes;
-        if pct > self.shown_pct {
-            self.shown_pct = pct;
-            eprint!("\rreading: {pct:3}% ({poses} poses)");
-        }
-    }
-
-    fn done(&self) {
-        if self.enabled {
-            eprintln!();
-        }
-    }
+/// How far `calibrate` has read its recording, every 4096 rows: the caller shows it (core prints nothing).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReadProgress {
+    /// Bytes read.
+    pub bytes: u64,
+    /// The recording's size, bytes (0 when unknown).
+    pub total_bytes: u64,
+    /// Static poses found so far.
+    pub poses: usize,
 }
 
 /// What `calibrate` found in a recording.
@@ -230,6 +207,16 @@ pub fn calibrate_recording_with(
     source: &FieldSource,
     cfg: &CalibrationPolicy,
 ) -> Result<CalibrateOutcome, OfflineError> {
+    calibrate_recording_observed(input, source, cfg, &mut |_| {})
+}
+
+/// [`calibrate_recording_with`], telling `progress` how far it has read.
+pub fn calibrate_recording_observed(
+    input: &Path,
+    source: &FieldSource,
+    cfg: &CalibrationPolicy,
+    progress: &mut dyn FnMut(ReadProgress),
+) -> Result<CalibrateOutcome, OfflineError> {
     let refs = references(source, &input.display().to_string())?;
     let (reader, len) = open(input)?;
     let csv_err = |source| OfflineError::Csv {
@@ -238,7 +225,6 @@ pub fn calibrate_recording_with(
     };
     let rows = RawReader::new(reader).map_err(csv_err)?;
     let mut calibrator = Calibrator::new(pipeline_settings(&refs, cfg));
-    let mut progress = Progress::new(len);
     let (mut n, mut first_t, mut last_t) = (0u64, None, 0.0);
     let mut rows = rows;
     while let Some(row) = rows.next() {
@@ -252,10 +238,13 @@ pub fn calibrate_recording_with(
             }
         }
         if n % 4096 == 0 {
-            progress.update(rows.position_bytes(), calibrator.poses().len());
+            progress(ReadProgress {
+                bytes: rows.position_bytes(),
+                total_bytes: len,
+                poses: calibrator.poses().len(),
+            });
         }
     }
-    progress.done();
     let next = calibrator.missing().and_then(|m| match m {
         Missing::Poses { next, .. } => next,
         _ => None,

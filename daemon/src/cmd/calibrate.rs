@@ -6,7 +6,9 @@ use compassd_config::CalibrationPolicy;
 
 use compassd_core::calfile::FailedGate;
 use compassd_core::calsetup::{write_atomic, FieldSource};
-use compassd_core::offline::{calibrate_recording_with, quality_json, summary, OfflineError};
+use compassd_core::offline::{
+    calibrate_recording_observed, quality_json, summary, OfflineError, ReadProgress,
+};
 
 /// Options of `compassd calibrate`.
 #[derive(Debug, Clone, PartialEq)]
@@ -28,7 +30,12 @@ pub(crate) struct CalibrateOptions {
 /// Calibrates a recording, writes the calibration file and prints the summary (or the JSON report). A
 /// calibration that fails a quality gate is printed, not written, and the command fails, unless `force`.
 pub(crate) fn calibrate_file(a: &CalibrateOptions) -> anyhow::Result<()> {
-    let mut outcome = calibrate_recording_with(&a.input, &a.field, &a.calibration)?;
+    let mut shown = TerminalProgress::default();
+    let outcome = calibrate_recording_observed(&a.input, &a.field, &a.calibration, &mut |p| {
+        shown.update(p);
+    });
+    shown.done();
+    let mut outcome = outcome?;
     outcome.file.quality.failed_gates = outcome
         .failed_gates
         .iter()
@@ -69,4 +76,33 @@ pub(crate) fn calibrate_file(a: &CalibrateOptions) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// The reading's progress on a terminal, for large inputs (over 4 MiB): one line, the percentage and the
+/// poses found.
+#[derive(Debug, Default)]
+struct TerminalProgress {
+    shown_pct: u64,
+    shown: bool,
+}
+
+impl TerminalProgress {
+    fn update(&mut self, p: ReadProgress) {
+        use std::io::IsTerminal;
+        if p.total_bytes <= 4 << 20 || !std::io::stderr().is_terminal() {
+            return;
+        }
+        let pct = p.bytes * 100 / p.total_bytes;
+        if pct > self.shown_pct {
+            self.shown_pct = pct;
+            self.shown = true;
+            eprint!("\rreading: {pct:3}% ({} poses)", p.poses);
+        }
+    }
+
+    fn done(&self) {
+        if self.shown {
+            eprintln!();
+        }
+    }
 }
