@@ -54,7 +54,7 @@ pub(super) struct Link {
     /// The module's latest temperature (SAMPLE), for the range check of the module's own heading.
     pub(super) last_temperature_c: Option<f64>,
     /// A sample whose heading waits for the write it caused.
-    pub(super) pending: Option<super::sample::Pending>,
+    pub(super) pending: Option<super::Pending>,
     /// Whether a write is out.
     pub(super) writing: bool,
 }

@@ -174,6 +174,17 @@ pub struct Session {
     events: VecDeque<Event>,
 }
 
+/// A sample whose heading is served once the write it caused has its result (the heading then comes from
+/// the calibration in force after it, as when the write was awaited in line).
+#[derive(Debug, Clone)]
+struct Pending {
+    t_s: f64,
+    sample: compassd_model::pose::Sample,
+    status: u16,
+    arrived: Instant,
+    now: SystemTime,
+}
+
 /// The estimator, not the module's plain tilt compensation, makes the heading: the vehicle moves or
 /// accelerates.
 pub fn estimator_serves(e: &AttitudeEstimate) -> bool {

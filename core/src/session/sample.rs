@@ -8,22 +8,11 @@ use compassd_model::pose::Sample;
 use compassd_protocol::{HeadingFlags, Sample as WireSample};
 
 use super::connect::Link;
-use super::{estimator_serves, Command, Event, Session, WriteReason, DIP_LEARNING_POSES};
+use super::{estimator_serves, Command, Event, Pending, Session, WriteReason, DIP_LEARNING_POSES};
 use crate::gpsd_json::VelocityFix;
 use crate::health::{HealthMonitor, Plan};
 use crate::output::{AttitudeInfo, HeadingOutput, HeadingSource};
 use crate::stream::detector_sample;
-
-/// A sample whose heading is served once the write it caused has its result (the heading then comes from
-/// the calibration in force after it, as when the write was awaited in line).
-#[derive(Debug, Clone)]
-pub(super) struct Pending {
-    pub(super) t_s: f64,
-    sample: Sample,
-    status: u16,
-    arrived: Instant,
-    now: SystemTime,
-}
 
 impl Session {
     /// The module's SAMPLE frame, arrived at `arrived`; `now` is the wall-clock time (gpsd's fixes are
