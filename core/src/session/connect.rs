@@ -37,7 +37,7 @@ pub(super) struct Link {
     pub(super) learn_dip: Option<Vec<f64>>,
     /// `health.mode = "auto"`: the pipeline and references of a recalibration.
     pub(super) auto: Option<(PipelineSettings, References)>,
-    pub(super) input: SampleInput<std::time::Instant>,
+    pub(super) input: SampleInput<(std::time::Instant, std::time::SystemTime)>,
     /// The HEADING frames' device clock.
     pub(super) heading_clock: DeviceClock,
     /// The estimator may run (a vehicle of either kind).

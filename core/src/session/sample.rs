@@ -15,15 +15,17 @@ use crate::output::{AttitudeInfo, HeadingOutput, HeadingSource};
 use crate::stream::detector_sample;
 
 impl Session {
-    /// The module's SAMPLE frame, arrived at `arrived`; `now` is the wall-clock time (gpsd's fixes are
-    /// mapped onto the device clock with it).
+    /// The module's SAMPLE frame, arrived at `arrived`, `now` on the wall clock (gpsd's fixes are mapped onto
+    /// the device clock with it).
     pub fn handle_sample(&mut self, s: WireSample, arrived: Instant, now: SystemTime) {
         let Some(link) = self.link.as_mut() else {
             return;
         };
         // A single sample that jumps against both neighbours is a corruption the CRC let through: dropped
         // (and counted), at the cost of one sample of delay.
-        let Some((t, s, arrived)) = link.input.push(s, arrived) else {
+        // Each sample keeps its own arrival (monotonic and wall): the filter hands back the one before, and
+        // pairing it with this one's wall time put every GNSS fix a sample period late on the device clock.
+        let Some((t, s, (arrived, now))) = link.input.push(s, (arrived, now)) else {
             if link.input.dropped().is_power_of_two() {
                 tracing::warn!(
                     dropped = link.input.dropped(),
