@@ -7,7 +7,10 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use compassd_model::calibrate::Corrector;
-use compassd_model::heading_offset::{estimate_heading_offset, HeadingOffsetSettings};
+use compassd_model::gnss::GnssFix;
+use compassd_model::heading_offset::{
+    estimate_heading_offset_weighted, HeadingOffset, HeadingOffsetSettings,
+};
 use compassd_model::install::{
     drive_poses, hard_iron_from_known_heading, vehicle_poses, DeviationCard, Installation,
     LocalFieldRef,
@@ -15,7 +18,7 @@ use compassd_model::install::{
 use compassd_model::install::{missing_heading_sectors_in, InstallError};
 use compassd_model::install_pipeline::InstallationSettings;
 use compassd_model::mount::Mount;
-use compassd_model::pose::{DetectorSettings, Pose, PoseDetector};
+use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, Sample};
 use nalgebra::Vector3;
 
 use crate::calfile::{CalibrationFile, InstallationSection};
@@ -172,88 +175,35 @@ pub struct SwingOutcome {
 /// Finds the stops of a drive, estimates the installation and judges it; the caller writes the file unless a
 /// gate failed ([`SwingOutcome::judged`]).
 pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
-    let mut notes = Vec::new();
     let module = load_calibration(&a.calibration)?;
+    let drive = read_drive(&a.input)?;
+    let fixes = match &a.heading_offset {
+        HeadingOffsetSource::Gnss(path) => {
+            let fixes = crate::gnss_csv::read_gnss_file(path)?;
+            check_overlap(path, &fixes, &drive)?;
+            Some(fixes)
+        }
+        _ => None,
+    };
+    swing_drive(&module, &drive, fixes.as_deref(), a)
+}
+
+/// [`swing`] on a drive already read: `module` the calibration file, `drive` its samples, `fixes` the GNSS
+/// recording when `a.heading_offset` names one (its path is only for the messages).
+pub fn swing_drive(
+    module: &CalibrationFile,
+    drive: &[Sample],
+    fixes: Option<&[GnssFix]>,
+    a: &SwingOptions,
+) -> Result<SwingOutcome, SwingError> {
+    let mut notes = Vec::new();
     let mount = a
         .mount
         .or_else(|| module.installation.as_ref().map(|i| i.mount()))
         .unwrap_or_default();
     let corrector = mount.mounted_corrector(&module.bench_corrector());
-    let file = std::fs::File::open(&a.input).map_err(|source| SwingError::Open {
-        path: a.input.clone(),
-        source,
-    })?;
-    let csv_err = |source| SwingError::Csv {
-        path: a.input.clone(),
-        source,
-    };
-    let rows = RawReader::new(std::io::BufReader::new(file)).map_err(csv_err)?;
-    // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
-    let mut detector = PoseDetector::new(DetectorSettings {
-        min_separation_deg: 2.0,
-        ..DetectorSettings::default()
-    });
-    // Every magnetometer reading too: where the stops do not go round, readings taken while driving fill in.
-    let mut samples = Vec::new();
-    let mut raw = Vec::new();
-    for row in rows {
-        let sample = row.map_err(csv_err)?.sample();
-        samples.push((sample.t_s, sample.mag));
-        raw.push((sample.t_s, sample.accel, sample.mag));
-        detector.push(sample);
-    }
-    detector.finish();
-    check_down(&vehicle_poses(&corrector, detector.poses()), &mount)?;
-    let (stops, driving) = match a.known_heading_deg {
-        Some(_) => (vehicle_poses(&corrector, detector.poses()), 0),
-        None => drive_poses(&corrector, detector.poses(), &samples, a.reference),
-    };
-    let install_err = |source| SwingError::Install {
-        path: a.input.clone(),
-        source,
-    };
-    let (inst, method) = match a.known_heading_deg {
-        Some(h) => (
-            judge_installation(
-                &installation_settings(&a.gates),
-                hard_iron_from_known_heading(&stops, a.reference, h).map_err(install_err)?,
-            ),
-            "known_heading",
-        ),
-        None => {
-            // The one installation pipeline, as `--calibrate --vehicle` and the service run it.
-            let settings = installation_settings(&a.gates).with_module_field_sigma_ut(
-                crate::calsetup::module_field_sigma_ut(&module, a.reference.field_ut),
-            );
-            let o = calibrate_installation(&settings, &stops, a.reference).map_err(install_err)?;
-            if !o.rejected.is_empty() {
-                let at: Vec<String> = o
-                    .rejected
-                    .iter()
-                    .map(|&i| format!("{:.1} s", stops[i].t_start_s))
-                    .collect();
-                notes.push(format!(
-                    "{} stop(s) left out as disturbed (beyond their own noise against the others): at {}",
-                    o.rejected.len(),
-                    at.join(", ")
-                ));
-            }
-            (o, "swing")
-        }
-    };
-    let mut judged = inst;
-    if method == "known_heading" {
-        // One heading's stops fit the hard iron exactly: there is no redundancy to test, no χ² and no field
-        // residual to gate. Only the predicted deviation is judged; say what is not.
-        judged
-            .failed_gates
-            .retain(|g| matches!(g, InstallationGateFailure::HeadingError { .. }));
-        notes.push(
-            "note: a known-heading quick calibration fits the hard iron to one heading exactly: its consistency \
-             cannot be tested (no χ², no field residual); swing a full circle for a checked installation"
-                .into(),
-        );
-    }
+    let (stops, driving) = find_stops(&corrector, drive, &mount, a)?;
+    let (judged, method) = fit_installation(module, &stops, a, &mut notes)?;
     let (inst, card) = (&judged.installation, &judged.card);
     let mut section = InstallationSection::from_estimate(inst, card, method);
     section.mount = Some(mount.to_string());
@@ -276,51 +226,19 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
             let declination = a
                 .declination_deg
                 .ok_or(SetupError::Usage(ArgumentError::GnssWithoutDeclination))?;
-            let fixes = crate::gnss_csv::read_gnss_file(path)?;
-            check_overlap(path, &fixes, &raw)?;
-            // The headings of the drive with the new layers but no offset yet.
-            let mut without = section.clone();
-            without.heading_offset_deg = None;
-            without.heading_offset_sigma_deg = None;
-            without.heading_offset_source = Some("unknown".into());
-            let mut base = module.clone();
-            base.installation = None;
-            let layered = base.with_installation(without);
-            let c = layered.corrector();
-            // The attitude estimator's headings, aided by the same fixes (as `apply --gnss` and the service
-            // serve them): on a straight the plain tilt compensation reads the accelerating and braking as
-            // tilt, degrees of heading that average out but widen the stretches' scatter, so A's 1σ.
-            let mut estimator = compassd_model::attitude::AttitudeEstimator::new(
-                crate::attitude_setup::attitude_settings(&layered, Some(declination)),
-            )
-            .map_err(SwingError::Attitude)?;
-            let mut next_fix = fixes.iter().peekable();
-            let headings: Vec<(f64, f64)> = raw
-                .iter()
-                .filter_map(|(t, acc, mag)| {
-                    while let Some(f) = next_fix.next_if(|f| f.t_s <= *t) {
-                        estimator.push_fix(*f);
-                    }
-                    let sample = compassd_model::attitude::AttitudeSample {
-                        t_s: *t,
-                        accel_mps2: c.accel(acc),
-                        field: c.mag(mag),
-                    };
-                    estimator
-                        .push_sample(sample)
-                        .ok()
-                        .map(|e| (*t, e.heading_deg))
-                })
-                .collect();
-            let est = estimate_heading_offset(
-                &fixes,
-                &headings,
+            let est = heading_offset_from_course(
+                module,
+                &section,
+                drive,
+                fixes.unwrap_or_default(),
                 declination,
-                &HeadingOffsetSettings::default(),
             )
-            .map_err(|source| SwingError::HeadingOffset {
-                path: path.clone(),
-                source,
+            .map_err(|e| match e {
+                CourseError::Attitude(e) => SwingError::Attitude(e),
+                CourseError::HeadingOffset(source) => SwingError::HeadingOffset {
+                    path: path.clone(),
+                    source,
+                },
             })?;
             notes.push(format!(
                 "heading offset A {:+.2}° ± {:.2}° (1σ) from the GNSS course over {} straight fixes in {} \
@@ -345,13 +263,192 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
              live --calibrate --vehicle stops at: stop at more headings for a better card"
         ));
     }
-    let file = module.with_installation(section);
+    let file = module.clone().with_installation(section);
     Ok(SwingOutcome {
         file,
         judged,
         method,
         notes,
     })
+}
+
+/// The drive's samples, as `compassd record` wrote them.
+fn read_drive(path: &std::path::Path) -> Result<Vec<Sample>, SwingError> {
+    let file = std::fs::File::open(path).map_err(|source| SwingError::Open {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let csv_err = |source| SwingError::Csv {
+        path: path.to_path_buf(),
+        source,
+    };
+    RawReader::new(std::io::BufReader::new(file))
+        .map_err(csv_err)?
+        .map(|row| row.map(|r| r.sample()).map_err(csv_err))
+        .collect()
+}
+
+/// The stops of the drive on the module layer `corrector` (mounted), checked against the declared mount, and
+/// (without a known heading) the readings taken while driving where the stops do not go round: the poses and
+/// how many of them were taken while driving.
+fn find_stops(
+    corrector: &Corrector,
+    drive: &[Sample],
+    mount: &Mount,
+    a: &SwingOptions,
+) -> Result<(Vec<compassd_model::install::VehiclePose>, usize), SwingError> {
+    // A stop repeats another only when its heading is within 2°: a vehicle gives few attitudes.
+    let mut detector = PoseDetector::new(DetectorSettings {
+        min_separation_deg: 2.0,
+        ..DetectorSettings::default()
+    });
+    for sample in drive {
+        detector.push(*sample);
+    }
+    detector.finish();
+    check_down(&vehicle_poses(corrector, detector.poses()), mount)?;
+    Ok(match a.known_heading_deg {
+        Some(_) => (vehicle_poses(corrector, detector.poses()), 0),
+        None => {
+            // Every magnetometer reading too: where the stops do not go round, readings taken while driving
+            // fill in.
+            let samples: Vec<(f64, Vector3<f64>)> = drive.iter().map(|s| (s.t_s, s.mag)).collect();
+            drive_poses(corrector, detector.poses(), &samples, a.reference)
+        }
+    })
+}
+
+/// The installation from the stops, judged by the gates: the one pipeline (as `--calibrate --vehicle` and the
+/// service run it), or the hard iron at a known heading (only the deviation gate applies). Notes what was left
+/// out or cannot be tested.
+fn fit_installation(
+    module: &CalibrationFile,
+    stops: &[compassd_model::install::VehiclePose],
+    a: &SwingOptions,
+    notes: &mut Vec<String>,
+) -> Result<(InstallationOutcome, &'static str), SwingError> {
+    let install_err = |source| SwingError::Install {
+        path: a.input.clone(),
+        source,
+    };
+    if let Some(h) = a.known_heading_deg {
+        let mut judged = judge_installation(
+            &installation_settings(&a.gates),
+            hard_iron_from_known_heading(stops, a.reference, h).map_err(install_err)?,
+        );
+        // One heading's stops fit the hard iron exactly: there is no redundancy to test, no χ² and no field
+        // residual to gate. Only the predicted deviation is judged; say what is not.
+        judged
+            .failed_gates
+            .retain(|g| matches!(g, InstallationGateFailure::HeadingError { .. }));
+        notes.push(
+            "note: a known-heading quick calibration fits the hard iron to one heading exactly: its consistency \
+             cannot be tested (no χ², no field residual); swing a full circle for a checked installation"
+                .into(),
+        );
+        return Ok((judged, "known_heading"));
+    }
+    let settings = installation_settings(&a.gates).with_module_field_sigma_ut(
+        crate::calsetup::module_field_sigma_ut(module, a.reference.field_ut),
+    );
+    let o = calibrate_installation(&settings, stops, a.reference).map_err(install_err)?;
+    if !o.rejected.is_empty() {
+        let at: Vec<String> = o
+            .rejected
+            .iter()
+            .map(|&i| format!("{:.1} s", stops[i].t_start_s))
+            .collect();
+        notes.push(format!(
+            "{} stop(s) left out as disturbed (beyond their own noise against the others): at {}",
+            o.rejected.len(),
+            at.join(", ")
+        ));
+    }
+    Ok((o, "swing"))
+}
+
+/// Why A cannot be had from the course.
+#[derive(Debug, thiserror::Error)]
+pub enum CourseError {
+    /// The attitude estimator refused its settings.
+    #[error("the attitude estimator for the GNSS course")]
+    Attitude(#[source] AttitudeError),
+    /// Too little straight driving, or a bad declination.
+    #[error(transparent)]
+    HeadingOffset(#[from] HeadingOffsetError),
+}
+
+/// The heading offset A from the GNSS course: the drive's headings with the new layers (`section`, its own A
+/// left out) through the attitude estimator aided by the same fixes, against the course while straight.
+pub fn heading_offset_from_course(
+    module: &CalibrationFile,
+    section: &InstallationSection,
+    drive: &[Sample],
+    fixes: &[GnssFix],
+    declination_deg: f64,
+) -> Result<HeadingOffset, CourseError> {
+    let mut without = section.clone();
+    without.heading_offset_deg = None;
+    without.heading_offset_sigma_deg = None;
+    without.heading_offset_source = Some("unknown".into());
+    let mut base = module.clone();
+    base.installation = None;
+    let layered = base.with_installation(without);
+    // The receiver's own velocity noise, never below the estimator's default (tuned on the simulator's
+    // receiver): an estimator that trusts a noisy receiver's velocity more than it deserves reads its noise as
+    // tilt, and the tilt as heading (issue 29: at 0.2 m/s that left up to 0.23° in A, seeds 1-10).
+    let default_sigma = crate::attitude_setup::attitude_settings(&layered, Some(declination_deg))
+        .gnss_velocity_sigma_mps;
+    let velocity_sigma_mps = compassd_model::heading_offset::receiver_velocity_noise_mps(
+        fixes,
+        HeadingOffsetSettings::default().min_speed_mps,
+    )
+    .map_or(default_sigma, |s| s.max(default_sigma));
+    let headings = aided_headings(&layered, drive, fixes, declination_deg, velocity_sigma_mps)?;
+    // Each straight fix weighted by its residual's variance: the estimator's heading 1σ and the course's
+    // noise at its speed.
+    Ok(estimate_heading_offset_weighted(
+        fixes,
+        &headings,
+        declination_deg,
+        &HeadingOffsetSettings::default(),
+        velocity_sigma_mps,
+    )?)
+}
+
+/// The attitude estimator's headings over the drive with `file`'s correction, aided by the fixes (as `apply
+/// --gnss` and the service serve them): on a straight the plain tilt compensation reads the accelerating and
+/// braking as tilt, degrees of heading that average out but widen the stretches' scatter, so A's 1σ.
+pub(crate) fn aided_headings(
+    file: &CalibrationFile,
+    drive: &[Sample],
+    fixes: &[GnssFix],
+    declination_deg: f64,
+    velocity_sigma_mps: f64,
+) -> Result<Vec<(f64, f64, f64)>, CourseError> {
+    let c = file.corrector();
+    let mut settings = crate::attitude_setup::attitude_settings(file, Some(declination_deg));
+    settings.gnss_velocity_sigma_mps = velocity_sigma_mps;
+    let mut estimator = compassd_model::attitude::AttitudeEstimator::new(settings)
+        .map_err(CourseError::Attitude)?;
+    let mut next_fix = fixes.iter().peekable();
+    Ok(drive
+        .iter()
+        .filter_map(|s| {
+            while let Some(f) = next_fix.next_if(|f| f.t_s <= s.t_s) {
+                estimator.push_fix(*f);
+            }
+            let sample = compassd_model::attitude::AttitudeSample {
+                t_s: s.t_s,
+                accel_mps2: c.accel(&s.accel),
+                field: c.mag(&s.mag),
+            };
+            estimator
+                .push_sample(sample)
+                .ok()
+                .map(|e| (s.t_s, e.heading_deg, e.heading_sigma_deg))
+        })
+        .collect())
 }
 
 /// Least share of the drive's span a GNSS recording must cover to be the drive's.
@@ -362,15 +459,15 @@ pub const MIN_GNSS_OVERLAP: f64 = 0.5;
 /// (wall time), would otherwise read as too little straight driving.
 fn check_overlap(
     path: &std::path::Path,
-    fixes: &[compassd_model::gnss::GnssFix],
-    raw: &[(f64, Vector3<f64>, Vector3<f64>)],
+    fixes: &[GnssFix],
+    drive: &[Sample],
 ) -> Result<(), SwingError> {
     let span = |mut it: Box<dyn Iterator<Item = f64> + '_>| {
         let first = it.next().unwrap_or(f64::NAN);
         it.fold((first, first), |(a, b), t| (a.min(t), b.max(t)))
     };
     let (g0, g1) = span(Box::new(fixes.iter().map(|f| f.t_s)));
-    let (d0, d1) = span(Box::new(raw.iter().map(|r| r.0)));
+    let (d0, d1) = span(Box::new(drive.iter().map(|r| r.t_s)));
     // (f64::min and max pass a NaN over: no fixes cover nothing.)
     let covered = if fixes.is_empty() {
         0.0
@@ -605,11 +702,17 @@ mod tests {
             .collect()
     }
 
-    fn drive(from_s: f64, to_s: f64) -> Vec<(f64, Vector3<f64>, Vector3<f64>)> {
+    fn drive(from_s: f64, to_s: f64) -> Vec<Sample> {
         (0..)
             .map(|k| from_s + 0.1 * f64::from(k))
             .take_while(|t| *t <= to_s)
-            .map(|t| (t, Vector3::z(), Vector3::x()))
+            .map(|t_s| Sample {
+                t_s,
+                accel: Vector3::z(),
+                mag: Vector3::x(),
+                bridge_offset: None,
+                temperature_c: None,
+            })
             .collect()
     }
 
@@ -633,3 +736,6 @@ mod tests {
         assert!(check_overlap(path, &[], &d).is_err());
     }
 }
+
+#[cfg(test)]
+mod alignment_tests;

@@ -109,27 +109,87 @@ fn heading_at(headings: &[(f64, f64)], t_s: f64) -> Option<f64> {
 }
 
 /// Estimates A from GNSS velocity fixes and compass headings (magnetic, degrees, with every other correction
-/// applied) on the same clock, with the declination (degrees east) at the location.
+/// applied) on the same clock, with the declination (degrees east) at the location. Every straight fix weighs
+/// the same.
 pub fn estimate_heading_offset(
     fixes: &[GnssFix],
     headings: &[(f64, f64)],
     declination_deg: f64,
     settings: &HeadingOffsetSettings,
 ) -> Result<HeadingOffset, HeadingOffsetError> {
+    let headings: Vec<(f64, f64, f64)> = headings.iter().map(|&(t, h)| (t, h, f64::NAN)).collect();
+    estimate(fixes, &headings, declination_deg, settings, None)
+}
+
+/// [`estimate_heading_offset`] with each compass heading's own 1σ (`(t_s, heading_deg, sigma_deg)`, the
+/// attitude estimator's) and the receiver's velocity 1σ (m/s, per axis): each straight fix is weighted by the
+/// inverse of its residual's variance, `σ_heading² + (σ_v / speed)²` (the course's noise falls with speed; a
+/// heading the estimator is unsure of, after a slope change or a manoeuvre, counts less). The 1σ stays the
+/// scatter of the stretches' weighted means (a sandwich estimate: honest whatever the weights' own error).
+pub fn estimate_heading_offset_weighted(
+    fixes: &[GnssFix],
+    headings: &[(f64, f64, f64)],
+    declination_deg: f64,
+    settings: &HeadingOffsetSettings,
+    velocity_sigma_mps: f64,
+) -> Result<HeadingOffset, HeadingOffsetError> {
+    estimate(
+        fixes,
+        headings,
+        declination_deg,
+        settings,
+        Some(velocity_sigma_mps),
+    )
+}
+
+fn estimate(
+    fixes: &[GnssFix],
+    headings: &[(f64, f64, f64)],
+    declination_deg: f64,
+    settings: &HeadingOffsetSettings,
+    velocity_sigma_mps: Option<f64>,
+) -> Result<HeadingOffset, HeadingOffsetError> {
     if !declination_deg.is_finite() {
         return Err(HeadingOffsetError::Declination(declination_deg));
     }
+    let mut sigmas: Vec<(f64, f64)> = Vec::new();
     let mut headings: Vec<(f64, f64)> = headings
         .iter()
         .copied()
         .filter(|h| h.0.is_finite() && h.1.is_finite())
+        .map(|(t, h, s)| {
+            sigmas.push((t, s));
+            (t, h)
+        })
         .collect();
     headings.sort_by(|a, b| a.0.total_cmp(&b.0));
+    sigmas.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // The weight of a straight fix: 1 without σs, else the inverse variance of its residual.
+    let weight = |f: &GnssFix| -> f64 {
+        let Some(sv) = velocity_sigma_mps else {
+            return 1.0;
+        };
+        let i = sigmas.partition_point(|h| h.0 < f.t_s);
+        let sh = [i.checked_sub(1), Some(i)]
+            .into_iter()
+            .flatten()
+            .filter_map(|k| sigmas.get(k))
+            .map(|h| h.1)
+            .filter(|s| s.is_finite())
+            .fold(0.0, f64::max);
+        let sc = (sv / f.speed_mps.max(1e-3)).to_degrees();
+        let var = sh * sh + sc * sc;
+        if var > 0.0 {
+            1.0 / var
+        } else {
+            1.0
+        }
+    };
     let moving = |f: &GnssFix| {
         f.speed_mps >= settings.min_speed_mps && f.track_deg.is_some_and(f64::is_finite)
     };
     // Residuals of the straight fixes, with the index of the stretch each belongs to.
-    let mut stretches: Vec<Vec<f64>> = Vec::new();
+    let mut stretches: Vec<Vec<(f64, f64)>> = Vec::new();
     // The last straight fix of the open stretch: its time and course.
     let mut last: Option<(f64, f64)> = None;
     for i in 1..fixes.len().saturating_sub(1) {
@@ -178,7 +238,7 @@ pub fn estimate_heading_offset(
                 stretches.push(Vec::new());
             }
             if let Some(s) = stretches.last_mut() {
-                s.push(r);
+                s.push((r, weight(f)));
             }
             last = Some((f.t_s, track));
         }
@@ -195,35 +255,75 @@ pub fn estimate_heading_offset(
         });
     }
     // Residuals are small angles about a common value: average them about the first one (no wrap issue).
-    let pivot = stretches[0][0];
+    let pivot = stretches[0][0].0;
     let rel = |r: f64| heading_difference_deg(r, pivot);
-    let means: Vec<(f64, usize)> = stretches
+    // Each stretch's weighted mean and its total weight (its fixes without σs). The weights are each fix's
+    // inverse variance as if independent; the fixes of one stretch share some of their errors (the residual
+    // deviation at its heading, the road's slope under it), which the weights do not know but the 1σ below,
+    // from the scatter of the stretches, does.
+    let means: Vec<(f64, f64)> = stretches
         .iter()
         .map(|s| {
-            (
-                s.iter().map(|&r| rel(r)).sum::<f64>() / s.len() as f64,
-                s.len(),
-            )
+            let w: f64 = s.iter().map(|x| x.1).sum();
+            (s.iter().map(|&(r, wi)| wi * rel(r)).sum::<f64>() / w, w)
         })
         .collect();
-    let mean = means.iter().map(|(m, k)| m * *k as f64).sum::<f64>() / n as f64;
-    // Scatter of the stretches' means about the mean, weighted by their fixes; the effective number of
-    // independent values is the number of stretches.
+    let total: f64 = means.iter().map(|m| m.1).sum();
+    let mean = means.iter().map(|(m, w)| m * w).sum::<f64>() / total;
+    // Scatter of the stretches' means about the mean (the fixes of one stretch share its errors): the
+    // variance of a weighted mean of k independent values, Σ wₛ²(mₛ − m)² / (Σ wₛ)², with k/(k − 1) for the
+    // mean estimated from them. With equal weights per fix this is the scatter of the means weighted by their
+    // fixes.
     let k = means.len() as f64;
-    let var_between = means
+    let var = means
         .iter()
-        .map(|(m, c)| *c as f64 * (m - mean).powi(2))
+        .map(|(m, w)| (w * (m - mean)).powi(2))
         .sum::<f64>()
-        / n as f64
+        / (total * total)
         * k
         / (k - 1.0);
-    let sigma = (var_between / k).sqrt();
+    let sigma = var.sqrt();
     Ok(HeadingOffset {
         offset_deg: heading_difference_deg(crate::heading::wrap_360(pivot + mean), 0.0),
         sigma_deg: sigma,
         fixes: n,
         stretches: stretches.len(),
     })
+}
+
+/// The receiver's velocity noise, m/s (1σ per horizontal axis), from its fixes while moving at `min_speed_mps`
+/// or more: the second difference of the north and east velocity over three evenly spaced fixes has variance
+/// `6σ²` for noise independent from fix to fix; taken robustly (the median absolute value is 0.6745σ of a
+/// normal), so that the vehicle's own changes of acceleration (a jerk over two fix intervals) count little.
+/// `None` with fewer than 20 such triples.
+pub fn receiver_velocity_noise_mps(fixes: &[GnssFix], min_speed_mps: f64) -> Option<f64> {
+    let mut d2: Vec<f64> = Vec::new();
+    for w in fixes.windows(3) {
+        let (a, b, c) = (&w[0], &w[1], &w[2]);
+        let (dt1, dt2) = (b.t_s - a.t_s, c.t_s - b.t_s);
+        // Evenly spaced within 10 %, at most 1 s apart (a gap is not one interval).
+        if !(dt1 > 0.0 && dt1 <= 1.0 && (dt2 - dt1).abs() <= 0.1 * dt1) {
+            continue;
+        }
+        if [a, b, c].iter().any(|f| !(f.speed_mps >= min_speed_mps)) {
+            continue;
+        }
+        let (Some(va), Some(vb), Some(vc)) = (
+            a.velocity_ne_mps(),
+            b.velocity_ne_mps(),
+            c.velocity_ne_mps(),
+        ) else {
+            continue;
+        };
+        d2.push((va.0 - 2.0 * vb.0 + vc.0).abs());
+        d2.push((va.1 - 2.0 * vb.1 + vc.1).abs());
+    }
+    if d2.len() < 40 {
+        return None;
+    }
+    d2.sort_by(f64::total_cmp);
+    let median = d2[d2.len() / 2];
+    Some(median / 0.6745 / 6f64.sqrt())
 }
 
 #[cfg(test)]
@@ -237,6 +337,16 @@ mod tests {
     /// course noise 0.3°·(10 m/s / speed), the compass at 10 Hz reading `true heading − declination − A` plus
     /// 0.3° noise and a ±0.5° residual deviation varying with heading (B sin ψ).
     fn drive(seed: u64, a_deg: f64, decl_deg: f64) -> (Vec<GnssFix>, Vec<(f64, f64)>) {
+        drive_with(seed, a_deg, decl_deg, 0.5)
+    }
+
+    /// [`drive`] with a residual deviation of `b_deg`·sin ψ.
+    fn drive_with(
+        seed: u64,
+        a_deg: f64,
+        decl_deg: f64,
+        b_deg: f64,
+    ) -> (Vec<GnssFix>, Vec<(f64, f64)>) {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let noise = Normal::new(0.0, 1.0).unwrap();
         let mut t = 0.0;
@@ -268,7 +378,7 @@ mod tests {
         let mut headings = Vec::new();
         for (i, &(t, h, v)) in truth.iter().enumerate() {
             let compass =
-                h - decl_deg - a_deg + 0.5 * h.to_radians().sin() + 0.3 * noise.sample(&mut rng);
+                h - decl_deg - a_deg + b_deg * h.to_radians().sin() + 0.3 * noise.sample(&mut rng);
             headings.push((t, crate::heading::wrap_360(compass)));
             if i % 10 == 0 {
                 let sigma = 0.3 * 10.0 / v.max(1.0);
@@ -305,6 +415,75 @@ mod tests {
         // The 1σ is honest: the normalised errors' RMS is about 1 (generous bounds for 10 draws).
         let rms = (z.iter().map(|v| v * v).sum::<f64>() / z.len() as f64).sqrt();
         assert!(rms > 0.3 && rms < 2.5, "normalised RMS {rms}: {z:?}");
+    }
+
+    /// The same drives with a receiver whose course is noisy at low speed (1.5° at 10 m/s) and a small residual
+    /// deviation (±0.05°, as after a swing): weighting each fix by its residual's variance (the course's σ falls
+    /// with speed) finds A closer than equal weights, and its 1σ stays honest. (Where a residual deviation of
+    /// ±0.5° dominates, as in [`drive`], the weights favour the fast stretches and gain nothing: 0.19° against
+    /// 0.15° RMS on these seeds; the 1σ from the stretches' scatter says so.)
+    #[test]
+    fn weighting_by_the_courses_noise_finds_a_closer() {
+        let (mut plain, mut weighted, mut z) = (Vec::new(), Vec::new(), Vec::new());
+        for seed in 20..60 {
+            let a = -5.0 + 0.25 * (seed - 20) as f64;
+            let (mut fixes, headings) = drive_with(seed, a, 2.0, 0.05);
+            // Five times the course noise of `drive` (0.3° at 10 m/s), drawn anew.
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 1000);
+            let noise = Normal::new(0.0, 1.0).unwrap();
+            for f in &mut fixes {
+                let extra = 1.2 * 10.0 / f.speed_mps.max(1.0) * noise.sample(&mut rng);
+                f.track_deg = f.track_deg.map(|t| crate::heading::wrap_360(t + extra));
+            }
+            let s = HeadingOffsetSettings::default();
+            let p = estimate_heading_offset(&fixes, &headings, 2.0, &s).unwrap();
+            // The course's σ: 1.5° at 10 m/s is 0.26 m/s of velocity noise; the compass 0.3°.
+            let with_sigma: Vec<(f64, f64, f64)> =
+                headings.iter().map(|&(t, h)| (t, h, 0.3)).collect();
+            let w = estimate_heading_offset_weighted(&fixes, &with_sigma, 2.0, &s, 0.26).unwrap();
+            plain.push(p.offset_deg - a);
+            weighted.push(w.offset_deg - a);
+            z.push((w.offset_deg - a) / w.sigma_deg);
+        }
+        let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+        eprintln!(
+            "A error RMS: equal weights {:.3}°, weighted {:.3}°; normalised {:.2}",
+            rms(&plain),
+            rms(&weighted),
+            rms(&z)
+        );
+        assert!(rms(&weighted) < 0.9 * rms(&plain), "{plain:?} {weighted:?}");
+        assert!(rms(&z) > 0.4 && rms(&z) < 2.5, "{z:?}");
+    }
+
+    /// The receiver's noise is found from its fixes: 0.05 and 0.2 m/s per axis at 5 Hz on a drive of straights
+    /// and turns (within 15 %).
+    #[test]
+    fn the_receivers_velocity_noise_is_found_from_its_fixes() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let noise = Normal::new(0.0, 1.0).unwrap();
+        for sigma in [0.05, 0.2] {
+            let fixes: Vec<GnssFix> = (0..3000)
+                .map(|k| {
+                    let t = f64::from(k) * 0.2;
+                    // 15 m/s, turning at 3°/s for 10 s in every 40 s.
+                    let psi = 3f64.to_radians() * (t % 40.0).min(10.0) + (t / 40.0).floor();
+                    let (n, e) = (
+                        15.0 * psi.cos() + sigma * noise.sample(&mut rng),
+                        15.0 * psi.sin() + sigma * noise.sample(&mut rng),
+                    );
+                    GnssFix {
+                        t_s: t,
+                        speed_mps: n.hypot(e),
+                        track_deg: Some(crate::heading::wrap_360(e.atan2(n).to_degrees())),
+                        climb_mps: None,
+                    }
+                })
+                .collect();
+            let found = receiver_velocity_noise_mps(&fixes, 5.0).unwrap();
+            assert!((found / sigma - 1.0).abs() < 0.15, "{found} for {sigma}");
+        }
+        assert_eq!(receiver_velocity_noise_mps(&[], 5.0), None);
     }
 
     #[test]

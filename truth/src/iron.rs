@@ -10,7 +10,7 @@ use super::evaluate::{
     install_in_vehicle, level_heading_errors_deg, rms, to_sample, vehicle_drive,
 };
 use super::{MotionScript, MotionSettings, SampleStream, TruthModule};
-use compassd_model::calibrate::{CalibrationSettings, FieldReference};
+use compassd_model::calibrate::{Calibration, CalibrationSettings, FieldReference};
 use compassd_model::install::{drive_poses, LocalFieldRef};
 use compassd_model::install_pipeline::{calibrate_installation, InstallationSettings};
 use compassd_model::pipeline::{Calibrator, PipelineSettings};
@@ -74,6 +74,39 @@ pub fn big_iron(seed: u64, draw: &BigIron) -> (Matrix3<f64>, Vector3<f64>) {
     (Matrix3::identity() + (sym + sym.transpose()) * 0.5, h)
 }
 
+/// The module pipeline's settings for `module`'s bench calibration (its environment's gravity and field).
+fn bench_pipeline(module: &TruthModule) -> PipelineSettings {
+    let env = module.environment;
+    PipelineSettings::new(CalibrationSettings {
+        gravity_mps2: env.gravity_mps2,
+        field: FieldReference::Absolute {
+            field_ut: env.field_ut,
+        },
+        ..CalibrationSettings::default()
+    })
+}
+
+/// `module` calibrated on the bench: 40 hand-held poses (drawn from `seed`) through the module pipeline, stopped
+/// when it has what it needs; the calibration and its RMS field residual, %. `None` when it fails.
+pub fn bench_calibration(module: &TruthModule, seed: u64) -> Option<(Calibration, f64)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed + 900);
+    let stations = MotionScript::HandHeld { poses: 40 }.stations(&mut rng);
+    let mut cal = Calibrator::new(bench_pipeline(module));
+    for s in SampleStream::from_stations_seeded(
+        module.clone(),
+        stations,
+        MotionSettings::default(),
+        seed,
+    ) {
+        if cal.push(to_sample(&s)).is_some_and(|p| p.missing.is_none()) {
+            break;
+        }
+    }
+    let c = cal.finish().ok()?.calibration;
+    let rms_pct = c.mag.quality.rms_residual_pct;
+    Some((c, rms_pct))
+}
+
 /// The module of `seed` calibrated on the bench (40 hand-held poses through the module pipeline), bolted into
 /// the vehicle of [`big_iron`], swung as `compassd swing` does (the stops, readings while driving where they do
 /// not go round, `calibrate_installation` with the bench calibration's field error), and scored at level every
@@ -84,29 +117,10 @@ pub fn big_iron_swing(seed: u64, draw: &BigIron) -> Option<BigIronSwing> {
     let (a, h) = big_iron(seed, draw);
     let installed = install_in_vehicle(&module, a, h);
     let env = installed.environment;
-    let pipeline = PipelineSettings::new(CalibrationSettings {
-        gravity_mps2: env.gravity_mps2,
-        field: FieldReference::Absolute {
-            field_ut: env.field_ut,
-        },
-        ..CalibrationSettings::default()
-    });
+    let pipeline = bench_pipeline(&module);
     let (bench, bench_rms_pct) = {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed + 900);
-        let stations = MotionScript::HandHeld { poses: 40 }.stations(&mut rng);
-        let mut cal = Calibrator::new(pipeline);
-        for s in SampleStream::from_stations_seeded(
-            module.clone(),
-            stations,
-            MotionSettings::default(),
-            seed,
-        ) {
-            if cal.push(to_sample(&s)).is_some_and(|p| p.missing.is_none()) {
-                break;
-            }
-        }
-        let c = cal.finish().ok()?.calibration;
-        (c.corrector()?, c.mag.quality.rms_residual_pct)
+        let (c, rms_pct) = bench_calibration(&module, seed)?;
+        (c.corrector()?, rms_pct)
     };
     let (stations, motion) = vehicle_drive(seed, draw.stops, draw.slope_deg);
     let mut detector = PoseDetector::new(DetectorSettings {

@@ -25,6 +25,7 @@ use compassd_model::setreset::SetResetPair;
 use compassd_model::triad::{nearest_rotation, ScalarParams, TriadParams};
 pub use compassd_model::triad::{NOMINAL_ACCEL_COUNTS_PER_MPS2, NOMINAL_MAG_COUNTS_PER_UT};
 
+pub mod alignment;
 pub mod drive;
 pub mod evaluate;
 pub mod iron;
