@@ -178,11 +178,7 @@ pub fn swing(a: &SwingOptions) -> Result<SwingOutcome, SwingError> {
     let module = load_calibration(&a.calibration)?;
     let drive = read_drive(&a.input)?;
     let fixes = match &a.heading_offset {
-        HeadingOffsetSource::Gnss(path) => {
-            let fixes = crate::gnss_csv::read_gnss_file(path)?;
-            check_overlap(path, &fixes, &drive)?;
-            Some(fixes)
-        }
+        HeadingOffsetSource::Gnss(path) => Some(read_gnss_for_drive(path, &drive)?),
         _ => None,
     };
     swing_drive(&module, &drive, fixes.as_deref(), a)
@@ -240,14 +236,8 @@ pub fn swing_drive(
                     source,
                 },
             })?;
-            notes.push(format!(
-                "heading offset A {:+.2}° ± {:.2}° (1σ) from the GNSS course over {} straight fixes in {} \
-                 stretches (declination {declination:+.2}°; course taken as heading: a land vehicle)",
-                est.offset_deg, est.sigma_deg, est.fixes, est.stretches
-            ));
-            section.heading_offset_deg = Some(est.offset_deg);
-            section.heading_offset_sigma_deg = Some(est.sigma_deg);
-            section.heading_offset_source = Some("gnss_course".into());
+            notes.push(course_offset_note(&est, declination));
+            set_course_offset(&mut section, &est);
         }
     }
     if driving > 0 {
@@ -416,6 +406,93 @@ pub fn heading_offset_from_course(
     )?)
 }
 
+/// The installation section with A from the GNSS course (`gnss_course`, with its 1σ).
+pub fn set_course_offset(section: &mut InstallationSection, est: &HeadingOffset) {
+    section.heading_offset_deg = Some(est.offset_deg);
+    section.heading_offset_sigma_deg = Some(est.sigma_deg);
+    section.heading_offset_source = Some("gnss_course".into());
+}
+
+/// What A from the course is, for the user: the value, its 1σ (from the stretches' scatter) and what it rests on.
+pub fn course_offset_note(est: &HeadingOffset, declination_deg: f64) -> String {
+    format!(
+        "heading offset A {:+.2}° ± {:.2}° (1σ) from the GNSS course over {} straight fixes in {} stretches \
+         (declination {declination_deg:+.2}°; course taken as heading: a land vehicle)",
+        est.offset_deg, est.sigma_deg, est.fixes, est.stretches
+    )
+}
+
+/// A GNSS recording for a drive: read, and refused unless it covers the drive ([`MIN_GNSS_OVERLAP`]).
+pub fn read_gnss_for_drive(
+    path: &std::path::Path,
+    drive: &[Sample],
+) -> Result<Vec<GnssFix>, SwingError> {
+    let fixes = crate::gnss_csv::read_gnss_file(path)?;
+    check_overlap(path, &fixes, drive)?;
+    Ok(fixes)
+}
+
+/// The GNSS of a live drive (`--calibrate --vehicle --gpsd`): gpsd's fixes put on the module's clock as they
+/// come (the offset between that clock and the host's, [`crate::gpsd_json::ClockMap`]), each epoch once, in
+/// time order.
+#[derive(Debug, Default)]
+pub struct LiveGnss {
+    clock: crate::gpsd_json::ClockMap,
+    last_utc: Option<std::time::SystemTime>,
+    /// The fixes so far, on the drive's clock.
+    pub fixes: Vec<GnssFix>,
+}
+
+impl LiveGnss {
+    /// A sample of the drive at device time `t_s`, received at host time `host`.
+    pub fn sample(&mut self, t_s: f64, host: std::time::SystemTime) {
+        self.clock.sample(t_s, host);
+    }
+
+    /// A fix from gpsd: kept when it is a new epoch, after a sample, later than the last and plausible.
+    pub fn fix(&mut self, fix: &crate::gpsd_json::VelocityFix) {
+        if self.last_utc.is_some_and(|t| fix.time <= t) {
+            return;
+        }
+        self.last_utc = Some(fix.time);
+        let Some(g) = self.clock.to_device(fix) else {
+            return;
+        };
+        if self.fixes.last().is_some_and(|l| g.t_s <= l.t_s) || g.implausible().is_some() {
+            return;
+        }
+        self.fixes.push(g);
+    }
+}
+
+/// A from the GNSS course for a live drive (`--calibrate --vehicle`): the fixes gpsd gave during it and/or a
+/// recording on its clock (`file`, refused unless it covers the drive), with the new installation `section`
+/// (set to A with its 1σ). Returns what to tell the user.
+pub fn course_offset_for_drive(
+    module: &CalibrationFile,
+    section: &mut InstallationSection,
+    drive: &[Sample],
+    live_fixes: &[GnssFix],
+    file: Option<&std::path::Path>,
+    declination_deg: f64,
+) -> Result<String, SwingError> {
+    let mut fixes = live_fixes.to_vec();
+    if let Some(path) = file {
+        fixes.extend(read_gnss_for_drive(path, drive)?);
+        fixes.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+        fixes.dedup_by(|a, b| (a.t_s - b.t_s).abs() < 1e-3);
+    }
+    let path = file.map_or_else(|| PathBuf::from("gpsd"), std::path::Path::to_path_buf);
+    let est = heading_offset_from_course(module, section, drive, &fixes, declination_deg).map_err(
+        |e| match e {
+            CourseError::Attitude(e) => SwingError::Attitude(e),
+            CourseError::HeadingOffset(source) => SwingError::HeadingOffset { path, source },
+        },
+    )?;
+    set_course_offset(section, &est);
+    Ok(course_offset_note(&est, declination_deg))
+}
+
 /// The attitude estimator's headings over the drive with `file`'s correction, aided by the fixes (as `apply
 /// --gnss` and the service serve them): on a straight the plain tilt compensation reads the accelerating and
 /// braking as tilt, degrees of heading that average out but widen the stretches' scatter, so A's 1σ.
@@ -502,8 +579,10 @@ pub const SWING_A_ADVICE: &str =
     "measure it from the GNSS course with --gnss FILE (a land vehicle driving \
      straight), or give it with --heading-offset-deg";
 
-/// How A is measured after `compassd --calibrate --vehicle`, which has no GNSS of its own.
-pub const LIVE_A_ADVICE: &str = "the service learns it from gpsd's course while the vehicle drives straight \
+/// How A is measured after `compassd --calibrate --vehicle` given no GNSS.
+pub const LIVE_A_ADVICE: &str = "give the GNSS to --calibrate --vehicle (--gpsd HOST:PORT, or --gnss FILE: a \
+     recording on the drive's clock) to measure it from the course while the vehicle drives straight; else the \
+     service learns it from gpsd's course while the vehicle drives straight \
      (location.source = \"gpsd\"; health.mode = \"auto\" writes it), or measure it with `compassd swing \
      --input drive.csv --gnss drive-gnss.csv` on a drive recorded with `compassd record` (with location.source = \
      \"gpsd\" it writes the GNSS beside the raw CSV, on its clock)";

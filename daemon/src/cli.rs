@@ -98,6 +98,14 @@ pub struct LiveArgs {
     /// configuration's [installation] mount).
     #[arg(long, value_name = "NAME", requires = "vehicle")]
     pub mount: Option<compassd_model::mount::Mount>,
+    /// With --vehicle: read gpsd at HOST:PORT during the drive (as `compassd run` does) and measure the heading
+    /// offset A from its course while the vehicle drives straight (needs the declination: --lat/--lon or
+    /// --declination-deg).
+    #[arg(long, value_name = "HOST:PORT", requires = "vehicle")]
+    pub gpsd: Option<String>,
+    /// With --vehicle: measure A from a GNSS recording on the drive's clock (the CSV `swing --gnss` reads).
+    #[arg(long, value_name = "FILE", requires = "vehicle")]
+    pub gnss: Option<PathBuf>,
 }
 
 /// Subcommands.
@@ -707,6 +715,8 @@ impl LiveArgs {
             output_dir: self.output_dir.clone(),
             state_dir: self.state_dir.clone(),
             mount: self.mount,
+            gpsd: self.gpsd.clone(),
+            gnss: self.gnss.clone(),
         })
     }
 }

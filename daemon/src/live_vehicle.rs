@@ -45,6 +45,19 @@ pub struct VehicleOptions {
     pub source: String,
     /// How the module sits in the vehicle (module axes → vehicle axes).
     pub mount: Mount,
+    /// The GNSS that measures the heading offset A from the course; `None`: A is left unknown (0).
+    pub gnss: Option<VehicleGnss>,
+}
+
+/// Where `--calibrate --vehicle` takes the GNSS course from (either or both).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VehicleGnss {
+    /// gpsd (`--gpsd`), read during the drive as `compassd run` reads it.
+    pub gpsd: Option<std::net::SocketAddr>,
+    /// A GNSS recording on the drive's clock (`--gnss`, the CSV `swing --gnss` reads).
+    pub file: Option<PathBuf>,
+    /// The declination at the drive, degrees east (course is true, the compass magnetic).
+    pub declination_deg: f64,
 }
 
 /// Why a live vehicle calibration ended without a new installation layer in the module.
@@ -100,6 +113,18 @@ pub enum VehicleError {
     /// Stopped by the user or a signal.
     #[error("vehicle calibration cancelled; nothing was written to the module")]
     Cancelled,
+    /// The GNSS course gave no heading offset; nothing was written.
+    #[error(
+        "nothing was written to the module; the drive is kept in {drive}: `compassd swing --input {drive} \
+         --gnss FILE` measures A from a recording of it, or drop the GNSS to leave A unknown"
+    )]
+    Course {
+        /// The drive's recording.
+        drive: PathBuf,
+        /// Why.
+        #[source]
+        source: compassd_core::swing::SwingError,
+    },
 }
 
 /// What a live vehicle calibration produced.
@@ -172,6 +197,19 @@ pub async fn calibrate_vehicle_live(
     // once the stops allow one, the drive's installation estimate, the frame the missing headings are named in.
     let mut estimator = AttitudeEstimator::new(attitude_settings(&opts.module, None)).ok();
     let mut layer: Option<Installation> = None;
+    // With GNSS: gpsd's fixes on the drive's clock, and the whole drive for the course's headings.
+    let mut live_gnss = opts
+        .gnss
+        .as_ref()
+        .map(|_| compassd_core::swing::LiveGnss::default());
+    let mut drive = Vec::new();
+    let gpsd_stop = shutdown.child_token();
+    let _gpsd_guard = gpsd_stop.clone().drop_guard();
+    let mut velocity = opts
+        .gnss
+        .as_ref()
+        .and_then(|g| g.gpsd)
+        .map(|addr| crate::gnss_velocity::follow_velocity(addr, gpsd_stop));
     let mut heading_text = String::new();
     let mut last_line: Option<String> = None;
     let mut shown_t = f64::NEG_INFINITY;
@@ -188,6 +226,19 @@ pub async fn calibrate_vehicle_live(
                 return Err(VehicleError::Cancelled);
             }
             e = events.recv() => e,
+            changed = async {
+                match velocity.as_mut() {
+                    Some(rx) => rx.changed().await.map(|()| *rx.borrow_and_update()),
+                    None => std::future::pending().await,
+                }
+            } => {
+                match (changed, live_gnss.as_mut()) {
+                    (Ok(Some(fix)), Some(g)) => g.fix(&fix),
+                    (Ok(_), _) => {}
+                    (Err(_), _) => velocity = None,
+                }
+                continue;
+            }
         };
         let (t_s, sample) = match event {
             Some(DeviceEvent::Sample(s, _)) => match input.push(s, ()) {
@@ -212,6 +263,10 @@ pub async fn calibrate_vehicle_live(
         recorder.write(t_s, &sample).map_err(io(&raw_path))?;
         let sample = detector_sample(&sample, t_s);
         samples.push((sample.t_s, sample.mag));
+        if let Some(g) = live_gnss.as_mut() {
+            g.sample(t_s, std::time::SystemTime::now());
+            drive.push(sample);
+        }
         if let Some(e) = estimator.as_mut() {
             let field = corrector.mag(&sample.mag);
             let field = layer
@@ -342,6 +397,21 @@ pub async fn calibrate_vehicle_live(
     let mut section =
         compassd_core::calfile::InstallationSection::from_estimate(&installation, &card, "swing");
     section.mount = Some(opts.mount.to_string());
+    if let (Some(g), Some(live)) = (&opts.gnss, &live_gnss) {
+        let note = compassd_core::swing::course_offset_for_drive(
+            &opts.module,
+            &mut section,
+            &drive,
+            &live.fixes,
+            g.file.as_deref(),
+            g.declination_deg,
+        )
+        .map_err(|source| VehicleError::Course {
+            drive: raw_path.clone(),
+            source,
+        })?;
+        eprintln!("{note}");
+    }
     let file = opts.module.clone().with_installation(section.clone());
     let section = file.installation.clone().unwrap_or(section);
     let out_path = opts.output_dir.join("installed.toml");

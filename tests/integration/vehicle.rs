@@ -54,6 +54,7 @@ fn vehicle_options(dir: &Path, module: compassd_core::CalibrationFile) -> Vehicl
         rate_hz: 50,
         source: "simulator".into(),
         mount: compassd_model::mount::Mount::NONE,
+        gnss: None,
     }
 }
 
@@ -431,4 +432,142 @@ fn a_swing_on_the_wrong_modules_calibration_writes_nothing_and_says_why() {
         !dir.path().join("installed.toml").exists(),
         "a refused swing wrote its file"
     );
+}
+
+/// Issue 29 item 3: `--calibrate --vehicle` with the GNSS (`--gnss FILE`, a recording on the drive's clock) on
+/// the simulator's road drive (`scenarios/drive.toml`: the car's iron, stops at varied headings between
+/// straights, bends and junctions) measures the heading offset A from the course, as `swing --gnss` does. The
+/// bracket is simulated by turning the recorded course by A (what a module turned by −A reads against it);
+/// without the GNSS A stays unknown (0), which the assertion on A catches.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibrate_vehicle_with_the_gnss_measures_the_heading_offset() {
+    let dir = tempfile::tempdir().unwrap();
+    let module = bench_calibration(&dir.path().join("bench")).await;
+    let car_dir = dir.path().join("drive");
+    std::fs::create_dir_all(&car_dir).unwrap();
+    let car = scenario("drive.toml");
+    let spec = car.travel.unwrap();
+    let declination = car.truth_module().environment.declination_deg;
+    let seed = 9;
+    // The receiver's fixes over the first hour of the drive, on its clock (the simulator's device time),
+    // the course turned by A.
+    let a_true = 3.5;
+    let mut truth = compassd_sim::TravelSource::new(&car, seed).unwrap();
+    let mut rng =
+        <rand_chacha::ChaCha8Rng as rand_chacha::rand_core::SeedableRng>::seed_from_u64(seed);
+    let mut gnss = Vec::new();
+    compassd_core::gnss_csv::write_gnss_header(&mut gnss).unwrap();
+    for k in 0..(3600.0 * spec.gnss.rate_hz) as u32 {
+        let t = f64::from(k) / spec.gnss.rate_hz;
+        let state = truth.state_at((t - spec.gnss.offset_s).max(0.0));
+        let noise = compassd_truth::drive::gnss_noise(&mut rng, spec.gnss.noise_mps);
+        let mut fix = compassd_truth::drive::fix_from_state(&state, t, &noise, declination);
+        fix.track_deg = fix.track_deg.map(|c| (c + a_true).rem_euclid(360.0));
+        compassd_core::gnss_csv::write_gnss_fix(&mut gnss, &fix).unwrap();
+    }
+    let gnss_path = car_dir.join("gnss.csv");
+    std::fs::write(&gnss_path, gnss).unwrap();
+
+    let sim = start_scenario(&car_dir, car, seed, 40.0).await;
+    let (mut link, mut events) = connect(&sim);
+    let mut opts = vehicle_options(&car_dir, module);
+    opts.calibration.timeout = std::time::Duration::from_secs(3000);
+    opts.dry_run = true;
+    opts.gnss = Some(compassd::live_vehicle::VehicleGnss {
+        gpsd: None,
+        file: Some(gnss_path),
+        declination_deg: declination,
+    });
+    let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &CancellationToken::new())
+        .await
+        .unwrap();
+    link.close().await;
+    sim.shutdown.cancel();
+    let inst = outcome.file.installation.as_ref().unwrap();
+    let (a, sigma) = (
+        inst.heading_offset_deg.unwrap_or(0.0),
+        inst.heading_offset_sigma_deg.unwrap_or(f64::NAN),
+    );
+    println!(
+        "A {a:+.2}° ± {sigma:.2}° (true {a_true:+.1}°) after {:.0} s of driving",
+        outcome.elapsed_s
+    );
+    assert_eq!(inst.heading_offset_source.as_deref(), Some("gnss_course"));
+    assert!(
+        (a - a_true).abs() < 0.3 && (a - a_true).abs() < 4.0 * sigma.max(0.05),
+        "A {a} ± {sigma} (true {a_true})"
+    );
+    // The file written has it too (what a write would put in force).
+    let saved =
+        compassd_core::calsetup::load_calibration(&car_dir.join("car/installed.toml")).unwrap();
+    assert_eq!(
+        saved.installation.unwrap().heading_offset_deg,
+        Some(a),
+        "installed.toml"
+    );
+}
+
+/// `--calibrate --vehicle` takes `--gnss FILE` and `--gpsd HOST:PORT` (its own advice names them): both reach
+/// the command, which asks for the declination the course needs, and refuses a gpsd address that does not
+/// resolve, before any device is opened.
+#[test]
+fn calibrate_vehicle_takes_the_gnss_flags_its_advice_names() {
+    use clap::Parser;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let run = |args: &[&str]| {
+        let mut a = vec!["compassd"];
+        a.extend_from_slice(args);
+        compassd::run_cli(compassd::Cli::parse_from(a))
+    };
+    run(&[
+        "synth",
+        "--script",
+        "hand-held",
+        "--seed",
+        "5",
+        "--output",
+        &p("bench.csv"),
+    ])
+    .unwrap();
+    run(&[
+        "calibrate",
+        "--input",
+        &p("bench.csv"),
+        "--field-ut",
+        "50",
+        "--output",
+        &p("module.toml"),
+    ])
+    .unwrap();
+    let module = p("module.toml");
+    let vehicle = |extra: &[&str]| {
+        let mut a = vec![
+            "--calibrate",
+            "--vehicle",
+            "--calibration",
+            module.as_str(),
+            "--port",
+            "/dev/nonexistent-compass",
+            "--field-ut",
+            "48.5",
+            "--dip-deg",
+            "62",
+        ];
+        a.extend_from_slice(extra);
+        run(&a).unwrap_err()
+    };
+    let err = vehicle(&["--gnss", &p("gnss.csv")]);
+    let text = format!("{err:#}");
+    assert!(text.contains("needs the declination"), "{text}");
+    assert_eq!(compassd::exit_code::code_for(&err), compassd::exit::USAGE);
+    let err = vehicle(&[
+        "--gpsd",
+        "no-such-host.invalid:2947",
+        "--declination-deg",
+        "2.8",
+    ]);
+    let text = format!("{err:#}");
+    assert!(text.contains("--gpsd no-such-host.invalid:2947"), "{text}");
+    assert_eq!(compassd::exit_code::code_for(&err), compassd::exit::USAGE);
 }

@@ -38,6 +38,49 @@ pub(crate) struct CalibrateVehicleOptions {
     pub state_dir: Option<PathBuf>,
     /// How the module sits in the vehicle; `None`: the configuration's `[installation] mount`.
     pub mount: Option<compassd_model::mount::Mount>,
+    /// gpsd's address (`--gpsd HOST:PORT`), for the heading offset A from the course.
+    pub gpsd: Option<String>,
+    /// A GNSS recording on the drive's clock (`--gnss FILE`), for A.
+    pub gnss: Option<PathBuf>,
+}
+
+/// The GNSS for A (`--gpsd`, `--gnss`), with the declination (`--declination-deg`, else the World Magnetic
+/// Model's at the location given or configured); `None` without either flag.
+fn vehicle_gnss(
+    args: &CalibrateVehicleOptions,
+    field: &FieldSource,
+    settings: &compassd_config::Settings,
+) -> anyhow::Result<Option<crate::live_vehicle::VehicleGnss>> {
+    if args.gpsd.is_none() && args.gnss.is_none() {
+        return Ok(None);
+    }
+    let declination_deg = field
+        .declination_deg
+        .or(settings.location.declination_deg)
+        .or_else(|| {
+            compassd_core::calsetup::references(field, "vehicle")
+                .ok()
+                .and_then(|r| r.conditions.declination_deg)
+        })
+        .ok_or(SetupError::Usage(ArgumentError::GnssWithoutDeclination))?;
+    let gpsd = match &args.gpsd {
+        Some(a) => Some(
+            std::net::ToSocketAddrs::to_socket_addrs(a.as_str())
+                .ok()
+                .and_then(|mut it| it.next())
+                .ok_or_else(|| {
+                    crate::exit::UsageError(format!(
+                        "--gpsd {a}: not a HOST:PORT that resolves (gpsd listens on localhost:2947 by default)"
+                    ))
+                })?,
+        ),
+        None => None,
+    };
+    Ok(Some(crate::live_vehicle::VehicleGnss {
+        gpsd,
+        file: args.gnss.clone(),
+        declination_deg,
+    }))
 }
 
 /// `compassd --calibrate --vehicle`.
@@ -62,6 +105,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         field.location = settings.location.position;
     }
     let reference = local_field_ref(&field, args.dip_deg)?;
+    let gnss = vehicle_gnss(&args, &field, &settings)?;
     std::fs::create_dir_all(&args.output_dir)
         .with_context(|| format!("{}: cannot create", args.output_dir.display()))?;
     let sim_shutdown = CancellationToken::new();
@@ -104,6 +148,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
             None => compassd_model::mount::Mount::parse(&settings.installation.mount)
                 .context("[installation] mount in the configuration")?,
         },
+        gnss,
     };
     eprintln!("mount {} (module axes → vehicle axes)", opts.mount);
     let shutdown = shutdown_on_signals();
@@ -115,7 +160,11 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
             &outcome.installation,
             &outcome.card,
             "swing",
-            compassd_core::swing::LIVE_A_ADVICE
+            if opts.gnss.is_some() {
+                "measured from the GNSS course (the heading offset above)"
+            } else {
+                compassd_core::swing::LIVE_A_ADVICE
+            }
         )
     );
     if let Some(section) = &outcome.file.installation {
