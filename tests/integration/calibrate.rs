@@ -345,6 +345,8 @@ fn swing_takes_the_mount_and_the_heading_offset() {
         text.contains("--mount None") && text.contains("not mounted as declared"),
         "{text}"
     );
+    assert_eq!(compassd::exit_code::code_for(&err), compassd::exit::USAGE);
+    assert!(!dir.path().join("upside.toml").exists(), "nothing written");
     swing(&["--mount", "None"], "plain.toml").unwrap();
     swing(
         &["--mount", "None", "--heading-offset-deg", "2.5"],

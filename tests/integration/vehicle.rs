@@ -571,3 +571,109 @@ fn calibrate_vehicle_takes_the_gnss_flags_its_advice_names() {
     assert!(text.contains("--gpsd no-such-host.invalid:2947"), "{text}");
     assert_eq!(compassd::exit_code::code_for(&err), compassd::exit::USAGE);
 }
+
+/// Issue 29 item 5, offline: a drive whose stops cover too few headings (its first quarter: a few stops
+/// clustered where it started) and a GNSS file that is not the drive's (its clock 10000 s off) are refused,
+/// exit 65, with the reason and the fix, and nothing is written.
+#[test]
+fn swing_refuses_clustered_headings_and_a_foreign_gnss_file_writing_nothing() {
+    use clap::Parser;
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    let run = |args: &[&str]| {
+        let mut a = vec!["compassd"];
+        a.extend_from_slice(args);
+        compassd::run_cli(compassd::Cli::parse_from(a))
+    };
+    run(&[
+        "synth",
+        "--script",
+        "hand-held",
+        "--seed",
+        "6",
+        "--output",
+        &p("bench.csv"),
+    ])
+    .unwrap();
+    run(&[
+        "calibrate",
+        "--input",
+        &p("bench.csv"),
+        "--field-ut",
+        "50",
+        "--output",
+        &p("module.toml"),
+    ])
+    .unwrap();
+    run(&[
+        "synth",
+        "--script",
+        "drive",
+        "--seed",
+        "12",
+        "--duration-s",
+        "900",
+        "--output",
+        &p("drive.csv"),
+        "--gnss",
+        &p("gnss.csv"),
+    ])
+    .unwrap();
+    let swing = |input: &str, gnss: &str, out: &str| {
+        run(&[
+            "swing",
+            "--input",
+            &p(input),
+            "--calibration",
+            &p("module.toml"),
+            "--field-ut",
+            "50",
+            "--dip-deg",
+            "60",
+            "--gnss",
+            &p(gnss),
+            "--declination-deg",
+            "0",
+            "--output",
+            &p(out),
+        ])
+    };
+    // The first quarter of the drive: its stops cluster at the few headings driven first.
+    let raw = std::fs::read_to_string(p("drive.csv")).unwrap();
+    let lines: Vec<&str> = raw.lines().collect();
+    let quarter = lines[..lines.len() / 4].join("\n") + "\n";
+    std::fs::write(p("quarter.csv"), quarter).unwrap();
+    let err = swing("quarter.csv", "gnss.csv", "q.toml").unwrap_err();
+    let text = format!("{err:#}");
+    assert!(text.contains("headings"), "{text}");
+    assert_eq!(
+        compassd::exit_code::code_for(&err),
+        compassd::exit::DATAERR,
+        "{text}"
+    );
+    assert!(!dir.path().join("q.toml").exists());
+    // The drive's own GNSS on another clock.
+    let fixes = compassd_core::gnss_csv::read_gnss_file(Path::new(&p("gnss.csv"))).unwrap();
+    let mut moved = Vec::new();
+    compassd_core::gnss_csv::write_gnss_header(&mut moved).unwrap();
+    for mut f in fixes {
+        f.t_s += 10_000.0;
+        compassd_core::gnss_csv::write_gnss_fix(&mut moved, &f).unwrap();
+    }
+    std::fs::write(p("moved.csv"), moved).unwrap();
+    let err = swing("drive.csv", "moved.csv", "m.toml").unwrap_err();
+    let text = format!("{err:#}");
+    assert!(
+        text.contains("nothing was written") && text.contains("same clock"),
+        "{text}"
+    );
+    assert_eq!(
+        compassd::exit_code::code_for(&err),
+        compassd::exit::DATAERR,
+        "{text}"
+    );
+    assert!(!dir.path().join("m.toml").exists());
+    // The same drive with its own GNSS is swung (the refusals were the input's).
+    swing("drive.csv", "gnss.csv", "ok.toml").unwrap();
+    assert!(dir.path().join("ok.toml").exists());
+}

@@ -161,7 +161,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
             &outcome.card,
             "swing",
             if opts.gnss.is_some() {
-                "measured from the GNSS course (the heading offset above)"
+                "measured from the GNSS course (the heading offset below)"
             } else {
                 compassd_core::swing::LIVE_A_ADVICE
             }

@@ -2,7 +2,9 @@
 //! deviation card before and after, the mount and the heading offset A.
 
 use compassd_core::calsetup::write_atomic;
-use compassd_core::swing::{mounting_summary, summary, SwingError, SwingOptions};
+use compassd_core::swing::{
+    mounting_summary, summary, summary_with, HeadingOffsetSource, SwingError, SwingOptions,
+};
 
 /// Estimates the installation, prints the deviation card and writes the file (unless a gate failed and
 /// `--force` was not given).
@@ -40,7 +42,20 @@ pub(crate) fn swing(a: &SwingOptions, json: bool) -> anyhow::Result<()> {
         let json = section.card_json(&out.id, card);
         println!("{}", serde_json::to_string_pretty(&json)?);
     } else {
-        print!("{}", summary(inst, card, method));
+        match &a.heading_offset {
+            // The field cannot see A; the course or the hand did (the line below says which).
+            HeadingOffsetSource::Gnss(_) => print!(
+                "{}",
+                summary_with(inst, card, method, "measured from the GNSS course (below)")
+            ),
+            HeadingOffsetSource::ByHand(_) => {
+                print!(
+                    "{}",
+                    summary_with(inst, card, method, "given by hand (below)")
+                );
+            }
+            HeadingOffsetSource::Unknown => print!("{}", summary(inst, card, method)),
+        }
         print!("{}", mounting_summary(section));
         println!(
             "calibration {} (module and installation) written to {}",
