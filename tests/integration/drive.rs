@@ -326,3 +326,153 @@ fn the_drive_scenarios_declination_is_the_world_magnetic_models_at_its_position(
         wmm.declination_deg
     );
 }
+
+/// Issue 29 item 4, end to end: the car of `scenarios/drive.toml` with its module's bench calibration only (the
+/// car's iron not in it), `compassd run` with gpsd on the driving simulator: the served heading's 1σ covers the
+/// deviation the unswung iron makes (at least 90 % of the moving lines within 2σ), health flags it within 30 s of
+/// driving, and its advice is the swing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unswung_installation_is_never_confident_through_the_service() {
+    let dir = tempfile::tempdir().unwrap();
+    let scenario_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/drive.toml");
+    let scenario = Scenario::load(&scenario_path).unwrap();
+    let seed = 7;
+    // Real time: the service puts gpsd's UTC fixes on the module's clock by the host's clock.
+    let speed = 1.0;
+    let q = scenario.truth_module().environment.field_ut;
+    // The bench calibration of the module alone: the car's iron is not in it (never swung).
+    let mut bench = scenario.clone();
+    bench.vehicle = None;
+    let file = crate::temperature::calibrate_hand_held(
+        &bench,
+        q,
+        compassd_truth::MotionSettings::default(),
+        "test: hand-held poses of the installed module",
+    );
+    let utc_start_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64();
+    let sim = crate::common::start_scenario(dir.path(), scenario.clone(), seed, speed).await;
+    let link = dir.path().join("gnss0");
+    let shutdown = CancellationToken::new();
+    let gnss_task = {
+        let (scenario, link, token) = (scenario.clone(), link.clone(), shutdown.clone());
+        tokio::spawn(async move {
+            run_gnss_link_from(&scenario, seed, speed, &link, utc_start_s, token).await
+        })
+    };
+    while std::fs::symlink_metadata(&link).is_err() {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    {
+        let (mut module, _events) = crate::common::connect(&sim);
+        module.device_info_compatible().await.unwrap();
+        compassd_host::writeback::write_image_v2(&mut module, &file.device_image_v2().unwrap())
+            .await
+            .unwrap();
+        module.close().await;
+    }
+    let state = dir.path().join("state");
+    compassd::StateDir::open(&state)
+        .unwrap()
+        .save(&file)
+        .unwrap();
+    let gpsd_port = free_port();
+    let mut gpsd = std::process::Command::new(gpsd_binary())
+        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
+        .arg(dir.path().join("gpsd.pid"))
+        .arg(std::fs::canonicalize(&link).unwrap())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("gpsd starts");
+    let mut config = compassd_config::Config::default();
+    config.service.state_dir = state;
+    config.location.field_ut = Some(q);
+    config.location.source = compassd_config::LocationSource::Gpsd;
+    config.location.gpsd = format!("127.0.0.1:{gpsd_port}").parse().unwrap();
+    let parse = |v: &serde_json::Value| UnswungLine {
+        t: v["t"].as_f64().unwrap_or(f64::NAN),
+        heading_deg: v["heading_deg"].as_f64(),
+        sigma_deg: v["heading_sigma_deg"].as_f64(),
+        quality: v["attitude_quality"].as_str().unwrap_or("").to_owned(),
+        health: format!(
+            "{} {}",
+            v["health"].as_str().unwrap_or(""),
+            v["health_reason"].as_str().unwrap_or("")
+        ),
+    };
+    // 90 s of device time: the first stop (10-30 s) and a minute of driving.
+    let lines = crate::common::serve_json(
+        &sim,
+        config,
+        parse,
+        |l: &[UnswungLine]| matches!((l.first(), l.last()), (Some(a), Some(b)) if b.t - a.t >= 90.0),
+    )
+    .await;
+    let _ = gpsd.kill();
+    let _ = gpsd.wait();
+    shutdown.cancel();
+    let _ = gnss_task.await;
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+
+    let truth = crate::common::read_truth_by_time(&sim.truth);
+    let first_t = lines.first().map_or(0.0, |l| l.t);
+    let (mut moving, mut within, mut errs) = (0usize, 0usize, Vec::new());
+    let mut first_moving: Option<f64> = None;
+    for l in lines.iter().filter(|l| l.t > first_t + 5.0) {
+        let (Some(h), Some(row)) = (l.heading_deg, crate::common::nearest(&truth, l.t)) else {
+            continue;
+        };
+        if row.still {
+            continue;
+        }
+        first_moving.get_or_insert(l.t);
+        let e = heading_difference_deg(h, row.heading_deg);
+        errs.push(e);
+        moving += 1;
+        if l.sigma_deg.is_some_and(|s| e.abs() <= 2.0 * s) {
+            within += 1;
+        }
+    }
+    let flagged = lines
+        .iter()
+        .find(|l| l.health.contains("installation not calibrated"));
+    let (rms, _) = crate::common::rms_max(&errs);
+    let pct = 100.0 * within as f64 / moving.max(1) as f64;
+    let after_driving_s = match (flagged, first_moving) {
+        (Some(f), Some(m)) => f.t - m,
+        _ => f64::NAN,
+    };
+    eprintln!(
+        "unswung, served while driving: {moving} moving lines, RMS {rms:.2}°, {pct:.1} % within 2σ; flagged {:.1} s \
+         after the driving began ({:?}); qualities {:?}",
+        after_driving_s,
+        flagged.map(|f| f.health.clone()),
+        lines.iter().map(|l| l.quality.as_str()).collect::<std::collections::BTreeSet<_>>()
+    );
+    assert!(moving > 500, "{moving} moving lines");
+    assert!(pct >= 90.0, "{pct:.1} % within 2σ");
+    let flagged = flagged.expect("health flags the unswung installation");
+    assert!(
+        after_driving_s <= 30.0,
+        "flagged {after_driving_s} s into the drive"
+    );
+    assert!(
+        flagged.health.contains("compassd swing")
+            || flagged.health.contains("--calibrate --vehicle"),
+        "{}",
+        flagged.health
+    );
+}
+
+/// One served JSON line with its health.
+struct UnswungLine {
+    t: f64,
+    heading_deg: Option<f64>,
+    sigma_deg: Option<f64>,
+    quality: String,
+    health: String,
+}
