@@ -46,6 +46,19 @@ pub struct VehicleOptions {
     pub source: String,
     /// How the module sits in the vehicle (module axes → vehicle axes).
     pub mount: Mount,
+    /// The GNSS that measures the heading offset A from the course; `None`: A is left unknown (0).
+    pub gnss: Option<VehicleGnss>,
+}
+
+/// Where `--calibrate --vehicle` takes the GNSS course from (either or both).
+#[derive(Debug, Clone, PartialEq)]
+pub struct VehicleGnss {
+    /// gpsd (`--gpsd`), read during the drive as `compassd run` reads it.
+    pub gpsd: Option<std::net::SocketAddr>,
+    /// A GNSS recording on the drive's clock (`--gnss`, the CSV `swing --gnss` reads).
+    pub file: Option<PathBuf>,
+    /// The declination at the drive, degrees east (course is true, the compass magnetic).
+    pub declination_deg: f64,
 }
 
 /// Why a live vehicle calibration ended without a new installation layer in the module.
@@ -101,6 +114,18 @@ pub enum VehicleError {
     /// Stopped by the user or a signal.
     #[error("vehicle calibration cancelled; nothing was written to the module")]
     Cancelled,
+    /// The GNSS course gave no heading offset; nothing was written.
+    #[error(
+        "nothing was written to the module; the drive is kept in {drive}: `compassd swing --input {drive} \
+         --gnss FILE` measures A from a recording of it, or drop the GNSS to leave A unknown"
+    )]
+    Course {
+        /// The drive's recording.
+        drive: PathBuf,
+        /// Why.
+        #[source]
+        source: compassd_core::swing::SwingError,
+    },
 }
 
 /// What a live vehicle calibration produced.
@@ -142,7 +167,9 @@ pub async fn calibrate_vehicle_live(
     if opts.module.installation.is_some() {
         tracing::info!("the module file's installation layer is replaced by this drive's");
     }
-    let mut run = VehicleRun::new(opts, recorder, raw_path);
+    let gpsd_stop = shutdown.child_token();
+    let _gpsd_guard = gpsd_stop.clone().drop_guard();
+    let mut run = VehicleRun::new(opts, recorder, raw_path, gpsd_stop);
     let state = crate::device_loop::run(link, events, shutdown, &mut run).await?;
     run.finish_line();
     let _ = link.stop_stream().await;
@@ -157,7 +184,12 @@ pub async fn calibrate_vehicle_live(
         });
     };
     let (installation, card) = (judged.installation.clone(), judged.card.clone());
-    let (file, out_path) = save_installation(opts, &installation, &card)?;
+    let course = run.gnss.as_ref().map(|g| Course {
+        drive: &g.drive,
+        fixes: &g.live.fixes,
+        raw_path: &run.raw_path,
+    });
+    let (file, out_path) = save_installation(opts, &installation, &card, course)?;
     if !judged.passes() {
         return Err(VehicleError::GatesFailed(judged.failed_gates));
     }
@@ -198,17 +230,42 @@ fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> VehicleError {
     }
 }
 
-/// Both layers in `installed.toml` and the deviation card in `deviation.json`; the file and its path.
+/// The drive with its GNSS, for the heading offset A from the course.
+struct Course<'a> {
+    drive: &'a [compassd_model::pose::Sample],
+    /// gpsd's fixes on the drive's clock (none without `--gpsd`).
+    fixes: &'a [compassd_model::gnss::GnssFix],
+    raw_path: &'a std::path::Path,
+}
+
+/// Both layers in `installed.toml` and the deviation card in `deviation.json` (with GNSS, A measured from
+/// the course as `swing --gnss` does); the file and its path.
 // The command's own error (as `calibrate_vehicle_live` returns it), not boxed here alone.
 #[allow(clippy::result_large_err)]
 fn save_installation(
     opts: &VehicleOptions,
     installation: &Installation,
     card: &DeviationCard,
+    course: Option<Course<'_>>,
 ) -> Result<(CalibrationFile, PathBuf), VehicleError> {
     let mut section =
         compassd_core::calfile::InstallationSection::from_estimate(installation, card, "swing");
     section.mount = Some(opts.mount.to_string());
+    if let (Some(g), Some(c)) = (&opts.gnss, course) {
+        let note = compassd_core::swing::course_offset_for_drive(
+            &opts.module,
+            &mut section,
+            c.drive,
+            c.fixes,
+            g.file.as_deref(),
+            g.declination_deg,
+        )
+        .map_err(|source| VehicleError::Course {
+            drive: c.raw_path.to_owned(),
+            source,
+        })?;
+        eprintln!("{note}");
+    }
     let file = opts.module.clone().with_installation(section.clone());
     let section = file.installation.clone().unwrap_or(section);
     let out_path = opts.output_dir.join("installed.toml");
@@ -235,8 +292,9 @@ struct VehicleRun<'a> {
     settings: compassd_model::install_pipeline::InstallationSettings,
     target_deg: f64,
     terminal: bool,
-    /// The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
-    input: SampleInput,
+    /// The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock;
+    /// each sample keeps its wall-clock arrival (gpsd's fixes are put on the device clock with it).
+    input: SampleInput<std::time::SystemTime>,
     received: u64,
     /// Every magnetometer reading, for the headings the stops miss.
     samples: Vec<(f64, nalgebra::Vector3<f64>)>,
@@ -250,10 +308,26 @@ struct VehicleRun<'a> {
     shown_t: f64,
     recorder: RawRecorder,
     raw_path: PathBuf,
+    /// With GNSS: gpsd's fixes on the drive's clock and the whole drive, for the course's headings.
+    gnss: Option<DriveGnss>,
+    /// gpsd's velocity (`--gpsd`), until its follower ends.
+    velocity: Option<tokio::sync::watch::Receiver<Option<compassd_core::gpsd_json::VelocityFix>>>,
+}
+
+/// The drive kept for the heading offset from the course.
+#[derive(Default)]
+struct DriveGnss {
+    live: compassd_core::swing::LiveGnss,
+    drive: Vec<compassd_model::pose::Sample>,
 }
 
 impl<'a> VehicleRun<'a> {
-    fn new(opts: &'a VehicleOptions, recorder: RawRecorder, raw_path: PathBuf) -> Self {
+    fn new(
+        opts: &'a VehicleOptions,
+        recorder: RawRecorder,
+        raw_path: PathBuf,
+        gpsd_stop: CancellationToken,
+    ) -> Self {
         let settings = installation_settings(&opts.calibration).with_module_field_sigma_ut(
             compassd_core::calsetup::module_field_sigma_ut(&opts.module, opts.reference.field_ut),
         );
@@ -278,6 +352,12 @@ impl<'a> VehicleRun<'a> {
             shown_t: f64::NEG_INFINITY,
             recorder,
             raw_path,
+            gnss: opts.gnss.as_ref().map(|_| DriveGnss::default()),
+            velocity: opts
+                .gnss
+                .as_ref()
+                .and_then(|g| g.gpsd)
+                .map(|addr| crate::gnss_velocity::follow_velocity(addr, gpsd_stop)),
         }
     }
 
@@ -425,7 +505,31 @@ impl<'a> VehicleRun<'a> {
 impl crate::device_loop::DeviceHandler for VehicleRun<'_> {
     type Done = DriveState;
     type Error = VehicleError;
-    type Side = ();
+    type Side = Result<
+        Option<compassd_core::gpsd_json::VelocityFix>,
+        tokio::sync::watch::error::RecvError,
+    >;
+
+    async fn side(&mut self) -> Self::Side {
+        match self.velocity.as_mut() {
+            Some(rx) => rx.changed().await.map(|()| *rx.borrow_and_update()),
+            None => std::future::pending().await,
+        }
+    }
+
+    async fn on_side(
+        &mut self,
+        _link: &mut DeviceLink,
+        side: Self::Side,
+    ) -> Result<Flow<DriveState>, VehicleError> {
+        match (side, self.gnss.as_mut()) {
+            (Ok(Some(fix)), Some(g)) => g.live.fix(&fix),
+            (Ok(_), _) => {}
+            // gpsd's follower ended: no more fixes.
+            (Err(_), _) => self.velocity = None,
+        }
+        Ok(Flow::Go)
+    }
 
     async fn on_event(
         &mut self,
@@ -435,7 +539,7 @@ impl crate::device_loop::DeviceHandler for VehicleRun<'_> {
         let DeviceEvent::Sample(s, _) = event else {
             return Ok(Flow::Go);
         };
-        let Some((t_s, sample, ())) = self.input.push(s, ()) else {
+        let Some((t_s, sample, arrived)) = self.input.push(s, std::time::SystemTime::now()) else {
             return Ok(Flow::Go);
         };
         self.received += 1;
@@ -445,6 +549,10 @@ impl crate::device_loop::DeviceHandler for VehicleRun<'_> {
             .map_err(io(&self.raw_path))?;
         let sample = detector_sample(&sample, t_s);
         self.samples.push((sample.t_s, sample.mag));
+        if let Some(g) = self.gnss.as_mut() {
+            g.live.sample(t_s, arrived);
+            g.drive.push(sample);
+        }
         self.show_heading(t_s, &sample);
         if let Some(PoseEvent::Accepted(_)) = self.detector.push(sample) {
             match self.after_stop(t_s) {

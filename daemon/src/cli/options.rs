@@ -289,6 +289,8 @@ impl LiveArgs {
             output_dir: self.output_dir.clone(),
             state_dir: self.state_dir.clone(),
             mount: self.mount,
+            gpsd: self.gpsd.clone(),
+            gnss: self.gnss.clone(),
         })
     }
 }
