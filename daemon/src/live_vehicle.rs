@@ -505,10 +505,8 @@ impl<'a> VehicleRun<'a> {
 impl crate::device_loop::DeviceHandler for VehicleRun<'_> {
     type Done = DriveState;
     type Error = VehicleError;
-    type Side = Result<
-        Option<compassd_core::gpsd_json::VelocityFix>,
-        tokio::sync::watch::error::RecvError,
-    >;
+    type Side =
+        Result<Option<compassd_core::gpsd_json::VelocityFix>, tokio::sync::watch::error::RecvError>;
 
     async fn side(&mut self) -> Self::Side {
         match self.velocity.as_mut() {
