@@ -74,7 +74,7 @@ use nalgebra::Vector3;
 use crate::active::ActiveCalibration;
 use crate::calfile::{CalibrationFile, InstallationSection, TemperatureSection};
 use crate::calsetup::References;
-use crate::output::CalibrationHealth;
+use crate::output::{CalibrationHealth, InstallationState};
 use crate::temperature_store::TemperatureStore;
 
 /// The pose detector of the health monitor: every static interval is a pose, including one at an orientation
@@ -560,6 +560,21 @@ impl HealthMonitor {
             self.settings.dip_warn_deg,
         );
         Some(u.flagged.map_or(floor, |f| f.heading_sigma_deg.max(floor)))
+    }
+
+    /// What a served heading says of the installation layer: `None` when the module is not in a vehicle;
+    /// `NotCalibrated` once the field has flagged an installation never swung ([`HealthMonitor::unswung`]).
+    pub fn installation_state(&self) -> Option<InstallationState> {
+        if !self.settings.vehicle {
+            return None;
+        }
+        Some(if self.unswung().is_some() {
+            InstallationState::NotCalibrated
+        } else if self.settings.unswung_check {
+            InstallationState::Unswung
+        } else {
+            InstallationState::Swung
+        })
     }
 
     /// A served heading's 1σ, degrees, widened by [`HealthMonitor::unswung_sigma_deg`] (in quadrature).
@@ -1884,6 +1899,19 @@ mod tests {
         assert!(refused, "not recognised as a disturbed place");
     }
 
+    /// What the served line says of the installation: nothing outside a vehicle, `swung` with an installation
+    /// layer, `unswung` without one until the field shows iron (the test below: `not_calibrated` once flagged).
+    #[test]
+    fn the_installation_state_is_said_only_in_a_vehicle() {
+        let state = |vehicle, swung| {
+            HealthMonitor::new(settings().in_vehicle(vehicle, swung), None).installation_state()
+        };
+        assert_eq!(state(false, false), None);
+        assert_eq!(state(false, true), None);
+        assert_eq!(state(true, true), Some(InstallationState::Swung));
+        assert_eq!(state(true, false), Some(InstallationState::Unswung));
+    }
+
     /// Issue 29 §4: a module calibrated on the bench, bolted into a car (hard iron 2-20 µT, soft iron ±3 %) and
     /// never swung. Driving, the field disagrees with the calibration's: health flags "installation not
     /// calibrated" within 30 s of device time (not after minutes of static poses), the advice is the swing,
@@ -1938,8 +1966,13 @@ mod tests {
                         "seed {seed}: the module without iron was flagged"
                     );
                     assert!(h.unswung().is_none());
+                    assert_eq!(h.installation_state(), Some(InstallationState::Unswung));
                     continue;
                 }
+                assert_eq!(
+                    h.installation_state(),
+                    Some(InstallationState::NotCalibrated)
+                );
                 let sigma = h.unswung_sigma_deg().unwrap();
                 let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
                 let errors = level_heading_errors_deg(&installed, &headings, |a, m| {

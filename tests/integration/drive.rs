@@ -382,6 +382,7 @@ async fn an_unswung_installation_is_never_confident_through_the_service() {
         heading_deg: v["heading_deg"].as_f64(),
         sigma_deg: v["heading_sigma_deg"].as_f64(),
         quality: v["attitude_quality"].as_str().unwrap_or("").to_owned(),
+        installation: v["installation"].as_str().unwrap_or("").to_owned(),
         health: format!(
             "{} {}",
             v["health"].as_str().unwrap_or(""),
@@ -425,6 +426,24 @@ async fn an_unswung_installation_is_never_confident_through_the_service() {
     let flagged = lines
         .iter()
         .find(|l| l.health.contains("installation not calibrated"));
+    // The served line says it too, with the health: `installation` `unswung` before, `not_calibrated` after,
+    // never `swung`.
+    let said = lines.iter().find(|l| l.installation == "not_calibrated");
+    let words: std::collections::BTreeSet<&str> =
+        lines.iter().map(|l| l.installation.as_str()).collect();
+    assert!(!words.contains("swung"), "installation words {words:?}");
+    match (said, flagged) {
+        (Some(s), Some(f)) => assert!(
+            (s.t - f.t).abs() <= 1.0,
+            "said at {} s, flagged at {} s",
+            s.t,
+            f.t
+        ),
+        _ => panic!(
+            "installation words {words:?}, flagged {:?}",
+            flagged.map(|f| f.t)
+        ),
+    }
     let (rms, _) = crate::common::rms_max(&errs);
     let pct = 100.0 * within as f64 / moving.max(1) as f64;
     let after_driving_s = match (flagged, first_moving) {
@@ -459,5 +478,6 @@ struct UnswungLine {
     heading_deg: Option<f64>,
     sigma_deg: Option<f64>,
     quality: String,
+    installation: String,
     health: String,
 }

@@ -24,6 +24,32 @@ impl HeadingSource {
     }
 }
 
+/// What is known of the vehicle's own iron under the heading (the installation layer, `compassd swing`), for a
+/// module in a vehicle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InstallationState {
+    /// The calibration in force has an installation layer (the vehicle was swung).
+    Swung,
+    /// No installation layer, and the field has not (yet) shown iron beyond the warning limits: the heading's
+    /// 1σ still covers the largest iron those limits would not show.
+    Unswung,
+    /// No installation layer, and the field at rest or driving disagrees with the calibration beyond its
+    /// limits: the vehicle's iron is uncorrected (its 1σ covers what the field shows). Swing the vehicle.
+    NotCalibrated,
+}
+
+impl InstallationState {
+    /// `"swung"`, `"unswung"` or `"not_calibrated"`, as written in JSON lines.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Swung => "swung",
+            Self::Unswung => "unswung",
+            Self::NotCalibrated => "not_calibrated",
+        }
+    }
+}
+
 /// Calibration health as judged by the health monitor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -99,6 +125,8 @@ pub struct HeadingOutput {
     pub temperature_extrapolated: Option<bool>,
     /// How the attitude estimator made the heading (its 1σ and state); `None` when it did not run.
     pub attitude: Option<AttitudeInfo>,
+    /// The installation layer's state for a module in a vehicle; `None` when not in a vehicle.
+    pub installation: Option<InstallationState>,
 }
 
 /// The attitude estimator's account of a heading (`compassd_model::attitude`).
@@ -156,6 +184,7 @@ impl HeadingOutput {
             temperature_c: None,
             temperature_extrapolated: None,
             attitude: None,
+            installation: None,
         }
     }
 

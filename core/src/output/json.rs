@@ -14,13 +14,16 @@
 //! calibration's temperature range) are given when the host applied a temperature model, `null` otherwise.
 //! `heading_sigma_deg`, `pitch_sigma_deg`, `roll_sigma_deg` (1σ, degrees), `attitude_quality` (`initialising`,
 //! `still`, `gnss_aided`, `unaided`, `carried`), `dynamic` (the vehicle accelerates or turns) and
-//! `gnss_aided` follow from the attitude estimator, `null` when it did not make the heading.
+//! `gnss_aided` follow from the attitude estimator, `null` when it did not make the heading. `installation`, for a
+//! module in a vehicle (a mount or `installation.vehicle`): `swung` (the calibration in force has an installation
+//! layer), `unswung` (it has none; the 1σ covers the iron the health limits would not show) or `not_calibrated`
+//! (it has none and the field shows the vehicle's iron: swing the vehicle); `null` otherwise.
 
 use serde::Serialize;
 use time::format_description::well_known::Rfc3339;
 use time::OffsetDateTime;
 
-use super::heading::{finite, CalibrationHealth, HeadingOutput, HeadingSource};
+use super::heading::{finite, CalibrationHealth, HeadingOutput, HeadingSource, InstallationState};
 
 #[derive(Serialize)]
 struct JsonLine<'a> {
@@ -48,6 +51,7 @@ struct JsonLine<'a> {
     attitude_quality: Option<&'static str>,
     dynamic: Option<bool>,
     gnss_aided: Option<bool>,
+    installation: Option<&'static str>,
 }
 
 /// The host time as RFC 3339 UTC with millisecond precision, e.g. `2024-05-01T12:00:00.123Z`.
@@ -102,6 +106,7 @@ pub fn format_json_line(report: &HeadingOutput) -> String {
         attitude_quality: report.attitude.map(|a| a.quality.as_str()),
         dynamic: report.attitude.map(|a| a.dynamic),
         gnss_aided: report.attitude.map(|a| a.gnss_aided),
+        installation: report.installation.map(InstallationState::as_str),
     };
     // Serialising this struct (plain fields, no maps) cannot fail; keep a valid line regardless.
     let mut s = serde_json::to_string(&line).unwrap_or_else(|_| "{}".to_owned());
@@ -214,12 +219,13 @@ mod tests {
             "attitude_quality",
             "dynamic",
             "gnss_aided",
+            "installation",
         ] {
             assert!(obj.get(key).is_some_and(Value::is_null), "{key}: {v}");
         }
         assert_eq!(v["time"], "1970-01-01T00:00:00Z");
         assert_eq!(v["health"], "unknown");
         assert_eq!(v["source"], "module");
-        assert_eq!(obj.len(), 24);
+        assert_eq!(obj.len(), 25);
     }
 }

@@ -5,5 +5,7 @@ mod heading;
 pub mod json;
 pub mod nmea;
 
-pub use heading::{AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource};
+pub use heading::{
+    AttitudeInfo, CalibrationHealth, HeadingOutput, HeadingSource, InstallationState,
+};
 pub use nmea::InvalidTalker;

@@ -173,7 +173,7 @@ fn signed_tenths(deg: f64) -> String {
 /// | `N` | normal | good: the heading valid (1σ ≤ 5°) and, with the attitude estimator, at rest or aided by GNSS velocity (THS `A`); the plain tilt compensation without the estimator |
 /// | `M` | low warning | no GNSS: moving without GNSS velocity, the tilt carried by the estimator (THS `E`) |
 /// | `L` | low alarm | degraded: the heading's 1σ above 5° (THS `V`) |
-/// | `C` | calibration alarm | (heading status only, before the others) the calibration's health is degraded or recalibration is suggested, or the module flags a field anomaly |
+/// | `C` | calibration alarm | (heading status only, before the others) the calibration's health is degraded or recalibration is suggested, the module flags a field anomaly, or an installation never swung shows the vehicle's iron (`installation` `not_calibrated`) |
 ///
 /// Who reads it (checked in their sources and, for Signal K, by running its parser): gpsd 3.22 (ATT heading,
 /// pitch, roll, dip and the three status letters); Signal K's nmea0183-signalk 3.20.1 has no hook for it
@@ -187,7 +187,8 @@ pub fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
     let alarm = matches!(
         report.health,
         super::CalibrationHealth::Degraded | super::CalibrationHealth::RecalibrationSuggested
-    ) || report.device_status == "field_anomaly";
+    ) || report.device_status == "field_anomaly"
+        || report.installation == Some(super::InstallationState::NotCalibrated);
     let quality = ptnthtm_status(report);
     let heading_status = if alarm { 'C' } else { quality };
     let dip = finite(report.dip_deg)
@@ -563,6 +564,12 @@ mod tests {
         let mut r = with(Q::Carried, 3.0);
         r.health = crate::output::CalibrationHealth::RecalibrationSuggested;
         assert_eq!(letters(&r), ("C".into(), "M".into(), "M".into()));
+        // An installation never swung whose field shows the vehicle's iron: C too; merely unswung is not.
+        let mut r = with(Q::GnssAided, 0.8);
+        r.installation = Some(crate::output::InstallationState::Unswung);
+        assert_eq!(letters(&r), n("N"));
+        r.installation = Some(crate::output::InstallationState::NotCalibrated);
+        assert_eq!(letters(&r), ("C".into(), "N".into(), "N".into()));
         // Without the estimator: N (the plain tilt compensation).
         let mut plain = report(Some(10.0), Some(1.0));
         plain.pitch_deg = Some(0.5);

@@ -312,6 +312,7 @@ impl Link {
 /// A heading of an installation never swung is never confident: its σ and the predicted heading error widen by
 /// the deviation the vehicle's iron can cause ([`HealthMonitor::unswung_sigma_deg`]).
 fn widen_for_unswung(r: &mut HeadingOutput, health: &HealthMonitor) {
+    r.installation = health.installation_state();
     if health.unswung_sigma_deg().is_none() {
         return;
     }
