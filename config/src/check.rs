@@ -297,7 +297,18 @@ const MAX_UNIX_PATH: usize = 107;
 
 pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     let mut c = Checker::default();
+    // In the file's order of tables, so that the violations are too.
+    check_device(&mut c, config);
+    check_location(&mut c, config);
+    check_calibration(&mut c, config);
+    c.ranges(&config.health);
+    check_output(&mut c, config);
+    check_service_and_telemetry(&mut c, config);
+    c.out
+}
 
+/// `[device]`: the ranges, an absolute port, port and hid not both, the reconnect back-off's order.
+fn check_device(c: &mut Checker, config: &Config) {
     let d = &config.device;
     c.ranges(d);
     if let Some(port) = &d.port {
@@ -324,7 +335,10 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
             },
         );
     }
+}
 
+/// `[location]`: the ranges, latitude and longitude together.
+fn check_location(c: &mut Checker, config: &Config) {
     let l = &config.location;
     c.ranges(l);
     match (l.latitude_deg, l.longitude_deg) {
@@ -346,7 +360,10 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
         ),
         _ => {}
     }
+}
 
+/// `[calibration]`: the ranges, the target within the limit, the operating range.
+fn check_calibration(c: &mut Checker, config: &Config) {
     let k = &config.calibration;
     c.ranges(k);
     if k.target_heading_error_deg > k.max_heading_error_deg {
@@ -367,10 +384,10 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     if !(within(low) && within(high) && low < high) {
         c.expected("calibration.operating_range_c", format!("[{low}, {high}]"));
     }
+}
 
-    let h = &config.health;
-    c.ranges(h);
-
+/// `[output]`: the ranges, the addresses, two listeners not on one port, the socket path, the talker.
+fn check_output(c: &mut Checker, config: &Config) {
     let o = &config.output;
     c.ranges(o);
     if let Some(addr) = o.nmea_udp {
@@ -402,7 +419,10 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     if o.talker.len() != 2 || !o.talker.bytes().all(|b| b.is_ascii_uppercase()) {
         c.expected("output.talker", format!("{:?}", o.talker));
     }
+}
 
+/// `[service]` and `[telemetry]`: the ranges, the paths, the topic and the broker's URL.
+fn check_service_and_telemetry(c: &mut Checker, config: &Config) {
     c.ranges(&config.service);
     c.abs_path("service.state_dir", &config.service.state_dir);
     let t = &config.telemetry.topic_id;
@@ -426,8 +446,6 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     if let Some(path) = &t.ca_file {
         c.abs_path("telemetry.ca_file", path);
     }
-
-    c.out
 }
 
 #[cfg(test)]

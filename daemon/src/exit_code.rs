@@ -247,7 +247,7 @@ mod tests {
                 compassd_protocol::UnknownReason::Unsettled { passes: 4 },
             ),
             link: compassd_protocol::LinkFaults::default(),
-            port: "p".into(),
+            status_args: "--port p".into(),
         })
         .context("calibration");
         assert_eq!(code_for(&e), UNKNOWN_IN_FORCE);

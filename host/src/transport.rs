@@ -35,6 +35,16 @@ impl std::fmt::Display for TransportSpec {
     }
 }
 
+impl TransportSpec {
+    /// The arguments that make `compassd status` ask this module: `--port PATH` or `--hid VID:PID`.
+    pub fn status_args(&self) -> String {
+        match self {
+            Self::Serial { path, .. } => format!("--port {}", path.display()),
+            Self::Hid(id) => format!("--hid {id}"),
+        }
+    }
+}
+
 impl From<compassd_config::Transport> for TransportSpec {
     fn from(t: compassd_config::Transport) -> Self {
         match t {

@@ -88,7 +88,7 @@ pub enum WriteError {
     },
     /// What the module holds is not known.
     #[error(
-        "unknown what the module holds: {}{}; run `compassd status --port {port}` when it is back",
+        "unknown what the module holds: {}{}; run `compassd status {status_args}` when it is back",
         unknown_cause_text(reason),
         link_suffix(link)
     )]
@@ -97,8 +97,9 @@ pub enum WriteError {
         reason: UnknownCause,
         /// What the link delivered during the write.
         link: LinkFaults,
-        /// The module's port, for the advice (`PORT` until [`WriteError::on_port`] names it).
-        port: String,
+        /// The arguments that make `compassd status` ask the module, for the advice (`--port PORT` until
+        /// [`WriteError::on_port`] or [`WriteError::on_module`] names it).
+        status_args: String,
     },
 }
 
@@ -123,13 +124,22 @@ fn link_suffix(link: &LinkFaults) -> String {
 }
 
 impl WriteError {
-    /// Names the module's port in the advice of [`WriteError::Unknown`].
+    /// Names the module's serial port in the advice of [`WriteError::Unknown`].
     pub fn on_port(self, port: &str) -> Self {
+        self.with_status_args(format!("--port {port}"))
+    }
+
+    /// Names the module (a serial port or a USB HID device) in the advice of [`WriteError::Unknown`].
+    pub fn on_module(self, spec: &crate::transport::TransportSpec) -> Self {
+        self.with_status_args(spec.status_args())
+    }
+
+    fn with_status_args(self, status_args: String) -> Self {
         match self {
             Self::Unknown { reason, link, .. } => Self::Unknown {
                 reason,
                 link,
-                port: port.to_owned(),
+                status_args,
             },
             other => other,
         }
@@ -139,7 +149,7 @@ impl WriteError {
         Self::Unknown {
             reason: UnknownCause::LinkClosed(e),
             link: LinkFaults::default(),
-            port: "PORT".into(),
+            status_args: "--port PORT".into(),
         }
     }
 }
@@ -278,7 +288,7 @@ fn verdict_of(
         WriteOutcome::Unknown { reason } => Err(WriteError::Unknown {
             reason: UnknownCause::Write(reason),
             link,
-            port: "PORT".into(),
+            status_args: "--port PORT".into(),
         }),
     }
 }
@@ -331,6 +341,40 @@ mod tests {
             calibration_id: 0xC0DE_0001,
             why,
         }
+    }
+
+    /// The advice after an unknown outcome names the module as `compassd status` takes it: `--hid VID:PID` for
+    /// a USB HID module (it said `--port HID 1209:C0DE`), `--port PATH` for a serial one.
+    #[test]
+    fn the_unknown_outcomes_advice_names_the_module_as_status_takes_it() {
+        let unknown = || WriteError::Unknown {
+            reason: UnknownCause::Write(UnknownReason::Unsettled { passes: 4 }),
+            link: LinkFaults::default(),
+            status_args: "--port PORT".into(),
+        };
+        let hid: compassd_config::HidId = "1209:C0DE"
+            .parse()
+            .unwrap_or_else(|e| panic!("a HID id: {e}"));
+        let text = unknown()
+            .on_module(&crate::transport::TransportSpec::Hid(hid))
+            .to_string();
+        assert!(
+            text.contains("run `compassd status --hid 1209:C0DE`"),
+            "{text}"
+        );
+        let serial = crate::transport::TransportSpec::Serial {
+            path: "/dev/compass0".into(),
+            baud: 115_200,
+        };
+        let text = unknown().on_module(&serial).to_string();
+        assert!(
+            text.contains("run `compassd status --port /dev/compass0`"),
+            "{text}"
+        );
+        assert!(unknown()
+            .on_port("/dev/x")
+            .to_string()
+            .contains("status --port /dev/x`"));
     }
 
     /// A v2 write refused part-way (a temperature slot out of range, a CRC the module does not hold, a failed

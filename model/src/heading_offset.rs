@@ -152,18 +152,7 @@ fn estimate(
     if !declination_deg.is_finite() {
         return Err(HeadingOffsetError::Declination(declination_deg));
     }
-    let mut sigmas: Vec<(f64, f64)> = Vec::new();
-    let mut headings: Vec<(f64, f64)> = headings
-        .iter()
-        .copied()
-        .filter(|h| h.0.is_finite() && h.1.is_finite())
-        .map(|(t, h, s)| {
-            sigmas.push((t, s));
-            (t, h)
-        })
-        .collect();
-    headings.sort_by(|a, b| a.0.total_cmp(&b.0));
-    sigmas.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let (headings, sigmas) = by_time(headings);
     // The weight of a straight fix: 1 without σs, else the inverse variance of its residual.
     let weight = |f: &GnssFix| -> f64 {
         let Some(sv) = velocity_sigma_mps else {
@@ -185,64 +174,7 @@ fn estimate(
             1.0
         }
     };
-    let moving = |f: &GnssFix| {
-        f.speed_mps >= settings.min_speed_mps && f.track_deg.is_some_and(f64::is_finite)
-    };
-    // Residuals of the straight fixes, with the index of the stretch each belongs to.
-    let mut stretches: Vec<Vec<(f64, f64)>> = Vec::new();
-    // The last straight fix of the open stretch: its time and course.
-    let mut last: Option<(f64, f64)> = None;
-    for i in 1..fixes.len().saturating_sub(1) {
-        let f = &fixes[i];
-        // The rates over at least ±RATE_HALF_SPAN_S (the neighbours at 1 Hz; more fixes at 5 or 10 Hz, whose
-        // course noise over 0.2 s would otherwise read as turning).
-        let lo = fixes[..i]
-            .partition_point(|x| x.t_s < f.t_s - RATE_HALF_SPAN_S)
-            .min(i - 1);
-        let hi = (i + 1 + fixes[i + 1..].partition_point(|x| x.t_s <= f.t_s + RATE_HALF_SPAN_S))
-            .saturating_sub(1)
-            .max(i + 1);
-        let (a, b) = (&fixes[lo], &fixes[hi]);
-        let straight = (|| {
-            if !(moving(a) && moving(f) && moving(b)) {
-                return None;
-            }
-            let span = b.t_s - a.t_s;
-            if !(span > 0.0 && span <= 2.0 * settings.max_gap_s) {
-                return None;
-            }
-            let course_rate = heading_difference_deg(b.track_deg?, a.track_deg?) / span;
-            let compass_rate = heading_difference_deg(
-                heading_at(&headings, b.t_s)?,
-                heading_at(&headings, a.t_s)?,
-            ) / span;
-            if !(course_rate.abs() <= settings.max_rate_dps
-                && compass_rate.abs() <= settings.max_rate_dps)
-            {
-                return None;
-            }
-            let compass_true = heading_at(&headings, f.t_s)? + declination_deg;
-            Some((
-                f.track_deg?,
-                heading_difference_deg(f.track_deg?, compass_true),
-            ))
-        })();
-        if let Some((track, r)) = straight {
-            // A fix that missed the test does not split a stretch: the same road (within a gap and a few
-            // degrees of course) is one stretch, whose errors its fixes share.
-            let same = last.is_some_and(|(t, c)| {
-                f.t_s - t <= settings.max_gap_s
-                    && heading_difference_deg(track, c).abs() <= STRETCH_COURSE_DEG
-            });
-            if !same {
-                stretches.push(Vec::new());
-            }
-            if let Some(s) = stretches.last_mut() {
-                s.push((r, weight(f)));
-            }
-            last = Some((f.t_s, track));
-        }
-    }
+    let stretches = straight_stretches(fixes, &headings, declination_deg, settings, &weight);
     let n: usize = stretches.iter().map(Vec::len).sum();
     if n < settings.min_fixes || stretches.len() < settings.min_stretches.max(2) {
         return Err(HeadingOffsetError::TooLittleStraight {
@@ -254,6 +186,108 @@ fn estimate(
             max_rate_dps: settings.max_rate_dps,
         });
     }
+    Ok(combine_stretches(&stretches))
+}
+
+/// The finite headings `(t_s, heading_deg)` and their 1σs `(t_s, sigma_deg)`, each sorted by time.
+#[allow(clippy::type_complexity)]
+fn by_time(headings: &[(f64, f64, f64)]) -> (Vec<(f64, f64)>, Vec<(f64, f64)>) {
+    let mut sigmas: Vec<(f64, f64)> = Vec::new();
+    let mut kept: Vec<(f64, f64)> = headings
+        .iter()
+        .copied()
+        .filter(|h| h.0.is_finite() && h.1.is_finite())
+        .map(|(t, h, s)| {
+            sigmas.push((t, s));
+            (t, h)
+        })
+        .collect();
+    kept.sort_by(|a, b| a.0.total_cmp(&b.0));
+    sigmas.sort_by(|a, b| a.0.total_cmp(&b.0));
+    (kept, sigmas)
+}
+
+/// The residuals (course − compass true heading) of the straight fixes with their weights, grouped in
+/// stretches: one road (within a gap and a few degrees of course) is one stretch, whose errors its fixes share.
+fn straight_stretches(
+    fixes: &[GnssFix],
+    headings: &[(f64, f64)],
+    declination_deg: f64,
+    settings: &HeadingOffsetSettings,
+    weight: &dyn Fn(&GnssFix) -> f64,
+) -> Vec<Vec<(f64, f64)>> {
+    let mut stretches: Vec<Vec<(f64, f64)>> = Vec::new();
+    // The last straight fix of the open stretch: its time and course.
+    let mut last: Option<(f64, f64)> = None;
+    for i in 1..fixes.len().saturating_sub(1) {
+        let f = &fixes[i];
+        let Some((track, r)) = straight_residual(fixes, i, headings, declination_deg, settings)
+        else {
+            continue;
+        };
+        // A fix that missed the test does not split a stretch.
+        let same = last.is_some_and(|(t, c)| {
+            f.t_s - t <= settings.max_gap_s
+                && heading_difference_deg(track, c).abs() <= STRETCH_COURSE_DEG
+        });
+        if !same {
+            stretches.push(Vec::new());
+        }
+        if let Some(s) = stretches.last_mut() {
+            s.push((r, weight(f)));
+        }
+        last = Some((f.t_s, track));
+    }
+    stretches
+}
+
+/// Fix `i`'s course and residual when the vehicle drives straight there (moving, neither course nor compass
+/// turning faster than `max_rate_dps`), else `None`.
+fn straight_residual(
+    fixes: &[GnssFix],
+    i: usize,
+    headings: &[(f64, f64)],
+    declination_deg: f64,
+    settings: &HeadingOffsetSettings,
+) -> Option<(f64, f64)> {
+    let moving = |f: &GnssFix| {
+        f.speed_mps >= settings.min_speed_mps && f.track_deg.is_some_and(f64::is_finite)
+    };
+    let f = &fixes[i];
+    // The rates over at least ±RATE_HALF_SPAN_S (the neighbours at 1 Hz; more fixes at 5 or 10 Hz, whose
+    // course noise over 0.2 s would otherwise read as turning).
+    let lo = fixes[..i]
+        .partition_point(|x| x.t_s < f.t_s - RATE_HALF_SPAN_S)
+        .min(i - 1);
+    let hi = (i + 1 + fixes[i + 1..].partition_point(|x| x.t_s <= f.t_s + RATE_HALF_SPAN_S))
+        .saturating_sub(1)
+        .max(i + 1);
+    let (a, b) = (&fixes[lo], &fixes[hi]);
+    if !(moving(a) && moving(f) && moving(b)) {
+        return None;
+    }
+    let span = b.t_s - a.t_s;
+    if !(span > 0.0 && span <= 2.0 * settings.max_gap_s) {
+        return None;
+    }
+    let course_rate = heading_difference_deg(b.track_deg?, a.track_deg?) / span;
+    let compass_rate =
+        heading_difference_deg(heading_at(headings, b.t_s)?, heading_at(headings, a.t_s)?) / span;
+    if !(course_rate.abs() <= settings.max_rate_dps && compass_rate.abs() <= settings.max_rate_dps)
+    {
+        return None;
+    }
+    let compass_true = heading_at(headings, f.t_s)? + declination_deg;
+    Some((
+        f.track_deg?,
+        heading_difference_deg(f.track_deg?, compass_true),
+    ))
+}
+
+/// The offset from the stretches (at least two, none empty): the weighted mean of their residuals, its 1σ
+/// from their scatter.
+fn combine_stretches(stretches: &[Vec<(f64, f64)>]) -> HeadingOffset {
+    let n: usize = stretches.iter().map(Vec::len).sum();
     // Residuals are small angles about a common value: average them about the first one (no wrap issue).
     let pivot = stretches[0][0].0;
     let rel = |r: f64| heading_difference_deg(r, pivot);
@@ -282,13 +316,12 @@ fn estimate(
         / (total * total)
         * k
         / (k - 1.0);
-    let sigma = var.sqrt();
-    Ok(HeadingOffset {
+    HeadingOffset {
         offset_deg: heading_difference_deg(crate::heading::wrap_360(pivot + mean), 0.0),
-        sigma_deg: sigma,
+        sigma_deg: var.sqrt(),
         fixes: n,
         stretches: stretches.len(),
-    })
+    }
 }
 
 /// The receiver's velocity noise, m/s (1σ per horizontal axis), from its fixes while moving at `min_speed_mps`

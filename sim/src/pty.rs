@@ -61,6 +61,16 @@ pub struct PtyPair {
 pub fn open_pty_pair() -> Result<PtyPair, SimError> {
     use std::os::unix::fs::OpenOptionsExt;
     let (device, host) = SerialStream::pair().map_err(SimError::Pty)?;
+    // serialport's `pair()` opens the master with posix_openpt(O_RDWR), without O_CLOEXEC: every process
+    // forked meanwhile (gpsd, mosquitto, compassd started by another test or by the service) kept it open, so
+    // an unplug (the master dropped) never hung the slave up and a host's read waited for ever (the short
+    // soak's raw link stopped at its first unplug, 3135-3157 frames, when run beside the other tests).
+    {
+        use nix::fcntl::{fcntl, FcntlArg, FdFlag};
+        use std::os::unix::io::AsRawFd;
+        fcntl(device.as_raw_fd(), FcntlArg::F_SETFD(FdFlag::FD_CLOEXEC))
+            .map_err(|e| SimError::Io(e.into()))?;
+    }
     let host_path = host.name().map(PathBuf::from).ok_or_else(|| {
         SimError::Pty(tokio_serial::Error::new(
             tokio_serial::ErrorKind::Unknown,
@@ -347,4 +357,29 @@ fn is_transient(e: &std::io::Error) -> bool {
         e.kind(),
         std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::io::AsRawFd;
+
+    /// The pty master is closed in every process the test binary or the service forks (gpsd, compassd): one that
+    /// inherited it kept an unplugged pty alive, and a host's read on its slave never ended.
+    #[tokio::test]
+    async fn the_pty_master_is_not_inherited_by_child_processes() {
+        let pair = open_pty_pair().unwrap_or_else(|e| panic!("a pty pair: {e}"));
+        let flags = nix::fcntl::fcntl(pair.device.as_raw_fd(), nix::fcntl::FcntlArg::F_GETFD)
+            .unwrap_or_else(|e| panic!("F_GETFD: {e}"));
+        assert!(
+            nix::fcntl::FdFlag::from_bits_truncate(flags).contains(nix::fcntl::FdFlag::FD_CLOEXEC),
+            "the master is inherited: fd flags {flags:#x}"
+        );
+        let flags = nix::fcntl::fcntl(pair.keepalive.as_raw_fd(), nix::fcntl::FcntlArg::F_GETFD)
+            .unwrap_or_else(|e| panic!("F_GETFD: {e}"));
+        assert!(
+            nix::fcntl::FdFlag::from_bits_truncate(flags).contains(nix::fcntl::FdFlag::FD_CLOEXEC),
+            "the slave keepalive is inherited: fd flags {flags:#x}"
+        );
+    }
 }

@@ -80,7 +80,7 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
             Ok(o) => (o, None),
             Err(LiveError::Write(f)) => {
                 let f = *f;
-                (f.outcome, Some(f.error))
+                (f.outcome, Some(f.error.on_module(&spec)))
             }
             Err(e) => return Err(e.into()),
         };

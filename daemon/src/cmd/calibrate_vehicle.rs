@@ -7,7 +7,7 @@ use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_settings, shutdown_on_signals, start_simulator, DeviceOptions};
-use crate::live_vehicle::{calibrate_vehicle_live, VehicleOptions};
+use crate::live_vehicle::{calibrate_vehicle_live, VehicleError, VehicleOptions};
 use compassd_core::calsetup::{
     load_calibration, local_field_ref, ArgumentError, FieldSource, SetupError,
 };
@@ -89,16 +89,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     if let Some(d) = &args.state_dir {
         settings.service.state_dir.clone_from(d);
     }
-    let module_path = args
-        .calibration
-        .clone()
-        .unwrap_or_else(|| settings.service.state_dir.join("calibration.toml"));
-    if args.calibration.is_none() && !module_path.exists() {
-        return Err(
-            SetupError::from(ArgumentError::NoModuleCalibration { path: module_path }).into(),
-        );
-    }
-    let module = load_calibration(&module_path)?;
+    let (module, module_path) = module_calibration(&args, &settings)?;
     let mut field = args.field.clone();
     if field.field_ut.is_none() && field.location.is_none() {
         field.field_ut = settings.location.field_ut;
@@ -110,24 +101,7 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         .with_context(|| format!("{}: cannot create", args.output_dir.display()))?;
     let sim_shutdown = CancellationToken::new();
     let _stop_sim = sim_shutdown.clone().drop_guard();
-    let (spec, _sim) = if let Some(sim_speed) = args.simulator_speed {
-        let scenario = match &args.sim_scenario {
-            Some(p) => compassd_sim::Scenario::load(p)?,
-            None => compassd_sim::Scenario::from_toml_str(VEHICLE_SCENARIO)
-                .context("the built-in vehicle scenario")?,
-        };
-        let (spec, handle) = start_simulator(
-            scenario,
-            sim_speed,
-            &args.output_dir,
-            false,
-            sim_shutdown.clone(),
-        )
-        .await?;
-        (spec, Some(handle))
-    } else {
-        (TransportSpec::from(settings.device.transport.clone()), None)
-    };
+    let (spec, _sim) = the_module(&args, &settings, &sim_shutdown).await?;
     eprintln!(
         "module calibration {} from {}; local field {:.2} µT, dip {:.2}°",
         module.id,
@@ -153,7 +127,87 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
     eprintln!("mount {} (module axes → vehicle axes)", opts.mount);
     let shutdown = shutdown_on_signals();
     let (mut link, mut events) = connect(&spec, &settings).await?;
-    let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &shutdown).await?;
+    let outcome = calibrate_vehicle_live(&mut link, &mut events, &opts, &shutdown)
+        .await
+        .map_err(|e| match e {
+            // The advice names the module as `compassd status` takes it (`--hid` for a HID module).
+            VehicleError::Write { saved, error } => VehicleError::Write {
+                saved,
+                error: error.on_module(&spec),
+            },
+            other => other,
+        })?;
+    print_outcome(&outcome, &opts);
+    match outcome.write {
+        Some(w) => {
+            println!(
+                "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
+                w.parameters, w.stored_crc, w.calibration_id
+            );
+            // Verified regardless (every claim was read back), but a link that replays or delays frames is worth
+            // knowing about before the next write.
+            if let Some(warning) = w.link_warning() {
+                eprintln!("warning: {warning}");
+            }
+            // The simulated vehicle is not the module the service serves.
+            if args.simulator_speed.is_none() {
+                super::calibrate_device::record_for_the_service(
+                    &settings.service.state_dir,
+                    &outcome.file,
+                    &opts.output_dir.join("installed.toml"),
+                );
+            }
+        }
+        None => println!("dry run: nothing was written to the module"),
+    }
+    Ok(())
+}
+
+/// The module's own calibration: `--calibration`, else the state directory's; its path.
+fn module_calibration(
+    args: &CalibrateVehicleOptions,
+    settings: &compassd_config::Settings,
+) -> anyhow::Result<(compassd_core::calfile::CalibrationFile, PathBuf)> {
+    let module_path = args
+        .calibration
+        .clone()
+        .unwrap_or_else(|| settings.service.state_dir.join("calibration.toml"));
+    if args.calibration.is_none() && !module_path.exists() {
+        return Err(
+            SetupError::from(ArgumentError::NoModuleCalibration { path: module_path }).into(),
+        );
+    }
+    Ok((load_calibration(&module_path)?, module_path))
+}
+
+/// The module to drive with: the configured one, or the built-in simulator (`--simulator`), stopped with
+/// `sim_shutdown`.
+async fn the_module(
+    args: &CalibrateVehicleOptions,
+    settings: &compassd_config::Settings,
+    sim_shutdown: &CancellationToken,
+) -> anyhow::Result<(TransportSpec, Option<compassd_sim::SimHandle>)> {
+    let Some(sim_speed) = args.simulator_speed else {
+        return Ok((TransportSpec::from(settings.device.transport.clone()), None));
+    };
+    let scenario = match &args.sim_scenario {
+        Some(p) => compassd_sim::Scenario::load(p)?,
+        None => compassd_sim::Scenario::from_toml_str(VEHICLE_SCENARIO)
+            .context("the built-in vehicle scenario")?,
+    };
+    let (spec, handle) = start_simulator(
+        scenario,
+        sim_speed,
+        &args.output_dir,
+        false,
+        sim_shutdown.clone(),
+    )
+    .await?;
+    Ok((spec, Some(handle)))
+}
+
+/// The installation found, the card and where both were saved.
+fn print_outcome(outcome: &crate::live_vehicle::VehicleOutcome, opts: &VehicleOptions) {
     print!(
         "{}",
         compassd_core::swing::summary_with(
@@ -183,27 +237,4 @@ pub(crate) async fn calibrate_vehicle(args: CalibrateVehicleOptions) -> anyhow::
         opts.output_dir.join("installed.toml").display(),
         outcome.elapsed_s
     );
-    match outcome.write {
-        Some(w) => {
-            println!(
-                "the new calibration is in force (verified): {} parameters read back, committed CRC-32C {:08x}, calibration id {:08x}",
-                w.parameters, w.stored_crc, w.calibration_id
-            );
-            // Verified regardless (every claim was read back), but a link that replays or delays frames is worth
-            // knowing about before the next write.
-            if let Some(warning) = w.link_warning() {
-                eprintln!("warning: {warning}");
-            }
-            // The simulated vehicle is not the module the service serves.
-            if args.simulator_speed.is_none() {
-                super::calibrate_device::record_for_the_service(
-                    &settings.service.state_dir,
-                    &outcome.file,
-                    &opts.output_dir.join("installed.toml"),
-                );
-            }
-        }
-        None => println!("dry run: nothing was written to the module"),
-    }
-    Ok(())
 }

@@ -80,7 +80,7 @@ pub(crate) async fn write_calibration(args: WriteOptions) -> anyhow::Result<()> 
     let written = write_image_v2(&mut link, &image).await;
     let schema = link.module_schema();
     link.close().await;
-    let w = written.map_err(|e| e.on_port(&spec.to_string()))?;
+    let w = written.map_err(|e| e.on_module(&spec))?;
     println!(
         "calibration {} from {} written to the module {} (serial {})",
         file.id,

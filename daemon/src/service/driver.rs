@@ -210,9 +210,8 @@ impl Driver<'_> {
                 WriteResult::Verified
             }
             Err(e) => {
-                let port =
-                    TransportSpec::from(self.ctx.settings.device.transport.clone()).to_string();
-                tracing::error!(error = %e.on_port(&port), "automatic change write failed");
+                let module = TransportSpec::from(self.ctx.settings.device.transport.clone());
+                tracing::error!(error = %e.on_module(&module), "automatic change write failed");
                 WriteResult::NotInForce
             }
         }
