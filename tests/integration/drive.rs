@@ -364,14 +364,11 @@ async fn an_unswung_installation_is_never_confident_through_the_service() {
         .save(&file)
         .unwrap();
     let gpsd_port = free_port();
-    let mut gpsd = std::process::Command::new(gpsd_binary())
-        .args(["-N", "-n", "-b", "-S", &gpsd_port.to_string(), "-P"])
-        .arg(dir.path().join("gpsd.pid"))
-        .arg(std::fs::canonicalize(&link).unwrap())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("gpsd starts");
+    let mut gpsd = crate::common::start_gpsd(
+        gpsd_port,
+        &dir.path().join("gpsd.pid"),
+        std::fs::canonicalize(&link).unwrap(),
+    );
     let mut config = compassd_config::Config::default();
     config.service.state_dir = state;
     config.location.field_ut = Some(q);
