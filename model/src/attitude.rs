@@ -220,6 +220,10 @@ pub struct AttitudeSettings {
     pub base_heading_sigma_deg: f64,
     /// Which motion model serves: detected from the road model's innovations, or declared.
     pub vehicle: VehicleModel,
+    /// Where the GNSS antenna is from the module, in the samples' axes (the vehicle's after the installation
+    /// correction: x forward, y starboard, z down), m. The receiver reports the antenna's velocity, which is
+    /// the module's plus `ω × r` in a turn or a roll; zero when the antenna is at the module.
+    pub antenna_m: Vector3<f64>,
 }
 
 /// Which motion model serves the heading.
@@ -252,6 +256,7 @@ impl AttitudeSettings {
             accel_noise_mps2_per_sqrt_hz: 0.1,
             base_heading_sigma_deg: 0.2,
             vehicle: VehicleModel::Auto,
+            antenna_m: Vector3::zeros(),
         }
     }
 
