@@ -155,6 +155,10 @@ fn expected_error(header: &[String], rows: &[Vec<String>]) -> Option<(u64, Strin
         }
         let mut t = 0.0;
         for (j, field) in row.iter().enumerate() {
+            // An empty temperature is a sample the module flagged TEMPERATURE_INVALID: no temperature.
+            if header[j] == "temperature_c" && field.trim().is_empty() {
+                continue;
+            }
             match field.trim().parse::<f64>() {
                 Ok(v) if v.is_finite() => {
                     let name = header[j].as_str();
