@@ -165,7 +165,9 @@ const STOP_CONFIRM_S: f64 = 0.1;
 const STOP_HOLD_MAX_S: f64 = 5.0;
 /// The compliance's share of the served down fades out at a stop and in after it over this time, seconds.
 const STOP_FADE_S: f64 = 0.2;
-/// A stop's horizontal acceleration that the window's tests cannot see (a braking's last creep), 1σ, m/s².
+/// A stop's horizontal acceleration that the window's tests cannot see (a braking's last creep), 1σ, m/s²,
+/// as the stop is first seen; it fades out as the window moves past the stop's first [`STILL_WINDOW_S`]
+/// (see [`AttitudeEstimator::rest_tilt_cov`]).
 const STOP_HIDDEN_ACCEL_MPS2: f64 = 0.02;
 /// At a stop the served down turns to the accelerometer's this fast at most, degrees per second.
 const STILL_MAX_TILT_RATE_OUT_DEG_S: f64 = 30.0;
@@ -937,7 +939,7 @@ impl AttitudeEstimator {
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
         let j = sensitivities(&out_d, &e, &body, s)?;
         let tilt_cov = match at_rest {
-            Some(st) => self.rest_tilt_cov(&st, &down, behind),
+            Some(st) => self.rest_tilt_cov(&st, &down, behind, s.t_s),
             None => self.moving_tilt_cov(s.t_s, behind),
         };
         let cov = j * tilt_cov * j.transpose();
@@ -1093,11 +1095,26 @@ impl AttitudeEstimator {
     /// covariance from the window's mean direction's noise (vibration and the accelerometer's own, over the
     /// samples averaged), what its tests cannot see, and how far the served down is from it. The filter's
     /// covariance after a manoeuvre says nothing of a down the accelerometer measures at rest.
-    fn rest_tilt_cov(&self, st: &RecentStats, down: &Vector3<f64>, behind: f64) -> Matrix2<f64> {
+    ///
+    /// The acceleration the window's tests cannot see is a braking's end (a creep passes them for a moment): it
+    /// is in the samples of the first window that saw the stop, and its share of the window falls to zero as
+    /// the window moves on by its own length (then every sample in it was taken after the stop had already
+    /// held a whole window). It was a constant 0.02 m/s² (0.12° of tilt, 0.2-0.3° of heading at the truth
+    /// model's dips), where the tilt's share of the still heading error from 1 s on is 0.04° (truth-model
+    /// harness, yard without GNSS, seeds 1-6): the rest σ was 2.03× the error.
+    fn rest_tilt_cov(
+        &self,
+        st: &RecentStats,
+        down: &Vector3<f64>,
+        behind: f64,
+        now_s: f64,
+    ) -> Matrix2<f64> {
         let g2 = self.s.gravity_mps2.powi(2);
         let off = down.dot(&-st.f.normalize()).clamp(-1.0, 1.0).acos();
+        let held = self.stop_since.map_or(0.0, |t0| now_s - t0);
+        let creep = (1.0 - held / STILL_WINDOW_S).clamp(0.0, 1.0);
         let v = st.sd.powi(2) / st.n / g2
-            + STOP_HIDDEN_ACCEL_MPS2.powi(2) / g2
+            + (STOP_HIDDEN_ACCEL_MPS2 * creep).powi(2) / g2
             + off * off
             + behind * behind;
         Matrix2::identity() * v

@@ -1132,6 +1132,20 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
                         st.field_rate.to_degrees()
                     );
                 }
+                // Per still sample: time since the stop, the error, the error with the true down (the field's
+                // share), the 1σ, whether the output's window sees the stop and the filter has taken it.
+                if std::env::var("ATT_DEBUG_REST").is_ok() {
+                    let true_down = vs.sample.body_from_ned * Vector3::z();
+                    let h = solve(&true_down, &a, &m, 0.0).unwrap();
+                    let e_true = heading_difference_deg(h.heading_rad.to_degrees(), truth);
+                    println!(
+                        "rest {:.2} {err:.3} {e_true:.3} {:.3} {} {}",
+                        t - t0,
+                        out.heading_sigma_deg,
+                        est.stop_at_output(t).is_some(),
+                        est.still_block_t.is_some_and(|tb| tb >= t0)
+                    );
+                }
                 score.still.push(err);
                 score.still_sigma.push(out.heading_sigma_deg);
                 score.plain_still.push(plain_err);
@@ -1221,8 +1235,9 @@ fn a_stop_is_standing_still_from_half_a_second_on_with_and_without_gnss() {
     // The truth model's yard (seed 3, a tuning seed): stops of 2-5 s between tight manoeuvres. From 0.5 s
     // after each stop the heading is the accelerometer's at rest, averaged (measured 0.175 / 0.181° with /
     // without GNSS against the true calibration's plain 0.397°), and the 1σ says so: σ/err at rest measured
-    // 1.78 / 2.11 (before: 2.62 / 5.63; the target is 2, missed here without GNSS: the first
-    // 0.5-0.9 s of a stop, before the window sees it, keep the manoeuvre's 1σ).
+    // 1.38 / 1.92 (before: 2.62 / 5.63, then 1.78 / 2.11 while the window's hidden acceleration did not fade;
+    // without GNSS what is left above 1.4 is the first 0.5-0.9 s of a stop, before the window sees it, which
+    // keep the manoeuvre's 1σ).
     for gnss in [Some(TruthGnss::hz(5.0)), None] {
         let s = truth_run(TruthKind::Yard, 3, gnss);
         println!(
@@ -1238,7 +1253,7 @@ fn a_stop_is_standing_still_from_half_a_second_on_with_and_without_gnss() {
             rms(&s.plain_still)
         );
         let ratio = s.still_sigma_ratio();
-        assert!((1.0..=2.25).contains(&ratio), "σ/err at rest {ratio:.2}");
+        assert!((1.0..=2.0).contains(&ratio), "σ/err at rest {ratio:.2}");
         assert!(s.max_step < 2.0, "a jump of {:.2}°", s.max_step);
     }
 }
