@@ -1434,7 +1434,7 @@ impl AttitudeEstimator {
         if std::env::var("ATT_DEBUG_SWELL").is_ok() && (b.t_s * 100.0).round() as i64 % 100 == 0 {
             let sw = &self.swell;
             println!(
-                "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2}",
+                "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2}",
                 b.t_s,
                 sw.swing2.sqrt().to_degrees(),
                 sw.dip2.sqrt().to_degrees(),
@@ -1446,7 +1446,9 @@ impl AttitudeEstimator {
                 sw.em2.sqrt().to_degrees(),
                 sw.ed2.sqrt().to_degrees(),
                 sw.em2 / sw.ed2.max(1e-12),
-                sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12)
+                sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12),
+                self.still_block_t.map_or(b.t_s, |t| b.t_s - t),
+                sw.em_rate2.sqrt().to_degrees()
             );
         }
         self.track_swell(b.t_s);

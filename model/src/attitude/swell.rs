@@ -28,6 +28,16 @@ const SWING_MIN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
 /// Measured on the truth model (seeds 1-6, 20 s running means, from 30 s on): 0.72-1.0 in its seaways but
 /// one (0.33-0.89), at most 0.65 on its roads, at most 0.21 in its yards.
 const CORRELATION_ON: f64 = 0.7;
+/// Time constant of the field's elevation rate's mean square, seconds.
+const TILT_RATE_TIME_S: f64 = 5.0;
+/// Above this RMS rate of the field's elevation from the plane normal to the mean down the body really
+/// rotates about a horizontal axis, as a hull rolls and pitches in waves, radians per second. A land
+/// vehicle's floor turns slowly (a road's slope changing by a few degrees over tens of metres, the
+/// suspension): measured on the truth model (seeds 1-6, 5 s running means) at most 1.8°/s on its roads, 2.8°/s
+/// in its yards (in the first seconds, between stops), 2.1-15°/s in its seaways (median 4.2-6.9°/s).
+const TILT_RATE_ON: f64 = 3.0 * std::f64::consts::PI / 180.0;
+/// The elevation rate's test needs this much of the statistics, seconds (the warm-up and a second of rates).
+const TILT_RATE_AGE_S: f64 = 3.0;
 /// Span of the directions' rates, seconds (shorter: the vibration's noise looks like a rate).
 const RATE_SPAN_S: f64 = 0.5;
 
@@ -45,8 +55,9 @@ pub(super) struct Swell {
     /// Slow mean of the accelerometer's direction, and of the apparent dip (radians).
     f_mean: Option<Vector3<f64>>,
     dip_mean: f64,
-    /// Block directions of the last `RATE_SPAN_S` (accelerometer, field), oldest first.
-    recent: std::collections::VecDeque<(Vector3<f64>, Vector3<f64>)>,
+    /// Block directions of the last `RATE_SPAN_S` (accelerometer, field) and the field's elevation from the
+    /// plane normal to the mean down (radians), oldest first.
+    recent: std::collections::VecDeque<(Vector3<f64>, Vector3<f64>, f64)>,
     /// Running mean squares: the accelerometer's angle from its mean, the dip's deviation from its mean,
     /// the accelerometer's and the field's rates (rad², rad²/s²).
     pub(super) swing2: f64,
@@ -63,6 +74,9 @@ pub(super) struct Swell {
     pub(super) em2: f64,
     pub(super) ed2: f64,
     pub(super) emd: f64,
+    /// Running mean square of the rate of the field's elevation from the plane normal to the mean down,
+    /// rad²/s², over [`TILT_RATE_TIME_S`].
+    pub(super) em_rate2: f64,
 }
 
 impl Swell {
@@ -137,11 +151,15 @@ impl Swell {
         let angle = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).clamp(-1.0, 1.0).acos();
         let k = ((RATE_SPAN_S / BLOCK_S).round() as usize).max(1);
         let rates = (self.recent.len() >= k).then(|| {
-            let (f0, m0) = self.recent[self.recent.len() - k];
+            let (f0, m0, em0) = self.recent[self.recent.len() - k];
             let span = k as f64 * BLOCK_S;
-            (angle(&fh, &f0) / span, angle(&mh, &m0) / span)
+            (
+                angle(&fh, &f0) / span,
+                angle(&mh, &m0) / span,
+                (em - em0) / span,
+            )
         });
-        self.recent.push_back((fh, mh));
+        self.recent.push_back((fh, mh, em));
         while self.recent.len() > k {
             self.recent.pop_front();
         }
@@ -160,9 +178,15 @@ impl Swell {
         self.em2 += (dem * dem - self.em2) * frac;
         self.ed2 += (ded * ded - self.ed2) * frac;
         self.emd += (dem * ded - self.emd) * frac;
-        if let Some((rf, rm)) = rates {
+        if let Some((rf, rm, re)) = rates {
             self.f_rate2 += (rf * rf - self.f_rate2) * frac;
             self.m_rate2 += (rm * rm - self.m_rate2) * frac;
+            let frac_e = if age < WARM_S {
+                0.0
+            } else {
+                (dt / TILT_RATE_TIME_S.min(age - WARM_S + dt)).min(1.0)
+            };
+            self.em_rate2 += (re * re - self.em_rate2) * frac_e;
         }
     }
 
@@ -190,10 +214,18 @@ impl Swell {
     }
 
     /// The hull-in-a-seaway test: for at least [`DETECT_AGE_S`] the down swings along the field by more than
-    /// [`SWING_MIN_RAD`] RMS and the field's elevation follows it ([`CORRELATION_ON`]).
+    /// [`SWING_MIN_RAD`] RMS and the field's elevation follows it ([`CORRELATION_ON`]); or, sooner, the
+    /// field's elevation turns faster than a land vehicle's floor does ([`TILT_RATE_ON`]): an acceleration
+    /// leaves it, a yaw leaves it, only a rotation about the horizontal axis normal to the field moves it.
+    /// The first test needs the swing's correlation over many waves and, where the accelerometer's swing is
+    /// mostly the hull's acceleration (a module up a mast), took up to 60 s (truth-model seaway seed 6); the
+    /// second needs a second of rates.
     pub(super) fn looks_like_a_seaway(&self) -> bool {
-        self.age_s() >= DETECT_AGE_S
+        let swing = self.age_s() >= DETECT_AGE_S
             && self.ed2 > SWING_MIN_RAD * SWING_MIN_RAD
-            && self.rotation_correlation() > CORRELATION_ON
+            && self.rotation_correlation() > CORRELATION_ON;
+        let rotating =
+            self.age_s() >= TILT_RATE_AGE_S && self.em_rate2 > TILT_RATE_ON * TILT_RATE_ON;
+        swing || rotating
     }
 }

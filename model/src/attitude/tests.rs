@@ -1006,7 +1006,7 @@ impl TruthScore {
 
     fn line(&self) -> String {
         format!(
-            "moving RMS {:.3}° p95 {:.2}° max {:.2}°, within 2σ {:.1} %; still from 0.5 s {:.3}° (true calibration plain {:.3}°, ×{:.2}), σ/err at rest {:.2}; plain moving {:.2}°; largest step {:.2}°; seaway model {:.1} % of moving",
+            "moving RMS {:.3}° p95 {:.2}° max {:.2}°, within 2σ {:.1} %; still from 0.5 s {:.3}° (true calibration plain {:.3}°, ×{:.2}), σ/err at rest {:.2}; plain moving {:.3}°; largest step {:.2}°; seaway model {:.1} % of moving",
             rms(&self.moving),
             p95(&self.moving),
             self.moving.iter().fold(0f64, |a, b| a.max(b.abs())),
@@ -1346,4 +1346,32 @@ fn without_gnss_a_seaway_is_told_by_its_swing_and_a_road_is_not() {
     println!("road seed 2, no GNSS: {}", r.line());
     assert_eq!(r.seaway, 0);
     assert!(r.within_2sigma() >= 0.9, "{:.3}", r.within_2sigma());
+}
+
+#[test]
+fn without_gnss_a_hull_is_told_within_seconds_by_its_fields_elevation_rate() {
+    // The truth model's boat, seed 6 (a tuning seed), without GNSS: the module up the mast swings mostly with
+    // the hull's acceleration, so the swing's correlation with the field took 60 s to say seaway (80.8 % of
+    // moving served by the seaway model, 7.40° RMS against the plain's 6.03°). The field's elevation from the
+    // plane normal to the mean down turns at 3-12°/s RMS, which no land vehicle's floor does: now the seaway
+    // model serves from the first seconds.
+    let s = truth_run(TruthKind::Seaway, 6, None);
+    println!("seaway seed 6, no GNSS: {}", s.line());
+    let share = s.seaway as f64 / s.moving.len() as f64;
+    assert!(
+        share > 0.99,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
+    assert!(
+        rms(&s.moving) <= 1.01 * rms(&s.plain_moving),
+        "{:.3}° against plain {:.3}°",
+        rms(&s.moving),
+        rms(&s.plain_moving)
+    );
+    // A yard's first seconds turn the field's elevation fastest of the land drives (2.8°/s RMS, seed 1, between
+    // stops): never a seaway.
+    let y = truth_run(TruthKind::Yard, 1, None);
+    println!("yard seed 1, no GNSS: {}", y.line());
+    assert_eq!(y.seaway, 0);
 }
