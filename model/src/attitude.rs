@@ -134,6 +134,17 @@ const CLIMB_RECENT_S: f64 = 1.0;
 const BLOCK_S: f64 = 0.1;
 /// The pseudo-measurement's noise on a quiet block while moving (a steady acceleration hides in it), m/s².
 const QUIET_SIGMA_MPS2: f64 = 0.25;
+/// An acceleration's onset: a block's horizontal specific force at the state above [`HOLD_RELEASE_MPS2`]
+/// while the field has turned by less than this fraction of the accelerometer's angle from the state's down
+/// since the last block that agreed (a rotation about a horizontal axis turns it at least `sin(dip)` as far).
+const ONSET_FIELD_FRACTION: f64 = 0.3;
+/// A block agrees with the tilt, and a held tilt is released, below this horizontal specific force at the
+/// state, m/s².
+const HOLD_RELEASE_MPS2: f64 = 0.25;
+/// ... or when the field's elevation from the plane normal to the held down has changed by this, degrees.
+const HOLD_RELEASE_ELEVATION_DEG: f64 = 1.5;
+/// ... or after this long (a land vehicle's acceleration does not last longer), seconds.
+const HOLD_MAX_S: f64 = 20.0;
 /// Blocks the detector's rates span.
 const HISTORY_BLOCKS: usize = 5;
 /// Fixes rejected in a row after which the velocity is re-initialised from the fix.
@@ -545,6 +556,11 @@ pub struct AttitudeEstimator {
     block: Block,
     /// The last blocks' mean specific force and heading, newest last (the detector's rates span them).
     history: VecDeque<(Vector3<f64>, f64)>,
+    /// Without GNSS: since when (filter time) the accelerometer's down has left the tilt while the field stayed
+    /// put (an acceleration's onset), and the field's elevation from the plane normal to the down then.
+    hold: Option<(f64, f64)>,
+    /// The field's direction at the last block that agreed with the tilt (the onset's reference).
+    agree_m: Option<Vector3<f64>>,
     moving: bool,
     carried: bool,
     /// The accelerometer's and the field's swing (a hull in a seaway without GNSS).
@@ -812,6 +828,8 @@ impl AttitudeEstimator {
             counts: FixCounts::default(),
             block: Block::default(),
             history: VecDeque::new(),
+            hold: None,
+            agree_m: None,
             moving: false,
             carried: false,
             swell: swell::Swell::default(),
@@ -1846,12 +1864,75 @@ impl AttitudeEstimator {
             }
         } else {
             self.moving = !look.still;
+            #[cfg(test)]
+            let holds = self.toggles & 4 == 0;
+            #[cfg(not(test))]
+            let holds = true;
+            if holds && self.held(&blk, &look, b.t_s) {
+                self.carried = true;
+                return;
+            }
             if !(look.still || look.quiet) {
                 self.carried = true;
                 return;
             }
         }
         self.take_block(&blk, &look, b.t_s, aided);
+    }
+
+    /// Without GNSS: whether a quiet block is held back because an acceleration began. An accelerometer
+    /// whose direction leaves the tilt while the field's stays put in body axes was not rotated (a rotation
+    /// about any horizontal axis turns the field at least `sin(dip)` as far as the accelerometer: a slope's
+    /// change, the body's pitch): it was accelerated. From such an onset (measured from the last block that
+    /// agreed with the tilt, so that the vibration's noise is not a rate) the tilt is held until the
+    /// accelerometer agrees with it again (the block's horizontal specific force at the state below
+    /// [`HOLD_RELEASE_MPS2`]), the field's elevation from the plane normal to the held down says the body
+    /// did rotate (by more than [`HOLD_RELEASE_ELEVATION_DEG`]), the vehicle stops, or [`HOLD_MAX_S`]
+    /// passes. A steady acceleration otherwise passes the quiet tests (`| |f| − g |` is of second order) and
+    /// the quiet blocks took it for a slope.
+    fn held(&mut self, blk: &Block, look: &BlockLook, t_s: f64) -> bool {
+        let n = f64::from(blk.n);
+        let Some(m) = (blk.m_sum / n).try_normalize(1e-12) else {
+            return false;
+        };
+        let a = (blk.a_sum / n).norm();
+        let elevation = |m: &Vector3<f64>| self.d.dot(m).clamp(-1.0, 1.0).asin();
+        if look.still {
+            self.hold = None;
+            self.agree_m = Some(m);
+            return false;
+        }
+        let Some((since, e0)) = self.hold else {
+            if a < HOLD_RELEASE_MPS2 {
+                self.agree_m = Some(m);
+                return false;
+            }
+            let Some(mr) = self.agree_m else {
+                return false;
+            };
+            let field_turn = m.dot(&mr).clamp(-1.0, 1.0).acos();
+            let tilt_turn = a / self.s.gravity_mps2;
+            if field_turn < ONSET_FIELD_FRACTION * tilt_turn {
+                self.hold = Some((t_s, elevation(&mr)));
+                return true;
+            }
+            return false;
+        };
+        let rotated = (elevation(&m) - e0).abs() > HOLD_RELEASE_ELEVATION_DEG.to_radians();
+        #[cfg(test)]
+        if std::env::var("ATT_DEBUG_HOLD").is_ok() {
+            println!(
+                "hold {t_s:.1}: since {since:.1} a {a:.3} elev {:.2}° quiet {}",
+                (elevation(&m) - e0).to_degrees(),
+                look.quiet
+            );
+        }
+        if a < HOLD_RELEASE_MPS2 || rotated || t_s - since > HOLD_MAX_S {
+            self.hold = None;
+            self.agree_m = (a < HOLD_RELEASE_MPS2).then_some(m);
+            return false;
+        }
+        true
     }
 
     /// Adds a sample to the detector's block; the block when it is complete ([`BLOCK_S`]).
@@ -1958,6 +2039,16 @@ impl AttitudeEstimator {
         // ψ₀ does not enter a zero-acceleration measurement.
         hm[(0, I_PSI)] = 0.0;
         hm[(1, I_PSI)] = 0.0;
+        #[cfg(test)]
+        let k_free = self.toggles & 8 != 0;
+        #[cfg(not(test))]
+        let k_free = false;
+        if !aided && !k_free {
+            for c in I_K..I_K + 4 {
+                hm[(0, c)] = 0.0;
+                hm[(1, c)] = 0.0;
+            }
+        }
         let r = Matrix2::identity() * (sigma * sigma);
         let y = -hx;
         let mut s = hm * self.p * hm.transpose() + r;

@@ -1110,6 +1110,22 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         }
         match still_since {
             None => {
+                // Per moving sample: the error, the 1σ, the body's longitudinal and lateral acceleration, the
+                // speed, the error with the true down (the field's share) and the quality.
+                if std::env::var("ATT_DEBUG_MOVING").is_ok() {
+                    let acc = vs.state.body_from_ned * vs.state.accel_ned_mps2;
+                    let true_down = vs.sample.body_from_ned * Vector3::z();
+                    let h = solve(&true_down, &a, &m, 0.0).unwrap();
+                    let e_true = heading_difference_deg(h.heading_rad.to_degrees(), truth);
+                    println!(
+                        "moving {t:.2} {err:.3} {:.3} {:.3} {:.3} {:.2} {e_true:.3} {}",
+                        out.heading_sigma_deg,
+                        acc.x,
+                        acc.y,
+                        vs.state.velocity_ned_mps.norm(),
+                        out.quality.as_str()
+                    );
+                }
                 score.seaway += usize::from(out.quality == AttitudeQuality::Seaway);
                 let q = score.by_quality.entry(out.quality.as_str()).or_default();
                 q.0.push(err);
