@@ -1391,3 +1391,84 @@ fn without_gnss_a_hull_is_told_within_seconds_by_its_fields_elevation_rate() {
     println!("yard seed 1, no GNSS: {}", y.line());
     assert_eq!(y.seaway, 0);
 }
+
+/// A module heading east at a 65° dip that stands 5 s, cruises 20 s on a level road (its vibration 0.15 m/s²
+/// per axis), accelerates forward at `accel_mps2` (a 3 s ramp, steady for `steady_s`, a 3 s ramp down) and
+/// cruises 5 s more, without GNSS: the largest heading error from the acceleration on and the compliance at the
+/// end. The field stays put in body axes throughout (no rotation at all): every turn of the accelerometer
+/// is acceleration.
+fn steady_acceleration_without_gnss(accel_mps2: f64, steady_s: f64) -> (f64, Matrix2<f64>) {
+    let g = 9.81;
+    let r = body_from_ned(90.0, 0.0, 0.0);
+    let m = r * field_ned(50.0, 65.0);
+    let mut settings = AttitudeSettings::road_vehicle(g);
+    settings.dip_deg = Some(65.0);
+    let mut est = AttitudeEstimator::new(settings).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let (idle, rolling) = (
+        Normal::new(0.0, 0.02).unwrap(),
+        Normal::new(0.0, 0.15).unwrap(),
+    );
+    let ramp = 3.0;
+    let (t_roll, t_go) = (5.0, 25.0);
+    let t_end = t_go + 2.0 * ramp + steady_s + 5.0;
+    let mut worst = 0f64;
+    let mut t = 0.0;
+    while t < t_end {
+        let s = t - t_go;
+        let a = accel_mps2
+            * (s / ramp)
+                .clamp(0.0, 1.0)
+                .min(((2.0 * ramp + steady_s - s) / ramp).clamp(0.0, 1.0));
+        // Forward is east: the specific force is the acceleration less gravity, in body axes.
+        let f_ned = Vector3::new(0.0, a, -g);
+        let noise = if t < t_roll { &idle } else { &rolling };
+        let jitter = Vector3::from_fn(|_, _| noise.sample(&mut rng));
+        let out = est
+            .push_sample(AttitudeSample {
+                t_s: t,
+                accel_mps2: r * f_ned + jitter,
+                field: m,
+            })
+            .unwrap();
+        if s >= 0.0 {
+            worst = worst.max(heading_difference_deg(out.heading_deg, 90.0).abs());
+        }
+        t += 0.01;
+    }
+    (worst, est.compliance())
+}
+
+#[test]
+fn without_gnss_a_steady_acceleration_is_not_taken_for_a_slope() {
+    // 1.2 m/s² for 8 s after 3 s ramps: `| |f| − g |` is 0.07 m/s² and the accelerometer turns below 3°/s, so
+    // the blocks look quiet. Before, they pulled the tilt towards the accelerometer's 7° and taught the
+    // compliance to tilt the served down with the specific force (measured 14.5° of heading at this dip, the
+    // plain compensation's error); the accelerometer leaving the tilt while the field stays put now holds the
+    // tilt until it agrees again (measured 0.49°; without the hold 14.7°, with the compliance learnt 0.72°).
+    let (worst, k) = steady_acceleration_without_gnss(1.2, 8.0);
+    println!(
+        "steady 1.2 m/s² for 8 s without GNSS: worst heading error {worst:.2}°, compliance {k}"
+    );
+    assert!(worst < 1.0, "worst heading error {worst:.2}°");
+    assert_eq!(
+        k,
+        Matrix2::zeros(),
+        "the compliance is not learnt without GNSS"
+    );
+}
+
+#[test]
+fn without_gnss_the_truth_models_road_and_yard_stay_within_the_target() {
+    // Road seed 2 and yard seed 2 (tuning seeds) without GNSS: before 4.79° and 1.82° moving RMS (the
+    // compliance learnt from the quiet blocks, steady accelerations taken for slopes); measured 2.51° (98.9 %
+    // within 2σ) and 1.00°.
+    let r = truth_run(TruthKind::Road, 2, None);
+    println!("road seed 2, no GNSS: {}", r.line());
+    assert!(rms(&r.moving) <= 3.0, "road {:.2}°", rms(&r.moving));
+    assert!(r.within_2sigma() >= 0.9, "{:.3}", r.within_2sigma());
+    let y = truth_run(TruthKind::Yard, 2, None);
+    println!("yard seed 2, no GNSS: {}", y.line());
+    assert!(rms(&y.moving) <= 1.2, "yard {:.2}°", rms(&y.moving));
+    assert!(y.within_2sigma() >= 0.9, "{:.3}", y.within_2sigma());
+}
