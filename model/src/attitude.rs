@@ -75,7 +75,13 @@
 //! dip all small. A block that looks accelerated is not used: the tilt is carried as it was, its 1σ growing
 //! by the random walk, and the heading follows the field with the carried tilt (never a jump: the output is
 //! continuous in the state). Quiet blocks of a vehicle cruising still hide a small steady acceleration; their
-//! measurement noise (0.25 m/s²) says so.
+//! measurement noise (0.25 m/s²) says so. They do not move the compliance `K`: without a velocity to tell
+//! the body's tilt from the acceleration, a `K` learnt from them tilted the served down with the specific
+//! force, i.e. served the acceleration as tilt. A steady acceleration passes the quiet tests (`| |f| − g |`
+//! is of second order), so its onset is watched for: the accelerometer leaving the tilt while the field stays
+//! put in body axes is no rotation (a rotation about any horizontal axis turns the field at least `sin(dip)`
+//! as far), and the tilt is held until the accelerometer agrees with it again, the field's elevation says
+//! the body did rotate, the vehicle stops, or 20 s pass.
 
 use std::collections::VecDeque;
 
@@ -188,6 +194,9 @@ const NIS_TIME_S: f64 = 5.0;
 /// the model holds) the road model does not hold: a hull in a seaway. Measured on the truth model: see the
 /// README's "Heading in motion".
 const SEAWAY_NIS_ON: f64 = 12.0;
+/// Still blocks must run this long to be a stop that ends a seaway (a hull at sea looks still for a block or
+/// two at the turn of a wave; a vehicle's stop lasts seconds), s.
+const SEAWAY_STOP_S: f64 = 1.0;
 /// A seaway is not detected within this time of a stop, s.
 const SEAWAY_NO_STOP_S: f64 = 30.0;
 /// Above this RMS excess of the climb's innovations (see [`CLIMB_EXCESS_MAX_RAD`]; measured 5-19° in the
@@ -515,6 +524,10 @@ pub struct AttitudeEstimator {
     toggles: u32,
     /// Filter time of the last still block taken.
     still_block_t: Option<f64>,
+    /// Since when (filter time) the still blocks have run without a break, and the last time they had run
+    /// for [`SEAWAY_STOP_S`] (a stop: it ends a seaway).
+    still_run_since: Option<f64>,
+    stood_t: Option<f64>,
     /// The compliance's share of the served down (faded at a stop).
     out_body_w: f64,
     /// Since when the output sees a stop (sample time of the first sample that saw it).
@@ -797,6 +810,8 @@ impl AttitudeEstimator {
             last_stop_t: None,
             out_body_w: 1.0,
             still_block_t: None,
+            still_run_since: None,
+            stood_t: None,
             #[cfg(test)]
             toggles: std::env::var("ATT_TOGGLES")
                 .ok()
@@ -1355,7 +1370,7 @@ impl AttitudeEstimator {
             return;
         }
         let stopped = self
-            .still_block_t
+            .stood_t
             .into_iter()
             .chain(self.slow_fix_t)
             .any(|t| now_s - t < SEAWAY_NO_STOP_S);
@@ -2074,9 +2089,23 @@ impl AttitudeEstimator {
         }
         self.carried = false;
         if still {
+            // A run of still blocks (a gap of a block or two allowed).
+            let run_on = self
+                .still_block_t
+                .is_some_and(|tp| t_s - tp <= 2.5 * BLOCK_S);
+            if !run_on {
+                self.still_run_since = Some(t_s);
+            }
             self.still_block_t = Some(t_s);
-            // A hull at sea does not stop.
-            self.leave_seaway();
+            // A hull at sea does not stop, but at the turn of a wave it can look still for a block or two:
+            // only a stop that lasts ends a seaway (and keeps one from being detected).
+            if self
+                .still_run_since
+                .is_some_and(|t0| t_s - t0 >= SEAWAY_STOP_S)
+            {
+                self.stood_t = Some(t_s);
+                self.leave_seaway();
+            }
         }
         let gain = self.p * hm.transpose() * s_inv;
         let dx = gain * y;

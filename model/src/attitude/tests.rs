@@ -1472,3 +1472,40 @@ fn without_gnss_the_truth_models_road_and_yard_stay_within_the_target() {
     assert!(rms(&y.moving) <= 1.2, "yard {:.2}°", rms(&y.moving));
     assert!(y.within_2sigma() >= 0.9, "{:.3}", y.within_2sigma());
 }
+
+#[test]
+fn a_hull_that_looks_still_for_a_moment_stays_in_its_seaway() {
+    // At the turn of a wave a hull's accelerometer and field can hold still for a block or two; before, one
+    // still block ended the seaway and kept it from being detected again for 30 s (the road model then carried
+    // its tilt through the waves: on the truth model's seaways 21-30 without GNSS, 5.54° against the plain's
+    // 3.26°; measured after 4.20°). Only still blocks that run for a second are a stop.
+    let g = 9.81;
+    let mut est = AttitudeEstimator::new(AttitudeSettings::road_vehicle(g)).unwrap();
+    est.seaway = true;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let noise = Normal::new(0.0, 0.005).unwrap();
+    let m = field_ned(50.0, 65.0);
+    let mut push = |est: &mut AttitudeEstimator, t: f64| {
+        let jitter = Vector3::from_fn(|_, _| noise.sample(&mut rng));
+        est.push_sample(AttitudeSample {
+            t_s: t,
+            accel_mps2: Vector3::new(0.0, 0.0, -g) + jitter,
+            field: m,
+        })
+        .unwrap();
+    };
+    let mut t = 0.0;
+    // 1.2 s of samples: the lagged filter has taken 0.7 s of still blocks.
+    while t < 1.2 {
+        push(&mut est, t);
+        t += 0.01;
+    }
+    assert!(est.still_block_t.is_some(), "no still block taken");
+    assert!(est.seaway(), "0.7 s of still blocks ended the seaway");
+    // A second of them is a stop.
+    while t < 2.0 {
+        push(&mut est, t);
+        t += 0.01;
+    }
+    assert!(!est.seaway(), "a stop of a second did not end the seaway");
+}
