@@ -75,7 +75,13 @@
 //! dip all small. A block that looks accelerated is not used: the tilt is carried as it was, its 1σ growing
 //! by the random walk, and the heading follows the field with the carried tilt (never a jump: the output is
 //! continuous in the state). Quiet blocks of a vehicle cruising still hide a small steady acceleration; their
-//! measurement noise (0.25 m/s²) says so.
+//! measurement noise (0.25 m/s²) says so. They do not move the compliance `K`: without a velocity to tell
+//! the body's tilt from the acceleration, a `K` learnt from them tilted the served down with the specific
+//! force, i.e. served the acceleration as tilt. A steady acceleration passes the quiet tests (`| |f| − g |`
+//! is of second order), so its onset is watched for: the accelerometer leaving the tilt while the field stays
+//! put in body axes is no rotation (a rotation about any horizontal axis turns the field at least `sin(dip)`
+//! as far), and the tilt is held until the accelerometer agrees with it again, the field's elevation says
+//! the body did rotate, the vehicle stops, or 20 s pass.
 
 use std::collections::VecDeque;
 
@@ -134,6 +140,17 @@ const CLIMB_RECENT_S: f64 = 1.0;
 const BLOCK_S: f64 = 0.1;
 /// The pseudo-measurement's noise on a quiet block while moving (a steady acceleration hides in it), m/s².
 const QUIET_SIGMA_MPS2: f64 = 0.25;
+/// An acceleration's onset: a block's horizontal specific force at the state above [`HOLD_RELEASE_MPS2`]
+/// while the field has turned by less than this fraction of the accelerometer's angle from the state's down
+/// since the last block that agreed (a rotation about a horizontal axis turns it at least `sin(dip)` as far).
+const ONSET_FIELD_FRACTION: f64 = 0.3;
+/// A block agrees with the tilt, and a held tilt is released, below this horizontal specific force at the
+/// state, m/s².
+const HOLD_RELEASE_MPS2: f64 = 0.25;
+/// ... or when the field's elevation from the plane normal to the held down has changed by this, degrees.
+const HOLD_RELEASE_ELEVATION_DEG: f64 = 1.5;
+/// ... or after this long (a land vehicle's acceleration does not last longer), seconds.
+const HOLD_MAX_S: f64 = 20.0;
 /// Blocks the detector's rates span.
 const HISTORY_BLOCKS: usize = 5;
 /// Fixes rejected in a row after which the velocity is re-initialised from the fix.
@@ -165,7 +182,9 @@ const STOP_CONFIRM_S: f64 = 0.1;
 const STOP_HOLD_MAX_S: f64 = 5.0;
 /// The compliance's share of the served down fades out at a stop and in after it over this time, seconds.
 const STOP_FADE_S: f64 = 0.2;
-/// A stop's horizontal acceleration that the window's tests cannot see (a braking's last creep), 1σ, m/s².
+/// A stop's horizontal acceleration that the window's tests cannot see (a braking's last creep), 1σ, m/s²,
+/// as the stop is first seen; it fades out as the window moves past the stop's first [`STILL_WINDOW_S`]
+/// (see [`AttitudeEstimator::rest_tilt_cov`]).
 const STOP_HIDDEN_ACCEL_MPS2: f64 = 0.02;
 /// At a stop the served down turns to the accelerometer's this fast at most, degrees per second.
 const STILL_MAX_TILT_RATE_OUT_DEG_S: f64 = 30.0;
@@ -175,6 +194,9 @@ const NIS_TIME_S: f64 = 5.0;
 /// the model holds) the road model does not hold: a hull in a seaway. Measured on the truth model: see the
 /// README's "Heading in motion".
 const SEAWAY_NIS_ON: f64 = 12.0;
+/// Still blocks must run this long to be a stop that ends a seaway (a hull at sea looks still for a block or
+/// two at the turn of a wave; a vehicle's stop lasts seconds), s.
+const SEAWAY_STOP_S: f64 = 1.0;
 /// A seaway is not detected within this time of a stop, s.
 const SEAWAY_NO_STOP_S: f64 = 30.0;
 /// Above this RMS excess of the climb's innovations (see [`CLIMB_EXCESS_MAX_RAD`]; measured 5-19° in the
@@ -502,6 +524,10 @@ pub struct AttitudeEstimator {
     toggles: u32,
     /// Filter time of the last still block taken.
     still_block_t: Option<f64>,
+    /// Since when (filter time) the still blocks have run without a break, and the last time they had run
+    /// for [`SEAWAY_STOP_S`] (a stop: it ends a seaway).
+    still_run_since: Option<f64>,
+    stood_t: Option<f64>,
     /// The compliance's share of the served down (faded at a stop).
     out_body_w: f64,
     /// Since when the output sees a stop (sample time of the first sample that saw it).
@@ -543,6 +569,11 @@ pub struct AttitudeEstimator {
     block: Block,
     /// The last blocks' mean specific force and heading, newest last (the detector's rates span them).
     history: VecDeque<(Vector3<f64>, f64)>,
+    /// Without GNSS: since when (filter time) the accelerometer's down has left the tilt while the field stayed
+    /// put (an acceleration's onset), and the field's elevation from the plane normal to the down then.
+    hold: Option<(f64, f64)>,
+    /// The field's direction at the last block that agreed with the tilt (the onset's reference).
+    agree_m: Option<Vector3<f64>>,
     moving: bool,
     carried: bool,
     /// The accelerometer's and the field's swing (a hull in a seaway without GNSS).
@@ -779,6 +810,8 @@ impl AttitudeEstimator {
             last_stop_t: None,
             out_body_w: 1.0,
             still_block_t: None,
+            still_run_since: None,
+            stood_t: None,
             #[cfg(test)]
             toggles: std::env::var("ATT_TOGGLES")
                 .ok()
@@ -810,6 +843,8 @@ impl AttitudeEstimator {
             counts: FixCounts::default(),
             block: Block::default(),
             history: VecDeque::new(),
+            hold: None,
+            agree_m: None,
             moving: false,
             carried: false,
             swell: swell::Swell::default(),
@@ -937,7 +972,7 @@ impl AttitudeEstimator {
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
         let j = sensitivities(&out_d, &e, &body, s)?;
         let tilt_cov = match at_rest {
-            Some(st) => self.rest_tilt_cov(&st, &down, behind),
+            Some(st) => self.rest_tilt_cov(&st, &down, behind, s.t_s),
             None => self.moving_tilt_cov(s.t_s, behind),
         };
         let cov = j * tilt_cov * j.transpose();
@@ -1093,11 +1128,26 @@ impl AttitudeEstimator {
     /// covariance from the window's mean direction's noise (vibration and the accelerometer's own, over the
     /// samples averaged), what its tests cannot see, and how far the served down is from it. The filter's
     /// covariance after a manoeuvre says nothing of a down the accelerometer measures at rest.
-    fn rest_tilt_cov(&self, st: &RecentStats, down: &Vector3<f64>, behind: f64) -> Matrix2<f64> {
+    ///
+    /// The acceleration the window's tests cannot see is a braking's end (a creep passes them for a moment): it
+    /// is in the samples of the first window that saw the stop, and its share of the window falls to zero as
+    /// the window moves on by its own length (then every sample in it was taken after the stop had already
+    /// held a whole window). It was a constant 0.02 m/s² (0.12° of tilt, 0.2-0.3° of heading at the truth
+    /// model's dips), where the tilt's share of the still heading error from 1 s on is 0.04° (truth-model
+    /// harness, yard without GNSS, seeds 1-6): the rest σ was 2.03× the error.
+    fn rest_tilt_cov(
+        &self,
+        st: &RecentStats,
+        down: &Vector3<f64>,
+        behind: f64,
+        now_s: f64,
+    ) -> Matrix2<f64> {
         let g2 = self.s.gravity_mps2.powi(2);
         let off = down.dot(&-st.f.normalize()).clamp(-1.0, 1.0).acos();
+        let held = self.stop_since.map_or(0.0, |t0| now_s - t0);
+        let creep = (1.0 - held / STILL_WINDOW_S).clamp(0.0, 1.0);
         let v = st.sd.powi(2) / st.n / g2
-            + STOP_HIDDEN_ACCEL_MPS2.powi(2) / g2
+            + (STOP_HIDDEN_ACCEL_MPS2 * creep).powi(2) / g2
             + off * off
             + behind * behind;
         Matrix2::identity() * v
@@ -1320,7 +1370,7 @@ impl AttitudeEstimator {
             return;
         }
         let stopped = self
-            .still_block_t
+            .stood_t
             .into_iter()
             .chain(self.slow_fix_t)
             .any(|t| now_s - t < SEAWAY_NO_STOP_S);
@@ -1417,7 +1467,7 @@ impl AttitudeEstimator {
         if std::env::var("ATT_DEBUG_SWELL").is_ok() && (b.t_s * 100.0).round() as i64 % 100 == 0 {
             let sw = &self.swell;
             println!(
-                "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2}",
+                "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2}",
                 b.t_s,
                 sw.swing2.sqrt().to_degrees(),
                 sw.dip2.sqrt().to_degrees(),
@@ -1429,7 +1479,9 @@ impl AttitudeEstimator {
                 sw.em2.sqrt().to_degrees(),
                 sw.ed2.sqrt().to_degrees(),
                 sw.em2 / sw.ed2.max(1e-12),
-                sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12)
+                sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12),
+                self.still_block_t.map_or(b.t_s, |t| b.t_s - t),
+                sw.em_rate2.sqrt().to_degrees()
             );
         }
         self.track_swell(b.t_s);
@@ -1827,12 +1879,75 @@ impl AttitudeEstimator {
             }
         } else {
             self.moving = !look.still;
+            #[cfg(test)]
+            let holds = self.toggles & 4 == 0;
+            #[cfg(not(test))]
+            let holds = true;
+            if holds && self.held(&blk, &look, b.t_s) {
+                self.carried = true;
+                return;
+            }
             if !(look.still || look.quiet) {
                 self.carried = true;
                 return;
             }
         }
         self.take_block(&blk, &look, b.t_s, aided);
+    }
+
+    /// Without GNSS: whether a quiet block is held back because an acceleration began. An accelerometer
+    /// whose direction leaves the tilt while the field's stays put in body axes was not rotated (a rotation
+    /// about any horizontal axis turns the field at least `sin(dip)` as far as the accelerometer: a slope's
+    /// change, the body's pitch): it was accelerated. From such an onset (measured from the last block that
+    /// agreed with the tilt, so that the vibration's noise is not a rate) the tilt is held until the
+    /// accelerometer agrees with it again (the block's horizontal specific force at the state below
+    /// [`HOLD_RELEASE_MPS2`]), the field's elevation from the plane normal to the held down says the body
+    /// did rotate (by more than [`HOLD_RELEASE_ELEVATION_DEG`]), the vehicle stops, or [`HOLD_MAX_S`]
+    /// passes. A steady acceleration otherwise passes the quiet tests (`| |f| − g |` is of second order) and
+    /// the quiet blocks took it for a slope.
+    fn held(&mut self, blk: &Block, look: &BlockLook, t_s: f64) -> bool {
+        let n = f64::from(blk.n);
+        let Some(m) = (blk.m_sum / n).try_normalize(1e-12) else {
+            return false;
+        };
+        let a = (blk.a_sum / n).norm();
+        let elevation = |m: &Vector3<f64>| self.d.dot(m).clamp(-1.0, 1.0).asin();
+        if look.still {
+            self.hold = None;
+            self.agree_m = Some(m);
+            return false;
+        }
+        let Some((since, e0)) = self.hold else {
+            if a < HOLD_RELEASE_MPS2 {
+                self.agree_m = Some(m);
+                return false;
+            }
+            let Some(mr) = self.agree_m else {
+                return false;
+            };
+            let field_turn = m.dot(&mr).clamp(-1.0, 1.0).acos();
+            let tilt_turn = a / self.s.gravity_mps2;
+            if field_turn < ONSET_FIELD_FRACTION * tilt_turn {
+                self.hold = Some((t_s, elevation(&mr)));
+                return true;
+            }
+            return false;
+        };
+        let rotated = (elevation(&m) - e0).abs() > HOLD_RELEASE_ELEVATION_DEG.to_radians();
+        #[cfg(test)]
+        if std::env::var("ATT_DEBUG_HOLD").is_ok() {
+            println!(
+                "hold {t_s:.1}: since {since:.1} a {a:.3} elev {:.2}° quiet {}",
+                (elevation(&m) - e0).to_degrees(),
+                look.quiet
+            );
+        }
+        if a < HOLD_RELEASE_MPS2 || rotated || t_s - since > HOLD_MAX_S {
+            self.hold = None;
+            self.agree_m = (a < HOLD_RELEASE_MPS2).then_some(m);
+            return false;
+        }
+        true
     }
 
     /// Adds a sample to the detector's block; the block when it is complete ([`BLOCK_S`]).
@@ -1939,6 +2054,16 @@ impl AttitudeEstimator {
         // ψ₀ does not enter a zero-acceleration measurement.
         hm[(0, I_PSI)] = 0.0;
         hm[(1, I_PSI)] = 0.0;
+        #[cfg(test)]
+        let k_free = self.toggles & 8 != 0;
+        #[cfg(not(test))]
+        let k_free = false;
+        if !aided && !k_free {
+            for c in I_K..I_K + 4 {
+                hm[(0, c)] = 0.0;
+                hm[(1, c)] = 0.0;
+            }
+        }
         let r = Matrix2::identity() * (sigma * sigma);
         let y = -hx;
         let mut s = hm * self.p * hm.transpose() + r;
@@ -1964,9 +2089,23 @@ impl AttitudeEstimator {
         }
         self.carried = false;
         if still {
+            // A run of still blocks (a gap of a block or two allowed).
+            let run_on = self
+                .still_block_t
+                .is_some_and(|tp| t_s - tp <= 2.5 * BLOCK_S);
+            if !run_on {
+                self.still_run_since = Some(t_s);
+            }
             self.still_block_t = Some(t_s);
-            // A hull at sea does not stop.
-            self.leave_seaway();
+            // A hull at sea does not stop, but at the turn of a wave it can look still for a block or two:
+            // only a stop that lasts ends a seaway (and keeps one from being detected).
+            if self
+                .still_run_since
+                .is_some_and(|t0| t_s - t0 >= SEAWAY_STOP_S)
+            {
+                self.stood_t = Some(t_s);
+                self.leave_seaway();
+            }
         }
         let gain = self.p * hm.transpose() * s_inv;
         let dx = gain * y;

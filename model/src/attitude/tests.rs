@@ -1006,7 +1006,7 @@ impl TruthScore {
 
     fn line(&self) -> String {
         format!(
-            "moving RMS {:.3}° p95 {:.2}° max {:.2}°, within 2σ {:.1} %; still from 0.5 s {:.3}° (true calibration plain {:.3}°, ×{:.2}), σ/err at rest {:.2}; plain moving {:.2}°; largest step {:.2}°; seaway model {:.1} % of moving",
+            "moving RMS {:.3}° p95 {:.2}° max {:.2}°, within 2σ {:.1} %; still from 0.5 s {:.3}° (true calibration plain {:.3}°, ×{:.2}), σ/err at rest {:.2}; plain moving {:.3}°; largest step {:.2}°; seaway model {:.1} % of moving",
             rms(&self.moving),
             p95(&self.moving),
             self.moving.iter().fold(0f64, |a, b| a.max(b.abs())),
@@ -1110,6 +1110,22 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         }
         match still_since {
             None => {
+                // Per moving sample: the error, the 1σ, the body's longitudinal and lateral acceleration, the
+                // speed, the error with the true down (the field's share) and the quality.
+                if std::env::var("ATT_DEBUG_MOVING").is_ok() {
+                    let acc = vs.state.body_from_ned * vs.state.accel_ned_mps2;
+                    let true_down = vs.sample.body_from_ned * Vector3::z();
+                    let h = solve(&true_down, &a, &m, 0.0).unwrap();
+                    let e_true = heading_difference_deg(h.heading_rad.to_degrees(), truth);
+                    println!(
+                        "moving {t:.2} {err:.3} {:.3} {:.3} {:.3} {:.2} {e_true:.3} {}",
+                        out.heading_sigma_deg,
+                        acc.x,
+                        acc.y,
+                        vs.state.velocity_ned_mps.norm(),
+                        out.quality.as_str()
+                    );
+                }
                 score.seaway += usize::from(out.quality == AttitudeQuality::Seaway);
                 let q = score.by_quality.entry(out.quality.as_str()).or_default();
                 q.0.push(err);
@@ -1130,6 +1146,20 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
                         st.sd,
                         st.tilt_rate.to_degrees(),
                         st.field_rate.to_degrees()
+                    );
+                }
+                // Per still sample: time since the stop, the error, the error with the true down (the field's
+                // share), the 1σ, whether the output's window sees the stop and the filter has taken it.
+                if std::env::var("ATT_DEBUG_REST").is_ok() {
+                    let true_down = vs.sample.body_from_ned * Vector3::z();
+                    let h = solve(&true_down, &a, &m, 0.0).unwrap();
+                    let e_true = heading_difference_deg(h.heading_rad.to_degrees(), truth);
+                    println!(
+                        "rest {:.2} {err:.3} {e_true:.3} {:.3} {} {}",
+                        t - t0,
+                        out.heading_sigma_deg,
+                        est.stop_at_output(t).is_some(),
+                        est.still_block_t.is_some_and(|tb| tb >= t0)
                     );
                 }
                 score.still.push(err);
@@ -1221,8 +1251,9 @@ fn a_stop_is_standing_still_from_half_a_second_on_with_and_without_gnss() {
     // The truth model's yard (seed 3, a tuning seed): stops of 2-5 s between tight manoeuvres. From 0.5 s
     // after each stop the heading is the accelerometer's at rest, averaged (measured 0.175 / 0.181° with /
     // without GNSS against the true calibration's plain 0.397°), and the 1σ says so: σ/err at rest measured
-    // 1.78 / 2.11 (before: 2.62 / 5.63; the target is 2, missed here without GNSS: the first
-    // 0.5-0.9 s of a stop, before the window sees it, keep the manoeuvre's 1σ).
+    // 1.38 / 1.92 (before: 2.62 / 5.63, then 1.78 / 2.11 while the window's hidden acceleration did not fade;
+    // without GNSS what is left above 1.4 is the first 0.5-0.9 s of a stop, before the window sees it, which
+    // keep the manoeuvre's 1σ).
     for gnss in [Some(TruthGnss::hz(5.0)), None] {
         let s = truth_run(TruthKind::Yard, 3, gnss);
         println!(
@@ -1238,7 +1269,7 @@ fn a_stop_is_standing_still_from_half_a_second_on_with_and_without_gnss() {
             rms(&s.plain_still)
         );
         let ratio = s.still_sigma_ratio();
-        assert!((1.0..=2.25).contains(&ratio), "σ/err at rest {ratio:.2}");
+        assert!((1.0..=2.0).contains(&ratio), "σ/err at rest {ratio:.2}");
         assert!(s.max_step < 2.0, "a jump of {:.2}°", s.max_step);
     }
 }
@@ -1331,4 +1362,150 @@ fn without_gnss_a_seaway_is_told_by_its_swing_and_a_road_is_not() {
     println!("road seed 2, no GNSS: {}", r.line());
     assert_eq!(r.seaway, 0);
     assert!(r.within_2sigma() >= 0.9, "{:.3}", r.within_2sigma());
+}
+
+#[test]
+fn without_gnss_a_hull_is_told_within_seconds_by_its_fields_elevation_rate() {
+    // The truth model's boat, seed 6 (a tuning seed), without GNSS: the module up the mast swings mostly with
+    // the hull's acceleration, so the swing's correlation with the field took 60 s to say seaway (80.8 % of
+    // moving served by the seaway model, 7.40° RMS against the plain's 6.03°). The field's elevation from the
+    // plane normal to the mean down turns at 3-12°/s RMS, which no land vehicle's floor does: now the seaway
+    // model serves from the first seconds.
+    let s = truth_run(TruthKind::Seaway, 6, None);
+    println!("seaway seed 6, no GNSS: {}", s.line());
+    let share = s.seaway as f64 / s.moving.len() as f64;
+    assert!(
+        share > 0.99,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
+    assert!(
+        rms(&s.moving) <= 1.01 * rms(&s.plain_moving),
+        "{:.3}° against plain {:.3}°",
+        rms(&s.moving),
+        rms(&s.plain_moving)
+    );
+    // A yard's first seconds turn the field's elevation fastest of the land drives (2.8°/s RMS, seed 1, between
+    // stops): never a seaway.
+    let y = truth_run(TruthKind::Yard, 1, None);
+    println!("yard seed 1, no GNSS: {}", y.line());
+    assert_eq!(y.seaway, 0);
+}
+
+/// A module heading east at a 65° dip that stands 5 s, cruises 20 s on a level road (its vibration 0.15 m/s²
+/// per axis), accelerates forward at `accel_mps2` (a 3 s ramp, steady for `steady_s`, a 3 s ramp down) and
+/// cruises 5 s more, without GNSS: the largest heading error from the acceleration on and the compliance at the
+/// end. The field stays put in body axes throughout (no rotation at all): every turn of the accelerometer
+/// is acceleration.
+fn steady_acceleration_without_gnss(accel_mps2: f64, steady_s: f64) -> (f64, Matrix2<f64>) {
+    let g = 9.81;
+    let r = body_from_ned(90.0, 0.0, 0.0);
+    let m = r * field_ned(50.0, 65.0);
+    let mut settings = AttitudeSettings::road_vehicle(g);
+    settings.dip_deg = Some(65.0);
+    let mut est = AttitudeEstimator::new(settings).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let (idle, rolling) = (
+        Normal::new(0.0, 0.02).unwrap(),
+        Normal::new(0.0, 0.15).unwrap(),
+    );
+    let ramp = 3.0;
+    let (t_roll, t_go) = (5.0, 25.0);
+    let t_end = t_go + 2.0 * ramp + steady_s + 5.0;
+    let mut worst = 0f64;
+    let mut t = 0.0;
+    while t < t_end {
+        let s = t - t_go;
+        let a = accel_mps2
+            * (s / ramp)
+                .clamp(0.0, 1.0)
+                .min(((2.0 * ramp + steady_s - s) / ramp).clamp(0.0, 1.0));
+        // Forward is east: the specific force is the acceleration less gravity, in body axes.
+        let f_ned = Vector3::new(0.0, a, -g);
+        let noise = if t < t_roll { &idle } else { &rolling };
+        let jitter = Vector3::from_fn(|_, _| noise.sample(&mut rng));
+        let out = est
+            .push_sample(AttitudeSample {
+                t_s: t,
+                accel_mps2: r * f_ned + jitter,
+                field: m,
+            })
+            .unwrap();
+        if s >= 0.0 {
+            worst = worst.max(heading_difference_deg(out.heading_deg, 90.0).abs());
+        }
+        t += 0.01;
+    }
+    (worst, est.compliance())
+}
+
+#[test]
+fn without_gnss_a_steady_acceleration_is_not_taken_for_a_slope() {
+    // 1.2 m/s² for 8 s after 3 s ramps: `| |f| − g |` is 0.07 m/s² and the accelerometer turns below 3°/s, so
+    // the blocks look quiet. Before, they pulled the tilt towards the accelerometer's 7° and taught the
+    // compliance to tilt the served down with the specific force (measured 14.5° of heading at this dip, the
+    // plain compensation's error); the accelerometer leaving the tilt while the field stays put now holds the
+    // tilt until it agrees again (measured 0.49°; without the hold 14.7°, with the compliance learnt 0.72°).
+    let (worst, k) = steady_acceleration_without_gnss(1.2, 8.0);
+    println!(
+        "steady 1.2 m/s² for 8 s without GNSS: worst heading error {worst:.2}°, compliance {k}"
+    );
+    assert!(worst < 1.0, "worst heading error {worst:.2}°");
+    assert_eq!(
+        k,
+        Matrix2::zeros(),
+        "the compliance is not learnt without GNSS"
+    );
+}
+
+#[test]
+fn without_gnss_the_truth_models_road_and_yard_stay_within_the_target() {
+    // Road seed 2 and yard seed 2 (tuning seeds) without GNSS: before 4.79° and 1.82° moving RMS (the
+    // compliance learnt from the quiet blocks, steady accelerations taken for slopes); measured 2.51° (98.9 %
+    // within 2σ) and 1.00°.
+    let r = truth_run(TruthKind::Road, 2, None);
+    println!("road seed 2, no GNSS: {}", r.line());
+    assert!(rms(&r.moving) <= 3.0, "road {:.2}°", rms(&r.moving));
+    assert!(r.within_2sigma() >= 0.9, "{:.3}", r.within_2sigma());
+    let y = truth_run(TruthKind::Yard, 2, None);
+    println!("yard seed 2, no GNSS: {}", y.line());
+    assert!(rms(&y.moving) <= 1.2, "yard {:.2}°", rms(&y.moving));
+    assert!(y.within_2sigma() >= 0.9, "{:.3}", y.within_2sigma());
+}
+
+#[test]
+fn a_hull_that_looks_still_for_a_moment_stays_in_its_seaway() {
+    // At the turn of a wave a hull's accelerometer and field can hold still for a block or two; before, one
+    // still block ended the seaway and kept it from being detected again for 30 s (the road model then carried
+    // its tilt through the waves: on the truth model's seaways 21-30 without GNSS, 5.54° against the plain's
+    // 3.26°; measured after 4.20°). Only still blocks that run for a second are a stop.
+    let g = 9.81;
+    let mut est = AttitudeEstimator::new(AttitudeSettings::road_vehicle(g)).unwrap();
+    est.seaway = true;
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let noise = Normal::new(0.0, 0.005).unwrap();
+    let m = field_ned(50.0, 65.0);
+    let mut push = |est: &mut AttitudeEstimator, t: f64| {
+        let jitter = Vector3::from_fn(|_, _| noise.sample(&mut rng));
+        est.push_sample(AttitudeSample {
+            t_s: t,
+            accel_mps2: Vector3::new(0.0, 0.0, -g) + jitter,
+            field: m,
+        })
+        .unwrap();
+    };
+    let mut t = 0.0;
+    // 1.2 s of samples: the lagged filter has taken 0.7 s of still blocks.
+    while t < 1.2 {
+        push(&mut est, t);
+        t += 0.01;
+    }
+    assert!(est.still_block_t.is_some(), "no still block taken");
+    assert!(est.seaway(), "0.7 s of still blocks ended the seaway");
+    // A second of them is a stop.
+    while t < 2.0 {
+        push(&mut est, t);
+        t += 0.01;
+    }
+    assert!(!est.seaway(), "a stop of a second did not end the seaway");
 }
