@@ -29,6 +29,8 @@ use compassd_model::heading::wrap_360;
 /// Step of the precomputed trajectory grid (distance, position, suspension), s. Speed, heading and the
 /// accelerations are closed-form at any time; only their integrals are on the grid, interpolated linearly.
 const GRID_S: f64 = 0.01;
+/// The length of one manoeuvre of [`DriveStyle::Cycle`], from stop to stop, s.
+const CYCLE_MANOEUVRE_S: f64 = 6.0;
 
 /// The road drive's parameters. Every speed, acceleration and time range is drawn uniformly per manoeuvre
 /// from the seed.
@@ -71,6 +73,12 @@ pub struct DriveParams {
     pub idle_vibration_mps2: f64,
     /// What kind of driving: a road's cruising and corners, or a yard's short tight manoeuvres.
     pub style: DriveStyle,
+    /// Where the module is from the vehicle's turning reference (the rear axle's centre, whose velocity is
+    /// along the body's x axis on the floor), body axes (x forward, y starboard, z down), m. Ahead of the
+    /// rear axle the module slides sideways in a turn and reads `ω̇ × r + ω × (ω × r)` on top.
+    pub module_m: [f64; 3],
+    /// Where the GNSS antenna is from the module, body axes, m: the fixes are the antenna's velocity.
+    pub antenna_m: [f64; 3],
 }
 
 /// The kind of driving a [`Drive`] draws.
@@ -84,6 +92,9 @@ pub enum DriveStyle {
     /// few seconds that accelerate to `min_speed_mps`-`max_speed_mps` and brake again while turning up to
     /// 180°; reversing, and three-point turns (forward, back, forward, each turning the same way).
     Yard,
+    /// Issue 28's tight cycle: stop `min_stop_s`-`max_stop_s`, then 6 s that accelerate to
+    /// `min_speed_mps`-`max_speed_mps` and brake to a stop while turning up to 180° (forward only).
+    Cycle,
 }
 
 impl Default for DriveParams {
@@ -106,6 +117,8 @@ impl Default for DriveParams {
             vibration_mps2: 0.45,
             idle_vibration_mps2: 0.02,
             style: DriveStyle::Road,
+            module_m: [0.0; 3],
+            antenna_m: [0.0; 3],
         }
     }
 }
@@ -127,6 +140,31 @@ impl DriveParams {
             max_cross_slope_deg: 0.5,
             style: DriveStyle::Yard,
             ..Self::default()
+        }
+    }
+}
+
+impl DriveParams {
+    /// Issue 28's slow tight manoeuvres: stop 3 s, then 6 s that accelerate to 3-6 m/s and brake again while
+    /// turning up to 180°, 1.5-3 m/s² (the yard's limits otherwise: yaw rate 60°/s, lateral 1.5-3 m/s²).
+    pub fn tight_cycle() -> Self {
+        Self {
+            min_speed_mps: 3.0,
+            max_speed_mps: 6.0,
+            min_stop_s: 3.0,
+            max_stop_s: 3.0,
+            style: DriveStyle::Cycle,
+            ..Self::yard()
+        }
+    }
+
+    /// The yard's (or any drive's) lever arms as in a car: the module 1.5 m ahead of the rear axle at its
+    /// height, the GNSS antenna 1.2 m behind the module and 1 m above it (on the roof).
+    pub fn with_car_lever_arms(self) -> Self {
+        Self {
+            module_m: [1.5, 0.0, 0.0],
+            antenna_m: [-1.2, 0.0, -1.0],
+            ..self
         }
     }
 }
@@ -188,6 +226,14 @@ impl DriveParams {
         if self.vibration_mps2 > 5.0 || self.idle_vibration_mps2 > 5.0 {
             return Some("the vibration must be ≤ 5 m/s² RMS");
         }
+        if !self
+            .module_m
+            .iter()
+            .chain(&self.antenna_m)
+            .all(|x| x.is_finite() && x.abs() <= 50.0)
+        {
+            return Some("the module's and the antenna's offsets must be finite and within ±50 m");
+        }
         None
     }
 }
@@ -227,6 +273,13 @@ impl RoadProfile {
             .map(|(a, k, p)| a * k * (k * s_m + p).cos())
             .sum()
     }
+
+    fn curvature_rad_per_m2(&self, s_m: f64) -> f64 {
+        self.terms
+            .iter()
+            .map(|(a, k, p)| -a * k * k * (k * s_m + p).sin())
+            .sum()
+    }
 }
 
 /// A road drive: speed and heading from pulses of forward acceleration and yaw rate, slopes from distance.
@@ -262,11 +315,19 @@ impl RouteBuilder<'_> {
     }
 
     fn speed_to(&mut self, v1: f64) {
+        if (v1 - self.v).abs() < 1e-9 {
+            return;
+        }
+        let a = self.range(self.p.min_accel_mps2, self.p.max_accel_mps2);
+        self.speed_to_at(v1, a);
+    }
+
+    /// To speed `v1` with a pulse of peak acceleration `a` (> 0).
+    fn speed_to_at(&mut self, v1: f64, a: f64) {
         let dv = v1 - self.v;
         if dv.abs() < 1e-9 {
             return;
         }
-        let a = self.range(self.p.min_accel_mps2, self.p.max_accel_mps2);
         let duration_s = 2.0 * dv.abs() / a;
         self.accel.push(Pulse {
             start_s: self.t,
@@ -298,12 +359,19 @@ impl RouteBuilder<'_> {
     /// still turning, as in a yard). The turn is limited so that at the peak speed the lateral acceleration
     /// stays within the drawn one and the yaw rate within `max_yaw_rate_deg_s`.
     fn dash(&mut self, v1: f64, hold_s: f64, angle_deg: f64) {
+        let a_up = self.range(self.p.min_accel_mps2, self.p.max_accel_mps2);
+        let a_down = self.range(self.p.min_accel_mps2, self.p.max_accel_mps2);
+        self.dash_at(v1, hold_s, angle_deg, a_up, a_down);
+    }
+
+    /// [`Self::dash`] with the peak acceleration `a_up` and braking `a_down` given (> 0).
+    fn dash_at(&mut self, v1: f64, hold_s: f64, angle_deg: f64, a_up: f64, a_down: f64) {
         let t0 = self.t;
-        self.speed_to(v1);
+        self.speed_to_at(v1, a_up);
         let t_up = self.t - t0;
         self.t += hold_s;
         let t_brake = self.t;
-        self.speed_to(0.0);
+        self.speed_to_at(0.0, a_down);
         let t_down = self.t - t_brake;
         let (start_s, end_s) = (t0 + 0.35 * t_up, self.t - 0.2 * t_down);
         let duration_s = end_s - start_s;
@@ -361,6 +429,30 @@ impl RouteBuilder<'_> {
         }
     }
 
+    /// Issue 28's tight cycle until `duration_s`: a stop, then [`CYCLE_MANOEUVRE_S`] that accelerate to a
+    /// drawn speed and brake to a stop while turning by 30-180° (as far as the lateral acceleration and the
+    /// yaw rate allow), then a stop. The accelerations are drawn in range and raised where needed for both to
+    /// fit into the manoeuvre (above 4.5 m/s at 3 m/s²: up to 4 m/s² at 6 m/s); what is left is held.
+    fn cycle(&mut self, duration_s: f64) {
+        let (stop_lo, stop_hi) = (self.p.min_stop_s, self.p.max_stop_s);
+        self.wait(stop_lo, stop_hi);
+        while self.t < duration_s {
+            let v = self.cruise_speed();
+            let fit = 4.0 * v / CYCLE_MANOEUVRE_S;
+            let a_up = self
+                .range(self.p.min_accel_mps2, self.p.max_accel_mps2)
+                .max(fit);
+            let a_down = self
+                .range(self.p.min_accel_mps2, self.p.max_accel_mps2)
+                .max(fit);
+            let hold = (CYCLE_MANOEUVRE_S - 2.0 * v / a_up - 2.0 * v / a_down).max(0.0);
+            let sign = self.sign();
+            let angle = self.range(30.0, 180.0);
+            self.dash_at(v, hold, sign * angle, a_up, a_down);
+            self.wait(stop_lo, stop_hi);
+        }
+    }
+
     fn cruise_speed(&mut self) -> f64 {
         self.range(self.p.min_speed_mps, self.p.max_speed_mps)
     }
@@ -391,6 +483,8 @@ impl Drive {
         let (stop_lo, stop_hi) = (params.min_stop_s, params.max_stop_s);
         if params.style == DriveStyle::Yard {
             b.yard(params.duration_s);
+        } else if params.style == DriveStyle::Cycle {
+            b.cycle(params.duration_s);
         } else {
             b.wait(stop_lo, stop_hi);
         }
@@ -478,7 +572,7 @@ impl Drive {
         let v = self.accel.integral(t);
         match self.params.style {
             DriveStyle::Road => v.max(0.0),
-            DriveStyle::Yard => v,
+            DriveStyle::Yard | DriveStyle::Cycle => v,
         }
     }
 
@@ -526,15 +620,79 @@ impl Drive {
         let body = body_from_ned(psi.to_degrees(), pitch.to_degrees(), roll.to_degrees());
         let vibration = self.params.idle_vibration_mps2
             + self.params.vibration_mps2 * (v.abs() / 25.0).clamp(0.0, 4.0).sqrt();
+        let position = Vector3::new(g[1], g[2], g[3]);
+        let moving = v.abs() > MOVING_SPEED_MPS || accel.norm() > MOVING_ACCEL_MPS2;
+        let module = Vector3::from(self.params.module_m);
+        let antenna = module + Vector3::from(self.params.antenna_m);
+        let (antenna_p, antenna_v, antenna_a, module_a) =
+            if antenna == Vector3::zeros() && module == Vector3::zeros() {
+                (position, velocity, accel, accel)
+            } else {
+                let arm = self.lever_arm(t, &g, [psi, pitch, roll]);
+                let (rp, rv, ra) = arm(&antenna);
+                let (_, _, ma) = arm(&module);
+                (position + rp, velocity + rv, accel + ra, accel + ma)
+            };
         VehicleState {
             t_s: t,
-            position_ned_m: Vector3::new(g[1], g[2], g[3]),
-            velocity_ned_mps: velocity,
-            accel_ned_mps2: accel,
-            module_accel_ned_mps2: accel,
+            position_ned_m: antenna_p,
+            velocity_ned_mps: antenna_v,
+            accel_ned_mps2: antenna_a,
+            module_accel_ned_mps2: module_a,
             body_from_ned: body,
-            moving: v.abs() > MOVING_SPEED_MPS || accel.norm() > MOVING_ACCEL_MPS2,
+            moving,
             vibration_mps2: vibration,
+        }
+    }
+
+    /// A point fixed in the body at `r` (body axes) from the turning reference, as a function of `r`: its
+    /// offset `R_nb·r` in NED and that offset's first and second time derivatives (the rigid body's `ω × r`
+    /// and `ω̇ × r + ω × (ω × r)`). The Euler angles' rates and accelerations are in closed form (the
+    /// heading's from the yaw-rate pulses, the road's from its profile along the way, the suspension's from
+    /// its first-order lag's equation); `R_nb` along that second-order path is differentiated by central
+    /// differences over ±1 ms. `g` is the grid at `t`, `euler` (heading, pitch, roll) rad.
+    fn lever_arm(
+        &self,
+        t: f64,
+        g: &[f64; 6],
+        euler: [f64; 3],
+    ) -> impl Fn(&Vector3<f64>) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+        let s = g[0];
+        let v = self.speed_mps(t);
+        let a_x = self.accel.value(t);
+        let jerk = self.accel.rate(t);
+        let (r, r_dot) = (self.yaw_rate.value(t), self.yaw_rate.rate(t));
+        let k = self.params.compliance_deg_per_mps2.to_radians();
+        let tau = self.params.suspension_lag_s;
+        // The suspension's lag, ẋ = (target − x)/τ: its rate and acceleration from the target's.
+        let lag = |x: f64, target: f64, target_rate: f64| {
+            if tau > 0.0 {
+                let rate = (target - x) / tau;
+                (rate, (target_rate - rate) / tau)
+            } else {
+                (target_rate, 0.0)
+            }
+        };
+        let (sus_pitch_rate, sus_pitch_acc) = lag(g[4], k * a_x, k * jerk);
+        let (sus_roll_rate, sus_roll_acc) = lag(g[5], -k * v * r, -k * (a_x * r + v * r_dot));
+        let road = |p: &RoadProfile| {
+            let (d1, d2) = (p.slope_rad_per_m(s), p.curvature_rad_per_m2(s));
+            (d1 * v, d2 * v * v + d1 * a_x)
+        };
+        let (slope_rate, slope_acc) = road(&self.slope);
+        let (cross_rate, cross_acc) = road(&self.cross);
+        let rate = [r, slope_rate + sus_pitch_rate, cross_rate + sus_roll_rate];
+        let acc = [r_dot, slope_acc + sus_pitch_acc, cross_acc + sus_roll_acc];
+        const H_S: f64 = 1e-3;
+        let ned_from_body = |h: f64| {
+            let e: [f64; 3] =
+                std::array::from_fn(|i| euler[i] + rate[i] * h + 0.5 * acc[i] * h * h);
+            body_from_ned(e[0].to_degrees(), e[1].to_degrees(), e[2].to_degrees()).transpose()
+        };
+        let (before, now, after) = (ned_from_body(-H_S), ned_from_body(0.0), ned_from_body(H_S));
+        move |arm: &Vector3<f64>| {
+            let (b, n, a) = (before * arm, now * arm, after * arm);
+            (n, (a - b) / (2.0 * H_S), (a - 2.0 * n + b) / (H_S * H_S))
         }
     }
 
@@ -900,6 +1058,114 @@ mod tests {
             t += 0.13;
         }
         assert!(worst < 2e-3, "acceleration off by {worst} m/s²");
+    }
+
+    #[test]
+    fn a_module_ahead_of_the_rear_axle_slides_sideways_and_the_antenna_moves_as_the_rigid_body() {
+        // The module 1.5 m ahead of the rear axle, the antenna at the module: the state is the module's.
+        let at_module = DriveParams {
+            module_m: [1.5, 0.0, 0.0],
+            ..DriveParams::yard()
+        };
+        let d = Drive::new(at_module, 3, 0.0);
+        let plain = Drive::new(DriveParams::yard(), 3, 0.0);
+        let (h, mut worst_a, mut worst_v, mut worst_slip, mut slip_max) =
+            (1e-3, 0.0_f64, 0.0_f64, 0.0_f64, 0.0_f64);
+        let mut t = 1.0;
+        while t < d.duration_s() - 1.0 {
+            let (a, b, c) = (d.state_at(t - h), d.state_at(t), d.state_at(t + h));
+            let num_a = (c.velocity_ned_mps - a.velocity_ned_mps) / (2.0 * h);
+            worst_a = worst_a.max((num_a - b.accel_ned_mps2).norm());
+            assert_eq!(b.accel_ned_mps2, b.module_accel_ned_mps2);
+            let (p0, p1) = (d.state_at(t - 0.02), d.state_at(t + 0.02));
+            let num_v = (p1.position_ned_m - p0.position_ned_m) / 0.04;
+            worst_v = worst_v.max((num_v - b.velocity_ned_mps).norm());
+            // The rear axle moves along the body's x axis: 1.5 m ahead, the module's sideways velocity is
+            // the yaw rate times 1.5 m (the sideslip atan(L/R)); the same attitude as without the arm.
+            assert_eq!(b.body_from_ned, plain.state_at(t).body_from_ned);
+            let v_body = b.body_from_ned * b.velocity_ned_mps;
+            let r = d.yaw_rate.value(t);
+            worst_slip = worst_slip.max((v_body.y - 1.5 * r).abs());
+            slip_max = slip_max.max(v_body.y.abs());
+            t += 0.013;
+        }
+        // Away from the axle the suspension's rate (from the 10 ms grid's linear interpolation) enters at
+        // about 1 % of its acceleration.
+        assert!(worst_a < 1e-2, "acceleration off by {worst_a} m/s²");
+        assert!(worst_v < 2e-2, "velocity off by {worst_v} m/s");
+        // Pitch and roll rates add a little (the module is at the axle's height).
+        assert!(
+            worst_slip < 0.02,
+            "sideways velocity off by {worst_slip} m/s"
+        );
+        assert!(slip_max > 0.5, "{slip_max} m/s sideways at most");
+        // An antenna 1.2 m behind and 1 m above the module: the fixes' velocity differs from the module's by
+        // ω × r, and the module's acceleration stays the one above.
+        let car = Drive::new(DriveParams::yard().with_car_lever_arms(), 3, 0.0);
+        let mut worst_a = 0.0_f64;
+        let mut t = 1.0;
+        while t < car.duration_s() - 1.0 {
+            let (a, b, c) = (car.state_at(t - h), car.state_at(t), car.state_at(t + h));
+            let num_a = (c.velocity_ned_mps - a.velocity_ned_mps) / (2.0 * h);
+            worst_a = worst_a.max((num_a - b.accel_ned_mps2).norm());
+            let m = d.state_at(t);
+            assert!((b.module_accel_ned_mps2 - m.module_accel_ned_mps2).norm() < 1e-9);
+            let r_ned = b.body_from_ned.transpose() * Vector3::new(-1.2, 0.0, -1.0);
+            let yaw = Vector3::new(0.0, 0.0, car.yaw_rate.value(t));
+            let lever = b.velocity_ned_mps - m.velocity_ned_mps;
+            let off = (lever - yaw.cross(&r_ned)).norm();
+            // The suspension's pitch and roll rates (up to 3°/s) add up to 0.1 m/s.
+            assert!(off < 0.12, "{lever} at {t} s: {off} m/s from the yaw alone");
+            t += 0.013;
+        }
+        assert!(worst_a < 1e-2, "acceleration off by {worst_a} m/s²");
+        assert!(DriveParams {
+            antenna_m: [0.0, f64::NAN, 0.0],
+            ..DriveParams::yard()
+        }
+        .invalid()
+        .is_some());
+        assert!(DriveParams {
+            module_m: [51.0, 0.0, 0.0],
+            ..DriveParams::yard()
+        }
+        .invalid()
+        .is_some());
+        assert_eq!(DriveParams::yard().with_car_lever_arms().invalid(), None);
+    }
+
+    #[test]
+    fn the_tight_cycle_stops_three_seconds_and_turns_within_six() {
+        let p = DriveParams::tight_cycle();
+        assert_eq!(p.invalid(), None);
+        let d = Drive::new(p, 1, 0.0);
+        // Moving spans between stops: 6 s each (the Hann pulses' ends are below the moving threshold).
+        let (mut spans, mut start, mut vmax, mut turned, mut psi0) =
+            (Vec::new(), None, 0.0_f64, 0.0_f64, 0.0);
+        let mut t = 0.0;
+        while t < d.duration_s() {
+            let s = d.state_at(t);
+            match (s.moving, start) {
+                (true, None) => {
+                    start = Some(t);
+                    psi0 = d.yaw_rate.integral(t);
+                }
+                (false, Some(t0)) => {
+                    spans.push(t - t0);
+                    start = None;
+                }
+                _ => {}
+            }
+            if s.moving {
+                vmax = vmax.max(d.speed_mps(t));
+                turned = turned.max((d.yaw_rate.integral(t) - psi0).abs().to_degrees());
+            }
+            t += 0.01;
+        }
+        assert!(spans.len() as f64 > d.duration_s() / 10.0, "{spans:?}");
+        assert!(spans.iter().all(|s| (5.0..=6.01).contains(s)), "{spans:?}");
+        assert!(vmax > 4.0 && vmax <= 6.0 + 1e-9, "{vmax}");
+        assert!(turned > 90.0 && turned <= 180.0 + 1e-6, "{turned}");
     }
 
     #[test]

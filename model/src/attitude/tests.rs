@@ -945,7 +945,62 @@ fn the_curvature_moves_the_down_along_the_way_and_its_covariance_is_f_p_ft() {
 enum TruthKind {
     Road,
     Yard,
+    /// Issue 28's tight cycle (`DriveParams::tight_cycle`).
+    Cycle,
     Seaway,
+}
+
+/// Where the truth model puts the module and the GNSS antenna on a drive, and whether the estimator is told
+/// where the antenna is (`AttitudeSettings::antenna_m`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TruthArms {
+    /// The module from the turning reference (the rear axle), body axes, m.
+    module_m: [f64; 3],
+    /// The antenna from the module, body axes, m.
+    antenna_m: [f64; 3],
+    /// The antenna's offset declared to the estimator.
+    declared: bool,
+}
+
+impl TruthArms {
+    /// Module, antenna and turning reference at one point.
+    const NONE: Self = Self {
+        module_m: [0.0; 3],
+        antenna_m: [0.0; 3],
+        declared: true,
+    };
+
+    /// `DriveParams::with_car_lever_arms`: the module 1.5 m ahead of the rear axle, the antenna 1.2 m behind
+    /// it and 1 m above.
+    fn car(declared: bool) -> Self {
+        let p = crate::truth::drive::DriveParams::default().with_car_lever_arms();
+        Self {
+            module_m: p.module_m,
+            antenna_m: p.antenna_m,
+            declared,
+        }
+    }
+
+    /// From `ATT_TRUTH_ARMS` (`car`, or `mx,my,mz,ax,ay,az` in metres; none when unset) and
+    /// `ATT_TRUTH_DECLARE` (`0`: the antenna's offset not told to the estimator).
+    fn from_env(default: Self) -> Self {
+        let declared = std::env::var("ATT_TRUTH_DECLARE").map_or(true, |v| v != "0");
+        match std::env::var("ATT_TRUTH_ARMS").as_deref() {
+            Ok("car") => Self::car(declared),
+            Ok(list) => {
+                let v: Vec<f64> = list.split(',').map(|x| x.parse().unwrap()).collect();
+                Self {
+                    module_m: [v[0], v[1], v[2]],
+                    antenna_m: [v[3], v[4], v[5]],
+                    declared,
+                }
+            }
+            Err(_) => Self {
+                declared,
+                ..default
+            },
+        }
+    }
 }
 
 /// How the truth model's receiver reports: fix rate, the delay before a fix reaches the estimator, the
@@ -1025,6 +1080,16 @@ impl TruthScore {
 /// One run of the estimator over the truth model's `kind` drawn from `seed`, with the module's true
 /// calibration (so what is left is the estimator's own error and the sensors' noise).
 fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore {
+    truth_run_with(kind, seed, gnss, TruthArms::NONE)
+}
+
+/// [`truth_run`] with the module and the antenna at `arms` (drives only; the seaway has its own).
+fn truth_run_with(
+    kind: TruthKind,
+    seed: u64,
+    gnss: Option<TruthGnss>,
+    arms: TruthArms,
+) -> TruthScore {
     use crate::truth::drive::{
         gnss_fixes, Drive, DriveParams, GnssSettings, Trajectory, VehicleStream,
     };
@@ -1041,11 +1106,16 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(p.idle_vibration_mps2),
+        module_m: arms.module_m,
+        antenna_m: arms.antenna_m,
         ..p
     };
     let trajectory = match kind {
         TruthKind::Road => Trajectory::Drive(Drive::new(idle(DriveParams::default()), seed, 0.0)),
         TruthKind::Yard => Trajectory::Drive(Drive::new(idle(DriveParams::yard()), seed, 0.0)),
+        TruthKind::Cycle => {
+            Trajectory::Drive(Drive::new(idle(DriveParams::tight_cycle()), seed, 0.0))
+        }
         TruthKind::Seaway => Trajectory::Seaway(Seaway::new(SeawayParams::default(), seed, 0.0)),
     };
     let fixes = gnss.map_or_else(Vec::new, |g| {
@@ -1061,9 +1131,15 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         )
     });
     let latency = gnss.map_or(0.0, |g| g.latency_s);
+    let antenna_m = if arms.declared && kind != TruthKind::Seaway {
+        Vector3::from(arms.antenna_m)
+    } else {
+        Vector3::zeros()
+    };
     let settings = AttitudeSettings {
         dip_deg: Some(env.dip_deg),
         declination_deg: Some(env.declination_deg),
+        antenna_m,
         ..AttitudeSettings::road_vehicle(env.gravity_mps2)
     };
     let mut est = AttitudeEstimator::new(settings).unwrap();
@@ -1144,16 +1220,24 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
 
 /// The truth model's drives through the estimator, per seed and pooled. Not an assertion: run with
 /// `ATT_TRUTH=yard ATT_TRUTH_SEEDS=1-10 ATT_TRUTH_GNSS=5 cargo test --release -p compassd-model --lib
-/// attitude::tests::truth_model -- --ignored --nocapture` (`ATT_TRUTH` road, yard or seaway; `ATT_TRUTH_GNSS`
-/// none, or `rate[,latency_s[,offset_s[,noise_mps]]]`).
+/// attitude::tests::truth_model -- --ignored --nocapture` (`ATT_TRUTH` road, yard, cycle (issue 28's tight
+/// cycle), seaway, or yard_offset, cycle_offset, road_offset (with the car's lever arms); `ATT_TRUTH_GNSS`
+/// none, or `rate[,latency_s[,offset_s[,noise_mps]]]`; `ATT_TRUTH_ARMS`, `ATT_TRUTH_DECLARE`: see
+/// [`TruthArms::from_env`]).
 #[test]
 #[ignore]
 fn truth_model() {
-    let kind = match std::env::var("ATT_TRUTH").as_deref() {
-        Ok("yard") => TruthKind::Yard,
-        Ok("seaway") => TruthKind::Seaway,
-        _ => TruthKind::Road,
+    // `yard_offset`, `cycle_offset`: the yard or the cycle with the car's lever arms (`TruthArms::car`).
+    let (kind, arms) = match std::env::var("ATT_TRUTH").as_deref() {
+        Ok("yard") => (TruthKind::Yard, TruthArms::NONE),
+        Ok("yard_offset") => (TruthKind::Yard, TruthArms::car(true)),
+        Ok("cycle") => (TruthKind::Cycle, TruthArms::NONE),
+        Ok("cycle_offset") => (TruthKind::Cycle, TruthArms::car(true)),
+        Ok("road_offset") => (TruthKind::Road, TruthArms::car(true)),
+        Ok("seaway") => (TruthKind::Seaway, TruthArms::NONE),
+        _ => (TruthKind::Road, TruthArms::NONE),
     };
+    let arms = TruthArms::from_env(arms);
     let seeds = std::env::var("ATT_TRUTH_SEEDS").unwrap_or_else(|_| "1-10".into());
     let (a, b) = seeds.split_once('-').unwrap_or((&seeds, &seeds));
     let (a, b): (u64, u64) = (a.parse().unwrap(), b.parse().unwrap());
@@ -1176,7 +1260,7 @@ fn truth_model() {
     let mut p95s = Vec::new();
     let mut worst_within = 1.0f64;
     for seed in a..=b {
-        let s = truth_run(kind, seed, gnss);
+        let s = truth_run_with(kind, seed, gnss, arms);
         println!("{kind:?} seed {seed}: {}", s.line());
         p95s.push(p95(&s.moving));
         worst_within = worst_within.min(s.within_2sigma());
@@ -1209,7 +1293,7 @@ fn truth_model() {
         );
     }
     println!(
-        "{kind:?} seeds {seeds}, GNSS {gnss_spec}: pooled {}; mean p95 {:.2}°, worst seed within 2σ {:.1} %",
+        "{kind:?} seeds {seeds}, GNSS {gnss_spec}, {arms:?}: pooled {}; mean p95 {:.2}°, worst seed within 2σ {:.1} %",
         all.line(),
         p95s.iter().sum::<f64>() / p95s.len().max(1) as f64,
         100.0 * worst_within
