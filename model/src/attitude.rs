@@ -130,6 +130,12 @@ const CURVATURE_LENGTH_M: f64 = 20.0;
 /// The curvature moves the down only while the climb was used this recently (a fix with a climb above
 /// CLIMB_MIN_SPEED_MPS and a small excess: the vehicle moves along its floor), seconds.
 const CLIMB_RECENT_S: f64 = 1.0;
+/// Half the span of the central differences that give the body's rates for the antenna's lever arm, seconds
+/// (the filter runs behind the newest sample, so the samples after a fix's time are at hand). Measured on the
+/// truth model's yard with the antenna 1.2 m behind and 1 m above the module (seeds 1-6, moving RMS): 0.05 s
+/// 0.41°, 0.1 s 0.39°, 0.15 s 0.31°, 0.2 s 0.30°, 0.3 s 0.30° (the heading's noise over a short span); on
+/// its road 0.71-0.78° without a trend.
+const LEVER_RATE_HALF_SPAN_S: f64 = 0.2;
 /// Length of a detector block, seconds.
 const BLOCK_S: f64 = 0.1;
 /// The pseudo-measurement's noise on a quiet block while moving (a steady acceleration hides in it), m/s².
@@ -451,6 +457,61 @@ struct Solved {
     pitch_rad: f64,
 }
 
+/// The GNSS antenna's velocity relative to the module at a filter time (its lever arm turning with the
+/// body), and the Jacobian of its horizontal part with respect to the error states.
+#[derive(Debug, Clone, Copy)]
+struct Lever {
+    /// North and east (GNSS north), m/s.
+    ne: Vector2<f64>,
+    /// Down, m/s.
+    down: f64,
+    /// ∂ne/∂x (columns δ, K, ψ₀; the others zero).
+    j: SMatrix<f64, 2, N>,
+}
+
+/// What the lever arm's velocity is made from at one filter time: the body's rotation rates and the sample.
+#[derive(Debug, Clone, Copy)]
+struct LeverInput {
+    /// The heading's rate, rad/s (about down).
+    heading_rate: f64,
+    /// The rate of the low-passed tangent force (the compliance's input), m/s³.
+    lp_rate: Vector2<f64>,
+    /// The road down's rate in its tangent basis (its curvature times the speed), rad/s.
+    road_rate: Vector2<f64>,
+    /// The sample's field (for north and east in body axes).
+    m: Vector3<f64>,
+}
+
+/// The antenna's velocity relative to the module, `ω × r` in the level frame (north and east rotated by `psi`
+/// to the GNSS's north; down), for the road down `d`, the compliance `k` with its input `lp`, the arm `r`
+/// (body axes) and the rates `inp`. The body's rotation is the heading's rate about down plus the tilt's rate
+/// (`ω_h = ḋ × d`, with `ḋ` the road's rate and the compliance's `K·l̇p` in the tangent basis: a body pitching
+/// on its suspension or over a crest moves an antenna above it, by up to 0.1 m/s at 1 m and 25 m/s).
+fn lever_velocity(
+    d: &Vector3<f64>,
+    k: &Matrix2<f64>,
+    lp: &Vector2<f64>,
+    psi: f64,
+    r: &Vector3<f64>,
+    inp: &LeverInput,
+) -> Option<Vector3<f64>> {
+    let e = basis(d);
+    let body = tilted(d, &e, &(k * lp));
+    let rate = k * inp.lp_rate + inp.road_rate;
+    let d_dot = e.0 * rate.x + e.1 * rate.y;
+    let omega = body * inp.heading_rate + d_dot.cross(&body);
+    let v = omega.cross(r);
+    let east = body.cross(&inp.m).try_normalize(1e-9 * inp.m.norm())?;
+    let north = east.cross(&body);
+    let (vn, ve) = (v.dot(&north), v.dot(&east));
+    let (sp, cp) = psi.sin_cos();
+    Some(Vector3::new(
+        vn * cp - ve * sp,
+        vn * sp + ve * cp,
+        v.dot(&body),
+    ))
+}
+
 /// What the detector makes of a block.
 #[derive(Debug, Clone, Copy)]
 struct BlockLook {
@@ -497,7 +558,9 @@ pub struct AttitudeEstimator {
     nis_t: Option<f64>,
     /// Filter time of the last slow fix (a stop: a hull at sea does not stop).
     slow_fix_t: Option<f64>,
-    /// Test-only switches (bits) that turn single changes off, for measuring each.
+    /// Test-only switches (bits) that turn single changes off, for measuring each (`ATT_TOGGLES`; 4: the lever
+    /// arm's tilt rates, 8: its share of the climb, 16: its heading rate, 32: its compliance rate, 64: its road
+    /// rate).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -530,6 +593,9 @@ pub struct AttitudeEstimator {
     w: Vector2<f64>,
     /// The filter's down at past filter times (one per detector block), for its rate.
     d_history: VecDeque<(f64, Vector3<f64>)>,
+    /// The heading and the compliance's low-passed input at the filter's recent samples (time, rad, m/s²),
+    /// for the antenna's lever arm.
+    heading_history: VecDeque<(f64, f64, Vector2<f64>)>,
     /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
     climb_excess: f64,
     climb_t: Option<f64>,
@@ -799,6 +865,7 @@ impl AttitudeEstimator {
             mu: 0.0,
             w: Vector2::zeros(),
             d_history: VecDeque::new(),
+            heading_history: VecDeque::new(),
             climb_excess: 0.0,
             climb_t: None,
             p,
@@ -1464,6 +1531,7 @@ impl AttitudeEstimator {
         let Some((s0, j)) = self.accel_and_jacobian(b) else {
             return;
         };
+        let lever_on = self.s.antenna_m != Vector3::zeros();
         // Propagation: v̇ = a(x); F = I + dt·∂v̇/∂x on the velocity rows.
         if let Some(v) = self.v.as_mut() {
             *v += s0.a_ne * dt;
@@ -1483,13 +1551,34 @@ impl AttitudeEstimator {
             };
             self.propagate(&j, dt, &u);
         }
-        // Fixes whose time (with the estimated offset) has come.
+        // Fixes whose time (with the estimated offset) has come: the antenna's velocity, the module's plus the
+        // lever arm's.
+        let due = self
+            .fixes
+            .front()
+            .is_some_and(|fix| fix.t_s + self.tau <= b.t_s);
+        while self
+            .heading_history
+            .front()
+            .is_some_and(|(t, _, _)| *t < b.t_s - 2.0 * LEVER_RATE_HALF_SPAN_S)
+        {
+            self.heading_history.pop_front();
+        }
+        let lever = if lever_on && due {
+            self.lever_input(b, &s0).and_then(|inp| self.lever(&inp))
+        } else {
+            None
+        };
+        if lever_on {
+            self.heading_history
+                .push_back((b.t_s, s0.heading_rad, self.lp));
+        }
         while let Some(fix) = self.fixes.front().copied() {
             if fix.t_s + self.tau > b.t_s {
                 break;
             }
             self.fixes.pop_front();
-            self.apply_fix(&fix, b.t_s, &s0);
+            self.apply_fix(&fix, b.t_s, &s0, lever.as_ref());
         }
         if self
             .last_fix_used_filter_t
@@ -1512,6 +1601,128 @@ impl AttitudeEstimator {
             self.block = Block::default();
             self.history.clear();
         }
+    }
+
+    /// The body's rates at the filter's sample `b` for the antenna's lever arm, by central differences over
+    /// ±[`LEVER_RATE_HALF_SPAN_S`] (the filter runs behind: the samples after `b` are buffered): the heading's
+    /// (the headings the filter solved before, and a buffered sample's after, solved at the present tilt), and
+    /// the compliance input's (the low-pass run on over the buffered samples: one sample's vibration would be
+    /// its noise).
+    fn lever_input(&self, b: &Buffered, s0: &Solved) -> Option<LeverInput> {
+        let h = LEVER_RATE_HALF_SPAN_S;
+        let past = self
+            .heading_history
+            .iter()
+            .rev()
+            .find(|(t, _, _)| *t <= b.t_s - h)
+            .or(self.heading_history.front())
+            .copied()
+            .unwrap_or((b.t_s, s0.heading_rad, self.lp));
+        let e = basis(&self.d);
+        let body = tilted(&self.d, &e, &(self.k * self.lp));
+        let tc = self.s.compliance_time_constant_s;
+        let (mut t, mut lp, mut last) = (b.t_s, self.lp, None);
+        for x in self.buffer.iter() {
+            let dt = x.t_s - t;
+            let ft = Vector2::new(x.f.dot(&e.0), x.f.dot(&e.1));
+            lp += (ft - lp) * (dt / (tc + dt));
+            t = x.t_s;
+            last = Some(x);
+            if x.t_s >= b.t_s + h {
+                break;
+            }
+        }
+        let future = match last {
+            Some(x) => (x.t_s, solve(&body, &x.f, &x.m, 0.0)?.heading_rad, lp),
+            None => (b.t_s, s0.heading_rad, self.lp),
+        };
+        let span = future.0 - past.0;
+        let (heading_rate, lp_rate) = if span > 0.0 {
+            (
+                angle_diff(future.1, past.1) / span,
+                (future.2 - past.2) / span,
+            )
+        } else {
+            (0.0, Vector2::zeros())
+        };
+        #[allow(unused_mut)]
+        let mut inp = LeverInput {
+            heading_rate,
+            lp_rate,
+            road_rate: self.road_rate(b.t_s),
+            m: b.m,
+        };
+        #[cfg(test)]
+        if self.toggles & 4 != 0 {
+            inp.lp_rate = Vector2::zeros();
+            inp.road_rate = Vector2::zeros();
+        }
+        #[cfg(test)]
+        if self.toggles & 32 != 0 {
+            inp.lp_rate = Vector2::zeros();
+        }
+        #[cfg(test)]
+        if self.toggles & 64 != 0 {
+            inp.road_rate = Vector2::zeros();
+        }
+        #[cfg(test)]
+        if self.toggles & 16 != 0 {
+            inp.heading_rate = 0.0;
+        }
+        Some(inp)
+    }
+
+    /// The road down's rate at filter time `now_s` in its tangent basis, rad/s: the curvature times the speed
+    /// on the floor, else (GNSS-aided and moving) the filter's down's own rate over the last
+    /// [`D_RATE_SPAN_S`], as [`Self::target_down`] carries it.
+    fn road_rate(&self, now_s: f64) -> Vector2<f64> {
+        if self.speed() > 0.0 {
+            return self.w * self.speed();
+        }
+        let old = self
+            .d_history
+            .iter()
+            .find(|(t, _)| now_s - t <= D_RATE_SPAN_S + 1e-9);
+        match old {
+            Some(&(t0, d0))
+                if self.v.is_some() && self.moving && now_s - t0 >= 0.5 * D_RATE_SPAN_S =>
+            {
+                let e = basis(&self.d);
+                let rate = (self.d - d0) / (now_s - t0);
+                Vector2::new(rate.dot(&e.0), rate.dot(&e.1))
+            }
+            _ => Vector2::zeros(),
+        }
+    }
+
+    /// The antenna's velocity relative to the module at the state ([`lever_velocity`]) and its Jacobian (the
+    /// tilt and the compliance by forward differences, as an injection moves them; `ψ₀` in closed form).
+    fn lever(&self, inp: &LeverInput) -> Option<Lever> {
+        let r = self.s.antenna_m;
+        let at =
+            |d: &Vector3<f64>, k: &Matrix2<f64>| lever_velocity(d, k, &self.lp, self.psi, &r, inp);
+        let l0 = at(&self.d, &self.k)?;
+        let ne = l0.xy();
+        let h = 1e-6;
+        let mut j = SMatrix::<f64, 2, N>::zeros();
+        let e = basis(&self.d);
+        for c in 0..2 {
+            let mut dp = Vector2::zeros();
+            dp[c] = h;
+            let col = (at(&tilted(&self.d, &e, &dp), &self.k)?.xy() - ne) / h;
+            j[(0, I_D1 + c)] = col.x;
+            j[(1, I_D1 + c)] = col.y;
+        }
+        for c in 0..4 {
+            let mut k = self.k;
+            k[(c / 2, c % 2)] += h;
+            let col = (at(&self.d, &k)?.xy() - ne) / h;
+            j[(0, I_K + c)] = col.x;
+            j[(1, I_K + c)] = col.y;
+        }
+        j[(0, I_PSI)] = -ne.y;
+        j[(1, I_PSI)] = ne.x;
+        Some(Lever { ne, down: l0.z, j })
     }
 
     /// Propagates the covariance over `dt`; `u` is the direction of travel in the tangent basis (unit).
@@ -1598,17 +1809,19 @@ impl AttitudeEstimator {
         self.last_fix_used_filter_t = None;
     }
 
-    fn apply_fix(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved) {
+    /// A fix of the antenna's velocity: `lever`, its velocity relative to the module (none: at the module).
+    fn apply_fix(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved, lever: Option<&Lever>) {
         let Some((n, e)) = fix.velocity_ne_mps() else {
             return;
         };
         let z = Vector2::new(n, e);
+        let lever_ne = lever.map_or_else(Vector2::zeros, |l| l.ne);
         let sigma = self.s.gnss_velocity_sigma_mps;
         // The fix's velocity at the filter's time: back by the acceleration over the little way past it.
         let since = now_s - (fix.t_s + self.tau);
         let Some(v) = self.v else {
             // First fix (or after an outage): the velocity starts from it.
-            self.v = Some(z + s0.a_ne * since);
+            self.v = Some(z - lever_ne + s0.a_ne * since);
             for k in 0..N {
                 for r in I_V..I_V + 2 {
                     self.p[(r, k)] = 0.0;
@@ -1622,8 +1835,8 @@ impl AttitudeEstimator {
             self.moving = fix.speed_mps >= crate::gnss::TRACK_MIN_SPEED_MPS;
             return;
         };
-        let hx = v - s0.a_ne * since;
-        let mut hm = SMatrix::<f64, 2, N>::zeros();
+        let hx = v - s0.a_ne * since + lever_ne;
+        let mut hm = lever.map_or_else(SMatrix::<f64, 2, N>::zeros, |l| l.j);
         hm[(0, I_V)] = 1.0;
         hm[(1, I_V + 1)] = 1.0;
         hm[(0, I_TAU)] = s0.a_ne.x;
@@ -1659,7 +1872,7 @@ impl AttitudeEstimator {
                 self.counts.resets += 1;
                 self.rejected_in_row = 0;
                 self.drop_velocity();
-                self.v = Some(z + s0.a_ne * since);
+                self.v = Some(z - lever_ne + s0.a_ne * since);
                 self.p[(I_V, I_V)] = sigma * sigma;
                 self.p[(I_V + 1, I_V + 1)] = sigma * sigma;
                 self.last_fix_used_filter_t = Some(now_s);
@@ -1674,7 +1887,7 @@ impl AttitudeEstimator {
         self.inject(&dx);
         self.last_fix_used_filter_t = Some(now_s);
         self.counts.used += 1;
-        self.apply_climb(fix, now_s, s0);
+        self.apply_climb(fix, now_s, s0, lever);
     }
 
     /// A fix without a track (slow: a receiver gives none below [`crate::gnss::TRACK_MIN_SPEED_MPS`]) measures
@@ -1740,9 +1953,16 @@ impl AttitudeEstimator {
     /// elevation out of the body's xy plane `μ` (the module's pitch in the vehicle and the vehicle's trim, a
     /// state). The road down `d̂` (without the compliance: the body pitches against the road, the velocity
     /// does not) is measured directly, instead of through the velocity's integral.
-    fn apply_climb(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved) {
+    fn apply_climb(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved, lever: Option<&Lever>) {
         let (Some(climb), Some((n, e))) = (fix.climb_mps, fix.velocity_ne_mps()) else {
             return;
+        };
+        // The module's velocity: the antenna's less its lever arm's (the climb is up, the lever's down).
+        #[cfg(test)]
+        let lever = lever.filter(|_| self.toggles & 8 == 0);
+        let (n, e, climb) = match lever {
+            Some(l) => (n - l.ne.x, e - l.ne.y, climb + l.down),
+            None => (n, e, climb),
         };
         let vh = n.hypot(e);
         if !(vh >= CLIMB_MIN_SPEED_MPS) {

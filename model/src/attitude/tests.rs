@@ -540,6 +540,49 @@ fn the_jacobian_matches_numeric_differences() {
     check_columns(&est, &b, 1e-3);
 }
 
+#[test]
+fn the_lever_arms_jacobian_matches_numeric_differences() {
+    // The antenna 1.2 m behind and 1 m above the module, turning at 40°/s while the body rolls and pitches:
+    // the fix's predicted velocity moves with the tilt, the compliance and ψ₀ as the Jacobian says.
+    let mut est = aided_car_after_90_s();
+    est.s.antenna_m = Vector3::new(-1.2, 0.3, -1.0);
+    est.k = Matrix2::new(0.01, -0.002, 0.003, -0.008);
+    est.lp = Vector2::new(1.7, -2.4);
+    est.psi = 0.05;
+    let inp = LeverInput {
+        heading_rate: 40f64.to_radians(),
+        lp_rate: Vector2::new(3.0, -5.0),
+        road_rate: Vector2::new(0.02, -0.01),
+        m: Vector3::new(18.0, -7.0, 44.0),
+    };
+    let lever = est.lever(&inp).unwrap();
+    assert!(lever.ne.norm() > 0.5, "{}", lever.ne);
+    let h = 1e-6;
+    for col in 0..N {
+        let mut plus = est.clone();
+        let mut minus = est.clone();
+        let mut dx = VecN::zeros();
+        dx[col] = h;
+        plus.inject(&dx);
+        dx[col] = -h;
+        minus.inject(&dx);
+        let numeric = (plus.lever(&inp).unwrap().ne - minus.lever(&inp).unwrap().ne) / (2.0 * h);
+        for r in 0..2 {
+            assert!(
+                (numeric[r] - lever.j[(r, col)]).abs() <= 1e-4 * (1.0 + numeric[r].abs()),
+                "column {col} row {r}: analytic {} numeric {}",
+                lever.j[(r, col)],
+                numeric[r]
+            );
+        }
+    }
+    // At the module (no arm) nothing moves.
+    est.s.antenna_m = Vector3::zeros();
+    let none = est.lever(&inp).unwrap();
+    assert_eq!(none.ne, Vector2::zeros());
+    assert_eq!(none.j, SMatrix::<f64, 2, N>::zeros());
+}
+
 fn check_columns(est: &AttitudeEstimator, b: &Buffered, tolerance: f64) {
     let (_, j) = est.accel_and_jacobian(b).unwrap();
     let h = 1e-6;
@@ -1106,6 +1149,11 @@ fn truth_run_with(
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(p.idle_vibration_mps2),
+        // `ATT_TRUTH_COMPLIANCE`: the body's pitch and roll per acceleration, °/(m/s²) (the drive's unless given).
+        compliance_deg_per_mps2: std::env::var("ATT_TRUTH_COMPLIANCE")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(p.compliance_deg_per_mps2),
         module_m: arms.module_m,
         antenna_m: arms.antenna_m,
         ..p
@@ -1372,7 +1420,7 @@ fn a_fix_without_a_track_measures_the_speed_not_a_zero_velocity() {
         track_deg: None,
         climb_mps: None,
     };
-    est.apply_fix(&fix, now, &s0);
+    est.apply_fix(&fix, now, &s0, None);
     let v = est.v.unwrap();
     assert!((v - Vector2::new(0.4, 0.0)).norm() < 1e-3, "{v}");
     // A slower fix pulls the speed, along the velocity's own direction.
@@ -1384,6 +1432,7 @@ fn a_fix_without_a_track_measures_the_speed_not_a_zero_velocity() {
         },
         now,
         &s0,
+        None,
     );
     let v2 = est.v.unwrap();
     assert!(v2.x < 0.4 - 0.05 && v2.y.abs() < 0.02, "{v2}");
@@ -1415,4 +1464,90 @@ fn without_gnss_a_seaway_is_told_by_its_swing_and_a_road_is_not() {
     println!("road seed 2, no GNSS: {}", r.line());
     assert_eq!(r.seaway, 0);
     assert!(r.within_2sigma() >= 0.9, "{:.3}", r.within_2sigma());
+}
+
+#[test]
+fn the_lever_arms_velocity_is_the_rigid_bodys() {
+    // The truth model's yard and road with the car's arms: at the body's true down, heading rate and tilt
+    // rate, `lever_velocity` is the antenna's velocity less the module's (the same drive with the antenna at
+    // the module), to the rates' finite differences.
+    use crate::truth::drive::{Drive, DriveParams};
+    for (params, seed) in [(DriveParams::yard(), 3), (DriveParams::default(), 2)] {
+        let arms = params.with_car_lever_arms();
+        let (car, at_module) = (
+            Drive::new(arms, seed, 0.0),
+            Drive::new(
+                DriveParams {
+                    antenna_m: [0.0; 3],
+                    ..arms
+                },
+                seed,
+                0.0,
+            ),
+        );
+        let r = Vector3::from(arms.antenna_m);
+        let m_ned = field_ned(50.0, 60.0);
+        let (mut worst, mut largest) = (0.0_f64, 0.0_f64);
+        let h = 1e-3;
+        let mut t = 5.0;
+        while t < car.duration_s() - 5.0 {
+            let at = |t: f64| car.state_at(t).body_from_ned;
+            let (b0, b1, b2) = (at(t - h), at(t), at(t + h));
+            let down = |b: &nalgebra::Matrix3<f64>| b * Vector3::z();
+            let d = down(&b1);
+            let d_dot = (down(&b2) - down(&b0)) / (2.0 * h);
+            let e = basis(&d);
+            let heading = |b: &nalgebra::Matrix3<f64>| crate::frame::euler_deg(b).0.to_radians();
+            let inp = LeverInput {
+                heading_rate: angle_diff(heading(&b2), heading(&b0)) / (2.0 * h),
+                lp_rate: Vector2::zeros(),
+                road_rate: Vector2::new(d_dot.dot(&e.0), d_dot.dot(&e.1)),
+                m: b1 * m_ned,
+            };
+            let got =
+                lever_velocity(&d, &Matrix2::zeros(), &Vector2::zeros(), 0.0, &r, &inp).unwrap();
+            let want = car.state_at(t).velocity_ned_mps - at_module.state_at(t).velocity_ned_mps;
+            worst = worst.max((got - want).norm());
+            largest = largest.max(want.norm());
+            t += 0.37;
+        }
+        println!("lever: worst {worst:.4} m/s of up to {largest:.3} m/s");
+        assert!(largest > 0.3, "{largest}");
+        assert!(worst < 0.01 * largest.max(1.0), "{worst} m/s off");
+    }
+}
+
+#[test]
+fn a_roof_antenna_behind_the_module_is_declared_and_its_lever_arm_measured() {
+    // The truth model's yard (seed 4, a tuning seed) with the car's arms: the module 1.5 m ahead of the rear
+    // axle, the antenna 1.2 m behind it and 1 m above. The fixes are the antenna's velocity, up to 1.3 m/s
+    // from the module's in a tight turn. Declared (`antenna_m`), the fix is predicted as the module's
+    // velocity plus ω × r: measured 0.47° RMS moving (p95 0.98°); not declared, 1.80° (p95 3.84°), and the
+    // 1σ does not hold it (80 % within 2σ).
+    let declared = truth_run_with(
+        TruthKind::Yard,
+        4,
+        Some(TruthGnss::hz(5.0)),
+        TruthArms::car(true),
+    );
+    println!("declared: {}", declared.line());
+    assert!(
+        rms(&declared.moving) <= 0.6,
+        "{:.3}°",
+        rms(&declared.moving)
+    );
+    assert!(
+        p95(&declared.moving) <= 1.3,
+        "p95 {:.2}°",
+        p95(&declared.moving)
+    );
+    assert!(declared.within_2sigma() >= 0.95);
+    let undeclared = truth_run_with(
+        TruthKind::Yard,
+        4,
+        Some(TruthGnss::hz(5.0)),
+        TruthArms::car(false),
+    );
+    println!("not declared: {}", undeclared.line());
+    assert!(rms(&undeclared.moving) > 2.0 * rms(&declared.moving));
 }
