@@ -304,7 +304,20 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     c.ranges(&config.health);
     check_output(&mut c, config);
     check_service_and_telemetry(&mut c, config);
+    check_installation(&mut c, config);
     c.out
+}
+
+/// `[installation]`: the antenna's offset finite and within [`crate::schema::ANTENNA_LIMIT_M`].
+fn check_installation(c: &mut Checker, config: &Config) {
+    let r = config.installation.antenna_m;
+    let limit = crate::schema::ANTENNA_LIMIT_M;
+    if !r.iter().all(|x| x.is_finite() && x.abs() <= limit) {
+        c.expected(
+            "installation.antenna_m",
+            format!("[{}, {}, {}]", r[0], r[1], r[2]),
+        );
+    }
 }
 
 /// `[device]`: the ranges, an absolute port, port and hid not both, the reconnect back-off's order.

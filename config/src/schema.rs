@@ -59,6 +59,7 @@ impl AsNumber for VehicleKind {}
 impl AsNumber for SocketAddr {}
 impl AsNumber for LogFormat {}
 impl AsNumber for [f64; 2] {}
+impl AsNumber for [f64; 3] {}
 
 /// What the generic checks know of a `[table]` (implemented by [`section!`]).
 pub(crate) trait Section {
@@ -110,8 +111,21 @@ section! {
         /// change through the gates and the verified write when health.mode = "auto") or "boat" (leeway and
         /// current: course is not heading, A is never learnt from it).
         vehicle: VehicleKind = VehicleKind::Land, Rule::Text("one of \"land\", \"boat\"");
+        /// Where the GNSS antenna is from the module, in the vehicle's axes (x forward, y starboard, z down),
+        /// metres: the receiver reports the antenna's velocity, which differs from the module's by `ω × r` in a
+        /// turn (1.2 m behind at 50°/s: 1 m/s). The attitude estimator predicts each fix with it. [0, 0, 0]: the
+        /// antenna at the module.
+        #[serde(with = "three_numbers")]
+        antenna_m: [f64; 3] = [0.0; 3], Rule::Text(ANTENNA_RULE);
     }
 }
+
+/// What `installation.antenna_m` accepts (checked in `check.rs`: the bound is [`ANTENNA_LIMIT_M`]).
+pub(crate) const ANTENNA_RULE: &str =
+    "three distances in metres [forward, starboard, down] from the module, each within ±50, such as [-1.2, 0.0, -1.0]";
+
+/// The farthest an antenna is taken to be from the module along any axis, m.
+pub(crate) const ANTENNA_LIMIT_M: f64 = 50.0;
 
 /// What carries the module, for what the GNSS course may teach.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
@@ -500,6 +514,21 @@ mod two_numbers {
         let v = Vec::<f64>::deserialize(d)?;
         <[f64; 2]>::try_from(v.as_slice())
             .map_err(|_| D::Error::custom(format!("expected two numbers, found {}", v.len())))
+    }
+}
+
+/// `[f64; 3]` as an array of exactly three numbers.
+mod three_numbers {
+    use serde::{de::Error as _, Deserialize, Deserializer, Serialize, Serializer};
+
+    pub(super) fn serialize<S: Serializer>(v: &[f64; 3], s: S) -> Result<S::Ok, S::Error> {
+        v.serialize(s)
+    }
+
+    pub(super) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
+        let v = Vec::<f64>::deserialize(d)?;
+        <[f64; 3]>::try_from(v.as_slice())
+            .map_err(|_| D::Error::custom(format!("expected three numbers, found {}", v.len())))
     }
 }
 

@@ -77,6 +77,7 @@ impl Settings {
             installation: InstallationPolicy {
                 mount: config.installation.mount.clone(),
                 vehicle: config.installation.vehicle,
+                antenna_m: config.installation.antenna_m,
             },
         })
     }
@@ -315,13 +316,15 @@ impl TelemetrySettings {
 }
 
 /// `[installation]`: the declared mount and what carries the module.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct InstallationPolicy {
     /// `mount`: module axes → vehicle axes, an ArduPilot AHRS_ORIENTATION name or `roll=…,pitch=…,yaw=…`
     /// (parsed by its user, the model's `Mount`, which this crate does not depend on).
     pub mount: String,
     /// `vehicle`: land (A learnt from the course, the estimator) or boat (neither).
     pub vehicle: VehicleKind,
+    /// `antenna_m`: the GNSS antenna from the module, vehicle axes (x forward, y starboard, z down), m.
+    pub antenna_m: [f64; 3],
 }
 
 /// `[device]`'s timing of the link to the module.

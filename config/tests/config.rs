@@ -148,6 +148,7 @@ fn default_toml_mentions_every_key() {
         "mqtt",
         "interval_s",
         "ca_file",
+        "antenna_m",
     ] {
         assert!(
             example.contains(&format!("\n{key} = ")) || example.contains(&format!("\n# {key} = ")),
@@ -703,6 +704,44 @@ fn operating_range_is_two_ordered_temperatures() {
             ErrorKind::WrongType,
             2,
             21,
+        );
+    }
+}
+
+#[test]
+fn the_antenna_is_three_finite_distances_within_50_m() {
+    let c = parse("[installation]\nantenna_m = [-1.2, 0, -1.0]\n").unwrap();
+    assert_eq!(c.installation.antenna_m, [-1.2, 0.0, -1.0]);
+    assert_eq!(Config::default().installation.antenna_m, [0.0; 3]);
+    let s = compassd_config::Settings::new(&c).unwrap();
+    assert_eq!(s.installation.antenna_m, [-1.2, 0.0, -1.0]);
+    for bad in [
+        "[51.0, 0.0, 0.0]",
+        "[0.0, -50.5, 0.0]",
+        "[0.0, 0.0, nan]",
+        "[inf, 0, 0]",
+    ] {
+        let e = assert_err(
+            &format!("[installation]\nantenna_m = {bad}\n"),
+            "installation.antenna_m",
+            ErrorKind::Invalid,
+            2,
+            13,
+        );
+        assert!(
+            e.problem
+                .to_string()
+                .starts_with("expected three distances in metres [forward, starboard, down]"),
+            "{e}"
+        );
+    }
+    for bad in ["[1.0, 2.0]", "\"roof\"", "[1.0, 2.0, 3.0, 4.0]"] {
+        assert_err(
+            &format!("[installation]\nantenna_m = {bad}\n"),
+            "installation.antenna_m",
+            ErrorKind::WrongType,
+            2,
+            13,
         );
     }
 }

@@ -1,8 +1,9 @@
 //! The attitude estimator's settings from a calibration file: one place, so that `apply`, the service and the
 //! live vehicle display run the same estimator with the same references.
 
-use compassd_config::VehicleKind;
+use compassd_config::{InstallationPolicy, VehicleKind};
 use compassd_model::attitude::{AttitudeSettings, VehicleModel};
+use nalgebra::Vector3;
 
 use crate::calfile::CalibrationFile;
 
@@ -48,8 +49,23 @@ pub fn attitude_settings_for(
     }
 }
 
+/// The estimator's settings with what `[installation]` declares: the motion model of `vehicle`
+/// ([`vehicle_model`]) and where the GNSS antenna is from the module (`antenna_m`, vehicle axes, m: each fix is
+/// the antenna's velocity, the module's plus the lever arm's turn).
+pub fn with_installation(
+    s: AttitudeSettings,
+    installation: &InstallationPolicy,
+) -> AttitudeSettings {
+    AttitudeSettings {
+        vehicle: vehicle_model(installation.vehicle),
+        antenna_m: Vector3::from(installation.antenna_m),
+        ..s
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #![allow(clippy::unwrap_used)]
     use super::*;
 
     #[test]
@@ -57,5 +73,23 @@ mod tests {
         assert_eq!(vehicle_model(VehicleKind::Boat), VehicleModel::Boat);
         assert_eq!(vehicle_model(VehicleKind::Land), VehicleModel::Auto);
         assert_eq!(vehicle_model(VehicleKind::default()), VehicleModel::Auto);
+    }
+
+    #[test]
+    fn the_installations_antenna_reaches_the_estimator() {
+        let config = compassd_config::parse(
+            "[installation]\nvehicle = \"boat\"\nantenna_m = [-1.2, 0.5, -1.0]\n",
+        )
+        .unwrap();
+        let settings = compassd_config::Settings::new(&config).unwrap();
+        let s = with_installation(AttitudeSettings::road_vehicle(9.81), &settings.installation);
+        assert_eq!(s.antenna_m, Vector3::new(-1.2, 0.5, -1.0));
+        assert_eq!(s.vehicle, VehicleModel::Boat);
+        let none = with_installation(
+            AttitudeSettings::road_vehicle(9.81),
+            &compassd_config::Settings::default().installation,
+        );
+        assert_eq!(none.antenna_m, Vector3::zeros());
+        assert_eq!(none.vehicle, VehicleModel::Auto);
     }
 }

@@ -670,7 +670,8 @@ pub enum AttitudeMode {
 /// (`compassd_model::attitude`, the service's own), run over the rows in order and aided by `gnss` (fixes on
 /// the recording's clock) when given; its 1σ and quality follow in [`ATTITUDE_COLUMNS`]. Otherwise each row's
 /// own tilt compensation, with the calibration's predicted heading error as its 1σ and quality `plain`. Dip
-/// and field stay each row's own.
+/// and field stay each row's own. `antenna_m`: where the GNSS antenna is from the module (vehicle axes, m;
+/// `installation.antenna_m`), zero at the module.
 pub fn apply(
     calibration: &CalibrationFile,
     input: &Path,
@@ -678,6 +679,7 @@ pub fn apply(
     declination_deg: Option<f64>,
     gnss: &[compassd_model::gnss::GnssFix],
     mode: AttitudeMode,
+    antenna_m: [f64; 3],
 ) -> Result<u64, OfflineError> {
     let use_estimator = match mode {
         AttitudeMode::Estimator => true,
@@ -700,7 +702,10 @@ pub fn apply(
     }
     header.extend(ATTITUDE_COLUMNS.map(String::from));
     let out = writer_with_header(output, header).map_err(|e| output_err(io_error(e)))?;
-    let settings = crate::attitude_setup::attitude_settings(calibration, declination);
+    let settings = compassd_model::attitude::AttitudeSettings {
+        antenna_m: nalgebra::Vector3::from(antenna_m),
+        ..crate::attitude_setup::attitude_settings(calibration, declination)
+    };
     let mut applier = Applier {
         calibration,
         declination,

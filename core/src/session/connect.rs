@@ -405,7 +405,7 @@ fn board_state(c: &ActiveCalibration, file: Option<&CalibrationFile>) -> Calibra
 
 /// An attitude estimator for the calibration in force: its dip, the declination where the vehicle is, the
 /// calibration's predicted heading error as the heading's own 1σ, the motion model `installation.vehicle`
-/// names ([`crate::attitude_setup::vehicle_model`]).
+/// names and the GNSS antenna's offset `installation.antenna_m` ([`crate::attitude_setup::with_installation`]).
 pub(super) fn new_estimator(
     settings: &Settings,
     c: &ActiveCalibration,
@@ -415,7 +415,7 @@ pub(super) fn new_estimator(
     // With the calibration's file, `apply`'s settings (one estimator, one set of numbers): its gravity,
     // the installation's reference dip, its predicted heading error.
     let file = file.filter(|f| c.id.as_deref() == Some(f.id.as_str()));
-    let mut s = match file {
+    let s = match file {
         Some(f) => crate::attitude_setup::attitude_settings(f, declination),
         None => {
             // Without a position, normal gravity at 45° (at the configured altitude).
@@ -436,7 +436,7 @@ pub(super) fn new_estimator(
             s
         }
     };
-    s.vehicle = crate::attitude_setup::vehicle_model(settings.installation.vehicle);
+    let s = crate::attitude_setup::with_installation(s, &settings.installation);
     match AttitudeEstimator::new(s) {
         Ok(e) => Some(e),
         Err(e) => {

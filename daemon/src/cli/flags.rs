@@ -446,6 +446,16 @@ pub struct ApplyArgs {
     /// On a boat give `plain`: in a seaway the estimator's road model is worse than the plain compensation.
     #[arg(long, value_enum, default_value_t = ApplyAttitude::Auto)]
     pub attitude: ApplyAttitude,
+    /// Where the GNSS antenna was from the module, metres in the vehicle's axes: forward, starboard, down (a
+    /// roof antenna 1.2 m behind and 1 m above: -1.2,0,-1), as `installation.antenna_m` tells the service.
+    /// The estimator predicts each --gnss fix as the module's velocity plus the antenna's turn about it.
+    #[arg(
+        long,
+        value_name = "X,Y,Z",
+        value_delimiter = ',',
+        allow_hyphen_values = true
+    )]
+    pub antenna_m: Option<Vec<f64>>,
 }
 
 /// `apply --attitude`.

@@ -39,6 +39,21 @@ pub(super) enum Job {
     Write(cmd::write::WriteOptions),
 }
 
+/// `apply --antenna-m X,Y,Z`: three finite distances within ±50 m (as `installation.antenna_m`); none given,
+/// the antenna at the module.
+fn antenna_m(given: Option<&[f64]>) -> Result<[f64; 3], UsageError> {
+    let Some(v) = given else {
+        return Ok([0.0; 3]);
+    };
+    match <[f64; 3]>::try_from(v) {
+        Ok(r) if r.iter().all(|x| x.is_finite() && x.abs() <= 50.0) => Ok(r),
+        _ => Err(UsageError(format!(
+            "--antenna-m takes three distances in metres from the module, X,Y,Z (forward, starboard, down), each within ±50 m, such as -1.2,0,-1; got {}",
+            v.iter().map(f64::to_string).collect::<Vec<_>>().join(",")
+        ))),
+    }
+}
+
 impl Cli {
     /// The job this command line asks for, its options checked.
     pub(super) fn job(self) -> anyhow::Result<Job> {
@@ -120,6 +135,7 @@ impl Cli {
                     ApplyAttitude::Estimator => compassd_core::offline::AttitudeMode::Estimator,
                     ApplyAttitude::Plain => compassd_core::offline::AttitudeMode::Plain,
                 },
+                antenna_m: antenna_m(a.antenna_m.as_deref())?,
             }),
             Command::Score(a) => Job::Score(cmd::score::ScoreOptions {
                 heading: a.heading,

@@ -21,6 +21,8 @@ pub(crate) struct ApplyOptions {
     pub gnss: Option<PathBuf>,
     /// Who makes the heading.
     pub mode: compassd_core::offline::AttitudeMode,
+    /// Where the GNSS antenna was from the module, vehicle axes, m.
+    pub antenna_m: [f64; 3],
 }
 
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
@@ -43,12 +45,28 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let n = match &a.output {
         Some(p) => {
             let mut f = create(p)?;
-            apply(&cal, &a.input, &mut f, a.declination_deg, &gnss, a.mode)?
+            apply(
+                &cal,
+                &a.input,
+                &mut f,
+                a.declination_deg,
+                &gnss,
+                a.mode,
+                a.antenna_m,
+            )?
         }
         None => {
             let stdout = std::io::stdout();
             let mut lock = stdout.lock();
-            apply(&cal, &a.input, &mut lock, a.declination_deg, &gnss, a.mode)?
+            apply(
+                &cal,
+                &a.input,
+                &mut lock,
+                a.declination_deg,
+                &gnss,
+                a.mode,
+                a.antenna_m,
+            )?
         }
     };
     if cal.relative_field {
