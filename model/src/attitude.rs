@@ -53,6 +53,14 @@
 //! compliance (the body pitches against the road; the velocity does not). Its noise is the velocity's 1σ over
 //! the speed; the χ² gate (99.9 %) refuses a climb that disagrees (a boat's pitch in waves is not the slope
 //! of its track).
+//! A fix is the GNSS antenna's velocity: the module's plus `ω × r`, `r` = [`AttitudeSettings::antenna_m`] (a roof
+//! antenna 1.2 m behind the module is 1.3 m/s off the module's velocity at a yard's 60°/s). `ω` is the heading's
+//! rate about down and the tilt's rate (compliance and road), by central differences over the samples around
+//! the fix (the filter runs behind, so those after it are buffered); the prediction's Jacobian in `δ`, `K` and
+//! `ψ₀` enters the fix's update, and the climb is taken at the module. The module's own offset from the
+//! vehicle's turning centre needs nothing: its specific force is integrated as it is, and nothing assumes its
+//! velocity along the body's x axis (the climb's direction of travel is the track's).
+//!
 //! This was chosen over a two-vector solution with smoothed references because the velocity is measured
 //! directly (no differentiation of a noisy GNSS velocity), the time offset and the compliance enter as states
 //! with their own uncertainty, and the same filter carries the tilt through an outage with a 1σ that grows.
@@ -132,7 +140,8 @@ const CURVATURE_LENGTH_M: f64 = 20.0;
 const CLIMB_RECENT_S: f64 = 1.0;
 /// Half the span of the central differences that give the body's rates for the antenna's lever arm, seconds
 /// (the filter runs behind the newest sample, so the samples after a fix's time are at hand). Measured on the
-/// truth model's yard with the antenna 1.2 m behind and 1 m above the module (seeds 1-6, moving RMS): 0.05 s
+/// truth model's yard with the antenna 1.2 m behind and 1 m above the module, the module at the rear axle
+/// (seeds 1-6, GNSS 5 Hz, moving RMS): 0.05 s
 /// 0.41°, 0.1 s 0.39°, 0.15 s 0.31°, 0.2 s 0.30°, 0.3 s 0.30° (the heading's noise over a short span); on
 /// its road 0.71-0.78° without a trend.
 const LEVER_RATE_HALF_SPAN_S: f64 = 0.2;
