@@ -449,3 +449,25 @@ impl SynthArgs {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn the_antenna_flag_takes_three_finite_distances_within_50_m() {
+        assert_eq!(antenna_m(None), Ok([0.0; 3]));
+        assert_eq!(antenna_m(Some(&[-1.2, 0.0, -1.0])), Ok([-1.2, 0.0, -1.0]));
+        for bad in [
+            &[1.0, 2.0][..],
+            &[1.0, 2.0, 3.0, 4.0],
+            &[0.0, 0.0, 50.5],
+            &[f64::NAN, 0.0, 0.0],
+            &[f64::INFINITY, 0.0, 0.0],
+        ] {
+            let e = antenna_m(Some(bad)).unwrap_err();
+            assert!(e.0.starts_with("--antenna-m takes three distances"), "{e}");
+        }
+    }
+}
