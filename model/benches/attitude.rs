@@ -75,6 +75,26 @@ fn bench_attitude(c: &mut Criterion) {
             }
         });
     });
+    // The GNSS antenna 1.2 m behind and 1 m above the module: each fix predicted with its lever arm.
+    let lever = AttitudeSettings {
+        antenna_m: nalgebra::Vector3::new(-1.2, 0.0, -1.0),
+        ..settings
+    };
+    group.bench_function("gnss_5hz_antenna_lever", |b| {
+        b.iter(|| {
+            let Ok(mut e) = AttitudeEstimator::new(lever) else {
+                return;
+            };
+            let mut next = 0;
+            for s in &samples {
+                while next < fixes.len() && fixes[next].t_s <= s.t_s {
+                    e.push_fix(fixes[next]);
+                    next += 1;
+                }
+                let _ = black_box(e.push_sample(*s));
+            }
+        });
+    });
     group.bench_function("no_gnss", |b| {
         b.iter(|| {
             let Ok(mut e) = AttitudeEstimator::new(settings) else {
