@@ -540,6 +540,49 @@ fn the_jacobian_matches_numeric_differences() {
     check_columns(&est, &b, 1e-3);
 }
 
+#[test]
+fn the_lever_arms_jacobian_matches_numeric_differences() {
+    // The antenna 1.2 m behind and 1 m above the module, turning at 40°/s while the body rolls and pitches:
+    // the fix's predicted velocity moves with the tilt, the compliance and ψ₀ as the Jacobian says.
+    let mut est = aided_car_after_90_s();
+    est.s.antenna_m = Vector3::new(-1.2, 0.3, -1.0);
+    est.k = Matrix2::new(0.01, -0.002, 0.003, -0.008);
+    est.lp = Vector2::new(1.7, -2.4);
+    est.psi = 0.05;
+    let inp = LeverInput {
+        heading_rate: 40f64.to_radians(),
+        lp_rate: Vector2::new(3.0, -5.0),
+        road_rate: Vector2::new(0.02, -0.01),
+        m: Vector3::new(18.0, -7.0, 44.0),
+    };
+    let lever = est.lever(&inp).unwrap();
+    assert!(lever.ne.norm() > 0.5, "{}", lever.ne);
+    let h = 1e-6;
+    for col in 0..N {
+        let mut plus = est.clone();
+        let mut minus = est.clone();
+        let mut dx = VecN::zeros();
+        dx[col] = h;
+        plus.inject(&dx);
+        dx[col] = -h;
+        minus.inject(&dx);
+        let numeric = (plus.lever(&inp).unwrap().ne - minus.lever(&inp).unwrap().ne) / (2.0 * h);
+        for r in 0..2 {
+            assert!(
+                (numeric[r] - lever.j[(r, col)]).abs() <= 1e-4 * (1.0 + numeric[r].abs()),
+                "column {col} row {r}: analytic {} numeric {}",
+                lever.j[(r, col)],
+                numeric[r]
+            );
+        }
+    }
+    // At the module (no arm) nothing moves.
+    est.s.antenna_m = Vector3::zeros();
+    let none = est.lever(&inp).unwrap();
+    assert_eq!(none.ne, Vector2::zeros());
+    assert_eq!(none.j, SMatrix::<f64, 2, N>::zeros());
+}
+
 fn check_columns(est: &AttitudeEstimator, b: &Buffered, tolerance: f64) {
     let (_, j) = est.accel_and_jacobian(b).unwrap();
     let h = 1e-6;
@@ -945,7 +988,62 @@ fn the_curvature_moves_the_down_along_the_way_and_its_covariance_is_f_p_ft() {
 enum TruthKind {
     Road,
     Yard,
+    /// Issue 28's tight cycle (`DriveParams::tight_cycle`).
+    Cycle,
     Seaway,
+}
+
+/// Where the truth model puts the module and the GNSS antenna on a drive, and whether the estimator is told
+/// where the antenna is (`AttitudeSettings::antenna_m`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TruthArms {
+    /// The module from the turning reference (the rear axle), body axes, m.
+    module_m: [f64; 3],
+    /// The antenna from the module, body axes, m.
+    antenna_m: [f64; 3],
+    /// The antenna's offset declared to the estimator.
+    declared: bool,
+}
+
+impl TruthArms {
+    /// Module, antenna and turning reference at one point.
+    const NONE: Self = Self {
+        module_m: [0.0; 3],
+        antenna_m: [0.0; 3],
+        declared: true,
+    };
+
+    /// `DriveParams::with_car_lever_arms`: the module 1.5 m ahead of the rear axle, the antenna 1.2 m behind
+    /// it and 1 m above.
+    fn car(declared: bool) -> Self {
+        let p = crate::truth::drive::DriveParams::default().with_car_lever_arms();
+        Self {
+            module_m: p.module_m,
+            antenna_m: p.antenna_m,
+            declared,
+        }
+    }
+
+    /// From `ATT_TRUTH_ARMS` (`car`, or `mx,my,mz,ax,ay,az` in metres; none when unset) and
+    /// `ATT_TRUTH_DECLARE` (`0`: the antenna's offset not told to the estimator).
+    fn from_env(default: Self) -> Self {
+        let declared = std::env::var("ATT_TRUTH_DECLARE").map_or(true, |v| v != "0");
+        match std::env::var("ATT_TRUTH_ARMS").as_deref() {
+            Ok("car") => Self::car(declared),
+            Ok(list) => {
+                let v: Vec<f64> = list.split(',').map(|x| x.parse().unwrap()).collect();
+                Self {
+                    module_m: [v[0], v[1], v[2]],
+                    antenna_m: [v[3], v[4], v[5]],
+                    declared,
+                }
+            }
+            Err(_) => Self {
+                declared,
+                ..default
+            },
+        }
+    }
 }
 
 /// How the truth model's receiver reports: fix rate, the delay before a fix reaches the estimator, the
@@ -1025,6 +1123,16 @@ impl TruthScore {
 /// One run of the estimator over the truth model's `kind` drawn from `seed`, with the module's true
 /// calibration (so what is left is the estimator's own error and the sensors' noise).
 fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore {
+    truth_run_with(kind, seed, gnss, TruthArms::NONE)
+}
+
+/// [`truth_run`] with the module and the antenna at `arms` (drives only; the seaway has its own).
+fn truth_run_with(
+    kind: TruthKind,
+    seed: u64,
+    gnss: Option<TruthGnss>,
+    arms: TruthArms,
+) -> TruthScore {
     use crate::truth::drive::{
         gnss_fixes, Drive, DriveParams, GnssSettings, Trajectory, VehicleStream,
     };
@@ -1041,11 +1149,21 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(p.idle_vibration_mps2),
+        // `ATT_TRUTH_COMPLIANCE`: the body's pitch and roll per acceleration, °/(m/s²) (the drive's unless given).
+        compliance_deg_per_mps2: std::env::var("ATT_TRUTH_COMPLIANCE")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(p.compliance_deg_per_mps2),
+        module_m: arms.module_m,
+        antenna_m: arms.antenna_m,
         ..p
     };
     let trajectory = match kind {
         TruthKind::Road => Trajectory::Drive(Drive::new(idle(DriveParams::default()), seed, 0.0)),
         TruthKind::Yard => Trajectory::Drive(Drive::new(idle(DriveParams::yard()), seed, 0.0)),
+        TruthKind::Cycle => {
+            Trajectory::Drive(Drive::new(idle(DriveParams::tight_cycle()), seed, 0.0))
+        }
         TruthKind::Seaway => Trajectory::Seaway(Seaway::new(SeawayParams::default(), seed, 0.0)),
     };
     let fixes = gnss.map_or_else(Vec::new, |g| {
@@ -1061,9 +1179,15 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         )
     });
     let latency = gnss.map_or(0.0, |g| g.latency_s);
+    let antenna_m = if arms.declared && kind != TruthKind::Seaway {
+        Vector3::from(arms.antenna_m)
+    } else {
+        Vector3::zeros()
+    };
     let settings = AttitudeSettings {
         dip_deg: Some(env.dip_deg),
         declination_deg: Some(env.declination_deg),
+        antenna_m,
         ..AttitudeSettings::road_vehicle(env.gravity_mps2)
     };
     let mut est = AttitudeEstimator::new(settings).unwrap();
@@ -1174,16 +1298,24 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
 
 /// The truth model's drives through the estimator, per seed and pooled. Not an assertion: run with
 /// `ATT_TRUTH=yard ATT_TRUTH_SEEDS=1-10 ATT_TRUTH_GNSS=5 cargo test --release -p compassd-model --lib
-/// attitude::tests::truth_model -- --ignored --nocapture` (`ATT_TRUTH` road, yard or seaway; `ATT_TRUTH_GNSS`
-/// none, or `rate[,latency_s[,offset_s[,noise_mps]]]`).
+/// attitude::tests::truth_model -- --ignored --nocapture` (`ATT_TRUTH` road, yard, cycle (issue 28's tight
+/// cycle), seaway, or yard_offset, cycle_offset, road_offset (with the car's lever arms); `ATT_TRUTH_GNSS`
+/// none, or `rate[,latency_s[,offset_s[,noise_mps]]]`; `ATT_TRUTH_ARMS`, `ATT_TRUTH_DECLARE`: see
+/// [`TruthArms::from_env`]).
 #[test]
 #[ignore]
 fn truth_model() {
-    let kind = match std::env::var("ATT_TRUTH").as_deref() {
-        Ok("yard") => TruthKind::Yard,
-        Ok("seaway") => TruthKind::Seaway,
-        _ => TruthKind::Road,
+    // `yard_offset`, `cycle_offset`: the yard or the cycle with the car's lever arms (`TruthArms::car`).
+    let (kind, arms) = match std::env::var("ATT_TRUTH").as_deref() {
+        Ok("yard") => (TruthKind::Yard, TruthArms::NONE),
+        Ok("yard_offset") => (TruthKind::Yard, TruthArms::car(true)),
+        Ok("cycle") => (TruthKind::Cycle, TruthArms::NONE),
+        Ok("cycle_offset") => (TruthKind::Cycle, TruthArms::car(true)),
+        Ok("road_offset") => (TruthKind::Road, TruthArms::car(true)),
+        Ok("seaway") => (TruthKind::Seaway, TruthArms::NONE),
+        _ => (TruthKind::Road, TruthArms::NONE),
     };
+    let arms = TruthArms::from_env(arms);
     let seeds = std::env::var("ATT_TRUTH_SEEDS").unwrap_or_else(|_| "1-10".into());
     let (a, b) = seeds.split_once('-').unwrap_or((&seeds, &seeds));
     let (a, b): (u64, u64) = (a.parse().unwrap(), b.parse().unwrap());
@@ -1206,7 +1338,7 @@ fn truth_model() {
     let mut p95s = Vec::new();
     let mut worst_within = 1.0f64;
     for seed in a..=b {
-        let s = truth_run(kind, seed, gnss);
+        let s = truth_run_with(kind, seed, gnss, arms);
         println!("{kind:?} seed {seed}: {}", s.line());
         p95s.push(p95(&s.moving));
         worst_within = worst_within.min(s.within_2sigma());
@@ -1239,7 +1371,7 @@ fn truth_model() {
         );
     }
     println!(
-        "{kind:?} seeds {seeds}, GNSS {gnss_spec}: pooled {}; mean p95 {:.2}°, worst seed within 2σ {:.1} %",
+        "{kind:?} seeds {seeds}, GNSS {gnss_spec}, {arms:?}: pooled {}; mean p95 {:.2}°, worst seed within 2σ {:.1} %",
         all.line(),
         p95s.iter().sum::<f64>() / p95s.len().max(1) as f64,
         100.0 * worst_within
@@ -1319,7 +1451,7 @@ fn a_fix_without_a_track_measures_the_speed_not_a_zero_velocity() {
         track_deg: None,
         climb_mps: None,
     };
-    est.apply_fix(&fix, now, &s0);
+    est.apply_fix(&fix, now, &s0, None);
     let v = est.v.unwrap();
     assert!((v - Vector2::new(0.4, 0.0)).norm() < 1e-3, "{v}");
     // A slower fix pulls the speed, along the velocity's own direction.
@@ -1331,6 +1463,7 @@ fn a_fix_without_a_track_measures_the_speed_not_a_zero_velocity() {
         },
         now,
         &s0,
+        None,
     );
     let v2 = est.v.unwrap();
     assert!(v2.x < 0.4 - 0.05 && v2.y.abs() < 0.02, "{v2}");
@@ -1508,4 +1641,90 @@ fn a_hull_that_looks_still_for_a_moment_stays_in_its_seaway() {
         t += 0.01;
     }
     assert!(!est.seaway(), "a stop of a second did not end the seaway");
+}
+
+#[test]
+fn the_lever_arms_velocity_is_the_rigid_bodys() {
+    // The truth model's yard and road with the car's arms: at the body's true down, heading rate and tilt
+    // rate, `lever_velocity` is the antenna's velocity less the module's (the same drive with the antenna at
+    // the module), to the rates' finite differences.
+    use crate::truth::drive::{Drive, DriveParams};
+    for (params, seed) in [(DriveParams::yard(), 3), (DriveParams::default(), 2)] {
+        let arms = params.with_car_lever_arms();
+        let (car, at_module) = (
+            Drive::new(arms, seed, 0.0),
+            Drive::new(
+                DriveParams {
+                    antenna_m: [0.0; 3],
+                    ..arms
+                },
+                seed,
+                0.0,
+            ),
+        );
+        let r = Vector3::from(arms.antenna_m);
+        let m_ned = field_ned(50.0, 60.0);
+        let (mut worst, mut largest) = (0.0_f64, 0.0_f64);
+        let h = 1e-3;
+        let mut t = 5.0;
+        while t < car.duration_s() - 5.0 {
+            let at = |t: f64| car.state_at(t).body_from_ned;
+            let (b0, b1, b2) = (at(t - h), at(t), at(t + h));
+            let down = |b: &nalgebra::Matrix3<f64>| b * Vector3::z();
+            let d = down(&b1);
+            let d_dot = (down(&b2) - down(&b0)) / (2.0 * h);
+            let e = basis(&d);
+            let heading = |b: &nalgebra::Matrix3<f64>| crate::frame::euler_deg(b).0.to_radians();
+            let inp = LeverInput {
+                heading_rate: angle_diff(heading(&b2), heading(&b0)) / (2.0 * h),
+                lp_rate: Vector2::zeros(),
+                road_rate: Vector2::new(d_dot.dot(&e.0), d_dot.dot(&e.1)),
+                m: b1 * m_ned,
+            };
+            let got =
+                lever_velocity(&d, &Matrix2::zeros(), &Vector2::zeros(), 0.0, &r, &inp).unwrap();
+            let want = car.state_at(t).velocity_ned_mps - at_module.state_at(t).velocity_ned_mps;
+            worst = worst.max((got - want).norm());
+            largest = largest.max(want.norm());
+            t += 0.37;
+        }
+        println!("lever: worst {worst:.4} m/s of up to {largest:.3} m/s");
+        assert!(largest > 0.3, "{largest}");
+        assert!(worst < 0.01 * largest.max(1.0), "{worst} m/s off");
+    }
+}
+
+#[test]
+fn a_roof_antenna_behind_the_module_is_declared_and_its_lever_arm_measured() {
+    // The truth model's yard (seed 4, a tuning seed) with the car's arms: the module 1.5 m ahead of the rear
+    // axle, the antenna 1.2 m behind it and 1 m above. The fixes are the antenna's velocity, up to 1.3 m/s
+    // from the module's in a tight turn. Declared (`antenna_m`), the fix is predicted as the module's
+    // velocity plus ω × r: measured 0.47° RMS moving (p95 0.98°); not declared, 1.80° (p95 3.84°), and the
+    // 1σ does not hold it (80 % within 2σ).
+    let declared = truth_run_with(
+        TruthKind::Yard,
+        4,
+        Some(TruthGnss::hz(5.0)),
+        TruthArms::car(true),
+    );
+    println!("declared: {}", declared.line());
+    assert!(
+        rms(&declared.moving) <= 0.6,
+        "{:.3}°",
+        rms(&declared.moving)
+    );
+    assert!(
+        p95(&declared.moving) <= 1.3,
+        "p95 {:.2}°",
+        p95(&declared.moving)
+    );
+    assert!(declared.within_2sigma() >= 0.95);
+    let undeclared = truth_run_with(
+        TruthKind::Yard,
+        4,
+        Some(TruthGnss::hz(5.0)),
+        TruthArms::car(false),
+    );
+    println!("not declared: {}", undeclared.line());
+    assert!(rms(&undeclared.moving) > 2.0 * rms(&declared.moving));
 }
