@@ -708,6 +708,7 @@ pub fn apply(
         use_estimator,
         estimator: AttitudeEstimator::new(settings).map_err(OfflineError::Attitude)?,
         fixes: gnss.iter().peekable(),
+        last_t: None,
         out,
     };
     let mut n = 0;
@@ -717,6 +718,37 @@ pub fn apply(
     }
     applier.out.flush().map_err(output_err)?;
     Ok(n)
+}
+
+/// The estimator's inputs and outputs as trace events (target `compassd_core::estimator_input`), the same from
+/// the service's session and from `apply`, so that a run and its replay can be diffed line by line
+/// (`RUST_LOG=compassd_core::estimator_input=trace`).
+pub(crate) fn trace_sample(t_s: f64, e: Option<&compassd_model::attitude::AttitudeEstimate>) {
+    tracing::trace!(
+        target: "compassd_core::estimator_input",
+        t_s,
+        heading_deg = e.map(|e| e.heading_deg),
+        quality = e.map(|e| e.quality.as_str()),
+        "sample"
+    );
+}
+
+/// A fix handed to the estimator (see [`trace_sample`]), after the sample of device time `after_s`.
+pub(crate) fn trace_fix(
+    f: &compassd_model::gnss::GnssFix,
+    after_s: Option<f64>,
+    d: &compassd_model::attitude::FixDisposition,
+) {
+    tracing::trace!(
+        target: "compassd_core::estimator_input",
+        t_s = f.t_s,
+        speed_mps = f.speed_mps,
+        track_deg = f.track_deg,
+        climb_mps = f.climb_mps,
+        after_s,
+        disposition = ?d,
+        "fix"
+    );
 }
 
 /// An output that cannot be written.
@@ -732,6 +764,8 @@ struct Applier<'a, 'g, W: Write> {
     use_estimator: bool,
     estimator: AttitudeEstimator,
     fixes: std::iter::Peekable<std::slice::Iter<'g, compassd_model::gnss::GnssFix>>,
+    /// The previous row's time (for the trace of the estimator's inputs).
+    last_t: Option<f64>,
     out: csv::Writer<W>,
 }
 
@@ -752,8 +786,10 @@ impl<W: Write> Applier<'_, '_, W> {
                 });
         // Fixes are handed over once their time has come, as a receiver would give them.
         while let Some(f) = self.fixes.next_if(|f| f.t_s <= row.t_s) {
-            self.estimator.push_fix(*f);
+            let d = self.estimator.push_fix(*f);
+            trace_fix(f, self.last_t, &d);
         }
+        self.last_t = Some(row.t_s);
         // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number. A
         // row the estimator refuses (out of order, not finite) is written with its own plain attitude's
         // dip and field only.
@@ -770,6 +806,9 @@ impl<W: Write> Applier<'_, '_, W> {
                         .ok()
                 })
                 .filter(|_| at.is_some())
+                .inspect(|e| {
+                    trace_sample(row.t_s, Some(e));
+                })
         } else {
             at.as_ref().map(|at| self.plain(row.t_s, at))
         };

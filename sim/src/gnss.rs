@@ -175,11 +175,26 @@ pub async fn run_gnss_link_from(
     utc_start_s: f64,
     shutdown: CancellationToken,
 ) -> Result<(), SimError> {
+    let epoch = Instant::now();
+    run_gnss_link_at(scenario, seed, speed, link, (epoch, utc_start_s), shutdown).await
+}
+
+/// [`run_gnss_link`] on a given clock: device time 0 is `epoch` (monotonic) and `utc_start_s` (Unix
+/// seconds), as a simulator's [`crate::SimHandle::epoch`] gives them, so that every fix is sent and stamped
+/// exactly on that simulator's device clock (started apart, the two clocks differ by the scheduling of the
+/// two tasks: tens of ms, a different time error in each run).
+pub async fn run_gnss_link_at(
+    scenario: &Scenario,
+    seed: u64,
+    speed: f64,
+    link: &Path,
+    (epoch, utc_start_s): (Instant, f64),
+    shutdown: CancellationToken,
+) -> Result<(), SimError> {
     crate::pty::check_speed(speed)?;
     let mut gnss = GnssLink::new(scenario, seed).ok_or(SimError::NoTravel)?;
     let pair = open_pty_pair()?;
     replace_symlink(link, &pair.host_path)?;
-    let epoch = Instant::now();
     let (mut rx, mut tx) = tokio::io::split(pair.device);
     let _keepalive = pair.keepalive;
     let mut discard = [0u8; 256];

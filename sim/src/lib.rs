@@ -44,7 +44,7 @@ pub use faults::{
     RebootFault, StallFault, UnplugFault, Window,
 };
 pub use flash::{BootImage, FlashStore};
-pub use gnss::{nmea_sentences, run_gnss_link, run_gnss_link_from, GnssLink};
+pub use gnss::{nmea_sentences, run_gnss_link, run_gnss_link_at, run_gnss_link_from, GnssLink};
 pub use invalid::InvalidScenario;
 pub use pty::{
     check_speed, open_pty_pair, run_on_pty, PtyPair, SimHandle, SimSummary, MAX_PENDING_BYTES,

@@ -22,7 +22,7 @@
 
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::sync::watch;
@@ -126,9 +126,16 @@ pub struct SimHandle {
     plug: watch::Receiver<PlugState>,
     counters: Arc<Mutex<FaultCounters>>,
     task: JoinHandle<Result<SimSummary, SimError>>,
+    epoch: (std::time::Instant, f64),
 }
 
 impl SimHandle {
+    /// The simulator's time 0 (device time before any reboot), as a monotonic instant and as UTC (Unix
+    /// seconds): for a GNSS link on the same clock ([`crate::gnss::run_gnss_link_at`]).
+    pub fn epoch(&self) -> (std::time::Instant, f64) {
+        self.epoch
+    }
+
     /// The serial device path a host opens (the current pty slave; it changes at a replug).
     pub fn device_path(&self) -> PathBuf {
         self.plug.borrow().path.clone()
@@ -197,10 +204,16 @@ pub async fn run_on_pty(
         connections: 1,
     });
     let counters = Arc::new(Mutex::new(FaultCounters::default()));
+    // Device time 0, on the monotonic clock and on UTC, taken together: a GNSS link given them stamps and
+    // sends its fixes on this very clock (`run_gnss_link_at`).
+    let start = tokio::time::Instant::now();
+    let start_utc_s = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
     let task = tokio::spawn(run_loop(
         sim,
         pair,
-        config.speed,
+        (start, config.speed),
         shutdown,
         plug_tx,
         counters.clone(),
@@ -209,6 +222,7 @@ pub async fn run_on_pty(
         plug,
         counters,
         task,
+        epoch: (start.into_std(), start_utc_s),
     })
 }
 
@@ -247,14 +261,13 @@ async fn write_port(
 async fn run_loop(
     mut sim: Simulator,
     pair: PtyPair,
-    speed: f64,
+    (start, speed): (tokio::time::Instant, f64),
     shutdown: CancellationToken,
     plug: watch::Sender<PlugState>,
     counters: Arc<Mutex<FaultCounters>>,
 ) -> Result<SimSummary, SimError> {
     let (rx, tx, keepalive) = halves(pair);
     let (mut rx, mut tx, mut keepalive) = (Some(rx), Some(tx), Some(keepalive));
-    let start = tokio::time::Instant::now();
     let mut ticker = tokio::time::interval(TICK);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut pending: Vec<u8> = Vec::new();

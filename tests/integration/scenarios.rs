@@ -16,7 +16,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use compassd_model::heading::heading_difference_deg;
-use compassd_sim::{run_gnss_link_from, Scenario};
+use compassd_sim::{run_gnss_link_at, Scenario};
 use tokio::io::AsyncBufReadExt;
 use tokio_util::sync::CancellationToken;
 
@@ -144,23 +144,59 @@ fn start_gpsd(dir: &Path, link: &Path) -> (Child, u16) {
 }
 
 /// The configuration `compassd run` and `compassd record` get: the scenario's rate (no rate change, so the
-/// service's and the twin's samples stay the same), the local field, gpsd as the position source.
+/// service's and the twin's samples stay the same), the local field and declination, gpsd as the position source.
 fn write_config(
     dir: &Path,
     rate_hz: u16,
-    field_ut: f64,
+    (field_ut, declination_deg): (f64, f64),
     gpsd_port: u16,
     json_port: u16,
 ) -> PathBuf {
     let path = dir.join("compassd.toml");
     let text = format!(
-        "[device]\nsample_rate_hz = {rate_hz}\n\n[location]\nfield_ut = {field_ut}\nsource = \"gpsd\"\n\
+        "[device]\nsample_rate_hz = {rate_hz}\n\n[location]\nfield_ut = {field_ut}\n\
+         declination_deg = {declination_deg}\nsource = \"gpsd\"\n\
          gpsd = \"127.0.0.1:{gpsd_port}\"\n\n[output]\nnmea_tcp = \"127.0.0.1:0\"\n\
          json_tcp = \"127.0.0.1:{json_port}\"\n\n[service]\nstate_dir = {:?}\ncontrol_socket = \"\"\n",
         dir.join("state").display().to_string()
     );
     std::fs::write(&path, text).unwrap();
     path
+}
+
+/// The log filter that traces the estimator's inputs and outputs (`compassd_core::estimator_input`).
+const TRACE_ESTIMATOR: &str = "warn,compassd_core::estimator_input=trace";
+
+/// `E2E_TRACE_DIR=DIR` (a diagnosis): the estimator's inputs and outputs of the service and of the replay, in
+/// `DIR/service.log` and `DIR/apply.log`, with the recording, the GNSS file and the calibration the replay
+/// read.
+fn trace_dir() -> Option<PathBuf> {
+    std::env::var_os("E2E_TRACE_DIR").map(PathBuf::from)
+}
+
+/// The first sample time the service's estimator took, from its trace (`None` without one).
+fn first_traced_sample_s(log: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(log).ok()?;
+    text.lines()
+        .filter(|l| l.contains("estimator_input") && l.contains(" sample "))
+        .find_map(|l| l.split("t_s=").nth(1)?.split(' ').next()?.parse().ok())
+}
+
+/// The raw recording from device time `from_s` on (the header kept), at `to`.
+fn recording_from(raw: &Path, from_s: f64, to: &Path) {
+    let text = std::fs::read_to_string(raw).unwrap();
+    let mut lines = text.lines();
+    let mut out = format!("{}\n", lines.next().unwrap());
+    for l in lines.filter(|l| {
+        l.split(',')
+            .next()
+            .and_then(|t| t.parse::<f64>().ok())
+            .is_some_and(|t| t >= from_s - 1e-6)
+    }) {
+        out += l;
+        out.push('\n');
+    }
+    std::fs::write(to, out).unwrap();
 }
 
 /// Stops a child by its pid with SIGTERM and waits (then kills it) without blocking the runtime.
@@ -185,6 +221,9 @@ pub(crate) async fn run(spec: &RunSpec) -> Outcome {
     let scenario = Scenario::load(&scenario_path(spec.scenario)).unwrap();
     let seed = spec.seed;
     let q = scenario.truth_module().environment.field_ut;
+    // The declination given, not the World Magnetic Model's at gpsd's position: the service's estimator takes
+    // the declination known when the module connects, and gpsd's first position may come before or after.
+    let declination_deg = scenario.truth_module().environment.declination_deg;
     let rate_hz = scenario.device.rate_hz;
     let file = crate::temperature::calibrate_hand_held(
         &scenario,
@@ -192,46 +231,47 @@ pub(crate) async fn run(spec: &RunSpec) -> Outcome {
         compassd_truth::MotionSettings::default(),
         "test: hand-held poses of the installed module",
     );
-    let now_s = || {
-        std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .unwrap()
-            .as_secs_f64()
-    };
-
     // The service's simulator, its GNSS link and gpsd.
     let s_dir = dir.path().join("service");
     std::fs::create_dir_all(&s_dir).unwrap();
-    let utc_start_s = now_s();
     let sim = crate::common::start_scenario(&s_dir, scenario.clone(), seed, 1.0).await;
     let gnss_link = s_dir.join("gnss0");
     let stop_gnss = CancellationToken::new();
+    // The receiver on the simulator's own clock: each run's GNSS then has the same time error (gpsd's and
+    // the host's only), not one that depends on how the two tasks were scheduled.
+    let epoch = sim.handle.epoch();
     let gnss_task = {
         let (scenario, link, token) = (scenario.clone(), gnss_link.clone(), stop_gnss.clone());
-        tokio::spawn(async move {
-            run_gnss_link_from(&scenario, seed, 1.0, &link, utc_start_s, token).await
-        })
+        tokio::spawn(
+            async move { run_gnss_link_at(&scenario, seed, 1.0, &link, epoch, token).await },
+        )
     };
 
     // The twin: the same scenario and seed, its own GNSS link and gpsd, recorded as it goes.
     let twin = if spec.twin {
         let t_dir = dir.path().join("twin");
         std::fs::create_dir_all(&t_dir).unwrap();
-        let utc = now_s();
         let twin_sim = crate::common::start_scenario(&t_dir, scenario.clone(), seed, 1.0).await;
         let link = t_dir.join("gnss0");
         let token = CancellationToken::new();
+        let epoch = twin_sim.handle.epoch();
         let task = {
             let (scenario, link, token) = (scenario.clone(), link.clone(), token.clone());
             tokio::spawn(async move {
-                run_gnss_link_from(&scenario, seed, 1.0, &link, utc, token).await
+                run_gnss_link_at(&scenario, seed, 1.0, &link, epoch, token).await
             })
         };
         while std::fs::symlink_metadata(&link).is_err() {
             tokio::time::sleep(Duration::from_millis(10)).await;
         }
         let (gpsd, gpsd_port) = start_gpsd(&t_dir, &link);
-        let config = write_config(&t_dir, rate_hz, q, gpsd_port, free_port());
+        let config = write_config(
+            &t_dir,
+            rate_hz,
+            (q, declination_deg),
+            gpsd_port,
+            free_port(),
+        );
         let record = Command::new(compassd_bin())
             .arg("record")
             .arg("--config")
@@ -269,16 +309,20 @@ pub(crate) async fn run(spec: &RunSpec) -> Outcome {
         .unwrap();
     let (gpsd, gpsd_port) = start_gpsd(&s_dir, &gnss_link);
     let json_port = free_port();
-    let config = write_config(&s_dir, rate_hz, q, gpsd_port, json_port);
+    let config = write_config(&s_dir, rate_hz, (q, declination_deg), gpsd_port, json_port);
     let service = Command::new(compassd_bin())
         .arg("run")
         .arg("--config")
         .arg(&config)
         .arg("--port")
         .arg(sim.handle.device_path())
+        // With a twin, the service traces its estimator's inputs: the replay starts at its first sample.
+        .envs((spec.twin || trace_dir().is_some()).then_some(("RUST_LOG", TRACE_ESTIMATOR)))
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(Stdio::from(
+            std::fs::File::create(s_dir.join("service.log")).unwrap(),
+        ))
         .spawn()
         .unwrap();
 
@@ -353,15 +397,24 @@ pub(crate) async fn run(spec: &RunSpec) -> Outcome {
                 gnss = t_dir.join("gnss-shifted.csv");
                 std::fs::write(&gnss, text).unwrap();
             }
+            // The same samples as the service's estimator: from the first one it took (the service discards
+            // the frames that queued while it read the module's image; `record` keeps them).
+            let first = first_traced_sample_s(&s_dir.join("service.log"))
+                .expect("the service traced its estimator's first sample");
+            let raw = t_dir.join("raw-from-service.csv");
+            recording_from(&t_dir.join("raw.csv"), first, &raw);
             let out = t_dir.join("applied.csv");
             let apply = Command::new(compassd_bin())
+                .envs(trace_dir().map(|_| ("RUST_LOG", TRACE_ESTIMATOR)))
                 .arg("apply")
                 .arg("--calibration")
                 .arg(s_dir.join("state/calibration.toml"))
                 .arg("--input")
-                .arg(t_dir.join("raw.csv"))
+                .arg(&raw)
                 .arg("--gnss")
                 .arg(&gnss)
+                .arg("--declination-deg")
+                .arg(declination_deg.to_string())
                 .args(["--attitude", "estimator", "--output"])
                 .arg(&out)
                 .output()
@@ -371,6 +424,17 @@ pub(crate) async fn run(spec: &RunSpec) -> Outcome {
                 "apply: {}",
                 String::from_utf8_lossy(&apply.stderr)
             );
+            if let Some(d) = trace_dir() {
+                std::fs::write(d.join("apply.log"), &apply.stderr).unwrap();
+                for (from, name) in [
+                    (s_dir.join("service.log"), "service.log"),
+                    (gnss.clone(), "gnss.csv"),
+                    (raw.clone(), "raw.csv"),
+                    (s_dir.join("state/calibration.toml"), "calibration.toml"),
+                ] {
+                    std::fs::copy(from, d.join(name)).unwrap();
+                }
+            }
             let mut r = csv::Reader::from_path(&out).unwrap();
             let h = r.headers().unwrap().clone();
             let col = |name: &str| h.iter().position(|c| c == name).unwrap();

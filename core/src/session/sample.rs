@@ -172,6 +172,7 @@ impl Link {
                 })
                 .ok()
             });
+        crate::offline::trace_sample(t, self.last_estimate.as_ref());
         let hold = &mut self.hold;
         self.said = self.last_estimate.as_ref().map(|e| {
             let valid = e.heading_sigma_deg <= crate::output::nmea::THS_VALID_SIGMA_DEG;
@@ -277,7 +278,8 @@ impl Link {
     ) -> Option<Command> {
         let f = self.clock_map.to_device(fix)?;
         if let Some(e) = self.estimator.as_mut() {
-            e.push_fix(f);
+            let d = e.push_fix(f);
+            crate::offline::trace_fix(&f, self.last_estimate.map(|e| e.t_s), &d);
         }
         if self.writing {
             return None;
