@@ -187,11 +187,13 @@ pub fn write_gnss_header<W: Write>(out: &mut W) -> std::io::Result<()> {
     writeln!(out, "{}", GNSS_HEADER.join(","))
 }
 
-/// Writes one fix: time to 1 ms, speed and climb to 1 mm/s, track to 0.01° (empty when `None`).
+/// Writes one fix: time to 1 µs (as the raw recording's: a replay must see the fix times the service saw;
+/// at 1 ms the rounding alone moved the road twin's replay by 0.02° RMS, 0.18° at worst), speed and climb to
+/// 1 mm/s, track to 0.01° (empty when `None`).
 pub fn write_gnss_fix<W: Write>(out: &mut W, fix: &GnssFix) -> std::io::Result<()> {
     let track = fix.track_deg.map(|t| format!("{t:.2}")).unwrap_or_default();
     let climb = fix.climb_mps.map(|c| format!("{c:.3}")).unwrap_or_default();
-    writeln!(out, "{:.3},{:.3},{track},{climb}", fix.t_s, fix.speed_mps)
+    writeln!(out, "{:.6},{:.3},{track},{climb}", fix.t_s, fix.speed_mps)
 }
 
 #[cfg(test)]
@@ -221,6 +223,31 @@ mod tests {
             write_gnss_fix(&mut out, f).unwrap();
         }
         assert_eq!(read_gnss(&out[..]).unwrap(), fixes);
+    }
+
+    /// A fix's time reads back to the µs (the service's fixes are on the device clock to far better than 1 ms).
+    #[test]
+    fn fix_times_read_back_to_the_microsecond() {
+        let fixes: Vec<GnssFix> = (0..1000)
+            .map(|k| GnssFix {
+                t_s: 1.164_290_904_998 + f64::from(k) * 0.200_013_7,
+                speed_mps: 5.0,
+                track_deg: Some(10.0),
+                climb_mps: None,
+            })
+            .collect();
+        let mut out = Vec::new();
+        write_gnss_header(&mut out).unwrap();
+        for f in &fixes {
+            write_gnss_fix(&mut out, f).unwrap();
+        }
+        let read = read_gnss(&out[..]).unwrap();
+        let worst = fixes
+            .iter()
+            .zip(&read)
+            .map(|(a, b)| (a.t_s - b.t_s).abs())
+            .fold(0.0, f64::max);
+        assert!(worst <= 0.5e-6 + 1e-9, "{worst} s");
     }
 
     #[test]

@@ -208,13 +208,26 @@ fn unix_s(t: SystemTime) -> f64 {
     }
 }
 
+/// How fast the map's offset drifts down between least-delayed samples, s/s: 100 ppm, what two quartz clocks
+/// drift apart by at most. At 1 ms/s (before) the map fell 8 ms between two least-delayed samples and jumped
+/// back: a sawtooth on every fix time, of its own phase in each process (the service's and `record`'s fixes
+/// 2-3 ms apart RMS on the same drive).
+const DRIFT_S_PER_S: f64 = 1e-4;
+/// A clock step is taken when no sample over this long came within [`STEP_S`] of the map, s.
+const STEP_WINDOW_S: f64 = 2.0;
+/// See [`STEP_WINDOW_S`], s.
+const STEP_S: f64 = 0.01;
+
 /// The offset from the host's UTC clock to the module's sample clock, from the samples as they arrive: the
 /// largest `t_device − t_host` seen recently (the sample that came with the least delay), drifting down by
-/// 1 ms per second so that a clock step is followed.
+/// [`DRIFT_S_PER_S`]; a step of either clock (an NTP step, a reboot of the module) is followed within
+/// [`STEP_WINDOW_S`] (the best offset seen over that window, when none came within [`STEP_S`] of the map).
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ClockMap {
     offset_s: Option<f64>,
     last_host_s: f64,
+    /// Host time the current window began and the largest offset seen in it.
+    window: Option<(f64, f64)>,
 }
 
 impl ClockMap {
@@ -222,13 +235,26 @@ impl ClockMap {
     pub fn sample(&mut self, device_s: f64, host: SystemTime) {
         let h = unix_s(host);
         let seen = device_s - h;
-        self.offset_s = Some(match self.offset_s {
+        let mut offset = match self.offset_s {
             None => seen,
             Some(o) => {
-                let drifted = o - 1e-3 * (h - self.last_host_s).max(0.0);
+                let drifted = o - DRIFT_S_PER_S * (h - self.last_host_s).max(0.0);
                 drifted.max(seen)
             }
-        });
+        };
+        self.window = match self.window {
+            Some((start, best)) if (start..start + STEP_WINDOW_S).contains(&h) => {
+                Some((start, best.max(seen)))
+            }
+            Some((_, best)) => {
+                if offset - best > STEP_S {
+                    offset = best.max(seen);
+                }
+                Some((h, seen))
+            }
+            None => Some((h, seen)),
+        };
+        self.offset_s = Some(offset);
         self.last_host_s = h;
     }
 
@@ -241,5 +267,61 @@ impl ClockMap {
             track_deg: fix.track_deg,
             climb_mps: fix.climb_mps,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use std::time::Duration;
+
+    fn fix_at(t: SystemTime) -> VelocityFix {
+        VelocityFix {
+            time: t,
+            speed_mps: 1.0,
+            track_deg: None,
+            climb_mps: None,
+        }
+    }
+
+    /// Samples at 50 Hz whose delay walks 1-9 ms, the least-delayed one every 8 s (a link that sends in
+    /// ticks): the map stays within 1 ms of the least delay, where 1 ms/s of drift made an 8 ms sawtooth.
+    #[test]
+    fn the_map_holds_the_least_delay_between_rare_fast_samples() {
+        let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        let mut map = ClockMap::default();
+        let mut worst: f64 = 0.0;
+        for k in 0..3000u32 {
+            let device_s = 10.0 + f64::from(k) * 0.02;
+            let delay_ms = 1.0 + f64::from(k % 400) * 0.02;
+            let host = t0 + Duration::from_secs_f64(f64::from(k) * 0.02 + delay_ms * 1e-3);
+            map.sample(device_s, host);
+            // A fix stamped at the host time of device time 10 s + 1 ms after k samples.
+            let g = map
+                .to_device(&fix_at(t0 + Duration::from_millis(1)))
+                .unwrap();
+            if k > 400 {
+                worst = worst.max((g.t_s - 10.0).abs());
+            }
+        }
+        assert!(worst < 1e-3, "{} ms", worst * 1e3);
+    }
+
+    /// The host's clock stepped 1 s forward (an NTP step): the map follows within the window.
+    #[test]
+    fn a_clock_step_is_followed() {
+        let t0 = SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        let mut map = ClockMap::default();
+        for k in 0..500u32 {
+            let step = if k >= 200 { 1.0 } else { 0.0 };
+            let host = t0 + Duration::from_secs_f64(f64::from(k) * 0.02 + 0.002 + step);
+            map.sample(f64::from(k) * 0.02, host);
+        }
+        // 500 samples: device 9.98 s at host t0 + 10.982 s.
+        let g = map
+            .to_device(&fix_at(t0 + Duration::from_secs_f64(10.982)))
+            .unwrap();
+        assert!((g.t_s - 9.98).abs() < 1e-3, "{}", g.t_s);
     }
 }

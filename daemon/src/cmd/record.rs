@@ -87,9 +87,9 @@ impl GnssRecording {
         let (Some(start), Some(g)) = (start_s, self.clock.to_device(fix)) else {
             return Ok(());
         };
-        // Written to 1 ms: a fix that would not come after the previous row's written time is not written.
-        let ms = |t: f64| (t * 1e3).round();
-        if g.t_s < start || self.span.is_some_and(|(_, last)| ms(g.t_s) <= ms(last)) {
+        // Written to 1 µs: a fix that would not come after the previous row's written time is not written.
+        let us = |t: f64| (t * 1e6).round();
+        if g.t_s < start || self.span.is_some_and(|(_, last)| us(g.t_s) <= us(last)) {
             return Ok(());
         }
         if g.implausible().is_some() {
@@ -272,8 +272,8 @@ impl Recording<'_> {
                 }
             };
             match ev {
-                Some(DeviceEvent::Sample(s, _)) => {
-                    if self.sample(&s)? {
+                Some(DeviceEvent::Sample(s, arrived)) => {
+                    if self.sample(&s, arrived)? {
                         return Ok(());
                     }
                 }
@@ -290,10 +290,15 @@ impl Recording<'_> {
     }
 
     /// One sample written; `true` when `seconds` of device time are recorded.
-    fn sample(&mut self, s: &compassd_protocol::Sample) -> anyhow::Result<bool> {
+    fn sample(
+        &mut self,
+        s: &compassd_protocol::Sample,
+        arrived: tokio::time::Instant,
+    ) -> anyhow::Result<bool> {
         let t = self.clock.seconds(s.timestamp_us);
         if let Some((g, _)) = self.gnss.as_mut() {
-            g.clock.sample(t, SystemTime::now());
+            g.clock
+                .sample(t, crate::service::arrival_wall_time(arrived));
         }
         let start = *self.t0.get_or_insert(t);
         self.raw

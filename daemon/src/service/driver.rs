@@ -117,8 +117,11 @@ impl DeviceHandler for Driver<'_> {
                 self.session.handle_reload(Reload {
                     attitude_estimator: self.ctx.outputs.borrow().attitude_estimator(),
                 });
-                self.session
-                    .handle_sample(s, arrived.into_std(), SystemTime::now());
+                self.session.handle_sample(
+                    s,
+                    arrived.into_std(),
+                    super::arrival_wall_time(arrived),
+                );
             }
             DeviceEvent::Heading(h, arrived) => {
                 self.session

@@ -386,6 +386,14 @@ fn reload(
     compassd_config::reload(path, overrides.map(|o| &**o as &dyn Fn(&mut Config)))
 }
 
+/// The wall-clock time a frame that arrived at `arrived` came (now, less how long it waited in the link's
+/// queue and the device loop): what the GNSS clock map takes (`ClockMap` keeps the least-delayed sample), so
+/// that the service's and `record`'s maps do not depend on how busy each one's loop was.
+pub(crate) fn arrival_wall_time(arrived: tokio::time::Instant) -> std::time::SystemTime {
+    let now = std::time::SystemTime::now();
+    now.checked_sub(arrived.elapsed()).unwrap_or(now)
+}
+
 /// The keys whose values differ between `old` and `new`, dotted (`output.nmea_tcp`), in file order.
 pub(crate) fn changed_keys(old: &Config, new: &Config) -> Vec<String> {
     fn walk(prefix: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
