@@ -174,11 +174,12 @@ fn trace_dir() -> Option<PathBuf> {
     std::env::var_os("E2E_TRACE_DIR").map(PathBuf::from)
 }
 
-/// The first sample time the service's estimator took, from its trace (`None` without one).
-fn first_traced_sample_s(log: &Path) -> Option<f64> {
+/// The device time of the first sample (`kind` " sample ") or fix (" fix ") the service's estimator took,
+/// from its trace (`None` without one).
+fn first_traced_s(log: &Path, kind: &str) -> Option<f64> {
     let text = std::fs::read_to_string(log).ok()?;
     text.lines()
-        .filter(|l| l.contains("estimator_input") && l.contains(" sample "))
+        .filter(|l| l.contains("estimator_input") && l.contains(kind))
         .find_map(|l| l.split("t_s=").nth(1)?.split(' ').next()?.parse().ok())
 }
 
@@ -381,28 +382,33 @@ pub(crate) async fn run(spec: &RunSpec) -> Outcome {
                 recorded.is_some_and(|s| s.success()),
                 "compassd record did not finish on SIGTERM: {recorded:?}"
             );
+            // The same inputs as the service's estimator: the samples from the first one it took (the service
+            // discards the frames that queued while it read the module's image; `record` keeps them), the fixes
+            // from the first one it got (its gpsd client connects once the stream runs; `record`'s before),
+            // that epoch's time within 0.1 s in both.
+            let log = s_dir.join("service.log");
+            let first = first_traced_s(&log, " sample ")
+                .expect("the service traced its estimator's first sample");
+            let first_fix = first_traced_s(&log, " fix ").unwrap_or(f64::NEG_INFINITY);
+            let raw = t_dir.join("raw-from-service.csv");
+            recording_from(&t_dir.join("raw.csv"), first, &raw);
             // `E2E_GNSS_SHIFT_S=S` (a diagnosis): the recorded fixes are replayed S seconds later.
-            let mut gnss = t_dir.join("gnss.csv");
-            if let Some(shift) = std::env::var("E2E_GNSS_SHIFT_S")
+            let shift = std::env::var("E2E_GNSS_SHIFT_S")
                 .ok()
                 .and_then(|s| s.parse::<f64>().ok())
+                .unwrap_or(0.0);
+            let gnss = t_dir.join("gnss-from-service.csv");
             {
-                let fixes = compassd_core::gnss_csv::read_gnss_file(&gnss).unwrap();
+                let fixes =
+                    compassd_core::gnss_csv::read_gnss_file(&t_dir.join("gnss.csv")).unwrap();
                 let mut text = Vec::new();
                 compassd_core::gnss_csv::write_gnss_header(&mut text).unwrap();
-                for mut f in fixes {
+                for mut f in fixes.into_iter().filter(|f| f.t_s >= first_fix - 0.1) {
                     f.t_s += shift;
                     compassd_core::gnss_csv::write_gnss_fix(&mut text, &f).unwrap();
                 }
-                gnss = t_dir.join("gnss-shifted.csv");
                 std::fs::write(&gnss, text).unwrap();
             }
-            // The same samples as the service's estimator: from the first one it took (the service discards
-            // the frames that queued while it read the module's image; `record` keeps them).
-            let first = first_traced_sample_s(&s_dir.join("service.log"))
-                .expect("the service traced its estimator's first sample");
-            let raw = t_dir.join("raw-from-service.csv");
-            recording_from(&t_dir.join("raw.csv"), first, &raw);
             let out = t_dir.join("applied.csv");
             let apply = Command::new(compassd_bin())
                 .envs(trace_dir().map(|_| ("RUST_LOG", TRACE_ESTIMATOR)))
@@ -656,9 +662,9 @@ fn print_run(name: &str, spec: &RunSpec, s: &Score, twin: Option<&TwinScore>) {
 
 /// The twin's checks: the same drive; the served and the replayed heading score within 0.02° RMS of each other
 /// against the truth, and differ line by line by at most 0.1° RMS. They are not the same to the bit: the service
-/// and `record` each put gpsd's fixes on the module's clock by their own host clock readings (a few ms apart),
-/// and the service's spike filter may drop a sample `record` keeps; the stops' onsets, where the stop detector
-/// weighs the newest fix's speed, show it most (up to 0.7° for a line or two).
+/// and `record` each put gpsd's fixes on the module's clock by their own least-delayed sample (a few ms apart,
+/// the same within a run), and the estimator's heading moves with its fixes' times (given the service's own
+/// fix times to the µs, `apply` gives its heading to 1e-4°: the rest is the two processes' clock maps).
 fn assert_twin(t: &TwinScore) {
     assert!(
         t.difference.len() > 500,
@@ -773,11 +779,11 @@ async fn the_service_serves_the_seaway_through_gpsd_and_says_seaway() {
     assert_twin(&t);
 }
 
-/// Issue 28 item 5: the offline twin of the service's run on the road drive. Not met yet: on seed 7's first
-/// 50 s the served heading is 0.65-0.73° RMS where its replay is 0.51-0.52° (three runs), 0.25-0.32° RMS apart
-/// line by line, most while accelerating from the first stop; the yard's and the seaway's twins agree (above).
+/// Issue 28 item 5: the offline twin of the service's run on the road drive (seed 7's first 50 s, two stops
+/// and the accelerations away from them). It failed (0.25-0.52° RMS apart line by line) until the service and
+/// the replay saw the same inputs: the device time as the recording reads it back, fix times to the µs from a
+/// clock map without a sawtooth, the GNSS on the simulator's own clock, the same declination and first sample.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "fails: the service's road heading is 0.25-0.32° RMS from its offline replay (issue 28 item 5)"]
 async fn the_offline_twin_of_the_services_road_drive_gives_the_same_heading() {
     let spec = RunSpec {
         scenario: "drive.toml",
