@@ -160,6 +160,12 @@ fn write_config(
          json_tcp = \"127.0.0.1:{json_port}\"\n\n[service]\nstate_dir = {:?}\ncontrol_socket = \"\"\n",
         dir.join("state").display().to_string()
     );
+    // `E2E_ANTENNA_M=X,Y,Z` (a measurement): the service is told where the GNSS antenna is from the module
+    // (`installation.antenna_m`), as a scenario's `[travel] antenna_m` puts it for a module at the reference point.
+    let text = match std::env::var("E2E_ANTENNA_M") {
+        Ok(arm) => format!("{text}\n[installation]\nantenna_m = [{arm}]\n"),
+        Err(_) => text,
+    };
     std::fs::write(&path, text).unwrap();
     path
 }
@@ -896,7 +902,8 @@ async fn a_gnss_that_stops_mid_drive_degrades_to_unaided_and_says_so() {
 }
 
 /// A longer measurement run (`--ignored`): `E2E_SCENARIO` (a file under scenarios/, default yard.toml),
-/// `E2E_SEED` (default 3), `E2E_SECONDS` (default 300), `E2E_TWIN=1` for the offline twin, `E2E_GNSS_STOP_S`
+/// `E2E_SEED` (default 3), `E2E_SECONDS` (default 300), `E2E_TWIN=1` for the offline twin, `E2E_ANTENNA_M=X,Y,Z`
+/// the antenna declared to the service, `E2E_GNSS_STOP_S`
 /// to stop the GNSS then. Prints the figures; asserts only that it ran.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "a measurement: minutes in real time"]
