@@ -190,6 +190,12 @@ const UNAIDED_HIDDEN_RAMP_S: f64 = 30.0;
 const SEAWAY_BLEND_S: f64 = 2.0;
 /// Time constant of the accelerometer's mean direction in a seaway (the waves average out), s.
 const SEAWAY_MEAN_TIME_S: f64 = 10.0;
+/// Prior 1σ of `ψ₀` when the declination is known (the module's yaw in the vehicle left), and when not, degrees.
+const PSI_PRIOR_KNOWN_DEG: f64 = 5.0;
+const PSI_PRIOR_UNKNOWN_DEG: f64 = 30.0;
+/// In a seaway the marine model ([`marine`]) serves while the newest fix's validity time is at most this far
+/// behind the sample (half a wave period at the shortest: a prediction further ahead loses the phase), s.
+const MARINE_FIX_TIMEOUT_S: f64 = 1.5;
 
 /// Settings of the estimator; [`AttitudeSettings::road_vehicle`] gives the defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -297,6 +303,15 @@ impl AttitudeSettings {
                 return Err(AttitudeError::Setting { name });
             }
         }
+        if !self
+            .antenna_m
+            .iter()
+            .all(|x| x.is_finite() && x.abs() <= 100.0)
+        {
+            return Err(AttitudeError::Setting {
+                name: "antenna_m (each component finite, within ±100 m)",
+            });
+        }
         if self.max_time_offset_s > self.lag_s {
             return Err(AttitudeError::Setting {
                 name: "max_time_offset_s (must not exceed lag_s)",
@@ -363,9 +378,12 @@ pub enum AttitudeQuality {
     Unaided,
     /// Moving without GNSS and accelerating: the tilt is carried, its 1σ growing.
     Carried,
-    /// A boat in a seaway (declared, or the road model's innovations say so): the plain tilt compensation,
-    /// its 1σ from the accelerometer's spread about its mean direction.
+    /// A boat in a seaway (declared, or the road model's innovations say so) without GNSS: the plain tilt
+    /// compensation, its 1σ from the accelerometer's spread about its mean direction.
     Seaway,
+    /// A boat in a seaway with GNSS velocity: the accelerometer less the module's acceleration from the
+    /// fixes (the waves' orbits and the antenna's lever arm, [`marine`]).
+    SeawayGnss,
 }
 
 impl AttitudeQuality {
@@ -378,6 +396,7 @@ impl AttitudeQuality {
             Self::Unaided => "unaided",
             Self::Carried => "carried",
             Self::Seaway => "seaway",
+            Self::SeawayGnss => "seaway_gnss",
         }
     }
 }
@@ -515,6 +534,10 @@ pub struct AttitudeEstimator {
     /// SEAWAY_BLEND_S, and how far that fade is (0 … 1).
     sea_offset: Vector3<f64>,
     sea_blend: f64,
+    /// In a seaway: the marine model (GNSS velocity's acceleration and the lever arm), and whether it served
+    /// the last sample.
+    marine: marine::Marine,
+    sea_aided: bool,
     /// The down served last (with the body's tilt).
     out_served: Option<Vector3<f64>>,
     // Lagged filter.
@@ -749,9 +772,9 @@ impl AttitudeEstimator {
         }
 
         let psi_sigma = if settings.declination_deg.is_some() {
-            5f64.to_radians()
+            PSI_PRIOR_KNOWN_DEG.to_radians()
         } else {
-            30f64.to_radians()
+            PSI_PRIOR_UNKNOWN_DEG.to_radians()
         };
         p[(I_PSI, I_PSI)] = psi_sigma * psi_sigma;
         let tau_sigma = 0.15f64.min(settings.max_time_offset_s.max(1e-3));
@@ -760,6 +783,16 @@ impl AttitudeEstimator {
         let w0 = CURVATURE_SIGMA_DEG_PER_M.to_radians();
         p[(I_W, I_W)] = w0 * w0;
         p[(I_W + 1, I_W + 1)] = w0 * w0;
+        let marine = marine::Marine::new(
+            settings.gnss_velocity_sigma_mps,
+            settings.antenna_m,
+            settings.gravity_mps2,
+            MARINE_FIX_TIMEOUT_S,
+        )
+        .map_err(|e| match e {
+            marine::MarineError::Setting { name } => AttitudeError::Setting { name },
+            _ => AttitudeError::Setting { name: "marine" },
+        })?;
         Ok(Self {
             s: settings,
             last_t: None,
@@ -788,6 +821,8 @@ impl AttitudeEstimator {
             sea_spread: 0.0,
             sea_offset: Vector3::zeros(),
             sea_blend: 1.0,
+            marine,
+            sea_aided: false,
             out_served: None,
             buffer: VecDeque::new(),
             filter_t: None,
@@ -872,6 +907,22 @@ impl AttitudeEstimator {
         }
         self.last_fix_t = Some(fix.t_s);
         self.newest_fix = Some((fix.t_s + self.tau, fix.speed_mps));
+        // The marine model takes each fix as it arrives (it predicts forward to the newest sample), at its
+        // stamp: the road filter's τ is not observable at sea (measured on the truth model's seaway: it
+        // wanders to ±0.5 s with a 1σ of 0.01 s), so the marine model's 1σ carries the offset's prior instead.
+        // The checks above passed, so it refuses nothing the road filter takes.
+        if let Some(v) = fix.velocity_ned_mps() {
+            #[cfg(test)]
+            let tau = std::env::var("ATT_MARINE_TAU")
+                .ok()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0.0);
+            #[cfg(not(test))]
+            let tau = 0.0;
+            let _ = self
+                .marine
+                .push_fix(fix.t_s + tau, v, fix.climb_mps.is_some());
+        }
         self.fixes.push_back(fix);
         FixDisposition::Queued
     }
@@ -1205,17 +1256,32 @@ impl AttitudeEstimator {
     }
 
     /// A boat in a seaway: each sample's own tilt compensation (the road model's random walk cannot follow
-    /// the waves' roll, and a hull does not move along its floor), with the tilt's 1σ from the accelerometer's
-    /// spread about its slow mean direction (the waves' tilt and their acceleration: an upper bound).
+    /// the waves' roll, and a hull does not move along its floor), less the module's acceleration from the
+    /// GNSS velocity while there are fixes ([`marine`], quality `seaway_gnss`). Without them (quality
+    /// `seaway`) the tilt's 1σ is the accelerometer's spread about its slow mean direction (the waves' tilt
+    /// and their acceleration: an upper bound). A change of what serves turns the served down over
+    /// SEAWAY_BLEND_S, as entering the seaway does.
     fn output_seaway(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
         let plain = -s.accel_mps2.normalize();
-        if self.sea_down.is_none() {
-            // Entering: from the down served last, without a jump.
-            self.sea_offset = self.out_served.map_or(Vector3::zeros(), |d| d - plain);
+        // ψ₀ from its prior (the declination; the samples are in the vehicle's axes): the road filter's
+        // estimate is not observable at sea either (measured: −23° to +15° on the truth model's seaway with
+        // a declination of 0, its 1σ claiming 1°).
+        let (psi, psi_sigma) = match self.s.declination_deg {
+            Some(d) => (d.to_radians(), PSI_PRIOR_KNOWN_DEG.to_radians()),
+            None => (0.0, PSI_PRIOR_UNKNOWN_DEG.to_radians()),
+        };
+        let aided = self
+            .marine
+            .down(s.t_s, &s.accel_mps2, &s.field, psi, psi_sigma * psi_sigma);
+        let target = aided.map_or(plain, |a| a.down);
+        if self.sea_down.is_none() || aided.is_some() != self.sea_aided {
+            // Entering, or the GNSS came or went: from the down served last, without a jump.
+            self.sea_offset = self.out_served.map_or(Vector3::zeros(), |d| d - target);
             self.sea_blend = 0.0;
+            self.sea_aided = aided.is_some();
         }
         self.sea_blend = (self.sea_blend + dt / SEAWAY_BLEND_S).min(1.0);
-        let down = (plain + self.sea_offset * (1.0 - self.sea_blend)).normalize();
+        let down = (target + self.sea_offset * (1.0 - self.sea_blend)).normalize();
         self.out_served = Some(down);
         let frac = (dt / SEAWAY_MEAN_TIME_S).clamp(0.0, 1.0);
         let mean = match self.sea_down {
@@ -1233,8 +1299,8 @@ impl AttitudeEstimator {
         self.out_d = Some(down);
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
         let j = sensitivities(&down, &basis(&down), &Vector2::zeros(), s)?;
-        let cov =
-            j * (Matrix2::identity() * (self.sea_spread + blending * blending)) * j.transpose();
+        let tilt_var = aided.map_or(self.sea_spread, |a| a.tilt_var_rad2);
+        let cov = j * (Matrix2::identity() * (tilt_var + blending * blending)) * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
         Some(AttitudeEstimate {
             t_s: s.t_s,
@@ -1244,9 +1310,13 @@ impl AttitudeEstimator {
             heading_sigma_deg: (cov[(0, 0)] + base * base).sqrt().to_degrees(),
             pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
             roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
-            quality: AttitudeQuality::Seaway,
+            quality: if aided.is_some() {
+                AttitudeQuality::SeawayGnss
+            } else {
+                AttitudeQuality::Seaway
+            },
             dynamic: true,
-            gnss_aided: self.v.is_some(),
+            gnss_aided: aided.is_some() || self.v.is_some(),
         })
     }
 
@@ -1976,6 +2046,7 @@ impl AttitudeEstimator {
     }
 }
 
+pub mod marine;
 mod swell;
 
 #[cfg(test)]

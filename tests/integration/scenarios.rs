@@ -691,12 +691,12 @@ async fn the_service_serves_the_seaway_through_gpsd_and_says_seaway() {
     let seaway = o
         .lines
         .iter()
-        .filter(|l| l.t > first + 30.0 && l.quality == "seaway")
+        .filter(|l| l.t > first + 30.0 && l.quality.starts_with("seaway"))
         .count();
     let late = o.lines.iter().filter(|l| l.t > first + 30.0).count();
     assert!(
         seaway * 10 >= late * 9,
-        "{seaway} of {late} lines after 30 s say `seaway`"
+        "{seaway} of {late} lines after 30 s say `seaway` or `seaway_gnss`"
     );
     // Issue 28: the plain tilt compensation at sea is 3.6-7.8° RMS.
     let (rms_moving, _) = rms_max(&s.moving);

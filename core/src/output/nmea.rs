@@ -215,8 +215,8 @@ pub fn ptnthtm_status(report: &HeadingOutput) -> char {
         return 'L';
     }
     match a.quality {
-        Q::Still | Q::GnssAided | Q::Initialising => 'N',
-        // The seaway's plain tilt compensation is not GNSS-aided.
+        // The seaway's marine model is GNSS-aided; its plain tilt compensation (no fix) is not.
+        Q::Still | Q::GnssAided | Q::Initialising | Q::SeawayGnss => 'N',
         Q::Unaided | Q::Carried | Q::Seaway => 'M',
     }
 }
@@ -237,7 +237,7 @@ pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
     } else {
         match attitude.quality {
             // The seaway's plain tilt compensation is measured, not carried: its 1σ decides `V`.
-            Q::Still | Q::GnssAided | Q::Initialising | Q::Seaway => 'A',
+            Q::Still | Q::GnssAided | Q::Initialising | Q::Seaway | Q::SeawayGnss => 'A',
             Q::Unaided | Q::Carried => 'E',
         }
     };
@@ -512,6 +512,8 @@ mod tests {
             (Q::GnssAided, 'A'),
             (Q::Unaided, 'E'),
             (Q::Carried, 'E'),
+            (Q::Seaway, 'A'),
+            (Q::SeawayGnss, 'A'),
         ] {
             let s = format_ths(t, &estimated(10.0, 2.0, q, 1.0)).unwrap_or_default();
             check_sentence(&s);
@@ -553,6 +555,8 @@ mod tests {
             (Q::Initialising, 1.0, "N"),
             (Q::Unaided, 2.0, "M"),
             (Q::Carried, 3.0, "M"),
+            (Q::Seaway, 3.0, "M"),
+            (Q::SeawayGnss, 1.0, "N"),
             (Q::GnssAided, 5.5, "L"),
             (Q::Carried, f64::NAN, "L"),
         ] {

@@ -477,9 +477,9 @@ fn a_reload_turns_the_estimator_off_and_on_in_place() {
     assert!(again.qualities().iter().all(Option::is_some));
 }
 
-/// `installation.vehicle` reaches the estimator (issue 28): a declared boat is served the plain tilt
-/// compensation as the estimator's seaway model says it (`seaway`, with its 1σ), even on a calm drive; "land"
-/// keeps the road model.
+/// `installation.vehicle` reaches the estimator (issue 28): a declared boat is served the estimator's seaway
+/// model (`seaway_gnss` with these fixes, `seaway` without), even on a calm drive; "land" keeps the road
+/// model.
 #[test]
 fn installation_vehicle_chooses_the_estimators_motion_model() {
     let module = TruthModule::random(34);
@@ -495,7 +495,12 @@ fn installation_vehicle_chooses_the_estimators_motion_model() {
     }
     let seaway = |q: &[Option<AttitudeQuality>]| {
         q.iter()
-            .filter(|q| **q == Some(AttitudeQuality::Seaway))
+            .filter(|q| {
+                matches!(
+                    q,
+                    Some(AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss)
+                )
+            })
             .count()
     };
     assert_eq!(seaway(&qualities[0]), 0);

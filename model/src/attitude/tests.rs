@@ -1061,14 +1061,25 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         )
     });
     let latency = gnss.map_or(0.0, |g| g.latency_s);
+    // The seaway's receiver reports the centre of rotation's velocity; the module is at `lever_arm_m` from
+    // it (body axes, which are the samples' here: the truth module has no mount rotation).
+    let antenna_m = match kind {
+        TruthKind::Seaway => -Vector3::from(SeawayParams::default().lever_arm_m),
+        TruthKind::Road | TruthKind::Yard => Vector3::zeros(),
+    };
     let settings = AttitudeSettings {
         dip_deg: Some(env.dip_deg),
         declination_deg: Some(env.declination_deg),
+        antenna_m,
         ..AttitudeSettings::road_vehicle(env.gravity_mps2)
     };
     let mut est = AttitudeEstimator::new(settings).unwrap();
     let mut score = TruthScore::default();
     let mut next_fix = 0;
+    // `ATT_DEBUG_MARINE`: the marine model's antenna acceleration and lever-arm term against the truth's.
+    let mut probe = std::env::var("ATT_DEBUG_MARINE")
+        .is_ok()
+        .then_some((0.0, 0.0, 0.0, 0.0));
     let mut still_since: Option<f64> = None;
     let mut prev: Option<(f64, f64)> = None;
     for vs in VehicleStream::new(module.clone(), trajectory, motion, seed) {
@@ -1079,6 +1090,16 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         }
         let a = corrector.accel(&vs.sample.raw.accel);
         let m = corrector.mag(&vs.sample.raw.mag.field_reading());
+        // `ATT_ORACLE_ANTENNA`, `ATT_ORACLE_LEVER`: the marine model given the truth's antenna acceleration
+        // or lever-arm acceleration (what each part of its error costs).
+        est.marine.oracle = (
+            std::env::var("ATT_ORACLE_ANTENNA")
+                .is_ok()
+                .then_some(vs.state.accel_ned_mps2),
+            std::env::var("ATT_ORACLE_LEVER")
+                .is_ok()
+                .then_some(vs.state.module_accel_ned_mps2 - vs.state.accel_ned_mps2),
+        );
         let out = est
             .push_sample(AttitudeSample {
                 t_s: t,
@@ -1088,6 +1109,21 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
             .unwrap();
         let truth = vs.sample.heading_deg;
         let err = heading_difference_deg(out.heading_deg, truth);
+        if out.quality == AttitudeQuality::SeawayGnss && probe.is_some() {
+            let (a_ant, lever) = est.marine.probe;
+            let st = &vs.state;
+            let r = st.body_from_ned;
+            let e_ant = a_ant - st.accel_ned_mps2;
+            let e_lever = lever - r * (st.module_accel_ned_mps2 - st.accel_ned_mps2);
+            if let Some(p) = probe.as_mut() {
+                p.0 += e_ant.x * e_ant.x + e_ant.y * e_ant.y;
+                p.1 += e_lever.x * e_lever.x + e_lever.y * e_lever.y;
+                p.2 += (r * (st.module_accel_ned_mps2 - st.accel_ned_mps2))
+                    .xy()
+                    .norm_squared();
+                p.3 += 1.0;
+            }
+        }
         if let Some((h, tr)) = prev.filter(|_| t >= 5.0) {
             let step = (heading_difference_deg(out.heading_deg, h)
                 - heading_difference_deg(truth, tr))
@@ -1110,7 +1146,10 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
         }
         match still_since {
             None => {
-                score.seaway += usize::from(out.quality == AttitudeQuality::Seaway);
+                score.seaway += usize::from(matches!(
+                    out.quality,
+                    AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss
+                ));
                 let q = score.by_quality.entry(out.quality.as_str()).or_default();
                 q.0.push(err);
                 q.1.push(out.heading_sigma_deg);
@@ -1138,6 +1177,18 @@ fn truth_run(kind: TruthKind, seed: u64, gnss: Option<TruthGnss>) -> TruthScore 
             }
             Some(_) => {}
         }
+    }
+    if let Some(p) = probe {
+        println!(
+            "marine seed {seed}: ψ₀ {:?} declination {:.2}°, τ {:?}, ω {:.3}; antenna acceleration error {:.3} m/s² RMS (horizontal), lever term error {:.3} m/s² RMS (body xy; the term itself {:.3})",
+            est.heading_offset_deg(),
+            env.declination_deg,
+            est.time_offset_s(),
+            est.marine.wave().omega_rad_s(),
+            (p.0 / p.3).sqrt(),
+            (p.1 / p.3).sqrt(),
+            (p.2 / p.3).sqrt()
+        );
     }
     score
 }

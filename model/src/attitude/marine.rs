@@ -1,0 +1,862 @@
+//! A boat in a seaway with GNSS velocity: the module's acceleration from the fixes, so that "down" is the
+//! accelerometer's less that acceleration (issue 28 item 4).
+//!
+//! The module reads `f_b = R (a_n − g_n)` and `m_b = R m_n` (`R` body from NED). Without a gyro the plain tilt
+//! compensation lacks only the module's acceleration `a_n`: at sea the waves' orbits (0.1-0.3 Hz, about
+//! 1 m/s²) and, for a module up a mast, the rolling's tangential and centripetal terms. A GNSS velocity at
+//! 1-5 Hz resolves a wave band that slow, so:
+//!
+//! * [`WaveAccel`] — the antenna's acceleration from its velocity fixes: per NED axis a Kalman filter on
+//!   `[v, a, j, s]`, `v̇ = a + s`, the wave band `a` a second-order resonator (`ȧ = j`,
+//!   `j̇ = −ω² a − 2ζω j + w`, damping [`WAVE_DAMPING`]) and `s` a random walk (a manoeuvre's slow
+//!   acceleration: a turn, a change of speed). `ω` follows the waves: the ratio of the estimated jerk's and
+//!   acceleration's mean squares (`E[j²]/E[a²]`, exact for one sinusoid), over [`OMEGA_TIME_S`]. Each fix
+//!   updates the filter at its own validity time; the acceleration is predicted from there to the newest
+//!   sample (a fix arrives late by the receiver's latency: the served heading is for the newest sample). The
+//!   vertical axis is used only when the fixes carry a climb (else the vertical acceleration is taken as zero
+//!   with the resonator's stationary variance).
+//! * [`LeverArm`] — the antenna's offset from the module in the level frame, `L = Rᵀ r` (`r` the antenna from
+//!   the module in body axes), from the attitudes served: per axis a constant-acceleration Kalman filter (white
+//!   jerk), whose `L̈` one sample ahead is the lever arm's share: `a_module = a_antenna − L̈`. A tilt error `ε`
+//!   at the wave frequency comes back through `L̈` as `ω² |r| ε / g` (0.4 ε at 0.2 Hz and 2.5 m): the loop
+//!   contracts.
+//! * [`Marine::down`] — down in body axes, the direction of `R a_module − f_b`: `R` from the field and the
+//!   down itself (TRIAD, as in [`super::solve`]) with `ψ₀` (the road filter's angle from magnetic to GNSS
+//!   north), iterated three times from the accelerometer's own down. Its variance per tilt axis: the
+//!   predicted acceleration's (horizontal, from the filter's covariance), the lever arm's, `|a_h|² σ²(ψ₀)`, all
+//!   over `g²`, plus the accelerometer's own noise (a quarter of the running mean square of the served
+//!   down's change per sample: white noise of variance `σ²` per axis gives `4σ²` over the two axes).
+
+use std::f64::consts::TAU;
+
+use nalgebra::{SMatrix, SVector, Vector3};
+use thiserror::Error;
+
+/// Damping ratio of the wave band's resonator (the waves are a narrow band: the prediction over the fixes'
+/// latency keeps their phase).
+pub(super) const WAVE_DAMPING: f64 = 0.1;
+/// Stationary 1σ of the wave band's acceleration per axis (the resonator's forcing), m/s².
+const WAVE_ACCEL_SIGMA_MPS2: f64 = 1.0;
+/// Random walk of a manoeuvre's slow acceleration, m/s² per √s.
+const SLOW_ACCEL_WALK_MPS2_PER_SQRT_S: f64 = 0.1;
+/// The wave band's angular frequency: initial, lowest and highest, rad/s (periods 7 s, 25 s, 2 s).
+const OMEGA_INIT_RAD_S: f64 = TAU / 7.0;
+const OMEGA_MIN_RAD_S: f64 = TAU / 25.0;
+const OMEGA_MAX_RAD_S: f64 = TAU / 2.0;
+/// Time constant of the mean squares that give `ω`, seconds.
+pub(super) const OMEGA_TIME_S: f64 = 30.0;
+/// Time constant of the horizontal velocity's mean that the waves' velocity is taken about, seconds.
+const OMEGA_MEAN_TIME_S: f64 = 10.0;
+/// The velocity's change that gives `ω` is taken over at least this, seconds (`ωT < π` for periods > 2 s).
+const OMEGA_LAG_S: f64 = 0.9;
+/// `ω` in the model changes only when the estimate moved by more than this fraction (the discretisation is
+/// then reused from fix to fix).
+const OMEGA_STEP: f64 = 0.01;
+/// A gap between fixes longer than this restarts the filter, seconds.
+const MAX_FIX_GAP_S: f64 = 5.0;
+/// Length of the field's blocks whose directions give the hull's swing, seconds.
+const SWING_BLOCK_S: f64 = 0.1;
+/// Below this RMS swing of the field the hull is taken not to roll (no lever-arm term), radians.
+const SWING_MIN_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+/// The narrow-band lever-arm term's relative error (the roll, pitch and yaw at frequencies of their own), 1σ.
+const LEVER_MODEL_ERROR: f64 = 0.3;
+/// Time constant of the accelerometer noise's running mean square, seconds.
+const NOISE_TIME_S: f64 = 10.0;
+/// 1σ of the fixes' time offset from the samples' clock at sea, seconds (the road filter's prior).
+const TIME_OFFSET_SIGMA_S: f64 = 0.15;
+/// Iterations of the down with the acceleration rotated by the down itself.
+const ITERATIONS: usize = 3;
+
+/// A constant, or under test the environment's value of `name` (for measuring one change at a time).
+fn knob(name: &str, value: f64) -> f64 {
+    #[cfg(test)]
+    if let Some(v) = std::env::var(name).ok().and_then(|v| v.parse().ok()) {
+        return v;
+    }
+    let _ = name;
+    value
+}
+
+type M4 = SMatrix<f64, 4, 4>;
+type V4 = SVector<f64, 4>;
+type M8 = SMatrix<f64, 8, 8>;
+
+/// What the marine filter cannot do with its input.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum MarineError {
+    /// A setting is out of range.
+    #[error("marine filter setting `{name}` is not a finite number in range")]
+    Setting {
+        /// The setting.
+        name: &'static str,
+    },
+    /// A fix's time or velocity is not finite.
+    #[error("the velocity fix at t = {t_s} s has a non-finite time or velocity")]
+    NotFinite {
+        /// The fix's time.
+        t_s: f64,
+    },
+    /// Fixes must come in time order.
+    #[error(
+        "the velocity fix at t = {t_s} s does not come after the previous one at {previous_s} s"
+    )]
+    TimeOrder {
+        /// This fix's time.
+        t_s: f64,
+        /// The previous fix's time.
+        previous_s: f64,
+    },
+}
+
+/// The continuous model of one axis, `ẋ = F x + w`, `x = [v, a, j, s]`, and its discretisation over `dt`
+/// (Van Loan: `exp([[−F, Qc], [0, Fᵀ]] dt)` gives `Φ = E₂₂ᵀ` and `Q = Φ E₁₂`).
+fn discretise(omega: f64, dt: f64) -> (M4, M4) {
+    let mut f = M4::zeros();
+    f[(0, 1)] = 1.0;
+    f[(0, 3)] = 1.0;
+    f[(1, 2)] = 1.0;
+    f[(2, 1)] = -omega * omega;
+    let (zeta, sw, walk) = (
+        knob("ATT_MARINE_ZETA", WAVE_DAMPING),
+        knob("ATT_MARINE_SIGMA_W", WAVE_ACCEL_SIGMA_MPS2),
+        knob("ATT_MARINE_WALK", SLOW_ACCEL_WALK_MPS2_PER_SQRT_S),
+    );
+    f[(2, 2)] = -2.0 * zeta * omega;
+    let mut qc = M4::zeros();
+    // Stationary variance of the resonator's `a` is q / (4 ζ ω³).
+    qc[(2, 2)] = 4.0 * zeta * omega.powi(3) * sw * sw;
+    qc[(3, 3)] = walk * walk;
+    let mut m = M8::zeros();
+    m.fixed_view_mut::<4, 4>(0, 0).copy_from(&(-f * dt));
+    m.fixed_view_mut::<4, 4>(0, 4).copy_from(&(qc * dt));
+    m.fixed_view_mut::<4, 4>(4, 4)
+        .copy_from(&(f.transpose() * dt));
+    let e = m.exp();
+    let phi: M4 = e.fixed_view::<4, 4>(4, 4).transpose();
+    let q: M4 = phi * e.fixed_view::<4, 4>(0, 4);
+    (phi, 0.5 * (q + q.transpose()))
+}
+
+/// A discretisation kept for the interval and `ω` it was made for.
+#[derive(Debug, Clone, Copy)]
+struct Cached {
+    omega: f64,
+    dt: f64,
+    phi: M4,
+    q: M4,
+}
+
+impl Cached {
+    fn get(slot: &mut Option<Cached>, omega: f64, dt: f64) -> (M4, M4) {
+        match slot {
+            Some(c) if c.omega == omega && (c.dt - dt).abs() <= 1e-9 * dt.max(1.0) => (c.phi, c.q),
+            _ => {
+                let (phi, q) = discretise(omega, dt);
+                *slot = Some(Cached { omega, dt, phi, q });
+                (phi, q)
+            }
+        }
+    }
+}
+
+/// One axis's state and covariance.
+#[derive(Debug, Clone, Copy)]
+struct Axis {
+    x: V4,
+    p: M4,
+}
+
+impl Axis {
+    fn start(v: f64, sigma_v: f64, omega: f64) -> Self {
+        let mut p = M4::zeros();
+        p[(0, 0)] = sigma_v * sigma_v;
+        p[(1, 1)] = WAVE_ACCEL_SIGMA_MPS2.powi(2);
+        p[(2, 2)] = (omega * WAVE_ACCEL_SIGMA_MPS2).powi(2);
+        p[(3, 3)] = 0.5f64.powi(2);
+        Self {
+            x: V4::new(v, 0.0, 0.0, 0.0),
+            p,
+        }
+    }
+
+    fn predict(&mut self, phi: &M4, q: &M4) {
+        self.x = phi * self.x;
+        self.p = phi * self.p * phi.transpose() + q;
+    }
+
+    /// A velocity measurement `z` with variance `r`.
+    fn update(&mut self, z: f64, r: f64) {
+        let s = self.p[(0, 0)] + r;
+        let k: V4 = self.p.column(0) / s;
+        let y = z - self.x[0];
+        self.x += k * y;
+        // Joseph form with H = e₀ᵀ: (I − K H) P (I − K H)ᵀ + K r Kᵀ.
+        let mut ikh = M4::identity();
+        for i in 0..4 {
+            ikh[(i, 0)] -= k[i];
+        }
+        self.p = ikh * self.p * ikh.transpose() + k * k.transpose() * r;
+    }
+
+    /// The acceleration `a + s` and its variance.
+    fn accel(&self) -> (f64, f64) {
+        (
+            self.x[1] + self.x[3],
+            (self.p[(1, 1)] + self.p[(3, 3)] + 2.0 * self.p[(1, 3)]).max(0.0),
+        )
+    }
+}
+
+/// The antenna's acceleration from its GNSS velocity fixes (see the module documentation).
+#[derive(Debug, Clone)]
+pub struct WaveAccel {
+    sigma_v: f64,
+    /// Validity time of the last fix, and the axes there (north, east, down; true north).
+    t: Option<f64>,
+    axes: [Axis; 3],
+    /// Whether the vertical axis is measured (the fixes carry a climb).
+    vertical: bool,
+    /// `ω` in the model; the horizontal velocity's slow mean; the running means of its square about that
+    /// mean and of the square of its change over about [`OMEGA_LAG_S`] (the measurement noise removed); the
+    /// recent fixes (time, horizontal velocity) that change is taken over.
+    omega: f64,
+    /// The hull's own swing's `ω`, when it swings (see [`LeverArm::omega2`]): it takes precedence (the
+    /// velocity's slow changes, a turn or a change of speed, pull the fixes' own estimate low).
+    omega_hint: Option<f64>,
+    v_mean: Option<[f64; 2]>,
+    v2: f64,
+    dv2: f64,
+    lag_sum: f64,
+    recent: std::collections::VecDeque<(f64, [f64; 2])>,
+    /// The prediction carried forward to the newest sample time.
+    ahead: Option<(f64, [Axis; 3])>,
+    fix_cache: Option<Cached>,
+    step_cache: Option<Cached>,
+}
+
+impl WaveAccel {
+    /// A filter for fixes whose velocity components have the 1σ `sigma_v_mps`.
+    pub fn new(sigma_v_mps: f64) -> Result<Self, MarineError> {
+        if !(sigma_v_mps.is_finite() && sigma_v_mps > 0.0) {
+            return Err(MarineError::Setting {
+                name: "gnss_velocity_sigma_mps",
+            });
+        }
+        let sigma_v_mps = knob("ATT_MARINE_SIGMA_V", sigma_v_mps);
+        let axis = Axis::start(0.0, sigma_v_mps, OMEGA_INIT_RAD_S);
+        Ok(Self {
+            sigma_v: sigma_v_mps,
+            t: None,
+            axes: [axis; 3],
+            vertical: false,
+            omega: OMEGA_INIT_RAD_S,
+            omega_hint: None,
+            v_mean: None,
+            v2: 0.0,
+            dv2: 0.0,
+            lag_sum: 0.0,
+            recent: std::collections::VecDeque::new(),
+            ahead: None,
+            fix_cache: None,
+            step_cache: None,
+        })
+    }
+
+    /// The wave band's angular frequency in use, rad/s.
+    pub fn omega_rad_s(&self) -> f64 {
+        self.omega
+    }
+
+    /// Validity time of the last fix taken, seconds.
+    pub fn last_fix_s(&self) -> Option<f64> {
+        self.t
+    }
+
+    /// A fix: the antenna's velocity (north, east, down; m/s) valid at `t_s`; `vertical` when its down
+    /// component is measured (a climb), else it is not used.
+    pub fn push(
+        &mut self,
+        t_s: f64,
+        v_ned: Vector3<f64>,
+        vertical: bool,
+    ) -> Result<(), MarineError> {
+        if !(t_s.is_finite() && v_ned.iter().all(|x| x.is_finite())) {
+            return Err(MarineError::NotFinite { t_s });
+        }
+        let dt = match self.t {
+            Some(p) if !(t_s > p) => return Err(MarineError::TimeOrder { t_s, previous_s: p }),
+            Some(p) => t_s - p,
+            None => f64::INFINITY,
+        };
+        self.ahead = None;
+        let r = self.sigma_v * self.sigma_v;
+        if dt > MAX_FIX_GAP_S || vertical != self.vertical {
+            self.vertical = vertical;
+            for (i, a) in self.axes.iter_mut().enumerate() {
+                *a = Axis::start(v_ned[i], self.sigma_v, self.omega);
+            }
+            self.t = Some(t_s);
+            return Ok(());
+        }
+        let (phi, q) = Cached::get(&mut self.fix_cache, self.omega, dt);
+        for (i, a) in self.axes.iter_mut().enumerate() {
+            a.predict(&phi, &q);
+            if i < 2 || vertical {
+                a.update(v_ned[i], r);
+            }
+        }
+        self.t = Some(t_s);
+        self.track_omega(t_s, dt, [v_ned.x, v_ned.y]);
+        if let Some(w) = self.omega_hint {
+            self.set_omega(w);
+        }
+        Ok(())
+    }
+
+    /// `ω` from the fixes themselves (not from the filter's estimates, which lean to the model's `ω`): for a
+    /// narrow band `E[|v(t) − v(t − T)|²] = 2 E[|v − v̄|²] (1 − cos ωT)`, the change's mean square less the
+    /// noise's `2σ²` per axis.
+    fn track_omega(&mut self, t_s: f64, dt: f64, v: [f64; 2]) {
+        let frac = (dt / OMEGA_MEAN_TIME_S).clamp(0.0, 1.0);
+        let mean = match self.v_mean {
+            None => v,
+            Some(m) => [m[0] + (v[0] - m[0]) * frac, m[1] + (v[1] - m[1]) * frac],
+        };
+        self.v_mean = Some(mean);
+        self.recent.push_back((t_s, v));
+        while self
+            .recent
+            .front()
+            .is_some_and(|(t, _)| t_s - t > 2.0 * OMEGA_LAG_S)
+        {
+            self.recent.pop_front();
+        }
+        let Some(&(t0, v0)) = self
+            .recent
+            .iter()
+            .rev()
+            .find(|(t, _)| t_s - t >= OMEGA_LAG_S)
+        else {
+            return;
+        };
+        let lag = t_s - t0;
+        let w = (dt / OMEGA_TIME_S).clamp(0.0, 1.0);
+        let r = self.sigma_v * self.sigma_v;
+        let d2 = (v[0] - v0[0]).powi(2) + (v[1] - v0[1]).powi(2) - 4.0 * r;
+        let s2 = (v[0] - mean[0]).powi(2) + (v[1] - mean[1]).powi(2);
+        self.dv2 += (d2 - self.dv2) * w;
+        self.v2 += (s2 - self.v2) * w;
+        self.lag_sum += (lag - self.lag_sum) * w;
+        if self.v2 > 1e-4 && self.lag_sum > 0.0 && self.omega_hint.is_none() {
+            let c = (1.0 - self.dv2 / (2.0 * self.v2)).clamp(-1.0, 1.0);
+            self.set_omega(c.acos() / self.lag_sum);
+        }
+    }
+
+    fn set_omega(&mut self, w: f64) {
+        let w = w.clamp(OMEGA_MIN_RAD_S, OMEGA_MAX_RAD_S);
+        if (w - self.omega).abs() > OMEGA_STEP * self.omega {
+            self.omega = w;
+        }
+    }
+
+    /// The antenna's acceleration predicted to `t_s` (north, east, down; m/s²) and its variance per axis, or
+    /// `None` before the first fix. Calls with increasing times are cheap (the prediction is carried forward).
+    pub fn predict(&mut self, t_s: f64) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        let t0 = self.t?;
+        let (mut ta, mut axes) = self.ahead.unwrap_or((t0, self.axes));
+        if t_s < ta {
+            (ta, axes) = (t0, self.axes);
+        }
+        let dt = t_s - ta;
+        if dt > 0.0 {
+            // From the fix to the first sample: an interval of its own; sample to sample: the cached step.
+            let (phi, q) = if self.ahead.is_some() {
+                Cached::get(&mut self.step_cache, self.omega, dt)
+            } else {
+                discretise(self.omega, dt)
+            };
+            for a in &mut axes {
+                a.predict(&phi, &q);
+            }
+        }
+        self.ahead = Some((t_s.max(ta), axes));
+        let mut acc = Vector3::zeros();
+        let mut var = Vector3::zeros();
+        for (i, a) in axes.iter().enumerate() {
+            (acc[i], var[i]) = a.accel();
+        }
+        if !self.vertical {
+            acc.z = 0.0;
+            var.z = WAVE_ACCEL_SIGMA_MPS2.powi(2);
+        }
+        Some((acc, var))
+    }
+}
+
+/// The lever arm's acceleration in a narrow-band sea (see the module documentation): the antenna's offset
+/// from the module in the level frame, `L = Rᵀ r`, swings about its slow mean `L̄` at the hull's angular
+/// frequency `ω_r`, so `L̈ ≈ −ω_r² (L − L̄)`. `ω_r` from the field's swing in body axes (a rotation turns
+/// the field; an acceleration does not): `ω_r² = E[|ṁ|²] / E[|m − m̄|²]` on 0.1 s block means of the field's
+/// direction.
+#[derive(Debug, Clone)]
+pub struct LeverArm {
+    r_m: Vector3<f64>,
+    /// `L̄` (level frame of the attitudes fed) and when it was updated, and the mean square of `L − L̄`.
+    l_mean: Option<(f64, Vector3<f64>)>,
+    l_dev2: f64,
+    /// The field's current block (samples, start time, sum of directions), the previous block's mean and
+    /// time, the slow mean direction, and the running mean squares of its deviation and rate.
+    block: (u32, f64, Vector3<f64>),
+    prev_block: Option<(f64, Vector3<f64>)>,
+    m_mean: Option<Vector3<f64>>,
+    m_dev2: f64,
+    m_rate2: f64,
+}
+
+impl LeverArm {
+    /// The antenna at `r_m` from the module, body axes, metres.
+    pub fn new(r_m: Vector3<f64>) -> Result<Self, MarineError> {
+        if !r_m.iter().all(|x| x.is_finite() && x.abs() <= 100.0) {
+            return Err(MarineError::Setting { name: "antenna_m" });
+        }
+        Ok(Self {
+            r_m,
+            l_mean: None,
+            l_dev2: 0.0,
+            block: (0, 0.0, Vector3::zeros()),
+            prev_block: None,
+            m_mean: None,
+            m_dev2: 0.0,
+            m_rate2: 0.0,
+        })
+    }
+
+    /// The hull's angular frequency squared from the field's swing, rad²/s², once it swings by more than
+    /// [`SWING_MIN_RAD`].
+    pub fn omega2(&self) -> Option<f64> {
+        (self.m_dev2 > SWING_MIN_RAD * SWING_MIN_RAD).then(|| {
+            (self.m_rate2 / self.m_dev2).clamp(OMEGA_MIN_RAD_S.powi(2), OMEGA_MAX_RAD_S.powi(2))
+        })
+    }
+
+    /// A sample's field (body axes, any unit).
+    pub fn push_field(&mut self, t_s: f64, m: &Vector3<f64>) {
+        let u = m.normalize();
+        let (n, t0, sum) = &mut self.block;
+        if *n == 0 {
+            *t0 = t_s;
+        }
+        *n += 1;
+        *sum += u;
+        if t_s - *t0 < SWING_BLOCK_S {
+            return;
+        }
+        let mean_dir = sum.normalize();
+        let tb = *t0 + 0.5 * (t_s - *t0);
+        self.block = (0, 0.0, Vector3::zeros());
+        if let Some((tp, mp)) = self.prev_block.filter(|(tp, _)| tb - tp < 1.0) {
+            let dt = tb - tp;
+            let frac = (dt / OMEGA_TIME_S).clamp(0.0, 1.0);
+            let mm = self.m_mean.map_or(mean_dir, |x| {
+                (x + (mean_dir - x) * (dt / OMEGA_MEAN_TIME_S)).normalize()
+            });
+            self.m_mean = Some(mm);
+            self.m_dev2 += ((mean_dir - mm).norm_squared() - self.m_dev2) * frac;
+            self.m_rate2 += (((mean_dir - mp) / dt).norm_squared() - self.m_rate2) * frac;
+        }
+        self.prev_block = Some((tb, mean_dir));
+    }
+
+    /// `L̄`, when it is recent.
+    fn mean(&self, t_s: f64) -> Option<Vector3<f64>> {
+        self.l_mean
+            .filter(|(t, _)| t_s - t < MAX_FIX_GAP_S)
+            .map(|(_, l)| l)
+    }
+
+    /// The attitude served at `t_s`: the level frame's north, east and down axes in body axes.
+    fn push_served(&mut self, t_s: f64, frame: &[Vector3<f64>; 3]) {
+        let l = Vector3::from_fn(|i, _| frame[i].dot(&self.r_m));
+        self.l_mean = Some(match self.mean(t_s).zip(self.l_mean) {
+            Some((m, (t0, _))) => {
+                let frac = ((t_s - t0) / OMEGA_MEAN_TIME_S).clamp(0.0, 1.0);
+                self.l_dev2 += ((l - m).norm_squared() - self.l_dev2)
+                    * (t_s - t0).min(OMEGA_TIME_S)
+                    / OMEGA_TIME_S;
+                (t_s, m + (l - m) * frac)
+            }
+            None => (t_s, l),
+        });
+    }
+}
+
+/// The down a seaway's sample has once the module's acceleration is removed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MarineDown {
+    /// Down in body axes (unit).
+    pub down: Vector3<f64>,
+    /// Variance of each tilt axis, rad².
+    pub tilt_var_rad2: f64,
+}
+
+/// The marine motion model: the antenna's acceleration, the lever arm and the accelerometer's noise.
+#[derive(Debug, Clone)]
+pub struct Marine {
+    gravity_mps2: f64,
+    /// Fixes older than this (validity time before the sample) are not used, seconds.
+    timeout_s: f64,
+    wave: WaveAccel,
+    lever: LeverArm,
+    noise_var: Option<f64>,
+    last: Option<(f64, Vector3<f64>)>,
+    /// The last sample's antenna acceleration (magnetic level frame) and lever-arm term (body axes), for
+    /// the tests' look inside.
+    #[cfg(test)]
+    pub(super) probe: (Vector3<f64>, Vector3<f64>),
+    /// The truth's antenna acceleration (magnetic level frame) and module-less-antenna acceleration (level
+    /// frame), for the tests' look at what each part costs.
+    #[cfg(test)]
+    pub(super) oracle: (Option<Vector3<f64>>, Option<Vector3<f64>>),
+}
+
+impl Marine {
+    /// The model for a GNSS velocity of 1σ `sigma_v_mps` per component, the antenna at `antenna_m` from the
+    /// module (body axes), gravity `gravity_mps2`; fixes older than `timeout_s` are not used.
+    pub fn new(
+        sigma_v_mps: f64,
+        antenna_m: Vector3<f64>,
+        gravity_mps2: f64,
+        timeout_s: f64,
+    ) -> Result<Self, MarineError> {
+        if !(gravity_mps2.is_finite() && gravity_mps2 > 0.0) {
+            return Err(MarineError::Setting {
+                name: "gravity_mps2",
+            });
+        }
+        if !(timeout_s.is_finite() && timeout_s > 0.0) {
+            return Err(MarineError::Setting { name: "timeout_s" });
+        }
+        Ok(Self {
+            gravity_mps2,
+            timeout_s,
+            wave: WaveAccel::new(sigma_v_mps)?,
+            lever: LeverArm::new(antenna_m)?,
+            noise_var: None,
+            last: None,
+            #[cfg(test)]
+            probe: (Vector3::zeros(), Vector3::zeros()),
+            #[cfg(test)]
+            oracle: (None, None),
+        })
+    }
+
+    /// The antenna's velocity filter.
+    pub fn wave(&self) -> &WaveAccel {
+        &self.wave
+    }
+
+    /// A fix's velocity (north, east, down, m/s; true north) valid at `t_s` on the samples' clock.
+    pub fn push_fix(
+        &mut self,
+        t_s: f64,
+        v_ned: Vector3<f64>,
+        vertical: bool,
+    ) -> Result<(), MarineError> {
+        self.wave.omega_hint = self.lever.omega2().map(f64::sqrt);
+        self.wave.push(t_s, v_ned, vertical)
+    }
+
+    /// Whether a fix recent enough serves the sample at `t_s`.
+    pub fn aided(&self, t_s: f64) -> bool {
+        self.wave
+            .last_fix_s()
+            .is_some_and(|t| t_s - t <= self.timeout_s)
+    }
+
+    /// The down of the sample at `t_s` (specific force `f`, field `m`, body axes) with the module's
+    /// acceleration removed, `ψ₀` the angle from magnetic to GNSS north (radians) and its variance; `None`
+    /// without a recent fix or where the field is along the down.
+    pub fn down(
+        &mut self,
+        t_s: f64,
+        f: &Vector3<f64>,
+        m: &Vector3<f64>,
+        psi_rad: f64,
+        psi_var_rad2: f64,
+    ) -> Option<MarineDown> {
+        self.lever.push_field(t_s, m);
+        if !self.aided(t_s) {
+            self.last = None;
+            return None;
+        }
+        let (a_true, var) = self.wave.predict(t_s)?;
+        let (s, c) = psi_rad.sin_cos();
+        // True north to magnetic: the inverse of `solve`'s rotation by ψ₀.
+        let a_ant = Vector3::new(
+            a_true.x * c + a_true.y * s,
+            -a_true.x * s + a_true.y * c,
+            a_true.z,
+        );
+        #[cfg(test)]
+        let a_ant = self.oracle.0.unwrap_or(a_ant);
+        // The lever arm in a narrow band: R a_module = R a_antenna + ω_r² (r − R L̄). L̄'s down component
+        // is along the down itself and only scales it (no loop through the served attitude there).
+        let lever = self
+            .lever
+            .omega2()
+            .zip(self.lever.mean(t_s))
+            .filter(|_| self.lever.r_m != Vector3::zeros());
+        let mut down = -f.normalize();
+        let mut frame = [Vector3::zeros(); 3];
+        let mut scale = self.gravity_mps2 - a_ant.z;
+        for _ in 0..ITERATIONS {
+            let east = down.cross(m);
+            let en = east.norm();
+            if !(en > 1e-9 * m.norm()) {
+                return None;
+            }
+            let east = east / en;
+            let north = east.cross(&down);
+            frame = [north, east, down];
+            let mut rhs = north * a_ant.x + east * a_ant.y - f;
+            scale = self.gravity_mps2 - a_ant.z;
+            #[cfg(test)]
+            if let Some(d) = self.oracle.1 {
+                rhs += north * d.x + east * d.y;
+                scale -= d.z;
+                down = rhs.normalize();
+                continue;
+            }
+            if let Some((w2, lm)) = lever {
+                rhs += (self.lever.r_m - north * lm.x - east * lm.y) * w2;
+                scale += w2 * lm.z;
+            }
+            if !(scale > 0.0) {
+                return None;
+            }
+            down = rhs.normalize();
+        }
+        frame[2] = down;
+        #[cfg(test)]
+        {
+            let lt = lever.map_or(Vector3::zeros(), |(w2, lm)| {
+                (self.lever.r_m - frame[0] * lm.x - frame[1] * lm.y - down * lm.z) * w2
+            });
+            self.probe = (a_ant, lt);
+        }
+        let noise = self.noise_var.unwrap_or(0.0);
+        // The accelerometer's own noise: the served down's change per sample (white: 4σ² over two axes).
+        if let Some((t0, d0)) = self.last {
+            let frac = ((t_s - t0) / NOISE_TIME_S).clamp(0.0, 1.0);
+            let d2 = (down - d0).norm_squared() / 4.0;
+            self.noise_var = Some(match self.noise_var {
+                None => d2,
+                Some(v) => v + (d2 - v) * frac,
+            });
+        }
+        self.last = Some((t_s, down));
+        let var_h = 0.5 * (var.x + var.y);
+        let a_h2 = a_ant.x * a_ant.x + a_ant.y * a_ant.y;
+        let lever_var = lever.map_or(0.0, |(w2, _)| {
+            (knob("ATT_MARINE_LEVER_ERR", LEVER_MODEL_ERROR) * w2).powi(2) * self.lever.l_dev2
+        });
+        // The fixes' time offset from the samples is not known at sea (the road filter's τ is not
+        // observable there): taken as 0 ± TIME_OFFSET_SIGMA_S, which moves the acceleration by ω |a| per s.
+        let w = self.wave.omega_rad_s();
+        let time_var = w * w * a_h2 * TIME_OFFSET_SIGMA_S * TIME_OFFSET_SIGMA_S;
+        let tilt_var =
+            (var_h + lever_var + time_var + a_h2 * psi_var_rad2) / (scale * scale) + noise;
+        self.lever.push_served(t_s, &frame);
+        Some(MarineDown {
+            down,
+            tilt_var_rad2: tilt_var,
+        })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    /// A sinusoidal sea: velocity `A ω cos(ω t + φ)` per axis (true accel `−A ω² sin(ω t + φ)`).
+    fn sea(t: f64, omega: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let amp = Vector3::new(0.6, 0.4, 0.5);
+        let ph = Vector3::new(0.3, 1.9, 4.0);
+        let course = Vector3::new(3.0, 0.0, 0.0);
+        let v = course + Vector3::from_fn(|i, _| amp[i] * omega * (omega * t + ph[i]).cos());
+        let a = Vector3::from_fn(|i, _| -amp[i] * omega * omega * (omega * t + ph[i]).sin());
+        (v, a)
+    }
+
+    #[test]
+    fn the_antenna_acceleration_of_a_sinusoidal_sea_is_predicted_over_the_latency() {
+        let omega = TAU / 5.5;
+        // Without noise the prediction is near exact; with a receiver's 0.05 m/s it is noise-limited (the
+        // acceleration is the velocity's derivative).
+        for (noise, limit_of_truth) in [(0.0, 0.12), (0.05, 0.45)] {
+            let mut w = WaveAccel::new(0.05).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let n = Normal::new(0.0, noise).unwrap();
+            let (mut e2, mut a2, mut var, mut k, mut within) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            for i in 0..1500 {
+                let t = f64::from(i) * 0.2;
+                let (v, _) = sea(t, omega);
+                let noisy = v + Vector3::from_fn(|_, _| n.sample(&mut rng));
+                w.push(t, noisy, true).unwrap();
+                if t > 60.0 {
+                    // Predicted 0.3 s past the fix (a receiver's latency and a sample in between).
+                    let (a, vr) = w.predict(t + 0.3).unwrap();
+                    let (_, truth) = sea(t + 0.3, omega);
+                    let err = a - truth;
+                    e2 += err.norm_squared() / 3.0;
+                    a2 += truth.norm_squared() / 3.0;
+                    var += vr.sum() / 3.0;
+                    within += err
+                        .iter()
+                        .zip(vr.iter())
+                        .filter(|(e, v)| e.abs() <= 2.0 * v.sqrt())
+                        .count() as f64;
+                    k += 1.0;
+                }
+            }
+            let (rms, truth_rms) = ((e2 / k).sqrt(), (a2 / k).sqrt());
+            println!(
+                "noise {noise} m/s: error {rms:.4} m/s² RMS of {truth_rms:.3}, 1σ {:.4}, ω {:.4} for {omega:.4}",
+                (var / k).sqrt(),
+                w.omega_rad_s()
+            );
+            assert!(
+                rms < limit_of_truth * truth_rms,
+                "noise {noise}: RMS error {rms:.4} m/s² of {truth_rms:.3}"
+            );
+            assert!(
+                (w.omega_rad_s() / omega - 1.0).abs() < 0.03,
+                "ω {} for {omega}",
+                w.omega_rad_s()
+            );
+            // The covariance holds the error.
+            assert!(
+                within / (3.0 * k) > 0.9,
+                "within 2σ {:.3}",
+                within / (3.0 * k)
+            );
+        }
+    }
+
+    #[test]
+    fn fixes_out_of_order_or_not_finite_are_typed_errors() {
+        let mut w = WaveAccel::new(0.05).unwrap();
+        assert!(w.predict(0.0).is_none());
+        w.push(1.0, Vector3::new(1.0, 0.0, 0.0), false).unwrap();
+        assert_eq!(
+            w.push(1.0, Vector3::zeros(), false),
+            Err(MarineError::TimeOrder {
+                t_s: 1.0,
+                previous_s: 1.0
+            })
+        );
+        assert_eq!(
+            w.push(2.0, Vector3::new(f64::NAN, 0.0, 0.0), false),
+            Err(MarineError::NotFinite { t_s: 2.0 })
+        );
+        assert!(WaveAccel::new(0.0).is_err());
+        assert!(LeverArm::new(Vector3::new(f64::INFINITY, 0.0, 0.0)).is_err());
+        assert!(Marine::new(0.05, Vector3::zeros(), -1.0, 1.0).is_err());
+        // Without a climb the vertical is not taken from the fix.
+        let (a, v) = w.predict(1.2).unwrap();
+        assert_eq!(a.z, 0.0);
+        assert!(v.z > 0.5);
+    }
+
+    #[test]
+    fn the_discretisation_matches_small_steps() {
+        // Φ over 0.2 s against ten Euler-free steps of 0.02 s (the same exponential, composed).
+        let (phi, q) = discretise(1.1, 0.2);
+        let (phi1, q1) = discretise(1.1, 0.02);
+        let mut p = M4::identity();
+        let mut qq = M4::zeros();
+        for _ in 0..10 {
+            p = phi1 * p;
+            qq = phi1 * qq * phi1.transpose() + q1;
+        }
+        assert!((phi - p).norm() < 1e-10, "{}", (phi - p).norm());
+        assert!(
+            (q - qq).norm() < 1e-10 * q.norm().max(1.0),
+            "{}",
+            (q - qq).norm()
+        );
+        // A resonator without forcing turns its phase at ω: a(0) = 1, j(0) = 0 ⇒ a(t) ≈ e^{−ζωt} cos(ω_d t).
+        let (phi, _) = discretise(1.0, 1.0);
+        let a = phi[(1, 1)];
+        let wd = (1.0 - WAVE_DAMPING * WAVE_DAMPING).sqrt();
+        let expect = (-WAVE_DAMPING).exp() * (wd.cos() + WAVE_DAMPING / wd * wd.sin());
+        assert!((a - expect).abs() < 1e-9, "{a} {expect}");
+    }
+
+    /// A hull rolling about x (and pitching about y) at `omega` with the antenna `r` from the module, the
+    /// antenna on a sinusoidal orbit: the specific force and field the module reads, and the true down.
+    #[test]
+    fn the_module_down_of_a_rolling_hull_with_a_lever_arm_is_known() {
+        let omega = TAU / 6.0;
+        let g = 9.81;
+        let r = Vector3::new(-1.0, 0.0, 2.5);
+        let field_n = Vector3::new(20.0, 0.0, 40.0);
+        let attitude = |t: f64| {
+            let roll = 0.2 * (omega * t).sin();
+            let pitch = 0.07 * (omega * 0.8 * t + 1.0).sin();
+            crate::frame::body_from_ned(30.0, pitch.to_degrees(), roll.to_degrees())
+        };
+        let module_pos = |t: f64| {
+            // Antenna on its orbit at the origin plus the course; the module at −Rᵀ r from it.
+            let orbit = Vector3::new(0.5 * (omega * t).cos(), 0.0, 0.5 * (omega * t).sin());
+            let ant = Vector3::new(3.0 * t, 0.0, 0.0) + orbit;
+            (ant, ant - attitude(t).transpose() * r)
+        };
+        let mut m = Marine::new(0.05, r, g, 1.5).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let n = Normal::new(0.0, 0.05).unwrap();
+        let vib = Normal::new(0.0, 0.05).unwrap();
+        let h = 1e-3;
+        let (mut e_plain, mut e_marine, mut k) = (0.0, 0.0, 0.0);
+        for i in 0..(200 * 100) {
+            let t = f64::from(i) * 0.01;
+            if i % 20 == 0 {
+                // A fix stamped at its validity time, 0.2 s before it reaches the filter.
+                let tf = t - 0.2;
+                if tf >= 0.0 {
+                    let v = (module_pos(tf + h).0 - module_pos(tf - h).0) / (2.0 * h);
+                    let noisy = v + Vector3::from_fn(|_, _| n.sample(&mut rng));
+                    m.push_fix(tf, noisy, true).unwrap();
+                }
+            }
+            let rot = attitude(t);
+            let acc = (module_pos(t + h).1 - 2.0 * module_pos(t).1 + module_pos(t - h).1) / (h * h);
+            let f = rot * (acc - Vector3::new(0.0, 0.0, g))
+                + Vector3::from_fn(|_, _| vib.sample(&mut rng));
+            let fm = rot * field_n;
+            let truth = rot * Vector3::z();
+            let out = m.down(t, &f, &fm, 0.0, 0.0);
+            if t > 60.0 {
+                let out = out.unwrap();
+                e_plain += (-f.normalize()).cross(&truth).norm_squared();
+                e_marine += out.down.cross(&truth).norm_squared();
+                k += 1.0;
+            }
+        }
+        let (plain, marine) = (
+            (e_plain / k).sqrt().to_degrees(),
+            (e_marine / k).sqrt().to_degrees(),
+        );
+        println!("tilt error plain {plain:.2}°, marine {marine:.2}°");
+        assert!(plain > 2.5, "plain {plain:.2}°");
+        assert!(
+            marine < 0.5 * plain,
+            "marine {marine:.2}° against plain {plain:.2}°"
+        );
+    }
+}
