@@ -29,7 +29,7 @@
 
 use std::f64::consts::TAU;
 
-use nalgebra::{SMatrix, SVector, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 use thiserror::Error;
 
 /// Damping ratio of the wave band's resonator (the waves are a narrow band: the prediction over the fixes'
@@ -56,6 +56,9 @@ const OMEGA_STEP: f64 = 0.01;
 const MAX_FIX_GAP_S: f64 = 5.0;
 /// Length of the field's blocks whose directions give the hull's swing, seconds.
 const SWING_BLOCK_S: f64 = 0.1;
+/// Length of the blocks of the hull's rotation whose means give each axis's ω (the accelerometer's noise
+/// averaged: 0.1° per block where a sample has 0.5°), seconds.
+const THETA_BLOCK_S: f64 = 0.2;
 /// Below this RMS swing of the field the hull is taken not to roll (no lever-arm term), radians.
 const SWING_MIN_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 /// The narrow-band lever-arm term's relative error (the roll, pitch and yaw at frequencies of their own), 1σ.
@@ -412,6 +415,12 @@ pub struct LeverArm {
     m_mean: Option<Vector3<f64>>,
     m_dev2: f64,
     m_rate2: f64,
+    /// The hull's rotation from its mean attitude (body axes, the attitudes served): the current block,
+    /// the previous block's mean and time, and per axis the running mean squares of it and its rate.
+    t_block: (u32, f64, Vector3<f64>),
+    t_prev: Option<(f64, Vector3<f64>)>,
+    t_dev2: Vector3<f64>,
+    t_rate2: Vector3<f64>,
 }
 
 impl LeverArm {
@@ -429,7 +438,50 @@ impl LeverArm {
             m_mean: None,
             m_dev2: 0.0,
             m_rate2: 0.0,
+            t_block: (0, 0.0, Vector3::zeros()),
+            t_prev: None,
+            t_dev2: Vector3::zeros(),
+            t_rate2: Vector3::zeros(),
         })
+    }
+
+    /// Each body axis's ω² of the hull's rotation (roll about x, pitch about y: their own periods) from the
+    /// attitudes served, where that axis swings by more than [`SWING_MIN_RAD`]; else (and about z, which a
+    /// lever arm along z hardly sees) the field's.
+    fn omega2_axes(&self) -> Option<Vector3<f64>> {
+        let field = self.omega2()?;
+        Some(Vector3::from_fn(|i, _| {
+            if i < 2 && self.t_dev2[i] > SWING_MIN_RAD * SWING_MIN_RAD {
+                (self.t_rate2[i] / self.t_dev2[i])
+                    .clamp(OMEGA_MIN_RAD_S.powi(2), OMEGA_MAX_RAD_S.powi(2))
+            } else {
+                field
+            }
+        }))
+    }
+
+    /// The hull's rotation `θ` from its mean attitude at `t_s` (body axes, radians).
+    fn push_theta(&mut self, t_s: f64, theta: &Vector3<f64>) {
+        let (n, t0, sum) = &mut self.t_block;
+        if *n == 0 {
+            *t0 = t_s;
+        }
+        *n += 1;
+        *sum += theta;
+        if t_s - *t0 < THETA_BLOCK_S {
+            return;
+        }
+        let mean = *sum / f64::from(*n);
+        let tb = *t0 + 0.5 * (t_s - *t0);
+        self.t_block = (0, 0.0, Vector3::zeros());
+        if let Some((tp, mp)) = self.t_prev.filter(|(tp, _)| tb - tp < 1.0) {
+            let dt = tb - tp;
+            let frac = (dt / OMEGA_TIME_S).clamp(0.0, 1.0);
+            let rate = (mean - mp) / dt;
+            self.t_dev2 += (mean.component_mul(&mean) - self.t_dev2) * frac;
+            self.t_rate2 += (rate.component_mul(&rate) - self.t_rate2) * frac;
+        }
+        self.t_prev = Some((tb, mean));
     }
 
     /// The hull's angular frequency squared from the field's swing, rad²/s², once it swings by more than
@@ -475,9 +527,12 @@ impl LeverArm {
             .map(|(_, l)| l)
     }
 
-    /// The attitude served at `t_s`: the level frame's north, east and down axes in body axes.
+    /// The attitude served at `t_s`: the level frame's north, east and down axes in body axes. `L̄` is kept
+    /// in the level frame turned to the heading (forward, starboard, down): a turn turns the level frame's
+    /// `L` of a lever arm along x, and a mean in the level frame would lag it.
     fn push_served(&mut self, t_s: f64, frame: &[Vector3<f64>; 3]) {
         let l = Vector3::from_fn(|i, _| frame[i].dot(&self.r_m));
+        let l = to_heading(&l, frame, 1.0);
         self.l_mean = Some(match self.mean(t_s).zip(self.l_mean) {
             Some((m, (t0, _))) => {
                 let frac = ((t_s - t0) / OMEGA_MEAN_TIME_S).clamp(0.0, 1.0);
@@ -489,6 +544,14 @@ impl LeverArm {
             None => (t_s, l),
         });
     }
+}
+
+/// A level-frame vector turned to the heading of `frame` (`sign` 1: north-east-down to forward-starboard-
+/// down; −1: back).
+fn to_heading(v: &Vector3<f64>, frame: &[Vector3<f64>; 3], sign: f64) -> Vector3<f64> {
+    let (s, c) = frame[1].x.atan2(frame[0].x).sin_cos();
+    let s = s * sign;
+    Vector3::new(c * v.x + s * v.y, -s * v.x + c * v.y, v.z)
 }
 
 /// The down a seaway's sample has once the module's acceleration is removed.
@@ -604,9 +667,11 @@ impl Marine {
         // is along the down itself and only scales it (no loop through the served attitude there).
         let lever = self
             .lever
-            .omega2()
+            .omega2_axes()
             .zip(self.lever.mean(t_s))
             .filter(|_| self.lever.r_m != Vector3::zeros());
+        let r = self.lever.r_m;
+        let r2 = r.norm_squared().max(1e-12);
         let mut down = -f.normalize();
         let mut frame = [Vector3::zeros(); 3];
         let mut scale = self.gravity_mps2 - a_ant.z;
@@ -619,6 +684,7 @@ impl Marine {
             let east = east / en;
             let north = east.cross(&down);
             frame = [north, east, down];
+            let lever = lever.map(|(w, lh)| (w, to_heading(&lh, &frame, -1.0)));
             let mut rhs = north * a_ant.x + east * a_ant.y - f;
             scale = self.gravity_mps2 - a_ant.z;
             #[cfg(test)]
@@ -628,20 +694,38 @@ impl Marine {
                 down = rhs.normalize();
                 continue;
             }
-            if let Some((w2, lm)) = lever {
-                rhs += (self.lever.r_m - north * lm.x - east * lm.y) * w2;
-                scale += w2 * lm.z;
+            let mut lhs = Matrix3::<f64>::identity() * scale;
+            if let Some((w, lm)) = lever {
+                // R L̄ − r = r × θ: the hull's rotation θ (body axes) from its mean attitude, and
+                // R a_module = R a_antenna + (W θ) × r with W the axes' ω². The part of θ from L̄'s down
+                // component is linear in the down being solved for: moved to the left (no loop through it).
+                let theta0 = -r.cross(&(north * lm.x + east * lm.y - r)) / r2;
+                rhs += w.component_mul(&theta0).cross(&r);
+                let m_of =
+                    |d: Vector3<f64>| -(w.component_mul(&r.cross(&d))).cross(&r) * (lm.z / r2);
+                lhs -= Matrix3::from_columns(&[
+                    m_of(Vector3::x()),
+                    m_of(Vector3::y()),
+                    m_of(Vector3::z()),
+                ]);
+                scale += w.mean() * lm.z;
             }
             if !(scale > 0.0) {
                 return None;
             }
-            down = rhs.normalize();
+            down = lhs.lu().solve(&rhs)?.normalize();
         }
         frame[2] = down;
+        let lever = lever.map(|(w, lh)| (w, to_heading(&lh, &frame, -1.0)));
+        if let Some((_, lm)) = lever {
+            let rl = frame[0] * lm.x + frame[1] * lm.y + down * lm.z;
+            self.lever.push_theta(t_s, &(-r.cross(&(rl - r)) / r2));
+        }
         #[cfg(test)]
         {
-            let lt = lever.map_or(Vector3::zeros(), |(w2, lm)| {
-                (self.lever.r_m - frame[0] * lm.x - frame[1] * lm.y - down * lm.z) * w2
+            let lt = lever.map_or(Vector3::zeros(), |(w, lm)| {
+                let rl = frame[0] * lm.x + frame[1] * lm.y + down * lm.z;
+                w.component_mul(&(-r.cross(&(rl - r)) / r2)).cross(&r)
             });
             self.probe = (a_ant, lt);
         }
@@ -658,7 +742,8 @@ impl Marine {
         self.last = Some((t_s, down));
         let var_h = 0.5 * (var.x + var.y);
         let a_h2 = a_ant.x * a_ant.x + a_ant.y * a_ant.y;
-        let lever_var = lever.map_or(0.0, |(w2, _)| {
+        let lever_var = lever.map_or(0.0, |(w, _)| {
+            let w2 = w.mean();
             (knob("ATT_MARINE_LEVER_ERR", LEVER_MODEL_ERROR) * w2).powi(2) * self.lever.l_dev2
         });
         // The fixes' time offset from the samples is not known at sea (the road filter's τ is not
