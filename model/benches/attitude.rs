@@ -1,11 +1,12 @@
 //! Per-sample cost of the attitude estimator (`compassd_model::attitude`): a car turning and accelerating
-//! (a 20 s circle at 10 m/s with a 1.5 m/s² start), with GNSS velocity at 5 Hz and without.
+//! (a 20 s circle at 10 m/s with a 1.5 m/s² start), with GNSS velocity at 5 Hz and without, and the same
+//! samples through the seaway model (a declared boat, the antenna 2.7 m from the module).
 //!
 //! `cargo bench -p compassd-model --bench attitude`
 
 use std::hint::black_box;
 
-use compassd_model::attitude::{AttitudeEstimator, AttitudeSample, AttitudeSettings};
+use compassd_model::attitude::{AttitudeEstimator, AttitudeSample, AttitudeSettings, VehicleModel};
 use compassd_model::frame::{body_from_ned, field_ned};
 use compassd_model::gnss::GnssFix;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
@@ -63,6 +64,27 @@ fn bench_attitude(c: &mut Criterion) {
     group.bench_function("gnss_5hz", |b| {
         b.iter(|| {
             let Ok(mut e) = AttitudeEstimator::new(settings) else {
+                return;
+            };
+            let mut next = 0;
+            for s in &samples {
+                while next < fixes.len() && fixes[next].t_s <= s.t_s {
+                    e.push_fix(fixes[next]);
+                    next += 1;
+                }
+                let _ = black_box(e.push_sample(*s));
+            }
+        });
+    });
+    // The same samples through the seaway model (a declared boat): the marine filter with a lever arm.
+    let boat = AttitudeSettings {
+        vehicle: VehicleModel::Boat,
+        antenna_m: Vector3::new(-1.0, 0.0, 2.5),
+        ..settings
+    };
+    group.bench_function("boat_gnss_5hz", |b| {
+        b.iter(|| {
+            let Ok(mut e) = AttitudeEstimator::new(boat) else {
                 return;
             };
             let mut next = 0;

@@ -68,6 +68,13 @@
 //! outage turns the heading smoothly; a fix's small correction passes at once), the served `K` with a 0.3 s
 //! time constant.
 //!
+//! # At sea
+//! A hull in a seaway (declared, or detected: see [`VehicleModel`]) rolls by the waves faster than the road
+//! model's random walk follows. There the marine filter ([`marine`]) serves while there are fixes: the
+//! accelerometer less the module's acceleration, the antenna's from the velocity fixes predicted to the newest
+//! sample, less the lever arm's to the antenna ([`AttitudeSettings::antenna_m`]); without a fix, the plain
+//! tilt compensation.
+//!
 //! # Without GNSS
 //! Without a fix for [`AttitudeSettings::gnss_timeout_s`], the velocity is dropped and the tilt is corrected
 //! only by the pseudo-measurement "no horizontal acceleration" on 0.1 s blocks that look unaccelerated:
@@ -235,13 +242,15 @@ pub struct AttitudeSettings {
 /// Which motion model serves the heading.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum VehicleModel {
-    /// The road model, until the velocity fixes' innovations say a hull in a seaway (then the plain tilt
-    /// compensation, [`AttitudeQuality::Seaway`], until they settle again).
+    /// The road model, until the velocity fixes' innovations (or, without GNSS, the swing) say a hull in a
+    /// seaway (then the seaway model, [`AttitudeQuality::SeawayGnss`] or [`AttitudeQuality::Seaway`], until
+    /// a stop).
     #[default]
     Auto,
     /// The road model always.
     Land,
-    /// A boat: the plain tilt compensation always (`installation.vehicle = "boat"`).
+    /// A boat: the seaway model always (`installation.vehicle = "boat"`): the marine filter while there are
+    /// fixes ([`marine`]), else the plain tilt compensation.
     Boat,
 }
 

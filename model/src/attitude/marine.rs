@@ -938,6 +938,12 @@ mod tests {
             (e_marine / k).sqrt().to_degrees(),
         );
         println!("tilt error plain {plain:.2}°, marine {marine:.2}°");
+        // The fixes stop: 1.5 s after the last one's stamp the marine model no longer serves.
+        let last = m.wave().last_fix_s().unwrap();
+        let f_end = Vector3::new(0.0, 0.0, -g);
+        assert!(m.aided(last + 1.4));
+        assert!(!m.aided(last + 1.6));
+        assert!(m.down(last + 1.6, &f_end, &field_n, 0.0, 0.0).is_none());
         assert!(plain > 2.5, "plain {plain:.2}°");
         assert!(
             marine < 0.5 * plain,

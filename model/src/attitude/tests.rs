@@ -1295,10 +1295,10 @@ fn a_stop_is_standing_still_from_half_a_second_on_with_and_without_gnss() {
 }
 
 #[test]
-fn a_seaway_is_detected_and_served_plain_and_a_yard_is_not_a_seaway() {
-    // The truth model's boat (seed 2), GNSS 5 Hz at the centre of rotation: the road model's velocity
-    // innovations give it away; the plain tilt compensation then serves (before: 6.8° RMS against the
-    // plain's 5.3° on seeds 1-6).
+fn a_seaway_is_detected_and_served_by_the_marine_filter_and_a_yard_is_not_a_seaway() {
+    // The truth model's boat (seed 2, a tuning seed), GNSS 5 Hz at the centre of rotation, the module 2.7 m
+    // from it: the road model's velocity innovations give it away; the marine filter then serves (before:
+    // the plain tilt compensation, 4.99°; measured 1.45°).
     let s = truth_run(TruthKind::Seaway, 2, Some(TruthGnss::hz(5.0)));
     println!("seaway seed 2: {}", s.line());
     let share = s.seaway as f64 / s.moving.len() as f64;
@@ -1307,8 +1307,14 @@ fn a_seaway_is_detected_and_served_plain_and_a_yard_is_not_a_seaway() {
         "seaway model on {:.1} % of moving",
         100.0 * share
     );
+    let marine = s.by_quality.get("seaway_gnss").map_or(0, |q| q.0.len());
     assert!(
-        rms(&s.moving) <= 1.05 * rms(&s.plain_moving),
+        marine as f64 > 0.9 * s.moving.len() as f64,
+        "the marine filter on {marine} of {} moving",
+        s.moving.len()
+    );
+    assert!(
+        rms(&s.moving) <= 0.5 * rms(&s.plain_moving),
         "{:.2}° against plain {:.2}°",
         rms(&s.moving),
         rms(&s.plain_moving)
