@@ -8,24 +8,30 @@
 //!
 //! * [`WaveAccel`] — the antenna's acceleration from its velocity fixes: per NED axis a Kalman filter on
 //!   `[v, a, j, s]`, `v̇ = a + s`, the wave band `a` a second-order resonator (`ȧ = j`,
-//!   `j̇ = −ω² a − 2ζω j + w`, damping [`WAVE_DAMPING`]) and `s` a random walk (a manoeuvre's slow
-//!   acceleration: a turn, a change of speed). `ω` follows the waves: the ratio of the estimated jerk's and
-//!   acceleration's mean squares (`E[j²]/E[a²]`, exact for one sinusoid), over [`OMEGA_TIME_S`]. Each fix
-//!   updates the filter at its own validity time; the acceleration is predicted from there to the newest
-//!   sample (a fix arrives late by the receiver's latency: the served heading is for the newest sample). The
-//!   vertical axis is used only when the fixes carry a climb (else the vertical acceleration is taken as zero
-//!   with the resonator's stationary variance).
-//! * [`LeverArm`] — the antenna's offset from the module in the level frame, `L = Rᵀ r` (`r` the antenna from
-//!   the module in body axes), from the attitudes served: per axis a constant-acceleration Kalman filter (white
-//!   jerk), whose `L̈` one sample ahead is the lever arm's share: `a_module = a_antenna − L̈`. A tilt error `ε`
-//!   at the wave frequency comes back through `L̈` as `ω² |r| ε / g` (0.4 ε at 0.2 Hz and 2.5 m): the loop
-//!   contracts.
+//!   `j̇ = −ω² a − 2ζω j + w`, damping `WAVE_DAMPING`) and `s` a random walk (a manoeuvre's slow
+//!   acceleration: a turn, a change of speed). `ω` is the hull's own swing ([`LeverArm::omega2`]: the hull
+//!   rolls at the waves' encounter period), or before it swings, from the fixes themselves
+//!   (`E|v(t) − v(t−T)|² = 2 E|v − v̄|² (1 − cos ωT)`). Each fix updates the filter at its stamp (the fixes'
+//!   time offset is not observable at sea: 0 ± `TIME_OFFSET_SIGMA_S` in the 1σ); the acceleration is
+//!   predicted from there to the newest sample (a fix arrives late by the receiver's latency: the served
+//!   heading is for the newest sample). The vertical axis is used only when the fixes carry a climb (else the
+//!   vertical acceleration is taken as zero with the resonator's stationary variance).
+//! * [`LeverArm`] — the lever arm to the antenna, `a_module = a_antenna − L̈` with `L = Rᵀ r` (`r` the antenna
+//!   from the module in body axes). In a narrow-band sea the hull's rotation `θ` from its mean attitude
+//!   (`R L̄ − r = r × θ`, `L̄` the mean of `L` over `OMEGA_MEAN_TIME_S`, kept in the heading's frame) has
+//!   `θ̈ ≈ −W θ`, `W` each body axis's ω² (roll and pitch at their own periods, from the attitudes served;
+//!   about z the field's swing), so `R L̈ ≈ −(W θ) × r`. A loop through the served attitude would have a gain
+//!   `ω² |r| / g` (above 1 for a short sea on a tall mast): the part of `θ` that depends on the down being
+//!   solved for (through `L̄`'s vertical) is linear in it and is solved for, not iterated.
 //! * [`Marine::down`] — down in body axes, the direction of `R a_module − f_b`: `R` from the field and the
-//!   down itself (TRIAD, as in [`super::solve`]) with `ψ₀` (the road filter's angle from magnetic to GNSS
-//!   north), iterated three times from the accelerometer's own down. Its variance per tilt axis: the
-//!   predicted acceleration's (horizontal, from the filter's covariance), the lever arm's, `|a_h|² σ²(ψ₀)`, all
-//!   over `g²`, plus the accelerometer's own noise (a quarter of the running mean square of the served
-//!   down's change per sample: white noise of variance `σ²` per axis gives `4σ²` over the two axes).
+//!   down itself (TRIAD, as in `super::solve`) with `ψ₀` (the angle from magnetic to GNSS north, the
+//!   caller's prior: the road filter's estimate is not observable at sea), iterated three times from the
+//!   accelerometer's own down. Its variance per tilt axis: the predicted acceleration's (horizontal, from the
+//!   filter's covariance), the lever term's (`LEVER_MODEL_ERROR` of it), `|a_h|² σ²(ψ₀)` and
+//!   `ω² |a_h|² σ²(τ)`, over the effective gravity, plus the accelerometer's own noise (a quarter of the
+//!   running mean square of the per-sample down's change: white noise of variance `σ²` per axis gives `4σ²`
+//!   over the two axes). The down served is that per-sample down smoothed by a constant-acceleration filter
+//!   well above the wave band (`Smooth`), its noise term the smoothing's variance.
 
 use std::f64::consts::TAU;
 
@@ -67,6 +73,10 @@ const LEVER_MODEL_ERROR: f64 = 0.3;
 const NOISE_TIME_S: f64 = 10.0;
 /// 1σ of the fixes' time offset from the samples' clock at sea, seconds (the road filter's prior).
 const TIME_OFFSET_SIGMA_S: f64 = 0.15;
+/// White-jerk density of the served down's smoothing, rad²/s⁵. Measured on the truth model's seaway (GNSS 5
+/// Hz, tuning seeds 1-6, moving RMS and largest step): off 1.766°, 11.2°; 1: 1.751°, 2.4°; 3: 1.738°, 2.8°;
+/// 10: 1.727°, 3.4°.
+const SMOOTH_JERK_PSD: f64 = 3.0;
 /// Iterations of the down with the acceleration rotated by the down itself.
 const ITERATIONS: usize = 3;
 
@@ -220,7 +230,7 @@ pub struct WaveAccel {
     /// Whether the vertical axis is measured (the fixes carry a climb).
     vertical: bool,
     /// `ω` in the model; the horizontal velocity's slow mean; the running means of its square about that
-    /// mean and of the square of its change over about [`OMEGA_LAG_S`] (the measurement noise removed); the
+    /// mean and of the square of its change over about `OMEGA_LAG_S` (the measurement noise removed); the
     /// recent fixes (time, horizontal velocity) that change is taken over.
     omega: f64,
     /// The hull's own swing's `ω`, when it swings (see [`LeverArm::omega2`]): it takes precedence (the
@@ -446,7 +456,7 @@ impl LeverArm {
     }
 
     /// Each body axis's ω² of the hull's rotation (roll about x, pitch about y: their own periods) from the
-    /// attitudes served, where that axis swings by more than [`SWING_MIN_RAD`]; else (and about z, which a
+    /// attitudes served, where that axis swings by more than `SWING_MIN_RAD`; else (and about z, which a
     /// lever arm along z hardly sees) the field's.
     fn omega2_axes(&self) -> Option<Vector3<f64>> {
         let field = self.omega2()?;
@@ -485,7 +495,7 @@ impl LeverArm {
     }
 
     /// The hull's angular frequency squared from the field's swing, rad²/s², once it swings by more than
-    /// [`SWING_MIN_RAD`].
+    /// `SWING_MIN_RAD`.
     pub fn omega2(&self) -> Option<f64> {
         (self.m_dev2 > SWING_MIN_RAD * SWING_MIN_RAD).then(|| {
             (self.m_rate2 / self.m_dev2).clamp(OMEGA_MIN_RAD_S.powi(2), OMEGA_MAX_RAD_S.powi(2))
@@ -546,6 +556,63 @@ impl LeverArm {
     }
 }
 
+/// The served down smoothed: per component a constant-acceleration Kalman filter (white jerk of density
+/// `SMOOTH_JERK_PSD`) on the marine model's per-sample down, whose noise is the accelerometer's vibration
+/// (0.5° per sample in the truth model's hull). Its bandwidth (`(q/(r dt))^(1/6)`, about 13 rad/s at 100 Hz)
+/// is far above the waves' (0.6-1.6 rad/s): the lag of a sinusoid there is of the order `(ω/ω_b)³`.
+#[derive(Debug, Clone, Default)]
+struct Smooth {
+    t: Option<f64>,
+    x: [Vector3<f64>; 3],
+    p: Matrix3<f64>,
+}
+
+impl Smooth {
+    /// A new down `z` at `t_s` with noise variance `r` per component; the smoothed down and its variance.
+    fn push(&mut self, t_s: f64, z: &Vector3<f64>, r: f64) -> (Vector3<f64>, f64) {
+        let q_psd = knob("ATT_MARINE_SMOOTH_Q", SMOOTH_JERK_PSD);
+        let gap = self.t.map_or(f64::INFINITY, |t| t_s - t);
+        let continues = gap > 0.0 && gap < 0.5 && q_psd > 0.0 && r > 0.0;
+        if !continues {
+            for (i, x) in self.x.iter_mut().enumerate() {
+                *x = Vector3::new(z[i], 0.0, 0.0);
+            }
+            self.p = Matrix3::from_diagonal(&Vector3::new(r.max(1e-12), 1.0, 10.0));
+            self.t = Some(t_s);
+            return (*z, r);
+        }
+        let dt = gap;
+        let phi = Matrix3::new(1.0, dt, 0.5 * dt * dt, 0.0, 1.0, dt, 0.0, 0.0, 1.0);
+        let (d2, d3) = (dt * dt, dt * dt * dt);
+        let q = Matrix3::new(
+            d3 * d2 / 20.0,
+            d2 * d2 / 8.0,
+            d3 / 6.0,
+            d2 * d2 / 8.0,
+            d3 / 3.0,
+            d2 / 2.0,
+            d3 / 6.0,
+            d2 / 2.0,
+            dt,
+        ) * q_psd;
+        let p = phi * self.p * phi.transpose() + q;
+        let k: Vector3<f64> = p.column(0) / (p[(0, 0)] + r);
+        let mut ikh = Matrix3::<f64>::identity();
+        for i in 0..3 {
+            ikh[(i, 0)] -= k[i];
+        }
+        self.p = ikh * p * ikh.transpose() + k * k.transpose() * r;
+        let mut out = Vector3::zeros();
+        for (i, x) in self.x.iter_mut().enumerate() {
+            let pred = phi * *x;
+            *x = pred + k * (z[i] - pred.x);
+            out[i] = x.x;
+        }
+        self.t = Some(t_s);
+        (out.normalize(), self.p[(0, 0)])
+    }
+}
+
 /// A level-frame vector turned to the heading of `frame` (`sign` 1: north-east-down to forward-starboard-
 /// down; −1: back).
 fn to_heading(v: &Vector3<f64>, frame: &[Vector3<f64>; 3], sign: f64) -> Vector3<f64> {
@@ -573,6 +640,7 @@ pub struct Marine {
     lever: LeverArm,
     noise_var: Option<f64>,
     last: Option<(f64, Vector3<f64>)>,
+    smooth: Smooth,
     /// The last sample's antenna acceleration (magnetic level frame) and lever-arm term (body axes), for
     /// the tests' look inside.
     #[cfg(test)]
@@ -607,6 +675,7 @@ impl Marine {
             lever: LeverArm::new(antenna_m)?,
             noise_var: None,
             last: None,
+            smooth: Smooth::default(),
             #[cfg(test)]
             probe: (Vector3::zeros(), Vector3::zeros()),
             #[cfg(test)]
@@ -715,6 +784,19 @@ impl Marine {
             }
             down = lhs.lu().solve(&rhs)?.normalize();
         }
+        // The accelerometer's own noise: the per-sample down's change (white: 4σ² over two axes); the down
+        // served is smoothed, its variance the smoothing's.
+        let noise = self.noise_var.unwrap_or(0.0);
+        if let Some((t0, d0)) = self.last {
+            let frac = ((t_s - t0) / NOISE_TIME_S).clamp(0.0, 1.0);
+            let d2 = (down - d0).norm_squared() / 4.0;
+            self.noise_var = Some(match self.noise_var {
+                None => d2,
+                Some(v) => v + (d2 - v) * frac,
+            });
+        }
+        self.last = Some((t_s, down));
+        let (down, noise) = self.smooth.push(t_s, &down, noise);
         frame[2] = down;
         let lever = lever.map(|(w, lh)| (w, to_heading(&lh, &frame, -1.0)));
         if let Some((_, lm)) = lever {
@@ -729,17 +811,6 @@ impl Marine {
             });
             self.probe = (a_ant, lt);
         }
-        let noise = self.noise_var.unwrap_or(0.0);
-        // The accelerometer's own noise: the served down's change per sample (white: 4σ² over two axes).
-        if let Some((t0, d0)) = self.last {
-            let frac = ((t_s - t0) / NOISE_TIME_S).clamp(0.0, 1.0);
-            let d2 = (down - d0).norm_squared() / 4.0;
-            self.noise_var = Some(match self.noise_var {
-                None => d2,
-                Some(v) => v + (d2 - v) * frac,
-            });
-        }
-        self.last = Some((t_s, down));
         let var_h = 0.5 * (var.x + var.y);
         let a_h2 = a_ant.x * a_ant.x + a_ant.y * a_ant.y;
         let lever_var = lever.map_or(0.0, |(w, _)| {
