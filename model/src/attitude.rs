@@ -197,6 +197,10 @@ const UNAIDED_HIDDEN_RAMP_S: f64 = 30.0;
 const SEAWAY_BLEND_S: f64 = 2.0;
 /// Time constant of the accelerometer's mean direction in a seaway (the waves average out), s.
 const SEAWAY_MEAN_TIME_S: f64 = 10.0;
+/// The marine model takes a fix this long after its stamp (see [`AttitudeEstimator::feed_marine`]), s.
+/// Shorter predicts less far (measured on the truth model's seaway, GNSS 5 Hz arriving 0.2 s after the stamp,
+/// tuning seeds 1-6: on arrival 1.738°, 0.3 s 1.857°, 0.5 s (the road filter's lag) 2.036° moving RMS).
+const MARINE_HOLD_S: f64 = 0.3;
 /// Prior 1σ of `ψ₀` when the declination is known (the module's yaw in the vehicle left), and when not, degrees.
 const PSI_PRIOR_KNOWN_DEG: f64 = 5.0;
 const PSI_PRIOR_UNKNOWN_DEG: f64 = 30.0;
@@ -547,6 +551,8 @@ pub struct AttitudeEstimator {
     /// the last sample.
     marine: marine::Marine,
     sea_aided: bool,
+    /// Fixes not yet handed to the marine model (see [`Self::feed_marine`]).
+    marine_fixes: VecDeque<GnssFix>,
     /// The down served last (with the body's tilt).
     out_served: Option<Vector3<f64>>,
     // Lagged filter.
@@ -832,6 +838,7 @@ impl AttitudeEstimator {
             sea_blend: 1.0,
             marine,
             sea_aided: false,
+            marine_fixes: VecDeque::new(),
             out_served: None,
             buffer: VecDeque::new(),
             filter_t: None,
@@ -916,22 +923,7 @@ impl AttitudeEstimator {
         }
         self.last_fix_t = Some(fix.t_s);
         self.newest_fix = Some((fix.t_s + self.tau, fix.speed_mps));
-        // The marine model takes each fix as it arrives (it predicts forward to the newest sample), at its
-        // stamp: the road filter's τ is not observable at sea (measured on the truth model's seaway: it
-        // wanders to ±0.5 s with a 1σ of 0.01 s), so the marine model's 1σ carries the offset's prior instead.
-        // The checks above passed, so it refuses nothing the road filter takes.
-        if let Some(v) = fix.velocity_ned_mps() {
-            #[cfg(test)]
-            let tau = std::env::var("ATT_MARINE_TAU")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0.0);
-            #[cfg(not(test))]
-            let tau = 0.0;
-            let _ = self
-                .marine
-                .push_fix(fix.t_s + tau, v, fix.climb_mps.is_some());
-        }
+        self.marine_fixes.push_back(fix);
         self.fixes.push_back(fix);
         FixDisposition::Queued
     }
@@ -965,6 +957,7 @@ impl AttitudeEstimator {
         }
         let dt = self.last_t.map_or(0.0, |p| s.t_s - p);
         self.last_t = Some(s.t_s);
+        self.feed_marine(s.t_s);
         self.buffer.push_back(Buffered {
             t_s: s.t_s,
             f: s.accel_mps2,
@@ -979,6 +972,35 @@ impl AttitudeEstimator {
         }
         self.output(&s, dt)
             .ok_or(AttitudeError::NoHeading { t_s: s.t_s })
+    }
+
+    /// Hands the marine model the fixes whose stamp is [`MARINE_HOLD_S`] behind the sample: the same fixes at
+    /// the same samples whenever they arrived within that time (as the road filter's lag does for it: the
+    /// service, whose fixes come late by the receiver's latency, and a replay of its recording, whose fixes
+    /// come at their stamps, serve the same heading; a fix later than that is used as it arrives, and the two
+    /// may then differ). Each at its stamp: the road filter's τ is not observable
+    /// at sea (measured on the truth model's seaway: it wanders to ±0.5 s with a 1σ of 0.01 s), so the
+    /// marine model's 1σ carries the offset's prior instead.
+    fn feed_marine(&mut self, now_s: f64) {
+        #[cfg(test)]
+        let hold = std::env::var("ATT_MARINE_HOLD")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(MARINE_HOLD_S);
+        #[cfg(not(test))]
+        let hold = MARINE_HOLD_S;
+        while let Some(fix) = self
+            .marine_fixes
+            .front()
+            .copied()
+            .filter(|f| f.t_s + hold <= now_s)
+        {
+            self.marine_fixes.pop_front();
+            if let Some(v) = fix.velocity_ned_mps() {
+                // Checked as the road filter's (in order, finite): nothing here to refuse.
+                let _ = self.marine.push_fix(fix.t_s, v, fix.climb_mps.is_some());
+            }
+        }
     }
 
     /// The newest sample's attitude from the lagged state.

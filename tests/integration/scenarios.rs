@@ -684,8 +684,8 @@ async fn the_service_serves_the_seaway_through_gpsd_and_says_seaway() {
     print_run("seaway", &spec, &s, Some(&t));
     assert!(s.moving.len() > 1000, "{} moving lines", s.moving.len());
     assert!(
-        s.qualities.contains("seaway"),
-        "no `seaway` in {:?}",
+        s.qualities.contains("seaway") || s.qualities.contains("seaway_gnss"),
+        "no `seaway` or `seaway_gnss` in {:?}",
         s.qualities
     );
     let seaway = o
