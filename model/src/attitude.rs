@@ -76,6 +76,13 @@
 //! outage turns the heading smoothly; a fix's small correction passes at once), the served `K` with a 0.3 s
 //! time constant.
 //!
+//! # At sea
+//! A hull in a seaway (declared, or detected: see [`VehicleModel`]) rolls by the waves faster than the road
+//! model's random walk follows. There the marine filter ([`marine`]) serves while there are fixes: the
+//! accelerometer less the module's acceleration, the antenna's from the velocity fixes predicted to the newest
+//! sample, less the lever arm's to the antenna ([`AttitudeSettings::antenna_m`]); without a fix, the plain
+//! tilt compensation.
+//!
 //! # Without GNSS
 //! Without a fix for [`AttitudeSettings::gnss_timeout_s`], the velocity is dropped and the tilt is corrected
 //! only by the pseudo-measurement "no horizontal acceleration" on 0.1 s blocks that look unaccelerated:
@@ -227,6 +234,16 @@ const UNAIDED_HIDDEN_RAMP_S: f64 = 30.0;
 const SEAWAY_BLEND_S: f64 = 2.0;
 /// Time constant of the accelerometer's mean direction in a seaway (the waves average out), s.
 const SEAWAY_MEAN_TIME_S: f64 = 10.0;
+/// The marine model takes a fix this long after its stamp (see [`AttitudeEstimator::feed_marine`]), s.
+/// Shorter predicts less far (measured on the truth model's seaway, GNSS 5 Hz arriving 0.2 s after the stamp,
+/// tuning seeds 1-6: on arrival 1.738°, 0.3 s 1.857°, 0.5 s (the road filter's lag) 2.036° moving RMS).
+const MARINE_HOLD_S: f64 = 0.3;
+/// Prior 1σ of `ψ₀` when the declination is known (the module's yaw in the vehicle left), and when not, degrees.
+const PSI_PRIOR_KNOWN_DEG: f64 = 5.0;
+const PSI_PRIOR_UNKNOWN_DEG: f64 = 30.0;
+/// In a seaway the marine model ([`marine`]) serves while the newest fix's validity time is at most this far
+/// behind the sample (half a wave period at the shortest: a prediction further ahead loses the phase), s.
+const MARINE_FIX_TIMEOUT_S: f64 = 1.5;
 
 /// Settings of the estimator; [`AttitudeSettings::road_vehicle`] gives the defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -266,13 +283,15 @@ pub struct AttitudeSettings {
 /// Which motion model serves the heading.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum VehicleModel {
-    /// The road model, until the velocity fixes' innovations say a hull in a seaway (then the plain tilt
-    /// compensation, [`AttitudeQuality::Seaway`], until they settle again).
+    /// The road model, until the velocity fixes' innovations (or, without GNSS, the swing) say a hull in a
+    /// seaway (then the seaway model, [`AttitudeQuality::SeawayGnss`] or [`AttitudeQuality::Seaway`], until
+    /// a stop).
     #[default]
     Auto,
     /// The road model always.
     Land,
-    /// A boat: the plain tilt compensation always (`installation.vehicle = "boat"`).
+    /// A boat: the seaway model always (`installation.vehicle = "boat"`): the marine filter while there are
+    /// fixes ([`marine`]), else the plain tilt compensation.
     Boat,
 }
 
@@ -333,6 +352,15 @@ impl AttitudeSettings {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(AttitudeError::Setting { name });
             }
+        }
+        if !self
+            .antenna_m
+            .iter()
+            .all(|x| x.is_finite() && x.abs() <= 100.0)
+        {
+            return Err(AttitudeError::Setting {
+                name: "antenna_m (each component finite, within ±100 m)",
+            });
         }
         if self.max_time_offset_s > self.lag_s {
             return Err(AttitudeError::Setting {
@@ -400,9 +428,12 @@ pub enum AttitudeQuality {
     Unaided,
     /// Moving without GNSS and accelerating: the tilt is carried, its 1σ growing.
     Carried,
-    /// A boat in a seaway (declared, or the road model's innovations say so): the plain tilt compensation,
-    /// its 1σ from the accelerometer's spread about its mean direction.
+    /// A boat in a seaway (declared, or the road model's innovations say so) without GNSS: the plain tilt
+    /// compensation, its 1σ from the accelerometer's spread about its mean direction.
     Seaway,
+    /// A boat in a seaway with GNSS velocity: the accelerometer less the module's acceleration from the
+    /// fixes (the waves' orbits and the antenna's lever arm, [`marine`]).
+    SeawayGnss,
 }
 
 impl AttitudeQuality {
@@ -415,6 +446,7 @@ impl AttitudeQuality {
             Self::Unaided => "unaided",
             Self::Carried => "carried",
             Self::Seaway => "seaway",
+            Self::SeawayGnss => "seaway_gnss",
         }
     }
 }
@@ -613,6 +645,12 @@ pub struct AttitudeEstimator {
     /// SEAWAY_BLEND_S, and how far that fade is (0 … 1).
     sea_offset: Vector3<f64>,
     sea_blend: f64,
+    /// In a seaway: the marine model (GNSS velocity's acceleration and the lever arm), and whether it served
+    /// the last sample.
+    marine: marine::Marine,
+    sea_aided: bool,
+    /// Fixes not yet handed to the marine model (see [`Self::feed_marine`]).
+    marine_fixes: VecDeque<GnssFix>,
     /// The down served last (with the body's tilt).
     out_served: Option<Vector3<f64>>,
     // Lagged filter.
@@ -855,9 +893,9 @@ impl AttitudeEstimator {
         }
 
         let psi_sigma = if settings.declination_deg.is_some() {
-            5f64.to_radians()
+            PSI_PRIOR_KNOWN_DEG.to_radians()
         } else {
-            30f64.to_radians()
+            PSI_PRIOR_UNKNOWN_DEG.to_radians()
         };
         p[(I_PSI, I_PSI)] = psi_sigma * psi_sigma;
         let tau_sigma = 0.15f64.min(settings.max_time_offset_s.max(1e-3));
@@ -866,6 +904,16 @@ impl AttitudeEstimator {
         let w0 = CURVATURE_SIGMA_DEG_PER_M.to_radians();
         p[(I_W, I_W)] = w0 * w0;
         p[(I_W + 1, I_W + 1)] = w0 * w0;
+        let marine = marine::Marine::new(
+            settings.gnss_velocity_sigma_mps,
+            settings.antenna_m,
+            settings.gravity_mps2,
+            MARINE_FIX_TIMEOUT_S,
+        )
+        .map_err(|e| match e {
+            marine::MarineError::Setting { name } => AttitudeError::Setting { name },
+            _ => AttitudeError::Setting { name: "marine" },
+        })?;
         Ok(Self {
             s: settings,
             last_t: None,
@@ -896,6 +944,9 @@ impl AttitudeEstimator {
             sea_spread: 0.0,
             sea_offset: Vector3::zeros(),
             sea_blend: 1.0,
+            marine,
+            sea_aided: false,
+            marine_fixes: VecDeque::new(),
             out_served: None,
             buffer: VecDeque::new(),
             filter_t: None,
@@ -983,6 +1034,7 @@ impl AttitudeEstimator {
         }
         self.last_fix_t = Some(fix.t_s);
         self.newest_fix = Some((fix.t_s + self.tau, fix.speed_mps));
+        self.marine_fixes.push_back(fix);
         self.fixes.push_back(fix);
         FixDisposition::Queued
     }
@@ -1016,6 +1068,7 @@ impl AttitudeEstimator {
         }
         let dt = self.last_t.map_or(0.0, |p| s.t_s - p);
         self.last_t = Some(s.t_s);
+        self.feed_marine(s.t_s);
         self.buffer.push_back(Buffered {
             t_s: s.t_s,
             f: s.accel_mps2,
@@ -1030,6 +1083,35 @@ impl AttitudeEstimator {
         }
         self.output(&s, dt)
             .ok_or(AttitudeError::NoHeading { t_s: s.t_s })
+    }
+
+    /// Hands the marine model the fixes whose stamp is [`MARINE_HOLD_S`] behind the sample: the same fixes at
+    /// the same samples whenever they arrived within that time (as the road filter's lag does for it: the
+    /// service, whose fixes come late by the receiver's latency, and a replay of its recording, whose fixes
+    /// come at their stamps, serve the same heading; a fix later than that is used as it arrives, and the two
+    /// may then differ). Each at its stamp: the road filter's τ is not observable
+    /// at sea (measured on the truth model's seaway: it wanders to ±0.5 s with a 1σ of 0.01 s), so the
+    /// marine model's 1σ carries the offset's prior instead.
+    fn feed_marine(&mut self, now_s: f64) {
+        #[cfg(test)]
+        let hold = std::env::var("ATT_MARINE_HOLD")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(MARINE_HOLD_S);
+        #[cfg(not(test))]
+        let hold = MARINE_HOLD_S;
+        while let Some(fix) = self
+            .marine_fixes
+            .front()
+            .copied()
+            .filter(|f| f.t_s + hold <= now_s)
+        {
+            self.marine_fixes.pop_front();
+            if let Some(v) = fix.velocity_ned_mps() {
+                // Checked as the road filter's (in order, finite): nothing here to refuse.
+                let _ = self.marine.push_fix(fix.t_s, v, fix.climb_mps.is_some());
+            }
+        }
     }
 
     /// The newest sample's attitude from the lagged state.
@@ -1331,17 +1413,32 @@ impl AttitudeEstimator {
     }
 
     /// A boat in a seaway: each sample's own tilt compensation (the road model's random walk cannot follow
-    /// the waves' roll, and a hull does not move along its floor), with the tilt's 1σ from the accelerometer's
-    /// spread about its slow mean direction (the waves' tilt and their acceleration: an upper bound).
+    /// the waves' roll, and a hull does not move along its floor), less the module's acceleration from the
+    /// GNSS velocity while there are fixes ([`marine`], quality `seaway_gnss`). Without them (quality
+    /// `seaway`) the tilt's 1σ is the accelerometer's spread about its slow mean direction (the waves' tilt
+    /// and their acceleration: an upper bound). A change of what serves turns the served down over
+    /// SEAWAY_BLEND_S, as entering the seaway does.
     fn output_seaway(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
         let plain = -s.accel_mps2.normalize();
-        if self.sea_down.is_none() {
-            // Entering: from the down served last, without a jump.
-            self.sea_offset = self.out_served.map_or(Vector3::zeros(), |d| d - plain);
+        // ψ₀ from its prior (the declination; the samples are in the vehicle's axes): the road filter's
+        // estimate is not observable at sea either (measured: −23° to +15° on the truth model's seaway with
+        // a declination of 0, its 1σ claiming 1°).
+        let (psi, psi_sigma) = match self.s.declination_deg {
+            Some(d) => (d.to_radians(), PSI_PRIOR_KNOWN_DEG.to_radians()),
+            None => (0.0, PSI_PRIOR_UNKNOWN_DEG.to_radians()),
+        };
+        let aided = self
+            .marine
+            .down(s.t_s, &s.accel_mps2, &s.field, psi, psi_sigma * psi_sigma);
+        let target = aided.map_or(plain, |a| a.down);
+        if self.sea_down.is_none() || aided.is_some() != self.sea_aided {
+            // Entering, or the GNSS came or went: from the down served last, without a jump.
+            self.sea_offset = self.out_served.map_or(Vector3::zeros(), |d| d - target);
             self.sea_blend = 0.0;
+            self.sea_aided = aided.is_some();
         }
         self.sea_blend = (self.sea_blend + dt / SEAWAY_BLEND_S).min(1.0);
-        let down = (plain + self.sea_offset * (1.0 - self.sea_blend)).normalize();
+        let down = (target + self.sea_offset * (1.0 - self.sea_blend)).normalize();
         self.out_served = Some(down);
         let frac = (dt / SEAWAY_MEAN_TIME_S).clamp(0.0, 1.0);
         let mean = match self.sea_down {
@@ -1359,8 +1456,8 @@ impl AttitudeEstimator {
         self.out_d = Some(down);
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
         let j = sensitivities(&down, &basis(&down), &Vector2::zeros(), s)?;
-        let cov =
-            j * (Matrix2::identity() * (self.sea_spread + blending * blending)) * j.transpose();
+        let tilt_var = aided.map_or(self.sea_spread, |a| a.tilt_var_rad2);
+        let cov = j * (Matrix2::identity() * (tilt_var + blending * blending)) * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
         Some(AttitudeEstimate {
             t_s: s.t_s,
@@ -1370,9 +1467,13 @@ impl AttitudeEstimator {
             heading_sigma_deg: (cov[(0, 0)] + base * base).sqrt().to_degrees(),
             pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
             roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
-            quality: AttitudeQuality::Seaway,
+            quality: if aided.is_some() {
+                AttitudeQuality::SeawayGnss
+            } else {
+                AttitudeQuality::Seaway
+            },
             dynamic: true,
-            gnss_aided: self.v.is_some(),
+            gnss_aided: aided.is_some() || self.v.is_some(),
         })
     }
 
@@ -2344,6 +2445,7 @@ impl AttitudeEstimator {
     }
 }
 
+pub mod marine;
 mod swell;
 
 #[cfg(test)]

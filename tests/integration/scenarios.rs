@@ -760,19 +760,19 @@ async fn the_service_serves_the_seaway_through_gpsd_and_says_seaway() {
     print_run("seaway", &spec, &s, Some(&t));
     assert!(s.moving.len() > 1000, "{} moving lines", s.moving.len());
     assert!(
-        s.qualities.contains("seaway"),
-        "no `seaway` in {:?}",
+        s.qualities.contains("seaway") || s.qualities.contains("seaway_gnss"),
+        "no `seaway` or `seaway_gnss` in {:?}",
         s.qualities
     );
     let seaway = o
         .lines
         .iter()
-        .filter(|l| l.t > first + 30.0 && l.quality == "seaway")
+        .filter(|l| l.t > first + 30.0 && l.quality.starts_with("seaway"))
         .count();
     let late = o.lines.iter().filter(|l| l.t > first + 30.0).count();
     assert!(
         seaway * 10 >= late * 9,
-        "{seaway} of {late} lines after 30 s say `seaway`"
+        "{seaway} of {late} lines after 30 s say `seaway` or `seaway_gnss`"
     );
     // Issue 28: the plain tilt compensation at sea is 3.6-7.8° RMS.
     let (rms_moving, _) = rms_max(&s.moving);

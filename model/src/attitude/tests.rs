@@ -1179,10 +1179,15 @@ fn truth_run_with(
         )
     });
     let latency = gnss.map_or(0.0, |g| g.latency_s);
-    let antenna_m = if arms.declared && kind != TruthKind::Seaway {
-        Vector3::from(arms.antenna_m)
-    } else {
-        Vector3::zeros()
+    // The seaway's receiver reports the centre of rotation's velocity; the module is at `lever_arm_m` from
+    // it (body axes, which are the samples' here: the truth module has no mount rotation). On land the
+    // antenna is where the arms put it, when declared.
+    let antenna_m = match kind {
+        TruthKind::Seaway => -Vector3::from(SeawayParams::default().lever_arm_m),
+        TruthKind::Road | TruthKind::Yard | TruthKind::Cycle if arms.declared => {
+            Vector3::from(arms.antenna_m)
+        }
+        TruthKind::Road | TruthKind::Yard | TruthKind::Cycle => Vector3::zeros(),
     };
     let settings = AttitudeSettings {
         dip_deg: Some(env.dip_deg),
@@ -1193,6 +1198,10 @@ fn truth_run_with(
     let mut est = AttitudeEstimator::new(settings).unwrap();
     let mut score = TruthScore::default();
     let mut next_fix = 0;
+    // `ATT_DEBUG_MARINE`: the marine model's antenna acceleration and lever-arm term against the truth's.
+    let mut probe = std::env::var("ATT_DEBUG_MARINE")
+        .is_ok()
+        .then_some((0.0, 0.0, 0.0, 0.0));
     let mut still_since: Option<f64> = None;
     let mut prev: Option<(f64, f64)> = None;
     for vs in VehicleStream::new(module.clone(), trajectory, motion, seed) {
@@ -1203,6 +1212,16 @@ fn truth_run_with(
         }
         let a = corrector.accel(&vs.sample.raw.accel);
         let m = corrector.mag(&vs.sample.raw.mag.field_reading());
+        // `ATT_ORACLE_ANTENNA`, `ATT_ORACLE_LEVER`: the marine model given the truth's antenna acceleration
+        // or lever-arm acceleration (what each part of its error costs).
+        est.marine.oracle = (
+            std::env::var("ATT_ORACLE_ANTENNA")
+                .is_ok()
+                .then_some(vs.state.accel_ned_mps2),
+            std::env::var("ATT_ORACLE_LEVER")
+                .is_ok()
+                .then_some(vs.state.module_accel_ned_mps2 - vs.state.accel_ned_mps2),
+        );
         let out = est
             .push_sample(AttitudeSample {
                 t_s: t,
@@ -1212,6 +1231,21 @@ fn truth_run_with(
             .unwrap();
         let truth = vs.sample.heading_deg;
         let err = heading_difference_deg(out.heading_deg, truth);
+        if out.quality == AttitudeQuality::SeawayGnss && probe.is_some() {
+            let (a_ant, lever) = est.marine.probe;
+            let st = &vs.state;
+            let r = st.body_from_ned;
+            let e_ant = a_ant - st.accel_ned_mps2;
+            let e_lever = lever - r * (st.module_accel_ned_mps2 - st.accel_ned_mps2);
+            if let Some(p) = probe.as_mut() {
+                p.0 += e_ant.x * e_ant.x + e_ant.y * e_ant.y;
+                p.1 += e_lever.x * e_lever.x + e_lever.y * e_lever.y;
+                p.2 += (r * (st.module_accel_ned_mps2 - st.accel_ned_mps2))
+                    .xy()
+                    .norm_squared();
+                p.3 += 1.0;
+            }
+        }
         if let Some((h, tr)) = prev.filter(|_| t >= 5.0) {
             let step = (heading_difference_deg(out.heading_deg, h)
                 - heading_difference_deg(truth, tr))
@@ -1250,7 +1284,10 @@ fn truth_run_with(
                         out.quality.as_str()
                     );
                 }
-                score.seaway += usize::from(out.quality == AttitudeQuality::Seaway);
+                score.seaway += usize::from(matches!(
+                    out.quality,
+                    AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss
+                ));
                 let q = score.by_quality.entry(out.quality.as_str()).or_default();
                 q.0.push(err);
                 q.1.push(out.heading_sigma_deg);
@@ -1292,6 +1329,18 @@ fn truth_run_with(
             }
             Some(_) => {}
         }
+    }
+    if let Some(p) = probe {
+        println!(
+            "marine seed {seed}: ψ₀ {:?} declination {:.2}°, τ {:?}, ω {:.3}; antenna acceleration error {:.3} m/s² RMS (horizontal), lever term error {:.3} m/s² RMS (body xy; the term itself {:.3})",
+            est.heading_offset_deg(),
+            env.declination_deg,
+            est.time_offset_s(),
+            est.marine.wave().omega_rad_s(),
+            (p.0 / p.3).sqrt(),
+            (p.1 / p.3).sqrt(),
+            (p.2 / p.3).sqrt()
+        );
     }
     score
 }
@@ -1407,10 +1456,10 @@ fn a_stop_is_standing_still_from_half_a_second_on_with_and_without_gnss() {
 }
 
 #[test]
-fn a_seaway_is_detected_and_served_plain_and_a_yard_is_not_a_seaway() {
-    // The truth model's boat (seed 2), GNSS 5 Hz at the centre of rotation: the road model's velocity
-    // innovations give it away; the plain tilt compensation then serves (before: 6.8° RMS against the
-    // plain's 5.3° on seeds 1-6).
+fn a_seaway_is_detected_and_served_by_the_marine_filter_and_a_yard_is_not_a_seaway() {
+    // The truth model's boat (seed 2, a tuning seed), GNSS 5 Hz at the centre of rotation, the module 2.7 m
+    // from it: the road model's velocity innovations give it away; the marine filter then serves (before:
+    // the plain tilt compensation, 4.99°; measured 1.45°).
     let s = truth_run(TruthKind::Seaway, 2, Some(TruthGnss::hz(5.0)));
     println!("seaway seed 2: {}", s.line());
     let share = s.seaway as f64 / s.moving.len() as f64;
@@ -1419,8 +1468,14 @@ fn a_seaway_is_detected_and_served_plain_and_a_yard_is_not_a_seaway() {
         "seaway model on {:.1} % of moving",
         100.0 * share
     );
+    let marine = s.by_quality.get("seaway_gnss").map_or(0, |q| q.0.len());
     assert!(
-        rms(&s.moving) <= 1.05 * rms(&s.plain_moving),
+        marine as f64 > 0.9 * s.moving.len() as f64,
+        "the marine filter on {marine} of {} moving",
+        s.moving.len()
+    );
+    assert!(
+        rms(&s.moving) <= 0.5 * rms(&s.plain_moving),
         "{:.2}° against plain {:.2}°",
         rms(&s.moving),
         rms(&s.plain_moving)
