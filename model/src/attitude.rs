@@ -516,8 +516,19 @@ struct Buffered {
 struct Solved {
     a_ne: Vector2<f64>,
     heading_rad: f64,
-    roll_rad: f64,
-    pitch_rad: f64,
+    /// The down the solution was made at: roll and pitch follow from it alone (computed when asked, since
+    /// most solutions are Jacobian columns that need only `a_ne` and the heading).
+    down: Vector3<f64>,
+}
+
+impl Solved {
+    fn roll_rad(&self) -> f64 {
+        self.down.y.atan2(self.down.z)
+    }
+
+    fn pitch_rad(&self) -> f64 {
+        (-self.down.x).atan2(self.down.y.hypot(self.down.z))
+    }
 }
 
 /// The GNSS antenna's velocity relative to the module at a filter time (its lever arm turning with the
@@ -829,21 +840,39 @@ fn tilted(
 /// The two-vector solution at a down vector: the specific force in the true level frame and the attitude
 /// (eq. of [`crate::heading::attitude`], with down given instead of taken from the accelerometer).
 fn solve(down: &Vector3<f64>, f: &Vector3<f64>, m: &Vector3<f64>, psi: f64) -> Option<Solved> {
+    let (east, north) = level_axes(down, m)?;
+    let (fnorth, feast) = (f.dot(&north), f.dot(&east));
+    let (s, c) = psi.sin_cos();
+    Some(Solved {
+        a_ne: Vector2::new(fnorth * c - feast * s, fnorth * s + feast * c),
+        heading_rad: east.x.atan2(north.x),
+        down: *down,
+    })
+}
+
+/// The level frame's east and north in body axes at a down vector and a field (none when they are parallel).
+fn level_axes(down: &Vector3<f64>, m: &Vector3<f64>) -> Option<(Vector3<f64>, Vector3<f64>)> {
     let east = down.cross(m);
     let en = east.norm();
     if !(en > 1e-9 * m.norm()) {
         return None;
     }
     let east = east / en;
-    let north = east.cross(down);
+    Some((east, east.cross(down)))
+}
+
+/// The specific force in the true level frame at a down vector: [`solve`]'s `a_ne` alone (a Jacobian column
+/// needs no angles).
+fn level_accel(
+    down: &Vector3<f64>,
+    f: &Vector3<f64>,
+    m: &Vector3<f64>,
+    psi: f64,
+) -> Option<Vector2<f64>> {
+    let (east, north) = level_axes(down, m)?;
     let (fnorth, feast) = (f.dot(&north), f.dot(&east));
     let (s, c) = psi.sin_cos();
-    Some(Solved {
-        a_ne: Vector2::new(fnorth * c - feast * s, fnorth * s + feast * c),
-        heading_rad: east.x.atan2(north.x),
-        roll_rad: down.y.atan2(down.z),
-        pitch_rad: (-down.x).atan2(down.y.hypot(down.z)),
-    })
+    Some(Vector2::new(fnorth * c - feast * s, fnorth * s + feast * c))
 }
 
 /// Sensitivities of heading, roll and pitch (rows) to the tilt (columns, tangent basis `e` of `base`) at
@@ -864,8 +893,8 @@ fn sensitivities(
         let sp = solve(&tilted(base, e, &dp), &s.accel_mps2, &s.field, 0.0)?;
         let sm = solve(&tilted(base, e, &dm), &s.accel_mps2, &s.field, 0.0)?;
         j[(0, c)] = angle_diff(sp.heading_rad, sm.heading_rad) / (2.0 * h);
-        j[(1, c)] = angle_diff(sp.roll_rad, sm.roll_rad) / (2.0 * h);
-        j[(2, c)] = (sp.pitch_rad - sm.pitch_rad) / (2.0 * h);
+        j[(1, c)] = angle_diff(sp.roll_rad(), sm.roll_rad()) / (2.0 * h);
+        j[(2, c)] = (sp.pitch_rad() - sm.pitch_rad()) / (2.0 * h);
     }
     Some(j)
 }
@@ -1141,8 +1170,8 @@ impl AttitudeEstimator {
         Some(AttitudeEstimate {
             t_s: s.t_s,
             heading_deg: wrap_360(at.heading_rad.to_degrees()),
-            pitch_deg: at.pitch_rad.to_degrees(),
-            roll_deg: at.roll_rad.to_degrees(),
+            pitch_deg: at.pitch_rad().to_degrees(),
+            roll_deg: at.roll_rad().to_degrees(),
             heading_sigma_deg: heading_sigma.to_degrees(),
             pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
             roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
@@ -1462,8 +1491,8 @@ impl AttitudeEstimator {
         Some(AttitudeEstimate {
             t_s: s.t_s,
             heading_deg: wrap_360(at.heading_rad.to_degrees()),
-            pitch_deg: at.pitch_rad.to_degrees(),
-            roll_deg: at.roll_rad.to_degrees(),
+            pitch_deg: at.pitch_rad().to_degrees(),
+            roll_deg: at.roll_rad().to_degrees(),
             heading_sigma_deg: (cov[(0, 0)] + base * base).sqrt().to_degrees(),
             pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
             roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
@@ -1611,8 +1640,8 @@ impl AttitudeEstimator {
         for c in 0..2 {
             let mut dp = body;
             dp[c] += h;
-            let sp = solve(&tilted(&self.d, &e, &dp), &b.f, &b.m, self.psi)?;
-            let col = (sp.a_ne - s0.a_ne) / h;
+            let ap = level_accel(&tilted(&self.d, &e, &dp), &b.f, &b.m, self.psi)?;
+            let col = (ap - s0.a_ne) / h;
             j[(0, I_D1 + c)] = col.x;
             j[(1, I_D1 + c)] = col.y;
         }

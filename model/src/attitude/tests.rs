@@ -709,8 +709,8 @@ fn tail_analysis() {
                     let yaw = d.truth[k].0.to_radians();
                     let ae = s0.a_ne - a_true.xy();
                     fstat = [
-                        s0.pitch_rad.to_degrees() - d.truth[k].1,
-                        s0.roll_rad.to_degrees() - d.truth[k].2,
+                        s0.pitch_rad().to_degrees() - d.truth[k].1,
+                        s0.roll_rad().to_degrees() - d.truth[k].2,
                         heading_difference_deg(wrap_360(s0.heading_rad.to_degrees()), d.truth[k].0),
                         ae.x * yaw.cos() + ae.y * yaw.sin(),
                         -ae.x * yaw.sin() + ae.y * yaw.cos(),
@@ -1496,8 +1496,7 @@ fn a_fix_without_a_track_measures_the_speed_not_a_zero_velocity() {
     let s0 = Solved {
         a_ne: Vector2::zeros(),
         heading_rad: 0.0,
-        roll_rad: 0.0,
-        pitch_rad: 0.0,
+        down: Vector3::z(),
     };
     let now = est.filter_t.unwrap();
     let fix = GnssFix {
