@@ -443,7 +443,8 @@ pub struct ApplyArgs {
     pub gnss: Option<PathBuf>,
     /// Who makes heading, roll and pitch: `auto` (the attitude estimator on a vehicle: the calibration has an
     /// installation layer, or --gnss is given; else each row's own tilt compensation), `estimator`, `plain`.
-    /// On a boat give `plain`: in a seaway the estimator's road model is worse than the plain compensation.
+    /// A boat with its --gnss and --antenna-m: `estimator` (a seaway is detected and served by the marine
+    /// filter); a boat without GNSS: `plain` (the seconds before the detection make the estimator worse).
     #[arg(long, value_enum, default_value_t = ApplyAttitude::Auto)]
     pub attitude: ApplyAttitude,
     /// Where the GNSS antenna was from the module, metres in the vehicle's axes: forward, starboard, down (a
@@ -463,9 +464,9 @@ pub struct ApplyArgs {
 pub enum ApplyAttitude {
     /// The estimator on a vehicle, else plain.
     Auto,
-    /// The attitude estimator (a road vehicle's model).
+    /// The attitude estimator (the road model; a seaway detected: the marine filter with GNSS, else plain).
     Estimator,
-    /// Each row's own tilt compensation (hand-held, turntable, a boat).
+    /// Each row's own tilt compensation (hand-held, turntable, a boat without GNSS).
     Plain,
 }
 
