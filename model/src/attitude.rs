@@ -1658,6 +1658,31 @@ impl AttitudeEstimator {
         Some((s0, j))
     }
 
+    /// `ATT_DEBUG_SWELL` (a diagnosis in the tests): the swell detector's terms once a second.
+    #[cfg(test)]
+    fn debug_swell(&self, t_s: f64) {
+        if std::env::var("ATT_DEBUG_SWELL").is_ok() && (t_s * 100.0).round() as i64 % 100 == 0 {
+            let sw = &self.swell;
+            println!(
+            "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2}",
+            t_s,
+            sw.swing2.sqrt().to_degrees(),
+            sw.dip2.sqrt().to_degrees(),
+            sw.f_rate2.sqrt().to_degrees(),
+            sw.m_rate2.sqrt().to_degrees(),
+            (sw.dip2 / sw.swing2.max(1e-12)).sqrt(),
+            (sw.m_rate2 / sw.f_rate2.max(1e-12)).sqrt(),
+            self.v.is_some(),
+            sw.em2.sqrt().to_degrees(),
+            sw.ed2.sqrt().to_degrees(),
+            sw.em2 / sw.ed2.max(1e-12),
+            sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12),
+            self.still_block_t.map_or(t_s, |t| t_s - t),
+            sw.em_rate2.sqrt().to_degrees()
+        );
+        }
+    }
+
     fn filter_step(&mut self, b: &Buffered) {
         let dt = match self.filter_t {
             None => 0.0,
@@ -1670,26 +1695,7 @@ impl AttitudeEstimator {
         self.filter_t = Some(b.t_s);
         self.swell.push(b.t_s, &b.f, &b.m);
         #[cfg(test)]
-        if std::env::var("ATT_DEBUG_SWELL").is_ok() && (b.t_s * 100.0).round() as i64 % 100 == 0 {
-            let sw = &self.swell;
-            println!(
-                "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2}",
-                b.t_s,
-                sw.swing2.sqrt().to_degrees(),
-                sw.dip2.sqrt().to_degrees(),
-                sw.f_rate2.sqrt().to_degrees(),
-                sw.m_rate2.sqrt().to_degrees(),
-                (sw.dip2 / sw.swing2.max(1e-12)).sqrt(),
-                (sw.m_rate2 / sw.f_rate2.max(1e-12)).sqrt(),
-                self.v.is_some(),
-                sw.em2.sqrt().to_degrees(),
-                sw.ed2.sqrt().to_degrees(),
-                sw.em2 / sw.ed2.max(1e-12),
-                sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12),
-                self.still_block_t.map_or(b.t_s, |t| b.t_s - t),
-                sw.em_rate2.sqrt().to_degrees()
-            );
-        }
+        self.debug_swell(b.t_s);
         self.track_swell(b.t_s);
         if !self.on_floor() {
             self.forget_curvature();
