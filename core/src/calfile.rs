@@ -515,6 +515,9 @@ pub enum CalFileError {
     /// The calibration could not be written as TOML (a bug: the file's types always serialize).
     #[error("cannot write the calibration as TOML")]
     Serialize(#[source] toml::ser::Error),
+    /// TOML without a `schema` key: some other file (a `synth --module-out` module, a config file).
+    #[error("not a compassd calibration file (it has no `schema` key): give the file `calibrate`, `swing` or `--calibrate` wrote")]
+    NotCalibration,
     /// Another schema or a newer version.
     #[error("calibration file schema `{schema}` version {version} is not supported (this compassd reads `{SCHEMA}` version {VERSION}); recalibrate or upgrade compassd")]
     Version {
@@ -670,7 +673,9 @@ impl CalibrationFile {
                         RejectReason::GravityMagnitude { residual_mps2 } => {
                             ("gravity_magnitude", residual_mps2)
                         }
-                        RejectReason::FieldMagnitude { residual } => ("field_magnitude", residual),
+                        RejectReason::FieldMagnitude { residual, .. } => {
+                            ("field_magnitude", residual)
+                        }
                         RejectReason::Dip { residual_deg } => ("dip", residual_deg),
                     };
                     RejectedPose {
@@ -806,7 +811,10 @@ impl CalibrationFile {
             version: Option<u32>,
         }
         let head: Head = toml::from_str(text).map_err(|e| CalFileError::Parse(Box::new(e)))?;
-        let (schema, version) = (head.schema.unwrap_or_default(), head.version.unwrap_or(0));
+        let Some(schema) = head.schema else {
+            return Err(CalFileError::NotCalibration);
+        };
+        let version = head.version.unwrap_or(0);
         if schema != SCHEMA || version != VERSION {
             return Err(CalFileError::Version { schema, version });
         }
@@ -1104,6 +1112,25 @@ mod tests {
 
     /// A calibration file computed from a recording made while the module warmed: the v2 image carries the
     /// model's coefficients, a v1 module needs the host's correction, and health holds across 60 °C.
+    #[test]
+    fn a_toml_without_a_schema_is_not_a_calibration_and_another_schema_is_a_version() {
+        // A `synth --module-out` file or a config file said "schema `` version 0 is not supported": it is
+        // not an old calibration, it is not one at all.
+        let e = CalibrationFile::from_toml("[accel]\nscale = [1.0, 1.0, 1.0]\n")
+            .expect_err("a module file is not a calibration");
+        assert_eq!(e, CalFileError::NotCalibration);
+        assert!(
+            e.to_string().contains("not a compassd calibration file"),
+            "{e}"
+        );
+        let e = CalibrationFile::from_toml("schema = \"other\"\nversion = 3\n")
+            .expect_err("another schema");
+        assert!(
+            matches!(e, CalFileError::Version { version: 3, .. }),
+            "{e:?}"
+        );
+    }
+
     #[test]
     fn v2_image_host_correction_and_health_from_a_warm_recording() {
         use compassd_truth::{MotionScript, MotionSettings, TemperatureScript, TruthModule};

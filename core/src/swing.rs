@@ -638,12 +638,20 @@ pub fn summary_with(
         "deviation card (δ = magnetic − compass heading, east positive, level):"
     );
     let _ = writeln!(s, "  compass °   before °   after ° (1σ)");
+    // A "before" that is NaN is a heading the uncorrected compass never reads (or reads twice): "—", not NaN.
+    let or_dash = |v: f64, text: String| {
+        if v.is_finite() {
+            text
+        } else {
+            "—".to_owned()
+        }
+    };
     for i in 0..card.compass_heading_deg.len() {
         let _ = writeln!(
             s,
-            "  {:>9.0}   {:>+8.2}   {:>+6.2} ± {:.2}",
+            "  {:>9.0}   {:>8}   {:>+6.2} ± {:.2}",
             card.compass_heading_deg[i],
-            card.before_deg[i],
+            or_dash(card.before_deg[i], format!("{:+.2}", card.before_deg[i])),
             card.after_deg[i],
             card.after_sigma_deg[i]
         );
@@ -652,10 +660,14 @@ pub fn summary_with(
     let mut before = String::new();
     let mut after = String::new();
     for (k, name) in names.iter().enumerate() {
+        let (c, sd) = (
+            card.coefficients_before[k],
+            card.coefficients_before_sigma[k],
+        );
         let _ = write!(
             before,
-            " {name} {:+.2} ± {:.2}°",
-            card.coefficients_before[k], card.coefficients_before_sigma[k]
+            " {name} {}",
+            or_dash(c + sd, format!("{c:+.2} ± {sd:.2}°"))
         );
         let _ = write!(
             after,
@@ -664,6 +676,13 @@ pub fn summary_with(
         );
     }
     let _ = writeln!(s, "  before:{before}");
+    if card.before_deg.iter().any(|d| !d.is_finite()) {
+        let _ = writeln!(
+            s,
+            "  (—: the vehicle's hard iron exceeds the horizontal field, so without the correction the compass reads \
+             some headings twice and others never: there is no deviation to print)"
+        );
+    }
     let _ = writeln!(s, "  after: {after}");
     if !card.a_observed {
         let _ = writeln!(
@@ -813,6 +832,26 @@ mod tests {
             );
         }
         assert!(check_overlap(path, &[], &d).is_err());
+    }
+
+    /// A truck's hard iron beyond the horizontal field: the card's "before" has no value at some headings;
+    /// it printed `NaN ± NaN°`, now a dash and the reason.
+    #[test]
+    fn a_card_whose_before_the_compass_never_reads_prints_a_dash_not_nan() {
+        use compassd_model::install::{deviation_card, LocalFieldRef};
+        let mut inst = Installation::neutral(LocalFieldRef {
+            field_ut: 50.0,
+            dip_deg: 60.0,
+        });
+        inst.hard_iron_ut = Vector3::new(30.0, 0.0, 0.0);
+        let card = deviation_card(&inst);
+        assert!(card.before_deg.iter().any(|d| d.is_nan()));
+        let text = summary(&inst, &card, "test");
+        assert!(!text.contains("NaN"), "{text}");
+        assert!(
+            text.contains('—') && text.contains("exceeds the horizontal field"),
+            "{text}"
+        );
     }
 }
 

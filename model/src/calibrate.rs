@@ -281,6 +281,8 @@ pub enum RejectReason {
     FieldMagnitude {
         /// `|m| − Q₂`, in the field's unit (µT, or relative).
         residual: f64,
+        /// Whether the field is relative (no `Q₂` known: `residual` is a fraction of the field, not µT).
+        relative: bool,
     },
     /// The angle between gravity and the field differs from the dip (the field's direction was disturbed).
     Dip {
@@ -295,9 +297,23 @@ impl std::fmt::Display for RejectReason {
             Self::GravityMagnitude { residual_mps2 } => {
                 write!(f, "|gravity| off by {residual_mps2:+.4} m/s² (moving?)")
             }
-            Self::FieldMagnitude { residual } => {
-                write!(f, "|field| off by {residual:+.3} (magnet or steel nearby?)")
+            Self::FieldMagnitude {
+                residual,
+                relative: false,
+            } => {
+                write!(
+                    f,
+                    "|field| off by {residual:+.3} µT (magnet or steel nearby?)"
+                )
             }
+            Self::FieldMagnitude {
+                residual,
+                relative: true,
+            } => write!(
+                f,
+                "|field| off by {:+.1} % of the field (magnet or steel nearby?)",
+                100.0 * residual
+            ),
             Self::Dip { residual_deg } => write!(
                 f,
                 "dip off by {residual_deg:+.2}° (field direction disturbed)"
@@ -831,7 +847,11 @@ pub fn calibrate_with_consistency(
             total: n,
         });
     }
-    let rejected = rejections(poses, &round);
+    let rejected = rejections(
+        poses,
+        &round,
+        matches!(settings.field, FieldReference::Relative),
+    );
     let consistency = Consistency::of(&round, settings);
     let inconsistent = consistency.failure(round.set.len(), settings);
     let calibration = calibration_of(poses, &fitted, round, rejected, &consistency, settings)?;
@@ -1018,7 +1038,7 @@ fn fit_and_judge(
 }
 
 /// The poses the last round left out, each with the criterion it failed worst, in pose order.
-fn rejections(poses: &[Pose], round: &Round) -> Vec<Rejection> {
+fn rejections(poses: &[Pose], round: &Round, relative: bool) -> Vec<Rejection> {
     let n = poses.len();
     let mut used_mask = vec![false; n];
     round.set.iter().for_each(|&i| used_mask[i] = true);
@@ -1032,7 +1052,10 @@ fn rejections(poses: &[Pose], round: &Round) -> Vec<Rejection> {
                 t_start_s: poses[i].t_start_s,
                 reason: match c {
                     0 => RejectReason::GravityMagnitude { residual_mps2: r },
-                    1 => RejectReason::FieldMagnitude { residual: r },
+                    1 => RejectReason::FieldMagnitude {
+                        residual: r,
+                        relative,
+                    },
                     _ => RejectReason::Dip { residual_deg: r },
                 },
                 score_sigma: score,
