@@ -107,7 +107,7 @@ use crate::gnss::GnssFix;
 use crate::heading::wrap_360;
 
 /// Number of error states.
-const N: usize = 13;
+const N: usize = 16;
 const I_D1: usize = 0;
 const I_K: usize = 2;
 const I_PSI: usize = 6;
@@ -115,6 +115,7 @@ const I_V: usize = 7;
 const I_TAU: usize = 9;
 const I_MU: usize = 10;
 const I_W: usize = 11;
+const I_R: usize = 13;
 
 type Mat = SMatrix<f64, N, N>;
 type VecN = SVector<f64, N>;
@@ -241,6 +242,9 @@ const MARINE_HOLD_S: f64 = 0.3;
 /// Prior 1σ of `ψ₀` when the declination is known (the module's yaw in the vehicle left), and when not, degrees.
 const PSI_PRIOR_KNOWN_DEG: f64 = 5.0;
 const PSI_PRIOR_UNKNOWN_DEG: f64 = 30.0;
+/// Prior 1σ per axis of the GNSS antenna's offset from the module when it is not declared
+/// ([`AttitudeSettings::antenna_m`] zero), m: a car's roof antenna is within 1-3 m of a module on its floor.
+const ANTENNA_PRIOR_SIGMA_M: f64 = 2.0;
 /// In a seaway the marine model ([`marine`]) serves while the newest fix's validity time is at most this far
 /// behind the sample (half a wave period at the shortest: a prediction further ahead loses the phase), s.
 const MARINE_FIX_TIMEOUT_S: f64 = 1.5;
@@ -276,7 +280,9 @@ pub struct AttitudeSettings {
     pub vehicle: VehicleModel,
     /// Where the GNSS antenna is from the module, in the samples' axes (the vehicle's after the installation
     /// correction: x forward, y starboard, z down), m. The receiver reports the antenna's velocity, which is
-    /// the module's plus `ω × r` in a turn or a roll; zero when the antenna is at the module.
+    /// the module's plus `ω × r` in a turn or a roll. Zero: not declared; the offset is then estimated online
+    /// from the fixes (prior `0 ± 2 m` per axis; [`AttitudeEstimator::antenna_m`]). A declared (non-zero)
+    /// offset is taken as it is.
     pub antenna_m: Vector3<f64>,
 }
 
@@ -539,8 +545,10 @@ struct Lever {
     ne: Vector2<f64>,
     /// Down, m/s.
     down: f64,
-    /// ∂ne/∂x (columns δ, K, ψ₀; the others zero).
+    /// ∂ne/∂x (columns δ, K, ψ₀ and the offset `r`; the others zero).
     j: SMatrix<f64, 2, N>,
+    /// ∂down/∂r (the lever's velocity is linear in `r`).
+    j_down_r: Vector3<f64>,
 }
 
 /// What the lever arm's velocity is made from at one filter time: the body's rotation rates and the sample.
@@ -675,6 +683,9 @@ pub struct AttitudeEstimator {
     mu: f64,
     /// The road's curvature: the rate of the down along the way, in its tangent basis, rad/m.
     w: Vector2<f64>,
+    /// The GNSS antenna's offset from the module (body axes, m): declared, or estimated (`r_estimated`).
+    r: Vector3<f64>,
+    r_estimated: bool,
     /// The filter's down at past filter times (one per detector block), for its rate.
     d_history: VecDeque<(f64, Vector3<f64>)>,
     /// The heading and the compliance's low-passed input at the filter's recent samples (time, rad, m/s²),
@@ -900,6 +911,16 @@ fn sensitivities(
 }
 
 /// Smallest signed difference of two angles in radians.
+/// `ATT_TOGGLES` (test-only switches, see [`AttitudeEstimator::toggles`]; 128: the antenna's offset not
+/// estimated when it is not declared, the estimator before that was added).
+#[cfg(test)]
+fn test_toggles() -> u32 {
+    std::env::var("ATT_TOGGLES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0)
+}
+
 fn angle_diff(a: f64, b: f64) -> f64 {
     let d = (a - b).rem_euclid(std::f64::consts::TAU);
     if d > std::f64::consts::PI {
@@ -933,6 +954,18 @@ impl AttitudeEstimator {
         let w0 = CURVATURE_SIGMA_DEG_PER_M.to_radians();
         p[(I_W, I_W)] = w0 * w0;
         p[(I_W + 1, I_W + 1)] = w0 * w0;
+        // Not declared: the antenna's offset is a state (constant, no process noise); declared, it is taken as
+        // given (its rows stay zero, so no fix moves it).
+        #[cfg(test)]
+        let estimate_off = test_toggles() & 128 != 0;
+        #[cfg(not(test))]
+        let estimate_off = false;
+        let r_estimated = settings.antenna_m == Vector3::zeros() && !estimate_off;
+        if r_estimated {
+            for i in I_R..I_R + 3 {
+                p[(i, i)] = ANTENNA_PRIOR_SIGMA_M * ANTENNA_PRIOR_SIGMA_M;
+            }
+        }
         let marine = marine::Marine::new(
             settings.gnss_velocity_sigma_mps,
             settings.antenna_m,
@@ -965,10 +998,7 @@ impl AttitudeEstimator {
             still_run_since: None,
             stood_t: None,
             #[cfg(test)]
-            toggles: std::env::var("ATT_TOGGLES")
-                .ok()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0),
+            toggles: test_toggles(),
             sea_down: None,
             sea_spread: 0.0,
             sea_offset: Vector3::zeros(),
@@ -986,6 +1016,8 @@ impl AttitudeEstimator {
             tau: 0.0,
             mu: 0.0,
             w: Vector2::zeros(),
+            r: settings.antenna_m,
+            r_estimated,
             d_history: VecDeque::new(),
             heading_history: VecDeque::new(),
             climb_excess: 0.0,
@@ -1024,6 +1056,15 @@ impl AttitudeEstimator {
             self.psi.to_degrees(),
             self.p[(I_PSI, I_PSI)].sqrt().to_degrees(),
         )
+    }
+
+    /// The GNSS antenna's offset from the module (body axes: x forward, y starboard, z down) and its 1σ per
+    /// axis, m: the declared [`AttitudeSettings::antenna_m`] with a 1σ of 0, or, not declared, the online
+    /// estimate (turns observe `x` and `y`, roll and pitch rates `z`; where the drive cannot tell it, it stays
+    /// near its prior `0 ± 2 m` and the 1σ says so).
+    pub fn antenna_m(&self) -> (Vector3<f64>, Vector3<f64>) {
+        let sigma = Vector3::from_fn(|i, _| self.p[(I_R + i, I_R + i)].max(0.0).sqrt());
+        (self.r, sigma)
     }
 
     /// The compliance `K` (radians of tilt per m/s² of horizontal specific force, tangent basis).
@@ -1728,7 +1769,7 @@ impl AttitudeEstimator {
         let Some((s0, j)) = self.accel_and_jacobian(b) else {
             return;
         };
-        let lever_on = self.s.antenna_m != Vector3::zeros();
+        let lever_on = self.r_estimated || self.r != Vector3::zeros();
         // Propagation: v̇ = a(x); F = I + dt·∂v̇/∂x on the velocity rows.
         if let Some(v) = self.v.as_mut() {
             *v += s0.a_ne * dt;
@@ -1895,7 +1936,7 @@ impl AttitudeEstimator {
     /// The antenna's velocity relative to the module at the state ([`lever_velocity`]) and its Jacobian (the
     /// tilt and the compliance by forward differences, as an injection moves them; `ψ₀` in closed form).
     fn lever(&self, inp: &LeverInput) -> Option<Lever> {
-        let r = self.s.antenna_m;
+        let r = self.r;
         let at =
             |d: &Vector3<f64>, k: &Matrix2<f64>| lever_velocity(d, k, &self.lp, self.psi, &r, inp);
         let l0 = at(&self.d, &self.k)?;
@@ -1919,7 +1960,29 @@ impl AttitudeEstimator {
         }
         j[(0, I_PSI)] = -ne.y;
         j[(1, I_PSI)] = ne.x;
-        Some(Lever { ne, down: l0.z, j })
+        // The offset: ω × r is linear in r, so each column is the lever of a unit arm.
+        let mut j_down_r = Vector3::zeros();
+        if self.r_estimated {
+            for c in 0..3 {
+                let col = lever_velocity(
+                    &self.d,
+                    &self.k,
+                    &self.lp,
+                    self.psi,
+                    &Vector3::ith(c, 1.0),
+                    inp,
+                )?;
+                j[(0, I_R + c)] = col.x;
+                j[(1, I_R + c)] = col.y;
+                j_down_r[c] = col.z;
+            }
+        }
+        Some(Lever {
+            ne,
+            down: l0.z,
+            j,
+            j_down_r,
+        })
     }
 
     /// Propagates the covariance over `dt`; `u` is the direction of travel in the tangent basis (unit).
@@ -2006,6 +2069,33 @@ impl AttitudeEstimator {
         self.last_fix_used_filter_t = None;
     }
 
+    /// The velocity started from a fix, `v` the antenna's less the lever's: its 1σ the fix's, and, while the
+    /// antenna's offset is estimated, the lever's share of it (`v = z − J_r·r`: correlated with `r`).
+    fn start_velocity(&mut self, v: Vector2<f64>, lever: Option<&Lever>) {
+        self.v = Some(v);
+        for k in 0..N {
+            for r in I_V..I_V + 2 {
+                self.p[(r, k)] = 0.0;
+                self.p[(k, r)] = 0.0;
+            }
+        }
+        if let Some(l) = lever.filter(|_| self.r_estimated) {
+            let jr = l.j.fixed_view::<2, 3>(0, I_R).into_owned();
+            let cross = -jr * self.p.fixed_view::<3, N>(I_R, 0);
+            for r in 0..2 {
+                for c in 0..N {
+                    self.p[(I_V + r, c)] = cross[(r, c)];
+                    self.p[(c, I_V + r)] = cross[(r, c)];
+                }
+            }
+            let pvv = jr * self.p.fixed_view::<3, 3>(I_R, I_R) * jr.transpose();
+            self.p.fixed_view_mut::<2, 2>(I_V, I_V).copy_from(&pvv);
+        }
+        let sigma = self.s.gnss_velocity_sigma_mps;
+        self.p[(I_V, I_V)] += sigma * sigma;
+        self.p[(I_V + 1, I_V + 1)] += sigma * sigma;
+    }
+
     /// A fix of the antenna's velocity: `lever`, its velocity relative to the module (none: at the module).
     fn apply_fix(&mut self, fix: &GnssFix, now_s: f64, s0: &Solved, lever: Option<&Lever>) {
         let Some((n, e)) = fix.velocity_ne_mps() else {
@@ -2018,15 +2108,7 @@ impl AttitudeEstimator {
         let since = now_s - (fix.t_s + self.tau);
         let Some(v) = self.v else {
             // First fix (or after an outage): the velocity starts from it.
-            self.v = Some(z - lever_ne + s0.a_ne * since);
-            for k in 0..N {
-                for r in I_V..I_V + 2 {
-                    self.p[(r, k)] = 0.0;
-                    self.p[(k, r)] = 0.0;
-                }
-            }
-            self.p[(I_V, I_V)] = sigma * sigma;
-            self.p[(I_V + 1, I_V + 1)] = sigma * sigma;
+            self.start_velocity(z - lever_ne + s0.a_ne * since, lever);
             self.last_fix_used_filter_t = Some(now_s);
             self.counts.used += 1;
             self.moving = fix.speed_mps >= crate::gnss::TRACK_MIN_SPEED_MPS;
@@ -2069,9 +2151,7 @@ impl AttitudeEstimator {
                 self.counts.resets += 1;
                 self.rejected_in_row = 0;
                 self.drop_velocity();
-                self.v = Some(z - lever_ne + s0.a_ne * since);
-                self.p[(I_V, I_V)] = sigma * sigma;
-                self.p[(I_V + 1, I_V + 1)] = sigma * sigma;
+                self.start_velocity(z - lever_ne + s0.a_ne * since, lever);
                 self.last_fix_used_filter_t = Some(now_s);
             }
             return;
@@ -2166,6 +2246,14 @@ impl AttitudeEstimator {
             return;
         }
         let z = climb.atan2(vh);
+        // The measured angle moves with the estimated offset (the module's climb and speed are the fix's less
+        // the lever's): ∂z/∂r, through the climb and the speed (the track's share, second order, is left out).
+        let dz_dr = lever.filter(|_| self.r_estimated).map(|l| {
+            let q = vh * vh + climb * climb;
+            let dvh_dr =
+                -(l.j.fixed_view::<1, 3>(0, I_R) * n + l.j.fixed_view::<1, 3>(1, I_R) * e) / vh;
+            (l.j_down_r.transpose() * vh - dvh_dr * climb) / q
+        });
         let beta = e.atan2(n) - self.psi - s0.heading_rad;
         let (sb, cb) = beta.sin_cos();
         let gamma = |d: &Vector3<f64>, mu: f64| {
@@ -2183,6 +2271,12 @@ impl AttitudeEstimator {
             hm[(0, I_D1 + c)] = (gamma(&tilted(&self.d, &basis_d, &dp), self.mu) - hx) / h;
         }
         hm[(0, I_MU)] = (gamma(&self.d, self.mu + h) - hx) / h;
+        if let Some(dz) = dz_dr {
+            // y = z(r) − h(x): the offset enters with the opposite sign.
+            for c in 0..3 {
+                hm[(0, I_R + c)] = -dz[c];
+            }
+        }
         let sigma = self.s.gnss_velocity_sigma_mps / vh;
         let y = z - hx;
         let predicted = (hm * self.p * hm.transpose())[(0, 0)];
@@ -2227,6 +2321,7 @@ impl AttitudeEstimator {
         self.tau = (self.tau + dx[I_TAU]).clamp(-max, max);
         self.mu += dx[I_MU];
         self.w += Vector2::new(dx[I_W], dx[I_W + 1]);
+        self.r += Vector3::new(dx[I_R], dx[I_R + 1], dx[I_R + 2]);
         self.p = (self.p + self.p.transpose()) * 0.5;
     }
 

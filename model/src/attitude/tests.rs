@@ -545,7 +545,9 @@ fn the_lever_arms_jacobian_matches_numeric_differences() {
     // The antenna 1.2 m behind and 1 m above the module, turning at 40°/s while the body rolls and pitches:
     // the fix's predicted velocity moves with the tilt, the compliance and ψ₀ as the Jacobian says.
     let mut est = aided_car_after_90_s();
-    est.s.antenna_m = Vector3::new(-1.2, 0.3, -1.0);
+    est.r = Vector3::new(-1.2, 0.3, -1.0);
+    // Estimated: the offset's own columns are checked too.
+    est.r_estimated = true;
     est.k = Matrix2::new(0.01, -0.002, 0.003, -0.008);
     est.lp = Vector2::new(1.7, -2.4);
     est.psi = 0.05;
@@ -576,11 +578,26 @@ fn the_lever_arms_jacobian_matches_numeric_differences() {
             );
         }
     }
-    // At the module (no arm) nothing moves.
-    est.s.antenna_m = Vector3::zeros();
+    // At the module (no arm) nothing moves, but the offset's columns still say how a fix would see one.
+    est.r = Vector3::zeros();
     let none = est.lever(&inp).unwrap();
     assert_eq!(none.ne, Vector2::zeros());
-    assert_eq!(none.j, SMatrix::<f64, 2, N>::zeros());
+    assert_eq!(
+        none.j.fixed_view::<2, I_R>(0, 0).into_owned(),
+        SMatrix::<f64, 2, I_R>::zeros()
+    );
+    assert_eq!(
+        none.j.fixed_view::<2, 3>(0, I_R).into_owned(),
+        lever.j.fixed_view::<2, 3>(0, I_R).into_owned()
+    );
+    assert!(none.j.fixed_view::<2, 3>(0, I_R).norm() > 0.5);
+    // Declared, the offset is not a state: its columns are zero.
+    est.r_estimated = false;
+    let declared = est.lever(&inp).unwrap();
+    assert_eq!(
+        declared.j.fixed_view::<2, 3>(0, I_R).into_owned(),
+        SMatrix::<f64, 2, 3>::zeros()
+    );
 }
 
 fn check_columns(est: &AttitudeEstimator, b: &Buffered, tolerance: f64) {
@@ -1084,6 +1101,9 @@ struct TruthScore {
     seaway: usize,
     /// Moving errors and 1σ by the quality that served them.
     by_quality: std::collections::BTreeMap<&'static str, (Vec<f64>, Vec<f64>)>,
+    /// The antenna's offset as the estimator has it ([`AttitudeEstimator::antenna_m`]) at 30, 60, 120 s and
+    /// at the end: (time, estimate, 1σ), m.
+    antenna: Vec<(f64, Vector3<f64>, Vector3<f64>)>,
 }
 
 impl TruthScore {
@@ -1204,8 +1224,16 @@ fn truth_run_with(
         .then_some((0.0, 0.0, 0.0, 0.0));
     let mut still_since: Option<f64> = None;
     let mut prev: Option<(f64, f64)> = None;
+    let mut antenna_at = vec![30.0, 60.0, 120.0];
+    let mut t_end = 0.0;
     for vs in VehicleStream::new(module.clone(), trajectory, motion, seed) {
         let t = vs.sample.raw.t_s;
+        t_end = t;
+        if antenna_at.first().is_some_and(|&ta| t >= ta) {
+            antenna_at.remove(0);
+            let (r, sr) = est.antenna_m();
+            score.antenna.push((t, r, sr));
+        }
         while next_fix < fixes.len() && fixes[next_fix].t_s + latency <= t {
             est.push_fix(fixes[next_fix]);
             next_fix += 1;
@@ -1330,6 +1358,8 @@ fn truth_run_with(
             Some(_) => {}
         }
     }
+    let (r, sr) = est.antenna_m();
+    score.antenna.push((t_end, r, sr));
     if let Some(p) = probe {
         println!(
             "marine seed {seed}: ψ₀ {:?} declination {:.2}°, τ {:?}, ω {:.3}; antenna acceleration error {:.3} m/s² RMS (horizontal), lever term error {:.3} m/s² RMS (body xy; the term itself {:.3})",
@@ -1389,6 +1419,17 @@ fn truth_model() {
     for seed in a..=b {
         let s = truth_run_with(kind, seed, gnss, arms);
         println!("{kind:?} seed {seed}: {}", s.line());
+        let antenna: Vec<String> = s
+            .antenna
+            .iter()
+            .map(|(t, r, sr)| {
+                format!(
+                    "{t:.0} s [{:.2}, {:.2}, {:.2}] ± [{:.2}, {:.2}, {:.2}]",
+                    r.x, r.y, r.z, sr.x, sr.y, sr.z
+                )
+            })
+            .collect();
+        println!("  antenna (m): {}", antenna.join("; "));
         p95s.push(p95(&s.moving));
         worst_within = worst_within.min(s.within_2sigma());
         all.max_step = all.max_step.max(s.max_step);
@@ -1753,8 +1794,10 @@ fn a_roof_antenna_behind_the_module_is_declared_and_its_lever_arm_measured() {
     // The truth model's yard (seed 4, a tuning seed) with the car's arms: the module 1.5 m ahead of the rear
     // axle, the antenna 1.2 m behind it and 1 m above. The fixes are the antenna's velocity, up to 1.3 m/s
     // from the module's in a tight turn. Declared (`antenna_m`), the fix is predicted as the module's
-    // velocity plus ω × r: measured 0.47° RMS moving (p95 0.98°); not declared, 1.80° (p95 3.84°), and the
-    // 1σ does not hold it (80 % within 2σ).
+    // velocity plus ω × r: measured 0.47° RMS moving (p95 0.98°). Not declared, the offset is estimated
+    // online (prior 0 ± 2 m per axis): 0.50° (p95 1.07°, 99.4 % within 2σ), the offset at the end
+    // [-1.17, 0.01, -0.71] ± [0.03, 0.02, 0.30] m; without the estimate (the estimator before it) 1.80°
+    // (p95 3.84°, 80 % within 2σ).
     let declared = truth_run_with(
         TruthKind::Yard,
         4,
@@ -1780,5 +1823,74 @@ fn a_roof_antenna_behind_the_module_is_declared_and_its_lever_arm_measured() {
         TruthArms::car(false),
     );
     println!("not declared: {}", undeclared.line());
-    assert!(rms(&undeclared.moving) > 2.0 * rms(&declared.moving));
+    assert!(
+        rms(&undeclared.moving) <= 0.6,
+        "{:.3}°",
+        rms(&undeclared.moving)
+    );
+    assert!(undeclared.within_2sigma() >= 0.95);
+    // The offset recovered: x and y (turns observe them) within 0.15 m, z (only the body's roll and pitch
+    // rates observe it) within 3σ; every axis's 1σ shrunk from the prior's 2 m.
+    let &(_, r, sr) = undeclared.antenna.last().unwrap();
+    let truth = Vector3::from(TruthArms::car(false).antenna_m);
+    println!("offset {r} ± {sr} m, truth {truth}");
+    assert!((r.xy() - truth.xy()).norm() <= 0.15, "{r}");
+    assert!((r.z - truth.z).abs() <= 3.0 * sr.z, "{r} ± {sr}");
+    assert!(sr.x < 0.1 && sr.y < 0.1 && sr.z < 1.0, "{sr}");
+}
+
+#[test]
+fn an_antenna_offset_that_a_straight_drive_cannot_tell_stays_at_its_prior() {
+    // A level straight drive (speed 8-14 m/s, no turn, no roll or pitch): ω = 0, so no fix says where the
+    // antenna is. The offset must stay near 0 within its 1σ, not be fitted to the noise. The heading rate the
+    // lever is made of is a central difference of noisy headings (±0.2 s, about 2°/s of noise here), which the
+    // filter takes for turns: measured, x and y shrink to 0.37-0.39 m 1σ over 120 s (the estimate 0.11-0.16 m,
+    // within 0.5σ), z (only roll and pitch rates observe it) stays at 1.84 m.
+    let rate = 100.0;
+    let heading = 40f64.to_radians();
+    let m_ned = field_ned(50.0, DIP_DEG);
+    let (sh, ch) = heading.sin_cos();
+    // body_from_ned for a level body at `heading`.
+    let rot = nalgebra::Matrix3::new(ch, sh, 0.0, -sh, ch, 0.0, 0.0, 0.0, 1.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let noise = Normal::new(0.0, 0.05).unwrap();
+    let vnoise = Normal::new(0.0, 0.05).unwrap();
+    let mut est = AttitudeEstimator::new(settings()).unwrap();
+    assert!(est.r_estimated);
+    let (mut t, mut next_fix, mut errs) = (0.0_f64, 0.5, Vec::new());
+    while t < 120.0 {
+        let speed = 11.0 + 3.0 * (0.2 * t).sin();
+        let accel = 0.6 * (0.2 * t).cos();
+        if t >= next_fix {
+            est.push_fix(GnssFix {
+                t_s: t,
+                speed_mps: speed + vnoise.sample(&mut rng),
+                track_deg: Some(heading.to_degrees() + vnoise.sample(&mut rng)),
+                climb_mps: Some(vnoise.sample(&mut rng)),
+            });
+            next_fix += 0.2;
+        }
+        let f = Vector3::new(accel, 0.0, -G).map(|x| x + noise.sample(&mut rng));
+        let out = est
+            .push_sample(AttitudeSample {
+                t_s: t,
+                accel_mps2: f,
+                field: rot * m_ned,
+            })
+            .unwrap();
+        if t > 20.0 {
+            errs.push(heading_difference_deg(
+                out.heading_deg,
+                heading.to_degrees(),
+            ));
+        }
+        t += 1.0 / rate;
+    }
+    let (r, sr) = est.antenna_m();
+    println!("offset {r} ± {sr} m, heading RMS {:.3}°", rms(&errs));
+    for i in 0..3 {
+        assert!(r[i].abs() <= 1.5 * sr[i], "axis {i}: {r} ± {sr}");
+    }
+    assert!(sr.x > 0.2 && sr.y > 0.2 && sr.z > 1.5, "{sr}");
+    assert!(rms(&errs) < 0.5, "{:.3}°", rms(&errs));
 }
