@@ -594,6 +594,25 @@ fn lever_velocity(
     ))
 }
 
+/// The module's velocity (north, east, climb) from a fix's antenna velocity, less the lever's (the climb is
+/// up, the lever's down).
+fn climb_at_module(n: f64, e: f64, climb: f64, lever: Option<&Lever>) -> (f64, f64, f64) {
+    match lever {
+        Some(l) => (n - l.ne.x, e - l.ne.y, climb + l.down),
+        None => (n, e, climb),
+    }
+}
+
+/// How the module's climb angle `atan2(climb, |v_h|)` (`n`, `e`, `climb` the module's, [`climb_at_module`])
+/// moves with the antenna's offset `r`, through the lever's climb and speed (the track's share moves only the
+/// direction of travel, at second order, and is left out).
+fn climb_angle_dr(n: f64, e: f64, climb: f64, l: &Lever) -> nalgebra::RowVector3<f64> {
+    let vh = n.hypot(e);
+    let q = vh * vh + climb * climb;
+    let dvh_dr = -(l.j.fixed_view::<1, 3>(0, I_R) * n + l.j.fixed_view::<1, 3>(1, I_R) * e) / vh;
+    (l.j_down_r.transpose() * vh - dvh_dr * climb) / q
+}
+
 /// What the detector makes of a block.
 #[derive(Debug, Clone, Copy)]
 struct BlockLook {
@@ -2237,23 +2256,17 @@ impl AttitudeEstimator {
         // The module's velocity: the antenna's less its lever arm's (the climb is up, the lever's down).
         #[cfg(test)]
         let lever = lever.filter(|_| self.toggles & 8 == 0);
-        let (n, e, climb) = match lever {
-            Some(l) => (n - l.ne.x, e - l.ne.y, climb + l.down),
-            None => (n, e, climb),
-        };
+        let (n, e, climb) = climb_at_module(n, e, climb, lever);
         let vh = n.hypot(e);
         if !(vh >= CLIMB_MIN_SPEED_MPS) {
             return;
         }
         let z = climb.atan2(vh);
         // The measured angle moves with the estimated offset (the module's climb and speed are the fix's less
-        // the lever's): ∂z/∂r, through the climb and the speed (the track's share, second order, is left out).
-        let dz_dr = lever.filter(|_| self.r_estimated).map(|l| {
-            let q = vh * vh + climb * climb;
-            let dvh_dr =
-                -(l.j.fixed_view::<1, 3>(0, I_R) * n + l.j.fixed_view::<1, 3>(1, I_R) * e) / vh;
-            (l.j_down_r.transpose() * vh - dvh_dr * climb) / q
-        });
+        // the lever's).
+        let dz_dr = lever
+            .filter(|_| self.r_estimated)
+            .map(|l| climb_angle_dr(n, e, climb, l));
         let beta = e.atan2(n) - self.psi - s0.heading_rad;
         let (sb, cb) = beta.sin_cos();
         let gamma = |d: &Vector3<f64>, mu: f64| {

@@ -600,6 +600,47 @@ fn the_lever_arms_jacobian_matches_numeric_differences() {
     );
 }
 
+#[test]
+fn the_climbs_jacobian_in_the_antenna_offset_matches_numeric_differences() {
+    // A fix of the antenna climbing at 0.8 m/s at 12 m/s, the body turning at 40°/s, rolling and pitching:
+    // the module's climb angle (the fix less the lever) moves with the offset as `climb_angle_dr` says.
+    let mut est = aided_car_after_90_s();
+    est.r_estimated = true;
+    est.k = Matrix2::new(0.01, -0.002, 0.003, -0.008);
+    est.lp = Vector2::new(1.7, -2.4);
+    let inp = LeverInput {
+        heading_rate: 40f64.to_radians(),
+        lp_rate: Vector2::new(3.0, -5.0),
+        road_rate: Vector2::new(0.02, -0.01),
+        m: Vector3::new(18.0, -7.0, 44.0),
+    };
+    let (n, e, climb) = (7.0, -9.75, 0.8);
+    let angle = |est: &AttitudeEstimator| {
+        let l = est.lever(&inp).unwrap();
+        let (n, e, c) = climb_at_module(n, e, climb, Some(&l));
+        c.atan2(n.hypot(e))
+    };
+    for r in [Vector3::new(-1.2, 0.3, -1.0), Vector3::new(0.4, -0.8, 1.5)] {
+        est.r = r;
+        let l = est.lever(&inp).unwrap();
+        assert!(l.j_down_r.norm() > 0.01, "{}", l.j_down_r);
+        let (mn, me, mc) = climb_at_module(n, e, climb, Some(&l));
+        let analytic = climb_angle_dr(mn, me, mc, &l);
+        let h = 1e-6;
+        for c in 0..3 {
+            let (mut plus, mut minus) = (est.clone(), est.clone());
+            plus.r[c] += h;
+            minus.r[c] -= h;
+            let numeric = (angle(&plus) - angle(&minus)) / (2.0 * h);
+            assert!(
+                (numeric - analytic[c]).abs() <= 1e-6 + 1e-4 * numeric.abs(),
+                "r {r}: axis {c}: analytic {} numeric {numeric}",
+                analytic[c]
+            );
+        }
+    }
+}
+
 fn check_columns(est: &AttitudeEstimator, b: &Buffered, tolerance: f64) {
     let (_, j) = est.accel_and_jacobian(b).unwrap();
     let h = 1e-6;
