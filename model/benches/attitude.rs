@@ -61,7 +61,8 @@ fn bench_attitude(c: &mut Criterion) {
         declination_deg: Some(0.0),
         ..AttitudeSettings::road_vehicle(G)
     };
-    // The GNSS antenna 1.2 m behind and 1 m above the module: each fix predicted with its lever arm.
+    // `settings` leaves the antenna undeclared: its offset is estimated (three more states). The GNSS antenna
+    // declared 1.2 m behind and 1 m above the module: each fix predicted with its lever arm.
     let lever = AttitudeSettings {
         antenna_m: Vector3::new(-1.2, 0.0, -1.0),
         ..settings

@@ -594,6 +594,17 @@ fn lever_velocity(
     ))
 }
 
+/// `(P + Pᵀ)/2` in place.
+fn symmetrise(p: &mut Mat) {
+    for r in 0..N {
+        for c in r + 1..N {
+            let m = 0.5 * (p[(r, c)] + p[(c, r)]);
+            p[(r, c)] = m;
+            p[(c, r)] = m;
+        }
+    }
+}
+
 /// The module's velocity (north, east, climb) from a fix's antenna velocity, less the lever's (the climb is
 /// up, the lever's down).
 fn climb_at_module(n: f64, e: f64, climb: f64, lever: Option<&Lever>) -> (f64, f64, f64) {
@@ -2011,11 +2022,16 @@ impl AttitudeEstimator {
         // rows A[δ, κ] = ds·I; the curvature's rows A[κ, κ] = (φ − 1)·I, φ = exp(−ds/L), ds the way travelled.
         let ds = self.speed() * dt;
         let phi = (-ds / CURVATURE_LENGTH_M).exp();
-        let jd = j * dt;
-        let mut p = self.p;
-        // Rows: P₁ = F·P (the velocity rows from P's δ, K, ψ rows; then the tilt's from the curvature's).
+        // In place (P is 16×16: a copy per sample showed in the profile); the velocity's Jacobian has only the
+        // columns δ, K, ψ (0..I_V).
+        let jd = j.fixed_columns::<I_V>(0) * dt;
+        let walk = self.walk_rad2_per_s() * dt;
+        let q_accel = self.s.accel_noise_mps2_per_sqrt_hz.powi(2) * dt;
+        let p = &mut self.p;
+        // Rows: P₁ = F·P (the velocity rows from P's δ, K, ψ rows; then the tilt's from the curvature's, which
+        // the velocity rows did not change).
         if aided {
-            let rows = jd * self.p; // 2×N
+            let rows = jd * p.fixed_rows::<I_V>(0); // 2×N
             for r in 0..2 {
                 for c in 0..N {
                     p[(I_V + r, c)] += rows[(r, c)];
@@ -2025,14 +2041,15 @@ impl AttitudeEstimator {
         if ds > 0.0 {
             for r in 0..2 {
                 for c in 0..N {
-                    p[(I_D1 + r, c)] += ds * self.p[(I_W + r, c)];
-                    p[(I_W + r, c)] *= phi;
+                    let w = p[(I_W + r, c)];
+                    p[(I_D1 + r, c)] += ds * w;
+                    p[(I_W + r, c)] = w * phi;
                 }
             }
         }
         // Columns: P₂ = P₁·Fᵀ.
         if aided {
-            let cols = p * jd.transpose(); // N×2
+            let cols = p.fixed_columns::<I_V>(0) * jd.transpose(); // N×2
             for r in 0..N {
                 for c in 0..2 {
                     p[(r, I_V + c)] += cols[(r, c)];
@@ -2059,7 +2076,6 @@ impl AttitudeEstimator {
                 p[(I_W + r, I_W + c)] += qw * qm[(r, c)];
             }
         }
-        let walk = self.walk_rad2_per_s() * dt;
         p[(0, 0)] += walk;
         p[(1, 1)] += walk;
         for i in I_K..I_K + 4 {
@@ -2067,13 +2083,12 @@ impl AttitudeEstimator {
         }
         p[(I_PSI, I_PSI)] += 1e-3f64.to_radians().powi(2) * dt;
         if aided {
-            let q = self.s.accel_noise_mps2_per_sqrt_hz.powi(2) * dt;
-            p[(I_V, I_V)] += q;
-            p[(I_V + 1, I_V + 1)] += q;
+            p[(I_V, I_V)] += q_accel;
+            p[(I_V + 1, I_V + 1)] += q_accel;
         }
         p[(I_TAU, I_TAU)] += 1e-6 * dt;
         p[(I_MU, I_MU)] += 1e-3f64.to_radians().powi(2) * dt;
-        self.p = (p + p.transpose()) * 0.5;
+        symmetrise(p);
     }
 
     fn drop_velocity(&mut self) {
