@@ -39,10 +39,16 @@
 //!   and the 1σ was too small). It moves `d̂` only where the climb says the vehicle moves along its floor
 //!   (a climb used within the last second, its excess below the guard's bound); elsewhere (a boat, a
 //!   receiver without climb, below 3 m/s, without GNSS) it is forgotten and `d̂` is the random walk alone.
+//! * `r` — the GNSS antenna's offset from the module (body axes), when it is not declared: constant, prior
+//!   `0 ± 2 m` per axis. Declared ([`AttitudeSettings::antenna_m`] non-zero), it is taken as given and its
+//!   states stay out of every update: a tape measure is better than what the fixes tell (on the truth
+//!   model's yard the estimate's 1σ after 4 min is 3 cm in x and y but 0.3 m in z, and on its roads, with
+//!   slow yaw rates, `r_x` ends 0.7-1.0 m from the truth with a 1σ of 0.15 m).
 //!
-//! The 13 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ, μ, κ₁, κ₂]` are propagated at every sample with
-//! the Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal acceleration and velocity drift: that is
-//! how the GNSS velocity observes the tilt) and corrected by every fix, with a χ² gate (99.9 %).
+//! The 16 error states `[δ₁, δ₂, K₁₁, K₁₂, K₂₁, K₂₂, ψ₀, v_N, v_E, τ, μ, κ₁, κ₂, r_x, r_y, r_z]` are
+//! propagated at every sample with the Jacobian of `v̇` (a tilt error `δ` becomes `g·δ` of horizontal
+//! acceleration and velocity drift: that is how the GNSS velocity observes the tilt) and corrected by every
+//! fix, with a χ² gate (99.9 %).
 //!
 //! A fix with a climb, above 3 m/s, also measures the road's slope along the direction of
 //! travel directly: a wheeled vehicle moves along its own floor, so the velocity's angle above the level
@@ -56,8 +62,12 @@
 //! A fix is the GNSS antenna's velocity: the module's plus `ω × r`, `r` = [`AttitudeSettings::antenna_m`] (a roof
 //! antenna 1.2 m behind the module is 1.3 m/s off the module's velocity at a yard's 60°/s). `ω` is the heading's
 //! rate about down and the tilt's rate (compliance and road), by central differences over the samples around
-//! the fix (the filter runs behind, so those after it are buffered); the prediction's Jacobian in `δ`, `K` and
-//! `ψ₀` enters the fix's update, and the climb is taken at the module. The module's own offset from the
+//! the fix (the filter runs behind, so those after it are buffered); the prediction's Jacobian in `δ`, `K`,
+//! `ψ₀` and (estimated) `r` enters the fix's update, and the climb is taken at the module (its angle's
+//! derivative in `r` in the climb's update). `ω × r` is linear in `r`: a turn observes `r_x` and `r_y`, the
+//! body's roll and pitch rates `r_z`. While `r` is uncertain the fixes constrain the tilt less, so the tilt's
+//! covariance (and the heading's 1σ) carries what the offset does not yet explain; where nothing observes it
+//! (a straight drive) it stays near its prior with a 1σ that says so. The module's own offset from the
 //! vehicle's turning centre needs nothing: its specific force is integrated as it is, and nothing assumes its
 //! velocity along the body's x axis (the climb's direction of travel is the track's).
 //!

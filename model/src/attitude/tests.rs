@@ -1145,6 +1145,8 @@ struct TruthScore {
     /// The antenna's offset as the estimator has it ([`AttitudeEstimator::antenna_m`]) at 30, 60, 120 s and
     /// at the end: (time, estimate, 1σ), m.
     antenna: Vec<(f64, Vector3<f64>, Vector3<f64>)>,
+    /// The time offset τ and ψ₀ at the end, with their 1σ (s, °).
+    tau_psi: ((f64, f64), (f64, f64)),
 }
 
 impl TruthScore {
@@ -1401,6 +1403,8 @@ fn truth_run_with(
     }
     let (r, sr) = est.antenna_m();
     score.antenna.push((t_end, r, sr));
+    let psi = est.heading_offset_deg();
+    score.tau_psi = (est.time_offset_s(), (psi.0 - env.declination_deg, psi.1));
     if let Some(p) = probe {
         println!(
             "marine seed {seed}: ψ₀ {:?} declination {:.2}°, τ {:?}, ω {:.3}; antenna acceleration error {:.3} m/s² RMS (horizontal), lever term error {:.3} m/s² RMS (body xy; the term itself {:.3})",
@@ -1470,7 +1474,11 @@ fn truth_model() {
                 )
             })
             .collect();
-        println!("  antenna (m): {}", antenna.join("; "));
+        let ((tau, stau), (psi, spsi)) = s.tau_psi;
+        println!(
+            "  antenna (m): {}; τ {tau:.3} ± {stau:.3} s, ψ₀ − declination {psi:.2} ± {spsi:.2}°",
+            antenna.join("; ")
+        );
         p95s.push(p95(&s.moving));
         worst_within = worst_within.min(s.within_2sigma());
         all.max_step = all.max_step.max(s.max_step);
