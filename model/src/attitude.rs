@@ -238,6 +238,24 @@ const SEAWAY_MEAN_TIME_S: f64 = 10.0;
 /// Shorter predicts less far (measured on the truth model's seaway, GNSS 5 Hz arriving 0.2 s after the stamp,
 /// tuning seeds 1-6: on arrival 1.738°, 0.3 s 1.857°, 0.5 s (the road filter's lag) 2.036° moving RMS).
 const MARINE_HOLD_S: f64 = 0.3;
+/// How many of the newest fixes' stamps are kept to tell a repeat (a fix may arrive after a later one).
+const RECENT_FIX_STAMPS: usize = 32;
+/// The marine model retrodicts a fix due up to this long before the newest sample (see
+/// [`marine::Retrodicted`]): with the hold, a fix up to [`MARINE_FIX_TIMEOUT_S`] late is taken at its stamp; a
+/// later one could not have served a sample anyway. Seconds.
+const MARINE_RETRODICT_S: f64 = MARINE_FIX_TIMEOUT_S - MARINE_HOLD_S;
+
+/// [`MARINE_HOLD_S`], or under test `ATT_MARINE_HOLD`.
+fn marine_hold_s() -> f64 {
+    #[cfg(test)]
+    if let Some(v) = std::env::var("ATT_MARINE_HOLD")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        return v;
+    }
+    MARINE_HOLD_S
+}
 /// Prior 1σ of `ψ₀` when the declination is known (the module's yaw in the vehicle left), and when not, degrees.
 const PSI_PRIOR_KNOWN_DEG: f64 = 5.0;
 const PSI_PRIOR_UNKNOWN_DEG: f64 = 30.0;
@@ -483,7 +501,7 @@ pub enum FixDisposition {
     Queued,
     /// Not plausible (see [`GnssFix::implausible`]).
     Implausible(&'static str),
-    /// Not after the previous fix.
+    /// A repeat of a fix's stamp, or older than the newest 32 fixes' stamps.
     OutOfOrder,
     /// Its time has already passed the filter (later than the lag allows).
     TooLate,
@@ -502,6 +520,10 @@ pub struct FixCounts {
     pub dropped: u64,
     /// Times the velocity was re-initialised after fixes refused in a row.
     pub resets: u64,
+    /// Fixes the marine model refused as due before what it retrodicts (see [`marine::Retrodicted`]).
+    pub marine_late: u64,
+    /// Fixes the marine model took by re-running the samples since their stamp (they arrived after it).
+    pub marine_retrodicted: u64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -658,10 +680,8 @@ pub struct AttitudeEstimator {
     sea_blend: f64,
     /// In a seaway: the marine model (GNSS velocity's acceleration and the lever arm), and whether it served
     /// the last sample.
-    marine: marine::Marine,
+    marine: marine::Retrodicted,
     sea_aided: bool,
-    /// Fixes not yet handed to the marine model (see [`Self::feed_marine`]).
-    marine_fixes: VecDeque<GnssFix>,
     /// The down served last (with the body's tilt).
     out_served: Option<Vector3<f64>>,
     // Lagged filter.
@@ -686,6 +706,8 @@ pub struct AttitudeEstimator {
     p: Mat,
     lp: Vector2<f64>,
     fixes: VecDeque<GnssFix>,
+    /// The newest fixes' stamps, in order (repeats are refused).
+    recent_fix_t: VecDeque<f64>,
     last_fix_t: Option<f64>,
     last_fix_used_filter_t: Option<f64>,
     rejected_in_row: u32,
@@ -939,6 +961,7 @@ impl AttitudeEstimator {
             settings.gravity_mps2,
             MARINE_FIX_TIMEOUT_S,
         )
+        .and_then(|m| marine::Retrodicted::new(m, marine_hold_s(), MARINE_RETRODICT_S))
         .map_err(|e| match e {
             marine::MarineError::Setting { name } => AttitudeError::Setting { name },
             _ => AttitudeError::Setting { name: "marine" },
@@ -975,7 +998,6 @@ impl AttitudeEstimator {
             sea_blend: 1.0,
             marine,
             sea_aided: false,
-            marine_fixes: VecDeque::new(),
             out_served: None,
             buffer: VecDeque::new(),
             filter_t: None,
@@ -993,6 +1015,7 @@ impl AttitudeEstimator {
             p,
             lp: Vector2::zeros(),
             fixes: VecDeque::new(),
+            recent_fix_t: VecDeque::new(),
             last_fix_t: None,
             last_fix_used_filter_t: None,
             rejected_in_row: 0,
@@ -1033,7 +1056,12 @@ impl AttitudeEstimator {
 
     /// What was done with the fixes so far.
     pub fn fix_counts(&self) -> FixCounts {
-        self.counts
+        let (marine_late, marine_retrodicted) = self.marine.late_and_retrodicted();
+        FixCounts {
+            marine_late,
+            marine_retrodicted,
+            ..self.counts
+        }
     }
 
     /// Hands a GNSS fix to the estimator; it is applied when the filter reaches its time.
@@ -1052,8 +1080,20 @@ impl AttitudeEstimator {
         if fix.velocity_ne_mps().is_none() {
             return FixDisposition::NoVelocity;
         }
-        if self.last_fix_t.is_some_and(|p| !(fix.t_s > p)) {
+        // A fix may come after a later one (each reaches the host when it does): taken while the filters
+        // have not passed it. A repeat of a stamp held, or one older than the stamps held, is out of order.
+        let pos = self.recent_fix_t.partition_point(|t| *t < fix.t_s);
+        let older = pos == 0 && self.recent_fix_t.len() >= RECENT_FIX_STAMPS;
+        if older || self.recent_fix_t.get(pos) == Some(&fix.t_s) {
             return FixDisposition::OutOfOrder;
+        }
+        self.recent_fix_t.insert(pos, fix.t_s);
+        if self.recent_fix_t.len() > RECENT_FIX_STAMPS {
+            self.recent_fix_t.pop_front();
+        }
+        // The marine model retrodicts (its own window and count), whatever the road filter's lag allows.
+        if let Some(v) = fix.velocity_ned_mps() {
+            let _ = self.marine.push_fix(fix.t_s, v, fix.climb_mps.is_some());
         }
         if self
             .filter_t
@@ -1061,10 +1101,12 @@ impl AttitudeEstimator {
         {
             return FixDisposition::TooLate;
         }
-        self.last_fix_t = Some(fix.t_s);
-        self.newest_fix = Some((fix.t_s + self.tau, fix.speed_mps));
-        self.marine_fixes.push_back(fix);
-        self.fixes.push_back(fix);
+        if self.last_fix_t.is_none_or(|p| fix.t_s > p) {
+            self.last_fix_t = Some(fix.t_s);
+            self.newest_fix = Some((fix.t_s + self.tau, fix.speed_mps));
+        }
+        let pos = self.fixes.partition_point(|f| f.t_s < fix.t_s);
+        self.fixes.insert(pos, fix);
         FixDisposition::Queued
     }
 
@@ -1097,7 +1139,13 @@ impl AttitudeEstimator {
         }
         let dt = self.last_t.map_or(0.0, |p| s.t_s - p);
         self.last_t = Some(s.t_s);
-        self.feed_marine(s.t_s);
+        // The marine model takes each fix at its stamp plus MARINE_HOLD_S, whenever it arrived (retrodicted
+        // within MARINE_RETRODICT_S): the service, whose fixes come late by the receiver's latency and the
+        // host's load, and a replay of its recording, whose fixes come at their stamps, serve the same heading
+        // once a fix has arrived. Each at its stamp: the road filter's τ is not observable at sea (measured on
+        // the truth model's seaway: it wanders to ±0.5 s with a 1σ of 0.01 s), so the marine model's 1σ carries
+        // the offset's prior instead.
+        self.marine.sample(s.t_s, &s.accel_mps2, &s.field);
         self.buffer.push_back(Buffered {
             t_s: s.t_s,
             f: s.accel_mps2,
@@ -1112,35 +1160,6 @@ impl AttitudeEstimator {
         }
         self.output(&s, dt)
             .ok_or(AttitudeError::NoHeading { t_s: s.t_s })
-    }
-
-    /// Hands the marine model the fixes whose stamp is [`MARINE_HOLD_S`] behind the sample: the same fixes at
-    /// the same samples whenever they arrived within that time (as the road filter's lag does for it: the
-    /// service, whose fixes come late by the receiver's latency, and a replay of its recording, whose fixes
-    /// come at their stamps, serve the same heading; a fix later than that is used as it arrives, and the two
-    /// may then differ). Each at its stamp: the road filter's τ is not observable
-    /// at sea (measured on the truth model's seaway: it wanders to ±0.5 s with a 1σ of 0.01 s), so the
-    /// marine model's 1σ carries the offset's prior instead.
-    fn feed_marine(&mut self, now_s: f64) {
-        #[cfg(test)]
-        let hold = std::env::var("ATT_MARINE_HOLD")
-            .ok()
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(MARINE_HOLD_S);
-        #[cfg(not(test))]
-        let hold = MARINE_HOLD_S;
-        while let Some(fix) = self
-            .marine_fixes
-            .front()
-            .copied()
-            .filter(|f| f.t_s + hold <= now_s)
-        {
-            self.marine_fixes.pop_front();
-            if let Some(v) = fix.velocity_ned_mps() {
-                // Checked as the road filter's (in order, finite): nothing here to refuse.
-                let _ = self.marine.push_fix(fix.t_s, v, fix.climb_mps.is_some());
-            }
-        }
     }
 
     /// The newest sample's attitude from the lagged state.

@@ -33,6 +33,7 @@
 //!   over the two axes). The down served is that per-sample down smoothed by a constant-acceleration filter
 //!   well above the wave band (`Smooth`), its noise term the smoothing's variance.
 
+use std::collections::VecDeque;
 use std::f64::consts::TAU;
 
 use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
@@ -828,6 +829,211 @@ impl Marine {
             down,
             tilt_var_rad2: tilt_var,
         })
+    }
+}
+
+/// What [`Retrodicted::push_fix`] did with a fix.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FixTaken {
+    /// Not yet due: it is taken at its stamp.
+    OnTime,
+    /// Due before samples already seen: the model was re-run from before its stamp with it.
+    Retrodicted,
+    /// Due before what the model keeps (its window): refused.
+    TooLate,
+    /// Its stamp is a fix's already held: refused.
+    Repeated,
+}
+
+/// A sample as the model saw it, and the `ψ₀` (value, variance) its down was asked with, if it was.
+#[derive(Debug, Clone, Copy)]
+struct Logged {
+    t_s: f64,
+    f: Vector3<f64>,
+    m: Vector3<f64>,
+    down: Option<(f64, f64)>,
+}
+
+/// A restore point at least this often without fixes, seconds (a late first fix still finds one).
+const SNAPSHOT_EVERY_S: f64 = 0.25;
+
+/// The marine model with each fix taken at its stamp plus a hold, whatever its arrival (issue 28 item 5).
+///
+/// A fix reaches the service late by the receiver's latency and by the host's load (measured beside the whole
+/// test suite on 2 cores: beyond the hold), where a replay of its recording hands it over at its stamp: the
+/// wave filters keep the difference (1.09° RMS between the service and its offline twin). So the model's
+/// state is kept before each sample at which it took fixes (and every `SNAPSHOT_EVERY_S`), with the samples
+/// it saw, over a window; a fix due before samples already seen restores the last state without it and
+/// re-runs those samples. What was served meanwhile stays served (the heading of a sample is for that
+/// sample); from the fix's arrival on, the state is the one a fix on time gives, to the bit. A fix due before
+/// the window is refused and counted: with the window the fix timeout less the hold, such a fix could not
+/// have served a sample anyway.
+#[derive(Debug, Clone)]
+pub struct Retrodicted {
+    /// The model, as of the last sample.
+    pub(super) model: Marine,
+    hold_s: f64,
+    window_s: f64,
+    /// Fixes by stamp (time, north-east-down velocity, whether the down is measured) from the oldest restore
+    /// point's last fix on, those not yet due included.
+    fixes: VecDeque<(f64, Vector3<f64>, bool)>,
+    /// The samples from the oldest restore point on.
+    log: VecDeque<Logged>,
+    /// Restore points: the model before the sample at that time.
+    snaps: VecDeque<(f64, Marine)>,
+    late: u64,
+    retrodicted: u64,
+}
+
+impl Retrodicted {
+    /// `model` takes each fix at the first sample `hold_s` past its stamp; fixes due up to `window_s` before
+    /// the newest sample are retrodicted.
+    pub fn new(model: Marine, hold_s: f64, window_s: f64) -> Result<Self, MarineError> {
+        if !(hold_s.is_finite() && hold_s >= 0.0) {
+            return Err(MarineError::Setting { name: "hold_s" });
+        }
+        if !(window_s.is_finite() && window_s > 0.0) {
+            return Err(MarineError::Setting { name: "window_s" });
+        }
+        Ok(Self {
+            model,
+            hold_s,
+            window_s,
+            fixes: VecDeque::new(),
+            log: VecDeque::new(),
+            snaps: VecDeque::new(),
+            late: 0,
+            retrodicted: 0,
+        })
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Marine {
+        &self.model
+    }
+
+    /// Fixes refused as later than the window, and fixes taken by re-running the model.
+    pub fn late_and_retrodicted(&self) -> (u64, u64) {
+        (self.late, self.retrodicted)
+    }
+
+    /// A fix's velocity (north, east, down, m/s; true north) valid at `t_s`, whenever it arrives (in any
+    /// order within the window).
+    pub fn push_fix(
+        &mut self,
+        t_s: f64,
+        v_ned: Vector3<f64>,
+        vertical: bool,
+    ) -> Result<FixTaken, MarineError> {
+        if !(t_s.is_finite() && v_ned.iter().all(|x| x.is_finite())) {
+            return Err(MarineError::NotFinite { t_s });
+        }
+        let pos = self.fixes.partition_point(|f| f.0 < t_s);
+        if self.fixes.get(pos).is_some_and(|f| f.0 == t_s) {
+            return Ok(FixTaken::Repeated);
+        }
+        let due = t_s + self.hold_s;
+        let Some(due_at) = self.log.iter().find(|l| due <= l.t_s).map(|l| l.t_s) else {
+            // Not due at any sample seen: taken at its time, unless the model already took a later one.
+            if self.model.wave.last_fix_s().is_some_and(|lf| t_s <= lf) {
+                self.late += 1;
+                return Ok(FixTaken::TooLate);
+            }
+            self.fixes.insert(pos, (t_s, v_ned, vertical));
+            return Ok(FixTaken::OnTime);
+        };
+        // The last restore point at or before the sample where it was due, whose model lacks it.
+        let Some(i) = self
+            .snaps
+            .iter()
+            .rposition(|(ts, m)| *ts <= due_at && m.wave.last_fix_s().is_none_or(|lf| lf < t_s))
+        else {
+            self.late += 1;
+            return Ok(FixTaken::TooLate);
+        };
+        self.fixes.insert(pos, (t_s, v_ned, vertical));
+        let from = self.snaps[i].0;
+        self.snaps.truncate(i + 1);
+        let Some((_, model)) = self.snaps.pop_back() else {
+            return Ok(FixTaken::TooLate);
+        };
+        self.model = model;
+        let start = self.log.partition_point(|l| l.t_s < from);
+        let replay: Vec<Logged> = self.log.drain(start..).collect();
+        for l in replay {
+            self.sample(l.t_s, &l.f, &l.m);
+            if let Some((psi, var)) = l.down {
+                let _ = self.down(l.t_s, &l.f, &l.m, psi, var);
+            }
+        }
+        self.retrodicted += 1;
+        Ok(FixTaken::Retrodicted)
+    }
+
+    /// A sample at `t_s` (specific force `f`, field `m`, body axes; increasing times): the fixes due there
+    /// are handed to the model.
+    pub fn sample(&mut self, t_s: f64, f: &Vector3<f64>, m: &Vector3<f64>) {
+        let last = self.model.wave.last_fix_s();
+        let next = self
+            .fixes
+            .partition_point(|x| last.is_some_and(|lf| x.0 <= lf));
+        let due = self
+            .fixes
+            .get(next)
+            .is_some_and(|x| x.0 + self.hold_s <= t_s);
+        if due
+            || self
+                .snaps
+                .back()
+                .is_none_or(|(ts, _)| t_s - ts >= SNAPSHOT_EVERY_S)
+        {
+            self.snaps.push_back((t_s, self.model.clone()));
+        }
+        for &(tf, v, vertical) in self.fixes.range(next..) {
+            if tf + self.hold_s > t_s {
+                break;
+            }
+            // In order and finite (checked on the way in): nothing here to refuse.
+            let _ = self.model.push_fix(tf, v, vertical);
+        }
+        self.log.push_back(Logged {
+            t_s,
+            f: *f,
+            m: *m,
+            down: None,
+        });
+        // Keep the last restore point at or before the window's start, and what it needs.
+        while self.snaps.len() >= 2 && self.snaps[1].0 <= t_s - self.window_s {
+            self.snaps.pop_front();
+        }
+        if let Some((t0, m0)) = self.snaps.front() {
+            while self.log.front().is_some_and(|l| l.t_s < *t0) {
+                self.log.pop_front();
+            }
+            let lf0 = m0.wave.last_fix_s();
+            while self
+                .fixes
+                .front()
+                .is_some_and(|x| lf0.is_some_and(|lf| x.0 <= lf))
+            {
+                self.fixes.pop_front();
+            }
+        }
+    }
+
+    /// [`Marine::down`] for the sample last given to [`Self::sample`].
+    pub fn down(
+        &mut self,
+        t_s: f64,
+        f: &Vector3<f64>,
+        m: &Vector3<f64>,
+        psi_rad: f64,
+        psi_var_rad2: f64,
+    ) -> Option<MarineDown> {
+        if let Some(l) = self.log.back_mut().filter(|l| l.t_s == t_s) {
+            l.down = Some((psi_rad, psi_var_rad2));
+        }
+        self.model.down(t_s, f, m, psi_rad, psi_var_rad2)
     }
 }
 

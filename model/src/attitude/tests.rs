@@ -1214,7 +1214,7 @@ fn truth_run_with(
         let m = corrector.mag(&vs.sample.raw.mag.field_reading());
         // `ATT_ORACLE_ANTENNA`, `ATT_ORACLE_LEVER`: the marine model given the truth's antenna acceleration
         // or lever-arm acceleration (what each part of its error costs).
-        est.marine.oracle = (
+        est.marine.model.oracle = (
             std::env::var("ATT_ORACLE_ANTENNA")
                 .is_ok()
                 .then_some(vs.state.accel_ned_mps2),
@@ -1232,7 +1232,7 @@ fn truth_run_with(
         let truth = vs.sample.heading_deg;
         let err = heading_difference_deg(out.heading_deg, truth);
         if out.quality == AttitudeQuality::SeawayGnss && probe.is_some() {
-            let (a_ant, lever) = est.marine.probe;
+            let (a_ant, lever) = est.marine.model.probe;
             let st = &vs.state;
             let r = st.body_from_ned;
             let e_ant = a_ant - st.accel_ned_mps2;
@@ -1336,7 +1336,7 @@ fn truth_run_with(
             est.heading_offset_deg(),
             env.declination_deg,
             est.time_offset_s(),
-            est.marine.wave().omega_rad_s(),
+            est.marine.model().wave().omega_rad_s(),
             (p.0 / p.3).sqrt(),
             (p.1 / p.3).sqrt(),
             (p.2 / p.3).sqrt()
@@ -1781,4 +1781,127 @@ fn a_roof_antenna_behind_the_module_is_declared_and_its_lever_arm_measured() {
     );
     println!("not declared: {}", undeclared.line());
     assert!(rms(&undeclared.moving) > 2.0 * rms(&declared.moving));
+}
+
+/// The truth model's seaway (seed `seed`) for `seconds`: the corrected samples and its GNSS fixes at 5 Hz, with
+/// the settings of a declared boat (the module 2.7 m from the antenna).
+fn seaway_inputs(seed: u64, seconds: f64) -> (Vec<AttitudeSample>, Vec<GnssFix>, AttitudeSettings) {
+    use crate::truth::drive::{gnss_fixes, GnssSettings, Trajectory, VehicleStream};
+    use crate::truth::seaway::{Seaway, SeawayParams};
+    use crate::truth::{MotionSettings, TruthModule};
+    let module = TruthModule::random(seed);
+    let env = module.environment;
+    let motion = MotionSettings::default();
+    let corrector = crate::evaluate::oracle_corrector_at(&module, motion.temperature_c).unwrap();
+    let trajectory = Trajectory::Seaway(Seaway::new(SeawayParams::default(), seed, 0.0));
+    let g = TruthGnss::hz(5.0);
+    let fixes = gnss_fixes(
+        &trajectory,
+        &GnssSettings {
+            rate_hz: g.rate_hz,
+            offset_s: g.offset_s,
+            noise_mps: g.noise_mps,
+        },
+        env.declination_deg,
+        seed,
+    );
+    let samples: Vec<AttitudeSample> = VehicleStream::new(module.clone(), trajectory, motion, seed)
+        .take_while(|vs| vs.sample.raw.t_s < seconds)
+        .map(|vs| AttitudeSample {
+            t_s: vs.sample.raw.t_s,
+            accel_mps2: corrector.accel(&vs.sample.raw.accel),
+            field: corrector.mag(&vs.sample.raw.mag.field_reading()),
+        })
+        .collect();
+    let fixes = fixes.into_iter().filter(|f| f.t_s < seconds).collect();
+    let settings = AttitudeSettings {
+        dip_deg: Some(env.dip_deg),
+        declination_deg: Some(env.declination_deg),
+        antenna_m: -Vector3::from(SeawayParams::default().lever_arm_m),
+        vehicle: VehicleModel::Boat,
+        ..AttitudeSettings::road_vehicle(env.gravity_mps2)
+    };
+    (samples, fixes, settings)
+}
+
+/// Runs the estimator on `samples`, each fix handed over before the first sample at or after its arrival
+/// time (`arrival[i]` for `fixes[i]`, in the order of arrival); the headings.
+fn run_with_arrivals(
+    samples: &[AttitudeSample],
+    fixes: &[GnssFix],
+    arrival: &[f64],
+    settings: AttitudeSettings,
+) -> (Vec<f64>, AttitudeEstimator) {
+    let mut order: Vec<usize> = (0..fixes.len()).collect();
+    order.sort_by(|&a, &b| arrival[a].total_cmp(&arrival[b]));
+    let mut est = AttitudeEstimator::new(settings).unwrap();
+    let mut next = 0;
+    let mut out = Vec::with_capacity(samples.len());
+    for s in samples {
+        while next < order.len() && arrival[order[next]] <= s.t_s {
+            est.push_fix(fixes[order[next]]);
+            next += 1;
+        }
+        out.push(est.push_sample(*s).unwrap().heading_deg);
+    }
+    (out, est)
+}
+
+#[test]
+fn the_marine_filter_takes_a_late_fix_at_its_stamp_whatever_its_arrival() {
+    // Issue 28 item 5: the service's fixes reach it late by the receiver's latency and the host's load, a
+    // replay hands them over at their stamps. The same samples and fixes, the fixes at their stamps against
+    // 0.2-1.0 s late in a random order of arrival: wherever every fix due (stamp + MARINE_HOLD_S) has arrived,
+    // the same heading to 1e-9°; a fix later than the window is refused and counted. Seed 9: not one of the
+    // tuning seeds.
+    let (samples, fixes, settings) = seaway_inputs(9, 40.0);
+    let on_time: Vec<f64> = fixes.iter().map(|f| f.t_s).collect();
+    let (reference, est) = run_with_arrivals(&samples, &fixes, &on_time, settings);
+    assert_eq!(est.fix_counts().marine_retrodicted, 0);
+    let mut rng = ChaCha8Rng::seed_from_u64(28);
+    let late: Vec<f64> = fixes
+        .iter()
+        .map(|f| f.t_s + rng.random_range(0.2..1.0))
+        .collect();
+    let (delayed, est) = run_with_arrivals(&samples, &fixes, &late, settings);
+    let counts = est.fix_counts();
+    assert!(
+        counts.marine_retrodicted > fixes.len() as u64 / 2,
+        "{counts:?} of {} fixes",
+        fixes.len()
+    );
+    assert_eq!(counts.marine_late, 0, "{counts:?}");
+    let hold = MARINE_HOLD_S;
+    let (mut compared, mut apart) = (0, 0usize);
+    let mut worst = 0.0f64;
+    for (i, s) in samples.iter().enumerate() {
+        // The blend into the marine filter (SEAWAY_BLEND_S from its first fix) starts at that fix's arrival.
+        let outstanding = fixes
+            .iter()
+            .zip(&late)
+            .any(|(f, a)| f.t_s + hold <= s.t_s && *a > s.t_s);
+        if s.t_s < 5.0 {
+            continue;
+        }
+        let d = heading_difference_deg(delayed[i], reference[i]).abs();
+        if outstanding {
+            apart += usize::from(d > 1e-9);
+            continue;
+        }
+        compared += 1;
+        worst = worst.max(d);
+    }
+    println!(
+        "{compared} samples with every fix due arrived: worst {worst:.2e}°; {apart} samples apart while a fix was \
+         outstanding; {counts:?}"
+    );
+    assert!(compared > 50, "{compared} samples compared");
+    assert!(worst <= 1e-9, "{worst:e}°");
+    // The test can fail: while a fix is outstanding the heading is another.
+    assert!(apart > 100, "{apart}");
+    // Later than the window (MARINE_FIX_TIMEOUT_S and a restore point): refused, counted.
+    let mut too_late = on_time.clone();
+    too_late[100] += MARINE_FIX_TIMEOUT_S + 1.0;
+    let (_, est) = run_with_arrivals(&samples, &fixes, &too_late, settings);
+    assert_eq!(est.fix_counts().marine_late, 1, "{:?}", est.fix_counts());
 }
