@@ -1035,6 +1035,25 @@ impl AttitudeEstimator {
         &self.s
     }
 
+    /// The GNSS antenna moved (a reload of `installation.antenna_m`): the lever arm from the next sample on,
+    /// the rest of the state kept. The marine model's swing statistics of the old arm restart, and a fix
+    /// is not retrodicted across the change (its samples were seen with the old arm).
+    pub fn set_antenna_m(&mut self, antenna_m: Vector3<f64>) -> Result<(), AttitudeError> {
+        let s = AttitudeSettings {
+            antenna_m,
+            ..self.s
+        };
+        s.check()?;
+        self.marine
+            .set_antenna_m(antenna_m)
+            .map_err(|_| AttitudeError::Setting {
+                name: "antenna_m (each component finite, within ±100 m)",
+            })?;
+        self.s = s;
+        self.heading_history.clear();
+        Ok(())
+    }
+
     /// The estimated GNSS time offset `τ` and its 1σ, seconds (a fix stamped `t` is the velocity at `t + τ`).
     pub fn time_offset_s(&self) -> (f64, f64) {
         (self.tau, self.p[(I_TAU, I_TAU)].sqrt())

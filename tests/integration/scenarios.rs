@@ -787,11 +787,10 @@ async fn the_service_serves_the_seaway_through_gpsd_and_says_seaway() {
         "{:.1} % within 2σ",
         100.0 * s.within_share()
     );
-    // The twin is the same drive, but not asserted line by line: the marine filter takes a fix 0.3 s after its
-    // stamp, or on arrival when it reaches the service later than that, where the replay always takes it at
-    // stamp + 0.3 s. Run alone the two are 0.007° RMS apart; beside the whole suite on 2 cores a fix can be
-    // that late and they were 1.09° apart (issue 28 item 5, not met at sea under load).
-    assert_same_drive(&t);
+    // The marine filter takes each fix at its stamp whatever its arrival (retrodicted): a fix that reaches the
+    // service late on a loaded machine (beside the whole suite on 2 cores, before: 1.09° RMS apart) changes
+    // only the lines served while it was on its way.
+    assert_twin(&t);
 }
 
 /// Issue 28 item 5: the offline twin of the service's run on the road drive (seed 7's first 50 s, two stops

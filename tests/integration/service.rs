@@ -1009,3 +1009,56 @@ async fn a_reload_changing_each_output_key_keeps_gpsd_and_its_att() {
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
 }
+
+/// Issue 28 item 5: a SIGHUP that changes only `installation.antenna_m` reaches the running estimator (the
+/// service on a vehicle: `location.source = "gpsd"`) without a reconnection: the log reads the new lever arm
+/// back from the estimator, the reload restarts nothing of the module link, and the module is streamed once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() {
+    use crate::process::{signal, wait_exit};
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 35, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+    // No gpsd on that port: the estimator runs without fixes, which is all a lever arm needs to be held.
+    let gpsd_port = free_port();
+    let config = dir.path().join("compassd.toml");
+    let text = |antenna: &str| {
+        format!(
+            "[location]\nfield_ut = 50\ndeclination_deg = 2\nsource = \"gpsd\"\ngpsd = \"127.0.0.1:{gpsd_port}\"\n\n\
+             [output]\nnmea_tcp = \"127.0.0.1:0\"\n\n[service]\nstate_dir = {:?}\ncontrol_socket = \"\"\n\n\
+             [installation]\nantenna_m = [{antenna}]\n",
+            dir.path().join("state").display().to_string(),
+        )
+    };
+    std::fs::write(&config, text("0.0, 0.0, 0.0")).unwrap();
+    let mut child = crate::common::compassd_run(&config, "info")
+        .arg("--port")
+        .arg(sim.handle.device_path())
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = collect_log(child.stderr.take().unwrap());
+    log_line(&log, "streaming", 0).await;
+    std::fs::write(&config, text("-1.2, 0.0, -1.0")).unwrap();
+    let mark = log.lock().unwrap().len();
+    signal(&child, "HUP");
+    let reloaded = log_line(&log, "configuration reloaded", mark).await;
+    let held = log_line(&log, "the estimator's lever arm follows", mark).await;
+    // Samples go on after it (a reconnection would say "streaming" again).
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    let text = log.lock().unwrap().join("\n");
+    assert!(
+        reloaded.contains("installation.antenna_m") && reloaded.contains("antenna_m in place"),
+        "{reloaded}"
+    );
+    assert!(!reloaded.contains("module link\""), "{reloaded}");
+    assert!(!reloaded.contains("restarted=module link"), "{reloaded}");
+    assert!(held.contains("-1.2, 0.0, -1.0"), "{held}");
+    assert_eq!(text.matches("streaming").count(), 1, "{text}");
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}

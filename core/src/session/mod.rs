@@ -150,10 +150,13 @@ pub enum WriteResult {
 }
 
 /// A reload's settings that change in place, the module link kept.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reload {
     /// `output.attitude_estimator`.
     pub attitude_estimator: bool,
+    /// `installation.antenna_m` (the estimator's lever arm to the GNSS antenna; the rest of `[installation]`
+    /// restarts the link).
+    pub antenna_m: [f64; 3],
 }
 
 /// The session (see the module's text). One value for the service's life: [`Session::handle_connected`]
@@ -230,6 +233,12 @@ impl Session {
     /// A reload's in-place settings: the estimator follows `output.attitude_estimator` at once, the link
     /// kept.
     pub fn handle_reload(&mut self, reload: Reload) {
+        if reload.antenna_m != self.settings.installation.antenna_m {
+            self.settings.installation.antenna_m = reload.antenna_m;
+            if let Some(link) = self.link.as_mut() {
+                link.antenna_moved(reload.antenna_m);
+            }
+        }
         if reload.attitude_estimator == self.estimator_wanted {
             return;
         }

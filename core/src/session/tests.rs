@@ -457,6 +457,7 @@ fn a_reload_turns_the_estimator_off_and_on_in_place() {
     assert!(on.qualities().iter().all(Option::is_some));
     session.handle_reload(Reload {
         attitude_estimator: false,
+        antenna_m: [0.0; 3],
     });
     let off = drive.run(&mut session, 40.0, 60.0, 0.0, true);
     assert!(!off.headings.is_empty(), "nothing served");
@@ -467,6 +468,7 @@ fn a_reload_turns_the_estimator_off_and_on_in_place() {
     assert!(off.commands.is_empty(), "{:?}", off.commands);
     session.handle_reload(Reload {
         attitude_estimator: true,
+        antenna_m: [0.0; 3],
     });
     let again = drive.run(&mut session, 60.0, 80.0, 0.0, true);
     assert_eq!(
@@ -475,6 +477,46 @@ fn a_reload_turns_the_estimator_off_and_on_in_place() {
         "not a new estimator"
     );
     assert!(again.qualities().iter().all(Option::is_some));
+}
+
+/// A reload that changes only `installation.antenna_m` reaches the running estimator in place (issue 28 item
+/// 5): the same estimator (its state kept: not `initialising` again), the new lever arm read back from it, no
+/// command to the module.
+#[test]
+fn a_reload_of_the_antenna_reaches_the_running_estimator_in_place() {
+    let module = TruthModule::random(31);
+    let file = hand_held_file(&module, 32);
+    let mut session = Session::new(gpsd_drive_settings(&module, ""), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let mut drive = DriveRun::new(&module, 33);
+    let before = drive.run(&mut session, 0.0, 30.0, 0.0, true);
+    assert!(before.qualities().iter().all(Option::is_some));
+    let antenna = |s: &Session| {
+        s.link
+            .as_ref()
+            .and_then(|l| l.estimator.as_ref())
+            .map(|e| e.settings().antenna_m)
+    };
+    assert_eq!(antenna(&session), Some(nalgebra::Vector3::zeros()));
+    session.handle_reload(Reload {
+        attitude_estimator: true,
+        antenna_m: [-1.2, 0.0, -1.0],
+    });
+    assert_eq!(
+        antenna(&session),
+        Some(nalgebra::Vector3::new(-1.2, 0.0, -1.0))
+    );
+    let after = drive.run(&mut session, 30.0, 40.0, 0.0, true);
+    assert!(after.commands.is_empty(), "{:?}", after.commands);
+    assert!(
+        after
+            .qualities()
+            .iter()
+            .all(|q| q.is_some_and(|q| q != AttitudeQuality::Initialising)),
+        "a new estimator: {:?}",
+        after.qualities().first()
+    );
 }
 
 /// `installation.vehicle` reaches the estimator (issue 28): a declared boat is served the estimator's seaway

@@ -14,7 +14,7 @@ use compassd_host::transport::TransportSpec;
 use compassd_host::writeback::write_image_v2;
 use tokio_util::sync::CancellationToken;
 
-use super::{FieldHereRx, OutputsRx, StateDir};
+use super::{AntennaRx, FieldHereRx, OutputsRx, StateDir};
 use crate::device_loop::{DeviceHandler, Flow};
 use crate::gnss_velocity::VelocityFix;
 use crate::status_board::{HeadingState, LinkState, StatusBoard};
@@ -34,6 +34,8 @@ pub(super) struct Context {
     pub(super) state: StateDir,
     /// The outputs now (a reload changes them in place while the link stays).
     pub(super) outputs: OutputsRx,
+    /// `installation.antenna_m` now (a reload changes it in place while the link stays).
+    pub(super) antenna: AntennaRx,
     pub(super) shutdown: CancellationToken,
     pub(super) board: StatusBoard,
 }
@@ -61,6 +63,7 @@ pub(super) async fn serve_link(
     session.handle_position(ctx.here_declination());
     session.handle_reload(Reload {
         attitude_estimator: ctx.outputs.borrow().attitude_estimator(),
+        antenna_m: *ctx.antenna.borrow(),
     });
     session.handle_connected(Connected {
         info,
@@ -113,9 +116,10 @@ impl DeviceHandler for Driver<'_> {
         self.session.handle_position(self.ctx.here_declination());
         match event {
             DeviceEvent::Sample(s, arrived) => {
-                // `output.attitude_estimator` changes in place at a reload.
+                // `output.attitude_estimator` and `installation.antenna_m` change in place at a reload.
                 self.session.handle_reload(Reload {
                     attitude_estimator: self.ctx.outputs.borrow().attitude_estimator(),
+                    antenna_m: *self.ctx.antenna.borrow(),
                 });
                 self.session.handle_sample(
                     s,

@@ -111,6 +111,8 @@ pub type Overrides = std::sync::Arc<dyn Fn(&mut Config) + Send + Sync>;
 
 /// The outputs being served (one value for the service's life: a reload changes it in place).
 type OutputsRx = tokio::sync::watch::Receiver<std::sync::Arc<Outputs>>;
+/// `installation.antenna_m` as the last reload left it (the estimator's lever arm changes in place).
+type AntennaRx = tokio::sync::watch::Receiver<[f64; 3]>;
 
 /// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
 pub async fn serve_heading(
@@ -172,6 +174,7 @@ pub async fn serve_heading_with(
         .map_err(ServiceError::Outputs)?;
     let (outputs_tx, outputs_rx) = tokio::sync::watch::channel(std::sync::Arc::new(outputs));
     let control = start_control(&settings, &board, &outputs_rx, started, &shutdown);
+    let (antenna_tx, antenna_rx) = tokio::sync::watch::channel(settings.installation.antenna_m);
     // The outputs listen: ready, whether or not the module is there (the service waits for it).
     let _ = notify::ready(&board.get().text());
     let device = start_device(
@@ -179,6 +182,7 @@ pub async fn serve_heading_with(
         &settings,
         state,
         &outputs_rx,
+        &antenna_rx,
         &board,
         &shutdown,
     );
@@ -189,6 +193,8 @@ pub async fn serve_heading_with(
         board,
         outputs_tx,
         outputs_rx,
+        antenna_tx,
+        antenna_rx,
         started,
         device: Some(device),
         control,
@@ -241,6 +247,8 @@ struct Running {
     board: StatusBoard,
     outputs_tx: tokio::sync::watch::Sender<std::sync::Arc<Outputs>>,
     outputs_rx: OutputsRx,
+    antenna_tx: tokio::sync::watch::Sender<[f64; 3]>,
+    antenna_rx: AntennaRx,
     started: std::time::Instant,
     /// The module link (`None` only while a reload restarts it).
     device: Option<Part>,
@@ -320,13 +328,24 @@ impl Running {
         shutdown: &CancellationToken,
     ) -> Option<Vec<String>> {
         let old = &self.settings;
+        // `installation.antenna_m` alone reaches the running estimator in place (its lever arm).
+        let installation_changed = compassd_config::InstallationPolicy {
+            antenna_m: old.installation.antenna_m,
+            ..new.installation.clone()
+        } != old.installation;
         let device_changed = new.device != old.device
             || new.location != old.location
             || new.health != old.health
             || new.calibration != old.calibration
-            || new.installation != old.installation
+            || installation_changed
             || new.service.state_dir != old.service.state_dir;
         let mut restarted = Vec::new();
+        if new.installation.antenna_m != old.installation.antenna_m {
+            self.antenna_tx.send_replace(new.installation.antenna_m);
+            if !device_changed {
+                restarted.push("the estimator's antenna_m in place".to_owned());
+            }
+        }
         if new.output != old.output {
             // In place: a listener whose address did not change keeps its clients (gpsd does not reconnect
             // to a TCP source by itself); rates, sentences, talker and limits change at the next line.
@@ -353,6 +372,7 @@ impl Running {
                 new,
                 new_state,
                 &self.outputs_rx,
+                &self.antenna_rx,
                 &self.board,
                 shutdown,
             ));
@@ -472,15 +492,17 @@ fn start_device(
     settings: &Settings,
     state: StateDir,
     outputs: &OutputsRx,
+    antenna: &AntennaRx,
     board: &StatusBoard,
     shutdown: &CancellationToken,
 ) -> Part {
     let token = shutdown.child_token();
-    let (c, g, b, o) = (
+    let (c, g, b, o, a) = (
         settings.clone(),
         token.clone(),
         board.clone(),
         outputs.clone(),
+        antenna.clone(),
     );
     // With location.source = "gpsd", the field at the vehicle's position follows gpsd's fixes.
     let here = c.location.gpsd.map(|gpsd| {
@@ -493,10 +515,9 @@ fn start_device(
         tokio::spawn(show_position(rx.clone(), b.clone(), g.clone()));
         rx
     });
-    let task =
-        tokio::spawn(
-            async move { reconnect::serve_device(transport, c, state, o, here, b, g).await },
-        );
+    let task = tokio::spawn(async move {
+        reconnect::serve_device(transport, c, state, o, a, here, b, g).await
+    });
     Part { token, task }
 }
 

@@ -11,7 +11,7 @@ use compassd_host::transport::{self, TransportSpec};
 use tokio_util::sync::CancellationToken;
 
 use super::driver::{serve_link, Context};
-use super::{chain_text, FieldHereRx, OutputsRx, StateDir};
+use super::{chain_text, AntennaRx, FieldHereRx, OutputsRx, StateDir};
 use crate::notify;
 use crate::repeat_log::{Occurrence, RateLimitedLog};
 use crate::status_board::{LinkState, StatusBoard};
@@ -24,6 +24,7 @@ pub(super) async fn serve_device(
     settings: Settings,
     state: StateDir,
     outputs: OutputsRx,
+    antenna: AntennaRx,
     here: Option<FieldHereRx>,
     board: StatusBoard,
     shutdown: CancellationToken,
@@ -36,6 +37,7 @@ pub(super) async fn serve_device(
         here,
         state,
         outputs,
+        antenna,
         shutdown,
         board,
     };

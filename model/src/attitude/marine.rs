@@ -912,6 +912,15 @@ impl Retrodicted {
         &self.model
     }
 
+    /// The antenna moved to `r_m` (body axes, m): the lever arm's statistics restart; no fix is retrodicted
+    /// across the change.
+    pub fn set_antenna_m(&mut self, r_m: Vector3<f64>) -> Result<(), MarineError> {
+        self.model.lever = LeverArm::new(r_m)?;
+        self.snaps.clear();
+        self.log.clear();
+        Ok(())
+    }
+
     /// Fixes refused as later than the window, and fixes taken by re-running the model.
     pub fn late_and_retrodicted(&self) -> (u64, u64) {
         (self.late, self.retrodicted)
