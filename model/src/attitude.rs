@@ -1108,7 +1108,7 @@ impl AttitudeEstimator {
     }
 
     /// The GNSS antenna moved (a reload of `installation.antenna_m`): the lever arm from the next sample on,
-    /// the rest of the state kept. The marine model's swing statistics of the old arm restart, and a fix
+    /// the rest of the state kept (zero: not declared, the offset estimated afresh from its prior). The marine model's swing statistics of the old arm restart, and a fix
     /// is not retrodicted across the change (its samples were seen with the old arm).
     pub fn set_antenna_m(&mut self, antenna_m: Vector3<f64>) -> Result<(), AttitudeError> {
         let s = AttitudeSettings {
@@ -1123,6 +1123,19 @@ impl AttitudeEstimator {
             })?;
         self.s = s;
         self.heading_history.clear();
+        // The road model's lever: a declared arm is taken as given (its rows and columns of P cleared, so no
+        // fix moves it); zero means not declared, estimated afresh from the prior.
+        for i in I_R..I_R + 3 {
+            self.p.row_mut(i).fill(0.0);
+            self.p.column_mut(i).fill(0.0);
+        }
+        self.r_estimated = antenna_m == Vector3::zeros();
+        self.r = antenna_m;
+        if self.r_estimated {
+            for i in I_R..I_R + 3 {
+                self.p[(i, i)] = ANTENNA_PRIOR_SIGMA_M * ANTENNA_PRIOR_SIGMA_M;
+            }
+        }
         Ok(())
     }
 

@@ -295,9 +295,10 @@ impl Link {
         };
         match e.set_antenna_m(nalgebra::Vector3::from(antenna_m)) {
             Ok(()) => {
-                let held = e.settings().antenna_m;
+                let (held, sigma) = e.antenna_m();
                 tracing::info!(
                     antenna_m = ?[held.x, held.y, held.z],
+                    antenna_sigma_m = ?[sigma.x, sigma.y, sigma.z],
                     "installation.antenna_m changed: the estimator's lever arm follows, the module link kept"
                 );
             }

@@ -496,16 +496,21 @@ fn a_reload_of_the_antenna_reaches_the_running_estimator_in_place() {
         s.link
             .as_ref()
             .and_then(|l| l.estimator.as_ref())
-            .map(|e| e.settings().antenna_m)
+            .map(|e| e.antenna_m())
     };
-    assert_eq!(antenna(&session), Some(nalgebra::Vector3::zeros()));
+    // Not declared: estimated (its 1σ not zero).
+    let (_, sigma) = antenna(&session).unwrap();
+    assert!(sigma.min() > 0.0, "{sigma}");
     session.handle_reload(Reload {
         attitude_estimator: true,
         antenna_m: [-1.2, 0.0, -1.0],
     });
     assert_eq!(
         antenna(&session),
-        Some(nalgebra::Vector3::new(-1.2, 0.0, -1.0))
+        Some((
+            nalgebra::Vector3::new(-1.2, 0.0, -1.0),
+            nalgebra::Vector3::zeros()
+        ))
     );
     let after = drive.run(&mut session, 30.0, 40.0, 0.0, true);
     assert!(after.commands.is_empty(), "{:?}", after.commands);

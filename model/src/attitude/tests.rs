@@ -2066,3 +2066,29 @@ fn the_marine_filter_takes_a_late_fix_at_its_stamp_whatever_its_arrival() {
     let (_, est) = run_with_arrivals(&samples, &fixes, &too_late, settings);
     assert_eq!(est.fix_counts().marine_late, 1, "{:?}", est.fix_counts());
 }
+
+#[test]
+fn a_reload_of_the_antenna_moves_the_filters_lever_declared_or_estimated_afresh() {
+    // `set_antenna_m` (a SIGHUP of `installation.antenna_m`): a declared arm is the filter's lever from then
+    // on with no 1σ; zero means not declared: estimated again from its prior.
+    let mut est = aided_car_after_90_s();
+    let declared = Vector3::new(-1.2, 0.0, -1.0);
+    est.set_antenna_m(declared).unwrap();
+    let (r, sr) = est.antenna_m();
+    assert_eq!(r, declared);
+    assert_eq!(sr, Vector3::zeros());
+    assert!(!est.r_estimated);
+    est.set_antenna_m(Vector3::zeros()).unwrap();
+    let (r, sr) = est.antenna_m();
+    assert_eq!(r, Vector3::zeros());
+    assert!(est.r_estimated);
+    assert!(
+        (sr - Vector3::repeat(ANTENNA_PRIOR_SIGMA_M)).norm() < 1e-12,
+        "{sr}"
+    );
+    assert!(est.set_antenna_m(Vector3::new(f64::NAN, 0.0, 0.0)).is_err());
+    assert!(
+        est.r_estimated,
+        "a refused arm leaves the estimate as it was"
+    );
+}
