@@ -634,7 +634,8 @@ pub struct AttitudeEstimator {
     slow_fix_t: Option<f64>,
     /// Test-only switches (bits) that turn single changes off, for measuring each (`ATT_TOGGLES`; 4: the lever
     /// arm's tilt rates, 8: its share of the climb, 16: its heading rate, 32: its compliance rate, 64: its road
-    /// rate).
+    /// rate; 128 turns one on: the seaway's plain down projected on the dip's cone, see [`on_dip_cone`]; 256:
+    /// the swell's roll-about-north test, see [`swell`]).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -848,6 +849,21 @@ fn solve(down: &Vector3<f64>, f: &Vector3<f64>, m: &Vector3<f64>, psi: f64) -> O
         heading_rad: east.x.atan2(north.x),
         down: *down,
     })
+}
+
+/// `down` moved onto the cone of the downs that the field `m` allows at the dip `dip_rad` (positive down):
+/// in the earth frame the down and the field are `90° + dip` apart, so `d̂ · m̂ = sin(dip)` whatever the
+/// attitude. The move is in the plane of `down` and `m` (the radial part of an error; the azimuth about `m`
+/// is left as it is: the field does not see a rotation about itself). None when `down` is along the field.
+/// Test-only: the dip as a tilt measurement, tried (`ATT_TOGGLES` bit 128 on the seaway's plain path) and
+/// not kept: to first order the part of the tilt it measures leaves the heading (docs/estimator.md, "The
+/// field's dip is no tilt measurement for the heading").
+#[cfg(test)]
+fn on_dip_cone(down: &Vector3<f64>, m: &Vector3<f64>, dip_rad: f64) -> Option<Vector3<f64>> {
+    let mh = m.try_normalize(1e-12)?;
+    let u = (down - mh * down.dot(&mh)).try_normalize(1e-9)?;
+    let (s, c) = dip_rad.sin_cos();
+    Some(mh * s + u * c)
 }
 
 /// The level frame's east and north in body axes at a down vector and a field (none when they are parallel).
@@ -1449,6 +1465,11 @@ impl AttitudeEstimator {
     /// SEAWAY_BLEND_S, as entering the seaway does.
     fn output_seaway(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
         let plain = -s.accel_mps2.normalize();
+        #[cfg(test)]
+        let plain = match self.s.dip_deg.filter(|_| self.toggles & 128 != 0) {
+            Some(dip) => on_dip_cone(&plain, &s.field, dip.to_radians()).unwrap_or(plain),
+            None => plain,
+        };
         // ψ₀ from its prior (the declination; the samples are in the vehicle's axes): the road filter's
         // estimate is not observable at sea either (measured: −23° to +15° on the truth model's seaway with
         // a declination of 0, its 1σ claiming 1°).
@@ -1664,7 +1685,7 @@ impl AttitudeEstimator {
         if std::env::var("ATT_DEBUG_SWELL").is_ok() && (t_s * 100.0).round() as i64 % 100 == 0 {
             let sw = &self.swell;
             println!(
-            "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2}",
+            "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2} xcorr {:.2} ee {:.2}°/s me {:.2}°/s",
             t_s,
             sw.swing2.sqrt().to_degrees(),
             sw.dip2.sqrt().to_degrees(),
@@ -1678,7 +1699,10 @@ impl AttitudeEstimator {
             sw.em2 / sw.ed2.max(1e-12),
             sw.emd / (sw.em2 * sw.ed2).sqrt().max(1e-12),
             self.still_block_t.map_or(t_s, |t| t_s - t),
-            sw.em_rate2.sqrt().to_degrees()
+            sw.em_rate2.sqrt().to_degrees(),
+            sw.cross_rate_correlation(),
+            sw.ee_rate2.sqrt().to_degrees(),
+            sw.me_rate2.sqrt().to_degrees()
         );
         }
     }

@@ -38,8 +38,23 @@ const TILT_RATE_TIME_S: f64 = 5.0;
 const TILT_RATE_ON: f64 = 3.0 * std::f64::consts::PI / 180.0;
 /// The elevation rate's test needs this much of the statistics, seconds (the warm-up and a second of rates).
 const TILT_RATE_AGE_S: f64 = 3.0;
+/// Above this correlation of the field's rate across its vertical plane with the down's (see
+/// [`Swell::cross_rate_correlation`]), with the down turning across it faster than [`CROSS_RATE_ON`], the hull
+/// rolls about magnetic north (a heading along the field's meridian, where the field's elevation stays put and
+/// the tests above see only the pitch). Measured on the truth model without GNSS (from 3 s on, the running
+/// means so far): its roads at most 0.86 (seeds 1-6, 21-25), its seaways 0.96-1.0 on seeds heading along
+/// the meridian (seed 22 for the first 60 s) and 0.6-1.0 elsewhere; its yards and cycles up to 1.0 in their
+/// first seconds (the moves from their first stop: a stop keeps a seaway off for 30 s).
+const CROSS_CORRELATION_ON: f64 = 0.95;
+/// The down's RMS rate across the field's vertical plane that the cross test needs, radians per second: on
+/// the truth model's roads at most 3.3°/s where the correlation was highest, 4.3-6.4°/s on seaway seed 22.
+const CROSS_RATE_ON: f64 = 3.0 * std::f64::consts::PI / 180.0;
 /// Span of the directions' rates, seconds (shorter: the vibration's noise looks like a rate).
 const RATE_SPAN_S: f64 = 0.5;
+
+/// A block's accelerometer and field directions, the field's elevation from the plane normal to the mean
+/// down, and the down's and the field's components towards magnetic east about it.
+type BlockDirections = (Vector3<f64>, Vector3<f64>, f64, f64, f64);
 
 /// Per-block statistics of the accelerometer's and the field's directions.
 #[derive(Debug, Clone, Default)]
@@ -55,9 +70,8 @@ pub(super) struct Swell {
     /// Slow mean of the accelerometer's direction, and of the apparent dip (radians).
     f_mean: Option<Vector3<f64>>,
     dip_mean: f64,
-    /// Block directions of the last `RATE_SPAN_S` (accelerometer, field) and the field's elevation from the
-    /// plane normal to the mean down (radians), oldest first.
-    recent: std::collections::VecDeque<(Vector3<f64>, Vector3<f64>, f64)>,
+    /// The last `RATE_SPAN_S` of blocks (see [`BlockDirections`]), oldest first.
+    recent: std::collections::VecDeque<BlockDirections>,
     /// Running mean squares: the accelerometer's angle from its mean, the dip's deviation from its mean,
     /// the accelerometer's and the field's rates (rad², rad²/s²).
     pub(super) swing2: f64,
@@ -77,6 +91,11 @@ pub(super) struct Swell {
     /// Running mean square of the rate of the field's elevation from the plane normal to the mean down,
     /// rad²/s², over [`TILT_RATE_TIME_S`].
     pub(super) em_rate2: f64,
+    /// Running mean squares of the rates across the field's vertical plane (towards magnetic east about the
+    /// mean down): the down's, the field's, and their product (rad²/s²), over [`VAR_TIME_S`].
+    pub(super) ee_rate2: f64,
+    pub(super) me_rate2: f64,
+    pub(super) eme_rate: f64,
 }
 
 impl Swell {
@@ -134,9 +153,17 @@ impl Swell {
         // horizontal direction changes with that rotation too, and with an acceleration along it.
         let down_mean = -mean;
         let north = (m_mean - down_mean * m_mean.dot(&down_mean)).try_normalize(1e-9);
-        let (em, ed) = match north {
-            Some(n) => (mh.dot(&down_mean).clamp(-1.0, 1.0).asin(), (-fh).dot(&n)),
-            None => (0.0, 0.0),
+        let (em, ed, ee, me) = match north {
+            Some(n) => {
+                let e = down_mean.cross(&n);
+                (
+                    mh.dot(&down_mean).clamp(-1.0, 1.0).asin(),
+                    (-fh).dot(&n),
+                    (-fh).dot(&e),
+                    mh.dot(&e),
+                )
+            }
+            None => (0.0, 0.0, 0.0, 0.0),
         };
         let first = self.em2 == 0.0 && self.ed2 == 0.0 && t - since < BLOCK_S * 1.5;
         if first {
@@ -151,15 +178,17 @@ impl Swell {
         let angle = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).clamp(-1.0, 1.0).acos();
         let k = ((RATE_SPAN_S / BLOCK_S).round() as usize).max(1);
         let rates = (self.recent.len() >= k).then(|| {
-            let (f0, m0, em0) = self.recent[self.recent.len() - k];
+            let (f0, m0, em0, ee0, me0) = self.recent[self.recent.len() - k];
             let span = k as f64 * BLOCK_S;
             (
                 angle(&fh, &f0) / span,
                 angle(&mh, &m0) / span,
                 (em - em0) / span,
+                (ee - ee0) / span,
+                (me - me0) / span,
             )
         });
-        self.recent.push_back((fh, mh, em));
+        self.recent.push_back((fh, mh, em, ee, me));
         while self.recent.len() > k {
             self.recent.pop_front();
         }
@@ -178,9 +207,12 @@ impl Swell {
         self.em2 += (dem * dem - self.em2) * frac;
         self.ed2 += (ded * ded - self.ed2) * frac;
         self.emd += (dem * ded - self.emd) * frac;
-        if let Some((rf, rm, re)) = rates {
+        if let Some((rf, rm, re, rde, rme)) = rates {
             self.f_rate2 += (rf * rf - self.f_rate2) * frac;
             self.m_rate2 += (rm * rm - self.m_rate2) * frac;
+            self.ee_rate2 += (rde * rde - self.ee_rate2) * frac;
+            self.me_rate2 += (rme * rme - self.me_rate2) * frac;
+            self.eme_rate += (rde * rme - self.eme_rate) * frac;
             let frac_e = if age < WARM_S {
                 0.0
             } else {
@@ -213,19 +245,46 @@ impl Swell {
         }
     }
 
+    /// The correlation of the field's rate across its vertical plane with the down's (towards magnetic east),
+    /// signed by the dip: a roll about magnetic north turns the down by `φ` and the field by `sin(dip)·φ`
+    /// the same way; an acceleration turns the down alone, a yaw the field alone.
+    pub(super) fn cross_rate_correlation(&self) -> f64 {
+        let den = (self.ee_rate2 * self.me_rate2).sqrt();
+        if den > 0.0 {
+            self.eme_rate / den * self.dip_mean.signum()
+        } else {
+            0.0
+        }
+    }
+
     /// The hull-in-a-seaway test: for at least [`DETECT_AGE_S`] the down swings along the field by more than
     /// [`SWING_MIN_RAD`] RMS and the field's elevation follows it ([`CORRELATION_ON`]); or, sooner, the
     /// field's elevation turns faster than a land vehicle's floor does ([`TILT_RATE_ON`]): an acceleration
     /// leaves it, a yaw leaves it, only a rotation about the horizontal axis normal to the field moves it.
     /// The first test needs the swing's correlation over many waves and, where the accelerometer's swing is
     /// mostly the hull's acceleration (a module up a mast), took up to 60 s (truth-model seaway seed 6); the
-    /// second needs a second of rates.
+    /// second needs a second of rates. A hull heading along the field's meridian rolls about magnetic north,
+    /// which neither sees (the elevation stays put, the down swings across the field's plane): there the
+    /// field's rate across that plane correlating with the down's ([`CROSS_CORRELATION_ON`],
+    /// [`CROSS_RATE_ON`]) says it, as fast as the elevation's rate.
     pub(super) fn looks_like_a_seaway(&self) -> bool {
         let swing = self.age_s() >= DETECT_AGE_S
             && self.ed2 > SWING_MIN_RAD * SWING_MIN_RAD
             && self.rotation_correlation() > CORRELATION_ON;
         let rotating =
             self.age_s() >= TILT_RATE_AGE_S && self.em_rate2 > TILT_RATE_ON * TILT_RATE_ON;
-        swing || rotating
+        // `ATT_TOGGLES` bit 256 (tests only): this test off, for measuring what it changed.
+        #[cfg(test)]
+        let off = std::env::var("ATT_TOGGLES")
+            .ok()
+            .and_then(|v| v.parse::<u32>().ok())
+            .is_some_and(|t| t & 256 != 0);
+        #[cfg(not(test))]
+        let off = false;
+        let rolling = !off
+            && self.age_s() >= TILT_RATE_AGE_S
+            && self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
+            && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
+        swing || rotating || rolling
     }
 }

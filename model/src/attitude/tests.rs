@@ -1193,6 +1193,13 @@ fn truth_run_with(
         dip_deg: Some(env.dip_deg),
         declination_deg: Some(env.declination_deg),
         antenna_m,
+        // `ATT_TRUTH_VEHICLE`: `boat` (declared: the seaway model always) or `land` (the road model always);
+        // `Auto` unless given.
+        vehicle: match std::env::var("ATT_TRUTH_VEHICLE").as_deref() {
+            Ok("boat") => VehicleModel::Boat,
+            Ok("land") => VehicleModel::Land,
+            _ => VehicleModel::Auto,
+        },
         ..AttitudeSettings::road_vehicle(env.gravity_mps2)
     };
     let mut est = AttitudeEstimator::new(settings).unwrap();
@@ -1781,4 +1788,130 @@ fn a_roof_antenna_behind_the_module_is_declared_and_its_lever_arm_measured() {
     );
     println!("not declared: {}", undeclared.line());
     assert!(rms(&undeclared.moving) > 2.0 * rms(&declared.moving));
+}
+
+/// A module without GNSS, level on average, heading magnetic north at a 65° dip, 100 Hz for `secs`: each
+/// sample's body from NED and NED acceleration from `motion(t)` (yaw, pitch, roll in degrees; acceleration in
+/// m/s²), with 0.02 m/s² and 0.05 µT of noise. Returns the first sample time at which the estimator serves
+/// the seaway model, if any.
+fn seaway_detected_at(
+    secs: f64,
+    motion: impl Fn(f64) -> ((f64, f64, f64), Vector3<f64>),
+) -> Option<f64> {
+    let g = 9.81;
+    let settings = AttitudeSettings {
+        dip_deg: Some(65.0),
+        ..AttitudeSettings::road_vehicle(g)
+    };
+    let mut est = AttitudeEstimator::new(settings).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let f_noise = Normal::new(0.0, 0.02).unwrap();
+    let m_noise = Normal::new(0.0, 0.05).unwrap();
+    let m_n = field_ned(50.0, 65.0);
+    let mut t = 0.0;
+    while t < secs {
+        let ((yaw, pitch, roll), a_n) = motion(t);
+        let r = body_from_ned(yaw, pitch, roll);
+        let f = r * (a_n - Vector3::new(0.0, 0.0, g))
+            + Vector3::from_fn(|_, _| f_noise.sample(&mut rng));
+        let m = r * m_n + Vector3::from_fn(|_, _| m_noise.sample(&mut rng));
+        let out = est
+            .push_sample(AttitudeSample {
+                t_s: t,
+                accel_mps2: f,
+                field: m,
+            })
+            .unwrap();
+        if out.quality == AttitudeQuality::Seaway {
+            return Some(t);
+        }
+        t += 0.01;
+    }
+    None
+}
+
+#[test]
+fn without_gnss_a_hull_rolling_about_magnetic_north_is_told_within_seconds() {
+    // A hull heading along the field's meridian rolls about magnetic north: the field's elevation from the
+    // plane normal to the mean down stays put and the down swings across the field's vertical plane, not along
+    // it, so neither the swing's correlation nor the elevation's rate sees it (before: the road model carried
+    // its tilt for 60 s of the truth model's seaway seed 22, 8.41° RMS against the plain's 1.72°). The field
+    // turns across that plane with the down, by sin(dip) as far: a roll, which an acceleration (the down alone)
+    // and a yaw (the field alone) are not.
+    let omega = 2.0 * std::f64::consts::PI * 0.2;
+    let roll = |t: f64| {
+        (
+            (0.0, 1.0 * (0.7 * omega * t).sin(), 10.0 * (omega * t).sin()),
+            Vector3::zeros(),
+        )
+    };
+    let at = seaway_detected_at(20.0, roll);
+    assert!(
+        at.is_some_and(|t| t < 6.0),
+        "a roll of 10° about magnetic north: seaway at {at:?} s"
+    );
+    // A vehicle weaving at 10 m/s along the meridian (yaw ±30° at 0.2 Hz, its lateral acceleration, the body
+    // leaning 0.3°/(m/s²) out of the turn): the down swings across the field's plane (the acceleration) and the
+    // field turns across it (the yaw), but a quarter period apart: not a seaway.
+    let weave = |t: f64| {
+        let (amp, v) = (30f64.to_radians(), 10.0);
+        let yaw = amp * (omega * t).sin();
+        let yaw_rate = amp * omega * (omega * t).cos();
+        let a_lat = v * yaw_rate;
+        let a_n = Vector3::new(-yaw.sin(), yaw.cos(), 0.0) * a_lat;
+        ((yaw.to_degrees(), 0.0, -0.3 * a_lat), a_n)
+    };
+    let at = seaway_detected_at(60.0, weave);
+    assert!(at.is_none(), "a weaving vehicle: seaway at {at:?} s");
+}
+
+#[test]
+fn without_gnss_the_truth_models_hull_along_the_meridian_is_served_as_plain() {
+    // Truth-model seaway seed 22 (a diagnosis seed, not held out): its hull heads along magnetic north, so its
+    // roll is seen only across the field's vertical plane. Before: 81.1 % of moving served by the seaway model,
+    // 8.41° RMS against the plain's 1.72°; measured after: 100 %, 1.75°.
+    let s = truth_run(TruthKind::Seaway, 22, None);
+    println!("seaway seed 22, no GNSS: {}", s.line());
+    let share = s.seaway as f64 / s.moving.len() as f64;
+    assert!(
+        share > 0.99,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
+    assert!(
+        rms(&s.moving) <= 1.05 * rms(&s.plain_moving),
+        "{:.3}° against plain {:.3}°",
+        rms(&s.moving),
+        rms(&s.plain_moving)
+    );
+}
+
+#[test]
+fn the_dips_cone_moves_the_down_only_where_the_heading_does_not_depend_on_it() {
+    // Why the dip is not used as a tilt measurement: `d̂ · m̂ = sin(dip)` constrains the down within the
+    // field's vertical plane (towards magnetic north), and there a tilt error leaves the heading to first
+    // order; across that plane (towards magnetic east), where a tilt error turns the heading by tan(dip) as
+    // far, the cone is flat. Measured on the truth model's seaways without GNSS, the plain down projected on
+    // the cone (`ATT_TOGGLES=128`, oracle calibration): 5.271° → 5.246° (seeds 1-6), 4.201° → 4.196° (21-30).
+    let dip = 65f64.to_radians();
+    let m = field_ned(50.0, 65.0);
+    let level = Vector3::new(0.0, 0.0, 1.0);
+    let eps = 2f64.to_radians();
+    let heading = |d: &Vector3<f64>| solve(d, &Vector3::zeros(), &m, 0.0).unwrap().heading_rad;
+    let towards_north = Vector3::new(eps.sin(), 0.0, eps.cos());
+    let towards_east = Vector3::new(0.0, eps.sin(), eps.cos());
+    // Towards north: the cone sees it (it brings it back) and the heading barely moves.
+    let back = on_dip_cone(&towards_north, &m, dip).unwrap();
+    assert!((back - level).norm() < 1e-9, "{back:?}");
+    assert!(heading(&towards_north).abs() < 1e-9);
+    // Towards east: the heading turns by about tan(dip)·ε; the cone sees only ε²-small changes.
+    let h = heading(&towards_east).abs();
+    assert!(
+        (h - eps * dip.tan()).abs() < 0.05 * eps * dip.tan(),
+        "{:.3}°",
+        h.to_degrees()
+    );
+    let moved = on_dip_cone(&towards_east, &m, dip).unwrap();
+    let angle = moved.dot(&towards_east).clamp(-1.0, 1.0).acos();
+    assert!(angle < eps * eps * dip.tan(), "{:.4}°", angle.to_degrees());
 }
