@@ -635,7 +635,7 @@ pub struct AttitudeEstimator {
     /// Test-only switches (bits) that turn single changes off, for measuring each (`ATT_TOGGLES`; 4: the lever
     /// arm's tilt rates, 8: its share of the climb, 16: its heading rate, 32: its compliance rate, 64: its road
     /// rate; 128 turns one on: the seaway's plain down projected on the dip's cone, see [`on_dip_cone`]; 256:
-    /// the swell's roll-about-north test, see [`swell`]).
+    /// the swell's roll-about-north test, see [`swell`]; 512: the swell's detection with GNSS).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -1584,12 +1584,19 @@ impl AttitudeEstimator {
         }
     }
 
-    /// Without GNSS, a hull in a seaway is told by its swing (the field turning with the accelerometer, see
+    /// A hull in a seaway is told by its swing (the field turning with the accelerometer, see
     /// [`swell`]): the plain tilt compensation then serves until the vehicle stops (a hull at sea does not;
     /// as with the GNSS's detection, a calm spell does not end it: the road model then has no tilt to
-    /// carry). A fix's innovations ([`Self::track_nis`]) decide while there is GNSS.
+    /// carry). With GNSS too: the swing is the samples' and says a hull as well with fixes as without, often
+    /// sooner than the fixes' innovations ([`Self::track_nis`]) do (truth-model seaways 21-30, GNSS 5 Hz: the
+    /// seaway model on 86.4 % → 99.9 % of moving, 1.684° → 1.499°; never on its roads, yards and cycles,
+    /// seeds 1-6 and 21-30; `ATT_TOGGLES=512` leaves the swell to the unaided as before).
     fn track_swell(&mut self, now_s: f64) {
-        if self.s.vehicle != VehicleModel::Auto || self.v.is_some() {
+        #[cfg(test)]
+        let with_gnss = self.toggles & 512 == 0;
+        #[cfg(not(test))]
+        let with_gnss = true;
+        if self.s.vehicle != VehicleModel::Auto || (self.v.is_some() && !with_gnss) {
             return;
         }
         #[cfg(test)]

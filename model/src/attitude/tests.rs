@@ -1915,3 +1915,26 @@ fn the_dips_cone_moves_the_down_only_where_the_heading_does_not_depend_on_it() {
     let angle = moved.dot(&towards_east).clamp(-1.0, 1.0).acos();
     assert!(angle < eps * eps * dip.tan(), "{:.4}°", angle.to_degrees());
 }
+
+#[test]
+fn with_gnss_a_hull_is_told_by_its_swing_too() {
+    // Truth-model seaway seed 23 (a diagnosis seed, not held out), GNSS 5 Hz: the velocity fixes' innovations
+    // never said a seaway (before: the road model on all of it, 1.71° RMS against the plain's 1.79°, 81 %
+    // within 2σ); the swing, the samples' own, says it as it does without GNSS: the marine filter serves
+    // (measured 99.5 % of moving, 0.95°).
+    let s = truth_run(TruthKind::Seaway, 23, Some(TruthGnss::hz(5.0)));
+    println!("seaway seed 23, GNSS 5 Hz: {}", s.line());
+    let share = s.seaway as f64 / s.moving.len() as f64;
+    assert!(
+        share > 0.99,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
+    assert!(
+        rms(&s.moving) <= 0.7 * rms(&s.plain_moving),
+        "{:.3}° against plain {:.3}°",
+        rms(&s.moving),
+        rms(&s.plain_moving)
+    );
+    assert!(s.within_2sigma() >= 0.95, "{:.3}", s.within_2sigma());
+}
