@@ -714,6 +714,13 @@ pub fn apply(
         estimator: AttitudeEstimator::new(settings).map_err(OfflineError::Attitude)?,
         fixes: gnss.iter().peekable(),
         last_t: None,
+        // The spread over half a second before a plain row (a few samples' noise, short enough to end soon
+        // after a turn), the acceleration's RMS over a second (a brake or a sway's orbit turning across f).
+        plain_sigma: compassd_model::plain_sigma::PlainSigma::new(
+            0.5,
+            1.0,
+            calibration.quality.accel.reference,
+        ),
         out,
     };
     let mut n = 0;
@@ -771,6 +778,8 @@ struct Applier<'a, 'g, W: Write> {
     fixes: std::iter::Peekable<std::slice::Iter<'g, compassd_model::gnss::GnssFix>>,
     /// The previous row's time (for the trace of the estimator's inputs).
     last_t: Option<f64>,
+    /// A plain row's 1σ from the calibration, the sample's noise and an unseen acceleration.
+    plain_sigma: compassd_model::plain_sigma::PlainSigma,
     out: csv::Writer<W>,
 }
 
@@ -815,7 +824,9 @@ impl<W: Write> Applier<'_, '_, W> {
                     trace_sample(row.t_s, Some(e));
                 })
         } else {
-            at.as_ref().map(|at| self.plain(row.t_s, at))
+            corrected
+                .zip(at.as_ref())
+                .map(|((a, m, _), at)| self.plain(row.t_s, &a, &m, at))
         };
         let record = AppliedRecord {
             t: Shown(row.t_s),
@@ -840,18 +851,28 @@ impl<W: Write> Applier<'_, '_, W> {
         self.write(record, est.as_ref(), flag)
     }
 
-    /// The row's own solution, with the calibration's predicted heading error as its 1σ.
+    /// The row's own solution; its 1σ is the calibration's predicted heading error with the sample's noise
+    /// and an unseen acceleration's tilt added ([`compassd_model::plain_sigma`]).
     fn plain(
-        &self,
+        &mut self,
         t_s: f64,
+        accel: &nalgebra::Vector3<f64>,
+        field: &nalgebra::Vector3<f64>,
         at: &compassd_model::heading::Attitude,
     ) -> compassd_model::attitude::AttitudeEstimate {
+        let sigma = self.plain_sigma.push(
+            t_s,
+            accel,
+            field,
+            at.dip_deg,
+            self.calibration.quality.predicted_heading_error_deg,
+        );
         compassd_model::attitude::AttitudeEstimate {
             t_s,
             heading_deg: at.heading_deg,
             pitch_deg: at.pitch_deg,
             roll_deg: at.roll_deg,
-            heading_sigma_deg: self.calibration.quality.predicted_heading_error_deg,
+            heading_sigma_deg: sigma.heading_sigma_deg,
             pitch_sigma_deg: f64::NAN,
             roll_sigma_deg: f64::NAN,
             quality: compassd_model::attitude::AttitudeQuality::Still,

@@ -25,6 +25,7 @@ pub mod install;
 pub mod install_pipeline;
 pub mod mount;
 pub mod pipeline;
+pub mod plain_sigma;
 pub mod pose;
 pub mod robust;
 pub mod scalar;
