@@ -409,3 +409,71 @@ fn swing_adds_the_installation_layer() {
     );
     assert!(!dir.path().join("x.toml").exists());
 }
+
+/// A plain row's σ holds the sample's noise, not only the calibration's: on a hand-held recording of a held-out
+/// seed (3; the figures were looked at on 5 and 41 and the shipped turntable), at least 90 % of still rows are
+/// within 2σ of the truth, and the median σ is at most twice the error's RMS (the calibration's σ alone: 12 % on
+/// seed 5). The σ's RMS is larger: a row within a second of a turn takes the turn for an acceleration.
+#[test]
+fn plain_rows_claim_their_noise() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).display().to_string();
+    compassd_cli(&[
+        "synth",
+        "--script",
+        "hand-held",
+        "--seed",
+        "3",
+        "--output",
+        &p("raw.csv"),
+        "--truth",
+        &p("truth.csv"),
+    ])
+    .unwrap();
+    calibrate_at_50_ut(dir.path(), "raw.csv", "cal.toml");
+    compassd_cli(&[
+        "apply",
+        "--input",
+        &p("raw.csv"),
+        "--calibration",
+        &p("cal.toml"),
+        "--attitude",
+        "plain",
+        "--output",
+        &p("out.csv"),
+    ])
+    .unwrap();
+    let truth = crate::common::read_truth_by_time(&dir.path().join("truth.csv"));
+    let mut r = csv::Reader::from_path(dir.path().join("out.csv")).unwrap();
+    let h = r.headers().unwrap().clone();
+    let col = |name: &str| h.iter().position(|c| c == name).unwrap();
+    let (t, hd, sg) = (col("t"), col("heading_deg"), col("heading_sigma_deg"));
+    let (mut n, mut within, mut err2, mut sigmas) = (0usize, 0usize, 0.0, Vec::new());
+    for rec in r.records().map(Result::unwrap) {
+        let (Ok(t_s), Ok(h_deg), Ok(s_deg)) = (
+            rec[t].parse::<f64>(),
+            rec[hd].parse::<f64>(),
+            rec[sg].parse::<f64>(),
+        ) else {
+            continue;
+        };
+        let Some(row) = crate::common::nearest(&truth, t_s).filter(|r| r.still) else {
+            continue;
+        };
+        let e = heading_difference_deg(h_deg, row.heading_deg);
+        n += 1;
+        within += usize::from(e.abs() <= 2.0 * s_deg);
+        err2 += e * e;
+        sigmas.push(s_deg);
+    }
+    assert!(n > 1000, "only {n} still rows scored");
+    let coverage = within as f64 / n as f64;
+    sigmas.sort_by(f64::total_cmp);
+    let ratio = sigmas[n / 2] / (err2 / n as f64).sqrt();
+    assert!(
+        coverage >= 0.9,
+        "{:.1} % of still rows within 2σ",
+        100.0 * coverage
+    );
+    assert!(ratio <= 2.0, "the median σ is {ratio:.2}× the error's RMS");
+}
