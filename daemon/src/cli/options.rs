@@ -54,6 +54,41 @@ fn antenna_m(given: Option<&[f64]>) -> Result<[f64; 3], UsageError> {
     }
 }
 
+/// `--declination-deg D`: a finite angle within ±180° (east positive), as `location.declination_deg` and
+/// `run --declination-deg` take it; `calibrate`, `swing`, `--calibrate` and `apply` took 400 or NaN as given.
+fn declination_deg(given: Option<f64>) -> Result<Option<f64>, UsageError> {
+    match given {
+        Some(d) if !(-180.0..=180.0).contains(&d) => Err(UsageError(format!(
+            "--declination-deg {d}: expected a number between -180 and 180 (degrees, east positive)"
+        ))),
+        _ => Ok(given),
+    }
+}
+
+/// `apply --attitude plain` solves each row on its own: it has no use for a GNSS recording or where its
+/// antenna was, and taking them silently would let a user believe the heading was aided.
+fn plain_takes_no_gnss(a: &super::flags::ApplyArgs) -> Result<(), UsageError> {
+    if !matches!(a.attitude, ApplyAttitude::Plain) {
+        return Ok(());
+    }
+    let ignored: Vec<&str> = [
+        a.gnss.is_some().then_some("--gnss"),
+        a.antenna_m.is_some().then_some("--antenna-m"),
+    ]
+    .into_iter()
+    .flatten()
+    .collect();
+    if ignored.is_empty() {
+        return Ok(());
+    }
+    Err(UsageError(format!(
+        "--attitude plain uses no GNSS, so {} would be ignored: leave {} out, or use --attitude estimator \
+         (or auto) for a heading aided by the GNSS recording",
+        ignored.join(" and "),
+        if ignored.len() == 1 { "it" } else { "them" }
+    )))
+}
+
 impl Cli {
     /// The job this command line asks for, its options checked.
     pub(super) fn job(self) -> anyhow::Result<Job> {
@@ -125,10 +160,13 @@ impl Cli {
             }),
             Command::Swing(a) => Job::Swing(a.options()?, a.json),
             Command::Apply(a) => Job::Apply(cmd::apply::ApplyOptions {
+                declination_deg: {
+                    plain_takes_no_gnss(&a)?;
+                    declination_deg(a.declination_deg)?
+                },
                 calibration: a.calibration,
                 input: a.input,
                 output: a.output,
-                declination_deg: a.declination_deg,
                 gnss: a.gnss,
                 mode: match a.attitude {
                     ApplyAttitude::Auto => compassd_core::offline::AttitudeMode::Auto,
@@ -264,7 +302,7 @@ impl FieldArgs {
                 .zip(p.lon)
                 .map(|(lat, lon)| (lat, lon, p.alt_m.unwrap_or(0.0))),
             date: self.date.as_deref().map(calsetup::parse_date).transpose()?,
-            declination_deg: p.declination_deg,
+            declination_deg: declination_deg(p.declination_deg)?,
         })
     }
 }
@@ -468,6 +506,108 @@ mod tests {
         ] {
             let e = antenna_m(Some(bad)).unwrap_err();
             assert!(e.0.starts_with("--antenna-m takes three distances"), "{e}");
+        }
+    }
+
+    /// The job a command line gives, or the usage error's text.
+    fn usage_error(args: &[&str]) -> Option<String> {
+        use clap::Parser as _;
+        let cli = Cli::try_parse_from(std::iter::once("compassd").chain(args.iter().copied()))
+            .unwrap_or_else(|e| panic!("{args:?} does not parse: {e}"));
+        match cli.job() {
+            Ok(_) => None,
+            Err(e) => {
+                assert!(e.is::<UsageError>(), "{args:?}: not a usage error: {e:#}");
+                Some(e.to_string())
+            }
+        }
+    }
+
+    /// Every command with `--declination-deg` refuses what is not an angle within ±180° (`calibrate`,
+    /// `swing`, `--calibrate` and `apply` took 400 and NaN), and takes a western declination.
+    #[test]
+    fn every_declination_flag_takes_an_angle_within_180_degrees() {
+        let commands: [&[&str]; 4] = [
+            &["apply", "--calibration", "c.toml", "--input", "r.csv"],
+            &["calibrate", "--input", "r.csv", "--field-ut", "50"],
+            &[
+                "swing",
+                "--input",
+                "d.csv",
+                "--calibration",
+                "c.toml",
+                "--field-ut",
+                "50",
+                "--dip-deg",
+                "60",
+            ],
+            &["--calibrate", "--field-ut", "50", "--port", "/dev/null"],
+        ];
+        for command in commands {
+            for bad in ["400", "-180.5", "NaN", "inf"] {
+                let args: Vec<&str> = command
+                    .iter()
+                    .copied()
+                    .chain(["--declination-deg", bad])
+                    .collect();
+                let e = usage_error(&args).unwrap_or_else(|| panic!("{args:?} was taken"));
+                assert!(
+                    e.starts_with(&format!(
+                        "--declination-deg {}",
+                        bad.parse::<f64>().unwrap()
+                    )),
+                    "{e}"
+                );
+                assert!(e.contains("between -180 and 180"), "{e}");
+            }
+            let args: Vec<&str> = command
+                .iter()
+                .copied()
+                .chain(["--declination-deg", "-3.5"])
+                .collect();
+            assert_eq!(usage_error(&args), None, "{args:?}");
+        }
+    }
+
+    /// `apply --attitude plain` with `--gnss` or `--antenna-m` is refused naming what would be ignored (it
+    /// wrote a plain heading and said nothing); with the estimator both are taken.
+    #[test]
+    fn apply_plain_refuses_a_gnss_recording_it_would_ignore() {
+        fn with<'a>(extra: &[&'a str]) -> Vec<&'a str> {
+            ["apply", "--calibration", "c.toml", "--input", "r.csv"]
+                .into_iter()
+                .chain(extra.iter().copied())
+                .collect()
+        }
+        let e = usage_error(&with(&["--attitude", "plain", "--gnss", "g.csv"])).unwrap();
+        assert!(
+            e.starts_with("--attitude plain uses no GNSS, so --gnss would be ignored"),
+            "{e}"
+        );
+        assert!(e.contains("--attitude estimator"), "{e}");
+        let e = usage_error(&with(&[
+            "--attitude",
+            "plain",
+            "--gnss",
+            "g.csv",
+            "--antenna-m",
+            "-1,0,-1",
+        ]))
+        .unwrap();
+        assert!(e.contains("--gnss and --antenna-m would be ignored"), "{e}");
+        assert_eq!(usage_error(&with(&["--attitude", "plain"])), None);
+        for attitude in ["auto", "estimator"] {
+            assert_eq!(
+                usage_error(&with(&[
+                    "--attitude",
+                    attitude,
+                    "--gnss",
+                    "g.csv",
+                    "--antenna-m",
+                    "-1,0,-1"
+                ])),
+                None
+            );
         }
     }
 }
