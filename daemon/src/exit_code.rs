@@ -29,7 +29,7 @@ fn classify(cause: &Cause) -> Option<u8> {
 /// One function per error type (or family), each mapping its variants to their codes; a cause is one type, so
 /// at most one of them knows it, except that a file error one of them leaves unclassified may still be a
 /// file that could not be written ([`file_not_written`]).
-const CLASSES: [fn(&Cause) -> Option<u8>; 16] = [
+const CLASSES: [fn(&Cause) -> Option<u8>; 17] = [
     write_back,
     usage,
     config,
@@ -43,6 +43,7 @@ const CLASSES: [fn(&Cause) -> Option<u8>; 16] = [
     mount_mismatch,
     swing,
     offline,
+    report,
     file_not_written,
     bad_data,
     io,
@@ -208,19 +209,44 @@ fn file_not_written(cause: &Cause) -> Option<u8> {
     let Some(SetupError::File { action, source, .. }) = cause.downcast_ref::<SetupError>() else {
         return None;
     };
-    action
-        .contains("write")
-        .then_some(if source.kind() == std::io::ErrorKind::PermissionDenied {
+    (action.contains("write") || action.contains("create")).then_some(
+        if source.kind() == std::io::ErrorKind::PermissionDenied {
             NOPERM
         } else {
             CANTCREAT
-        })
+        },
+    )
+}
+
+/// `compassd report`: a report that cannot be written is 73 (77), a calibration file or a recording it cannot
+/// use is bad input (65); a file it cannot open classifies by its OS error further down the chain.
+fn report(cause: &Cause) -> Option<u8> {
+    use compassd_report::ReportError as R;
+    match cause.downcast_ref::<R>()? {
+        R::Output { source, .. } if source.kind() == std::io::ErrorKind::PermissionDenied => {
+            Some(NOPERM)
+        }
+        R::Output { .. } => Some(CANTCREAT),
+        R::Calibration { .. }
+        | R::Input { .. }
+        | R::EmptyInput { .. }
+        | R::Mismatch { .. }
+        | R::Turntable { .. } => Some(DATAERR),
+        R::Setup(setup) => classify(setup),
+        _ => None,
+    }
 }
 
 /// A recording or a calibration that is not good enough.
 fn bad_data(cause: &Cause) -> Option<u8> {
     if let Some(g) = cause.downcast_ref::<compassd_core::gnss_csv::GnssCsvError>() {
         return gnss_code(g);
+    }
+    // A calibration file that is not one (a CSV, `synth --module-out`'s truth, another schema, an edited file)
+    // is bad input; only failing to serialize one is compassd's own fault.
+    if let Some(c) = cause.downcast_ref::<compassd_core::calfile::CalFileError>() {
+        return (!matches!(c, compassd_core::calfile::CalFileError::Serialize(_)))
+            .then_some(DATAERR);
     }
     (cause.is::<compassd_model::calibrate::CalibrationError>()
         || cause.is::<compassd_model::install::InstallError>()
@@ -361,5 +387,40 @@ mod tests {
             code_for(&offline("cannot write", std::io::ErrorKind::StorageFull)),
             IOERR
         );
+    }
+
+    /// A file given as `--calibration` that is not a calibration (a raw CSV, `synth --module-out`'s module)
+    /// exited 70, a software error; it is bad input (65). A report that cannot be written exited 66; it is 73,
+    /// and a recording the report cannot use is 65.
+    #[test]
+    #[allow(clippy::unwrap_used)]
+    fn a_file_that_is_no_calibration_is_bad_input_and_a_report_not_written_is_73() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("raw.csv");
+        std::fs::write(&csv, "t,ax,ay,az,mx,my,mz\n0,0,0,-16000,100,0,200\n").unwrap();
+        let module = dir.path().join("module.toml");
+        std::fs::write(
+            &module,
+            "hard_iron_ut = [1.0, 2.0, 3.0]\naccel_noise_counts = 40.0\n",
+        )
+        .unwrap();
+        for p in [&csv, &module] {
+            let e = anyhow::Error::new(compassd_core::calsetup::load_calibration(p).unwrap_err());
+            assert_eq!(code_for(&e), DATAERR, "{e:#}");
+        }
+        let output = compassd_report::ReportError::Output {
+            path: "no-dir/report.html".into(),
+            source: std::io::Error::from(std::io::ErrorKind::NotFound),
+        };
+        assert_eq!(code_for(&anyhow::Error::new(output)), CANTCREAT);
+        let denied = compassd_report::ReportError::Output {
+            path: "/report.html".into(),
+            source: std::io::Error::from(std::io::ErrorKind::PermissionDenied),
+        };
+        assert_eq!(code_for(&anyhow::Error::new(denied)), NOPERM);
+        let empty = compassd_report::ReportError::EmptyInput {
+            path: "raw.csv".into(),
+        };
+        assert_eq!(code_for(&anyhow::Error::new(empty)), DATAERR);
     }
 }

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use super::create;
+use super::{create, name_gnss_file};
 use compassd_core::calsetup::load_calibration;
 use compassd_core::offline::apply;
 
@@ -30,8 +30,7 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let cal = load_calibration(&a.calibration)?;
     // The whole GNSS file is read and checked before anything is written.
     let gnss = match &a.gnss {
-        Some(p) => compassd_core::gnss_csv::read_gnss_file(p)
-            .map_err(compassd_core::offline::OfflineError::from)?,
+        Some(p) => compassd_core::gnss_csv::read_gnss_file(p).map_err(|e| name_gnss_file(e, p))?,
         None => Vec::new(),
     };
     for g in &cal.quality.failed_gates {

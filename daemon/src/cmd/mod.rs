@@ -142,8 +142,78 @@ async fn connect(
 }
 
 /// Creates (truncating) an output file, buffered.
+/// A GNSS recording's error names the file: its rows' errors say only the line (`apply` and `swing` each
+/// read two recordings, and `line 202: ... NaN` did not say which); an unreadable file already names itself.
+fn name_gnss_file(
+    e: compassd_core::gnss_csv::GnssCsvError,
+    path: &std::path::Path,
+) -> anyhow::Error {
+    match e {
+        compassd_core::gnss_csv::GnssCsvError::Io { .. } => e.into(),
+        _ => anyhow::Error::new(e).context(path.display().to_string()),
+    }
+}
+
+/// An output that cannot be created exits 73 (77 for a permission) as the README's classes say, not 66: a
+/// missing directory in `--output no-dir/out.csv` is not a missing input.
 fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
-    let f = std::fs::File::create(path)
-        .with_context(|| format!("{}: cannot create the file", path.display()))?;
+    let f = std::fs::File::create(path).map_err(|source| {
+        compassd_core::calsetup::SetupError::File {
+            path: path.clone(),
+            action: "cannot create the file",
+            source,
+        }
+    })?;
     Ok(std::io::BufWriter::new(f))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::exit::{CANTCREAT, DATAERR, NOINPUT};
+    use crate::exit_code::code_for;
+
+    /// `apply --output no-dir/out.csv` and `synth --output no-dir/raw.csv` exited 66 (an input that does not
+    /// exist); an output that cannot be created is 73, and the message still names the file.
+    #[test]
+    fn an_output_in_a_missing_directory_exits_73() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("no-dir").join("out.csv");
+        let e = create(&path).unwrap_err();
+        assert_eq!(code_for(&e), CANTCREAT, "{e:#}");
+        let text = format!("{e:#}");
+        assert!(
+            text.starts_with(&format!("{}: cannot create the file: ", path.display())),
+            "{text}"
+        );
+    }
+
+    /// A bad row of a GNSS recording is named by file and line (it said `line 3, column ...` alone) and exits
+    /// 65; a missing recording names itself once and exits 66.
+    #[test]
+    fn a_bad_gnss_row_names_its_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("drive-gnss.csv");
+        std::fs::write(
+            &path,
+            "t,speed_mps,track_deg,climb_mps\n0.0,1.0,10.0,0.0\n0.2,NaN,10.0,0.0\n",
+        )
+        .unwrap();
+        let read = |p: &std::path::Path| {
+            compassd_core::gnss_csv::read_gnss_file(p).map_err(|e| name_gnss_file(e, p))
+        };
+        let e = read(&path).unwrap_err();
+        let text = format!("{e:#}");
+        assert!(
+            text.starts_with(&format!("{}: line 3", path.display())),
+            "{text}"
+        );
+        assert_eq!(code_for(&e), DATAERR, "{text}");
+        let missing = dir.path().join("none.csv");
+        let e = read(&missing).unwrap_err();
+        let text = format!("{e:#}");
+        assert_eq!(text.matches("none.csv").count(), 1, "{text}");
+        assert_eq!(code_for(&e), NOINPUT, "{text}");
+    }
 }

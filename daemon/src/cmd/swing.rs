@@ -9,7 +9,10 @@ use compassd_core::swing::{
 /// Estimates the installation, prints the deviation card and writes the file (unless a gate failed and
 /// `--force` was not given).
 pub(crate) fn swing(a: &SwingOptions, json: bool) -> anyhow::Result<()> {
-    let outcome = compassd_core::swing::swing(a)?;
+    let outcome = compassd_core::swing::swing(a).map_err(|e| match (e, &a.heading_offset) {
+        (SwingError::Gnss(g), HeadingOffsetSource::Gnss(path)) => super::name_gnss_file(g, path),
+        (e, _) => e.into(),
+    })?;
     for note in &outcome.notes {
         eprintln!("{note}");
     }
