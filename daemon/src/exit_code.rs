@@ -147,11 +147,11 @@ fn vehicle(cause: &Cause) -> Option<u8> {
     }
 }
 
-/// `compassd write` refusing the file.
+/// `compassd write` refusing the file; `apply` refusing a GNSS recording that misses the raw one.
 fn write_file(cause: &Cause) -> Option<u8> {
-    cause
-        .is::<crate::cmd::write::WriteFileError>()
-        .then_some(DATAERR)
+    (cause.is::<crate::cmd::write::WriteFileError>()
+        || cause.is::<crate::cmd::apply::ApplyGnssError>())
+    .then_some(DATAERR)
 }
 
 fn mount_mismatch(cause: &Cause) -> Option<u8> {

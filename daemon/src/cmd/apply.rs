@@ -25,12 +25,82 @@ pub(crate) struct ApplyOptions {
     pub antenna_m: [f64; 3],
 }
 
+/// A GNSS recording that `apply` cannot use for this raw recording.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum ApplyGnssError {
+    /// No fix falls within the raw recording's span: another drive's file, or another clock.
+    #[error(
+        "{gnss}: its fixes ({gnss_from_s:.1}-{gnss_to_s:.1} s) do not overlap {raw} ({raw_from_s:.1}-{raw_to_s:.1} s, \
+         the raw CSV's clock), so no row could be GNSS-aided; nothing was written: give the GNSS recording made \
+         with this drive, on the same clock (`compassd record` with location.source = \"gpsd\" writes it beside \
+         the raw CSV), or leave --gnss out"
+    )]
+    NotOverlapping {
+        /// The GNSS recording.
+        gnss: PathBuf,
+        /// Its first fix, s.
+        gnss_from_s: f64,
+        /// Its last fix, s.
+        gnss_to_s: f64,
+        /// The raw recording.
+        raw: PathBuf,
+        /// Its first sample, s.
+        raw_from_s: f64,
+        /// Its last sample, s.
+        raw_to_s: f64,
+    },
+}
+
+/// The first and last time of a raw recording, s, as far as it reads (a bad row is `apply`'s own error to
+/// report, with its line); `None` without a row.
+fn raw_span(path: &std::path::Path) -> Option<(f64, f64)> {
+    let f = std::fs::File::open(path).ok()?;
+    let rows = compassd_core::csvio::RawReader::new(std::io::BufReader::new(f)).ok()?;
+    rows.map_while(Result::ok)
+        .map(|r| r.t_s)
+        .fold(None, |span, t| match span {
+            None => Some((t, t)),
+            Some((a, b)) => Some((f64::min(a, t), f64::max(b, t))),
+        })
+}
+
+/// Refuses a GNSS recording none of whose fixes falls within the raw recording (the heading would be
+/// unaided throughout while the user believes it aided); a partial cover (an outage, a receiver started
+/// late) is the estimator's to handle, and each row's `gnss_aided` and `attitude_quality` say which it was.
+fn check_gnss_overlap(
+    gnss_path: &std::path::Path,
+    fixes: &[compassd_model::gnss::GnssFix],
+    raw_path: &std::path::Path,
+) -> Result<(), ApplyGnssError> {
+    let (Some(first), Some(last), Some((d0, d1))) =
+        (fixes.first(), fixes.last(), raw_span(raw_path))
+    else {
+        return Ok(());
+    };
+    if fixes.iter().any(|f| (d0..=d1).contains(&f.t_s)) {
+        return Ok(());
+    }
+    Err(ApplyGnssError::NotOverlapping {
+        gnss: gnss_path.to_path_buf(),
+        gnss_from_s: first.t_s,
+        gnss_to_s: last.t_s,
+        raw: raw_path.to_path_buf(),
+        raw_from_s: d0,
+        raw_to_s: d1,
+    })
+}
+
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
 pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let cal = load_calibration(&a.calibration)?;
     // The whole GNSS file is read and checked before anything is written.
     let gnss = match &a.gnss {
-        Some(p) => compassd_core::gnss_csv::read_gnss_file(p).map_err(|e| name_gnss_file(e, p))?,
+        Some(p) => {
+            let fixes =
+                compassd_core::gnss_csv::read_gnss_file(p).map_err(|e| name_gnss_file(e, p))?;
+            check_gnss_overlap(p, &fixes, &a.input)?;
+            fixes
+        }
         None => Vec::new(),
     };
     for g in &cal.quality.failed_gates {
@@ -75,4 +145,43 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         eprintln!("{n} rows written to {}", p.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// A GNSS recording of another drive, or on another clock, was taken by `apply --gnss` and every row came
+    /// out unaided, exit 0; it is refused (65) naming both spans. One fix inside the recording is enough.
+    #[test]
+    fn a_gnss_recording_that_misses_the_raw_recording_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let raw = dir.path().join("raw.csv");
+        let mut text = String::from("t,ax,ay,az,mx,my,mz\n");
+        for i in 0..=100 {
+            text.push_str(&format!("{:.2},0,0,-16000,100,0,200\n", f64::from(i) * 0.1));
+        }
+        std::fs::write(&raw, text).unwrap();
+        let gnss = dir.path().join("gnss.csv");
+        let fix = |t_s: f64| compassd_model::gnss::GnssFix {
+            t_s,
+            speed_mps: 5.0,
+            track_deg: Some(90.0),
+            climb_mps: None,
+        };
+        let late: Vec<_> = (0..10).map(|i| fix(1000.0 + f64::from(i) * 0.2)).collect();
+        let e = check_gnss_overlap(&gnss, &late, &raw).unwrap_err();
+        let text = e.to_string();
+        assert!(text.contains("(1000.0-1001.8 s) do not overlap"), "{text}");
+        assert!(text.contains("(0.0-10.0 s, the raw CSV's clock)"), "{text}");
+        assert_eq!(
+            crate::exit_code::code_for(&anyhow::Error::new(e)),
+            crate::exit::DATAERR
+        );
+        let mut one_inside = late.clone();
+        one_inside.insert(0, fix(9.9));
+        assert!(check_gnss_overlap(&gnss, &one_inside, &raw).is_ok());
+        assert!(check_gnss_overlap(&gnss, &[], &raw).is_ok());
+    }
 }
