@@ -67,8 +67,10 @@ fn usage(cause: &Cause) -> Option<u8> {
 }
 
 fn config(cause: &Cause) -> Option<u8> {
-    (cause.is::<compassd_config::ConfigError>() || cause.is::<compassd_config::SettingsError>())
-        .then_some(CONFIG)
+    (cause.is::<compassd_config::ConfigError>()
+        || cause.is::<compassd_config::SettingsError>()
+        || cause.is::<crate::cmd::MountConfigError>())
+    .then_some(CONFIG)
 }
 
 fn transport(cause: &Cause) -> Option<u8> {

@@ -16,7 +16,8 @@ pub(crate) fn config_command(action: ConfigCommand) -> anyhow::Result<()> {
     match action {
         ConfigCommand::PrintDefault => print!("{}", compassd_config::default_toml()),
         ConfigCommand::Check(file) => {
-            compassd_config::load(&file)?;
+            let config = compassd_config::load(&file)?;
+            super::check_mount(&config, Some(&file))?;
             println!("{}: ok", file.display());
         }
     }

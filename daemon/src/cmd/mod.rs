@@ -130,7 +130,37 @@ pub(crate) fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Opt
         config.device.port = None;
     }
     config.validate()?;
+    check_mount(&config, path.as_deref())?;
     Ok((config, path))
+}
+
+/// `installation.mount` that names no mount: the configuration checks cannot parse a mount (that is
+/// `compassd_model::mount`), so the commands that read the file do.
+#[derive(Debug, thiserror::Error)]
+#[error("{file}: installation.mount: {source}")]
+pub(crate) struct MountConfigError {
+    /// The configuration file (or "the built-in defaults").
+    file: String,
+    /// Why it is not a mount.
+    #[source]
+    source: compassd_model::mount::MountError,
+}
+
+/// Refuses an `installation.mount` that is not a mount (exit 78). The service took `"Yaw91"` or
+/// `"upside down"` for no mount at all, silently, and `config check` said ok.
+pub(crate) fn check_mount(
+    config: &Config,
+    path: Option<&std::path::Path>,
+) -> Result<(), MountConfigError> {
+    compassd_model::mount::Mount::parse(&config.installation.mount)
+        .map(drop)
+        .map_err(|source| MountConfigError {
+            file: path.map_or_else(
+                || "the built-in defaults".to_owned(),
+                |p| p.display().to_string(),
+            ),
+            source,
+        })
 }
 
 async fn connect(
@@ -141,7 +171,6 @@ async fn connect(
     Ok(DeviceLink::new(io, settings.device.timing.request_timeout))
 }
 
-/// Creates (truncating) an output file, buffered.
 /// A GNSS recording's error names the file: its rows' errors say only the line (`apply` and `swing` each
 /// read two recordings, and `line 202: ... NaN` did not say which); an unreadable file already names itself.
 fn name_gnss_file(
@@ -154,7 +183,7 @@ fn name_gnss_file(
     }
 }
 
-/// An output that cannot be created exits 73 (77 for a permission) as the README's classes say, not 66: a
+/// Creates (truncating) an output file, buffered. An output that cannot be created exits 73 (77 for a permission) as the README's classes say, not 66: a
 /// missing directory in `--output no-dir/out.csv` is not a missing input.
 fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
     let f = std::fs::File::create(path).map_err(|source| {
@@ -171,7 +200,7 @@ fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
-    use crate::exit::{CANTCREAT, DATAERR, NOINPUT};
+    use crate::exit::{CANTCREAT, CONFIG, DATAERR, NOINPUT};
     use crate::exit_code::code_for;
 
     /// `apply --output no-dir/out.csv` and `synth --output no-dir/raw.csv` exited 66 (an input that does not
@@ -215,5 +244,32 @@ mod tests {
         let text = format!("{e:#}");
         assert_eq!(text.matches("none.csv").count(), 1, "{text}");
         assert_eq!(code_for(&e), NOINPUT, "{text}");
+    }
+
+    /// `installation.mount = "Yaw91"` passed `config check` and the service ran it as no mount; every
+    /// command that reads the file refuses it (78) naming the file and the key. Names and custom angles pass.
+    #[test]
+    fn a_mount_that_is_no_mount_is_a_configuration_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("compassd.toml");
+        let device = DeviceOptions {
+            port: Some("/dev/null".into()),
+            hid: None,
+            config: Some(file.clone()),
+        };
+        for good in ["None", "Yaw90", "Roll180", "roll=0,pitch=20,yaw=0"] {
+            std::fs::write(&file, format!("[installation]\nmount = \"{good}\"\n")).unwrap();
+            assert!(load_config(&device).is_ok(), "{good}");
+        }
+        for bad in ["Yaw91", "upside down", "roll=x"] {
+            std::fs::write(&file, format!("[installation]\nmount = \"{bad}\"\n")).unwrap();
+            let e = load_config(&device).unwrap_err();
+            let text = format!("{e:#}");
+            assert!(
+                text.starts_with(&format!("{}: installation.mount: ", file.display())),
+                "{text}"
+            );
+            assert_eq!(code_for(&e), CONFIG, "{text}");
+        }
     }
 }
