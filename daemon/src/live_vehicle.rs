@@ -456,7 +456,11 @@ impl<'a> VehicleRun<'a> {
             tracing::info!(
                 stops = state.stops,
                 driving_readings = state.driving,
-                predicted_residual_deviation_deg = state.predicted_deg,
+                // Two decimals and a unit, as the terminal line and `--calibrate`'s progress show it (the raw
+                // f64 printed 0.06112819557399266), "—" before the stops allow an estimate.
+                predicted_residual_deviation = %state
+                    .predicted_deg
+                    .map_or("—".to_owned(), |d| format!("{d:.2}°")),
                 target_deg,
                 next = %state.instruction(),
                 heading = %self.heading_text.trim_start_matches(" | heading "),

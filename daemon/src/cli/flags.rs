@@ -305,7 +305,7 @@ pub struct ScoreArgs {
 #[derive(Debug, Clone, Args)]
 pub struct FieldArgs {
     /// Local field intensity, µT (e.g. 48.5).
-    #[arg(long, value_name = "UT", conflicts_with_all = ["lat", "lon"])]
+    #[arg(long, value_name = "UT", conflicts_with_all = ["lat", "lon"], allow_negative_numbers = true)]
     pub field_ut: Option<f64>,
     /// Where the field is taken from the World Magnetic Model.
     #[command(flatten)]
@@ -511,7 +511,7 @@ pub struct SynthArgs {
     #[arg(long)]
     pub module: Option<PathBuf>,
     /// Sample rate, Hz.
-    #[arg(long, default_value_t = 50.0)]
+    #[arg(long, default_value_t = 50.0, allow_negative_numbers = true)]
     pub rate_hz: f64,
     /// Temperature, °C.
     #[arg(long, default_value_t = 25.0, allow_negative_numbers = true)]

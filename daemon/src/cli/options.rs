@@ -428,7 +428,7 @@ impl SynthArgs {
             anyhow::ensure!(
                 self.rate_hz > 0.0 && self.rate_hz <= MAX_SYNTH_RATE_HZ,
                 UsageError(format!(
-                    "--rate-hz {}: give a rate between 0 and 10000 Hz",
+                    "--rate-hz {}: give a rate above 0 and at most 10000 Hz (a module streams 10-100 Hz)",
                     self.rate_hz
                 ))
             );
@@ -609,5 +609,26 @@ mod tests {
                 None
             );
         }
+    }
+
+    /// `synth --rate-hz 0` was refused with "give a rate between 0 and 10000 Hz", which 0 is; `-5` (and
+    /// `calibrate --field-ut -5`) with clap's "unexpected argument '-5' found" instead of the range.
+    #[test]
+    fn synth_says_which_rates_it_takes() {
+        for bad in ["0", "-5", "20000", "NaN"] {
+            let e = usage_error(&["synth", "--output", "r.csv", "--rate-hz", bad]).unwrap();
+            assert!(
+                e.ends_with(
+                    "give a rate above 0 and at most 10000 Hz (a module streams 10-100 Hz)"
+                ),
+                "{e}"
+            );
+        }
+        assert_eq!(
+            usage_error(&["synth", "--output", "r.csv", "--rate-hz", "100"]),
+            None
+        );
+        // It parses now, so the field's own check (1-1000 µT) is what answers, when the command runs.
+        let _ = usage_error(&["calibrate", "--input", "r.csv", "--field-ut", "-5"]);
     }
 }
