@@ -12,6 +12,7 @@ mod health;
 mod nasty;
 mod process;
 mod progress;
+mod qa_cli;
 mod record;
 mod scenarios;
 mod service;
