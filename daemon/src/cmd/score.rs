@@ -49,7 +49,75 @@ pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
             println!("moving samples with |error| ≤ 2σ: {:.1} %", 100.0 * f);
         }
     }
+    if let Some((n, f)) = still_within_2sigma(&a.heading, &a.truth)? {
+        println!(
+            "still samples with |error| ≤ 2σ: {:.1} % (of {n})",
+            100.0 * f
+        );
+    }
     Ok(())
+}
+
+/// The share of the still rows whose error is within twice the row's own `heading_sigma_deg`, and how many
+/// were scored: the 1σ a user reads on a row held against that row's error (a turntable or a hand-held
+/// recording has no `moving` column, and its rows' σ was never checked). `None` without a σ column or a
+/// still row.
+fn still_within_2sigma(heading: &Path, truth: &Path) -> anyhow::Result<Option<(usize, f64)>> {
+    let read = |p: &Path, names: [&str; 3]| -> anyhow::Result<Option<Vec<[f64; 3]>>> {
+        let f = std::fs::File::open(p).with_context(|| format!("{}: cannot open", p.display()))?;
+        let mut r = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(f);
+        let header = r
+            .headers()
+            .with_context(|| format!("{}: cannot read the header", p.display()))?
+            .clone();
+        let Some(cols) = names
+            .iter()
+            .map(|n| header.iter().position(|c| c == *n))
+            .collect::<Option<Vec<usize>>>()
+        else {
+            return Ok(None);
+        };
+        let mut rows = Vec::new();
+        for (line, rec) in r.records().enumerate() {
+            let rec = rec.with_context(|| format!("{}: line {}", p.display(), line + 2))?;
+            // An empty or unreadable cell is no value: that row is not scored (the still score above said
+            // what was wrong with the file, if anything).
+            let v = |i: usize| {
+                rec.get(cols[i])
+                    .and_then(|x| x.parse::<f64>().ok())
+                    .unwrap_or(f64::NAN)
+            };
+            rows.push([v(0), v(1), v(2)]);
+        }
+        Ok(Some(rows))
+    };
+    let (Some(out), Some(truth)) = (
+        read(heading, ["t", "heading_deg", "heading_sigma_deg"])?,
+        read(truth, ["t", "heading_deg", "still"])?,
+    ) else {
+        return Ok(None);
+    };
+    let (mut n, mut within, mut j) = (0usize, 0usize, 0usize);
+    for [t, h, sigma] in out.into_iter().filter(|r| r[1].is_finite()) {
+        while j < truth.len() && truth[j][0] < t - 1e-3 {
+            j += 1;
+        }
+        let Some(&[_, true_deg, still]) = truth.get(j).filter(|r| (r[0] - t).abs() <= 1e-3) else {
+            continue;
+        };
+        if still != 1.0 {
+            continue;
+        }
+        n += 1;
+        let e = compassd_model::heading::heading_difference_deg(h, true_deg);
+        // A NaN σ never covers the error.
+        if e.abs() <= 2.0 * sigma {
+            within += 1;
+        }
+    }
+    Ok((n > 0).then(|| (n, within as f64 / n as f64)))
 }
 
 /// The heading outputs and truth rows when the output has `heading_sigma_deg` and the truth `moving`.
@@ -145,5 +213,31 @@ mod tests {
         std::fs::write(&h, "t,heading_deg,heading_sigma_deg\n0.00,x,1\n").unwrap();
         let e = format!("{:#}", moving_columns(&h, &t).unwrap_err());
         assert!(e.contains("line 2: not a number"), "{e}");
+    }
+
+    /// The still rows' σ is checked too, with or without a `moving` column: a turntable row whose 1σ is the
+    /// calibration's 0.044° while its error is the sample's noise (0.3°) was never shown as such.
+    #[test]
+    fn the_still_rows_sigma_is_held_against_their_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let (h, t) = (dir.path().join("h.csv"), dir.path().join("t.csv"));
+        std::fs::write(
+            &h,
+            "t,heading_deg,heading_sigma_deg\n0.00,10.1,0.1\n0.04,10.5,0.1\n0.08,,0.1\n0.12,359.9,0.1\n0.16,20,0.1\n",
+        )
+        .unwrap();
+        // A turntable truth: no `moving`; the last row moves.
+        std::fs::write(
+            &t,
+            "t,heading_deg,roll_deg,pitch_deg,still,disturbed\n0.00,10,0,0,1,0\n0.04,10,0,0,1,0\n0.08,10,0,0,1,0\n0.12,0.05,0,0,1,0\n0.16,25,0,0,0,0\n",
+        )
+        .unwrap();
+        // Scored: 0.1° (within 0.2°), 0.5° (not), 0.15° across north (within); the empty heading and the
+        // moving row are not.
+        let (n, f) = still_within_2sigma(&h, &t).unwrap().unwrap();
+        assert_eq!(n, 3);
+        assert!((f - 2.0 / 3.0).abs() < 1e-12, "{f}");
+        std::fs::write(&h, "t,heading_deg\n0.00,10.1\n").unwrap();
+        assert!(still_within_2sigma(&h, &t).unwrap().is_none());
     }
 }
