@@ -152,7 +152,8 @@ fn vehicle(cause: &Cause) -> Option<u8> {
 /// `compassd write` refusing the file; `apply` refusing a GNSS recording that misses the raw one.
 fn write_file(cause: &Cause) -> Option<u8> {
     (cause.is::<crate::cmd::write::WriteFileError>()
-        || cause.is::<crate::cmd::apply::ApplyGnssError>())
+        || cause.is::<crate::cmd::apply::ApplyGnssError>()
+        || cause.is::<crate::cmd::apply::ApplyInputError>())
     .then_some(DATAERR)
 }
 

@@ -56,6 +56,10 @@ fn bad_files_and_flags_get_their_class_and_name_what_to_fix() {
         &format!("{header}1.0,5.0,90.0,0.0\n1.2,5.0,90.0,0.0\n"),
     );
     let module = write("module.toml", "hard_iron_ut = [1.0, 2.0, 3.0]\n");
+    let header_only = write(
+        "header-only.csv",
+        "t,ax,ay,az,mx_set,my_set,mz_set,mx_reset,my_reset,mz_reset,temperature_c\n",
+    );
     let bad_mount = write("mount.toml", "[installation]\nmount = \"Yaw91\"\n");
     let out = d.join("out.csv");
     let no_dir = d.join("no-dir");
@@ -131,6 +135,23 @@ fn bad_files_and_flags_get_their_class_and_name_what_to_fix() {
             ],
             65,
             vec!["module.toml"],
+        ),
+        // Was "0 rows written", exit 0, and a file with a header alone.
+        (
+            vec![
+                o("apply"),
+                o("--calibration"),
+                p(&cal),
+                o("--input"),
+                p(&header_only),
+                o("--output"),
+                p(&out),
+            ],
+            65,
+            vec![
+                "header-only.csv: the recording has no rows",
+                "nothing was written",
+            ],
         ),
         // Said `line 3, column ...` without the file.
         (

@@ -51,6 +51,20 @@ pub(crate) enum ApplyGnssError {
     },
 }
 
+/// A raw recording `apply` has nothing to do with.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum ApplyInputError {
+    /// A header and no row.
+    #[error(
+        "{input}: the recording has no rows, only its header; nothing was written: give a recording with samples \
+         (`compassd record --seconds N` records N seconds)"
+    )]
+    NoRows {
+        /// The raw recording.
+        input: PathBuf,
+    },
+}
+
 /// The first and last time of a raw recording, s, as far as it reads (a bad row is `apply`'s own error to
 /// report, with its line); `None` without a row.
 fn raw_span(path: &std::path::Path) -> Option<(f64, f64)> {
@@ -138,6 +152,16 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
             )?
         }
     };
+    if n == 0 {
+        // A header alone (a recording stopped at once, the wrong file) was "0 rows written", exit 0.
+        if let Some(p) = &a.output {
+            let _ = std::fs::remove_file(p);
+        }
+        return Err(ApplyInputError::NoRows {
+            input: a.input.clone(),
+        }
+        .into());
+    }
     if cal.relative_field {
         eprintln!("note: {} is a relative calibration: field columns are in units of the local field, not µT", a.calibration.display());
     }
