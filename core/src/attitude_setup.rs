@@ -7,8 +7,8 @@ use nalgebra::Vector3;
 
 use crate::calfile::CalibrationFile;
 
-/// The estimator's settings for a calibration: its gravity, its dip (the installation's reference when the
-/// vehicle was swung, else the calibration's own), the declination given (or the calibration's), and the
+/// The estimator's settings for a calibration: its gravity, its dip and field (the installation's reference
+/// when the vehicle was swung, else the calibration's own), the declination given (or the calibration's), and the
 /// calibration's predicted heading error as the heading's own 1σ.
 pub fn attitude_settings(cal: &CalibrationFile, declination_deg: Option<f64>) -> AttitudeSettings {
     let dip_deg = cal
@@ -16,8 +16,16 @@ pub fn attitude_settings(cal: &CalibrationFile, declination_deg: Option<f64>) ->
         .as_ref()
         .map(|i| i.reference_dip_deg)
         .unwrap_or(cal.alignment.dip_deg);
+    // The field the corrected samples should read (their unit: 1 for a relative calibration), so that a
+    // sample departing from it widens the heading's 1σ.
+    let field_ut = match (&cal.installation, cal.relative_field) {
+        (Some(i), _) => Some(i.reference_field_ut),
+        (None, true) => Some(1.0),
+        (None, false) => cal.conditions.field_ut,
+    };
     let mut s = AttitudeSettings::road_vehicle(cal.conditions.gravity_mps2);
     s.dip_deg = dip_deg.is_finite().then_some(dip_deg);
+    s.field_ut = field_ut.filter(|f| f.is_finite() && *f > 0.0);
     s.declination_deg = declination_deg.or(cal.conditions.declination_deg);
     let predicted = cal.quality.predicted_heading_error_deg;
     if predicted.is_finite() && predicted >= 0.0 {

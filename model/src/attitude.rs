@@ -250,8 +250,13 @@ const MARINE_FIX_TIMEOUT_S: f64 = 1.5;
 pub struct AttitudeSettings {
     /// Local gravity, m/s² (the accelerometer's calibrated magnitude).
     pub gravity_mps2: f64,
-    /// The local field's dip, degrees, when known (the calibration's): used by the dynamic detector only.
+    /// The local field's dip, degrees, when known (the calibration's): used by the dynamic detector and, with
+    /// [`AttitudeSettings::field_ut`], by the heading's 1σ for a disturbed field ([`disturbance_heading_sigma_rad`]).
     pub dip_deg: Option<f64>,
+    /// The local field's magnitude in the samples' unit, when known (the calibration's or the installation's
+    /// reference, µT; 1 for a calibration in relative units): a sample whose `|m|` or dip departs from it
+    /// beyond their noise widens the heading's 1σ ([`disturbance_heading_sigma_rad`]).
+    pub field_ut: Option<f64>,
     /// Magnetic declination, degrees east, when known: the prior of `ψ₀` (else `0 ± 30°`).
     pub declination_deg: Option<f64>,
     /// How far the filter runs behind the newest sample, seconds (≥ the GNSS latency plus the time offset).
@@ -301,6 +306,7 @@ impl AttitudeSettings {
         Self {
             gravity_mps2,
             dip_deg: None,
+            field_ut: None,
             declination_deg: None,
             lag_s: 0.5,
             gnss_velocity_sigma_mps: 0.08,
@@ -334,6 +340,9 @@ impl AttitudeSettings {
             if !(v.is_finite() && v > 0.0) {
                 return Err(AttitudeError::Setting { name });
             }
+        }
+        if self.field_ut.is_some_and(|f| !(f.is_finite() && f > 0.0)) {
+            return Err(AttitudeError::Setting { name: "field_ut" });
         }
         let non_negative = [
             ("lag_s", self.lag_s),
@@ -899,6 +908,62 @@ fn sensitivities(
     Some(j)
 }
 
+/// 1σ of a moving sample's `|m|` about the calibration's field, as a fraction of it (the sensor's noise, the
+/// vehicle's own currents, the calibration's residual): a departure within [`DISTURBANCE_GATE`] of these is
+/// taken for noise.
+const FIELD_NOISE_FRACTION: f64 = 0.01;
+/// 1σ of a sample's dip apart from the served tilt's own error (the field's direction noise, the alignment's
+/// residual), degrees.
+const DIP_NOISE_DEG: f64 = 0.5;
+/// A departure of `|m|` or of the dip beyond this many of its 1σ is a disturbance, not noise.
+const DISTURBANCE_GATE: f64 = 3.0;
+
+/// The heading's 1σ, radians, that a field departing from the calibration's can cause: `field` and `dip_rad`
+/// are the sample's `|m|` and dip (against the served down), `field_ref` and `dip_ref_rad` the calibration's,
+/// `field_sigma` and `dip_sigma_rad` their noise (the dip's including the served tilt's 1σ). A departure
+/// within [`DISTURBANCE_GATE`]σ counts as none.
+///
+/// A disturbance `b` added to the field changes `|m|` by its component along the field, `b∥ = δF`, and turns
+/// the dip by its component across the field in the vertical plane, `b⊥ = F·δdip` (first order), so
+/// `|b| ≥ √(δF² + (F·δdip)²)`; the same size turned into the horizontal across the field moves the heading by
+/// `|b|/H`, `H = F·cos(dip)` (first order). That lower bound is what is known, so it is the 1σ. A disturbance across the field in the horizontal changes
+/// neither `|m|` nor the dip to first order: it cannot be seen here, and the 1σ does not claim to.
+/// Capped at `π/√3`, the 1σ of a heading uniform on the circle (nothing known).
+pub fn disturbance_heading_sigma_rad(
+    field: f64,
+    dip_rad: f64,
+    field_ref: f64,
+    dip_ref_rad: f64,
+    field_sigma: f64,
+    dip_sigma_rad: f64,
+) -> f64 {
+    let unknown = std::f64::consts::PI / 3f64.sqrt();
+    let d_field = field - field_ref;
+    let d_dip = dip_rad - dip_ref_rad;
+    let d_field = if d_field.abs() > DISTURBANCE_GATE * field_sigma {
+        d_field
+    } else {
+        0.0
+    };
+    let d_dip = if d_dip.abs() > DISTURBANCE_GATE * dip_sigma_rad {
+        d_dip
+    } else {
+        0.0
+    };
+    let b = d_field.hypot(field_ref * d_dip);
+    let h = field_ref * dip_ref_rad.cos().abs();
+    if !(b.is_finite() && h.is_finite()) {
+        return unknown;
+    }
+    if b == 0.0 {
+        return 0.0;
+    }
+    if h <= 0.0 {
+        return unknown;
+    }
+    (b / h).min(unknown)
+}
+
 /// Smallest signed difference of two angles in radians.
 fn angle_diff(a: f64, b: f64) -> f64 {
     let d = (a - b).rem_euclid(std::f64::consts::TAU);
@@ -1164,7 +1229,8 @@ impl AttitudeEstimator {
         };
         let cov = j * tilt_cov * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
-        let heading_sigma = (cov[(0, 0)] + base * base).sqrt();
+        let disturbed = self.disturbance_sigma(s, &down, cov[(1, 1)] + cov[(2, 2)]);
+        let heading_sigma = (cov[(0, 0)] + base * base + disturbed * disturbed).sqrt();
         let dynamic = self.dynamic(s, &down, &at);
         let quality = self.quality(s.t_s, at_rest.is_some(), dynamic);
         Some(AttitudeEstimate {
@@ -1179,6 +1245,31 @@ impl AttitudeEstimator {
             dynamic,
             gnss_aided: self.v.is_some(),
         })
+    }
+
+    /// [`disturbance_heading_sigma_rad`] for the sample against the served `down` (unit, body axes), the tilt's
+    /// variance `tilt_var_rad2` (roll's plus pitch's) part of the dip's noise; 0 without the calibration's
+    /// field and dip.
+    fn disturbance_sigma(
+        &self,
+        s: &AttitudeSample,
+        down: &Vector3<f64>,
+        tilt_var_rad2: f64,
+    ) -> f64 {
+        let (Some(field_ref), Some(dip_ref)) = (self.s.field_ut, self.s.dip_deg) else {
+            return 0.0;
+        };
+        let field = s.field.norm();
+        let dip = (down.dot(&s.field) / field).clamp(-1.0, 1.0).asin();
+        let dip_noise = DIP_NOISE_DEG.to_radians();
+        disturbance_heading_sigma_rad(
+            field,
+            dip,
+            field_ref,
+            dip_ref.to_radians(),
+            FIELD_NOISE_FRACTION * field_ref,
+            (tilt_var_rad2.max(0.0) + dip_noise * dip_noise).sqrt(),
+        )
     }
 
     /// A stop seen on the newest samples (not the lagged filter's): the accelerometer then measures down
@@ -1488,12 +1579,15 @@ impl AttitudeEstimator {
         let tilt_var = aided.map_or(self.sea_spread, |a| a.tilt_var_rad2);
         let cov = j * (Matrix2::identity() * (tilt_var + blending * blending)) * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
+        let disturbed = self.disturbance_sigma(s, &down, cov[(1, 1)] + cov[(2, 2)]);
         Some(AttitudeEstimate {
             t_s: s.t_s,
             heading_deg: wrap_360(at.heading_rad.to_degrees()),
             pitch_deg: at.pitch_rad().to_degrees(),
             roll_deg: at.roll_rad().to_degrees(),
-            heading_sigma_deg: (cov[(0, 0)] + base * base).sqrt().to_degrees(),
+            heading_sigma_deg: (cov[(0, 0)] + base * base + disturbed * disturbed)
+                .sqrt()
+                .to_degrees(),
             pitch_sigma_deg: cov[(2, 2)].max(0.0).sqrt().to_degrees(),
             roll_sigma_deg: cov[(1, 1)].max(0.0).sqrt().to_degrees(),
             quality: if aided.is_some() {

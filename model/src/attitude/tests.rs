@@ -12,6 +12,8 @@ use rand_distr::{Distribution, Normal};
 
 const G: f64 = 9.80665;
 const DIP_DEG: f64 = 65.0;
+/// The synthetic drives' field, µT.
+const FIELD_UT: f64 = 50.0;
 
 struct Drive {
     samples: Vec<AttitudeSample>,
@@ -154,7 +156,7 @@ fn drive(spec: DriveSpec) -> Drive {
     let mut truth = Vec::with_capacity(n);
     let mut moving = Vec::with_capacity(n);
     let noise = Normal::new(0.0, 1.0).unwrap();
-    let m_ned = field_ned(50.0, DIP_DEG);
+    let m_ned = field_ned(FIELD_UT, DIP_DEG);
     let mut body_lp = Vector2::zeros();
     let mut road = Vec::with_capacity(n);
     for i in 0..n {
@@ -319,6 +321,7 @@ fn run(d: &Drive, fixes: &[GnssFix], settings: AttitudeSettings) -> (Score, Atti
 fn settings() -> AttitudeSettings {
     AttitudeSettings {
         dip_deg: Some(DIP_DEG),
+        field_ut: Some(FIELD_UT),
         declination_deg: Some(0.0),
         ..AttitudeSettings::road_vehicle(G)
     }
@@ -1191,6 +1194,10 @@ fn truth_run_with(
     };
     let settings = AttitudeSettings {
         dip_deg: Some(env.dip_deg),
+        // `ATT_TRUTH_NO_FIELD`: without the calibration's field (the 1σ then ignores a disturbed field).
+        field_ut: std::env::var("ATT_TRUTH_NO_FIELD")
+            .is_err()
+            .then_some(env.field_ut),
         declination_deg: Some(env.declination_deg),
         antenna_m,
         ..AttitudeSettings::road_vehicle(env.gravity_mps2)
@@ -1781,4 +1788,92 @@ fn a_roof_antenna_behind_the_module_is_declared_and_its_lever_arm_measured() {
     );
     println!("not declared: {}", undeclared.line());
     assert!(rms(&undeclared.moving) > 2.0 * rms(&declared.moving));
+}
+
+#[test]
+fn a_disturbance_bounds_the_heading_error_it_can_cause() {
+    let dip = 60f64.to_radians();
+    let (f_sigma, dip_sigma) = (0.5, 0.5f64.to_radians());
+    // Within the gate: nothing.
+    assert_eq!(
+        disturbance_heading_sigma_rad(51.0, dip, 50.0, dip, f_sigma, dip_sigma),
+        0.0
+    );
+    assert_eq!(
+        disturbance_heading_sigma_rad(50.0, dip + 1f64.to_radians(), 50.0, dip, f_sigma, dip_sigma),
+        0.0
+    );
+    // |m| 2.5 µT high at 60° dip: |b| ≥ 2.5 µT, H = 25 µT: 0.1 rad.
+    let s = disturbance_heading_sigma_rad(52.5, dip, 50.0, dip, f_sigma, dip_sigma);
+    assert!((s - 0.1).abs() < 1e-12, "{s}");
+    // The dip 9° off and |m| 2.3 µT off (the reviewer's case): |b| ≥ √(2.3² + (50·0.157)²) = 8.18 µT.
+    let d = 9f64.to_radians();
+    let s = disturbance_heading_sigma_rad(52.3, dip + d, 50.0, dip, f_sigma, dip_sigma);
+    let want = 2.3f64.hypot(50.0 * d) / 25.0;
+    assert!((s - want).abs() < 1e-12, "{s} {want}");
+    // A disturbance as large as the horizontal field: capped at the 1σ of a heading known not at all.
+    let s = disturbance_heading_sigma_rad(100.0, dip, 50.0, dip, f_sigma, dip_sigma);
+    assert!((s - std::f64::consts::PI / 3f64.sqrt()).abs() < 1e-12);
+    // At the pole nothing is known of the heading once disturbed.
+    let s = disturbance_heading_sigma_rad(52.5, 1.5, 50.0, std::f64::consts::FRAC_PI_2, 0.5, 0.01);
+    assert!((s - std::f64::consts::PI / 3f64.sqrt()).abs() < 1e-12);
+}
+
+/// The synthetic drive of `seed` with a magnet of `b_ut` (body axes) added to the field from `from_s` for
+/// `for_s`, aided by GNSS: the moving samples' heading errors and 1σ within the magnet's window.
+fn magnet_run(seed: u64, b_ut: Vector3<f64>, from_s: f64, for_s: f64) -> Vec<(f64, f64)> {
+    let mut d = drive(DriveSpec::car(seed));
+    for s in d.samples.iter_mut() {
+        if s.t_s >= from_s && s.t_s < from_s + for_s {
+            s.field += b_ut;
+        }
+    }
+    let fixes = gnss(&d, 5.0, 0.05, 0.0, seed);
+    let mut est = AttitudeEstimator::new(settings()).unwrap();
+    let mut next_fix = 0;
+    let mut out = vec![];
+    for (i, s) in d.samples.iter().enumerate() {
+        while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+            est.push_fix(fixes[next_fix]);
+            next_fix += 1;
+        }
+        let e = est.push_sample(*s).unwrap();
+        if s.t_s >= from_s && s.t_s < from_s + for_s && d.moving[i] {
+            out.push((
+                heading_difference_deg(e.heading_deg, d.truth[i].0),
+                e.heading_sigma_deg,
+            ));
+        }
+    }
+    out
+}
+
+#[test]
+fn a_magnet_while_driving_widens_the_heading_sigma_to_what_it_can_do() {
+    // 12 µT in the cab for 10 s (mostly across and below the module): the heading is degrees off. Before,
+    // the 1σ said 0.2-0.3° and none of these samples were within 2σ.
+    for seed in [1, 2] {
+        let rows = magnet_run(seed, Vector3::new(3.0, 10.0, 6.0), 100.0, 10.0);
+        assert!(
+            rows.len() > 300,
+            "seed {seed}: {} moving samples",
+            rows.len()
+        );
+        let err = rms(&rows.iter().map(|r| r.0).collect::<Vec<_>>());
+        let within =
+            rows.iter().filter(|r| r.0.abs() <= 2.0 * r.1).count() as f64 / rows.len() as f64;
+        println!(
+            "seed {seed}: RMS {err:.2}°, within 2σ {:.1} %",
+            100.0 * within
+        );
+        assert!(
+            err > 3.0,
+            "seed {seed}: the magnet moved the heading by {err:.2}° only"
+        );
+        assert!(
+            within > 0.8,
+            "seed {seed}: {:.1} % within 2σ",
+            100.0 * within
+        );
+    }
 }
