@@ -130,7 +130,37 @@ pub(crate) fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Opt
         config.device.port = None;
     }
     config.validate()?;
+    check_mount(&config, path.as_deref())?;
     Ok((config, path))
+}
+
+/// `installation.mount` that names no mount: the configuration checks cannot parse a mount (that is
+/// `compassd_model::mount`), so the commands that read the file do.
+#[derive(Debug, thiserror::Error)]
+#[error("{file}: installation.mount: {source}")]
+pub(crate) struct MountConfigError {
+    /// The configuration file (or "the built-in defaults").
+    file: String,
+    /// Why it is not a mount.
+    #[source]
+    source: compassd_model::mount::MountError,
+}
+
+/// Refuses an `installation.mount` that is not a mount (exit 78). The service took `"Yaw91"` or
+/// `"upside down"` for no mount at all, silently, and `config check` said ok.
+pub(crate) fn check_mount(
+    config: &Config,
+    path: Option<&std::path::Path>,
+) -> Result<(), MountConfigError> {
+    compassd_model::mount::Mount::parse(&config.installation.mount)
+        .map(drop)
+        .map_err(|source| MountConfigError {
+            file: path.map_or_else(
+                || "the built-in defaults".to_owned(),
+                |p| p.display().to_string(),
+            ),
+            source,
+        })
 }
 
 async fn connect(
@@ -141,9 +171,105 @@ async fn connect(
     Ok(DeviceLink::new(io, settings.device.timing.request_timeout))
 }
 
-/// Creates (truncating) an output file, buffered.
+/// A GNSS recording's error names the file: its rows' errors say only the line (`apply` and `swing` each
+/// read two recordings, and `line 202: ... NaN` did not say which); an unreadable file already names itself.
+fn name_gnss_file(
+    e: compassd_core::gnss_csv::GnssCsvError,
+    path: &std::path::Path,
+) -> anyhow::Error {
+    match e {
+        compassd_core::gnss_csv::GnssCsvError::Io { .. } => e.into(),
+        _ => anyhow::Error::new(e).context(path.display().to_string()),
+    }
+}
+
+/// Creates (truncating) an output file, buffered. An output that cannot be created exits 73 (77 for a permission) as the README's classes say, not 66: a
+/// missing directory in `--output no-dir/out.csv` is not a missing input.
 fn create(path: &PathBuf) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
-    let f = std::fs::File::create(path)
-        .with_context(|| format!("{}: cannot create the file", path.display()))?;
+    let f = std::fs::File::create(path).map_err(|source| {
+        compassd_core::calsetup::SetupError::File {
+            path: path.clone(),
+            action: "cannot create the file",
+            source,
+        }
+    })?;
     Ok(std::io::BufWriter::new(f))
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::exit::{CANTCREAT, CONFIG, DATAERR, NOINPUT};
+    use crate::exit_code::code_for;
+
+    /// `apply --output no-dir/out.csv` and `synth --output no-dir/raw.csv` exited 66 (an input that does not
+    /// exist); an output that cannot be created is 73, and the message still names the file.
+    #[test]
+    fn an_output_in_a_missing_directory_exits_73() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("no-dir").join("out.csv");
+        let e = create(&path).unwrap_err();
+        assert_eq!(code_for(&e), CANTCREAT, "{e:#}");
+        let text = format!("{e:#}");
+        assert!(
+            text.starts_with(&format!("{}: cannot create the file: ", path.display())),
+            "{text}"
+        );
+    }
+
+    /// A bad row of a GNSS recording is named by file and line (it said `line 3, column ...` alone) and exits
+    /// 65; a missing recording names itself once and exits 66.
+    #[test]
+    fn a_bad_gnss_row_names_its_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("drive-gnss.csv");
+        std::fs::write(
+            &path,
+            "t,speed_mps,track_deg,climb_mps\n0.0,1.0,10.0,0.0\n0.2,NaN,10.0,0.0\n",
+        )
+        .unwrap();
+        let read = |p: &std::path::Path| {
+            compassd_core::gnss_csv::read_gnss_file(p).map_err(|e| name_gnss_file(e, p))
+        };
+        let e = read(&path).unwrap_err();
+        let text = format!("{e:#}");
+        assert!(
+            text.starts_with(&format!("{}: line 3", path.display())),
+            "{text}"
+        );
+        assert_eq!(code_for(&e), DATAERR, "{text}");
+        let missing = dir.path().join("none.csv");
+        let e = read(&missing).unwrap_err();
+        let text = format!("{e:#}");
+        assert_eq!(text.matches("none.csv").count(), 1, "{text}");
+        assert_eq!(code_for(&e), NOINPUT, "{text}");
+    }
+
+    /// `installation.mount = "Yaw91"` passed `config check` and the service ran it as no mount; every
+    /// command that reads the file refuses it (78) naming the file and the key. Names and custom angles pass.
+    #[test]
+    fn a_mount_that_is_no_mount_is_a_configuration_error() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("compassd.toml");
+        let device = DeviceOptions {
+            port: Some("/dev/null".into()),
+            hid: None,
+            config: Some(file.clone()),
+        };
+        for good in ["None", "Yaw90", "Roll180", "roll=0,pitch=20,yaw=0"] {
+            std::fs::write(&file, format!("[installation]\nmount = \"{good}\"\n")).unwrap();
+            assert!(load_config(&device).is_ok(), "{good}");
+        }
+        for bad in ["Yaw91", "upside down", "roll=x"] {
+            std::fs::write(&file, format!("[installation]\nmount = \"{bad}\"\n")).unwrap();
+            let e = load_config(&device).unwrap_err();
+            let text = format!("{e:#}");
+            assert!(
+                text.starts_with(&format!("{}: installation.mount: ", file.display())),
+                "{text}"
+            );
+            assert_eq!(code_for(&e), CONFIG, "{text}");
+        }
+    }
 }
