@@ -714,7 +714,8 @@ pub struct AttitudeEstimator {
     /// Test-only switches (bits) that turn single changes off, for measuring each (`ATT_TOGGLES`; 4: the lever
     /// arm's tilt rates, 8: its share of the climb, 16: its heading rate, 32: its compliance rate, 64: its road
     /// rate; 128 turns one on: the seaway's plain down projected on the dip's cone, see [`on_dip_cone`]; 256:
-    /// the swell's roll-about-north test, see [`swell`]; 512: the swell's detection with GNSS).
+    /// the swell's roll-about-north test, see [`swell`]; 512: the swell's detection with GNSS; 1024: the antenna's
+    /// offset not estimated).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -1053,8 +1054,7 @@ pub fn disturbance_heading_sigma_rad(
     (b / h).min(unknown)
 }
 
-/// Smallest signed difference of two angles in radians.
-/// `ATT_TOGGLES` (test-only switches, see [`AttitudeEstimator::toggles`]; 128: the antenna's offset not
+/// `ATT_TOGGLES` (test-only switches, see [`AttitudeEstimator::toggles`]; 1024: the antenna's offset not
 /// estimated when it is not declared, the estimator before that was added).
 #[cfg(test)]
 fn test_toggles() -> u32 {
@@ -1064,6 +1064,7 @@ fn test_toggles() -> u32 {
         .unwrap_or(0)
 }
 
+/// Smallest signed difference of two angles in radians.
 fn angle_diff(a: f64, b: f64) -> f64 {
     let d = (a - b).rem_euclid(std::f64::consts::TAU);
     if d > std::f64::consts::PI {
@@ -1100,7 +1101,7 @@ impl AttitudeEstimator {
         // Not declared: the antenna's offset is a state (constant, no process noise); declared, it is taken as
         // given (its rows stay zero, so no fix moves it).
         #[cfg(test)]
-        let estimate_off = test_toggles() & 128 != 0;
+        let estimate_off = test_toggles() & 1024 != 0;
         #[cfg(not(test))]
         let estimate_off = false;
         let r_estimated = settings.antenna_m == Vector3::zeros() && !estimate_off;
