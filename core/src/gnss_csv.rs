@@ -37,7 +37,7 @@ pub enum GnssCsvError {
         found: String,
     },
     /// A row has the wrong number of fields.
-    #[error("line {line}: {found} fields, the header has 4 (t,speed_mps,track_deg,climb_mps)")]
+    #[error("line {line}: {found} field(s), the header has 4 (t,speed_mps,track_deg,climb_mps)")]
     FieldCount {
         /// Line.
         line: u64,
@@ -55,12 +55,14 @@ pub enum GnssCsvError {
         value: String,
     },
     /// A fix that no receiver on a vehicle reports.
-    #[error("line {line}: {why}")]
+    #[error("line {line}: {why} (`{row}`); correct or remove the line")]
     Implausible {
         /// Line.
         line: u64,
         /// What is wrong.
         why: &'static str,
+        /// The row as read.
+        row: String,
     },
     /// Time does not increase.
     #[error("line {line}: t = {t_s} s does not come after the previous fix's {previous_s} s; fixes must be in time order")]
@@ -162,7 +164,11 @@ pub fn read_gnss<R: Read>(mut input: R) -> Result<Vec<GnssFix>, GnssCsvError> {
             climb_mps: optional(3)?,
         };
         if let Some(why) = fix.implausible() {
-            return Err(GnssCsvError::Implausible { line, why });
+            return Err(GnssCsvError::Implausible {
+                line,
+                why,
+                row: row.to_owned(),
+            });
         }
         if let Some(p) = previous {
             if fix.t_s.partial_cmp(&p) != Some(std::cmp::Ordering::Greater) {
@@ -256,7 +262,7 @@ mod tests {
             ("t,speed\n0,1\n", "line 1"),
             (
                 "t,speed_mps,track_deg,climb_mps\n0,1,2\n",
-                "line 2: 3 fields",
+                "line 2: 3 field(s)",
             ),
             (
                 "t,speed_mps,track_deg,climb_mps\n0,NaN,,\n",
@@ -264,7 +270,7 @@ mod tests {
             ),
             (
                 "t,speed_mps,track_deg,climb_mps\n0,300,10,\n",
-                "above 150 m/s",
+                "above 150 m/s (`0,300,10,`); correct or remove",
             ),
             (
                 "t,speed_mps,track_deg,climb_mps\n1,1,10,\n0.5,1,10,\n",

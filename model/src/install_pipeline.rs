@@ -302,20 +302,43 @@ pub struct MountMismatch {
     pub fits: Mount,
 }
 
+/// The most a standard mount may leave of the stops' tilt for it to be the advice, degrees (road slopes and
+/// camber average to a few degrees over a swing's stops).
+const MOUNT_FIT_LEFT_DEG: f64 = 5.0;
+
 /// The stops of a vehicle are level on average: their mean down in the mounted frame must be the vehicle's
 /// `z`. When it is not (by more than road slopes explain), say which mount fits.
 pub fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMismatch> {
     let mean = stops.iter().map(|p| p.down).sum::<Vector3<f64>>();
-    let Some((fit, _left)) = mount_from_down(&mean, 20.0) else {
+    let Some((fit, left_deg)) = mount_from_down(&mean, 20.0) else {
         return Ok(());
     };
     let off_deg = mean
         .try_normalize(1e-12)
         .map_or(f64::NAN, |d| d.z.clamp(-1.0, 1.0).acos().to_degrees());
+    // No standard mount levels the stops (a module bolted at 20° of pitch): the smallest rotation that takes
+    // their down to the vehicle's, as custom angles (its yaw, as always, unknown from the stops).
+    let fit = if left_deg > MOUNT_FIT_LEFT_DEG {
+        Rotation3::rotation_between(&mean, &Vector3::z())
+            .map_or(fit.vehicle_from_module(), |r| *r.matrix())
+    } else {
+        fit.vehicle_from_module()
+    };
+    let mut fits = mount_of(&(fit * declared.vehicle_from_module()));
+    if fits.name.is_none() {
+        // Advice a user types: tenths of a degree.
+        let tenth = |v: f64| (v * 10.0).round() / 10.0 + 0.0;
+        fits = Mount::custom(
+            tenth(fits.roll_deg),
+            tenth(fits.pitch_deg),
+            tenth(fits.yaw_deg),
+        )
+        .unwrap_or(fits);
+    }
     Err(MountMismatch {
         off_deg,
         declared: *declared,
-        fits: mount_of(&(fit.vehicle_from_module() * declared.vehicle_from_module())),
+        fits,
     })
 }
 

@@ -201,3 +201,39 @@ fn one_disturbed_stop_is_left_out_and_the_rest_passes() {
     assert_eq!(o.installation.poses, 23);
     assert!((o.installation.hard_iron_ut - Vector3::new(8.0, -5.0, 12.0)).norm() < 0.3);
 }
+
+/// A module bolted at 25° of pitch (no standard mount levels it): the advice was "give --mount None" with None
+/// declared; now the custom angles that level the stops.
+#[test]
+fn a_module_tilted_off_every_standard_mount_is_told_the_custom_angles_that_level_it() {
+    let tilt = nalgebra::Rotation3::from_euler_angles(0.0, 25f64.to_radians(), 0.0);
+    let poses: Vec<VehiclePose> = stops(7, 12, 2.0, |_| Vector3::zeros())
+        .into_iter()
+        .map(|p| VehiclePose {
+            down: tilt * p.down,
+            ..p
+        })
+        .collect();
+    let err = check_down(&poses, &Mount::default()).unwrap_err();
+    assert!((err.off_deg - 25.0).abs() < 2.0, "{}", err.off_deg);
+    assert_ne!(err.fits, Mount::default(), "{err}");
+    let mean = poses
+        .iter()
+        .map(|p| p.down)
+        .sum::<Vector3<f64>>()
+        .normalize();
+    let level = err.fits.vehicle_from_module() * mean;
+    assert!(level.z > 0.9999, "{level} with {}", err.fits);
+    assert!(err.to_string().contains("pitch="), "{err}");
+    // A standard mount that fits is still named as such.
+    let flipped = nalgebra::Rotation3::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+    let poses: Vec<VehiclePose> = stops(7, 12, 2.0, |_| Vector3::zeros())
+        .into_iter()
+        .map(|p| VehiclePose {
+            down: flipped * p.down,
+            ..p
+        })
+        .collect();
+    let err = check_down(&poses, &Mount::default()).unwrap_err();
+    assert_eq!(err.fits.to_string(), "Roll180", "{err}");
+}
