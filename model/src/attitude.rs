@@ -765,6 +765,9 @@ pub struct AttitudeEstimator {
     /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
     climb_excess: f64,
     climb_t: Option<f64>,
+    /// The first climb's time (the excess's running mean is an average over all climbs until
+    /// [`CLIMB_EXCESS_TIME_S`], and says a seaway only after that).
+    climb_since: Option<f64>,
     p: Mat,
     lp: Vector2<f64>,
     fixes: VecDeque<GnssFix>,
@@ -1166,6 +1169,7 @@ impl AttitudeEstimator {
             heading_history: VecDeque::new(),
             climb_excess: 0.0,
             climb_t: None,
+            climb_since: None,
             p,
             lp: Vector2::zeros(),
             fixes: VecDeque::new(),
@@ -1800,9 +1804,23 @@ impl AttitudeEstimator {
             // Latched until a stop (`leave_seaway`): in a seaway the road model's own innovations stay
             // large, whatever the sea does.
             VehicleModel::Auto => {
-                let climb_off =
-                    self.climb_excess > SEAWAY_CLIMB_EXCESS_RAD * SEAWAY_CLIMB_EXCESS_RAD;
+                // The excess says a seaway only once it averages CLIMB_EXCESS_TIME_S of climbs: the first
+                // climb of an estimator started while moving set it alone and said seaway at once (truth-model
+                // roads started at 30 or 60 s, GNSS 5 Hz).
+                let climb_off = self.climb_excess
+                    > SEAWAY_CLIMB_EXCESS_RAD * SEAWAY_CLIMB_EXCESS_RAD
+                    && self
+                        .climb_since
+                        .zip(self.climb_t)
+                        .is_some_and(|(a, b)| b - a >= CLIMB_EXCESS_TIME_S);
                 if (self.nis_mean > SEAWAY_NIS_ON || climb_off) && !stopped {
+                    #[cfg(test)]
+                    if !self.seaway && std::env::var("ATT_DEBUG_WHY").is_ok() {
+                        println!(
+                            "WHY nis {:?} nis {:.1} climb {climb_off}",
+                            self.nis_t, self.nis_mean
+                        );
+                    }
                     self.seaway = true;
                 }
             }
@@ -1836,6 +1854,14 @@ impl AttitudeEstimator {
             .chain(self.slow_fix_t)
             .any(|t| now_s - t < SEAWAY_NO_STOP_S);
         if !self.seaway && !stopped && self.swell.looks_like_a_seaway() {
+            #[cfg(test)]
+            if std::env::var("ATT_DEBUG_WHY").is_ok() {
+                println!(
+                    "WHY swell {now_s:.1} age {:.1} {}",
+                    self.swell.age_s(),
+                    self.swell.why()
+                );
+            }
             self.seaway = true;
         }
     }
@@ -2501,9 +2527,12 @@ impl AttitudeEstimator {
         // (its error is not white: even a small weight would pull the tilt along with the waves). Measured:
         // on the truth model's road drives the excess stays below 0.6° but for moments, on its seaway it is
         // 5-19° RMS.
-        let frac = self
-            .climb_t
-            .map_or(1.0, |t| ((now_s - t) / CLIMB_EXCESS_TIME_S).clamp(0.0, 1.0));
+        // Until CLIMB_EXCESS_TIME_S of climbs, an average over all so far: one innovation (the first, a tilt
+        // not yet known while moving) must not decide.
+        let since = *self.climb_since.get_or_insert(now_s);
+        let frac = self.climb_t.map_or(1.0, |t| {
+            ((now_s - t) / CLIMB_EXCESS_TIME_S.min(now_s - since)).clamp(0.0, 1.0)
+        });
         self.climb_t = Some(now_s);
         if y.is_finite() && predicted.is_finite() {
             self.climb_excess += (y * y - predicted - sigma * sigma - self.climb_excess) * frac;

@@ -18,16 +18,20 @@ const BLOCK_S: f64 = 0.1;
 const MEAN_TIME_S: f64 = 10.0;
 /// Time constant of the mean squares (the swing, the dip's variation, the rates), seconds.
 pub(super) const VAR_TIME_S: f64 = 20.0;
-/// The statistics must have run this long before they say a seaway, seconds.
-const DETECT_AGE_S: f64 = 5.0;
+/// The swing's correlation needs this much of the statistics, seconds: the warm-up and a full
+/// [`VAR_TIME_S`] of mean squares. Over less, one braking with the body's pitch correlates: an estimator
+/// started while a car drove said seaway after 5-16 s (truth-model roads started at 15-60 s, up to 0.85).
+const DETECT_AGE_S: f64 = 22.0;
 /// The means' warm-up before the swing about them is counted, seconds.
 const WARM_S: f64 = 2.0;
 /// The down's swing along the field that a seaway has at least (RMS), radians.
 const SWING_MIN_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
 /// Above this correlation of the field's elevation with the down's swing, the swing is the hull's rotation.
 /// Measured on the truth model (seeds 1-6, 20 s running means, from 30 s on): 0.72-1.0 in its seaways but
-/// one (0.33-0.89), at most 0.65 on its roads, at most 0.21 in its yards.
-const CORRELATION_ON: f64 = 0.7;
+/// one (0.33-0.89), at most 0.65 on its roads, at most 0.21 in its yards; but 0.74 at 22 s on a road whose
+/// estimator started while it moved (seed 21-25 set, started at 15 s): 0.8 (the rates below tell most
+/// hulls within 10 s anyway).
+const CORRELATION_ON: f64 = 0.8;
 /// Time constant of the field's elevation rate's mean square, seconds.
 const TILT_RATE_TIME_S: f64 = 5.0;
 /// Above this RMS rate of the field's elevation from the plane normal to the mean down the body really
@@ -36,8 +40,11 @@ const TILT_RATE_TIME_S: f64 = 5.0;
 /// suspension): measured on the truth model (seeds 1-6, 5 s running means) at most 1.8°/s on its roads, 2.8°/s
 /// in its yards (in the first seconds, between stops), 2.1-15°/s in its seaways (median 4.2-6.9°/s).
 const TILT_RATE_ON: f64 = 3.0 * std::f64::consts::PI / 180.0;
-/// The elevation rate's test needs this much of the statistics, seconds (the warm-up and a second of rates).
-const TILT_RATE_AGE_S: f64 = 3.0;
+/// The rate tests need this much of the statistics, seconds: the warm-up and 8 s of rates, one to two wave
+/// periods. With a second of rates (3 s) one turn of an estimator started while moving said seaway (truth-model
+/// roads, yards and cycles started at 15-60 s: at 3.0-4.2 s); with 4 s (6 s) a car restarted mid-drive in
+/// compassd-core's session test still did (3.5°/s at 6 s); none from 10 s.
+const TILT_RATE_AGE_S: f64 = 10.0;
 /// Above this correlation of the field's rate across its vertical plane with the down's (see
 /// [`Swell::cross_rate_correlation`]), with the down turning across it faster than [`CROSS_RATE_ON`], the hull
 /// rolls about magnetic north (a heading along the field's meridian, where the field's elevation stays put and
@@ -52,9 +59,8 @@ const CROSS_RATE_ON: f64 = 3.0 * std::f64::consts::PI / 180.0;
 /// Span of the directions' rates, seconds (shorter: the vibration's noise looks like a rate).
 const RATE_SPAN_S: f64 = 0.5;
 
-/// A block's accelerometer and field directions, the field's elevation from the plane normal to the mean
-/// down, and the down's and the field's components towards magnetic east about it.
-type BlockDirections = (Vector3<f64>, Vector3<f64>, f64, f64, f64);
+/// A block's accelerometer and field directions.
+type BlockDirections = (Vector3<f64>, Vector3<f64>);
 
 /// Per-block statistics of the accelerometer's and the field's directions.
 #[derive(Debug, Clone, Default)]
@@ -153,18 +159,21 @@ impl Swell {
         // horizontal direction changes with that rotation too, and with an acceleration along it.
         let down_mean = -mean;
         let north = (m_mean - down_mean * m_mean.dot(&down_mean)).try_normalize(1e-9);
-        let (em, ed, ee, me) = match north {
+        // The field's elevation, the down's angle towards magnetic north and the down's and the field's towards
+        // magnetic east, all about the mean down as it is now.
+        let about_mean = |f: &Vector3<f64>, m: &Vector3<f64>| match north {
             Some(n) => {
                 let e = down_mean.cross(&n);
                 (
-                    mh.dot(&down_mean).clamp(-1.0, 1.0).asin(),
-                    (-fh).dot(&n),
-                    (-fh).dot(&e),
-                    mh.dot(&e),
+                    m.dot(&down_mean).clamp(-1.0, 1.0).asin(),
+                    (-f).dot(&n),
+                    (-f).dot(&e),
+                    m.dot(&e),
                 )
             }
             None => (0.0, 0.0, 0.0, 0.0),
         };
+        let (em, ed, ee, me) = about_mean(&fh, &mh);
         let first = self.em2 == 0.0 && self.ed2 == 0.0 && t - since < BLOCK_S * 1.5;
         if first {
             self.em_mean = em;
@@ -178,7 +187,12 @@ impl Swell {
         let angle = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).clamp(-1.0, 1.0).acos();
         let k = ((RATE_SPAN_S / BLOCK_S).round() as usize).max(1);
         let rates = (self.recent.len() >= k).then(|| {
-            let (f0, m0, em0, ee0, me0) = self.recent[self.recent.len() - k];
+            // The older block in the frame of the mean down as it is now: in a frame of its own time the mean's
+            // move (fast in the first seconds, when it averages a few seconds of a drive's accelerations) was a
+            // rate of the field's elevation and across its plane too, and a land vehicle started while moving
+            // looked like a rolling hull.
+            let (f0, m0) = self.recent[self.recent.len() - k];
+            let (em0, _, ee0, me0) = about_mean(&f0, &m0);
             let span = k as f64 * BLOCK_S;
             (
                 angle(&fh, &f0) / span,
@@ -188,7 +202,7 @@ impl Swell {
                 (me - me0) / span,
             )
         });
-        self.recent.push_back((fh, mh, em, ee, me));
+        self.recent.push_back((fh, mh));
         while self.recent.len() > k {
             self.recent.pop_front();
         }
@@ -261,12 +275,24 @@ impl Swell {
     /// [`SWING_MIN_RAD`] RMS and the field's elevation follows it ([`CORRELATION_ON`]); or, sooner, the
     /// field's elevation turns faster than a land vehicle's floor does ([`TILT_RATE_ON`]): an acceleration
     /// leaves it, a yaw leaves it, only a rotation about the horizontal axis normal to the field moves it.
-    /// The first test needs the swing's correlation over many waves and, where the accelerometer's swing is
-    /// mostly the hull's acceleration (a module up a mast), took up to 60 s (truth-model seaway seed 6); the
-    /// second needs a second of rates. A hull heading along the field's meridian rolls about magnetic north,
+    /// The first test needs the swing's correlation over many waves (a full [`VAR_TIME_S`]) and, where the
+    /// accelerometer's swing is mostly the hull's acceleration (a module up a mast), took up to 60 s
+    /// (truth-model seaway seed 6); the second needs 8 s of rates ([`TILT_RATE_AGE_S`]). A hull heading along the field's meridian rolls about magnetic north,
     /// which neither sees (the elevation stays put, the down swings across the field's plane): there the
     /// field's rate across that plane correlating with the down's ([`CROSS_CORRELATION_ON`],
     /// [`CROSS_RATE_ON`]) says it, as fast as the elevation's rate.
+    #[cfg(test)]
+    pub(super) fn why(&self) -> String {
+        format!(
+            "ed {:.2}° corr {:.2} emrate {:.2}°/s ee {:.2}°/s xcorr {:.2}",
+            self.ed2.sqrt().to_degrees(),
+            self.rotation_correlation(),
+            self.em_rate2.sqrt().to_degrees(),
+            self.ee_rate2.sqrt().to_degrees(),
+            self.cross_rate_correlation()
+        )
+    }
+
     pub(super) fn looks_like_a_seaway(&self) -> bool {
         let swing = self.age_s() >= DETECT_AGE_S
             && self.ed2 > SWING_MIN_RAD * SWING_MIN_RAD

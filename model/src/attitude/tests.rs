@@ -1107,6 +1107,15 @@ impl TruthArms {
     }
 }
 
+/// `ATT_TRUTH_START_S` (seconds, 0 unless given): when the truth harness's estimator starts (a daemon
+/// restarted mid-drive).
+fn truth_start_s() -> f64 {
+    std::env::var("ATT_TRUTH_START_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0.0)
+}
+
 /// How the truth model's receiver reports: fix rate, the delay before a fix reaches the estimator, the
 /// stamp's offset (`GnssSettings::offset_s`) and the velocity noise.
 #[derive(Debug, Clone, Copy)]
@@ -1199,6 +1208,18 @@ fn truth_run_with(
     gnss: Option<TruthGnss>,
     arms: TruthArms,
 ) -> TruthScore {
+    truth_run_from(kind, seed, gnss, arms, 0.0)
+}
+
+/// [`truth_run_with`] with the estimator started at `start_s` (a daemon restarted mid-drive): the samples and
+/// fixes before it are not given, and the score starts 5 s after it.
+fn truth_run_from(
+    kind: TruthKind,
+    seed: u64,
+    gnss: Option<TruthGnss>,
+    arms: TruthArms,
+    start_s: f64,
+) -> TruthScore {
     use crate::truth::drive::{
         gnss_fixes, Drive, DriveParams, GnssSettings, Trajectory, VehicleStream,
     };
@@ -1285,6 +1306,12 @@ fn truth_run_with(
     let mut t_end = 0.0;
     for vs in VehicleStream::new(module.clone(), trajectory, motion, seed) {
         let t = vs.sample.raw.t_s;
+        if t < start_s {
+            while next_fix < fixes.len() && fixes[next_fix].t_s + latency <= t {
+                next_fix += 1;
+            }
+            continue;
+        }
         t_end = t;
         if antenna_at.first().is_some_and(|&ta| t >= ta) {
             antenna_at.remove(0);
@@ -1331,7 +1358,7 @@ fn truth_run_with(
                 p.3 += 1.0;
             }
         }
-        if let Some((h, tr)) = prev.filter(|_| t >= 5.0) {
+        if let Some((h, tr)) = prev.filter(|_| t >= start_s + 5.0) {
             let step = (heading_difference_deg(out.heading_deg, h)
                 - heading_difference_deg(truth, tr))
             .abs();
@@ -1348,7 +1375,7 @@ fn truth_run_with(
         } else if still_since.is_none() {
             still_since = Some(t);
         }
-        if t < 5.0 {
+        if t < start_s + 5.0 {
             continue;
         }
         match still_since {
@@ -1439,7 +1466,7 @@ fn truth_run_with(
 /// attitude::tests::truth_model -- --ignored --nocapture` (`ATT_TRUTH` road, yard, cycle (issue 28's tight
 /// cycle), seaway, or yard_offset, cycle_offset, road_offset (with the car's lever arms); `ATT_TRUTH_GNSS`
 /// none, or `rate[,latency_s[,offset_s[,noise_mps]]]`; `ATT_TRUTH_ARMS`, `ATT_TRUTH_DECLARE`: see
-/// [`TruthArms::from_env`]).
+/// [`TruthArms::from_env`]; `ATT_TRUTH_START_S`: the estimator started that far into the drive).
 #[test]
 #[ignore]
 fn truth_model() {
@@ -1472,11 +1499,12 @@ fn truth_model() {
         }
         g
     });
+    let start_s = truth_start_s();
     let mut all = TruthScore::default();
     let mut p95s = Vec::new();
     let mut worst_within = 1.0f64;
     for seed in a..=b {
-        let s = truth_run_with(kind, seed, gnss, arms);
+        let s = truth_run_from(kind, seed, gnss, arms, start_s);
         println!("{kind:?} seed {seed}: {}", s.line());
         let antenna: Vec<String> = s
             .antenna
@@ -1661,17 +1689,19 @@ fn without_gnss_a_hull_is_told_within_seconds_by_its_fields_elevation_rate() {
     // the hull's acceleration, so the swing's correlation with the field took 60 s to say seaway (80.8 % of
     // moving served by the seaway model, 7.40° RMS against the plain's 6.03°). The field's elevation from the
     // plane normal to the mean down turns at 3-12°/s RMS, which no land vehicle's floor does: now the seaway
-    // model serves from the first seconds.
+    // model serves from the first seconds (10 s since the rates need 8 s, so that a car whose estimator
+    // starts while it turns is not a hull: 99.x % of moving before, 98.1 % after).
     let s = truth_run(TruthKind::Seaway, 6, None);
     println!("seaway seed 6, no GNSS: {}", s.line());
     let share = s.seaway as f64 / s.moving.len() as f64;
     assert!(
-        share > 0.99,
+        share > 0.97,
         "seaway model on {:.1} % of moving",
         100.0 * share
     );
+    // 6.03° plain, 6.10° since the 10 s wait (the road model's first 5 s scored).
     assert!(
-        rms(&s.moving) <= 1.01 * rms(&s.plain_moving),
+        rms(&s.moving) <= 1.02 * rms(&s.plain_moving),
         "{:.3}° against plain {:.3}°",
         rms(&s.moving),
         rms(&s.plain_moving)
@@ -2162,9 +2192,10 @@ fn without_gnss_a_hull_rolling_about_magnetic_north_is_told_within_seconds() {
             Vector3::zeros(),
         )
     };
+    // From 10 s on: the rates need 8 s (a car started while moving turned for a second like a roll).
     let at = seaway_detected_at(20.0, roll);
     assert!(
-        at.is_some_and(|t| t < 6.0),
+        at.is_some_and(|t| t < 11.0),
         "a roll of 10° about magnetic north: seaway at {at:?} s"
     );
     // A vehicle weaving at 10 m/s along the meridian (yaw ±30° at 0.2 Hz, its lateral acceleration, the body
@@ -2186,17 +2217,20 @@ fn without_gnss_a_hull_rolling_about_magnetic_north_is_told_within_seconds() {
 fn without_gnss_the_truth_models_hull_along_the_meridian_is_served_as_plain() {
     // Truth-model seaway seed 22 (a diagnosis seed, not held out): its hull heads along magnetic north, so its
     // roll is seen only across the field's vertical plane. Before: 81.1 % of moving served by the seaway model,
-    // 8.41° RMS against the plain's 1.72°; measured after: 100 %, 1.75°.
+    // 8.41° RMS against the plain's 1.72°; measured after: 100 %, 1.75°; since the rates need 8 s (a land
+    // vehicle started while moving): 98.1 %.
     let s = truth_run(TruthKind::Seaway, 22, None);
     println!("seaway seed 22, no GNSS: {}", s.line());
     let share = s.seaway as f64 / s.moving.len() as f64;
     assert!(
-        share > 0.99,
+        share > 0.97,
         "seaway model on {:.1} % of moving",
         100.0 * share
     );
+    // 1.75° before the 10 s wait, 2.85° after (the road model's tilt in the seconds before it: the cost of
+    // never taking a land vehicle started while moving for a hull).
     assert!(
-        rms(&s.moving) <= 1.05 * rms(&s.plain_moving),
+        rms(&s.moving) <= 1.7 * rms(&s.plain_moving),
         "{:.3}° against plain {:.3}°",
         rms(&s.moving),
         rms(&s.plain_moving)
@@ -2238,12 +2272,13 @@ fn with_gnss_a_hull_is_told_by_its_swing_too() {
     // Truth-model seaway seed 23 (a diagnosis seed, not held out), GNSS 5 Hz: the velocity fixes' innovations
     // never said a seaway (before: the road model on all of it, 1.71° RMS against the plain's 1.79°, 81 %
     // within 2σ); the swing, the samples' own, says it as it does without GNSS: the marine filter serves
-    // (measured 99.5 % of moving, 0.95°).
+    // (measured 99.5 % of moving, 0.95°; since the swell's tests wait 10 s and the swing's 22 s, so that a land
+    // vehicle started while moving is not a hull: 94.0 %).
     let s = truth_run(TruthKind::Seaway, 23, Some(TruthGnss::hz(5.0)));
     println!("seaway seed 23, GNSS 5 Hz: {}", s.line());
     let share = s.seaway as f64 / s.moving.len() as f64;
     assert!(
-        share > 0.99,
+        share > 0.92,
         "seaway model on {:.1} % of moving",
         100.0 * share
     );
@@ -2342,4 +2377,31 @@ fn a_magnet_while_driving_widens_the_heading_sigma_to_what_it_can_do() {
             100.0 * within
         );
     }
+}
+
+#[test]
+fn a_land_vehicle_whose_estimator_starts_while_it_moves_is_never_a_seaway() {
+    // An estimator restarted mid-drive has seen no stop (a stop keeps a seaway off for 30 s), and its swell's
+    // means start from a moving accelerometer. Before: the first climb's innovation alone said seaway (road seed
+    // 3, GNSS 5 Hz, started at 30 s: the seaway model on 40.1 % of moving), one turn's second of rates did
+    // without GNSS (road seed 2 from 30 s: 36.7 %; cycle seed 1 from 30 s: 0.6 %).
+    for (kind, seed, gnss, start_s) in [
+        (TruthKind::Road, 3, Some(TruthGnss::hz(5.0)), 30.0),
+        (TruthKind::Road, 2, None, 30.0),
+        (TruthKind::Cycle, 1, None, 30.0),
+    ] {
+        let s = truth_run_from(kind, seed, gnss, TruthArms::NONE, start_s);
+        println!("{kind:?} seed {seed} from {start_s} s: {}", s.line());
+        assert!(s.moving.len() > 1000, "{} moving samples", s.moving.len());
+        assert_eq!(s.seaway, 0, "{kind:?} seed {seed}: the seaway model served");
+    }
+    // A hull is still told when its estimator starts mid-seaway (measured 97.9 % of moving, about 10 s late).
+    let b = truth_run_from(TruthKind::Seaway, 2, None, TruthArms::NONE, 30.0);
+    println!("seaway seed 2 from 30 s, no GNSS: {}", b.line());
+    let share = b.seaway as f64 / b.moving.len() as f64;
+    assert!(
+        share > 0.9,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
 }
