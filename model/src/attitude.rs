@@ -192,6 +192,18 @@ const REJECTS_BEFORE_RESET: u32 = 5;
 const MAX_SAMPLE_GAP_S: f64 = 0.5;
 /// The newest samples over which the output sees a stop, seconds (two halves: the rates compare them).
 const STILL_WINDOW_S: f64 = 0.4;
+/// The newest samples over which the output sees a stop sooner, seconds: the specific force's magnitude and
+/// spread as over [`STILL_WINDOW_S`], and instead of the accelerometer's and the field's own rates (a body
+/// settling on its suspension after a braking turns both for half a second) the dip's and the tilt-compensated
+/// heading's, which a rotation at rest leaves still and a specific force turning against the field does not.
+const STILL_SHORT_WINDOW_S: f64 = 0.2;
+/// The sd of `|f|` below which the short window judges a stop, m/s² (its rates' noise from 0.1 s halves at
+/// 50 Hz: about 1.5°/s for the dip, twice that for the heading).
+const STILL_SHORT_MAX_SD_MPS2: f64 = 0.04;
+/// The dip's rate over [`STILL_SHORT_WINDOW_S`] at a stop below this, degrees per second.
+const STILL_SHORT_MAX_DIP_RATE_DEG_S: f64 = 4.0;
+/// The tilt-compensated heading's rate over [`STILL_SHORT_WINDOW_S`] at a stop below this, degrees per second.
+const STILL_SHORT_MAX_HEADING_RATE_DEG_S: f64 = 8.0;
 /// A stop's specific force: `| |mean f| − g |` below this, m/s².
 const STILL_MAX_FORCE_ERR_MPS2: f64 = 0.05;
 /// A stop's vibration: the sd of `|f|` below this without GNSS (an idling engine; a rolling vehicle shakes
@@ -213,14 +225,16 @@ const STOP_DECEL_MPS2: f64 = 4.0;
 const STOP_CONFIRM_S: f64 = 0.1;
 /// The output keeps a stop's own down at most this long when the filter takes no still block of it, s.
 const STOP_HOLD_MAX_S: f64 = 5.0;
+/// At a stop the served down turns to the accelerometer's this fast at most, degrees per second: a tenth of a
+/// second for the 5-10° of tilt a fast turn carries without GNSS (it was 30°/s: the stop's heading was the
+/// turn's for a third of a second more).
+const STILL_MAX_TILT_RATE_OUT_DEG_S: f64 = 100.0;
 /// The compliance's share of the served down fades out at a stop and in after it over this time, seconds.
 const STOP_FADE_S: f64 = 0.2;
 /// A stop's horizontal acceleration that the window's tests cannot see (a braking's last creep), 1σ, m/s²,
 /// as the stop is first seen; it fades out as the window moves past the stop's first [`STILL_WINDOW_S`]
 /// (see [`AttitudeEstimator::rest_tilt_cov`]).
 const STOP_HIDDEN_ACCEL_MPS2: f64 = 0.02;
-/// At a stop the served down turns to the accelerometer's this fast at most, degrees per second.
-const STILL_MAX_TILT_RATE_OUT_DEG_S: f64 = 30.0;
 /// Time constant of the velocity innovations' normalised square's running mean (the hull detector), s.
 const NIS_TIME_S: f64 = 5.0;
 /// Above this running mean of the velocity fixes' normalised innovation square (2 degrees of freedom: 2 when
@@ -703,6 +717,8 @@ pub struct AttitudeEstimator {
     out_heading_rate: f64,
     /// The newest samples, for the output's stop detector.
     recent: Recent,
+    /// The newest [`STILL_SHORT_WINDOW_S`]: a stop seen sooner (see [`AttitudeEstimator::stop_at_output`]).
+    recent_short: Recent,
     /// The newest fix pushed: its time on the samples' clock and its speed.
     newest_fix: Option<(f64, f64)>,
     /// Running mean of the velocity fixes' normalised innovation square, and whether a seaway is detected.
@@ -823,9 +839,10 @@ impl Half {
     }
 }
 
-/// The newest [`STILL_WINDOW_S`] of samples in two halves, with running sums (constant cost per sample).
-#[derive(Debug, Clone, Default)]
+/// The newest `window_s` of samples in two halves, with running sums (constant cost per sample).
+#[derive(Debug, Clone)]
 struct Recent {
+    window_s: f64,
     new: Half,
     old: Half,
 }
@@ -844,27 +861,35 @@ struct RecentStats {
     n: f64,
     /// The window's first sample time, s.
     t0: f64,
+    /// Rates of the dip (the angle between the accelerometer's down and the field) and of the heading that
+    /// each half's own down gives, between the halves, rad/s: both stay still while the body only rotates
+    /// (a suspension settling), and one of them moves when the specific force turns against the field.
+    dip_rate: f64,
+    heading_rate: f64,
 }
 
 impl Recent {
+    fn new(window_s: f64) -> Self {
+        Self {
+            window_s,
+            new: Half::default(),
+            old: Half::default(),
+        }
+    }
+
     fn push(&mut self, t: f64, f: Vector3<f64>, m: Vector3<f64>) {
         self.new.push((t, f, m));
         while self
             .new
             .q
             .front()
-            .is_some_and(|x| x.0 <= t - 0.5 * STILL_WINDOW_S)
+            .is_some_and(|x| x.0 <= t - 0.5 * self.window_s)
         {
             if let Some(x) = self.new.pop() {
                 self.old.push(x);
             }
         }
-        while self
-            .old
-            .q
-            .front()
-            .is_some_and(|x| x.0 <= t - STILL_WINDOW_S)
-        {
+        while self.old.q.front().is_some_and(|x| x.0 <= t - self.window_s) {
             self.old.pop();
         }
     }
@@ -874,7 +899,7 @@ impl Recent {
         let (na, nb) = (a.q.len() as f64, b.q.len() as f64);
         let t0 = a.q.front()?.0;
         let t1 = b.q.back()?.0;
-        if na < 2.0 || nb < 2.0 || t1 - t0 < 0.8 * STILL_WINDOW_S {
+        if na < 2.0 || nb < 2.0 || t1 - t0 < 0.8 * self.window_s {
             return None;
         }
         let n = na + nb;
@@ -888,6 +913,17 @@ impl Recent {
                 .acos()
         };
         let half = 0.5 * (t1 - t0);
+        let dip = |h: &Half| {
+            let d = -h.f.normalize();
+            (d.dot(&h.m) / h.m.norm().max(1e-300))
+                .clamp(-1.0, 1.0)
+                .asin()
+        };
+        let heading = |h: &Half| level_axes(&-h.f.normalize(), &h.m).map(|(e, n)| e.x.atan2(n.x));
+        let heading_rate = match (heading(a), heading(b)) {
+            (Some(x), Some(y)) => angle_diff(y, x).abs() / half,
+            _ => f64::INFINITY,
+        };
         Some(RecentStats {
             f: (a.f + b.f) / n,
             sd,
@@ -895,6 +931,8 @@ impl Recent {
             field_rate: angle(&a.m, &b.m) / half,
             n,
             t0,
+            dip_rate: (dip(b) - dip(a)).abs() / half,
+            heading_rate,
         })
     }
 }
@@ -1130,7 +1168,8 @@ impl AttitudeEstimator {
             out_k: Matrix2::zeros(),
             out_prev_heading: None,
             out_heading_rate: 0.0,
-            recent: Recent::default(),
+            recent: Recent::new(STILL_WINDOW_S),
+            recent_short: Recent::new(STILL_SHORT_WINDOW_S),
             newest_fix: None,
             nis_mean: 2.0,
             seaway: settings.vehicle == VehicleModel::Boat,
@@ -1360,6 +1399,7 @@ impl AttitudeEstimator {
     /// The newest sample's attitude from the lagged state.
     fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
         self.recent.push(s.t_s, s.accel_mps2, s.field);
+        self.recent_short.push(s.t_s, s.accel_mps2, s.field);
         if self.seaway {
             return self.output_seaway(s, dt);
         }
@@ -1442,9 +1482,7 @@ impl AttitudeEstimator {
         let stop = stop.filter(|_| {
             self.stop_since.is_some_and(|t0| {
                 let held = now_s - t0;
-                held >= STOP_CONFIRM_S
-                    && (held < self.s.lag_s + STILL_WINDOW_S || !filter_has_it(t0))
-                    && held < STOP_HOLD_MAX_S
+                held >= STOP_CONFIRM_S && (held < STOP_HOLD_MAX_S || filter_has_it(t0))
             })
         });
         (at_rest, stop)
@@ -1490,6 +1528,8 @@ impl AttitudeEstimator {
         let frac = match self.out_d {
             Some(prev) if dt > 0.0 => {
                 let apart = prev.dot(target).clamp(-1.0, 1.0).acos();
+                // At a stop the accelerometer measures the down (to the window's noise, far below what a
+                // turn carried): a standing compass goes to it within a tenth of a second.
                 let rate = if stop {
                     STILL_MAX_TILT_RATE_OUT_DEG_S
                 } else {
@@ -1660,25 +1700,42 @@ impl AttitudeEstimator {
     /// direction and the field's steady over [`STILL_WINDOW_S`]) and a recent GNSS speed agrees (or there is
     /// none): the window's statistics, else `None`.
     fn stop_at_output(&self, now_s: f64) -> Option<RecentStats> {
-        let st = self.recent.stats()?;
         let gnss = self
             .newest_fix
             .filter(|(t, _)| now_s - t <= self.s.gnss_timeout_s);
-        let agrees = gnss
-            .map(|(t, v)| v <= STILL_MAX_GNSS_SPEED_MPS + STOP_DECEL_MPS2 * (st.t0 - t).max(0.0));
-        if agrees == Some(false) {
+        // The specific force is gravity's, and the GNSS speed (if any) agrees with a stop from the window's
+        // start on.
+        let force = |st: &RecentStats| {
+            let agrees = gnss.map(|(t, v)| {
+                v <= STILL_MAX_GNSS_SPEED_MPS + STOP_DECEL_MPS2 * (st.t0 - t).max(0.0)
+            });
+            let sd_max = match agrees {
+                Some(false) => return false,
+                Some(true) => STILL_MAX_SD_GNSS_MPS2,
+                None => STILL_MAX_SD_MPS2,
+            };
+            (st.f.norm() - self.s.gravity_mps2).abs() < STILL_MAX_FORCE_ERR_MPS2 && st.sd < sd_max
+        };
+        // The short window judges only a quiet stop: from 0.1 s halves a rough idle's or a GNSS-confirmed
+        // stop's vibration makes rates of several degrees per second.
+        let short_ok = |st: &RecentStats| {
+            force(st)
+                && st.sd < STILL_SHORT_MAX_SD_MPS2
+                && st.dip_rate < STILL_SHORT_MAX_DIP_RATE_DEG_S.to_radians()
+                && st.heading_rate < STILL_SHORT_MAX_HEADING_RATE_DEG_S.to_radians()
+        };
+        let short = self.recent_short.stats();
+        // A start shows in the short window first: the long one's mean then holds its first acceleration.
+        if short.is_some_and(|st| st.sd < STILL_SHORT_MAX_SD_MPS2 && !short_ok(&st)) {
             return None;
         }
-        let sd_max = if agrees == Some(true) {
-            STILL_MAX_SD_GNSS_MPS2
-        } else {
-            STILL_MAX_SD_MPS2
-        };
-        let still = (st.f.norm() - self.s.gravity_mps2).abs() < STILL_MAX_FORCE_ERR_MPS2
-            && st.sd < sd_max
-            && st.tilt_rate < STILL_MAX_TILT_RATE_DEG_S.to_radians()
-            && st.field_rate < STILL_MAX_FIELD_RATE_DEG_S.to_radians();
-        still.then_some(st)
+        let long = self.recent.stats().filter(|st| {
+            force(st)
+                && st.tilt_rate < STILL_MAX_TILT_RATE_DEG_S.to_radians()
+                && st.field_rate < STILL_MAX_FIELD_RATE_DEG_S.to_radians()
+        });
+        // Else the short window alone: a stop seen within a quarter of a second, its body still settling.
+        long.or(short.filter(short_ok))
     }
 
     /// A boat in a seaway: each sample's own tilt compensation (the road model's random walk cannot follow

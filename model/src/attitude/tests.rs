@@ -2343,3 +2343,177 @@ fn a_magnet_while_driving_widens_the_heading_sigma_to_what_it_can_do() {
         );
     }
 }
+
+/// Fast turns between short stops (as the CLI's `synth --script vehicle`, but generated here): stops of
+/// 2-4 s on slopes of up to ±5° each, and between them 3 s in which the vehicle accelerates to 1.5-2.5 m/s
+/// and brakes again while turning by 90-120° (a yaw rate peaking at 60-80°/s, up to 3.5 m/s² of lateral
+/// acceleration), the slope changing to the next stop's. 50 Hz, vibration 0.1 m/s² moving, 0.02 m/s² at rest.
+fn turns_and_stops(seed: u64, stops: usize) -> Drive {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a11);
+    let dt = 0.02;
+    let slope = 5f64.to_radians();
+    // (start, length, yaw change, peak speed, pitch and bank at the end) per move; stops between.
+    let mut t = 0.0;
+    let mut moves = Vec::new();
+    let mut tilt = (
+        rng.random_range(-slope..slope),
+        rng.random_range(-slope..slope),
+    );
+    let tilt0 = tilt;
+    for _ in 0..stops {
+        t += rng.random_range(2.0..4.0);
+        let turn = rng.random_range(90f64..120.0).to_radians();
+        let turn = if rng.random::<bool>() { turn } else { -turn };
+        tilt = (
+            rng.random_range(-slope..slope),
+            rng.random_range(-slope..slope),
+        );
+        moves.push((t, 3.0, turn, rng.random_range(1.5..2.5), tilt));
+        t += 3.0;
+    }
+    let end = t + rng.random_range(2.0..4.0);
+    let n = (end / dt) as usize;
+    let yaw0: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    // Kinematics per sample: yaw, speed, pitch, bank.
+    let state = |t: f64| -> (f64, f64, f64, f64, bool) {
+        let (mut yaw, mut tilt_from) = (yaw0, tilt0);
+        for &(t0, len, turn, v, to) in &moves {
+            if t < t0 {
+                return (yaw, 0.0, tilt_from.0, tilt_from.1, false);
+            }
+            if t < t0 + len {
+                let u = (t - t0) / len;
+                let tau = std::f64::consts::TAU;
+                let s = u * u * (3.0 - 2.0 * u);
+                return (
+                    yaw + turn * (u - (tau * u).sin() / tau),
+                    v * (std::f64::consts::PI * u).sin(),
+                    tilt_from.0 + (to.0 - tilt_from.0) * s,
+                    tilt_from.1 + (to.1 - tilt_from.1) * s,
+                    true,
+                );
+            }
+            yaw += turn;
+            tilt_from = to;
+        }
+        (yaw, 0.0, tilt_from.0, tilt_from.1, false)
+    };
+    let noise = Normal::new(0.0, 1.0).unwrap();
+    let m_ned = field_ned(FIELD_UT, DIP_DEG);
+    let vel = |t: f64| {
+        let (yaw, v, pitch, _, _) = state(t);
+        Vector3::new(
+            v * pitch.cos() * yaw.cos(),
+            v * pitch.cos() * yaw.sin(),
+            -v * pitch.sin(),
+        )
+    };
+    let mut d = Drive {
+        samples: Vec::with_capacity(n),
+        truth: Vec::with_capacity(n),
+        moving: Vec::with_capacity(n),
+        vel: Vec::with_capacity(n),
+        road: Vec::with_capacity(n),
+    };
+    let mut body = Vector2::zeros();
+    for i in 0..n {
+        let t = i as f64 * dt;
+        let (yaw, v, road_pitch, road_bank, moving) = state(t);
+        let h = 1e-3;
+        let a_n = (vel(t + h) - vel(t - h)) / (2.0 * h);
+        let (yaw_a, v_a, ..) = state(t + h);
+        let (yaw_b, v_b, ..) = state(t - h);
+        let a_long = (v_a - v_b) / (2.0 * h);
+        let a_lat = v * angle_diff(yaw_a, yaw_b) / (2.0 * h);
+        let k = 0.5f64.to_radians();
+        body += (Vector2::new(k * a_long, -k * a_lat) - body) * (dt / (0.25 + dt));
+        let (pitch, roll) = (road_pitch + body.x, road_bank + body.y);
+        let yaw_deg = wrap_360(yaw.to_degrees());
+        let c = body_from_ned(yaw_deg, pitch.to_degrees(), roll.to_degrees());
+        let vib = if moving { 0.1 } else { 0.02 };
+        let f = c * (a_n - Vector3::new(0.0, 0.0, G))
+            + Vector3::from_fn(|_, _| vib * noise.sample(&mut rng));
+        let m = c * m_ned + Vector3::from_fn(|_, _| 0.05 * noise.sample(&mut rng));
+        d.samples.push(AttitudeSample {
+            t_s: t,
+            accel_mps2: f,
+            field: m,
+        });
+        d.truth
+            .push((yaw_deg, pitch.to_degrees(), roll.to_degrees()));
+        d.moving.push(moving);
+        d.vel.push(vel(t));
+        d.road.push((road_pitch, road_bank));
+    }
+    d
+}
+
+/// Per stop: the estimator's and the plain tilt compensation's heading errors from `from_s` after the stop
+/// on, the estimator's 1σ on every still sample, and its error there (degrees).
+fn stop_errors(d: &Drive, fixes: &[GnssFix], from_s: f64) -> (Vec<f64>, Vec<f64>, Vec<(f64, f64)>) {
+    let mut est = AttitudeEstimator::new(settings()).unwrap();
+    let mut next_fix = 0;
+    let (mut err, mut plain, mut all) = (vec![], vec![], vec![]);
+    let mut since: Option<f64> = None;
+    for (i, s) in d.samples.iter().enumerate() {
+        while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+            est.push_fix(fixes[next_fix]);
+            next_fix += 1;
+        }
+        let out = est.push_sample(*s).unwrap();
+        since = match (d.moving[i], since) {
+            (true, _) => None,
+            (false, None) => Some(s.t_s),
+            (false, x) => x,
+        };
+        // The first stop is the start (the filter's initialisation), not a stop after a turn.
+        let Some(t0) = since.filter(|&t0| t0 > 1.0) else {
+            continue;
+        };
+        let e = heading_difference_deg(out.heading_deg, d.truth[i].0);
+        all.push((e, out.heading_sigma_deg));
+        if s.t_s - t0 >= from_s {
+            let p = crate::heading::attitude(&s.accel_mps2, &s.field).unwrap();
+            err.push(e);
+            plain.push(heading_difference_deg(p.heading_deg, d.truth[i].0));
+            if std::env::var("ATT_DEBUG_STOP").is_ok()
+                && (s.t_s - t0 < from_s + 0.03 || e.abs() > 1.0)
+            {
+                println!(
+                    "stop at {t0:.2} s, {:.2}: {e:+.2}° (σ {:.2}°, {:?})",
+                    s.t_s, out.heading_sigma_deg, out.quality
+                );
+            }
+        }
+    }
+    (err, plain, all)
+}
+
+#[test]
+fn after_a_fast_turn_a_stop_is_standing_still_from_half_a_second_on() {
+    // Seeds 1-2 looked at while fixing; the test's own drive, not the truth model's.
+    for seed in 1..=2 {
+        let d = turns_and_stops(seed, 20);
+        for rate in [None, Some(5.0)] {
+            let fixes = rate.map_or_else(Vec::new, |r| gnss(&d, r, 0.05, -0.08, seed));
+            let (err, plain, all) = stop_errors(&d, &fixes, 0.5);
+            let within =
+                all.iter().filter(|(e, s)| e.abs() <= 2.0 * s).count() as f64 / all.len() as f64;
+            println!(
+                "seed {seed}, GNSS {rate:?}: still from 0.5 s {:.3}° (plain {:.3}°), max {:.2}°; all still samples within 2σ {:.1} %",
+                rms(&err),
+                rms(&plain),
+                err.iter().fold(0f64, |a, b| a.max(b.abs())),
+                100.0 * within
+            );
+            assert!(err.len() > 1000, "{} still samples", err.len());
+            assert!(
+                rms(&err) <= 1.2 * rms(&plain),
+                "still {:.3}° against plain {:.3}°",
+                rms(&err),
+                rms(&plain)
+            );
+            assert!(within >= 0.9, "within 2σ at stops {:.3}", within);
+        }
+    }
+}
