@@ -812,6 +812,9 @@ struct Half {
     m: Vector3<f64>,
     norm: f64,
     norm_sq: f64,
+    /// Sums of `|m|` and `|m|²`.
+    m_norm: f64,
+    m_norm_sq: f64,
 }
 
 impl Half {
@@ -821,6 +824,9 @@ impl Half {
         self.m += x.2;
         self.norm += n;
         self.norm_sq += n * n;
+        let nm = x.2.norm();
+        self.m_norm += nm;
+        self.m_norm_sq += nm * nm;
         self.q.push_back(x);
     }
 
@@ -831,6 +837,9 @@ impl Half {
         self.m -= x.2;
         self.norm -= n;
         self.norm_sq -= n * n;
+        let nm = x.2.norm();
+        self.m_norm -= nm;
+        self.m_norm_sq -= nm * nm;
         if self.q.is_empty() {
             // No rounding left behind.
             *self = Self::default();
@@ -854,6 +863,8 @@ struct RecentStats {
     f: Vector3<f64>,
     /// The sd of `|f|`, m/s².
     sd: f64,
+    /// The sd of `|m|` (the field's per-sample noise, in its units).
+    field_sd: f64,
     /// Rates of the accelerometer's and the field's directions between the halves, rad/s.
     tilt_rate: f64,
     field_rate: f64,
@@ -907,6 +918,10 @@ impl Recent {
         let sd = ((a.norm_sq + b.norm_sq) / n - mean_norm * mean_norm)
             .max(0.0)
             .sqrt();
+        let mean_m = (a.m_norm + b.m_norm) / n;
+        let field_sd = ((a.m_norm_sq + b.m_norm_sq) / n - mean_m * mean_m)
+            .max(0.0)
+            .sqrt();
         let angle = |x: &Vector3<f64>, y: &Vector3<f64>| {
             (x.dot(y) / (x.norm() * y.norm()).max(1e-300))
                 .clamp(-1.0, 1.0)
@@ -927,6 +942,7 @@ impl Recent {
         Some(RecentStats {
             f: (a.f + b.f) / n,
             sd,
+            field_sd,
             tilt_rate: angle(&a.f, &b.f) / half,
             field_rate: angle(&a.m, &b.m) / half,
             n,
@@ -1419,7 +1435,14 @@ impl AttitudeEstimator {
         let cov = j * tilt_cov * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
         let disturbed = self.disturbance_sigma(s, &down, cov[(1, 1)] + cov[(2, 2)]);
-        let heading_sigma = (cov[(0, 0)] + base * base + disturbed * disturbed).sqrt();
+        // At rest the tilt is the window's mean, the field each sample's own: its noise across the horizontal
+        // field (taken as its spread along the field, which the window measures) turns the heading.
+        let field_noise = at_rest.map_or(0.0, |st| {
+            let horizontal = (s.field - down * down.dot(&s.field)).norm();
+            st.field_sd / horizontal.max(1e-300)
+        });
+        let heading_sigma =
+            (cov[(0, 0)] + base * base + disturbed * disturbed + field_noise * field_noise).sqrt();
         let dynamic = self.dynamic(s, &down, &at);
         let quality = self.quality(s.t_s, at_rest.is_some(), dynamic);
         Some(AttitudeEstimate {
