@@ -113,21 +113,9 @@ impl Swell {
         self.n += 1;
         self.f_sum += f;
         self.m_sum += m;
-        if t - self.t0 < BLOCK_S {
-            return;
-        }
-        let (Some(fh), Some(mh)) = (
-            self.f_sum.try_normalize(1e-12),
-            self.m_sum.try_normalize(1e-12),
-        ) else {
-            self.n = 0;
-            self.f_sum = Vector3::zeros();
-            self.m_sum = Vector3::zeros();
+        let Some((fh, mh)) = self.close_block(t) else {
             return;
         };
-        self.n = 0;
-        self.f_sum = Vector3::zeros();
-        self.m_sum = Vector3::zeros();
         // The apparent dip: the field's angle below the plane normal to the accelerometer's down.
         let dip = (-fh).dot(&mh).clamp(-1.0, 1.0).asin();
         let dt = if self.since.is_some() {
@@ -234,6 +222,22 @@ impl Swell {
             };
             self.em_rate2 += (re * re - self.em_rate2) * frac_e;
         }
+    }
+
+    /// The block's mean directions of the specific force and the field once it spans [`BLOCK_S`] (its sums
+    /// then restart, whether or not they have a direction), else `None`.
+    fn close_block(&mut self, t: f64) -> Option<(Vector3<f64>, Vector3<f64>)> {
+        if t - self.t0 < BLOCK_S {
+            return None;
+        }
+        let directions = self
+            .f_sum
+            .try_normalize(1e-12)
+            .zip(self.m_sum.try_normalize(1e-12));
+        self.n = 0;
+        self.f_sum = Vector3::zeros();
+        self.m_sum = Vector3::zeros();
+        directions
     }
 
     /// The means' weight of a new block: a running average over all blocks until MEAN_TIME_S is reached.
