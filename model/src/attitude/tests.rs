@@ -1594,12 +1594,7 @@ fn a_seaway_is_detected_and_served_by_the_marine_filter_and_a_yard_is_not_a_seaw
     // the plain tilt compensation, 4.99°; measured 1.45°).
     let s = truth_run(TruthKind::Seaway, 2, Some(TruthGnss::hz(5.0)));
     println!("seaway seed 2: {}", s.line());
-    let share = s.seaway as f64 / s.moving.len() as f64;
-    assert!(
-        share > 0.9,
-        "seaway model on {:.1} % of moving",
-        100.0 * share
-    );
+    assert_seaway_share(&s, 0.9);
     let marine = s.by_quality.get("seaway_gnss").map_or(0, |q| q.0.len());
     assert!(
         marine as f64 > 0.9 * s.moving.len() as f64,
@@ -1662,12 +1657,7 @@ fn without_gnss_a_seaway_is_told_by_its_swing_and_a_road_is_not() {
     // its tilt through the waves, 11.2° RMS against the plain's 5.0°; measured 5.4°).
     let s = truth_run(TruthKind::Seaway, 2, None);
     println!("seaway seed 2, no GNSS: {}", s.line());
-    let share = s.seaway as f64 / s.moving.len() as f64;
-    assert!(
-        share > 0.9,
-        "seaway model on {:.1} % of moving",
-        100.0 * share
-    );
+    assert_seaway_share(&s, 0.9);
     assert!(
         rms(&s.moving) <= 1.15 * rms(&s.plain_moving),
         "{:.2}° against plain {:.2}°",
@@ -1693,19 +1683,9 @@ fn without_gnss_a_hull_is_told_within_seconds_by_its_fields_elevation_rate() {
     // starts while it turns is not a hull: 99.x % of moving before, 98.1 % after).
     let s = truth_run(TruthKind::Seaway, 6, None);
     println!("seaway seed 6, no GNSS: {}", s.line());
-    let share = s.seaway as f64 / s.moving.len() as f64;
-    assert!(
-        share > 0.97,
-        "seaway model on {:.1} % of moving",
-        100.0 * share
-    );
+    assert_seaway_share(&s, 0.97);
     // 6.03° plain, 6.10° since the 10 s wait (the road model's first 5 s scored).
-    assert!(
-        rms(&s.moving) <= 1.02 * rms(&s.plain_moving),
-        "{:.3}° against plain {:.3}°",
-        rms(&s.moving),
-        rms(&s.plain_moving)
-    );
+    assert_against_plain(&s, 1.02);
     // A yard's first seconds turn the field's elevation fastest of the land drives (2.8°/s RMS, seed 1, between
     // stops): never a seaway.
     let y = truth_run(TruthKind::Yard, 1, None);
@@ -2221,20 +2201,10 @@ fn without_gnss_the_truth_models_hull_along_the_meridian_is_served_as_plain() {
     // vehicle started while moving): 98.1 %.
     let s = truth_run(TruthKind::Seaway, 22, None);
     println!("seaway seed 22, no GNSS: {}", s.line());
-    let share = s.seaway as f64 / s.moving.len() as f64;
-    assert!(
-        share > 0.97,
-        "seaway model on {:.1} % of moving",
-        100.0 * share
-    );
+    assert_seaway_share(&s, 0.97);
     // 1.75° before the 10 s wait, 2.85° after (the road model's tilt in the seconds before it: the cost of
     // never taking a land vehicle started while moving for a hull).
-    assert!(
-        rms(&s.moving) <= 1.7 * rms(&s.plain_moving),
-        "{:.3}° against plain {:.3}°",
-        rms(&s.moving),
-        rms(&s.plain_moving)
-    );
+    assert_against_plain(&s, 1.7);
 }
 
 #[test]
@@ -2276,18 +2246,8 @@ fn with_gnss_a_hull_is_told_by_its_swing_too() {
     // vehicle started while moving is not a hull: 94.0 %).
     let s = truth_run(TruthKind::Seaway, 23, Some(TruthGnss::hz(5.0)));
     println!("seaway seed 23, GNSS 5 Hz: {}", s.line());
-    let share = s.seaway as f64 / s.moving.len() as f64;
-    assert!(
-        share > 0.92,
-        "seaway model on {:.1} % of moving",
-        100.0 * share
-    );
-    assert!(
-        rms(&s.moving) <= 0.7 * rms(&s.plain_moving),
-        "{:.3}° against plain {:.3}°",
-        rms(&s.moving),
-        rms(&s.plain_moving)
-    );
+    assert_seaway_share(&s, 0.92);
+    assert_against_plain(&s, 0.7);
     assert!(s.within_2sigma() >= 0.95, "{:.3}", s.within_2sigma());
 }
 
@@ -2578,4 +2538,24 @@ fn after_a_fast_turn_a_stop_is_standing_still_from_half_a_second_on() {
             assert!(within >= 0.9, "within 2σ at stops {:.3}", within);
         }
     }
+}
+
+/// The share of moving samples the seaway model served is above `min`.
+fn assert_seaway_share(s: &TruthScore, min: f64) {
+    let share = s.seaway as f64 / s.moving.len() as f64;
+    assert!(
+        share > min,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
+}
+
+/// The moving RMS is at most `ratio` times the plain tilt compensation's.
+fn assert_against_plain(s: &TruthScore, ratio: f64) {
+    assert!(
+        rms(&s.moving) <= ratio * rms(&s.plain_moving),
+        "{:.3}° against plain {:.3}°",
+        rms(&s.moving),
+        rms(&s.plain_moving)
+    );
 }
