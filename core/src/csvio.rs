@@ -143,8 +143,12 @@ pub enum CsvError {
         /// Fields found.
         found: usize,
     },
-    /// A value is not a finite number.
-    #[error("line {line}, column `{column}`: `{value}` is not a finite number")]
+    /// A value is not a finite number. The text is shown escaped: a damaged byte (a control character from a
+    /// noisy link) would otherwise print as nothing, and `-13\u{14}7` read as "`-137` is not a number".
+    #[error(
+        "line {line}, column `{column}`: `{}` is not a finite number; correct or remove the line",
+        .value.escape_debug()
+    )]
     NotANumber {
         /// Line.
         line: u64,

@@ -45,7 +45,10 @@ pub enum GnssCsvError {
         found: usize,
     },
     /// A value is not a number (or a required one is empty).
-    #[error("line {line}, column `{column}`: `{value}` is not a finite number")]
+    #[error(
+        "line {line}, column `{column}`: `{}` is not a finite number; correct or remove the line",
+        .value.escape_debug()
+    )]
     NotANumber {
         /// Line.
         line: u64,

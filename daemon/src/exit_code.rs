@@ -253,7 +253,9 @@ fn bad_data(cause: &Cause) -> Option<u8> {
     }
     (cause.is::<compassd_model::calibrate::CalibrationError>()
         || cause.is::<compassd_model::install::InstallError>()
-        || cause.is::<compassd_core::csvio::CsvError>())
+        || cause.is::<compassd_core::csvio::CsvError>()
+        || cause.is::<compassd_model::score::ScoreError>()
+        || cause.is::<crate::cmd::score::ScoreInputError>())
     .then_some(DATAERR)
 }
 
@@ -310,6 +312,17 @@ mod tests {
             compassd_host::link::CloseCause::EndOfStream,
         )));
         assert_eq!(code_for(&e), UNAVAILABLE);
+        // An unplug during `--calibrate`: the link's class through the variant that names the recording.
+        let e = anyhow::Error::new(crate::live::LiveError::LinkLost {
+            source: LinkError::Closed(compassd_host::link::CloseCause::EndOfStream),
+            poses: 5,
+            raw: "cal/raw.csv".into(),
+        });
+        assert_eq!(code_for(&e), UNAVAILABLE);
+        // `score` on another recording's truth was 70.
+        let e = anyhow::Error::new(compassd_model::score::ScoreError::NothingMatched)
+            .context("out.csv against truth.csv");
+        assert_eq!(code_for(&e), DATAERR);
         let refused = compassd_model::calibrate::CalibrationError::TooFewPoses { have: 3, need: 6 };
         let e = anyhow::Error::new(compassd_core::offline::OfflineError::Calibration(
             refused.clone(),

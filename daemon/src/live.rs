@@ -48,6 +48,22 @@ pub enum LiveError {
     /// The link failed.
     #[error(transparent)]
     Link(#[from] LinkError),
+    /// The link closed while the poses were collected (an unplug, a module that reset its USB): nothing was
+    /// written to the module; the recording so far is kept. Its class is the link's (69).
+    #[error(
+        "the module went away after {poses} poses; nothing was written to it, the recording so far is in {}: \
+         plug it back in and run `compassd --calibrate` again",
+        raw.display()
+    )]
+    LinkLost {
+        /// Why the link closed.
+        #[source]
+        source: LinkError,
+        /// Poses collected.
+        poses: usize,
+        /// The raw recording written so far.
+        raw: PathBuf,
+    },
     /// The module speaks another protocol or schema.
     #[error("the module is not compatible: {0}")]
     Incompatible(String),
@@ -439,7 +455,15 @@ impl crate::device_loop::DeviceHandler for LiveRun<'_> {
 
     fn closed(&mut self, why: compassd_host::link::CloseCause) -> LiveError {
         self.progress.done();
-        LiveError::Link(LinkError::Closed(why))
+        // What came before the unplug is kept whole for `compassd calibrate --input`.
+        if let Err(e) = self.recorder.flush() {
+            return io_err(&self.raw_path)(e);
+        }
+        LiveError::LinkLost {
+            source: LinkError::Closed(why),
+            poses: self.calibrator.poses().len(),
+            raw: self.raw_path.clone(),
+        }
     }
 }
 

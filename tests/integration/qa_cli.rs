@@ -197,3 +197,240 @@ fn bad_files_and_flags_get_their_class_and_name_what_to_fix() {
         assert!(!out.exists(), "{args:?} wrote {}", out.display());
     }
 }
+
+/// The command's exit code, standard output and standard error.
+fn run_of(args: &[OsString]) -> (Option<i32>, String, String) {
+    let out = std::process::Command::new(crate::process::compassd_bin())
+        .args(args)
+        .env_remove("JOURNAL_STREAM")
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `score` on another recording's truth, on a file with a damaged cell, and on a truth that covers only part
+/// of the output (a clock step in the raw recording): helper "qa", second round. The first two were exit 70 (a
+/// software error) and the cell's message named neither its column nor what it held; the third printed a score
+/// of the part that matched and said nothing of the rest.
+#[test]
+fn score_refuses_what_it_cannot_pair_and_says_what_it_left_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let write = |name: &str, text: &str| {
+        let path = d.join(name);
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let header = "t,heading_deg,heading_sigma_deg\n";
+    let out = write(
+        "out.csv",
+        &format!("{header}0.00,10.0,1.0\n0.02,10.2,1.0\n0.04,10.1,1.0\n3600.06,10.3,1.0\n3600.08,10.0,1.0\n"),
+    );
+    let damaged = write(
+        "damaged.csv",
+        &format!("{header}0.00,10.0,1.0\n0.02,1\u{14}0.2,1.0\n"),
+    );
+    let truth = write(
+        "truth.csv",
+        "t,heading_deg,roll_deg,pitch_deg,still,disturbed,moving\n0.00,10,0,0,1,0,0\n0.02,10,0,0,1,0,0\n0.04,10,0,0,1,0,0\n",
+    );
+    let far = write(
+        "far-truth.csv",
+        "t,heading_deg,roll_deg,pitch_deg,still,disturbed,moving\n100.00,10,0,0,1,0,0\n100.02,10,0,0,1,0,0\n",
+    );
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let score = |h: &Path, t: &Path| vec![o("score"), o("--heading"), p(h), o("--truth"), p(t)];
+
+    let (code, _, err) = run_of(&score(&out, &far));
+    assert_eq!(code, Some(65), "{err}");
+    assert!(err.contains("not from the same recording"), "{err}");
+
+    let (code, _, err) = run_of(&score(&damaged, &truth));
+    assert_eq!(code, Some(65), "{err}");
+    assert!(
+        err.contains("damaged.csv: line 3, column `heading_deg`: `1\\u{14}0.2` is not a number"),
+        "{err}"
+    );
+
+    let (code, stdout, err) = run_of(&score(&out, &truth));
+    assert_eq!(code, Some(0), "{err}");
+    assert!(stdout.contains("on 3 still samples"), "{stdout}");
+    assert!(
+        stdout.contains("not scored: 2 of 5 rows of")
+            && stdout.contains("the truth spans 0.000 … 0.040 s"),
+        "{stdout}"
+    );
+    // All paired: nothing is said.
+    let (code, stdout, err) = run_of(&score(
+        &write("part.csv", &format!("{header}0.00,10.0,1.0\n")),
+        &truth,
+    ));
+    assert_eq!(code, Some(0), "{err}");
+    assert!(!stdout.contains("not scored"), "{stdout}");
+}
+
+/// A raw recording whose cell holds a byte a noisy link damaged into a control character: the message showed
+/// `-137` (the character printed as nothing) and said it was not a number; it now shows the byte, and what to do.
+#[test]
+fn a_damaged_byte_in_a_recording_is_shown_escaped_with_what_to_do() {
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw.csv");
+    let gnss = dir.path().join("gnss.csv");
+    std::fs::write(
+        &raw,
+        "t,ax,ay,az,mx_set,my_set,mz_set,mx_reset,my_reset,mz_reset,temperature_c\n\
+         0.00,100,200,-16000,500,-13\u{14}7,300,-500,137,-300,25.0\n",
+    )
+    .unwrap();
+    std::fs::write(
+        &gnss,
+        "t,speed_mps,track_deg,climb_mps\n0.0,5.\u{7}0,90.0,0.0\n",
+    )
+    .unwrap();
+    let handheld = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/handheld.csv");
+    let cal = dir.path().join("handheld.toml");
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let (code, err) = exit_of(&[
+        o("calibrate"),
+        o("--input"),
+        p(&handheld),
+        o("--field-ut"),
+        o("50"),
+        o("--output"),
+        p(&cal),
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    let (code, err) = exit_of(&[
+        o("calibrate"),
+        o("--input"),
+        p(&raw),
+        o("--field-ut"),
+        o("50"),
+        o("--output"),
+        p(&dir.path().join("cal.toml")),
+    ]);
+    assert_eq!(code, Some(65), "{err}");
+    assert!(
+        err.contains("line 2, column `my_set`: `-13\\u{14}7` is not a finite number; correct or remove the line"),
+        "{err}"
+    );
+    let (code, err) = exit_of(&[
+        o("apply"),
+        o("--calibration"),
+        p(&cal),
+        o("--input"),
+        p(&handheld),
+        o("--output"),
+        p(&dir.path().join("out.csv")),
+        o("--gnss"),
+        p(&gnss),
+    ]);
+    assert_eq!(code, Some(65), "{err}");
+    assert!(
+        err.contains("line 2, column `speed_mps`: `5.\\u{7}0` is not a finite number; correct or remove the line"),
+        "{err}"
+    );
+}
+
+/// The simulator, as a process, with the module unplugged from `at_s` (simulation time) for a long while.
+fn unplugging_simulator(dir: &Path, at_s: f64) -> (std::process::Child, std::path::PathBuf) {
+    let scenario = dir.join("unplug.toml");
+    std::fs::write(
+        &scenario,
+        format!("[faults]\n[[faults.unplug]]\nat_s = {at_s}\nduration_s = 600.0\n"),
+    )
+    .unwrap();
+    let link = dir.join("compass0");
+    let child = std::process::Command::new(crate::process::compassd_bin())
+        .arg("simulate")
+        .arg("--scenario")
+        .arg(&scenario)
+        .args(["--speed", "10", "--seed", "3", "--link"])
+        .arg(&link)
+        .arg("--flash")
+        .arg(dir.join("flash.bin"))
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while !link.exists() {
+        assert!(
+            start.elapsed() < std::time::Duration::from_secs(20),
+            "no simulator link"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    (child, link)
+}
+
+/// An unplug during `record` was exit 70 (a software error) and during `--calibrate` said only "the link is
+/// closed": both are the module unavailable (69), and say what was kept and what to do.
+#[test]
+fn an_unplug_while_recording_or_calibrating_is_69_and_says_what_was_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    // 20 s of simulation time: 2 s at 10×, well into the recording and before the calibration's end.
+    let (mut sim, link) = unplugging_simulator(d, 20.0);
+    let raw = d.join("rec.csv");
+    let (code, err) = exit_of(&[
+        o("record"),
+        o("--port"),
+        p(&link),
+        o("--output"),
+        p(&raw),
+        o("--seconds"),
+        o("300"),
+    ]);
+    let _ = sim.kill();
+    let _ = sim.wait();
+    assert_eq!(code, Some(69), "{err}");
+    assert!(
+        err.contains("the module went away after")
+            && err.contains("rec.csv): plug it back in and record again")
+            && err.contains("the link to the module is closed"),
+        "{err}"
+    );
+    assert!(std::fs::read_to_string(&raw).unwrap().lines().count() > 100);
+
+    let sub = d.join("cal");
+    std::fs::create_dir(&sub).unwrap();
+    let (mut sim, link) = unplugging_simulator(&sub, 20.0);
+    let out = sub.join("out");
+    let (code, err) = exit_of(&[
+        o("--calibrate"),
+        o("--port"),
+        p(&link),
+        o("--field-ut"),
+        o("50"),
+        o("--output-dir"),
+        p(&out),
+        o("--state-dir"),
+        p(&sub.join("state")),
+    ]);
+    let _ = sim.kill();
+    let _ = sim.wait();
+    assert_eq!(code, Some(69), "{err}");
+    assert!(
+        err.contains("nothing was written to it, the recording so far is in")
+            && err.contains("raw.csv: plug it back in and run `compassd --calibrate` again"),
+        "{err}"
+    );
+    assert!(
+        std::fs::read_to_string(out.join("raw.csv"))
+            .unwrap()
+            .lines()
+            .count()
+            > 100
+    );
+}

@@ -277,11 +277,15 @@ impl Recording<'_> {
                         return Ok(());
                     }
                 }
+                // The link's own error (exit 69, the module unavailable; it was 70), with what is kept.
                 Some(DeviceEvent::Closed(why)) => {
-                    return Err(anyhow::anyhow!(
-                        "the module went away after {} samples: {why}",
-                        self.samples
-                    ))
+                    return Err(anyhow::Error::new(compassd_host::link::LinkError::Closed(why))
+                        .context(format!(
+                            "the module went away after {} samples (those are kept in {}): plug it back in \
+                             and record again",
+                            self.samples,
+                            self.output.display()
+                        )))
                 }
                 None => return Ok(()),
                 Some(_) => {}

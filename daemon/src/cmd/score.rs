@@ -20,8 +20,27 @@ pub(crate) struct ScoreOptions {
     pub truth: PathBuf,
 }
 
+/// A heading or truth file that `score` cannot use: bad input (exit 65), naming the file, the line, the column
+/// and what was found.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "{file}: line {line}, column `{column}`: `{}` is not a number; correct or remove the line",
+    .value.escape_debug()
+)]
+pub(crate) struct ScoreInputError {
+    /// The file.
+    file: String,
+    /// Its line (the header is line 1).
+    line: usize,
+    /// The column.
+    column: &'static str,
+    /// The text found.
+    value: String,
+}
+
 /// Prints the RMS, maximum and mean heading error on the still rows; with `moving` and `heading_sigma_deg`,
-/// the moving and still statistics and the 2σ coverage too.
+/// the moving and still statistics and the 2σ coverage too; and how many rows with a heading had no truth row
+/// at their time (they are not scored: a score of a part of the file must say so).
 pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
     let moving = moving_columns(&a.heading, &a.truth)?;
     match (score(&a.heading, &a.truth), moving.is_some()) {
@@ -55,7 +74,72 @@ pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
             100.0 * f
         );
     }
+    let u = unmatched(&a.heading, &a.truth)?;
+    if u.unmatched > 0 {
+        println!(
+            "not scored: {} of {} rows of {} with a heading have no truth row at their t (within 1 ms; \
+             the truth spans {:.3} … {:.3} s): another recording's truth, a clock step, or rows the truth lacks",
+            u.unmatched,
+            u.with_heading,
+            a.heading.display(),
+            u.truth_span_s.0,
+            u.truth_span_s.1
+        );
+    }
     Ok(())
+}
+
+/// The rows of an `apply` output that have a heading, how many of them have no truth row at their time
+/// (within 1 ms, as the scores pair them), and the span of the truth's times.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Unmatched {
+    with_heading: usize,
+    unmatched: usize,
+    truth_span_s: (f64, f64),
+}
+
+fn unmatched(heading: &Path, truth: &Path) -> anyhow::Result<Unmatched> {
+    let times = |p: &Path, with_heading: bool| -> anyhow::Result<Vec<f64>> {
+        let f = std::fs::File::open(p).with_context(|| format!("{}: cannot open", p.display()))?;
+        let mut r = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(f);
+        let header = r
+            .headers()
+            .with_context(|| format!("{}: cannot read the header", p.display()))?
+            .clone();
+        let col = |n: &str| header.iter().position(|c| c == n);
+        let (Some(t), h) = (col("t"), col("heading_deg")) else {
+            return Ok(Vec::new());
+        };
+        let mut out = Vec::new();
+        for (line, rec) in r.records().enumerate() {
+            let rec = rec.with_context(|| format!("{}: line {}", p.display(), line + 2))?;
+            let number = |i: usize| rec.get(i).and_then(|x| x.parse::<f64>().ok());
+            let has_heading = h.and_then(number).is_some_and(f64::is_finite);
+            if let Some(t) = number(t).filter(|t| t.is_finite() && (has_heading || !with_heading)) {
+                out.push(t);
+            }
+        }
+        Ok(out)
+    };
+    let (out, mut truth) = (times(heading, true)?, times(truth, false)?);
+    truth.sort_by(f64::total_cmp);
+    let unmatched = out
+        .iter()
+        .filter(|&&t| {
+            let i = truth.partition_point(|&x| x < t - 1e-3);
+            truth.get(i).is_none_or(|&x| (x - t).abs() > 1e-3)
+        })
+        .count();
+    Ok(Unmatched {
+        with_heading: out.len(),
+        unmatched,
+        truth_span_s: (
+            truth.first().copied().unwrap_or(f64::NAN),
+            truth.last().copied().unwrap_or(f64::NAN),
+        ),
+    })
 }
 
 /// The share of the still rows whose error is within twice the row's own `heading_sigma_deg`, and how many
@@ -150,28 +234,36 @@ fn moving_columns(
     ) else {
         return Ok(None);
     };
-    let number = |r: &csv::StringRecord, i: usize| {
-        r.get(i)
-            .filter(|v| !v.is_empty())
-            .map_or(Ok(f64::NAN), str::parse::<f64>)
+    // An empty cell is no value (NaN); anything else must be a number.
+    let number = |p: &Path, r: &csv::StringRecord, line: usize, i: usize, column: &'static str| {
+        let text = r.get(i).unwrap_or("");
+        if text.is_empty() {
+            return Ok(f64::NAN);
+        }
+        text.parse::<f64>().map_err(|_| ScoreInputError {
+            file: p.display().to_string(),
+            line,
+            column,
+            value: text.to_owned(),
+        })
     };
     let mut outputs = Vec::new();
     for (line, r) in h.records().enumerate() {
         let r = r.with_context(|| format!("{}: line {}", heading.display(), line + 2))?;
-        let bad = || format!("{}: line {}: not a number", heading.display(), line + 2);
+        let n = |i: usize, c: &'static str| number(heading, &r, line + 2, hc[i], c);
         outputs.push(HeadingOutput {
-            t_s: number(&r, hc[0]).with_context(bad)?,
-            heading_deg: number(&r, hc[1]).with_context(bad)?,
-            heading_sigma_deg: number(&r, hc[2]).with_context(bad)?,
+            t_s: n(0, "t")?,
+            heading_deg: n(1, "heading_deg")?,
+            heading_sigma_deg: n(2, "heading_sigma_deg")?,
         });
     }
     let mut rows = Vec::new();
     for (line, r) in t.records().enumerate() {
         let r = r.with_context(|| format!("{}: line {}", truth.display(), line + 2))?;
-        let bad = || format!("{}: line {}: not a number", truth.display(), line + 2);
+        let n = |i: usize, c: &'static str| number(truth, &r, line + 2, tc[i], c);
         rows.push(HeadingTruth {
-            t_s: number(&r, tc[0]).with_context(bad)?,
-            heading_deg: number(&r, tc[1]).with_context(bad)?,
+            t_s: n(0, "t")?,
+            heading_deg: n(1, "heading_deg")?,
             moving: r.get(tc[2]) == Some("1"),
         });
     }
@@ -212,7 +304,10 @@ mod tests {
         assert!(moving_columns(&h, &old).unwrap().is_none());
         std::fs::write(&h, "t,heading_deg,heading_sigma_deg\n0.00,x,1\n").unwrap();
         let e = format!("{:#}", moving_columns(&h, &t).unwrap_err());
-        assert!(e.contains("line 2: not a number"), "{e}");
+        assert!(
+            e.contains("line 2, column `heading_deg`: `x` is not a number"),
+            "{e}"
+        );
     }
 
     /// The still rows' σ is checked too, with or without a `moving` column: a turntable row whose 1σ is the
