@@ -186,7 +186,8 @@ pub enum CsvError {
         line: u64,
     },
     /// Time does not increase.
-    #[error("line {line}: t = {t_s} s does not come after the previous row's {previous_s} s; rows must be in time order")]
+    #[error("line {line}: t = {t_s} s does not come after the previous row's {previous_s} s; rows must be in time order: \
+             a repeated or swapped line, or a clock that stepped back (split the recording there, or remove the line)")]
     TimeOrder {
         /// Line.
         line: u64,

@@ -68,7 +68,8 @@ pub enum GnssCsvError {
         row: String,
     },
     /// Time does not increase.
-    #[error("line {line}: t = {t_s} s does not come after the previous fix's {previous_s} s; fixes must be in time order")]
+    #[error("line {line}: t = {t_s} s does not come after the previous fix's {previous_s} s; fixes must be in time order: \
+             a repeated or swapped line, or a clock that stepped back (sort the file by t, or remove the line)")]
     TimeOrder {
         /// Line.
         line: u64,

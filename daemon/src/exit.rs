@@ -51,7 +51,7 @@ Exit codes:
   65  data error: bad CSV, calibration refused, quality gates failed
   66  no input: an input file does not exist
   69  device unavailable: not found, busy, not answering, or incompatible
-  70  software error (anything not classified below)
+  70  software error (anything not classified otherwise)
   73  cannot create an output file
   74  other I/O error
   77  permission denied

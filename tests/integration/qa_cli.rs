@@ -293,6 +293,13 @@ fn a_damaged_byte_in_a_recording_is_shown_escaped_with_what_to_do() {
         "t,speed_mps,track_deg,climb_mps\n0.0,5.\u{7}0,90.0,0.0\n",
     )
     .unwrap();
+    // A line repeated (a noisy capture, an editor): said to be out of order, and now what to do about it.
+    let repeated = dir.path().join("repeated-gnss.csv");
+    std::fs::write(
+        &repeated,
+        "t,speed_mps,track_deg,climb_mps\n1.0,5.0,90.0,0.0\n1.2,5.0,90.0,0.0\n1.2,5.0,90.0,0.0\n",
+    )
+    .unwrap();
     let handheld = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/handheld.csv");
     let cal = dir.path().join("handheld.toml");
     let o = |s: &str| OsString::from(s);
@@ -335,6 +342,23 @@ fn a_damaged_byte_in_a_recording_is_shown_escaped_with_what_to_do() {
     assert_eq!(code, Some(65), "{err}");
     assert!(
         err.contains("line 2, column `speed_mps`: `5.\\u{7}0` is not a finite number; correct or remove the line"),
+        "{err}"
+    );
+    let (code, err) = exit_of(&[
+        o("apply"),
+        o("--calibration"),
+        p(&cal),
+        o("--input"),
+        p(&handheld),
+        o("--output"),
+        p(&dir.path().join("out.csv")),
+        o("--gnss"),
+        p(&repeated),
+    ]);
+    assert_eq!(code, Some(65), "{err}");
+    assert!(
+        err.contains("repeated-gnss.csv: line 4: t = 1.2 s does not come after")
+            && err.contains("(sort the file by t, or remove the line)"),
         "{err}"
     );
 }
