@@ -45,7 +45,10 @@ pub enum GnssCsvError {
         found: usize,
     },
     /// A value is not a number (or a required one is empty).
-    #[error("line {line}, column `{column}`: `{value}` is not a finite number")]
+    #[error(
+        "line {line}, column `{column}`: `{}` is not a finite number; correct or remove the line",
+        .value.escape_debug()
+    )]
     NotANumber {
         /// Line.
         line: u64,
@@ -65,7 +68,8 @@ pub enum GnssCsvError {
         row: String,
     },
     /// Time does not increase.
-    #[error("line {line}: t = {t_s} s does not come after the previous fix's {previous_s} s; fixes must be in time order")]
+    #[error("line {line}: t = {t_s} s does not come after the previous fix's {previous_s} s; fixes must be in time order: \
+             a repeated or swapped line, or a clock that stepped back (sort the file by t, or remove the line)")]
     TimeOrder {
         /// Line.
         line: u64,
