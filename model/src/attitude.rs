@@ -257,6 +257,11 @@ const UNAIDED_HIDDEN_RAMP_S: f64 = 30.0;
 /// Time over which the served down turns from the road model's to the accelerometer's when a seaway is
 /// detected (no jump of the heading), seconds.
 const SEAWAY_BLEND_S: f64 = 2.0;
+/// The same when a swing serves the plain tilt compensation before the vehicle's kind is known
+/// ([`AttitudeEstimator::undecided_swing`]), seconds: the road model without a velocity has then carried its
+/// tilt through the first seconds of waves (truth-model seaway seed 29: 38° off at 5 s, its 1σ 9°), and what
+/// is faded in is that error (seeds 21-30 without GNSS, 2 s: 3.456°, 0.5 s: see docs/estimator.md).
+const UNDECIDED_BLEND_S: f64 = 0.5;
 /// Time constant of the accelerometer's mean direction in a seaway (the waves average out), s.
 const SEAWAY_MEAN_TIME_S: f64 = 10.0;
 /// The marine model takes a fix this long after its stamp (see [`AttitudeEstimator::feed_marine`]), s.
@@ -753,6 +758,8 @@ pub struct AttitudeEstimator {
     /// SEAWAY_BLEND_S, and how far that fade is (0 … 1).
     sea_offset: Vector3<f64>,
     sea_blend: f64,
+    /// The time over which that fade runs ([`SEAWAY_BLEND_S`], or [`UNDECIDED_BLEND_S`]), s.
+    sea_blend_s: f64,
     /// In a seaway: the marine model (GNSS velocity's acceleration and the lever arm), and whether it served
     /// the last sample.
     marine: marine::Retrodicted,
@@ -1206,6 +1213,7 @@ impl AttitudeEstimator {
             sea_spread: 0.0,
             sea_offset: Vector3::zeros(),
             sea_blend: 1.0,
+            sea_blend_s: SEAWAY_BLEND_S,
             marine,
             sea_aided: false,
             out_served: None,
@@ -1420,7 +1428,7 @@ impl AttitudeEstimator {
     fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
         self.recent.push(s.t_s, s.accel_mps2, s.field);
         self.recent_short.push(s.t_s, s.accel_mps2, s.field);
-        if self.seaway {
+        if self.seaway || self.undecided_swing() {
             return self.output_seaway(s, dt);
         }
         self.sea_down = None;
@@ -1793,9 +1801,14 @@ impl AttitudeEstimator {
             // Entering, or the GNSS came or went: from the down served last, without a jump.
             self.sea_offset = self.out_served.map_or(Vector3::zeros(), |d| d - target);
             self.sea_blend = 0.0;
+            self.sea_blend_s = if self.seaway {
+                SEAWAY_BLEND_S
+            } else {
+                UNDECIDED_BLEND_S
+            };
             self.sea_aided = aided.is_some();
         }
-        self.sea_blend = (self.sea_blend + dt / SEAWAY_BLEND_S).min(1.0);
+        self.sea_blend = (self.sea_blend + dt / self.sea_blend_s).min(1.0);
         let down = (target + self.sea_offset * (1.0 - self.sea_blend)).normalize();
         self.out_served = Some(down);
         let frac = (dt / SEAWAY_MEAN_TIME_S).clamp(0.0, 1.0);
@@ -1858,6 +1871,26 @@ impl AttitudeEstimator {
         }
         self.p[(0, 0)] = tilt0 * tilt0;
         self.p[(1, 1)] = tilt0 * tilt0;
+    }
+
+    /// While the vehicle's kind is not known (not declared; no stop seen, no velocity fix, no seaway yet
+    /// detected: the swell's latched tests need 10 s), a swing that repeats ([`swell::Swell::swinging`]) is
+    /// served by the plain tilt compensation, as a seaway: the road model without a velocity carries its tilt
+    /// while a hull rolls (truth-model seaways without GNSS, seeds 1-6: 14.4° RMS before the detection, the
+    /// plain 5.3°). Not latched: the road model serves again when the swing stops; a vehicle that started
+    /// stopped has seen a stop and is never here (`ATT_TOGGLES=4096` turns it off).
+    fn undecided_swing(&self) -> bool {
+        #[cfg(test)]
+        if self.toggles & 4096 != 0 {
+            return false;
+        }
+        self.s.vehicle == VehicleModel::Auto
+            && self.nis_t.is_none()
+            && self.v.is_none()
+            && self.last_stop_t.is_none()
+            && self.stood_t.is_none()
+            && self.slow_fix_t.is_none()
+            && self.swell.swinging()
     }
 
     /// Whether the plain tilt compensation serves (a boat, declared or detected; see [`VehicleModel`]).
@@ -2025,7 +2058,7 @@ impl AttitudeEstimator {
         if std::env::var("ATT_DEBUG_SWELL").is_ok() && (t_s * 100.0).round() as i64 % 100 == 0 {
             let sw = &self.swell;
             println!(
-            "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2} xcorr {:.2} ee {:.2}°/s me {:.2}°/s",
+            "swell {:.0} s: swing {:.2}° dip {:.2}° rf {:.2}°/s rm {:.2}°/s ratio dip {:.2} rates {:.2} v {} em {:.2}° ed {:.2}° rho {:.3} corr {:.2} since_stop {:.1} emrate {:.2} xcorr {:.2} ee {:.2}°/s me {:.2}°/s swinging {}",
             t_s,
             sw.swing2.sqrt().to_degrees(),
             sw.dip2.sqrt().to_degrees(),
@@ -2042,7 +2075,8 @@ impl AttitudeEstimator {
             sw.em_rate2.sqrt().to_degrees(),
             sw.cross_rate_correlation(),
             sw.ee_rate2.sqrt().to_degrees(),
-            sw.me_rate2.sqrt().to_degrees()
+            sw.me_rate2.sqrt().to_degrees(),
+            sw.swinging()
         );
         }
     }

@@ -58,6 +58,15 @@ const CROSS_CORRELATION_ON: f64 = 0.95;
 const CROSS_RATE_ON: f64 = 3.0 * std::f64::consts::PI / 180.0;
 /// Span of the directions' rates, seconds (shorter: the vibration's noise looks like a rate).
 const RATE_SPAN_S: f64 = 0.5;
+/// The field's elevation turns back by this much from its last extreme to count as a reversal, radians
+/// (above the vibration's noise on 0.1 s blocks; a wave's swing of the elevation is 3-10°).
+const REVERSAL_RAD: f64 = 2.0 * std::f64::consts::PI / 180.0;
+/// Before the rate tests may latch ([`TILT_RATE_AGE_S`]) the swing is taken as a seaway's only while it
+/// turns back: a reversal within this time (half a wave period is 2-5 s), s.
+const REVERSAL_WITHIN_S: f64 = 6.0;
+/// The repeated swing's rate test needs this much of the statistics, seconds (the warm-up and a second of
+/// rates).
+const SWINGING_AGE_S: f64 = 3.0;
 
 /// A block's accelerometer and field directions.
 type BlockDirections = (Vector3<f64>, Vector3<f64>);
@@ -102,6 +111,9 @@ pub(super) struct Swell {
     pub(super) ee_rate2: f64,
     pub(super) me_rate2: f64,
     pub(super) eme_rate: f64,
+    /// The reversals of the field's elevation and of the down across the field's vertical plane.
+    em_back: Reversals,
+    ee_back: Reversals,
 }
 
 impl Swell {
@@ -162,6 +174,8 @@ impl Swell {
             None => (0.0, 0.0, 0.0, 0.0),
         };
         let (em, ed, ee, me) = about_mean(&fh, &mh);
+        self.em_back.push(t, em);
+        self.ee_back.push(t, ee);
         let first = self.em2 == 0.0 && self.ed2 == 0.0 && t - since < BLOCK_S * 1.5;
         if first {
             self.em_mean = em;
@@ -222,6 +236,24 @@ impl Swell {
             };
             self.em_rate2 += (re * re - self.em_rate2) * frac_e;
         }
+    }
+
+    /// The swing of a hull, before the rate tests may latch: the field's elevation turns faster than a land
+    /// vehicle's floor does ([`TILT_RATE_ON`]), or the field and the down turn across the field's vertical
+    /// plane together (the cross test, a hull along the meridian), and the swing has turned back within
+    /// [`REVERSAL_WITHIN_S`] (the field's elevation or the down across that plane, see [`Reversals`]). Not
+    /// latched: while it holds the vehicle's kind is undecided and the plain tilt compensation serves (the
+    /// road model without a velocity carries a tilt the waves keep moving: truth-model seaway seed 3 without
+    /// GNSS, 24-46° off from 5 to 10 s).
+    pub(super) fn swinging(&self) -> bool {
+        let back = [self.em_back.t, self.ee_back.t]
+            .into_iter()
+            .flatten()
+            .any(|t| self.last_t - t <= REVERSAL_WITHIN_S);
+        let rotating = self.em_rate2 > TILT_RATE_ON * TILT_RATE_ON;
+        let rolling = self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
+            && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
+        back && self.age_s() >= SWINGING_AGE_S && (rotating || rolling)
     }
 
     /// The block's mean directions of the specific force and the field once it spans [`BLOCK_S`] (its sums
@@ -316,5 +348,40 @@ impl Swell {
             && self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
             && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
         swing || rotating || rolling
+    }
+}
+
+/// When an angle last turned back by [`REVERSAL_RAD`] from its last extreme. A land vehicle's turn moves the
+/// swell's angles one way (in the first seconds the mean down is tilted by the turn's acceleration, and a yaw
+/// then moves the field's elevation about it); a hull's roll and pitch move them back and forth.
+#[derive(Debug, Clone, Copy, Default)]
+struct Reversals {
+    /// The last extreme (radians) and which way the angle went since (+1, −1; 0 before it moved
+    /// [`REVERSAL_RAD`]).
+    extreme: Option<f64>,
+    way: i8,
+    /// The time of the last reversal, seconds.
+    t: Option<f64>,
+}
+
+impl Reversals {
+    fn push(&mut self, t: f64, angle: f64) {
+        let Some(extreme) = self.extreme else {
+            self.extreme = Some(angle);
+            return;
+        };
+        let way = f64::from(self.way);
+        if self.way == 0 {
+            if (angle - extreme).abs() > REVERSAL_RAD {
+                self.way = if angle > extreme { 1 } else { -1 };
+                self.extreme = Some(angle);
+            }
+        } else if (angle - extreme) * way > 0.0 {
+            self.extreme = Some(angle);
+        } else if (extreme - angle) * way > REVERSAL_RAD {
+            self.way = -self.way;
+            self.extreme = Some(angle);
+            self.t = Some(t);
+        }
     }
 }

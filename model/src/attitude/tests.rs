@@ -1388,7 +1388,7 @@ fn truth_run_from(
                     let h = solve(&true_down, &a, &m, 0.0).unwrap();
                     let e_true = heading_difference_deg(h.heading_rad.to_degrees(), truth);
                     println!(
-                        "moving {t:.2} {err:.3} {:.3} {:.3} {:.3} {:.2} {e_true:.3} {}",
+                        "moving {t:.2} {err:.3} {:.3} {:.3} {:.3} {:.2} {e_true:.3} {} {plain_err:.3}",
                         out.heading_sigma_deg,
                         acc.x,
                         acc.y,
@@ -2558,4 +2558,24 @@ fn assert_against_plain(s: &TruthScore, ratio: f64) {
         rms(&s.moving),
         rms(&s.plain_moving)
     );
+}
+
+#[test]
+fn without_gnss_an_undeclared_hull_is_served_as_plain_before_it_is_told() {
+    // Truth-model seaways 3 and 4 (tuning seeds), no GNSS, not declared: the swell's latched tests need 10 s
+    // (a land vehicle started while moving must never be a hull), and until then the road model carried its
+    // tilt through the waves. Before: seed 3 4.870° RMS against the plain's 2.941° (47.2° at most, from 5 to
+    // 12 s), seed 4 3.328° against 2.744° (24.1°). A swing that turns back is served by the plain tilt
+    // compensation while the kind is undecided: measured 2.941° and 2.744°, at most 8.9°.
+    for seed in [3, 4] {
+        let s = truth_run(TruthKind::Seaway, seed, None);
+        println!("seaway seed {seed}, no GNSS: {}", s.line());
+        assert_against_plain(&s, 1.01);
+        let max = s.moving.iter().fold(0f64, |a, b| a.max(b.abs()));
+        let plain_max = s.plain_moving.iter().fold(0f64, |a, b| a.max(b.abs()));
+        assert!(
+            max <= plain_max + 0.5,
+            "seed {seed}: at most {max:.2}° against the plain's {plain_max:.2}°"
+        );
+    }
 }
