@@ -568,6 +568,9 @@ pub struct FixCounts {
     pub marine_late: u64,
     /// Fixes the marine model took by re-running the samples since their stamp (they arrived after it).
     pub marine_retrodicted: u64,
+    /// Fixes the marine model's χ² gate refused (a velocity far outside its prediction; see
+    /// [`marine::WaveAccel::push`]).
+    pub marine_gated: u64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -736,7 +739,8 @@ pub struct AttitudeEstimator {
     /// arm's tilt rates, 8: its share of the climb, 16: its heading rate, 32: its compliance rate, 64: its road
     /// rate; 128 turns one on: the seaway's plain down projected on the dip's cone, see [`on_dip_cone`]; 256:
     /// the swell's roll-about-north test, see [`swell`]; 512: the swell's detection with GNSS; 1024: the antenna's
-    /// offset not estimated).
+    /// offset not estimated; 4096: no plain while the kind is undecided, see `undecided_swing`; 8192: no χ²
+    /// gate on the marine filter's fixes).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -1322,6 +1326,7 @@ impl AttitudeEstimator {
         FixCounts {
             marine_late,
             marine_retrodicted,
+            marine_gated: self.marine.gated(),
             ..self.counts
         }
     }

@@ -61,6 +61,17 @@ const OMEGA_LAG_S: f64 = 0.9;
 const OMEGA_STEP: f64 = 0.01;
 /// A gap between fixes longer than this restarts the filter, seconds.
 const MAX_FIX_GAP_S: f64 = 5.0;
+/// A fix whose normalised innovation square (its velocity against the one predicted, over the prediction's
+/// and the fix's variance; 2 degrees of freedom, 3 with a climb) exceeds these (χ² at 99.9 %) is refused
+/// and counted, not applied: a wild fix (a jump of the receiver's velocity, multipath) would otherwise go
+/// into the wave band's acceleration and tilt the served down for seconds.
+const CHI2_2_999: f64 = 13.8155;
+const CHI2_3_999: f64 = 16.2662;
+/// After this many fixes refused in a row the filter restarts from the next one (the sea changed faster
+/// than the model: refusing it for ever would leave the heading on a stale prediction).
+const MAX_GATED_IN_ROW: u32 = 5;
+/// Weight of each taken fix in the running mean of the normalised innovation square that scales the gate.
+const NIS_RATIO_FRAC: f64 = 0.05;
 /// Length of the field's blocks whose directions give the hull's swing, seconds.
 const SWING_BLOCK_S: f64 = 0.1;
 /// Length of the blocks of the hull's rotation whose means give each axis's ω (the accelerometer's noise
@@ -227,6 +238,14 @@ pub struct WaveAccel {
     sigma_v: f64,
     /// Validity time of the last fix, and the axes there (north, east, down; true north).
     t: Option<f64>,
+    /// Validity time of the last fix seen, taken or refused by the gate (the order of the fixes).
+    seen_t: Option<f64>,
+    /// Fixes refused by the χ² gate, in all and in a row.
+    gated: u64,
+    gated_in_row: u32,
+    /// Running mean of the taken fixes' normalised innovation square per degree of freedom (1 when the
+    /// model's covariance is right).
+    nis_ratio: f64,
     axes: [Axis; 3],
     /// Whether the vertical axis is measured (the fixes carry a climb).
     vertical: bool,
@@ -261,6 +280,10 @@ impl WaveAccel {
         Ok(Self {
             sigma_v: sigma_v_mps,
             t: None,
+            seen_t: None,
+            gated: 0,
+            gated_in_row: 0,
+            nis_ratio: 1.0,
             axes: [axis; 3],
             vertical: false,
             omega: OMEGA_INIT_RAD_S,
@@ -286,45 +309,95 @@ impl WaveAccel {
         self.t
     }
 
+    /// Validity time of the last fix seen (taken or refused by the χ² gate), seconds.
+    pub fn last_seen_s(&self) -> Option<f64> {
+        self.seen_t
+    }
+
+    /// Fixes refused by the χ² gate.
+    pub fn gated(&self) -> u64 {
+        self.gated
+    }
+
     /// A fix: the antenna's velocity (north, east, down; m/s) valid at `t_s`; `vertical` when its down
-    /// component is measured (a climb), else it is not used.
+    /// component is measured (a climb), else it is not used. `Ok(false)`: refused by the χ² gate
+    /// ([`CHI2_2_999`]), the state left as it was.
     pub fn push(
         &mut self,
         t_s: f64,
         v_ned: Vector3<f64>,
         vertical: bool,
-    ) -> Result<(), MarineError> {
+    ) -> Result<bool, MarineError> {
         if !(t_s.is_finite() && v_ned.iter().all(|x| x.is_finite())) {
             return Err(MarineError::NotFinite { t_s });
         }
-        let dt = match self.t {
-            Some(p) if !(t_s > p) => return Err(MarineError::TimeOrder { t_s, previous_s: p }),
-            Some(p) => t_s - p,
-            None => f64::INFINITY,
-        };
-        self.ahead = None;
+        if let Some(p) = self.seen_t.filter(|p| !(t_s > *p)) {
+            return Err(MarineError::TimeOrder { t_s, previous_s: p });
+        }
+        self.seen_t = Some(t_s);
+        let dt = self.t.map_or(f64::INFINITY, |p| t_s - p);
         let r = self.sigma_v * self.sigma_v;
-        if dt > MAX_FIX_GAP_S || vertical != self.vertical {
+        if dt > MAX_FIX_GAP_S || vertical != self.vertical || self.gated_in_row >= MAX_GATED_IN_ROW
+        {
+            self.ahead = None;
             self.vertical = vertical;
             for (i, a) in self.axes.iter_mut().enumerate() {
                 *a = Axis::start(v_ned[i], self.sigma_v, self.omega);
             }
             self.t = Some(t_s);
-            return Ok(());
+            self.gated_in_row = 0;
+            return Ok(true);
         }
         let (phi, q) = Cached::get(&mut self.fix_cache, self.omega, dt);
-        for (i, a) in self.axes.iter_mut().enumerate() {
+        let mut axes = self.axes;
+        let mut nis = 0.0;
+        for (i, a) in axes.iter_mut().enumerate() {
             a.predict(&phi, &q);
+            if i < 2 || vertical {
+                let y = v_ned[i] - a.x[0];
+                nis += y * y / (a.p[(0, 0)] + r);
+            }
+        }
+        // Scaled by how far the taken fixes' own normalised innovation square runs above its expectation
+        // (the model's covariance is too small at 1 Hz: a second's prediction of the waves, NIS 16-25 on the
+        // truth model's seaway with 2 degrees of freedom, where at 5 Hz it is about 2).
+        let dof = if vertical { 3.0 } else { 2.0 };
+        let gate = if vertical { CHI2_3_999 } else { CHI2_2_999 } * self.nis_ratio.max(1.0);
+        // `ATT_TOGGLES=8192`: no gate (the filter before it).
+        #[cfg(test)]
+        let gate = if super::test_toggles() & 8192 != 0 {
+            f64::INFINITY
+        } else {
+            gate
+        };
+        if !(nis <= gate) {
+            // Refused: the state stays the last fix's (the prediction carried ahead too).
+            #[cfg(test)]
+            if std::env::var("ATT_DEBUG_GATE").is_ok() {
+                println!(
+                    "gated {t_s:.2} nis {nis:.1} dt {dt:.2} ratio {:.2}",
+                    self.nis_ratio
+                );
+            }
+            self.gated += 1;
+            self.gated_in_row += 1;
+            return Ok(false);
+        }
+        self.gated_in_row = 0;
+        self.nis_ratio += (nis / dof - self.nis_ratio) * NIS_RATIO_FRAC;
+        self.ahead = None;
+        for (i, a) in axes.iter_mut().enumerate() {
             if i < 2 || vertical {
                 a.update(v_ned[i], r);
             }
         }
+        self.axes = axes;
         self.t = Some(t_s);
         self.track_omega(t_s, dt, [v_ned.x, v_ned.y]);
         if let Some(w) = self.omega_hint {
             self.set_omega(w);
         }
-        Ok(())
+        Ok(true)
     }
 
     /// `ω` from the fixes themselves (not from the filter's estimates, which lean to the model's `ω`): for a
@@ -689,13 +762,14 @@ impl Marine {
         &self.wave
     }
 
-    /// A fix's velocity (north, east, down, m/s; true north) valid at `t_s` on the samples' clock.
+    /// A fix's velocity (north, east, down, m/s; true north) valid at `t_s` on the samples' clock;
+    /// `Ok(false)` when the χ² gate refused it (see [`WaveAccel::push`]).
     pub fn push_fix(
         &mut self,
         t_s: f64,
         v_ned: Vector3<f64>,
         vertical: bool,
-    ) -> Result<(), MarineError> {
+    ) -> Result<bool, MarineError> {
         self.wave.omega_hint = self.lever.omega2().map(f64::sqrt);
         self.wave.push(t_s, v_ned, vertical)
     }
@@ -926,6 +1000,11 @@ impl Retrodicted {
         (self.late, self.retrodicted)
     }
 
+    /// Fixes the model's χ² gate refused (see [`WaveAccel::push`]).
+    pub fn gated(&self) -> u64 {
+        self.model.wave.gated()
+    }
+
     /// A fix's velocity (north, east, down, m/s; true north) valid at `t_s`, whenever it arrives (in any
     /// order within the window).
     pub fn push_fix(
@@ -944,7 +1023,7 @@ impl Retrodicted {
         let due = t_s + self.hold_s;
         let Some(due_at) = self.log.iter().find(|l| due <= l.t_s).map(|l| l.t_s) else {
             // Not due at any sample seen: taken at its time, unless the model already took a later one.
-            if self.model.wave.last_fix_s().is_some_and(|lf| t_s <= lf) {
+            if self.model.wave.last_seen_s().is_some_and(|lf| t_s <= lf) {
                 self.late += 1;
                 return Ok(FixTaken::TooLate);
             }
@@ -955,7 +1034,7 @@ impl Retrodicted {
         let Some(i) = self
             .snaps
             .iter()
-            .rposition(|(ts, m)| *ts <= due_at && m.wave.last_fix_s().is_none_or(|lf| lf < t_s))
+            .rposition(|(ts, m)| *ts <= due_at && m.wave.last_seen_s().is_none_or(|lf| lf < t_s))
         else {
             self.late += 1;
             return Ok(FixTaken::TooLate);
@@ -982,7 +1061,7 @@ impl Retrodicted {
     /// A sample at `t_s` (specific force `f`, field `m`, body axes; increasing times): the fixes due there
     /// are handed to the model.
     pub fn sample(&mut self, t_s: f64, f: &Vector3<f64>, m: &Vector3<f64>) {
-        let last = self.model.wave.last_fix_s();
+        let last = self.model.wave.last_seen_s();
         let next = self
             .fixes
             .partition_point(|x| last.is_some_and(|lf| x.0 <= lf));
@@ -1002,7 +1081,8 @@ impl Retrodicted {
             if tf + self.hold_s > t_s {
                 break;
             }
-            // In order and finite (checked on the way in): nothing here to refuse.
+            // In order and finite (checked on the way in): only the χ² gate refuses (counted in the model's
+            // state, so that a re-run after a late fix counts it once).
             let _ = self.model.push_fix(tf, v, vertical);
         }
         self.log.push_back(Logged {
@@ -1019,7 +1099,7 @@ impl Retrodicted {
             while self.log.front().is_some_and(|l| l.t_s < *t0) {
                 self.log.pop_front();
             }
-            let lf0 = m0.wave.last_fix_s();
+            let lf0 = m0.wave.last_seen_s();
             while self
                 .fixes
                 .front()
@@ -1142,6 +1222,54 @@ mod tests {
         let (a, v) = w.predict(1.2).unwrap();
         assert_eq!(a.z, 0.0);
         assert!(v.z > 0.5);
+    }
+
+    #[test]
+    fn a_fix_far_outside_its_prediction_is_refused_until_five_in_a_row_restart_the_filter() {
+        // A hull moving at 3 m/s north through a sinusoidal sea at 5 Hz: every fix taken. Then one 5 m/s off:
+        // refused (Ok(false)), counted, the prediction unchanged; five in a row restart the filter from the
+        // next (a sea the model lost must not leave the heading on a stale prediction).
+        let omega = TAU / 6.0;
+        let mut w = WaveAccel::new(0.05).unwrap();
+        let v_at = |t: f64| Vector3::new(3.0 + 0.5 * (omega * t).sin(), 0.0, 0.0);
+        let mut t = 0.0;
+        while t < 60.0 {
+            assert_eq!(w.push(t, v_at(t), false), Ok(true), "at {t} s");
+            t += 0.2;
+        }
+        assert_eq!(w.gated(), 0);
+        let before = w.predict(t).unwrap();
+        assert_eq!(
+            w.push(t, v_at(t) + Vector3::new(5.0, 0.0, 0.0), false),
+            Ok(false)
+        );
+        assert_eq!(w.gated(), 1);
+        assert!(
+            w.last_fix_s().is_some_and(|lf| lf < t),
+            "{:?}",
+            w.last_fix_s()
+        );
+        let after = w.predict(t + 0.01).unwrap();
+        assert!(
+            (after.0 - before.0).norm() < 0.05,
+            "{after:?} against {before:?}"
+        );
+        // A stamp already seen (refused or not) is out of order.
+        assert!(w.push(t, v_at(t), false).is_err());
+        for k in 1..5 {
+            let tk = t + 0.2 * f64::from(k);
+            assert_eq!(
+                w.push(tk, v_at(tk) + Vector3::new(5.0, 0.0, 0.0), false),
+                Ok(false)
+            );
+        }
+        assert_eq!(w.gated(), 5);
+        let tr = t + 1.0;
+        assert_eq!(
+            w.push(tr, v_at(tr) + Vector3::new(5.0, 0.0, 0.0), false),
+            Ok(true)
+        );
+        assert_eq!(w.last_fix_s(), Some(tr));
     }
 
     #[test]

@@ -1444,6 +1444,9 @@ fn truth_run_from(
     }
     let (r, sr) = est.antenna_m();
     score.antenna.push((t_end, r, sr));
+    if std::env::var("ATT_DEBUG_COUNTS").is_ok() {
+        println!("fix counts seed {seed}: {:?}", est.fix_counts());
+    }
     let psi = est.heading_offset_deg();
     score.tau_psi = (est.time_offset_s(), (psi.0 - env.declination_deg, psi.1));
     if let Some(p) = probe {
@@ -2578,4 +2581,53 @@ fn without_gnss_an_undeclared_hull_is_served_as_plain_before_it_is_told() {
             "seed {seed}: at most {max:.2}° against the plain's {plain_max:.2}°"
         );
     }
+}
+
+#[test]
+fn the_marine_filter_refuses_and_counts_wild_fixes() {
+    // A declared boat in the truth model's seaway (seed 9, not a tuning seed), GNSS 5 Hz, and between the real
+    // fixes wild ones: 5 m/s off (a receiver's jump) and stale repeats (the velocity of 1 s before, stamped
+    // anew). Refused by the χ² gate and counted, the heading stays the one without them; before the gate
+    // (`ATT_TOGGLES=8192`) they went into the wave band's acceleration.
+    let (samples, fixes, settings) = seaway_inputs(9, 60.0);
+    let on_time: Vec<f64> = fixes.iter().map(|f| f.t_s).collect();
+    let (reference, est) = run_with_arrivals(&samples, &fixes, &on_time, settings);
+    let clean = est.fix_counts();
+    let mut wild = fixes.clone();
+    let mut injected = 0;
+    for k in (20..fixes.len() - 1).step_by(15) {
+        let f = fixes[k];
+        let mut w = f;
+        w.t_s = 0.5 * (f.t_s + fixes[k + 1].t_s);
+        if (k / 15) % 2 == 0 {
+            w.speed_mps = f.speed_mps + 5.0;
+        } else {
+            let stale = fixes[k - 5];
+            w.speed_mps = stale.speed_mps;
+            w.track_deg = stale.track_deg;
+            w.climb_mps = stale.climb_mps;
+        }
+        wild.push(w);
+        injected += 1;
+    }
+    wild.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+    let arrivals: Vec<f64> = wild.iter().map(|f| f.t_s).collect();
+    let (with_wild, est) = run_with_arrivals(&samples, &wild, &arrivals, settings);
+    let counts = est.fix_counts();
+    let worst = samples
+        .iter()
+        .zip(reference.iter().zip(&with_wild))
+        .filter(|(s, _)| s.t_s >= 10.0)
+        .map(|(_, (a, b))| heading_difference_deg(*a, *b).abs())
+        .fold(0f64, f64::max);
+    println!("{injected} wild fixes: worst {worst:.3}° from the heading without them; {counts:?} (clean {clean:?})");
+    assert!(
+        worst <= 0.1,
+        "{worst:.3}° from the heading without the wild fixes"
+    );
+    assert_eq!(
+        counts.marine_gated - clean.marine_gated,
+        injected,
+        "{counts:?} against {clean:?}"
+    );
 }
