@@ -731,7 +731,9 @@ pub struct AttitudeEstimator {
     /// arm's tilt rates, 8: its share of the climb, 16: its heading rate, 32: its compliance rate, 64: its road
     /// rate; 128 turns one on: the seaway's plain down projected on the dip's cone, see [`on_dip_cone`]; 256:
     /// the swell's roll-about-north test, see [`swell`]; 512: the swell's detection with GNSS; 1024: the antenna's
-    /// offset not estimated).
+    /// offset not estimated; 2048: no 0.2 s stop window; 4096: a stop's down followed at 30°/s; 8192: a stop
+    /// served only until the filter has it; 16384: the aided filter's still blocks from the 0.2 s window's
+    /// stop; 32768: those blocks from 0.1 s into the stop).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -746,6 +748,9 @@ pub struct AttitudeEstimator {
     stop_since: Option<f64>,
     /// The last sample time at which the output saw a stop.
     last_stop_t: Option<f64>,
+    /// Since when the output's [`STILL_WINDOW_S`] window has seen the stop (its tilt and field rates
+    /// steady), without a break: the GNSS-aided filter takes still blocks only from then on.
+    long_stop_since: Option<f64>,
     /// In a seaway: the accelerometer's mean direction (slow) and the mean square angle from it, rad².
     sea_down: Option<Vector3<f64>>,
     sea_spread: f64,
@@ -1121,6 +1126,19 @@ fn test_toggles() -> u32 {
         .unwrap_or(0)
 }
 
+impl AttitudeEstimator {
+    /// Whether the test-only switch `bit` of `ATT_TOGGLES` is set (never outside tests).
+    fn toggle(&self, bit: u32) -> bool {
+        #[cfg(test)]
+        return self.toggles & bit != 0;
+        #[cfg(not(test))]
+        {
+            let _ = bit;
+            false
+        }
+    }
+}
+
 /// Smallest signed difference of two angles in radians.
 fn angle_diff(a: f64, b: f64) -> f64 {
     let d = (a - b).rem_euclid(std::f64::consts::TAU);
@@ -1195,6 +1213,7 @@ impl AttitudeEstimator {
             nis_t: None,
             slow_fix_t: None,
             stop_since: None,
+            long_stop_since: None,
             last_stop_t: None,
             out_body_w: 1.0,
             still_block_t: None,
@@ -1495,7 +1514,12 @@ impl AttitudeEstimator {
     /// the output must not keep the accelerometer's down, which then includes the first acceleration the
     /// window does not yet see.
     fn served_stop(&mut self, now_s: f64) -> (Option<RecentStats>, Option<RecentStats>) {
-        let stop = self.stop_at_output(now_s);
+        let (stop, long) = self.stop_at_output(now_s);
+        self.long_stop_since = match (long, self.long_stop_since) {
+            (false, _) => None,
+            (true, None) => Some(now_s),
+            (true, since @ Some(_)) => since,
+        };
         let at_rest = stop;
         if at_rest.is_some() {
             self.last_stop_t = Some(now_s);
@@ -1509,6 +1533,11 @@ impl AttitudeEstimator {
         let stop = stop.filter(|_| {
             self.stop_since.is_some_and(|t0| {
                 let held = now_s - t0;
+                if self.toggle(8192) {
+                    return held >= STOP_CONFIRM_S
+                        && (held < self.s.lag_s + STILL_WINDOW_S || !filter_has_it(t0))
+                        && held < STOP_HOLD_MAX_S;
+                }
                 held >= STOP_CONFIRM_S && (held < STOP_HOLD_MAX_S || filter_has_it(t0))
             })
         });
@@ -1557,7 +1586,9 @@ impl AttitudeEstimator {
                 let apart = prev.dot(target).clamp(-1.0, 1.0).acos();
                 // At a stop the accelerometer measures the down (to the window's noise, far below what a
                 // turn carried): a standing compass goes to it within a tenth of a second.
-                let rate = if stop {
+                let rate = if stop && self.toggle(4096) {
+                    30.0
+                } else if stop {
                     STILL_MAX_TILT_RATE_OUT_DEG_S
                 } else {
                     OUTPUT_MAX_TILT_RATE_DEG_S
@@ -1726,7 +1757,9 @@ impl AttitudeEstimator {
     /// A stop on the newest samples: the specific force is gravity's (its magnitude, little vibration, its
     /// direction and the field's steady over [`STILL_WINDOW_S`]) and a recent GNSS speed agrees (or there is
     /// none): the window's statistics, else `None`.
-    fn stop_at_output(&self, now_s: f64) -> Option<RecentStats> {
+    ///
+    /// Also whether the [`STILL_WINDOW_S`] window sees the stop (not only the short one).
+    fn stop_at_output(&self, now_s: f64) -> (Option<RecentStats>, bool) {
         let gnss = self
             .newest_fix
             .filter(|(t, _)| now_s - t <= self.s.gnss_timeout_s);
@@ -1751,10 +1784,10 @@ impl AttitudeEstimator {
                 && st.dip_rate < STILL_SHORT_MAX_DIP_RATE_DEG_S.to_radians()
                 && st.heading_rate < STILL_SHORT_MAX_HEADING_RATE_DEG_S.to_radians()
         };
-        let short = self.recent_short.stats();
+        let short = self.recent_short.stats().filter(|_| !self.toggle(2048));
         // A start shows in the short window first: the long one's mean then holds its first acceleration.
         if short.is_some_and(|st| st.sd < STILL_SHORT_MAX_SD_MPS2 && !short_ok(&st)) {
-            return None;
+            return (None, false);
         }
         let long = self.recent.stats().filter(|st| {
             force(st)
@@ -1762,7 +1795,7 @@ impl AttitudeEstimator {
                 && st.field_rate < STILL_MAX_FIELD_RATE_DEG_S.to_radians()
         });
         // Else the short window alone: a stop seen within a quarter of a second, its body still settling.
-        long.or(short.filter(short_ok))
+        (long.or(short.filter(short_ok)), long.is_some())
     }
 
     /// A boat in a seaway: each sample's own tilt compensation (the road model's random walk cannot follow
@@ -2151,7 +2184,18 @@ impl AttitudeEstimator {
         // lag looks ahead): at a start the first second rolls below the track's speed with an acceleration
         // that a block cannot see (measured on the truth model's roads, seeds 1-6, with every slow aided
         // block taken: moving RMS 0.805° against 0.668° without them; still 0.379° against 0.196°).
-        let in_stop = self.stop_since.is_some_and(|t0| b.t_s >= t0);
+        // The stop is the 0.4 s window's (its tilt and field rates steady), not the 0.2 s one's, which serves
+        // the output sooner but passes a braking's last creep and a start's first roll (road seeds 1-6, GNSS
+        // 5 Hz: 38 still blocks taken at a true acceleration above 0.02 m/s² against 28; moving RMS 0.711° ->
+        // 0.682°; `ATT_TOGGLES` 16384 takes the short window's stop as before). The road's figure is that
+        // sensitive to which blocks a stop gives: starting them 0.1 s later (32768) moves seed 5 by 0.24°.
+        let since = if self.toggle(16384) {
+            self.stop_since
+        } else {
+            self.long_stop_since
+        };
+        let shift = if self.toggle(32768) { 0.1 } else { 0.0 };
+        let in_stop = since.is_some_and(|t0| b.t_s >= t0 + shift);
         if self.v.is_none() {
             self.detector(b, &s0, &j, false);
         } else if !self.moving && in_stop {

@@ -1301,6 +1301,9 @@ fn truth_run_from(
         .is_ok()
         .then_some((0.0, 0.0, 0.0, 0.0));
     let mut still_since: Option<f64> = None;
+    let mut stop_seen = false;
+    let mut truth_hist = std::collections::VecDeque::new();
+    let mut last_block = None;
     let mut prev: Option<(f64, f64)> = None;
     let mut antenna_at = vec![30.0, 60.0, 120.0];
     let mut t_end = 0.0;
@@ -1343,6 +1346,39 @@ fn truth_run_from(
             .unwrap();
         let truth = vs.sample.heading_deg;
         let err = heading_difference_deg(out.heading_deg, truth);
+        // `ATT_DEBUG_BLOCKS`: each still block the filter takes, with the truth's acceleration at its time.
+        if std::env::var("ATT_DEBUG_BLOCKS").is_ok() {
+            truth_hist.push_back((
+                t,
+                vs.state.accel_ned_mps2.norm(),
+                vs.state.velocity_ned_mps.norm(),
+            ));
+            while truth_hist.len() > 200 {
+                truth_hist.pop_front();
+            }
+            if est.still_block_t != last_block {
+                last_block = est.still_block_t;
+                if let Some(tb) = last_block {
+                    if let Some(h) = truth_hist.iter().find(|h| h.0 >= tb - 1e-9) {
+                        println!(
+                            "block at {tb:.2} s: truth accel {:.3} m/s² speed {:.3} m/s",
+                            h.1, h.2
+                        );
+                    }
+                }
+            }
+        }
+        // `ATT_DEBUG_STOPS`: each start and end of a stop the output sees, with the truth's motion then.
+        if std::env::var("ATT_DEBUG_STOPS").is_ok() && est.stop_since.is_some() != stop_seen {
+            stop_seen = est.stop_since.is_some();
+            println!(
+                "stop {} at {t:.2} s: truth moving {} speed {:.2} m/s accel {:.2} m/s² err {err:.2}°",
+                if stop_seen { "seen" } else { "lost" },
+                vs.state.moving,
+                vs.state.velocity_ned_mps.norm(),
+                vs.state.accel_ned_mps2.norm()
+            );
+        }
         if out.quality == AttitudeQuality::SeawayGnss && probe.is_some() {
             let (a_ant, lever) = est.marine.model.probe;
             let st = &vs.state;
@@ -1431,7 +1467,7 @@ fn truth_run_from(
                         "rest {:.2} {err:.3} {e_true:.3} {:.3} {} {}",
                         t - t0,
                         out.heading_sigma_deg,
-                        est.stop_at_output(t).is_some(),
+                        est.stop_at_output(t).0.is_some(),
                         est.still_block_t.is_some_and(|tb| tb >= t0)
                     );
                 }
@@ -2471,8 +2507,9 @@ fn turns_and_stops(seed: u64, stops: usize) -> Drive {
 }
 
 /// Per stop: the estimator's and the plain tilt compensation's heading errors from `from_s` after the stop
-/// on, the estimator's 1σ on every still sample, and its error there (degrees).
-fn stop_errors(d: &Drive, fixes: &[GnssFix], from_s: f64) -> (Vec<f64>, Vec<f64>, Vec<(f64, f64)>) {
+/// on, and on every still sample the time since the stop (s), the estimator's error and its 1σ (degrees).
+type StillSamples = Vec<(f64, f64, f64)>;
+fn stop_errors(d: &Drive, fixes: &[GnssFix], from_s: f64) -> (Vec<f64>, Vec<f64>, StillSamples) {
     let mut est = AttitudeEstimator::new(settings()).unwrap();
     let mut next_fix = 0;
     let (mut err, mut plain, mut all) = (vec![], vec![], vec![]);
@@ -2493,7 +2530,7 @@ fn stop_errors(d: &Drive, fixes: &[GnssFix], from_s: f64) -> (Vec<f64>, Vec<f64>
             continue;
         };
         let e = heading_difference_deg(out.heading_deg, d.truth[i].0);
-        all.push((e, out.heading_sigma_deg));
+        all.push((s.t_s - t0, e, out.heading_sigma_deg));
         if s.t_s - t0 >= from_s {
             let p = crate::heading::attitude(&s.accel_mps2, &s.field).unwrap();
             err.push(e);
@@ -2520,7 +2557,7 @@ fn after_a_fast_turn_a_stop_is_standing_still_from_half_a_second_on() {
             let fixes = rate.map_or_else(Vec::new, |r| gnss(&d, r, 0.05, -0.08, seed));
             let (err, plain, all) = stop_errors(&d, &fixes, 0.5);
             let within =
-                all.iter().filter(|(e, s)| e.abs() <= 2.0 * s).count() as f64 / all.len() as f64;
+                all.iter().filter(|(_, e, s)| e.abs() <= 2.0 * s).count() as f64 / all.len() as f64;
             println!(
                 "seed {seed}, GNSS {rate:?}: still from 0.5 s {:.3}° (plain {:.3}°), max {:.2}°; all still samples within 2σ {:.1} %",
                 rms(&err),
