@@ -733,7 +733,8 @@ pub struct AttitudeEstimator {
     /// the swell's roll-about-north test, see [`swell`]; 512: the swell's detection with GNSS; 1024: the antenna's
     /// offset not estimated; 2048: no 0.2 s stop window; 4096: a stop's down followed at 30°/s; 8192: a stop
     /// served only until the filter has it; 16384: the aided filter's still blocks from the 0.2 s window's
-    /// stop; 32768: those blocks from 0.1 s into the stop).
+    /// stop; 32768: those blocks from 0.1 s into the stop; 65536: no 1σ for a stop not yet seen, see
+    /// [`AttitudeEstimator::stop_begun_var`]).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -826,6 +827,17 @@ struct Half {
 }
 
 impl Half {
+    /// The mean specific force and the sd of `|f|` over the half, m/s² (`None` below 3 samples).
+    fn force(&self) -> Option<(Vector3<f64>, f64)> {
+        let n = self.q.len() as f64;
+        if n < 3.0 {
+            return None;
+        }
+        let mean = self.norm / n;
+        let sd = (self.norm_sq / n - mean * mean).max(0.0).sqrt();
+        Some((self.f / n, sd))
+    }
+
     fn push(&mut self, x: (f64, Vector3<f64>, Vector3<f64>)) {
         let n = x.1.norm();
         self.f += x.1;
@@ -1453,7 +1465,10 @@ impl AttitudeEstimator {
         let j = sensitivities(&out_d, &e, &body, s)?;
         let tilt_cov = match at_rest {
             Some(st) => self.rest_tilt_cov(&st, &down, behind, s.t_s),
-            None => self.moving_tilt_cov(s.t_s, behind),
+            None => {
+                self.moving_tilt_cov(s.t_s, behind)
+                    + Matrix2::identity() * self.stop_begun_var(&down)
+            }
         };
         let cov = j * tilt_cov * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
@@ -1676,6 +1691,36 @@ impl AttitudeEstimator {
             + off * off
             + behind * behind;
         Matrix2::identity() * v
+    }
+
+    /// A stop that may have begun before the windows can see it: the newest half of the short window (its
+    /// last 0.1 s) has gravity's specific force with little spread (and a fresh GNSS speed, if any, agrees).
+    /// The accelerometer may then measure the down already, and the served down's angle from it (squared,
+    /// rad²) is what the served down may be off by: after a fast turn without GNSS, 5-10° of heading that
+    /// the moving 1σ (the filter's, which the turn's braking has just shrunk) does not hold. 0 otherwise.
+    /// Moving on a smooth road this widens the 1σ by the acceleration's tilt: conservative, where the
+    /// 1σ under-ran the error in the stop's first 0.2 s.
+    fn stop_begun_var(&self, down: &Vector3<f64>) -> f64 {
+        if self.toggle(65536) {
+            return 0.0;
+        }
+        let half = &self.recent_short.new;
+        let (Some((f, sd)), Some(&(t_first, _, _))) = (half.force(), half.q.front()) else {
+            return 0.0;
+        };
+        let gnss_moving = self
+            .newest_fix
+            .filter(|(t, _)| t_first - t <= self.s.gnss_timeout_s)
+            .is_some_and(|(t, v)| {
+                v > STILL_MAX_GNSS_SPEED_MPS + STOP_DECEL_MPS2 * (t_first - t).max(0.0)
+            });
+        let quiet = (f.norm() - self.s.gravity_mps2).abs() < STILL_MAX_FORCE_ERR_MPS2
+            && sd < STILL_SHORT_MAX_SD_MPS2;
+        if gnss_moving || !quiet {
+            return 0.0;
+        }
+        let off = down.dot(&-f.normalize()).clamp(-1.0, 1.0).acos();
+        off * off
     }
 
     /// Moving: the state's tilt covariance (road and compliance, and the curvature over the way the lag

@@ -2596,3 +2596,59 @@ fn assert_against_plain(s: &TruthScore, ratio: f64) {
         rms(&s.plain_moving)
     );
 }
+
+#[test]
+fn after_a_fast_turn_the_first_half_second_of_a_stop_has_an_honest_sigma() {
+    // The stop's first 0.5 s, before and while the output sees it: the turn's carried tilt error (up to
+    // ~12° of heading without GNSS) must be inside 2σ, not under the moving 1σ. Seeds 1-2, as the test
+    // above (looked at while fixing).
+    for seed in 1..=2 {
+        let d = turns_and_stops(seed, 20);
+        for rate in [None, Some(5.0)] {
+            let fixes = rate.map_or_else(Vec::new, |r| gnss(&d, r, 0.05, -0.08, seed));
+            let (_, _, all) = stop_errors(&d, &fixes, 0.5);
+            let first: Vec<_> = all.iter().filter(|(t, _, _)| *t < 0.5).collect();
+            for k in 0..5 {
+                let bin: Vec<_> = first
+                    .iter()
+                    .filter(|(t, _, _)| (*t / 0.1) as usize == k)
+                    .collect();
+                let e: Vec<f64> = bin.iter().map(|x| x.1).collect();
+                let sg: Vec<f64> = bin.iter().map(|x| x.2).collect();
+                let within = bin.iter().filter(|x| x.1.abs() <= 2.0 * x.2).count();
+                println!(
+                    "seed {seed}, GNSS {rate:?}, {:.1}-{:.1} s into a stop: RMS {:.2}°, max {:.2}°, RMS 1σ {:.2}°, within 2σ {}/{}",
+                    0.1 * k as f64,
+                    0.1 * (k + 1) as f64,
+                    rms(&e),
+                    e.iter().fold(0f64, |a, b| a.max(b.abs())),
+                    rms(&sg),
+                    within,
+                    bin.len()
+                );
+            }
+            let share = |from: f64| {
+                let x: Vec<_> = first.iter().filter(|x| x.0 >= from).collect();
+                x.iter().filter(|x| x.1.abs() <= 2.0 * x.2).count() as f64 / x.len() as f64
+            };
+            assert!(first.len() > 400, "{} samples", first.len());
+            // Over the whole first 0.5 s, and from 0.1 s on (the newest 0.1 s then holds no braking: the
+            // old code, seed 1 without GNSS: 0.1-0.2 s 71/95 within 2σ, from 0.1 s 93.8 %, the whole 89.4 %).
+            assert!(
+                share(0.0) >= 0.9 && share(0.1) >= 0.97,
+                "seed {seed}, GNSS {rate:?}: the first 0.5 s within 2σ {:.1} %, from 0.1 s {:.1} %",
+                100.0 * share(0.0),
+                100.0 * share(0.1)
+            );
+            // Honest, not wide: the 1σ there at most 3× the error's RMS.
+            let e: Vec<f64> = first.iter().map(|x| x.1).collect();
+            let sg: Vec<f64> = first.iter().map(|x| x.2).collect();
+            assert!(
+                rms(&sg) <= 3.0 * rms(&e).max(0.2),
+                "seed {seed}, GNSS {rate:?}: RMS 1σ {:.2}° against RMS error {:.2}°",
+                rms(&sg),
+                rms(&e)
+            );
+        }
+    }
+}
