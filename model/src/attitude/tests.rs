@@ -2652,3 +2652,56 @@ fn after_a_fast_turn_the_first_half_second_of_a_stop_has_an_honest_sigma() {
         }
     }
 }
+
+#[test]
+fn gnss_aided_a_stop_gives_still_blocks_only_once_the_long_window_sees_it() {
+    // The 0.2 s window sees a quiet stop within a quarter of a second, while its first samples can still
+    // hold a braking's last creep; the lagged filter takes still blocks only from the 0.4 s window's stop
+    // (its tilt and field rates steady). Fast turns between stops, GNSS 5 Hz, seeds 1-2 (looked at while
+    // fixing): the earliest block into a stop, measured 0.54-0.56 s (0.28 s on seed 1 while the short
+    // window's stop gave them).
+    for seed in 1..=2 {
+        let d = turns_and_stops(seed, 20);
+        let fixes = gnss(&d, 5.0, 0.05, -0.08, seed);
+        let mut est = AttitudeEstimator::new(settings()).unwrap();
+        let mut next_fix = 0;
+        let mut since: Option<f64> = None;
+        let mut stops = vec![];
+        let mut last_block = None;
+        let mut earliest = f64::INFINITY;
+        for (i, s) in d.samples.iter().enumerate() {
+            while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+                est.push_fix(fixes[next_fix]);
+                next_fix += 1;
+            }
+            est.push_sample(*s).unwrap();
+            since = match (d.moving[i], since) {
+                (true, _) => None,
+                (false, None) => {
+                    stops.push(s.t_s);
+                    Some(s.t_s)
+                }
+                (false, x) => x,
+            };
+            if est.still_block_t != last_block {
+                last_block = est.still_block_t;
+                // The block's stop: the last that began at or before it (the first is the start).
+                let tb = last_block.unwrap_or(f64::NAN);
+                if let Some(&t0) = stops
+                    .iter()
+                    .rev()
+                    .find(|&&t0| t0 <= tb)
+                    .filter(|&&t0| t0 > 1.0)
+                {
+                    earliest = earliest.min(tb - t0);
+                }
+            }
+        }
+        println!("seed {seed}: the earliest still block {earliest:.2} s into a stop");
+        assert!(stops.len() > 10, "{} stops", stops.len());
+        assert!(
+            earliest >= 0.4,
+            "seed {seed}: a still block {earliest:.2} s into a stop"
+        );
+    }
+}
