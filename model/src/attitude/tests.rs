@@ -1301,6 +1301,9 @@ fn truth_run_from(
         .is_ok()
         .then_some((0.0, 0.0, 0.0, 0.0));
     let mut still_since: Option<f64> = None;
+    let mut stop_seen = false;
+    let mut truth_hist = std::collections::VecDeque::new();
+    let mut last_block = None;
     let mut prev: Option<(f64, f64)> = None;
     let mut antenna_at = vec![30.0, 60.0, 120.0];
     let mut t_end = 0.0;
@@ -1343,6 +1346,39 @@ fn truth_run_from(
             .unwrap();
         let truth = vs.sample.heading_deg;
         let err = heading_difference_deg(out.heading_deg, truth);
+        // `ATT_DEBUG_BLOCKS`: each still block the filter takes, with the truth's acceleration at its time.
+        if std::env::var("ATT_DEBUG_BLOCKS").is_ok() {
+            truth_hist.push_back((
+                t,
+                vs.state.accel_ned_mps2.norm(),
+                vs.state.velocity_ned_mps.norm(),
+            ));
+            while truth_hist.len() > 200 {
+                truth_hist.pop_front();
+            }
+            if est.still_block_t != last_block {
+                last_block = est.still_block_t;
+                if let Some(tb) = last_block {
+                    if let Some(h) = truth_hist.iter().find(|h| h.0 >= tb - 1e-9) {
+                        println!(
+                            "block at {tb:.2} s: truth accel {:.3} m/s² speed {:.3} m/s",
+                            h.1, h.2
+                        );
+                    }
+                }
+            }
+        }
+        // `ATT_DEBUG_STOPS`: each start and end of a stop the output sees, with the truth's motion then.
+        if std::env::var("ATT_DEBUG_STOPS").is_ok() && est.stop_since.is_some() != stop_seen {
+            stop_seen = est.stop_since.is_some();
+            println!(
+                "stop {} at {t:.2} s: truth moving {} speed {:.2} m/s accel {:.2} m/s² err {err:.2}°",
+                if stop_seen { "seen" } else { "lost" },
+                vs.state.moving,
+                vs.state.velocity_ned_mps.norm(),
+                vs.state.accel_ned_mps2.norm()
+            );
+        }
         if out.quality == AttitudeQuality::SeawayGnss && probe.is_some() {
             let (a_ant, lever) = est.marine.model.probe;
             let st = &vs.state;
@@ -1431,7 +1467,7 @@ fn truth_run_from(
                         "rest {:.2} {err:.3} {e_true:.3} {:.3} {} {}",
                         t - t0,
                         out.heading_sigma_deg,
-                        est.stop_at_output(t).is_some(),
+                        est.stop_at_output(t).0.is_some(),
                         est.still_block_t.is_some_and(|tb| tb >= t0)
                     );
                 }
@@ -2474,8 +2510,9 @@ fn turns_and_stops(seed: u64, stops: usize) -> Drive {
 }
 
 /// Per stop: the estimator's and the plain tilt compensation's heading errors from `from_s` after the stop
-/// on, the estimator's 1σ on every still sample, and its error there (degrees).
-fn stop_errors(d: &Drive, fixes: &[GnssFix], from_s: f64) -> (Vec<f64>, Vec<f64>, Vec<(f64, f64)>) {
+/// on, and on every still sample the time since the stop (s), the estimator's error and its 1σ (degrees).
+type StillSamples = Vec<(f64, f64, f64)>;
+fn stop_errors(d: &Drive, fixes: &[GnssFix], from_s: f64) -> (Vec<f64>, Vec<f64>, StillSamples) {
     let mut est = AttitudeEstimator::new(settings()).unwrap();
     let mut next_fix = 0;
     let (mut err, mut plain, mut all) = (vec![], vec![], vec![]);
@@ -2496,7 +2533,7 @@ fn stop_errors(d: &Drive, fixes: &[GnssFix], from_s: f64) -> (Vec<f64>, Vec<f64>
             continue;
         };
         let e = heading_difference_deg(out.heading_deg, d.truth[i].0);
-        all.push((e, out.heading_sigma_deg));
+        all.push((s.t_s - t0, e, out.heading_sigma_deg));
         if s.t_s - t0 >= from_s {
             let p = crate::heading::attitude(&s.accel_mps2, &s.field).unwrap();
             err.push(e);
@@ -2523,7 +2560,7 @@ fn after_a_fast_turn_a_stop_is_standing_still_from_half_a_second_on() {
             let fixes = rate.map_or_else(Vec::new, |r| gnss(&d, r, 0.05, -0.08, seed));
             let (err, plain, all) = stop_errors(&d, &fixes, 0.5);
             let within =
-                all.iter().filter(|(e, s)| e.abs() <= 2.0 * s).count() as f64 / all.len() as f64;
+                all.iter().filter(|(_, e, s)| e.abs() <= 2.0 * s).count() as f64 / all.len() as f64;
             println!(
                 "seed {seed}, GNSS {rate:?}: still from 0.5 s {:.3}° (plain {:.3}°), max {:.2}°; all still samples within 2σ {:.1} %",
                 rms(&err),
@@ -2630,4 +2667,113 @@ fn the_marine_filter_refuses_and_counts_wild_fixes() {
         injected,
         "{counts:?} against {clean:?}"
     );
+}
+
+#[test]
+fn after_a_fast_turn_the_first_half_second_of_a_stop_has_an_honest_sigma() {
+    // The stop's first 0.5 s, before and while the output sees it: the turn's carried tilt error (up to
+    // ~12° of heading without GNSS) must be inside 2σ, not under the moving 1σ. Seeds 1-2, as the test
+    // above (looked at while fixing).
+    for seed in 1..=2 {
+        let d = turns_and_stops(seed, 20);
+        for rate in [None, Some(5.0)] {
+            let fixes = rate.map_or_else(Vec::new, |r| gnss(&d, r, 0.05, -0.08, seed));
+            let (_, _, all) = stop_errors(&d, &fixes, 0.5);
+            let first: Vec<_> = all.iter().filter(|(t, _, _)| *t < 0.5).collect();
+            for k in 0..5 {
+                let bin: Vec<_> = first
+                    .iter()
+                    .filter(|(t, _, _)| (*t / 0.1) as usize == k)
+                    .collect();
+                let e: Vec<f64> = bin.iter().map(|x| x.1).collect();
+                let sg: Vec<f64> = bin.iter().map(|x| x.2).collect();
+                let within = bin.iter().filter(|x| x.1.abs() <= 2.0 * x.2).count();
+                println!(
+                    "seed {seed}, GNSS {rate:?}, {:.1}-{:.1} s into a stop: RMS {:.2}°, max {:.2}°, RMS 1σ {:.2}°, within 2σ {}/{}",
+                    0.1 * k as f64,
+                    0.1 * (k + 1) as f64,
+                    rms(&e),
+                    e.iter().fold(0f64, |a, b| a.max(b.abs())),
+                    rms(&sg),
+                    within,
+                    bin.len()
+                );
+            }
+            let share = |from: f64| {
+                let x: Vec<_> = first.iter().filter(|x| x.0 >= from).collect();
+                x.iter().filter(|x| x.1.abs() <= 2.0 * x.2).count() as f64 / x.len() as f64
+            };
+            assert!(first.len() > 400, "{} samples", first.len());
+            // Over the whole first 0.5 s, and from 0.1 s on (the newest 0.1 s then holds no braking: the
+            // old code, seed 1 without GNSS: 0.1-0.2 s 71/95 within 2σ, from 0.1 s 93.8 %, the whole 89.4 %).
+            assert!(
+                share(0.0) >= 0.9 && share(0.1) >= 0.97,
+                "seed {seed}, GNSS {rate:?}: the first 0.5 s within 2σ {:.1} %, from 0.1 s {:.1} %",
+                100.0 * share(0.0),
+                100.0 * share(0.1)
+            );
+            // Honest, not wide: the 1σ there at most 3× the error's RMS.
+            let e: Vec<f64> = first.iter().map(|x| x.1).collect();
+            let sg: Vec<f64> = first.iter().map(|x| x.2).collect();
+            assert!(
+                rms(&sg) <= 3.0 * rms(&e).max(0.2),
+                "seed {seed}, GNSS {rate:?}: RMS 1σ {:.2}° against RMS error {:.2}°",
+                rms(&sg),
+                rms(&e)
+            );
+        }
+    }
+}
+
+#[test]
+fn gnss_aided_a_stop_gives_still_blocks_only_once_the_long_window_sees_it() {
+    // The 0.2 s window sees a quiet stop within a quarter of a second, while its first samples can still
+    // hold a braking's last creep; the lagged filter takes still blocks only from the 0.4 s window's stop
+    // (its tilt and field rates steady). Fast turns between stops, GNSS 5 Hz, seeds 1-2 (looked at while
+    // fixing): the earliest block into a stop, measured 0.54-0.56 s (0.28 s on seed 1 while the short
+    // window's stop gave them).
+    for seed in 1..=2 {
+        let d = turns_and_stops(seed, 20);
+        let fixes = gnss(&d, 5.0, 0.05, -0.08, seed);
+        let mut est = AttitudeEstimator::new(settings()).unwrap();
+        let mut next_fix = 0;
+        let mut since: Option<f64> = None;
+        let mut stops = vec![];
+        let mut last_block = None;
+        let mut earliest = f64::INFINITY;
+        for (i, s) in d.samples.iter().enumerate() {
+            while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+                est.push_fix(fixes[next_fix]);
+                next_fix += 1;
+            }
+            est.push_sample(*s).unwrap();
+            since = match (d.moving[i], since) {
+                (true, _) => None,
+                (false, None) => {
+                    stops.push(s.t_s);
+                    Some(s.t_s)
+                }
+                (false, x) => x,
+            };
+            if est.still_block_t != last_block {
+                last_block = est.still_block_t;
+                // The block's stop: the last that began at or before it (the first is the start).
+                let tb = last_block.unwrap_or(f64::NAN);
+                if let Some(&t0) = stops
+                    .iter()
+                    .rev()
+                    .find(|&&t0| t0 <= tb)
+                    .filter(|&&t0| t0 > 1.0)
+                {
+                    earliest = earliest.min(tb - t0);
+                }
+            }
+        }
+        println!("seed {seed}: the earliest still block {earliest:.2} s into a stop");
+        assert!(stops.len() > 10, "{} stops", stops.len());
+        assert!(
+            earliest >= 0.4,
+            "seed {seed}: a still block {earliest:.2} s into a stop"
+        );
+    }
 }
