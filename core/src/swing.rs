@@ -106,6 +106,9 @@ pub enum SwingError {
     /// The stops contradict the declared mount.
     #[error(transparent)]
     Mount(#[from] MountMismatch),
+    /// The drive's turns contradict the declared mount's yaw.
+    #[error(transparent)]
+    MountYaw(#[from] mount_yaw::MountYawMismatch),
     /// The GNSS recording.
     #[error(transparent)]
     Gnss(#[from] GnssCsvError),
@@ -203,6 +206,20 @@ pub fn swing_drive(
     let (inst, card) = (&judged.installation, &judged.card);
     let mut section = InstallationSection::from_estimate(inst, card, method);
     section.mount = Some(mount.to_string());
+    // The stops' down cannot tell a module turned about the vertical; the drive's turns can (through the new
+    // layer, A left out: A is a few degrees, the mount's yaw is checked against ±20°).
+    let mut unturned = section.clone();
+    unturned.heading_offset_deg = None;
+    unturned.heading_offset_source = Some("unknown".into());
+    let mut base = module.clone();
+    base.installation = None;
+    let layered = base.with_installation(unturned).corrector();
+    match mount_yaw::check_mount_yaw(&layered, drive, &mount) {
+        Ok(None) => {}
+        Ok(Some(note)) => notes.push(note),
+        Err(e) if a.force => notes.push(format!("warning (--force): {e}")),
+        Err(e) => return Err(SwingError::MountYaw(e)),
+    }
     if inst.hard_iron_dominates() {
         notes.push(format!(
             "note: the vehicle's hard iron ({:.1} µT horizontally) exceeds the horizontal field ({:.1} µT): \
@@ -857,3 +874,4 @@ mod tests {
 
 #[cfg(test)]
 mod alignment_tests;
+pub mod mount_yaw;
