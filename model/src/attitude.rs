@@ -491,6 +491,10 @@ pub enum AttitudeQuality {
     /// A boat in a seaway with GNSS velocity: the accelerometer less the module's acceleration from the
     /// fixes (the waves' orbits and the antenna's lever arm, [`marine`]).
     SeawayGnss,
+    /// On the road model, the GNSS course on straights persistently disagrees with the served heading beyond
+    /// what the heading offset A can be (a module mounted otherwise than declared): the heading's 1σ covers
+    /// the disagreement (`model/src/attitude/course.rs`).
+    CourseMismatch,
 }
 
 impl AttitudeQuality {
@@ -504,6 +508,7 @@ impl AttitudeQuality {
             Self::Carried => "carried",
             Self::Seaway => "seaway",
             Self::SeawayGnss => "seaway_gnss",
+            Self::CourseMismatch => "course_mismatch",
         }
     }
 }
@@ -715,6 +720,8 @@ pub struct AttitudeEstimator {
     out_k: Matrix2<f64>,
     out_prev_heading: Option<(f64, f64)>,
     out_heading_rate: f64,
+    /// The GNSS course against the served heading.
+    course: course::CourseCheck,
     /// The newest samples, for the output's stop detector.
     recent: Recent,
     /// The newest [`STILL_SHORT_WINDOW_S`]: a stop seen sooner (see [`AttitudeEstimator::stop_at_output`]).
@@ -1186,6 +1193,7 @@ impl AttitudeEstimator {
             out_d: None,
             out_k: Matrix2::zeros(),
             out_prev_heading: None,
+            course: course::CourseCheck::new(settings.declination_deg.is_some()),
             out_heading_rate: 0.0,
             recent: Recent::new(STILL_WINDOW_S),
             recent_short: Recent::new(STILL_SHORT_WINDOW_S),
@@ -1321,7 +1329,9 @@ impl AttitudeEstimator {
     /// Hands a GNSS fix to the estimator; it is applied when the filter reaches its time.
     pub fn push_fix(&mut self, fix: GnssFix) -> FixDisposition {
         let disposition = self.queue_fix(fix);
-        if disposition != FixDisposition::Queued {
+        if disposition == FixDisposition::Queued {
+            self.course.fix(fix);
+        } else {
             self.counts.dropped += 1;
         }
         disposition
@@ -1421,6 +1431,7 @@ impl AttitudeEstimator {
         self.recent.push(s.t_s, s.accel_mps2, s.field);
         self.recent_short.push(s.t_s, s.accel_mps2, s.field);
         if self.seaway {
+            self.course.reset();
             return self.output_seaway(s, dt);
         }
         self.sea_down = None;
@@ -1449,6 +1460,9 @@ impl AttitudeEstimator {
             (cov[(0, 0)] + base * base + disturbed * disturbed + field_noise * field_noise).sqrt();
         let dynamic = self.dynamic(s, &down, &at);
         let quality = self.quality(s.t_s, at_rest.is_some(), dynamic);
+        let true_heading = at.heading_rad + self.s.declination_deg.unwrap_or(0.0).to_radians();
+        let mismatch = self.course.sample(s.t_s, true_heading);
+        let (heading_sigma, quality) = course::cover(heading_sigma, quality, mismatch);
         Some(AttitudeEstimate {
             t_s: s.t_s,
             heading_deg: wrap_360(at.heading_rad.to_degrees()),
@@ -2899,6 +2913,7 @@ impl AttitudeEstimator {
     }
 }
 
+mod course;
 pub mod marine;
 mod swell;
 

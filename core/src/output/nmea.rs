@@ -217,7 +217,9 @@ pub fn ptnthtm_status(report: &HeadingOutput) -> char {
     match a.quality {
         // The seaway's marine model is GNSS-aided; its plain tilt compensation (no fix) is not.
         Q::Still | Q::GnssAided | Q::Initialising | Q::SeawayGnss => 'N',
+        // The course disagrees with the heading: degraded (its 1σ covers the disagreement, so `L` above).
         Q::Unaided | Q::Carried | Q::Seaway => 'M',
+        Q::CourseMismatch => 'L',
     }
 }
 
@@ -239,6 +241,7 @@ pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
             // The seaway's plain tilt compensation is measured, not carried: its 1σ decides `V`.
             Q::Still | Q::GnssAided | Q::Initialising | Q::Seaway | Q::SeawayGnss => 'A',
             Q::Unaided | Q::Carried => 'E',
+            Q::CourseMismatch => 'V',
         }
     };
     Some(sentence(&format!(

@@ -2559,3 +2559,58 @@ fn assert_against_plain(s: &TruthScore, ratio: f64) {
         rms(&s.plain_moving)
     );
 }
+
+/// The module turned 90° about the vertical and not declared (the samples turned, the truth the vehicle's):
+/// with GNSS the course on straights disagrees with the served heading by 90°, beyond what A can be. Before:
+/// served 90° off with 0 % of moving samples within 2σ and nothing said; now `course_mismatch` and a 1σ that
+/// covers it. The same drive not turned never says it. Seeds 1-2 (the car drives of the tests above).
+#[test]
+fn a_course_that_disagrees_with_the_heading_is_said_and_the_sigma_covers_it() {
+    for seed in 1..=2u64 {
+        let d = drive(DriveSpec::car(seed));
+        let fixes = gnss(&d, 5.0, 0.05, -0.08, seed);
+        let turned = Drive {
+            truth: d.truth.clone(),
+            ..mounted(&d, 90.0, 0.0, 0.0)
+        };
+        for (drive, turned) in [(&d, false), (&turned, true)] {
+            let mut est = AttitudeEstimator::new(settings()).unwrap();
+            let mut next_fix = 0;
+            let (mut said, mut moving, mut within, mut late_within, mut late) = (0, 0, 0, 0, 0);
+            for (i, s) in drive.samples.iter().enumerate() {
+                while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+                    est.push_fix(fixes[next_fix]);
+                    next_fix += 1;
+                }
+                let out = est.push_sample(*s).unwrap();
+                if out.quality == AttitudeQuality::CourseMismatch {
+                    said += 1;
+                }
+                if drive.moving[i] && s.t_s >= 5.0 {
+                    let err = heading_difference_deg(out.heading_deg, drive.truth[i].0);
+                    moving += 1;
+                    let ok = err.abs() <= 2.0 * out.heading_sigma_deg;
+                    within += usize::from(ok);
+                    if s.t_s >= 120.0 {
+                        late += 1;
+                        late_within += usize::from(ok);
+                    }
+                }
+            }
+            let share = within as f64 / moving.max(1) as f64;
+            let late_share = late_within as f64 / late.max(1) as f64;
+            println!(
+                "seed {seed}, turned {turned}: {said} samples course_mismatch; moving within 2σ {:.1} % (from 120 s {:.1} %)",
+                100.0 * share,
+                100.0 * late_share
+            );
+            if turned {
+                assert!(said > 0, "seed {seed}: never said");
+                assert!(late_share >= 0.9, "seed {seed}: {late_share}");
+            } else {
+                assert_eq!(said, 0, "seed {seed}: said on a drive that fits");
+                assert!(share >= 0.9, "seed {seed}: {share}");
+            }
+        }
+    }
+}
