@@ -495,6 +495,9 @@ pub enum AttitudeQuality {
     /// what the heading offset A can be (a module mounted otherwise than declared): the heading's 1σ covers
     /// the disagreement (`model/src/attitude/course.rs`).
     CourseMismatch,
+    /// Moving, the GNSS's time does not fit the motion (a clock step of seconds, not a latency): its fixes
+    /// are refused and the heading is the no-GNSS one (`model/src/attitude/timefit.rs`).
+    GnssTimeMisfit,
 }
 
 impl AttitudeQuality {
@@ -509,6 +512,7 @@ impl AttitudeQuality {
             Self::Seaway => "seaway",
             Self::SeawayGnss => "seaway_gnss",
             Self::CourseMismatch => "course_mismatch",
+            Self::GnssTimeMisfit => "gnss_time_misfit",
         }
     }
 }
@@ -551,6 +555,9 @@ pub enum FixDisposition {
     TooLate,
     /// Moving without a track: no velocity vector.
     NoVelocity,
+    /// The GNSS's time does not fit the motion (its velocity follows the accelerometer's seconds late or
+    /// early: a clock step): refused until it fits again.
+    TimeMisfit,
 }
 
 /// Counters of what the estimator did with the fixes.
@@ -568,6 +575,8 @@ pub struct FixCounts {
     pub marine_late: u64,
     /// Fixes the marine model took by re-running the samples since their stamp (they arrived after it).
     pub marine_retrodicted: u64,
+    /// Fixes refused because the GNSS's time does not fit the motion ([`FixDisposition::TimeMisfit`]).
+    pub time_misfit: u64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -722,6 +731,8 @@ pub struct AttitudeEstimator {
     out_heading_rate: f64,
     /// The GNSS course against the served heading.
     course: course::CourseCheck,
+    /// The GNSS's time against the motion.
+    timefit: timefit::TimeFit,
     /// The newest samples, for the output's stop detector.
     recent: Recent,
     /// The newest [`STILL_SHORT_WINDOW_S`]: a stop seen sooner (see [`AttitudeEstimator::stop_at_output`]).
@@ -1194,6 +1205,7 @@ impl AttitudeEstimator {
             out_k: Matrix2::zeros(),
             out_prev_heading: None,
             course: course::CourseCheck::new(settings.declination_deg.is_some()),
+            timefit: timefit::TimeFit::default(),
             out_heading_rate: 0.0,
             recent: Recent::new(STILL_WINDOW_S),
             recent_short: Recent::new(STILL_SHORT_WINDOW_S),
@@ -1328,6 +1340,15 @@ impl AttitudeEstimator {
 
     /// Hands a GNSS fix to the estimator; it is applied when the filter reaches its time.
     pub fn push_fix(&mut self, fix: GnssFix) -> FixDisposition {
+        if let (None, Some((n, e))) = (fix.implausible(), fix.velocity_ne_mps()) {
+            self.timefit.fix(fix.t_s, Vector2::new(n, e));
+        }
+        if self.timefit.misfit_lag_s().is_some() {
+            // Not a latency: the road model must not read its innovations as a seaway either.
+            self.counts.time_misfit += 1;
+            self.leave_seaway();
+            return FixDisposition::TimeMisfit;
+        }
         let disposition = self.queue_fix(fix);
         if disposition == FixDisposition::Queued {
             self.course.fix(fix);
@@ -1410,6 +1431,12 @@ impl AttitudeEstimator {
         // the truth model's seaway: it wanders to ±0.5 s with a 1σ of 0.01 s), so the marine model's 1σ carries
         // the offset's prior instead.
         self.marine.sample(s.t_s, &s.accel_mps2, &s.field);
+        if let Some(a_ne) = self
+            .out_served
+            .and_then(|d| level_accel(&d, &s.accel_mps2, &s.field, self.psi))
+        {
+            self.timefit.sample(s.t_s, a_ne);
+        }
         self.buffer.push_back(Buffered {
             t_s: s.t_s,
             f: s.accel_mps2,
@@ -1463,6 +1490,7 @@ impl AttitudeEstimator {
         let true_heading = at.heading_rad + self.s.declination_deg.unwrap_or(0.0).to_radians();
         let mismatch = self.course.sample(s.t_s, true_heading);
         let (heading_sigma, quality) = course::cover(heading_sigma, quality, mismatch);
+        let quality = timefit::said(quality, self.timefit.misfit_lag_s());
         Some(AttitudeEstimate {
             t_s: s.t_s,
             heading_deg: wrap_360(at.heading_rad.to_degrees()),
@@ -2916,6 +2944,7 @@ impl AttitudeEstimator {
 mod course;
 pub mod marine;
 mod swell;
+mod timefit;
 
 #[cfg(test)]
 mod tests;

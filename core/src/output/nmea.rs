@@ -218,7 +218,7 @@ pub fn ptnthtm_status(report: &HeadingOutput) -> char {
         // The seaway's marine model is GNSS-aided; its plain tilt compensation (no fix) is not.
         Q::Still | Q::GnssAided | Q::Initialising | Q::SeawayGnss => 'N',
         // The course disagrees with the heading: degraded (its 1σ covers the disagreement, so `L` above).
-        Q::Unaided | Q::Carried | Q::Seaway => 'M',
+        Q::Unaided | Q::Carried | Q::Seaway | Q::GnssTimeMisfit => 'M',
         Q::CourseMismatch => 'L',
     }
 }
@@ -240,7 +240,7 @@ pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
         match attitude.quality {
             // The seaway's plain tilt compensation is measured, not carried: its 1σ decides `V`.
             Q::Still | Q::GnssAided | Q::Initialising | Q::Seaway | Q::SeawayGnss => 'A',
-            Q::Unaided | Q::Carried => 'E',
+            Q::Unaided | Q::Carried | Q::GnssTimeMisfit => 'E',
             Q::CourseMismatch => 'V',
         }
     };
