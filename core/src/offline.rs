@@ -681,6 +681,37 @@ pub fn apply(
     mode: AttitudeMode,
     antenna_m: [f64; 3],
 ) -> Result<u64, OfflineError> {
+    apply_with_estimator(
+        calibration,
+        input,
+        output,
+        declination_deg,
+        gnss,
+        mode,
+        antenna_m,
+    )
+    .map(|(n, _)| n)
+}
+
+/// What the attitude estimator of an [`apply_with_estimator`] run held at its end (read back from it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EstimatorEnd {
+    /// The GNSS antenna's offset from the module and its 1σ per axis, m ([`AttitudeEstimator::antenna_m`]).
+    pub antenna_m: ([f64; 3], [f64; 3]),
+    /// What it did with the fixes.
+    pub fixes: compassd_model::attitude::FixCounts,
+}
+
+/// [`apply`], and what its estimator held at the end (`None` when the rows were the plain tilt compensation's).
+pub fn apply_with_estimator(
+    calibration: &CalibrationFile,
+    input: &Path,
+    output: &mut dyn Write,
+    declination_deg: Option<f64>,
+    gnss: &[compassd_model::gnss::GnssFix],
+    mode: AttitudeMode,
+    antenna_m: [f64; 3],
+) -> Result<(u64, Option<EstimatorEnd>), OfflineError> {
     let use_estimator = match mode {
         AttitudeMode::Estimator => true,
         AttitudeMode::Plain => false,
@@ -729,7 +760,14 @@ pub fn apply(
         n += 1;
     }
     applier.out.flush().map_err(output_err)?;
-    Ok(n)
+    let end = applier.use_estimator.then(|| {
+        let (held, sigma) = applier.estimator.antenna_m();
+        EstimatorEnd {
+            antenna_m: (held.into(), sigma.into()),
+            fixes: applier.estimator.fix_counts(),
+        }
+    });
+    Ok((n, end))
 }
 
 /// The estimator's inputs and outputs as trace events (target `compassd_core::estimator_input`), the same from

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use super::{create, name_gnss_file};
 use compassd_core::calsetup::load_calibration;
-use compassd_core::offline::apply;
+use compassd_core::offline::apply_with_estimator;
 
 /// Options of `compassd apply`.
 #[derive(Debug, Clone, PartialEq)]
@@ -128,7 +128,7 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let n = match &a.output {
         Some(p) => {
             let mut f = create(p)?;
-            apply(
+            apply_with_estimator(
                 &cal,
                 &a.input,
                 &mut f,
@@ -141,7 +141,7 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         None => {
             let stdout = std::io::stdout();
             let mut lock = stdout.lock();
-            apply(
+            apply_with_estimator(
                 &cal,
                 &a.input,
                 &mut lock,
@@ -152,6 +152,28 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
             )?
         }
     };
+    let (n, end) = n;
+    if let Some(end) = end.filter(|_| !gnss.is_empty()) {
+        let ((x, y, z), (sx, sy, sz)) = (
+            (end.antenna_m.0[0], end.antenna_m.0[1], end.antenna_m.0[2]),
+            (end.antenna_m.1[0], end.antenna_m.1[1], end.antenna_m.1[2]),
+        );
+        if a.antenna_m == [0.0; 3] {
+            // Not declared: the estimator's own, read back (as the service logs a reloaded one).
+            eprintln!(
+                "GNSS antenna from the module (estimated, not declared): {x:+.2}, {y:+.2}, {z:+.2} m \
+                 (forward, starboard, down) ± {sx:.2}, {sy:.2}, {sz:.2} m (1σ); declare it with --antenna-m \
+                 (installation.antenna_m) when it is known"
+            );
+        }
+        if end.fixes.time_misfit > 0 {
+            eprintln!(
+                "warning: {} GNSS fixes refused: their time does not fit the motion (a clock step of seconds, \
+                 not a latency); those rows are the no-GNSS heading (quality gnss_time_misfit)",
+                end.fixes.time_misfit
+            );
+        }
+    }
     if n == 0 {
         // A header alone (a recording stopped at once, the wrong file) was "0 rows written", exit 0.
         if let Some(p) = &a.output {
