@@ -1387,10 +1387,11 @@ impl AttitudeEstimator {
         if let (None, Some((n, e))) = (fix.implausible(), fix.velocity_ne_mps()) {
             self.timefit.fix(fix.t_s, Vector2::new(n, e));
         }
-        if self.timefit.misfit_lag_s().is_some() {
+        // At sea the waves are periodic: their acceleration also correlates with the fixes' at a lag of a wave
+        // period, which is no evidence of a clock (measured: 210 fixes of truth-model seaway seed 5 refused).
+        if !self.seaway && self.timefit.misfit_lag_s().is_some() {
             // Not a latency: the road model must not read its innovations as a seaway either.
             self.counts.time_misfit += 1;
-            self.leave_seaway();
             return FixDisposition::TimeMisfit;
         }
         let disposition = self.queue_fix(fix);
