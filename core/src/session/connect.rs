@@ -153,7 +153,7 @@ impl Session {
         let mounted = compassd_model::mount::Mount::parse(&self.settings.installation.mount)
             .is_ok_and(|m| m != compassd_model::mount::Mount::NONE);
         let swung = file.is_some_and(|f| f.installation.is_some());
-        let vehicle = self.is_land_vehicle(file);
+        let vehicle = self.is_vehicle(file);
         let settings = settings.in_vehicle(vehicle || mounted || swung, swung);
         health.set_settings(settings);
         (health, settings, learn_dip)
@@ -167,6 +167,12 @@ impl Session {
             && (gpsd || file.is_some_and(|f| f.installation.is_some()))
     }
 
+    /// A vehicle: on land as above; a declared boat always (it never stops for a static pose, and its
+    /// seaway model needs neither GNSS nor a swing).
+    fn is_vehicle(&self, file: Option<&CalibrationFile>) -> bool {
+        self.settings.installation.vehicle == VehicleKind::Boat || self.is_land_vehicle(file)
+    }
+
     fn start_link(
         &self,
         schema: u16,
@@ -177,12 +183,10 @@ impl Session {
         learn_dip: Option<Vec<f64>>,
     ) -> Link {
         let gpsd = self.settings.location.gpsd.is_some();
-        let kind = self.settings.installation.vehicle;
-        let land = kind == VehicleKind::Land;
-        let vehicle = self.is_land_vehicle(file.as_ref());
-        // A declared boat's estimator serves the plain tilt compensation with its own 1σ (its seaway model).
-        let estimator_vehicle =
-            vehicle || (!land && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some())));
+        let land = self.settings.installation.vehicle == VehicleKind::Land;
+        // A declared boat's estimator serves the plain tilt compensation with its own 1σ (its seaway model),
+        // with or without GNSS, swung or not.
+        let estimator_vehicle = self.is_vehicle(file.as_ref());
         let estimator_on = estimator_vehicle && self.estimator_wanted;
         let declination = self.declination_now();
         let estimator = cal

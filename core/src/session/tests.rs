@@ -558,3 +558,36 @@ fn installation_vehicle_chooses_the_estimators_motion_model() {
         qualities[1].len()
     );
 }
+
+/// A declared boat without gpsd and never swung (qa's finding): the estimator runs (its seaway model, with
+/// its own 1σ, not GNSS-aided) and the heading says the installation is `unswung`; before, neither.
+#[test]
+fn a_declared_boat_without_gnss_or_swing_gets_the_seaway_model_and_is_unswung() {
+    let module = TruthModule::random(37);
+    let file = hand_held_file(&module, 38);
+    let extra = format!(
+        "[location]\nsource = \"config\"\nfield_ut = {}\ndeclination_deg = {}\n\n[installation]\nvehicle = \"boat\"\n",
+        module.environment.field_ut, module.environment.declination_deg
+    );
+    let mut session = Session::new(settings(&extra), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let served = DriveRun::new(&module, 39).run(&mut session, 0.0, 60.0, 0.0, false);
+    assert!(!served.headings.is_empty());
+    let q = served.qualities();
+    let seaway = q
+        .iter()
+        .filter(|q| matches!(q, Some(AttitudeQuality::Seaway)))
+        .count();
+    assert!(seaway > q.len() / 2, "{seaway} of {} seaway", q.len());
+    for (r, _, _) in &served.headings {
+        assert_eq!(
+            r.installation,
+            Some(crate::output::InstallationState::Unswung)
+        );
+        if let Some(a) = r.attitude {
+            assert!(a.heading_sigma_deg.is_finite() && a.heading_sigma_deg > 0.0);
+            assert!(!a.gnss_aided);
+        }
+    }
+}
