@@ -127,6 +127,10 @@ pub struct HeadingOutput {
     pub attitude: Option<AttitudeInfo>,
     /// The installation layer's state for a module in a vehicle; `None` when not in a vehicle.
     pub installation: Option<InstallationState>,
+    /// 1σ of a heading the estimator did not make (the plain tilt compensation), degrees: the calibration's
+    /// predicted error, the sample's noise and the tilt an unseen acceleration can cause
+    /// (`compassd_model::plain_sigma`); `None` when `attitude` gives it or it is not known.
+    pub plain_heading_sigma_deg: Option<f64>,
 }
 
 /// The attitude estimator's account of a heading (`compassd_model::attitude`).
@@ -185,6 +189,7 @@ impl HeadingOutput {
             temperature_extrapolated: None,
             attitude: None,
             installation: None,
+            plain_heading_sigma_deg: None,
         }
     }
 

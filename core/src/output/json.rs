@@ -14,7 +14,10 @@
 //! calibration's temperature range) are given when the host applied a temperature model, `null` otherwise.
 //! `heading_sigma_deg`, `pitch_sigma_deg`, `roll_sigma_deg` (1σ, degrees), `attitude_quality` (`initialising`,
 //! `still`, `gnss_aided`, `unaided`, `carried`), `dynamic` (the vehicle accelerates or turns) and
-//! `gnss_aided` follow from the attitude estimator, `null` when it did not make the heading. `installation`, for a
+//! `gnss_aided` follow from the attitude estimator, `null` when it did not make the heading; then (the plain
+//! tilt compensation) `heading_sigma_deg` is the plain heading's 1σ (the calibration's predicted error, the
+//! sample's noise, the tilt an unseen acceleration can cause), `null` only when the calibration's predicted
+//! error is not known. `installation`, for a
 //! module in a vehicle (a mount or `installation.vehicle`): `swung` (the calibration in force has an installation
 //! layer), `unswung` (it has none; the 1σ covers the iron the health limits would not show) or `not_calibrated`
 //! (it has none and the field shows the vehicle's iron: swing the vehicle); `null` otherwise.
@@ -100,7 +103,13 @@ pub fn format_json_line(report: &HeadingOutput) -> String {
         temperature_extrapolated: report.temperature_extrapolated,
         device_status: &report.device_status,
         device_flags: report.device_flags,
-        heading_sigma_deg: at_resolution(report.attitude.map(|a| a.heading_sigma_deg), PER_DEGREE),
+        heading_sigma_deg: at_resolution(
+            report
+                .attitude
+                .map(|a| a.heading_sigma_deg)
+                .or(report.plain_heading_sigma_deg),
+            PER_DEGREE,
+        ),
         pitch_sigma_deg: at_resolution(report.attitude.map(|a| a.pitch_sigma_deg), PER_DEGREE),
         roll_sigma_deg: at_resolution(report.attitude.map(|a| a.roll_sigma_deg), PER_DEGREE),
         attitude_quality: report.attitude.map(|a| a.quality.as_str()),

@@ -57,6 +57,10 @@ pub(super) struct Link {
     pub(super) pending: Option<super::Pending>,
     /// Whether a write is out.
     pub(super) writing: bool,
+    /// The plain heading's 1σ parts over the samples before it (`apply --attitude plain`'s, one code).
+    pub(super) plain_sigma: compassd_model::plain_sigma::PlainSigma,
+    /// The latest sample's plain-heading 1σ, degrees, for a heading the estimator did not make.
+    pub(super) plain_sigma_deg: Option<f64>,
 }
 
 impl Session {
@@ -189,6 +193,7 @@ impl Session {
         let estimator_vehicle = self.is_vehicle(file.as_ref());
         let estimator_on = estimator_vehicle && self.estimator_wanted;
         let declination = self.declination_now();
+        let plain_sigma = new_plain_sigma(&self.settings, file.as_ref());
         let estimator = cal
             .as_ref()
             .filter(|_| estimator_on)
@@ -220,6 +225,8 @@ impl Session {
             last_temperature_c: None,
             pending: None,
             writing: false,
+            plain_sigma,
+            plain_sigma_deg: None,
         }
     }
 
@@ -470,6 +477,24 @@ pub(super) fn new_estimator(
             None
         }
     }
+}
+
+/// A plain heading's 1σ as `apply --attitude plain` gives it: the spread over half a second before the
+/// sample, the acceleration's RMS over a second, against the calibration's gravity (its file's accelerometer
+/// reference; without the file, normal gravity at the configured place, as the estimator's).
+pub(super) fn new_plain_sigma(
+    settings: &Settings,
+    file: Option<&CalibrationFile>,
+) -> compassd_model::plain_sigma::PlainSigma {
+    let gravity = file.map_or_else(
+        || {
+            let location = &settings.location;
+            let lat = location.position.map_or(45.0, |(lat, _, _)| lat);
+            compassd_model::geo::normal_gravity_mps2(lat, location.altitude_m)
+        },
+        |f| f.quality.accel.reference,
+    );
+    compassd_model::plain_sigma::PlainSigma::new(0.5, 1.0, gravity)
 }
 
 /// The heading-offset learner for a calibration whose A is `offset_deg`, rate-limited as every automatic

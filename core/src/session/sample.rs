@@ -37,6 +37,7 @@ impl Session {
         let sample = detector_sample(&s, t);
         link.last_temperature_c = sample.temperature_c;
         link.estimate(t, &sample, now);
+        link.plain_sigma_at(t, &sample);
         link.learn(t, &sample);
         let pending = Pending {
             t_s: t,
@@ -149,12 +150,36 @@ impl Session {
         r.field_ut = c.field_ut.map(|_| at.field);
         r.dip_deg = Some(at.dip_deg);
         r.device_flags = u32::from(p.status);
+        r.plain_heading_sigma_deg = link.plain_sigma_deg.filter(|_| r.attitude.is_none());
         widen_for_unswung(&mut r, &link.health);
         self.publish(r);
     }
 }
 
 impl Link {
+    /// The plain heading's 1σ on a sample ([`compassd_model::plain_sigma`]): the calibration's predicted
+    /// heading error, the sample's noise and the tilt an unseen acceleration can cause. Unknown without the
+    /// predicted error (a calibration whose file is not here) or a solution.
+    fn plain_sigma_at(&mut self, t: f64, sample: &Sample) {
+        let Some(c) = self.cal.as_ref() else {
+            self.plain_sigma_deg = None;
+            return;
+        };
+        let solved = c
+            .corrected_at(&sample.accel, &sample.mag, sample.temperature_c)
+            .zip(c.attitude_at(&sample.accel, &sample.mag, sample.temperature_c));
+        self.plain_sigma_deg = solved.and_then(|((a, m), (at, _))| {
+            let parts = self.plain_sigma.push(
+                t,
+                &a,
+                &m,
+                at.dip_deg,
+                c.predicted_heading_error_deg.unwrap_or(f64::NAN),
+            );
+            Some(parts.heading_sigma_deg).filter(|s| s.is_finite())
+        });
+    }
+
     /// The estimator on a sample, corrected at its temperature; the quality said, held.
     fn estimate(&mut self, t: f64, sample: &Sample, now: SystemTime) {
         let (Some(e), Some(c)) = (self.estimator.as_mut(), self.cal.as_ref()) else {
@@ -264,6 +289,7 @@ impl Link {
             "ok".into()
         };
         r.attitude = self.said;
+        r.plain_heading_sigma_deg = self.plain_sigma_deg.filter(|_| r.attitude.is_none());
         widen_for_unswung(&mut r, &self.health);
         Some(r)
     }
@@ -320,6 +346,9 @@ fn widen_for_unswung(r: &mut HeadingOutput, health: &HealthMonitor) {
     }
     if let Some(a) = r.attitude.as_mut() {
         a.heading_sigma_deg = health.widened_heading_sigma_deg(a.heading_sigma_deg);
+    }
+    if let Some(s) = r.plain_heading_sigma_deg.as_mut() {
+        *s = health.widened_heading_sigma_deg(*s);
     }
     r.predicted_heading_error_deg =
         Some(health.widened_heading_sigma_deg(r.predicted_heading_error_deg.unwrap_or(0.0)));

@@ -591,3 +591,58 @@ fn a_declared_boat_without_gnss_or_swing_gets_the_seaway_model_and_is_unswung() 
         }
     }
 }
+
+/// Off the estimator (a module turned by hand: no gpsd, no swing, no boat) the host's plain heading carries
+/// its 1σ (`apply --attitude plain`'s), in the JSON line too, and it is honest: within 2σ of the truth for at
+/// least 90 % of the headings, moving between the poses too. Before, `heading_sigma_deg` was null.
+#[test]
+fn a_plain_heading_is_served_with_an_honest_sigma() {
+    let module = TruthModule::random(40);
+    let file = hand_held_file(&module, 41);
+    let extra = format!(
+        "[location]\nsource = \"config\"\nfield_ut = {}\ndeclination_deg = {}\n",
+        module.environment.field_ut, module.environment.declination_deg
+    );
+    let mut session = Session::new(settings(&extra), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let motion = MotionSettings {
+        rate_hz: RATE_HZ,
+        ..MotionSettings::default()
+    };
+    let mut served = Served::default();
+    for (n, s) in SampleStream::new(
+        module.clone(),
+        &MotionScript::HandHeld { poses: 12 },
+        motion,
+        42,
+    )
+    .enumerate()
+    {
+        let t = n as f64 / RATE_HZ;
+        session.handle_sample(wire(&s.raw, (t * 1e6) as u64), Instant::now(), host_time(t));
+        drain(&mut session, &mut served, Some((s.heading_deg, s.moving)));
+    }
+    assert!(served.headings.len() > 500, "{}", served.headings.len());
+    let mut within = [0, 0];
+    let mut count = [0, 0];
+    for (r, truth, moving) in &served.headings {
+        assert!(r.attitude.is_none(), "the estimator ran: {:?}", r.attitude);
+        let sigma = r.plain_heading_sigma_deg.unwrap();
+        assert!(sigma.is_finite() && sigma > 0.0, "{sigma}");
+        let line: serde_json::Value =
+            serde_json::from_str(&crate::output::json::format_json_line(r)).unwrap();
+        assert!(line["heading_sigma_deg"].as_f64().is_some(), "{line}");
+        assert!(line["attitude_quality"].is_null(), "{line}");
+        let e = compassd_model::heading::heading_difference_deg(r.heading_deg.unwrap(), *truth);
+        count[usize::from(*moving)] += 1;
+        within[usize::from(*moving)] += usize::from(e.abs() <= 2.0 * sigma);
+    }
+    let share = (within[0] + within[1]) as f64 / served.headings.len() as f64;
+    eprintln!(
+        "plain, within 2σ: still {}/{}, moving {}/{}",
+        within[0], count[0], within[1], count[1]
+    );
+    assert!(count[1] > 0);
+    assert!(share >= 0.9, "within 2σ: {share:.3}");
+}
