@@ -61,6 +61,8 @@ pub(super) struct Link {
     pub(super) plain_sigma: compassd_model::plain_sigma::PlainSigma,
     /// The latest sample's plain-heading 1σ, degrees, for a heading the estimator did not make.
     pub(super) plain_sigma_deg: Option<f64>,
+    /// The latest sample's device time, seconds: a step back is the module restarting.
+    pub(super) last_sample_t_s: Option<f64>,
 }
 
 impl Session {
@@ -227,6 +229,7 @@ impl Session {
             writing: false,
             plain_sigma,
             plain_sigma_deg: None,
+            last_sample_t_s: None,
         }
     }
 

@@ -34,6 +34,14 @@ impl Session {
             }
             return;
         };
+        if let Some(before) = link.last_sample_t_s.replace(t).filter(|&b| restarted(b, t)) {
+            tracing::warn!(
+                device_time_before_s = before,
+                device_time_now_s = t,
+                "the module restarted (its device time went back to {t:.1} s from {before:.1} s without \
+                 an unplug): a reset or a brown-out; check its power if this repeats"
+            );
+        }
         let sample = detector_sample(&s, t);
         link.last_temperature_c = sample.temperature_c;
         link.estimate(t, &sample, now);
@@ -335,6 +343,13 @@ impl Link {
             },
         })
     }
+}
+
+/// A step back of the device time by more than a second: the module restarted (its clock starts at 0). A
+/// wrap of the µs counter counts forward ([`crate::stream::DeviceClock`]); a frame a few samples out of order
+/// is not a restart.
+pub(super) fn restarted(before_s: f64, now_s: f64) -> bool {
+    now_s < before_s - 1.0
 }
 
 /// A heading of an installation never swung is never confident: its σ and the predicted heading error widen by

@@ -646,3 +646,25 @@ fn a_plain_heading_is_served_with_an_honest_sigma() {
     assert!(count[1] > 0);
     assert!(share >= 0.9, "within 2σ: {share:.3}");
 }
+
+/// A restart of the module (its device time 59.9 → 0.0 s, qa's finding) is seen once, as a step back; a
+/// frame out of order by a sample is not one, nor the µs counter's wrap (counted forward).
+#[test]
+fn a_restart_is_a_step_back_of_the_device_time() {
+    use super::sample::restarted;
+    let mut clock = crate::stream::DeviceClock::default();
+    let mut times: Vec<f64> = [59_900_000u32, 59_920_000, 0, 20_000, 0, 40_000]
+        .iter()
+        .map(|&us| clock.seconds(us))
+        .collect();
+    let seen = times.windows(2).filter(|w| restarted(w[0], w[1])).count();
+    // The restart, not the frame out of order after it (0.02 → 0.0 s).
+    assert_eq!(seen, 1, "{times:?}");
+    assert!(!restarted(10.04, 10.02));
+    // The wrap of the µs counter.
+    times = [u32::MAX - 10_000, 10_000]
+        .iter()
+        .map(|&us| clock.seconds(us))
+        .collect();
+    assert!(!restarted(times[0], times[1]), "{times:?}");
+}

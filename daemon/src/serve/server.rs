@@ -398,7 +398,7 @@ impl Outputs {
             tasks: TaskTracker::new(),
         };
         for (key, addr) in cfg.non_loopback_listeners() {
-            tracing::warn!(output = key, %addr, "listening on a non-loopback address");
+            tracing::warn!(output = log_name(key), %addr, "listening on a non-loopback address");
         }
         let mut units = outputs.units.lock().await;
         outputs.spawn_moved(&mut units, cfg, moved, bound);
@@ -433,7 +433,7 @@ impl Outputs {
                 restarted.push(key);
                 if now {
                     tracing::info!(
-                        output = key,
+                        output = log_name(key),
                         "address changed: the old one closes with its clients"
                     );
                 }
@@ -443,7 +443,7 @@ impl Outputs {
             if (key == "output.nmea_tcp" && moved.nmea_tcp)
                 || (key == "output.json_tcp" && moved.json_tcp)
             {
-                tracing::warn!(output = key, %addr, "listening on a non-loopback address");
+                tracing::warn!(output = log_name(key), %addr, "listening on a non-loopback address");
             }
         }
         self.spawn_moved(&mut units, new, moved, bound);
@@ -827,6 +827,12 @@ where
             },
         }
     }
+}
+
+/// An output as the log names it: `json_tcp`, as the listener's and the clients' lines do (a config key
+/// such as `output.json_tcp`, as errors and a reload's answer name it, loses its table).
+fn log_name(key: &str) -> &str {
+    key.strip_prefix("output.").unwrap_or(key)
 }
 
 /// Cap the kernel's send buffer of a client socket at `bytes` (Linux doubles it; its minimum is
