@@ -474,6 +474,13 @@ impl UnswungCheck {
     }
 }
 
+/// The reason before the first judged pose.
+const WAITING_FOR_POSES: &str = "judging: waiting for static poses";
+/// The same in a vehicle never swung, whose field is judged while it moves too.
+const WAITING_UNSWUNG: &str =
+    "judging: the field on every sample (an installation never swung), the \
+                               calibration's health at static poses (none yet)";
+
 /// Health of the calibration judged on the static poses the service sees.
 #[derive(Debug)]
 pub struct HealthMonitor {
@@ -522,7 +529,7 @@ impl HealthMonitor {
             history: VecDeque::new(),
             offset_baseline: None,
             state: CalibrationHealth::Unknown,
-            reason: Some(cannot.unwrap_or_else(|| "judging: waiting for static poses".into())),
+            reason: Some(cannot.unwrap_or_else(|| WAITING_FOR_POSES.into())),
             run: None,
             last: None,
             episode: None,
@@ -589,6 +596,10 @@ impl HealthMonitor {
         self.settings = settings;
         self.unswung = (settings.unswung_check && settings.mode != HealthMode::Off)
             .then(UnswungCheck::default);
+        // In a vehicle never swung the field is judged on every sample, not only at a stop (a boat has none).
+        if self.unswung.is_some() && self.reason.as_deref() == Some(WAITING_FOR_POSES) {
+            self.reason = Some(WAITING_UNSWUNG.to_owned());
+        }
     }
 
     /// Judges the field of one sample for an installation never swung; flags it once the window's median (or
