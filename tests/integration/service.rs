@@ -609,7 +609,7 @@ async fn sighup_keeps_the_command_line_the_clients_and_the_link() {
             hdt += usize::from(line.starts_with("$HCHDT"));
         }
         let up_after = uptime_s(&control);
-        // What the module link reads when the module answers (here: a boat gets no estimator) restarts it.
+        // What the module link reads when the module answers (here: `installation.vehicle`) restarts it.
         let mark3 = log.lock().unwrap().len();
         std::fs::write(&config, text_with(30, "boat")).unwrap();
         signal(&child, "HUP");
