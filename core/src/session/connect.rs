@@ -57,6 +57,12 @@ pub(super) struct Link {
     pub(super) pending: Option<super::Pending>,
     /// Whether a write is out.
     pub(super) writing: bool,
+    /// The plain heading's 1σ parts over the samples before it (`apply --attitude plain`'s, one code).
+    pub(super) plain_sigma: compassd_model::plain_sigma::PlainSigma,
+    /// The latest sample's plain-heading 1σ, degrees, for a heading the estimator did not make.
+    pub(super) plain_sigma_deg: Option<f64>,
+    /// The latest sample's device time, seconds: a step back is the module restarting.
+    pub(super) last_sample_t_s: Option<f64>,
 }
 
 impl Session {
@@ -153,7 +159,7 @@ impl Session {
         let mounted = compassd_model::mount::Mount::parse(&self.settings.installation.mount)
             .is_ok_and(|m| m != compassd_model::mount::Mount::NONE);
         let swung = file.is_some_and(|f| f.installation.is_some());
-        let vehicle = self.is_land_vehicle(file);
+        let vehicle = self.is_vehicle(file);
         let settings = settings.in_vehicle(vehicle || mounted || swung, swung);
         health.set_settings(settings);
         (health, settings, learn_dip)
@@ -167,6 +173,12 @@ impl Session {
             && (gpsd || file.is_some_and(|f| f.installation.is_some()))
     }
 
+    /// A vehicle: on land as above; a declared boat always (it never stops for a static pose, and its
+    /// seaway model needs neither GNSS nor a swing).
+    fn is_vehicle(&self, file: Option<&CalibrationFile>) -> bool {
+        self.settings.installation.vehicle == VehicleKind::Boat || self.is_land_vehicle(file)
+    }
+
     fn start_link(
         &self,
         schema: u16,
@@ -177,14 +189,13 @@ impl Session {
         learn_dip: Option<Vec<f64>>,
     ) -> Link {
         let gpsd = self.settings.location.gpsd.is_some();
-        let kind = self.settings.installation.vehicle;
-        let land = kind == VehicleKind::Land;
-        let vehicle = self.is_land_vehicle(file.as_ref());
-        // A declared boat's estimator serves the plain tilt compensation with its own 1σ (its seaway model).
-        let estimator_vehicle =
-            vehicle || (!land && (gpsd || file.as_ref().is_some_and(|f| f.installation.is_some())));
+        let land = self.settings.installation.vehicle == VehicleKind::Land;
+        // A declared boat's estimator serves the plain tilt compensation with its own 1σ (its seaway model),
+        // with or without GNSS, swung or not.
+        let estimator_vehicle = self.is_vehicle(file.as_ref());
         let estimator_on = estimator_vehicle && self.estimator_wanted;
         let declination = self.declination_now();
+        let plain_sigma = new_plain_sigma(&self.settings, file.as_ref());
         let estimator = cal
             .as_ref()
             .filter(|_| estimator_on)
@@ -216,6 +227,9 @@ impl Session {
             last_temperature_c: None,
             pending: None,
             writing: false,
+            plain_sigma,
+            plain_sigma_deg: None,
+            last_sample_t_s: None,
         }
     }
 
@@ -466,6 +480,24 @@ pub(super) fn new_estimator(
             None
         }
     }
+}
+
+/// A plain heading's 1σ as `apply --attitude plain` gives it: the spread over half a second before the
+/// sample, the acceleration's RMS over a second, against the calibration's gravity (its file's accelerometer
+/// reference; without the file, normal gravity at the configured place, as the estimator's).
+pub(super) fn new_plain_sigma(
+    settings: &Settings,
+    file: Option<&CalibrationFile>,
+) -> compassd_model::plain_sigma::PlainSigma {
+    let gravity = file.map_or_else(
+        || {
+            let location = &settings.location;
+            let lat = location.position.map_or(45.0, |(lat, _, _)| lat);
+            compassd_model::geo::normal_gravity_mps2(lat, location.altitude_m)
+        },
+        |f| f.quality.accel.reference,
+    );
+    compassd_model::plain_sigma::PlainSigma::new(0.5, 1.0, gravity)
 }
 
 /// The heading-offset learner for a calibration whose A is `offset_deg`, rate-limited as every automatic

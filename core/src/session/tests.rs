@@ -558,3 +558,113 @@ fn installation_vehicle_chooses_the_estimators_motion_model() {
         qualities[1].len()
     );
 }
+
+/// A declared boat without gpsd and never swung (qa's finding): the estimator runs (its seaway model, with
+/// its own 1σ, not GNSS-aided) and the heading says the installation is `unswung`; before, neither.
+#[test]
+fn a_declared_boat_without_gnss_or_swing_gets_the_seaway_model_and_is_unswung() {
+    let module = TruthModule::random(37);
+    let file = hand_held_file(&module, 38);
+    let extra = format!(
+        "[location]\nsource = \"config\"\nfield_ut = {}\ndeclination_deg = {}\n\n[installation]\nvehicle = \"boat\"\n",
+        module.environment.field_ut, module.environment.declination_deg
+    );
+    let mut session = Session::new(settings(&extra), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let served = DriveRun::new(&module, 39).run(&mut session, 0.0, 60.0, 0.0, false);
+    assert!(!served.headings.is_empty());
+    let q = served.qualities();
+    let seaway = q
+        .iter()
+        .filter(|q| matches!(q, Some(AttitudeQuality::Seaway)))
+        .count();
+    assert!(seaway > q.len() / 2, "{seaway} of {} seaway", q.len());
+    for (r, _, _) in &served.headings {
+        assert_eq!(
+            r.installation,
+            Some(crate::output::InstallationState::Unswung)
+        );
+        if let Some(a) = r.attitude {
+            assert!(a.heading_sigma_deg.is_finite() && a.heading_sigma_deg > 0.0);
+            assert!(!a.gnss_aided);
+        }
+    }
+}
+
+/// Off the estimator (a module turned by hand: no gpsd, no swing, no boat) the host's plain heading carries
+/// its 1σ (`apply --attitude plain`'s), in the JSON line too, and it is honest: within 2σ of the truth for at
+/// least 90 % of the headings, moving between the poses too. Before, `heading_sigma_deg` was null.
+#[test]
+fn a_plain_heading_is_served_with_an_honest_sigma() {
+    let module = TruthModule::random(40);
+    let file = hand_held_file(&module, 41);
+    let extra = format!(
+        "[location]\nsource = \"config\"\nfield_ut = {}\ndeclination_deg = {}\n",
+        module.environment.field_ut, module.environment.declination_deg
+    );
+    let mut session = Session::new(settings(&extra), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let motion = MotionSettings {
+        rate_hz: RATE_HZ,
+        ..MotionSettings::default()
+    };
+    let mut served = Served::default();
+    for (n, s) in SampleStream::new(
+        module.clone(),
+        &MotionScript::HandHeld { poses: 12 },
+        motion,
+        42,
+    )
+    .enumerate()
+    {
+        let t = n as f64 / RATE_HZ;
+        session.handle_sample(wire(&s.raw, (t * 1e6) as u64), Instant::now(), host_time(t));
+        drain(&mut session, &mut served, Some((s.heading_deg, s.moving)));
+    }
+    assert!(served.headings.len() > 500, "{}", served.headings.len());
+    let mut within = [0, 0];
+    let mut count = [0, 0];
+    for (r, truth, moving) in &served.headings {
+        assert!(r.attitude.is_none(), "the estimator ran: {:?}", r.attitude);
+        let sigma = r.plain_heading_sigma_deg.unwrap();
+        assert!(sigma.is_finite() && sigma > 0.0, "{sigma}");
+        let line: serde_json::Value =
+            serde_json::from_str(&crate::output::json::format_json_line(r)).unwrap();
+        assert!(line["heading_sigma_deg"].as_f64().is_some(), "{line}");
+        assert!(line["attitude_quality"].is_null(), "{line}");
+        let e = compassd_model::heading::heading_difference_deg(r.heading_deg.unwrap(), *truth);
+        count[usize::from(*moving)] += 1;
+        within[usize::from(*moving)] += usize::from(e.abs() <= 2.0 * sigma);
+    }
+    let share = (within[0] + within[1]) as f64 / served.headings.len() as f64;
+    eprintln!(
+        "plain, within 2σ: still {}/{}, moving {}/{}",
+        within[0], count[0], within[1], count[1]
+    );
+    assert!(count[1] > 0);
+    assert!(share >= 0.9, "within 2σ: {share:.3}");
+}
+
+/// A restart of the module (its device time 59.9 → 0.0 s, qa's finding) is seen once, as a step back; a
+/// frame out of order by a sample is not one, nor the µs counter's wrap (counted forward).
+#[test]
+fn a_restart_is_a_step_back_of_the_device_time() {
+    use super::sample::restarted;
+    let mut clock = crate::stream::DeviceClock::default();
+    let mut times: Vec<f64> = [59_900_000u32, 59_920_000, 0, 20_000, 0, 40_000]
+        .iter()
+        .map(|&us| clock.seconds(us))
+        .collect();
+    let seen = times.windows(2).filter(|w| restarted(w[0], w[1])).count();
+    // The restart, not the frame out of order after it (0.02 → 0.0 s).
+    assert_eq!(seen, 1, "{times:?}");
+    assert!(!restarted(10.04, 10.02));
+    // The wrap of the µs counter.
+    times = [u32::MAX - 10_000, 10_000]
+        .iter()
+        .map(|&us| clock.seconds(us))
+        .collect();
+    assert!(!restarted(times[0], times[1]), "{times:?}");
+}
