@@ -20,6 +20,10 @@
 
 use nalgebra::Vector3;
 
+/// The accelerometer's scale error a calibration may leave in `|f|` at rest, as a fraction of g: below it a
+/// window's `|f|² − g²` is not read as a held acceleration.
+const SCALE_ALLOWANCE: f64 = 0.005;
+
 /// The samples before a row that its spread and its acceleration's RMS are taken over.
 #[derive(Debug, Clone)]
 pub struct PlainSigma {
@@ -126,7 +130,21 @@ impl PlainSigma {
             .sum::<f64>()
             / self.samples.len() as f64;
         let magnitude_offset = (accel.norm() - g).abs().max(mean_square_offset.sqrt());
-        let tilt_rad = (accel_spread.powi(2) + magnitude_offset.powi(2)).sqrt() / g;
+        // A horizontal acceleration `a` held through the window (a bend, a long brake) shows in `|f| − g` only
+        // as a²/2g, but in `|f|² − g²` as a² itself: read back as a tilt of a/g, above what the noise and the
+        // calibration's scale error make of `|f|² − g²` (measured on the example drive's plain rows: 68.4 % of
+        // the moving ones within 2σ without it).
+        let mean_excess = self
+            .samples
+            .iter()
+            .map(|s| s.1.norm_squared() - g * g)
+            .sum::<f64>()
+            / self.samples.len() as f64;
+        // Noise adds its variance to the mean (3σ² over three axes); its scatter around it (2g·σ/√n) is not
+        // taken off: a held acceleration that small cannot be told from the noise, and it may be there.
+        let floor = 3.0 * accel_spread.powi(2) + 2.0 * g * SCALE_ALLOWANCE * g;
+        let held = (mean_excess - floor).max(0.0).sqrt();
+        let tilt_rad = (accel_spread.powi(2) + magnitude_offset.powi(2) + held.powi(2)).sqrt() / g;
         let horizontal = field.norm() * dip_deg.to_radians().cos();
         plain_heading_sigma_deg(calibration_deg, field_noise, horizontal, tilt_rad, dip_deg)
     }
@@ -201,6 +219,27 @@ mod tests {
         let p = p.unwrap();
         let tilt_rad = (p.tilt_deg / 60f64.to_radians().tan()).to_radians();
         assert!(tilt_rad > 0.05 && tilt_rad < 0.3, "{p:?}");
+    }
+
+    #[test]
+    fn a_held_acceleration_claims_its_tilt() {
+        // A bend's 3 m/s² held for 2 s (longer than the window): no spread left to see it, and |f| − g is only
+        // 0.44 m/s²; |f|² − g² is a² = 9 (m/s²)². The true tilt error is atan(3/g) = 0.297 rad (before: 0.045).
+        let g = 9.80665;
+        let m0 = Vector3::new(25.0, 0.0, 43.3);
+        let mut s = PlainSigma::new(0.5, 1.0, g);
+        let mut p = None;
+        for i in 0..200 {
+            let ay = if i >= 100 { 3.0 } else { 0.0 };
+            p = Some(s.push(i as f64 * 0.01, &Vector3::new(0.0, ay, -g), &m0, 60.0, 0.1));
+        }
+        let p = p.unwrap();
+        let tilt_rad = (p.tilt_deg / 60f64.to_radians().tan()).to_radians();
+        let truth = (3.0 / g).atan();
+        assert!(
+            tilt_rad > 0.9 * truth && tilt_rad < 1.5 * truth,
+            "{tilt_rad} against {truth}"
+        );
     }
 
     #[test]
