@@ -246,6 +246,9 @@ const SEAWAY_NIS_ON: f64 = 12.0;
 const SEAWAY_STOP_S: f64 = 1.0;
 /// A seaway is not detected within this time of a stop, s.
 const SEAWAY_NO_STOP_S: f64 = 30.0;
+/// The fixes' innovations say a seaway only if the down swung as a hull's does ([`swell::Swell::swinging`])
+/// within this time (a few wave periods: a sea's swing pauses in a lull), s.
+const SEAWAY_WAVE_RECENT_S: f64 = 30.0;
 /// Above this RMS excess of the climb's innovations (see [`CLIMB_EXCESS_MAX_RAD`]; measured 5-19° in the
 /// truth model's seaway, below 0.6° on its roads) the vehicle is a hull in a seaway, radians.
 const SEAWAY_CLIMB_EXCESS_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
@@ -840,6 +843,9 @@ pub struct AttitudeEstimator {
     carried: bool,
     /// The accelerometer's and the field's swing (a hull in a seaway without GNSS).
     swell: swell::Swell,
+    /// When (filter time) the swing last turned back as a hull's does ([`swell::Swell::swinging`]): the
+    /// wave evidence the fixes' innovations need to say a seaway ([`Self::track_nis`]).
+    wave_t: Option<f64>,
 }
 
 /// One half of the output's window: samples and their sums.
@@ -1303,6 +1309,7 @@ impl AttitudeEstimator {
             moving: false,
             carried: false,
             swell: swell::Swell::default(),
+            wave_t: None,
         })
     }
 
@@ -2051,7 +2058,15 @@ impl AttitudeEstimator {
                         .climb_since
                         .zip(self.climb_t)
                         .is_some_and(|(a, b)| b - a >= CLIMB_EXCESS_TIME_S);
-                if (self.nis_mean > SEAWAY_NIS_ON || climb_off) && !stopped {
+                // A high NIS or climb excess says only that the road model does not fit (a poor receiver, a
+                // clock step, a wrong mount do as well as a hull): it says a seaway only with the waves' own
+                // evidence, a swing that turns back within SEAWAY_WAVE_RECENT_S (`ATT_TOGGLES=524288`: without).
+                let waves = self.toggle(524288)
+                    || self
+                        .wave_t
+                        .zip(self.filter_t)
+                        .is_some_and(|(w, f)| f - w <= SEAWAY_WAVE_RECENT_S);
+                if (self.nis_mean > SEAWAY_NIS_ON || climb_off) && !stopped && waves {
                     #[cfg(test)]
                     if !self.seaway && std::env::var("ATT_DEBUG_WHY").is_ok() {
                         println!(
@@ -2217,6 +2232,9 @@ impl AttitudeEstimator {
         let dt = dt.min(MAX_SAMPLE_GAP_S);
         self.filter_t = Some(b.t_s);
         self.swell.push(b.t_s, &b.f, &b.m);
+        if self.swell.swinging() {
+            self.wave_t = Some(b.t_s);
+        }
         #[cfg(test)]
         self.debug_swell(b.t_s);
         self.track_swell(b.t_s);

@@ -1220,6 +1220,19 @@ fn truth_run_from(
     arms: TruthArms,
     start_s: f64,
 ) -> TruthScore {
+    truth_run_vibrating(kind, seed, gnss, arms, start_s, None)
+}
+
+/// [`truth_run_from`] with the drive's road vibration at `vibration_mps2` (m/s² RMS per axis at 25 m/s) when
+/// given.
+fn truth_run_vibrating(
+    kind: TruthKind,
+    seed: u64,
+    gnss: Option<TruthGnss>,
+    arms: TruthArms,
+    start_s: f64,
+    vibration_mps2: Option<f64>,
+) -> TruthScore {
     use crate::truth::drive::{
         gnss_fixes, Drive, DriveParams, GnssSettings, Trajectory, VehicleStream,
     };
@@ -1243,6 +1256,7 @@ fn truth_run_from(
             .unwrap_or(p.compliance_deg_per_mps2),
         module_m: arms.module_m,
         antenna_m: arms.antenna_m,
+        vibration_mps2: vibration_mps2.unwrap_or(p.vibration_mps2),
         ..p
     };
     let trajectory = match kind {
@@ -2835,10 +2849,11 @@ fn a_course_that_disagrees_with_the_heading_is_said_and_the_sigma_covers_it() {
 
 /// A GNSS clock step of +5 s from the 600th fix (each later fix stamped 5 s late: the velocity of `t − 5 s`) in
 /// the car drives of seeds 1-3: the fixes are refused as not fitting the motion (counted, quality
-/// `gnss_time_misfit`), no seaway once said, and the heading is the no-GNSS one with its 1σ. The same drives
+/// `gnss_time_misfit`), never a seaway, and the heading is the no-GNSS one with its 1σ. The same drives
 /// without the step never say it. Before: the fixes fed the filter, the χ² gate reset it again and again, and
-/// the road model's innovations took the drive for a seaway. Not yet met: until the misfit is said (30-76 s
-/// after the step, seeds 1-3: tuned on them) seed 2 is served as a seaway for 37 s.
+/// the road model's innovations took the drive for a seaway; then, until the misfit was said (30-76 s after
+/// the step), seed 2 was served as a seaway for 37 s (3680 samples, 83.2 % within 2σ; seed 3: 420 samples):
+/// the innovations now need the waves' swing to say a seaway (`ATT_TOGGLES=524288`: without).
 #[test]
 fn a_gnss_clock_step_is_refused_and_the_estimator_runs_without_gnss() {
     for seed in 1..=3u64 {
@@ -2856,7 +2871,6 @@ fn a_gnss_clock_step_is_refused_and_the_estimator_runs_without_gnss() {
             let mut est = AttitudeEstimator::new(settings()).unwrap();
             let mut next_fix = 0;
             let (mut said, mut seaway, mut moving, mut within) = (0, 0, 0, 0);
-            let mut seaway_after = 0;
             let mut first_said = None;
             for (i, s) in d.samples.iter().enumerate() {
                 while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
@@ -2873,7 +2887,6 @@ fn a_gnss_clock_step_is_refused_and_the_estimator_runs_without_gnss() {
                     AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss
                 ) {
                     seaway += 1;
-                    seaway_after += usize::from(first_said.is_some());
                 }
                 if d.moving[i] && s.t_s >= 5.0 {
                     let err = heading_difference_deg(out.heading_deg, d.truth[i].0);
@@ -2888,15 +2901,52 @@ fn a_gnss_clock_step_is_refused_and_the_estimator_runs_without_gnss() {
                 100.0 * share,
                 est.fix_counts()
             );
-            assert_eq!(seaway_after, 0, "seed {seed}");
+            assert_eq!(
+                seaway, 0,
+                "seed {seed}, step {step}: samples served as a seaway"
+            );
+            assert!(share >= 0.9, "seed {seed}, step {step}: {share}");
             if step {
                 assert!(said > 0 && est.fix_counts().time_misfit > 0, "seed {seed}");
-                assert!(share >= 0.8, "seed {seed}: {share}");
             } else {
                 assert_eq!(est.fix_counts().time_misfit, 0, "seed {seed}");
-                assert_eq!(seaway, 0, "seed {seed}");
-                assert!(share >= 0.9, "seed {seed}: {share}");
             }
         }
     }
+}
+
+#[test]
+fn a_land_drive_with_a_poor_receiver_and_strong_vibration_is_never_a_seaway() {
+    // A 1 Hz receiver 0.3 s off its stamps with 0.3 m/s of noise, and 1.2 m/s² of road vibration: the road
+    // model's innovations stay high (it does not fit), but nothing swings back as a hull does. Before the
+    // entry needed the waves' evidence the NIS alone said seaway (the CLI's seed-41 drive: 18101 rows
+    // `seaway_gnss`, 6.94° moving RMS, max 54.8°; `ATT_TOGGLES=524288` restores that entry here).
+    let poor = TruthGnss {
+        rate_hz: 1.0,
+        latency_s: 0.2,
+        offset_s: 0.3,
+        noise_mps: 0.3,
+    };
+    for seed in [41, 42] {
+        let s = truth_run_vibrating(
+            TruthKind::Road,
+            seed,
+            Some(poor),
+            TruthArms::NONE,
+            0.0,
+            Some(1.2),
+        );
+        println!("road seed {seed}, poor receiver, 1.2 m/s²: {}", s.line());
+        assert!(s.moving.len() > 1000, "{} moving samples", s.moving.len());
+        assert_eq!(s.seaway, 0, "seed {seed}: the seaway model served");
+    }
+    // A hull with the same receiver is still told by its swing.
+    let b = truth_run(TruthKind::Seaway, 41, Some(poor));
+    println!("seaway seed 41, poor receiver: {}", b.line());
+    let share = b.seaway as f64 / b.moving.len() as f64;
+    assert!(
+        share > 0.9,
+        "seaway model on {:.1} % of moving",
+        100.0 * share
+    );
 }
