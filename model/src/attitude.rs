@@ -2062,6 +2062,7 @@ impl AttitudeEstimator {
                 // clock step, a wrong mount do as well as a hull): it says a seaway only with the waves' own
                 // evidence, a swing that turns back within SEAWAY_WAVE_RECENT_S (`ATT_TOGGLES=524288`: without).
                 let waves = self.toggle(524288)
+                    || self.swell.swinging()
                     || self
                         .wave_t
                         .zip(self.filter_t)
@@ -2232,7 +2233,9 @@ impl AttitudeEstimator {
         let dt = dt.min(MAX_SAMPLE_GAP_S);
         self.filter_t = Some(b.t_s);
         self.swell.push(b.t_s, &b.f, &b.m);
-        if self.swell.swinging() {
+        // Only once the swell has settled: in its first seconds a land vehicle's turn swings as a hull does
+        // (truth-model road seed 22 started at 30 s, a poor receiver: the climb's excess said seaway at 7.7 s).
+        if self.swell.settled() && self.swell.swinging() {
             self.wave_t = Some(b.t_s);
         }
         #[cfg(test)]

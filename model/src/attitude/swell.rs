@@ -277,6 +277,12 @@ impl Swell {
         (dt / MEAN_TIME_S.min(age + dt)).min(1.0)
     }
 
+    /// Whether the statistics have run as long as the rate tests need ([`TILT_RATE_AGE_S`]): before, a turn of
+    /// an estimator started while moving swings as a hull does (see [`Swell::swinging`]).
+    pub(super) fn settled(&self) -> bool {
+        self.age_s() >= TILT_RATE_AGE_S
+    }
+
     /// How long the statistics have run, seconds.
     pub(super) fn age_s(&self) -> f64 {
         self.since.map_or(0.0, |s| self.last_t - s)
