@@ -843,8 +843,9 @@ pub struct AttitudeEstimator {
     carried: bool,
     /// The accelerometer's and the field's swing (a hull in a seaway without GNSS).
     swell: swell::Swell,
-    /// When (filter time) the swing last turned back as a hull's does ([`swell::Swell::swinging`]): the
-    /// wave evidence the fixes' innovations need to say a seaway ([`Self::track_nis`]).
+    /// When (filter time) the swing last turned back as a hull's does ([`swell::Swell::swinging`]) once the
+    /// swell had settled: with the swing now, the wave evidence the fixes' innovations need to say a seaway
+    /// ([`Self::track_nis`]).
     wave_t: Option<f64>,
 }
 
