@@ -98,16 +98,22 @@ struct Unmatched {
     truth_span_s: (f64, f64),
 }
 
+/// A CSV file (cells trimmed) and its header, each failure naming the file.
+fn csv_with_header(p: &Path) -> anyhow::Result<(csv::Reader<std::fs::File>, csv::StringRecord)> {
+    let f = std::fs::File::open(p).with_context(|| format!("{}: cannot open", p.display()))?;
+    let mut r = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_reader(f);
+    let header = r
+        .headers()
+        .with_context(|| format!("{}: cannot read the header", p.display()))?
+        .clone();
+    Ok((r, header))
+}
+
 fn unmatched(heading: &Path, truth: &Path) -> anyhow::Result<Unmatched> {
     let times = |p: &Path, with_heading: bool| -> anyhow::Result<Vec<f64>> {
-        let f = std::fs::File::open(p).with_context(|| format!("{}: cannot open", p.display()))?;
-        let mut r = csv::ReaderBuilder::new()
-            .trim(csv::Trim::All)
-            .from_reader(f);
-        let header = r
-            .headers()
-            .with_context(|| format!("{}: cannot read the header", p.display()))?
-            .clone();
+        let (mut r, header) = csv_with_header(p)?;
         let col = |n: &str| header.iter().position(|c| c == n);
         let (Some(t), h) = (col("t"), col("heading_deg")) else {
             return Ok(Vec::new());
@@ -148,14 +154,7 @@ fn unmatched(heading: &Path, truth: &Path) -> anyhow::Result<Unmatched> {
 /// still row.
 fn still_within_2sigma(heading: &Path, truth: &Path) -> anyhow::Result<Option<(usize, f64)>> {
     let read = |p: &Path, names: [&str; 3]| -> anyhow::Result<Option<Vec<[f64; 3]>>> {
-        let f = std::fs::File::open(p).with_context(|| format!("{}: cannot open", p.display()))?;
-        let mut r = csv::ReaderBuilder::new()
-            .trim(csv::Trim::All)
-            .from_reader(f);
-        let header = r
-            .headers()
-            .with_context(|| format!("{}: cannot read the header", p.display()))?
-            .clone();
+        let (mut r, header) = csv_with_header(p)?;
         let Some(cols) = names
             .iter()
             .map(|n| header.iter().position(|c| c == *n))
