@@ -206,15 +206,7 @@ pub fn swing_drive(
     let (inst, card) = (&judged.installation, &judged.card);
     let mut section = InstallationSection::from_estimate(inst, card, method);
     section.mount = Some(mount.to_string());
-    // The stops' down cannot tell a module turned about the vertical; the drive's turns can (through the new
-    // layer, A left out: A is a few degrees, the mount's yaw is checked against ±20°).
-    let mut unturned = section.clone();
-    unturned.heading_offset_deg = None;
-    unturned.heading_offset_source = Some("unknown".into());
-    let mut base = module.clone();
-    base.installation = None;
-    let layered = base.with_installation(unturned).corrector();
-    match mount_yaw::check_mount_yaw(&layered, drive, &mount) {
+    match check_drive_mount_yaw(module, &section, drive, &mount) {
         Ok(None) => {}
         Ok(Some(note)) => notes.push(note),
         Err(e) if a.force => notes.push(format!("warning (--force): {e}")),
@@ -277,6 +269,27 @@ pub fn swing_drive(
         method,
         notes,
     })
+}
+
+/// The declared mount's yaw against the drive's turns ([`mount_yaw::check_mount_yaw`]), read through the
+/// module layer and the new installation `section` (its mount `mount`): the stops' down cannot tell a module
+/// turned about the vertical, the drive's turns can. A is left out: it is a few degrees, the mount's yaw is
+/// checked against ±20°. One check for `swing` and the live `--calibrate --vehicle`.
+pub fn check_drive_mount_yaw(
+    module: &CalibrationFile,
+    section: &InstallationSection,
+    drive: &[Sample],
+    mount: &Mount,
+) -> Result<Option<String>, mount_yaw::MountYawMismatch> {
+    let mut unturned = section.clone();
+    unturned.mount = Some(mount.to_string());
+    unturned.heading_offset_deg = None;
+    unturned.heading_offset_sigma_deg = None;
+    unturned.heading_offset_source = Some("unknown".into());
+    let mut base = module.clone();
+    base.installation = None;
+    let layered = base.with_installation(unturned).corrector();
+    mount_yaw::check_mount_yaw(&layered, drive, mount)
 }
 
 /// The drive's samples, as `compassd record` wrote them.

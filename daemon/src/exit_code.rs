@@ -142,7 +142,7 @@ fn vehicle(cause: &Cause) -> Option<u8> {
         V::Link(link) => classify(link),
         V::Timeout { .. } | V::GatesFailed(_) => Some(DATAERR),
         // The stops contradict the declared mount: the declaration (--mount, [installation] mount) is wrong.
-        V::Mount(_) => Some(USAGE),
+        V::Mount(_) | V::MountYaw { .. } => Some(USAGE),
         V::Setup(SetupError::Usage(_)) => Some(USAGE),
         V::Setup(_) => Some(CANTCREAT),
         _ => None,

@@ -111,6 +111,19 @@ pub enum VehicleError {
     /// The stops do not fit the declared mount; nothing was written.
     #[error("{0}; nothing was written to the module")]
     Mount(#[source] MountMismatch),
+    /// The drive's turns put the module turned about the vertical from the declared mount (which the stops'
+    /// down cannot tell); nothing was written.
+    #[error(
+        "{source}; the drive is kept in {drive}: `compassd swing --input {drive} --calibration MODULE --mount \
+         {fits}` swings it again without driving (with --force, as declared)",
+        fits = .source.fits
+    )]
+    MountYaw {
+        /// The drive's recording.
+        drive: PathBuf,
+        /// What the drive says of the mount.
+        source: compassd_core::swing::mount_yaw::MountYawMismatch,
+    },
     /// Stopped by the user or a signal.
     #[error("vehicle calibration cancelled; nothing was written to the module")]
     Cancelled,
@@ -143,6 +156,8 @@ pub struct VehicleOutcome {
     pub elapsed_s: f64,
     /// The module.
     pub device: DeviceInfo,
+    /// Notes for the user besides the card (a drive that cannot tell the mount's yaw).
+    pub notes: Vec<String>,
 }
 
 /// Runs a live vehicle calibration on an open link.
@@ -184,8 +199,28 @@ pub async fn calibrate_vehicle_live(
         });
     };
     let (installation, card) = (judged.installation.clone(), judged.card.clone());
+    // The check offline `swing` makes: the stops' down cannot tell a module turned about the vertical, the
+    // drive's turns can (a drive of stops alone cannot: it says so).
+    let mut notes = Vec::new();
+    let section =
+        compassd_core::calfile::InstallationSection::from_estimate(&installation, &card, "swing");
+    match compassd_core::swing::check_drive_mount_yaw(
+        &opts.module,
+        &section,
+        &run.drive,
+        &opts.mount,
+    ) {
+        Ok(None) => {}
+        Ok(Some(note)) => notes.push(note),
+        Err(source) => {
+            return Err(VehicleError::MountYaw {
+                drive: run.raw_path.clone(),
+                source,
+            })
+        }
+    }
     let course = run.gnss.as_ref().map(|g| Course {
-        drive: &g.drive,
+        drive: &run.drive,
         fixes: &g.live.fixes,
         raw_path: &run.raw_path,
     });
@@ -200,6 +235,7 @@ pub async fn calibrate_vehicle_live(
         write: None,
         elapsed_s,
         device,
+        notes,
     };
     if !opts.dry_run {
         // The module layer's temperature coefficients go with it to a schema-2 module (docs/protocol.md 5.6),
@@ -308,17 +344,18 @@ struct VehicleRun<'a> {
     shown_t: f64,
     recorder: RawRecorder,
     raw_path: PathBuf,
-    /// With GNSS: gpsd's fixes on the drive's clock and the whole drive, for the course's headings.
+    /// With GNSS: gpsd's fixes on the drive's clock, for the course's headings.
     gnss: Option<DriveGnss>,
+    /// The whole drive (module frame, device clock): the mount's yaw from its turns, the course's headings.
+    drive: Vec<compassd_model::pose::Sample>,
     /// gpsd's velocity (`--gpsd`), until its follower ends.
     velocity: Option<tokio::sync::watch::Receiver<Option<compassd_core::gpsd_json::VelocityFix>>>,
 }
 
-/// The drive kept for the heading offset from the course.
+/// The GNSS kept for the heading offset from the course.
 #[derive(Default)]
 struct DriveGnss {
     live: compassd_core::swing::LiveGnss,
-    drive: Vec<compassd_model::pose::Sample>,
 }
 
 impl<'a> VehicleRun<'a> {
@@ -353,6 +390,7 @@ impl<'a> VehicleRun<'a> {
             recorder,
             raw_path,
             gnss: opts.gnss.as_ref().map(|_| DriveGnss::default()),
+            drive: Vec::new(),
             velocity: opts
                 .gnss
                 .as_ref()
@@ -553,8 +591,8 @@ impl crate::device_loop::DeviceHandler for VehicleRun<'_> {
         self.samples.push((sample.t_s, sample.mag));
         if let Some(g) = self.gnss.as_mut() {
             g.live.sample(t_s, arrived);
-            g.drive.push(sample);
         }
+        self.drive.push(sample);
         self.show_heading(t_s, &sample);
         if let Some(PoseEvent::Accepted(_)) = self.detector.push(sample) {
             match self.after_stop(t_s) {

@@ -128,6 +128,15 @@ async fn calibrate_vehicle_removes_the_cars_deviation_and_writes_it_back_verifie
         after <= 0.2,
         "with it: {after:.3}° RMS (before {before:.2}°)"
     );
+    // Stops alone (no driving between them): the drive cannot tell the mount's yaw, and says so.
+    assert!(
+        outcome
+            .notes
+            .iter()
+            .any(|n| n.contains("cannot tell the mount's yaw")),
+        "{:?}",
+        outcome.notes
+    );
     let inst = outcome.file.installation.as_ref().unwrap();
     assert!(
         inst.held.iter().any(|h| h.starts_with("heading_offset")),
@@ -407,6 +416,12 @@ async fn calibrate_vehicle_with_the_gnss_measures_the_heading_offset() {
         .unwrap();
     link.close().await;
     sim.shutdown.cancel();
+    // The drive's turns tell the mount's yaw, and the declared one fits: nothing to say of it.
+    assert!(
+        outcome.notes.iter().all(|n| !n.contains("mount's yaw")),
+        "{:?}",
+        outcome.notes
+    );
     let inst = outcome.file.installation.as_ref().unwrap();
     let (a, sigma) = (
         inst.heading_offset_deg.unwrap_or(0.0),
@@ -429,6 +444,39 @@ async fn calibrate_vehicle_with_the_gnss_measures_the_heading_offset() {
         Some(a),
         "installed.toml"
     );
+}
+
+/// The live swing checks the mount's yaw on its drive as offline `swing` does: on the simulator's road drive
+/// (`scenarios/drive.toml`, the module square in the car) declared `Yaw90` (a module turned 90° about the
+/// vertical, which the stops' down cannot tell), the drive's turns refuse it, exit 64, naming the mount that
+/// fits (`--mount None`) and keeping the drive for an offline swing; nothing is written.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calibrate_vehicle_refuses_a_mount_turned_about_the_vertical() {
+    let dir = tempfile::tempdir().unwrap();
+    let module = bench_calibration(&dir.path().join("bench")).await;
+    let car_dir = dir.path().join("drive");
+    std::fs::create_dir_all(&car_dir).unwrap();
+    let sim = start_scenario(&car_dir, scenario("drive.toml"), 9, 40.0).await;
+    let (mut link, mut events) = connect(&sim);
+    let mut opts = vehicle_options(&car_dir, module);
+    opts.calibration.timeout = std::time::Duration::from_secs(3000);
+    opts.mount = compassd_model::mount::Mount::parse("Yaw90").unwrap();
+    let err = calibrate_vehicle_live(&mut link, &mut events, &opts, &CancellationToken::new())
+        .await
+        .unwrap_err();
+    link.close().await;
+    sim.shutdown.cancel();
+    let text = err.to_string();
+    println!("{text}");
+    assert!(matches!(err, VehicleError::MountYaw { .. }), "{text}");
+    assert!(
+        text.contains("give --mount None") && text.contains("drive.csv"),
+        "{text}"
+    );
+    assert!(!car_dir.join("car/installed.toml").exists());
+    assert!(car_dir.join("car/drive.csv").exists());
+    let err = anyhow::Error::new(err);
+    assert_eq!(compassd::exit_code::code_for(&err), compassd::exit::USAGE);
 }
 
 /// `--calibrate --vehicle` takes `--gnss FILE` and `--gpsd HOST:PORT` (its own advice names them): both reach

@@ -208,6 +208,9 @@ async fn the_module(
 
 /// The installation found, the card and where both were saved.
 fn print_outcome(outcome: &crate::live_vehicle::VehicleOutcome, opts: &VehicleOptions) {
+    for note in &outcome.notes {
+        eprintln!("{note}");
+    }
     print!(
         "{}",
         compassd_core::swing::summary_with(
