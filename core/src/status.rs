@@ -89,8 +89,9 @@ pub struct HeadingState {
     pub attitude_quality: Option<&'static str>,
     /// GNSS velocity aids the estimator; `None` without it.
     pub gnss_aided: Option<bool>,
-    /// The latest heading's 1σ, degrees, to 0.01: the estimator's, else the calibration's predicted heading
-    /// error (as `apply` says for a row solved on its own); `None` when neither is known.
+    /// The latest heading's 1σ, degrees, to 0.01: the estimator's, else the plain heading's (the calibration's
+    /// predicted error, the sample's noise and an unseen acceleration's tilt, as `apply --attitude plain` and the
+    /// JSON lines say it), else the calibration's predicted heading error; `None` when none is known.
     pub heading_sigma_deg: Option<f64>,
 }
 
@@ -108,8 +109,9 @@ impl HeadingState {
             estimator: a.is_some(),
             attitude_quality: a.map(|a| a.quality.as_str()),
             gnss_aided: a.map(|a| a.gnss_aided),
-            heading_sigma_deg: a
-                .map(|a| a.heading_sigma_deg)
+            heading_sigma_deg: r
+                .heading_sigma_deg()
+                .filter(|s| s.is_finite())
                 .or(r.predicted_heading_error_deg)
                 .filter(|s| s.is_finite())
                 .map(|s| (s * 100.0).round() / 100.0),
@@ -181,6 +183,40 @@ pub struct ServiceStatus {
     pub true_heading_warning: Option<String>,
     /// How the latest heading served was made; `None` until one is.
     pub heading: Option<HeadingState>,
+    /// The GNSS antenna's offset the estimator holds when `installation.antenna_m` is not declared; `None`
+    /// when it is declared, or nothing is estimated (no estimator, no GNSS fix yet).
+    pub antenna: Option<AntennaState>,
+}
+
+/// The estimated GNSS antenna offset as the status shows it: vehicle axes (forward, starboard, down), m, to
+/// 0.01 m, and the 1σ per axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct AntennaState {
+    /// Forward, starboard, down from the module, m.
+    pub antenna_m: [f64; 3],
+    /// 1σ per axis, m.
+    pub antenna_sigma_m: [f64; 3],
+}
+
+impl AntennaState {
+    /// The session's estimate, rounded to 0.01 m.
+    pub fn of(a: &crate::session::AntennaEstimate) -> Self {
+        let cm = |v: [f64; 3]| v.map(|x| (x * 100.0).round() / 100.0 + 0.0);
+        Self {
+            antenna_m: cm(a.antenna_m),
+            antenna_sigma_m: cm(a.sigma_m),
+        }
+    }
+
+    /// In words, as `apply` prints it: `+0.95, -0.02, -1.10 m (forward, starboard, down) ± 0.20, 0.30, 1.50 m
+    /// (1σ)`.
+    pub fn text(&self) -> String {
+        let [x, y, z] = self.antenna_m;
+        let [sx, sy, sz] = self.antenna_sigma_m;
+        format!(
+            "{x:+.2}, {y:+.2}, {z:+.2} m (forward, starboard, down) ± {sx:.2}, {sy:.2}, {sz:.2} m (1σ)"
+        )
+    }
 }
 
 /// Why no true heading is served, and the fix: gpsd ignores HDG, so without it gpsd has no heading at all.
@@ -265,5 +301,34 @@ impl ServiceStatus {
             .map(|w| format!("; {w}"))
             .unwrap_or_default();
         text + &position + &warning
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::output::{AttitudeInfo, HeadingOutput, HeadingSource};
+
+    /// The status's 1σ of a plain heading is the plain heading's own (what the JSON lines and THS say), not
+    /// the calibration's predicted error alone; the predicted error only when it is not known, the
+    /// estimator's when it made the heading.
+    #[test]
+    fn the_status_sigma_of_a_plain_heading_is_its_own() {
+        let mut r = HeadingOutput::new(1.0, std::time::SystemTime::UNIX_EPOCH, HeadingSource::Host);
+        r.predicted_heading_error_deg = Some(0.3);
+        assert_eq!(HeadingState::of(&r).heading_sigma_deg, Some(0.3));
+        r.plain_heading_sigma_deg = Some(7.456);
+        assert_eq!(HeadingState::of(&r).heading_sigma_deg, Some(7.46));
+        r.plain_heading_sigma_deg = Some(f64::NAN);
+        assert_eq!(HeadingState::of(&r).heading_sigma_deg, Some(0.3));
+        r.attitude = Some(AttitudeInfo {
+            heading_sigma_deg: 1.234,
+            pitch_sigma_deg: 0.5,
+            roll_sigma_deg: 0.5,
+            quality: compassd_model::attitude::AttitudeQuality::GnssAided,
+            dynamic: true,
+            gnss_aided: true,
+        });
+        assert_eq!(HeadingState::of(&r).heading_sigma_deg, Some(1.23));
     }
 }

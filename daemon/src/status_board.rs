@@ -34,6 +34,7 @@ impl StatusBoard {
             position: None,
             true_heading_warning: None,
             heading: None,
+            antenna: None,
         });
         Self {
             tx,
@@ -109,9 +110,10 @@ impl StatusBoard {
         let mut changed = false;
         self.tx.send_if_modified(|s| {
             f(s);
-            // Nothing served: no heading is being made.
+            // Nothing served: no heading is being made, nor an antenna estimated.
             if !s.serving() {
                 s.heading = None;
+                s.antenna = None;
             }
             changed = *s != before;
             changed

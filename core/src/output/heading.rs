@@ -193,6 +193,14 @@ impl HeadingOutput {
         }
     }
 
+    /// The heading's 1σ, degrees: the estimator's when it made the heading, else the plain heading's
+    /// ([`Self::plain_heading_sigma_deg`]); `None` when neither is known. Not finite stays as it is (not valid).
+    pub fn heading_sigma_deg(&self) -> Option<f64> {
+        self.attitude
+            .map(|a| a.heading_sigma_deg)
+            .or(self.plain_heading_sigma_deg)
+    }
+
     /// The magnetic heading normalised to `[0, 360)`, if known and finite.
     pub fn magnetic_heading(&self) -> Option<f64> {
         finite(self.heading_deg).map(normalize_deg)

@@ -170,9 +170,9 @@ fn signed_tenths(deg: f64) -> String {
 ///
 /// | letter | TNT's meaning | compassd's |
 /// |---|---|---|
-/// | `N` | normal | good: the heading valid (1σ ≤ 5°) and, with the attitude estimator, at rest or aided by GNSS velocity (THS `A`); the plain tilt compensation without the estimator |
+/// | `N` | normal | good: the heading valid (1σ ≤ 5°) and, with the attitude estimator, at rest or aided by GNSS velocity (THS `A`); the plain tilt compensation without the estimator, its 1σ within 5° or not known |
 /// | `M` | low warning | no GNSS: moving without GNSS velocity, the tilt carried by the estimator (THS `E`) |
-/// | `L` | low alarm | degraded: the heading's 1σ above 5° (THS `V`) |
+/// | `L` | low alarm | degraded: the heading's 1σ above 5° (THS `V`), the estimator's or the plain heading's |
 /// | `C` | calibration alarm | (heading status only, before the others) the calibration's health is degraded or recalibration is suggested, the module flags a field anomaly, or an installation never swung shows the vehicle's iron (`installation` `not_calibrated`) |
 ///
 /// Who reads it (checked in their sources and, for Signal K, by running its parser): gpsd 3.22 (ATT heading,
@@ -204,11 +204,15 @@ pub fn format_ptnthtm(report: &HeadingOutput) -> Option<String> {
 
 /// The TNT status letter of the report's attitude: `N` good, `M` not GNSS-aided (no GNSS, or a seaway's plain
 /// tilt compensation), `L` degraded (see
-/// [`format_ptnthtm`]); `N` without the attitude estimator.
+/// [`format_ptnthtm`]); without the attitude estimator `N`, or `L` when the plain heading's 1σ is above 5°.
 pub fn ptnthtm_status(report: &HeadingOutput) -> char {
     use compassd_model::attitude::AttitudeQuality as Q;
     let Some(a) = report.attitude else {
-        return 'N';
+        // The plain heading's 1σ, by the estimator's rule (unknown: the calibration's word stands).
+        return match report.plain_heading_sigma_deg {
+            Some(s) if s.is_nan() || s > THS_VALID_SIGMA_DEG => 'L',
+            _ => 'N',
+        };
     };
     // A NaN 1σ is not valid either.
     if a.heading_sigma_deg.is_nan() || a.heading_sigma_deg > THS_VALID_SIGMA_DEG {
@@ -223,13 +227,29 @@ pub fn ptnthtm_status(report: &HeadingOutput) -> char {
     }
 }
 
-/// `THS` (true heading and status) for a report the attitude estimator made, or `None` without a true
-/// heading or without the estimator. The mode indicator: `A` (autonomous: at rest, or moving with GNSS
-/// velocity), `E` (estimated: moving without GNSS, the tilt carried) or `V` (not valid: the heading's 1σ is
-/// above 5°).
+/// `THS` (true heading and status) for a vehicle's report (the estimator's, or a plain heading's whose 1σ is
+/// known: `output.attitude_estimator` off, or no estimate), or `None` without a true heading or off a vehicle
+/// (the bench or hand-held module keeps HDG, HDT and PTNTHTM). The mode indicator: `A` (autonomous: at rest,
+/// moving with GNSS velocity, or the plain tilt compensation), `E` (estimated: moving without GNSS, the tilt
+/// carried) or `V` (not valid: the heading's 1σ, the estimator's or the plain heading's, is above 5°).
 pub fn format_ths(talker: Talker, report: &HeadingOutput) -> Option<String> {
-    let attitude = report.attitude?;
     // HDT's value, not the report's unrounded sum: the two sentences of one report never disagree.
+    let Some(attitude) = report.attitude else {
+        // A vehicle's plain heading by the estimator's rule: a 1σ above the limit (or not a number) is not
+        // valid. `installation` is known exactly for a module in a vehicle.
+        report.installation?;
+        let sigma = report.plain_heading_sigma_deg?;
+        let true_heading = written_true_heading(report)?;
+        let mode = if sigma <= THS_VALID_SIGMA_DEG {
+            'A'
+        } else {
+            'V'
+        };
+        return Some(sentence(&format!(
+            "{talker}THS,{},{mode}",
+            heading_field(true_heading)
+        )));
+    };
     let true_heading = written_true_heading(report)?;
     use compassd_model::attitude::AttitudeQuality as Q;
     // A NaN 1σ is not valid either.
@@ -527,7 +547,7 @@ mod tests {
             let s = format_ths(t, &estimated(10.0, 2.0, Q::GnssAided, sigma)).unwrap_or_default();
             assert!(s.starts_with("$HCTHS,12.0,V*"), "{sigma}: {s}");
         }
-        // Not the estimator's report, or no declination: no THS.
+        // Not the estimator's report and no plain 1σ, or no declination: no THS.
         assert_eq!(format_ths(t, &report(Some(10.0), Some(2.0))), None);
         let mut no_declination = estimated(10.0, 2.0, Q::GnssAided, 1.0);
         no_declination.declination_deg = None;
@@ -582,6 +602,44 @@ mod tests {
         plain.pitch_deg = Some(0.5);
         plain.roll_deg = Some(0.5);
         assert_eq!(letters(&plain), n("N"));
+        // Its 1σ by the estimator's rule: within 5° N, above (or not a number) L.
+        for (sigma, want) in [(0.4, "N"), (5.0, "N"), (5.01, "L"), (f64::NAN, "L")] {
+            plain.plain_heading_sigma_deg = Some(sigma);
+            assert_eq!(letters(&plain), n(want), "{sigma}");
+        }
+    }
+
+    /// A vehicle's plain heading (the estimator did not make it) whose 1σ is known says its validity in THS
+    /// as the estimator's does: `A` within 5°, `V` above or not a number; none while its 1σ is not known, nor
+    /// off a vehicle.
+    #[test]
+    fn ths_says_a_plain_headings_validity_by_its_sigma() {
+        let t = Talker::default();
+        let mut r = report(Some(10.0), Some(2.0));
+        r.plain_heading_sigma_deg = Some(7.5);
+        assert_eq!(format_ths(t, &r), None, "not in a vehicle");
+        r.installation = Some(crate::output::InstallationState::Swung);
+        r.plain_heading_sigma_deg = None;
+        assert_eq!(format_ths(t, &r), None, "no 1σ");
+        for (sigma, mode) in [(0.6, 'A'), (5.0, 'A'), (7.5, 'V'), (f64::NAN, 'V')] {
+            r.plain_heading_sigma_deg = Some(sigma);
+            let s = format_ths(t, &r).unwrap_or_default();
+            check_sentence(&s);
+            assert!(
+                s.starts_with(&format!("$HCTHS,12.0,{mode}*")),
+                "{sigma}: {s}"
+            );
+            // After HDT, with its value.
+            let all = format_nmea(t, &r);
+            let lines: Vec<&str> = all.split_inclusive("\r\n").collect();
+            assert_eq!(lines.len(), 3, "{all}");
+            assert!(
+                lines[1].starts_with("$HCHDT,12.0,") && lines[2] == s,
+                "{all}"
+            );
+        }
+        r.declination_deg = None;
+        assert_eq!(format_ths(t, &r), None, "no true heading");
     }
 
     #[test]

@@ -63,6 +63,8 @@ pub(super) struct Link {
     pub(super) plain_sigma_deg: Option<f64>,
     /// The latest sample's device time, seconds: a step back is the module restarting.
     pub(super) last_sample_t_s: Option<f64>,
+    /// The antenna estimate last said (not declared), for [`Link::antenna_news`].
+    pub(super) antenna_said: Option<super::AntennaEstimate>,
 }
 
 impl Session {
@@ -229,6 +231,7 @@ impl Session {
             writing: false,
             plain_sigma,
             plain_sigma_deg: None,
+            antenna_said: None,
             last_sample_t_s: None,
         }
     }
@@ -323,6 +326,38 @@ impl Link {
         }
     }
 
+    /// The estimator's antenna offset when it is not declared and worth saying: the first after a fix, then
+    /// when it moved ([`super::AntennaEstimate::moved_from`]); with `last` (shutdown, the link ending) the
+    /// latest, if any was said before. `None` when declared, without the estimator or GNSS, or not new.
+    pub(super) fn antenna_news(&mut self, last: bool) -> Option<super::AntennaEstimate> {
+        let e = self.estimator.as_ref()?;
+        if e.settings().antenna_m != nalgebra::Vector3::zeros() {
+            return None;
+        }
+        // Said on the device clock: not before the first sample.
+        let t_s = self.last_sample_t_s?;
+        let (r, sigma) = e.antenna_m();
+        if !(r.iter().chain(sigma.iter()).all(|v| v.is_finite())) {
+            return None;
+        }
+        let now = super::AntennaEstimate {
+            antenna_m: r.into(),
+            sigma_m: sigma.into(),
+            last,
+            t_s,
+        };
+        let news = match &self.antenna_said {
+            None => !last,
+            Some(said) => last || now.moved_from(said),
+        };
+        if !news {
+            return None;
+        }
+        // The last one is said once (shutdown, then the link's end, say nothing twice).
+        self.antenna_said = (!last).then_some(now);
+        Some(now)
+    }
+
     /// `output.attitude_estimator` turned `on` or off by a reload.
     pub(super) fn estimator_wanted(
         &mut self,
@@ -335,6 +370,8 @@ impl Link {
             return;
         }
         self.estimator_on = on;
+        // A new estimator (or none) starts its antenna from the prior: said afresh.
+        self.antenna_said = None;
         self.estimator = match self.cal.as_ref().filter(|_| on) {
             Some(c) => new_estimator(settings, c, self.file.as_ref(), declination),
             None => {

@@ -138,6 +138,45 @@ pub enum Event {
     },
     /// A write put another calibration in force.
     CalibrationChanged(CalibrationChange),
+    /// The estimator's GNSS antenna offset, not declared (`installation.antenna_m` zero): said when it moved
+    /// ([`AntennaEstimate::moved_from`]), and the last one at shutdown or when the link ends; `None`: nothing
+    /// is estimated any more (a reload declared it, or the estimator stopped).
+    Antenna(Option<AntennaEstimate>),
+}
+
+/// The GNSS antenna's offset from the module the estimator holds when it is not declared (`apply` prints the
+/// same at the end of a drive).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AntennaEstimate {
+    /// Vehicle axes (forward, starboard, down), m.
+    pub antenna_m: [f64; 3],
+    /// 1σ per axis, m.
+    pub sigma_m: [f64; 3],
+    /// The last one of the link (shutdown, unplugged).
+    pub last: bool,
+    /// Device time of the latest sample when it was said, s.
+    pub t_s: f64,
+}
+
+impl AntennaEstimate {
+    /// Least move of a component said again, m.
+    pub const MOVE_M: f64 = 0.1;
+    /// Least relative change of a component's 1σ said again.
+    pub const SIGMA_CHANGE: f64 = 0.2;
+    /// Least device time between two said (the 1σ shrinks by a fifth every few fixes while turns teach it).
+    pub const EVERY_S: f64 = 60.0;
+
+    /// Worth saying against the one said before: [`Self::EVERY_S`] later, a component moved by
+    /// [`Self::MOVE_M`] or its 1σ changed by [`Self::SIGMA_CHANGE`] of itself (the estimate converging), so
+    /// the log does not repeat each fix's centimetre.
+    pub fn moved_from(&self, said: &Self) -> bool {
+        self.t_s - said.t_s >= Self::EVERY_S
+            && (0..3).any(|i| {
+                (self.antenna_m[i] - said.antenna_m[i]).abs() >= Self::MOVE_M
+                    || (self.sigma_m[i] - said.sigma_m[i]).abs()
+                        >= Self::SIGMA_CHANGE * said.sigma_m[i]
+            })
+    }
 }
 
 /// A write's outcome, as the driver saw it.
@@ -237,6 +276,9 @@ impl Session {
             self.settings.installation.antenna_m = reload.antenna_m;
             if let Some(link) = self.link.as_mut() {
                 link.antenna_moved(reload.antenna_m);
+                // Declared now: nothing estimated to show; zero again: said afresh from the next fix.
+                link.antenna_said = None;
+                self.events.push_back(Event::Antenna(None));
             }
         }
         if reload.attitude_estimator == self.estimator_wanted {
@@ -247,6 +289,7 @@ impl Session {
         let declination = self.declination_now();
         if let Some(link) = self.link.as_mut() {
             link.estimator_wanted(on, &self.settings, declination);
+            self.events.push_back(Event::Antenna(None));
             tracing::info!(
                 on,
                 "output.attitude_estimator changed: the estimator follows, the module link kept"
@@ -257,12 +300,21 @@ impl Session {
     /// The link ended (unplugged, a read error): what was learnt of this connection goes (the temperature
     /// store saves on the way); the next module starts afresh at [`Session::handle_connected`].
     pub fn handle_unplugged(&mut self) {
+        self.say_last_antenna();
         self.link = None;
         self.commands.clear();
     }
 
-    /// Shutdown: stop the stream.
+    /// The link's last antenna estimate, when one was said (the estimate goes with the link).
+    fn say_last_antenna(&mut self) {
+        if let Some(a) = self.link.as_mut().and_then(|l| l.antenna_news(true)) {
+            self.events.push_back(Event::Antenna(Some(a)));
+        }
+    }
+
+    /// Shutdown: stop the stream (and say the antenna estimate the drive ends with).
     pub fn handle_shutdown(&mut self) {
+        self.say_last_antenna();
         if self.link.is_some() {
             self.commands.push_back(Command::StopStream);
         }
@@ -302,6 +354,9 @@ impl Session {
         };
         if let Some(c) = link.push_fix(fix, declination, auto) {
             self.commands.push_back(c);
+        }
+        if let Some(a) = link.antenna_news(false) {
+            self.events.push_back(Event::Antenna(Some(a)));
         }
     }
 

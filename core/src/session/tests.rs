@@ -306,7 +306,17 @@ fn an_unplug_serves_nothing_and_the_reconnection_starts_afresh() {
     );
     session.handle_unplugged();
     let away = drive.run(&mut session, 60.0, 70.0, 0.0, true);
-    assert!(away.headings.is_empty() && away.events.is_empty() && away.commands.is_empty());
+    // Only the link's last word: the antenna it estimated (not declared here).
+    assert!(
+        away.headings.is_empty()
+            && away
+                .events
+                .iter()
+                .all(|e| matches!(e, Event::Antenna(Some(a)) if a.last))
+            && away.commands.is_empty(),
+        "{:?}",
+        away.events
+    );
     assert!(!session.wants_velocity());
     // Another module (or the same one, restarted): its clock starts again near zero.
     session.handle_connected(connected(&file));
@@ -667,4 +677,76 @@ fn a_restart_is_a_step_back_of_the_device_time() {
         .map(|&us| clock.seconds(us))
         .collect();
     assert!(!restarted(times[0], times[1]), "{times:?}");
+}
+
+/// The antenna the estimator holds when `installation.antenna_m` is not declared is said (for the log and
+/// `compassd status`): at the first fix, then only when it moved (not at each fix), the estimator's own
+/// values; the last one once at shutdown (not again when the link then ends). Declared, nothing is said.
+#[test]
+fn an_undeclared_antenna_is_said_when_it_moves_and_at_shutdown() {
+    let module = TruthModule::random(31);
+    let file = hand_held_file(&module, 32);
+    let antennas = |served: &Served| -> Vec<crate::session::AntennaEstimate> {
+        served
+            .events
+            .iter()
+            .filter_map(|e| match e {
+                Event::Antenna(a) => *a,
+                _ => None,
+            })
+            .collect()
+    };
+    let mut session = Session::new(gpsd_drive_settings(&module, ""), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let mut drive = DriveRun::new(&module, 33);
+    let served = drive.run(&mut session, 0.0, 300.0, 0.0, true);
+    let said = antennas(&served);
+    let fixes = drive.fixes.iter().filter(|f| f.t_s < 300.0).count();
+    assert!(!said.is_empty(), "nothing said over {fixes} fixes");
+    // At most the first, then once a minute.
+    assert!(
+        (2..=6).contains(&said.len()),
+        "{} said over {fixes} fixes: {said:?}",
+        said.len()
+    );
+    assert!(said.iter().all(|a| !a.last));
+    for w in said.windows(2) {
+        assert!(w[1].moved_from(&w[0]), "{:?} said again unmoved", w[1]);
+    }
+    let held = session
+        .link
+        .as_ref()
+        .and_then(|l| l.estimator.as_ref())
+        .map(|e| e.antenna_m())
+        .unwrap();
+    let latest = said.last().unwrap();
+    assert!(
+        (0..3).all(|i| (latest.antenna_m[i] - held.0[i]).abs() < AntennaEstimate::MOVE_M),
+        "{latest:?} against the estimator's {held:?}"
+    );
+    session.handle_shutdown();
+    let mut end = Served::default();
+    drain(&mut session, &mut end, None);
+    let last = antennas(&end);
+    assert_eq!(last.len(), 1, "{last:?}");
+    assert!(last[0].last);
+    assert_eq!(last[0].antenna_m, <[f64; 3]>::from(held.0));
+    session.handle_unplugged();
+    let mut gone = Served::default();
+    drain(&mut session, &mut gone, None);
+    assert!(antennas(&gone).is_empty(), "said twice");
+
+    // Declared: the estimator takes it as given, nothing is estimated or said.
+    let mut session = Session::new(
+        gpsd_drive_settings(&module, "[installation]\nantenna_m = [-1.2, 0.0, -1.0]\n"),
+        (2026, 12, 24),
+    );
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let served = DriveRun::new(&module, 33).run(&mut session, 0.0, 60.0, 0.0, true);
+    session.handle_shutdown();
+    let mut end = Served::default();
+    drain(&mut session, &mut end, None);
+    assert!(antennas(&served).is_empty() && antennas(&end).is_empty());
 }

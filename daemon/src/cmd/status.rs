@@ -287,8 +287,35 @@ fn heading_line(h: &serde_json::Value) -> Option<String> {
     }
     if let Some(s) = h["heading_sigma_deg"].as_f64() {
         t += &format!(", 1σ {s:.2}°");
+        // THS's rule, for the estimator's heading and the plain one alike.
+        let limit = compassd_core::output::nmea::THS_VALID_SIGMA_DEG;
+        if s > limit {
+            t += &format!(" (not valid: above {limit:.0}°, NMEA THS mode V)");
+        }
     }
     Some(t)
+}
+
+/// The estimator's GNSS antenna offset when not declared, from the document's `antenna`
+/// ([`compassd_core::status::AntennaState`]); nothing when it is declared or not estimated.
+fn antenna_line(a: &serde_json::Value) -> Option<String> {
+    let three = |v: &serde_json::Value| -> Option<[f64; 3]> {
+        let v = v.as_array()?;
+        Some([
+            v.first()?.as_f64()?,
+            v.get(1)?.as_f64()?,
+            v.get(2)?.as_f64()?,
+        ])
+    };
+    let state = compassd_core::status::AntennaState {
+        antenna_m: three(&a["antenna_m"])?,
+        antenna_sigma_m: three(&a["antenna_sigma_m"])?,
+    };
+    Some(format!(
+        "antenna       GNSS antenna from the module (estimated, not declared): {}; declare it as \
+         installation.antenna_m when it is known",
+        state.text()
+    ))
 }
 
 /// The service's status document as text; a value the service did not give is "unknown".
@@ -364,6 +391,9 @@ fn service_text(d: &serde_json::Value) -> String {
         }
     }
     if let Some(text) = heading_line(&d["heading"]) {
+        line!("{text}");
+    }
+    if let Some(text) = antenna_line(&d["antenna"]) {
         line!("{text}");
     }
     if let Some(outputs) = d["outputs"].as_object() {
@@ -695,5 +725,26 @@ mod tests {
         assert!(service_text(&d).contains(
             "heading       module: the module's own tilt-compensated HEADING (estimator still, no GNSS aiding), 1σ 0.30°"
         ));
+        assert!(!service_text(&d).contains("not valid"));
+        assert!(
+            !service_text(&d).contains("antenna       "),
+            "none estimated"
+        );
+        let d = serde_json::json!({"antenna": {"antenna_m": [0.95, -0.02, -1.1],
+            "antenna_sigma_m": [0.2, 0.3, 1.5]}});
+        let text = service_text(&d);
+        assert!(
+            text.contains("antenna       GNSS antenna from the module (estimated, not declared): +0.95, -0.02, \
+                 -1.10 m (forward, starboard, down) ± 0.20, 0.30, 1.50 m (1σ)"),
+            "{text}"
+        );
+        // A plain heading whose 1σ is above THS's limit says so as the estimator's would.
+        let d = serde_json::json!({"heading": {"source": "host", "estimator": false,
+            "attitude_quality": null, "gnss_aided": null, "heading_sigma_deg": 7.46}});
+        let text = service_text(&d);
+        assert!(
+            text.contains("each sample's own tilt compensation, 1σ 7.46° (not valid: above 5°, NMEA THS mode V)"),
+            "{text}"
+        );
     }
 }

@@ -99,6 +99,7 @@ pub(crate) fn document(
         "position": status.position,
         "true_heading_warning": status.true_heading_warning,
         "heading": status.heading,
+        "antenna": status.antenna,
     });
     if let (Some(d), serde_json::Value::Object(o)) = (doc.as_object_mut(), outputs.report()) {
         d.extend(o);

@@ -260,6 +260,7 @@ impl Driver<'_> {
                     }
                 });
             }
+            Event::Antenna(a) => say_antenna(board, a),
             Event::CalibrationChanged(change) => {
                 board.update(|s| {
                     if let Some(b) = s.calibration.as_mut() {
@@ -324,6 +325,25 @@ impl Driver<'_> {
             });
         }
     }
+}
+
+/// The estimator's antenna offset (not declared) in the log and on the board (`compassd status`); `None`:
+/// nothing estimated any more. The log says the last one of a link as such (shutdown, unplugged).
+pub(super) fn say_antenna(board: &StatusBoard, a: Option<compassd_core::session::AntennaEstimate>) {
+    let Some(a) = a else {
+        board.update(|s| s.antenna = None);
+        return;
+    };
+    let shown = compassd_core::status::AntennaState::of(&a);
+    tracing::info!(
+        antenna_m = ?shown.antenna_m,
+        antenna_sigma_m = ?shown.antenna_sigma_m,
+        "GNSS antenna from the module{} (estimated, not declared): {}; declare it as installation.antenna_m \
+         when it is known",
+        if a.last { " at the link's end" } else { "" },
+        shown.text()
+    );
+    board.update(|s| s.antenna = Some(shown));
 }
 
 /// What queued up before the stream was (re)started — a backlog the port buffered while nobody read it,

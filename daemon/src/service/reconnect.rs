@@ -88,6 +88,12 @@ async fn serve_until_shutdown(transport: &TransportSpec, ctx: &Context) {
         let (mut link, mut events) = DeviceLink::new(io, timing.request_timeout);
         let result = serve_link(&mut session, ctx, &mut link, &mut events).await;
         session.handle_unplugged();
+        // The link's last words: its antenna estimate (a heading of a link gone is not served).
+        while let Some(e) = session.poll_event() {
+            if let compassd_core::session::Event::Antenna(a) = e {
+                super::driver::say_antenna(&ctx.board, a);
+            }
+        }
         if events.dropped() > 0 {
             // The link keeps the freshest events when the service falls behind; say how many went.
             tracing::warn!(
