@@ -754,6 +754,11 @@ pub struct AttitudeEstimator {
     nis_mean: f64,
     seaway: bool,
     nis_t: Option<f64>,
+    /// The same NIS's running mean for the 1σ ([`Self::road_misfit`]): over all fixes so far until it spans
+    /// [`NIS_TIME_S`] (the seaway's mean starts at its expected 2, which hid the first seconds' misfit), and
+    /// since when it runs (filter time).
+    misfit_mean: f64,
+    misfit_since: Option<f64>,
     /// Filter time of the last slow fix (a stop: a hull at sea does not stop).
     slow_fix_t: Option<f64>,
     /// Test-only switches (bits) that turn single changes off, for measuring each (`ATT_TOGGLES`; 4: the lever
@@ -764,7 +769,8 @@ pub struct AttitudeEstimator {
     /// `undecided_swing`; 8192: no χ² gate on the marine filter's fixes; 16384: the aided filter's still blocks
     /// from the 0.2 s window's stop; 32768: those blocks from 0.1 s into the stop; 65536: no 1σ for a stop not
     /// yet seen, see [`AttitudeEstimator::stop_begun_var`]; 131072: a stop's down followed at 30°/s; 262144: a
-    /// stop served only until the filter has it).
+    /// stop served only until the filter has it; 1048576: no 1σ from the road model's NIS while the kind is
+    /// undecided, see `road_misfit`).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -1261,6 +1267,8 @@ impl AttitudeEstimator {
             nis_mean: 2.0,
             seaway: settings.vehicle == VehicleModel::Boat,
             nis_t: None,
+            misfit_mean: 2.0,
+            misfit_since: None,
             slow_fix_t: None,
             stop_since: None,
             long_stop_since: None,
@@ -1526,7 +1534,7 @@ impl AttitudeEstimator {
         let tilt_cov = match at_rest {
             Some(st) => self.rest_tilt_cov(&st, &down, behind, s.t_s),
             None => {
-                self.moving_tilt_cov(s.t_s, behind)
+                self.moving_tilt_cov(s.t_s, behind) * self.road_misfit()
                     + Matrix2::identity() * self.stop_begun_var(&down)
             }
         };
@@ -2018,13 +2026,36 @@ impl AttitudeEstimator {
         if self.toggles & 4096 != 0 {
             return false;
         }
+        self.kind_undecided() && self.nis_t.is_none() && self.v.is_none() && self.swell.swinging()
+    }
+
+    /// Whether the vehicle's kind is not known: not declared, no seaway latched, no stop seen (by the output,
+    /// by the filter's still blocks, or by a slow fix). A land vehicle that started stopped is decided from
+    /// its first stop on.
+    fn kind_undecided(&self) -> bool {
         self.s.vehicle == VehicleModel::Auto
-            && self.nis_t.is_none()
-            && self.v.is_none()
+            && !self.seaway
             && self.last_stop_t.is_none()
             && self.stood_t.is_none()
             && self.slow_fix_t.is_none()
-            && self.swell.swinging()
+    }
+
+    /// While the vehicle's kind is undecided ([`Self::kind_undecided`]) and the road model is GNSS-aided: how
+    /// far its velocity innovations exceed their prediction, the running mean of their normalised square over
+    /// its 2 degrees of freedom (1 where they fit). The moving tilt's covariance is scaled by it (covariance
+    /// matching). A hull whose swing is not yet seen shows there (the road model does not follow the waves'
+    /// roll, and its own covariance says nothing of it); so does a poor receiver, which is then served with
+    /// the 1σ its innovations say. The 1σ only: a high NIS is no evidence of a hull, the seaway's entry needs
+    /// the waves' swing ([`Self::track_nis`]). `ATT_TOGGLES=1048576` turns it off.
+    fn road_misfit(&self) -> f64 {
+        if self.toggle(1048576)
+            || !self.kind_undecided()
+            || self.v.is_none()
+            || self.nis_t.is_none()
+        {
+            return 1.0;
+        }
+        (self.misfit_mean / 2.0).max(1.0)
     }
 
     /// Whether the plain tilt compensation serves (a boat, declared or detected; see [`VehicleModel`]).
@@ -2041,6 +2072,15 @@ impl AttitudeEstimator {
         let frac = (dt_s / NIS_TIME_S).clamp(0.0, 1.0);
         // One wild fix must not count for ten seconds: each is capped at the gate's χ².
         self.nis_mean += (chi2.min(4.0 * CHI2_2_999) - self.nis_mean) * frac;
+        if let Some(now) = self.nis_t {
+            let since = *self.misfit_since.get_or_insert(now);
+            let w = if dt_s > 0.0 {
+                (dt_s / NIS_TIME_S.min(now - since + dt_s)).min(1.0)
+            } else {
+                1.0
+            };
+            self.misfit_mean += (chi2.min(4.0 * CHI2_2_999) - self.misfit_mean) * w;
+        }
         // A hull at sea does not stop: no seaway within SEAWAY_NO_STOP_S of a slow fix (a yard's tight
         // manoeuvres between stops also strain the road model).
         let stopped = match (self.slow_fix_t, self.nis_t) {

@@ -1152,6 +1152,9 @@ struct TruthScore {
     max_step: f64,
     /// Moving samples served by the seaway model.
     seaway: usize,
+    /// Moving errors and 1σ while the vehicle's kind is undecided and the road model serves (see
+    /// [`AttitudeEstimator::kind_undecided`]), with the sample's time.
+    undecided: Vec<(f64, f64, f64)>,
     /// Moving errors and 1σ by the quality that served them.
     by_quality: std::collections::BTreeMap<&'static str, (Vec<f64>, Vec<f64>)>,
     /// The antenna's offset as the estimator has it ([`AttitudeEstimator::antenna_m`]) at 30, 60, 120 s and
@@ -1173,6 +1176,23 @@ impl TruthScore {
     }
 
     /// How conservative the 1σ is at rest: the RMS of the 1σ over the RMS error.
+    /// The undecided samples' count, RMS error, RMS 1σ and share within 2σ (°, °, fraction).
+    fn undecided_line(&self) -> (usize, f64, f64, f64) {
+        let e: Vec<f64> = self.undecided.iter().map(|u| u.1).collect();
+        let sg: Vec<f64> = self.undecided.iter().map(|u| u.2).collect();
+        let within = self
+            .undecided
+            .iter()
+            .filter(|u| u.1.abs() <= 2.0 * u.2)
+            .count();
+        (
+            e.len(),
+            rms(&e),
+            rms(&sg),
+            within as f64 / e.len().max(1) as f64,
+        )
+    }
+
     fn still_sigma_ratio(&self) -> f64 {
         rms(&self.still_sigma) / rms(&self.still).max(1e-9)
     }
@@ -1446,10 +1466,14 @@ fn truth_run_vibrating(
                         out.quality.as_str()
                     );
                 }
-                score.seaway += usize::from(matches!(
+                let sea = matches!(
                     out.quality,
                     AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss
-                ));
+                );
+                score.seaway += usize::from(sea);
+                if !sea && est.kind_undecided() {
+                    score.undecided.push((t, err, out.heading_sigma_deg));
+                }
                 let q = score.by_quality.entry(out.quality.as_str()).or_default();
                 q.0.push(err);
                 q.1.push(out.heading_sigma_deg);
@@ -1569,6 +1593,15 @@ fn truth_model() {
                 )
             })
             .collect();
+        let (n, e, sg, w) = s.undecided_line();
+        if n > 0 {
+            println!(
+                "  undecided, road model: {n} moving samples ({:.1}-{:.1} s), RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %",
+                s.undecided.first().map_or(0.0, |u| u.0),
+                s.undecided.last().map_or(0.0, |u| u.0),
+                100.0 * w
+            );
+        }
         let ((tau, stau), (psi, spsi)) = s.tau_psi;
         println!(
             "  antenna (m): {}; τ {tau:.3} ± {stau:.3} s, ψ₀ − declination {psi:.2} ± {spsi:.2}°",
@@ -1577,6 +1610,7 @@ fn truth_model() {
         p95s.push(p95(&s.moving));
         worst_within = worst_within.min(s.within_2sigma());
         all.max_step = all.max_step.max(s.max_step);
+        all.undecided.extend(s.undecided);
         all.seaway += s.seaway;
         all.moving.extend(s.moving);
         all.moving_sigma.extend(s.moving_sigma);
@@ -1604,6 +1638,11 @@ fn truth_model() {
             100.0 * within as f64 / e.len().max(1) as f64
         );
     }
+    let (n, e, sg, w) = all.undecided_line();
+    println!(
+        "  undecided, road model (pooled): {n} moving samples, RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %",
+        100.0 * w
+    );
     println!(
         "{kind:?} seeds {seeds}, GNSS {gnss_spec}, {arms:?}: pooled {}; mean p95 {:.2}°, worst seed within 2σ {:.1} %",
         all.line(),
@@ -2949,4 +2988,24 @@ fn a_land_drive_with_a_poor_receiver_and_strong_vibration_is_never_a_seaway() {
         "seaway model on {:.1} % of moving",
         100.0 * share
     );
+}
+
+#[test]
+fn with_gnss_an_undecided_hulls_road_model_widens_its_sigma_by_its_innovations() {
+    // Truth-model seaways 22, 24, 26, 29 (tuning seeds), GNSS 5 Hz, not declared: until the swing is seen
+    // (the swell's tests wait 10 s) the kind is undecided and the road model serves, which does not follow the
+    // waves' roll; its velocity innovations say so (their NIS runs at 5-15 against the 2 it predicts) but its
+    // 1σ did not: measured 83.0 % of those samples within 2σ pooled (seed 22 78.7 %, 29 68.4 %). The moving
+    // tilt's covariance scaled by the NIS over its degrees of freedom: 94.2 % (`ATT_TOGGLES=1048576`: as before).
+    let (mut n, mut within) = (0, 0);
+    for seed in [22, 24, 26, 29] {
+        let s = truth_run(TruthKind::Seaway, seed, Some(TruthGnss::hz(5.0)));
+        let (k, e, sg, w) = s.undecided_line();
+        println!("seaway seed {seed}, GNSS 5 Hz, undecided: {k} samples, RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %", 100.0 * w);
+        n += k;
+        within += (w * k as f64).round() as usize;
+    }
+    assert!(n > 1000, "{n} undecided samples");
+    let share = within as f64 / n as f64;
+    assert!(share >= 0.9, "undecided within 2σ {:.1} %", 100.0 * share);
 }
