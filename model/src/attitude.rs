@@ -1165,7 +1165,8 @@ pub fn disturbance_heading_sigma_rad(
 }
 
 /// `ATT_TOGGLES` (test-only switches, see [`AttitudeEstimator::toggles`]; 1024: the antenna's offset not
-/// estimated when it is not declared, the estimator before that was added).
+/// estimated when it is not declared, the estimator before that was added; 16777216: the antenna's height
+/// `r_z` moved by every update as before, [`AttitudeEstimator::hold_unseen`]).
 #[cfg(test)]
 fn test_toggles() -> u32 {
     std::env::var("ATT_TOGGLES")
@@ -2677,7 +2678,9 @@ impl AttitudeEstimator {
             return;
         }
         self.rejected_in_row = 0;
-        let gain = self.p * hm.transpose() * s_inv;
+        let mut gain = self.p * hm.transpose() * s_inv;
+        let h_rz = hm.column(I_R + 2).norm();
+        self.hold_unseen(&mut gain, h_rz, sigma);
         let dx = gain * y;
         let ikh = Mat::identity() - gain * hm;
         self.p = ikh * self.p * ikh.transpose() + gain * r * gain.transpose();
@@ -2715,7 +2718,8 @@ impl AttitudeEstimator {
                 self.counts.gated += 1;
                 return;
             }
-            let gain = self.p * h.transpose() / s;
+            let mut gain = self.p * h.transpose() / s;
+            self.hold_unseen(&mut gain, h[(0, I_R + 2)], sigma);
             (
                 gain * y,
                 Mat::identity() - gain * h,
@@ -2732,7 +2736,8 @@ impl AttitudeEstimator {
                 self.counts.gated += 1;
                 return;
             }
-            let gain = self.p * hm.transpose() * s_inv;
+            let mut gain = self.p * hm.transpose() * s_inv;
+            self.hold_unseen(&mut gain, hm.column(I_R + 2).norm(), r[(0, 0)].sqrt());
             (
                 gain * y,
                 Mat::identity() - gain * hm,
@@ -2818,7 +2823,8 @@ impl AttitudeEstimator {
         if !(s > 0.0) || !(y * y / s <= CHI2_1_999) {
             return;
         }
-        let gain = self.p * hm.transpose() / s;
+        let mut gain = self.p * hm.transpose() / s;
+        self.hold_unseen(&mut gain, hm[(0, I_R + 2)], r.sqrt());
         let dx = gain * y;
         let ikh = Mat::identity() - gain * hm;
         self.p = ikh * self.p * ikh.transpose() + gain * gain.transpose() * r;
@@ -3084,11 +3090,30 @@ impl AttitudeEstimator {
                 self.leave_seaway();
             }
         }
-        let gain = self.p * hm.transpose() * s_inv;
+        let mut gain = self.p * hm.transpose() * s_inv;
+        // The block's pseudo-measurement has no column in `r`.
+        self.hold_unseen(&mut gain, 0.0, sigma);
         let dx = gain * y;
         let ikh = Mat::identity() - gain * hm;
         self.p = ikh * self.p * ikh.transpose() + gain * r * gain.transpose();
         self.inject(&dx);
+    }
+
+    /// The states an update must not move (a Schmidt "consider" state: its gain row zeroed, so it keeps its
+    /// value and its covariance, which still widens the innovations it enters; the Joseph form keeps `P`
+    /// right for any gain).
+    /// Here: the antenna's height `r_z`, unless this update's own column sees it (`h_rz`, the measurement's
+    /// change per metre of `r_z`, against its noise `sigma`): `r_z` enters a velocity fix only through the
+    /// body's pitch and roll rates, which on a road are a fraction of a degree per second (truth-model roads:
+    /// 0.33°/s RMS, 1 m of `r_z` moving a fix by 6 mm/s against its 80 mm/s), so what moved it were the
+    /// other states' corrections through their correlations with it: `r_z` ended at +0.7 to +2.0 m with a
+    /// 1σ of 0.5-0.9 m where the truth is 0 (and drifted up from the truth in the yard). A fix that the
+    /// prior's spread of `r_z` moves by less than its noise says nothing of `r_z` and leaves it alone.
+    fn hold_unseen<const C: usize>(&self, gain: &mut SMatrix<f64, N, C>, h_rz: f64, sigma: f64) {
+        if self.r_estimated && !self.toggle(16777216) && h_rz.abs() * ANTENNA_PRIOR_SIGMA_M < sigma
+        {
+            gain.row_mut(I_R + 2).fill(0.0);
+        }
     }
 }
 

@@ -2950,3 +2950,26 @@ fn a_land_drive_with_a_poor_receiver_and_strong_vibration_is_never_a_seaway() {
         100.0 * share
     );
 }
+
+#[test]
+fn a_roads_antenna_height_is_left_at_its_prior_where_no_fix_sees_it() {
+    // The truth model's road (tuning seeds 1-2, GNSS 5 Hz, the antenna at the module: truth r = 0). Its
+    // pitch and roll rates (0.3°/s RMS) move a fix by millimetres per metre of `r_z`, so the fixes cannot
+    // tell it; before, the other states' corrections carried it to +1.5 ± 0.8 and +2.0 ± 0.9 m (beyond 1σ,
+    // confidently wrong). Now it stays within its 1σ of the truth; x and y, which the turns see, are still
+    // estimated (within 0.3 m, 1σ ≤ 0.2 m).
+    for seed in [1, 2] {
+        let s = truth_run(TruthKind::Road, seed, Some(TruthGnss::hz(5.0)));
+        let (_, r, sr) = *s.antenna.last().unwrap();
+        assert!(
+            r.z.abs() <= sr.z,
+            "seed {seed}: r_z {:.2} ± {:.2} m",
+            r.z,
+            sr.z
+        );
+        for i in 0..2 {
+            assert!(r[i].abs() <= 0.3 && sr[i] <= 0.2, "seed {seed}: {r} ± {sr}");
+        }
+        assert!(rms(&s.moving) <= 0.8, "seed {seed}: {:.3}°", rms(&s.moving));
+    }
+}
