@@ -1,6 +1,6 @@
 //! Per-sample cost of the attitude estimator (`compassd_model::attitude`): a car turning and accelerating
 //! (a 20 s circle at 10 m/s with a 1.5 m/s² start), with GNSS velocity at 5 Hz and without, and the same
-//! samples through the seaway model (a declared boat, the antenna 2.7 m from the module).
+//! samples through the seaway model (a declared boat, the antenna 2.7 m from the module), with GNSS and without.
 //!
 //! `cargo bench -p compassd-model --bench attitude`
 
@@ -94,16 +94,18 @@ fn bench_attitude(c: &mut Criterion) {
             });
         });
     }
-    group.bench_function("no_gnss", |b| {
-        b.iter(|| {
-            let Ok(mut e) = AttitudeEstimator::new(settings) else {
-                return;
-            };
-            for s in &samples {
-                let _ = black_box(e.push_sample(*s));
-            }
+    for (name, with) in [("no_gnss", settings), ("boat_no_gnss", boat)] {
+        group.bench_function(name, |b| {
+            b.iter(|| {
+                let Ok(mut e) = AttitudeEstimator::new(with) else {
+                    return;
+                };
+                for s in &samples {
+                    let _ = black_box(e.push_sample(*s));
+                }
+            });
         });
-    });
+    }
     group.finish();
 }
 

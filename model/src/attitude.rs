@@ -1382,7 +1382,14 @@ impl AttitudeEstimator {
     /// What was done with the fixes so far.
     pub fn fix_counts(&self) -> FixCounts {
         let (marine_late, marine_retrodicted) = self.marine.late_and_retrodicted();
+        // A declared boat's fixes go to the marine model alone: those it took are the ones used.
+        let used = if self.declared_boat() {
+            self.marine.taken()
+        } else {
+            self.counts.used
+        };
         FixCounts {
+            used,
             marine_late,
             marine_retrodicted,
             marine_gated: self.marine.gated(),
@@ -1392,6 +1399,9 @@ impl AttitudeEstimator {
 
     /// Hands a GNSS fix to the estimator; it is applied when the filter reaches its time.
     pub fn push_fix(&mut self, fix: GnssFix) -> FixDisposition {
+        if self.declared_boat() {
+            return self.push_boat_fix(fix);
+        }
         if let (None, Some((n, e))) = (fix.implausible(), fix.velocity_ne_mps()) {
             self.timefit.fix(fix.t_s, Vector2::new(n, e));
         }
@@ -1411,6 +1421,58 @@ impl AttitudeEstimator {
         disposition
     }
 
+    /// A declared boat's fix: the marine model's alone (the road filter, the course and the time-fit checks
+    /// do not run for a declared boat, see [`Self::declared_boat`]); refused as the road's queue refuses
+    /// (implausible, no velocity, a repeated or older stamp) or as later than the marine model's window.
+    fn push_boat_fix(&mut self, fix: GnssFix) -> FixDisposition {
+        let disposition = self.take_boat_fix(&fix);
+        if disposition != FixDisposition::Queued {
+            self.counts.dropped += 1;
+        }
+        disposition
+    }
+
+    fn take_boat_fix(&mut self, fix: &GnssFix) -> FixDisposition {
+        if let Some(why) = fix.implausible() {
+            return FixDisposition::Implausible(why);
+        }
+        let Some(v) = fix.velocity_ned_mps() else {
+            return FixDisposition::NoVelocity;
+        };
+        if !self.note_fix_stamp(fix.t_s) {
+            return FixDisposition::OutOfOrder;
+        }
+        match self.marine.push_fix(fix.t_s, v, fix.climb_mps.is_some()) {
+            Ok(marine::FixTaken::OnTime | marine::FixTaken::Retrodicted) => FixDisposition::Queued,
+            Ok(marine::FixTaken::TooLate) => FixDisposition::TooLate,
+            Ok(marine::FixTaken::Repeated) => FixDisposition::OutOfOrder,
+            Err(_) => FixDisposition::Implausible("the time or the velocity is not finite"),
+        }
+    }
+
+    /// Keeps a fix's stamp among the newest ones; false (not kept) when it repeats one of them or is older
+    /// than all of them (a fix may come after a later one, taken while the filters have not passed it).
+    fn note_fix_stamp(&mut self, t_s: f64) -> bool {
+        let pos = self.recent_fix_t.partition_point(|t| *t < t_s);
+        let older = pos == 0 && self.recent_fix_t.len() >= RECENT_FIX_STAMPS;
+        if older || self.recent_fix_t.get(pos) == Some(&t_s) {
+            return false;
+        }
+        self.recent_fix_t.insert(pos, t_s);
+        if self.recent_fix_t.len() > RECENT_FIX_STAMPS {
+            self.recent_fix_t.pop_front();
+        }
+        true
+    }
+
+    /// A declared boat (`installation.vehicle = "boat"`) is served by the seaway model on every sample, which
+    /// reads nothing of the road filter's (nor of the stop windows, the course or the time-fit checks): for
+    /// it they do not run. Its `time_offset_s`, `heading_offset_deg` and `antenna_m` stay at their priors,
+    /// which are what the marine model takes.
+    fn declared_boat(&self) -> bool {
+        self.s.vehicle == VehicleModel::Boat
+    }
+
     fn queue_fix(&mut self, fix: GnssFix) -> FixDisposition {
         if let Some(why) = fix.implausible() {
             return FixDisposition::Implausible(why);
@@ -1418,16 +1480,8 @@ impl AttitudeEstimator {
         if fix.velocity_ne_mps().is_none() {
             return FixDisposition::NoVelocity;
         }
-        // A fix may come after a later one (each reaches the host when it does): taken while the filters
-        // have not passed it. A repeat of a stamp held, or one older than the stamps held, is out of order.
-        let pos = self.recent_fix_t.partition_point(|t| *t < fix.t_s);
-        let older = pos == 0 && self.recent_fix_t.len() >= RECENT_FIX_STAMPS;
-        if older || self.recent_fix_t.get(pos) == Some(&fix.t_s) {
+        if !self.note_fix_stamp(fix.t_s) {
             return FixDisposition::OutOfOrder;
-        }
-        self.recent_fix_t.insert(pos, fix.t_s);
-        if self.recent_fix_t.len() > RECENT_FIX_STAMPS {
-            self.recent_fix_t.pop_front();
         }
         // The marine model retrodicts (its own window and count), whatever the road filter's lag allows.
         if let Some(v) = fix.velocity_ned_mps() {
@@ -1484,6 +1538,11 @@ impl AttitudeEstimator {
         // the truth model's seaway: it wanders to ±0.5 s with a 1σ of 0.01 s), so the marine model's 1σ carries
         // the offset's prior instead.
         self.marine.sample(s.t_s, &s.accel_mps2, &s.field);
+        if self.declared_boat() {
+            return self
+                .output_seaway(&s, dt)
+                .ok_or(AttitudeError::NoHeading { t_s: s.t_s });
+        }
         if let Some(a_ne) = self
             .out_served
             .and_then(|d| level_accel(&d, &s.accel_mps2, &s.field, self.psi))

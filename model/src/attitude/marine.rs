@@ -240,7 +240,8 @@ pub struct WaveAccel {
     t: Option<f64>,
     /// Validity time of the last fix seen, taken or refused by the gate (the order of the fixes).
     seen_t: Option<f64>,
-    /// Fixes refused by the χ² gate, in all and in a row.
+    /// Fixes taken (a restart's first included); fixes refused by the χ² gate, in all and in a row.
+    taken: u64,
     gated: u64,
     gated_in_row: u32,
     /// Running mean of the taken fixes' normalised innovation square per degree of freedom (1 when the
@@ -281,6 +282,7 @@ impl WaveAccel {
             sigma_v: sigma_v_mps,
             t: None,
             seen_t: None,
+            taken: 0,
             gated: 0,
             gated_in_row: 0,
             nis_ratio: 1.0,
@@ -319,6 +321,11 @@ impl WaveAccel {
         self.gated
     }
 
+    /// Fixes taken.
+    pub fn taken(&self) -> u64 {
+        self.taken
+    }
+
     /// A fix: the antenna's velocity (north, east, down; m/s) valid at `t_s`; `vertical` when its down
     /// component is measured (a climb), else it is not used. `Ok(false)`: refused by the χ² gate
     /// ([`CHI2_2_999`]), the state left as it was.
@@ -346,6 +353,7 @@ impl WaveAccel {
             }
             self.t = Some(t_s);
             self.gated_in_row = 0;
+            self.taken += 1;
             return Ok(true);
         }
         let (phi, q) = Cached::get(&mut self.fix_cache, self.omega, dt);
@@ -384,6 +392,7 @@ impl WaveAccel {
             return Ok(false);
         }
         self.gated_in_row = 0;
+        self.taken += 1;
         self.nis_ratio += (nis / dof - self.nis_ratio) * NIS_RATIO_FRAC;
         self.ahead = None;
         for (i, a) in axes.iter_mut().enumerate() {
@@ -1003,6 +1012,11 @@ impl Retrodicted {
     /// Fixes the model's χ² gate refused (see [`WaveAccel::push`]).
     pub fn gated(&self) -> u64 {
         self.model.wave.gated()
+    }
+
+    /// Fixes the model took (counted in its state: a re-run after a late fix counts each once).
+    pub fn taken(&self) -> u64 {
+        self.model.wave.taken()
     }
 
     /// A fix's velocity (north, east, down, m/s; true north) valid at `t_s`, whenever it arrives (in any

@@ -2145,6 +2145,76 @@ fn the_marine_filter_takes_a_late_fix_at_its_stamp_whatever_its_arrival() {
 }
 
 #[test]
+fn a_declared_boat_runs_the_seaway_model_alone() {
+    // A declared boat is served by the seaway model on every sample; the road filter (and its stop windows,
+    // course and time-fit checks) read nothing it serves, so they do not run: its τ and ψ₀ stay at their
+    // priors (the road filter's would wander: the seaway's fixes are stamped 0.08 s late), the fixes used are
+    // the marine model's, and a fix too late for the marine model's window is dropped as too late. Seed 9: not
+    // a tuning seed.
+    let (samples, fixes, settings) = seaway_inputs(9, 40.0);
+    let on_time: Vec<f64> = fixes.iter().map(|f| f.t_s).collect();
+    let (_, est) = run_with_arrivals(&samples, &fixes, &on_time, settings);
+    let (tau, tau_sigma) = est.time_offset_s();
+    assert!(
+        tau == 0.0 && (tau_sigma - 0.15).abs() < 1e-12,
+        "τ {tau} ± {tau_sigma} s"
+    );
+    let (psi, psi_sigma) = est.heading_offset_deg();
+    let declination = settings.declination_deg.unwrap();
+    assert!(
+        (psi - declination).abs() < 1e-9 && (psi_sigma - PSI_PRIOR_KNOWN_DEG).abs() < 1e-9,
+        "ψ₀ {psi} ± {psi_sigma}° for a declination of {declination}°"
+    );
+    let counts = est.fix_counts();
+    let end_s = samples.last().unwrap().t_s;
+    let due = fixes
+        .iter()
+        .filter(|f| f.t_s + MARINE_HOLD_S <= end_s)
+        .count();
+    assert_eq!(
+        counts.used + counts.marine_gated,
+        due as u64,
+        "{counts:?} of {due} fixes due"
+    );
+    assert!(counts.used > 150, "{counts:?}");
+    assert_eq!(counts.dropped, 0, "{counts:?}");
+    // Every sample the seaway model's, the GNSS's once the fixes are taken.
+    let mut est = AttitudeEstimator::new(settings).unwrap();
+    let (mut next, mut aided) = (0, 0);
+    for s in &samples {
+        while next < fixes.len() && fixes[next].t_s <= s.t_s {
+            assert_eq!(est.push_fix(fixes[next]), FixDisposition::Queued);
+            next += 1;
+        }
+        let e = est.push_sample(*s).unwrap();
+        assert!(
+            matches!(
+                e.quality,
+                AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss
+            ),
+            "{:?} at {} s",
+            e.quality,
+            s.t_s
+        );
+        assert_eq!(e.gnss_aided, e.quality == AttitudeQuality::SeawayGnss);
+        aided += usize::from(e.gnss_aided);
+    }
+    assert!(
+        aided > samples.len() * 9 / 10,
+        "{aided} of {}",
+        samples.len()
+    );
+    // A repeat, and a fix older than the marine model's window.
+    assert_eq!(est.push_fix(fixes[next - 1]), FixDisposition::OutOfOrder);
+    let stale = GnssFix {
+        t_s: samples.last().unwrap().t_s - MARINE_FIX_TIMEOUT_S - 0.5,
+        ..fixes[next - 1]
+    };
+    assert_eq!(est.push_fix(stale), FixDisposition::TooLate);
+    assert_eq!(est.fix_counts().dropped, 2);
+}
+
+#[test]
 fn a_reload_of_the_antenna_moves_the_filters_lever_declared_or_estimated_afresh() {
     // `set_antenna_m` (a SIGHUP of `installation.antenna_m`): a declared arm is the filter's lever from then
     // on with no 1σ; zero means not declared: estimated again from its prior.
