@@ -42,8 +42,13 @@ use thiserror::Error;
 /// Damping ratio of the wave band's resonator (the waves are a narrow band: the prediction over the fixes'
 /// latency keeps their phase).
 pub(super) const WAVE_DAMPING: f64 = 0.1;
-/// Stationary 1σ of the wave band's acceleration per axis (the resonator's forcing), m/s².
+/// Stationary 1σ of the wave band's acceleration per axis (the resonator's forcing), m/s²: the prior, and
+/// the most the sea's own ([`WaveAccel::sea_sigma`]) is taken at.
 const WAVE_ACCEL_SIGMA_MPS2: f64 = 1.0;
+/// Fixes further apart than this take the sea's own stationary 1σ ([`WaveAccel::sea_sigma`]), seconds.
+const SLOW_FIX_S: f64 = 0.5;
+/// The least the sea's own stationary 1σ is taken at, m/s².
+const WAVE_ACCEL_SIGMA_MIN_MPS2: f64 = 0.05;
 /// Random walk of a manoeuvre's slow acceleration, m/s² per √s.
 const SLOW_ACCEL_WALK_MPS2_PER_SQRT_S: f64 = 0.1;
 /// The wave band's angular frequency: initial, lowest and highest, rad/s (periods 7 s, 25 s, 2 s).
@@ -72,6 +77,9 @@ const CHI2_3_999: f64 = 16.2662;
 const MAX_GATED_IN_ROW: u32 = 5;
 /// Weight of each taken fix in the running mean of the normalised innovation square that scales the gate.
 const NIS_RATIO_FRAC: f64 = 0.05;
+/// Weight of each taken fix in the running means of its innovation's square beyond the prediction's variance
+/// (the fixes' own noise, see [`WaveAccel::noise_var`]).
+const NOISE_FRAC: f64 = 0.05;
 /// Length of the field's blocks whose directions give the hull's swing, seconds.
 const SWING_BLOCK_S: f64 = 0.1;
 /// Length of the blocks of the hull's rotation whose means give each axis's ω (the accelerometer's noise
@@ -135,7 +143,7 @@ pub enum MarineError {
 
 /// The continuous model of one axis, `ẋ = F x + w`, `x = [v, a, j, s]`, and its discretisation over `dt`
 /// (Van Loan: `exp([[−F, Qc], [0, Fᵀ]] dt)` gives `Φ = E₂₂ᵀ` and `Q = Φ E₁₂`).
-fn discretise(omega: f64, dt: f64) -> (M4, M4) {
+fn discretise(omega: f64, sigma_a: f64, dt: f64) -> (M4, M4) {
     let mut f = M4::zeros();
     f[(0, 1)] = 1.0;
     f[(0, 3)] = 1.0;
@@ -143,7 +151,7 @@ fn discretise(omega: f64, dt: f64) -> (M4, M4) {
     f[(2, 1)] = -omega * omega;
     let (zeta, sw, walk) = (
         knob("ATT_MARINE_ZETA", WAVE_DAMPING),
-        knob("ATT_MARINE_SIGMA_W", WAVE_ACCEL_SIGMA_MPS2),
+        knob("ATT_MARINE_SIGMA_W", sigma_a),
         knob("ATT_MARINE_WALK", SLOW_ACCEL_WALK_MPS2_PER_SQRT_S),
     );
     f[(2, 2)] = -2.0 * zeta * omega;
@@ -166,18 +174,31 @@ fn discretise(omega: f64, dt: f64) -> (M4, M4) {
 #[derive(Debug, Clone, Copy)]
 struct Cached {
     omega: f64,
+    sigma_a: f64,
     dt: f64,
     phi: M4,
     q: M4,
 }
 
 impl Cached {
-    fn get(slot: &mut Option<Cached>, omega: f64, dt: f64) -> (M4, M4) {
+    fn get(slot: &mut Option<Cached>, omega: f64, sigma_a: f64, dt: f64) -> (M4, M4) {
         match slot {
-            Some(c) if c.omega == omega && (c.dt - dt).abs() <= 1e-9 * dt.max(1.0) => (c.phi, c.q),
+            Some(c)
+                if c.omega == omega
+                    && c.sigma_a == sigma_a
+                    && (c.dt - dt).abs() <= 1e-9 * dt.max(1.0) =>
+            {
+                (c.phi, c.q)
+            }
             _ => {
-                let (phi, q) = discretise(omega, dt);
-                *slot = Some(Cached { omega, dt, phi, q });
+                let (phi, q) = discretise(omega, sigma_a, dt);
+                *slot = Some(Cached {
+                    omega,
+                    sigma_a,
+                    dt,
+                    phi,
+                    q,
+                });
                 (phi, q)
             }
         }
@@ -247,6 +268,10 @@ pub struct WaveAccel {
     /// Running mean of the taken fixes' normalised innovation square per degree of freedom (1 when the
     /// model's covariance is right).
     nis_ratio: f64,
+    /// The fixes' noise variance as their innovations show it (covariance matching: the running mean of the
+    /// innovation's square less the prediction's variance), horizontal per component and vertical, m²/s².
+    noise_h: f64,
+    noise_v: f64,
     axes: [Axis; 3],
     /// Whether the vertical axis is measured (the fixes carry a climb).
     vertical: bool,
@@ -261,6 +286,12 @@ pub struct WaveAccel {
     v2: f64,
     dv2: f64,
     lag_sum: f64,
+    /// The running mean of the wave band's `a² + P_aa` after each fix (horizontal, per axis), and the weight it
+    /// has gathered (`1 − Π(1 − w)`: its start from 0 is divided out).
+    a2: f64,
+    a2_weight: f64,
+    /// The wave band's stationary 1σ in the model, m/s² (see [`Self::sea_sigma`]).
+    sigma_a: f64,
     recent: std::collections::VecDeque<(f64, [f64; 2])>,
     /// The prediction carried forward to the newest sample time.
     ahead: Option<(f64, [Axis; 3])>,
@@ -286,6 +317,8 @@ impl WaveAccel {
             gated: 0,
             gated_in_row: 0,
             nis_ratio: 1.0,
+            noise_h: sigma_v_mps * sigma_v_mps,
+            noise_v: sigma_v_mps * sigma_v_mps,
             axes: [axis; 3],
             vertical: false,
             omega: OMEGA_INIT_RAD_S,
@@ -294,6 +327,9 @@ impl WaveAccel {
             v2: 0.0,
             dv2: 0.0,
             lag_sum: 0.0,
+            a2: 0.0,
+            a2_weight: 0.0,
+            sigma_a: WAVE_ACCEL_SIGMA_MPS2,
             recent: std::collections::VecDeque::new(),
             ahead: None,
             fix_cache: None,
@@ -326,6 +362,23 @@ impl WaveAccel {
         self.taken
     }
 
+    /// The variance a fix's velocity component is taken with (axis 0-1 horizontal, 2 vertical), m²/s²: the
+    /// declared noise (`gnss_velocity_sigma_mps`), or what the fixes' innovations show beyond their
+    /// prediction where that is more. A receiver noisier than declared (1 Hz, 0.3 m/s against 0.08 m/s
+    /// declared) was taken as exact: the wave band's acceleration was the difference of noisy velocities, the
+    /// heading worse than the plain tilt compensation's (truth-model seaways 21-30: 5.19° against 3.26°).
+    /// At 1 Hz the excess also holds the prediction's own error over a second (the resonator's covariance
+    /// is too small there: see the gate), which weighs the fixes as they deserve too.
+    pub fn noise_var(&self, axis: usize) -> f64 {
+        let declared = self.sigma_v * self.sigma_v;
+        #[cfg(test)]
+        if super::test_toggles() & 4194304 != 0 {
+            return declared;
+        }
+        let seen = if axis < 2 { self.noise_h } else { self.noise_v };
+        declared.max(seen)
+    }
+
     /// A fix: the antenna's velocity (north, east, down; m/s) valid at `t_s`; `vertical` when its down
     /// component is measured (a climb), else it is not used. `Ok(false)`: refused by the χ² gate
     /// ([`CHI2_2_999`]), the state left as it was.
@@ -343,7 +396,6 @@ impl WaveAccel {
         }
         self.seen_t = Some(t_s);
         let dt = self.t.map_or(f64::INFINITY, |p| t_s - p);
-        let r = self.sigma_v * self.sigma_v;
         if dt > MAX_FIX_GAP_S || vertical != self.vertical || self.gated_in_row >= MAX_GATED_IN_ROW
         {
             self.ahead = None;
@@ -356,14 +408,17 @@ impl WaveAccel {
             self.taken += 1;
             return Ok(true);
         }
-        let (phi, q) = Cached::get(&mut self.fix_cache, self.omega, dt);
+        let (phi, q) = Cached::get(&mut self.fix_cache, self.omega, self.sigma_a, dt);
         let mut axes = self.axes;
         let mut nis = 0.0;
+        // Per axis the innovation's square less the prediction's variance.
+        let mut excess = [0.0; 3];
         for (i, a) in axes.iter_mut().enumerate() {
             a.predict(&phi, &q);
             if i < 2 || vertical {
                 let y = v_ned[i] - a.x[0];
-                nis += y * y / (a.p[(0, 0)] + r);
+                nis += y * y / (a.p[(0, 0)] + self.noise_var(i));
+                excess[i] = y * y - a.p[(0, 0)];
             }
         }
         // Scaled by how far the taken fixes' own normalised innovation square runs above its expectation
@@ -397,8 +452,46 @@ impl WaveAccel {
         self.ahead = None;
         for (i, a) in axes.iter_mut().enumerate() {
             if i < 2 || vertical {
-                a.update(v_ned[i], r);
+                a.update(v_ned[i], self.noise_var(i));
             }
+        }
+        #[cfg(test)]
+        if std::env::var("ATT_DEBUG_NOISE").is_ok() && self.taken % 30 == 0 {
+            println!(
+                "noise {t_s:.0} s: h {:.3} v {:.3} m/s, nis ratio {:.2}, p00 {:.3}, sigma_a {:.3} omega {:.3} w {:.3}",
+                self.noise_h.max(0.0).sqrt(),
+                self.noise_v.max(0.0).sqrt(),
+                self.nis_ratio,
+                self.axes[0].p[(0, 0)].sqrt(),
+                self.sigma_a,
+                self.omega,
+                self.a2_weight
+            );
+        }
+        // The wave band's mean square as the filter has it (its estimate's square and variance, horizontal).
+        let a2 = 0.5
+            * (0..2)
+                .map(|i| self.axes[i].x[1].powi(2) + self.axes[i].p[(1, 1)])
+                .sum::<f64>();
+        let wa = (dt / OMEGA_TIME_S).clamp(0.0, 1.0);
+        self.a2 += (a2 - self.a2) * wa;
+        self.a2_weight += (1.0 - self.a2_weight) * wa;
+        // Fixes that resolve the wave band (faster than SLOW_FIX_S) track it best with the prior's forcing
+        // (truth-model seaways at 5 Hz, seeds 1-6 and 21-30: 1.608°, 1.443° against 1.681°, 1.639° with the
+        // sea's own); slower ones predict it over a good part of a period, and there the sea's own weighs them.
+        let sea = if dt > SLOW_FIX_S {
+            self.sea_sigma()
+        } else {
+            WAVE_ACCEL_SIGMA_MPS2
+        };
+        if (sea - self.sigma_a).abs() > OMEGA_STEP * self.sigma_a {
+            self.sigma_a = sea;
+        }
+        // This fix's excess counts from the next fix on.
+        let frac = knob("ATT_MARINE_NOISE_FRAC", NOISE_FRAC);
+        self.noise_h += (0.5 * (excess[0] + excess[1]) - self.noise_h) * frac;
+        if vertical {
+            self.noise_v += (excess[2] - self.noise_v) * frac;
         }
         self.axes = axes;
         self.t = Some(t_s);
@@ -437,7 +530,7 @@ impl WaveAccel {
         };
         let lag = t_s - t0;
         let w = (dt / OMEGA_TIME_S).clamp(0.0, 1.0);
-        let r = self.sigma_v * self.sigma_v;
+        let r = self.noise_var(0);
         let d2 = (v[0] - v0[0]).powi(2) + (v[1] - v0[1]).powi(2) - 4.0 * r;
         let s2 = (v[0] - mean[0]).powi(2) + (v[1] - mean[1]).powi(2);
         self.dv2 += (d2 - self.dv2) * w;
@@ -447,6 +540,25 @@ impl WaveAccel {
             let c = (1.0 - self.dv2 / (2.0 * self.v2)).clamp(-1.0, 1.0);
             self.set_omega(c.acos() / self.lag_sum);
         }
+    }
+
+    /// The sea's own stationary 1σ of the wave band's acceleration per axis, m/s²: in a narrow band `ω` times
+    /// the velocity's 1σ about its slow mean (the fixes' noise removed), within
+    /// [`WAVE_ACCEL_SIGMA_MIN_MPS2`, `WAVE_ACCEL_SIGMA_MPS2`]. A calm sea under a fixed 1 m/s² took a noisy
+    /// receiver's velocity changes for waves (truth-model seaways 21-30 with 1 Hz fixes of 0.3 m/s noise, the
+    /// calm seeds 22, 29: 3.7-4.2° against the plain tilt compensation's 1.7°); with the sea's own, the wave
+    /// band's prediction shrinks towards no acceleration (the plain's) as far as the fixes say little.
+    fn sea_sigma(&self) -> f64 {
+        #[cfg(test)]
+        if super::test_toggles() & 8388608 != 0 {
+            return WAVE_ACCEL_SIGMA_MPS2;
+        }
+        if self.a2_weight < 0.05 {
+            return WAVE_ACCEL_SIGMA_MPS2;
+        }
+        (self.a2 / self.a2_weight)
+            .sqrt()
+            .clamp(WAVE_ACCEL_SIGMA_MIN_MPS2, WAVE_ACCEL_SIGMA_MPS2)
     }
 
     fn set_omega(&mut self, w: f64) {
@@ -468,9 +580,9 @@ impl WaveAccel {
         if dt > 0.0 {
             // From the fix to the first sample: an interval of its own; sample to sample: the cached step.
             let (phi, q) = if self.ahead.is_some() {
-                Cached::get(&mut self.step_cache, self.omega, dt)
+                Cached::get(&mut self.step_cache, self.omega, self.sigma_a, dt)
             } else {
-                discretise(self.omega, dt)
+                discretise(self.omega, self.sigma_a, dt)
             };
             for a in &mut axes {
                 a.predict(&phi, &q);
@@ -1214,6 +1326,49 @@ mod tests {
     }
 
     #[test]
+    fn a_receiver_noisier_than_declared_is_weighed_by_its_innovations() {
+        // 1 Hz fixes with 0.3 m/s of noise, declared 0.08 m/s, in a calm sea (half of `sea`'s orbits):
+        // taken as declared, the wave band was the noisy velocities' difference (measured 0.73 m/s² RMS of
+        // error for an acceleration of 0.24 m/s² RMS); with the noise the innovations show and the sea's own
+        // stationary 1σ, 0.31 m/s² (`ATT_TOGGLES` 4194304 and 8388608 turn the two off). Still above the
+        // acceleration itself here, 0.5 s past a 1 Hz fix in so calm a sea: the sea's own 1σ comes out low
+        // (0.11 m/s²), not yet understood.
+        let omega = TAU / 5.5;
+        let mut w = WaveAccel::new(0.08).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let n = Normal::new(0.0, 0.3).unwrap();
+        let (mut e2, mut a2, mut k, mut within) = (0.0, 0.0, 0.0, 0.0);
+        for i in 0..600 {
+            let t = f64::from(i);
+            let (v, _) = sea(t, omega);
+            let calm = Vector3::new(3.0, 0.0, 0.0) + (v - Vector3::new(3.0, 0.0, 0.0)) * 0.5;
+            let noisy = calm + Vector3::from_fn(|_, _| n.sample(&mut rng));
+            w.push(t, noisy, true).unwrap();
+            if t > 60.0 {
+                let (a, vr) = w.predict(t + 0.5).unwrap();
+                let truth = sea(t + 0.5, omega).1 * 0.5;
+                for j in 0..2 {
+                    let err = a[j] - truth[j];
+                    e2 += err * err;
+                    a2 += truth[j] * truth[j];
+                    within += f64::from(u8::from(err.abs() <= 2.0 * vr[j].sqrt()));
+                    k += 1.0;
+                }
+            }
+        }
+        let (rms, truth_rms) = ((e2 / k).sqrt(), (a2 / k).sqrt());
+        println!(
+            "error {rms:.3} m/s² RMS of {truth_rms:.3}, within 2σ {:.3}, noise {:.3} m/s, sea {:.3} m/s²",
+            within / k,
+            w.noise_var(0).sqrt(),
+            w.sigma_a
+        );
+        assert!(rms < 0.4, "RMS error {rms:.3} m/s² of {truth_rms:.3}");
+        assert!(w.noise_var(0).sqrt() > 0.2, "{}", w.noise_var(0).sqrt());
+        assert!(within / k > 0.9, "within 2σ {:.3}", within / k);
+    }
+
+    #[test]
     fn fixes_out_of_order_or_not_finite_are_typed_errors() {
         let mut w = WaveAccel::new(0.05).unwrap();
         assert!(w.predict(0.0).is_none());
@@ -1289,8 +1444,8 @@ mod tests {
     #[test]
     fn the_discretisation_matches_small_steps() {
         // Φ over 0.2 s against ten Euler-free steps of 0.02 s (the same exponential, composed).
-        let (phi, q) = discretise(1.1, 0.2);
-        let (phi1, q1) = discretise(1.1, 0.02);
+        let (phi, q) = discretise(1.1, WAVE_ACCEL_SIGMA_MPS2, 0.2);
+        let (phi1, q1) = discretise(1.1, WAVE_ACCEL_SIGMA_MPS2, 0.02);
         let mut p = M4::identity();
         let mut qq = M4::zeros();
         for _ in 0..10 {
@@ -1304,7 +1459,7 @@ mod tests {
             (q - qq).norm()
         );
         // A resonator without forcing turns its phase at ω: a(0) = 1, j(0) = 0 ⇒ a(t) ≈ e^{−ζωt} cos(ω_d t).
-        let (phi, _) = discretise(1.0, 1.0);
+        let (phi, _) = discretise(1.0, WAVE_ACCEL_SIGMA_MPS2, 1.0);
         let a = phi[(1, 1)];
         let wd = (1.0 - WAVE_DAMPING * WAVE_DAMPING).sqrt();
         let expect = (-WAVE_DAMPING).exp() * (wd.cos() + WAVE_DAMPING / wd * wd.sin());
