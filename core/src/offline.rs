@@ -696,8 +696,9 @@ pub fn apply(
 /// What the attitude estimator of an [`apply_with_estimator`] run held at its end (read back from it).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EstimatorEnd {
-    /// The GNSS antenna's offset from the module and its 1σ per axis, m ([`AttitudeEstimator::antenna_m`]).
-    pub antenna_m: ([f64; 3], [f64; 3]),
+    /// The GNSS antenna's offset from the module and its 1σ per axis, m ([`AttitudeEstimator::antenna_m`]),
+    /// when the estimator estimated it (not declared, not a declared boat).
+    pub antenna_m: Option<([f64; 3], [f64; 3])>,
     /// What it did with the fixes.
     pub fixes: compassd_model::attitude::FixCounts,
 }
@@ -763,7 +764,10 @@ pub fn apply_with_estimator(
     let end = applier.use_estimator.then(|| {
         let (held, sigma) = applier.estimator.antenna_m();
         EstimatorEnd {
-            antenna_m: (held.into(), sigma.into()),
+            antenna_m: applier
+                .estimator
+                .antenna_estimated()
+                .then(|| (held.into(), sigma.into())),
             fixes: applier.estimator.fix_counts(),
         }
     });

@@ -1379,8 +1379,16 @@ impl AttitudeEstimator {
     /// estimate (turns observe `x` and `y`, roll and pitch rates `z`; where the drive cannot tell it, it stays
     /// near its prior `0 ± 2 m` and the 1σ says so).
     pub fn antenna_m(&self) -> (Vector3<f64>, Vector3<f64>) {
+        // (See [`Self::antenna_estimated`]: a declared boat's marine model does not estimate it.)
         let sigma = Vector3::from_fn(|i, _| self.p[(I_R + i, I_R + i)].max(0.0).sqrt());
         (self.r, sigma)
+    }
+
+    /// Whether [`Self::antenna_m`] is an estimate from the drive: not declared, and a model that estimates it (a
+    /// declared boat's marine model takes the antenna at the module, so its `0 ± 2 m` would be the prior, not
+    /// a measurement).
+    pub fn antenna_estimated(&self) -> bool {
+        self.r_estimated && self.s.vehicle != VehicleModel::Boat
     }
 
     /// The compliance `K` (radians of tilt per m/s² of horizontal specific force, tangent basis).

@@ -331,7 +331,8 @@ impl Link {
     /// latest, if any was said before. `None` when declared, without the estimator or GNSS, or not new.
     pub(super) fn antenna_news(&mut self, last: bool) -> Option<super::AntennaEstimate> {
         let e = self.estimator.as_ref()?;
-        if e.settings().antenna_m != nalgebra::Vector3::zeros() {
+        // Declared, or a declared boat's (which does not estimate it): nothing measured to say.
+        if !e.antenna_estimated() {
             return None;
         }
         // Said on the device clock: not before the first sample.

@@ -154,11 +154,8 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     };
     let (n, end) = n;
     if let Some(end) = end.filter(|_| !gnss.is_empty()) {
-        let ((x, y, z), (sx, sy, sz)) = (
-            (end.antenna_m.0[0], end.antenna_m.0[1], end.antenna_m.0[2]),
-            (end.antenna_m.1[0], end.antenna_m.1[1], end.antenna_m.1[2]),
-        );
-        if a.antenna_m == [0.0; 3] {
+        if let Some((r, s)) = end.antenna_m.filter(|_| a.antenna_m == [0.0; 3]) {
+            let ((x, y, z), (sx, sy, sz)) = ((r[0], r[1], r[2]), (s[0], s[1], s[2]));
             // Not declared: the estimator's own, read back (as the service logs a reloaded one).
             eprintln!(
                 "GNSS antenna from the module (estimated, not declared): {x:+.2}, {y:+.2}, {z:+.2} m \

@@ -3103,3 +3103,23 @@ fn a_roads_antenna_height_is_left_at_its_prior_where_no_fix_sees_it() {
         assert!(rms(&s.moving) <= 0.8, "seed {seed}: {:.3}°", rms(&s.moving));
     }
 }
+
+#[test]
+fn only_an_antenna_the_model_estimates_is_called_an_estimate() {
+    // A declared boat's marine model takes the antenna at the module: its `antenna_m()` is the prior (0 ± 2 m),
+    // which `apply` and the service printed as "estimated, not declared".
+    let land = AttitudeEstimator::new(AttitudeSettings::road_vehicle(G)).unwrap();
+    assert!(land.antenna_estimated());
+    let boat = AttitudeEstimator::new(AttitudeSettings {
+        vehicle: VehicleModel::Boat,
+        ..AttitudeSettings::road_vehicle(G)
+    })
+    .unwrap();
+    assert!(!boat.antenna_estimated());
+    let declared = AttitudeEstimator::new(AttitudeSettings {
+        antenna_m: Vector3::new(-1.0, 0.0, -1.5),
+        ..AttitudeSettings::road_vehicle(G)
+    })
+    .unwrap();
+    assert!(!declared.antenna_estimated());
+}
