@@ -458,3 +458,60 @@ fn an_unplug_while_recording_or_calibrating_is_69_and_says_what_was_kept() {
             > 100
     );
 }
+
+/// `apply --output FILE` created FILE before it read the input: a mistyped `--input` (missing, a truth file
+/// instead of a recording) exited 66/65 and left FILE truncated to nothing, an earlier output of that name
+/// lost (helper "qa2", 2026-12-25). The rows now go to `FILE.part`, renamed at the end.
+#[test]
+fn a_refused_apply_input_leaves_an_earlier_output_as_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+    let cal = d.join("cal.toml");
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let (code, err) = exit_of(&[
+        o("calibrate"),
+        o("--input"),
+        p(&examples.join("handheld.csv")),
+        o("--field-ut"),
+        o("50"),
+        o("--output"),
+        p(&cal),
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    let out = d.join("heading.csv");
+    let earlier = "an earlier output the user keeps\n";
+    let truth = examples.join("turntable-truth.csv");
+    for (input, want) in [(d.join("missing.csv"), 66), (truth, 65)] {
+        std::fs::write(&out, earlier).unwrap();
+        let (code, err) = exit_of(&[
+            o("apply"),
+            o("--calibration"),
+            p(&cal),
+            o("--input"),
+            p(&input),
+            o("--output"),
+            p(&out),
+        ]);
+        assert_eq!(code, Some(want), "{err}");
+        assert_eq!(std::fs::read_to_string(&out).unwrap(), earlier, "{err}");
+        assert!(!d.join("heading.csv.part").exists());
+    }
+    let (code, err) = exit_of(&[
+        o("apply"),
+        o("--calibration"),
+        p(&cal),
+        o("--input"),
+        p(&examples.join("turntable.csv")),
+        o("--output"),
+        p(&out),
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    let text = std::fs::read_to_string(&out).unwrap();
+    assert!(
+        text.starts_with("t,") && text.lines().count() > 100,
+        "{err}"
+    );
+    assert!(!d.join("heading.csv.part").exists());
+}

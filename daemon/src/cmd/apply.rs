@@ -1,8 +1,11 @@
 //! `compassd apply`: apply a calibration to a recorded CSV.
 
+use std::io::Write;
 use std::path::PathBuf;
 
-use super::{create, name_gnss_file};
+use anyhow::Context;
+
+use super::name_gnss_file;
 use compassd_core::calsetup::load_calibration;
 use compassd_core::offline::apply_with_estimator;
 
@@ -104,6 +107,22 @@ fn check_gnss_overlap(
     })
 }
 
+/// `path` created for writing, a failure named as `output`'s (the file the user asked for, in the same
+/// directory: the same cause and exit class).
+fn create_part(
+    path: &std::path::Path,
+    output: &std::path::Path,
+) -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
+    let f = std::fs::File::create(path).map_err(|source| {
+        compassd_core::calsetup::SetupError::File {
+            path: output.to_path_buf(),
+            action: "cannot create the file",
+            source,
+        }
+    })?;
+    Ok(std::io::BufWriter::new(f))
+}
+
 /// Writes the corrected vectors, heading, roll, pitch, dip and field of every row.
 pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let cal = load_calibration(&a.calibration)?;
@@ -125,20 +144,47 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
             g.reason
         );
     }
-    let n = match &a.output {
-        Some(p) => {
-            let mut f = create(p)?;
-            apply_with_estimator(
-                &cal,
-                &a.input,
-                &mut f,
-                a.declination_deg,
-                &gnss,
-                a.mode,
-                a.antenna_m,
-            )?
+    // The rows go to `<output>.part`, renamed at the end: a refused input (missing, not a recording, no
+    // rows) used to truncate an earlier output of the same name to nothing.
+    let part = a.output.as_ref().map(|p| {
+        let mut s = p.clone().into_os_string();
+        s.push(".part");
+        PathBuf::from(s)
+    });
+    let n = match (&a.output, &part) {
+        (Some(p), Some(part)) => {
+            let written = create_part(part, p).and_then(|mut f| {
+                let r = apply_with_estimator(
+                    &cal,
+                    &a.input,
+                    &mut f,
+                    a.declination_deg,
+                    &gnss,
+                    a.mode,
+                    a.antenna_m,
+                )?;
+                f.flush()
+                    .with_context(|| format!("{}: cannot write", p.display()))?;
+                Ok(r)
+            });
+            match written {
+                Ok(r) if r.0 > 0 => {
+                    std::fs::rename(part, p).with_context(|| {
+                        format!("{}: cannot rename {} to it", p.display(), part.display())
+                    })?;
+                    r
+                }
+                Ok(r) => {
+                    let _ = std::fs::remove_file(part);
+                    r
+                }
+                Err(e) => {
+                    let _ = std::fs::remove_file(part);
+                    return Err(e);
+                }
+            }
         }
-        None => {
+        _ => {
             let stdout = std::io::stdout();
             let mut lock = stdout.lock();
             apply_with_estimator(
@@ -175,10 +221,8 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         }
     }
     if n == 0 {
-        // A header alone (a recording stopped at once, the wrong file) was "0 rows written", exit 0.
-        if let Some(p) = &a.output {
-            let _ = std::fs::remove_file(p);
-        }
+        // A header alone (a recording stopped at once, the wrong file) was "0 rows written", exit 0; its
+        // `.part` is already removed and an earlier output of that name is left as it was.
         return Err(ApplyInputError::NoRows {
             input: a.input.clone(),
         }
