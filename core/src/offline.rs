@@ -690,7 +690,59 @@ pub fn apply(
         mode,
         antenna_m,
     )
-    .map(|(n, _)| n)
+    .map(|(n, _, _)| n)
+}
+
+/// The service's default `health.field_residual_warn_pct`: a field further than this from the calibration's
+/// reference is iron (or a place) the calibration does not correct.
+const FIELD_MISMATCH_WARN_PCT: f64 = 3.0;
+
+/// A recording whose field does not have the calibration's magnitude (the median over its rows, beyond
+/// [`FIELD_MISMATCH_WARN_PCT`]): iron the calibration does not correct (a vehicle never swung) or another place's
+/// field. Measured: the field's magnitude is all `apply` can see of it, so the heading error it implies is a lower
+/// bound, not a 1σ.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FieldMismatch {
+    /// The median of the rows' field magnitude (µT, or relative to the calibration's when it has none).
+    pub median_field: f64,
+    /// The calibration's reference field, the same unit.
+    pub reference_field: f64,
+    /// The median of the rows' dip, degrees.
+    pub median_dip_deg: f64,
+    /// Whether the field is relative (no µT).
+    pub relative: bool,
+}
+
+impl FieldMismatch {
+    /// The field's distance from the calibration's, percent of the calibration's.
+    pub fn off_pct(&self) -> f64 {
+        100.0 * (self.median_field / self.reference_field - 1.0)
+    }
+
+    /// The least heading error an iron of that size can cause, degrees: `asin(|ΔF| / H)` with `H` the median
+    /// field's horizontal part (an iron of at least |ΔF| along the field; more across it shows no magnitude).
+    pub fn least_heading_error_deg(&self) -> f64 {
+        let h = self.median_field * self.median_dip_deg.to_radians().cos();
+        let d = (self.median_field - self.reference_field).abs();
+        if h <= 0.0 {
+            return 90.0;
+        }
+        (d / h).min(1.0).asin().to_degrees()
+    }
+
+    fn judge(fields: &mut [f64], dips: &mut [f64], reference: f64, relative: bool) -> Option<Self> {
+        let median = |v: &mut [f64]| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied()
+        };
+        let m = FieldMismatch {
+            median_field: median(fields)?,
+            reference_field: reference,
+            median_dip_deg: median(dips)?,
+            relative,
+        };
+        (reference > 0.0 && m.off_pct().abs() > FIELD_MISMATCH_WARN_PCT).then_some(m)
+    }
 }
 
 /// What the attitude estimator of an [`apply_with_estimator`] run held at its end (read back from it).
@@ -712,7 +764,7 @@ pub fn apply_with_estimator(
     gnss: &[compassd_model::gnss::GnssFix],
     mode: AttitudeMode,
     antenna_m: [f64; 3],
-) -> Result<(u64, Option<EstimatorEnd>), OfflineError> {
+) -> Result<(u64, Option<EstimatorEnd>, Option<FieldMismatch>), OfflineError> {
     let use_estimator = match mode {
         AttitudeMode::Estimator => true,
         AttitudeMode::Plain => false,
@@ -753,6 +805,8 @@ pub fn apply_with_estimator(
             1.0,
             calibration.quality.accel.reference,
         ),
+        fields: Vec::new(),
+        dips_deg: Vec::new(),
         out,
     };
     let mut n = 0;
@@ -761,6 +815,12 @@ pub fn apply_with_estimator(
         n += 1;
     }
     applier.out.flush().map_err(output_err)?;
+    let field = FieldMismatch::judge(
+        &mut applier.fields,
+        &mut applier.dips_deg,
+        calibration.quality.mag.reference,
+        calibration.relative_field,
+    );
     let end = applier.use_estimator.then(|| {
         let (held, sigma) = applier.estimator.antenna_m();
         EstimatorEnd {
@@ -771,7 +831,7 @@ pub fn apply_with_estimator(
             fixes: applier.estimator.fix_counts(),
         }
     });
-    Ok((n, end))
+    Ok((n, end, field))
 }
 
 /// The estimator's inputs and outputs as trace events (target `compassd_core::estimator_input`), the same from
@@ -822,6 +882,9 @@ struct Applier<'a, 'g, W: Write> {
     last_t: Option<f64>,
     /// A plain row's 1σ from the calibration, the sample's noise and an unseen acceleration.
     plain_sigma: compassd_model::plain_sigma::PlainSigma,
+    /// Every row's field magnitude and dip, for [`FieldMismatch`].
+    fields: Vec<f64>,
+    dips_deg: Vec<f64>,
     out: csv::Writer<W>,
 }
 
@@ -850,6 +913,13 @@ impl<W: Write> Applier<'_, '_, W> {
         // row the estimator refuses (out of order, not finite) is written with its own plain attitude's
         // dip and field only.
         let at = corrected.and_then(|(a, m, _)| compassd_model::heading::attitude(&a, &m));
+        if let Some(at) = at
+            .as_ref()
+            .filter(|at| at.field.is_finite() && at.dip_deg.is_finite())
+        {
+            self.fields.push(at.field);
+            self.dips_deg.push(at.dip_deg);
+        }
         let est = if self.use_estimator {
             corrected
                 .and_then(|(a, m, _)| {

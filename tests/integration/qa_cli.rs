@@ -515,3 +515,80 @@ fn a_refused_apply_input_leaves_an_earlier_output_as_it_was() {
     );
     assert!(!d.join("heading.csv.part").exists());
 }
+
+#[test]
+fn apply_says_when_the_field_is_not_the_calibrations() {
+    // A bench calibration applied to the same module in a boat (the seaway's vehicle iron, never swung): its
+    // plain headings were 18° off with a 1σ of 2.6° and nothing said (qa2, seed 75). The field's magnitude
+    // shows it; the bench's own turntable does not warn.
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let (module, bench, cal, sea) = (
+        d.join("m.toml"),
+        d.join("b.csv"),
+        d.join("c.toml"),
+        d.join("s.csv"),
+    );
+    let run = |args: &[OsString]| {
+        let (code, out, err) = run_of(args);
+        assert_eq!(code, Some(0), "{args:?}: {err}");
+        (out, err)
+    };
+    run(&[
+        o("synth"),
+        o("--seed"),
+        o("75"),
+        o("--output"),
+        p(&bench),
+        o("--module-out"),
+        p(&module),
+    ]);
+    run(&[
+        o("calibrate"),
+        o("--input"),
+        p(&bench),
+        o("--field-ut"),
+        o("50"),
+        o("--output"),
+        p(&cal),
+    ]);
+    run(&[
+        o("synth"),
+        o("--script"),
+        o("seaway"),
+        o("--seed"),
+        o("75"),
+        o("--module"),
+        p(&module),
+        o("--duration-s"),
+        o("30"),
+        o("--output"),
+        p(&sea),
+    ]);
+    let (_, err) = run(&[
+        o("apply"),
+        o("--calibration"),
+        p(&cal),
+        o("--input"),
+        p(&sea),
+        o("--output"),
+        p(&d.join("h.csv")),
+    ]);
+    assert!(
+        err.contains("the calibration's 50.0 µT")
+            && err.contains("iron the calibration does not correct"),
+        "{err}"
+    );
+    let (_, err) = run(&[
+        o("apply"),
+        o("--calibration"),
+        p(&cal),
+        o("--input"),
+        p(&bench),
+        o("--output"),
+        p(&d.join("b-h.csv")),
+    ]);
+    assert!(!err.contains("warning"), "{err}");
+}

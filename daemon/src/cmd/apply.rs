@@ -198,7 +198,20 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
             )?
         }
     };
-    let (n, end) = n;
+    let (n, end, field) = n;
+    if let Some(f) = field {
+        let unit = if f.relative { "" } else { " µT" };
+        eprintln!(
+            "warning: this recording's field is {:.1}{unit}, the calibration's {:.1}{unit} ({:+.0} %, median over \
+             its rows): iron the calibration does not correct (a vehicle never swung: run `compassd swing` on a \
+             drive), or a calibration made for another place's field. Its headings can be off by as much as {:.0}° \
+             (more when the iron also lies across the field), beyond their 1σ",
+            f.median_field,
+            f.reference_field,
+            f.off_pct(),
+            f.least_heading_error_deg()
+        );
+    }
     if let Some(end) = end.filter(|_| !gnss.is_empty()) {
         if let Some((r, s)) = end.antenna_m.filter(|_| a.antenna_m == [0.0; 3]) {
             let ((x, y, z), (sx, sy, sz)) = ((r[0], r[1], r[2]), (s[0], s[1], s[2]));
