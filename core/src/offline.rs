@@ -699,8 +699,8 @@ const FIELD_MISMATCH_WARN_PCT: f64 = 3.0;
 
 /// A recording whose field does not have the calibration's magnitude (the median over its rows, beyond
 /// [`FIELD_MISMATCH_WARN_PCT`]): iron the calibration does not correct (a vehicle never swung) or another place's
-/// field. Measured: the field's magnitude is all `apply` can see of it, so the heading error it implies is a lower
-/// bound, not a 1σ.
+/// field. The field's magnitude is all `apply` sees of it: the iron is at least that large, so the heading error
+/// it implies ([`FieldMismatch::heading_sigma_deg`], the service's rule) widens every row's 1σ.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FieldMismatch {
     /// The median of the rows' field magnitude (µT, or relative to the calibration's when it has none).
@@ -719,15 +719,49 @@ impl FieldMismatch {
         100.0 * (self.median_field / self.reference_field - 1.0)
     }
 
-    /// The least heading error an iron of that size can cause, degrees: `asin(|ΔF| / H)` with `H` the median
-    /// field's horizontal part (an iron of at least |ΔF| along the field; more across it shows no magnitude).
-    pub fn least_heading_error_deg(&self) -> f64 {
-        let h = self.median_field * self.median_dip_deg.to_radians().cos();
-        let d = (self.median_field - self.reference_field).abs();
-        if h <= 0.0 {
-            return 90.0;
+    /// The 1σ heading error the mismatch implies, degrees: the service's for an installation never swung
+    /// ([`crate::health::unswung_heading_sigma_deg`], from the intensity alone: a dip needs a stop to compare).
+    pub fn heading_sigma_deg(&self) -> f64 {
+        crate::health::unswung_heading_sigma_deg(
+            self.reference_field,
+            self.median_dip_deg,
+            self.off_pct(),
+            0.0,
+        )
+    }
+
+    /// A first pass over the recording: its corrected rows' field and dip, judged against the calibration.
+    fn of_recording(
+        calibration: &CalibrationFile,
+        input: &Path,
+    ) -> Result<Option<Self>, OfflineError> {
+        let (reader, _) = open(input)?;
+        let csv_err = |source| OfflineError::Csv {
+            path: input.to_owned(),
+            source,
+        };
+        let (mut fields, mut dips) = (Vec::new(), Vec::new());
+        for row in RawReader::new(reader).map_err(csv_err)? {
+            let row = row.map_err(csv_err)?;
+            let at = calibration
+                .corrector_at(row.temperature_c)
+                .and_then(|(c, _)| {
+                    compassd_model::heading::attitude(
+                        &c.accel(&row.accel),
+                        &c.mag(&row.field_reading()),
+                    )
+                });
+            if let Some(at) = at.filter(|at| at.field.is_finite() && at.dip_deg.is_finite()) {
+                fields.push(at.field);
+                dips.push(at.dip_deg);
+            }
         }
-        (d / h).min(1.0).asin().to_degrees()
+        Ok(Self::judge(
+            &mut fields,
+            &mut dips,
+            calibration.quality.mag.reference,
+            calibration.relative_field,
+        ))
     }
 
     fn judge(fields: &mut [f64], dips: &mut [f64], reference: f64, relative: bool) -> Option<Self> {
@@ -770,6 +804,7 @@ pub fn apply_with_estimator(
         AttitudeMode::Plain => false,
         AttitudeMode::Auto => calibration.installation.is_some() || !gnss.is_empty(),
     };
+    let field = FieldMismatch::of_recording(calibration, input)?;
     let (reader, _) = open(input)?;
     let csv_err = |source| OfflineError::Csv {
         path: input.to_owned(),
@@ -805,8 +840,7 @@ pub fn apply_with_estimator(
             1.0,
             calibration.quality.accel.reference,
         ),
-        fields: Vec::new(),
-        dips_deg: Vec::new(),
+        field_sigma_deg: field.map(|f| f.heading_sigma_deg()),
         out,
     };
     let mut n = 0;
@@ -815,12 +849,6 @@ pub fn apply_with_estimator(
         n += 1;
     }
     applier.out.flush().map_err(output_err)?;
-    let field = FieldMismatch::judge(
-        &mut applier.fields,
-        &mut applier.dips_deg,
-        calibration.quality.mag.reference,
-        calibration.relative_field,
-    );
     let end = applier.use_estimator.then(|| {
         let (held, sigma) = applier.estimator.antenna_m();
         EstimatorEnd {
@@ -882,9 +910,8 @@ struct Applier<'a, 'g, W: Write> {
     last_t: Option<f64>,
     /// A plain row's 1σ from the calibration, the sample's noise and an unseen acceleration.
     plain_sigma: compassd_model::plain_sigma::PlainSigma,
-    /// Every row's field magnitude and dip, for [`FieldMismatch`].
-    fields: Vec<f64>,
-    dips_deg: Vec<f64>,
+    /// A recording whose field is not the calibration's: every heading's 1σ widened by it, degrees.
+    field_sigma_deg: Option<f64>,
     out: csv::Writer<W>,
 }
 
@@ -913,13 +940,6 @@ impl<W: Write> Applier<'_, '_, W> {
         // row the estimator refuses (out of order, not finite) is written with its own plain attitude's
         // dip and field only.
         let at = corrected.and_then(|(a, m, _)| compassd_model::heading::attitude(&a, &m));
-        if let Some(at) = at
-            .as_ref()
-            .filter(|at| at.field.is_finite() && at.dip_deg.is_finite())
-        {
-            self.fields.push(at.field);
-            self.dips_deg.push(at.dip_deg);
-        }
         let est = if self.use_estimator {
             corrected
                 .and_then(|(a, m, _)| {
@@ -940,6 +960,13 @@ impl<W: Write> Applier<'_, '_, W> {
                 .zip(at.as_ref())
                 .map(|((a, m, _), at)| self.plain(row.t_s, &a, &m, at))
         };
+        // Iron the calibration does not correct: no heading is better known than the field says.
+        let est = est.map(|mut e| {
+            if let Some(u) = self.field_sigma_deg {
+                e.heading_sigma_deg = e.heading_sigma_deg.hypot(u);
+            }
+            e
+        });
         let record = AppliedRecord {
             t: Shown(row.t_s),
             ax: corrected.map(|(a, _, _)| Fixed(a.x, 5)),

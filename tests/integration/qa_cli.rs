@@ -519,8 +519,8 @@ fn a_refused_apply_input_leaves_an_earlier_output_as_it_was() {
 #[test]
 fn apply_says_when_the_field_is_not_the_calibrations() {
     // A bench calibration applied to the same module in a boat (the seaway's vehicle iron, never swung): its
-    // plain headings were 18° off with a 1σ of 2.6° and nothing said (qa2, seed 75). The field's magnitude
-    // shows it; the bench's own turntable does not warn.
+    // plain headings were 18° off with a 1σ of 2.6° and nothing said (qa2, seed 75; 35 % within 2σ). The field's
+    // magnitude shows it, and now widens the 1σ (100 %); the bench's own recording does not warn.
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let o = |s: &str| OsString::from(s);
@@ -580,6 +580,23 @@ fn apply_says_when_the_field_is_not_the_calibrations() {
         err.contains("the calibration's 50.0 µT")
             && err.contains("iron the calibration does not correct"),
         "{err}"
+    );
+    // Every heading's 1σ says it (seed 75: 24°; its error 18° RMS).
+    let text = std::fs::read_to_string(d.join("h.csv")).unwrap();
+    let mut lines = text.lines();
+    let col = lines
+        .next()
+        .unwrap()
+        .split(',')
+        .position(|c| c == "heading_sigma_deg")
+        .unwrap();
+    let sigmas: Vec<f64> = lines
+        .filter_map(|l| l.split(',').nth(col).and_then(|v| v.parse().ok()))
+        .collect();
+    assert!(
+        sigmas.len() > 1000 && sigmas.iter().all(|&s| s >= 10.0),
+        "{:?}",
+        &sigmas[..5.min(sigmas.len())]
     );
     let (_, err) = run(&[
         o("apply"),

@@ -205,11 +205,11 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
             "warning: this recording's field is {:.1}{unit}, the calibration's {:.1}{unit} ({:+.0} %, median over \
              its rows): iron the calibration does not correct (a vehicle never swung: run `compassd swing` on a \
              drive), or a calibration made for another place's field. Its headings can be off by as much as {:.0}° \
-             (more when the iron also lies across the field), beyond their 1σ",
+             (more when the iron also lies across the field): their 1σ includes it",
             f.median_field,
             f.reference_field,
             f.off_pct(),
-            f.least_heading_error_deg()
+            f.heading_sigma_deg()
         );
     }
     if let Some(end) = end.filter(|_| !gnss.is_empty()) {
