@@ -609,3 +609,124 @@ fn apply_says_when_the_field_is_not_the_calibrations() {
     ]);
     assert!(!err.contains("warning"), "{err}");
 }
+
+#[test]
+fn apply_says_when_the_gnss_course_disagrees_with_the_heading() {
+    // A module turned 90° in its mount, swung on stops as `None` (the stops cannot tell a yaw): `apply --gnss`
+    // served it 90° off, the rows said `course_mismatch` in their quality column and stderr said nothing
+    // (helper qa3, seed 81: 9641 of 15353 rows). The same drive's GNSS with its course turned 90° is that case;
+    // the course as recorded does not warn.
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let run = |args: &[OsString]| {
+        let (code, out, err) = run_of(args);
+        assert_eq!(code, Some(0), "{args:?}: {err}");
+        (out, err)
+    };
+    let (module, bench, cal, swing, installed, drive, gnss, turned) = (
+        d.join("m.toml"),
+        d.join("b.csv"),
+        d.join("c.toml"),
+        d.join("s.csv"),
+        d.join("i.toml"),
+        d.join("d.csv"),
+        d.join("g.csv"),
+        d.join("g90.csv"),
+    );
+    let seed = || o("89");
+    run(&[
+        o("synth"),
+        o("--seed"),
+        seed(),
+        o("--output"),
+        p(&bench),
+        o("--module-out"),
+        p(&module),
+    ]);
+    run(&[
+        o("calibrate"),
+        o("--input"),
+        p(&bench),
+        o("--field-ut"),
+        o("50"),
+        o("--output"),
+        p(&cal),
+    ]);
+    for (script, out) in [("vehicle", &swing), ("drive", &drive)] {
+        let mut args = vec![
+            o("synth"),
+            o("--script"),
+            o(script),
+            o("--seed"),
+            seed(),
+            o("--module"),
+        ];
+        args.extend([p(&module), o("--output"), p(out), o("--poses"), o("40")]);
+        if script == "drive" {
+            args.extend([o("--duration-s"), o("150"), o("--gnss"), p(&gnss)]);
+        }
+        run(&args);
+    }
+    run(&[
+        o("swing"),
+        o("--input"),
+        p(&swing),
+        o("--calibration"),
+        p(&cal),
+        o("--field-ut"),
+        o("50"),
+        o("--dip-deg"),
+        o("60"),
+        o("--output"),
+        p(&installed),
+    ]);
+    let text = std::fs::read_to_string(&gnss).unwrap();
+    let mut rows = text.lines();
+    let mut out = format!("{}\n", rows.next().unwrap());
+    for row in rows {
+        let mut cells: Vec<String> = row.split(',').map(str::to_owned).collect();
+        if let Ok(track) = cells[2].parse::<f64>() {
+            cells[2] = format!("{:.2}", (track + 90.0).rem_euclid(360.0));
+        }
+        out.push_str(&cells.join(","));
+        out.push('\n');
+    }
+    std::fs::write(&turned, out).unwrap();
+    let apply = |g: &Path, h: &str| {
+        run(&[
+            o("apply"),
+            o("--calibration"),
+            p(&installed),
+            o("--input"),
+            p(&drive),
+            o("--gnss"),
+            p(g),
+            o("--output"),
+            p(&d.join(h)),
+        ])
+        .1
+    };
+    let err = apply(&turned, "h90.csv");
+    let said = err
+        .lines()
+        .find(|l| l.contains("rows are course_mismatch"))
+        .unwrap_or_else(|| panic!("{err}"));
+    let rows_said: u64 = said
+        .trim_start_matches("warning: ")
+        .split(' ')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let written = std::fs::read_to_string(d.join("h90.csv")).unwrap();
+    assert_eq!(
+        rows_said,
+        written.matches(",course_mismatch,").count() as u64,
+        "{said}"
+    );
+    assert!(rows_said > 1000 && said.contains("--mount"), "{said}");
+    let err = apply(&gnss, "h.csv");
+    assert!(!err.contains("course_mismatch"), "{err}");
+}

@@ -107,6 +107,78 @@ fn check_gnss_overlap(
     })
 }
 
+/// The rows' `attitude_quality` counted as they pass to the output: the estimator's verdict that the GNSS
+/// course disagrees with the heading (`course_mismatch`, a module turned in its mount that the swing did not
+/// know) was in that column only, and `apply` said nothing of a drive served 90° off.
+struct QualityTally<W> {
+    inner: W,
+    line: Vec<u8>,
+    /// The column's index, once the header is read (`None` after it: no such column, plain rows).
+    column: Option<usize>,
+    header_read: bool,
+    rows: u64,
+    course_mismatch: u64,
+}
+
+impl<W: Write> QualityTally<W> {
+    fn new(inner: W) -> Self {
+        Self {
+            inner,
+            line: Vec::new(),
+            column: None,
+            header_read: false,
+            rows: 0,
+            course_mismatch: 0,
+        }
+    }
+
+    fn end_of_line(&mut self) {
+        let line = String::from_utf8_lossy(&self.line);
+        let mut cells = line.trim_end_matches('\r').split(',');
+        if !self.header_read {
+            self.header_read = true;
+            self.column = cells.position(|c| c == "attitude_quality");
+        } else {
+            self.rows += 1;
+            if self.column.and_then(|i| cells.nth(i)) == Some("course_mismatch") {
+                self.course_mismatch += 1;
+            }
+        }
+        self.line.clear();
+    }
+}
+
+impl<W: Write> Write for QualityTally<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(buf)?;
+        for &b in &buf[..n] {
+            if b == b'\n' {
+                self.end_of_line();
+            } else {
+                self.line.push(b);
+            }
+        }
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+/// The warning for rows whose GNSS course disagreed with their heading, if any.
+fn course_mismatch_warning(mismatched: u64, rows: u64) -> Option<String> {
+    (mismatched > 0).then(|| {
+        format!(
+            "warning: {mismatched} of {rows} rows are course_mismatch: on the straights the GNSS course disagreed \
+             with the heading by more than 30° (a module turned about the vertical in its mount that the swing was \
+             not told, or a field the calibration does not describe); their headings are not corrected and their 1σ \
+             includes the disagreement: check the module's x arrow and swing again with the right --mount \
+             (`compassd swing --mount NAME`)"
+        )
+    })
+}
+
 /// `path` created for writing, a failure named as `output`'s (the file the user asked for, in the same
 /// directory: the same cause and exit class).
 fn create_part(
@@ -153,7 +225,8 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     });
     let n = match (&a.output, &part) {
         (Some(p), Some(part)) => {
-            let written = create_part(part, p).and_then(|mut f| {
+            let written = create_part(part, p).and_then(|f| {
+                let mut f = QualityTally::new(f);
                 let r = apply_with_estimator(
                     &cal,
                     &a.input,
@@ -165,10 +238,10 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
                 )?;
                 f.flush()
                     .with_context(|| format!("{}: cannot write", p.display()))?;
-                Ok(r)
+                Ok((r, (f.course_mismatch, f.rows)))
             });
             match written {
-                Ok(r) if r.0 > 0 => {
+                Ok(r) if r.0 .0 > 0 => {
                     std::fs::rename(part, p).with_context(|| {
                         format!("{}: cannot rename {} to it", p.display(), part.display())
                     })?;
@@ -186,8 +259,8 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         }
         _ => {
             let stdout = std::io::stdout();
-            let mut lock = stdout.lock();
-            apply_with_estimator(
+            let mut lock = QualityTally::new(stdout.lock());
+            let r = apply_with_estimator(
                 &cal,
                 &a.input,
                 &mut lock,
@@ -195,10 +268,11 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
                 &gnss,
                 a.mode,
                 a.antenna_m,
-            )?
+            )?;
+            (r, (lock.course_mismatch, lock.rows))
         }
     };
-    let (n, end, field) = n;
+    let ((n, end, field), (mismatched, rows)) = n;
     if let Some(f) = field {
         let unit = if f.relative { "" } else { " µT" };
         eprintln!(
@@ -229,6 +303,9 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
                 end.fixes.time_misfit
             );
         }
+    }
+    if let Some(w) = course_mismatch_warning(mismatched, rows) {
+        eprintln!("{w}");
     }
     if n == 0 {
         // A header alone (a recording stopped at once, the wrong file) was "0 rows written", exit 0; its
