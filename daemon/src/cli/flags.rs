@@ -189,7 +189,8 @@ pub struct SimulateArgs {
     #[arg(long, value_name = "PATH")]
     pub flash: Option<PathBuf>,
     /// With a travelling scenario (a `[travel]` table: scenarios/drive.toml, scenarios/seaway.toml): a symlink
-    /// to a second pty on which the vehicle's GNSS receiver sends NMEA 0183 RMC, GGA and VTG.
+    /// to a second pty on which the vehicle's GNSS receiver sends NMEA 0183 RMC, GGA and VTG. Its UTC runs at
+    /// `--speed` × wall time: for `record` or the service through gpsd use `--speed 1` (they map fixes at wall time).
     #[arg(long, value_name = "PATH")]
     pub gnss_link: Option<PathBuf>,
 }
