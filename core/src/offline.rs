@@ -2,7 +2,7 @@
 //! [`crate::synth`]'s). The set-up they share with the live commands is [`crate::calsetup`].
 
 use std::fs::File;
-use std::io::{BufReader, Read, Write};
+use std::io::{BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use compassd_config::CalibrationPolicy;
@@ -147,6 +147,23 @@ pub enum ScoreProblem {
     /// Nothing to score.
     #[error("no still rows with a heading to score")]
     NoStillRows,
+    /// The truth's motion contradicts the recording's own vectors: it is another recording's truth.
+    #[error(
+        "not this recording's truth: at {contradictions} of {pairs} pairs of rows 1 s apart the truth's attitude \
+         and the recording's own field and gravity contradict each other (the module did not turn by the \
+         truth, but its field moved by more than 5 % of its magnitude; or it turned by more than 20° by the \
+         truth, while neither its field nor its gravity moved), first at t = {first_s:.2} s; nothing was \
+         scored: give the truth written with this recording (`compassd synth --truth FILE` writes both with \
+         one --seed), and `compassd apply` that recording"
+    )]
+    OtherRecording {
+        /// Pairs of rows the truth and the recording contradict each other at.
+        contradictions: usize,
+        /// Pairs of rows checked.
+        pairs: usize,
+        /// The first contradiction's time, s.
+        first_s: f64,
+    },
 }
 
 fn score_err(path: &Path, problem: ScoreProblem) -> OfflineError {
@@ -156,10 +173,46 @@ fn score_err(path: &Path, problem: ScoreProblem) -> OfflineError {
     }
 }
 
-fn open(path: &Path) -> Result<(Box<dyn Read>, u64), OfflineError> {
-    let f = File::open(path).map_err(file_err(path, "cannot open"))?;
+/// A recording's rows as [`RawReader`] reads them, each failure naming the file.
+struct RawRows {
+    rows: RawReader<BufReader<File>>,
+    path: PathBuf,
+    /// The file's size, bytes (0 when unknown).
+    len: u64,
+}
+
+impl RawRows {
+    /// Bytes read so far.
+    fn position_bytes(&self) -> u64 {
+        self.rows.position_bytes()
+    }
+}
+
+impl Iterator for RawRows {
+    type Item = Result<crate::csvio::RawRow, OfflineError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        let row = self.rows.next()?;
+        Some(row.map_err(|source| OfflineError::Csv {
+            path: self.path.clone(),
+            source,
+        }))
+    }
+}
+
+/// The recording `input` opened and its header checked.
+fn raw_rows(input: &Path) -> Result<RawRows, OfflineError> {
+    let f = File::open(input).map_err(file_err(input, "cannot open"))?;
     let len = f.metadata().map(|m| m.len()).unwrap_or(0);
-    Ok((Box::new(BufReader::new(f)), len))
+    let rows = RawReader::new(BufReader::new(f)).map_err(|source| OfflineError::Csv {
+        path: input.to_owned(),
+        source,
+    })?;
+    Ok(RawRows {
+        rows,
+        path: input.to_owned(),
+        len,
+    })
 }
 
 /// How far `calibrate` has read its recording, every 4096 rows: the caller shows it (core prints nothing).
@@ -218,17 +271,12 @@ pub fn calibrate_recording_observed(
     progress: &mut dyn FnMut(ReadProgress),
 ) -> Result<CalibrateOutcome, OfflineError> {
     let refs = references(source, &input.display().to_string())?;
-    let (reader, len) = open(input)?;
-    let csv_err = |source| OfflineError::Csv {
-        path: input.to_owned(),
-        source,
-    };
-    let rows = RawReader::new(reader).map_err(csv_err)?;
+    let mut rows = raw_rows(input)?;
+    let len = rows.len;
     let mut calibrator = Calibrator::new(pipeline_settings(&refs, cfg));
     let (mut n, mut first_t, mut last_t) = (0u64, None, 0.0);
-    let mut rows = rows;
     while let Some(row) = rows.next() {
-        let row = row.map_err(csv_err)?;
+        let row = row?;
         n += 1;
         first_t.get_or_insert(row.t_s);
         last_t = row.t_s;
@@ -663,34 +711,41 @@ pub enum AttitudeMode {
     Plain,
 }
 
-/// Applies a calibration to a recording, streaming, and returns the number of rows written. With a temperature
-/// model in the file, each row is corrected at its `temperature_c` (see [`EXTRAPOLATED_COLUMN`]).
-///
-/// On a vehicle (see [`AttitudeMode`]) heading, roll and pitch are the attitude estimator's
-/// (`compassd_model::attitude`, the service's own), run over the rows in order and aided by `gnss` (fixes on
-/// the recording's clock) when given; its 1σ and quality follow in [`ATTITUDE_COLUMNS`]. Otherwise each row's
-/// own tilt compensation, with the calibration's predicted heading error as its 1σ and quality `plain`. Dip
-/// and field stay each row's own. `antenna_m`: where the GNSS antenna is from the module (vehicle axes, m;
-/// `installation.antenna_m`), zero at the module.
-pub fn apply(
-    calibration: &CalibrationFile,
-    input: &Path,
-    output: &mut dyn Write,
-    declination_deg: Option<f64>,
-    gnss: &[compassd_model::gnss::GnssFix],
-    mode: AttitudeMode,
-    antenna_m: [f64; 3],
-) -> Result<u64, OfflineError> {
-    apply_with_estimator(
-        calibration,
-        input,
-        output,
-        declination_deg,
-        gnss,
-        mode,
-        antenna_m,
-    )
-    .map(|(n, _, _)| n)
+/// How [`apply`] makes its rows' attitude, besides the calibration.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ApplySettings<'g> {
+    /// Magnetic declination, degrees east, for the true heading (the calibration's when `None`).
+    pub declination_deg: Option<f64>,
+    /// GNSS velocity fixes on the recording's clock that aid the estimator (none: unaided).
+    pub gnss: &'g [compassd_model::gnss::GnssFix],
+    /// Who makes the heading, roll and pitch.
+    pub mode: AttitudeMode,
+    /// Where the GNSS antenna is from the module, vehicle axes, m (`installation.antenna_m`); zero at the
+    /// module.
+    pub antenna_m: [f64; 3],
+}
+
+/// A stretch of an aided recording with no GNSS fix for longer than the estimator waits for one
+/// (`gnss_timeout_s`): its rows are served without GNSS, as the service serves them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GnssGap {
+    /// The last fix before it (or the recording's first row), s on the recording's clock.
+    pub start_s: f64,
+    /// Until the next fix (or the recording's last row), s.
+    pub length_s: f64,
+}
+
+/// What [`apply`] did besides writing the rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Applied {
+    /// Rows written.
+    pub rows: u64,
+    /// What the estimator held at the end (`None` when the rows were the plain tilt compensation's).
+    pub estimator: Option<EstimatorEnd>,
+    /// The recording's field is not the calibration's (every row's 1σ widened by it).
+    pub field: Option<FieldMismatch>,
+    /// Stretches without a GNSS fix (only with fixes given and the estimator making the rows).
+    pub gnss_gaps: Vec<GnssGap>,
 }
 
 /// The service's default `health.field_residual_warn_pct`: a field further than this from the calibration's
@@ -735,14 +790,9 @@ impl FieldMismatch {
         calibration: &CalibrationFile,
         input: &Path,
     ) -> Result<Option<Self>, OfflineError> {
-        let (reader, _) = open(input)?;
-        let csv_err = |source| OfflineError::Csv {
-            path: input.to_owned(),
-            source,
-        };
         let (mut fields, mut dips) = (Vec::new(), Vec::new());
-        for row in RawReader::new(reader).map_err(csv_err)? {
-            let row = row.map_err(csv_err)?;
+        for row in raw_rows(input)? {
+            let row = row?;
             let at = calibration
                 .corrector_at(row.temperature_c)
                 .and_then(|(c, _)| {
@@ -779,7 +829,7 @@ impl FieldMismatch {
     }
 }
 
-/// What the attitude estimator of an [`apply_with_estimator`] run held at its end (read back from it).
+/// What the attitude estimator of an [`apply`] run held at its end (read back from it).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EstimatorEnd {
     /// The GNSS antenna's offset from the module and its 1σ per axis, m ([`AttitudeEstimator::antenna_m`]),
@@ -789,28 +839,33 @@ pub struct EstimatorEnd {
     pub fixes: compassd_model::attitude::FixCounts,
 }
 
-/// [`apply`], and what its estimator held at the end (`None` when the rows were the plain tilt compensation's).
-pub fn apply_with_estimator(
+/// Applies a calibration to a recording, streaming. With a temperature model in the file, each row is
+/// corrected at its `temperature_c` (see [`EXTRAPOLATED_COLUMN`]).
+///
+/// On a vehicle (see [`AttitudeMode`]) heading, roll and pitch are the attitude estimator's
+/// (`compassd_model::attitude`, the service's own), run over the rows in order and aided by `settings.gnss`
+/// when given; its 1σ and quality follow in [`ATTITUDE_COLUMNS`]. Otherwise each row's own tilt compensation,
+/// with the calibration's predicted heading error as its 1σ and quality `plain`. Dip and field stay each row's
+/// own.
+pub fn apply(
     calibration: &CalibrationFile,
     input: &Path,
     output: &mut dyn Write,
-    declination_deg: Option<f64>,
-    gnss: &[compassd_model::gnss::GnssFix],
-    mode: AttitudeMode,
-    antenna_m: [f64; 3],
-) -> Result<(u64, Option<EstimatorEnd>, Option<FieldMismatch>), OfflineError> {
+    settings: &ApplySettings,
+) -> Result<Applied, OfflineError> {
+    let ApplySettings {
+        declination_deg,
+        gnss,
+        mode,
+        antenna_m,
+    } = *settings;
     let use_estimator = match mode {
         AttitudeMode::Estimator => true,
         AttitudeMode::Plain => false,
         AttitudeMode::Auto => calibration.installation.is_some() || !gnss.is_empty(),
     };
     let field = FieldMismatch::of_recording(calibration, input)?;
-    let (reader, _) = open(input)?;
-    let csv_err = |source| OfflineError::Csv {
-        path: input.to_owned(),
-        source,
-    };
-    let rows = RawReader::new(reader).map_err(csv_err)?;
+    let rows = raw_rows(input)?;
     let declination = declination_deg.or(calibration.conditions.declination_deg);
     // With a temperature model, each row is corrected at its own temperature and flagged when that is
     // outside the calibrated range.
@@ -825,6 +880,8 @@ pub fn apply_with_estimator(
         antenna_m: nalgebra::Vector3::from(antenna_m),
         ..crate::attitude_setup::attitude_settings(calibration, declination)
     };
+    let gaps =
+        (use_estimator && !gnss.is_empty()).then(|| GapTracker::new(settings.gnss_timeout_s));
     let mut applier = Applier {
         calibration,
         declination,
@@ -841,11 +898,12 @@ pub fn apply_with_estimator(
             calibration.quality.accel.reference,
         ),
         field_sigma_deg: field.map(|f| f.heading_sigma_deg()),
+        gaps,
         out,
     };
     let mut n = 0;
     for row in rows {
-        applier.row(&row.map_err(csv_err)?)?;
+        applier.row(&row?)?;
         n += 1;
     }
     applier.out.flush().map_err(output_err)?;
@@ -859,7 +917,64 @@ pub fn apply_with_estimator(
             fixes: applier.estimator.fix_counts(),
         }
     });
-    Ok((n, end, field))
+    Ok(Applied {
+        rows: n,
+        estimator: end,
+        field,
+        gnss_gaps: applier.gaps.map(GapTracker::finish).unwrap_or_default(),
+    })
+}
+
+/// Finds the [`GnssGap`]s as the rows and fixes go by.
+#[derive(Debug)]
+struct GapTracker {
+    timeout_s: f64,
+    /// The last fix handed over, else the first row.
+    since_s: Option<f64>,
+    /// A gap under way since this time.
+    open: Option<f64>,
+    last_row_s: f64,
+    gaps: Vec<GnssGap>,
+}
+
+impl GapTracker {
+    fn new(timeout_s: f64) -> Self {
+        Self {
+            timeout_s,
+            since_s: None,
+            open: None,
+            last_row_s: f64::NAN,
+            gaps: Vec::new(),
+        }
+    }
+
+    fn fix(&mut self, t_s: f64) {
+        if let Some(start_s) = self.open.take() {
+            self.gaps.push(GnssGap {
+                start_s,
+                length_s: t_s - start_s,
+            });
+        }
+        self.since_s = Some(t_s);
+    }
+
+    fn row(&mut self, t_s: f64) {
+        let since = *self.since_s.get_or_insert(t_s);
+        if self.open.is_none() && t_s - since > self.timeout_s {
+            self.open = Some(since);
+        }
+        self.last_row_s = t_s;
+    }
+
+    fn finish(mut self) -> Vec<GnssGap> {
+        if let Some(start_s) = self.open.take() {
+            self.gaps.push(GnssGap {
+                start_s,
+                length_s: self.last_row_s - start_s,
+            });
+        }
+        self.gaps
+    }
 }
 
 /// The estimator's inputs and outputs as trace events (target `compassd_core::estimator_input`), the same from
@@ -912,6 +1027,8 @@ struct Applier<'a, 'g, W: Write> {
     plain_sigma: compassd_model::plain_sigma::PlainSigma,
     /// A recording whose field is not the calibration's: every heading's 1σ widened by it, degrees.
     field_sigma_deg: Option<f64>,
+    /// The stretches without GNSS, when fixes aid the estimator.
+    gaps: Option<GapTracker>,
     out: csv::Writer<W>,
 }
 
@@ -934,6 +1051,12 @@ impl<W: Write> Applier<'_, '_, W> {
         while let Some(f) = self.fixes.next_if(|f| f.t_s <= row.t_s) {
             let d = self.estimator.push_fix(*f);
             trace_fix(f, self.last_t, &d);
+            if let Some(g) = &mut self.gaps {
+                g.fix(f.t_s);
+            }
+        }
+        if let Some(g) = &mut self.gaps {
+            g.row(row.t_s);
         }
         self.last_t = Some(row.t_s);
         // Heading undefined (zero vector, or field along gravity): empty fields, never a made-up number. A
@@ -1146,6 +1269,160 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
     })
 }
 
+/// The least share of the checked pairs of rows that contradict each other for a truth to be another
+/// recording's, and their least number. The right truth has none (a contradiction is physics, not a
+/// tolerance: the field does not move in a module that does not turn; measured 0 on drives swung and unswung,
+/// hand-held, seaway and the example drive); a stray spike is two pairs. Another recording's truth: 0.17 % (a
+/// drive against a seaway's truth, whose waves rarely leave the boat still) to 70 %.
+const OTHER_RECORDING_SHARE: f64 = 0.001;
+/// See [`OTHER_RECORDING_SHARE`].
+const OTHER_RECORDING_MIN: usize = 10;
+
+/// Whether `truth` (`t,heading_deg,roll_deg,pitch_deg,…[,disturbed]`) is the truth of the recording `applied`
+/// (`apply`'s output) was made from; two files on the same time base (another seed of the same script, at
+/// the same rate) pair row by row, so the time alone cannot tell. Neither file carries an identity, but both
+/// carry the motion: a rotation by θ moves any vector in the module by at most 2·sin(θ/2) of its length, so
+/// (1) where the truth says the module did not turn over 1 s, the recording's field cannot move, and (2) where
+/// the truth says it turned by more than 20°, the field and gravity cannot both stand still (only a rotation
+/// about an axis along both leaves both, and the field is not along gravity). Neither depends on the
+/// calibration: an error in it scales and shifts the vectors, it does not make them move. Rows the truth marks
+/// `disturbed` (a magnet near) are left out. A truth of another recording with the same motion (two still
+/// recordings) is not told apart: nothing in the files could.
+pub fn check_same_recording(applied: &Path, truth: &Path) -> Result<(), OfflineError> {
+    use nalgebra::{Rotation3, Vector3};
+    let open_csv = |p: &Path| -> Result<(csv::Reader<File>, csv::StringRecord), OfflineError> {
+        let f = File::open(p).map_err(file_err(p, "cannot open"))?;
+        let mut r = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .from_reader(f);
+        let h = r
+            .headers()
+            .map_err(|e| {
+                score_err(
+                    p,
+                    ScoreProblem::Header {
+                        failure: crate::csvio::ReadFailure::new(e),
+                    },
+                )
+            })?
+            .clone();
+        Ok((r, h))
+    };
+    let col = |h: &csv::StringRecord, names: &[&str]| {
+        names.iter().find_map(|n| h.iter().position(|c| c == *n))
+    };
+    let (mut ra, ha) = open_csv(applied)?;
+    let (mut rt, ht) = open_csv(truth)?;
+    let a_cols = [
+        col(&ha, &["t"]),
+        col(&ha, &["ax"]),
+        col(&ha, &["ay"]),
+        col(&ha, &["az"]),
+        col(&ha, &["mx", "mxrel"]),
+        col(&ha, &["my", "myrel"]),
+        col(&ha, &["mz", "mzrel"]),
+    ];
+    let t_cols = [
+        col(&ht, &["t"]),
+        col(&ht, &["heading_deg"]),
+        col(&ht, &["roll_deg"]),
+        col(&ht, &["pitch_deg"]),
+    ];
+    // Without the columns there is nothing to check; the score says what is missing.
+    let (Some(a_cols), Some(t_cols)) = (
+        a_cols.into_iter().collect::<Option<Vec<usize>>>(),
+        t_cols.into_iter().collect::<Option<Vec<usize>>>(),
+    ) else {
+        return Ok(());
+    };
+    let disturbed = col(&ht, &["disturbed"]);
+    let num = |r: &csv::StringRecord, i: usize| r.get(i).and_then(|v| v.parse::<f64>().ok());
+    // (t, gravity, field) of the recording; (t, attitude) of the truth; unreadable rows are the score's to name.
+    let mut rows_a = Vec::new();
+    for r in ra.records().map_while(Result::ok) {
+        let v: Option<Vec<f64>> = a_cols.iter().map(|&i| num(&r, i)).collect();
+        if let Some(v) = v.filter(|v| v.iter().all(|x| x.is_finite())) {
+            rows_a.push((
+                v[0],
+                Vector3::new(v[1], v[2], v[3]),
+                Vector3::new(v[4], v[5], v[6]),
+            ));
+        }
+    }
+    let mut rows_t = Vec::new();
+    for r in rt.records().map_while(Result::ok) {
+        let v: Option<Vec<f64>> = t_cols.iter().map(|&i| num(&r, i)).collect();
+        let quiet = disturbed.is_none_or(|i| r.get(i) != Some("1"));
+        if let Some(v) = v.filter(|v| quiet && v.iter().all(|x| x.is_finite())) {
+            let r = Rotation3::from_euler_angles(
+                v[2].to_radians(),
+                v[3].to_radians(),
+                v[1].to_radians(),
+            );
+            rows_t.push((v[0], r));
+        }
+    }
+    // Paired by time (within 1 ms), as the score pairs them.
+    let mut pairs = Vec::new();
+    let mut j = 0;
+    for (t, g, m) in rows_a {
+        while j < rows_t.len() && rows_t[j].0 < t - 1e-3 {
+            j += 1;
+        }
+        if let Some((_, r)) = rows_t.get(j).filter(|(tt, _)| (tt - t).abs() <= 1e-3) {
+            pairs.push((t, g, m, *r));
+        }
+    }
+    let mut norms: Vec<f64> = pairs.iter().map(|p| p.2.norm()).collect();
+    norms.sort_by(f64::total_cmp);
+    let Some(&field) = norms.get(norms.len() / 2).filter(|f| **f > 0.0) else {
+        return Ok(());
+    };
+    let chord = |theta_rad: f64| 2.0 * (theta_rad / 2.0).sin();
+    let (mut checked, mut contradictions, mut first_s) = (0usize, 0usize, f64::NAN);
+    let mut k = 0;
+    for i in 0..pairs.len() {
+        let (t0, g0, m0, r0) = &pairs[i];
+        // The row 1 s later (pairs are in time order).
+        while k < pairs.len() && pairs[k].0 < t0 + 1.0 {
+            k += 1;
+        }
+        let Some((t1, g1, m1, r1)) = pairs.get(k).filter(|p| p.0 - t0 <= 1.5) else {
+            continue;
+        };
+        let theta = (r0.inverse() * r1).angle();
+        let moved_field = (m1 - m0).norm() / field;
+        let moved_gravity = match (g0.try_normalize(1e-9), g1.try_normalize(1e-9)) {
+            (Some(a), Some(b)) => (b - a).norm(),
+            _ => continue,
+        };
+        checked += 1;
+        // (1) Still by the truth, the field moved; (2) turned by the truth, nothing moved.
+        let still_but_moved = theta < 2f64.to_radians() && moved_field > 3.0 * chord(theta) + 0.05;
+        let turned_but_still =
+            theta > 20f64.to_radians() && moved_field + moved_gravity < 0.1 * chord(theta);
+        if still_but_moved || turned_but_still {
+            contradictions += 1;
+            if first_s.is_nan() {
+                first_s = *t1;
+            }
+        }
+    }
+    if contradictions >= OTHER_RECORDING_MIN
+        && contradictions as f64 > OTHER_RECORDING_SHARE * checked as f64
+    {
+        return Err(score_err(
+            truth,
+            ScoreProblem::OtherRecording {
+                contradictions,
+                pairs: checked,
+                first_s,
+            },
+        ));
+    }
+    Ok(())
+}
+
 /// The calibration of the shipped `examples/handheld.csv` against 50 µT: a real calibration file for unit
 /// tests.
 #[cfg(any(test, feature = "test-support"))]
@@ -1222,6 +1499,94 @@ mod tests {
                 .ends_with("prior only: calibrate over a wider temperature span to reduce it"),
             "{line}"
         );
+    }
+
+    /// A 300 s hole in the fixes of an aided recording is one gap, with its start and length; fixes closer
+    /// than the estimator's timeout are none; no fix after the last one leaves a gap to the end.
+    #[test]
+    fn gnss_gaps_are_found_once_with_their_start_and_length() {
+        let mut g = GapTracker::new(2.5);
+        for k in 0..=9000 {
+            let t = f64::from(k) * 0.1;
+            if k % 2 == 0 && !(300.0..600.0).contains(&t) && t < 850.0 {
+                g.fix(t);
+            }
+            g.row(t);
+        }
+        let gaps = g.finish();
+        assert_eq!(gaps.len(), 2, "{gaps:?}");
+        assert!((gaps[0].start_s - 299.8).abs() < 1e-6 && (gaps[0].length_s - 300.2).abs() < 1e-6);
+        assert!((gaps[1].start_s - 849.8).abs() < 1e-6 && (gaps[1].length_s - 50.2).abs() < 1e-6);
+        let mut g = GapTracker::new(2.5);
+        for k in 0..100 {
+            let t = f64::from(k);
+            if k % 2 == 0 {
+                g.fix(t);
+            }
+            g.row(t);
+        }
+        assert!(g.finish().is_empty());
+    }
+
+    /// `score` against another recording's truth on the same time base scored it (94° RMS, exit 0): the
+    /// recording's field moves where that truth says the module did not turn. Its own truth passes.
+    #[test]
+    fn a_truth_whose_motion_contradicts_the_recording_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        // The module still for 10 s, then turning at 30°/s for 10 s, four times over; the other truth turns
+        // while this one is still.
+        let heading = |t: f64, shift: bool| {
+            let cycle = (t + if shift { 10.0 } else { 0.0 }) % 20.0;
+            let turns = ((t + if shift { 10.0 } else { 0.0 }) / 20.0).floor();
+            turns * 300.0
+                + if cycle < 10.0 {
+                    0.0
+                } else {
+                    30.0 * (cycle - 10.0)
+                }
+        };
+        let (applied, own, other) = (
+            dir.path().join("h.csv"),
+            dir.path().join("own.csv"),
+            dir.path().join("other.csv"),
+        );
+        let mut a = String::from("t,ax,ay,az,mx,my,mz,heading_deg\n");
+        let (mut t_own, mut t_other) = (
+            String::from("t,heading_deg,roll_deg,pitch_deg,still,disturbed\n"),
+            String::from("t,heading_deg,roll_deg,pitch_deg,still,disturbed\n"),
+        );
+        let field_ned = nalgebra::Vector3::new(20.0, 0.0, 45.0);
+        for k in 0..4000 {
+            let t = f64::from(k) * 0.02;
+            let h = heading(t, false);
+            let r = nalgebra::Rotation3::from_euler_angles(0.0, 0.0, h.to_radians());
+            let m = r.inverse() * field_ned;
+            a.push_str(&format!(
+                "{t:.2},0,0,-9.81,{:.4},{:.4},{:.4},{:.3}\n",
+                m.x,
+                m.y,
+                m.z,
+                h % 360.0
+            ));
+            t_own.push_str(&format!("{t:.2},{:.3},0,0,1,0\n", h % 360.0));
+            t_other.push_str(&format!("{t:.2},{:.3},0,0,1,0\n", heading(t, true) % 360.0));
+        }
+        std::fs::write(&applied, a).unwrap();
+        std::fs::write(&own, t_own).unwrap();
+        std::fs::write(&other, t_other).unwrap();
+        check_same_recording(&applied, &own).unwrap();
+        let e = check_same_recording(&applied, &other).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                OfflineError::Score {
+                    problem: ScoreProblem::OtherRecording { .. },
+                    ..
+                }
+            ),
+            "{e}"
+        );
+        assert!(e.to_string().contains("not this recording's truth"), "{e}");
     }
 
     /// `compassd calibrate --json`: the same figures under `temperature_heading_error`, units in the names.

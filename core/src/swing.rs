@@ -15,7 +15,7 @@ use compassd_model::install::{
     drive_poses, hard_iron_from_known_heading, vehicle_poses, DeviationCard, Installation,
     LocalFieldRef,
 };
-use compassd_model::install::{missing_heading_sectors_in, InstallError};
+use compassd_model::install::{missing_heading_sectors_in, Held, InstallError};
 use compassd_model::install_pipeline::InstallationSettings;
 use compassd_model::mount::Mount;
 use compassd_model::pose::{DetectorSettings, Pose, PoseDetector, Sample};
@@ -106,6 +106,22 @@ pub enum SwingError {
     /// The stops contradict the declared mount.
     #[error(transparent)]
     Mount(#[from] MountMismatch),
+    /// The recording is not a vehicle's drive: its stops' downs scatter like a module turned in the hand.
+    #[error(
+        "{path}: not a vehicle's drive: its {stops} stops' down scatters by {spread_deg:.0}° RMS about their mean \
+         (a vehicle's stops, on level-ish ground, within {MAX_DRIVE_DOWN_SPREAD_DEG:.0}°), so no mount or \
+         installation iron can be had from it and nothing was written; `swing` needs a drive of the vehicle with \
+         the module bolted in: turns through every heading on level-ish ground, with stops of a few seconds \
+         (a recording of the module turned in the hand is for `compassd calibrate --input`)"
+    )]
+    NotADrive {
+        /// The recording.
+        path: PathBuf,
+        /// Stops found.
+        stops: usize,
+        /// The RMS angle of the stops' down from their mean down, degrees.
+        spread_deg: f64,
+    },
     /// The drive's turns contradict the declared mount's yaw.
     #[error(transparent)]
     MountYaw(#[from] mount_yaw::MountYawMismatch),
@@ -308,6 +324,33 @@ fn read_drive(path: &std::path::Path) -> Result<Vec<Sample>, SwingError> {
         .collect()
 }
 
+/// The most the stops of a vehicle's drive scatter in down about their mean, RMS degrees: road slopes and
+/// camber are a few degrees, a steep ramp 15°; a module turned in the hand spreads its poses over the faces
+/// (60° and more). The scatter does not depend on the mount (it is the stops' own), so a wrong mount is still
+/// [`check_down`]'s to name.
+pub const MAX_DRIVE_DOWN_SPREAD_DEG: f64 = 25.0;
+
+/// The RMS angle between each stop's down and the stops' mean down, degrees (`None` without a stop, or when the
+/// downs cancel: then they scatter over every direction, reported as 90°).
+fn down_spread_deg(stops: &[compassd_model::install::VehiclePose]) -> Option<f64> {
+    if stops.is_empty() {
+        return None;
+    }
+    let sum = stops.iter().map(|p| p.down).sum::<Vector3<f64>>();
+    let Some(mean) = sum.try_normalize(1e-9) else {
+        return Some(90.0);
+    };
+    let ms = stops
+        .iter()
+        .map(|p| {
+            let c = p.down.normalize().dot(&mean).clamp(-1.0, 1.0);
+            c.acos().to_degrees().powi(2)
+        })
+        .sum::<f64>()
+        / stops.len() as f64;
+    Some(ms.sqrt())
+}
+
 /// The stops of the drive on the module layer `corrector` (mounted), checked against the declared mount, and
 /// (without a known heading) the readings taken while driving where the stops do not go round: the poses and
 /// how many of them were taken while driving.
@@ -326,7 +369,15 @@ fn find_stops(
         detector.push(*sample);
     }
     detector.finish();
-    check_down(&vehicle_poses(corrector, detector.poses()), mount)?;
+    let stops = vehicle_poses(corrector, detector.poses());
+    if let Some(spread_deg) = down_spread_deg(&stops).filter(|s| *s > MAX_DRIVE_DOWN_SPREAD_DEG) {
+        return Err(SwingError::NotADrive {
+            path: a.input.clone(),
+            stops: stops.len(),
+            spread_deg,
+        });
+    }
+    check_down(&stops, mount)?;
     Ok(match a.known_heading_deg {
         Some(_) => (vehicle_poses(corrector, detector.poses()), 0),
         None => {
@@ -606,11 +657,11 @@ pub fn mounting_summary(section: &InstallationSection) -> String {
 
 /// How `compassd swing` measures the heading offset A.
 pub const SWING_A_ADVICE: &str =
-    "measure it from the GNSS course with --gnss FILE (a land vehicle driving \
-     straight), or give it with --heading-offset-deg";
+    "not measured (heading offset A unknown, below): measure it from the GNSS course with --gnss FILE (a land \
+     vehicle driving straight), or give it with --heading-offset-deg";
 
 /// How A is measured after `compassd --calibrate --vehicle` given no GNSS.
-pub const LIVE_A_ADVICE: &str = "give the GNSS to --calibrate --vehicle (--gpsd HOST:PORT, or --gnss FILE: a \
+pub const LIVE_A_ADVICE: &str = "not measured: give the GNSS to --calibrate --vehicle (--gpsd HOST:PORT, or --gnss FILE: a \
      recording on the drive's clock) to measure it from the course while the vehicle drives straight; else the \
      service learns it from gpsd's course while the vehicle drives straight \
      (location.source = \"gpsd\"; health.mode = \"auto\" writes it), or measure it with `compassd swing \
@@ -661,7 +712,20 @@ pub fn summary_with(
         );
     }
     for held in &inst.held {
-        let _ = writeln!(s, "  held: {held}");
+        match held {
+            // The model's text says A "needs a known heading": true of the field fit, but the command may
+            // measure A from the course or take it by hand (`a_advice` says which); one line says both.
+            Held::HeadingOffset => {
+                let _ = writeln!(
+                    s,
+                    "  held: A (a constant heading offset, e.g. the module's yaw in the vehicle) at 0° in this \
+                     iron fit and the card below: the field alone cannot see it; A is {a_advice}"
+                );
+            }
+            Held::VerticalSoftIron => {
+                let _ = writeln!(s, "  held: {held}");
+            }
+        }
     }
     let _ = writeln!(
         s,
@@ -714,13 +778,6 @@ pub fn summary_with(
         );
     }
     let _ = writeln!(s, "  after: {after}");
-    if !card.a_observed {
-        let _ = writeln!(
-            s,
-            "  A (a constant heading offset, e.g. the module's yaw in the vehicle) is not observable from the \
-             field alone: {a_advice}"
-        );
-    }
     s
 }
 
@@ -882,6 +939,67 @@ mod tests {
             text.contains('—') && text.contains("exceeds the horizontal field"),
             "{text}"
         );
+    }
+
+    /// `swing --gnss` printed "held at 0°, it needs a known heading" for A, then A from the course: one line
+    /// now says that the iron fit holds A at 0° and where A comes from.
+    #[test]
+    fn the_held_heading_offset_says_where_a_comes_from_once() {
+        use compassd_model::install::{deviation_card, LocalFieldRef};
+        let inst = Installation::neutral(LocalFieldRef {
+            field_ut: 50.0,
+            dip_deg: 60.0,
+        });
+        assert!(inst.held.contains(&Held::HeadingOffset));
+        let card = deviation_card(&inst);
+        let text = summary_with(
+            &inst,
+            &card,
+            "swing",
+            "measured from the GNSS course (below)",
+        );
+        assert!(!text.contains("needs a known heading"), "{text}");
+        let a_lines: Vec<&str> = text
+            .lines()
+            .filter(|l| l.contains("heading offset, e.g."))
+            .collect();
+        assert_eq!(a_lines.len(), 1, "{text}");
+        assert!(
+            a_lines[0].contains("at 0° in this iron fit")
+                && a_lines[0].ends_with("A is measured from the GNSS course (below)"),
+            "{text}"
+        );
+        // Without a source, the advice.
+        let text = summary(&inst, &card, "swing");
+        assert!(text.contains("A is not measured (heading offset A unknown, below): measure it from the GNSS course with --gnss FILE"), "{text}");
+    }
+
+    /// A hand-held recording's stops scatter over the faces; a vehicle's stay within a few degrees of level.
+    #[test]
+    fn the_stops_down_spread_tells_a_drive_from_a_hand_held_recording() {
+        let pose = |down: Vector3<f64>| compassd_model::install::VehiclePose {
+            t_start_s: 0.0,
+            down: down.normalize(),
+            field_ut: Vector3::zeros(),
+            field_sigma_ut: 0.1,
+            down_sigma_rad: 0.001,
+        };
+        let drive: Vec<_> = (0..8)
+            .map(|k| pose(Vector3::new(0.05 * f64::from(k % 3) - 0.05, 0.03, 1.0)))
+            .collect();
+        let spread = down_spread_deg(&drive).unwrap();
+        assert!(spread < 5.0, "{spread}");
+        let faces = [
+            Vector3::x(),
+            -Vector3::x(),
+            Vector3::y(),
+            -Vector3::y(),
+            Vector3::z(),
+            -Vector3::z(),
+        ];
+        let hand: Vec<_> = faces.iter().map(|d| pose(*d)).collect();
+        assert!(down_spread_deg(&hand).unwrap() > MAX_DRIVE_DOWN_SPREAD_DEG);
+        assert_eq!(down_spread_deg(&[]), None);
     }
 }
 

@@ -128,7 +128,7 @@ fn live(cause: &Cause) -> Option<u8> {
     match cause.downcast_ref::<L>()? {
         L::Link(link) => classify(link),
         L::Setup(SetupError::Usage(_)) => Some(USAGE),
-        L::Incompatible(_) => Some(UNAVAILABLE),
+        L::Incompatible(_) | L::OtherModule { .. } => Some(UNAVAILABLE),
         L::Calibration(_) | L::GatesFailed(_) | L::Singular | L::Timeout { .. } => Some(DATAERR),
         L::Io { .. } => Some(CANTCREAT),
         _ => None,
@@ -172,6 +172,7 @@ fn swing(cause: &Cause) -> Option<u8> {
         S::Csv { .. } | S::Open { .. } | S::Setup(_) => None,
         S::Gnss(g) => gnss_code(g),
         S::Install { .. }
+        | S::NotADrive { .. }
         | S::GatesFailed { .. }
         | S::HeadingOffset { .. }
         | S::GnssNotOverlapping { .. }
@@ -255,7 +256,8 @@ fn bad_data(cause: &Cause) -> Option<u8> {
         || cause.is::<compassd_model::install::InstallError>()
         || cause.is::<compassd_core::csvio::CsvError>()
         || cause.is::<compassd_model::score::ScoreError>()
-        || cause.is::<crate::cmd::score::ScoreInputError>())
+        || cause.is::<crate::cmd::score::ScoreInputError>()
+        || cause.is::<crate::cmd::score::ScoreHeadingError>())
     .then_some(DATAERR)
 }
 
@@ -317,6 +319,7 @@ mod tests {
             source: LinkError::Closed(compassd_host::link::CloseCause::EndOfStream),
             poses: 5,
             raw: "cal/raw.csv".into(),
+            waited_s: Some(30.0),
         });
         assert_eq!(code_for(&e), UNAVAILABLE);
         // `score` on another recording's truth was 70.

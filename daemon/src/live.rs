@@ -51,8 +51,9 @@ pub enum LiveError {
     /// The link closed while the poses were collected (an unplug, a module that reset its USB): nothing was
     /// written to the module; the recording so far is kept. Its class is the link's (69).
     #[error(
-        "the module went away after {poses} poses; nothing was written to it, the recording so far is in {}: \
+        "the module went away after {poses} poses{}; nothing was written to it, the recording so far is in {}: \
          plug it back in and run `compassd --calibrate` again",
+        .waited_s.map_or(String::new(), |w| format!(" and did not come back within {w:.0} s")),
         raw.display()
     )]
     LinkLost {
@@ -61,6 +62,23 @@ pub enum LiveError {
         source: LinkError,
         /// Poses collected.
         poses: usize,
+        /// The raw recording written so far.
+        raw: PathBuf,
+        /// How long the re-plug was waited for, s (`None`: it was not).
+        waited_s: Option<f64>,
+    },
+    /// Another module came back on the port after an unplug: its poses are not this module's.
+    #[error(
+        "another module (serial {now}) came back on the port after the unplug, not the one being calibrated \
+         (serial {was}); nothing was written to either, the recording so far is in {}: run `compassd --calibrate` \
+         again with the module to calibrate",
+        raw.display()
+    )]
+    OtherModule {
+        /// The serial being calibrated.
+        was: u32,
+        /// The serial that came back.
+        now: u32,
         /// The raw recording written so far.
         raw: PathBuf,
     },
@@ -248,12 +266,39 @@ fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> LiveError + 
     }
 }
 
-/// Runs a live calibration on an open link.
+/// How a live calibration waits for a module that went away (an unplug, a USB reset): the port reopened
+/// every [`REPLUG_POLL`] until `wait` has passed.
+pub struct Replug<'a> {
+    /// The longest wait, wall time.
+    pub wait: std::time::Duration,
+    /// Opens the port anew (the module's path may change: a simulator's pty does).
+    pub reopen: &'a mut (dyn FnMut() -> anyhow::Result<(DeviceLink, EventReceiver)> + Send),
+}
+
+/// How often a port that went away is tried again.
+pub const REPLUG_POLL: std::time::Duration = std::time::Duration::from_millis(250);
+
+/// How long `compassd --calibrate` waits for a module that went away before it gives up.
+pub const REPLUG_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
+/// Runs a live calibration on an open link; a module that goes away ends it ([`LiveError::LinkLost`]).
 pub async fn calibrate_live(
     link: &mut DeviceLink,
     events: &mut EventReceiver,
     opts: &LiveOptions,
     shutdown: &CancellationToken,
+) -> Result<LiveOutcome, LiveError> {
+    calibrate_live_replug(link, events, opts, shutdown, None).await
+}
+
+/// [`calibrate_live`], waiting for a module that goes away to come back (`replug`): the poses so far are kept
+/// and the stream resumes; only after `replug.wait` does it give up.
+pub async fn calibrate_live_replug(
+    link: &mut DeviceLink,
+    events: &mut EventReceiver,
+    opts: &LiveOptions,
+    shutdown: &CancellationToken,
+    mut replug: Option<Replug<'_>>,
 ) -> Result<LiveOutcome, LiveError> {
     let mut refs = references(&opts.field, &opts.source)?;
     let device = compatible_module(link).await?;
@@ -284,8 +329,54 @@ pub async fn calibrate_live(
         recorder,
         raw_path,
         received: 0,
+        t_offset_s: 0.0,
+        last_t_s: None,
+        rebase: false,
     };
-    crate::device_loop::run(link, events, shutdown, &mut run).await?;
+    loop {
+        match crate::device_loop::run(link, events, shutdown, &mut run).await {
+            Ok(()) => break,
+            Err(LiveError::LinkLost {
+                source,
+                poses,
+                raw,
+                waited_s: None,
+            }) => {
+                let Some(r) = replug.as_mut() else {
+                    return Err(LiveError::LinkLost {
+                        source,
+                        poses,
+                        raw,
+                        waited_s: None,
+                    });
+                };
+                link.close_in_place().await;
+                let Some((l, e)) = wait_for_replug(r, shutdown, poses).await? else {
+                    return Err(LiveError::LinkLost {
+                        source,
+                        poses,
+                        raw,
+                        waited_s: Some(r.wait.as_secs_f64()),
+                    });
+                };
+                (*link, *events) = (l, e);
+                let back = compatible_module(link).await?;
+                if back.serial != device.serial {
+                    return Err(LiveError::OtherModule {
+                        was: device.serial,
+                        now: back.serial,
+                        raw,
+                    });
+                }
+                link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
+                // A module that rebooted starts its clock again: the recording's time goes on from its last row.
+                run.input = SampleInput::default();
+                run.rebase = true;
+                eprintln!("the module is back: resuming at {poses} poses");
+            }
+            Err(e) => return Err(e),
+        }
+    }
     run.progress.done();
     let _ = link.stop_stream().await;
     run.recorder.flush().map_err(io_err(&run.raw_path))?;
@@ -322,6 +413,43 @@ pub async fn calibrate_live(
         device,
     };
     write_back(link, outcome, opts).await
+}
+
+/// Reopens the port every [`REPLUG_POLL`] until it answers or `r.wait` has passed (`None`), saying so on
+/// standard error every 5 s; shutdown is [`LiveError::Cancelled`].
+async fn wait_for_replug(
+    r: &mut Replug<'_>,
+    shutdown: &CancellationToken,
+    poses: usize,
+) -> Result<Option<(DeviceLink, EventReceiver)>, LiveError> {
+    let start = std::time::Instant::now();
+    eprintln!(
+        "the module went away after {poses} poses: plug it back in; waiting up to {:.0} s for it (the poses \
+         so far are kept)",
+        r.wait.as_secs_f64()
+    );
+    let mut said_s = 0u64;
+    loop {
+        if let Ok(opened) = (r.reopen)() {
+            return Ok(Some(opened));
+        }
+        let waited = start.elapsed();
+        if waited >= r.wait {
+            return Ok(None);
+        }
+        if waited.as_secs() >= said_s + 5 {
+            said_s = waited.as_secs();
+            eprintln!(
+                "still waiting for the module: {:.0} s of {:.0} s",
+                waited.as_secs_f64(),
+                r.wait.as_secs_f64()
+            );
+        }
+        tokio::select! {
+            () = shutdown.cancelled() => return Err(LiveError::Cancelled),
+            () = tokio::time::sleep(REPLUG_POLL) => {}
+        }
+    }
 }
 
 /// The check every opener makes (docs/protocol.md 4.4), in the words of a calibration refused.
@@ -394,6 +522,12 @@ struct LiveRun<'a> {
     recorder: RawRecorder,
     raw_path: PathBuf,
     received: u32,
+    /// Added to the device's time after a re-plug whose clock went back (a reboot), s.
+    t_offset_s: f64,
+    /// The last sample's time, s.
+    last_t_s: Option<f64>,
+    /// The next sample is the first after a re-plug.
+    rebase: bool,
 }
 
 impl LiveRun<'_> {
@@ -417,9 +551,16 @@ impl crate::device_loop::DeviceHandler for LiveRun<'_> {
         let DeviceEvent::Sample(s, _) = event else {
             return Ok(Flow::Go);
         };
-        let Some((t_s, sample, ())) = self.input.push(s, ()) else {
+        let Some((device_t_s, sample, ())) = self.input.push(s, ()) else {
             return Ok(Flow::Go);
         };
+        if std::mem::take(&mut self.rebase) {
+            if let Some(last) = self.last_t_s.filter(|&l| device_t_s + self.t_offset_s <= l) {
+                self.t_offset_s = last + 1.0 / f64::from(self.opts.rate_hz.max(1)) - device_t_s;
+            }
+        }
+        let t_s = device_t_s + self.t_offset_s;
+        self.last_t_s = Some(t_s);
         self.received += 1;
         self.recorder
             .write(t_s, &sample)
@@ -463,6 +604,7 @@ impl crate::device_loop::DeviceHandler for LiveRun<'_> {
             source: LinkError::Closed(why),
             poses: self.calibrator.poses().len(),
             raw: self.raw_path.clone(),
+            waited_s: None,
         }
     }
 }

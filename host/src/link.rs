@@ -576,6 +576,12 @@ impl DeviceLink {
     /// Stops the driver and waits until it has let the transport go, so the port can be opened again at once
     /// (a serial port is opened exclusively).
     pub async fn close(mut self) {
+        self.close_in_place().await;
+    }
+
+    /// [`DeviceLink::close`] on a link held by reference, to be replaced by one opened anew (a calibration
+    /// that waits for a module to be plugged back in); the link answers nothing after it.
+    pub async fn close_in_place(&mut self) {
         if let Some(d) = self.driver.take() {
             d.abort();
             let _ = d.await;

@@ -7,7 +7,7 @@ use anyhow::Context;
 
 use super::name_gnss_file;
 use compassd_core::calsetup::load_calibration;
-use compassd_core::offline::apply_with_estimator;
+use compassd_core::offline::{apply, ApplySettings};
 
 /// Options of `compassd apply`.
 #[derive(Debug, Clone, PartialEq)]
@@ -151,24 +151,22 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         s.push(".part");
         PathBuf::from(s)
     });
-    let n = match (&a.output, &part) {
+    let settings = ApplySettings {
+        declination_deg: a.declination_deg,
+        gnss: &gnss,
+        mode: a.mode,
+        antenna_m: a.antenna_m,
+    };
+    let applied = match (&a.output, &part) {
         (Some(p), Some(part)) => {
             let written = create_part(part, p).and_then(|mut f| {
-                let r = apply_with_estimator(
-                    &cal,
-                    &a.input,
-                    &mut f,
-                    a.declination_deg,
-                    &gnss,
-                    a.mode,
-                    a.antenna_m,
-                )?;
+                let r = apply(&cal, &a.input, &mut f, &settings)?;
                 f.flush()
                     .with_context(|| format!("{}: cannot write", p.display()))?;
                 Ok(r)
             });
             match written {
-                Ok(r) if r.0 > 0 => {
+                Ok(r) if r.rows > 0 => {
                     std::fs::rename(part, p).with_context(|| {
                         format!("{}: cannot rename {} to it", p.display(), part.display())
                     })?;
@@ -187,19 +185,11 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         _ => {
             let stdout = std::io::stdout();
             let mut lock = stdout.lock();
-            apply_with_estimator(
-                &cal,
-                &a.input,
-                &mut lock,
-                a.declination_deg,
-                &gnss,
-                a.mode,
-                a.antenna_m,
-            )?
+            apply(&cal, &a.input, &mut lock, &settings)?
         }
     };
-    let (n, end, field) = n;
-    if let Some(f) = field {
+    let (n, end) = (applied.rows, applied.estimator);
+    if let Some(f) = applied.field {
         let unit = if f.relative { "" } else { " µT" };
         eprintln!(
             "warning: this recording's field is {:.1}{unit}, the calibration's {:.1}{unit} ({:+.0} %, median over \
@@ -220,6 +210,16 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
                 "GNSS antenna from the module (estimated, not declared): {x:+.2}, {y:+.2}, {z:+.2} m \
                  (forward, starboard, down) ± {sx:.2}, {sy:.2}, {sz:.2} m (1σ); declare it with --antenna-m \
                  (installation.antenna_m) when it is known"
+            );
+        }
+        for g in &applied.gnss_gaps {
+            eprintln!(
+                "note: no GNSS fix from t = {:.1} s for {:.1} s (to {:.1} s): the rows in it are served without \
+                 GNSS, as the service serves them (gnss_aided 0; attitude_quality unaided or carried while \
+                 moving, still at rest; their 1σ grows with it)",
+                g.start_s,
+                g.length_s,
+                g.start_s + g.length_s
             );
         }
         if end.fixes.time_misfit > 0 {

@@ -7,7 +7,7 @@ use compassd_host::transport::TransportSpec;
 use tokio_util::sync::CancellationToken;
 
 use super::{connect, load_settings, shutdown_on_signals, start_simulator, DeviceOptions};
-use crate::live::{calibrate_live, LiveError, LiveOptions};
+use crate::live::{calibrate_live_replug, LiveError, LiveOptions, Replug, REPLUG_WAIT};
 use compassd_core::calsetup::FieldSource;
 
 /// Options of `compassd --calibrate`.
@@ -74,9 +74,33 @@ pub(crate) async fn calibrate_device(args: CalibrateDeviceOptions) -> anyhow::Re
     let shutdown = shutdown_on_signals();
     let (mut link, mut events) = connect(&spec, &settings).await?;
     let started = std::time::Instant::now();
+    // A module that goes away is waited for: the same port, or the simulator's new pty.
+    let sim_plug = _sim.as_ref().map(compassd_sim::SimHandle::subscribe_plug);
+    let mut reopen = || {
+        let spec = match &sim_plug {
+            Some(plug) => {
+                let state = plug.borrow().clone();
+                anyhow::ensure!(state.connected, "the simulator is unplugged");
+                TransportSpec::Serial {
+                    path: state.path,
+                    baud: 115_200,
+                }
+            }
+            None => spec.clone(),
+        };
+        let io = compassd_host::transport::open(&spec)?;
+        Ok(compassd_host::link::DeviceLink::new(
+            io,
+            settings.device.timing.request_timeout,
+        ))
+    };
+    let replug = Replug {
+        wait: REPLUG_WAIT,
+        reopen: &mut reopen,
+    };
     // A failed write still has a calibration behind it: print its report, then the verdict, then fail.
     let (outcome, write_failure) =
-        match calibrate_live(&mut link, &mut events, &opts, &shutdown).await {
+        match calibrate_live_replug(&mut link, &mut events, &opts, &shutdown, Some(replug)).await {
             Ok(o) => (o, None),
             Err(LiveError::Write(f)) => {
                 let f = *f;

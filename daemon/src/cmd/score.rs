@@ -38,10 +38,46 @@ pub(crate) struct ScoreInputError {
     value: String,
 }
 
+/// A `--heading` file that is not `apply`'s output: bad input (exit 65), with the command that makes one.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum ScoreHeadingError {
+    /// A raw recording (`compassd record`'s or `synth`'s) where apply's output belongs.
+    #[error(
+        "{heading}: a raw recording (its header has the sensor's counts and no heading_deg column), but \
+         --heading wants `compassd apply`'s output of it: run `compassd apply --calibration CALIBRATION.toml \
+         --input {heading} --output applied.csv`, then `compassd score --heading applied.csv --truth {truth}`"
+    )]
+    RawRecording {
+        /// The file given as `--heading`.
+        heading: String,
+        /// The truth given.
+        truth: String,
+    },
+}
+
+/// Refuses a raw recording given as `--heading` (it was "no `heading_deg` column" and nothing more).
+fn check_is_applied(heading: &Path, truth: &Path) -> anyhow::Result<()> {
+    let (_, header) = csv_with_header(heading)?;
+    let has = |n: &str| header.iter().any(|c| c == n);
+    let raw = !has("heading_deg")
+        && has("ax")
+        && (has("mx_set") || (has("mx") && !has("field_ut") && !has("field_rel")));
+    if raw {
+        return Err(ScoreHeadingError::RawRecording {
+            heading: heading.display().to_string(),
+            truth: truth.display().to_string(),
+        }
+        .into());
+    }
+    Ok(())
+}
+
 /// Prints the RMS, maximum and mean heading error on the still rows; with `moving` and `heading_sigma_deg`,
 /// the moving and still statistics and the 2σ coverage too; and how many rows with a heading had no truth row
 /// at their time (they are not scored: a score of a part of the file must say so).
 pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
+    check_is_applied(&a.heading, &a.truth)?;
+    compassd_core::offline::check_same_recording(&a.heading, &a.truth)?;
     let moving = moving_columns(&a.heading, &a.truth)?;
     match (score(&a.heading, &a.truth), moving.is_some()) {
         (Ok(s), _) => println!(
