@@ -365,10 +365,19 @@ fn a_damaged_byte_in_a_recording_is_shown_escaped_with_what_to_do() {
 
 /// The simulator, as a process, with the module unplugged from `at_s` (simulation time) for a long while.
 fn unplugging_simulator(dir: &Path, at_s: f64) -> (std::process::Child, std::path::PathBuf) {
+    unplugging_simulator_for(dir, at_s, 600.0)
+}
+
+/// [`unplugging_simulator`] whose module is away for `away_s` (simulation time).
+fn unplugging_simulator_for(
+    dir: &Path,
+    at_s: f64,
+    away_s: f64,
+) -> (std::process::Child, std::path::PathBuf) {
     let scenario = dir.join("unplug.toml");
     std::fs::write(
         &scenario,
-        format!("[faults]\n[[faults.unplug]]\nat_s = {at_s}\nduration_s = 600.0\n"),
+        format!("[faults]\n[[faults.unplug]]\nat_s = {at_s}\nduration_s = {away_s}\n"),
     )
     .unwrap();
     let link = dir.join("compass0");
@@ -445,8 +454,10 @@ fn an_unplug_while_recording_or_calibrating_is_69_and_says_what_was_kept() {
     let _ = sim.kill();
     let _ = sim.wait();
     assert_eq!(code, Some(69), "{err}");
+    // A module that stays away is waited for, for a stated time, then given up (helper "cli").
     assert!(
-        err.contains("nothing was written to it, the recording so far is in")
+        err.contains("waiting up to 30 s for it")
+            && err.contains("did not come back within 30 s; nothing was written to it, the recording so far is in")
             && err.contains("raw.csv: plug it back in and run `compassd --calibrate` again"),
         "{err}"
     );
@@ -608,4 +619,186 @@ fn apply_says_when_the_field_is_not_the_calibrations() {
         p(&d.join("b-h.csv")),
     ]);
     assert!(!err.contains("warning"), "{err}");
+}
+
+/// A 2 s unplug during `--calibrate` (the `faults` scenario's) gave up at once, "plug it back in", though the
+/// module came back: it is waited for (30 s, said), the stream resumes with the poses kept, and the
+/// calibration ends as without the unplug (helper "cli", 2026-12-25).
+#[test]
+fn a_short_unplug_while_calibrating_is_waited_for_and_resumed() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let (mut sim, link) = unplugging_simulator_for(d, 20.0, 2.0);
+    let out = d.join("out");
+    let (code, err) = exit_of(&[
+        o("--calibrate"),
+        o("--port"),
+        p(&link),
+        o("--field-ut"),
+        o("50"),
+        o("--dry-run"),
+        o("--output-dir"),
+        p(&out),
+        o("--state-dir"),
+        p(&d.join("state")),
+    ]);
+    let _ = sim.kill();
+    let _ = sim.wait();
+    assert_eq!(code, Some(0), "{err}");
+    assert!(
+        err.contains("plug it back in; waiting up to 30 s for it (the poses so far are kept)")
+            && err.contains("the module is back: resuming at"),
+        "{err}"
+    );
+    // One recording, its time going on across the unplug.
+    let text = std::fs::read_to_string(out.join("raw.csv")).unwrap();
+    let times: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next()?.parse().ok())
+        .collect();
+    assert!(times.windows(2).all(|w| w[1] > w[0]));
+    assert!(
+        times.windows(2).any(|w| w[1] - w[0] > 1.0),
+        "no gap in the recording"
+    );
+}
+
+/// The third first-hour user's findings (helper "cli", 2026-12-25): `swing` on a hand-held recording
+/// proposed a mount; `score --heading` given a raw recording said only "no heading_deg column"; `score`
+/// against another recording's truth on the same time base scored it (exit 0); `apply` said nothing of a
+/// GNSS gap. Each now says what it is, with the class of bad data (65) where it refuses.
+#[test]
+fn a_hand_held_swing_a_raw_heading_another_truth_and_a_gnss_gap_are_said() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let handheld = examples.join("handheld.csv");
+    let cal = d.join("cal.toml");
+    let (code, err) = exit_of(&[
+        o("calibrate"),
+        o("--input"),
+        p(&handheld),
+        o("--field-ut"),
+        o("50"),
+        o("--output"),
+        p(&cal),
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    // 1. A hand-held recording is no drive.
+    let (code, err) = exit_of(&[
+        o("swing"),
+        o("--input"),
+        p(&handheld),
+        o("--calibration"),
+        p(&cal),
+        o("--field-ut"),
+        o("50"),
+        o("--dip-deg"),
+        o("60"),
+        o("--output"),
+        p(&d.join("swung.toml")),
+    ]);
+    assert_eq!(code, Some(65), "{err}");
+    assert!(
+        err.contains("not a vehicle's drive") && err.contains("`compassd calibrate --input`"),
+        "{err}"
+    );
+    // It proposed `--mount roll=-37.9,pitch=5,yaw=-1.7` (exit 64).
+    assert!(!err.contains("--mount") && !err.contains("roll="), "{err}");
+    assert!(!d.join("swung.toml").exists());
+    // 2. Two hand-held recordings of one module on the same time base, each with its truth.
+    for seed in [1, 2] {
+        let (code, err) = exit_of(&[
+            o("synth"),
+            o("--seed"),
+            o(&seed.to_string()),
+            o("--module"),
+            p(&examples.join("handheld-module.toml")),
+            o("--output"),
+            p(&d.join(format!("raw{seed}.csv"))),
+            o("--truth"),
+            p(&d.join(format!("truth{seed}.csv"))),
+        ]);
+        assert_eq!(code, Some(0), "{err}");
+    }
+    let heading = d.join("heading1.csv");
+    let (code, err) = exit_of(&[
+        o("apply"),
+        o("--calibration"),
+        p(&cal),
+        o("--input"),
+        p(&d.join("raw1.csv")),
+        o("--output"),
+        p(&heading),
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    let score = |h: &Path, truth: &str| {
+        run_of(&[
+            o("score"),
+            o("--heading"),
+            p(h),
+            o("--truth"),
+            p(&d.join(truth)),
+        ])
+    };
+    let (code, out, err) = score(&heading, "truth1.csv");
+    assert_eq!(code, Some(0), "{err}");
+    assert!(out.contains("heading error on"), "{out}");
+    let (code, out, err) = score(&heading, "truth2.csv");
+    assert_eq!(code, Some(65), "{out}{err}");
+    assert!(
+        err.contains("truth2.csv: not this recording's truth") && out.is_empty(),
+        "{out}{err}"
+    );
+    // 3. A raw recording where apply's output belongs.
+    let (code, _, err) = score(&d.join("raw1.csv"), "truth1.csv");
+    assert_eq!(code, Some(65), "{err}");
+    assert!(
+        err.contains("raw1.csv: a raw recording")
+            && err.contains("wants `compassd apply`'s output")
+            && err.contains("--input ")
+            && err.contains("then `compassd score --heading applied.csv --truth "),
+        "{err}"
+    );
+    // 4. The example drive's GNSS with 120 s taken out.
+    let gnss = std::fs::read_to_string(examples.join("drive-gnss.csv")).unwrap();
+    let cut: String = gnss
+        .lines()
+        .enumerate()
+        .filter(|(i, l)| {
+            *i == 0
+                || l.split(',')
+                    .next()
+                    .and_then(|t| t.parse::<f64>().ok())
+                    .is_some_and(|t| !(60.0..180.0).contains(&t))
+        })
+        .map(|(_, l)| format!("{l}\n"))
+        .collect();
+    let gap = d.join("gap-gnss.csv");
+    std::fs::write(&gap, cut).unwrap();
+    let (code, err) = exit_of(&[
+        o("apply"),
+        o("--calibration"),
+        p(&cal),
+        o("--input"),
+        p(&examples.join("drive.csv")),
+        o("--gnss"),
+        p(&gap),
+        o("--output"),
+        p(&d.join("gap-heading.csv")),
+    ]);
+    assert_eq!(code, Some(0), "{err}");
+    let notes: Vec<&str> = err.lines().filter(|l| l.contains("no GNSS fix")).collect();
+    assert_eq!(notes.len(), 1, "{err}");
+    assert!(
+        notes[0].contains(
+            "from t = 59.8 s for 120.2 s (to 180.0 s): the rows in it are served without GNSS"
+        ),
+        "{err}"
+    );
 }
