@@ -351,7 +351,7 @@ pub async fn calibrate_live_replug(
                     });
                 };
                 link.close_in_place().await;
-                let Some((l, e)) = wait_for_replug(r, shutdown, poses).await? else {
+                let Some((l, e, back)) = wait_for_replug(r, shutdown, poses).await? else {
                     return Err(LiveError::LinkLost {
                         source,
                         poses,
@@ -360,7 +360,6 @@ pub async fn calibrate_live_replug(
                     });
                 };
                 (*link, *events) = (l, e);
-                let back = compatible_module(link).await?;
                 if back.serial != device.serial {
                     return Err(LiveError::OtherModule {
                         was: device.serial,
@@ -415,13 +414,14 @@ pub async fn calibrate_live_replug(
     write_back(link, outcome, opts).await
 }
 
-/// Reopens the port every [`REPLUG_POLL`] until it answers or `r.wait` has passed (`None`), saying so on
-/// standard error every 5 s; shutdown is [`LiveError::Cancelled`].
+/// Reopens the port every [`REPLUG_POLL`] until a compatible module answers on it (its DEVICE_INFO) or `r.wait`
+/// has passed (`None`), saying so on standard error every 5 s; shutdown is [`LiveError::Cancelled`]. A port
+/// that opens but does not answer yet (a device node back before the module) is tried again.
 async fn wait_for_replug(
     r: &mut Replug<'_>,
     shutdown: &CancellationToken,
     poses: usize,
-) -> Result<Option<(DeviceLink, EventReceiver)>, LiveError> {
+) -> Result<Option<(DeviceLink, EventReceiver, DeviceInfo)>, LiveError> {
     let start = std::time::Instant::now();
     eprintln!(
         "the module went away after {poses} poses: plug it back in; waiting up to {:.0} s for it (the poses \
@@ -430,8 +430,13 @@ async fn wait_for_replug(
     );
     let mut said_s = 0u64;
     loop {
-        if let Ok(opened) = (r.reopen)() {
-            return Ok(Some(opened));
+        if let Ok((mut link, events)) = (r.reopen)() {
+            match compatible_module(&mut link).await {
+                Ok(info) => return Ok(Some((link, events, info))),
+                // Not one this compassd can calibrate: the same refusal as at the start.
+                Err(e @ LiveError::Incompatible(_)) => return Err(e),
+                Err(_) => link.close().await,
+            }
         }
         let waited = start.elapsed();
         if waited >= r.wait {
