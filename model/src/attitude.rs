@@ -17,10 +17,13 @@
 //! * `d̂` — the down unit vector in body axes (the road's slope and the vehicle's trim); its error is a
 //!   2-vector `δ` in the tangent plane (basis `e₁, e₂`, `e₁` along the body x axis projected, `e₂ = d̂ × e₁`);
 //!   a random walk, faster while moving than at rest, plus the road's curvature over the way travelled.
-//! * `K` — 2×2 compliance: the body's pitch and roll with the horizontal specific force (a suspension),
-//!   `δ_body = K · lp(f_t)` with `f_t` the tangent components of the specific force, low-passed with time
-//!   constant [`AttitudeSettings::compliance_time_constant_s`]. A general 2×2 so that a module turned in the
-//!   vehicle needs no declared mount.
+//! * `K` — 2×2 compliance: the body's pitch and roll with the vehicle's horizontal acceleration (a
+//!   suspension), `δ_body = K · lp(a_t)`, low-passed with time constant
+//!   [`AttitudeSettings::compliance_time_constant_s`]. `a_t` is the tangent specific force less gravity's share
+//!   of the body's tilt `K·lp`, and, GNSS-aided, across the direction of travel the centripetal acceleration
+//!   (speed × the heading's rate): the accelerometer's sideways force also holds `g·δ` of the road down's own
+//!   error, and `K` fed with it learnt to follow the accelerometer's roll (see `Kinematics`). A general 2×2 so
+//!   that a module turned in the vehicle needs no declared mount.
 //! * `ψ₀` — the angle from the magnetometer's north to the GNSS's (true) north: declination plus the
 //!   module's yaw in the vehicle. Only the acceleration matching uses it; the heading served stays the
 //!   magnetometer's (the installation layer owns a yaw offset).
@@ -674,6 +677,67 @@ fn lever_velocity(
     ))
 }
 
+/// The vehicle's own acceleration across its direction of travel, for the compliance's input: a suspension
+/// leans with the centripetal acceleration, not with the accelerometer's sideways reading, which also holds
+/// gravity's share of every tilt error of the road's down (`g·δ`). Fed with that share, `K` learnt on a
+/// straight road to follow the accelerometer's roll (towards `−1/g`, the plain tilt compensation: truth-model
+/// road seed 24, GNSS 5 Hz, `K₂₂` from −0.009 at 15 s to −0.061 rad/(m/s²) at 150 s, the truth's −0.0087),
+/// and served the next fast corner's lateral acceleration as roll (151-155 s: 6° of roll off, 10.8° of
+/// heading). Only GNSS-aided (the speed is the filter's velocity's); without it the force serves as before.
+#[derive(Debug, Clone, Copy)]
+struct Kinematics {
+    /// The direction of travel in the tangent basis (unit).
+    along: Vector2<f64>,
+    /// Speed times the heading's rate: the centripetal acceleration, to the right of `along` positive, m/s².
+    lateral_mps2: f64,
+}
+
+/// The compliance's input in the tangent basis, m/s²: the tangent specific force, with its component across
+/// the direction of travel replaced by the centripetal acceleration when the motion gives it (along the way
+/// the climb measures the road's slope directly, so the tangent force's share of the pitch error stays small).
+fn compliance_input(ft: &Vector2<f64>, kin: Option<&Kinematics>) -> Vector2<f64> {
+    match kin {
+        None => *ft,
+        Some(k) => {
+            let across = Vector2::new(-k.along.y, k.along.x);
+            k.along * ft.dot(&k.along) + across * k.lateral_mps2
+        }
+    }
+}
+
+/// The heading's rate about `down` (body axes) from the field `m0` to `m1`, `dt_s` apart, rad/s. Both at the
+/// same down: a rate from headings each solved at its own served tilt fed the compliance's own tilt back into
+/// its input (a roll turns the heading by up to `tan(dip)` as far), which oscillated and diverged at 20 m/s
+/// (truth-model road seed 23 at 126 s). What it leaves out is the true tilt's rate over `dt_s`, which the
+/// single field cannot tell from a turn.
+fn yaw_rate(down: &Vector3<f64>, m0: &Vector3<f64>, m1: &Vector3<f64>, dt_s: f64) -> Option<f64> {
+    if !(dt_s > 0.0) {
+        return None;
+    }
+    let (e0, n0) = level_axes(down, m0)?;
+    let (e1, n1) = level_axes(down, m1)?;
+    Some(angle_diff(e1.x.atan2(n1.x), e0.x.atan2(n0.x)) / dt_s)
+}
+
+/// The direction of travel in the tangent basis of `d` (unit): the velocity's azimuth `v` (north, east, m/s)
+/// less `ψ₀` and the magnetic heading `heading_rad`; body x where there is no velocity.
+fn travel_direction(
+    d: &Vector3<f64>,
+    v: &Vector2<f64>,
+    psi: f64,
+    heading_rad: f64,
+) -> Vector2<f64> {
+    if !(v.norm() > 0.0) {
+        return Vector2::x();
+    }
+    let beta = v.y.atan2(v.x) - psi - heading_rad;
+    let wb = Vector3::new(beta.cos(), beta.sin(), 0.0);
+    let e = basis(d);
+    Vector2::new(wb.dot(&e.0), wb.dot(&e.1))
+        .try_normalize(1e-9)
+        .unwrap_or_else(Vector2::x)
+}
+
 /// `(P + Pᵀ)/2` in place.
 fn symmetrise(p: &mut Mat) {
     for r in 0..N {
@@ -820,8 +884,11 @@ pub struct AttitudeEstimator {
     /// The filter's down at past filter times (one per detector block), for its rate.
     d_history: VecDeque<(f64, Vector3<f64>)>,
     /// The heading and the compliance's low-passed input at the filter's recent samples (time, rad, m/s²),
-    /// for the antenna's lever arm.
+    /// for the antenna's lever arm and the direction of travel.
     heading_history: VecDeque<(f64, f64, Vector2<f64>)>,
+    /// The field at the filter's recent samples (time, body axes), for the heading's rate in the compliance's
+    /// input.
+    m_history: VecDeque<(f64, Vector3<f64>)>,
     /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
     climb_excess: f64,
     climb_t: Option<f64>,
@@ -1301,6 +1368,7 @@ impl AttitudeEstimator {
             r_estimated,
             d_history: VecDeque::new(),
             heading_history: VecDeque::new(),
+            m_history: VecDeque::new(),
             climb_excess: 0.0,
             climb_t: None,
             climb_since: None,
@@ -1790,7 +1858,11 @@ impl AttitudeEstimator {
         } else {
             1.0
         };
-        self.out_lp += (ft - self.out_lp) * alpha;
+        // The force, not the centripetal acceleration (see [`Kinematics`]): here the filter's velocity is a lag
+        // old, and the force is on time (the yard's turns, GNSS 5 Hz, seeds 1-6: 0.338° moving RMS with the
+        // centripetal acceleration served, 0.303° with the force).
+        let input = self.less_body(&ft, &self.out_k, &self.out_lp);
+        self.out_lp += (input - self.out_lp) * alpha;
         // At a stop the accelerometer's down includes the body's tilt: no compliance on top.
         // Faded out and in over STOP_FADE_S: a stop seen and lost again must not jump the heading.
         let fade = if dt > 0.0 { dt / STOP_FADE_S } else { 0.0 };
@@ -2378,7 +2450,17 @@ impl AttitudeEstimator {
         } else {
             1.0
         };
-        self.lp += (ft - self.lp) * alpha;
+        self.m_history.push_back((b.t_s, b.m));
+        while self
+            .m_history
+            .front()
+            .is_some_and(|(t, _)| *t < b.t_s - 2.0 * LEVER_RATE_HALF_SPAN_S)
+        {
+            self.m_history.pop_front();
+        }
+        let kin = self.filter_kinematics(b);
+        let input = compliance_input(&self.less_body(&ft, &self.k, &self.lp), kin.as_ref());
+        self.lp += (input - self.lp) * alpha;
         let Some((s0, j)) = self.accel_and_jacobian(b) else {
             return;
         };
@@ -2389,17 +2471,9 @@ impl AttitudeEstimator {
         }
         if dt > 0.0 {
             // The direction of travel in the tangent basis (azimuth from the velocity, the heading and ψ₀).
-            let u = match self.v {
-                Some(v) if v.norm() > 0.0 => {
-                    let beta = v.y.atan2(v.x) - self.psi - s0.heading_rad;
-                    let wb = Vector3::new(beta.cos(), beta.sin(), 0.0);
-                    let e = basis(&self.d);
-                    Vector2::new(wb.dot(&e.0), wb.dot(&e.1))
-                        .try_normalize(1e-9)
-                        .unwrap_or_else(Vector2::x)
-                }
-                _ => Vector2::x(),
-            };
+            let u = self.v.map_or_else(Vector2::x, |v| {
+                travel_direction(&self.d, &v, self.psi, s0.heading_rad)
+            });
             self.propagate(&j, dt, &u);
         }
         // Fixes whose time (with the estimated offset) has come: the antenna's velocity, the module's plus the
@@ -2416,14 +2490,14 @@ impl AttitudeEstimator {
             self.heading_history.pop_front();
         }
         let lever = if lever_on && due {
-            self.lever_input(b, &s0).and_then(|inp| self.lever(&inp))
+            self.lever_input(b, &s0, kin.as_ref())
+                .and_then(|inp| self.lever(&inp))
         } else {
             None
         };
-        if lever_on {
-            self.heading_history
-                .push_back((b.t_s, s0.heading_rad, self.lp));
-        }
+        // Always: the compliance's input takes the direction of travel from its newest heading.
+        self.heading_history
+            .push_back((b.t_s, s0.heading_rad, self.lp));
         while let Some(fix) = self.fixes.front().copied() {
             if fix.t_s + self.tau > b.t_s {
                 break;
@@ -2465,12 +2539,77 @@ impl AttitudeEstimator {
         }
     }
 
+    /// The tangent specific force `ft` less gravity's share of the body's own tilt on its suspension `k·lp`
+    /// (m/s², tangent basis of the road's down): the vehicle's acceleration, which is what a suspension leans
+    /// with (in a steady corner the force is `1 + g·|K|`, about 9 %, larger). A land vehicle's only
+    /// ([`Self::land_compliance`]).
+    fn less_body(&self, ft: &Vector2<f64>, k: &Matrix2<f64>, lp: &Vector2<f64>) -> Vector2<f64> {
+        if self.land_compliance() {
+            ft + k * lp * self.s.gravity_mps2
+        } else {
+            *ft
+        }
+    }
+
+    /// Whether the compliance's input is a land vehicle's acceleration ([`Self::less_body`],
+    /// [`Kinematics`]): declared so, or seen to stop and not a seaway. Until then (and for a hull) it is the
+    /// tangent force as it is: the road model that serves an undecided hull follows the accelerometer's roll
+    /// a little through it, which the waves' roll needs (truth-model seaways 21-30, GNSS 5 Hz, undecided:
+    /// 69 % within 2σ with the body's share taken out, 55 % with the centripetal acceleration too, 84 % with
+    /// the force). `ATT_TOGGLES` 33554432: never.
+    fn land_compliance(&self) -> bool {
+        !self.toggle(33554432)
+            && match self.s.vehicle {
+                VehicleModel::Land => true,
+                VehicleModel::Boat => false,
+                VehicleModel::Auto => !self.seaway && !self.kind_undecided(),
+            }
+    }
+
+    /// The motion at the filter's sample `b` for the compliance's input (see [`Kinematics`]): the direction of
+    /// travel at the previous sample's heading, the speed times the heading's rate by central differences over
+    /// ±[`LEVER_RATE_HALF_SPAN_S`] (the field of the sample before and of a buffered one after, both at the
+    /// present tilt: [`yaw_rate`]). None but for a land vehicle ([`Self::land_compliance`]), without a
+    /// velocity (the tangent force serves), or with `ATT_TOGGLES` 67108864 (the centripetal acceleration off).
+    fn filter_kinematics(&self, b: &Buffered) -> Option<Kinematics> {
+        if !self.land_compliance() || self.toggle(67108864) {
+            return None;
+        }
+        let v = self.v?;
+        let &(_, heading, _) = self.heading_history.back()?;
+        let h = LEVER_RATE_HALF_SPAN_S;
+        let &(t0, m0) = self
+            .m_history
+            .iter()
+            .rev()
+            .find(|(t, _)| *t <= b.t_s - h)
+            .or(self.m_history.front())?;
+        let e = basis(&self.d);
+        let body = tilted(&self.d, &e, &(self.k * self.lp));
+        let rate = self
+            .buffer
+            .iter()
+            .find(|x| x.t_s >= b.t_s + h)
+            .or(self.buffer.back())
+            .and_then(|x| yaw_rate(&body, &m0, &x.m, x.t_s - t0))
+            .unwrap_or(0.0);
+        Some(Kinematics {
+            along: travel_direction(&self.d, &v, self.psi, heading),
+            lateral_mps2: v.norm() * rate,
+        })
+    }
+
     /// The body's rates at the filter's sample `b` for the antenna's lever arm, by central differences over
     /// ±[`LEVER_RATE_HALF_SPAN_S`] (the filter runs behind: the samples after `b` are buffered): the heading's
     /// (the headings the filter solved before, and a buffered sample's after, solved at the present tilt), and
     /// the compliance input's (the low-pass run on over the buffered samples: one sample's vibration would be
     /// its noise).
-    fn lever_input(&self, b: &Buffered, s0: &Solved) -> Option<LeverInput> {
+    fn lever_input(
+        &self,
+        b: &Buffered,
+        s0: &Solved,
+        kin: Option<&Kinematics>,
+    ) -> Option<LeverInput> {
         let h = LEVER_RATE_HALF_SPAN_S;
         let past = self
             .heading_history
@@ -2487,7 +2626,8 @@ impl AttitudeEstimator {
         for x in self.buffer.iter() {
             let dt = x.t_s - t;
             let ft = Vector2::new(x.f.dot(&e.0), x.f.dot(&e.1));
-            lp += (ft - lp) * (dt / (tc + dt));
+            lp +=
+                (compliance_input(&self.less_body(&ft, &self.k, &lp), kin) - lp) * (dt / (tc + dt));
             t = x.t_s;
             last = Some(x);
             if x.t_s >= b.t_s + h {
