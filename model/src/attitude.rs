@@ -1586,7 +1586,7 @@ impl AttitudeEstimator {
     fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
         self.recent.push(s.t_s, s.accel_mps2, s.field);
         self.recent_short.push(s.t_s, s.accel_mps2, s.field);
-        if self.seaway || self.undecided_swing() {
+        if self.seaway || self.undecided_swing() || self.undecided_swing_aided() {
             self.course.reset();
             return self.output_seaway(s, dt);
         }
@@ -2095,6 +2095,19 @@ impl AttitudeEstimator {
             return false;
         }
         self.kind_undecided() && self.nis_t.is_none() && self.v.is_none() && self.swell.swinging()
+    }
+
+    /// The same swing with GNSS, while the kind is undecided: the seaway path serves (the marine filter, which
+    /// takes every fix from the start, once it is aided; else the plain tilt compensation), not the road
+    /// model. Since an estimator started while moving must not be a hull, the swell's latched tests wait 10 s
+    /// and the fixes' innovations say a seaway only with the swing; at 1 Hz they take longer still, and the
+    /// road model served the first 5-10 s of waves (truth-model seaways held out, GNSS 1 Hz 0.3 s: 8.4° RMS
+    /// on those samples, the pooled RMS 1.563° → 2.022°). `ATT_TOGGLES=2097152` turns it off.
+    fn undecided_swing_aided(&self) -> bool {
+        !self.toggle(2097152)
+            && self.kind_undecided()
+            && (self.nis_t.is_some() || self.v.is_some())
+            && self.swell.swinging()
     }
 
     /// Whether the vehicle's kind is not known: not declared, no seaway latched, no stop seen (by the output,

@@ -2414,6 +2414,26 @@ fn with_gnss_a_hull_is_told_by_its_swing_too() {
 }
 
 #[test]
+fn with_gnss_at_1_hz_an_undecided_hulls_swing_is_served_by_the_seaway_model() {
+    // Truth-model seaway seed 1 (a tuning seed), GNSS 1 Hz arriving 0.3 s late. The swell's latched tests wait
+    // 10 s (a land vehicle started while moving is never a hull) and at 1 Hz the fixes' innovations take as
+    // long; until then the road model served the waves: 232 samples from 5.0 to 7.3 s at 20.5° RMS, 30.9° at
+    // most, 2.672° pooled (`ATT_TOGGLES=2097152`). A swing that turns back is served by the seaway model while
+    // the kind is undecided, with GNSS as without: measured 0.933°, at most 3.64°, the seaway model on every
+    // moving sample.
+    let gnss = TruthGnss {
+        latency_s: 0.3,
+        ..TruthGnss::hz(1.0)
+    };
+    let s = truth_run(TruthKind::Seaway, 1, Some(gnss));
+    println!("seaway seed 1, GNSS 1 Hz 0.3 s: {}", s.line());
+    assert_seaway_share(&s, 0.999);
+    let max = s.moving.iter().fold(0f64, |a, b| a.max(b.abs()));
+    assert!(max <= 8.0, "at most {max:.2}°");
+    assert!(rms(&s.moving) <= 1.3, "{:.3}°", rms(&s.moving));
+}
+
+#[test]
 fn a_disturbance_bounds_the_heading_error_it_can_cause() {
     let dip = 60f64.to_radians();
     let (f_sigma, dip_sigma) = (0.5, 0.5f64.to_radians());
