@@ -241,6 +241,9 @@ const NIS_TIME_S: f64 = 5.0;
 /// the model holds) the road model does not hold: a hull in a seaway. Measured on the truth model: see the
 /// README's "Heading in motion".
 const SEAWAY_NIS_ON: f64 = 12.0;
+/// The velocity fixes' NIS's expected mean where the road model holds (its 2 degrees of freedom): above it
+/// an undecided swing with GNSS is served by the seaway path ([`AttitudeEstimator::undecided_swing_aided`]).
+const ROAD_FIT_NIS: f64 = 2.0;
 /// Still blocks must run this long to be a stop that ends a seaway (a hull at sea looks still for a block or
 /// two at the turn of a wave; a vehicle's stop lasts seconds), s.
 const SEAWAY_STOP_S: f64 = 1.0;
@@ -758,6 +761,9 @@ pub struct AttitudeEstimator {
     /// [`NIS_TIME_S`] (the seaway's mean starts at its expected 2, which hid the first seconds' misfit), and
     /// since when it runs (filter time).
     misfit_mean: f64,
+    /// An undecided swing with GNSS whose road model did not fit is served by the seaway path until the swing
+    /// stops or the kind is decided ([`AttitudeEstimator::undecided_swing_aided`]).
+    swing_misfit: bool,
     misfit_since: Option<f64>,
     /// Filter time of the last slow fix (a stop: a hull at sea does not stop).
     slow_fix_t: Option<f64>,
@@ -1269,6 +1275,7 @@ impl AttitudeEstimator {
             seaway: settings.vehicle == VehicleModel::Boat,
             nis_t: None,
             misfit_mean: 2.0,
+            swing_misfit: false,
             misfit_since: None,
             slow_fix_t: None,
             stop_since: None,
@@ -1586,7 +1593,8 @@ impl AttitudeEstimator {
     fn output(&mut self, s: &AttitudeSample, dt: f64) -> Option<AttitudeEstimate> {
         self.recent.push(s.t_s, s.accel_mps2, s.field);
         self.recent_short.push(s.t_s, s.accel_mps2, s.field);
-        if self.seaway || self.undecided_swing() || self.undecided_swing_aided() {
+        self.swing_misfit = self.undecided_swing_aided();
+        if self.seaway || self.undecided_swing() || self.swing_misfit {
             self.course.reset();
             return self.output_seaway(s, dt);
         }
@@ -2102,11 +2110,18 @@ impl AttitudeEstimator {
     /// model. Since an estimator started while moving must not be a hull, the swell's latched tests wait 10 s
     /// and the fixes' innovations say a seaway only with the swing; at 1 Hz they take longer still, and the
     /// road model served the first 5-10 s of waves (truth-model seaways held out, GNSS 1 Hz 0.3 s: 8.4° RMS
-    /// on those samples, the pooled RMS 1.563° → 2.022°). `ATT_TOGGLES=2097152` turns it off.
+    /// on those samples, the pooled RMS 1.563° → 2.022°). Only while the road model's fixes do not fit (their
+    /// NIS's mean over all fixes so far above its 2 degrees of freedom): a car restarted mid-drive swings so
+    /// for a moment too (compassd-core's session test, 6.5-9 s), its road model fitting (0.8-1.0), where the
+    /// seas' measured 4.5-25 at 1 Hz and 2.1-35 at 5 Hz when the swing is first seen (truth-model seaways 1-6,
+    /// 21-30). Once entered it holds while the swing does, whatever the NIS's mean does meanwhile: a dip below
+    /// 2 switched the road model back for a moment, and with it its tilt (held out, GNSS 5 Hz: a step of
+    /// 18.7°). `ATT_TOGGLES=2097152` turns it off.
     fn undecided_swing_aided(&self) -> bool {
         !self.toggle(2097152)
             && self.kind_undecided()
-            && (self.nis_t.is_some() || self.v.is_some())
+            && self.nis_t.is_some()
+            && (self.swing_misfit || self.misfit_mean > ROAD_FIT_NIS)
             && self.swell.swinging()
     }
 
