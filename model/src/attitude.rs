@@ -265,6 +265,15 @@ const SEAWAY_BLEND_S: f64 = 2.0;
 /// tilt through the first seconds of waves (truth-model seaway seed 29: 38° off at 5 s, its 1σ 9°), and what
 /// is faded in is that error (seeds 21-30 without GNSS, 2 s: 3.456°, 0.5 s: see docs/estimator.md).
 const UNDECIDED_BLEND_S: f64 = 0.5;
+/// With GNSS, while the kind is undecided: above this running mean of the road model's velocity NIS (2 where
+/// it fits) a swing ([`swell::Swell::swinging`]) mixes the plain tilt compensation into the served down (see
+/// [`AttitudeEstimator::undecided_mix`]). Both must say it: the swing alone is also a land vehicle's turn in
+/// the swell's first seconds, the NIS alone also a poor receiver's or a wrong clock's.
+const UNDECIDED_SWING_NIS: f64 = 4.0;
+/// The plain tilt compensation's weight in that mix: the road model and the hull's are equally likely.
+const UNDECIDED_MIX_W: f64 = 0.5;
+/// Time constant of the specific force's low-pass in that mix, s.
+const UNDECIDED_MIX_LP_S: f64 = 0.05;
 /// Time constant of the accelerometer's mean direction in a seaway (the waves average out), s.
 const SEAWAY_MEAN_TIME_S: f64 = 10.0;
 /// The marine model takes a fix this long after its stamp (see [`AttitudeEstimator::feed_marine`]), s.
@@ -759,6 +768,11 @@ pub struct AttitudeEstimator {
     /// since when it runs (filter time).
     misfit_mean: f64,
     misfit_since: Option<f64>,
+    /// The plain tilt compensation's weight in the served down while an undecided kind swings with the road
+    /// model's NIS high ([`Self::undecided_mix`]), 0 … [`UNDECIDED_MIX_W`].
+    hull_w: f64,
+    /// The specific force low-passed for that mix, m/s².
+    mix_f: Option<Vector3<f64>>,
     /// Filter time of the last slow fix (a stop: a hull at sea does not stop).
     slow_fix_t: Option<f64>,
     /// Test-only switches (bits) that turn single changes off, for measuring each (`ATT_TOGGLES`; 4: the lever
@@ -770,7 +784,8 @@ pub struct AttitudeEstimator {
     /// from the 0.2 s window's stop; 32768: those blocks from 0.1 s into the stop; 65536: no 1σ for a stop not
     /// yet seen, see [`AttitudeEstimator::stop_begun_var`]; 131072: a stop's down followed at 30°/s; 262144: a
     /// stop served only until the filter has it; 1048576: no 1σ from the road model's NIS while the kind is
-    /// undecided, see `road_misfit`).
+    /// undecided, see `road_misfit`; 268435456: no plain tilt compensation mixed in while an undecided kind
+    /// swings with GNSS, see `undecided_mix`).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -1269,6 +1284,8 @@ impl AttitudeEstimator {
             seaway: settings.vehicle == VehicleModel::Boat,
             nis_t: None,
             misfit_mean: 2.0,
+            hull_w: 0.0,
+            mix_f: None,
             misfit_since: None,
             slow_fix_t: None,
             stop_since: None,
@@ -1587,6 +1604,8 @@ impl AttitudeEstimator {
         self.recent.push(s.t_s, s.accel_mps2, s.field);
         self.recent_short.push(s.t_s, s.accel_mps2, s.field);
         if self.seaway || self.undecided_swing() {
+            // The seaway model serves from the mixed down served last (its own blend, no jump).
+            self.hull_w = 0.0;
             self.course.reset();
             return self.output_seaway(s, dt);
         }
@@ -1596,6 +1615,7 @@ impl AttitudeEstimator {
         let (out_d, behind) = self.follow_down(&target, stop.is_some(), dt);
         let (e, body, behind) = self.served_body(s, &out_d, stop.is_some(), dt, behind);
         let down = tilted(&out_d, &e, &body);
+        let (down, mix_var) = self.undecided_mix(s, &down, dt);
         self.out_served = Some(down);
         let at = solve(&down, &s.accel_mps2, &s.field, 0.0)?;
         let j = sensitivities(&out_d, &e, &body, s)?;
@@ -1605,7 +1625,7 @@ impl AttitudeEstimator {
                 self.moving_tilt_cov(s.t_s, behind) * self.road_misfit()
                     + Matrix2::identity() * self.stop_begun_var(&down)
             }
-        };
+        } + Matrix2::identity() * mix_var;
         let cov = j * tilt_cov * j.transpose();
         let base = self.s.base_heading_sigma_deg.to_radians();
         let disturbed = self.disturbance_sigma(s, &down, cov[(1, 1)] + cov[(2, 2)]);
@@ -2095,6 +2115,60 @@ impl AttitudeEstimator {
             return false;
         }
         self.kind_undecided() && self.nis_t.is_none() && self.v.is_none() && self.swell.swinging()
+    }
+
+    /// With GNSS, while the kind is undecided and the down swings as a hull's does with the road model's
+    /// velocity NIS above [`UNDECIDED_SWING_NIS`]: two models, neither known to hold. The road model's down
+    /// (right on land) and the plain tilt compensation's (nearer at sea: the road model does not follow the
+    /// waves' roll) are mixed with weights `1 − w`, `w`; the mixture's variance adds `w (1 − w) θ²` (θ the
+    /// angle between the two) to the tilt's, per axis. The weight turns to [`UNDECIDED_MIX_W`] over
+    /// [`UNDECIDED_BLEND_S`] (no jump of the heading) and back when the swing stops or the kind is decided;
+    /// it holds while the swing lasts, whatever the NIS does meanwhile. Measured on the truth model's seaways
+    /// 21-30, GNSS 5 Hz, the undecided samples: see docs/estimator.md (`ATT_TOGGLES=268435456`: off).
+    /// Returns the served down and the variance to add, rad².
+    fn undecided_mix(
+        &mut self,
+        s: &AttitudeSample,
+        down: &Vector3<f64>,
+        dt: f64,
+    ) -> (Vector3<f64>, f64) {
+        // The accelerometer low-passed over UNDECIDED_MIX_LP_S: a sample's own vibration (a land vehicle's,
+        // whose turn swung in the swell's first seconds with a poor receiver's NIS) moved the heading by 5° from
+        // one sample to the next; a wave's roll moves it by a few tenths of a degree over that time.
+        let a = if dt > 0.0 {
+            dt / (UNDECIDED_MIX_LP_S + dt)
+        } else {
+            1.0
+        };
+        let f = self
+            .mix_f
+            .map_or(s.accel_mps2, |p| p + (s.accel_mps2 - p) * a);
+        self.mix_f = Some(f);
+        let plain = -f.try_normalize(1e-12).unwrap_or(s.accel_mps2.normalize());
+        let on = !self.toggle(268435456)
+            && self.kind_undecided()
+            && self.v.is_some()
+            && self.swell.swinging()
+            && (self.hull_w > 0.0 || self.misfit_mean > UNDECIDED_SWING_NIS);
+        let step = if dt > 0.0 {
+            UNDECIDED_MIX_W * dt / UNDECIDED_BLEND_S
+        } else {
+            0.0
+        };
+        self.hull_w = if on {
+            (self.hull_w + step).min(UNDECIDED_MIX_W)
+        } else {
+            (self.hull_w - step).max(0.0)
+        };
+        let w = self.hull_w;
+        if w <= 0.0 {
+            return (*down, 0.0);
+        }
+        let theta = down.dot(&plain).clamp(-1.0, 1.0).acos();
+        let mixed = (down * (1.0 - w) + plain * w)
+            .try_normalize(1e-12)
+            .unwrap_or(*down);
+        (mixed, w * (1.0 - w) * theta * theta)
     }
 
     /// Whether the vehicle's kind is not known: not declared, no seaway latched, no stop seen (by the output,

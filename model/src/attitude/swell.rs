@@ -256,6 +256,19 @@ impl Swell {
         back && self.age_s() >= SWINGING_AGE_S && (rotating || rolling)
     }
 
+    /// [`Self::swinging`]'s parts: turned back recently, the elevation's rate, the cross test (tests only).
+    #[cfg(test)]
+    pub(super) fn swing_parts(&self) -> (bool, bool, bool) {
+        let back = [self.em_back.t, self.ee_back.t]
+            .into_iter()
+            .flatten()
+            .any(|t| self.last_t - t <= REVERSAL_WITHIN_S);
+        let rotating = self.em_rate2 > TILT_RATE_ON * TILT_RATE_ON;
+        let rolling = self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
+            && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
+        (back, rotating, rolling)
+    }
+
     /// The block's mean directions of the specific force and the field once it spans [`BLOCK_S`] (its sums
     /// then restart, whether or not they have a direction), else `None`.
     fn close_block(&mut self, t: f64) -> Option<(Vector3<f64>, Vector3<f64>)> {

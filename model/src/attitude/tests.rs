@@ -1155,6 +1155,12 @@ struct TruthScore {
     /// Moving errors and 1σ while the vehicle's kind is undecided and the road model serves (see
     /// [`AttitudeEstimator::kind_undecided`]), with the sample's time.
     undecided: Vec<(f64, f64, f64)>,
+    /// The same for every moving sample while the kind is undecided, whichever model serves (the plain
+    /// tilt compensation or the marine model while a swing is seen, see [`AttitudeEstimator::undecided_swing`]).
+    undecided_any: Vec<(f64, f64, f64)>,
+    /// Moving samples whose served down mixed in the plain tilt compensation (see
+    /// [`AttitudeEstimator::undecided_mix`]).
+    mixed: usize,
     /// Moving errors and 1σ by the quality that served them.
     by_quality: std::collections::BTreeMap<&'static str, (Vec<f64>, Vec<f64>)>,
     /// The antenna's offset as the estimator has it ([`AttitudeEstimator::antenna_m`]) at 30, 60, 120 s and
@@ -1162,6 +1168,19 @@ struct TruthScore {
     antenna: Vec<(f64, Vector3<f64>, Vector3<f64>)>,
     /// The time offset τ and ψ₀ at the end, with their 1σ (s, °).
     tau_psi: ((f64, f64), (f64, f64)),
+}
+
+/// Count, RMS error, RMS 1σ and share within 2σ of (time, error, 1σ) samples (°, °, fraction).
+fn undecided_stats(u: &[(f64, f64, f64)]) -> (usize, f64, f64, f64) {
+    let e: Vec<f64> = u.iter().map(|u| u.1).collect();
+    let sg: Vec<f64> = u.iter().map(|u| u.2).collect();
+    let within = u.iter().filter(|u| u.1.abs() <= 2.0 * u.2).count();
+    (
+        e.len(),
+        rms(&e),
+        rms(&sg),
+        within as f64 / e.len().max(1) as f64,
+    )
 }
 
 impl TruthScore {
@@ -1175,24 +1194,17 @@ impl TruthScore {
         n as f64 / self.moving.len().max(1) as f64
     }
 
-    /// How conservative the 1σ is at rest: the RMS of the 1σ over the RMS error.
     /// The undecided samples' count, RMS error, RMS 1σ and share within 2σ (°, °, fraction).
     fn undecided_line(&self) -> (usize, f64, f64, f64) {
-        let e: Vec<f64> = self.undecided.iter().map(|u| u.1).collect();
-        let sg: Vec<f64> = self.undecided.iter().map(|u| u.2).collect();
-        let within = self
-            .undecided
-            .iter()
-            .filter(|u| u.1.abs() <= 2.0 * u.2)
-            .count();
-        (
-            e.len(),
-            rms(&e),
-            rms(&sg),
-            within as f64 / e.len().max(1) as f64,
-        )
+        undecided_stats(&self.undecided)
     }
 
+    /// [`Self::undecided_line`] for every undecided sample, whichever model served it.
+    fn undecided_any_line(&self) -> (usize, f64, f64, f64) {
+        undecided_stats(&self.undecided_any)
+    }
+
+    /// How conservative the 1σ is at rest: the RMS of the 1σ over the RMS error.
     fn still_sigma_ratio(&self) -> f64 {
         rms(&self.still_sigma) / rms(&self.still).max(1e-9)
     }
@@ -1471,8 +1483,23 @@ fn truth_run_vibrating(
                     AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss
                 );
                 score.seaway += usize::from(sea);
-                if !sea && est.kind_undecided() {
-                    score.undecided.push((t, err, out.heading_sigma_deg));
+                score.mixed += usize::from(est.hull_w > 0.0);
+                if est.kind_undecided() {
+                    score.undecided_any.push((t, err, out.heading_sigma_deg));
+                    if !sea {
+                        score.undecided.push((t, err, out.heading_sigma_deg));
+                    }
+                }
+                if std::env::var("ATT_DEBUG_UNDECIDED").is_ok() && est.kind_undecided() {
+                    println!(
+                        "undecided {t:.2} err {err:.2} σ {:.2} plain {plain_err:.2} {} swinging {} misfit {:.2} parts {:?} age {:.1}",
+                        out.heading_sigma_deg,
+                        out.quality.as_str(),
+                        est.swell.swinging(),
+                        est.misfit_mean,
+                        est.swell.swing_parts(),
+                        est.swell.age_s()
+                    );
                 }
                 let q = score.by_quality.entry(out.quality.as_str()).or_default();
                 q.0.push(err);
@@ -1611,7 +1638,9 @@ fn truth_model() {
         worst_within = worst_within.min(s.within_2sigma());
         all.max_step = all.max_step.max(s.max_step);
         all.undecided.extend(s.undecided);
+        all.undecided_any.extend(s.undecided_any);
         all.seaway += s.seaway;
+        all.mixed += s.mixed;
         all.moving.extend(s.moving);
         all.moving_sigma.extend(s.moving_sigma);
         all.still.extend(s.still);
@@ -1641,6 +1670,16 @@ fn truth_model() {
     let (n, e, sg, w) = all.undecided_line();
     println!(
         "  undecided, road model (pooled): {n} moving samples, RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %",
+        100.0 * w
+    );
+    println!(
+        "  undecided, the plain tilt compensation mixed in: {} moving samples ({:.2} % of moving)",
+        all.mixed,
+        100.0 * all.mixed as f64 / all.moving.len().max(1) as f64
+    );
+    let (n, e, sg, w) = all.undecided_any_line();
+    println!(
+        "  undecided, any model (pooled): {n} moving samples, RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %",
         100.0 * w
     );
     println!(
@@ -3066,19 +3105,44 @@ fn with_gnss_an_undecided_hulls_road_model_widens_its_sigma_by_its_innovations()
     // tests wait 10 s) the kind is undecided and the road model serves, which does not follow the waves' roll;
     // its velocity innovations say so (their NIS runs at 5-15 against the 2 it predicts) but its 1σ did not:
     // 75.0 % of those samples within 2σ pooled. The moving tilt's covariance scaled by the NIS over its degrees
-    // of freedom: 83.9 % (`ATT_TOGGLES=1048576`: as before). Not the 90 % the issue asks: seeds 25, 28 and 30
-    // are 7° off within 5 s while the NIS mean is still near 6 (74, 69, 38 %).
+    // of freedom: 83.9 % (`ATT_TOGGLES=1048576`: as before). Seeds 25, 28 and 30 were 7° off within 5 s while
+    // the NIS mean was still near 6 (74, 69, 38 %): there the down swings as a hull's and the NIS is above 4,
+    // and the plain tilt compensation is mixed in (`undecided_mix`): 89.9 %, RMS 3.42 → 2.76°
+    // (`ATT_TOGGLES=268435456`: 83.9 %). Seed 23's calm sea (the NIS below 2, no swing) is most of the rest.
     let (mut n, mut within) = (0, 0);
+    let mut e2 = 0.0;
     for seed in 21..=30 {
         let s = truth_run(TruthKind::Seaway, seed, Some(TruthGnss::hz(5.0)));
-        let (k, e, sg, w) = s.undecided_line();
+        let (k, e, sg, w) = s.undecided_any_line();
         println!("seaway seed {seed}, GNSS 5 Hz, undecided: {k} samples, RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %", 100.0 * w);
         n += k;
         within += (w * k as f64).round() as usize;
+        e2 += e * e * k as f64;
     }
     assert!(n > 1000, "{n} undecided samples");
     let share = within as f64 / n as f64;
-    assert!(share >= 0.8, "undecided within 2σ {:.1} %", 100.0 * share);
+    let rms_deg = (e2 / n as f64).sqrt();
+    assert!(share >= 0.89, "undecided within 2σ {:.1} %", 100.0 * share);
+    assert!(rms_deg <= 3.0, "undecided RMS {rms_deg:.2}°");
+}
+
+#[test]
+fn a_land_drive_with_a_poor_receiver_started_moving_mixes_no_vibration_into_its_heading() {
+    // The truth model's road seed 22 (a tuning seed) started at 30 s, a poor receiver (1 Hz, 0.2 s late, 0.3 s
+    // off, 0.3 m/s): in the swell's first seconds a turn swings as a hull's does and the NIS is high, so the
+    // plain tilt compensation is mixed in for a while. Each sample's own accelerometer made the heading jump by
+    // 5.4° from one sample to the next (1.1° without the mix); low-passed over 0.05 s, 1.1°. Its moving RMS
+    // stays as without the mix (2.65°).
+    let gnss = TruthGnss {
+        rate_hz: 1.0,
+        latency_s: 0.2,
+        offset_s: 0.3,
+        noise_mps: 0.3,
+    };
+    let s = truth_run_from(TruthKind::Road, 22, Some(gnss), TruthArms::NONE, 30.0);
+    assert_eq!(s.seaway, 0);
+    assert!(s.max_step <= 2.0, "largest step {:.2}°", s.max_step);
+    assert!(rms(&s.moving) <= 2.7, "{:.3}°", rms(&s.moving));
 }
 
 #[test]
