@@ -785,7 +785,7 @@ pub struct AttitudeEstimator {
     /// yet seen, see [`AttitudeEstimator::stop_begun_var`]; 131072: a stop's down followed at 30°/s; 262144: a
     /// stop served only until the filter has it; 1048576: no 1σ from the road model's NIS while the kind is
     /// undecided, see `road_misfit`; 268435456: no plain tilt compensation mixed in while an undecided kind
-    /// swings with GNSS, see `undecided_mix`).
+    /// swings with GNSS, see `undecided_mix`; 536870912: the same without GNSS before the swing turns back).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -2117,14 +2117,17 @@ impl AttitudeEstimator {
         self.kind_undecided() && self.nis_t.is_none() && self.v.is_none() && self.swell.swinging()
     }
 
-    /// With GNSS, while the kind is undecided and the down swings as a hull's does with the road model's
-    /// velocity NIS above [`UNDECIDED_SWING_NIS`]: two models, neither known to hold. The road model's down
+    /// While the kind is undecided: with GNSS, the down swinging as a hull's does with the road model's
+    /// velocity NIS above [`UNDECIDED_SWING_NIS`]; without, the swell's rate tests saying a rotation before
+    /// the swing first turns back (then [`Self::undecided_swing`] serves the plain): two models, neither
+    /// known to hold. The road model's down
     /// (right on land) and the plain tilt compensation's (nearer at sea: the road model does not follow the
     /// waves' roll) are mixed with weights `1 − w`, `w`; the mixture's variance adds `w (1 − w) θ²` (θ the
     /// angle between the two) to the tilt's, per axis. The weight turns to [`UNDECIDED_MIX_W`] over
     /// [`UNDECIDED_BLEND_S`] (no jump of the heading) and back when the swing stops or the kind is decided;
     /// it holds while the swing lasts, whatever the NIS does meanwhile. Measured on the truth model's seaways
-    /// 21-30, GNSS 5 Hz, the undecided samples: see docs/estimator.md (`ATT_TOGGLES=268435456`: off).
+    /// 21-30, GNSS 5 Hz, the undecided samples, and without GNSS: see docs/estimator.md (`ATT_TOGGLES`
+    /// 268435456, 536870912: off).
     /// Returns the served down and the variance to add, rad².
     fn undecided_mix(
         &mut self,
@@ -2145,11 +2148,17 @@ impl AttitudeEstimator {
             .map_or(s.accel_mps2, |p| p + (s.accel_mps2 - p) * a);
         self.mix_f = Some(f);
         let plain = -f.try_normalize(1e-12).unwrap_or(s.accel_mps2.normalize());
-        let on = !self.toggle(268435456)
-            && self.kind_undecided()
+        let aided_on = !self.toggle(268435456)
             && self.v.is_some()
             && self.swell.swinging()
             && (self.hull_w > 0.0 || self.misfit_mean > UNDECIDED_SWING_NIS);
+        // Without GNSS there is no NIS, and before the swing first turns back (`swinging`, which serves the
+        // plain) the rate tests alone say a rotation that a land vehicle's yaw does not make.
+        let unaided_on = !self.toggle(536870912)
+            && self.v.is_none()
+            && self.nis_t.is_none()
+            && self.swell.rotating();
+        let on = self.kind_undecided() && (aided_on || unaided_on);
         let step = if dt > 0.0 {
             UNDECIDED_MIX_W * dt / UNDECIDED_BLEND_S
         } else {

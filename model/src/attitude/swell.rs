@@ -269,6 +269,14 @@ impl Swell {
         (back, rotating, rolling)
     }
 
+    /// [`Self::swinging`] but for the turn back: the rate tests alone, from [`SWINGING_AGE_S`].
+    pub(super) fn rotating(&self) -> bool {
+        let rotating = self.em_rate2 > TILT_RATE_ON * TILT_RATE_ON;
+        let rolling = self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
+            && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
+        self.age_s() >= SWINGING_AGE_S && (rotating || rolling)
+    }
+
     /// The block's mean directions of the specific force and the field once it spans [`BLOCK_S`] (its sums
     /// then restart, whether or not they have a direction), else `None`.
     fn close_block(&mut self, t: f64) -> Option<(Vector3<f64>, Vector3<f64>)> {

@@ -3127,6 +3127,31 @@ fn with_gnss_an_undecided_hulls_road_model_widens_its_sigma_by_its_innovations()
 }
 
 #[test]
+fn without_gnss_an_undecided_hull_that_rotates_mixes_in_the_plain_before_its_swing_turns_back() {
+    // Truth-model seaways 21, 22 and 29 (tuning seeds), no GNSS: the road model without a velocity carried its
+    // tilt through the first seconds of waves, 20-38° off at 5 s, until the swing first turned back and the
+    // plain served. The rate tests say a rotation before that (the field's elevation, or the cross test):
+    // there the plain is mixed in as with GNSS (`undecided_mix`), and the fade into the plain starts from
+    // half the error. Measured: 2.077° RMS pooled, the largest error 21.6° (the plain 1.943°); before 2.367°
+    // and 38.3° (`ATT_TOGGLES=536870912`).
+    let (mut e2, mut p2, mut n) = (0.0, 0.0, 0usize);
+    let mut max_deg = 0f64;
+    for seed in [21, 22, 29] {
+        let s = truth_run(TruthKind::Seaway, seed, None);
+        e2 += s.moving.iter().map(|e| e * e).sum::<f64>();
+        p2 += s.plain_moving.iter().map(|e| e * e).sum::<f64>();
+        n += s.moving.len();
+        max_deg = max_deg.max(s.moving.iter().fold(0f64, |a, e| a.max(e.abs())));
+    }
+    let (rms_deg, plain_deg) = ((e2 / n as f64).sqrt(), (p2 / n as f64).sqrt());
+    println!("{rms_deg:.3}° RMS (plain {plain_deg:.3}°), max {max_deg:.2}°");
+    assert!(
+        rms_deg <= 3.5,
+        "{rms_deg:.3}° against plain {plain_deg:.3}°"
+    );
+}
+
+#[test]
 fn a_land_drive_with_a_poor_receiver_started_moving_mixes_no_vibration_into_its_heading() {
     // The truth model's road seed 22 (a tuning seed) started at 30 s, a poor receiver (1 Hz, 0.2 s late, 0.3 s
     // off, 0.3 m/s): in the swell's first seconds a turn swings as a hull's does and the NIS is high, so the
