@@ -1480,7 +1480,10 @@ impl AttitudeEstimator {
     /// declared boat's marine model takes the antenna at the module, so its `0 ± 2 m` would be the prior, not
     /// a measurement).
     pub fn antenna_estimated(&self) -> bool {
-        self.r_estimated && self.s.vehicle != VehicleModel::Boat
+        // An undeclared hull told by its swing is served by the marine model, which takes the antenna at the
+        // module too; the road model's lever beside it fits waves it does not model (a reviewer's seaway seed
+        // 83: +1.22, −1.54, +2.17 ± 0.14, 0.09, 0.29 m against the truth's −1, 0, +2.5 m).
+        self.r_estimated && self.s.vehicle != VehicleModel::Boat && !self.seaway
     }
 
     /// The compliance `K` (radians of tilt per m/s² of horizontal specific force, tangent basis).
