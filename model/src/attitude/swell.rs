@@ -246,18 +246,11 @@ impl Swell {
     /// road model without a velocity carries a tilt the waves keep moving: truth-model seaway seed 3 without
     /// GNSS, 24-46° off from 5 to 10 s).
     pub(super) fn swinging(&self) -> bool {
-        let back = [self.em_back.t, self.ee_back.t]
-            .into_iter()
-            .flatten()
-            .any(|t| self.last_t - t <= REVERSAL_WITHIN_S);
-        let rotating = self.em_rate2 > TILT_RATE_ON * TILT_RATE_ON;
-        let rolling = self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
-            && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
+        let (back, rotating, rolling) = self.swing_parts();
         back && self.age_s() >= SWINGING_AGE_S && (rotating || rolling)
     }
 
-    /// [`Self::swinging`]'s parts: turned back recently, the elevation's rate, the cross test (tests only).
-    #[cfg(test)]
+    /// [`Self::swinging`]'s parts: turned back recently, the elevation's rate, the cross test.
     pub(super) fn swing_parts(&self) -> (bool, bool, bool) {
         let back = [self.em_back.t, self.ee_back.t]
             .into_iter()
