@@ -406,7 +406,8 @@ section! {
         nmea_ptnthtm: bool = true, Rule::Text("true or false");
         /// On a road vehicle (a swung calibration, or `location.source = "gpsd"`) the attitude estimator makes
         /// the heading while it moves (GNSS velocity from gpsd when there is one); false: always the plain tilt
-        /// compensation. Set false on a boat: in a seaway the estimator's road-vehicle model is worse.
+        /// compensation. On a boat keep it true and set `installation.vehicle = "boat"`: the marine model
+        /// serves from the start (an undeclared hull is told from its motion).
         attitude_estimator: bool = true, Rule::Text("true or false");
         /// NMEA sentences per second (decimated from the heading rate by device time): NMEA 0183 listeners
         /// expect a few sentences a second, not the sensor rate.
