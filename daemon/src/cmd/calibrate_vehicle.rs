@@ -168,6 +168,19 @@ fn module_calibration(
     args: &CalibrateVehicleOptions,
     settings: &compassd_config::Settings,
 ) -> anyhow::Result<(compassd_core::calfile::CalibrationFile, PathBuf)> {
+    // The state directory holds the served module's calibration (`--calibrate --simulator` records none), not
+    // the simulated vehicle's module: under it the swing would fit that module's errors as the car's iron.
+    if args.simulator_speed.is_some() && args.calibration.is_none() {
+        return Err(crate::exit::UsageError(format!(
+            "--vehicle --simulator needs the simulated module's own calibration: give --calibration FILE (the \
+             state directory's, {}, is the served module's, and `--calibrate --simulator` records nothing \
+             there); for the default scenario: `compassd --calibrate --simulator --sim-scenario \
+             scenarios/vehicle-bench.toml --field-ut 48.5 --output-dir bench`, then --calibration \
+             bench/calibration.toml",
+            settings.service.state_dir.join("calibration.toml").display()
+        ))
+        .into());
+    }
     let module_path = args
         .calibration
         .clone()
@@ -240,4 +253,68 @@ fn print_outcome(outcome: &crate::live_vehicle::VehicleOutcome, opts: &VehicleOp
         opts.output_dir.join("installed.toml").display(),
         outcome.elapsed_s
     );
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use crate::exit::USAGE;
+    use crate::exit_code::code_for;
+
+    fn options(state_dir: &std::path::Path, simulator: bool) -> CalibrateVehicleOptions {
+        CalibrateVehicleOptions {
+            device: DeviceOptions {
+                port: None,
+                hid: None,
+                config: None,
+            },
+            field: FieldSource::default(),
+            dip_deg: None,
+            calibration: None,
+            dry_run: false,
+            simulator_speed: simulator.then_some(10.0),
+            sim_scenario: None,
+            output_dir: state_dir.join("out"),
+            state_dir: Some(state_dir.to_path_buf()),
+            mount: None,
+            gpsd: None,
+            gnss: None,
+        }
+    }
+
+    fn settings(state_dir: &std::path::Path) -> compassd_config::Settings {
+        let mut s = compassd_config::Settings::new(&compassd_config::Config::default()).unwrap();
+        s.service.state_dir = state_dir.to_path_buf();
+        s
+    }
+
+    /// `--calibrate --vehicle --simulator` took the state directory's calibration, the served module's (or
+    /// none: exit 64 asking for `--calibration` with no word of how to make the simulated module's), and
+    /// fitted the other module's errors as the car's iron.
+    #[test]
+    fn the_simulator_is_not_given_the_state_directorys_calibration() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("calibration.toml"), "the served module's\n").unwrap();
+        let args = options(dir.path(), true);
+        let e = module_calibration(&args, &settings(dir.path())).unwrap_err();
+        assert!(
+            e.downcast_ref::<crate::exit::UsageError>().is_some(),
+            "{e:#}"
+        );
+        assert_eq!(code_for(&e), USAGE, "{e:#}");
+        let text = format!("{e:#}");
+        assert!(text.contains("--calibration FILE"), "{text}");
+        assert!(text.contains("scenarios/vehicle-bench.toml"), "{text}");
+    }
+
+    /// A real module still defaults to the state directory's calibration, and says where it looked.
+    #[test]
+    fn a_real_module_without_a_recorded_calibration_is_told_where_it_was_looked_for() {
+        let dir = tempfile::tempdir().unwrap();
+        let args = options(dir.path(), false);
+        let e = module_calibration(&args, &settings(dir.path())).unwrap_err();
+        let text = format!("{e:#}");
+        assert!(text.contains("calibration.toml does not exist"), "{text}");
+    }
 }
