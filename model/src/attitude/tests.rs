@@ -1172,6 +1172,77 @@ struct TruthScore {
     moving_roll: Vec<f64>,
     /// The filter's compliance `K` at the end (rad per m/s², tangent basis).
     compliance: Matrix2<f64>,
+    /// Moving samples for the error budget (`ATT_DEBUG_BUDGET` only, see [`print_budget`]).
+    budget: Vec<BudgetSample>,
+}
+
+/// One moving sample of a truth-model run, for the error budget by segment.
+#[derive(Debug, Clone, Copy)]
+struct BudgetSample {
+    /// The heading error, and its share with the true down (the field's), degrees.
+    err_deg: f64,
+    field_err_deg: f64,
+    /// The served roll and pitch less the truth's, degrees.
+    roll_err_deg: f64,
+    pitch_err_deg: f64,
+    /// The truth's acceleration along and across the body (m/s²) and its speed (m/s).
+    along_mps2: f64,
+    lateral_mps2: f64,
+    speed_mps: f64,
+}
+
+/// The moving error budget by segment (corners by lateral acceleration, straights by acceleration along,
+/// speeds) and how much of the mean square each holds; the tilt's share is the error less the field's (the
+/// error with the true down). `ATT_DEBUG_BUDGET` in [`truth_model`].
+fn print_budget(b: &[BudgetSample]) {
+    let rms_of = |f: &dyn Fn(&BudgetSample) -> f64, sel: &[&BudgetSample]| {
+        (sel.iter().map(|x| f(x).powi(2)).sum::<f64>() / sel.len().max(1) as f64).sqrt()
+    };
+    let total: f64 = b.iter().map(|x| x.err_deg.powi(2)).sum::<f64>().max(1e-12);
+    let line = |name: String, pick: &dyn Fn(&BudgetSample) -> bool| {
+        let sel: Vec<&BudgetSample> = b.iter().filter(|x| pick(x)).collect();
+        println!(
+            "  budget {name}: {} samples, RMS {:.3}° (tilt's {:.3}°, field's {:.3}°; roll {:.3}°, pitch {:.3}°), {:.1} % of the mean square",
+            sel.len(),
+            rms_of(&|x| x.err_deg, &sel),
+            rms_of(&|x| x.err_deg - x.field_err_deg, &sel),
+            rms_of(&|x| x.field_err_deg, &sel),
+            rms_of(&|x| x.roll_err_deg, &sel),
+            rms_of(&|x| x.pitch_err_deg, &sel),
+            100.0 * sel.iter().map(|x| x.err_deg.powi(2)).sum::<f64>() / total
+        );
+    };
+    line("all".into(), &|_| true);
+    for (lo, hi) in [(0.3, 1.0), (1.0, 2.0), (2.0, f64::INFINITY)] {
+        line(format!("corners, lateral {lo}-{hi} m/s²"), &|x| {
+            (lo..hi).contains(&x.lateral_mps2.abs())
+        });
+    }
+    for (lo, hi) in [(0.0, 0.3), (0.3, f64::INFINITY)] {
+        line(
+            format!("straights (lateral < 0.3 m/s²), along {lo}-{hi} m/s²"),
+            &|x| x.lateral_mps2.abs() < 0.3 && (lo..hi).contains(&x.along_mps2.abs()),
+        );
+    }
+    for (lo, hi) in [(0.0, 8.0), (8.0, 16.0), (16.0, f64::INFINITY)] {
+        line(format!("speed {lo}-{hi} m/s"), &|x| {
+            (lo..hi).contains(&x.speed_mps)
+        });
+    }
+    let mut worst: Vec<&BudgetSample> = b.iter().collect();
+    worst.sort_by(|x, y| y.err_deg.abs().total_cmp(&x.err_deg.abs()));
+    let top = &worst[..worst.len() / 20];
+    let mean = |f: &dyn Fn(&BudgetSample) -> f64| {
+        top.iter().map(|x| f(x)).sum::<f64>() / top.len().max(1) as f64
+    };
+    println!(
+        "  budget worst 5 %: mean |lateral| {:.2} m/s², |along| {:.2} m/s², speed {:.1} m/s; tilt's {:.3}°, field's {:.3}° RMS",
+        mean(&|x| x.lateral_mps2.abs()),
+        mean(&|x| x.along_mps2.abs()),
+        mean(&|x| x.speed_mps),
+        rms_of(&|x| x.err_deg - x.field_err_deg, top),
+        rms_of(&|x| x.field_err_deg, top)
+    );
 }
 
 /// Count, RMS error, RMS 1σ and share within 2σ of (time, error, 1σ) samples (°, °, fraction).
@@ -1290,10 +1361,33 @@ fn truth_run_vibrating(
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(p.compliance_deg_per_mps2),
+        // `ATT_TRUTH_CROSS`, `ATT_TRUTH_SLOPE`: the road's largest cross slope (camber) and slope, degrees (the
+        // drive's unless given; 0 takes that part of the road's tilt away, to see what it costs).
+        max_cross_slope_deg: std::env::var("ATT_TRUTH_CROSS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(p.max_cross_slope_deg),
+        max_slope_deg: std::env::var("ATT_TRUTH_SLOPE")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(p.max_slope_deg),
         module_m: arms.module_m,
         antenna_m: arms.antenna_m,
         vibration_mps2: vibration_mps2.unwrap_or(p.vibration_mps2),
         ..p
+    };
+    let oracle_k = match kind {
+        TruthKind::Road | TruthKind::Yard | TruthKind::Cycle
+            if std::env::var("ATT_ORACLE_K").is_ok() =>
+        {
+            let p = match kind {
+                TruthKind::Yard => DriveParams::yard(),
+                TruthKind::Cycle => DriveParams::tight_cycle(),
+                _ => DriveParams::default(),
+            };
+            Some(idle(p).compliance_deg_per_mps2.to_radians())
+        }
+        _ => None,
     };
     let trajectory = match kind {
         TruthKind::Road => Trajectory::Drive(Drive::new(idle(DriveParams::default()), seed, 0.0)),
@@ -1377,6 +1471,18 @@ fn truth_run_vibrating(
         }
         let a = corrector.accel(&vs.sample.raw.accel);
         let m = corrector.mag(&vs.sample.raw.mag.field_reading());
+        // `ATT_ORACLE_K`: the road filter's compliance held at the truth's (the drive's pitch and roll per
+        // m/s², `−k·I` in the tangent basis: where the filter's `K` ends on a road without slope or camber),
+        // with no uncertainty: what the learnt `K`'s error costs.
+        if let Some(k) = oracle_k {
+            est.k = Matrix2::identity() * -k;
+            for i in 0..N {
+                for c in I_K..I_K + 4 {
+                    est.p[(i, c)] = 0.0;
+                    est.p[(c, i)] = 0.0;
+                }
+            }
+        }
         // `ATT_ORACLE_ANTENNA`, `ATT_ORACLE_LEVER`: the marine model given the truth's antenna acceleration
         // or lever-arm acceleration (what each part of its error costs).
         est.marine.model.oracle = (
@@ -1510,6 +1616,22 @@ fn truth_run_vibrating(
                 q.1.push(out.heading_sigma_deg);
                 score.moving.push(err);
                 score.moving_roll.push(out.roll_deg - vs.sample.roll_deg);
+                if std::env::var("ATT_DEBUG_BUDGET").is_ok() {
+                    let acc = vs.state.body_from_ned * vs.state.accel_ned_mps2;
+                    let true_down = vs.sample.body_from_ned * Vector3::z();
+                    let field_err_deg = solve(&true_down, &a, &m, 0.0).map_or(f64::NAN, |h| {
+                        heading_difference_deg(h.heading_rad.to_degrees(), truth)
+                    });
+                    score.budget.push(BudgetSample {
+                        err_deg: err,
+                        field_err_deg,
+                        roll_err_deg: out.roll_deg - vs.sample.roll_deg,
+                        pitch_err_deg: out.pitch_deg - vs.sample.pitch_deg,
+                        along_mps2: acc.x,
+                        lateral_mps2: acc.y,
+                        speed_mps: vs.state.velocity_ned_mps.norm(),
+                    });
+                }
                 score.moving_sigma.push(out.heading_sigma_deg);
                 score.plain_moving.push(plain_err);
             }
@@ -1576,7 +1698,9 @@ fn truth_run_vibrating(
 /// attitude::tests::truth_model -- --ignored --nocapture` (`ATT_TRUTH` road, yard, cycle (issue 28's tight
 /// cycle), seaway, or yard_offset, cycle_offset, road_offset (with the car's lever arms); `ATT_TRUTH_GNSS`
 /// none, or `rate[,latency_s[,offset_s[,noise_mps]]]`; `ATT_TRUTH_ARMS`, `ATT_TRUTH_DECLARE`: see
-/// [`TruthArms::from_env`]; `ATT_TRUTH_START_S`: the estimator started that far into the drive).
+/// [`TruthArms::from_env`]; `ATT_TRUTH_START_S`: the estimator started that far into the drive;
+/// `ATT_TRUTH_CROSS`, `ATT_TRUTH_SLOPE`: the road's camber and slope; `ATT_ORACLE_K`: the compliance held at
+/// the truth's; `ATT_DEBUG_BUDGET`: the moving error by segment and each seed's compliance).
 #[test]
 #[ignore]
 fn truth_model() {
@@ -1640,7 +1764,18 @@ fn truth_model() {
             "  antenna (m): {}; τ {tau:.3} ± {stau:.3} s, ψ₀ − declination {psi:.2} ± {spsi:.2}°",
             antenna.join("; ")
         );
+        if std::env::var("ATT_DEBUG_BUDGET").is_ok() {
+            let k = s.compliance;
+            println!(
+                "  compliance K (rad/(m/s²)): [[{:.4}, {:.4}], [{:.4}, {:.4}]]",
+                k[(0, 0)],
+                k[(0, 1)],
+                k[(1, 0)],
+                k[(1, 1)]
+            );
+        }
         p95s.push(p95(&s.moving));
+        all.budget.extend(s.budget.iter().copied());
         worst_within = worst_within.min(s.within_2sigma());
         all.max_step = all.max_step.max(s.max_step);
         all.undecided.extend(s.undecided);
@@ -1672,6 +1807,9 @@ fn truth_model() {
             rms(sg),
             100.0 * within as f64 / e.len().max(1) as f64
         );
+    }
+    if std::env::var("ATT_DEBUG_BUDGET").is_ok() {
+        print_budget(&all.budget);
     }
     let (n, e, sg, w) = all.undecided_line();
     println!(
