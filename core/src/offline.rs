@@ -746,6 +746,9 @@ pub struct Applied {
     pub field: Option<FieldMismatch>,
     /// Stretches without a GNSS fix (only with fixes given and the estimator making the rows).
     pub gnss_gaps: Vec<GnssGap>,
+    /// Rows written with quality `course_mismatch`: the GNSS course disagreed with the heading on the
+    /// straights (a module turned in its mount that the swing was not told), counted as they are made.
+    pub course_mismatch: u64,
 }
 
 /// The service's default `health.field_residual_warn_pct`: a field further than this from the calibration's
@@ -899,6 +902,7 @@ pub fn apply(
         ),
         field_sigma_deg: field.map(|f| f.heading_sigma_deg()),
         gaps,
+        course_mismatch: 0,
         out,
     };
     let mut n = 0;
@@ -922,6 +926,7 @@ pub fn apply(
         estimator: end,
         field,
         gnss_gaps: applier.gaps.map(GapTracker::finish).unwrap_or_default(),
+        course_mismatch: applier.course_mismatch,
     })
 }
 
@@ -1029,6 +1034,8 @@ struct Applier<'a, 'g, W: Write> {
     field_sigma_deg: Option<f64>,
     /// The stretches without GNSS, when fixes aid the estimator.
     gaps: Option<GapTracker>,
+    /// Rows written as `course_mismatch` so far.
+    course_mismatch: u64,
     out: csv::Writer<W>,
 }
 
@@ -1167,6 +1174,13 @@ impl<W: Write> Applier<'_, '_, W> {
             dynamic: est.filter(|_| use_estimator).map(|e| u8::from(e.dynamic)),
             gnss_aided: est.map(|e| u8::from(e.gnss_aided)),
         };
+        if use_estimator
+            && est.is_some_and(|e| {
+                e.quality == compassd_model::attitude::AttitudeQuality::CourseMismatch
+            })
+        {
+            self.course_mismatch += 1;
+        }
         let true_heading = self
             .declination
             .map(|d| est.map(|e| Fixed(compassd_model::heading::wrap_360(e.heading_deg + d), 3)));
@@ -1189,6 +1203,8 @@ pub struct Score {
     pub rms_deg: f64,
     /// Largest heading error, degrees.
     pub max_deg: f64,
+    /// The 95th percentile of the absolute heading error, degrees (`compassd_model::score`'s rank).
+    pub p95_deg: f64,
     /// Mean heading error, degrees.
     pub mean_deg: f64,
 }
@@ -1261,10 +1277,12 @@ pub fn score(applied: &Path, truth: &Path) -> Result<Score, OfflineError> {
         return Err(score_err(truth, ScoreProblem::NoStillRows));
     }
     let n = errors.len() as f64;
+    let p95_deg = compassd_model::score::ErrorStats::of(&errors).map_or(f64::NAN, |s| s.p95_deg);
     Ok(Score {
         rows: errors.len(),
         rms_deg: (errors.iter().map(|e| e * e).sum::<f64>() / n).sqrt(),
         max_deg: errors.iter().fold(0.0, |m, e| m.max(e.abs())),
+        p95_deg,
         mean_deg: errors.iter().sum::<f64>() / n,
     })
 }
@@ -1499,6 +1517,48 @@ mod tests {
                 .ends_with("prior only: calibrate over a wider temperature span to reduce it"),
             "{line}"
         );
+    }
+
+    /// `apply` counts its `course_mismatch` rows as it makes them (the CLI re-parsed its own CSV output for
+    /// them): the shipped drive with its GNSS course turned 90° (a module turned in its mount) has many, each
+    /// one a row of the output saying so; the course as recorded has none.
+    #[test]
+    fn apply_counts_the_rows_whose_course_disagrees_with_the_heading() {
+        let examples = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../examples"));
+        let cal = example_calibration();
+        let fixes = crate::gnss_csv::read_gnss_file(&examples.join("drive-gnss.csv")).unwrap();
+        let turned: Vec<_> = fixes
+            .iter()
+            .map(|f| compassd_model::gnss::GnssFix {
+                track_deg: f.track_deg.map(|t| (t + 90.0).rem_euclid(360.0)),
+                ..*f
+            })
+            .collect();
+        let run = |gnss: &[compassd_model::gnss::GnssFix]| {
+            let mut out = Vec::new();
+            let settings = ApplySettings {
+                gnss,
+                ..Default::default()
+            };
+            let applied = apply(&cal, &examples.join("drive.csv"), &mut out, &settings).unwrap();
+            let text = String::from_utf8(out).unwrap();
+            let mut lines = text.lines();
+            let col = lines
+                .next()
+                .unwrap()
+                .split(',')
+                .position(|c| c == "attitude_quality")
+                .unwrap();
+            let written = lines
+                .filter(|l| l.split(',').nth(col) == Some("course_mismatch"))
+                .count() as u64;
+            (applied, written)
+        };
+        let (applied, written) = run(&turned);
+        assert!(applied.course_mismatch > 1000, "{applied:?}");
+        assert_eq!(applied.course_mismatch, written);
+        let (applied, written) = run(&fixes);
+        assert_eq!((applied.course_mismatch, written), (0, 0), "{applied:?}");
     }
 
     /// A 300 s hole in the fixes of an aided recording is one gap, with its start and length; fixes closer

@@ -107,65 +107,6 @@ fn check_gnss_overlap(
     })
 }
 
-/// The rows' `attitude_quality` counted as they pass to the output: the estimator's verdict that the GNSS
-/// course disagrees with the heading (`course_mismatch`, a module turned in its mount that the swing did not
-/// know) was in that column only, and `apply` said nothing of a drive served 90° off.
-struct QualityTally<W> {
-    inner: W,
-    line: Vec<u8>,
-    /// The column's index, once the header is read (`None` after it: no such column, plain rows).
-    column: Option<usize>,
-    header_read: bool,
-    rows: u64,
-    course_mismatch: u64,
-}
-
-impl<W: Write> QualityTally<W> {
-    fn new(inner: W) -> Self {
-        Self {
-            inner,
-            line: Vec::new(),
-            column: None,
-            header_read: false,
-            rows: 0,
-            course_mismatch: 0,
-        }
-    }
-
-    fn end_of_line(&mut self) {
-        let line = String::from_utf8_lossy(&self.line);
-        let mut cells = line.trim_end_matches('\r').split(',');
-        if !self.header_read {
-            self.header_read = true;
-            self.column = cells.position(|c| c == "attitude_quality");
-        } else {
-            self.rows += 1;
-            if self.column.and_then(|i| cells.nth(i)) == Some("course_mismatch") {
-                self.course_mismatch += 1;
-            }
-        }
-        self.line.clear();
-    }
-}
-
-impl<W: Write> Write for QualityTally<W> {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        let n = self.inner.write(buf)?;
-        for &b in &buf[..n] {
-            if b == b'\n' {
-                self.end_of_line();
-            } else {
-                self.line.push(b);
-            }
-        }
-        Ok(n)
-    }
-
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.inner.flush()
-    }
-}
-
 /// The warning for rows whose GNSS course disagreed with their heading, if any.
 fn course_mismatch_warning(mismatched: u64, rows: u64) -> Option<String> {
     (mismatched > 0).then(|| {
@@ -231,15 +172,14 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     };
     let applied = match (&a.output, &part) {
         (Some(p), Some(part)) => {
-            let written = create_part(part, p).and_then(|f| {
-                let mut f = QualityTally::new(f);
+            let written = create_part(part, p).and_then(|mut f| {
                 let r = apply(&cal, &a.input, &mut f, &settings)?;
                 f.flush()
                     .with_context(|| format!("{}: cannot write", p.display()))?;
-                Ok((r, (f.course_mismatch, f.rows)))
+                Ok(r)
             });
             match written {
-                Ok(r) if r.0.rows > 0 => {
+                Ok(r) if r.rows > 0 => {
                     std::fs::rename(part, p).with_context(|| {
                         format!("{}: cannot rename {} to it", p.display(), part.display())
                     })?;
@@ -257,12 +197,9 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         }
         _ => {
             let stdout = std::io::stdout();
-            let mut lock = QualityTally::new(stdout.lock());
-            let r = apply(&cal, &a.input, &mut lock, &settings)?;
-            (r, (lock.course_mismatch, lock.rows))
+            apply(&cal, &a.input, &mut stdout.lock(), &settings)?
         }
     };
-    let (applied, (mismatched, rows)) = applied;
     let (n, end) = (applied.rows, applied.estimator);
     if let Some(f) = applied.field {
         let unit = if f.relative { "" } else { " µT" };
@@ -305,7 +242,7 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
             );
         }
     }
-    if let Some(w) = course_mismatch_warning(mismatched, rows) {
+    if let Some(w) = course_mismatch_warning(applied.course_mismatch, n) {
         eprintln!("{w}");
     }
     if n == 0 {

@@ -1,13 +1,13 @@
 //! `compassd score`: the heading error of an `apply` output against a truth CSV.
 //!
 //! With a truth that has `moving` (a drive or a seaway: `synth --script drive|seaway`, `simulate --truth`) and
-//! an output that has `heading_sigma_deg`, it also prints the error on the moving and on the still samples
-//! (RMS, p95, max) and the fraction of moving samples whose error is within 2σ.
+//! an output that has `heading_sigma_deg`, it also prints the error on the moving samples (RMS, p95, max) and
+//! the fraction of moving samples whose error is within 2σ; the still samples' line is printed once.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use compassd_model::score::{score_moving, ErrorStats, HeadingOutput, HeadingTruth};
+use compassd_model::score::{score_moving, HeadingOutput, HeadingTruth};
 
 use compassd_core::offline::score;
 
@@ -79,27 +79,27 @@ pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
     check_is_applied(&a.heading, &a.truth)?;
     compassd_core::offline::check_same_recording(&a.heading, &a.truth)?;
     let moving = moving_columns(&a.heading, &a.truth)?;
+    // The still rows are the truth's `still` ones, scored once (the moving score printed them a second time,
+    // without the mean); with a `moving` column the moving ones follow.
     match (score(&a.heading, &a.truth), moving.is_some()) {
         (Ok(s), _) => println!(
-            "heading error on {} still samples: RMS {:.3}°, max {:.3}°, mean {:+.3}°",
-            s.rows, s.rms_deg, s.max_deg, s.mean_deg
+            "heading error on {} still samples: RMS {:.3}°, p95 {:.3}°, max {:.3}°, mean {:+.3}°",
+            s.rows, s.rms_deg, s.p95_deg, s.max_deg, s.mean_deg
         ),
         (Err(e), false) => return Err(e.into()),
         // A drive may have no still sample with a heading; the moving score follows.
-        (Err(_), true) => {}
+        (Err(_), true) => println!("heading error on 0 still samples"),
     }
     if let Some((outputs, truth)) = moving {
         let s = score_moving(&outputs, &truth)
             .with_context(|| format!("{} against {}", a.heading.display(), a.truth.display()))?;
-        let line = |what: &str, e: Option<ErrorStats>| match e {
+        match s.moving {
             Some(e) => println!(
-                "heading error on {} {what} samples: RMS {:.3}°, p95 {:.3}°, max {:.3}°",
+                "heading error on {} moving samples: RMS {:.3}°, p95 {:.3}°, max {:.3}°",
                 e.samples, e.rms_deg, e.p95_deg, e.max_deg
             ),
-            None => println!("heading error on 0 {what} samples"),
-        };
-        line("moving", s.moving);
-        line("still", s.still);
+            None => println!("heading error on 0 moving samples"),
+        }
         if let Some(f) = s.moving_within_2sigma {
             println!("moving samples with |error| ≤ 2σ: {:.1} %", 100.0 * f);
         }
