@@ -186,6 +186,40 @@ pub struct ServiceStatus {
     /// The GNSS antenna's offset the estimator holds when `installation.antenna_m` is not declared; `None`
     /// when it is declared, or nothing is estimated (no estimator, no GNSS fix yet).
     pub antenna: Option<AntennaState>,
+    /// The GNSS course disagrees with the heading on the straights (quality `course_mismatch`), since when;
+    /// `None` while it does not, or nothing is known (no estimator).
+    pub course_mismatch: Option<CourseMismatchState>,
+}
+
+/// The estimator's GNSS-course check said a disagreement ([`crate::session::course`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CourseMismatchState {
+    /// The first `course_mismatch` sample's device time, s (to 0.1 s).
+    pub since_device_s: f64,
+}
+
+/// What a `course_mismatch` means and what to do, as the log, `compassd status` and `apply` say it.
+pub const COURSE_MISMATCH_ADVICE: &str = "the GNSS course disagrees with the heading by more than 30° on the \
+    straights (quality course_mismatch): a module turned about the vertical in its mount that the swing was not \
+    told, or a field the calibration does not describe; the headings are not corrected and their 1σ includes the \
+    disagreement: check the module's x arrow and swing again with the right mount (`compassd swing --mount \
+    NAME`)";
+
+impl CourseMismatchState {
+    /// Said started at device time `since_s`.
+    pub fn since(since_s: f64) -> Self {
+        Self {
+            since_device_s: (since_s * 10.0).round() / 10.0,
+        }
+    }
+
+    /// In words, for `compassd status`.
+    pub fn text(&self) -> String {
+        format!(
+            "since device time {:.1} s, {COURSE_MISMATCH_ADVICE}",
+            self.since_device_s
+        )
+    }
 }
 
 /// The estimated GNSS antenna offset as the status shows it: vehicle axes (forward, starboard, down), m, to
@@ -300,7 +334,12 @@ impl ServiceStatus {
             .filter(|_| self.serving())
             .map(|w| format!("; {w}"))
             .unwrap_or_default();
-        text + &position + &warning
+        let course = if self.course_mismatch.is_some() && self.serving() {
+            "; the GNSS course disagrees with the heading (course_mismatch): check installation.mount"
+        } else {
+            ""
+        };
+        text + &position + &warning + course
     }
 }
 

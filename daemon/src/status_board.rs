@@ -35,6 +35,7 @@ impl StatusBoard {
             true_heading_warning: None,
             heading: None,
             antenna: None,
+            course_mismatch: None,
         });
         Self {
             tx,
@@ -114,6 +115,7 @@ impl StatusBoard {
             if !s.serving() {
                 s.heading = None;
                 s.antenna = None;
+                s.course_mismatch = None;
             }
             changed = *s != before;
             changed

@@ -65,6 +65,10 @@ pub(super) struct Link {
     pub(super) last_sample_t_s: Option<f64>,
     /// The antenna estimate last said (not declared), for [`Link::antenna_news`].
     pub(super) antenna_said: Option<super::AntennaEstimate>,
+    /// The GNSS course against the heading, as said.
+    pub(super) course: super::course::CourseWatch,
+    /// What to say of it after the latest sample.
+    pub(super) course_news: Option<super::course::CourseMismatch>,
 }
 
 impl Session {
@@ -233,6 +237,8 @@ impl Session {
             plain_sigma_deg: None,
             antenna_said: None,
             last_sample_t_s: None,
+            course: super::course::CourseWatch::default(),
+            course_news: None,
         }
     }
 

@@ -30,6 +30,7 @@ use crate::output::{CalibrationHealth, HeadingOutput};
 use crate::status::{CalibrationState, ModuleInfo};
 
 mod connect;
+pub mod course;
 pub mod quality_hold;
 mod sample;
 #[cfg(test)]
@@ -142,6 +143,8 @@ pub enum Event {
     /// ([`AntennaEstimate::moved_from`]), and the last one at shutdown or when the link ends; `None`: nothing
     /// is estimated any more (a reload declared it, or the estimator stopped).
     Antenna(Option<AntennaEstimate>),
+    /// The GNSS course against the heading ([`course`]): said when it starts and when it clears.
+    CourseMismatch(course::CourseMismatch),
 }
 
 /// The GNSS antenna's offset from the module the estimator holds when it is not declared (`apply` prints the
@@ -290,6 +293,9 @@ impl Session {
         if let Some(link) = self.link.as_mut() {
             link.estimator_wanted(on, &self.settings, declination);
             self.events.push_back(Event::Antenna(None));
+            if let Some(c) = link.course.stop() {
+                self.events.push_back(Event::CourseMismatch(c));
+            }
             tracing::info!(
                 on,
                 "output.attitude_estimator changed: the estimator follows, the module link kept"
@@ -301,6 +307,9 @@ impl Session {
     /// store saves on the way); the next module starts afresh at [`Session::handle_connected`].
     pub fn handle_unplugged(&mut self) {
         self.say_last_antenna();
+        if let Some(c) = self.link.as_mut().and_then(|l| l.course.stop()) {
+            self.events.push_back(Event::CourseMismatch(c));
+        }
         self.link = None;
         self.commands.clear();
     }

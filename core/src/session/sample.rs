@@ -45,6 +45,9 @@ impl Session {
         let sample = detector_sample(&s, t);
         link.last_temperature_c = sample.temperature_c;
         link.estimate(t, &sample, now);
+        if let Some(c) = link.course_news.take() {
+            self.events.push_back(Event::CourseMismatch(c));
+        }
         link.plain_sigma_at(t, &sample);
         link.learn(t, &sample);
         let pending = Pending {
@@ -206,6 +209,9 @@ impl Link {
                 .ok()
             });
         crate::offline::trace_sample(t, self.last_estimate.as_ref());
+        if let Some(e) = self.last_estimate.as_ref() {
+            self.course_news = self.course.push(e.t_s, e.quality).or(self.course_news);
+        }
         let hold = &mut self.hold;
         self.said = self.last_estimate.as_ref().map(|e| {
             let valid = e.heading_sigma_deg <= crate::output::nmea::THS_VALID_SIGMA_DEG;

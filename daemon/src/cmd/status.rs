@@ -396,6 +396,12 @@ fn service_text(d: &serde_json::Value) -> String {
     if let Some(text) = antenna_line(&d["antenna"]) {
         line!("{text}");
     }
+    if let Some(since) = d["course_mismatch"]["since_device_s"].as_f64() {
+        let state = compassd_core::status::CourseMismatchState {
+            since_device_s: since,
+        };
+        line!("course        {}", state.text());
+    }
     if let Some(outputs) = d["outputs"].as_object() {
         for (name, o) in outputs {
             if name == "nmea_udp" {
@@ -736,6 +742,15 @@ mod tests {
         assert!(
             text.contains("antenna       GNSS antenna from the module (estimated, not declared): +0.95, -0.02, \
                  -1.10 m (forward, starboard, down) ± 0.20, 0.30, 1.50 m (1σ)"),
+            "{text}"
+        );
+        assert!(!text.contains("course        "), "{text}");
+        // The estimator's GNSS course check said a disagreement: its start and what to do.
+        let d = serde_json::json!({"course_mismatch": {"since_device_s": 122.4}});
+        let text = service_text(&d);
+        assert!(
+            text.contains("course        since device time 122.4 s, the GNSS course disagrees with the heading")
+                && text.contains("`compassd swing --mount NAME`"),
             "{text}"
         );
         // A plain heading whose 1σ is above THS's limit says so as the estimator's would.

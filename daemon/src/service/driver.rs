@@ -261,6 +261,7 @@ impl Driver<'_> {
                 });
             }
             Event::Antenna(a) => say_antenna(board, a),
+            Event::CourseMismatch(c) => say_course_mismatch(board, c),
             Event::CalibrationChanged(change) => {
                 board.update(|s| {
                     if let Some(b) = s.calibration.as_mut() {
@@ -344,6 +345,37 @@ pub(super) fn say_antenna(board: &StatusBoard, a: Option<compassd_core::session:
         shown.text()
     );
     board.update(|s| s.antenna = Some(shown));
+}
+
+/// The GNSS course against the heading in the log (once when it starts, once when it clears: the session
+/// says nothing per sample) and on the board (`compassd status`).
+pub(super) fn say_course_mismatch(
+    board: &StatusBoard,
+    c: compassd_core::session::course::CourseMismatch,
+) {
+    use compassd_core::session::course::CourseMismatch as C;
+    use compassd_core::status::{CourseMismatchState, COURSE_MISMATCH_ADVICE};
+    match c {
+        C::Started { since_s } => {
+            tracing::warn!(
+                device_time_s = since_s,
+                "{COURSE_MISMATCH_ADVICE} (from device time {since_s:.1} s)"
+            );
+            board.update(|s| s.course_mismatch = Some(CourseMismatchState::since(since_s)));
+        }
+        C::Cleared { t_s, lasted_s } => {
+            tracing::info!(
+                device_time_s = t_s,
+                lasted_s,
+                "the GNSS course agrees with the heading again (course_mismatch cleared at device time {t_s:.1} s, \
+                 after {lasted_s:.0} s)"
+            );
+            board.update(|s| s.course_mismatch = None);
+        }
+        C::Stopped => {
+            board.update(|s| s.course_mismatch = None);
+        }
+    }
 }
 
 /// What queued up before the stream was (re)started — a backlog the port buffered while nobody read it,
