@@ -3,7 +3,7 @@
 //! the message must name; the offline commands write nothing when they refuse.
 
 use std::ffi::OsString;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 fn exit_of(args: &[OsString]) -> (Option<i32>, String) {
     let out = std::process::Command::new(crate::process::compassd_bin())
@@ -22,20 +22,10 @@ fn exit_of(args: &[OsString]) -> (Option<i32>, String) {
 fn bad_files_and_flags_get_their_class_and_name_what_to_fix() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let raw = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/handheld.csv");
-    let cal = d.join("cal.toml");
+    let raw = examples().join("handheld.csv");
+    let cal = handheld_calibration(d);
     let o = |s: &str| OsString::from(s);
     let p = |p: &Path| p.as_os_str().to_owned();
-    let (code, err) = exit_of(&[
-        o("calibrate"),
-        o("--input"),
-        p(&raw),
-        o("--field-ut"),
-        o("50"),
-        o("--output"),
-        p(&cal),
-    ]);
-    assert_eq!(code, Some(0), "{err}");
     let write = |name: &str, text: &str| {
         let path = d.join(name);
         std::fs::write(&path, text).unwrap();
@@ -211,6 +201,94 @@ fn run_of(args: &[OsString]) -> (Option<i32>, String, String) {
         String::from_utf8_lossy(&out.stdout).into_owned(),
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
+}
+
+/// `compassd ARGS`, which must exit 0: its standard output and standard error.
+fn run_ok(args: &[OsString]) -> (String, String) {
+    let (code, out, err) = run_of(args);
+    assert_eq!(code, Some(0), "{args:?}: {err}");
+    (out, err)
+}
+
+fn os(s: &str) -> OsString {
+    OsString::from(s)
+}
+
+fn path(p: &Path) -> OsString {
+    p.as_os_str().to_owned()
+}
+
+/// The shipped examples.
+fn examples() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples")
+}
+
+/// `compassd calibrate --input RECORDING --field-ut 50 --output CAL`: the calibration.
+fn calibrated(recording: &Path, cal: &Path) -> PathBuf {
+    run_ok(&[
+        os("calibrate"),
+        os("--input"),
+        path(recording),
+        os("--field-ut"),
+        os("50"),
+        os("--output"),
+        path(cal),
+    ]);
+    cal.to_path_buf()
+}
+
+/// The shipped hand-held recording calibrated against 50 µT, as `dir/cal.toml`.
+fn handheld_calibration(dir: &Path) -> PathBuf {
+    calibrated(&examples().join("handheld.csv"), &dir.join("cal.toml"))
+}
+
+/// A module of `seed` on the bench (`synth --module-out`) and its calibration against 50 µT, in `dir`:
+/// (the module's errors, the calibration).
+fn bench_calibration(dir: &Path, seed: &str) -> (PathBuf, PathBuf) {
+    let (module, bench) = (dir.join("m.toml"), dir.join("b.csv"));
+    run_ok(&[
+        os("synth"),
+        os("--seed"),
+        os(seed),
+        os("--output"),
+        path(&bench),
+        os("--module-out"),
+        path(&module),
+    ]);
+    (module, calibrated(&bench, &dir.join("c.toml")))
+}
+
+/// `synth --script SCRIPT --seed SEED --module MODULE --output OUT` with `extra` flags: OUT.
+fn synthesised(script: &str, seed: &str, module: &Path, out: &Path, extra: &[OsString]) -> PathBuf {
+    let mut args = vec![
+        os("synth"),
+        os("--script"),
+        os(script),
+        os("--seed"),
+        os(seed),
+        os("--module"),
+        path(module),
+        os("--output"),
+        path(out),
+    ];
+    args.extend_from_slice(extra);
+    run_ok(&args);
+    out.to_path_buf()
+}
+
+/// `compassd apply --calibration CAL --input RAW --output OUT` with `extra` flags: its standard error.
+fn applied(cal: &Path, raw: &Path, out: &Path, extra: &[OsString]) -> String {
+    let mut args = vec![
+        os("apply"),
+        os("--calibration"),
+        path(cal),
+        os("--input"),
+        path(raw),
+        os("--output"),
+        path(out),
+    ];
+    args.extend_from_slice(extra);
+    run_ok(&args).1
 }
 
 /// `score` on another recording's truth, on a file with a damaged cell, and on a truth that covers only part
@@ -477,20 +555,10 @@ fn an_unplug_while_recording_or_calibrating_is_69_and_says_what_was_kept() {
 fn a_refused_apply_input_leaves_an_earlier_output_as_it_was() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
-    let cal = d.join("cal.toml");
+    let examples = examples();
+    let cal = handheld_calibration(d);
     let o = |s: &str| OsString::from(s);
     let p = |p: &Path| p.as_os_str().to_owned();
-    let (code, err) = exit_of(&[
-        o("calibrate"),
-        o("--input"),
-        p(&examples.join("handheld.csv")),
-        o("--field-ut"),
-        o("50"),
-        o("--output"),
-        p(&cal),
-    ]);
-    assert_eq!(code, Some(0), "{err}");
     let out = d.join("heading.csv");
     let earlier = "an earlier output the user keeps\n";
     let truth = examples.join("turntable-truth.csv");
@@ -534,59 +602,15 @@ fn apply_says_when_the_field_is_not_the_calibrations() {
     // magnitude shows it, and now widens the 1σ (100 %); the bench's own recording does not warn.
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let o = |s: &str| OsString::from(s);
-    let p = |p: &Path| p.as_os_str().to_owned();
-    let (module, bench, cal, sea) = (
-        d.join("m.toml"),
-        d.join("b.csv"),
-        d.join("c.toml"),
-        d.join("s.csv"),
+    let (module, cal) = bench_calibration(d, "75");
+    let sea = synthesised(
+        "seaway",
+        "75",
+        &module,
+        &d.join("s.csv"),
+        &[os("--duration-s"), os("30")],
     );
-    let run = |args: &[OsString]| {
-        let (code, out, err) = run_of(args);
-        assert_eq!(code, Some(0), "{args:?}: {err}");
-        (out, err)
-    };
-    run(&[
-        o("synth"),
-        o("--seed"),
-        o("75"),
-        o("--output"),
-        p(&bench),
-        o("--module-out"),
-        p(&module),
-    ]);
-    run(&[
-        o("calibrate"),
-        o("--input"),
-        p(&bench),
-        o("--field-ut"),
-        o("50"),
-        o("--output"),
-        p(&cal),
-    ]);
-    run(&[
-        o("synth"),
-        o("--script"),
-        o("seaway"),
-        o("--seed"),
-        o("75"),
-        o("--module"),
-        p(&module),
-        o("--duration-s"),
-        o("30"),
-        o("--output"),
-        p(&sea),
-    ]);
-    let (_, err) = run(&[
-        o("apply"),
-        o("--calibration"),
-        p(&cal),
-        o("--input"),
-        p(&sea),
-        o("--output"),
-        p(&d.join("h.csv")),
-    ]);
+    let err = applied(&cal, &sea, &d.join("h.csv"), &[]);
     assert!(
         err.contains("the calibration's 50.0 µT")
             && err.contains("iron the calibration does not correct"),
@@ -609,15 +633,7 @@ fn apply_says_when_the_field_is_not_the_calibrations() {
         "{:?}",
         &sigmas[..5.min(sigmas.len())]
     );
-    let (_, err) = run(&[
-        o("apply"),
-        o("--calibration"),
-        p(&cal),
-        o("--input"),
-        p(&bench),
-        o("--output"),
-        p(&d.join("b-h.csv")),
-    ]);
+    let err = applied(&cal, &d.join("b.csv"), &d.join("b-h.csv"), &[]);
     assert!(!err.contains("warning"), "{err}");
 }
 
@@ -674,21 +690,11 @@ fn a_short_unplug_while_calibrating_is_waited_for_and_resumed() {
 fn a_hand_held_swing_a_raw_heading_another_truth_and_a_gnss_gap_are_said() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples");
+    let examples = examples();
     let o = |s: &str| OsString::from(s);
     let p = |p: &Path| p.as_os_str().to_owned();
     let handheld = examples.join("handheld.csv");
-    let cal = d.join("cal.toml");
-    let (code, err) = exit_of(&[
-        o("calibrate"),
-        o("--input"),
-        p(&handheld),
-        o("--field-ut"),
-        o("50"),
-        o("--output"),
-        p(&cal),
-    ]);
-    assert_eq!(code, Some(0), "{err}");
+    let cal = handheld_calibration(d);
     // 1. A hand-held recording is no drive.
     let (code, err) = exit_of(&[
         o("swing"),
@@ -811,69 +817,27 @@ fn apply_says_when_the_gnss_course_disagrees_with_the_heading() {
     // the course as recorded does not warn.
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let o = |s: &str| OsString::from(s);
-    let p = |p: &Path| p.as_os_str().to_owned();
-    let run = |args: &[OsString]| {
-        let (code, out, err) = run_of(args);
-        assert_eq!(code, Some(0), "{args:?}: {err}");
-        (out, err)
-    };
-    let (module, bench, cal, swing, installed, drive, gnss, turned) = (
-        d.join("m.toml"),
-        d.join("b.csv"),
-        d.join("c.toml"),
-        d.join("s.csv"),
-        d.join("i.toml"),
-        d.join("d.csv"),
-        d.join("g.csv"),
-        d.join("g90.csv"),
-    );
-    let seed = || o("89");
-    run(&[
-        o("synth"),
-        o("--seed"),
-        seed(),
-        o("--output"),
-        p(&bench),
-        o("--module-out"),
-        p(&module),
-    ]);
-    run(&[
-        o("calibrate"),
-        o("--input"),
-        p(&bench),
-        o("--field-ut"),
-        o("50"),
-        o("--output"),
-        p(&cal),
-    ]);
-    for (script, out) in [("vehicle", &swing), ("drive", &drive)] {
-        let mut args = vec![
-            o("synth"),
-            o("--script"),
-            o(script),
-            o("--seed"),
-            seed(),
-            o("--module"),
-        ];
-        args.extend([p(&module), o("--output"), p(out), o("--poses"), o("40")]);
-        if script == "drive" {
-            args.extend([o("--duration-s"), o("150"), o("--gnss"), p(&gnss)]);
-        }
-        run(&args);
-    }
-    run(&[
-        o("swing"),
-        o("--input"),
-        p(&swing),
-        o("--calibration"),
-        p(&cal),
-        o("--field-ut"),
-        o("50"),
-        o("--dip-deg"),
-        o("60"),
-        o("--output"),
-        p(&installed),
+    let seed = "89";
+    let (module, cal) = bench_calibration(d, seed);
+    let (gnss, turned) = (d.join("g.csv"), d.join("g90.csv"));
+    let poses = [os("--poses"), os("40")];
+    let swing = synthesised("vehicle", seed, &module, &d.join("s.csv"), &poses);
+    let mut extra = poses.to_vec();
+    extra.extend([os("--duration-s"), os("150"), os("--gnss"), path(&gnss)]);
+    let drive = synthesised("drive", seed, &module, &d.join("d.csv"), &extra);
+    let installed = d.join("i.toml");
+    run_ok(&[
+        os("swing"),
+        os("--input"),
+        path(&swing),
+        os("--calibration"),
+        path(&cal),
+        os("--field-ut"),
+        os("50"),
+        os("--dip-deg"),
+        os("60"),
+        os("--output"),
+        path(&installed),
     ]);
     let text = std::fs::read_to_string(&gnss).unwrap();
     let mut rows = text.lines();
@@ -887,20 +851,8 @@ fn apply_says_when_the_gnss_course_disagrees_with_the_heading() {
         out.push('\n');
     }
     std::fs::write(&turned, out).unwrap();
-    let apply = |g: &Path, h: &str| {
-        run(&[
-            o("apply"),
-            o("--calibration"),
-            p(&installed),
-            o("--input"),
-            p(&drive),
-            o("--gnss"),
-            p(g),
-            o("--output"),
-            p(&d.join(h)),
-        ])
-        .1
-    };
+    let apply =
+        |g: &Path, h: &str| applied(&installed, &drive, &d.join(h), &[os("--gnss"), path(g)]);
     let err = apply(&turned, "h90.csv");
     let said = err
         .lines()
@@ -922,4 +874,47 @@ fn apply_says_when_the_gnss_course_disagrees_with_the_heading() {
     assert!(rows_said > 1000 && said.contains("--mount"), "{said}");
     let err = apply(&gnss, "h.csv");
     assert!(!err.contains("course_mismatch"), "{err}");
+}
+
+/// `score` on a drive printed the still samples twice (`RMS, max, mean`, then `RMS, p95, max` from the moving
+/// score): once now, with all four, beside the moving line.
+#[test]
+fn score_prints_the_still_samples_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let examples = examples();
+    let cal = handheld_calibration(d);
+    let heading = d.join("h.csv");
+    applied(
+        &cal,
+        &examples.join("drive.csv"),
+        &heading,
+        &[os("--gnss"), path(&examples.join("drive-gnss.csv"))],
+    );
+    let (out, _) = run_ok(&[
+        os("score"),
+        os("--heading"),
+        path(&heading),
+        os("--truth"),
+        path(&examples.join("drive-truth.csv")),
+    ]);
+    let still: Vec<&str> = out
+        .lines()
+        .filter(|l| l.starts_with("heading error on") && l.contains(" still samples"))
+        .collect();
+    assert_eq!(still.len(), 1, "{out}");
+    assert!(
+        still[0].contains("RMS ")
+            && still[0].contains("p95 ")
+            && still[0].contains("max ")
+            && still[0].contains("mean "),
+        "{out}"
+    );
+    assert_eq!(
+        out.lines()
+            .filter(|l| l.starts_with("heading error on") && l.contains(" moving samples"))
+            .count(),
+        1,
+        "{out}"
+    );
 }
