@@ -855,7 +855,8 @@ pub struct AttitudeEstimator {
     /// yet seen, see [`AttitudeEstimator::stop_begun_var`]; 131072: a stop's down followed at 30°/s; 262144: a
     /// stop served only until the filter has it; 1048576: no 1σ from the road model's NIS while the kind is
     /// undecided, see `road_misfit`; 268435456: no plain tilt compensation mixed in while an undecided kind
-    /// swings with GNSS, see `undecided_mix`; 536870912: the same without GNSS before the swing turns back).
+    /// swings with GNSS, see `undecided_mix`; 1073741824: without GNSS, an undecided kind served as before the
+    /// rate tests alone served the plain and a stop had to last to decide it, see `undecided_swing`).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -870,6 +871,9 @@ pub struct AttitudeEstimator {
     stop_since: Option<f64>,
     /// The last sample time at which the output saw a stop.
     last_stop_t: Option<f64>,
+    /// The last sample time at which the output's stop had lasted [`SEAWAY_STOP_S`]: a stop that decides the
+    /// vehicle's kind (see [`AttitudeEstimator::kind_undecided`]).
+    kind_stop_t: Option<f64>,
     /// Since when the output's [`STILL_WINDOW_S`] window has seen the stop (its tilt and field rates
     /// steady), without a break: the GNSS-aided filter takes still blocks only from then on.
     long_stop_since: Option<f64>,
@@ -1365,6 +1369,7 @@ impl AttitudeEstimator {
             stop_since: None,
             long_stop_since: None,
             last_stop_t: None,
+            kind_stop_t: None,
             out_body_w: 1.0,
             still_block_t: None,
             still_run_since: None,
@@ -1783,6 +1788,12 @@ impl AttitudeEstimator {
             (Some(_), None) => Some(now_s),
             (Some(_), since @ Some(_)) => since,
         };
+        if self
+            .stop_since
+            .is_some_and(|t0| now_s - t0 >= SEAWAY_STOP_S)
+        {
+            self.kind_stop_t = Some(now_s);
+        }
         let filter_has_it = |t0: f64| self.still_block_t.is_some_and(|t| t >= t0);
         let stop = stop.filter(|_| {
             self.stop_since.is_some_and(|t0| {
@@ -2187,17 +2198,26 @@ impl AttitudeEstimator {
     }
 
     /// While the vehicle's kind is not known (not declared; no stop seen, no velocity fix, no seaway yet
-    /// detected: the swell's latched tests need 10 s), a swing that repeats ([`swell::Swell::swinging`]) is
+    /// detected: the swell's latched tests need 10 s), a rotation about a horizontal axis
+    /// ([`swell::Swell::rotating`], the rate tests from 3 s, whether or not the swing has turned back yet) is
     /// served by the plain tilt compensation, as a seaway: the road model without a velocity carries its tilt
     /// while a hull rolls (truth-model seaways without GNSS, seeds 1-6: 14.4° RMS before the detection, the
-    /// plain 5.3°). Not latched: the road model serves again when the swing stops; a vehicle that started
-    /// stopped has seen a stop and is never here (`ATT_TOGGLES=4096` turns it off).
+    /// plain 5.3°; seeds 21, 22, 29 20-38° off at 5 s before the first turn back, when only a turn back served
+    /// the plain). Not latched: the road model serves again when the swing stops; a vehicle that started
+    /// stopped has seen a stop and is never here (`ATT_TOGGLES=4096` turns it off; 1073741824: the turn back
+    /// needed, the rate tests alone mixing the plain in at half weight, see `undecided_mix`). The rate tests
+    /// never fire on the truth model's roads, yards and cycles without GNSS (started at 0-60 s).
     fn undecided_swing(&self) -> bool {
         #[cfg(test)]
         if self.toggles & 4096 != 0 {
             return false;
         }
-        self.kind_undecided() && self.nis_t.is_none() && self.v.is_none() && self.swell.swinging()
+        let rotating = if self.toggle(1073741824) {
+            self.swell.swinging()
+        } else {
+            self.swell.rotating()
+        };
+        self.kind_undecided() && self.nis_t.is_none() && self.v.is_none() && rotating
     }
 
     /// The same swing with GNSS, while the kind is undecided: the seaway path serves (the marine filter, which
@@ -2220,17 +2240,15 @@ impl AttitudeEstimator {
             && self.swell.swinging()
     }
 
-    /// While the kind is undecided: with GNSS, the down swinging as a hull's does with the road model's
-    /// velocity NIS above [`UNDECIDED_SWING_NIS`]; without, the swell's rate tests saying a rotation before
-    /// the swing first turns back (then [`Self::undecided_swing`] serves the plain): two models, neither
-    /// known to hold. The road model's down
+    /// While the kind is undecided, with GNSS: the down swinging as a hull's does with the road model's
+    /// velocity NIS above [`UNDECIDED_SWING_NIS`]: two models, neither known to hold (without GNSS the swell's
+    /// rate tests serve the plain, [`Self::undecided_swing`]). The road model's down
     /// (right on land) and the plain tilt compensation's (nearer at sea: the road model does not follow the
     /// waves' roll) are mixed with weights `1 − w`, `w`; the mixture's variance adds `w (1 − w) θ²` (θ the
     /// angle between the two) to the tilt's, per axis. The weight turns to [`UNDECIDED_MIX_W`] over
     /// [`UNDECIDED_BLEND_S`] (no jump of the heading) and back when the swing stops or the kind is decided;
     /// it holds while the swing lasts, whatever the NIS does meanwhile. Measured on the truth model's seaways
-    /// 21-30, GNSS 5 Hz, the undecided samples, and without GNSS: see docs/estimator.md (`ATT_TOGGLES`
-    /// 268435456, 536870912: off).
+    /// 21-30, GNSS 5 Hz, the undecided samples: see docs/estimator.md (`ATT_TOGGLES` 268435456: off).
     /// Returns the served down and the variance to add, rad².
     fn undecided_mix(
         &mut self,
@@ -2255,9 +2273,9 @@ impl AttitudeEstimator {
             && self.v.is_some()
             && self.swell.swinging()
             && (self.hull_w > 0.0 || self.misfit_mean > UNDECIDED_SWING_NIS);
-        // Without GNSS there is no NIS, and before the swing first turns back (`swinging`, which serves the
-        // plain) the rate tests alone say a rotation that a land vehicle's yaw does not make.
-        let unaided_on = !self.toggle(536870912)
+        // Without GNSS the rate tests serve the plain (`undecided_swing`); the old mix before the swing first
+        // turned back only with `ATT_TOGGLES` 1073741824, for measuring.
+        let unaided_on = self.toggle(1073741824)
             && self.v.is_none()
             && self.nis_t.is_none()
             && self.swell.rotating();
@@ -2283,13 +2301,20 @@ impl AttitudeEstimator {
         (mixed, w * (1.0 - w) * theta * theta)
     }
 
-    /// Whether the vehicle's kind is not known: not declared, no seaway latched, no stop seen (by the output,
-    /// by the filter's still blocks, or by a slow fix). A land vehicle that started stopped is decided from
-    /// its first stop on.
+    /// Whether the vehicle's kind is not known: not declared, no seaway latched, no stop seen (by the output
+    /// for [`SEAWAY_STOP_S`], by the filter's still blocks, or by a slow fix). A land vehicle that started
+    /// stopped is decided from its first stop on. The output's stop must last as the still blocks' does: a
+    /// hull looks still for a moment at the turn of a wave (truth-model seaway seed 24 without GNSS, 0.04 s at
+    /// 0.81 s: decided, the road model then served 5-10.9 s at 5.8° RMS against the plain's 1.5°;
+    /// `ATT_TOGGLES` 1073741824: any stop).
     fn kind_undecided(&self) -> bool {
         self.s.vehicle == VehicleModel::Auto
             && !self.seaway
-            && self.last_stop_t.is_none()
+            && if self.toggle(1073741824) {
+                self.last_stop_t.is_none()
+            } else {
+                self.kind_stop_t.is_none()
+            }
             && self.stood_t.is_none()
             && self.slow_fix_t.is_none()
     }

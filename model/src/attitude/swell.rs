@@ -264,9 +264,7 @@ impl Swell {
 
     /// [`Self::swinging`] but for the turn back: the rate tests alone, from [`SWINGING_AGE_S`].
     pub(super) fn rotating(&self) -> bool {
-        let rotating = self.em_rate2 > TILT_RATE_ON * TILT_RATE_ON;
-        let rolling = self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
-            && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
+        let (_, rotating, rolling) = self.swing_parts();
         self.age_s() >= SWINGING_AGE_S && (rotating || rolling)
     }
 

@@ -3157,27 +3157,43 @@ fn with_gnss_an_undecided_hulls_road_model_widens_its_sigma_by_its_innovations()
 }
 
 #[test]
-fn without_gnss_an_undecided_hull_that_rotates_mixes_in_the_plain_before_its_swing_turns_back() {
+fn without_gnss_an_undecided_hull_that_rotates_is_served_as_plain_before_its_swing_turns_back() {
     // Truth-model seaways 21, 22 and 29 (tuning seeds), no GNSS: the road model without a velocity carried its
     // tilt through the first seconds of waves, 20-38° off at 5 s, until the swing first turned back and the
-    // plain served. The rate tests say a rotation before that (the field's elevation, or the cross test):
-    // there the plain is mixed in as with GNSS (`undecided_mix`), and the fade into the plain starts from
-    // half the error. Measured: 2.077° RMS pooled, the largest error 21.6° (the plain 1.943°); before 2.367°
-    // and 38.3° (`ATT_TOGGLES=536870912`).
+    // plain served; mixing the plain in at half weight where the rate tests said a rotation before that left
+    // 2.077° RMS pooled, the largest error 21.6° (plain 1.943°). The rate tests alone now serve the plain:
+    // measured = plain, the largest error 10.3° (the plain's). Seed 24's hull looked still for 0.04 s at
+    // 0.81 s, which decided its kind (land) and let the road model serve 5-10.9 s at 5.8° RMS (plain 1.5°);
+    // a stop decides it only once it has lasted as long as the still blocks' must (`ATT_TOGGLES=1073741824`:
+    // both as before).
     let (mut e2, mut p2, mut n) = (0.0, 0.0, 0usize);
-    let mut max_deg = 0f64;
+    let (mut max_deg, mut plain_max_deg) = (0f64, 0f64);
     for seed in [21, 22, 29] {
         let s = truth_run(TruthKind::Seaway, seed, None);
         e2 += s.moving.iter().map(|e| e * e).sum::<f64>();
         p2 += s.plain_moving.iter().map(|e| e * e).sum::<f64>();
         n += s.moving.len();
         max_deg = max_deg.max(s.moving.iter().fold(0f64, |a, e| a.max(e.abs())));
+        plain_max_deg = plain_max_deg.max(s.plain_moving.iter().fold(0f64, |a, e| a.max(e.abs())));
     }
     let (rms_deg, plain_deg) = ((e2 / n as f64).sqrt(), (p2 / n as f64).sqrt());
-    println!("{rms_deg:.3}° RMS (plain {plain_deg:.3}°), max {max_deg:.2}°");
+    println!(
+        "{rms_deg:.3}° RMS (plain {plain_deg:.3}°), max {max_deg:.2}° (plain {plain_max_deg:.2}°)"
+    );
     assert!(
-        rms_deg <= 3.5,
+        rms_deg <= 1.005 * plain_deg,
         "{rms_deg:.3}° against plain {plain_deg:.3}°"
+    );
+    assert!(
+        max_deg <= plain_max_deg + 0.5,
+        "at most {max_deg:.2}° against the plain's {plain_max_deg:.2}°"
+    );
+    let s = truth_run(TruthKind::Seaway, 24, None);
+    println!("seaway seed 24, no GNSS: {}", s.line());
+    assert!(
+        !s.undecided_any.is_empty() && s.undecided_any.first().is_some_and(|u| u.0 < 5.1),
+        "seed 24 undecided from the score's start: {:?}",
+        s.undecided_any.first()
     );
 }
 
