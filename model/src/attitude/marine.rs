@@ -99,6 +99,11 @@ const TIME_OFFSET_SIGMA_S: f64 = 0.15;
 const SMOOTH_JERK_PSD: f64 = 3.0;
 /// Iterations of the down with the acceleration rotated by the down itself.
 const ITERATIONS: usize = 3;
+/// Time constant of the undeclared antenna's weight statistics ([`UndeclaredWeight`]), seconds.
+const UNDECLARED_FIT_TIME_S: f64 = 30.0;
+/// Those statistics are used once they span this, seconds (before: the aided down, as with an antenna at
+/// the module).
+const UNDECLARED_FIT_MIN_S: f64 = 10.0;
 
 /// A constant, or under test the environment's value of `name` (for measuring one change at a time).
 fn knob(name: &str, value: f64) -> f64 {
@@ -836,6 +841,8 @@ pub struct Marine {
     noise_var: Option<f64>,
     last: Option<(f64, Vector3<f64>)>,
     smooth: Smooth,
+    /// With the antenna not declared: how far the aided down is taken from the plain one.
+    undeclared: UndeclaredWeight,
     /// The last sample's antenna acceleration (magnetic level frame) and lever-arm term (body axes), for
     /// the tests' look inside.
     #[cfg(test)]
@@ -871,6 +878,7 @@ impl Marine {
             noise_var: None,
             last: None,
             smooth: Smooth::default(),
+            undeclared: UndeclaredWeight::default(),
             #[cfg(test)]
             probe: (Vector3::zeros(), Vector3::zeros()),
             #[cfg(test)]
@@ -980,6 +988,13 @@ impl Marine {
             }
             down = lhs.lu().solve(&rhs)?.normalize();
         }
+        // An antenna not declared is taken at the module: its lever arm's acceleration is then in the
+        // aided down's error, and where the sea's is smaller the plain down is nearer (a module up a mast).
+        let (down, undeclared_var) = if r == Vector3::zeros() {
+            self.undeclared.weigh(t_s, f, m, &down)
+        } else {
+            (down, 0.0)
+        };
         // The accelerometer's own noise: the per-sample down's change (white: 4σ² over two axes); the down
         // served is smoothed, its variance the smoothing's.
         let noise = self.noise_var.unwrap_or(0.0);
@@ -1017,13 +1032,92 @@ impl Marine {
         // observable there): taken as 0 ± TIME_OFFSET_SIGMA_S, which moves the acceleration by ω |a| per s.
         let w = self.wave.omega_rad_s();
         let time_var = w * w * a_h2 * TIME_OFFSET_SIGMA_S * TIME_OFFSET_SIGMA_S;
-        let tilt_var =
-            (var_h + lever_var + time_var + a_h2 * psi_var_rad2) / (scale * scale) + noise;
+        let tilt_var = ((var_h + lever_var + time_var + a_h2 * psi_var_rad2) / (scale * scale)
+            + noise)
+            .max(undeclared_var);
         self.lever.push_served(t_s, &frame);
         Some(MarineDown {
             down,
             tilt_var_rad2: tilt_var,
         })
+    }
+}
+
+/// With the antenna not declared (taken at the module), the served down is `d₀ + k (d₁ − d₀)`, `d₀` the
+/// plain tilt compensation's, `d₁` the aided one's: the aided down's error is the lever arm's acceleration
+/// (`ω² θ × r` at the waves' period: a module 2.5 m up a mast rolling by 10° is 0.4 m/s² off), the plain's the
+/// module's own; neither is known, but the field tells part of the result. The apparent dip (the field's
+/// angle below the plane normal to a down) is constant where the down is right, and a down's error in the
+/// field's vertical plane moves it one for one: `k` minimises the variance of the combination's apparent
+/// dip about its mean (`k = −cov(δ₀, δ₁ − δ₀) / var(δ₁ − δ₀)`, within 0 … 1; the accelerometer's and the
+/// field's noise are the same in both downs and leave `δ₁ − δ₀`), over [`UNDECLARED_FIT_TIME_S`], and that
+/// variance is the tilt's per axis at least. The dip sees one tilt axis, the heading the other: `k` is
+/// taken for both.
+#[derive(Debug, Clone, Default)]
+struct UndeclaredWeight {
+    since: Option<f64>,
+    last_t: f64,
+    /// Running means of `δ₀` and of `δ₁ − δ₀` (radians), and the (co)variances `δ₀δ₀`, `δ₀Δ`, `ΔΔ` (rad²).
+    m0: f64,
+    md: f64,
+    c00: f64,
+    c0d: f64,
+    cdd: f64,
+}
+
+impl UndeclaredWeight {
+    /// The sample's aided down `aided` (specific force `f`, field `m`, body axes): the down served and the
+    /// tilt's variance it has at least (rad²; 0 until the statistics span [`UNDECLARED_FIT_MIN_S`]).
+    fn weigh(
+        &mut self,
+        t_s: f64,
+        f: &Vector3<f64>,
+        m: &Vector3<f64>,
+        aided: &Vector3<f64>,
+    ) -> (Vector3<f64>, f64) {
+        let (Some(plain), Some(mh)) = ((-f).try_normalize(1e-12), m.try_normalize(1e-12)) else {
+            return (*aided, 0.0);
+        };
+        let dip = |d: &Vector3<f64>| d.dot(&mh).clamp(-1.0, 1.0).asin();
+        let d0 = dip(&plain);
+        let dd = dip(aided) - d0;
+        let since = *self.since.get_or_insert(t_s);
+        let dt = (t_s - self.last_t).clamp(0.0, 1.0);
+        self.last_t = t_s;
+        let age = t_s - since;
+        if age <= 0.0 {
+            self.m0 = d0;
+            self.md = dd;
+        } else {
+            let w = (dt / UNDECLARED_FIT_TIME_S.min(age)).min(1.0);
+            let (e0, ed) = (d0 - self.m0, dd - self.md);
+            self.m0 += w * e0;
+            self.md += w * ed;
+            // Exponentially weighted covariances (West's update).
+            self.c00 += w * ((1.0 - w) * e0 * e0 - self.c00);
+            self.c0d += w * ((1.0 - w) * e0 * ed - self.c0d);
+            self.cdd += w * ((1.0 - w) * ed * ed - self.cdd);
+        }
+        let fixed = knob("ATT_MARINE_UNDECLARED_K", -1.0);
+        let k = if fixed >= 0.0 {
+            fixed.min(1.0)
+        } else if age >= UNDECLARED_FIT_MIN_S && self.cdd > 0.0 {
+            (-self.c0d / self.cdd).clamp(0.0, 1.0)
+        } else {
+            return (*aided, 0.0);
+        };
+        let var = (self.c00 + 2.0 * k * self.c0d + k * k * self.cdd).max(0.0);
+        let down = (plain + (aided - plain) * k)
+            .try_normalize(1e-12)
+            .unwrap_or(*aided);
+        (
+            down,
+            if age >= UNDECLARED_FIT_MIN_S {
+                var
+            } else {
+                0.0
+            },
+        )
     }
 }
 
@@ -1468,11 +1562,13 @@ mod tests {
 
     /// A hull rolling about x (and pitching about y) at `omega` with the antenna `r` from the module, the
     /// antenna on a sinusoidal orbit: the specific force and field the module reads, and the true down.
-    #[test]
-    fn the_module_down_of_a_rolling_hull_with_a_lever_arm_is_known() {
+    /// A hull rolling by 0.2 rad and pitching by 0.07 rad at a 6 s period, its antenna on an `orbit_m` orbit
+    /// and at `r` from the module (body axes: (−1, 0, 2.5) m, the module up a mast), GNSS 5 Hz, heading 30°;
+    /// the marine model told the antenna at `declared`. Returns it and the RMS tilt errors after 60 s, plain
+    /// and marine, degrees.
+    fn rolling_hull(r: Vector3<f64>, orbit_m: f64, declared: Vector3<f64>) -> (Marine, f64, f64) {
         let omega = TAU / 6.0;
         let g = 9.81;
-        let r = Vector3::new(-1.0, 0.0, 2.5);
         let field_n = Vector3::new(20.0, 0.0, 40.0);
         let attitude = |t: f64| {
             let roll = 0.2 * (omega * t).sin();
@@ -1481,11 +1577,11 @@ mod tests {
         };
         let module_pos = |t: f64| {
             // Antenna on its orbit at the origin plus the course; the module at −Rᵀ r from it.
-            let orbit = Vector3::new(0.5 * (omega * t).cos(), 0.0, 0.5 * (omega * t).sin());
+            let orbit = Vector3::new((omega * t).cos(), 0.0, (omega * t).sin()) * orbit_m;
             let ant = Vector3::new(3.0 * t, 0.0, 0.0) + orbit;
             (ant, ant - attitude(t).transpose() * r)
         };
-        let mut m = Marine::new(0.05, r, g, 1.5).unwrap();
+        let mut m = Marine::new(0.05, declared, g, 1.5).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let n = Normal::new(0.0, 0.05).unwrap();
         let vib = Normal::new(0.0, 0.05).unwrap();
@@ -1520,6 +1616,15 @@ mod tests {
             (e_plain / k).sqrt().to_degrees(),
             (e_marine / k).sqrt().to_degrees(),
         );
+        (m, plain, marine)
+    }
+
+    #[test]
+    fn the_module_down_of_a_rolling_hull_with_a_lever_arm_is_known() {
+        let g = 9.81;
+        let field_n = Vector3::new(20.0, 0.0, 40.0);
+        let r = Vector3::new(-1.0, 0.0, 2.5);
+        let (mut m, plain, marine) = rolling_hull(r, 0.5, r);
         println!("tilt error plain {plain:.2}°, marine {marine:.2}°");
         // The fixes stop: 1.5 s after the last one's stamp the marine model no longer serves.
         let last = m.wave().last_fix_s().unwrap();
@@ -1532,5 +1637,26 @@ mod tests {
             marine < 0.5 * plain,
             "marine {marine:.2}° against plain {plain:.2}°"
         );
+    }
+
+    #[test]
+    fn an_undeclared_antenna_up_a_mast_is_not_worse_than_the_plain_down() {
+        // The same hull, the antenna not declared (taken at the module): the aided down then carries the
+        // lever arm's acceleration, which up a tall mast exceeds the module's own. The field's apparent dip
+        // says how much of the aided down to take.
+        for (r, orbit) in [
+            ([-1.0, 0.0, 2.5], 0.5),
+            ([-1.0, 0.0, 4.0], 0.2),
+            ([0.0, 0.0, 4.0], 0.3),
+        ] {
+            let (_, plain, marine) = rolling_hull(Vector3::from(r), orbit, Vector3::zeros());
+            println!("r {r:?} m, orbit {orbit} m: tilt error plain {plain:.2}°, marine undeclared {marine:.2}°");
+            // Measured 2.74, 3.77, 3.85° against the plain's 3.27, 3.80, 3.94°; the aided down alone
+            // (`ATT_MARINE_UNDECLARED_K=1`, as before) 2.85, 4.00, 4.02°.
+            assert!(
+                marine <= plain,
+                "r {r:?}: marine {marine:.2}° against plain {plain:.2}°"
+            );
+        }
     }
 }

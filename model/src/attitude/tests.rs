@@ -1320,7 +1320,8 @@ fn truth_run_vibrating(
     // it (body axes, which are the samples' here: the truth module has no mount rotation). On land the
     // antenna is where the arms put it, when declared.
     let antenna_m = match kind {
-        TruthKind::Seaway => -Vector3::from(SeawayParams::default().lever_arm_m),
+        TruthKind::Seaway if arms.declared => -Vector3::from(SeawayParams::default().lever_arm_m),
+        TruthKind::Seaway => Vector3::zeros(),
         TruthKind::Road | TruthKind::Yard | TruthKind::Cycle if arms.declared => {
             Vector3::from(arms.antenna_m)
         }
