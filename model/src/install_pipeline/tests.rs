@@ -237,3 +237,63 @@ fn a_module_tilted_off_every_standard_mount_is_told_the_custom_angles_that_level
     let err = check_down(&poses, &Mount::default()).unwrap_err();
     assert_eq!(err.fits.to_string(), "Roll180", "{err}");
 }
+
+/// `stops(seed, n, slope_deg)` seen by a module mounted `roll=0,pitch=pitch_deg,yaw=0` (module → vehicle), whose
+/// own axes see the vehicle's down turned back.
+fn pitched(n: usize, slope_deg: f64, pitch_deg: f64) -> Vec<VehiclePose> {
+    let tilt = nalgebra::Rotation3::from_euler_angles(0.0, -pitch_deg.to_radians(), 0.0);
+    stops(7, n, slope_deg, |_| Vector3::zeros())
+        .into_iter()
+        .map(|p| VehiclePose {
+            down: tilt * p.down,
+            ..p
+        })
+        .collect()
+}
+
+/// A module tilted 6° or 12° in the vehicle (below the 20° that was the limit) is refused with the custom mount
+/// that levels it and its 1σ from the stops' scatter; 2° is left to the estimator.
+#[test]
+fn a_module_tilted_beyond_what_the_slopes_explain_is_refused_with_the_mount_that_levels_it() {
+    for pitch_deg in [6.0, 12.0] {
+        let poses = pitched(12, 2.0, pitch_deg);
+        let err = check_down(&poses, &Mount::default()).unwrap_err();
+        // The stops' own slopes do not average to exactly 0 over 12 stops.
+        assert!((err.off_deg - pitch_deg).abs() < 1.0, "{err}");
+        assert!(err.sigma_deg > 0.1 && err.sigma_deg < 1.0, "{err}");
+        assert!((err.limit_deg - TILT_ABSORBED_DEG).abs() < 1e-9, "{err}");
+        assert!(err.fits.name.is_none(), "{err}");
+        assert!((err.fits.pitch_deg - pitch_deg).abs() < 1.0, "{err}");
+        assert!(err.fits.roll_deg.abs() < 1.0, "{err}");
+        assert!(err.fits.yaw_deg.abs() < 0.5, "{err}");
+        let s = err.to_string();
+        assert!(s.contains("--mount roll=") && s.contains("1σ"), "{s}");
+        // Read through the mount it names (the mounted frame), the same stops pass.
+        let r = err.fits.vehicle_from_module();
+        let mounted: Vec<VehiclePose> = poses
+            .iter()
+            .map(|p| VehiclePose {
+                down: r * p.down,
+                ..*p
+            })
+            .collect();
+        assert!(check_down(&mounted, &err.fits).is_ok(), "{err}");
+    }
+    assert!(check_down(&pitched(12, 2.0, 2.0), &Mount::default()).is_ok());
+}
+
+/// The limit follows the stops' scatter: four stops on ±6° slopes know their mean down to about 2°, so a
+/// module 4° off is not told from the slopes (refusing would refuse a level module on such a drive); twelve
+/// stops on ±1° slopes are told it.
+#[test]
+fn the_tilt_limit_is_three_sigma_of_the_stops_mean_down_and_at_least_what_the_estimator_absorbs() {
+    let few = pitched(4, 6.0, 4.0);
+    let (_, sigma) = mean_down(&few);
+    assert!(sigma > 1.5, "{sigma}");
+    assert!(down_limit_deg(sigma) > 4.5, "{}", down_limit_deg(sigma));
+    assert!(check_down(&few, &Mount::default()).is_ok());
+    let many = pitched(12, 1.0, 4.0);
+    let err = check_down(&many, &Mount::default()).unwrap_err();
+    assert!((err.fits.pitch_deg - 4.0).abs() < 0.5, "{err}");
+    assert!((down_limit_deg(f64::NAN) - TILT_ABSORBED_DEG).abs() < 1e-12);
+}
