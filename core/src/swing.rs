@@ -125,6 +125,24 @@ pub enum SwingError {
     /// The drive's turns contradict the declared mount's yaw.
     #[error(transparent)]
     MountYaw(#[from] mount_yaw::MountYawMismatch),
+    /// The GNSS course puts the heading offset A beyond what a bracket turns: the mount's yaw is wrong.
+    #[error(
+        "the GNSS course puts the heading offset A at {offset_deg:+.1}° ± {sigma_deg:.1}° (1σ), beyond ±{limit_deg:.0}°: \
+         the module is turned about the vertical from the mount {declared} (the stops' down cannot tell it); \
+         nothing was written: check the module's x arrow and give --mount {fits}"
+    )]
+    CourseMountYaw {
+        /// A from the course, degrees.
+        offset_deg: f64,
+        /// Its 1σ, degrees.
+        sigma_deg: f64,
+        /// The most A may be ([`mount_yaw::MAX_YAW_OFF_DEG`]), degrees.
+        limit_deg: f64,
+        /// The mount declared.
+        declared: Mount,
+        /// The declared mount turned by −A.
+        fits: Mount,
+    },
     /// The GNSS recording.
     #[error(transparent)]
     Gnss(#[from] GnssCsvError),
@@ -262,6 +280,24 @@ pub fn swing_drive(
                 },
             })?;
             notes.push(course_offset_note(&est, declination));
+            // The course sees the module's yaw in the vehicle whole (the stops do not): more than a bracket
+            // turns is a wrong mount (`δ = magnetic − compass`: a Yaw90 module reads 90° more, A ≈ −90°).
+            let limit_deg = mount_yaw::MAX_YAW_OFF_DEG;
+            if est.offset_deg.abs() - 3.0 * est.sigma_deg > limit_deg {
+                let err = SwingError::CourseMountYaw {
+                    offset_deg: est.offset_deg,
+                    sigma_deg: est.sigma_deg,
+                    limit_deg,
+                    declared: mount,
+                    fits: mount_yaw::mount_turned(&mount, -est.offset_deg),
+                };
+                if !a.force {
+                    return Err(err);
+                }
+                notes.push(format!("warning (--force): {err}"));
+            }
+            // The course checked the mount's yaw: a note that the drive could not is now wrong.
+            notes.retain(|n| !n.contains("mount's yaw was NOT checked"));
             set_course_offset(&mut section, &est);
         }
     }

@@ -167,7 +167,10 @@ fn mount_mismatch(cause: &Cause) -> Option<u8> {
 fn swing(cause: &Cause) -> Option<u8> {
     use compassd_core::swing::SwingError as S;
     match cause.downcast_ref::<S>()? {
-        S::Setup(SetupError::Usage(_)) | S::Mount(_) | S::MountYaw(_) => Some(USAGE),
+        S::Setup(SetupError::Usage(_))
+        | S::Mount(_)
+        | S::MountYaw(_)
+        | S::CourseMountYaw { .. } => Some(USAGE),
         // Their own errors (a missing file, a bad row, an OS error) classify further down the chain.
         S::Csv { .. } | S::Open { .. } | S::Setup(_) => None,
         S::Gnss(g) => gnss_code(g),

@@ -128,12 +128,13 @@ async fn calibrate_vehicle_removes_the_cars_deviation_and_writes_it_back_verifie
         after <= 0.2,
         "with it: {after:.3}° RMS (before {before:.2}°)"
     );
-    // Stops alone (no driving between them): the drive cannot tell the mount's yaw, and says so.
+    // Stops alone (no driving between them): the drive cannot tell the mount's yaw, and says plainly that it
+    // was not checked.
     assert!(
         outcome
             .notes
             .iter()
-            .any(|n| n.contains("cannot tell the mount's yaw")),
+            .any(|n| n.contains("mount's yaw was NOT checked")),
         "{:?}",
         outcome.notes
     );

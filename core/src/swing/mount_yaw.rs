@@ -206,12 +206,15 @@ pub struct MountYawMismatch {
     pub fits: Mount,
 }
 
-/// What a drive that cannot tell the mount's yaw says.
+/// What a drive that cannot tell the mount's yaw says: plainly that it was not checked, what a wrong one does,
+/// and what checks it (the stops' down cannot: a turn about the vertical leaves it where it is).
 pub fn cannot_tell_note(found: &MountYaw) -> String {
     format!(
-        "note: the drive cannot tell the mount's yaw (the module turned about the vertical): {:.0}° of turning \
-         (at least {MIN_TURNED_DEG:.0}° needed), the forward axis's 1σ {:.0}° (at most {MAX_SIGMA_DEG:.0}°: a \
-         drive with accelerating and braking on straights tells it); check the module's x arrow points forward",
+        "warning: the mount's yaw was NOT checked (the module turned about the vertical, e.g. Yaw90 declared None, \
+         cannot be told from these stops): {:.0}° of turning (at least {MIN_TURNED_DEG:.0}° needed), the forward \
+         axis's 1σ {:.0}° (at most {MAX_SIGMA_DEG:.0}°); if the module's x arrow does not point forward the heading \
+         is off by the turn (90° for a Yaw90): check the arrow and give --mount, or swing again with --gnss FILE \
+         (the course checks it) or a drive with accelerating and braking on straights",
         found.turned_deg, found.sigma_deg
     )
 }
