@@ -723,6 +723,10 @@ pub struct ApplySettings<'g> {
     /// Where the GNSS antenna is from the module, vehicle axes, m (`installation.antenna_m`); zero at the
     /// module.
     pub antenna_m: [f64; 3],
+    /// What the vehicle is (`installation.vehicle`): land keeps the seaway's detection (undecided until the
+    /// fixes or the swing say a hull); a declared boat gets the marine model from the first sample, and the
+    /// estimator in `Auto` whatever the file and the fixes, as the service serves it.
+    pub vehicle: compassd_config::VehicleKind,
 }
 
 /// A stretch of an aided recording with no GNSS fix for longer than the estimator waits for one
@@ -858,11 +862,13 @@ pub fn apply(
         gnss,
         mode,
         antenna_m,
+        vehicle,
     } = *settings;
+    let boat = vehicle == compassd_config::VehicleKind::Boat;
     let use_estimator = match mode {
         AttitudeMode::Estimator => true,
         AttitudeMode::Plain => false,
-        AttitudeMode::Auto => calibration.installation.is_some() || !gnss.is_empty(),
+        AttitudeMode::Auto => boat || calibration.installation.is_some() || !gnss.is_empty(),
     };
     let field = FieldMismatch::of_recording(calibration, input)?;
     let rows = raw_rows(input)?;
@@ -878,7 +884,7 @@ pub fn apply(
     let out = writer_with_header(output, header).map_err(|e| output_err(io_error(e)))?;
     let settings = compassd_model::attitude::AttitudeSettings {
         antenna_m: nalgebra::Vector3::from(antenna_m),
-        ..crate::attitude_setup::attitude_settings(calibration, declination)
+        ..crate::attitude_setup::attitude_settings_for(calibration, declination, vehicle)
     };
     let gaps =
         (use_estimator && !gnss.is_empty()).then(|| GapTracker::new(settings.gnss_timeout_s));

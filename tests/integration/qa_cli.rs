@@ -923,3 +923,88 @@ fn apply_says_when_the_gnss_course_disagrees_with_the_heading() {
     let err = apply(&gnss, "h.csv");
     assert!(!err.contains("course_mismatch"), "{err}");
 }
+
+/// A declared boat could not be reproduced offline: `apply` had no `--vehicle`, though the service's
+/// `installation.vehicle = "boat"` serves the marine model from the first sample (helper "tilt", 2026-12-25).
+/// A synth seaway, neither swung nor GNSS-aided: declared a boat, every row's quality is the marine model's;
+/// as land (the default), the first rows are not.
+#[test]
+fn apply_vehicle_boat_serves_the_marine_model_from_the_first_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let o = |s: &str| OsString::from(s);
+    let p = |p: &Path| p.as_os_str().to_owned();
+    let (module, bench, cal, sea) = (
+        d.join("m.toml"),
+        d.join("b.csv"),
+        d.join("c.toml"),
+        d.join("s.csv"),
+    );
+    let run = |args: &[OsString]| {
+        let (code, out, err) = run_of(args);
+        assert_eq!(code, Some(0), "{args:?}: {err}");
+        (out, err)
+    };
+    let synth = |args: &[&str], out: &Path| {
+        let mut v: Vec<OsString> = vec![o("synth")];
+        v.extend(args.iter().map(|a| o(a)));
+        v.extend([o("--output"), p(out)]);
+        v
+    };
+    let mut bench_args = synth(&["--seed", "76"], &bench);
+    bench_args.extend([o("--module-out"), p(&module)]);
+    run(&bench_args);
+    run(&[
+        o("calibrate"),
+        o("--input"),
+        p(&bench),
+        o("--field-ut"),
+        o("50"),
+        o("--output"),
+        p(&cal),
+    ]);
+    let mut sea_args = synth(
+        &["--script", "seaway", "--seed", "76", "--duration-s", "30"],
+        &sea,
+    );
+    sea_args.extend([o("--module"), p(&module)]);
+    run(&sea_args);
+    let qualities = |vehicle: Option<&str>| -> Vec<String> {
+        let out = d.join(format!("h-{}.csv", vehicle.unwrap_or("default")));
+        let mut args = vec![
+            o("apply"),
+            o("--calibration"),
+            p(&cal),
+            o("--input"),
+            p(&sea),
+            o("--output"),
+            p(&out),
+        ];
+        if let Some(v) = vehicle {
+            args.extend([o("--vehicle"), o(v)]);
+        }
+        run(&args);
+        let text = std::fs::read_to_string(&out).unwrap();
+        let mut lines = text.lines();
+        let col = lines
+            .next()
+            .unwrap()
+            .split(',')
+            .position(|c| c == "attitude_quality")
+            .unwrap();
+        lines
+            .filter_map(|l| l.split(',').nth(col).map(String::from))
+            .collect()
+    };
+    let boat = qualities(Some("boat"));
+    assert!(boat.len() > 1000, "{} rows", boat.len());
+    assert!(
+        boat.iter().all(|q| q == "seaway"),
+        "{:?}",
+        boat.iter().find(|q| *q != "seaway")
+    );
+    for land in [qualities(None), qualities(Some("land"))] {
+        assert_eq!(land.len(), boat.len());
+        assert_ne!(land[0], "seaway", "land is not a declared boat");
+    }
+}

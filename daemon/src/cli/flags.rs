@@ -458,6 +458,21 @@ pub struct ApplyArgs {
         allow_hyphen_values = true
     )]
     pub antenna_m: Option<Vec<f64>>,
+    /// What the vehicle is, as `installation.vehicle` tells the service: `land` (the seaway detected from the
+    /// --gnss fixes or the swing; undecided until then) or `boat` (the marine model from the first sample, the
+    /// estimator under `--attitude auto` with or without --gnss or a swing). The calibration file does not
+    /// record it.
+    #[arg(long, value_enum, default_value_t = ApplyVehicle::Land)]
+    pub vehicle: ApplyVehicle,
+}
+
+/// `apply --vehicle`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ApplyVehicle {
+    /// A land vehicle (`installation.vehicle = "land"`): a seaway only when detected.
+    Land,
+    /// A declared boat (`installation.vehicle = "boat"`).
+    Boat,
 }
 
 /// `apply --attitude`.

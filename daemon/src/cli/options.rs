@@ -10,8 +10,8 @@ use compassd_truth::seaway::SeawayParams;
 use compassd_truth::{MotionScript, MotionSettings};
 
 use super::flags::{
-    ApplyAttitude, Cli, Command, ConfigAction, DeviceArgs, FieldArgs, LiveArgs, RunArgs, Script,
-    SwingArgs, SynthArgs,
+    ApplyAttitude, ApplyVehicle, Cli, Command, ConfigAction, DeviceArgs, FieldArgs, LiveArgs,
+    RunArgs, Script, SwingArgs, SynthArgs,
 };
 use crate::cmd::{self, DeviceOptions};
 use crate::exit::UsageError;
@@ -174,6 +174,10 @@ impl Cli {
                     ApplyAttitude::Plain => compassd_core::offline::AttitudeMode::Plain,
                 },
                 antenna_m: antenna_m(a.antenna_m.as_deref())?,
+                vehicle: match a.vehicle {
+                    ApplyVehicle::Land => compassd_config::VehicleKind::Land,
+                    ApplyVehicle::Boat => compassd_config::VehicleKind::Boat,
+                },
             }),
             Command::Score(a) => Job::Score(cmd::score::ScoreOptions {
                 heading: a.heading,

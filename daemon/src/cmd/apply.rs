@@ -26,6 +26,8 @@ pub(crate) struct ApplyOptions {
     pub mode: compassd_core::offline::AttitudeMode,
     /// Where the GNSS antenna was from the module, vehicle axes, m.
     pub antenna_m: [f64; 3],
+    /// What the vehicle is (`installation.vehicle`).
+    pub vehicle: compassd_config::VehicleKind,
 }
 
 /// A GNSS recording that `apply` cannot use for this raw recording.
@@ -228,6 +230,7 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         gnss: &gnss,
         mode: a.mode,
         antenna_m: a.antenna_m,
+        vehicle: a.vehicle,
     };
     let applied = match (&a.output, &part) {
         (Some(p), Some(part)) => {
