@@ -289,86 +289,36 @@ fn mount_of(r: &Matrix3<f64>) -> Mount {
 /// Why a drive does not fit the declared mount.
 #[derive(Debug, Clone, Copy, PartialEq, Error)]
 #[error(
-    "the stops' down is {off_deg:.1}° ± {sigma_deg:.1}° (1σ, from the {stops} stops' scatter) from the vehicle's \
-     down with the mount {declared}, beyond the {limit_deg:.1}° that road slopes and the estimator's own allowance \
-     explain: the module is not mounted as declared (a tilted module reads its tilt as the road's and the heading \
-     while driving suffers); nothing was written: give --mount {fits} (its heading about the vertical cannot be \
-     told from the stops: check the module's x arrow points forward)"
+    "the stops' down is {off_deg:.0}° from the vehicle's down with the mount {declared}: the module is not mounted \
+     as declared; give --mount {fits} (its heading about the vertical cannot be told from the stops: check the \
+     module's x arrow points forward)"
 )]
 pub struct MountMismatch {
     /// The angle between the stops' mean down and the vehicle's, degrees.
     pub off_deg: f64,
-    /// Its 1σ from the stops' scatter (the mean's, per axis), degrees.
-    pub sigma_deg: f64,
-    /// The stops it is the mean of.
-    pub stops: usize,
-    /// The most the stops' mean down may be off for this drive ([`down_limit_deg`]), degrees.
-    pub limit_deg: f64,
     /// The mount declared.
     pub declared: Mount,
-    /// The mount that fits: a standard one when it levels the stops to within `limit_deg`, else custom angles.
+    /// The standard mount that fits.
     pub fits: Mount,
 }
 
-/// A module tilted this much in the vehicle needs no declared mount, degrees: the attitude estimator's `μ` (the
-/// velocity's elevation out of the module's xy plane, the module's pitch in the vehicle, prior 1σ 2.9°) takes it,
-/// and a roll does not move the velocity out of that plane. Measured on a road drive with GNSS 5 Hz (the
-/// reviewer's road91, the module pitched by rotating its raw columns), moving RMS undeclared against declared:
-/// 3° 0.665° / 0.648° (noise), 5° 0.744° / 0.617°, 8° 1.124° / 0.618°, 12° 1.114° / 0.648°.
-pub const TILT_ABSORBED_DEG: f64 = 3.0;
-
-/// 1σ of one stop's down about the stops' mean, per axis, when there are too few stops to measure it, degrees
-/// (road slopes and camber).
-const SLOPE_SIGMA_DEG: f64 = 3.0;
-
-/// The stops' mean down (not normalised) and its 1σ per axis, degrees, from their own scatter: the road's
-/// slopes at stops round the headings average out (a slope at one heading is the opposite at the reverse),
-/// to `σ_one/√n`, `σ_one` the per-axis RMS angle of a stop's down from the mean.
-fn mean_down(stops: &[VehiclePose]) -> (Vector3<f64>, f64) {
-    let sum = stops.iter().map(|p| p.down).sum::<Vector3<f64>>();
-    let n = stops.len();
-    let Some(mean) = sum.try_normalize(1e-12) else {
-        return (sum, f64::NAN);
-    };
-    let one = if n >= 3 {
-        let ms = stops
-            .iter()
-            .filter_map(|p| p.down.try_normalize(1e-12))
-            .map(|d| d.dot(&mean).clamp(-1.0, 1.0).acos().to_degrees().powi(2))
-            .sum::<f64>();
-        // Two axes share the squared angle; one degree of freedom per axis went into the mean.
-        (ms / (2.0 * (n as f64 - 1.0))).sqrt()
-    } else {
-        SLOPE_SIGMA_DEG
-    };
-    (sum, one / (n.max(1) as f64).sqrt())
-}
-
-/// The most the stops' mean down may be from the vehicle's, degrees: what the estimator takes without a
-/// declared mount ([`TILT_ABSORBED_DEG`]), or 3σ of the mean where the stops' slopes leave it less known.
-pub fn down_limit_deg(sigma_deg: f64) -> f64 {
-    if sigma_deg.is_finite() {
-        TILT_ABSORBED_DEG.max(3.0 * sigma_deg)
-    } else {
-        TILT_ABSORBED_DEG
-    }
-}
+/// The most a standard mount may leave of the stops' tilt for it to be the advice, degrees (road slopes and
+/// camber average to a few degrees over a swing's stops).
+const MOUNT_FIT_LEFT_DEG: f64 = 5.0;
 
 /// The stops of a vehicle are level on average: their mean down in the mounted frame must be the vehicle's
-/// `z`. When it is not (by more than [`down_limit_deg`]: road slopes and the estimator's allowance), say which
-/// mount fits: a standard one when it levels the stops to within that limit, else the custom angles that do.
+/// `z`. When it is not (by more than road slopes explain), say which mount fits.
 pub fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMismatch> {
-    let (mean, sigma_deg) = mean_down(stops);
-    let limit_deg = down_limit_deg(sigma_deg);
-    let Some((fit, left_deg)) = mount_from_down(&mean, limit_deg) else {
+    let mean = stops.iter().map(|p| p.down).sum::<Vector3<f64>>();
+    let Some((fit, left_deg)) = mount_from_down(&mean, 20.0) else {
         return Ok(());
     };
     let off_deg = mean
         .try_normalize(1e-12)
         .map_or(f64::NAN, |d| d.z.clamp(-1.0, 1.0).acos().to_degrees());
-    // No standard mount levels the stops (a module bolted at 12° of pitch): the smallest rotation that takes
+    // No standard mount levels the stops (a module bolted at 20° of pitch): the smallest rotation that takes
     // their down to the vehicle's, as custom angles (its yaw, as always, unknown from the stops).
-    let fit = if left_deg > limit_deg {
+    let fit = if left_deg > MOUNT_FIT_LEFT_DEG {
         Rotation3::rotation_between(&mean, &Vector3::z())
             .map_or(fit.vehicle_from_module(), |r| *r.matrix())
     } else {
@@ -387,9 +337,6 @@ pub fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMi
     }
     Err(MountMismatch {
         off_deg,
-        sigma_deg,
-        stops: stops.len(),
-        limit_deg,
         declared: *declared,
         fits,
     })
