@@ -247,6 +247,8 @@ const SEAWAY_NIS_ON: f64 = 12.0;
 /// The velocity fixes' NIS's expected mean where the road model holds (its 2 degrees of freedom): above it
 /// an undecided swing with GNSS is served by the seaway path ([`AttitudeEstimator::undecided_swing_aided`]).
 const ROAD_FIT_NIS: f64 = 2.0;
+/// How many fixes the road model's estimate of the receiver's noise averages ([`AttitudeEstimator::fix_noise_var`]).
+const FIX_NOISE_FIXES: u32 = 20;
 /// Still blocks must run this long to be a stop that ends a seaway (a hull at sea looks still for a block or
 /// two at the turn of a wave; a vehicle's stop lasts seconds), s.
 const SEAWAY_STOP_S: f64 = 1.0;
@@ -910,6 +912,12 @@ pub struct AttitudeEstimator {
     /// The field at the filter's recent samples (time, body axes), for the heading's rate in the compliance's
     /// input.
     m_history: VecDeque<(f64, Vector3<f64>)>,
+    /// The road model's velocity fixes: their innovations' variance beyond the predicted, per horizontal
+    /// component (running mean, m²/s²; [`Self::fix_noise_var`]), and how many fixes it averages so far.
+    fix_excess: f64,
+    fix_excess_n: u32,
+    /// Running mean of the fixes' NIS with that noise, for the 1σ ([`Self::road_misfit`]).
+    misfit_matched_mean: f64,
     /// The climb's innovation variance beyond the predicted (running mean, rad²) and when it was updated.
     climb_excess: f64,
     climb_t: Option<f64>,
@@ -1393,6 +1401,9 @@ impl AttitudeEstimator {
             d_history: VecDeque::new(),
             heading_history: VecDeque::new(),
             m_history: VecDeque::new(),
+            fix_excess: 0.0,
+            fix_excess_n: 0,
+            misfit_matched_mean: 2.0,
             climb_excess: 0.0,
             climb_t: None,
             climb_since: None,
@@ -2309,7 +2320,22 @@ impl AttitudeEstimator {
         {
             return 1.0;
         }
-        (self.misfit_mean / 2.0).max(1.0)
+        (self.misfit_matched_mean / 2.0).max(1.0)
+    }
+
+    /// The variance a velocity fix's horizontal component is taken with by the road model, m²/s²: the
+    /// declared noise, or what the fixes' innovations show beyond their prediction where that is more
+    /// (covariance matching over about [`FIX_NOISE_FIXES`] fixes). A receiver noisier than declared (1 Hz,
+    /// 0.3 m/s against 0.08 m/s) was taken as exact: a quarter of its fixes fell outside the χ² gate at
+    /// 99.9 %, `τ` and the antenna's offset ended confidently wrong (`r_y` 2.6 ± 0.5 m, truth 0), and the
+    /// heading with GNSS was worse than without (truth-model roads 21-30 from 30 s: 2.77° against 2.17°).
+    /// `ATT_TOGGLES=2147483648`: the declared noise only.
+    fn fix_noise_var(&self) -> f64 {
+        let declared = self.s.gnss_velocity_sigma_mps.powi(2);
+        if self.toggle(2147483648) {
+            return declared;
+        }
+        declared.max(self.fix_excess)
     }
 
     /// Whether the plain tilt compensation serves (a boat, declared or detected; see [`VehicleModel`]).
@@ -2319,8 +2345,11 @@ impl AttitudeEstimator {
 
     /// Follows the velocity fixes' normalised innovation square and switches the seaway model on or off
     /// (with hysteresis), unless the vehicle is declared.
-    fn track_nis(&mut self, chi2: f64, dt_s: f64) {
-        if !chi2.is_finite() {
+    /// `chi2` is the fix's NIS with the declared noise (the seaway's and the undecided kind's tests: a hull's
+    /// misfit must not be taken for a receiver's noise), `chi2_matched` with the noise its innovations show
+    /// ([`Self::fix_noise_var`]; the 1σ's [`Self::road_misfit`]).
+    fn track_nis(&mut self, chi2: f64, chi2_matched: f64, dt_s: f64) {
+        if !(chi2.is_finite() && chi2_matched.is_finite()) {
             return;
         }
         let frac = (dt_s / NIS_TIME_S).clamp(0.0, 1.0);
@@ -2334,6 +2363,8 @@ impl AttitudeEstimator {
                 1.0
             };
             self.misfit_mean += (chi2.min(4.0 * CHI2_2_999) - self.misfit_mean) * w;
+            self.misfit_matched_mean +=
+                (chi2_matched.min(4.0 * CHI2_2_999) - self.misfit_matched_mean) * w;
         }
         // A hull at sea does not stop: no seaway within SEAWAY_NO_STOP_S of a slow fix (a yard's tight
         // manoeuvres between stops also strain the road model).
@@ -2973,9 +3004,9 @@ impl AttitudeEstimator {
             let pvv = jr * self.p.fixed_view::<3, 3>(I_R, I_R) * jr.transpose();
             self.p.fixed_view_mut::<2, 2>(I_V, I_V).copy_from(&pvv);
         }
-        let sigma = self.s.gnss_velocity_sigma_mps;
-        self.p[(I_V, I_V)] += sigma * sigma;
-        self.p[(I_V + 1, I_V + 1)] += sigma * sigma;
+        let var = self.fix_noise_var();
+        self.p[(I_V, I_V)] += var;
+        self.p[(I_V + 1, I_V + 1)] += var;
     }
 
     /// A fix of the antenna's velocity: `lever`, its velocity relative to the module (none: at the module).
@@ -3015,16 +3046,32 @@ impl AttitudeEstimator {
         if fix.speed_mps < crate::gnss::TRACK_MIN_SPEED_MPS {
             self.leave_seaway();
         }
-        let r = Matrix2::identity() * (sigma * sigma);
+        let r = Matrix2::identity() * self.fix_noise_var();
         let y = z - hx;
-        let s = hm * self.p * hm.transpose() + r;
+        let predicted = hm * self.p * hm.transpose();
+        let s = predicted + r;
         let Some(s_inv) = s.try_inverse() else {
             return;
         };
         let chi2 = (y.transpose() * s_inv * y)[(0, 0)];
+        let chi2_declared = (predicted + Matrix2::identity() * (sigma * sigma))
+            .try_inverse()
+            .map_or(f64::INFINITY, |si| (y.transpose() * si * y)[(0, 0)]);
         let since_nis = self.nis_t.map_or(0.0, |t| now_s - t);
         self.nis_t = Some(now_s);
-        self.track_nis(chi2, since_nis);
+        self.track_nis(chi2_declared, chi2, since_nis);
+        // The receiver's noise as the innovations show it, counted from the next fix on; each component's
+        // square capped at the gate (a wild fix must not count in full), gated fixes included (else a noise
+        // too small would never grow).
+        let excess = 0.5
+            * (0..2)
+                .map(|i| y[i].powi(2).min(CHI2_2_999 * s[(i, i)]) - predicted[(i, i)])
+                .sum::<f64>();
+        if excess.is_finite() {
+            self.fix_excess_n = (self.fix_excess_n + 1).min(FIX_NOISE_FIXES);
+            self.fix_excess += (excess - self.fix_excess) / f64::from(self.fix_excess_n);
+        }
+        let sigma = r[(0, 0)].sqrt();
         self.moving = fix.speed_mps >= crate::gnss::TRACK_MIN_SPEED_MPS;
         if !(chi2 <= CHI2_2_999) {
             self.counts.gated += 1;
@@ -3063,7 +3110,7 @@ impl AttitudeEstimator {
         hx: &Vector2<f64>,
         hm: &SMatrix<f64, 2, N>,
     ) {
-        let sigma = self.s.gnss_velocity_sigma_mps;
+        let sigma = self.fix_noise_var().sqrt();
         self.moving = false;
         self.last_fix_used_filter_t = Some(now_s);
         self.slow_fix_t = Some(now_s);

@@ -3281,3 +3281,42 @@ fn with_gnss_a_fast_corners_roll_is_served() {
         assert!(heading < 5.0, "seed {seed}: heading off by {heading:.2}°");
     }
 }
+
+#[test]
+fn with_a_poor_receiver_a_land_drive_is_no_worse_than_without_gnss_and_its_sigma_covers() {
+    // The truth model's roads 3, 25 and 28 (tuning seeds) started at 30 s, a poor receiver (1 Hz, 0.2 s late,
+    // 0.3 s off its stamps, 0.3 m/s of noise against the 0.08 m/s declared). Its fixes taken as exact, a
+    // quarter of them fell outside the χ² gate, the time offset and the antenna's offset ended confidently
+    // wrong, and the heading was worse with GNSS than without: 3.24 / 2.91 / 3.30° against 2.12 / 1.69 /
+    // 1.84°, within 2σ 91.0 / 87.6 / 92.8 % (`ATT_TOGGLES=2147483648`). The fixes taken with the noise
+    // their innovations show: 1.77 / 1.55 / 1.57°, 97.8 / 99.0 / 99.5 %.
+    let gnss = TruthGnss {
+        rate_hz: 1.0,
+        latency_s: 0.2,
+        offset_s: 0.3,
+        noise_mps: 0.3,
+    };
+    for seed in [3, 25, 28] {
+        let aided = truth_run_from(TruthKind::Road, seed, Some(gnss), TruthArms::NONE, 30.0);
+        let unaided = truth_run_from(TruthKind::Road, seed, None, TruthArms::NONE, 30.0);
+        println!(
+            "road seed {seed} from 30 s, poor receiver: {}; without GNSS {:.3}°",
+            aided.line(),
+            rms(&unaided.moving)
+        );
+        assert_eq!(aided.seaway, 0, "seed {seed}");
+        assert!(
+            rms(&aided.moving) <= rms(&unaided.moving),
+            "seed {seed}: {:.3}° with GNSS against {:.3}° without",
+            rms(&aided.moving),
+            rms(&unaided.moving)
+        );
+        assert!(
+            aided.within_2sigma() >= 0.9,
+            "seed {seed}: within 2σ {:.1} %",
+            100.0 * aided.within_2sigma()
+        );
+        let ratio = aided.still_sigma_ratio();
+        assert!(ratio <= 2.0, "seed {seed}: σ/err at rest {ratio:.2}");
+    }
+}
