@@ -3204,7 +3204,18 @@ impl AttitudeEstimator {
                 hm[(0, I_R + c)] = -dz[c];
             }
         }
-        let sigma = self.s.gnss_velocity_sigma_mps / vh;
+        // The receiver's own noise (as its horizontal innovations show it) is not the vehicle leaving its
+        // floor: with the declared noise a poor receiver's climb (0.3 m/s: 1.1° at 15 m/s) was all excess and
+        // refused (truth-model roads from 30 s, 1 Hz, 0.3 m/s: 2.108 → 2.070° on 1-6, 1.826 → 1.755° on 21-30;
+        // from 0 s 1.872 → 1.716°).
+        // Only once the kind is decided: an undecided hull's horizontal misfit is the waves', and taken for
+        // the receiver's it hid the climb's excess (the seaways' undecided samples within 2σ 88.3 → 85.6 %).
+        let noise_var = if self.kind_undecided() {
+            self.s.gnss_velocity_sigma_mps.powi(2)
+        } else {
+            self.fix_noise_var()
+        };
+        let sigma = noise_var.sqrt() / vh;
         let y = z - hx;
         let predicted = (hm * self.p * hm.transpose())[(0, 0)];
         // Covariance matching: where the vehicle does not move along its floor (a boat in waves, whose track

@@ -3289,7 +3289,9 @@ fn with_a_poor_receiver_a_land_drive_is_no_worse_than_without_gnss_and_its_sigma
     // quarter of them fell outside the χ² gate, the time offset and the antenna's offset ended confidently
     // wrong, and the heading was worse with GNSS than without: 3.24 / 2.91 / 3.30° against 2.12 / 1.69 /
     // 1.84°, within 2σ 91.0 / 87.6 / 92.8 % (`ATT_TOGGLES=2147483648`). The fixes taken with the noise
-    // their innovations show: 1.77 / 1.55 / 1.57°, 97.8 / 99.0 / 99.5 %.
+    // their innovations show: 1.77 / 1.55 / 1.57°, 97.8 / 99.0 / 99.5 %; with the climb's noise from the same
+    // once the kind is decided (the receiver's noise is not the vehicle leaving its floor: the climb was
+    // refused) 1.82 / 1.58 / 1.48°, 98.1 / 99.0 / 99.9 %.
     let gnss = TruthGnss {
         rate_hz: 1.0,
         latency_s: 0.2,
