@@ -3089,6 +3089,72 @@ fn a_gnss_clock_step_is_refused_and_the_estimator_runs_without_gnss() {
     }
 }
 
+/// A 30 s GNSS outage that starts 1 s into a stop (a garage, a tunnel at a light), the car driving off inside
+/// it, in the car drives of seeds 1-3: the returning fixes fit the motion and are used. Before: as the outage
+/// took the fixes from the lags `τ` can take (±1 s) their correlation was not evaluated, and a lag of −3 s,
+/// whose pairs still reached the older fixes, was the best and beat nothing: the time was said not to fit,
+/// and the returning fixes were refused until the best lag was found again (the CLI's road drive: 161 fixes,
+/// 32 s after they returned, moving RMS 1.706° against 0.768° without the outage).
+#[test]
+fn an_outage_that_starts_at_a_stop_leaves_the_returning_fixes_used() {
+    for seed in 1..=3u64 {
+        let d = drive(DriveSpec::car(seed));
+        // The first stop of at least 8 s from 45 s on (the correlation's window holds driving before it).
+        let stop_s = (1..d.samples.len())
+            .find(|&i| {
+                d.samples[i].t_s >= 45.0 && d.moving[i - 1] && !d.moving[i] && {
+                    let end = (i + 800).min(d.moving.len());
+                    d.moving[i..end].iter().all(|m| !m)
+                }
+            })
+            .map(|i| d.samples[i].t_s)
+            .expect("a stop");
+        let (from_s, to_s) = (stop_s + 1.0, stop_s + 31.0);
+        let drives_off_inside = d
+            .samples
+            .iter()
+            .zip(&d.moving)
+            .any(|(s, m)| *m && s.t_s > from_s && s.t_s < to_s);
+        assert!(
+            drives_off_inside,
+            "seed {seed}: the car stays stopped in the outage"
+        );
+        let fixes: Vec<GnssFix> = gnss(&d, 5.0, 0.05, -0.08, seed)
+            .into_iter()
+            .filter(|f| f.t_s < from_s || f.t_s >= to_s)
+            .collect();
+        let mut est = AttitudeEstimator::new(settings()).unwrap();
+        let mut next_fix = 0;
+        let (mut said, mut moving, mut within) = (0, 0, 0);
+        for (i, s) in d.samples.iter().enumerate() {
+            while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+                est.push_fix(fixes[next_fix]);
+                next_fix += 1;
+            }
+            let out = est.push_sample(*s).unwrap();
+            said += usize::from(out.quality == AttitudeQuality::GnssTimeMisfit);
+            if d.moving[i] && s.t_s >= 5.0 {
+                let err = heading_difference_deg(out.heading_deg, d.truth[i].0);
+                moving += 1;
+                within += usize::from(err.abs() <= 2.0 * out.heading_sigma_deg);
+            }
+        }
+        let share = within as f64 / moving.max(1) as f64;
+        println!(
+            "seed {seed}, outage {from_s:.1}-{to_s:.1} s: {said} samples gnss_time_misfit, moving within 2σ {:.1} %, {:?}",
+            100.0 * share,
+            est.fix_counts()
+        );
+        assert_eq!(
+            est.fix_counts().time_misfit,
+            0,
+            "seed {seed}: fixes refused"
+        );
+        assert_eq!(said, 0, "seed {seed}: samples said gnss_time_misfit");
+        assert!(share >= 0.9, "seed {seed}: {share}");
+    }
+}
+
 #[test]
 fn a_land_drive_with_a_poor_receiver_and_strong_vibration_is_never_a_seaway() {
     // A 1 Hz receiver 0.3 s off its stamps with 0.3 m/s of noise, and 1.2 m/s² of road vibration: the road

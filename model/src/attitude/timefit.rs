@@ -10,7 +10,7 @@
 //! 0.5 s bins of the last 40 s, correlated (as vectors) at lags of ±10 s. When the
 //! best lag is beyond 1.5 s, its correlation at least 0.5 and clearly (0.2) above the best within ±1 s, the
 //! GNSS's time does not fit the motion: its fixes are refused (counted) until the best lag is back within
-//! ±1 s. A heading far off (a wrong mount) leaves the correlation low at every lag: no verdict.
+//! ±1 s. No verdict while the lags within ±1 s have too few pairs (an outage). A heading far off (a wrong mount) leaves the correlation low at every lag: no verdict.
 
 use std::collections::VecDeque;
 
@@ -104,6 +104,11 @@ impl TimeFit {
             .filter(|(l, _)| l.abs() <= FIT_LAG_BINS)
             .map(|(_, r)| *r)
             .fold(f64::NEG_INFINITY, f64::max);
+        // An outage (from a stop, say) leaves the lags `τ` takes too few pairs while a far lag's still reach
+        // the older fixes: that lag then beats nothing, which is no evidence of a clock. No verdict.
+        if fit == f64::NEG_INFINITY {
+            return;
+        }
         let lag_s = best_lag as f64 * BIN_S;
         if best >= MIN_RHO && lag_s.abs() > MISFIT_LAG_S && best - fit >= MIN_MARGIN {
             self.misfit_lag_s = Some(lag_s);
