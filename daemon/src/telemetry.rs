@@ -115,6 +115,14 @@ fn status_content(s: &ServiceStatus) -> String {
         {
             h.remove("heading_sigma_deg");
         }
+        // Nor are the latest pose's residuals, new at each judged pose (the health topic carries them).
+        if let Some(c) = o
+            .get_mut("calibration")
+            .and_then(serde_json::Value::as_object_mut)
+        {
+            c.remove("field_residual_pct");
+            c.remove("dip_deviation_deg");
+        }
     }
     v.to_string()
 }
@@ -585,6 +593,26 @@ mod tests {
         );
         let status: serde_json::Value = serde_json::from_str(&status_payload(&s)).unwrap();
         assert_eq!(status["heading"], health["heading"]);
+        // A new pose's residuals alone are no news for the retained status (the hand-held simulator's status
+        // went out every second, differing only in them).
+        let before = status_content(&s);
+        board.update(|s| {
+            if let Some(c) = s.calibration.as_mut() {
+                c.field_residual_pct = Some(1.2);
+                c.dip_deviation_deg = Some(0.4);
+            }
+        });
+        assert_eq!(status_content(&board.get()), before);
+        board.update(|s| {
+            if let Some(c) = s.calibration.as_mut() {
+                c.health = "warn";
+            }
+        });
+        assert_ne!(
+            status_content(&board.get()),
+            before,
+            "a change of health is news"
+        );
     }
 
     #[test]
