@@ -20,12 +20,6 @@
 //! estimated when the Fisher information fixes each of its entries to better than [`A3_MAX_SIGMA`] (1σ), and
 //! held otherwise; [`Installation::held`] says which.
 //!
-//! The block's rotation is two things the level data cannot tell apart: the module's yaw in the vehicle
-//! (turning both triads, never seen by the field) and an unsymmetric soft iron's own A (turning the field
-//! against the accelerometer). Tilted stops see the second through `d·m`: it is estimated, as
-//! [`ROTATION_NAME`], when the Fisher information fixes it to better than [`ROTATION_MAX_SIGMA_RAD`], and its
-//! 1σ then enters the card's A; the module's yaw stays held.
-//!
 //! Holding `a₃` at neutral is exact for level heading at every heading at this latitude: `h` then absorbs
 //! `Z·(a₃ − e_z)`. Under tilt, and at another dip, the held part shows as heading error; the result says so.
 
