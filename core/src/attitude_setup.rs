@@ -31,16 +31,6 @@ pub fn attitude_settings(cal: &CalibrationFile, declination_deg: Option<f64>) ->
     if predicted.is_finite() && predicted >= 0.0 {
         s.base_heading_sigma_deg = predicted;
     }
-    // The installation's own residual deviation (its fit's covariance, the soft iron's rotation about the
-    // vertical among it where the swing's tilts fixed it) is an error of every heading, at rest too.
-    if let Some(r) = cal
-        .installation
-        .as_ref()
-        .map(|i| i.residual_deviation_sigma_deg)
-        .filter(|r| r.is_finite() && *r > 0.0)
-    {
-        s.base_heading_sigma_deg = s.base_heading_sigma_deg.hypot(r);
-    }
     s
 }
 

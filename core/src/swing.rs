@@ -727,32 +727,6 @@ pub fn summary_with(
             }
         }
     }
-    // The iron's own A (an unsymmetric soft iron turns the field against the accelerometer) is seen by the
-    // slopes; the module's yaw in the vehicle turns both and stays in the held offset.
-    match inst.soft_iron_rotation_deg() {
-        Some((r, sd)) => {
-            let _ = writeln!(
-                s,
-                "  estimated from the slopes: the soft iron's rotation about the vertical (the iron's own A) \
-                 {r:+.2}° ± {sd:.2}° (1σ, in the card's A and every heading's 1σ); the module's yaw in the \
-                 vehicle stays held"
-            );
-        }
-        None if inst.parameter_names.len() > 3
-            && inst
-                .held
-                .contains(&compassd_model::install::Held::HeadingOffset) =>
-        {
-            let _ = writeln!(
-                s,
-                "  the soft iron's rotation about the vertical (the iron's own A) is held with the offset: the \
-                 stops' slopes ({:.1}° at most) do not fix it to {:.1}°",
-                inst.max_tilt_deg,
-                compassd_model::install::ROTATION_MAX_SIGMA_RAD.to_degrees()
-            );
-        }
-        None => {}
-    }
     let _ = writeln!(
         s,
         "deviation card (δ = magnetic − compass heading, east positive, level):"

@@ -57,14 +57,6 @@ pub struct LocalFieldRef {
 /// Largest 1σ of an entry of `a₃` (soft iron of the vertical field) for it to be estimated rather than held.
 pub const A3_MAX_SIGMA: f64 = 0.01;
 
-/// Largest 1σ of the soft iron's rotation about the vertical, radians (0.2°), for it to be estimated rather
-/// than held.
-pub const ROTATION_MAX_SIGMA_RAD: f64 = 0.2 * std::f64::consts::PI / 180.0;
-
-/// The name of the soft iron's rotation about the vertical among [`Installation::parameter_names`]:
-/// `(A₂₁ − A₁₂)/2`, radians for a soft iron near the identity.
-pub const ROTATION_NAME: &str = "rotation_rad";
-
 /// Sectors of heading a swing must cover, each 360°/[`HEADING_SECTORS`] wide.
 pub const HEADING_SECTORS: usize = 8;
 
@@ -181,18 +173,6 @@ impl Installation {
         }
     }
 
-    /// The soft iron's rotation about the vertical `(A₂₁ − A₁₂)/2` and its 1σ, degrees, where the swing's tilts
-    /// fixed it ([`ROTATION_MAX_SIGMA_RAD`]); `None` where it is held (symmetric), inside the held heading offset.
-    pub fn soft_iron_rotation_deg(&self) -> Option<(f64, f64)> {
-        let k = self
-            .parameter_names
-            .iter()
-            .position(|n| *n == ROTATION_NAME)?;
-        let var = self.covariance.get((k, k)).copied()?;
-        let r = 0.5 * (self.soft_iron[(1, 0)] - self.soft_iron[(0, 1)]);
-        Some((r.to_degrees(), var.max(0.0).sqrt().to_degrees()))
-    }
-
     /// `m = A⁻¹(m_sensor − h)`; `None` when `A` is singular.
     pub fn correct(&self, m_sensor: &Vector3<f64>) -> Option<Vector3<f64>> {
         Some(self.soft_iron.try_inverse()? * (m_sensor - self.hard_iron_ut))
@@ -214,19 +194,15 @@ struct Parametrisation {
 }
 
 impl Parametrisation {
-    /// Symmetric upper 2×2 block (A₁₁, A₁₂ = A₂₁, A₂₂), the block's rotation `(A₂₁ − A₁₂)/2` if estimated,
-    /// A₃₁, A₃₂, then `a₃` (A₁₃, A₂₃, A₃₃) if estimated, then h.
-    fn new(estimate_a3: bool, estimate_rotation: bool) -> Self {
+    /// Symmetric upper 2×2 block (A₁₁, A₁₂ = A₂₁, A₂₂), A₃₁, A₃₂, then `a₃` (A₁₃, A₂₃, A₃₃) if estimated, then h.
+    fn new(estimate_a3: bool) -> Self {
         let mut cols: Vec<(Vec<(usize, f64)>, &'static str)> = vec![
             (vec![(0, 1.0)], "A11"),
             (vec![(1, 1.0), (3, 1.0)], "A12=A21"),
             (vec![(4, 1.0)], "A22"),
+            (vec![(6, 1.0)], "A31"),
+            (vec![(7, 1.0)], "A32"),
         ];
-        if estimate_rotation {
-            cols.push((vec![(1, -1.0), (3, 1.0)], ROTATION_NAME));
-        }
-        cols.push((vec![(6, 1.0)], "A31"));
-        cols.push((vec![(7, 1.0)], "A32"));
         if estimate_a3 {
             cols.push((vec![(2, 1.0)], "A13"));
             cols.push((vec![(5, 1.0)], "A23"));
@@ -682,27 +658,16 @@ fn fit_unchecked(
         .map(|p| p.down.z.clamp(-1.0, 1.0).acos().to_degrees())
         .fold(0.0, f64::max);
     // Try a₃ free; keep it only where the information fixes it.
-    let with_a3 = Parametrisation::new(true, false);
+    let with_a3 = Parametrisation::new(true);
     let (param, (x, cov, chi2), held) = match solve(poses, reference, &with_a3) {
         Ok((x, cov, chi2)) if (5..8).all(|k| cov[(k, k)].sqrt() <= A3_MAX_SIGMA) => {
             (with_a3, (x, cov, chi2), vec![Held::HeadingOffset])
         }
         _ => {
-            let p = Parametrisation::new(false, false);
+            let p = Parametrisation::new(false);
             let s = solve(poses, reference, &p).map_err(InstallError::Fit)?;
             (p, s, vec![Held::HeadingOffset, Held::VerticalSoftIron])
         }
-    };
-    // The soft iron's rotation about the vertical turns the field against the accelerometer: level stops do not
-    // see it (it is a heading offset), tilted ones do through `d·m`. Free it where the tilts fix it.
-    let estimate_a3 = !held.contains(&Held::VerticalSoftIron);
-    let with_rotation = Parametrisation::new(estimate_a3, true);
-    let rotated = solve(poses, reference, &with_rotation);
-    let (param, (x, cov, chi2)) = match rotated {
-        Ok((x, cov, chi2)) if cov[(3, 3)].sqrt() <= ROTATION_MAX_SIGMA_RAD => {
-            (with_rotation, (x, cov, chi2))
-        }
-        _ => (param, (x, cov, chi2)),
     };
     let (a, h) = param.full(&x);
     let w = a
@@ -955,10 +920,7 @@ fn principal_moves(inst: &Installation) -> Vec<(Installation, Installation)> {
         }
         b
     } else {
-        let param = Parametrisation::new(
-            !inst.held.contains(&Held::VerticalSoftIron),
-            inst.parameter_names.contains(&ROTATION_NAME),
-        );
+        let param = Parametrisation::new(!inst.held.contains(&Held::VerticalSoftIron));
         if param.names.len() != k {
             return Vec::new();
         }
@@ -1074,39 +1036,6 @@ mod tests {
         }
     }
 
-    /// The truck of the review (seed 81 with the iron of `mkmod.py`): the bench-corrected installation is the
-    /// module's soft iron around the truck's and the vehicle's, `S⁻¹·T·S·V`, whose horizontal block is turned
-    /// by −0.32° about the vertical. Held symmetric, every level heading read 0.32° off; the swing's slopes fix
-    /// it, and the card's A carries its 1σ.
-    #[test]
-    fn a_trucks_unsymmetric_soft_iron_is_seen_by_the_slopes() {
-        let a = Matrix3::new(
-            1.0759, 0.0822, -0.0694, 0.0712, 0.9182, 0.0587, -0.0697, 0.0689, 1.0255,
-        );
-        let h = Vector3::new(39.9, -44.1, 22.7);
-        let inst = fit_installation(&poses(&a, &h, 5.0, 40), reference()).unwrap();
-        assert!(inst.parameter_names.contains(&ROTATION_NAME));
-        assert!(inst.held.contains(&Held::HeadingOffset));
-        let w = a.try_inverse().unwrap();
-        for p in poses(&a, &h, 0.0, 24) {
-            let truth = attitude(&(-p.down), &(w * (p.field_ut - h)))
-                .unwrap()
-                .heading_deg;
-            let m = inst.correct(&p.field_ut).unwrap();
-            let hm = attitude(&(-p.down), &m).unwrap().heading_deg;
-            assert!(
-                heading_difference_deg(truth, hm).abs() < 0.03,
-                "{truth} vs {hm}"
-            );
-        }
-        let card = deviation_card(&inst);
-        let a_sigma = card.coefficients_after_sigma[0];
-        assert!(a_sigma > 0.005 && a_sigma < 0.2, "A ± {a_sigma}°");
-        // Level stops cannot see it: held, and the level heading is off by the rotation.
-        let level = fit_installation(&poses(&a, &h, 0.0, 40), reference()).unwrap();
-        assert!(!level.parameter_names.contains(&ROTATION_NAME));
-    }
-
     #[test]
     fn slopes_make_the_vertical_column_observable() {
         let (a, h) = sample_installation();
@@ -1164,7 +1093,7 @@ mod tests {
     fn the_jacobian_matches_central_differences() {
         let (a, h) = sample_installation();
         let p = poses(&a, &h, 4.0, 20);
-        let param = Parametrisation::new(true, true);
+        let param = Parametrisation::new(true);
         let mut problem = InstallProblem {
             poses: &p,
             reference: reference(),
