@@ -31,6 +31,21 @@ pub fn attitude_settings(cal: &CalibrationFile, declination_deg: Option<f64>) ->
     if predicted.is_finite() && predicted >= 0.0 {
         s.base_heading_sigma_deg = predicted;
     }
+    // The installation's own residual deviation (its fit's covariance, the soft iron's rotation about the
+    // vertical among it where the swing's slopes found it) is an error of every heading, at rest too; so is a
+    // rotation the slopes measured but could not tell from 0, held at 0.
+    if let Some(inst) = cal.installation.as_ref() {
+        for r in [
+            Some(inst.residual_deviation_sigma_deg),
+            inst.held_rotation_sigma_deg,
+        ]
+        .into_iter()
+        .flatten()
+        .filter(|r| r.is_finite() && *r > 0.0)
+        {
+            s.base_heading_sigma_deg = s.base_heading_sigma_deg.hypot(r);
+        }
+    }
     s
 }
 

@@ -251,6 +251,11 @@ pub struct InstallationSection {
     pub deviation_before_sigma_deg: [f64; 5],
     /// Largest 1σ of the residual deviation after, over the headings, degrees.
     pub residual_deviation_sigma_deg: f64,
+    /// 1σ of the soft iron's rotation about the vertical where the stops' slopes measured it but it was held at
+    /// 0 (not beyond 3σ of its noise): `√(r² + σ²)` of the measurement, degrees, an error of every heading that
+    /// the residual deviation's covariance does not hold. Absent where it was estimated or not measured.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub held_rotation_sigma_deg: Option<f64>,
     /// How the module sits in the vehicle ([`compassd_model::mount`]): an ArduPilot `AHRS_ORIENTATION` name
     /// (`Yaw90`: the module's x axis to the vehicle's right) or `roll=R,pitch=P,yaw=Y` in degrees; it maps the
     /// module's axes to the vehicle's and applies to both triads before `soft_iron` and `hard_iron_ut` (which are
@@ -1076,6 +1081,7 @@ impl InstallationSection {
             deviation_before_deg: card.coefficients_before,
             deviation_before_sigma_deg: card.coefficients_before_sigma,
             residual_deviation_sigma_deg: card.after_sigma_deg.iter().fold(0.0, |m, v| m.max(*v)),
+            held_rotation_sigma_deg: Some(inst.held_rotation_sigma_deg()).filter(|s| *s > 0.0),
             // Kept from the section this one replaces unless the caller sets them (`with_installation`).
             mount: None,
             heading_offset_deg: None,
@@ -1267,6 +1273,7 @@ mod tests {
             deviation_before_deg: [0.0; 5],
             deviation_before_sigma_deg: [0.0; 5],
             residual_deviation_sigma_deg: 0.05,
+            held_rotation_sigma_deg: None,
             mount: Some(mount.into()),
             heading_offset_deg: offset,
             heading_offset_sigma_deg: offset.map(|_| 0.2),

@@ -727,6 +727,46 @@ pub fn summary_with(
             }
         }
     }
+    // The iron's own A (an unsymmetric soft iron turns the field against the accelerometer) is seen by the
+    // slopes; the module's yaw in the vehicle turns both and stays in the held offset.
+    match (inst.soft_iron_rotation_deg(), inst.rotation_measured_rad) {
+        (Some((r, sd)), _) => {
+            let _ = writeln!(
+                s,
+                "  estimated from the slopes: the soft iron's rotation about the vertical (the iron's own A) \
+                 {r:+.2}° ± {sd:.2}° (1σ, beyond {k:.0}σ of 0; in the card's A and every heading's 1σ); the \
+                 module's yaw in the vehicle stays held",
+                k = compassd_model::install::ROTATION_SIGNIFICANCE
+            );
+        }
+        (None, Some((r, sd))) => {
+            let _ = writeln!(
+                s,
+                "  held at 0: the soft iron's rotation about the vertical (the iron's own A), measured by the \
+                 slopes at {:+.2}° ± {:.2}° (1σ), is not beyond {k:.0}σ of 0; {:.2}° (1σ) is added to every \
+                 heading's 1σ",
+                r.to_degrees(),
+                sd.to_degrees(),
+                inst.held_rotation_sigma_deg(),
+                k = compassd_model::install::ROTATION_SIGNIFICANCE
+            );
+        }
+        (None, None)
+            if inst.parameter_names.len() > 3
+                && inst
+                    .held
+                    .contains(&compassd_model::install::Held::HeadingOffset) =>
+        {
+            let _ = writeln!(
+                s,
+                "  the soft iron's rotation about the vertical (the iron's own A) is held with the offset: the \
+                 stops' slopes ({:.1}° at most) do not fix it to {:.1}°",
+                inst.max_tilt_deg,
+                compassd_model::install::ROTATION_MAX_SIGMA_RAD.to_degrees()
+            );
+        }
+        (None, None) => {}
+    }
     let _ = writeln!(
         s,
         "deviation card (δ = magnetic − compass heading, east positive, level):"

@@ -20,6 +20,14 @@
 //! estimated when the Fisher information fixes each of its entries to better than [`A3_MAX_SIGMA`] (1σ), and
 //! held otherwise; [`Installation::held`] says which.
 //!
+//! The block's rotation is two things the level data cannot tell apart: the module's yaw in the vehicle
+//! (turning both triads, never seen by the field) and an unsymmetric soft iron's own A (turning the field
+//! against the accelerometer). Tilted stops see the second through `d·m`: where the Fisher information fixes
+//! it to better than [`ROTATION_MAX_SIGMA_RAD`] it is measured, and it is estimated, as [`ROTATION_NAME`],
+//! only where that measurement is beyond [`ROTATION_SIGNIFICANCE`] of its own 1σ (its 1σ then enters the
+//! card's A); otherwise it is held at 0 and `√(r² + σ²)` of what was measured is an error of every heading
+//! ([`Installation::held_rotation_sigma_deg`]). The module's yaw stays held.
+//!
 //! Holding `a₃` at neutral is exact for level heading at every heading at this latitude: `h` then absorbs
 //! `Z·(a₃ − e_z)`. Under tilt, and at another dip, the held part shows as heading error; the result says so.
 
@@ -56,6 +64,23 @@ pub struct LocalFieldRef {
 
 /// Largest 1σ of an entry of `a₃` (soft iron of the vertical field) for it to be estimated rather than held.
 pub const A3_MAX_SIGMA: f64 = 0.01;
+
+/// Largest 1σ of the soft iron's rotation about the vertical, radians (0.5°), for the stops' slopes to be
+/// said to measure it. Beyond it (nearly level stops) it is not the swing's to see, like the module's yaw: it
+/// stays in the held heading offset, which needs a known heading.
+pub const ROTATION_MAX_SIGMA_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+
+/// The soft iron's rotation about the vertical is estimated only where the free fit puts it beyond this many
+/// of its own 1σ from 0, else held at 0 (a significance test of one parameter). Why 3: a rotation estimated
+/// from noise errs every level heading by about its whole 1σ, held it errs by the true rotation, so a
+/// false detection must be rare; at 3σ it is 0.27 % of symmetric irons under the fit's own σ (over 200
+/// simulated symmetric trucks and big iron the free estimate's |r/σ| had an RMS of 0.65 and never exceeded
+/// 2), while the review truck's −0.36° ± 0.09° (4σ) is kept.
+pub const ROTATION_SIGNIFICANCE: f64 = 3.0;
+
+/// The name of the soft iron's rotation about the vertical among [`Installation::parameter_names`]:
+/// `(A₂₁ − A₁₂)/2`, radians for a soft iron near the identity.
+pub const ROTATION_NAME: &str = "rotation_rad";
 
 /// Sectors of heading a swing must cover, each 360°/[`HEADING_SECTORS`] wide.
 pub const HEADING_SECTORS: usize = 8;
@@ -153,6 +178,10 @@ pub struct Installation {
     pub poses: usize,
     /// The local field used.
     pub reference: LocalFieldRef,
+    /// The soft iron's rotation about the vertical `(A₂₁ − A₁₂)/2` as the free fit measured it, and its 1σ,
+    /// radians, whether it was then estimated or held ([`ROTATION_SIGNIFICANCE`]); `None` where the stops'
+    /// slopes do not fix it to [`ROTATION_MAX_SIGMA_RAD`] (level ground: it is part of the held heading offset).
+    pub rotation_measured_rad: Option<(f64, f64)>,
 }
 
 impl Installation {
@@ -170,6 +199,32 @@ impl Installation {
             max_tilt_deg: 0.0,
             poses: 0,
             reference,
+            rotation_measured_rad: None,
+        }
+    }
+
+    /// The soft iron's rotation about the vertical `(A₂₁ − A₁₂)/2` and its 1σ, degrees, where it was estimated
+    /// (the slopes measured it beyond [`ROTATION_SIGNIFICANCE`] of its 1σ); `None` where it is held (symmetric):
+    /// see [`Installation::rotation_measured_rad`] and [`Installation::held_rotation_sigma_deg`].
+    pub fn soft_iron_rotation_deg(&self) -> Option<(f64, f64)> {
+        let k = self
+            .parameter_names
+            .iter()
+            .position(|n| *n == ROTATION_NAME)?;
+        let var = self.covariance.get((k, k)).copied()?;
+        let r = 0.5 * (self.soft_iron[(1, 0)] - self.soft_iron[(0, 1)]);
+        Some((r.to_degrees(), var.max(0.0).sqrt().to_degrees()))
+    }
+
+    /// The 1σ a held soft iron's rotation about the vertical adds to every heading, degrees:
+    /// `√(r² + σ²)` of what the slopes measured (the mean square error of holding it at 0), 0 where it was
+    /// estimated (its σ is then in the covariance) or not measured.
+    pub fn held_rotation_sigma_deg(&self) -> f64 {
+        match self.rotation_measured_rad {
+            Some((r, s)) if !self.parameter_names.contains(&ROTATION_NAME) => {
+                r.hypot(s).to_degrees()
+            }
+            _ => 0.0,
         }
     }
 
@@ -194,15 +249,19 @@ struct Parametrisation {
 }
 
 impl Parametrisation {
-    /// Symmetric upper 2×2 block (A₁₁, A₁₂ = A₂₁, A₂₂), A₃₁, A₃₂, then `a₃` (A₁₃, A₂₃, A₃₃) if estimated, then h.
-    fn new(estimate_a3: bool) -> Self {
+    /// Symmetric upper 2×2 block (A₁₁, A₁₂ = A₂₁, A₂₂), the block's rotation `(A₂₁ − A₁₂)/2` if estimated,
+    /// A₃₁, A₃₂, then `a₃` (A₁₃, A₂₃, A₃₃) if estimated, then h.
+    fn new(estimate_a3: bool, estimate_rotation: bool) -> Self {
         let mut cols: Vec<(Vec<(usize, f64)>, &'static str)> = vec![
             (vec![(0, 1.0)], "A11"),
             (vec![(1, 1.0), (3, 1.0)], "A12=A21"),
             (vec![(4, 1.0)], "A22"),
-            (vec![(6, 1.0)], "A31"),
-            (vec![(7, 1.0)], "A32"),
         ];
+        if estimate_rotation {
+            cols.push((vec![(1, -1.0), (3, 1.0)], ROTATION_NAME));
+        }
+        cols.push((vec![(6, 1.0)], "A31"));
+        cols.push((vec![(7, 1.0)], "A32"));
         if estimate_a3 {
             cols.push((vec![(2, 1.0)], "A13"));
             cols.push((vec![(5, 1.0)], "A23"));
@@ -658,16 +717,41 @@ fn fit_unchecked(
         .map(|p| p.down.z.clamp(-1.0, 1.0).acos().to_degrees())
         .fold(0.0, f64::max);
     // Try a₃ free; keep it only where the information fixes it.
-    let with_a3 = Parametrisation::new(true);
+    let with_a3 = Parametrisation::new(true, false);
     let (param, (x, cov, chi2), held) = match solve(poses, reference, &with_a3) {
         Ok((x, cov, chi2)) if (5..8).all(|k| cov[(k, k)].sqrt() <= A3_MAX_SIGMA) => {
             (with_a3, (x, cov, chi2), vec![Held::HeadingOffset])
         }
         _ => {
-            let p = Parametrisation::new(false);
+            let p = Parametrisation::new(false, false);
             let s = solve(poses, reference, &p).map_err(InstallError::Fit)?;
             (p, s, vec![Held::HeadingOffset, Held::VerticalSoftIron])
         }
+    };
+    // The soft iron's rotation about the vertical turns the field against the accelerometer: level stops do not
+    // see it (it is a heading offset), tilted ones do through `d·m`. Free it where the tilts fix it.
+    let estimate_a3 = !held.contains(&Held::VerticalSoftIron);
+    let with_rotation = Parametrisation::new(estimate_a3, true);
+    // With a₃ held its horizontal entries' error enters `d·m` under tilt as the rotation does, and the rotation's
+    // 1σ does not hold it (turned brackets: estimates skewed to −0.4° on held a₃): measured only with a₃ free.
+    let rotated = if estimate_a3 {
+        solve(poses, reference, &with_rotation)
+    } else {
+        Err(FitError::Degenerate)
+    };
+    // Measured (the slopes fix it to ROTATION_MAX_SIGMA_RAD), it is kept only where it stands out of its own
+    // noise: a symmetric iron's estimate is that noise, and taking it as the rotation makes every level
+    // heading err by it (held-out big iron, 1σ 0.10-0.21°). Held, what was measured joins every heading's 1σ.
+    let (param, (x, cov, chi2), rotation_measured_rad) = match rotated {
+        Ok((xr, cr, c2r)) if cr[(3, 3)].sqrt() <= ROTATION_MAX_SIGMA_RAD => {
+            let measured = (xr[3], cr[(3, 3)].sqrt());
+            if measured.0.abs() > ROTATION_SIGNIFICANCE * measured.1 {
+                (with_rotation, (xr, cr, c2r), Some(measured))
+            } else {
+                (param, (x, cov, chi2), Some(measured))
+            }
+        }
+        _ => (param, (x, cov, chi2), None),
     };
     let (a, h) = param.full(&x);
     let w = a
@@ -693,6 +777,7 @@ fn fit_unchecked(
         max_tilt_deg,
         poses: poses.len(),
         reference,
+        rotation_measured_rad,
     })
 }
 
@@ -920,7 +1005,10 @@ fn principal_moves(inst: &Installation) -> Vec<(Installation, Installation)> {
         }
         b
     } else {
-        let param = Parametrisation::new(!inst.held.contains(&Held::VerticalSoftIron));
+        let param = Parametrisation::new(
+            !inst.held.contains(&Held::VerticalSoftIron),
+            inst.parameter_names.contains(&ROTATION_NAME),
+        );
         if param.names.len() != k {
             return Vec::new();
         }
@@ -1036,6 +1124,117 @@ mod tests {
         }
     }
 
+    /// The truck of the review (seed 81 with the iron of `mkmod.py`): the bench-corrected installation is the
+    /// module's soft iron around the truck's and the vehicle's, `S⁻¹·T·S·V`, whose horizontal block is turned
+    /// by −0.32° about the vertical. Held symmetric, every level heading read 0.32° off; the swing's slopes fix
+    /// it, and the card's A carries its 1σ.
+    #[test]
+    fn a_trucks_unsymmetric_soft_iron_is_seen_by_the_slopes() {
+        let a = Matrix3::new(
+            1.0759, 0.0822, -0.0694, 0.0712, 0.9182, 0.0587, -0.0697, 0.0689, 1.0255,
+        );
+        let h = Vector3::new(39.9, -44.1, 22.7);
+        let inst = fit_installation(&poses(&a, &h, 5.0, 40), reference()).unwrap();
+        assert!(inst.parameter_names.contains(&ROTATION_NAME));
+        assert!(inst.held.contains(&Held::HeadingOffset));
+        let w = a.try_inverse().unwrap();
+        for p in poses(&a, &h, 0.0, 24) {
+            let truth = attitude(&(-p.down), &(w * (p.field_ut - h)))
+                .unwrap()
+                .heading_deg;
+            let m = inst.correct(&p.field_ut).unwrap();
+            let hm = attitude(&(-p.down), &m).unwrap().heading_deg;
+            assert!(
+                heading_difference_deg(truth, hm).abs() < 0.03,
+                "{truth} vs {hm}"
+            );
+        }
+        let card = deviation_card(&inst);
+        let a_sigma = card.coefficients_after_sigma[0];
+        assert!(a_sigma > 0.005 && a_sigma < 0.2, "A ± {a_sigma}°");
+        // Level stops cannot see it: held, and the level heading is off by the rotation.
+        let level = fit_installation(&poses(&a, &h, 0.0, 40), reference()).unwrap();
+        assert!(!level.parameter_names.contains(&ROTATION_NAME));
+    }
+
+    /// Stops of `(a, h)` on slopes up to `tilt_deg` with white noise of `sigma_ut` per axis on the field.
+    fn noisy_poses(
+        a: &Matrix3<f64>,
+        h: &Vector3<f64>,
+        tilt_deg: f64,
+        n: usize,
+        sigma_ut: f64,
+        rng: &mut rand_chacha::ChaCha8Rng,
+    ) -> Vec<VehiclePose> {
+        use rand_distr::{Distribution, Normal};
+        let noise = Normal::new(0.0, sigma_ut).unwrap();
+        poses(a, h, tilt_deg, n)
+            .into_iter()
+            .map(|mut p| {
+                p.field_ut += Vector3::from_fn(|_, _| noise.sample(rng));
+                p.field_sigma_ut = sigma_ut;
+                p
+            })
+            .collect()
+    }
+
+    /// A symmetric iron, 40 stops on slopes up to 4° with noise: the free fit's rotation is its noise, so it is held at 0 (no
+    /// level heading off by it) but for about 0.27 % of swings, and what it measured is in every heading's 1σ.
+    /// The same iron turned by 0.4° about the vertical is found and
+    /// corrected. (Fitting the rotation wherever its 1σ was ≤ 0.2° took the noise for a rotation in every
+    /// one of these swings.)
+    #[test]
+    fn the_soft_irons_rotation_is_estimated_only_where_it_stands_out_of_its_noise() {
+        use rand::SeedableRng;
+        let a = Matrix3::new(1.06, 0.04, -0.03, 0.04, 0.95, 0.05, -0.03, 0.05, 1.02);
+        let h = Vector3::new(30.0, -20.0, 15.0);
+        let turn = 0.4_f64.to_radians();
+        let mut rotated = a;
+        rotated[(1, 0)] += turn;
+        rotated[(0, 1)] -= turn;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(81);
+        let reps: u32 = 100;
+        let (mut estimated, mut found) = (0u32, 0u32);
+        let mut z2 = 0.0;
+        for _ in 0..reps {
+            let inst = fit_installation(&noisy_poses(&a, &h, 4.0, 40, 0.02, &mut rng), reference())
+                .unwrap();
+            let (r, sd) = inst.rotation_measured_rad.unwrap();
+            assert!(sd.to_degrees() < 0.12, "1σ {}°", sd.to_degrees());
+            z2 += (r / sd).powi(2);
+            if inst.soft_iron_rotation_deg().is_some() {
+                estimated += 1;
+                continue;
+            }
+            let held = 0.5 * (inst.soft_iron[(1, 0)] - inst.soft_iron[(0, 1)]);
+            assert!(held.abs() < 1e-12);
+            // Held, what was measured is added to every heading's 1σ.
+            assert!(inst.held_rotation_sigma_deg() >= sd.to_degrees());
+            let with = fit_installation(
+                &noisy_poses(&rotated, &h, 4.0, 40, 0.02, &mut rng),
+                reference(),
+            )
+            .unwrap();
+            if let Some((r, sd)) = with.soft_iron_rotation_deg() {
+                found += 1;
+                assert!((r - 0.4).abs() < 4.0 * sd, "{r}° ± {sd}°");
+                assert_eq!(with.held_rotation_sigma_deg(), 0.0);
+            }
+        }
+        // The fit's own σ is the estimate's spread (χ² of r/σ per swing near 1).
+        let z_rms = (z2 / f64::from(reps)).sqrt();
+        assert!(z_rms > 0.6 && z_rms < 1.4, "RMS of r/σ {z_rms}");
+        assert!(
+            estimated <= 3,
+            "{estimated} of {reps} symmetric irons given a rotation"
+        );
+        assert!(
+            found >= (reps - estimated) * 9 / 10,
+            "0.4° found in {found} of {}",
+            reps - estimated
+        );
+    }
+
     #[test]
     fn slopes_make_the_vertical_column_observable() {
         let (a, h) = sample_installation();
@@ -1093,7 +1292,7 @@ mod tests {
     fn the_jacobian_matches_central_differences() {
         let (a, h) = sample_installation();
         let p = poses(&a, &h, 4.0, 20);
-        let param = Parametrisation::new(true);
+        let param = Parametrisation::new(true, true);
         let mut problem = InstallProblem {
             poses: &p,
             reference: reference(),
