@@ -22,8 +22,8 @@
 //!
 //! The block's rotation is two things the level data cannot tell apart: the module's yaw in the vehicle
 //! (turning both triads, never seen by the field) and an unsymmetric soft iron's own A (turning the field
-//! against the accelerometer). Tilted stops see the second through `d·m`: where the Fisher information fixes
-//! it to better than [`ROTATION_MAX_SIGMA_RAD`] it is measured, and it is estimated, as [`ROTATION_NAME`],
+//! against the accelerometer). Tilted stops see the second through `d·m`: where `a₃` is estimated and the
+//! Fisher information fixes it to better than [`ROTATION_MAX_SIGMA_RAD`] it is measured, and it is estimated, as [`ROTATION_NAME`],
 //! only where that measurement is beyond [`ROTATION_SIGNIFICANCE`] of its own 1σ (its 1σ then enters the
 //! card's A); otherwise it is held at 0 and `√(r² + σ²)` of what was measured is an error of every heading
 //! ([`Installation::held_rotation_sigma_deg`]). The module's yaw stays held.
