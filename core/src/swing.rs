@@ -243,7 +243,7 @@ pub fn swing_drive(
     match check_drive_mount_yaw(module, &section, drive, &mount) {
         Ok(None) => {}
         Ok(Some(note)) => notes.push(note),
-        Err(e) if a.force => notes.push(format!("warning (--force): {e}")),
+        Err(e) if a.force => notes.push(forced(&e)),
         Err(e) => return Err(SwingError::MountYaw(e)),
     }
     if inst.hard_iron_dominates() {
@@ -294,7 +294,7 @@ pub fn swing_drive(
                 if !a.force {
                     return Err(err);
                 }
-                notes.push(format!("warning (--force): {err}"));
+                notes.push(forced(&err));
             }
             // The course checked the mount's yaw: a note that the drive could not is now wrong.
             notes.retain(|n| !n.contains("mount's yaw was NOT checked"));
@@ -321,6 +321,14 @@ pub fn swing_drive(
         method,
         notes,
     })
+}
+
+/// A refusal that `--force` overrode, as the warning it becomes: its "nothing was written" is no longer true.
+fn forced(e: &dyn std::fmt::Display) -> String {
+    let text = e
+        .to_string()
+        .replace("nothing was written", "written anyway (--force)");
+    format!("warning (--force): {text}")
 }
 
 /// The declared mount's yaw against the drive's turns ([`mount_yaw::check_mount_yaw`]), read through the
@@ -949,6 +957,27 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
     use compassd_model::gnss::GnssFix;
+
+    /// A refusal overridden by `--force` said "nothing was written" in its warning, though the file was written.
+    #[test]
+    fn a_forced_refusal_does_not_say_nothing_was_written() {
+        let err = SwingError::CourseMountYaw {
+            offset_deg: -88.8,
+            sigma_deg: 0.4,
+            limit_deg: mount_yaw::MAX_YAW_OFF_DEG,
+            declared: Mount::NONE,
+            fits: Mount::parse("Yaw90").unwrap(),
+        };
+        assert!(err.to_string().contains("nothing was written"));
+        let warning = forced(&err);
+        assert!(
+            warning.starts_with("warning (--force): ")
+                && !warning.contains("nothing was written")
+                && warning.contains("written anyway (--force)")
+                && warning.contains("--mount Yaw90"),
+            "{warning}"
+        );
+    }
 
     fn fixes(from_s: f64, to_s: f64) -> Vec<GnssFix> {
         (0..)
