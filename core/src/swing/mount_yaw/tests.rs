@@ -83,7 +83,10 @@ fn a_drive_with_too_few_turns_cannot_tell() {
     let note = check_mount_yaw(&c, &short, &Mount::default())
         .unwrap()
         .unwrap();
-    assert!(note.contains("cannot tell"), "{note}");
+    assert!(
+        note.contains("NOT checked") && note.contains("cannot be told"),
+        "{note}"
+    );
 }
 
 #[test]
