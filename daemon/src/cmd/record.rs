@@ -53,6 +53,14 @@ struct GnssRecording {
     /// Device times of the first and the latest fix written.
     span: Option<(f64, f64)>,
     fixes: u64,
+    /// Device time of the latest fix taken (written or pending).
+    last_t_s: Option<f64>,
+    /// Fixes ahead of the latest sample, written once a sample reaches them: when the samples' processing lags
+    /// gpsd's (a loaded machine) a fix can map past the last sample, and one taken as the recording ends would
+    /// lie outside the raw CSV's span. Those left at the end are dropped.
+    pending: std::collections::VecDeque<GnssFix>,
+    /// Device time of the latest sample written.
+    latest_sample_s: Option<f64>,
 }
 
 impl GnssRecording {
@@ -74,6 +82,9 @@ impl GnssRecording {
             last_utc: None,
             span: None,
             fixes: 0,
+            last_t_s: None,
+            pending: std::collections::VecDeque::new(),
+            latest_sample_s: None,
         })
     }
 
@@ -89,16 +100,35 @@ impl GnssRecording {
         };
         // Written to 1 µs: a fix that would not come after the previous row's written time is not written.
         let us = |t: f64| (t * 1e6).round();
-        if g.t_s < start || self.span.is_some_and(|(_, last)| us(g.t_s) <= us(last)) {
+        if g.t_s < start || self.last_t_s.is_some_and(|last| us(g.t_s) <= us(last)) {
             return Ok(());
         }
         if g.implausible().is_some() {
             return Ok(());
         }
-        self.write(&g)
-            .with_context(|| format!("{}: cannot write", self.part.display()))?;
-        self.span = Some((self.span.map_or(g.t_s, |(first, _)| first), g.t_s));
-        self.fixes += 1;
+        self.last_t_s = Some(g.t_s);
+        self.pending.push_back(g);
+        self.release()
+    }
+
+    /// The samples reached device time `t_s`: the fixes up to it are written.
+    fn sample_written(&mut self, t_s: f64) -> anyhow::Result<()> {
+        self.latest_sample_s = Some(t_s);
+        self.release()
+    }
+
+    /// Writes the pending fixes that the latest sample has reached.
+    fn release(&mut self) -> anyhow::Result<()> {
+        let Some(reached) = self.latest_sample_s else {
+            return Ok(());
+        };
+        while let Some(g) = self.pending.front().copied().filter(|g| g.t_s <= reached) {
+            self.pending.pop_front();
+            self.write(&g)
+                .with_context(|| format!("{}: cannot write", self.part.display()))?;
+            self.span = Some((self.span.map_or(g.t_s, |(first, _)| first), g.t_s));
+            self.fixes += 1;
+        }
         Ok(())
     }
 
@@ -308,6 +338,9 @@ impl Recording<'_> {
         self.raw
             .write(t, s)
             .with_context(|| format!("{}: cannot write", self.output.display()))?;
+        if let Some((g, _)) = self.gnss.as_mut() {
+            g.sample_written(t)?;
+        }
         self.samples += 1;
         if self.terminal && self.samples % 100 == 0 {
             eprint!("\r{} samples, {:.1} s", self.samples, t - start);
@@ -392,9 +425,17 @@ mod tests {
         g.fix(&fix(200, 2.0, Some(10.0)), Some(5.0)).unwrap();
         g.fix(&fix(100, 2.0, Some(10.0)), Some(5.0)).unwrap();
         g.fix(&fix(400, 0.1, None), Some(5.0)).unwrap();
+        // Ahead of the latest sample (5.0 s): held until a sample reaches it.
+        assert_eq!((g.fixes, g.pending.len()), (0, 2));
+        g.sample_written(5.5).unwrap();
+        assert_eq!((g.fixes, g.pending.len()), (2, 0));
+        // Past the last sample when the recording ends: dropped, so every fix lies in the raw CSV's span.
+        g.fix(&fix(800, 3.0, Some(20.0)), Some(5.0)).unwrap();
+        assert_eq!(g.pending.len(), 1);
         // Before the recording's first sample: dropped.
         let mut early = GnssRecording::create(dir.path().join("early.csv")).unwrap();
         early.clock.sample(5.0, utc0 + Duration::from_millis(10));
+        early.sample_written(5.0).unwrap();
         early.fix(&fix(0, 1.0, None), Some(5.0)).unwrap();
         assert_eq!(early.fixes, 0);
         early.finish(compassd_config::DEFAULT_GPSD).unwrap();
