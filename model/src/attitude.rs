@@ -273,12 +273,8 @@ const SEAWAY_BLEND_S: f64 = 2.0;
 /// tilt through the first seconds of waves (truth-model seaway seed 29: 38° off at 5 s, its 1σ 9°), and what
 /// is faded in is that error (seeds 21-30 without GNSS, 2 s: 3.456°, 0.5 s: see docs/estimator.md).
 const UNDECIDED_BLEND_S: f64 = 0.5;
-/// With GNSS, while the kind is undecided: above this running mean of the road model's velocity NIS (2 where
-/// it fits) a swing ([`swell::Swell::swinging`]) mixes the plain tilt compensation into the served down (see
-/// [`AttitudeEstimator::undecided_mix`]). Both must say it: the swing alone is also a land vehicle's turn in
-/// the swell's first seconds, the NIS alone also a poor receiver's or a wrong clock's.
-const UNDECIDED_SWING_NIS: f64 = 4.0;
-/// The plain tilt compensation's weight in that mix: the road model and the hull's are equally likely.
+/// The plain tilt compensation's weight in the undecided mix ([`AttitudeEstimator::undecided_mix`], measuring
+/// only): the road model and the hull's are equally likely.
 const UNDECIDED_MIX_W: f64 = 0.5;
 /// Time constant of the specific force's low-pass in that mix, s.
 const UNDECIDED_MIX_LP_S: f64 = 0.05;
@@ -840,8 +836,8 @@ pub struct AttitudeEstimator {
     /// stops or the kind is decided ([`AttitudeEstimator::undecided_swing_aided`]).
     swing_misfit: bool,
     misfit_since: Option<f64>,
-    /// The plain tilt compensation's weight in the served down while an undecided kind swings with the road
-    /// model's NIS high ([`Self::undecided_mix`]), 0 … [`UNDECIDED_MIX_W`].
+    /// The plain tilt compensation's weight in the served down while an undecided kind swings without GNSS
+    /// under `ATT_TOGGLES` 1073741824 ([`Self::undecided_mix`]), 0 … [`UNDECIDED_MIX_W`].
     hull_w: f64,
     /// The specific force low-passed for that mix, m/s².
     mix_f: Option<Vector3<f64>>,
@@ -856,9 +852,8 @@ pub struct AttitudeEstimator {
     /// from the 0.2 s window's stop; 32768: those blocks from 0.1 s into the stop; 65536: no 1σ for a stop not
     /// yet seen, see [`AttitudeEstimator::stop_begun_var`]; 131072: a stop's down followed at 30°/s; 262144: a
     /// stop served only until the filter has it; 1048576: no 1σ from the road model's NIS while the kind is
-    /// undecided, see `road_misfit`; 268435456: no plain tilt compensation mixed in while an undecided kind
-    /// swings with GNSS, see `undecided_mix`; 1073741824: without GNSS, an undecided kind served as before the
-    /// rate tests alone served the plain and a stop had to last to decide it, see `undecided_swing`).
+    /// undecided, see `road_misfit`; 1073741824: without GNSS, an undecided kind served as before the rate tests
+    /// alone served the plain and a stop had to last to decide it, see `undecided_swing` and `undecided_mix`).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -2251,25 +2246,25 @@ impl AttitudeEstimator {
             && self.swell.swinging()
     }
 
-    /// While the kind is undecided, with GNSS: the down swinging as a hull's does with the road model's
-    /// velocity NIS above [`UNDECIDED_SWING_NIS`]: two models, neither known to hold (without GNSS the swell's
-    /// rate tests serve the plain, [`Self::undecided_swing`]). The road model's down
-    /// (right on land) and the plain tilt compensation's (nearer at sea: the road model does not follow the
-    /// waves' roll) are mixed with weights `1 − w`, `w`; the mixture's variance adds `w (1 − w) θ²` (θ the
+    /// The former service of an undecided swing without GNSS, kept for measuring (`ATT_TOGGLES` 1073741824,
+    /// never otherwise): while the swell's rate tests say a rotation, the road model's down and the plain tilt
+    /// compensation's are mixed with weights `1 − w`, `w`; the mixture's variance adds `w (1 − w) θ²` (θ the
     /// angle between the two) to the tilt's, per axis. The weight turns to [`UNDECIDED_MIX_W`] over
-    /// [`UNDECIDED_BLEND_S`] (no jump of the heading) and back when the swing stops or the kind is decided;
-    /// it holds while the swing lasts, whatever the NIS does meanwhile. Measured on the truth model's seaways
-    /// 21-30, GNSS 5 Hz, the undecided samples: see docs/estimator.md (`ATT_TOGGLES` 268435456: off).
-    /// Returns the served down and the variance to add, rad².
+    /// [`UNDECIDED_BLEND_S`] (no jump of the heading) and back when the rotation stops or the kind is decided.
+    /// (Its branch with GNSS was removed: the seaway path serves that swing, [`Self::undecided_swing_aided`],
+    /// and the branch changed no harness figure to the digit.) Returns the served down and the variance to
+    /// add, rad².
     fn undecided_mix(
         &mut self,
         s: &AttitudeSample,
         down: &Vector3<f64>,
         dt: f64,
     ) -> (Vector3<f64>, f64) {
-        // The accelerometer low-passed over UNDECIDED_MIX_LP_S: a sample's own vibration (a land vehicle's,
-        // whose turn swung in the swell's first seconds with a poor receiver's NIS) moved the heading by 5° from
-        // one sample to the next; a wave's roll moves it by a few tenths of a degree over that time.
+        if !self.toggle(1073741824) {
+            return (*down, 0.0);
+        }
+        // The accelerometer low-passed over UNDECIDED_MIX_LP_S: a sample's own vibration moved the heading by
+        // 5° from one sample to the next; a wave's roll moves it by a few tenths of a degree over that time.
         let a = if dt > 0.0 {
             dt / (UNDECIDED_MIX_LP_S + dt)
         } else {
@@ -2280,17 +2275,10 @@ impl AttitudeEstimator {
             .map_or(s.accel_mps2, |p| p + (s.accel_mps2 - p) * a);
         self.mix_f = Some(f);
         let plain = -f.try_normalize(1e-12).unwrap_or(s.accel_mps2.normalize());
-        let aided_on = !self.toggle(268435456)
-            && self.v.is_some()
-            && self.swell.swinging()
-            && (self.hull_w > 0.0 || self.misfit_mean > UNDECIDED_SWING_NIS);
-        // Without GNSS the rate tests serve the plain (`undecided_swing`); the old mix before the swing first
-        // turned back only with `ATT_TOGGLES` 1073741824, for measuring.
-        let unaided_on = self.toggle(1073741824)
+        let on = self.kind_undecided()
             && self.v.is_none()
             && self.nis_t.is_none()
             && self.swell.rotating();
-        let on = self.kind_undecided() && (aided_on || unaided_on);
         let step = if dt > 0.0 {
             UNDECIDED_MIX_W * dt / UNDECIDED_BLEND_S
         } else {

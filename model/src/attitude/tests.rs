@@ -1159,7 +1159,7 @@ struct TruthScore {
     /// tilt compensation or the marine model while a swing is seen, see [`AttitudeEstimator::undecided_swing`]).
     undecided_any: Vec<(f64, f64, f64)>,
     /// Moving samples whose served down mixed in the plain tilt compensation (see
-    /// [`AttitudeEstimator::undecided_mix`]).
+    /// [`AttitudeEstimator::undecided_mix`]: only under `ATT_TOGGLES` 1073741824).
     mixed: usize,
     /// Moving errors and 1σ by the quality that served them.
     by_quality: std::collections::BTreeMap<&'static str, (Vec<f64>, Vec<f64>)>,
@@ -1817,11 +1817,14 @@ fn truth_model() {
         "  undecided, road model (pooled): {n} moving samples, RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %",
         100.0 * w
     );
-    println!(
-        "  undecided, the plain tilt compensation mixed in: {} moving samples ({:.2} % of moving)",
-        all.mixed,
-        100.0 * all.mixed as f64 / all.moving.len().max(1) as f64
-    );
+    // Only the former service without GNSS mixes (`ATT_TOGGLES` 1073741824).
+    if all.mixed > 0 {
+        println!(
+            "  undecided, the plain tilt compensation mixed in: {} moving samples ({:.2} % of moving)",
+            all.mixed,
+            100.0 * all.mixed as f64 / all.moving.len().max(1) as f64
+        );
+    }
     let (n, e, sg, w) = all.undecided_any_line();
     println!(
         "  undecided, any model (pooled): {n} moving samples, RMS {e:.2}°, RMS 1σ {sg:.2}°, within 2σ {:.1} %",
@@ -3338,12 +3341,12 @@ fn with_gnss_an_undecided_hulls_road_model_widens_its_sigma_by_its_innovations()
     // 75.0 % of those samples within 2σ pooled. The moving tilt's covariance scaled by the NIS over its degrees
     // of freedom: 83.9 % (`ATT_TOGGLES=1048576`: as before). Seeds 25, 28 and 30 were 7° off within 5 s while
     // the NIS mean was still near 6 (74, 69, 38 %): there the down swings as a hull's and the NIS is above 4,
-    // and the plain tilt compensation is mixed in (`undecided_mix`): 89.9 %, RMS 3.42 → 2.76°
-    // (`ATT_TOGGLES=268435456`: 83.9 %). Seed 23's calm sea (the NIS below 2, no swing) is most of the rest.
-    // Merged with the seaway path serving an undecided swing whose road model does not fit (NIS mean above 2,
-    // `undecided_swing_aided`; the whole seaways' moving RMS 1.606 → 1.567°, GNSS 1 Hz held out 2.022 →
-    // 1.719°), these samples are the marine filter's first seconds where the NIS is between 2 and 4: 88.3 %,
-    // RMS 3.78° (`ATT_TOGGLES=2097152`: 89.9 %, 2.76°). The bars are what the merge reaches, not the goal (90 %).
+    // and mixing the plain tilt compensation in gave 89.9 %, RMS 3.42 → 2.76°. Seed 23's calm sea (the NIS
+    // below 2, no swing) is most of the rest. The seaway path now serves an undecided swing whose road model
+    // does not fit (NIS mean above 2, `undecided_swing_aided`; the whole seaways' moving RMS 1.606 → 1.567°,
+    // GNSS 1 Hz held out 2.022 → 1.719°), which left that mix nothing to change (removed); these samples are
+    // the marine filter's first seconds where the NIS is between 2 and 4: 88.3 %, RMS 3.78°
+    // (`ATT_TOGGLES=2097152`: the road model serves them). The bars are what that reaches, not the goal (90 %).
     let (mut n, mut within) = (0, 0);
     let mut e2 = 0.0;
     for seed in 21..=30 {
