@@ -29,7 +29,7 @@ use compassd_config::CalibrationPolicy;
 use compassd_model::attitude::AttitudeError;
 use compassd_model::heading_offset::HeadingOffsetError;
 use compassd_model::install_pipeline::{
-    calibrate_installation, check_down, judge_installation, InstallationGateFailure,
+    calibrate_installation, check_down, check_tilt, judge_installation, InstallationGateFailure,
     InstallationOutcome, MountMismatch,
 };
 
@@ -237,6 +237,15 @@ pub fn swing_drive(
     let corrector = mount.mounted_corrector(&module.bench_corrector());
     let (stops, driving) = find_stops(&corrector, drive, &mount, a)?;
     let (judged, method) = fit_installation(module, &stops, a, &mut notes)?;
+    // A tilt within the gross limit is told only once the stops fit one installation: the coverage and χ²
+    // refusals come first (a wrong module's calibration tilts the stops' down as well).
+    if judged.consistent() {
+        let kept: Vec<_> = (0..stops.len().saturating_sub(driving))
+            .filter(|i| !judged.rejected.contains(i))
+            .map(|i| stops[i])
+            .collect();
+        check_tilt(&kept, &judged.installation, &mount)?;
+    }
     let (inst, card) = (&judged.installation, &judged.card);
     let mut section = InstallationSection::from_estimate(inst, card, method);
     section.mount = Some(mount.to_string());

@@ -477,6 +477,24 @@ impl<'a> VehicleRun<'a> {
             }
         }
         let state = self.state();
+        // A smaller tilt once the stops fit one installation (swing's order: coverage and χ² first).
+        if let Some(o) = state.estimate.as_ref().filter(|o| o.consistent()) {
+            let seen =
+                compassd_model::install::vehicle_poses(&self.corrector, self.detector.poses());
+            let kept: Vec<_> = seen
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| !o.rejected.contains(i))
+                .map(|(_, p)| *p)
+                .collect();
+            if let Err(e) = compassd_model::install_pipeline::check_tilt(
+                &kept,
+                &o.installation,
+                &self.opts.mount,
+            ) {
+                return Err(VehicleError::Mount(e));
+            }
+        }
         if let Some(o) = state.estimate.as_ref() {
             self.layer = Some(o.installation.clone());
         }

@@ -289,37 +289,141 @@ fn mount_of(r: &Matrix3<f64>) -> Mount {
 /// Why a drive does not fit the declared mount.
 #[derive(Debug, Clone, Copy, PartialEq, Error)]
 #[error(
-    "the stops' down is {off_deg:.0}° from the vehicle's down with the mount {declared}: the module is not mounted \
-     as declared; give --mount {fits} (its heading about the vertical cannot be told from the stops: check the \
-     module's x arrow points forward)"
+    "the stops' down is {off_deg:.1}° ± {sigma_deg:.1}° (1σ, from {stops} stops) from the vehicle's down with the \
+     mount {declared}, beyond the {limit_deg:.1}° that road slopes and the estimator's own allowance explain: the \
+     module is not mounted as declared (a tilted module reads its tilt as the road's, and the heading while \
+     driving suffers); give --mount {fits} (its heading about the vertical cannot be told from the stops: check \
+     the module's x arrow points forward)"
 )]
 pub struct MountMismatch {
     /// The angle between the stops' mean down and the vehicle's, degrees.
     pub off_deg: f64,
+    /// Its 1σ per axis: the stops' scatter, floored at the road slopes' ([`SLOPE_SIGMA_DEG`]), degrees.
+    pub sigma_deg: f64,
+    /// The stops it is the mean of.
+    pub stops: usize,
+    /// The most the stops' mean down may be off for this check, degrees.
+    pub limit_deg: f64,
     /// The mount declared.
     pub declared: Mount,
-    /// The standard mount that fits.
+    /// The mount that fits: a standard one when it levels the stops to within `limit_deg`, else custom angles.
     pub fits: Mount,
 }
 
+/// The most a mount may be off before any fit ([`check_down`]), degrees: a wrong standard mount (90° and more)
+/// or a bracket far from level, told before the stops are fitted through it.
+pub const GROSS_DOWN_LIMIT_DEG: f64 = 20.0;
+
 /// The most a standard mount may leave of the stops' tilt for it to be the advice, degrees (road slopes and
-/// camber average to a few degrees over a swing's stops).
+/// camber average to a few degrees over a swing's stops); beyond it, custom angles.
 const MOUNT_FIT_LEFT_DEG: f64 = 5.0;
 
+/// A module tilted this much in the vehicle needs no declared mount, degrees: the attitude estimator's `μ` (the
+/// velocity's elevation out of the module's xy plane, the module's pitch in the vehicle, prior 1σ 2.9°) takes it,
+/// and a roll does not move the velocity out of that plane. Measured on a road drive with GNSS 5 Hz (road91, the
+/// module pitched by rotating its raw columns), moving RMS undeclared against declared: 3° 0.665° / 0.648°
+/// (noise), 5° 0.744° / 0.617°, 8° 1.124° / 0.618°, 12° 1.114° / 0.648°.
+pub const TILT_ABSORBED_DEG: f64 = 3.0;
+
+/// 1σ of one stop's down about the vehicle's mean attitude, per axis, degrees: road slopes and camber. It floors
+/// what the stops' own scatter says: stops at clustered headings (on one grade, or a wrong module's calibration
+/// tilting them alike) scatter little about a mean that is still off by a slope.
+pub const SLOPE_SIGMA_DEG: f64 = 3.0;
+
+/// The stops' mean down (not normalised) and its 1σ per axis, degrees. A stop's slope is
+/// `max(scatter, SLOPE_SIGMA_DEG)`, `scatter` the per-axis RMS angle of the stops' downs from their mean; it
+/// averages over the `n` stops (to `/√n`) only when `round` (their headings go round: a slope at one heading
+/// is the opposite at the reverse), else stays one stop's.
+fn mean_down(stops: &[VehiclePose], round: bool) -> (Vector3<f64>, f64) {
+    let sum = stops.iter().map(|p| p.down).sum::<Vector3<f64>>();
+    let n = stops.len();
+    let Some(mean) = sum.try_normalize(1e-12) else {
+        return (sum, f64::NAN);
+    };
+    let scatter = if n >= 3 {
+        let ms = stops
+            .iter()
+            .filter_map(|p| p.down.try_normalize(1e-12))
+            .map(|d| d.dot(&mean).clamp(-1.0, 1.0).acos().to_degrees().powi(2))
+            .sum::<f64>();
+        // Two axes share the squared angle; one degree of freedom per axis went into the mean.
+        (ms / (2.0 * (n as f64 - 1.0))).sqrt()
+    } else {
+        0.0
+    };
+    let one = scatter.max(SLOPE_SIGMA_DEG);
+    let sigma = if round {
+        one / (n.max(1) as f64).sqrt()
+    } else {
+        one
+    };
+    (sum, sigma)
+}
+
+/// The most the stops' mean down may be from the vehicle's once fitted ([`check_tilt`]), degrees: what the
+/// estimator takes without a declared mount ([`TILT_ABSORBED_DEG`]), or 3σ of the mean where the stops' slopes
+/// leave it less known.
+pub fn tilt_limit_deg(sigma_deg: f64) -> f64 {
+    if sigma_deg.is_finite() {
+        TILT_ABSORBED_DEG.max(3.0 * sigma_deg)
+    } else {
+        TILT_ABSORBED_DEG
+    }
+}
+
 /// The stops of a vehicle are level on average: their mean down in the mounted frame must be the vehicle's
-/// `z`. When it is not (by more than road slopes explain), say which mount fits.
+/// `z`. Before any fit, only a gross mismatch ([`GROSS_DOWN_LIMIT_DEG`]: a wrong standard mount) is told, and
+/// which mount fits; [`check_tilt`] tells a smaller tilt once the stops are fitted.
 pub fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMismatch> {
-    let mean = stops.iter().map(|p| p.down).sum::<Vector3<f64>>();
-    let Some((fit, left_deg)) = mount_from_down(&mean, 20.0) else {
+    let (mean, sigma_deg) = mean_down(stops, false);
+    down_within(
+        stops.len(),
+        &mean,
+        sigma_deg,
+        GROSS_DOWN_LIMIT_DEG,
+        declared,
+    )
+}
+
+/// A module tilted in the vehicle beyond what road slopes explain ([`tilt_limit_deg`]), told only once the stops
+/// fit one installation (the χ² gate passed) and their coverage is known: `stops` the static stops (no readings
+/// taken while driving, whose down is the stops' mean), `installation` their fit, in whose frame the headings
+/// are judged to go round. The advice: the custom mount that levels them (or a standard one that does).
+pub fn check_tilt(
+    stops: &[VehiclePose],
+    installation: &Installation,
+    declared: &Mount,
+) -> Result<(), MountMismatch> {
+    let round = !stops.is_empty()
+        && crate::install::missing_heading_sectors_in(stops, Some(installation)).is_empty();
+    let (mean, sigma_deg) = mean_down(stops, round);
+    down_within(
+        stops.len(),
+        &mean,
+        sigma_deg,
+        tilt_limit_deg(sigma_deg),
+        declared,
+    )
+}
+
+/// The mismatch when the mean down `mean` of `stops` stops is more than `limit_deg` from the vehicle's.
+fn down_within(
+    stops: usize,
+    mean: &Vector3<f64>,
+    sigma_deg: f64,
+    limit_deg: f64,
+    declared: &Mount,
+) -> Result<(), MountMismatch> {
+    let Some((fit, left_deg)) = mount_from_down(mean, limit_deg) else {
         return Ok(());
     };
     let off_deg = mean
         .try_normalize(1e-12)
         .map_or(f64::NAN, |d| d.z.clamp(-1.0, 1.0).acos().to_degrees());
-    // No standard mount levels the stops (a module bolted at 20° of pitch): the smallest rotation that takes
+    // No standard mount levels the stops (a module bolted at 12° of pitch): the smallest rotation that takes
     // their down to the vehicle's, as custom angles (its yaw, as always, unknown from the stops).
-    let fit = if left_deg > MOUNT_FIT_LEFT_DEG {
-        Rotation3::rotation_between(&mean, &Vector3::z())
+    let fit = if left_deg > limit_deg.min(MOUNT_FIT_LEFT_DEG) {
+        Rotation3::rotation_between(mean, &Vector3::z())
             .map_or(fit.vehicle_from_module(), |r| *r.matrix())
     } else {
         fit.vehicle_from_module()
@@ -337,6 +441,9 @@ pub fn check_down(stops: &[VehiclePose], declared: &Mount) -> Result<(), MountMi
     }
     Err(MountMismatch {
         off_deg,
+        sigma_deg,
+        stops,
+        limit_deg,
         declared: *declared,
         fits,
     })

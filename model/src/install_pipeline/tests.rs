@@ -237,3 +237,76 @@ fn a_module_tilted_off_every_standard_mount_is_told_the_custom_angles_that_level
     let err = check_down(&poses, &Mount::default()).unwrap_err();
     assert_eq!(err.fits.to_string(), "Roll180", "{err}");
 }
+
+/// `stops(7, n, slope_deg)` read by a module mounted `roll=0,pitch=pitch_deg,yaw=0` (module → vehicle): its
+/// own axes see the vehicle's down and field turned back.
+fn pitched(n: usize, slope_deg: f64, pitch_deg: f64) -> Vec<VehiclePose> {
+    let tilt = nalgebra::Rotation3::from_euler_angles(0.0, -pitch_deg.to_radians(), 0.0);
+    stops(7, n, slope_deg, |_| Vector3::zeros())
+        .into_iter()
+        .map(|p| VehiclePose {
+            down: tilt * p.down,
+            field_ut: tilt * p.field_ut,
+            ..p
+        })
+        .collect()
+}
+
+/// A module tilted 6° or 12° in the vehicle (within the gross 20° that `check_down` tells before the fit) is
+/// refused once fitted, with the custom mount that levels it; read through that mount the same stops pass; 2°
+/// is left to the estimator.
+#[test]
+fn a_module_tilted_beyond_what_the_slopes_explain_is_refused_with_the_mount_that_levels_it() {
+    for pitch_deg in [6.0, 12.0] {
+        let poses = pitched(12, 2.0, pitch_deg);
+        assert!(check_down(&poses, &Mount::default()).is_ok());
+        let inst = fit_installation(&poses, reference()).unwrap();
+        let err = check_tilt(&poses, &inst, &Mount::default()).unwrap_err();
+        // The stops' own slopes do not average to exactly 0 over 12 stops.
+        assert!((err.off_deg - pitch_deg).abs() < 1.0, "{err}");
+        // Twelve stops round the circle: the slopes' 3° over √12.
+        assert!(
+            (err.sigma_deg - SLOPE_SIGMA_DEG / 12f64.sqrt()).abs() < 1e-9,
+            "{err}"
+        );
+        assert!((err.limit_deg - TILT_ABSORBED_DEG).abs() < 1e-9, "{err}");
+        assert!(err.fits.name.is_none(), "{err}");
+        assert!((err.fits.pitch_deg - pitch_deg).abs() < 1.0, "{err}");
+        assert!(err.fits.roll_deg.abs() < 1.0, "{err}");
+        assert!(err.fits.yaw_deg.abs() < 0.5, "{err}");
+        let s = err.to_string();
+        assert!(s.contains("--mount roll=") && s.contains("1σ"), "{s}");
+        let r = err.fits.vehicle_from_module();
+        let mounted: Vec<VehiclePose> = poses
+            .iter()
+            .map(|p| VehiclePose {
+                down: r * p.down,
+                field_ut: r * p.field_ut,
+                ..*p
+            })
+            .collect();
+        let inst = fit_installation(&mounted, reference()).unwrap();
+        assert!(check_tilt(&mounted, &inst, &err.fits).is_ok(), "{err}");
+    }
+    let poses = pitched(12, 2.0, 2.0);
+    let inst = fit_installation(&poses, reference()).unwrap();
+    assert!(check_tilt(&poses, &inst, &Mount::default()).is_ok());
+}
+
+/// Stops at clustered headings do not average their slopes out, however little they scatter: three of them
+/// 4° off are not refused (their σ stays one stop's slope, the limit 9°), where the same module's stops round
+/// the circle are.
+#[test]
+fn stops_at_clustered_headings_are_not_refused_for_a_tilt_their_slopes_explain() {
+    let poses = pitched(12, 0.5, 4.0);
+    let inst = fit_installation(&poses, reference()).unwrap();
+    let err = check_tilt(&poses, &inst, &Mount::default()).unwrap_err();
+    assert!((err.off_deg - 4.0).abs() < 0.5, "{err}");
+    // Headings 3°, 33°, 63°: one sector of eight covered thrice, the rest missing.
+    let clustered = &poses[..3];
+    let (_, sigma) = mean_down(clustered, false);
+    assert!((sigma - SLOPE_SIGMA_DEG).abs() < 1e-9, "{sigma}");
+    assert!(check_tilt(clustered, &inst, &Mount::default()).is_ok());
+    assert!((tilt_limit_deg(f64::NAN) - TILT_ABSORBED_DEG).abs() < 1e-12);
+    assert!((tilt_limit_deg(3.0) - 9.0).abs() < 1e-12);
+}
