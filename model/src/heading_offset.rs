@@ -305,17 +305,22 @@ fn combine_stretches(stretches: &[Vec<(f64, f64)>]) -> HeadingOffset {
     let total: f64 = means.iter().map(|m| m.1).sum();
     let mean = means.iter().map(|(m, w)| m * w).sum::<f64>() / total;
     // Scatter of the stretches' means about the mean (the fixes of one stretch share its errors): the
-    // variance of a weighted mean of k independent values, Σ wₛ²(mₛ − m)² / (Σ wₛ)², with k/(k − 1) for the
-    // mean estimated from them. With equal weights per fix this is the scatter of the means weighted by their
-    // fixes.
+    // variance of a weighted mean of k independent values, Σ wₛ²(mₛ − m)² / (Σ wₛ)². Each residual is taken
+    // against the mean of the others, (mₛ − m)/(1 − hₛ) with hₛ = wₛ/Σw its share of the weight (the jackknife):
+    // a stretch that holds nearly all the weight (the others' headings 90° unsure, as with a module turned in
+    // its mount) is nearly the mean itself, and its own residual said ±0.00°. The factor (k − 1)/k makes equal
+    // shares the unbiased k/(k − 1) of independent values.
     let k = means.len() as f64;
     let var = means
         .iter()
-        .map(|(m, w)| (w * (m - mean)).powi(2))
+        .map(|(m, w)| {
+            let share = (w / total).min(1.0 - 1e-9);
+            (w * (m - mean) / (1.0 - share)).powi(2)
+        })
         .sum::<f64>()
         / (total * total)
-        * k
-        / (k - 1.0);
+        * (k - 1.0)
+        / k;
     HeadingOffset {
         offset_deg: heading_difference_deg(crate::heading::wrap_360(pivot + mean), 0.0),
         sigma_deg: var.sqrt(),
@@ -365,6 +370,29 @@ mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_distr::{Distribution, Normal};
+
+    /// One stretch holding nearly all the weight (the other stretches' headings 90° unsure, as `swing --gnss`
+    /// saw with a module turned 90° in its mount): the stretch is the mean, and its own residual said A ± 0.00°
+    /// (0.0005°) although the others put it 0.5° away. Against the others' mean its 1σ is about that; equal
+    /// weights keep the plain scatter of the means.
+    #[test]
+    fn a_stretch_holding_the_weight_does_not_make_the_sigma_zero() {
+        let stretch = |r: f64, w: f64| vec![(r, w); 80];
+        let mut stretches = vec![stretch(-90.1, 0.25)];
+        for k in 0..9 {
+            stretches.push(stretch(-90.6 + 0.4 * (k as f64 * 1.3).sin(), 1.0 / 8100.0));
+        }
+        let est = combine_stretches(&stretches);
+        assert!((est.offset_deg + 90.1).abs() < 0.01, "{est:?}");
+        assert!(est.sigma_deg > 0.3 && est.sigma_deg < 1.0, "{est:?}");
+        let equal: Vec<Vec<(f64, f64)>> = (0..10).map(|k| stretch(k as f64 * 0.1, 1.0)).collect();
+        let est = combine_stretches(&equal);
+        // The means 0, 0.1, …, 0.9: their standard deviation 0.3028 over √10.
+        assert!(
+            (est.sigma_deg - 0.302_765 / 10f64.sqrt()).abs() < 1e-5,
+            "{est:?}"
+        );
+    }
 
     /// A seeded drive: straight legs at random courses joined by turns at 10°/s and stops; GNSS at 1 Hz with
     /// course noise 0.3°·(10 m/s / speed), the compass at 10 Hz reading `true heading − declination − A` plus
