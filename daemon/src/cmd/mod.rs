@@ -137,13 +137,14 @@ pub(crate) fn load_config(device: &DeviceOptions) -> anyhow::Result<(Config, Opt
 /// `installation.mount` that names no mount: the configuration checks cannot parse a mount (that is
 /// `compassd_model::mount`), so the commands that read the file do.
 #[derive(Debug, thiserror::Error)]
-#[error("{file}: installation.mount: {source}")]
+// The reason is in the message, not a `#[source]`: the error is printed with its chain (`{:#}`), which said
+// the reason twice.
+#[error("{file}: installation.mount: {reason}")]
 pub(crate) struct MountConfigError {
     /// The configuration file (or "the built-in defaults").
     file: String,
     /// Why it is not a mount.
-    #[source]
-    source: compassd_model::mount::MountError,
+    reason: compassd_model::mount::MountError,
 }
 
 /// Refuses an `installation.mount` that is not a mount (exit 78). The service took `"Yaw91"` or
@@ -154,12 +155,12 @@ pub(crate) fn check_mount(
 ) -> Result<(), MountConfigError> {
     compassd_model::mount::Mount::parse(&config.installation.mount)
         .map(drop)
-        .map_err(|source| MountConfigError {
+        .map_err(|reason| MountConfigError {
             file: path.map_or_else(
                 || "the built-in defaults".to_owned(),
                 |p| p.display().to_string(),
             ),
-            source,
+            reason,
         })
 }
 
@@ -269,6 +270,8 @@ mod tests {
                 text.starts_with(&format!("{}: installation.mount: ", file.display())),
                 "{text}"
             );
+            // Said once: the reason was both the message's and its chain's.
+            assert_eq!(text.matches("is not a").count(), 1, "{text}");
             assert_eq!(code_for(&e), CONFIG, "{text}");
         }
     }
