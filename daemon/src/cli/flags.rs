@@ -445,7 +445,9 @@ pub struct ApplyArgs {
     /// Who makes heading, roll and pitch: `auto` (the attitude estimator on a vehicle: the calibration has an
     /// installation layer, or --gnss is given; else each row's own tilt compensation), `estimator`, `plain`.
     /// A boat with its --gnss and --antenna-m: `estimator` (a seaway is detected and served by the marine
-    /// filter); a boat without GNSS: `plain` (the seconds before the detection make the estimator worse).
+    /// filter, from the first sample with --vehicle boat); a boat without GNSS: --vehicle boat (the plain
+    /// tilt compensation's headings with the marine model's 1σ; undeclared, the seconds before the detection
+    /// make the estimator worse).
     #[arg(long, value_enum, default_value_t = ApplyAttitude::Auto)]
     pub attitude: ApplyAttitude,
     /// Where the GNSS antenna was from the module, metres in the vehicle's axes: forward, starboard, down (a
@@ -482,7 +484,8 @@ pub enum ApplyAttitude {
     Auto,
     /// The attitude estimator (the road model; a seaway detected: the marine filter with GNSS, else plain).
     Estimator,
-    /// Each row's own tilt compensation (hand-held, turntable, a boat without GNSS).
+    /// Each row's own tilt compensation (hand-held, turntable). A boat without GNSS: `--vehicle boat` serves
+    /// the same headings with the marine model's 1σ.
     Plain,
 }
 
