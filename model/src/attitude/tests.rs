@@ -1601,15 +1601,29 @@ fn truth_run_vibrating(
                         score.undecided.push((t, err, out.heading_sigma_deg));
                     }
                 }
+                // Per undecided moving sample: the error, the 1σ, the plain's error, and what the estimator has
+                // that could say a hull (the swell's statistics, the road model's matched NIS, the served down's
+                // dip against the calibration's: a tilt error along the field's meridian shows there).
                 if std::env::var("ATT_DEBUG_UNDECIDED").is_ok() && est.kind_undecided() {
                     println!(
-                        "undecided {t:.2} err {err:.2} σ {:.2} plain {plain_err:.2} {} swinging {} misfit {:.2} parts {:?} age {:.1}",
+                        "undecided {t:.2} err {err:.2} σ {:.2} plain {plain_err:.2} {} swinging {} misfit {:.2} parts {:?} age {:.1} elevation RMS {:.2}° rate {:.2}°/s; across the field's plane, the down's rate {:.2}°/s the field's {:.2}°/s; swing {:.2}°; matched misfit {:.2}; served dip − the calibration's {:.2}°",
                         out.heading_sigma_deg,
                         out.quality.as_str(),
                         est.swell.swinging(),
                         est.misfit_mean,
                         est.swell.swing_parts(),
-                        est.swell.age_s()
+                        est.swell.age_s(),
+                        est.swell.em2.sqrt().to_degrees(),
+                        est.swell.em_rate2.sqrt().to_degrees(),
+                        est.swell.ee_rate2.sqrt().to_degrees(),
+                        est.swell.me_rate2.sqrt().to_degrees(),
+                        est.swell.swing2.sqrt().to_degrees(),
+                        est.misfit_matched_mean,
+                        est.out_served
+                            .zip(est.s.dip_deg)
+                            .map_or(f64::NAN, |(d, dip)| {
+                                d.dot(&m.normalize()).clamp(-1.0, 1.0).asin().to_degrees() - dip
+                            })
                     );
                 }
                 let q = score.by_quality.entry(out.quality.as_str()).or_default();
