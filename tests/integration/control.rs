@@ -410,3 +410,106 @@ fn status_without_the_services_configuration_says_where_it_looked_and_what_to_pa
     let doc: serde_json::Value = serde_json::from_slice(&with.stdout).unwrap();
     assert_eq!(doc["link"], "waiting", "{doc:#}");
 }
+
+/// A configuration file made invalid while the service runs on it (the SIGHUP that would have reloaded it
+/// refused, the running configuration kept): `compassd status --config FILE` still reaches the service through
+/// the file's own `service.state_dir` and prints its status, with a warning that the file is invalid (what is
+/// wrong, what to do), exit 0; `--json` carries the warning as `config_warning`. It exited 78 on the file's
+/// error.
+#[test]
+fn status_reaches_the_service_when_its_configuration_file_became_invalid() {
+    use crate::process::{signal, wait_exit};
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let config = d.join("compassd.toml");
+    let service = format!(
+        "[service]\nstate_dir = {:?}\n",
+        d.join("state").display().to_string()
+    );
+    std::fs::write(
+        &config,
+        format!("[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n{service}"),
+    )
+    .unwrap();
+    let by_hand = |cmd: &mut std::process::Command| {
+        cmd.env_remove("RUNTIME_DIRECTORY")
+            .env_remove("XDG_RUNTIME_DIR")
+            .env_remove("JOURNAL_STREAM")
+            .env_remove("NOTIFY_SOCKET");
+    };
+    let log = d.join("service.log");
+    let mut run = std::process::Command::new(compassd_bin());
+    run.arg("run")
+        .arg("--config")
+        .arg(&config)
+        .arg("--port")
+        .arg(d.join("compass0"))
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap());
+    by_hand(&mut run);
+    let mut child = run.spawn().unwrap();
+    let socket = d.join("state").join("control.sock");
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while !socket.exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no socket at {}",
+            socket.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // The file now invalid (a value out of its range), and the service told to reload it: it keeps running.
+    std::fs::write(
+        &config,
+        format!("[output]\nnmea_tcp = \"not an address\"\n\n{service}"),
+    )
+    .unwrap();
+    signal(&child, "HUP");
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while !std::fs::read_to_string(&log)
+        .unwrap_or_default()
+        .contains("keeping the running configuration")
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the refused reload not logged: {}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let status = |args: &[&std::ffi::OsStr]| {
+        let mut cmd = std::process::Command::new(compassd_bin());
+        cmd.arg("status").args(args).arg("--config").arg(&config);
+        by_hand(&mut cmd);
+        cmd.output().unwrap()
+    };
+    let text = status(&[]);
+    let json = status(&["--json".as_ref()]);
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    for out in [&text, &json] {
+        let err = String::from_utf8_lossy(&out.stderr);
+        eprintln!("{err}");
+        assert_eq!(out.status.code(), Some(0), "{err}");
+        for said in [
+            config.display().to_string(),
+            "is invalid".to_owned(),
+            "output.nmea_tcp".to_owned(),
+            "compassd config check".to_owned(),
+            "runs on the configuration it last loaded".to_owned(),
+        ] {
+            assert!(err.contains(&said), "`{said}` not in: {err}");
+        }
+    }
+    let text_out = String::from_utf8_lossy(&text.stdout);
+    assert!(text_out.contains("link waiting"), "{text_out}");
+    let doc: serde_json::Value = serde_json::from_slice(&json.stdout).unwrap();
+    assert_eq!(doc["link"], "waiting", "{doc:#}");
+    assert!(
+        doc["config_warning"]
+            .as_str()
+            .is_some_and(|w| w.contains("is invalid")),
+        "{doc:#}"
+    );
+}

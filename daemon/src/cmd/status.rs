@@ -87,35 +87,11 @@ const SAMPLE_FLAGS: [(SampleStatus, &str); 7] = [
 
 /// `compassd status`: asks the service (or, with `ask_module`, the module) and prints the answer.
 pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
-    let (config, config_path) = super::load_config(&a.device)?;
-    let settings = Settings::new(&config)?;
     if !a.ask_module {
-        let doc = match a.socket.as_deref() {
-            Some(path) => ask_service(path).await?,
-            None => {
-                // Looked for where the service puts it (see `serve::control::socket_candidates`).
-                let candidates = crate::serve::control::socket_candidates(
-                    settings.service.control_socket.as_deref(),
-                    &settings.service.state_dir,
-                );
-                let which = match &config_path {
-                    Some(p) => format!("the configuration {}", p.display()),
-                    None => format!(
-                        "the default configuration ({} does not exist)",
-                        compassd_config::DEFAULT_CONFIG_PATH
-                    ),
-                };
-                find_service(&candidates, which).await?
-            }
-        };
-        let text = if a.json {
-            format!("{doc:#}\n")
-        } else {
-            service_text(&doc)
-        };
-        super::devices::print_quietly(&text);
-        return Ok(());
+        return service_status(&a).await;
     }
+    let (config, _) = super::load_config(&a.device)?;
+    let settings = Settings::new(&config)?;
     let spec = TransportSpec::from(settings.device.transport.clone());
     let (mut link, mut events) = connect(&spec, &settings).await?;
     let text = module_status(&mut link, &mut events, &spec.to_string(), a.json).await?;
@@ -139,6 +115,107 @@ pub(crate) async fn status(a: StatusOptions) -> anyhow::Result<()> {
         (None, _) => print!("{text}"),
     }
     Ok(())
+}
+
+/// The service's status, found where the service of `--config` puts its control socket (or at `--socket`).
+/// A configuration file that is invalid now does not stop the service, which keeps the configuration it
+/// started (or last reloaded) with: the file's own `service.state_dir` and `service.control_socket`, where
+/// they are valid, else the defaults, say where to look; the answer is printed with a warning naming what
+/// is wrong with the file, and the exit is 0. No service answering there: the file's error (exit 78).
+async fn service_status(a: &StatusOptions) -> anyhow::Result<()> {
+    let (config, config_path, invalid) =
+        match super::load_config(&a.device).and_then(|(c, p)| Ok((Settings::new(&c)?, p))) {
+            Ok((settings, path)) => (settings, path, None),
+            Err(e) => {
+                let path = a.device.config.clone().or_else(|| {
+                    let p = PathBuf::from(compassd_config::DEFAULT_CONFIG_PATH);
+                    p.exists().then_some(p)
+                });
+                (service_places(path.as_deref()), path, Some(e))
+            }
+        };
+    let found = match a.socket.as_deref() {
+        Some(path) => ask_service(path).await,
+        None => {
+            // Looked for where the service puts it (see `serve::control::socket_candidates`).
+            let candidates = crate::serve::control::socket_candidates(
+                config.service.control_socket.as_deref(),
+                &config.service.state_dir,
+            );
+            let which = match &config_path {
+                Some(p) => format!("the configuration {}", p.display()),
+                None => format!(
+                    "the default configuration ({} does not exist)",
+                    compassd_config::DEFAULT_CONFIG_PATH
+                ),
+            };
+            find_service(&candidates, which).await
+        }
+    };
+    let mut doc = match found {
+        Ok(doc) => doc,
+        // The file's error says more than where the service was not found.
+        Err(e) => return Err(invalid.unwrap_or_else(|| e.into())),
+    };
+    let warning = invalid.as_ref().map(|e| {
+        let file = config_path.as_deref().map_or_else(
+            || "the configuration".to_owned(),
+            |p| p.display().to_string(),
+        );
+        invalid_config_warning(&file, &format!("{e:#}"))
+    });
+    if let Some(w) = &warning {
+        eprintln!("warning: {w}");
+        // Machine-visible too, in the document (the exit stays 0: the service runs and answered).
+        doc["config_warning"] = serde_json::Value::String(w.clone());
+    }
+    let text = if a.json {
+        format!("{doc:#}\n")
+    } else {
+        service_text(&doc)
+    };
+    super::devices::print_quietly(&text);
+    Ok(())
+}
+
+/// What `status` says of a configuration file that is invalid while a service answers: what is wrong, that
+/// the service keeps the configuration it runs with, and what to do.
+fn invalid_config_warning(file: &str, error: &str) -> String {
+    format!(
+        "{file} is invalid: {error}. The service below runs on the configuration it last loaded (a reload \
+         with this file is refused: its log says \"SIGHUP: ...; keeping the running configuration\"); fix the \
+         file (`compassd config check {file}` says what is wrong), then reload the service (`systemctl reload \
+         compassd`, or SIGHUP)"
+    )
+}
+
+/// Where the service of an invalid configuration file puts its control socket: the file's own
+/// `service.state_dir` and `service.control_socket` where each is valid on its own, else the defaults.
+fn service_places(path: Option<&Path>) -> Settings {
+    let service = path
+        .and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| t.parse::<toml::Table>().ok())
+        .and_then(|mut t| match t.remove("service") {
+            Some(toml::Value::Table(s)) => Some(s),
+            _ => None,
+        })
+        .unwrap_or_default();
+    let keys = ["state_dir", "control_socket"];
+    let settings_with = |keys: &[&str]| -> Option<Settings> {
+        let mut table = toml::Table::new();
+        for k in keys {
+            table.insert((*k).to_owned(), service.get(*k)?.clone());
+        }
+        let mut doc = toml::Table::new();
+        doc.insert("service".to_owned(), toml::Value::Table(table));
+        let config = compassd_config::parse(&toml::to_string(&doc).ok()?).ok()?;
+        config.validate().ok()?;
+        Settings::new(&config).ok()
+    };
+    settings_with(&keys)
+        .or_else(|| settings_with(&keys[..1]))
+        .or_else(|| settings_with(&keys[1..]))
+        .unwrap_or_default()
 }
 
 /// Whether `compassd run` can judge the health of calibration `id` (it needs its file, with the field and dip,
@@ -673,6 +750,38 @@ mod tests {
             .unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(ok, "{why}");
+    }
+
+    /// An invalid configuration file still says where its service's socket is: its own `service.state_dir`
+    /// and `service.control_socket` where each is valid, else the defaults.
+    #[test]
+    fn an_invalid_file_still_says_where_the_service_is() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("compassd.toml");
+        let places = |text: &str| {
+            std::fs::write(&file, text).unwrap();
+            let s = service_places(Some(&file));
+            (s.service.state_dir, s.service.control_socket)
+        };
+        let defaults = Settings::default().service;
+        assert_eq!(
+            places("[output]\nnmea_tcp = \"nowhere\"\n[service]\nstate_dir = \"/srv/c\"\ncontrol_socket = \"/srv/c.sock\"\n"),
+            (PathBuf::from("/srv/c"), Some(PathBuf::from("/srv/c.sock")))
+        );
+        // The socket's path invalid (relative): the state directory kept, the default socket.
+        assert_eq!(
+            places("[service]\nstate_dir = \"/srv/c\"\ncontrol_socket = \"c.sock\"\n"),
+            (PathBuf::from("/srv/c"), defaults.control_socket.clone())
+        );
+        assert_eq!(
+            places("[service]\nstate_dir = 3\ncontrol_socket = \"\"\n"),
+            (defaults.state_dir.clone(), None)
+        );
+        // Not TOML at all: the defaults.
+        assert_eq!(
+            places("[service\nstate_dir = \"/srv/c\""),
+            (defaults.state_dir, defaults.control_socket)
+        );
     }
 
     /// A percentile is a histogram bucket's upper bound: shown no higher than the largest latency measured
