@@ -140,21 +140,30 @@ impl GnssRecording {
         self.file.flush()
     }
 
-    /// The file in place (with its fixes), or nothing written (none); says which on stderr.
-    fn finish(self, addr: std::net::SocketAddr) -> anyhow::Result<()> {
+    /// The file in place (with its fixes), or nothing written (none); the line that says which (for stderr),
+    /// with the count of fixes still pending past the last sample, which are dropped (every fix written lies in
+    /// the raw CSV's span).
+    fn finish(self, addr: std::net::SocketAddr) -> anyhow::Result<String> {
         let Self {
             path,
             part,
             file,
             span,
             fixes,
+            pending,
             ..
         } = self;
+        let dropped = match pending.len() {
+            0 => String::new(),
+            1 => "; 1 GNSS fix past the last sample dropped".to_owned(),
+            n => format!("; {n} GNSS fixes past the last sample dropped"),
+        };
         if fixes == 0 {
             drop(file);
             let _ = std::fs::remove_file(&part);
-            eprintln!("no GNSS fix from gpsd at {addr}: no GNSS recording written");
-            return Ok(());
+            return Ok(format!(
+                "no GNSS fix from gpsd at {addr}: no GNSS recording written{dropped}"
+            ));
         }
         file.sync_all()
             .with_context(|| format!("{}: cannot write", part.display()))?;
@@ -167,11 +176,10 @@ impl GnssRecording {
         } else {
             String::new()
         };
-        eprintln!(
-            "{fixes} GNSS fixes from gpsd at {addr} ({first:.3} to {last:.3} s{rate}) written to {}",
+        Ok(format!(
+            "{fixes} GNSS fixes from gpsd at {addr} ({first:.3} to {last:.3} s{rate}) written to {}{dropped}",
             path.display()
-        );
-        Ok(())
+        ))
     }
 }
 
@@ -378,7 +386,7 @@ impl Recording<'_> {
             self.output.display()
         );
         if let Some((g, addr)) = self.gnss {
-            g.finish(addr)?;
+            eprintln!("{}", g.finish(addr)?);
         }
         result?;
         flushed?;
@@ -438,14 +446,24 @@ mod tests {
         early.sample_written(5.0).unwrap();
         early.fix(&fix(0, 1.0, None), Some(5.0)).unwrap();
         assert_eq!(early.fixes, 0);
-        early.finish(compassd_config::DEFAULT_GPSD).unwrap();
+        let said = early.finish(compassd_config::DEFAULT_GPSD).unwrap();
+        assert!(
+            said.starts_with("no GNSS fix") && !said.contains("dropped"),
+            "{said}"
+        );
         assert!(!dir.path().join("early.csv").exists());
         assert!(!dir.path().join("early.csv.part").exists());
         // While recording, the rows so far are whole lines in the .part file.
         let part = std::fs::read_to_string(dir.path().join("drive-gnss.csv.part")).unwrap();
         assert!(part.ends_with('\n'), "{part:?}");
         assert!(!path.exists());
-        g.finish(compassd_config::DEFAULT_GPSD).unwrap();
+        // The last line counts the fix dropped past the last sample.
+        let said = g.finish(compassd_config::DEFAULT_GPSD).unwrap();
+        assert!(
+            said.starts_with("2 GNSS fixes from gpsd")
+                && said.ends_with("; 1 GNSS fix past the last sample dropped"),
+            "{said}"
+        );
         let fixes = compassd_core::gnss_csv::read_gnss_file(&path).unwrap();
         assert_eq!(fixes.len(), 2, "{fixes:?}");
         assert!((fixes[0].t_s - 5.19).abs() < 1e-6, "{}", fixes[0].t_s);
