@@ -569,6 +569,30 @@ impl HealthMonitor {
         Some(u.flagged.map_or(floor, |f| f.heading_sigma_deg.max(floor)))
     }
 
+    /// The RMS heading error that the judged poses' residuals imply against a calibration dip `dip_deg`,
+    /// degrees: at each pose the smallest field-vector error explaining its field residual and dip deviation,
+    /// taken across the horizontal field ([`fit`]'s rule, the largest heading error it can cause). The
+    /// calibration's predicted heading error when its record, which has the fit's own, is not here (a module
+    /// that applies its calibration itself). `None` before a pose is judged (no field or dip known, or no
+    /// static pose yet).
+    pub fn implied_heading_error_deg(&self, dip_deg: f64) -> Option<f64> {
+        if self.history.is_empty() {
+            return None;
+        }
+        let horizontal = dip_deg.to_radians().cos().abs().max(0.05);
+        let sum: f64 = self
+            .history
+            .iter()
+            .map(|j| {
+                ((j.field_pct / 100.0).hypot(j.dip_dev_deg.to_radians()) / horizontal)
+                    .atan()
+                    .to_degrees()
+                    .powi(2)
+            })
+            .sum();
+        Some((sum / self.history.len() as f64).sqrt()).filter(|e| e.is_finite())
+    }
+
     /// What a served heading says of the installation layer: `None` when the module is not in a vehicle;
     /// `NotCalibrated` once the field has flagged an installation never swung ([`HealthMonitor::unswung`]).
     pub fn installation_state(&self) -> Option<InstallationState> {

@@ -17,7 +17,7 @@
 //! `gnss_aided` follow from the attitude estimator, `null` when it did not make the heading; then (the plain
 //! tilt compensation) `heading_sigma_deg` is the plain heading's 1σ (the calibration's predicted error, the
 //! sample's noise, the tilt an unseen acceleration can cause), `null` only when the calibration's predicted
-//! error is not known. `installation`, for a
+//! error is not known (no record of it and no static pose judged yet: docs/consumers.md). `installation`, for a
 //! module in a vehicle (a mount or `installation.vehicle`): `swung` (the calibration in force has an installation
 //! layer), `unswung` (it has none; the 1σ covers the iron the health limits would not show) or `not_calibrated`
 //! (it has none and the field shows the vehicle's iron: swing the vehicle); `null` otherwise.

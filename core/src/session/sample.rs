@@ -48,7 +48,6 @@ impl Session {
         if let Some(c) = link.course_news.take() {
             self.events.push_back(Event::CourseMismatch(c));
         }
-        link.plain_sigma_at(t, &sample);
         link.learn(t, &sample);
         let pending = Pending {
             t_s: t,
@@ -57,11 +56,16 @@ impl Session {
             arrived,
             now,
         };
-        if self.judge(pending.clone()) {
+        let write = self.judge(pending.clone());
+        let Some(l) = self.link.as_mut() else {
+            return;
+        };
+        // After health judged the sample: without the calibration's record its predicted error is what the
+        // judged poses imply, this sample's pose too.
+        l.plain_sigma_at(t, &pending.sample);
+        if write {
             // The heading of this sample waits for the write's result.
-            if let Some(l) = self.link.as_mut() {
-                l.pending = Some(pending);
-            }
+            l.pending = Some(pending);
             return;
         }
         self.serve_sample(&pending);
@@ -160,6 +164,7 @@ impl Session {
         }
         r.field_ut = c.field_ut.map(|_| at.field);
         r.dip_deg = Some(at.dip_deg);
+        r.predicted_heading_error_deg = link.predicted_error_deg();
         r.device_flags = u32::from(p.status);
         r.plain_heading_sigma_deg = link.plain_sigma_deg.filter(|_| r.attitude.is_none());
         widen_for_unswung(&mut r, &link.health);
@@ -168,10 +173,21 @@ impl Session {
 }
 
 impl Link {
+    /// The calibration's predicted heading error, degrees: its record's; without the record (a module that
+    /// applies its calibration itself, its file not in the state directory) the error the static poses judged
+    /// against the configured place imply ([`HealthMonitor::implied_heading_error_deg`]). `None` while neither
+    /// is known: no record and no pose judged yet (no field or dip known, or no static pose yet).
+    pub(super) fn predicted_error_deg(&self) -> Option<f64> {
+        let c = self.cal.as_ref()?;
+        c.predicted_heading_error_deg
+            .or_else(|| self.health.implied_heading_error_deg(c.dip_deg?))
+    }
+
     /// The plain heading's 1σ on a sample ([`compassd_model::plain_sigma`]): the calibration's predicted
-    /// heading error, the sample's noise and the tilt an unseen acceleration can cause. Unknown without the
-    /// predicted error (a calibration whose file is not here) or a solution.
+    /// heading error ([`Self::predicted_error_deg`]), the sample's noise and the tilt an unseen acceleration
+    /// can cause. Unknown without the predicted error or a solution.
     fn plain_sigma_at(&mut self, t: f64, sample: &Sample) {
+        let predicted = self.predicted_error_deg();
         let Some(c) = self.cal.as_ref() else {
             self.plain_sigma_deg = None;
             return;
@@ -180,13 +196,9 @@ impl Link {
             .corrected_at(&sample.accel, &sample.mag, sample.temperature_c)
             .zip(c.attitude_at(&sample.accel, &sample.mag, sample.temperature_c));
         self.plain_sigma_deg = solved.and_then(|((a, m), (at, _))| {
-            let parts = self.plain_sigma.push(
-                t,
-                &a,
-                &m,
-                at.dip_deg,
-                c.predicted_heading_error_deg.unwrap_or(f64::NAN),
-            );
+            let parts = self
+                .plain_sigma
+                .push(t, &a, &m, at.dip_deg, predicted.unwrap_or(f64::NAN));
             Some(parts.heading_sigma_deg).filter(|s| s.is_finite())
         });
     }
@@ -291,6 +303,7 @@ impl Link {
         r.pitch_deg = Some(h.pitch_deg());
         r.field_ut = Some(h.field_ut());
         r.dip_deg = Some(h.dip_deg());
+        r.predicted_heading_error_deg = self.predicted_error_deg();
         r.true_heading_deg = h.true_heading_deg();
         if let (Some(m), Some(t)) = (&c.temperature, self.last_temperature_c) {
             r.temperature_c = Some(t);

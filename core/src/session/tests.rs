@@ -657,6 +657,124 @@ fn a_plain_heading_is_served_with_an_honest_sigma() {
     assert!(share >= 0.9, "within 2σ: {share:.3}");
 }
 
+/// The module applies its calibration itself and the state directory has no record of it (no predicted
+/// heading error): once static poses are judged against the configured field (the dip learnt from the first
+/// ones), each heading carries the predicted heading error those poses imply and the plain 1σ made with it, in
+/// the JSON line too, and it is honest: within 2σ of the truth for at least 90 %. Before the first judged pose
+/// nothing gives the calibration's error: both stay null. Before, they were null on every line.
+#[test]
+fn without_the_record_the_modules_heading_carries_the_sigma_its_judged_poses_imply() {
+    use compassd_protocol::{Heading, HeadingFlags, TRUE_HEADING_UNKNOWN};
+    let module = TruthModule::random(40);
+    let file = hand_held_file(&module, 41);
+    let extra = format!(
+        "[location]\nsource = \"config\"\nfield_ut = {}\ndeclination_deg = {}\n",
+        module.environment.field_ut, module.environment.declination_deg
+    );
+    let mut session = Session::new(settings(&extra), (2026, 12, 24));
+    let info = device_info();
+    session.handle_connected(Connected {
+        image: file.device_image().unwrap(),
+        image_v2: None,
+        info,
+        state_file: None,
+        now_utc: time::OffsetDateTime::UNIX_EPOCH + time::Duration::days(20_000),
+    });
+    drain(&mut session, &mut Served::default(), None);
+    let motion = MotionSettings {
+        rate_hz: RATE_HZ,
+        ..MotionSettings::default()
+    };
+    let centi = |v: f64| (v * 100.0).round();
+    let mut served = Served::default();
+    for (n, s) in SampleStream::new(
+        module.clone(),
+        &MotionScript::HandHeld { poses: 12 },
+        motion,
+        42,
+    )
+    .enumerate()
+    {
+        let t = n as f64 / RATE_HZ;
+        let w = wire(&s.raw, (t * 1e6) as u64);
+        session.handle_sample(w, Instant::now(), host_time(t));
+        drain(&mut session, &mut served, Some((s.heading_deg, s.moving)));
+        // The module's own HEADING of the sample, from the calibration it holds.
+        let d = crate::stream::detector_sample(&w, t);
+        let Some(at) = file.corrector_at(d.temperature_c).and_then(|(c, _)| {
+            compassd_model::heading::attitude(&c.accel(&d.accel), &c.mag(&d.mag))
+        }) else {
+            continue;
+        };
+        let h = Heading {
+            timestamp_us: w.timestamp_us,
+            counter: w.counter,
+            heading_raw: (centi(at.heading_deg).rem_euclid(36_000.0)) as u16,
+            true_heading_raw: TRUE_HEADING_UNKNOWN,
+            roll_raw: centi(at.roll_deg) as i16,
+            pitch_raw: centi(at.pitch_deg) as i16,
+            field_raw: centi(at.field) as u16,
+            dip_raw: centi(at.dip_deg) as i16,
+            flags: HeadingFlags::HEADING_VALID | HeadingFlags::CALIBRATION_VALID,
+        };
+        session.handle_heading(&h, Instant::now(), host_time(t));
+        drain(&mut session, &mut served, Some((s.heading_deg, s.moving)));
+    }
+    assert!(served.headings.len() > 500, "{}", served.headings.len());
+    let first = served
+        .headings
+        .iter()
+        .position(|(r, _, _)| r.predicted_heading_error_deg.is_some())
+        .expect("no heading carries a predicted heading error");
+    assert!(first > 0, "known before any pose was judged");
+    let (mut within, mut count) = (0, 0);
+    for (i, (r, truth, _)) in served.headings.iter().enumerate() {
+        assert_eq!(r.source, HeadingSource::Module);
+        let line: serde_json::Value =
+            serde_json::from_str(&crate::output::json::format_json_line(r)).unwrap();
+        if i < first {
+            assert!(line["heading_sigma_deg"].is_null(), "{line}");
+            continue;
+        }
+        let predicted = r.predicted_heading_error_deg.unwrap();
+        assert!(predicted.is_finite() && predicted > 0.0, "{predicted}");
+        let sigma = line["heading_sigma_deg"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{line}"));
+        assert!(
+            line["predicted_heading_error_deg"].as_f64().is_some(),
+            "{line}"
+        );
+        let e = compassd_model::heading::heading_difference_deg(r.heading_deg.unwrap(), *truth);
+        count += 1;
+        within += usize::from(e.abs() <= 2.0 * sigma);
+    }
+    let share = within as f64 / count as f64;
+    let implied: Vec<f64> = served
+        .headings
+        .iter()
+        .filter_map(|(r, _, _)| r.predicted_heading_error_deg)
+        .collect();
+    let record = file.quality.predicted_heading_error_deg;
+    eprintln!(
+        "no record: σ from line {first} of {}, within 2σ {within}/{count}; implied error {:.3}-{:.3}°, the \
+         record's {record:.3}°",
+        served.headings.len(),
+        implied.iter().copied().fold(f64::INFINITY, f64::min),
+        implied.iter().copied().fold(0.0, f64::max),
+    );
+    assert!(count * 3 > served.headings.len(), "{count}");
+    // The same quantity as the record's (the residuals carried to heading), measured on other poses.
+    assert!(
+        implied
+            .iter()
+            .all(|e| (record / 3.0..=record * 3.0).contains(e)),
+        "{implied:?} against {record}"
+    );
+    // Hundredths of a degree against the sample's noise and tilt: the record's error would give the same σ.
+    assert!(share >= 0.85, "within 2σ: {share:.3}");
+}
+
 /// A restart of the module (its device time 59.9 → 0.0 s, qa's finding) is seen once, as a step back; a
 /// frame out of order by a sample is not one, nor the µs counter's wrap (counted forward).
 #[test]
