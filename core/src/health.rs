@@ -39,7 +39,7 @@
 //!   [`UNSWUNG_WINDOW_S`] (or a static pose's dip) is beyond the warning limits, health is degraded at once,
 //!   "installation not calibrated", with the swing as the advice; the heading's 1σ covers the deviation such
 //!   iron can cause ([`unswung_heading_sigma_deg`]), and before any evidence the deviation of the largest iron
-//!   the limits would not show ([`HealthMonitor::unswung_sigma_deg`]). A module in a vehicle is never advised
+//!   the limits would not show ([`HealthMonitor::field_sigma_deg`]; [`FieldCheck`], the rule `apply` widens by too). A module in a vehicle is never advised
 //!   the hand-held calibration.
 //! * **Temperature over days** (issue 14 §3). While health is ok, the poses that fit are kept, spread over
 //!   temperature and across restarts ([`TemperatureStore`]). Every [`TEMPERATURE_TRY_EVERY`] new poses, with
@@ -448,20 +448,48 @@ pub fn unswung_heading_sigma_deg(
     }
 }
 
-/// The field of every sample of a module whose installation was never swung, over [`UNSWUNG_WINDOW_S`].
-#[derive(Debug, Default)]
-struct UnswungCheck {
+/// The field of every sample against the calibration's, over [`UNSWUNG_WINDOW_S`]: the one rule the service
+/// and `apply` widen a heading's 1σ by (the same samples give the same σ). Once the window's median of
+/// `(|field| − Q)/Q` (or a static pose's dip) is beyond the warning limits, the iron (or the place) the
+/// calibration does not correct is at least that large ([`unswung_heading_sigma_deg`]), and the σ follows the
+/// largest disagreement seen. For an installation never swung (`unswung`) the σ is never below the deviation
+/// of the largest iron the limits would not show, evidence or not; elsewhere (hand-held, or swung) it is
+/// widened only once the field shows it.
+#[derive(Debug, Clone)]
+pub struct FieldCheck {
+    /// `health.field_residual_warn_pct`, %.
+    warn_pct: f64,
+    /// `health.dip_warn_deg`, degrees.
+    dip_warn_deg: f64,
+    /// An installation never swung.
+    unswung: bool,
     /// `(t_s, (|field| − Q)/Q %)`, oldest first.
     window: VecDeque<(f64, f64)>,
     /// The latest static pose's dip deviation, degrees.
     dip_dev_deg: Option<f64>,
     /// The calibration's field Q, µT, and dip, degrees, as last judged against.
     reference: Option<(f64, f64)>,
-    /// Once flagged.
+    /// The largest disagreement seen, once flagged.
     flagged: Option<Unswung>,
+    /// The window's own while it is off the limits (`None` once back within them).
+    current: Option<Unswung>,
 }
 
-impl UnswungCheck {
+impl FieldCheck {
+    /// A check with the warning limits of `settings`; the floor when `settings.unswung_check`.
+    pub fn new(settings: &HealthSettings) -> Self {
+        Self {
+            warn_pct: settings.field_residual_warn_pct,
+            dip_warn_deg: settings.dip_warn_deg,
+            unswung: settings.unswung_check,
+            window: VecDeque::new(),
+            dip_dev_deg: None,
+            reference: None,
+            flagged: None,
+            current: None,
+        }
+    }
+
     /// The window's median, % (`None` while it spans less than the window or has too few samples).
     fn median_pct(&self) -> Option<f64> {
         let (first, last) = (self.window.front()?, self.window.back()?);
@@ -471,6 +499,121 @@ impl UnswungCheck {
         let mut v: Vec<f64> = self.window.iter().map(|w| w.1).collect();
         v.sort_by(f64::total_cmp);
         v.get(v.len() / 2).copied()
+    }
+
+    /// A static pose's dip − the calibration's, degrees.
+    pub fn pose_dip(&mut self, dip_dev_deg: f64) {
+        self.dip_dev_deg = Some(dip_dev_deg);
+    }
+
+    /// One sample's corrected field magnitude `field` (the calibration's unit) at device time `t_s`, against
+    /// the calibration's field `q` and dip `dip0_deg`. `Some(first)` when the field is off the limits now
+    /// (`first`: for the first time); `None` when it is not (or not judged yet).
+    pub fn push(&mut self, t_s: f64, field: f64, q: f64, dip0_deg: f64) -> Option<bool> {
+        self.reference = Some((q, dip0_deg));
+        let pct = 100.0 * (field - q) / q;
+        if !pct.is_finite() {
+            return None;
+        }
+        self.window.push_back((t_s, pct));
+        while self
+            .window
+            .front()
+            .is_some_and(|w| t_s - w.0 > UNSWUNG_WINDOW_S)
+        {
+            self.window.pop_front();
+        }
+        let field_pct = self.median_pct()?;
+        let dip_dev_deg = self.dip_dev_deg.unwrap_or(0.0);
+        let off = field_pct.abs() > self.warn_pct || dip_dev_deg.abs() > self.dip_warn_deg;
+        if !off {
+            self.current = None;
+            return None;
+        }
+        let now = Unswung {
+            field_pct,
+            dip_dev_deg,
+            heading_sigma_deg: unswung_heading_sigma_deg(q, dip0_deg, field_pct, dip_dev_deg),
+        };
+        self.current = Some(now);
+        let first = self.flagged.is_none();
+        if self
+            .flagged
+            .is_none_or(|f| now.heading_sigma_deg > f.heading_sigma_deg)
+        {
+            self.flagged = Some(now);
+        }
+        Some(first)
+    }
+
+    /// What the field showed, once off the limits.
+    pub fn flagged(&self) -> Option<Unswung> {
+        self.flagged
+    }
+
+    /// The 1σ a heading is widened by (in quadrature), degrees. An installation never swung: the largest the
+    /// field has shown (the vehicle's iron does not go away while driving), never below the deviation of the
+    /// largest iron the warning limits would not show (5° at the defaults and a dip of 60°). Elsewhere (swung,
+    /// hand-held): what the window shows while it is off the limits (a magnet taken away, the σ is the
+    /// calibration's again). `None`: nothing shown, or no sample judged yet.
+    pub fn sigma_deg(&self) -> Option<f64> {
+        if !self.unswung {
+            return self.current.map(|f| f.heading_sigma_deg);
+        }
+        let shown = self.flagged.map(|f| f.heading_sigma_deg);
+        let (q, dip) = self.reference?;
+        let floor = unswung_heading_sigma_deg(q, dip, self.warn_pct, self.dip_warn_deg);
+        Some(shown.map_or(floor, |s| s.max(floor)))
+    }
+
+    /// `sigma_deg` widened by [`Self::sigma_deg`] (in quadrature), degrees.
+    pub fn widened_deg(&self, sigma_deg: f64) -> f64 {
+        self.sigma_deg().map_or(sigma_deg, |u| sigma_deg.hypot(u))
+    }
+}
+
+/// [`FieldCheck`] as `apply` runs it over a recording's rows: the static poses found as the service's health
+/// finds them (its detector on the rows' own samples) and each pose's dip judged as the service judges it
+/// ([`health_at`], with the calibration's own temperature model), so that a recording gives the σ the service
+/// gave on the same samples.
+#[derive(Debug)]
+pub struct RecordingFieldCheck {
+    check: FieldCheck,
+    detector: PoseDetector,
+}
+
+impl RecordingFieldCheck {
+    /// For a run with `settings` (`apply` has no configuration: `[health]`'s defaults, in a vehicle or not).
+    pub fn new(settings: &HealthSettings) -> Self {
+        Self {
+            check: FieldCheck::new(settings),
+            detector: PoseDetector::new(detector_settings()),
+        }
+    }
+
+    /// One row's sample (uncorrected, as the module sends it), against the calibration `cal`; judged only when
+    /// `cal` knows its field and dip, as the service's.
+    pub fn push(&mut self, sample: Sample, cal: &ActiveCalibration) {
+        let (Some(q), Some(dip0)) = (cal.field_ut, cal.dip_deg) else {
+            return;
+        };
+        if let Some((_, m)) = cal.corrected_at(&sample.accel, &sample.mag, sample.temperature_c) {
+            self.check.push(sample.t_s, m.norm(), q, dip0);
+        }
+        let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
+            return;
+        };
+        if self.detector.poses().len() > HISTORY_POSES {
+            self.detector = PoseDetector::new(detector_settings());
+        }
+        if let Some(e) = health_at(&cal.corrector, cal.temperature.as_ref(), &pose, q, dip0) {
+            self.check.pose_dip(e.dip_deviation_deg);
+        }
+    }
+
+    /// The check so far.
+    pub fn check(&self) -> &FieldCheck {
+        &self.check
     }
 }
 
@@ -511,8 +654,8 @@ pub struct HealthMonitor {
     temperature_logged: Vec<&'static str>,
     /// Poses that fit, waiting for `confirm_poses` later ones to agree before they are kept.
     pending: VecDeque<Pose>,
-    /// The check of an installation never swung (`settings.unswung_check`).
-    unswung: Option<UnswungCheck>,
+    /// The field of every sample against the calibration's (off with `health.mode = "off"`).
+    field: Option<FieldCheck>,
 }
 
 impl HealthMonitor {
@@ -540,8 +683,7 @@ impl HealthMonitor {
             temperature: None,
             temperature_logged: Vec::new(),
             pending: VecDeque::new(),
-            unswung: (settings.unswung_check && settings.mode != HealthMode::Off)
-                .then(UnswungCheck::default),
+            field: (settings.mode != HealthMode::Off).then(|| FieldCheck::new(&settings)),
         }
     }
 
@@ -549,24 +691,18 @@ impl HealthMonitor {
     /// what was measured and the heading's 1σ that the vehicle's iron can cause (served headings widen their
     /// σ by it).
     pub fn unswung(&self) -> Option<Unswung> {
-        self.unswung.as_ref().and_then(|u| u.flagged)
+        self.field
+            .as_ref()
+            .filter(|_| self.settings.unswung_check)
+            .and_then(FieldCheck::flagged)
     }
 
-    /// The 1σ heading error of an installation never swung, degrees: once flagged, what the field shows
-    /// ([`Unswung::heading_sigma_deg`]); before, the deviation of the largest iron the warning limits would not
-    /// show (`health.field_residual_warn_pct` and `health.dip_warn_deg` together: 5° at the defaults and a
-    /// dip of 60°). An unswung installation is never confident. `None`: swung, not in a vehicle, or no
-    /// sample judged yet.
-    pub fn unswung_sigma_deg(&self) -> Option<f64> {
-        let u = self.unswung.as_ref()?;
-        let (q, dip) = u.reference?;
-        let floor = unswung_heading_sigma_deg(
-            q,
-            dip,
-            self.settings.field_residual_warn_pct,
-            self.settings.dip_warn_deg,
-        );
-        Some(u.flagged.map_or(floor, |f| f.heading_sigma_deg.max(floor)))
+    /// The 1σ a served heading is widened by, degrees ([`FieldCheck::sigma_deg`]): what the field shows
+    /// against the calibration's; for an installation never swung never below the deviation of the largest iron
+    /// the warning limits would not show (an unswung installation is never confident). `None`: nothing shown
+    /// (swung or not in a vehicle), health off, or no sample judged yet.
+    pub fn field_sigma_deg(&self) -> Option<f64> {
+        self.field.as_ref()?.sigma_deg()
     }
 
     /// The RMS heading error that the judged poses' residuals imply against a calibration dip `dip_deg`,
@@ -608,69 +744,58 @@ impl HealthMonitor {
         })
     }
 
-    /// A served heading's 1σ, degrees, widened by [`HealthMonitor::unswung_sigma_deg`] (in quadrature).
+    /// A served heading's 1σ, degrees, widened by [`HealthMonitor::field_sigma_deg`] (in quadrature).
     pub fn widened_heading_sigma_deg(&self, sigma_deg: f64) -> f64 {
-        self.unswung_sigma_deg()
-            .map_or(sigma_deg, |u| sigma_deg.hypot(u))
+        self.field
+            .as_ref()
+            .map_or(sigma_deg, |f| f.widened_deg(sigma_deg))
     }
 
     /// New settings (the vehicle known only once the calibration file is): the check of an installation never
     /// swung starts afresh, or stops.
     pub fn set_settings(&mut self, settings: HealthSettings) {
         self.settings = settings;
-        self.unswung = (settings.unswung_check && settings.mode != HealthMode::Off)
-            .then(UnswungCheck::default);
+        self.field = (settings.mode != HealthMode::Off).then(|| FieldCheck::new(&settings));
         // In a vehicle never swung the field is judged on every sample, not only at a stop (a boat has none).
-        if self.unswung.is_some() && self.reason.as_deref() == Some(WAITING_FOR_POSES) {
+        if settings.unswung_check
+            && self.field.is_some()
+            && self.reason.as_deref() == Some(WAITING_FOR_POSES)
+        {
             self.reason = Some(WAITING_UNSWUNG.to_owned());
         }
     }
 
-    /// Judges the field of one sample for an installation never swung; flags it once the window's median (or
-    /// a static pose's dip) is beyond the warning limits.
-    fn check_unswung(&mut self, sample: &Sample, cal: Option<&ActiveCalibration>) {
-        let (Some(u), Some(c)) = (self.unswung.as_mut(), cal) else {
+    /// Judges the field of one sample ([`FieldCheck`]); an installation never swung is degraded once it is off
+    /// the limits, "installation not calibrated".
+    fn check_field(&mut self, sample: &Sample, cal: Option<&ActiveCalibration>) {
+        let (Some(u), Some(c)) = (self.field.as_mut(), cal) else {
             return;
         };
         let (Some(q), Some(dip0)) = (c.field_ut, c.dip_deg) else {
             return;
         };
-        u.reference = Some((q, dip0));
         // No solution at this temperature (docs/protocol.md 5.6): nothing to judge.
         let Some((_, m)) = c.corrected_at(&sample.accel, &sample.mag, sample.temperature_c) else {
             return;
         };
-        let pct = 100.0 * (m.norm() - q) / q;
-        if !pct.is_finite() {
-            return;
-        }
-        u.window.push_back((sample.t_s, pct));
-        while u
-            .window
-            .front()
-            .is_some_and(|w| sample.t_s - w.0 > UNSWUNG_WINDOW_S)
-        {
-            u.window.pop_front();
-        }
-        let Some(field_pct) = u.median_pct() else {
+        let Some(first) = u.push(sample.t_s, m.norm(), q, dip0) else {
             return;
         };
-        let dip_dev_deg = u.dip_dev_deg.unwrap_or(0.0);
-        let off = field_pct.abs() > self.settings.field_residual_warn_pct
-            || dip_dev_deg.abs() > self.settings.dip_warn_deg;
-        if !off {
+        let Some(f) = u.flagged() else {
             return;
-        }
-        let sigma = unswung_heading_sigma_deg(q, dip0, field_pct, dip_dev_deg);
-        // The σ follows the largest disagreement seen: the iron does not go away while driving.
-        let grows = u.flagged.is_none_or(|f| sigma > f.heading_sigma_deg);
-        let first = u.flagged.is_none();
-        if grows {
-            u.flagged = Some(Unswung {
-                field_pct,
-                dip_dev_deg,
-                heading_sigma_deg: sigma,
-            });
+        };
+        let (field_pct, dip_dev_deg, sigma) = (f.field_pct, f.dip_dev_deg, f.heading_sigma_deg);
+        if !self.settings.unswung_check {
+            // Swung or hand-held: the static poses judge health; the σ covers what the field shows.
+            if first {
+                tracing::warn!(target: "compassd::health", field_residual_pct = field_pct,
+                    dip_deviation_deg = dip_dev_deg, heading_sigma_deg = sigma,
+                    "the field is {field_pct:+.1} % off the calibration's (median over {UNSWUNG_WINDOW_S:.0} s): \
+                     iron or a place the calibration does not correct; the heading's 1σ covers the {sigma:.1}° \
+                     it can cause"
+                );
+            }
+            return;
         }
         if first {
             tracing::warn!(target: "compassd::health", field_residual_pct = field_pct,
@@ -751,7 +876,7 @@ impl HealthMonitor {
 
     /// Feeds a sample; returns the newly accepted pose (judged against `cal` when it can be judged).
     pub fn push(&mut self, sample: Sample, cal: Option<&ActiveCalibration>) -> Option<Pose> {
-        self.check_unswung(&sample, cal);
+        self.check_field(&sample, cal);
         let Some(PoseEvent::Accepted(pose)) = self.detector.push(sample) else {
             return None;
         };
@@ -792,8 +917,8 @@ impl HealthMonitor {
             field_tolerance_pct: e.field_tolerance_pct,
         };
         self.last = Some((j.field_pct, j.dip_dev_deg));
-        if let Some(u) = self.unswung.as_mut() {
-            u.dip_dev_deg = Some(j.dip_dev_deg);
+        if let Some(u) = self.field.as_mut() {
+            u.pose_dip(j.dip_dev_deg);
         }
         self.history.push_back(j);
         if self.history.len() > HISTORY_POSES {
@@ -1662,6 +1787,47 @@ mod tests {
         HealthSettings::new(&HealthPolicy::new(&Config::default().health))
     }
 
+    /// One rule for the service and `apply`: an installation never swung is widened by the floor before any
+    /// evidence and by the largest the field showed after; elsewhere only while the field is off, and no more
+    /// once it fits again (a magnet taken away).
+    #[test]
+    fn the_field_check_widens_an_unswung_installation_always_and_others_while_the_field_is_off() {
+        let (q, dip) = (50.0, 60.0);
+        let mut unswung = FieldCheck::new(&settings().in_vehicle(true, false));
+        let mut hand_held = FieldCheck::new(&settings());
+        let floor = unswung_heading_sigma_deg(q, dip, 3.0, 2.0);
+        let mut t = 0.0;
+        let mut run = |checks: &mut [&mut FieldCheck], field: f64, seconds: f64| {
+            let end = t + seconds;
+            while t < end {
+                for c in checks.iter_mut() {
+                    c.push(t, field, q, dip);
+                }
+                t += 0.02;
+            }
+        };
+        run(&mut [&mut unswung, &mut hand_held], q, 12.0);
+        assert_eq!(unswung.sigma_deg(), Some(floor));
+        assert_eq!(hand_held.sigma_deg(), None);
+        // 10 % off: what that implies, beyond the floor.
+        run(&mut [&mut unswung, &mut hand_held], 1.1 * q, 12.0);
+        let shown = unswung_heading_sigma_deg(q, dip, 10.0, 0.0);
+        assert!(shown > floor);
+        for c in [&unswung, &hand_held] {
+            assert!(
+                (c.sigma_deg().unwrap() - shown).abs() < 1e-9,
+                "{:?}",
+                c.sigma_deg()
+            );
+            assert!((c.widened_deg(1.0) - 1.0_f64.hypot(shown)).abs() < 1e-9);
+        }
+        // Back to the calibration's field: the hand-held heading is the calibration's again.
+        run(&mut [&mut unswung, &mut hand_held], q, 12.0);
+        assert!((unswung.sigma_deg().unwrap() - shown).abs() < 1e-9);
+        assert_eq!(hand_held.sigma_deg(), None);
+        assert_eq!(hand_held.widened_deg(1.0), 1.0);
+    }
+
     /// The pipeline of `--calibrate` and its references for a known field `q`, µT (what `auto` writes with).
     fn auto_for(q: f64) -> (PipelineSettings, References) {
         let refs = crate::calsetup::references(
@@ -2008,7 +2174,7 @@ mod tests {
                     h.installation_state(),
                     Some(InstallationState::NotCalibrated)
                 );
-                let sigma = h.unswung_sigma_deg().unwrap();
+                let sigma = h.field_sigma_deg().unwrap();
                 let headings: Vec<f64> = (0..24).map(|k| f64::from(k) * 15.0).collect();
                 let errors = level_heading_errors_deg(&installed, &headings, |a, m| {
                     cal.corrector.attitude(a, m).map(|x| x.heading_deg)

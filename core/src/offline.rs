@@ -746,8 +746,11 @@ pub struct Applied {
     pub rows: u64,
     /// What the estimator held at the end (`None` when the rows were the plain tilt compensation's).
     pub estimator: Option<EstimatorEnd>,
-    /// The recording's field is not the calibration's (every row's 1σ widened by it).
+    /// The recording's field is not the calibration's (the median over its rows, for the warning).
     pub field: Option<FieldMismatch>,
+    /// The largest a row's 1σ was widened by for the field (the service's rule,
+    /// [`crate::health::FieldCheck`]), degrees; `None` when none was.
+    pub field_sigma_deg: Option<f64>,
     /// Stretches without a GNSS fix (only with fixes given and the estimator making the rows).
     pub gnss_gaps: Vec<GnssGap>,
     /// Rows written with quality `course_mismatch`: the GNSS course disagreed with the heading on the
@@ -906,7 +909,14 @@ pub fn apply(
             1.0,
             calibration.quality.accel.reference,
         ),
-        field_sigma_deg: field.map(|f| f.heading_sigma_deg()),
+        // The service's rule on the same samples: in a vehicle (the estimator makes the rows) never swung, the
+        // floor of iron the limits would not show; the field off the calibration's, what it shows.
+        field_check: crate::health::RecordingFieldCheck::new(
+            &crate::health::HealthSettings::new(&compassd_config::Settings::default().health)
+                .in_vehicle(use_estimator, calibration.installation.is_some()),
+        ),
+        active: crate::active::ActiveCalibration::from_file(calibration, declination),
+        field_sigma_deg: None,
         gaps,
         course_mismatch: 0,
         out,
@@ -931,6 +941,7 @@ pub fn apply(
         rows: n,
         estimator: end,
         field,
+        field_sigma_deg: applier.field_sigma_deg,
         gnss_gaps: applier.gaps.map(GapTracker::finish).unwrap_or_default(),
         course_mismatch: applier.course_mismatch,
     })
@@ -1036,7 +1047,11 @@ struct Applier<'a, 'g, W: Write> {
     last_t: Option<f64>,
     /// A plain row's 1σ from the calibration, the sample's noise and an unseen acceleration.
     plain_sigma: compassd_model::plain_sigma::PlainSigma,
-    /// A recording whose field is not the calibration's: every heading's 1σ widened by it, degrees.
+    /// The field against the calibration's, as the service judges it: each heading's 1σ widened by it.
+    field_check: crate::health::RecordingFieldCheck,
+    /// The calibration as the service holds it (its field and dip).
+    active: crate::active::ActiveCalibration,
+    /// The largest widening so far, degrees.
     field_sigma_deg: Option<f64>,
     /// The stretches without GNSS, when fixes aid the estimator.
     gaps: Option<GapTracker>,
@@ -1096,11 +1111,15 @@ impl<W: Write> Applier<'_, '_, W> {
                 .zip(at.as_ref())
                 .map(|((a, m, _), at)| self.plain(row.t_s, &a, &m, at))
         };
-        // Iron the calibration does not correct: no heading is better known than the field says.
+        // Iron the calibration does not correct: no heading is better known than the field says (the
+        // service's rule, judged on this row too as the service judges a sample before serving it).
+        self.field_check.push(row.sample(), &self.active);
+        let check = self.field_check.check();
+        if let Some(u) = check.sigma_deg() {
+            self.field_sigma_deg = Some(self.field_sigma_deg.map_or(u, |w| w.max(u)));
+        }
         let est = est.map(|mut e| {
-            if let Some(u) = self.field_sigma_deg {
-                e.heading_sigma_deg = e.heading_sigma_deg.hypot(u);
-            }
+            e.heading_sigma_deg = check.widened_deg(e.heading_sigma_deg);
             e
         });
         let record = AppliedRecord {

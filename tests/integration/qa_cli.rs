@@ -616,17 +616,24 @@ fn apply_says_when_the_field_is_not_the_calibrations() {
             && err.contains("iron the calibration does not correct"),
         "{err}"
     );
-    // Every heading's 1σ says it (seed 75: 24°; its error 18° RMS).
+    // Every heading's 1σ says it once 10 s of rows show the field off, as the service's would on the same
+    // samples (seed 75: 24°; its error 18° RMS).
     let text = std::fs::read_to_string(d.join("h.csv")).unwrap();
     let mut lines = text.lines();
-    let col = lines
-        .next()
-        .unwrap()
-        .split(',')
-        .position(|c| c == "heading_sigma_deg")
-        .unwrap();
-    let sigmas: Vec<f64> = lines
-        .filter_map(|l| l.split(',').nth(col).and_then(|v| v.parse().ok()))
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|c| *c == name).unwrap();
+    let (t_col, sigma_col) = (col("t"), col("heading_sigma_deg"));
+    let rows: Vec<(f64, f64)> = lines
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            Some((v.get(t_col)?.parse().ok()?, v.get(sigma_col)?.parse().ok()?))
+        })
+        .collect();
+    let t0 = rows.first().map_or(0.0, |r| r.0);
+    let sigmas: Vec<f64> = rows
+        .iter()
+        .filter(|(t, _)| t - t0 >= compassd_core::health::UNSWUNG_WINDOW_S)
+        .map(|r| r.1)
         .collect();
     assert!(
         sigmas.len() > 1000 && sigmas.iter().all(|&s| s >= 10.0),

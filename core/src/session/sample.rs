@@ -372,10 +372,11 @@ pub(super) fn restarted(before_s: f64, now_s: f64) -> bool {
 }
 
 /// A heading of an installation never swung is never confident: its σ and the predicted heading error widen by
-/// the deviation the vehicle's iron can cause ([`HealthMonitor::unswung_sigma_deg`]).
+/// the deviation the vehicle's iron can cause; any heading whose field is off the calibration's by what that
+/// implies ([`HealthMonitor::field_sigma_deg`], the rule `apply` widens by).
 fn widen_for_unswung(r: &mut HeadingOutput, health: &HealthMonitor) {
     r.installation = health.installation_state();
-    if health.unswung_sigma_deg().is_none() {
+    if health.field_sigma_deg().is_none() {
         return;
     }
     if let Some(a) = r.attitude.as_mut() {

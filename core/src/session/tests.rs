@@ -775,6 +775,103 @@ fn without_the_record_the_modules_heading_carries_the_sigma_its_judged_poses_imp
     assert!(share >= 0.85, "within 2σ: {share:.3}");
 }
 
+/// The service and `apply` widen the 1σ for a field off the calibration's by one rule on the same samples
+/// ([`crate::health::FieldCheck`]): a hand-held module whose hard iron changed after its calibration, its
+/// samples served by the session and the same samples recorded and replayed by the offline `apply`, give the
+/// same 1σ at every device time (to the CSV's 0.001°), widened once 10 s of samples show the field off, by as
+/// much as the field shows. Before, the service did not widen off a vehicle, and `apply` widened every row
+/// from the first by the whole recording's median.
+#[test]
+fn the_service_and_its_offline_twin_widen_the_sigma_for_a_field_mismatch_alike() {
+    let module = TruthModule::random(6);
+    let file = hand_held_file(&module, 27);
+    let mut changed = module.clone();
+    changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+    let mut session = Session::new(settings(""), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw.csv");
+    let mut recorder = crate::stream::RawRecorder::create(&raw).unwrap();
+    let motion = MotionSettings {
+        rate_hz: RATE_HZ,
+        ..MotionSettings::default()
+    };
+    let mut served = Served::default();
+    for (n, s) in
+        SampleStream::new(changed, &MotionScript::HandHeld { poses: 8 }, motion, 30).enumerate()
+    {
+        let t_us = (n as f64 / RATE_HZ * 1e6).round() as u64;
+        let w = wire(&s.raw, t_us);
+        let t = t_us as f64 / 1e6;
+        session.handle_sample(w, Instant::now(), host_time(t));
+        drain(&mut session, &mut served, None);
+        recorder.write(t, &w).unwrap();
+    }
+    recorder.flush().unwrap();
+    drop(recorder);
+    assert!(
+        !served
+            .commands
+            .iter()
+            .any(|c| matches!(c, Command::Write { .. })),
+        "health.mode suggest writes nothing"
+    );
+    let mut out = Vec::new();
+    let applied = crate::offline::apply(
+        &file,
+        &raw,
+        &mut out,
+        &crate::offline::ApplySettings {
+            declination_deg: None,
+            gnss: &[],
+            mode: crate::offline::AttitudeMode::Auto,
+            antenna_m: [0.0; 3],
+            vehicle: compassd_config::VehicleKind::Land,
+        },
+    )
+    .unwrap();
+    let mut rows = csv::Reader::from_reader(out.as_slice());
+    let header = rows.headers().unwrap().clone();
+    let col = |name: &str| header.iter().position(|c| c == name).unwrap();
+    let (t_col, sigma_col) = (col("t"), col("heading_sigma_deg"));
+    let replayed: std::collections::BTreeMap<i64, f64> = rows
+        .records()
+        .map(Result::unwrap)
+        .filter_map(|r| {
+            let t: f64 = r.get(t_col)?.parse().ok()?;
+            Some(((t * 1e3).round() as i64, r.get(sigma_col)?.parse().ok()?))
+        })
+        .collect();
+    let (mut common, mut widened, mut worst) = (0, 0, 0.0_f64);
+    let mut largest = 0.0_f64;
+    for (r, _, _) in &served.headings {
+        let Some(sigma) = r.heading_sigma_deg() else {
+            continue;
+        };
+        let Some(replay) = replayed.get(&((r.device_time_s * 1e3).round() as i64)) else {
+            continue;
+        };
+        common += 1;
+        worst = worst.max((sigma - replay).abs());
+        largest = largest.max(sigma);
+        widened += usize::from(sigma > 1.0);
+    }
+    eprintln!(
+        "twin: {common} of {} served headings replayed, σ differs by {worst:.4}° at most; {widened} widened \
+         beyond 1°, largest {largest:.2}°; apply's widening up to {:?}°, the field {:?}",
+        served.headings.len(),
+        applied.field_sigma_deg,
+        applied.field.map(|f| f.off_pct())
+    );
+    assert!(common * 10 >= served.headings.len() * 9, "{common}");
+    assert!(worst <= 0.0015, "served and replayed σ differ by {worst}°");
+    // The field is off (a new hard iron of 8 µT): widened after the first 10 s, not before.
+    assert!(widened * 2 > common, "{widened} of {common}");
+    assert!(widened < common, "widened from the first sample");
+    assert!(applied.field_sigma_deg.is_some_and(|s| s > 1.0));
+}
+
 /// A restart of the module (its device time 59.9 → 0.0 s, qa's finding) is seen once, as a step back; a
 /// frame out of order by a sample is not one, nor the µs counter's wrap (counted forward).
 #[test]

@@ -206,11 +206,22 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     let (n, end) = (applied.rows, applied.estimator);
     if let Some(f) = applied.field {
         let unit = if f.relative { "" } else { " µT" };
+        // The 1σ is widened as the service widens it (the field's median over 10 s beyond health's limits),
+        // which needs the calibration's field in µT.
+        let sigma = match applied.field_sigma_deg {
+            Some(s) => format!(
+                "their 1σ includes it as the service's does, from when 10 s of rows show it (widened by up to \
+                 {s:.0}°)"
+            ),
+            None => "their 1σ does not include it: the calibration has no field in µT to judge against, as \
+                     the service's health cannot judge it (calibrate with --field-ut or a location)"
+                .to_owned(),
+        };
         eprintln!(
             "warning: this recording's field is {:.1}{unit}, the calibration's {:.1}{unit} ({:+.0} %, median over \
              its rows): iron the calibration does not correct (a vehicle never swung: run `compassd swing` on a \
              drive), or a calibration made for another place's field. Its headings can be off by as much as {:.0}° \
-             (more when the iron also lies across the field): their 1σ includes it",
+             (more when the iron also lies across the field): {sigma}",
             f.median_field,
             f.reference_field,
             f.off_pct(),
