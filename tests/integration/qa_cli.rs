@@ -934,58 +934,20 @@ fn score_prints_the_still_samples_once() {
 fn apply_vehicle_boat_serves_the_marine_model_from_the_first_sample() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let o = |s: &str| OsString::from(s);
-    let p = |p: &Path| p.as_os_str().to_owned();
-    let (module, bench, cal, sea) = (
-        d.join("m.toml"),
-        d.join("b.csv"),
-        d.join("c.toml"),
-        d.join("s.csv"),
+    let (module, cal) = bench_calibration(d, "76");
+    let sea = synthesised(
+        "seaway",
+        "76",
+        &module,
+        &d.join("s.csv"),
+        &[os("--duration-s"), os("30")],
     );
-    let run = |args: &[OsString]| {
-        let (code, out, err) = run_of(args);
-        assert_eq!(code, Some(0), "{args:?}: {err}");
-        (out, err)
-    };
-    let synth = |args: &[&str], out: &Path| {
-        let mut v: Vec<OsString> = vec![o("synth")];
-        v.extend(args.iter().map(|a| o(a)));
-        v.extend([o("--output"), p(out)]);
-        v
-    };
-    let mut bench_args = synth(&["--seed", "76"], &bench);
-    bench_args.extend([o("--module-out"), p(&module)]);
-    run(&bench_args);
-    run(&[
-        o("calibrate"),
-        o("--input"),
-        p(&bench),
-        o("--field-ut"),
-        o("50"),
-        o("--output"),
-        p(&cal),
-    ]);
-    let mut sea_args = synth(
-        &["--script", "seaway", "--seed", "76", "--duration-s", "30"],
-        &sea,
-    );
-    sea_args.extend([o("--module"), p(&module)]);
-    run(&sea_args);
     let qualities = |vehicle: Option<&str>| -> Vec<String> {
         let out = d.join(format!("h-{}.csv", vehicle.unwrap_or("default")));
-        let mut args = vec![
-            o("apply"),
-            o("--calibration"),
-            p(&cal),
-            o("--input"),
-            p(&sea),
-            o("--output"),
-            p(&out),
-        ];
-        if let Some(v) = vehicle {
-            args.extend([o("--vehicle"), o(v)]);
-        }
-        run(&args);
+        let extra: Vec<OsString> = vehicle
+            .map(|v| vec![os("--vehicle"), os(v)])
+            .unwrap_or_default();
+        applied(&cal, &sea, &out, &extra);
         let text = std::fs::read_to_string(&out).unwrap();
         let mut lines = text.lines();
         let col = lines
