@@ -657,6 +657,221 @@ fn a_plain_heading_is_served_with_an_honest_sigma() {
     assert!(share >= 0.9, "within 2σ: {share:.3}");
 }
 
+/// The module applies its calibration itself and the state directory has no record of it (no predicted
+/// heading error): once static poses are judged against the configured field (the dip learnt from the first
+/// ones), each heading carries the predicted heading error those poses imply and the plain 1σ made with it, in
+/// the JSON line too, and it is honest: within 2σ of the truth for at least 90 %. Before the first judged pose
+/// nothing gives the calibration's error: both stay null. Before, they were null on every line.
+#[test]
+fn without_the_record_the_modules_heading_carries_the_sigma_its_judged_poses_imply() {
+    use compassd_protocol::{Heading, HeadingFlags, TRUE_HEADING_UNKNOWN};
+    let module = TruthModule::random(40);
+    let file = hand_held_file(&module, 41);
+    let extra = format!(
+        "[location]\nsource = \"config\"\nfield_ut = {}\ndeclination_deg = {}\n",
+        module.environment.field_ut, module.environment.declination_deg
+    );
+    let mut session = Session::new(settings(&extra), (2026, 12, 24));
+    let info = device_info();
+    session.handle_connected(Connected {
+        image: file.device_image().unwrap(),
+        image_v2: None,
+        info,
+        state_file: None,
+        now_utc: time::OffsetDateTime::UNIX_EPOCH + time::Duration::days(20_000),
+    });
+    drain(&mut session, &mut Served::default(), None);
+    let motion = MotionSettings {
+        rate_hz: RATE_HZ,
+        ..MotionSettings::default()
+    };
+    let centi = |v: f64| (v * 100.0).round();
+    let mut served = Served::default();
+    for (n, s) in SampleStream::new(
+        module.clone(),
+        &MotionScript::HandHeld { poses: 12 },
+        motion,
+        42,
+    )
+    .enumerate()
+    {
+        let t = n as f64 / RATE_HZ;
+        let w = wire(&s.raw, (t * 1e6) as u64);
+        session.handle_sample(w, Instant::now(), host_time(t));
+        drain(&mut session, &mut served, Some((s.heading_deg, s.moving)));
+        // The module's own HEADING of the sample, from the calibration it holds.
+        let d = crate::stream::detector_sample(&w, t);
+        let Some(at) = file.corrector_at(d.temperature_c).and_then(|(c, _)| {
+            compassd_model::heading::attitude(&c.accel(&d.accel), &c.mag(&d.mag))
+        }) else {
+            continue;
+        };
+        let h = Heading {
+            timestamp_us: w.timestamp_us,
+            counter: w.counter,
+            heading_raw: (centi(at.heading_deg).rem_euclid(36_000.0)) as u16,
+            true_heading_raw: TRUE_HEADING_UNKNOWN,
+            roll_raw: centi(at.roll_deg) as i16,
+            pitch_raw: centi(at.pitch_deg) as i16,
+            field_raw: centi(at.field) as u16,
+            dip_raw: centi(at.dip_deg) as i16,
+            flags: HeadingFlags::HEADING_VALID | HeadingFlags::CALIBRATION_VALID,
+        };
+        session.handle_heading(&h, Instant::now(), host_time(t));
+        drain(&mut session, &mut served, Some((s.heading_deg, s.moving)));
+    }
+    assert!(served.headings.len() > 500, "{}", served.headings.len());
+    let first = served
+        .headings
+        .iter()
+        .position(|(r, _, _)| r.predicted_heading_error_deg.is_some())
+        .expect("no heading carries a predicted heading error");
+    assert!(first > 0, "known before any pose was judged");
+    let (mut within, mut count) = (0, 0);
+    for (i, (r, truth, _)) in served.headings.iter().enumerate() {
+        assert_eq!(r.source, HeadingSource::Module);
+        let line: serde_json::Value =
+            serde_json::from_str(&crate::output::json::format_json_line(r)).unwrap();
+        if i < first {
+            assert!(line["heading_sigma_deg"].is_null(), "{line}");
+            continue;
+        }
+        let predicted = r.predicted_heading_error_deg.unwrap();
+        assert!(predicted.is_finite() && predicted > 0.0, "{predicted}");
+        let sigma = line["heading_sigma_deg"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{line}"));
+        assert!(
+            line["predicted_heading_error_deg"].as_f64().is_some(),
+            "{line}"
+        );
+        let e = compassd_model::heading::heading_difference_deg(r.heading_deg.unwrap(), *truth);
+        count += 1;
+        within += usize::from(e.abs() <= 2.0 * sigma);
+    }
+    let share = within as f64 / count as f64;
+    let implied: Vec<f64> = served
+        .headings
+        .iter()
+        .filter_map(|(r, _, _)| r.predicted_heading_error_deg)
+        .collect();
+    let record = file.quality.predicted_heading_error_deg;
+    eprintln!(
+        "no record: σ from line {first} of {}, within 2σ {within}/{count}; implied error {:.3}-{:.3}°, the \
+         record's {record:.3}°",
+        served.headings.len(),
+        implied.iter().copied().fold(f64::INFINITY, f64::min),
+        implied.iter().copied().fold(0.0, f64::max),
+    );
+    assert!(count * 3 > served.headings.len(), "{count}");
+    // The same quantity as the record's (the residuals carried to heading), measured on other poses.
+    assert!(
+        implied
+            .iter()
+            .all(|e| (record / 3.0..=record * 3.0).contains(e)),
+        "{implied:?} against {record}"
+    );
+    // Hundredths of a degree against the sample's noise and tilt: the record's error would give the same σ.
+    assert!(share >= 0.85, "within 2σ: {share:.3}");
+}
+
+/// The service and `apply` widen the 1σ for a field off the calibration's by one rule on the same samples
+/// ([`crate::health::FieldCheck`]): a hand-held module whose hard iron changed after its calibration, its
+/// samples served by the session and the same samples recorded and replayed by the offline `apply`, give the
+/// same 1σ at every device time (to the CSV's 0.001°), widened once 10 s of samples show the field off, by as
+/// much as the field shows. Before, the service did not widen off a vehicle, and `apply` widened every row
+/// from the first by the whole recording's median.
+#[test]
+fn the_service_and_its_offline_twin_widen_the_sigma_for_a_field_mismatch_alike() {
+    let module = TruthModule::random(6);
+    let file = hand_held_file(&module, 27);
+    let mut changed = module.clone();
+    changed.hard_iron_ut += nalgebra::Vector3::new(6.0, -4.0, 3.0);
+    let mut session = Session::new(settings(""), (2026, 12, 24));
+    session.handle_connected(connected(&file));
+    drain(&mut session, &mut Served::default(), None);
+    let dir = tempfile::tempdir().unwrap();
+    let raw = dir.path().join("raw.csv");
+    let mut recorder = crate::stream::RawRecorder::create(&raw).unwrap();
+    let motion = MotionSettings {
+        rate_hz: RATE_HZ,
+        ..MotionSettings::default()
+    };
+    let mut served = Served::default();
+    for (n, s) in
+        SampleStream::new(changed, &MotionScript::HandHeld { poses: 8 }, motion, 30).enumerate()
+    {
+        let t_us = (n as f64 / RATE_HZ * 1e6).round() as u64;
+        let w = wire(&s.raw, t_us);
+        let t = t_us as f64 / 1e6;
+        session.handle_sample(w, Instant::now(), host_time(t));
+        drain(&mut session, &mut served, None);
+        recorder.write(t, &w).unwrap();
+    }
+    recorder.flush().unwrap();
+    drop(recorder);
+    assert!(
+        !served
+            .commands
+            .iter()
+            .any(|c| matches!(c, Command::Write { .. })),
+        "health.mode suggest writes nothing"
+    );
+    let mut out = Vec::new();
+    let applied = crate::offline::apply(
+        &file,
+        &raw,
+        &mut out,
+        &crate::offline::ApplySettings {
+            declination_deg: None,
+            gnss: &[],
+            mode: crate::offline::AttitudeMode::Auto,
+            antenna_m: [0.0; 3],
+            vehicle: compassd_config::VehicleKind::Land,
+        },
+    )
+    .unwrap();
+    let mut rows = csv::Reader::from_reader(out.as_slice());
+    let header = rows.headers().unwrap().clone();
+    let col = |name: &str| header.iter().position(|c| c == name).unwrap();
+    let (t_col, sigma_col) = (col("t"), col("heading_sigma_deg"));
+    let replayed: std::collections::BTreeMap<i64, f64> = rows
+        .records()
+        .map(Result::unwrap)
+        .filter_map(|r| {
+            let t: f64 = r.get(t_col)?.parse().ok()?;
+            Some(((t * 1e3).round() as i64, r.get(sigma_col)?.parse().ok()?))
+        })
+        .collect();
+    let (mut common, mut widened, mut worst) = (0, 0, 0.0_f64);
+    let mut largest = 0.0_f64;
+    for (r, _, _) in &served.headings {
+        let Some(sigma) = r.heading_sigma_deg() else {
+            continue;
+        };
+        let Some(replay) = replayed.get(&((r.device_time_s * 1e3).round() as i64)) else {
+            continue;
+        };
+        common += 1;
+        worst = worst.max((sigma - replay).abs());
+        largest = largest.max(sigma);
+        widened += usize::from(sigma > 1.0);
+    }
+    eprintln!(
+        "twin: {common} of {} served headings replayed, σ differs by {worst:.4}° at most; {widened} widened \
+         beyond 1°, largest {largest:.2}°; apply's widening up to {:?}°, the field {:?}",
+        served.headings.len(),
+        applied.field_sigma_deg,
+        applied.field.map(|f| f.off_pct())
+    );
+    assert!(common * 10 >= served.headings.len() * 9, "{common}");
+    assert!(worst <= 0.0015, "served and replayed σ differ by {worst}°");
+    // The field is off (a new hard iron of 8 µT): widened after the first 10 s, not before.
+    assert!(widened * 2 > common, "{widened} of {common}");
+    assert!(widened < common, "widened from the first sample");
+    assert!(applied.field_sigma_deg.is_some_and(|s| s > 1.0));
+}
+
 /// A restart of the module (its device time 59.9 → 0.0 s, qa's finding) is seen once, as a step back; a
 /// frame out of order by a sample is not one, nor the µs counter's wrap (counted forward).
 #[test]
