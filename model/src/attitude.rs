@@ -852,8 +852,10 @@ pub struct AttitudeEstimator {
     /// from the 0.2 s window's stop; 32768: those blocks from 0.1 s into the stop; 65536: no 1σ for a stop not
     /// yet seen, see [`AttitudeEstimator::stop_begun_var`]; 131072: a stop's down followed at 30°/s; 262144: a
     /// stop served only until the filter has it; 1048576: no 1σ from the road model's NIS while the kind is
-    /// undecided, see `road_misfit`; 1073741824: without GNSS, an undecided kind served as before the rate tests
-    /// alone served the plain and a stop had to last to decide it, see `undecided_swing` and `undecided_mix`).
+    /// undecided, see `road_misfit`; 268435456: without GNSS, no rigid swing ([`swell::Swell::rigid_swing`])
+    /// served as plain while undecided, see `undecided_swing`; 1073741824: without GNSS, an undecided kind
+    /// served as before the rate tests alone served the plain and a stop had to last to decide it, see
+    /// `undecided_swing` and `undecided_mix`).
     #[cfg(test)]
     toggles: u32,
     /// Filter time of the last still block taken.
@@ -2212,7 +2214,10 @@ impl AttitudeEstimator {
     /// the plain). Not latched: the road model serves again when the swing stops; a vehicle that started
     /// stopped has seen a stop and is never here (`ATT_TOGGLES=4096` turns it off; 1073741824: the turn back
     /// needed, the rate tests alone mixing the plain in at half weight, see `undecided_mix`). The rate tests
-    /// never fire on the truth model's roads, yards and cycles without GNSS (started at 0-60 s).
+    /// never fire on the truth model's roads, yards and cycles without GNSS (started at 0-60 s). A weak swell
+    /// under them is served so too where the swing is rigid ([`swell::Swell::rigid_swing`]: the field's
+    /// elevation follows the down, whatever the swing's size; truth-model seaway seed 23, 1.5-2°/s: the road
+    /// model 4.38° RMS over 5-22.7 s against the plain's 1.8°; `ATT_TOGGLES=268435456` turns it off).
     fn undecided_swing(&self) -> bool {
         #[cfg(test)]
         if self.toggles & 4096 != 0 {
@@ -2221,7 +2226,7 @@ impl AttitudeEstimator {
         let rotating = if self.toggle(1073741824) {
             self.swell.swinging()
         } else {
-            self.swell.rotating()
+            self.swell.rotating() || (!self.toggle(268435456) && self.swell.rigid_swing())
         };
         self.kind_undecided() && self.nis_t.is_none() && self.v.is_none() && rotating
     }
@@ -2559,6 +2564,13 @@ impl AttitudeEstimator {
             sw.me_rate2.sqrt().to_degrees(),
             sw.swinging()
         );
+            let (ed, res, ee, resx) = sw.rigid_parts();
+            println!(
+                "rigid {t_s:.0} s: ed {ed:.2}° res {res:.2} ee {ee:.2}° resx {resx:.2} rigid {} undecided {} v {}",
+                sw.rigid_swing(),
+                self.kind_undecided(),
+                self.v.is_some()
+            );
         }
     }
 

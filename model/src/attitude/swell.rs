@@ -67,6 +67,28 @@ const REVERSAL_WITHIN_S: f64 = 6.0;
 /// The repeated swing's rate test needs this much of the statistics, seconds (the warm-up and a second of
 /// rates).
 const SWINGING_AGE_S: f64 = 3.0;
+/// Time constant of the rigid swing's mean squares ([`Swell::rigid_swing`]), seconds.
+const RIGID_TIME_S: f64 = 5.0;
+/// The down's swing along the field that the rigid-swing test needs (RMS over [`RIGID_TIME_S`]), radians:
+/// above the vibration's noise on 0.1 s blocks, below a wave's roll of 3° and more.
+const RIGID_MIN_RAD: f64 = 1.0 * std::f64::consts::PI / 180.0;
+/// At most this share (RMS) of the down's swing along the field is left once the field's elevation's is
+/// taken off for a rigid swing: a rotation of the body moves both by the same angle, an acceleration the
+/// down alone. Measured on the truth model without GNSS over 5 s (from 5 s after the estimator's start, the
+/// swing above [`RIGID_MIN_RAD`]): its roads started moving at 15-60 s at least 0.30 (seeds 1-6, 21-30: a car
+/// cruising over a crest, the road's slope turning it), its yards and cycles 0.83; a weak swell under the rate
+/// tests 0.16-0.22 (seaway seed 23), a hull's orbit in the waves leaving 0.4-0.9 on others (the rate tests
+/// tell most of those).
+const RIGID_RESIDUAL: f64 = 0.2;
+/// Once rigid, the swing stays so until what the elevation leaves exceeds this share (a wave's share wanders
+/// about [`RIGID_RESIDUAL`]: each time the road model served again it brought back the tilt it had carried
+/// meanwhile; below the 0.30 of the roads).
+const RIGID_RESIDUAL_OFF: f64 = 0.28;
+/// The rigid swing's cross pair needs at least this sine of the dip (the field's move across its plane is
+/// sin(dip) of the roll's).
+const RIGID_MIN_SIN_DIP: f64 = 0.3;
+/// The rigid swing's statistics need this much of the warm-up and of [`RIGID_TIME_S`], seconds.
+const RIGID_AGE_S: f64 = 5.0;
 
 /// A block's accelerometer and field directions.
 type BlockDirections = (Vector3<f64>, Vector3<f64>);
@@ -99,6 +121,9 @@ pub(super) struct Swell {
     /// angle towards magnetic north from the mean down (radians).
     em_mean: f64,
     ed_mean: f64,
+    /// Slow means of the down's and the field's components towards magnetic east about the mean down.
+    ee_mean: f64,
+    me_mean: f64,
     /// Running mean squares of their deviations and of their product.
     pub(super) em2: f64,
     pub(super) ed2: f64,
@@ -111,6 +136,17 @@ pub(super) struct Swell {
     pub(super) ee_rate2: f64,
     pub(super) me_rate2: f64,
     pub(super) eme_rate: f64,
+    /// Running mean squares over [`RIGID_TIME_S`] of the down's swing along the field and of what the
+    /// field's elevation leaves of it (their sum: 0 for a rotation), rad².
+    pub(super) ed2_short: f64,
+    pub(super) res2_short: f64,
+    /// The same across the field's vertical plane: the down's swing towards magnetic east and what the
+    /// field's move that way, over the dip's sine, leaves of it (a roll about magnetic north moves the down by
+    /// φ and the field by sin(dip)·φ the same way), rad².
+    pub(super) ee2_short: f64,
+    pub(super) resx2_short: f64,
+    /// Whether the swing is rigid ([`Swell::rigid_swing`]), with its hysteresis.
+    rigid: bool,
     /// The reversals of the field's elevation and of the down across the field's vertical plane.
     em_back: Reversals,
     ee_back: Reversals,
@@ -180,10 +216,14 @@ impl Swell {
         if first {
             self.em_mean = em;
             self.ed_mean = ed;
+            self.ee_mean = ee;
+            self.me_mean = me;
         } else {
             let frac = self.mean_frac(dt, t - since);
             self.em_mean += (em - self.em_mean) * frac;
             self.ed_mean += (ed - self.ed_mean) * frac;
+            self.ee_mean += (ee - self.ee_mean) * frac;
+            self.me_mean += (me - self.me_mean) * frac;
         }
         let (dem, ded) = (em - self.em_mean, ed - self.ed_mean);
         let angle = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).clamp(-1.0, 1.0).acos();
@@ -223,6 +263,31 @@ impl Swell {
         self.em2 += (dem * dem - self.em2) * frac;
         self.ed2 += (ded * ded - self.ed2) * frac;
         self.emd += (dem * ded - self.emd) * frac;
+        let frac_r = if age < WARM_S {
+            0.0
+        } else {
+            (dt / RIGID_TIME_S.min(age - WARM_S + dt)).min(1.0)
+        };
+        self.ed2_short += (ded * ded - self.ed2_short) * frac_r;
+        self.res2_short += ((dem + ded).powi(2) - self.res2_short) * frac_r;
+        // Near the magnetic equator the field hardly moves across its plane: no cross pair there.
+        let sin_dip = self.dip_mean.sin();
+        let dee = ee - self.ee_mean;
+        if sin_dip.abs() > RIGID_MIN_SIN_DIP {
+            let rx = dee - (me - self.me_mean) / sin_dip;
+            self.ee2_short += (dee * dee - self.ee2_short) * frac_r;
+            self.resx2_short += (rx * rx - self.resx2_short) * frac_r;
+        }
+        let share = if self.rigid {
+            RIGID_RESIDUAL_OFF
+        } else {
+            RIGID_RESIDUAL
+        };
+        let pair = |swing2: f64, res2: f64| {
+            swing2 > RIGID_MIN_RAD * RIGID_MIN_RAD && res2 < share * share * swing2
+        };
+        self.rigid = age >= RIGID_AGE_S
+            && (pair(self.ed2_short, self.res2_short) || pair(self.ee2_short, self.resx2_short));
         if let Some((rf, rm, re, rde, rme)) = rates {
             self.f_rate2 += (rf * rf - self.f_rate2) * frac;
             self.m_rate2 += (rm * rm - self.m_rate2) * frac;
@@ -260,6 +325,29 @@ impl Swell {
         let rolling = self.ee_rate2 > CROSS_RATE_ON * CROSS_RATE_ON
             && self.cross_rate_correlation() > CROSS_CORRELATION_ON;
         (back, rotating, rolling)
+    }
+
+    /// The down's swing along the field is the body's rotation, whatever its size (a weak swell under the
+    /// rate tests): the field's elevation follows it to within [`RIGID_RESIDUAL`] of its RMS over
+    /// [`RIGID_TIME_S`] (an acceleration moves the down alone; once rigid, within [`RIGID_RESIDUAL_OFF`]).
+    /// Where it holds the plain tilt compensation is
+    /// right (the accelerometer turns because the body does); a land vehicle's speed changes and turns leave
+    /// more.
+    pub(super) fn rigid_swing(&self) -> bool {
+        self.rigid
+    }
+
+    /// [`Self::rigid_swing`]'s terms for a diagnosis: the down's swing along the field (degrees RMS) and the
+    /// share the field's elevation leaves of it; the same across the field's plane.
+    #[cfg(test)]
+    pub(super) fn rigid_parts(&self) -> (f64, f64, f64, f64) {
+        let share = |res2: f64, swing2: f64| (res2 / swing2.max(1e-300)).sqrt();
+        (
+            self.ed2_short.sqrt().to_degrees(),
+            share(self.res2_short, self.ed2_short),
+            self.ee2_short.sqrt().to_degrees(),
+            share(self.resx2_short, self.ee2_short),
+        )
     }
 
     /// [`Self::swinging`] but for the turn back: the rate tests alone, from [`SWINGING_AGE_S`].

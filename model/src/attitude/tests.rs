@@ -3546,3 +3546,142 @@ fn with_a_poor_receiver_a_land_drive_is_no_worse_than_without_gnss_and_its_sigma
         assert!(ratio <= 2.0, "seed {seed}: σ/err at rest {ratio:.2}");
     }
 }
+
+/// A hull in a weak swell (seeded, independent of the truth model): rolling `roll_deg` and pitching half that
+/// at a period of `period_s` (each the sum of two components of random phase, ±10 % in period), yawing 1°,
+/// heaving 0.3 m/s² and surging 0.1 m/s² with the waves, vibration 0.05 m/s² and 0.05 µT per axis, heading
+/// `heading_deg` at a 65° dip, 100 Hz. Without GNSS, not declared: per moving sample from 5 s to `until_s`, the
+/// estimator's and the plain tilt compensation's heading errors, and how many samples the undecided swing
+/// served as plain.
+fn weak_swell_without_gnss(
+    seed: u64,
+    heading_deg: f64,
+    roll_deg: f64,
+    period_s: f64,
+    until_s: f64,
+) -> (Vec<f64>, Vec<f64>, usize) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let tau = std::f64::consts::TAU;
+    let mut wave = |amplitude: f64, period: f64| {
+        let parts: Vec<(f64, f64, f64)> = [0.7, 0.3]
+            .iter()
+            .map(|share| {
+                (
+                    amplitude * share,
+                    tau / (period * rng.random_range(0.9..1.1)),
+                    rng.random_range(0.0..tau),
+                )
+            })
+            .collect();
+        move |t: f64| {
+            parts
+                .iter()
+                .map(|(a, w, p)| a * (w * t + p).sin())
+                .sum::<f64>()
+        }
+    };
+    let roll = wave(roll_deg, period_s);
+    let pitch = wave(roll_deg / 2.0, 0.8 * period_s);
+    let yaw = wave(1.0, period_s);
+    let heave = wave(0.3, period_s);
+    let surge = wave(0.1, period_s);
+    let noise = Normal::new(0.0, 1.0).unwrap();
+    let m_ned = field_ned(FIELD_UT, DIP_DEG);
+    let mut est = AttitudeEstimator::new(settings()).unwrap();
+    let (mut errs, mut plain_errs, mut served) = (Vec::new(), Vec::new(), 0usize);
+    let mut t = 0.0;
+    while t < until_s {
+        let h = heading_deg + yaw(t);
+        let c = body_from_ned(h, pitch(t), roll(t));
+        let course = heading_deg.to_radians();
+        let a_n = Vector3::new(course.cos() * surge(t), course.sin() * surge(t), heave(t));
+        let f = c * (a_n - Vector3::new(0.0, 0.0, G))
+            + Vector3::from_fn(|_, _| 0.05 * noise.sample(&mut rng));
+        let m = c * m_ned + Vector3::from_fn(|_, _| 0.05 * noise.sample(&mut rng));
+        let out = est
+            .push_sample(AttitudeSample {
+                t_s: t,
+                accel_mps2: f,
+                field: m,
+            })
+            .unwrap();
+        if t >= 5.0 {
+            errs.push(heading_difference_deg(out.heading_deg, h));
+            let plain = crate::heading::attitude(&f, &m).unwrap();
+            plain_errs.push(heading_difference_deg(plain.heading_deg, h));
+            served += usize::from(est.undecided_swing());
+        }
+        t += 0.01;
+    }
+    (errs, plain_errs, served)
+}
+
+#[test]
+fn without_gnss_a_weak_swell_under_the_rate_tests_is_served_as_plain() {
+    // A hull rolling 4° at 8 s (its field's elevation turning at 1.3-2.3°/s RMS, under the swell's 3°/s rate
+    // tests): before, the road model served it until the swing's correlation latched at 22 s, carrying a tilt
+    // the waves kept moving (truth-model seaway seed 23 without GNSS: 4.38° RMS over 5-22.7 s against the
+    // plain's 1.8°). What the field leaves of the down's swing (along the field, or across its plane: a hull
+    // heading along the meridian) says the rotation whatever its size, and the plain serves. Seeds 1-3 at
+    // three headings, 5-20 s (before the 22 s latch): measured 2.044° RMS, served as plain from 5.7 s (95.2 %;
+    // before it the road model's, the rigid swing's statistics needing 5 s), plain 0.863°; before 5.885°, 0 %
+    // (`ATT_TOGGLES=268435456`); without the cross pair heading 20° was served 0-55 % (3.83°).
+    let (mut e2, mut p2, mut n, mut served) = (0.0, 0.0, 0usize, 0usize);
+    for seed in 1..=3u64 {
+        for heading_deg in [20.0, 130.0, 250.0] {
+            let (errs, plain, k) = weak_swell_without_gnss(seed, heading_deg, 4.0, 8.0, 20.0);
+            println!(
+                "seed {seed} heading {heading_deg}°: {:.3}° (plain {:.3}°), served {:.1} %",
+                rms(&errs),
+                rms(&plain),
+                100.0 * k as f64 / errs.len() as f64
+            );
+            e2 += errs.iter().map(|e| e * e).sum::<f64>();
+            p2 += plain.iter().map(|e| e * e).sum::<f64>();
+            n += errs.len();
+            served += k;
+        }
+    }
+    let (rms_deg, plain_deg) = ((e2 / n as f64).sqrt(), (p2 / n as f64).sqrt());
+    let share = served as f64 / n as f64;
+    println!(
+        "weak swell 5-20 s: {rms_deg:.3}° RMS (plain {plain_deg:.3}°), served as plain {:.1} %",
+        100.0 * share
+    );
+    assert!(share >= 0.9, "served as plain on {:.1} %", 100.0 * share);
+    assert!(
+        rms_deg <= 3.0 * plain_deg,
+        "{rms_deg:.3}° against plain {plain_deg:.3}°"
+    );
+}
+
+#[test]
+fn without_gnss_a_car_started_while_moving_is_not_served_as_a_swell() {
+    // The seeded synthetic car (accelerations, braking, corners, slopes, the body's pitch and roll with the
+    // acceleration), the estimator started while it moves, no GNSS: its accelerometer turns with its speed
+    // changes and corners, which the field does not follow, so its swing is never rigid and the undecided
+    // swing does not serve it as plain for that (the plain tilt compensation is 5-17° off on such drives).
+    // (The rate tests do, for 11 samples of seed 2 started at 45 s.)
+    for seed in 1..=4u64 {
+        let d = drive(DriveSpec::car(seed));
+        for start_s in [20.0, 45.0, 70.0] {
+            let mut est = AttitudeEstimator::new(settings()).unwrap();
+            let mut served = 0usize;
+            let mut seen = 0usize;
+            for (s, &moving) in d.samples.iter().zip(&d.moving) {
+                if s.t_s < start_s {
+                    continue;
+                }
+                est.push_sample(*s).unwrap();
+                if est.kind_undecided() && moving {
+                    seen += 1;
+                    served += usize::from(est.swell.rigid_swing());
+                }
+            }
+            println!(
+                "car seed {seed} from {start_s} s: {served} of {seen} undecided moving samples rigid"
+            );
+            assert_eq!(served, 0, "seed {seed} from {start_s} s");
+        }
+    }
+}
