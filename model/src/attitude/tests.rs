@@ -3231,6 +3231,132 @@ fn a_gnss_clock_step_is_refused_and_the_estimator_runs_without_gnss() {
     }
 }
 
+/// One run of a car drive with the given fixes (each handed over 0.2 s after its stamp), for the clock tests.
+struct ClockRun {
+    /// Sample time of the first and the last sample said `gnss_time_misfit`, s.
+    said_s: Option<(f64, f64)>,
+    /// Samples said `gnss_time_misfit`.
+    said: usize,
+    /// Fixes refused as not fitting the motion.
+    refused: u64,
+    /// Stamps of the fixes queued, s.
+    queued_s: Vec<f64>,
+    /// Moving samples (from 5 s) within 2σ, share.
+    within: f64,
+    /// Moving samples' heading error RMS, degrees.
+    rms_deg: f64,
+}
+
+fn clock_run(d: &Drive, fixes: &[GnssFix]) -> ClockRun {
+    let mut est = AttitudeEstimator::new(settings()).unwrap();
+    let mut next_fix = 0;
+    let (mut said, mut moving, mut within, mut sq) = (0, 0, 0, 0.0);
+    let mut said_s: Option<(f64, f64)> = None;
+    let mut queued_s = Vec::new();
+    for (i, s) in d.samples.iter().enumerate() {
+        while next_fix < fixes.len() && fixes[next_fix].t_s + 0.2 <= s.t_s {
+            if est.push_fix(fixes[next_fix]) == FixDisposition::Queued {
+                queued_s.push(fixes[next_fix].t_s);
+            }
+            next_fix += 1;
+        }
+        let out = est.push_sample(*s).unwrap();
+        if out.quality == AttitudeQuality::GnssTimeMisfit {
+            said += 1;
+            said_s = Some((said_s.map_or(s.t_s, |(a, _)| a), s.t_s));
+        }
+        if d.moving[i] && s.t_s >= 5.0 {
+            let err = heading_difference_deg(out.heading_deg, d.truth[i].0);
+            moving += 1;
+            sq += err * err;
+            within += usize::from(err.abs() <= 2.0 * out.heading_sigma_deg);
+        }
+    }
+    ClockRun {
+        said_s,
+        said,
+        refused: est.fix_counts().time_misfit,
+        queued_s,
+        within: within as f64 / moving.max(1) as f64,
+        rms_deg: (sq / f64::from(moving.max(1))).sqrt(),
+    }
+}
+
+/// A clock step of +5 s from the 600th fix (121 s) that ends at the 900th (181 s; the stamps back on time, the
+/// first 5 s of them older than the newest stepped stamp: out of order), in the car drives of seeds 1-3: it is
+/// said, no longer than 22 s after its end, and the fixes are used again after it. The bound from the short
+/// window: the 5 s of stamps refused as out of order, the short window's 10 s past them, two more of its
+/// verdicts (2 s apart) agreeing, an evaluation's 2 s and the fix's bin and delivery, 1 s. Measured 15, 19 and
+/// 21 s (196.0, 200.0, 202.0 s). Before (the long window of 40 s alone): until 198.0 and 208.0 s on seeds 1-2
+/// (seed 2: 27 s, 155 fixes used from 206 s): the long window had to hold more of the new lag than of the old.
+#[test]
+fn a_clock_step_is_said_only_while_it_lasts() {
+    let end_s = 181.0;
+    let mut late = Vec::new();
+    for seed in 1..=3u64 {
+        let d = drive(DriveSpec::car(seed));
+        let fixes: Vec<GnssFix> = gnss(&d, 5.0, 0.05, -0.08, seed)
+            .iter()
+            .enumerate()
+            .map(|(i, f)| GnssFix {
+                t_s: if (600..900).contains(&i) {
+                    f.t_s + 5.0
+                } else {
+                    f.t_s
+                },
+                ..*f
+            })
+            .collect();
+        let run = clock_run(&d, &fixes);
+        let used_after = run.queued_s.iter().filter(|t| **t > end_s + 25.0).count();
+        println!(
+            "seed {seed}: said {:?} s ({} samples), {} fixes refused, {used_after} used from {:.0} s, moving \
+             {:.3}° RMS, within 2σ {:.1} %",
+            run.said_s,
+            run.said,
+            run.refused,
+            end_s + 25.0,
+            run.rms_deg,
+            100.0 * run.within
+        );
+        let (_, last) = run.said_s.expect("the step is said");
+        if last - end_s > 22.0 {
+            late.push((seed, last));
+        }
+        // From 206 s to the drive's last fix at 239 s: 165 fixes.
+        assert!(used_after >= 160, "seed {seed}: {used_after} fixes used");
+        assert!(run.within >= 0.9, "seed {seed}: {}", run.within);
+    }
+    assert!(late.is_empty(), "said until (seed, s): {late:?}");
+}
+
+/// A receiver whose latency drifts slowly, from 0 to 1 s over the 240 s car drives of seeds 1-3 (a fix stamped
+/// `t` carrying the velocity of `t − L(t)`): both windows follow it, neither sees a step, and no fix is
+/// refused.
+#[test]
+fn a_slowly_drifting_latency_is_not_a_clock_step() {
+    for seed in 1..=3u64 {
+        let d = drive(DriveSpec::car(seed));
+        let fixes: Vec<GnssFix> = gnss(&d, 5.0, 0.05, 0.0, seed)
+            .iter()
+            .map(|f| GnssFix {
+                t_s: f.t_s + f.t_s / 240.0,
+                ..*f
+            })
+            .collect();
+        let run = clock_run(&d, &fixes);
+        println!(
+            "seed {seed}: said {:?} s, {} fixes refused, moving {:.3}° RMS, within 2σ {:.1} %",
+            run.said_s,
+            run.refused,
+            run.rms_deg,
+            100.0 * run.within
+        );
+        assert_eq!(run.refused, 0, "seed {seed}: fixes refused");
+        assert_eq!(run.said, 0, "seed {seed}: said");
+    }
+}
+
 /// A 30 s GNSS outage that starts 1 s into a stop (a garage, a tunnel at a light), the car driving off inside
 /// it, in the car drives of seeds 1-3: the returning fixes fit the motion and are used. Before: as the outage
 /// took the fixes from the lags `τ` can take (±1 s) their correlation was not evaluated, and a lag of −3 s,

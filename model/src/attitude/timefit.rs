@@ -36,6 +36,19 @@ const MIN_PAIRS: usize = 60;
 const EVAL_EVERY_S: f64 = 2.0;
 /// Half-width of the specific force's running mean, bins (10 s).
 const BASELINE_BINS: usize = 20;
+/// The short window, bins (10 s): the newest bins only, so that a step (or its end) shows within seconds
+/// rather than when the long window has filled with the new lag.
+const SHORT_BINS: usize = 20;
+/// Least bins with both series in the short window (8 s).
+const SHORT_MIN_PAIRS: usize = 16;
+/// Least correlation at a short window's best lag, and by how much it must beat the other verdict's lags: above
+/// the long window's (0.5, 0.2), as 16 pairs often hold a single braking or bend, which can match another at
+/// a far lag.
+const SHORT_MIN_RHO: f64 = 0.7;
+const SHORT_MIN_MARGIN: f64 = 0.3;
+/// Consecutive short windows that must agree on a lag before it overrules the long window (over 14 s of data
+/// at one evaluation per 2 s).
+const SHORT_AGREE: usize = 3;
 
 /// See the module documentation.
 #[derive(Debug, Clone, Default)]
@@ -47,6 +60,8 @@ pub(super) struct TimeFit {
     last_eval_s: Option<f64>,
     /// The lag found while the time does not fit, s.
     misfit_lag_s: Option<f64>,
+    /// The newest short windows' fitting lags (bins) while a misfit is said, oldest first.
+    short: VecDeque<Option<i64>>,
 }
 
 impl TimeFit {
@@ -91,7 +106,8 @@ impl TimeFit {
     }
 
     fn evaluate(&mut self) {
-        let Some(rho) = self.correlations() else {
+        self.evaluate_short();
+        let Some(rho) = self.correlations(false, MIN_PAIRS) else {
             return;
         };
         let (best_lag, best) =
@@ -117,8 +133,76 @@ impl TimeFit {
         }
     }
 
-    /// The correlation of the two magnitudes at each lag (bins; the fixes' series shifted later by the lag).
-    fn correlations(&self) -> Option<Vec<(i64, f64)>> {
+    /// The short window, while a misfit is said: when its last [`SHORT_AGREE`] verdicts agree on a lag `τ`
+    /// takes (within a bin), the time fits again (the clock stepped back, the recording's shift ended) and
+    /// the fixes before the window are forgotten: they carry the other clock, and the long window must not
+    /// find their lag again. A lag that jumps between windows, or a weak or unclear one, changes nothing (the
+    /// long window's verdict stands). Only the end of a misfit: a step's start is found as soon by the long
+    /// window on the car drives (once a short window has filled, the long one's new lag beats the old), and
+    /// a short window's 16 pairs are where a far lag matches by chance (a braking against another 10 s
+    /// before), which must not refuse good fixes.
+    fn evaluate_short(&mut self) {
+        let Some(misfit_lag_s) = self.misfit_lag_s else {
+            self.short.clear();
+            return;
+        };
+        let verdict = self.short_fit(misfit_lag_s);
+        self.short.push_back(verdict);
+        while self.short.len() > SHORT_AGREE {
+            self.short.pop_front();
+        }
+        let Some(Some(first)) = self.short.front().copied() else {
+            return;
+        };
+        let agree = self.short.len() == SHORT_AGREE
+            && self
+                .short
+                .iter()
+                .all(|v| v.is_some_and(|l| (l - first).abs() <= 1));
+        if !agree {
+            return;
+        }
+        self.misfit_lag_s = None;
+        self.short.clear();
+        if let Some(&(start_s, _, _)) = self
+            .bins
+            .len()
+            .checked_sub(SHORT_BINS)
+            .and_then(|k| self.bins.get(k))
+        {
+            self.fixes.retain(|(t, _)| *t >= start_s);
+        }
+    }
+
+    /// The fitting lag (bins) of the newest fixes, when the short window shows one: the best within ±1 s at
+    /// least [`SHORT_MIN_RHO`], as good as the best at any lag (within 0.05: a bend's acceleration can match a
+    /// later one's as well), and [`SHORT_MIN_MARGIN`] above the misfit's lag (and its neighbours) over the
+    /// same fixes.
+    fn short_fit(&self, misfit_lag_s: f64) -> Option<i64> {
+        let rho = self.correlations(true, SHORT_MIN_PAIRS)?;
+        let best_within = |range: &dyn Fn(i64) -> bool| {
+            rho.iter().filter(|(l, _)| range(*l)).copied().fold(
+                (0i64, f64::NEG_INFINITY),
+                |a, b| if b.1 > a.1 { b } else { a },
+            )
+        };
+        let (_, best) = best_within(&|_| true);
+        let (fit_lag, fit) = best_within(&|l| l.abs() <= FIT_LAG_BINS);
+        let m = (misfit_lag_s / BIN_S).round() as i64;
+        let (_, there) = best_within(&|l| (l - m).abs() <= 1);
+        // No pairs at the lags `τ` takes (an outage) is no evidence; none at the misfit's lag neither.
+        let clear = fit >= SHORT_MIN_RHO
+            && fit >= best - 0.05
+            && there > f64::NEG_INFINITY
+            && fit - there >= SHORT_MIN_MARGIN;
+        clear.then_some(fit_lag)
+    }
+
+    /// The correlation of the two series at each lag (bins; the fixes' series shifted later by the lag), lags
+    /// with fewer than `min_pairs` pairs left out. Over all bins, or with `short` over the newest
+    /// [`SHORT_BINS`] whose partner a fix can already have given: at a positive lag the fixes that pair
+    /// with the newest bins have not arrived yet, so its window ends that many bins earlier.
+    fn correlations(&self, short: bool, min_pairs: usize) -> Option<Vec<(i64, f64)>> {
         let n = self.bins.len();
         if n < MIN_PAIRS {
             return None;
@@ -160,14 +244,20 @@ impl TimeFit {
             .collect();
         let mut out = Vec::new();
         for lag in -MAX_LAG_BINS..=MAX_LAG_BINS {
-            let pairs: Vec<(Vector2<f64>, Vector2<f64>)> = (0..n)
+            let (from, to) = if short {
+                let to = n.saturating_sub(usize::try_from(lag.max(0)).unwrap_or(0));
+                (to.saturating_sub(SHORT_BINS), to)
+            } else {
+                (0, n)
+            };
+            let pairs: Vec<(Vector2<f64>, Vector2<f64>)> = (from..to)
                 .filter_map(|k| {
                     let j = k as i64 + MAX_LAG_BINS + lag;
                     let g = (*accel.get(usize::try_from(j).ok()?)?)?;
                     Some((force[k], g))
                 })
                 .collect();
-            if pairs.len() < MIN_PAIRS {
+            if pairs.len() < min_pairs {
                 continue;
             }
             out.push((lag, pearson(&pairs)));
