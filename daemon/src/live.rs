@@ -11,6 +11,7 @@ use compassd_model::pipeline::{Calibrator, FieldPrior, GateFailure, Missing, Pro
 use compassd_model::pose::PoseEvent;
 use compassd_protocol::{DeviceInfo, StreamSet};
 use thiserror::Error;
+use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use crate::device_loop::Flow;
@@ -252,6 +253,14 @@ impl ProgressLine {
         }
     }
 
+    /// A line of its own, the progress line (on a terminal) cleared first; the next update draws it again.
+    fn note(&self, text: &str) {
+        if self.terminal {
+            eprint!("\r\x1b[K");
+        }
+        eprintln!("{text}");
+    }
+
     fn done(&self) {
         if self.terminal {
             eprintln!();
@@ -330,8 +339,11 @@ pub async fn calibrate_live_replug(
         raw_path,
         received: 0,
         t_offset_s: 0.0,
-        last_t_s: None,
-        rebase: false,
+        last: None,
+        replugged: false,
+        last_uptime_s: None,
+        stream_started: None,
+        restarted_by_status: false,
     };
     loop {
         match crate::device_loop::run(link, events, shutdown, &mut run).await {
@@ -368,9 +380,12 @@ pub async fn calibrate_live_replug(
                     });
                 }
                 link.start_stream(StreamSet::SAMPLE, opts.rate_hz).await?;
-                // A module that rebooted starts its clock again: the recording's time goes on from its last row.
+                // A module that rebooted starts its clock again: the recording's time goes on from its last row
+                // (LiveRun::on_event).
                 run.input = SampleInput::default();
-                run.rebase = true;
+                run.replugged = true;
+                (run.last_uptime_s, run.stream_started) = (None, None);
+                run.restarted_by_status = false;
                 eprintln!("the module is back: resuming at {poses} poses");
             }
             Err(e) => return Err(e),
@@ -521,21 +536,61 @@ struct LiveRun<'a> {
     opts: &'a LiveOptions,
     target_deg: f64,
     calibrator: Calibrator,
-    /// The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock.
-    input: SampleInput,
+    /// The service's input path: a spike (a corruption the CRC let through) dropped, then the device clock;
+    /// each sample carries its arrival on the host.
+    input: SampleInput<Instant>,
     progress: ProgressLine,
     recorder: RawRecorder,
     raw_path: PathBuf,
     received: u32,
-    /// Added to the device's time after a re-plug whose clock went back (a reboot), s.
+    /// Added to the device's time once its clock went back (a reboot, with or without an unplug), s.
     t_offset_s: f64,
-    /// The last sample's time, s.
-    last_t_s: Option<f64>,
-    /// The next sample is the first after a re-plug.
-    rebase: bool,
+    /// The last sample's recording time, s, and its arrival on the host.
+    last: Option<(f64, Instant)>,
+    /// The stream was started again after a re-plug (a reboot seen next needs no restart of it).
+    replugged: bool,
+    /// The module's uptime in its last STATUS, s.
+    last_uptime_s: Option<u32>,
+    /// When the first sample (since the start or a re-plug) arrived.
+    stream_started: Option<Instant>,
+    /// A STATUS showed a restart and the stream was started again (the samples' clock going back next needs
+    /// no restart of it).
+    restarted_by_status: bool,
 }
 
 impl LiveRun<'_> {
+    /// A module that restarted streams as it powers up, perhaps not at all (`autostart` off) and so with no
+    /// sample to show the clock going back: its STATUS (sent at power-up and every 10 s) says so, by an uptime
+    /// that went back or that is shorter than this stream has run.
+    async fn on_status(&mut self, link: &mut DeviceLink, uptime_s: u32) {
+        let before = self.last_uptime_s.replace(uptime_s);
+        let shorter_than_stream = self
+            .stream_started
+            .is_some_and(|t| f64::from(uptime_s) + 1.0 < t.elapsed().as_secs_f64());
+        let restarted = match before {
+            Some(b) => uptime_s < b,
+            None => shorter_than_stream,
+        };
+        if restarted && !self.replugged {
+            tracing::info!(
+                uptime_s,
+                "the module restarted (its STATUS uptime went back)"
+            );
+            self.restart_stream(link).await;
+            self.restarted_by_status = true;
+        }
+    }
+
+    /// This calibration's stream again, after the module restarted.
+    async fn restart_stream(&mut self, link: &mut DeviceLink) {
+        if let Err(e) = link
+            .start_stream(StreamSet::SAMPLE, self.opts.rate_hz)
+            .await
+        {
+            tracing::warn!(error = %e, "the stream could not be started again after the module restarted");
+        }
+    }
+
     /// Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
     /// opened it, or a gap, must not use up the timeout.
     fn streamed_s(&self) -> f64 {
@@ -553,19 +608,43 @@ impl crate::device_loop::DeviceHandler for LiveRun<'_> {
         link: &mut DeviceLink,
         event: DeviceEvent,
     ) -> Result<Flow<()>, LiveError> {
-        let DeviceEvent::Sample(s, _) = event else {
+        let (s, arrived) = match event {
+            DeviceEvent::Sample(s, arrived) => (s, arrived),
+            DeviceEvent::Status(st) => {
+                self.on_status(link, st.uptime_s).await;
+                return Ok(Flow::Go);
+            }
+            _ => return Ok(Flow::Go),
+        };
+        let Some((device_t_s, sample, arrived)) = self.input.push(s, arrived) else {
             return Ok(Flow::Go);
         };
-        let Some((device_t_s, sample, ())) = self.input.push(s, ()) else {
-            return Ok(Flow::Go);
-        };
-        if std::mem::take(&mut self.rebase) {
-            if let Some(last) = self.last_t_s.filter(|&l| device_t_s + self.t_offset_s <= l) {
-                self.t_offset_s = last + 1.0 / f64::from(self.opts.rate_hz.max(1)) - device_t_s;
+        let replugged = std::mem::take(&mut self.replugged);
+        if let Some((last_t_s, last_at)) = self.last {
+            if device_t_s + self.t_offset_s <= last_t_s {
+                // The device clock went back: the module restarted (a reboot, a brown-out, a bus-powered
+                // re-plug). A recording's time must increase (`calibrate --input` refuses it otherwise), so it
+                // goes on from the last row by the time the host saw pass between the two samples.
+                let period_s = 1.0 / f64::from(self.opts.rate_hz.max(1));
+                let gap_s = arrived
+                    .saturating_duration_since(last_at)
+                    .as_secs_f64()
+                    .max(period_s);
+                self.t_offset_s = last_t_s + gap_s - device_t_s;
+                self.progress.note(&format!(
+                    "note: the module restarted (its clock went back to {device_t_s:.2} s); the recording's \
+                     time goes on from {last_t_s:.2} s by the {gap_s:.2} s the host saw pass"
+                ));
+                if !replugged && !std::mem::take(&mut self.restarted_by_status) {
+                    self.restart_stream(link).await;
+                }
             }
         }
         let t_s = device_t_s + self.t_offset_s;
-        self.last_t_s = Some(t_s);
+        self.last = Some((t_s, arrived));
+        if self.stream_started.is_none() {
+            self.stream_started = Some(arrived);
+        }
         self.received += 1;
         self.recorder
             .write(t_s, &sample)

@@ -682,6 +682,75 @@ fn a_short_unplug_while_calibrating_is_waited_for_and_resumed() {
     );
 }
 
+/// A module that reboots by itself during `--calibrate` (the `faults` scenario's, at 60 s) restarted the device
+/// clock mid-recording: raw.csv went from 59.99 s back to 0 s, the HTML report could not be written and
+/// `compassd calibrate --input` refused the file (reviewer qa5, 2026-12-25). The recording's time goes on
+/// across the reboot (said), the report is written, and the recording calibrates offline.
+#[test]
+fn a_reboot_while_calibrating_keeps_the_recordings_time_going_on() {
+    // A module that streams at power-up, and one that does not (its STATUS says it restarted).
+    for autostart in [true, false] {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let o = |s: &str| OsString::from(s);
+        let p = |p: &Path| p.as_os_str().to_owned();
+        let scenario = d.join("reboot.toml");
+        std::fs::write(
+            &scenario,
+            format!(
+                "[device]\nautostart = {autostart}\n[faults]\n[[faults.reboot]]\nat_s = 20.0\noff_s = 0.2\n"
+            ),
+        )
+        .unwrap();
+        let out = d.join("out");
+        let (code, err) = exit_of(&[
+            o("--calibrate"),
+            o("--simulator"),
+            o("--sim-scenario"),
+            p(&scenario),
+            o("--sim-speed"),
+            o("20"),
+            o("--field-ut"),
+            o("50"),
+            o("--dry-run"),
+            o("--output-dir"),
+            p(&out),
+            o("--state-dir"),
+            p(&d.join("state")),
+        ]);
+        assert_eq!(code, Some(0), "autostart {autostart}: {err}");
+        assert!(
+            err.contains("the module restarted (its clock went back to")
+                && err.contains("the recording's time goes on from"),
+            "autostart {autostart}: {err}"
+        );
+        assert!(!err.contains("could not be written"), "{err}");
+        assert!(out.join("report.html").exists());
+        let text = std::fs::read_to_string(out.join("raw.csv")).unwrap();
+        let times: Vec<f64> = text
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').next()?.parse().ok())
+            .collect();
+        assert!(times.windows(2).all(|w| w[1] > w[0]));
+        assert!(
+            times.last().is_some_and(|&t| t > 21.0),
+            "{:?}",
+            times.last()
+        );
+        let (code, err) = exit_of(&[
+            o("calibrate"),
+            o("--input"),
+            p(&out.join("raw.csv")),
+            o("--field-ut"),
+            o("50"),
+            o("--output"),
+            p(&d.join("offline.toml")),
+        ]);
+        assert_eq!(code, Some(0), "autostart {autostart}: {err}");
+    }
+}
+
 /// The third first-hour user's findings (helper "cli", 2026-12-25): `swing` on a hand-held recording
 /// proposed a mount; `score --heading` given a raw recording said only "no heading_deg column"; `score`
 /// against another recording's truth on the same time base scored it (exit 0); `apply` said nothing of a
