@@ -1062,3 +1062,54 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
 }
+
+/// A SIGHUP with `installation.mount = "Yaw91"` was logged "configuration reloaded … changed=installation.mount
+/// restarted=module link" and run as no mount, while every other command refuses that file (78) (reviewer qa5,
+/// 2026-12-25). The reload makes the same check: it logs the file, the key and what to give, and keeps the
+/// running configuration (nothing restarted, the module link kept).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reload_with_a_mount_that_is_no_mount_keeps_the_running_configuration() {
+    use crate::process::{signal, wait_exit};
+    let dir = tempfile::tempdir().unwrap();
+    let sim = start_sim(dir.path(), 36, 10.0).await;
+    calibrate_module(&sim, dir.path()).await;
+    let config = dir.path().join("compassd.toml");
+    let text = |mount: &str| {
+        format!(
+            "[location]\nfield_ut = 50\ndeclination_deg = 2\n\n[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n\
+             [service]\nstate_dir = {:?}\ncontrol_socket = \"\"\n\n[installation]\nmount = \"{mount}\"\n",
+            dir.path().join("state").display().to_string(),
+        )
+    };
+    std::fs::write(&config, text("Yaw90")).unwrap();
+    let mut child = crate::common::compassd_run(&config, "info")
+        .arg("--port")
+        .arg(sim.handle.device_path())
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = collect_log(child.stderr.take().unwrap());
+    log_line(&log, "streaming", 0).await;
+    std::fs::write(&config, text("Yaw91")).unwrap();
+    let mark = log.lock().unwrap().len();
+    signal(&child, "HUP");
+    let refused = log_line(&log, "keeping the running configuration", mark).await;
+    // Samples go on after it (a reconnection would say "streaming" again).
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    let text = log.lock().unwrap().join("\n");
+    assert!(
+        refused.contains(&format!(
+            "{}: installation.mount: `Yaw91` is not a mount",
+            config.display()
+        )) && refused.contains("give an ArduPilot AHRS_ORIENTATION name"),
+        "{refused}"
+    );
+    assert!(!text.contains("configuration reloaded"), "{text}");
+    assert_eq!(text.matches("streaming").count(), 1, "{text}");
+    sim.shutdown.cancel();
+    let _ = sim.handle.join().await;
+}

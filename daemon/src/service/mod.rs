@@ -266,10 +266,18 @@ impl Running {
         overrides: Option<&Overrides>,
         shutdown: &CancellationToken,
     ) {
+        // The checks every command makes at start (`config check`, `load_config`), the mount's too: a reload
+        // took `installation.mount = "Yaw91"` that every other command refused.
         let new = match reload(config_path, overrides) {
+            Ok(c) => crate::cmd::check_mount(&c, config_path)
+                .map(|()| c)
+                // Its text names the file, the key and what to give (and holds its cause already).
+                .map_err(|e| e.to_string()),
+            Err(why) => Err(chain_text(&why)),
+        };
+        let new = match new {
             Ok(c) => c,
             Err(why) => {
-                let why = chain_text(&why);
                 tracing::error!("SIGHUP: {why}; keeping the running configuration");
                 return;
             }
