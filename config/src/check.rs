@@ -308,7 +308,8 @@ pub(crate) fn validate(config: &Config) -> Vec<Violation> {
     c.out
 }
 
-/// `[installation]`: the antenna's offset finite and within [`crate::schema::ANTENNA_LIMIT_M`].
+/// `[installation]`: the antenna's offset finite and within [`crate::schema::ANTENNA_LIMIT_M`]; declared at the
+/// module and elsewhere not both.
 fn check_installation(c: &mut Checker, config: &Config) {
     let r = config.installation.antenna_m;
     let limit = crate::schema::ANTENNA_LIMIT_M;
@@ -316,6 +317,17 @@ fn check_installation(c: &mut Checker, config: &Config) {
         c.expected(
             "installation.antenna_m",
             format!("[{}, {}, {}]", r[0], r[1], r[2]),
+        );
+    }
+    // `antenna_m = [0, 0, 0]` beside it is the default written out, not a second declaration.
+    if config.installation.antenna_at_module && r != [0.0; 3] {
+        c.push(
+            "installation.antenna_at_module",
+            Some("installation.antenna_m"),
+            Problem::Exclusive {
+                first: "installation.antenna_at_module",
+                second: "installation.antenna_m",
+            },
         );
     }
 }

@@ -113,10 +113,15 @@ section! {
         vehicle: VehicleKind = VehicleKind::Land, Rule::Text("one of \"land\", \"boat\"");
         /// Where the GNSS antenna is from the module, in the vehicle's axes (x forward, y starboard, z down),
         /// metres: the receiver reports the antenna's velocity, which differs from the module's by `ω × r` in a
-        /// turn (1.2 m behind at 50°/s: 1 m/s). The attitude estimator predicts each fix with it. [0, 0, 0]: the
-        /// antenna at the module.
+        /// turn (1.2 m behind at 50°/s: 1 m/s). The attitude estimator predicts each fix with it. [0, 0, 0] (the
+        /// default, and what the example config always wrote): not declared, the estimator estimates it from the
+        /// fixes; an antenna at the module is declared with `antenna_at_module`.
         #[serde(with = "three_numbers")]
         antenna_m: [f64; 3] = [0.0; 3], Rule::Text(ANTENNA_RULE);
+        /// The GNSS antenna is at the module (a mast-head unit with the receiver inside): declared at
+        /// [0, 0, 0], not estimated. A separate key because `antenna_m = [0, 0, 0]` has always meant "not
+        /// declared"; with a non-zero `antenna_m` it is an error.
+        antenna_at_module: bool = false, Rule::Text("true or false");
     }
 }
 
@@ -126,6 +131,20 @@ pub(crate) const ANTENNA_RULE: &str =
 
 /// The farthest an antenna is taken to be from the module along any axis, m.
 pub(crate) const ANTENNA_LIMIT_M: f64 = 50.0;
+
+impl InstallationConfig {
+    /// Where the GNSS antenna is declared from the module, vehicle axes, m: `antenna_at_module` is `[0, 0, 0]`,
+    /// a non-zero `antenna_m` itself; `None`: not declared (`antenna_m` zero, as old configs wrote it), the
+    /// estimator estimates it.
+    #[must_use]
+    pub fn antenna(&self) -> Option<[f64; 3]> {
+        if self.antenna_at_module {
+            Some([0.0; 3])
+        } else {
+            (self.antenna_m != [0.0; 3]).then_some(self.antenna_m)
+        }
+    }
+}
 
 /// What carries the module, for what the GNSS course may teach.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]

@@ -77,7 +77,7 @@ impl Settings {
             installation: InstallationPolicy {
                 mount: config.installation.mount.clone(),
                 vehicle: config.installation.vehicle,
-                antenna_m: config.installation.antenna_m,
+                antenna_m: config.installation.antenna(),
             },
         })
     }
@@ -323,8 +323,10 @@ pub struct InstallationPolicy {
     pub mount: String,
     /// `vehicle`: land (A learnt from the course, the estimator) or boat (neither).
     pub vehicle: VehicleKind,
-    /// `antenna_m`: the GNSS antenna from the module, vehicle axes (x forward, y starboard, z down), m.
-    pub antenna_m: [f64; 3],
+    /// `antenna_m` and `antenna_at_module`: the GNSS antenna from the module, vehicle axes (x forward,
+    /// y starboard, z down), m; `None`: not declared (estimated from the fixes), `Some([0, 0, 0])`: declared at
+    /// the module.
+    pub antenna_m: Option<[f64; 3]>,
 }
 
 /// `[device]`'s timing of the link to the module.

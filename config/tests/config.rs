@@ -714,7 +714,7 @@ fn the_antenna_is_three_finite_distances_within_50_m() {
     assert_eq!(c.installation.antenna_m, [-1.2, 0.0, -1.0]);
     assert_eq!(Config::default().installation.antenna_m, [0.0; 3]);
     let s = compassd_config::Settings::new(&c).unwrap();
-    assert_eq!(s.installation.antenna_m, [-1.2, 0.0, -1.0]);
+    assert_eq!(s.installation.antenna_m, Some([-1.2, 0.0, -1.0]));
     for bad in [
         "[51.0, 0.0, 0.0]",
         "[0.0, -50.5, 0.0]",
@@ -1077,4 +1077,61 @@ fn errors_carry_typed_problems() {
         e.to_string(),
         "location.latitude_deg: `location.longitude_deg` must be set together with `location.latitude_deg`"
     );
+}
+
+#[test]
+fn an_antenna_at_the_module_has_its_own_key_and_old_configs_keep_their_meaning() {
+    let declared = |text: &str| {
+        let c = parse(text).unwrap();
+        let s = compassd_config::Settings::new(&c).unwrap();
+        assert_eq!(s.installation.antenna_m, c.installation.antenna(), "{text}");
+        s.installation.antenna_m
+    };
+    // The key absent, and `[0, 0, 0]` as the example config always wrote it: not declared, estimated.
+    assert_eq!(declared(""), None);
+    assert_eq!(declared(default_toml()), None);
+    assert_eq!(
+        declared("[installation]\nantenna_m = [0.0, 0.0, 0.0]\n"),
+        None
+    );
+    assert_eq!(
+        declared("[installation]\nantenna_m = [0.0, 0.0, 0.0]\nantenna_at_module = false\n"),
+        None
+    );
+    // Declared at the module by its key, the example's zero `antenna_m` beside it or not.
+    assert_eq!(
+        declared("[installation]\nantenna_at_module = true\n"),
+        Some([0.0; 3])
+    );
+    assert_eq!(
+        declared("[installation]\nantenna_m = [0.0, 0.0, 0.0]\nantenna_at_module = true\n"),
+        Some([0.0; 3])
+    );
+    assert_eq!(
+        declared("[installation]\nantenna_m = [-1.2, 0.0, -1.0]\n"),
+        Some([-1.2, 0.0, -1.0])
+    );
+    // At the module and elsewhere: refused, naming both keys (the service exits 78 on it).
+    let e = assert_err(
+        "[installation]\nantenna_m = [-1.2, 0.0, -1.0]\nantenna_at_module = true\n",
+        "installation.antenna_at_module",
+        ErrorKind::Invalid,
+        3,
+        21,
+    );
+    assert_eq!(
+        e.problem.to_string(),
+        "`installation.antenna_at_module` and `installation.antenna_m` are mutually exclusive; set only one"
+    );
+    assert!(parse("[installation]\nantenna_at_module = \"yes\"\n").is_err());
+    // Written back out and read again, each keeps its meaning.
+    let at_module = parse("[installation]\nantenna_at_module = true\n").unwrap();
+    for c in [Config::default(), at_module] {
+        let text = c.to_toml();
+        assert_eq!(
+            parse(&text).unwrap().installation.antenna(),
+            c.installation.antenna(),
+            "{text}"
+        );
+    }
 }

@@ -74,14 +74,14 @@ pub fn attitude_settings_for(
 
 /// The estimator's settings with what `[installation]` declares: the motion model of `vehicle`
 /// ([`vehicle_model`]) and where the GNSS antenna is from the module (`antenna_m`, vehicle axes, m: each fix is
-/// the antenna's velocity, the module's plus the lever arm's turn).
+/// the antenna's velocity, the module's plus the lever arm's turn; absent, the estimator estimates it).
 pub fn with_installation(
     s: AttitudeSettings,
     installation: &InstallationPolicy,
 ) -> AttitudeSettings {
     AttitudeSettings {
         vehicle: vehicle_model(installation.vehicle),
-        antenna_m: Vector3::from(installation.antenna_m),
+        antenna_m: installation.antenna_m.map(Vector3::from),
         ..s
     }
 }
@@ -106,13 +106,36 @@ mod tests {
         .unwrap();
         let settings = compassd_config::Settings::new(&config).unwrap();
         let s = with_installation(AttitudeSettings::road_vehicle(9.81), &settings.installation);
-        assert_eq!(s.antenna_m, Vector3::new(-1.2, 0.5, -1.0));
+        assert_eq!(s.antenna_m, Some(Vector3::new(-1.2, 0.5, -1.0)));
         assert_eq!(s.vehicle, VehicleModel::Boat);
         let none = with_installation(
             AttitudeSettings::road_vehicle(9.81),
             &compassd_config::Settings::default().installation,
         );
-        assert_eq!(none.antenna_m, Vector3::zeros());
+        assert_eq!(none.antenna_m, None);
         assert_eq!(none.vehicle, VehicleModel::Auto);
+    }
+
+    #[test]
+    fn an_antenna_declared_at_the_module_reaches_the_estimator_as_declared() {
+        // `antenna_at_module = true` is a declaration (the antenna at the module, not estimated); before there
+        // was no way to say it. `antenna_m = [0, 0, 0]` (old configs) is still "not declared", estimated.
+        let of = |text: &str| {
+            let config = compassd_config::parse(text).unwrap();
+            let settings = compassd_config::Settings::new(&config).unwrap();
+            let s = with_installation(AttitudeSettings::road_vehicle(9.81), &settings.installation);
+            (
+                s.antenna_m,
+                compassd_model::attitude::AttitudeEstimator::new(s).unwrap(),
+            )
+        };
+        let (r, e) = of("[installation]\nantenna_m = [0, 0, 0]\nantenna_at_module = true\n");
+        assert_eq!(r, Some(Vector3::zeros()));
+        assert!(!e.antenna_estimated());
+        assert_eq!(e.antenna_m(), (Vector3::zeros(), Vector3::zeros()));
+        let (r, e) = of("[installation]\nantenna_m = [0, 0, 0]\n");
+        assert_eq!(r, None);
+        assert!(e.antenna_estimated());
+        assert!(e.antenna_m().1.min() > 0.0);
     }
 }

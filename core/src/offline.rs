@@ -720,9 +720,9 @@ pub struct ApplySettings<'g> {
     pub gnss: &'g [compassd_model::gnss::GnssFix],
     /// Who makes the heading, roll and pitch.
     pub mode: AttitudeMode,
-    /// Where the GNSS antenna is from the module, vehicle axes, m (`installation.antenna_m`); zero at the
-    /// module.
-    pub antenna_m: [f64; 3],
+    /// Where the GNSS antenna is from the module, vehicle axes, m (`installation.antenna_m`); `None`: not
+    /// declared, the estimator estimates it.
+    pub antenna_m: Option<[f64; 3]>,
     /// What the vehicle is (`installation.vehicle`): land keeps the seaway's detection (undecided until the
     /// fixes or the swing say a hull); a declared boat gets the marine model from the first sample, and the
     /// estimator in `Auto` whatever the file and the fixes, as the service serves it.
@@ -886,7 +886,7 @@ pub fn apply(
     header.extend(ATTITUDE_COLUMNS.map(String::from));
     let out = writer_with_header(output, header).map_err(|e| output_err(io_error(e)))?;
     let settings = compassd_model::attitude::AttitudeSettings {
-        antenna_m: nalgebra::Vector3::from(antenna_m),
+        antenna_m: antenna_m.map(nalgebra::Vector3::from),
         ..crate::attitude_setup::attitude_settings_for(calibration, declination, vehicle)
     };
     let gaps =

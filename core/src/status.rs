@@ -186,6 +186,9 @@ pub struct ServiceStatus {
     /// The GNSS antenna's offset the estimator holds when `installation.antenna_m` is not declared; `None`
     /// when it is declared, or nothing is estimated (no estimator, no GNSS fix yet).
     pub antenna: Option<AntennaState>,
+    /// Where the GNSS antenna is declared from the module, vehicle axes, m (`installation.antenna_m`, or
+    /// `[0, 0, 0]` with `installation.antenna_at_module`); `None`: not declared, the estimator estimates it.
+    pub antenna_declared_m: Option<[f64; 3]>,
     /// The GNSS course disagrees with the heading on the straights (quality `course_mismatch`), since when;
     /// `None` while it does not, or nothing is known (no estimator).
     pub course_mismatch: Option<CourseMismatchState>,
@@ -219,6 +222,17 @@ impl CourseMismatchState {
             "since device time {:.1} s, {COURSE_MISMATCH_ADVICE}",
             self.since_device_s
         )
+    }
+}
+
+/// How the GNSS antenna is declared (`installation.antenna_m`, `installation.antenna_at_module`; `declared_m`
+/// as [`crate::attitude_setup::with_installation`] takes it), as `compassd config check` and `compassd status`
+/// say it.
+pub fn antenna_declaration_text(declared_m: Option<[f64; 3]>) -> String {
+    match declared_m {
+        Some(r) if r == [0.0; 3] => "declared at the module".to_owned(),
+        Some([x, y, z]) => format!("declared {x}, {y}, {z} m (forward, starboard, down)"),
+        None => "estimated (not declared)".to_owned(),
     }
 }
 

@@ -35,6 +35,7 @@ impl StatusBoard {
             true_heading_warning: None,
             heading: None,
             antenna: None,
+            antenna_declared_m: None,
             course_mismatch: None,
         });
         Self {

@@ -64,13 +64,13 @@ fn bench_attitude(c: &mut Criterion) {
     // `settings` leaves the antenna undeclared: its offset is estimated (three more states). The GNSS antenna
     // declared 1.2 m behind and 1 m above the module: each fix predicted with its lever arm.
     let lever = AttitudeSettings {
-        antenna_m: Vector3::new(-1.2, 0.0, -1.0),
+        antenna_m: Some(Vector3::new(-1.2, 0.0, -1.0)),
         ..settings
     };
     // The same samples through the seaway model (a declared boat): the marine filter with a lever arm.
     let boat = AttitudeSettings {
         vehicle: VehicleModel::Boat,
-        antenna_m: Vector3::new(-1.0, 0.0, 2.5),
+        antenna_m: Some(Vector3::new(-1.0, 0.0, 2.5)),
         ..settings
     };
     for (name, with) in [

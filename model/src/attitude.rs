@@ -43,7 +43,7 @@
 //!   (a climb used within the last second, its excess below the guard's bound); elsewhere (a boat, a
 //!   receiver without climb, below 3 m/s, without GNSS) it is forgotten and `d̂` is the random walk alone.
 //! * `r` — the GNSS antenna's offset from the module (body axes), when it is not declared: constant, prior
-//!   `0 ± 2 m` per axis. Declared ([`AttitudeSettings::antenna_m`] non-zero), it is taken as given and its
+//!   `0 ± 2 m` per axis. Declared ([`AttitudeSettings::antenna_m`] `Some`, zero too), it is taken as given and its
 //!   states stay out of every update: a tape measure is better than what the fixes tell (on the truth
 //!   model's yard the estimate's 1σ after 4 min is 3 cm in x and y but 0.3 m in z, and on its roads, with
 //!   slow yaw rates, `r_x` ends 0.7-1.0 m from the truth with a 1σ of 0.15 m).
@@ -306,7 +306,7 @@ fn marine_hold_s() -> f64 {
 const PSI_PRIOR_KNOWN_DEG: f64 = 5.0;
 const PSI_PRIOR_UNKNOWN_DEG: f64 = 30.0;
 /// Prior 1σ per axis of the GNSS antenna's offset from the module when it is not declared
-/// ([`AttitudeSettings::antenna_m`] zero), m: a car's roof antenna is within 1-3 m of a module on its floor.
+/// ([`AttitudeSettings::antenna_m`] `None`), m: a car's roof antenna is within 1-3 m of a module on its floor.
 const ANTENNA_PRIOR_SIGMA_M: f64 = 2.0;
 /// In a seaway the marine model ([`marine`]) serves while the newest fix's validity time is at most this far
 /// behind the sample (half a wave period at the shortest: a prediction further ahead loses the phase), s.
@@ -348,10 +348,10 @@ pub struct AttitudeSettings {
     pub vehicle: VehicleModel,
     /// Where the GNSS antenna is from the module, in the samples' axes (the vehicle's after the installation
     /// correction: x forward, y starboard, z down), m. The receiver reports the antenna's velocity, which is
-    /// the module's plus `ω × r` in a turn or a roll. Zero: not declared; the offset is then estimated online
-    /// from the fixes (prior `0 ± 2 m` per axis; [`AttitudeEstimator::antenna_m`]). A declared (non-zero)
-    /// offset is taken as it is.
-    pub antenna_m: Vector3<f64>,
+    /// the module's plus `ω × r` in a turn or a roll. `None`: not declared; the offset is then estimated online
+    /// from the fixes (prior `0 ± 2 m` per axis; [`AttitudeEstimator::antenna_m`]). A declared offset is taken
+    /// as it is, zero (the antenna at the module) too.
+    pub antenna_m: Option<Vector3<f64>>,
 }
 
 /// Which motion model serves the heading.
@@ -387,7 +387,7 @@ impl AttitudeSettings {
             accel_noise_mps2_per_sqrt_hz: 0.1,
             base_heading_sigma_deg: 0.2,
             vehicle: VehicleModel::Auto,
-            antenna_m: Vector3::zeros(),
+            antenna_m: None,
         }
     }
 
@@ -431,10 +431,9 @@ impl AttitudeSettings {
                 return Err(AttitudeError::Setting { name });
             }
         }
-        if !self
+        if self
             .antenna_m
-            .iter()
-            .all(|x| x.is_finite() && x.abs() <= 100.0)
+            .is_some_and(|r| !r.iter().all(|x| x.is_finite() && x.abs() <= 100.0))
         {
             return Err(AttitudeError::Setting {
                 name: "antenna_m (each component finite, within ±100 m)",
@@ -1329,7 +1328,7 @@ impl AttitudeEstimator {
         let estimate_off = test_toggles() & 1024 != 0;
         #[cfg(not(test))]
         let estimate_off = false;
-        let r_estimated = settings.antenna_m == Vector3::zeros() && !estimate_off;
+        let r_estimated = settings.antenna_m.is_none() && !estimate_off;
         if r_estimated {
             for i in I_R..I_R + 3 {
                 p[(i, i)] = ANTENNA_PRIOR_SIGMA_M * ANTENNA_PRIOR_SIGMA_M;
@@ -1396,7 +1395,7 @@ impl AttitudeEstimator {
             tau: 0.0,
             mu: 0.0,
             w: Vector2::zeros(),
-            r: settings.antenna_m,
+            r: settings.antenna_m.unwrap_or_else(Vector3::zeros),
             r_estimated,
             d_history: VecDeque::new(),
             heading_history: VecDeque::new(),
@@ -1432,9 +1431,10 @@ impl AttitudeEstimator {
     }
 
     /// The GNSS antenna moved (a reload of `installation.antenna_m`): the lever arm from the next sample on,
-    /// the rest of the state kept (zero: not declared, the offset estimated afresh from its prior). The marine model's swing statistics of the old arm restart, and a fix
-    /// is not retrodicted across the change (its samples were seen with the old arm).
-    pub fn set_antenna_m(&mut self, antenna_m: Vector3<f64>) -> Result<(), AttitudeError> {
+    /// the rest of the state kept (`None`: not declared, the offset estimated afresh from its prior; zero:
+    /// declared at the module). The marine model's swing statistics of the old arm restart, and a fix is not
+    /// retrodicted across the change (its samples were seen with the old arm).
+    pub fn set_antenna_m(&mut self, antenna_m: Option<Vector3<f64>>) -> Result<(), AttitudeError> {
         let s = AttitudeSettings {
             antenna_m,
             ..self.s
@@ -1448,13 +1448,13 @@ impl AttitudeEstimator {
         self.s = s;
         self.heading_history.clear();
         // The road model's lever: a declared arm is taken as given (its rows and columns of P cleared, so no
-        // fix moves it); zero means not declared, estimated afresh from the prior.
+        // fix moves it); not declared, estimated afresh from the prior.
         for i in I_R..I_R + 3 {
             self.p.row_mut(i).fill(0.0);
             self.p.column_mut(i).fill(0.0);
         }
-        self.r_estimated = antenna_m == Vector3::zeros();
-        self.r = antenna_m;
+        self.r_estimated = antenna_m.is_none();
+        self.r = antenna_m.unwrap_or_else(Vector3::zeros);
         if self.r_estimated {
             for i in I_R..I_R + 3 {
                 self.p[(i, i)] = ANTENNA_PRIOR_SIGMA_M * ANTENNA_PRIOR_SIGMA_M;

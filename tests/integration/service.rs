@@ -1026,11 +1026,11 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
         format!(
             "[location]\nfield_ut = 50\ndeclination_deg = 2\nsource = \"gpsd\"\ngpsd = \"127.0.0.1:{gpsd_port}\"\n\n\
              [output]\nnmea_tcp = \"127.0.0.1:0\"\n\n[service]\nstate_dir = {:?}\ncontrol_socket = \"\"\n\n\
-             [installation]\nantenna_m = [{antenna}]\n",
+             [installation]\n{antenna}\n",
             dir.path().join("state").display().to_string(),
         )
     };
-    std::fs::write(&config, text("0.0, 0.0, 0.0")).unwrap();
+    std::fs::write(&config, text("antenna_m = [0.0, 0.0, 0.0]")).unwrap();
     let mut child = crate::common::compassd_run(&config, "info")
         .arg("--port")
         .arg(sim.handle.device_path())
@@ -1041,11 +1041,21 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
         .unwrap();
     let log = collect_log(child.stderr.take().unwrap());
     log_line(&log, "streaming", 0).await;
-    std::fs::write(&config, text("-1.2, 0.0, -1.0")).unwrap();
+    std::fs::write(&config, text("antenna_m = [-1.2, 0.0, -1.0]")).unwrap();
     let mark = log.lock().unwrap().len();
     signal(&child, "HUP");
     let reloaded = log_line(&log, "configuration reloaded", mark).await;
     let held = log_line(&log, "the estimator's lever arm follows", mark).await;
+    // Then declared at the module by its own key: held at zero, in place too.
+    std::fs::write(
+        &config,
+        text("antenna_m = [0.0, 0.0, 0.0]\nantenna_at_module = true"),
+    )
+    .unwrap();
+    let mark = log.lock().unwrap().len();
+    signal(&child, "HUP");
+    let reloaded_at_module = log_line(&log, "configuration reloaded", mark).await;
+    let held_at_module = log_line(&log, "the estimator's lever arm follows", mark).await;
     // Samples go on after it (a reconnection would say "streaming" again).
     tokio::time::sleep(Duration::from_secs(2)).await;
     signal(&child, "TERM");
@@ -1058,6 +1068,15 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
     assert!(!reloaded.contains("module link\""), "{reloaded}");
     assert!(!reloaded.contains("restarted=module link"), "{reloaded}");
     assert!(held.contains("-1.2, 0.0, -1.0"), "{held}");
+    assert!(
+        reloaded_at_module.contains("installation.antenna_at_module")
+            && reloaded_at_module.contains("antenna_m in place"),
+        "{reloaded_at_module}"
+    );
+    assert!(
+        held_at_module.matches("[0.0, 0.0, 0.0]").count() == 2,
+        "{held_at_module}"
+    );
     assert_eq!(text.matches("streaming").count(), 1, "{text}");
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;

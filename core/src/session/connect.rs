@@ -312,22 +312,22 @@ impl Session {
 impl Link {
     /// `installation.antenna_m` changed by a reload: the running estimator takes the new lever arm, its state
     /// and the module link kept. The log says what the estimator holds (read back).
-    pub(super) fn antenna_moved(&mut self, antenna_m: [f64; 3]) {
+    pub(super) fn antenna_moved(&mut self, antenna_m: Option<[f64; 3]>) {
         let Some(e) = self.estimator.as_mut() else {
             return;
         };
-        match e.set_antenna_m(nalgebra::Vector3::from(antenna_m)) {
+        match e.set_antenna_m(antenna_m.map(nalgebra::Vector3::from)) {
             Ok(()) => {
                 let (held, sigma) = e.antenna_m();
                 tracing::info!(
                     antenna_m = ?[held.x, held.y, held.z],
                     antenna_sigma_m = ?[sigma.x, sigma.y, sigma.z],
-                    "installation.antenna_m changed: the estimator's lever arm follows, the module link kept"
+                    "installation.antenna_m or antenna_at_module changed: the estimator's lever arm follows, the module link kept"
                 );
             }
             Err(why) => tracing::error!(
                 error = %why,
-                "installation.antenna_m changed but the estimator refuses it; it keeps the antenna it had"
+                "installation.antenna_m or antenna_at_module changed but the estimator refuses it; it keeps the antenna it had"
             ),
         }
     }

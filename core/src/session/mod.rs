@@ -139,7 +139,7 @@ pub enum Event {
     },
     /// A write put another calibration in force.
     CalibrationChanged(CalibrationChange),
-    /// The estimator's GNSS antenna offset, not declared (`installation.antenna_m` zero): said when it moved
+    /// The estimator's GNSS antenna offset, not declared (`installation.antenna_m` zero, `antenna_at_module` not set): said when it moved
     /// ([`AntennaEstimate::moved_from`]), and the last one at shutdown or when the link ends; `None`: nothing
     /// is estimated any more (a reload declared it, or the estimator stopped).
     Antenna(Option<AntennaEstimate>),
@@ -197,8 +197,8 @@ pub struct Reload {
     /// `output.attitude_estimator`.
     pub attitude_estimator: bool,
     /// `installation.antenna_m` (the estimator's lever arm to the GNSS antenna; the rest of `[installation]`
-    /// restarts the link).
-    pub antenna_m: [f64; 3],
+    /// restarts the link; with `antenna_at_module`, `Some([0, 0, 0])`; `None`: not declared, estimated).
+    pub antenna_m: Option<[f64; 3]>,
 }
 
 /// The session (see the module's text). One value for the service's life: [`Session::handle_connected`]
@@ -279,7 +279,7 @@ impl Session {
             self.settings.installation.antenna_m = reload.antenna_m;
             if let Some(link) = self.link.as_mut() {
                 link.antenna_moved(reload.antenna_m);
-                // Declared now: nothing estimated to show; zero again: said afresh from the next fix.
+                // Declared now: nothing estimated to show; not declared again: said afresh from the next fix.
                 link.antenna_said = None;
                 self.events.push_back(Event::Antenna(None));
             }

@@ -467,7 +467,7 @@ fn a_reload_turns_the_estimator_off_and_on_in_place() {
     assert!(on.qualities().iter().all(Option::is_some));
     session.handle_reload(Reload {
         attitude_estimator: false,
-        antenna_m: [0.0; 3],
+        antenna_m: None,
     });
     let off = drive.run(&mut session, 40.0, 60.0, 0.0, true);
     assert!(!off.headings.is_empty(), "nothing served");
@@ -478,7 +478,7 @@ fn a_reload_turns_the_estimator_off_and_on_in_place() {
     assert!(off.commands.is_empty(), "{:?}", off.commands);
     session.handle_reload(Reload {
         attitude_estimator: true,
-        antenna_m: [0.0; 3],
+        antenna_m: None,
     });
     let again = drive.run(&mut session, 60.0, 80.0, 0.0, true);
     assert_eq!(
@@ -513,7 +513,7 @@ fn a_reload_of_the_antenna_reaches_the_running_estimator_in_place() {
     assert!(sigma.min() > 0.0, "{sigma}");
     session.handle_reload(Reload {
         attitude_estimator: true,
-        antenna_m: [-1.2, 0.0, -1.0],
+        antenna_m: Some([-1.2, 0.0, -1.0]),
     });
     assert_eq!(
         antenna(&session),
@@ -532,6 +532,23 @@ fn a_reload_of_the_antenna_reaches_the_running_estimator_in_place() {
         "a new estimator: {:?}",
         after.qualities().first()
     );
+    // `installation.antenna_at_module` (`Some([0, 0, 0])`) declares the antenna at the module (held, 1σ 0);
+    // before, a zero arm was estimated afresh.
+    session.handle_reload(Reload {
+        attitude_estimator: true,
+        antenna_m: Some([0.0; 3]),
+    });
+    assert_eq!(
+        antenna(&session),
+        Some((nalgebra::Vector3::zeros(), nalgebra::Vector3::zeros()))
+    );
+    // The key removed (or `antenna_m` back at zero): not declared, estimated again from its prior.
+    session.handle_reload(Reload {
+        attitude_estimator: true,
+        antenna_m: None,
+    });
+    let (_, sigma) = antenna(&session).unwrap();
+    assert!(sigma.min() > 0.0, "{sigma}");
 }
 
 /// `installation.vehicle` reaches the estimator (issue 28): a declared boat is served the estimator's seaway

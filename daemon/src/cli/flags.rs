@@ -451,6 +451,8 @@ pub struct ApplyArgs {
     /// Where the GNSS antenna was from the module, metres in the vehicle's axes: forward, starboard, down (a
     /// roof antenna 1.2 m behind and 1 m above: -1.2,0,-1), as `installation.antenna_m` tells the service.
     /// The estimator predicts each --gnss fix as the module's velocity plus the antenna's turn about it.
+    /// Not given, or 0,0,0 (as `installation.antenna_m = [0, 0, 0]`): not declared, the estimator estimates
+    /// it; an antenna at the module is --antenna-at-module.
     #[arg(
         long,
         value_name = "X,Y,Z",
@@ -458,6 +460,10 @@ pub struct ApplyArgs {
         allow_hyphen_values = true
     )]
     pub antenna_m: Option<Vec<f64>>,
+    /// The GNSS antenna was at the module (a mast-head unit with the receiver inside), as
+    /// `installation.antenna_at_module = true` tells the service: declared there, not estimated.
+    #[arg(long)]
+    pub antenna_at_module: bool,
     /// What the vehicle is, as `installation.vehicle` tells the service: `land` (the seaway detected from the
     /// --gnss fixes or the swing; undecided until then) or `boat` (the marine model from the first sample, the
     /// estimator under `--attitude auto` with or without --gnss or a swing). The calibration file does not

@@ -39,14 +39,27 @@ pub(super) enum Job {
     Write(cmd::write::WriteOptions),
 }
 
-/// `apply --antenna-m X,Y,Z`: three finite distances within ±50 m (as `installation.antenna_m`); none given,
-/// the antenna at the module.
-fn antenna_m(given: Option<&[f64]>) -> Result<[f64; 3], UsageError> {
+/// `apply --antenna-m X,Y,Z` and `--antenna-at-module`, as `installation.antenna_m` and
+/// `installation.antenna_at_module`: three finite distances within ±50 m; none given or `0,0,0`, not declared
+/// (the estimator estimates it); at the module, declared at zero (with a non-zero `--antenna-m`, refused).
+fn antenna_m(given: Option<&[f64]>, at_module: bool) -> Result<Option<[f64; 3]>, UsageError> {
     let Some(v) = given else {
-        return Ok([0.0; 3]);
+        return Ok(at_module.then_some([0.0; 3]));
     };
     match <[f64; 3]>::try_from(v) {
-        Ok(r) if r.iter().all(|x| x.is_finite() && x.abs() <= 50.0) => Ok(r),
+        Ok(r) if r.iter().all(|x| x.is_finite() && x.abs() <= 50.0) => {
+            if at_module && r != [0.0; 3] {
+                return Err(UsageError(format!(
+                    "--antenna-at-module and --antenna-m {} say two places for the GNSS antenna: give one",
+                    v.iter().map(f64::to_string).collect::<Vec<_>>().join(",")
+                )));
+            }
+            Ok(if at_module {
+                Some([0.0; 3])
+            } else {
+                (r != [0.0; 3]).then_some(r)
+            })
+        }
         _ => Err(UsageError(format!(
             "--antenna-m takes three distances in metres from the module, X,Y,Z (forward, starboard, down), each within ±50 m, such as -1.2,0,-1; got {}",
             v.iter().map(f64::to_string).collect::<Vec<_>>().join(",")
@@ -74,6 +87,7 @@ fn plain_takes_no_gnss(a: &super::flags::ApplyArgs) -> Result<(), UsageError> {
     let ignored: Vec<&str> = [
         a.gnss.is_some().then_some("--gnss"),
         a.antenna_m.is_some().then_some("--antenna-m"),
+        a.antenna_at_module.then_some("--antenna-at-module"),
     ]
     .into_iter()
     .flatten()
@@ -173,7 +187,7 @@ impl Cli {
                     ApplyAttitude::Estimator => compassd_core::offline::AttitudeMode::Estimator,
                     ApplyAttitude::Plain => compassd_core::offline::AttitudeMode::Plain,
                 },
-                antenna_m: antenna_m(a.antenna_m.as_deref())?,
+                antenna_m: antenna_m(a.antenna_m.as_deref(), a.antenna_at_module)?,
                 vehicle: match a.vehicle {
                     ApplyVehicle::Land => compassd_config::VehicleKind::Land,
                     ApplyVehicle::Boat => compassd_config::VehicleKind::Boat,
@@ -499,8 +513,20 @@ mod tests {
 
     #[test]
     fn the_antenna_flag_takes_three_finite_distances_within_50_m() {
-        assert_eq!(antenna_m(None), Ok([0.0; 3]));
-        assert_eq!(antenna_m(Some(&[-1.2, 0.0, -1.0])), Ok([-1.2, 0.0, -1.0]));
+        // As the config's keys: 0,0,0 is not declared (estimated), the module is its own flag.
+        assert_eq!(antenna_m(None, false), Ok(None));
+        assert_eq!(antenna_m(Some(&[0.0, 0.0, 0.0]), false), Ok(None));
+        assert_eq!(antenna_m(None, true), Ok(Some([0.0; 3])));
+        assert_eq!(antenna_m(Some(&[0.0, 0.0, 0.0]), true), Ok(Some([0.0; 3])));
+        assert_eq!(
+            antenna_m(Some(&[-1.2, 0.0, -1.0]), false),
+            Ok(Some([-1.2, 0.0, -1.0]))
+        );
+        let e = antenna_m(Some(&[-1.2, 0.0, -1.0]), true).unwrap_err();
+        assert!(
+            e.0.starts_with("--antenna-at-module and --antenna-m -1.2,0,-1 say two places"),
+            "{e}"
+        );
         for bad in [
             &[1.0, 2.0][..],
             &[1.0, 2.0, 3.0, 4.0],
@@ -508,7 +534,7 @@ mod tests {
             &[f64::NAN, 0.0, 0.0],
             &[f64::INFINITY, 0.0, 0.0],
         ] {
-            let e = antenna_m(Some(bad)).unwrap_err();
+            let e = antenna_m(Some(bad), false).unwrap_err();
             assert!(e.0.starts_with("--antenna-m takes three distances"), "{e}");
         }
     }
@@ -599,6 +625,8 @@ mod tests {
         ]))
         .unwrap();
         assert!(e.contains("--gnss and --antenna-m would be ignored"), "{e}");
+        let e = usage_error(&with(&["--attitude", "plain", "--antenna-at-module"])).unwrap();
+        assert!(e.contains("so --antenna-at-module would be ignored"), "{e}");
         assert_eq!(usage_error(&with(&["--attitude", "plain"])), None);
         for attitude in ["auto", "estimator"] {
             assert_eq!(

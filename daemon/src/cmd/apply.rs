@@ -24,8 +24,8 @@ pub(crate) struct ApplyOptions {
     pub gnss: Option<PathBuf>,
     /// Who makes the heading.
     pub mode: compassd_core::offline::AttitudeMode,
-    /// Where the GNSS antenna was from the module, vehicle axes, m.
-    pub antenna_m: [f64; 3],
+    /// Where the GNSS antenna was from the module, vehicle axes, m; `None`: not declared, estimated.
+    pub antenna_m: Option<[f64; 3]>,
     /// What the vehicle is (`installation.vehicle`).
     pub vehicle: compassd_config::VehicleKind,
 }
@@ -218,7 +218,7 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         );
     }
     if let Some(end) = end.filter(|_| !gnss.is_empty()) {
-        if let Some((r, s)) = end.antenna_m.filter(|_| a.antenna_m == [0.0; 3]) {
+        if let Some((r, s)) = end.antenna_m.filter(|_| a.antenna_m.is_none()) {
             let ((x, y, z), (sx, sy, sz)) = ((r[0], r[1], r[2]), (s[0], s[1], s[2]));
             // Not declared: the estimator's own, read back (as the service logs a reloaded one).
             eprintln!(

@@ -19,6 +19,12 @@ pub(crate) fn config_command(action: ConfigCommand) -> anyhow::Result<()> {
             let config = compassd_config::load(&file)?;
             super::check_mount(&config, Some(&file))?;
             println!("{}: ok", file.display());
+            // What the estimator is told of the GNSS antenna: `antenna_m = [0, 0, 0]` reads as a declaration
+            // but is not one (it has always meant "estimate it").
+            println!(
+                "antenna: {}",
+                compassd_core::status::antenna_declaration_text(config.installation.antenna())
+            );
         }
     }
     Ok(())

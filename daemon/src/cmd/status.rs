@@ -395,6 +395,21 @@ fn service_text(d: &serde_json::Value) -> String {
     }
     if let Some(text) = antenna_line(&d["antenna"]) {
         line!("{text}");
+    } else if let Some(declared) = d.get("antenna_declared_m") {
+        // Declared, or not declared and no estimate yet (a service older than the key says neither).
+        let r = declared.as_array().and_then(|v| {
+            Some([
+                v.first()?.as_f64()?,
+                v.get(1)?.as_f64()?,
+                v.get(2)?.as_f64()?,
+            ])
+        });
+        let text = compassd_core::status::antenna_declaration_text(r);
+        if r.is_some() {
+            line!("antenna       GNSS antenna {text}");
+        } else {
+            line!("antenna       GNSS antenna {text}; no estimate yet");
+        }
     }
     if let Some(since) = d["course_mismatch"]["since_device_s"].as_f64() {
         let state = compassd_core::status::CourseMismatchState {
@@ -745,6 +760,26 @@ mod tests {
             "{text}"
         );
         assert!(!text.contains("course        "), "{text}");
+        // Declared (`installation.antenna_m`, `antenna_at_module`): what the service was told; not declared and
+        // nothing estimated yet: said so; a service without the key: nothing.
+        for (declared, said) in [
+            (
+                serde_json::json!([0.0, 0.0, 0.0]),
+                "antenna       GNSS antenna declared at the module\n",
+            ),
+            (
+                serde_json::json!([-1.2, 0.0, -1.0]),
+                "antenna       GNSS antenna declared -1.2, 0, -1 m (forward, starboard, down)\n",
+            ),
+            (
+                serde_json::Value::Null,
+                "antenna       GNSS antenna estimated (not declared); no estimate yet",
+            ),
+        ] {
+            let text = service_text(&serde_json::json!({ "antenna_declared_m": declared }));
+            assert!(text.contains(said), "{text}");
+        }
+        assert!(!service_text(&serde_json::json!({})).contains("antenna       "));
         // The estimator's GNSS course check said a disagreement: its start and what to do.
         let d = serde_json::json!({"course_mismatch": {"since_device_s": 122.4}});
         let text = service_text(&d);

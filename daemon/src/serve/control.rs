@@ -100,6 +100,7 @@ pub(crate) fn document(
         "true_heading_warning": status.true_heading_warning,
         "heading": status.heading,
         "antenna": status.antenna,
+        "antenna_declared_m": status.antenna_declared_m,
         "course_mismatch": status.course_mismatch,
     });
     if let (Some(d), serde_json::Value::Object(o)) = (doc.as_object_mut(), outputs.report()) {

@@ -112,7 +112,7 @@ pub type Overrides = std::sync::Arc<dyn Fn(&mut Config) + Send + Sync>;
 /// The outputs being served (one value for the service's life: a reload changes it in place).
 type OutputsRx = tokio::sync::watch::Receiver<std::sync::Arc<Outputs>>;
 /// `installation.antenna_m` as the last reload left it (the estimator's lever arm changes in place).
-type AntennaRx = tokio::sync::watch::Receiver<[f64; 3]>;
+type AntennaRx = tokio::sync::watch::Receiver<Option<[f64; 3]>>;
 
 /// Runs the service until `shutdown` is cancelled. `config_path` is re-read on SIGHUP.
 pub async fn serve_heading(
@@ -162,6 +162,7 @@ pub async fn serve_heading_with(
         transport.to_string(),
         settings.service.state_dir.display().to_string(),
     );
+    board.update(|s| s.antenna_declared_m = settings.installation.antenna_m);
     crate::repeat_log::set_interval(settings.service.log_repeat);
     // Telemetry lives across reloads; a reload that changes `[telemetry]` restarts it.
     let telemetry = start_telemetry(&settings, &board, &shutdown);
@@ -247,7 +248,7 @@ struct Running {
     board: StatusBoard,
     outputs_tx: tokio::sync::watch::Sender<std::sync::Arc<Outputs>>,
     outputs_rx: OutputsRx,
-    antenna_tx: tokio::sync::watch::Sender<[f64; 3]>,
+    antenna_tx: tokio::sync::watch::Sender<Option<[f64; 3]>>,
     antenna_rx: AntennaRx,
     started: std::time::Instant,
     /// The module link (`None` only while a reload restarts it).
@@ -308,13 +309,15 @@ impl Running {
         );
         self.config = new;
         self.settings = new_settings;
-        let (transport, state_dir) = (
+        let (transport, state_dir, antenna) = (
             self.transport.to_string(),
             self.settings.service.state_dir.display().to_string(),
+            self.settings.installation.antenna_m,
         );
         self.board.update(|s| {
             s.device = transport;
             s.state_dir = state_dir;
+            s.antenna_declared_m = antenna;
         });
     }
 
@@ -328,7 +331,8 @@ impl Running {
         shutdown: &CancellationToken,
     ) -> Option<Vec<String>> {
         let old = &self.settings;
-        // `installation.antenna_m` alone reaches the running estimator in place (its lever arm).
+        // `installation.antenna_m` (and `antenna_at_module`) alone reach the running estimator in place (its
+        // lever arm).
         let installation_changed = compassd_config::InstallationPolicy {
             antenna_m: old.installation.antenna_m,
             ..new.installation.clone()

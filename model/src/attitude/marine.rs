@@ -841,8 +841,9 @@ pub struct Marine {
     noise_var: Option<f64>,
     last: Option<(f64, Vector3<f64>)>,
     smooth: Smooth,
-    /// With the antenna not declared: how far the aided down is taken from the plain one.
-    undeclared: UndeclaredWeight,
+    /// With the antenna not declared or declared at the module ([`weighed`]; `None` for another declared
+    /// arm): how far the aided down is taken from the plain one.
+    undeclared: Option<UndeclaredWeight>,
     /// The last sample's antenna acceleration (magnetic level frame) and lever-arm term (body axes), for
     /// the tests' look inside.
     #[cfg(test)]
@@ -853,12 +854,23 @@ pub struct Marine {
     pub(super) oracle: (Option<Vector3<f64>>, Option<Vector3<f64>>),
 }
 
+/// Whether the aided down is weighed against the plain one ([`UndeclaredWeight`]) for the antenna at `antenna_m`
+/// (`None`: not declared): not declared, and declared at the module. At the module the aided down still carries
+/// the wave acceleration's error from the fixes, which the weight trades against the plain down's: on the
+/// harness seaways with the module at the antenna (`ATT_TRUTH_SEAWAY_AT_MODULE=1`, GNSS 5 Hz, seeds 21-30) 1.708°
+/// RMS moving weighed, 1.893° taken as it is (not declared: 1.715°). Another declared arm is taken as it is (not
+/// measured weighed).
+fn weighed(antenna_m: Option<Vector3<f64>>) -> bool {
+    antenna_m.is_none_or(|r| r == Vector3::zeros())
+}
+
 impl Marine {
     /// The model for a GNSS velocity of 1σ `sigma_v_mps` per component, the antenna at `antenna_m` from the
-    /// module (body axes), gravity `gravity_mps2`; fixes older than `timeout_s` are not used.
+    /// module (body axes; `None`: not declared, taken at the module), the aided down weighed against the plain
+    /// one when [`weighed`]; gravity `gravity_mps2`; fixes older than `timeout_s` are not used.
     pub fn new(
         sigma_v_mps: f64,
-        antenna_m: Vector3<f64>,
+        antenna_m: Option<Vector3<f64>>,
         gravity_mps2: f64,
         timeout_s: f64,
     ) -> Result<Self, MarineError> {
@@ -874,11 +886,11 @@ impl Marine {
             gravity_mps2,
             timeout_s,
             wave: WaveAccel::new(sigma_v_mps)?,
-            lever: LeverArm::new(antenna_m)?,
+            lever: LeverArm::new(antenna_m.unwrap_or_else(Vector3::zeros))?,
             noise_var: None,
             last: None,
             smooth: Smooth::default(),
-            undeclared: UndeclaredWeight::default(),
+            undeclared: weighed(antenna_m).then(UndeclaredWeight::default),
             #[cfg(test)]
             probe: (Vector3::zeros(), Vector3::zeros()),
             #[cfg(test)]
@@ -990,10 +1002,9 @@ impl Marine {
         }
         // An antenna not declared is taken at the module: its lever arm's acceleration is then in the
         // aided down's error, and where the sea's is smaller the plain down is nearer (a module up a mast).
-        let (down, undeclared_var) = if r == Vector3::zeros() {
-            self.undeclared.weigh(t_s, f, m, &down)
-        } else {
-            (down, 0.0)
+        let (down, undeclared_var) = match self.undeclared.as_mut() {
+            Some(u) => u.weigh(t_s, f, m, &down),
+            None => (down, 0.0),
         };
         // The accelerometer's own noise: the per-sample down's change (white: 4σ² over two axes); the down
         // served is smoothed, its variance the smoothing's.
@@ -1201,10 +1212,16 @@ impl Retrodicted {
         &self.model
     }
 
-    /// The antenna moved to `r_m` (body axes, m): the lever arm's statistics restart; no fix is retrodicted
-    /// across the change.
-    pub fn set_antenna_m(&mut self, r_m: Vector3<f64>) -> Result<(), MarineError> {
-        self.model.lever = LeverArm::new(r_m)?;
+    /// The antenna moved to `r_m` (body axes, m; `None`: not declared): the lever arm's statistics restart;
+    /// no fix is retrodicted across the change.
+    pub fn set_antenna_m(&mut self, r_m: Option<Vector3<f64>>) -> Result<(), MarineError> {
+        self.model.lever = LeverArm::new(r_m.unwrap_or_else(Vector3::zeros))?;
+        // Still not declared: the weight's statistics go on (they are the field's, not the arm's).
+        self.model.undeclared = if weighed(r_m) {
+            Some(self.model.undeclared.take().unwrap_or_default())
+        } else {
+            None
+        };
         self.snaps.clear();
         self.log.clear();
         Ok(())
@@ -1480,7 +1497,16 @@ mod tests {
         );
         assert!(WaveAccel::new(0.0).is_err());
         assert!(LeverArm::new(Vector3::new(f64::INFINITY, 0.0, 0.0)).is_err());
-        assert!(Marine::new(0.05, Vector3::zeros(), -1.0, 1.0).is_err());
+        assert!(Marine::new(0.05, None, -1.0, 1.0).is_err());
+        // The aided down weighed against the plain one not declared and at the module, not for another arm.
+        for (r, weighed) in [
+            (None, true),
+            (Some(Vector3::zeros()), true),
+            (Some(Vector3::new(-1.0, 0.0, 2.5)), false),
+        ] {
+            let m = Marine::new(0.05, r, 9.81, 1.0).unwrap();
+            assert_eq!(m.undeclared.is_some(), weighed, "{r:?}");
+        }
         // Without a climb the vertical is not taken from the fix.
         let (a, v) = w.predict(1.2).unwrap();
         assert_eq!(a.z, 0.0);
@@ -1566,7 +1592,11 @@ mod tests {
     /// and at `r` from the module (body axes: (−1, 0, 2.5) m, the module up a mast), GNSS 5 Hz, heading 30°;
     /// the marine model told the antenna at `declared`. Returns it and the RMS tilt errors after 60 s, plain
     /// and marine, degrees.
-    fn rolling_hull(r: Vector3<f64>, orbit_m: f64, declared: Vector3<f64>) -> (Marine, f64, f64) {
+    fn rolling_hull(
+        r: Vector3<f64>,
+        orbit_m: f64,
+        declared: Option<Vector3<f64>>,
+    ) -> (Marine, f64, f64) {
         let omega = TAU / 6.0;
         let g = 9.81;
         let field_n = Vector3::new(20.0, 0.0, 40.0);
@@ -1624,7 +1654,7 @@ mod tests {
         let g = 9.81;
         let field_n = Vector3::new(20.0, 0.0, 40.0);
         let r = Vector3::new(-1.0, 0.0, 2.5);
-        let (mut m, plain, marine) = rolling_hull(r, 0.5, r);
+        let (mut m, plain, marine) = rolling_hull(r, 0.5, Some(r));
         println!("tilt error plain {plain:.2}°, marine {marine:.2}°");
         // The fixes stop: 1.5 s after the last one's stamp the marine model no longer serves.
         let last = m.wave().last_fix_s().unwrap();
@@ -1649,7 +1679,7 @@ mod tests {
             ([-1.0, 0.0, 4.0], 0.2),
             ([0.0, 0.0, 4.0], 0.3),
         ] {
-            let (_, plain, marine) = rolling_hull(Vector3::from(r), orbit, Vector3::zeros());
+            let (_, plain, marine) = rolling_hull(Vector3::from(r), orbit, None);
             println!("r {r:?} m, orbit {orbit} m: tilt error plain {plain:.2}°, marine undeclared {marine:.2}°");
             // Measured 2.74, 3.77, 3.85° against the plain's 3.27, 3.80, 3.94°; the aided down alone
             // (`ATT_MARINE_UNDECLARED_K=1`, as before) 2.85, 4.00, 4.02°.

@@ -1389,13 +1389,23 @@ fn truth_run_vibrating(
         }
         _ => None,
     };
+    // `ATT_TRUTH_SEAWAY_AT_MODULE=1`: the seaway's module at the antenna (a mast-head unit with the receiver
+    // inside), declared there (`Some(0)`) unless `ATT_TRUTH_DECLARE=0`.
+    let seaway_params = SeawayParams {
+        lever_arm_m: if std::env::var("ATT_TRUTH_SEAWAY_AT_MODULE").is_ok_and(|v| v == "1") {
+            [0.0; 3]
+        } else {
+            SeawayParams::default().lever_arm_m
+        },
+        ..SeawayParams::default()
+    };
     let trajectory = match kind {
         TruthKind::Road => Trajectory::Drive(Drive::new(idle(DriveParams::default()), seed, 0.0)),
         TruthKind::Yard => Trajectory::Drive(Drive::new(idle(DriveParams::yard()), seed, 0.0)),
         TruthKind::Cycle => {
             Trajectory::Drive(Drive::new(idle(DriveParams::tight_cycle()), seed, 0.0))
         }
-        TruthKind::Seaway => Trajectory::Seaway(Seaway::new(SeawayParams::default(), seed, 0.0)),
+        TruthKind::Seaway => Trajectory::Seaway(Seaway::new(seaway_params, seed, 0.0)),
     };
     let fixes = gnss.map_or_else(Vec::new, |g| {
         gnss_fixes(
@@ -1414,12 +1424,15 @@ fn truth_run_vibrating(
     // it (body axes, which are the samples' here: the truth module has no mount rotation). On land the
     // antenna is where the arms put it, when declared.
     let antenna_m = match kind {
-        TruthKind::Seaway if arms.declared => -Vector3::from(SeawayParams::default().lever_arm_m),
-        TruthKind::Seaway => Vector3::zeros(),
-        TruthKind::Road | TruthKind::Yard | TruthKind::Cycle if arms.declared => {
-            Vector3::from(arms.antenna_m)
+        TruthKind::Seaway if arms.declared => Some(-Vector3::from(seaway_params.lever_arm_m)),
+        // An arm of zero declared was not told from "not declared" (estimated) when these figures were
+        // measured, and the service's default is "not declared": both are estimated here.
+        TruthKind::Road | TruthKind::Yard | TruthKind::Cycle
+            if arms.declared && arms.antenna_m != [0.0; 3] =>
+        {
+            Some(Vector3::from(arms.antenna_m))
         }
-        TruthKind::Road | TruthKind::Yard | TruthKind::Cycle => Vector3::zeros(),
+        _ => None,
     };
     let settings = AttitudeSettings {
         dip_deg: Some(env.dip_deg),
@@ -2281,7 +2294,7 @@ fn seaway_inputs(seed: u64, seconds: f64) -> (Vec<AttitudeSample>, Vec<GnssFix>,
     let settings = AttitudeSettings {
         dip_deg: Some(env.dip_deg),
         declination_deg: Some(env.declination_deg),
-        antenna_m: -Vector3::from(SeawayParams::default().lever_arm_m),
+        antenna_m: Some(-Vector3::from(SeawayParams::default().lever_arm_m)),
         vehicle: VehicleModel::Boat,
         ..AttitudeSettings::road_vehicle(env.gravity_mps2)
     };
@@ -2443,15 +2456,17 @@ fn a_declared_boat_runs_the_seaway_model_alone() {
 #[test]
 fn a_reload_of_the_antenna_moves_the_filters_lever_declared_or_estimated_afresh() {
     // `set_antenna_m` (a SIGHUP of `installation.antenna_m`): a declared arm is the filter's lever from then
-    // on with no 1σ; zero means not declared: estimated again from its prior.
+    // on with no 1σ; at the module (zero) too; not declared: estimated again from its prior.
     let mut est = aided_car_after_90_s();
-    let declared = Vector3::new(-1.2, 0.0, -1.0);
-    est.set_antenna_m(declared).unwrap();
-    let (r, sr) = est.antenna_m();
-    assert_eq!(r, declared);
-    assert_eq!(sr, Vector3::zeros());
-    assert!(!est.r_estimated);
-    est.set_antenna_m(Vector3::zeros()).unwrap();
+    for declared in [Vector3::new(-1.2, 0.0, -1.0), Vector3::zeros()] {
+        est.set_antenna_m(Some(declared)).unwrap();
+        let (r, sr) = est.antenna_m();
+        assert_eq!(r, declared);
+        assert_eq!(sr, Vector3::zeros());
+        assert!(!est.r_estimated);
+        assert!(!est.antenna_estimated());
+    }
+    est.set_antenna_m(None).unwrap();
     let (r, sr) = est.antenna_m();
     assert_eq!(r, Vector3::zeros());
     assert!(est.r_estimated);
@@ -2459,7 +2474,9 @@ fn a_reload_of_the_antenna_moves_the_filters_lever_declared_or_estimated_afresh(
         (sr - Vector3::repeat(ANTENNA_PRIOR_SIGMA_M)).norm() < 1e-12,
         "{sr}"
     );
-    assert!(est.set_antenna_m(Vector3::new(f64::NAN, 0.0, 0.0)).is_err());
+    assert!(est
+        .set_antenna_m(Some(Vector3::new(f64::NAN, 0.0, 0.0)))
+        .is_err());
     assert!(
         est.r_estimated,
         "a refused arm leaves the estimate as it was"
@@ -3453,6 +3470,42 @@ fn a_roads_antenna_height_is_left_at_its_prior_where_no_fix_sees_it() {
 }
 
 #[test]
+fn an_antenna_declared_at_the_module_is_held_there_through_a_drive() {
+    // `installation.antenna_at_module`: 90 s of a car with GNSS 5 Hz leave the lever at zero with no 1σ and
+    // never called an estimate; the same drive not declared moves the estimate off its prior.
+    let d = drive(DriveSpec::car(2));
+    let fixes = gnss(&d, 5.0, 0.05, -0.08, 2);
+    let run = |antenna_m: Option<Vector3<f64>>| {
+        let mut est = AttitudeEstimator::new(AttitudeSettings {
+            antenna_m,
+            ..settings()
+        })
+        .unwrap();
+        let mut fi = 0;
+        for s in d.samples.iter().take(9000) {
+            while fi < fixes.len() && fixes[fi].t_s <= s.t_s {
+                est.push_fix(fixes[fi]);
+                fi += 1;
+            }
+            est.push_sample(*s).unwrap();
+        }
+        est
+    };
+    let at_module = run(Some(Vector3::zeros()));
+    assert!(
+        at_module.fix_counts().used > 100,
+        "{:?}",
+        at_module.fix_counts()
+    );
+    assert_eq!(at_module.antenna_m(), (Vector3::zeros(), Vector3::zeros()));
+    assert!(!at_module.antenna_estimated());
+    let not_declared = run(None);
+    assert!(not_declared.antenna_estimated());
+    let (_, sigma) = not_declared.antenna_m();
+    assert!(sigma.x < ANTENNA_PRIOR_SIGMA_M * 0.9, "{sigma}");
+}
+
+#[test]
 fn only_an_antenna_the_model_estimates_is_called_an_estimate() {
     // A declared boat's marine model takes the antenna at the module: its `antenna_m()` is the prior (0 ± 2 m),
     // which `apply` and the service printed as "estimated, not declared".
@@ -3469,11 +3522,22 @@ fn only_an_antenna_the_model_estimates_is_called_an_estimate() {
     hull.seaway = true;
     assert!(!hull.antenna_estimated());
     let declared = AttitudeEstimator::new(AttitudeSettings {
-        antenna_m: Vector3::new(-1.0, 0.0, -1.5),
+        antenna_m: Some(Vector3::new(-1.0, 0.0, -1.5)),
         ..AttitudeSettings::road_vehicle(G)
     })
     .unwrap();
     assert!(!declared.antenna_estimated());
+    // Declared at the module: held there (1σ 0), not estimated; a zero arm was "not declared" before.
+    let at_module = AttitudeEstimator::new(AttitudeSettings {
+        antenna_m: Some(Vector3::zeros()),
+        ..AttitudeSettings::road_vehicle(G)
+    })
+    .unwrap();
+    assert!(!at_module.antenna_estimated());
+    assert_eq!(at_module.antenna_m(), (Vector3::zeros(), Vector3::zeros()));
+    let not_declared = AttitudeEstimator::new(AttitudeSettings::road_vehicle(G)).unwrap();
+    assert!(not_declared.antenna_estimated());
+    assert!(not_declared.antenna_m().1.min() > 0.0);
 }
 
 /// On the truth model's roads with GNSS the compliance `K` is learnt against the vehicle's acceleration (the
