@@ -601,6 +601,24 @@ pub struct FixCounts {
     pub marine_gated: u64,
     /// Fixes refused because the GNSS's time does not fit the motion ([`FixDisposition::TimeMisfit`]).
     pub time_misfit: u64,
+    /// Road model: fixes that came while the accelerometer alone (the no-GNSS stop test) said the module
+    /// stood still.
+    pub at_rest: u64,
+    /// Of those, the fixes that said it moved (faster than a stop's fix can be, the window and the latency
+    /// allowed): most of them is a GNSS recording of another drive ([`Self::foreign`]).
+    pub moving_at_rest: u64,
+}
+
+impl FixCounts {
+    /// Least fixes at rest for [`Self::foreign`] to say anything (a few seconds of stops at 1-5 Hz).
+    pub const MIN_AT_REST: u64 = 10;
+
+    /// Most fixes that came while the module stood still said it moved: these fixes were not made with this
+    /// module's motion (another drive's file on the same time base). A genuine receiver's fixes at a stop
+    /// say a stop; a smooth cruise that the accelerometer takes for one is a minority beside the stops.
+    pub fn foreign(&self) -> bool {
+        self.at_rest >= Self::MIN_AT_REST && 2 * self.moving_at_rest > self.at_rest
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -1525,6 +1543,15 @@ impl AttitudeEstimator {
         if self.declared_boat() {
             return self.push_boat_fix(fix);
         }
+        if self.quiet_at(fix.t_s) {
+            self.counts.at_rest += 1;
+            // A vehicle at rest over the window was at most this fast at the fix's time (its latency).
+            let stop_max = STILL_MAX_GNSS_SPEED_MPS
+                + STOP_DECEL_MPS2 * (STILL_WINDOW_S + self.s.max_time_offset_s);
+            if fix.speed_mps > stop_max {
+                self.counts.moving_at_rest += 1;
+            }
+        }
         if let (None, Some((n, e))) = (fix.implausible(), fix.velocity_ne_mps()) {
             self.timefit.fix(fix.t_s, Vector2::new(n, e));
         }
@@ -1542,6 +1569,21 @@ impl AttitudeEstimator {
             self.counts.dropped += 1;
         }
         disposition
+    }
+
+    /// The accelerometer alone says the module stands still at `t_s`: the no-GNSS stop test of
+    /// [`Self::stop_at_output`] on the newest samples, when they reach within a second of `t_s`.
+    fn quiet_at(&self, t_s: f64) -> bool {
+        let Some(&(newest, _, _)) = self.recent.new.q.back() else {
+            return false;
+        };
+        (t_s - newest).abs() <= 1.0
+            && self.recent.stats().is_some_and(|st| {
+                (st.f.norm() - self.s.gravity_mps2).abs() < STILL_MAX_FORCE_ERR_MPS2
+                    && st.sd < STILL_MAX_SD_MPS2
+                    && st.tilt_rate < STILL_MAX_TILT_RATE_DEG_S.to_radians()
+                    && st.field_rate < STILL_MAX_FIELD_RATE_DEG_S.to_radians()
+            })
     }
 
     /// A declared boat's fix: the marine model's alone (the road filter, the course and the time-fit checks

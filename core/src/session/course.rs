@@ -3,8 +3,9 @@
 //! sample). `apply` counts the same rows in a warning.
 //!
 //! The estimator latches the check (said beyond 30°, cleared below 20° over a minute of straights) and then
-//! marks every moving sample (`gnss_aided`, `unaided`, `carried`); a stop (`still`) says nothing of it. So a
-//! moving sample without it is the check cleared, or a seaway, whose model never makes it. Cleared is said
+//! marks every sample it serves on the road model (`gnss_aided`, `unaided`, `carried`, and `still`: a stop
+//! does not turn the module in its mount). So a moving sample without it is the check cleared, or a seaway,
+//! whose model never makes it; a `still` one (a stop before it was said) says nothing of it. Cleared is said
 //! only after [`CLEAR_S`] of moving samples without it, so a flip back at the threshold is not logged twice.
 
 use compassd_model::attitude::AttitudeQuality;

@@ -17,6 +17,10 @@ use crate::gnss::GnssFix;
 const MIN_SPEED_MPS: f64 = 5.0;
 /// Straight: the course's rate between fixes below this, °/s.
 const MAX_RATE_DEG_S: f64 = 1.0;
+/// Straightness is judged between fixes at least this far apart, s: between successive 5 Hz fixes 1°/s is
+/// 0.2°, under the course's noise at 5 m/s (0.6°), so most fixes of a straight at that speed failed it and
+/// the check waited for 15 m/s (measured: 31 s of straights 90° off served with a 1σ of 1-3° first).
+const BASELINE_S: f64 = 1.0;
 /// And the served heading's below this, °/s (looser: a heading served far off is tilted by the accelerating
 /// and braking, whose heading moves with it).
 const MAX_HEADING_RATE_DEG_S: f64 = 3.0;
@@ -109,12 +113,16 @@ impl CourseCheck {
                 return;
             }
         };
-        let previous = self.last.replace((fix.t_s, track, heading_rad));
-        let Some((t0, track0, heading0)) = previous else {
+        let Some((t0, track0, heading0)) = self.last else {
+            self.last = Some((fix.t_s, track, heading_rad));
             return;
         };
         let dt = fix.t_s - t0;
-        if !(dt > 0.0 && dt <= 2.0) {
+        if dt < BASELINE_S && dt > 0.0 {
+            return;
+        }
+        self.last = Some((fix.t_s, track, heading_rad));
+        if !(dt > 0.0 && dt <= 2.0 * BASELINE_S) {
             return;
         }
         if wrap(track - track0).abs() > MAX_RATE_DEG_S.to_radians() * dt
@@ -143,7 +151,8 @@ impl CourseCheck {
 }
 
 /// The served 1σ (rad) and quality with the disagreement said (rad): the 1σ covers it (`√(σ² + d²)`: the
-/// error is the disagreement, within 1σ), and a moving quality says it.
+/// error is the disagreement, within 1σ), and the quality says it, at stops too: a stop does not turn the
+/// module back in its mount, and a `still` row 90° off read as a good one.
 pub(super) fn cover(
     sigma_rad: f64,
     quality: super::AttitudeQuality,
@@ -154,7 +163,7 @@ pub(super) fn cover(
         return (sigma_rad, quality);
     };
     let quality = match quality {
-        Q::GnssAided | Q::Unaided | Q::Carried => Q::CourseMismatch,
+        Q::GnssAided | Q::Unaided | Q::Carried | Q::Still => Q::CourseMismatch,
         q => q,
     };
     (sigma_rad.hypot(d), quality)
@@ -210,6 +219,40 @@ mod tests {
             slow.fix(fix(t, 30.0, 3.0));
             assert!(slow.sample(t, (-60.0f64).to_radians()).is_none());
         }
+    }
+
+    /// A straight at 5.5 m/s, the course's noise 0.6° (a quasi-random ±0.6° per fix), the module 90° off:
+    /// said within 15 s. Between successive 5 Hz fixes the noise alone exceeded the 0.2° that 1°/s allows,
+    /// and the check waited for 15 m/s while 31 s of headings 90° off were served with a 1σ of 1-3°.
+    #[test]
+    fn a_slow_straight_says_it_despite_the_course_noise() {
+        let mut c = CourseCheck::new(true);
+        let mut first = None;
+        for k in 0..300 {
+            let t = f64::from(k) * 0.2;
+            let noise = 0.6 * (f64::from(k) * 2.4).sin();
+            c.fix(fix(t, 30.0 + noise, 5.5));
+            if c.sample(t + 0.01, (-60.0f64).to_radians()).is_some() && first.is_none() {
+                first = Some(t);
+            }
+        }
+        let first = first.unwrap();
+        assert!(first < 15.0, "said from {first} s");
+    }
+
+    /// Said, a stop's row carries it too: the 1σ covers the disagreement and the quality says it (a stop
+    /// does not turn the module in its mount); initialising and the seaway's stay as they are.
+    #[test]
+    fn a_stop_carries_the_mismatch() {
+        use crate::attitude::AttitudeQuality as Q;
+        let d = 90.0f64.to_radians();
+        for q in [Q::Still, Q::GnssAided, Q::Unaided, Q::Carried] {
+            let (sigma, quality) = cover(0.01, q, Some(d));
+            assert_eq!(quality, Q::CourseMismatch, "{q:?}");
+            assert!(sigma >= d, "{q:?}: {sigma}");
+        }
+        assert_eq!(cover(0.01, Q::Initialising, Some(d)).1, Q::Initialising);
+        assert_eq!(cover(0.01, Q::Still, None), (0.01, Q::Still));
     }
 
     /// In a bend (course and heading turning 10°/s, the heading lagging by 40°) nothing is taken.

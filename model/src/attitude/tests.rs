@@ -3546,3 +3546,43 @@ fn with_a_poor_receiver_a_land_drive_is_no_worse_than_without_gnss_and_its_sigma
         assert!(ratio <= 2.0, "seed {seed}: σ/err at rest {ratio:.2}");
     }
 }
+
+/// Another drive's GNSS file on the same clock was taken, and the heading it aided was far worse than none
+/// (qa5: moving 6.6° against 2.4° unaided): its fixes say moving where this drive stops. Most of the fixes
+/// that come while the accelerometer says the module stands still say it moved: foreign; this drive's own
+/// fixes (any rate) are not.
+#[test]
+fn another_drives_fixes_say_moving_at_this_drives_stops() {
+    for seed in [1, 2] {
+        let d = drive(DriveSpec::car(seed));
+        let other = drive(DriveSpec::car(seed + 100));
+        for rate_hz in [5.0, 1.0] {
+            let own = run(&d, &gnss(&d, rate_hz, 0.05, 0.0, seed), settings()).1;
+            let c = own.fix_counts();
+            println!(
+                "seed {seed}, {rate_hz} Hz own: {} of {} at rest moving",
+                c.moving_at_rest, c.at_rest
+            );
+            assert!(c.at_rest >= FixCounts::MIN_AT_REST, "seed {seed}: {c:?}");
+            assert!(!c.foreign(), "seed {seed}, {rate_hz} Hz own fixes: {c:?}");
+            // The other drive's fixes, on this drive's clock, all said moving (a drive that never stops).
+            let cruising: Vec<GnssFix> = gnss(&other, rate_hz, 0.05, 0.0, seed)
+                .into_iter()
+                .map(|f| GnssFix {
+                    speed_mps: f.speed_mps.max(8.0),
+                    track_deg: f.track_deg.or(Some(0.0)),
+                    ..f
+                })
+                .collect();
+            let c = run(&d, &cruising, settings()).1.fix_counts();
+            println!(
+                "seed {seed}, {rate_hz} Hz foreign: {} of {} at rest moving",
+                c.moving_at_rest, c.at_rest
+            );
+            assert!(
+                c.foreign(),
+                "seed {seed}, {rate_hz} Hz another drive's fixes: {c:?}"
+            );
+        }
+    }
+}
