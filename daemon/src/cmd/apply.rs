@@ -54,6 +54,83 @@ pub(crate) enum ApplyGnssError {
         /// Its last sample, s.
         raw_to_s: f64,
     },
+    /// Most fixes that came while the module stood still said it moved: not this drive's fixes.
+    #[error(
+        "{gnss}: {moving_at_rest} of the {at_rest} GNSS fixes that came while the module stood still (its \
+         accelerometer at rest) say it was moving: the GNSS recording was not made on this drive (another \
+         drive's file on the same clock), and aided by it the heading is worse than without it; {kept}: give \
+         the GNSS recording made with this drive (`compassd record` with location.source = \"gpsd\" writes it \
+         beside the raw CSV), or leave --gnss out"
+    )]
+    NotThisDrive {
+        /// The GNSS recording.
+        gnss: PathBuf,
+        /// Fixes while the module stood still.
+        at_rest: u64,
+        /// Of those, fixes saying it moved.
+        moving_at_rest: u64,
+        /// What became of the output.
+        kept: String,
+    },
+    /// Most fixes were refused because their time does not fit the motion: not this drive's fixes, or a
+    /// clock seconds off throughout; the fixes that fitted by chance aided the heading wrongly.
+    #[error(
+        "{gnss}: {time_misfit} of its {fixes} fixes were refused because their time does not fit the motion (the \
+         acceleration they give does not match the accelerometer's at any latency the estimator takes): the GNSS \
+         recording was not made on this drive (another drive's file on the same clock) or its clock is seconds \
+         off, and aided by the rest the heading is worse than without it; {kept}: give the GNSS recording made \
+         with this drive on the raw CSV's clock (`compassd record` with location.source = \"gpsd\" writes it \
+         beside the raw CSV), or leave --gnss out"
+    )]
+    TimeMisfit {
+        /// The GNSS recording.
+        gnss: PathBuf,
+        /// Fixes refused by the time fit.
+        time_misfit: u64,
+        /// Fixes the estimator was handed (used, gated, dropped or refused).
+        fixes: u64,
+        /// What became of the output.
+        kept: String,
+    },
+}
+
+/// Refuses GNSS fixes that do not belong to the recording: most of those that came while the estimator's
+/// accelerometer said the module stood still said it moved ([`FixCounts::foreign`]), or most of all were
+/// refused by the time fit (a verdict the estimator makes on 40 s windows; a clock step mid-drive is a
+/// minority of the fixes and stays the estimator's to handle, row by row).
+///
+/// [`FixCounts::foreign`]: compassd_model::attitude::FixCounts::foreign
+fn check_gnss_belongs(
+    gnss_path: Option<&std::path::Path>,
+    end: Option<&compassd_core::offline::EstimatorEnd>,
+    output: Option<&std::path::Path>,
+) -> Result<(), ApplyGnssError> {
+    let (Some(gnss), Some(end)) = (gnss_path, end) else {
+        return Ok(());
+    };
+    let kept = output.map_or_else(
+        || "the rows already on standard output are not to be used".to_owned(),
+        |p| format!("nothing was written to {}", p.display()),
+    );
+    let c = &end.fixes;
+    if c.foreign() {
+        return Err(ApplyGnssError::NotThisDrive {
+            gnss: gnss.to_path_buf(),
+            at_rest: c.at_rest,
+            moving_at_rest: c.moving_at_rest,
+            kept,
+        });
+    }
+    let fixes = c.used + c.gated + c.dropped + c.time_misfit;
+    if 2 * c.time_misfit > fixes {
+        return Err(ApplyGnssError::TimeMisfit {
+            gnss: gnss.to_path_buf(),
+            time_misfit: c.time_misfit,
+            fixes,
+            kept,
+        });
+    }
+    Ok(())
 }
 
 /// A raw recording `apply` has nothing to do with.
@@ -181,6 +258,10 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
                     .with_context(|| format!("{}: cannot write", p.display()))?;
                 Ok(r)
             });
+            let written = written.and_then(|r| {
+                check_gnss_belongs(a.gnss.as_deref(), r.estimator.as_ref(), Some(p))?;
+                Ok(r)
+            });
             match written {
                 Ok(r) if r.rows > 0 => {
                     std::fs::rename(part, p).with_context(|| {
@@ -200,7 +281,9 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
         }
         _ => {
             let stdout = std::io::stdout();
-            apply(&cal, &a.input, &mut stdout.lock(), &settings)?
+            let r = apply(&cal, &a.input, &mut stdout.lock(), &settings)?;
+            check_gnss_belongs(a.gnss.as_deref(), r.estimator.as_ref(), None)?;
+            r
         }
     };
     let (n, end) = (applied.rows, applied.estimator);
@@ -301,5 +384,71 @@ mod tests {
         one_inside.insert(0, fix(9.9));
         assert!(check_gnss_overlap(&gnss, &one_inside, &raw).is_ok());
         assert!(check_gnss_overlap(&gnss, &[], &raw).is_ok());
+    }
+
+    /// Another drive's GNSS file on the same clock was taken, exit 0, the heading worse than without it
+    /// (qa5: moving 6.6° against 2.4°): refused (65) when most fixes at the module's stops say it moved, or
+    /// most fixes were refused by the time fit; this drive's own counts (a few moving fixes at stops, a
+    /// clock step over a minority of fixes) are not.
+    #[test]
+    fn another_drives_gnss_recording_is_refused() {
+        use compassd_model::attitude::FixCounts;
+        let end = |fixes: FixCounts| compassd_core::offline::EstimatorEnd {
+            antenna_m: None,
+            fixes,
+        };
+        let gnss = std::path::Path::new("s305-gnss.csv");
+        let out = std::path::Path::new("x.csv");
+        let at_stops = FixCounts {
+            used: 1000,
+            at_rest: 343,
+            moving_at_rest: 343,
+            ..FixCounts::default()
+        };
+        let e = check_gnss_belongs(Some(gnss), Some(&end(at_stops)), Some(out)).unwrap_err();
+        let text = e.to_string();
+        assert!(
+            text.contains("343 of the 343 GNSS fixes that came while the module stood still"),
+            "{text}"
+        );
+        assert!(text.contains("nothing was written to x.csv"), "{text}");
+        assert_eq!(
+            crate::exit_code::code_for(&anyhow::Error::new(e)),
+            crate::exit::DATAERR
+        );
+        let misfit = FixCounts {
+            used: 400,
+            gated: 40,
+            time_misfit: 1458,
+            ..FixCounts::default()
+        };
+        let e = check_gnss_belongs(Some(gnss), Some(&end(misfit)), None).unwrap_err();
+        let text = e.to_string();
+        assert!(
+            text.contains("1458 of its 1898 fixes were refused"),
+            "{text}"
+        );
+        assert!(text.contains("standard output"), "{text}");
+        assert_eq!(
+            crate::exit_code::code_for(&anyhow::Error::new(e)),
+            crate::exit::DATAERR
+        );
+        let own = FixCounts {
+            used: 1800,
+            time_misfit: 300,
+            at_rest: 400,
+            moving_at_rest: 30,
+            ..FixCounts::default()
+        };
+        assert!(check_gnss_belongs(Some(gnss), Some(&end(own)), Some(out)).is_ok());
+        // Too few fixes at stops to say anything, and no GNSS given: nothing refused.
+        let few = FixCounts {
+            used: 1800,
+            at_rest: 5,
+            moving_at_rest: 5,
+            ..FixCounts::default()
+        };
+        assert!(check_gnss_belongs(Some(gnss), Some(&end(few)), Some(out)).is_ok());
+        assert!(check_gnss_belongs(None, Some(&end(at_stops)), Some(out)).is_ok());
     }
 }
