@@ -843,7 +843,7 @@ fn the_service_and_its_offline_twin_widen_the_sigma_for_a_field_mismatch_alike()
             declination_deg: None,
             gnss: &[],
             mode: crate::offline::AttitudeMode::Auto,
-            antenna_m: [0.0; 3],
+            antenna_m: None,
             vehicle: compassd_config::VehicleKind::Land,
         },
     )
