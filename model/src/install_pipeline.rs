@@ -406,6 +406,49 @@ pub fn check_tilt(
     )
 }
 
+/// The azimuth of `v`'s horizontal part in the vehicle (radians, from x towards y), and that part's length.
+fn azimuth_rad(v: &Vector3<f64>) -> (f64, f64) {
+    (v.y.atan2(v.x), v.x.hypot(v.y))
+}
+
+/// The mount (module → vehicle) that takes the stops' mean down `mean_mounted` (seen through `declared_r`) to
+/// the vehicle's down and keeps the declared heading: the module's x axis points, seen from above, where the
+/// declared mount has it (in the convention `Rz(yaw)·Ry(pitch)·Rx(roll)`, pitch within ±90°: the declared
+/// yaw). The smallest rotation does not: once roll and pitch are both large (25°, 10°) its yaw is 2.3°, which
+/// the user would follow into every heading. Where the x axis is within 60° of vertical (a `Pitch90` family
+/// mount, or a module standing on end), its azimuth says little and the y axis's is kept instead. `None` when
+/// the mean down is zero.
+fn level_keeping_heading(
+    mean_mounted: &Vector3<f64>,
+    declared_r: &Matrix3<f64>,
+) -> Option<Matrix3<f64>> {
+    // The stops' down in the module's own axes; roll and pitch that level it, as an accelerometer's tilt.
+    let d = (declared_r.transpose() * mean_mounted).try_normalize(1e-12)?;
+    let roll_rad = d.y.atan2(d.z);
+    let pitch_rad = (-d.x).atan2(d.y.hypot(d.z));
+    let level = *Rotation3::from_euler_angles(roll_rad, pitch_rad, 0.0).matrix();
+    // Which module axis carries the heading: x, unless it is near vertical declared or levelled.
+    let horizontal = |axis: &Vector3<f64>| {
+        let (_, a) = azimuth_rad(&(declared_r * axis));
+        let (_, b) = azimuth_rad(&(level * axis));
+        a.min(b)
+    };
+    let (x, y) = (Vector3::x(), Vector3::y());
+    let axis = if horizontal(&x) >= 0.5 || horizontal(&x) >= horizontal(&y) {
+        x
+    } else {
+        y
+    };
+    let (want_rad, want_len) = azimuth_rad(&(declared_r * axis));
+    let (have_rad, have_len) = azimuth_rad(&(level * axis));
+    let yaw_rad = if want_len > 1e-9 && have_len > 1e-9 {
+        want_rad - have_rad
+    } else {
+        0.0
+    };
+    Some(*Rotation3::from_axis_angle(&Vector3::z_axis(), yaw_rad).matrix() * level)
+}
+
 /// The mismatch when the mean down `mean` of `stops` stops is more than `limit_deg` from the vehicle's.
 fn down_within(
     stops: usize,
@@ -420,15 +463,15 @@ fn down_within(
     let off_deg = mean
         .try_normalize(1e-12)
         .map_or(f64::NAN, |d| d.z.clamp(-1.0, 1.0).acos().to_degrees());
-    // No standard mount levels the stops (a module bolted at 12° of pitch): the smallest rotation that takes
-    // their down to the vehicle's, as custom angles (its yaw, as always, unknown from the stops).
-    let fit = if left_deg > limit_deg.min(MOUNT_FIT_LEFT_DEG) {
-        Rotation3::rotation_between(mean, &Vector3::z())
-            .map_or(fit.vehicle_from_module(), |r| *r.matrix())
+    let declared_r = declared.vehicle_from_module();
+    // No standard mount levels the stops (a module bolted at 12° of pitch): custom angles that level them and
+    // keep the declared heading (the stops cannot tell one, so the advice must not invent one).
+    let composed = if left_deg > limit_deg.min(MOUNT_FIT_LEFT_DEG) {
+        level_keeping_heading(mean, &declared_r).unwrap_or(fit.vehicle_from_module() * declared_r)
     } else {
-        fit.vehicle_from_module()
+        fit.vehicle_from_module() * declared_r
     };
-    let mut fits = mount_of(&(fit * declared.vehicle_from_module()));
+    let mut fits = mount_of(&composed);
     if fits.name.is_none() {
         // Advice a user types: tenths of a degree.
         let tenth = |v: f64| (v * 10.0).round() / 10.0 + 0.0;

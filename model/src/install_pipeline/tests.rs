@@ -310,3 +310,60 @@ fn stops_at_clustered_headings_are_not_refused_for_a_tilt_their_slopes_explain()
     assert!((tilt_limit_deg(f64::NAN) - TILT_ABSORBED_DEG).abs() < 1e-12);
     assert!((tilt_limit_deg(3.0) - 9.0).abs() < 1e-12);
 }
+
+/// The angle between two rotations, degrees.
+fn angle_between_deg(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
+    nalgebra::Rotation3::from_matrix(&(a.transpose() * b))
+        .angle()
+        .to_degrees()
+}
+
+/// A module at roll 25°, pitch 10° (both large): the advice is those angles with the declared heading kept
+/// (yaw 0 with None, 90 with Yaw90, the x arrow still aft with Pitch180), where the smallest rotation that
+/// levels the stops added 2.3° of yaw that every heading then carried. Read through the advice the stops pass.
+#[test]
+fn a_module_tilted_in_roll_and_pitch_is_advised_its_tilt_without_an_invented_yaw() {
+    let tilt = Mount::custom(25.0, 10.0, 0.0)
+        .unwrap()
+        .vehicle_from_module();
+    for declared in ["None", "Yaw90", "Pitch180", "Roll180Yaw90"] {
+        let declared = Mount::parse(declared).unwrap();
+        let d = declared.vehicle_from_module();
+        // The module as it sits: the declared mount, then tilted in the vehicle; its heading is the declared.
+        let truth = if declared.pitch_deg == 0.0 {
+            Mount::custom(declared.roll_deg + 25.0, 10.0, declared.yaw_deg)
+                .unwrap()
+                .vehicle_from_module()
+        } else {
+            tilt * d
+        };
+        // Level stops (no slopes): the mean down is the module's tilt exactly. Seen through the declared mount.
+        let poses: Vec<VehiclePose> = stops(7, 12, 0.0, |_| Vector3::zeros())
+            .into_iter()
+            .map(|p| VehiclePose {
+                down: d * truth.transpose() * p.down,
+                ..p
+            })
+            .collect();
+        let err = check_down(&poses, &declared).unwrap_err();
+        assert!(err.fits.name.is_none(), "{err}");
+        let advised = err.fits.vehicle_from_module();
+        // Tenths of a degree per angle.
+        assert!(
+            angle_between_deg(&advised, &truth) < 0.1,
+            "{declared}: {err}"
+        );
+        if declared.pitch_deg == 0.0 {
+            assert!((err.fits.yaw_deg - declared.yaw_deg).abs() < 1e-9, "{err}");
+            assert!((err.fits.pitch_deg - 10.0).abs() < 0.1, "{err}");
+        }
+        let mounted: Vec<VehiclePose> = poses
+            .iter()
+            .map(|p| VehiclePose {
+                down: advised * d.transpose() * p.down,
+                ..*p
+            })
+            .collect();
+        assert!(check_down(&mounted, &err.fits).is_ok(), "{err}");
+    }
+}
