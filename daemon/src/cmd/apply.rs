@@ -58,7 +58,7 @@ pub(crate) enum ApplyGnssError {
     #[error(
         "{gnss}: {moving_at_rest} of the {at_rest} GNSS fixes that came while the module stood still (its \
          accelerometer at rest) say it was moving: the GNSS recording was not made on this drive (another \
-         drive's file on the same clock), and aided by it the heading is worse than without it; {kept}: give \
+         drive's file on the same clock), and a heading aided by it cannot be trusted; {kept}: give \
          the GNSS recording made with this drive (`compassd record` with location.source = \"gpsd\" writes it \
          beside the raw CSV), or leave --gnss out"
     )]
@@ -78,7 +78,7 @@ pub(crate) enum ApplyGnssError {
         "{gnss}: {time_misfit} of its {fixes} fixes were refused because their time does not fit the motion (the \
          acceleration they give does not match the accelerometer's at any latency the estimator takes): the GNSS \
          recording was not made on this drive (another drive's file on the same clock) or its clock is seconds \
-         off, and aided by the rest the heading is worse than without it; {kept}: give the GNSS recording made \
+         off, and a heading aided by the rest cannot be trusted; {kept}: give the GNSS recording made \
          with this drive on the raw CSV's clock (`compassd record` with location.source = \"gpsd\" writes it \
          beside the raw CSV), or leave --gnss out"
     )]
