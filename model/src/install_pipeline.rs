@@ -19,7 +19,7 @@ use crate::install::{
     deviation_card, fit_installation, DeviationCard, InstallError, Installation, LocalFieldRef,
     VehiclePose,
 };
-use crate::mount::{mount_from_down, Mount, NAMED_MOUNTS};
+use crate::mount::{mount_from_down, standard_mounts, Mount, NAMED_MOUNTS};
 use crate::pipeline::{Gates, PipelineSettings, StopRule};
 
 /// The stop rule and the gates of the installation layer (taken from the module pipeline's settings).
@@ -293,7 +293,8 @@ fn mount_of(r: &Matrix3<f64>) -> Mount {
      mount {declared}, beyond the {limit_deg:.1}° that road slopes and the estimator's own allowance explain: the \
      module is not mounted as declared (a tilted module reads its tilt as the road's, and the heading while \
      driving suffers); give --mount {fits} (its heading about the vertical cannot be told from the stops: check \
-     the module's x arrow points forward)"
+     {arrow})",
+    arrow = arrow_check(.fits)
 )]
 pub struct MountMismatch {
     /// The angle between the stops' mean down and the vehicle's, degrees.
@@ -308,6 +309,29 @@ pub struct MountMismatch {
     pub declared: Mount,
     /// The mount that fits: a standard one when it levels the stops to within `limit_deg`, else custom angles.
     pub fits: Mount,
+}
+
+/// What to check of the advised mount `fits`, which the stops cannot see: where the module's x arrow points seen
+/// from above (the declared heading, which the advice keeps; "forward" only when that is yaw 0). Where the x
+/// arrow is within 60° of vertical (a `Pitch90` family mount) its azimuth says little: the y arrow's instead.
+fn arrow_check(fits: &Mount) -> String {
+    let r = fits.vehicle_from_module();
+    let (x_rad, x_len) = azimuth_rad(&(r * Vector3::x()));
+    let (name, az_rad) = if x_len >= 0.5 {
+        ("x", x_rad)
+    } else {
+        ("y", azimuth_rad(&(r * Vector3::y())).0)
+    };
+    // Whole degrees clockwise from forward seen from above (z down), 0 to 359.
+    let az_deg = (az_rad.to_degrees().round() + 360.0) % 360.0 + 0.0;
+    let way = match az_deg as u32 {
+        0 => "forward".to_string(),
+        90 => "to the right".to_string(),
+        180 => "aft".to_string(),
+        270 => "to the left".to_string(),
+        _ => format!("{az_deg:.0}° clockwise from forward, seen from above"),
+    };
+    format!("the module's {name} arrow points {way}")
 }
 
 /// The most a mount may be off before any fit ([`check_down`]), degrees: a wrong standard mount (90° and more)
@@ -449,6 +473,30 @@ fn level_keeping_heading(
     Some(*Rotation3::from_axis_angle(&Vector3::z_axis(), yaw_rad).matrix() * level)
 }
 
+/// The standard mount that levels the stops as `fit` does and keeps the declared heading, composed with the
+/// declared mount (`declared_r`): the stops see only which module axis is down, so `fit` and its turns about
+/// the vehicle's vertical level them alike, and `fit` itself (the least yaw) turned an upside-down module
+/// declared `Yaw90` to `Roll180Yaw270`, its x arrow at 270°. Of those, the one nearest `keeping` (the custom
+/// mount that levels them keeping the heading, [`level_keeping_heading`]); `fit` when that is `None`.
+fn standard_keeping_heading(
+    fit: &Mount,
+    declared_r: &Matrix3<f64>,
+    keeping: Option<&Matrix3<f64>>,
+) -> Matrix3<f64> {
+    let fit_r = fit.vehicle_from_module();
+    let Some(keeping) = keeping else {
+        return fit_r * declared_r;
+    };
+    // The same module axis taken to the vehicle's down: the same bottom row (whole quarter turns, exact).
+    standard_mounts()
+        .into_iter()
+        .map(|m| m.vehicle_from_module())
+        .filter(|r| (r.row(2) - fit_r.row(2)).norm() < 1e-6)
+        .map(|r| r * declared_r)
+        .min_by(|a, b| (a - keeping).norm().total_cmp(&(b - keeping).norm()))
+        .unwrap_or(fit_r * declared_r)
+}
+
 /// The mismatch when the mean down `mean` of `stops` stops is more than `limit_deg` from the vehicle's.
 fn down_within(
     stops: usize,
@@ -466,10 +514,11 @@ fn down_within(
     let declared_r = declared.vehicle_from_module();
     // No standard mount levels the stops (a module bolted at 12° of pitch): custom angles that level them and
     // keep the declared heading (the stops cannot tell one, so the advice must not invent one).
+    let keeping = level_keeping_heading(mean, &declared_r);
     let composed = if left_deg > limit_deg.min(MOUNT_FIT_LEFT_DEG) {
-        level_keeping_heading(mean, &declared_r).unwrap_or(fit.vehicle_from_module() * declared_r)
+        keeping.unwrap_or(fit.vehicle_from_module() * declared_r)
     } else {
-        fit.vehicle_from_module() * declared_r
+        standard_keeping_heading(&fit, &declared_r, keeping.as_ref())
     };
     let mut fits = mount_of(&composed);
     if fits.name.is_none() {

@@ -367,3 +367,36 @@ fn a_module_tilted_in_roll_and_pitch_is_advised_its_tilt_without_an_invented_yaw
         assert!(check_down(&mounted, &err.fits).is_ok(), "{err}");
     }
 }
+
+/// An upside-down module declared `Yaw90` (its x arrow to the right) is advised `Roll180Yaw90`, which keeps that
+/// heading: the least-yaw standard mount (`Roll180`) composed with `Yaw90` gave `Roll180Yaw270`, its x arrow to
+/// the left, a heading the stops cannot see. Declared `None`, `Roll180` (not `Pitch180`, its x arrow aft). The
+/// message says where the arrow should point, not always "forward".
+#[test]
+fn an_upside_down_module_is_advised_the_standard_mount_that_keeps_the_declared_heading() {
+    for (declared, truth, advised, arrow) in [
+        (
+            "Yaw90",
+            "Roll180Yaw90",
+            "Roll180Yaw90",
+            "x arrow points to the right",
+        ),
+        ("None", "Roll180", "Roll180", "x arrow points forward"),
+        ("Yaw180", "Pitch180", "Pitch180", "x arrow points aft"),
+    ] {
+        let declared = Mount::parse(declared).unwrap();
+        let d = declared.vehicle_from_module();
+        let truth = Mount::parse(truth).unwrap().vehicle_from_module();
+        let poses: Vec<VehiclePose> = stops(7, 12, 2.0, |_| Vector3::zeros())
+            .into_iter()
+            .map(|p| VehiclePose {
+                down: d * truth.transpose() * p.down,
+                ..p
+            })
+            .collect();
+        let err = check_down(&poses, &declared).unwrap_err();
+        assert_eq!(err.fits.to_string(), advised, "{declared}: {err}");
+        let s = err.to_string();
+        assert!(s.contains(arrow), "{declared}: {s}");
+    }
+}
