@@ -212,8 +212,8 @@ pub fn cannot_tell_note(found: &MountYaw) -> String {
     format!(
         "warning: the mount's yaw was NOT checked (the module turned about the vertical, e.g. Yaw90 declared None, \
          cannot be told from these stops): {:.0}° of turning (at least {MIN_TURNED_DEG:.0}° needed), the forward \
-         axis's 1σ {:.0}° (at most {MAX_SIGMA_DEG:.0}°); if the module's x arrow does not point forward the heading \
-         is off by the turn (90° for a Yaw90): check the arrow and give --mount, or swing again with --gnss FILE \
+         axis's 1σ {:.0}° (at most {MAX_SIGMA_DEG:.0}°); if the module's x arrow does not point where the declared \
+         mount has it (forward for None, to the right for Yaw90) the heading is off by the turn (90° for a Yaw90): check the arrow and give --mount, or swing again with --gnss FILE \
          (the course checks it) or a drive with accelerating and braking on straights",
         found.turned_deg, found.sigma_deg
     )
