@@ -10,6 +10,14 @@ use crate::csvio::{
     io_error, set_reset_temperature_header, writer_with_header, Fixed, SetResetRecord,
 };
 
+/// The longest forward step, µs, across the 32-bit µs counter's wrap that is still taken for the wrap: the
+/// STATUS period (docs/protocol.md 4.13), the longest a running, connected module stays silent. A counter that
+/// went back by any other amount is a restart of the module (its clock starts again at 0), whatever its uptime
+/// was: reading it as a wrap would move the time forward by 2³² µs less the uptime (31.6 min after 40 min up).
+/// Only a reboot within this much of 2³² µs of uptime is then mistaken for a wrap, and that moves the time on
+/// by no more than a gap the stream can have.
+pub const MAX_WRAP_STEP_US: u32 = 10_000_000;
+
 /// Unwraps the device's 32-bit µs clock into seconds.
 #[derive(Debug, Default)]
 pub struct DeviceClock {
@@ -18,14 +26,16 @@ pub struct DeviceClock {
 }
 
 impl DeviceClock {
-    /// Seconds since the clock's zero, counting wraps: the double nearest to the µs count / 10⁶, which is
+    /// Seconds since the clock's zero, counting wraps ([`MAX_WRAP_STEP_US`]; any other step back is left a step
+    /// back, for the caller to see the module restarted): the double nearest to the µs count / 10⁶, which is
     /// what a recording's 6-decimal `t` reads back as, so that the service and `apply` on its recording see
     /// the very same sample times (`× 1e-6` was an ulp off for 3 in 10: 0.56 s became 0.5599999999999999, and the
     /// attitude estimator's lag, a whole number of sample periods, then took a sample one step later live than
     /// in the replay).
     pub fn seconds(&mut self, timestamp_us: u32) -> f64 {
         if let Some(last) = self.last {
-            if timestamp_us < last && last - timestamp_us > u32::MAX / 2 {
+            // Gone back, but a short step on modulo 2³²: the previous count near 2³², this one near 0.
+            if timestamp_us < last && timestamp_us.wrapping_sub(last) <= MAX_WRAP_STEP_US {
                 self.wraps += 1;
             }
         }
@@ -296,6 +306,52 @@ mod tests {
             .count();
         assert_eq!(differ, 0, "{differ} of {} sample times differ", live.len());
         assert!(live.len() > 360_000);
+    }
+
+    /// The device times of `stamps_us`, s, on one clock.
+    fn device_times(stamps_us: &[u32]) -> Vec<f64> {
+        let mut clock = DeviceClock::default();
+        stamps_us.iter().map(|&us| clock.seconds(us)).collect()
+    }
+
+    /// The µs counter's wrap at 2³² µs (71.6 min): the time goes on by the 10 ms between the samples, and again
+    /// at the second wrap.
+    #[test]
+    fn the_counter_wrap_at_2_pow_32_us_counts_forward() {
+        let t = device_times(&[u32::MAX - 4_999, 5_000, 15_000]);
+        assert_eq!(t, [4294.962296, 4294.972296, 4294.982296]);
+        // A wrap across a gap of 9 s of lost samples is still the wrap.
+        let t = device_times(&[u32::MAX - 4_999, 8_995_000]);
+        assert_eq!(t, [4294.962296, 4303.962296]);
+        let mut clock = DeviceClock::default();
+        for us in [u32::MAX, 0, u32::MAX, 0] {
+            let _ = clock.seconds(us);
+        }
+        assert_eq!(clock.seconds(1), 8589.934593);
+    }
+
+    /// A module that reboots after 40 min of uptime (more than half the counter's range) restarted: its time
+    /// goes back to 0 s, as after a short uptime, and does not jump forward to 71.6 min (+31.6 min, the old
+    /// rule's wrap). Likewise 30 s before the wrap, and after 80 min (past one wrap: back by the 8.4 min since
+    /// the wrap).
+    #[test]
+    fn a_reboot_after_40_min_goes_back_and_is_not_a_wrap() {
+        let t = device_times(&[2_399_990_000, 2_400_000_000, 0, 10_000]);
+        assert_eq!(t, [2399.99, 2400.0, 0.0, 0.01]);
+        let t = device_times(&[u32::MAX - 30_000_000, 0]);
+        assert_eq!(t, [4264.967295, 0.0]);
+        let t = device_times(&[u32::MAX, 0, 505_032_704, 0]);
+        assert_eq!(t, [4294.967295, 4294.967296, 4800.0, 4294.967296]);
+    }
+
+    /// A reboot after 10 min of uptime goes back to 0 s (as it always did), and so does a frame out of order
+    /// by a sample (a 10 ms step back, not a wrap either).
+    #[test]
+    fn a_reboot_after_10_min_goes_back() {
+        let t = device_times(&[599_990_000, 600_000_000, 0, 10_000]);
+        assert_eq!(t, [599.99, 600.0, 0.0, 0.01]);
+        let t = device_times(&[600_000_000, 599_990_000, 600_010_000]);
+        assert_eq!(t, [600.0, 599.99, 600.01]);
     }
 
     #[test]

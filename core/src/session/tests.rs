@@ -909,6 +909,14 @@ fn a_restart_is_a_step_back_of_the_device_time() {
         .map(|&us| clock.seconds(us))
         .collect();
     assert!(!restarted(times[0], times[1]), "{times:?}");
+    // A restart after 40 min of uptime, past half the counter's range: a step back too, not a wrap.
+    let mut clock = crate::stream::DeviceClock::default();
+    times = [2_400_000_000u32, 2_400_020_000, 0, 20_000]
+        .iter()
+        .map(|&us| clock.seconds(us))
+        .collect();
+    let seen = times.windows(2).filter(|w| restarted(w[0], w[1])).count();
+    assert_eq!(seen, 1, "{times:?}");
 }
 
 /// The antenna the estimator holds when `installation.antenna_m` is not declared is said (for the log and
