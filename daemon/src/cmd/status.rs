@@ -245,7 +245,7 @@ fn health_reference(id: u32, state_dir: &std::path::Path) -> (bool, String) {
         _ => (
             false,
             format!(
-                "not judged: calibration {id:08x} is not recorded in {} (service.state_dir); run `compassd --calibrate` with the service's configuration, or copy that run's calibration.toml there",
+                "not judged: calibration {id:08x} is not recorded in {} (service.state_dir); record it there with `compassd --calibrate` or `compassd write --calibration FILE` and the service's configuration (or their --state-dir), or copy that run's calibration.toml there; a service with another configuration: `compassd status --port PATH --config FILE`",
                 state_dir.display()
             ),
         ),
@@ -759,6 +759,12 @@ mod tests {
         let id = u32::from_str_radix(&file.id, 16).unwrap();
         let (ok, why) = health_reference(id, dir.path());
         assert!(!ok && why.contains("not recorded"), "{why}");
+        // A calibration put in force by `write` (or recorded in another --state-dir) is recorded by `write`
+        // too, and the service's own state directory is the one of `--config`: the advice names both.
+        assert!(
+            why.contains("compassd write --calibration") && why.contains("--config FILE"),
+            "{why}"
+        );
         crate::service::StateDir::open(dir.path())
             .unwrap()
             .save(&file)
