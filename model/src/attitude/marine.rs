@@ -32,6 +32,9 @@
 //!   running mean square of the per-sample down's change: white noise of variance `σ²` per axis gives `4σ²`
 //!   over the two axes). The down served is that per-sample down smoothed by a constant-acceleration filter
 //!   well above the wave band (`Smooth`), its noise term the smoothing's variance.
+//! * At rest ([`Marine::at_rest`]: the land model's stop test on the accelerometer and a fix's speed at most
+//!   0.3 m/s) the module does not accelerate: the down is the accelerometer's, its variance the still spread's,
+//!   and the wave filter's acceleration restarts at zero (a stop's braking does not ring on in the resonator).
 
 use std::collections::VecDeque;
 use std::f64::consts::TAU;
@@ -266,6 +269,8 @@ pub struct WaveAccel {
     t: Option<f64>,
     /// Validity time of the last fix seen, taken or refused by the gate (the order of the fixes).
     seen_t: Option<f64>,
+    /// The last fix seen's velocity (north, east, down; m/s).
+    seen_v: Vector3<f64>,
     /// Fixes taken (a restart's first included); fixes refused by the χ² gate, in all and in a row.
     taken: u64,
     gated: u64,
@@ -318,6 +323,7 @@ impl WaveAccel {
             sigma_v: sigma_v_mps,
             t: None,
             seen_t: None,
+            seen_v: Vector3::zeros(),
             taken: 0,
             gated: 0,
             gated_in_row: 0,
@@ -400,6 +406,7 @@ impl WaveAccel {
             return Err(MarineError::TimeOrder { t_s, previous_s: p });
         }
         self.seen_t = Some(t_s);
+        self.seen_v = v_ned;
         let dt = self.t.map_or(f64::INFINITY, |p| t_s - p);
         if dt > MAX_FIX_GAP_S || vertical != self.vertical || self.gated_in_row >= MAX_GATED_IN_ROW
         {
@@ -564,6 +571,22 @@ impl WaveAccel {
         (self.a2 / self.a2_weight)
             .sqrt()
             .clamp(WAVE_ACCEL_SIGMA_MIN_MPS2, WAVE_ACCEL_SIGMA_MPS2)
+    }
+
+    /// The module stands still ([`Marine::at_rest`]): no wave band and no manoeuvre, so each axis's
+    /// acceleration state restarts at zero with its prior's variance, as at the first fix (a start after the
+    /// stop is then taken as fast as a first one); the velocity and its variance are kept. Without it the
+    /// resonator rang on after a stop with what the braking put in (its decay time `1/(ζω)` is 10-20 s; a car
+    /// declared a boat, qa5's seed 301: 7.8° of pitch 0.3 s into a stop, −6.3° 2 s later, the still RMS
+    /// 1.679° against the plain's 0.425°). Measured on the truth model's roads driven by a declared boat
+    /// (GNSS 5 Hz, seeds 1-6): moving 3.966° → 3.936° with the prior's variance, 4.008° with the still
+    /// accelerometer's spread instead.
+    fn rest(&mut self) {
+        let omega = self.omega;
+        let ahead = self.ahead.iter_mut().flat_map(|(_, a)| a.iter_mut());
+        for a in self.axes.iter_mut().chain(ahead) {
+            *a = Axis::start(a.x[0], a.p[(0, 0)].sqrt(), omega);
+        }
     }
 
     fn set_omega(&mut self, w: f64) {
@@ -841,6 +864,8 @@ pub struct Marine {
     noise_var: Option<f64>,
     last: Option<(f64, Vector3<f64>)>,
     smooth: Smooth,
+    /// The newest samples, for the stop test ([`Self::at_rest`]).
+    still: super::Recent,
     /// With the antenna not declared or declared at the module ([`weighed`]; `None` for another declared
     /// arm): how far the aided down is taken from the plain one.
     undeclared: Option<UndeclaredWeight>,
@@ -890,6 +915,7 @@ impl Marine {
             noise_var: None,
             last: None,
             smooth: Smooth::default(),
+            still: super::Recent::new(super::STILL_WINDOW_S),
             undeclared: weighed(antenna_m).then(UndeclaredWeight::default),
             #[cfg(test)]
             probe: (Vector3::zeros(), Vector3::zeros()),
@@ -922,6 +948,26 @@ impl Marine {
             .is_some_and(|t| t_s - t <= self.timeout_s)
     }
 
+    /// The module stands still: the land model's stop test on the newest [`super::STILL_WINDOW_S`] of samples
+    /// (the specific force's magnitude gravity's, little vibration, its direction and the field's steady) and
+    /// the newest fix's horizontal speed at most [`super::STILL_MAX_GNSS_SPEED_MPS`]. A steady specific force
+    /// leaves a constant acceleration, which the fixes' speed then bounds to zero: the module's acceleration is
+    /// nil within the window's spread (the sd of `|f|`, returned, m/s²). A hull in a seaway is not still (its
+    /// waves' heave shows in the spread, its roll in the rate), nor under way (the speed).
+    fn at_rest(&self) -> Option<f64> {
+        let st = self.still.stats()?;
+        let v = self.wave.seen_v;
+        let quiet = (st.f.norm() - self.gravity_mps2).abs() < super::STILL_MAX_FORCE_ERR_MPS2
+            && st.sd < super::STILL_MAX_SD_MPS2
+            && st.tilt_rate < super::STILL_MAX_TILT_RATE_DEG_S.to_radians()
+            && st.field_rate < super::STILL_MAX_FIELD_RATE_DEG_S.to_radians();
+        #[cfg(test)]
+        if std::env::var("ATT_MARINE_NO_REST").is_ok() {
+            return None;
+        }
+        (quiet && v.x.hypot(v.y) <= super::STILL_MAX_GNSS_SPEED_MPS).then_some(st.sd)
+    }
+
     /// The down of the sample at `t_s` (specific force `f`, field `m`, body axes) with the module's
     /// acceleration removed, `ψ₀` the angle from magnetic to GNSS north (radians) and its variance; `None`
     /// without a recent fix or where the field is along the down.
@@ -934,11 +980,22 @@ impl Marine {
         psi_var_rad2: f64,
     ) -> Option<MarineDown> {
         self.lever.push_field(t_s, m);
+        self.still.push(t_s, *f, *m);
         if !self.aided(t_s) {
             self.last = None;
             return None;
         }
+        // At rest the module does not accelerate, the antenna neither (no rotation): the down is the
+        // accelerometer's, and the wave filter carries no acceleration out of the stop.
+        let rest = self.at_rest();
+        if rest.is_some() {
+            self.wave.rest();
+        }
         let (a_true, var) = self.wave.predict(t_s)?;
+        let (a_true, var) = match rest {
+            Some(sd) => (Vector3::zeros(), Vector3::repeat(sd * sd)),
+            None => (a_true, var),
+        };
         let (s, c) = psi_rad.sin_cos();
         // True north to magnetic: the inverse of `solve`'s rotation by ψ₀.
         let a_ant = Vector3::new(
@@ -954,7 +1011,7 @@ impl Marine {
             .lever
             .omega2_axes()
             .zip(self.lever.mean(t_s))
-            .filter(|_| self.lever.r_m != Vector3::zeros());
+            .filter(|_| self.lever.r_m != Vector3::zeros() && rest.is_none());
         let r = self.lever.r_m;
         let r2 = r.norm_squared().max(1e-12);
         let mut down = -f.normalize();
@@ -1002,7 +1059,8 @@ impl Marine {
         }
         // An antenna not declared is taken at the module: its lever arm's acceleration is then in the
         // aided down's error, and where the sea's is smaller the plain down is nearer (a module up a mast).
-        let (down, undeclared_var) = match self.undeclared.as_mut() {
+        // At rest the aided down is the plain one: nothing to weigh, and nothing learnt of the weight.
+        let (down, undeclared_var) = match self.undeclared.as_mut().filter(|_| rest.is_none()) {
             Some(u) => u.weigh(t_s, f, m, &down),
             None => (down, 0.0),
         };
@@ -1667,6 +1725,66 @@ mod tests {
             marine < 0.5 * plain,
             "marine {marine:.2}° against plain {plain:.2}°"
         );
+    }
+
+    #[test]
+    fn a_car_declared_a_boat_stands_on_the_accelerometer_down_at_a_stop() {
+        // A car (a level road, pitch 2°, roll −1°) whose speed swings 8 ± 2 m/s, brakes at 1.5 m/s² from
+        // 30 s and stands from 35.3 s; fixes at 5 Hz, 0.2 s late, below 0.5 m/s zero as a receiver's speed
+        // without a track gives them. The old model's resonator rang on with the braking (`ATT_MARINE_NO_REST=1`:
+        // RMS 0.875°, worst 7.06°; now 0.042°, 0.119°).
+        let g = 9.81;
+        let field_n = Vector3::new(20.0, 0.0, 40.0);
+        let rot = crate::frame::body_from_ned(30.0, 2.0, -1.0);
+        let heading = 30f64.to_radians();
+        let dir = Vector3::new(heading.cos(), heading.sin(), 0.0);
+        let (t_brake, decel) = (30.0f64, 1.5);
+        let v_brake = 8.0 + 2.0 * (0.5 * t_brake).sin();
+        let t_stop = t_brake + v_brake / decel;
+        let speed_accel = |t: f64| {
+            if t < t_brake {
+                (8.0 + 2.0 * (0.5 * t).sin(), (0.5 * t).cos())
+            } else if t < t_stop {
+                (v_brake - decel * (t - t_brake), -decel)
+            } else {
+                (0.0, 0.0)
+            }
+        };
+        let mut m = Marine::new(0.05, None, g, 1.5).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let n = Normal::new(0.0, 0.05).unwrap();
+        let vib = Normal::new(0.0, 0.01).unwrap();
+        let (mut e2, mut k, mut worst) = (0.0, 0.0, 0.0f64);
+        for i in 0..(60 * 100) {
+            let t = f64::from(i) * 0.01;
+            let tf = t - 0.2;
+            if i % 20 == 0 && tf >= 0.0 {
+                let (v, _) = speed_accel(tf);
+                let noisy = v + n.sample(&mut rng);
+                let h = if noisy < 0.5 { 0.0 } else { noisy };
+                let climb = n.sample(&mut rng);
+                m.push_fix(tf, Vector3::new(h * dir.x, h * dir.y, climb), true)
+                    .unwrap();
+            }
+            let (_, a) = speed_accel(t);
+            let f = rot * (dir * a - Vector3::new(0.0, 0.0, g))
+                + Vector3::from_fn(|_, _| vib.sample(&mut rng));
+            let out = m.down(t, &f, &(rot * field_n), 0.0, 0.0);
+            if t > t_stop + 1.0 {
+                let err = out
+                    .unwrap()
+                    .down
+                    .cross(&(rot * Vector3::z()))
+                    .norm()
+                    .to_degrees();
+                e2 += err * err;
+                k += 1.0;
+                worst = worst.max(err);
+            }
+        }
+        let rms = (e2 / k).sqrt();
+        println!("standing: tilt error RMS {rms:.3}°, worst {worst:.3}°");
+        assert!(rms < 0.1 && worst < 0.3, "RMS {rms:.3}°, worst {worst:.3}°");
     }
 
     #[test]
