@@ -213,21 +213,58 @@ fn unix_s(t: SystemTime) -> f64 {
 /// back: a sawtooth on every fix time, of its own phase in each process (the service's and `record`'s fixes
 /// 2-3 ms apart RMS on the same drive).
 const DRIFT_S_PER_S: f64 = 1e-4;
-/// A clock step is taken when no sample over this long came within [`STEP_S`] of the map, s.
+/// A step down of the offset (the host's clock stepped forward, or the module's went back) is taken once the
+/// samples have shown it steadily over this long, s ([`ClockMap`]).
 const STEP_WINDOW_S: f64 = 2.0;
-/// See [`STEP_WINDOW_S`], s.
+/// A sample this far below the map counts toward a step down, s; one nearer (or above) is the map's own.
 const STEP_S: f64 = 0.01;
+/// The samples toward a step are taken in slices of this much host time, each slice's least delay (its
+/// greatest offset) standing for it, s: one sample's own delay (a scheduling hiccup) says nothing.
+const SLICE_S: f64 = 0.5;
+/// The slices' least delays agree within this when the samples arrive steadily, s. A starved reader's delay
+/// grows by more over [`STEP_WINDOW_S`] (a delay growing slower than this over the window is followed, a
+/// part of it at a time).
+const STEADY_S: f64 = 0.05;
+
+/// The samples so far toward a step down of the map ([`ClockMap::sample`]).
+#[derive(Debug, Clone, Copy)]
+struct StepCandidate {
+    /// Host time of its first sample, s.
+    start_s: f64,
+    /// Host time the current slice began, s, and its greatest offset.
+    slice: (f64, f64),
+    /// The least and greatest of the completed slices' greatest offsets, s.
+    range: Option<(f64, f64)>,
+}
+
+impl StepCandidate {
+    fn new(h: f64, seen: f64) -> Self {
+        Self {
+            start_s: h,
+            slice: (h, seen),
+            range: None,
+        }
+    }
+}
 
 /// The offset from the host's UTC clock to the module's sample clock, from the samples as they arrive: the
 /// largest `t_device − t_host` seen recently (the sample that came with the least delay), drifting down by
-/// [`DRIFT_S_PER_S`]; a step of either clock (an NTP step, a reboot of the module) is followed within
-/// [`STEP_WINDOW_S`] (the best offset seen over that window, when none came within [`STEP_S`] of the map).
+/// [`DRIFT_S_PER_S`].
+///
+/// A step of either clock must be followed, and a reader that is starved (a loaded host) must not be taken
+/// for one; from the samples alone they differ thus. An offset above the map can only be a step (no delay
+/// makes a sample early): it is taken at once. Below the map, a step shifts the offset once and the samples go
+/// on arriving as regularly as before, so the least delay of each [`SLICE_S`] of arrivals stays put; a starved
+/// reader's delay grows while it is starved (the slices' least delays fall) and its backlog then comes in a
+/// burst (they rise back, to the map). So a step down is taken when for [`STEP_WINDOW_S`] no sample came within
+/// [`STEP_S`] of the map and the slices' least delays agreed within [`STEADY_S`]: with regular arrivals within
+/// `STEP_WINDOW_S` + `SLICE_S` (2.5 s) of the step. A delay that grows and then holds for that long still looks
+/// like a step, and is taken for one until the backlog clears.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct ClockMap {
     offset_s: Option<f64>,
     last_host_s: f64,
-    /// Host time the current window began and the largest offset seen in it.
-    window: Option<(f64, f64)>,
+    step: Option<StepCandidate>,
 }
 
 impl ClockMap {
@@ -235,27 +272,52 @@ impl ClockMap {
     pub fn sample(&mut self, device_s: f64, host: SystemTime) {
         let h = unix_s(host);
         let seen = device_s - h;
-        let mut offset = match self.offset_s {
+        let offset = match self.offset_s {
             None => seen,
             Some(o) => {
                 let drifted = o - DRIFT_S_PER_S * (h - self.last_host_s).max(0.0);
-                drifted.max(seen)
-            }
-        };
-        self.window = match self.window {
-            Some((start, best)) if (start..start + STEP_WINDOW_S).contains(&h) => {
-                Some((start, best.max(seen)))
-            }
-            Some((_, best)) => {
-                if offset - best > STEP_S {
-                    offset = best.max(seen);
+                if seen >= drifted - STEP_S {
+                    self.step = None;
+                    drifted.max(seen)
+                } else {
+                    self.toward_step(h, seen).unwrap_or(drifted)
                 }
-                Some((h, seen))
             }
-            None => Some((h, seen)),
         };
         self.offset_s = Some(offset);
         self.last_host_s = h;
+    }
+
+    /// A sample below the map: the new offset once the samples show a step steadily.
+    fn toward_step(&mut self, h: f64, seen: f64) -> Option<f64> {
+        let Some(mut c) = self.step else {
+            self.step = Some(StepCandidate::new(h, seen));
+            return None;
+        };
+        let (slice_start, slice_best) = c.slice;
+        if h - slice_start < SLICE_S {
+            c.slice.1 = slice_best.max(seen);
+            self.step = Some(c);
+            return None;
+        }
+        // The slice is complete: its least delay joins the others.
+        let (lo, hi) = c.range.map_or((slice_best, slice_best), |(lo, hi)| {
+            (lo.min(slice_best), hi.max(slice_best))
+        });
+        if hi - lo > STEADY_S {
+            // Not steady: the slices so far were a delay growing or a backlog clearing; what follows may yet
+            // be a step.
+            self.step = Some(StepCandidate::new(h, seen));
+            return None;
+        }
+        if h - c.start_s >= STEP_WINDOW_S {
+            self.step = None;
+            return Some(hi.max(seen));
+        }
+        c.range = Some((lo, hi));
+        c.slice = (h, seen);
+        self.step = Some(c);
+        None
     }
 
     /// A fix on the device's clock, once a sample has been seen.
@@ -323,5 +385,144 @@ mod tests {
             .to_device(&fix_at(t0 + Duration::from_secs_f64(10.982)))
             .unwrap();
         assert!((g.t_s - 9.98).abs() < 1e-3, "{}", g.t_s);
+    }
+
+    /// A simulated clock: samples at 100 Hz from device time 100 s, their arrival on the host 1-5 ms after
+    /// (a walk), then read by a reader that is ready again `cost(h)` s of host time after each read. Each
+    /// read's host time, the device time, and the offset the map must hold (`device − host` at the least delay,
+    /// 1 ms), with the host clock stepped by `host_step(arrival)` and the device's by `device_time(k)`.
+    struct SimClock {
+        t0: SystemTime,
+        host_s: f64,
+        k: u32,
+    }
+
+    impl SimClock {
+        fn new() -> Self {
+            Self {
+                t0: SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000),
+                host_s: 0.0,
+                k: 0,
+            }
+        }
+
+        /// The next sample: (device time, arrival's true time since t0, the host time it is read at).
+        fn next(&mut self, cost_s: impl Fn(f64) -> f64) -> (f64, f64, f64) {
+            let k = self.k;
+            self.k += 1;
+            let true_s = f64::from(k) * 0.01;
+            let arrival = true_s + 1e-3 + f64::from(k * 7 % 5) * 1e-3;
+            self.host_s = arrival.max(self.host_s + cost_s(self.host_s));
+            (100.0 + true_s, true_s, self.host_s)
+        }
+
+        fn at(&self, s: f64) -> SystemTime {
+            if s >= 0.0 {
+                self.t0 + Duration::from_secs_f64(s)
+            } else {
+                self.t0 - Duration::from_secs_f64(-s)
+            }
+        }
+    }
+
+    /// The map's device time for the host time `host_s`, against the truth `want_s`, s.
+    fn map_error_s(map: &ClockMap, c: &SimClock, host_s: f64, want_s: f64) -> f64 {
+        map.to_device(&fix_at(c.at(host_s))).unwrap().t_s - want_s
+    }
+
+    /// A reader starved for 3-5 s on a loaded host: it gets a fifth of the time it needs (its delay grows by
+    /// 0.8 s/s), or none at all, then reads the backlog in a burst (0.1 ms a sample where they came 10 ms apart).
+    /// Neither is a clock step: the map holds the least delay throughout (it took the window's best, seconds
+    /// late, for a step and put the fixes up to 4 s early).
+    #[test]
+    fn a_starved_reader_and_its_backlog_are_no_clock_step() {
+        for starved_s in [3.0, 4.0, 5.0] {
+            for throttled in [true, false] {
+                let (from, to) = (20.0, 20.0 + starved_s);
+                let cost = |h: f64| {
+                    if !(from..to).contains(&h) {
+                        1e-4
+                    } else if throttled {
+                        0.05
+                    } else {
+                        to - h
+                    }
+                };
+                let mut c = SimClock::new();
+                let mut map = ClockMap::default();
+                let (mut worst, mut most_behind): (f64, f64) = (0.0, 0.0);
+                while c.k < 6000 {
+                    let (device_s, true_s, host_s) = c.next(cost);
+                    map.sample(device_s, c.at(host_s));
+                    most_behind = most_behind.max(host_s - true_s);
+                    if c.k > 100 {
+                        // A fix stamped now is at the device time of now (the least delay is 1 ms).
+                        let e = map_error_s(&map, &c, host_s, 100.0 + host_s - 1e-3);
+                        worst = worst.max(e.abs());
+                    }
+                }
+                assert!(
+                    most_behind > 0.5 * starved_s,
+                    "the reader fell {most_behind} s behind"
+                );
+                assert!(
+                    worst < 2e-3,
+                    "starved {starved_s} s (throttled {throttled}): {} ms",
+                    worst * 1e3
+                );
+            }
+        }
+    }
+
+    /// The host's clock stepped (an NTP step) by ±1 s and ±30 s at 20 s, the samples arriving as before: the map
+    /// follows a step back at once and a step forward within 2.5 s (`STEP_WINDOW_S` + `SLICE_S`), and holds
+    /// the least delay before and after.
+    #[test]
+    fn an_ntp_step_is_followed_within_the_bound() {
+        for step_s in [1.0, -1.0, 30.0, -30.0] {
+            let mut c = SimClock::new();
+            let mut map = ClockMap::default();
+            let mut wrong_until: Option<f64> = None;
+            while c.k < 6000 {
+                let (device_s, true_s, host_s) = c.next(|_| 1e-4);
+                let stepped = if true_s >= 20.0 { step_s } else { 0.0 };
+                map.sample(device_s, c.at(host_s + stepped));
+                let e = map_error_s(&map, &c, host_s + stepped, 100.0 + host_s - 1e-3);
+                if c.k > 100 && e.abs() > 2e-3 {
+                    wrong_until = Some(true_s);
+                }
+            }
+            let late = wrong_until.map_or(0.0, |t| t - 20.0 + 0.01);
+            assert!(
+                (0.0..=2.5).contains(&late),
+                "step {step_s} s: wrong until {wrong_until:?}"
+            );
+            if step_s < 0.0 {
+                assert!(late <= 0.011, "step {step_s} s: {late} s late");
+            }
+        }
+    }
+
+    /// The module rebooted at 20 s (off for 0.2 s): its clock starts again at 0, an offset 120 s lower, with the
+    /// samples arriving as before. The map follows it within 2.5 s.
+    #[test]
+    fn a_module_reboot_is_followed() {
+        let mut c = SimClock::new();
+        let mut map = ClockMap::default();
+        let mut wrong_until: Option<f64> = None;
+        while c.k < 6000 {
+            let (device_s, true_s, host_s) = c.next(|_| 1e-4);
+            if (20.0..20.2).contains(&true_s) {
+                continue;
+            }
+            let rebooted = |t: f64| if t >= 20.0 { t - 20.2 } else { 100.0 + t };
+            map.sample(rebooted(device_s - 100.0), c.at(host_s));
+            let e = map_error_s(&map, &c, host_s, rebooted(host_s - 1e-3));
+            if c.k > 100 && e.abs() > 2e-3 {
+                wrong_until = Some(true_s);
+            }
+        }
+        let late = wrong_until.map_or(0.0, |t| t - 20.2);
+        assert!((0.0..=2.5).contains(&late), "wrong until {wrong_until:?}");
     }
 }
