@@ -338,12 +338,7 @@ pub async fn calibrate_live_replug(
         recorder,
         raw_path,
         received: 0,
-        t_offset_s: 0.0,
-        last: None,
-        replugged: false,
-        last_uptime_s: None,
-        stream_started: None,
-        restarted_by_status: false,
+        restarts: RestartFollower::new(opts.rate_hz),
     };
     loop {
         match crate::device_loop::run(link, events, shutdown, &mut run).await {
@@ -383,9 +378,7 @@ pub async fn calibrate_live_replug(
                 // A module that rebooted starts its clock again: the recording's time goes on from its last row
                 // (LiveRun::on_event).
                 run.input = SampleInput::default();
-                run.replugged = true;
-                (run.last_uptime_s, run.stream_started) = (None, None);
-                run.restarted_by_status = false;
+                run.restarts.replugged();
                 eprintln!("the module is back: resuming at {poses} poses");
             }
             Err(e) => return Err(e),
@@ -543,6 +536,19 @@ struct LiveRun<'a> {
     recorder: RawRecorder,
     raw_path: PathBuf,
     received: u32,
+    /// The recording's time through module restarts.
+    restarts: RestartFollower,
+}
+
+/// The time of a recording made from the module's stream, through restarts of the module: a module that
+/// reboots (a brown-out, a bus-powered re-plug) starts its µs clock again near 0, and a recording's time must
+/// increase (`calibrate --input` and `apply` refuse it otherwise), so after a restart it goes on from the last
+/// row by the time the host saw pass between the two samples. A module that restarts may stream again at
+/// power-up or not at all (`autostart` off): the follower says when the stream is to be started again.
+/// `compassd --calibrate` and `compassd record` both keep their recording's time with it.
+#[derive(Debug, Clone)]
+pub(crate) struct RestartFollower {
+    rate_hz: u16,
     /// Added to the device's time once its clock went back (a reboot, with or without an unplug), s.
     t_offset_s: f64,
     /// The last sample's recording time, s, and its arrival on the host.
@@ -558,11 +564,43 @@ struct LiveRun<'a> {
     restarted_by_status: bool,
 }
 
-impl LiveRun<'_> {
-    /// A module that restarted streams as it powers up, perhaps not at all (`autostart` off) and so with no
-    /// sample to show the clock going back: its STATUS (sent at power-up and every 10 s) says so, by an uptime
-    /// that went back or that is shorter than this stream has run.
-    async fn on_status(&mut self, link: &mut DeviceLink, uptime_s: u32) {
+/// One sample on the recording's clock ([`RestartFollower::sample`]).
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Timed {
+    /// The recording's time, s: the device's, plus what restarts took from it.
+    pub t_s: f64,
+    /// What to say when this sample showed the module restarted.
+    pub note: Option<String>,
+    /// Start the stream again (a restart that neither a re-plug nor a STATUS already started it after).
+    pub restart_stream: bool,
+}
+
+impl RestartFollower {
+    /// A follower for a stream of `rate_hz`.
+    pub(crate) fn new(rate_hz: u16) -> Self {
+        Self {
+            rate_hz,
+            t_offset_s: 0.0,
+            last: None,
+            replugged: false,
+            last_uptime_s: None,
+            stream_started: None,
+            restarted_by_status: false,
+        }
+    }
+
+    /// The module is back after a re-plug and its stream was started again.
+    pub(crate) fn replugged(&mut self) {
+        self.replugged = true;
+        (self.last_uptime_s, self.stream_started) = (None, None);
+        self.restarted_by_status = false;
+    }
+
+    /// A STATUS with the module's uptime: `true` when it shows the module restarted and the stream is to be
+    /// started again. A module that restarted streams as it powers up, perhaps not at all (`autostart` off)
+    /// and so with no sample to show the clock going back: its STATUS (sent at power-up and every 10 s) says
+    /// so, by an uptime that went back or that is shorter than this stream has run.
+    pub(crate) fn status(&mut self, uptime_s: u32) -> bool {
         let before = self.last_uptime_s.replace(uptime_s);
         let shorter_than_stream = self
             .stream_started
@@ -576,25 +614,70 @@ impl LiveRun<'_> {
                 uptime_s,
                 "the module restarted (its STATUS uptime went back)"
             );
-            self.restart_stream(link).await;
             self.restarted_by_status = true;
+        }
+        restarted && !self.replugged
+    }
+
+    /// The sample at device time `device_t_s`, arrived at `arrived`, on the recording's clock.
+    pub(crate) fn sample(&mut self, device_t_s: f64, arrived: Instant) -> Timed {
+        let replugged = std::mem::take(&mut self.replugged);
+        let (mut note, mut restart_stream) = (None, false);
+        if let Some((last_t_s, last_at)) = self.last {
+            if device_t_s + self.t_offset_s <= last_t_s {
+                // The device clock went back: the module restarted. The time goes on from the last row by the
+                // time the host saw pass (at least one sample period).
+                let period_s = 1.0 / f64::from(self.rate_hz.max(1));
+                let gap_s = arrived
+                    .saturating_duration_since(last_at)
+                    .as_secs_f64()
+                    .max(period_s);
+                self.t_offset_s = last_t_s + gap_s - device_t_s;
+                note = Some(format!(
+                    "note: the module restarted (its clock went back to {device_t_s:.2} s); the recording's \
+                     time goes on from {last_t_s:.2} s by the {gap_s:.2} s the host saw pass"
+                ));
+                restart_stream = !replugged && !std::mem::take(&mut self.restarted_by_status);
+            }
+        }
+        let t_s = device_t_s + self.t_offset_s;
+        self.last = Some((t_s, arrived));
+        if self.stream_started.is_none() {
+            self.stream_started = Some(arrived);
+        }
+        Timed {
+            t_s,
+            note,
+            restart_stream,
+        }
+    }
+}
+
+impl LiveRun<'_> {
+    /// A STATUS: the stream started again when it shows the module restarted.
+    async fn on_status(&mut self, link: &mut DeviceLink, uptime_s: u32) {
+        if self.restarts.status(uptime_s) {
+            self.restart_stream(link).await;
         }
     }
 
     /// This calibration's stream again, after the module restarted.
     async fn restart_stream(&mut self, link: &mut DeviceLink) {
-        if let Err(e) = link
-            .start_stream(StreamSet::SAMPLE, self.opts.rate_hz)
-            .await
-        {
-            tracing::warn!(error = %e, "the stream could not be started again after the module restarted");
-        }
+        restart_stream(link, self.opts.rate_hz).await;
     }
 
     /// Time spent is counted in samples received, not timestamps: a backlog the port buffered before we
     /// opened it, or a gap, must not use up the timeout.
     fn streamed_s(&self) -> f64 {
         f64::from(self.received) / f64::from(self.opts.rate_hz.max(1))
+    }
+}
+
+/// The stream at `rate_hz` started again after the module restarted; a failure is logged (the samples, if
+/// any, still come).
+pub(crate) async fn restart_stream(link: &mut DeviceLink, rate_hz: u16) {
+    if let Err(e) = link.start_stream(StreamSet::SAMPLE, rate_hz).await {
+        tracing::warn!(error = %e, "the stream could not be started again after the module restarted");
     }
 }
 
@@ -619,32 +702,14 @@ impl crate::device_loop::DeviceHandler for LiveRun<'_> {
         let Some((device_t_s, sample, arrived)) = self.input.push(s, arrived) else {
             return Ok(Flow::Go);
         };
-        let replugged = std::mem::take(&mut self.replugged);
-        if let Some((last_t_s, last_at)) = self.last {
-            if device_t_s + self.t_offset_s <= last_t_s {
-                // The device clock went back: the module restarted (a reboot, a brown-out, a bus-powered
-                // re-plug). A recording's time must increase (`calibrate --input` refuses it otherwise), so it
-                // goes on from the last row by the time the host saw pass between the two samples.
-                let period_s = 1.0 / f64::from(self.opts.rate_hz.max(1));
-                let gap_s = arrived
-                    .saturating_duration_since(last_at)
-                    .as_secs_f64()
-                    .max(period_s);
-                self.t_offset_s = last_t_s + gap_s - device_t_s;
-                self.progress.note(&format!(
-                    "note: the module restarted (its clock went back to {device_t_s:.2} s); the recording's \
-                     time goes on from {last_t_s:.2} s by the {gap_s:.2} s the host saw pass"
-                ));
-                if !replugged && !std::mem::take(&mut self.restarted_by_status) {
-                    self.restart_stream(link).await;
-                }
-            }
+        let timed = self.restarts.sample(device_t_s, arrived);
+        if let Some(note) = &timed.note {
+            self.progress.note(note);
         }
-        let t_s = device_t_s + self.t_offset_s;
-        self.last = Some((t_s, arrived));
-        if self.stream_started.is_none() {
-            self.stream_started = Some(arrived);
+        if timed.restart_stream {
+            self.restart_stream(link).await;
         }
+        let t_s = timed.t_s;
         self.received += 1;
         self.recorder
             .write(t_s, &sample)

@@ -254,3 +254,94 @@ fn record_writes_the_gnss_beside_the_raw_csv_and_apply_replays_them() {
     assert_eq!(sigmas, rows.len(), "every row has its 1σ");
     assert!(aided_rows > 0, "no row GNSS-aided");
 }
+
+/// A module that reboots while `compassd record` runs (the `faults` scenario's reboot, here alone and sooner)
+/// starts its clock again near 0: the raw CSV went back in time there and `calibrate --input` and `apply`
+/// refused it. Its time goes on across the restart as `--calibrate`'s does (said), for a module that streams
+/// at power-up and for one that does not (its STATUS says it restarted and the stream is started again).
+#[test]
+fn record_keeps_its_time_going_on_through_a_module_restart() {
+    for autostart in [true, false] {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let scenario = d.join("reboot.toml");
+        std::fs::write(
+            &scenario,
+            format!(
+                "[device]\nautostart = {autostart}\n[faults]\n[[faults.reboot]]\nat_s = 12.0\noff_s = 0.2\n"
+            ),
+        )
+        .unwrap();
+        let device = d.join("compass0");
+        let mut sim = Command::new(compassd_bin())
+            .arg("simulate")
+            .arg("--scenario")
+            .arg(&scenario)
+            .args(["--speed", "5", "--link"])
+            .arg(&device)
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while std::fs::symlink_metadata(&device).is_err() {
+            assert!(Instant::now() < deadline, "the simulator made no link");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let config = d.join("compassd.toml");
+        std::fs::write(&config, "").unwrap();
+        let raw = d.join("raw.csv");
+        let stderr_path = d.join("record.err");
+        let mut record = Command::new(compassd_bin())
+            .arg("record")
+            .arg("--config")
+            .arg(&config)
+            .arg("--port")
+            .arg(&device)
+            .arg("--output")
+            .arg(&raw)
+            .args(["--seconds", "20"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&stderr_path).unwrap())
+            .spawn()
+            .unwrap();
+        // 20 s at 5× real time; a recording whose stream never came back would run on.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let status = loop {
+            if let Some(status) = record.try_wait().unwrap() {
+                break Some(status);
+            }
+            if Instant::now() > deadline {
+                let _ = record.kill();
+                let _ = record.wait();
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        signal(&sim, "TERM");
+        wait_exit(&mut sim, Duration::from_secs(10), "simulate");
+        let err = std::fs::read_to_string(&stderr_path).unwrap();
+        let status = status.unwrap_or_else(|| {
+            panic!("autostart {autostart}: record still running after 60 s: {err}")
+        });
+        assert!(status.success(), "autostart {autostart}: {err}");
+        assert!(
+            err.contains("the module restarted (its clock went back to")
+                && err.contains("the recording's time goes on from"),
+            "autostart {autostart}: {err}"
+        );
+        // The recording reads back (its time increasing) and runs past the restart to the 20 s asked for.
+        let rows: Vec<_> = compassd_core::csvio::RawReader::new(std::fs::File::open(&raw).unwrap())
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap_or_else(|e| panic!("autostart {autostart}: {e}"));
+        let (first, last) = time_span(&raw);
+        assert!(
+            last - first >= 20.0 && rows.len() > 1900,
+            "autostart {autostart}: {first}-{last} s, {} rows",
+            rows.len()
+        );
+    }
+}

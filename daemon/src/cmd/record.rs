@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
 use anyhow::Context;
-use compassd_host::link::DeviceEvent;
+use compassd_host::link::{DeviceEvent, DeviceLink};
 use compassd_host::transport::TransportSpec;
 use compassd_model::gnss::GnssFix;
 use tokio::sync::watch;
@@ -15,6 +15,7 @@ use tokio::sync::watch;
 use super::{connect, load_settings, shutdown_on_signals, DeviceOptions};
 use crate::exit::UsageError;
 use crate::gnss_velocity::{ClockMap, VelocityFix};
+use crate::live::RestartFollower;
 use compassd_core::stream::{DeviceClock, RawRecorder};
 
 /// Options of `compassd record`.
@@ -210,6 +211,8 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
         seconds: a.seconds,
         gnss: gnss_path.map(GnssRecording::create).transpose()?.zip(gpsd),
         clock: DeviceClock::default(),
+        restarts: RestartFollower::new(settings.device.sample_rate_hz),
+        rate_hz: settings.device.sample_rate_hz,
         samples: 0,
         t0: None,
         terminal: std::io::stderr().is_terminal(),
@@ -232,7 +235,7 @@ pub(crate) async fn record(a: RecordOptions) -> anyhow::Result<()> {
             None => String::new(),
         }
     );
-    let result = rec.run(&shutdown, &mut events, velocity).await;
+    let result = rec.run(&mut link, &shutdown, &mut events, velocity).await;
     let _ = link.stop_stream().await;
     rec.finish(result)
 }
@@ -266,6 +269,10 @@ struct Recording<'a> {
     seconds: Option<f64>,
     gnss: Option<(GnssRecording, std::net::SocketAddr)>,
     clock: DeviceClock,
+    /// The recording's time through restarts of the module (its clock going back), as `--calibrate`'s.
+    restarts: RestartFollower,
+    /// The stream's rate, Hz (to start it again after a restart).
+    rate_hz: u16,
     samples: u64,
     /// Device time of the first sample, s.
     t0: Option<f64>,
@@ -278,6 +285,7 @@ impl Recording<'_> {
     /// or the module goes away.
     async fn run(
         &mut self,
+        link: &mut DeviceLink,
         shutdown: &tokio_util::sync::CancellationToken,
         events: &mut compassd_host::link::EventReceiver,
         mut velocity: Option<watch::Receiver<Option<VelocityFix>>>,
@@ -311,8 +319,17 @@ impl Recording<'_> {
             };
             match ev {
                 Some(DeviceEvent::Sample(s, arrived)) => {
-                    if self.sample(&s, arrived)? {
+                    let (done, restart) = self.sample(&s, arrived)?;
+                    if restart {
+                        crate::live::restart_stream(link, self.rate_hz).await;
+                    }
+                    if done {
                         return Ok(());
+                    }
+                }
+                Some(DeviceEvent::Status(st)) => {
+                    if self.restarts.status(st.uptime_s) {
+                        crate::live::restart_stream(link, self.rate_hz).await;
                     }
                 }
                 // The link's own error (exit 69, the module unavailable; it was 70), with what is kept.
@@ -331,13 +348,25 @@ impl Recording<'_> {
         }
     }
 
-    /// One sample written; `true` when `seconds` of device time are recorded.
+    /// One sample written: whether `seconds` of the recording's time are recorded, and whether the module
+    /// restarted and its stream is to be started again. After a restart (the device's clock went back) the
+    /// recording's time goes on (said), and the GNSS fixes are put on that time.
     fn sample(
         &mut self,
         s: &compassd_protocol::Sample,
         arrived: tokio::time::Instant,
-    ) -> anyhow::Result<bool> {
-        let t = self.clock.seconds(s.timestamp_us);
+    ) -> anyhow::Result<(bool, bool)> {
+        let timed = self
+            .restarts
+            .sample(self.clock.seconds(s.timestamp_us), arrived);
+        if let Some(note) = &timed.note {
+            // On its own line: the running count (on a terminal) is cleared first and drawn again.
+            if self.terminal {
+                eprint!("\r\x1b[K");
+            }
+            eprintln!("{note}");
+        }
+        let t = timed.t_s;
         if let Some((g, _)) = self.gnss.as_mut() {
             g.clock
                 .sample(t, crate::service::arrival_wall_time(arrived));
@@ -353,7 +382,10 @@ impl Recording<'_> {
         if self.terminal && self.samples % 100 == 0 {
             eprint!("\r{} samples, {:.1} s", self.samples, t - start);
         }
-        Ok(self.seconds.is_some_and(|limit| t - start >= limit))
+        Ok((
+            self.seconds.is_some_and(|limit| t - start >= limit),
+            timed.restart_stream,
+        ))
     }
 
     /// Says once, when gpsd has given no fix for [`NO_FIX_NOTICE`], why.
