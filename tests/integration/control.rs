@@ -353,33 +353,7 @@ fn status_without_the_services_configuration_says_where_it_looked_and_what_to_pa
         ),
     )
     .unwrap();
-    let by_hand = |cmd: &mut std::process::Command| {
-        cmd.env_remove("RUNTIME_DIRECTORY")
-            .env_remove("XDG_RUNTIME_DIR")
-            .env_remove("JOURNAL_STREAM")
-            .env_remove("NOTIFY_SOCKET");
-    };
-    let mut run = std::process::Command::new(compassd_bin());
-    run.arg("run")
-        .arg("--config")
-        .arg(&config)
-        .arg("--port")
-        .arg(d.join("compass0"))
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null());
-    by_hand(&mut run);
-    let mut child = run.spawn().unwrap();
-    let socket = d.join("state").join("control.sock");
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    while !socket.exists() {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no socket at {}",
-            socket.display()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mut child = run_by_hand(&config, &d.join("state"), std::process::Stdio::null());
     let status = |args: &[&std::ffi::OsStr]| {
         let mut cmd = std::process::Command::new(compassd_bin());
         cmd.arg("status").args(args);
@@ -431,34 +405,12 @@ fn status_reaches_the_service_when_its_configuration_file_became_invalid() {
         format!("[output]\nnmea_tcp = \"127.0.0.1:0\"\n\n{service}"),
     )
     .unwrap();
-    let by_hand = |cmd: &mut std::process::Command| {
-        cmd.env_remove("RUNTIME_DIRECTORY")
-            .env_remove("XDG_RUNTIME_DIR")
-            .env_remove("JOURNAL_STREAM")
-            .env_remove("NOTIFY_SOCKET");
-    };
     let log = d.join("service.log");
-    let mut run = std::process::Command::new(compassd_bin());
-    run.arg("run")
-        .arg("--config")
-        .arg(&config)
-        .arg("--port")
-        .arg(d.join("compass0"))
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap());
-    by_hand(&mut run);
-    let mut child = run.spawn().unwrap();
-    let socket = d.join("state").join("control.sock");
-    let deadline = std::time::Instant::now() + Duration::from_secs(30);
-    while !socket.exists() {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "no socket at {}",
-            socket.display()
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    let mut child = run_by_hand(
+        &config,
+        &d.join("state"),
+        std::fs::File::create(&log).unwrap(),
+    );
     // The file now invalid (a value out of its range), and the service told to reload it: it keeps running.
     std::fs::write(
         &config,
@@ -512,4 +464,44 @@ fn status_reaches_the_service_when_its_configuration_file_became_invalid() {
             .is_some_and(|w| w.contains("is invalid")),
         "{doc:#}"
     );
+}
+
+/// A command as run by hand: no systemd (`$RUNTIME_DIRECTORY`, the journal, the notify socket) and no
+/// `$XDG_RUNTIME_DIR`.
+fn by_hand(cmd: &mut std::process::Command) {
+    cmd.env_remove("RUNTIME_DIRECTORY")
+        .env_remove("XDG_RUNTIME_DIR")
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET");
+}
+
+/// `compassd run --config <config>` by hand on a port with no module (`compass0` beside `state`), its log to
+/// `stderr`, once its control socket is in `state` (the configuration's `service.state_dir`).
+fn run_by_hand(
+    config: &Path,
+    state: &Path,
+    stderr: impl Into<std::process::Stdio>,
+) -> std::process::Child {
+    let mut run = std::process::Command::new(compassd_bin());
+    run.arg("run")
+        .arg("--config")
+        .arg(config)
+        .arg("--port")
+        .arg(state.with_file_name("compass0"))
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(stderr);
+    by_hand(&mut run);
+    let child = run.spawn().unwrap();
+    let socket = state.join("control.sock");
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while !socket.exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no socket at {}",
+            socket.display()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child
 }

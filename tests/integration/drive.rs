@@ -152,21 +152,48 @@ async fn gpsd_reads_the_simulated_drives_gnss() {
     );
 }
 
-/// One served JSON line, as the drive test reads it.
-struct Served {
-    t: f64,
-    heading_deg: Option<f64>,
-    sigma_deg: Option<f64>,
-    gnss_aided: bool,
-    quality: String,
+/// One served JSON line of the shared drive ([`served_drive`]).
+pub(crate) struct Served {
+    pub t: f64,
+    pub heading_deg: Option<f64>,
+    pub sigma_deg: Option<f64>,
+    pub gnss_aided: bool,
+    pub quality: String,
+    /// The estimator's own per-sample `dynamic`.
+    pub dynamic: Option<bool>,
 }
 
-/// Issue 19 item 6, end to end: the drive scenario in real time, its GNSS on the second pty read by a real
-/// gpsd, `compassd run` with `location.source = "gpsd"` (the module calibrated from hand-held poses, not
-/// swung), and the served JSON heading scored against the simulator's truth while the vehicle drives.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_service_serves_the_estimators_heading_while_driving() {
+/// What the shared drive served, with the simulator's truth.
+pub(crate) struct ServedDrive {
+    /// Its JSON lines over 110 s of device time.
+    pub lines: Vec<Served>,
+    pub truth: Vec<crate::common::TimedTruth>,
+    /// Every status the broker got on `compassd/drive/status`.
+    pub statuses: Vec<serde_json::Value>,
+}
+
+static SERVED_DRIVE: std::sync::OnceLock<ServedDrive> = std::sync::OnceLock::new();
+
+/// The drive scenario (seed 7) in real time, its GNSS on the second pty read by a real gpsd, `compassd run`
+/// with `location.source = "gpsd"` (the module calibrated from hand-held poses, not swung) and telemetry to a
+/// real Mosquitto: its served JSON lines over 110 s of device time (seed 7 stands 21 s, drives a minute and
+/// stops for 20 s at 82-103 s) and every status published. Run once for the tests that only read it (each
+/// run is two minutes of real time); a test that comes while it runs waits for it.
+pub(crate) fn served_drive() -> &'static ServedDrive {
+    SERVED_DRIVE.get_or_init(|| {
+        tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap()
+            .block_on(serve_the_drive())
+    })
+}
+
+async fn serve_the_drive() -> ServedDrive {
+    use rumqttc::{Event, Packet};
     let dir = tempfile::tempdir().unwrap();
+    let (port, broker) = crate::telemetry::plain_broker(dir.path()).await;
     let scenario_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/drive.toml");
     let scenario = Scenario::load(&scenario_path).unwrap();
     let seed = 7;
@@ -195,57 +222,89 @@ async fn the_service_serves_the_estimators_heading_while_driving() {
     while std::fs::symlink_metadata(&link).is_err() {
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    {
-        let (mut module, _events) = crate::common::connect(&sim);
-        module.device_info_compatible().await.unwrap();
-        compassd_host::writeback::write_image_v2(&mut module, &file.device_image_v2().unwrap())
-            .await
-            .unwrap();
-        module.close().await;
-    }
+    crate::common::write_calibration(&sim, &file).await;
     let state = dir.path().join("state");
     compassd::StateDir::open(&state)
         .unwrap()
         .save(&file)
         .unwrap();
     let gpsd_port = free_port();
-    let mut gpsd = crate::common::start_gpsd(
+    let gpsd = crate::telemetry::Killed(crate::common::start_gpsd(
         gpsd_port,
         &dir.path().join("gpsd.pid"),
         std::fs::canonicalize(&link).unwrap(),
-    );
+    ));
     let mut config = compassd_config::Config::default();
     config.service.state_dir = state;
+    config.service.control_socket = None;
     config.location.field_ut = Some(q);
     config.location.source = compassd_config::LocationSource::Gpsd;
     config.location.gpsd = format!("127.0.0.1:{gpsd_port}").parse().unwrap();
+    config.telemetry.mqtt = format!("mqtt://127.0.0.1:{port}");
+    config.telemetry.topic_id = "drive".into();
+    // Every status the broker gets, with the time compassd made it.
+    let (_sub, mut events) = crate::telemetry::subscriber(port, "dashboard").await;
+    let statuses = std::sync::Arc::new(std::sync::Mutex::new(Vec::<serde_json::Value>::new()));
+    let collector = {
+        let statuses = statuses.clone();
+        tokio::spawn(async move {
+            while let Ok(ev) = events.poll().await {
+                if let Event::Incoming(Packet::Publish(p)) = ev {
+                    if p.topic == "compassd/drive/status" {
+                        let v = serde_json::from_slice(&p.payload).unwrap_or_default();
+                        statuses.lock().unwrap().push(v);
+                    }
+                }
+            }
+        })
+    };
     let parse = |v: &serde_json::Value| Served {
         t: v["t"].as_f64().unwrap_or(f64::NAN),
         heading_deg: v["heading_deg"].as_f64(),
         sigma_deg: v["heading_sigma_deg"].as_f64(),
         gnss_aided: v["gnss_aided"].as_bool().unwrap_or(false),
         quality: v["attitude_quality"].as_str().unwrap_or("").to_owned(),
+        dynamic: v["dynamic"].as_bool(),
     };
-    // 90 s of device time: the first stop (10-30 s) and a minute of driving.
     let lines = crate::common::serve_json(
         &sim,
         config,
         parse,
-        |l: &[Served]| matches!((l.first(), l.last()), (Some(a), Some(b)) if b.t - a.t >= 90.0),
+        |l: &[Served]| matches!((l.first(), l.last()), (Some(a), Some(b)) if b.t - a.t >= 110.0),
     )
     .await;
-    let _ = gpsd.kill();
-    let _ = gpsd.wait();
+    // The last statuses on their way.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    collector.abort();
+    drop(gpsd);
     shutdown.cancel();
     let _ = gnss_task.await;
     sim.shutdown.cancel();
     let _ = sim.handle.join().await;
+    drop(broker);
+    let statuses = statuses.lock().unwrap().clone();
+    ServedDrive {
+        lines,
+        truth: crate::common::read_truth_by_time(&sim.truth),
+        statuses,
+    }
+}
 
-    let truth = crate::common::read_truth_by_time(&sim.truth);
+/// Issue 19 item 6, end to end: the served JSON heading of the shared drive ([`served_drive`]) over its first
+/// 90 s of device time (the first stop and a minute of driving), scored against the simulator's truth.
+#[test]
+fn the_service_serves_the_estimators_heading_while_driving() {
+    let drive = served_drive();
+    let first_t = drive.lines.first().map_or(0.0, |l| l.t);
+    let lines: Vec<&Served> = drive
+        .lines
+        .iter()
+        .filter(|l| l.t - first_t <= 90.0)
+        .collect();
+    let truth = &drive.truth;
     let (mut moving, mut still, mut within, mut aided) = (vec![], vec![], 0usize, 0usize);
-    let first_t = lines.first().map_or(0.0, |l| l.t);
     for l in lines.iter().filter(|l| l.t > first_t + 5.0) {
-        let (Some(h), Some(row)) = (l.heading_deg, crate::common::nearest(&truth, l.t)) else {
+        let (Some(h), Some(row)) = (l.heading_deg, crate::common::nearest(truth, l.t)) else {
             continue;
         };
         let e = heading_difference_deg(h, row.heading_deg);

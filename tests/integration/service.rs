@@ -1015,10 +1015,8 @@ async fn a_reload_changing_each_output_key_keeps_gpsd_and_its_att() {
 /// back from the estimator, the reload restarts nothing of the module link, and the module is streamed once.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() {
-    use crate::process::{signal, wait_exit};
+    use crate::process::signal;
     let dir = tempfile::tempdir().unwrap();
-    let sim = start_sim(dir.path(), 35, 10.0).await;
-    calibrate_module(&sim, dir.path()).await;
     // No gpsd on that port: the estimator runs without fixes, which is all a lever arm needs to be held.
     let gpsd_port = free_port();
     let config = dir.path().join("compassd.toml");
@@ -1030,17 +1028,13 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
             dir.path().join("state").display().to_string(),
         )
     };
-    std::fs::write(&config, text("antenna_m = [0.0, 0.0, 0.0]")).unwrap();
-    let mut child = crate::common::compassd_run(&config, "info")
-        .arg("--port")
-        .arg(sim.handle.device_path())
-        .env_remove("JOURNAL_STREAM")
-        .env_remove("NOTIFY_SOCKET")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let log = collect_log(child.stderr.take().unwrap());
-    log_line(&log, "streaming", 0).await;
+    let (sim, child, log) = start_service_with(
+        dir.path(),
+        35,
+        &config,
+        &text("antenna_m = [0.0, 0.0, 0.0]"),
+    )
+    .await;
     std::fs::write(&config, text("antenna_m = [-1.2, 0.0, -1.0]")).unwrap();
     let mark = log.lock().unwrap().len();
     signal(&child, "HUP");
@@ -1056,11 +1050,7 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
     signal(&child, "HUP");
     let reloaded_at_module = log_line(&log, "configuration reloaded", mark).await;
     let held_at_module = log_line(&log, "the estimator's lever arm follows", mark).await;
-    // Samples go on after it (a reconnection would say "streaming" again).
-    tokio::time::sleep(Duration::from_secs(2)).await;
-    signal(&child, "TERM");
-    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
-    let text = log.lock().unwrap().join("\n");
+    let text = stop_service(sim, child, &log).await;
     assert!(
         reloaded.contains("installation.antenna_m") && reloaded.contains("antenna_m in place"),
         "{reloaded}"
@@ -1078,8 +1068,6 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
         "{held_at_module}"
     );
     assert_eq!(text.matches("streaming").count(), 1, "{text}");
-    sim.shutdown.cancel();
-    let _ = sim.handle.join().await;
 }
 
 /// A SIGHUP with `installation.mount = "Yaw91"` was logged "configuration reloaded … changed=installation.mount
@@ -1088,10 +1076,8 @@ async fn a_reload_of_the_antenna_reaches_the_estimator_without_a_reconnection() 
 /// running configuration (nothing restarted, the module link kept).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_reload_with_a_mount_that_is_no_mount_keeps_the_running_configuration() {
-    use crate::process::{signal, wait_exit};
+    use crate::process::signal;
     let dir = tempfile::tempdir().unwrap();
-    let sim = start_sim(dir.path(), 36, 10.0).await;
-    calibrate_module(&sim, dir.path()).await;
     let config = dir.path().join("compassd.toml");
     let text = |mount: &str| {
         format!(
@@ -1100,26 +1086,12 @@ async fn a_reload_with_a_mount_that_is_no_mount_keeps_the_running_configuration(
             dir.path().join("state").display().to_string(),
         )
     };
-    std::fs::write(&config, text("Yaw90")).unwrap();
-    let mut child = crate::common::compassd_run(&config, "info")
-        .arg("--port")
-        .arg(sim.handle.device_path())
-        .env_remove("JOURNAL_STREAM")
-        .env_remove("NOTIFY_SOCKET")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let log = collect_log(child.stderr.take().unwrap());
-    log_line(&log, "streaming", 0).await;
+    let (sim, child, log) = start_service_with(dir.path(), 36, &config, &text("Yaw90")).await;
     std::fs::write(&config, text("Yaw91")).unwrap();
     let mark = log.lock().unwrap().len();
     signal(&child, "HUP");
     let refused = log_line(&log, "keeping the running configuration", mark).await;
-    // Samples go on after it (a reconnection would say "streaming" again).
-    tokio::time::sleep(Duration::from_secs(2)).await;
-    signal(&child, "TERM");
-    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
-    let text = log.lock().unwrap().join("\n");
+    let text = stop_service(sim, child, &log).await;
     assert!(
         refused.contains(&format!(
             "{}: installation.mount: `Yaw91` is not a mount",
@@ -1129,6 +1101,48 @@ async fn a_reload_with_a_mount_that_is_no_mount_keeps_the_running_configuration(
     );
     assert!(!text.contains("configuration reloaded"), "{text}");
     assert_eq!(text.matches("streaming").count(), 1, "{text}");
-    sim.shutdown.cancel();
-    let _ = sim.handle.join().await;
+}
+
+/// The simulated module of `seed`, calibrated, under `compassd run --config <config>` (`text` written there,
+/// logging at info off the journal and without systemd's notify socket) once it streams: the simulator, the
+/// service and its log.
+async fn start_service_with(
+    dir: &Path,
+    seed: u64,
+    config: &Path,
+    text: &str,
+) -> (
+    Sim,
+    std::process::Child,
+    std::sync::Arc<std::sync::Mutex<Vec<String>>>,
+) {
+    let sim = start_sim(dir, seed, 10.0).await;
+    calibrate_module(&sim, dir).await;
+    std::fs::write(config, text).unwrap();
+    let mut child = crate::common::compassd_run(config, "info")
+        .arg("--port")
+        .arg(sim.handle.device_path())
+        .env_remove("JOURNAL_STREAM")
+        .env_remove("NOTIFY_SOCKET")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let log = collect_log(child.stderr.take().unwrap());
+    log_line(&log, "streaming", 0).await;
+    (sim, child, log)
+}
+
+/// Stops the service of [`start_service_with`] (SIGTERM, a clean exit) 2 s after what the test did, so that a
+/// reconnection it caused would be in the log ("streaming" again), then the simulator: the log's text.
+async fn stop_service(
+    sim: Sim,
+    mut child: std::process::Child,
+    log: &std::sync::Mutex<Vec<String>>,
+) -> String {
+    use crate::process::{signal, wait_exit};
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    signal(&child, "TERM");
+    assert!(wait_exit(&mut child, Duration::from_secs(10), "SIGTERM").success());
+    sim.stop().await;
+    log.lock().unwrap().join("\n")
 }

@@ -14,9 +14,11 @@ use rumqttc::{AsyncClient, Event, MqttOptions, Packet, QoS};
 use crate::common::{connect, free_port, start_scenario, start_sim};
 use crate::process::{signal, wait_exit, write_config};
 
-/// One broker test at a time: each picks its free ports by binding port 0 and letting go, and two tests doing
-/// that at once can pick the same port (then one subscribes on the other's broker).
-static ONE_BROKER: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+/// One broker test at a time picks its ports: each picks its free ports by binding port 0 and letting go, and two
+/// tests doing that at once can pick the same port (then one subscribes on the other's broker). Held until the
+/// broker listens (a port bound is never picked again), or for as long as a test lets its broker's port go to
+/// take it again; not for a whole test (a 110 s drive held every other broker test up).
+static PICKING_PORTS: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// Debian's package puts it in /usr/sbin (`.ci/run` installs it when missing).
 fn mosquitto_binary() -> PathBuf {
@@ -29,7 +31,7 @@ fn mosquitto_binary() -> PathBuf {
 
 /// A child process stopped (SIGTERM, then waited for) when the test ends, failed or not: no broker or
 /// service is left running for the next test to meet.
-struct Killed(std::process::Child);
+pub(crate) struct Killed(pub(crate) std::process::Child);
 
 impl Drop for Killed {
     fn drop(&mut self) {
@@ -96,7 +98,13 @@ async fn next_on(events: &mut rumqttc::EventLoop, topic: &str) -> (String, bool)
 
 /// A broker on a free loopback port, anonymous and without persistence, its configuration in
 /// `dir/mosquitto.conf` (to start it again): the port and the broker.
-fn plain_broker(dir: &std::path::Path) -> (u16, Killed) {
+pub(crate) async fn plain_broker(dir: &std::path::Path) -> (u16, Killed) {
+    let _picking = PICKING_PORTS.lock().await;
+    plain_broker_picked(dir)
+}
+
+/// [`plain_broker`] for a test that holds [`PICKING_PORTS`] itself.
+fn plain_broker_picked(dir: &std::path::Path) -> (u16, Killed) {
     let port = free_port();
     let conf = dir.join("mosquitto.conf");
     std::fs::write(
@@ -108,7 +116,7 @@ fn plain_broker(dir: &std::path::Path) -> (u16, Killed) {
     (port, broker)
 }
 
-async fn subscriber(port: u16, id: &str) -> (AsyncClient, rumqttc::EventLoop) {
+pub(crate) async fn subscriber(port: u16, id: &str) -> (AsyncClient, rumqttc::EventLoop) {
     let (client, events) = AsyncClient::new(MqttOptions::new(id, "127.0.0.1", port), 64);
     client
         .subscribe("compassd/#", QoS::AtLeastOnce)
@@ -119,9 +127,8 @@ async fn subscriber(port: u16, id: &str) -> (AsyncClient, rumqttc::EventLoop) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn status_and_health_reach_mosquitto_and_the_last_will_says_offline() {
-    let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let (port, broker) = plain_broker(dir.path());
+    let (port, broker) = plain_broker(dir.path()).await;
 
     let sim = start_sim(dir.path(), 11, 10.0).await;
     let serial = {
@@ -227,7 +234,6 @@ fn openssl(dir: &std::path::Path, args: &[&str]) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
-    let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     // A CA, and a certificate for 127.0.0.1 that it signs.
@@ -289,6 +295,7 @@ async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
             "san.ext",
         ],
     );
+    let picking = PICKING_PORTS.lock().await;
     let (plain, tls) = (free_port(), free_port());
     let conf = d.join("mosquitto.conf");
     std::fs::write(
@@ -306,6 +313,7 @@ async fn telemetry_goes_over_tls_to_a_broker_signed_by_the_configured_ca() {
     )
     .unwrap();
     let broker = start_mosquitto(&conf, &[plain, tls]);
+    drop(picking);
     let sim = start_sim(d, 12, 10.0).await;
     let serial = {
         let (mut link, _events) = connect(&sim);
@@ -346,9 +354,8 @@ async fn the_retained_status_says_who_applies_the_temperature_model(schema: u16,
 
     use crate::temperature::{calibrate_over_0_to_40_c, scenario, SERVED_AT_C};
 
-    let _one = ONE_BROKER.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let (port, broker) = plain_broker(dir.path());
+    let (port, broker) = plain_broker(dir.path()).await;
 
     let seed = 23;
     let mut s = scenario(seed, SERVED_AT_C);
@@ -462,9 +469,10 @@ async fn the_retained_status_says_the_module_applies_the_temperature_model_and_6
 /// health messages arrive in a burst (none is queued while the broker is away).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage() {
-    let _one = ONE_BROKER.lock().await;
+    // Held throughout: the broker's port is let go during the outage and taken again.
+    let _picking = PICKING_PORTS.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let (port, broker) = plain_broker(dir.path());
+    let (port, broker) = plain_broker_picked(dir.path());
     let (_sub, mut events) = subscriber(port, "fleet").await;
     let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap();
     // Without a module, without a topic id: the host's name.
@@ -552,114 +560,27 @@ async fn fleet_status_without_a_module_dated_and_no_stale_burst_after_an_outage(
     drop(broker);
 }
 
-/// Issue 32 item 2, end to end: the drive scenario in real time (its first stop, a minute of driving, a 20 s
-/// stop), its GNSS read by a real gpsd, the service with `location.source = "gpsd"` and telemetry to a real Mosquitto. While the
-/// vehicle stands, the served `attitude_quality` switches at most twice (it flapped `still` ↔ `gnss_aided`
-/// 99 times in a 20 s stop); the retained status is published on change only, never twice within a second
-/// (by its own `time_utc`).
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn the_quality_holds_through_a_stop_and_the_status_is_published_at_most_once_a_second() {
-    let _one = ONE_BROKER.lock().await;
-    let dir = tempfile::tempdir().unwrap();
-    let (port, broker) = plain_broker(dir.path());
-    let scenario_path =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/drive.toml");
-    let scenario = compassd_sim::Scenario::load(&scenario_path).unwrap();
-    let seed = 7;
-    let q = scenario.truth_module().environment.field_ut;
-    let file = crate::temperature::calibrate_hand_held(
-        &scenario,
-        q,
-        compassd_truth::MotionSettings::default(),
-        "test: hand-held poses of the installed module",
-    );
-    let utc_start_s = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_secs_f64();
-    let sim = start_scenario(dir.path(), scenario.clone(), seed, 1.0).await;
-    let link = dir.path().join("gnss0");
-    let stop_gnss = tokio_util::sync::CancellationToken::new();
-    let gnss_task = {
-        let (scenario, link, token) = (scenario.clone(), link.clone(), stop_gnss.clone());
-        tokio::spawn(async move {
-            compassd_sim::run_gnss_link_from(&scenario, seed, 1.0, &link, utc_start_s, token).await
-        })
-    };
-    while std::fs::symlink_metadata(&link).is_err() {
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-    {
-        let (mut module, _events) = connect(&sim);
-        module.device_info_compatible().await.unwrap();
-        compassd_host::writeback::write_image_v2(&mut module, &file.device_image_v2().unwrap())
-            .await
-            .unwrap();
-        module.close().await;
-    }
-    let state = dir.path().join("state");
-    compassd::StateDir::open(&state)
-        .unwrap()
-        .save(&file)
-        .unwrap();
-    let gpsd_port = free_port();
-    let _gpsd = Killed(crate::common::start_gpsd(
-        gpsd_port,
-        &dir.path().join("gpsd.pid"),
-        std::fs::canonicalize(&link).unwrap(),
-    ));
-    let mut config = compassd_config::Config::default();
-    config.service.state_dir = state;
-    config.service.control_socket = None;
-    config.location.field_ut = Some(q);
-    config.location.source = compassd_config::LocationSource::Gpsd;
-    config.location.gpsd = format!("127.0.0.1:{gpsd_port}").parse().unwrap();
-    config.telemetry.mqtt = format!("mqtt://127.0.0.1:{port}");
-    config.telemetry.topic_id = "drive".into();
-    // Every status the broker gets, with the time compassd made it.
-    let (_sub, mut events) = subscriber(port, "dashboard").await;
-    let statuses = std::sync::Arc::new(std::sync::Mutex::new(Vec::<serde_json::Value>::new()));
-    let collector = {
-        let statuses = statuses.clone();
-        tokio::spawn(async move {
-            while let Ok(ev) = events.poll().await {
-                if let Event::Incoming(Packet::Publish(p)) = ev {
-                    if p.topic == "compassd/drive/status" {
-                        let v = serde_json::from_slice(&p.payload).unwrap_or_default();
-                        statuses.lock().unwrap().push(v);
-                    }
-                }
-            }
-        })
-    };
+/// Issue 32 item 2, end to end: the shared drive ([`crate::drive::served_drive`]: the drive scenario in real
+/// time, its first stop, a minute of driving, a 20 s stop, its GNSS read by a real gpsd, the service with
+/// `location.source = "gpsd"` and telemetry to a real Mosquitto). While the vehicle stands, the served
+/// `attitude_quality` switches at most twice (it flapped `still` ↔ `gnss_aided` 99 times in a 20 s stop); the
+/// retained status is published on change only, never twice within a second (by its own `time_utc`).
+#[test]
+fn the_quality_holds_through_a_stop_and_the_status_is_published_at_most_once_a_second() {
+    let drive = crate::drive::served_drive();
     // The estimator's own per-sample `dynamic` rides along in the quality's text: its flips in a stop are what
     // made the unheld quality flap (still when not dynamic, gnss_aided when dynamic).
-    let parse = |v: &serde_json::Value| {
-        (
-            v["t"].as_f64().unwrap_or(f64::NAN),
-            v["attitude_quality"].as_str().unwrap_or("").to_owned(),
-            v["dynamic"].as_bool(),
-        )
-    };
-    // 110 s of device time: seed 7 stands 21 s, drives a minute and stops for 20 s at 82-103 s.
-    let lines = crate::common::serve_json(&sim, config, parse, |l: &[(f64, String, Option<bool>)]| {
-        matches!((l.first(), l.last()), (Some(a), Some(b)) if b.0 - a.0 >= 110.0)
-    })
-    .await;
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    collector.abort();
-    stop_gnss.cancel();
-    let _ = gnss_task.await;
-    sim.shutdown.cancel();
-    let _ = sim.handle.join().await;
-    drop(broker);
-
+    let lines: Vec<(f64, String, Option<bool>)> = drive
+        .lines
+        .iter()
+        .map(|l| (l.t, l.quality.clone(), l.dynamic))
+        .collect();
     // The stops, by the truth: each stretch of lines the vehicle stands through.
-    let truth = crate::common::read_truth_by_time(&sim.truth);
+    let truth = &drive.truth;
     let mut stops: Vec<Vec<&(f64, String, Option<bool>)>> = Vec::new();
     let mut was_still = false;
     for l in lines.iter().filter(|l| !l.1.is_empty()) {
-        let still = crate::common::nearest(&truth, l.0).is_some_and(|r| r.still);
+        let still = crate::common::nearest(truth, l.0).is_some_and(|r| r.still);
         match (still, was_still) {
             (true, false) => stops.push(vec![l]),
             (true, true) => stops.last_mut().unwrap().push(l),
@@ -699,7 +620,7 @@ async fn the_quality_holds_through_a_stop_and_the_status_is_published_at_most_on
         switches(longest)
     );
     // The retained status: never twice within a second, each one a change.
-    let statuses = statuses.lock().unwrap().clone();
+    let statuses = &drive.statuses;
     let times: Vec<f64> = statuses
         .iter()
         .filter(|v| v["state"] == "online")
