@@ -25,18 +25,9 @@ fn config_check_says_how_the_antenna_is_declared_and_refuses_two_places() {
     let run = |name: &str, installation: &str, command: &[&str]| {
         let path = dir.path().join(name);
         std::fs::write(&path, format!("[installation]\n{installation}")).unwrap();
-        let out = std::process::Command::new(crate::process::compassd_bin())
-            .args(command)
-            .arg(&path)
-            .env_remove("JOURNAL_STREAM")
-            .stdin(std::process::Stdio::null())
-            .output()
-            .unwrap();
-        (
-            out.status.code(),
-            String::from_utf8_lossy(&out.stdout).into_owned(),
-            String::from_utf8_lossy(&out.stderr).into_owned(),
-        )
+        let mut args: Vec<std::ffi::OsString> = command.iter().map(Into::into).collect();
+        args.push(path.into_os_string());
+        crate::qa_cli::run_of(&args)
     };
     for (name, installation, said) in [
         (

@@ -189,7 +189,7 @@ fn bad_files_and_flags_get_their_class_and_name_what_to_fix() {
 }
 
 /// The command's exit code, standard output and standard error.
-fn run_of(args: &[OsString]) -> (Option<i32>, String, String) {
+pub(crate) fn run_of(args: &[OsString]) -> (Option<i32>, String, String) {
     let out = std::process::Command::new(crate::process::compassd_bin())
         .args(args)
         .env_remove("JOURNAL_STREAM")
