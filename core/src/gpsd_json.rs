@@ -148,17 +148,77 @@ pub struct FieldHere {
     pub position_lost: bool,
 }
 
+/// What the configuration gives while gpsd has sent no position: `location.declination_deg` and
+/// `location.field_ut` (the service uses them until the first fix).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ConfiguredPlace {
+    /// `location.declination_deg`, degrees east.
+    pub declination_deg: Option<f64>,
+    /// `location.field_ut`, µT.
+    pub field_ut: Option<f64>,
+}
+
 /// The status line's note on the position, when the position comes from gpsd: `None` while it is current.
-pub fn position_note(here: Option<&FieldHere>) -> Option<String> {
+/// Before the first fix it says what is served meanwhile: the configured declination and field where
+/// `[location]` has them (a true heading is served with a configured declination), else that they are not known.
+pub fn position_note(here: Option<&FieldHere>, configured: ConfiguredPlace) -> Option<String> {
     match here {
-        None => Some(
-            "no position from gpsd yet: true heading and the expected field are not known".into(),
-        ),
+        None => Some(match (configured.declination_deg, configured.field_ut) {
+            (Some(d), Some(f)) => format!(
+                "no position from gpsd yet: the configured declination ({d:+.1}°) and field ({f:.1} µT) are \
+                 used until its first fix"
+            ),
+            (Some(d), None) => format!(
+                "no position from gpsd yet: true heading uses the configured declination ({d:+.1}°); the \
+                 expected field is not known"
+            ),
+            (None, Some(f)) => format!(
+                "no position from gpsd yet: true heading is not known; the expected field is the configured \
+                 {f:.1} µT"
+            ),
+            (None, None) => {
+                "no position from gpsd yet: true heading and the expected field are not known".into()
+            }
+        }),
         Some(h) if h.position_lost => Some(format!(
             "no current fix from gpsd: using the last known position ({:.4}° N, {:.4}° E)",
             h.fix.latitude_deg, h.fix.longitude_deg
         )),
         Some(_) => None,
+    }
+}
+
+#[cfg(test)]
+mod position_note_tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    /// Before gpsd's first fix the note says what is used meanwhile: a configured declination gives a true
+    /// heading (qa6: the note said "true heading … not known" while HDT was served with 1.5°).
+    #[test]
+    fn the_note_before_the_first_fix_names_what_the_configuration_gives() {
+        let both = ConfiguredPlace {
+            declination_deg: Some(1.5),
+            field_ut: Some(48.5),
+        };
+        let note = position_note(None, both).unwrap();
+        assert!(note.contains("+1.5°") && note.contains("48.5 µT"), "{note}");
+        assert!(!note.contains("not known"), "{note}");
+        let decl = ConfiguredPlace {
+            field_ut: None,
+            ..both
+        };
+        let note = position_note(None, decl).unwrap();
+        assert!(
+            note.contains("true heading uses the configured declination (+1.5°)"),
+            "{note}"
+        );
+        assert!(note.contains("expected field is not known"), "{note}");
+        let none = position_note(None, ConfiguredPlace::default()).unwrap();
+        assert!(
+            none.contains("true heading and the expected field are not known"),
+            "{none}"
+        );
     }
 }
 

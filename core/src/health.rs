@@ -801,8 +801,9 @@ impl HealthMonitor {
             tracing::warn!(target: "compassd::health", field_residual_pct = field_pct,
                 dip_deviation_deg = dip_dev_deg, heading_sigma_deg = sigma,
                 "installation not calibrated: the field is {field_pct:+.1} % off the calibration's while the \
-                 vehicle drives (its own iron, never swung); the heading may be off by {sigma:.0}° (1σ): swing \
-                 the vehicle with `compassd --calibrate --vehicle` (live) or `compassd swing` (a recorded drive)"
+                 vehicle drives (its own iron, never swung); the heading's error from that iron is not measured \
+                 (the field's mismatch alone implies {sigma:.0}° 1σ, the iron can deviate more; the served 1σ \
+                 carries it): swing the vehicle with `compassd --calibrate --vehicle` (live) or `compassd swing` (a recorded drive)"
             );
         }
         self.state = CalibrationHealth::Degraded;
@@ -817,7 +818,8 @@ impl HealthMonitor {
         match self.unswung() {
             Some(u) => format!(
                 "installation not calibrated: field residual {:+.1} % while driving, dip off by {:+.1}° (the \
-                 vehicle's own iron, never swung; heading 1σ {:.0}°): swing the vehicle, `compassd --calibrate \
+                 vehicle's own iron, never swung, its heading error not measured: the field's mismatch alone implies \
+                 {:.0}° 1σ): swing the vehicle, `compassd --calibrate \
                  --vehicle` or `compassd swing`",
                 u.field_pct, u.dip_dev_deg, u.heading_sigma_deg
             ),

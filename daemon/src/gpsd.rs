@@ -14,8 +14,8 @@ use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
 pub use compassd_core::gpsd_json::{
-    distance_km, parse_tpv, position_note, FieldHere, Fix, PositionState, PositionTracker,
-    DEFAULT_GPSD, WATCH_REQUEST,
+    distance_km, parse_tpv, position_note, ConfiguredPlace, FieldHere, Fix, PositionState,
+    PositionTracker, DEFAULT_GPSD, WATCH_REQUEST,
 };
 
 /// Streams fixes from gpsd at `addr` into `tx` until `shutdown`, reconnecting with a back-off of 1 s doubling
@@ -200,14 +200,17 @@ mod tests {
         });
         let shutdown = CancellationToken::new();
         let mut rx = follow_position(addr, None, shutdown.clone());
-        assert!(position_note(rx.borrow().as_ref()).is_some(), "no fix yet");
+        assert!(
+            position_note(rx.borrow().as_ref(), ConfiguredPlace::default()).is_some(),
+            "no fix yet"
+        );
         let fresh = tokio::time::timeout(Duration::from_secs(5), rx.wait_for(|h| h.is_some()))
             .await
             .unwrap()
             .unwrap()
             .unwrap();
         assert!(!fresh.position_lost);
-        assert!(position_note(Some(&fresh)).is_none());
+        assert!(position_note(Some(&fresh), ConfiguredPlace::default()).is_none());
         let lost = tokio::time::timeout(
             Duration::from_secs(20),
             rx.wait_for(|h| h.is_some_and(|h| h.position_lost)),
@@ -220,7 +223,7 @@ mod tests {
             lost.declination_deg, fresh.declination_deg,
             "the last position is kept"
         );
-        let note = position_note(Some(&lost)).unwrap();
+        let note = position_note(Some(&lost), ConfiguredPlace::default()).unwrap();
         assert!(note.contains("52.3700"), "{note}");
         shutdown.cancel();
         server.abort();

@@ -85,7 +85,7 @@ fn deviation_summary(s: &crate::status_board::ServiceStatus) -> serde_json::Valu
 
 /// The `status` payload.
 fn status_payload(s: &ServiceStatus) -> String {
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "state": "online",
         "time_utc": now_utc(),
         "status": s.text(),
@@ -96,9 +96,32 @@ fn status_payload(s: &ServiceStatus) -> String {
         "calibration": s.calibration,
         "true_heading_warning": s.true_heading_warning,
         "heading": s.heading,
-    })
-    .to_string()
+    });
+    round_numbers(&mut v);
+    v.to_string()
 }
+
+/// Every non-integer number of a payload rounded to [`DECIMALS`] decimals, as the JSON lines are: the
+/// status carried `predicted_heading_error_deg` 0.06200358848452546 (qa6).
+fn round_numbers(v: &mut serde_json::Value) {
+    match v {
+        serde_json::Value::Number(n) if n.is_f64() => {
+            if let Some(x) = n.as_f64() {
+                let scale = 10f64.powi(DECIMALS);
+                // −0.0 + 0.0 is 0.0: no "-0.0" in a payload.
+                if let Some(r) = serde_json::Number::from_f64((x * scale).round() / scale + 0.0) {
+                    *n = r;
+                }
+            }
+        }
+        serde_json::Value::Array(a) => a.iter_mut().for_each(round_numbers),
+        serde_json::Value::Object(o) => o.values_mut().for_each(round_numbers),
+        _ => {}
+    }
+}
+
+/// Decimals of the telemetry's numbers: 0.1 m°, 0.0001 % — finer than any figure compassd measures.
+const DECIMALS: i32 = 4;
 
 /// The retained status at most this often (a state that flaps is told once a second, not at each flap).
 const STATUS_EVERY: Duration = Duration::from_secs(1);
@@ -130,7 +153,7 @@ fn status_content(s: &ServiceStatus) -> String {
 /// The `health` payload.
 fn health_payload(s: &ServiceStatus) -> String {
     let c = s.calibration.as_ref();
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "time_utc": now_utc(),
         "health": c.map(|c| c.health),
         "health_reason": c.and_then(|c| c.health_reason.clone()),
@@ -144,8 +167,9 @@ fn health_payload(s: &ServiceStatus) -> String {
         "predicted_heading_error_deg": s.calibration.as_ref().and_then(|c| c.predicted_heading_error_deg),
         // How the heading is made now: source, the estimator's quality and aiding, the latest 1σ.
         "heading": s.heading,
-    })
-    .to_string()
+    });
+    round_numbers(&mut v);
+    v.to_string()
 }
 
 /// The broker connection's options for `serial`.
@@ -636,5 +660,20 @@ mod tests {
             "{e:?}"
         );
         assert_eq!(topic("1234", "status"), "compassd/1234/status");
+    }
+
+    /// qa6: the retained status carried 0.06200358848452546°; numbers are rounded like the JSON lines.
+    #[test]
+    #[allow(clippy::unwrap_used)]
+    fn the_payloads_numbers_are_rounded() {
+        let mut v = serde_json::json!({
+            "calibration": { "predicted_heading_error_deg": 0.06200358848452546, "pid": 42 },
+            "list": [1.234567891, -0.00004],
+        });
+        round_numbers(&mut v);
+        assert_eq!(
+            v.to_string(),
+            r#"{"calibration":{"pid":42,"predicted_heading_error_deg":0.062},"list":[1.2346,0.0]}"#
+        );
     }
 }

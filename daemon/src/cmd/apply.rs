@@ -94,6 +94,11 @@ pub(crate) enum ApplyGnssError {
     },
 }
 
+/// What `apply --gnss` says when the antenna was neither declared nor estimated (at sea).
+const ANTENNA_AT_SEA_NOTE: &str = "note: the GNSS antenna's place was not declared and is not estimated at sea (the \
+    waves hide it): the fixes were taken as the module's own velocity; declare it with --antenna-m FORWARD,STARBOARD,DOWN \
+    (installation.antenna_m, metres from the module) or --antenna-at-module";
+
 /// Refuses GNSS fixes that do not belong to the recording: most of those that came while the estimator's
 /// accelerometer said the module stood still said it moved ([`FixCounts::foreign`]), or most of all were
 /// refused by the time fit (a verdict the estimator makes on 40 s windows; a clock step mid-drive is a
@@ -320,6 +325,10 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
                  (forward, starboard, down) ± {sx:.2}, {sy:.2}, {sz:.2} m (1σ); declare it with --antenna-m \
                  (installation.antenna_m) when it is known"
             );
+        } else if end.antenna_m.is_none() && a.antenna_m.is_none() {
+            // Nothing estimated and nothing declared: a hull (declared, or told by the waves), where the
+            // estimator does not estimate the offset (qa6: apply said nothing of it at sea).
+            eprintln!("{ANTENNA_AT_SEA_NOTE}");
         }
         for g in &applied.gnss_gaps {
             eprintln!(

@@ -88,7 +88,9 @@ pub(crate) fn score_heading(a: &ScoreOptions) -> anyhow::Result<()> {
         ),
         (Err(e), false) => return Err(e.into()),
         // A drive may have no still sample with a heading; the moving score follows.
-        (Err(_), true) => println!("heading error on 0 still samples"),
+        (Err(_), true) => println!(
+            "heading error on still samples: none (the truth has no still row with a heading)"
+        ),
     }
     if let Some((outputs, truth)) = moving {
         let s = score_moving(&outputs, &truth)

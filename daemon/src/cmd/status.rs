@@ -395,6 +395,19 @@ fn antenna_line(a: &serde_json::Value) -> Option<String> {
     ))
 }
 
+/// A latency percentile given as its histogram bucket's upper bound `upper_us` (quarter-octave buckets, see
+/// the server's histogram), capped at the largest value measured: `27554-32767 µs`.
+fn latency_bucket_text(upper_us: u64, max_us: u64) -> String {
+    let hi = upper_us.min(max_us);
+    // The bucket below ends at upper / 2^¼ (rounded up there): this one starts just above it.
+    let lo = ((upper_us as f64 + 1.0) / 2f64.powf(0.25)).floor() as u64;
+    if lo >= hi {
+        format!("{hi} µs")
+    } else {
+        format!("{lo}-{hi} µs")
+    }
+}
+
 /// The service's status document as text; a value the service did not give is "unknown".
 fn service_text(d: &serde_json::Value) -> String {
     use std::fmt::Write as _;
@@ -415,7 +428,11 @@ fn service_text(d: &serde_json::Value) -> String {
         s(&svc["version"])
     );
     line!("status        {}", s(&svc["status"]));
-    if let Some(w) = d["true_heading_warning"].as_str() {
+    // The status line may already be this warning (the service's worst state): said once.
+    if let Some(w) = d["true_heading_warning"]
+        .as_str()
+        .filter(|w| !svc["status"].as_str().is_some_and(|st| st.contains(w)))
+    {
         line!("warning       {w}");
     }
     line!("device        {}: link {}", s(&d["device"]), s(&d["link"]));
@@ -524,13 +541,14 @@ fn service_text(d: &serde_json::Value) -> String {
     if l["samples"].as_u64().unwrap_or(0) == 0 {
         line!("latency       no line sent yet");
     } else {
-        // The percentiles are histogram bucket bounds: never above the largest value measured.
+        // The percentiles are the upper bounds of quarter-octave histogram buckets: said as the bucket (a
+        // bare 32767 µs read as a capped value), never above the largest value measured.
         let bound = |v: &serde_json::Value| match (v.as_u64(), l["max"].as_u64()) {
-            (Some(p), Some(m)) => p.min(m).to_string(),
-            _ => s(v),
+            (Some(p), Some(m)) => latency_bucket_text(p, m),
+            _ => format!("{} µs", s(v)),
         };
         line!(
-            "latency       p50 ≤ {} µs, p99 ≤ {} µs, max {} µs over {} lines (frame arrival to socket)",
+            "latency       p50 {}, p99 {}, max {} µs over {} lines (frame arrival to socket)",
             bound(&l["p50"]),
             bound(&l["p99"]),
             s(&l["max"]),
@@ -815,10 +833,24 @@ mod tests {
         });
         let text = service_text(&d);
         assert!(
-            text.contains("latency       p50 ≤ 64 µs, p99 ≤ 80 µs, max 80 µs over 10 lines"),
+            text.contains("latency       p50 54-64 µs, p99 76-80 µs, max 80 µs over 10 lines"),
             "{text}"
         );
         assert!(text.contains("warning       no true heading: …"), "{text}");
+    }
+
+    /// qa6: "p50 ≤ 32767 µs" read as a capped value; the bucket is said. A status line that is the
+    /// no-true-heading warning already is not followed by the same warning again.
+    #[test]
+    fn a_percentile_is_said_as_its_bucket_and_a_warning_once() {
+        let d = serde_json::json!({
+            "service": { "status": "degraded: no true heading: gpsd has given no fix" },
+            "latency_us": { "samples": 10, "p50": 32767, "p99": 32767, "max": 40000 },
+            "true_heading_warning": "no true heading: gpsd has given no fix",
+        });
+        let text = service_text(&d);
+        assert!(text.contains("p50 27554-32767 µs"), "{text}");
+        assert_eq!(text.matches("no true heading").count(), 1, "{text}");
     }
 
     /// The calibration line says who applies the temperature model and when it extrapolates.

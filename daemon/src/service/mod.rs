@@ -524,7 +524,11 @@ fn start_device(
             altitude_m: alt,
         });
         let rx = crate::gpsd::follow_position(gpsd, start, g.clone());
-        tokio::spawn(show_position(rx.clone(), b.clone(), g.clone()));
+        let configured = crate::gpsd::ConfiguredPlace {
+            declination_deg: c.location.declination_deg,
+            field_ut: c.location.field_ut,
+        };
+        tokio::spawn(show_position(rx.clone(), configured, b.clone(), g.clone()));
         rx
     });
     let task = tokio::spawn(async move {
@@ -566,9 +570,14 @@ fn start_telemetry(
 }
 
 /// Keeps the status board's note on the position from gpsd current (no fix yet, or lost and the last one kept).
-async fn show_position(mut rx: FieldHereRx, board: StatusBoard, shutdown: CancellationToken) {
+async fn show_position(
+    mut rx: FieldHereRx,
+    configured: crate::gpsd::ConfiguredPlace,
+    board: StatusBoard,
+    shutdown: CancellationToken,
+) {
     loop {
-        let note = crate::gpsd::position_note(rx.borrow_and_update().as_ref());
+        let note = crate::gpsd::position_note(rx.borrow_and_update().as_ref(), configured);
         board.update(|s| s.position = note);
         tokio::select! {
             () = shutdown.cancelled() => return,
