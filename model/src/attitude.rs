@@ -581,7 +581,7 @@ pub enum FixDisposition {
 }
 
 /// Counters of what the estimator did with the fixes.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct FixCounts {
     /// Fixes applied.
     pub used: u64,
@@ -606,6 +606,9 @@ pub struct FixCounts {
     /// Of those, the fixes that said it moved (faster than a stop's fix can be, the window and the latency
     /// allowed): most of them is a GNSS recording of another drive ([`Self::foreign`]).
     pub moving_at_rest: u64,
+    /// Whether the fixes' accelerations follow the accelerometer's norm (attitude-free; every vehicle, with
+    /// or without stops): [`belongs::MotionVerdict::Foreign`] is another drive's file.
+    pub motion: belongs::MotionMatch,
 }
 
 impl FixCounts {
@@ -951,6 +954,8 @@ pub struct AttitudeEstimator {
     last_fix_used_filter_t: Option<f64>,
     rejected_in_row: u32,
     counts: FixCounts,
+    /// The attitude-free test of the fixes against the accelerometer's norm ([`FixCounts::motion`]).
+    motion: belongs::MotionTest,
     block: Block,
     /// The last blocks' mean specific force and heading, newest last (the detector's rates span them).
     history: VecDeque<(Vector3<f64>, f64)>,
@@ -1434,6 +1439,7 @@ impl AttitudeEstimator {
             last_fix_used_filter_t: None,
             rejected_in_row: 0,
             counts: FixCounts::default(),
+            motion: belongs::MotionTest::new(settings.gravity_mps2),
             block: Block::default(),
             history: VecDeque::new(),
             hold: None,
@@ -1536,12 +1542,14 @@ impl AttitudeEstimator {
             marine_late,
             marine_retrodicted,
             marine_gated: self.marine.gated(),
+            motion: self.motion.result(),
             ..self.counts
         }
     }
 
     /// Hands a GNSS fix to the estimator; it is applied when the filter reaches its time.
     pub fn push_fix(&mut self, fix: GnssFix) -> FixDisposition {
+        self.motion.fix(&fix);
         if self.declared_boat() {
             return self.push_boat_fix(fix);
         }
@@ -1687,6 +1695,7 @@ impl AttitudeEstimator {
                 });
             }
         }
+        self.motion.sample(s.t_s, &s.accel_mps2);
         let first = self.last_t.is_none();
         if first {
             let d0 = -s.accel_mps2.normalize();
@@ -3603,6 +3612,7 @@ impl AttitudeEstimator {
     }
 }
 
+pub mod belongs;
 mod course;
 pub mod marine;
 mod swell;

@@ -92,14 +92,83 @@ pub(crate) enum ApplyGnssError {
         /// What became of the output.
         kept: String,
     },
+    /// The fixes' accelerations do not follow the accelerometer's norm though they say the vehicle
+    /// accelerated: another motion's fixes, also on a drive with few stops or a boat (never at rest).
+    #[error(
+        "{gnss}: the accelerations its fixes give (velocity differences over {windows} windows of 1-3 s,          {excited} of them accelerated beyond 2 m/s²) do not follow the accelerometer's (|f|² − g², which needs          no attitude): correlation {correlation:+.2}, slope {slope:+.2} (this drive's own fixes give 0.3 to 1;          {what}): the GNSS recording was not made with this motion (another drive's or boat's file on the same          clock), and a heading aided by it cannot be trusted; {kept}: give the GNSS recording made with this          drive (`compassd record` with location.source = \"gpsd\" writes it beside the raw CSV), or leave          --gnss out"
+    )]
+    NotThisMotion {
+        /// The GNSS recording.
+        gnss: PathBuf,
+        /// The shortest window, s.
+        window_s: f64,
+        /// Windows compared.
+        windows: u64,
+        /// Of those, windows the fixes say were accelerated.
+        excited: u64,
+        /// Their correlation.
+        correlation: f64,
+        /// The regression slope of the accelerometer's on the fixes'.
+        slope: f64,
+        /// Which statistic.
+        what: &'static str,
+        /// What became of the output.
+        kept: String,
+    },
+}
+
+/// Which of the motion test's statistics a message's figures are.
+fn motion_statistic(vertical: bool) -> &'static str {
+    if vertical {
+        "|a|² − 2 g·a_down, with the fixes' climb"
+    } else {
+        "horizontal |a|²"
+    }
+}
+
+/// What the motion test found, said after the run (a refusal is [`ApplyGnssError::NotThisMotion`]): fixes that
+/// follow the accelerometer's norm less than a drive's own do are kept with a warning (their 1σ is not widened
+/// for it, so it is said), and a drive with too little acceleration to tell says so.
+fn motion_warning(end: &compassd_core::offline::EstimatorEnd) -> Option<String> {
+    use compassd_model::attitude::belongs::MotionVerdict;
+    let m = end.fixes.motion;
+    let figures = format!(
+        "correlation {:+.2}, slope {:+.2} over {} windows of {:.0} s or more ({} accelerated beyond 2 m/s²; {})",
+        m.stat.correlation,
+        m.stat.slope,
+        m.stat.windows,
+        m.stat.window_s,
+        m.stat.excited,
+        motion_statistic(m.vertical)
+    );
+    match m.verdict {
+        MotionVerdict::Foreign => None,
+        MotionVerdict::Belongs => Some(format!(
+            "note: the GNSS fixes' accelerations follow the accelerometer's (|f|² − g²): {figures}"
+        )),
+        MotionVerdict::Undecided => Some(format!(
+            "note: the GNSS fixes could not be checked against the accelerometer (|f|² − g²): too little \
+             acceleration or too few windows to tell ({figures}; it takes {} windows, {} accelerated)",
+            compassd_model::attitude::belongs::MIN_WINDOWS,
+            compassd_model::attitude::belongs::MIN_EXCITED
+        )),
+        MotionVerdict::Weak => Some(format!(
+            "warning: the GNSS fixes' accelerations follow the accelerometer's (|f|² − g²) less than this \
+             drive's own fixes should: {figures}; this drive's own give 0.3 to 1, another's about 0: check that \
+             the GNSS recording was made with this drive; the heading's 1σ does not include it"
+        )),
+    }
 }
 
 /// Refuses GNSS fixes that do not belong to the recording: most of those that came while the estimator's
 /// accelerometer said the module stood still said it moved ([`FixCounts::foreign`]), or most of all were
 /// refused by the time fit (a verdict the estimator makes on 40 s windows; a clock step mid-drive is a
-/// minority of the fixes and stays the estimator's to handle, row by row).
+/// minority of the fixes and stays the estimator's to handle, row by row), or their accelerations do not
+/// follow the accelerometer's norm though they say the vehicle accelerated ([`MotionVerdict::Foreign`]: the
+/// test that needs no stops, for a drive with few and a boat).
 ///
 /// [`FixCounts::foreign`]: compassd_model::attitude::FixCounts::foreign
+/// [`MotionVerdict::Foreign`]: compassd_model::attitude::belongs::MotionVerdict::Foreign
 fn check_gnss_belongs(
     gnss_path: Option<&std::path::Path>,
     end: Option<&compassd_core::offline::EstimatorEnd>,
@@ -118,6 +187,18 @@ fn check_gnss_belongs(
             gnss: gnss.to_path_buf(),
             at_rest: c.at_rest,
             moving_at_rest: c.moving_at_rest,
+            kept,
+        });
+    }
+    if c.motion.verdict == compassd_model::attitude::belongs::MotionVerdict::Foreign {
+        return Err(ApplyGnssError::NotThisMotion {
+            gnss: gnss.to_path_buf(),
+            window_s: c.motion.stat.window_s,
+            windows: c.motion.stat.windows,
+            excited: c.motion.stat.excited,
+            correlation: c.motion.stat.correlation,
+            slope: c.motion.stat.slope,
+            what: motion_statistic(c.motion.vertical),
             kept,
         });
     }
@@ -331,6 +412,9 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
                 g.start_s + g.length_s
             );
         }
+        if let Some(w) = motion_warning(&end) {
+            eprintln!("{w}");
+        }
         if end.fixes.time_misfit > 0 {
             eprintln!(
                 "warning: {} GNSS fixes refused: their time does not fit the motion (a clock step of seconds, \
@@ -461,5 +545,65 @@ mod tests {
         };
         assert!(check_gnss_belongs(Some(gnss), Some(&end(few)), Some(out)).is_ok());
         assert!(check_gnss_belongs(None, Some(&end(at_stops)), Some(out)).is_ok());
+    }
+
+    /// A drive with few stops or a boat: the stop test cannot say, the motion test does (refused, 65, its
+    /// figures said); weaker evidence keeps the rows with a warning that has the figures; too little
+    /// acceleration to tell refuses nothing and warns of nothing.
+    #[test]
+    fn another_motions_gnss_recording_is_refused_without_stops() {
+        use compassd_model::attitude::belongs::{MotionMatch, MotionStat, MotionVerdict};
+        use compassd_model::attitude::FixCounts;
+        let end = |verdict, correlation| compassd_core::offline::EstimatorEnd {
+            antenna_m: None,
+            fixes: FixCounts {
+                used: 1500,
+                at_rest: 3,
+                moving_at_rest: 3,
+                motion: MotionMatch {
+                    verdict,
+                    vertical: true,
+                    stat: MotionStat {
+                        window_s: 1.0,
+                        windows: 290,
+                        excited: 120,
+                        correlation,
+                        slope: correlation * 0.8,
+                    },
+                },
+                ..FixCounts::default()
+            },
+        };
+        let gnss = std::path::Path::new("boat2-gnss.csv");
+        let out = std::path::Path::new("x.csv");
+        let foreign = end(MotionVerdict::Foreign, 0.02);
+        let e = check_gnss_belongs(Some(gnss), Some(&foreign), Some(out)).unwrap_err();
+        let text = e.to_string();
+        assert!(text.contains("over 290 windows of 1 s or more"), "{text}");
+        assert!(text.contains("120 of them accelerated"), "{text}");
+        assert!(text.contains("correlation +0.02"), "{text}");
+        assert!(text.contains("with the fixes' climb"), "{text}");
+        assert!(text.contains("nothing was written to x.csv"), "{text}");
+        assert_eq!(
+            crate::exit_code::code_for(&anyhow::Error::new(e)),
+            crate::exit::DATAERR
+        );
+        assert!(motion_warning(&foreign).is_none());
+        let weak = end(MotionVerdict::Weak, 0.21);
+        assert!(check_gnss_belongs(Some(gnss), Some(&weak), Some(out)).is_ok());
+        let w = motion_warning(&weak).unwrap();
+        assert!(w.starts_with("warning:"), "{w}");
+        assert!(
+            w.contains("correlation +0.21") && w.contains("290 windows"),
+            "{w}"
+        );
+        for (v, says) in [
+            (MotionVerdict::Belongs, "follow the accelerometer's"),
+            (MotionVerdict::Undecided, "too little acceleration"),
+        ] {
+            assert!(check_gnss_belongs(Some(gnss), Some(&end(v, 0.9)), Some(out)).is_ok());
+            let n = motion_warning(&end(v, 0.9)).unwrap();
+            assert!(n.starts_with("note:") && n.contains(says), "{n}");
+        }
     }
 }
