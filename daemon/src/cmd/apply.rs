@@ -133,12 +133,14 @@ fn motion_warning(end: &compassd_core::offline::EstimatorEnd) -> Option<String> 
     use compassd_model::attitude::belongs::MotionVerdict;
     let m = end.fixes.motion;
     let figures = format!(
-        "correlation {:+.2}, slope {:+.2} over {} windows of {:.0} s or more ({} accelerated beyond 2 m/s²; {})",
+        "correlation {:+.2}, slope {:+.2} over {} windows of {:.0} s or more ({} accelerated beyond 2 m/s² by \
+         the fixes, {} by the accelerometer; {})",
         m.stat.correlation,
         m.stat.slope,
         m.stat.windows,
         m.stat.window_s,
         m.stat.excited,
+        m.stat.excited_accel,
         motion_statistic(m.vertical)
     );
     match m.verdict {
@@ -567,6 +569,7 @@ mod tests {
                         window_s: 1.0,
                         windows: 290,
                         excited: 120,
+                        excited_accel: 40,
                         correlation,
                         slope: correlation * 0.8,
                     },

@@ -65,6 +65,8 @@ pub struct MotionStat {
     pub windows: u64,
     /// Of those, windows the fixes say were accelerated (beyond [`EXCITED_M2PS4`]).
     pub excited: u64,
+    /// Windows the accelerometer says were (its `|f̄|² − g²` that far from its mean over the windows before).
+    pub excited_accel: u64,
     /// Correlation of the accelerometer's `|f̄|² − g²` with the fixes' (0 when either does not vary).
     pub correlation: f64,
     /// Slope of the accelerometer's on the fixes' (≈ 1 for the right file, ≈ 0 for a wrong one).
@@ -86,6 +88,7 @@ pub struct MotionMatch {
 struct Moments {
     n: u64,
     excited: u64,
+    excited_accel: u64,
     sx: f64,
     sy: f64,
     sxx: f64,
@@ -95,6 +98,11 @@ struct Moments {
 
 impl Moments {
     fn add(&mut self, x: f64, y: f64) {
+        // The accelerometer's zero is its mean (its bias and scale shift it): judged once a few windows have
+        // made one.
+        if self.n >= 10 && (x - self.sx / self.n as f64).abs() >= EXCITED_M2PS4 {
+            self.excited_accel += 1;
+        }
         self.n += 1;
         if y.abs() >= EXCITED_M2PS4 {
             self.excited += 1;
@@ -122,6 +130,7 @@ impl Moments {
             window_s,
             windows: self.n,
             excited: self.excited,
+            excited_accel: self.excited_accel,
             correlation,
             slope,
         }
@@ -284,8 +293,10 @@ impl MotionTest {
 
     /// What the windows so far say. Any statistic correlating says the fixes belong (the horizontal one can
     /// be hidden by a noisy climb, the full one is the boat's; the longer window is the noisy receiver's);
-    /// another motion needs every statistic that has the windows and the excitation to say so to correlate
-    /// below [`FOREIGN_CORRELATION`].
+    /// another motion needs every statistic that has the windows and the fixes' excitation to say so to
+    /// correlate below [`FOREIGN_CORRELATION`]. Accelerations the accelerometer alone shows, uncorrelated, are
+    /// [`MotionVerdict::Weak`]: a rough road's bumps also move its norm (2 g times the vertical), which the
+    /// fixes do not see.
     pub fn result(&self) -> MotionMatch {
         let stats: Vec<(bool, MotionStat)> = self
             .series
@@ -299,6 +310,7 @@ impl MotionTest {
             .collect();
         let enough = |s: &MotionStat| s.windows >= MIN_WINDOWS;
         let speaks = |s: &MotionStat| enough(s) && s.excited >= MIN_EXCITED;
+        let shaken = |s: &MotionStat| enough(s) && s.excited_accel >= MIN_EXCITED;
         let best = stats
             .iter()
             .filter(|(_, s)| enough(s))
@@ -313,8 +325,10 @@ impl MotionTest {
         };
         let verdict = if stat.correlation >= BELONGS_CORRELATION {
             MotionVerdict::Belongs
-        } else if !stats.iter().any(|(_, s)| speaks(s)) {
+        } else if !stats.iter().any(|(_, s)| speaks(s) || shaken(s)) {
             MotionVerdict::Undecided
+        } else if !stats.iter().any(|(_, s)| speaks(s)) {
+            MotionVerdict::Weak
         } else if stats
             .iter()
             .filter(|(_, s)| speaks(s))
@@ -393,7 +407,8 @@ mod tests {
             }
             speed += a_long * dt;
             yaw += yaw_rate * dt;
-            let a_d = 0.3 * (w * t + phase).sin();
+            let heave = if excited { 0.3 } else { 0.0 };
+            let a_d = heave * (w * t + phase).sin();
             let a = Vector3::new(
                 a_long * yaw.cos() - speed * yaw_rate * yaw.sin(),
                 a_long * yaw.sin() + speed * yaw_rate * yaw.cos(),
@@ -444,7 +459,8 @@ mod tests {
 
     /// Known answer: this drive's fixes belong (correlation high, slope near 1), another seed's drive's are
     /// foreign (correlation near 0), with and without a climb, at 5 Hz and at a noisy 1 Hz; a drive at
-    /// constant speed straight ahead cannot tell (undecided, never foreign) even against an excited file.
+    /// constant speed straight ahead with its own file cannot tell (undecided, never foreign), and the
+    /// accelerated drive with the cruise's file is weak (said, not refused).
     #[test]
     fn own_fixes_belong_and_another_drives_do_not() {
         for seed in 1..=4 {
@@ -476,6 +492,10 @@ mod tests {
             let r = run(&flat, &flat_vel, 5.0, 0.05, false, seed);
             assert_ne!(r.verdict, MotionVerdict::Foreign, "{r:?}");
             assert_eq!(r.verdict, MotionVerdict::Undecided, "{r:?}");
+            // The cruise's file on the excited drive: accelerations the fixes do not show, said (weak).
+            let r = run(&samples, &flat_vel, 5.0, 0.05, false, seed);
+            assert_eq!(r.verdict, MotionVerdict::Weak, "{r:?}");
+            assert!(r.stat.excited_accel >= MIN_EXCITED, "{r:?}");
         }
     }
 
