@@ -95,7 +95,13 @@ pub(crate) enum ApplyGnssError {
     /// The fixes' accelerations do not follow the accelerometer's norm though they say the vehicle
     /// accelerated: another motion's fixes, also on a drive with few stops or a boat (never at rest).
     #[error(
-        "{gnss}: the accelerations its fixes give (velocity differences over {windows} windows of 1-3 s,          {excited} of them accelerated beyond 2 m/s²) do not follow the accelerometer's (|f|² − g², which needs          no attitude): correlation {correlation:+.2}, slope {slope:+.2} (this drive's own fixes give 0.3 to 1;          {what}): the GNSS recording was not made with this motion (another drive's or boat's file on the same          clock), and a heading aided by it cannot be trusted; {kept}: give the GNSS recording made with this          drive (`compassd record` with location.source = \"gpsd\" writes it beside the raw CSV), or leave          --gnss out"
+        "{gnss}: the accelerations its fixes give (velocity differences over {windows} windows of \
+         {window_s:.0} s or more, {excited} of them accelerated beyond 2 m/s²) do not follow the accelerometer's \
+         (|f|² − g², which needs no attitude): correlation {correlation:+.2}, slope {slope:+.2} (this drive's own \
+         fixes give 0.3 to 1; {what}): the GNSS recording was not made with this motion (another drive's or \
+         boat's file on the same clock), and a heading aided by it cannot be trusted; {kept}: give the GNSS \
+         recording made with this drive (`compassd record` with location.source = \"gpsd\" writes it beside the \
+         raw CSV), or leave --gnss out"
     )]
     NotThisMotion {
         /// The GNSS recording.
