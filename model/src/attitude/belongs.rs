@@ -367,13 +367,12 @@ mod tests {
 
     const G: f64 = 9.81;
 
+    /// Timed vectors: samples' specific force or the nav velocity.
+    type Series3 = Vec<(f64, Vector3<f64>)>;
+
     /// A seeded synthetic drive: brakings and accelerations of random sizes, turns, vertical bumps; the module
     /// tilted and yawing with the vehicle; samples at 50 Hz with vibration, returned with the nav velocity.
-    fn drive(
-        seed: u64,
-        duration_s: f64,
-        excited: bool,
-    ) -> (Vec<(f64, Vector3<f64>)>, Vec<(f64, Vector3<f64>)>) {
+    fn drive(seed: u64, duration_s: f64, excited: bool) -> (Series3, Series3) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let unit = Normal::new(0.0_f64, 1.0).unwrap();
         let dt = 0.02;
