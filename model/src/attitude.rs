@@ -835,6 +835,8 @@ pub struct AttitudeEstimator {
     course: course::CourseCheck,
     /// The GNSS's time against the motion.
     timefit: timefit::TimeFit,
+    /// The served down's tilt error against the fixes, see [`xtrack`].
+    xtrack: xtrack::ForceFit,
     /// The newest samples, for the output's stop detector.
     recent: Recent,
     /// The newest [`STILL_SHORT_WINDOW_S`]: a stop seen sooner (see [`AttitudeEstimator::stop_at_output`]).
@@ -869,7 +871,8 @@ pub struct AttitudeEstimator {
     /// from the 0.2 s window's stop; 32768: those blocks from 0.1 s into the stop; 65536: no 1σ for a stop not
     /// yet seen, see [`AttitudeEstimator::stop_begun_var`]; 131072: a stop's down followed at 30°/s; 262144: a
     /// stop served only until the filter has it; 1048576: no 1σ from the road model's NIS while the kind is
-    /// undecided, see `road_misfit`; 268435456: without GNSS, no rigid swing ([`swell::Swell::rigid_swing`])
+    /// undecided, see `road_misfit`; 134217728: no 1σ from the served down's misfit against the fixes while
+    /// the kind is undecided, see `force_misfit_cov`; 268435456: without GNSS, no rigid swing ([`swell::Swell::rigid_swing`])
     /// served as plain while undecided, see `undecided_swing`; 1073741824: without GNSS, an undecided kind
     /// served as before the rate tests alone served the plain and a stop had to last to decide it, see
     /// `undecided_swing` and `undecided_mix`).
@@ -1375,6 +1378,7 @@ impl AttitudeEstimator {
             out_prev_heading: None,
             course: course::CourseCheck::new(settings.declination_deg.is_some()),
             timefit: timefit::TimeFit::default(),
+            xtrack: xtrack::ForceFit::default(),
             out_heading_rate: 0.0,
             recent: Recent::new(STILL_WINDOW_S),
             recent_short: Recent::new(STILL_SHORT_WINDOW_S),
@@ -1556,6 +1560,11 @@ impl AttitudeEstimator {
         }
         if let (None, Some((n, e))) = (fix.implausible(), fix.velocity_ne_mps()) {
             self.timefit.fix(fix.t_s, Vector2::new(n, e));
+            self.xtrack.fix(
+                fix.t_s + self.tau,
+                Vector2::new(n, e),
+                self.s.accel_noise_mps2_per_sqrt_hz.powi(2),
+            );
         }
         // At sea the waves are periodic: their acceleration also correlates with the fixes' at a lag of a wave
         // period, which is no evidence of a clock (measured: 210 fixes of truth-model seaway seed 5 refused).
@@ -1715,6 +1724,7 @@ impl AttitudeEstimator {
             .and_then(|d| level_accel(&d, &s.accel_mps2, &s.field, self.psi))
         {
             self.timefit.sample(s.t_s, a_ne);
+            self.xtrack.sample(s.t_s, a_ne);
         }
         self.buffer.push_back(Buffered {
             t_s: s.t_s,
@@ -1756,8 +1766,11 @@ impl AttitudeEstimator {
         let tilt_cov = match at_rest {
             Some(st) => self.rest_tilt_cov(&st, &down, behind, s.t_s),
             None => {
-                self.moving_tilt_cov(s.t_s, behind) * self.road_misfit()
-                    + Matrix2::identity() * self.stop_begun_var(&down)
+                self.force_misfit_cov(
+                    s,
+                    &e,
+                    self.moving_tilt_cov(s.t_s, behind) * self.road_misfit(),
+                ) + Matrix2::identity() * self.stop_begun_var(&down)
             }
         } + Matrix2::identity() * mix_var;
         let cov = j * tilt_cov * j.transpose();
@@ -2381,6 +2394,45 @@ impl AttitudeEstimator {
             return 1.0;
         }
         (self.misfit_matched_mean / 2.0).max(1.0)
+    }
+
+    /// The moving tilt's covariance `model` (tangent basis `e` of the served down) where the served down's
+    /// misfit against the fixes ([`xtrack`]: the levelled force against the fixes' change of velocity) says
+    /// more, while the kind is undecided and the road model is GNSS-aided: the part of the measured covariance
+    /// beyond the model's is added. A hull's roll that the road model does not follow shows there (truth-model
+    /// seaways: 0 → 6° off over 5-8 s with a 1σ of 1.5°), where its NIS stays low for a calm sea's first
+    /// seconds. On land the misfit is the fixes' and the accelerometer's noise, which the measurement takes out:
+    /// the model's covariance stands. `ATT_TOGGLES=134217728` turns it off.
+    fn force_misfit_cov(
+        &self,
+        s: &AttitudeSample,
+        e: &(Vector3<f64>, Vector3<f64>),
+        model: Matrix2<f64>,
+    ) -> Matrix2<f64> {
+        if self.toggle(134217728)
+            || !self.kind_undecided()
+            || self.v.is_none()
+            || self.nis_t.is_none()
+        {
+            return model;
+        }
+        let Some(c_ne) = self.xtrack.tilt_cov_ne(s.t_s, self.s.gravity_mps2) else {
+            return model;
+        };
+        let Some(down) = self.out_served else {
+            return model;
+        };
+        let Some((east, north)) = level_axes(&down, &s.field) else {
+            return model;
+        };
+        // The true NE axes in the body (as `level_accel` turns them by ψ₀); a tilt error ε (body, across the
+        // down) puts g·ε into the levelled force.
+        let (sn, cs) = self.psi.sin_cos();
+        let n_b = north * cs - east * sn;
+        let e_b = north * sn + east * cs;
+        let m = Matrix2::new(e.0.dot(&n_b), e.0.dot(&e_b), e.1.dot(&n_b), e.1.dot(&e_b));
+        let c_e = m * c_ne * m.transpose();
+        model + xtrack::psd(&(c_e - model))
     }
 
     /// The variance a velocity fix's horizontal component is taken with by the road model, m²/s²: the
@@ -3607,6 +3659,7 @@ mod course;
 pub mod marine;
 mod swell;
 mod timefit;
+mod xtrack;
 
 #[cfg(test)]
 mod tests;

@@ -3503,7 +3503,10 @@ fn with_gnss_an_undecided_hulls_road_model_widens_its_sigma_by_its_innovations()
     // does not fit (NIS mean above 2, `undecided_swing_aided`; the whole seaways' moving RMS 1.606 → 1.567°,
     // GNSS 1 Hz held out 2.022 → 1.719°), which left that mix nothing to change (removed); these samples are
     // the marine filter's first seconds where the NIS is between 2 and 4: 88.3 %, RMS 3.78°
-    // (`ATT_TOGGLES=2097152`: the road model serves them). The bars are what that reaches, not the goal (90 %).
+    // (`ATT_TOGGLES=2097152`: the road model serves them). That left 89.0 % (the road model's samples 84.6 %,
+    // RMS 1σ 2.20° against 2.39° of error): its tilt error against the fixes, the levelled force's misfit
+    // against their change of velocity (`force_misfit_cov`), now widens its 1σ where it exceeds the model's:
+    // 96.8 % (the road model's 98.8 %, RMS 1σ 4.36°; `ATT_TOGGLES=134217728`: as before).
     let (mut n, mut within) = (0, 0);
     let mut e2 = 0.0;
     for seed in 21..=30 {
@@ -3517,7 +3520,7 @@ fn with_gnss_an_undecided_hulls_road_model_widens_its_sigma_by_its_innovations()
     assert!(n > 1000, "{n} undecided samples");
     let share = within as f64 / n as f64;
     let rms_deg = (e2 / n as f64).sqrt();
-    assert!(share >= 0.88, "undecided within 2σ {:.1} %", 100.0 * share);
+    assert!(share >= 0.93, "undecided within 2σ {:.1} %", 100.0 * share);
     assert!(rms_deg <= 4.0, "undecided RMS {rms_deg:.2}°");
 }
 
