@@ -427,12 +427,16 @@ fn service_text(d: &serde_json::Value) -> String {
         s(&svc["uptime_s"]),
         s(&svc["version"])
     );
-    line!("status        {}", s(&svc["status"]));
-    // The status line may already be this warning (the service's worst state): said once.
-    if let Some(w) = d["true_heading_warning"]
-        .as_str()
-        .filter(|w| !svc["status"].as_str().is_some_and(|st| st.contains(w)))
-    {
+    // The service's one-line status (systemd's STATUS) carries the no-true-heading warning too; here the
+    // warning has a line of its own, so the status line is shown without it (qa6: said twice).
+    let warning = d["true_heading_warning"].as_str();
+    let status = s(&svc["status"]);
+    let status = match warning {
+        Some(w) => status.replace(&format!("; {w}"), ""),
+        None => status,
+    };
+    line!("status        {status}");
+    if let Some(w) = warning {
         line!("warning       {w}");
     }
     line!("device        {}: link {}", s(&d["device"]), s(&d["link"]));
@@ -839,18 +843,23 @@ mod tests {
         assert!(text.contains("warning       no true heading: …"), "{text}");
     }
 
-    /// qa6: "p50 ≤ 32767 µs" read as a capped value; the bucket is said. A status line that is the
-    /// no-true-heading warning already is not followed by the same warning again.
+    /// qa6: "p50 ≤ 32767 µs" read as a capped value; the bucket is said. The no-true-heading warning, which
+    /// the service's status line carries too, is said once: on its own line.
     #[test]
     fn a_percentile_is_said_as_its_bucket_and_a_warning_once() {
         let d = serde_json::json!({
-            "service": { "status": "degraded: no true heading: gpsd has given no fix" },
+            "service": { "status": "serving heading (calibration 1a2b3c4d); no true heading: gpsd has given no fix" },
             "latency_us": { "samples": 10, "p50": 32767, "p99": 32767, "max": 40000 },
             "true_heading_warning": "no true heading: gpsd has given no fix",
         });
         let text = service_text(&d);
         assert!(text.contains("p50 27554-32767 µs"), "{text}");
         assert_eq!(text.matches("no true heading").count(), 1, "{text}");
+        assert!(
+            text.contains("status        serving heading (calibration 1a2b3c4d)\n")
+                && text.contains("warning       no true heading: gpsd has given no fix"),
+            "{text}"
+        );
     }
 
     /// The calibration line says who applies the temperature model and when it extrapolates.
