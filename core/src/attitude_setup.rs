@@ -9,8 +9,29 @@ use crate::calfile::CalibrationFile;
 
 /// The estimator's settings for a calibration: its gravity, its dip and field (the installation's reference
 /// when the vehicle was swung, else the calibration's own), the declination given (or the calibration's), and the
-/// calibration's predicted heading error as the heading's own 1σ.
+/// calibration's predicted heading error as the heading's own 1σ; on a vehicle (an installation layer) that 1σ
+/// also carries the heading offset A's: the GNSS course's 1σ where measured, else
+/// [`crate::calfile::UNMEASURED_HEADING_OFFSET_SIGMA_DEG`] (A held at 0 is a constant error of every heading
+/// that nothing in the drive shows). Without an installation the heading is the module's own x axis: no A.
 pub fn attitude_settings(cal: &CalibrationFile, declination_deg: Option<f64>) -> AttitudeSettings {
+    let mut s = attitude_settings_without_heading_offset(cal, declination_deg);
+    if let Some(a) = cal
+        .installation
+        .as_ref()
+        .map(|i| i.heading_offset_heading_sigma_deg())
+        .filter(|a| a.is_finite() && *a > 0.0)
+    {
+        s.base_heading_sigma_deg = s.base_heading_sigma_deg.hypot(a);
+    }
+    s
+}
+
+/// [`attitude_settings`] with A's 1σ left out: for the headings that measure A from the course, where A is the
+/// unknown (its error is common to every heading, not a weight between them).
+pub(crate) fn attitude_settings_without_heading_offset(
+    cal: &CalibrationFile,
+    declination_deg: Option<f64>,
+) -> AttitudeSettings {
     let dip_deg = cal
         .installation
         .as_ref()
@@ -90,6 +111,60 @@ pub fn with_installation(
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    /// qa6: a module whose forward axis is 1° off the vehicle's, swung without GNSS (A unknown, held at 0), was
+    /// served with the swing's 0.19° as its 1σ, every heading 1° off: 2.4 % within 2σ. A's 1σ is in every
+    /// heading's: measured, the course's; unknown or by hand, the unmeasured lubber line's; none without an
+    /// installation (a hand-held module's heading is its own x axis).
+    #[test]
+    fn the_heading_offsets_1_sigma_is_in_every_headings() {
+        let bench = crate::offline::example_calibration();
+        let predicted = bench.quality.predicted_heading_error_deg;
+        assert_eq!(
+            attitude_settings(&bench, None).base_heading_sigma_deg,
+            predicted
+        );
+        let residual = 0.05;
+        let of = |offset: Option<f64>, sigma: Option<f64>, source: Option<&str>| {
+            let section = crate::calfile::InstallationSection {
+                method: "swing".into(),
+                soft_iron: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+                hard_iron_ut: [6.0, -4.0, 3.0],
+                held: Vec::new(),
+                reference_field_ut: 50.0,
+                reference_dip_deg: 60.0,
+                poses: 20,
+                max_tilt_deg: 2.0,
+                field_rms_ut: None,
+                chi2_reduced: None,
+                deviation_before_deg: [0.0; 5],
+                deviation_before_sigma_deg: [0.0; 5],
+                residual_deviation_sigma_deg: residual,
+                held_rotation_sigma_deg: None,
+                mount: Some("Yaw90".into()),
+                heading_offset_deg: offset,
+                heading_offset_sigma_deg: sigma,
+                heading_offset_source: source.map(str::to_owned),
+            };
+            let file = bench.clone().with_installation(section);
+            let s = attitude_settings(&file, None).base_heading_sigma_deg;
+            // The weights of A's own estimate leave it out.
+            let without =
+                attitude_settings_without_heading_offset(&file, None).base_heading_sigma_deg;
+            assert!(
+                (without - predicted.hypot(residual)).abs() < 1e-12,
+                "{without}"
+            );
+            s
+        };
+        let with = |a: f64| predicted.hypot(residual).hypot(a);
+        let unmeasured = crate::calfile::UNMEASURED_HEADING_OFFSET_SIGMA_DEG;
+        assert!((of(None, None, None) - with(unmeasured)).abs() < 1e-12);
+        assert!((of(None, None, Some("unknown")) - with(unmeasured)).abs() < 1e-12);
+        assert!((of(Some(2.0), None, Some("by_hand")) - with(unmeasured)).abs() < 1e-12);
+        let measured = of(Some(0.99), Some(0.05), Some("gnss_course"));
+        assert!((measured - with(0.05)).abs() < 1e-12, "{measured}");
+    }
 
     #[test]
     fn a_declared_boat_forces_the_seaway_model_and_land_keeps_the_detection() {

@@ -305,8 +305,28 @@ impl InstallationSection {
             .unwrap_or_default()
     }
 
-    /// A and where it comes from, for messages: `-3.10° ± 0.20° (GNSS course)`, `+2.00° (by hand)` or
-    /// `unknown (held at 0°)`.
+    /// Whether A is measured: from the GNSS course, with its 1σ.
+    pub fn heading_offset_measured(&self) -> bool {
+        self.heading_offset_source.as_deref() == Some("gnss_course")
+            && self.measured_heading_offset_sigma_deg().is_some()
+    }
+
+    fn measured_heading_offset_sigma_deg(&self) -> Option<f64> {
+        self.heading_offset_sigma_deg
+            .filter(|s| s.is_finite() && *s >= 0.0)
+    }
+
+    /// A's 1σ as an error of every heading, degrees: the course's 1σ where measured, else (unknown, held at 0,
+    /// or set by hand without a 1σ) [`UNMEASURED_HEADING_OFFSET_SIGMA_DEG`].
+    pub fn heading_offset_heading_sigma_deg(&self) -> f64 {
+        match self.measured_heading_offset_sigma_deg() {
+            Some(s) if self.heading_offset_measured() => s,
+            _ => UNMEASURED_HEADING_OFFSET_SIGMA_DEG,
+        }
+    }
+
+    /// A and where it comes from, for messages: `-3.10° ± 0.20° (GNSS course)`, `+2.00° (by hand; …)` or
+    /// `unknown (held at 0°; …)`, the unmeasured ones saying what their 1σ carries and how to measure A.
     pub fn heading_offset_text(&self) -> String {
         match (
             self.heading_offset_deg,
@@ -320,13 +340,30 @@ impl InstallationSection {
                 };
                 match self.heading_offset_sigma_deg {
                     Some(s) => format!("{a:+.2}° ± {s:.2}° ({source})"),
-                    None => format!("{a:+.2}° ({source})"),
+                    None => format!(
+                        "{a:+.2}° ({source}; not measured: the heading's 1σ includes \
+                         {UNMEASURED_HEADING_OFFSET_SIGMA_DEG:.1}° for it, {HOW_TO_MEASURE_A})"
+                    ),
                 }
             }
-            _ => "unknown (held at 0°)".to_owned(),
+            _ => format!(
+                "unknown (held at 0°; the heading's 1σ includes {UNMEASURED_HEADING_OFFSET_SIGMA_DEG:.1}° for \
+                 it, {HOW_TO_MEASURE_A})"
+            ),
         }
     }
 }
+
+/// 1σ of a heading offset A that nobody measured, degrees: a module fitted by eye to the vehicle's axis (a
+/// bracket's edge against the centreline, a millimetre over a module's few centimetres) and the sensor's own axis
+/// to its package (qa6's module: 1° from square) are each about this far off; the field cannot see it (the
+/// swing holds A at 0) and only a known heading or the GNSS course measures it. A set by hand carries no 1σ
+/// in the file, so it gets the same: nothing says how well it was measured.
+pub const UNMEASURED_HEADING_OFFSET_SIGMA_DEG: f64 = 1.0;
+
+/// How A is measured, for the messages that say it is not.
+pub const HOW_TO_MEASURE_A: &str = "measure it from the GNSS course: `compassd swing --gnss FILE`, \
+     `compassd --calibrate --vehicle --gpsd HOST:PORT`, or the service's learning with gpsd on a land vehicle";
 
 /// Conditions of the calibration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]

@@ -756,7 +756,25 @@ pub struct Applied {
     /// Rows written with quality `course_mismatch`: the GNSS course disagreed with the heading on the
     /// straights (a module turned in its mount that the swing was not told), counted as they are made.
     pub course_mismatch: u64,
+    /// A land vehicle's installation with A not measured and fixes given: what the course while straight says A
+    /// is ([`CourseOffset`]).
+    pub course_offset: Option<CourseOffset>,
 }
+
+/// The heading offset A that an aided land drive's GNSS course shows, when the installation's is not measured
+/// (`swing --gnss`'s estimate, [`compassd_model::heading_offset::estimate_heading_offset_weighted`], on the rows'
+/// own headings).
+#[derive(Debug, Clone, PartialEq)]
+pub enum CourseOffset {
+    /// Good enough to say: its 1σ at most [`COURSE_OFFSET_MAX_SIGMA_DEG`].
+    Measured(compassd_model::heading_offset::HeadingOffset),
+    /// Too little straight driving, or too scattered a result (its 1σ beyond the limit).
+    Unclear(String),
+}
+
+/// Largest 1σ of A from an `apply` drive's course worth telling: the service's learning writes none less sure
+/// ([`crate::heading_offset_learning::HeadingOffsetLearning::max_sigma_deg`]).
+pub const COURSE_OFFSET_MAX_SIGMA_DEG: f64 = 0.3;
 
 /// The service's default `health.field_residual_warn_pct`: a field further than this from the calibration's
 /// reference is iron (or a place) the calibration does not correct.
@@ -919,6 +937,19 @@ pub fn apply(
         field_sigma_deg: None,
         gaps,
         course_mismatch: 0,
+        course_headings: (use_estimator
+            && !boat
+            && !gnss.is_empty()
+            && declination.is_some()
+            && calibration.installation.as_ref().is_some_and(|i| {
+                matches!(i.heading_offset_source.as_deref(), None | Some("unknown"))
+            }))
+        .then(Vec::new),
+        heading_offset_sigma_deg: calibration
+            .installation
+            .as_ref()
+            .map_or(0.0, |i| i.heading_offset_heading_sigma_deg()),
+        seaway_seen: false,
         out,
     };
     let mut n = 0;
@@ -927,6 +958,15 @@ pub fn apply(
         n += 1;
     }
     applier.out.flush().map_err(output_err)?;
+    let course_offset = match (applier.course_headings.take(), declination) {
+        (Some(headings), Some(d)) if !applier.seaway_seen => Some(course_offset(
+            gnss,
+            &headings,
+            d,
+            applier.estimator.settings().gnss_velocity_sigma_mps,
+        )),
+        _ => None,
+    };
     let end = applier.use_estimator.then(|| {
         let (held, sigma) = applier.estimator.antenna_m();
         EstimatorEnd {
@@ -944,7 +984,41 @@ pub fn apply(
         field_sigma_deg: applier.field_sigma_deg,
         gnss_gaps: applier.gaps.map(GapTracker::finish).unwrap_or_default(),
         course_mismatch: applier.course_mismatch,
+        course_offset,
     })
+}
+
+/// A from the course while straight against the rows' headings, as `swing --gnss` weighs it (the receiver's
+/// velocity noise, never below the estimator's).
+fn course_offset(
+    fixes: &[compassd_model::gnss::GnssFix],
+    headings: &[(f64, f64, f64)],
+    declination_deg: f64,
+    default_velocity_sigma_mps: f64,
+) -> CourseOffset {
+    use compassd_model::heading_offset::{
+        estimate_heading_offset_weighted, receiver_velocity_noise_mps, HeadingOffsetSettings,
+    };
+    let straight = HeadingOffsetSettings::default();
+    let velocity_sigma_mps = receiver_velocity_noise_mps(fixes, straight.min_speed_mps)
+        .map_or(default_velocity_sigma_mps, |s| {
+            s.max(default_velocity_sigma_mps)
+        });
+    match estimate_heading_offset_weighted(
+        fixes,
+        headings,
+        declination_deg,
+        &straight,
+        velocity_sigma_mps,
+    ) {
+        Ok(e) if e.sigma_deg <= COURSE_OFFSET_MAX_SIGMA_DEG => CourseOffset::Measured(e),
+        Ok(e) => CourseOffset::Unclear(format!(
+            "its course says A = {:+.2}° ± {:.2}° (1σ) over {} straight fixes in {} stretches, too scattered \
+             to tell (at most {COURSE_OFFSET_MAX_SIGMA_DEG:.1}°)",
+            e.offset_deg, e.sigma_deg, e.fixes, e.stretches
+        )),
+        Err(e) => CourseOffset::Unclear(e.to_string()),
+    }
 }
 
 /// Finds the [`GnssGap`]s as the rows and fixes go by.
@@ -1057,6 +1131,13 @@ struct Applier<'a, 'g, W: Write> {
     gaps: Option<GapTracker>,
     /// Rows written as `course_mismatch` so far.
     course_mismatch: u64,
+    /// The estimator's headings with their 1σ (A's own left out), for A from the course: `Some` on a land
+    /// vehicle's installation with A not measured and fixes given.
+    course_headings: Option<Vec<(f64, f64, f64)>>,
+    /// A's 1σ in every heading's, degrees (left out of the weights of A's estimate).
+    heading_offset_sigma_deg: f64,
+    /// The seaway model served a row: the course is not the heading.
+    seaway_seen: bool,
     out: csv::Writer<W>,
 }
 
@@ -1105,6 +1186,15 @@ impl<W: Write> Applier<'_, '_, W> {
                 .filter(|_| at.is_some())
                 .inspect(|e| {
                     trace_sample(row.t_s, Some(e));
+                })
+                .inspect(|e| {
+                    self.seaway_seen |= self.estimator.seaway();
+                    if let Some(h) = &mut self.course_headings {
+                        // A's own 1σ is common to every heading: not a weight between them.
+                        let a = self.heading_offset_sigma_deg;
+                        let sigma = (e.heading_sigma_deg.powi(2) - a * a).max(0.0).sqrt();
+                        h.push((row.t_s, e.heading_deg, sigma));
+                    }
                 })
         } else {
             corrected

@@ -638,7 +638,10 @@ pub(crate) fn aided_headings(
     velocity_sigma_mps: f64,
 ) -> Result<Vec<(f64, f64, f64)>, CourseError> {
     let c = file.corrector();
-    let mut settings = crate::attitude_setup::attitude_settings(file, Some(declination_deg));
+    let mut settings = crate::attitude_setup::attitude_settings_without_heading_offset(
+        file,
+        Some(declination_deg),
+    );
     settings.gnss_velocity_sigma_mps = velocity_sigma_mps;
     let mut estimator = compassd_model::attitude::AttitudeEstimator::new(settings)
         .map_err(CourseError::Attitude)?;

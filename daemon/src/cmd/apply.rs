@@ -199,6 +199,33 @@ fn course_mismatch_warning(mismatched: u64, rows: u64) -> Option<String> {
     })
 }
 
+/// The note on an installation's A that nobody measured (the rows' 1σ carries it), with what this drive's
+/// course says A is when it can tell; `None` without an installation, with A measured, or with the plain rows.
+fn heading_offset_note(
+    cal: &compassd_core::calfile::CalibrationFile,
+    estimator: bool,
+    course: Option<&compassd_core::offline::CourseOffset>,
+) -> Option<String> {
+    use compassd_core::offline::CourseOffset;
+    let inst = cal
+        .installation
+        .as_ref()
+        .filter(|i| estimator && !i.heading_offset_measured())?;
+    let mut note = format!("note: heading offset A {}", inst.heading_offset_text());
+    match course {
+        Some(CourseOffset::Measured(e)) => note.push_str(&format!(
+            "; this drive's GNSS course says A = {:+.2}° ± {:.2}° (1σ, {} straight fixes in {} stretches): \
+             swing with --gnss on a drive like it (`compassd swing --gnss FILE`) to put it in force",
+            e.offset_deg, e.sigma_deg, e.fixes, e.stretches
+        )),
+        Some(CourseOffset::Unclear(why)) => {
+            note.push_str(&format!("; this drive's GNSS course cannot tell it: {why}"));
+        }
+        None => {}
+    }
+    Some(note)
+}
+
 /// `path` created for writing, a failure named as `output`'s (the file the user asked for, in the same
 /// directory: the same cause and exit class).
 fn create_part(
@@ -341,6 +368,9 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     }
     if let Some(w) = course_mismatch_warning(applied.course_mismatch, n) {
         eprintln!("{w}");
+    }
+    if let Some(note) = heading_offset_note(&cal, end.is_some(), applied.course_offset.as_ref()) {
+        eprintln!("{note}");
     }
     if n == 0 {
         // A header alone (a recording stopped at once, the wrong file) was "0 rows written", exit 0; its
