@@ -394,6 +394,56 @@ mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
 
+    /// qa6: A unknown, every row 1° off, nothing said. `apply` says A is not measured and in the 1σ, and what
+    /// the drive's course makes it when that is clear; nothing once A is measured, nor without an installation.
+    #[test]
+    fn an_unmeasured_heading_offset_is_said_with_the_courses() {
+        use compassd_core::offline::CourseOffset;
+        let bench = compassd_core::offline::example_calibration();
+        assert_eq!(heading_offset_note(&bench, true, None), None);
+        let section = |source: Option<&str>| compassd_core::calfile::InstallationSection {
+            method: "swing".into(),
+            soft_iron: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            hard_iron_ut: [0.0; 3],
+            held: Vec::new(),
+            reference_field_ut: 50.0,
+            reference_dip_deg: 60.0,
+            poses: 20,
+            max_tilt_deg: 2.0,
+            field_rms_ut: None,
+            chi2_reduced: None,
+            deviation_before_deg: [0.0; 5],
+            deviation_before_sigma_deg: [0.0; 5],
+            residual_deviation_sigma_deg: 0.05,
+            held_rotation_sigma_deg: None,
+            mount: None,
+            heading_offset_deg: source.map(|_| -1.0),
+            heading_offset_sigma_deg: source.map(|_| 0.05),
+            heading_offset_source: source.map(str::to_owned),
+        };
+        let unknown = bench.clone().with_installation(section(None));
+        let est = compassd_model::heading_offset::HeadingOffset {
+            offset_deg: -1.06,
+            sigma_deg: 0.04,
+            fixes: 546,
+            stretches: 4,
+        };
+        let said = heading_offset_note(&unknown, true, Some(&CourseOffset::Measured(est))).unwrap();
+        assert!(
+            said.contains("unknown (held at 0°; the heading's 1σ includes 1.0°"),
+            "{said}"
+        );
+        assert!(said.contains("course says A = -1.06° ± 0.04°"), "{said}");
+        let plain = heading_offset_note(&unknown, true, None).unwrap();
+        assert!(!plain.contains("course says"), "{plain}");
+        assert_eq!(heading_offset_note(&unknown, false, None), None);
+        let measured = bench.with_installation(section(Some("gnss_course")));
+        assert_eq!(
+            heading_offset_note(&measured, true, Some(&CourseOffset::Measured(est))),
+            None
+        );
+    }
+
     /// A GNSS recording of another drive, or on another clock, was taken by `apply --gnss` and every row came
     /// out unaided, exit 0; it is refused (65) naming both spans. One fix inside the recording is enough.
     #[test]
