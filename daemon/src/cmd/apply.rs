@@ -293,6 +293,33 @@ fn course_mismatch_warning(mismatched: u64, rows: u64) -> Option<String> {
     })
 }
 
+/// The note on an installation's A that nobody measured (the rows' 1σ carries it), with what this drive's
+/// course says A is when it can tell; `None` without an installation, with A measured, or with the plain rows.
+fn heading_offset_note(
+    cal: &compassd_core::calfile::CalibrationFile,
+    estimator: bool,
+    course: Option<&compassd_core::offline::CourseOffset>,
+) -> Option<String> {
+    use compassd_core::offline::CourseOffset;
+    let inst = cal
+        .installation
+        .as_ref()
+        .filter(|i| estimator && !i.heading_offset_measured())?;
+    let mut note = format!("note: heading offset A {}", inst.heading_offset_text());
+    match course {
+        Some(CourseOffset::Measured(e)) => note.push_str(&format!(
+            "; this drive's GNSS course says A = {:+.2}° ± {:.2}° (1σ, {} straight fixes in {} stretches): \
+             swing with --gnss on a drive like it (`compassd swing --gnss FILE`) to put it in force",
+            e.offset_deg, e.sigma_deg, e.fixes, e.stretches
+        )),
+        Some(CourseOffset::Unclear(why)) => {
+            note.push_str(&format!("; this drive's GNSS course cannot tell it: {why}"));
+        }
+        None => {}
+    }
+    Some(note)
+}
+
 /// `path` created for writing, a failure named as `output`'s (the file the user asked for, in the same
 /// directory: the same cause and exit class).
 fn create_part(
@@ -443,6 +470,9 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
     if let Some(w) = course_mismatch_warning(applied.course_mismatch, n) {
         eprintln!("{w}");
     }
+    if let Some(note) = heading_offset_note(&cal, end.is_some(), applied.course_offset.as_ref()) {
+        eprintln!("{note}");
+    }
     if n == 0 {
         // A header alone (a recording stopped at once, the wrong file) was "0 rows written", exit 0; its
         // `.part` is already removed and an earlier output of that name is left as it was.
@@ -464,6 +494,56 @@ pub(crate) fn apply_file(a: &ApplyOptions) -> anyhow::Result<()> {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    /// qa6: A unknown, every row 1° off, nothing said. `apply` says A is not measured and in the 1σ, and what
+    /// the drive's course makes it when that is clear; nothing once A is measured, nor without an installation.
+    #[test]
+    fn an_unmeasured_heading_offset_is_said_with_the_courses() {
+        use compassd_core::offline::CourseOffset;
+        let bench = compassd_core::offline::example_calibration();
+        assert_eq!(heading_offset_note(&bench, true, None), None);
+        let section = |source: Option<&str>| compassd_core::calfile::InstallationSection {
+            method: "swing".into(),
+            soft_iron: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            hard_iron_ut: [0.0; 3],
+            held: Vec::new(),
+            reference_field_ut: 50.0,
+            reference_dip_deg: 60.0,
+            poses: 20,
+            max_tilt_deg: 2.0,
+            field_rms_ut: None,
+            chi2_reduced: None,
+            deviation_before_deg: [0.0; 5],
+            deviation_before_sigma_deg: [0.0; 5],
+            residual_deviation_sigma_deg: 0.05,
+            held_rotation_sigma_deg: None,
+            mount: None,
+            heading_offset_deg: source.map(|_| -1.0),
+            heading_offset_sigma_deg: source.map(|_| 0.05),
+            heading_offset_source: source.map(str::to_owned),
+        };
+        let unknown = bench.clone().with_installation(section(None));
+        let est = compassd_model::heading_offset::HeadingOffset {
+            offset_deg: -1.06,
+            sigma_deg: 0.04,
+            fixes: 546,
+            stretches: 4,
+        };
+        let said = heading_offset_note(&unknown, true, Some(&CourseOffset::Measured(est))).unwrap();
+        assert!(
+            said.contains("unknown (held at 0°; the heading's 1σ includes 1.0°"),
+            "{said}"
+        );
+        assert!(said.contains("course says A = -1.06° ± 0.04°"), "{said}");
+        let plain = heading_offset_note(&unknown, true, None).unwrap();
+        assert!(!plain.contains("course says"), "{plain}");
+        assert_eq!(heading_offset_note(&unknown, false, None), None);
+        let measured = bench.with_installation(section(Some("gnss_course")));
+        assert_eq!(
+            heading_offset_note(&measured, true, Some(&CourseOffset::Measured(est))),
+            None
+        );
+    }
 
     /// A GNSS recording of another drive, or on another clock, was taken by `apply --gnss` and every row came
     /// out unaided, exit 0; it is refused (65) naming both spans. One fix inside the recording is enough.
