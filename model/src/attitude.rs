@@ -185,6 +185,13 @@ const ONSET_FIELD_FRACTION: f64 = 0.3;
 const HOLD_RELEASE_MPS2: f64 = 0.25;
 /// ... or when the field's elevation from the plane normal to the held down has changed by this, degrees.
 const HOLD_RELEASE_ELEVATION_DEG: f64 = 1.5;
+/// ... and the accelerometer's angle from the held tilt is at most this many times that rotation (a
+/// rotation about an axis near the field's horizontal direction hides from the elevation: twice allows 60°).
+const HOLD_EXPLAINED_FACTOR: f64 = 2.0;
+/// A hold's tail (see `take_block`) lasts at most this long after the release, seconds.
+const HOLD_TAIL_S: f64 = 5.0;
+/// ... and ends once a run of still blocks has lasted this long (a stop), seconds.
+const TAIL_STOP_S: f64 = 0.5;
 /// ... or after this long (a land vehicle's acceleration does not last longer), seconds.
 const HOLD_MAX_S: f64 = 20.0;
 /// Blocks the detector's rates span.
@@ -959,6 +966,10 @@ pub struct AttitudeEstimator {
     hold: Option<(f64, f64)>,
     /// The field's direction at the last block that agreed with the tilt (the onset's reference).
     agree_m: Option<Vector3<f64>>,
+    /// The largest horizontal specific force at the state over the current hold, m/s².
+    hold_peak_mps2: f64,
+    /// A hold's end while moving (time, its peak, m/s²): the braking's tail that may remain.
+    tail: Option<(f64, f64)>,
     moving: bool,
     carried: bool,
     /// The accelerometer's and the field's swing (a hull in a seaway without GNSS).
@@ -1438,6 +1449,8 @@ impl AttitudeEstimator {
             history: VecDeque::new(),
             hold: None,
             agree_m: None,
+            hold_peak_mps2: 0.0,
+            tail: None,
             moving: false,
             carried: false,
             swell: swell::Swell::default(),
@@ -3387,6 +3400,7 @@ impl AttitudeEstimator {
             return false;
         }
         let Some((since, e0)) = self.hold else {
+            self.hold_peak_mps2 = a;
             if a < HOLD_RELEASE_MPS2 {
                 self.agree_m = Some(m);
                 return false;
@@ -3402,7 +3416,13 @@ impl AttitudeEstimator {
             }
             return false;
         };
-        let rotated = (elevation(&m) - e0).abs() > HOLD_RELEASE_ELEVATION_DEG.to_radians();
+        // The body's rotation that the field's elevation sees (about the horizontal axis across the field)
+        // releases the hold only where it explains the accelerometer's angle from the held tilt: a braking
+        // over a slope's change kept its deceleration after the release, which quiet blocks then took for
+        // a tilt (up to 8° of pitch, 15° of heading, before the stop).
+        let rotation = (elevation(&m) - e0).abs();
+        let explains = a / self.s.gravity_mps2 <= HOLD_EXPLAINED_FACTOR * rotation;
+        let rotated = rotation > HOLD_RELEASE_ELEVATION_DEG.to_radians() && explains;
         #[cfg(test)]
         if std::env::var("ATT_DEBUG_HOLD").is_ok() {
             println!(
@@ -3411,8 +3431,10 @@ impl AttitudeEstimator {
                 look.quiet
             );
         }
+        self.hold_peak_mps2 = self.hold_peak_mps2.max(a);
         if a < HOLD_RELEASE_MPS2 || rotated || t_s - since > HOLD_MAX_S {
             self.hold = None;
+            self.tail = Some((t_s, self.hold_peak_mps2));
             self.agree_m = (a < HOLD_RELEASE_MPS2).then_some(m);
             return false;
         }
@@ -3518,6 +3540,19 @@ impl AttitudeEstimator {
         } else {
             QUIET_SIGMA_MPS2
         };
+        // After a hold ended while moving, the acceleration that began it can remain below what the
+        // release saw (a braking's tail: its deceleration fading to the stop, a slope's change cancelling
+        // part of it): until a stop has lasted or the tail's time passes, a block counts with the hold's
+        // peak as its noise. Taken as quiet, the tail tilted the state by up to 8° and its 1σ fell to 1.5°.
+        if self.tail.is_some_and(|(t0, _)| t_s - t0 > HOLD_TAIL_S)
+            || self.stood_for(t_s) >= TAIL_STOP_S
+        {
+            self.tail = None;
+        }
+        let sigma = match self.tail {
+            Some((_, peak)) if !aided => sigma.max(peak),
+            _ => sigma,
+        };
         let hx = blk.a_sum / n;
         let mut hm = blk.h_sum / n;
         // ψ₀ does not enter a zero-acceleration measurement.
@@ -3583,6 +3618,14 @@ impl AttitudeEstimator {
         let ikh = Mat::identity() - gain * hm;
         self.p = ikh * self.p * ikh.transpose() + gain * r * gain.transpose();
         self.inject(&dx);
+    }
+
+    /// How long the run of still blocks up to `t_s` has lasted, seconds (0 without one).
+    fn stood_for(&self, t_s: f64) -> f64 {
+        match (self.still_block_t, self.still_run_since) {
+            (Some(tp), Some(t0)) if t_s - tp <= 2.5 * BLOCK_S => tp - t0,
+            _ => 0.0,
+        }
     }
 
     /// The states an update must not move (a Schmidt "consider" state: its gain row zeroed, so it keeps its

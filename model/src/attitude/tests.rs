@@ -3929,3 +3929,141 @@ fn another_drives_fixes_say_moving_at_this_drives_stops() {
         }
     }
 }
+
+/// A straight drive without GNSS: standing, accelerating, cruising, then a long braking into a stop while
+/// the road's slope changes under it (the body pitches: the field's elevation moves). The brake is applied
+/// at once and the deceleration tails off to the stop, so that its end is gentle.
+fn braking_into_a_stop(seed: u64) -> Drive {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xb4a7e);
+    let dt = 0.02;
+    let v0: f64 = rng.random_range(10.0..15.0);
+    let (stand, accel_s, cruise_s) = (6.0, 10.0, rng.random_range(15.0..25.0));
+    let brake_s: f64 = rng.random_range(14.0..22.0);
+    let t_brake = stand + accel_s + cruise_s;
+    let end = t_brake + brake_s + 6.0;
+    let yaw = rng.random_range(0.0..std::f64::consts::TAU);
+    let slope = 4f64.to_radians();
+    let (p0, p1) = (
+        rng.random_range(-slope..slope),
+        rng.random_range(-slope..slope),
+    );
+    let (b0, b1) = (
+        rng.random_range(-slope..slope) * 0.5,
+        rng.random_range(-slope..slope) * 0.5,
+    );
+    let smooth = |u: f64| {
+        let u = u.clamp(0.0, 1.0);
+        u * u * (3.0 - 2.0 * u)
+    };
+    // Speed, and the road's pitch and bank (moving from (p0, b0) to (p1, b1) over the braking).
+    let state = |t: f64| -> (f64, f64, f64) {
+        let v = if t < stand {
+            0.0
+        } else if t < stand + accel_s {
+            v0 * smooth((t - stand) / accel_s)
+        } else if t < t_brake {
+            v0
+        } else {
+            // (1 − u)^1.5: the brake is applied at once (a deceleration of 1.5·v0/T), which then tails off
+            // as the square root of what is left, to none at the stop.
+            let u = ((t - t_brake) / brake_s).clamp(0.0, 1.0);
+            v0 * (1.0 - u).powf(1.5)
+        };
+        let s = smooth((t - t_brake) / brake_s);
+        (v, p0 + (p1 - p0) * s, b0 + (b1 - b0) * s)
+    };
+    let noise = Normal::new(0.0, 1.0).unwrap();
+    let m_ned = field_ned(FIELD_UT, DIP_DEG);
+    let vel = |t: f64| {
+        let (v, pitch, _) = state(t);
+        Vector3::new(
+            v * pitch.cos() * yaw.cos(),
+            v * pitch.cos() * yaw.sin(),
+            -v * pitch.sin(),
+        )
+    };
+    let n = (end / dt) as usize;
+    let mut d = Drive {
+        samples: Vec::with_capacity(n),
+        truth: Vec::with_capacity(n),
+        moving: Vec::with_capacity(n),
+        vel: Vec::with_capacity(n),
+        road: Vec::with_capacity(n),
+    };
+    let mut body = 0.0;
+    for i in 0..n {
+        let t = i as f64 * dt;
+        let (v, road_pitch, road_bank) = state(t);
+        let h = 1e-3;
+        let a_n = (vel(t + h) - vel(t - h)) / (2.0 * h);
+        let a_long = (state(t + h).0 - state(t - h).0) / (2.0 * h);
+        body += (0.5f64.to_radians() * a_long - body) * (dt / (0.25 + dt));
+        let pitch = road_pitch + body;
+        let yaw_deg = wrap_360(yaw.to_degrees());
+        let c = body_from_ned(yaw_deg, pitch.to_degrees(), road_bank.to_degrees());
+        let moving = v > 0.01;
+        let vib = if moving { 0.1 } else { 0.02 };
+        let f = c * (a_n - Vector3::new(0.0, 0.0, G))
+            + Vector3::from_fn(|_, _| vib * noise.sample(&mut rng));
+        let m = c * m_ned + Vector3::from_fn(|_, _| 0.05 * noise.sample(&mut rng));
+        d.samples.push(AttitudeSample {
+            t_s: t,
+            accel_mps2: f,
+            field: m,
+        });
+        d.truth
+            .push((yaw_deg, pitch.to_degrees(), road_bank.to_degrees()));
+        d.moving.push(moving);
+        d.vel.push(vel(t));
+        d.road.push((road_pitch, road_bank));
+    }
+    d
+}
+
+#[test]
+fn without_gnss_the_end_of_a_long_braking_is_not_taken_for_a_tilt() {
+    // Seeds 1-8 (the test's own drives). The braking's last 4 s (its deceleration fading) and the stop's
+    // first second. Measured: before the hold's tail, max 6.87°, 64.2 % within 2σ; with it 6.66°, 74.4 %
+    // (what is left: seed 1, whose braking's onset is not held, the quiet blocks taking it from its start).
+    let mut worst: f64 = 0.0;
+    let (mut inside, mut count) = (0usize, 0usize);
+    for seed in 1..=8 {
+        let d = braking_into_a_stop(seed);
+        let mut est = AttitudeEstimator::new(settings()).unwrap();
+        let stop_t = d
+            .moving
+            .iter()
+            .rposition(|&m| m)
+            .map_or(0.0, |i| d.samples[i].t_s);
+        let mut e_max: f64 = 0.0;
+        for (i, s) in d.samples.iter().enumerate() {
+            let out = est.push_sample(*s).unwrap();
+            if s.t_s < stop_t - 4.0 || s.t_s > stop_t + 1.0 {
+                continue;
+            }
+            let e = heading_difference_deg(out.heading_deg, d.truth[i].0);
+            if std::env::var("ATT_DEBUG_BRAKE").is_ok() && (i % 10 == 0) {
+                println!(
+                    "seed {seed} {:.2} ({:+.2} s): {e:+.2}° σ {:.2}° {:?} pitch {:.2}/{:.2}",
+                    s.t_s,
+                    s.t_s - stop_t,
+                    out.heading_sigma_deg,
+                    out.quality,
+                    out.pitch_deg,
+                    d.truth[i].1
+                );
+            }
+            e_max = e_max.max(e.abs());
+            count += 1;
+            if e.abs() <= 2.0 * out.heading_sigma_deg.max(0.5) {
+                inside += 1;
+            }
+        }
+        println!("seed {seed}: the braking's end, max {e_max:.2}°");
+        worst = worst.max(e_max);
+    }
+    let share = inside as f64 / count as f64;
+    println!("worst {worst:.2}°, within 2σ {:.1} %", 100.0 * share);
+    assert!(worst < 8.0, "the braking's end {worst:.2}° off");
+    assert!(share >= 0.7, "within 2σ {:.1} %", 100.0 * share);
+}
