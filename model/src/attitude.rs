@@ -1843,6 +1843,8 @@ impl AttitudeEstimator {
             .is_some_and(|t0| now_s - t0 >= SEAWAY_STOP_S)
         {
             self.kind_stop_t = Some(now_s);
+            // A hull at sea does not stop: this stop ends a seaway as the filter's still blocks do.
+            self.leave_seaway();
         }
         let filter_has_it = |t0: f64| self.still_block_t.is_some_and(|t| t >= t0);
         let stop = stop.filter(|_| {
@@ -2489,10 +2491,15 @@ impl AttitudeEstimator {
         if self.toggles & 2 != 0 {
             return;
         }
+        // The output's stop counts too ([`Self::served_stop`]: `kind_stop_t`): the filter's still blocks also
+        // need the apparent dip within 1° of the local one, which a car whose own iron was never swung does not
+        // keep (the vehicle scenario: 56-80° against 62°), and its yaws between stops then move the field's
+        // elevation as a hull's roll does.
         let stopped = self
             .stood_t
             .into_iter()
             .chain(self.slow_fix_t)
+            .chain(self.kind_stop_t)
             .any(|t| now_s - t < SEAWAY_NO_STOP_S);
         if !self.seaway && !stopped && self.swell.looks_like_a_seaway() {
             #[cfg(test)]

@@ -3929,3 +3929,86 @@ fn another_drives_fixes_say_moving_at_this_drives_stops() {
         }
     }
 }
+
+/// A car whose own iron was never swung (hard iron 10.6 µT in body axes, as scenarios/vehicle.toml's, on a
+/// 48.5 µT field at 62° of dip) driven without GNSS to 40 stops of 2-4 s at random headings on slopes up to
+/// ±5°, a 3 s turn with braking and cornering (2.5 m/s²) between them: never a seaway (qa6: `compassd run` on
+/// that scenario said `seaway` on 23 % of its lines). The iron moves the apparent dip with the heading (the
+/// filter's still blocks, which need it within 1°, never came, so no stop was seen) and each yaw moves the
+/// field's elevation in body axes as a hull's roll does; the output's stops now count.
+#[test]
+fn an_unswung_car_stopping_at_random_headings_without_gnss_is_not_a_hull() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let rate_hz = 50.0;
+    let dt = 1.0 / rate_hz;
+    let hard_iron_ut = Vector3::new(8.0, -6.0, 3.5);
+    let m_ned = field_ned(48.5, 62.0);
+    let vib = Normal::new(0.0, 0.08).unwrap();
+    let mag_noise = Normal::new(0.0, 0.05).unwrap();
+    let station = |rng: &mut ChaCha8Rng| {
+        (
+            rng.random_range(0.0..360.0),
+            rng.random_range(-5.0..5.0),
+            rng.random_range(-4.0..4.0),
+            rng.random_range(2.0..4.0),
+        )
+    };
+    let mut settings = settings();
+    settings.dip_deg = Some(62.0);
+    settings.field_ut = Some(48.5);
+    let mut est = AttitudeEstimator::new(settings).unwrap();
+    let mut t = 0.0;
+    let mut from: (f64, f64, f64, f64) = station(&mut rng);
+    let (mut seaway, mut n) = (0usize, 0usize);
+    let mut push =
+        |t: f64, ypr: (f64, f64, f64), a_body: Vector3<f64>, moving: bool, rng: &mut ChaCha8Rng| {
+            let c = body_from_ned(ypr.0, ypr.1, ypr.2);
+            let noise = if moving { 1.0 } else { 0.1 };
+            let f = c * Vector3::new(0.0, 0.0, -G)
+                + a_body
+                + Vector3::from_fn(|_, _| vib.sample(rng) * noise);
+            let m = c * m_ned + hard_iron_ut + Vector3::from_fn(|_, _| mag_noise.sample(rng));
+            let out = est
+                .push_sample(AttitudeSample {
+                    t_s: t,
+                    accel_mps2: f,
+                    field: m,
+                })
+                .unwrap();
+            n += 1;
+            if matches!(
+                out.quality,
+                AttitudeQuality::Seaway | AttitudeQuality::SeawayGnss
+            ) {
+                seaway += 1;
+            }
+        };
+    for _ in 0..40 {
+        let (yaw0, pitch0, roll0, still_s) = from;
+        let end = t + still_s;
+        while t < end {
+            push(t, (yaw0, pitch0, roll0), Vector3::zeros(), false, &mut rng);
+            t += dt;
+        }
+        let to = station(&mut rng);
+        let turn = (to.0 - yaw0 + 540.0) % 360.0 - 180.0;
+        let brake_or_corner = rng.random_range(0.0..std::f64::consts::TAU);
+        let move_s = 3.0;
+        let start = t;
+        while t < start + move_s {
+            let u = (t - start) / move_s;
+            let s = u * u * (3.0 - 2.0 * u);
+            let ypr = (
+                yaw0 + turn * s,
+                pitch0 + (to.1 - pitch0) * s,
+                roll0 + (to.2 - roll0) * s,
+            );
+            let a = 2.5 * (std::f64::consts::PI * u).sin();
+            let a_body = Vector3::new(a * brake_or_corner.cos(), a * brake_or_corner.sin(), 0.0);
+            push(t, ypr, a_body, true, &mut rng);
+            t += dt;
+        }
+        from = to;
+    }
+    assert_eq!(seaway, 0, "{seaway} of {n} samples seaway");
+}
