@@ -69,6 +69,8 @@ pub(super) struct Link {
     pub(super) course: super::course::CourseWatch,
     /// What to say of it after the latest sample.
     pub(super) course_news: Option<super::course::CourseMismatch>,
+    /// Whether the outputs say a hull in a seaway, as logged.
+    pub(super) hull: super::hull::HullWatch,
 }
 
 impl Session {
@@ -239,6 +241,7 @@ impl Session {
             last_sample_t_s: None,
             course: super::course::CourseWatch::default(),
             course_news: None,
+            hull: super::hull::HullWatch::default(),
         }
     }
 

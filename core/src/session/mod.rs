@@ -31,6 +31,7 @@ use crate::status::{CalibrationState, ModuleInfo};
 
 mod connect;
 pub mod course;
+mod hull;
 pub mod quality_hold;
 mod sample;
 #[cfg(test)]

@@ -232,6 +232,13 @@ impl Link {
                 ..AttitudeInfo::of(e)
             }
         });
+        let said = self.last_estimate.as_ref().zip(self.said.as_ref());
+        if let Some(news) = said.and_then(|(e, a)| self.hull.push(e.t_s, a.quality)) {
+            let boat = self.estimator.as_ref().is_some_and(|e| {
+                e.settings().vehicle == compassd_model::attitude::VehicleModel::Boat
+            });
+            super::hull::HullWatch::log(news, boat);
+        }
     }
 
     /// The heading-offset learner takes the heading served.
