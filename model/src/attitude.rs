@@ -893,6 +893,9 @@ pub struct AttitudeEstimator {
     /// Since when the output's [`STILL_WINDOW_S`] window has seen the stop (its tilt and field rates
     /// steady), without a break: the GNSS-aided filter takes still blocks only from then on.
     long_stop_since: Option<f64>,
+    /// When that window last saw a stop of [`SEAWAY_STOP_S`] (a hull at sea does not stop; unlike the
+    /// filter's still blocks it does not need the dip, see [`AttitudeEstimator::track_swell`]).
+    long_stood_t: Option<f64>,
     /// In a seaway: the accelerometer's mean direction (slow) and the mean square angle from it, rad².
     sea_down: Option<Vector3<f64>>,
     sea_spread: f64,
@@ -1390,6 +1393,7 @@ impl AttitudeEstimator {
             slow_fix_t: None,
             stop_since: None,
             long_stop_since: None,
+            long_stood_t: None,
             last_stop_t: None,
             kind_stop_t: None,
             out_body_w: 1.0,
@@ -1843,7 +1847,15 @@ impl AttitudeEstimator {
             .is_some_and(|t0| now_s - t0 >= SEAWAY_STOP_S)
         {
             self.kind_stop_t = Some(now_s);
-            // A hull at sea does not stop: this stop ends a seaway as the filter's still blocks do.
+        }
+        // A hull at sea does not stop: a stop of the long window (its tilt and field steady, which a pure roll
+        // about magnetic north is not, though the short window's dip and heading keep still) ends a seaway as
+        // the filter's still blocks do.
+        if self
+            .long_stop_since
+            .is_some_and(|t0| now_s - t0 >= SEAWAY_STOP_S)
+        {
+            self.long_stood_t = Some(now_s);
             self.leave_seaway();
         }
         let filter_has_it = |t0: f64| self.still_block_t.is_some_and(|t| t >= t0);
@@ -2491,7 +2503,7 @@ impl AttitudeEstimator {
         if self.toggles & 2 != 0 {
             return;
         }
-        // The output's stop counts too ([`Self::served_stop`]: `kind_stop_t`): the filter's still blocks also
+        // The output's long stop counts too ([`Self::served_stop`]): the filter's still blocks also
         // need the apparent dip within 1° of the local one, which a car whose own iron was never swung does not
         // keep (the vehicle scenario: 56-80° against 62°), and its yaws between stops then move the field's
         // elevation as a hull's roll does.
@@ -2499,7 +2511,7 @@ impl AttitudeEstimator {
             .stood_t
             .into_iter()
             .chain(self.slow_fix_t)
-            .chain(self.kind_stop_t)
+            .chain(self.long_stood_t)
             .any(|t| now_s - t < SEAWAY_NO_STOP_S);
         if !self.seaway && !stopped && self.swell.looks_like_a_seaway() {
             #[cfg(test)]
