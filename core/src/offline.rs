@@ -912,6 +912,15 @@ pub fn apply(
     };
     let gaps =
         (use_estimator && !gnss.is_empty()).then(|| GapTracker::new(settings.gnss_timeout_s));
+    // A land drive with fixes, on an installation whose A nobody measured: the course can tell A (with a
+    // declination: the course is true north, the heading magnetic).
+    let a_unknown = use_estimator
+        && !boat
+        && !gnss.is_empty()
+        && calibration
+            .installation
+            .as_ref()
+            .is_some_and(|i| matches!(i.heading_offset_source.as_deref(), None | Some("unknown")));
     let mut applier = Applier {
         calibration,
         declination,
@@ -937,14 +946,7 @@ pub fn apply(
         field_sigma_deg: None,
         gaps,
         course_mismatch: 0,
-        course_headings: (use_estimator
-            && !boat
-            && !gnss.is_empty()
-            && declination.is_some()
-            && calibration.installation.as_ref().is_some_and(|i| {
-                matches!(i.heading_offset_source.as_deref(), None | Some("unknown"))
-            }))
-        .then(Vec::new),
+        course_headings: (a_unknown && declination.is_some()).then(Vec::new),
         heading_offset_sigma_deg: calibration
             .installation
             .as_ref()
@@ -964,6 +966,13 @@ pub fn apply(
             &headings,
             d,
             applier.estimator.settings().gnss_velocity_sigma_mps,
+        )),
+        // The course is true, the heading magnetic: without a declination they cannot be compared (qa6's
+        // drive said nothing of why no A was reported).
+        (None, None) if a_unknown && !applier.seaway_seen => Some(CourseOffset::Unclear(
+            "no declination is known (the course is true north, the heading magnetic): give --declination-deg \
+             or a calibration made with one"
+                .to_owned(),
         )),
         _ => None,
     };
